@@ -1,0 +1,42 @@
+"""structlog set-up shared by the daemons: console on a terminal, JSON lines otherwise."""
+
+from __future__ import annotations
+
+import logging
+import sys
+
+import structlog
+
+
+def configure_logging(fmt: str | None = None, level: str = "info") -> None:
+    """Configure structlog once per process.
+
+    ``fmt`` is ``"console"``, ``"json"`` or ``None`` (console when stderr is a terminal, JSON
+    otherwise, so that a daemon under systemd or a test harness writes machine-readable lines).
+    """
+    if fmt is None:
+        fmt = "console" if sys.stderr.isatty() else "json"
+    if fmt not in ("console", "json"):
+        raise ValueError(f"unknown log format {fmt!r} (console or json)")
+    renderer = (
+        structlog.dev.ConsoleRenderer(colors=sys.stderr.isatty())
+        if fmt == "console"
+        else structlog.processors.JSONRenderer()
+    )
+    structlog.configure(
+        processors=[
+            structlog.contextvars.merge_contextvars,
+            structlog.processors.add_log_level,
+            structlog.processors.TimeStamper(fmt="iso", utc=True),
+            renderer,
+        ],
+        wrapper_class=structlog.make_filtering_bound_logger(
+            getattr(logging, level.upper(), logging.INFO)
+        ),
+        logger_factory=structlog.PrintLoggerFactory(file=sys.stderr),
+        cache_logger_on_first_use=False,
+    )
+
+
+def get_logger(name: str, **bound):
+    return structlog.get_logger(name).bind(component=name, **bound)

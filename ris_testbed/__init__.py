@@ -1,0 +1,1 @@
+"""ris_testbed"""
