@@ -1,0 +1,62 @@
+# The paper's scenario (Table III) and scan (Section IV): the embedded defaults, spelled out.
+# Every key is validated: an unknown key, a wrong type or an out-of-range value stops with one line
+# naming the key. See docs/config.md for each key's meaning.
+scenario:
+  frequency_hz: 23.8e9          # f
+  noise_dbm: -90.0              # P_N of eq. (3), also the emulated sounder's per-sample noise
+  bs:
+    position_m: [1.5, -1.09, 0.0]   # a, |a| = 1.86 m
+    aim_m: [0.0, 0.0, 0.0]          # the horn points at the RIS centre
+    power_dbm: 10.0                 # P_BS
+    gain_db: 19.0                   # G_BS
+  ue:
+    gain_db: 3.2                    # G_UE, vertically polarised monopole
+    pattern_q: 0.0                  # omnidirectional in elevation
+  ris:
+    layout: hexagonal-127
+    element_spacing_m: 0.0087       # d
+    element_size_m: [0.0066, 0.0066]  # d_y, d_z
+    element_pattern_q: 1.0          # cos(theta): projected aperture
+    alphabet:                       # active mode, 1 bit
+      - {amplitude: 1.25, phase_deg: 0.0}
+      - {amplitude: 0.0, phase_deg: 0.0}
+    off_state: {amplitude: 0.0, phase_deg: 0.0}   # what a powered-off RIS reflects
+  impairments:
+    amplitude_std_db: 0.0
+    phase_std_deg: 0.0
+    failed_elements: 0.0            # share of elements stuck in one state
+    seed: 0
+scan:
+  origin_m: [0.34, 0.0, 0.0]        # 30 x 46 points at 2 cm: x = 34..92 cm, y = 0..90 cm, z = 0
+  step_m: 0.02
+  points: [30, 46]
+  order: serpentine
+  repeats: 5                        # readings averaged per measurement
+experiment:
+  thresholds_dbm: [-75.0, -70.0, -65.0, -60.0]
+  mc_iterations: 100
+  seed: 1
+  algorithms: [algorithm1]
+controller:
+  algorithm: algorithm1
+  max_trials: 100                   # I
+  early_stop: false
+  resume_order: false
+  seed: 1
+sounder:
+  samples: 16
+  seed: 2
+emulator:
+  switching_time_s: 0.0
+  measurement_time_s: 0.0
+  positioner_speed_m_s: 0.0
+network:
+  emulator: {host: 127.0.0.1, port: 47810}
+  controller: {host: 127.0.0.1, port: 47811}
+  ue_agent: {host: 127.0.0.1, port: 47812}
+  rto_s: 0.05
+  max_tries: 8
+drivers:
+  ris: {type: emulator}
+  power_sensor: {type: emulator}
+  positioner: {type: emulator}

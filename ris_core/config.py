@@ -1,0 +1,319 @@
+"""Configuration: one YAML file shared by the three daemons and the ``ris-testbed`` command.
+
+Every key is declared in ``SCHEMA`` with its type, range and default. Loading fills in defaults
+and stops at the first mistake with one line that names the file and the dotted key, so a typo
+never silently falls back to a default. ``DEFAULTS`` is the embedded default configuration (the
+paper's scenario); ``deploy/testbed.yaml`` spells the same values out for users to copy.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import re
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from .errors import ConfigError
+
+__all__ = ["load_config", "validate_config", "DEFAULTS", "SCHEMA", "dump_config"]
+
+
+_FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
+
+
+class _Spec:
+    default: Any = None
+
+    def check(self, value: Any, where: str) -> Any:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+class Num(_Spec):
+    def __init__(self, default=None, *, ge=None, gt=None, le=None, lt=None, integer=False, doc=""):
+        self.default, self.ge, self.gt, self.le, self.lt, self.integer, self.doc = default, ge, gt, le, lt, integer, doc
+
+    def check(self, value, where):
+        if isinstance(value, str) and _FLOAT.fullmatch(value.strip()):
+            # YAML 1.1 reads 23.8e9 (no sign in the exponent) as a string; it is plainly a number.
+            value = float(value)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            kind = "an integer" if self.integer else "a number"
+            raise ConfigError(f"{where}: must be {kind}, got {_show(value)}")
+        if self.integer and not float(value).is_integer():
+            raise ConfigError(f"{where}: must be an integer, got {_show(value)}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: must be finite, got {value}")
+        for bound, ok, text in (
+            (self.ge, lambda b: value >= b, ">="),
+            (self.gt, lambda b: value > b, ">"),
+            (self.le, lambda b: value <= b, "<="),
+            (self.lt, lambda b: value < b, "<"),
+        ):
+            if bound is not None and not ok(bound):
+                raise ConfigError(f"{where}: must be {text} {bound}, got {value}")
+        return int(value) if self.integer else float(value)
+
+
+class Str(_Spec):
+    def __init__(self, default=None, *, choices=None, doc=""):
+        self.default, self.choices, self.doc = default, choices, doc
+
+    def check(self, value, where):
+        if not isinstance(value, str) or not value:
+            raise ConfigError(f"{where}: must be a non-empty string, got {_show(value)}")
+        if self.choices and value not in self.choices:
+            raise ConfigError(f"{where}: must be one of {', '.join(self.choices)}, got {value!r}")
+        return value
+
+
+class OptStr(Str):
+    """A string or null."""
+
+    def check(self, value, where):
+        return None if value is None else super().check(value, where)
+
+
+class Bool(_Spec):
+    def __init__(self, default=None, *, doc=""):
+        self.default, self.doc = default, doc
+
+    def check(self, value, where):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: must be true or false, got {_show(value)}")
+        return value
+
+
+class Vec(_Spec):
+    """A fixed-length list of numbers, each checked by ``item``."""
+
+    def __init__(self, default, n, item: Num | None = None, *, doc=""):
+        self.default, self.n, self.item, self.doc = default, n, item or Num(), doc
+
+    def check(self, value, where):
+        if not isinstance(value, (list, tuple)) or len(value) != self.n:
+            raise ConfigError(f"{where}: must be a list of {self.n} numbers, got {_show(value)}")
+        return [self.item.check(v, f"{where}[{i}]") for i, v in enumerate(value)]
+
+
+class List(_Spec):
+    def __init__(self, default, item, *, min_len=0, max_len=None, unique=False, doc=""):
+        self.default, self.item, self.min_len, self.max_len, self.unique, self.doc = (
+            default, item, min_len, max_len, unique, doc)
+
+    def check(self, value, where):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: must be a list, got {_show(value)}")
+        if len(value) < self.min_len:
+            raise ConfigError(f"{where}: needs at least {self.min_len} entr{'y' if self.min_len == 1 else 'ies'}")
+        if self.max_len is not None and len(value) > self.max_len:
+            raise ConfigError(f"{where}: at most {self.max_len} entries, got {len(value)}")
+        out = [_check_node(self.item, v, f"{where}[{i}]") for i, v in enumerate(value)]
+        if self.unique and len({repr(v) for v in out}) != len(out):
+            raise ConfigError(f"{where}: entries must be distinct")
+        return out
+
+
+class FreeMap(_Spec):
+    """A mapping whose keys are checked elsewhere (driver keyword arguments)."""
+
+    def __init__(self, default, *, required=(), doc=""):
+        self.default, self.required, self.doc = default, required, doc
+
+    def check(self, value, where):
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{where}: must be a mapping, got {_show(value)}")
+        for key in self.required:
+            if key not in value:
+                raise ConfigError(f"{where}.{key}: missing")
+        bad = [k for k in value if not isinstance(k, str)]
+        if bad:
+            raise ConfigError(f"{where}: keys must be strings, got {bad[0]!r}")
+        return dict(value)
+
+
+def _show(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _reflection() -> dict:
+    return {"amplitude": Num(None, ge=0.0, doc="linear amplitude"), "phase_deg": Num(0.0, doc="phase in degrees")}
+
+
+def _address(port: int) -> dict:
+    return {"host": Str("127.0.0.1", doc="IP address"), "port": Num(port, ge=0, le=65535, integer=True)}
+
+
+def _driver() -> FreeMap:
+    return FreeMap({"type": "emulator"}, required=("type",))
+
+
+# The schema. Nested dicts are sections; leaves are specs carrying the default.
+SCHEMA: dict = {
+    "scenario": {
+        "frequency_hz": Num(23.8e9, gt=0, doc="centre frequency f"),
+        "noise_dbm": Num(-90.0, doc="noise power P_N in eq. (3) and of the emulated sounder's samples"),
+        "bs": {
+            "position_m": Vec([1.5, -1.09, 0.0], 3, doc="BS antenna position a (Table III)"),
+            "aim_m": Vec([0.0, 0.0, 0.0], 3, doc="point the BS horn is aimed at (default: RIS centre)"),
+            "power_dbm": Num(10.0, doc="BS transmit power P_BS"),
+            "gain_db": Num(19.0, ge=3.0103, doc="BS horn gain G_BS; its cos^q pattern has q = G/2 - 1 (G linear)"),
+        },
+        "ue": {
+            "gain_db": Num(3.2, doc="UE antenna gain G_UE"),
+            "pattern_q": Num(0.0, ge=0, doc="UE elevation pattern exponent; 0 = omnidirectional monopole"),
+        },
+        "ris": {
+            "layout": Str("hexagonal-127", doc="built-in layout name or a .yaml/.csv layout file"),
+            "element_spacing_m": Num(8.7e-3, gt=0, doc="nearest-neighbour distance d"),
+            "element_size_m": Vec([6.6e-3, 6.6e-3], 2, Num(gt=0), doc="effective element size [d_y, d_z]"),
+            "element_pattern_q": Num(1.0, ge=0, doc="element pattern cos^q; 1 = projected aperture"),
+            "alphabet": List(
+                [{"amplitude": 1.25, "phase_deg": 0.0}, {"amplitude": 0.0, "phase_deg": 0.0}],
+                _reflection(), min_len=2, max_len=16, doc="reflection coefficients gamma_k",
+            ),
+            "off_state": _reflection() | {"amplitude": Num(0.0, ge=0.0)},
+        },
+        "impairments": {
+            "amplitude_std_db": Num(0.0, ge=0, doc="per-element amplitude error, Gaussian in dB"),
+            "phase_std_deg": Num(0.0, ge=0, doc="per-element phase error, Gaussian in degrees"),
+            "failed_elements": Num(0.0, ge=0, le=1, doc="share of elements stuck in one (random) state"),
+            "seed": Num(0, ge=0, integer=True),
+        },
+    },
+    "scan": {
+        "origin_m": Vec([0.34, 0.0, 0.0], 3, doc="first grid point (x, y, z)"),
+        "step_m": Num(0.02, gt=0, doc="grid spacing in x and y"),
+        "points": Vec([30, 46], 2, Num(ge=1, integer=True), doc="[nx, ny]"),
+        "order": Str("serpentine", choices=("serpentine", "raster")),
+        "repeats": Num(5, ge=1, le=1000, integer=True, doc="power readings averaged per measurement"),
+    },
+    "experiment": {
+        "thresholds_dbm": List([-75.0, -70.0, -65.0, -60.0], Num(), min_len=1, unique=True),
+        "mc_iterations": Num(100, ge=1, integer=True, doc="random configurations per position for mc"),
+        "seed": Num(1, ge=0, integer=True, doc="seed of the mc benchmark"),
+        "algorithms": List(["algorithm1"], Str(), min_len=1, unique=True, doc="algorithms simulate compares"),
+    },
+    "controller": {
+        "algorithm": Str("algorithm1", doc="feedback algorithm the controller runs"),
+        "max_trials": Num(100, ge=1, le=65535, integer=True, doc="trials per adaptation (I)"),
+        "early_stop": Bool(False, doc="stop once the UE reports it is above the threshold"),
+        "resume_order": Bool(False, doc="continue the subgroup order where the last adaptation stopped"),
+        "seed": Num(1, ge=0, integer=True, doc="seed of the random initial configuration"),
+    },
+    "sounder": {
+        "samples": Num(16, ge=1, le=1_000_000, integer=True, doc="complex samples averaged per reading"),
+        "seed": Num(2, ge=0, integer=True, doc="seed of the sounder noise"),
+    },
+    "emulator": {
+        "switching_time_s": Num(0.0, ge=0, doc="time the emulated RIS takes to switch"),
+        "measurement_time_s": Num(0.0, ge=0, doc="time the emulated sounder takes per reading"),
+        "positioner_speed_m_s": Num(0.0, ge=0, doc="speed of the emulated xy table; 0 = instantaneous"),
+    },
+    "network": {
+        "emulator": _address(47810),
+        "controller": _address(47811),
+        "ue_agent": _address(47812),
+        "rto_s": Num(0.05, gt=0, doc="first retransmission timeout"),
+        "max_tries": Num(8, ge=1, integer=True, doc="tries per request before the peer counts as silent"),
+    },
+    "drivers": {
+        "ris": _driver(),
+        "power_sensor": _driver(),
+        "positioner": _driver(),
+    },
+}
+
+
+def _defaults(schema: dict) -> dict:
+    return {k: _defaults(v) if isinstance(v, dict) else copy.deepcopy(v.default) for k, v in schema.items()}
+
+
+DEFAULTS: dict = _defaults(SCHEMA)
+
+
+def _check_node(spec, value, where: str):
+    if isinstance(spec, dict):
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{where}: must be a mapping, got {_show(value)}")
+        return _check_section(spec, value, where)
+    return spec.check(value, where)
+
+
+def _check_section(schema: dict, given: Mapping, where: str) -> dict:
+    prefix = f"{where}." if where else ""
+    for key in given:
+        if key not in schema:
+            near = ", ".join(sorted(schema))
+            raise ConfigError(f"{prefix}{key}: unknown key (expected one of: {near})")
+    out = {}
+    for key, spec in schema.items():
+        path = f"{prefix}{key}"
+        if key in given:
+            out[key] = _check_node(spec, given[key], path)
+        elif isinstance(spec, dict):
+            out[key] = _check_section(spec, {}, path)
+        elif spec.default is None:
+            raise ConfigError(f"{path}: missing")
+        else:
+            out[key] = copy.deepcopy(spec.default)
+    return out
+
+
+def validate_config(doc: Mapping | None, source: str = "<config>") -> dict:
+    """Check ``doc`` against the schema and fill in defaults; errors name ``source`` and the key."""
+    if doc is None:
+        doc = {}
+    if not isinstance(doc, Mapping):
+        raise ConfigError(f"{source}: the top level must be a mapping of sections")
+    try:
+        cfg = _check_section(SCHEMA, doc, "")
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    _cross_checks(cfg, source)
+    return cfg
+
+
+def _cross_checks(cfg: dict, source: str) -> None:
+    alphabet = cfg["scenario"]["ris"]["alphabet"]
+    if len({(a["amplitude"], a["phase_deg"] % 360.0) for a in alphabet}) != len(alphabet):
+        raise ConfigError(f"{source}: scenario.ris.alphabet: states must be distinct")
+    ports = [(cfg["network"][n]["host"], cfg["network"][n]["port"]) for n in ("emulator", "controller", "ue_agent")]
+    fixed = [p for p in ports if p[1] != 0]
+    if len(set(fixed)) != len(fixed):
+        raise ConfigError(f"{source}: network: two daemons share the address {fixed[0][0]}:{fixed[0][1]}")
+
+
+def load_config(path: str | Path | None = None) -> dict:
+    """Load and validate a YAML config; ``None`` gives the embedded defaults."""
+    if path is None:
+        return copy.deepcopy(DEFAULTS) | {"_source": "<defaults>"}
+    src = str(path)
+    try:
+        text = Path(path).read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"{src}: no such file") from None
+    except OSError as exc:
+        raise ConfigError(f"{src}: cannot read: {exc.strerror}") from None
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f" at line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{src}: not valid YAML{at}: {getattr(exc, 'problem', None) or exc}") from None
+    cfg = validate_config(doc, src)
+    cfg["_source"] = src
+    return cfg
+
+
+def dump_config(cfg: Mapping) -> str:
+    """The config as YAML without private keys (for metadata files)."""
+    return yaml.safe_dump({k: v for k, v in cfg.items() if not k.startswith("_")}, sort_keys=False)
+
+
+def source_of(cfg: Mapping) -> str:
+    return str(cfg.get("_source", "<config>"))

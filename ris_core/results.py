@@ -1,0 +1,110 @@
+"""Result files shared by ``simulate`` and the ue-agent: never lost, never half-written.
+
+Rows are appended and flushed with fsync as each position completes, so an interrupted run leaves a
+readable file that ends at the last complete position. Metadata (summary.json, the config used) is
+written to a temporary file and renamed into place.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+
+RESULT_COLUMNS = ("x_m", "y_m", "z_m", "strategy", "threshold_dbm", "power_dbm", "measured_dbm", "trials")
+TRACE_COLUMNS = (
+    "strategy", "threshold_dbm", "position_index", "x_m", "y_m", "z_m", "trial", "candidate", "worse",
+    "measured_dbm", "reference_dbm", "kept", "power_dbm",
+)
+
+__all__ = ["RESULT_COLUMNS", "TRACE_COLUMNS", "CsvAppender", "write_atomic", "write_json_atomic", "fmt"]
+
+
+def fmt(value) -> str:
+    """A CSV cell: empty for None/NaN, 6 decimals for floats (stable across runs and platforms)."""
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return "1" if value else "0"
+    if isinstance(value, float):
+        return "" if math.isnan(value) else f"{value:.6f}"
+    return str(value)
+
+
+class CsvAppender:
+    """A CSV file that is appended to in whole rows, each batch flushed and fsynced."""
+
+    def __init__(self, path: str | Path, columns: Sequence[str], *, append: bool = False) -> None:
+        self.path = Path(path)
+        self.columns = tuple(columns)
+        exists = self.path.exists() and self.path.stat().st_size > 0
+        if append and exists:
+            with self.path.open(newline="") as f:
+                header = next(csv.reader(f), None)
+            if tuple(header or ()) != self.columns:
+                raise ValueError(f"{self.path}: existing file has other columns; refusing to append")
+            self._truncate_partial_line()
+        self._file = self.path.open("a" if append else "w", newline="")
+        if not (append and exists):
+            self._write([self.columns])
+
+    def _truncate_partial_line(self) -> None:
+        # A crash mid-write can leave a last line without its newline: drop it, keep whole rows.
+        data = self.path.read_bytes()
+        if data and not data.endswith(b"\n"):
+            cut = data.rfind(b"\n") + 1
+            with self.path.open("r+b") as f:
+                f.truncate(cut)
+
+    def _write(self, rows: Iterable[Sequence]) -> None:
+        buf = io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        for row in rows:
+            w.writerow([fmt(v) for v in row])
+        self._file.write(buf.getvalue())
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def append(self, rows: Iterable[Sequence | Mapping]) -> None:
+        rows = [[r.get(c) for c in self.columns] if isinstance(r, Mapping) else r for r in rows]
+        if rows:
+            self._write(rows)
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def write_atomic(path: str | Path, text: str) -> None:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_json_atomic(path: str | Path, obj) -> None:
+    write_atomic(path, json.dumps(obj, indent=2, sort_keys=False, allow_nan=False) + "\n")
+
+
+def read_rows(path: str | Path) -> list[dict]:
+    with Path(path).open(newline="") as f:
+        return list(csv.DictReader(f))
