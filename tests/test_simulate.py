@@ -1,0 +1,74 @@
+"""ris-testbed simulate on the default scenario: the paper's evaluation reproduced offline."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from ris_core.config import load_config
+from ris_core.results import RESULT_COLUMNS, TRACE_COLUMNS
+from ris_testbed.simulate import run_simulation
+
+
+@pytest.fixture(scope="module")
+def default_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim")
+    summary = run_simulation(load_config(None), out, plots=False)
+    with (out / "results.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    return out, summary, rows
+
+
+def powers(rows, strategy, threshold=None):
+    sel = [r for r in rows if r["strategy"] == strategy and (threshold is None or float(r["threshold_dbm"]) == threshold)]
+    return {(r["x_m"], r["y_m"]): float(r["power_dbm"]) for r in sel}
+
+
+def test_files_and_columns(default_run):
+    out, summary, rows = default_run
+    with (out / "results.csv").open() as f:
+        assert tuple(next(csv.reader(f))) == RESULT_COLUMNS
+    with (out / "trace.csv").open() as f:
+        assert tuple(next(csv.reader(f))) == TRACE_COLUMNS
+    assert json.loads((out / "summary.json").read_text())["positions"] == 1380
+    counts = {}
+    for r in rows:
+        counts[(r["strategy"], r["threshold_dbm"])] = counts.get((r["strategy"], r["threshold_dbm"]), 0) + 1
+    assert all(n == 1380 for n in counts.values())
+    assert {s for s, _ in counts} == {"off", "all_on", "mc", "optimum", "algorithm1"}
+    assert len([k for k in counts if k[0] == "algorithm1"]) == 4
+    baseline = next(r for r in rows if r["strategy"] == "mc")
+    assert baseline["threshold_dbm"] == "" and baseline["measured_dbm"] == "" and baseline["trials"] == ""
+
+
+def test_algorithm1_never_beats_the_optimum_and_mc_neither(default_run):
+    _, _, rows = default_run
+    opt = powers(rows, "optimum")
+    for thr in (-75.0, -70.0, -65.0, -60.0):
+        alg = powers(rows, "algorithm1", thr)
+        assert all(alg[k] <= opt[k] + 1e-6 for k in opt)
+    mc = powers(rows, "mc")
+    assert all(mc[k] <= opt[k] + 1e-6 for k in opt)
+
+
+def test_higher_threshold_gives_higher_median(default_run):
+    _, summary, _ = default_run
+    per = summary["algorithms"]["algorithm1"]
+    medians = [per[f"{t:g}"]["median_dbm"] for t in (-75.0, -70.0, -65.0, -60.0)]
+    assert medians == sorted(medians) and medians[0] < medians[-1]
+
+
+def test_trace_is_consistent_with_results(default_run):
+    out, _, rows = default_run
+    with (out / "trace.csv").open() as f:
+        trace = list(csv.DictReader(f))
+    trials = {}
+    for t in trace:
+        key = (t["threshold_dbm"], t["x_m"], t["y_m"])
+        trials[key] = trials.get(key, 0) + 1
+        assert t["kept"] == ("0" if t["worse"] == "1" else "1")
+    for r in rows:
+        if r["strategy"] == "algorithm1":
+            assert int(r["trials"]) == trials.get((r["threshold_dbm"], r["x_m"], r["y_m"]), 0)
+            assert int(r["trials"]) <= 100

@@ -1,0 +1,237 @@
+"""The UE core: stop-and-go scan, power averaging and the single-bit decision, sans-IO.
+
+At each position the UE measures (``repeats`` readings averaged in linear power). Above the
+threshold P_TS it records the position and moves on; below it, it triggers one adaptation and waits
+until the controller says it has finished, answering every trial with one bit: "worse than the
+configuration kept so far". It keeps that reference power itself; no power value ever leaves the
+UE. After the adaptation it measures the configuration the controller kept, records the position
+and moves on; the RIS configuration carries over to the next position.
+
+Events in (``handle``): ``Arrived``, ``Readings``, ``TrialReady``, ``Finished``. Actions out, in
+order: ``MoveTo``, ``Measure``, ``SendTrigger``, ``SendFeedback``, ``RecordTrial``,
+``RecordPosition``, ``ScanComplete``.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "UeCore", "Arrived", "Readings", "TrialReady", "Finished",
+    "MoveTo", "Measure", "SendTrigger", "SendFeedback", "RecordTrial", "RecordPosition", "ScanComplete",
+    "mean_dbm",
+]
+
+
+def mean_dbm(readings_dbm) -> float:
+    """Average of power readings in linear power, in dBm."""
+    r = np.asarray(readings_dbm, dtype=float)
+    return float(10.0 * np.log10(np.mean(10.0 ** (r / 10.0))))
+
+
+# --- events ---------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Arrived:
+    position_index: int
+
+
+@dataclass(frozen=True)
+class Readings:
+    """Readings of measurement (position_index, measurement_index); ``truth_dbm`` is ground truth
+    from an emulator (recorded, never used for a decision), NaN with real hardware."""
+
+    position_index: int
+    measurement_index: int
+    readings_dbm: tuple[float, ...]
+    truth_dbm: float = math.nan
+
+
+@dataclass(frozen=True)
+class TrialReady:
+    adaptation_id: int
+    trial: int
+    label: str = ""
+
+
+@dataclass(frozen=True)
+class Finished:
+    adaptation_id: int
+    trials: int
+    reason: int = 1
+
+
+# --- actions --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MoveTo:
+    position_index: int
+    position_m: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Measure:
+    position_index: int
+    measurement_index: int
+    n: int
+
+
+@dataclass(frozen=True)
+class SendTrigger:
+    adaptation_id: int
+
+
+@dataclass(frozen=True)
+class SendFeedback:
+    adaptation_id: int
+    trial: int
+    worse: bool
+    above_threshold: bool
+
+
+@dataclass(frozen=True)
+class RecordTrial:
+    position_index: int
+    trial: int
+    label: str
+    worse: bool
+    measured_dbm: float
+    reference_dbm: float
+    truth_dbm: float
+
+    @property
+    def kept(self) -> bool:
+        return not self.worse
+
+
+@dataclass(frozen=True)
+class RecordPosition:
+    position_index: int
+    position_m: tuple[float, float, float]
+    measured_dbm: float
+    truth_dbm: float
+    trials: int
+
+
+@dataclass(frozen=True)
+class ScanComplete:
+    pass
+
+
+class Step(enum.Enum):
+    MOVING = "moving"
+    MEASURING = "measuring"  # the position's first measurement
+    TRIGGERED = "triggered"  # waiting for trial 1
+    TRIAL = "trial"  # measuring a trial
+    WAITING = "waiting"  # bit sent, waiting for the next trial or the end
+    FINAL = "final"  # measuring the kept configuration after the adaptation
+    DONE = "done"
+
+
+class UeCore:
+    """One stop-and-go scan at one threshold."""
+
+    def __init__(self, positions_m, threshold_dbm: float, repeats: int, *, start_index: int = 0) -> None:
+        self.positions_m = np.asarray(positions_m, dtype=float)
+        self.threshold_dbm = float(threshold_dbm)
+        self.repeats = int(repeats)
+        self.index = int(start_index)
+        self.step = Step.MOVING
+        self.reference_dbm = math.nan
+        self.trials = 0
+        self._measurement = 0
+        self._pending: tuple[int, int] | None = None  # the measurement we wait for
+        self.counters = {"triggers": 0, "trials": 0, "stale_events": 0}
+
+    @property
+    def adaptation_id(self) -> int:
+        """One adaptation at most per position, so the position's number (from 1) identifies it."""
+        return self.index + 1
+
+    def start(self) -> list:
+        if self.index >= len(self.positions_m):
+            self.step = Step.DONE
+            return [ScanComplete()]
+        return [self._move()]
+
+    def _move(self) -> MoveTo:
+        self.step = Step.MOVING
+        self.trials = 0
+        self._measurement = 0
+        self.reference_dbm = math.nan
+        return MoveTo(self.index, tuple(float(v) for v in self.positions_m[self.index]))
+
+    def _measure(self) -> Measure:
+        self._pending = (self.index, self._measurement)
+        self._measurement += 1
+        return Measure(self.index, self._pending[1], self.repeats)
+
+    def handle(self, event) -> list:
+        if isinstance(event, Arrived):
+            if self.step != Step.MOVING or event.position_index != self.index:
+                return self._stale()
+            self.step = Step.MEASURING
+            return [self._measure()]
+        if isinstance(event, Readings):
+            if self._pending != (event.position_index, event.measurement_index):
+                return self._stale()
+            self._pending = None
+            return self._on_readings(mean_dbm(event.readings_dbm), event.truth_dbm)
+        if isinstance(event, TrialReady):
+            ok = self.step in (Step.TRIGGERED, Step.WAITING) and event.adaptation_id == self.adaptation_id
+            if not ok or event.trial != self.trials + 1:
+                return self._stale()
+            self.trials = event.trial
+            self._label = event.label
+            self.step = Step.TRIAL
+            return [self._measure()]
+        if isinstance(event, Finished):
+            if self.step not in (Step.TRIGGERED, Step.WAITING) or event.adaptation_id != self.adaptation_id:
+                return self._stale()
+            self.step = Step.FINAL
+            return [self._measure()]
+        raise TypeError(f"unknown event {event!r}")
+
+    def _stale(self) -> list:
+        self.counters["stale_events"] += 1
+        return []
+
+    def _on_readings(self, power_dbm: float, truth_dbm: float) -> list:
+        if self.step == Step.MEASURING:
+            if power_dbm >= self.threshold_dbm:
+                return self._record(power_dbm, truth_dbm)
+            self.reference_dbm = power_dbm
+            self.step = Step.TRIGGERED
+            self.counters["triggers"] += 1
+            return [SendTrigger(self.adaptation_id)]
+        if self.step == Step.TRIAL:
+            worse = power_dbm < self.reference_dbm
+            record = RecordTrial(
+                self.index, self.trials, self._label, worse, power_dbm, self.reference_dbm, truth_dbm
+            )
+            if not worse:
+                self.reference_dbm = power_dbm
+            self.step = Step.WAITING
+            self.counters["trials"] += 1
+            above = self.reference_dbm >= self.threshold_dbm
+            return [record, SendFeedback(self.adaptation_id, self.trials, worse, above)]
+        if self.step == Step.FINAL:
+            return self._record(power_dbm, truth_dbm)
+        return self._stale()
+
+    def _record(self, power_dbm: float, truth_dbm: float) -> list:
+        pos = tuple(float(v) for v in self.positions_m[self.index])
+        out: list = [RecordPosition(self.index, pos, power_dbm, truth_dbm, self.trials)]
+        self.index += 1
+        if self.index >= len(self.positions_m):
+            self.step = Step.DONE
+            out.append(ScanComplete())
+        else:
+            out.append(self._move())
+        return out
