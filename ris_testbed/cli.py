@@ -7,11 +7,13 @@ import importlib
 import sys
 
 from ris_core.errors import ConfigError, RisTestbedError
+from ris_core.log import configure_logging
 
 # Each module exposes register(subparsers); its handler returns an exit code.
 _COMMANDS = [
     "ris_testbed.simulate",
     "ris_testbed.chaos",
+    "ris_testbed.plots",
 ]
 
 
@@ -29,6 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # stdout carries results (paths, tables); logs go to stderr
+    configure_logging(getattr(args, "log_format", None))
     try:
         return int(args.func(args) or 0)
     except ConfigError as exc:

@@ -1,0 +1,703 @@
+"""Figures of a testbed run: power maps, row cut, histograms, convergence (paper Figs. 6-9).
+
+``plot_results(out_dir)`` reads ``results.csv`` (one row per position and strategy) and, when present,
+``trace.csv`` (one row per feedback trial) written by ``ris-testbed simulate`` or by the daemons, and
+writes PNGs into ``out_dir/figures/``. A figure whose inputs are missing is skipped with a log line;
+nothing here raises on incomplete data, because a half-finished hardware run should still be
+plottable.
+
+The grid is inferred from the unique x/y values, so any rectangular (or partially filled) scan works.
+Maps use the noise-free model power ``power_dbm`` and fall back, row by row, to the UE's
+``measured_dbm`` where the model column is empty (real hardware runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # before pyplot: never open a window, works headless
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from ris_core.log import get_logger  # noqa: E402
+
+log = get_logger("ris_testbed.plots")
+
+#: Strategies that are references, not feedback algorithms.
+REFERENCE_STRATEGIES = frozenset({"off", "all_on", "mc", "optimum"})
+PRIMARY_ALGORITHM = "algorithm1"
+FIGURES_SUBDIR = "figures"
+DPI = 130
+# Coordinates are rounded before grouping so that 0.1+0.2-style float noise in the CSV does not
+# create phantom grid columns; 1 µm is far below the 2 cm scan step.
+_COORD_DECIMALS = 6
+_CMAP = "viridis"
+
+
+# --------------------------------------------------------------------------------------------
+# Data loading
+# --------------------------------------------------------------------------------------------
+
+
+def _to_float(text: str | None) -> float:
+    """Parse a CSV cell; empty or malformed cells become NaN so they never crash a figure."""
+    if text is None:
+        return math.nan
+    text = text.strip()
+    if not text:
+        return math.nan
+    try:
+        return float(text)
+    except ValueError:
+        return math.nan
+
+
+@dataclass
+class Series:
+    """One strategy at one threshold over the scanned positions."""
+
+    strategy: str
+    threshold_dbm: float  # NaN for reference strategies
+    x_m: np.ndarray
+    y_m: np.ndarray
+    power_dbm: np.ndarray  # model power, NaN where unknown
+    measured_dbm: np.ndarray  # UE measurement, NaN where unknown
+    trials: np.ndarray
+
+    @property
+    def value_dbm(self) -> np.ndarray:
+        """Model power where known, otherwise the measurement (hardware runs have no model)."""
+        return np.where(np.isfinite(self.power_dbm), self.power_dbm, self.measured_dbm)
+
+    @property
+    def source(self) -> str:
+        """Which column ``value_dbm`` came from, for titles: model, measured or mixed."""
+        model = np.isfinite(self.power_dbm)
+        if model.all():
+            return "model"
+        if not model.any():
+            return "measured"
+        return "model+measured"
+
+    def has_values(self) -> bool:
+        return bool(np.isfinite(self.value_dbm).any())
+
+
+@dataclass
+class Results:
+    """Contents of ``results.csv`` keyed by ``(strategy, threshold)``; threshold is None for references."""
+
+    series: dict[tuple[str, float | None], Series] = field(default_factory=dict)
+    x_grid_m: np.ndarray = field(default_factory=lambda: np.empty(0))
+    y_grid_m: np.ndarray = field(default_factory=lambda: np.empty(0))
+
+    def get(self, strategy: str, threshold_dbm: float | None = None) -> Series | None:
+        """The series with data for ``strategy`` (at ``threshold_dbm``), else None."""
+        s = self.series.get((strategy, threshold_dbm))
+        return s if s is not None and s.has_values() else None
+
+    def thresholds(self, strategy: str) -> list[float]:
+        """Ascending thresholds with data for ``strategy``."""
+        return sorted(
+            t for (name, t) in self.series if name == strategy and t is not None and self.get(name, t)
+        )
+
+    def algorithms(self) -> list[str]:
+        """Feedback algorithms present, ``algorithm1`` first, then alphabetical."""
+        names = {
+            name
+            for (name, t) in self.series
+            if name not in REFERENCE_STRATEGIES and self.get(name, t) is not None
+        }
+        return sorted(names, key=lambda n: (n != PRIMARY_ALGORITHM, n))
+
+    def grid(self, s: Series) -> np.ndarray:
+        """``value_dbm`` of ``s`` as a (ny, nx) array on the common grid; NaN where not scanned."""
+        out = np.full((self.y_grid_m.size, self.x_grid_m.size), np.nan)
+        ix = np.searchsorted(self.x_grid_m, np.round(s.x_m, _COORD_DECIMALS))
+        iy = np.searchsorted(self.y_grid_m, np.round(s.y_m, _COORD_DECIMALS))
+        out[iy, ix] = s.value_dbm
+        return out
+
+
+def read_results(path: Path) -> Results:
+    """Read a long-format ``results.csv``; unknown extra columns are ignored."""
+    rows_by_key: dict[tuple[str, float | None], list[dict[str, str]]] = {}
+    with path.open(newline="") as f:
+        reader = csv.DictReader(f)
+        for row in reader:
+            strategy = (row.get("strategy") or "").strip()
+            if not strategy:
+                continue
+            thr = _to_float(row.get("threshold_dbm"))
+            key = (strategy, None if math.isnan(thr) else thr)
+            rows_by_key.setdefault(key, []).append(row)
+
+    res = Results()
+    xs: set[float] = set()
+    ys: set[float] = set()
+    for (strategy, thr), rows in rows_by_key.items():
+
+        def col(name: str, rows: list[dict[str, str]] = rows) -> np.ndarray:
+            return np.array([_to_float(r.get(name)) for r in rows], dtype=float)
+
+        x, y = col("x_m"), col("y_m")
+        ok = np.isfinite(x) & np.isfinite(y)  # a row without a position cannot be placed
+        s = Series(
+            strategy=strategy,
+            threshold_dbm=math.nan if thr is None else thr,
+            x_m=x[ok],
+            y_m=y[ok],
+            power_dbm=col("power_dbm")[ok],
+            measured_dbm=col("measured_dbm")[ok],
+            trials=col("trials")[ok],
+        )
+        res.series[(strategy, thr)] = s
+        xs.update(np.round(s.x_m, _COORD_DECIMALS).tolist())
+        ys.update(np.round(s.y_m, _COORD_DECIMALS).tolist())
+    res.x_grid_m = np.array(sorted(xs), dtype=float)
+    res.y_grid_m = np.array(sorted(ys), dtype=float)
+    return res
+
+
+@dataclass
+class Trace:
+    """Trials of one (strategy, threshold, position) from ``trace.csv``, sorted by trial number."""
+
+    strategy: str
+    threshold_dbm: float
+    position_index: int
+    x_m: float
+    y_m: float
+    trial: np.ndarray
+    candidate: list[str]
+    kept: np.ndarray  # bool
+    measured_dbm: np.ndarray
+    reference_dbm: np.ndarray
+    power_dbm: np.ndarray
+
+    @property
+    def trigger_dbm(self) -> float:
+        """The measurement that triggered the search (trial 0 is not written; it is trial 1's reference)."""
+        return float(self.reference_dbm[0]) if self.reference_dbm.size else math.nan
+
+    def kept_after_dbm(self) -> np.ndarray:
+        """Power of the configuration kept after trials 0..n: trigger, then measured if kept else reference."""
+        after = np.where(self.kept, self.measured_dbm, self.reference_dbm)
+        return np.concatenate([[self.trigger_dbm], after])
+
+
+def _float_column(cells: Iterable[str]) -> np.ndarray:
+    """Float parse of a CSV column; empty cells become NaN. One fast pass, tolerant fallback."""
+    cells = list(cells)
+    try:
+        return np.array([float(c) if c.strip() else math.nan for c in cells], dtype=float)
+    except ValueError:  # a malformed cell somewhere
+        return np.array([_to_float(c) for c in cells], dtype=float)
+
+
+_TRACE_NUMERIC = ("threshold_dbm", "position_index", "x_m", "y_m", "trial", "worse",
+                  "measured_dbm", "reference_dbm", "kept", "power_dbm")
+
+
+def read_trace(path: Path) -> list[Trace]:
+    """Read ``trace.csv`` into one :class:`Trace` per (strategy, threshold, position_index)."""
+    with path.open(newline="") as f:
+        reader = csv.reader(f)
+        header = [h.strip() for h in next(reader, [])]
+        width = len(header)
+        # Pad/trim so the rows transpose into columns in one zip (much faster than per-cell lookups).
+        rows = [r if len(r) == width else (r + [""] * width)[:width] for r in reader if r]
+    columns = dict(zip(header, zip(*rows), strict=False)) if rows else {}
+
+    def cells(name: str) -> tuple[str, ...]:
+        return columns.get(name, ("",) * len(rows))
+
+    strategy = np.char.strip(np.asarray(cells("strategy"), dtype=str)) if rows else np.empty(0, str)
+    candidate = np.char.strip(np.asarray(cells("candidate"), dtype=str)) if rows else np.empty(0, str)
+    num = {name: _float_column(cells(name)) for name in _TRACE_NUMERIC}
+    ok = (strategy != "") & np.isfinite(num["position_index"]) & np.isfinite(num["trial"])
+    # NaN thresholds would never compare equal; group them under a sentinel instead.
+    thr_key = np.where(np.isfinite(num["threshold_dbm"]), num["threshold_dbm"], np.inf)
+    idx = np.flatnonzero(ok)
+    order = idx[np.lexsort((num["trial"][idx], num["position_index"][idx], thr_key[idx],
+                            strategy[idx]))]
+
+    traces: list[Trace] = []
+    if order.size == 0:
+        return traces
+    s_o, t_o, p_o = strategy[order], thr_key[order], num["position_index"][order]
+    change = (s_o[1:] != s_o[:-1]) | (t_o[1:] != t_o[:-1]) | (p_o[1:] != p_o[:-1])
+    bounds = np.concatenate([[0], np.flatnonzero(change) + 1, [order.size]])
+    # `kept` is authoritative; if a writer left it empty, "not worse" is what Algorithm 1 keeps.
+    kept_all = np.where(np.isfinite(num["kept"]), num["kept"] > 0.5, ~(num["worse"] > 0.5))
+    for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+        sel = order[lo:hi]
+        first = sel[0]
+        traces.append(
+            Trace(
+                strategy=str(strategy[first]),
+                threshold_dbm=float(num["threshold_dbm"][first]),
+                position_index=int(num["position_index"][first]),
+                x_m=float(num["x_m"][first]),
+                y_m=float(num["y_m"][first]),
+                trial=num["trial"][sel],
+                candidate=[str(c) for c in candidate[sel]],
+                kept=kept_all[sel],
+                measured_dbm=num["measured_dbm"][sel],
+                reference_dbm=num["reference_dbm"][sel],
+                power_dbm=num["power_dbm"][sel],
+            )
+        )
+    return traces
+
+
+# --------------------------------------------------------------------------------------------
+# Drawing helpers
+# --------------------------------------------------------------------------------------------
+
+
+class _Skip(Exception):
+    """Raised inside a figure builder when its inputs are absent; logged, never propagated."""
+
+
+def _edges_cm(centres_m: np.ndarray) -> np.ndarray:
+    """Cell edges (cm) around grid centres, midway between neighbours; works for uneven grids."""
+    c = centres_m * 100.0
+    if c.size == 1:
+        return np.array([c[0] - 1.0, c[0] + 1.0])
+    mid = (c[:-1] + c[1:]) / 2
+    return np.concatenate([[2 * c[0] - mid[0]], mid, [2 * c[-1] - mid[-1]]])
+
+
+def _finite_range(arrays: Iterable[np.ndarray]) -> tuple[float, float]:
+    vals = np.concatenate([np.ravel(a)[np.isfinite(np.ravel(a))] for a in arrays])
+    if vals.size == 0:
+        raise _Skip("no finite values")
+    lo, hi = float(vals.min()), float(vals.max())
+    if hi - lo < 1e-9:  # a flat map still needs a non-degenerate colour bar
+        lo, hi = lo - 0.5, hi + 0.5
+    return lo, hi
+
+
+def _map(
+    fig: Figure,
+    ax: Axes,
+    res: Results,
+    grid_dbm: np.ndarray,
+    title: str,
+    vmin: float,
+    vmax: float,
+    *,
+    cmap: str = _CMAP,
+    label: str = "received power (dBm)",
+) -> None:
+    """One power map: x horizontal, y vertical, in cm, with its own colour bar."""
+    mesh = ax.pcolormesh(
+        _edges_cm(res.x_grid_m),
+        _edges_cm(res.y_grid_m),
+        np.ma.masked_invalid(grid_dbm),
+        cmap=cmap,
+        vmin=vmin,
+        vmax=vmax,
+        shading="flat",
+    )
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (cm)")
+    ax.set_ylabel("y (cm)")
+    ax.set_title(title, fontsize=10)
+    fig.colorbar(mesh, ax=ax, label=label, shrink=0.9)
+
+
+def _fmt_thr(t: float) -> str:
+    return f"{t:g} dBm"
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    fig.savefig(path, dpi=DPI, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def _threshold_colours(thresholds: list[float]) -> dict[float, tuple]:
+    cmap = plt.get_cmap("plasma")
+    n = max(len(thresholds), 1)
+    # Stop before plasma's pale yellow end, which is unreadable on white.
+    return {t: cmap(0.1 + 0.75 * i / max(n - 1, 1)) for i, t in enumerate(thresholds)}
+
+
+# --------------------------------------------------------------------------------------------
+# Figures
+# --------------------------------------------------------------------------------------------
+
+
+def _fig6(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
+    mc = res.get("mc")
+    thresholds = res.thresholds(PRIMARY_ALGORITHM)
+    if mc is None or not thresholds:
+        raise _Skip("needs strategies mc and algorithm1")
+    thr = thresholds[-1]
+    alg = res.get(PRIMARY_ALGORITHM, thr)
+    assert alg is not None
+    g_mc, g_alg = res.grid(mc), res.grid(alg)
+    vmin, vmax = _finite_range([g_mc, g_alg])
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5.2), constrained_layout=True)
+    _map(fig, axes[0], res, g_mc, f"MC benchmark (position known)\nmean {np.nanmean(g_mc):.1f} dBm",
+         vmin, vmax)
+    _map(fig, axes[1], res, g_alg,
+         f"Algorithm 1, $P_{{TS}}$ = {_fmt_thr(thr)} ({alg.source})\nmean {np.nanmean(g_alg):.1f} dBm",
+         vmin, vmax)
+    fig.suptitle("Received power: Monte Carlo benchmark vs single-bit feedback (Fig. 6)")
+    return _save(fig, fig_dir / "fig6_mc_vs_algorithm1.png")
+
+
+def _fig7(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
+    thresholds = res.thresholds(PRIMARY_ALGORITHM)
+    if len(thresholds) < 2:
+        raise _Skip(f"needs two algorithm1 thresholds, found {len(thresholds)}")
+    chosen = [-70.0, -65.0] if {-70.0, -65.0} <= set(thresholds) else thresholds[:2]
+    series = [res.get(PRIMARY_ALGORITHM, t) for t in chosen]
+    grids = [res.grid(s) for s in series if s is not None]
+    vmin, vmax = _finite_range(grids)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5.2), constrained_layout=True)
+    for ax, t, s, g in zip(axes, chosen, series, grids, strict=True):
+        finite = g[np.isfinite(g)]  # holes in the scan must not count as "above threshold"
+        below = float(np.mean(finite < t) * 100) if finite.size else math.nan
+        _map(fig, ax, res, g,
+             f"Algorithm 1, $P_{{TS}}$ = {_fmt_thr(t)} ({s.source})\n"
+             f"mean {np.nanmean(g):.1f} dBm, {below:.0f}% of points below $P_{{TS}}$",
+             vmin, vmax)
+    fig.suptitle("Received power over the area for two thresholds (Fig. 7)")
+    return _save(fig, fig_dir / "fig7_thresholds.png")
+
+
+def _row(res: Results, s: Series, x_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """(y_m, value_dbm) of ``s`` on grid column ``x_m``, sorted by y."""
+    sel = np.isclose(np.round(s.x_m, _COORD_DECIMALS), x_m)
+    order = np.argsort(s.y_m[sel])
+    return s.y_m[sel][order], s.value_dbm[sel][order]
+
+
+def _fig8(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
+    off = res.get("off")
+    thresholds = res.thresholds(PRIMARY_ALGORITHM)
+    if off is None or not thresholds or res.x_grid_m.size == 0:
+        raise _Skip("needs strategies off and algorithm1")
+    x_m = float(res.x_grid_m[np.argmin(np.abs(res.x_grid_m - row_x_m))])
+    y_off, p_off = _row(res, off, x_m)
+    colours = _threshold_colours(thresholds)
+    fig, ax = plt.subplots(figsize=(9, 5), constrained_layout=True)
+    ax.plot(y_off * 100, p_off, "k-o", ms=3, lw=1.5, label="RIS off")
+    best: tuple[float, float, float, float] | None = None  # gain, y_cm, p_alg, p_off
+    for t in thresholds:
+        s = res.get(PRIMARY_ALGORITHM, t)
+        assert s is not None
+        y, p = _row(res, s, x_m)
+        c = colours[t]
+        ax.plot(y * 100, p, "-o", ms=3, color=c, label=f"Algorithm 1, $P_{{TS}}$ = {_fmt_thr(t)}")
+        ax.axhline(t, ls="--", lw=1, color=c)
+        # Gain is only defined where both were observed at the same y.
+        common, i_alg, i_off = np.intersect1d(
+            np.round(y, _COORD_DECIMALS), np.round(y_off, _COORD_DECIMALS), return_indices=True
+        )
+        gain = p[i_alg] - p_off[i_off]
+        if np.isfinite(gain).any():
+            k = int(np.nanargmax(gain))
+            if best is None or gain[k] > best[0]:
+                best = (float(gain[k]), float(common[k] * 100), float(p[i_alg][k]), float(p_off[i_off][k]))
+    if best is not None:
+        g, y_cm, p_hi, p_lo = best
+        ax.annotate("", xy=(y_cm, p_hi), xytext=(y_cm, p_lo),
+                    arrowprops={"arrowstyle": "<->", "color": "tab:red", "lw": 1.5})
+        ax.annotate(f"max gain {g:.1f} dB", xy=(y_cm, (p_hi + p_lo) / 2), xytext=(6, 0),
+                    textcoords="offset points", color="tab:red", va="center", fontsize=10,
+                    bbox={"boxstyle": "round", "fc": "white", "ec": "tab:red", "alpha": 0.85})
+    ax.set_xlabel("y (cm)")
+    ax.set_ylabel("received power (dBm)")
+    ax.set_title(f"Received power along the row x = {x_m * 100:.0f} cm: RIS off vs Algorithm 1 "
+                 f"(dashed: thresholds) (Fig. 8)", fontsize=10)
+    ax.grid(alpha=0.3)
+    # Outside the axes: inside, it inevitably hides part of some curve.
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    return _save(fig, fig_dir / "fig8_row.png")
+
+
+def _fig9(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
+    off = res.get("off")
+    thresholds = res.thresholds(PRIMARY_ALGORITHM)
+    if off is None and not thresholds:
+        raise _Skip("needs strategy off or algorithm1")
+    data: list[tuple[str, np.ndarray, object]] = []
+    if off is not None:
+        data.append(("RIS off", off.value_dbm, "0.35"))
+    colours = _threshold_colours(thresholds)
+    for t in thresholds:
+        s = res.get(PRIMARY_ALGORITHM, t)
+        assert s is not None
+        data.append((f"$P_{{TS}}$ = {_fmt_thr(t)}", s.value_dbm, colours[t]))
+    vals = [v[np.isfinite(v)] for _, v, _ in data]
+    lo, hi = _finite_range(vals)
+    bins = np.linspace(math.floor(lo), math.ceil(hi), 41)
+    fig, ax = plt.subplots(figsize=(9, 5), constrained_layout=True)
+    for (label, _, colour), v in zip(data, vals, strict=True):
+        ax.hist(v, bins=bins, histtype="stepfilled", alpha=0.3, color=colour)
+        ax.hist(v, bins=bins, histtype="step", lw=1.5, color=colour,
+                label=f"{label} (median {np.median(v):.1f} dBm)")
+    for t in thresholds:
+        ax.axvline(t, ls="--", lw=1, color=colours[t])
+    ax.set_xlabel("received power (dBm)")
+    ax.set_ylabel("number of positions")
+    ax.set_title("Histogram of received power over the area: RIS off and Algorithm 1 per threshold "
+                 "(Fig. 9)", fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, fig_dir / "fig9_histograms.png")
+
+
+def _optimum_map(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
+    opt = res.get("optimum")
+    if opt is None:
+        raise _Skip("needs strategy optimum")
+    g_opt = res.grid(opt)
+    thresholds = res.thresholds(PRIMARY_ALGORITHM)
+    alg = res.get(PRIMARY_ALGORITHM, thresholds[-1]) if thresholds else None
+    if alg is None:
+        fig, ax = plt.subplots(figsize=(6, 5.2), constrained_layout=True)
+        vmin, vmax = _finite_range([g_opt])
+        _map(fig, ax, res, g_opt, f"Exact optimum, mean {np.nanmean(g_opt):.1f} dBm", vmin, vmax)
+    else:
+        fig, axes = plt.subplots(1, 2, figsize=(11, 5.2), constrained_layout=True)
+        vmin, vmax = _finite_range([g_opt])
+        _map(fig, axes[0], res, g_opt, f"Exact optimum\nmean {np.nanmean(g_opt):.1f} dBm", vmin, vmax)
+        gap = g_opt - res.grid(alg)
+        gmin, gmax = _finite_range([gap])
+        _map(fig, axes[1], res, gap,
+             f"Gap optimum − Algorithm 1 ($P_{{TS}}$ = {_fmt_thr(thresholds[-1])})\n"
+             f"median {np.nanmedian(gap):.1f} dB",
+             min(gmin, 0.0), gmax, cmap="magma_r", label="gap (dB)")
+    fig.suptitle("Optimum RIS configuration per position")
+    return _save(fig, fig_dir / "optimum_map.png")
+
+
+def pick_convergence_trace(traces: list[Trace], strategy: str = PRIMARY_ALGORITHM) -> Trace | None:
+    """The triggered position with the most trials at the lowest threshold of ``strategy``.
+
+    Ties go to the lowest position index so that the choice is reproducible.
+    """
+    cands = [t for t in traces if t.strategy == strategy and t.trial.size]
+    if not cands:
+        return None
+    with_thr = [t for t in cands if not math.isnan(t.threshold_dbm)]
+    if with_thr:
+        lowest = min(t.threshold_dbm for t in with_thr)
+        cands = [t for t in with_thr if t.threshold_dbm == lowest]
+    return max(cands, key=lambda t: (t.trial.size, -t.position_index))
+
+
+def _convergence(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
+    tr = pick_convergence_trace(traces)
+    if tr is None:
+        raise _Skip("needs algorithm1 rows in trace.csv")
+    thr = tr.threshold_dbm
+    fig, ax = plt.subplots(figsize=(9, 5), constrained_layout=True)
+    x0 = np.concatenate([[0.0], tr.trial])
+    ax.step(x0, tr.kept_after_dbm(), where="post", color="k", lw=1.5, label="kept configuration (UE)")
+    ax.plot(tr.trial, tr.reference_dbm, ".", color="0.5", ms=4, label="reference before trial")
+    ax.plot([0], [tr.trigger_dbm], "s", color="k", ms=6, label="trigger measurement")
+    kept = tr.kept
+    ax.plot(tr.trial[kept], tr.measured_dbm[kept], "o", color="tab:green", ms=5,
+            label=f"candidate kept ({int(kept.sum())})")
+    ax.plot(tr.trial[~kept], tr.measured_dbm[~kept], "x", color="tab:red", ms=5,
+            label=f"candidate reverted ({int((~kept).sum())})")
+    if np.isfinite(tr.power_dbm).any():
+        ax.plot(tr.trial, tr.power_dbm, "-", color="tab:blue", lw=0.8, alpha=0.7,
+                label="candidate model power")
+    if not math.isnan(thr):
+        ax.axhline(thr, ls="--", color="tab:orange", lw=1, label=f"$P_{{TS}}$ = {_fmt_thr(thr)}")
+    ax.set_xlabel("trial")
+    ax.set_ylabel("received power (dBm)")
+    ax.set_title(f"Algorithm 1 convergence at position {tr.position_index} "
+                 f"(x = {tr.x_m * 100:.0f} cm, y = {tr.y_m * 100:.0f} cm), {tr.trial.size} trials",
+                 fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    return _save(fig, fig_dir / "convergence.png")
+
+
+def _panel_grid(n: int) -> tuple[Figure, list[Axes]]:
+    cols = min(n, 2)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, 4.2 * rows), squeeze=False,
+                             constrained_layout=True)
+    flat = list(axes.ravel())
+    for ax in flat[n:]:
+        ax.set_visible(False)
+    return fig, flat[:n]
+
+
+def _gap_cdf(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
+    algos = res.algorithms()
+    if len(algos) < 2:
+        raise _Skip(f"needs more than one feedback algorithm, found {algos}")
+    opt = res.get("optimum")
+    if opt is None:
+        raise _Skip("needs strategy optimum")
+    g_opt = res.grid(opt)
+    thresholds = sorted({t for a in algos for t in res.thresholds(a)})
+    fig, axes = _panel_grid(len(thresholds))
+    mc = res.get("mc")
+    for ax, t in zip(axes, thresholds, strict=True):
+        curves = [(a, res.get(a, t)) for a in algos]
+        if mc is not None:
+            curves.append(("mc (position known)", mc))
+        for name, s in curves:
+            if s is None:
+                continue
+            gap = (g_opt - res.grid(s)).ravel()
+            gap = np.sort(gap[np.isfinite(gap)])
+            if gap.size == 0:
+                continue
+            ls = ":" if s is mc else "-"
+            ax.step(gap, np.arange(1, gap.size + 1) / gap.size, where="post", ls=ls,
+                    label=f"{name} (median {np.median(gap):.1f} dB)")
+        ax.set_title(f"$P_{{TS}}$ = {_fmt_thr(t)}", fontsize=10)
+        ax.set_xlabel("gap to optimum (dB)")
+        ax.set_ylabel("fraction of positions")
+        ax.set_ylim(0, 1.02)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle("CDF of the gap to the exact optimum per feedback algorithm")
+    return _save(fig, fig_dir / "gap_cdf.png")
+
+
+def _power_vs_trial(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
+    algos = res.algorithms() if res.series else sorted(
+        {t.strategy for t in traces if t.strategy not in REFERENCE_STRATEGIES})
+    traced = sorted({t.strategy for t in traces if t.strategy in algos and t.trial.size},
+                    key=lambda n: (n != PRIMARY_ALGORITHM, n))
+    if len(algos) < 2 or len(traced) < 1:
+        raise _Skip(f"needs more than one feedback algorithm with trace rows, found {traced}")
+    thresholds = sorted({t.threshold_dbm for t in traces
+                         if t.strategy in traced and not math.isnan(t.threshold_dbm)})
+    if not thresholds:
+        raise _Skip("trace rows have no threshold")
+    fig, axes = _panel_grid(len(thresholds))
+    for ax, thr in zip(axes, thresholds, strict=True):
+        for name in traced:
+            group = [t for t in traces if t.strategy == name and t.threshold_dbm == thr and t.trial.size]
+            if not group:
+                continue
+            curves = [t.kept_after_dbm() for t in group]
+            n = max(c.size for c in curves)
+            # A finished search holds its configuration, so carry each curve's last value forward.
+            padded = np.array([np.concatenate([c, np.full(n - c.size, c[-1])]) for c in curves])
+            ax.plot(np.arange(n), np.nanmean(padded, axis=0), lw=1.5,
+                    label=f"{name} ({len(group)} triggered positions)")
+        ax.axhline(thr, ls="--", color="0.4", lw=1)
+        ax.set_title(f"$P_{{TS}}$ = {_fmt_thr(thr)}", fontsize=10)
+        ax.set_xlabel("trial")
+        ax.set_ylabel("mean kept power (dBm)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle("Power of the kept configuration vs trial, averaged over triggered positions")
+    return _save(fig, fig_dir / "power_vs_trial.png")
+
+
+_FIGURES: list[tuple[str, Callable[[Results, Path, float, list[Trace]], Path]]] = [
+    ("fig6_mc_vs_algorithm1", _fig6),
+    ("fig7_thresholds", _fig7),
+    ("fig8_row", _fig8),
+    ("fig9_histograms", _fig9),
+    ("optimum_map", _optimum_map),
+    ("convergence", _convergence),
+    ("gap_cdf", _gap_cdf),
+    ("power_vs_trial", _power_vs_trial),
+]
+
+
+def plot_results(out_dir: Path, *, row_x_m: float = 0.92) -> list[Path]:
+    """Write every figure the data in ``out_dir`` supports into ``out_dir/figures/``.
+
+    Reads ``results.csv`` and ``trace.csv`` (either may be absent). ``row_x_m`` selects the row for
+    the Fig. 8 cut (the nearest grid x is used). Returns the written PNG paths in a fixed order;
+    figures whose inputs are missing are skipped with a log line, never an exception.
+    """
+    out_dir = Path(out_dir)
+    results_path, trace_path = out_dir / "results.csv", out_dir / "trace.csv"
+    res = Results()
+    traces: list[Trace] = []
+    for path, reader in ((results_path, "results"), (trace_path, "trace")):
+        if not path.is_file():
+            log.info("input missing", path=str(path))
+            continue
+        try:
+            if reader == "results":
+                res = read_results(path)
+            else:
+                traces = read_trace(path)
+        except (OSError, csv.Error, UnicodeDecodeError) as exc:
+            log.warning("input unreadable", path=str(path), error=str(exc))
+
+    fig_dir = out_dir / FIGURES_SUBDIR
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    for name, build in _FIGURES:
+        try:
+            path = build(res, fig_dir, row_x_m, traces)
+        except _Skip as exc:
+            log.info("figure skipped", figure=name, reason=str(exc))
+            plt.close("all")
+            continue
+        except Exception as exc:  # a bad column must not cost the other figures
+            log.warning("figure failed", figure=name, error=repr(exc))
+            plt.close("all")
+            continue
+        log.info("figure written", figure=name, path=str(path))
+        written.append(path)
+    return written
+
+
+# --------------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------------
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    out_dir = Path(args.dir)
+    if not out_dir.is_dir():
+        print(f"ris-testbed plot: {out_dir} is not a directory")
+        return 2
+    if not (out_dir / "results.csv").is_file() and not (out_dir / "trace.csv").is_file():
+        print(f"ris-testbed plot: no results.csv or trace.csv in {out_dir}")
+        return 2
+    paths = plot_results(out_dir, row_x_m=args.row_x_m)
+    for p in paths:
+        print(p)
+    if not paths:
+        print("ris-testbed plot: no figure could be drawn from the data (see log)")
+        return 1
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add ``plot DIR [--row-x-m X]``; the handler is stored as ``func`` and returns an exit code."""
+    p = subparsers.add_parser(
+        "plot",
+        help="draw the figures of a run directory into DIR/figures/",
+        description="Read DIR/results.csv and DIR/trace.csv and write PNG figures into DIR/figures/.",
+    )
+    p.add_argument("dir", type=Path, metavar="DIR", help="output directory of simulate or a daemon run")
+    p.add_argument("--row-x-m", type=float, default=0.92, metavar="X",
+                   help="x of the row cut in Fig. 8, in metres; nearest grid x is used (default 0.92)")
+    p.set_defaults(func=_cmd_plot)
+    return p
