@@ -1,0 +1,284 @@
+"""Shared-key authentication (HMAC-SHA256) and anti-replay for the testbed wire protocol.
+
+Three concerns, all stdlib and sans-IO except the key file helpers:
+
+* keys: :func:`load_key`, :func:`generate_key`, :func:`write_key_file`. A loaded key is a
+  :class:`SecretKey`, a ``bytes`` whose ``repr``/``str`` never show the key material, so a key that
+  ends up in a config dataclass or a log line does not leak.
+* tags: :func:`compute_tag` / :func:`verify_tag` over header+payload (constant-time compare).
+* replay: :class:`SeqWindow` is an RFC 6479-style sliding bitmap over one sender's ``seq``;
+  :class:`ReplayWindow` keeps one per sender role and enforces the boot_id rule (a datagram from an
+  older boot of a role than the newest seen is rejected). Both are checked only after the tag has
+  verified, otherwise a forged datagram could advance the window and lock out the real peer.
+"""
+
+from __future__ import annotations
+
+import enum
+import hashlib
+import hmac
+import os
+import secrets
+import stat
+from collections.abc import Mapping
+from pathlib import Path
+
+from ris_core.errors import ConfigError, ProtocolError
+
+__all__ = [
+    "TAG_SIZE",
+    "KEY_BYTES",
+    "MIN_KEY_BYTES",
+    "AuthenticationError",
+    "SecretKey",
+    "load_key",
+    "generate_key",
+    "write_key_file",
+    "compute_tag",
+    "verify_tag",
+    "SeqWindow",
+    "ReplayVerdict",
+    "ReplayWindow",
+]
+
+TAG_SIZE = 32  # HMAC-SHA256 output, carried untruncated
+KEY_BYTES = 32  # what generate_key() produces
+MIN_KEY_BYTES = 16  # shorter keys are refused: 128 bits is the floor for HMAC-SHA256
+
+
+class AuthenticationError(ProtocolError):
+    """The HMAC tag is wrong, or a tag is missing where one is required, or cannot be checked."""
+
+
+class SecretKey(bytes):
+    """Key material that does not print itself.
+
+    Behaves as ``bytes`` everywhere (``hmac`` accepts it) but ``repr()``, ``str()`` and f-strings
+    give ``SecretKey(<redacted>)``.
+    """
+
+    __slots__ = ()
+
+    def __repr__(self) -> str:
+        return "SecretKey(<redacted>)"
+
+    __str__ = __repr__
+
+    def __format__(self, spec: str) -> str:
+        return repr(self)
+
+
+def _parse_hex_key(text: str, source: str) -> SecretKey:
+    # Blank lines and '#' comments are allowed so a key file can say what it is for.
+    lines = [ln.strip() for ln in text.splitlines()]
+    body = "".join(ln for ln in lines if ln and not ln.startswith("#"))
+    if not body:
+        raise ConfigError(f"{source}: no key (expected {2 * KEY_BYTES} hex digits)")
+    try:
+        key = bytes.fromhex(body)
+    except ValueError:
+        # Never echo the text: it is (almost) a key.
+        raise ConfigError(f"{source}: key is not valid hex") from None
+    if len(key) < MIN_KEY_BYTES:
+        raise ConfigError(
+            f"{source}: key too short ({len(key)} bytes, need at least {MIN_KEY_BYTES})"
+        )
+    return SecretKey(key)
+
+
+def load_key(
+    path: str | os.PathLike[str] | None = None,
+    env: str | None = None,
+    *,
+    environ: Mapping[str, str] | None = None,
+) -> SecretKey:
+    """Load a shared key written as hex.
+
+    ``path`` names a key file (hex, optional ``#`` comment lines); when it is given it is used.
+    Otherwise ``env`` names an environment variable holding the hex key (``environ`` defaults to
+    ``os.environ``; tests pass a dict). Raises :class:`ConfigError` naming the file or variable,
+    never quoting its content, when the key is missing, unreadable or malformed.
+    """
+    if path is not None:
+        p = Path(path)
+        try:
+            text = p.read_text(encoding="ascii")
+        except UnicodeDecodeError:
+            raise ConfigError(f"key file {p}: not ASCII hex") from None
+        except OSError as exc:
+            raise ConfigError(f"cannot read key file {p}: {exc.strerror or exc}") from None
+        return _parse_hex_key(text, f"key file {p}")
+    if env is not None:
+        environ = os.environ if environ is None else environ
+        value = environ.get(env)
+        if value is None:
+            raise ConfigError(f"environment variable {env} is not set (expected a hex key)")
+        return _parse_hex_key(value, f"environment variable {env}")
+    raise ConfigError("no key source: give a key file path or an environment variable name")
+
+
+def generate_key() -> str:
+    """Return a fresh key: hex of 32 bytes from the OS CSPRNG."""
+    return secrets.token_hex(KEY_BYTES)
+
+
+def write_key_file(path: str | os.PathLike[str], *, overwrite: bool = False) -> Path:
+    """Write a new key (hex, one line) to ``path`` with mode 0600 and return the path.
+
+    Refuses (``ConfigError``) to replace an existing file unless ``overwrite``: replacing a key by
+    accident silently cuts every daemon that still has the old one off.
+    """
+    p = Path(path)
+    flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
+    try:
+        fd = os.open(p, flags, 0o600)
+    except FileExistsError:
+        raise ConfigError(f"key file {p} exists; refusing to overwrite it") from None
+    except OSError as exc:
+        raise ConfigError(f"cannot create key file {p}: {exc.strerror or exc}") from None
+    try:
+        # The mode given to os.open only applies to a new file (and is masked by the umask).
+        os.fchmod(fd, stat.S_IRUSR | stat.S_IWUSR)
+        os.write(fd, (generate_key() + "\n").encode("ascii"))
+    finally:
+        os.close(fd)
+    return p
+
+
+def compute_tag(key: bytes, data: bytes) -> bytes:
+    """HMAC-SHA256 of ``data`` under ``key`` (32 bytes)."""
+    return hmac.digest(key, data, hashlib.sha256)
+
+
+def verify_tag(key: bytes, data: bytes, tag: bytes) -> bool:
+    """True when ``tag`` is the HMAC of ``data``; constant-time comparison."""
+    return hmac.compare_digest(compute_tag(key, data), tag)
+
+
+# ---------------------------------------------------------------------------------------------
+# Anti-replay
+
+
+_BLOCK_BITS = 64
+_BLOCK_SHIFT = 6
+_BLOCK_MASK = (1 << _BLOCK_BITS) - 1
+
+
+class SeqWindow:
+    """RFC 6479 sliding-window replay check for one sender's sequence numbers.
+
+    The bitmap is a ring of 64-bit blocks; advancing the window clears only the blocks it passes
+    over (never shifts the whole bitmap). One block more than the window is allocated so the
+    window is exactly ``window_size`` wide: ``seq`` is accepted if it is newer than every seq seen,
+    or if it lies in ``(top - window_size, top]`` and has not been seen. ``seq`` does not wrap
+    (senders take a new boot_id before exhausting it), so plain integer comparison is right.
+    """
+
+    __slots__ = ("window_size", "_n_blocks", "_bitmap", "_top")
+
+    def __init__(self, window_size: int = 2048) -> None:
+        if window_size <= 0 or window_size % _BLOCK_BITS:
+            raise ValueError(f"window_size must be a positive multiple of {_BLOCK_BITS}")
+        self.window_size = window_size
+        self._n_blocks = window_size // _BLOCK_BITS + 1
+        self._bitmap = [0] * self._n_blocks
+        self._top: int | None = None
+
+    @property
+    def top(self) -> int | None:
+        """Highest seq accepted so far (None before the first)."""
+        return self._top
+
+    def _position(self, seq: int) -> tuple[int, int]:
+        return (seq >> _BLOCK_SHIFT) % self._n_blocks, seq & (_BLOCK_BITS - 1)
+
+    def check(self, seq: int) -> bool:
+        """Would ``seq`` be accepted? Does not change state."""
+        return self._classify(seq) is None
+
+    def _classify(self, seq: int) -> ReplayVerdict | None:
+        if self._top is None or seq > self._top:
+            return None
+        if seq <= self._top - self.window_size:
+            return ReplayVerdict.TOO_OLD
+        block, bit = self._position(seq)
+        if (self._bitmap[block] >> bit) & 1:
+            return ReplayVerdict.DUPLICATE
+        return None
+
+    def update(self, seq: int) -> None:
+        """Record ``seq`` as seen (call only after :meth:`check` said yes)."""
+        if self._top is None:
+            self._top = seq
+        elif seq > self._top:
+            cur = self._top >> _BLOCK_SHIFT
+            new = seq >> _BLOCK_SHIFT
+            # Clear the blocks the window slides into; beyond a full turn everything is stale.
+            for i in range(1, min(new - cur, self._n_blocks) + 1):
+                self._bitmap[(cur + i) % self._n_blocks] = 0
+            self._top = seq
+        block, bit = self._position(seq)
+        self._bitmap[block] = (self._bitmap[block] | (1 << bit)) & _BLOCK_MASK
+
+    def accept(self, seq: int) -> ReplayVerdict:
+        """Check and, if accepted, record ``seq``."""
+        verdict = self._classify(seq)
+        if verdict is not None:
+            return verdict
+        self.update(seq)
+        return ReplayVerdict.OK
+
+
+class ReplayVerdict(enum.Enum):
+    """Outcome of :meth:`ReplayWindow.accept`."""
+
+    NEW_PEER = "new_peer"  # first datagram ever seen from this role: accepted
+    RESTARTED = "restarted"  # larger boot_id than before: accepted, window reset
+    OK = "ok"  # same boot, fresh seq: accepted
+    DUPLICATE = "duplicate"  # seq already seen: rejected
+    TOO_OLD = "too_old"  # seq fell out of the window: rejected
+    OLD_BOOT = "old_boot"  # boot_id older than the newest seen for the role: rejected
+
+    @property
+    def accepted(self) -> bool:
+        return self in (ReplayVerdict.NEW_PEER, ReplayVerdict.RESTARTED, ReplayVerdict.OK)
+
+
+class ReplayWindow:
+    """Anti-replay state for every sender, keyed by sender role.
+
+    Each role has one live boot: the newest boot_id seen. A larger boot_id means the peer
+    restarted, so its window starts afresh; a smaller one is a replay of a previous life (or a
+    second process with the same role, which this protocol does not support) and is rejected.
+    """
+
+    def __init__(self, window_size: int = 2048) -> None:
+        self.window_size = window_size
+        self._peers: dict[int, tuple[int, SeqWindow]] = {}
+
+    def newest_boot_id(self, role: int) -> int | None:
+        entry = self._peers.get(int(role))
+        return None if entry is None else entry[0]
+
+    def check(self, role: int, boot_id: int, seq: int) -> ReplayVerdict:
+        """Verdict :meth:`accept` would give, without changing state."""
+        entry = self._peers.get(int(role))
+        if entry is None:
+            return ReplayVerdict.NEW_PEER
+        newest, window = entry
+        if boot_id > newest:
+            return ReplayVerdict.RESTARTED
+        if boot_id < newest:
+            return ReplayVerdict.OLD_BOOT
+        return window._classify(seq) or ReplayVerdict.OK
+
+    def accept(self, role: int, boot_id: int, seq: int) -> ReplayVerdict:
+        """Check a datagram whose tag has verified; record it if accepted."""
+        verdict = self.check(role, boot_id, seq)
+        if verdict in (ReplayVerdict.NEW_PEER, ReplayVerdict.RESTARTED):
+            window = SeqWindow(self.window_size)
+            window.update(seq)
+            self._peers[int(role)] = (boot_id, window)
+        elif verdict is ReplayVerdict.OK:
+            self._peers[int(role)][1].update(seq)
+        return verdict

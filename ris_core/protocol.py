@@ -1,0 +1,889 @@
+"""Wire protocol of the testbed: one strict binary format for every UDP datagram (sans-IO).
+
+Layout (big-endian; full byte tables in ``docs/protocol.md``)::
+
+    0  magic "RT"      2    14 seq          u32
+    2  version u8 = 1  1    18 txn_id       u32
+    3  msg_type u8     1    22 payload_len  u16
+    4  sender_role u8  1    24 payload      payload_len bytes
+    5  flags u8        1    .. tag          32 bytes HMAC-SHA256(header+payload) if flags bit0
+    6  boot_id u64     8
+
+Bit 7 of ``msg_type`` marks a reply. :func:`encode` turns a message into bytes;
+:func:`decode` turns bytes into a :class:`Datagram` or raises
+:class:`~ris_core.errors.ProtocolError` (and nothing else) for anything that is not a perfectly
+formed datagram: this is the boundary where untrusted bytes enter every daemon.
+
+Message classes are frozen dataclasses with value equality. Constructors validate their fields and
+raise ``ValueError``/``TypeError`` for bad arguments (a programming error on the sending side);
+the decoder converts those into ``ProtocolError``.
+"""
+
+from __future__ import annotations
+
+import enum
+import json as _json
+import math
+import operator
+import struct
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Self
+
+import numpy as np
+
+from ris_core.auth import TAG_SIZE, AuthenticationError, compute_tag, verify_tag
+from ris_core.errors import ProtocolError
+
+__all__ = [
+    "MAGIC",
+    "VERSION",
+    "HEADER_SIZE",
+    "TAG_SIZE",
+    "MAX_DATAGRAM",
+    "MAX_READINGS",
+    "MAX_LABEL_BYTES",
+    "MAX_NACK_TEXT_BYTES",
+    "MAX_BITS_PER_ELEMENT",
+    "FLAG_AUTH",
+    "FEEDBACK_WORSE",
+    "FEEDBACK_ABOVE_THRESHOLD",
+    "REPLY_BIT",
+    "Role",
+    "MsgType",
+    "FinishReason",
+    "NackCode",
+    "Message",
+    "Apply",
+    "Applied",
+    "Measure",
+    "Readings",
+    "Move",
+    "Arrived",
+    "Trigger",
+    "TrialReady",
+    "Feedback",
+    "Finished",
+    "StatusRequest",
+    "StatusReply",
+    "Nack",
+    "Hello",
+    "HelloReply",
+    "Datagram",
+    "REPLY_TYPES",
+    "MESSAGE_CLASSES",
+    "encode",
+    "decode",
+    "is_request",
+    "AuthenticationError",
+]
+
+MAGIC = b"RT"
+VERSION = 1
+_HEADER = struct.Struct(">2sBBBBQIIH")
+HEADER_SIZE = _HEADER.size  # 24
+MAX_DATAGRAM = 8192  # whole datagram, header and tag included
+FLAG_AUTH = 0x01
+_FLAGS_KNOWN = FLAG_AUTH
+REPLY_BIT = 0x80
+
+MAX_LABEL_BYTES = 32
+MAX_NACK_TEXT_BYTES = 255
+MAX_BITS_PER_ELEMENT = 4
+# Readings payload = 14 fixed bytes + 4 per reading; must fit an authenticated datagram.
+MAX_READINGS = (MAX_DATAGRAM - HEADER_SIZE - TAG_SIZE - 18) // 8  # 1014
+
+_U8, _U16, _U32, _U64 = 0xFF, 0xFFFF, 0xFFFF_FFFF, 0xFFFF_FFFF_FFFF_FFFF
+
+
+class Role(enum.IntEnum):
+    """Who sent a datagram (header byte 4)."""
+
+    CONTROLLER = 1
+    UE = 2
+    EMULATOR = 3  # one port serving the RIS, the power sounder and the positioner
+    DEVICE = 4  # any other hardware bridge
+    TOOL = 5  # command-line tools such as `ris-testbed status`
+
+
+class MsgType(enum.IntEnum):
+    """Header byte 3. Requests have bit 7 clear; replies have it set."""
+
+    HELLO = 0x01
+    STATUS_REQUEST = 0x02
+    APPLY = 0x10
+    MEASURE = 0x20
+    MOVE = 0x30
+    TRIGGER = 0x40
+    FEEDBACK = 0x41
+    HELLO_REPLY = 0x81
+    STATUS_REPLY = 0x82
+    APPLIED = 0x90
+    READINGS = 0xA0
+    ARRIVED = 0xB0
+    TRIAL_READY = 0xC0
+    FINISHED = 0xC1
+    NACK = 0xFF
+
+    @property
+    def is_request(self) -> bool:
+        return not self & REPLY_BIT
+
+
+class FinishReason(enum.IntEnum):
+    """Why an adaptation ended (:class:`Finished`)."""
+
+    BUDGET = 1  # the maximum number of trials was used
+    EARLY_STOP = 2  # the UE reported above-threshold power (optional early stop)
+    ABORTED = 3  # superseded, peer restart, device failure...
+    EXHAUSTED = 4  # the algorithm had nothing left to propose before the budget
+
+
+class NackCode(enum.IntEnum):
+    """Known :class:`Nack` codes. The wire carries any u8 so new codes do not break old peers."""
+
+    BAD_REQUEST = 1  # well-formed but semantically invalid (e.g. wrong element count)
+    UNKNOWN_ADAPTATION = 2  # feedback/trial for an adaptation the controller does not run
+    STALE = 3  # feedback for a trial that is not the current one
+    BUSY = 4  # cannot serve now (e.g. a move in progress); retry later
+    DEVICE_ERROR = 5  # the hardware behind the daemon failed
+    UNSUPPORTED = 6  # this daemon does not serve this message type
+    OUT_OF_RANGE = 7  # position outside the table, index out of range...
+    INTERNAL = 8  # the handler raised
+
+
+# ---------------------------------------------------------------------------------------------
+# field validation helpers (raise ValueError/TypeError; decode maps them to ProtocolError)
+
+
+def _uint(name: str, value: Any, maximum: int, minimum: int = 0) -> int:
+    if isinstance(value, bool):
+        raise TypeError(f"{name} must be an integer, not bool")
+    v = operator.index(value)  # rejects floats, accepts numpy integers
+    if not minimum <= v <= maximum:
+        raise ValueError(f"{name}={v} out of range [{minimum}, {maximum}]")
+    return v
+
+
+def _finite(name: str, value: Any) -> float:
+    v = float(value)
+    if not math.isfinite(v):
+        raise ValueError(f"{name} must be finite, got {v}")
+    return v
+
+
+def _set(obj: object, name: str, value: Any) -> None:
+    object.__setattr__(obj, name, value)  # normalising fields of a frozen dataclass
+
+
+def _need(payload: bytes, size: int, what: str) -> None:
+    if len(payload) != size:
+        raise ProtocolError(f"{what}: payload is {len(payload)} bytes, expected {size}")
+
+
+# ---------------------------------------------------------------------------------------------
+# messages
+
+
+class Message:
+    """Base of every message. Subclasses set ``MSG_TYPE`` and implement the payload codec."""
+
+    MSG_TYPE: ClassVar[MsgType]
+    __slots__ = ()
+
+    @property
+    def is_request(self) -> bool:
+        return self.MSG_TYPE.is_request
+
+    def encode_payload(self) -> bytes:
+        raise NotImplementedError
+
+    @classmethod
+    def decode_payload(cls, payload: bytes) -> Self:
+        raise NotImplementedError
+
+
+class _Empty(Message):
+    __slots__ = ()
+
+    def encode_payload(self) -> bytes:
+        return b""
+
+    @classmethod
+    def decode_payload(cls, payload: bytes) -> Self:
+        _need(payload, 0, cls.__name__)
+        return cls()
+
+
+def _pack_states(states: np.ndarray, bits: int) -> bytes:
+    if bits == 1:
+        return np.packbits(states, bitorder="big").tobytes()
+    # Each element contributes `bits` bits, MSB first, elements in layout order.
+    shifts = np.arange(bits - 1, -1, -1, dtype=np.uint8)
+    expanded = ((states[:, None] >> shifts) & 1).astype(np.uint8).ravel()
+    return np.packbits(expanded, bitorder="big").tobytes()
+
+
+def _unpack_states(data: bytes, n: int, bits: int) -> np.ndarray:
+    raw = np.unpackbits(np.frombuffer(data, dtype=np.uint8), bitorder="big")
+    if raw[n * bits :].any():
+        raise ProtocolError("non-zero padding bits after the last element state")
+    used = raw[: n * bits]
+    if bits == 1:
+        return used.astype(np.uint8)
+    weights = (1 << np.arange(bits - 1, -1, -1)).astype(np.uint8)
+    return (used.reshape(n, bits) * weights).sum(axis=1).astype(np.uint8)
+
+
+_STATES_HEAD = struct.Struct(">IHB")  # config_id, n_elements, bits_per_element
+
+
+@dataclass(frozen=True, eq=False)
+class _StatesMessage(Message):
+    """Shared body of :class:`Apply` and :class:`Applied`.
+
+    ``states`` holds the alphabet index of every element in layout order (read-only uint8 array);
+    it is packed ``bits_per_element`` bits per element, MSB first, element 0 first, zero padded.
+    """
+
+    config_id: int
+    states: np.ndarray
+    bits_per_element: int = 1
+
+    def __post_init__(self) -> None:
+        _set(self, "config_id", _uint("config_id", self.config_id, _U32))
+        bits = _uint("bits_per_element", self.bits_per_element, MAX_BITS_PER_ELEMENT, 1)
+        _set(self, "bits_per_element", bits)
+        arr = np.asarray(self.states)
+        if arr.ndim != 1:
+            raise ValueError(f"states must be one-dimensional, got shape {arr.shape}")
+        if arr.dtype.kind == "b":
+            arr = arr.astype(np.uint8)
+        elif arr.size and arr.dtype.kind not in "iu":
+            raise TypeError(f"states must be integers, got dtype {arr.dtype}")
+        if not 1 <= arr.size <= _U16:
+            raise ValueError(f"n_elements={arr.size} out of range [1, {_U16}]")
+        if arr.min() < 0 or arr.max() >= (1 << bits):
+            raise ValueError(f"states must be in [0, {(1 << bits) - 1}] for {bits} bit(s)")
+        frozen = np.array(arr, dtype=np.uint8, copy=True)
+        frozen.setflags(write=False)
+        _set(self, "states", frozen)
+
+    @property
+    def n_elements(self) -> int:
+        return int(self.states.size)
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        return (
+            self.config_id == other.config_id
+            and self.bits_per_element == other.bits_per_element
+            and np.array_equal(self.states, other.states)
+        )
+
+    def __hash__(self) -> int:
+        return hash((type(self), self.config_id, self.bits_per_element, self.states.tobytes()))
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(config_id={self.config_id}, n_elements={self.n_elements}, "
+            f"bits_per_element={self.bits_per_element})"
+        )
+
+    def encode_payload(self) -> bytes:
+        head = _STATES_HEAD.pack(self.config_id, self.n_elements, self.bits_per_element)
+        return head + _pack_states(self.states, self.bits_per_element)
+
+    @classmethod
+    def decode_payload(cls, payload: bytes) -> Self:
+        if len(payload) < _STATES_HEAD.size:
+            raise ProtocolError(f"{cls.__name__}: payload too short")
+        config_id, n, bits = _STATES_HEAD.unpack_from(payload)
+        if not 1 <= bits <= MAX_BITS_PER_ELEMENT:
+            raise ProtocolError(f"{cls.__name__}: bits_per_element={bits}")
+        if n == 0:
+            raise ProtocolError(f"{cls.__name__}: n_elements=0")
+        body = payload[_STATES_HEAD.size :]
+        _need(body, (n * bits + 7) // 8, f"{cls.__name__} states")
+        return cls(config_id, _unpack_states(body, n, bits), bits)
+
+
+@dataclass(frozen=True, eq=False, repr=False)
+class Apply(_StatesMessage):
+    """Controller -> RIS: show configuration ``config_id``. Reply: :class:`Applied`."""
+
+    MSG_TYPE: ClassVar[MsgType] = MsgType.APPLY
+
+
+@dataclass(frozen=True, eq=False, repr=False)
+class Applied(_StatesMessage):
+    """RIS -> controller: the configuration now shown (echo of what the RIS displays)."""
+
+    MSG_TYPE: ClassVar[MsgType] = MsgType.APPLIED
+
+
+_MEASURE = struct.Struct(">IIH")
+
+
+@dataclass(frozen=True)
+class Measure(Message):
+    """UE -> sounder: take ``n_readings`` power readings now. Reply: :class:`Readings`."""
+
+    MSG_TYPE: ClassVar[MsgType] = MsgType.MEASURE
+    position_index: int
+    measurement_index: int
+    n_readings: int = 1
+
+    def __post_init__(self) -> None:
+        _set(self, "position_index", _uint("position_index", self.position_index, _U32))
+        _set(self, "measurement_index", _uint("measurement_index", self.measurement_index, _U32))
+        _set(self, "n_readings", _uint("n_readings", self.n_readings, MAX_READINGS, 1))
+
+    def encode_payload(self) -> bytes:
+        return _MEASURE.pack(self.position_index, self.measurement_index, self.n_readings)
+
+    @classmethod
+    def decode_payload(cls, payload: bytes) -> Self:
+        _need(payload, _MEASURE.size, "Measure")
+        return cls(*_MEASURE.unpack(payload))
+
+
+_READINGS_HEAD = struct.Struct(">IIdH")  # position, measurement, truth_dbm, n
+
+
+@dataclass(frozen=True, eq=False)
+class Readings(Message):
+    """Sounder -> UE: received power readings in dBm (float64 on the wire, finite).
+
+    float64 rather than float32: a reading is what the UE's single-bit decision compares, so the
+    UE must decide on exactly the number the sounder produced; with float32 a daemon run and the
+    in-process simulator would disagree in the last digits (and, rarely, in a bit).
+
+    ``truth_dbm`` is the emulator's noise-free model power (NaN = unknown, e.g. real hardware). It
+    is recorded for evaluation and must never drive a decision.
+    """
+
+    MSG_TYPE: ClassVar[MsgType] = MsgType.READINGS
+    position_index: int
+    measurement_index: int
+    readings_dbm: tuple[float, ...]
+    truth_dbm: float = math.nan
+
+    def __post_init__(self) -> None:
+        _set(self, "position_index", _uint("position_index", self.position_index, _U32))
+        _set(self, "measurement_index", _uint("measurement_index", self.measurement_index, _U32))
+        arr = np.asarray(self.readings_dbm, dtype=np.float64)
+        if arr.ndim != 1 or not 1 <= arr.size <= MAX_READINGS:
+            raise ValueError(f"readings_dbm must hold 1..{MAX_READINGS} values")
+        if not np.isfinite(arr).all():
+            raise ValueError("readings_dbm must be finite")
+        _set(self, "readings_dbm", tuple(arr.tolist()))
+        truth = float(self.truth_dbm)
+        if math.isinf(truth):
+            raise ValueError("truth_dbm must be finite or NaN")
+        _set(self, "truth_dbm", truth)
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not Readings:
+            return NotImplemented
+        same_truth = self.truth_dbm == other.truth_dbm or (
+            math.isnan(self.truth_dbm) and math.isnan(other.truth_dbm)
+        )
+        return (
+            same_truth
+            and self.position_index == other.position_index
+            and self.measurement_index == other.measurement_index
+            and self.readings_dbm == other.readings_dbm
+        )
+
+    def __hash__(self) -> int:
+        truth = None if math.isnan(self.truth_dbm) else self.truth_dbm
+        return hash((self.position_index, self.measurement_index, self.readings_dbm, truth))
+
+    def encode_payload(self) -> bytes:
+        head = _READINGS_HEAD.pack(
+            self.position_index, self.measurement_index, self.truth_dbm, len(self.readings_dbm)
+        )
+        return head + np.asarray(self.readings_dbm, dtype=">f8").tobytes()
+
+    @classmethod
+    def decode_payload(cls, payload: bytes) -> Self:
+        if len(payload) < _READINGS_HEAD.size:
+            raise ProtocolError("Readings: payload too short")
+        pos, meas, truth, n = _READINGS_HEAD.unpack_from(payload)
+        body = payload[_READINGS_HEAD.size :]
+        _need(body, 8 * n, "Readings values")
+        if math.isinf(truth):
+            raise ProtocolError("Readings: truth_dbm is infinite")
+        values = np.frombuffer(body, dtype=">f8")
+        if not np.isfinite(values).all():
+            raise ProtocolError("Readings: non-finite reading")
+        return cls(pos, meas, tuple(values.astype(np.float64).tolist()), truth)
+
+
+_POSITION = struct.Struct(">Iddd")
+
+
+@dataclass(frozen=True)
+class _PositionMessage(Message):
+    position_index: int
+    position_m: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        _set(self, "position_index", _uint("position_index", self.position_index, _U32))
+        xyz = tuple(self.position_m)
+        if len(xyz) != 3:
+            raise ValueError(f"position_m must have 3 coordinates, got {len(xyz)}")
+        _set(self, "position_m", tuple(_finite("position_m", c) for c in xyz))
+
+    def encode_payload(self) -> bytes:
+        return _POSITION.pack(self.position_index, *self.position_m)
+
+    @classmethod
+    def decode_payload(cls, payload: bytes) -> Self:
+        _need(payload, _POSITION.size, cls.__name__)
+        index, x, y, z = _POSITION.unpack(payload)
+        return cls(index, (x, y, z))
+
+
+@dataclass(frozen=True)
+class Move(_PositionMessage):
+    """UE -> positioner: go to ``position_m`` (x, y, z in metres, float64).
+
+    Reply: :class:`Arrived`.
+    """
+
+    MSG_TYPE: ClassVar[MsgType] = MsgType.MOVE
+
+
+@dataclass(frozen=True)
+class Arrived(_PositionMessage):
+    """Positioner -> UE: now at ``position_m`` (the position actually reached)."""
+
+    MSG_TYPE: ClassVar[MsgType] = MsgType.ARRIVED
+
+
+_TRIGGER = struct.Struct(">I")
+
+
+@dataclass(frozen=True)
+class Trigger(Message):
+    """UE -> controller: "my power is below threshold, adapt". Carries no power and no position.
+
+    Reply: :class:`TrialReady` for trial 1 (or :class:`Finished` / :class:`Nack`).
+    """
+
+    MSG_TYPE: ClassVar[MsgType] = MsgType.TRIGGER
+    adaptation_id: int
+
+    def __post_init__(self) -> None:
+        _set(self, "adaptation_id", _uint("adaptation_id", self.adaptation_id, _U32))
+
+    def encode_payload(self) -> bytes:
+        return _TRIGGER.pack(self.adaptation_id)
+
+    @classmethod
+    def decode_payload(cls, payload: bytes) -> Self:
+        _need(payload, _TRIGGER.size, "Trigger")
+        return cls(*_TRIGGER.unpack(payload))
+
+
+_TRIAL_READY = struct.Struct(">IHB")
+
+
+@dataclass(frozen=True)
+class TrialReady(Message):
+    """Controller -> UE: trial ``trial`` (1-based) is applied on the RIS; measure now.
+
+    ``label`` names the flipped subgroup for logs (printable ASCII, at most 32 bytes, e.g. "G1_3").
+    """
+
+    MSG_TYPE: ClassVar[MsgType] = MsgType.TRIAL_READY
+    adaptation_id: int
+    trial: int
+    label: str = ""
+
+    def __post_init__(self) -> None:
+        _set(self, "adaptation_id", _uint("adaptation_id", self.adaptation_id, _U32))
+        _set(self, "trial", _uint("trial", self.trial, _U16, 1))
+        if not isinstance(self.label, str):
+            raise TypeError("label must be str")
+        if len(self.label) > MAX_LABEL_BYTES or not all(" " <= c <= "~" for c in self.label):
+            raise ValueError(f"label must be printable ASCII of at most {MAX_LABEL_BYTES} bytes")
+
+    def encode_payload(self) -> bytes:
+        label = self.label.encode("ascii")
+        return _TRIAL_READY.pack(self.adaptation_id, self.trial, len(label)) + label
+
+    @classmethod
+    def decode_payload(cls, payload: bytes) -> Self:
+        if len(payload) < _TRIAL_READY.size:
+            raise ProtocolError("TrialReady: payload too short")
+        adaptation_id, trial, n = _TRIAL_READY.unpack_from(payload)
+        label = payload[_TRIAL_READY.size :]
+        _need(label, n, "TrialReady label")
+        return cls(adaptation_id, trial, label.decode("ascii"))
+
+
+_FEEDBACK = struct.Struct(">IHB")
+FEEDBACK_WORSE = 0x01
+FEEDBACK_ABOVE_THRESHOLD = 0x02
+
+
+@dataclass(frozen=True)
+class Feedback(Message):
+    """UE -> controller: the single bit for trial ``trial``.
+
+    ``worse`` is True when the power measured for this trial is below the power of the
+    configuration kept so far (so the controller reverts). ``above_threshold`` is only read when
+    the optional early stop is enabled. Reply: next :class:`TrialReady` or :class:`Finished`.
+    """
+
+    MSG_TYPE: ClassVar[MsgType] = MsgType.FEEDBACK
+    adaptation_id: int
+    trial: int
+    worse: bool
+    above_threshold: bool = False
+
+    def __post_init__(self) -> None:
+        _set(self, "adaptation_id", _uint("adaptation_id", self.adaptation_id, _U32))
+        _set(self, "trial", _uint("trial", self.trial, _U16, 1))
+        for name in ("worse", "above_threshold"):
+            value = getattr(self, name)
+            if not isinstance(value, (bool, np.bool_)):
+                raise TypeError(f"{name} must be bool")
+            _set(self, name, bool(value))
+
+    def encode_payload(self) -> bytes:
+        flags = (FEEDBACK_WORSE if self.worse else 0) | (
+            FEEDBACK_ABOVE_THRESHOLD if self.above_threshold else 0
+        )
+        return _FEEDBACK.pack(self.adaptation_id, self.trial, flags)
+
+    @classmethod
+    def decode_payload(cls, payload: bytes) -> Self:
+        _need(payload, _FEEDBACK.size, "Feedback")
+        adaptation_id, trial, flags = _FEEDBACK.unpack(payload)
+        if flags & ~(FEEDBACK_WORSE | FEEDBACK_ABOVE_THRESHOLD):
+            raise ProtocolError(f"Feedback: reserved flag bits set (0x{flags:02x})")
+        return cls(
+            adaptation_id,
+            trial,
+            bool(flags & FEEDBACK_WORSE),
+            bool(flags & FEEDBACK_ABOVE_THRESHOLD),
+        )
+
+
+_FINISHED = struct.Struct(">IHB")
+
+
+@dataclass(frozen=True)
+class Finished(Message):
+    """Controller -> UE: the adaptation is over after ``trials`` trials; the kept configuration
+    is applied on the RIS."""
+
+    MSG_TYPE: ClassVar[MsgType] = MsgType.FINISHED
+    adaptation_id: int
+    trials: int
+    reason: FinishReason
+
+    def __post_init__(self) -> None:
+        _set(self, "adaptation_id", _uint("adaptation_id", self.adaptation_id, _U32))
+        _set(self, "trials", _uint("trials", self.trials, _U16))
+        _set(self, "reason", FinishReason(_uint("reason", self.reason, _U8)))
+
+    def encode_payload(self) -> bytes:
+        return _FINISHED.pack(self.adaptation_id, self.trials, self.reason)
+
+    @classmethod
+    def decode_payload(cls, payload: bytes) -> Self:
+        _need(payload, _FINISHED.size, "Finished")
+        return cls(*_FINISHED.unpack(payload))
+
+
+@dataclass(frozen=True)
+class StatusRequest(_Empty):
+    """Any -> any daemon: report counters and state. Reply: :class:`StatusReply`."""
+
+    MSG_TYPE: ClassVar[MsgType] = MsgType.STATUS_REQUEST
+
+
+def _reject_constant(name: str) -> None:
+    raise ValueError(f"JSON constant {name} not allowed")
+
+
+def _unique_object(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    obj = dict(pairs)
+    if len(obj) != len(pairs):
+        raise ValueError("duplicate key in JSON object")
+    return obj
+
+
+def _json_dumps(obj: Any) -> bytes:
+    return _json.dumps(
+        obj, allow_nan=False, ensure_ascii=False, separators=(",", ":"), sort_keys=True
+    ).encode("utf-8")
+
+
+def _json_loads(data: bytes) -> Any:
+    return _json.loads(
+        data.decode("utf-8"),
+        parse_constant=_reject_constant,
+        object_pairs_hook=_unique_object,
+    )
+
+
+@dataclass(frozen=True)
+class StatusReply(Message):
+    """Daemon -> requester: a JSON object (UTF-8) of counters and state.
+
+    The dict is normalised through JSON at construction (tuples become lists, keys must be
+    strings, no NaN/inf), so it compares equal to what the peer decodes.
+    """
+
+    MSG_TYPE: ClassVar[MsgType] = MsgType.STATUS_REPLY
+    json: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.json, Mapping):
+            raise TypeError("StatusReply.json must be a mapping")
+        if not all(isinstance(k, str) for k in self.json):
+            raise TypeError("StatusReply.json keys must be str")
+        _set(self, "json", _json_loads(_json_dumps(dict(self.json))))
+
+    def encode_payload(self) -> bytes:
+        return _json_dumps(self.json)
+
+    @classmethod
+    def decode_payload(cls, payload: bytes) -> Self:
+        obj = _json_loads(payload)
+        if not isinstance(obj, dict):
+            raise ProtocolError("StatusReply: payload is not a JSON object")
+        return cls(obj)
+
+
+_NACK = struct.Struct(">BB")
+
+
+@dataclass(frozen=True)
+class Nack(Message):
+    """Reply when a request cannot be served.
+
+    ``code`` is any u8 (known ones become :class:`NackCode`); ``text`` is UTF-8, cut to 255 bytes
+    at construction.
+    """
+
+    MSG_TYPE: ClassVar[MsgType] = MsgType.NACK
+    code: int
+    text: str = ""
+
+    def __post_init__(self) -> None:
+        code = _uint("code", self.code, _U8)
+        _set(self, "code", NackCode(code) if code in NackCode._value2member_map_ else code)
+        if not isinstance(self.text, str):
+            raise TypeError("text must be str")
+        raw = self.text.encode("utf-8", errors="replace")[:MAX_NACK_TEXT_BYTES]
+        # Cutting may split a character: drop the partial one rather than refuse the message.
+        _set(self, "text", raw.decode("utf-8", errors="ignore"))
+
+    def encode_payload(self) -> bytes:
+        text = self.text.encode("utf-8")
+        return _NACK.pack(self.code, len(text)) + text
+
+    @classmethod
+    def decode_payload(cls, payload: bytes) -> Self:
+        if len(payload) < _NACK.size:
+            raise ProtocolError("Nack: payload too short")
+        code, n = _NACK.unpack_from(payload)
+        text = payload[_NACK.size :]
+        _need(text, n, "Nack text")
+        return cls(code, text.decode("utf-8"))
+
+
+@dataclass(frozen=True)
+class Hello(_Empty):
+    """Liveness ping; the reply's header tells the peer's boot_id. Answered by the endpoint."""
+
+    MSG_TYPE: ClassVar[MsgType] = MsgType.HELLO
+
+
+@dataclass(frozen=True)
+class HelloReply(_Empty):
+    """Reply to :class:`Hello`."""
+
+    MSG_TYPE: ClassVar[MsgType] = MsgType.HELLO_REPLY
+
+
+MESSAGE_CLASSES: dict[MsgType, type[Message]] = {
+    cls.MSG_TYPE: cls
+    for cls in (
+        Apply,
+        Applied,
+        Measure,
+        Readings,
+        Move,
+        Arrived,
+        Trigger,
+        TrialReady,
+        Feedback,
+        Finished,
+        StatusRequest,
+        StatusReply,
+        Nack,
+        Hello,
+        HelloReply,
+    )
+}
+
+# Which replies answer which request (Nack answers any).
+REPLY_TYPES: dict[MsgType, frozenset[MsgType]] = {
+    MsgType.APPLY: frozenset({MsgType.APPLIED, MsgType.NACK}),
+    MsgType.MEASURE: frozenset({MsgType.READINGS, MsgType.NACK}),
+    MsgType.MOVE: frozenset({MsgType.ARRIVED, MsgType.NACK}),
+    MsgType.TRIGGER: frozenset({MsgType.TRIAL_READY, MsgType.FINISHED, MsgType.NACK}),
+    MsgType.FEEDBACK: frozenset({MsgType.TRIAL_READY, MsgType.FINISHED, MsgType.NACK}),
+    MsgType.STATUS_REQUEST: frozenset({MsgType.STATUS_REPLY, MsgType.NACK}),
+    MsgType.HELLO: frozenset({MsgType.HELLO_REPLY, MsgType.NACK}),
+}
+
+
+def is_request(msg_type: int) -> bool:
+    """Requests have bit 7 of the type byte clear."""
+    return not msg_type & REPLY_BIT
+
+
+# ---------------------------------------------------------------------------------------------
+# datagram codec
+
+
+@dataclass(frozen=True)
+class Datagram:
+    """A decoded datagram: the header fields and the message.
+
+    ``authenticated`` is True when the datagram carried a tag that verified under the key.
+    """
+
+    version: int
+    msg_type: MsgType
+    sender_role: Role
+    flags: int
+    boot_id: int
+    seq: int
+    txn_id: int
+    message: Message
+    authenticated: bool = False
+
+    @property
+    def role(self) -> Role:
+        """Alias of ``sender_role``."""
+        return self.sender_role
+
+    @property
+    def is_request(self) -> bool:
+        return self.msg_type.is_request
+
+
+def encode(
+    msg: Message,
+    *,
+    role: Role | int,
+    boot_id: int,
+    seq: int,
+    txn_id: int,
+    key: bytes | None = None,
+) -> bytes:
+    """Encode ``msg`` as one datagram; with ``key`` the AUTH flag is set and a tag appended.
+
+    Raises :class:`ProtocolError` if a header field is out of range or the datagram would exceed
+    :data:`MAX_DATAGRAM` bytes.
+    """
+    if not isinstance(msg, Message) or type(msg) not in MESSAGE_CLASSES.values():
+        raise ProtocolError(f"not a protocol message: {type(msg).__name__}")
+    try:
+        role = Role(role)
+        boot_id = _uint("boot_id", boot_id, _U64, 1)
+        seq = _uint("seq", seq, _U32)
+        txn_id = _uint("txn_id", txn_id, _U32)
+    except (ValueError, TypeError) as exc:
+        raise ProtocolError(f"cannot encode header: {exc}") from None
+    if key is not None and not key:
+        raise ProtocolError("empty key")
+    payload = msg.encode_payload()
+    total = HEADER_SIZE + len(payload) + (TAG_SIZE if key is not None else 0)
+    if total > MAX_DATAGRAM:
+        raise ProtocolError(
+            f"{type(msg).__name__} needs {total} bytes, more than the {MAX_DATAGRAM}-byte limit"
+        )
+    flags = FLAG_AUTH if key is not None else 0
+    header = _HEADER.pack(
+        MAGIC, VERSION, msg.MSG_TYPE, role, flags, boot_id, seq, txn_id, len(payload)
+    )
+    data = header + payload
+    if key is not None:
+        data += compute_tag(key, data)
+    return data
+
+
+# What a malformed payload can make a parser raise; everything listed becomes ProtocolError.
+_PARSE_ERRORS = (
+    struct.error,
+    ValueError,  # includes UnicodeDecodeError and json.JSONDecodeError
+    TypeError,
+    OverflowError,
+    IndexError,
+    KeyError,
+    RecursionError,  # deeply nested JSON
+)
+
+
+def decode(data: bytes, *, key: bytes | None = None, require_auth: bool = False) -> Datagram:
+    """Decode one datagram; raise :class:`ProtocolError` for anything malformed.
+
+    With ``key``, a tagged datagram is verified (wrong tag -> :class:`AuthenticationError`); an
+    untagged one is accepted only if not ``require_auth``. Without ``key``, a tagged datagram
+    cannot be verified and is rejected. The payload is parsed only after the tag verified.
+    """
+    if require_auth and key is None:
+        raise ValueError("require_auth needs a key")
+    data = bytes(data)
+    if len(data) > MAX_DATAGRAM:
+        raise ProtocolError(f"datagram of {len(data)} bytes exceeds {MAX_DATAGRAM}")
+    if len(data) < HEADER_SIZE:
+        raise ProtocolError(f"datagram of {len(data)} bytes is shorter than the header")
+    magic, version, msg_type, role, flags, boot_id, seq, txn_id, plen = _HEADER.unpack_from(data)
+    if magic != MAGIC:
+        raise ProtocolError("bad magic")
+    if version != VERSION:
+        raise ProtocolError(f"unsupported protocol version {version}")
+    if flags & ~_FLAGS_KNOWN:
+        raise ProtocolError(f"reserved flag bits set (0x{flags:02x})")
+    tagged = bool(flags & FLAG_AUTH)
+    expected = HEADER_SIZE + plen + (TAG_SIZE if tagged else 0)
+    if len(data) != expected:
+        raise ProtocolError(f"length mismatch: {len(data)} bytes, header says {expected}")
+    body_end = HEADER_SIZE + plen
+    if tagged:
+        if key is None:
+            raise AuthenticationError("tagged datagram but no key configured")
+        if not verify_tag(key, data[:body_end], data[body_end:]):
+            raise AuthenticationError("bad authentication tag")
+    elif require_auth:
+        raise AuthenticationError("datagram is not authenticated")
+    try:
+        mtype = MsgType(msg_type)
+    except ValueError:
+        raise ProtocolError(f"unknown message type 0x{msg_type:02x}") from None
+    try:
+        sender = Role(role)
+    except ValueError:
+        raise ProtocolError(f"unknown sender role {role}") from None
+    if boot_id == 0:
+        raise ProtocolError("boot_id must be non-zero")
+    try:
+        message = MESSAGE_CLASSES[mtype].decode_payload(data[HEADER_SIZE:body_end])
+    except ProtocolError:
+        raise
+    except _PARSE_ERRORS as exc:
+        raise ProtocolError(f"{mtype.name}: malformed payload ({exc})") from None
+    return Datagram(VERSION, mtype, sender, flags, boot_id, seq, txn_id, message, tagged)

@@ -1,0 +1,491 @@
+"""asyncio UDP endpoint: the I/O shell around the sans-IO protocol, auth and transaction cores.
+
+One :class:`UdpEndpoint` per daemon socket. It
+
+* sends requests and waits for their replies (:meth:`UdpEndpoint.request`), retransmitting with
+  the :class:`~ris_core.transaction.TransactionTable` and one ``loop.call_at`` timer for the
+  whole endpoint;
+* serves requests (:meth:`UdpEndpoint.serve`): each new request runs the handler in its own
+  task, duplicates are answered from the :class:`~ris_core.transaction.ReplyCache` (or dropped
+  while the first copy is still being served);
+* drops and counts every datagram that is malformed, unauthenticated, replayed, or from a role
+  that has no configured address. Nothing a peer sends can raise out of the endpoint.
+
+Design rule: replies go to the address configured for the requester's role (``reply_address``),
+never to the datagram's source address, so a spoofed source cannot turn a daemon into a
+reflector. Addresses should be numeric (``("127.0.0.1", 5000)``): ``sendto`` with a host name
+would resolve it synchronously on every datagram.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import inspect
+import time
+from collections.abc import Awaitable, Callable, Mapping
+from typing import Any
+
+from ris_core.auth import AuthenticationError, ReplayWindow
+from ris_core.errors import DeviceError, ProtocolError
+from ris_core.log import get_logger
+from ris_core.protocol import (
+    REPLY_TYPES,
+    Datagram,
+    Hello,
+    HelloReply,
+    Message,
+    MsgType,
+    Nack,
+    NackCode,
+    Role,
+    decode,
+    encode,
+)
+from ris_core.transaction import CacheStatus, ClientTransaction, ReplyCache, TransactionTable
+
+__all__ = [
+    "Addr",
+    "Handler",
+    "ReplyAddress",
+    "PeerTimeout",
+    "EndpointClosed",
+    "UdpEndpoint",
+    "new_boot_id",
+    "COUNTER_NAMES",
+]
+
+Addr = tuple[str, int]
+Handler = Callable[[Datagram, Addr], Awaitable[Message | None]]
+ReplyAddress = Callable[[Role], Addr | None]
+
+_U32 = 0xFFFF_FFFF
+
+COUNTER_NAMES = (
+    "datagrams_in",
+    "datagrams_out",
+    "malformed",
+    "unauthenticated",
+    "replayed",
+    "retransmissions",
+    "duplicates",
+    "timeouts",
+    "dropped_unknown_peer",
+    "late_replies",
+    "unmatched_replies",
+    "unhandled",
+    "handler_errors",
+    "send_errors",
+    "peer_restarts",
+)
+
+
+class PeerTimeout(DeviceError):
+    """A request got no reply after all its tries (or within its ``timeout_s``)."""
+
+    def __init__(self, addr: Addr, msg_type: MsgType | None = None, detail: str = "") -> None:
+        self.addr = addr
+        self.msg_type = msg_type
+        what = msg_type.name if msg_type is not None else "request"
+        super().__init__(f"{what} to {addr[0]}:{addr[1]}: {detail or 'no reply'}")
+
+
+class EndpointClosed(DeviceError):
+    """The endpoint was closed while a request was pending, or is used after close()."""
+
+
+def new_boot_id() -> int:
+    """Microseconds since the epoch: non-zero and larger after every restart."""
+    return max(time.time_ns() // 1000, 1)
+
+
+class _Protocol(asyncio.DatagramProtocol):
+    def __init__(self, endpoint: UdpEndpoint, closed: asyncio.Future[None]) -> None:
+        self._endpoint = endpoint
+        self._closed = closed
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        self._endpoint._on_datagram(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        # e.g. ICMP port unreachable after sending to a peer that is down: retries handle it.
+        self._endpoint.counters["send_errors"] += 1
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if not self._closed.done():
+            self._closed.set_result(None)
+
+
+class UdpEndpoint:
+    """A bound UDP socket speaking the testbed protocol. Create with :meth:`create`."""
+
+    def __init__(
+        self,
+        role: Role,
+        *,
+        key: bytes | None,
+        require_auth: bool,
+        boot_id: int,
+        on_peer_restart: Callable[[Role, int], Any] | None,
+        reply_cache_size: int,
+        replay_window: int,
+    ) -> None:
+        if require_auth and key is None:
+            raise ValueError("require_auth needs a key")
+        self.role = Role(role)
+        self.boot_id = boot_id
+        self.on_peer_restart = on_peer_restart
+        self.peer_boot_ids: dict[Role, int] = {}
+        self.counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
+        self._key = key
+        self._require_auth = require_auth
+        self._seq = 0
+        self._table = TransactionTable()
+        self._cache = ReplyCache(reply_cache_size)
+        self._replay = ReplayWindow(replay_window)
+        self._handler: Handler | None = None
+        self._reply_address: ReplyAddress | None = None
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._timer: asyncio.TimerHandle | None = None
+        self._timer_when: float | None = None
+        self._closed = False
+        self._loop = asyncio.get_running_loop()
+        self._transport: asyncio.DatagramTransport | None = None
+        self._closed_fut: asyncio.Future[None] = self._loop.create_future()
+        self._log = get_logger("udp", role=self.role.name)
+
+    @classmethod
+    async def create(
+        cls,
+        host: str,
+        port: int,
+        role: Role,
+        key: bytes | None = None,
+        require_auth: bool = False,
+        *,
+        boot_id: int | None = None,
+        on_peer_restart: Callable[[Role, int], Any] | None = None,
+        reply_cache_size: int = 1024,
+        replay_window: int = 2048,
+    ) -> UdpEndpoint:
+        """Bind ``host:port`` (port 0 = ephemeral). ``OSError`` (e.g. port in use) propagates.
+
+        ``key`` enables authentication of what we send and verification of what we receive;
+        ``require_auth`` additionally drops untagged datagrams. ``on_peer_restart(role,
+        boot_id)`` is called (a coroutine result is scheduled) when a peer shows a larger boot_id
+        than before.
+        """
+        ep = cls(
+            role,
+            key=key,
+            require_auth=require_auth,
+            boot_id=new_boot_id() if boot_id is None else boot_id,
+            on_peer_restart=on_peer_restart,
+            reply_cache_size=reply_cache_size,
+            replay_window=replay_window,
+        )
+        transport, _ = await ep._loop.create_datagram_endpoint(
+            lambda: _Protocol(ep, ep._closed_fut), local_addr=(host, port)
+        )
+        ep._transport = transport
+        return ep
+
+    # ------------------------------------------------------------------------------ public API
+
+    @property
+    def local_address(self) -> Addr:
+        """(host, port) actually bound."""
+        assert self._transport is not None
+        sockname = self._transport.get_extra_info("sockname")
+        return sockname[0], sockname[1]
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def serve(
+        self, handler: Handler, reply_address: ReplyAddress | Mapping[Role, Addr]
+    ) -> None:
+        """Serve requests with ``async handler(datagram, source_addr) -> reply | None``.
+
+        ``reply_address(role)`` gives the configured address of a requester role (a mapping
+        works too); requests from a role without one are dropped unserved. A handler returning
+        None sends nothing and lets a retransmission be served afresh; one that raises is
+        answered with ``Nack(INTERNAL)``. :class:`Hello` is answered by the endpoint itself.
+        Handlers of different requests may run concurrently; serialise inside if needed.
+        """
+        if isinstance(reply_address, Mapping):
+            table = dict(reply_address)
+            self._reply_address = lambda role: table.get(role)
+        else:
+            self._reply_address = reply_address
+        self._handler = handler
+
+    async def request(
+        self,
+        addr: Addr,
+        message: Message,
+        *,
+        rto_s: float = 0.05,
+        max_tries: int = 8,
+        backoff: float = 2.0,
+        max_rto_s: float = 1.0,
+        timeout_s: float | None = None,
+        peer_role: Role | None = None,
+    ) -> Datagram:
+        """Send request ``message`` to ``addr`` and return the reply datagram.
+
+        The reply may be a :class:`Nack`; the caller inspects ``reply.message``. With
+        ``peer_role`` replies from other roles are ignored. Raises :class:`PeerTimeout` when the
+        tries are exhausted or ``timeout_s`` has passed, :class:`ProtocolError` if the message
+        cannot be encoded (too large), :class:`EndpointClosed` if the endpoint closes meanwhile.
+        """
+        if self._closed:
+            raise EndpointClosed("endpoint is closed")
+        if not isinstance(message, Message) or not message.is_request:
+            raise ValueError(f"{type(message).__name__} is not a request message")
+        # Fail fast on an unencodable message, before any state exists (seq is not consumed).
+        encode(message, role=self.role, boot_id=self.boot_id, seq=0, txn_id=0, key=self._key)
+        txn_id = self._table.allocate_id()
+        fut: asyncio.Future[Datagram] = self._loop.create_future()
+        tx = ClientTransaction(
+            txn_id,
+            lambda: self._encode(message, txn_id),
+            self._loop.time(),
+            rto_s,
+            max_tries,
+            backoff,
+            max_rto_s,
+            timeout_s=timeout_s,
+            peer_role=peer_role,
+            request_type=message.MSG_TYPE,
+            context=(addr, fut),
+        )
+        self._table.add(tx)
+        self._run_timers(self._loop.time())
+        try:
+            return await fut
+        finally:
+            if self._table.get(txn_id) is tx:  # the caller was cancelled
+                self._table.cancel(txn_id)
+                self._arm_timer()
+
+    async def ping(self, addr: Addr, **kwargs: Any) -> Datagram:
+        """Send :class:`Hello`; the reply header carries the peer's role and boot_id."""
+        return await self.request(addr, Hello(), **kwargs)
+
+    async def close(self) -> None:
+        """Fail pending requests, cancel running handlers and close the socket."""
+        if self._closed:
+            return
+        self._closed = True
+        self._cancel_timer()
+        for tx in self._table.pending():
+            self._table.cancel(tx.txn_id)
+            _, fut = tx.context
+            if not fut.done():
+                fut.set_exception(EndpointClosed("endpoint closed"))
+        tasks = list(self._tasks)
+        for task in tasks:
+            task.cancel()
+        if tasks:
+            await asyncio.gather(*tasks, return_exceptions=True)
+        if self._transport is not None:
+            self._transport.close()
+            await self._closed_fut
+
+    # ------------------------------------------------------------------------------ sending
+
+    def _next_seq(self) -> int:
+        self._seq += 1
+        if self._seq > _U32:
+            # seq never wraps (receivers compare it as a plain integer): start a new boot.
+            self.boot_id = max(self.boot_id + 1, new_boot_id())
+            self._seq = 1
+            self._log.info("seq_exhausted_new_boot", boot_id=self.boot_id)
+        return self._seq
+
+    def _encode(self, message: Message, txn_id: int) -> bytes:
+        return encode(
+            message,
+            role=self.role,
+            boot_id=self.boot_id,
+            seq=self._next_seq(),
+            txn_id=txn_id,
+            key=self._key,
+        )
+
+    def _send_raw(self, data: bytes, addr: Addr) -> None:
+        if self._closed or self._transport is None:
+            return
+        try:
+            self._transport.sendto(data, addr)
+        except OSError as exc:
+            self.counters["send_errors"] += 1
+            self._log.warning("send_failed", addr=addr, error=str(exc))
+            return
+        self.counters["datagrams_out"] += 1
+
+    # ------------------------------------------------------------------------------ timers
+
+    def _cancel_timer(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+        self._timer = None
+        self._timer_when = None
+
+    def _arm_timer(self) -> None:
+        if self._closed:
+            return
+        when = self._table.next_timeout()
+        if when == self._timer_when:
+            return
+        self._cancel_timer()
+        if when is not None:
+            self._timer_when = when
+            self._timer = self._loop.call_at(when, self._on_timer, when)
+
+    def _on_timer(self, when: float) -> None:
+        self._timer = None
+        self._timer_when = None
+        # asyncio may run a timer up to one clock resolution early: treat it as on time.
+        self._run_timers(max(self._loop.time(), when))
+
+    def _run_timers(self, now: float) -> None:
+        actions = self._table.handle_timeout(now)
+        for tx in actions.send:
+            addr, _ = tx.context
+            if tx.tries > 1:
+                self.counters["retransmissions"] += 1
+            self._send_raw(tx.datagram_factory(), addr)
+        for tx in actions.failed:
+            addr, fut = tx.context
+            self.counters["timeouts"] += 1
+            if not fut.done():
+                fut.set_exception(PeerTimeout(addr, tx.request_type, tx.failure or ""))
+        self._arm_timer()
+
+    # ------------------------------------------------------------------------------ receiving
+
+    def _on_datagram(self, data: bytes, addr: Addr) -> None:
+        if self._closed:
+            return
+        c = self.counters
+        c["datagrams_in"] += 1
+        try:
+            dg = decode(data, key=self._key, require_auth=self._require_auth)
+        except AuthenticationError as exc:
+            c["unauthenticated"] += 1
+            self._log.debug("drop_unauthenticated", source=addr, reason=str(exc))
+            return
+        except ProtocolError as exc:
+            c["malformed"] += 1
+            self._log.debug("drop_malformed", source=addr, reason=str(exc))
+            return
+        if dg.sender_role == self.role and dg.boot_id == self.boot_id:
+            # One of our own datagrams reflected back at us.
+            c["replayed"] += 1
+            return
+        if dg.authenticated:
+            verdict = self._replay.accept(dg.sender_role, dg.boot_id, dg.seq)
+            if not verdict.accepted:
+                c["replayed"] += 1
+                self._log.debug("drop_replayed", source=addr, verdict=verdict.value)
+                return
+        self._track_boot(dg)
+        if dg.is_request:
+            self._on_request(dg, addr)
+        else:
+            self._on_reply(dg)
+
+    def _track_boot(self, dg: Datagram) -> None:
+        role = dg.sender_role
+        previous = self.peer_boot_ids.get(role)
+        if previous is not None and dg.boot_id <= previous:
+            return
+        self.peer_boot_ids[role] = dg.boot_id
+        if previous is None:
+            return
+        self.counters["peer_restarts"] += 1
+        self._cache.forget_before(int(role), dg.boot_id)
+        self._log.info("peer_restarted", peer=role.name, boot_id=dg.boot_id)
+        if self.on_peer_restart is None:
+            return
+        try:
+            result = self.on_peer_restart(role, dg.boot_id)
+            if inspect.isawaitable(result):
+                self._spawn(result)
+        except Exception:
+            self._log.exception("on_peer_restart_failed", peer=role.name)
+
+    def _on_reply(self, dg: Datagram) -> None:
+        tx = self._table.handle_reply(dg)
+        self.counters["late_replies"] = self._table.counters["late_replies"]
+        self.counters["unmatched_replies"] = self._table.counters["unmatched_replies"]
+        if tx is None:
+            return
+        _, fut = tx.context
+        if not fut.done():
+            fut.set_result(dg)
+        self._arm_timer()
+
+    def _on_request(self, dg: Datagram, addr: Addr) -> None:
+        c = self.counters
+        if self._reply_address is None or self._handler is None:
+            c["unhandled"] += 1
+            return
+        reply_addr = self._reply_address(dg.sender_role)
+        if reply_addr is None:
+            c["dropped_unknown_peer"] += 1
+            self._log.debug("drop_unknown_peer", peer=dg.sender_role.name, source=addr)
+            return
+        key = (int(dg.sender_role), dg.boot_id, dg.txn_id)
+        lookup = self._cache.begin(key)
+        if lookup.status is CacheStatus.DONE:
+            c["duplicates"] += 1
+            self._send_raw(self._encode(lookup.reply, dg.txn_id), reply_addr)
+            return
+        if lookup.status is CacheStatus.IN_PROGRESS:
+            c["duplicates"] += 1
+            return
+        self._spawn(self._serve_one(dg, addr, reply_addr, key))
+
+    def _spawn(self, coro: Awaitable[Any]) -> None:
+        task = asyncio.ensure_future(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+
+    async def _serve_one(
+        self, dg: Datagram, addr: Addr, reply_addr: Addr, key: tuple[int, int, int]
+    ) -> None:
+        assert self._handler is not None
+        try:
+            if dg.msg_type is MsgType.HELLO:
+                reply: Message | None = HelloReply()
+            else:
+                reply = await self._handler(dg, addr)
+        except asyncio.CancelledError:
+            self._cache.abandon(key)
+            raise
+        except Exception as exc:
+            self.counters["handler_errors"] += 1
+            self._log.exception("handler_failed", msg_type=dg.msg_type.name, peer=dg.role.name)
+            reply = Nack(NackCode.INTERNAL, f"{type(exc).__name__}: {exc}")
+        if reply is None:
+            self._cache.abandon(key)
+            return
+        allowed = REPLY_TYPES.get(dg.msg_type, frozenset())
+        if not isinstance(reply, Message) or reply.MSG_TYPE not in allowed:
+            self.counters["handler_errors"] += 1
+            self._log.error(
+                "handler_bad_reply", msg_type=dg.msg_type.name, reply=type(reply).__name__
+            )
+            reply = Nack(NackCode.INTERNAL, f"bad reply type {type(reply).__name__}")
+        try:
+            data = self._encode(reply, dg.txn_id)
+        except ProtocolError as exc:
+            self.counters["handler_errors"] += 1
+            self._log.error("reply_unencodable", msg_type=dg.msg_type.name, error=str(exc))
+            reply = Nack(NackCode.INTERNAL, "reply could not be encoded")
+            data = self._encode(reply, dg.txn_id)
+        self._cache.complete(key, reply)
+        self._send_raw(data, reply_addr)

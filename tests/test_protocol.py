@@ -1,0 +1,305 @@
+"""Codec: golden vectors written from the byte layout in docs/protocol.md, and strict rejection."""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import math
+import struct
+
+import numpy as np
+import pytest
+
+from ris_core.errors import ProtocolError
+from ris_core.protocol import (
+    HEADER_SIZE,
+    MAX_DATAGRAM,
+    MAX_READINGS,
+    Applied,
+    Apply,
+    Arrived,
+    AuthenticationError,
+    Datagram,
+    Feedback,
+    FinishReason,
+    Finished,
+    Hello,
+    Measure,
+    Move,
+    MsgType,
+    Nack,
+    NackCode,
+    Readings,
+    Role,
+    StatusReply,
+    StatusRequest,
+    TrialReady,
+    Trigger,
+    decode,
+    encode,
+)
+
+KEY = bytes(range(32))
+BOOT = 1734100000000000  # 0x000629279E814800
+
+# The worked example of docs/protocol.md, assembled by hand field by field.
+FEEDBACK_BODY_HEX = (
+    "5254"  # magic "RT"
+    "01"  # version
+    "41"  # FEEDBACK
+    "02"  # role UE
+    "01"  # flags: AUTH
+    "000629279e814800"  # boot_id
+    "0000002a"  # seq 42
+    "1a2b3c4d"  # txn_id
+    "0007"  # payload_len
+    "00000007"  # adaptation_id 7
+    "0003"  # trial 3
+    "01"  # worse=1, above_threshold=0
+)
+# HMAC-SHA256 of the 31 bytes above under key 00..1f, computed with `openssl dgst -hmac`.
+FEEDBACK_TAG_HEX = "8da5f28d29bfb86c0a2bd937b8b38483783d590a837184cafc94234dfc5240b6"
+
+
+def enc(msg, key=None, **kw):
+    args = dict(role=Role.UE, boot_id=BOOT, seq=1, txn_id=5) | kw
+    return encode(msg, key=key, **args)
+
+
+def test_feedback_golden_vector_with_auth():
+    data = encode(
+        Feedback(7, 3, True), role=Role.UE, boot_id=BOOT, seq=42, txn_id=0x1A2B3C4D, key=KEY
+    )
+    assert data.hex() == FEEDBACK_BODY_HEX + FEEDBACK_TAG_HEX
+    # and the tag is the standard HMAC, not something private to our code
+    body = bytes.fromhex(FEEDBACK_BODY_HEX)
+    assert hmac.new(KEY, body, hashlib.sha256).hexdigest() == FEEDBACK_TAG_HEX
+    dg = decode(data, key=KEY, require_auth=True)
+    assert dg == Datagram(
+        1, MsgType.FEEDBACK, Role.UE, 1, BOOT, 42, 0x1A2B3C4D, Feedback(7, 3, True), True
+    )
+
+
+def test_feedback_golden_vector_without_auth():
+    msg = Feedback(7, 3, False, True)
+    data = encode(msg, role=Role.UE, boot_id=BOOT, seq=42, txn_id=0x1A2B3C4D)
+    expected = bytearray.fromhex(FEEDBACK_BODY_HEX)
+    expected[5] = 0x00  # no AUTH flag
+    expected[-1] = 0x02  # above_threshold only
+    assert data == bytes(expected)
+    assert decode(data).message == Feedback(7, 3, False, True)
+
+
+def test_apply_bitmap_is_msb_first_element0_first():
+    states = [1, 0, 1, 1, 0, 0, 0, 1, 1, 1]
+    data = enc(Apply(9, np.array(states, dtype=np.uint8)))
+    payload = data[HEADER_SIZE:]
+    # config_id, n_elements=10, bits=1, then 0b10110001, 0b11000000 (padding zero)
+    assert payload == bytes.fromhex("00000009" "000a" "01" "b1" "c0")
+    assert np.array_equal(decode(data).message.states, states)
+
+
+def test_apply_multibit_packing():
+    # 3 elements of 4 bits: 0xA, 0x3, 0xF -> a3 f0
+    # 3 elements of 3 bits: 5, 2, 7 -> 101 010 111 -> 0xab 0x80
+    p4 = enc(Apply(1, [10, 3, 15], 4))[HEADER_SIZE:]
+    assert p4[7:] == bytes.fromhex("a3f0")
+    p3 = enc(Applied(1, [5, 2, 7], 3))[HEADER_SIZE:]
+    assert p3[7:] == bytes.fromhex("ab80")
+    assert decode(enc(Applied(1, [5, 2, 7], 3))).message == Applied(1, [5, 2, 7], 3)
+
+
+def test_apply_16384_one_bit_elements_fit():
+    rng = np.random.default_rng(1)
+    states = rng.integers(0, 2, 16384, dtype=np.uint8)
+    data = enc(Apply(3, states), key=KEY)
+    assert len(data) == HEADER_SIZE + 7 + 2048 + 32
+    assert decode(data, key=KEY).message == Apply(3, states)
+
+
+def test_oversized_encode_refused():
+    with pytest.raises(ProtocolError):
+        enc(Apply(1, np.zeros(20000, dtype=np.uint8), 4))  # 10 kB of states
+
+
+def test_decode_refuses_more_than_max_datagram():
+    with pytest.raises(ProtocolError):
+        decode(b"RT" + bytes(MAX_DATAGRAM))
+
+
+def test_message_equality_and_immutability():
+    a = Apply(1, [0, 1, 1])
+    assert a == Apply(1, np.array([0, 1, 1]))
+    assert a != Apply(1, [0, 1, 0])
+    assert a != Applied(1, [0, 1, 1])
+    assert hash(a) == hash(Apply(1, [0, 1, 1]))
+    with pytest.raises(ValueError):
+        a.states[0] = 1
+    with pytest.raises(AttributeError):
+        a.config_id = 2  # type: ignore[misc]
+    nan = Readings(1, 2, (-70.0,))
+    assert nan == Readings(1, 2, (-70.0,), float("nan"))
+    assert nan != Readings(1, 2, (-70.0,), -70.0)
+
+
+def test_readings_survive_the_wire_bit_for_bit():
+    # float64 on the wire: the UE decides on exactly the value the sounder produced
+    r = Readings(1, 2, (0.1, -65.123456789012345), -64.98765432109876)
+    back = decode(enc(r)).message
+    assert back == r and back.readings_dbm == (0.1, -65.123456789012345) and back.truth_dbm == -64.98765432109876
+
+
+@pytest.mark.parametrize(
+    "factory",
+    [
+        lambda: Apply(1, []),
+        lambda: Apply(1, [2]),  # not a 1-bit state
+        lambda: Apply(1, [16], 4),
+        lambda: Apply(1, [0], 5),
+        lambda: Apply(1, [0.5]),
+        lambda: Apply(1, [[0, 1]]),
+        lambda: Apply(-1, [0]),
+        lambda: Apply(2**32, [0]),
+        lambda: Measure(1, 1, 0),
+        lambda: Measure(1, 1, MAX_READINGS + 1),
+        lambda: Readings(1, 1, ()),
+        lambda: Readings(1, 1, (math.nan,)),
+        lambda: Readings(1, 1, (-math.inf,)),
+        lambda: Readings(1, 1, (1.0,), math.inf),
+        lambda: Move(1, (0.0, math.inf, 0.0)),
+        lambda: Move(1, (0.0, 0.0)),
+        lambda: TrialReady(1, 0),
+        lambda: TrialReady(1, 1, "x" * 33),
+        lambda: TrialReady(1, 1, "é"),
+        lambda: TrialReady(1, 1, "a\nb"),
+        lambda: Feedback(1, 1, 1),  # type: ignore[arg-type]
+        lambda: Finished(1, 1, 9),
+        lambda: StatusReply({"x": math.nan}),
+        lambda: StatusReply({1: 2}),  # type: ignore[dict-item]
+        lambda: Nack(256),
+        lambda: Trigger(True),  # type: ignore[arg-type]
+    ],
+)
+def test_constructors_validate(factory):
+    with pytest.raises((ValueError, TypeError)):
+        factory()
+
+
+def test_nack_text_cut_to_255_bytes_on_a_character_boundary():
+    n = Nack(NackCode.BUSY, "é" * 200)  # 400 bytes of UTF-8
+    assert len(n.text.encode()) == 254
+    assert decode(enc(n)).message == n
+    assert Nack(200).code == 200 and Nack(4).code is NackCode.BUSY
+
+
+def test_status_reply_normalised_through_json():
+    s = StatusReply({"counts": (1, 2), "nested": {"ok": True, "v": 1.5}, "s": "é"})
+    assert s.json == {"counts": [1, 2], "nested": {"ok": True, "v": 1.5}, "s": "é"}
+    assert decode(enc(s)).message == s
+
+
+def body(msg_type: int, payload: bytes, *, flags=0, role=2, boot=BOOT, version=1, magic=b"RT"):
+    head = struct.pack(
+        ">2sBBBBQIIH", magic, version, msg_type, role, flags, boot, 1, 1, len(payload)
+    )
+    return head + payload
+
+
+@pytest.mark.parametrize(
+    "data",
+    [
+        b"",
+        b"RT",
+        body(0x40, struct.pack(">I", 1))[:-1],  # truncated payload
+        body(0x40, struct.pack(">I", 1)) + b"\x00",  # trailing byte
+        body(0x40, struct.pack(">I", 1), magic=b"RS"),
+        body(0x40, struct.pack(">I", 1), version=2),
+        body(0x40, struct.pack(">I", 1), flags=0x02),  # reserved flag
+        body(0x40, struct.pack(">I", 1), role=0),
+        body(0x40, struct.pack(">I", 1), role=6),
+        body(0x40, struct.pack(">I", 1), boot=0),
+        body(0x7E, b""),  # unknown type
+        body(0x40, struct.pack(">H", 1)),  # Trigger payload too short
+        body(0x41, struct.pack(">IHB", 1, 1, 0x04)),  # Feedback reserved bit
+        body(0x41, struct.pack(">IHB", 1, 0, 0x01)),  # trial 0
+        body(0xC1, struct.pack(">IHB", 1, 1, 0)),  # Finished reason 0
+        body(0xC0, struct.pack(">IHB", 1, 1, 5) + b"abc"),  # label length lies
+        body(0xC0, struct.pack(">IHB", 1, 1, 2) + b"\xff\xfe"),  # non-ASCII label
+        body(0x10, struct.pack(">IHB", 1, 9, 1) + b"\xff\x40"),  # padding bit 9 set
+        body(0x10, struct.pack(">IHB", 1, 9, 1) + b"\xff"),  # bitmap too short
+        body(0x10, struct.pack(">IHB", 1, 0, 1)),  # zero elements
+        body(0x10, struct.pack(">IHB", 1, 1, 0) + b"\x00"),  # 0 bits per element
+        body(0x10, struct.pack(">IHB", 1, 1, 5) + b"\x00"),  # 5 bits per element
+        body(0xA0, struct.pack(">IIfHf", 1, 1, 0.0, 1, math.nan)),  # NaN reading
+        body(0xA0, struct.pack(">IIfHf", 1, 1, math.inf, 1, 1.0)),  # infinite truth
+        body(0xA0, struct.pack(">IIfH", 1, 1, 0.0, 2) + struct.pack(">f", 1.0)),  # count lies
+        body(0x30, struct.pack(">Iddd", 1, 0.0, math.nan, 0.0)),
+        body(0x82, b"[1, 2]"),  # JSON not an object
+        body(0x82, b'{"a": NaN}'),
+        body(0x82, b'{"a": 1, "a": 2}'),
+        body(0x82, b"\xef\xbb\xbf{}"),  # BOM
+        body(0x82, b'{"a": "\xff"}'),  # bad UTF-8
+        body(0x82, b"[" * 4000 + b"]" * 4000),  # deep nesting
+        body(0x82, b'{"a": 1'),
+        body(0xFF, struct.pack(">BB", 1, 3) + b"\xc3\x28\x41"),  # bad UTF-8 text
+        body(0x01, b"\x00"),  # Hello with payload
+    ],
+)
+def test_malformed_rejected_with_protocol_error_only(data):
+    with pytest.raises(ProtocolError):
+        decode(data)
+
+
+def test_auth_rules():
+    tagged = enc(Trigger(1), key=KEY)
+    plain = enc(Trigger(1))
+    assert decode(tagged, key=KEY).authenticated
+    assert not decode(plain, key=KEY).authenticated  # accepted when auth is optional
+    with pytest.raises(AuthenticationError):
+        decode(plain, key=KEY, require_auth=True)
+    with pytest.raises(AuthenticationError):
+        decode(tagged, key=bytes(32))  # wrong key
+    with pytest.raises(AuthenticationError):
+        decode(tagged)  # tag present but we cannot check it
+    flipped = bytearray(tagged)
+    flipped[HEADER_SIZE] ^= 0x01  # change the payload, keep the tag
+    with pytest.raises(AuthenticationError):
+        decode(bytes(flipped), key=KEY)
+    with pytest.raises(ProtocolError):
+        decode(tagged[:-1], key=KEY)  # truncated tag is a length error
+
+
+def test_auth_error_is_a_protocol_error():
+    assert issubclass(AuthenticationError, ProtocolError)
+
+
+@pytest.mark.parametrize(
+    "kw", [dict(boot_id=0), dict(seq=-1), dict(txn_id=2**32), dict(role=9), dict(boot_id=2**64)]
+)
+def test_encode_header_validation(kw):
+    with pytest.raises(ProtocolError):
+        enc(Hello(), **kw)
+
+
+def test_request_reply_bit():
+    assert Trigger(1).is_request and Feedback(1, 1, False).is_request and StatusRequest().is_request
+    assert not TrialReady(1, 1).is_request and not Finished(1, 1, FinishReason.BUDGET).is_request
+    assert not Arrived(1, (0, 0, 0)).is_request and not Nack(1).is_request
+
+
+def test_worked_examples_in_docs_decode_as_described():
+    from pathlib import Path
+
+    text = (Path(__file__).parent.parent / "docs" / "protocol.md").read_text()
+    section = text.split("## 9. Worked example", 1)[1].split("## 10.", 1)[0]
+    blocks = [b.strip().split("\n") for b in section.split("```")[1::2]]
+    hexdigits = set("0123456789abcdef")
+    one_line = ["".join(ls) for ls in blocks if all(set(ln) <= hexdigits for ln in ls)]
+    assert len(one_line) == 3
+    decoded = [decode(bytes.fromhex(h), key=KEY, require_auth=True) for h in one_line]
+    assert decoded[0].message == Feedback(7, 3, True) and decoded[0].seq == 42
+    assert decoded[1].message == TrialReady(7, 4, "G1_4")
+    assert decoded[1].sender_role is Role.CONTROLLER
+    assert decoded[1].txn_id == decoded[0].txn_id == 0x1A2B3C4D and decoded[1].seq == 902
+    assert decoded[2].message == Trigger(7) and decoded[2].boot_id == BOOT
+    assert one_line[0] == FEEDBACK_BODY_HEX + FEEDBACK_TAG_HEX
