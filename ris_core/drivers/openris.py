@@ -1,0 +1,175 @@
+"""OpenRIS (J. Rains et al., github.com/jimrains/OpenRIS): 16 x 16-element tiles, 2 control bits
+per element, driven from a Raspberry Pi that runs ``control/socket-server-tiles.py`` (TCP, port
+13591 in that script).
+
+The message format is the one the repository's MATLAB ``set_config.m`` sends and the server
+parses, one message per tile:
+
+* two ASCII digits, the tile number (``01``..); then
+* the tile's 16 x 32 bit matrix as MATLAB's ``mat2str`` writes it without the brackets: the 32
+  bits of a row separated by single spaces, rows separated by ``;``: 1023 characters, so the
+  message is exactly 1025 bytes (the server reads it with one ``recv(1025)``).
+
+The server answers one byte: ``a`` when the tile is set, ``b`` when it got fewer than 512 bits
+(it then closes the connection). Element (row r, column c) of a tile occupies matrix columns 2c
+and 2c+1 of row r, most significant control bit first (MATLAB ``int2bit``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from ris_core.drivers import (
+    DeviceTimeout,
+    DriverArgumentError,
+    LinkLost,
+    ReconnectingDriver,
+    check_number,
+    check_str,
+    states_array,
+)
+from ris_core.drivers.bitmap import BitMap, build_bit_map
+
+__all__ = ["OpenRis", "tile_message", "parse_tile_message", "TILE_ROWS", "TILE_COLS", "TILE_CELLS", "MESSAGE_BYTES"]
+
+TILE_ROWS = 16
+TILE_COLS = 16
+TILE_CELLS = TILE_ROWS * TILE_COLS
+BITS_PER_CELL = 2
+MESSAGE_BYTES = 1025
+DEFAULT_PORT = 13591
+
+
+def tile_message(tile: int, codes: Sequence[int] | np.ndarray) -> bytes:
+    """The 1025-byte message setting ``tile`` to one 2-bit code (0..3) per cell (row-major)."""
+    c = np.asarray(codes, dtype=np.int64).reshape(TILE_ROWS, TILE_COLS)
+    if np.any((c < 0) | (c > 3)):
+        raise ValueError("OpenRIS control codes are 0..3")
+    bits = np.stack([(c >> 1) & 1, c & 1], axis=-1).reshape(TILE_ROWS, TILE_COLS * BITS_PER_CELL)
+    body = ";".join(" ".join("1" if b else "0" for b in row) for row in bits)
+    if not 1 <= tile <= 99:
+        raise ValueError("tile numbers are 1..99")
+    msg = f"{tile:02d}{body}".encode("ascii")
+    assert len(msg) == MESSAGE_BYTES
+    return msg
+
+
+def parse_tile_message(msg: bytes) -> tuple[int, np.ndarray]:
+    """(tile, 256 codes) of a message; ``ValueError`` if it is not one (inverse of ``tile_message``)."""
+    if len(msg) != MESSAGE_BYTES or not msg[:2].isdigit():
+        raise ValueError("not an OpenRIS tile message")
+    words = msg[2:].replace(b";", b" ").split()
+    if len(words) < TILE_CELLS * BITS_PER_CELL or any(w not in (b"0", b"1") for w in words):
+        raise ValueError("an OpenRIS tile message carries 512 bits")
+    bits = np.array([int(w) for w in words[: TILE_CELLS * BITS_PER_CELL]], dtype=np.int64).reshape(-1, 2)
+    return int(msg[:2]), bits[:, 0] * 2 + bits[:, 1]
+
+
+class OpenRis(ReconnectingDriver):
+    """RIS driver for OpenRIS tiles behind the Pi's socket server.
+
+    ``host``/``port``: the server; ``tile`` (one tile) or ``tiles`` (a list: board cell k lies on
+    ``tiles[k // 256]``, cell ``k % 256``); ``timeout_s``; ``bit_map`` (element -> board cell);
+    ``state_codes``: 2-bit control code for each alphabet index (default: index = code);
+    ``reconnect_attempts``/``reconnect_delay_s``.
+    """
+
+    name = "openris"
+
+    def __init__(
+        self,
+        host: str,
+        port: int = DEFAULT_PORT,
+        tile: int = 1,
+        tiles: Sequence[int] | None = None,
+        timeout_s: float = 1.0,
+        bit_map: Any = "identity",
+        state_codes: Sequence[int] | None = None,
+        reconnect_attempts: int = 3,
+        reconnect_delay_s: float = 0.2,
+        layout: Any = None,
+    ) -> None:
+        super().__init__(reconnect_attempts=reconnect_attempts, reconnect_delay_s=reconnect_delay_s)
+        self.host = check_str("host", host)
+        self.port = int(check_number("port", port, ge=1, le=65535, integer=True))
+        if tiles is None:
+            self.tiles = [int(check_number("tile", tile, ge=1, le=99, integer=True))]
+        else:
+            if not isinstance(tiles, (list, tuple)) or not tiles:
+                raise DriverArgumentError("tiles", f"must be a non-empty list of tile numbers, got {tiles!r}")
+            self.tiles = [int(check_number(f"tiles[{i}]", t, ge=1, le=99, integer=True)) for i, t in enumerate(tiles)]
+            if len(set(self.tiles)) != len(self.tiles):
+                raise DriverArgumentError("tiles", "tile numbers must be distinct")
+        self.timeout_s = float(check_number("timeout_s", timeout_s, gt=0))
+        self.bit_map: BitMap = build_bit_map(bit_map, board_cells=TILE_CELLS * len(self.tiles), layout=layout)
+        if state_codes is None:
+            self.state_codes = np.arange(4, dtype=np.int64)
+        else:
+            if not isinstance(state_codes, (list, tuple)) or not state_codes:
+                raise DriverArgumentError("state_codes", f"must be a list of codes 0..3, got {state_codes!r}")
+            for v in state_codes:
+                if isinstance(v, bool) or v not in (0, 1, 2, 3):
+                    raise DriverArgumentError("state_codes", f"codes are 0..3, got {v!r}")
+            self.state_codes = np.array(state_codes, dtype=np.int64)
+        self.where = f"{self.name} at {self.host}:{self.port}"
+        self._reader: asyncio.StreamReader | None = None
+        self._writer: asyncio.StreamWriter | None = None
+        self.last_board: np.ndarray | None = None
+
+    async def _connect(self) -> None:
+        try:
+            self._reader, self._writer = await asyncio.wait_for(
+                asyncio.open_connection(self.host, self.port), self.timeout_s)
+        except (TimeoutError, asyncio.TimeoutError):
+            raise self._error(f"no connection within {self.timeout_s:g} s", LinkLost) from None
+        except OSError as exc:
+            raise self._error(f"cannot connect: {exc.strerror or exc}", LinkLost) from None
+
+    async def _disconnect(self) -> None:
+        writer, self._writer, self._reader = self._writer, None, None
+        if writer is not None:
+            writer.close()
+            try:
+                await asyncio.wait_for(writer.wait_closed(), 0.5)
+            except Exception:
+                pass
+
+    async def _send_tile(self, tile: int, message: bytes) -> None:
+        try:
+            self._writer.write(message)
+            await asyncio.wait_for(self._writer.drain(), self.timeout_s)
+            ack = await asyncio.wait_for(self._reader.read(1), self.timeout_s)
+        except (TimeoutError, asyncio.TimeoutError):
+            raise self._error(f"no acknowledgement for tile {tile} within {self.timeout_s:g} s", DeviceTimeout) from None
+        except OSError as exc:
+            raise self._error(f"link lost: {exc}", LinkLost) from None
+        if ack == b"":
+            raise self._error(f"connection closed before the acknowledgement for tile {tile}", LinkLost)
+        if ack == b"b":
+            raise self._error(f"tile {tile} rejected the configuration (answer 'b')")
+        if ack != b"a":
+            raise self._error(f"unexpected acknowledgement for tile {tile}: {ack!r}")
+
+    async def apply(self, states: Sequence[int]) -> None:
+        """Send every tile its message; returns once each answered ``a``."""
+        try:
+            s = states_array(states, len(self.state_codes))
+            board = self.bit_map.to_board(self.state_codes[s])
+        except ValueError as exc:
+            raise self._error(str(exc)) from None
+        messages = [(t, tile_message(t, board[i * TILE_CELLS:(i + 1) * TILE_CELLS])) for i, t in enumerate(self.tiles)]
+
+        async def op() -> None:
+            for tile, message in messages:
+                await self._send_tile(tile, message)
+            self.last_board = board
+
+        await self._call(op)
+
+    async def read_back(self) -> None:
+        """The server cannot report what the tiles show."""
+        return None

@@ -1,0 +1,267 @@
+"""SCPI power sensor: a power meter or a spectrum analyser's marker, over a raw TCP socket (port
+5025, the usual "SCPI-RAW" port; asyncio streams) or through PyVISA (``resource=...``, blocking
+calls in a worker thread).
+
+Commands used (IEEE 488.2 / SCPI-1999): ``*IDN?`` on connect (``identify``), the ``setup``
+commands, then ``*OPC?`` (waits until they are done; answer ``1``) and ``SYST:ERR?`` (answer
+``0,"No error"``; anything else is reported) when there are setup commands, and the configurable
+``query`` (default ``MEAS:POW?``; ``FETC?``, ``READ?``, ``CALC:MARK:Y?`` ... for other
+instruments) once per reading. Messages end in ``\\n``.
+
+Answers are parsed strictly: one decimal number (NR1/NR2/NR3) per answer, optional surrounding
+whitespace; anything else is a ``DeviceError`` naming the instrument and quoting the text. SCPI's
+NaN (9.91E37) and infinities (+-9.9E37) mean "no valid measurement" and are errors too.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import re
+from collections.abc import Sequence
+
+from ris_core.drivers import (
+    DeviceTimeout,
+    DriverArgumentError,
+    LinkLost,
+    ReconnectingDriver,
+    check_bool,
+    check_number,
+    check_str,
+)
+from ris_core.errors import DeviceError
+
+__all__ = ["ScpiPowerSensor", "parse_number", "DEFAULT_PORT"]
+
+DEFAULT_PORT = 5025
+_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
+_SCPI_NAN = 9.9e37  # 9.91E37 is NaN, +-9.9E37 infinity
+
+
+def parse_number(text: str) -> float:
+    """The one number in an answer; ``ValueError`` with the reason otherwise."""
+    t = text.strip()
+    if not _NUMBER.fullmatch(t):
+        raise ValueError("not a number")
+    value = float(t)
+    if abs(value) >= _SCPI_NAN:
+        raise ValueError("the instrument reports no valid measurement (SCPI NaN/infinity)")
+    return value
+
+
+class _TcpLink:
+    def __init__(self, owner: "ScpiPowerSensor") -> None:
+        self.owner = owner
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def open(self) -> None:
+        o = self.owner
+        try:
+            self.reader, self.writer = await asyncio.wait_for(
+                asyncio.open_connection(o.host, o.port, limit=64 * 1024), o.timeout_s)
+        except (TimeoutError, asyncio.TimeoutError):
+            raise o._error(f"no connection within {o.timeout_s:g} s", LinkLost) from None
+        except OSError as exc:
+            raise o._error(f"cannot connect: {exc.strerror or exc}", LinkLost) from None
+
+    async def write(self, line: str) -> None:
+        try:
+            self.writer.write(line.encode("ascii") + b"\n")
+            await asyncio.wait_for(self.writer.drain(), self.owner.timeout_s)
+        except (TimeoutError, asyncio.TimeoutError):
+            raise self.owner._error(f"cannot send {line!r} within {self.owner.timeout_s:g} s", DeviceTimeout) from None
+        except OSError as exc:
+            raise self.owner._error(f"link lost: {exc}", LinkLost) from None
+
+    async def query(self, line: str) -> str:
+        o = self.owner
+        await self.write(line)
+        try:
+            raw = await asyncio.wait_for(self.reader.readuntil(b"\n"), o.timeout_s)
+        except (TimeoutError, asyncio.TimeoutError):
+            raise o._error(f"no answer to {line!r} within {o.timeout_s:g} s", DeviceTimeout) from None
+        except asyncio.IncompleteReadError as exc:
+            raise o._error(f"connection closed while waiting for the answer to {line!r}"
+                           + (f" (got {exc.partial[:80]!r})" if exc.partial else ""), LinkLost) from None
+        except asyncio.LimitOverrunError:
+            raise o._error(f"answer to {line!r} is longer than 64 KiB without a newline") from None
+        except OSError as exc:
+            raise o._error(f"link lost: {exc}", LinkLost) from None
+        try:
+            return raw.decode("ascii").rstrip("\r\n")
+        except UnicodeDecodeError:
+            raise o._error(f"answer to {line!r} is not text: {raw[:80]!r}") from None
+
+    async def close(self) -> None:
+        writer, self.writer, self.reader = self.writer, None, None
+        if writer is not None:
+            writer.close()
+            try:
+                await asyncio.wait_for(writer.wait_closed(), 0.5)
+            except Exception:
+                pass
+
+
+class _VisaLink:
+    def __init__(self, owner: "ScpiPowerSensor") -> None:
+        self.owner = owner
+        self.rm = None
+        self.inst = None
+
+    def _map(self, exc: Exception, what: str) -> DeviceError:
+        o = self.owner
+        try:
+            import pyvisa
+
+            if isinstance(exc, pyvisa.errors.VisaIOError) and exc.error_code == pyvisa.constants.StatusCode.error_timeout:
+                return o._error(f"no answer to {what} within {o.timeout_s:g} s", DeviceTimeout)
+        except ImportError:
+            pass
+        return o._error(f"{what}: {type(exc).__name__}: {exc}", LinkLost)
+
+    def _open_blocking(self) -> None:
+        o = self.owner
+        try:
+            import pyvisa
+
+            self.rm = pyvisa.ResourceManager(o.visa_library) if o.visa_library else pyvisa.ResourceManager()
+            self.inst = self.rm.open_resource(o.resource)
+            self.inst.timeout = int(o.timeout_s * 1000)
+            self.inst.read_termination = "\n"
+            self.inst.write_termination = "\n"
+        except Exception as exc:  # no VISA library, unknown resource, instrument off ...
+            raise self._map(exc, "opening the resource") from None
+
+    async def open(self) -> None:
+        await asyncio.to_thread(self._open_blocking)
+
+    def _write_blocking(self, line: str) -> None:
+        try:
+            self.inst.write(line)
+        except Exception as exc:
+            raise self._map(exc, repr(line)) from None
+
+    def _query_blocking(self, line: str) -> str:
+        try:
+            return str(self.inst.query(line)).rstrip("\r\n")
+        except UnicodeDecodeError as exc:
+            raise self.owner._error(f"answer to {line!r} is not text: {exc}") from None
+        except Exception as exc:
+            raise self._map(exc, repr(line)) from None
+
+    async def write(self, line: str) -> None:
+        await asyncio.to_thread(self._write_blocking, line)
+
+    async def query(self, line: str) -> str:
+        return await asyncio.to_thread(self._query_blocking, line)
+
+    def _close_blocking(self) -> None:
+        for obj in (self.inst, self.rm):
+            try:
+                if obj is not None:
+                    obj.close()
+            except Exception:
+                pass
+        self.inst = self.rm = None
+
+    async def close(self) -> None:
+        await asyncio.to_thread(self._close_blocking)
+
+
+class ScpiPowerSensor(ReconnectingDriver):
+    """Power readings from a SCPI instrument.
+
+    Give either ``host`` (raw socket, ``port`` 5025) or ``resource`` (a VISA resource string such
+    as ``TCPIP0::192.168.0.20::inst0::INSTR`` or ``USB0::...``; ``visa_library`` picks the
+    backend, e.g. ``@py``). ``query``: the measurement query; ``setup``: commands sent on
+    every (re)connection; ``identify``: ask ``*IDN?`` on connect (kept in ``idn``);
+    ``check_errors``: after ``setup``, fail on anything in the error queue; ``timeout_s``;
+    ``reconnect_attempts``/``reconnect_delay_s``.
+    """
+
+    name = "scpi"
+
+    def __init__(
+        self,
+        host: str | None = None,
+        port: int = DEFAULT_PORT,
+        resource: str | None = None,
+        query: str = "MEAS:POW?",
+        setup: Sequence[str] = (),
+        timeout_s: float = 2.0,
+        identify: bool = True,
+        check_errors: bool = True,
+        visa_library: str = "",
+        reconnect_attempts: int = 3,
+        reconnect_delay_s: float = 0.2,
+    ) -> None:
+        super().__init__(reconnect_attempts=reconnect_attempts, reconnect_delay_s=reconnect_delay_s)
+        if (host is None) == (resource is None):
+            raise DriverArgumentError("host", "give exactly one of host (raw socket) and resource (VISA)")
+        self.host = None if host is None else check_str("host", host)
+        self.port = int(check_number("port", port, ge=1, le=65535, integer=True))
+        self.resource = None if resource is None else check_str("resource", resource)
+        self.query = check_str("query", query)
+        if "\n" in self.query or not self.query.endswith("?"):
+            raise DriverArgumentError("query", f"must be one SCPI query ending in '?', got {query!r}")
+        if isinstance(setup, str) or not isinstance(setup, (list, tuple)):
+            raise DriverArgumentError("setup", f"must be a list of commands, got {setup!r}")
+        self.setup = [check_str(f"setup[{i}]", c) for i, c in enumerate(setup)]
+        for i, c in enumerate(self.setup):
+            if "\n" in c:
+                raise DriverArgumentError(f"setup[{i}]", "one command per entry, without newlines")
+        self.timeout_s = float(check_number("timeout_s", timeout_s, gt=0))
+        self.identify = check_bool("identify", identify)
+        self.check_errors = check_bool("check_errors", check_errors)
+        if not isinstance(visa_library, str):
+            raise DriverArgumentError("visa_library", f"must be a string, got {visa_library!r}")
+        self.visa_library = visa_library
+        self.where = (f"{self.name} at {self.host}:{self.port}" if self.host is not None
+                      else f"{self.name} at {self.resource}")
+        self._link: _TcpLink | _VisaLink = _TcpLink(self) if self.host is not None else _VisaLink(self)
+        self.idn: str | None = None
+
+    async def _connect(self) -> None:
+        await self._link.open()
+        if self.identify:
+            idn = (await self._link.query("*IDN?")).strip()
+            if not idn or not idn.isprintable():
+                raise self._error(f"unexpected answer to '*IDN?': {idn[:80]!r}")
+            self.idn = idn
+        if self.setup:
+            for command in self.setup:
+                await self._link.write(command)
+            opc = (await self._link.query("*OPC?")).strip()
+            if opc not in ("1", "+1"):
+                raise self._error(f"unexpected answer to '*OPC?' after setup: {opc[:80]!r}")
+            if self.check_errors:
+                err = (await self._link.query("SYST:ERR?")).strip()
+                code = err.split(",", 1)[0].strip()
+                if not re.fullmatch(r"[+-]?\d+", code):
+                    raise self._error(f"unexpected answer to 'SYST:ERR?': {err[:80]!r}")
+                if int(code) != 0:
+                    raise self._error(f"setup commands left an error: {err[:120]}")
+
+    async def _disconnect(self) -> None:
+        await self._link.close()
+
+    async def read_dbm(self, n: int) -> list[float]:
+        """``n`` readings, one ``query`` each, in dBm."""
+        if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 100_000:
+            raise self._error(f"read_dbm needs 1 <= n <= 100000, got {n!r}")
+
+        async def op() -> list[float]:
+            out = []
+            for _ in range(n):
+                text = await self._link.query(self.query)
+                try:
+                    out.append(parse_number(text))
+                except ValueError as exc:
+                    raise self._error(f"answer to {self.query!r} is not a power reading ({exc}): {text[:80]!r}") from None
+            return out
+
+        return await self._call(op)
+
+    async def ask(self, command: str) -> str:
+        """Send any query and return the answer (for set-up scripts and diagnostics)."""
+        return await self._call(lambda: self._link.query(command))

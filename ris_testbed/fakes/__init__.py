@@ -1,0 +1,304 @@
+"""Fake instruments that speak the real devices' protocols, for tests and for trying a deployment
+without hardware: ``ris-testbed fake-device {opensourceris,openris,scpi,grbl,lab}``.
+
+Serial devices live on a pseudo-terminal (``os.openpty``): the fake keeps a stable symlink
+(``path``) to the current pty slave, so a driver configured with ``port: <path>`` reconnects to
+the new pty after ``drop()``, as it would to a USB adapter that re-enumerates. Network devices
+listen on 127.0.0.1 (port 0 picks a free one).
+
+Every fake can misbehave: set ``mode`` to
+
+``"normal"``   answer as the device would;
+``"silent"``   swallow everything, answer nothing (a hung device);
+``"garbage"``  process commands but answer junk;
+``"drop"``     on the next command, drop the link instead of answering (then back to normal).
+
+``drop()`` drops the link at once. ``rx`` holds every byte received (for wire-level tests) and
+``connections`` counts links made.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import shutil
+import tempfile
+import tty
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "MODES",
+    "FakeDevice",
+    "PtyFake",
+    "TcpFake",
+    "FakeOpenSourceRis",
+    "FakeOpenRis",
+    "FakeScpiInstrument",
+    "FakeGrbl",
+    "FakeLab",
+]
+
+MODES = ("normal", "silent", "garbage", "drop")
+
+GARBAGE_LINE = b"\xfe\xff~?!garbage 12 .5 #0K\x00\n"
+
+
+class Session:
+    """Protocol state of one link; ``feed`` takes received bytes and returns the bytes to send."""
+
+    def feed(self, data: bytes, now: float) -> bytes:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+class FakeDevice:
+    """Misbehaviour switch, wire log and lifecycle shared by every fake."""
+
+    kind = "device"
+
+    def __init__(self) -> None:
+        self._mode = "normal"
+        self.rx = bytearray()
+        self.connections = 0
+        self.drops = 0
+        self._started = False
+
+    @property
+    def mode(self) -> str:
+        return self._mode
+
+    @mode.setter
+    def mode(self, value: str) -> None:
+        if value not in MODES:
+            raise ValueError(f"mode must be one of {', '.join(MODES)}, got {value!r}")
+        self._mode = value
+
+    def new_session(self) -> Session:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def garbage(self, answer: bytes) -> bytes:
+        """What the fake sends instead of ``answer`` in garbage mode."""
+        return GARBAGE_LINE
+
+    def _process(self, session: Session, data: bytes, now: float) -> tuple[bytes, bool]:
+        """(bytes to send, drop the link?) for ``data`` received, honouring ``mode``."""
+        self.rx += data
+        if self._mode == "silent":
+            return b"", False
+        out = session.feed(data, now)
+        if not out:
+            return b"", False
+        if self._mode == "drop":
+            self._mode = "normal"
+            return b"", True
+        if self._mode == "garbage":
+            return self.garbage(out), False
+        return out, False
+
+    async def start(self) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    async def stop(self) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def drop(self) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def describe(self) -> str:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    async def __aenter__(self):
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: Any) -> None:
+        await self.stop()
+
+
+class PtyFake(FakeDevice):
+    """A serial device on a pseudo-terminal; ``path`` is a stable symlink to the slave side.
+
+    The fake holds the slave open itself, so a driver may open and close it any number of times
+    without the master seeing a hang-up; ``drop()`` closes the pty and makes a new one (the old
+    slave reads EOF/EIO, as a USB adapter that was unplugged).
+    """
+
+    def __init__(self, link_path: str | os.PathLike | None = None) -> None:
+        super().__init__()
+        self._link_arg = Path(link_path) if link_path is not None else None
+        self._tmpdir: str | None = None
+        self.path: str = ""
+        self.slave_name: str = ""
+        self._master: int | None = None
+        self._slave: int | None = None
+        self._session: Session | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    def _open_pty(self) -> None:
+        master, slave = os.openpty()
+        tty.setraw(slave)  # no echo, no line editing, no CR/LF translation
+        os.set_blocking(master, False)
+        self._master, self._slave = master, slave
+        self.slave_name = os.ttyname(slave)
+        tmp = f"{self.path}.new"
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        os.symlink(self.slave_name, tmp)
+        os.replace(tmp, self.path)  # atomic: a driver never sees the link missing
+        self._session = self.new_session()
+        self._loop.add_reader(master, self._on_readable)
+        self.connections += 1
+        self.on_link_up()
+
+    def on_link_up(self) -> None:
+        """Hook: called when a (new) pty is ready, e.g. to print a start-up banner."""
+
+    def _close_pty(self) -> None:
+        if self._master is not None:
+            with contextlib.suppress(Exception):
+                self._loop.remove_reader(self._master)
+            with contextlib.suppress(OSError):
+                os.close(self._master)
+        if self._slave is not None:
+            with contextlib.suppress(OSError):
+                os.close(self._slave)
+        self._master = self._slave = None
+
+    async def start(self) -> None:
+        if self._started:
+            return
+        self._loop = asyncio.get_running_loop()
+        if self._link_arg is None:
+            self._tmpdir = tempfile.mkdtemp(prefix="ris-fake-")
+            self.path = str(Path(self._tmpdir) / f"tty-{self.kind}")
+        else:
+            self.path = str(self._link_arg)
+        self._open_pty()
+        self._started = True
+
+    async def stop(self) -> None:
+        if not self._started:
+            return
+        self._started = False
+        self._close_pty()
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.path)
+        if self._tmpdir is not None:
+            shutil.rmtree(self._tmpdir, ignore_errors=True)
+            self._tmpdir = None
+
+    def drop(self) -> None:
+        """Hang up the current pty and offer a new one behind the same ``path``."""
+        if not self._started:
+            return
+        self.drops += 1
+        self._close_pty()
+        self._open_pty()
+
+    def send(self, data: bytes) -> None:
+        """Write to the driver; output nobody reads is dropped rather than blocking the loop."""
+        if self._master is None or not data:
+            return
+        try:
+            os.write(self._master, data)
+        except (BlockingIOError, OSError):
+            pass
+
+    def _on_readable(self) -> None:
+        try:
+            data = os.read(self._master, 4096)
+        except BlockingIOError:
+            return
+        except OSError:
+            data = b""
+        if not data:
+            return
+        out, drop = self._process(self._session, data, self._loop.time())
+        if drop:
+            self.drop()
+        else:
+            self.send(out)
+
+    def describe(self) -> str:
+        return f"{self.path} (-> {self.slave_name})"
+
+
+class TcpFake(FakeDevice):
+    """A network device on ``host:port`` (port 0: the OS picks; read ``port`` after ``start``)."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0) -> None:
+        super().__init__()
+        self.host = host
+        self.port = port
+        self._server: asyncio.base_events.Server | None = None
+        self._writers: set[asyncio.StreamWriter] = set()
+        self._tasks: set[asyncio.Task] = set()
+
+    async def start(self) -> None:
+        if self._started:
+            return
+        self._server = await asyncio.start_server(self._client, self.host, self.port)
+        self.port = self._server.sockets[0].getsockname()[1]
+        self._started = True
+
+    async def _client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        task = asyncio.current_task()
+        if task is not None:
+            self._tasks.add(task)
+        self._writers.add(writer)
+        self.connections += 1
+        session = self.new_session()
+        loop = asyncio.get_running_loop()
+        try:
+            while True:
+                data = await reader.read(4096)
+                if not data:
+                    break
+                out, drop = self._process(session, data, loop.time())
+                if drop or getattr(session, "closing", False):
+                    if out:
+                        writer.write(out)
+                    break
+                if out:
+                    writer.write(out)
+                    await writer.drain()
+        except (ConnectionError, OSError, asyncio.CancelledError):
+            pass
+        finally:
+            self._writers.discard(writer)
+            writer.close()
+            if task is not None:
+                self._tasks.discard(task)
+
+    def drop(self) -> None:
+        """Close every client connection; the server keeps listening."""
+        self.drops += 1
+        for writer in list(self._writers):
+            writer.close()
+        self._writers.clear()
+
+    async def stop(self) -> None:
+        if not self._started:
+            return
+        self._started = False
+        self._server.close()
+        for writer in list(self._writers):
+            writer.close()
+        for task in list(self._tasks):
+            task.cancel()
+        if self._tasks:
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(self._server.wait_closed(), 1.0)
+
+    def describe(self) -> str:
+        return f"{self.host}:{self.port}"
+
+
+# The concrete fakes import the shells above, so they come last.
+from ris_testbed.fakes.opensourceris import FakeOpenSourceRis  # noqa: E402
+from ris_testbed.fakes.openris import FakeOpenRis  # noqa: E402
+from ris_testbed.fakes.scpi import FakeScpiInstrument  # noqa: E402
+from ris_testbed.fakes.grbl import FakeGrbl  # noqa: E402
+from ris_testbed.fakes.lab import FakeLab  # noqa: E402

@@ -1,0 +1,258 @@
+"""OpenSourceRIS driver against the fake board on a pty: wire bytes, bit order, read-back,
+timeouts, garbage, restarts and reconnection."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ris_core.drivers import DeviceTimeout, create_driver, read_back
+from ris_core.drivers.opensourceris import OpenSourceRis, parse_pattern_hex, pattern_hex
+from ris_core.errors import DeviceError
+from ris_core.layout import hexagonal_layout
+from ris_testbed.fakes import FakeOpenSourceRis
+from ris_testbed.fakes.opensourceris import BANNER
+
+TIMEOUT_S = 0.3
+
+
+@pytest.fixture
+async def fake():
+    f = FakeOpenSourceRis()
+    await f.start()
+    yield f
+    await f.stop()
+
+
+def driver(fake, **kw) -> OpenSourceRis:
+    kw.setdefault("timeout_s", TIMEOUT_S)
+    kw.setdefault("reconnect_attempts", 2)
+    kw.setdefault("reconnect_delay_s", 0.01)
+    return OpenSourceRis(port=fake.path, **kw)
+
+
+def test_pattern_hex_bit_order():
+    bits = np.zeros(256, dtype=int)
+    bits[0] = 1  # most significant bit of the first digit
+    assert pattern_hex(bits) == "8" + "0" * 63
+    bits[:] = 0
+    bits[255] = 1
+    assert pattern_hex(bits) == "0" * 63 + "1"
+    bits[:] = 0
+    bits[[4, 5, 6, 7]] = 1
+    assert pattern_hex(bits) == "0F" + "0" * 62
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.integers(0, 1), min_size=256, max_size=256))
+def test_pattern_hex_round_trip(bits):
+    digits = pattern_hex(bits)
+    assert len(digits) == 64 and digits == digits.upper()
+    assert parse_pattern_hex(digits).tolist() == bits
+    assert int(digits, 16) == int("".join(map(str, bits)), 2)
+
+
+async def test_exact_bytes_on_the_wire(fake):
+    d = driver(fake)
+    states = [0] * 256
+    states[0] = states[255] = 1
+    await d.apply(states)
+    # connect checks the board with ?Pattern, then one pattern command
+    assert bytes(fake.rx) == b"?Pattern\n!0X8" + b"0" * 62 + b"1\n"
+    assert fake.pattern[0] == 1 and fake.pattern[255] == 1 and fake.pattern.sum() == 2
+    await d.close()
+
+
+async def test_paper_layout_through_the_grid_map(fake):
+    layout = hexagonal_layout()
+    d = create_driver("ris", {"type": "opensourceris", "port": fake.path, "timeout_s": TIMEOUT_S,
+                              "bit_map": {"rows": 16, "cols": 16}}, source="t.yaml", context={"layout": layout})
+    states = [0] * 127
+    states[0] = 1  # element 1, the centre: row 7, column 7 -> board bit 119 -> hex digit 29, value 1
+    await d.apply(states)
+    assert fake.commands[-1] == b"!0X" + b"0" * 29 + b"1" + b"0" * 34
+    assert np.flatnonzero(fake.pattern).tolist() == [119]
+    rng = np.random.default_rng(3)
+    states = rng.integers(0, 2, 127).tolist()
+    await d.apply(states)
+    assert int(fake.pattern.sum()) == sum(states)
+    assert await read_back(d) == states
+    await d.close()
+
+
+async def test_state_values_invert_the_bits(fake):
+    d = driver(fake, state_values=[1, 0])
+    await d.apply([0, 1, 0])
+    assert fake.pattern[:3].tolist() == [1, 0, 1]
+    assert fake.pattern[3:].sum() == 0  # cells beyond the elements stay 0
+    assert await d.read_back() == [0, 1, 0]
+    await d.close()
+
+
+async def test_states_outside_the_alphabet_are_refused_before_sending(fake):
+    d = driver(fake)
+    with pytest.raises(DeviceError, match=r"state 2 of element index 1 is outside the alphabet 0\.\.1"):
+        await d.apply([0, 2, 1])
+    with pytest.raises(DeviceError, match="do not fit on a board of 256"):
+        await d.apply([0] * 300)
+    assert fake.rx == b""
+    await d.close()
+
+
+async def test_verify_detects_a_stuck_element(fake):
+    d = driver(fake, verify=True)
+    await d.apply([1, 1, 1])
+    assert fake.commands[-1] == b"?PATTERN"
+    original = fake.execute
+
+    def stuck(line, *, command):
+        out = original(line, command=command)
+        fake.pattern[1] = 0  # element 1 never switches
+        return out
+
+    fake.execute = stuck
+    with pytest.raises(DeviceError, match="read-back differs from the pattern sent in 1 bits"):
+        await d.apply([0, 1, 0])
+    await d.close()
+
+
+async def test_silent_board_times_out_without_blocking_the_loop(fake):
+    d = driver(fake)
+    await d.apply([1])
+    fake.mode = "silent"
+    ticks = 0
+
+    async def ticker():
+        nonlocal ticks
+        while True:
+            await asyncio.sleep(0.01)
+            ticks += 1
+
+    t = asyncio.create_task(ticker())
+    start = time.monotonic()
+    with pytest.raises(DeviceTimeout) as info:
+        await d.apply([0])
+    elapsed = time.monotonic() - start
+    t.cancel()
+    assert str(info.value) == f"opensourceris on {fake.path}: no answer to !0X.. within 0.3 s"
+    assert 0.25 < elapsed < 1.5
+    assert ticks >= 10  # the event loop kept running while the driver waited
+    fake.mode = "normal"
+    await d.apply([0, 1])  # the next call reconnects and works
+    assert fake.pattern[:2].tolist() == [0, 1]
+    await d.close()
+
+
+async def test_garbage_answer_is_a_device_error_naming_port_and_text(fake):
+    d = driver(fake)
+    await d.apply([1])
+    fake.mode = "garbage"
+    with pytest.raises(DeviceError) as info:
+        await d.apply([0])
+    msg = str(info.value)
+    assert msg.startswith(f"opensourceris on {fake.path}: unexpected answer to !0X..: ")
+    assert "garbage" in msg
+    fake.mode = "normal"
+    await d.apply([0])
+    await d.close()
+
+
+async def test_garbage_on_connect_exhausts_the_attempts(fake):
+    fake.mode = "garbage"
+    d = driver(fake)
+    with pytest.raises(DeviceError, match=r"cannot connect \(2 attempts\): unexpected answer to \?Pattern"):
+        await d.apply([1])
+    await d.close()
+
+
+async def test_reconnects_after_the_board_went_away_between_calls(fake):
+    d = driver(fake)
+    await d.apply([1, 0])
+    fake.drop()  # unplugged and plugged in again: a new pty behind the same path
+    await d.apply([0, 1])
+    assert fake.pattern[:2].tolist() == [0, 1]
+    assert d.connects == 2 and fake.drops == 1
+    await d.close()
+
+
+async def test_reconnects_when_the_link_drops_mid_command(fake):
+    d = driver(fake)
+    await d.apply([1])
+    fake.mode = "drop"  # the next command kills the link instead of being answered
+    await d.apply([0, 1, 1])
+    assert fake.pattern[:3].tolist() == [0, 1, 1]
+    assert d.connects == 2 and fake.drops == 1
+    await d.close()
+
+
+async def test_board_gone_for_good_gives_a_bounded_device_error(fake):
+    d = driver(fake)
+    await d.apply([1])
+    await fake.stop()
+    start = time.monotonic()
+    with pytest.raises(DeviceError, match=rf"opensourceris on {fake.path}: cannot connect \(2 attempts\)"):
+        await d.apply([0])
+    assert time.monotonic() - start < 2.0
+    await d.close()
+
+
+async def test_unasked_restart_banner_is_handled(fake):
+    d = driver(fake)
+    await d.apply([1])
+    fake.send(BANNER)  # the board browned out and restarted just before our command
+    await d.apply([1, 1])
+    assert fake.pattern[:2].tolist() == [1, 1]
+    await d.apply([0, 1])  # and the answers stay in step afterwards
+    assert fake.pattern[:2].tolist() == [0, 1]
+    await d.close()
+
+
+async def test_reset_and_reset_on_connect(fake):
+    d = driver(fake, reset_on_connect=True)
+    await d.apply([1])
+    assert fake.commands[0] == b"!RESET" and fake.resets == 1
+    await d.reset()
+    assert fake.resets == 2 and fake.pattern.sum() == 0
+    await d.close()
+
+
+async def test_cancelled_apply_leaves_the_driver_usable(fake):
+    d = driver(fake)
+    await d.apply([1])
+    fake.mode = "silent"
+    task = asyncio.create_task(d.apply([0]))
+    await asyncio.sleep(0.05)
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    fake.mode = "normal"
+    await d.apply([0, 1])
+    assert fake.pattern[:2].tolist() == [0, 1]
+    await d.close()
+
+
+async def test_close_is_idempotent_and_final(fake):
+    unused = driver(fake)
+    await unused.close()  # never connected
+    await unused.close()
+    d = driver(fake)
+    await d.apply([1])
+    await d.close()
+    await d.close()
+    with pytest.raises(DeviceError, match="driver is closed"):
+        await d.apply([1])
+
+
+async def test_open_connects_eagerly(fake):
+    d = driver(fake)
+    await d.open()
+    assert fake.commands == [b"?PATTERN"] and d.connects == 1
+    await d.close()
+    missing = OpenSourceRis(port=fake.path + ".missing", timeout_s=TIMEOUT_S, reconnect_attempts=1)
+    with pytest.raises(DeviceError, match=r"cannot connect \(1 attempt\): cannot open"):
+        await missing.open()

@@ -1,0 +1,173 @@
+"""The fakes follow their devices' documented quirks, so that the drivers are tested against the
+protocol and not against our own assumptions."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+
+import pytest
+
+from ris_testbed.fakes import FakeGrbl, FakeOpenRis, FakeOpenSourceRis, FakeScpiInstrument
+from ris_testbed.fakes.grbl import BANNER as GRBL_BANNER
+from ris_testbed.fakes.opensourceris import BANNER
+
+HEX = "0123456789ABCDEF" * 4
+
+
+# --- OpenSourceRIS firmware parser ---------------------------------------------------------------
+
+
+def board():
+    dev = FakeOpenSourceRis()
+    return dev, dev.new_session()
+
+
+def test_pattern_command_and_read_back():
+    dev, fw = board()
+    assert fw.feed(b"?Pattern\n", 0) == b"#0X" + b"0" * 64 + b"\n"
+    assert fw.feed(f"!0X{HEX}\n".encode(), 0) == b"#OK\n"
+    assert fw.feed(b"?Pattern\n", 0) == f"#0X{HEX}\n".encode()
+    assert dev.pattern[:8].tolist() == [0, 0, 0, 0, 0, 0, 0, 1]  # "01" -> 0000 0001
+
+
+def test_lower_case_is_upper_cased_like_the_firmware():
+    dev, fw = board()
+    assert fw.feed(f"!0x{HEX.lower()}\n".encode(), 0) == b"#OK\n"
+    assert fw.feed(b"?pattern\n", 0) == f"#0X{HEX}\n".encode()
+
+
+def test_carriage_return_discards_the_command():
+    dev, fw = board()
+    assert fw.feed(f"!0X{HEX}\r\n".encode(), 0) == b""
+    assert dev.pattern.sum() == 0
+    assert fw.feed(f"!0X{HEX}\n".encode(), 0) == b"#OK\n"  # and the parser is ready again
+
+
+def test_malformed_commands_get_no_answer():
+    dev, fw = board()
+    for junk in (b"!0X12\n", b"!0XZZ" + b"0" * 62 + b"\n", b"?Patern\n", b"?Vext1\n", b"hello\n",
+                 b"!0X" + b"0" * 70 + b"\n"):
+        assert fw.feed(junk, 0) == b"", junk
+    assert fw.feed(b"A" * 200 + b"!" + b"1" * 130 + b"\n", 0) == b""  # overflow of the 128-char FIFO
+    assert fw.feed(b"?Vext\n", 0) == b"#12.00 V\n"
+
+
+def test_split_input_and_other_commands():
+    dev, fw = board()
+    command = f"!0X{HEX}\n".encode()
+    assert fw.feed(command[:10], 0) == b""
+    assert fw.feed(command[10:], 0) == b"#OK\n"
+    assert fw.feed(b"!BT-Key=524953\n", 0) == b"#OK\n"
+    assert fw.feed(b"!Reset\n", 0) == BANNER and dev.resets == 1 and dev.pattern.sum() == 0
+    assert BANNER.endswith(b"\n#READY!\n")
+    assert dev.commands == [b"!0X" + HEX.encode(), b"!BT-KEY=524953", b"!RESET"]
+
+
+async def test_pty_is_raw_and_survives_reopening():
+    async with FakeOpenSourceRis(banner_on_start=False) as dev:
+        loop = asyncio.get_running_loop()
+        for _ in range(2):  # a driver opening and closing the port twice
+            fd = os.open(dev.path, os.O_RDWR | os.O_NOCTTY)
+            try:
+                os.write(fd, b"?Pattern\n")
+                data = b""
+                deadline = loop.time() + 2.0
+                while not data.endswith(b"\n") and loop.time() < deadline:
+                    await asyncio.sleep(0.01)
+                    try:
+                        os.set_blocking(fd, False)
+                        data += os.read(fd, 100)
+                    except BlockingIOError:
+                        pass
+                assert data == b"#0X" + b"0" * 64 + b"\n"  # no echo, no CR/LF translation
+            finally:
+                os.close(fd)
+        assert dev.connections == 1
+
+
+async def test_pty_link_follows_drop(tmp_path):
+    link = tmp_path / "ttyRIS"
+    async with FakeOpenSourceRis(link) as dev:
+        dev.drop()
+        assert os.path.realpath(link) == dev.slave_name and os.path.exists(link)
+        assert dev.drops == 1 and dev.connections == 2
+        assert os.readlink(link) == dev.slave_name  # the link points at the new pty
+    assert not link.exists()
+
+
+def test_modes_are_checked():
+    with pytest.raises(ValueError):
+        FakeOpenSourceRis().mode = "broken"
+
+
+# --- GRBL ------------------------------------------------------------------------------------------
+
+
+def grbl():
+    dev = FakeGrbl(rapid_mm_s=100.0)
+    return dev, dev.new_session()
+
+
+def test_grbl_lines_and_status():
+    dev, c = grbl()
+    assert c.feed(b"?", 0.0) == b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\n"
+    assert c.feed(b"G21\n", 0.0) == b"ok\r\n"
+    assert c.feed(b"\n", 0.0) == b"ok\r\n"  # an empty line is answered, for syncing
+    assert c.feed(b"G0 X10 Y0\r\n", 0.0) == b"ok\r\nok\r\n"  # \r and \n both end a line
+    assert c.feed(b"?", 0.05) == b"<Run|MPos:5.000,0.000,0.000|FS:6000,0>\r\n"  # 100 mm/s
+    assert c.feed(b"?", 0.2) == b"<Idle|MPos:10.000,0.000,0.000|FS:0,0>\r\n"
+
+
+def test_grbl_realtime_query_inside_a_line():
+    dev, c = grbl()
+    out = c.feed(b"G0 X1?0\n", 0.0)  # '?' is picked out of the stream wherever it is
+    assert out == b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\nok\r\n"
+    assert dev.moves == ["G0 X10"]
+
+
+def test_grbl_errors_and_alarm():
+    dev, c = grbl()
+    assert c.feed(b"G1 X5\n", 0) == b"error:22\r\n"  # no feed rate yet
+    assert c.feed(b"G1 X5 F600\n", 0) == b"ok\r\n"
+    assert c.feed(b"G20\n", 0) == b"error:20\r\n"
+    assert c.feed(b"G0 X$\n", 0) == b"error:1\r\n"
+    dev.alarm = True
+    assert c.feed(b"G0 X1\n", 1) == b"error:9\r\n"
+    assert c.feed(b"?", 1).startswith(b"<Alarm|")
+    assert c.feed(b"$X\n", 1) == b"[MSG:Caution: Unlocked]\r\nok\r\n"
+    assert c.feed(b"\x18", 1) == GRBL_BANNER
+
+
+def test_grbl_relative_moves():
+    dev, c = grbl()
+    c.feed(b"G91\nG0 X5\nG0 X5 Y-2\n", 0.0)
+    assert dev.position_mm(10.0).tolist() == [10.0, -2.0, 0.0]
+
+
+# --- SCPI and OpenRIS ----------------------------------------------------------------------------
+
+
+def test_scpi_parser():
+    dev = FakeScpiInstrument(power_dbm=lambda: -65.4321)
+    s = dev.new_session()
+    assert s.feed(b"*IDN?;*OPC?\n", 0) == b"RIS-Testbed,FakePowerMeter,0,1.0;1\n"
+    assert s.feed(b"MEAS:POW?\r\n", 0) == b"-6.54321000E+01\n"
+    assert s.feed(b"BOGUS?\n", 0) == b""  # unknown query: no answer, an error queued
+    assert s.feed(b"SYST:ERR?\n", 0) == b'-113,"Undefined header"\n'
+    assert s.feed(b"SYST:ERR?\n", 0) == b'0,"No error"\n'
+    assert s.feed(b"FREQ 1e9\nfetc?\n", 0) == b"-6.54321000E+01\n"
+    assert dev.commands == ["FREQ 1e9"]
+
+
+def test_openris_server_needs_whole_messages():
+    from ris_core.drivers.openris import tile_message
+
+    dev = FakeOpenRis()
+    s = dev.new_session()
+    msg = tile_message(2, [3] + [0] * 255)
+    assert s.feed(msg[:500], 0) == b""
+    assert s.feed(msg[500:], 0) == b"a"
+    assert dev.tiles[2][0] == 3
+    bad = b"xx" + msg[2:]
+    assert s.feed(bad, 0) == b"" and s.closing  # the real server dies on int('xx')
