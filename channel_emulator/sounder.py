@@ -38,7 +38,7 @@ class EmulatedSounder:
         if hit is None:
             if len(self._cache) > 8:
                 self._cache.clear()
-            rng = np.random.Generator(np.random.Philox(key=[self.seed, (position_index << 24) | (block << 8) | n]))
+            rng = np.random.Generator(np.random.Philox(key=[self.seed, (position_index << 32) | (block << 12) | n]))
             size = (_BLOCK, n)
             z = (rng.standard_normal(size) + 1j * rng.standard_normal(size)) * np.sqrt(self.noise_mw / 2.0)
             q = rng.gamma(self.samples - 1, self.noise_mw, size) if self.samples > 1 else np.zeros(size)
@@ -47,7 +47,7 @@ class EmulatedSounder:
 
     def readings_mw(self, signal_mw: float, position_index: int, measurement_index: int, n: int) -> np.ndarray:
         """``n`` power readings (mW) of a signal of power ``signal_mw`` = P_BS |h|^2."""
-        if not (0 <= position_index < 2**32 and 0 <= measurement_index < 2**32 and 1 <= n <= 255):
+        if not (0 <= position_index < 2**32 and 0 <= measurement_index < _BLOCK << 20 and 1 <= n < 4096):
             raise ValueError("position index, measurement index or reading count out of range")
         block, row = divmod(measurement_index, _BLOCK)
         z, q = self._block(position_index, block, n)

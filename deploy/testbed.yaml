@@ -43,6 +43,8 @@ controller:
   early_stop: false
   resume_order: false
   seed: 1
+  ue_timeout_s: 10.0                # UE silent mid-adaptation: abort and restore the kept configuration
+  state_file: null                  # e.g. /var/lib/ris-testbed/controller.json
 sounder:
   samples: 16
   seed: 2
@@ -54,8 +56,13 @@ network:
   emulator: {host: 127.0.0.1, port: 47810}
   controller: {host: 127.0.0.1, port: 47811}
   ue_agent: {host: 127.0.0.1, port: 47812}
+  tool: {host: 127.0.0.1, port: 47813}   # where `ris-testbed status` listens for replies
   rto_s: 0.05
   max_tries: 8
+  peer_timeout_s: 60.0
+  key_file: null                    # `ris-testbed keygen` writes one; enables HMAC-SHA256
+  key_env: null
+  require_auth: false
 drivers:
   ris: {type: emulator}
   power_sensor: {type: emulator}

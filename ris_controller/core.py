@@ -17,6 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ris_core.protocol import FinishReason  # one enum for the core and the wire
+
 from .algorithms import Algorithm
 
 __all__ = [
@@ -70,13 +72,6 @@ class TrialReady:
     adaptation: Hashable
     trial: int
     label: str
-
-
-class FinishReason(enum.IntEnum):
-    BUDGET = 1
-    EARLY_STOP = 2
-    ABORTED = 3
-    EXHAUSTED = 4  # the algorithm had nothing left to propose
 
 
 @dataclass(frozen=True)

@@ -73,6 +73,8 @@ class Str(_Spec):
 class OptStr(Str):
     """A string or null."""
 
+    nullable = True
+
     def check(self, value, where):
         return None if value is None else super().check(value, where)
 
@@ -204,6 +206,8 @@ SCHEMA: dict = {
         "early_stop": Bool(False, doc="stop once the UE reports it is above the threshold"),
         "resume_order": Bool(False, doc="continue the subgroup order where the last adaptation stopped"),
         "seed": Num(1, ge=0, integer=True, doc="seed of the random initial configuration"),
+        "ue_timeout_s": Num(10.0, gt=0, doc="a UE silent this long mid-adaptation: abort, restore the kept configuration"),
+        "state_file": OptStr(None, doc="where the daemon keeps its kept configuration across restarts"),
     },
     "sounder": {
         "samples": Num(16, ge=1, le=1_000_000, integer=True, doc="complex samples averaged per reading"),
@@ -218,8 +222,13 @@ SCHEMA: dict = {
         "emulator": _address(47810),
         "controller": _address(47811),
         "ue_agent": _address(47812),
+        "tool": _address(47813),
         "rto_s": Num(0.05, gt=0, doc="first retransmission timeout"),
         "max_tries": Num(8, ge=1, integer=True, doc="tries per request before the peer counts as silent"),
+        "peer_timeout_s": Num(60.0, gt=0, doc="how long a daemon keeps retrying a silent peer before it gives up"),
+        "key_file": OptStr(None, doc="shared HMAC key (hex) file; enables authentication"),
+        "key_env": OptStr(None, doc="environment variable holding the shared key, if no key_file"),
+        "require_auth": Bool(False, doc="drop datagrams without a valid tag (needs a key)"),
     },
     "drivers": {
         "ris": _driver(),
@@ -257,7 +266,7 @@ def _check_section(schema: dict, given: Mapping, where: str) -> dict:
             out[key] = _check_node(spec, given[key], path)
         elif isinstance(spec, dict):
             out[key] = _check_section(spec, {}, path)
-        elif spec.default is None:
+        elif spec.default is None and not getattr(spec, "nullable", False):
             raise ConfigError(f"{path}: missing")
         else:
             out[key] = copy.deepcopy(spec.default)
@@ -275,6 +284,8 @@ def validate_config(doc: Mapping | None, source: str = "<config>") -> dict:
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
     _cross_checks(cfg, source)
+    if cfg["network"]["require_auth"] and not (cfg["network"]["key_file"] or cfg["network"]["key_env"]):
+        raise ConfigError(f"{source}: network.require_auth: needs network.key_file or network.key_env")
     return cfg
 
 
@@ -282,7 +293,7 @@ def _cross_checks(cfg: dict, source: str) -> None:
     alphabet = cfg["scenario"]["ris"]["alphabet"]
     if len({(a["amplitude"], a["phase_deg"] % 360.0) for a in alphabet}) != len(alphabet):
         raise ConfigError(f"{source}: scenario.ris.alphabet: states must be distinct")
-    ports = [(cfg["network"][n]["host"], cfg["network"][n]["port"]) for n in ("emulator", "controller", "ue_agent")]
+    ports = [(cfg["network"][n]["host"], cfg["network"][n]["port"]) for n in ("emulator", "controller", "ue_agent", "tool")]
     fixed = [p for p in ports if p[1] != 0]
     if len(set(fixed)) != len(fixed):
         raise ConfigError(f"{source}: network: two daemons share the address {fixed[0][0]}:{fixed[0][1]}")

@@ -39,4 +39,5 @@ def configure_logging(fmt: str | None = None, level: str = "info") -> None:
 
 
 def get_logger(name: str, **bound):
-    return structlog.get_logger(name).bind(component=name, **bound)
+    """A lazy logger: it picks up ``configure_logging`` even when created at import time."""
+    return structlog.get_logger(component=name, **bound)

@@ -1,0 +1,260 @@
+"""``ris-controller``: the controller core behind a UDP socket, driving the RIS through its driver.
+
+The UE is the client: ``Trigger`` and ``Feedback`` are requests whose replies are the controller's
+next instruction (``TrialReady`` once the candidate shows on the RIS, or ``Finished`` once the kept
+configuration does). Retransmitted requests are answered from the endpoint's reply cache, so a bit
+is never applied twice; the controller never receives a power value or a position.
+
+A UE that goes silent mid-adaptation (no feedback for ``controller.ue_timeout_s``) ends the
+adaptation: the kept configuration is restored on the RIS and the controller waits for the next
+trigger. A restarted UE (a larger boot id) ends its predecessor's adaptation the same way. With
+``controller.state_file`` the kept configuration survives a restart (written atomically after every
+adaptation and at exit); a restarted RIS endpoint (a larger boot id) gets the configuration it
+should show pushed again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ris_core.daemon import Network, common_arguments, run_daemon
+from ris_core.drivers import create_driver
+from ris_core.errors import DeviceError
+from ris_core.log import get_logger
+from ris_core.protocol import (
+    Feedback, Finished, FinishReason, Nack, NackCode, Role, StatusReply, StatusRequest, TrialReady, Trigger,
+)
+from ris_core.config import source_of
+from ris_core.results import write_json_atomic
+from ris_core.signal_model import layout_from_config
+from ris_core.udp import UdpEndpoint
+
+from . import core as ctl
+from .core import build_controller
+
+log = get_logger("ris-controller")
+
+
+class Controller:
+    def __init__(self, cfg: dict, driver, core: ctl.ControllerCore) -> None:
+        self.cfg = cfg
+        self.driver = driver
+        self.core = core
+        self.ue_timeout_s = cfg["controller"]["ue_timeout_s"]
+        self.state_file = Path(cfg["controller"]["state_file"]) if cfg["controller"]["state_file"] else None
+        self.lock = asyncio.Lock()
+        self.counters = {"device_errors": 0, "ue_timeouts": 0, "rejected": 0, "repushed": 0}
+        self._watchdog: asyncio.TimerHandle | None = None
+        self.shown = None  # what the RIS confirmed last
+
+    # --- the RIS -----------------------------------------------------------------------------------
+
+    async def _carry_out(self, actions) -> object | None:
+        """Apply configurations in order; return the message for the UE, if any."""
+        reply = None
+        for act in actions:
+            if isinstance(act, ctl.ApplyConfiguration):
+                await self.driver.apply(act.states)
+                self.shown = act.states
+            elif isinstance(act, ctl.TrialReady):
+                key = act.adaptation
+                reply = TrialReady(key[1], act.trial, act.label[:32])
+            elif isinstance(act, ctl.AdaptationFinished):
+                reply = Finished(act.adaptation[1], act.trials, FinishReason(int(act.reason)))
+                self.save_state()
+        return reply
+
+    async def start(self) -> None:
+        if self.state_file and self.state_file.exists():
+            try:
+                self.core.restore(json.loads(self.state_file.read_text()))
+                log.info("state_restored", file=str(self.state_file), config_id=self.core.config_id)
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                log.warning("state_file_unusable", file=str(self.state_file), error=str(exc))
+        async with self.lock:
+            await self._carry_out(self.core.start())
+
+    def save_state(self) -> None:
+        if self.state_file is not None:
+            write_json_atomic(self.state_file, self.core.snapshot())
+
+    async def repush(self) -> None:
+        """The RIS endpoint restarted: show it what it should show."""
+        async with self.lock:
+            try:
+                await self.driver.apply(self.core.applied)
+                self.counters["repushed"] += 1
+                log.warning("ris_restarted_repushed", config_id=self.core.config_id)
+            except DeviceError as exc:
+                self.counters["device_errors"] += 1
+                log.error("device_error", error=str(exc))
+
+    # --- the UE ------------------------------------------------------------------------------------
+
+    async def ue_restarted(self) -> None:
+        """A new UE process (larger boot id): the adaptation its predecessor ran is orphaned
+        (every bit of it would be refused as stale), so end it now and show the kept configuration
+        before the new UE measures anything."""
+        async with self.lock:
+            if self.core.phase is not ctl.Phase.ADAPTING:
+                return
+            self._disarm_watchdog()
+            log.warning("ue_restarted_adaptation_aborted", adaptation=str(self.core.adaptation), trial=self.core.trial)
+            try:
+                await self._carry_out(self.core.handle(ctl.Abort()))
+            except DeviceError as exc:
+                self.counters["device_errors"] += 1
+                log.error("device_error", error=str(exc))
+
+    def _arm_watchdog(self) -> None:
+        self._disarm_watchdog()
+        loop = asyncio.get_running_loop()
+        self._watchdog = loop.call_later(self.ue_timeout_s, lambda: asyncio.ensure_future(self._ue_silent()))
+
+    def _disarm_watchdog(self) -> None:
+        if self._watchdog is not None:
+            self._watchdog.cancel()
+            self._watchdog = None
+
+    async def _ue_silent(self) -> None:
+        async with self.lock:
+            if self.core.phase is not ctl.Phase.ADAPTING:
+                return
+            self.counters["ue_timeouts"] += 1
+            log.warning("ue_silent_adaptation_aborted", adaptation=str(self.core.adaptation),
+                        after_s=self.ue_timeout_s, trial=self.core.trial)
+            try:
+                await self._carry_out(self.core.handle(ctl.Abort()))
+            except DeviceError as exc:
+                self.counters["device_errors"] += 1
+                log.error("device_error", error=str(exc))
+
+    async def handle(self, dg, addr):
+        msg = dg.message
+        if isinstance(msg, StatusRequest):
+            if dg.sender_role == Role.UE:
+                # A UE asks at start-up: answer once what is queued on the RIS (e.g. restoring the
+                # kept configuration for its predecessor's orphaned adaptation) is shown.
+                async with self.lock:
+                    pass
+            return StatusReply(self.status())
+        if not isinstance(msg, (Trigger, Feedback)):
+            return Nack(NackCode.UNSUPPORTED, f"{type(msg).__name__} is not served here")
+        if dg.sender_role != Role.UE:
+            self.counters["rejected"] += 1
+            return Nack(NackCode.BAD_REQUEST, f"{type(msg).__name__} is served for the UE only")
+        key = (dg.boot_id, msg.adaptation_id)  # a restarted UE never continues an old adaptation
+        if isinstance(msg, Trigger):
+            event = ctl.Trigger(key)
+        else:
+            event = ctl.Feedback(key, msg.trial, msg.worse, msg.above_threshold)
+        async with self.lock:
+            before = self.core.counters.stale_feedback
+            actions = self.core.handle(event)
+            if not actions:
+                self.counters["rejected"] += 1
+                if isinstance(msg, Feedback) and self.core.counters.stale_feedback > before:
+                    return Nack(NackCode.STALE, "feedback for a trial that is not running")
+                return None  # a duplicate trigger while its adaptation runs: the reply will come
+            try:
+                reply = await self._carry_out(actions)
+            except DeviceError as exc:
+                self.counters["device_errors"] += 1
+                log.error("device_error", error=str(exc))
+                self._disarm_watchdog()
+                try:
+                    await self._carry_out(self.core.handle(ctl.Abort()))
+                except DeviceError:
+                    pass
+                return Nack(NackCode.DEVICE_ERROR, str(exc)[:200])
+        if isinstance(reply, TrialReady):
+            self._arm_watchdog()
+        else:
+            self._disarm_watchdog()
+        return reply
+
+    def status(self) -> dict:
+        c = self.core.counters
+        kept = self.core.kept
+        return {
+            "daemon": "ris-controller",
+            "state": self.core.phase.value,
+            "algorithm": self.core.algorithm.name,
+            "trial": self.core.trial,
+            "config_id": self.core.config_id,
+            "kept": bytes(np.packbits(kept.astype(bool))).hex() if self.core.num_states == 2 else kept.tolist(),
+            "trials": c.trials, "triggers": c.triggers, "kept_flips": c.kept, "reverted": c.reverted,
+            "stale_feedback": c.stale_feedback, "aborted": c.aborted, **self.counters,
+        }
+
+
+async def serve(args, cfg, stop: asyncio.Event) -> int:
+    net = Network.from_config(cfg, "controller", args.peer)
+    layout = layout_from_config(cfg)
+    core = build_controller(cfg, layout)
+    holder: dict = {}
+
+    def on_restart(role, boot_id):
+        if "controller" not in holder:
+            return None
+        if role == Role.EMULATOR:
+            return holder["controller"].repush()
+        if role == Role.UE:
+            return holder["controller"].ue_restarted()
+        return None
+
+    ep = await UdpEndpoint.create(*net.bind, Role.CONTROLLER, key=net.key, require_auth=net.require_auth,
+                                  on_peer_restart=on_restart)
+    try:
+        driver = create_driver(
+            "ris", cfg["drivers"]["ris"], source=source_of(cfg),
+            context={"layout": layout, "config": cfg, "endpoint": ep, "emulator_address": net.peers["emulator"],
+                     "network": net},
+        )
+        controller = holder["controller"] = Controller(cfg, driver, core)
+
+        async def handler(dg, addr):
+            reply = await controller.handle(dg, addr)
+            if isinstance(reply, StatusReply):
+                reply = StatusReply(reply.json | {"counters": dict(ep.counters)})
+            return reply
+
+        ep.serve(handler, net.reply_address)
+        host, port = ep.local_address
+        log.info("started", bound=f"{host}:{port}", algorithm=core.algorithm.name, ris=cfg["drivers"]["ris"]["type"],
+                 elements=layout.num_elements, boot_id=ep.boot_id)
+        print(f"ris-controller listening on {host}:{port}", file=sys.stderr, flush=True)
+        starter = asyncio.ensure_future(controller.start())
+        stopper = asyncio.ensure_future(stop.wait())
+        done, _ = await asyncio.wait({starter, stopper}, return_when=asyncio.FIRST_COMPLETED)
+        if starter in done:
+            starter.result()  # a RIS that never answered is a DeviceError: exit 1 with the message
+            await stop.wait()
+        else:
+            starter.cancel()
+        controller.save_state()
+        await driver.close()
+    finally:
+        await ep.close()
+    log.info("stopped", **core.counters.__dict__)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="ris-controller", description="RIS controller running a single-bit feedback algorithm.")
+    common_arguments(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_daemon("ris-controller", build_parser(), serve, argv, network_name="controller")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,137 @@
+"""Start the three daemons as separate OS processes on 127.0.0.1 and always stop them again.
+
+Used by ``ris-testbed demo``, the benchmarks and the integration tests. Ports are chosen free for
+each run; every daemon's log goes to a file in the run directory; ``stop()`` sends SIGTERM, waits,
+and kills what does not exit, so no process outlives its run.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+from ris_core.config import source_of
+
+__all__ = ["free_udp_ports", "run_config", "DaemonSet", "DAEMONS"]
+
+DAEMONS = {
+    "emulator": "channel_emulator.daemon",
+    "controller": "ris_controller.daemon",
+    "ue_agent": "ue_agent.daemon",
+}
+
+
+def free_udp_ports(n: int) -> list[int]:
+    """``n`` distinct UDP ports that were free a moment ago (bound together, then released)."""
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def _absolute(cfg: dict, value: str | None) -> str | None:
+    if not value or os.path.isabs(value) or source_of(cfg).startswith("<"):
+        return value
+    return str((Path(source_of(cfg)).parent / value).resolve())
+
+
+def run_config(cfg: dict, path: Path, *, ports: dict[str, int] | None = None) -> Path:
+    """Write ``cfg`` to ``path`` with free loopback ports, and with the paths it names made
+    absolute, so the daemons can be started from anywhere."""
+    out = copy.deepcopy({k: v for k, v in cfg.items() if not k.startswith("_")})
+    ris = out["scenario"]["ris"]
+    if Path(ris["layout"]).suffix.lower() in (".yaml", ".yml", ".csv"):
+        ris["layout"] = _absolute(cfg, ris["layout"])
+    out["network"]["key_file"] = _absolute(cfg, out["network"]["key_file"])
+    if ports is None:
+        ports = dict(zip(("emulator", "controller", "ue_agent", "tool"), free_udp_ports(4)))
+    for name, port in ports.items():
+        out["network"][name] = {"host": "127.0.0.1", "port": port}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(out, sort_keys=False))
+    return path
+
+
+class DaemonSet:
+    """The daemons of one run. Use as a context manager; ``stop()`` is idempotent."""
+
+    def __init__(self, config_path: Path, log_dir: Path, *, env: dict | None = None) -> None:
+        self.config_path = Path(config_path)
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.procs: dict[str, subprocess.Popen] = {}
+        self._logs: dict[str, object] = {}
+        self.env = {**os.environ, **(env or {})}
+
+    def start(self, name: str, *extra: str, wait_s: float = 20.0) -> subprocess.Popen:
+        """Start one daemon and wait until it has bound its socket (its 'listening' line)."""
+        log_path = self.log_dir / f"{name}.log"
+        if name in self._logs:  # a restart: keep appending to the same log
+            self._logs[name].close()
+        offset = log_path.stat().st_size if log_path.exists() else 0
+        log = open(log_path, "ab")
+        self._logs[name] = log
+        cmd = [sys.executable, "-m", DAEMONS[name], "--config", str(self.config_path), "--log-format", "json", *extra]
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=self.env)
+        self.procs[name] = proc
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            if proc.poll() is not None:
+                raise RuntimeError(f"{name} exited with status {proc.returncode}: {self.tail(name)}")
+            with contextlib.suppress(OSError):
+                if b"listening on" in log_path.read_bytes()[offset:]:
+                    return proc
+            time.sleep(0.02)
+        raise RuntimeError(f"{name} did not start within {wait_s} s: {self.tail(name)}")
+
+    def tail(self, name: str, lines: int = 5) -> str:
+        with contextlib.suppress(OSError):
+            return " | ".join((self.log_dir / f"{name}.log").read_text(errors="replace").splitlines()[-lines:])
+        return ""
+
+    def wait(self, name: str, timeout_s: float) -> int:
+        return self.procs[name].wait(timeout=timeout_s)
+
+    def kill(self, name: str) -> None:
+        """SIGKILL, as a crash would."""
+        proc = self.procs.get(name)
+        if proc and proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(timeout=10)
+
+    def stop(self, timeout_s: float = 10.0) -> dict[str, int]:
+        codes = {}
+        for name, proc in self.procs.items():
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for name, proc in self.procs.items():
+            try:
+                codes[name] = proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                codes[name] = proc.wait(timeout=timeout_s)
+        for log in self._logs.values():
+            log.close()
+        self._logs.clear()
+        return codes
+
+    def __enter__(self) -> "DaemonSet":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

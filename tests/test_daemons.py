@@ -1,0 +1,78 @@
+"""The three real daemons as OS processes on 127.0.0.1 (ephemeral ports), always cleaned up."""
+
+import subprocess
+import sys
+
+import pytest
+
+from daemon_harness import rows, small_config, start_all, status
+from ris_core.config import load_config
+from ris_testbed.procs import run_config
+from ris_testbed.simulate import run_simulation
+
+
+def test_small_scan_over_udp_and_final_configuration_matches(tmp_path):
+    cfg = small_config(controller={"max_trials": 30})
+    path, d = start_all(tmp_path, cfg)
+    with d:
+        assert d.wait("ue_agent", 120) == 0
+        st = status(path, ("emulator", "controller"))
+        # what the RIS shows is what the controller kept
+        assert st["emulator"]["configuration"] == st["controller"]["kept"]
+        assert st["controller"]["state"] == "idle"
+        assert st["controller"]["trials"] == st["controller"]["kept_flips"] + st["controller"]["reverted"]
+        codes = d.stop()
+    assert codes == {"emulator": 0, "controller": 0, "ue_agent": 0}
+    res = rows(tmp_path / "out" / "results.csv")
+    assert len(res) == 12 and {r["strategy"] for r in res} == {"algorithm1"}
+    assert all(0 <= int(r["trials"]) <= 30 for r in res)
+    trace = rows(tmp_path / "out" / "trace.csv")
+    assert len(trace) == sum(int(r["trials"]) for r in res) == st["controller"]["trials"]
+    for name in ("emulator", "controller", "ue_agent"):
+        log = (tmp_path / "logs" / f"{name}.log").read_text()
+        assert "Traceback" not in log and '"event": "started"' in log
+
+
+def test_lossless_daemon_run_equals_simulate_row_for_row(tmp_path):
+    cfg = small_config()
+    path, d = start_all(tmp_path, cfg)
+    with d:
+        assert d.wait("ue_agent", 120) == 0
+    sim = tmp_path / "sim"
+    sim_cfg = load_config(path)
+    sim_cfg["experiment"]["algorithms"] = ["algorithm1"]
+    run_simulation(sim_cfg, sim, plots=False)
+    assert rows(tmp_path / "out" / "results.csv") == rows(sim / "results.csv", "algorithm1")
+    assert rows(tmp_path / "out" / "trace.csv") == rows(sim / "trace.csv", "algorithm1")
+    assert any(int(r["trials"]) > 0 for r in rows(sim / "results.csv", "algorithm1"))
+
+
+@pytest.mark.parametrize("module", ["channel_emulator.daemon", "ris_controller.daemon", "ue_agent.daemon"])
+def test_bad_config_and_port_in_use_exit_2(tmp_path, module):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("network:\n  controller: {prot: 1}\n")
+    run = subprocess.run([sys.executable, "-m", module, "--config", str(bad)], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and "network.controller.prot" in run.stderr and "Traceback" not in run.stderr
+    import socket
+
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    try:
+        port = s.getsockname()[1]
+        name = {"channel_emulator.daemon": "emulator", "ris_controller.daemon": "controller",
+                "ue_agent.daemon": "ue_agent"}[module]
+        cfg = small_config()
+        path = run_config(cfg, tmp_path / "run.yaml")
+        text = path.read_text()
+        import yaml
+
+        doc = yaml.safe_load(text)
+        doc["network"][name]["port"] = port
+        path.write_text(yaml.safe_dump(doc))
+        run = subprocess.run([sys.executable, "-m", module, "--config", str(path), "--out", str(tmp_path / "o")]
+                             if name == "ue_agent" else [sys.executable, "-m", module, "--config", str(path)],
+                             capture_output=True, text=True, timeout=60)
+        assert run.returncode == 2, run.stderr
+        assert "cannot bind" in run.stderr and f"network.{name}" in run.stderr and "Traceback" not in run.stderr
+    finally:
+        s.close()
