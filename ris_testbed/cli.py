@@ -14,6 +14,9 @@ _COMMANDS = [
     "ris_testbed.simulate",
     "ris_testbed.chaos",
     "ris_testbed.plots",
+    "ris_testbed.demo",
+    "ris_testbed.status",
+    "ris_testbed.fake_device",
 ]
 
 
