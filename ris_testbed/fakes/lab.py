@@ -80,6 +80,8 @@ class FakeLab:
         self.noise_db = float(noise_db)
         self._rng = np.random.default_rng(seed)
         link = Path(link_dir) if link_dir is not None else None
+        if link is not None:
+            link.mkdir(parents=True, exist_ok=True)  # where the stable pty symlinks go
         if ris == "opensourceris":
             self.ris = FakeOpenSourceRis(None if link is None else link / "tty-opensourceris")
         else:
