@@ -36,13 +36,25 @@ experiment:
   thresholds_dbm: [-75.0, -70.0, -65.0, -60.0]
   mc_iterations: 100
   seed: 1
-  algorithms: [algorithm1]
+  algorithms: [all]                # every built-in algorithm (see docs/algorithms.md)
 controller:
   algorithm: algorithm1
   max_trials: 100                   # I
   early_stop: false
   resume_order: false
   seed: 1
+  bs_offset_m: [0.0, 0.0, 0.0]      # BS position error of the controller's belief (codebook)
+  codebook:                         # see docs/algorithms.md
+    region_m: []                    # [[x0, x1], [y0, y1], [z0, z1]]; empty = the scan area +- margin_m
+    margin_m: 0.05
+    angle_step_deg: 1.0             # candidate directions (azimuth and elevation)
+    range_points: 4                 # candidate ranges, geometric over the region
+    coarse_step_deg: 6.0            # first pass of the tournament
+    refine: marginal                # marginal | subgroups | none
+    cache_dir: null                 # null = $RIS_TESTBED_CACHE or ~/.cache/ris-testbed
+    disk_cache: true
+  partition:
+    initial_fraction: 0.25          # share of elements the first random flip touches
   ue_timeout_s: 10.0                # UE silent mid-adaptation: abort and restore the kept configuration
   state_file: null                  # e.g. /var/lib/ris-testbed/controller.json
 sounder:

@@ -198,7 +198,10 @@ SCHEMA: dict = {
         "thresholds_dbm": List([-75.0, -70.0, -65.0, -60.0], Num(), min_len=1, unique=True),
         "mc_iterations": Num(100, ge=1, integer=True, doc="random configurations per position for mc"),
         "seed": Num(1, ge=0, integer=True, doc="seed of the mc benchmark"),
-        "algorithms": List(["algorithm1"], Str(), min_len=1, unique=True, doc="algorithms simulate compares"),
+        "algorithms": List(
+            ["all"], Str(), min_len=1, unique=True,
+            doc="algorithms simulate compares; 'all' = every built-in algorithm",
+        ),
     },
     "controller": {
         "algorithm": Str("algorithm1", doc="feedback algorithm the controller runs"),
@@ -206,6 +209,27 @@ SCHEMA: dict = {
         "early_stop": Bool(False, doc="stop once the UE reports it is above the threshold"),
         "resume_order": Bool(False, doc="continue the subgroup order where the last adaptation stopped"),
         "seed": Num(1, ge=0, integer=True, doc="seed of the random initial configuration"),
+        "bs_offset_m": Vec(
+            [0.0, 0.0, 0.0], 3,
+            doc="error of the BS position the controller believes in (added to scenario.bs.position_m)",
+        ),
+        "codebook": {
+            "region_m": List(
+                [], Vec(None, 2), max_len=3,
+                doc="candidate UE region [[x0, x1], [y0, y1], [z0, z1]]; empty = scan area +- margin_m",
+            ),
+            "margin_m": Num(0.05, ge=0, doc="margin around the scan area of the default region"),
+            "angle_step_deg": Num(1.0, gt=0, le=10, doc="azimuth and elevation spacing of the candidates"),
+            "range_points": Num(4, ge=1, le=64, integer=True, doc="candidate ranges, geometric over the region"),
+            "coarse_step_deg": Num(6.0, gt=0, doc="azimuth spacing of the tournament's first, coarse pass"),
+            "refine": Str("marginal", choices=("marginal", "subgroups", "none"),
+                          doc="what the trials left after the tournament flip"),
+            "cache_dir": OptStr(None, doc="codebook cache directory; null = $RIS_TESTBED_CACHE or ~/.cache/ris-testbed"),
+            "disk_cache": Bool(True, doc="keep built codebooks on disk (always memoised in the process)"),
+        },
+        "partition": {
+            "initial_fraction": Num(0.25, gt=0, le=1, doc="share of elements the first random flip touches"),
+        },
         "ue_timeout_s": Num(10.0, gt=0, doc="a UE silent this long mid-adaptation: abort, restore the kept configuration"),
         "state_file": OptStr(None, doc="where the daemon keeps its kept configuration across restarts"),
     },

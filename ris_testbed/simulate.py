@@ -21,8 +21,10 @@ import numpy as np
 from channel_emulator.channel import EmulatedChannel
 from channel_emulator.sounder import EmulatedSounder
 from ris_controller import core as ctl
+from ris_controller.algorithms import available_algorithms
 from ris_controller.core import build_controller
 from ris_core.config import dump_config, load_config, source_of
+from ris_core.errors import ConfigError
 from ris_core.optimum import optimum_states
 from ris_core.results import RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, write_atomic, write_json_atomic
 from ris_core.scan import scan_positions
@@ -31,7 +33,7 @@ from ue_agent import core as ue
 
 BASELINES = ("off", "all_on", "mc", "optimum")
 
-__all__ = ["run_simulation", "baseline_powers", "run_closed_loop", "summarise", "register"]
+__all__ = ["run_simulation", "baseline_powers", "run_closed_loop", "summarise", "register", "algorithms_of"]
 
 
 # --- baselines -----------------------------------------------------------------------------------
@@ -176,6 +178,10 @@ def summarise(
         if opt is not None:
             gap = opt - p
             entry["median_gap_to_optimum_db"] = round(float(np.median(gap)), 3)
+            # right after an adaptation: what the algorithm found, apart from how far the UE then
+            # walks on a configuration that is still above the threshold
+            adapted = trials > 0
+            entry["median_gap_adapted_db"] = round(float(np.median(gap[adapted])), 3) if adapted.any() else None
             entry["max_excess_over_optimum_db"] = round(float(np.max(-gap)), 6)
         if off is not None:
             gain = p - off
@@ -190,7 +196,8 @@ def summarise(
 
 def format_summary(summary: Mapping) -> str:
     lines = []
-    head = f"{'strategy':<22}{'P_TS':>7}{'median':>9}{'p10':>9}{'p90':>9}{'gap opt':>9}{'below':>8}{'trials':>8}{'gain off':>10}{'row gain':>10}"
+    head = (f"{'strategy':<22}{'P_TS':>7}{'median':>9}{'p10':>9}{'p90':>9}{'gap opt':>9}{'below':>8}{'trials':>8}"
+            f"{'gain off':>10}{'row gain':>10}{'gap adapt':>11}")
     lines.append(head)
     lines.append("-" * len(head))
 
@@ -208,12 +215,13 @@ def format_summary(summary: Mapping) -> str:
                 f"{alg:<22}{thr:>7}{num(e['median_dbm'], 9)}{num(e['p10_dbm'], 9)}{num(e['p90_dbm'], 9)}"
                 f"{num(e.get('median_gap_to_optimum_db'), 9)}{num(100 * e['below_threshold_share'], 7, '{:.1f}')}%"
                 f"{num(e['trials_per_position'], 8, '{:.1f}')}{num(e.get('median_gain_over_off_db'), 10)}"
-                f"{num(e.get('max_gain_over_off_row_db'), 10)}"
+                f"{num(e.get('max_gain_over_off_row_db'), 10)}{num(e.get('median_gap_adapted_db'), 11)}"
             )
     lines.append(
         "powers in dBm (model, noise-free); gap opt = median dB below the exact optimum; below = share of "
         "positions under P_TS after adaptation; gain off = median gain over RIS off; row gain = max gain over "
-        f"off along x = {summary.get('row_x_m', math.nan) * 100:.0f} cm"
+        f"off along x = {summary.get('row_x_m', math.nan) * 100:.0f} cm; gap adapt = median gap at the positions "
+        "that adapted, right after the adaptation"
     )
     return "\n".join(lines)
 
@@ -221,8 +229,24 @@ def format_summary(summary: Mapping) -> str:
 # --- the command -----------------------------------------------------------------------------------
 
 
+def algorithms_of(cfg: Mapping) -> list[str]:
+    """``experiment.algorithms`` with ``all`` expanded to every built-in algorithm, in order."""
+    out: list[str] = []
+    for name in cfg["experiment"]["algorithms"]:
+        if name != "all" and name not in available_algorithms() and ":" not in name:
+            raise ConfigError(
+                f"{source_of(cfg)}: experiment.algorithms: unknown algorithm {name!r} "
+                f"(built-in: all, {', '.join(available_algorithms())})"
+            )
+        for alg in available_algorithms() if name == "all" else [name]:
+            if alg not in out:
+                out.append(alg)
+    return out
+
+
 def run_simulation(cfg: dict, out_dir: Path, *, plots: bool = True, log=print) -> dict:
     t0 = time.perf_counter()
+    algorithms = algorithms_of(cfg)  # a typo fails before any work
     out_dir.mkdir(parents=True, exist_ok=True)
     layout = layout_from_config(cfg)
     model = SignalModel.from_config(cfg, layout=layout)
@@ -238,7 +262,7 @@ def run_simulation(cfg: dict, out_dir: Path, *, plots: bool = True, log=print) -
         results.append(
             [[*positions[i], name, None, float(p[i]), None, None] for name, p in baselines.items() for i in range(len(positions))]
         )
-        for alg in cfg["experiment"]["algorithms"]:
+        for alg in algorithms:
             for thr in cfg["experiment"]["thresholds_dbm"]:
                 trace_rows: list = []
                 result_rows: list = []
@@ -280,6 +304,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     if args.threshold_dbm is not None:
         cfg["experiment"]["thresholds_dbm"] = [args.threshold_dbm]
+    if args.algorithms:
+        cfg["experiment"]["algorithms"] = [a.strip() for a in args.algorithms.split(",") if a.strip()]
     out = Path(args.out)
     summary = run_simulation(cfg, out, plots=not args.no_plots)
     print(format_summary(summary))
@@ -292,5 +318,6 @@ def register(subparsers) -> None:
     p.add_argument("--config", default=None, help="YAML config (default: the embedded paper scenario)")
     p.add_argument("--out", default="out/simulate", help="output directory")
     p.add_argument("--threshold-dbm", type=float, default=None, help="run only this threshold")
+    p.add_argument("--algorithms", default=None, help="comma-separated algorithms to compare (default: experiment.algorithms)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.set_defaults(func=cmd_simulate)

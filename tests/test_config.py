@@ -64,3 +64,9 @@ def test_unknown_layout_is_a_config_error(tmp_path):
         capture_output=True, text=True, timeout=60,
     )
     assert run.returncode == 2 and "triangle-9" in run.stderr and "Traceback" not in run.stderr
+
+
+def test_config_reference_doc_is_current():
+    from ris_testbed.configref import render_reference
+
+    assert (ROOT / "docs" / "config.md").read_text() == render_reference()

@@ -14,7 +14,9 @@ from ris_testbed.simulate import run_simulation
 @pytest.fixture(scope="module")
 def default_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim")
-    summary = run_simulation(load_config(None), out, plots=False)
+    cfg = load_config(None)
+    cfg["experiment"]["algorithms"] = ["algorithm1"]  # the paper's experiment; tests/test_algorithms.py compares the rest
+    summary = run_simulation(cfg, out, plots=False)
     with (out / "results.csv").open() as f:
         rows = list(csv.DictReader(f))
     return out, summary, rows

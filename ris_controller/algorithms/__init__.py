@@ -19,6 +19,9 @@ __all__ = ["Algorithm", "AlgorithmContext", "create_algorithm", "available_algor
 
 _BUILTIN = {
     "algorithm1": "ris_controller.algorithms.algorithm1:Algorithm1",
+    "codebook": "ris_controller.algorithms.codebook:CodebookAlgorithm",
+    "random_max": "ris_controller.algorithms.random_max:RandomMax",
+    "adaptive_partition": "ris_controller.algorithms.adaptive_partition:AdaptivePartition",
 }
 
 
