@@ -16,6 +16,9 @@ _COMMANDS = [
     "ris_testbed.plots",
     "ris_testbed.demo",
     "ris_testbed.status",
+    "ris_testbed.configref",
+    "ris_testbed.keygen",
+    "ris_testbed.bench",
     "ris_testbed.fake_device",
 ]
 

@@ -1,0 +1,143 @@
+"""``ris-testbed bench``: the quick run produces every figure with sane values; its pieces."""
+
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ris_testbed import bench
+from ris_testbed.cli import main
+
+
+def _children() -> list[int]:
+    """Live child processes of this test process (zombies excluded)."""
+    me = os.getpid()
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue
+        fields = stat.rsplit(")", 1)[1].split()
+        if int(fields[1]) == me and fields[0] != "Z":
+            out.append(int(entry.name))
+    return out
+
+
+def _positive(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value) and value > 0
+
+
+def _check_latency_block(block: dict, trials: int) -> None:
+    assert block["trials"] == trials
+    for key in ("trials_per_s", "latency_p50_ms", "latency_p99_ms", "latency_mean_ms"):
+        assert _positive(block[key]), (key, block[key])
+    assert block["latency_p50_ms"] <= block["latency_p99_ms"]
+    # one trial at a time: the throughput cannot beat the mean latency
+    assert block["trials_per_s"] <= 1.05 * 1e3 / block["latency_mean_ms"]
+
+
+@pytest.fixture(scope="module")
+def quick_result(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench") / "bench.json"
+    before = set(_children())
+    code = main(["bench", "--quick", "--uvloop", "off", "--out", str(out)])
+    assert code == 0
+    assert set(_children()) <= before, "bench left processes behind"
+    return json.loads(out.read_text())
+
+
+def test_quick_loop_and_floor(quick_result):
+    r = quick_result
+    plan = bench.BenchPlan.quick_plan()
+    loop = r["loop"]
+    # every position of the quick scan triggers and runs the full budget of trials
+    assert loop["positions"] == plan.loop_points[0] * plan.loop_points[1]
+    assert loop["expected_trials"] == plan.loop_trials
+    _check_latency_block(loop, plan.loop_trials)
+    assert _positive(loop["scan_s"]) and loop["scan_s"] < loop["ue_process_wall_s"]
+    assert set(loop["cpu_us_per_trial"]) == {"emulator", "controller", "ue_agent"}
+    assert all(v >= 0 and math.isfinite(v) for v in loop["cpu_us_per_trial"].values())
+    floor = r["floor"]
+    _check_latency_block(floor, plan.loop_trials)
+    assert floor["hops_per_trial"] == 6
+    ratio = r["ratio"]
+    for key in ("latency_p50", "latency_p99", "throughput"):
+        assert _positive(ratio[key])
+    assert ratio["latency_p50"] == pytest.approx(loop["latency_p50_ms"] / floor["latency_p50_ms"], rel=1e-2)
+    assert "uvloop" not in r
+
+
+def test_quick_memory(quick_result):
+    mem = quick_result["memory"]
+    assert set(mem) == {"emulator", "controller", "ue_agent"}
+    for name, m in mem.items():
+        # a Python process with numpy loaded is tens of MB; anything < 5 MB means a wrong field
+        assert 5 < m["vm_hwm_mb"] < 10_000, name
+        assert m["vm_rss_mb"] <= m["vm_hwm_mb"] + 0.1
+
+
+def test_quick_simulator_and_optimum(quick_result):
+    s = quick_result["simulator"]
+    assert s["positions"] == 6 * 8
+    assert _positive(s["algorithm1_s"]) and _positive(s["all_algorithms_s"])
+    assert s["algorithm1_list"] == ["algorithm1"]
+    assert "algorithm1" in s["all_algorithms_list"] and len(s["all_algorithms_list"]) > 1
+    assert s["in_process_trials"] == bench.BenchPlan.quick_plan().loop_trials
+    assert _positive(s["in_process_trials_per_s"])
+    o = quick_result["optimum"]
+    assert [e["m"] for e in o["single"]] == [127, 1024, 4096, 16384]
+    for e in o["single"]:
+        assert _positive(e["time_ms"]) and _positive(e["ns_per_m_log2_m"])
+        assert e["ns_per_m_log2_m"] == pytest.approx(e["time_ms"] * 1e6 / (e["m"] * math.log2(e["m"])), rel=1e-2)
+    assert o["scan"]["positions"] == 30 * 46 and o["scan"]["m"] == 127
+    assert _positive(o["scan"]["time_ms"])
+    m = quick_result["machine"]
+    assert m["nproc"] >= 1 and m["python"].count(".") == 2 and m["numpy"] == np.__version__
+
+
+def test_table_names_every_section(quick_result):
+    text = bench.format_table(quick_result)
+    for word in ("loop", "floor", "memory", "simulator", "optimum", "M = 16384", "1380 positions"):
+        assert word in text
+
+
+def test_trial_latencies_from_request_timings():
+    # (request, start ns, end ns, reply): a position that triggers, two trials, then the end
+    requests = [
+        ("Move", 0, 5, "Arrived"),
+        ("Measure", 6, 9, "Readings"),
+        ("Trigger", 10, 14, "TrialReady"),  # trial 1 starts at 10 ...
+        ("Measure", 15, 20, "Readings"),  # ... and ends at 20
+        ("Feedback", 30, 36, "TrialReady"),  # trial 2: 30 .. 45
+        ("Measure", 37, 45, "Readings"),
+        ("Feedback", 50, 52, "Finished"),  # no trial: the final measurement of the kept one
+        ("Measure", 60, 70, "Readings"),
+    ]
+    lat, span = bench.trial_latencies(requests)
+    assert lat.tolist() == [10, 15]
+    assert span == 70
+
+
+def test_datagram_sizes_follow_the_wire_format():
+    sizes = bench.datagram_sizes()
+    header = 24
+    assert sizes["feedback"] == header + 7  # adaptation u32, trial u16, flags u8
+    assert sizes["measure"] == header + 10  # position u32, measurement u32, n u16
+    assert sizes["apply"] == sizes["applied"] == header + 7 + 16  # 127 one-bit states in 16 bytes
+    assert sizes["readings"] == header + 18 + 5 * 8  # head + 5 float64 readings (scan.repeats)
+    assert sizes["trial_ready"] == header + 7 + len("G1_10")
+
+
+def test_floor_alone_cleans_up():
+    before = set(_children())
+    r = bench.bench_floor(30, warmup=5)
+    assert set(_children()) <= before
+    _check_latency_block(r, 30)
+    assert r["retransmissions"] == 0
+    assert set(r["cpu_us_per_trial"]) == {"emulator", "controller", "ue_agent"}
