@@ -54,11 +54,21 @@ def test_algorithm1_never_beats_the_optimum_and_mc_neither(default_run):
     assert all(mc[k] <= opt[k] + 1e-6 for k in opt)
 
 
-def test_higher_threshold_gives_higher_median(default_run):
+def test_higher_threshold_gives_higher_median(default_run, tmp_path):
     _, summary, _ = default_run
     per = summary["algorithms"]["algorithm1"]
-    medians = [per[f"{t:g}"]["median_dbm"] for t in (-75.0, -70.0, -65.0, -60.0)]
+    medians = [per[f"{t:g}"]["median_dbm"] for t in (-70.0, -65.0, -60.0)]
     assert medians == sorted(medians) and medians[0] < medians[-1]
+    # At -75 dBm only a handful of the 1380 positions trigger, so one seed's median mostly reflects
+    # which configuration happens to be carried along; the claim holds on average over seeds.
+    low = []
+    for seed in (1, 2, 3, 4, 5, 6):
+        cfg = load_config(None)
+        cfg["experiment"].update(algorithms=["algorithm1"], thresholds_dbm=[-75.0, -70.0])
+        cfg["controller"]["seed"] = seed
+        s = run_simulation(cfg, tmp_path / str(seed), plots=False)["algorithms"]["algorithm1"]
+        low.append((s["-75"]["median_dbm"], s["-70"]["median_dbm"]))
+    assert np.mean([a for a, _ in low]) < np.mean([b for _, b in low])
 
 
 def test_trace_is_consistent_with_results(default_run):
@@ -67,6 +77,7 @@ def test_trace_is_consistent_with_results(default_run):
         trace = list(csv.DictReader(f))
     trials = {}
     for t in trace:
+        assert t["strategy"] == "algorithm1"
         key = (t["threshold_dbm"], t["x_m"], t["y_m"])
         trials[key] = trials.get(key, 0) + 1
         assert t["kept"] == ("0" if t["worse"] == "1" else "1")
