@@ -8,6 +8,8 @@ channel-emulator daemon and, in process, by ``ris-testbed simulate``.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ris_core.signal_model import SignalModel
@@ -19,28 +21,59 @@ class EmulatedChannel:
     def __init__(self, model: SignalModel, initial_states=None) -> None:
         self.model = model
         self.gamma = model.state_coefficients()  # (M, K), impairments applied
-        self._rows = np.arange(model.m)
-        self.states = np.zeros(model.m, dtype=np.uint8) if initial_states is None else np.array(initial_states, np.uint8)
+        m, self.num_states = self.gamma.shape
+        self._rows = np.arange(m)
+        # Gamma[m, new] - Gamma[m, old] for every (m, new, old), flat at (m K + new) K + old: larger
+        # alphabets gather an update's terms with one take.
+        self._delta = (self.gamma[:, :, None] - self.gamma[:, None, :]).ravel()
+        self._alphabet = bytes(range(self.num_states))  # the valid uint8 states, for bytes.translate
         self.position_m = None
         self._v = None
         self.h = 0j
         self.applied = 0  # configurations applied, for counters
+        self.states = np.zeros(m, dtype=np.uint8) if initial_states is None else np.array(initial_states, np.uint8)
+
+    @property
+    def states(self) -> np.ndarray:
+        """The configuration the RIS shows (alphabet index per element, layout order)."""
+        return self._states
+
+    @states.setter
+    def states(self, value) -> None:
+        self._states = np.array(value, dtype=np.uint8)
+        if self.num_states == 2:
+            # A 1-bit element can only flip, so keep each element's term for its next flip,
+            # Gamma[m, 1 - s] - Gamma[m, s]: an update then gathers from one vector.
+            s = self._states.astype(np.intp)
+            self._flip = self.gamma[self._rows, 1 - s] - self.gamma[self._rows, s]
 
     def move(self, position_m, phasors: np.ndarray | None = None) -> None:
         """Put the UE at ``position_m``; ``phasors`` may pass a precomputed v for that position."""
         self.position_m = np.asarray(position_m, dtype=float)
         self._v = self.model.element_phasors(self.position_m)[0] if phasors is None else phasors
-        self.h = complex(self._v @ self.gamma[self._rows, self.states])
+        self.h = complex(self._v @ self.gamma[self._rows, self._states])
 
     def apply(self, states) -> None:
+        """Show configuration ``states``; h changes by the changed elements' terms only."""
         new = np.asarray(states, dtype=np.uint8)
-        if new.shape != self.states.shape:
-            raise ValueError(f"configuration has {new.size} states, the RIS {self.states.size}")
-        if self._v is not None:
-            changed = np.flatnonzero(new != self.states)
-            if changed.size:
-                self.h += complex(self._v[changed] @ (self.gamma[changed, new[changed]] - self.gamma[changed, self.states[changed]]))
-        self.states = new.copy()
+        old = self._states
+        if new.shape != old.shape:
+            raise ValueError(f"configuration has {new.size} states, the RIS {old.size}")
+        if new.tobytes().translate(None, self._alphabet):  # what is left is not a state (C speed)
+            raise IndexError(f"state {int(new.max())} outside the alphabet of {self.num_states}")
+        changed = (new != old).nonzero()[0]
+        if changed.size:
+            k = self.num_states
+            if k == 2:
+                terms = self._flip[changed]
+                self._flip[changed] = -terms  # the other subtraction, exactly: a - b == -(b - a)
+            else:
+                terms = self._delta.take((changed * k + new[changed]) * k + old[changed])
+            if self._v is not None:
+                # The same values in the same order as v[c] @ (Gamma[c, new] - Gamma[c, old]), one
+                # BLAS dot, so h is bit for bit what the direct form gives.
+                self.h += complex(self._v[changed].dot(terms))
+        self._states = new.copy()
         self.applied += 1
 
     @property
@@ -51,4 +84,5 @@ class EmulatedChannel:
     @property
     def power_dbm(self) -> float:
         """Noise-free model power P_UE of eq. (3) for the current configuration and position."""
-        return float(10.0 * np.log10(self.signal_mw + self.model.noise_mw))
+        # math.log10 and numpy's float64 log10 are both libm's (tests/test_simperf.py checks it)
+        return 10.0 * math.log10(self.signal_mw + self.model.noise_mw)

@@ -164,10 +164,10 @@ class ControllerCore:
         return [self._apply(self.kept)]
 
     def handle(self, event) -> list:
+        if isinstance(event, Feedback):  # the most frequent event first
+            return self._on_feedback(event)
         if isinstance(event, Trigger):
             return self._on_trigger(event)
-        if isinstance(event, Feedback):
-            return self._on_feedback(event)
         if isinstance(event, Abort):
             return self._finish(FinishReason.ABORTED) if self._adaptation else []
         if isinstance(event, Reset):
@@ -230,7 +230,8 @@ class ControllerCore:
         if reason == FinishReason.ABORTED:
             self.counters.aborted += 1
         actions = []
-        if not np.array_equal(self.applied, self.kept):  # the last candidate was reverted
+        # the last candidate was reverted (the same object is the kept one: no need to compare)
+        if self.applied is not self.kept and not np.array_equal(self.applied, self.kept):
             actions.append(self._apply(self.kept))
         actions.append(AdaptationFinished(a.key, a.trial, reason))
         return actions

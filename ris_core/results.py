@@ -22,7 +22,10 @@ TRACE_COLUMNS = (
     "measured_dbm", "reference_dbm", "kept", "power_dbm",
 )
 
-__all__ = ["RESULT_COLUMNS", "TRACE_COLUMNS", "CsvAppender", "write_atomic", "write_json_atomic", "fmt"]
+__all__ = [
+    "RESULT_COLUMNS", "TRACE_COLUMNS", "CsvAppender", "write_atomic", "write_json_atomic",
+    "fmt", "fmt_float", "csv_cell",
+]
 
 
 def fmt(value) -> str:
@@ -34,6 +37,20 @@ def fmt(value) -> str:
     if isinstance(value, float):
         return "" if math.isnan(value) else f"{value:.6f}"
     return str(value)
+
+
+def fmt_float(value: float) -> str:
+    """``fmt`` of a float, without the type tests (for rows formatted in bulk)."""
+    return "" if value != value else f"{value:.6f}"
+
+
+def csv_cell(value) -> str:
+    """``fmt(value)`` as ``csv.writer`` writes it inside a row (quoted where needed), so a row
+    joined from such cells with commas is the line ``CsvAppender.append`` writes. Costs a writer
+    call: meant for cells formatted once and reused (names, thresholds, labels)."""
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\n").writerow([fmt(value), ""])
+    return buf.getvalue()[:-2]  # without the empty cell's comma and the newline
 
 
 class CsvAppender:
@@ -74,6 +91,16 @@ class CsvAppender:
         rows = [[r.get(c) for c in self.columns] if isinstance(r, Mapping) else r for r in rows]
         if rows:
             self._write(rows)
+
+    def append_text(self, text: str) -> None:
+        """Append whole lines already formatted (``csv_cell`` cells joined by commas, each line
+        ending in a newline): large batches skip the per-cell formatting of ``append``."""
+        if text:
+            if not text.endswith("\n"):
+                raise ValueError("append_text takes whole lines")
+            self._file.write(text)
+            self._file.flush()
+            os.fsync(self._file.fileno())
 
     def close(self) -> None:
         if not self._file.closed:

@@ -4,16 +4,24 @@ Baselines with full position knowledge (``off``, ``all_on``, ``mc``, ``optimum``
 feedback algorithm and threshold, a full stop-and-go scan with the closed loop run in process
 through the same controller and UE cores the daemons use, the emulated RIS channel and the
 emulated sounder. Each threshold's scan starts from its own seeded state, exactly as a fresh set of
-daemons does, so ``ue-agent`` with a lossless link reproduces these rows.
+daemons does, so ``ue-agent`` with a lossless link reproduces these rows. Being independent, the
+scans of a large run go to forked worker processes, one per free CPU; the files are the same
+whatever runs where.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import multiprocessing as mp
+import os
+import sys
+import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,8 +33,11 @@ from ris_controller.algorithms import available_algorithms
 from ris_controller.core import build_controller
 from ris_core.config import dump_config, load_config, source_of
 from ris_core.errors import ConfigError
+from ris_core.layout import Layout
 from ris_core.optimum import optimum_states
-from ris_core.results import RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, write_atomic, write_json_atomic
+from ris_core.results import (
+    RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, csv_cell, fmt_float, write_atomic, write_json_atomic,
+)
 from ris_core.scan import scan_positions
 from ris_core.signal_model import SignalModel, layout_from_config, lin_to_db
 from ue_agent import core as ue
@@ -52,11 +63,15 @@ def baseline_powers(model: SignalModel, phasors: np.ndarray, cfg: Mapping) -> di
     gamma = model.state_coefficients()  # (M, K)
     rng = np.random.default_rng([exp["seed"], 0x3C])
     best = np.full(p, -np.inf)
-    chunk = max(1, 2_000_000 // (k * model.m))  # bound memory: positions per batch
+    # Positions per batch: temporaries of ~1 MB stay in cache and below malloc's mmap threshold
+    # (tens of MB were mapped and page-faulted anew per batch). The batches draw the same stream
+    # and each position's sums are the same, so the values do not depend on the batch size.
+    chunk = max(1, 65_536 // (k * model.m))
+    rows = np.arange(model.m)
     for lo in range(0, p, chunk):
         hi = min(p, lo + chunk)
         s = rng.integers(0, gamma.shape[1], size=(hi - lo, k, model.m))
-        h = np.einsum("nm,nkm->nk", phasors[lo:hi], gamma[np.arange(model.m), s])
+        h = np.einsum("nm,nkm->nk", phasors[lo:hi], gamma[rows, s])
         best[lo:hi] = np.max(np.abs(h), axis=1)
     out["mc"] = lin_to_db(model.bs_power_mw * best**2 + model.noise_mw)
     if gamma.shape[1] == 2:
@@ -83,44 +98,56 @@ def run_closed_loop(
     Every message that would cross the network is one event here, in the same order as in the
     daemons: the controller's actions are carried out before the UE hears of them.
     """
+    # This loop runs once per message, tens of thousands of times a scan: methods are bound once
+    # and actions told apart by exact type, most frequent first (the cores make no subclasses).
+    apply = channel.apply
+    ue_handle = ue_core.handle
+    ctl_handle = controller.handle
+    read = getattr(sounder, "readings_dbm_tuple", None)
+    if read is None:  # any object with readings_dbm will do (the tests' noise-free sounder)
+        def read(signal_mw, position_index, measurement_index, n, _readings=sounder.readings_dbm):
+            return tuple(_readings(signal_mw, position_index, measurement_index, n))
+
     for act in controller.start():
-        channel.apply(act.states)
+        apply(act.states)
     todo = deque(ue_core.start())
+    push, pop = todo.extend, todo.popleft
 
     def controller_event(event) -> None:
-        for act in controller.handle(event):
-            if isinstance(act, ctl.ApplyConfiguration):
-                channel.apply(act.states)
-            elif isinstance(act, ctl.TrialReady):
-                todo.extend(ue_core.handle(ue.TrialReady(act.adaptation, act.trial, act.label)))
-            elif isinstance(act, ctl.AdaptationFinished):
-                todo.extend(ue_core.handle(ue.Finished(act.adaptation, act.trials, int(act.reason))))
+        for act in ctl_handle(event):
+            kind = type(act)
+            if kind is ctl.ApplyConfiguration:
+                apply(act.states)
+            elif kind is ctl.TrialReady:
+                push(ue_handle(ue.TrialReady(act.adaptation, act.trial, act.label)))
+            elif kind is ctl.AdaptationFinished:
+                push(ue_handle(ue.Finished(act.adaptation, act.trials, int(act.reason))))
 
     while todo:
-        act = todo.popleft()
-        if isinstance(act, ue.Measure):
-            readings = sounder.readings_dbm(channel.signal_mw, act.position_index, act.measurement_index, act.n)
-            event = ue.Readings(act.position_index, act.measurement_index, tuple(readings), channel.power_dbm)
-            todo.extend(ue_core.handle(event))
-        elif isinstance(act, ue.SendFeedback):
-            controller_event(ctl.Feedback(act.adaptation_id, act.trial, act.worse, act.above_threshold))
-        elif isinstance(act, ue.SendTrigger):
-            controller_event(ctl.Trigger(act.adaptation_id))
-        elif isinstance(act, ue.RecordTrial):
+        act = pop()
+        kind = type(act)
+        if kind is ue.Measure:
+            readings = read(channel.signal_mw, act.position_index, act.measurement_index, act.n)
+            push(ue_handle(ue.Readings(act.position_index, act.measurement_index, readings, channel.power_dbm)))
+        elif kind is ue.RecordTrial:
             on_trial(act)
-        elif isinstance(act, ue.MoveTo):
+        elif kind is ue.SendFeedback:
+            controller_event(ctl.Feedback(act.adaptation_id, act.trial, act.worse, act.above_threshold))
+        elif kind is ue.MoveTo:
             channel.move(act.position_m, phasors[act.position_index])
-            todo.extend(ue_core.handle(ue.Arrived(act.position_index)))
-        elif isinstance(act, ue.RecordPosition):
+            push(ue_handle(ue.Arrived(act.position_index)))
+        elif kind is ue.RecordPosition:
             on_position(act)
-        elif isinstance(act, ue.ScanComplete):
+        elif kind is ue.SendTrigger:
+            controller_event(ctl.Trigger(act.adaptation_id))
+        elif kind is ue.ScanComplete:
             return
         else:  # pragma: no cover - a new action type without a handler is a programming error
             raise TypeError(f"unhandled UE action {act!r}")
 
 
-def make_sounder(cfg: Mapping, model: SignalModel) -> EmulatedSounder:
-    return EmulatedSounder(model.noise_mw, cfg["sounder"]["samples"], cfg["sounder"]["seed"])
+def make_sounder(cfg: Mapping, model: SignalModel, *, cache_blocks: int = 16) -> EmulatedSounder:
+    return EmulatedSounder(model.noise_mw, cfg["sounder"]["samples"], cfg["sounder"]["seed"], cache_blocks=cache_blocks)
 
 
 def trace_row(strategy: str, threshold: float, pos, rec: ue.RecordTrial) -> list:
@@ -130,6 +157,125 @@ def trace_row(strategy: str, threshold: float, pos, rec: ue.RecordTrial) -> list
 
 def result_row(strategy: str, threshold: float | None, rec: ue.RecordPosition) -> list:
     return [*rec.position_m, strategy, threshold, rec.truth_dbm, rec.measured_dbm, rec.trials]
+
+
+# --- one scan, in this process or a worker -----------------------------------------------------------
+
+# A scan's noise blocks, for the sounder of a whole run: a position needs one block per 32
+# measurements, so this holds every block of a default scan (1380 positions, 4 kB a block, at
+# most 16 MB), and the scans after the first draw none.
+_RUN_CACHE_BLOCKS = 4096
+
+
+@dataclass
+class _Run:
+    """What every scan of a run shares. Forked workers inherit it instead of receiving a copy."""
+
+    cfg: dict
+    layout: Layout
+    model: SignalModel
+    positions: np.ndarray
+    phasors: np.ndarray
+    sounder: EmulatedSounder
+    xyz_cells: list[str]  # the x, y, z cells of each position, formatted once for all rows
+
+
+_worker_run: _Run | None = None  # set in each worker by _init_worker
+
+
+def _init_worker(run: _Run) -> None:
+    global _worker_run
+    _worker_run = run
+
+
+def _scan_in_worker(alg: str, thr) -> tuple[str, str, dict[str, np.ndarray]]:
+    assert _worker_run is not None
+    return _scan(_worker_run, alg, thr)
+
+
+def _baselines_in_worker() -> dict[str, np.ndarray]:
+    assert _worker_run is not None
+    return baseline_powers(_worker_run.model, _worker_run.phasors, _worker_run.cfg)
+
+
+def _scan(run: _Run, alg: str, thr) -> tuple[str, str, dict[str, np.ndarray]]:
+    """One (algorithm, threshold) scan from its own seeded state, as a fresh set of daemons runs it.
+
+    Returns the results and trace CSV lines and the per-position arrays for the summary. The lines
+    are the ones ``CsvAppender.append`` writes for ``result_row``/``trace_row``, formatted here
+    with one f-string per row because per-cell formatting cost as much as the scan itself.
+    """
+    n = len(run.positions)
+    arrays = {k: np.full(n, np.nan) for k in ("power_dbm", "measured_dbm", "trials")}
+    power, measured, trials = arrays["power_dbm"], arrays["measured_dbm"], arrays["trials"]
+    xyz = run.xyz_cells
+    head = f"{csv_cell(alg)},{csv_cell(thr)},"
+    labels: dict[str, str] = {}
+    trace_lines: list[str] = []
+    result_lines: list[str] = []
+
+    def on_trial(rec: ue.RecordTrial) -> None:
+        label = labels.get(rec.label)
+        if label is None:
+            label = labels[rec.label] = csv_cell(rec.label)
+        worse, kept = ("1", "0") if rec.worse else ("0", "1")
+        i = rec.position_index
+        m, r, t = rec.measured_dbm, rec.reference_dbm, rec.truth_dbm
+        if m == m and r == r and t == t:  # no NaN (always, with the emulator): plain formats
+            trace_lines.append(f"{head}{i},{xyz[i]},{rec.trial},{label},{worse},{m:.6f},{r:.6f},{kept},{t:.6f}\n")
+        else:
+            trace_lines.append(f"{head}{i},{xyz[i]},{rec.trial},{label},{worse},{fmt_float(m)},"
+                               f"{fmt_float(r)},{kept},{fmt_float(t)}\n")
+
+    def on_position(rec: ue.RecordPosition) -> None:
+        i = rec.position_index
+        result_lines.append(f"{xyz[i]},{head}{fmt_float(rec.truth_dbm)},{fmt_float(rec.measured_dbm)},{rec.trials}\n")
+        power[i] = rec.truth_dbm
+        measured[i] = rec.measured_dbm
+        trials[i] = rec.trials
+
+    controller = build_controller(run.cfg, run.layout, algorithm=alg)
+    ue_core = ue.UeCore(run.positions, thr, run.cfg["scan"]["repeats"])
+    run_closed_loop(
+        controller, ue_core, EmulatedChannel(run.model), run.sounder, run.phasors,
+        on_trial=on_trial, on_position=on_position,
+    )
+    return "".join(result_lines), "".join(trace_lines), arrays
+
+
+def _usable_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def _running_elsewhere() -> int | None:
+    """Tasks the machine runs besides this process, at this instant (Linux), else None."""
+    try:
+        with open("/proc/loadavg") as f:
+            running = int(f.read().split()[3].split("/")[0])  # "0.52 0.58 0.59 3/144 2687": 3 now
+    except (OSError, ValueError, IndexError):
+        return None
+    return max(0, running - 1)
+
+
+def _auto_workers(scans: int, positions: int, running_elsewhere: int | None) -> int:
+    """Worker processes for ``scans`` scans: one per CPU that other work leaves free.
+
+    None (in process) for small runs, where starting workers costs more than it saves, and
+    where fork is unavailable or unsafe. With the CPUs busy elsewhere, workers do not help and
+    even hurt: the scheduler (autogroup) gives this session the same share however many
+    processes it runs, and the longest scan, which bounds the run, then gets a part of it.
+    """
+    if scans < 2 or scans * positions < 2000:
+        return 1
+    if not sys.platform.startswith("linux") or threading.active_count() > 1:
+        # Workers are forked: they inherit the run instead of re-importing and rebuilding it, which
+        # would cost what they save. Forking a process with other threads may copy a lock one of
+        # them holds, and fork is not safe on macOS; run in process there.
+        return 1
+    return max(1, min(scans, _usable_cpus() - (running_elsewhere or 0)))
 
 
 # --- summary -------------------------------------------------------------------------------------
@@ -244,50 +390,73 @@ def algorithms_of(cfg: Mapping) -> list[str]:
     return out
 
 
-def run_simulation(cfg: dict, out_dir: Path, *, plots: bool = True, log=print) -> dict:
+def run_simulation(cfg: dict, out_dir: Path, *, plots: bool = True, log=print, workers: int | None = None) -> dict:
+    """The whole evaluation: baselines, then every (algorithm, threshold) scan.
+
+    The scans are independent (each starts from its own seeded state), so with ``workers`` > 1
+    they run in that many forked worker processes; ``None`` picks one per CPU left free by other
+    work, for large runs (see ``_auto_workers``). The files are the same whatever the number of
+    workers: rows are written in the serial order.
+    """
     t0 = time.perf_counter()
+    # what else runs, sampled during the setup; the least seen is what will keep running
+    elsewhere = [_running_elsewhere()]
     algorithms = algorithms_of(cfg)  # a typo fails before any work
     out_dir.mkdir(parents=True, exist_ok=True)
     layout = layout_from_config(cfg)
     model = SignalModel.from_config(cfg, layout=layout)
     positions = scan_positions(cfg)
     phasors = model.element_phasors(positions)
-    baselines = baseline_powers(model, phasors, cfg)
-    write_atomic(out_dir / "config.yaml", dump_config(cfg))
-    runs: dict[tuple[str, float], dict[str, np.ndarray]] = {}
-    sounder = make_sounder(cfg, model)
-    with CsvAppender(out_dir / "results.csv", RESULT_COLUMNS) as results, CsvAppender(
-        out_dir / "trace.csv", TRACE_COLUMNS
-    ) as trace:
-        results.append(
-            [[*positions[i], name, None, float(p[i]), None, None] for name, p in baselines.items() for i in range(len(positions))]
-        )
-        for alg in algorithms:
-            for thr in cfg["experiment"]["thresholds_dbm"]:
-                trace_rows: list = []
-                result_rows: list = []
-                arrays = {k: np.full(len(positions), np.nan) for k in ("power_dbm", "measured_dbm", "trials")}
-
-                def on_trial(rec, alg=alg, thr=thr, rows=trace_rows):
-                    rows.append(trace_row(alg, thr, positions[rec.position_index], rec))
-
-                def on_position(rec, alg=alg, thr=thr, rows=result_rows, arrays=arrays):
-                    rows.append(result_row(alg, thr, rec))
-                    arrays["power_dbm"][rec.position_index] = rec.truth_dbm
-                    arrays["measured_dbm"][rec.position_index] = rec.measured_dbm
-                    arrays["trials"][rec.position_index] = rec.trials
-
-                controller = build_controller(cfg, layout, algorithm=alg)
-                ue_core = ue.UeCore(positions, thr, cfg["scan"]["repeats"])
-                run_closed_loop(
-                    controller, ue_core, EmulatedChannel(model), sounder, phasors,
-                    on_trial=on_trial, on_position=on_position,
-                )
-                results.append(result_rows)
-                trace.append(trace_rows)
+    elsewhere.append(_running_elsewhere())
+    tasks = [(alg, thr) for alg in algorithms for thr in cfg["experiment"]["thresholds_dbm"]]
+    for alg in algorithms:
+        # fails on a bad algorithm option here rather than in a worker, and loads the codebook
+        # once: forked workers inherit the memoised one
+        build_controller(cfg, layout, algorithm=alg)
+    elsewhere.append(_running_elsewhere())
+    run = _Run(cfg, layout, model, positions, phasors, make_sounder(cfg, model, cache_blocks=_RUN_CACHE_BLOCKS),
+               [",".join(fmt_float(v) for v in p) for p in positions.tolist()])
+    if workers is None:
+        seen = [n for n in elsewhere if n is not None]
+        workers = _auto_workers(len(tasks), len(positions), min(seen) if seen else None)
+    workers = max(1, min(workers, len(tasks)))
+    pool = None
+    scans: dict[int, object] = {}
+    if workers > 1:
+        pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"),
+                                   initializer=_init_worker, initargs=(run,))
+        # Higher thresholds trigger more adaptations, so their scans take longer: start those first
+        # (longest first keeps the workers evenly busy). The baselines go to the first worker
+        # done with its first scan; in this process they would take CPU from the longest scan.
+        # Rows are still written in task order.
+        order = sorted(range(len(tasks)), key=lambda i: -float(tasks[i][1]))
+        for i in order[:workers]:
+            scans[i] = pool.submit(_scan_in_worker, *tasks[i])
+        baselines_job = pool.submit(_baselines_in_worker)
+        for i in order[workers:]:
+            scans[i] = pool.submit(_scan_in_worker, *tasks[i])
+    try:
+        baselines = baselines_job.result() if pool else baseline_powers(model, phasors, cfg)
+        write_atomic(out_dir / "config.yaml", dump_config(cfg))
+        runs: dict[tuple[str, float], dict[str, np.ndarray]] = {}
+        with CsvAppender(out_dir / "results.csv", RESULT_COLUMNS) as results, CsvAppender(
+            out_dir / "trace.csv", TRACE_COLUMNS
+        ) as trace:
+            results.append_text("".join(
+                f"{run.xyz_cells[i]},{csv_cell(name)},,{fmt_float(float(p[i]))},,\n"
+                for name, p in baselines.items() for i in range(len(positions))
+            ))
+            for i, (alg, thr) in enumerate(tasks):
+                result_text, trace_text, arrays = scans[i].result() if pool else _scan(run, alg, thr)
+                results.append_text(result_text)
+                trace.append_text(trace_text)
                 runs[(alg, float(thr))] = arrays
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     summary = summarise(positions, baselines, runs)
     summary["wall_time_s"] = round(time.perf_counter() - t0, 3)
+    summary["workers"] = workers
     summary["config"] = source_of(cfg)
     write_json_atomic(out_dir / "summary.json", summary)
     if plots:
@@ -307,7 +476,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.algorithms:
         cfg["experiment"]["algorithms"] = [a.strip() for a in args.algorithms.split(",") if a.strip()]
     out = Path(args.out)
-    summary = run_simulation(cfg, out, plots=not args.no_plots)
+    summary = run_simulation(cfg, out, plots=not args.no_plots, workers=args.workers)
     print(format_summary(summary))
     print(f"wrote {out / 'results.csv'}, {out / 'trace.csv'}, {out / 'summary.json'} in {summary['wall_time_s']:.2f} s")
     return 0
@@ -320,4 +489,6 @@ def register(subparsers) -> None:
     p.add_argument("--threshold-dbm", type=float, default=None, help="run only this threshold")
     p.add_argument("--algorithms", default=None, help="comma-separated algorithms to compare (default: experiment.algorithms)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes for the scans (default: one per free CPU for large runs; 1 = in process)")
     p.set_defaults(func=cmd_simulate)

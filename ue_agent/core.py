@@ -29,6 +29,19 @@ __all__ = [
 
 def mean_dbm(readings_dbm) -> float:
     """Average of power readings in linear power, in dBm."""
+    n = len(readings_dbm)
+    if 0 < n < 8:
+        # A measurement's few readings cost more in numpy's per-call overhead than in arithmetic.
+        # These are the numpy form's IEEE operations, bit for bit: numpy adds fewer than 8 values
+        # one after the other from 0.0, and its float64 pow and log10 are libm's, as math's.
+        try:
+            total = 0.0
+            for r in readings_dbm:
+                total += 10.0 ** (r / 10.0)
+        except OverflowError:  # numpy says inf: leave it to numpy
+            total = math.nan
+        if total > 0.0:  # math.log10(0) raises where numpy says -inf; NaN goes to numpy too
+            return 10.0 * math.log10(total / n)
     r = np.asarray(readings_dbm, dtype=float)
     return float(10.0 * np.log10(np.mean(10.0 ** (r / 10.0))))
 
@@ -139,6 +152,8 @@ class UeCore:
 
     def __init__(self, positions_m, threshold_dbm: float, repeats: int, *, start_index: int = 0) -> None:
         self.positions_m = np.asarray(positions_m, dtype=float)
+        # the tuples MoveTo and RecordPosition carry, made once (tolist gives the same floats)
+        self._position_tuples = [tuple(p) for p in self.positions_m.tolist()]
         self.threshold_dbm = float(threshold_dbm)
         self.repeats = int(repeats)
         self.index = int(start_index)
@@ -165,7 +180,7 @@ class UeCore:
         self.trials = 0
         self._measurement = 0
         self.reference_dbm = math.nan
-        return MoveTo(self.index, tuple(float(v) for v in self.positions_m[self.index]))
+        return MoveTo(self.index, self._position_tuples[self.index])
 
     def _measure(self) -> Measure:
         self._pending = (self.index, self._measurement)
@@ -173,11 +188,7 @@ class UeCore:
         return Measure(self.index, self._pending[1], self.repeats)
 
     def handle(self, event) -> list:
-        if isinstance(event, Arrived):
-            if self.step != Step.MOVING or event.position_index != self.index:
-                return self._stale()
-            self.step = Step.MEASURING
-            return [self._measure()]
+        # most frequent first: a measurement's readings, then the next trial
         if isinstance(event, Readings):
             if self._pending != (event.position_index, event.measurement_index):
                 return self._stale()
@@ -190,6 +201,11 @@ class UeCore:
             self.trials = event.trial
             self._label = event.label
             self.step = Step.TRIAL
+            return [self._measure()]
+        if isinstance(event, Arrived):
+            if self.step != Step.MOVING or event.position_index != self.index:
+                return self._stale()
+            self.step = Step.MEASURING
             return [self._measure()]
         if isinstance(event, Finished):
             if self.step not in (Step.TRIGGERED, Step.WAITING) or event.adaptation_id != self.adaptation_id:
@@ -226,8 +242,7 @@ class UeCore:
         return self._stale()
 
     def _record(self, power_dbm: float, truth_dbm: float) -> list:
-        pos = tuple(float(v) for v in self.positions_m[self.index])
-        out: list = [RecordPosition(self.index, pos, power_dbm, truth_dbm, self.trials)]
+        out: list = [RecordPosition(self.index, self._position_tuples[self.index], power_dbm, truth_dbm, self.trials)]
         self.index += 1
         if self.index >= len(self.positions_m):
             self.step = Step.DONE

@@ -43,9 +43,8 @@ class AdaptivePartition(Algorithm):
     def propose(self, kept: np.ndarray, trial: int):
         k = int(round(self.k))
         which = self.context.rng.choice(self.m, size=k, replace=False)
-        mask = np.zeros(self.m, dtype=bool)
-        mask[which] = True
-        return switch(kept, mask, self.context.num_states), f"P{k}"
+        # distinct indices select what the boolean mask of them would, without building it
+        return switch(kept, which, self.context.num_states), f"P{k}"
 
     def observe(self, worse: bool) -> None:
         self.k *= GROW ** -0.25 if worse else GROW

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import Algorithm, AlgorithmContext, switch
+from .base import Algorithm, AlgorithmContext, switch_vector, switch_with
 
 
 class Algorithm1(Algorithm):
@@ -22,6 +22,7 @@ class Algorithm1(Algorithm):
         self.subgroups = context.layout.subgroup_masks()
         if not self.subgroups:
             raise ValueError("algorithm1 needs a layout with group sets")
+        self._steps = [switch_vector(mask) for _, mask in self.subgroups]  # one numpy op per trial
         self.resume_order = bool(options.get("resume_order", False))
         self.cursor = 0
 
@@ -30,9 +31,9 @@ class Algorithm1(Algorithm):
             self.cursor = 0
 
     def propose(self, kept: np.ndarray, trial: int):
-        label, mask = self.subgroups[self.cursor % len(self.subgroups)]
+        i = self.cursor % len(self.subgroups)
         self.cursor = (self.cursor + 1) % len(self.subgroups)
-        return switch(kept, mask, self.context.num_states), label
+        return switch_with(kept, self._steps[i], self.context.num_states), self.subgroups[i][0]
 
     def state(self) -> dict:
         return {"cursor": self.cursor}

@@ -59,9 +59,23 @@ class Algorithm(ABC):
         """Inverse of ``state``."""
 
 
+def switch_vector(mask: np.ndarray) -> np.ndarray:
+    """A mask as the 0/1 uint8 vector ``switch_with`` takes (precompute it for masks used often)."""
+    return np.asarray(mask, dtype=bool).astype(np.uint8)
+
+
+def switch_with(states: np.ndarray, step: np.ndarray, num_states: int) -> np.ndarray:
+    """``switch(states, mask, num_states)`` for ``step = switch_vector(mask)``, in one array operation
+    instead of a copy and a masked assignment. ``states`` must be uint8 alphabet indices."""
+    if num_states == 2:
+        return states ^ step
+    return (states + step) % num_states  # untouched elements: s % K == s for s < K
+
+
 def switch(states: np.ndarray, mask: np.ndarray, num_states: int) -> np.ndarray:
     """Switch(gamma_k) of Algorithm 1 on the masked elements: toggles the two states of a 1-bit RIS
-    (for a larger alphabet, steps to the next state cyclically)."""
+    (for a larger alphabet, steps to the next state cyclically). ``mask`` is a boolean mask or
+    the distinct indices of the elements."""
     out = states.copy()
     if num_states == 2:
         out[mask] ^= 1

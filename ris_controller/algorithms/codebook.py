@@ -340,6 +340,7 @@ class CodebookAlgorithm(Algorithm):
         self._bit = False
         self.last_index: Index | None = None  # codeword of the last proposal (None: a flip)
         self.champion_index: Index | None = None
+        self._labels: dict[Index, str] = {}
 
     @staticmethod
     def _scan_elevation(cfg: Mapping) -> float:
@@ -388,9 +389,12 @@ class CodebookAlgorithm(Algorithm):
         return len(idx) == 3 and all(0 <= i < n for i, n in zip(idx, self.shape))
 
     def _label(self, idx: Index) -> str:
-        r, a, e = idx
-        return (f"cw r{self.grid.ranges_m[r]:.2f} az{self.grid.azimuths_deg[a]:+.0f}"
-                f" el{self.grid.elevations_deg[e]:+.0f}")
+        label = self._labels.get(idx)
+        if label is None:  # formatting numpy floats costs more than a trial's arithmetic: once each
+            r, a, e = idx
+            label = self._labels[idx] = (f"cw r{self.grid.ranges_m[r]:.2f} az{self.grid.azimuths_deg[a]:+.0f}"
+                                         f" el{self.grid.elevations_deg[e]:+.0f}")
+        return label
 
     def _tournament(self, kept: np.ndarray) -> Generator:
         """Yields (states, label, codeword index or None), receives True when the candidate won."""
@@ -459,7 +463,7 @@ class CodebookAlgorithm(Algorithm):
             if not moved:
                 return
 
-    def _marginal_masks(self, idx: Index) -> list[tuple[str, np.ndarray]]:
+    def _marginal_masks(self, idx: Index) -> list[tuple[str, int]]:
         """Single-element flips, the elements nearest the optimum's decision boundary first.
 
         For the codeword's candidate position the model gives h* and each element's change
@@ -474,12 +478,8 @@ class CodebookAlgorithm(Algorithm):
         margin = np.abs((w * np.conj(h)).real) / np.maximum(np.abs(w) * abs(h), 1e-300)
         order = np.argsort(margin, kind="stable")
         ids = self.context.layout.element_ids
-        out = []
-        for m in order:
-            mask = np.zeros(len(v), dtype=bool)
-            mask[m] = True
-            out.append((f"E{ids[m]}", mask))
-        return out
+        # an element's index selects what its one-element boolean mask would, without building it
+        return [(f"E{ids[m]}", m) for m in order.tolist()]
 
 
 def _halving(start: int) -> list[int]:
