@@ -19,17 +19,32 @@ import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")  # before pyplot: never open a window, works headless
+from ris_core.log import get_logger
 
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.axes import Axes  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
-from ris_core.log import get_logger  # noqa: E402
+
+class _Pyplot:
+    """pyplot, imported on first use: every ``ris-testbed`` command registers ``plot``, and
+    importing matplotlib costs about a second that ``status`` or ``--help`` should not pay."""
+
+    def __getattr__(self, name):
+        import matplotlib
+
+        matplotlib.use("Agg")  # before pyplot: never open a window, works headless
+        import matplotlib.pyplot as pyplot
+
+        globals()["plt"] = pyplot
+        return getattr(pyplot, name)
+
+
+plt = _Pyplot()
 
 log = get_logger("ris_testbed.plots")
 
