@@ -15,8 +15,12 @@ Bit 7 of ``msg_type`` marks a reply. :func:`encode` turns a message into bytes;
 formed datagram: this is the boundary where untrusted bytes enter every daemon.
 
 Message classes are frozen dataclasses with value equality. Constructors validate their fields and
-raise ``ValueError``/``TypeError`` for bad arguments (a programming error on the sending side);
-the decoder converts those into ``ProtocolError``.
+raise ``ValueError``/``TypeError`` for bad arguments (a programming error on the sending side).
+The decoder validates every field itself (raising ``ProtocolError``) and then builds the message
+through a trusted path that skips the constructor: this codec sits on the hot path of every
+daemon (six datagrams per trial), and re-checking what the parser has just checked was most of
+its cost. Common argument types (Python ints and bools, uint8 arrays, tuples of floats) take
+fast paths in the constructors too; anything else goes through the general checks.
 """
 
 from __future__ import annotations
@@ -155,8 +159,33 @@ class NackCode(enum.IntEnum):
 # ---------------------------------------------------------------------------------------------
 # field validation helpers (raise ValueError/TypeError; decode maps them to ProtocolError)
 
+_ROLE_BY_VALUE: dict[int, Role] = {int(r): r for r in Role}
+_FINISH_BY_VALUE: dict[int, FinishReason] = {int(r): r for r in FinishReason}
+_NACK_BY_VALUE: dict[int, NackCode] = {int(c): c for c in NackCode}
+_PRINTABLE_ASCII = bytes(range(0x20, 0x7F))  # " " .. "~"
+_UINT8 = np.dtype(np.uint8)
+# States bytes allowed for each bits_per_element: deleting them with bytes.translate leaves
+# nothing iff every state is in range (much cheaper than a numpy reduction on ~100 elements).
+_STATE_BYTES = {bits: bytes(range(1 << bits)) for bits in range(1, MAX_BITS_PER_ELEMENT + 1)}
+
+_new = object.__new__
+_osa = object.__setattr__
+
+
+def _trusted(cls: type, fields: dict[str, Any]) -> Any:
+    """Build a message (or datagram) from fields the decoder has already validated and normalised.
+
+    Skips ``__init__``/``__post_init__``: the instance gets exactly the attribute dict a validated
+    construction would have given it, so equality, hashing and repr are unchanged.
+    """
+    obj = _new(cls)
+    _osa(obj, "__dict__", fields)
+    return obj
+
 
 def _uint(name: str, value: Any, maximum: int, minimum: int = 0) -> int:
+    if type(value) is int and minimum <= value <= maximum:
+        return value
     if isinstance(value, bool):
         raise TypeError(f"{name} must be an integer, not bool")
     v = operator.index(value)  # rejects floats, accepts numpy integers
@@ -212,7 +241,7 @@ class _Empty(Message):
     @classmethod
     def decode_payload(cls, payload: bytes) -> Self:
         _need(payload, 0, cls.__name__)
-        return cls()
+        return _trusted(cls, {})
 
 
 def _pack_states(states: np.ndarray, bits: int) -> bytes:
@@ -224,15 +253,21 @@ def _pack_states(states: np.ndarray, bits: int) -> bytes:
     return np.packbits(expanded, bitorder="big").tobytes()
 
 
-def _unpack_states(data: bytes, n: int, bits: int) -> np.ndarray:
-    raw = np.unpackbits(np.frombuffer(data, dtype=np.uint8), bitorder="big")
-    if raw[n * bits :].any():
+def _unpack_states(data: bytes, n: int, bits: int, offset: int = 0) -> np.ndarray:
+    """Read-only uint8 states from ``data[offset:]``, a bitmap of exactly ceil(n * bits / 8) bytes."""
+    # The padding (0..7 bits) is all in the last byte: check it there, not on the unpacked array.
+    pad = 8 * (len(data) - offset) - n * bits
+    if pad and data[-1] & ((1 << pad) - 1):
         raise ProtocolError("non-zero padding bits after the last element state")
-    used = raw[: n * bits]
+    raw = np.frombuffer(data, dtype=np.uint8, offset=offset)
+    used = np.unpackbits(raw, count=n * bits, bitorder="big")
     if bits == 1:
-        return used.astype(np.uint8)
-    weights = (1 << np.arange(bits - 1, -1, -1)).astype(np.uint8)
-    return (used.reshape(n, bits) * weights).sum(axis=1).astype(np.uint8)
+        states = used  # a fresh array of 0/1: no copy needed
+    else:
+        # Each row of `bits` bits packs into the top of one byte; shift it down to the value.
+        states = (np.packbits(used.reshape(n, bits), axis=1, bitorder="big") >> (8 - bits)).ravel()
+    states.setflags(write=False)
+    return states
 
 
 _STATES_HEAD = struct.Struct(">IHB")  # config_id, n_elements, bits_per_element
@@ -254,7 +289,24 @@ class _StatesMessage(Message):
         _set(self, "config_id", _uint("config_id", self.config_id, _U32))
         bits = _uint("bits_per_element", self.bits_per_element, MAX_BITS_PER_ELEMENT, 1)
         _set(self, "bits_per_element", bits)
-        arr = np.asarray(self.states)
+        arr = self.states
+        if (
+            type(arr) is np.ndarray
+            and arr.dtype == _UINT8
+            and arr.ndim == 1
+            and 1 <= arr.size <= _U16
+            and arr.flags.c_contiguous
+        ):
+            # Fast path for the usual argument: states checked on their bytes, one copy at most.
+            if arr.tobytes().translate(None, _STATE_BYTES[bits]):
+                raise ValueError(f"states must be in [0, {(1 << bits) - 1}] for {bits} bit(s)")
+            if arr.flags.writeable or arr.base is not None:
+                # the caller (or the owner of the base) may still change it: keep our own copy
+                arr = arr.copy()
+                arr.setflags(write=False)
+            _set(self, "states", arr)  # else an owned read-only array, e.g. a decoded message's
+            return
+        arr = np.asarray(arr)
         if arr.ndim != 1:
             raise ValueError(f"states must be one-dimensional, got shape {arr.shape}")
         if arr.dtype.kind == "b":
@@ -304,9 +356,16 @@ class _StatesMessage(Message):
             raise ProtocolError(f"{cls.__name__}: bits_per_element={bits}")
         if n == 0:
             raise ProtocolError(f"{cls.__name__}: n_elements=0")
-        body = payload[_STATES_HEAD.size :]
-        _need(body, (n * bits + 7) // 8, f"{cls.__name__} states")
-        return cls(config_id, _unpack_states(body, n, bits), bits)
+        head = _STATES_HEAD.size
+        if len(payload) != head + (n * bits + 7) // 8:
+            raise ProtocolError(
+                f"{cls.__name__} states: payload is {len(payload) - head} bytes, "
+                f"expected {(n * bits + 7) // 8}"
+            )
+        # config_id is a u32 and n a non-zero u16 by construction of the header; the states of
+        # `bits` bits are in range by construction of the bitmap.
+        states = _unpack_states(payload, n, bits, head)
+        return _trusted(cls, {"config_id": config_id, "states": states, "bits_per_element": bits})
 
 
 @dataclass(frozen=True, eq=False, repr=False)
@@ -346,10 +405,23 @@ class Measure(Message):
     @classmethod
     def decode_payload(cls, payload: bytes) -> Self:
         _need(payload, _MEASURE.size, "Measure")
-        return cls(*_MEASURE.unpack(payload))
+        pos, meas, n = _MEASURE.unpack(payload)
+        if not 1 <= n <= MAX_READINGS:
+            raise ProtocolError(f"Measure: n_readings={n} out of range [1, {MAX_READINGS}]")
+        return _trusted(cls, {"position_index": pos, "measurement_index": meas, "n_readings": n})
 
 
 _READINGS_HEAD = struct.Struct(">IIdH")  # position, measurement, truth_dbm, n
+_F64_STRUCTS: dict[int, struct.Struct] = {}  # n -> ">nd"; n is bounded by the datagram size
+_isfinite = math.isfinite
+_FAST_FLOAT_TYPES = frozenset({float, np.float64})
+
+
+def _f64s(n: int) -> struct.Struct:
+    st = _F64_STRUCTS.get(n)
+    if st is None:
+        st = _F64_STRUCTS[n] = struct.Struct(f">{n}d")
+    return st
 
 
 @dataclass(frozen=True, eq=False)
@@ -373,12 +445,24 @@ class Readings(Message):
     def __post_init__(self) -> None:
         _set(self, "position_index", _uint("position_index", self.position_index, _U32))
         _set(self, "measurement_index", _uint("measurement_index", self.measurement_index, _U32))
-        arr = np.asarray(self.readings_dbm, dtype=np.float64)
-        if arr.ndim != 1 or not 1 <= arr.size <= MAX_READINGS:
-            raise ValueError(f"readings_dbm must hold 1..{MAX_READINGS} values")
-        if not np.isfinite(arr).all():
-            raise ValueError("readings_dbm must be finite")
-        _set(self, "readings_dbm", tuple(arr.tolist()))
+        values = self.readings_dbm
+        if (
+            type(values) in (tuple, list)
+            and 1 <= len(values) <= MAX_READINGS
+            and set(map(type, values)) <= _FAST_FLOAT_TYPES
+        ):
+            # Fast path: plain floats (or numpy float64 scalars), no array round trip.
+            values = tuple(map(float, values))
+            if not all(map(_isfinite, values)):
+                raise ValueError("readings_dbm must be finite")
+        else:
+            arr = np.asarray(values, dtype=np.float64)
+            if arr.ndim != 1 or not 1 <= arr.size <= MAX_READINGS:
+                raise ValueError(f"readings_dbm must hold 1..{MAX_READINGS} values")
+            if not np.isfinite(arr).all():
+                raise ValueError("readings_dbm must be finite")
+            values = tuple(arr.tolist())
+        _set(self, "readings_dbm", values)
         truth = float(self.truth_dbm)
         if math.isinf(truth):
             raise ValueError("truth_dbm must be finite or NaN")
@@ -402,24 +486,39 @@ class Readings(Message):
         return hash((self.position_index, self.measurement_index, self.readings_dbm, truth))
 
     def encode_payload(self) -> bytes:
+        values = self.readings_dbm
         head = _READINGS_HEAD.pack(
-            self.position_index, self.measurement_index, self.truth_dbm, len(self.readings_dbm)
+            self.position_index, self.measurement_index, self.truth_dbm, len(values)
         )
-        return head + np.asarray(self.readings_dbm, dtype=">f8").tobytes()
+        return head + _f64s(len(values)).pack(*values)
 
     @classmethod
     def decode_payload(cls, payload: bytes) -> Self:
-        if len(payload) < _READINGS_HEAD.size:
+        head = _READINGS_HEAD.size
+        if len(payload) < head:
             raise ProtocolError("Readings: payload too short")
         pos, meas, truth, n = _READINGS_HEAD.unpack_from(payload)
-        body = payload[_READINGS_HEAD.size :]
-        _need(body, 8 * n, "Readings values")
+        if len(payload) != head + 8 * n:
+            raise ProtocolError(
+                f"Readings values: payload is {len(payload) - head} bytes, expected {8 * n}"
+            )
         if math.isinf(truth):
             raise ProtocolError("Readings: truth_dbm is infinite")
-        values = np.frombuffer(body, dtype=">f8")
-        if not np.isfinite(values).all():
+        if not 1 <= n <= MAX_READINGS:
+            raise ProtocolError(f"Readings: {n} readings, expected 1..{MAX_READINGS}")
+        # struct + math.isfinite beat numpy by far for the few values a Readings carries
+        values = _f64s(n).unpack_from(payload, head)
+        if not all(map(_isfinite, values)):
             raise ProtocolError("Readings: non-finite reading")
-        return cls(pos, meas, tuple(values.astype(np.float64).tolist()), truth)
+        return _trusted(
+            cls,
+            {
+                "position_index": pos,
+                "measurement_index": meas,
+                "readings_dbm": values,
+                "truth_dbm": truth,
+            },
+        )
 
 
 _POSITION = struct.Struct(">Iddd")
@@ -444,7 +543,9 @@ class _PositionMessage(Message):
     def decode_payload(cls, payload: bytes) -> Self:
         _need(payload, _POSITION.size, cls.__name__)
         index, x, y, z = _POSITION.unpack(payload)
-        return cls(index, (x, y, z))
+        if not (_isfinite(x) and _isfinite(y) and _isfinite(z)):
+            raise ProtocolError(f"{cls.__name__}: non-finite coordinate")
+        return _trusted(cls, {"position_index": index, "position_m": (x, y, z)})
 
 
 @dataclass(frozen=True)
@@ -486,7 +587,8 @@ class Trigger(Message):
     @classmethod
     def decode_payload(cls, payload: bytes) -> Self:
         _need(payload, _TRIGGER.size, "Trigger")
-        return cls(*_TRIGGER.unpack(payload))
+        (adaptation_id,) = _TRIGGER.unpack(payload)
+        return _trusted(cls, {"adaptation_id": adaptation_id})
 
 
 _TRIAL_READY = struct.Struct(">IHB")
@@ -507,9 +609,11 @@ class TrialReady(Message):
     def __post_init__(self) -> None:
         _set(self, "adaptation_id", _uint("adaptation_id", self.adaptation_id, _U32))
         _set(self, "trial", _uint("trial", self.trial, _U16, 1))
-        if not isinstance(self.label, str):
+        label = self.label
+        if not isinstance(label, str):
             raise TypeError("label must be str")
-        if len(self.label) > MAX_LABEL_BYTES or not all(" " <= c <= "~" for c in self.label):
+        # isascii and isprintable together are exactly " " <= c <= "~" for every character
+        if len(label) > MAX_LABEL_BYTES or not (label.isascii() and label.isprintable()):
             raise ValueError(f"label must be printable ASCII of at most {MAX_LABEL_BYTES} bytes")
 
     def encode_payload(self) -> bytes:
@@ -521,9 +625,17 @@ class TrialReady(Message):
         if len(payload) < _TRIAL_READY.size:
             raise ProtocolError("TrialReady: payload too short")
         adaptation_id, trial, n = _TRIAL_READY.unpack_from(payload)
-        label = payload[_TRIAL_READY.size :]
-        _need(label, n, "TrialReady label")
-        return cls(adaptation_id, trial, label.decode("ascii"))
+        raw = payload[_TRIAL_READY.size :]
+        _need(raw, n, "TrialReady label")
+        if trial == 0:
+            raise ProtocolError("TrialReady: trial=0 (trials are 1-based)")
+        if n > MAX_LABEL_BYTES or raw.translate(None, _PRINTABLE_ASCII):
+            raise ProtocolError(
+                f"TrialReady: label must be printable ASCII of at most {MAX_LABEL_BYTES} bytes"
+            )
+        return _trusted(
+            cls, {"adaptation_id": adaptation_id, "trial": trial, "label": raw.decode("ascii")}
+        )
 
 
 _FEEDBACK = struct.Struct(">IHB")
@@ -549,6 +661,8 @@ class Feedback(Message):
     def __post_init__(self) -> None:
         _set(self, "adaptation_id", _uint("adaptation_id", self.adaptation_id, _U32))
         _set(self, "trial", _uint("trial", self.trial, _U16, 1))
+        if type(self.worse) is bool and type(self.above_threshold) is bool:
+            return
         for name in ("worse", "above_threshold"):
             value = getattr(self, name)
             if not isinstance(value, (bool, np.bool_)):
@@ -567,11 +681,16 @@ class Feedback(Message):
         adaptation_id, trial, flags = _FEEDBACK.unpack(payload)
         if flags & ~(FEEDBACK_WORSE | FEEDBACK_ABOVE_THRESHOLD):
             raise ProtocolError(f"Feedback: reserved flag bits set (0x{flags:02x})")
-        return cls(
-            adaptation_id,
-            trial,
-            bool(flags & FEEDBACK_WORSE),
-            bool(flags & FEEDBACK_ABOVE_THRESHOLD),
+        if trial == 0:
+            raise ProtocolError("Feedback: trial=0 (trials are 1-based)")
+        return _trusted(
+            cls,
+            {
+                "adaptation_id": adaptation_id,
+                "trial": trial,
+                "worse": bool(flags & FEEDBACK_WORSE),
+                "above_threshold": bool(flags & FEEDBACK_ABOVE_THRESHOLD),
+            },
         )
 
 
@@ -591,7 +710,8 @@ class Finished(Message):
     def __post_init__(self) -> None:
         _set(self, "adaptation_id", _uint("adaptation_id", self.adaptation_id, _U32))
         _set(self, "trials", _uint("trials", self.trials, _U16))
-        _set(self, "reason", FinishReason(_uint("reason", self.reason, _U8)))
+        if type(self.reason) is not FinishReason:
+            _set(self, "reason", FinishReason(_uint("reason", self.reason, _U8)))
 
     def encode_payload(self) -> bytes:
         return _FINISHED.pack(self.adaptation_id, self.trials, self.reason)
@@ -599,7 +719,11 @@ class Finished(Message):
     @classmethod
     def decode_payload(cls, payload: bytes) -> Self:
         _need(payload, _FINISHED.size, "Finished")
-        return cls(*_FINISHED.unpack(payload))
+        adaptation_id, trials, reason = _FINISHED.unpack(payload)
+        member = _FINISH_BY_VALUE.get(reason)
+        if member is None:
+            raise ProtocolError(f"Finished: unknown reason {reason}")
+        return _trusted(cls, {"adaptation_id": adaptation_id, "trials": trials, "reason": member})
 
 
 @dataclass(frozen=True)
@@ -680,7 +804,7 @@ class Nack(Message):
 
     def __post_init__(self) -> None:
         code = _uint("code", self.code, _U8)
-        _set(self, "code", NackCode(code) if code in NackCode._value2member_map_ else code)
+        _set(self, "code", _NACK_BY_VALUE.get(code, code))
         if not isinstance(self.text, str):
             raise TypeError("text must be str")
         raw = self.text.encode("utf-8", errors="replace")[:MAX_NACK_TEXT_BYTES]
@@ -753,6 +877,13 @@ def is_request(msg_type: int) -> bool:
     return not msg_type & REPLY_BIT
 
 
+# Hot-path tables: a dict lookup instead of an enum call per datagram.
+_MESSAGE_CLASS_SET: frozenset[type[Message]] = frozenset(MESSAGE_CLASSES.values())
+_DECODERS: dict[int, tuple[MsgType, Any]] = {
+    int(t): (t, cls.decode_payload) for t, cls in MESSAGE_CLASSES.items()
+}
+
+
 # ---------------------------------------------------------------------------------------------
 # datagram codec
 
@@ -798,31 +929,45 @@ def encode(
     Raises :class:`ProtocolError` if a header field is out of range or the datagram would exceed
     :data:`MAX_DATAGRAM` bytes.
     """
-    if not isinstance(msg, Message) or type(msg) not in MESSAGE_CLASSES.values():
+    # The message was validated when it was constructed (or decoded); only the header is checked.
+    if type(msg) not in _MESSAGE_CLASS_SET:
         raise ProtocolError(f"not a protocol message: {type(msg).__name__}")
     try:
-        role = Role(role)
-        boot_id = _uint("boot_id", boot_id, _U64, 1)
-        seq = _uint("seq", seq, _U32)
-        txn_id = _uint("txn_id", txn_id, _U32)
-    except (ValueError, TypeError) as exc:
-        raise ProtocolError(f"cannot encode header: {exc}") from None
-    if key is not None and not key:
-        raise ProtocolError("empty key")
+        sender = _ROLE_BY_VALUE.get(role)
+    except TypeError:  # unhashable
+        sender = None
+    if sender is None:
+        raise ProtocolError(f"cannot encode header: {role!r} is not a valid Role")
+    if not (type(boot_id) is int and 0 < boot_id <= _U64):
+        boot_id = _header_uint("boot_id", boot_id, _U64, 1)
+    if not (type(seq) is int and 0 <= seq <= _U32):
+        seq = _header_uint("seq", seq, _U32)
+    if not (type(txn_id) is int and 0 <= txn_id <= _U32):
+        txn_id = _header_uint("txn_id", txn_id, _U32)
     payload = msg.encode_payload()
-    total = HEADER_SIZE + len(payload) + (TAG_SIZE if key is not None else 0)
+    if key is None:
+        flags, total = 0, HEADER_SIZE + len(payload)
+    elif not key:
+        raise ProtocolError("empty key")
+    else:
+        flags, total = FLAG_AUTH, HEADER_SIZE + len(payload) + TAG_SIZE
     if total > MAX_DATAGRAM:
         raise ProtocolError(
             f"{type(msg).__name__} needs {total} bytes, more than the {MAX_DATAGRAM}-byte limit"
         )
-    flags = FLAG_AUTH if key is not None else 0
-    header = _HEADER.pack(
-        MAGIC, VERSION, msg.MSG_TYPE, role, flags, boot_id, seq, txn_id, len(payload)
-    )
-    data = header + payload
+    data = _HEADER.pack(
+        MAGIC, VERSION, msg.MSG_TYPE, sender, flags, boot_id, seq, txn_id, len(payload)
+    ) + payload
     if key is not None:
         data += compute_tag(key, data)
     return data
+
+
+def _header_uint(name: str, value: Any, maximum: int, minimum: int = 0) -> int:
+    try:
+        return _uint(name, value, maximum, minimum)
+    except (ValueError, TypeError) as exc:
+        raise ProtocolError(f"cannot encode header: {exc}") from None
 
 
 # What a malformed payload can make a parser raise; everything listed becomes ProtocolError.
@@ -846,7 +991,8 @@ def decode(data: bytes, *, key: bytes | None = None, require_auth: bool = False)
     """
     if require_auth and key is None:
         raise ValueError("require_auth needs a key")
-    data = bytes(data)
+    if type(data) is not bytes:
+        data = bytes(data)
     if len(data) > MAX_DATAGRAM:
         raise ProtocolError(f"datagram of {len(data)} bytes exceeds {MAX_DATAGRAM}")
     if len(data) < HEADER_SIZE:
@@ -870,20 +1016,33 @@ def decode(data: bytes, *, key: bytes | None = None, require_auth: bool = False)
             raise AuthenticationError("bad authentication tag")
     elif require_auth:
         raise AuthenticationError("datagram is not authenticated")
-    try:
-        mtype = MsgType(msg_type)
-    except ValueError:
-        raise ProtocolError(f"unknown message type 0x{msg_type:02x}") from None
-    try:
-        sender = Role(role)
-    except ValueError:
-        raise ProtocolError(f"unknown sender role {role}") from None
+    entry = _DECODERS.get(msg_type)
+    if entry is None:
+        raise ProtocolError(f"unknown message type 0x{msg_type:02x}")
+    sender = _ROLE_BY_VALUE.get(role)
+    if sender is None:
+        raise ProtocolError(f"unknown sender role {role}")
     if boot_id == 0:
         raise ProtocolError("boot_id must be non-zero")
+    mtype, decode_payload = entry
     try:
-        message = MESSAGE_CLASSES[mtype].decode_payload(data[HEADER_SIZE:body_end])
+        message = decode_payload(data[HEADER_SIZE:body_end])
     except ProtocolError:
         raise
     except _PARSE_ERRORS as exc:
         raise ProtocolError(f"{mtype.name}: malformed payload ({exc})") from None
-    return Datagram(VERSION, mtype, sender, flags, boot_id, seq, txn_id, message, tagged)
+    # every header field was checked above: build the frozen dataclass without re-running __init__
+    return _trusted(
+        Datagram,
+        {
+            "version": VERSION,
+            "msg_type": mtype,
+            "sender_role": sender,
+            "flags": flags,
+            "boot_id": boot_id,
+            "seq": seq,
+            "txn_id": txn_id,
+            "message": message,
+            "authenticated": tagged,
+        },
+    )

@@ -11,6 +11,8 @@
 - **optimum**: the exact optimum for one position at M = 127 ... 16384 elements (best of several
   repeats, with the time per M log2 M), and for the default scan's positions in one call.
 - **memory**: peak resident memory (VmHWM) of each daemon during the loop.
+- **codec**: encode and decode time of each message of a trial (``ris_core.protocol``), in this
+  process, without and with the authentication tag.
 
 Per-trial timestamps: the ue-agent is started through a thin wrapper (this module run with
 ``RIS_BENCH_DAEMON`` set) that times ``UdpEndpoint.request`` in that process and writes the
@@ -48,6 +50,7 @@ __all__ = [
     "bench_floor",
     "bench_simulator",
     "bench_optimum",
+    "bench_codec",
     "trial_latencies",
     "machine_info",
     "format_table",
@@ -85,13 +88,14 @@ class BenchPlan:
     optimum_sizes: tuple[int, ...] = (127, 1024, 4096, 16384)
     optimum_repeats: int = 15
     optimum_scan_repeats: int = 7
+    codec_number: int = 2000  # calls per timing of one message's encode or decode
     uvloop: bool | None = None  # None: measure it when uvloop is importable
     quick: bool = False
 
     @classmethod
     def quick_plan(cls) -> "BenchPlan":
         return cls(loop_points=(2, 2), loop_max_trials=50, floor_warmup=50, sim_points=(6, 8),
-                   optimum_repeats=3, optimum_scan_repeats=2, uvloop=False, quick=True)
+                   optimum_repeats=3, optimum_scan_repeats=2, codec_number=300, uvloop=False, quick=True)
 
     @property
     def loop_trials(self) -> int:
@@ -567,6 +571,59 @@ def _layout_for(m: int) -> str:
     return f"rectangular-{side}x{side}"
 
 
+# the six datagrams of a trial, and Trigger (the first request of an adaptation)
+CODEC_TRIAL_MESSAGES = ("feedback", "apply", "applied", "trial_ready", "measure", "readings")
+
+
+def bench_codec(number: int = 2000, repeats: int = 5) -> dict:
+    """Encode and decode time per message, best of ``repeats`` timings of ``number`` calls, in us.
+
+    The messages are those of one trial on the default layout (127 one-bit elements, 5 readings),
+    with the daemons' header values; ``decode_auth_us`` includes the HMAC check (32-byte key).
+    ``trial_*_us`` sum the six datagrams of a trial (each is encoded once and decoded once).
+    """
+    import timeit
+
+    from ris_core.protocol import (
+        Applied, Apply, Feedback, Measure, Readings, Role, TrialReady, Trigger, decode, encode,
+    )
+
+    rng = np.random.default_rng(0)
+    states = rng.integers(0, 2, 127, dtype=np.uint8)
+    readings = tuple(float(x) for x in rng.uniform(-80.0, -50.0, 5))
+    cases = {
+        "feedback": (Feedback(1, 3, True, False), Role.UE),
+        "apply": (Apply(1, states, 1), Role.CONTROLLER),
+        "applied": (Applied(1, states, 1), Role.EMULATOR),
+        "trial_ready": (TrialReady(1, 4, "G1_10"), Role.CONTROLLER),
+        "measure": (Measure(1, 2, len(readings)), Role.UE),
+        "readings": (Readings(1, 2, readings, -61.5), Role.EMULATOR),
+        "trigger": (Trigger(1), Role.UE),
+    }
+    key = bytes(range(32))
+    header = {"boot_id": 1734100000000000, "seq": 42, "txn_id": 0x1A2B3C4D}
+
+    def best_us(fn: Callable[[], object]) -> float:
+        return round(min(timeit.Timer(fn).repeat(repeat=max(1, repeats), number=number)) / number * 1e6, 3)
+
+    out: dict[str, dict] = {}
+    for name, (msg, role) in cases.items():
+        plain = encode(msg, role=role, **header)
+        tagged = encode(msg, role=role, key=key, **header)
+        if decode(plain).message != msg:  # a codec that does not round-trip has no speed
+            raise RuntimeError(f"codec: {name} does not round-trip")
+        out[name] = {
+            "bytes": len(plain),
+            "encode_us": best_us(lambda: encode(msg, role=role, **header)),
+            "decode_us": best_us(lambda: decode(plain)),
+            "encode_auth_us": best_us(lambda: encode(msg, role=role, key=key, **header)),
+            "decode_auth_us": best_us(lambda: decode(tagged, key=key, require_auth=True)),
+        }
+    trial = {f"trial_{k}": round(sum(out[m][k] for m in CODEC_TRIAL_MESSAGES), 2)
+             for k in ("encode_us", "decode_us", "encode_auth_us", "decode_auth_us")}
+    return {"messages": out, **trial, "number": number, "repeats": repeats}
+
+
 def bench_optimum(sizes: Sequence[int], repeats: int, scan_repeats: int) -> dict:
     """Time of the exact optimum at one position for each M, and for the default scan."""
     import copy
@@ -616,6 +673,8 @@ def run_bench(plan: BenchPlan, workdir: Path | None = None, *, echo: Callable[[s
         if workdir is None:
             workdir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="ris-bench-")))
         result: dict = {"machine": machine_info(), "quick": plan.quick, "targets": TARGETS}
+        echo("bench: codec")
+        result["codec"] = bench_codec(plan.codec_number)
         echo("bench: optimum")
         result["optimum"] = bench_optimum(plan.optimum_sizes, plan.optimum_repeats, plan.optimum_scan_repeats)
         echo("bench: loop (three daemons on 127.0.0.1)")
@@ -686,6 +745,15 @@ def format_table(r: dict) -> str:
     if "all_algorithms_s" in s:
         row("simulator", f"simulate all ({', '.join(s['all_algorithms_list'])})", f"{s['all_algorithms_s']:.2f} s")
     row("simulator", "in-process loop trials/s", f"{s['in_process_trials_per_s']:.0f}")
+    if "codec" in r:  # absent from results written before the codec section existed
+        c = r["codec"]
+        for name, e in c["messages"].items():
+            row("codec", f"{name} ({e['bytes']} B) encode / decode, with auth",
+                f"{e['encode_us']:.1f} / {e['decode_us']:.1f} us, {e['encode_auth_us']:.1f} / "
+                f"{e['decode_auth_us']:.1f} us")
+        row("codec", "six datagrams of a trial: encode / decode, with auth",
+            f"{c['trial_encode_us']:.1f} / {c['trial_decode_us']:.1f} us, {c['trial_encode_auth_us']:.1f} / "
+            f"{c['trial_decode_auth_us']:.1f} us")
     o = r["optimum"]
     for e in o["single"]:
         ok = None if e["m"] != 16384 else e["time_ms"] <= t["optimum_16384_ms_max"]
