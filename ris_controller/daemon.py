@@ -5,8 +5,8 @@ next instruction (``TrialReady`` once the candidate shows on the RIS, or ``Finis
 configuration does). Retransmitted requests are answered from the endpoint's reply cache, so a bit
 is never applied twice; the controller never receives a power value or a position.
 
-A UE that goes silent mid-adaptation (no feedback for ``controller.ue_timeout_s``) ends the
-adaptation: the kept configuration is restored on the RIS and the controller waits for the next
+A UE that goes silent mid-adaptation (nothing heard from it for ``controller.ue_timeout_s`` after
+a trial was announced) ends the adaptation: the kept configuration is restored on the RIS and the controller waits for the next
 trigger. A restarted UE (a larger boot id) ends its predecessor's adaptation the same way. With
 ``controller.state_file`` the kept configuration survives a restart (written atomically after every
 adaptation and at exit); a restarted RIS endpoint (a larger boot id) gets the configuration it
@@ -51,6 +51,7 @@ class Controller:
         self.lock = asyncio.Lock()
         self.counters = {"device_errors": 0, "ue_timeouts": 0, "rejected": 0, "repushed": 0}
         self._watchdog: asyncio.TimerHandle | None = None
+        self._watch_token = 0
         self.shown = None  # what the RIS confirmed last
 
     # --- the RIS -----------------------------------------------------------------------------------
@@ -112,19 +113,33 @@ class Controller:
                 self.counters["device_errors"] += 1
                 log.error("device_error", error=str(exc))
 
+    def heard(self, dg) -> None:
+        """Any datagram from the UE (also a retransmission answered from the reply cache, when
+        our reply was lost) shows it is alive: the watchdog restarts."""
+        if dg.sender_role == Role.UE and self._watchdog is not None:
+            self._arm_watchdog()
+
     def _arm_watchdog(self) -> None:
         self._disarm_watchdog()
         loop = asyncio.get_running_loop()
-        self._watchdog = loop.call_later(self.ue_timeout_s, lambda: asyncio.ensure_future(self._ue_silent()))
+        token = self._watch_token
+        self._watchdog = loop.call_later(self.ue_timeout_s, lambda: asyncio.ensure_future(self._ue_silent(token)))
 
     def _disarm_watchdog(self) -> None:
+        # A new token makes a watchdog that already fired (and waits for the lock) harmless.
+        self._watch_token += 1
         if self._watchdog is not None:
             self._watchdog.cancel()
             self._watchdog = None
 
-    async def _ue_silent(self) -> None:
+    async def _ue_silent(self, token: int) -> None:
+        if token == self._watch_token:
+            self._watchdog = None  # fired: nothing to re-arm for a UE heard from from now on
         async with self.lock:
-            if self.core.phase is not ctl.Phase.ADAPTING:
+            # The timer may fire while the UE's feedback is being served (the RIS is slow to
+            # answer): that is the controller's delay, not the UE's silence. Serving it re-armed
+            # or disarmed the watchdog, which changed the token.
+            if token != self._watch_token or self.core.phase is not ctl.Phase.ADAPTING:
                 return
             self.counters["ue_timeouts"] += 1
             log.warning("ue_silent_adaptation_aborted", adaptation=str(self.core.adaptation),
@@ -218,6 +233,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
                      "network": net},
         )
         controller = holder["controller"] = Controller(cfg, driver, core)
+        ep.on_peer_datagram = controller.heard
 
         async def handler(dg, addr):
             reply = await controller.handle(dg, addr)

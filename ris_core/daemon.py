@@ -74,7 +74,8 @@ class Network:
             try:
                 key = load_key(path, net["key_env"])
             except ConfigError as exc:
-                raise ConfigError(f"{source_of(cfg)}: network.key_file: {exc}") from None
+                which = "network.key_file" if path else "network.key_env"
+                raise ConfigError(f"{source_of(cfg)}: {which}: {exc}") from None
         return cls(me, (net[me]["host"], net[me]["port"]), peers, net["rto_s"], net["max_tries"],
                    net["peer_timeout_s"], key, net["require_auth"])
 

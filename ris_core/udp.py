@@ -134,6 +134,9 @@ class UdpEndpoint:
         self.role = Role(role)
         self.boot_id = boot_id
         self.on_peer_restart = on_peer_restart
+        # Called with every datagram that passed the checks (auth, replay), before it is served or
+        # matched, including retransmissions answered from the reply cache: "this peer is alive".
+        self.on_peer_datagram: Callable[[Datagram], Any] | None = None
         self.peer_boot_ids: dict[Role, int] = {}
         self.counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
         self._key = key
@@ -231,6 +234,7 @@ class UdpEndpoint:
         max_rto_s: float = 1.0,
         timeout_s: float | None = None,
         peer_role: Role | None = None,
+        txn_id: int | None = None,
     ) -> Datagram:
         """Send request ``message`` to ``addr`` and return the reply datagram.
 
@@ -238,6 +242,10 @@ class UdpEndpoint:
         ``peer_role`` replies from other roles are ignored. Raises :class:`PeerTimeout` when the
         tries are exhausted or ``timeout_s`` has passed, :class:`ProtocolError` if the message
         cannot be encoded (too large), :class:`EndpointClosed` if the endpoint closes meanwhile.
+
+        ``txn_id`` continues an earlier transaction of the same request (one that raised
+        :class:`PeerTimeout`): the peer's reply cache then answers it instead of executing the
+        request again. Prefer :meth:`request_persistent`, which does this for you.
         """
         if self._closed:
             raise EndpointClosed("endpoint is closed")
@@ -245,7 +253,10 @@ class UdpEndpoint:
             raise ValueError(f"{type(message).__name__} is not a request message")
         # Fail fast on an unencodable message, before any state exists (seq is not consumed).
         encode(message, role=self.role, boot_id=self.boot_id, seq=0, txn_id=0, key=self._key)
-        txn_id = self._table.allocate_id()
+        if txn_id is None:
+            txn_id = self._table.allocate_id()
+        elif txn_id in self._table:
+            raise ValueError(f"txn_id {txn_id} is still pending")
         fut: asyncio.Future[Datagram] = self._loop.create_future()
         tx = ClientTransaction(
             txn_id,
@@ -268,6 +279,56 @@ class UdpEndpoint:
             if self._table.get(txn_id) is tx:  # the caller was cancelled
                 self._table.cancel(txn_id)
                 self._arm_timer()
+
+    async def request_persistent(
+        self,
+        addr: Addr,
+        message: Message,
+        *,
+        timeout_s: float,
+        rto_s: float = 0.05,
+        max_tries: int = 8,
+        backoff: float = 2.0,
+        max_rto_s: float = 1.0,
+        peer_role: Role | None = None,
+        on_silent: Callable[[float], Any] | None = None,
+    ) -> Datagram:
+        """:meth:`request` that keeps trying a silent peer for ``timeout_s`` as one transaction.
+
+        After the first backoff ladder (``max_tries`` tries from ``rto_s``) is exhausted,
+        ``on_silent(waited_s)`` is called (e.g. to log a warning) and the request goes on being
+        retransmitted every ``max_rto_s`` under the *same* txn_id, so a peer that executed it
+        but whose reply was lost answers from its reply cache and never executes it twice (a
+        Feedback bit is credited once; a Trigger does not start a second adaptation). Raises
+        :class:`PeerTimeout` once ``timeout_s`` has passed without a reply.
+        """
+        loop = self._loop
+        started = loop.time()
+        deadline = started + timeout_s
+        txn_id = self._table.allocate_id()
+        first = True
+        while True:
+            remaining = deadline - loop.time()
+            if remaining <= 0:
+                raise PeerTimeout(addr, message.MSG_TYPE, f"no reply for {timeout_s:g} s")
+            try:
+                return await self.request(
+                    addr,
+                    message,
+                    rto_s=rto_s if first else max_rto_s,
+                    max_tries=max_tries,
+                    backoff=backoff,
+                    max_rto_s=max_rto_s,
+                    timeout_s=remaining,
+                    peer_role=peer_role,
+                    txn_id=txn_id,
+                )
+            except PeerTimeout:
+                if loop.time() >= deadline:
+                    raise PeerTimeout(addr, message.MSG_TYPE, f"no reply for {timeout_s:g} s") from None
+                first = False
+                if on_silent is not None:
+                    on_silent(loop.time() - started)
 
     async def ping(self, addr: Addr, **kwargs: Any) -> Datagram:
         """Send :class:`Hello`; the reply header carries the peer's role and boot_id."""
@@ -392,6 +453,11 @@ class UdpEndpoint:
                 self._log.debug("drop_replayed", source=addr, verdict=verdict.value)
                 return
         self._track_boot(dg)
+        if self.on_peer_datagram is not None:
+            try:
+                self.on_peer_datagram(dg)
+            except Exception:
+                self._log.exception("on_peer_datagram_failed", peer=dg.sender_role.name)
         if dg.is_request:
             self._on_request(dg, addr)
         else:

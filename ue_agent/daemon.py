@@ -271,7 +271,8 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         done, _ = await asyncio.wait({runner, stopper}, return_when=asyncio.FIRST_COMPLETED)
         if runner in done:
             runner.result()
-            log.info("scan_complete", positions=agent.counters["positions"], out=str(out))
+            log.info("scan_complete", positions=agent.counters["positions"], out=str(out),
+                     counters={k: v for k, v in ep.counters.items() if v})
             return 0
         runner.cancel()
         await asyncio.gather(runner, return_exceptions=True)
