@@ -106,6 +106,28 @@ def check_shared_config(cfg: Mapping) -> None:
             raise ConfigError(f"{source_of(cfg)}: drivers.{kind}.type: cannot load {type_name}: {text}") from None
 
 
+@contextlib.contextmanager
+def stop_on_signals(stop: asyncio.Event):
+    """Set ``stop`` on SIGINT/SIGTERM while the block runs, then restore the default handling.
+
+    Where the running loop cannot take signal handlers (off the main thread, Windows) nothing is
+    installed and the process keeps the default behaviour.
+    """
+    loop = asyncio.get_running_loop()
+    installed = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, stop.set)
+            installed.append(sig)
+        except (NotImplementedError, RuntimeError):
+            pass
+    try:
+        yield stop
+    finally:
+        for sig in installed:
+            loop.remove_signal_handler(sig)
+
+
 def run_daemon(
     name: str,
     parser: argparse.ArgumentParser,
@@ -126,12 +148,8 @@ def run_daemon(
         return 2
 
     async def runner() -> int:
-        stop = asyncio.Event()
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            with contextlib.suppress(NotImplementedError):
-                loop.add_signal_handler(sig, stop.set)
-        return await main(args, cfg, stop)
+        with stop_on_signals(asyncio.Event()) as stop:
+            return await main(args, cfg, stop)
 
     try:
         return asyncio.run(runner())

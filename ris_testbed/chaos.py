@@ -26,13 +26,13 @@ import ipaddress
 import itertools
 import math
 import random
-import signal
 import socket
 import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
+from ris_core.daemon import stop_on_signals
 from ris_core.errors import ConfigError
 
 __all__ = [
@@ -729,16 +729,7 @@ async def _serve(args: argparse.Namespace) -> dict[str, LinkCounters]:
         a_to_b=_spec_from_args(args, "ab").policy(derive_seed(args.seed, "a_to_b")),
         b_to_a=_spec_from_args(args, "ba").policy(derive_seed(args.seed, "b_to_a")),
     )
-    loop = asyncio.get_running_loop()
-    stop = asyncio.Event()
-    installed = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        try:
-            loop.add_signal_handler(sig, stop.set)
-            installed.append(sig)
-        except (NotImplementedError, RuntimeError):  # not the main thread, or Windows
-            pass
-    try:
+    with stop_on_signals(asyncio.Event()) as stop:
         async with relay:
             print(f"chaos a={format_hostport(a_addr)} b={format_hostport(b_addr)} seed={args.seed}")
             print(f"listen_a={format_hostport(relay.listen_a_addr)}")
@@ -748,9 +739,6 @@ async def _serve(args: argparse.Namespace) -> dict[str, LinkCounters]:
             except TimeoutError:
                 pass
             return relay.counters
-    finally:
-        for sig in installed:
-            loop.remove_signal_handler(sig)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import signal
 import sys
 from typing import Any
 
 import yaml
 
+from ris_core.daemon import stop_on_signals
 from ris_core.errors import ConfigError
 from ris_testbed.fakes import MODES, FakeGrbl, FakeLab, FakeOpenRis, FakeOpenSourceRis, FakeScpiInstrument
 
@@ -88,40 +88,30 @@ def _build(args: argparse.Namespace) -> tuple[list, FakeLab | None, dict | None]
 
 async def _serve(args: argparse.Namespace) -> None:
     devices, lab, cfg = _build(args)
-    loop = asyncio.get_running_loop()
-    stop = asyncio.Event()
-    installed = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        try:
-            loop.add_signal_handler(sig, stop.set)
-            installed.append(sig)
-        except (NotImplementedError, RuntimeError):  # not the main thread, or Windows
-            pass
     started = []
-    try:
-        if lab is not None:
-            await lab.start()
-            started = [lab]
-        else:
-            for d in devices:
-                await d.start()
-                started.append(d)
-        for d in devices:
-            d.mode = args.mode
-            print(f"{d.kind}: {d.describe()}")
-        if lab is not None:
-            print("# drivers section for these fakes:")
-            print(yaml.safe_dump({"drivers": lab.drivers_config(cfg.get("drivers"))}, sort_keys=False), end="")
-        print("ready", flush=True)
+    with stop_on_signals(asyncio.Event()) as stop:
         try:
-            await asyncio.wait_for(stop.wait(), timeout=args.duration_s)
-        except (TimeoutError, asyncio.TimeoutError):
-            pass
-    finally:
-        for d in reversed(started):
-            await d.stop()
-        for sig in installed:
-            loop.remove_signal_handler(sig)
+            if lab is not None:
+                await lab.start()
+                started = [lab]
+            else:
+                for d in devices:
+                    await d.start()
+                    started.append(d)
+            for d in devices:
+                d.mode = args.mode
+                print(f"{d.kind}: {d.describe()}")
+            if lab is not None:
+                print("# drivers section for these fakes:")
+                print(yaml.safe_dump({"drivers": lab.drivers_config(cfg.get("drivers"))}, sort_keys=False), end="")
+            print("ready", flush=True)
+            try:
+                await asyncio.wait_for(stop.wait(), timeout=args.duration_s)
+            except (TimeoutError, asyncio.TimeoutError):
+                pass
+        finally:
+            for d in reversed(started):
+                await d.stop()
 
 
 def run(args: argparse.Namespace) -> int:
