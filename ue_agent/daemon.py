@@ -26,7 +26,7 @@ from pathlib import Path
 from ris_core.config import dump_config, source_of
 from ris_core.daemon import Network, common_arguments, run_daemon
 from ris_core.drivers import create_driver
-from ris_core.errors import ConfigError, DeviceError
+from ris_core.errors import DeviceError
 from ris_core.log import get_logger
 from ris_core.protocol import Feedback, Finished, Nack, Role, StatusReply, StatusRequest, TrialReady, Trigger
 from ris_core.results import RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, write_atomic
