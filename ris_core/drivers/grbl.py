@@ -169,7 +169,12 @@ class GrblPositioner(ReconnectingDriver):
             remaining = deadline - loop.time()
             if remaining <= 0:
                 raise self._error(f"no status report within {timeout_s:g} s", DeviceTimeout)
-            line = await self._read_text(remaining, "'?'")
+            try:
+                line = await self._read_text(remaining, "'?'")
+            except DeviceTimeout as exc:
+                if not getattr(exc, "detail", "").startswith("no answer"):
+                    raise
+                raise self._error(f"no status report within {timeout_s:g} s", DeviceTimeout) from None
             if line.startswith("<"):
                 try:
                     status = parse_status(line)
@@ -194,7 +199,13 @@ class GrblPositioner(ReconnectingDriver):
             remaining = deadline - loop.time()
             if remaining <= 0:
                 raise self._error(f"no answer to {text!r} within {self.timeout_s:g} s", DeviceTimeout)
-            line = await self._read_text(remaining, repr(text))
+            try:
+                line = await self._read_text(remaining, repr(text))
+            except DeviceTimeout as exc:
+                if not getattr(exc, "detail", "").startswith("no answer"):
+                    raise
+                # the read waited for what was left of the timeout: name the whole timeout
+                raise self._error(f"no answer to {text!r} within {self.timeout_s:g} s", DeviceTimeout) from None
             if line == "ok":
                 return
             if line.startswith("error:"):
