@@ -98,6 +98,103 @@ def new_boot_id() -> int:
     return max(time.time_ns() // 1000, 1)
 
 
+class _ReplyWaiter:
+    """The future a request waits on, which wakes its task at once when the reply comes.
+
+    An ``asyncio.Future`` runs its callbacks on the next turn of the event loop, so a task that
+    awaits a reply resumes one loop iteration (a ``select`` call and the loop's bookkeeping) after
+    the datagram was read. This one calls them right away when completed outside any task (in the
+    datagram or timer callback, where nothing else is running) and only defers them when
+    completed from a running task (e.g. ``close()``). Every request of a trial is on the critical
+    path, so the UE and the controller each save an iteration per reply.
+
+    It is a Future-compatible object (the ``_asyncio_future_blocking`` protocol), awaited only
+    inside :meth:`UdpEndpoint.request`; it implements what a Task uses of a future.
+    """
+
+    __slots__ = ("_loop", "_state", "_value", "_callbacks", "_asyncio_future_blocking")
+
+    _PENDING, _RESULT, _EXCEPTION, _CANCELLED = range(4)
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+        self._state = self._PENDING
+        self._value: Any = None
+        self._callbacks: list[tuple[Callable[[Any], Any], Any]] = []
+        self._asyncio_future_blocking = False
+
+    def get_loop(self) -> asyncio.AbstractEventLoop:
+        return self._loop
+
+    def done(self) -> bool:
+        return self._state != self._PENDING
+
+    def cancelled(self) -> bool:
+        return self._state == self._CANCELLED
+
+    def result(self) -> Any:
+        state = self._state
+        if state == self._RESULT:
+            return self._value
+        if state == self._EXCEPTION:
+            raise self._value
+        if state == self._CANCELLED:
+            raise asyncio.CancelledError(*(() if self._value is None else (self._value,)))
+        raise asyncio.InvalidStateError("result is not set")
+
+    def exception(self) -> BaseException | None:
+        if self._state == self._EXCEPTION:
+            return self._value
+        self.result()  # raises for pending and cancelled
+        return None
+
+    def add_done_callback(self, fn: Callable[[Any], Any], *, context: Any = None) -> None:
+        if self._state != self._PENDING:
+            self._loop.call_soon(fn, self, context=context)
+        else:
+            self._callbacks.append((fn, context))
+
+    def remove_done_callback(self, fn: Callable[[Any], Any]) -> int:
+        before = len(self._callbacks)
+        self._callbacks = [(f, c) for f, c in self._callbacks if f != fn]
+        return before - len(self._callbacks)
+
+    def set_result(self, value: Any) -> None:
+        self._finish(self._RESULT, value)
+
+    def set_exception(self, exc: BaseException) -> None:
+        self._finish(self._EXCEPTION, exc)
+
+    def cancel(self, msg: Any = None) -> bool:
+        if self._state != self._PENDING:
+            return False
+        self._state, self._value = self._CANCELLED, msg
+        self._run_callbacks(defer=True)  # called by Task.cancel(), possibly from another task
+        return True
+
+    def _finish(self, state: int, value: Any) -> None:
+        if self._state != self._PENDING:
+            raise asyncio.InvalidStateError("already done")
+        self._state, self._value = state, value
+        self._run_callbacks(defer=asyncio.current_task(self._loop) is not None)
+
+    def _run_callbacks(self, *, defer: bool) -> None:
+        callbacks, self._callbacks = self._callbacks, []
+        for fn, context in callbacks:
+            if defer:
+                self._loop.call_soon(fn, self, context=context)
+            elif context is None:
+                fn(self)
+            else:
+                context.run(fn, self)
+
+    def __await__(self):
+        if self._state == self._PENDING:
+            self._asyncio_future_blocking = True
+            yield self
+        return self.result()
+
+
 class _Protocol(asyncio.DatagramProtocol):
     def __init__(self, endpoint: UdpEndpoint, closed: asyncio.Future[None]) -> None:
         self._endpoint = endpoint
@@ -251,17 +348,24 @@ class UdpEndpoint:
             raise EndpointClosed("endpoint is closed")
         if not isinstance(message, Message) or not message.is_request:
             raise ValueError(f"{type(message).__name__} is not a request message")
-        # Fail fast on an unencodable message, before any state exists (seq is not consumed).
-        encode(message, role=self.role, boot_id=self.boot_id, seq=0, txn_id=0, key=self._key)
         if txn_id is None:
             txn_id = self._table.allocate_id()
         elif txn_id in self._table:
             raise ValueError(f"txn_id {txn_id} is still pending")
-        fut: asyncio.Future[Datagram] = self._loop.create_future()
+        # Encoded before any state exists, so an unencodable message fails fast (ProtocolError)
+        # and the first transmission is these bytes; retransmissions get a fresh seq each.
+        first = [self._encode(message, txn_id)]
+
+        def datagram() -> bytes:
+            return first.pop() if first else self._encode(message, txn_id)
+
+        loop = self._loop
+        fut = _ReplyWaiter(loop)
+        now = loop.time()
         tx = ClientTransaction(
             txn_id,
-            lambda: self._encode(message, txn_id),
-            self._loop.time(),
+            datagram,
+            now,
             rto_s,
             max_tries,
             backoff,
@@ -272,13 +376,14 @@ class UdpEndpoint:
             context=(addr, fut),
         )
         self._table.add(tx)
-        self._run_timers(self._loop.time())
+        tx.handle_timeout(now)  # the first transmission is due at creation
+        self._send_raw(datagram(), addr)
+        self._arm_timer()
         try:
             return await fut
         finally:
             if self._table.get(txn_id) is tx:  # the caller was cancelled
                 self._table.cancel(txn_id)
-                self._arm_timer()
 
     async def request_persistent(
         self,
@@ -395,15 +500,23 @@ class UdpEndpoint:
         self._timer_when = None
 
     def _arm_timer(self) -> None:
+        """Make sure the timer fires no later than the earliest pending timeout.
+
+        The timer is moved only when a deadline comes earlier than it: a timer that fires with
+        nothing due (its request was answered) just re-arms for what is pending then. One timer
+        per RTO instead of a call_at and a cancel per request, which at thousands of requests a
+        second was a measurable part of a daemon's time.
+        """
         if self._closed:
             return
         when = self._table.next_timeout()
-        if when == self._timer_when:
+        if when is None:
+            return
+        if self._timer_when is not None and self._timer_when <= when:
             return
         self._cancel_timer()
-        if when is not None:
-            self._timer_when = when
-            self._timer = self._loop.call_at(when, self._on_timer, when)
+        self._timer_when = when
+        self._timer = self._loop.call_at(when, self._on_timer, when)
 
     def _on_timer(self, when: float) -> None:
         self._timer = None
@@ -492,7 +605,6 @@ class UdpEndpoint:
         _, fut = tx.context
         if not fut.done():
             fut.set_result(dg)
-        self._arm_timer()
 
     def _on_request(self, dg: Datagram, addr: Addr) -> None:
         c = self.counters
@@ -513,29 +625,58 @@ class UdpEndpoint:
         if lookup.status is CacheStatus.IN_PROGRESS:
             c["duplicates"] += 1
             return
-        self._spawn(self._serve_one(dg, addr, reply_addr, key))
+        # The handler runs at once, inside this callback, up to its first real suspension: a
+        # handler that never waits (the emulator's) is answered here without a task or another
+        # turn of the event loop; one that waits (the controller's, for the RIS) continues in a
+        # task from where it stopped. Python 3.12's eager tasks do the same.
+        try:
+            if dg.msg_type is MsgType.HELLO:
+                result: Any = HelloReply()
+            else:
+                result = self._handler(dg, addr)
+            if inspect.iscoroutine(result):
+                try:
+                    waiting_on = result.send(None)
+                except StopIteration as stop:
+                    result = stop.value
+                else:
+                    self._spawn(self._serve_rest(result, waiting_on, dg, reply_addr, key))
+                    return
+            elif inspect.isawaitable(result):
+                self._spawn(self._serve_rest(result, _NOT_STEPPED, dg, reply_addr, key))
+                return
+        except Exception as exc:
+            result = self._handler_failed(dg, exc)
+        self._answer(dg, result, reply_addr, key)
 
     def _spawn(self, coro: Awaitable[Any]) -> None:
         task = asyncio.ensure_future(coro)
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
 
-    async def _serve_one(
-        self, dg: Datagram, addr: Addr, reply_addr: Addr, key: tuple[int, int, int]
+    def _handler_failed(self, dg: Datagram, exc: Exception) -> Message:
+        self.counters["handler_errors"] += 1
+        # called from the except block that caught ``exc``: .exception() logs its traceback
+        self._log.exception("handler_failed", msg_type=dg.msg_type.name, peer=dg.role.name)
+        return Nack(NackCode.INTERNAL, f"{type(exc).__name__}: {exc}")
+
+    async def _serve_rest(
+        self, awaitable: Any, waiting_on: Any, dg: Datagram, reply_addr: Addr, key: tuple[int, int, int]
     ) -> None:
-        assert self._handler is not None
+        """The rest of a handler that suspended (``waiting_on``: what its coroutine yielded)."""
         try:
-            if dg.msg_type is MsgType.HELLO:
-                reply: Message | None = HelloReply()
+            if waiting_on is _NOT_STEPPED:
+                reply = await awaitable
             else:
-                reply = await self._handler(dg, addr)
+                reply = await _Resumed(awaitable, waiting_on)
         except asyncio.CancelledError:
             self._cache.abandon(key)
             raise
         except Exception as exc:
-            self.counters["handler_errors"] += 1
-            self._log.exception("handler_failed", msg_type=dg.msg_type.name, peer=dg.role.name)
-            reply = Nack(NackCode.INTERNAL, f"{type(exc).__name__}: {exc}")
+            reply = self._handler_failed(dg, exc)
+        self._answer(dg, reply, reply_addr, key)
+
+    def _answer(self, dg: Datagram, reply: Any, reply_addr: Addr, key: tuple[int, int, int]) -> None:
         if reply is None:
             self._cache.abandon(key)
             return
@@ -555,3 +696,40 @@ class UdpEndpoint:
             data = self._encode(reply, dg.txn_id)
         self._cache.complete(key, reply)
         self._send_raw(data, reply_addr)
+
+
+_NOT_STEPPED = object()
+
+
+class _Resumed:
+    """Awaitable that continues a coroutine already stepped once, which yielded ``waiting_on``.
+
+    A task awaiting this first waits on ``waiting_on`` (the future the coroutine is suspended
+    on), then drives the coroutine on: values and exceptions (a cancellation) go through to it.
+    """
+
+    __slots__ = ("_coro", "_waiting_on")
+
+    def __init__(self, coro: Any, waiting_on: Any) -> None:
+        self._coro = coro
+        self._waiting_on = waiting_on
+
+    def __await__(self):
+        coro, yielded = self._coro, self._waiting_on
+        self._waiting_on = None
+        while True:
+            try:
+                sent = yield yielded
+            except GeneratorExit:
+                coro.close()
+                raise
+            except BaseException as exc:  # noqa: BLE001 - thrown in by the task: pass it on
+                try:
+                    yielded = coro.throw(exc)
+                except StopIteration as stop:
+                    return stop.value
+            else:
+                try:
+                    yielded = coro.send(sent)
+                except StopIteration as stop:
+                    return stop.value
