@@ -61,52 +61,84 @@ class Emulator:
         # One request at a time touches the channel: a measurement never sees half a switch.
         self._lock = asyncio.Lock()
 
-    async def handle(self, dg, addr):
+    def handle(self, dg, addr):
+        """The reply to one request, or a coroutine that produces it.
+
+        With zero latencies and nothing else in progress a request is served synchronously (the
+        endpoint then answers it without a task); an emulated switching, measurement or travel
+        time, or a request arriving while such a wait holds the channel, goes through the lock.
+        """
         msg = dg.message
-        wanted = _SERVED_FOR.get(type(msg))
+        kind = type(msg)
+        wanted = _SERVED_FOR.get(kind)
         if wanted is not None and dg.sender_role != wanted:
             # Only the controller drives the RIS and only the UE moves and measures: a request from
             # another role is a mistake or a forgery, and must not touch the channel.
             self.counters["rejected"] += 1
-            return Nack(NackCode.BAD_REQUEST, f"{type(msg).__name__} is served for the {wanted.name} only")
-        if isinstance(msg, Apply):
-            if msg.n_elements != self.model.m or np.any(msg.states >= self.num_states):
-                self.counters["rejected"] += 1
-                return Nack(NackCode.BAD_REQUEST, f"RIS has {self.model.m} elements with {self.num_states} states")
-            async with self._lock:
-                if self.switching_time_s:
-                    await asyncio.sleep(self.switching_time_s)
-                self.channel.apply(msg.states)
-                self.config_id = msg.config_id
-                self.configured = True
-                self.counters["applied"] += 1
-            return Applied(msg.config_id, self.channel.states, msg.bits_per_element)
-        if isinstance(msg, Measure):
+            return Nack(NackCode.BAD_REQUEST, f"{kind.__name__} is served for the {wanted.name} only")
+        if kind is Apply:
+            if msg.n_elements != self.model.m:
+                return self._bad_states()
+            if self.switching_time_s or self._lock.locked():
+                return self._locked(self.switching_time_s, self._apply, msg)
+            return self._apply(msg)
+        if kind is Measure:
             if self.channel.position_m is None:
                 self.counters["rejected"] += 1
                 return Nack(NackCode.BAD_REQUEST, "no position yet: send Move first")
             if not self.configured:
                 self.counters["busy"] += 1
                 return Nack(NackCode.BUSY, "RIS not configured since the emulator started; waiting for the controller")
-            async with self._lock:
-                if self.measurement_time_s:
-                    await asyncio.sleep(self.measurement_time_s * msg.n_readings)
-                readings = self.sounder.readings_dbm(
-                    self.channel.signal_mw, msg.position_index, msg.measurement_index, msg.n_readings
-                )
-                self.counters["measurements"] += 1
-                return Readings(msg.position_index, msg.measurement_index, tuple(readings), self.channel.power_dbm)
-        if isinstance(msg, Move):
+            if self.measurement_time_s or self._lock.locked():
+                return self._locked(self.measurement_time_s * msg.n_readings, self._measure, msg)
+            return self._measure(msg)
+        if kind is Move:
             target = np.asarray(msg.position_m, dtype=float)
-            async with self._lock:
-                if self.speed_m_s and self.channel.position_m is not None:
-                    await asyncio.sleep(float(np.linalg.norm(target - self.channel.position_m)) / self.speed_m_s)
-                self.channel.move(target)
-                self.counters["moves"] += 1
-            return Arrived(msg.position_index, tuple(target.tolist()))
-        if isinstance(msg, StatusRequest):
+            travel_s = 0.0
+            if self.speed_m_s and self.channel.position_m is not None:
+                travel_s = float(np.linalg.norm(target - self.channel.position_m)) / self.speed_m_s
+            if travel_s or self._lock.locked():
+                return self._locked(travel_s, self._move, msg)
+            return self._move(msg)
+        if kind is StatusRequest:
             return StatusReply(self.status())
-        return Nack(NackCode.UNSUPPORTED, f"{type(msg).__name__} is not served here")
+        return Nack(NackCode.UNSUPPORTED, f"{kind.__name__} is not served here")
+
+    async def _locked(self, wait_s: float, serve, msg):
+        # One request at a time touches the channel: a measurement never sees half a switch.
+        async with self._lock:
+            if wait_s:
+                await asyncio.sleep(wait_s)
+            return serve(msg)
+
+    def _bad_states(self):
+        self.counters["rejected"] += 1
+        return Nack(NackCode.BAD_REQUEST, f"RIS has {self.model.m} elements with {self.num_states} states")
+
+    def _apply(self, msg: Apply):
+        try:
+            self.channel.apply(msg.states)
+        except IndexError:  # a state outside the alphabet (the wire allows 2**bits)
+            return self._bad_states()
+        self.config_id = msg.config_id
+        self.configured = True
+        self.counters["applied"] += 1
+        # msg.states is what the RIS now shows (and already a read-only array: no copy)
+        return Applied(msg.config_id, msg.states, msg.bits_per_element)
+
+    def _measure(self, msg: Measure):
+        channel = self.channel
+        readings = self.sounder.readings_dbm_tuple(
+            channel.signal_mw, msg.position_index, msg.measurement_index, msg.n_readings
+        )
+        self.counters["measurements"] += 1
+        return Readings(msg.position_index, msg.measurement_index, readings, channel.power_dbm)
+
+    def _move(self, msg: Move):
+        target = np.asarray(msg.position_m, dtype=float)
+        self.channel.move(target)
+        self.counters["moves"] += 1
+        return Arrived(msg.position_index, tuple(target.tolist()))
 
     def status(self) -> dict:
         packed = np.packbits(self.channel.states.astype(bool)) if self.num_states == 2 else self.channel.states
@@ -126,11 +158,10 @@ async def serve(args, cfg, stop: asyncio.Event, *, ready=None) -> int:
     emulator = Emulator(cfg)
     ep = await UdpEndpoint.create(*net.bind, Role.EMULATOR, key=net.key, require_auth=net.require_auth)
 
-    async def handler(dg, addr):
-        reply = await emulator.handle(dg, addr)
-        if isinstance(reply, StatusReply):
-            reply = StatusReply(reply.json | {"counters": dict(ep.counters)})
-        return reply
+    def handler(dg, addr):
+        if type(dg.message) is StatusRequest:
+            return StatusReply(emulator.status() | {"counters": dict(ep.counters)})
+        return emulator.handle(dg, addr)
 
     ep.serve(handler, net.reply_address)
     announcer = asyncio.ensure_future(announce(ep, net, emulator))
