@@ -51,6 +51,7 @@ class Controller:
         self.lock = asyncio.Lock()
         self.counters = {"device_errors": 0, "ue_timeouts": 0, "rejected": 0, "repushed": 0}
         self._watchdog: asyncio.TimerHandle | None = None
+        self._watch_deadline: float | None = None  # None: disarmed
         self._watch_token = 0
         self.shown = None  # what the RIS confirmed last
 
@@ -116,25 +117,39 @@ class Controller:
     def heard(self, dg) -> None:
         """Any datagram from the UE (also a retransmission answered from the reply cache, when
         our reply was lost) shows it is alive: the watchdog restarts."""
-        if dg.sender_role == Role.UE and self._watchdog is not None:
+        if self._watch_deadline is not None and dg.sender_role == Role.UE:
             self._arm_watchdog()
 
     def _arm_watchdog(self) -> None:
-        self._disarm_watchdog()
+        # Restarting the watchdog only moves its deadline (every trial does, twice); the one
+        # timer is re-armed for the rest when it fires early. A call_later and a cancel per
+        # datagram were a measurable part of the controller's time per trial.
         loop = asyncio.get_running_loop()
-        token = self._watch_token
-        self._watchdog = loop.call_later(self.ue_timeout_s, lambda: asyncio.ensure_future(self._ue_silent(token)))
+        self._watch_token += 1
+        self._watch_deadline = loop.time() + self.ue_timeout_s
+        if self._watchdog is None:
+            self._watchdog = loop.call_at(self._watch_deadline, self._on_watchdog_timer)
 
     def _disarm_watchdog(self) -> None:
         # A new token makes a watchdog that already fired (and waits for the lock) harmless.
         self._watch_token += 1
+        self._watch_deadline = None
         if self._watchdog is not None:
             self._watchdog.cancel()
             self._watchdog = None
 
+    def _on_watchdog_timer(self) -> None:
+        self._watchdog = None
+        if self._watch_deadline is None:
+            return
+        loop = asyncio.get_running_loop()
+        if loop.time() < self._watch_deadline:
+            self._watchdog = loop.call_at(self._watch_deadline, self._on_watchdog_timer)
+            return
+        self._watch_deadline = None
+        asyncio.ensure_future(self._ue_silent(self._watch_token))
+
     async def _ue_silent(self, token: int) -> None:
-        if token == self._watch_token:
-            self._watchdog = None  # fired: nothing to re-arm for a UE heard from from now on
         async with self.lock:
             # The timer may fire while the UE's feedback is being served (the RIS is slow to
             # answer): that is the controller's delay, not the UE's silence. Serving it re-armed
