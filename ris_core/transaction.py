@@ -278,6 +278,10 @@ class CacheLookup:
 
 
 _IN_PROGRESS = object()
+_ABSENT = object()
+# lookups are immutable: the two without a reply are shared (one per served request otherwise)
+_LOOKUP_NEW = CacheLookup(CacheStatus.NEW)
+_LOOKUP_IN_PROGRESS = CacheLookup(CacheStatus.IN_PROGRESS)
 
 
 class ReplyCache:
@@ -305,13 +309,13 @@ class ReplyCache:
         return key in self._entries
 
     def begin(self, key: Hashable) -> CacheLookup:
-        value = self._entries.get(key, None)
-        if key in self._entries:
-            if value is _IN_PROGRESS:
-                return CacheLookup(CacheStatus.IN_PROGRESS)
-            return CacheLookup(CacheStatus.DONE, value)
-        self._insert(key, _IN_PROGRESS)
-        return CacheLookup(CacheStatus.NEW)
+        value = self._entries.get(key, _ABSENT)
+        if value is _ABSENT:
+            self._insert(key, _IN_PROGRESS)
+            return _LOOKUP_NEW
+        if value is _IN_PROGRESS:
+            return _LOOKUP_IN_PROGRESS
+        return CacheLookup(CacheStatus.DONE, value)
 
     def complete(self, key: Hashable, reply: Any) -> None:
         """Store the reply of a request (also if its entry was evicted meanwhile)."""
@@ -338,6 +342,8 @@ class ReplyCache:
 
     def _insert(self, key: Hashable, value: Any) -> None:
         self._entries[key] = value
+        if len(self._entries) <= self.max_entries:
+            return
         while len(self._entries) > self.max_entries:
             self._entries.popitem(last=False)
             self.evictions += 1

@@ -243,7 +243,7 @@ class UdpEndpoint:
         self._cache = ReplyCache(reply_cache_size)
         self._replay = ReplayWindow(replay_window)
         self._handler: Handler | None = None
-        self._reply_address: ReplyAddress | None = None
+        self._reply_address: dict[Role, Addr] | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
         self._timer: asyncio.TimerHandle | None = None
         self._timer_when: float | None = None
@@ -308,16 +308,17 @@ class UdpEndpoint:
         """Serve requests with ``async handler(datagram, source_addr) -> reply | None``.
 
         ``reply_address(role)`` gives the configured address of a requester role (a mapping
-        works too); requests from a role without one are dropped unserved. A handler returning
+        works too; a function is asked once per role, here); requests from a role without one
+        are dropped unserved. A handler returning
         None sends nothing and lets a retransmission be served afresh; one that raises is
         answered with ``Nack(INTERNAL)``. :class:`Hello` is answered by the endpoint itself.
         Handlers of different requests may run concurrently; serialise inside if needed.
         """
         if isinstance(reply_address, Mapping):
             table = dict(reply_address)
-            self._reply_address = lambda role: table.get(role)
         else:
-            self._reply_address = reply_address
+            table = {role: reply_address(role) for role in Role}
+        self._reply_address = {role: addr for role, addr in table.items() if addr is not None}
         self._handler = handler
 
     async def request(
@@ -378,7 +379,9 @@ class UdpEndpoint:
         self._table.add(tx)
         tx.handle_timeout(now)  # the first transmission is due at creation
         self._send_raw(datagram(), addr)
-        self._arm_timer()
+        when = tx.next_timeout()  # only this transaction is new: the timer need not come later
+        if when is not None and (self._timer_when is None or when < self._timer_when):
+            self._arm_timer()
         try:
             return await fut
         finally:
@@ -555,23 +558,25 @@ class UdpEndpoint:
             c["malformed"] += 1
             self._log.debug("drop_malformed", source=addr, reason=str(exc))
             return
-        if dg.sender_role == self.role and dg.boot_id == self.boot_id:
+        role = dg.sender_role
+        if role is self.role and dg.boot_id == self.boot_id:
             # One of our own datagrams reflected back at us.
             c["replayed"] += 1
             return
         if dg.authenticated:
-            verdict = self._replay.accept(dg.sender_role, dg.boot_id, dg.seq)
+            verdict = self._replay.accept(role, dg.boot_id, dg.seq)
             if not verdict.accepted:
                 c["replayed"] += 1
                 self._log.debug("drop_replayed", source=addr, verdict=verdict.value)
                 return
-        self._track_boot(dg)
+        if self.peer_boot_ids.get(role) != dg.boot_id:
+            self._track_boot(dg)
         if self.on_peer_datagram is not None:
             try:
                 self.on_peer_datagram(dg)
             except Exception:
-                self._log.exception("on_peer_datagram_failed", peer=dg.sender_role.name)
-        if dg.is_request:
+                self._log.exception("on_peer_datagram_failed", peer=role.name)
+        if dg.msg_type in _REQUEST_TYPES:
             self._on_request(dg, addr)
         else:
             self._on_reply(dg)
@@ -598,20 +603,20 @@ class UdpEndpoint:
 
     def _on_reply(self, dg: Datagram) -> None:
         tx = self._table.handle_reply(dg)
-        self.counters["late_replies"] = self._table.counters["late_replies"]
-        self.counters["unmatched_replies"] = self._table.counters["unmatched_replies"]
         if tx is None:
+            self.counters["late_replies"] = self._table.counters["late_replies"]
+            self.counters["unmatched_replies"] = self._table.counters["unmatched_replies"]
             return
         _, fut = tx.context
         if not fut.done():
-            fut.set_result(dg)
+            fut.set_result(dg)  # runs the requester on (see _ReplyWaiter): keep this last
 
     def _on_request(self, dg: Datagram, addr: Addr) -> None:
         c = self.counters
         if self._reply_address is None or self._handler is None:
             c["unhandled"] += 1
             return
-        reply_addr = self._reply_address(dg.sender_role)
+        reply_addr = self._reply_address.get(dg.sender_role)
         if reply_addr is None:
             c["dropped_unknown_peer"] += 1
             self._log.debug("drop_unknown_peer", peer=dg.sender_role.name, source=addr)
@@ -634,7 +639,9 @@ class UdpEndpoint:
                 result: Any = HelloReply()
             else:
                 result = self._handler(dg, addr)
-            if inspect.iscoroutine(result):
+            if result is None or isinstance(result, Message):
+                pass  # answered synchronously (the common case first: isawaitable is slow)
+            elif inspect.iscoroutine(result):
                 try:
                     waiting_on = result.send(None)
                 except StopIteration as stop:
@@ -680,8 +687,7 @@ class UdpEndpoint:
         if reply is None:
             self._cache.abandon(key)
             return
-        allowed = REPLY_TYPES.get(dg.msg_type, frozenset())
-        if not isinstance(reply, Message) or reply.MSG_TYPE not in allowed:
+        if not isinstance(reply, Message) or reply.MSG_TYPE not in REPLY_TYPES.get(dg.msg_type, ()):
             self.counters["handler_errors"] += 1
             self._log.error(
                 "handler_bad_reply", msg_type=dg.msg_type.name, reply=type(reply).__name__
@@ -694,11 +700,12 @@ class UdpEndpoint:
             self._log.error("reply_unencodable", msg_type=dg.msg_type.name, error=str(exc))
             reply = Nack(NackCode.INTERNAL, "reply could not be encoded")
             data = self._encode(reply, dg.txn_id)
+        self._send_raw(data, reply_addr)  # first: the peer is waiting for it
         self._cache.complete(key, reply)
-        self._send_raw(data, reply_addr)
 
 
 _NOT_STEPPED = object()
+_REQUEST_TYPES = frozenset(t for t in MsgType if t.is_request)
 
 
 class _Resumed:
