@@ -38,11 +38,16 @@ def _config(tmp_path, **kw):
 
 @contextlib.contextmanager
 def pause_mid_adaptation(d, path, timeout_s: float = 20.0):
-    """SIGSTOP the ue-agent at a moment the controller is adapting (SIGCONT at the end)."""
+    """SIGSTOP the ue-agent at a moment the controller is adapting (SIGCONT at the end).
+
+    Past its first trial: the controller has had a Feedback, so whatever the UE sends it next in
+    this adaptation is a Feedback (paused at trial 1, the UE may not have had the trigger's reply
+    yet, and its retransmitted Trigger would rightly start a fresh adaptation)."""
     deadline = time.monotonic() + timeout_s
     while True:
         with pause(d, "ue_agent"):
-            if status(path, ("controller",))["controller"]["state"] == "adapting":
+            ctl = status(path, ("controller",))["controller"]
+            if ctl["state"] == "adapting" and ctl["trial"] >= 2:
                 yield
                 return
         assert time.monotonic() < deadline, "the controller never seemed to adapt"
