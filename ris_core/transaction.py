@@ -24,6 +24,7 @@ from typing import Any
 from ris_core.protocol import REPLY_TYPES, Datagram, MsgType, Role
 
 __all__ = [
+    "check_transaction_arguments",
     "TxnState",
     "ClientTransaction",
     "TimeoutActions",
@@ -68,16 +69,7 @@ class ClientTransaction:
         request_type: MsgType | None = None,
         context: Any = None,
     ) -> None:
-        if not 0 <= txn_id <= _U32:
-            raise ValueError(f"txn_id={txn_id} is not a u32")
-        if rto_s <= 0 or max_rto_s <= 0:
-            raise ValueError("rto_s and max_rto_s must be > 0")
-        if max_tries < 1:
-            raise ValueError("max_tries must be >= 1")
-        if backoff < 1.0:
-            raise ValueError("backoff must be >= 1")
-        if timeout_s is not None and timeout_s <= 0:
-            raise ValueError("timeout_s must be > 0")
+        check_transaction_arguments(txn_id, rto_s, max_tries, backoff, max_rto_s, timeout_s)
         self.txn_id = txn_id
         self.datagram_factory = datagram_factory
         self.started_at = now
@@ -95,6 +87,8 @@ class ClientTransaction:
         self.failure: str | None = None
         self._rto = min(rto_s, max_rto_s)
         self._next: float | None = now  # first transmission is due immediately
+        # the reply types that can answer, looked up once (None: any)
+        self._allowed = None if request_type is None else REPLY_TYPES.get(request_type)
 
     @property
     def done(self) -> bool:
@@ -106,11 +100,11 @@ class ClientTransaction:
 
     def next_timeout(self) -> float | None:
         """When :meth:`handle_timeout` must next be called (None once done)."""
-        if self.done or self._next is None:
+        nxt = self._next  # None once done
+        if nxt is None or self.state is not TxnState.PENDING:
             return None
-        if self.deadline is not None:
-            return min(self._next, self.deadline)
-        return self._next
+        deadline = self.deadline
+        return nxt if deadline is None or nxt <= deadline else deadline
 
     def handle_timeout(self, now: float) -> bool:
         """Advance the timer. True means: transmit ``datagram_factory()`` now.
@@ -138,15 +132,12 @@ class ClientTransaction:
             return False
         if self.peer_role is not None and datagram.sender_role != self.peer_role:
             return False
-        if self.request_type is not None:
-            allowed = REPLY_TYPES.get(self.request_type)
-            if allowed is not None and datagram.msg_type not in allowed:
-                return False
-        return True
+        allowed = self._allowed
+        return allowed is None or datagram.msg_type in allowed
 
     def handle_reply(self, datagram: Datagram) -> bool:
         """Offer a reply; True if it completed this transaction."""
-        if self.done or not self.matches(datagram):
+        if self.state is not TxnState.PENDING or not self.matches(datagram):
             return False
         self.state = TxnState.COMPLETED
         self.reply = datagram
@@ -162,6 +153,27 @@ class ClientTransaction:
         self.state = TxnState.FAILED
         self.failure = why
         self._next = None
+
+
+def check_transaction_arguments(
+    txn_id: int, rto_s: float, max_tries: int, backoff: float, max_rto_s: float, timeout_s: float | None
+) -> None:
+    """Raise ``ValueError`` for arguments :class:`ClientTransaction` refuses (a shell can check
+    before it sends anything)."""
+    if (0 <= txn_id <= _U32 and rto_s > 0 and max_rto_s > 0 and max_tries >= 1 and backoff >= 1.0
+            and (timeout_s is None or timeout_s > 0)):
+        return
+    if not 0 <= txn_id <= _U32:
+        raise ValueError(f"txn_id={txn_id} is not a u32")
+    if rto_s <= 0 or max_rto_s <= 0:
+        raise ValueError("rto_s and max_rto_s must be > 0")
+    if max_tries < 1:
+        raise ValueError("max_tries must be >= 1")
+    if backoff < 1.0:
+        raise ValueError("backoff must be >= 1")
+    if timeout_s is not None and timeout_s <= 0:
+        raise ValueError("timeout_s must be > 0")
+    raise ValueError("invalid transaction arguments")  # e.g. NaN, which fails every comparison
 
 
 @dataclass

@@ -41,7 +41,13 @@ from ris_core.protocol import (
     decode,
     encode,
 )
-from ris_core.transaction import CacheStatus, ClientTransaction, ReplyCache, TransactionTable
+from ris_core.transaction import (
+    CacheStatus,
+    ClientTransaction,
+    ReplyCache,
+    TransactionTable,
+    check_transaction_arguments,
+)
 
 __all__ = [
     "Addr",
@@ -245,6 +251,7 @@ class UdpEndpoint:
         self._handler: Handler | None = None
         self._reply_address: dict[Role, Addr] | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
+        self._inline: set[_InlineHandler] = set()  # handlers waiting on a reply, without a task
         self._timer: asyncio.TimerHandle | None = None
         self._timer_when: float | None = None
         self._closed = False
@@ -353,19 +360,17 @@ class UdpEndpoint:
             txn_id = self._table.allocate_id()
         elif txn_id in self._table:
             raise ValueError(f"txn_id {txn_id} is still pending")
-        # Encoded before any state exists, so an unencodable message fails fast (ProtocolError)
-        # and the first transmission is these bytes; retransmissions get a fresh seq each.
-        first = [self._encode(message, txn_id)]
-
-        def datagram() -> bytes:
-            return first.pop() if first else self._encode(message, txn_id)
-
+        check_transaction_arguments(txn_id, rto_s, max_tries, backoff, max_rto_s, timeout_s)
+        # Encoded before any state exists, so an unencodable message fails fast (ProtocolError).
+        # Sent before the transaction is set up: no reply can be read before this coroutine
+        # suspends, and the peer (the next step of the trial) starts on it sooner.
+        self._send_raw(self._encode(message, txn_id), addr)
         loop = self._loop
         fut = _ReplyWaiter(loop)
         now = loop.time()
         tx = ClientTransaction(
             txn_id,
-            datagram,
+            lambda: self._encode(message, txn_id),  # retransmissions: a fresh seq each
             now,
             rto_s,
             max_tries,
@@ -376,9 +381,8 @@ class UdpEndpoint:
             request_type=message.MSG_TYPE,
             context=(addr, fut),
         )
+        tx.handle_timeout(now)  # the first transmission, due at creation, went out above
         self._table.add(tx)
-        tx.handle_timeout(now)  # the first transmission is due at creation
-        self._send_raw(datagram(), addr)
         when = tx.next_timeout()  # only this transaction is new: the timer need not come later
         if when is not None and (self._timer_when is None or when < self._timer_when):
             self._arm_timer()
@@ -448,6 +452,8 @@ class UdpEndpoint:
             return
         self._closed = True
         self._cancel_timer()
+        for handler in list(self._inline):
+            handler.cancel()
         for tx in self._table.pending():
             self._table.cancel(tx.txn_id)
             _, fut = tx.context
@@ -642,19 +648,30 @@ class UdpEndpoint:
             if result is None or isinstance(result, Message):
                 pass  # answered synchronously (the common case first: isawaitable is slow)
             elif inspect.iscoroutine(result):
-                try:
-                    waiting_on = result.send(None)
-                except StopIteration as stop:
-                    result = stop.value
-                else:
-                    self._spawn(self._serve_rest(result, waiting_on, dg, reply_addr, key))
-                    return
+                _InlineHandler(self, result, dg, reply_addr, key).step()
+                return
             elif inspect.isawaitable(result):
                 self._spawn(self._serve_rest(result, _NOT_STEPPED, dg, reply_addr, key))
                 return
         except Exception as exc:
             result = self._handler_failed(dg, exc)
         self._answer(dg, result, reply_addr, key)
+
+    def _finish_handler(self, dg: Datagram, reply_addr: Addr, key: tuple[int, int, int],
+                        stop: BaseException | None, reply: Any = None) -> None:
+        """A handler coroutine ended: with ``reply`` or by raising ``stop``."""
+        if stop is None:
+            self._answer(dg, reply, reply_addr, key)
+        elif isinstance(stop, Exception):
+            self._answer(dg, self._handler_failed_with(dg, stop), reply_addr, key)
+        else:  # cancelled (the endpoint closed) or worse: nothing to answer
+            self._cache.abandon(key)
+
+    def _handler_failed_with(self, dg: Datagram, exc: Exception) -> Message:
+        try:
+            raise exc
+        except Exception:  # so that .exception() in _handler_failed sees the traceback
+            return self._handler_failed(dg, exc)
 
     def _spawn(self, coro: Awaitable[Any]) -> None:
         task = asyncio.ensure_future(coro)
@@ -706,6 +723,58 @@ class UdpEndpoint:
 
 _NOT_STEPPED = object()
 _REQUEST_TYPES = frozenset(t for t in MsgType if t.is_request)
+
+
+class _InlineHandler:
+    """Drives a handler coroutine without a task while it waits only on reply waiters.
+
+    The controller's handler sends a request to the RIS and waits for its reply: driven by
+    hand, it resumes inside the datagram callback that reads the reply and answers there, with
+    no task to create, schedule and clean up (two loop iterations per trial). If the coroutine
+    waits on anything else (a lock held by another request, a sleep, a device's I/O), it is
+    handed to a task from where it stopped. Cancelled by :meth:`UdpEndpoint.close`.
+    """
+
+    __slots__ = ("_ep", "_coro", "_dg", "_reply_addr", "_key", "_done")
+
+    def __init__(self, ep: UdpEndpoint, coro: Any, dg: Datagram, reply_addr: Addr,
+                 key: tuple[int, int, int]) -> None:
+        self._ep, self._coro, self._dg, self._reply_addr, self._key = ep, coro, dg, reply_addr, key
+        self._done = False
+
+    def step(self, exc: BaseException | None = None) -> None:
+        if self._done:  # e.g. a wakeup that was deferred past a cancellation
+            return
+        ep = self._ep
+        try:
+            yielded = self._coro.send(None) if exc is None else self._coro.throw(exc)
+        except StopIteration as stop:
+            self._done = True
+            ep._inline.discard(self)
+            ep._finish_handler(self._dg, self._reply_addr, self._key, None, stop.value)
+            return
+        except BaseException as error:  # noqa: BLE001 - reported as the handler's failure
+            self._done = True
+            ep._inline.discard(self)
+            ep._finish_handler(self._dg, self._reply_addr, self._key, error)
+            if not isinstance(error, (Exception, asyncio.CancelledError)):
+                raise
+            return
+        if type(yielded) is _ReplyWaiter and not ep._closed:
+            yielded._asyncio_future_blocking = False
+            ep._inline.add(self)
+            yielded.add_done_callback(self._wakeup)
+        else:
+            self._done = True  # the task drives it from now on
+            ep._inline.discard(self)
+            ep._spawn(ep._serve_rest(self._coro, yielded, self._dg, self._reply_addr, self._key))
+
+    def _wakeup(self, waiter: _ReplyWaiter) -> None:
+        # the coroutine is suspended in the waiter's __await__, which reads the result itself
+        self.step()
+
+    def cancel(self) -> None:
+        self.step(asyncio.CancelledError())
 
 
 class _Resumed:
