@@ -22,7 +22,7 @@ import sys
 
 import numpy as np
 
-from ris_core.daemon import Network, common_arguments, run_daemon
+from ris_core.daemon import Network, common_arguments, run_daemon, running_loop_name
 from ris_core.log import get_logger
 from ris_core.protocol import (
     Applied, Apply, Arrived, Measure, Move, Nack, NackCode, Readings, Role, StatusReply, StatusRequest,
@@ -167,7 +167,7 @@ async def serve(args, cfg, stop: asyncio.Event, *, ready=None) -> int:
     announcer = asyncio.ensure_future(announce(ep, net, emulator))
     host, port = ep.local_address
     log.info("started", bound=f"{host}:{port}", elements=emulator.model.m, boot_id=ep.boot_id,
-             impairments=emulator.model.impairments.any)
+             impairments=emulator.model.impairments.any, event_loop=running_loop_name())
     print(f"channel-emulator listening on {host}:{port}", file=sys.stderr, flush=True)
     try:
         await stop.wait()

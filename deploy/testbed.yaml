@@ -75,6 +75,7 @@ network:
   key_file: null                    # `ris-testbed keygen` writes one; enables HMAC-SHA256
   key_env: null
   require_auth: false
+  event_loop: asyncio               # uvloop (pip install 'ris-testbed[fast]') is faster; auto = if installed
 drivers:
   ris: {type: emulator}
   power_sensor: {type: emulator}

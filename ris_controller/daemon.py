@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ris_core.daemon import Network, common_arguments, run_daemon
+from ris_core.daemon import Network, common_arguments, run_daemon, running_loop_name
 from ris_core.drivers import create_driver
 from ris_core.errors import DeviceError
 from ris_core.log import get_logger
@@ -259,7 +259,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         ep.serve(handler, net.reply_address)
         host, port = ep.local_address
         log.info("started", bound=f"{host}:{port}", algorithm=core.algorithm.name, ris=cfg["drivers"]["ris"]["type"],
-                 elements=layout.num_elements, boot_id=ep.boot_id)
+                 elements=layout.num_elements, boot_id=ep.boot_id, event_loop=running_loop_name())
         print(f"ris-controller listening on {host}:{port}", file=sys.stderr, flush=True)
         starter = asyncio.ensure_future(controller.start())
         stopper = asyncio.ensure_future(stop.wait())

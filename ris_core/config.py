@@ -253,6 +253,8 @@ SCHEMA: dict = {
         "key_file": OptStr(None, doc="shared HMAC key (hex) file; enables authentication"),
         "key_env": OptStr(None, doc="environment variable holding the shared key, if no key_file"),
         "require_auth": Bool(False, doc="drop datagrams without a valid tag (needs a key)"),
+        "event_loop": Str("asyncio", choices=("asyncio", "uvloop", "auto"),
+                          doc="event loop of the daemons: uvloop (the 'fast' extra) is faster; auto = uvloop if installed"),
     },
     "drivers": {
         "ris": _driver(),

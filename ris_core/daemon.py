@@ -23,7 +23,8 @@ from .errors import ConfigError, DeviceError
 from .log import configure_logging, get_logger
 from .protocol import Role
 
-__all__ = ["NAMES", "ROLE_OF", "Network", "common_arguments", "run_daemon", "parse_peer", "check_shared_config"]
+__all__ = ["NAMES", "ROLE_OF", "Network", "common_arguments", "run_daemon", "parse_peer", "check_shared_config",
+           "event_loop_factory", "running_loop_name"]
 
 NAMES = ("emulator", "controller", "ue_agent", "tool")
 ROLE_OF = {"emulator": Role.EMULATOR, "controller": Role.CONTROLLER, "ue_agent": Role.UE, "tool": Role.TOOL}
@@ -128,6 +129,29 @@ def stop_on_signals(stop: asyncio.Event):
             loop.remove_signal_handler(sig)
 
 
+def event_loop_factory(cfg: Mapping):
+    """The loop factory ``network.event_loop`` asks for (None: asyncio's default loop).
+
+    uvloop cuts the event loop's own cost per datagram roughly in half (docs/benchmarks.md); it
+    is an optional dependency (``pip install 'ris-testbed[fast]'``)."""
+    choice = cfg["network"]["event_loop"]
+    if choice == "asyncio":
+        return None
+    try:
+        import uvloop
+    except ImportError:
+        if choice == "auto":
+            return None
+        raise ConfigError(f"{source_of(cfg)}: network.event_loop: uvloop is not installed "
+                          "(pip install uvloop, or the 'fast' extra)") from None
+    return uvloop.new_event_loop
+
+
+def running_loop_name() -> str:
+    """"uvloop" or "asyncio": the event loop this daemon runs on (logged at start)."""
+    return "uvloop" if type(asyncio.get_running_loop()).__module__.startswith("uvloop") else "asyncio"
+
+
 def run_daemon(
     name: str,
     parser: argparse.ArgumentParser,
@@ -152,7 +176,13 @@ def run_daemon(
             return await main(args, cfg, stop)
 
     try:
-        return asyncio.run(runner())
+        loop_factory = event_loop_factory(cfg)
+    except ConfigError as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        with asyncio.Runner(loop_factory=loop_factory) as runner_:
+            return runner_.run(runner())
     except ConfigError as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)
         return 2

@@ -33,8 +33,12 @@ def test_small_scan_over_udp_and_final_configuration_matches(tmp_path):
         assert "Traceback" not in log and '"event": "started"' in log
 
 
-def test_lossless_daemon_run_equals_simulate_row_for_row(tmp_path):
+@pytest.mark.parametrize("event_loop", ["asyncio", "uvloop"])
+def test_lossless_daemon_run_equals_simulate_row_for_row(tmp_path, event_loop):
+    if event_loop == "uvloop":
+        pytest.importorskip("uvloop")
     cfg = small_config()
+    cfg["network"]["event_loop"] = event_loop
     path, d = start_all(tmp_path, cfg)
     with d:
         assert d.wait("ue_agent", 120) == 0
@@ -44,6 +48,8 @@ def test_lossless_daemon_run_equals_simulate_row_for_row(tmp_path):
     run_simulation(sim_cfg, sim, plots=False)
     assert rows(tmp_path / "out" / "results.csv") == rows(sim / "results.csv", "algorithm1")
     assert rows(tmp_path / "out" / "trace.csv") == rows(sim / "trace.csv", "algorithm1")
+    for name in ("emulator", "controller", "ue_agent"):  # each daemon ran on the loop it was told to
+        assert f'"event_loop": "{event_loop}"' in (tmp_path / "logs" / f"{name}.log").read_text()
     assert any(int(r["trials"]) > 0 for r in rows(sim / "results.csv", "algorithm1"))
 
 
@@ -76,3 +82,30 @@ def test_bad_config_and_port_in_use_exit_2(tmp_path, module):
         assert "cannot bind" in run.stderr and f"network.{name}" in run.stderr and "Traceback" not in run.stderr
     finally:
         s.close()
+
+
+def test_event_loop_choice(monkeypatch):
+    from ris_core.config import ConfigError
+    from ris_core.daemon import event_loop_factory
+
+    cfg = small_config()
+    cfg["network"]["event_loop"] = "asyncio"
+    assert event_loop_factory(cfg) is None
+    uvloop = pytest.importorskip("uvloop")
+    for choice in ("uvloop", "auto"):
+        cfg["network"]["event_loop"] = choice
+        assert event_loop_factory(cfg) is uvloop.new_event_loop
+    monkeypatch.setitem(sys.modules, "uvloop", None)  # as if it were not installed
+    cfg["network"]["event_loop"] = "auto"
+    assert event_loop_factory(cfg) is None
+    cfg["network"]["event_loop"] = "uvloop"
+    with pytest.raises(ConfigError, match="network.event_loop: uvloop is not installed"):
+        event_loop_factory(cfg)
+
+
+def test_event_loop_must_be_known(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("network:\n  event_loop: trio\n")
+    run = subprocess.run([sys.executable, "-m", "ris_controller.daemon", "--config", str(bad)],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and "network.event_loop: must be one of asyncio, uvloop, auto" in run.stderr

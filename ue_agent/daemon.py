@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 
 from ris_core.config import dump_config, source_of
-from ris_core.daemon import Network, common_arguments, run_daemon
+from ris_core.daemon import Network, common_arguments, run_daemon, running_loop_name
 from ris_core.drivers import create_driver
 from ris_core.errors import DeviceError
 from ris_core.log import get_logger
@@ -264,7 +264,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         ep.serve(handler, net.reply_address)
         host, port = ep.local_address
         log.info("started", bound=f"{host}:{port}", threshold_dbm=threshold, positions=len(positions),
-                 start_index=start, out=str(out), boot_id=ep.boot_id)
+                 start_index=start, out=str(out), boot_id=ep.boot_id, event_loop=running_loop_name())
         print(f"ue-agent listening on {host}:{port}", file=sys.stderr, flush=True)
         runner = asyncio.ensure_future(agent.run())
         stopper = asyncio.ensure_future(stop.wait())
