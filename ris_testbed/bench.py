@@ -16,7 +16,8 @@
 
 Per-trial timestamps: the ue-agent is started through a thin wrapper (this module run with
 ``RIS_BENCH_DAEMON`` set) that times ``UdpEndpoint.request`` in that process and writes the
-timings when the daemon exits. The same wrapper runs any daemon under uvloop for the comparison.
+timings when the daemon exits (with ``--profile``, every daemon runs under it and pyinstrument). The
+uvloop comparison sets the daemons' own ``network.event_loop: uvloop``, as a user would.
 This module imports only the standard library and numpy at the top, so the wrapper adds nothing
 measurable to a daemon's memory.
 """
@@ -28,6 +29,7 @@ import asyncio
 import contextlib
 import dataclasses
 import importlib
+import importlib.util
 import json
 import math
 import os
@@ -56,12 +58,13 @@ __all__ = [
     "format_table",
     "register",
     "floor_node_main",
+    "profile_loop",
     "TARGETS",
 ]
 
 ENV_DAEMON = "RIS_BENCH_DAEMON"  # module of the daemon the wrapper runs
 ENV_TIMING = "RIS_BENCH_TIMING"  # where the wrapper writes request timings (ue-agent)
-ENV_UVLOOP = "RIS_BENCH_UVLOOP"  # "1": run the daemon under uvloop
+ENV_PROFILE = "RIS_BENCH_PROFILE"  # a directory: run the daemon under pyinstrument, report there
 
 HOPS_PER_TRIAL = 6
 
@@ -176,7 +179,7 @@ def machine_info() -> dict:
     }
 
 
-# --- the wrapper a daemon runs under (timings, uvloop) --------------------------------------------
+# --- the wrapper a daemon runs under (timings, profile) -------------------------------------------
 
 
 def _install_request_timer(events: list, cpu_span: list) -> None:
@@ -202,18 +205,28 @@ def _install_request_timer(events: list, cpu_span: list) -> None:
 def _wrapped_daemon_main(argv: Sequence[str]) -> int:
     """Run the daemon named by ``RIS_BENCH_DAEMON`` with ``argv``, as its console script would."""
     module = importlib.import_module(os.environ[ENV_DAEMON])
-    if os.environ.get(ENV_UVLOOP) == "1":
-        import uvloop
-
-        asyncio.set_event_loop_policy(uvloop.EventLoopPolicy())
     timing = os.environ.get(ENV_TIMING)
     events: list = []
     cpu_span = [0.0, 0.0]
     if timing:
         _install_request_timer(events, cpu_span)
+    profiler = None
+    if os.environ.get(ENV_PROFILE):
+        from pyinstrument import Profiler
+
+        # Statistical, whole thread (event loop internals included): where a daemon's time goes.
+        profiler = Profiler(interval=0.0002, async_mode="disabled")
+        profiler.start()
     try:
         return module.main(list(argv))
     finally:
+        if profiler is not None:
+            profiler.stop()
+            out = Path(os.environ[ENV_PROFILE])
+            out.mkdir(parents=True, exist_ok=True)
+            name = os.environ[ENV_DAEMON].split(".")[0]
+            (out / f"{name}.txt").write_text(profiler.output_text(unicode=False, color=False, show_all=False))
+            (out / f"{name}.html").write_text(profiler.output_html())
         if timing:
             doc = {"requests": events, "memory_kb": proc_memory_kb(), "cpu_s": cpu_span[1] - cpu_span[0]}
             Path(timing).write_text(json.dumps(doc))
@@ -258,8 +271,11 @@ LOOP_THRESHOLD_DBM = 100.0  # far above any received power: every position trigg
 
 
 def bench_loop(workdir: Path, points: tuple[int, int], max_trials: int, *, use_uvloop: bool = False,
-               timeout_s: float = 600.0) -> dict:
-    """Run one scan through the three daemons; latency, throughput and memory."""
+               timeout_s: float = 600.0, profile_dir: Path | None = None) -> dict:
+    """Run one scan through the three daemons; latency, throughput and memory.
+
+    With ``profile_dir`` every daemon runs under pyinstrument and writes its report there (the
+    figures of such a run are the profiled daemons', slower than without)."""
     from unittest import mock
 
     from . import procs
@@ -267,16 +283,19 @@ def bench_loop(workdir: Path, points: tuple[int, int], max_trials: int, *, use_u
 
     workdir.mkdir(parents=True, exist_ok=True)
     cfg = _loop_config(points, max_trials)
+    cfg["network"]["event_loop"] = "uvloop" if use_uvloop else "asyncio"  # what a user would set
     config_path = run_config(cfg, workdir / "run-config.yaml")
     timing = workdir / "ue-timing.json"
     timing.unlink(missing_ok=True)
     # The wrapped daemons are started under names of their own (their own log files too).
     wrapped = {f"bench_{name}": "ris_testbed.bench" for name in procs.DAEMONS}
-    base_env = {ENV_UVLOOP: "1" if use_uvloop else "0"}
+    base_env = {}
+    if profile_dir is not None:
+        base_env[ENV_PROFILE] = str(profile_dir)
     with mock.patch.dict(procs.DAEMONS, wrapped), DaemonSet(config_path, workdir / "logs") as daemons:
         names = {}
         for name in ("emulator", "controller"):
-            names[name] = f"bench_{name}" if use_uvloop else name
+            names[name] = f"bench_{name}" if profile_dir is not None else name
             daemons.env = {**os.environ, **base_env, ENV_DAEMON: procs.DAEMONS[name]}
             daemons.start(names[name])
         names["ue_agent"] = "bench_ue_agent"
@@ -773,8 +792,27 @@ def format_table(r: dict) -> str:
     return "\n".join(out)
 
 
+def profile_loop(plan: BenchPlan, out_dir: Path, *, use_uvloop: bool = False) -> list[Path]:
+    """The loop with every daemon under pyinstrument; returns the reports written to ``out_dir``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="ris-bench-profile-") as work:
+        bench_loop(Path(work), plan.loop_points, plan.loop_max_trials, use_uvloop=use_uvloop,
+                   profile_dir=out_dir.resolve())
+    return sorted(out_dir.glob("*.txt"))
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     plan = BenchPlan.quick_plan() if args.quick else BenchPlan()
+    if args.profile:
+        if importlib.util.find_spec("pyinstrument") is None:
+            print("ris-testbed: error: --profile needs pyinstrument (pip install pyinstrument)", file=sys.stderr)
+            return 2
+        if args.uvloop == "on" and not _uvloop_available():
+            print("ris-testbed: error: --uvloop on: uvloop is not installed (pip install uvloop)", file=sys.stderr)
+            return 2
+        for report in profile_loop(plan, Path(args.profile), use_uvloop=args.uvloop == "on"):
+            print(f"wrote {report} (and {report.with_suffix('.html').name})")
+        return 0
     if args.uvloop != "auto":
         if args.uvloop == "on" and not _uvloop_available():
             print("ris-testbed: error: --uvloop on: uvloop is not installed (pip install uvloop)", file=sys.stderr)
@@ -799,6 +837,9 @@ def register(subparsers) -> None:
     p.add_argument("--uvloop", choices=("auto", "on", "off"), default="auto",
                    help="also measure loop and floor under uvloop (auto: if installed and not --quick)")
     p.add_argument("--workdir", default=None, help="keep the daemons' logs and outputs here (default: temporary)")
+    p.add_argument("--profile", default=None, metavar="DIR",
+                   help="only run the loop, every daemon under pyinstrument, and write their reports to DIR "
+                        "(figures of a profiled run are not the daemons' speed)")
     p.set_defaults(func=cmd_bench)
 
 
