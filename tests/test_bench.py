@@ -141,3 +141,21 @@ def test_floor_alone_cleans_up():
     _check_latency_block(r, 30)
     assert r["retransmissions"] == 0
     assert set(r["cpu_us_per_trial"]) == {"emulator", "controller", "ue_agent"}
+
+
+def test_profile_writes_a_report_per_daemon_or_says_what_is_missing(tmp_path, capsys):
+    import importlib.util
+
+    out = tmp_path / "profile"
+    code = main(["bench", "--quick", "--profile", str(out)])
+    printed = capsys.readouterr()
+    if importlib.util.find_spec("pyinstrument") is None:
+        assert code == 2 and "--profile needs pyinstrument" in printed.err
+        return
+    assert code == 0
+    for name in ("channel_emulator", "ris_controller", "ue_agent"):
+        report = (out / f"{name}.txt").read_text()
+        assert "UdpEndpoint._on_datagram" in report  # the daemon's own code was sampled
+        assert (out / f"{name}.html").stat().st_size > 0
+        assert f"wrote {out / (name + '.txt')}" in printed.out
+    assert _children() == []
