@@ -123,8 +123,8 @@ class Emulator:
         self.config_id = msg.config_id
         self.configured = True
         self.counters["applied"] += 1
-        # msg.states is what the RIS now shows (and already a read-only array: no copy)
-        return Applied(msg.config_id, msg.states, msg.bits_per_element)
+        # what the RIS now shows is what it was told: echo the Apply's states, packed as they came
+        return Applied.echo(msg)
 
     def _measure(self, msg: Measure):
         channel = self.channel

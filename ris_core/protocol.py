@@ -321,9 +321,42 @@ class _StatesMessage(Message):
         frozen.setflags(write=False)
         _set(self, "states", frozen)
 
+    # A decoded message keeps its states packed ("_packed", "_n" in the instance dict) and
+    # unpacks them on first use: the controller only compares the Applied echo's packed bytes
+    # with what it sent, and the emulator echoes an Apply's bytes without packing them again.
+    def __getattr__(self, name: str) -> Any:  # called only for attributes the instance lacks
+        if name == "states":
+            d = self.__dict__
+            packed = d.get("_packed")
+            if packed is not None:
+                states = d["states"] = _unpack_states(packed, d["_n"], d["bits_per_element"])
+                return states
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
     @property
     def n_elements(self) -> int:
-        return int(self.states.size)
+        n = self.__dict__.get("_n")
+        return int(self.states.size) if n is None else n
+
+    @property
+    def packed_states(self) -> bytes:
+        """The states as they go on the wire (``bits_per_element`` bits each, MSB first)."""
+        d = self.__dict__
+        packed = d.get("_packed")
+        if packed is None:
+            packed = d["_packed"] = _pack_states(self.states, self.bits_per_element)
+        return packed
+
+    @classmethod
+    def echo(cls, other: "_StatesMessage") -> Self:
+        """This message type with ``other``'s config_id and states (e.g. the Applied of an Apply),
+        sharing its packed bytes and unpacked array: nothing is packed or checked again."""
+        d = other.__dict__
+        fields = {"config_id": d["config_id"], "bits_per_element": d["bits_per_element"],
+                  "_packed": other.packed_states, "_n": other.n_elements}
+        if "states" in d:
+            fields["states"] = d["states"]
+        return _trusted(cls, fields)
 
     def __eq__(self, other: object) -> bool:
         if type(other) is not type(self):
@@ -345,7 +378,7 @@ class _StatesMessage(Message):
 
     def encode_payload(self) -> bytes:
         head = _STATES_HEAD.pack(self.config_id, self.n_elements, self.bits_per_element)
-        return head + _pack_states(self.states, self.bits_per_element)
+        return head + self.packed_states
 
     @classmethod
     def decode_payload(cls, payload: bytes) -> Self:
@@ -363,9 +396,13 @@ class _StatesMessage(Message):
                 f"expected {(n * bits + 7) // 8}"
             )
         # config_id is a u32 and n a non-zero u16 by construction of the header; the states of
-        # `bits` bits are in range by construction of the bitmap.
-        states = _unpack_states(payload, n, bits, head)
-        return _trusted(cls, {"config_id": config_id, "states": states, "bits_per_element": bits})
+        # `bits` bits are in range by construction of the bitmap, whose padding is checked here
+        # (the states are unpacked when first used, see __getattr__).
+        pad = 8 * (len(payload) - head) - n * bits
+        if pad and payload[-1] & ((1 << pad) - 1):
+            raise ProtocolError("non-zero padding bits after the last element state")
+        return _trusted(cls, {"config_id": config_id, "bits_per_element": bits,
+                              "_packed": payload[head:], "_n": n})
 
 
 @dataclass(frozen=True, eq=False, repr=False)

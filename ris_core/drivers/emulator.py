@@ -82,8 +82,10 @@ class EmulatorRis(_EmulatorClient):
         if s.shape != (self._n,):
             raise ValueError(f"expected {self._n} states, got {s.shape}")
         self._config_id = (self._config_id + 1) & 0xFFFFFFFF
-        reply = await self._request(Apply(self._config_id, s, self._bits), Applied)
-        if reply.config_id != self._config_id or not np.array_equal(reply.states, s):
+        request = Apply(self._config_id, s, self._bits)
+        reply = await self._request(request, Applied)
+        # compared as packed on the wire: the echo need not be unpacked at all
+        if reply.config_id != self._config_id or reply.packed_states != request.packed_states:
             raise DeviceError("channel-emulator echoed another configuration than the one applied")
 
 
