@@ -24,7 +24,7 @@ TRACE_COLUMNS = (
 
 __all__ = [
     "RESULT_COLUMNS", "TRACE_COLUMNS", "CsvAppender", "write_atomic", "write_json_atomic",
-    "fmt", "fmt_float", "csv_cell",
+    "fmt", "fmt_float", "csv_cell", "xyz_cells", "ScanLines",
 ]
 
 
@@ -51,6 +51,46 @@ def csv_cell(value) -> str:
     buf = io.StringIO()
     csv.writer(buf, lineterminator="\n").writerow([fmt(value), ""])
     return buf.getvalue()[:-2]  # without the empty cell's comma and the newline
+
+
+def xyz_cells(positions_m) -> list[str]:
+    """The x, y, z cells of each position (``positions_m``: N x 3), formatted once for all rows."""
+    return [",".join(fmt_float(v) for v in p) for p in _as_rows(positions_m)]
+
+
+def _as_rows(positions_m) -> list:
+    return positions_m.tolist() if hasattr(positions_m, "tolist") else [list(p) for p in positions_m]
+
+
+class ScanLines:
+    """The results.csv and trace.csv lines of one scan (one strategy at one threshold), exactly
+    as :meth:`CsvAppender.append` writes the same rows, without its per-cell type tests.
+
+    ``trial_line`` takes what the UE core's ``RecordTrial`` carries, ``position_line`` its
+    ``RecordPosition``; both the in-process simulator and the ue-agent write through this, so
+    their files agree byte for byte. ``xyz`` may pass precomputed :func:`xyz_cells`.
+    """
+
+    def __init__(self, strategy: str, threshold_dbm: float, positions_m, *, xyz: list[str] | None = None) -> None:
+        self.head = f"{csv_cell(strategy)},{csv_cell(threshold_dbm)},"
+        self.xyz = xyz_cells(positions_m) if xyz is None else xyz
+        self._labels: dict[str, str] = {}
+
+    def trial_line(self, rec) -> str:
+        label = self._labels.get(rec.label)
+        if label is None:
+            label = self._labels[rec.label] = csv_cell(rec.label)
+        worse, kept = ("1", "0") if rec.worse else ("0", "1")
+        i = rec.position_index
+        m, r, t = rec.measured_dbm, rec.reference_dbm, rec.truth_dbm
+        if m == m and r == r and t == t:  # no NaN (always, with the emulator): plain formats
+            return f"{self.head}{i},{self.xyz[i]},{rec.trial},{label},{worse},{m:.6f},{r:.6f},{kept},{t:.6f}\n"
+        return (f"{self.head}{i},{self.xyz[i]},{rec.trial},{label},{worse},{fmt_float(m)},"
+                f"{fmt_float(r)},{kept},{fmt_float(t)}\n")
+
+    def position_line(self, rec) -> str:
+        return (f"{self.xyz[rec.position_index]},{self.head}{fmt_float(rec.truth_dbm)},"
+                f"{fmt_float(rec.measured_dbm)},{rec.trials}\n")
 
 
 class CsvAppender:

@@ -36,7 +36,8 @@ from ris_core.errors import ConfigError
 from ris_core.layout import Layout
 from ris_core.optimum import optimum_states
 from ris_core.results import (
-    RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, csv_cell, fmt_float, write_atomic, write_json_atomic,
+    RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, csv_cell, fmt_float, write_atomic, write_json_atomic,
+    xyz_cells,
 )
 from ris_core.scan import scan_positions
 from ris_core.signal_model import SignalModel, layout_from_config, lin_to_db
@@ -208,28 +209,16 @@ def _scan(run: _Run, alg: str, thr) -> tuple[str, str, dict[str, np.ndarray]]:
     n = len(run.positions)
     arrays = {k: np.full(n, np.nan) for k in ("power_dbm", "measured_dbm", "trials")}
     power, measured, trials = arrays["power_dbm"], arrays["measured_dbm"], arrays["trials"]
-    xyz = run.xyz_cells
-    head = f"{csv_cell(alg)},{csv_cell(thr)},"
-    labels: dict[str, str] = {}
+    lines = ScanLines(alg, thr, run.positions, xyz=run.xyz_cells)
     trace_lines: list[str] = []
     result_lines: list[str] = []
 
     def on_trial(rec: ue.RecordTrial) -> None:
-        label = labels.get(rec.label)
-        if label is None:
-            label = labels[rec.label] = csv_cell(rec.label)
-        worse, kept = ("1", "0") if rec.worse else ("0", "1")
-        i = rec.position_index
-        m, r, t = rec.measured_dbm, rec.reference_dbm, rec.truth_dbm
-        if m == m and r == r and t == t:  # no NaN (always, with the emulator): plain formats
-            trace_lines.append(f"{head}{i},{xyz[i]},{rec.trial},{label},{worse},{m:.6f},{r:.6f},{kept},{t:.6f}\n")
-        else:
-            trace_lines.append(f"{head}{i},{xyz[i]},{rec.trial},{label},{worse},{fmt_float(m)},"
-                               f"{fmt_float(r)},{kept},{fmt_float(t)}\n")
+        trace_lines.append(lines.trial_line(rec))
 
     def on_position(rec: ue.RecordPosition) -> None:
         i = rec.position_index
-        result_lines.append(f"{xyz[i]},{head}{fmt_float(rec.truth_dbm)},{fmt_float(rec.measured_dbm)},{rec.trials}\n")
+        result_lines.append(lines.position_line(rec))
         power[i] = rec.truth_dbm
         measured[i] = rec.measured_dbm
         trials[i] = rec.trials
@@ -415,7 +404,7 @@ def run_simulation(cfg: dict, out_dir: Path, *, plots: bool = True, log=print, w
         build_controller(cfg, layout, algorithm=alg)
     elsewhere.append(_running_elsewhere())
     run = _Run(cfg, layout, model, positions, phasors, make_sounder(cfg, model, cache_blocks=_RUN_CACHE_BLOCKS),
-               [",".join(fmt_float(v) for v in p) for p in positions.tolist()])
+               xyz_cells(positions))
     if workers is None:
         seen = [n for n in elsewhere if n is not None]
         workers = _auto_workers(len(tasks), len(positions), min(seen) if seen else None)

@@ -85,3 +85,28 @@ def test_trace_is_consistent_with_results(default_run):
         if r["strategy"] == "algorithm1":
             assert int(r["trials"]) == trials.get((r["threshold_dbm"], r["x_m"], r["y_m"]), 0)
             assert int(r["trials"]) <= 100
+
+
+def test_scan_lines_write_what_csv_appender_writes(tmp_path):
+    """The fast line formatter shared by simulate and the ue-agent gives CsvAppender's bytes,
+    NaN (no ground truth from real hardware) and labels that need quoting included."""
+    import math
+
+    from ris_core.results import RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines
+    from ue_agent import core as ue
+
+    positions = [(0.34, 0.0, 0.0), (0.5123456789, 0.9, -0.1)]
+    lines = ScanLines("algorithm1", -60.0, positions)
+    trials = [ue.RecordTrial(1, 1, "G1,3", True, -61.25, -60.5, -61.0),
+              ue.RecordTrial(1, 2, 'say "x"', False, -59.0, -60.5, math.nan)]
+    position = ue.RecordPosition(1, positions[1], -59.0, math.nan, 2)
+    with CsvAppender(tmp_path / "t_ref.csv", TRACE_COLUMNS) as ref, CsvAppender(tmp_path / "r_ref.csv", RESULT_COLUMNS) as rref:
+        ref.append([["algorithm1", -60.0, t.position_index, *positions[t.position_index], t.trial, t.label, t.worse,
+                     t.measured_dbm, t.reference_dbm, t.kept, t.truth_dbm] for t in trials])
+        rref.append([[*position.position_m, "algorithm1", -60.0, position.truth_dbm, position.measured_dbm,
+                      position.trials]])
+    with CsvAppender(tmp_path / "t.csv", TRACE_COLUMNS) as fast, CsvAppender(tmp_path / "r.csv", RESULT_COLUMNS) as rfast:
+        fast.append_text("".join(lines.trial_line(t) for t in trials))
+        rfast.append_text(lines.position_line(position))
+    assert (tmp_path / "t.csv").read_bytes() == (tmp_path / "t_ref.csv").read_bytes()
+    assert (tmp_path / "r.csv").read_bytes() == (tmp_path / "r_ref.csv").read_bytes()

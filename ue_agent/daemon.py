@@ -29,7 +29,7 @@ from ris_core.drivers import create_driver
 from ris_core.errors import DeviceError
 from ris_core.log import get_logger
 from ris_core.protocol import Feedback, Finished, Nack, Role, StatusReply, StatusRequest, TrialReady, Trigger
-from ris_core.results import RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, write_atomic
+from ris_core.results import RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, write_atomic
 from ris_core.scan import scan_positions
 from ris_core.udp import PeerTimeout, UdpEndpoint
 
@@ -93,7 +93,9 @@ class Agent:
         self.threshold = core.threshold_dbm
         self.results = CsvAppender(out / "results.csv", RESULT_COLUMNS, append=append)
         self.trace = CsvAppender(out / "trace.csv", TRACE_COLUMNS, append=append)
-        self._trace_rows: list = []
+        self._lines = ScanLines(strategy, self.threshold, core.positions_m)  # the simulator's format
+        self._trace_lines: list[str] = []
+        self._sensor_measure = getattr(sensor, "measure", None)
         self.counters = {"positions": 0, "controller_nacks": 0, "controller_silent": 0, "re_moves": 0}
         self.done = asyncio.Event()
         self._device_restarted = False
@@ -152,34 +154,33 @@ class Agent:
 
     async def run(self) -> None:
         await self.greet_controller()
-        todo = list(self.core.start())
+        core = self.core
+        todo = list(core.start())
         while todo:
             act = todo.pop(0)
-            if isinstance(act, ue.MoveTo):
-                await self._move(act)
-                todo.extend(self.core.handle(ue.Arrived(act.position_index)))
-            elif isinstance(act, ue.Measure):
+            kind = type(act)
+            # most frequent first: two measurements, a bit and a trace row per trial
+            if kind is ue.Measure:
                 readings, truth = await self._measure(act)
-                todo.extend(self.core.handle(ue.Readings(act.position_index, act.measurement_index,
-                                                         tuple(readings), truth)))
-            elif isinstance(act, ue.SendTrigger):
-                todo.extend(self._controller_reply(await self._ask_controller(Trigger(act.adaptation_id))))
-            elif isinstance(act, ue.SendFeedback):
+                todo.extend(core.handle(ue.Readings(act.position_index, act.measurement_index,
+                                                    tuple(readings), truth)))
+            elif kind is ue.SendFeedback:
                 reply = await self._ask_controller(Feedback(act.adaptation_id, act.trial, act.worse, act.above_threshold))
                 todo.extend(self._controller_reply(reply))
-            elif isinstance(act, ue.RecordTrial):
-                pos = self.core.positions_m[act.position_index]
-                self._trace_rows.append([self.strategy, self.threshold, act.position_index, *pos, act.trial,
-                                         act.label, act.worse, act.measured_dbm, act.reference_dbm, act.kept,
-                                         act.truth_dbm])
-            elif isinstance(act, ue.RecordPosition):
+            elif kind is ue.RecordTrial:
+                self._trace_lines.append(self._lines.trial_line(act))
+            elif kind is ue.MoveTo:
+                await self._move(act)
+                todo.extend(core.handle(ue.Arrived(act.position_index)))
+            elif kind is ue.SendTrigger:
+                todo.extend(self._controller_reply(await self._ask_controller(Trigger(act.adaptation_id))))
+            elif kind is ue.RecordPosition:
                 # trace first: a position in results.csv always has its trials on disk
-                self.trace.append(self._trace_rows)
-                self._trace_rows = []
-                self.results.append([[*act.position_m, self.strategy, self.threshold, act.truth_dbm,
-                                      act.measured_dbm, act.trials]])
+                self.trace.append_text("".join(self._trace_lines))
+                self._trace_lines = []
+                self.results.append_text(self._lines.position_line(act))
                 self.counters["positions"] += 1
-            elif isinstance(act, ue.ScanComplete):
+            elif kind is ue.ScanComplete:
                 self.done.set()
                 return
 
@@ -206,7 +207,7 @@ class Agent:
         return await self._measure_once(act)
 
     async def _measure_once(self, act: ue.Measure) -> tuple[list[float], float]:
-        measure = getattr(self.sensor, "measure", None)
+        measure = self._sensor_measure
         if measure is not None:
             return await measure(act.n, act.position_index, act.measurement_index)
         readings = await self.sensor.read_dbm(act.n)
