@@ -51,7 +51,9 @@ class ClientTransaction:
     ``datagram_factory()`` returns the bytes of one transmission; the shell calls it each time
     :meth:`handle_timeout` returns True. ``peer_role`` / ``request_type``, when given, make
     :meth:`handle_reply` ignore replies from another role or of a type that cannot answer the
-    request. ``timeout_s`` bounds the whole transaction regardless of tries left.
+    request. ``timeout_s`` bounds the whole transaction regardless of tries left. With
+    ``persist`` (which needs ``timeout_s``) running out of tries is not a failure: ``silences``
+    counts each unanswered ladder and retransmissions go on every ``max_rto_s`` until the deadline.
     """
 
     def __init__(
@@ -68,8 +70,11 @@ class ClientTransaction:
         peer_role: Role | None = None,
         request_type: MsgType | None = None,
         context: Any = None,
+        persist: bool = False,
     ) -> None:
         check_transaction_arguments(txn_id, rto_s, max_tries, backoff, max_rto_s, timeout_s)
+        if persist and timeout_s is None:
+            raise ValueError("a persistent transaction needs timeout_s")
         self.txn_id = txn_id
         self.datagram_factory = datagram_factory
         self.started_at = now
@@ -87,6 +92,12 @@ class ClientTransaction:
         self.failure: str | None = None
         self._rto = min(rto_s, max_rto_s)
         self._next: float | None = now  # first transmission is due immediately
+        # persist: when a ladder of max_tries is used up, count a "silence" and go on every
+        # max_rto_s under the same txn id until the deadline (see handle_timeout)
+        self.persist = persist
+        self.silences = 0
+        self._ladder = max_tries
+        self._timeout_s = timeout_s
         # the reply types that can answer, looked up once (None: any)
         self._allowed = None if request_type is None else REPLY_TYPES.get(request_type)
 
@@ -116,11 +127,19 @@ class ClientTransaction:
         if due is None or now < due:
             return False
         if self.deadline is not None and now >= self.deadline:
-            self._fail(f"no reply within {self.deadline - self.started_at:g} s")
+            self._fail(f"no reply for {self._timeout_s:g} s" if self.persist
+                       else f"no reply within {self.deadline - self.started_at:g} s")
             return False
         if self.tries >= self.max_tries:
-            self._fail(f"no reply after {self.tries} tries")
-            return False
+            if not self.persist:
+                self._fail(f"no reply after {self.tries} tries")
+                return False
+            # The peer has been silent for a whole ladder: say so (the shell warns) and keep
+            # trying at the longest timeout, so a reply that was lost is still answered from the
+            # peer's reply cache and the request is never executed twice.
+            self.silences += 1
+            self.max_tries = self.tries + self._ladder
+            self._rto = self.max_rto_s
         self.tries += 1
         self._next = now + self._rto
         self._rto = min(self._rto * self.backoff, self.max_rto_s)
@@ -182,6 +201,7 @@ class TimeoutActions:
 
     send: list[ClientTransaction] = field(default_factory=list)  # transmit datagram_factory()
     failed: list[ClientTransaction] = field(default_factory=list)  # report failure
+    silent: list[ClientTransaction] = field(default_factory=list)  # persistent, a ladder went unanswered
 
 
 class TransactionTable:
@@ -237,8 +257,11 @@ class TransactionTable:
             due = tx.next_timeout()
             if due is None or now < due:
                 continue
+            silences = tx.silences
             if tx.handle_timeout(now):
                 actions.send.append(tx)
+                if tx.silences != silences:
+                    actions.silent.append(tx)
             elif tx.done:
                 self._finish(tx)
                 actions.failed.append(tx)

@@ -340,6 +340,8 @@ class UdpEndpoint:
         timeout_s: float | None = None,
         peer_role: Role | None = None,
         txn_id: int | None = None,
+        persist: bool = False,
+        on_silent: Callable[[float], Any] | None = None,
     ) -> Datagram:
         """Send request ``message`` to ``addr`` and return the reply datagram.
 
@@ -351,6 +353,8 @@ class UdpEndpoint:
         ``txn_id`` continues an earlier transaction of the same request (one that raised
         :class:`PeerTimeout`): the peer's reply cache then answers it instead of executing the
         request again. Prefer :meth:`request_persistent`, which does this for you.
+
+        ``persist`` (with ``timeout_s``) is :meth:`request_persistent`'s behaviour.
         """
         if self._closed:
             raise EndpointClosed("endpoint is closed")
@@ -361,6 +365,8 @@ class UdpEndpoint:
         elif txn_id in self._table:
             raise ValueError(f"txn_id {txn_id} is still pending")
         check_transaction_arguments(txn_id, rto_s, max_tries, backoff, max_rto_s, timeout_s)
+        if persist and timeout_s is None:
+            raise ValueError("persist needs timeout_s")
         # Encoded before any state exists, so an unencodable message fails fast (ProtocolError).
         # Sent before the transaction is set up: no reply can be read before this coroutine
         # suspends, and the peer (the next step of the trial) starts on it sooner.
@@ -379,7 +385,8 @@ class UdpEndpoint:
             timeout_s=timeout_s,
             peer_role=peer_role,
             request_type=message.MSG_TYPE,
-            context=(addr, fut),
+            context=(addr, fut, on_silent),
+            persist=persist,
         )
         tx.handle_timeout(now)  # the first transmission, due at creation, went out above
         self._table.add(tx)
@@ -392,7 +399,7 @@ class UdpEndpoint:
             if self._table.get(txn_id) is tx:  # the caller was cancelled
                 self._table.cancel(txn_id)
 
-    async def request_persistent(
+    def request_persistent(
         self,
         addr: Addr,
         message: Message,
@@ -404,43 +411,20 @@ class UdpEndpoint:
         max_rto_s: float = 1.0,
         peer_role: Role | None = None,
         on_silent: Callable[[float], Any] | None = None,
-    ) -> Datagram:
+    ) -> Awaitable[Datagram]:
         """:meth:`request` that keeps trying a silent peer for ``timeout_s`` as one transaction.
 
         After the first backoff ladder (``max_tries`` tries from ``rto_s``) is exhausted,
         ``on_silent(waited_s)`` is called (e.g. to log a warning) and the request goes on being
-        retransmitted every ``max_rto_s`` under the *same* txn_id, so a peer that executed it
-        but whose reply was lost answers from its reply cache and never executes it twice (a
-        Feedback bit is credited once; a Trigger does not start a second adaptation). Raises
-        :class:`PeerTimeout` once ``timeout_s`` has passed without a reply.
+        retransmitted every ``max_rto_s`` under the *same* txn_id (``on_silent`` again after every
+        further ``max_tries`` tries), so a peer that executed it but whose reply was lost answers
+        from its reply cache and never executes it twice (a Feedback bit is credited once; a
+        Trigger does not start a second adaptation). Raises :class:`PeerTimeout` once
+        ``timeout_s`` has passed without a reply. Returns the request's coroutine (await it):
+        no coroutine of its own stands between the caller and the reply.
         """
-        loop = self._loop
-        started = loop.time()
-        deadline = started + timeout_s
-        txn_id = self._table.allocate_id()
-        first = True
-        while True:
-            remaining = deadline - loop.time()
-            if remaining <= 0:
-                raise PeerTimeout(addr, message.MSG_TYPE, f"no reply for {timeout_s:g} s")
-            try:
-                return await self.request(
-                    addr,
-                    message,
-                    rto_s=rto_s if first else max_rto_s,
-                    max_tries=max_tries,
-                    backoff=backoff,
-                    max_rto_s=max_rto_s,
-                    timeout_s=remaining,
-                    peer_role=peer_role,
-                    txn_id=txn_id,
-                )
-            except PeerTimeout:
-                if loop.time() >= deadline:
-                    raise PeerTimeout(addr, message.MSG_TYPE, f"no reply for {timeout_s:g} s") from None
-                first = False
-                if on_silent is not None:
-                    on_silent(loop.time() - started)
+        return self.request(addr, message, rto_s=rto_s, max_tries=max_tries, backoff=backoff, max_rto_s=max_rto_s,
+                            timeout_s=timeout_s, peer_role=peer_role, persist=True, on_silent=on_silent)
 
     async def ping(self, addr: Addr, **kwargs: Any) -> Datagram:
         """Send :class:`Hello`; the reply header carries the peer's role and boot_id."""
@@ -456,7 +440,7 @@ class UdpEndpoint:
             handler.cancel()
         for tx in self._table.pending():
             self._table.cancel(tx.txn_id)
-            _, fut = tx.context
+            fut = tx.context[1]
             if not fut.done():
                 fut.set_exception(EndpointClosed("endpoint closed"))
         tasks = list(self._tasks)
@@ -536,12 +520,19 @@ class UdpEndpoint:
     def _run_timers(self, now: float) -> None:
         actions = self._table.handle_timeout(now)
         for tx in actions.send:
-            addr, _ = tx.context
+            addr, _, _ = tx.context
             if tx.tries > 1:
                 self.counters["retransmissions"] += 1
             self._send_raw(tx.datagram_factory(), addr)
+        for tx in actions.silent:
+            on_silent = tx.context[2]
+            if on_silent is not None:
+                try:
+                    on_silent(now - tx.started_at)
+                except Exception:
+                    self._log.exception("on_silent_failed", txn_id=tx.txn_id)
         for tx in actions.failed:
-            addr, fut = tx.context
+            addr, fut, _ = tx.context
             self.counters["timeouts"] += 1
             if not fut.done():
                 fut.set_exception(PeerTimeout(addr, tx.request_type, tx.failure or ""))
@@ -613,7 +604,7 @@ class UdpEndpoint:
             self.counters["late_replies"] = self._table.counters["late_replies"]
             self.counters["unmatched_replies"] = self._table.counters["unmatched_replies"]
             return
-        _, fut = tx.context
+        fut = tx.context[1]
         if not fut.done():
             fut.set_result(dg)  # runs the requester on (see _ReplyWaiter): keep this last
 

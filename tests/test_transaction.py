@@ -206,3 +206,30 @@ def test_apply_request_reply_types_are_consistent():
     assert tx.matches(reply(3, Applied(1, [1])))
     request = decode(encode(Apply(1, [1]), role=Role.EMULATOR, boot_id=1, seq=1, txn_id=3))
     assert not tx.matches(request)
+
+
+def test_persistent_transaction_reports_each_silent_ladder_and_fails_only_at_the_deadline():
+    table = TransactionTable(first_id=1)
+    tx = ClientTransaction(1, lambda: b"x", 0.0, rto_s=0.01, max_tries=3, backoff=2.0, max_rto_s=0.1,
+                           timeout_s=1.0, persist=True)
+    table.add(tx)
+    sent, silent, now = [], [], 0.0
+    while True:
+        actions = table.handle_timeout(now)
+        sent += [now] * len(actions.send)
+        silent += [now] * len(actions.silent)
+        if actions.failed:
+            break
+        now = tx.next_timeout()
+    # the first ladder backs off from rto_s; then one try per max_rto_s, same transaction
+    assert sent[:4] == pytest.approx([0.0, 0.01, 0.03, 0.07])
+    assert all(b - a == pytest.approx(0.1) for a, b in zip(sent[3:], sent[4:]))
+    # a silence after the first ladder (0.07: one more timeout after the third try), then every 3 tries
+    assert silent[0] == pytest.approx(0.07) and [sent.index(t) for t in silent] == list(range(3, len(sent), 3))
+    assert now == pytest.approx(1.0) and tx.state is TxnState.FAILED and tx.failure == "no reply for 1 s"
+    assert tx.silences == len(silent) and tx.txn_id == 1 and len(table) == 0
+
+
+def test_persistent_transaction_needs_a_deadline():
+    with pytest.raises(ValueError, match="needs timeout_s"):
+        ClientTransaction(1, lambda: b"x", 0.0, persist=True)

@@ -100,6 +100,7 @@ class Agent:
         self.done = asyncio.Event()
         self._device_restarted = False
         self._last_move: ue.MoveTo | None = None
+        self._silent: dict[type, object] = {}  # the controller-silent warning, per request type
 
     async def _ask_controller(self, message):
         """A request to the controller, retried with a warning while it is silent.
@@ -108,12 +109,16 @@ class Agent:
         has already acted on is answered from its reply cache, so a bit is credited exactly once
         (a fresh request would be refused as stale and end the adaptation early)."""
         addr = self.net.peers["controller"]
+        silent = self._silent.get(type(message))
+        if silent is None:
+            request_name = type(message).__name__
 
-        def silent(waited_s: float) -> None:
-            self.counters["controller_silent"] += 1
-            log.warning("peer_silent", peer=f"{addr[0]}:{addr[1]}", request=type(message).__name__,
-                        waited_s=round(waited_s, 1))
+            def silent(waited_s: float) -> None:
+                self.counters["controller_silent"] += 1
+                log.warning("peer_silent", peer=f"{addr[0]}:{addr[1]}", request=request_name,
+                            waited_s=round(waited_s, 1))
 
+            self._silent[type(message)] = silent
         try:
             # The reply waits for the RIS to switch, so allow the full backoff ladder.
             reply = await self.ep.request_persistent(

@@ -32,39 +32,51 @@ class _EmulatorClient:
         self._addr = tuple(emulator_address)
         self._net = network
         self._log = get_logger("emulator-driver", peer=f"{self._addr[0]}:{self._addr[1]}")
+        self._on_silent: dict[str, object] = {}  # one warning callback per request type
+
+    def _silent_logger(self, request_name: str):
+        on_silent = self._on_silent.get(request_name)
+        if on_silent is None:
+            def on_silent(waited_s: float) -> None:
+                self._log.warning("peer_silent", request=request_name, waited_s=round(waited_s, 1), retrying=True)
+
+            self._on_silent[request_name] = on_silent
+        return on_silent
 
     async def _request(self, message, reply_type):
+        net = self._net
         loop = asyncio.get_running_loop()
-        deadline = loop.time() + self._net.peer_timeout_s
-        busy_wait_s = self._net.rto_s
+        timeout_s = net.peer_timeout_s
+        deadline = loop.time() + timeout_s
+        busy_wait_s = net.rto_s
         while True:
             try:
                 # One transaction however long the emulator is silent: a retransmission it has
                 # already served is answered from its reply cache, never executed twice.
                 reply = await self._ep.request_persistent(
-                    self._addr, message, timeout_s=max(deadline - loop.time(), 1e-3), rto_s=self._net.rto_s,
-                    max_tries=self._net.max_tries, peer_role=Role.EMULATOR,
-                    on_silent=lambda waited_s: self._log.warning(
-                        "peer_silent", request=type(message).__name__, waited_s=round(waited_s, 1), retrying=True),
+                    self._addr, message, timeout_s=timeout_s, rto_s=net.rto_s, max_tries=net.max_tries,
+                    peer_role=Role.EMULATOR, on_silent=self._silent_logger(type(message).__name__),
                 )
             except PeerTimeout:
                 raise DeviceError(
                     f"channel-emulator at {self._addr[0]}:{self._addr[1]} did not answer for "
-                    f"{self._net.peer_timeout_s:g} s"
+                    f"{net.peer_timeout_s:g} s"
                 ) from None
             msg = reply.message
-            if isinstance(msg, Nack) and msg.code == NackCode.BUSY and loop.time() < deadline:
+            if type(msg) is reply_type:
+                return msg
+            if isinstance(msg, Nack) and msg.code == NackCode.BUSY:
                 # e.g. a restarted emulator whose RIS the controller has not configured again yet
-                self._log.info("peer_busy", request=type(message).__name__, reason=msg.text)
-                await asyncio.sleep(min(busy_wait_s, max(deadline - loop.time(), 0.0)))
-                busy_wait_s = min(busy_wait_s * 2.0, 1.0)
-                continue
+                if loop.time() < deadline:
+                    self._log.info("peer_busy", request=type(message).__name__, reason=msg.text)
+                    await asyncio.sleep(min(busy_wait_s, max(deadline - loop.time(), 0.0)))
+                    busy_wait_s = min(busy_wait_s * 2.0, 1.0)
+                    timeout_s = max(deadline - loop.time(), 1e-3)
+                    continue
             if isinstance(msg, Nack):
                 raise DeviceError(f"channel-emulator at {self._addr[0]}:{self._addr[1]} refused "
                                   f"{type(message).__name__}: {msg.text}")
-            if not isinstance(msg, reply_type):
-                raise DeviceError(f"channel-emulator answered {type(msg).__name__} to {type(message).__name__}")
-            return msg
+            raise DeviceError(f"channel-emulator answered {type(msg).__name__} to {type(message).__name__}")
 
     async def close(self) -> None:
         """The socket belongs to the daemon; nothing to release."""
