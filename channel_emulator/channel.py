@@ -73,7 +73,8 @@ class EmulatedChannel:
                 # The same values in the same order as v[c] @ (Gamma[c, new] - Gamma[c, old]), one
                 # BLAS dot, so h is bit for bit what the direct form gives.
                 self.h += complex(self._v[changed].dot(terms))
-        self._states = new.copy()
+        # a read-only array that owns its data (a decoded message's) cannot change under us
+        self._states = new if not new.flags.writeable and new.base is None else new.copy()
         self.applied += 1
 
     @property

@@ -432,6 +432,10 @@ class Measure(Message):
     n_readings: int = 1
 
     def __post_init__(self) -> None:
+        p, m, n = self.position_index, self.measurement_index, self.n_readings
+        if (type(p) is int and type(m) is int and type(n) is int
+                and 0 <= p <= _U32 and 0 <= m <= _U32 and 1 <= n <= MAX_READINGS):
+            return  # already normal (the usual case): skip the per-field normalisation
         _set(self, "position_index", _uint("position_index", self.position_index, _U32))
         _set(self, "measurement_index", _uint("measurement_index", self.measurement_index, _U32))
         _set(self, "n_readings", _uint("n_readings", self.n_readings, MAX_READINGS, 1))
@@ -452,6 +456,7 @@ _READINGS_HEAD = struct.Struct(">IIdH")  # position, measurement, truth_dbm, n
 _F64_STRUCTS: dict[int, struct.Struct] = {}  # n -> ">nd"; n is bounded by the datagram size
 _isfinite = math.isfinite
 _FAST_FLOAT_TYPES = frozenset({float, np.float64})
+_FLOAT_ONLY = {float}
 
 
 def _f64s(n: int) -> struct.Struct:
@@ -480,6 +485,12 @@ class Readings(Message):
     truth_dbm: float = math.nan
 
     def __post_init__(self) -> None:
+        pos, meas, values, truth = self.position_index, self.measurement_index, self.readings_dbm, self.truth_dbm
+        if (type(pos) is int and type(meas) is int and type(values) is tuple and type(truth) is float
+                and 0 <= pos <= _U32 and 0 <= meas <= _U32 and 1 <= len(values) <= MAX_READINGS
+                and set(map(type, values)) == _FLOAT_ONLY and all(map(_isfinite, values))
+                and (truth != truth or _isfinite(truth))):
+            return  # already normal: exact ints, a tuple of finite floats, a finite or NaN truth
         _set(self, "position_index", _uint("position_index", self.position_index, _U32))
         _set(self, "measurement_index", _uint("measurement_index", self.measurement_index, _U32))
         values = self.readings_dbm
@@ -644,8 +655,10 @@ class TrialReady(Message):
     label: str = ""
 
     def __post_init__(self) -> None:
-        _set(self, "adaptation_id", _uint("adaptation_id", self.adaptation_id, _U32))
-        _set(self, "trial", _uint("trial", self.trial, _U16, 1))
+        a, t = self.adaptation_id, self.trial
+        if not (type(a) is int and type(t) is int and 0 <= a <= _U32 and 1 <= t <= _U16):
+            _set(self, "adaptation_id", _uint("adaptation_id", self.adaptation_id, _U32))
+            _set(self, "trial", _uint("trial", self.trial, _U16, 1))
         label = self.label
         if not isinstance(label, str):
             raise TypeError("label must be str")
@@ -696,6 +709,10 @@ class Feedback(Message):
     above_threshold: bool = False
 
     def __post_init__(self) -> None:
+        a, t = self.adaptation_id, self.trial
+        if (type(a) is int and type(t) is int and 0 <= a <= _U32 and 1 <= t <= _U16
+                and type(self.worse) is bool and type(self.above_threshold) is bool):
+            return  # already normal (the usual case)
         _set(self, "adaptation_id", _uint("adaptation_id", self.adaptation_id, _U32))
         _set(self, "trial", _uint("trial", self.trial, _U16, 1))
         if type(self.worse) is bool and type(self.above_threshold) is bool:
