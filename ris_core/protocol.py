@@ -246,7 +246,7 @@ class _Empty(Message):
 
 def _pack_states(states: np.ndarray, bits: int) -> bytes:
     if bits == 1:
-        return np.packbits(states, bitorder="big").tobytes()
+        return np.packbits(states).tobytes()  # MSB first is packbits' default bit order
     # Each element contributes `bits` bits, MSB first, elements in layout order.
     shifts = np.arange(bits - 1, -1, -1, dtype=np.uint8)
     expanded = ((states[:, None] >> shifts) & 1).astype(np.uint8).ravel()
@@ -286,9 +286,12 @@ class _StatesMessage(Message):
     bits_per_element: int = 1
 
     def __post_init__(self) -> None:
-        _set(self, "config_id", _uint("config_id", self.config_id, _U32))
-        bits = _uint("bits_per_element", self.bits_per_element, MAX_BITS_PER_ELEMENT, 1)
-        _set(self, "bits_per_element", bits)
+        cid, bits = self.config_id, self.bits_per_element
+        if not (type(cid) is int and 0 <= cid <= _U32):
+            _set(self, "config_id", _uint("config_id", cid, _U32))
+        if not (type(bits) is int and 1 <= bits <= MAX_BITS_PER_ELEMENT):
+            bits = _uint("bits_per_element", bits, MAX_BITS_PER_ELEMENT, 1)
+            _set(self, "bits_per_element", bits)
         arr = self.states
         if (
             type(arr) is np.ndarray

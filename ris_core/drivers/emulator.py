@@ -90,7 +90,8 @@ class EmulatorRis(_EmulatorClient):
         self._config_id = 0
 
     async def apply(self, states) -> None:
-        s = np.asarray(states, dtype=np.uint8)
+        s = np.array(states, dtype=np.uint8)  # our own read-only copy: Apply need not copy it again
+        s.setflags(write=False)
         if s.shape != (self._n,):
             raise ValueError(f"expected {self._n} states, got {s.shape}")
         self._config_id = (self._config_id + 1) & 0xFFFFFFFF
