@@ -94,7 +94,7 @@ class Agent:
         self.results = CsvAppender(out / "results.csv", RESULT_COLUMNS, append=append)
         self.trace = CsvAppender(out / "trace.csv", TRACE_COLUMNS, append=append)
         self._lines = ScanLines(strategy, self.threshold, core.positions_m)  # the simulator's format
-        self._trace_lines: list[str] = []
+        self._trials: list[ue.RecordTrial] = []  # this position's, written with it
         self._sensor_measure = getattr(sensor, "measure", None)
         self.counters = {"positions": 0, "controller_nacks": 0, "controller_silent": 0, "re_moves": 0}
         self.done = asyncio.Event()
@@ -173,7 +173,9 @@ class Agent:
                 reply = await self._ask_controller(Feedback(act.adaptation_id, act.trial, act.worse, act.above_threshold))
                 todo.extend(self._controller_reply(reply))
             elif kind is ue.RecordTrial:
-                self._trace_lines.append(self._lines.trial_line(act))
+                # formatted with the position's other trials when it is recorded, not between
+                # a Readings and the Feedback it decides (where every microsecond is the trial's)
+                self._trials.append(act)
             elif kind is ue.MoveTo:
                 await self._move(act)
                 todo.extend(core.handle(ue.Arrived(act.position_index)))
@@ -181,8 +183,8 @@ class Agent:
                 todo.extend(self._controller_reply(await self._ask_controller(Trigger(act.adaptation_id))))
             elif kind is ue.RecordPosition:
                 # trace first: a position in results.csv always has its trials on disk
-                self.trace.append_text("".join(self._trace_lines))
-                self._trace_lines = []
+                self.trace.append_text("".join(map(self._lines.trial_line, self._trials)))
+                self._trials = []
                 self.results.append_text(self._lines.position_line(act))
                 self.counters["positions"] += 1
             elif kind is ue.ScanComplete:
