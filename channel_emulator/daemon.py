@@ -60,6 +60,7 @@ class Emulator:
         self.configured = False
         # One request at a time touches the channel: a measurement never sees half a switch.
         self._lock = asyncio.Lock()
+        self._deferred: Apply | None = None  # answered, to be shown on the channel next (_apply)
 
     def handle(self, dg, addr):
         """The reply to one request, or a coroutine that produces it.
@@ -68,6 +69,8 @@ class Emulator:
         endpoint then answers it without a task); an emulated switching, measurement or travel
         time, or a request arriving while such a wait holds the channel, goes through the lock.
         """
+        if self._deferred is not None:
+            self._flush()
         msg = dg.message
         kind = type(msg)
         wanted = _SERVED_FOR.get(kind)
@@ -109,17 +112,37 @@ class Emulator:
         async with self._lock:
             if wait_s:
                 await asyncio.sleep(wait_s)
+            self._flush()
             return serve(msg)
+
+    def _every_state_valid(self, msg: Apply) -> bool:
+        # a 1-bit bitmap can only hold 0 and 1: both are states of a two-state RIS
+        return msg.bits_per_element == 1 and self.num_states == 2
+
+    def _flush(self) -> None:
+        """Show the configuration of an Apply already answered, if any (see _apply)."""
+        msg, self._deferred = self._deferred, None
+        if msg is not None:
+            self.channel.apply(msg.states)
 
     def _bad_states(self):
         self.counters["rejected"] += 1
         return Nack(NackCode.BAD_REQUEST, f"RIS has {self.model.m} elements with {self.num_states} states")
 
     def _apply(self, msg: Apply):
-        try:
-            self.channel.apply(msg.states)
-        except IndexError:  # a state outside the alphabet (the wire allows 2**bits)
-            return self._bad_states()
+        if self._every_state_valid(msg):
+            # Nothing can make it fail: answer first and switch the emulated channel right after,
+            # in the next turn of the loop (the controller is already on its way). Whatever reads
+            # the channel flushes it first (handle, status), so a measurement never sees the old
+            # configuration, however the event loop batches datagrams.
+            self._flush()
+            self._deferred = msg
+            asyncio.get_running_loop().call_soon(self._flush)
+        else:
+            try:
+                self.channel.apply(msg.states)
+            except IndexError:  # a state outside the alphabet (the wire allows 2**bits)
+                return self._bad_states()
         self.config_id = msg.config_id
         self.configured = True
         self.counters["applied"] += 1
@@ -141,6 +164,7 @@ class Emulator:
         return Arrived(msg.position_index, tuple(target.tolist()))
 
     def status(self) -> dict:
+        self._flush()
         packed = np.packbits(self.channel.states.astype(bool)) if self.num_states == 2 else self.channel.states
         return {
             "daemon": "channel-emulator",
