@@ -93,12 +93,14 @@ class BenchPlan:
     optimum_scan_repeats: int = 7
     codec_number: int = 2000  # calls per timing of one message's encode or decode
     uvloop: bool | None = None  # None: measure it when uvloop is importable
+    rounds: int = 3  # loop and floor, one after the other, this many times: the median round counts
     quick: bool = False
 
     @classmethod
     def quick_plan(cls) -> "BenchPlan":
         return cls(loop_points=(2, 2), loop_max_trials=50, floor_warmup=50, sim_points=(6, 8),
-                   optimum_repeats=3, optimum_scan_repeats=2, codec_number=300, uvloop=False, quick=True)
+                   optimum_repeats=3, optimum_scan_repeats=2, codec_number=300, uvloop=False, rounds=1,
+                   quick=True)
 
     @property
     def loop_trials(self) -> int:
@@ -696,22 +698,40 @@ def run_bench(plan: BenchPlan, workdir: Path | None = None, *, echo: Callable[[s
         result["codec"] = bench_codec(plan.codec_number)
         echo("bench: optimum")
         result["optimum"] = bench_optimum(plan.optimum_sizes, plan.optimum_repeats, plan.optimum_scan_repeats)
-        echo("bench: loop (three daemons on 127.0.0.1)")
-        loop = bench_loop(workdir / "loop", plan.loop_points, plan.loop_max_trials)
-        result.update(loop)
-        echo("bench: floor (bare asyncio UDP, same hops)")
-        result["floor"] = bench_floor(result["loop"]["trials"], warmup=plan.floor_warmup)
-        result["ratio"] = _ratios(result["loop"], result["floor"])
+        echo(f"bench: loop (three daemons on 127.0.0.1) and floor (bare asyncio UDP, same hops), "
+             f"{plan.rounds} round(s)")
+        result.update(_loop_rounds(plan, workdir / "loop", use_uvloop=False))
         use_uv = _uvloop_available() if plan.uvloop is None else plan.uvloop
         if use_uv:
             echo("bench: loop and floor under uvloop")
-            uv = bench_loop(workdir / "loop-uvloop", plan.loop_points, plan.loop_max_trials, use_uvloop=True)
-            uv_floor = bench_floor(uv["loop"]["trials"], warmup=plan.floor_warmup, use_uvloop=True)
-            result["uvloop"] = {"loop": uv["loop"], "floor": uv_floor, "memory": uv["memory"],
-                                "ratio": _ratios(uv["loop"], uv_floor)}
+            result["uvloop"] = _loop_rounds(plan, workdir / "loop-uvloop", use_uvloop=True)
         echo("bench: simulator")
         result["simulator"] = bench_simulator(plan, workdir)
     return result
+
+
+def _loop_rounds(plan: BenchPlan, workdir: Path, *, use_uvloop: bool) -> dict:
+    """Loop then floor, ``plan.rounds`` times; the round with the median ratio is reported.
+
+    The machine's speed drifts with its neighbours' load by more than the effects measured here
+    (the floor alone moved by 25 % between runs); a loop and a floor measured back to back see
+    about the same machine, and the median of a few such pairs is what the ratio target is
+    checked on. Every round's figures are kept under ``rounds``."""
+    rounds = []
+    for r in range(max(1, plan.rounds)):
+        loop = bench_loop(workdir / f"round-{r + 1}", plan.loop_points, plan.loop_max_trials, use_uvloop=use_uvloop)
+        floor = bench_floor(loop["loop"]["trials"], warmup=plan.floor_warmup, use_uvloop=use_uvloop)
+        rounds.append({"loop": loop["loop"], "floor": floor, "memory": loop["memory"],
+                       "ratio": _ratios(loop["loop"], floor)})
+    ordered = sorted(rounds, key=lambda x: x["ratio"]["latency_p50"])
+    median = dict(ordered[len(ordered) // 2])  # of an even count, the worse of the middle two
+    # memory: the largest of any round (the target is a ceiling)
+    median["memory"] = {name: max((rd["memory"][name] for rd in rounds), key=lambda m: m["vm_hwm_mb"])
+                        for name in median["memory"]}
+    median["rounds"] = [{"loop_trials_per_s": rd["loop"]["trials_per_s"], "loop_p50_ms": rd["loop"]["latency_p50_ms"],
+                         "floor_trials_per_s": rd["floor"]["trials_per_s"], "floor_p50_ms": rd["floor"]["latency_p50_ms"],
+                         "ratio_p50": rd["ratio"]["latency_p50"]} for rd in rounds]
+    return median
 
 
 def _ratios(loop: dict, floor: dict) -> dict:
@@ -731,7 +751,7 @@ def format_table(r: dict) -> str:
         mark = "" if ok is None else ("ok" if ok else "MISSED")
         rows.append((section, figure, value, f"{target} {mark}".strip()))
 
-    def loop_rows(prefix: str, loop: dict, floor: dict, ratio: dict) -> None:
+    def loop_rows(prefix: str, loop: dict, floor: dict, ratio: dict, rounds: list) -> None:
         row(prefix, "trials/s", f"{loop['trials_per_s']:.0f}", f">= {t['loop_trials_per_s_min']:.0f}",
             loop["trials_per_s"] >= t["loop_trials_per_s_min"])
         row(prefix, "trial latency p50 / p99", f"{loop['latency_p50_ms']:.3f} / {loop['latency_p99_ms']:.3f} ms")
@@ -745,17 +765,20 @@ def format_table(r: dict) -> str:
         row(prefix, "loop/floor (p50 latency)", f"{ratio['latency_p50']:.2f}", f"<= {t['loop_floor_ratio_max']}",
             ratio["latency_p50"] <= t["loop_floor_ratio_max"])
         row(prefix, "floor/loop (trials/s)", f"{ratio['throughput']:.2f}")
+        if len(rounds) > 1:
+            row(prefix, "loop/floor of each round (median above)",
+                ", ".join(f"{rd['ratio_p50']:.2f}" for rd in rounds))
 
     lp = r["loop"]
     row("loop", "scan", f"{lp['positions']} positions, {lp['trials']} trials, {lp['scan_s']:.2f} s")
-    loop_rows("loop", lp, r["floor"], r["ratio"])
+    loop_rows("loop", lp, r["floor"], r["ratio"], r.get("rounds", []))
     for name, mem in r["memory"].items():
         row("memory", f"{name} VmHWM", f"{mem['vm_hwm_mb']:.1f} MB", f"< {t['daemon_vm_hwm_mb_max']:.0f} MB",
             mem["vm_hwm_mb"] < t["daemon_vm_hwm_mb_max"])
     row("memory", "floor process VmHWM (reference)", f"{r['floor']['ue_vm_hwm_mb']:.1f} MB")
     if "uvloop" in r:
         uv = r["uvloop"]
-        loop_rows("uvloop", uv["loop"], uv["floor"], uv["ratio"])
+        loop_rows("uvloop", uv["loop"], uv["floor"], uv["ratio"], uv.get("rounds", []))
     s = r["simulator"]
     full = s["positions"] == 1380  # the target is for the default scan, not --quick's reduced one
     row("simulator", f"simulate algorithm1 ({s['positions']} pos x {s['thresholds']} thr)", f"{s['algorithm1_s']:.2f} s",
@@ -818,6 +841,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
             print("ris-testbed: error: --uvloop on: uvloop is not installed (pip install uvloop)", file=sys.stderr)
             return 2
         plan = dataclasses.replace(plan, uvloop=args.uvloop == "on")
+    if args.rounds is not None:
+        if args.rounds < 1:
+            print("ris-testbed: error: --rounds must be >= 1", file=sys.stderr)
+            return 2
+        plan = dataclasses.replace(plan, rounds=args.rounds)
     workdir = Path(args.workdir) if args.workdir else None
     result = run_bench(plan, workdir, echo=lambda s: print(s, file=sys.stderr, flush=True))
     if args.out:
@@ -837,6 +865,8 @@ def register(subparsers) -> None:
     p.add_argument("--uvloop", choices=("auto", "on", "off"), default="auto",
                    help="also measure loop and floor under uvloop (auto: if installed and not --quick)")
     p.add_argument("--workdir", default=None, help="keep the daemons' logs and outputs here (default: temporary)")
+    p.add_argument("--rounds", type=int, default=None, metavar="N",
+                   help="loop and floor back to back N times, the median round reported (default 3, --quick 1)")
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="only run the loop, every daemon under pyinstrument, and write their reports to DIR "
                         "(figures of a profiled run are not the daemons' speed)")

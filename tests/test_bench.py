@@ -159,3 +159,22 @@ def test_profile_writes_a_report_per_daemon_or_says_what_is_missing(tmp_path, ca
         assert (out / f"{name}.html").stat().st_size > 0
         assert f"wrote {out / (name + '.txt')}" in printed.out
     assert _children() == []
+
+
+def test_loop_rounds_report_the_median_round_and_keep_every_round(monkeypatch, tmp_path):
+    ratios = iter([1.5, 1.1, 1.3, 1.2])  # four rounds: the worse of the middle two (1.3) is reported
+
+    def fake_loop(workdir, points, max_trials, *, use_uvloop=False):
+        r = next(ratios)
+        return {"loop": {"latency_p50_ms": r, "latency_p99_ms": 2 * r, "trials_per_s": 1 / r, "trials": 10},
+                "memory": {"emulator": {"vm_hwm_mb": 10 * r, "vm_rss_mb": 1.0}}}
+
+    def fake_floor(trials, *, warmup=200, use_uvloop=False):
+        return {"latency_p50_ms": 1.0, "latency_p99_ms": 2.0, "trials_per_s": 1.0}
+
+    monkeypatch.setattr(bench, "bench_loop", fake_loop)
+    monkeypatch.setattr(bench, "bench_floor", fake_floor)
+    out = bench._loop_rounds(bench.BenchPlan(rounds=4), tmp_path, use_uvloop=False)
+    assert out["ratio"]["latency_p50"] == 1.3 and out["loop"]["latency_p50_ms"] == 1.3
+    assert [r["ratio_p50"] for r in out["rounds"]] == [1.5, 1.1, 1.3, 1.2]
+    assert out["memory"]["emulator"]["vm_hwm_mb"] == 15.0  # the ceiling over all rounds
