@@ -167,29 +167,25 @@ class Controller:
 
     async def handle(self, dg, addr):
         msg = dg.message
-        if isinstance(msg, StatusRequest):
-            if dg.sender_role == Role.UE:
-                # A UE asks at start-up: answer once what is queued on the RIS (e.g. restoring the
-                # kept configuration for its predecessor's orphaned adaptation) is shown.
-                async with self.lock:
-                    pass
-            return StatusReply(self.status())
-        if not isinstance(msg, (Trigger, Feedback)):
-            return Nack(NackCode.UNSUPPORTED, f"{type(msg).__name__} is not served here")
+        kind = type(msg)
+        if kind is not Feedback and kind is not Trigger:
+            return await self._handle_other(dg, msg)
         if dg.sender_role != Role.UE:
             self.counters["rejected"] += 1
-            return Nack(NackCode.BAD_REQUEST, f"{type(msg).__name__} is served for the UE only")
+            return Nack(NackCode.BAD_REQUEST, f"{kind.__name__} is served for the UE only")
         key = (dg.boot_id, msg.adaptation_id)  # a restarted UE never continues an old adaptation
-        if isinstance(msg, Trigger):
-            event = ctl.Trigger(key)
-        else:
+        if kind is Feedback:
             event = ctl.Feedback(key, msg.trial, msg.worse, msg.above_threshold)
-        async with self.lock:
+        else:
+            event = ctl.Trigger(key)
+        # acquire/release rather than `async with`: two coroutine layers less on every trial
+        await self.lock.acquire()
+        try:
             before = self.core.counters.stale_feedback
             actions = self.core.handle(event)
             if not actions:
                 self.counters["rejected"] += 1
-                if isinstance(msg, Feedback) and self.core.counters.stale_feedback > before:
+                if kind is Feedback and self.core.counters.stale_feedback > before:
                     return Nack(NackCode.STALE, "feedback for a trial that is not running")
                 return None  # a duplicate trigger while its adaptation runs: the reply will come
             try:
@@ -203,11 +199,23 @@ class Controller:
                 except DeviceError:
                     pass
                 return Nack(NackCode.DEVICE_ERROR, str(exc)[:200])
-        if isinstance(reply, TrialReady):
+        finally:
+            self.lock.release()
+        if type(reply) is TrialReady:
             self._arm_watchdog()
         else:
             self._disarm_watchdog()
         return reply
+
+    async def _handle_other(self, dg, msg):
+        if isinstance(msg, StatusRequest):
+            if dg.sender_role == Role.UE:
+                # A UE asks at start-up: answer once what is queued on the RIS (e.g. restoring the
+                # kept configuration for its predecessor's orphaned adaptation) is shown.
+                async with self.lock:
+                    pass
+            return StatusReply(self.status())
+        return Nack(NackCode.UNSUPPORTED, f"{type(msg).__name__} is not served here")
 
     def status(self) -> dict:
         c = self.core.counters

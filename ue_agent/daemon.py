@@ -166,7 +166,18 @@ class Agent:
             kind = type(act)
             # most frequent first: two measurements, a bit and a trace row per trial
             if kind is ue.Measure:
-                readings, truth = await self._measure(act)
+                measure = self._sensor_measure
+                if measure is not None and not self._device_restarted:
+                    # the usual case straight to the driver (two coroutine frames less per trial);
+                    # a failure goes through _measure, which knows a restarted emulator
+                    try:
+                        readings, truth = await measure(act.n, act.position_index, act.measurement_index)
+                    except DeviceError:
+                        if not self._device_restarted:
+                            raise
+                        readings, truth = await self._measure(act)
+                else:
+                    readings, truth = await self._measure(act)
                 todo.extend(core.handle(ue.Readings(act.position_index, act.measurement_index,
                                                     tuple(readings), truth)))
             elif kind is ue.SendFeedback:
