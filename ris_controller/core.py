@@ -28,16 +28,19 @@ __all__ = [
 
 
 # --- events ----------------------------------------------------------------------------------------
+# Events and actions are plain slotted dataclasses, treated as values and never changed after
+# they are made: a frozen dataclass costs about 5x as much to build (object.__setattr__ per field),
+# and the daemons build several per trial on the trial's critical path.
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Trigger:
     """The UE's power is below its threshold. ``adaptation`` identifies this request (opaque)."""
 
     adaptation: Hashable
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Feedback:
     """The bit for trial ``trial``: ``worse`` = the candidate is worse than the kept configuration.
     ``above_threshold`` is read only with ``early_stop``."""
@@ -48,12 +51,12 @@ class Feedback:
     above_threshold: bool = False
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Reset:
     """Start over from a fresh random configuration (the restart event)."""
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Abort:
     """Give up the running adaptation (e.g. the UE went silent): restore the kept configuration."""
 
@@ -61,20 +64,20 @@ class Abort:
 # --- actions ---------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(slots=True, eq=False)
 class ApplyConfiguration:
     config_id: int
     states: np.ndarray  # alphabet index per element, layout order
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class TrialReady:
     adaptation: Hashable
     trial: int
     label: str
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class AdaptationFinished:
     adaptation: Hashable
     trials: int

@@ -47,14 +47,17 @@ def mean_dbm(readings_dbm) -> float:
 
 
 # --- events ---------------------------------------------------------------------------------------
+# Events and actions are plain slotted dataclasses, treated as values and never changed after
+# they are made: a frozen dataclass costs about 5x as much to build (object.__setattr__ per field),
+# and the daemons build several per trial on the trial's critical path.
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Arrived:
     position_index: int
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Readings:
     """Readings of measurement (position_index, measurement_index); ``truth_dbm`` is ground truth
     from an emulator (recorded, never used for a decision), NaN with real hardware."""
@@ -65,14 +68,14 @@ class Readings:
     truth_dbm: float = math.nan
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class TrialReady:
     adaptation_id: int
     trial: int
     label: str = ""
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Finished:
     adaptation_id: int
     trials: int
@@ -82,25 +85,25 @@ class Finished:
 # --- actions --------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class MoveTo:
     position_index: int
     position_m: tuple[float, float, float]
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class Measure:
     position_index: int
     measurement_index: int
     n: int
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class SendTrigger:
     adaptation_id: int
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class SendFeedback:
     adaptation_id: int
     trial: int
@@ -108,7 +111,7 @@ class SendFeedback:
     above_threshold: bool
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class RecordTrial:
     position_index: int
     trial: int
@@ -123,7 +126,7 @@ class RecordTrial:
         return not self.worse
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class RecordPosition:
     position_index: int
     position_m: tuple[float, float, float]
@@ -132,7 +135,7 @@ class RecordPosition:
     trials: int
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class ScanComplete:
     pass
 
