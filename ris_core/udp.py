@@ -5,9 +5,11 @@ One :class:`UdpEndpoint` per daemon socket. It
 * sends requests and waits for their replies (:meth:`UdpEndpoint.request`), retransmitting with
   the :class:`~ris_core.transaction.TransactionTable` and one ``loop.call_at`` timer for the
   whole endpoint;
-* serves requests (:meth:`UdpEndpoint.serve`): each new request runs the handler in its own
-  task, duplicates are answered from the :class:`~ris_core.transaction.ReplyCache` (or dropped
-  while the first copy is still being served);
+* serves requests (:meth:`UdpEndpoint.serve`): each new request runs the handler at once, in
+  the datagram callback; a handler that waits on a reply of its own (the controller's, for the
+  RIS) resumes when that reply is read, one that waits on anything else continues in a task.
+  Duplicates are answered from the :class:`~ris_core.transaction.ReplyCache` (or dropped while
+  the first copy is still being served);
 * drops and counts every datagram that is malformed, unauthenticated, replayed, or from a role
   that has no configured address. Nothing a peer sends can raise out of the endpoint.
 
@@ -61,7 +63,7 @@ __all__ = [
 ]
 
 Addr = tuple[str, int]
-Handler = Callable[[Datagram, Addr], Awaitable[Message | None]]
+Handler = Callable[[Datagram, Addr], "Message | None | Awaitable[Message | None]"]
 ReplyAddress = Callable[[Role], Addr | None]
 
 _U32 = 0xFFFF_FFFF
@@ -312,7 +314,8 @@ class UdpEndpoint:
     def serve(
         self, handler: Handler, reply_address: ReplyAddress | Mapping[Role, Addr]
     ) -> None:
-        """Serve requests with ``async handler(datagram, source_addr) -> reply | None``.
+        """Serve requests with ``handler(datagram, source_addr) -> reply | None`` (a coroutine
+        function, or a plain one that answers at once).
 
         ``reply_address(role)`` gives the configured address of a requester role (a mapping
         works too; a function is asked once per role, here); requests from a role without one
@@ -352,9 +355,8 @@ class UdpEndpoint:
 
         ``txn_id`` continues an earlier transaction of the same request (one that raised
         :class:`PeerTimeout`): the peer's reply cache then answers it instead of executing the
-        request again. Prefer :meth:`request_persistent`, which does this for you.
-
-        ``persist`` (with ``timeout_s``) is :meth:`request_persistent`'s behaviour.
+        request again. Prefer :meth:`request_persistent` (``persist=True`` with ``timeout_s``,
+        ``on_silent``), which keeps one transaction going instead.
         """
         if self._closed:
             raise EndpointClosed("endpoint is closed")
@@ -629,8 +631,9 @@ class UdpEndpoint:
             return
         # The handler runs at once, inside this callback, up to its first real suspension: a
         # handler that never waits (the emulator's) is answered here without a task or another
-        # turn of the event loop; one that waits (the controller's, for the RIS) continues in a
-        # task from where it stopped. Python 3.12's eager tasks do the same.
+        # turn of the event loop; one that waits for a reply of its own (the controller's, for
+        # the RIS) resumes when that reply is read (_InlineHandler); anything else continues in
+        # a task from where it stopped. Python 3.12's eager tasks start handlers the same way.
         try:
             if dg.msg_type is MsgType.HELLO:
                 result: Any = HelloReply()
@@ -650,19 +653,14 @@ class UdpEndpoint:
 
     def _finish_handler(self, dg: Datagram, reply_addr: Addr, key: tuple[int, int, int],
                         stop: BaseException | None, reply: Any = None) -> None:
-        """A handler coroutine ended: with ``reply`` or by raising ``stop``."""
+        """A handler coroutine ended: with ``reply``, or by raising ``stop`` (called from the
+        except block that caught it, so a failure is logged with its traceback)."""
         if stop is None:
             self._answer(dg, reply, reply_addr, key)
         elif isinstance(stop, Exception):
-            self._answer(dg, self._handler_failed_with(dg, stop), reply_addr, key)
+            self._answer(dg, self._handler_failed(dg, stop), reply_addr, key)
         else:  # cancelled (the endpoint closed) or worse: nothing to answer
             self._cache.abandon(key)
-
-    def _handler_failed_with(self, dg: Datagram, exc: Exception) -> Message:
-        try:
-            raise exc
-        except Exception:  # so that .exception() in _handler_failed sees the traceback
-            return self._handler_failed(dg, exc)
 
     def _spawn(self, coro: Awaitable[Any]) -> None:
         task = asyncio.ensure_future(coro)

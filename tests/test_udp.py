@@ -385,3 +385,85 @@ async def test_concurrent_requests_share_one_endpoint(make):
     replies = await asyncio.gather(*requests)
     assert [r.message.position_index for r in replies] == list(range(20))
     assert len({r.txn_id for r in replies}) == 20
+
+
+# --- how handlers run: at once, on a reply of their own without a task, otherwise in a task ----
+
+
+async def test_a_plain_function_handler_is_answered_without_a_task(make):
+    emu = await make(Role.EMULATOR)
+    ue = await make(Role.UE)
+    emu.serve(lambda dg, addr: Readings(dg.message.position_index, dg.message.measurement_index, (-50.0,)),
+              {Role.UE: ue.local_address})
+    dg = await ue.request(emu.local_address, Measure(3, 4, 1), **FAST)
+    assert dg.message == Readings(3, 4, (-50.0,)) and not emu._tasks and not emu._inline
+
+
+async def test_a_handler_waiting_on_its_own_request_resumes_without_a_task_and_its_failure_is_a_nack(make):
+    ris = await make(Role.EMULATOR)
+    ctl = await make(Role.CONTROLLER)
+    ue = await make(Role.UE)
+    ris.serve(lambda dg, addr: Applied(dg.message.config_id, dg.message.states), {Role.CONTROLLER: ctl.local_address})
+    seen = []
+
+    async def handler(dg, addr):
+        reply = await ctl.request(ris.local_address, Apply(dg.message.adaptation_id, np.zeros(8, np.uint8)), **FAST)
+        seen.append((type(reply.message).__name__, asyncio.current_task()))
+        if dg.message.adaptation_id == 2:
+            raise RuntimeError("after the RIS answered")
+        return TrialReady(dg.message.adaptation_id, 1)
+
+    ctl.serve(handler, {Role.UE: ue.local_address})
+    dg = await ue.request(ctl.local_address, Trigger(1), **FAST)
+    assert dg.message == TrialReady(1, 1)
+    # it resumed in the callback that read Applied: no task was running it
+    assert seen == [("Applied", None)] and not ctl._tasks and not ctl._inline
+    dg = await ue.request(ctl.local_address, Trigger(2), **FAST)
+    assert isinstance(dg.message, Nack) and dg.message.code is NackCode.INTERNAL
+    assert "after the RIS answered" in dg.message.text and ctl.counters["handler_errors"] == 1
+
+
+async def test_a_handler_waiting_on_anything_else_goes_on_in_a_task(make):
+    ctl = await make(Role.CONTROLLER)
+    ue = await make(Role.UE)
+    lock = asyncio.Lock()
+    tasks = []
+
+    async def handler(dg, addr):
+        async with lock:  # held below: the handler suspends on the lock's future
+            tasks.append(asyncio.current_task())
+            await asyncio.sleep(0)
+        return TrialReady(dg.message.adaptation_id, 1)
+
+    ctl.serve(handler, {Role.UE: ue.local_address})
+    await lock.acquire()
+    asyncio.get_running_loop().call_later(0.05, lock.release)
+    dg = await ue.request(ctl.local_address, Trigger(5), **FAST)
+    assert dg.message == TrialReady(5, 1) and tasks and tasks[0] is not None
+
+
+async def test_close_cancels_a_handler_waiting_on_a_reply(make):
+    ctl = await make(Role.CONTROLLER)
+    silent_ris = await make(Role.EMULATOR)  # bound, never answers
+    ue = await make(Role.UE)
+    outcome = []
+
+    async def handler(dg, addr):
+        try:
+            await ctl.request(silent_ris.local_address, Apply(1, np.zeros(8, np.uint8)), rto_s=1.0, max_tries=2)
+        except asyncio.CancelledError:
+            outcome.append("cancelled")
+            raise
+        return TrialReady(1, 1)
+
+    ctl.serve(handler, {Role.UE: ue.local_address})
+    pending = asyncio.ensure_future(ue.request(ctl.local_address, Trigger(1), rto_s=1.0, max_tries=2))
+    for _ in range(100):
+        if ctl._inline:
+            break
+        await asyncio.sleep(0.01)
+    assert len(ctl._inline) == 1
+    await ctl.close()
+    assert outcome == ["cancelled"] and not ctl._inline and len(ctl._table) == 0
+    pending.cancel()
+    await asyncio.gather(pending, return_exceptions=True)
