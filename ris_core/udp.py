@@ -77,6 +77,7 @@ COUNTER_NAMES = (
     "retransmissions",
     "duplicates",
     "timeouts",
+    "silences",
     "dropped_unknown_peer",
     "late_replies",
     "unmatched_replies",
@@ -527,6 +528,7 @@ class UdpEndpoint:
                 self.counters["retransmissions"] += 1
             self._send_raw(tx.datagram_factory(), addr)
         for tx in actions.silent:
+            self.counters["silences"] += 1
             on_silent = tx.context[2]
             if on_silent is not None:
                 try:

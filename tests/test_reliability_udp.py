@@ -68,6 +68,8 @@ async def test_a_silent_peer_ends_in_peer_timeout_after_timeout_s():
         assert 0.55 <= elapsed < 2.0
         assert warned and all(0 < w < 0.6 for w in warned) and warned == sorted(warned)
         assert ue.counters["retransmissions"] >= 4
+        # each unanswered ladder is counted, the request gave up once
+        assert ue.counters["silences"] == len(warned) and ue.counters["timeouts"] == 1
     finally:
         await ue.close()
         await nobody.close()
