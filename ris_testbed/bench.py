@@ -826,20 +826,17 @@ def profile_loop(plan: BenchPlan, out_dir: Path, *, use_uvloop: bool = False) ->
 
 def cmd_bench(args: argparse.Namespace) -> int:
     plan = BenchPlan.quick_plan() if args.quick else BenchPlan()
+    if args.uvloop == "on" and not _uvloop_available():
+        print("ris-testbed: error: --uvloop on: uvloop is not installed (pip install uvloop)", file=sys.stderr)
+        return 2
     if args.profile:
         if importlib.util.find_spec("pyinstrument") is None:
             print("ris-testbed: error: --profile needs pyinstrument (pip install pyinstrument)", file=sys.stderr)
-            return 2
-        if args.uvloop == "on" and not _uvloop_available():
-            print("ris-testbed: error: --uvloop on: uvloop is not installed (pip install uvloop)", file=sys.stderr)
             return 2
         for report in profile_loop(plan, Path(args.profile), use_uvloop=args.uvloop == "on"):
             print(f"wrote {report} (and {report.with_suffix('.html').name})")
         return 0
     if args.uvloop != "auto":
-        if args.uvloop == "on" and not _uvloop_available():
-            print("ris-testbed: error: --uvloop on: uvloop is not installed (pip install uvloop)", file=sys.stderr)
-            return 2
         plan = dataclasses.replace(plan, uvloop=args.uvloop == "on")
     if args.rounds is not None:
         if args.rounds < 1:
