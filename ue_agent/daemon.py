@@ -166,18 +166,7 @@ class Agent:
             kind = type(act)
             # most frequent first: two measurements, a bit and a trace row per trial
             if kind is ue.Measure:
-                measure = self._sensor_measure
-                if measure is not None and not self._device_restarted:
-                    # the usual case straight to the driver (two coroutine frames less per trial);
-                    # a failure goes through _measure, which knows a restarted emulator
-                    try:
-                        readings, truth = await measure(act.n, act.position_index, act.measurement_index)
-                    except DeviceError:
-                        if not self._device_restarted:
-                            raise
-                        readings, truth = await self._measure(act)
-                else:
-                    readings, truth = await self._measure(act)
+                readings, truth = await self._measure(act)
                 todo.extend(core.handle(ue.Readings(act.position_index, act.measurement_index,
                                                     tuple(readings), truth)))
             elif kind is ue.SendFeedback:
@@ -211,6 +200,14 @@ class Agent:
             await self.positioner.move_to(act.position_m)
 
     async def _measure(self, act: ue.Measure) -> tuple[list[float], float]:
+        measure = self._sensor_measure
+        if measure is not None and not self._device_restarted:
+            # the usual case straight to the driver (a coroutine frame less per measurement)
+            try:
+                return await measure(act.n, act.position_index, act.measurement_index)
+            except DeviceError:
+                if not self._device_restarted:
+                    raise
         for _ in range(3):
             if self._device_restarted and self._last_move is not None:
                 # Put the UE back where it is supposed to be before measuring there again.
