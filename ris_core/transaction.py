@@ -72,9 +72,7 @@ class ClientTransaction:
         context: Any = None,
         persist: bool = False,
     ) -> None:
-        check_transaction_arguments(txn_id, rto_s, max_tries, backoff, max_rto_s, timeout_s)
-        if persist and timeout_s is None:
-            raise ValueError("a persistent transaction needs timeout_s")
+        check_transaction_arguments(txn_id, rto_s, max_tries, backoff, max_rto_s, timeout_s, persist)
         self.txn_id = txn_id
         self.datagram_factory = datagram_factory
         self.started_at = now
@@ -175,13 +173,16 @@ class ClientTransaction:
 
 
 def check_transaction_arguments(
-    txn_id: int, rto_s: float, max_tries: int, backoff: float, max_rto_s: float, timeout_s: float | None
+    txn_id: int, rto_s: float, max_tries: int, backoff: float, max_rto_s: float, timeout_s: float | None,
+    persist: bool = False,
 ) -> None:
     """Raise ``ValueError`` for arguments :class:`ClientTransaction` refuses (a shell can check
     before it sends anything)."""
     if (0 <= txn_id <= _U32 and rto_s > 0 and max_rto_s > 0 and max_tries >= 1 and backoff >= 1.0
-            and (timeout_s is None or timeout_s > 0)):
+            and (timeout_s is None or timeout_s > 0) and not (persist and timeout_s is None)):
         return
+    if persist and timeout_s is None:
+        raise ValueError("a persistent transaction needs timeout_s")
     if not 0 <= txn_id <= _U32:
         raise ValueError(f"txn_id={txn_id} is not a u32")
     if rto_s <= 0 or max_rto_s <= 0:

@@ -367,9 +367,7 @@ class UdpEndpoint:
             txn_id = self._table.allocate_id()
         elif txn_id in self._table:
             raise ValueError(f"txn_id {txn_id} is still pending")
-        check_transaction_arguments(txn_id, rto_s, max_tries, backoff, max_rto_s, timeout_s)
-        if persist and timeout_s is None:
-            raise ValueError("persist needs timeout_s")
+        check_transaction_arguments(txn_id, rto_s, max_tries, backoff, max_rto_s, timeout_s, persist)
         # Encoded before any state exists, so an unencodable message fails fast (ProtocolError).
         # Sent before the transaction is set up: no reply can be read before this coroutine
         # suspends, and the peer (the next step of the trial) starts on it sooner.
