@@ -45,6 +45,9 @@ class TxnState(enum.Enum):
     CANCELLED = "cancelled"
 
 
+_PENDING = TxnState.PENDING  # module constants: an enum attribute lookup per use was measurable
+
+
 class ClientTransaction:
     """One outstanding request.
 
@@ -54,7 +57,17 @@ class ClientTransaction:
     request. ``timeout_s`` bounds the whole transaction regardless of tries left. With
     ``persist`` (which needs ``timeout_s``) running out of tries is not a failure: ``silences``
     counts each unanswered ladder and retransmissions go on every ``max_rto_s`` until the deadline.
+
+    ``sent=True`` says the shell has already sent the first transmission at ``now`` (a shell that
+    sends before it sets the transaction up, so the peer starts sooner): the transaction starts
+    as if :meth:`handle_timeout` had returned True at ``now``.
     """
+
+    __slots__ = (
+        "txn_id", "datagram_factory", "started_at", "rto_s", "max_tries", "backoff", "max_rto_s",
+        "peer_role", "request_type", "context", "deadline", "state", "tries", "reply", "failure",
+        "_rto", "_next", "persist", "silences", "_ladder", "_timeout_s", "_allowed",
+    )
 
     def __init__(
         self,
@@ -71,6 +84,7 @@ class ClientTransaction:
         request_type: MsgType | None = None,
         context: Any = None,
         persist: bool = False,
+        sent: bool = False,
     ) -> None:
         check_transaction_arguments(txn_id, rto_s, max_tries, backoff, max_rto_s, timeout_s, persist)
         self.txn_id = txn_id
@@ -84,12 +98,19 @@ class ClientTransaction:
         self.request_type = request_type
         self.context = context  # opaque to the core (the shell keeps its future/address here)
         self.deadline = None if timeout_s is None else now + timeout_s
-        self.state = TxnState.PENDING
-        self.tries = 0
+        self.state = _PENDING
         self.reply: Datagram | None = None
         self.failure: str | None = None
-        self._rto = min(rto_s, max_rto_s)
-        self._next: float | None = now  # first transmission is due immediately
+        rto = rto_s if rto_s < max_rto_s else max_rto_s
+        if sent:  # what handle_timeout(now) does for the first transmission
+            self.tries = 1
+            self._next: float | None = now + rto
+            rto *= backoff
+            self._rto = rto if rto < max_rto_s else max_rto_s
+        else:
+            self.tries = 0
+            self._rto = rto
+            self._next = now  # first transmission is due immediately
         # persist: when a ladder of max_tries is used up, count a "silence" and go on every
         # max_rto_s under the same txn id until the deadline (see handle_timeout)
         self.persist = persist
@@ -101,7 +122,7 @@ class ClientTransaction:
 
     @property
     def done(self) -> bool:
-        return self.state is not TxnState.PENDING
+        return self.state is not _PENDING
 
     @property
     def retransmissions(self) -> int:
@@ -110,7 +131,7 @@ class ClientTransaction:
     def next_timeout(self) -> float | None:
         """When :meth:`handle_timeout` must next be called (None once done)."""
         nxt = self._next  # None once done
-        if nxt is None or self.state is not TxnState.PENDING:
+        if nxt is None or self.state is not _PENDING:
             return None
         deadline = self.deadline
         return nxt if deadline is None or nxt <= deadline else deadline
@@ -145,16 +166,16 @@ class ClientTransaction:
 
     def matches(self, datagram: Datagram) -> bool:
         """Could ``datagram`` be the reply to this request?"""
-        if datagram.txn_id != self.txn_id or datagram.is_request:
+        if datagram.txn_id != self.txn_id:
             return False
         if self.peer_role is not None and datagram.sender_role != self.peer_role:
             return False
-        allowed = self._allowed
-        return allowed is None or datagram.msg_type in allowed
+        allowed = self._allowed  # reply types only: a request is never in it
+        return datagram.msg_type in allowed if allowed is not None else not datagram.is_request
 
     def handle_reply(self, datagram: Datagram) -> bool:
         """Offer a reply; True if it completed this transaction."""
-        if self.state is not TxnState.PENDING or not self.matches(datagram):
+        if self.state is not _PENDING or not self.matches(datagram):
             return False
         self.state = TxnState.COMPLETED
         self.reply = datagram

@@ -31,6 +31,7 @@ from ris_core.auth import AuthenticationError, ReplayWindow
 from ris_core.errors import DeviceError, ProtocolError
 from ris_core.log import get_logger
 from ris_core.protocol import (
+    MESSAGE_CLASSES,
     REPLY_TYPES,
     Datagram,
     Hello,
@@ -361,11 +362,12 @@ class UdpEndpoint:
         """
         if self._closed:
             raise EndpointClosed("endpoint is closed")
-        if not isinstance(message, Message) or not message.is_request:
+        if type(message) not in _REQUEST_CLASSES and (not isinstance(message, Message) or not message.is_request):
             raise ValueError(f"{type(message).__name__} is not a request message")
+        table = self._table
         if txn_id is None:
-            txn_id = self._table.allocate_id()
-        elif txn_id in self._table:
+            txn_id = table.allocate_id()
+        elif txn_id in table:
             raise ValueError(f"txn_id {txn_id} is still pending")
         check_transaction_arguments(txn_id, rto_s, max_tries, backoff, max_rto_s, timeout_s, persist)
         # Encoded before any state exists, so an unencodable message fails fast (ProtocolError).
@@ -388,9 +390,9 @@ class UdpEndpoint:
             request_type=message.MSG_TYPE,
             context=(addr, fut, on_silent),
             persist=persist,
+            sent=True,  # the first transmission went out above
         )
-        tx.handle_timeout(now)  # the first transmission, due at creation, went out above
-        self._table.add(tx)
+        table.add(tx)
         when = tx.next_timeout()  # only this transaction is new: the timer need not come later
         if when is not None and (self._timer_when is None or when < self._timer_when):
             self._arm_timer()
@@ -712,6 +714,7 @@ class UdpEndpoint:
 
 _NOT_STEPPED = object()
 _REQUEST_TYPES = frozenset(t for t in MsgType if t.is_request)
+_REQUEST_CLASSES = frozenset(MESSAGE_CLASSES[t] for t in _REQUEST_TYPES)  # a type check per request
 
 
 class _InlineHandler:

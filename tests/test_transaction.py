@@ -104,6 +104,28 @@ def test_reply_matching():
     assert not tx.handle_timeout(100.0)
 
 
+def test_a_request_never_matches_even_without_a_request_type():
+    tx = ClientTransaction(3, Factory(), now=0.0)
+    tx.handle_timeout(0.0)
+    hello = decode(encode(Hello(), role=Role.EMULATOR, boot_id=9, seq=1, txn_id=3))
+    assert not tx.handle_reply(hello)
+    assert tx.handle_reply(reply(3))
+
+
+@pytest.mark.parametrize("kw", [dict(), dict(max_tries=1), dict(rto_s=2.0, max_rto_s=0.5),
+                                dict(timeout_s=0.12, persist=True, max_tries=2)])
+def test_sent_is_the_first_timeout_already_handled(kw):
+    """``sent=True`` (the shell sent the first copy itself) schedules what handle_timeout(now)
+    would have: the same retransmission times and the same failure."""
+    shell = ClientTransaction(3, Factory(), 10.0, **kw)
+    assert shell.handle_timeout(10.0)
+    sent = ClientTransaction(3, Factory(), 10.0, sent=True, **kw)
+    assert (sent.tries, sent.next_timeout()) == (shell.tries, shell.next_timeout())
+    assert drive(sent) == drive(shell)
+    assert (sent.state, sent.tries, sent.failure, sent.silences) == (
+        shell.state, shell.tries, shell.failure, shell.silences)
+
+
 def test_invalid_parameters():
     for kw in (dict(rto_s=0), dict(max_tries=0), dict(backoff=0.5), dict(timeout_s=0)):
         with pytest.raises(ValueError):
