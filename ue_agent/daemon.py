@@ -21,6 +21,7 @@ import asyncio
 import csv
 import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 from ris_core.config import dump_config, source_of
@@ -199,7 +200,7 @@ class Agent:
         else:
             await self.positioner.move_to(act.position_m)
 
-    async def _measure(self, act: ue.Measure) -> tuple[list[float], float]:
+    async def _measure(self, act: ue.Measure) -> tuple[Sequence[float], float]:
         measure = self._sensor_measure
         if measure is not None and not self._device_restarted:
             # the usual case straight to the driver (a coroutine frame less per measurement)
@@ -221,7 +222,7 @@ class Agent:
                     raise
         return await self._measure_once(act)
 
-    async def _measure_once(self, act: ue.Measure) -> tuple[list[float], float]:
+    async def _measure_once(self, act: ue.Measure) -> tuple[Sequence[float], float]:
         measure = self._sensor_measure
         if measure is not None:
             return await measure(act.n, act.position_index, act.measurement_index)

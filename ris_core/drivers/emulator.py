@@ -111,16 +111,16 @@ class EmulatorPowerSensor(_EmulatorClient):
         super().__init__(endpoint, emulator_address, network)
         self._auto = 0
 
-    async def measure(self, n: int, position_index: int, measurement_index: int) -> tuple[list[float], float]:
+    async def measure(self, n: int, position_index: int, measurement_index: int) -> tuple[tuple[float, ...], float]:
         reply = await self._request(Measure(position_index, measurement_index, n), Readings)
-        if (reply.position_index, reply.measurement_index) != (position_index, measurement_index):
+        if reply.position_index != position_index or reply.measurement_index != measurement_index:
             raise DeviceError("channel-emulator answered another measurement")
-        return list(reply.readings_dbm), float(reply.truth_dbm)
+        return reply.readings_dbm, reply.truth_dbm  # a decoded Readings holds a tuple and a float
 
     async def read_dbm(self, n: int) -> list[float]:
         self._auto += 1
         readings, _ = await self.measure(n, 0xFFFFFFFF, self._auto & 0xFFFFFFFF)
-        return readings
+        return list(readings)
 
 
 class EmulatorPositioner(_EmulatorClient):
