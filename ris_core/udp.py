@@ -242,8 +242,9 @@ class UdpEndpoint:
         self.role = Role(role)
         self.boot_id = boot_id
         self.on_peer_restart = on_peer_restart
-        # Called with every datagram that passed the checks (auth, replay), before it is served or
-        # matched, including retransmissions answered from the reply cache: "this peer is alive".
+        # Called with every datagram that passed the checks (auth, replay), once it has been served
+        # (up to the handler's first wait) or matched, including retransmissions answered from the
+        # reply cache: "this peer is alive".
         self.on_peer_datagram: Callable[[Datagram], Any] | None = None
         self.peer_boot_ids: dict[Role, int] = {}
         self.counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
@@ -573,15 +574,15 @@ class UdpEndpoint:
                 return
         if self.peer_boot_ids.get(role) != dg.boot_id:
             self._track_boot(dg)
-        if self.on_peer_datagram is not None:
-            try:
-                self.on_peer_datagram(dg)
-            except Exception:
-                self._log.exception("on_peer_datagram_failed", peer=role.name)
         if dg.msg_type in _REQUEST_TYPES:
             self._on_request(dg, addr)
         else:
             self._on_reply(dg)
+        if self.on_peer_datagram is not None:  # after serving: bookkeeping, not on the trial's path
+            try:
+                self.on_peer_datagram(dg)
+            except Exception:
+                self._log.exception("on_peer_datagram_failed", peer=role.name)
 
     def _track_boot(self, dg: Datagram) -> None:
         role = dg.sender_role
