@@ -32,6 +32,7 @@ from ris_core.auth import AuthenticationError, ReplayWindow
 from ris_core.errors import DeviceError, ProtocolError
 from ris_core.log import get_logger
 from ris_core.protocol import (
+    MAX_DATAGRAM,
     MESSAGE_CLASSES,
     REPLY_TYPES,
     Datagram,
@@ -61,6 +62,8 @@ __all__ = [
     "EndpointClosed",
     "UdpEndpoint",
     "new_boot_id",
+    "bound_receive_size",
+    "RECEIVE_SIZE",
     "COUNTER_NAMES",
 ]
 
@@ -102,6 +105,24 @@ class PeerTimeout(DeviceError):
 
 class EndpointClosed(DeviceError):
     """The endpoint was closed while a request was pending, or is used after close()."""
+
+
+RECEIVE_SIZE = MAX_DATAGRAM + 1  # one byte more than any valid datagram: a longer one is seen, and dropped
+
+
+def bound_receive_size(transport: asyncio.BaseTransport, size: int = RECEIVE_SIZE) -> None:
+    """Make asyncio's selector datagram transport read with a ``size``-byte buffer.
+
+    It reads every datagram with ``recvfrom(256 KiB)``. Whether that is cheap depends on glibc's
+    malloc state: until the process has freed a large block, a 256 KiB buffer is above the mmap
+    threshold and every read costs mmap, mremap and munmap (python/cpython#85451). Measured here:
+    18 us per read against 2.4 us with an 8 KiB buffer, about 40 us per hop in a process that
+    does little else. A process that has used numpy has usually raised the threshold already,
+    so without this the cost depends on what else the process did. ``max_size`` is the
+    transport's (undocumented) attribute; uvloop reads into a buffer of its own and has none.
+    """
+    if hasattr(transport, "max_size"):
+        transport.max_size = size
 
 
 def new_boot_id() -> int:
@@ -299,6 +320,7 @@ class UdpEndpoint:
         transport, _ = await ep._loop.create_datagram_endpoint(
             lambda: _Protocol(ep, ep._closed_fut), local_addr=(host, port)
         )
+        bound_receive_size(transport)
         ep._transport = transport
         return ep
 

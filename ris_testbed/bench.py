@@ -389,6 +389,11 @@ async def _floor_node(role: str, spec: dict) -> int:
     waiting: dict[bytes, asyncio.Future] = {}
     proto = _FloorProtocol(lambda data, src: None)
     transport, _ = await loop.create_datagram_endpoint(lambda: proto, local_addr=addr[role])
+    # the daemons' receive size: with asyncio's 256 KiB default each read here could cost an
+    # mmap/munmap pair that the daemons do not pay (see ris_core.udp.bound_receive_size)
+    from ris_core.udp import bound_receive_size
+
+    bound_receive_size(transport)
 
     if role == "ris":  # the RIS and the sounder: answer at once
         def on_datagram(data: bytes, src) -> None:

@@ -467,3 +467,28 @@ async def test_close_cancels_a_handler_waiting_on_a_reply(make):
     assert outcome == ["cancelled"] and not ctl._inline and len(ctl._table) == 0
     pending.cancel()
     await asyncio.gather(pending, return_exceptions=True)
+
+
+async def test_reads_with_a_buffer_one_byte_over_the_largest_datagram(make, raw_socket):
+    """The endpoint reads with RECEIVE_SIZE, not asyncio's 256 KiB (an mmap per read in some
+    processes): a datagram of MAX_DATAGRAM bytes still arrives whole, a longer one is cut to
+    MAX_DATAGRAM + 1 bytes and dropped as malformed, and the endpoint goes on serving."""
+    from ris_core.protocol import MAX_DATAGRAM, MAX_READINGS
+    from ris_core.udp import RECEIVE_SIZE
+
+    assert RECEIVE_SIZE == MAX_DATAGRAM + 1
+    emu = await make(Role.EMULATOR)
+    if hasattr(emu._transport, "max_size"):  # asyncio's selector transport (not uvloop's)
+        assert emu._transport.max_size == RECEIVE_SIZE
+    sock = raw_socket()
+    emu.serve(lambda dg, addr: Readings(0, 0, (-70.0,) * MAX_READINGS), {Role.UE: sock.getsockname()})
+    sock.sendto(b"\x00" * (MAX_DATAGRAM + 500), emu.local_address)
+    sock.sendto(encode(Measure(1, 1, MAX_READINGS), role=Role.UE, boot_id=77, seq=1, txn_id=9), emu.local_address)
+    data = await asyncio.to_thread(sock.recv, 65536)
+    assert decode(data).message.readings_dbm == (-70.0,) * MAX_READINGS
+    assert emu.counters["malformed"] == 1
+    # the largest reply the protocol allows is read whole by an endpoint too
+    ue = await make(Role.UE)
+    emu.serve(lambda dg, addr: Readings(0, 0, (-70.0,) * MAX_READINGS), {Role.UE: ue.local_address})
+    reply = await ue.request(emu.local_address, Measure(1, 2, MAX_READINGS), **FAST)
+    assert len(reply.message.readings_dbm) == MAX_READINGS
