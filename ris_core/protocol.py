@@ -1089,9 +1089,17 @@ def decode(data: bytes, *, key: bytes | None = None, require_auth: bool = False)
     except _PARSE_ERRORS as exc:
         raise ProtocolError(f"{mtype.name}: malformed payload ({exc})") from None
     # every header field was checked above: build the frozen dataclass without re-running __init__
-    # (what _trusted does, written out: this runs for every datagram a daemon receives)
-    dg = _new(Datagram)
-    _osa(dg, "__dict__", {"version": VERSION, "msg_type": mtype, "sender_role": sender, "flags": flags,
-                          "boot_id": boot_id, "seq": seq, "txn_id": txn_id, "message": message,
-                          "authenticated": tagged})
-    return dg
+    return _trusted(
+        Datagram,
+        {
+            "version": VERSION,
+            "msg_type": mtype,
+            "sender_role": sender,
+            "flags": flags,
+            "boot_id": boot_id,
+            "seq": seq,
+            "txn_id": txn_id,
+            "message": message,
+            "authenticated": tagged,
+        },
+    )

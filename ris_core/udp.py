@@ -23,8 +23,8 @@ from __future__ import annotations
 
 import asyncio
 import inspect
-import types
 import time
+import types
 from collections.abc import Awaitable, Callable, Mapping
 from typing import Any
 
@@ -667,7 +667,7 @@ class UdpEndpoint:
                 result = self._handler(dg, addr)
             if result is None or isinstance(result, Message):
                 pass  # answered synchronously (the common case first: isawaitable is slow)
-            elif type(result) is _CoroutineType or inspect.iscoroutine(result):
+            elif isinstance(result, _CoroutineType):  # inspect.iscoroutine without its call
                 _InlineHandler(self, result, dg, reply_addr, key).step()
                 return
             elif inspect.isawaitable(result):
@@ -737,7 +737,7 @@ class UdpEndpoint:
 
 
 _NOT_STEPPED = object()
-_CoroutineType = types.CoroutineType  # an `async def` handler's result: checked before inspect's general test
+_CoroutineType = types.CoroutineType  # what an `async def` handler returns
 _REQUEST_TYPES = frozenset(t for t in MsgType if t.is_request)
 _REQUEST_CLASSES = frozenset(MESSAGE_CLASSES[t] for t in _REQUEST_TYPES)  # a type check per request
 
