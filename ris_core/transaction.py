@@ -101,16 +101,9 @@ class ClientTransaction:
         self.state = _PENDING
         self.reply: Datagram | None = None
         self.failure: str | None = None
-        rto = rto_s if rto_s < max_rto_s else max_rto_s
-        if sent:  # what handle_timeout(now) does for the first transmission
-            self.tries = 1
-            self._next: float | None = now + rto
-            rto *= backoff
-            self._rto = rto if rto < max_rto_s else max_rto_s
-        else:
-            self.tries = 0
-            self._rto = rto
-            self._next = now  # first transmission is due immediately
+        self.tries = 0
+        self._rto = rto_s if rto_s < max_rto_s else max_rto_s
+        self._next: float | None = now  # first transmission is due immediately
         # persist: when a ladder of max_tries is used up, count a "silence" and go on every
         # max_rto_s under the same txn id until the deadline (see handle_timeout)
         self.persist = persist
@@ -119,6 +112,8 @@ class ClientTransaction:
         self._timeout_s = timeout_s
         # the reply types that can answer, looked up once (None: any)
         self._allowed = None if request_type is None else REPLY_TYPES.get(request_type)
+        if sent:
+            self._transmitted(now)
 
     @property
     def done(self) -> bool:
@@ -159,10 +154,14 @@ class ClientTransaction:
             self.silences += 1
             self.max_tries = self.tries + self._ladder
             self._rto = self.max_rto_s
+        self._transmitted(now)
+        return True
+
+    def _transmitted(self, now: float) -> None:
+        """Count a transmission at ``now`` and schedule the next timeout (the backoff ladder)."""
         self.tries += 1
         self._next = now + self._rto
         self._rto = min(self._rto * self.backoff, self.max_rto_s)
-        return True
 
     def matches(self, datagram: Datagram) -> bool:
         """Could ``datagram`` be the reply to this request?"""
