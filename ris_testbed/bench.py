@@ -6,6 +6,9 @@
 - **floor**: bare asyncio UDP request/response between three processes over the same six
   datagram hops per trial (UE->controller, controller->RIS, RIS->controller, controller->UE,
   UE->sounder, sounder->UE) with datagrams of the real sizes. loop/floor is the headline ratio.
+- **bounds** (``benchbounds``): the same three processes and hops with the real codec, then the
+  real codec and cores, but no endpoint and no daemon glue, in every round: where the loop's time
+  over the floor goes.
 - **simulator**: wall time of the default ``simulate`` experiment (algorithm1 only, and every
   algorithm), and trials per second of the in-process closed loop.
 - **optimum**: the exact optimum for one position at M = 127 ... 16384 elements (best of several
@@ -58,6 +61,7 @@ __all__ = [
     "format_table",
     "register",
     "floor_node_main",
+    "run_three_nodes",
     "profile_loop",
     "TARGETS",
 ]
@@ -94,6 +98,7 @@ class BenchPlan:
     codec_number: int = 2000  # calls per timing of one message's encode or decode
     uvloop: bool | None = None  # None: measure it when uvloop is importable
     rounds: int = 3  # loop and floor, one after the other, this many times: the median round counts
+    bounds: bool = True  # each round also runs the codec and cores bounds (ris_testbed.benchbounds)
     quick: bool = False
 
     @classmethod
@@ -468,30 +473,30 @@ def floor_node_main(argv: Sequence[str]) -> int:
 _FLOOR_BOOT = "import sys; from ris_testbed.bench import floor_node_main; sys.exit(floor_node_main(sys.argv[1:]))"
 
 
-def bench_floor(trials: int, *, warmup: int = 200, sizes: dict[str, int] | None = None,
-                use_uvloop: bool = False, timeout_s: float = 300.0) -> dict:
-    """The six hops of a trial as bare asyncio UDP between three processes."""
+def run_three_nodes(boot: str, spec: dict, *, timeout_s: float) -> tuple[dict, dict[str, float]]:
+    """Start the ris, ctl and ue processes of the floor or a bound (``python -c boot ROLE SPEC``,
+    each on a port of its own added to ``spec``), wait for the ue's result, stop them all.
+
+    Returns the ue's last output line (JSON) and the CPU seconds the ris and ctl used from the
+    moment the ctl was ready."""
     from .procs import free_udp_ports
 
-    sizes = sizes or datagram_sizes()
-    ports = dict(zip(("ue", "ctl", "ris"), free_udp_ports(3)))
-    spec = {"ports": ports, "sizes": sizes, "trials": trials, "warmup": warmup, "uvloop": use_uvloop}
+    spec = {**spec, "ports": dict(zip(("ue", "ctl", "ris"), free_udp_ports(3)))}
     procs: dict[str, subprocess.Popen] = {}
     try:
         for role in ("ris", "ctl", "ue"):
             procs[role] = p = subprocess.Popen(
-                [sys.executable, "-c", _FLOOR_BOOT, role, json.dumps(spec)],
+                [sys.executable, "-c", boot, role, json.dumps(spec)],
                 stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True,
             )
             line = p.stdout.readline()
             if line.strip() != "ready":
-                raise RuntimeError(f"floor {role} did not start (status {p.poll()})")
+                raise RuntimeError(f"{role} node did not start (status {p.poll()})")
             if role == "ctl":
                 cpu0 = {r: proc_cpu_s(procs[r].pid) for r in ("ris", "ctl")}
         out, _ = procs["ue"].communicate(timeout=timeout_s)
         if procs["ue"].returncode != 0:
-            raise RuntimeError(f"floor ue exited with status {procs['ue'].returncode}")
-        # includes the warm-up trials (their share is small and the same for both nodes)
+            raise RuntimeError(f"ue node exited with status {procs['ue'].returncode}")
         cpu = {r: proc_cpu_s(procs[r].pid) - cpu0[r] for r in ("ris", "ctl")}
     finally:
         for p in procs.values():
@@ -505,7 +510,16 @@ def bench_floor(trials: int, *, warmup: int = 200, sizes: dict[str, int] | None 
                 p.wait()
             if p.stdout:
                 p.stdout.close()
-    doc = json.loads(out.strip().splitlines()[-1])
+    return json.loads(out.strip().splitlines()[-1]), cpu
+
+
+def bench_floor(trials: int, *, warmup: int = 200, sizes: dict[str, int] | None = None,
+                use_uvloop: bool = False, timeout_s: float = 300.0) -> dict:
+    """The six hops of a trial as bare asyncio UDP between three processes."""
+    sizes = sizes or datagram_sizes()
+    spec = {"sizes": sizes, "trials": trials, "warmup": warmup, "uvloop": use_uvloop}
+    # the CPU includes the warm-up trials (their share is small and the same for both nodes)
+    doc, cpu = run_three_nodes(_FLOOR_BOOT, spec, timeout_s=timeout_s)
     res = _latency_stats(np.asarray(doc["latency_ns"]), doc["span_ns"])
     n_all = trials + warmup
     res["cpu_us_per_trial"] = {"emulator": round(cpu["ris"] * 1e6 / n_all, 1),
@@ -726,8 +740,17 @@ def _loop_rounds(plan: BenchPlan, workdir: Path, *, use_uvloop: bool) -> dict:
     for r in range(max(1, plan.rounds)):
         loop = bench_loop(workdir / f"round-{r + 1}", plan.loop_points, plan.loop_max_trials, use_uvloop=use_uvloop)
         floor = bench_floor(loop["loop"]["trials"], warmup=plan.floor_warmup, use_uvloop=use_uvloop)
-        rounds.append({"loop": loop["loop"], "floor": floor, "memory": loop["memory"],
-                       "ratio": _ratios(loop["loop"], floor)})
+        rd = {"loop": loop["loop"], "floor": floor, "memory": loop["memory"], "ratio": _ratios(loop["loop"], floor)}
+        if plan.bounds:
+            from .benchbounds import LEVELS, bench_bound
+
+            rd["bounds"] = {}
+            for level in LEVELS:
+                b = bench_bound(level, plan.loop_points, plan.loop_max_trials, loop["loop"]["trials"],
+                                use_uvloop=use_uvloop)
+                b["ratio"] = _ratios(b, floor)
+                rd["bounds"][level] = b
+        rounds.append(rd)
     ordered = sorted(rounds, key=lambda x: x["ratio"]["latency_p50"])
     median = dict(ordered[len(ordered) // 2])  # of an even count, the worse of the middle two
     # memory: the largest of any round (the target is a ceiling)
@@ -735,7 +758,9 @@ def _loop_rounds(plan: BenchPlan, workdir: Path, *, use_uvloop: bool) -> dict:
                         for name in median["memory"]}
     median["rounds"] = [{"loop_trials_per_s": rd["loop"]["trials_per_s"], "loop_p50_ms": rd["loop"]["latency_p50_ms"],
                          "floor_trials_per_s": rd["floor"]["trials_per_s"], "floor_p50_ms": rd["floor"]["latency_p50_ms"],
-                         "ratio_p50": rd["ratio"]["latency_p50"]} for rd in rounds]
+                         "ratio_p50": rd["ratio"]["latency_p50"],
+                         **{f"{level}_bound_p50_ms": b["latency_p50_ms"] for level, b in rd.get("bounds", {}).items()}}
+                        for rd in rounds]
     return median
 
 
@@ -774,9 +799,16 @@ def format_table(r: dict) -> str:
             row(prefix, "loop/floor of each round (median above)",
                 ", ".join(f"{rd['ratio_p50']:.2f}" for rd in rounds))
 
+    def bound_rows(prefix: str, bounds: dict) -> None:
+        what = {"codec": "real codec only", "cores": "real codec and cores"}
+        for level, b in bounds.items():
+            row(f"{prefix} bound", f"{what.get(level, level)}, no endpoint: p50, /floor, trials/s",
+                f"{b['latency_p50_ms']:.3f} ms, {b['ratio']['latency_p50']:.2f}, {b['trials_per_s']:.0f}")
+
     lp = r["loop"]
     row("loop", "scan", f"{lp['positions']} positions, {lp['trials']} trials, {lp['scan_s']:.2f} s")
     loop_rows("loop", lp, r["floor"], r["ratio"], r.get("rounds", []))
+    bound_rows("loop", r.get("bounds", {}))  # absent from results written before the bounds existed
     for name, mem in r["memory"].items():
         row("memory", f"{name} VmHWM", f"{mem['vm_hwm_mb']:.1f} MB", f"< {t['daemon_vm_hwm_mb_max']:.0f} MB",
             mem["vm_hwm_mb"] < t["daemon_vm_hwm_mb_max"])
@@ -784,6 +816,7 @@ def format_table(r: dict) -> str:
     if "uvloop" in r:
         uv = r["uvloop"]
         loop_rows("uvloop", uv["loop"], uv["floor"], uv["ratio"], uv.get("rounds", []))
+        bound_rows("uvloop", uv.get("bounds", {}))
     s = r["simulator"]
     full = s["positions"] == 1380  # the target is for the default scan, not --quick's reduced one
     row("simulator", f"simulate algorithm1 ({s['positions']} pos x {s['thresholds']} thr)", f"{s['algorithm1_s']:.2f} s",
@@ -843,6 +876,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return 0
     if args.uvloop != "auto":
         plan = dataclasses.replace(plan, uvloop=args.uvloop == "on")
+    if args.no_bounds:
+        plan = dataclasses.replace(plan, bounds=False)
     if args.rounds is not None:
         if args.rounds < 1:
             print("ris-testbed: error: --rounds must be >= 1", file=sys.stderr)
@@ -869,6 +904,8 @@ def register(subparsers) -> None:
     p.add_argument("--workdir", default=None, help="keep the daemons' logs and outputs here (default: temporary)")
     p.add_argument("--rounds", type=int, default=None, metavar="N",
                    help="loop and floor back to back N times, the median round reported (default 3, --quick 1)")
+    p.add_argument("--no-bounds", action="store_true",
+                   help="skip the codec and cores bounds between floor and loop (about 5 s a round)")
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="only run the loop, every daemon under pyinstrument, and write their reports to DIR "
                         "(figures of a profiled run are not the daemons' speed)")

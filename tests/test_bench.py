@@ -73,6 +73,20 @@ def test_quick_loop_and_floor(quick_result):
     assert "uvloop" not in r
 
 
+def test_quick_bounds_run_the_loops_trials_between_floor_and_loop(quick_result):
+    plan = bench.BenchPlan.quick_plan()
+    floor = quick_result["floor"]
+    bounds = quick_result["bounds"]
+    assert set(bounds) == {"codec", "cores"}
+    for level, b in bounds.items():
+        assert b["level"] == level
+        # the cores bound ran the UE core's scan: every position triggered and used the budget
+        _check_latency_block(b, plan.loop_trials)
+        assert set(b["cpu_us_per_trial"]) == {"emulator", "controller", "ue_agent"}
+        assert b["ratio"]["latency_p50"] == pytest.approx(b["latency_p50_ms"] / floor["latency_p50_ms"], rel=1e-2)
+    assert "codec_bound_p50_ms" in quick_result["rounds"][0]
+
+
 def test_quick_memory(quick_result):
     mem = quick_result["memory"]
     assert set(mem) == {"emulator", "controller", "ue_agent"}
@@ -103,7 +117,8 @@ def test_quick_simulator_and_optimum(quick_result):
 
 def test_table_names_every_section(quick_result):
     text = bench.format_table(quick_result)
-    for word in ("loop", "floor", "memory", "simulator", "optimum", "M = 16384", "1380 positions"):
+    for word in ("loop", "floor", "memory", "simulator", "optimum", "M = 16384", "1380 positions",
+                 "real codec only", "real codec and cores"):
         assert word in text
 
 
@@ -161,6 +176,48 @@ def test_profile_writes_a_report_per_daemon_or_says_what_is_missing(tmp_path, ca
     assert _children() == []
 
 
+def test_bound_alone_cleans_up_and_names_a_bad_level():
+    from ris_testbed import benchbounds
+
+    before = set(_children())
+    r = benchbounds.bench_bound("cores", (1, 2), 5, 0)
+    assert set(_children()) <= before
+    _check_latency_block(r, 2 * 5)  # two positions, five trials each, whatever ``trials`` says
+    r = benchbounds.bench_bound("codec", (1, 2), 5, 7)
+    _check_latency_block(r, 7)
+    with pytest.raises(ValueError, match="one of codec, cores"):
+        benchbounds.bench_bound("endpoint", (1, 2), 5, 7)
+
+
+def test_each_round_keeps_its_bounds_against_its_own_floor(monkeypatch, tmp_path):
+    from ris_testbed import benchbounds
+
+    floors = iter([1.0, 2.0])
+
+    def fake_loop(workdir, points, max_trials, *, use_uvloop=False):
+        return {"loop": {"latency_p50_ms": 4.0, "latency_p99_ms": 8.0, "trials_per_s": 0.25, "trials": 10},
+                "memory": {"emulator": {"vm_hwm_mb": 10.0, "vm_rss_mb": 1.0}}}
+
+    def fake_floor(trials, *, warmup=200, use_uvloop=False):
+        f = next(floors)
+        return {"latency_p50_ms": f, "latency_p99_ms": 2 * f, "trials_per_s": 1 / f}
+
+    def fake_bound(level, points, max_trials, trials, *, use_uvloop=False):
+        assert trials == 10  # the loop's count
+        p50 = {"codec": 2.0, "cores": 3.0}[level]
+        return {"level": level, "latency_p50_ms": p50, "latency_p99_ms": 2 * p50, "trials_per_s": 1 / p50}
+
+    monkeypatch.setattr(bench, "bench_loop", fake_loop)
+    monkeypatch.setattr(bench, "bench_floor", fake_floor)
+    monkeypatch.setattr(benchbounds, "bench_bound", fake_bound)
+    out = bench._loop_rounds(bench.BenchPlan(rounds=2), tmp_path, use_uvloop=False)
+    # the reported round is the one with the worse loop/floor (4/1), and its bounds are its own
+    assert out["floor"]["latency_p50_ms"] == 1.0
+    assert out["bounds"]["codec"]["ratio"]["latency_p50"] == 2.0
+    assert out["bounds"]["cores"]["ratio"]["latency_p50"] == 3.0
+    assert [r["cores_bound_p50_ms"] for r in out["rounds"]] == [3.0, 3.0]
+
+
 def test_loop_rounds_report_the_median_round_and_keep_every_round(monkeypatch, tmp_path):
     ratios = iter([1.5, 1.1, 1.3, 1.2])  # four rounds: the worse of the middle two (1.3) is reported
 
@@ -174,7 +231,29 @@ def test_loop_rounds_report_the_median_round_and_keep_every_round(monkeypatch, t
 
     monkeypatch.setattr(bench, "bench_loop", fake_loop)
     monkeypatch.setattr(bench, "bench_floor", fake_floor)
-    out = bench._loop_rounds(bench.BenchPlan(rounds=4), tmp_path, use_uvloop=False)
+    out = bench._loop_rounds(bench.BenchPlan(rounds=4, bounds=False), tmp_path, use_uvloop=False)
     assert out["ratio"]["latency_p50"] == 1.3 and out["loop"]["latency_p50_ms"] == 1.3
     assert [r["ratio_p50"] for r in out["rounds"]] == [1.5, 1.1, 1.3, 1.2]
     assert out["memory"]["emulator"]["vm_hwm_mb"] == 15.0  # the ceiling over all rounds
+
+
+async def test_a_bound_ue_that_is_refused_fails_instead_of_waiting():
+    from ris_core.config import load_config
+    from ris_core.protocol import Nack, NackCode, Role, encode
+    from ris_testbed import benchbounds
+
+    class Transport:
+        def __init__(self):
+            self.sent = []
+
+        def sendto(self, data, addr):
+            self.sent.append((data, addr))
+
+    t = Transport()
+    wire = benchbounds._Wire(t, {"ctl": ("127.0.0.1", 1), "ris": ("127.0.0.1", 2)}, Role.UE)
+    ue = benchbounds._UeNode(load_config(None), "codec", wire, trials=3)
+    ue.start()
+    assert [addr for _, addr in t.sent] == [("127.0.0.1", 1)]  # the Trigger, to the controller
+    ue.on_datagram(encode(Nack(NackCode.BUSY, "no"), role=Role.CONTROLLER, boot_id=1, seq=1, txn_id=1), None)
+    with pytest.raises(RuntimeError, match="unexpected Nack"):
+        await ue.done

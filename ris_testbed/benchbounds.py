@@ -1,0 +1,320 @@
+"""Bounds of the loop, measured: the same processes and hops as the loop, with parts of its code.
+
+Between the floor (bare UDP) and the loop (the three daemons), ``ris-testbed bench`` runs two
+bounds, each as three processes exchanging the six datagrams of a trial on 127.0.0.1:
+
+- ``codec``: every hop decodes what it receives with the real codec and builds and encodes the
+  real next message, with fixed contents (no core decides anything);
+- ``cores``: as ``codec``, and every hop also runs what the daemons run for it: the controller
+  core (Algorithm 1), the UE core over the same scan as the loop, and the emulator's request
+  handler (channel and sounder).
+
+Neither has the endpoint (transactions, retransmission timers, reply cache, replay window, reply
+waiters, tasks) nor the daemons' glue (drivers, counters, logging, trace files). So
+``cores - codec`` is what the cores cost and ``loop - cores`` what the endpoint and the glue
+cost, in live processes and with their caches as cold as the loop's, which a profile of one
+process cannot show. Nothing retransmits (one datagram in flight on loopback is not lost); a
+run that loses one fails after its timeout instead of reporting a figure.
+
+This module imports only the standard library and numpy at the top, like ``bench``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import signal
+import time
+from typing import Any
+
+import numpy as np
+
+__all__ = ["LEVELS", "bench_bound", "bound_node_main"]
+
+LEVELS = ("codec", "cores")
+_BOOT = "import sys; from ris_testbed.benchbounds import bound_node_main; sys.exit(bound_node_main(sys.argv[1:]))"
+_FIXED_LABEL = "G1_10"  # the codec bound's TrialReady label: the floor's size (bench.datagram_sizes)
+
+
+class _Wire:
+    """Encode a message as ``role`` and send it to a node (no transaction: the bounds need none)."""
+
+    def __init__(self, transport: asyncio.DatagramTransport, addr: dict[str, tuple[str, int]], role: Any) -> None:
+        from ris_core.protocol import encode
+
+        self._encode = encode
+        self._sendto = transport.sendto
+        self._addr = addr
+        self._role = role
+        self._seq = 0
+        self._txn = 0
+        self.boot_id = 1
+
+    def request(self, message: Any, to: str) -> None:
+        self._txn += 1
+        self.reply(message, self._txn, to)
+
+    def reply(self, message: Any, txn_id: int, to: str) -> None:
+        self._seq += 1
+        self._sendto(self._encode(message, role=self._role, boot_id=self.boot_id, seq=self._seq, txn_id=txn_id),
+                     self._addr[to])
+
+
+class _RisNode:
+    """The emulated RIS and sounder: the emulator's handler (``cores``) or fixed echoes."""
+
+    def __init__(self, cfg: dict, level: str, wire: _Wire) -> None:
+        from channel_emulator.daemon import Emulator
+        from ris_core import protocol as p
+
+        self._p = p
+        self._emulator = Emulator(cfg)
+        self._cores = level == "cores"
+        self._readings = tuple([-60.0] * cfg["scan"]["repeats"])
+        self._wire = wire
+
+    def on_datagram(self, data: bytes, src: Any) -> None:
+        p = self._p
+        dg = p.decode(data)
+        msg = dg.message
+        if self._cores:
+            reply = self._emulator.handle(dg, src)
+        elif type(msg) is p.Apply:
+            reply = p.Applied.echo(msg)
+        else:
+            reply = p.Readings(msg.position_index, msg.measurement_index, self._readings, -60.0)
+        self._wire.reply(reply, dg.txn_id, "ctl" if dg.sender_role is p.Role.CONTROLLER else "ue")
+
+
+class _CtlNode:
+    """The controller: the core's actions carried out as the daemon does (Apply, wait for the
+    echo, then the UE's reply), or, for ``codec``, the same two actions made without the core."""
+
+    def __init__(self, cfg: dict, level: str, wire: _Wire) -> None:
+        from ris_controller import core as ctl
+        from ris_controller.core import build_controller
+        from ris_core import protocol as p
+        from ris_core.signal_model import layout_from_config
+
+        self._p, self._ctl = p, ctl
+        layout = layout_from_config(cfg)
+        self._core = build_controller(cfg, layout) if level == "cores" else None
+        self._fixed = np.zeros(layout.num_elements, dtype=np.uint8)
+        self._wire = wire
+        self._pending: list = []
+        self._apply = None
+        self._config_id = 0
+        self._ue_txn = 0
+        self.configured = asyncio.get_running_loop().create_future()
+
+    def start(self) -> None:
+        if self._core is None:
+            self.configured.set_result(None)
+        else:
+            self._carry_out(self._core.start())
+
+    def _carry_out(self, actions: list) -> None:
+        p, ctl = self._p, self._ctl
+        while actions:
+            act = actions.pop(0)
+            kind = type(act)
+            if kind is ctl.ApplyConfiguration:  # as the emulator driver: a read-only copy, packed once
+                states = np.array(act.states, dtype=np.uint8)
+                states.setflags(write=False)
+                self._config_id = (self._config_id + 1) & 0xFFFFFFFF
+                self._apply = p.Apply(self._config_id, states, 1)
+                self._pending = actions
+                self._wire.request(self._apply, "ris")
+                return
+            if kind is ctl.TrialReady:
+                self._wire.reply(p.TrialReady(act.adaptation[1], act.trial, act.label[:32]), self._ue_txn, "ue")
+            elif kind is ctl.AdaptationFinished:
+                self._wire.reply(p.Finished(act.adaptation[1], act.trials, p.FinishReason(int(act.reason))),
+                                 self._ue_txn, "ue")
+        if not self.configured.done():
+            self.configured.set_result(None)
+
+    def on_datagram(self, data: bytes, src: Any) -> None:
+        p, ctl = self._p, self._ctl
+        dg = p.decode(data)
+        msg = dg.message
+        kind = type(msg)
+        if kind is p.Applied:
+            if msg.config_id != self._config_id or msg.packed_states != self._apply.packed_states:
+                raise RuntimeError("bound: the RIS echoed another configuration")
+            self._carry_out(self._pending)
+            return
+        self._ue_txn = dg.txn_id
+        key = (dg.boot_id, msg.adaptation_id)
+        if self._core is None:
+            trial = msg.trial + 1 if kind is p.Feedback else 1
+            self._carry_out([ctl.ApplyConfiguration(0, self._fixed), ctl.TrialReady(key, trial, _FIXED_LABEL)])
+        elif kind is p.Feedback:
+            self._carry_out(self._core.handle(ctl.Feedback(key, msg.trial, msg.worse, msg.above_threshold)))
+        else:
+            self._carry_out(self._core.handle(ctl.Trigger(key)))
+
+
+class _UeNode:
+    """The UE: the UE core's scan (``cores``), or ``trials`` trials of fixed bits (``codec``).
+    Times each trial as ``bench.trial_latencies`` does: from the request whose reply is
+    TrialReady until the Readings of the Measure that follows."""
+
+    def __init__(self, cfg: dict, level: str, wire: _Wire, trials: int) -> None:
+        from ris_core import protocol as p
+        from ris_core.scan import scan_positions
+        from ue_agent import core as ue
+
+        from .bench import LOOP_THRESHOLD_DBM
+
+        self._p, self._ue = p, ue
+        self._core = ue.UeCore(scan_positions(cfg), LOOP_THRESHOLD_DBM, cfg["scan"]["repeats"]) \
+            if level == "cores" else None
+        self._wire = wire
+        self._trials = trials
+        self._n = cfg["scan"]["repeats"]
+        self.done: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self.latency_ns: list[int] = []
+        self._asked = self._started = self._first = self._last = 0
+
+    @property
+    def span_ns(self) -> int:
+        return self._last - self._first
+
+    def start(self) -> None:
+        if self._core is None:
+            self._ask_controller(self._p.Trigger(1))
+        else:
+            self._carry_out(self._core.start())
+
+    def _ask_controller(self, message: Any) -> None:
+        self._asked = time.perf_counter_ns()
+        self._wire.request(message, "ctl")
+
+    def _carry_out(self, actions: list) -> None:
+        p, ue = self._p, self._ue
+        for act in actions:
+            kind = type(act)
+            if kind is ue.Measure:
+                self._wire.request(p.Measure(act.position_index, act.measurement_index, act.n), "ris")
+            elif kind is ue.SendFeedback:
+                self._ask_controller(p.Feedback(act.adaptation_id, act.trial, act.worse, act.above_threshold))
+            elif kind is ue.SendTrigger:
+                self._ask_controller(p.Trigger(act.adaptation_id))
+            elif kind is ue.MoveTo:
+                self._wire.request(p.Move(act.position_index, tuple(float(v) for v in act.position_m)), "ris")
+            elif kind is ue.ScanComplete:
+                self._finish()
+
+    def _finish(self, error: Exception | None = None) -> None:
+        if not self.done.done():
+            if error is None:
+                self.done.set_result(None)
+            else:
+                self.done.set_exception(error)
+
+    def on_datagram(self, data: bytes, src: Any) -> None:
+        p, ue, core = self._p, self._ue, self._core
+        msg = p.decode(data).message
+        kind = type(msg)
+        if kind is p.Readings:
+            if self._started:
+                now = time.perf_counter_ns()
+                self.latency_ns.append(now - self._started)
+                self._first = self._first or self._started
+                self._last, self._started = now, 0
+            if core is not None:
+                self._carry_out(core.handle(ue.Readings(msg.position_index, msg.measurement_index,
+                                                        msg.readings_dbm, msg.truth_dbm)))
+            elif len(self.latency_ns) >= self._trials:
+                self._finish()
+            else:
+                self._ask_controller(p.Feedback(msg.position_index, len(self.latency_ns) % 0xFFFF + 1, True, False))
+        elif kind is p.TrialReady:
+            self._started = self._asked
+            if core is None:
+                self._wire.request(p.Measure(msg.adaptation_id, msg.trial, self._n), "ris")
+            else:
+                self._carry_out(core.handle(ue.TrialReady(msg.adaptation_id, msg.trial, msg.label)))
+        elif kind is p.Finished and core is not None:
+            self._carry_out(core.handle(ue.Finished(msg.adaptation_id, msg.trials, int(msg.reason))))
+        elif kind is p.Arrived and core is not None:
+            self._carry_out(core.handle(ue.Arrived(msg.position_index)))
+        else:  # a Nack, or a message this bound never asks for
+            self._finish(RuntimeError(f"bound: unexpected {msg!r}"))
+
+
+async def _bound_node(role: str, spec: dict) -> int:
+    from ris_core.log import configure_logging
+    from ris_core.protocol import Role
+    from ris_core.udp import bound_receive_size
+
+    from .bench import _FloorProtocol, _loop_config, proc_memory_kb
+
+    configure_logging("json", "warning")
+    cfg = _loop_config(tuple(spec["points"]), spec["max_trials"])
+    loop = asyncio.get_running_loop()
+    addr = {name: ("127.0.0.1", port) for name, port in spec["ports"].items()}
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    proto = _FloorProtocol(lambda data, src: None)
+    transport, _ = await loop.create_datagram_endpoint(lambda: proto, local_addr=addr[role])
+    bound_receive_size(transport)  # as the daemons and the floor read
+    wire = _Wire(transport, addr, {"ris": Role.EMULATOR, "ctl": Role.CONTROLLER, "ue": Role.UE}[role])
+    level = spec["level"]
+    if role == "ris":
+        node: Any = _RisNode(cfg, level, wire)
+    elif role == "ctl":
+        node = _CtlNode(cfg, level, wire)
+    else:
+        node = _UeNode(cfg, level, wire, spec["trials"])
+    proto.on_datagram = node.on_datagram
+    if role == "ctl":
+        node.start()  # the core's first configuration is on the RIS before the UE measures
+        await asyncio.wait_for(node.configured, spec["timeout_s"])
+    print("ready", flush=True)
+    if role != "ue":
+        await stop.wait()
+        transport.close()
+        return 0
+    cpu0 = time.process_time()
+    node.start()
+    await asyncio.wait_for(node.done, spec["timeout_s"])
+    cpu = time.process_time() - cpu0
+    transport.close()
+    print(json.dumps({"latency_ns": node.latency_ns, "span_ns": node.span_ns, "cpu_s": cpu,
+                      "memory_kb": proc_memory_kb()}), flush=True)
+    return 0
+
+
+def bound_node_main(argv: list[str]) -> int:
+    """Entry of one bound process: ``ROLE SPEC_JSON`` (role ue, ctl or ris)."""
+    role, spec = argv[0], json.loads(argv[1])
+    if spec.get("uvloop"):
+        import uvloop
+
+        asyncio.set_event_loop_policy(uvloop.EventLoopPolicy())
+    return asyncio.run(_bound_node(role, spec))
+
+
+def bench_bound(level: str, points: tuple[int, int], max_trials: int, trials: int, *,
+                use_uvloop: bool = False, timeout_s: float = 120.0) -> dict:
+    """One bound (``codec`` or ``cores``) over the loop's scan; latency stats as the floor's.
+
+    ``trials`` is the codec bound's count (the cores bound runs the loop's scan, whose trials
+    the UE core decides)."""
+    from .bench import _latency_stats, run_three_nodes
+
+    if level not in LEVELS:
+        raise ValueError(f"bound level {level!r}: one of {', '.join(LEVELS)}")
+    spec = {"level": level, "points": list(points), "max_trials": max_trials, "trials": trials,
+            "uvloop": use_uvloop, "timeout_s": timeout_s}
+    doc, cpu = run_three_nodes(_BOOT, spec, timeout_s=timeout_s + 30.0)
+    res = _latency_stats(np.asarray(doc["latency_ns"], dtype=np.int64), doc["span_ns"])
+    n = max(res["trials"], 1)
+    res["cpu_us_per_trial"] = {"emulator": round(cpu["ris"] * 1e6 / n, 1),
+                               "controller": round(cpu["ctl"] * 1e6 / n, 1),
+                               "ue_agent": round(doc["cpu_s"] * 1e6 / n, 1)}
+    res["level"] = level
+    return res
