@@ -1,20 +1,23 @@
 """Bounds of the loop, measured: the same processes and hops as the loop, with parts of its code.
 
-Between the floor (bare UDP) and the loop (the three daemons), ``ris-testbed bench`` runs two
+Between the floor (bare UDP) and the loop (the three daemons), ``ris-testbed bench`` runs three
 bounds, each as three processes exchanging the six datagrams of a trial on 127.0.0.1:
 
+- ``struct``: every hop unpacks what it receives and packs the next datagram with the codec's
+  own struct layouts, fused header and payload, and no objects: the wire format's own cost;
 - ``codec``: every hop decodes what it receives with the real codec and builds and encodes the
   real next message, with fixed contents (no core decides anything);
 - ``cores``: as ``codec``, and every hop also runs what the daemons run for it: the controller
   core (Algorithm 1), the UE core over the same scan as the loop, and the emulator's request
   handler (channel and sounder).
 
-Neither has the endpoint (transactions, retransmission timers, reply cache, replay window, reply
-waiters, tasks) nor the daemons' glue (drivers, counters, logging, trace files). So
-``cores - codec`` is what the cores cost and ``loop - cores`` what the endpoint and the glue
-cost, in live processes and with their caches as cold as the loop's, which a profile of one
-process cannot show. Nothing retransmits (one datagram in flight on loopback is not lost); a
-run that loses one fails after its timeout instead of reporting a figure.
+None has the endpoint (transactions, retransmission timers, reply cache, replay window, reply
+waiters, tasks) or the daemons' glue (drivers, counters, logging, trace files). So
+``codec - struct`` is what the codec's objects and checks cost, ``cores - codec`` what the cores
+cost and ``loop - cores`` what the endpoint and the glue cost, in live processes and with caches
+as cold as the loop's, which a profile of one process cannot show. Nothing retransmits (one
+datagram in flight on loopback is not lost); a run that loses one fails after its timeout
+instead of reporting a figure.
 
 This module imports only the standard library and numpy at the top, like ``bench``.
 """
@@ -31,7 +34,7 @@ import numpy as np
 
 __all__ = ["LEVELS", "bench_bound", "bound_node_main"]
 
-LEVELS = ("codec", "cores")
+LEVELS = ("struct", "codec", "cores")
 _BOOT = "import sys; from ris_testbed.benchbounds import bound_node_main; sys.exit(bound_node_main(sys.argv[1:]))"
 _FIXED_LABEL = "G1_10"  # the codec bound's TrialReady label: the floor's size (bench.datagram_sizes)
 
@@ -244,6 +247,93 @@ class _UeNode:
             self._finish(RuntimeError(f"bound: unexpected {msg!r}"))
 
 
+class _StructNode:
+    """Any of the three nodes at the ``struct`` level: one ``unpack_from`` of the whole datagram
+    and one ``pack`` of the next, in the real layout (``bench.datagram_sizes`` bytes), with
+    ``trials`` trials of fixed contents. Only magic and version are checked."""
+
+    def __init__(self, cfg: dict, role: str, transport: asyncio.DatagramTransport,
+                 addr: dict[str, tuple[str, int]], trials: int) -> None:
+        import struct
+
+        from ris_core import protocol as p
+        from ris_core.signal_model import layout_from_config
+
+        m = layout_from_config(cfg).num_elements
+        n = cfg["scan"]["repeats"]
+        head = p._HEADER.format  # the codec's own layouts, fused: header then payload
+
+        def fused(payload: str) -> struct.Struct:
+            return struct.Struct(head + payload.lstrip("<>!=@"))
+        states = f"{(m + 7) // 8}s"
+        t = p.MsgType
+        self._layouts = {
+            t.FEEDBACK: fused(p._FEEDBACK.format), t.APPLY: fused(p._STATES_HEAD.format + states),
+            t.APPLIED: fused(p._STATES_HEAD.format + states),
+            t.TRIAL_READY: fused(p._TRIAL_READY.format + f"{len(_FIXED_LABEL)}s"),
+            t.MEASURE: fused(p._MEASURE.format), t.READINGS: fused(p._READINGS_HEAD.format + f"{n}d"),
+        }
+        self._t, self._m, self._n = t, m, n
+        self._role = {"ris": p.Role.EMULATOR, "ctl": p.Role.CONTROLLER, "ue": p.Role.UE}[role]
+        self._node = role
+        self._sendto, self._addr, self._trials = transport.sendto, addr, trials
+        self._readings = (-60.0,) * n
+        self._seq = self._txn = self._ue_txn = self._trial = 0
+        self.done: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        self.latency_ns: list[int] = []
+        self._asked = self._started = self._first = self._last = 0
+        self.configured = asyncio.get_running_loop().create_future()
+        self.configured.set_result(None)
+
+    @property
+    def span_ns(self) -> int:
+        return self._last - self._first
+
+    def _send(self, msg_type: int, txn_id: int, payload: tuple, to: str) -> None:
+        layout = self._layouts[msg_type]
+        self._seq += 1
+        self._sendto(layout.pack(b"RT", 1, msg_type, self._role, 0, 1, self._seq, txn_id, layout.size - 24,
+                                 *payload), self._addr[to])
+
+    def start(self) -> None:
+        if self._node == "ue":
+            self._asked = time.perf_counter_ns()
+            self._txn += 1
+            self._send(self._t.FEEDBACK, self._txn, (7, len(self.latency_ns) % 0xFFFF + 1, 1), "ctl")
+
+    def on_datagram(self, data: bytes, src: Any) -> None:
+        t = self._t
+        msg_type = data[3]
+        f = self._layouts[msg_type].unpack_from(data)
+        if f[0] != b"RT" or f[1] != 1:
+            raise RuntimeError("bound: not a datagram of the testbed")
+        txn_id, body = f[7], f[9:]
+        if msg_type == t.APPLY:
+            self._send(t.APPLIED, txn_id, body, "ctl")
+        elif msg_type == t.MEASURE:
+            self._send(t.READINGS, txn_id, (body[0], body[1], -60.0, self._n, *self._readings), "ue")
+        elif msg_type == t.FEEDBACK:
+            self._ue_txn, self._trial = txn_id, body[1]
+            self._txn += 1
+            self._send(t.APPLY, self._txn, (self._txn, self._m, 1, bytes((self._m + 7) // 8)), "ris")
+        elif msg_type == t.APPLIED:
+            self._send(t.TRIAL_READY, self._ue_txn, (body[0], self._trial % 0xFFFF + 1, len(_FIXED_LABEL),
+                                                     _FIXED_LABEL.encode()), "ue")
+        elif msg_type == t.TRIAL_READY:
+            self._started = self._asked
+            self._txn += 1
+            self._send(t.MEASURE, self._txn, (body[0], body[1], self._n), "ris")
+        else:  # Readings
+            now = time.perf_counter_ns()
+            self.latency_ns.append(now - self._started)
+            self._first = self._first or self._started
+            self._last = now
+            if len(self.latency_ns) >= self._trials:
+                self.done.set_result(None)
+            else:
+                self.start()
+
+
 async def _bound_node(role: str, spec: dict) -> int:
     from ris_core.log import configure_logging
     from ris_core.protocol import Role
@@ -263,14 +353,16 @@ async def _bound_node(role: str, spec: dict) -> int:
     bound_receive_size(transport)  # as the daemons and the floor read
     wire = _Wire(transport, addr, {"ris": Role.EMULATOR, "ctl": Role.CONTROLLER, "ue": Role.UE}[role])
     level = spec["level"]
-    if role == "ris":
-        node: Any = _RisNode(cfg, level, wire)
+    if level == "struct":
+        node: Any = _StructNode(cfg, role, transport, addr, spec["trials"])
+    elif role == "ris":
+        node = _RisNode(cfg, level, wire)
     elif role == "ctl":
         node = _CtlNode(cfg, level, wire)
     else:
         node = _UeNode(cfg, level, wire, spec["trials"])
     proto.on_datagram = node.on_datagram
-    if role == "ctl":
+    if role == "ctl" and level != "struct":
         node.start()  # the core's first configuration is on the RIS before the UE measures
         await asyncio.wait_for(node.configured, spec["timeout_s"])
     print("ready", flush=True)

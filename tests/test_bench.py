@@ -77,7 +77,7 @@ def test_quick_bounds_run_the_loops_trials_between_floor_and_loop(quick_result):
     plan = bench.BenchPlan.quick_plan()
     floor = quick_result["floor"]
     bounds = quick_result["bounds"]
-    assert set(bounds) == {"codec", "cores"}
+    assert set(bounds) == {"struct", "codec", "cores"}
     for level, b in bounds.items():
         assert b["level"] == level
         # the cores bound ran the UE core's scan: every position triggered and used the budget
@@ -185,7 +185,7 @@ def test_bound_alone_cleans_up_and_names_a_bad_level():
     _check_latency_block(r, 2 * 5)  # two positions, five trials each, whatever ``trials`` says
     r = benchbounds.bench_bound("codec", (1, 2), 5, 7)
     _check_latency_block(r, 7)
-    with pytest.raises(ValueError, match="one of codec, cores"):
+    with pytest.raises(ValueError, match="one of struct, codec, cores"):
         benchbounds.bench_bound("endpoint", (1, 2), 5, 7)
 
 
@@ -204,7 +204,7 @@ def test_each_round_keeps_its_bounds_against_its_own_floor(monkeypatch, tmp_path
 
     def fake_bound(level, points, max_trials, trials, *, use_uvloop=False):
         assert trials == 10  # the loop's count
-        p50 = {"codec": 2.0, "cores": 3.0}[level]
+        p50 = {"struct": 1.0, "codec": 2.0, "cores": 3.0}[level]
         return {"level": level, "latency_p50_ms": p50, "latency_p99_ms": 2 * p50, "trials_per_s": 1 / p50}
 
     monkeypatch.setattr(bench, "bench_loop", fake_loop)
@@ -257,3 +257,61 @@ async def test_a_bound_ue_that_is_refused_fails_instead_of_waiting():
     ue.on_datagram(encode(Nack(NackCode.BUSY, "no"), role=Role.CONTROLLER, boot_id=1, seq=1, txn_id=1), None)
     with pytest.raises(RuntimeError, match="unexpected Nack"):
         await ue.done
+
+
+async def test_the_struct_bound_speaks_the_real_wire_format():
+    """Every datagram the struct level packs decodes with the real codec as the message it stands for."""
+    from ris_core.config import load_config
+    from ris_core.protocol import Applied, Apply, Feedback, Measure, Readings, Role, TrialReady, decode, encode
+    from ris_core.signal_model import layout_from_config
+    from ris_testbed import benchbounds
+
+    cfg = load_config(None)
+    m, n = layout_from_config(cfg).num_elements, cfg["scan"]["repeats"]
+
+    class Transport:
+        def __init__(self):
+            self.sent = []
+
+        def sendto(self, data, addr):
+            self.sent.append((decode(data), addr))
+
+    addr = {"ue": ("127.0.0.1", 1), "ctl": ("127.0.0.1", 2), "ris": ("127.0.0.1", 3)}
+
+    def node(role, trials=2):
+        t = Transport()
+        return benchbounds._StructNode(cfg, role, t, addr, trials), t
+
+    def wire(msg, role, txn=5):
+        return encode(msg, role=role, boot_id=9, seq=1, txn_id=txn)
+
+    ctl, t = node("ctl")
+    ctl.on_datagram(wire(Feedback(7, 3, True), Role.UE, txn=11), None)
+    dg, to = t.sent[-1]
+    assert to == addr["ris"] and type(dg.message) is Apply and dg.message.n_elements == m
+    assert dg.sender_role is Role.CONTROLLER
+    ctl.on_datagram(wire(Applied.echo(dg.message), Role.EMULATOR, txn=dg.txn_id), None)
+    dg, to = t.sent[-1]
+    assert to == addr["ue"] and dg.txn_id == 11  # the reply to the UE's Feedback
+    assert type(dg.message) is TrialReady and dg.message.trial == 4
+
+    ris, t = node("ris")
+    apply = Apply(42, np.zeros(m, dtype=np.uint8), 1)
+    ris.on_datagram(wire(apply, Role.CONTROLLER, txn=8), None)
+    dg, to = t.sent[-1]
+    assert to == addr["ctl"] and dg.txn_id == 8 and type(dg.message) is Applied
+    assert dg.message.config_id == 42 and dg.message.packed_states == apply.packed_states
+    ris.on_datagram(wire(Measure(3, 4, n), Role.UE), None)
+    dg, to = t.sent[-1]
+    assert to == addr["ue"] and type(dg.message) is Readings
+    assert (dg.message.position_index, dg.message.measurement_index, len(dg.message.readings_dbm)) == (3, 4, n)
+
+    ue, t = node("ue", trials=1)
+    ue.start()
+    dg, to = t.sent[-1]
+    assert to == addr["ctl"] and type(dg.message) is Feedback
+    ue.on_datagram(wire(TrialReady(7, 2, "G1_10"), Role.CONTROLLER), None)
+    dg, to = t.sent[-1]
+    assert to == addr["ris"] and type(dg.message) is Measure and dg.message.n_readings == n
+    ue.on_datagram(wire(Readings(7, 2, (-60.0,) * n, -60.0), Role.EMULATOR), None)
+    assert len(ue.latency_ns) == 1 and ue.done.done()
