@@ -43,6 +43,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
+from typing import Any
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -62,6 +63,7 @@ __all__ = [
     "register",
     "floor_node_main",
     "run_three_nodes",
+    "run_node",
     "profile_loop",
     "TARGETS",
 ]
@@ -460,14 +462,20 @@ async def _floor_node(role: str, spec: dict) -> int:
     return 0
 
 
-def floor_node_main(argv: Sequence[str]) -> int:
-    """Entry of one floor process: ``ROLE SPEC_JSON`` (role ue, ctl or ris)."""
+def run_node(argv: Sequence[str], node: Callable[[str, dict], Any]) -> int:
+    """Run ``node(role, spec)`` from ``ROLE SPEC_JSON`` (role ue, ctl or ris), on uvloop if the
+    spec says so: the entry of one floor or bound process."""
     role, spec = argv[0], json.loads(argv[1])
     if spec.get("uvloop"):
         import uvloop
 
         asyncio.set_event_loop_policy(uvloop.EventLoopPolicy())
-    return asyncio.run(_floor_node(role, spec))
+    return asyncio.run(node(role, spec))
+
+
+def floor_node_main(argv: Sequence[str]) -> int:
+    """Entry of one floor process: ``ROLE SPEC_JSON``."""
+    return run_node(argv, _floor_node)
 
 
 _FLOOR_BOOT = "import sys; from ris_testbed.bench import floor_node_main; sys.exit(floor_node_main(sys.argv[1:]))"

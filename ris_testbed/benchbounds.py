@@ -382,12 +382,9 @@ async def _bound_node(role: str, spec: dict) -> int:
 
 def bound_node_main(argv: list[str]) -> int:
     """Entry of one bound process: ``ROLE SPEC_JSON`` (role ue, ctl or ris)."""
-    role, spec = argv[0], json.loads(argv[1])
-    if spec.get("uvloop"):
-        import uvloop
+    from .bench import run_node
 
-        asyncio.set_event_loop_policy(uvloop.EventLoopPolicy())
-    return asyncio.run(_bound_node(role, spec))
+    return run_node(argv, _bound_node)
 
 
 def bench_bound(level: str, points: tuple[int, int], max_trials: int, trials: int, *,
