@@ -36,7 +36,37 @@ __all__ = ["LEVELS", "bench_bound", "bound_node_main"]
 
 LEVELS = ("struct", "codec", "cores")
 _BOOT = "import sys; from ris_testbed.benchbounds import bound_node_main; sys.exit(bound_node_main(sys.argv[1:]))"
-_FIXED_LABEL = "G1_10"  # the codec bound's TrialReady label: the floor's size (bench.datagram_sizes)
+_FIXED_LABEL = "G1_10"  # the fixed TrialReady label: the floor's size (bench.datagram_sizes)
+_BOOT_ID = 1  # every node's: nothing restarts in a bound
+
+
+class _TrialTimes:
+    """Per-trial latency as ``bench.trial_latencies`` takes it: from the request whose reply is
+    TrialReady until the Readings of the Measure that follows."""
+
+    def __init__(self) -> None:
+        self.latency_ns: list[int] = []
+        self._asked = self._started = self._first = self._last = 0
+
+    @property
+    def span_ns(self) -> int:
+        return self._last - self._first
+
+    def asked(self) -> None:
+        """A Trigger or Feedback goes out now."""
+        self._asked = time.perf_counter_ns()
+
+    def trial_ready(self) -> None:
+        self._started = self._asked
+
+    def readings(self) -> int:
+        """Readings came: the trial ends if one was running. Returns the trials so far."""
+        if self._started:
+            now = time.perf_counter_ns()
+            self.latency_ns.append(now - self._started)
+            self._first = self._first or self._started
+            self._last, self._started = now, 0
+        return len(self.latency_ns)
 
 
 class _Wire:
@@ -51,7 +81,6 @@ class _Wire:
         self._role = role
         self._seq = 0
         self._txn = 0
-        self.boot_id = 1
 
     def request(self, message: Any, to: str) -> None:
         self._txn += 1
@@ -59,7 +88,7 @@ class _Wire:
 
     def reply(self, message: Any, txn_id: int, to: str) -> None:
         self._seq += 1
-        self._sendto(self._encode(message, role=self._role, boot_id=self.boot_id, seq=self._seq, txn_id=txn_id),
+        self._sendto(self._encode(message, role=self._role, boot_id=_BOOT_ID, seq=self._seq, txn_id=txn_id),
                      self._addr[to])
 
 
@@ -71,8 +100,7 @@ class _RisNode:
         from ris_core import protocol as p
 
         self._p = p
-        self._emulator = Emulator(cfg)
-        self._cores = level == "cores"
+        self._emulator = Emulator(cfg) if level == "cores" else None
         self._readings = tuple([-60.0] * cfg["scan"]["repeats"])
         self._wire = wire
 
@@ -80,7 +108,7 @@ class _RisNode:
         p = self._p
         dg = p.decode(data)
         msg = dg.message
-        if self._cores:
+        if self._emulator is not None:
             reply = self._emulator.handle(dg, src)
         elif type(msg) is p.Apply:
             reply = p.Applied.echo(msg)
@@ -150,7 +178,7 @@ class _CtlNode:
         self._ue_txn = dg.txn_id
         key = (dg.boot_id, msg.adaptation_id)
         if self._core is None:
-            trial = msg.trial + 1 if kind is p.Feedback else 1
+            trial = msg.trial % 0xFFFF + 1 if kind is p.Feedback else 1
             self._carry_out([ctl.ApplyConfiguration(0, self._fixed), ctl.TrialReady(key, trial, _FIXED_LABEL)])
         elif kind is p.Feedback:
             self._carry_out(self._core.handle(ctl.Feedback(key, msg.trial, msg.worse, msg.above_threshold)))
@@ -159,9 +187,7 @@ class _CtlNode:
 
 
 class _UeNode:
-    """The UE: the UE core's scan (``cores``), or ``trials`` trials of fixed bits (``codec``).
-    Times each trial as ``bench.trial_latencies`` does: from the request whose reply is
-    TrialReady until the Readings of the Measure that follows."""
+    """The UE: the UE core's scan (``cores``), or ``trials`` trials of fixed bits (``codec``)."""
 
     def __init__(self, cfg: dict, level: str, wire: _Wire, trials: int) -> None:
         from ris_core import protocol as p
@@ -177,12 +203,7 @@ class _UeNode:
         self._trials = trials
         self._n = cfg["scan"]["repeats"]
         self.done: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-        self.latency_ns: list[int] = []
-        self._asked = self._started = self._first = self._last = 0
-
-    @property
-    def span_ns(self) -> int:
-        return self._last - self._first
+        self.times = _TrialTimes()
 
     def start(self) -> None:
         if self._core is None:
@@ -191,7 +212,7 @@ class _UeNode:
             self._carry_out(self._core.start())
 
     def _ask_controller(self, message: Any) -> None:
-        self._asked = time.perf_counter_ns()
+        self.times.asked()
         self._wire.request(message, "ctl")
 
     def _carry_out(self, actions: list) -> None:
@@ -221,20 +242,16 @@ class _UeNode:
         msg = p.decode(data).message
         kind = type(msg)
         if kind is p.Readings:
-            if self._started:
-                now = time.perf_counter_ns()
-                self.latency_ns.append(now - self._started)
-                self._first = self._first or self._started
-                self._last, self._started = now, 0
+            done = self.times.readings()
             if core is not None:
                 self._carry_out(core.handle(ue.Readings(msg.position_index, msg.measurement_index,
                                                         msg.readings_dbm, msg.truth_dbm)))
-            elif len(self.latency_ns) >= self._trials:
+            elif done >= self._trials:
                 self._finish()
             else:
-                self._ask_controller(p.Feedback(msg.position_index, len(self.latency_ns) % 0xFFFF + 1, True, False))
+                self._ask_controller(p.Feedback(msg.position_index, done % 0xFFFF + 1, True, False))
         elif kind is p.TrialReady:
-            self._started = self._asked
+            self.times.trial_ready()
             if core is None:
                 self._wire.request(p.Measure(msg.adaptation_id, msg.trial, self._n), "ris")
             else:
@@ -278,34 +295,31 @@ class _StructNode:
         self._node = role
         self._sendto, self._addr, self._trials = transport.sendto, addr, trials
         self._readings = (-60.0,) * n
+        self._states = bytes((m + 7) // 8)
+        self._label = _FIXED_LABEL.encode("ascii")
+        self._head = (p.MAGIC, p.VERSION, p.HEADER_SIZE)
         self._seq = self._txn = self._ue_txn = self._trial = 0
         self.done: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-        self.latency_ns: list[int] = []
-        self._asked = self._started = self._first = self._last = 0
-        self.configured = asyncio.get_running_loop().create_future()
-        self.configured.set_result(None)
-
-    @property
-    def span_ns(self) -> int:
-        return self._last - self._first
+        self.times = _TrialTimes()
 
     def _send(self, msg_type: int, txn_id: int, payload: tuple, to: str) -> None:
         layout = self._layouts[msg_type]
+        magic, version, header_size = self._head
         self._seq += 1
-        self._sendto(layout.pack(b"RT", 1, msg_type, self._role, 0, 1, self._seq, txn_id, layout.size - 24,
-                                 *payload), self._addr[to])
+        self._sendto(layout.pack(magic, version, msg_type, self._role, 0, _BOOT_ID, self._seq, txn_id,
+                                 layout.size - header_size, *payload), self._addr[to])
 
     def start(self) -> None:
         if self._node == "ue":
-            self._asked = time.perf_counter_ns()
+            self.times.asked()
             self._txn += 1
-            self._send(self._t.FEEDBACK, self._txn, (7, len(self.latency_ns) % 0xFFFF + 1, 1), "ctl")
+            self._send(self._t.FEEDBACK, self._txn, (7, len(self.times.latency_ns) % 0xFFFF + 1, 1), "ctl")
 
     def on_datagram(self, data: bytes, src: Any) -> None:
         t = self._t
         msg_type = data[3]
         f = self._layouts[msg_type].unpack_from(data)
-        if f[0] != b"RT" or f[1] != 1:
+        if f[0] != self._head[0] or f[1] != self._head[1]:
             raise RuntimeError("bound: not a datagram of the testbed")
         txn_id, body = f[7], f[9:]
         if msg_type == t.APPLY:
@@ -315,23 +329,18 @@ class _StructNode:
         elif msg_type == t.FEEDBACK:
             self._ue_txn, self._trial = txn_id, body[1]
             self._txn += 1
-            self._send(t.APPLY, self._txn, (self._txn, self._m, 1, bytes((self._m + 7) // 8)), "ris")
+            self._send(t.APPLY, self._txn, (self._txn, self._m, 1, self._states), "ris")
         elif msg_type == t.APPLIED:
-            self._send(t.TRIAL_READY, self._ue_txn, (body[0], self._trial % 0xFFFF + 1, len(_FIXED_LABEL),
-                                                     _FIXED_LABEL.encode()), "ue")
+            self._send(t.TRIAL_READY, self._ue_txn, (body[0], self._trial % 0xFFFF + 1, len(self._label),
+                                                     self._label), "ue")
         elif msg_type == t.TRIAL_READY:
-            self._started = self._asked
+            self.times.trial_ready()
             self._txn += 1
             self._send(t.MEASURE, self._txn, (body[0], body[1], self._n), "ris")
-        else:  # Readings
-            now = time.perf_counter_ns()
-            self.latency_ns.append(now - self._started)
-            self._first = self._first or self._started
-            self._last = now
-            if len(self.latency_ns) >= self._trials:
-                self.done.set_result(None)
-            else:
-                self.start()
+        elif self.times.readings() >= self._trials:  # Readings: the trial's last hop
+            self.done.set_result(None)
+        else:
+            self.start()
 
 
 async def _bound_node(role: str, spec: dict) -> int:
@@ -375,7 +384,7 @@ async def _bound_node(role: str, spec: dict) -> int:
     await asyncio.wait_for(node.done, spec["timeout_s"])
     cpu = time.process_time() - cpu0
     transport.close()
-    print(json.dumps({"latency_ns": node.latency_ns, "span_ns": node.span_ns, "cpu_s": cpu,
+    print(json.dumps({"latency_ns": node.times.latency_ns, "span_ns": node.times.span_ns, "cpu_s": cpu,
                       "memory_kb": proc_memory_kb()}), flush=True)
     return 0
 
@@ -389,10 +398,10 @@ def bound_node_main(argv: list[str]) -> int:
 
 def bench_bound(level: str, points: tuple[int, int], max_trials: int, trials: int, *,
                 use_uvloop: bool = False, timeout_s: float = 120.0) -> dict:
-    """One bound (``codec`` or ``cores``) over the loop's scan; latency stats as the floor's.
+    """One bound (a level of :data:`LEVELS`); latency stats as the floor's.
 
-    ``trials`` is the codec bound's count (the cores bound runs the loop's scan, whose trials
-    the UE core decides)."""
+    ``trials`` is the struct and codec bounds' count; the cores bound runs the loop's scan
+    (``points`` x ``max_trials``), whose trials the UE core decides."""
     from .bench import _latency_stats, run_three_nodes
 
     if level not in LEVELS:

@@ -314,4 +314,4 @@ async def test_the_struct_bound_speaks_the_real_wire_format():
     dg, to = t.sent[-1]
     assert to == addr["ris"] and type(dg.message) is Measure and dg.message.n_readings == n
     ue.on_datagram(wire(Readings(7, 2, (-60.0,) * n, -60.0), Role.EMULATOR), None)
-    assert len(ue.latency_ns) == 1 and ue.done.done()
+    assert len(ue.times.latency_ns) == 1 and ue.done.done()
