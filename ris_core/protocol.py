@@ -77,7 +77,9 @@ __all__ = [
     "REPLY_TYPES",
     "MESSAGE_CLASSES",
     "encode",
+    "encode_trusted",
     "decode",
+    "peek_plain",
     "is_request",
     "AuthenticationError",
 ]
@@ -537,11 +539,16 @@ class Readings(Message):
         return hash((self.position_index, self.measurement_index, self.readings_dbm, truth))
 
     def encode_payload(self) -> bytes:
-        values = self.readings_dbm
-        head = _READINGS_HEAD.pack(
-            self.position_index, self.measurement_index, self.truth_dbm, len(values)
-        )
-        return head + _f64s(len(values)).pack(*values)
+        return self.pack_payload(self.position_index, self.measurement_index, self.readings_dbm, self.truth_dbm)
+
+    @staticmethod
+    def pack_payload(position_index: int, measurement_index: int, readings_dbm: tuple[float, ...],
+                     truth_dbm: float) -> bytes:
+        """The payload of ``Readings(...)`` with these fields, packed without building it: the
+        caller guarantees what the constructor checks (u32 indices, 1..MAX_READINGS finite floats,
+        a truth that is finite or NaN)."""
+        head = _READINGS_HEAD.pack(position_index, measurement_index, truth_dbm, len(readings_dbm))
+        return head + _f64s(len(readings_dbm)).pack(*readings_dbm)
 
     @classmethod
     def decode_payload(cls, payload: bytes) -> Self:
@@ -1001,6 +1008,20 @@ def encode(
         seq = _header_uint("seq", seq, _U32)
     if not (type(txn_id) is int and 0 <= txn_id <= _U32):
         txn_id = _header_uint("txn_id", txn_id, _U32)
+    return _frame(msg, sender, boot_id, seq, txn_id, key)
+
+
+def encode_trusted(msg: Message, *, role: Role, boot_id: int, seq: int, txn_id: int,
+                   key: bytes | None = None) -> bytes:
+    """:func:`encode` without checking what its caller guarantees: ``msg`` is one of the
+    protocol's messages, ``role`` a :class:`Role`, and ``boot_id``, ``seq`` and ``txn_id`` are
+    integers in range (an endpoint's own counters, a txn_id read from a datagram). The size limit
+    is still checked (:class:`ProtocolError`). Anything with a ``MSG_TYPE`` and an
+    ``encode_payload()`` will do as ``msg`` (an endpoint's reply given as its payload bytes)."""
+    return _frame(msg, role, boot_id, seq, txn_id, key)
+
+
+def _frame(msg: Any, sender: int, boot_id: int, seq: int, txn_id: int, key: bytes | None) -> bytes:
     payload = msg.encode_payload()
     if key is None:
         flags, total = 0, HEADER_SIZE + len(payload)
@@ -1009,12 +1030,9 @@ def encode(
     else:
         flags, total = FLAG_AUTH, HEADER_SIZE + len(payload) + TAG_SIZE
     if total > MAX_DATAGRAM:
-        raise ProtocolError(
-            f"{type(msg).__name__} needs {total} bytes, more than the {MAX_DATAGRAM}-byte limit"
-        )
-    data = _HEADER.pack(
-        MAGIC, VERSION, msg.MSG_TYPE, sender, flags, boot_id, seq, txn_id, len(payload)
-    ) + payload
+        raise ProtocolError(f"{MsgType(msg.MSG_TYPE).name} needs {total} bytes, more than the "
+                            f"{MAX_DATAGRAM}-byte limit")
+    data = _HEADER.pack(MAGIC, VERSION, msg.MSG_TYPE, sender, flags, boot_id, seq, txn_id, len(payload)) + payload
     if key is not None:
         data += compute_tag(key, data)
     return data
@@ -1050,22 +1068,8 @@ def decode(data: bytes, *, key: bytes | None = None, require_auth: bool = False)
         raise ValueError("require_auth needs a key")
     if type(data) is not bytes:
         data = bytes(data)
-    if len(data) > MAX_DATAGRAM:
-        raise ProtocolError(f"datagram of {len(data)} bytes exceeds {MAX_DATAGRAM}")
-    if len(data) < HEADER_SIZE:
-        raise ProtocolError(f"datagram of {len(data)} bytes is shorter than the header")
-    magic, version, msg_type, role, flags, boot_id, seq, txn_id, plen = _HEADER.unpack_from(data)
-    if magic != MAGIC:
-        raise ProtocolError("bad magic")
-    if version != VERSION:
-        raise ProtocolError(f"unsupported protocol version {version}")
-    if flags & ~_FLAGS_KNOWN:
-        raise ProtocolError(f"reserved flag bits set (0x{flags:02x})")
+    msg_type, role, flags, boot_id, seq, txn_id, body_end = _check_frame(data)
     tagged = bool(flags & FLAG_AUTH)
-    expected = HEADER_SIZE + plen + (TAG_SIZE if tagged else 0)
-    if len(data) != expected:
-        raise ProtocolError(f"length mismatch: {len(data)} bytes, header says {expected}")
-    body_end = HEADER_SIZE + plen
     if tagged:
         if key is None:
             raise AuthenticationError("tagged datagram but no key configured")
@@ -1073,15 +1077,7 @@ def decode(data: bytes, *, key: bytes | None = None, require_auth: bool = False)
             raise AuthenticationError("bad authentication tag")
     elif require_auth:
         raise AuthenticationError("datagram is not authenticated")
-    entry = _DECODERS.get(msg_type)
-    if entry is None:
-        raise ProtocolError(f"unknown message type 0x{msg_type:02x}")
-    sender = _ROLE_BY_VALUE.get(role)
-    if sender is None:
-        raise ProtocolError(f"unknown sender role {role}")
-    if boot_id == 0:
-        raise ProtocolError("boot_id must be non-zero")
-    mtype, decode_payload = entry
+    (mtype, decode_payload), sender = _identify(msg_type, role, boot_id)
     try:
         message = decode_payload(data[HEADER_SIZE:body_end])
     except ProtocolError:
@@ -1103,3 +1099,50 @@ def decode(data: bytes, *, key: bytes | None = None, require_auth: bool = False)
             "authenticated": tagged,
         },
     )
+
+
+def peek_plain(data: bytes) -> tuple[int, Role, int, int, bytes] | None:
+    """``(msg_type, sender_role, boot_id, txn_id, payload)`` of a datagram without a tag whose
+    header :func:`decode` would accept, else None (decode it to learn why). The payload is not
+    parsed: the caller decodes it with its message class's ``decode_payload``."""
+    if type(data) is not bytes:
+        return None
+    try:
+        msg_type, role, flags, boot_id, seq, txn_id, body_end = _check_frame(data)
+        if flags:
+            return None
+        _, sender = _identify(msg_type, role, boot_id)
+    except ProtocolError:
+        return None
+    return msg_type, sender, boot_id, txn_id, data[HEADER_SIZE:body_end]
+
+
+def _check_frame(data: bytes) -> tuple[int, int, int, int, int, int, int]:
+    """The header's structure and the datagram's length; the fields as read."""
+    if len(data) > MAX_DATAGRAM:
+        raise ProtocolError(f"datagram of {len(data)} bytes exceeds {MAX_DATAGRAM}")
+    if len(data) < HEADER_SIZE:
+        raise ProtocolError(f"datagram of {len(data)} bytes is shorter than the header")
+    magic, version, msg_type, role, flags, boot_id, seq, txn_id, plen = _HEADER.unpack_from(data)
+    if magic != MAGIC:
+        raise ProtocolError("bad magic")
+    if version != VERSION:
+        raise ProtocolError(f"unsupported protocol version {version}")
+    if flags & ~_FLAGS_KNOWN:
+        raise ProtocolError(f"reserved flag bits set (0x{flags:02x})")
+    expected = HEADER_SIZE + plen + (TAG_SIZE if flags & FLAG_AUTH else 0)
+    if len(data) != expected:
+        raise ProtocolError(f"length mismatch: {len(data)} bytes, header says {expected}")
+    return msg_type, role, flags, boot_id, seq, txn_id, HEADER_SIZE + plen
+
+
+def _identify(msg_type: int, role: int, boot_id: int) -> tuple[tuple[MsgType, Any], Role]:
+    entry = _DECODERS.get(msg_type)
+    if entry is None:
+        raise ProtocolError(f"unknown message type 0x{msg_type:02x}")
+    sender = _ROLE_BY_VALUE.get(role)
+    if sender is None:
+        raise ProtocolError(f"unknown sender role {role}")
+    if boot_id == 0:
+        raise ProtocolError("boot_id must be non-zero")
+    return entry, sender

@@ -277,3 +277,61 @@ def test_bench_codec_reports_every_message():
     assert r["messages"]["apply"]["bytes"] == HEADER_SIZE + 7 + 16
     total = sum(r["messages"][m]["decode_us"] for m in CODEC_TRIAL_MESSAGES)
     assert r["trial_decode_us"] == pytest.approx(total, abs=0.01)
+
+
+# --- the endpoint's raw path: encode_trusted, peek_plain, Readings.pack_payload ----------------------
+
+def _trial_messages():
+    states = np.zeros(127, dtype=np.uint8)
+    states[::3] = 1
+    return [Feedback(3, 4, True), Apply(5, states, 1), Applied(5, states, 1), TrialReady(3, 5, "G1_2"),
+            Measure(1, 2, 5), Readings(1, 2, (-60.0, -61.5), float("nan")), Trigger(9), Hello()]
+
+
+@pytest.mark.parametrize("key", [None, bytes(range(32))])
+def test_encode_trusted_gives_encodes_bytes(key):
+    from ris_core.protocol import encode_trusted
+
+    for msg in _trial_messages():
+        header = dict(role=Role.CONTROLLER, boot_id=77, seq=8, txn_id=2**32 - 1, key=key)
+        assert encode_trusted(msg, **header) == encode(msg, **header)
+
+
+def test_encode_trusted_still_refuses_a_datagram_over_the_limit():
+    from ris_core.protocol import encode_trusted
+
+    big = StatusReply({"log": "x" * MAX_DATAGRAM})
+    with pytest.raises(ProtocolError, match="STATUS_REPLY needs"):
+        encode_trusted(big, role=Role.EMULATOR, boot_id=1, seq=1, txn_id=1)
+
+
+def test_readings_pack_payload_is_its_encode_payload():
+    for r in (Readings(1, 2, (-60.0,), -59.5), Readings(2**32 - 1, 0, (-1.0, 2.0, 3.5), float("nan"))):
+        assert Readings.pack_payload(r.position_index, r.measurement_index, r.readings_dbm, r.truth_dbm) \
+            == r.encode_payload()
+
+
+def test_peek_plain_reads_what_decode_reads_and_declines_whatever_decode_refuses():
+    from ris_core.protocol import peek_plain
+
+    for msg in _trial_messages():
+        data = encode(msg, role=Role.UE, boot_id=12, seq=3, txn_id=4)
+        dg = decode(data)
+        assert peek_plain(data) == (dg.msg_type, dg.sender_role, 12, 4, msg.encode_payload())
+        assert peek_plain(encode(msg, role=Role.UE, boot_id=12, seq=3, txn_id=4, key=bytes(32))) is None
+    data = encode(Measure(1, 2, 5), role=Role.UE, boot_id=12, seq=3, txn_id=4)
+    bad = [
+        data[:HEADER_SIZE - 1],  # shorter than the header
+        b"XT" + data[2:],  # magic
+        data[:2] + b"\x02" + data[3:],  # version
+        data[:5] + b"\x02" + data[6:],  # a reserved flag
+        data + b"\0",  # length
+        data[:3] + b"\x7e" + data[4:],  # unknown message type
+        data[:4] + b"\x09" + data[5:],  # unknown role
+        data[:6] + bytes(8) + data[14:],  # boot_id 0
+    ]
+    for d in bad:
+        with pytest.raises(ProtocolError):
+            decode(d)
+        assert peek_plain(d) is None
+    assert peek_plain(bytearray(data)) is None  # only bytes, as a socket gives them
