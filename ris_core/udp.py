@@ -44,7 +44,8 @@ from ris_core.protocol import (
     NackCode,
     Role,
     decode,
-    encode,
+    encode_trusted,
+    peek_plain,
 )
 from ris_core.transaction import (
     CacheStatus,
@@ -57,6 +58,7 @@ from ris_core.transaction import (
 __all__ = [
     "Addr",
     "Handler",
+    "RawHandler",
     "ReplyAddress",
     "PeerTimeout",
     "EndpointClosed",
@@ -69,6 +71,7 @@ __all__ = [
 
 Addr = tuple[str, int]
 Handler = Callable[[Datagram, Addr], "Message | None | Awaitable[Message | None]"]
+RawHandler = Callable[[Role, bytes], "tuple[MsgType, bytes] | None"]
 ReplyAddress = Callable[[Role], Addr | None]
 
 _U32 = 0xFFFF_FFFF
@@ -276,6 +279,7 @@ class UdpEndpoint:
         self._cache = ReplyCache(reply_cache_size)
         self._replay = ReplayWindow(replay_window)
         self._handler: Handler | None = None
+        self._raw: dict[int, tuple[MsgType, RawHandler]] = {}
         self._reply_address: dict[Role, Addr] | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
         self._inline: set[_InlineHandler] = set()  # handlers waiting on a reply, without a task
@@ -356,6 +360,31 @@ class UdpEndpoint:
             table = {role: reply_address(role) for role in Role}
         self._reply_address = {role: addr for role, addr in table.items() if addr is not None}
         self._handler = handler
+
+    def serve_raw(self, msg_type: MsgType, handler: RawHandler) -> None:
+        """Serve requests of ``msg_type`` from their payload bytes first, without decoding them
+        into a :class:`Datagram` and a message, where nothing but the handler has to happen.
+
+        ``handler(sender_role, payload)`` returns ``(reply_type, reply_payload)`` (a reply type
+        allowed for the request, its payload in the codec's layout), or None *having done
+        nothing* when the request needs the general path: the :meth:`serve` handler then serves
+        it (anything that waits, is refused, or is not the plain case). A handler decodes the
+        payload before it changes anything, with the message class's ``decode_payload``: the
+        :class:`ProtocolError` of a payload that does not decode sends the datagram to the
+        general path too, which counts it as malformed. A request goes to the
+        handler only when it is untagged on an endpoint without a key, well formed, from a peer
+        boot already known and not a duplicate, and no ``on_peer_datagram`` watches every
+        datagram; anything else takes the general path, which checks, counts and caches it as
+        always. The reply is sent at once and cached for retransmissions like any other.
+
+        Why: in the live loop each object and each layer a hop goes through costs it more than
+        in a warm process (docs/benchmarks.md). The emulator's two trial requests served this
+        way take about 0.03 ms (4 %) off a trial.
+        """
+        mtype = MsgType(msg_type)
+        if not mtype.is_request:
+            raise ValueError(f"{mtype.name} is not a request")
+        self._raw[int(mtype)] = (mtype, handler)
 
     async def request(
         self,
@@ -491,7 +520,9 @@ class UdpEndpoint:
         return self._seq
 
     def _encode(self, message: Message, txn_id: int) -> bytes:
-        return encode(
+        # every argument is the endpoint's own or was checked where it came in (request() checks
+        # the message, a reply's type is checked by _answer): only the size can still be wrong
+        return encode_trusted(
             message,
             role=self.role,
             boot_id=self.boot_id,
@@ -573,6 +604,8 @@ class UdpEndpoint:
             return
         c = self.counters
         c["datagrams_in"] += 1
+        if self._raw and self._key is None and self.on_peer_datagram is None and self._serve_raw(data):
+            return
         try:
             dg = decode(data, key=self._key, require_auth=self._require_auth)
         except AuthenticationError as exc:
@@ -605,6 +638,33 @@ class UdpEndpoint:
                 self.on_peer_datagram(dg)
             except Exception:
                 self._log.exception("on_peer_datagram_failed", peer=role.name)
+
+    def _serve_raw(self, data: bytes) -> bool:
+        """Serve ``data`` through its :meth:`serve_raw` handler if it may be (True if served)."""
+        peek = peek_plain(data)
+        if peek is None:
+            return False
+        msg_type, role, boot_id, txn_id, payload = peek
+        entry = self._raw.get(msg_type)
+        if entry is None or self.peer_boot_ids.get(role) != boot_id or role is self.role:
+            return False  # not served so; a new peer boot (the general path tracks it); a reflection
+        reply_addr = self._reply_address.get(role) if self._reply_address is not None else None
+        key = (int(role), boot_id, txn_id)
+        if reply_addr is None or key in self._cache:
+            return False  # counted there; a duplicate is answered there, from the cache
+        mtype, handler = entry
+        try:
+            out = handler(role, payload)
+        except ProtocolError:
+            return False  # the payload does not decode: the general path decodes it again, counts it
+        except Exception as exc:
+            reply: Any = self._handler_failed(mtype, role, exc)
+        else:
+            if out is None:
+                return False
+            reply = _RawReply(*out)
+        self._answer(mtype, txn_id, reply, reply_addr, key)
+        return True
 
     def _track_boot(self, dg: Datagram) -> None:
         role = dg.sender_role
@@ -674,17 +734,18 @@ class UdpEndpoint:
                 self._spawn(self._serve_rest(result, _NOT_STEPPED, dg, reply_addr, key))
                 return
         except Exception as exc:
-            result = self._handler_failed(dg, exc)
-        self._answer(dg, result, reply_addr, key)
+            result = self._handler_failed(dg.msg_type, dg.sender_role, exc)
+        self._answer(dg.msg_type, dg.txn_id, result, reply_addr, key)
 
     def _finish_handler(self, dg: Datagram, reply_addr: Addr, key: tuple[int, int, int],
                         stop: BaseException | None, reply: Any = None) -> None:
         """A handler coroutine ended: with ``reply``, or by raising ``stop`` (called from the
         except block that caught it, so a failure is logged with its traceback)."""
         if stop is None:
-            self._answer(dg, reply, reply_addr, key)
+            self._answer(dg.msg_type, dg.txn_id, reply, reply_addr, key)
         elif isinstance(stop, Exception):
-            self._answer(dg, self._handler_failed(dg, stop), reply_addr, key)
+            reply = self._handler_failed(dg.msg_type, dg.sender_role, stop)
+            self._answer(dg.msg_type, dg.txn_id, reply, reply_addr, key)
         else:  # cancelled (the endpoint closed) or worse: nothing to answer
             self._cache.abandon(key)
 
@@ -693,10 +754,10 @@ class UdpEndpoint:
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
 
-    def _handler_failed(self, dg: Datagram, exc: Exception) -> Message:
+    def _handler_failed(self, request_type: MsgType, peer: Role, exc: Exception) -> Message:
         self.counters["handler_errors"] += 1
         # called from the except block that caught ``exc``: .exception() logs its traceback
-        self._log.exception("handler_failed", msg_type=dg.msg_type.name, peer=dg.role.name)
+        self._log.exception("handler_failed", msg_type=request_type.name, peer=peer.name)
         return Nack(NackCode.INTERNAL, f"{type(exc).__name__}: {exc}")
 
     async def _serve_rest(
@@ -712,30 +773,46 @@ class UdpEndpoint:
             self._cache.abandon(key)
             raise
         except Exception as exc:
-            reply = self._handler_failed(dg, exc)
-        self._answer(dg, reply, reply_addr, key)
+            reply = self._handler_failed(dg.msg_type, dg.sender_role, exc)
+        self._answer(dg.msg_type, dg.txn_id, reply, reply_addr, key)
 
-    def _answer(self, dg: Datagram, reply: Any, reply_addr: Addr, key: tuple[int, int, int]) -> None:
+    def _answer(self, request_type: MsgType, txn_id: int, reply: Any, reply_addr: Addr,
+                key: tuple[int, int, int]) -> None:
         if reply is None:
             self._cache.abandon(key)
             return
-        if not isinstance(reply, Message) or reply.MSG_TYPE not in REPLY_TYPES.get(dg.msg_type, ()):
+        if not isinstance(reply, _REPLIES) or reply.MSG_TYPE not in REPLY_TYPES.get(request_type, ()):
             self.counters["handler_errors"] += 1
             self._log.error(
-                "handler_bad_reply", msg_type=dg.msg_type.name, reply=type(reply).__name__
+                "handler_bad_reply", msg_type=request_type.name, reply=type(reply).__name__
             )
             reply = Nack(NackCode.INTERNAL, f"bad reply type {type(reply).__name__}")
         try:
-            data = self._encode(reply, dg.txn_id)
+            data = self._encode(reply, txn_id)
         except ProtocolError as exc:
             self.counters["handler_errors"] += 1
-            self._log.error("reply_unencodable", msg_type=dg.msg_type.name, error=str(exc))
+            self._log.error("reply_unencodable", msg_type=request_type.name, error=str(exc))
             reply = Nack(NackCode.INTERNAL, "reply could not be encoded")
-            data = self._encode(reply, dg.txn_id)
+            data = self._encode(reply, txn_id)
         self._send_raw(data, reply_addr)  # first: the peer is waiting for it
         self._cache.complete(key, reply)
 
 
+class _RawReply:
+    """A reply given as its payload bytes (:meth:`UdpEndpoint.serve_raw`): all the encoder needs
+    of a message, and what the reply cache keeps to answer a retransmission."""
+
+    __slots__ = ("MSG_TYPE", "_payload")
+
+    def __init__(self, msg_type: int, payload: bytes) -> None:
+        self.MSG_TYPE = msg_type
+        self._payload = payload
+
+    def encode_payload(self) -> bytes:
+        return self._payload
+
+
+_REPLIES = (Message, _RawReply)
 _NOT_STEPPED = object()
 _CoroutineType = types.CoroutineType  # what an `async def` handler returns
 _REQUEST_TYPES = frozenset(t for t in MsgType if t.is_request)
