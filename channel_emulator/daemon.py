@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import sys
 
 import numpy as np
@@ -25,7 +26,7 @@ import numpy as np
 from ris_core.daemon import Network, common_arguments, run_daemon, running_loop_name
 from ris_core.log import get_logger
 from ris_core.protocol import (
-    Applied, Apply, Arrived, Measure, Move, Nack, NackCode, Readings, Role, StatusReply, StatusRequest,
+    Applied, Apply, Arrived, Measure, Move, MsgType, Nack, NackCode, Readings, Role, StatusReply, StatusRequest,
 )
 from ris_core.signal_model import SignalModel, layout_from_config
 from ris_core.udp import PeerTimeout, UdpEndpoint
@@ -130,6 +131,13 @@ class Emulator:
         return Nack(NackCode.BAD_REQUEST, f"RIS has {self.model.m} elements with {self.num_states} states")
 
     def _apply(self, msg: Apply):
+        if not self._show(msg):
+            return self._bad_states()
+        # what the RIS now shows is what it was told: echo the Apply's states, packed as they came
+        return Applied.echo(msg)
+
+    def _show(self, msg: Apply) -> bool:
+        """Show ``msg``'s configuration; False if a state is outside the alphabet."""
         if self._every_state_valid(msg):
             # Nothing can make it fail: answer first and switch the emulated channel right after,
             # in the next turn of the loop (the controller is already on its way). Whatever reads
@@ -142,20 +150,51 @@ class Emulator:
             try:
                 self.channel.apply(msg.states)
             except IndexError:  # a state outside the alphabet (the wire allows 2**bits)
-                return self._bad_states()
+                return False
         self.config_id = msg.config_id
         self.configured = True
         self.counters["applied"] += 1
-        # what the RIS now shows is what it was told: echo the Apply's states, packed as they came
-        return Applied.echo(msg)
+        return True
 
     def _measure(self, msg: Measure):
+        readings, truth = self._read(msg)
+        self.counters["measurements"] += 1
+        return Readings(msg.position_index, msg.measurement_index, readings, truth)
+
+    def _read(self, msg: Measure) -> tuple[tuple[float, ...], float]:
         channel = self.channel
         readings = self.sounder.readings_dbm_tuple(
             channel.signal_mw, msg.position_index, msg.measurement_index, msg.n_readings
         )
+        return readings, channel.power_dbm
+
+    # --- a trial's two requests from their bytes (UdpEndpoint.serve_raw) --------------------------
+    # The plain case only, with the same state changes as handle(); anything else returns None
+    # having changed nothing (but showing an answered configuration, which handle() does first
+    # too), and handle() serves it: a Nack or a wait. A payload that does not decode raises
+    # ProtocolError, and the endpoint's general path counts it as malformed.
+
+    def raw_apply(self, sender_role: Role, payload: bytes):
+        if sender_role is not Role.CONTROLLER or self.switching_time_s or self._lock.locked():
+            return None
+        msg = Apply.decode_payload(payload)  # ProtocolError: the endpoint's general path counts it
+        if msg.n_elements != self.model.m or not self._every_state_valid(msg):
+            return None
+        self._show(msg)  # cannot fail: every state of the bitmap is one of the two
+        return MsgType.APPLIED, payload  # an Applied's payload is the Apply's it echoes
+
+    def raw_measure(self, sender_role: Role, payload: bytes):
+        if (sender_role is not Role.UE or self.measurement_time_s or self._lock.locked()
+                or not self.configured or self.channel.position_m is None):
+            return None
+        msg = Measure.decode_payload(payload)
+        if self._deferred is not None:
+            self._flush()
+        readings, truth = self._read(msg)
+        if not all(map(math.isfinite, readings)) or math.isinf(truth):
+            return None  # what Readings() refuses: handle() answers it (Nack INTERNAL)
         self.counters["measurements"] += 1
-        return Readings(msg.position_index, msg.measurement_index, readings, channel.power_dbm)
+        return MsgType.READINGS, Readings.pack_payload(msg.position_index, msg.measurement_index, readings, truth)
 
     def _move(self, msg: Move):
         target = np.asarray(msg.position_m, dtype=float)
@@ -188,6 +227,8 @@ async def serve(args, cfg, stop: asyncio.Event, *, ready=None) -> int:
         return emulator.handle(dg, addr)
 
     ep.serve(handler, net.reply_address)
+    ep.serve_raw(MsgType.APPLY, emulator.raw_apply)  # a trial's two requests, without objects
+    ep.serve_raw(MsgType.MEASURE, emulator.raw_measure)
     announcer = asyncio.ensure_future(announce(ep, net, emulator))
     host, port = ep.local_address
     log.info("started", bound=f"{host}:{port}", elements=emulator.model.m, boot_id=ep.boot_id,
