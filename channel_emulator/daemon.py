@@ -227,7 +227,7 @@ async def serve(args, cfg, stop: asyncio.Event, *, ready=None) -> int:
         return emulator.handle(dg, addr)
 
     ep.serve(handler, net.reply_address)
-    ep.serve_raw(MsgType.APPLY, emulator.raw_apply)  # a trial's two requests, without objects
+    ep.serve_raw(MsgType.APPLY, emulator.raw_apply)  # a trial's two requests, without a Datagram
     ep.serve_raw(MsgType.MEASURE, emulator.raw_measure)
     announcer = asyncio.ensure_future(announce(ep, net, emulator))
     host, port = ep.local_address

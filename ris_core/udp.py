@@ -362,8 +362,8 @@ class UdpEndpoint:
         self._handler = handler
 
     def serve_raw(self, msg_type: MsgType, handler: RawHandler) -> None:
-        """Serve requests of ``msg_type`` from their payload bytes first, without decoding them
-        into a :class:`Datagram` and a message, where nothing but the handler has to happen.
+        """Serve requests of ``msg_type`` from their payload bytes first, without a
+        :class:`Datagram`, the general handler or its checks, where nothing else has to happen.
 
         ``handler(sender_role, payload)`` returns ``(reply_type, reply_payload)`` (a reply type
         allowed for the request, its payload in the codec's layout), or None *having done
