@@ -7,8 +7,8 @@
   datagram hops per trial (UE->controller, controller->RIS, RIS->controller, controller->UE,
   UE->sounder, sounder->UE) with datagrams of the real sizes. loop/floor is the headline ratio.
 - **bounds** (``benchbounds``): the same three processes and hops with the real wire format in
-  struct only, then the real codec, then the real codec and cores, but no endpoint and no daemon
-  glue, in every round: where the loop's time over the floor goes.
+  struct only, the real codec, the real codec and cores, and the cores behind struct only, but no
+  endpoint and no daemon glue, in every round: where the loop's time over the floor goes.
 - **simulator**: wall time of the default ``simulate`` experiment (algorithm1 only, and every
   algorithm), and trials per second of the in-process closed loop.
 - **optimum**: the exact optimum for one position at M = 127 ... 16384 elements (best of several
@@ -100,7 +100,7 @@ class BenchPlan:
     codec_number: int = 2000  # calls per timing of one message's encode or decode
     uvloop: bool | None = None  # None: measure it when uvloop is importable
     rounds: int = 3  # loop and floor, one after the other, this many times: the median round counts
-    bounds: bool = True  # each round also runs the struct, codec and cores bounds (ris_testbed.benchbounds)
+    bounds: bool = True  # each round also runs the bounds of ris_testbed.benchbounds (struct, codec, cores, lean)
     quick: bool = False
 
     @classmethod
@@ -809,7 +809,7 @@ def format_table(r: dict) -> str:
 
     def bound_rows(prefix: str, bounds: dict) -> None:
         what = {"struct": "real wire format, struct only", "codec": "real codec only",
-                "cores": "real codec and cores"}
+                "cores": "real codec and cores", "lean": "struct codec and real cores"}
         for level, b in bounds.items():
             row(f"{prefix} bound", f"{what.get(level, level)}, no endpoint: p50, /floor, trials/s",
                 f"{b['latency_p50_ms']:.3f} ms, {b['ratio']['latency_p50']:.2f}, {b['trials_per_s']:.0f}")
@@ -914,7 +914,7 @@ def register(subparsers) -> None:
     p.add_argument("--rounds", type=int, default=None, metavar="N",
                    help="loop and floor back to back N times, the median round reported (default 3, --quick 1)")
     p.add_argument("--no-bounds", action="store_true",
-                   help="skip the struct, codec and cores bounds between floor and loop (about 7 s a round)")
+                   help="skip the struct, codec, cores and lean bounds between floor and loop (about 9 s a round)")
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="only run the loop, every daemon under pyinstrument, and write their reports to DIR "
                         "(figures of a profiled run are not the daemons' speed)")

@@ -1,6 +1,6 @@
 """Bounds of the loop, measured: the same processes and hops as the loop, with parts of its code.
 
-Between the floor (bare UDP) and the loop (the three daemons), ``ris-testbed bench`` runs three
+Between the floor (bare UDP) and the loop (the three daemons), ``ris-testbed bench`` runs four
 bounds, each as three processes exchanging the six datagrams of a trial on 127.0.0.1:
 
 - ``struct``: every hop unpacks what it receives and packs the next datagram with the codec's
@@ -10,11 +10,13 @@ bounds, each as three processes exchanging the six datagrams of a trial on 127.0
 - ``cores``: as ``codec``, and every hop also runs what the daemons run for it: the controller
   core (Algorithm 1), the UE core over the same scan as the loop, and the emulator's request
   handler (channel and sounder).
+- ``lean``: the cores as in ``cores``, the trial's six messages packed and unpacked as in
+  ``struct``: what the loop would cost with the present cores and a codec as cheap as struct.
 
 None has the endpoint (transactions, retransmission timers, reply cache, replay window, reply
 waiters, tasks) or the daemons' glue (drivers, counters, logging, trace files). So
-``codec - struct`` is what the codec's objects and checks cost, ``cores - codec`` what the cores
-cost and ``loop - cores`` what the endpoint and the glue cost, in live processes and with caches
+``codec - struct`` is what the codec's objects and checks cost, ``cores - codec`` and
+``lean - struct`` what the cores cost and ``loop - cores`` what the endpoint and the glue cost, in live processes and with caches
 as cold as the loop's, which a profile of one process cannot show. Nothing retransmits (one
 datagram in flight on loopback is not lost); a run that loses one fails after its timeout
 instead of reporting a figure.
@@ -34,7 +36,7 @@ import numpy as np
 
 __all__ = ["LEVELS", "bench_bound", "bound_node_main"]
 
-LEVELS = ("struct", "codec", "cores")
+LEVELS = ("struct", "codec", "cores", "lean")
 _BOOT = "import sys; from ris_testbed.benchbounds import bound_node_main; sys.exit(bound_node_main(sys.argv[1:]))"
 _FIXED_LABEL = "G1_10"  # the fixed TrialReady label: the floor's size (bench.datagram_sizes)
 _BOOT_ID = 1  # every node's: nothing restarts in a bound
@@ -82,9 +84,12 @@ class _Wire:
         self._seq = 0
         self._txn = 0
 
-    def request(self, message: Any, to: str) -> None:
+    def next_txn(self) -> int:
         self._txn += 1
-        self.reply(message, self._txn, to)
+        return self._txn
+
+    def request(self, message: Any, to: str) -> None:
+        self.reply(message, self.next_txn(), to)
 
     def reply(self, message: Any, txn_id: int, to: str) -> None:
         self._seq += 1
@@ -264,83 +269,240 @@ class _UeNode:
             self._finish(RuntimeError(f"bound: unexpected {msg!r}"))
 
 
-class _StructNode:
-    """Any of the three nodes at the ``struct`` level: one ``unpack_from`` of the whole datagram
-    and one ``pack`` of the next, in the real layout (``bench.datagram_sizes`` bytes), with
-    ``trials`` trials of fixed contents. Only magic and version are checked."""
+class _Fused:
+    """The trial's six datagrams in the codec's own layouts, header and payload fused into one
+    struct each (a TrialReady's label follows its fixed part), sent as ``role``. Only magic and
+    version are checked on the way in: the bounds talk to each other."""
 
     def __init__(self, cfg: dict, role: str, transport: asyncio.DatagramTransport,
-                 addr: dict[str, tuple[str, int]], trials: int) -> None:
+                 addr: dict[str, tuple[str, int]]) -> None:
         import struct
 
         from ris_core import protocol as p
         from ris_core.signal_model import layout_from_config
 
-        m = layout_from_config(cfg).num_elements
-        n = cfg["scan"]["repeats"]
-        head = p._HEADER.format  # the codec's own layouts, fused: header then payload
+        self.m = layout_from_config(cfg).num_elements
+        self.n = cfg["scan"]["repeats"]
+        head = p._HEADER.format
 
         def fused(payload: str) -> struct.Struct:
             return struct.Struct(head + payload.lstrip("<>!=@"))
-        states = f"{(m + 7) // 8}s"
-        t = p.MsgType
-        self._layouts = {
+        states = f"{(self.m + 7) // 8}s"
+        t = self.types = p.MsgType
+        self.layouts = {
             t.FEEDBACK: fused(p._FEEDBACK.format), t.APPLY: fused(p._STATES_HEAD.format + states),
-            t.APPLIED: fused(p._STATES_HEAD.format + states),
-            t.TRIAL_READY: fused(p._TRIAL_READY.format + f"{len(_FIXED_LABEL)}s"),
-            t.MEASURE: fused(p._MEASURE.format), t.READINGS: fused(p._READINGS_HEAD.format + f"{n}d"),
+            t.APPLIED: fused(p._STATES_HEAD.format + states), t.TRIAL_READY: fused(p._TRIAL_READY.format),
+            t.MEASURE: fused(p._MEASURE.format), t.READINGS: fused(p._READINGS_HEAD.format + f"{self.n}d"),
         }
-        self._t, self._m, self._n = t, m, n
+        self._header = p._HEADER
+        self._magic, self._version, self.header_size = p.MAGIC, p.VERSION, p.HEADER_SIZE
         self._role = {"ris": p.Role.EMULATOR, "ctl": p.Role.CONTROLLER, "ue": p.Role.UE}[role]
+        self._sendto, self._addr = transport.sendto, addr
+        self._seq = 0
+
+    def unpack(self, data: bytes) -> tuple:
+        """The fields of a trial datagram (a TrialReady's up to its label)."""
+        f = self.layouts[data[3]].unpack_from(data)
+        if f[0] != self._magic or f[1] != self._version:
+            raise RuntimeError("bound: not a datagram of the testbed")
+        return f
+
+    def send(self, msg_type: int, txn_id: int, fields: tuple, to: str, tail: bytes = b"") -> None:
+        layout = self.layouts[msg_type]
+        self._seq += 1
+        self._sendto(layout.pack(self._magic, self._version, msg_type, self._role, 0, _BOOT_ID, self._seq, txn_id,
+                                 layout.size - self.header_size + len(tail), *fields) + tail, self._addr[to])
+
+    def send_payload(self, msg_type: int, txn_id: int, payload: bytes, to: str) -> None:
+        self._seq += 1
+        self._sendto(self._header.pack(self._magic, self._version, msg_type, self._role, 0, _BOOT_ID, self._seq,
+                                       txn_id, len(payload)) + payload, self._addr[to])
+
+
+class _StructNode:
+    """Any of the three nodes at the ``struct`` level: one ``unpack_from`` of the whole datagram
+    and one ``pack`` of the next, in the real layout (``bench.datagram_sizes`` bytes), with
+    ``trials`` trials of fixed contents."""
+
+    def __init__(self, cfg: dict, role: str, transport: asyncio.DatagramTransport,
+                 addr: dict[str, tuple[str, int]], trials: int) -> None:
+        self._wire = w = _Fused(cfg, role, transport, addr)
+        self._t = w.types
         self._node = role
-        self._sendto, self._addr, self._trials = transport.sendto, addr, trials
-        self._readings = (-60.0,) * n
-        self._states = bytes((m + 7) // 8)
+        self._trials = trials
+        self._readings = (-60.0,) * w.n
+        self._states = bytes((w.m + 7) // 8)
         self._label = _FIXED_LABEL.encode("ascii")
-        self._head = (p.MAGIC, p.VERSION, p.HEADER_SIZE)
-        self._seq = self._txn = self._ue_txn = self._trial = 0
+        self._txn = self._ue_txn = self._trial = 0
         self.done: asyncio.Future[None] = asyncio.get_running_loop().create_future()
         self.times = _TrialTimes()
-
-    def _send(self, msg_type: int, txn_id: int, payload: tuple, to: str) -> None:
-        layout = self._layouts[msg_type]
-        magic, version, header_size = self._head
-        self._seq += 1
-        self._sendto(layout.pack(magic, version, msg_type, self._role, 0, _BOOT_ID, self._seq, txn_id,
-                                 layout.size - header_size, *payload), self._addr[to])
 
     def start(self) -> None:
         if self._node == "ue":
             self.times.asked()
             self._txn += 1
-            self._send(self._t.FEEDBACK, self._txn, (7, len(self.times.latency_ns) % 0xFFFF + 1, 1), "ctl")
+            self._wire.send(self._t.FEEDBACK, self._txn, (7, len(self.times.latency_ns) % 0xFFFF + 1, 1), "ctl")
 
     def on_datagram(self, data: bytes, src: Any) -> None:
-        t = self._t
+        t, w = self._t, self._wire
         msg_type = data[3]
-        f = self._layouts[msg_type].unpack_from(data)
-        if f[0] != self._head[0] or f[1] != self._head[1]:
-            raise RuntimeError("bound: not a datagram of the testbed")
+        f = w.unpack(data)
         txn_id, body = f[7], f[9:]
         if msg_type == t.APPLY:
-            self._send(t.APPLIED, txn_id, body, "ctl")
+            w.send(t.APPLIED, txn_id, body, "ctl")
         elif msg_type == t.MEASURE:
-            self._send(t.READINGS, txn_id, (body[0], body[1], -60.0, self._n, *self._readings), "ue")
+            w.send(t.READINGS, txn_id, (body[0], body[1], -60.0, w.n, *self._readings), "ue")
         elif msg_type == t.FEEDBACK:
             self._ue_txn, self._trial = txn_id, body[1]
             self._txn += 1
-            self._send(t.APPLY, self._txn, (self._txn, self._m, 1, self._states), "ris")
+            w.send(t.APPLY, self._txn, (self._txn, w.m, 1, self._states), "ris")
         elif msg_type == t.APPLIED:
-            self._send(t.TRIAL_READY, self._ue_txn, (body[0], self._trial % 0xFFFF + 1, len(self._label),
-                                                     self._label), "ue")
+            w.send(t.TRIAL_READY, self._ue_txn, (body[0], self._trial % 0xFFFF + 1, len(self._label)), "ue",
+                   self._label)
         elif msg_type == t.TRIAL_READY:
             self.times.trial_ready()
             self._txn += 1
-            self._send(t.MEASURE, self._txn, (body[0], body[1], self._n), "ris")
+            w.send(t.MEASURE, self._txn, (body[0], body[1], w.n), "ris")
         elif self.times.readings() >= self._trials:  # Readings: the trial's last hop
             self.done.set_result(None)
         else:
             self.start()
+
+
+# --- lean: the cores behind fused structs -------------------------------------------------------
+# The cores level with the trial's six messages packed and unpacked as the struct level does,
+# no message objects: what the loop could cost with the present cores and a codec that costs what
+# struct does, before any endpoint. Move, Arrived, Trigger and Finished (a few per position) still
+# go through the codec.
+
+class _LeanRis:
+    def __init__(self, cfg: dict, wire: _Wire, fused: _Fused) -> None:
+        from channel_emulator.daemon import Emulator
+        from ris_core import protocol as p
+
+        self._p, self._wire, self._fused, self._t = p, wire, fused, fused.types
+        self._emulator = Emulator(cfg)
+        self._pending: bytes | None = None  # an answered configuration, packed, to show next
+
+    def _flush(self) -> None:
+        packed, self._pending = self._pending, None
+        if packed is not None:  # off the trial's path, as the emulator defers it
+            self._emulator.channel.apply(np.unpackbits(np.frombuffer(packed, np.uint8), count=self._fused.m))
+
+    def on_datagram(self, data: bytes, src: Any) -> None:
+        t, f = self._t, self._fused
+        msg_type = data[3]
+        if msg_type == t.APPLY:
+            fields = f.unpack(data)
+            self._flush()
+            self._pending = fields[12]
+            asyncio.get_running_loop().call_soon(self._flush)
+            self._emulator.configured = True
+            f.send_payload(t.APPLIED, fields[7], data[f.header_size:], "ctl")  # the echo
+        elif msg_type == t.MEASURE:
+            fields = f.unpack(data)
+            self._flush()
+            channel = self._emulator.channel
+            readings = self._emulator.sounder.readings_dbm_tuple(channel.signal_mw, fields[9], fields[10], fields[11])
+            f.send(t.READINGS, fields[7], (fields[9], fields[10], channel.power_dbm, fields[11], *readings), "ue")
+        else:
+            dg = self._p.decode(data)
+            self._flush()
+            to = "ue" if dg.sender_role is self._p.Role.UE else "ctl"
+            self._wire.reply(self._emulator.handle(dg, src), dg.txn_id, to)
+
+
+class _LeanCtl:
+    def __init__(self, cfg: dict, wire: _Wire, fused: _Fused) -> None:
+        from ris_controller import core as ctl
+        from ris_controller.core import build_controller
+        from ris_core import protocol as p
+        from ris_core.signal_model import layout_from_config
+
+        self._p, self._ctl, self._wire, self._fused, self._t = p, ctl, wire, fused, fused.types
+        self._core = build_controller(cfg, layout_from_config(cfg))
+        self._pending: list = []
+        self._sent = b""  # the payload of the Apply in flight: the echo must be the same bytes
+        self._txn = self._ue_txn = 0
+        self.configured = asyncio.get_running_loop().create_future()
+
+    def start(self) -> None:
+        self._carry_out(self._core.start())
+
+    def _carry_out(self, actions: list) -> None:
+        p, ctl, t, f = self._p, self._ctl, self._t, self._fused
+        while actions:
+            act = actions.pop(0)
+            kind = type(act)
+            if kind is ctl.ApplyConfiguration:
+                self._txn = (self._txn + 1) & 0xFFFFFFFF
+                fields = (self._txn, f.m, 1, np.packbits(act.states).tobytes())
+                self._sent = p._STATES_HEAD.pack(*fields[:3]) + fields[3]
+                self._pending = actions
+                f.send(t.APPLY, self._txn, fields, "ris")
+                return
+            if kind is ctl.TrialReady:
+                label = act.label[:32].encode("ascii")
+                f.send(t.TRIAL_READY, self._ue_txn, (act.adaptation[1], act.trial, len(label)), "ue", label)
+            elif kind is ctl.AdaptationFinished:
+                self._wire.reply(p.Finished(act.adaptation[1], act.trials, p.FinishReason(int(act.reason))),
+                                 self._ue_txn, "ue")
+        if not self.configured.done():
+            self.configured.set_result(None)
+
+    def on_datagram(self, data: bytes, src: Any) -> None:
+        t, ctl, f = self._t, self._ctl, self._fused
+        msg_type = data[3]
+        if msg_type == t.APPLIED:
+            if data[f.header_size:] != self._sent:
+                raise RuntimeError("bound: the RIS echoed another configuration")
+            self._carry_out(self._pending)
+        elif msg_type == t.FEEDBACK:
+            fields = f.unpack(data)
+            self._ue_txn = fields[7]
+            flags = fields[11]
+            self._carry_out(self._core.handle(ctl.Feedback((fields[5], fields[9]), fields[10], bool(flags & 1),
+                                                           bool(flags & 2))))
+        else:  # Trigger
+            dg = self._p.decode(data)
+            self._ue_txn = dg.txn_id
+            self._carry_out(self._core.handle(ctl.Trigger((dg.boot_id, dg.message.adaptation_id))))
+
+
+class _LeanUe(_UeNode):
+    """The UE core's scan with the trial's messages fused (the per-position ones as _UeNode)."""
+
+    def __init__(self, cfg: dict, wire: _Wire, fused: _Fused) -> None:
+        super().__init__(cfg, "cores", wire, 0)
+        self._fused = fused
+
+    def _carry_out(self, actions: list) -> None:
+        ue, t, f = self._ue, self._fused.types, self._fused
+        for act in actions:  # in order: the rest one at a time as _UeNode carries them out
+            kind = type(act)
+            if kind is ue.Measure:
+                f.send(t.MEASURE, self._wire.next_txn(), (act.position_index, act.measurement_index, act.n), "ris")
+            elif kind is ue.SendFeedback:
+                self.times.asked()
+                flags = (1 if act.worse else 0) | (2 if act.above_threshold else 0)
+                f.send(t.FEEDBACK, self._wire.next_txn(), (act.adaptation_id, act.trial, flags), "ctl")
+            else:
+                super()._carry_out([act])
+
+    def on_datagram(self, data: bytes, src: Any) -> None:
+        ue, t, f = self._ue, self._fused.types, self._fused
+        msg_type = data[3]
+        if msg_type == t.READINGS:
+            fields = f.unpack(data)
+            self.times.readings()
+            self._carry_out(self._core.handle(ue.Readings(fields[9], fields[10], fields[13:], fields[11])))
+        elif msg_type == t.TRIAL_READY:
+            fields = f.unpack(data)
+            self.times.trial_ready()
+            label = data[f.layouts[msg_type].size:].decode("ascii")
+            self._carry_out(self._core.handle(ue.TrialReady(fields[9], fields[10], label)))
+        else:
+            super().on_datagram(data, src)
 
 
 async def _bound_node(role: str, spec: dict) -> int:
@@ -364,6 +526,8 @@ async def _bound_node(role: str, spec: dict) -> int:
     level = spec["level"]
     if level == "struct":
         node: Any = _StructNode(cfg, role, transport, addr, spec["trials"])
+    elif level == "lean":
+        node = {"ris": _LeanRis, "ctl": _LeanCtl, "ue": _LeanUe}[role](cfg, wire, _Fused(cfg, role, transport, addr))
     elif role == "ris":
         node = _RisNode(cfg, level, wire)
     elif role == "ctl":

@@ -77,7 +77,7 @@ def test_quick_bounds_run_the_loops_trials_between_floor_and_loop(quick_result):
     plan = bench.BenchPlan.quick_plan()
     floor = quick_result["floor"]
     bounds = quick_result["bounds"]
-    assert set(bounds) == {"struct", "codec", "cores"}
+    assert set(bounds) == {"struct", "codec", "cores", "lean"}
     for level, b in bounds.items():
         assert b["level"] == level
         # the cores bound ran the UE core's scan: every position triggered and used the budget
@@ -118,7 +118,7 @@ def test_quick_simulator_and_optimum(quick_result):
 def test_table_names_every_section(quick_result):
     text = bench.format_table(quick_result)
     for word in ("loop", "floor", "memory", "simulator", "optimum", "M = 16384", "1380 positions",
-                 "real codec only", "real codec and cores"):
+                 "real codec only", "real codec and cores", "struct codec and real cores"):
         assert word in text
 
 
@@ -185,7 +185,7 @@ def test_bound_alone_cleans_up_and_names_a_bad_level():
     _check_latency_block(r, 2 * 5)  # two positions, five trials each, whatever ``trials`` says
     r = benchbounds.bench_bound("codec", (1, 2), 5, 7)
     _check_latency_block(r, 7)
-    with pytest.raises(ValueError, match="one of struct, codec, cores"):
+    with pytest.raises(ValueError, match="one of struct, codec, cores, lean"):
         benchbounds.bench_bound("endpoint", (1, 2), 5, 7)
 
 
@@ -204,7 +204,7 @@ def test_each_round_keeps_its_bounds_against_its_own_floor(monkeypatch, tmp_path
 
     def fake_bound(level, points, max_trials, trials, *, use_uvloop=False):
         assert trials == 10  # the loop's count
-        p50 = {"struct": 1.0, "codec": 2.0, "cores": 3.0}[level]
+        p50 = {"struct": 1.0, "codec": 2.0, "cores": 3.0, "lean": 1.5}[level]
         return {"level": level, "latency_p50_ms": p50, "latency_p99_ms": 2 * p50, "trials_per_s": 1 / p50}
 
     monkeypatch.setattr(bench, "bench_loop", fake_loop)
@@ -315,3 +315,48 @@ async def test_the_struct_bound_speaks_the_real_wire_format():
     assert to == addr["ris"] and type(dg.message) is Measure and dg.message.n_readings == n
     ue.on_datagram(wire(Readings(7, 2, (-60.0,) * n, -60.0), Role.EMULATOR), None)
     assert len(ue.times.latency_ns) == 1 and ue.done.done()
+
+
+async def test_the_lean_controller_drives_the_core_in_the_real_wire_format():
+    """The lean bound's controller: the core's actions as datagrams the real codec decodes, and the
+    UE's Feedback (also as the real codec encodes it) fed to the core."""
+    from ris_core.config import load_config
+    from ris_core.protocol import Applied, Apply, Feedback, Role, TrialReady, Trigger, decode, encode
+    from ris_core.signal_model import layout_from_config
+    from ris_testbed import benchbounds
+    from ris_testbed.bench import _loop_config
+
+    cfg = _loop_config((1, 1), 3)
+    m = layout_from_config(cfg).num_elements
+
+    class Transport:
+        def __init__(self):
+            self.sent = []
+
+        def sendto(self, data, addr):
+            self.sent.append((decode(data), addr))
+
+    addr = {"ue": ("127.0.0.1", 1), "ctl": ("127.0.0.1", 2), "ris": ("127.0.0.1", 3)}
+    t = Transport()
+    ctl = benchbounds._LeanCtl(cfg, benchbounds._Wire(t, addr, Role.CONTROLLER),
+                               benchbounds._Fused(cfg, "ctl", t, addr))
+
+    def echo():
+        dg, to = t.sent[-1]
+        assert to == addr["ris"] and type(dg.message) is Apply and dg.message.n_elements == m
+        ctl.on_datagram(encode(Applied.echo(dg.message), role=Role.EMULATOR, boot_id=3, seq=1, txn_id=dg.txn_id),
+                        None)
+        return dg.message
+
+    ctl.start()
+    echo()
+    assert ctl.configured.done()
+    ctl.on_datagram(encode(Trigger(8), role=Role.UE, boot_id=5, seq=1, txn_id=40), None)
+    first = echo()
+    dg, to = t.sent[-1]
+    assert to == addr["ue"] and dg.txn_id == 40 and dg.message == TrialReady(8, 1, dg.message.label)
+    ctl.on_datagram(encode(Feedback(8, 1, True), role=Role.UE, boot_id=5, seq=2, txn_id=41), None)
+    second = echo()
+    assert not np.array_equal(first.states, second.states)  # the next subgroup flipped
+    dg, _ = t.sent[-1]
+    assert dg.txn_id == 41 and type(dg.message) is TrialReady and dg.message.trial == 2
