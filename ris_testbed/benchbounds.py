@@ -154,21 +154,27 @@ class _CtlNode:
         while actions:
             act = actions.pop(0)
             kind = type(act)
-            if kind is ctl.ApplyConfiguration:  # as the emulator driver: a read-only copy, packed once
-                states = np.array(act.states, dtype=np.uint8)
-                states.setflags(write=False)
+            if kind is ctl.ApplyConfiguration:
+                self._pending = actions  # carried out once the RIS echoed the configuration
                 self._config_id = (self._config_id + 1) & 0xFFFFFFFF
-                self._apply = p.Apply(self._config_id, states, 1)
-                self._pending = actions
-                self._wire.request(self._apply, "ris")
+                self._send_apply(act.states)
                 return
             if kind is ctl.TrialReady:
-                self._wire.reply(p.TrialReady(act.adaptation[1], act.trial, act.label[:32]), self._ue_txn, "ue")
+                self._send_trial_ready(act)
             elif kind is ctl.AdaptationFinished:
                 self._wire.reply(p.Finished(act.adaptation[1], act.trials, p.FinishReason(int(act.reason))),
                                  self._ue_txn, "ue")
         if not self.configured.done():
             self.configured.set_result(None)
+
+    def _send_apply(self, states: np.ndarray) -> None:
+        states = np.array(states, dtype=np.uint8)  # as the emulator driver: a read-only copy, packed once
+        states.setflags(write=False)
+        self._apply = self._p.Apply(self._config_id, states, 1)
+        self._wire.request(self._apply, "ris")
+
+    def _send_trial_ready(self, act: Any) -> None:
+        self._wire.reply(self._p.TrialReady(act.adaptation[1], act.trial, act.label[:32]), self._ue_txn, "ue")
 
     def on_datagram(self, data: bytes, src: Any) -> None:
         p, ctl = self._p, self._ctl
@@ -412,61 +418,40 @@ class _LeanRis:
             self._wire.reply(self._emulator.handle(dg, src), dg.txn_id, to)
 
 
-class _LeanCtl:
+class _LeanCtl(_CtlNode):
+    """The core's actions as _CtlNode carries them out, the Apply and TrialReady fused."""
+
     def __init__(self, cfg: dict, wire: _Wire, fused: _Fused) -> None:
-        from ris_controller import core as ctl
-        from ris_controller.core import build_controller
-        from ris_core import protocol as p
-        from ris_core.signal_model import layout_from_config
-
-        self._p, self._ctl, self._wire, self._fused, self._t = p, ctl, wire, fused, fused.types
-        self._core = build_controller(cfg, layout_from_config(cfg))
-        self._pending: list = []
+        super().__init__(cfg, "cores", wire)
+        self._fused = fused
         self._sent = b""  # the payload of the Apply in flight: the echo must be the same bytes
-        self._txn = self._ue_txn = 0
-        self.configured = asyncio.get_running_loop().create_future()
 
-    def start(self) -> None:
-        self._carry_out(self._core.start())
+    def _send_apply(self, states: np.ndarray) -> None:
+        f = self._fused
+        fields = (self._config_id, f.m, 1, np.packbits(states).tobytes())
+        self._sent = self._p._STATES_HEAD.pack(*fields[:3]) + fields[3]
+        f.send(f.types.APPLY, self._config_id, fields, "ris")
 
-    def _carry_out(self, actions: list) -> None:
-        p, ctl, t, f = self._p, self._ctl, self._t, self._fused
-        while actions:
-            act = actions.pop(0)
-            kind = type(act)
-            if kind is ctl.ApplyConfiguration:
-                self._txn = (self._txn + 1) & 0xFFFFFFFF
-                fields = (self._txn, f.m, 1, np.packbits(act.states).tobytes())
-                self._sent = p._STATES_HEAD.pack(*fields[:3]) + fields[3]
-                self._pending = actions
-                f.send(t.APPLY, self._txn, fields, "ris")
-                return
-            if kind is ctl.TrialReady:
-                label = act.label[:32].encode("ascii")
-                f.send(t.TRIAL_READY, self._ue_txn, (act.adaptation[1], act.trial, len(label)), "ue", label)
-            elif kind is ctl.AdaptationFinished:
-                self._wire.reply(p.Finished(act.adaptation[1], act.trials, p.FinishReason(int(act.reason))),
-                                 self._ue_txn, "ue")
-        if not self.configured.done():
-            self.configured.set_result(None)
+    def _send_trial_ready(self, act: Any) -> None:
+        label = act.label[:32].encode("ascii")
+        f = self._fused
+        f.send(f.types.TRIAL_READY, self._ue_txn, (act.adaptation[1], act.trial, len(label)), "ue", label)
 
     def on_datagram(self, data: bytes, src: Any) -> None:
-        t, ctl, f = self._t, self._ctl, self._fused
+        f = self._fused
         msg_type = data[3]
-        if msg_type == t.APPLIED:
+        if msg_type == f.types.APPLIED:
             if data[f.header_size:] != self._sent:
                 raise RuntimeError("bound: the RIS echoed another configuration")
             self._carry_out(self._pending)
-        elif msg_type == t.FEEDBACK:
+        elif msg_type == f.types.FEEDBACK:
             fields = f.unpack(data)
             self._ue_txn = fields[7]
             flags = fields[11]
-            self._carry_out(self._core.handle(ctl.Feedback((fields[5], fields[9]), fields[10], bool(flags & 1),
-                                                           bool(flags & 2))))
-        else:  # Trigger
-            dg = self._p.decode(data)
-            self._ue_txn = dg.txn_id
-            self._carry_out(self._core.handle(ctl.Trigger((dg.boot_id, dg.message.adaptation_id))))
+            self._carry_out(self._core.handle(self._ctl.Feedback((fields[5], fields[9]), fields[10], bool(flags & 1),
+                                                                 bool(flags & 2))))
+        else:  # Trigger, through the codec as _CtlNode reads it
+            super().on_datagram(data, src)
 
 
 class _LeanUe(_UeNode):

@@ -149,6 +149,21 @@ def test_datagram_sizes_follow_the_wire_format():
     assert sizes["trial_ready"] == header + 7 + len("G1_10")
 
 
+NODE_ADDR = {"ue": ("127.0.0.1", 1), "ctl": ("127.0.0.1", 2), "ris": ("127.0.0.1", 3)}
+
+
+class DecodingTransport:
+    """A transport that keeps what a bound node sends, decoded by the real codec."""
+
+    def __init__(self):
+        self.sent = []
+
+    def sendto(self, data, addr):
+        from ris_core.protocol import decode
+
+        self.sent.append((decode(data), addr))
+
+
 def test_floor_alone_cleans_up():
     before = set(_children())
     r = bench.bench_floor(30, warmup=5)
@@ -239,21 +254,14 @@ def test_loop_rounds_report_the_median_round_and_keep_every_round(monkeypatch, t
 
 async def test_a_bound_ue_that_is_refused_fails_instead_of_waiting():
     from ris_core.config import load_config
-    from ris_core.protocol import Nack, NackCode, Role, encode
+    from ris_core.protocol import Nack, NackCode, Role, Trigger, encode
     from ris_testbed import benchbounds
 
-    class Transport:
-        def __init__(self):
-            self.sent = []
-
-        def sendto(self, data, addr):
-            self.sent.append((data, addr))
-
-    t = Transport()
-    wire = benchbounds._Wire(t, {"ctl": ("127.0.0.1", 1), "ris": ("127.0.0.1", 2)}, Role.UE)
+    t = DecodingTransport()
+    wire = benchbounds._Wire(t, NODE_ADDR, Role.UE)
     ue = benchbounds._UeNode(load_config(None), "codec", wire, trials=3)
     ue.start()
-    assert [addr for _, addr in t.sent] == [("127.0.0.1", 1)]  # the Trigger, to the controller
+    assert [(type(dg.message), addr) for dg, addr in t.sent] == [(Trigger, NODE_ADDR["ctl"])]
     ue.on_datagram(encode(Nack(NackCode.BUSY, "no"), role=Role.CONTROLLER, boot_id=1, seq=1, txn_id=1), None)
     with pytest.raises(RuntimeError, match="unexpected Nack"):
         await ue.done
@@ -269,17 +277,10 @@ async def test_the_struct_bound_speaks_the_real_wire_format():
     cfg = load_config(None)
     m, n = layout_from_config(cfg).num_elements, cfg["scan"]["repeats"]
 
-    class Transport:
-        def __init__(self):
-            self.sent = []
-
-        def sendto(self, data, addr):
-            self.sent.append((decode(data), addr))
-
-    addr = {"ue": ("127.0.0.1", 1), "ctl": ("127.0.0.1", 2), "ris": ("127.0.0.1", 3)}
+    addr = NODE_ADDR
 
     def node(role, trials=2):
-        t = Transport()
+        t = DecodingTransport()
         return benchbounds._StructNode(cfg, role, t, addr, trials), t
 
     def wire(msg, role, txn=5):
@@ -329,15 +330,8 @@ async def test_the_lean_controller_drives_the_core_in_the_real_wire_format():
     cfg = _loop_config((1, 1), 3)
     m = layout_from_config(cfg).num_elements
 
-    class Transport:
-        def __init__(self):
-            self.sent = []
-
-        def sendto(self, data, addr):
-            self.sent.append((decode(data), addr))
-
-    addr = {"ue": ("127.0.0.1", 1), "ctl": ("127.0.0.1", 2), "ris": ("127.0.0.1", 3)}
-    t = Transport()
+    addr = NODE_ADDR
+    t = DecodingTransport()
     ctl = benchbounds._LeanCtl(cfg, benchbounds._Wire(t, addr, Role.CONTROLLER),
                                benchbounds._Fused(cfg, "ctl", t, addr))
 
