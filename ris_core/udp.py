@@ -32,6 +32,7 @@ from ris_core.auth import AuthenticationError, ReplayWindow
 from ris_core.errors import DeviceError, ProtocolError
 from ris_core.log import get_logger
 from ris_core.protocol import (
+    HEADER_SIZE,
     MAX_DATAGRAM,
     MESSAGE_CLASSES,
     REPLY_TYPES,
@@ -641,12 +642,14 @@ class UdpEndpoint:
 
     def _serve_raw(self, data: bytes) -> bool:
         """Serve ``data`` through its :meth:`serve_raw` handler if it may be (True if served)."""
+        if len(data) < HEADER_SIZE or data[3] not in self._raw:
+            return False  # no raw handler for this type: decode checks the header once, not twice
         peek = peek_plain(data)
         if peek is None:
             return False
         msg_type, role, boot_id, txn_id, payload = peek
-        entry = self._raw.get(msg_type)
-        if entry is None or self.peer_boot_ids.get(role) != boot_id or role is self.role:
+        entry = self._raw[msg_type]
+        if self.peer_boot_ids.get(role) != boot_id or role is self.role:
             return False  # not served so; a new peer boot (the general path tracks it); a reflection
         reply_addr = self._reply_address.get(role) if self._reply_address is not None else None
         key = (int(role), boot_id, txn_id)
