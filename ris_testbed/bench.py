@@ -100,7 +100,7 @@ class BenchPlan:
     codec_number: int = 2000  # calls per timing of one message's encode or decode
     uvloop: bool | None = None  # None: measure it when uvloop is importable
     rounds: int = 3  # loop and floor, one after the other, this many times: the median round counts
-    bounds: bool = True  # each round also runs the bounds of ris_testbed.benchbounds (struct, codec, cores, lean)
+    bounds: bool = True  # each round also runs the bounds of ris_testbed.benchbounds (struct, codec, cores, lean, txn)
     quick: bool = False
 
     @classmethod
@@ -808,10 +808,11 @@ def format_table(r: dict) -> str:
                 ", ".join(f"{rd['ratio_p50']:.2f}" for rd in rounds))
 
     def bound_rows(prefix: str, bounds: dict) -> None:
-        what = {"struct": "real wire format, struct only", "codec": "real codec only",
-                "cores": "real codec and cores", "lean": "struct codec and real cores"}
+        what = {"struct": "real wire format, struct only, no endpoint", "codec": "real codec only, no endpoint",
+                "cores": "real codec and cores, no endpoint", "lean": "struct codec and real cores, no endpoint",
+                "txn": "lean + real transactions and reply cache"}
         for level, b in bounds.items():
-            row(f"{prefix} bound", f"{what.get(level, level)}, no endpoint: p50, /floor, trials/s",
+            row(f"{prefix} bound", f"{what.get(level, level)}: p50, /floor, trials/s",
                 f"{b['latency_p50_ms']:.3f} ms, {b['ratio']['latency_p50']:.2f}, {b['trials_per_s']:.0f}")
 
     lp = r["loop"]
@@ -914,7 +915,7 @@ def register(subparsers) -> None:
     p.add_argument("--rounds", type=int, default=None, metavar="N",
                    help="loop and floor back to back N times, the median round reported (default 3, --quick 1)")
     p.add_argument("--no-bounds", action="store_true",
-                   help="skip the struct, codec, cores and lean bounds between floor and loop (about 9 s a round)")
+                   help="skip the struct, codec, cores, lean and txn bounds between floor and loop (about 12 s a round)")
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="only run the loop, every daemon under pyinstrument, and write their reports to DIR "
                         "(figures of a profiled run are not the daemons' speed)")

@@ -1,6 +1,6 @@
 """Bounds of the loop, measured: the same processes and hops as the loop, with parts of its code.
 
-Between the floor (bare UDP) and the loop (the three daemons), ``ris-testbed bench`` runs four
+Between the floor (bare UDP) and the loop (the three daemons), ``ris-testbed bench`` runs five
 bounds, each as three processes exchanging the six datagrams of a trial on 127.0.0.1:
 
 - ``struct``: every hop unpacks what it receives and packs the next datagram with the codec's
@@ -12,14 +12,17 @@ bounds, each as three processes exchanging the six datagrams of a trial on 127.0
   handler (channel and sounder).
 - ``lean``: the cores as in ``cores``, the trial's six messages packed and unpacked as in
   ``struct``: what the loop would cost with the present cores and a codec as cheap as struct.
+- ``txn``: ``lean`` with the real transaction and reply-cache cores of ``ris_core.transaction``
+  on every request and reply: the least a lean hot path must add for a trial to survive a lost
+  or duplicated datagram.
 
-None has the endpoint (transactions, retransmission timers, reply cache, replay window, reply
-waiters, tasks) or the daemons' glue (drivers, counters, logging, trace files). So
-``codec - struct`` is what the codec's objects and checks cost, ``cores - codec`` and
-``lean - struct`` what the cores cost and ``loop - cores`` what the endpoint and the glue cost, in live processes and with caches
-as cold as the loop's, which a profile of one process cannot show. Nothing retransmits (one
-datagram in flight on loopback is not lost); a run that loses one fails after its timeout
-instead of reporting a figure.
+None has the rest of the endpoint (Datagrams, reply waiters, tasks, replay window, counters) or
+the daemons' glue (drivers, counters, logging, trace files). So ``codec - struct`` is what the
+codec's objects and checks cost, ``cores - codec`` and ``lean - struct`` what the cores cost,
+``txn - lean`` what the transactions cost and ``loop - cores`` what the endpoint and the glue
+cost, in live processes and with caches as cold as the loop's, which a profile of one process
+cannot show. Only ``txn`` retransmits (one datagram in flight on loopback is not lost); a run of
+the others that loses one fails after its timeout instead of reporting a figure.
 
 This module imports only the standard library and numpy at the top, like ``bench``.
 """
@@ -36,10 +39,17 @@ import numpy as np
 
 __all__ = ["LEVELS", "bench_bound", "bound_node_main"]
 
-LEVELS = ("struct", "codec", "cores", "lean")
+LEVELS = ("struct", "codec", "cores", "lean", "txn")
 _BOOT = "import sys; from ris_testbed.benchbounds import bound_node_main; sys.exit(bound_node_main(sys.argv[1:]))"
 _FIXED_LABEL = "G1_10"  # the fixed TrialReady label: the floor's size (bench.datagram_sizes)
 _BOOT_ID = 1  # every node's: nothing restarts in a bound
+
+
+def _node_roles() -> dict[str, Any]:
+    """The protocol role of each node (imported here: the module's top imports no ris_core)."""
+    from ris_core.protocol import Role
+
+    return {"ris": Role.EMULATOR, "ctl": Role.CONTROLLER, "ue": Role.UE}
 
 
 class _TrialTimes:
@@ -92,9 +102,11 @@ class _Wire:
         self.reply(message, self.next_txn(), to)
 
     def reply(self, message: Any, txn_id: int, to: str) -> None:
+        self._sendto(self._encoded(message, txn_id), self._addr[to])
+
+    def _encoded(self, message: Any, txn_id: int) -> bytes:
         self._seq += 1
-        self._sendto(self._encode(message, role=self._role, boot_id=_BOOT_ID, seq=self._seq, txn_id=txn_id),
-                     self._addr[to])
+        return self._encode(message, role=self._role, boot_id=_BOOT_ID, seq=self._seq, txn_id=txn_id)
 
 
 class _RisNode:
@@ -302,7 +314,7 @@ class _Fused:
         }
         self._header = p._HEADER
         self._magic, self._version, self.header_size = p.MAGIC, p.VERSION, p.HEADER_SIZE
-        self._role = {"ris": p.Role.EMULATOR, "ctl": p.Role.CONTROLLER, "ue": p.Role.UE}[role]
+        self._role = _node_roles()[role]
         self._sendto, self._addr = transport.sendto, addr
         self._seq = 0
 
@@ -314,15 +326,21 @@ class _Fused:
         return f
 
     def send(self, msg_type: int, txn_id: int, fields: tuple, to: str, tail: bytes = b"") -> None:
+        self._sendto(self._pack(msg_type, txn_id, fields, tail), self._addr[to])
+
+    def _pack(self, msg_type: int, txn_id: int, fields: tuple, tail: bytes) -> bytes:
         layout = self.layouts[msg_type]
         self._seq += 1
-        self._sendto(layout.pack(self._magic, self._version, msg_type, self._role, 0, _BOOT_ID, self._seq, txn_id,
-                                 layout.size - self.header_size + len(tail), *fields) + tail, self._addr[to])
+        return layout.pack(self._magic, self._version, msg_type, self._role, 0, _BOOT_ID, self._seq, txn_id,
+                           layout.size - self.header_size + len(tail), *fields) + tail
 
     def send_payload(self, msg_type: int, txn_id: int, payload: bytes, to: str) -> None:
+        self._sendto(self._pack_payload(msg_type, txn_id, payload), self._addr[to])
+
+    def _pack_payload(self, msg_type: int, txn_id: int, payload: bytes) -> bytes:
         self._seq += 1
-        self._sendto(self._header.pack(self._magic, self._version, msg_type, self._role, 0, _BOOT_ID, self._seq,
-                                       txn_id, len(payload)) + payload, self._addr[to])
+        return self._header.pack(self._magic, self._version, msg_type, self._role, 0, _BOOT_ID, self._seq, txn_id,
+                                 len(payload)) + payload
 
 
 class _StructNode:
@@ -490,9 +508,161 @@ class _LeanUe(_UeNode):
             super().on_datagram(data, src)
 
 
+# --- txn: the lean bound with the real transaction and reply-cache cores ------------------------
+# The least an endpoint has to do so that a trial survives a lost or duplicated datagram, done with
+# ris_core.transaction as UdpEndpoint uses it, and nothing else of the endpoint: every request a
+# ClientTransaction in a TransactionTable (retransmitted by one timer for the node, armed only
+# when a deadline comes earlier, as the endpoint arms it); every reply matched against it (one
+# small object a reply); every served request begun and completed in a ReplyCache, a duplicate
+# answered from it. No Datagram, no reply waiter, no coroutine, no counters or logs.
+
+class _Reply:
+    """What a transaction matches a reply on (a Datagram's txn_id, sender_role, msg_type)."""
+
+    __slots__ = ("txn_id", "sender_role", "msg_type")
+
+    def __init__(self, txn_id: int, sender_role: int, msg_type: int) -> None:
+        self.txn_id, self.sender_role, self.msg_type = txn_id, sender_role, msg_type
+
+
+class _Txns:
+    """One node's transactions and reply cache, shared by its _WireTxn and _FusedTxn."""
+
+    RTO_S, MAX_TRIES = 0.05, 8  # the daemons' defaults (network.rto_s, network.max_tries)
+
+    def __init__(self, sendto: Any, addr: dict[str, tuple[str, int]]) -> None:
+        from ris_core import protocol as p
+        from ris_core import transaction as t
+
+        self._t = t
+        self._table = t.TransactionTable()
+        self._cache = t.ReplyCache(1024)
+        self._header = p._HEADER
+        self._requests = frozenset(int(m) for m in p.MsgType if m.is_request)
+        self._peer = _node_roles()
+        self._addr_of_role = {int(role): addr[name] for name, role in self._peer.items()}
+        self._sendto, self._addr = sendto, addr
+        self._loop = asyncio.get_running_loop()
+        self._timer_when: float | None = None
+        self._boot_of: dict[int, int] = {}  # each peer role's boot, as a request showed it
+        self.on_failed = self._raise  # a request out of tries: no figure from this run
+
+    @staticmethod
+    def failure(tx: Any) -> RuntimeError:
+        return RuntimeError(f"bound: no reply to {tx.request_type!r} after {tx.tries} tries")
+
+    def _raise(self, tx: Any) -> None:
+        raise self.failure(tx)
+
+    def allocate_id(self) -> int:
+        return self._table.allocate_id()
+
+    def sent_request(self, txn_id: int, msg_type: int, to: str, factory: Any) -> None:
+        tx = self._t.ClientTransaction(txn_id, factory, self._loop.time(), self.RTO_S, self.MAX_TRIES,
+                                       peer_role=self._peer[to], request_type=msg_type, context=to, sent=True)
+        self._table.add(tx)
+        when = tx.next_timeout()
+        if self._timer_when is None or when < self._timer_when:
+            self._timer_when = when
+            self._loop.call_at(when, self._on_timer)
+
+    def sent_reply(self, to: str, txn_id: int, data: bytes) -> None:
+        # the bounds run without a key: the same bytes answer a duplicate (no fresh seq needed)
+        role = int(self._peer[to])
+        self._cache.complete((role, self._boot_of.get(role, 0), txn_id), data)
+
+    def accept(self, data: bytes) -> bool:
+        """False for a duplicate request (answered from the cache, or dropped while in progress)
+        and for a reply that completes nothing."""
+        _, _, msg_type, role, _, boot_id, _, txn_id, _ = self._header.unpack_from(data)
+        if msg_type in self._requests:
+            lookup = self._cache.begin((role, boot_id, txn_id))
+            if lookup.status is self._t.CacheStatus.NEW:
+                self._boot_of[role] = boot_id
+                return True
+            if lookup.status is self._t.CacheStatus.DONE:
+                self._sendto(lookup.reply, self._addr_of_role[role])
+            return False
+        return self._table.handle_reply(_Reply(txn_id, role, msg_type)) is not None
+
+    def _on_timer(self) -> None:
+        self._timer_when = None
+        actions = self._table.handle_timeout(self._loop.time())
+        for tx in actions.send:
+            self._sendto(tx.datagram_factory(), self._addr[tx.context])
+        for tx in actions.failed:
+            self.on_failed(tx)
+        when = self._table.next_timeout()
+        if when is not None:
+            self._timer_when = when
+            self._loop.call_at(when, self._on_timer)
+
+
+class _WireTxn(_Wire):
+    """_Wire whose requests are transactions and whose replies are cached (Move, Arrived,
+    Trigger, Finished: the messages the lean nodes still send through the codec)."""
+
+    def __init__(self, transport: asyncio.DatagramTransport, addr: dict[str, tuple[str, int]], role: Any,
+                 txns: _Txns) -> None:
+        super().__init__(transport, addr, role)
+        self._txns = txns
+
+    def request(self, message: Any, to: str) -> None:
+        txn_id = self._txns.allocate_id()
+        self._sendto(self._encoded(message, txn_id), self._addr[to])
+        self._txns.sent_request(txn_id, message.MSG_TYPE, to, lambda: self._encoded(message, txn_id))
+
+    def reply(self, message: Any, txn_id: int, to: str) -> None:
+        data = self._encoded(message, txn_id)
+        self._sendto(data, self._addr[to])
+        self._txns.sent_reply(to, txn_id, data)
+
+
+class _FusedTxn(_Fused):
+    """_Fused whose requests are transactions (under ids of the table's, whatever the node
+    passes) and whose replies are cached."""
+
+    def __init__(self, cfg: dict, role: str, transport: asyncio.DatagramTransport,
+                 addr: dict[str, tuple[str, int]], txns: _Txns) -> None:
+        super().__init__(cfg, role, transport, addr)
+        self._txns = txns
+        self._requests = txns._requests
+
+    def send(self, msg_type: int, txn_id: int, fields: tuple, to: str, tail: bytes = b"") -> None:
+        txns = self._txns
+        if msg_type in self._requests:
+            txn_id = txns.allocate_id()
+            self._sendto(self._pack(msg_type, txn_id, fields, tail), self._addr[to])
+            txns.sent_request(txn_id, msg_type, to, lambda: self._pack(msg_type, txn_id, fields, tail))
+        else:
+            data = self._pack(msg_type, txn_id, fields, tail)
+            self._sendto(data, self._addr[to])
+            txns.sent_reply(to, txn_id, data)
+
+    def send_payload(self, msg_type: int, txn_id: int, payload: bytes, to: str) -> None:  # a reply (Applied)
+        data = self._pack_payload(msg_type, txn_id, payload)
+        self._sendto(data, self._addr[to])
+        self._txns.sent_reply(to, txn_id, data)
+
+
+def _txn_node(role: str, cfg: dict, transport: asyncio.DatagramTransport, addr: dict[str, tuple[str, int]],
+              wire_role: Any) -> tuple[Any, Any]:
+    """A lean node on transactions, and the datagram callback that lets only what they accept in."""
+    txns = _Txns(transport.sendto, addr)
+    node = {"ris": _LeanRis, "ctl": _LeanCtl, "ue": _LeanUe}[role](
+        cfg, _WireTxn(transport, addr, wire_role, txns), _FusedTxn(cfg, role, transport, addr, txns))
+    if role == "ue":  # the UE waits for its scan: a lost request ends it with the error
+        txns.on_failed = lambda tx: node._finish(txns.failure(tx))
+    on_datagram, accept = node.on_datagram, txns.accept
+
+    def guarded(data: bytes, src: Any) -> None:
+        if accept(data):
+            on_datagram(data, src)
+    return node, guarded
+
+
 async def _bound_node(role: str, spec: dict) -> int:
     from ris_core.log import configure_logging
-    from ris_core.protocol import Role
     from ris_core.udp import bound_receive_size
 
     from .bench import _FloorProtocol, _loop_config, proc_memory_kb
@@ -507,19 +677,22 @@ async def _bound_node(role: str, spec: dict) -> int:
     proto = _FloorProtocol(lambda data, src: None)
     transport, _ = await loop.create_datagram_endpoint(lambda: proto, local_addr=addr[role])
     bound_receive_size(transport)  # as the daemons and the floor read
-    wire = _Wire(transport, addr, {"ris": Role.EMULATOR, "ctl": Role.CONTROLLER, "ue": Role.UE}[role])
+    wire_role = _node_roles()[role]
+    wire = _Wire(transport, addr, wire_role)
     level = spec["level"]
     if level == "struct":
         node: Any = _StructNode(cfg, role, transport, addr, spec["trials"])
     elif level == "lean":
         node = {"ris": _LeanRis, "ctl": _LeanCtl, "ue": _LeanUe}[role](cfg, wire, _Fused(cfg, role, transport, addr))
+    elif level == "txn":
+        node, on_datagram = _txn_node(role, cfg, transport, addr, wire_role)
     elif role == "ris":
         node = _RisNode(cfg, level, wire)
     elif role == "ctl":
         node = _CtlNode(cfg, level, wire)
     else:
         node = _UeNode(cfg, level, wire, spec["trials"])
-    proto.on_datagram = node.on_datagram
+    proto.on_datagram = on_datagram if level == "txn" else node.on_datagram
     if role == "ctl" and level != "struct":
         node.start()  # the core's first configuration is on the RIS before the UE measures
         await asyncio.wait_for(node.configured, spec["timeout_s"])
@@ -549,8 +722,8 @@ def bench_bound(level: str, points: tuple[int, int], max_trials: int, trials: in
                 use_uvloop: bool = False, timeout_s: float = 120.0) -> dict:
     """One bound (a level of :data:`LEVELS`); latency stats as the floor's.
 
-    ``trials`` is the struct and codec bounds' count; the cores bound runs the loop's scan
-    (``points`` x ``max_trials``), whose trials the UE core decides."""
+    ``trials`` is the struct and codec bounds' count; the cores, lean and txn bounds run the
+    loop's scan (``points`` x ``max_trials``), whose trials the UE core decides."""
     from .bench import _latency_stats, run_three_nodes
 
     if level not in LEVELS:

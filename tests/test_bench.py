@@ -1,5 +1,6 @@
 """``ris-testbed bench``: the quick run produces every figure with sane values; its pieces."""
 
+import asyncio
 import json
 import math
 import os
@@ -77,7 +78,7 @@ def test_quick_bounds_run_the_loops_trials_between_floor_and_loop(quick_result):
     plan = bench.BenchPlan.quick_plan()
     floor = quick_result["floor"]
     bounds = quick_result["bounds"]
-    assert set(bounds) == {"struct", "codec", "cores", "lean"}
+    assert set(bounds) == {"struct", "codec", "cores", "lean", "txn"}
     for level, b in bounds.items():
         assert b["level"] == level
         # the cores bound ran the UE core's scan: every position triggered and used the budget
@@ -200,7 +201,7 @@ def test_bound_alone_cleans_up_and_names_a_bad_level():
     _check_latency_block(r, 2 * 5)  # two positions, five trials each, whatever ``trials`` says
     r = benchbounds.bench_bound("codec", (1, 2), 5, 7)
     _check_latency_block(r, 7)
-    with pytest.raises(ValueError, match="one of struct, codec, cores, lean"):
+    with pytest.raises(ValueError, match="one of struct, codec, cores, lean, txn"):
         benchbounds.bench_bound("endpoint", (1, 2), 5, 7)
 
 
@@ -219,7 +220,7 @@ def test_each_round_keeps_its_bounds_against_its_own_floor(monkeypatch, tmp_path
 
     def fake_bound(level, points, max_trials, trials, *, use_uvloop=False):
         assert trials == 10  # the loop's count
-        p50 = {"struct": 1.0, "codec": 2.0, "cores": 3.0, "lean": 1.5}[level]
+        p50 = {"struct": 1.0, "codec": 2.0, "cores": 3.0, "lean": 1.5, "txn": 1.8}[level]
         return {"level": level, "latency_p50_ms": p50, "latency_p99_ms": 2 * p50, "trials_per_s": 1 / p50}
 
     monkeypatch.setattr(bench, "bench_loop", fake_loop)
@@ -354,3 +355,54 @@ async def test_the_lean_controller_drives_the_core_in_the_real_wire_format():
     assert not np.array_equal(first.states, second.states)  # the next subgroup flipped
     dg, _ = t.sent[-1]
     assert dg.txn_id == 41 and type(dg.message) is TrialReady and dg.message.trial == 2
+
+
+class RawTransport:
+    """A transport that keeps what a node sends, as bytes."""
+
+    def __init__(self):
+        self.sent = []
+
+    def sendto(self, data, addr):
+        self.sent.append((data, addr))
+
+
+async def test_the_txn_bound_retransmits_matches_replies_and_answers_duplicates_from_its_cache(monkeypatch):
+    """The txn bound's controller: its Apply is a transaction (retransmitted, a reply with another
+    txn id ignored), and a retransmitted Trigger is answered with the same bytes, not served again."""
+    from ris_core.protocol import Applied, Apply, Role, TrialReady, Trigger, decode, encode
+    from ris_testbed import benchbounds
+    from ris_testbed.bench import _loop_config
+
+    monkeypatch.setattr(benchbounds._Txns, "RTO_S", 0.005)
+    cfg = _loop_config((1, 1), 3)
+    t = RawTransport()
+    ctl, on_datagram = benchbounds._txn_node("ctl", cfg, t, NODE_ADDR, Role.CONTROLLER)
+
+    def last():
+        data, to = t.sent[-1]
+        return decode(data), to
+
+    ctl.start()
+    apply, to = last()
+    assert to == NODE_ADDR["ris"] and type(apply.message) is Apply
+    echo = Applied.echo(apply.message)
+    on_datagram(encode(echo, role=Role.EMULATOR, boot_id=3, seq=1, txn_id=apply.txn_id ^ 1), None)
+    assert not ctl.configured.done() and len(t.sent) == 1  # matched nothing: not a reply to us
+    await asyncio.sleep(0.05)
+    again, _ = last()  # retransmitted: same transaction, a fresh seq
+    assert again.txn_id == apply.txn_id and again.seq > apply.seq and again.message == apply.message
+    on_datagram(encode(echo, role=Role.EMULATOR, boot_id=3, seq=2, txn_id=apply.txn_id), None)
+    assert ctl.configured.done()
+
+    trigger = encode(Trigger(8), role=Role.UE, boot_id=5, seq=1, txn_id=40)
+    on_datagram(trigger, None)
+    second, _ = last()
+    assert type(second.message) is Apply and second.txn_id != apply.txn_id
+    on_datagram(encode(Applied.echo(second.message), role=Role.EMULATOR, boot_id=3, seq=3, txn_id=second.txn_id),
+                None)
+    reply, to = t.sent[-1]
+    assert to == NODE_ADDR["ue"] and decode(reply).txn_id == 40 and type(decode(reply).message) is TrialReady
+    sent = len(t.sent)
+    on_datagram(trigger, None)  # the UE did not hear the reply and asks again
+    assert t.sent[sent:] == [(reply, NODE_ADDR["ue"])]  # the cached bytes; no second Apply
