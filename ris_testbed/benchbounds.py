@@ -538,7 +538,7 @@ class _Txns:
         self._table = t.TransactionTable()
         self._cache = t.ReplyCache(1024)
         self._header = p._HEADER
-        self._requests = frozenset(int(m) for m in p.MsgType if m.is_request)
+        self.request_types = frozenset(int(m) for m in p.MsgType if m.is_request)
         self._peer = _node_roles()
         self._addr_of_role = {int(role): addr[name] for name, role in self._peer.items()}
         self._sendto, self._addr = sendto, addr
@@ -573,9 +573,10 @@ class _Txns:
 
     def accept(self, data: bytes) -> bool:
         """False for a duplicate request (answered from the cache, or dropped while in progress)
-        and for a reply that completes nothing."""
+        and for a reply that completes nothing. It unpacks the header once more than the node
+        does after it (about 0.2 us a hop), which a path built this way would share."""
         _, _, msg_type, role, _, boot_id, _, txn_id, _ = self._header.unpack_from(data)
-        if msg_type in self._requests:
+        if msg_type in self.request_types:
             lookup = self._cache.begin((role, boot_id, txn_id))
             if lookup.status is self._t.CacheStatus.NEW:
                 self._boot_of[role] = boot_id
@@ -626,7 +627,7 @@ class _FusedTxn(_Fused):
                  addr: dict[str, tuple[str, int]], txns: _Txns) -> None:
         super().__init__(cfg, role, transport, addr)
         self._txns = txns
-        self._requests = txns._requests
+        self._requests = txns.request_types
 
     def send(self, msg_type: int, txn_id: int, fields: tuple, to: str, tail: bytes = b"") -> None:
         txns = self._txns
