@@ -34,6 +34,12 @@ KEY = bytes(range(32))
 FAST = dict(rto_s=0.02, max_tries=4, max_rto_s=0.05)
 
 
+def assert_internal_nack(dg, ep, text: str) -> None:
+    """``dg`` answers with Nack(INTERNAL) naming ``text``, the one handler error ``ep`` counted."""
+    assert isinstance(dg.message, Nack) and dg.message.code is NackCode.INTERNAL
+    assert text in dg.message.text and ep.counters["handler_errors"] == 1
+
+
 @pytest.fixture
 async def make():
     """Factory of endpoints on 127.0.0.1:0; every one is closed at teardown."""
@@ -317,8 +323,7 @@ async def test_handler_exception_becomes_internal_nack(make):
 
     ctl.serve(broken, {Role.UE: ue.local_address})
     dg = await ue.request(ctl.local_address, Trigger(1), **FAST)
-    assert isinstance(dg.message, Nack) and dg.message.code is NackCode.INTERNAL
-    assert "boom" in dg.message.text and ctl.counters["handler_errors"] == 1
+    assert_internal_nack(dg, ctl, "boom")
 
 
 async def test_wrong_reply_type_from_handler_becomes_nack(make):
@@ -419,8 +424,7 @@ async def test_a_handler_waiting_on_its_own_request_resumes_without_a_task_and_i
     # it resumed in the callback that read Applied: no task was running it
     assert seen == [("Applied", None)] and not ctl._tasks and not ctl._inline
     dg = await ue.request(ctl.local_address, Trigger(2), **FAST)
-    assert isinstance(dg.message, Nack) and dg.message.code is NackCode.INTERNAL
-    assert "after the RIS answered" in dg.message.text and ctl.counters["handler_errors"] == 1
+    assert_internal_nack(dg, ctl, "after the RIS answered")
 
 
 async def test_a_handler_waiting_on_anything_else_goes_on_in_a_task(make):
