@@ -1,26 +1,28 @@
-"""Wire protocol of the testbed: one strict binary format for every UDP datagram (sans-IO).
+"""Wire protocol of the testbed, version 2: one strict binary format for every UDP datagram (sans-IO).
 
 Layout (big-endian; full byte tables in ``docs/protocol.md``)::
 
-    0  magic "RT"      2    14 seq          u32
-    2  version u8 = 1  1    18 txn_id       u32
-    3  msg_type u8     1    22 payload_len  u16
-    4  sender_role u8  1    24 payload      payload_len bytes
-    5  flags u8        1    .. tag          32 bytes HMAC-SHA256(header+payload) if flags bit0
-    6  boot_id u64     8
+    0  magic "RT"       2    14 peer_boot_id u64  8
+    2  version u8 = 2   1    22 seq          u32  4
+    3  msg_type u8      1    26 txn_id       u32  4
+    4  sender_role u8   1    30 payload_len  u16  2
+    5  flags u8         1    32 payload      payload_len bytes
+    6  boot_id u64      8    .. tag          32 bytes HMAC-SHA256(header+payload) if flags bit0
 
-Bit 7 of ``msg_type`` marks a reply. :func:`encode` turns a message into bytes;
-:func:`decode` turns bytes into a :class:`Datagram` or raises
-:class:`~ris_core.errors.ProtocolError` (and nothing else) for anything that is not a perfectly
-formed datagram: this is the boundary where untrusted bytes enter every daemon.
+``boot_id`` is the sender's boot; ``peer_boot_id`` is the *receiver's* boot as the sender knows it
+(0: not known yet). A receiver refuses everything addressed to another of its lives, so datagrams
+recorded before it restarted cannot act on it afterwards (docs/protocol.md §5, like DTLS epochs).
 
-Message classes are frozen dataclasses with value equality. Constructors validate their fields and
-raise ``ValueError``/``TypeError`` for bad arguments (a programming error on the sending side).
-The decoder validates every field itself (raising ``ProtocolError``) and then builds the message
-through a trusted path that skips the constructor: this codec sits on the hot path of every
-daemon (six datagrams per trial), and re-checking what the parser has just checked was most of
-its cost. Common argument types (Python ints and bools, uint8 arrays, tuples of floats) take
-fast paths in the constructors too; anything else goes through the general checks.
+Bit 7 of ``msg_type`` marks a reply. :func:`encode` turns a message into bytes; :func:`decode` turns
+bytes into a :class:`Datagram` or raises :class:`~ris_core.errors.ProtocolError` (and nothing else)
+for anything that is not a perfectly formed datagram: this is the boundary where untrusted bytes
+enter every daemon.
+
+Messages are immutable values (tuples underneath: cheap to build, compared by type and content).
+Their constructors validate every field and raise ``ValueError``/``TypeError`` for bad arguments
+(a programming error on the sending side). The decoder validates the bytes itself (raising
+``ProtocolError``) and then builds the message with ``_parsed=True``, the constructor's trusted
+path (h11's pattern), which skips checks the parser has just made.
 """
 
 from __future__ import annotations
@@ -31,7 +33,6 @@ import math
 import operator
 import struct
 from collections.abc import Mapping
-from dataclasses import dataclass, field
 from typing import Any, ClassVar, Self
 
 import numpy as np
@@ -40,64 +41,30 @@ from ris_core.auth import TAG_SIZE, AuthenticationError, compute_tag, verify_tag
 from ris_core.errors import ProtocolError
 
 __all__ = [
-    "MAGIC",
-    "VERSION",
-    "HEADER_SIZE",
-    "TAG_SIZE",
-    "MAX_DATAGRAM",
-    "MAX_READINGS",
-    "MAX_LABEL_BYTES",
-    "MAX_NACK_TEXT_BYTES",
-    "MAX_BITS_PER_ELEMENT",
-    "FLAG_AUTH",
-    "FEEDBACK_WORSE",
-    "FEEDBACK_ABOVE_THRESHOLD",
-    "REPLY_BIT",
-    "Role",
-    "MsgType",
-    "FinishReason",
-    "NackCode",
-    "Message",
-    "Apply",
-    "Applied",
-    "Measure",
-    "Readings",
-    "Move",
-    "Arrived",
-    "Trigger",
-    "TrialReady",
-    "Feedback",
-    "Finished",
-    "StatusRequest",
-    "StatusReply",
-    "Nack",
-    "Hello",
-    "HelloReply",
-    "Datagram",
-    "REPLY_TYPES",
-    "MESSAGE_CLASSES",
-    "encode",
-    "encode_trusted",
-    "decode",
-    "peek_plain",
-    "is_request",
+    "MAGIC", "VERSION", "HEADER_SIZE", "TAG_SIZE", "MAX_DATAGRAM", "MAX_READINGS", "MAX_LABEL_BYTES",
+    "MAX_NACK_TEXT_BYTES", "MAX_BITS_PER_ELEMENT", "FLAG_AUTH", "FEEDBACK_WORSE", "FEEDBACK_ABOVE_THRESHOLD",
+    "REPLY_BIT", "UNKNOWN_BOOT", "Role", "EPHEMERAL_ROLES", "MsgType", "FinishReason", "NackCode",
+    "Message", "Apply", "Applied", "Measure", "Readings", "Move", "Arrived", "Trigger", "TrialReady",
+    "Feedback", "Finished", "StartRun", "RunStarted", "StatusRequest", "StatusReply", "Telemetry", "Nack",
+    "Hello", "HelloReply", "Datagram", "REPLY_TYPES", "MESSAGE_CLASSES", "encode", "decode",
     "AuthenticationError",
 ]
 
 MAGIC = b"RT"
-VERSION = 1
-_HEADER = struct.Struct(">2sBBBBQIIH")
-HEADER_SIZE = _HEADER.size  # 24
+VERSION = 2
+_HEADER = struct.Struct(">2sBBBBQQIIH")
+HEADER_SIZE = _HEADER.size  # 32
 MAX_DATAGRAM = 8192  # whole datagram, header and tag included
 FLAG_AUTH = 0x01
 _FLAGS_KNOWN = FLAG_AUTH
 REPLY_BIT = 0x80
+UNKNOWN_BOOT = 0  # peer_boot_id of a sender that has not heard from the receiver yet
 
 MAX_LABEL_BYTES = 32
 MAX_NACK_TEXT_BYTES = 255
 MAX_BITS_PER_ELEMENT = 4
-# Readings payload = 14 fixed bytes + 4 per reading; must fit an authenticated datagram.
-MAX_READINGS = (MAX_DATAGRAM - HEADER_SIZE - TAG_SIZE - 18) // 8  # 1014
+# Readings payload = 26 fixed bytes + 8 per reading; must fit an authenticated datagram.
+MAX_READINGS = (MAX_DATAGRAM - HEADER_SIZE - TAG_SIZE - 26) // 8  # 1012
 
 _U8, _U16, _U32, _U64 = 0xFF, 0xFFFF, 0xFFFF_FFFF, 0xFFFF_FFFF_FFFF_FFFF
 
@@ -109,7 +76,12 @@ class Role(enum.IntEnum):
     UE = 2
     EMULATOR = 3  # one port serving the RIS, the power sounder and the positioner
     DEVICE = 4  # any other hardware bridge
-    TOOL = 5  # command-line tools such as `ris-testbed status`
+    TOOL = 5  # short-lived command-line tools such as `ris-testbed status`
+    MONITOR = 6  # a long-running observer (`ris-testbed watch`), fed by Telemetry
+
+
+# Roles whose every run is a new process: a new boot of theirs is no peer restart.
+EPHEMERAL_ROLES = frozenset({Role.TOOL})
 
 
 class MsgType(enum.IntEnum):
@@ -117,13 +89,16 @@ class MsgType(enum.IntEnum):
 
     HELLO = 0x01
     STATUS_REQUEST = 0x02
+    START_RUN = 0x03
     APPLY = 0x10
     MEASURE = 0x20
     MOVE = 0x30
     TRIGGER = 0x40
     FEEDBACK = 0x41
+    TELEMETRY = 0x50  # a notification: never answered, never retransmitted
     HELLO_REPLY = 0x81
     STATUS_REPLY = 0x82
+    RUN_STARTED = 0x83
     APPLIED = 0x90
     READINGS = 0xA0
     ARRIVED = 0xB0
@@ -133,7 +108,12 @@ class MsgType(enum.IntEnum):
 
     @property
     def is_request(self) -> bool:
-        return not self & REPLY_BIT
+        """A request expects a reply (a notification does not)."""
+        return not self & REPLY_BIT and self is not MsgType.TELEMETRY
+
+    @property
+    def is_notification(self) -> bool:
+        return self is MsgType.TELEMETRY
 
 
 class FinishReason(enum.IntEnum):
@@ -151,11 +131,12 @@ class NackCode(enum.IntEnum):
     BAD_REQUEST = 1  # well-formed but semantically invalid (e.g. wrong element count)
     UNKNOWN_ADAPTATION = 2  # feedback/trial for an adaptation the controller does not run
     STALE = 3  # feedback for a trial that is not the current one
-    BUSY = 4  # cannot serve now (e.g. a move in progress); retry later
+    BUSY = 4  # cannot serve now (e.g. the RIS is not configured yet); retry later
     DEVICE_ERROR = 5  # the hardware behind the daemon failed
     UNSUPPORTED = 6  # this daemon does not serve this message type
     OUT_OF_RANGE = 7  # position outside the table, index out of range...
     INTERNAL = 8  # the handler raised
+    WRONG_BOOT = 9  # addressed to another boot of this daemon: the Nack's header names the current one
 
 
 # ---------------------------------------------------------------------------------------------
@@ -165,24 +146,7 @@ _ROLE_BY_VALUE: dict[int, Role] = {int(r): r for r in Role}
 _FINISH_BY_VALUE: dict[int, FinishReason] = {int(r): r for r in FinishReason}
 _NACK_BY_VALUE: dict[int, NackCode] = {int(c): c for c in NackCode}
 _PRINTABLE_ASCII = bytes(range(0x20, 0x7F))  # " " .. "~"
-_UINT8 = np.dtype(np.uint8)
-# States bytes allowed for each bits_per_element: deleting them with bytes.translate leaves
-# nothing iff every state is in range (much cheaper than a numpy reduction on ~100 elements).
-_STATE_BYTES = {bits: bytes(range(1 << bits)) for bits in range(1, MAX_BITS_PER_ELEMENT + 1)}
-
-_new = object.__new__
-_osa = object.__setattr__
-
-
-def _trusted(cls: type, fields: dict[str, Any]) -> Any:
-    """Build a message (or datagram) from fields the decoder has already validated and normalised.
-
-    Skips ``__init__``/``__post_init__``: the instance gets exactly the attribute dict a validated
-    construction would have given it, so equality, hashing and repr are unchanged.
-    """
-    obj = _new(cls)
-    _osa(obj, "__dict__", fields)
-    return obj
+_isfinite = math.isfinite
 
 
 def _uint(name: str, value: Any, maximum: int, minimum: int = 0) -> int:
@@ -198,13 +162,16 @@ def _uint(name: str, value: Any, maximum: int, minimum: int = 0) -> int:
 
 def _finite(name: str, value: Any) -> float:
     v = float(value)
-    if not math.isfinite(v):
+    if not _isfinite(v):
         raise ValueError(f"{name} must be finite, got {v}")
     return v
 
 
-def _set(obj: object, name: str, value: Any) -> None:
-    object.__setattr__(obj, name, value)  # normalising fields of a frozen dataclass
+def _finite_or_nan(name: str, value: Any) -> float:
+    v = float(value)
+    if math.isinf(v):
+        raise ValueError(f"{name} must be finite or NaN, got {v}")
+    return v
 
 
 def _need(payload: bytes, size: int, what: str) -> None:
@@ -212,15 +179,55 @@ def _need(payload: bytes, size: int, what: str) -> None:
         raise ProtocolError(f"{what}: payload is {len(payload)} bytes, expected {size}")
 
 
+def _same_float(a: float, b: float) -> bool:
+    return a == b or (a != a and b != b)  # NaN ("unknown") equals NaN
+
+
 # ---------------------------------------------------------------------------------------------
 # messages
 
 
-class Message:
+class _Record(tuple):
+    """An immutable value with named fields (``FIELDS``), compared by type and content."""
+
+    __slots__ = ()
+    FIELDS: ClassVar[tuple[str, ...]] = ()
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        for i, name in enumerate(cls.__dict__.get("FIELDS", ())):
+            if name not in cls.__dict__:  # a class may define its own accessor
+                setattr(cls, name, property(operator.itemgetter(i)))
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        return tuple.__eq__(self, other)
+
+    def __ne__(self, other: object) -> bool:
+        eq = self.__eq__(other)
+        return eq if eq is NotImplemented else not eq
+
+    def __hash__(self) -> int:
+        return hash((type(self).__name__, tuple.__hash__(self)))
+
+    def __repr__(self) -> str:
+        inner = ", ".join(f"{name}={getattr(self, name)!r}" for name in self.FIELDS)
+        return f"{type(self).__name__}({inner})"
+
+    def __reduce__(self) -> tuple:
+        return _rebuild, (type(self), tuple(self))
+
+
+def _rebuild(cls: type, values: tuple) -> Any:
+    return tuple.__new__(cls, values)
+
+
+class Message(_Record):
     """Base of every message. Subclasses set ``MSG_TYPE`` and implement the payload codec."""
 
-    MSG_TYPE: ClassVar[MsgType]
     __slots__ = ()
+    MSG_TYPE: ClassVar[MsgType]
 
     @property
     def is_request(self) -> bool:
@@ -237,34 +244,35 @@ class Message:
 class _Empty(Message):
     __slots__ = ()
 
+    def __new__(cls) -> Self:
+        return tuple.__new__(cls, ())
+
     def encode_payload(self) -> bytes:
         return b""
 
     @classmethod
     def decode_payload(cls, payload: bytes) -> Self:
         _need(payload, 0, cls.__name__)
-        return _trusted(cls, {})
+        return cls()
 
 
-def _pack_states(states: np.ndarray, bits: int) -> bytes:
+# --- RIS configurations --------------------------------------------------------------------------
+
+
+def pack_states(states: np.ndarray, bits: int) -> bytes:
+    """``bits`` bits per element, MSB first, element 0 first, zero padded to whole bytes."""
     if bits == 1:
         return np.packbits(states).tobytes()  # MSB first is packbits' default bit order
-    # Each element contributes `bits` bits, MSB first, elements in layout order.
     shifts = np.arange(bits - 1, -1, -1, dtype=np.uint8)
     expanded = ((states[:, None] >> shifts) & 1).astype(np.uint8).ravel()
     return np.packbits(expanded, bitorder="big").tobytes()
 
 
-def _unpack_states(data: bytes, n: int, bits: int, offset: int = 0) -> np.ndarray:
-    """Read-only uint8 states from ``data[offset:]``, a bitmap of exactly ceil(n * bits / 8) bytes."""
-    # The padding (0..7 bits) is all in the last byte: check it there, not on the unpacked array.
-    pad = 8 * (len(data) - offset) - n * bits
-    if pad and data[-1] & ((1 << pad) - 1):
-        raise ProtocolError("non-zero padding bits after the last element state")
-    raw = np.frombuffer(data, dtype=np.uint8, offset=offset)
-    used = np.unpackbits(raw, count=n * bits, bitorder="big")
+def unpack_states(packed: bytes, n: int, bits: int) -> np.ndarray:
+    """Read-only uint8 states from a bitmap of exactly ceil(n * bits / 8) bytes."""
+    used = np.unpackbits(np.frombuffer(packed, dtype=np.uint8), count=n * bits, bitorder="big")
     if bits == 1:
-        states = used  # a fresh array of 0/1: no copy needed
+        states = used
     else:
         # Each row of `bits` bits packs into the top of one byte; shift it down to the value.
         states = (np.packbits(used.reshape(n, bits), axis=1, bitorder="big") >> (8 - bits)).ravel()
@@ -272,181 +280,142 @@ def _unpack_states(data: bytes, n: int, bits: int, offset: int = 0) -> np.ndarra
     return states
 
 
-_STATES_HEAD = struct.Struct(">IHB")  # config_id, n_elements, bits_per_element
+def _check_states(states: Any, bits: int) -> tuple[int, bytes]:
+    """(n, packed) of a configuration given as an array of alphabet indices."""
+    arr = np.asarray(states)
+    if arr.ndim != 1:
+        raise ValueError(f"states must be one-dimensional, got shape {arr.shape}")
+    if arr.dtype.kind == "b":
+        arr = arr.astype(np.uint8)
+    elif arr.size and arr.dtype.kind not in "iu":
+        raise TypeError(f"states must be integers, got dtype {arr.dtype}")
+    if not 1 <= arr.size <= _U16:
+        raise ValueError(f"n_elements={arr.size} out of range [1, {_U16}]")
+    if arr.min() < 0 or arr.max() >= (1 << bits):
+        raise ValueError(f"states must be in [0, {(1 << bits) - 1}] for {bits} bit(s)")
+    return int(arr.size), pack_states(arr.astype(np.uint8, copy=False), bits)
 
 
-@dataclass(frozen=True, eq=False)
+_STATES_HEAD = struct.Struct(">HB")  # n_elements, bits_per_element
+
+
+def _decode_states(payload: bytes, offset: int, what: str, *, optional: bool = False) -> tuple[int, int, bytes]:
+    """(n, bits, packed) of the configuration at ``payload[offset:]``, which it must fill exactly.
+    With ``optional`` n = 0 means "no configuration" (bits 0, nothing after)."""
+    if len(payload) < offset + _STATES_HEAD.size:
+        raise ProtocolError(f"{what}: payload too short")
+    n, bits = _STATES_HEAD.unpack_from(payload, offset)
+    packed = payload[offset + _STATES_HEAD.size:]
+    if n == 0 and optional:
+        if bits or packed:
+            raise ProtocolError(f"{what}: an absent configuration has bits or states")
+        return 0, 0, b""
+    if n == 0:
+        raise ProtocolError(f"{what}: n_elements=0")
+    if not 1 <= bits <= MAX_BITS_PER_ELEMENT:
+        raise ProtocolError(f"{what}: bits_per_element={bits}")
+    if len(packed) != (n * bits + 7) // 8:
+        raise ProtocolError(f"{what} states: {len(packed)} bytes, expected {(n * bits + 7) // 8}")
+    pad = 8 * len(packed) - n * bits
+    if pad and packed[-1] & ((1 << pad) - 1):
+        raise ProtocolError(f"{what}: non-zero padding bits after the last element state")
+    return n, bits, packed
+
+
+def _states_payload(n: int, bits: int, packed: bytes) -> bytes:
+    return _STATES_HEAD.pack(n, bits) + packed
+
+
 class _StatesMessage(Message):
-    """Shared body of :class:`Apply` and :class:`Applied`.
+    """Shared body of :class:`Apply` and :class:`Applied`: configuration ``config_id``.
 
-    ``states`` holds the alphabet index of every element in layout order (read-only uint8 array);
-    it is packed ``bits_per_element`` bits per element, MSB first, element 0 first, zero padded.
+    The configuration is kept as it goes on the wire (``packed_states``: ``bits_per_element``
+    bits per element, MSB first, element 0 first, zero padded); ``states`` unpacks it (a
+    read-only uint8 array of alphabet indices in layout order).
     """
 
-    config_id: int
-    states: np.ndarray
-    bits_per_element: int = 1
+    __slots__ = ()
+    FIELDS = ("config_id", "n_elements", "bits_per_element", "packed_states")
+    _HEAD = struct.Struct(">I")
 
-    def __post_init__(self) -> None:
-        cid, bits = self.config_id, self.bits_per_element
-        if not (type(cid) is int and 0 <= cid <= _U32):
-            _set(self, "config_id", _uint("config_id", cid, _U32))
-        if not (type(bits) is int and 1 <= bits <= MAX_BITS_PER_ELEMENT):
-            bits = _uint("bits_per_element", bits, MAX_BITS_PER_ELEMENT, 1)
-            _set(self, "bits_per_element", bits)
-        arr = self.states
-        if (
-            type(arr) is np.ndarray
-            and arr.dtype == _UINT8
-            and arr.ndim == 1
-            and 1 <= arr.size <= _U16
-            and arr.flags.c_contiguous
-        ):
-            # Fast path for the usual argument: states checked on their bytes, one copy at most.
-            if arr.tobytes().translate(None, _STATE_BYTES[bits]):
-                raise ValueError(f"states must be in [0, {(1 << bits) - 1}] for {bits} bit(s)")
-            if arr.flags.writeable or arr.base is not None:
-                # the caller (or the owner of the base) may still change it: keep our own copy
-                arr = arr.copy()
-                arr.setflags(write=False)
-            _set(self, "states", arr)  # else an owned read-only array, e.g. a decoded message's
-            return
-        arr = np.asarray(arr)
-        if arr.ndim != 1:
-            raise ValueError(f"states must be one-dimensional, got shape {arr.shape}")
-        if arr.dtype.kind == "b":
-            arr = arr.astype(np.uint8)
-        elif arr.size and arr.dtype.kind not in "iu":
-            raise TypeError(f"states must be integers, got dtype {arr.dtype}")
-        if not 1 <= arr.size <= _U16:
-            raise ValueError(f"n_elements={arr.size} out of range [1, {_U16}]")
-        if arr.min() < 0 or arr.max() >= (1 << bits):
-            raise ValueError(f"states must be in [0, {(1 << bits) - 1}] for {bits} bit(s)")
-        frozen = np.array(arr, dtype=np.uint8, copy=True)
-        frozen.setflags(write=False)
-        _set(self, "states", frozen)
-
-    # A decoded message keeps its states packed ("_packed", "_n" in the instance dict) and
-    # unpacks them on first use: the controller only compares the Applied echo's packed bytes
-    # with what it sent, and the emulator echoes an Apply's bytes without packing them again.
-    def __getattr__(self, name: str) -> Any:  # called only for attributes the instance lacks
-        if name == "states":
-            d = self.__dict__
-            packed = d.get("_packed")
-            if packed is not None:
-                states = d["states"] = _unpack_states(packed, d["_n"], d["bits_per_element"])
-                return states
-        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+    def __new__(cls, config_id: int, states: Any = None, bits_per_element: int = 1, *,
+                packed: bytes | None = None, n_elements: int | None = None, _parsed: bool = False) -> Self:
+        if _parsed:
+            return tuple.__new__(cls, (config_id, n_elements, bits_per_element, packed))
+        config_id = _uint("config_id", config_id, _U32)
+        bits = _uint("bits_per_element", bits_per_element, MAX_BITS_PER_ELEMENT, 1)
+        if packed is not None:
+            n = _uint("n_elements", n_elements, _U16, 1)
+            payload = _states_payload(n, bits, bytes(packed))
+            try:
+                _decode_states(payload, 0, cls.__name__)
+            except ProtocolError as exc:
+                raise ValueError(str(exc)) from None
+            return tuple.__new__(cls, (config_id, n, bits, bytes(packed)))
+        n, packed = _check_states(states, bits)
+        return tuple.__new__(cls, (config_id, n, bits, packed))
 
     @property
-    def n_elements(self) -> int:
-        n = self.__dict__.get("_n")
-        return int(self.states.size) if n is None else n
-
-    @property
-    def packed_states(self) -> bytes:
-        """The states as they go on the wire (``bits_per_element`` bits each, MSB first)."""
-        d = self.__dict__
-        packed = d.get("_packed")
-        if packed is None:
-            packed = d["_packed"] = _pack_states(self.states, self.bits_per_element)
-        return packed
+    def states(self) -> np.ndarray:
+        return unpack_states(self[3], self[1], self[2])
 
     @classmethod
     def echo(cls, other: "_StatesMessage") -> Self:
-        """This message type with ``other``'s config_id and states (e.g. the Applied of an Apply),
-        sharing its packed bytes and unpacked array: nothing is packed or checked again."""
-        d = other.__dict__
-        fields = {"config_id": d["config_id"], "bits_per_element": d["bits_per_element"],
-                  "_packed": other.packed_states, "_n": other.n_elements}
-        if "states" in d:
-            fields["states"] = d["states"]
-        return _trusted(cls, fields)
-
-    def __eq__(self, other: object) -> bool:
-        if type(other) is not type(self):
-            return NotImplemented
-        return (
-            self.config_id == other.config_id
-            and self.bits_per_element == other.bits_per_element
-            and np.array_equal(self.states, other.states)
-        )
-
-    def __hash__(self) -> int:
-        return hash((type(self), self.config_id, self.bits_per_element, self.states.tobytes()))
+        """This message type with ``other``'s config_id and configuration (the Applied of an Apply)."""
+        return tuple.__new__(cls, tuple(other))
 
     def __repr__(self) -> str:
-        return (
-            f"{type(self).__name__}(config_id={self.config_id}, n_elements={self.n_elements}, "
-            f"bits_per_element={self.bits_per_element})"
-        )
+        return (f"{type(self).__name__}(config_id={self.config_id}, n_elements={self.n_elements}, "
+                f"bits_per_element={self.bits_per_element})")
 
     def encode_payload(self) -> bytes:
-        head = _STATES_HEAD.pack(self.config_id, self.n_elements, self.bits_per_element)
-        return head + self.packed_states
+        return self._HEAD.pack(self[0]) + _states_payload(self[1], self[2], self[3])
 
     @classmethod
     def decode_payload(cls, payload: bytes) -> Self:
-        if len(payload) < _STATES_HEAD.size:
+        if len(payload) < cls._HEAD.size:
             raise ProtocolError(f"{cls.__name__}: payload too short")
-        config_id, n, bits = _STATES_HEAD.unpack_from(payload)
-        if not 1 <= bits <= MAX_BITS_PER_ELEMENT:
-            raise ProtocolError(f"{cls.__name__}: bits_per_element={bits}")
-        if n == 0:
-            raise ProtocolError(f"{cls.__name__}: n_elements=0")
-        head = _STATES_HEAD.size
-        if len(payload) != head + (n * bits + 7) // 8:
-            raise ProtocolError(
-                f"{cls.__name__} states: payload is {len(payload) - head} bytes, "
-                f"expected {(n * bits + 7) // 8}"
-            )
-        # config_id is a u32 and n a non-zero u16 by construction of the header; the states of
-        # `bits` bits are in range by construction of the bitmap, whose padding is checked here
-        # (the states are unpacked when first used, see __getattr__).
-        pad = 8 * (len(payload) - head) - n * bits
-        if pad and payload[-1] & ((1 << pad) - 1):
-            raise ProtocolError("non-zero padding bits after the last element state")
-        return _trusted(cls, {"config_id": config_id, "bits_per_element": bits,
-                              "_packed": payload[head:], "_n": n})
+        (config_id,) = cls._HEAD.unpack_from(payload)
+        n, bits, packed = _decode_states(payload, cls._HEAD.size, cls.__name__)
+        return cls(config_id, bits_per_element=bits, packed=packed, n_elements=n, _parsed=True)
 
 
-@dataclass(frozen=True, eq=False, repr=False)
 class Apply(_StatesMessage):
     """Controller -> RIS: show configuration ``config_id``. Reply: :class:`Applied`."""
 
+    __slots__ = ()
     MSG_TYPE: ClassVar[MsgType] = MsgType.APPLY
 
 
-@dataclass(frozen=True, eq=False, repr=False)
 class Applied(_StatesMessage):
     """RIS -> controller: the configuration now shown (echo of what the RIS displays)."""
 
+    __slots__ = ()
     MSG_TYPE: ClassVar[MsgType] = MsgType.APPLIED
 
+
+# --- the sounder and the positioner ---------------------------------------------------------------
 
 _MEASURE = struct.Struct(">IIH")
 
 
-@dataclass(frozen=True)
 class Measure(Message):
     """UE -> sounder: take ``n_readings`` power readings now. Reply: :class:`Readings`."""
 
+    __slots__ = ()
     MSG_TYPE: ClassVar[MsgType] = MsgType.MEASURE
-    position_index: int
-    measurement_index: int
-    n_readings: int = 1
+    FIELDS = ("position_index", "measurement_index", "n_readings")
 
-    def __post_init__(self) -> None:
-        p, m, n = self.position_index, self.measurement_index, self.n_readings
-        if (type(p) is int and type(m) is int and type(n) is int
-                and 0 <= p <= _U32 and 0 <= m <= _U32 and 1 <= n <= MAX_READINGS):
-            return  # already normal (the usual case): skip the per-field normalisation
-        _set(self, "position_index", _uint("position_index", self.position_index, _U32))
-        _set(self, "measurement_index", _uint("measurement_index", self.measurement_index, _U32))
-        _set(self, "n_readings", _uint("n_readings", self.n_readings, MAX_READINGS, 1))
+    def __new__(cls, position_index: int, measurement_index: int, n_readings: int = 1, *,
+                _parsed: bool = False) -> Self:
+        if not _parsed:
+            position_index = _uint("position_index", position_index, _U32)
+            measurement_index = _uint("measurement_index", measurement_index, _U32)
+            n_readings = _uint("n_readings", n_readings, MAX_READINGS, 1)
+        return tuple.__new__(cls, (position_index, measurement_index, n_readings))
 
     def encode_payload(self) -> bytes:
-        return _MEASURE.pack(self.position_index, self.measurement_index, self.n_readings)
+        return _MEASURE.pack(*self)
 
     @classmethod
     def decode_payload(cls, payload: bytes) -> Self:
@@ -454,14 +423,11 @@ class Measure(Message):
         pos, meas, n = _MEASURE.unpack(payload)
         if not 1 <= n <= MAX_READINGS:
             raise ProtocolError(f"Measure: n_readings={n} out of range [1, {MAX_READINGS}]")
-        return _trusted(cls, {"position_index": pos, "measurement_index": meas, "n_readings": n})
+        return cls(pos, meas, n, _parsed=True)
 
 
-_READINGS_HEAD = struct.Struct(">IIdH")  # position, measurement, truth_dbm, n
+_READINGS_HEAD = struct.Struct(">IIddH")  # position, measurement, truth_dbm, time_s, n
 _F64_STRUCTS: dict[int, struct.Struct] = {}  # n -> ">nd"; n is bounded by the datagram size
-_isfinite = math.isfinite
-_FAST_FLOAT_TYPES = frozenset({float, np.float64})
-_FLOAT_ONLY = {float}
 
 
 def _f64s(n: int) -> struct.Struct:
@@ -471,231 +437,210 @@ def _f64s(n: int) -> struct.Struct:
     return st
 
 
-@dataclass(frozen=True, eq=False)
 class Readings(Message):
     """Sounder -> UE: received power readings in dBm (float64 on the wire, finite).
 
     float64 rather than float32: a reading is what the UE's single-bit decision compares, so the
-    UE must decide on exactly the number the sounder produced; with float32 a daemon run and the
-    in-process simulator would disagree in the last digits (and, rarely, in a bit).
+    UE must decide on exactly the number the sounder produced.
 
-    ``truth_dbm`` is the emulator's noise-free model power (NaN = unknown, e.g. real hardware). It
-    is recorded for evaluation and must never drive a decision.
+    ``truth_dbm`` is the emulator's noise-free model power (NaN = unknown, e.g. real hardware): it
+    is recorded for evaluation and must never drive a decision. ``time_s`` is the instant the
+    readings were taken on the sounder's clock (the emulator's emulated time; NaN = unknown).
     """
 
+    __slots__ = ()
     MSG_TYPE: ClassVar[MsgType] = MsgType.READINGS
-    position_index: int
-    measurement_index: int
-    readings_dbm: tuple[float, ...]
-    truth_dbm: float = math.nan
+    FIELDS = ("position_index", "measurement_index", "readings_dbm", "truth_dbm", "time_s")
 
-    def __post_init__(self) -> None:
-        pos, meas, values, truth = self.position_index, self.measurement_index, self.readings_dbm, self.truth_dbm
-        if (type(pos) is int and type(meas) is int and type(values) is tuple and type(truth) is float
-                and 0 <= pos <= _U32 and 0 <= meas <= _U32 and 1 <= len(values) <= MAX_READINGS
-                and set(map(type, values)) == _FLOAT_ONLY and all(map(_isfinite, values))
-                and (truth != truth or _isfinite(truth))):
-            return  # already normal: exact ints, a tuple of finite floats, a finite or NaN truth
-        _set(self, "position_index", _uint("position_index", self.position_index, _U32))
-        _set(self, "measurement_index", _uint("measurement_index", self.measurement_index, _U32))
-        values = self.readings_dbm
-        if (
-            type(values) in (tuple, list)
-            and 1 <= len(values) <= MAX_READINGS
-            and set(map(type, values)) <= _FAST_FLOAT_TYPES
-        ):
-            # Fast path: plain floats (or numpy float64 scalars), no array round trip.
-            values = tuple(map(float, values))
+    def __new__(cls, position_index: int, measurement_index: int, readings_dbm: Any,
+                truth_dbm: float = math.nan, time_s: float = math.nan, *, _parsed: bool = False) -> Self:
+        if not _parsed:
+            position_index = _uint("position_index", position_index, _U32)
+            measurement_index = _uint("measurement_index", measurement_index, _U32)
+            values = tuple(float(v) for v in np.asarray(readings_dbm, dtype=np.float64).ravel()) \
+                if not isinstance(readings_dbm, (tuple, list)) else tuple(map(float, readings_dbm))
+            if not 1 <= len(values) <= MAX_READINGS:
+                raise ValueError(f"readings_dbm must hold 1..{MAX_READINGS} values")
             if not all(map(_isfinite, values)):
                 raise ValueError("readings_dbm must be finite")
-        else:
-            arr = np.asarray(values, dtype=np.float64)
-            if arr.ndim != 1 or not 1 <= arr.size <= MAX_READINGS:
-                raise ValueError(f"readings_dbm must hold 1..{MAX_READINGS} values")
-            if not np.isfinite(arr).all():
-                raise ValueError("readings_dbm must be finite")
-            values = tuple(arr.tolist())
-        _set(self, "readings_dbm", values)
-        truth = float(self.truth_dbm)
-        if math.isinf(truth):
-            raise ValueError("truth_dbm must be finite or NaN")
-        _set(self, "truth_dbm", truth)
+            readings_dbm = values
+            truth_dbm = _finite_or_nan("truth_dbm", truth_dbm)
+            time_s = _finite_or_nan("time_s", time_s)
+        return tuple.__new__(cls, (position_index, measurement_index, readings_dbm, truth_dbm, time_s))
 
     def __eq__(self, other: object) -> bool:
         if type(other) is not Readings:
             return NotImplemented
-        same_truth = self.truth_dbm == other.truth_dbm or (
-            math.isnan(self.truth_dbm) and math.isnan(other.truth_dbm)
-        )
-        return (
-            same_truth
-            and self.position_index == other.position_index
-            and self.measurement_index == other.measurement_index
-            and self.readings_dbm == other.readings_dbm
-        )
+        return (self[:3] == other[:3] and _same_float(self[3], other[3]) and _same_float(self[4], other[4]))
 
     def __hash__(self) -> int:
-        truth = None if math.isnan(self.truth_dbm) else self.truth_dbm
-        return hash((self.position_index, self.measurement_index, self.readings_dbm, truth))
+        def key(x: float) -> float | None:
+            return None if x != x else x
+        return hash(("Readings", self[:3], key(self[3]), key(self[4])))
 
     def encode_payload(self) -> bytes:
-        return self.pack_payload(self.position_index, self.measurement_index, self.readings_dbm, self.truth_dbm)
-
-    @staticmethod
-    def pack_payload(position_index: int, measurement_index: int, readings_dbm: tuple[float, ...],
-                     truth_dbm: float) -> bytes:
-        """The payload of ``Readings(...)`` with these fields, packed without building it: the
-        caller guarantees what the constructor checks (u32 indices, 1..MAX_READINGS finite floats,
-        a truth that is finite or NaN)."""
-        head = _READINGS_HEAD.pack(position_index, measurement_index, truth_dbm, len(readings_dbm))
-        return head + _f64s(len(readings_dbm)).pack(*readings_dbm)
+        pos, meas, values, truth, time_s = self
+        return _READINGS_HEAD.pack(pos, meas, truth, time_s, len(values)) + _f64s(len(values)).pack(*values)
 
     @classmethod
     def decode_payload(cls, payload: bytes) -> Self:
         head = _READINGS_HEAD.size
         if len(payload) < head:
             raise ProtocolError("Readings: payload too short")
-        pos, meas, truth, n = _READINGS_HEAD.unpack_from(payload)
+        pos, meas, truth, time_s, n = _READINGS_HEAD.unpack_from(payload)
         if len(payload) != head + 8 * n:
-            raise ProtocolError(
-                f"Readings values: payload is {len(payload) - head} bytes, expected {8 * n}"
-            )
-        if math.isinf(truth):
-            raise ProtocolError("Readings: truth_dbm is infinite")
+            raise ProtocolError(f"Readings values: payload is {len(payload) - head} bytes, expected {8 * n}")
+        if math.isinf(truth) or math.isinf(time_s):
+            raise ProtocolError("Readings: truth_dbm or time_s is infinite")
         if not 1 <= n <= MAX_READINGS:
             raise ProtocolError(f"Readings: {n} readings, expected 1..{MAX_READINGS}")
-        # struct + math.isfinite beat numpy by far for the few values a Readings carries
         values = _f64s(n).unpack_from(payload, head)
         if not all(map(_isfinite, values)):
             raise ProtocolError("Readings: non-finite reading")
-        return _trusted(
-            cls,
-            {
-                "position_index": pos,
-                "measurement_index": meas,
-                "readings_dbm": values,
-                "truth_dbm": truth,
-            },
-        )
+        return cls(pos, meas, values, truth, time_s, _parsed=True)
 
 
-_POSITION = struct.Struct(">Iddd")
+_MOVE = struct.Struct(">Iddd")
+_ARRIVED = struct.Struct(">Idddd")
 
 
-@dataclass(frozen=True)
-class _PositionMessage(Message):
-    position_index: int
-    position_m: tuple[float, float, float]
+def _position(value: Any) -> tuple[float, float, float]:
+    xyz = tuple(value)
+    if len(xyz) != 3:
+        raise ValueError(f"position_m must have 3 coordinates, got {len(xyz)}")
+    return tuple(_finite("position_m", c) for c in xyz)  # type: ignore[return-value]
 
-    def __post_init__(self) -> None:
-        _set(self, "position_index", _uint("position_index", self.position_index, _U32))
-        xyz = tuple(self.position_m)
-        if len(xyz) != 3:
-            raise ValueError(f"position_m must have 3 coordinates, got {len(xyz)}")
-        _set(self, "position_m", tuple(_finite("position_m", c) for c in xyz))
+
+class Move(Message):
+    """UE -> positioner: go to ``position_m`` (x, y, z in metres, float64). Reply: :class:`Arrived`."""
+
+    __slots__ = ()
+    MSG_TYPE: ClassVar[MsgType] = MsgType.MOVE
+    FIELDS = ("position_index", "position_m")
+
+    def __new__(cls, position_index: int, position_m: Any, *, _parsed: bool = False) -> Self:
+        if not _parsed:
+            position_index = _uint("position_index", position_index, _U32)
+            position_m = _position(position_m)
+        return tuple.__new__(cls, (position_index, position_m))
 
     def encode_payload(self) -> bytes:
-        return _POSITION.pack(self.position_index, *self.position_m)
+        return _MOVE.pack(self[0], *self[1])
 
     @classmethod
     def decode_payload(cls, payload: bytes) -> Self:
-        _need(payload, _POSITION.size, cls.__name__)
-        index, x, y, z = _POSITION.unpack(payload)
+        _need(payload, _MOVE.size, "Move")
+        index, x, y, z = _MOVE.unpack(payload)
         if not (_isfinite(x) and _isfinite(y) and _isfinite(z)):
-            raise ProtocolError(f"{cls.__name__}: non-finite coordinate")
-        return _trusted(cls, {"position_index": index, "position_m": (x, y, z)})
+            raise ProtocolError("Move: non-finite coordinate")
+        return cls(index, (x, y, z), _parsed=True)
 
 
-@dataclass(frozen=True)
-class Move(_PositionMessage):
-    """UE -> positioner: go to ``position_m`` (x, y, z in metres, float64).
+class Arrived(Message):
+    """Positioner -> UE: now at ``position_m`` (the position actually reached), at ``time_s`` on
+    the positioner's clock (NaN = unknown)."""
 
-    Reply: :class:`Arrived`.
-    """
-
-    MSG_TYPE: ClassVar[MsgType] = MsgType.MOVE
-
-
-@dataclass(frozen=True)
-class Arrived(_PositionMessage):
-    """Positioner -> UE: now at ``position_m`` (the position actually reached)."""
-
+    __slots__ = ()
     MSG_TYPE: ClassVar[MsgType] = MsgType.ARRIVED
+    FIELDS = ("position_index", "position_m", "time_s")
 
+    def __new__(cls, position_index: int, position_m: Any, time_s: float = math.nan, *,
+                _parsed: bool = False) -> Self:
+        if not _parsed:
+            position_index = _uint("position_index", position_index, _U32)
+            position_m = _position(position_m)
+            time_s = _finite_or_nan("time_s", time_s)
+        return tuple.__new__(cls, (position_index, position_m, time_s))
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not Arrived:
+            return NotImplemented
+        return self[:2] == other[:2] and _same_float(self[2], other[2])
+
+    def __hash__(self) -> int:
+        return hash(("Arrived", self[:2]))
+
+    def encode_payload(self) -> bytes:
+        return _ARRIVED.pack(self[0], *self[1], self[2])
+
+    @classmethod
+    def decode_payload(cls, payload: bytes) -> Self:
+        _need(payload, _ARRIVED.size, "Arrived")
+        index, x, y, z, time_s = _ARRIVED.unpack(payload)
+        if not (_isfinite(x) and _isfinite(y) and _isfinite(z)) or math.isinf(time_s):
+            raise ProtocolError("Arrived: non-finite coordinate or infinite time")
+        return cls(index, (x, y, z), time_s, _parsed=True)
+
+
+# --- the feedback loop ----------------------------------------------------------------------------
 
 _TRIGGER = struct.Struct(">I")
 
 
-@dataclass(frozen=True)
 class Trigger(Message):
     """UE -> controller: "my power is below threshold, adapt". Carries no power and no position.
 
     Reply: :class:`TrialReady` for trial 1 (or :class:`Finished` / :class:`Nack`).
     """
 
+    __slots__ = ()
     MSG_TYPE: ClassVar[MsgType] = MsgType.TRIGGER
-    adaptation_id: int
+    FIELDS = ("adaptation_id",)
 
-    def __post_init__(self) -> None:
-        _set(self, "adaptation_id", _uint("adaptation_id", self.adaptation_id, _U32))
+    def __new__(cls, adaptation_id: int, *, _parsed: bool = False) -> Self:
+        if not _parsed:
+            adaptation_id = _uint("adaptation_id", adaptation_id, _U32)
+        return tuple.__new__(cls, (adaptation_id,))
 
     def encode_payload(self) -> bytes:
-        return _TRIGGER.pack(self.adaptation_id)
+        return _TRIGGER.pack(self[0])
 
     @classmethod
     def decode_payload(cls, payload: bytes) -> Self:
         _need(payload, _TRIGGER.size, "Trigger")
-        (adaptation_id,) = _TRIGGER.unpack(payload)
-        return _trusted(cls, {"adaptation_id": adaptation_id})
+        return cls(_TRIGGER.unpack(payload)[0], _parsed=True)
 
 
 _TRIAL_READY = struct.Struct(">IHB")
 
 
-@dataclass(frozen=True)
 class TrialReady(Message):
     """Controller -> UE: trial ``trial`` (1-based) is applied on the RIS; measure now.
 
-    ``label`` names the flipped subgroup for logs (printable ASCII, at most 32 bytes, e.g. "G1_3").
+    ``label`` names the changed subgroup for logs (printable ASCII, at most 32 bytes, e.g. "G1_3").
     """
 
+    __slots__ = ()
     MSG_TYPE: ClassVar[MsgType] = MsgType.TRIAL_READY
-    adaptation_id: int
-    trial: int
-    label: str = ""
+    FIELDS = ("adaptation_id", "trial", "label")
 
-    def __post_init__(self) -> None:
-        a, t = self.adaptation_id, self.trial
-        if not (type(a) is int and type(t) is int and 0 <= a <= _U32 and 1 <= t <= _U16):
-            _set(self, "adaptation_id", _uint("adaptation_id", self.adaptation_id, _U32))
-            _set(self, "trial", _uint("trial", self.trial, _U16, 1))
-        label = self.label
-        if not isinstance(label, str):
-            raise TypeError("label must be str")
-        # isascii and isprintable together are exactly " " <= c <= "~" for every character
-        if len(label) > MAX_LABEL_BYTES or not (label.isascii() and label.isprintable()):
-            raise ValueError(f"label must be printable ASCII of at most {MAX_LABEL_BYTES} bytes")
+    def __new__(cls, adaptation_id: int, trial: int, label: str = "", *, _parsed: bool = False) -> Self:
+        if not _parsed:
+            adaptation_id = _uint("adaptation_id", adaptation_id, _U32)
+            trial = _uint("trial", trial, _U16, 1)
+            if not isinstance(label, str):
+                raise TypeError("label must be str")
+            # isascii and isprintable together are exactly " " <= c <= "~" for every character
+            if len(label) > MAX_LABEL_BYTES or not (label.isascii() and label.isprintable()):
+                raise ValueError(f"label must be printable ASCII of at most {MAX_LABEL_BYTES} bytes")
+        return tuple.__new__(cls, (adaptation_id, trial, label))
 
     def encode_payload(self) -> bytes:
-        label = self.label.encode("ascii")
-        return _TRIAL_READY.pack(self.adaptation_id, self.trial, len(label)) + label
+        label = self[2].encode("ascii")
+        return _TRIAL_READY.pack(self[0], self[1], len(label)) + label
 
     @classmethod
     def decode_payload(cls, payload: bytes) -> Self:
         if len(payload) < _TRIAL_READY.size:
             raise ProtocolError("TrialReady: payload too short")
         adaptation_id, trial, n = _TRIAL_READY.unpack_from(payload)
-        raw = payload[_TRIAL_READY.size :]
+        raw = payload[_TRIAL_READY.size:]
         _need(raw, n, "TrialReady label")
         if trial == 0:
             raise ProtocolError("TrialReady: trial=0 (trials are 1-based)")
         if n > MAX_LABEL_BYTES or raw.translate(None, _PRINTABLE_ASCII):
-            raise ProtocolError(
-                f"TrialReady: label must be printable ASCII of at most {MAX_LABEL_BYTES} bytes"
-            )
-        return _trusted(
-            cls, {"adaptation_id": adaptation_id, "trial": trial, "label": raw.decode("ascii")}
-        )
+            raise ProtocolError(f"TrialReady: label must be printable ASCII of at most {MAX_LABEL_BYTES} bytes")
+        return cls(adaptation_id, trial, raw.decode("ascii"), _parsed=True)
 
 
 _FEEDBACK = struct.Struct(">IHB")
@@ -703,7 +648,6 @@ FEEDBACK_WORSE = 0x01
 FEEDBACK_ABOVE_THRESHOLD = 0x02
 
 
-@dataclass(frozen=True)
 class Feedback(Message):
     """UE -> controller: the single bit for trial ``trial``.
 
@@ -712,32 +656,24 @@ class Feedback(Message):
     the optional early stop is enabled. Reply: next :class:`TrialReady` or :class:`Finished`.
     """
 
+    __slots__ = ()
     MSG_TYPE: ClassVar[MsgType] = MsgType.FEEDBACK
-    adaptation_id: int
-    trial: int
-    worse: bool
-    above_threshold: bool = False
+    FIELDS = ("adaptation_id", "trial", "worse", "above_threshold")
 
-    def __post_init__(self) -> None:
-        a, t = self.adaptation_id, self.trial
-        if (type(a) is int and type(t) is int and 0 <= a <= _U32 and 1 <= t <= _U16
-                and type(self.worse) is bool and type(self.above_threshold) is bool):
-            return  # already normal (the usual case)
-        _set(self, "adaptation_id", _uint("adaptation_id", self.adaptation_id, _U32))
-        _set(self, "trial", _uint("trial", self.trial, _U16, 1))
-        if type(self.worse) is bool and type(self.above_threshold) is bool:
-            return
-        for name in ("worse", "above_threshold"):
-            value = getattr(self, name)
-            if not isinstance(value, (bool, np.bool_)):
-                raise TypeError(f"{name} must be bool")
-            _set(self, name, bool(value))
+    def __new__(cls, adaptation_id: int, trial: int, worse: bool, above_threshold: bool = False, *,
+                _parsed: bool = False) -> Self:
+        if not _parsed:
+            adaptation_id = _uint("adaptation_id", adaptation_id, _U32)
+            trial = _uint("trial", trial, _U16, 1)
+            for name, value in (("worse", worse), ("above_threshold", above_threshold)):
+                if not isinstance(value, (bool, np.bool_)):
+                    raise TypeError(f"{name} must be bool")
+            worse, above_threshold = bool(worse), bool(above_threshold)
+        return tuple.__new__(cls, (adaptation_id, trial, worse, above_threshold))
 
     def encode_payload(self) -> bytes:
-        flags = (FEEDBACK_WORSE if self.worse else 0) | (
-            FEEDBACK_ABOVE_THRESHOLD if self.above_threshold else 0
-        )
-        return _FEEDBACK.pack(self.adaptation_id, self.trial, flags)
+        flags = (FEEDBACK_WORSE if self[2] else 0) | (FEEDBACK_ABOVE_THRESHOLD if self[3] else 0)
+        return _FEEDBACK.pack(self[0], self[1], flags)
 
     @classmethod
     def decode_payload(cls, payload: bytes) -> Self:
@@ -747,53 +683,144 @@ class Feedback(Message):
             raise ProtocolError(f"Feedback: reserved flag bits set (0x{flags:02x})")
         if trial == 0:
             raise ProtocolError("Feedback: trial=0 (trials are 1-based)")
-        return _trusted(
-            cls,
-            {
-                "adaptation_id": adaptation_id,
-                "trial": trial,
-                "worse": bool(flags & FEEDBACK_WORSE),
-                "above_threshold": bool(flags & FEEDBACK_ABOVE_THRESHOLD),
-            },
-        )
+        return cls(adaptation_id, trial, bool(flags & FEEDBACK_WORSE), bool(flags & FEEDBACK_ABOVE_THRESHOLD),
+                   _parsed=True)
 
 
-_FINISHED = struct.Struct(">IHB")
+class _WithConfiguration(Message):
+    """A message that may carry a RIS configuration (``config_id`` and packed states; n = 0: none)."""
+
+    __slots__ = ()
+
+    @property
+    def has_configuration(self) -> bool:
+        return self[-2] > 0
+
+    @property
+    def states(self) -> np.ndarray | None:
+        n, bits, packed = self[-2], self[-3], self[-1]
+        return None if n == 0 else unpack_states(packed, n, bits)
+
+    @staticmethod
+    def _configuration(states: Any, bits: int) -> tuple[int, int, bytes]:
+        if states is None:
+            return 0, 0, b""
+        bits = _uint("bits_per_element", bits, MAX_BITS_PER_ELEMENT, 1)
+        n, packed = _check_states(states, bits)
+        return bits, n, packed
 
 
-@dataclass(frozen=True)
-class Finished(Message):
+_FINISHED = struct.Struct(">IHBI")
+
+
+class Finished(_WithConfiguration):
     """Controller -> UE: the adaptation is over after ``trials`` trials; the kept configuration
-    is applied on the RIS."""
+    ``config_id`` is shown on the RIS, and carried here (``states``) so the UE can record it."""
 
+    __slots__ = ()
     MSG_TYPE: ClassVar[MsgType] = MsgType.FINISHED
-    adaptation_id: int
-    trials: int
-    reason: FinishReason
+    FIELDS = ("adaptation_id", "trials", "reason", "config_id", "bits_per_element", "n_elements", "packed_states")
 
-    def __post_init__(self) -> None:
-        _set(self, "adaptation_id", _uint("adaptation_id", self.adaptation_id, _U32))
-        _set(self, "trials", _uint("trials", self.trials, _U16))
-        if type(self.reason) is not FinishReason:
-            _set(self, "reason", FinishReason(_uint("reason", self.reason, _U8)))
+    def __new__(cls, adaptation_id: int, trials: int, reason: FinishReason, config_id: int = 0,
+                states: Any = None, bits_per_element: int = 1, *, packed: bytes = b"", n_elements: int = 0,
+                _parsed: bool = False) -> Self:
+        if _parsed:
+            return tuple.__new__(cls, (adaptation_id, trials, reason, config_id, bits_per_element, n_elements, packed))
+        adaptation_id = _uint("adaptation_id", adaptation_id, _U32)
+        trials = _uint("trials", trials, _U16)
+        if type(reason) is not FinishReason:
+            reason = FinishReason(_uint("reason", reason, _U8))
+        config_id = _uint("config_id", config_id, _U32)
+        bits, n, packed = cls._configuration(states, bits_per_element)
+        return tuple.__new__(cls, (adaptation_id, trials, reason, config_id, bits, n, packed))
 
     def encode_payload(self) -> bytes:
-        return _FINISHED.pack(self.adaptation_id, self.trials, self.reason)
+        return _FINISHED.pack(*self[:4]) + _states_payload(self[5], self[4], self[6])
 
     @classmethod
     def decode_payload(cls, payload: bytes) -> Self:
-        _need(payload, _FINISHED.size, "Finished")
-        adaptation_id, trials, reason = _FINISHED.unpack(payload)
+        if len(payload) < _FINISHED.size:
+            raise ProtocolError("Finished: payload too short")
+        adaptation_id, trials, reason, config_id = _FINISHED.unpack_from(payload)
         member = _FINISH_BY_VALUE.get(reason)
         if member is None:
             raise ProtocolError(f"Finished: unknown reason {reason}")
-        return _trusted(cls, {"adaptation_id": adaptation_id, "trials": trials, "reason": member})
+        n, bits, packed = _decode_states(payload, _FINISHED.size, "Finished", optional=True)
+        return cls(adaptation_id, trials, member, config_id, bits_per_element=bits, packed=packed, n_elements=n,
+                   _parsed=True)
 
 
-@dataclass(frozen=True)
+_RUN_ID = struct.Struct(">Q")
+
+
+class StartRun(_WithConfiguration):
+    """UE -> controller: run ``run_id`` (the run directory's hash) begins. Without a configuration
+    the controller starts from its seeded initial configuration, so the same run twice gives the
+    same rows; with one (a resumed run) it starts from that kept configuration.
+    Reply: :class:`RunStarted` once the RIS shows it."""
+
+    __slots__ = ()
+    MSG_TYPE: ClassVar[MsgType] = MsgType.START_RUN
+    FIELDS = ("run_id", "bits_per_element", "n_elements", "packed_states")
+
+    def __new__(cls, run_id: int, states: Any = None, bits_per_element: int = 1, *, packed: bytes = b"",
+                n_elements: int = 0, _parsed: bool = False) -> Self:
+        if _parsed:
+            return tuple.__new__(cls, (run_id, bits_per_element, n_elements, packed))
+        run_id = _uint("run_id", run_id, _U64)
+        bits, n, packed = cls._configuration(states, bits_per_element)
+        return tuple.__new__(cls, (run_id, bits, n, packed))
+
+    def encode_payload(self) -> bytes:
+        return _RUN_ID.pack(self[0]) + _states_payload(self[2], self[1], self[3])
+
+    @classmethod
+    def decode_payload(cls, payload: bytes) -> Self:
+        if len(payload) < _RUN_ID.size:
+            raise ProtocolError("StartRun: payload too short")
+        (run_id,) = _RUN_ID.unpack_from(payload)
+        n, bits, packed = _decode_states(payload, _RUN_ID.size, "StartRun", optional=True)
+        return cls(run_id, bits_per_element=bits, packed=packed, n_elements=n, _parsed=True)
+
+
+_RUN_STARTED = struct.Struct(">QI")
+
+
+class RunStarted(_WithConfiguration):
+    """Controller -> UE: run ``run_id`` starts from configuration ``config_id`` (``states``)."""
+
+    __slots__ = ()
+    MSG_TYPE: ClassVar[MsgType] = MsgType.RUN_STARTED
+    FIELDS = ("run_id", "config_id", "bits_per_element", "n_elements", "packed_states")
+
+    def __new__(cls, run_id: int, config_id: int, states: Any = None, bits_per_element: int = 1, *,
+                packed: bytes = b"", n_elements: int = 0, _parsed: bool = False) -> Self:
+        if _parsed:
+            return tuple.__new__(cls, (run_id, config_id, bits_per_element, n_elements, packed))
+        run_id = _uint("run_id", run_id, _U64)
+        config_id = _uint("config_id", config_id, _U32)
+        bits, n, packed = cls._configuration(states, bits_per_element)
+        return tuple.__new__(cls, (run_id, config_id, bits, n, packed))
+
+    def encode_payload(self) -> bytes:
+        return _RUN_STARTED.pack(self[0], self[1]) + _states_payload(self[3], self[2], self[4])
+
+    @classmethod
+    def decode_payload(cls, payload: bytes) -> Self:
+        if len(payload) < _RUN_STARTED.size:
+            raise ProtocolError("RunStarted: payload too short")
+        run_id, config_id = _RUN_STARTED.unpack_from(payload)
+        n, bits, packed = _decode_states(payload, _RUN_STARTED.size, "RunStarted", optional=True)
+        return cls(run_id, config_id, bits_per_element=bits, packed=packed, n_elements=n, _parsed=True)
+
+
+# --- status, telemetry, refusals, liveness --------------------------------------------------------
+
+
 class StatusRequest(_Empty):
     """Any -> any daemon: report counters and state. Reply: :class:`StatusReply`."""
 
+    __slots__ = ()
     MSG_TYPE: ClassVar[MsgType] = MsgType.STATUS_REQUEST
 
 
@@ -809,52 +836,67 @@ def _unique_object(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
 
 
 def _json_dumps(obj: Any) -> bytes:
-    return _json.dumps(
-        obj, allow_nan=False, ensure_ascii=False, separators=(",", ":"), sort_keys=True
-    ).encode("utf-8")
+    return _json.dumps(obj, allow_nan=False, ensure_ascii=False, separators=(",", ":"), sort_keys=True).encode()
 
 
 def _json_loads(data: bytes) -> Any:
-    return _json.loads(
-        data.decode("utf-8"),
-        parse_constant=_reject_constant,
-        object_pairs_hook=_unique_object,
-    )
+    return _json.loads(data.decode("utf-8"), parse_constant=_reject_constant, object_pairs_hook=_unique_object)
 
 
-@dataclass(frozen=True)
-class StatusReply(Message):
-    """Daemon -> requester: a JSON object (UTF-8) of counters and state.
+class _JsonMessage(Message):
+    """A JSON object (UTF-8), normalised through JSON at construction (tuples become lists, keys
+    must be strings, no NaN/inf), so it compares equal to what the peer decodes."""
 
-    The dict is normalised through JSON at construction (tuples become lists, keys must be
-    strings, no NaN/inf), so it compares equal to what the peer decodes.
-    """
+    __slots__ = ()
+    FIELDS = ("_text",)
 
-    MSG_TYPE: ClassVar[MsgType] = MsgType.STATUS_REPLY
-    json: dict[str, Any] = field(default_factory=dict)
+    def __new__(cls, json: Mapping[str, Any] | None = None, *, _text: bytes | None = None,
+                _parsed: bool = False) -> Self:
+        if not _parsed:
+            obj = {} if json is None else json
+            if not isinstance(obj, Mapping):
+                raise TypeError(f"{cls.__name__}.json must be a mapping")
+            if not all(isinstance(k, str) for k in obj):
+                raise TypeError(f"{cls.__name__}.json keys must be str")
+            _text = _json_dumps(dict(obj))
+        return tuple.__new__(cls, (_text,))
 
-    def __post_init__(self) -> None:
-        if not isinstance(self.json, Mapping):
-            raise TypeError("StatusReply.json must be a mapping")
-        if not all(isinstance(k, str) for k in self.json):
-            raise TypeError("StatusReply.json keys must be str")
-        _set(self, "json", _json_loads(_json_dumps(dict(self.json))))
+    @property
+    def json(self) -> dict[str, Any]:
+        return _json_loads(self[0])
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.json!r})"
 
     def encode_payload(self) -> bytes:
-        return _json_dumps(self.json)
+        return self[0]
 
     @classmethod
     def decode_payload(cls, payload: bytes) -> Self:
         obj = _json_loads(payload)
         if not isinstance(obj, dict):
-            raise ProtocolError("StatusReply: payload is not a JSON object")
-        return cls(obj)
+            raise ProtocolError(f"{cls.__name__}: payload is not a JSON object")
+        return cls(_text=_json_dumps(obj), _parsed=True)
+
+
+class StatusReply(_JsonMessage):
+    """Daemon -> requester: a JSON object of counters and state."""
+
+    __slots__ = ()
+    MSG_TYPE: ClassVar[MsgType] = MsgType.STATUS_REPLY
+
+
+class Telemetry(_JsonMessage):
+    """Daemon -> MONITOR: a batch of loop events as a JSON object. A notification: never answered
+    and never retransmitted, so a slow or absent monitor costs the loop one datagram per batch."""
+
+    __slots__ = ()
+    MSG_TYPE: ClassVar[MsgType] = MsgType.TELEMETRY
 
 
 _NACK = struct.Struct(">BB")
 
 
-@dataclass(frozen=True)
 class Nack(Message):
     """Reply when a request cannot be served.
 
@@ -862,66 +904,52 @@ class Nack(Message):
     at construction.
     """
 
+    __slots__ = ()
     MSG_TYPE: ClassVar[MsgType] = MsgType.NACK
-    code: int
-    text: str = ""
+    FIELDS = ("code", "text")
 
-    def __post_init__(self) -> None:
-        code = _uint("code", self.code, _U8)
-        _set(self, "code", _NACK_BY_VALUE.get(code, code))
-        if not isinstance(self.text, str):
-            raise TypeError("text must be str")
-        raw = self.text.encode("utf-8", errors="replace")[:MAX_NACK_TEXT_BYTES]
-        # Cutting may split a character: drop the partial one rather than refuse the message.
-        _set(self, "text", raw.decode("utf-8", errors="ignore"))
+    def __new__(cls, code: int, text: str = "", *, _parsed: bool = False) -> Self:
+        if not _parsed:
+            code = _uint("code", code, _U8)
+            if not isinstance(text, str):
+                raise TypeError("text must be str")
+            raw = text.encode("utf-8", errors="replace")[:MAX_NACK_TEXT_BYTES]
+            # Cutting may split a character: drop the partial one rather than refuse the message.
+            text = raw.decode("utf-8", errors="ignore")
+        return tuple.__new__(cls, (_NACK_BY_VALUE.get(code, code), text))
 
     def encode_payload(self) -> bytes:
-        text = self.text.encode("utf-8")
-        return _NACK.pack(self.code, len(text)) + text
+        text = self[1].encode("utf-8")
+        return _NACK.pack(self[0], len(text)) + text
 
     @classmethod
     def decode_payload(cls, payload: bytes) -> Self:
         if len(payload) < _NACK.size:
             raise ProtocolError("Nack: payload too short")
         code, n = _NACK.unpack_from(payload)
-        text = payload[_NACK.size :]
+        text = payload[_NACK.size:]
         _need(text, n, "Nack text")
-        return cls(code, text.decode("utf-8"))
+        return cls(code, text.decode("utf-8"), _parsed=True)
 
 
-@dataclass(frozen=True)
 class Hello(_Empty):
     """Liveness ping; the reply's header tells the peer's boot_id. Answered by the endpoint."""
 
+    __slots__ = ()
     MSG_TYPE: ClassVar[MsgType] = MsgType.HELLO
 
 
-@dataclass(frozen=True)
 class HelloReply(_Empty):
     """Reply to :class:`Hello`."""
 
+    __slots__ = ()
     MSG_TYPE: ClassVar[MsgType] = MsgType.HELLO_REPLY
 
 
 MESSAGE_CLASSES: dict[MsgType, type[Message]] = {
     cls.MSG_TYPE: cls
-    for cls in (
-        Apply,
-        Applied,
-        Measure,
-        Readings,
-        Move,
-        Arrived,
-        Trigger,
-        TrialReady,
-        Feedback,
-        Finished,
-        StatusRequest,
-        StatusReply,
-        Nack,
-        Hello,
-        HelloReply,
-    )
+    for cls in (Apply, Applied, Measure, Readings, Move, Arrived, Trigger, TrialReady, Feedback, Finished,
+                StartRun, RunStarted, StatusRequest, StatusReply, Telemetry, Nack, Hello, HelloReply)
 }
 
 # Which replies answer which request (Nack answers any).
@@ -931,63 +959,41 @@ REPLY_TYPES: dict[MsgType, frozenset[MsgType]] = {
     MsgType.MOVE: frozenset({MsgType.ARRIVED, MsgType.NACK}),
     MsgType.TRIGGER: frozenset({MsgType.TRIAL_READY, MsgType.FINISHED, MsgType.NACK}),
     MsgType.FEEDBACK: frozenset({MsgType.TRIAL_READY, MsgType.FINISHED, MsgType.NACK}),
+    MsgType.START_RUN: frozenset({MsgType.RUN_STARTED, MsgType.NACK}),
     MsgType.STATUS_REQUEST: frozenset({MsgType.STATUS_REPLY, MsgType.NACK}),
     MsgType.HELLO: frozenset({MsgType.HELLO_REPLY, MsgType.NACK}),
 }
 
-
-def is_request(msg_type: int) -> bool:
-    """Requests have bit 7 of the type byte clear."""
-    return not msg_type & REPLY_BIT
-
-
-# Hot-path tables: a dict lookup instead of an enum call per datagram.
 _MESSAGE_CLASS_SET: frozenset[type[Message]] = frozenset(MESSAGE_CLASSES.values())
-_DECODERS: dict[int, tuple[MsgType, Any]] = {
-    int(t): (t, cls.decode_payload) for t, cls in MESSAGE_CLASSES.items()
-}
+_DECODERS: dict[int, tuple[MsgType, Any]] = {int(t): (t, cls.decode_payload) for t, cls in MESSAGE_CLASSES.items()}
 
 
 # ---------------------------------------------------------------------------------------------
 # datagram codec
 
 
-@dataclass(frozen=True)
-class Datagram:
+class Datagram(_Record):
     """A decoded datagram: the header fields and the message.
 
     ``authenticated`` is True when the datagram carried a tag that verified under the key.
     """
 
-    version: int
-    msg_type: MsgType
-    sender_role: Role
-    flags: int
-    boot_id: int
-    seq: int
-    txn_id: int
-    message: Message
-    authenticated: bool = False
+    __slots__ = ()
+    FIELDS = ("version", "msg_type", "sender_role", "flags", "boot_id", "peer_boot_id", "seq", "txn_id",
+              "message", "authenticated")
 
-    @property
-    def role(self) -> Role:
-        """Alias of ``sender_role``."""
-        return self.sender_role
+    def __new__(cls, version: int, msg_type: MsgType, sender_role: Role, flags: int, boot_id: int,
+                peer_boot_id: int, seq: int, txn_id: int, message: Message, authenticated: bool = False) -> Self:
+        return tuple.__new__(cls, (version, msg_type, sender_role, flags, boot_id, peer_boot_id, seq, txn_id,
+                                   message, authenticated))
 
     @property
     def is_request(self) -> bool:
-        return self.msg_type.is_request
+        return self[1].is_request
 
 
-def encode(
-    msg: Message,
-    *,
-    role: Role | int,
-    boot_id: int,
-    seq: int,
-    txn_id: int,
-    key: bytes | None = None,
-) -> bytes:
+def encode(msg: Message, *, role: Role | int, boot_id: int, seq: int, txn_id: int, peer_boot_id: int = UNKNOWN_BOOT,
+           key: bytes | None = None) -> bytes:
     """Encode ``msg`` as one datagram; with ``key`` the AUTH flag is set and a tag appended.
 
     Raises :class:`ProtocolError` if a header field is out of range or the datagram would exceed
@@ -1002,59 +1008,29 @@ def encode(
         sender = None
     if sender is None:
         raise ProtocolError(f"cannot encode header: {role!r} is not a valid Role")
-    if not (type(boot_id) is int and 0 < boot_id <= _U64):
-        boot_id = _header_uint("boot_id", boot_id, _U64, 1)
-    if not (type(seq) is int and 0 <= seq <= _U32):
-        seq = _header_uint("seq", seq, _U32)
-    if not (type(txn_id) is int and 0 <= txn_id <= _U32):
-        txn_id = _header_uint("txn_id", txn_id, _U32)
-    return _frame(msg, sender, boot_id, seq, txn_id, key)
-
-
-def encode_trusted(msg: Message, *, role: Role, boot_id: int, seq: int, txn_id: int,
-                   key: bytes | None = None) -> bytes:
-    """:func:`encode` without checking what its caller guarantees: ``msg`` is one of the
-    protocol's messages, ``role`` a :class:`Role`, and ``boot_id``, ``seq`` and ``txn_id`` are
-    integers in range (an endpoint's own counters, a txn_id read from a datagram). The size limit
-    is still checked (:class:`ProtocolError`). Anything with a ``MSG_TYPE`` and an
-    ``encode_payload()`` will do as ``msg`` (an endpoint's reply given as its payload bytes)."""
-    return _frame(msg, role, boot_id, seq, txn_id, key)
-
-
-def _frame(msg: Any, sender: int, boot_id: int, seq: int, txn_id: int, key: bytes | None) -> bytes:
+    try:
+        boot_id = _uint("boot_id", boot_id, _U64, 1)
+        peer_boot_id = _uint("peer_boot_id", peer_boot_id, _U64)
+        seq = _uint("seq", seq, _U32)
+        txn_id = _uint("txn_id", txn_id, _U32)
+    except (ValueError, TypeError) as exc:
+        raise ProtocolError(f"cannot encode header: {exc}") from None
     payload = msg.encode_payload()
-    if key is None:
-        flags, total = 0, HEADER_SIZE + len(payload)
-    elif not key:
+    if key is not None and not key:
         raise ProtocolError("empty key")
-    else:
-        flags, total = FLAG_AUTH, HEADER_SIZE + len(payload) + TAG_SIZE
+    flags = 0 if key is None else FLAG_AUTH
+    total = HEADER_SIZE + len(payload) + (0 if key is None else TAG_SIZE)
     if total > MAX_DATAGRAM:
-        raise ProtocolError(f"{MsgType(msg.MSG_TYPE).name} needs {total} bytes, more than the "
-                            f"{MAX_DATAGRAM}-byte limit")
-    data = _HEADER.pack(MAGIC, VERSION, msg.MSG_TYPE, sender, flags, boot_id, seq, txn_id, len(payload)) + payload
+        raise ProtocolError(f"{msg.MSG_TYPE.name} needs {total} bytes, more than the {MAX_DATAGRAM}-byte limit")
+    data = _HEADER.pack(MAGIC, VERSION, msg.MSG_TYPE, sender, flags, boot_id, peer_boot_id, seq, txn_id,
+                        len(payload)) + payload
     if key is not None:
         data += compute_tag(key, data)
     return data
 
 
-def _header_uint(name: str, value: Any, maximum: int, minimum: int = 0) -> int:
-    try:
-        return _uint(name, value, maximum, minimum)
-    except (ValueError, TypeError) as exc:
-        raise ProtocolError(f"cannot encode header: {exc}") from None
-
-
 # What a malformed payload can make a parser raise; everything listed becomes ProtocolError.
-_PARSE_ERRORS = (
-    struct.error,
-    ValueError,  # includes UnicodeDecodeError and json.JSONDecodeError
-    TypeError,
-    OverflowError,
-    IndexError,
-    KeyError,
-    RecursionError,  # deeply nested JSON
-)
+_PARSE_ERRORS = (struct.error, ValueError, TypeError, OverflowError, IndexError, KeyError, RecursionError)
 
 
 def decode(data: bytes, *, key: bytes | None = None, require_auth: bool = False) -> Datagram:
@@ -1068,8 +1044,21 @@ def decode(data: bytes, *, key: bytes | None = None, require_auth: bool = False)
         raise ValueError("require_auth needs a key")
     if type(data) is not bytes:
         data = bytes(data)
-    msg_type, role, flags, boot_id, seq, txn_id, body_end = _check_frame(data)
+    if len(data) > MAX_DATAGRAM:
+        raise ProtocolError(f"datagram of {len(data)} bytes exceeds {MAX_DATAGRAM}")
+    if len(data) < HEADER_SIZE:
+        raise ProtocolError(f"datagram of {len(data)} bytes is shorter than the header")
+    magic, version, msg_type, role, flags, boot_id, peer_boot_id, seq, txn_id, plen = _HEADER.unpack_from(data)
+    if magic != MAGIC:
+        raise ProtocolError("bad magic")
+    if version != VERSION:
+        raise ProtocolError(f"unsupported protocol version {version}")
+    if flags & ~_FLAGS_KNOWN:
+        raise ProtocolError(f"reserved flag bits set (0x{flags:02x})")
     tagged = bool(flags & FLAG_AUTH)
+    body_end = HEADER_SIZE + plen
+    if len(data) != body_end + (TAG_SIZE if tagged else 0):
+        raise ProtocolError(f"length mismatch: {len(data)} bytes, header says {body_end + (TAG_SIZE if tagged else 0)}")
     if tagged:
         if key is None:
             raise AuthenticationError("tagged datagram but no key configured")
@@ -1077,66 +1066,6 @@ def decode(data: bytes, *, key: bytes | None = None, require_auth: bool = False)
             raise AuthenticationError("bad authentication tag")
     elif require_auth:
         raise AuthenticationError("datagram is not authenticated")
-    (mtype, decode_payload), sender = _identify(msg_type, role, boot_id)
-    try:
-        message = decode_payload(data[HEADER_SIZE:body_end])
-    except ProtocolError:
-        raise
-    except _PARSE_ERRORS as exc:
-        raise ProtocolError(f"{mtype.name}: malformed payload ({exc})") from None
-    # every header field was checked above: build the frozen dataclass without re-running __init__
-    return _trusted(
-        Datagram,
-        {
-            "version": VERSION,
-            "msg_type": mtype,
-            "sender_role": sender,
-            "flags": flags,
-            "boot_id": boot_id,
-            "seq": seq,
-            "txn_id": txn_id,
-            "message": message,
-            "authenticated": tagged,
-        },
-    )
-
-
-def peek_plain(data: bytes) -> tuple[int, Role, int, int, bytes] | None:
-    """``(msg_type, sender_role, boot_id, txn_id, payload)`` of a datagram without a tag whose
-    header :func:`decode` would accept, else None (decode it to learn why). The payload is not
-    parsed: the caller decodes it with its message class's ``decode_payload``."""
-    if type(data) is not bytes:
-        return None
-    try:
-        msg_type, role, flags, boot_id, seq, txn_id, body_end = _check_frame(data)
-        if flags:
-            return None
-        _, sender = _identify(msg_type, role, boot_id)
-    except ProtocolError:
-        return None
-    return msg_type, sender, boot_id, txn_id, data[HEADER_SIZE:body_end]
-
-
-def _check_frame(data: bytes) -> tuple[int, int, int, int, int, int, int]:
-    """The header's structure and the datagram's length; the fields as read."""
-    if len(data) > MAX_DATAGRAM:
-        raise ProtocolError(f"datagram of {len(data)} bytes exceeds {MAX_DATAGRAM}")
-    if len(data) < HEADER_SIZE:
-        raise ProtocolError(f"datagram of {len(data)} bytes is shorter than the header")
-    magic, version, msg_type, role, flags, boot_id, seq, txn_id, plen = _HEADER.unpack_from(data)
-    if magic != MAGIC:
-        raise ProtocolError("bad magic")
-    if version != VERSION:
-        raise ProtocolError(f"unsupported protocol version {version}")
-    if flags & ~_FLAGS_KNOWN:
-        raise ProtocolError(f"reserved flag bits set (0x{flags:02x})")
-    expected = HEADER_SIZE + plen + (TAG_SIZE if flags & FLAG_AUTH else 0)
-    if len(data) != expected:
-        raise ProtocolError(f"length mismatch: {len(data)} bytes, header says {expected}")
-    return msg_type, role, flags, boot_id, seq, txn_id, HEADER_SIZE + plen
-
-
-def _identify(msg_type: int, role: int, boot_id: int) -> tuple[tuple[MsgType, Any], Role]:
     entry = _DECODERS.get(msg_type)
     if entry is None:
         raise ProtocolError(f"unknown message type 0x{msg_type:02x}")
@@ -1145,4 +1074,11 @@ def _identify(msg_type: int, role: int, boot_id: int) -> tuple[tuple[MsgType, An
         raise ProtocolError(f"unknown sender role {role}")
     if boot_id == 0:
         raise ProtocolError("boot_id must be non-zero")
-    return entry, sender
+    mtype, decode_payload = entry
+    try:
+        message = decode_payload(data[HEADER_SIZE:body_end])
+    except ProtocolError:
+        raise
+    except _PARSE_ERRORS as exc:
+        raise ProtocolError(f"{mtype.name}: malformed payload ({exc})") from None
+    return Datagram(VERSION, mtype, sender, flags, boot_id, peer_boot_id, seq, txn_id, message, tagged)
