@@ -1,318 +1,96 @@
-"""Request/reply transactions over unreliable datagrams, sans-IO (no sockets, no clock).
+"""The parts of a request/reply transaction over unreliable datagrams, sans-IO (no sockets, no clock).
 
-Client side: a :class:`ClientTransaction` owns one request. Its first transmission is simply a
-timeout that is due at creation time, so the shell drives it with one rule: whenever
-``next_timeout()`` is reached, call ``handle_timeout(now)`` and, if it returns True, send
-``datagram_factory()`` (which builds a fresh datagram: new seq, same txn_id). Timeouts grow
-geometrically (``rto_s * backoff**k`` capped at ``max_rto_s``); after ``max_tries``
-transmissions and one more timeout the transaction fails. :class:`TransactionTable` holds every
-pending transaction of an endpoint, allocates txn ids and matches replies.
+- :class:`RetransmissionPolicy`: the configured bounds of the retransmission timer.
+- :class:`RttEstimator`: RFC 6298's smoothed round-trip time and variation, and the timeout
+  ``RTO = SRTT + max(G, 4 RTTVAR)`` clamped to the policy's floor and ceiling. The endpoint keeps
+  one per peer address and request type: an ``Apply`` answered in 0.2 ms, a ``Measure`` of five
+  readings and a ``Move`` of seconds differ by orders of magnitude, and one estimate for all of them
+  would retransmit the slow ones needlessly and wait too long for the quick ones.
+- :class:`ReplyCache`: the reply to each (role, boot_id, txn_id), so that a retransmitted request
+  is answered again with the same reply and never executed twice.
 
-Server side: :class:`ReplyCache` remembers the reply to each (role, boot_id, txn_id) so that a
-retransmitted request is answered again with the same reply and never executed twice.
+Why the backoff is capped: with a loss probability p per direction, a request/reply round trip
+succeeds with q = (1 - p)^2 (0.49 at 30 % loss). Waiting RTO * 2^k before try k + 1 has an
+expected cost sum_k (1 - q)^k 2^k RTO, which diverges once 1 - q >= 1/2: a doubling ladder has no
+finite mean on such a link. With the multiplier capped at ``backoff_cap`` (4) the expected wait
+is bounded, about 1/q tries of at most 4 RTO each.
 """
 
 from __future__ import annotations
 
 import enum
-import secrets
-from collections import OrderedDict, deque
-from collections.abc import Callable, Hashable, Iterable
-from dataclasses import dataclass, field
+import math
+from collections import OrderedDict
+from collections.abc import Hashable
+from dataclasses import dataclass
 from typing import Any
 
-from ris_core.protocol import REPLY_TYPES, Datagram, MsgType, Role
+__all__ = ["RetransmissionPolicy", "RttEstimator", "CacheStatus", "CacheLookup", "ReplyCache", "RequestKey"]
 
-__all__ = [
-    "check_transaction_arguments",
-    "TxnState",
-    "ClientTransaction",
-    "TimeoutActions",
-    "TransactionTable",
-    "CacheStatus",
-    "CacheLookup",
-    "ReplyCache",
-    "RequestKey",
-]
-
-_U32 = 0xFFFF_FFFF
+# RFC 6298 section 2: alpha = 1/8, beta = 1/4, K = 4.
+_ALPHA, _BETA, _K = 0.125, 0.25, 4.0
 
 
-class TxnState(enum.Enum):
-    PENDING = "pending"
-    COMPLETED = "completed"
-    FAILED = "failed"  # tries exhausted or overall timeout reached
-    CANCELLED = "cancelled"
+@dataclass(frozen=True)
+class RetransmissionPolicy:
+    """Bounds of the retransmission timer (``network.*`` in the config).
 
-
-_PENDING = TxnState.PENDING  # module constants: an enum attribute lookup per use was measurable
-
-
-class ClientTransaction:
-    """One outstanding request.
-
-    ``datagram_factory()`` returns the bytes of one transmission; the shell calls it each time
-    :meth:`handle_timeout` returns True. ``peer_role`` / ``request_type``, when given, make
-    :meth:`handle_reply` ignore replies from another role or of a type that cannot answer the
-    request. ``timeout_s`` bounds the whole transaction regardless of tries left. With
-    ``persist`` (which needs ``timeout_s``) running out of tries is not a failure: ``silences``
-    counts each unanswered ladder and retransmissions go on every ``max_rto_s`` until the deadline.
-
-    ``sent=True`` says the shell has already sent the first transmission at ``now`` (a shell that
-    sends before it sets the transaction up, so the peer starts sooner): the transaction starts
-    as if :meth:`handle_timeout` had returned True at ``now``.
+    ``initial_rto_s`` is used until the first round trip has been measured; ``min_rto_s`` and
+    ``max_rto_s`` clamp every RTO; ``max_tries`` transmissions make one ladder (after it a request
+    fails, or a persistent one reports its peer silent and goes on); within a ladder the wait before
+    the next try grows by 2x per try up to ``backoff_cap`` times the RTO; ``granularity_s`` is G.
     """
 
-    __slots__ = (
-        "txn_id", "datagram_factory", "started_at", "rto_s", "max_tries", "backoff", "max_rto_s",
-        "peer_role", "request_type", "context", "deadline", "state", "tries", "reply", "failure",
-        "_rto", "_next", "persist", "silences", "_ladder", "_timeout_s", "_allowed",
-    )
+    initial_rto_s: float = 0.05
+    min_rto_s: float = 0.002
+    max_rto_s: float = 1.0
+    max_tries: int = 8
+    backoff_cap: float = 4.0
+    granularity_s: float = 0.001
 
-    def __init__(
-        self,
-        txn_id: int,
-        datagram_factory: Callable[[], bytes],
-        now: float,
-        rto_s: float = 0.05,
-        max_tries: int = 8,
-        backoff: float = 2.0,
-        max_rto_s: float = 1.0,
-        *,
-        timeout_s: float | None = None,
-        peer_role: Role | None = None,
-        request_type: MsgType | None = None,
-        context: Any = None,
-        persist: bool = False,
-        sent: bool = False,
-    ) -> None:
-        check_transaction_arguments(txn_id, rto_s, max_tries, backoff, max_rto_s, timeout_s, persist)
-        self.txn_id = txn_id
-        self.datagram_factory = datagram_factory
-        self.started_at = now
-        self.rto_s = rto_s
-        self.max_tries = max_tries
-        self.backoff = backoff
-        self.max_rto_s = max_rto_s
-        self.peer_role = peer_role
-        self.request_type = request_type
-        self.context = context  # opaque to the core (the shell keeps its future/address here)
-        self.deadline = None if timeout_s is None else now + timeout_s
-        self.state = _PENDING
-        self.reply: Datagram | None = None
-        self.failure: str | None = None
-        self.tries = 0
-        self._rto = rto_s if rto_s < max_rto_s else max_rto_s
-        self._next: float | None = now  # first transmission is due immediately
-        # persist: when a ladder of max_tries is used up, count a "silence" and go on every
-        # max_rto_s under the same txn id until the deadline (see handle_timeout)
-        self.persist = persist
-        self.silences = 0
-        self._ladder = max_tries
-        self._timeout_s = timeout_s
-        # the reply types that can answer, looked up once (None: any)
-        self._allowed = None if request_type is None else REPLY_TYPES.get(request_type)
-        if sent:
-            self._transmitted(now)
+    def __post_init__(self) -> None:
+        values = (self.initial_rto_s, self.min_rto_s, self.max_rto_s, self.backoff_cap, self.granularity_s)
+        if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
+            raise ValueError("retransmission policy values must be finite numbers")
+        if not 0 < self.min_rto_s <= self.max_rto_s:
+            raise ValueError("need 0 < min_rto_s <= max_rto_s")
+        if self.initial_rto_s <= 0 or self.granularity_s < 0:
+            raise ValueError("initial_rto_s must be > 0 and granularity_s >= 0")
+        if type(self.max_tries) is not int or self.max_tries < 1:
+            raise ValueError("max_tries must be an integer >= 1")
+        if self.backoff_cap < 1:
+            raise ValueError("backoff_cap must be >= 1")
 
-    @property
-    def done(self) -> bool:
-        return self.state is not _PENDING
-
-    @property
-    def retransmissions(self) -> int:
-        return max(self.tries - 1, 0)
-
-    def next_timeout(self) -> float | None:
-        """When :meth:`handle_timeout` must next be called (None once done)."""
-        nxt = self._next  # None once done
-        if nxt is None or self.state is not _PENDING:
-            return None
-        deadline = self.deadline
-        return nxt if deadline is None or nxt <= deadline else deadline
-
-    def handle_timeout(self, now: float) -> bool:
-        """Advance the timer. True means: transmit ``datagram_factory()`` now.
-
-        When the tries are exhausted (or the deadline passed) the state becomes FAILED and
-        False is returned; early calls (``now`` before :meth:`next_timeout`) do nothing.
-        """
-        due = self.next_timeout()
-        if due is None or now < due:
-            return False
-        if self.deadline is not None and now >= self.deadline:
-            self._fail(f"no reply for {self._timeout_s:g} s" if self.persist
-                       else f"no reply within {self.deadline - self.started_at:g} s")
-            return False
-        if self.tries >= self.max_tries:
-            if not self.persist:
-                self._fail(f"no reply after {self.tries} tries")
-                return False
-            # The peer has been silent for a whole ladder: say so (the shell warns) and keep
-            # trying at the longest timeout, so a reply that was lost is still answered from the
-            # peer's reply cache and the request is never executed twice.
-            self.silences += 1
-            self.max_tries = self.tries + self._ladder
-            self._rto = self.max_rto_s
-        self._transmitted(now)
-        return True
-
-    def _transmitted(self, now: float) -> None:
-        """Count a transmission at ``now`` and schedule the next timeout (the backoff ladder)."""
-        self.tries += 1
-        self._next = now + self._rto
-        self._rto = min(self._rto * self.backoff, self.max_rto_s)
-
-    def matches(self, datagram: Datagram) -> bool:
-        """Could ``datagram`` be the reply to this request?"""
-        if datagram.txn_id != self.txn_id:
-            return False
-        if self.peer_role is not None and datagram.sender_role != self.peer_role:
-            return False
-        allowed = self._allowed  # reply types only: a request is never in it
-        return datagram.msg_type in allowed if allowed is not None else not datagram.is_request
-
-    def handle_reply(self, datagram: Datagram) -> bool:
-        """Offer a reply; True if it completed this transaction."""
-        if self.state is not _PENDING or not self.matches(datagram):
-            return False
-        self.state = TxnState.COMPLETED
-        self.reply = datagram
-        self._next = None
-        return True
-
-    def cancel(self) -> None:
-        if not self.done:
-            self.state = TxnState.CANCELLED
-            self._next = None
-
-    def _fail(self, why: str) -> None:
-        self.state = TxnState.FAILED
-        self.failure = why
-        self._next = None
+    def clamp(self, rto_s: float) -> float:
+        return min(max(rto_s, self.min_rto_s), self.max_rto_s)
 
 
-def check_transaction_arguments(
-    txn_id: int, rto_s: float, max_tries: int, backoff: float, max_rto_s: float, timeout_s: float | None,
-    persist: bool = False,
-) -> None:
-    """Raise ``ValueError`` for arguments :class:`ClientTransaction` refuses (a shell can check
-    before it sends anything)."""
-    if (0 <= txn_id <= _U32 and rto_s > 0 and max_rto_s > 0 and max_tries >= 1 and backoff >= 1.0
-            and (timeout_s is None or timeout_s > 0) and not (persist and timeout_s is None)):
-        return
-    if persist and timeout_s is None:
-        raise ValueError("a persistent transaction needs timeout_s")
-    if not 0 <= txn_id <= _U32:
-        raise ValueError(f"txn_id={txn_id} is not a u32")
-    if rto_s <= 0 or max_rto_s <= 0:
-        raise ValueError("rto_s and max_rto_s must be > 0")
-    if max_tries < 1:
-        raise ValueError("max_tries must be >= 1")
-    if backoff < 1.0:
-        raise ValueError("backoff must be >= 1")
-    if timeout_s is not None and timeout_s <= 0:
-        raise ValueError("timeout_s must be > 0")
-    raise ValueError("invalid transaction arguments")  # e.g. NaN, which fails every comparison
+class RttEstimator:
+    """Smoothed RTT of one kind of request to one peer (RFC 6298, section 2)."""
 
+    __slots__ = ("srtt_s", "rttvar_s", "samples")
 
-@dataclass
-class TimeoutActions:
-    """What :meth:`TransactionTable.handle_timeout` asks the shell to do."""
+    def __init__(self) -> None:
+        self.srtt_s: float | None = None
+        self.rttvar_s = 0.0
+        self.samples = 0
 
-    send: list[ClientTransaction] = field(default_factory=list)  # transmit datagram_factory()
-    failed: list[ClientTransaction] = field(default_factory=list)  # report failure
-    silent: list[ClientTransaction] = field(default_factory=list)  # persistent, a ladder went unanswered
-
-
-class TransactionTable:
-    """Pending client transactions of one endpoint.
-
-    Txn ids start at a random u32 (so a restarted process does not reuse the ids of its previous
-    life in the same order) and increase, skipping 0 and ids still in use. Replies that match
-    nothing pending are ignored and counted: ``late_replies`` when the txn id belongs to a
-    recently finished transaction (a reply to a retransmission, or after a timeout),
-    ``unmatched_replies`` otherwise (unknown id, wrong role or wrong reply type).
-    """
-
-    def __init__(self, *, first_id: int | None = None, recent: int = 1024) -> None:
-        self._next_id = secrets.randbelow(_U32) + 1 if first_id is None else first_id
-        self._pending: dict[int, ClientTransaction] = {}
-        self._recent: deque[int] = deque(maxlen=recent)
-        self._recent_set: set[int] = set()
-        self.counters = {"late_replies": 0, "unmatched_replies": 0}
-
-    def __len__(self) -> int:
-        return len(self._pending)
-
-    def __contains__(self, txn_id: int) -> bool:
-        return txn_id in self._pending
-
-    def get(self, txn_id: int) -> ClientTransaction | None:
-        return self._pending.get(txn_id)
-
-    def pending(self) -> Iterable[ClientTransaction]:
-        return list(self._pending.values())
-
-    def allocate_id(self) -> int:
-        """A txn id not in use (never 0)."""
-        while True:
-            txn_id = self._next_id & _U32
-            self._next_id = txn_id + 1
-            if txn_id and txn_id not in self._pending:
-                return txn_id
-
-    def add(self, tx: ClientTransaction) -> None:
-        if tx.txn_id in self._pending:
-            raise ValueError(f"txn_id {tx.txn_id} already pending")
-        self._pending[tx.txn_id] = tx
-
-    def next_timeout(self) -> float | None:
-        times = [t for tx in self._pending.values() if (t := tx.next_timeout()) is not None]
-        return min(times) if times else None
-
-    def handle_timeout(self, now: float) -> TimeoutActions:
-        """Run every due timer: returns transactions to (re)transmit and the ones that failed."""
-        actions = TimeoutActions()
-        for tx in list(self._pending.values()):
-            due = tx.next_timeout()
-            if due is None or now < due:
-                continue
-            silences = tx.silences
-            if tx.handle_timeout(now):
-                actions.send.append(tx)
-                if tx.silences != silences:
-                    actions.silent.append(tx)
-            elif tx.done:
-                self._finish(tx)
-                actions.failed.append(tx)
-        return actions
-
-    def handle_reply(self, datagram: Datagram) -> ClientTransaction | None:
-        """Match a reply; returns the completed transaction, or None (counted) if none matches."""
-        tx = self._pending.get(datagram.txn_id)
-        if tx is not None and tx.handle_reply(datagram):
-            self._finish(tx)
-            return tx
-        if tx is None and datagram.txn_id in self._recent_set:
-            self.counters["late_replies"] += 1
+    def update(self, rtt_s: float) -> None:
+        """Add one sample. Only from a request that was sent once (Karn's rule): the reply to a
+        retransmitted request cannot be told apart from the reply to its first copy."""
+        if not rtt_s >= 0.0:  # negative or NaN: a clock that went backwards, never a sample
+            return
+        if self.srtt_s is None:
+            self.srtt_s, self.rttvar_s = rtt_s, rtt_s / 2.0
         else:
-            self.counters["unmatched_replies"] += 1
-        return None
+            self.rttvar_s = (1.0 - _BETA) * self.rttvar_s + _BETA * abs(self.srtt_s - rtt_s)
+            self.srtt_s = (1.0 - _ALPHA) * self.srtt_s + _ALPHA * rtt_s
+        self.samples += 1
 
-    def cancel(self, txn_id: int) -> ClientTransaction | None:
-        tx = self._pending.get(txn_id)
-        if tx is not None:
-            tx.cancel()
-            self._finish(tx)
-        return tx
-
-    def _finish(self, tx: ClientTransaction) -> None:
-        self._pending.pop(tx.txn_id, None)
-        if len(self._recent) == self._recent.maxlen:
-            self._recent_set.discard(self._recent[0])
-        self._recent.append(tx.txn_id)
-        self._recent_set.add(tx.txn_id)
+    def rto_s(self, policy: RetransmissionPolicy) -> float:
+        if self.srtt_s is None:
+            return policy.clamp(policy.initial_rto_s)
+        return policy.clamp(self.srtt_s + max(policy.granularity_s, _K * self.rttvar_s))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -335,7 +113,6 @@ class CacheLookup:
 
 _IN_PROGRESS = object()
 _ABSENT = object()
-# lookups are immutable: the two without a reply are shared (one per served request otherwise)
 _LOOKUP_NEW = CacheLookup(CacheStatus.NEW)
 _LOOKUP_IN_PROGRESS = CacheLookup(CacheStatus.IN_PROGRESS)
 
@@ -347,8 +124,7 @@ class ReplyCache:
     is marked in progress), later copies get ``IN_PROGRESS`` or ``DONE`` with the reply. The
     server then calls :meth:`complete` with the reply, or :meth:`abandon` when it chose not to
     answer (so a retransmission is served afresh). Oldest entries are evicted beyond
-    ``max_entries``; the reply is stored as given (the endpoint stores the message and re-encodes
-    it with a fresh seq).
+    ``max_entries``.
     """
 
     def __init__(self, max_entries: int = 1024) -> None:
@@ -385,21 +161,19 @@ class ReplyCache:
         if self._entries.get(key, None) is _IN_PROGRESS:
             del self._entries[key]
 
+    def in_progress(self, key: Hashable) -> bool:
+        return self._entries.get(key, None) is _IN_PROGRESS
+
     def forget_before(self, role: int, boot_id: int) -> int:
         """Drop entries of ``role`` from boots older than ``boot_id`` (the peer restarted)."""
-        stale = [
-            k
-            for k in self._entries
-            if isinstance(k, tuple) and len(k) == 3 and k[0] == role and k[1] < boot_id
-        ]
+        stale = [k for k in self._entries
+                 if isinstance(k, tuple) and len(k) == 3 and k[0] == role and k[1] < boot_id]
         for k in stale:
             del self._entries[k]
         return len(stale)
 
     def _insert(self, key: Hashable, value: Any) -> None:
         self._entries[key] = value
-        if len(self._entries) <= self.max_entries:
-            return
         while len(self._entries) > self.max_entries:
             self._entries.popitem(last=False)
             self.evictions += 1
