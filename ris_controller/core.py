@@ -1,8 +1,8 @@
 """The controller core: the feedback loop of Algorithm 1 as a sans-IO state machine.
 
 No sockets, no clock, no asyncio. Events go in (``handle``), actions come out, in the order the
-shell must carry them out: ``ApplyConfiguration`` (push to the RIS and wait until it shows it),
-then ``TrialReady`` (tell the UE to measure) or ``AdaptationFinished``. The daemon and the offline
+shell must carry them out: ``ShowConfiguration`` (push to the RIS and wait until it shows it),
+then ``AnnounceTrial`` (tell the UE to measure) or ``EndAdaptation`` (``ris_core.loop``). The daemon and the offline
 simulator drive the same object, so what the simulator reports is what the daemon does.
 
 The controller learns nothing from the UE but bits: a trigger, and per trial whether the candidate
@@ -17,71 +17,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ris_core.protocol import FinishReason  # one enum for the core and the wire
+from ris_core.loop import (
+    Abort, AdaptationRequested, AnnounceTrial, BitReceived, EndAdaptation, FinishReason, Reset, ShowConfiguration,
+)
 
 from .algorithms import Algorithm
 
 __all__ = [
-    "ControllerCore", "Trigger", "Feedback", "Reset", "Abort",
-    "ApplyConfiguration", "TrialReady", "AdaptationFinished", "FinishReason", "Phase",
+    "ControllerCore", "AdaptationRequested", "BitReceived", "Reset", "Abort",
+    "ShowConfiguration", "AnnounceTrial", "EndAdaptation", "FinishReason", "Phase", "build_controller",
 ]
 
 
-# --- events ----------------------------------------------------------------------------------------
-# Events and actions are plain slotted dataclasses, treated as values and never changed after
-# they are made: a frozen dataclass costs about 5x as much to build (object.__setattr__ per field),
-# and the daemons build several per trial on the trial's critical path.
-
-
-@dataclass(slots=True)
-class Trigger:
-    """The UE's power is below its threshold. ``adaptation`` identifies this request (opaque)."""
-
-    adaptation: Hashable
-
-
-@dataclass(slots=True)
-class Feedback:
-    """The bit for trial ``trial``: ``worse`` = the candidate is worse than the kept configuration.
-    ``above_threshold`` is read only with ``early_stop``."""
-
-    adaptation: Hashable
-    trial: int
-    worse: bool
-    above_threshold: bool = False
-
-
-@dataclass(slots=True)
-class Reset:
-    """Start over from a fresh random configuration (the restart event)."""
-
-
-@dataclass(slots=True)
-class Abort:
-    """Give up the running adaptation (e.g. the UE went silent): restore the kept configuration."""
-
-
-# --- actions ---------------------------------------------------------------------------------------
-
-
-@dataclass(slots=True, eq=False)
-class ApplyConfiguration:
-    config_id: int
-    states: np.ndarray  # alphabet index per element, layout order
-
-
-@dataclass(slots=True)
-class TrialReady:
-    adaptation: Hashable
-    trial: int
-    label: str
-
-
-@dataclass(slots=True)
-class AdaptationFinished:
-    adaptation: Hashable
-    trials: int
-    reason: FinishReason
+# Events in: AdaptationRequested, BitReceived, Reset, Abort. Actions out: ShowConfiguration,
+# AnnounceTrial, EndAdaptation (ris_core.loop, shared with the UE core, the daemons and simulate).
 
 
 class Phase(enum.Enum):
@@ -136,21 +85,26 @@ class ControllerCore:
         self._adaptation: _Adaptation | None = None
         self._config_id = 0
         self.kept = self._random_configuration()
-        self.applied = self.kept  # what the last ApplyConfiguration asked the RIS to show
+        self.applied = self.kept  # what the last ShowConfiguration asked the RIS to show
 
     # --- helpers -------------------------------------------------------------------------------------
 
     def _random_configuration(self) -> np.ndarray:
         return self.rng.integers(0, self.num_states, self.num_elements).astype(np.uint8)
 
-    def _apply(self, states: np.ndarray) -> ApplyConfiguration:
+    def _apply(self, states: np.ndarray) -> ShowConfiguration:
         self._config_id += 1
         self.applied = states
-        return ApplyConfiguration(self._config_id, states)
+        return ShowConfiguration(self._config_id, states)
 
     @property
     def config_id(self) -> int:
         return self._config_id
+
+    def continue_ids_after(self, config_id: int) -> None:
+        """Number configurations on from ``config_id``: a new run on the same RIS keeps the ids
+        unique over the daemon's life, so the RIS's count and ours stay comparable."""
+        self._config_id = int(config_id)
 
     @property
     def adaptation(self) -> Hashable | None:
@@ -167,9 +121,9 @@ class ControllerCore:
         return [self._apply(self.kept)]
 
     def handle(self, event) -> list:
-        if isinstance(event, Feedback):  # the most frequent event first
+        if isinstance(event, BitReceived):  # the most frequent event first
             return self._on_feedback(event)
-        if isinstance(event, Trigger):
+        if isinstance(event, AdaptationRequested):
             return self._on_trigger(event)
         if isinstance(event, Abort):
             return self._finish(FinishReason.ABORTED) if self._adaptation else []
@@ -180,7 +134,7 @@ class ControllerCore:
             return [self._apply(self.kept)]
         raise TypeError(f"unknown event {event!r}")
 
-    def _on_trigger(self, ev: Trigger) -> list:
+    def _on_trigger(self, ev: AdaptationRequested) -> list:
         if self._adaptation is not None:
             if ev.adaptation == self._adaptation.key:
                 self.counters.duplicate_triggers += 1
@@ -206,9 +160,9 @@ class ControllerCore:
         a.candidate = np.asarray(states, dtype=np.uint8)
         a.label = label
         self.counters.trials += 1
-        return [self._apply(a.candidate), TrialReady(a.key, a.trial, label)]
+        return [self._apply(a.candidate), AnnounceTrial(a.key, a.trial, label)]
 
-    def _on_feedback(self, ev: Feedback) -> list:
+    def _on_feedback(self, ev: BitReceived) -> list:
         a = self._adaptation
         if a is None or ev.adaptation != a.key or ev.trial != a.trial:
             self.counters.stale_feedback += 1
@@ -236,7 +190,7 @@ class ControllerCore:
         # the last candidate was reverted (the same object is the kept one: no need to compare)
         if self.applied is not self.kept and not np.array_equal(self.applied, self.kept):
             actions.append(self._apply(self.kept))
-        actions.append(AdaptationFinished(a.key, a.trial, reason))
+        actions.append(EndAdaptation(a.key, a.trial, reason, self._config_id, self.kept))
         return actions
 
     # --- persistence (the daemon writes this atomically; see issue on restarts) ---------------------

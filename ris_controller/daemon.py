@@ -27,12 +27,14 @@ from ris_core.daemon import Network, common_arguments, run_daemon, running_loop_
 from ris_core.drivers import create_driver
 from ris_core.errors import DeviceError
 from ris_core.log import get_logger
+from ris_core import loop
 from ris_core.protocol import (
-    Feedback, Finished, FinishReason, Nack, NackCode, Role, StatusReply, StatusRequest, TrialReady, Trigger,
+    Feedback, Nack, NackCode, Role, RunStarted, StartRun, StatusReply, StatusRequest, TrialReady, Trigger,
 )
 from ris_core.config import source_of
 from ris_core.results import write_json_atomic
 from ris_core.signal_model import layout_from_config
+from ris_core.translate import bits_per_element, controller_event, controller_reply
 from ris_core.udp import UdpEndpoint
 
 from . import core as ctl
@@ -54,6 +56,10 @@ class Controller:
         self._watch_deadline: float | None = None  # None: disarmed
         self._watch_token = 0
         self.shown = None  # what the RIS confirmed last
+        self.last_heard_ue = None  # () -> loop time of the UE's last datagram (the endpoint's)
+        self.run_id: int | None = None
+        self.rebuild = None  # () -> a fresh controller core with the run's seeded initial configuration
+        self.endpoint_counters = None  # () -> the endpoint's counters, for status
 
     # --- the RIS -----------------------------------------------------------------------------------
 
@@ -61,15 +67,13 @@ class Controller:
         """Apply configurations in order; return the message for the UE, if any."""
         reply = None
         for act in actions:
-            if isinstance(act, ctl.ApplyConfiguration):
+            if type(act) is loop.ShowConfiguration:
                 await self.driver.apply(act.states)
                 self.shown = act.states
-            elif isinstance(act, ctl.TrialReady):
-                key = act.adaptation
-                reply = TrialReady(key[1], act.trial, act.label[:32])
-            elif isinstance(act, ctl.AdaptationFinished):
-                reply = Finished(act.adaptation[1], act.trials, FinishReason(int(act.reason)))
-                self.save_state()
+            else:
+                reply = controller_reply(act, self.core.num_states)
+                if type(act) is loop.EndAdaptation:
+                    self.save_state()
         return reply
 
     async def start(self) -> None:
@@ -109,26 +113,20 @@ class Controller:
             self._disarm_watchdog()
             log.warning("ue_restarted_adaptation_aborted", adaptation=str(self.core.adaptation), trial=self.core.trial)
             try:
-                await self._carry_out(self.core.handle(ctl.Abort()))
+                await self._carry_out(self.core.handle(loop.Abort()))
             except DeviceError as exc:
                 self.counters["device_errors"] += 1
                 log.error("device_error", error=str(exc))
-
-    def heard(self, dg) -> None:
-        """Any datagram from the UE (also a retransmission answered from the reply cache, when
-        our reply was lost) shows it is alive: the watchdog restarts."""
-        if self._watch_deadline is not None and dg.sender_role == Role.UE:
-            self._arm_watchdog()
 
     def _arm_watchdog(self) -> None:
         # Restarting the watchdog only moves its deadline (every trial does, twice); the one
         # timer is re-armed for the rest when it fires early. A call_later and a cancel per
         # datagram were a measurable part of the controller's time per trial.
-        loop = asyncio.get_running_loop()
+        clock = asyncio.get_running_loop()
         self._watch_token += 1
-        self._watch_deadline = loop.time() + self.ue_timeout_s
+        self._watch_deadline = clock.time() + self.ue_timeout_s
         if self._watchdog is None:
-            self._watchdog = loop.call_at(self._watch_deadline, self._on_watchdog_timer)
+            self._watchdog = clock.call_at(self._watch_deadline, self._on_watchdog_timer)
 
     def _disarm_watchdog(self) -> None:
         # A new token makes a watchdog that already fired (and waits for the lock) harmless.
@@ -142,9 +140,14 @@ class Controller:
         self._watchdog = None
         if self._watch_deadline is None:
             return
-        loop = asyncio.get_running_loop()
-        if loop.time() < self._watch_deadline:
-            self._watchdog = loop.call_at(self._watch_deadline, self._on_watchdog_timer)
+        # Any datagram from the UE (also a retransmission answered from the reply cache, when our
+        # reply was lost) shows it is alive: the deadline runs from the last one.
+        heard = self.last_heard_ue() if self.last_heard_ue is not None else None
+        if heard is not None:
+            self._watch_deadline = max(self._watch_deadline, heard + self.ue_timeout_s)
+        clock = asyncio.get_running_loop()
+        if clock.time() < self._watch_deadline:
+            self._watchdog = clock.call_at(self._watch_deadline, self._on_watchdog_timer)
             return
         self._watch_deadline = None
         asyncio.ensure_future(self._ue_silent(self._watch_token))
@@ -160,27 +163,34 @@ class Controller:
             log.warning("ue_silent_adaptation_aborted", adaptation=str(self.core.adaptation),
                         after_s=self.ue_timeout_s, trial=self.core.trial)
             try:
-                await self._carry_out(self.core.handle(ctl.Abort()))
+                await self._carry_out(self.core.handle(loop.Abort()))
             except DeviceError as exc:
                 self.counters["device_errors"] += 1
                 log.error("device_error", error=str(exc))
 
-    async def handle(self, dg, addr):
-        msg = dg.message
+    def handle(self, request):
+        """The endpoint's handler: a UE's Trigger or Feedback is served in a task that answers once
+        the RIS shows the next configuration; nothing waits in the datagram callback."""
+        msg = request.message
         kind = type(msg)
-        if kind is not Feedback and kind is not Trigger:
-            return await self._handle_other(dg, msg)
-        if dg.sender_role != Role.UE:
-            self.counters["rejected"] += 1
-            return Nack(NackCode.BAD_REQUEST, f"{kind.__name__} is served for the UE only")
-        key = (dg.boot_id, msg.adaptation_id)  # a restarted UE never continues an old adaptation
-        if kind is Feedback:
-            event = ctl.Feedback(key, msg.trial, msg.worse, msg.above_threshold)
-        else:
-            event = ctl.Trigger(key)
-        # acquire/release rather than `async with`: two coroutine layers less on every trial
-        await self.lock.acquire()
-        try:
+        if kind is Feedback or kind is Trigger:
+            if request.peer_role != Role.UE:
+                self.counters["rejected"] += 1
+                return Nack(NackCode.BAD_REQUEST, f"{kind.__name__} is served for the UE only")
+            return self._adapt(controller_event(msg, request.boot_id), kind)
+        if kind is StartRun:
+            if request.peer_role != Role.UE:
+                self.counters["rejected"] += 1
+                return Nack(NackCode.BAD_REQUEST, "StartRun is served for the UE only")
+            return self._start_run(msg)
+        if kind is StatusRequest:
+            if request.peer_role == Role.UE:
+                return self._status_when_idle()
+            return StatusReply(self.status())
+        return Nack(NackCode.UNSUPPORTED, f"{kind.__name__} is not served here")
+
+    async def _adapt(self, event, kind):
+        async with self.lock:
             before = self.core.counters.stale_feedback
             actions = self.core.handle(event)
             if not actions:
@@ -195,27 +205,48 @@ class Controller:
                 log.error("device_error", error=str(exc))
                 self._disarm_watchdog()
                 try:
-                    await self._carry_out(self.core.handle(ctl.Abort()))
+                    await self._carry_out(self.core.handle(loop.Abort()))
                 except DeviceError:
                     pass
                 return Nack(NackCode.DEVICE_ERROR, str(exc)[:200])
-        finally:
-            self.lock.release()
         if type(reply) is TrialReady:
             self._arm_watchdog()
         else:
             self._disarm_watchdog()
         return reply
 
-    async def _handle_other(self, dg, msg):
-        if isinstance(msg, StatusRequest):
-            if dg.sender_role == Role.UE:
-                # A UE asks at start-up: answer once what is queued on the RIS (e.g. restoring the
-                # kept configuration for its predecessor's orphaned adaptation) is shown.
-                async with self.lock:
-                    pass
+    async def _start_run(self, msg: StartRun):
+        """A UE begins run ``msg.run_id``: start from the run's seeded initial configuration (or,
+        resuming, from the configuration it kept), so the same run gives the same rows."""
+        async with self.lock:
+            self._disarm_watchdog()
+            if self.core.phase is ctl.Phase.ADAPTING:
+                await self._carry_out(self.core.handle(loop.Abort()))
+            last_id = self.core.config_id
+            core = self.rebuild()
+            if msg.has_configuration:
+                try:
+                    core.restore({"kept": msg.states.tolist()})
+                except ValueError:
+                    return Nack(NackCode.BAD_REQUEST, "StartRun: the configuration does not fit this RIS")
+            core.continue_ids_after(last_id)
+            self.core = core
+            try:
+                await self._carry_out(self.core.start())  # shows the kept (initial or restored) configuration
+            except DeviceError as exc:
+                self.counters["device_errors"] += 1
+                return Nack(NackCode.DEVICE_ERROR, str(exc)[:200])
+            self.run_id = msg.run_id
+            log.info("run_started", run_id=f"{msg.run_id:016x}", resumed=msg.has_configuration,
+                     config_id=self.core.config_id)
+            return RunStarted(msg.run_id, self.core.config_id, self.core.kept,
+                              bits_per_element(self.core.num_states))
+
+    async def _status_when_idle(self):
+        # A UE asks at start-up: answer once what is queued on the RIS (e.g. restoring the kept
+        # configuration for its predecessor's orphaned adaptation) is shown.
+        async with self.lock:
             return StatusReply(self.status())
-        return Nack(NackCode.UNSUPPORTED, f"{type(msg).__name__} is not served here")
 
     def status(self) -> dict:
         c = self.core.counters
@@ -229,6 +260,8 @@ class Controller:
             "kept": bytes(np.packbits(kept.astype(bool))).hex() if self.core.num_states == 2 else kept.tolist(),
             "trials": c.trials, "triggers": c.triggers, "kept_flips": c.kept, "reverted": c.reverted,
             "stale_feedback": c.stale_feedback, "aborted": c.aborted, **self.counters,
+            "run_id": None if self.run_id is None else f"{self.run_id:016x}",
+            "counters": self.endpoint_counters() if self.endpoint_counters is not None else {},
         }
 
 
@@ -248,7 +281,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         return None
 
     ep = await UdpEndpoint.create(*net.bind, Role.CONTROLLER, key=net.key, require_auth=net.require_auth,
-                                  on_peer_restart=on_restart)
+                                  on_peer_restart=on_restart, policy=net.policy)
     try:
         driver = create_driver(
             "ris", cfg["drivers"]["ris"], source=source_of(cfg),
@@ -256,15 +289,10 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
                      "network": net},
         )
         controller = holder["controller"] = Controller(cfg, driver, core)
-        ep.on_peer_datagram = controller.heard
-
-        async def handler(dg, addr):
-            reply = await controller.handle(dg, addr)
-            if isinstance(reply, StatusReply):
-                reply = StatusReply(reply.json | {"counters": dict(ep.counters)})
-            return reply
-
-        ep.serve(handler, net.reply_address)
+        controller.last_heard_ue = lambda: ep.last_heard(Role.UE)
+        controller.endpoint_counters = lambda: ep.counters
+        controller.rebuild = lambda: build_controller(cfg, layout)
+        ep.serve(controller.handle, net.reply_address)
         host, port = ep.local_address
         log.info("started", bound=f"{host}:{port}", algorithm=core.algorithm.name, ris=cfg["drivers"]["ris"]["type"],
                  elements=layout.num_elements, boot_id=ep.boot_id, event_loop=running_loop_name())
@@ -281,7 +309,8 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         await driver.close()
     finally:
         await ep.close()
-    log.info("stopped", **core.counters.__dict__)
+    if "controller" in holder:
+        log.info("stopped", **holder["controller"].core.counters.__dict__)
     return 0
 
 

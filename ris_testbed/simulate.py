@@ -31,6 +31,7 @@ from channel_emulator.sounder import EmulatedSounder
 from ris_controller import core as ctl
 from ris_controller.algorithms import available_algorithms
 from ris_controller.core import build_controller
+from ris_core import loop
 from ris_core.config import dump_config, load_config, source_of
 from ris_core.errors import ConfigError
 from ris_core.layout import Layout
@@ -41,6 +42,7 @@ from ris_core.results import (
 )
 from ris_core.scan import scan_positions
 from ris_core.signal_model import SignalModel, layout_from_config, lin_to_db
+from ris_core.translate import controller_event, controller_reply, ue_event, ue_request
 from ue_agent import core as ue
 
 BASELINES = ("off", "all_on", "mc", "optimum")
@@ -91,19 +93,19 @@ def run_closed_loop(
     sounder: EmulatedSounder,
     phasors: np.ndarray,
     *,
-    on_trial: Callable[[ue.RecordTrial], None],
-    on_position: Callable[[ue.RecordPosition], None],
+    on_trial: Callable[[loop.RecordTrial], None],
+    on_position: Callable[[loop.RecordPosition], None],
 ) -> None:
     """Drive the two cores against the emulated RIS and sounder until the scan completes.
 
-    Every message that would cross the network is one event here, in the same order as in the
-    daemons: the controller's actions are carried out before the UE hears of them.
+    Every message that would cross the network goes through the daemons' own translation
+    (``ris_core.translate``), in the same order as in the daemons: the controller's actions are
+    carried out before the UE hears of them. Only the network is left out.
     """
-    # This loop runs once per message, tens of thousands of times a scan: methods are bound once
-    # and actions told apart by exact type, most frequent first (the cores make no subclasses).
     apply = channel.apply
     ue_handle = ue_core.handle
     ctl_handle = controller.handle
+    num_states = controller.num_states
     read = getattr(sounder, "readings_dbm_tuple", None)
     if read is None:  # any object with readings_dbm will do (the tests' noise-free sounder)
         def read(signal_mw, position_index, measurement_index, n, _readings=sounder.readings_dbm):
@@ -114,34 +116,34 @@ def run_closed_loop(
     todo = deque(ue_core.start())
     push, pop = todo.extend, todo.popleft
 
-    def controller_event(event) -> None:
-        for act in ctl_handle(event):
-            kind = type(act)
-            if kind is ctl.ApplyConfiguration:
+    def ask_controller(action) -> None:
+        # the UE's request, as the controller daemon turns it into an event (one UE: boot 0)
+        reply = None
+        for act in ctl_handle(controller_event(ue_request(action), 0)):
+            if type(act) is loop.ShowConfiguration:
                 apply(act.states)
-            elif kind is ctl.TrialReady:
-                push(ue_handle(ue.TrialReady(act.adaptation, act.trial, act.label)))
-            elif kind is ctl.AdaptationFinished:
-                push(ue_handle(ue.Finished(act.adaptation, act.trials, int(act.reason))))
+            else:
+                reply = controller_reply(act, num_states)
+        if reply is not None:
+            push(ue_handle(ue_event(reply)))
 
     while todo:
         act = pop()
         kind = type(act)
-        if kind is ue.Measure:
+        if kind is loop.TakeMeasurement:
             readings = read(channel.signal_mw, act.position_index, act.measurement_index, act.n)
-            push(ue_handle(ue.Readings(act.position_index, act.measurement_index, readings, channel.power_dbm)))
-        elif kind is ue.RecordTrial:
+            push(ue_handle(loop.PowerMeasured(act.position_index, act.measurement_index, readings,
+                                              channel.power_dbm)))
+        elif kind is loop.RecordTrial:
             on_trial(act)
-        elif kind is ue.SendFeedback:
-            controller_event(ctl.Feedback(act.adaptation_id, act.trial, act.worse, act.above_threshold))
-        elif kind is ue.MoveTo:
+        elif kind is loop.ReportBit or kind is loop.RequestAdaptation:
+            ask_controller(act)
+        elif kind is loop.MoveTo:
             channel.move(act.position_m, phasors[act.position_index])
-            push(ue_handle(ue.Arrived(act.position_index)))
-        elif kind is ue.RecordPosition:
+            push(ue_handle(loop.PositionReached(act.position_index)))
+        elif kind is loop.RecordPosition:
             on_position(act)
-        elif kind is ue.SendTrigger:
-            controller_event(ctl.Trigger(act.adaptation_id))
-        elif kind is ue.ScanComplete:
+        elif kind is loop.ScanComplete:
             return
         else:  # pragma: no cover - a new action type without a handler is a programming error
             raise TypeError(f"unhandled UE action {act!r}")
@@ -151,12 +153,12 @@ def make_sounder(cfg: Mapping, model: SignalModel, *, cache_blocks: int = 16) ->
     return EmulatedSounder(model.noise_mw, cfg["sounder"]["samples"], cfg["sounder"]["seed"], cache_blocks=cache_blocks)
 
 
-def trace_row(strategy: str, threshold: float, pos, rec: ue.RecordTrial) -> list:
+def trace_row(strategy: str, threshold: float, pos, rec: loop.RecordTrial) -> list:
     return [strategy, threshold, rec.position_index, *pos, rec.trial, rec.label, rec.worse,
             rec.measured_dbm, rec.reference_dbm, rec.kept, rec.truth_dbm]
 
 
-def result_row(strategy: str, threshold: float | None, rec: ue.RecordPosition) -> list:
+def result_row(strategy: str, threshold: float | None, rec: loop.RecordPosition) -> list:
     return [*rec.position_m, strategy, threshold, rec.truth_dbm, rec.measured_dbm, rec.trials]
 
 
@@ -213,10 +215,10 @@ def _scan(run: _Run, alg: str, thr) -> tuple[str, str, dict[str, np.ndarray]]:
     trace_lines: list[str] = []
     result_lines: list[str] = []
 
-    def on_trial(rec: ue.RecordTrial) -> None:
+    def on_trial(rec: loop.RecordTrial) -> None:
         trace_lines.append(lines.trial_line(rec))
 
-    def on_position(rec: ue.RecordPosition) -> None:
+    def on_position(rec: loop.RecordPosition) -> None:
         i = rec.position_index
         result_lines.append(lines.position_line(rec))
         power[i] = rec.truth_dbm

@@ -7,9 +7,9 @@ configuration kept so far". It keeps that reference power itself; no power value
 UE. After the adaptation it measures the configuration the controller kept, records the position
 and moves on; the RIS configuration carries over to the next position.
 
-Events in (``handle``): ``Arrived``, ``Readings``, ``TrialReady``, ``Finished``. Actions out, in
-order: ``MoveTo``, ``Measure``, ``SendTrigger``, ``SendFeedback``, ``RecordTrial``,
-``RecordPosition``, ``ScanComplete``.
+Events in (``handle``): ``PositionReached``, ``PowerMeasured``, ``TrialAnnounced``,
+``AdaptationEnded``. Actions out, in order: ``MoveTo``, ``TakeMeasurement``, ``RequestAdaptation``,
+``ReportBit``, ``RecordTrial``, ``RecordPosition``, ``ScanComplete`` (all in ``ris_core.loop``).
 """
 
 from __future__ import annotations
@@ -20,9 +20,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ris_core.loop import (
+    AdaptationEnded, MoveTo, PositionReached, PowerMeasured, RecordPosition, RecordTrial, ReportBit,
+    RequestAdaptation, ScanComplete, TakeMeasurement, TrialAnnounced,
+)
+
 __all__ = [
-    "UeCore", "Arrived", "Readings", "TrialReady", "Finished",
-    "MoveTo", "Measure", "SendTrigger", "SendFeedback", "RecordTrial", "RecordPosition", "ScanComplete",
+    "UeCore", "PositionReached", "PowerMeasured", "TrialAnnounced", "AdaptationEnded",
+    "MoveTo", "TakeMeasurement", "RequestAdaptation", "ReportBit", "RecordTrial", "RecordPosition", "ScanComplete",
     "mean_dbm",
 ]
 
@@ -46,98 +51,9 @@ def mean_dbm(readings_dbm) -> float:
     return float(10.0 * np.log10(np.mean(10.0 ** (r / 10.0))))
 
 
-# --- events ---------------------------------------------------------------------------------------
-# Events and actions are plain slotted dataclasses, treated as values and never changed after
-# they are made: a frozen dataclass costs about 5x as much to build (object.__setattr__ per field),
-# and the daemons build several per trial on the trial's critical path.
-
-
-@dataclass(slots=True)
-class Arrived:
-    position_index: int
-
-
-@dataclass(slots=True)
-class Readings:
-    """Readings of measurement (position_index, measurement_index); ``truth_dbm`` is ground truth
-    from an emulator (recorded, never used for a decision), NaN with real hardware."""
-
-    position_index: int
-    measurement_index: int
-    readings_dbm: tuple[float, ...]
-    truth_dbm: float = math.nan
-
-
-@dataclass(slots=True)
-class TrialReady:
-    adaptation_id: int
-    trial: int
-    label: str = ""
-
-
-@dataclass(slots=True)
-class Finished:
-    adaptation_id: int
-    trials: int
-    reason: int = 1
-
-
-# --- actions --------------------------------------------------------------------------------------
-
-
-@dataclass(slots=True)
-class MoveTo:
-    position_index: int
-    position_m: tuple[float, float, float]
-
-
-@dataclass(slots=True)
-class Measure:
-    position_index: int
-    measurement_index: int
-    n: int
-
-
-@dataclass(slots=True)
-class SendTrigger:
-    adaptation_id: int
-
-
-@dataclass(slots=True)
-class SendFeedback:
-    adaptation_id: int
-    trial: int
-    worse: bool
-    above_threshold: bool
-
-
-@dataclass(slots=True)
-class RecordTrial:
-    position_index: int
-    trial: int
-    label: str
-    worse: bool
-    measured_dbm: float
-    reference_dbm: float
-    truth_dbm: float
-
-    @property
-    def kept(self) -> bool:
-        return not self.worse
-
-
-@dataclass(slots=True)
-class RecordPosition:
-    position_index: int
-    position_m: tuple[float, float, float]
-    measured_dbm: float
-    truth_dbm: float
-    trials: int
-
-
-@dataclass(slots=True)
-class ScanComplete:
-    pass
+# Events in: PositionReached, PowerMeasured, TrialAnnounced, AdaptationEnded. Actions out: MoveTo,
+# TakeMeasurement, RequestAdaptation, ReportBit, RecordTrial, RecordPosition, ScanComplete
+# (ris_core.loop, shared with the controller core, the daemons and simulate).
 
 
 class Step(enum.Enum):
@@ -185,19 +101,19 @@ class UeCore:
         self.reference_dbm = math.nan
         return MoveTo(self.index, self._position_tuples[self.index])
 
-    def _measure(self) -> Measure:
+    def _measure(self) -> TakeMeasurement:
         self._pending = (self.index, self._measurement)
         self._measurement += 1
-        return Measure(self.index, self._pending[1], self.repeats)
+        return TakeMeasurement(self.index, self._pending[1], self.repeats)
 
     def handle(self, event) -> list:
         # most frequent first: a measurement's readings, then the next trial
-        if isinstance(event, Readings):
+        if isinstance(event, PowerMeasured):
             if self._pending != (event.position_index, event.measurement_index):
                 return self._stale()
             self._pending = None
             return self._on_readings(mean_dbm(event.readings_dbm), event.truth_dbm)
-        if isinstance(event, TrialReady):
+        if isinstance(event, TrialAnnounced):
             ok = self.step in (Step.TRIGGERED, Step.WAITING) and event.adaptation_id == self.adaptation_id
             if not ok or event.trial != self.trials + 1:
                 return self._stale()
@@ -205,12 +121,12 @@ class UeCore:
             self._label = event.label
             self.step = Step.TRIAL
             return [self._measure()]
-        if isinstance(event, Arrived):
+        if isinstance(event, PositionReached):
             if self.step != Step.MOVING or event.position_index != self.index:
                 return self._stale()
             self.step = Step.MEASURING
             return [self._measure()]
-        if isinstance(event, Finished):
+        if isinstance(event, AdaptationEnded):
             if self.step not in (Step.TRIGGERED, Step.WAITING) or event.adaptation_id != self.adaptation_id:
                 return self._stale()
             self.step = Step.FINAL
@@ -228,7 +144,7 @@ class UeCore:
             self.reference_dbm = power_dbm
             self.step = Step.TRIGGERED
             self.counters["triggers"] += 1
-            return [SendTrigger(self.adaptation_id)]
+            return [RequestAdaptation(self.adaptation_id)]
         if self.step == Step.TRIAL:
             worse = power_dbm < self.reference_dbm
             record = RecordTrial(
@@ -239,7 +155,7 @@ class UeCore:
             self.step = Step.WAITING
             self.counters["trials"] += 1
             above = self.reference_dbm >= self.threshold_dbm
-            return [record, SendFeedback(self.adaptation_id, self.trials, worse, above)]
+            return [record, ReportBit(self.adaptation_id, self.trials, worse, above)]
         if self.step == Step.FINAL:
             return self._record(power_dbm, truth_dbm)
         return self._stale()

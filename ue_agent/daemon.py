@@ -29,9 +29,12 @@ from ris_core.daemon import Network, common_arguments, run_daemon, running_loop_
 from ris_core.drivers import create_driver
 from ris_core.errors import DeviceError
 from ris_core.log import get_logger
-from ris_core.protocol import Feedback, Finished, Nack, Role, StatusReply, StatusRequest, TrialReady, Trigger
-from ris_core.results import RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, write_atomic
+from ris_core import loop
+from ris_core.protocol import FinishReason, Nack, NackCode, Role, RunStarted, StartRun, StatusReply, StatusRequest
+from ris_core.results import RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, write_atomic, write_json_atomic
 from ris_core.scan import scan_positions
+from ris_core.signal_model import layout_from_config
+from ris_core.translate import bits_per_element, ue_event, ue_request
 from ris_core.udp import PeerTimeout, UdpEndpoint
 
 from . import core as ue
@@ -95,13 +98,20 @@ class Agent:
         self.results = CsvAppender(out / "results.csv", RESULT_COLUMNS, append=append)
         self.trace = CsvAppender(out / "trace.csv", TRACE_COLUMNS, append=append)
         self._lines = ScanLines(strategy, self.threshold, core.positions_m)  # the simulator's format
-        self._trials: list[ue.RecordTrial] = []  # this position's, written with it
+        self._trials: list[loop.RecordTrial] = []  # this position's, written with it
         self._sensor_measure = getattr(sensor, "measure", None)
         self.counters = {"positions": 0, "controller_nacks": 0, "controller_silent": 0, "re_moves": 0}
         self.done = asyncio.Event()
         self._device_restarted = False
-        self._last_move: ue.MoveTo | None = None
+        self._last_move: loop.MoveTo | None = None
         self._silent: dict[type, object] = {}  # the controller-silent warning, per request type
+        self.num_states = len(cfg["scenario"]["ris"]["alphabet"])
+        self.run_id = 0
+        self.resume_states = None  # the configuration to resume from (None: the run's initial one)
+        self.kept = None  # the configuration the controller keeps now, as it told us
+        self.kept_file: Path | None = out / "kept.json"
+        self.trials_run = 0
+        self.started_at = 0.0
 
     async def _ask_controller(self, message):
         """A request to the controller, retried with a warning while it is silent.
@@ -121,27 +131,26 @@ class Agent:
 
             self._silent[type(message)] = silent
         try:
-            # The reply waits for the RIS to switch, so allow the full backoff ladder.
-            reply = await self.ep.request_persistent(
-                addr, message, timeout_s=self.net.peer_timeout_s, rto_s=self.net.rto_s,
-                max_tries=self.net.max_tries, peer_role=Role.CONTROLLER, on_silent=silent)
+            reply = await self.ep.request(addr, message, persist=True, timeout_s=self.net.peer_timeout_s,
+                                          peer_role=Role.CONTROLLER, on_silent=silent)
         except PeerTimeout:
             raise DeviceError(f"ris-controller at {addr[0]}:{addr[1]} did not answer for "
                               f"{self.net.peer_timeout_s:g} s") from None
         return reply.message
 
-    async def greet_controller(self) -> None:
-        """Tell the controller this UE (re)started before measuring anything.
+    async def start_run(self) -> None:
+        """Tell the controller this run (re)starts before measuring anything.
 
-        The controller ends an adaptation a crashed predecessor left running and answers this
-        status request once the kept configuration shows, so the first measurement is of it.
-        Best effort: a controller that is down now starts idle anyway."""
-        addr = self.net.peers["controller"]
-        try:
-            await self.ep.request(addr, StatusRequest(), rto_s=self.net.rto_s, max_tries=self.net.max_tries,
-                                  timeout_s=self.net.peer_timeout_s, peer_role=Role.CONTROLLER)
-        except PeerTimeout:
-            log.warning("peer_silent", peer=f"{addr[0]}:{addr[1]}", request="StatusRequest", at="start")
+        The controller ends an adaptation a crashed predecessor left running and starts from the
+        run's seeded initial configuration (resuming: from the configuration kept after the last
+        recorded position), and answers once the RIS shows it, so the first measurement is of it."""
+        states = self.resume_states
+        message = StartRun(self.run_id, states, bits_per_element(self.num_states)) if states is not None \
+            else StartRun(self.run_id)
+        reply = await self._ask_controller(message)
+        if not isinstance(reply, RunStarted):
+            raise DeviceError(f"ris-controller refused the run: {reply!r}")
+        self.kept = reply.states
 
     def on_peer_restart(self, role: Role, boot_id: int) -> None:
         if role == Role.EMULATOR:
@@ -149,50 +158,56 @@ class Agent:
             self._device_restarted = True
 
     def _controller_reply(self, reply) -> list:
-        if isinstance(reply, TrialReady):
-            return self.core.handle(ue.TrialReady(reply.adaptation_id, reply.trial, reply.label))
-        if isinstance(reply, Finished):
-            return self.core.handle(ue.Finished(reply.adaptation_id, reply.trials, int(reply.reason)))
-        # A refusal (stale, device error): the adaptation is over for us; measure what the RIS shows.
-        self.counters["controller_nacks"] += 1
-        log.warning("controller_refused", reply=repr(reply))
-        return self.core.handle(ue.Finished(self.core.adaptation_id, self.core.trials, 3))
+        if isinstance(reply, Nack):
+            # A refusal (stale, device error): the adaptation is over for us; measure what the RIS shows.
+            self.counters["controller_nacks"] += 1
+            log.warning("controller_refused", reply=repr(reply))
+            return self.core.handle(loop.AdaptationEnded(self.core.adaptation_id, self.core.trials, FinishReason.ABORTED))
+        event = ue_event(reply)
+        if type(event) is loop.AdaptationEnded and event.kept is not None:
+            self.kept = event.kept
+        return self.core.handle(event)
 
     async def run(self) -> None:
-        await self.greet_controller()
+        await self.start_run()
+        self.started_at = asyncio.get_running_loop().time()
         core = self.core
         todo = list(core.start())
         while todo:
             act = todo.pop(0)
             kind = type(act)
             # most frequent first: two measurements, a bit and a trace row per trial
-            if kind is ue.Measure:
+            if kind is loop.TakeMeasurement:
                 readings, truth = await self._measure(act)
-                todo.extend(core.handle(ue.Readings(act.position_index, act.measurement_index,
-                                                    tuple(readings), truth)))
-            elif kind is ue.SendFeedback:
-                reply = await self._ask_controller(Feedback(act.adaptation_id, act.trial, act.worse, act.above_threshold))
-                todo.extend(self._controller_reply(reply))
-            elif kind is ue.RecordTrial:
-                # formatted with the position's other trials when it is recorded, not between
-                # a Readings and the Feedback it decides (where every microsecond is the trial's)
+                todo.extend(core.handle(loop.PowerMeasured(act.position_index, act.measurement_index,
+                                                           tuple(readings), truth)))
+            elif kind is loop.ReportBit or kind is loop.RequestAdaptation:
+                todo.extend(self._controller_reply(await self._ask_controller(ue_request(act))))
+            elif kind is loop.RecordTrial:
                 self._trials.append(act)
-            elif kind is ue.MoveTo:
+            elif kind is loop.MoveTo:
                 await self._move(act)
-                todo.extend(core.handle(ue.Arrived(act.position_index)))
-            elif kind is ue.SendTrigger:
-                todo.extend(self._controller_reply(await self._ask_controller(Trigger(act.adaptation_id))))
-            elif kind is ue.RecordPosition:
+                todo.extend(core.handle(loop.PositionReached(act.position_index)))
+            elif kind is loop.RecordPosition:
                 # trace first: a position in results.csv always has its trials on disk
                 self.trace.append_text("".join(map(self._lines.trial_line, self._trials)))
+                self.trials_run += len(self._trials)
                 self._trials = []
                 self.results.append_text(self._lines.position_line(act))
+                self._save_kept(act.position_index)
                 self.counters["positions"] += 1
-            elif kind is ue.ScanComplete:
+            elif kind is loop.ScanComplete:
                 self.done.set()
                 return
 
-    async def _move(self, act: ue.MoveTo) -> None:
+    def _save_kept(self, position_index: int) -> None:
+        """What a resume needs to go on exactly where this run stopped: the configuration the
+        controller kept after the last recorded position."""
+        if self.kept is not None and self.kept_file is not None:
+            write_json_atomic(self.kept_file, {"run_id": f"{self.run_id:016x}", "after_position": position_index,
+                                               "kept": self.kept.tolist()})
+
+    async def _move(self, act: loop.MoveTo) -> None:
         self._last_move = act
         self._device_restarted = False
         if _takes(self.positioner.move_to, "position_index"):
@@ -200,7 +215,7 @@ class Agent:
         else:
             await self.positioner.move_to(act.position_m)
 
-    async def _measure(self, act: ue.Measure) -> tuple[Sequence[float], float]:
+    async def _measure(self, act: loop.TakeMeasurement) -> tuple[Sequence[float], float]:
         measure = self._sensor_measure
         if measure is not None and not self._device_restarted:
             # the usual case straight to the driver (a coroutine frame less per measurement)
@@ -222,7 +237,7 @@ class Agent:
                     raise
         return await self._measure_once(act)
 
-    async def _measure_once(self, act: ue.Measure) -> tuple[Sequence[float], float]:
+    async def _measure_once(self, act: loop.TakeMeasurement) -> tuple[Sequence[float], float]:
         measure = self._sensor_measure
         if measure is not None:
             return await measure(act.n, act.position_index, act.measurement_index)
@@ -239,6 +254,31 @@ class Agent:
         return {"daemon": "ue-agent", "state": self.core.step.value, "position_index": self.core.index,
                 "positions_total": len(self.core.positions_m), "trial": self.core.trials,
                 "threshold_dbm": self.threshold, **self.counters, **self.core.counters}
+
+
+def run_identity(cfg, threshold_dbm: float, strategy: str) -> int:
+    """A 64-bit identity of this run for the controller (StartRun): what the results depend on."""
+    import hashlib
+
+    relevant = {k: v for k, v in cfg.items() if k != "network"}  # not where the daemons listen
+    text = f"{dump_config(relevant)}\nthreshold_dbm={threshold_dbm!r}\nstrategy={strategy}"
+    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "big")
+
+
+def kept_after(path: Path, run_id: int, position_index: int, num_elements: int):
+    """The configuration kept after ``position_index`` of run ``run_id``, if ``path`` records it."""
+    import json
+
+    import numpy as np
+
+    try:
+        doc = json.loads(path.read_text())
+        if doc["run_id"] != f"{run_id:016x}" or doc["after_position"] != position_index:
+            return None
+        kept = np.asarray(doc["kept"], dtype=np.uint8)
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return kept if kept.shape == (num_elements,) else None
 
 
 def _takes(fn, name: str) -> bool:
@@ -262,7 +302,8 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         dropped = prune_trace(out / "trace.csv", strategy, threshold, start)
         log.info("resuming", after_position=start - 1, out=str(out), dropped_trace_rows=dropped)
     core = ue.UeCore(positions, threshold, cfg["scan"]["repeats"], start_index=start)
-    ep = await UdpEndpoint.create(*net.bind, Role.UE, key=net.key, require_auth=net.require_auth)
+    ep = await UdpEndpoint.create(*net.bind, Role.UE, key=net.key, require_auth=net.require_auth,
+                                  policy=net.policy)
     agent = None
     try:
         context = {"config": cfg, "endpoint": ep, "emulator_address": net.peers["emulator"], "network": net}
@@ -271,12 +312,15 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         if not start:
             write_atomic(out / "config.yaml", dump_config(cfg))
         agent = Agent(cfg, net, ep, sensor, positioner, core, out, strategy, append=bool(start))
+        agent.run_id = run_identity(cfg, threshold, strategy)
+        if start:
+            agent.resume_states = kept_after(out / "kept.json", agent.run_id, start - 1, layout_from_config(cfg).num_elements)
         ep.on_peer_restart = agent.on_peer_restart
 
-        async def handler(dg, addr):
-            if isinstance(dg.message, StatusRequest):
-                return StatusReply(agent.status() | {"counters": dict(ep.counters)})
-            return Nack(6, f"{type(dg.message).__name__} is not served here")
+        def handler(request):
+            if isinstance(request.message, StatusRequest):
+                return StatusReply(agent.status() | {"counters": ep.counters})
+            return Nack(NackCode.UNSUPPORTED, f"{type(request.message).__name__} is not served here")
 
         ep.serve(handler, net.reply_address)
         host, port = ep.local_address
@@ -288,8 +332,9 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         done, _ = await asyncio.wait({runner, stopper}, return_when=asyncio.FIRST_COMPLETED)
         if runner in done:
             runner.result()
-            log.info("scan_complete", positions=agent.counters["positions"], out=str(out),
-                     counters={k: v for k, v in ep.counters.items() if v})
+            scan_s = asyncio.get_running_loop().time() - agent.started_at
+            log.info("scan_complete", positions=agent.counters["positions"], trials=agent.trials_run,
+                     scan_s=round(scan_s, 6), out=str(out), counters={k: v for k, v in ep.counters.items() if v})
             return 0
         runner.cancel()
         await asyncio.gather(runner, return_exceptions=True)

@@ -8,20 +8,16 @@ until ``network.peer_timeout_s`` has passed, as one transaction (so nothing is e
 from __future__ import annotations
 
 import asyncio
-import math
 
 import numpy as np
 
 from ris_core.errors import DeviceError
 from ris_core.log import get_logger
 from ris_core.protocol import Applied, Apply, Arrived, Measure, Move, Nack, NackCode, Readings, Role
+from ris_core.translate import bits_per_element
 from ris_core.udp import PeerTimeout
 
-__all__ = ["EmulatorRis", "EmulatorPowerSensor", "EmulatorPositioner", "bits_for"]
-
-
-def bits_for(num_states: int) -> int:
-    return max(1, math.ceil(math.log2(num_states)))
+__all__ = ["EmulatorRis", "EmulatorPowerSensor", "EmulatorPositioner"]
 
 
 class _EmulatorClient:
@@ -53,9 +49,9 @@ class _EmulatorClient:
             try:
                 # One transaction however long the emulator is silent: a retransmission it has
                 # already served is answered from its reply cache, never executed twice.
-                reply = await self._ep.request_persistent(
-                    self._addr, message, timeout_s=timeout_s, rto_s=net.rto_s, max_tries=net.max_tries,
-                    peer_role=Role.EMULATOR, on_silent=self._silent_logger(type(message).__name__),
+                reply = await self._ep.request(
+                    self._addr, message, persist=True, timeout_s=timeout_s, peer_role=Role.EMULATOR,
+                    on_silent=self._silent_logger(type(message).__name__),
                 )
             except PeerTimeout:
                 raise DeviceError(
@@ -85,17 +81,19 @@ class _EmulatorClient:
 class EmulatorRis(_EmulatorClient):
     def __init__(self, endpoint, emulator_address, network, layout, config) -> None:
         super().__init__(endpoint, emulator_address, network)
-        self._bits = bits_for(len(config["scenario"]["ris"]["alphabet"]))
+        self._bits = bits_per_element(len(config["scenario"]["ris"]["alphabet"]))
         self._n = layout.num_elements
         self._config_id = 0
 
     async def apply(self, states) -> None:
-        s = np.array(states, dtype=np.uint8)  # our own read-only copy: Apply need not copy it again
-        s.setflags(write=False)
+        s = np.asarray(states)
         if s.shape != (self._n,):
-            raise ValueError(f"expected {self._n} states, got {s.shape}")
+            raise DeviceError(f"the RIS has {self._n} elements, asked to show {s.size} states")
         self._config_id = (self._config_id + 1) & 0xFFFFFFFF
-        request = Apply(self._config_id, s, self._bits)
+        try:
+            request = Apply(self._config_id, s, self._bits)
+        except (TypeError, ValueError) as exc:
+            raise DeviceError(f"cannot show this configuration: {exc}") from None
         reply = await self._request(request, Applied)
         # compared as packed on the wire: the echo need not be unpacked at all
         if reply.config_id != self._config_id or reply.packed_states != request.packed_states:
