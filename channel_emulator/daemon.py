@@ -63,7 +63,7 @@ class Emulator:
         self._lock = asyncio.Lock()
         self._deferred: Apply | None = None  # answered, to be shown on the channel next (_apply)
 
-    def handle(self, dg, addr):
+    def handle(self, dg):
         """The reply to one request, or a coroutine that produces it.
 
         With zero latencies and nothing else in progress a request is served synchronously (the
@@ -75,7 +75,7 @@ class Emulator:
         msg = dg.message
         kind = type(msg)
         wanted = _SERVED_FOR.get(kind)
-        if wanted is not None and dg.sender_role != wanted:
+        if wanted is not None and dg.peer_role != wanted:
             # Only the controller drives the RIS and only the UE moves and measures: a request from
             # another role is a mistake or a forgery, and must not touch the channel.
             self.counters["rejected"] += 1
@@ -219,16 +219,15 @@ class Emulator:
 async def serve(args, cfg, stop: asyncio.Event, *, ready=None) -> int:
     net = Network.from_config(cfg, "emulator", args.peer)
     emulator = Emulator(cfg)
-    ep = await UdpEndpoint.create(*net.bind, Role.EMULATOR, key=net.key, require_auth=net.require_auth)
+    ep = await UdpEndpoint.create(*net.bind, Role.EMULATOR, key=net.key, require_auth=net.require_auth,
+                                  policy=net.policy)
 
-    def handler(dg, addr):
-        if type(dg.message) is StatusRequest:
-            return StatusReply(emulator.status() | {"counters": dict(ep.counters)})
-        return emulator.handle(dg, addr)
+    def handler(request):
+        if type(request.message) is StatusRequest:
+            return StatusReply(emulator.status() | {"counters": ep.counters})
+        return emulator.handle(request)
 
     ep.serve(handler, net.reply_address)
-    ep.serve_raw(MsgType.APPLY, emulator.raw_apply)  # a trial's two requests, without a Datagram
-    ep.serve_raw(MsgType.MEASURE, emulator.raw_measure)
     announcer = asyncio.ensure_future(announce(ep, net, emulator))
     host, port = ep.local_address
     log.info("started", bound=f"{host}:{port}", elements=emulator.model.m, boot_id=ep.boot_id,
@@ -254,7 +253,7 @@ async def announce(ep: UdpEndpoint, net: Network, emulator: Emulator) -> None:
     addr = net.peers["controller"]
     while not emulator.configured:
         try:
-            await ep.ping(addr, rto_s=net.rto_s, max_tries=net.max_tries, max_rto_s=1.0, peer_role=Role.CONTROLLER)
+            await ep.ping(addr, peer_role=Role.CONTROLLER)
             return
         except PeerTimeout:
             pass  # the controller is not up yet; its start() will configure the RIS

@@ -247,7 +247,10 @@ SCHEMA: dict = {
         "controller": _address(47811),
         "ue_agent": _address(47812),
         "tool": _address(47813),
-        "rto_s": Num(0.05, gt=0, doc="first retransmission timeout"),
+        "rto_s": Num(0.05, gt=0, doc="retransmission timeout until a round trip to the peer has been measured"),
+        "min_rto_s": Num(0.002, gt=0, doc="floor of the adaptive retransmission timeout (RFC 6298's is 1 s, "
+                                         "for the Internet; 2 ms suits loopback and a quiet LAN)"),
+        "max_rto_s": Num(1.0, gt=0, doc="ceiling of the retransmission timeout"),
         "max_tries": Num(8, ge=1, integer=True, doc="tries per request before the peer counts as silent"),
         "peer_timeout_s": Num(60.0, gt=0, doc="how long a daemon keeps retrying a silent peer before it gives up"),
         "key_file": OptStr(None, doc="shared HMAC key (hex) file; enables authentication"),
@@ -319,6 +322,8 @@ def _cross_checks(cfg: dict, source: str) -> None:
     alphabet = cfg["scenario"]["ris"]["alphabet"]
     if len({(a["amplitude"], a["phase_deg"] % 360.0) for a in alphabet}) != len(alphabet):
         raise ConfigError(f"{source}: scenario.ris.alphabet: states must be distinct")
+    if cfg["network"]["min_rto_s"] > cfg["network"]["max_rto_s"]:
+        raise ConfigError(f"{source}: network.min_rto_s: must not exceed network.max_rto_s")
     ports = [(cfg["network"][n]["host"], cfg["network"][n]["port"]) for n in ("emulator", "controller", "ue_agent", "tool")]
     fixed = [p for p in ports if p[1] != 0]
     if len(set(fixed)) != len(fixed):

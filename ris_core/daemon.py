@@ -22,6 +22,7 @@ from .config import load_config, source_of
 from .errors import ConfigError, DeviceError
 from .log import configure_logging, get_logger
 from .protocol import Role
+from .transaction import RetransmissionPolicy
 
 __all__ = ["NAMES", "ROLE_OF", "Network", "common_arguments", "run_daemon", "parse_peer", "check_shared_config",
            "event_loop_factory", "running_loop_name"]
@@ -59,6 +60,7 @@ class Network:
     peer_timeout_s: float
     key: bytes | None
     require_auth: bool
+    policy: RetransmissionPolicy
 
     @classmethod
     def from_config(cls, cfg: Mapping, me: str, overrides=()) -> "Network":
@@ -77,8 +79,10 @@ class Network:
             except ConfigError as exc:
                 which = "network.key_file" if path else "network.key_env"
                 raise ConfigError(f"{source_of(cfg)}: {which}: {exc}") from None
+        policy = RetransmissionPolicy(initial_rto_s=net["rto_s"], min_rto_s=net["min_rto_s"],
+                                      max_rto_s=net["max_rto_s"], max_tries=net["max_tries"])
         return cls(me, (net[me]["host"], net[me]["port"]), peers, net["rto_s"], net["max_tries"],
-                   net["peer_timeout_s"], key, net["require_auth"])
+                   net["peer_timeout_s"], key, net["require_auth"], policy)
 
     def reply_address(self, role: Role):
         for name, r in ROLE_OF.items():

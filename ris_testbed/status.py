@@ -23,11 +23,12 @@ _TARGETS = {"emulator": "channel-emulator", "controller": "ris-controller", "ue_
 async def query_status(cfg: dict, names=tuple(_TARGETS), *, timeout_s: float = 1.0, peers=()) -> dict:
     """{name: status dict or None (no answer)} for the named daemons."""
     net = Network.from_config(cfg, "tool", peers)
-    ep = await UdpEndpoint.create(*net.bind, Role.TOOL, key=net.key, require_auth=net.require_auth)
+    ep = await UdpEndpoint.create(*net.bind, Role.TOOL, key=net.key, require_auth=net.require_auth,
+                                  policy=net.policy)
     try:
         async def one(name):
             try:
-                reply = await ep.request(net.peers[name], StatusRequest(), rto_s=0.05, max_tries=4, timeout_s=timeout_s)
+                reply = await ep.request(net.peers[name], StatusRequest(), persist=True, timeout_s=timeout_s)
             except PeerTimeout:
                 return name, None
             return name, reply.message.json if isinstance(reply.message, StatusReply) else {"error": repr(reply.message)}

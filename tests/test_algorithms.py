@@ -385,12 +385,12 @@ def test_codebook_refine_none_stops_early_with_exhausted():
     cfg = small_cfg(controller={"codebook": {"refine": "none"}})
     c = build_controller(cfg, layout_from_config(cfg), algorithm="codebook")
     tried = [c.start()[0].states]
-    acts = c.handle(ctl.Trigger(1))
+    acts = c.handle(ctl.AdaptationRequested(1))
     n = 0
-    while not isinstance(acts[-1], ctl.AdaptationFinished):
+    while not isinstance(acts[-1], ctl.EndAdaptation):
         n += 1
         tried.append(acts[0].states)
-        acts = c.handle(ctl.Feedback(1, n, worse=True))  # nothing ever wins
+        acts = c.handle(ctl.BitReceived(1, n, worse=True))  # nothing ever wins
     assert acts[-1].reason == ctl.FinishReason.EXHAUSTED and acts[-1].trials == n < 100
     # no configuration is tried twice (nor the kept one), and the RIS ends on the kept one
     assert len({t.tobytes() for t in tried}) == len(tried)

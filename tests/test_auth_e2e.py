@@ -20,7 +20,7 @@ import pytest
 
 from ris_core.auth import generate_key, load_key
 from ris_core.errors import ConfigError
-from ris_core.protocol import Apply, Feedback, Move, Readings, Role, TrialReady, Trigger, encode
+from ris_core.protocol import Apply, Feedback, Move, Readings, Role, TrialReady, Trigger, decode, encode
 from ris_testbed.chaos import FaultPolicy
 
 from test_reliability_support import (
@@ -126,7 +126,10 @@ def test_forged_replayed_and_unauthenticated_datagrams_change_nothing_and_are_co
         for (src, dst), rec in recorders.items():
             captured = rec.snapshot()[first[(src, dst)]:]
             assert captured, f"nothing captured from {src} to {dst}"
-            attack += [(dst, data, "replayed") for data in captured[-150:]]  # sent again to its receiver
+            # sent again to its receiver; a first contact (addressed to no boot yet) is only ever
+            # answered WRONG_BOOT, and counted with the tools' first contacts: not counted here
+            attack += [(dst, data, "replayed" if decode(data, key=key).peer_boot_id else "first_contact")
+                       for data in captured[-150:]]
             attack += [(src, data, "replayed") for data in captured[-10:]]  # reflected back at its sender
         for dst, datagrams in _forgeries(bytes.fromhex(generate_key()), 127).items():
             attack += [(dst, data, "unauthenticated") for data in datagrams]
@@ -134,12 +137,16 @@ def test_forged_replayed_and_unauthenticated_datagrams_change_nothing_and_are_co
             s.bind(("127.0.0.1", 0))
             for i, (dst, data, kind) in enumerate(attack):
                 s.sendto(data, addrs[dst])
-                sent[dst][kind] += 1
+                if kind != "first_contact":
+                    sent[dst][kind] += 1
                 if i % 50 == 49:
                     time.sleep(0.005)  # stay far below what a receive buffer holds
 
         def delta(st, n, k):
-            return st[n]["counters"][k] - before[n]["counters"][k]
+            # a replay is refused by the replay window, or (addressed to a boot the receiver no
+            # longer has, or to none: the first contact) by the boot check
+            ks = ("replayed", "stale_boot") if k == "replayed" else (k,)
+            return sum(st[n]["counters"][c] - before[n]["counters"][c] for c in ks)
 
         wait_for(lambda: all(delta(status(path), n, k) >= v for n in NAMES for k, v in sent[n].items()), 20,
                  "the daemons to count the replays and forgeries", poll_s=0.1)

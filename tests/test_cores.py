@@ -128,21 +128,21 @@ def test_controller_ignores_stale_and_duplicate_events():
     layout = layout_from_config(cfg)
     c = build_controller(cfg, layout)
     start = c.start()
-    assert isinstance(start[0], ctl.ApplyConfiguration)
+    assert isinstance(start[0], ctl.ShowConfiguration)
     kept0 = c.kept.copy()
-    acts = c.handle(ctl.Trigger("a"))
-    assert [type(x) for x in acts] == [ctl.ApplyConfiguration, ctl.TrialReady]
-    assert c.handle(ctl.Trigger("a")) == []  # duplicate
-    assert c.handle(ctl.Feedback("a", 2, False)) == []  # not the current trial
-    assert c.handle(ctl.Feedback("b", 1, False)) == []  # other adaptation
-    acts = c.handle(ctl.Feedback("a", 1, True))  # worse: revert
+    acts = c.handle(ctl.AdaptationRequested("a"))
+    assert [type(x) for x in acts] == [ctl.ShowConfiguration, ctl.AnnounceTrial]
+    assert c.handle(ctl.AdaptationRequested("a")) == []  # duplicate
+    assert c.handle(ctl.BitReceived("a", 2, False)) == []  # not the current trial
+    assert c.handle(ctl.BitReceived("b", 1, False)) == []  # other adaptation
+    acts = c.handle(ctl.BitReceived("a", 1, True))  # worse: revert
     assert np.array_equal(c.kept, kept0)
-    acts = c.handle(ctl.Feedback("a", 2, False))  # better: keep
+    acts = c.handle(ctl.BitReceived("a", 2, False))  # better: keep
     assert not np.array_equal(c.kept, kept0)
     kept2 = c.kept.copy()
-    acts = c.handle(ctl.Feedback("a", 3, True))  # last trial worse: revert and finish
-    assert isinstance(acts[0], ctl.ApplyConfiguration) and np.array_equal(acts[0].states, kept2)
-    assert isinstance(acts[-1], ctl.AdaptationFinished) and acts[-1].trials == 3
+    acts = c.handle(ctl.BitReceived("a", 3, True))  # last trial worse: revert and finish
+    assert isinstance(acts[0], ctl.ShowConfiguration) and np.array_equal(acts[0].states, kept2)
+    assert isinstance(acts[-1], ctl.EndAdaptation) and acts[-1].trials == 3
     assert acts[-1].reason == ctl.FinishReason.BUDGET
     assert c.counters.stale_feedback == 2 and c.counters.duplicate_triggers == 1
 
@@ -151,31 +151,32 @@ def test_early_stop_option():
     cfg = small_cfg(controller={"early_stop": True})
     c = build_controller(cfg, layout_from_config(cfg))
     c.start()
-    c.handle(ctl.Trigger(1))
-    acts = c.handle(ctl.Feedback(1, 1, False, above_threshold=True))
-    assert acts[-1] == ctl.AdaptationFinished(1, 1, ctl.FinishReason.EARLY_STOP)
+    c.handle(ctl.AdaptationRequested(1))
+    acts = c.handle(ctl.BitReceived(1, 1, False, above_threshold=True))
+    end = acts[-1]
+    assert (type(end), end.adaptation, end.trials, end.reason) == (ctl.EndAdaptation, 1, 1, ctl.FinishReason.EARLY_STOP)
     off = build_controller(small_cfg(), layout_from_config(cfg))
     off.start()
-    off.handle(ctl.Trigger(1))
-    assert isinstance(off.handle(ctl.Feedback(1, 1, False, above_threshold=True))[-1], ctl.TrialReady)
+    off.handle(ctl.AdaptationRequested(1))
+    assert isinstance(off.handle(ctl.BitReceived(1, 1, False, above_threshold=True))[-1], ctl.AnnounceTrial)
 
 
 def test_ue_core_keeps_its_reference_and_sends_no_power():
     core = ue.UeCore(np.zeros((1, 3)), threshold_dbm=-60.0, repeats=2)
     (move,) = core.start()
-    (meas,) = core.handle(ue.Arrived(0))
-    (trig,) = core.handle(ue.Readings(0, meas.measurement_index, (-70.0, -70.0)))
-    assert trig == ue.SendTrigger(1)
-    (m1,) = core.handle(ue.TrialReady(1, 1))
-    rec, fb = core.handle(ue.Readings(0, m1.measurement_index, (-68.0, -66.0)))
-    assert fb == ue.SendFeedback(1, 1, worse=False, above_threshold=False)
+    (meas,) = core.handle(ue.PositionReached(0))
+    (trig,) = core.handle(ue.PowerMeasured(0, meas.measurement_index, (-70.0, -70.0)))
+    assert trig == ue.RequestAdaptation(1)
+    (m1,) = core.handle(ue.TrialAnnounced(1, 1))
+    rec, fb = core.handle(ue.PowerMeasured(0, m1.measurement_index, (-68.0, -66.0)))
+    assert fb == ue.ReportBit(1, 1, worse=False, above_threshold=False)
     assert rec.reference_dbm == -70.0
     # the average is in linear power: mean(-68, -66 dBm) is about -66.88 dBm
     assert core.reference_dbm == pytest.approx(10 * np.log10((10 ** -6.8 + 10 ** -6.6) / 2))
-    (m2,) = core.handle(ue.TrialReady(1, 2))
-    _, fb2 = core.handle(ue.Readings(0, m2.measurement_index, (-69.0, -69.0)))
+    (m2,) = core.handle(ue.TrialAnnounced(1, 2))
+    _, fb2 = core.handle(ue.PowerMeasured(0, m2.measurement_index, (-69.0, -69.0)))
     assert fb2.worse
-    assert core.handle(ue.TrialReady(1, 2)) == []  # duplicate
-    (m3,) = core.handle(ue.Finished(1, 2))
-    rec, done = core.handle(ue.Readings(0, m3.measurement_index, (-67.0, -67.0)))
+    assert core.handle(ue.TrialAnnounced(1, 2)) == []  # duplicate
+    (m3,) = core.handle(ue.AdaptationEnded(1, 2))
+    rec, done = core.handle(ue.PowerMeasured(0, m3.measurement_index, (-67.0, -67.0)))
     assert rec.trials == 2 and rec.measured_dbm == pytest.approx(-67.0) and done == ue.ScanComplete()

@@ -41,7 +41,7 @@ async def test_ue_silent_mid_adaptation_aborts_and_restores_the_kept_configurati
         ue = await UdpEndpoint.create(*net.bind, Role.UE)
         try:
             async def ask(msg):
-                return (await ue.request(net.peers["controller"], msg, rto_s=0.02, max_tries=8)).message
+                return (await ue.request(net.peers["controller"], msg, max_tries=8)).message
 
             async def show():
                 st = await query_status(loaded, ("emulator", "controller"), timeout_s=2.0)
@@ -96,7 +96,7 @@ async def test_a_slow_ris_is_not_a_silent_ue(tmp_path):
         ue = await UdpEndpoint.create(*net.bind, Role.UE)
         try:
             async def ask(msg):
-                return (await ue.request(net.peers["controller"], msg, rto_s=0.05, max_tries=12)).message
+                return (await ue.request(net.peers["controller"], msg, max_tries=12)).message
 
             reply = await ask(Trigger(1))
             while isinstance(reply, TrialReady):
@@ -122,8 +122,8 @@ async def test_a_ue_retransmitting_because_our_reply_was_lost_is_not_silent(tmp_
         ue = await UdpEndpoint.create(*net.bind, Role.UE)
         try:
             ctl_addr = net.peers["controller"]
-            assert isinstance((await ue.request(ctl_addr, Trigger(1), rto_s=0.02)).message, TrialReady)
-            answered = await ue.request(ctl_addr, Feedback(1, 1, True), rto_s=0.02)
+            assert isinstance((await ue.request(ctl_addr, Trigger(1))).message, TrialReady)
+            answered = await ue.request(ctl_addr, Feedback(1, 1, True))
             assert isinstance(answered.message, TrialReady) and answered.message.trial == 2
 
             async def controller():
@@ -134,7 +134,7 @@ async def test_a_ue_retransmitting_because_our_reply_was_lost_is_not_silent(tmp_
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
                 for seq in range(12):
                     s.sendto(encode(Feedback(1, 1, True), role=Role.UE, boot_id=ue.boot_id, seq=seq,
-                                    txn_id=answered.txn_id), ctl_addr)
+                                    txn_id=answered.txn_id, peer_boot_id=answered.boot_id), ctl_addr)
                     await asyncio.sleep(0.1)
             st = await controller()
             assert st["state"] == "adapting" and st["ue_timeouts"] == 0 and st["trial"] == 2
@@ -157,6 +157,14 @@ def test_a_silent_emulator_is_a_warning_then_exit_1_naming_its_address(tmp_path,
     path = _silent_config(tmp_path)
     host, port = addresses(path)["emulator"]  # nobody listens there
     with DaemonSet(path, tmp_path / "logs") as d:
+        if daemon == "ue_agent":
+            # the UE starts its run with the controller (here one whose RIS needs no emulator),
+            # then moves: the emulator's positioner is the first silent peer it meets
+            cfg = load_config(path)
+            cfg["drivers"]["ris"] = {"type": "static"}
+            d.config_path = run_config(cfg, tmp_path / "run-static.yaml")
+            host, port = addresses(d.config_path)["emulator"]
+            d.start("controller")
         started = time.monotonic()
         extra = ("--out", str(tmp_path / "out")) if daemon == "ue_agent" else ()
         d.start(daemon, *extra)

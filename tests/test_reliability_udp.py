@@ -1,4 +1,4 @@
-"""``UdpEndpoint.request_persistent``: one transaction however long the peer seems silent."""
+"""``UdpEndpoint.request(persist=True)``: one transaction however long the peer seems silent."""
 
 from __future__ import annotations
 
@@ -7,19 +7,23 @@ import time
 import pytest
 
 from ris_core.protocol import Feedback, Role, TrialReady
+from ris_core.transaction import RetransmissionPolicy
 from ris_core.udp import PeerTimeout, UdpEndpoint
 from ris_testbed.chaos import ChaosRelay, FaultPolicy
 
 
 class DropFirst(FaultPolicy):
-    """Loses the first ``n`` datagrams, then passes everything."""
+    """Passes ``skip`` datagrams, loses the next ``n``, then passes everything."""
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, skip: int = 0) -> None:
         super().__init__()
         self.n = n
+        self.skip = skip
 
     def decide(self, now, datagram):
-        if self.n > 0:
+        if self.skip > 0:
+            self.skip -= 1
+        elif self.n > 0:
             self.n -= 1
             self.stats.received += 1
             self.stats.dropped += 1
@@ -28,23 +32,25 @@ class DropFirst(FaultPolicy):
 
 
 async def test_a_reply_lost_for_a_whole_ladder_is_answered_from_the_cache_not_executed_again():
-    controller = await UdpEndpoint.create("127.0.0.1", 0, Role.CONTROLLER)
-    ue = await UdpEndpoint.create("127.0.0.1", 0, Role.UE)
-    # every reply of the first ladder (3 tries) and of the next try is lost
-    relay = ChaosRelay(ue.local_address, controller.local_address, a_to_b=FaultPolicy(), b_to_a=DropFirst(4))
+    fast = RetransmissionPolicy(initial_rto_s=0.01, max_rto_s=0.05)
+    controller = await UdpEndpoint.create("127.0.0.1", 0, Role.CONTROLLER, policy=fast)
+    ue = await UdpEndpoint.create("127.0.0.1", 0, Role.UE, policy=fast)
+    # past the greeting (the UE learns the controller's boot), every reply of the first ladder
+    # (3 tries) and of the next try is lost
+    relay = ChaosRelay(ue.local_address, controller.local_address, a_to_b=FaultPolicy(), b_to_a=DropFirst(4, skip=1))
     await relay.start()
     calls = []
 
-    async def handler(dg, addr):
-        calls.append(dg.message)
-        return TrialReady(dg.message.adaptation_id, dg.message.trial + 1)
+    async def handler(request):
+        calls.append(request.message)
+        return TrialReady(request.message.adaptation_id, request.message.trial + 1)
 
     try:
         controller.serve(handler, {Role.UE: relay.listen_b_addr})
+        await ue.ping(relay.listen_a_addr)
         silent = []
-        reply = await ue.request_persistent(relay.listen_a_addr, Feedback(7, 3, True), timeout_s=10.0, rto_s=0.01,
-                                            max_tries=3, max_rto_s=0.05, peer_role=Role.CONTROLLER,
-                                            on_silent=silent.append)
+        reply = await ue.request(relay.listen_a_addr, Feedback(7, 3, True), persist=True, timeout_s=10.0,
+                                 max_tries=3, peer_role=Role.CONTROLLER, on_silent=silent.append)
         assert reply.message == TrialReady(7, 4)
         assert calls == [Feedback(7, 3, True)]  # the bit was credited once
         assert len(silent) >= 1  # the caller heard about the silence (to warn)
@@ -56,14 +62,14 @@ async def test_a_reply_lost_for_a_whole_ladder_is_answered_from_the_cache_not_ex
 
 
 async def test_a_silent_peer_ends_in_peer_timeout_after_timeout_s():
-    ue = await UdpEndpoint.create("127.0.0.1", 0, Role.UE)
+    ue = await UdpEndpoint.create("127.0.0.1", 0, Role.UE, policy=RetransmissionPolicy(initial_rto_s=0.01, max_rto_s=0.1))
     nobody = await UdpEndpoint.create("127.0.0.1", 0, Role.CONTROLLER)  # bound, never serves
     try:
         started = time.monotonic()
         warned = []
         with pytest.raises(PeerTimeout, match="no reply for 0.6 s"):
-            await ue.request_persistent(nobody.local_address, Feedback(1, 1, False), timeout_s=0.6, rto_s=0.01,
-                                        max_tries=3, max_rto_s=0.1, on_silent=warned.append)
+            await ue.request(nobody.local_address, Feedback(1, 1, False), persist=True, timeout_s=0.6,
+                             max_tries=3, on_silent=warned.append)
         elapsed = time.monotonic() - started
         assert 0.55 <= elapsed < 2.0
         assert warned and all(0 < w < 0.6 for w in warned) and warned == sorted(warned)
