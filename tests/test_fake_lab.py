@@ -8,6 +8,7 @@ import pytest
 
 from ris_core.drivers import create_driver
 from ris_core.drivers.bitmap import build_bit_map
+from ris_core.drivers.openris import openris_bit_map
 from ris_core.layout import hexagonal_layout
 from ris_testbed.fakes import FakeLab
 
@@ -40,7 +41,10 @@ async def test_closed_loop_with_an_injected_model(ris):
     layout = hexagonal_layout()
     grid = {"rows": 16, "cols": 16}
     cells = 256
-    lab = FakeLab(power_fn=toy_power, bit_map=build_bit_map(grid, board_cells=cells, layout=layout),
+    # the lab decodes the board as the driver encodes it (OpenRIS: the authors' orientation)
+    bit_map = (openris_bit_map(grid, board_cells=cells, layout=layout) if ris == "openris"
+               else build_bit_map(grid, board_cells=cells, layout=layout))
+    lab = FakeLab(power_fn=toy_power, bit_map=bit_map,
                   ris=ris, origin_m=(0.34, 0.0, 0.0), state_values=[0, 3] if ris == "openris" else None)
     base = {"ris": {"type": ris, "bit_map": grid} | ({"state_codes": [0, 3]} if ris == "openris" else {}),
             "positioner": {"type": "grbl", "origin_m": [0.34, 0.0, 0.0]}}

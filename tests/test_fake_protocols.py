@@ -171,3 +171,35 @@ def test_openris_server_needs_whole_messages():
     assert dev.tiles[2][0] == 3
     bad = b"xx" + msg[2:]
     assert s.feed(bad, 0) == b"" and s.closing  # the real server dies on int('xx')
+
+
+async def test_openris_server_dies_on_a_tile_it_has_no_pins_for():
+    """tileif.setconf indexes three pin lists: tile 4 raises, the script exits, nobody connects again."""
+    from ris_core.drivers.openris import tile_message
+
+    async with FakeOpenRis() as dev:
+        reader, writer = await asyncio.open_connection(dev.host, dev.port)
+        writer.write(tile_message(4, [0] * 256))
+        assert await asyncio.wait_for(reader.read(1), 2.0) == b""  # closed, no answer
+        writer.close()
+        assert dev.crashed and 4 not in dev.tiles
+        with pytest.raises(OSError):
+            await asyncio.open_connection(dev.host, dev.port)
+
+
+async def test_openris_server_serves_one_client_at_a_time():
+    from ris_core.drivers.openris import tile_message
+
+    async with FakeOpenRis() as dev:
+        r1, w1 = await asyncio.open_connection(dev.host, dev.port)
+        r2, w2 = await asyncio.open_connection(dev.host, dev.port)
+        w2.write(tile_message(2, [1] * 256))
+        with pytest.raises(asyncio.TimeoutError):
+            await asyncio.wait_for(r2.read(1), 0.2)  # connected, but not read while the first is served
+        w1.write(tile_message(1, [3] * 256))
+        assert await asyncio.wait_for(r1.read(1), 2.0) == b"a"
+        assert dev.waiting == 1 and 2 not in dev.tiles
+        w1.close()
+        assert await asyncio.wait_for(r2.read(1), 2.0) == b"a"  # served once the first has gone
+        assert dev.tiles[2].tolist() == [1] * 256
+        w2.close()

@@ -4,8 +4,11 @@ A board has ``board_cells`` addressable cells (256 on the OpenSourceRIS 16x16 bo
 OpenRIS tile). The layout may use fewer: the paper's 127-element hexagon on the 256-cell board
 uses a subset, and the unused cells are driven with 0. Three forms:
 
-``identity`` (the default)
+``identity`` (the default of most drivers)
     element k in layout order (0-based) -> cell k.
+a preset name a driver offers (``presets`` of ``build_bit_map``)
+    element k -> ``preset(board_cells)[k]``; e.g. OpenRIS's ``openris_matlab``, the authors'
+    MATLAB orientation (see ``OPENRIS_PRESETS``).
 a list of cell indices
     ``[c_0, c_1, ...]``, one per element in layout order; distinct, each in [0, board_cells).
 ``{rows: R, cols: C, order: row_major}``
@@ -17,13 +20,15 @@ a list of cell indices
     hexagonal one lands with every other row shifted by half a cell. The layout's bounding box is
     centred on the grid (rounded down to whole cells), then each element, top row first and left
     to right, takes the nearest free cell; a tie goes to the lower cell index. The result is
-    deterministic and one-to-one; a layout wider or taller than the grid is an error.
+    deterministic and one-to-one; a layout wider or taller than the grid is an error. ``order``
+    may also name a preset: grid cell (row, col) is then preset element ``row * 16 + col`` (the
+    presets are defined on 16-wide tiles, so ``cols`` is at most 16).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -31,9 +36,42 @@ import numpy as np
 
 from ris_core.drivers import DriverArgumentError
 
-__all__ = ["BitMap", "build_bit_map", "grid_cells"]
+__all__ = ["BitMap", "build_bit_map", "grid_cells", "OPENRIS_PRESETS", "openris_matlab_cells", "openris_wire_cells"]
 
 _TOL = 1e-3  # relative to the smallest element distance
+_PRESET_COLS = 16  # presets are defined on 16 x 16 tiles
+
+
+def openris_matlab_cells(board_cells: int) -> np.ndarray:
+    """The authors' orientation: ``c1 = mapbits_singletile(fliplr(conf))`` (jimrains/OpenRIS
+    ``control/examples/sendset.m``), element k = ``conf(i, j)`` with (i, j) = divmod(k % 256, 16).
+
+    Worked out from ``mapbits_singletile.m``: ``fliplr`` mirrors the columns (j -> 15 - j), the
+    transpose ``g.'`` swaps rows and columns, and the final ``rot90(rot90(.))`` turns the 16 x 32
+    bit matrix by 180 degrees. Net effect: element (i, j) lands on wire row j, column pair 15 - i.
+    The 180-degree turn also swaps the two bits of each pair, which exactly undoes the
+    ``1, 3, 2, 4`` relabelling that ``mapbits_singletile`` applies before ``int2bit``, so the
+    authors' value v (1..4) is control code v - 1 with the driver's MSB-first pair encoding: the
+    mapping is a pure cell permutation. Tiles follow one another (element k on tile k // 256).
+    """
+    k = np.arange(board_cells, dtype=np.intp)
+    tile, m = np.divmod(k, 256)
+    i, j = np.divmod(m, 16)
+    return (tile * 256 + j * 16 + (15 - i)).astype(np.intp)
+
+
+def openris_wire_cells(board_cells: int) -> np.ndarray:
+    """The wire order: element (r, c) on wire row r, column pair c (what ``identity`` gives)."""
+    return np.arange(board_cells, dtype=np.intp)
+
+
+# name -> (cells for a board of n cells, one-line description for the start-up log)
+Preset = tuple[Callable[[int], np.ndarray], str]
+OPENRIS_PRESETS: dict[str, Preset] = {
+    "openris_matlab": (openris_matlab_cells,
+                       "authors' MATLAB mapbits_singletile(fliplr(conf)): element (i, j) -> wire row j, pair 15 - i"),
+    "openris_wire": (openris_wire_cells, "wire order: element (r, c) -> wire row r, pair c"),
+}
 
 
 @dataclass(frozen=True)
@@ -87,13 +125,25 @@ def _as_int(key: str, value: Any) -> int:
     return int(value)
 
 
-def build_bit_map(spec: Any, *, board_cells: int, layout: Any = None, key: str = "bit_map") -> BitMap:
+def build_bit_map(spec: Any, *, board_cells: int, layout: Any = None, key: str = "bit_map",
+                  presets: Mapping[str, Preset] | None = None, default_order: str = "row_major") -> BitMap:
     """Validate a ``bit_map`` config value against a board and (optionally) the layout.
 
     ``layout`` is anything with ``positions_m`` (M x 3) and ``element_ids``; it is needed for the
-    grid form and makes the other forms check the element count.
+    grid form and makes the other forms check the element count. ``presets`` are the named
+    mappings the driver offers besides ``identity``; ``default_order`` is the grid form's order
+    when the config gives none (a preset name or ``row_major``).
     """
+    presets = dict(presets or {})
     m = None if layout is None else len(layout.element_ids)
+    if isinstance(spec, str) and spec in presets:
+        fn, text = presets[spec]
+        cells = np.asarray(fn(board_cells), dtype=np.intp)
+        if m is None:
+            return BitMap(cells, board_cells, fixed=False, description=f"{spec} ({text})")
+        if m > board_cells:
+            raise DriverArgumentError(key, f"{spec} needs {m} cells but the board has {board_cells}")
+        return BitMap(cells[:m], board_cells, description=f"{spec} ({text})")
     if spec is None or spec == "identity":
         if m is None:
             return BitMap(np.arange(board_cells, dtype=np.intp), board_cells, fixed=False)
@@ -101,10 +151,12 @@ def build_bit_map(spec: Any, *, board_cells: int, layout: Any = None, key: str =
             raise DriverArgumentError(key, f"identity needs {m} cells but the board has {board_cells}")
         return BitMap(np.arange(m, dtype=np.intp), board_cells)
     if isinstance(spec, str):
-        raise DriverArgumentError(key, f"unknown mapping {spec!r} (identity, a list of cell indices, "
+        names = ", ".join(["identity", *presets])
+        raise DriverArgumentError(key, f"unknown mapping {spec!r} ({names}, a list of cell indices, "
                                        "or {rows, cols, order})")
     if isinstance(spec, Mapping):
-        return _grid_map(spec, board_cells=board_cells, layout=layout, key=key)
+        return _grid_map(spec, board_cells=board_cells, layout=layout, key=key, presets=presets,
+                         default_order=default_order)
     if isinstance(spec, (list, tuple, np.ndarray)):
         cells = [_as_int(f"{key}[{i}]", c) for i, c in enumerate(spec)]
         if m is not None and len(cells) != m:
@@ -120,7 +172,8 @@ def build_bit_map(spec: Any, *, board_cells: int, layout: Any = None, key: str =
     raise DriverArgumentError(key, f"must be identity, a list of cell indices or a mapping, got {spec!r}")
 
 
-def _grid_map(spec: Mapping, *, board_cells: int, layout: Any, key: str) -> BitMap:
+def _grid_map(spec: Mapping, *, board_cells: int, layout: Any, key: str,
+              presets: Mapping[str, Preset], default_order: str) -> BitMap:
     unknown = set(spec) - {"rows", "cols", "order"}
     if unknown:
         raise DriverArgumentError(f"{key}.{sorted(unknown)[0]}", "unknown key (expected one of: rows, cols, order)")
@@ -131,9 +184,13 @@ def _grid_map(spec: Mapping, *, board_cells: int, layout: Any, key: str) -> BitM
     cols = _as_int(f"{key}.cols", spec["cols"])
     if rows < 1 or cols < 1:
         raise DriverArgumentError(key, f"rows and cols must be >= 1, got {rows} x {cols}")
-    order = spec.get("order", "row_major")
-    if order not in ("row_major", "column_major"):
-        raise DriverArgumentError(f"{key}.order", f"must be row_major or column_major, got {order!r}")
+    order = spec.get("order", default_order)
+    orders = ("row_major", "column_major", *presets)
+    if not isinstance(order, str) or order not in orders:
+        raise DriverArgumentError(f"{key}.order", f"must be one of {', '.join(orders)}, got {order!r}")
+    if order in presets and (cols > _PRESET_COLS or rows * _PRESET_COLS > board_cells):
+        raise DriverArgumentError(key, f"order {order} places grid row r, column c on preset element "
+                                       f"r * 16 + c: cols must be <= 16 and rows * 16 <= {board_cells}")
     if rows * cols > board_cells:
         raise DriverArgumentError(key, f"a {rows} x {cols} grid has more cells than the board ({board_cells})")
     if layout is None:
@@ -144,6 +201,10 @@ def _grid_map(spec: Mapping, *, board_cells: int, layout: Any, key: str) -> BitM
     except ValueError as exc:
         raise DriverArgumentError(key, str(exc)) from None
     r, c = rc[:, 0], rc[:, 1]
+    if order in presets:
+        fn, text = presets[order]
+        cells = np.asarray(fn(board_cells), dtype=np.intp)[r * _PRESET_COLS + c]
+        return BitMap(cells, board_cells, description=f"{rows}x{cols} grid, {order} ({text})")
     cells = r * cols + c if order == "row_major" else c * rows + r
     return BitMap(cells.astype(np.intp), board_cells, description=f"{rows}x{cols} {order}")
 

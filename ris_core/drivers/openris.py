@@ -11,8 +11,23 @@ parses, one message per tile:
   message is exactly 1025 bytes (the server reads it with one ``recv(1025)``).
 
 The server answers one byte: ``a`` when the tile is set, ``b`` when it got fewer than 512 bits
-(it then closes the connection). Element (row r, column c) of a tile occupies matrix columns 2c
-and 2c+1 of row r, most significant control bit first (MATLAB ``int2bit``).
+(it then closes the connection). Board cell k of a tile is wire row k // 16, matrix columns
+2(k % 16) and 2(k % 16) + 1, the control code's high bit first.
+
+Which element sits on which cell is the ``bit_map``. The default, ``openris_matlab``, is the
+authors' own ``mapbits_singletile(fliplr(conf))`` (``sendset.m``): element (i, j) of their
+configuration matrix -> wire row j, column pair 15 - i (see ``bitmap.openris_matlab_cells``).
+``set_config.m`` only frames a matrix that was mapped already. That the authors' matrix is the
+front view is their code's evidence, not checked on a tile.
+
+The two bits of a cell are the cell's two polarisations (hardware README: one HV5308 output per
+polarisation per cell); which bit drives which linear polarisation is not written down anywhere
+public, so ``state_codes`` ``[0, 2]`` switches only the first wire bit, ``[0, 1]`` only the second.
+
+The server (``sock.listen(1)``, one ``accept`` at a time) serves one client at a time: a second
+client connects, but nothing it sends is read until the first disconnects; then it is executed,
+late. It knows tiles 1..3 (``tileif.py`` has three pin lists); any other tile number raises in
+``setconf`` and the server process exits.
 """
 
 from __future__ import annotations
@@ -32,9 +47,11 @@ from ris_core.drivers import (
     check_str,
     states_array,
 )
-from ris_core.drivers.bitmap import BitMap, build_bit_map
+from ris_core.drivers.bitmap import OPENRIS_PRESETS, BitMap, build_bit_map
+from ris_core.log import get_logger
 
-__all__ = ["OpenRis", "tile_message", "parse_tile_message", "TILE_ROWS", "TILE_COLS", "TILE_CELLS", "MESSAGE_BYTES"]
+__all__ = ["OpenRis", "tile_message", "parse_tile_message", "openris_bit_map", "TILE_ROWS", "TILE_COLS",
+           "TILE_CELLS", "MESSAGE_BYTES", "DEFAULT_BIT_MAP", "DEFAULT_KNOWN_TILES"]
 
 TILE_ROWS = 16
 TILE_COLS = 16
@@ -42,6 +59,18 @@ TILE_CELLS = TILE_ROWS * TILE_COLS
 BITS_PER_CELL = 2
 MESSAGE_BYTES = 1025
 DEFAULT_PORT = 13591
+DEFAULT_KNOWN_TILES = (1, 2, 3)  # tileif.py: SCLK/LATCH/DATA pin lists for three tiles
+DEFAULT_BIT_MAP = "openris_matlab"
+
+log = get_logger("drivers.openris")
+
+
+def openris_bit_map(spec: Any = DEFAULT_BIT_MAP, *, board_cells: int, layout: Any = None,
+                    key: str = "bit_map") -> BitMap:
+    """An OpenRIS ``bit_map`` as the driver reads it: the OpenRIS presets on offer and, in the grid
+    form, the authors' orientation unless ``order`` says otherwise (fakes use it to decode)."""
+    return build_bit_map(spec, board_cells=board_cells, layout=layout, key=key,
+                         presets=OPENRIS_PRESETS, default_order=DEFAULT_BIT_MAP)
 
 
 def tile_message(tile: int, codes: Sequence[int] | np.ndarray) -> bytes:
@@ -73,8 +102,10 @@ class OpenRis(ReconnectingDriver):
     """RIS driver for OpenRIS tiles behind the Pi's socket server.
 
     ``host``/``port``: the server; ``tile`` (one tile) or ``tiles`` (a list: board cell k lies on
-    ``tiles[k // 256]``, cell ``k % 256``); ``timeout_s``; ``bit_map`` (element -> board cell);
-    ``state_codes``: 2-bit control code for each alphabet index (default: index = code);
+    ``tiles[k // 256]``, cell ``k % 256``); ``known_tiles``: the tile numbers the server has pins
+    for (default 1..3); ``timeout_s``; ``bit_map`` (element -> board cell, default
+    ``openris_matlab``; ``openris_wire``/``identity`` is the wire order); ``state_codes``: 2-bit
+    control code for each alphabet index (default: index = code);
     ``reconnect_attempts``/``reconnect_delay_s``.
     """
 
@@ -87,25 +118,31 @@ class OpenRis(ReconnectingDriver):
         tile: int = 1,
         tiles: Sequence[int] | None = None,
         timeout_s: float = 1.0,
-        bit_map: Any = "identity",
+        bit_map: Any = DEFAULT_BIT_MAP,
         state_codes: Sequence[int] | None = None,
         reconnect_attempts: int = 3,
         reconnect_delay_s: float = 0.2,
+        known_tiles: Sequence[int] = DEFAULT_KNOWN_TILES,
         layout: Any = None,
     ) -> None:
         super().__init__(reconnect_attempts=reconnect_attempts, reconnect_delay_s=reconnect_delay_s)
         self.host = check_str("host", host)
         self.port = int(check_number("port", port, ge=1, le=65535, integer=True))
+        if not isinstance(known_tiles, (list, tuple)) or not known_tiles:
+            raise DriverArgumentError("known_tiles", f"must be a non-empty list of tile numbers, got {known_tiles!r}")
+        # Two ASCII digits on the wire: 1..99 is all the message can name.
+        self.known_tiles = [int(check_number(f"known_tiles[{i}]", t, ge=1, le=99, integer=True))
+                            for i, t in enumerate(known_tiles)]
         if tiles is None:
-            self.tiles = [int(check_number("tile", tile, ge=1, le=99, integer=True))]
+            self.tiles = [self._known("tile", tile)]
         else:
             if not isinstance(tiles, (list, tuple)) or not tiles:
                 raise DriverArgumentError("tiles", f"must be a non-empty list of tile numbers, got {tiles!r}")
-            self.tiles = [int(check_number(f"tiles[{i}]", t, ge=1, le=99, integer=True)) for i, t in enumerate(tiles)]
+            self.tiles = [self._known(f"tiles[{i}]", t) for i, t in enumerate(tiles)]
             if len(set(self.tiles)) != len(self.tiles):
                 raise DriverArgumentError("tiles", "tile numbers must be distinct")
         self.timeout_s = float(check_number("timeout_s", timeout_s, gt=0))
-        self.bit_map: BitMap = build_bit_map(bit_map, board_cells=TILE_CELLS * len(self.tiles), layout=layout)
+        self.bit_map: BitMap = openris_bit_map(bit_map, board_cells=TILE_CELLS * len(self.tiles), layout=layout)
         if state_codes is None:
             self.state_codes = np.arange(4, dtype=np.int64)
         else:
@@ -119,6 +156,15 @@ class OpenRis(ReconnectingDriver):
         self._reader: asyncio.StreamReader | None = None
         self._writer: asyncio.StreamWriter | None = None
         self.last_board: np.ndarray | None = None
+        self._mapping_logged = False
+
+    def _known(self, key: str, value: Any) -> int:
+        t = int(check_number(key, value, integer=True))
+        if t not in self.known_tiles:
+            known = ", ".join(map(str, self.known_tiles))
+            raise DriverArgumentError(key, f"tile {t} is not one the server knows ({known}; set known_tiles "
+                                           "if your socket server drives more)")
+        return t
 
     async def _connect(self) -> None:
         try:
@@ -128,6 +174,12 @@ class OpenRis(ReconnectingDriver):
             raise self._error(f"no connection within {self.timeout_s:g} s", LinkLost) from None
         except OSError as exc:
             raise self._error(f"cannot connect: {exc.strerror or exc}", LinkLost) from None
+        if not self._mapping_logged:
+            # Orientation is the one thing a wrong guess turns silently into wrong physics (a
+            # pattern rotated by 90 degrees steers in elevation instead of azimuth): say it once.
+            self._mapping_logged = True
+            log.info("openris_mapping", device=self.where, bit_map=self.bit_map.description,
+                     tiles=self.tiles, state_codes=self.state_codes.tolist())
 
     async def _disconnect(self) -> None:
         writer, self._writer, self._reader = self._writer, None, None
@@ -144,7 +196,10 @@ class OpenRis(ReconnectingDriver):
             await asyncio.wait_for(self._writer.drain(), self.timeout_s)
             ack = await asyncio.wait_for(self._reader.read(1), self.timeout_s)
         except (TimeoutError, asyncio.TimeoutError):
-            raise self._error(f"no acknowledgement for tile {tile} within {self.timeout_s:g} s", DeviceTimeout) from None
+            # The Pi's server accepts one client at a time; a second one is connected but unread.
+            raise self._error(f"no acknowledgement for tile {tile} within {self.timeout_s:g} s (the server "
+                              "serves one client at a time: another client may hold the board)",
+                              DeviceTimeout) from None
         except OSError as exc:
             raise self._error(f"link lost: {exc}", LinkLost) from None
         if ack == b"":

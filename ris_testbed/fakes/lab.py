@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 
 from ris_core.drivers.bitmap import BitMap, build_bit_map
-from ris_core.drivers.openris import TILE_CELLS
+from ris_core.drivers.openris import DEFAULT_BIT_MAP as OPENRIS_DEFAULT_BIT_MAP
+from ris_core.drivers.openris import TILE_CELLS, openris_bit_map
 from ris_core.drivers.opensourceris import BOARD_CELLS
 from ris_testbed.fakes.grbl import FakeGrbl
 from ris_testbed.fakes.openris import FakeOpenRis
@@ -210,8 +211,12 @@ class FakeLab:
             cells = BOARD_CELLS
             values = ris_spec.get("state_values")
         same_type = ris_spec.get("type") == ris
-        bit_map = build_bit_map(ris_spec.get("bit_map", "identity") if same_type else "identity",
-                                board_cells=cells, layout=layout)
+        if ris == "openris":  # decode as the driver encodes: its presets and default orientation
+            bit_map = openris_bit_map(ris_spec.get("bit_map", OPENRIS_DEFAULT_BIT_MAP), board_cells=cells,
+                                      layout=layout)
+        else:
+            bit_map = build_bit_map(ris_spec.get("bit_map", "identity") if same_type else "identity",
+                                    board_cells=cells, layout=layout)
         origin = (drivers.get("positioner") or {}).get("origin_m", (0.0, 0.0, 0.0))
         return cls(power_fn=power_fn, bit_map=bit_map, ris=ris,
                    state_values=values if same_type else None, origin_m=origin, **kwargs)
