@@ -59,9 +59,70 @@ def test_split_input_and_other_commands():
     assert fw.feed(command[:10], 0) == b""
     assert fw.feed(command[10:], 0) == b"#OK\n"
     assert fw.feed(b"!BT-Key=524953\n", 0) == b"#OK\n"
-    assert fw.feed(b"!Reset\n", 0) == BANNER and dev.resets == 1 and dev.pattern.sum() == 0
-    assert BANNER.endswith(b"\n#READY!\n")
-    assert dev.commands == [b"!0X" + HEX.encode(), b"!BT-KEY=524953", b"!RESET"]
+    assert fw.feed(b"!Reset\n", 0) == b""  # restarting: the banner comes later (see the pty test)
+    assert dev.resets == 1 and dev.pattern.sum() == 0
+    assert fw.feed(b"?Pattern\n", 0.4) == b""  # deaf for reset_deaf_s = 0.5 s
+    assert fw.feed(b"?Pattern\n", 0.6) == b"#0X" + b"0" * 64 + b"\n"
+    assert dev.commands == [b"!0X" + HEX.encode(), b"!BT-KEY=524953", b"!RESET", b"?PATTERN"]
+
+
+def test_banner_is_the_firmwares_eight_lines():
+    # main.c initString0..5: "\nOpen Source RIS\n", "Firmware version: 1.0\n", "Serial no.: 0\n",
+    # "Row count: 16\n", "Column count: 16\n", "\n#READY!\n"
+    assert BANNER.split(b"\n")[:-1] == [b"", b"Open Source RIS", b"Firmware version: 1.0", b"Serial no.: 0",
+                                        b"Row count: 16", b"Column count: 16", b"", b"#READY!"]
+
+
+def test_characters_outside_the_set_drop_the_command_silently():
+    dev, fw = board()
+    good = f"!0X{HEX}\n".encode()
+    for i, bad in enumerate((b" ", b"#", b".", b"\r", b"\t", b"_", b"\x00", b"\xc4")):
+        assert fw.feed(good[:20] + bad + good[20:], 0) == b"", bad
+    assert fw.feed(b"?Pat-tern\n", 0) == b""  # '-' and '=' only in a command, letters only in a request
+    assert fw.feed(b"?Pattern1\n", 0) == b""
+    assert dev.pattern.sum() == 0 and dev.commands == []
+    assert fw.feed(good, 0) == b"#OK\n"
+
+
+def test_a_command_right_behind_another_destroys_both():
+    dev, fw = board()
+    # Sent in one burst: the second '!' arrives while ?Pattern waits for the main loop.
+    assert fw.feed(f"?Pattern\n!0X{HEX}\n".encode(), 0) == b""
+    assert dev.destroyed == 1 and dev.pattern.sum() == 0 and dev.commands == []
+    assert fw.feed(f"!0X{HEX}\n".encode(), 0) == b"#OK\n"  # one at a time is fine
+    assert fw.feed(b"?Pattern\n", 0) == f"#0X{HEX}\n".encode()
+
+
+async def test_reset_is_deaf_then_prints_the_banner():
+    async with FakeOpenSourceRis(banner_on_start=False, reset_deaf_s=0.2) as dev:
+        fd = os.open(dev.path, os.O_RDWR | os.O_NOCTTY)
+        os.set_blocking(fd, False)
+        loop = asyncio.get_running_loop()
+
+        async def read_for(seconds):
+            data = b""
+            deadline = loop.time() + seconds
+            while loop.time() < deadline:
+                await asyncio.sleep(0.01)
+                try:
+                    data += os.read(fd, 1000)
+                except BlockingIOError:
+                    pass
+            return data
+
+        try:
+            start = loop.time()
+            os.write(fd, b"!Reset\n")
+            await asyncio.sleep(0.05)
+            os.write(fd, b"?Pattern\n")  # lost: the board is still restarting
+            data = await read_for(0.4)
+            assert data == BANNER and dev.resets == 1
+            assert dev.commands == [b"!RESET"]
+            os.write(fd, b"?Pattern\n")
+            assert await read_for(0.1) == b"#0X" + b"0" * 64 + b"\n"
+            assert loop.time() - start < 2.0
+        finally:
+            os.close(fd)
 
 
 async def test_pty_is_raw_and_survives_reopening():

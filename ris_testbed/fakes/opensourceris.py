@@ -6,10 +6,23 @@ letters in a request), including ``\\r``, silently discards what was received so
 a buffer of 128 characters. Commands: ``!0X<64 hex>`` -> ``#OK``, ``!Reset`` -> banner,
 ``!BT-Key=dddddd`` -> ``#OK``; requests: ``?Pattern`` -> ``#0X<64 hex>``, ``?Vext`` -> ``#12.00 V``.
 Anything malformed gets no answer.
+
+Timing rules of the firmware that the fake keeps:
+
+* A complete command waits in the FIFO, flags still set, until the main loop answers it. A
+  character that arrives meanwhile is not a valid start (the flags are not clear), so the UART
+  callback empties the FIFO: the waiting command is destroyed, and the one behind it loses its
+  ``!``/``?`` and is dropped too. The fake answers at the end of each burst of input it reads, so
+  a command followed by more input in the same burst gets no answer.
+* ``!Reset`` restarts the board: it is deaf for ``reset_deaf_s`` (main.c's start-up: the
+  Bluetooth module's reset and 200 ms buffer flush, then 2 x 100 ms, before the receive interrupt
+  is enabled: about 0.5 s), then prints the 8-line banner (``\\n`` + 5 lines + ``\\n#READY!``).
+  ``restart()`` does the same unasked, as a brown-out would.
 """
 
 from __future__ import annotations
 
+import asyncio
 import os
 import re
 
@@ -35,14 +48,23 @@ class _Firmware(Session):
         self.command = False
         self.request = False
         self.fifo = bytearray()
+        self.pending: tuple[bytes, bool] | None = None  # complete, not answered yet
 
     def _reset(self) -> None:
         self.command = self.request = False
         self.fifo.clear()
 
     def feed(self, data: bytes, now: float) -> bytes:
+        if self.device.is_deaf(now):
+            return b""  # restarting: the receive interrupt is not enabled yet
         out = bytearray()
         for c in data.upper():
+            if self.pending is not None:
+                # Flags still set: whatever this character is, the callback clears the FIFO.
+                self.pending = None
+                self.device.destroyed += 1
+                self._reset()
+                continue
             if len(self.fifo) >= _FIFO_MAX:
                 self._reset()
                 continue
@@ -55,9 +77,7 @@ class _Firmware(Session):
             elif ch == b"\n":
                 if self.command or self.request:
                     self.fifo += ch
-                    line, was_command = bytes(self.fifo), self.command
-                    self._reset()
-                    out += self.device.execute(line, command=was_command)
+                    self.pending = (bytes(self.fifo), self.command)
                 else:
                     self._reset()
             elif self.command and (ch.isdigit() or ch.isalpha() or ch in b"-="):
@@ -66,6 +86,11 @@ class _Firmware(Session):
                 self.fifo += ch
             else:
                 self._reset()
+        if self.pending is not None:  # the main loop gets to it: answer
+            line, was_command = self.pending
+            self.pending = None
+            self._reset()
+            out += self.device.execute(line, command=was_command, now=now)
         return bytes(out)
 
 
@@ -74,13 +99,18 @@ class FakeOpenSourceRis(PtyFake):
 
     kind = "opensourceris"
 
-    def __init__(self, link_path: str | os.PathLike | None = None, *, banner_on_start: bool = True) -> None:
+    def __init__(self, link_path: str | os.PathLike | None = None, *, banner_on_start: bool = True,
+                 reset_deaf_s: float = 0.5) -> None:
         super().__init__(link_path)
         self.pattern = np.zeros(BOARD_CELLS, dtype=np.int64)
         self.banner_on_start = banner_on_start
+        self.reset_deaf_s = float(reset_deaf_s)
         self.commands: list[bytes] = []  # every complete command/request, without the newline
-        self.resets = 0
+        self.resets = 0  # restarts, asked (!Reset) or not (restart())
+        self.destroyed = 0  # commands destroyed by input arriving before their answer
         self.vext_v = 12.0
+        self._deaf_until = -1.0
+        self._banner_timer: asyncio.TimerHandle | None = None
 
     def new_session(self) -> Session:
         return _Firmware(self)
@@ -89,7 +119,38 @@ class FakeOpenSourceRis(PtyFake):
         if self.banner_on_start:
             self.send(BANNER)
 
-    def execute(self, line: bytes, *, command: bool) -> bytes:
+    def is_deaf(self, now: float) -> bool:
+        return now < self._deaf_until
+
+    def restart(self, now: float | None = None) -> None:
+        """The board restarts: pattern all zeros, deaf for ``reset_deaf_s``, then the banner."""
+        self.resets += 1
+        self.pattern = np.zeros(BOARD_CELLS, dtype=np.int64)
+        loop = self._loop
+        if now is None:
+            now = loop.time() if loop is not None else 0.0
+        self._deaf_until = now + self.reset_deaf_s
+        if self._session is not None:
+            self._session._reset()
+            self._session.pending = None
+        if loop is not None and self._started:
+            if self._banner_timer is not None:
+                self._banner_timer.cancel()
+            self._banner_timer = loop.call_at(self._deaf_until, self._power_up)
+
+    def _power_up(self) -> None:
+        self._banner_timer = None
+        if self._session is not None:
+            self._session._reset()
+        self.send(BANNER)
+
+    async def stop(self) -> None:
+        if self._banner_timer is not None:
+            self._banner_timer.cancel()
+            self._banner_timer = None
+        await super().stop()
+
+    def execute(self, line: bytes, *, command: bool, now: float | None = None) -> bytes:
         """Answer one complete command (after ``!``) or request (after ``?``), upper-cased."""
         self.commands.append((b"!" if command else b"?") + line[:-1])
         if command:
@@ -98,9 +159,8 @@ class FakeOpenSourceRis(PtyFake):
                 self.pattern = parse_pattern_hex(m.group(1))
                 return b"#OK\n"
             if line == b"RESET\n":
-                self.resets += 1
-                self.pattern = np.zeros(BOARD_CELLS, dtype=np.int64)
-                return BANNER
+                self.restart(now)  # no answer now: the banner comes when it has restarted
+                return b""
             if _BT_KEY.fullmatch(line):
                 return b"#OK\n"
             return b""
