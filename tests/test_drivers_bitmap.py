@@ -146,3 +146,35 @@ def test_rectangular_layouts_map_one_to_one_and_keep_neighbours(rows, cols, grid
     offset = rc - ij
     assert np.all(offset == offset[0])
     assert 0 <= rc[:, 0].min() and rc[:, 0].max() < grid_r and rc[:, 1].max() < grid_c
+
+
+def test_presets_are_offered_only_by_the_driver_that_has_them():
+    from ris_core.drivers.bitmap import OPENRIS_PRESETS
+
+    with pytest.raises(DriverArgumentError, match=r"unknown mapping 'openris_matlab' \(identity, a list"):
+        build_bit_map("openris_matlab", board_cells=256)  # e.g. the OpenSourceRIS board
+    with pytest.raises(DriverArgumentError, match=r"unknown mapping 'nope' \(identity, openris_matlab, openris_wire,"):
+        build_bit_map("nope", board_cells=256, presets=OPENRIS_PRESETS)
+    m = build_bit_map("openris_matlab", board_cells=512, presets=OPENRIS_PRESETS)
+    assert not m.fixed and m.description.startswith("openris_matlab (")
+    # element (i, j) -> wire cell 16 j + 15 - i; element 256 + k is on the second tile
+    assert m.to_board([1]).nonzero()[0].tolist() == [15]
+    assert m.to_board([0] * 17 + [1]).nonzero()[0].tolist() == [16 * 1 + 14]    # element 17 = (1, 1)
+    assert m.to_board([0] * 256 + [1]).nonzero()[0].tolist() == [256 + 15]      # tile 2, (0, 0)
+    assert sorted(m.cells.tolist()) == list(range(512))                          # a permutation
+    layout = hexagonal_layout(rings=1)  # 7 elements
+    fixed = build_bit_map("openris_matlab", board_cells=256, layout=layout, presets=OPENRIS_PRESETS)
+    assert fixed.cells.tolist() == [15, 31, 47, 63, 79, 95, 111]
+
+
+def test_grid_with_a_preset_order_checks_the_tile_width():
+    from ris_core.drivers.bitmap import OPENRIS_PRESETS
+
+    layout = hexagonal_layout(rings=1)
+    with pytest.raises(DriverArgumentError, match=r"bit_map: order openris_matlab places grid row r, column c"):
+        build_bit_map({"rows": 8, "cols": 32, "order": "openris_matlab"}, board_cells=512, layout=layout,
+                      presets=OPENRIS_PRESETS)
+    with pytest.raises(DriverArgumentError, match=r"bit_map\.order: must be row_major, column_major, "
+                                                  r"openris_matlab or openris_wire, got 'snake'"):
+        build_bit_map({"rows": 16, "cols": 16, "order": "snake"}, board_cells=256, layout=layout,
+                      presets=OPENRIS_PRESETS)

@@ -1,5 +1,6 @@
-"""OpenSourceRIS driver against the fake board on a pty: wire bytes, bit order, read-back,
-timeouts, garbage, restarts and reconnection."""
+"""OpenSourceRIS driver against the fake board on a pty (which keeps the firmware's rules: dropped
+characters, deaf after a restart, no command behind an unanswered one): wire bytes, bit order,
+read-back, the echo check, timeouts, garbage, restarts and reconnection."""
 
 from __future__ import annotations
 
@@ -10,20 +11,22 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from structlog.testing import capture_logs
 
 from ris_core.drivers import DeviceTimeout, create_driver, read_back
 from ris_core.drivers.opensourceris import OpenSourceRis, parse_pattern_hex, pattern_hex
-from ris_core.errors import DeviceError
+from ris_core.errors import ConfigError, DeviceError
 from ris_core.layout import hexagonal_layout
 from ris_testbed.fakes import FakeOpenSourceRis
 from ris_testbed.fakes.opensourceris import BANNER
 
 TIMEOUT_S = 0.3
+DEAF_S = 0.05  # the real board: about 0.5 s
 
 
 @pytest.fixture
 async def fake():
-    f = FakeOpenSourceRis()
+    f = FakeOpenSourceRis(reset_deaf_s=DEAF_S)
     await f.start()
     yield f
     await f.stop()
@@ -104,20 +107,140 @@ async def test_states_outside_the_alphabet_are_refused_before_sending(fake):
     await d.close()
 
 
-async def test_verify_detects_a_stuck_element(fake):
-    d = driver(fake, verify=True)
+async def test_echo_check_catches_a_pattern_corrupted_on_the_serial_line(fake):
+    """``?Pattern`` echoes the hex string the firmware last accepted; it never reads the shift
+    registers, so a stuck element cannot show. What the check does catch: a command corrupted on
+    the line into another valid pattern, which the board accepted and now echoes."""
+    d = driver(fake, echo_check=True)
     await d.apply([1, 1, 1])
     assert fake.commands[-1] == b"?PATTERN"
     original = fake.execute
 
-    def stuck(line, *, command):
-        out = original(line, command=command)
-        fake.pattern[1] = 0  # element 1 never switches
+    def corrupting_line(line, *, command, now=None):
+        if command and line.startswith(b"0X"):
+            line = line[:2] + b"C" + line[3:]  # a bit flipped on the wire: 4 -> C, element 0 set
+        return original(line, command=command, now=now)
+
+    fake.execute = corrupting_line
+    with pytest.raises(DeviceError, match=r"the board's echo of the pattern \(\?Pattern\) differs from the "
+                                          r"pattern sent in 1 bits: corrupted on the serial line"):
+        await d.apply([0, 1, 0])
+    await d.close()
+
+
+def test_verify_is_the_old_name_of_echo_check():
+    d = create_driver("ris", {"type": "opensourceris", "port": "/dev/null", "verify": True}, source="t.yaml")
+    assert d.echo_check is True and d.verify is True
+    d = create_driver("ris", {"type": "opensourceris", "port": "/dev/null", "echo_check": True}, source="t.yaml")
+    assert d.echo_check is True
+    assert create_driver("ris", {"type": "opensourceris", "port": "x"}, source="t.yaml").echo_check is False
+    with pytest.raises(ConfigError, match=r"t\.yaml: drivers\.ris\.verify: is the old name of echo_check"):
+        create_driver("ris", {"type": "opensourceris", "port": "x", "verify": True, "echo_check": False},
+                      source="t.yaml")
+    with pytest.raises(ConfigError, match=r"drivers\.ris\.echo_check: must be true or false"):
+        create_driver("ris", {"type": "opensourceris", "port": "x", "echo_check": "yes"}, source="t.yaml")
+
+
+def restart_events(logs):
+    return [e for e in logs if e["event"] == "opensourceris_restarted"]
+
+
+async def wait_for_banner(fake):
+    await asyncio.sleep(DEAF_S + 0.1)  # the banner is now waiting in the driver's input
+
+
+async def test_restart_before_read_back_reapplies_the_last_state(fake):
+    d = driver(fake)
+    await d.apply([1, 0, 1])
+    fake.restart()  # brown-out: pattern all zeros, banner unasked
+    await wait_for_banner(fake)
+    with capture_logs() as logs:
+        assert await d.read_back() == [1, 0, 1]
+    assert fake.pattern[:3].tolist() == [1, 0, 1]  # shown again
+    assert d.restarts == 1
+    events = restart_events(logs)
+    assert len(events) == 1 and events[0]["during"] == "read_back" and events[0]["reapplied"] is True
+    assert await d.read_back() == [1, 0, 1] and d.restarts == 1  # and in step afterwards
+    await d.close()
+
+
+async def test_command_lost_while_the_board_restarts_is_repeated(fake):
+    d = driver(fake)
+    await d.apply([0, 1])
+    fake.reset_deaf_s = 0.15  # the ?Pattern surely arrives while it is deaf (and < timeout_s, as 0.5 < 1 s)
+    fake.restart()
+    with capture_logs() as logs:
+        assert await d.read_back() == [0, 1]  # ?Pattern went to a deaf board; banner; recover; repeat
+    assert d.restarts == 1 and len(restart_events(logs)) == 1
+    pattern = b"!0X4" + b"0" * 63
+    # connect's ?Pattern, the apply, the re-apply, the repeated ?Pattern (the lost one never arrived)
+    assert fake.commands == [b"?PATTERN", pattern, pattern, b"?PATTERN"]
+    await d.close()
+
+
+async def test_unasked_restart_banner_is_handled(fake):
+    d = driver(fake)
+    await d.apply([1])
+    fake.send(BANNER)  # the board browned out and restarted just before our command
+    with capture_logs() as logs:
+        await d.apply([1, 1])
+    assert fake.pattern[:2].tolist() == [1, 1]
+    events = restart_events(logs)
+    assert len(events) == 1 and events[0]["during"] == "apply" and events[0]["reapplied"] is False
+    await d.apply([0, 1])  # and the answers stay in step afterwards
+    assert fake.pattern[:2].tolist() == [0, 1] and d.restarts == 1
+    await d.close()
+
+
+async def test_restart_during_the_echo_check(fake):
+    d = driver(fake, echo_check=True)
+    original = fake.execute
+    fired = []
+
+    def restart_after_ok(line, *, command, now=None):
+        out = original(line, command=command, now=now)
+        if command and line.startswith(b"0X") and not fired:
+            fired.append(True)
+            fake.send(out)  # #OK goes out, then the board restarts before the ?Pattern arrives
+            fake.restart()
+            return b""
         return out
 
-    fake.execute = stuck
-    with pytest.raises(DeviceError, match="read-back differs from the pattern sent in 1 bits"):
-        await d.apply([0, 1, 0])
+    await d.open()
+    fake.execute = restart_after_ok
+    with capture_logs() as logs:
+        await d.apply([1, 1, 0, 1])  # the echo check's ?Pattern is lost; recover re-applies; echo matches
+    assert fake.pattern[:4].tolist() == [1, 1, 0, 1]
+    events = restart_events(logs)
+    assert len(events) == 1 and events[0]["during"] == "echo_check" and events[0]["reapplied"] is True
+    await d.close()
+
+
+async def test_late_power_up_banner_at_connect_with_one_attempt(fake):
+    d = driver(fake, reconnect_attempts=1)
+    await d.apply([1])
+    await d.close()
+    fake.reset_deaf_s = 0.15  # the port is surely open (and its input flushed) before the banner
+    fake.restart()  # the board powers up just as the daemon opens the port
+    d = driver(fake, reconnect_attempts=1)
+    with capture_logs() as logs:
+        await d.open()
+    assert d.connects == 1 and d.restarts == 1
+    events = restart_events(logs)
+    assert len(events) == 1 and events[0]["during"] == "connect" and events[0]["reapplied"] is False
+    await d.apply([0, 1])
+    assert fake.pattern[:2].tolist() == [0, 1]
+    await d.close()
+
+
+async def test_restart_seen_at_reconnect_restores_the_last_state(fake):
+    d = driver(fake)
+    await d.apply([1, 1, 1])
+    fake.drop()
+    fake.reset_deaf_s = 0.15
+    fake.restart()
+    await d.apply([0, 0, 1])  # reconnect: restart seen at connect, old state re-applied, then the new one
+    assert fake.pattern[:3].tolist() == [0, 0, 1] and d.restarts == 1
     await d.close()
 
 
@@ -198,17 +321,6 @@ async def test_board_gone_for_good_gives_a_bounded_device_error(fake):
     with pytest.raises(DeviceError, match=rf"opensourceris on {fake.path}: cannot connect \(2 attempts\)"):
         await d.apply([0])
     assert time.monotonic() - start < 2.0
-    await d.close()
-
-
-async def test_unasked_restart_banner_is_handled(fake):
-    d = driver(fake)
-    await d.apply([1])
-    fake.send(BANNER)  # the board browned out and restarted just before our command
-    await d.apply([1, 1])
-    assert fake.pattern[:2].tolist() == [1, 1]
-    await d.apply([0, 1])  # and the answers stay in step afterwards
-    assert fake.pattern[:2].tolist() == [0, 1]
     await d.close()
 
 

@@ -187,7 +187,8 @@ def _grid_map(spec: Mapping, *, board_cells: int, layout: Any, key: str,
     order = spec.get("order", default_order)
     orders = ("row_major", "column_major", *presets)
     if not isinstance(order, str) or order not in orders:
-        raise DriverArgumentError(f"{key}.order", f"must be one of {', '.join(orders)}, got {order!r}")
+        names = f"{', '.join(orders[:-1])} or {orders[-1]}"
+        raise DriverArgumentError(f"{key}.order", f"must be {names}, got {order!r}")
     if order in presets and (cols > _PRESET_COLS or rows * _PRESET_COLS > board_cells):
         raise DriverArgumentError(key, f"order {order} places grid row r, column c on preset element "
                                        f"r * 16 + c: cols must be <= 16 and rows * 16 <= {board_cells}")

@@ -7,13 +7,15 @@ the board upper-cases what it receives):
 =============================  ==============================================================
 ``!0X<64 hex digits>\\n``       set the pattern; answer ``#OK\\n``. The 256 bits, most significant
                                first, are the elements row by row (row 0 first, column 0 first).
-``?Pattern\\n``                 answer ``#0X<64 hex digits>\\n``, the pattern now shown.
+``?Pattern\\n``                 answer ``#0X<64 hex digits>\\n``: the hex string last accepted
+                               (an echo; the firmware never reads the hardware back).
 ``!Reset\\n``                   restart; answer the start-up banner, which ends with ``#READY!``.
 start-up banner                ``Open Source RIS`` / ``Firmware version: ..`` / ``Serial no.: ..``
                                / ``Row count: 16`` / ``Column count: 16`` / (blank) / ``#READY!``
 =============================  ==============================================================
 
-A malformed command gets no answer at all, so silence is reported as a timeout.
+A malformed command gets no answer at all, so silence is reported as a timeout. One command at
+a time: a character that arrives before the board has answered destroys the command waiting.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from ris_core.drivers import (
+    DeviceTimeout,
     DriverArgumentError,
     ReconnectingDriver,
     SerialLine,
@@ -34,6 +37,7 @@ from ris_core.drivers import (
     states_array,
 )
 from ris_core.drivers.bitmap import BitMap, build_bit_map
+from ris_core.log import get_logger
 
 __all__ = ["OpenSourceRis", "pattern_hex", "parse_pattern_hex", "BOARD_ROWS", "BOARD_COLS", "BOARD_CELLS"]
 
@@ -42,11 +46,16 @@ BOARD_COLS = 16
 BOARD_CELLS = BOARD_ROWS * BOARD_COLS
 HEX_DIGITS = BOARD_CELLS // 4
 
+log = get_logger("drivers.opensourceris")
+
 _PATTERN_RE = re.compile(rb"#0[Xx]([0-9A-Fa-f]{64})")
-# Lines of the start-up banner (a board that restarts on its own prints them unasked).
+# Lines of the start-up banner before #READY! (main.c's initString0..5: a blank line, five text
+# lines, a blank line, #READY!). A board that restarts on its own prints them unasked.
 _BANNER_RE = re.compile(
     rb"(|Open Source RIS|Firmware version: .*|Serial no\.: .*|Row count: \d+|Column count: \d+)"
 )
+_BANNER_LINES = 8
+_QUIET_S = 0.2  # how long the line must stay silent after a banner before we talk again
 
 
 def pattern_hex(bits: Sequence[int] | np.ndarray) -> str:
@@ -70,10 +79,22 @@ class OpenSourceRis(ReconnectingDriver):
 
     ``port``: serial device (or a pty, or any pyserial URL); ``baudrate``: 115200 (the board's);
     ``timeout_s``: longest wait for an answer; ``bit_map``: element -> board bit (see
-    ``ris_core.drivers.bitmap``); ``verify``: read the pattern back after every change and compare;
+    ``ris_core.drivers.bitmap``); ``echo_check``: after every ``#OK`` ask ``?Pattern`` and compare
+    the board's echo with the pattern sent (``verify`` is the old name of the same key);
     ``state_values``: board bit for each alphabet index (default ``[0, 1]``: index = bit);
     ``reset_on_connect``: send ``!Reset`` and wait for ``#READY!`` when connecting;
     ``reconnect_attempts``/``reconnect_delay_s``: bound the reconnection.
+
+    What ``echo_check`` can catch: ``?Pattern`` answers the hex string the firmware last accepted
+    (``currentPattern`` in main.c); it never reads the shift registers or the diodes. So the check
+    catches a pattern corrupted on the serial line (and accepted as another valid pattern), not a
+    stuck element, a dead driver chip or a missing supply.
+
+    A restart the driver did not ask for (brown-out, watchdog, someone pressing reset) shows up as
+    banner lines where an answer was expected, at connect, ``apply``, ``read_back`` or the echo
+    check. The board then shows all zeros and may have lost the command in flight: the driver
+    waits for the line to go quiet, sends the last applied pattern again, repeats its command and
+    goes on. ``restarts`` counts these; each is logged once (``opensourceris_restarted``).
     """
 
     name = "opensourceris"
@@ -84,25 +105,33 @@ class OpenSourceRis(ReconnectingDriver):
         baudrate: int = 115200,
         timeout_s: float = 1.0,
         bit_map: Any = "identity",
-        verify: bool = False,
+        echo_check: bool | None = None,
         state_values: Sequence[int] | None = None,
         reset_on_connect: bool = False,
         reconnect_attempts: int = 3,
         reconnect_delay_s: float = 0.2,
+        verify: bool | None = None,
         layout: Any = None,
     ) -> None:
         super().__init__(reconnect_attempts=reconnect_attempts, reconnect_delay_s=reconnect_delay_s)
         self.port = check_str("port", port)
         self.baudrate = int(check_number("baudrate", baudrate, gt=0, integer=True))
         self.timeout_s = float(check_number("timeout_s", timeout_s, gt=0))
-        self.verify = check_bool("verify", verify)
+        self.echo_check = _echo_check(echo_check, verify)
         self.reset_on_connect = check_bool("reset_on_connect", reset_on_connect)
         self.bit_map: BitMap = build_bit_map(bit_map, board_cells=BOARD_CELLS, layout=layout)
         self.state_values = _state_values(state_values)
         self.where = f"{self.name} on {self.port}"
         self._line = SerialLine(self.port, self.baudrate, self.where)
         self._n_elements: int | None = self.bit_map.num_elements
-        self.last_board: np.ndarray | None = None  # the board bits last acknowledged
+        self.last_board: np.ndarray | None = None  # the board bits the board last reported or acknowledged
+        self._applied: np.ndarray | None = None  # the board bits of the last apply (what it should show)
+        self.restarts = 0  # unasked restarts seen (banner lines where an answer was expected)
+
+    @property
+    def verify(self) -> bool:
+        """Old name of ``echo_check``."""
+        return self.echo_check
 
     # --- link ------------------------------------------------------------------------------------
 
@@ -112,38 +141,81 @@ class OpenSourceRis(ReconnectingDriver):
         if self.reset_on_connect:
             await self._line.write(b"!Reset\n")
             await self._await_ready(self.timeout_s + 2.0)  # the board restarts before it talks
-        self.last_board = await self._query_pattern()
+        self.last_board = await self._query_pattern(during="connect")
 
     async def _disconnect(self) -> None:
         await self._line.close()
 
-    async def _await_ready(self, timeout_s: float) -> None:
-        for _ in range(16):
-            line = (await self._line.readline(timeout_s, what="!Reset")).strip()
+    async def _readline(self, what: str, timeout_s: float | None = None) -> bytes:
+        return (await self._line.readline(self.timeout_s if timeout_s is None else timeout_s, what=what)).strip()
+
+    async def _await_ready(self, timeout_s: float, first: bytes | None = None, what: str = "!Reset") -> None:
+        """Read banner lines up to ``#READY!`` (``first``: a banner line already read)."""
+        line = first
+        for _ in range(_BANNER_LINES):
+            if line is None:
+                line = await self._readline(what, timeout_s)
             if line == b"#READY!":
                 return
             if not _BANNER_RE.fullmatch(line):
-                raise self._garbage("!Reset", line)
-        raise self._error("no #READY! after !Reset")
+                raise self._garbage(what, line)
+            line = None
+        raise self._error(f"no #READY! after {_BANNER_LINES} lines of the start-up banner")
 
     def _garbage(self, command: str, line: bytes) -> Exception:
         return self._error(f"unexpected answer to {command}: {line[:80]!r}")
 
-    async def _read_answer(self, command: str) -> bytes:
-        """The next line starting with '#', skipping banner lines of a board that restarted."""
-        for _ in range(16):
-            line = (await self._line.readline(self.timeout_s, what=command)).strip()
-            if line.startswith(b"#"):
-                return line
-            if not _BANNER_RE.fullmatch(line):
-                raise self._garbage(command, line)
-        raise self._error(f"no answer to {command} among the banner lines")
+    async def _settle(self, what: str) -> None:
+        """Wait until nothing more arrives: an answer to a command the board took just before it
+        printed its banner may still be on its way, and a command sent before that answer would
+        be destroyed (the firmware clears its FIFO on any character received before it answers)."""
+        quiet_s = min(self.timeout_s, _QUIET_S)
+        for _ in range(_BANNER_LINES + 4):
+            try:
+                await self._line.readline(quiet_s, what=what)
+            except DeviceTimeout:
+                return
+        raise self._error(f"the board keeps talking after its start-up banner (while waiting for {what})")
 
-    async def _query_pattern(self, *, skip_ok: bool = False) -> np.ndarray:
-        await self._line.write(b"?Pattern\n")
-        line = await self._read_answer("?Pattern")
-        if skip_ok and line == b"#OK":
-            line = await self._read_answer("?Pattern")
+    async def _exchange(self, command: bytes, what: str, *, during: str, reapply: bool = True) -> bytes:
+        """Send ``command`` and return its answer (a line starting with '#'). Banner lines instead
+        of an answer mean the board restarted: recover (see the class docstring) and repeat."""
+        await self._line.write(command)
+        line = await self._readline(what)
+        if not _is_banner(line):
+            return self._answer(what, line)
+        await self._recover(line, what, during=during, reapply=reapply)
+        await self._line.write(command)
+        line = await self._readline(what)
+        if _is_banner(line):
+            raise self._error(f"the board restarted again while {during} recovered from a restart")
+        return self._answer(what, line)
+
+    def _answer(self, what: str, line: bytes) -> bytes:
+        if not line.startswith(b"#"):
+            raise self._garbage(what, line)
+        return line
+
+    async def _recover(self, first: bytes, what: str, *, during: str, reapply: bool) -> None:
+        await self._await_ready(self.timeout_s, first, what)
+        await self._settle(what)
+        self.restarts += 1
+        self.last_board = np.zeros(BOARD_CELLS, dtype=np.int64)  # a restarted board shows zeros
+        reapplied = False
+        if reapply and self._applied is not None and self._applied.any():
+            await self._line.write(_pattern_command(self._applied))
+            line = await self._readline("!0X..")
+            if _is_banner(line):
+                raise self._error(f"the board restarted again while {during} recovered from a restart")
+            if line != b"#OK":
+                raise self._garbage("!0X..", line)
+            self.last_board = self._applied
+            reapplied = True
+        log.warning("opensourceris_restarted", device=self.where, during=during, restarts=self.restarts,
+                    reapplied=reapplied)
+
+    async def _query_pattern(self, *, during: str) -> np.ndarray:
+        line = await self._exchange(b"?Pattern\n", "?Pattern", during=during)
         m = _PATTERN_RE.fullmatch(line)
         if m is None:
             raise self._garbage("?Pattern", line)
@@ -159,43 +231,34 @@ class OpenSourceRis(ReconnectingDriver):
             raise self._error(str(exc)) from None
 
     async def apply(self, states: Sequence[int]) -> None:
-        """Show ``states``; returns after the board's ``#OK`` (and the read-back, with ``verify``)."""
+        """Show ``states``; returns after the board's ``#OK`` (and its echo, with ``echo_check``)."""
         board = self._board_bits(states)
-        command = f"!0X{pattern_hex(board)}\n".encode("ascii")
+        command = _pattern_command(board)
         n = len(states)
 
         async def op() -> None:
-            await self._line.write(command)
-            line = await self._read_answer("!0X..")
-            shown = None
-            if line == b"#READY!":
-                # The board restarted around our command, which it may or may not have taken:
-                # ask what it shows (skipping a late #OK) and send the pattern again if needed.
-                shown = await self._query_pattern(skip_ok=True)
-                if not np.array_equal(shown, board):
-                    await self._line.write(command)
-                    line = await self._read_answer("!0X..")
-                    shown = None
-                else:
-                    line = b"#OK"
+            # No re-apply of the old pattern on a restart here: this one replaces it.
+            line = await self._exchange(command, "!0X..", during="apply", reapply=False)
             if line != b"#OK":
                 raise self._garbage("!0X..", line)
-            if self.verify:
-                shown = shown if shown is not None else await self._query_pattern()
-                if not np.array_equal(shown, board):
-                    wrong = int(np.count_nonzero(shown != board))
-                    raise self._error(f"read-back differs from the pattern sent in {wrong} bits")
-                self.last_board = shown
-            else:
-                self.last_board = board
+            self._applied = board
+            self.last_board = board
+            if self.echo_check:
+                echo = await self._query_pattern(during="echo_check")
+                if not np.array_equal(echo, board):
+                    wrong = int(np.count_nonzero(echo != board))
+                    raise self._error(f"the board's echo of the pattern (?Pattern) differs from the pattern "
+                                      f"sent in {wrong} bits: corrupted on the serial line")
+                self.last_board = echo
 
         await self._call(op)
         self._n_elements = n
 
     async def read_back(self) -> list[int]:
-        """The element states the board shows now (asks it with ``?Pattern``)."""
+        """The element states of the pattern the board last accepted (asks it with ``?Pattern``;
+        the firmware echoes its stored hex string, it does not read the hardware)."""
         async def op() -> np.ndarray:
-            self.last_board = await self._query_pattern()
+            self.last_board = await self._query_pattern(during="read_back")
             return self.last_board
 
         board = await self._call(op)
@@ -209,8 +272,27 @@ class OpenSourceRis(ReconnectingDriver):
             await self._line.write(b"!Reset\n")
             await self._await_ready(self.timeout_s + 2.0)
             self.last_board = np.zeros(BOARD_CELLS, dtype=np.int64)
+            self._applied = None  # asked for: nothing to restore after a later restart
 
         await self._call(op)
+
+
+def _pattern_command(board: np.ndarray) -> bytes:
+    return f"!0X{pattern_hex(board)}\n".encode("ascii")
+
+
+def _is_banner(line: bytes) -> bool:
+    return line == b"#READY!" or _BANNER_RE.fullmatch(line) is not None
+
+
+def _echo_check(echo_check: Any, verify: Any) -> bool:
+    if echo_check is None and verify is None:
+        return False
+    if echo_check is not None and verify is not None and echo_check != verify:
+        raise DriverArgumentError("verify", "is the old name of echo_check; give one of them")
+    if echo_check is not None:
+        return check_bool("echo_check", echo_check)
+    return check_bool("verify", verify)
 
 
 def _state_values(values: Sequence[int] | None) -> np.ndarray:
