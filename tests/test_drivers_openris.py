@@ -301,3 +301,14 @@ def test_message_round_trip(tile, codes):
     assert len(msg) == MESSAGE_BYTES
     t, parsed = parse_tile_message(msg)
     assert t == tile and parsed.tolist() == codes
+
+
+def test_docs_quote_the_real_tile_error_and_the_default_mapping():
+    from pathlib import Path
+
+    docs = (Path(__file__).resolve().parents[1] / "docs" / "drivers.md").read_text()
+    with pytest.raises(ConfigError) as info:
+        create_driver("ris", {"type": "openris", "host": "192.168.4.1", "tile": 4}, source="deploy/lab.yaml")
+    assert str(info.value) in docs
+    assert "| `bit_map` | `openris_matlab` |" in docs and "| `known_tiles` | `[1, 2, 3]` |" in docs
+    assert OpenRis(host="h").bit_map.description.startswith("openris_matlab")
