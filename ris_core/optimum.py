@@ -37,8 +37,7 @@ import numpy as np
 __all__ = ["optimum_states"]
 
 _BLOCK_ELEMENTS = 32_768  # phasors per block (positions x elements)
-# ``ris-testbed bench``: K = 2 at M = 16384 took 1.9-2.3 ms here, 4.9-6.2 ms by the general sweep;
-# the 1380-position scan 18 ms against 44-62 ms. The half-plane sweep stays for K = 2.
+# K = 2 keeps the half-plane sweep (bench_optimum: M = 16384 1.9-2.3 ms vs 4.9-6.2 ms general, scan 18 vs 44-62 ms)
 _TWO_STATE_SPECIAL = True
 
 

@@ -672,8 +672,14 @@ def bench_codec(number: int = 2000, repeats: int = 5) -> dict:
     return {"messages": out, **trial, "number": number, "repeats": repeats}
 
 
-def bench_optimum(sizes: Sequence[int], repeats: int, scan_repeats: int) -> dict:
-    """Time of the exact optimum at one position for each M, and for the default scan."""
+def bench_optimum(sizes: Sequence[int], repeats: int, scan_repeats: int, *, num_states: int = 4,
+                  multi_state_sizes: Sequence[int] = (16384,)) -> dict:
+    """Time of the exact optimum at one position for each M, and for the default scan.
+
+    ``multi_state`` times the same for a ``num_states``-phase alphabet (amplitude 1, phases
+    360/K deg apart: a 2-bit board for K = 4) at ``multi_state_sizes`` and on the scan, with its
+    targets: the general breakpoint sweep, where the two-state alphabet takes the half-plane one.
+    """
     import copy
 
     from ris_core.config import DEFAULTS
@@ -683,25 +689,33 @@ def bench_optimum(sizes: Sequence[int], repeats: int, scan_repeats: int) -> dict
     from ris_core.signal_model import SignalModel
 
     cfg = copy.deepcopy(DEFAULTS)
-    single = []
+    multi = copy.deepcopy(DEFAULTS)
+    multi["scenario"]["ris"]["alphabet"] = [{"amplitude": 1.0, "phase_deg": 360.0 * i / num_states}
+                                            for i in range(num_states)]
     position = scan_positions(cfg)[len(scan_positions(cfg)) // 2]
-    for m in sizes:
-        layout = load_layout(_layout_for(m), element_spacing_m=cfg["scenario"]["ris"]["element_spacing_m"])
-        model = SignalModel.from_config(cfg, layout=layout)
+
+    def single(c: dict, m: int) -> dict:
+        layout = load_layout(_layout_for(m), element_spacing_m=c["scenario"]["ris"]["element_spacing_m"])
+        model = SignalModel.from_config(c, layout=layout)
         v = model.element_phasors(position)
         g = model.state_coefficients()
         optimum_states(v, g)  # warm caches
         t, cpu = _best_of(lambda: optimum_states(v, g), repeats)
-        single.append({"m": layout.num_elements, "layout": layout.name, "time_ms": round(t * 1e3, 4),
-                       "cpu_ms": round(cpu * 1e3, 4), "ns_per_m_log2_m": round(t * 1e9 / (m * math.log2(m)), 3)})
-    model = SignalModel.from_config(cfg)
-    v = model.element_phasors(scan_positions(cfg))
-    g = model.state_coefficients()
-    t, cpu = _best_of(lambda: optimum_states(v, g), scan_repeats)
-    return {"single": single, "scan": {"positions": int(v.shape[0]), "m": int(v.shape[1]),
-                                       "time_ms": round(t * 1e3, 3), "cpu_ms": round(cpu * 1e3, 3),
-                                       "repeats": scan_repeats},
-            "repeats": repeats}
+        return {"m": layout.num_elements, "layout": layout.name, "time_ms": round(t * 1e3, 4),
+                "cpu_ms": round(cpu * 1e3, 4), "ns_per_m_log2_m": round(t * 1e9 / (m * math.log2(m)), 3)}
+
+    def scan(c: dict) -> dict:
+        model = SignalModel.from_config(c)
+        v = model.element_phasors(scan_positions(c))
+        g = model.state_coefficients()
+        optimum_states(v, g)
+        t, cpu = _best_of(lambda: optimum_states(v, g), scan_repeats)
+        return {"positions": int(v.shape[0]), "m": int(v.shape[1]), "time_ms": round(t * 1e3, 3),
+                "cpu_ms": round(cpu * 1e3, 3), "repeats": scan_repeats}
+
+    return {"single": [single(cfg, m) for m in sizes], "scan": scan(cfg), "repeats": repeats,
+            "multi_state": {"num_states": num_states, "single": [single(multi, m) for m in multi_state_sizes],
+                            "scan": scan(multi), "targets": {"16384_ms_max": 40.0, "scan_ms_max": 200.0}}}
 
 
 # --- the whole run -----------------------------------------------------------------------------------
@@ -853,6 +867,17 @@ def format_table(r: dict) -> str:
     sc = o["scan"]
     row("optimum", f"{sc['positions']} positions, M = {sc['m']}", f"{sc['time_ms']:.1f} ms (cpu {sc['cpu_ms']:.1f})",
         f"<= {t['optimum_scan_ms_max']:.0f} ms", sc["time_ms"] <= t["optimum_scan_ms_max"])
+    if "multi_state" in o:  # absent from results written before the K-state optimum existed
+        ms, mt = o["multi_state"], o["multi_state"]["targets"]
+        for e in ms["single"]:
+            big = e["m"] == 16384
+            row("optimum", f"K = {ms['num_states']}, M = {e['m']} (one position)",
+                f"{e['time_ms']:.3f} ms (cpu {e['cpu_ms']:.3f}; {e['ns_per_m_log2_m']:.2f} ns/M log2 M)",
+                f"<= {mt['16384_ms_max']:.0f} ms" if big else "", e["time_ms"] <= mt["16384_ms_max"] if big else None)
+        sc = ms["scan"]
+        row("optimum", f"K = {ms['num_states']}, {sc['positions']} positions, M = {sc['m']}",
+            f"{sc['time_ms']:.1f} ms (cpu {sc['cpu_ms']:.1f})", f"<= {mt['scan_ms_max']:.0f} ms",
+            sc["time_ms"] <= mt["scan_ms_max"])
     widths = [max(len(x[i]) for x in rows + [("section", "figure", "value", "target")]) for i in range(4)]
     line = "  ".join(f"{{:<{w}}}" for w in widths)
     m = r["machine"]

@@ -103,3 +103,15 @@ def test_blocks_equal_row_by_row():
         s_i, h_i = optimum_states(v[i], g)
         assert np.array_equal(s_i[0], states[i])
         assert h_i[0] == pytest.approx(h[i], rel=1e-13)
+
+
+def test_bench_times_the_k_state_optimum_with_its_targets():
+    from ris_testbed.bench import bench_optimum
+
+    o = bench_optimum((127,), 1, 1, num_states=4, multi_state_sizes=(1024,))
+    assert [e["m"] for e in o["single"]] == [127] and o["scan"]["positions"] == 1380  # the keys as before
+    ms = o["multi_state"]
+    assert ms["num_states"] == 4 and [e["m"] for e in ms["single"]] == [1024]
+    assert ms["single"][0]["time_ms"] > 0 and ms["scan"]["time_ms"] > 0
+    assert ms["scan"]["positions"] == 1380 and ms["scan"]["m"] == 127
+    assert ms["targets"] == {"16384_ms_max": 40.0, "scan_ms_max": 200.0}
