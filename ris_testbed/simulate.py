@@ -75,9 +75,8 @@ def baseline_powers(model: SignalModel, phasors: np.ndarray, cfg: Mapping) -> di
         h = np.einsum("nm,nkm->nk", phasors[lo:hi], gamma[rows, s])
         best[lo:hi] = np.max(np.abs(h), axis=1)
     out["mc"] = lin_to_db(model.bs_power_mw * best**2 + model.noise_mw)
-    if gamma.shape[1] == 2:
-        _, h_opt = optimum_states(phasors, gamma)
-        out["optimum"] = lin_to_db(model.signal_mw_from_h(h_opt) + model.noise_mw)
+    _, h_opt = optimum_states(phasors, gamma)  # exact for any alphabet (ris_core.optimum)
+    out["optimum"] = lin_to_db(model.signal_mw_from_h(h_opt) + model.noise_mw)
     return out
 
 

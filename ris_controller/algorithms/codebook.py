@@ -78,7 +78,8 @@ __all__ = [
 
 log = get_logger("codebook")
 
-CODEBOOK_VERSION = 1  # bump when the construction changes: old cache files are then ignored
+CODEBOOK_VERSION = 2  # bump when the construction changes: old cache files are then ignored
+# (2: codewords of alphabets with K > 2 states are the exact optimum, no longer a 64-phase sweep)
 _CHUNK = 1024  # candidate positions per optimum batch (bounds memory at ~ CHUNK x 2M x 16 B x few)
 _MEMO: dict[str, "Codebook"] = {}
 _MEMO_MAX = 4
@@ -160,33 +161,13 @@ def codebook_grid(cfg: Mapping) -> CodebookGrid:
 # --- construction ------------------------------------------------------------------------------------
 
 
-def _best_states_general(phasors: np.ndarray, gamma: np.ndarray, n_angles: int = 64) -> np.ndarray:
-    """Near-optimal states for alphabets of more than two states: for each of ``n_angles`` target
-    phases of h, every element takes the state best aligned with it; the best target wins."""
-    theta = np.exp(-1j * np.linspace(0.0, 2.0 * np.pi, n_angles, endpoint=False))
-    out = np.empty(phasors.shape, dtype=np.uint8)
-    m = phasors.shape[1]
-    for lo in range(0, len(phasors), 64):
-        v = phasors[lo : lo + 64]  # (n, M)
-        proj = (v[:, None, :, None] * gamma[None, None, :, :] * theta[None, :, None, None]).real  # (n, T, M, K)
-        s = np.argmax(proj, axis=3)  # (n, T, M)
-        h = np.sum(np.take_along_axis(v[:, None, :, None] * gamma[None, None], s[..., None], axis=3)[..., 0], axis=2)
-        best = np.argmax(np.abs(h), axis=1)
-        out[lo : lo + 64] = s[np.arange(len(v)), best, :m]
-    return out
-
-
 def build_states(model: SignalModel, grid: CodebookGrid) -> np.ndarray:
     """The best configuration of ``model`` for every candidate of ``grid``, (R, A, E, M) uint8."""
     gamma = model.state_coefficients()
     pos = grid.positions_m()
     out = np.empty((len(pos), model.m), dtype=np.uint8)
     for lo in range(0, len(pos), _CHUNK):
-        v = model.element_phasors(pos[lo : lo + _CHUNK])
-        if gamma.shape[1] == 2:
-            out[lo : lo + _CHUNK], _ = optimum_states(v, gamma)
-        else:
-            out[lo : lo + _CHUNK] = _best_states_general(v, gamma)
+        out[lo : lo + _CHUNK], _ = optimum_states(model.element_phasors(pos[lo : lo + _CHUNK]), gamma)
     return out.reshape(*grid.shape, model.m)
 
 
@@ -438,8 +419,11 @@ class CodebookAlgorithm(Algorithm):
         base = self.champion_index or center
         if self.refine == "none":
             return
-        flips = self._marginal_masks(base) if self.refine == "marginal" else list(self.subgroups)
         k = self.context.num_states
+        if self.refine == "marginal" and k > 2:
+            yield from self._refine_k_states(base, champion)
+            return
+        flips = self._marginal_masks(base) if self.refine == "marginal" else list(self.subgroups)
         while flips:
             for label, mask in flips:
                 cand = switch(champion, mask, k)
@@ -480,6 +464,44 @@ class CodebookAlgorithm(Algorithm):
         ids = self.context.layout.element_ids
         # an element's index selects what its one-element boolean mask would, without building it
         return [(f"E{ids[m]}", m) for m in order.tolist()]
+
+
+    def _marginal_moves(self, idx: Index) -> list[tuple[str, int, int]]:
+        """For K > 2 states: (label, element, runner-up state), the elements nearest a breakpoint first.
+
+        At the codeword's candidate position, with theta* = arg h*, element m's state s_m is the one
+        with the largest Re(w[m, k] e^{-j theta*}) (``ris_core.optimum``). State k overtakes it when
+        theta moves to where Re((w[m, k] - w[m, s_m]) e^{-j theta}) = 0: an angular margin of
+        |arg(w[m, k] - w[m, s_m]) - theta*| - pi/2. The smallest margin names the runner-up state (an
+        adjacent vertex of the element's hull) and how small a phase error makes it the better one;
+        for two states this is the order of ``_marginal_masks``.
+        """
+        v = self.model.element_phasors(self.grid.positions_m(idx))[0]
+        gamma = self.model.state_coefficients()
+        states = self.codebook.states[idx]
+        m = np.arange(len(v))
+        w = v[:, None] * gamma
+        h = np.sum(w[m, states])
+        d = w - w[m, states][:, None]
+        off = np.abs(np.angle(d * np.exp(-1j * np.angle(h))))  # |arg d - theta*| in [0, pi]
+        margin = np.where(np.abs(d) > 0, off - np.pi / 2, np.inf)  # d = 0: its own or an equal state
+        alt = np.argmin(margin, axis=1)
+        order = np.argsort(margin[m, alt], kind="stable")
+        ids = self.context.layout.element_ids
+        return [(f"E{ids[e]}", e, int(alt[e])) for e in order.tolist() if np.isfinite(margin[e, alt[e]])]
+
+    def _refine_k_states(self, base: Index, champion: np.ndarray) -> Generator:
+        """``marginal`` for K > 2: each trial moves one element between its codeword state and its
+        runner-up (to the runner-up, or back if the champion already shows it), cycling."""
+        codeword = self.codebook.states[base]
+        moves = self._marginal_moves(base)
+        while moves:
+            for label, e, alt in moves:
+                cand = champion.copy()
+                cand[e] = alt if champion[e] != alt else codeword[e]
+                won = yield cand, label, None
+                if won:
+                    champion = cand
 
 
 def _halving(start: int) -> list[int]:
