@@ -294,21 +294,123 @@ def test_disk_cache_can_be_switched_off(tmp_path):
     assert not list(tmp_path.iterdir())
 
 
-def test_multi_state_alphabet_builds_near_optimal_codewords():
-    cfg = small_cfg(layout="hexagonal-7")
-    cfg["scenario"]["ris"]["alphabet"] = [{"amplitude": 1.0, "phase_deg": p} for p in (0.0, 90.0, 180.0, 270.0)]
-    cfg = validate_config(cfg)
+FOUR_PHASES = [{"amplitude": 1.0, "phase_deg": p} for p in (0.0, 90.0, 180.0, 270.0)]
+
+
+def four_phase(cfg):
+    cfg["scenario"]["ris"]["alphabet"] = FOUR_PHASES
+    return validate_config(cfg)
+
+
+def test_multi_state_codewords_are_the_brute_force_optimum_of_their_candidate():
+    cfg = four_phase(small_cfg(layout="hexagonal-7"))
     layout = layout_from_config(cfg)
     book = cb.load_codebook(cfg, layout, disk=False)
     model = cb.belief_model(cfg, layout)
     g = model.state_coefficients()
     every = np.array(list(itertools.product(range(4), repeat=7)))
     flat = book.states.reshape(-1, 7)
+    assert flat.max() == 3  # the codewords use all four states
     pick = np.arange(0, len(flat), max(1, len(flat) // 20))
     v = model.element_phasors(book.grid.positions_m()[pick])
     brute = np.abs(v @ g[np.arange(7)[None], every].T).max(axis=1)
     got = np.abs(np.sum(v * g[np.arange(7)[None], flat[pick]], axis=1))
-    assert np.all(20 * np.log10(got / brute) > -0.5)
+    assert got == pytest.approx(brute, rel=1e-9)
+
+
+def test_four_state_marginal_refinement_moves_one_element_to_its_runner_up():
+    cfg = four_phase(small_cfg(impairments=IMPAIRED))
+    layout = layout_from_config(cfg)
+    alg = create_algorithm("codebook", AlgorithmContext(layout, 4, np.random.default_rng(0), cfg), cfg["controller"])
+    idx = (0, alg.shape[1] // 2, alg.shape[2] // 2)
+    moves = alg._marginal_moves(idx)
+    assert len(moves) == layout.num_elements  # no impairments in the belief: every element can move
+    codeword = alg.codebook.states[idx]
+    # a quarter turn of phase separates neighbouring states: the runner-up is one state away
+    assert all(a != codeword[e] and (a - int(codeword[e])) % 4 in (1, 3) for _, e, a in moves)
+    # the nearest to a breakpoint first: a phase error of that many radians makes the runner-up win
+    v = alg.model.element_phasors(alg.grid.positions_m(idx))[0]
+    g = alg.model.state_coefficients()
+    h = np.sum(v * g[np.arange(len(v)), codeword])
+    margin = [abs(np.angle((g[e, a] - g[e, codeword[e]]) * v[e] / h)) - np.pi / 2 for _, e, a in moves]
+    assert np.all(np.diff(margin) >= -1e-12) and margin[0] >= -1e-12
+
+
+def test_four_state_codebook_refinement_recovers_impairment_loss():
+    gaps = {}
+    for refine in ("marginal", "none"):
+        cfg = four_phase(small_cfg(impairments=IMPAIRED, controller={"codebook": {"refine": refine}}))
+        _, records, _, model, v = run(cfg, -30.0, "codebook")
+        got = np.array([r.truth_dbm for r in sorted(records, key=lambda r: r.position_index)])
+        gaps[refine] = optimum_dbm(model, v) - got
+    assert np.all(gaps["marginal"] >= -1e-9) and np.all(gaps["none"] >= -1e-9)
+    assert np.median(gaps["none"]) > 0.3
+    assert np.median(gaps["marginal"]) <= 0.5 * np.median(gaps["none"])
+
+
+# --- algorithm1 with more than two states -----------------------------------------------------------------
+
+
+def greedy(alg, kept, score, trials):
+    """The controller core's accept/revert on a noise-free bit, for ``trials`` trials."""
+    out = []
+    for t in range(1, trials + 1):
+        cand, label = alg.propose(kept, t)
+        worse = score(cand) < score(kept)
+        alg.observe(worse)
+        out.append((cand, label, worse))
+        if not worse:
+            kept = cand
+    return kept, out
+
+
+@pytest.mark.parametrize("k", [3, 4])
+def test_algorithm1_k_state_turn_shows_every_shift_and_keeps_the_best(k):
+    cfg = small_cfg(layout="rectangular-4x4")
+    layout = layout_from_config(cfg)
+    alg = create_algorithm("algorithm1", AlgorithmContext(layout, k, np.random.default_rng(0), cfg), cfg["controller"])
+    names, masks = zip(*layout.subgroup_masks())
+    rng = np.random.default_rng(k)
+    start = rng.integers(0, k, layout.num_elements).astype(np.uint8)
+    weights = rng.normal(size=(layout.num_elements, k))
+
+    def score(s):
+        return weights[np.arange(len(s)), s].sum()
+
+    alg.begin(start)
+    kept, out = greedy(alg, start, score, k - 1)
+    assert [label for _, label, _ in out] == [f"{names[0]}+{t}" for t in range(1, k)]
+    for t, (cand, _, _) in enumerate(out, start=1):
+        assert np.array_equal(cand[masks[0]], (start[masks[0]] + t) % k)  # shift t from the turn's start
+        assert np.array_equal(cand[~masks[0]], start[~masks[0]])
+    shifts = [np.where(masks[0], (start + t) % k, start) for t in range(k)]
+    assert score(kept) == max(score(s) for s in shifts)  # the best of the K shifts, on one bit each
+    assert alg.propose(kept, k)[1] == f"{names[1]}+1"  # the next subgroup's turn
+    assert alg.state() == {"cursor": 1}
+
+
+def test_algorithm1_two_states_is_the_paper_toggle():
+    cfg = small_cfg(layout="rectangular-4x4")
+    layout = layout_from_config(cfg)
+    alg = create_algorithm("algorithm1", AlgorithmContext(layout, 2, np.random.default_rng(0), cfg), cfg["controller"])
+    kept = np.random.default_rng(1).integers(0, 2, layout.num_elements).astype(np.uint8)
+    alg.begin(kept)
+    for (name, mask), t in zip(layout.subgroup_masks(), range(1, 9)):
+        cand, label = alg.propose(kept, t)
+        assert label == name and np.array_equal(cand, np.where(mask, 1 - kept, kept))
+
+
+def test_algorithm1_mid_turn_adaptation_restarts_the_subgroup_turn():
+    cfg = small_cfg(layout="rectangular-4x4", controller={"resume_order": True})
+    layout = layout_from_config(cfg)
+    alg = create_algorithm("algorithm1", AlgorithmContext(layout, 4, np.random.default_rng(0), cfg), cfg["controller"])
+    kept = np.zeros(layout.num_elements, dtype=np.uint8)
+    alg.begin(kept)
+    for t in range(1, 6):  # G1_1 +1..+3, then G1_2 +1, +2: the budget ends mid-turn
+        alg.propose(kept, t)
+        alg.observe(True)
+    alg.begin(kept)
+    assert alg.propose(kept, 1)[1] == "G1_2+1"
 
 
 # --- codebook: the tournament -----------------------------------------------------------------------------

@@ -110,3 +110,55 @@ def test_scan_lines_write_what_csv_appender_writes(tmp_path):
         rfast.append_text(lines.position_line(position))
     assert (tmp_path / "t.csv").read_bytes() == (tmp_path / "t_ref.csv").read_bytes()
     assert (tmp_path / "r.csv").read_bytes() == (tmp_path / "r_ref.csv").read_bytes()
+
+
+# --- a 2-bit board: four phases on a rectangular 16 x 16 RIS --------------------------------------------
+
+FOUR_PHASES = [{"amplitude": 1.0, "phase_deg": p} for p in (0.0, 90.0, 180.0, 270.0)]
+
+
+@pytest.fixture(scope="module")
+def two_bit_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim2bit")
+    cache = tmp_path_factory.mktemp("codebook-cache")
+    cfg = load_config(None)
+    ris = cfg["scenario"]["ris"]
+    ris["layout"], ris["alphabet"] = "rectangular-16x16", FOUR_PHASES
+    cfg["scenario"]["impairments"].update(amplitude_std_db=1.0, phase_std_deg=30.0, failed_elements=0.05, seed=3)
+    cfg["scan"].update(points=[4, 6], step_m=0.12)
+    cfg["experiment"].update(algorithms=["all"], thresholds_dbm=[-50.0, -35.0])
+    cfg["controller"]["max_trials"] = 40
+    cfg["controller"]["codebook"].update(angle_step_deg=2.0, cache_dir=str(cache))
+    summary = run_simulation(cfg, out, plots=True)
+    with (out / "results.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    return out, summary, rows
+
+
+def test_two_bit_board_has_the_optimum_everywhere_and_nothing_beats_it(two_bit_run):
+    out, summary, rows = two_bit_run
+    opt = powers(rows, "optimum")
+    assert len(opt) == summary["positions"] == 24 and all(np.isfinite(list(opt.values())))
+    strategies = {r["strategy"] for r in rows} - {"optimum"}
+    assert {"off", "all_on", "mc", "algorithm1", "codebook", "random_max", "adaptive_partition"} <= strategies
+    for s in strategies:
+        for thr in {r["threshold_dbm"] for r in rows if r["strategy"] == s}:
+            got = powers(rows, s, float(thr) if thr else None)
+            assert set(got) == set(opt), s
+            assert all(got[k] <= opt[k] + 1e-9 for k in opt), (s, thr)
+    adapted = False
+    for alg, per in summary["algorithms"].items():
+        for thr, e in per.items():
+            assert e["median_gap_to_optimum_db"] is not None and e["max_excess_over_optimum_db"] <= 1e-9
+            adapted |= e["triggered_share"] > 0
+    assert adapted, "the thresholds must make the algorithms adapt"
+    assert summary["baselines"]["mc"]["median_gap_to_optimum_db"] > 0
+    for name in ("optimum_map", "gap_cdf"):
+        assert (out / "figures" / f"{name}.png").stat().st_size > 1000
+
+
+def test_two_bit_trials_move_subgroups_through_all_four_shifts(two_bit_run):
+    out, _, _ = two_bit_run
+    with (out / "trace.csv").open() as f:
+        labels = [t["candidate"] for t in csv.DictReader(f) if t["strategy"] == "algorithm1"]
+    assert labels[:3] == ["G1_1+1", "G1_1+2", "G1_1+3"] and labels[3] == "G1_2+1"
