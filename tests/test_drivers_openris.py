@@ -67,6 +67,18 @@ async def test_several_tiles_and_state_codes(fake):
     await d.close()
 
 
+async def test_four_state_alphabet_through_a_permuted_code_table(fake):
+    # a 2-bit board whose codes are not in phase order (here Gray: 0, 90, 180, 270 deg -> 00 01 11 10):
+    # alphabet index k goes out as state_codes[k], bits most significant first
+    d = driver(fake, state_codes=[0, 1, 3, 2])
+    await d.apply([0, 1, 2, 3, 3, 2])
+    assert fake.tiles[1][:7].tolist() == [0, 1, 3, 2, 2, 3, 0]
+    assert bytes(fake.rx) == expected_message(1, [0, 1, 3, 2, 2, 3])
+    with pytest.raises(DeviceError, match="state"):  # an index beyond the four-entry table
+        await d.apply([4])
+    await d.close()
+
+
 async def test_created_from_yaml(fake):
     d = create_driver("ris", {"type": "openris", "host": "127.0.0.1", "port": fake.port, "tile": 3,
                               "timeout_s": TIMEOUT_S}, source="t.yaml")
