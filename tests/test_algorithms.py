@@ -351,42 +351,20 @@ def test_four_state_codebook_refinement_recovers_impairment_loss():
 # --- algorithm1 with more than two states -----------------------------------------------------------------
 
 
-def greedy(alg, kept, score, trials):
-    """The controller core's accept/revert on a noise-free bit, for ``trials`` trials."""
-    out = []
-    for t in range(1, trials + 1):
-        cand, label = alg.propose(kept, t)
-        worse = score(cand) < score(kept)
-        alg.observe(worse)
-        out.append((cand, label, worse))
-        if not worse:
-            kept = cand
-    return kept, out
-
-
 @pytest.mark.parametrize("k", [3, 4])
-def test_algorithm1_k_state_turn_shows_every_shift_and_keeps_the_best(k):
+def test_algorithm1_k_state_switch_moves_the_subgroup_one_state_on(k):
     cfg = small_cfg(layout="rectangular-4x4")
     layout = layout_from_config(cfg)
     alg = create_algorithm("algorithm1", AlgorithmContext(layout, k, np.random.default_rng(0), cfg), cfg["controller"])
-    names, masks = zip(*layout.subgroup_masks())
-    rng = np.random.default_rng(k)
-    start = rng.integers(0, k, layout.num_elements).astype(np.uint8)
-    weights = rng.normal(size=(layout.num_elements, k))
-
-    def score(s):
-        return weights[np.arange(len(s)), s].sum()
-
-    alg.begin(start)
-    kept, out = greedy(alg, start, score, k - 1)
-    assert [label for _, label, _ in out] == [f"{names[0]}+{t}" for t in range(1, k)]
-    for t, (cand, _, _) in enumerate(out, start=1):
-        assert np.array_equal(cand[masks[0]], (start[masks[0]] + t) % k)  # shift t from the turn's start
-        assert np.array_equal(cand[~masks[0]], start[~masks[0]])
-    shifts = [np.where(masks[0], (start + t) % k, start) for t in range(k)]
-    assert score(kept) == max(score(s) for s in shifts)  # the best of the K shifts, on one bit each
-    assert alg.propose(kept, k)[1] == f"{names[1]}+1"  # the next subgroup's turn
-    assert alg.state() == {"cursor": 1}
+    subgroups = layout.subgroup_masks()
+    kept = np.random.default_rng(k).integers(0, k, layout.num_elements).astype(np.uint8)
+    alg.begin(kept)
+    for t, (name, mask) in enumerate(subgroups + subgroups[:2], start=1):  # the order cycles
+        cand, label = alg.propose(kept, t)
+        assert label == name
+        assert np.array_equal(cand[mask], (kept[mask] + 1) % k) and np.array_equal(cand[~mask], kept[~mask])
+        kept = cand  # kept: the next visit moves the subgroup on again, through all K states
+    assert alg.state() == {"cursor": 2}
 
 
 def test_algorithm1_two_states_is_the_paper_toggle():
@@ -398,19 +376,6 @@ def test_algorithm1_two_states_is_the_paper_toggle():
     for (name, mask), t in zip(layout.subgroup_masks(), range(1, 9)):
         cand, label = alg.propose(kept, t)
         assert label == name and np.array_equal(cand, np.where(mask, 1 - kept, kept))
-
-
-def test_algorithm1_mid_turn_adaptation_restarts_the_subgroup_turn():
-    cfg = small_cfg(layout="rectangular-4x4", controller={"resume_order": True})
-    layout = layout_from_config(cfg)
-    alg = create_algorithm("algorithm1", AlgorithmContext(layout, 4, np.random.default_rng(0), cfg), cfg["controller"])
-    kept = np.zeros(layout.num_elements, dtype=np.uint8)
-    alg.begin(kept)
-    for t in range(1, 6):  # G1_1 +1..+3, then G1_2 +1, +2: the budget ends mid-turn
-        alg.propose(kept, t)
-        alg.observe(True)
-    alg.begin(kept)
-    assert alg.propose(kept, 1)[1] == "G1_2+1"
 
 
 # --- codebook: the tournament -----------------------------------------------------------------------------

@@ -155,10 +155,3 @@ def test_two_bit_board_has_the_optimum_everywhere_and_nothing_beats_it(two_bit_r
     assert summary["baselines"]["mc"]["median_gap_to_optimum_db"] > 0
     for name in ("optimum_map", "gap_cdf"):
         assert (out / "figures" / f"{name}.png").stat().st_size > 1000
-
-
-def test_two_bit_trials_move_subgroups_through_all_four_shifts(two_bit_run):
-    out, _, _ = two_bit_run
-    with (out / "trace.csv").open() as f:
-        labels = [t["candidate"] for t in csv.DictReader(f) if t["strategy"] == "algorithm1"]
-    assert labels[:3] == ["G1_1+1", "G1_1+2", "G1_1+3"] and labels[3] == "G1_2+1"
