@@ -109,7 +109,8 @@ def k_state_cases(draw):
     else:
         alphabet = np.concatenate([[0.0], phase_alphabet(k - 1, rng.uniform(0, 2 * np.pi))])
     if draw(st.booleans()):
-        imp = Impairments.draw(m, k, rng.uniform(0, 2), rng.uniform(0, 60), rng.uniform(0, 0.5), int(rng.integers(1 << 30)))
+        imp = Impairments.draw(m, k, rng.uniform(0, 2), rng.uniform(0, 60), rng.uniform(0, 0.5),
+                               int(rng.integers(1 << 30)))
     else:
         imp = Impairments.none(m)
     g = np.broadcast_to(alphabet, (m, k)).copy()
