@@ -31,8 +31,9 @@ The tournament, coarse to fine, in codeword index space (range r, azimuth a, ele
    again; a step that loses both ways is halved.
 3. the trials left flip elements of the champion: ``marginal`` flips single elements in order of
    how close the model puts them to the optimum's decision boundary (those a phase error most
-   likely put on the wrong side, see ``ris_core.optimum``), ``subgroups`` cycles Algorithm 1's
-   subgroups, ``none`` stops early.
+   likely put on the wrong side, see ``ris_core.optimum``; for K > 2 states an element moves to
+   the runner-up state across its nearest breakpoint, ``_marginal_moves``), ``subgroups`` cycles
+   Algorithm 1's subgroups, ``none`` stops early.
 
 Across adaptations it remembers the champion's index (the UE moves 2 cm between positions, so the
 next direction is near): the next coarse pass is aligned to it, starts next to it and uses its
