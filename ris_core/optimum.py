@@ -19,7 +19,7 @@ convex along it, so the best is at an end, i.e. just before or just after theta*
 (Ren, Shen et al., "Configuring intelligent reflecting surface with performance guarantees:
 optimal beamforming", derive the same for uniform discrete phases.)
 
-Two states (``_optimum_block``): the hull is a segment, and S* = {m : Re(w_m e^{-j theta*}) > 0}
+Two states (``_optimum_two_state``): the hull is a segment, and S* = {m : Re(w_m e^{-j theta*}) > 0}
 with w_m = v_m (g_m1 - g_m0) is a half-plane of the phasors w_m. Element m enters the set at
 arg w_m - pi/2 and leaves it at arg w_m + pi/2, the same point beta_m = arg w_m + pi/2 (mod pi)
 of the half circle, and the set at theta + pi is the complement of the set at theta. So one sort
@@ -37,8 +37,8 @@ import numpy as np
 __all__ = ["optimum_states"]
 
 _BLOCK_ELEMENTS = 32_768  # phasors per block (positions x elements)
-# K = 2 keeps the half-plane sweep (bench_optimum: M = 16384 1.9-2.3 ms vs 4.9-6.2 ms general, scan 18 vs 44-62 ms)
-_TWO_STATE_SPECIAL = True
+# K = 2 takes the half-plane sweep from 8192 phasors on: 2.1-2.8x faster there, 1.0-1.6x at M <= 4096 (bench, cpu)
+_TWO_STATE_MIN_PHASORS = 8192
 
 
 def _line_keys(w: np.ndarray) -> np.ndarray:
@@ -72,8 +72,13 @@ def optimum_states(phasors: np.ndarray, state_coefficients: np.ndarray) -> tuple
     g = np.asarray(state_coefficients, dtype=complex)
     if g.ndim != 2 or g.shape[0] != v.shape[1] or not 1 <= g.shape[1] <= 256:
         raise ValueError(f"state_coefficients must have shape (M, K) = ({v.shape[1]}, K), got {g.shape}")
-    if g.shape[1] != 2 or not _TWO_STATE_SPECIAL:
-        return _optimum_general(v, g)
+    if g.shape[1] == 2 and v.size >= _TWO_STATE_MIN_PHASORS:
+        return _optimum_two_state(v, g)
+    return _optimum_general(v, g)
+
+
+def _optimum_two_state(v: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The half-plane sweep of two-state alphabets (module docstring), in blocks of positions."""
     n, m = v.shape
     # Blocks of about _BLOCK_ELEMENTS phasors keep the temporaries in cache and below malloc's
     # mmap threshold: whole-scan temporaries (MBs each) were mapped and page-faulted anew on

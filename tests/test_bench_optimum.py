@@ -69,12 +69,14 @@ def small_cases(draw):
 @given(small_cases())
 def test_equals_brute_force(case):
     v, g = case
-    states, h = optimum_states(v, g)
     best = brute_force(v, g)
-    assert abs(abs(h[0]) - best) <= 1e-10 * max(best, 1e-300) + 1e-15
-    m = len(v)
-    assert np.isclose(np.sum(v * g[np.arange(m), states[0]]), h[0])
-    assert states.dtype == np.uint8 and set(np.unique(states)) <= {0, 1}
+    # optimum_states takes the general sweep for so few phasors: the half-plane sweep is checked too
+    for fn in (optimum_states, optimum._optimum_two_state):
+        states, h = fn(np.atleast_2d(v), g)
+        assert abs(abs(h[0]) - best) <= 1e-10 * max(best, 1e-300) + 1e-15
+        m = len(v)
+        assert np.isclose(np.sum(v * g[np.arange(m), states[0]]), h[0])
+        assert states.dtype == np.uint8 and set(np.unique(states)) <= {0, 1}
 
 
 @settings(max_examples=30, deadline=None)
@@ -83,11 +85,12 @@ def test_large_m_equals_half_plane_reference(m, seed, alphabet):
     rng = np.random.default_rng(seed)
     v = rng.normal(size=m) + 1j * rng.normal(size=m)
     g = np.tile(np.asarray(ALPHABETS[alphabet], dtype=complex), (m, 1)) * np.exp(1j * rng.normal(0, 0.3, m))[:, None]
-    _, h = optimum_states(v, g)
     ref = half_plane_reference(v, g)
-    # never worse than the reference; not better either (the reference finds the optimum too)
-    assert abs(h[0]) >= ref * (1 - 1e-12)
-    assert abs(h[0]) <= ref * (1 + 1e-9)
+    for fn in (optimum_states, optimum._optimum_two_state):
+        _, h = fn(np.atleast_2d(v), g)
+        # never worse than the reference; not better either (the reference finds the optimum too)
+        assert abs(h[0]) >= ref * (1 - 1e-12)
+        assert abs(h[0]) <= ref * (1 + 1e-9)
 
 
 def test_blocks_equal_row_by_row():

@@ -23,14 +23,17 @@ def brute_force(v, g):
     return np.abs(h).max()
 
 
+@pytest.mark.parametrize("sweep", ["optimum_states", "_optimum_two_state"])
 @pytest.mark.parametrize("alphabet", list(ALPHABETS))
 @pytest.mark.parametrize("m", [1, 2, 3, 7, 12, 16])
-def test_exact_optimum_equals_brute_force(alphabet, m):
+def test_exact_optimum_equals_brute_force(alphabet, m, sweep):
+    from ris_core import optimum
+
     rng = np.random.default_rng(m * 31 + len(alphabet))
     for _ in range(3 if m == 16 else 10):
         v = rng.normal(size=m) + 1j * rng.normal(size=m)
         g = np.tile(np.asarray(ALPHABETS[alphabet], dtype=complex), (m, 1))
-        states, h = optimum_states(v, g)
+        states, h = getattr(optimum, sweep)(np.atleast_2d(v), g)
         best = brute_force(v, g)
         assert abs(h[0]) == pytest.approx(best, rel=1e-10)
         # the returned configuration really produces that channel
@@ -159,7 +162,7 @@ def test_general_sweep_equals_the_two_state_sweep_or_beats_a_phase_grid(k):
     states, h = optimum._optimum_general(v, g)
     assert np.allclose(np.sum(v * g[np.arange(m), states], axis=1), h)
     if k == 2:
-        _, h2 = optimum._optimum_block(v, g)
+        _, h2 = optimum._optimum_two_state(v, g)
         assert np.allclose(np.abs(h), np.abs(h2), rtol=1e-12)
     # never below the best of 720 target phases, each element on its best-aligned state
     theta = np.exp(-1j * np.linspace(0, 2 * np.pi, 720, endpoint=False))
