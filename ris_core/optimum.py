@@ -156,7 +156,7 @@ class _Group:
         self.h = h
         self.elements = elements  # (Mh,) element indices
         self.vertices = vertices  # (Mh, h) state index of each hull vertex, counter-clockwise
-        self.offsets = offsets  # (Mh, h) breakpoint angle of edge e minus that of edge 0, increasing in [0, 2 pi)
+        self.offsets = offsets  # (Mh, h) breakpoint angle of edge e minus edge 0's, increasing in [0, 2 pi)
         self.phi0 = phi0  # (Mh,) breakpoint angle of edge 0 for v = 1
         self.steps = steps  # (Mh, h) Gamma change at edge e: g[vertex e+1] - g[vertex e]
 
@@ -168,15 +168,14 @@ class _Hulls:
     order depend on g alone and are computed once per alphabet, not per position. Point k of an
     element is a vertex iff the directions to its other points leave an angular gap wider than pi
     (it is then the unique best state for some theta); the gap minus pi is the boundary's turn at
-    k, and vertices that turn it by at most _TURN_TOL_RAD (nearly collinear, best over an arc of
-    less than that, worth a relative 1e-12 of |h| at most) are dropped, so that the breakpoints
-    of one element stay strictly ordered in float64. Coinciding states (a failed element shows
-    one coefficient whatever it is told) count once.
+    k, and vertices that turn it by at most _TURN_TOL_RAD (nearly collinear: best over an arc of
+    less than that, and off the segment of their neighbours by less than 1e-12 of it) are
+    dropped, so that the breakpoints of one element stay strictly ordered in float64. Coinciding
+    states (a failed element shows one coefficient whatever it is told) count once.
     """
 
     def __init__(self, g: np.ndarray) -> None:
-        m, k = g.shape
-        self.shape = g.shape
+        k = g.shape[1]
         diff = g[:, None, :] - g[:, :, None]  # diff[m, a, b] = g_b - g_a
         span = np.abs(diff).max(axis=(1, 2))
         tol = 1e-12 * span[:, None, None]
