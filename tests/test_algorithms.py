@@ -108,10 +108,14 @@ def test_budget_is_respected(algorithm):
     assert controller.counters.trials == 7 * len(records)
 
 
+@pytest.mark.parametrize("states", [2, 4])
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
-def test_noise_free_worse_candidate_never_replaces_the_champion(algorithm):
+def test_noise_free_worse_candidate_never_replaces_the_champion(algorithm, states):
     cfg = small_cfg(controller={"max_trials": 40}, impairments=IMPAIRED)
-    trials, records, _, _, _ = run(cfg, -45.0, algorithm)
+    if states == 4:  # a 2-bit board: its optimum is higher, so is the threshold that triggers
+        cfg["scenario"]["ris"]["alphabet"] = FOUR_PHASES
+        cfg = validate_config(cfg)
+    trials, records, _, _, _ = run(cfg, -45.0 if states == 2 else -40.0, algorithm)
     assert trials, "the threshold must trigger adaptations"
     by_pos = {}
     for t in trials:
