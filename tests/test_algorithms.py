@@ -108,10 +108,14 @@ def test_budget_is_respected(algorithm):
     assert controller.counters.trials == 7 * len(records)
 
 
+@pytest.mark.parametrize("states", [2, 4])
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
-def test_noise_free_worse_candidate_never_replaces_the_champion(algorithm):
+def test_noise_free_worse_candidate_never_replaces_the_champion(algorithm, states):
     cfg = small_cfg(controller={"max_trials": 40}, impairments=IMPAIRED)
-    trials, records, _, _, _ = run(cfg, -45.0, algorithm)
+    if states == 4:  # a 2-bit board: its optimum is higher, so is the threshold that triggers
+        cfg["scenario"]["ris"]["alphabet"] = FOUR_PHASES
+        cfg = validate_config(cfg)
+    trials, records, _, _, _ = run(cfg, -45.0 if states == 2 else -40.0, algorithm)
     assert trials, "the threshold must trigger adaptations"
     by_pos = {}
     for t in trials:
@@ -294,21 +298,88 @@ def test_disk_cache_can_be_switched_off(tmp_path):
     assert not list(tmp_path.iterdir())
 
 
-def test_multi_state_alphabet_builds_near_optimal_codewords():
-    cfg = small_cfg(layout="hexagonal-7")
-    cfg["scenario"]["ris"]["alphabet"] = [{"amplitude": 1.0, "phase_deg": p} for p in (0.0, 90.0, 180.0, 270.0)]
-    cfg = validate_config(cfg)
+FOUR_PHASES = [{"amplitude": 1.0, "phase_deg": p} for p in (0.0, 90.0, 180.0, 270.0)]
+
+
+def four_phase(cfg):
+    cfg["scenario"]["ris"]["alphabet"] = FOUR_PHASES
+    return validate_config(cfg)
+
+
+def test_multi_state_codewords_are_the_brute_force_optimum_of_their_candidate():
+    cfg = four_phase(small_cfg(layout="hexagonal-7"))
     layout = layout_from_config(cfg)
     book = cb.load_codebook(cfg, layout, disk=False)
     model = cb.belief_model(cfg, layout)
     g = model.state_coefficients()
     every = np.array(list(itertools.product(range(4), repeat=7)))
     flat = book.states.reshape(-1, 7)
+    assert flat.max() == 3  # the codewords use all four states
     pick = np.arange(0, len(flat), max(1, len(flat) // 20))
     v = model.element_phasors(book.grid.positions_m()[pick])
     brute = np.abs(v @ g[np.arange(7)[None], every].T).max(axis=1)
     got = np.abs(np.sum(v * g[np.arange(7)[None], flat[pick]], axis=1))
-    assert np.all(20 * np.log10(got / brute) > -0.5)
+    assert got == pytest.approx(brute, rel=1e-9)
+
+
+def test_four_state_marginal_refinement_moves_one_element_to_its_runner_up():
+    cfg = four_phase(small_cfg(impairments=IMPAIRED))
+    layout = layout_from_config(cfg)
+    alg = create_algorithm("codebook", AlgorithmContext(layout, 4, np.random.default_rng(0), cfg), cfg["controller"])
+    idx = (0, alg.shape[1] // 2, alg.shape[2] // 2)
+    moves = alg._marginal_moves(idx)
+    assert len(moves) == layout.num_elements  # no impairments in the belief: every element can move
+    codeword = alg.codebook.states[idx]
+    # a quarter turn of phase separates neighbouring states: the runner-up is one state away
+    assert all(a != codeword[e] and (a - int(codeword[e])) % 4 in (1, 3) for _, e, a in moves)
+    # the nearest to a breakpoint first: a phase error of that many radians makes the runner-up win
+    v = alg.model.element_phasors(alg.grid.positions_m(idx))[0]
+    g = alg.model.state_coefficients()
+    h = np.sum(v * g[np.arange(len(v)), codeword])
+    margin = [abs(np.angle((g[e, a] - g[e, codeword[e]]) * v[e] / h)) - np.pi / 2 for _, e, a in moves]
+    assert np.all(np.diff(margin) >= -1e-12) and margin[0] >= -1e-12
+
+
+def test_four_state_codebook_refinement_recovers_impairment_loss():
+    gaps = {}
+    for refine in ("marginal", "none"):
+        cfg = four_phase(small_cfg(impairments=IMPAIRED, controller={"codebook": {"refine": refine}}))
+        _, records, _, model, v = run(cfg, -30.0, "codebook")
+        got = np.array([r.truth_dbm for r in sorted(records, key=lambda r: r.position_index)])
+        gaps[refine] = optimum_dbm(model, v) - got
+    assert np.all(gaps["marginal"] >= -1e-9) and np.all(gaps["none"] >= -1e-9)
+    assert np.median(gaps["none"]) > 0.3
+    assert np.median(gaps["marginal"]) <= 0.5 * np.median(gaps["none"])
+
+
+# --- algorithm1 with more than two states -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("k", [3, 4])
+def test_algorithm1_k_state_switch_moves_the_subgroup_one_state_on(k):
+    cfg = small_cfg(layout="rectangular-4x4")
+    layout = layout_from_config(cfg)
+    alg = create_algorithm("algorithm1", AlgorithmContext(layout, k, np.random.default_rng(0), cfg), cfg["controller"])
+    subgroups = layout.subgroup_masks()
+    kept = np.random.default_rng(k).integers(0, k, layout.num_elements).astype(np.uint8)
+    alg.begin(kept)
+    for t, (name, mask) in enumerate(subgroups + subgroups[:2], start=1):  # the order cycles
+        cand, label = alg.propose(kept, t)
+        assert label == name
+        assert np.array_equal(cand[mask], (kept[mask] + 1) % k) and np.array_equal(cand[~mask], kept[~mask])
+        kept = cand  # kept: the next visit moves the subgroup on again, through all K states
+    assert alg.state() == {"cursor": 2}
+
+
+def test_algorithm1_two_states_is_the_paper_toggle():
+    cfg = small_cfg(layout="rectangular-4x4")
+    layout = layout_from_config(cfg)
+    alg = create_algorithm("algorithm1", AlgorithmContext(layout, 2, np.random.default_rng(0), cfg), cfg["controller"])
+    kept = np.random.default_rng(1).integers(0, 2, layout.num_elements).astype(np.uint8)
+    alg.begin(kept)
+    for (name, mask), t in zip(layout.subgroup_masks(), range(1, 9)):
+        cand, label = alg.propose(kept, t)
+        assert label == name and np.array_equal(cand, np.where(mask, 1 - kept, kept))
 
 
 # --- codebook: the tournament -----------------------------------------------------------------------------
