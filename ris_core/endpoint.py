@@ -81,6 +81,7 @@ class RequestReceived:
     message: Message
     authenticated: bool
     addr: Addr  # the source address: for logs only, never for replies
+    received_at: float  # when it arrived: a reply tells the requester how long it was held
 
     @property
     def key(self) -> tuple[int, int, int]:
@@ -94,6 +95,7 @@ class ReplyReceived:
     boot_id: int
     message: Message
     rtt_s: float  # from the first transmission to this reply
+    hold_s: float = 0.0  # how long the peer says it held the request (within rtt_s)
 
 
 class FailureReason:
@@ -276,19 +278,21 @@ class EndpointCore:
         self._remember(txn_id)
         return True
 
-    def send_reply(self, request: RequestReceived, message: Message) -> None:
-        """Answer ``request`` (once); a reply type that cannot answer it becomes ``Nack(INTERNAL)``."""
+    def send_reply(self, request: RequestReceived, message: Message, now: float | None = None) -> None:
+        """Answer ``request`` (once); a reply type that cannot answer it becomes ``Nack(INTERNAL)``.
+        ``now`` tells the requester how long the request was held (None: answered at once)."""
         allowed = REPLY_TYPES.get(request.message.MSG_TYPE, frozenset())
         if not isinstance(message, Message) or message.MSG_TYPE not in allowed:
             self.counters["handler_errors"] += 1
             message = Nack(NackCode.INTERNAL, f"bad reply type {type(message).__name__}")
         addr = self.reply_address[request.peer_role]
+        hold_us = 0 if now is None else min(max(int((now - request.received_at) * 1e6), 0), _U32)
         try:
-            data = self._encode(message, request.txn_id, request.boot_id)
+            data = self._encode(message, request.txn_id, request.boot_id, hold_us)
         except ProtocolError:
             self.counters["handler_errors"] += 1
             message = Nack(NackCode.INTERNAL, "reply could not be encoded")
-            data = self._encode(message, request.txn_id, request.boot_id)
+            data = self._encode(message, request.txn_id, request.boot_id, hold_us)
         self._outbox.append((data, addr))
         self._cache.complete(request.key, message)
 
@@ -337,7 +341,7 @@ class EndpointCore:
             self._track_boot(role, boot)
         self.last_heard[role] = now
         if mtype.is_request:
-            self._on_request(dg, addr)
+            self._on_request(dg, addr, now)
         elif mtype.is_notification:
             c["notifications"] += 1
             self._events.append(NotificationReceived(role, boot, dg.message))
@@ -375,7 +379,7 @@ class EndpointCore:
         self._cache.forget_before(int(role), boot)
         self._events.append(PeerRestarted(role, boot))
 
-    def _on_request(self, dg: Any, addr: Addr) -> None:
+    def _on_request(self, dg: Any, addr: Addr, now: float) -> None:
         c = self.counters
         reply_addr = self.reply_address[dg.sender_role]
         if dg.msg_type is MsgType.HELLO:  # the endpoint's own business: stateless, never cached
@@ -385,7 +389,7 @@ class EndpointCore:
         lookup = self._cache.begin(key)
         if lookup.status is CacheStatus.NEW:
             self._events.append(RequestReceived(dg.sender_role, dg.boot_id, dg.txn_id, dg.message,
-                                                dg.authenticated, addr))
+                                                dg.authenticated, addr, now))
             return
         c["duplicates"] += 1
         if lookup.status is CacheStatus.DONE:
@@ -414,9 +418,12 @@ class EndpointCore:
         del self._pending[tx.txn_id]
         self._remember(tx.txn_id)
         rtt_s = now - tx.started_at
+        hold_s = dg.hold_us * 1e-6
         if tx.karn_ok:
-            self._estimator(tx).update(rtt_s)
-        self._events.append(ReplyReceived(tx.txn_id, dg.sender_role, dg.boot_id, msg, rtt_s))
+            # the network's part of the round trip: the time the peer says it held the request
+            # (e.g. the controller waiting for the RIS) is no reason to wait longer for a loss
+            self._estimator(tx).update(max(rtt_s - hold_s, 0.0))
+        self._events.append(ReplyReceived(tx.txn_id, dg.sender_role, dg.boot_id, msg, rtt_s, hold_s))
 
     # --- internals -----------------------------------------------------------------------------------
 
@@ -436,12 +443,9 @@ class EndpointCore:
             tx.tries += 1
         policy = self.policy
         rto = self._estimator(tx).rto_s(policy)
-        if tx.silences == 0:
-            wait = rto * min(2.0 ** (tx.tries - 1), policy.backoff_cap)  # within the first ladder: capped
-        else:
-            # a peer silent for a whole ladder: back off to max_rto_s, it may be down for long
-            wait = rto * policy.backoff_cap * 2.0 ** min(tx.tries - tx.max_tries, 30)
-        tx.next_at = now + min(wait, policy.max_rto_s)
+        # a lossy link costs a bounded factor (ris_core.transaction); a silent peer is tried every
+        # backoff_cap x RTO, or max_rto_s if that is shorter
+        tx.next_at = now + policy.wait_s(rto, tx.tries)
 
     def _fail(self, tx: _Transaction, reason: str, detail: str) -> None:
         self._pending.pop(tx.txn_id, None)
@@ -463,11 +467,11 @@ class EndpointCore:
             if txn_id and txn_id not in self._pending:
                 return txn_id
 
-    def _encode(self, message: Message, txn_id: int, peer_boot_id: int) -> bytes:
+    def _encode(self, message: Message, txn_id: int, peer_boot_id: int, hold_us: int = 0) -> bytes:
         self._seq += 1
         if self._seq > _U32:
             # seq never wraps (receivers compare it as a plain integer): start a new boot.
             self.boot_id = max(self.boot_id + 1, new_boot_id())
             self._seq = 1
         return encode(message, role=self.role, boot_id=self.boot_id, seq=self._seq, txn_id=txn_id,
-                      peer_boot_id=peer_boot_id, key=self._key)
+                      peer_boot_id=peer_boot_id, hold_us=hold_us, key=self._key)

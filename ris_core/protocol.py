@@ -5,13 +5,17 @@ Layout (big-endian; full byte tables in ``docs/protocol.md``)::
     0  magic "RT"       2    14 peer_boot_id u64  8
     2  version u8 = 2   1    22 seq          u32  4
     3  msg_type u8      1    26 txn_id       u32  4
-    4  sender_role u8   1    30 payload_len  u16  2
-    5  flags u8         1    32 payload      payload_len bytes
-    6  boot_id u64      8    .. tag          32 bytes HMAC-SHA256(header+payload) if flags bit0
+    4  sender_role u8   1    30 hold_us      u32  4
+    5  flags u8         1    34 payload_len  u16  2
+    6  boot_id u64      8    36 payload      payload_len bytes
+                             .. tag          32 bytes HMAC-SHA256(header+payload) if flags bit0
 
 ``boot_id`` is the sender's boot; ``peer_boot_id`` is the *receiver's* boot as the sender knows it
 (0: not known yet). A receiver refuses everything addressed to another of its lives, so datagrams
 recorded before it restarted cannot act on it afterwards (docs/protocol.md §5, like DTLS epochs).
+``hold_us`` is, in a reply, how long the server held the request before answering (QUIC's ack
+delay): the requester takes it out of its round-trip samples, so a Feedback that waits for the
+RIS to switch does not make every later retransmission wait as long.
 
 Bit 7 of ``msg_type`` marks a reply. :func:`encode` turns a message into bytes; :func:`decode` turns
 bytes into a :class:`Datagram` or raises :class:`~ris_core.errors.ProtocolError` (and nothing else)
@@ -52,8 +56,8 @@ __all__ = [
 
 MAGIC = b"RT"
 VERSION = 2
-_HEADER = struct.Struct(">2sBBBBQQIIH")
-HEADER_SIZE = _HEADER.size  # 32
+_HEADER = struct.Struct(">2sBBBBQQIIIH")
+HEADER_SIZE = _HEADER.size  # 36
 MAX_DATAGRAM = 8192  # whole datagram, header and tag included
 FLAG_AUTH = 0x01
 _FLAGS_KNOWN = FLAG_AUTH
@@ -980,12 +984,13 @@ class Datagram(_Record):
 
     __slots__ = ()
     FIELDS = ("version", "msg_type", "sender_role", "flags", "boot_id", "peer_boot_id", "seq", "txn_id",
-              "message", "authenticated")
+              "hold_us", "message", "authenticated")
 
     def __new__(cls, version: int, msg_type: MsgType, sender_role: Role, flags: int, boot_id: int,
-                peer_boot_id: int, seq: int, txn_id: int, message: Message, authenticated: bool = False) -> Self:
+                peer_boot_id: int, seq: int, txn_id: int, hold_us: int, message: Message,
+                authenticated: bool = False) -> Self:
         return tuple.__new__(cls, (version, msg_type, sender_role, flags, boot_id, peer_boot_id, seq, txn_id,
-                                   message, authenticated))
+                                   hold_us, message, authenticated))
 
     @property
     def is_request(self) -> bool:
@@ -993,7 +998,7 @@ class Datagram(_Record):
 
 
 def encode(msg: Message, *, role: Role | int, boot_id: int, seq: int, txn_id: int, peer_boot_id: int = UNKNOWN_BOOT,
-           key: bytes | None = None) -> bytes:
+           hold_us: int = 0, key: bytes | None = None) -> bytes:
     """Encode ``msg`` as one datagram; with ``key`` the AUTH flag is set and a tag appended.
 
     Raises :class:`ProtocolError` if a header field is out of range or the datagram would exceed
@@ -1013,6 +1018,7 @@ def encode(msg: Message, *, role: Role | int, boot_id: int, seq: int, txn_id: in
         peer_boot_id = _uint("peer_boot_id", peer_boot_id, _U64)
         seq = _uint("seq", seq, _U32)
         txn_id = _uint("txn_id", txn_id, _U32)
+        hold_us = _uint("hold_us", hold_us, _U32)
     except (ValueError, TypeError) as exc:
         raise ProtocolError(f"cannot encode header: {exc}") from None
     payload = msg.encode_payload()
@@ -1022,7 +1028,7 @@ def encode(msg: Message, *, role: Role | int, boot_id: int, seq: int, txn_id: in
     total = HEADER_SIZE + len(payload) + (0 if key is None else TAG_SIZE)
     if total > MAX_DATAGRAM:
         raise ProtocolError(f"{msg.MSG_TYPE.name} needs {total} bytes, more than the {MAX_DATAGRAM}-byte limit")
-    data = _HEADER.pack(MAGIC, VERSION, msg.MSG_TYPE, sender, flags, boot_id, peer_boot_id, seq, txn_id,
+    data = _HEADER.pack(MAGIC, VERSION, msg.MSG_TYPE, sender, flags, boot_id, peer_boot_id, seq, txn_id, hold_us,
                         len(payload)) + payload
     if key is not None:
         data += compute_tag(key, data)
@@ -1048,7 +1054,7 @@ def decode(data: bytes, *, key: bytes | None = None, require_auth: bool = False)
         raise ProtocolError(f"datagram of {len(data)} bytes exceeds {MAX_DATAGRAM}")
     if len(data) < HEADER_SIZE:
         raise ProtocolError(f"datagram of {len(data)} bytes is shorter than the header")
-    magic, version, msg_type, role, flags, boot_id, peer_boot_id, seq, txn_id, plen = _HEADER.unpack_from(data)
+    magic, version, msg_type, role, flags, boot_id, peer_boot_id, seq, txn_id, hold_us, plen = _HEADER.unpack_from(data)
     if magic != MAGIC:
         raise ProtocolError("bad magic")
     if version != VERSION:
@@ -1081,4 +1087,4 @@ def decode(data: bytes, *, key: bytes | None = None, require_auth: bool = False)
         raise
     except _PARSE_ERRORS as exc:
         raise ProtocolError(f"{mtype.name}: malformed payload ({exc})") from None
-    return Datagram(VERSION, mtype, sender, flags, boot_id, peer_boot_id, seq, txn_id, message, tagged)
+    return Datagram(VERSION, mtype, sender, flags, boot_id, peer_boot_id, seq, txn_id, hold_us, message, tagged)

@@ -12,8 +12,10 @@
 Why the backoff is capped: with a loss probability p per direction, a request/reply round trip
 succeeds with q = (1 - p)^2 (0.49 at 30 % loss). Waiting RTO * 2^k before try k + 1 has an
 expected cost sum_k (1 - q)^k 2^k RTO, which diverges once 1 - q >= 1/2: a doubling ladder has no
-finite mean on such a link. With the multiplier capped at ``backoff_cap`` (4) the expected wait
-is bounded, about 1/q tries of at most 4 RTO each.
+finite mean on such a link. With the first tries at one RTO and the multiplier capped at
+``backoff_cap`` the expected cost is about RTT + (1 - q) / q RTO: measured on the virtual testbed
+(ris_testbed.netsim), 3-4x the jitter-only link at 30 % loss, 5 % duplication and reordering,
+against 6x with doubling from the first try and 15x with today's uncapped ladder.
 """
 
 from __future__ import annotations
@@ -37,8 +39,10 @@ class RetransmissionPolicy:
 
     ``initial_rto_s`` is used until the first round trip has been measured; ``min_rto_s`` and
     ``max_rto_s`` clamp every RTO; ``max_tries`` transmissions make one ladder (after it a request
-    fails, or a persistent one reports its peer silent and goes on); within a ladder the wait before
-    the next try grows by 2x per try up to ``backoff_cap`` times the RTO; ``granularity_s`` is G.
+    fails, or a persistent one reports its peer silent and goes on). The first ``steady_tries``
+    tries each wait one RTO: on a lossy link they are independent losses, and doubling there is
+    what makes loss expensive. From then on the wait doubles per try up to ``backoff_cap`` times
+    the RTO, for a peer that is busy or down. ``granularity_s`` is RFC 6298's G.
     """
 
     initial_rto_s: float = 0.05
@@ -46,6 +50,7 @@ class RetransmissionPolicy:
     max_rto_s: float = 1.0
     max_tries: int = 8
     backoff_cap: float = 4.0
+    steady_tries: int = 3
     granularity_s: float = 0.001
 
     def __post_init__(self) -> None:
@@ -60,9 +65,16 @@ class RetransmissionPolicy:
             raise ValueError("max_tries must be an integer >= 1")
         if self.backoff_cap < 1:
             raise ValueError("backoff_cap must be >= 1")
+        if type(self.steady_tries) is not int or self.steady_tries < 1:
+            raise ValueError("steady_tries must be an integer >= 1")
 
     def clamp(self, rto_s: float) -> float:
         return min(max(rto_s, self.min_rto_s), self.max_rto_s)
+
+    def wait_s(self, rto_s: float, tries: int) -> float:
+        """How long to wait for a reply after transmission number ``tries`` (1 = the first)."""
+        backoff = 2.0 ** max(tries - self.steady_tries, 0)
+        return min(rto_s * min(backoff, self.backoff_cap), self.max_rto_s)
 
 
 class RttEstimator:

@@ -155,7 +155,7 @@ class UdpEndpoint:
         if message is None:
             self.core.decline(request)
         else:
-            self.core.send_reply(request, message)
+            self.core.send_reply(request, message, self._loop.time())
         self._flush()
 
     def request(self, addr: Addr, message: Message, *, peer_role: Role | None = None, max_tries: int | None = None,
