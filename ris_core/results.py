@@ -3,11 +3,18 @@
 Rows are appended and flushed with fsync as each position completes, so an interrupted run leaves a
 readable file that ends at the last complete position. Metadata (summary.json, the config used) is
 written to a temporary file and renamed into place.
+
+A write that fails (a full disk, an I/O error) raises :class:`RecordError` naming the file, after
+cutting the file back to the rows it held before, so no torn line is left and nothing recorded is
+lost; the shells turn it into one line and exit status 74 (``EX_IOERR``). On resume,
+:func:`read_records` drops a torn last line and refuses any other malformed line with its file and
+line number, so nothing malformed ever counts as recorded.
 """
 
 from __future__ import annotations
 
 import csv
+import errno
 import io
 import json
 import math
@@ -15,6 +22,8 @@ import os
 import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
+
+from .errors import ConfigError, RisTestbedError
 
 RESULT_COLUMNS = ("x_m", "y_m", "z_m", "strategy", "threshold_dbm", "power_dbm", "measured_dbm", "trials")
 TRACE_COLUMNS = (
@@ -24,8 +33,30 @@ TRACE_COLUMNS = (
 
 __all__ = [
     "RESULT_COLUMNS", "TRACE_COLUMNS", "CsvAppender", "write_atomic", "write_json_atomic",
-    "fmt", "fmt_float", "csv_cell", "xyz_cells", "ScanLines",
+    "fmt", "fmt_float", "csv_cell", "xyz_cells", "ScanLines", "RecordError", "EX_IOERR", "read_records",
+    "MalformedRecord", "is_io_error",
 ]
+
+EX_IOERR = 74  # sysexits.h: an error while doing I/O on a file (2 stays for config and usage)
+_IO_ERRNOS = {errno.ENOSPC, errno.EIO, errno.EDQUOT, errno.EROFS, errno.EFBIG}
+
+
+class RecordError(RisTestbedError, OSError):
+    """A result file could not be written. ``str()`` is the one line for the user."""
+
+    def __init__(self, path, exc: OSError, detail: str = "") -> None:
+        self.path = Path(path)
+        self.cause_errno = exc.errno
+        reason = exc.strerror or str(exc)
+        super().__init__(f"cannot write {self.path}: {reason}{detail}")
+
+    def __str__(self) -> str:
+        return self.args[0]
+
+
+def is_io_error(exc: BaseException) -> bool:
+    """A storage fault (full disk, quota, I/O error, read-only): exit 74, not a traceback."""
+    return isinstance(exc, RecordError) or (isinstance(exc, OSError) and exc.errno in _IO_ERRNOS)
 
 
 def fmt(value) -> str:
@@ -94,19 +125,28 @@ class ScanLines:
 
 
 class CsvAppender:
-    """A CSV file that is appended to in whole rows, each batch flushed and fsynced."""
+    """A CSV file that is appended to in whole rows, each batch written, then fsynced.
+
+    Written with ``os.write`` on a file descriptor opened for appending (no buffer that a failed
+    write would leave half-flushed): a batch is on disk entirely or, after a failure, not at all."""
 
     def __init__(self, path: str | Path, columns: Sequence[str], *, append: bool = False) -> None:
         self.path = Path(path)
         self.columns = tuple(columns)
         exists = self.path.exists() and self.path.stat().st_size > 0
         if append and exists:
-            with self.path.open(newline="") as f:
+            with self.path.open(newline="", errors="replace") as f:
                 header = next(csv.reader(f), None)
             if tuple(header or ()) != self.columns:
                 raise ValueError(f"{self.path}: existing file has other columns; refusing to append")
-            self._truncate_partial_line()
-        self._file = self.path.open("a" if append else "w", newline="")
+        try:
+            if append and exists:
+                self._truncate_partial_line()
+            flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | (0 if append else os.O_TRUNC)
+            self._fd: int | None = os.open(self.path, flags, 0o644)
+            self._size = os.fstat(self._fd).st_size
+        except OSError as exc:
+            raise RecordError(self.path, exc) from None
         if not (append and exists):
             self._write([self.columns])
 
@@ -118,14 +158,31 @@ class CsvAppender:
             with self.path.open("r+b") as f:
                 f.truncate(cut)
 
+    def _write_bytes(self, data: bytes) -> None:
+        if self._fd is None:
+            raise ValueError(f"{self.path}: closed")
+        before = self._size
+        try:
+            view = memoryview(data)
+            while view:
+                n = os.write(self._fd, view)
+                view = view[n:]
+            os.fsync(self._fd)
+        except OSError as exc:
+            # Cut back to the last whole batch: a torn line must never look like a record.
+            try:
+                os.ftruncate(self._fd, before)
+            except OSError:
+                pass
+            raise RecordError(self.path, exc, "; the rows recorded before are intact") from None
+        self._size = before + len(data)
+
     def _write(self, rows: Iterable[Sequence]) -> None:
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
         for row in rows:
             w.writerow([fmt(v) for v in row])
-        self._file.write(buf.getvalue())
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        self._write_bytes(buf.getvalue().encode())
 
     def append(self, rows: Iterable[Sequence | Mapping]) -> None:
         rows = [[r.get(c) for c in self.columns] if isinstance(r, Mapping) else r for r in rows]
@@ -138,13 +195,12 @@ class CsvAppender:
         if text:
             if not text.endswith("\n"):
                 raise ValueError("append_text takes whole lines")
-            self._file.write(text)
-            self._file.flush()
-            os.fsync(self._file.fileno())
+            self._write_bytes(text.encode())
 
     def close(self) -> None:
-        if not self._file.closed:
-            self._file.close()
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
     def __enter__(self):
         return self
@@ -155,16 +211,21 @@ class CsvAppender:
 
 def write_atomic(path: str | Path, text: str) -> None:
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as exc:
+        raise RecordError(path, exc) from None
     try:
         with os.fdopen(fd, "w") as f:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError) and not isinstance(exc, RecordError):
+            raise RecordError(path, exc) from None
         raise
 
 
@@ -175,3 +236,66 @@ def write_json_atomic(path: str | Path, obj) -> None:
 def read_rows(path: str | Path) -> list[dict]:
     with Path(path).open(newline="") as f:
         return list(csv.DictReader(f))
+
+
+class MalformedRecord(ConfigError):
+    """A line of a result file that is not a row this project wrote (named by file and line).
+
+    The run directory cannot be resumed as it is: like a usage error, one line and exit 2."""
+
+
+def read_records(path: str | Path, columns: Sequence[str], *, numeric: Sequence[str] = (),
+                 integer: Sequence[str] = ()) -> list[dict]:
+    """The rows of a result file for a resume: whole, well-formed rows only.
+
+    A last line without its newline is a write a crash cut short: dropped (the appender cuts it
+    off before appending). Any other line that does not decode, has the wrong number of cells, or
+    holds a cell of ``numeric`` (empty allowed) / ``integer`` that does not parse raises
+    :class:`MalformedRecord` naming the file and line: it must never count as recorded."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return []
+    if data and not data.endswith(b"\n"):
+        data = data[: data.rfind(b"\n") + 1]
+    lines = data.split(b"\n")[:-1] if data else []
+    if not lines:
+        return []
+    out = []
+    header = None
+    for number, raw in enumerate(lines, start=1):
+        try:
+            text = raw.decode("utf-8")
+        except UnicodeDecodeError:
+            raise MalformedRecord(f"{path}: line {number}: not UTF-8 text; fix or remove the line, "
+                                  "or start a new run (--fresh)") from None
+        try:
+            cells = next(csv.reader([text]), [])
+        except csv.Error as exc:
+            raise MalformedRecord(f"{path}: line {number}: not CSV ({exc})") from None
+        if header is None:
+            header = cells
+            if tuple(header) != tuple(columns):
+                raise MalformedRecord(f"{path}: line 1: not the header this project writes "
+                                      f"({','.join(columns)})")
+            continue
+        if len(cells) != len(header):
+            raise MalformedRecord(f"{path}: line {number}: {len(cells)} cells, expected {len(header)}; fix or "
+                                  "remove the line, or start a new run (--fresh)")
+        row = dict(zip(header, cells))
+        for name in numeric:
+            cell = row[name]
+            if cell != "":
+                try:
+                    value = float(cell)
+                except ValueError:
+                    value = math.nan
+                if not math.isfinite(value):
+                    raise MalformedRecord(f"{path}: line {number}: {name} is not a number ({cell[:20]!r})")
+        for name in integer:
+            if not row[name].isdigit():
+                raise MalformedRecord(f"{path}: line {number}: {name} is not a whole number "
+                                      f"({row[name][:20]!r})")
+        out.append(row)
+    return out

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import csv
 import math
 import sys
@@ -30,7 +31,9 @@ from ris_core.drivers import create_driver
 from ris_core.errors import DeviceError
 from ris_core.log import get_logger
 from ris_core.protocol import Feedback, Finished, Nack, Role, StatusReply, StatusRequest, TrialReady, Trigger
-from ris_core.results import RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, write_atomic
+from ris_core.config import THRESHOLD_DBM, option_type
+from ris_core.results import RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, read_records, write_atomic
+from ris_core.rundir import RunDir, Status
 from ris_core.scan import scan_positions
 from ris_core.udp import PeerTimeout, UdpEndpoint
 
@@ -40,15 +43,13 @@ log = get_logger("ue-agent")
 
 
 def recorded_positions(path: Path, strategy: str, threshold: float) -> int:
-    """How many positions of this run ``results.csv`` already holds (whole rows only)."""
-    if not path.exists():
-        return 0
-    with path.open(newline="") as f:
-        text = f.read()
-    if not text.endswith("\n"):
-        text = text[: text.rfind("\n") + 1]  # a torn last line is not a recorded position
-    rows = list(csv.DictReader(text.splitlines()))
-    return sum(1 for r in rows if r.get("strategy") == strategy and r.get("threshold_dbm")
+    """How many positions of this run ``results.csv`` already holds (whole, well-formed rows only).
+
+    A torn last line is dropped; any other malformed line raises ``MalformedRecord`` naming the
+    file and line (it must not count as a recorded position, nor be silently skipped)."""
+    rows = read_records(path, RESULT_COLUMNS, numeric=("x_m", "y_m", "z_m", "threshold_dbm", "power_dbm",
+                                                       "measured_dbm"))
+    return sum(1 for r in rows if r["strategy"] == strategy and r["threshold_dbm"]
                and math.isclose(float(r["threshold_dbm"]), threshold))
 
 
@@ -57,29 +58,29 @@ def prune_trace(path: Path, strategy: str, threshold: float, start: int) -> int:
 
     trace.csv is written just before results.csv for each position, so a crash between the two
     leaves the trials of a position that results.csv does not hold; the resumed run measures that
-    position again and would record its trials twice. Rewritten atomically, only when needed."""
+    position again and would record its trials twice. Rewritten atomically, only when needed.
+    Every line is checked first (``MalformedRecord`` naming file and line)."""
     if not path.exists():
         return 0
-    text = path.read_text()
+    read_records(path, TRACE_COLUMNS, numeric=("threshold_dbm",), integer=("position_index",))
+    data = path.read_bytes()
+    text = data.decode("utf-8", errors="replace")
     if not text.endswith("\n"):
         text = text[: text.rfind("\n") + 1]  # a torn last line
     lines = text.splitlines(keepends=True)
     if not lines:
         return 0
     header = next(csv.reader([lines[0]]))
-    try:
-        i_strategy, i_threshold, i_position = (header.index(c) for c in ("strategy", "threshold_dbm", "position_index"))
-    except ValueError:
-        return 0  # not our file; CsvAppender refuses to append to it
+    i_strategy, i_threshold, i_position = (header.index(c) for c in ("strategy", "threshold_dbm", "position_index"))
 
     def ours_after(line: str) -> bool:
         row = next(csv.reader([line]))
-        return (len(row) == len(header) and row[i_strategy] == strategy and bool(row[i_threshold])
+        return (row[i_strategy] == strategy and bool(row[i_threshold])
                 and math.isclose(float(row[i_threshold]), threshold) and int(row[i_position]) >= start)
 
     kept = [lines[0]] + [ln for ln in lines[1:] if not ours_after(ln)]
     dropped = len(lines) - len(kept)
-    if dropped or len(text) != path.stat().st_size:
+    if dropped or len(text) != len(data):
         write_atomic(path, "".join(kept))
     return dropped
 
@@ -255,16 +256,25 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
     threshold = args.threshold_dbm if args.threshold_dbm is not None else cfg["experiment"]["thresholds_dbm"][0]
     strategy = cfg["controller"]["algorithm"]
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     positions = scan_positions(cfg)
-    start = 0 if args.fresh else recorded_positions(out / "results.csv", strategy, threshold)
-    if start:
-        dropped = prune_trace(out / "trace.csv", strategy, threshold, start)
-        log.info("resuming", after_position=start - 1, out=str(out), dropped_trace_rows=dropped)
-    core = ue.UeCore(positions, threshold, cfg["scan"]["repeats"], start_index=start)
-    ep = await UdpEndpoint.create(*net.bind, Role.UE, key=net.key, require_auth=net.require_auth)
-    agent = None
+    # The run directory's lock comes before anything in it is read or written: a second agent on
+    # the same --out stops here (exit 2) and the first keeps its files.
+    rundir = RunDir(out).lock()
+    ep = agent = None
+    start = 0
     try:
+        ep = await UdpEndpoint.create(*net.bind, Role.UE, key=net.key, require_auth=net.require_auth)
+        resume = rundir.begin(cfg, threshold, strategy, fresh=args.fresh)
+        if rundir.moved_to is not None:
+            log.info("previous_run_moved", to=str(rundir.moved_to))
+        start = recorded_positions(out / "results.csv", strategy, threshold) if resume else 0
+        if start:
+            dropped = prune_trace(out / "trace.csv", strategy, threshold, start)
+            log.info("resuming", after_position=start - 1, out=str(out), dropped_trace_rows=dropped)
+        # Protocol v2 hook (not yet on the wire): rundir.manifest["run_hash"] is the run identity
+        # the controller should start each run from, and the kept configuration after each
+        # position belongs in this directory beside results.csv.
+        core = ue.UeCore(positions, threshold, cfg["scan"]["repeats"], start_index=start)
         context = {"config": cfg, "endpoint": ep, "emulator_address": net.peers["emulator"], "network": net}
         sensor = create_driver("power_sensor", cfg["drivers"]["power_sensor"], source=source_of(cfg), context=context)
         positioner = create_driver("positioner", cfg["drivers"]["positioner"], source=source_of(cfg), context=context)
@@ -290,25 +300,39 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
             runner.result()
             log.info("scan_complete", positions=agent.counters["positions"], out=str(out),
                      counters={k: v for k, v in ep.counters.items() if v})
+            rundir.finish(Status.COMPLETE, positions_recorded=start + agent.counters["positions"],
+                          positions_total=len(positions))
             return 0
         runner.cancel()
         await asyncio.gather(runner, return_exceptions=True)
         log.info("interrupted", recorded=agent.counters["positions"], next_position=core.index)
+        rundir.finish(Status.INTERRUPTED, positions_recorded=start + agent.counters["positions"],
+                      positions_total=len(positions))
         return 0
+    except BaseException:
+        if rundir.manifest is not None and rundir.manifest["status"] == Status.RUNNING:
+            with contextlib.suppress(Exception):  # best effort: the disk may be what failed
+                rundir.finish(Status.INTERRUPTED, positions_total=len(positions),
+                              positions_recorded=start + (agent.counters["positions"] if agent else 0))
+        raise
     finally:
         if agent is not None:
             agent.close()
             await sensor.close()
             await positioner.close()
-        await ep.close()
+        if ep is not None:
+            await ep.close()
+        rundir.close()
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ue-agent", description="UE agent: scan, measure, single-bit feedback.")
     common_arguments(p)
-    p.add_argument("--threshold-dbm", type=float, default=None, help="P_TS (default: first of experiment.thresholds_dbm)")
-    p.add_argument("--out", default="out/ue-agent", help="directory for results.csv and trace.csv")
-    p.add_argument("--fresh", action="store_true", help="start over instead of resuming a recorded scan")
+    p.add_argument("--threshold-dbm", type=option_type(THRESHOLD_DBM, "--threshold-dbm"), default=None,
+                   help="P_TS (default: first of experiment.thresholds_dbm)")
+    p.add_argument("--out", default="out/ue-agent", help="run directory: run.json, results.csv and trace.csv")
+    p.add_argument("--fresh", action="store_true",
+                   help="start a new run; a run already in --out is moved aside to <out>.<start time>")
     return p
 
 
