@@ -31,7 +31,7 @@ from ris_core.protocol import (
     Feedback, Finished, FinishReason, Nack, NackCode, Role, StatusReply, StatusRequest, TrialReady, Trigger,
 )
 from ris_core.config import source_of
-from ris_core.results import write_json_atomic
+from ris_core.results import RecordError, write_json_atomic
 from ris_core.signal_model import layout_from_config
 from ris_core.udp import UdpEndpoint
 
@@ -54,6 +54,8 @@ class Controller:
         self._watch_deadline: float | None = None  # None: disarmed
         self._watch_token = 0
         self.shown = None  # what the RIS confirmed last
+        self.fatal: RecordError | None = None  # a state file that could not be written
+        self.on_fatal = None  # called once then (serve stops the daemon)
 
     # --- the RIS -----------------------------------------------------------------------------------
 
@@ -83,8 +85,19 @@ class Controller:
             await self._carry_out(self.core.start())
 
     def save_state(self) -> None:
-        if self.state_file is not None:
+        """Write the kept configuration to ``controller.state_file`` (atomically).
+
+        A disk that fails (full, I/O error) is fatal and said once: the daemon logs one line
+        naming the file, stops, and exits 74; the previous state file stays whole (rename)."""
+        if self.state_file is None or self.fatal is not None:
+            return
+        try:
             write_json_atomic(self.state_file, self.core.snapshot())
+        except OSError as exc:  # RecordError: names the file
+            self.fatal = exc if isinstance(exc, RecordError) else RecordError(self.state_file, exc)
+            log.error("state_file_unwritable", file=str(self.state_file), error=str(self.fatal))
+            if self.on_fatal is not None:
+                self.on_fatal()
 
     async def repush(self) -> None:
         """The RIS endpoint restarted: show it what it should show."""
@@ -256,6 +269,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
                      "network": net},
         )
         controller = holder["controller"] = Controller(cfg, driver, core)
+        controller.on_fatal = stop.set
         ep.on_peer_datagram = controller.heard
 
         async def handler(dg, addr):
@@ -281,6 +295,8 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         await driver.close()
     finally:
         await ep.close()
+    if controller.fatal is not None:
+        raise controller.fatal  # run_daemon: one line, exit 74
     log.info("stopped", **core.counters.__dict__)
     return 0
 

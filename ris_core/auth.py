@@ -34,6 +34,7 @@ __all__ = [
     "load_key",
     "generate_key",
     "write_key_file",
+    "check_key_file_mode",
     "compute_tag",
     "verify_tag",
     "SeqWindow",
@@ -101,6 +102,7 @@ def load_key(
     """
     if path is not None:
         p = Path(path)
+        check_key_file_mode(p)
         try:
             text = p.read_text(encoding="ascii")
         except UnicodeDecodeError:
@@ -115,6 +117,19 @@ def load_key(
             raise ConfigError(f"environment variable {env} is not set (expected a hex key)")
         return _parse_hex_key(value, f"environment variable {env}")
     raise ConfigError("no key source: give a key file path or an environment variable name")
+
+
+def check_key_file_mode(path: str | os.PathLike[str]) -> None:
+    """Refuse a key file that group or others may read or write, as ssh refuses such a private
+    key: whoever can read it can forge every datagram of the testbed."""
+    p = Path(path)
+    try:
+        mode = p.stat().st_mode
+    except OSError:
+        return  # reading it reports the problem
+    if os.name == "posix" and stat.S_IMODE(mode) & 0o077:
+        raise ConfigError(f"key file {p}: permissions {stat.S_IMODE(mode):04o} are too open (group or others "
+                          f"can read it); run chmod 600 {p}")
 
 
 def generate_key() -> str:

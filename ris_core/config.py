@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 import re
 from collections.abc import Mapping
 from pathlib import Path
@@ -19,7 +20,13 @@ import yaml
 
 from .errors import ConfigError
 
-__all__ = ["load_config", "validate_config", "DEFAULTS", "SCHEMA", "dump_config"]
+__all__ = ["load_config", "validate_config", "DEFAULTS", "SCHEMA", "dump_config", "THRESHOLD_DBM", "option_type",
+           "require_auth", "key_path", "DEFAULT_KEY_FILE", "GIB"]
+
+GIB = 2**30
+# Where `ris-testbed keygen` writes by default and what deploy/testbed.yaml names: one per user,
+# outside any checkout, copied to every host of the testbed.
+DEFAULT_KEY_FILE = "~/.config/ris-testbed/testbed.key"
 
 
 _FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)[eE][-+]?\d+")
@@ -142,6 +149,30 @@ def _show(value: Any) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
+# A received power threshold P_TS: finite and within what a sounder can report (the same check
+# for experiment.thresholds_dbm and every --threshold-dbm option).
+THRESHOLD_DBM = Num(None, ge=-300.0, le=100.0, doc="received power threshold P_TS")
+
+
+def option_type(spec: _Spec, option: str):
+    """An argparse ``type`` that checks a command-line number as ``spec`` checks the YAML, so
+    ``--threshold-dbm nan`` or ``1e400`` is one line and exit 2, as in a config file."""
+    import argparse
+
+    def parse(text: str):
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+        try:
+            return spec.check(value, option)
+        except ConfigError as exc:
+            raise argparse.ArgumentTypeError(str(exc).removeprefix(f"{option}: ")) from None
+
+    parse.__name__ = "number"  # what argparse names in "invalid number value"
+    return parse
+
+
 def _reflection() -> dict:
     return {"amplitude": Num(None, ge=0.0, doc="linear amplitude"), "phase_deg": Num(0.0, doc="phase in degrees")}
 
@@ -195,7 +226,7 @@ SCHEMA: dict = {
         "repeats": Num(5, ge=1, le=1000, integer=True, doc="power readings averaged per measurement"),
     },
     "experiment": {
-        "thresholds_dbm": List([-75.0, -70.0, -65.0, -60.0], Num(), min_len=1, unique=True),
+        "thresholds_dbm": List([-75.0, -70.0, -65.0, -60.0], THRESHOLD_DBM, min_len=1, unique=True),
         "mc_iterations": Num(100, ge=1, integer=True, doc="random configurations per position for mc"),
         "seed": Num(1, ge=0, integer=True, doc="seed of the mc benchmark"),
         "algorithms": List(
@@ -250,11 +281,17 @@ SCHEMA: dict = {
         "rto_s": Num(0.05, gt=0, doc="first retransmission timeout"),
         "max_tries": Num(8, ge=1, integer=True, doc="tries per request before the peer counts as silent"),
         "peer_timeout_s": Num(60.0, gt=0, doc="how long a daemon keeps retrying a silent peer before it gives up"),
-        "key_file": OptStr(None, doc="shared HMAC key (hex) file; enables authentication"),
+        "key_file": OptStr(None, doc="shared HMAC key (hex) file, mode 0600 (`ris-testbed keygen` writes "
+                                     f"{DEFAULT_KEY_FILE}); relative to the config file"),
         "key_env": OptStr(None, doc="environment variable holding the shared key, if no key_file"),
-        "require_auth": Bool(False, doc="drop datagrams without a valid tag (needs a key)"),
+        "require_auth": Bool(True, doc="drop datagrams without a valid tag; needs a key unless set to false explicitly"),
         "event_loop": Str("asyncio", choices=("asyncio", "uvloop", "auto"),
                           doc="event loop of the daemons: uvloop (the 'fast' extra) is faster; auto = uvloop if installed"),
+    },
+    "limits": {
+        "max_array_bytes": Num(4 * GIB, gt=0, integer=True,
+                               doc="largest array a scan, layout or codebook may need (checked at start, "
+                                   "the same on every host)"),
     },
     "drivers": {
         "ris": _driver(),
@@ -310,9 +347,24 @@ def validate_config(doc: Mapping | None, source: str = "<config>") -> dict:
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
     _cross_checks(cfg, source)
-    if cfg["network"]["require_auth"] and not (cfg["network"]["key_file"] or cfg["network"]["key_env"]):
-        raise ConfigError(f"{source}: network.require_auth: needs network.key_file or network.key_env")
     return cfg
+
+
+def require_auth(cfg: Mapping) -> bool:
+    """Whether the daemons drop untagged datagrams: yes unless ``network.require_auth: false``."""
+    return bool(cfg["network"]["require_auth"])
+
+
+def key_path(cfg: Mapping) -> str | None:
+    """``network.key_file`` as a path: ``~`` expanded, relative to the config file's directory."""
+    path = cfg["network"]["key_file"]
+    if not path:
+        return None
+    path = os.path.expanduser(path)
+    src = str(cfg.get("_source", "<config>"))
+    if not os.path.isabs(path) and not src.startswith("<"):
+        path = os.path.join(os.path.dirname(src), path)
+    return path
 
 
 def _cross_checks(cfg: dict, source: str) -> None:

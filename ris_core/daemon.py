@@ -2,8 +2,10 @@
 
 Each daemon is a thin asyncio shell around its sans-IO core. This module gives them the same
 command-line surface (``--config``, ``--log-format``, ``--peer NAME=HOST:PORT``), the same error
-handling (a user's mistake or a port in use: one line, exit status 2; SIGINT/SIGTERM: clean exit 0)
-and the same view of the network section.
+handling (a user's mistake or a port in use: one line, exit status 2; a result file that cannot be
+written: one line, exit status 74; SIGINT/SIGTERM: clean exit 0) and the same view of the network
+section. :func:`check_shared_config` is the one validation every daemon and ``ris-testbed config
+--check`` run at start.
 """
 
 from __future__ import annotations
@@ -18,13 +20,14 @@ import sys
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
 
-from .config import load_config, source_of
+from .config import GIB, key_path, load_config, source_of
 from .errors import ConfigError, DeviceError
+from .results import EX_IOERR, is_io_error
 from .log import configure_logging, get_logger
 from .protocol import Role
 
 __all__ = ["NAMES", "ROLE_OF", "Network", "common_arguments", "run_daemon", "parse_peer", "check_shared_config",
-           "event_loop_factory", "running_loop_name"]
+           "event_loop_factory", "running_loop_name", "load_network_key", "OneLineErrors", "EX_IOERR"]
 
 NAMES = ("emulator", "controller", "ue_agent", "tool")
 ROLE_OF = {"emulator": Role.EMULATOR, "controller": Role.CONTROLLER, "ue_agent": Role.UE, "tool": Role.TOOL}
@@ -65,20 +68,9 @@ class Network:
         net = cfg["network"]
         peers = {n: (net[n]["host"], net[n]["port"]) for n in NAMES if n != me}
         peers.update(dict(overrides))
-        key = None
-        if net["key_file"] or net["key_env"]:
-            from .auth import load_key
-
-            path = net["key_file"]
-            if path and not os.path.isabs(path) and not source_of(cfg).startswith("<"):
-                path = os.path.join(os.path.dirname(source_of(cfg)), path)
-            try:
-                key = load_key(path, net["key_env"])
-            except ConfigError as exc:
-                which = "network.key_file" if path else "network.key_env"
-                raise ConfigError(f"{source_of(cfg)}: {which}: {exc}") from None
+        key = load_network_key(cfg)
         return cls(me, (net[me]["host"], net[me]["port"]), peers, net["rto_s"], net["max_tries"],
-                   net["peer_timeout_s"], key, net["require_auth"])
+                   net["peer_timeout_s"], key, net["require_auth"] and key is not None)
 
     def reply_address(self, role: Role):
         for name, r in ROLE_OF.items():
@@ -87,24 +79,118 @@ class Network:
         return None
 
 
+def load_network_key(cfg: Mapping):
+    """The shared key the config names (``SecretKey``), or None where authentication is off.
+
+    Authentication is the default: without ``network.require_auth: false`` a config must name a
+    key, and a named key must exist and be private to its owner (``ConfigError`` otherwise, one
+    line naming the file, the key and the fix)."""
+    from .auth import load_key
+
+    net = cfg["network"]
+    src = source_of(cfg)
+    if not (net["key_file"] or net["key_env"]):
+        if not net["require_auth"]:
+            return None
+        raise ConfigError(f"{src}: network.key_file: authentication is on and no key is set; run "
+                          "`ris-testbed keygen` and name the file it writes here (or set "
+                          "network.require_auth: false to run unauthenticated)")
+    path = key_path(cfg)
+    if path and not os.path.exists(path):
+        raise ConfigError(f"{src}: network.key_file: {path} does not exist; run `ris-testbed keygen --out {path}` "
+                          "and copy the file to every host of the testbed")
+    try:
+        return load_key(path, net["key_env"])
+    except ConfigError as exc:
+        which = "network.key_file" if path else "network.key_env"
+        raise ConfigError(f"{src}: {which}: {exc}") from None
+
+
+def _check_memory(cfg: Mapping, layout) -> None:
+    """The arrays the configured scan, layout and codebook need, against ``limits.max_array_bytes``.
+
+    A fixed, configurable bound (not the host's free memory), so the check gives the same answer
+    on every machine. Sizes are the largest arrays built: element phasors of every scan position
+    (complex128), the layout's element table, and the codebook's candidate phasors."""
+    limit = cfg["limits"]["max_array_bytes"]
+    src = source_of(cfg)
+    nx, ny = cfg["scan"]["points"]
+    elements = layout.num_elements
+    need = {"scan.points": nx * ny * max(elements, 3) * 16}
+    if "codebook" in cfg["controller"]["algorithm"]:
+        try:
+            from ris_controller.algorithms.codebook import codebook_grid
+        except ImportError:  # pragma: no cover - a daemon without the controller installed
+            codebook_grid = None
+        if codebook_grid is not None:
+            try:
+                size = codebook_grid(cfg).size
+            except ConfigError as exc:
+                raise ConfigError(f"{src}: {exc}") from None
+            need["controller.codebook.angle_step_deg"] = size * elements * 16
+    for key, nbytes in need.items():
+        if nbytes > limit:
+            what = (f" ({nx * ny} positions x {elements} elements)" if key == "scan.points" else "")
+            raise ConfigError(f"{src}: {key}: needs arrays of {nbytes / GIB:.1f} GiB{what}, more than "
+                              f"limits.max_array_bytes ({limit / GIB:.1f} GiB); make it smaller or raise the limit")
+
+
+def _check_driver_arguments(cfg: Mapping, kind: str, factory) -> None:
+    """Unknown keyword arguments of ``drivers.<kind>``, found without building the driver (which
+    may open a serial port): the same one line ``create_driver`` gives at start."""
+    import inspect
+
+    try:
+        signature = inspect.signature(factory)
+    except (TypeError, ValueError):
+        return
+    params = signature.parameters
+    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        return
+    names = [n for n, p in params.items() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+    for key in cfg["drivers"][kind]:
+        if key != "type" and key not in names:
+            raise ConfigError(f"{source_of(cfg)}: drivers.{kind}.{key}: unknown argument for "
+                              f"{cfg['drivers'][kind]['type']}")
+
+
 def check_shared_config(cfg: Mapping) -> None:
     """What the schema cannot check, checked by every daemon alike (``ConfigError`` naming the
     file and the key): the RIS layout and the driver types. The three daemons share one file, so a
     mistake in it stops each of them at start, not only the one that happens to use the key."""
     from .signal_model import layout_from_config
 
-    layout_from_config(cfg)
+    layout = layout_from_config(cfg)
+    _check_memory(cfg, layout)
     from .drivers import resolve_driver
 
     for kind, spec in cfg["drivers"].items():
         type_name = spec["type"]
         try:
-            resolve_driver(kind, type_name)
+            factory, _ = resolve_driver(kind, type_name)
         except LookupError:
             raise ConfigError(f"{source_of(cfg)}: drivers.{kind}.type: unknown {kind} driver {type_name!r}") from None
         except Exception as exc:  # ImportError, AttributeError, anything a driver module raises
             text = " ".join(f"{type(exc).__name__}: {exc}".split())
             raise ConfigError(f"{source_of(cfg)}: drivers.{kind}.type: cannot load {type_name}: {text}") from None
+        _check_driver_arguments(cfg, kind, factory)
+    load_network_key(cfg)
+
+
+class OneLineErrors:
+    """A usage error as one line (``prog: error: ...``) and exit status 2, without argparse's
+    usage block, for a parser and its subparsers."""
+
+    @staticmethod
+    def install(parser: argparse.ArgumentParser) -> None:
+        def error(message: str, _parser=parser):
+            _parser.exit(2, f"{_parser.prog}: error: {message} (see --help)\n")
+
+        parser.error = error  # instance attribute: argparse calls self.error(...)
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for sub in action.choices.values():
+                    OneLineErrors.install(sub)
 
 
 @contextlib.contextmanager
@@ -161,6 +247,7 @@ def run_daemon(
     network_name: str,
 ) -> int:
     """Parse arguments, load the config, run ``main`` until it returns or a signal arrives."""
+    OneLineErrors.install(parser)
     args = parser.parse_args(argv)
     configure_logging(args.log_format, args.log_level)
     log = get_logger(name)
@@ -187,6 +274,12 @@ def run_daemon(
         print(f"{name}: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:
+        if is_io_error(exc):
+            # a full disk or a failing one: one line naming the file; the records before are intact
+            what = str(exc) if not exc.filename else f"cannot write {exc.filename}: {exc.strerror}"
+            log.error("io_error", error=what)
+            print(f"{name}: error: {what}", file=sys.stderr)
+            return EX_IOERR
         if exc.errno in (errno.EADDRINUSE, errno.EADDRNOTAVAIL, errno.EACCES):
             print(f"{name}: error: cannot bind: {exc.strerror} ({source_of(cfg)}: network.{network_name})", file=sys.stderr)
             return 2

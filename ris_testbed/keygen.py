@@ -1,30 +1,39 @@
 """``ris-testbed keygen``: write a fresh shared HMAC key for ``network.key_file``.
 
 The key (32 random bytes from the OS, as hex) goes to a file created with mode 0600; it is never
-printed. Copy the same file to every host of the testbed and name it in the config::
-
-    network:
-      key_file: /etc/ris-testbed/testbed.key
-      require_auth: true
+printed. By default it is ``~/.config/ris-testbed/testbed.key``, the file ``deploy/testbed.yaml``
+names, so a fresh checkout runs authenticated after one command. Copy the same file to every host
+of the testbed (mode 0600: a key others can read is refused, as ssh refuses a private key).
+Authentication is on by default; ``network.require_auth: false`` turns it off explicitly.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+from pathlib import Path
 
 from ris_core.auth import write_key_file
+from ris_core.config import DEFAULT_KEY_FILE
+from ris_core.errors import ConfigError
 
 __all__ = ["register", "cmd_keygen", "DEFAULT_KEY_FILE"]
-
-DEFAULT_KEY_FILE = "testbed.key"
 
 
 def cmd_keygen(args: argparse.Namespace) -> int:
     """Write the key file; a ``ConfigError`` (file exists, cannot create) becomes exit status 2."""
-    path = write_key_file(args.out, overwrite=args.force)
+    path = Path(os.path.expanduser(args.out))
+    if not path.parent.exists():
+        try:
+            path.parent.mkdir(parents=True, mode=0o700)
+        except OSError as exc:
+            raise ConfigError(f"cannot create {path.parent}: {exc.strerror}") from None
+    path = write_key_file(path, overwrite=args.force)
     print(path)
-    print(f"wrote a new key to {path} (mode 0600); set network.key_file to it on every daemon",
+    hint = ("deploy/testbed.yaml names it" if args.out == DEFAULT_KEY_FILE
+            else f"set network.key_file: {path} in the config")
+    print(f"wrote a new key to {path} (mode 0600); {hint}; copy it to every host of the testbed",
           file=sys.stderr)
     return 0
 

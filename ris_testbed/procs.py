@@ -19,9 +19,10 @@ from pathlib import Path
 
 import yaml
 
-from ris_core.config import source_of
+from ris_core.auth import write_key_file
+from ris_core.config import key_path, source_of
 
-__all__ = ["free_udp_ports", "run_config", "DaemonSet", "DAEMONS"]
+__all__ = ["free_udp_ports", "run_config", "ensure_key", "DaemonSet", "DAEMONS"]
 
 DAEMONS = {
     "emulator": "channel_emulator.daemon",
@@ -50,14 +51,38 @@ def _absolute(cfg: dict, value: str | None) -> str | None:
     return str((Path(source_of(cfg)).parent / value).resolve())
 
 
-def run_config(cfg: dict, path: Path, *, ports: dict[str, int] | None = None) -> Path:
+def ensure_key(cfg: dict, directory: Path) -> str | None:
+    """The key file a local daemon set runs with: the config's, or, where authentication is on
+    and the config names none (or names one that does not exist yet), ``directory/testbed.key``,
+    created with mode 0600 if it is not there. None when the config turns authentication off."""
+    net = cfg["network"]
+    named = key_path(cfg)
+    if named and os.path.exists(named):
+        return str(Path(named).resolve())
+    if net["key_env"] and not named:
+        return None  # the daemons read the environment variable
+    if not net["require_auth"] and not named:
+        return None
+    path = (directory / "testbed.key").resolve()
+    if not path.exists():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_key_file(path)
+    return str(path)
+
+
+def run_config(cfg: dict, path: Path, *, ports: dict[str, int] | None = None, make_key: bool = True) -> Path:
     """Write ``cfg`` to ``path`` with free loopback ports, and with the paths it names made
-    absolute, so the daemons can be started from anywhere."""
+    absolute, so the daemons can be started from anywhere. With ``make_key`` (the default) a
+    config that requires authentication but has no key file yet gets one beside ``path``
+    (:func:`ensure_key`), so a local run is authenticated like the testbed it stands for."""
     out = copy.deepcopy({k: v for k, v in cfg.items() if not k.startswith("_")})
     ris = out["scenario"]["ris"]
     if Path(ris["layout"]).suffix.lower() in (".yaml", ".yml", ".csv"):
         ris["layout"] = _absolute(cfg, ris["layout"])
-    out["network"]["key_file"] = _absolute(cfg, out["network"]["key_file"])
+    if make_key:
+        out["network"]["key_file"] = ensure_key(cfg, path.parent)
+    else:
+        out["network"]["key_file"] = key_path(cfg) and str(Path(key_path(cfg)).resolve())
     if ports is None:
         ports = dict(zip(("emulator", "controller", "ue_agent", "tool"), free_udp_ports(4)))
     for name, port in ports.items():
