@@ -72,10 +72,12 @@ network:
   rto_s: 0.05
   max_tries: 8
   peer_timeout_s: 60.0
-  key_file: null                    # `ris-testbed keygen` writes one; enables HMAC-SHA256
+  key_file: ~/.config/ris-testbed/testbed.key   # what `ris-testbed keygen` writes (mode 0600); HMAC-SHA256
   key_env: null
-  require_auth: false
+  require_auth: true                # drop every datagram without a valid tag (false: explicitly unauthenticated)
   event_loop: asyncio               # uvloop (pip install 'ris-testbed[fast]') is faster; auto = if installed
+limits:
+  max_array_bytes: 4294967296       # 4 GiB: the largest array a scan, layout or codebook may need
 drivers:
   ris: {type: emulator}
   power_sensor: {type: emulator}

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import sys
 
+from ris_core.daemon import OneLineErrors
 from ris_core.errors import ConfigError, RisTestbedError
 from ris_core.log import configure_logging
+from ris_core.results import EX_IOERR, is_io_error
 
 # Each module exposes register(subparsers); its handler returns an exit code.
 _COMMANDS = [
@@ -31,12 +34,28 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in _COMMANDS:
         importlib.import_module(name).register(sub)
+    OneLineErrors.install(parser)
     return parser
+
+
+def _non_finite_option(args: argparse.Namespace) -> str | None:
+    """The first float option that is NaN or infinite (``1e400`` parses as inf): every command's
+    numbers must be finite, as in a config file."""
+    for name, value in vars(args).items():
+        values = value if isinstance(value, (list, tuple)) else [value]
+        for v in values:
+            if isinstance(v, float) and not math.isfinite(v):
+                return f"--{name.replace('_', '-')}: must be finite, got {v}"
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    bad = _non_finite_option(args)
+    if bad:
+        print(f"ris-testbed {args.command}: error: {bad}", file=sys.stderr)
+        return 2
     # stdout carries results (paths, tables); logs go to stderr
     configure_logging(getattr(args, "log_format", None))
     try:
@@ -46,7 +65,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except RisTestbedError as exc:
         print(f"ris-testbed: error: {exc}", file=sys.stderr)
-        return 1
+        if is_io_error(exc):
+            return EX_IOERR
+        return int(getattr(exc, "exit_status", 1))
+    except OSError as exc:
+        if not is_io_error(exc):
+            raise
+        # a full or failing disk under a summary or a figure: one line naming the file
+        where = f"cannot write {exc.filename}: {exc.strerror}" if exc.filename else str(exc)
+        print(f"ris-testbed: error: {where}", file=sys.stderr)
+        return EX_IOERR
     except KeyboardInterrupt:
         return 130
 

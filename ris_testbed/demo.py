@@ -3,48 +3,122 @@
 Starts channel-emulator, ris-controller and ue-agent on free loopback ports, runs the scan for one
 threshold, stops the daemons, then adds the full-knowledge baselines (computed here from the same
 model), prints the summary table and writes the figures. This is what ``make demo`` runs.
+
+``--out`` is a run directory (ris_core/rundir.py): an interrupted demo there is resumed by the next
+one (Ctrl-C says where it stopped); a complete one is moved aside to ``<out>.<start time>`` so the
+next demo starts a new run, and ``make demo`` twice always works. Where the config requires
+authentication (the default) and its key file does not exist, the demo creates ``<out>/testbed.key``
+(mode 0600). A daemon's configuration error is reported as its one line naming the user's file.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import time
 from pathlib import Path
 
 import numpy as np
 
-from ris_core.config import load_config
-from ris_core.results import RESULT_COLUMNS, CsvAppender, read_rows, write_json_atomic
+from ris_core.config import THRESHOLD_DBM, load_config, option_type, source_of
+from ris_core.daemon import check_shared_config
+from ris_core.errors import ConfigError, RisTestbedError
+from ris_core.results import EX_IOERR, RESULT_COLUMNS, CsvAppender, read_rows, write_json_atomic
+from ris_core.rundir import RunDir, Status, read_status
 from ris_core.scan import scan_positions
 from ris_core.signal_model import SignalModel, layout_from_config
 
-from .procs import DaemonSet, run_config
+from .procs import DaemonSet, ensure_key, run_config
 from .simulate import baseline_powers, format_summary, summarise
 
-__all__ = ["run_demo", "register"]
+__all__ = ["run_demo", "register", "DemoInterrupted", "ChildFailed"]
+
+
+class ChildFailed(RisTestbedError):
+    """A daemon of the demo failed; ``exit_status`` is what ``ris-testbed`` exits with (2 for a
+    configuration or run-directory error, 74 for a file that could not be written, else 1)."""
+
+    def __init__(self, message: str, exit_status: int = 1) -> None:
+        super().__init__(message)
+        self.exit_status = exit_status
+
+
+class DemoInterrupted(RisTestbedError):
+    exit_status = 130
+
+
+def _child_error(daemons: DaemonSet, name: str, code: int | None, cfg: dict, config_path: Path) -> ChildFailed:
+    """The child's own one-line error, naming the user's config file instead of the generated
+    run-config.yaml, with the exit status that kind of error has."""
+    line = ""
+    try:
+        text = (daemons.log_dir / f"{name}.log").read_text(errors="replace")
+        errors = [ln for ln in text.splitlines() if ": error: " in ln and not ln.startswith("{")]
+        line = errors[-1].split(": error: ", 1)[1] if errors else ""
+    except OSError:
+        pass
+    line = line.replace(str(config_path), source_of(cfg))
+    if code == 2 and line:
+        return ChildFailed(line, 2)
+    if code == EX_IOERR and line:
+        return ChildFailed(line, EX_IOERR)
+    return ChildFailed(f"{name.replace('_', '-')} exited with status {code}: {line or daemons.tail(name)}")
+
+
+def _prepare(cfg: dict, out: Path, fresh: bool, echo) -> None:
+    """Decide what ``out`` holds before the daemons start: an interrupted run of the same
+    configuration is resumed by the ue-agent; a complete run (or one written before run.json
+    existed, which the demo always started afresh) is moved aside; ``fresh`` moves any run aside."""
+    manifest = read_status(out)
+    with RunDir(out) as rd:
+        legacy = manifest is None and rd.holds_run()
+        if rd.holds_run() and (fresh or legacy or (manifest or {}).get("status") == Status.COMPLETE):
+            moved = rd.move_aside()
+            echo(f"demo: the previous run in {out} was moved to {moved}")
 
 
 def run_demo(cfg: dict, out: Path, threshold_dbm: float | None = None, *, plots: bool = True,
-             timeout_s: float = 3600.0, echo=print) -> dict:
-    out.mkdir(parents=True, exist_ok=True)
-    threshold = cfg["experiment"]["thresholds_dbm"][0] if threshold_dbm is None else float(threshold_dbm)
+             timeout_s: float = 3600.0, echo=print, fresh: bool = False) -> dict:
+    threshold = cfg["experiment"]["thresholds_dbm"][0] if threshold_dbm is None else THRESHOLD_DBM.check(
+        threshold_dbm, "--threshold-dbm")
     strategy = cfg["controller"]["algorithm"]
+    out.mkdir(parents=True, exist_ok=True)
+    _prepare(cfg, out, fresh, echo)
+    # Every check a daemon runs at start, here, on the user's file: an error names it and its key.
+    had_key = bool(cfg["network"]["key_file"] or cfg["network"]["key_env"])
+    key = ensure_key(cfg, out)
+    checked = copy.deepcopy(cfg)
+    checked["network"]["key_file"] = key
+    check_shared_config(checked)
+    if key and (not had_key or key.startswith(str(out.resolve()))):
+        echo(f"demo: authenticating with the key {key} (mode 0600; `ris-testbed keygen` makes one for a testbed)")
     config_path = run_config(cfg, out / "run-config.yaml")
     t0 = time.perf_counter()
     with DaemonSet(config_path, out / "logs") as daemons:
-        daemons.start("emulator")
-        daemons.start("controller")
+        def start(name, *extra):
+            try:
+                daemons.start(name, *extra)
+            except RuntimeError:
+                proc = daemons.procs.get(name)
+                raise _child_error(daemons, name, proc.poll() if proc else None, cfg, config_path) from None
+
+        start("emulator")
+        start("controller")
         echo(f"daemons up: channel-emulator, ris-controller (logs in {out / 'logs'}); scanning at P_TS = {threshold:g} dBm")
         t_scan = time.perf_counter()
-        daemons.start("ue_agent", "--threshold-dbm", str(threshold), "--out", str(out), "--fresh")
-        code = daemons.wait("ue_agent", timeout_s)
+        try:
+            start("ue_agent", "--threshold-dbm", repr(float(threshold)), "--out", str(out))
+            code = daemons.wait("ue_agent", timeout_s)
+        except KeyboardInterrupt:
+            daemons.stop()
+            raise DemoInterrupted(_where(out)) from None
         scan_s = time.perf_counter() - t_scan
         if code != 0:
-            raise RuntimeError(f"ue-agent exited with status {code}: {daemons.tail('ue_agent')}")
+            raise _child_error(daemons, "ue_agent", code, cfg, config_path)
         codes = daemons.stop()
     bad = {k: v for k, v in codes.items() if v not in (0, None)}
     if bad:
-        raise RuntimeError(f"daemons did not stop cleanly: {bad}")
+        raise ChildFailed(f"daemons did not stop cleanly: {bad}")
     # baselines with full position knowledge, appended beside the ue-agent's rows
     layout = layout_from_config(cfg)
     model = SignalModel.from_config(cfg, layout=layout)
@@ -75,10 +149,21 @@ def run_demo(cfg: dict, out: Path, threshold_dbm: float | None = None, *, plots:
     return summary
 
 
+def _where(out: Path) -> str:
+    st = read_status(out) or {}
+    done, total = st.get("positions_recorded"), st.get("positions_total")
+    at = f"after {done} of {total} positions" if done is not None and total else "before the first position"
+    return (f"interrupted {at}; {out} keeps every recorded position; run the same command again "
+            "to resume (--fresh starts a new run)")
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     out = Path(args.out)
-    summary = run_demo(cfg, out, args.threshold_dbm, plots=not args.no_plots)
+    try:
+        summary = run_demo(cfg, out, args.threshold_dbm, plots=not args.no_plots, fresh=args.fresh)
+    except KeyboardInterrupt:  # between the daemons (the scan itself raises DemoInterrupted)
+        raise DemoInterrupted(_where(out)) from None
     print(format_summary(summary))
     print(
         f"demo: {summary['positions']} positions, {summary['trials']} trials in {summary['scan_time_s']:.1f} s "
@@ -92,7 +177,10 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("demo", help="run the three daemons on 127.0.0.1 for one full scan")
     p.add_argument("--config", default="deploy/testbed.yaml" if Path("deploy/testbed.yaml").exists() else None,
                    help="YAML config (default: deploy/testbed.yaml, else the embedded defaults)")
-    p.add_argument("--out", default="out/demo", help="output directory")
-    p.add_argument("--threshold-dbm", type=float, default=None, help="P_TS (default: first of experiment.thresholds_dbm)")
+    p.add_argument("--out", default="out/demo",
+                   help="run directory: an interrupted run there is resumed, a complete one moved aside")
+    p.add_argument("--threshold-dbm", type=option_type(THRESHOLD_DBM, "--threshold-dbm"), default=None,
+                   help="P_TS (default: first of experiment.thresholds_dbm)")
+    p.add_argument("--fresh", action="store_true", help="move any run in --out aside and start a new one")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
     p.set_defaults(func=cmd_demo)

@@ -1,23 +1,35 @@
 """``ris-testbed status``: ask each daemon for its counters and state.
 
 The request goes from the config's ``network.tool`` address, where the daemons send their replies
-(they answer only configured addresses, never a datagram's source).
+(they answer only configured addresses, never a datagram's source), authenticated with the
+config's key like every other datagram. A hardware config (no driver of type ``emulator``) has no
+channel emulator, so it is not asked. ``--watch S`` asks again every S seconds until Ctrl-C. An OS
+error (the tool's port in use, no such address) is one line, exit 2.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import errno
 import json
+import time
 
-from ris_core.config import load_config
+from ris_core.config import Num, load_config, option_type, source_of
 from ris_core.daemon import Network
+from ris_core.errors import ConfigError
 from ris_core.protocol import Role, StatusReply, StatusRequest
 from ris_core.udp import PeerTimeout, UdpEndpoint
 
-__all__ = ["query_status", "register"]
+__all__ = ["query_status", "register", "targets"]
 
 _TARGETS = {"emulator": "channel-emulator", "controller": "ris-controller", "ue_agent": "ue-agent"}
+
+
+def targets(cfg: dict) -> tuple[str, ...]:
+    """The daemons this config runs: the emulator only where a driver is the emulator's."""
+    emulated = any(spec.get("type") == "emulator" for spec in cfg["drivers"].values())
+    return tuple(n for n in _TARGETS if n != "emulator" or emulated)
 
 
 async def query_status(cfg: dict, names=tuple(_TARGETS), *, timeout_s: float = 1.0, peers=()) -> dict:
@@ -37,31 +49,65 @@ async def query_status(cfg: dict, names=tuple(_TARGETS), *, timeout_s: float = 1
         await ep.close()
 
 
+def _ask(cfg: dict, names, timeout_s: float) -> dict:
+    try:
+        return asyncio.run(query_status(cfg, names, timeout_s=timeout_s))
+    except OSError as exc:
+        tool = cfg["network"]["tool"]
+        if exc.errno in (errno.EADDRINUSE, errno.EADDRNOTAVAIL, errno.EACCES):
+            raise ConfigError(f"{source_of(cfg)}: network.tool: cannot bind {tool['host']}:{tool['port']}: "
+                              f"{exc.strerror} (is another `ris-testbed status` running?)") from None
+        raise ConfigError(f"status: {exc.strerror or exc}") from None
+
+
+def _print(cfg: dict, result: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(result, indent=2), flush=True)
+        return
+    for name, st in result.items():
+        addr = f"{cfg['network'][name]['host']}:{cfg['network'][name]['port']}"
+        if st is None:
+            print(f"{_TARGETS[name]:<17} {addr:<22} no answer")
+            continue
+        st = dict(st)
+        counters = st.pop("counters", {})
+        state = st.pop("state", "?")
+        st.pop("daemon", None)
+        st.pop("configuration", None)
+        st.pop("kept", None)
+        print(f"{_TARGETS[name]:<17} {addr:<22} {state}")
+        for k, v in list(st.items()) + list(counters.items()):
+            print(f"    {k:<28} {v}")
+    print(flush=True)
+
+
 def cmd_status(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
-    result = asyncio.run(query_status(cfg, timeout_s=args.timeout_s))
-    if args.json:
-        print(json.dumps(result, indent=2))
-    else:
-        for name, st in result.items():
-            addr = f"{cfg['network'][name]['host']}:{cfg['network'][name]['port']}"
-            if st is None:
-                print(f"{_TARGETS[name]:<17} {addr:<22} no answer")
-                continue
-            counters = st.pop("counters", {})
-            state = st.pop("state", "?")
-            st.pop("daemon", None)
-            st.pop("configuration", None)
-            st.pop("kept", None)
-            print(f"{_TARGETS[name]:<17} {addr:<22} {state}")
-            for k, v in list(st.items()) + list(counters.items()):
-                print(f"    {k:<28} {v}")
-    return 0 if all(v is not None for v in result.values()) else 1
+    names = targets(cfg)
+    try:
+        while True:
+            result = _ask(cfg, names, args.timeout_s)
+            _print(cfg, result, args.json)
+            code = 0 if all(v is not None for v in result.values()) else 1
+            if args.watch is None:
+                return code
+            time.sleep(args.watch)
+    except KeyboardInterrupt:
+        if args.watch is None:
+            raise
+        return 0
+
+
+_TIMEOUT_S = Num(None, gt=0, le=3600)
+_WATCH_S = Num(None, ge=0.1, le=86400)
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("status", help="print each daemon's counters and state")
     p.add_argument("--config", default=None, help="YAML config the daemons run with")
     p.add_argument("--json", action="store_true", help="print JSON")
-    p.add_argument("--timeout-s", type=float, default=1.0)
+    p.add_argument("--timeout-s", type=option_type(_TIMEOUT_S, "--timeout-s"), default=1.0,
+                   help="how long to wait for each daemon (default 1)")
+    p.add_argument("--watch", type=option_type(_WATCH_S, "--watch"), default=None, metavar="S",
+                   help="ask again every S seconds until Ctrl-C")
     p.set_defaults(func=cmd_status)
