@@ -127,7 +127,7 @@ def check_key_file_mode(path: str | os.PathLike[str]) -> None:
         mode = p.stat().st_mode
     except OSError:
         return  # reading it reports the problem
-    if os.name == "posix" and stat.S_IMODE(mode) & 0o077:
+    if os.name == "posix" and stat.S_ISREG(mode) and stat.S_IMODE(mode) & 0o077:
         raise ConfigError(f"key file {p}: permissions {stat.S_IMODE(mode):04o} are too open (group or others "
                           f"can read it); run chmod 600 {p}")
 

@@ -281,9 +281,9 @@ SCHEMA: dict = {
         "rto_s": Num(0.05, gt=0, doc="first retransmission timeout"),
         "max_tries": Num(8, ge=1, integer=True, doc="tries per request before the peer counts as silent"),
         "peer_timeout_s": Num(60.0, gt=0, doc="how long a daemon keeps retrying a silent peer before it gives up"),
-        "key_file": OptStr(None, doc="shared HMAC key (hex) file, mode 0600 (`ris-testbed keygen` writes "
-                                     f"{DEFAULT_KEY_FILE}); relative to the config file"),
-        "key_env": OptStr(None, doc="environment variable holding the shared key, if no key_file"),
+        "key_file": OptStr(DEFAULT_KEY_FILE, doc="shared HMAC key (hex) file, mode 0600, written by `ris-testbed "
+                                                 "keygen`; relative to the config file"),
+        "key_env": OptStr(None, doc="environment variable holding the shared key (wins over key_file when set)"),
         "require_auth": Bool(True, doc="drop datagrams without a valid tag; needs a key unless set to false explicitly"),
         "event_loop": Str("asyncio", choices=("asyncio", "uvloop", "auto"),
                           doc="event loop of the daemons: uvloop (the 'fast' extra) is faster; auto = uvloop if installed"),

@@ -20,7 +20,7 @@ import sys
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
 
-from .config import GIB, key_path, load_config, source_of
+from .config import DEFAULT_KEY_FILE, GIB, key_path, load_config, source_of
 from .errors import ConfigError, DeviceError
 from .results import EX_IOERR, is_io_error
 from .log import configure_logging, get_logger
@@ -89,21 +89,26 @@ def load_network_key(cfg: Mapping):
 
     net = cfg["network"]
     src = source_of(cfg)
-    if not (net["key_file"] or net["key_env"]):
-        if not net["require_auth"]:
-            return None
-        raise ConfigError(f"{src}: network.key_file: authentication is on and no key is set; run "
-                          "`ris-testbed keygen` and name the file it writes here (or set "
-                          "network.require_auth: false to run unauthenticated)")
+    if net["key_env"]:
+        try:
+            return load_key(None, net["key_env"])
+        except ConfigError as exc:
+            raise ConfigError(f"{src}: network.key_env: {exc}") from None
     path = key_path(cfg)
-    if path and not os.path.exists(path):
-        raise ConfigError(f"{src}: network.key_file: {path} does not exist; run `ris-testbed keygen --out {path}` "
-                          "and copy the file to every host of the testbed")
+    if not path or not os.path.exists(path):
+        if not net["require_auth"]:
+            return None  # explicitly unauthenticated, and no key to sign with
+        if not path:
+            raise ConfigError(f"{src}: network.key_file: authentication is on and no key is set; run "
+                              "`ris-testbed keygen` and name the file it writes here (or set "
+                              "network.require_auth: false to run unauthenticated)")
+        raise ConfigError(f"{src}: network.key_file: no key at {path}; run `ris-testbed keygen"
+                          f"{'' if net['key_file'] == DEFAULT_KEY_FILE else ' --out ' + path}` and copy the "
+                          "file to every host of the testbed (or set network.require_auth: false)")
     try:
-        return load_key(path, net["key_env"])
+        return load_key(path)
     except ConfigError as exc:
-        which = "network.key_file" if path else "network.key_env"
-        raise ConfigError(f"{src}: {which}: {exc}") from None
+        raise ConfigError(f"{src}: network.key_file: {exc}") from None
 
 
 def _check_memory(cfg: Mapping, layout) -> None:

@@ -24,7 +24,7 @@ __all__ = ["register", "cmd_keygen", "DEFAULT_KEY_FILE"]
 def cmd_keygen(args: argparse.Namespace) -> int:
     """Write the key file; a ``ConfigError`` (file exists, cannot create) becomes exit status 2."""
     path = Path(os.path.expanduser(args.out))
-    if not path.parent.exists():
+    if args.out == DEFAULT_KEY_FILE and not path.parent.exists():  # an explicit --out names an existing directory
         try:
             path.parent.mkdir(parents=True, mode=0o700)
         except OSError as exc:

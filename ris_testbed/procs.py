@@ -56,12 +56,12 @@ def ensure_key(cfg: dict, directory: Path) -> str | None:
     and the config names none (or names one that does not exist yet), ``directory/testbed.key``,
     created with mode 0600 if it is not there. None when the config turns authentication off."""
     net = cfg["network"]
+    if net["key_env"]:
+        return None  # the daemons read the environment variable
     named = key_path(cfg)
     if named and os.path.exists(named):
         return str(Path(named).resolve())
-    if net["key_env"] and not named:
-        return None  # the daemons read the environment variable
-    if not net["require_auth"] and not named:
+    if not net["require_auth"]:
         return None
     path = (directory / "testbed.key").resolve()
     if not path.exists():
@@ -82,7 +82,8 @@ def run_config(cfg: dict, path: Path, *, ports: dict[str, int] | None = None, ma
     if make_key:
         out["network"]["key_file"] = ensure_key(cfg, path.parent)
     else:
-        out["network"]["key_file"] = key_path(cfg) and str(Path(key_path(cfg)).resolve())
+        named = key_path(cfg)
+        out["network"]["key_file"] = str(Path(named).resolve()) if named else None
     if ports is None:
         ports = dict(zip(("emulator", "controller", "ue_agent", "tool"), free_udp_ports(4)))
     for name, port in ports.items():

@@ -60,6 +60,7 @@ def test_write_key_file_refuses_to_overwrite(tmp_path):
 def test_key_never_in_repr_or_str(tmp_path):
     path = tmp_path / "k"
     path.write_text(f"# testbed key\n{HEX}\n")
+    path.chmod(0o600)  # a key others can read is refused (test_key_file_readable_by_others_is_refused)
     key = load_key(path)
     assert isinstance(key, SecretKey) and key == bytes.fromhex(HEX)
     for text in (repr(key), str(key), f"{key}", repr({"key": key})):
@@ -79,6 +80,7 @@ def test_key_never_in_repr_or_str(tmp_path):
 def test_malformed_key_file_names_the_file(tmp_path, content, match):
     path = tmp_path / "bad.key"
     path.write_text(content)
+    path.chmod(0o600)
     with pytest.raises(ConfigError, match=match) as err:
         load_key(path)
     assert str(path) in str(err.value)
@@ -91,6 +93,7 @@ def test_unreadable_key_file(tmp_path):
         load_key(tmp_path / "missing.key")
     binary = tmp_path / "bin.key"
     binary.write_bytes(b"\xff\xfe")
+    binary.chmod(0o600)
     with pytest.raises(ConfigError, match="bin.key"):
         load_key(binary)
 

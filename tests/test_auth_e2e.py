@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import socket
+import os
 import stat
 import subprocess
 import sys
@@ -51,9 +52,12 @@ class Recorder(FaultPolicy):
 
 
 def test_keygen_writes_a_private_key_file_and_never_prints_the_key(tmp_path, capsys):
-    run = subprocess.run([*CLI, "keygen"], cwd=tmp_path, capture_output=True, text=True, timeout=60)
+    # the default file is the one deploy/testbed.yaml names, under the (here: test's) home
+    run = subprocess.run([*CLI, "keygen"], cwd=tmp_path, capture_output=True, text=True, timeout=60,
+                         env={**os.environ, "HOME": str(tmp_path)})
     assert run.returncode == 0, run.stderr
-    path = tmp_path / "testbed.key"
+    path = tmp_path / ".config" / "ris-testbed" / "testbed.key"
+    assert stat.S_IMODE(path.parent.stat().st_mode) == 0o700
     assert stat.S_IMODE(path.stat().st_mode) == 0o600
     text = path.read_text()
     assert len(text.strip()) == 64 and text.endswith("\n")

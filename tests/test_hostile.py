@@ -157,6 +157,8 @@ def _run(tmp_path, *, key_hex: str | None):
                       emulator={"measurement_time_s": 0.001})
     if key_hex:
         cfg["network"].update(key_env=KEY_ENV, require_auth=True)
+    else:  # this case is about a daemon without a key: it must say so explicitly
+        cfg["network"].update(key_file=None, require_auth=False)
     path = run_config(cfg, tmp_path / "run.yaml")
     key = bytes.fromhex(key_hex) if key_hex else None
     n_elements = 127

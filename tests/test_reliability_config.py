@@ -21,6 +21,10 @@ SECRET = "ab" * 31 + "a"
 def _cases(tmp_path) -> dict[str, tuple[dict, str]]:
     almost = tmp_path / "almost.key"
     almost.write_text(SECRET + "\n")
+    almost.chmod(0o600)
+    shared = tmp_path / "shared.key"
+    shared.write_text("ab" * 32 + "\n")
+    shared.chmod(0o644)
     return {
         "wrong type": ({"scan": {"repeats": "many"}}, "scan.repeats: must be an integer"),
         "negative step": ({"scan": {"step_m": -0.02}}, "scan.step_m: must be > 0"),
@@ -32,7 +36,10 @@ def _cases(tmp_path) -> dict[str, tuple[dict, str]]:
         "key file not hex": ({"network": {"key_file": str(almost)}}, "network.key_file: key file"),
         "key variable unset": ({"network": {"key_env": "RIS_TESTBED_NO_SUCH_VARIABLE"}},
                                "network.key_env: environment variable RIS_TESTBED_NO_SUCH_VARIABLE is not set"),
-        "auth without key": ({"network": {"require_auth": True}}, "network.require_auth: needs network.key_file"),
+        "auth without key": ({"network": {"key_file": None}}, "network.key_file: authentication is on and no key"),
+        "missing key file": ({"network": {"key_file": str(tmp_path / "none.key")}},
+                             "network.key_file: no key at"),
+        "key readable by others": ({"network": {"key_file": str(shared)}}, "permissions 0644 are too open"),
     }
 
 

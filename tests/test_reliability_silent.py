@@ -38,7 +38,7 @@ async def test_ue_silent_mid_adaptation_aborts_and_restores_the_kept_configurati
         d.start("emulator")
         d.start("controller")
         # this test is the UE: it binds the ue-agent's address, where the controller replies
-        ue = await UdpEndpoint.create(*net.bind, Role.UE)
+        ue = await UdpEndpoint.create(*net.bind, Role.UE, key=net.key, require_auth=net.require_auth)
         try:
             async def ask(msg):
                 return (await ue.request(net.peers["controller"], msg, rto_s=0.02, max_tries=8)).message
@@ -93,7 +93,7 @@ async def test_a_slow_ris_is_not_a_silent_ue(tmp_path):
     with DaemonSet(path, tmp_path / "logs") as d:
         d.start("emulator")
         d.start("controller")
-        ue = await UdpEndpoint.create(*net.bind, Role.UE)
+        ue = await UdpEndpoint.create(*net.bind, Role.UE, key=net.key, require_auth=net.require_auth)
         try:
             async def ask(msg):
                 return (await ue.request(net.peers["controller"], msg, rto_s=0.05, max_tries=12)).message
@@ -119,7 +119,7 @@ async def test_a_ue_retransmitting_because_our_reply_was_lost_is_not_silent(tmp_
     with DaemonSet(path, tmp_path / "logs") as d:
         d.start("emulator")
         d.start("controller")
-        ue = await UdpEndpoint.create(*net.bind, Role.UE)
+        ue = await UdpEndpoint.create(*net.bind, Role.UE, key=net.key, require_auth=net.require_auth)
         try:
             ctl_addr = net.peers["controller"]
             assert isinstance((await ue.request(ctl_addr, Trigger(1), rto_s=0.02)).message, TrialReady)
@@ -133,8 +133,9 @@ async def test_a_ue_retransmitting_because_our_reply_was_lost_is_not_silent(tmp_
             # pretend that reply never arrived: the same request again, every 0.1 s, for 3 x ue_timeout_s
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
                 for seq in range(12):
-                    s.sendto(encode(Feedback(1, 1, True), role=Role.UE, boot_id=ue.boot_id, seq=seq,
-                                    txn_id=answered.txn_id), ctl_addr)
+                    # tagged like the UE's own copies (authentication is on by default); fresh seqs
+                    s.sendto(encode(Feedback(1, 1, True), role=Role.UE, boot_id=ue.boot_id, seq=1000 + seq,
+                                    txn_id=answered.txn_id, key=net.key), ctl_addr)
                     await asyncio.sleep(0.1)
             st = await controller()
             assert st["state"] == "adapting" and st["ue_timeouts"] == 0 and st["trial"] == 2
