@@ -82,10 +82,11 @@ def test_a_key_file_readable_by_group_or_others_is_refused(tmp_path):
             Network.from_config(validate_config({"network": {"key_file": str(key)}}, "<t>"), "ue_agent")
 
 
-def test_the_shipped_config_after_keygen_drops_and_counts_an_untagged_forgery(tmp_path):
+def test_the_shipped_config_after_keygen_drops_and_counts_an_untagged_forgery(tmp_path, monkeypatch):
     """deploy/testbed.yaml as shipped, the key `ris-testbed keygen` writes by default (home is a
     test directory, tests/conftest.py): an untagged Apply from a process that is no peer changes
     nothing on the emulator and is counted as unauthenticated."""
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
     made = _cli("keygen")
     assert made.returncode == 0, made.stderr
     assert Path(os.path.expanduser(DEFAULT_KEY_FILE)).exists()
@@ -99,9 +100,8 @@ def test_the_shipped_config_after_keygen_drops_and_counts_an_untagged_forgery(tm
         import asyncio
 
         before = asyncio.run(query_status(run_cfg, ("emulator",), timeout_s=2.0))["emulator"]
-        n = len(np.asarray(bytes.fromhex(before["configuration"])))  # packed bits
-        forged = encode(Apply(99, np.ones(n * 8, dtype=np.uint8)[:127]), role=Role.CONTROLLER, boot_id=1 << 40,
-                        seq=1, txn_id=7)
+        forged = encode(Apply(99, np.ones(127, dtype=np.uint8)), role=Role.CONTROLLER, boot_id=1 << 40,
+                        seq=1, txn_id=7)  # the paper's 127 elements, all on: untagged
         emu = run_cfg["network"]["emulator"]
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.bind(("127.0.0.1", 0))
@@ -112,7 +112,8 @@ def test_the_shipped_config_after_keygen_drops_and_counts_an_untagged_forgery(tm
     assert after["config_id"] == before["config_id"] and after["configuration"] == before["configuration"]
 
 
-def test_a_missing_key_is_one_line_that_says_to_run_keygen(tmp_path):
+def test_a_missing_key_is_one_line_that_says_to_run_keygen(tmp_path, monkeypatch):
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))  # no key at the default place
     cfg = _write(tmp_path, "c.yaml", {"network": {n: {"port": 0} for n in ("emulator", "controller", "ue_agent", "tool")}})
     run = subprocess.run([sys.executable, "-m", "ris_controller.daemon", "--config", str(cfg)],
                          capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
