@@ -34,13 +34,16 @@ from typing import Any
 from .errors import ConfigError
 from .results import write_json_atomic
 
-__all__ = ["run_hash", "result_keys", "RunDir", "RunDirError", "MANIFEST", "LOCK", "RECORD_FILES",
+__all__ = ["run_hash", "result_keys", "RunDir", "RunDirError", "MANIFEST", "LOCK", "RECORD_FILES", "RUN_FILES",
            "project_version", "Status", "read_status", "differences"]
 
 MANIFEST = "run.json"
 LOCK = ".lock"
 # Files whose presence makes a directory a run (a directory with only logs or a lock is empty).
 RECORD_FILES = ("results.csv", "trace.csv", "summary.json", MANIFEST)
+# What a daemon's --fresh moves aside: the files it writes. Logs and configs that the processes
+# around it (demo, bench) have open in the same directory stay where they are.
+RUN_FILES = (*RECORD_FILES, "config.yaml")
 
 
 class Status:
@@ -196,8 +199,9 @@ class RunDir:
             raise RunDirError(f"{p}: not a run manifest; use --fresh to move this run aside")
         return doc
 
-    def move_aside(self) -> Path:
-        """Move every entry but the lock into a new sibling ``<name>.<start time>`` directory."""
+    def move_aside(self, names: tuple[str, ...] | None = None) -> Path:
+        """Move ``names`` (default: every entry but the lock) into a new sibling directory
+        ``<name>.<start time>`` (``-2``, ``-3`` ... if that exists). Nothing is deleted."""
         manifest = None
         try:
             manifest = self.read_manifest()
@@ -213,7 +217,7 @@ class RunDir:
         try:
             target.mkdir()
             for entry in sorted(self.path.iterdir()):
-                if entry.name != LOCK:
+                if entry.name != LOCK and (names is None or entry.name in names):
                     entry.rename(target / entry.name)
         except OSError as exc:
             raise RunDirError(f"{self.path}: cannot move the previous run to {target}: {exc.strerror}") from None
@@ -236,7 +240,7 @@ class RunDir:
         resume = False
         if fresh:
             if self.holds_run():
-                self.move_aside()
+                self.move_aside(RUN_FILES)
         elif old is not None:
             if old["run_hash"] != digest:
                 diff = differences(old.get("result_keys", {}), keys) or ["the recorded run's hash"]

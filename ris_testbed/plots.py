@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ris_core.log import get_logger
+from ris_core.results import RecordError, is_io_error
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -674,6 +675,9 @@ def plot_results(out_dir: Path, *, row_x_m: float = 0.92) -> list[Path]:
             plt.close("all")
             continue
         except Exception as exc:  # a bad column must not cost the other figures
+            if is_io_error(exc):  # a full or failing disk costs them all: one line, exit 74
+                plt.close("all")
+                raise RecordError(fig_dir / f"{name}.png", exc) from None
             log.warning("figure failed", figure=name, error=repr(exc))
             plt.close("all")
             continue

@@ -254,3 +254,25 @@ def test_non_finite_or_absurd_thresholds_are_one_line_and_exit_2(tmp_path, value
     assert not (tmp_path / "out").exists()  # nothing touched
     line = _one_line(_demo(path, tmp_path / "d", "--threshold-dbm", value), 2)
     assert "--threshold-dbm" in line
+
+
+def test_a_full_disk_under_the_figures_is_one_line_and_exit_74(tmp_path, capsys):
+    from ris_testbed.cli import main as cli_main
+    from ris_testbed.simulate import run_simulation
+
+    cfg = fast_config(points=(3, 4))
+    cfg["experiment"]["algorithms"] = ["algorithm1"]
+    run_simulation(cfg, tmp_path / "sim", plots=False, log=lambda *a, **k: None)
+    with small_tmpfs(tmp_path, "256k") as disk:
+        for name in ("results.csv", "trace.csv"):
+            shutil.copy(tmp_path / "sim" / name, disk / name)
+        kept = (disk / "results.csv").read_bytes()
+        with contextlib.suppress(OSError), open(disk / "filler", "wb") as f:
+            while True:
+                f.write(b"\0" * 4096)
+                f.flush()
+        code = cli_main(["plot", str(disk)])
+        err = capsys.readouterr().err
+        assert (disk / "results.csv").read_bytes() == kept
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert code == 74 and len(lines) == 1 and "No space left on device" in lines[0] and str(disk) in lines[0], err

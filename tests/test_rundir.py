@@ -65,10 +65,13 @@ def test_another_threshold_is_refused_in_one_line_and_fresh_moves_the_run_aside(
     text = str(err.value)
     assert "\n" not in text and "threshold_dbm -60.0 -> -65.0" in text and "--fresh" in text
     assert (out / "results.csv").read_text() == HEADER + ROW  # untouched
+    (out / "logs").mkdir()  # what other processes keep beside the run (a demo's logs) stays
+    (out / "logs" / "ue_agent.log").write_text("x\n")
     resumed, moved = _begin(out, cfg, -65.0, fresh=True)
     assert not resumed and moved is not None and moved.parent == out.parent
     assert (moved / "results.csv").read_text() == HEADER + ROW  # moved, never deleted
-    assert not (out / "results.csv").exists()
+    assert sorted(p.name for p in moved.iterdir()) == ["results.csv", "run.json"]
+    assert not (out / "results.csv").exists() and (out / "logs" / "ue_agent.log").read_text() == "x\n"
     assert json.loads((out / MANIFEST).read_text())["threshold_dbm"] == -65.0
 
 

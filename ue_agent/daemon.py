@@ -1,11 +1,15 @@
 """``ue-agent``: the UE core driving the scan through its positioner and power sensor drivers.
 
 It moves the UE, measures, sends the trigger and one bit per trial to the controller, and records
-``results.csv`` and ``trace.csv`` into ``--out``, both flushed and fsynced as each position
+``results.csv`` and ``trace.csv`` into ``--out``, both written and fsynced as each position
 completes (a position's trials are written together with the position, so the files always end at
-a complete position). Restarted with the same ``--out``, it resumes after the last recorded
-position (dropping trials trace.csv holds for a position results.csv does not); ``--fresh`` starts
-over. It exits 0 when the scan is done.
+a complete position). ``--out`` is a run directory (ris_core/rundir.py): locked before anything in
+it is touched (a second agent exits 2), with a ``run.json`` manifest. Restarted with the same
+``--out`` and the same run (same ``run_hash``), it resumes after the last recorded position
+(dropping trials trace.csv holds for a position results.csv does not); another run there is refused
+in one line, and ``--fresh`` moves it aside. A malformed record is one line naming file and line
+(exit 2); a file that cannot be written is one line naming it (exit 74). It exits 0 when the scan
+is done.
 
 Requests to the controller and the emulator are retried as one transaction until
 ``network.peer_timeout_s`` (a warning naming the address while the peer is silent), then the agent
