@@ -17,6 +17,7 @@ import errno
 import os
 import signal
 import sys
+import types
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
 
@@ -27,7 +28,8 @@ from .log import configure_logging, get_logger
 from .protocol import Role
 
 __all__ = ["NAMES", "ROLE_OF", "Network", "common_arguments", "run_daemon", "parse_peer", "check_shared_config",
-           "event_loop_factory", "running_loop_name", "load_network_key", "OneLineErrors", "EX_IOERR"]
+           "event_loop_factory", "running_loop_name", "load_network_key", "OneLineArgumentParser",
+           "one_line_errors", "EX_IOERR"]
 
 NAMES = ("emulator", "controller", "ue_agent", "tool")
 ROLE_OF = {"emulator": Role.EMULATOR, "controller": Role.CONTROLLER, "ue_agent": Role.UE, "tool": Role.TOOL}
@@ -182,20 +184,18 @@ def check_shared_config(cfg: Mapping) -> None:
     load_network_key(cfg)
 
 
-class OneLineErrors:
+class OneLineArgumentParser(argparse.ArgumentParser):
     """A usage error as one line (``prog: error: ...``) and exit status 2, without argparse's
-    usage block, for a parser and its subparsers."""
+    usage block (``--help`` still shows it)."""
 
-    @staticmethod
-    def install(parser: argparse.ArgumentParser) -> None:
-        def error(message: str, _parser=parser):
-            _parser.exit(2, f"{_parser.prog}: error: {message} (see --help)\n")
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
-        parser.error = error  # instance attribute: argparse calls self.error(...)
-        for action in parser._actions:
-            if isinstance(action, argparse._SubParsersAction):
-                for sub in action.choices.values():
-                    OneLineErrors.install(sub)
+
+def one_line_errors(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Give an existing parser :class:`OneLineArgumentParser`'s error handling."""
+    parser.error = types.MethodType(OneLineArgumentParser.error, parser)
+    return parser
 
 
 @contextlib.contextmanager
@@ -252,7 +252,7 @@ def run_daemon(
     network_name: str,
 ) -> int:
     """Parse arguments, load the config, run ``main`` until it returns or a signal arrives."""
-    OneLineErrors.install(parser)
+    one_line_errors(parser)
     args = parser.parse_args(argv)
     configure_logging(args.log_format, args.log_level)
     log = get_logger(name)

@@ -7,7 +7,7 @@ import importlib
 import math
 import sys
 
-from ris_core.daemon import OneLineErrors
+from ris_core.daemon import OneLineArgumentParser
 from ris_core.errors import ConfigError, RisTestbedError
 from ris_core.log import configure_logging
 from ris_core.results import EX_IOERR, is_io_error
@@ -27,14 +27,14 @@ _COMMANDS = [
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineArgumentParser(
         prog="ris-testbed",
         description="Closed-loop RIS testbed with single-bit UE feedback (simulate, demo, plot, bench, ...).",
     )
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                                parser_class=OneLineArgumentParser)
     for name in _COMMANDS:
         importlib.import_module(name).register(sub)
-    OneLineErrors.install(parser)
     return parser
 
 
@@ -64,10 +64,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ris-testbed: error: {exc}", file=sys.stderr)
         return 2
     except RisTestbedError as exc:
-        print(f"ris-testbed: error: {exc}", file=sys.stderr)
+        status = int(getattr(exc, "exit_status", 1))
+        # an interrupt the user asked for is not an error; still one line saying where it stopped
+        print(f"ris-testbed {args.command}: {exc}" if status == 130 else f"ris-testbed: error: {exc}",
+              file=sys.stderr)
         if is_io_error(exc):
             return EX_IOERR
-        return int(getattr(exc, "exit_status", 1))
+        return status
     except OSError as exc:
         if not is_io_error(exc):
             raise

@@ -245,7 +245,7 @@ def test_demo_reports_a_config_error_as_one_line_naming_the_users_file(tmp_path)
     assert str(bad) in line and "scenario.ris.layout" in line and "run-config" not in line
 
 
-@pytest.mark.parametrize("value", ["nan", "inf", "1e400", "-1e9"])
+@pytest.mark.parametrize("value", ["nan", "inf", "1e400", "-400"])
 def test_non_finite_or_absurd_thresholds_are_one_line_and_exit_2(tmp_path, value):
     cfg = fast_config(network={"require_auth": False, "key_file": None})
     path = run_config(cfg, tmp_path / "run.yaml")
