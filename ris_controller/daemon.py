@@ -32,7 +32,7 @@ from ris_core.protocol import (
     Feedback, Nack, NackCode, Role, RunStarted, StartRun, StatusReply, StatusRequest, TrialReady, Trigger,
 )
 from ris_core.config import source_of
-from ris_core.results import write_json_atomic
+from ris_core.results import RecordError, write_json_atomic
 from ris_core.signal_model import layout_from_config
 from ris_core.translate import bits_per_element, controller_event, controller_reply
 from ris_core.udp import UdpEndpoint
@@ -60,6 +60,8 @@ class Controller:
         self.run_id: int | None = None
         self.rebuild = None  # () -> a fresh controller core with the run's seeded initial configuration
         self.endpoint_counters = None  # () -> the endpoint's counters, for status
+        self.fatal: RecordError | None = None  # a state file that could not be written
+        self.on_fatal = None  # called once then (serve stops the daemon)
 
     # --- the RIS -----------------------------------------------------------------------------------
 
@@ -87,8 +89,19 @@ class Controller:
             await self._carry_out(self.core.start())
 
     def save_state(self) -> None:
-        if self.state_file is not None:
+        """Write the kept configuration to ``controller.state_file`` (atomically).
+
+        A disk that fails (full, I/O error) is fatal and said once: the daemon logs one line
+        naming the file, stops, and exits 74; the previous state file stays whole (rename)."""
+        if self.state_file is None or self.fatal is not None:
+            return
+        try:
             write_json_atomic(self.state_file, self.core.snapshot())
+        except OSError as exc:  # RecordError: names the file
+            self.fatal = exc if isinstance(exc, RecordError) else RecordError(self.state_file, exc)
+            log.error("state_file_unwritable", file=str(self.state_file), error=str(self.fatal))
+            if self.on_fatal is not None:
+                self.on_fatal()
 
     async def repush(self) -> None:
         """The RIS endpoint restarted: show it what it should show."""
@@ -292,6 +305,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         controller.last_heard_ue = lambda: ep.last_heard(Role.UE)
         controller.endpoint_counters = lambda: ep.counters
         controller.rebuild = lambda: build_controller(cfg, layout)
+        controller.on_fatal = stop.set
         ep.serve(controller.handle, net.reply_address)
         host, port = ep.local_address
         log.info("started", bound=f"{host}:{port}", algorithm=core.algorithm.name, ris=cfg["drivers"]["ris"]["type"],
@@ -310,7 +324,10 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
     finally:
         await ep.close()
     if "controller" in holder:
-        log.info("stopped", **holder["controller"].core.counters.__dict__)
+        controller = holder["controller"]
+        if controller.fatal is not None:
+            raise controller.fatal  # run_daemon: one line, exit 74
+        log.info("stopped", **controller.core.counters.__dict__)
     return 0
 
 
