@@ -21,6 +21,7 @@ import asyncio
 import csv
 import math
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -102,6 +103,8 @@ class Agent:
         self._device_restarted = False
         self._last_move: ue.MoveTo | None = None
         self._silent: dict[type, object] = {}  # the controller-silent warning, per request type
+        self._first_move_s: float | None = None  # monotonic; the scan's duration is logged at its end
+        self.scan_s = 0.0
 
     async def _ask_controller(self, message):
         """A request to the controller, retried with a warning while it is silent.
@@ -189,12 +192,16 @@ class Agent:
                 self.results.append_text(self._lines.position_line(act))
                 self.counters["positions"] += 1
             elif kind is ue.ScanComplete:
+                if self._first_move_s is not None:
+                    self.scan_s = time.monotonic() - self._first_move_s
                 self.done.set()
                 return
 
     async def _move(self, act: ue.MoveTo) -> None:
         self._last_move = act
         self._device_restarted = False
+        if self._first_move_s is None:
+            self._first_move_s = time.monotonic()
         if _takes(self.positioner.move_to, "position_index"):
             await self.positioner.move_to(act.position_m, position_index=act.position_index)
         else:
@@ -288,7 +295,9 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         done, _ = await asyncio.wait({runner, stopper}, return_when=asyncio.FIRST_COMPLETED)
         if runner in done:
             runner.result()
+            # trials and scan_s (first Move to ScanComplete): what `ris-testbed bench` reads
             log.info("scan_complete", positions=agent.counters["positions"], out=str(out),
+                     trials=core.counters["trials"], scan_s=round(agent.scan_s, 6),
                      counters={k: v for k, v in ep.counters.items() if v})
             return 0
         runner.cancel()
