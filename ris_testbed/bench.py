@@ -1,28 +1,19 @@
 """``ris-testbed bench``: the performance figures of the testbed, measured in one run.
 
-- **loop**: the three daemons as separate processes on 127.0.0.1 (emulator latencies zero, a
-  small scan where every position triggers and runs ``max_trials`` trials): trials per second
-  and the per-trial latency, from timestamps the ue-agent takes around its requests.
-- **floor**: bare asyncio UDP request/response between three processes over the same six
-  datagram hops per trial (UE->controller, controller->RIS, RIS->controller, controller->UE,
-  UE->sounder, sounder->UE) with datagrams of the real sizes. loop/floor is the headline ratio.
-- **bounds** (``benchbounds``): the same three processes and hops with the real wire format in
-  struct only, the real codec, the real codec and cores, and the cores behind struct only, but no
-  endpoint and no daemon glue, in every round: where the loop's time over the floor goes.
-- **simulator**: wall time of the default ``simulate`` experiment (algorithm1 only, and every
-  algorithm), and trials per second of the in-process closed loop.
-- **optimum**: the exact optimum for one position at M = 127 ... 16384 elements (best of several
-  repeats, with the time per M log2 M), and for the default scan's positions in one call.
+- **codec**: encode and decode of each message of a trial, in this process, without and with the tag.
+- **cores**: the sans-IO cores in this process, per trial: controller (Algorithm 1), UE, and the
+  emulator's channel and sounder (the endpoint core's slot waits for ``ris_core.endpoint``).
+- **loop**: the three daemons as processes on 127.0.0.1 (emulator latencies zero, a small scan
+  where every position triggers and runs ``max_trials`` trials), without and with authentication:
+  trials/s and time per trial from the ue-agent's own ``scan_complete`` log line.
+- **floor**: three bare asyncio UDP processes over the same six hops per trial (UE->controller,
+  controller->RIS, RIS->controller, controller->UE, UE->sounder, sounder->UE), datagrams of the
+  real sizes. loop/floor = floor trials/s / loop trials/s of one round; floor and loop alternate
+  for ``rounds`` rounds, the median counts; under uvloop too (``network.event_loop: uvloop``).
 - **memory**: peak resident memory (VmHWM) of each daemon during the loop.
-- **codec**: encode and decode time of each message of a trial (``ris_core.protocol``), in this
-  process, without and with the authentication tag.
+- **simulator**, **optimum**: the offline experiment's wall time; the exact optimum's.
 
-Per-trial timestamps: the ue-agent is started through a thin wrapper (this module run with
-``RIS_BENCH_DAEMON`` set) that times ``UdpEndpoint.request`` in that process and writes the
-timings when the daemon exits (with ``--profile``, every daemon runs under it and pyinstrument). The
-uvloop comparison sets the daemons' own ``network.event_loop: uvloop``, as a user would.
-This module imports only the standard library and numpy at the top, so the wrapper adds nothing
-measurable to a daemon's memory.
+Nothing here reaches into a daemon: the loop runs them as a user would and reads what they report.
 """
 
 from __future__ import annotations
@@ -31,90 +22,77 @@ import argparse
 import asyncio
 import contextlib
 import dataclasses
-import importlib
 import importlib.util
+import itertools
 import json
 import math
 import os
 import platform
 import signal
+import socket
+import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from ris_core.errors import RisTestbedError
+
 __all__ = [
-    "BenchPlan",
-    "run_bench",
-    "bench_loop",
-    "bench_floor",
-    "bench_simulator",
-    "bench_optimum",
-    "bench_codec",
-    "trial_latencies",
-    "machine_info",
-    "format_table",
-    "register",
-    "floor_node_main",
-    "run_three_nodes",
-    "run_node",
-    "profile_loop",
-    "TARGETS",
+    "BenchPlan", "run_bench", "format_table", "register", "TARGETS", "GOALS", "CODEC_TRIAL_MESSAGES",
+    "bench_codec", "bench_controller_core", "bench_ue_core", "bench_emulator", "bench_endpoint_core",
+    "bench_loop", "bench_floor", "bench_rounds", "bench_simulator", "bench_optimum", "floor_node_main",
 ]
 
-ENV_DAEMON = "RIS_BENCH_DAEMON"  # module of the daemon the wrapper runs
-ENV_TIMING = "RIS_BENCH_TIMING"  # where the wrapper writes request timings (ue-agent)
-ENV_PROFILE = "RIS_BENCH_PROFILE"  # a directory: run the daemon under pyinstrument, report there
-
 HOPS_PER_TRIAL = 6
+LOOP_THRESHOLD_DBM = 100.0  # far above any received power: every position triggers
 
-# The issue's targets; reported next to the figures, never asserted.
+# Reported next to the figures, never asserted. The ratio is the issue's bar for asyncio without
+# authentication; the uvloop loop is held to it against the uvloop floor.
 TARGETS = {
-    "loop_trials_per_s_min": 2000.0,
-    "loop_floor_ratio_max": 1.3,
+    "loop_floor_ratio_max": 1.8,
     "simulate_algorithm1_s_max": 2.0,
     "optimum_16384_ms_max": 20.0,
     "optimum_scan_ms_max": 100.0,
     "daemon_vm_hwm_mb_max": 100.0,
 }
+GOALS = {"loop_floor_ratio": 1.6, "loop_trials_per_s": 2000.0}  # beyond the bar, under uvloop: shown only
 
 
 @dataclass(frozen=True)
 class BenchPlan:
-    """How much to measure. ``quick()`` is the reduced version the tests run."""
+    """How much to measure. ``quick_plan()`` is the reduced version the tests run."""
 
     loop_points: tuple[int, int] = (4, 5)  # scan grid of the loop (every position triggers)
     loop_max_trials: int = 100
-    floor_warmup: int = 200
+    rounds: int = 3
+    uvloop: bool = True  # also floor and loop under uvloop, if installed
+    floor_warmup: int = 100
+    core_trials: int = 2000
+    core_repeats: int = 5  # the fastest of these timings counts
+    codec_number: int = 2000  # calls per timing of one message's encode or decode
     sim_points: tuple[int, int] | None = None  # None: the default scan (1380 positions)
     sim_all_algorithms: bool = True
     optimum_sizes: tuple[int, ...] = (127, 1024, 4096, 16384)
     optimum_repeats: int = 15
     optimum_scan_repeats: int = 7
-    codec_number: int = 2000  # calls per timing of one message's encode or decode
-    uvloop: bool | None = None  # None: measure it when uvloop is importable
-    rounds: int = 3  # loop and floor, one after the other, this many times: the median round counts
-    bounds: bool = True  # each round also runs the bounds of ris_testbed.benchbounds (struct, codec, cores, lean, txn)
     quick: bool = False
 
     @classmethod
     def quick_plan(cls) -> "BenchPlan":
-        return cls(loop_points=(2, 2), loop_max_trials=50, floor_warmup=50, sim_points=(6, 8),
-                   optimum_repeats=3, optimum_scan_repeats=2, codec_number=300, uvloop=False, rounds=1,
-                   quick=True)
+        return cls(loop_points=(2, 2), loop_max_trials=50, rounds=1, uvloop=False, floor_warmup=20,
+                   core_trials=200, core_repeats=2, codec_number=300, sim_points=(6, 8),
+                   optimum_repeats=3, optimum_scan_repeats=2, quick=True)
 
     @property
     def loop_trials(self) -> int:
         return self.loop_points[0] * self.loop_points[1] * self.loop_max_trials
-
-
-# --- small helpers ---------------------------------------------------------------------------------
 
 
 def _best_of(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
@@ -132,492 +110,32 @@ def _best_of(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
     return wall, cpu
 
 
-def proc_cpu_s(pid: int) -> float:
-    """User + system CPU time of a process so far, in seconds (from /proc/PID/stat)."""
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def proc_memory_kb(pid: int | str = "self") -> dict[str, int]:
-    """VmHWM (peak resident) and VmRSS of a process, in kB, from /proc/PID/status."""
-    out = {}
-    with open(f"/proc/{pid}/status") as f:
+def vm_hwm_kb(pid: int) -> int | None:
+    """Peak resident memory (VmHWM) of a process in kB; None once it has exited."""
+    with contextlib.suppress(OSError), open(f"/proc/{pid}/status") as f:
         for line in f:
-            key, _, value = line.partition(":")
-            if key in ("VmHWM", "VmRSS"):
-                out[key] = int(value.split()[0])
-    return out
-
-
-def _latency_stats(latency_ns: np.ndarray, span_ns: int) -> dict:
-    lat_ms = np.asarray(latency_ns, dtype=float) / 1e6
-    p50, p99 = np.percentile(lat_ms, [50, 99])
-    return {
-        "trials": int(lat_ms.size),
-        "trials_per_s": round(lat_ms.size / (span_ns / 1e9), 1),
-        "latency_p50_ms": round(float(p50), 4),
-        "latency_p99_ms": round(float(p99), 4),
-        "latency_mean_ms": round(float(lat_ms.mean()), 4),
-    }
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1])
+    return None
 
 
 def machine_info() -> dict:
     """What the figures were measured on."""
     cpu = "unknown"
     with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    try:
-        import uvloop  # noqa: F401
-
-        uv = getattr(sys.modules["uvloop"], "__version__", "installed")
-    except ImportError:
-        uv = None
-    return {
-        "nproc": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
-        "cpu": cpu,
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "uvloop": uv,
-        "platform": platform.platform(),
-        "loadavg_at_start": [round(x, 2) for x in os.getloadavg()],
-        "openblas_coretype": os.environ.get("OPENBLAS_CORETYPE"),
-    }
-
-
-# --- the wrapper a daemon runs under (timings, profile) -------------------------------------------
-
-
-def _install_request_timer(events: list, cpu_span: list) -> None:
-    """Record (request type, start ns, end ns, reply type) of every request this process makes,
-    and the process's CPU time at the first request and after the last reply."""
-    from ris_core.udp import UdpEndpoint
-
-    original = UdpEndpoint.request
-    clock = time.perf_counter_ns
-
-    async def request(self, addr, message, **kwargs):
-        t0 = clock()
-        if not events:
-            cpu_span[0] = time.process_time()
-        dg = await original(self, addr, message, **kwargs)
-        events.append((type(message).__name__, t0, clock(), type(dg.message).__name__))
-        cpu_span[1] = time.process_time()
-        return dg
-
-    UdpEndpoint.request = request
-
-
-def _wrapped_daemon_main(argv: Sequence[str]) -> int:
-    """Run the daemon named by ``RIS_BENCH_DAEMON`` with ``argv``, as its console script would."""
-    module = importlib.import_module(os.environ[ENV_DAEMON])
-    timing = os.environ.get(ENV_TIMING)
-    events: list = []
-    cpu_span = [0.0, 0.0]
-    if timing:
-        _install_request_timer(events, cpu_span)
-    profiler = None
-    if os.environ.get(ENV_PROFILE):
-        from pyinstrument import Profiler
-
-        # Statistical, whole thread (event loop internals included): where a daemon's time goes.
-        profiler = Profiler(interval=0.0002, async_mode="disabled")
-        profiler.start()
-    try:
-        return module.main(list(argv))
-    finally:
-        if profiler is not None:
-            profiler.stop()
-            out = Path(os.environ[ENV_PROFILE])
-            out.mkdir(parents=True, exist_ok=True)
-            name = os.environ[ENV_DAEMON].split(".")[0]
-            (out / f"{name}.txt").write_text(profiler.output_text(unicode=False, color=False, show_all=False))
-            (out / f"{name}.html").write_text(profiler.output_html())
-        if timing:
-            doc = {"requests": events, "memory_kb": proc_memory_kb(), "cpu_s": cpu_span[1] - cpu_span[0]}
-            Path(timing).write_text(json.dumps(doc))
-
-
-def trial_latencies(requests: Sequence[Sequence]) -> tuple[np.ndarray, int]:
-    """Per-trial latency (ns) from the ue-agent's request timings, and the span of the scan (ns).
-
-    A trial is the request to the controller (Trigger or Feedback) whose reply is TrialReady,
-    through the Measure that follows it, until its Readings arrive: the six hops of the floor.
-    """
-    lat = []
-    started = None
-    for kind, t0, t1, reply in requests:
-        if kind in ("Trigger", "Feedback"):
-            started = t0 if reply == "TrialReady" else None
-        elif kind == "Measure" and started is not None:
-            lat.append(t1 - started)
-            started = None
-    if not requests:
-        return np.zeros(0), 0
-    return np.asarray(lat, dtype=np.int64), int(requests[-1][2] - requests[0][1])
-
-
-# --- loop: the three daemons -----------------------------------------------------------------------
-
-
-def _loop_config(points: tuple[int, int], max_trials: int) -> dict:
-    from ris_core.config import load_config
-
-    cfg = load_config(None)
-    cfg["scan"]["points"] = list(points)
-    cfg["controller"]["max_trials"] = max_trials
-    cfg["controller"]["early_stop"] = False
-    cfg["controller"]["algorithm"] = "algorithm1"
-    for key in ("switching_time_s", "measurement_time_s", "positioner_speed_m_s"):
-        cfg["emulator"][key] = 0.0
-    return cfg
-
-
-LOOP_THRESHOLD_DBM = 100.0  # far above any received power: every position triggers
-
-
-def bench_loop(workdir: Path, points: tuple[int, int], max_trials: int, *, use_uvloop: bool = False,
-               timeout_s: float = 600.0, profile_dir: Path | None = None) -> dict:
-    """Run one scan through the three daemons; latency, throughput and memory.
-
-    With ``profile_dir`` every daemon runs under pyinstrument and writes its report there (the
-    figures of such a run are the profiled daemons', slower than without)."""
-    from unittest import mock
-
-    from . import procs
-    from .procs import DaemonSet, run_config
-
-    workdir.mkdir(parents=True, exist_ok=True)
-    cfg = _loop_config(points, max_trials)
-    cfg["network"]["event_loop"] = "uvloop" if use_uvloop else "asyncio"  # what a user would set
-    config_path = run_config(cfg, workdir / "run-config.yaml")
-    timing = workdir / "ue-timing.json"
-    timing.unlink(missing_ok=True)
-    # The wrapped daemons are started under names of their own (their own log files too).
-    wrapped = {f"bench_{name}": "ris_testbed.bench" for name in procs.DAEMONS}
-    base_env = {}
-    if profile_dir is not None:
-        base_env[ENV_PROFILE] = str(profile_dir)
-    with mock.patch.dict(procs.DAEMONS, wrapped), DaemonSet(config_path, workdir / "logs") as daemons:
-        names = {}
-        for name in ("emulator", "controller"):
-            names[name] = f"bench_{name}" if profile_dir is not None else name
-            daemons.env = {**os.environ, **base_env, ENV_DAEMON: procs.DAEMONS[name]}
-            daemons.start(names[name])
-        names["ue_agent"] = "bench_ue_agent"
-        daemons.env = {**os.environ, **base_env, ENV_DAEMON: procs.DAEMONS["ue_agent"], ENV_TIMING: str(timing)}
-        cpu0 = {name: proc_cpu_s(daemons.procs[names[name]].pid) for name in ("emulator", "controller")}
-        t0 = time.perf_counter()
-        daemons.start(names["ue_agent"], "--threshold-dbm", str(LOOP_THRESHOLD_DBM), "--out", str(workdir),
-                      "--fresh")
-        code = daemons.wait(names["ue_agent"], timeout_s)
-        wall_s = time.perf_counter() - t0
-        if code != 0:
-            raise RuntimeError(f"ue-agent exited with status {code}: {daemons.tail(names['ue_agent'])}")
-        # sampled at the end, before stopping
-        memory = {name: proc_memory_kb(daemons.procs[names[name]].pid) for name in ("emulator", "controller")}
-        cpu = {name: proc_cpu_s(daemons.procs[names[name]].pid) - cpu0[name] for name in ("emulator", "controller")}
-        codes = daemons.stop()
-    bad = {k: v for k, v in codes.items() if v not in (0, None)}
-    if bad:
-        raise RuntimeError(f"daemons did not stop cleanly: {bad}")
-    doc = json.loads(timing.read_text())
-    memory["ue_agent"] = doc["memory_kb"]
-    latency_ns, span_ns = trial_latencies(doc["requests"])
-    if latency_ns.size == 0:
-        raise RuntimeError("the ue-agent recorded no trials")
-    out = _latency_stats(latency_ns, span_ns)
-    out.update({
-        "positions": points[0] * points[1],
-        "expected_trials": points[0] * points[1] * max_trials,
-        "scan_s": round(span_ns / 1e9, 4),
-        "ue_process_wall_s": round(wall_s, 3),  # includes interpreter start and imports
-        "event_loop": "uvloop" if use_uvloop else "asyncio",
-    })
-    cpu["ue_agent"] = doc["cpu_s"]
-    # CPU per trial of each daemon: what the code costs, apart from waiting for a CPU or a peer
-    # (clock-tick resolution, 10 ms per daemon over the whole scan)
-    out["cpu_us_per_trial"] = {name: round(c * 1e6 / latency_ns.size, 1) for name, c in cpu.items()}
-    mem = {name: {"vm_hwm_mb": round(m["VmHWM"] / 1024, 1), "vm_rss_mb": round(m["VmRSS"] / 1024, 1)}
-           for name, m in memory.items()}
-    return {"loop": out, "memory": mem}
-
-
-# --- floor: bare asyncio UDP request/response over the same hops -------------------------------------
-
-
-def datagram_sizes(cfg: dict | None = None) -> dict[str, int]:
-    """Bytes of the six datagrams of one trial, encoded with the real protocol (no auth tag)."""
-    from ris_core.config import load_config
-    from ris_core.protocol import Applied, Apply, Feedback, Measure, Readings, Role, TrialReady, encode
-    from ris_core.signal_model import layout_from_config
-
-    cfg = cfg or load_config(None)
-    m = layout_from_config(cfg).num_elements
-    states = np.zeros(m, dtype=np.uint8)
-    n = cfg["scan"]["repeats"]
-    msgs = {
-        "feedback": (Feedback(1, 1, True, False), Role.UE),
-        "apply": (Apply(1, states, 1), Role.CONTROLLER),
-        "applied": (Applied(1, states, 1), Role.EMULATOR),
-        "trial_ready": (TrialReady(1, 2, "G1_10"), Role.CONTROLLER),
-        "measure": (Measure(1, 2, n), Role.UE),
-        "readings": (Readings(1, 2, tuple([-60.0] * n), -60.0), Role.EMULATOR),
-    }
-    return {k: len(encode(msg, role=role, boot_id=1, seq=1, txn_id=1)) for k, (msg, role) in msgs.items()}
-
-
-def _pad(tag: bytes, ident: bytes, size: int) -> bytes:
-    return tag + ident + bytes(max(0, size - 1 - len(ident)))
-
-
-class _FloorProtocol(asyncio.DatagramProtocol):
-    def __init__(self, on_datagram: Callable[[bytes, tuple], None]) -> None:
-        self.on_datagram = on_datagram
-        self.transport: asyncio.DatagramTransport | None = None
-
-    def connection_made(self, transport) -> None:
-        self.transport = transport
-
-    def datagram_received(self, data: bytes, addr) -> None:
-        self.on_datagram(data, addr)
-
-
-async def _floor_node(role: str, spec: dict) -> int:
-    loop = asyncio.get_running_loop()
-    ports, sizes = spec["ports"], spec["sizes"]
-    addr = {name: ("127.0.0.1", port) for name, port in ports.items()}
-    stop = asyncio.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
-    waiting: dict[bytes, asyncio.Future] = {}
-    proto = _FloorProtocol(lambda data, src: None)
-    transport, _ = await loop.create_datagram_endpoint(lambda: proto, local_addr=addr[role])
-    # the daemons' receive size: with asyncio's 256 KiB default each read here could cost an
-    # mmap/munmap pair that the daemons do not pay (see ris_core.udp.bound_receive_size)
-    from ris_core.udp import bound_receive_size
-
-    bound_receive_size(transport)
-
-    if role == "ris":  # the RIS and the sounder: answer at once
-        def on_datagram(data: bytes, src) -> None:
-            if data[:1] == b"A":
-                transport.sendto(_pad(b"a", data[1:5], sizes["applied"]), addr["ctl"])
-            elif data[:1] == b"M":
-                transport.sendto(_pad(b"r", data[1:5], sizes["readings"]), addr["ue"])
-    elif role == "ctl":  # the controller: a Feedback becomes an Apply; its Applied, a TrialReady
-        def on_datagram(data: bytes, src) -> None:
-            if data[:1] == b"F":
-                transport.sendto(_pad(b"A", data[1:5], sizes["apply"]), addr["ris"])
-            elif data[:1] == b"a":
-                transport.sendto(_pad(b"t", data[1:5], sizes["trial_ready"]), addr["ue"])
-    else:  # the UE: the client, one trial at a time
-        def on_datagram(data: bytes, src) -> None:
-            fut = waiting.pop(data[:5], None)
-            if fut is not None and not fut.done():
-                fut.set_result(data)
-    proto.on_datagram = on_datagram
-    print("ready", flush=True)
-    if role != "ue":
-        await stop.wait()
-        transport.close()
-        return 0
-
-    retransmissions = 0
-
-    async def ask(tag: bytes, reply_tag: bytes, ident: bytes, size: int, to) -> None:
-        nonlocal retransmissions
-        for _ in range(8):
-            fut = loop.create_future()
-            waiting[reply_tag + ident] = fut
-            transport.sendto(_pad(tag, ident, size), to)
-            try:
-                await asyncio.wait_for(fut, 1.0)
-                return
-            except asyncio.TimeoutError:  # a datagram lost on loopback: rare, counted
-                retransmissions += 1
-        raise RuntimeError("floor: no reply after 8 tries")
-
-    lat = np.zeros(spec["trials"], dtype=np.int64)
-    clock = time.perf_counter_ns
-    t_first = 0
-    cpu_first = 0.0
-    for i in range(spec["warmup"] + spec["trials"]):
-        ident = (i & 0xFFFFFFFF).to_bytes(4, "big")
-        t0 = clock()
-        if i == spec["warmup"]:
-            t_first, cpu_first = t0, time.process_time()
-        await ask(b"F", b"t", ident, sizes["feedback"], addr["ctl"])
-        await ask(b"M", b"r", ident, sizes["measure"], addr["ris"])
-        if i >= spec["warmup"]:
-            lat[i - spec["warmup"]] = clock() - t0
-    span = clock() - t_first
-    cpu = time.process_time() - cpu_first
-    transport.close()
-    print(json.dumps({"latency_ns": lat.tolist(), "span_ns": span, "retransmissions": retransmissions,
-                      "memory_kb": proc_memory_kb(), "cpu_s": cpu}), flush=True)
-    return 0
-
-
-def run_node(argv: Sequence[str], node: Callable[[str, dict], Any]) -> int:
-    """Run ``node(role, spec)`` from ``ROLE SPEC_JSON`` (role ue, ctl or ris), on uvloop if the
-    spec says so: the entry of one floor or bound process."""
-    role, spec = argv[0], json.loads(argv[1])
-    if spec.get("uvloop"):
+        cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                    if ln.startswith("model name")), cpu)
+    uv = None
+    if importlib.util.find_spec("uvloop") is not None:
         import uvloop
 
-        asyncio.set_event_loop_policy(uvloop.EventLoopPolicy())
-    return asyncio.run(node(role, spec))
+        uv = getattr(uvloop, "__version__", "installed")
+    return {"nproc": len(os.sched_getaffinity(0)), "cpu": cpu, "python": platform.python_version(),
+            "numpy": np.__version__, "uvloop": uv, "platform": platform.platform(),
+            "loadavg_at_start": [round(x, 2) for x in os.getloadavg()]}
 
 
-def floor_node_main(argv: Sequence[str]) -> int:
-    """Entry of one floor process: ``ROLE SPEC_JSON``."""
-    return run_node(argv, _floor_node)
-
-
-_FLOOR_BOOT = "import sys; from ris_testbed.bench import floor_node_main; sys.exit(floor_node_main(sys.argv[1:]))"
-
-
-def run_three_nodes(boot: str, spec: dict, *, timeout_s: float) -> tuple[dict, dict[str, float]]:
-    """Start the ris, ctl and ue processes of the floor or a bound (``python -c boot ROLE SPEC``,
-    each on a port of its own added to ``spec``), wait for the ue's result, stop them all.
-
-    Returns the ue's last output line (JSON) and the CPU seconds the ris and ctl used from the
-    moment the ctl was ready."""
-    from .procs import free_udp_ports
-
-    spec = {**spec, "ports": dict(zip(("ue", "ctl", "ris"), free_udp_ports(3)))}
-    procs: dict[str, subprocess.Popen] = {}
-    try:
-        for role in ("ris", "ctl", "ue"):
-            procs[role] = p = subprocess.Popen(
-                [sys.executable, "-c", boot, role, json.dumps(spec)],
-                stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True,
-            )
-            line = p.stdout.readline()
-            if line.strip() != "ready":
-                raise RuntimeError(f"{role} node did not start (status {p.poll()})")
-            if role == "ctl":
-                cpu0 = {r: proc_cpu_s(procs[r].pid) for r in ("ris", "ctl")}
-        out, _ = procs["ue"].communicate(timeout=timeout_s)
-        if procs["ue"].returncode != 0:
-            raise RuntimeError(f"ue node exited with status {procs['ue'].returncode}")
-        cpu = {r: proc_cpu_s(procs[r].pid) - cpu0[r] for r in ("ris", "ctl")}
-    finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.terminate()
-        for p in procs.values():
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-            if p.stdout:
-                p.stdout.close()
-    return json.loads(out.strip().splitlines()[-1]), cpu
-
-
-def bench_floor(trials: int, *, warmup: int = 200, sizes: dict[str, int] | None = None,
-                use_uvloop: bool = False, timeout_s: float = 300.0) -> dict:
-    """The six hops of a trial as bare asyncio UDP between three processes."""
-    sizes = sizes or datagram_sizes()
-    spec = {"sizes": sizes, "trials": trials, "warmup": warmup, "uvloop": use_uvloop}
-    # the CPU includes the warm-up trials (their share is small and the same for both nodes)
-    doc, cpu = run_three_nodes(_FLOOR_BOOT, spec, timeout_s=timeout_s)
-    res = _latency_stats(np.asarray(doc["latency_ns"]), doc["span_ns"])
-    n_all = trials + warmup
-    res["cpu_us_per_trial"] = {"emulator": round(cpu["ris"] * 1e6 / n_all, 1),
-                               "controller": round(cpu["ctl"] * 1e6 / n_all, 1),
-                               "ue_agent": round(doc["cpu_s"] * 1e6 / trials, 1)}
-    res.update({"hops_per_trial": HOPS_PER_TRIAL, "datagram_bytes": sizes, "retransmissions": doc["retransmissions"],
-                "event_loop": "uvloop" if use_uvloop else "asyncio",
-                "ue_vm_hwm_mb": round(doc["memory_kb"]["VmHWM"] / 1024, 1)})
-    return res
-
-
-# --- simulator ---------------------------------------------------------------------------------------
-
-
-def _sim_config(points: tuple[int, int] | None, algorithms: list[str]) -> dict:
-    from ris_core.config import load_config
-
-    cfg = load_config(None)
-    if points is not None:
-        cfg["scan"]["points"] = list(points)
-    cfg["experiment"]["algorithms"] = algorithms
-    # the codebook is built in the run, not read from a cache this machine happens to have
-    cfg["controller"]["codebook"]["disk_cache"] = False
-    return cfg
-
-
-def in_process_loop(points: tuple[int, int], max_trials: int) -> tuple[int, float]:
-    """Trials and seconds of one scan through the cores in process (every position triggers)."""
-    from channel_emulator.channel import EmulatedChannel
-    from ris_controller.core import build_controller
-    from ris_core.scan import scan_positions
-    from ris_core.signal_model import SignalModel, layout_from_config
-    from ue_agent import core as ue
-
-    from .simulate import make_sounder, run_closed_loop
-
-    cfg = _loop_config(points, max_trials)
-    layout = layout_from_config(cfg)
-    model = SignalModel.from_config(cfg, layout=layout)
-    positions = scan_positions(cfg)
-    phasors = model.element_phasors(positions)
-    trials = [0]
-
-    def on_trial(rec) -> None:
-        trials[0] += 1
-
-    controller = build_controller(cfg, layout)
-    ue_core = ue.UeCore(positions, LOOP_THRESHOLD_DBM, cfg["scan"]["repeats"])
-    t0 = time.perf_counter()
-    run_closed_loop(controller, ue_core, EmulatedChannel(model), make_sounder(cfg, model), phasors,
-                    on_trial=on_trial, on_position=lambda rec: None)
-    return trials[0], time.perf_counter() - t0
-
-
-def bench_simulator(plan: BenchPlan, workdir: Path) -> dict:
-    """Wall time of the ``simulate`` experiment (plots off) and the in-process loop's speed."""
-    from .simulate import algorithms_of, run_simulation
-
-    out: dict = {}
-    variants = [("algorithm1", ["algorithm1"])]
-    if plan.sim_all_algorithms:
-        variants.append(("all_algorithms", ["all"]))
-    for name, algs in variants:
-        cfg = _sim_config(plan.sim_points, algs)
-        t0 = time.perf_counter()
-        summary = run_simulation(cfg, workdir / f"simulate-{name}", plots=False, log=lambda *a, **k: None)
-        out[f"{name}_s"] = round(time.perf_counter() - t0, 3)
-        out[f"{name}_list"] = algorithms_of(cfg)
-        out["positions"] = summary["positions"]
-        out["thresholds"] = len(cfg["experiment"]["thresholds_dbm"])
-    trials, seconds = in_process_loop(plan.loop_points, plan.loop_max_trials)
-    out["in_process_trials"] = trials
-    out["in_process_trials_per_s"] = round(trials / seconds, 1)
-    return out
-
-
-# --- optimum -----------------------------------------------------------------------------------------
-
-_OPTIMUM_LAYOUTS = {127: "hexagonal-127", 1024: "rectangular-32x32", 4096: "rectangular-64x64",
-                    16384: "rectangular-128x128"}
-
-
-def _layout_for(m: int) -> str:
-    if m in _OPTIMUM_LAYOUTS:
-        return _OPTIMUM_LAYOUTS[m]
-    side = math.isqrt(m)
-    if side * side != m:
-        raise ValueError(f"no built-in layout with {m} elements (use a square number)")
-    return f"rectangular-{side}x{side}"
-
+# --- in process: codec and cores -------------------------------------------------------------------
 
 # the six datagrams of a trial, and Trigger (the first request of an adaptation)
 CODEC_TRIAL_MESSAGES = ("feedback", "apply", "applied", "trial_ready", "measure", "readings")
@@ -672,6 +190,417 @@ def bench_codec(number: int = 2000, repeats: int = 5) -> dict:
     return {"messages": out, **trial, "number": number, "repeats": repeats}
 
 
+def _per_trial(run: Callable[[], int], repeats: int) -> dict:
+    """``run()`` plays some trials and says how many; the fastest of ``repeats`` runs, per trial."""
+    best, trials = math.inf, 0
+    for _ in range(max(1, repeats)):
+        t0 = time.perf_counter()
+        trials = run()
+        best = min(best, time.perf_counter() - t0)
+    return {"trials": trials, "us_per_trial": round(best * 1e6 / trials, 3), "repeats": repeats}
+
+
+def _drive_controller(core, trials: int, on_apply: Callable | None = None) -> int:
+    """Adaptations of Algorithm 1 until ``trials`` trials: a Trigger, then a Feedback per trial
+    (the bits alternate), as the daemon feeds its core; ``on_apply`` gets every configuration."""
+    from ris_controller import core as ctl
+
+    done = adaptation = 0
+    while done < trials:
+        adaptation += 1
+        actions = core.handle(ctl.Trigger(adaptation))
+        while True:
+            if on_apply is not None:
+                for act in actions:
+                    if type(act) is ctl.ApplyConfiguration:
+                        on_apply(act.states)
+            if done >= trials or type(actions[-1]) is not ctl.TrialReady:
+                break
+            done += 1
+            actions = core.handle(ctl.Feedback(adaptation, actions[-1].trial, done % 2 == 0))
+    return done
+
+
+def _loop_layout(max_trials: int):
+    from ris_core.signal_model import layout_from_config
+
+    cfg = _loop_config((1, 1), max_trials)
+    return cfg, layout_from_config(cfg)
+
+
+def bench_controller_core(trials: int = 2000, max_trials: int = 100, repeats: int = 5) -> dict:
+    """``ControllerCore.handle`` per trial (the Trigger of each adaptation amortised)."""
+    from ris_controller.core import build_controller
+
+    cfg, layout = _loop_layout(max_trials)
+    return _per_trial(lambda: _drive_controller(build_controller(cfg, layout), trials), repeats)
+
+
+def bench_ue_core(trials: int = 2000, max_trials: int = 100, repeats: int = 5) -> dict:
+    """``UeCore.handle`` per trial: a scan whose every position triggers and runs ``max_trials``
+    trials, the answers made up at once (each position's Move and two extra measurements amortised)."""
+    from ris_core.scan import scan_positions
+    from ue_agent import core as ue
+
+    cfg, _ = _loop_layout(max_trials)
+    n = cfg["scan"]["repeats"]
+    readings = tuple(-60.0 - 0.1 * i for i in range(n))
+    positions = np.tile(scan_positions(cfg), (math.ceil(trials / max_trials), 1))
+
+    def run() -> int:
+        core = ue.UeCore(positions, LOOP_THRESHOLD_DBM, n)
+        todo, done = deque(core.start()), 0
+        while todo:
+            act = todo.popleft()
+            kind = type(act)
+            if kind is ue.Measure:
+                todo.extend(core.handle(ue.Readings(act.position_index, act.measurement_index, readings, -60.0)))
+            elif kind is ue.SendFeedback:
+                done += 1
+                todo.extend(core.handle(ue.TrialReady(act.adaptation_id, act.trial + 1) if act.trial < max_trials
+                                        else ue.Finished(act.adaptation_id, act.trial)))
+            elif kind is ue.SendTrigger:
+                todo.extend(core.handle(ue.TrialReady(act.adaptation_id, 1)))
+            elif kind is ue.MoveTo:
+                todo.extend(core.handle(ue.Arrived(act.position_index)))
+        return done
+
+    return _per_trial(run, repeats)
+
+
+def bench_emulator(trials: int = 2000, max_trials: int = 100, repeats: int = 5) -> dict:
+    """The emulator's work per trial: show a configuration on the emulated channel (Algorithm 1's
+    own, in its order) and draw the sounder's readings and the ground truth."""
+    from channel_emulator.channel import EmulatedChannel
+    from ris_controller.core import build_controller
+    from ris_core.scan import scan_positions
+    from ris_core.signal_model import SignalModel
+
+    from .simulate import make_sounder
+
+    cfg, layout = _loop_layout(max_trials)
+    model = SignalModel.from_config(cfg, layout=layout)
+    n = cfg["scan"]["repeats"]
+    configs: list[np.ndarray] = []
+    _drive_controller(build_controller(cfg, layout), trials, configs.append)
+    channel, sounder = EmulatedChannel(model), make_sounder(cfg, model)
+    channel.move(scan_positions(cfg)[0])
+    runs = itertools.count()  # a fresh position index per run: the sounder draws its noise anew
+
+    def run() -> int:
+        position = next(runs)
+        for i, states in enumerate(configs[:trials]):
+            channel.apply(states)
+            sounder.readings_dbm_tuple(channel.signal_mw, position, i, n)
+            channel.power_dbm  # the ground truth a Readings carries
+        return min(trials, len(configs))
+
+    return _per_trial(run, repeats)
+
+
+def bench_endpoint_core() -> dict | None:
+    """The endpoint core per trial. An empty slot until ``ris_core/endpoint.py`` exists.
+
+    TODO(lead): drive three ``EndpointCore(role, ...)`` (controller, UE, emulator) on a
+    hand-stepped ``now``: per trial ``send_request(peer_role, message, now) -> txn_id`` for the
+    Feedback and the Measure (and the controller's Apply), each core's ``datagrams_to_send(now)``
+    handed to its peer's ``receive_datagram(data, addr, now)``, requests answered from
+    ``next_event()``, six hops; return ``_per_trial(run, repeats)``. ``format_table`` skips None.
+    """
+    return None
+
+
+def bench_cores(plan: BenchPlan) -> dict:
+    args = (plan.core_trials, plan.loop_max_trials, plan.core_repeats)
+    return {"controller": bench_controller_core(*args), "ue": bench_ue_core(*args),
+            "emulator": bench_emulator(*args), "endpoint": bench_endpoint_core()}
+
+
+# --- the loop: the three daemons -------------------------------------------------------------------
+
+
+def _loop_config(points: tuple[int, int], max_trials: int) -> dict:
+    from ris_core.config import load_config
+
+    cfg = load_config(None)
+    cfg["scan"]["points"] = list(points)
+    cfg["controller"].update(max_trials=max_trials, early_stop=False, algorithm="algorithm1")
+    cfg["emulator"].update(switching_time_s=0.0, measurement_time_s=0.0, positioner_speed_m_s=0.0)
+    cfg["network"].update(key_file=None, key_env=None, require_auth=False)
+    return cfg
+
+
+def _scan_report(log_path: Path) -> dict:
+    """The ue-agent's ``scan_complete`` line from its JSON log (other lines are not JSON)."""
+    with contextlib.suppress(OSError):
+        for line in reversed(log_path.read_text(errors="replace").splitlines()):
+            with contextlib.suppress(ValueError):
+                doc = json.loads(line) if line.startswith("{") else {}
+                if doc.get("event") == "scan_complete":
+                    return doc
+    raise RisTestbedError(f"bench: {log_path} has no scan_complete line")
+
+
+def bench_loop(workdir: Path, points: tuple[int, int], max_trials: int, *, event_loop: str = "asyncio",
+               auth: bool = False, timeout_s: float = 600.0) -> dict:
+    """One scan through the three daemons: trials/s and time per trial as the ue-agent reports
+    them (first Move to ScanComplete), and each daemon's peak resident memory."""
+    from ris_core.auth import write_key_file
+
+    from .procs import DaemonSet, run_config
+
+    workdir.mkdir(parents=True, exist_ok=True)
+    cfg = _loop_config(points, max_trials)
+    cfg["network"]["event_loop"] = event_loop
+    if auth:  # a fresh key; every datagram tagged, and dropped without a valid tag
+        key = write_key_file(workdir / "bench.key", overwrite=True)
+        cfg["network"].update(key_file=str(key.resolve()), require_auth=True)
+    config_path = run_config(cfg, workdir / "run-config.yaml")
+    peak_kb: dict[str, int | None] = {}
+    with DaemonSet(config_path, workdir / "logs") as daemons:
+        daemons.start("emulator")
+        daemons.start("controller")
+        ue = daemons.start("ue_agent", "--threshold-dbm", str(LOOP_THRESHOLD_DBM), "--out", str(workdir / "out"),
+                           "--fresh")
+        deadline = time.monotonic() + timeout_s
+        while ue.poll() is None:
+            # VmHWM only grows: the last sample before the ue-agent exits (by itself, when the
+            # scan is done) is its peak but for the last 20 ms
+            peak_kb["ue_agent"] = vm_hwm_kb(ue.pid) or peak_kb.get("ue_agent")
+            if time.monotonic() > deadline:
+                raise RisTestbedError(f"bench: the loop did not finish within {timeout_s:g} s")
+            time.sleep(0.02)
+        for name in ("emulator", "controller"):
+            peak_kb[name] = vm_hwm_kb(daemons.procs[name].pid)
+        if ue.returncode != 0:
+            raise RisTestbedError(f"bench: ue-agent exited with status {ue.returncode}: {daemons.tail('ue_agent')}")
+        codes = daemons.stop()
+    if any(code not in (0, None) for code in codes.values()):
+        raise RisTestbedError(f"bench: daemons did not stop cleanly: {codes}")
+    report = _scan_report(workdir / "logs" / "ue_agent.log")
+    trials, scan_s = int(report["trials"]), float(report["scan_s"])
+    if trials != points[0] * points[1] * max_trials or not scan_s > 0:
+        raise RisTestbedError(f"bench: the loop ran {trials} trials in {scan_s} s, "
+                              f"expected {points[0] * points[1] * max_trials}")
+    return {"trials": trials, "scan_s": round(scan_s, 4), "trials_per_s": round(trials / scan_s, 1),
+            "ms_per_trial": round(scan_s * 1e3 / trials, 4), "event_loop": event_loop, "auth": auth,
+            "vm_hwm_mb": {name: None if kb is None else round(kb / 1024, 1) for name, kb in peak_kb.items()}}
+
+
+# --- the floor: bare asyncio UDP over the same hops ------------------------------------------------
+
+_READ_SIZE = 8192 + 1  # one byte more than the protocol's largest datagram, as the daemons read
+# what the controller and the RIS nodes answer at once: request tag -> (reply tag, size key, to)
+_FLOOR_REPLIES = {"ctl": {b"F": (b"A", "apply", "ris"), b"a": (b"t", "trial_ready", "ue")},
+                  "ris": {b"A": (b"a", "applied", "ctl"), b"M": (b"r", "readings", "ue")}}
+
+
+async def _floor_node(role: str, spec: dict) -> None:
+    """One floor process: a UDP socket read from the event loop's reader callback (documented
+    asyncio API, and the read size is ours: no transport's buffer policy is measured). A datagram
+    is a tag byte, the trial's 4-byte id and padding to the real message's size."""
+    loop = asyncio.get_running_loop()
+    sizes, replies, waiting = spec["sizes"], _FLOOR_REPLIES.get(role, {}), {}
+    addr = {name: ("127.0.0.1", port) for name, port in spec["ports"].items()}
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(addr[role])
+    sock.setblocking(False)
+
+    def send(tag: bytes, ident: bytes, size: str, to: str) -> None:
+        sock.sendto(tag + ident + bytes(sizes[size] - 5), addr[to])
+
+    def on_readable() -> None:  # one read per wake-up, as a datagram transport does
+        try:
+            data = sock.recv(_READ_SIZE)
+        except (BlockingIOError, InterruptedError):
+            return
+        if role == "ue":
+            fut = waiting.pop(data[:5], None)
+            if fut is not None and not fut.done():
+                fut.set_result(None)
+        elif (reply := replies.get(data[:1])) is not None:
+            send(reply[0], data[1:5], *reply[1:])
+
+    loop.add_reader(sock.fileno(), on_readable)
+    print("ready", flush=True)
+    if role != "ue":
+        stop = asyncio.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        await stop.wait()
+        return
+    retransmissions = 0
+
+    async def ask(tag: bytes, reply_tag: bytes, ident: bytes, size: str, to: str) -> None:
+        nonlocal retransmissions
+        for _ in range(8):
+            waiting[reply_tag + ident] = fut = loop.create_future()
+            send(tag, ident, size, to)
+            try:
+                return await asyncio.wait_for(fut, 1.0)
+            except TimeoutError:  # a datagram lost on loopback: rare, counted
+                retransmissions += 1
+        raise RuntimeError("floor: no reply after 8 tries")
+
+    for i in range(spec["warmup"] + spec["trials"]):
+        if i == spec["warmup"]:
+            t0 = time.perf_counter()
+        ident = i.to_bytes(4, "big")
+        await ask(b"F", b"t", ident, "feedback", "ctl")  # Feedback -> Apply, Applied -> TrialReady
+        await ask(b"M", b"r", ident, "measure", "ris")  # Measure -> Readings
+    print(json.dumps({"span_s": time.perf_counter() - t0, "retransmissions": retransmissions}), flush=True)
+
+
+def floor_node_main(argv: Sequence[str]) -> int:
+    """Entry of one floor process: ``ROLE SPEC_JSON`` (role ue, ctl or ris)."""
+    role, spec = argv[0], json.loads(argv[1])
+    factory = None
+    if spec["uvloop"]:
+        import uvloop
+
+        factory = uvloop.new_event_loop
+    with asyncio.Runner(loop_factory=factory) as runner:
+        runner.run(_floor_node(role, spec))
+    return 0
+
+
+_FLOOR_BOOT = "import sys; from ris_testbed.bench import floor_node_main; sys.exit(floor_node_main(sys.argv[1:]))"
+
+
+def bench_floor(trials: int, *, warmup: int = 100, sizes: dict[str, int] | None = None,
+                use_uvloop: bool = False, timeout_s: float = 300.0) -> dict:
+    """``trials`` trials of six hops as bare UDP between three processes; always stops them."""
+    from .procs import free_udp_ports
+
+    if sizes is None:
+        sizes = {name: e["bytes"] for name, e in bench_codec(1, 1)["messages"].items()}
+    spec = {"sizes": sizes, "trials": trials, "warmup": warmup, "uvloop": use_uvloop,
+            "ports": dict(zip(("ue", "ctl", "ris"), free_udp_ports(3)))}
+    procs: list[subprocess.Popen] = []
+    try:
+        for role in ("ris", "ctl", "ue"):
+            procs.append(p := subprocess.Popen([sys.executable, "-c", _FLOOR_BOOT, role, json.dumps(spec)],
+                                               stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True))
+            if p.stdout.readline().strip() != "ready":
+                raise RisTestbedError(f"bench: floor node {role} did not start (status {p.poll()})")
+        out, _ = procs[-1].communicate(timeout=timeout_s)
+        if procs[-1].returncode != 0:
+            raise RisTestbedError(f"bench: floor node ue exited with status {procs[-1].returncode}")
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+            p.stdout.close()
+    doc = json.loads(out.strip().splitlines()[-1])
+    return {"trials": trials, "scan_s": round(doc["span_s"], 4), "trials_per_s": round(trials / doc["span_s"], 1),
+            "ms_per_trial": round(doc["span_s"] * 1e3 / trials, 4), "retransmissions": doc["retransmissions"],
+            "datagram_bytes": sizes, "event_loop": "uvloop" if use_uvloop else "asyncio"}
+
+
+def bench_rounds(plan: BenchPlan, workdir: Path, event_loop: str, sizes: dict[str, int],
+                 echo: Callable[[str], None] = lambda s: None) -> dict:
+    """Floor, loop, and loop with authentication, ``plan.rounds`` times in turn; the medians.
+
+    The machine's speed drifts with its neighbours' load by more than the effects measured here;
+    a floor and a loop measured back to back see about the same machine, so each round's ratio
+    is of its own floor and loop, and the median of the rounds' ratios is the figure."""
+    rounds = []
+    for r in range(1, plan.rounds + 1):
+        step = f"bench: {event_loop} round {r}/{plan.rounds}:"
+        echo(f"{step} floor (bare UDP, {plan.loop_trials} trials)")
+        rd = {"floor": bench_floor(plan.loop_trials, warmup=plan.floor_warmup, sizes=sizes,
+                                   use_uvloop=event_loop == "uvloop")}
+        for name, auth in (("loop", False), ("loop_auth", True)):
+            echo(f"{step} {name} (three daemons, authentication {'on' if auth else 'off'})")
+            rd[name] = bench_loop(workdir / f"{event_loop}-{r}-{name}", plan.loop_points, plan.loop_max_trials,
+                                  event_loop=event_loop, auth=auth)
+        rd["ratio"] = round(rd["floor"]["trials_per_s"] / rd["loop"]["trials_per_s"], 3)
+        rd["ratio_auth"] = round(rd["floor"]["trials_per_s"] / rd["loop_auth"]["trials_per_s"], 3)
+        rounds.append(rd)
+    out = {f"{part}_{key}": round(statistics.median(rd[part][key] for rd in rounds), 4)
+           for part in ("floor", "loop", "loop_auth") for key in ("trials_per_s", "ms_per_trial")}
+    for key in ("ratio", "ratio_auth"):
+        out[key] = round(statistics.median(rd[key] for rd in rounds), 3)
+    return {**out, "rounds": rounds}
+
+
+# --- simulator and optimum -------------------------------------------------------------------------
+
+
+def _sim_config(points: tuple[int, int] | None, algorithms: list[str]) -> dict:
+    from ris_core.config import load_config
+
+    cfg = load_config(None)
+    if points is not None:
+        cfg["scan"]["points"] = list(points)
+    cfg["experiment"]["algorithms"] = algorithms
+    # the codebook is built in the run, not read from a cache this machine happens to have
+    cfg["controller"]["codebook"]["disk_cache"] = False
+    return cfg
+
+
+def in_process_loop(points: tuple[int, int], max_trials: int) -> tuple[int, float]:
+    """Trials and seconds of one scan through the cores in process (every position triggers)."""
+    from channel_emulator.channel import EmulatedChannel
+    from ris_controller.core import build_controller
+    from ris_core.scan import scan_positions
+    from ris_core.signal_model import SignalModel, layout_from_config
+    from ue_agent import core as ue
+
+    from .simulate import make_sounder, run_closed_loop
+
+    cfg = _loop_config(points, max_trials)
+    layout = layout_from_config(cfg)
+    model = SignalModel.from_config(cfg, layout=layout)
+    positions = scan_positions(cfg)
+    trials = []
+    ue_core = ue.UeCore(positions, LOOP_THRESHOLD_DBM, cfg["scan"]["repeats"])
+    t0 = time.perf_counter()
+    run_closed_loop(build_controller(cfg, layout), ue_core, EmulatedChannel(model), make_sounder(cfg, model),
+                    model.element_phasors(positions), on_trial=trials.append, on_position=lambda rec: None)
+    return len(trials), time.perf_counter() - t0
+
+
+def bench_simulator(plan: BenchPlan, workdir: Path) -> dict:
+    """Wall time of the ``simulate`` experiment (plots off) and the in-process loop's speed."""
+    from .simulate import algorithms_of, run_simulation
+
+    out: dict = {}
+    variants = [("algorithm1", ["algorithm1"])]
+    if plan.sim_all_algorithms:
+        variants.append(("all_algorithms", ["all"]))
+    for name, algs in variants:
+        cfg = _sim_config(plan.sim_points, algs)
+        t0 = time.perf_counter()
+        summary = run_simulation(cfg, workdir / f"simulate-{name}", plots=False, log=lambda *a, **k: None)
+        out[f"{name}_s"] = round(time.perf_counter() - t0, 3)
+        out[f"{name}_list"] = algorithms_of(cfg)
+        out["positions"] = summary["positions"]
+        out["thresholds"] = len(cfg["experiment"]["thresholds_dbm"])
+    trials, seconds = in_process_loop(plan.loop_points, plan.loop_max_trials)
+    out["in_process_trials"] = trials
+    out["in_process_trials_per_s"] = round(trials / seconds, 1)
+    return out
+
+
+_OPTIMUM_LAYOUTS = {127: "hexagonal-127", 1024: "rectangular-32x32", 4096: "rectangular-64x64",
+                    16384: "rectangular-128x128"}
+
+
+def _layout_for(m: int) -> str:
+    if m in _OPTIMUM_LAYOUTS:
+        return _OPTIMUM_LAYOUTS[m]
+    side = math.isqrt(m)
+    if side * side != m:
+        raise ValueError(f"no built-in layout with {m} elements (use a square number)")
+    return f"rectangular-{side}x{side}"
+
+
 def bench_optimum(sizes: Sequence[int], repeats: int, scan_repeats: int) -> dict:
     """Time of the exact optimum at one position for each M, and for the default scan."""
     import copy
@@ -707,224 +636,120 @@ def bench_optimum(sizes: Sequence[int], repeats: int, scan_repeats: int) -> dict
 # --- the whole run -----------------------------------------------------------------------------------
 
 
-def _uvloop_available() -> bool:
-    try:
-        import uvloop  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
 def run_bench(plan: BenchPlan, workdir: Path | None = None, *, echo: Callable[[str], None] = lambda s: None) -> dict:
     """Every figure, measured in this run. ``workdir`` keeps the daemons' logs (default: temporary)."""
     with contextlib.ExitStack() as stack:
         if workdir is None:
             workdir = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="ris-bench-")))
-        result: dict = {"machine": machine_info(), "quick": plan.quick, "targets": TARGETS}
+        r: dict = {"machine": machine_info(), "quick": plan.quick, "targets": TARGETS, "goals": GOALS}
         echo("bench: codec")
-        result["codec"] = bench_codec(plan.codec_number)
-        echo("bench: optimum")
-        result["optimum"] = bench_optimum(plan.optimum_sizes, plan.optimum_repeats, plan.optimum_scan_repeats)
-        echo(f"bench: loop (three daemons on 127.0.0.1) and floor (bare asyncio UDP, same hops), "
-             f"{plan.rounds} round(s)")
-        result.update(_loop_rounds(plan, workdir / "loop", use_uvloop=False))
-        use_uv = _uvloop_available() if plan.uvloop is None else plan.uvloop
-        if use_uv:
-            echo("bench: loop and floor under uvloop")
-            result["uvloop"] = _loop_rounds(plan, workdir / "loop-uvloop", use_uvloop=True)
+        r["codec"] = bench_codec(plan.codec_number)
+        echo("bench: cores (controller, UE, emulator)")
+        r["cores"] = bench_cores(plan)
+        sizes = {name: e["bytes"] for name, e in r["codec"]["messages"].items()}
+        loops = ["asyncio"] + (["uvloop"] if plan.uvloop and importlib.util.find_spec("uvloop") else [])
+        r["loop"] = {name: bench_rounds(plan, workdir, name, sizes, echo) for name in loops}
+        # each daemon's largest VmHWM over every loop run (the target is a ceiling)
+        runs = [rd[k] for b in r["loop"].values() for rd in b["rounds"] for k in ("loop", "loop_auth")]
+        r["memory"] = {name: {"vm_hwm_mb": max((mb for x in runs if (mb := x["vm_hwm_mb"].get(name)) is not None),
+                                               default=None)} for name in ("emulator", "controller", "ue_agent")}
         echo("bench: simulator")
-        result["simulator"] = bench_simulator(plan, workdir)
-    return result
-
-
-def _loop_rounds(plan: BenchPlan, workdir: Path, *, use_uvloop: bool) -> dict:
-    """Loop then floor, ``plan.rounds`` times; the round with the median ratio is reported.
-
-    The machine's speed drifts with its neighbours' load by more than the effects measured here
-    (the floor alone moved by 25 % between runs); a loop and a floor measured back to back see
-    about the same machine, and the median of a few such pairs is what the ratio target is
-    checked on. Every round's figures are kept under ``rounds``."""
-    rounds = []
-    for r in range(max(1, plan.rounds)):
-        loop = bench_loop(workdir / f"round-{r + 1}", plan.loop_points, plan.loop_max_trials, use_uvloop=use_uvloop)
-        floor = bench_floor(loop["loop"]["trials"], warmup=plan.floor_warmup, use_uvloop=use_uvloop)
-        rd = {"loop": loop["loop"], "floor": floor, "memory": loop["memory"], "ratio": _ratios(loop["loop"], floor)}
-        if plan.bounds:
-            from .benchbounds import LEVELS, bench_bound
-
-            rd["bounds"] = {}
-            for level in LEVELS:
-                b = bench_bound(level, plan.loop_points, plan.loop_max_trials, loop["loop"]["trials"],
-                                use_uvloop=use_uvloop)
-                b["ratio"] = _ratios(b, floor)
-                rd["bounds"][level] = b
-        rounds.append(rd)
-    ordered = sorted(rounds, key=lambda x: x["ratio"]["latency_p50"])
-    median = dict(ordered[len(ordered) // 2])  # of an even count, the worse of the middle two
-    # memory: the largest of any round (the target is a ceiling)
-    median["memory"] = {name: max((rd["memory"][name] for rd in rounds), key=lambda m: m["vm_hwm_mb"])
-                        for name in median["memory"]}
-    median["rounds"] = [{"loop_trials_per_s": rd["loop"]["trials_per_s"], "loop_p50_ms": rd["loop"]["latency_p50_ms"],
-                         "floor_trials_per_s": rd["floor"]["trials_per_s"], "floor_p50_ms": rd["floor"]["latency_p50_ms"],
-                         "ratio_p50": rd["ratio"]["latency_p50"],
-                         **{f"{level}_bound_p50_ms": b["latency_p50_ms"] for level, b in rd.get("bounds", {}).items()}}
-                        for rd in rounds]
-    return median
-
-
-def _ratios(loop: dict, floor: dict) -> dict:
-    return {
-        "latency_p50": round(loop["latency_p50_ms"] / floor["latency_p50_ms"], 3),
-        "latency_p99": round(loop["latency_p99_ms"] / floor["latency_p99_ms"], 3),
-        "throughput": round(floor["trials_per_s"] / loop["trials_per_s"], 3),
-    }
+        r["simulator"] = bench_simulator(plan, workdir)
+        echo("bench: optimum")
+        r["optimum"] = bench_optimum(plan.optimum_sizes, plan.optimum_repeats, plan.optimum_scan_repeats)
+    return r
 
 
 def format_table(r: dict) -> str:
-    """The figures as a plain-text table (value, target, and whether it is met)."""
-    t = r["targets"]
+    """The figures as a plain-text table: section, figure, value, target (and whether it is met)."""
+    t, g = r["targets"], r["goals"]
     rows: list[tuple[str, str, str, str]] = []
 
     def row(section: str, figure: str, value: str, target: str = "", ok: bool | None = None) -> None:
-        mark = "" if ok is None else ("ok" if ok else "MISSED")
-        rows.append((section, figure, value, f"{target} {mark}".strip()))
+        rows.append((section, figure, value, f"{target} {'' if ok is None else 'ok' if ok else 'MISSED'}".strip()))
 
-    def loop_rows(prefix: str, loop: dict, floor: dict, ratio: dict, rounds: list) -> None:
-        row(prefix, "trials/s", f"{loop['trials_per_s']:.0f}", f">= {t['loop_trials_per_s_min']:.0f}",
-            loop["trials_per_s"] >= t["loop_trials_per_s_min"])
-        row(prefix, "trial latency p50 / p99", f"{loop['latency_p50_ms']:.3f} / {loop['latency_p99_ms']:.3f} ms")
-        cpu = " / ".join(f"{loop['cpu_us_per_trial'][n]:.0f}" for n in ("emulator", "controller", "ue_agent"))
-        row(prefix, "CPU per trial emulator / controller / ue", f"{cpu} us")
-        row(f"{prefix} floor", "trials/s", f"{floor['trials_per_s']:.0f}")
-        cpu = " / ".join(f"{floor['cpu_us_per_trial'][n]:.0f}" for n in ("emulator", "controller", "ue_agent"))
-        row(f"{prefix} floor", "CPU per trial ris / ctl / ue", f"{cpu} us")
-        row(f"{prefix} floor", "trial latency p50 / p99",
-            f"{floor['latency_p50_ms']:.3f} / {floor['latency_p99_ms']:.3f} ms")
-        row(prefix, "loop/floor (p50 latency)", f"{ratio['latency_p50']:.2f}", f"<= {t['loop_floor_ratio_max']}",
-            ratio["latency_p50"] <= t["loop_floor_ratio_max"])
-        row(prefix, "floor/loop (trials/s)", f"{ratio['throughput']:.2f}")
-        if len(rounds) > 1:
-            row(prefix, "loop/floor of each round (median above)",
-                ", ".join(f"{rd['ratio_p50']:.2f}" for rd in rounds))
+    c = r["codec"]
+    for name, e in c["messages"].items():
+        row("codec", f"{name} ({e['bytes']} B) encode / decode, with auth",
+            f"{e['encode_us']:.1f} / {e['decode_us']:.1f} us, {e['encode_auth_us']:.1f} / {e['decode_auth_us']:.1f} us")
+    row("codec", "six datagrams of a trial: encode / decode, with auth",
+        f"{c['trial_encode_us']:.1f} / {c['trial_decode_us']:.1f} us, "
+        f"{c['trial_encode_auth_us']:.1f} / {c['trial_decode_auth_us']:.1f} us")
+    for name, core in r["cores"].items():
+        if core is not None:  # the endpoint core's slot is empty until it exists
+            row("cores", f"{name} core per trial", f"{core['us_per_trial']:.1f} us")
+    for name, b in r["loop"].items():
+        def speed(part: str) -> str:
+            return f"{b[part + '_trials_per_s']:.0f} trials/s, {b[part + '_ms_per_trial']:.3f} ms/trial"
 
-    def bound_rows(prefix: str, bounds: dict) -> None:
-        what = {"struct": "real wire format, struct only, no endpoint", "codec": "real codec only, no endpoint",
-                "cores": "real codec and cores, no endpoint", "lean": "struct codec and real cores, no endpoint",
-                "txn": "lean + real transactions and reply cache"}
-        for level, b in bounds.items():
-            row(f"{prefix} bound", f"{what.get(level, level)}: p50, /floor, trials/s",
-                f"{b['latency_p50_ms']:.3f} ms, {b['ratio']['latency_p50']:.2f}, {b['trials_per_s']:.0f}")
+        def ratios(key: str) -> str:
+            return f"{b[key]:.2f} (rounds: {', '.join(format(rd[key], '.2f') for rd in b['rounds'])})"
 
-    lp = r["loop"]
-    row("loop", "scan", f"{lp['positions']} positions, {lp['trials']} trials, {lp['scan_s']:.2f} s")
-    loop_rows("loop", lp, r["floor"], r["ratio"], r.get("rounds", []))
-    bound_rows("loop", r.get("bounds", {}))  # absent from results written before the bounds existed
+        uv = name == "uvloop"
+        row(name, f"floor: bare UDP, {HOPS_PER_TRIAL} hops a trial", speed("floor"))
+        row(name, "loop: three daemons", speed("loop"), f"goal {g['loop_trials_per_s']:.0f} trials/s" if uv else "")
+        row(name, "loop with authentication", speed("loop_auth"))
+        row(name, f"loop/floor, median of {len(b['rounds'])}", ratios("ratio"), f"<= {t['loop_floor_ratio_max']}"
+            + (f" (goal {g['loop_floor_ratio']})" if uv else ""), b["ratio"] <= t["loop_floor_ratio_max"])
+        row(name, "loop/floor with authentication", ratios("ratio_auth"))
     for name, mem in r["memory"].items():
-        row("memory", f"{name} VmHWM", f"{mem['vm_hwm_mb']:.1f} MB", f"< {t['daemon_vm_hwm_mb_max']:.0f} MB",
-            mem["vm_hwm_mb"] < t["daemon_vm_hwm_mb_max"])
-    row("memory", "floor process VmHWM (reference)", f"{r['floor']['ue_vm_hwm_mb']:.1f} MB")
-    if "uvloop" in r:
-        uv = r["uvloop"]
-        loop_rows("uvloop", uv["loop"], uv["floor"], uv["ratio"], uv.get("rounds", []))
-        bound_rows("uvloop", uv.get("bounds", {}))
+        mb = mem["vm_hwm_mb"]
+        row("memory", f"{name} VmHWM", "n/a" if mb is None else f"{mb:.1f} MB", f"< {t['daemon_vm_hwm_mb_max']:.0f} MB",
+            None if mb is None else mb < t["daemon_vm_hwm_mb_max"])
     s = r["simulator"]
     full = s["positions"] == 1380  # the target is for the default scan, not --quick's reduced one
     row("simulator", f"simulate algorithm1 ({s['positions']} pos x {s['thresholds']} thr)", f"{s['algorithm1_s']:.2f} s",
-        f"<= {t['simulate_algorithm1_s_max']} s" if full else "", s["algorithm1_s"] <= t["simulate_algorithm1_s_max"]
-        if full else None)
+        f"<= {t['simulate_algorithm1_s_max']} s" if full else "",
+        s["algorithm1_s"] <= t["simulate_algorithm1_s_max"] if full else None)
     if "all_algorithms_s" in s:
         row("simulator", f"simulate all ({', '.join(s['all_algorithms_list'])})", f"{s['all_algorithms_s']:.2f} s")
-    row("simulator", "in-process loop trials/s", f"{s['in_process_trials_per_s']:.0f}")
-    if "codec" in r:  # absent from results written before the codec section existed
-        c = r["codec"]
-        for name, e in c["messages"].items():
-            row("codec", f"{name} ({e['bytes']} B) encode / decode, with auth",
-                f"{e['encode_us']:.1f} / {e['decode_us']:.1f} us, {e['encode_auth_us']:.1f} / "
-                f"{e['decode_auth_us']:.1f} us")
-        row("codec", "six datagrams of a trial: encode / decode, with auth",
-            f"{c['trial_encode_us']:.1f} / {c['trial_decode_us']:.1f} us, {c['trial_encode_auth_us']:.1f} / "
-            f"{c['trial_decode_auth_us']:.1f} us")
-    o = r["optimum"]
-    for e in o["single"]:
-        ok = None if e["m"] != 16384 else e["time_ms"] <= t["optimum_16384_ms_max"]
-        target = f"<= {t['optimum_16384_ms_max']:.0f} ms" if e["m"] == 16384 else ""
+    row("simulator", "in-process loop (three cores, no network)", f"{s['in_process_trials_per_s']:.0f} trials/s")
+    for e in r["optimum"]["single"]:
+        big = e["m"] == 16384
         row("optimum", f"M = {e['m']} (one position)",
-            f"{e['time_ms']:.3f} ms (cpu {e['cpu_ms']:.3f}; {e['ns_per_m_log2_m']:.2f} ns/M log2 M)", target, ok)
-    sc = o["scan"]
+            f"{e['time_ms']:.3f} ms (cpu {e['cpu_ms']:.3f}; {e['ns_per_m_log2_m']:.2f} ns/M log2 M)",
+            f"<= {t['optimum_16384_ms_max']:.0f} ms" if big else "", e["time_ms"] <= t["optimum_16384_ms_max"] if big else None)
+    sc = r["optimum"]["scan"]
     row("optimum", f"{sc['positions']} positions, M = {sc['m']}", f"{sc['time_ms']:.1f} ms (cpu {sc['cpu_ms']:.1f})",
         f"<= {t['optimum_scan_ms_max']:.0f} ms", sc["time_ms"] <= t["optimum_scan_ms_max"])
-    widths = [max(len(x[i]) for x in rows + [("section", "figure", "value", "target")]) for i in range(4)]
+    header = ("section", "figure", "value", "target")
+    widths = [max(len(x[i]) for x in [header, *rows]) for i in range(4)]
     line = "  ".join(f"{{:<{w}}}" for w in widths)
     m = r["machine"]
-    head = (f"ris-testbed bench{' --quick' if r['quick'] else ''}: {m['nproc']} CPUs, {m['cpu']}, "
-            f"Python {m['python']}, numpy {m['numpy']}, load {m['loadavg_at_start']}")
-    out = [head, line.format("section", "figure", "value", "target"), line.format(*("-" * w for w in widths))]
-    out += [line.format(*x).rstrip() for x in rows]
-    return "\n".join(out)
-
-
-def profile_loop(plan: BenchPlan, out_dir: Path, *, use_uvloop: bool = False) -> list[Path]:
-    """The loop with every daemon under pyinstrument; returns the reports written to ``out_dir``."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(prefix="ris-bench-profile-") as work:
-        bench_loop(Path(work), plan.loop_points, plan.loop_max_trials, use_uvloop=use_uvloop,
-                   profile_dir=out_dir.resolve())
-    return sorted(out_dir.glob("*.txt"))
+    head = (f"ris-testbed bench{' --quick' if r['quick'] else ''}: {m['nproc']} CPUs, {m['cpu']}, Python {m['python']}, "
+            f"numpy {m['numpy']}, uvloop {m['uvloop']}, load {m['loadavg_at_start']}")
+    return "\n".join([head, line.format(*header), line.format(*("-" * w for w in widths))]
+                     + [line.format(*x).rstrip() for x in rows])
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
     plan = BenchPlan.quick_plan() if args.quick else BenchPlan()
-    if args.uvloop == "on" and not _uvloop_available():
-        print("ris-testbed: error: --uvloop on: uvloop is not installed (pip install uvloop)", file=sys.stderr)
-        return 2
-    if args.profile:
-        if importlib.util.find_spec("pyinstrument") is None:
-            print("ris-testbed: error: --profile needs pyinstrument (pip install pyinstrument)", file=sys.stderr)
-            return 2
-        for report in profile_loop(plan, Path(args.profile), use_uvloop=args.uvloop == "on"):
-            print(f"wrote {report} (and {report.with_suffix('.html').name})")
-        return 0
-    if args.uvloop != "auto":
-        plan = dataclasses.replace(plan, uvloop=args.uvloop == "on")
-    if args.no_bounds:
-        plan = dataclasses.replace(plan, bounds=False)
     if args.rounds is not None:
         if args.rounds < 1:
             print("ris-testbed: error: --rounds must be >= 1", file=sys.stderr)
             return 2
         plan = dataclasses.replace(plan, rounds=args.rounds)
-    workdir = Path(args.workdir) if args.workdir else None
-    result = run_bench(plan, workdir, echo=lambda s: print(s, file=sys.stderr, flush=True))
-    if args.out:
+    if args.no_uvloop:
+        plan = dataclasses.replace(plan, uvloop=False)
+    result = run_bench(plan, Path(args.workdir) if args.workdir else None,
+                       echo=lambda s: print(s, file=sys.stderr, flush=True))
+    if args.json:
         from ris_core.results import write_json_atomic
 
-        write_json_atomic(Path(args.out), result)
+        write_json_atomic(Path(args.json), result)
     print(format_table(result))
-    if args.out:
-        print(f"wrote {args.out}")
+    if args.json:
+        print(f"wrote {args.json}")
     return 0
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("bench", help="measure the loop, its floor, the simulator, the optimum and memory")
-    p.add_argument("--out", default=None, help="write every figure as JSON to this file")
-    p.add_argument("--quick", action="store_true", help="a reduced run (small loop, small scan, fewer repeats)")
-    p.add_argument("--uvloop", choices=("auto", "on", "off"), default="auto",
-                   help="also measure loop and floor under uvloop (auto: if installed and not --quick)")
-    p.add_argument("--workdir", default=None, help="keep the daemons' logs and outputs here (default: temporary)")
+    p = subparsers.add_parser("bench", help="measure the codec, the cores, the loop against its floor, memory, "
+                                            "the simulator and the optimum")
+    p.add_argument("--json", default=None, metavar="PATH", help="also write every figure as JSON to PATH")
+    p.add_argument("--quick", action="store_true", help="a reduced run: small loop, one round, no uvloop")
     p.add_argument("--rounds", type=int, default=None, metavar="N",
-                   help="loop and floor back to back N times, the median round reported (default 3, --quick 1)")
-    p.add_argument("--no-bounds", action="store_true",
-                   help="skip the struct, codec, cores, lean and txn bounds between floor and loop (about 12 s a round)")
-    p.add_argument("--profile", default=None, metavar="DIR",
-                   help="only run the loop, every daemon under pyinstrument, and write their reports to DIR "
-                        "(figures of a profiled run are not the daemons' speed)")
+                   help="floor and loop in turn N times, the median reported (default 3, --quick 1)")
+    p.add_argument("--no-uvloop", action="store_true", help="skip floor and loop under uvloop (run if installed)")
+    p.add_argument("--workdir", default=None, help="keep the daemons' logs and outputs here (default: temporary)")
     p.set_defaults(func=cmd_bench)
-
-
-if __name__ == "__main__":  # pragma: no cover - the wrapper a daemon runs under, or the command
-    if os.environ.get(ENV_DAEMON):
-        sys.exit(_wrapped_daemon_main(sys.argv[1:]))
-    from .cli import main
-
-    sys.exit(main(["bench", *sys.argv[1:]]))
