@@ -22,20 +22,18 @@ import argparse
 import asyncio
 import contextlib
 import dataclasses
+import importlib
 import importlib.util
-import itertools
 import json
 import math
 import os
 import platform
-import signal
 import socket
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
-from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,7 +44,7 @@ from ris_core.errors import RisTestbedError
 
 __all__ = [
     "BenchPlan", "run_bench", "format_table", "register", "TARGETS", "GOALS", "CODEC_TRIAL_MESSAGES",
-    "bench_codec", "bench_controller_core", "bench_ue_core", "bench_emulator", "bench_endpoint_core",
+    "bench_codec", "bench_cores", "bench_endpoint_core",
     "bench_loop", "bench_floor", "bench_rounds", "bench_simulator", "bench_optimum", "floor_node_main",
 ]
 
@@ -200,7 +198,7 @@ def _per_trial(run: Callable[[], int], repeats: int) -> dict:
     return {"trials": trials, "us_per_trial": round(best * 1e6 / trials, 3), "repeats": repeats}
 
 
-def _drive_controller(core, trials: int, on_apply: Callable | None = None) -> int:
+def _drive_controller(core, trials: int, on_apply: Callable = lambda states: None) -> int:
     """Adaptations of Algorithm 1 until ``trials`` trials: a Trigger, then a Feedback per trial
     (the bits alternate), as the daemon feeds its core; ``on_apply`` gets every configuration."""
     from ris_controller import core as ctl
@@ -210,10 +208,9 @@ def _drive_controller(core, trials: int, on_apply: Callable | None = None) -> in
         adaptation += 1
         actions = core.handle(ctl.Trigger(adaptation))
         while True:
-            if on_apply is not None:
-                for act in actions:
-                    if type(act) is ctl.ApplyConfiguration:
-                        on_apply(act.states)
+            for act in actions:
+                if type(act) is ctl.ApplyConfiguration:
+                    on_apply(act.states)
             if done >= trials or type(actions[-1]) is not ctl.TrialReady:
                 break
             done += 1
@@ -221,81 +218,68 @@ def _drive_controller(core, trials: int, on_apply: Callable | None = None) -> in
     return done
 
 
-def _loop_layout(max_trials: int):
-    from ris_core.signal_model import layout_from_config
+def bench_cores(trials: int = 2000, max_trials: int = 100, repeats: int = 5) -> dict:
+    """Each sans-IO core per trial, in this process, fed as its daemon feeds it.
 
-    cfg = _loop_config((1, 1), max_trials)
-    return cfg, layout_from_config(cfg)
-
-
-def bench_controller_core(trials: int = 2000, max_trials: int = 100, repeats: int = 5) -> dict:
-    """``ControllerCore.handle`` per trial (the Trigger of each adaptation amortised)."""
+    - controller: ``ControllerCore.handle`` (a Feedback in, the next configuration out; each
+      adaptation's Trigger amortised);
+    - ue: ``UeCore.handle`` over a scan whose every position triggers, the answers made up at
+      once (a TrialReady and a Readings in, a Feedback out; each position's Move and two more
+      measurements amortised);
+    - emulator: Algorithm 1's configurations, in its order, shown on the emulated channel, and
+      the sounder's readings and the ground truth drawn for each;
+    - endpoint: ``bench_endpoint_core()``, None until it exists.
+    """
+    from channel_emulator.channel import EmulatedChannel
     from ris_controller.core import build_controller
-
-    cfg, layout = _loop_layout(max_trials)
-    return _per_trial(lambda: _drive_controller(build_controller(cfg, layout), trials), repeats)
-
-
-def bench_ue_core(trials: int = 2000, max_trials: int = 100, repeats: int = 5) -> dict:
-    """``UeCore.handle`` per trial: a scan whose every position triggers and runs ``max_trials``
-    trials, the answers made up at once (each position's Move and two extra measurements amortised)."""
     from ris_core.scan import scan_positions
+    from ris_core.signal_model import SignalModel, layout_from_config
     from ue_agent import core as ue
 
-    cfg, _ = _loop_layout(max_trials)
+    from .simulate import make_sounder
+
+    cfg = _loop_config((1, 1), max_trials)
+    layout = layout_from_config(cfg)
     n = cfg["scan"]["repeats"]
     readings = tuple(-60.0 - 0.1 * i for i in range(n))
     positions = np.tile(scan_positions(cfg), (math.ceil(trials / max_trials), 1))
 
-    def run() -> int:
-        core = ue.UeCore(positions, LOOP_THRESHOLD_DBM, n)
-        todo, done = deque(core.start()), 0
-        while todo:
-            act = todo.popleft()
-            kind = type(act)
-            if kind is ue.Measure:
-                todo.extend(core.handle(ue.Readings(act.position_index, act.measurement_index, readings, -60.0)))
-            elif kind is ue.SendFeedback:
+    def ue_run() -> int:  # the action that waits for an answer is always the last one
+        core, done = ue.UeCore(positions, LOOP_THRESHOLD_DBM, n), 0
+        act = core.start()[-1]
+        while type(act) is not ue.ScanComplete:
+            if type(act) is ue.Measure:
+                event = ue.Readings(act.position_index, act.measurement_index, readings, -60.0)
+            elif type(act) is ue.SendFeedback:
                 done += 1
-                todo.extend(core.handle(ue.TrialReady(act.adaptation_id, act.trial + 1) if act.trial < max_trials
-                                        else ue.Finished(act.adaptation_id, act.trial)))
-            elif kind is ue.SendTrigger:
-                todo.extend(core.handle(ue.TrialReady(act.adaptation_id, 1)))
-            elif kind is ue.MoveTo:
-                todo.extend(core.handle(ue.Arrived(act.position_index)))
+                event = (ue.TrialReady(act.adaptation_id, act.trial + 1) if act.trial < max_trials
+                         else ue.Finished(act.adaptation_id, act.trial))
+            elif type(act) is ue.SendTrigger:
+                event = ue.TrialReady(act.adaptation_id, 1)
+            else:  # MoveTo
+                event = ue.Arrived(act.position_index)
+            act = core.handle(event)[-1]
         return done
 
-    return _per_trial(run, repeats)
-
-
-def bench_emulator(trials: int = 2000, max_trials: int = 100, repeats: int = 5) -> dict:
-    """The emulator's work per trial: show a configuration on the emulated channel (Algorithm 1's
-    own, in its order) and draw the sounder's readings and the ground truth."""
-    from channel_emulator.channel import EmulatedChannel
-    from ris_controller.core import build_controller
-    from ris_core.scan import scan_positions
-    from ris_core.signal_model import SignalModel
-
-    from .simulate import make_sounder
-
-    cfg, layout = _loop_layout(max_trials)
     model = SignalModel.from_config(cfg, layout=layout)
-    n = cfg["scan"]["repeats"]
     configs: list[np.ndarray] = []
     _drive_controller(build_controller(cfg, layout), trials, configs.append)
+    configs = configs[:trials]
     channel, sounder = EmulatedChannel(model), make_sounder(cfg, model)
-    channel.move(scan_positions(cfg)[0])
-    runs = itertools.count()  # a fresh position index per run: the sounder draws its noise anew
+    channel.move(positions[0])
+    runs = []  # a fresh position index per run: the sounder draws its noise anew
 
-    def run() -> int:
-        position = next(runs)
-        for i, states in enumerate(configs[:trials]):
+    def emulator_run() -> int:
+        runs.append(None)
+        for i, states in enumerate(configs):
             channel.apply(states)
-            sounder.readings_dbm_tuple(channel.signal_mw, position, i, n)
+            sounder.readings_dbm_tuple(channel.signal_mw, len(runs), i, n)
             channel.power_dbm  # the ground truth a Readings carries
-        return min(trials, len(configs))
+        return len(configs)
 
-    return _per_trial(run, repeats)
+    return {"controller": _per_trial(lambda: _drive_controller(build_controller(cfg, layout), trials), repeats),
+            "ue": _per_trial(ue_run, repeats), "emulator": _per_trial(emulator_run, repeats),
+            "endpoint": bench_endpoint_core()}
 
 
 def bench_endpoint_core() -> dict | None:
@@ -308,12 +292,6 @@ def bench_endpoint_core() -> dict | None:
     ``next_event()``, six hops; return ``_per_trial(run, repeats)``. ``format_table`` skips None.
     """
     return None
-
-
-def bench_cores(plan: BenchPlan) -> dict:
-    args = (plan.core_trials, plan.loop_max_trials, plan.core_repeats)
-    return {"controller": bench_controller_core(*args), "ue": bench_ue_core(*args),
-            "emulator": bench_emulator(*args), "endpoint": bench_endpoint_core()}
 
 
 # --- the loop: the three daemons -------------------------------------------------------------------
@@ -424,11 +402,7 @@ async def _floor_node(role: str, spec: dict) -> None:
     loop.add_reader(sock.fileno(), on_readable)
     print("ready", flush=True)
     if role != "ue":
-        stop = asyncio.Event()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, stop.set)
-        await stop.wait()
-        return
+        await loop.create_future()  # answer until terminated
     retransmissions = 0
 
     async def ask(tag: bytes, reply_tag: bytes, ident: bytes, size: str, to: str) -> None:
@@ -454,11 +428,7 @@ async def _floor_node(role: str, spec: dict) -> None:
 def floor_node_main(argv: Sequence[str]) -> int:
     """Entry of one floor process: ``ROLE SPEC_JSON`` (role ue, ctl or ris)."""
     role, spec = argv[0], json.loads(argv[1])
-    factory = None
-    if spec["uvloop"]:
-        import uvloop
-
-        factory = uvloop.new_event_loop
+    factory = importlib.import_module("uvloop").new_event_loop if spec["uvloop"] else None
     with asyncio.Runner(loop_factory=factory) as runner:
         runner.run(_floor_node(role, spec))
     return 0
@@ -645,7 +615,7 @@ def run_bench(plan: BenchPlan, workdir: Path | None = None, *, echo: Callable[[s
         echo("bench: codec")
         r["codec"] = bench_codec(plan.codec_number)
         echo("bench: cores (controller, UE, emulator)")
-        r["cores"] = bench_cores(plan)
+        r["cores"] = bench_cores(plan.core_trials, plan.loop_max_trials, plan.core_repeats)
         sizes = {name: e["bytes"] for name, e in r["codec"]["messages"].items()}
         loops = ["asyncio"] + (["uvloop"] if plan.uvloop and importlib.util.find_spec("uvloop") else [])
         r["loop"] = {name: bench_rounds(plan, workdir, name, sizes, echo) for name in loops}
