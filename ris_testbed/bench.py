@@ -335,11 +335,14 @@ def bench_loop(workdir: Path, points: tuple[int, int], max_trials: int, *, event
         cfg["network"].update(key_file=str(key.resolve()), require_auth=True)
     config_path = run_config(cfg, workdir / "run-config.yaml")
     peak_kb: dict[str, int | None] = {}
-    with DaemonSet(config_path, workdir / "logs") as daemons:
+    # The results go to a tmpfs where there is one: the ue-agent fsyncs two files per position,
+    # and a shared disk's fsync (4 ms, at times 50 ms here) is not what the loop is measured for.
+    shm = "/dev/shm" if os.path.isdir("/dev/shm") else None
+    with tempfile.TemporaryDirectory(prefix="ris-bench-", dir=shm) as out, \
+            DaemonSet(config_path, workdir / "logs") as daemons:
         daemons.start("emulator")
         daemons.start("controller")
-        ue = daemons.start("ue_agent", "--threshold-dbm", str(LOOP_THRESHOLD_DBM), "--out", str(workdir / "out"),
-                           "--fresh")
+        ue = daemons.start("ue_agent", "--threshold-dbm", str(LOOP_THRESHOLD_DBM), "--out", out, "--fresh")
         deadline = time.monotonic() + timeout_s
         while ue.poll() is None:
             # VmHWM only grows: the last sample before the ue-agent exits (by itself, when the
@@ -491,6 +494,7 @@ def bench_rounds(plan: BenchPlan, workdir: Path, event_loop: str, sizes: dict[st
                                   event_loop=event_loop, auth=auth)
         rd["ratio"] = round(rd["floor"]["trials_per_s"] / rd["loop"]["trials_per_s"], 3)
         rd["ratio_auth"] = round(rd["floor"]["trials_per_s"] / rd["loop_auth"]["trials_per_s"], 3)
+        rd["loadavg_1min"] = round(os.getloadavg()[0], 2)  # how busy the shared machine was
         rounds.append(rd)
     out = {f"{part}_{key}": round(statistics.median(rd[part][key] for rd in rounds), 4)
            for part in ("floor", "loop", "loop_auth") for key in ("trials_per_s", "ms_per_trial")}
