@@ -42,11 +42,9 @@ import numpy as np
 
 from ris_core.errors import RisTestbedError
 
-__all__ = [
-    "BenchPlan", "run_bench", "format_table", "register", "TARGETS", "GOALS", "CODEC_TRIAL_MESSAGES",
-    "bench_codec", "bench_cores", "bench_endpoint_core",
-    "bench_loop", "bench_floor", "bench_rounds", "bench_simulator", "bench_optimum", "floor_node_main",
-]
+__all__ = ["BenchPlan", "run_bench", "format_table", "register", "TARGETS", "GOALS", "CODEC_TRIAL_MESSAGES",
+           "bench_codec", "bench_cores", "bench_endpoint_core", "bench_loop", "bench_floor", "bench_rounds",
+           "bench_simulator", "bench_optimum", "floor_node_main"]
 
 HOPS_PER_TRIAL = 6
 LOOP_THRESHOLD_DBM = 100.0  # far above any received power: every position triggers
@@ -123,11 +121,7 @@ def machine_info() -> dict:
     with contextlib.suppress(OSError):
         cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
                     if ln.startswith("model name")), cpu)
-    uv = None
-    if importlib.util.find_spec("uvloop") is not None:
-        import uvloop
-
-        uv = getattr(uvloop, "__version__", "installed")
+    uv = getattr(importlib.import_module("uvloop"), "__version__", "?") if importlib.util.find_spec("uvloop") else None
     return {"nproc": len(os.sched_getaffinity(0)), "cpu": cpu, "python": platform.python_version(),
             "numpy": np.__version__, "uvloop": uv, "platform": platform.platform(),
             "loadavg_at_start": [round(x, 2) for x in os.getloadavg()]}
@@ -219,17 +213,11 @@ def _drive_controller(core, trials: int, on_apply: Callable = lambda states: Non
 
 
 def bench_cores(trials: int = 2000, max_trials: int = 100, repeats: int = 5) -> dict:
-    """Each sans-IO core per trial, in this process, fed as its daemon feeds it.
-
-    - controller: ``ControllerCore.handle`` (a Feedback in, the next configuration out; each
-      adaptation's Trigger amortised);
-    - ue: ``UeCore.handle`` over a scan whose every position triggers, the answers made up at
-      once (a TrialReady and a Readings in, a Feedback out; each position's Move and two more
-      measurements amortised);
-    - emulator: Algorithm 1's configurations, in its order, shown on the emulated channel, and
-      the sounder's readings and the ground truth drawn for each;
-    - endpoint: ``bench_endpoint_core()``, None until it exists.
-    """
+    """Each sans-IO core per trial, in this process, fed as its daemon feeds it: the controller
+    (a Feedback in, the next configuration out), the UE (a TrialReady and a Readings in, a
+    Feedback out, over a scan whose every position triggers), the emulator (Algorithm 1's
+    configurations shown on the emulated channel, the sounder's readings drawn for each) and the
+    endpoint core's slot. Each position's or adaptation's own events are amortised over its trials."""
     from channel_emulator.channel import EmulatedChannel
     from ris_controller.core import build_controller
     from ris_core.scan import scan_positions
@@ -667,22 +655,22 @@ def format_table(r: dict) -> str:
             + (f" (goal {g['loop_floor_ratio']})" if uv else ""), b["ratio"] <= t["loop_floor_ratio_max"])
         row(name, "loop/floor with authentication", ratios("ratio_auth"))
     for name, mem in r["memory"].items():
-        mb = mem["vm_hwm_mb"]
-        row("memory", f"{name} VmHWM", "n/a" if mb is None else f"{mb:.1f} MB", f"< {t['daemon_vm_hwm_mb_max']:.0f} MB",
-            None if mb is None else mb < t["daemon_vm_hwm_mb_max"])
+        mb, limit = mem["vm_hwm_mb"], t["daemon_vm_hwm_mb_max"]
+        row("memory", f"{name} VmHWM", "n/a" if mb is None else f"{mb:.1f} MB", f"< {limit:.0f} MB",
+            None if mb is None else mb < limit)
     s = r["simulator"]
     full = s["positions"] == 1380  # the target is for the default scan, not --quick's reduced one
-    row("simulator", f"simulate algorithm1 ({s['positions']} pos x {s['thresholds']} thr)", f"{s['algorithm1_s']:.2f} s",
-        f"<= {t['simulate_algorithm1_s_max']} s" if full else "",
-        s["algorithm1_s"] <= t["simulate_algorithm1_s_max"] if full else None)
+    limit = t["simulate_algorithm1_s_max"]
+    row("simulator", f"simulate algorithm1 ({s['positions']} pos x {s['thresholds']} thr)",
+        f"{s['algorithm1_s']:.2f} s", f"<= {limit} s" if full else "", s["algorithm1_s"] <= limit if full else None)
     if "all_algorithms_s" in s:
         row("simulator", f"simulate all ({', '.join(s['all_algorithms_list'])})", f"{s['all_algorithms_s']:.2f} s")
     row("simulator", "in-process loop (three cores, no network)", f"{s['in_process_trials_per_s']:.0f} trials/s")
     for e in r["optimum"]["single"]:
-        big = e["m"] == 16384
+        big, limit = e["m"] == 16384, t["optimum_16384_ms_max"]
         row("optimum", f"M = {e['m']} (one position)",
             f"{e['time_ms']:.3f} ms (cpu {e['cpu_ms']:.3f}; {e['ns_per_m_log2_m']:.2f} ns/M log2 M)",
-            f"<= {t['optimum_16384_ms_max']:.0f} ms" if big else "", e["time_ms"] <= t["optimum_16384_ms_max"] if big else None)
+            f"<= {limit:.0f} ms" if big else "", e["time_ms"] <= limit if big else None)
     sc = r["optimum"]["scan"]
     row("optimum", f"{sc['positions']} positions, M = {sc['m']}", f"{sc['time_ms']:.1f} ms (cpu {sc['cpu_ms']:.1f})",
         f"<= {t['optimum_scan_ms_max']:.0f} ms", sc["time_ms"] <= t["optimum_scan_ms_max"])
@@ -690,8 +678,8 @@ def format_table(r: dict) -> str:
     widths = [max(len(x[i]) for x in [header, *rows]) for i in range(4)]
     line = "  ".join(f"{{:<{w}}}" for w in widths)
     m = r["machine"]
-    head = (f"ris-testbed bench{' --quick' if r['quick'] else ''}: {m['nproc']} CPUs, {m['cpu']}, Python {m['python']}, "
-            f"numpy {m['numpy']}, uvloop {m['uvloop']}, load {m['loadavg_at_start']}")
+    head = (f"ris-testbed bench{' --quick' if r['quick'] else ''}: {m['nproc']} CPUs, {m['cpu']}, "
+            f"Python {m['python']}, numpy {m['numpy']}, uvloop {m['uvloop']}, load {m['loadavg_at_start']}")
     return "\n".join([head, line.format(*header), line.format(*("-" * w for w in widths))]
                      + [line.format(*x).rstrip() for x in rows])
 
