@@ -322,6 +322,7 @@ def bench_loop(workdir: Path, points: tuple[int, int], max_trials: int, *, event
         key = write_key_file(workdir / "bench.key", overwrite=True)
         cfg["network"].update(key_file=str(key.resolve()), require_auth=True)
     config_path = run_config(cfg, workdir / "run-config.yaml")
+    (workdir / "logs" / "ue_agent.log").unlink(missing_ok=True)  # a kept --workdir: only this run's report
     peak_kb: dict[str, int | None] = {}
     # The results go to a tmpfs where there is one: the ue-agent fsyncs two files per position,
     # and a shared disk's fsync (4 ms, at times 50 ms here) is not what the loop is measured for.

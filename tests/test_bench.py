@@ -142,3 +142,15 @@ def test_scan_report_is_read_from_a_json_log_among_other_lines(tmp_path):
 def test_rounds_below_one_is_a_usage_error(capsys):
     assert main(["bench", "--rounds", "0"]) == 2
     assert "--rounds must be >= 1" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("use_uvloop", [False, True])
+def test_floor_alone_runs_every_trial_and_cleans_up(use_uvloop):
+    if use_uvloop:
+        pytest.importorskip("uvloop")
+    before = _children()
+    r = bench.bench_floor(50, warmup=5, use_uvloop=use_uvloop)
+    assert _children() <= before
+    assert r["trials"] == 50 and r["retransmissions"] == 0 and _positive(r["trials_per_s"])
+    assert r["event_loop"] == ("uvloop" if use_uvloop else "asyncio")
+    assert r["datagram_bytes"]["readings"] > r["datagram_bytes"]["measure"]  # the real sizes, not one size
