@@ -26,6 +26,7 @@ import contextlib
 import csv
 import math
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
