@@ -42,7 +42,8 @@ from typing import Any
 from ris_core.auth import AuthenticationError, ReplayWindow
 from ris_core.errors import ProtocolError
 from ris_core.protocol import (
-    EPHEMERAL_ROLES, REPLY_TYPES, UNKNOWN_BOOT, HelloReply, Message, MsgType, Nack, NackCode, Role, decode, encode,
+    EPHEMERAL_ROLES, REPLY_TYPES, REQUEST_TYPES, UNKNOWN_BOOT, HelloReply, Message, MsgType, Nack, NackCode, Role,
+    decode, frame,
 )
 from ris_core.transaction import CacheStatus, ReplyCache, RetransmissionPolicy, RttEstimator
 
@@ -253,7 +254,7 @@ class EndpointCore:
         the same request (the peer's reply cache then answers it).
         Raises ``ValueError`` for bad arguments, :class:`ProtocolError` if it cannot be encoded.
         """
-        if not isinstance(message, Message) or not message.MSG_TYPE.is_request:
+        if not isinstance(message, Message) or message.MSG_TYPE not in REQUEST_TYPES:
             raise ValueError(f"{type(message).__name__} is not a request message")
         tries = self.policy.max_tries if max_tries is None else max_tries
         if type(tries) is not int or tries < 1:
@@ -329,7 +330,8 @@ class EndpointCore:
         role, boot, mtype = dg.sender_role, dg.boot_id, dg.msg_type
         if role is self.role and boot == self.boot_id:
             return self._drop("replayed", addr, "our own datagram, reflected")
-        if mtype.is_request and role not in self.reply_address:
+        request = mtype in REQUEST_TYPES
+        if request and role not in self.reply_address:
             return self._drop("dropped_unknown_peer", addr, f"{role.name} is no peer of ours")
         if dg.peer_boot_id != self.boot_id and mtype is not MsgType.HELLO:
             return self._wrong_boot(dg, addr)
@@ -340,7 +342,7 @@ class EndpointCore:
         if self.peer_boot_ids.get(role) != boot:
             self._track_boot(role, boot)
         self.last_heard[role] = now
-        if mtype.is_request:
+        if request:
             self._on_request(dg, addr, now)
         elif mtype.is_notification:
             c["notifications"] += 1
@@ -360,7 +362,7 @@ class EndpointCore:
         first = dg.peer_boot_id == UNKNOWN_BOOT
         self._drop("unknown_boot" if first else "stale_boot", source, f"{dg.msg_type.name} for boot {dg.peer_boot_id}")
         addr = self.reply_address.get(dg.sender_role)
-        if dg.msg_type.is_request and addr is not None:
+        if dg.msg_type in REQUEST_TYPES and addr is not None:
             # Tell the sender our boot (the Nack's header); its core sends the request again.
             nack = Nack(NackCode.WRONG_BOOT, "addressed to another boot of this daemon")
             self._outbox.append((self._encode(nack, dg.txn_id, dg.boot_id), addr))
@@ -473,5 +475,4 @@ class EndpointCore:
             # seq never wraps (receivers compare it as a plain integer): start a new boot.
             self.boot_id = max(self.boot_id + 1, new_boot_id())
             self._seq = 1
-        return encode(message, role=self.role, boot_id=self.boot_id, seq=self._seq, txn_id=txn_id,
-                      peer_boot_id=peer_boot_id, hold_us=hold_us, key=self._key)
+        return frame(message, self.role, self.boot_id, peer_boot_id, self._seq, txn_id, hold_us, self._key)

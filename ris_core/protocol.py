@@ -50,7 +50,7 @@ __all__ = [
     "REPLY_BIT", "UNKNOWN_BOOT", "Role", "EPHEMERAL_ROLES", "MsgType", "FinishReason", "NackCode",
     "Message", "Apply", "Applied", "Measure", "Readings", "Move", "Arrived", "Trigger", "TrialReady",
     "Feedback", "Finished", "StartRun", "RunStarted", "StatusRequest", "StatusReply", "Telemetry", "Nack",
-    "Hello", "HelloReply", "Datagram", "REPLY_TYPES", "MESSAGE_CLASSES", "encode", "decode",
+    "Hello", "HelloReply", "Datagram", "REPLY_TYPES", "REQUEST_TYPES", "MESSAGE_CLASSES", "encode", "frame", "decode",
     "AuthenticationError",
 ]
 
@@ -118,6 +118,9 @@ class MsgType(enum.IntEnum):
     @property
     def is_notification(self) -> bool:
         return self is MsgType.TELEMETRY
+
+
+REQUEST_TYPES = frozenset(t for t in MsgType if t.is_request)  # a set lookup per datagram, not a property
 
 
 class FinishReason(enum.IntEnum):
@@ -1021,14 +1024,22 @@ def encode(msg: Message, *, role: Role | int, boot_id: int, seq: int, txn_id: in
         hold_us = _uint("hold_us", hold_us, _U32)
     except (ValueError, TypeError) as exc:
         raise ProtocolError(f"cannot encode header: {exc}") from None
-    payload = msg.encode_payload()
     if key is not None and not key:
         raise ProtocolError("empty key")
+    return frame(msg, sender, boot_id, peer_boot_id, seq, txn_id, hold_us, key)
+
+
+def frame(msg: Message, role: Role, boot_id: int, peer_boot_id: int, seq: int, txn_id: int, hold_us: int,
+          key: bytes | None) -> bytes:
+    """:func:`encode` for a caller whose header fields are its own and in range (an endpoint's
+    counters, a txn_id it read from a datagram): only the size limit is checked. It exists for the
+    endpoint core, which frames every datagram of the loop."""
+    payload = msg.encode_payload()
     flags = 0 if key is None else FLAG_AUTH
     total = HEADER_SIZE + len(payload) + (0 if key is None else TAG_SIZE)
     if total > MAX_DATAGRAM:
         raise ProtocolError(f"{msg.MSG_TYPE.name} needs {total} bytes, more than the {MAX_DATAGRAM}-byte limit")
-    data = _HEADER.pack(MAGIC, VERSION, msg.MSG_TYPE, sender, flags, boot_id, peer_boot_id, seq, txn_id, hold_us,
+    data = _HEADER.pack(MAGIC, VERSION, msg.MSG_TYPE, role, flags, boot_id, peer_boot_id, seq, txn_id, hold_us,
                         len(payload)) + payload
     if key is not None:
         data += compute_tag(key, data)

@@ -40,25 +40,29 @@ from ris_core.protocol import (
 )
 
 KEY = bytes(range(32))
-BOOT = 1734100000000000  # 0x000629279E814800
+BOOT = 1734100000000000  # 0x000629279E814800, the UE's
+CTL_BOOT = 1734100038038208  # 0x00062927A0C5B2C0, the controller's
 
 # The worked example of docs/protocol.md, assembled by hand field by field.
 FEEDBACK_BODY_HEX = (
     "5254"  # magic "RT"
-    "01"  # version
+    "02"  # version
     "41"  # FEEDBACK
     "02"  # role UE
     "01"  # flags: AUTH
-    "000629279e814800"  # boot_id
+    "000629279e814800"  # boot_id (the UE's)
+    "00062927a0c5b2c0"  # peer_boot_id (the controller's, as the UE knows it)
     "0000002a"  # seq 42
     "1a2b3c4d"  # txn_id
+    "00000000"  # hold_us (0 in a request)
     "0007"  # payload_len
     "00000007"  # adaptation_id 7
     "0003"  # trial 3
     "01"  # worse=1, above_threshold=0
 )
-# HMAC-SHA256 of the 31 bytes above under key 00..1f, computed with `openssl dgst -hmac`.
-FEEDBACK_TAG_HEX = "8da5f28d29bfb86c0a2bd937b8b38483783d590a837184cafc94234dfc5240b6"
+# HMAC-SHA256 of the 43 bytes above under key 00..1f, computed with
+# `xxd -r -p | openssl dgst -sha256 -mac HMAC -macopt hexkey:00010203...1f`.
+FEEDBACK_TAG_HEX = "c1c50cab03efddf4318c3cfcc0519f4ad331f2e1ac25247fd377471174ab609c"
 
 
 def enc(msg, key=None, **kw):
@@ -68,7 +72,7 @@ def enc(msg, key=None, **kw):
 
 def test_feedback_golden_vector_with_auth():
     data = encode(
-        Feedback(7, 3, True), role=Role.UE, boot_id=BOOT, seq=42, txn_id=0x1A2B3C4D, key=KEY
+        Feedback(7, 3, True), role=Role.UE, boot_id=BOOT, peer_boot_id=CTL_BOOT, seq=42, txn_id=0x1A2B3C4D, key=KEY
     )
     assert data.hex() == FEEDBACK_BODY_HEX + FEEDBACK_TAG_HEX
     # and the tag is the standard HMAC, not something private to our code
@@ -76,13 +80,13 @@ def test_feedback_golden_vector_with_auth():
     assert hmac.new(KEY, body, hashlib.sha256).hexdigest() == FEEDBACK_TAG_HEX
     dg = decode(data, key=KEY, require_auth=True)
     assert dg == Datagram(
-        1, MsgType.FEEDBACK, Role.UE, 1, BOOT, 42, 0x1A2B3C4D, Feedback(7, 3, True), True
+        2, MsgType.FEEDBACK, Role.UE, 1, BOOT, CTL_BOOT, 42, 0x1A2B3C4D, 0, Feedback(7, 3, True), True
     )
 
 
 def test_feedback_golden_vector_without_auth():
     msg = Feedback(7, 3, False, True)
-    data = encode(msg, role=Role.UE, boot_id=BOOT, seq=42, txn_id=0x1A2B3C4D)
+    data = encode(msg, role=Role.UE, boot_id=BOOT, peer_boot_id=CTL_BOOT, seq=42, txn_id=0x1A2B3C4D)
     expected = bytearray.fromhex(FEEDBACK_BODY_HEX)
     expected[5] = 0x00  # no AUTH flag
     expected[-1] = 0x02  # above_threshold only
@@ -301,5 +305,7 @@ def test_worked_examples_in_docs_decode_as_described():
     assert decoded[1].message == TrialReady(7, 4, "G1_4")
     assert decoded[1].sender_role is Role.CONTROLLER
     assert decoded[1].txn_id == decoded[0].txn_id == 0x1A2B3C4D and decoded[1].seq == 902
-    assert decoded[2].message == Trigger(7) and decoded[2].boot_id == BOOT
+    assert decoded[1].boot_id == decoded[0].peer_boot_id == CTL_BOOT and decoded[1].peer_boot_id == BOOT
+    assert decoded[1].hold_us == 1850  # the controller held the Feedback while the RIS switched
+    assert decoded[2].message == Trigger(7) and decoded[2].boot_id == BOOT and decoded[2].peer_boot_id == CTL_BOOT
     assert one_line[0] == FEEDBACK_BODY_HEX + FEEDBACK_TAG_HEX
