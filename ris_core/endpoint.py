@@ -339,7 +339,7 @@ class EndpointCore:
         if mtype.is_request:
             self._on_request(dg, addr)
         elif mtype.is_notification:
-            c["notifications"] += 1
+            self.counters["notifications"] += 1
             self._events.append(NotificationReceived(role, boot, dg.message))
         else:
             self._on_reply(dg, now)
