@@ -1,11 +1,11 @@
-"""The codec's fast paths: the trusted decoder builds exactly what the validating constructors
-build, checks everything the constructors used to check for it, and the constructors' fast paths
-agree with their general paths."""
+"""The codec's trusted decode path: the decoder builds (with ``_parsed=True``) exactly what the
+validating constructors build, and checks everything the constructors would have checked."""
 
 from __future__ import annotations
 
-import dataclasses
+import ast
 import math
+import pathlib
 import struct
 
 import numpy as np
@@ -18,6 +18,7 @@ from ris_core.protocol import (
     HEADER_SIZE,
     MAX_DATAGRAM,
     MAX_READINGS,
+    VERSION,
     Applied,
     Apply,
     Arrived,
@@ -26,6 +27,7 @@ from ris_core.protocol import (
     Finished,
     FinishReason,
     Hello,
+    HelloReply,
     Measure,
     Move,
     MsgType,
@@ -33,7 +35,11 @@ from ris_core.protocol import (
     NackCode,
     Readings,
     Role,
+    RunStarted,
+    StartRun,
     StatusReply,
+    StatusRequest,
+    Telemetry,
     TrialReady,
     Trigger,
     decode,
@@ -41,28 +47,28 @@ from ris_core.protocol import (
 )
 
 BOOT = 99
+PEER_BOOT = 123
 
 
 def wire(msg, role=Role.UE, key=None):
-    return encode(msg, role=role, boot_id=BOOT, seq=3, txn_id=4, key=key)
+    return encode(msg, role=role, boot_id=BOOT, seq=3, txn_id=4, peer_boot_id=PEER_BOOT, key=key)
 
 
 def raw(msg_type: int, payload: bytes) -> bytes:
-    head = struct.pack(">2sBBBBQIIH", b"RT", 1, msg_type, 2, 0, BOOT, 1, 1, len(payload))
+    """A version-2 header (role UE, no flags) and ``payload``, however wrong the payload is."""
+    head = struct.pack(">2sBBBBQQIIH", b"RT", VERSION, msg_type, 2, 0, BOOT, PEER_BOOT, 1, 1, len(payload))
     return head + payload
 
 
 def fields(msg) -> dict:
-    """Every attribute with its exact type (arrays by dtype, shape, values and writability)."""
+    """Every field with its exact type (tuples element by element)."""
     out = {}
-    for f in dataclasses.fields(msg):
-        v = getattr(msg, f.name)
-        if isinstance(v, np.ndarray):
-            out[f.name] = ("ndarray", v.dtype, v.shape, v.tolist(), v.flags.writeable)
-        elif isinstance(v, tuple):
-            out[f.name] = ("tuple", tuple((type(x), x) for x in v))
+    for name in msg.FIELDS:
+        v = getattr(msg, name)
+        if isinstance(v, tuple):
+            out[name] = ("tuple", tuple((type(x), x) for x in v))
         else:
-            out[f.name] = (type(v), v)
+            out[name] = (type(v), v)
     return out
 
 
@@ -73,18 +79,30 @@ CONSTRUCTED = [
     Measure(1, 2, 5),
     Readings(1, 2, (-60.25, -61.5, 0.0), -60.75),
     Readings(3, 4, (-1e-300,)),  # truth NaN
+    Readings(3, 4, (-70.0,), -69.0, 12.5),  # with the emulated time
     Move(1, (0.5, -1.25, 3.0)),
     Arrived(2, (0.0, 0.0, 0.0)),
+    Arrived(2, (1.0, 2.0, 3.0), 4.5),
     Trigger(2**32 - 1),
     TrialReady(5, 65535, "G1_3 ~"),
     TrialReady(5, 1),
     Feedback(5, 2, True, False),
     Feedback(5, 3, False, True),
     Finished(5, 0, FinishReason.EXHAUSTED),
+    Finished(5, 40, FinishReason.BUDGET, 17, [1, 0, 0, 1, 1], 1),  # with the kept configuration
+    Finished(6, 3, FinishReason.EARLY_STOP, 2, [3, 1, 2], 2),
+    StartRun(2**64 - 1),
+    StartRun(8, [0, 1, 1, 0, 1, 0, 1, 1, 1], 1),  # a resumed run
+    RunStarted(8, 4),
+    RunStarted(8, 4, [2, 0, 3], 2),
     Nack(NackCode.BUSY, "later"),
+    Nack(NackCode.WRONG_BOOT, "addressed to another boot"),
     Nack(200, "unknown code"),
+    StatusRequest(),
     StatusReply({"a": [1, 2], "b": {"c": 1.5}}),
+    Telemetry({"trial": 3, "power_dbm": -61.5}),
     Hello(),
+    HelloReply(),
 ]
 
 
@@ -93,38 +111,111 @@ def test_decoded_message_is_what_the_constructor_builds(msg):
     back = decode(wire(msg)).message
     assert type(back) is type(msg)
     assert fields(back) == fields(msg) or (
-        isinstance(msg, Readings) and math.isnan(msg.truth_dbm) and back == msg
+        isinstance(msg, (Readings, Arrived)) and back == msg  # NaN fields: equal by the codec's rule
     )
-    assert back == msg
-    if not isinstance(msg, StatusReply):  # a dict field: unhashable either way
-        assert hash(back) == hash(msg)
+    assert back == msg and not back != msg
+    assert hash(back) == hash(msg)
     assert repr(back) == repr(msg)
-    with pytest.raises(dataclasses.FrozenInstanceError):
+    with pytest.raises(AttributeError):
         back.x = 1  # type: ignore[attr-defined]
-    # and the decoded message re-encodes to the same bytes (nothing lost by skipping __init__)
+    with pytest.raises(TypeError):
+        back[0] = 1  # type: ignore[index]
+    # and the decoded message re-encodes to the same bytes (nothing lost on the trusted path)
     assert wire(back) == wire(msg)
 
 
-def test_decoded_datagram_is_the_same_frozen_dataclass():
+@pytest.mark.parametrize("msg", [m for m in CONSTRUCTED if hasattr(m, "states")], ids=lambda m: type(m).__name__)
+def test_decoded_configuration_is_the_constructed_one(msg):
+    back = decode(wire(msg)).message
+    if msg.states is None:
+        assert back.states is None and not back.has_configuration
+    else:
+        assert back.states.tolist() == msg.states.tolist() and back.states.dtype == np.uint8
+        assert back.n_elements == msg.n_elements and back.bits_per_element == msg.bits_per_element
+
+
+def test_messages_of_different_types_with_equal_fields_differ():
+    assert Apply(1, [1, 0]) != Applied(1, [1, 0]) and Applied.echo(Apply(1, [1, 0])) == Applied(1, [1, 0])
+    assert Hello() != HelloReply() and hash(Hello()) != hash(HelloReply())
+    assert StatusReply({"a": 1}) != Telemetry({"a": 1})
+
+
+def test_decoded_datagram_is_a_record_of_the_header_and_message():
     data = wire(Trigger(4), role=Role.TOOL)
     dg = decode(data)
-    assert dg == Datagram(1, MsgType.TRIGGER, Role.TOOL, 0, BOOT, 3, 4, Trigger(4), False)
-    assert hash(dg) == hash(Datagram(1, MsgType.TRIGGER, Role.TOOL, 0, BOOT, 3, 4, Trigger(4)))
-    assert dg.msg_type is MsgType.TRIGGER and dg.sender_role is Role.TOOL and dg.role is Role.TOOL
-    assert dg.is_request and dataclasses.is_dataclass(dg)
-    assert dataclasses.replace(dg, seq=9).seq == 9
-    with pytest.raises(dataclasses.FrozenInstanceError):
+    expected = Datagram(VERSION, MsgType.TRIGGER, Role.TOOL, 0, BOOT, PEER_BOOT, 3, 4, Trigger(4), False)
+    assert dg == expected and hash(dg) == hash(expected)
+    assert (dg.version, dg.msg_type, dg.sender_role, dg.flags, dg.boot_id, dg.peer_boot_id, dg.seq, dg.txn_id,
+            dg.message, dg.authenticated) == tuple(expected)
+    assert dg.msg_type is MsgType.TRIGGER and dg.sender_role is Role.TOOL and dg.is_request
+    assert not decode(wire(HelloReply())).is_request
+    with pytest.raises(AttributeError):
         dg.seq = 5  # type: ignore[misc]
+    tagged = decode(wire(Trigger(4), key=bytes(32)), key=bytes(32))
+    assert tagged.authenticated and tagged.flags == 1 and tagged.message == Trigger(4)
 
 
 def test_decoded_states_are_private_and_read_only():
     buf = bytearray(wire(Apply(1, [1, 0, 1, 1])))
     msg = decode(buf).message
-    buf[HEADER_SIZE + 7] = 0x00  # the caller reuses its receive buffer
+    buf[-1] = 0x00  # the caller reuses its receive buffer
     assert msg.states.tolist() == [1, 0, 1, 1]
     assert msg.states.dtype == np.uint8
     with pytest.raises(ValueError):
         msg.states[0] = 0
+
+
+def test_decode_refuses_every_malformed_header_field():
+    data = wire(Measure(1, 2, 5))
+    assert decode(data).message == Measure(1, 2, 5)
+    bad = [
+        data[:HEADER_SIZE - 1],  # shorter than the header
+        b"XT" + data[2:],  # magic
+        data[:2] + b"\x01" + data[3:],  # protocol version 1
+        data[:5] + b"\x02" + data[6:],  # a reserved flag
+        data + b"\0",  # length
+        data[:-1],
+        data[:3] + b"\x7e" + data[4:],  # unknown message type
+        data[:4] + b"\x09" + data[5:],  # unknown role
+        data[:6] + bytes(8) + data[14:],  # boot_id 0
+        b"\0" * (MAX_DATAGRAM + 1),  # longer than any datagram
+    ]
+    for d in bad:
+        with pytest.raises(ProtocolError):
+            decode(d)
+
+
+def _trusted_constructions(packages: tuple[str, ...]) -> list[tuple[str, str]]:
+    """(file, enclosing function) of every call passing ``_parsed`` other than ``False``."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    uses = []
+    for package in packages:
+        for path in sorted((root / package).rglob("*.py")):
+            tree = ast.parse(path.read_text(encoding="utf-8"))
+            for func in ast.walk(tree):
+                if not isinstance(func, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    continue
+                for node in ast.walk(func):
+                    if isinstance(node, ast.Call) and any(
+                            k.arg == "_parsed" and not (isinstance(k.value, ast.Constant) and k.value.value is False)
+                            for k in node.keywords):
+                        uses.append((path.relative_to(root).as_posix(), func.name))
+    return uses
+
+
+def test_parsed_constructor_path_is_used_only_by_the_decoders():
+    """``_parsed=True`` skips validation: only a ``decode_payload``, after the wire checks, may use it."""
+    uses = _trusted_constructions(("ris_core",))
+    assert ("ris_core/protocol.py", "decode_payload") in uses, "the protocol's decoders use the trusted path"
+    in_protocol = [u for u in uses if u[0] == "ris_core/protocol.py"]
+    assert {name for _, name in in_protocol} == {"decode_payload"}, in_protocol
+
+
+@pytest.mark.xfail(strict=True, reason="ris_core/translate.ue_request builds Measure and Feedback with "
+                                       "_parsed=True from core actions, skipping their validation")
+def test_no_daemon_builds_a_message_on_the_trusted_path():
+    uses = _trusted_constructions(("ris_core", "ris_controller", "ue_agent", "channel_emulator", "ris_testbed"))
+    assert {u for u in uses if u[1] != "decode_payload"} == set()
 
 
 def _reference_states(bitmap: bytes, n: int, bits: int) -> list[int]:
@@ -200,26 +291,10 @@ def test_largest_readings_and_label_still_decode():
     assert decode(wire(t)).message == t
 
 
-# --- constructor fast paths agree with the general paths -------------------------------------
-
-
-def test_states_fast_path_copies_what_the_caller_can_still_change():
-    arr = np.array([0, 1, 1, 0], dtype=np.uint8)
-    msg = Apply(1, arr)
-    arr[0] = 1
-    assert msg.states.tolist() == [0, 1, 1, 0]
-    view = arr.view()
-    view.setflags(write=False)  # read-only, but its base is writable
-    msg = Apply(1, view)
-    arr[1] = 0
-    assert msg.states.tolist() == [1, 1, 1, 0]
-    assert not msg.states.flags.writeable
-    assert Apply(1, arr) == Apply(1, arr.tolist()) == Apply(1, arr.astype(np.int64))
-    assert Apply(1, arr[::2]).states.tolist() == [1, 1]  # non-contiguous input
-
+# --- the validating constructors ---------------------------------------------------------------
 
 @pytest.mark.parametrize("bits", [1, 2, 3, 4])
-def test_states_fast_path_range_check(bits):
+def test_states_range_check(bits):
     top = (1 << bits) - 1
     assert Applied(1, np.array([0, top], dtype=np.uint8), bits).states.tolist() == [0, top]
     with pytest.raises(ValueError):
@@ -228,7 +303,7 @@ def test_states_fast_path_range_check(bits):
         Applied(1, np.array([255], dtype=np.uint8), bits)
 
 
-def test_readings_fast_path_normalises_to_python_floats():
+def test_readings_normalise_to_python_floats():
     values = np.array([-60.1, -60.2])
     for arg in (tuple(values), list(values), values, (-60.1, -60.2)):
         r = Readings(1, 2, arg, np.float64(-3.0))  # type: ignore[arg-type]
@@ -240,7 +315,7 @@ def test_readings_fast_path_normalises_to_python_floats():
             Readings(1, 2, bad)
 
 
-def test_scalar_fast_paths_keep_the_general_rules():
+def test_scalar_constructor_rules():
     assert Feedback(1, 1, np.bool_(True)).worse is True
     with pytest.raises(TypeError):
         Feedback(1, 1, 1)  # type: ignore[arg-type]
@@ -256,82 +331,13 @@ def test_scalar_fast_paths_keep_the_general_rules():
             TrialReady(1, 1, label)
 
 
-def test_encode_header_fast_path_and_fallbacks():
+def test_encode_header_accepts_integers_and_refuses_the_rest():
     msg = Trigger(1)
     ref = encode(msg, role=Role.UE, boot_id=5, seq=6, txn_id=7)
     assert encode(msg, role=np.int64(2), boot_id=np.uint64(5), seq=np.int32(6), txn_id=7) == ref
     assert encode(msg, role=2, boot_id=5, seq=6, txn_id=7) == ref
-    for kw in (dict(role=[2]), dict(role="2"), dict(role=0), dict(seq=True), dict(boot_id=1.0)):
+    for kw in (dict(role=[2]), dict(role="2"), dict(role=0), dict(seq=True), dict(boot_id=1.0),
+               dict(boot_id=0), dict(peer_boot_id=-1), dict(peer_boot_id=2**64), dict(txn_id=2**32)):
         args = dict(role=Role.UE, boot_id=5, seq=6, txn_id=7) | kw
         with pytest.raises(ProtocolError):
             encode(msg, **args)
-
-
-def test_bench_codec_reports_every_message():
-    from ris_testbed.bench import CODEC_TRIAL_MESSAGES, bench_codec
-
-    r = bench_codec(number=20, repeats=1)
-    assert set(CODEC_TRIAL_MESSAGES) <= set(r["messages"])
-    for e in r["messages"].values():
-        assert all(e[k] > 0 for k in ("encode_us", "decode_us", "encode_auth_us", "decode_auth_us"))
-    assert r["messages"]["apply"]["bytes"] == HEADER_SIZE + 7 + 16
-    total = sum(r["messages"][m]["decode_us"] for m in CODEC_TRIAL_MESSAGES)
-    assert r["trial_decode_us"] == pytest.approx(total, abs=0.01)
-
-
-# --- the endpoint's raw path: encode_trusted, peek_plain, Readings.pack_payload ----------------------
-
-def _trial_messages():
-    states = np.zeros(127, dtype=np.uint8)
-    states[::3] = 1
-    return [Feedback(3, 4, True), Apply(5, states, 1), Applied(5, states, 1), TrialReady(3, 5, "G1_2"),
-            Measure(1, 2, 5), Readings(1, 2, (-60.0, -61.5), float("nan")), Trigger(9), Hello()]
-
-
-@pytest.mark.parametrize("key", [None, bytes(range(32))])
-def test_encode_trusted_gives_encodes_bytes(key):
-    from ris_core.protocol import encode_trusted
-
-    for msg in _trial_messages():
-        header = dict(role=Role.CONTROLLER, boot_id=77, seq=8, txn_id=2**32 - 1, key=key)
-        assert encode_trusted(msg, **header) == encode(msg, **header)
-
-
-def test_encode_trusted_still_refuses_a_datagram_over_the_limit():
-    from ris_core.protocol import encode_trusted
-
-    big = StatusReply({"log": "x" * MAX_DATAGRAM})
-    with pytest.raises(ProtocolError, match="STATUS_REPLY needs"):
-        encode_trusted(big, role=Role.EMULATOR, boot_id=1, seq=1, txn_id=1)
-
-
-def test_readings_pack_payload_is_its_encode_payload():
-    for r in (Readings(1, 2, (-60.0,), -59.5), Readings(2**32 - 1, 0, (-1.0, 2.0, 3.5), float("nan"))):
-        assert Readings.pack_payload(r.position_index, r.measurement_index, r.readings_dbm, r.truth_dbm) \
-            == r.encode_payload()
-
-
-def test_peek_plain_reads_what_decode_reads_and_declines_whatever_decode_refuses():
-    from ris_core.protocol import peek_plain
-
-    for msg in _trial_messages():
-        data = encode(msg, role=Role.UE, boot_id=12, seq=3, txn_id=4)
-        dg = decode(data)
-        assert peek_plain(data) == (dg.msg_type, dg.sender_role, 12, 4, msg.encode_payload())
-        assert peek_plain(encode(msg, role=Role.UE, boot_id=12, seq=3, txn_id=4, key=bytes(32))) is None
-    data = encode(Measure(1, 2, 5), role=Role.UE, boot_id=12, seq=3, txn_id=4)
-    bad = [
-        data[:HEADER_SIZE - 1],  # shorter than the header
-        b"XT" + data[2:],  # magic
-        data[:2] + b"\x02" + data[3:],  # version
-        data[:5] + b"\x02" + data[6:],  # a reserved flag
-        data + b"\0",  # length
-        data[:3] + b"\x7e" + data[4:],  # unknown message type
-        data[:4] + b"\x09" + data[5:],  # unknown role
-        data[:6] + bytes(8) + data[14:],  # boot_id 0
-    ]
-    for d in bad:
-        with pytest.raises(ProtocolError):
-            decode(d)
-        assert peek_plain(d) is None
-    assert peek_plain(bytearray(data)) is None  # only bytes, as a socket gives them

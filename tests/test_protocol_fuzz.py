@@ -13,6 +13,8 @@ from ris_core.errors import ProtocolError
 from ris_core.protocol import (
     HEADER_SIZE,
     MAX_LABEL_BYTES,
+    TAG_SIZE,
+    VERSION,
     MAX_READINGS,
     Applied,
     Apply,
@@ -27,8 +29,11 @@ from ris_core.protocol import (
     Nack,
     Readings,
     Role,
+    RunStarted,
+    StartRun,
     StatusReply,
     StatusRequest,
+    Telemetry,
     TrialReady,
     Trigger,
     decode,
@@ -39,6 +44,7 @@ FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCh
 
 u16 = st.integers(0, 2**16 - 1)
 u32 = st.integers(0, 2**32 - 1)
+u64 = st.integers(0, 2**64 - 1)
 f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)
 f64 = st.floats(allow_nan=False, allow_infinity=False)
 
@@ -50,6 +56,27 @@ def states_messages(draw):
     states = draw(st.lists(st.integers(0, 2**bits - 1), min_size=n, max_size=n))
     cls = draw(st.sampled_from([Apply, Applied]))
     return cls(draw(u32), np.array(states, dtype=np.uint8), bits)
+
+
+@st.composite
+def configurations(draw):
+    """(states, bits) of an optional configuration (None: the message carries none)."""
+    if draw(st.booleans()):
+        return None, 1
+    bits = draw(st.integers(1, 4))
+    n = draw(st.integers(1, 200))
+    return np.array(draw(st.lists(st.integers(0, 2**bits - 1), min_size=n, max_size=n)), dtype=np.uint8), bits
+
+
+@st.composite
+def configured_messages(draw):
+    states, bits = draw(configurations())
+    kind = draw(st.sampled_from([Finished, StartRun, RunStarted]))
+    if kind is Finished:
+        return Finished(draw(u32), draw(u16), draw(st.sampled_from(list(FinishReason))), draw(u32), states, bits)
+    if kind is StartRun:
+        return StartRun(draw(u64), states, bits)
+    return RunStarted(draw(u64), draw(u32), states, bits)
 
 
 json_values = st.recursive(
@@ -68,9 +95,10 @@ messages = st.one_of(
         u32,
         st.lists(f32, min_size=1, max_size=50).map(tuple),
         st.floats(width=32, allow_infinity=False),
+        st.floats(allow_infinity=False),
     ),
     st.builds(Move, u32, st.tuples(f64, f64, f64)),
-    st.builds(Arrived, u32, st.tuples(f64, f64, f64)),
+    st.builds(Arrived, u32, st.tuples(f64, f64, f64), st.floats(allow_infinity=False)),
     st.builds(Trigger, u32),
     st.builds(
         TrialReady,
@@ -80,8 +108,10 @@ messages = st.one_of(
     ),
     st.builds(Feedback, u32, st.integers(1, 2**16 - 1), st.booleans(), st.booleans()),
     st.builds(Finished, u32, u16, st.sampled_from(list(FinishReason))),
+    configured_messages(),
     st.just(StatusRequest()),
     st.builds(StatusReply, st.dictionaries(st.text(max_size=8), json_values, max_size=6)),
+    st.builds(Telemetry, st.dictionaries(st.text(max_size=8), json_values, max_size=6)),
     st.builds(Nack, st.integers(0, 255), st.text(max_size=300)),
     st.just(Hello()),
     st.just(HelloReply()),
@@ -91,6 +121,7 @@ headers = st.fixed_dictionaries(
     {
         "role": st.sampled_from(list(Role)),
         "boot_id": st.integers(1, 2**64 - 1),
+        "peer_boot_id": u64,
         "seq": u32,
         "txn_id": u32,
     }
@@ -104,12 +135,14 @@ def test_round_trip(msg, header, key):
     dg = decode(data, key=key, require_auth=key is not None)
     assert dg.message == msg
     assert type(dg.message) is type(msg)
-    assert (dg.sender_role, dg.boot_id, dg.seq, dg.txn_id) == (
+    assert (dg.sender_role, dg.boot_id, dg.peer_boot_id, dg.seq, dg.txn_id) == (
         header["role"],
         header["boot_id"],
+        header["peer_boot_id"],
         header["seq"],
         header["txn_id"],
     )
+    assert dg.version == VERSION
     assert dg.msg_type == msg.MSG_TYPE
     assert dg.authenticated is (key is not None)
     # a keyed datagram does not verify under another key
@@ -131,12 +164,15 @@ def _check_decode(data: bytes, key: bytes | None = None) -> None:
     # Strict parsing means one byte string per value: re-encoding gives the input back
     # (JSON text and NaN bit patterns are the exceptions: many spellings, one value).
     msg = dg.message
-    if isinstance(msg, StatusReply):
+    if isinstance(msg, (StatusReply, Telemetry)):
         return
-    if isinstance(msg, Readings) and math.isnan(msg.truth_dbm):
+    if isinstance(msg, Readings) and (math.isnan(msg.truth_dbm) or math.isnan(msg.time_s)):
+        return
+    if isinstance(msg, Arrived) and math.isnan(msg.time_s):
         return
     again = encode(
-        msg, role=dg.sender_role, boot_id=dg.boot_id, seq=dg.seq, txn_id=dg.txn_id, key=key
+        msg, role=dg.sender_role, boot_id=dg.boot_id, seq=dg.seq, txn_id=dg.txn_id,
+        peer_boot_id=dg.peer_boot_id, key=key,
     )
     assert again == data
 
@@ -151,7 +187,7 @@ def test_random_bytes(data, key):
 @given(st.integers(0, 255), st.sampled_from(list(Role)), st.binary(max_size=120))
 def test_random_payload_under_valid_header(msg_type, role, payload):
     # Valid header, any type byte, arbitrary payload: exercises every payload parser.
-    data = struct.pack(">2sBBBBQIIH", b"RT", 1, msg_type, role, 0, 1, 1, 1, len(payload)) + payload
+    data = struct.pack(">2sBBBBQQIIH", b"RT", VERSION, msg_type, role, 0, 1, 0, 1, 1, len(payload)) + payload
     _check_decode(data)
 
 
@@ -159,7 +195,7 @@ def test_random_payload_under_valid_header(msg_type, role, payload):
 def mutated(draw):
     msg = draw(messages)
     key = draw(keys)
-    data = bytearray(encode(msg, role=Role.UE, boot_id=7, seq=1, txn_id=2, key=key))
+    data = bytearray(encode(msg, role=Role.UE, boot_id=7, seq=1, txn_id=2, peer_boot_id=5, key=key))
     kind = draw(st.sampled_from(["flip", "truncate", "extend", "payload", "payload_fix_len"]))
     if kind == "flip":
         for _ in range(draw(st.integers(1, 4))):
@@ -172,14 +208,14 @@ def mutated(draw):
     else:
         # rewrite part of the payload; optionally fix payload_len so the length check passes
         # and the payload parser has to find the damage
-        end = len(data) - (32 if key is not None else 0)
+        end = len(data) - (TAG_SIZE if key is not None else 0)
         start = draw(st.integers(HEADER_SIZE, max(HEADER_SIZE, end)))
         cut = draw(st.integers(start, max(start, end)))
         data[start:cut] = draw(st.binary(max_size=20))
         if kind == "payload_fix_len":
-            plen = len(data) - HEADER_SIZE - (32 if key is not None else 0)
+            plen = len(data) - HEADER_SIZE - (TAG_SIZE if key is not None else 0)
             if 0 <= plen < 2**16:
-                data[22:24] = plen.to_bytes(2, "big")
+                data[HEADER_SIZE - 2:HEADER_SIZE] = plen.to_bytes(2, "big")  # the header's last field
     return bytes(data), key
 
 
