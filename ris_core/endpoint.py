@@ -196,6 +196,7 @@ class EndpointCore:
         self._key = key
         self._require_auth = require_auth
         self._seq = 0
+        self._previous_boots: set[int] = set()  # boots this process left when its seq ran out
         self._addr_boot: dict[Addr, int] = {}  # the boot each peer address answered from last
         self._pending: dict[int, _Transaction] = {}
         self._next_id = secrets.randbelow(_U32) + 1 if first_txn_id is None else first_txn_id
@@ -327,7 +328,9 @@ class EndpointCore:
             return self._drop("replayed", addr, "our own datagram, reflected")
         if mtype.is_request and role not in self.reply_address:
             return self._drop("dropped_unknown_peer", addr, f"{role.name} is no peer of ours")
-        if dg.peer_boot_id != self.boot_id and mtype is not MsgType.HELLO:
+        if dg.peer_boot_id != self.boot_id and mtype is not MsgType.HELLO and not (
+                dg.peer_boot_id in self._previous_boots and not mtype.is_request and not mtype.is_notification):
+            # (A reply to a request sent before our seq ran out is still ours: same process, memory intact.)
             return self._wrong_boot(dg, addr)
         if dg.authenticated:
             verdict = self._replay.accept(role, boot, dg.seq)
@@ -467,6 +470,7 @@ class EndpointCore:
         self._seq += 1
         if self._seq > _U32:
             # seq never wraps (receivers compare it as a plain integer): start a new boot.
+            self._previous_boots.add(self.boot_id)
             self.boot_id = max(self.boot_id + 1, new_boot_id())
             self._seq = 1
         return encode(message, role=self.role, boot_id=self.boot_id, seq=self._seq, txn_id=txn_id,
