@@ -699,6 +699,27 @@ def test_seq_exhaustion_starts_a_new_boot():
     assert first.boot_id > 100 and first.seq == 1 and ue.boot_id == first.boot_id
 
 
+def test_a_reply_to_a_request_sent_before_the_seq_ran_out_still_completes_it():
+    ue, emu, net = ue_and_emulator()
+    served = net.serve(EMU, None)
+    sync(net, UE, EMU)
+    ue._seq = 0xFFFF_FFFF - 1
+    txn = ue.send_request(EMU, Measure(0, 0), 1.0)  # the last seq of boot 100
+    net.pump(1.0)
+    ue.send_request(EMU, Measure(1, 0), 1.0)  # the first of the next boot
+    net.pump(1.0)
+    assert ue.boot_id > 100 and [r.boot_id for r in served] == [100, ue.boot_id]
+    emu.send_reply(served[0], sounder(served[0].message))  # addressed to boot 100
+    net.pump(1.01)
+    [reply] = net.take(UE, ReplyReceived)
+    assert reply.txn_id == txn and ue.counters["stale_boot"] == 0
+    assert [r.message.position_index for r in served] == [0, 1]  # nothing executed twice
+    # a reply a stranger addresses to some other boot is still refused
+    ue.receive_datagram(encode(Readings(1, 0, (1.0,)), role=Role.EMULATOR, boot_id=300, seq=99,
+                               txn_id=served[1].txn_id, peer_boot_id=99), EMU, 1.02)
+    assert ue.counters["stale_boot"] == 1 and net.take(UE, ReplyReceived) == [] and ue.pending() == 1
+
+
 # --- property: loss, duplication and reordering never execute a request twice -----------------------
 
 
