@@ -219,6 +219,16 @@ def test_first_ladder_starts_from_the_initial_rto_doubles_and_is_capped_at_four_
     assert ue.counters["retransmissions"] == 7 and ue.counters["timeouts"] == 1 and ue.pending() == 0
 
 
+@pytest.mark.parametrize("cap, expected", [(1.0, [0.05] * 5), (2.0, [0.05, 0.1, 0.1, 0.1, 0.1]),
+                                           (8.0, [0.05, 0.1, 0.2, 0.4, 0.4])])
+def test_the_backoff_cap_comes_from_the_policy(cap, expected):
+    ue = core(Role.UE, 1, policy=RetransmissionPolicy(initial_rto_s=0.05, max_rto_s=10.0, max_tries=6,
+                                                      backoff_cap=cap))
+    ue.send_request(EMU, Measure(0, 0), 0.0)
+    sends, _ = ladder(ue, 0.0)
+    assert gaps(sends) == pytest.approx(expected)
+
+
 def test_every_wait_is_clamped_to_max_rto():
     ue = core(Role.UE, 1, policy=RetransmissionPolicy(initial_rto_s=0.05, max_rto_s=0.12, max_tries=5))
     ue.send_request(EMU, Measure(0, 0), 0.0)

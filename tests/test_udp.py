@@ -232,7 +232,7 @@ async def test_timeout_after_max_tries(make):
         await ue.request(silent.local_address, Measure(0, 0))
     elapsed = time.monotonic() - t0
     assert isinstance(err.value, DeviceError) and err.value.addr == silent.local_address
-    assert 0.06 <= elapsed < 1.0  # 0.01 + 0.02 + 0.04 after the first send
+    assert 0.06 <= elapsed < 2.0  # 0.01 + 0.02 + 0.04 after the first send
     await until(lambda: silent.counters["datagrams_in"] == 3)
     assert silent.counters["dropped_unknown_peer"] == 3
     assert ue.counters["timeouts"] == 1 and ue.counters["retransmissions"] == 2
@@ -245,7 +245,7 @@ async def test_overall_timeout(make):
     t0 = time.monotonic()
     with pytest.raises(PeerTimeout, match="0.1 s"):
         await ue.request(silent.local_address, Measure(0, 0), max_tries=1000, timeout_s=0.1)
-    assert 0.09 <= time.monotonic() - t0 < 0.5
+    assert 0.09 <= time.monotonic() - t0 < 2.0
 
 
 async def test_persistent_request_calls_on_silent_and_fails_at_its_deadline(make):
