@@ -683,7 +683,7 @@ def test_datagrams_recorded_before_a_restart_are_all_refused_after_it(restarted,
     assert len([r for r in replies if not isinstance(r.message, Nack)]) >= 3
 
 
-def test_a_restarted_client_learns_of_it_from_the_server():
+def test_a_client_learns_of_a_server_restart_from_its_wrong_boot_nack():
     ue, emu, net = ue_and_emulator()
     net.serve(EMU)
     sync(net, UE, EMU)
@@ -803,6 +803,6 @@ def test_loss_duplication_and_reordering_never_execute_a_request_twice(seed, los
 
 
 def test_a_clean_link_completes_every_request():
-    """The property test's harness is no test that cannot fail: without loss all complete."""
+    """Without loss every request completes: the harness of the property test really delivers."""
     completed = lossy_run(seed=1, loss=0.0, dup=0.2, jitter_s=0.02, n_requests=6, keyed=True)
     assert completed == Counter(range(6))
