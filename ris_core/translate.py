@@ -30,10 +30,9 @@ def ue_request(action: object) -> Message:
     """The request a UE action sends (to the controller, the sounder or the positioner)."""
     kind = type(action)
     if kind is loop.TakeMeasurement:
-        return Measure(action.position_index, action.measurement_index, action.n, _parsed=True)
+        return Measure(action.position_index, action.measurement_index, action.n)
     if kind is loop.ReportBit:
-        return Feedback(action.adaptation_id, action.trial, bool(action.worse), bool(action.above_threshold),
-                        _parsed=True)
+        return Feedback(action.adaptation_id, action.trial, bool(action.worse), bool(action.above_threshold))
     if kind is loop.MoveTo:
         return Move(action.position_index, action.position_m)
     if kind is loop.RequestAdaptation:

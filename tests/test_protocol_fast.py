@@ -211,8 +211,6 @@ def test_parsed_constructor_path_is_used_only_by_the_decoders():
     assert {name for _, name in in_protocol} == {"decode_payload"}, in_protocol
 
 
-@pytest.mark.xfail(strict=True, reason="ris_core/translate.ue_request builds Measure and Feedback with "
-                                       "_parsed=True from core actions, skipping their validation")
 def test_no_daemon_builds_a_message_on_the_trusted_path():
     uses = _trusted_constructions(("ris_core", "ris_controller", "ue_agent", "channel_emulator", "ris_testbed"))
     assert {u for u in uses if u[1] != "decode_payload"} == set()
