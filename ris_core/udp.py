@@ -5,6 +5,13 @@ sent, its events are dispatched (a reply completes the future its request waits 
 goes to the handler), and the one timer is moved if the core's next deadline came earlier. The
 protocol, the retransmissions, the reply cache and the replay checks are all the core's.
 
+The socket is a plain non-blocking one watched with ``loop.add_reader``, read with a buffer one
+byte larger than the largest datagram. asyncio's datagram transport reads every datagram into a
+fresh 256 KiB buffer, above glibc's mmap threshold until the process has freed a large block, so
+each read cost an mmap, a copy and a munmap (python/cpython#85451): measured here, about 30 % of
+the loop's time per trial went to it. The reader also takes every datagram that is waiting before
+it flushes what the core has to send.
+
 A handler (:meth:`UdpEndpoint.serve`) is called in the datagram callback and never waits there: it
 returns the reply, or None (no reply), or :data:`ANSWER_LATER` (it calls :meth:`UdpEndpoint.reply`
 itself, e.g. once the RIS has acknowledged), or an awaitable, which runs in a task and whose
@@ -15,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import inspect
+import socket
 from collections.abc import Awaitable, Callable, Mapping
 from typing import Any
 
@@ -24,7 +32,7 @@ from ris_core.endpoint import (
 )
 from ris_core.errors import DeviceError
 from ris_core.log import get_logger
-from ris_core.protocol import Hello, Message, MsgType, Nack, NackCode, Role
+from ris_core.protocol import MAX_DATAGRAM, Hello, Message, MsgType, Nack, NackCode, Role
 from ris_core.transaction import RetransmissionPolicy
 
 __all__ = [
@@ -34,6 +42,8 @@ __all__ = [
 
 Handler = Callable[[RequestReceived], "Message | None | object | Awaitable[Message | None]"]
 ANSWER_LATER = object()  # a handler's promise to call UdpEndpoint.reply() itself
+RECEIVE_SIZE = MAX_DATAGRAM + 1  # one byte more than any valid datagram: a longer one is seen, and dropped
+_BURST = 64  # datagrams read per wake-up at most, so one busy socket never starves the loop
 
 
 class PeerTimeout(DeviceError):
@@ -50,21 +60,6 @@ class EndpointClosed(DeviceError):
     """The endpoint was closed while a request was pending, or is used after close()."""
 
 
-class _Protocol(asyncio.DatagramProtocol):
-    def __init__(self, endpoint: UdpEndpoint) -> None:
-        self._endpoint = endpoint
-
-    def datagram_received(self, data: bytes, addr: Any) -> None:
-        self._endpoint._datagram_received(data, addr)
-
-    def error_received(self, exc: Exception) -> None:
-        # e.g. ICMP port unreachable after sending to a peer that is down: retries handle it.
-        self._endpoint.send_errors += 1
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        self._endpoint._lost()
-
-
 class UdpEndpoint:
     """A bound UDP socket speaking the testbed protocol. Create with :meth:`create`."""
 
@@ -74,14 +69,13 @@ class UdpEndpoint:
         self.on_notification: Callable[[NotificationReceived], Any] | None = None
         self.send_errors = 0
         self._loop = asyncio.get_running_loop()
-        self._transport: asyncio.DatagramTransport | None = None
+        self._sock: socket.socket | None = None
         self._handler: Handler | None = None
         self._waiters: dict[int, tuple[asyncio.Future[ReplyReceived], Addr, Callable[[float], Any] | None]] = {}
         self._tasks: set[asyncio.Task[Any]] = set()
         self._timer: asyncio.TimerHandle | None = None
         self._timer_when: float | None = None
         self._closed = False
-        self._lost_fut: asyncio.Future[None] = self._loop.create_future()
         self._log = get_logger("udp", role=core.role.name)
 
     @classmethod
@@ -98,16 +92,25 @@ class UdpEndpoint:
         core = EndpointCore(role, boot_id=boot_id, key=key, require_auth=require_auth, policy=policy,
                             reply_cache_size=reply_cache_size, replay_window=replay_window)
         ep = cls(core, on_peer_restart)
-        transport, _ = await ep._loop.create_datagram_endpoint(lambda: _Protocol(ep), local_addr=(host, port))
-        ep._transport = transport
+        infos = await ep._loop.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+        family, _, proto, _, sockaddr = infos[0]
+        sock = socket.socket(family, socket.SOCK_DGRAM, proto)
+        try:
+            sock.setblocking(False)
+            sock.bind(sockaddr)
+        except OSError:
+            sock.close()
+            raise
+        ep._sock = sock
+        ep._loop.add_reader(sock.fileno(), ep._readable)
         return ep
 
     # --- public API -------------------------------------------------------------------------------------
 
     @property
     def local_address(self) -> Addr:
-        assert self._transport is not None
-        sockname = self._transport.get_extra_info("sockname")
+        assert self._sock is not None
+        sockname = self._sock.getsockname()
         return sockname[0], sockname[1]
 
     @property
@@ -204,16 +207,27 @@ class UdpEndpoint:
             task.cancel()
         if tasks:
             await asyncio.gather(*tasks, return_exceptions=True)
-        if self._transport is not None:
-            self._transport.close()
-            await self._lost_fut
+        if self._sock is not None:
+            self._loop.remove_reader(self._sock.fileno())
+            self._sock.close()
 
     # --- the shell ----------------------------------------------------------------------------------------
 
-    def _datagram_received(self, data: bytes, addr: Addr) -> None:
-        if self._closed:
+    def _readable(self) -> None:
+        sock, core = self._sock, self.core
+        if self._closed or sock is None:
             return
-        self.core.receive_datagram(data, addr, self._loop.time())
+        now = self._loop.time()
+        for _ in range(_BURST):
+            try:
+                data, addr = sock.recvfrom(RECEIVE_SIZE)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                # e.g. ICMP port unreachable after sending to a peer that is down: retries handle it
+                self.send_errors += 1
+                continue
+            core.receive_datagram(data, addr, now)
         self._flush()
 
     def _flush(self) -> None:
@@ -223,12 +237,14 @@ class UdpEndpoint:
         self._arm_timer()
 
     def _send(self) -> None:
-        transport = self._transport
-        if transport is None or self._closed:
+        sock = self._sock
+        if sock is None or self._closed:
             return
         for data, addr in self.core.datagrams_to_send():
             try:
-                transport.sendto(data, addr)
+                sock.sendto(data, addr)
+            except (BlockingIOError, InterruptedError):
+                self.send_errors += 1  # the socket buffer is full: as good as lost, retries handle it
             except OSError as exc:
                 self.send_errors += 1
                 self._log.warning("send_failed", addr=addr, error=str(exc))
@@ -338,6 +354,3 @@ class UdpEndpoint:
         self.core.handle_timer(max(self._loop.time(), when))
         self._flush()
 
-    def _lost(self) -> None:
-        if not self._lost_fut.done():
-            self._lost_fut.set_result(None)
