@@ -207,20 +207,20 @@ def test_request_validation_leaves_no_state():
 # --- retransmission timing --------------------------------------------------------------------------
 
 
-def test_first_ladder_starts_from_the_initial_rto_doubles_and_is_capped_at_four_rto():
+def test_first_ladder_waits_one_initial_rto_three_times_then_doubles_to_four_rto():
     ue = core(Role.UE, 1)
     txn = ue.send_request(EMU, Measure(0, 0), 10.0)
     sends, events = ladder(ue, 10.0)
-    # 0.05, 0.1, 0.2, then backoff_cap x RTO = 0.2 for the rest of the 8 tries
-    assert len(sends) == 8 and gaps(sends) == [0.05, 0.1, 0.2, 0.2, 0.2, 0.2, 0.2]
+    # three steady tries of one RTO (independent losses), then 0.1, then backoff_cap x RTO = 0.2
+    assert len(sends) == 8 and gaps(sends) == pytest.approx([0.05, 0.05, 0.05, 0.1, 0.2, 0.2, 0.2])
     [failed] = of(RequestFailed, events)
     assert failed.txn_id == txn and failed.reason == FailureReason.TRIES and failed.request_type is MsgType.MEASURE
     assert "8 tries" in failed.detail
     assert ue.counters["retransmissions"] == 7 and ue.counters["timeouts"] == 1 and ue.pending() == 0
 
 
-@pytest.mark.parametrize("cap, expected", [(1.0, [0.05] * 5), (2.0, [0.05, 0.1, 0.1, 0.1, 0.1]),
-                                           (8.0, [0.05, 0.1, 0.2, 0.4, 0.4])])
+@pytest.mark.parametrize("cap, expected", [(1.0, [0.05] * 5), (2.0, [0.05, 0.05, 0.05, 0.1, 0.1]),
+                                           (8.0, [0.05, 0.05, 0.05, 0.1, 0.2])])
 def test_the_backoff_cap_comes_from_the_policy(cap, expected):
     ue = core(Role.UE, 1, policy=RetransmissionPolicy(initial_rto_s=0.05, max_rto_s=10.0, max_tries=6,
                                                       backoff_cap=cap))
@@ -230,17 +230,17 @@ def test_the_backoff_cap_comes_from_the_policy(cap, expected):
 
 
 def test_every_wait_is_clamped_to_max_rto():
-    ue = core(Role.UE, 1, policy=RetransmissionPolicy(initial_rto_s=0.05, max_rto_s=0.12, max_tries=5))
+    ue = core(Role.UE, 1, policy=RetransmissionPolicy(initial_rto_s=0.05, max_rto_s=0.08, max_tries=6))
     ue.send_request(EMU, Measure(0, 0), 0.0)
     sends, _ = ladder(ue, 0.0)
-    assert gaps(sends) == [0.05, 0.1, 0.12, 0.12]
+    assert gaps(sends) == pytest.approx([0.05, 0.05, 0.05, 0.08, 0.08])
 
 
 def test_max_tries_per_request_overrides_the_policy():
     ue = core(Role.UE, 1)
     ue.send_request(EMU, Measure(0, 0), 0.0, max_tries=3)
     sends, events = ladder(ue, 0.0)
-    assert sends == pytest.approx([0.0, 0.05, 0.15])
+    assert sends == pytest.approx([0.0, 0.05, 0.10])
     assert of(RequestFailed, events)[0].reason == FailureReason.TRIES
 
 
@@ -268,10 +268,10 @@ def test_rto_follows_rfc6298_after_samples():
     assert est.rto_s(POLICY) == pytest.approx(0.3)  # SRTT + max(G, 4 RTTVAR)
     sample(net, ue, EMU, Measure(1, 0), 0.2, start=2.0)
     assert est.samples == 2 and est.rto_s(POLICY) == pytest.approx(0.1125 + 4 * 0.0625)
-    # the next request's ladder starts from that RTO: x1, x2, then clamped to max_rto_s (x4 = 1.45 > 1.0)
-    ue.send_request(EMU, Measure(2, 0), 3.0, max_tries=4)
+    # the next request's ladder starts from that RTO: x1 three times, x2, then clamped to max_rto_s
+    ue.send_request(EMU, Measure(2, 0), 3.0, max_tries=6)
     sends, events = ladder(ue, 3.0)
-    assert gaps(sends) == pytest.approx([0.3625, 0.725, 1.0])
+    assert gaps(sends) == pytest.approx([0.3625, 0.3625, 0.3625, 0.725, 1.0])
     assert of(RequestFailed, events)
 
 
@@ -282,7 +282,7 @@ def test_rto_is_clamped_to_min_rto_on_a_fast_link():
     sample(net, ue, EMU, Measure(0, 0), 0.0001, start=1.0)
     ue.send_request(EMU, Measure(1, 0), 2.0, max_tries=3)
     sends, _ = ladder(ue, 2.0)
-    assert gaps(sends) == pytest.approx([0.002, 0.004])  # 0.0001 + 0.001 is below min_rto_s
+    assert gaps(sends) == pytest.approx([0.002, 0.002])  # 0.0001 + 0.001 is below min_rto_s
 
 
 def test_karn_a_retransmitted_request_gives_no_rtt_sample():
@@ -330,7 +330,7 @@ def test_timeout_s_cuts_the_ladder_short():
     ue = core(Role.UE, 1)
     txn = ue.send_request(EMU, Measure(0, 0), 0.0, max_tries=100, timeout_s=0.2)
     sends, events = ladder(ue, 0.0)
-    assert sends == pytest.approx([0.0, 0.05, 0.15])
+    assert sends == pytest.approx([0.0, 0.05, 0.10, 0.15])  # the next would be at 0.25
     [failed] = of(RequestFailed, events)
     assert failed.txn_id == txn and failed.reason == FailureReason.TIMEOUT and "0.2 s" in failed.detail
     assert ue.counters["timeouts"] == 1
@@ -353,7 +353,7 @@ def test_persistent_request_reports_each_silent_ladder_and_fails_at_the_deadline
     assert all(ev.txn_id == txn and ev.waited_s == pytest.approx(t) for t, ev in silent)
     assert ue.counters["silences"] == len(silent)
     # first ladder from the initial RTO; after it never longer than max_rto_s between tries
-    assert gaps(times[:4]) == pytest.approx([0.05, 0.1, 0.2])
+    assert gaps(times[:6]) == pytest.approx([0.05, 0.05, 0.05, 0.1, 0.2])
     assert all(g <= POLICY.max_rto_s + 1e-9 for g in gaps(times))
     # one failure, at the deadline, after the last silence
     assert len(failed) == 1 and failed[0][0] == pytest.approx(5.0) and failed[0][1].reason == FailureReason.TIMEOUT
@@ -409,8 +409,8 @@ def test_duplicate_while_in_progress_is_dropped_and_the_handler_sees_it_once():
     sync(net, UE, EMU)
     ue.send_request(EMU, Measure(0, 0), 1.0)
     net.pump(1.0)
-    net.run(until=1.2)  # retransmissions at 1.05 and 1.15
-    assert len(served) == 1 and emu.counters["duplicates"] == 2
+    net.run(until=1.2)  # retransmissions at 1.05, 1.10 and 1.15
+    assert len(served) == 1 and emu.counters["duplicates"] == 3
     assert not [1 for d, src, _ in net.log if src == EMU and decode(d).msg_type is MsgType.READINGS]
     emu.send_reply(served[0], sounder(served[0].message))
     net.pump(1.2)

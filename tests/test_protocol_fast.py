@@ -56,7 +56,7 @@ def wire(msg, role=Role.UE, key=None):
 
 def raw(msg_type: int, payload: bytes) -> bytes:
     """A version-2 header (role UE, no flags) and ``payload``, however wrong the payload is."""
-    head = struct.pack(">2sBBBBQQIIH", b"RT", VERSION, msg_type, 2, 0, BOOT, PEER_BOOT, 1, 1, len(payload))
+    head = struct.pack(">2sBBBBQQIIIH", b"RT", VERSION, msg_type, 2, 0, BOOT, PEER_BOOT, 1, 1, 0, len(payload))
     return head + payload
 
 
@@ -143,10 +143,10 @@ def test_messages_of_different_types_with_equal_fields_differ():
 def test_decoded_datagram_is_a_record_of_the_header_and_message():
     data = wire(Trigger(4), role=Role.TOOL)
     dg = decode(data)
-    expected = Datagram(VERSION, MsgType.TRIGGER, Role.TOOL, 0, BOOT, PEER_BOOT, 3, 4, Trigger(4), False)
+    expected = Datagram(VERSION, MsgType.TRIGGER, Role.TOOL, 0, BOOT, PEER_BOOT, 3, 4, 0, Trigger(4), False)
     assert dg == expected and hash(dg) == hash(expected)
     assert (dg.version, dg.msg_type, dg.sender_role, dg.flags, dg.boot_id, dg.peer_boot_id, dg.seq, dg.txn_id,
-            dg.message, dg.authenticated) == tuple(expected)
+            dg.hold_us, dg.message, dg.authenticated) == tuple(expected)
     assert dg.msg_type is MsgType.TRIGGER and dg.sender_role is Role.TOOL and dg.is_request
     assert not decode(wire(HelloReply())).is_request
     with pytest.raises(AttributeError):

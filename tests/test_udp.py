@@ -11,6 +11,7 @@ import pytest
 
 from ris_core.errors import DeviceError, ProtocolError
 from ris_core.protocol import (
+    HEADER_SIZE,
     MAX_DATAGRAM, MAX_READINGS, Applied, Apply, Feedback, Finished, FinishReason, HelloReply, Measure, Nack,
     NackCode, Readings, Role, Telemetry, TrialReady, Trigger, decode, encode,
 )
@@ -232,7 +233,7 @@ async def test_timeout_after_max_tries(make):
         await ue.request(silent.local_address, Measure(0, 0))
     elapsed = time.monotonic() - t0
     assert isinstance(err.value, DeviceError) and err.value.addr == silent.local_address
-    assert 0.06 <= elapsed < 2.0  # 0.01 + 0.02 + 0.04 after the first send
+    assert 0.03 <= elapsed < 2.0  # three waits of one RTO (the first three tries do not back off)
     await until(lambda: silent.counters["datagrams_in"] == 3)
     assert silent.counters["dropped_unknown_peer"] == 3
     assert ue.counters["timeouts"] == 1 and ue.counters["retransmissions"] == 2
@@ -469,13 +470,13 @@ async def test_oversized_datagram_is_malformed_and_a_maximal_one_is_served(make,
     emu = await make(Role.EMULATOR)
     sock = raw_socket()
     emu.serve(lambda r: Applied.echo(r.message), {Role.UE: sock.getsockname()})
-    biggest = encode(Apply(1, np.ones(16306, np.uint8) * 3, 4), role=Role.UE, boot_id=77, seq=1, txn_id=9,
+    biggest = encode(Apply(1, np.ones(2 * (MAX_DATAGRAM - HEADER_SIZE - 7), np.uint8) * 3, 4), role=Role.UE, boot_id=77, seq=1, txn_id=9,
                      peer_boot_id=emu.boot_id)
     assert len(biggest) == MAX_DATAGRAM
     sock.sendto(b"\x00" * (MAX_DATAGRAM + 1), emu.local_address)
     sock.sendto(biggest, emu.local_address)
     answer = decode(await recv(sock))
-    assert isinstance(answer.message, Applied) and answer.message.n_elements == 16306
+    assert isinstance(answer.message, Applied) and answer.message.n_elements == 2 * (MAX_DATAGRAM - HEADER_SIZE - 7)
     assert np.all(answer.message.states == 3) and emu.counters["malformed"] == 1
 
 
