@@ -1,0 +1,278 @@
+"""The emulated RIS board, channel sounder and xy positioner as one sans-IO state machine.
+
+``EmulatorCore`` is what the ``channel-emulator`` daemon serves and what ``ris-testbed simulate``
+drives in process, so both see the same object: the same configuration sequence, the same channel
+and the same noise, hence the same readings bit for bit. It has no socket, no clock and no asyncio;
+every request takes ``now`` (seconds, any monotonic time base: the daemon passes its event loop's
+clock, the simulator a virtual clock it advances itself).
+
+What it models
+--------------
+- **RIS board**: ``apply`` shows a configuration (one alphabet index per element, any alphabet
+  size K). The board takes ``switching_time_s`` to switch.
+- **Channel sounder**: ``measure`` takes ``n_readings`` readings of the channel the current
+  configuration gives at the UE's current position, ``measurement_time_s`` each. The noise is keyed
+  by (position index, measurement index) (``EmulatedSounder``), never by time or request count, so
+  the same request gives the same readings whenever and however often it is asked.
+- **xy positioner**: ``move`` carries the UE to ``position_m`` at ``positioner_speed_m_s`` in a
+  straight line (0 = instantaneous; the first move after start is instantaneous too, as the table's
+  position before it is unknown).
+- **One request at a time on the hardware**: a request starts at ``max(now, busy_until)`` and holds
+  the hardware until ``done_at = start + duration``; the next one starts after it. So a measurement
+  never sees half a switch, and requests are served in the order they are asked. The state a
+  request leaves (the configuration shown, the position) is the core's at once: a later request
+  cannot start before ``done_at``, so nothing can observe the state in between. A caller that
+  answers over a network delays the reply until ``done_at``.
+- **Start**: until the first ``apply`` the RIS shows nothing anyone chose (after a crash: not what
+  the controller believes), so ``measure`` is refused (``NOT_CONFIGURED``); with no position yet,
+  too (``NO_POSITION``). A refusal touches no hardware: ``done_at`` is ``now``.
+
+What it does not model
+----------------------
+- Motion *during* a request: the channel is the one at the position of the last ``move``; readings
+  of one measurement all see it (continuous mobility will evaluate the UE's position at each
+  reading's instant, which is why every result carries its time).
+- The link between peers (latency, loss): that is the endpoint's; peer roles (who may ask what) are
+  checked by the daemon, as they are about peers, not physics.
+- Positioner acceleration, limits and path planning; the board's serial framing; sounder
+  calibration drift. The true impairments are the signal model's (``SignalModel``), fixed at start.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import NamedTuple, Union
+
+import numpy as np
+
+from ris_core.signal_model import SignalModel
+
+from .channel import EmulatedChannel
+from .sounder import EmulatedSounder
+
+__all__ = [
+    "EmulatorCore", "EmulatorTimings", "Measured", "Outcome", "Reached", "Refusal", "Refused", "Shown",
+]
+
+
+@dataclass(frozen=True, slots=True)
+class EmulatorTimings:
+    """How long the modelled hardware takes (the ``emulator`` config section); 0 = instantaneous."""
+
+    switching_time_s: float = 0.0  # the RIS board, per configuration
+    measurement_time_s: float = 0.0  # the sounder, per reading
+    positioner_speed_m_s: float = 0.0  # the xy table's travel speed; 0 = it teleports
+
+    def __post_init__(self) -> None:
+        for name in ("switching_time_s", "measurement_time_s", "positioner_speed_m_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"emulator.{name} must be a finite number >= 0, got {value!r}")
+
+    @classmethod
+    def from_config(cls, cfg: Mapping) -> "EmulatorTimings":
+        em = cfg["emulator"]
+        return cls(float(em["switching_time_s"]), float(em["measurement_time_s"]), float(em["positioner_speed_m_s"]))
+
+
+class Refusal(enum.Enum):
+    """Why a request was not carried out (the daemon maps each to one Nack code)."""
+
+    WRONG_ELEMENT_COUNT = "wrong element count"
+    STATE_OUT_OF_ALPHABET = "state outside the alphabet"
+    NO_POSITION = "no position yet"
+    NOT_CONFIGURED = "not configured since start"
+    OUT_OF_RANGE = "index or value out of range"
+
+
+# Outcomes. Tuples (NamedTuple) because the simulator makes two per trial, tens of thousands a
+# scan: a tuple is the cheapest immutable record Python builds. Arrays in them are the core's state
+# after that request; later requests replace them, never write them, and neither may the caller.
+
+class Shown(NamedTuple):
+    """``apply`` done: the RIS shows ``states`` (configuration ``config_id``) from ``done_at`` on."""
+
+    config_id: int
+    states: np.ndarray
+    done_at: float
+
+
+class Measured(NamedTuple):
+    """``measure`` done. ``time_s``: when the first reading began (reading i covers
+    ``[time_s + i T, time_s + (i + 1) T]``, T the measurement time); ``position_m``: where the UE
+    was; ``truth_dbm``: the noise-free model power, for evaluation only."""
+
+    position_index: int
+    measurement_index: int
+    readings_dbm: tuple[float, ...]
+    truth_dbm: float
+    time_s: float
+    position_m: np.ndarray
+    done_at: float
+
+
+class Reached(NamedTuple):
+    """``move`` done: the UE is at ``position_m`` from ``done_at`` on."""
+
+    position_index: int
+    position_m: np.ndarray
+    done_at: float
+
+
+class Refused(NamedTuple):
+    """A request not carried out; nothing changed but the counters. ``done_at`` is its ``now``."""
+
+    refusal: Refusal
+    text: str
+    done_at: float
+
+
+Outcome = Union[Shown, Measured, Reached, Refused]
+
+# The hot path builds its outcomes with namedtuple's _make: half the cost of calling the class.
+_new_shown = Shown._make
+_new_measured = Measured._make
+_log10 = math.log10  # libm's, as the channel's power_dbm and numpy's float64 log10
+
+# the status counter each refusal counts in
+_COUNTER_OF = {
+    Refusal.WRONG_ELEMENT_COUNT: "rejected",
+    Refusal.STATE_OUT_OF_ALPHABET: "rejected",
+    Refusal.NO_POSITION: "rejected",
+    Refusal.OUT_OF_RANGE: "rejected",
+    Refusal.NOT_CONFIGURED: "busy",
+}
+
+
+class EmulatorCore:
+    """The emulated RIS, sounder and positioner; see the module docstring.
+
+    ``sounder`` is an ``EmulatedSounder`` or any object with ``readings_dbm(signal_mw,
+    position_index, measurement_index, n)`` (the tests' noise-free sounder).
+    """
+
+    def __init__(self, model: SignalModel, sounder: EmulatedSounder, timings: EmulatorTimings | None = None) -> None:
+        self.model = model
+        self.sounder = sounder
+        self.timings = timings = timings or EmulatorTimings()
+        self.channel = EmulatedChannel(model)
+        self.num_states = self.channel.num_states
+        read = getattr(sounder, "readings_dbm_tuple", None)
+        if read is None:
+            def read(signal_mw, position_index, measurement_index, n, _readings=sounder.readings_dbm):
+                return tuple(_readings(signal_mw, position_index, measurement_index, n))
+        self._read = read
+        self._switching_time_s = timings.switching_time_s
+        self._measurement_time_s = timings.measurement_time_s
+        self._speed_m_s = timings.positioner_speed_m_s
+        # When the modelled hardware is free again; nothing has run yet.
+        self.busy_until = -math.inf
+        self.config_id = 0
+        # Whether a configuration has been shown since start (Measure is refused until then).
+        self.configured = False
+        # Status counters. The daemon counts the requests it refuses before they reach the core
+        # (a peer of the wrong role) in "rejected" too.
+        self.counters = {"applied": 0, "measurements": 0, "moves": 0, "rejected": 0, "busy": 0}
+        self._bs_power_mw = model.bs_power_mw
+        self._noise_mw = model.noise_mw
+        self._state_text = f"RIS has {model.m} elements with {self.num_states} states"
+
+    @classmethod
+    def from_config(cls, cfg: Mapping, *, model: SignalModel | None = None,
+                    sounder: EmulatedSounder | None = None) -> "EmulatorCore":
+        """The core of the ``emulator``, ``sounder`` and ``scenario`` config sections (``model`` and
+        ``sounder`` may be given to share them, as the simulator shares one sounder per run)."""
+        if model is None:
+            from ris_core.signal_model import layout_from_config
+
+            model = SignalModel.from_config(cfg, layout=layout_from_config(cfg))
+        if sounder is None:
+            sounder = EmulatedSounder(model.noise_mw, cfg["sounder"]["samples"], cfg["sounder"]["seed"])
+        return cls(model, sounder, EmulatorTimings.from_config(cfg))
+
+    # --- requests --------------------------------------------------------------------------------
+
+    def _refuse(self, refusal: Refusal, text: str, now: float) -> Refused:
+        self.counters[_COUNTER_OF[refusal]] += 1
+        return Refused(refusal, text, now)
+
+    def apply(self, config_id: int, states: np.ndarray, now: float) -> Shown | Refused:
+        """Show configuration ``states`` (uint8 alphabet indices, layout order) as ``config_id``."""
+        channel = self.channel
+        try:
+            channel.apply(states)  # checks before it changes anything
+        except ValueError:  # not one state per element
+            return self._refuse(Refusal.WRONG_ELEMENT_COUNT, self._state_text, now)
+        except IndexError:  # a state the board does not have (the wire allows 2**bits)
+            return self._refuse(Refusal.STATE_OUT_OF_ALPHABET, self._state_text, now)
+        busy = self.busy_until
+        self.busy_until = done = (now if now > busy else busy) + self._switching_time_s
+        self.config_id = config_id
+        self.configured = True
+        self.counters["applied"] += 1
+        return _new_shown((config_id, channel.states, done))
+
+    def measure(self, position_index: int, measurement_index: int, n_readings: int, now: float) -> Measured | Refused:
+        """Take ``n_readings`` readings; their noise is keyed by the two indices."""
+        channel = self.channel
+        position = channel.position_m
+        if position is None or not self.configured:
+            return self._refuse_measure(position, now)
+        # P_BS |h|^2 and P_UE of eq. (3), the same operations as the channel's signal_mw and
+        # power_dbm (so the same bits), computed once
+        signal_mw = self._bs_power_mw * abs(channel.h) ** 2
+        try:
+            readings = self._read(signal_mw, position_index, measurement_index, n_readings)
+        except ValueError as exc:  # beyond the sounder's noise key space
+            return self._refuse(Refusal.OUT_OF_RANGE, str(exc), now)
+        busy = self.busy_until
+        start = now if now > busy else busy
+        self.busy_until = done = start + self._measurement_time_s * n_readings
+        self.counters["measurements"] += 1
+        truth_dbm = 10.0 * _log10(signal_mw + self._noise_mw)
+        return _new_measured((position_index, measurement_index, readings, truth_dbm, start, position, done))
+
+    def _refuse_measure(self, position, now: float) -> Refused:
+        if position is None:
+            return self._refuse(Refusal.NO_POSITION, "no position yet: send Move first", now)
+        return self._refuse(
+            Refusal.NOT_CONFIGURED, "RIS not configured since the emulator started; waiting for the controller", now
+        )
+
+    def move(self, position_index: int, position_m, now: float, *, phasors: np.ndarray | None = None
+             ) -> Reached | Refused:
+        """Carry the UE to ``position_m`` (x, y, z in m). ``phasors`` may give the model's element
+        phasors v for that position, precomputed (the simulator computes all of a scan's at once)."""
+        target = np.array(position_m, dtype=float)  # our own copy: it becomes the core's state
+        if target.shape != (3,) or not np.isfinite(target).all():
+            return self._refuse(Refusal.OUT_OF_RANGE, "position_m must be three finite coordinates", now)
+        channel = self.channel
+        travel_s = 0.0
+        if self._speed_m_s and channel.position_m is not None:
+            travel_s = math.dist(target.tolist(), channel.position_m.tolist()) / self._speed_m_s
+        busy = self.busy_until
+        done = (now if now > busy else busy) + travel_s
+        self.busy_until = done
+        channel.move(target, phasors)
+        self.counters["moves"] += 1
+        return Reached(position_index, channel.position_m, done)
+
+    # --- state -----------------------------------------------------------------------------------
+
+    def status(self) -> dict:
+        """What the daemon reports: the configuration shown (packed bits for a 1-bit RIS, one byte
+        per element otherwise, in hex), the position and the counters."""
+        channel = self.channel
+        states = channel.states
+        packed = np.packbits(states.astype(bool)) if self.num_states == 2 else states
+        return {
+            "state": ("unconfigured" if not self.configured else
+                      "ready" if channel.position_m is not None else "no-position"),
+            "config_id": self.config_id,
+            "configuration": bytes(packed).hex(),
+            "position_m": None if channel.position_m is None else channel.position_m.tolist(),
+            **self.counters,
+        }
