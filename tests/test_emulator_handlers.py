@@ -4,11 +4,11 @@ import asyncio
 import math
 
 import numpy as np
-import pytest
 
 from ris_core.config import load_config
-from ris_core.errors import ProtocolError
-from ris_core.protocol import Applied, Apply, Datagram, Measure, Move, Readings, Role, StatusRequest, decode, encode
+from ris_core.protocol import (
+    Applied, Apply, Arrived, Datagram, Measure, Move, Nack, Readings, Role, StatusRequest, decode, encode,
+)
 from channel_emulator.daemon import Emulator
 
 
@@ -43,54 +43,35 @@ async def test_a_measure_right_after_an_apply_sees_the_new_configuration():
     em.handle(_dg(Apply(99, last, 1), Role.CONTROLLER, 99), None)
     status = em.handle(_dg(StatusRequest(), Role.TOOL, 100), None).json
     assert status["config_id"] == 99 and status["configuration"] == bytes(np.packbits(last.astype(bool))).hex()
-    await asyncio.sleep(0)  # the deferred switch runs and finds nothing left to do
     assert np.array_equal(em.channel.states, last)
 
 
-def _payload(msg) -> bytes:
-    return msg.encode_payload()
-
-
-async def test_the_raw_handlers_give_the_general_paths_bytes_and_state():
-    """Two emulators, one served through handle(), one through raw_apply/raw_measure: the same
-    replies byte for byte, the same channel, the same counters."""
-    general, raw = _emulator(), _emulator()
-    m = general.model.m
-    for em in (general, raw):
-        em.handle(_dg(Move(0, (0.6, 0.45, 0.0)), Role.UE, 1), None)
-    rng = np.random.default_rng(11)
-    for i in range(12):
-        apply = Apply(i + 1, rng.integers(0, 2, m).astype(np.uint8), 1)
-        want = general.handle(_dg(apply, Role.CONTROLLER, 10 + 2 * i), None)
-        reply_type, payload = raw.raw_apply(Role.CONTROLLER, _payload(apply))
-        assert reply_type == want.MSG_TYPE and payload == _payload(want)
-        measure = Measure(0, i, 5)
-        want = general.handle(_dg(measure, Role.UE, 11 + 2 * i), None)
-        reply_type, payload = raw.raw_measure(Role.UE, _payload(measure))
-        assert reply_type == want.MSG_TYPE and payload == _payload(want)
-        assert np.array_equal(raw.channel.states, general.channel.states)
-    assert raw.counters == general.counters and raw.config_id == general.config_id == 12
-
-
-async def test_the_raw_handlers_leave_everything_but_the_plain_case_to_handle():
-    em = _emulator()
+async def test_with_modelled_durations_each_reply_waits_until_its_hardware_is_done_in_order():
+    cfg = load_config(None)
+    cfg["emulator"].update(switching_time_s=0.05, measurement_time_s=0.004, positioner_speed_m_s=0.0)
+    em = Emulator(cfg)
     m = em.model.m
-    apply = _payload(Apply(1, np.zeros(m, dtype=np.uint8), 1))
-    measure = _payload(Measure(0, 0, 5))
-    assert em.raw_measure(Role.UE, measure) is None  # no position yet: handle() refuses it
-    em.handle(_dg(Move(0, (0.6, 0.45, 0.0)), Role.UE, 1), None)
-    before = dict(em.counters)
-    assert em.raw_measure(Role.UE, measure) is None  # not configured since start: BUSY there
-    assert em.raw_apply(Role.UE, apply) is None  # only the controller drives the RIS
-    assert em.raw_apply(Role.CONTROLLER, _payload(Apply(1, np.zeros(m - 1, dtype=np.uint8), 1))) is None
-    with pytest.raises(ProtocolError):  # does not decode: the endpoint's general path counts it
-        em.raw_apply(Role.CONTROLLER, apply[:-1])
-    em.switching_time_s = 0.01
-    assert em.raw_apply(Role.CONTROLLER, apply) is None  # waits: the lock's path
-    assert em.counters == before and not em.configured
-    em.switching_time_s = 0.0
-    assert em.raw_apply(Role.CONTROLLER, apply)[1] == apply and em.configured
-    assert em.raw_measure(Role.CONTROLLER, measure) is None  # only the UE measures
-    em.measurement_time_s = 0.01
-    assert em.raw_measure(Role.UE, measure) is None
-    assert em.counters["measurements"] == 0 and em.counters["applied"] == 1
+    loop = asyncio.get_running_loop()
+    assert type(em.handle(_dg(Move(0, (0.6, 0.45, 0.0)), Role.UE, 1), None)) is Arrived  # no travel: at once
+    states = np.random.default_rng(2).integers(0, 2, m).astype(np.uint8)
+    t0 = loop.time()
+    pending = [em.handle(_dg(Apply(1, states, 1), Role.CONTROLLER, 2), None),
+               em.handle(_dg(Measure(0, 0, 5), Role.UE, 3), None)]  # asked during the switch
+    assert all(asyncio.iscoroutine(p) for p in pending)
+    finished = []
+
+    async def wait(coro):
+        reply = await coro
+        finished.append((type(reply), loop.time() - t0))
+        return reply
+
+    applied, readings = await asyncio.gather(*map(wait, pending))
+    assert [kind for kind, _ in finished] == [Applied, Readings]
+    assert finished[0][1] >= 0.05 - 1e-3 and finished[1][1] >= 0.05 + 5 * 0.004 - 1e-3
+    # the measurement waited for the switch and saw the new configuration
+    want = em.model.power_dbm(np.array([[0.6, 0.45, 0.0]]), states[None, :])[0, 0]
+    assert math.isclose(readings.truth_dbm, float(want), rel_tol=0, abs_tol=1e-6)
+    # a refusal does not wait: a request of the wrong role, or an Apply the board cannot show
+    assert type(em.handle(_dg(Apply(2, states, 1), Role.UE, 4), None)) is Nack
+    assert type(em.handle(_dg(Apply(2, states[:-1], 1), Role.CONTROLLER, 5), None)) is Nack
+    assert em.counters["rejected"] == 2 and em.counters["applied"] == 1
