@@ -556,7 +556,7 @@ def _sim_config(points: tuple[int, int] | None, algorithms: list[str]) -> dict:
 
 def in_process_loop(points: tuple[int, int], max_trials: int) -> tuple[int, float]:
     """Trials and seconds of one scan through the cores in process (every position triggers)."""
-    from channel_emulator.channel import EmulatedChannel
+    from channel_emulator.core import EmulatorCore
     from ris_controller.core import build_controller
     from ris_core.scan import scan_positions
     from ris_core.signal_model import SignalModel, layout_from_config
@@ -577,7 +577,7 @@ def in_process_loop(points: tuple[int, int], max_trials: int) -> tuple[int, floa
     controller = build_controller(cfg, layout)
     ue_core = ue.UeCore(positions, LOOP_THRESHOLD_DBM, cfg["scan"]["repeats"])
     t0 = time.perf_counter()
-    run_closed_loop(controller, ue_core, EmulatedChannel(model), make_sounder(cfg, model), phasors,
+    run_closed_loop(controller, ue_core, EmulatorCore(model, make_sounder(cfg, model)), phasors,
                     on_trial=on_trial, on_position=lambda rec: None)
     return trials[0], time.perf_counter() - t0
 

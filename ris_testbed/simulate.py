@@ -2,8 +2,8 @@
 
 Baselines with full position knowledge (``off``, ``all_on``, ``mc``, ``optimum``) and, for every
 feedback algorithm and threshold, a full stop-and-go scan with the closed loop run in process
-through the same controller and UE cores the daemons use, the emulated RIS channel and the
-emulated sounder. Each threshold's scan starts from its own seeded state, exactly as a fresh set of
+through the same controller and UE cores the daemons use and the emulator core the
+``channel-emulator`` daemon serves (RIS, channel and sounder), on a virtual clock. Each threshold's scan starts from its own seeded state, exactly as a fresh set of
 daemons does, so ``ue-agent`` with a lossless link reproduces these rows. Being independent, the
 scans of a large run go to forked worker processes, one per free CPU; the files are the same
 whatever runs where.
@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from channel_emulator.channel import EmulatedChannel
+from channel_emulator.core import EmulatorCore, EmulatorTimings, Measured, Reached, Shown
 from channel_emulator.sounder import EmulatedSounder
 from ris_controller import core as ctl
 from ris_controller.algorithms import available_algorithms
@@ -87,38 +87,47 @@ def baseline_powers(model: SignalModel, phasors: np.ndarray, cfg: Mapping) -> di
 def run_closed_loop(
     controller: ctl.ControllerCore,
     ue_core: ue.UeCore,
-    channel: EmulatedChannel,
-    sounder: EmulatedSounder,
+    emulator: EmulatorCore,
     phasors: np.ndarray,
     *,
     on_trial: Callable[[ue.RecordTrial], None],
     on_position: Callable[[ue.RecordPosition], None],
-) -> None:
-    """Drive the two cores against the emulated RIS and sounder until the scan completes.
+) -> float:
+    """Drive the two cores against the emulator core until the scan completes.
 
     Every message that would cross the network is one event here, in the same order as in the
-    daemons: the controller's actions are carried out before the UE hears of them.
+    daemons: the controller's actions are carried out before the UE hears of them. The emulator is
+    the one the ``channel-emulator`` daemon serves, on a virtual clock advanced to each request's
+    ``done_at`` (the link costs nothing here). Returns that clock at the end: the scan's modelled
+    hardware time (the emulator's durations; 0 with the defaults).
     """
     # This loop runs once per message, tens of thousands of times a scan: methods are bound once
     # and actions told apart by exact type, most frequent first (the cores make no subclasses).
-    apply = channel.apply
+    apply, measure, move = emulator.apply, emulator.measure, emulator.move
     ue_handle = ue_core.handle
     ctl_handle = controller.handle
-    read = getattr(sounder, "readings_dbm_tuple", None)
-    if read is None:  # any object with readings_dbm will do (the tests' noise-free sounder)
-        def read(signal_mw, position_index, measurement_index, n, _readings=sounder.readings_dbm):
-            return tuple(_readings(signal_mw, position_index, measurement_index, n))
+    now = 0.0
+
+    def refused(out) -> RuntimeError:  # the cores asked what the emulator cannot do: a bug
+        return RuntimeError(f"the emulator refused a request of the closed loop: {out.refusal.name}: {out.text}")
 
     for act in controller.start():
-        apply(act.states)
+        out = apply(act.config_id, act.states, now)
+        if type(out) is not Shown:
+            raise refused(out)
+        now = out.done_at
     todo = deque(ue_core.start())
     push, pop = todo.extend, todo.popleft
 
     def controller_event(event) -> None:
+        nonlocal now
         for act in ctl_handle(event):
             kind = type(act)
             if kind is ctl.ApplyConfiguration:
-                apply(act.states)
+                out = apply(act.config_id, act.states, now)
+                if type(out) is not Shown:
+                    raise refused(out)
+                now = out.done_at
             elif kind is ctl.TrialReady:
                 push(ue_handle(ue.TrialReady(act.adaptation, act.trial, act.label)))
             elif kind is ctl.AdaptationFinished:
@@ -128,23 +137,30 @@ def run_closed_loop(
         act = pop()
         kind = type(act)
         if kind is ue.Measure:
-            readings = read(channel.signal_mw, act.position_index, act.measurement_index, act.n)
-            push(ue_handle(ue.Readings(act.position_index, act.measurement_index, readings, channel.power_dbm)))
+            out = measure(act.position_index, act.measurement_index, act.n, now)
+            if type(out) is not Measured:
+                raise refused(out)
+            now = out.done_at
+            push(ue_handle(ue.Readings(act.position_index, act.measurement_index, out.readings_dbm, out.truth_dbm)))
         elif kind is ue.RecordTrial:
             on_trial(act)
         elif kind is ue.SendFeedback:
             controller_event(ctl.Feedback(act.adaptation_id, act.trial, act.worse, act.above_threshold))
         elif kind is ue.MoveTo:
-            channel.move(act.position_m, phasors[act.position_index])
+            out = move(act.position_index, act.position_m, now, phasors=phasors[act.position_index])
+            if type(out) is not Reached:
+                raise refused(out)
+            now = out.done_at
             push(ue_handle(ue.Arrived(act.position_index)))
         elif kind is ue.RecordPosition:
             on_position(act)
         elif kind is ue.SendTrigger:
             controller_event(ctl.Trigger(act.adaptation_id))
         elif kind is ue.ScanComplete:
-            return
+            return now
         else:  # pragma: no cover - a new action type without a handler is a programming error
             raise TypeError(f"unhandled UE action {act!r}")
+    return now
 
 
 def make_sounder(cfg: Mapping, model: SignalModel, *, cache_blocks: int = 16) -> EmulatedSounder:
@@ -179,6 +195,7 @@ class _Run:
     phasors: np.ndarray
     sounder: EmulatedSounder
     xyz_cells: list[str]  # the x, y, z cells of each position, formatted once for all rows
+    timings: EmulatorTimings  # the emulator's modelled durations (the virtual clock's steps)
 
 
 _worker_run: _Run | None = None  # set in each worker by _init_worker
@@ -226,7 +243,7 @@ def _scan(run: _Run, alg: str, thr) -> tuple[str, str, dict[str, np.ndarray]]:
     controller = build_controller(run.cfg, run.layout, algorithm=alg)
     ue_core = ue.UeCore(run.positions, thr, run.cfg["scan"]["repeats"])
     run_closed_loop(
-        controller, ue_core, EmulatedChannel(run.model), run.sounder, run.phasors,
+        controller, ue_core, EmulatorCore(run.model, run.sounder, run.timings), run.phasors,
         on_trial=on_trial, on_position=on_position,
     )
     return "".join(result_lines), "".join(trace_lines), arrays
@@ -404,7 +421,7 @@ def run_simulation(cfg: dict, out_dir: Path, *, plots: bool = True, log=print, w
         build_controller(cfg, layout, algorithm=alg)
     elsewhere.append(_running_elsewhere())
     run = _Run(cfg, layout, model, positions, phasors, make_sounder(cfg, model, cache_blocks=_RUN_CACHE_BLOCKS),
-               xyz_cells(positions))
+               xyz_cells(positions), EmulatorTimings.from_config(cfg))
     if workers is None:
         seen = [n for n in elsewhere if n is not None]
         workers = _auto_workers(len(tasks), len(positions), min(seen) if seen else None)

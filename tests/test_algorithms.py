@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from channel_emulator.channel import EmulatedChannel
+from channel_emulator.core import EmulatorCore
 from channel_emulator.sounder import EmulatedSounder
 from ris_controller import core as ctl
 from ris_controller.algorithms import AlgorithmContext, available_algorithms, create_algorithm
@@ -68,7 +68,7 @@ def run(cfg, threshold, algorithm, sounder=None):
     ue_core = ue.UeCore(positions, threshold, cfg["scan"]["repeats"])
     trials, records = [], []
     sounder = sounder or NoiseFreeSounder(model.noise_mw)
-    run_closed_loop(controller, ue_core, EmulatedChannel(model), sounder, v, on_trial=trials.append, on_position=records.append)
+    run_closed_loop(controller, ue_core, EmulatorCore(model, sounder), v, on_trial=trials.append, on_position=records.append)
     return trials, records, controller, model, v
 
 

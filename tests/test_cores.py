@@ -5,7 +5,7 @@ import copy
 import numpy as np
 import pytest
 
-from channel_emulator.channel import EmulatedChannel
+from channel_emulator.core import EmulatorCore
 from channel_emulator.sounder import EmulatedSounder
 from ris_controller import core as ctl
 from ris_controller.core import build_controller
@@ -43,9 +43,9 @@ def run(cfg, threshold, sounder=None, algorithm=None):
     ue_core = ue.UeCore(positions, threshold, cfg["scan"]["repeats"])
     trials, records = [], []
     sounder = sounder or NoiseFreeSounder(model.noise_mw)
-    channel = EmulatedChannel(model)
-    run_closed_loop(controller, ue_core, channel, sounder, v, on_trial=trials.append, on_position=records.append)
-    return trials, records, controller, channel
+    emulator = EmulatorCore(model, sounder)
+    run_closed_loop(controller, ue_core, emulator, v, on_trial=trials.append, on_position=records.append)
+    return trials, records, controller, emulator.channel
 
 
 def test_noise_free_flips_that_lower_power_are_reverted_and_others_kept():

@@ -17,6 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from channel_emulator.channel import EmulatedChannel
+from channel_emulator.core import EmulatorCore
 from channel_emulator.sounder import EmulatedSounder
 from ris_controller.algorithms.base import Algorithm, switch, switch_vector, switch_with
 from ris_core.config import DEFAULTS, validate_config
@@ -267,8 +268,8 @@ def test_bulk_rows_are_the_rows_csv_appender_writes(tmp_path):
                 t_rows, r_rows = [], []
                 sim.run_closed_loop(
                     sim.build_controller(cfg, layout, algorithm=alg),
-                    sim.ue.UeCore(positions, thr, cfg["scan"]["repeats"]), EmulatedChannel(model),
-                    sim.make_sounder(cfg, model), phasors,
+                    sim.ue.UeCore(positions, thr, cfg["scan"]["repeats"]),
+                    EmulatorCore(model, sim.make_sounder(cfg, model)), phasors,
                     on_trial=lambda rec: t_rows.append(sim.trace_row(alg, thr, positions[rec.position_index], rec)),
                     on_position=lambda rec: r_rows.append(sim.result_row(alg, thr, rec)),
                 )
