@@ -33,7 +33,7 @@ from ris_core.protocol import (
 )
 from ris_core.udp import PeerTimeout, UdpEndpoint
 
-from .core import EmulatorCore, Measured, Refusal, Refused, Shown
+from .core import EmulatorCore, Refusal, Refused
 
 log = get_logger("channel-emulator")
 
@@ -48,6 +48,11 @@ NACK_OF_REFUSAL = {
     Refusal.NOT_CONFIGURED: NackCode.BUSY,  # the controller is on its way: retry later
     Refusal.OUT_OF_RANGE: NackCode.OUT_OF_RANGE,
 }
+
+
+def _nack(out: Refused) -> Nack:
+    # answered at once: a refusal touches no hardware
+    return Nack(NACK_OF_REFUSAL[out.refusal], out.text)
 
 
 class Emulator:
@@ -93,21 +98,23 @@ class Emulator:
         if wanted is None:
             return Nack(NackCode.UNSUPPORTED, f"{kind.__name__} is not served here")
         now = asyncio.get_running_loop().time()
+        core = self.core
         if kind is Apply:
-            out = self.core.apply(msg.config_id, msg.states, now)
-            if type(out) is Shown:
-                # what the RIS now shows is what it was told: echo the Apply's states, packed as they came
-                reply = Applied.echo(msg)
+            out = core.apply(msg.config_id, msg.states, now)
+            if type(out) is Refused:
+                return _nack(out)
+            # what the RIS now shows is what it was told: echo the Apply's states, packed as they came
+            reply = Applied.echo(msg)
         elif kind is Measure:
-            out = self.core.measure(msg.position_index, msg.measurement_index, msg.n_readings, now)
-            if type(out) is Measured:
-                reply = Readings(out.position_index, out.measurement_index, out.readings_dbm, out.truth_dbm)
+            out = core.measure(msg.position_index, msg.measurement_index, msg.n_readings, now)
+            if type(out) is Refused:
+                return _nack(out)
+            reply = Readings(out.position_index, out.measurement_index, out.readings_dbm, out.truth_dbm)
         else:  # Move
-            out = self.core.move(msg.position_index, msg.position_m, now)
-            if type(out) is not Refused:
-                reply = Arrived(out.position_index, tuple(out.position_m.tolist()))
-        if type(out) is Refused:  # answered at once: a refusal touches no hardware
-            return Nack(NACK_OF_REFUSAL[out.refusal], out.text)
+            out = core.move(msg.position_index, msg.position_m, now)
+            if type(out) is Refused:
+                return _nack(out)
+            reply = Arrived(out.position_index, tuple(out.position_m.tolist()))
         if out.done_at > now:
             return self._reply_at(out.done_at, reply)
         return reply
