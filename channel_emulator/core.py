@@ -132,19 +132,12 @@ class Refused(NamedTuple):
 
 Outcome = Union[Shown, Measured, Reached, Refused]
 
-# The hot path builds its outcomes with namedtuple's _make: half the cost of calling the class.
-_new_shown = Shown._make
-_new_measured = Measured._make
+# The hot path builds its outcomes as namedtuple's own constructor does, tuple.__new__ on the
+# fields (the arity is right by construction), without the Python frame of calling the class:
+# the simulator makes two per trial.
+_new = tuple.__new__
 _log10 = math.log10  # libm's, as the channel's power_dbm and numpy's float64 log10
 
-# the status counter each refusal counts in
-_COUNTER_OF = {
-    Refusal.WRONG_ELEMENT_COUNT: "rejected",
-    Refusal.STATE_OUT_OF_ALPHABET: "rejected",
-    Refusal.NO_POSITION: "rejected",
-    Refusal.OUT_OF_RANGE: "rejected",
-    Refusal.NOT_CONFIGURED: "busy",
-}
 
 
 class EmulatorCore:
@@ -173,9 +166,8 @@ class EmulatorCore:
         self.config_id = 0
         # Whether a configuration has been shown since start (Measure is refused until then).
         self.configured = False
-        # Status counters. The daemon counts the requests it refuses before they reach the core
-        # (a peer of the wrong role) in "rejected" too.
-        self.counters = {"applied": 0, "measurements": 0, "moves": 0, "rejected": 0, "busy": 0}
+        # Status counters (see ``counters``); applied configurations are the channel's count.
+        self._measurements = self._moves = self._rejected = self._busy = 0
         self._bs_power_mw = model.bs_power_mw
         self._noise_mw = model.noise_mw
         self._state_text = f"RIS has {model.m} elements with {self.num_states} states"
@@ -195,8 +187,22 @@ class EmulatorCore:
 
     # --- requests --------------------------------------------------------------------------------
 
+    @property
+    def counters(self) -> dict[str, int]:
+        """Requests served and refused: ``busy`` counts ``NOT_CONFIGURED``, ``rejected`` the other
+        refusals and those the daemon refuses before the core (``count_rejected``)."""
+        return {"applied": self.channel.applied, "measurements": self._measurements, "moves": self._moves,
+                "rejected": self._rejected, "busy": self._busy}
+
+    def count_rejected(self) -> None:
+        """Count a request refused before it reached the core (a peer of the wrong role)."""
+        self._rejected += 1
+
     def _refuse(self, refusal: Refusal, text: str, now: float) -> Refused:
-        self.counters[_COUNTER_OF[refusal]] += 1
+        if refusal is Refusal.NOT_CONFIGURED:
+            self._busy += 1
+        else:
+            self._rejected += 1
         return Refused(refusal, text, now)
 
     def apply(self, config_id: int, states: np.ndarray, now: float) -> Shown | Refused:
@@ -212,8 +218,7 @@ class EmulatorCore:
         self.busy_until = done = (now if now > busy else busy) + self._switching_time_s
         self.config_id = config_id
         self.configured = True
-        self.counters["applied"] += 1
-        return _new_shown((config_id, channel.states, done))
+        return _new(Shown, (config_id, channel.states, done))
 
     def measure(self, position_index: int, measurement_index: int, n_readings: int, now: float) -> Measured | Refused:
         """Take ``n_readings`` readings; their noise is keyed by the two indices."""
@@ -231,9 +236,9 @@ class EmulatorCore:
         busy = self.busy_until
         start = now if now > busy else busy
         self.busy_until = done = start + self._measurement_time_s * n_readings
-        self.counters["measurements"] += 1
+        self._measurements += 1
         truth_dbm = 10.0 * _log10(signal_mw + self._noise_mw)
-        return _new_measured((position_index, measurement_index, readings, truth_dbm, start, position, done))
+        return _new(Measured, (position_index, measurement_index, readings, truth_dbm, start, position, done))
 
     def _refuse_measure(self, position, now: float) -> Refused:
         if position is None:
@@ -257,7 +262,7 @@ class EmulatorCore:
         done = (now if now > busy else busy) + travel_s
         self.busy_until = done
         channel.move(target, phasors)
-        self.counters["moves"] += 1
+        self._moves += 1
         return Reached(position_index, channel.position_m, done)
 
     # --- state -----------------------------------------------------------------------------------

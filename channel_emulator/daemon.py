@@ -91,7 +91,7 @@ class Emulator:
         if wanted is not None and dg.sender_role != wanted:
             # Only the controller drives the RIS and only the UE moves and measures: a request from
             # another role is a mistake or a forgery, and must not touch the channel.
-            self.core.counters["rejected"] += 1
+            self.core.count_rejected()
             return Nack(NackCode.BAD_REQUEST, f"{kind.__name__} is served for the {wanted.name} only")
         if kind is StatusRequest:
             return StatusReply(self.status())
