@@ -48,7 +48,7 @@ from typing import NamedTuple, Union
 
 import numpy as np
 
-from ris_core.signal_model import SignalModel
+from ris_core.signal_model import SignalModel, layout_from_config
 
 from .channel import EmulatedChannel
 from .sounder import EmulatedSounder
@@ -137,6 +137,7 @@ Outcome = Union[Shown, Measured, Reached, Refused]
 # the simulator makes two per trial.
 _new = tuple.__new__
 _log10 = math.log10  # libm's, as the channel's power_dbm and numpy's float64 log10
+_isfinite = math.isfinite
 
 
 
@@ -178,14 +179,10 @@ class EmulatorCore:
         """The core of the ``emulator``, ``sounder`` and ``scenario`` config sections (``model`` and
         ``sounder`` may be given to share them, as the simulator shares one sounder per run)."""
         if model is None:
-            from ris_core.signal_model import layout_from_config
-
             model = SignalModel.from_config(cfg, layout=layout_from_config(cfg))
         if sounder is None:
             sounder = EmulatedSounder(model.noise_mw, cfg["sounder"]["samples"], cfg["sounder"]["seed"])
         return cls(model, sounder, EmulatorTimings.from_config(cfg))
-
-    # --- requests --------------------------------------------------------------------------------
 
     @property
     def counters(self) -> dict[str, int]:
@@ -197,6 +194,8 @@ class EmulatorCore:
     def count_rejected(self) -> None:
         """Count a request refused before it reached the core (a peer of the wrong role)."""
         self._rejected += 1
+
+    # --- requests --------------------------------------------------------------------------------
 
     def _refuse(self, refusal: Refusal, text: str, now: float) -> Refused:
         if refusal is Refusal.NOT_CONFIGURED:
@@ -251,9 +250,14 @@ class EmulatorCore:
              ) -> Reached | Refused:
         """Carry the UE to ``position_m`` (x, y, z in m). ``phasors`` may give the model's element
         phasors v for that position, precomputed (the simulator computes all of a scan's at once)."""
-        target = np.array(position_m, dtype=float)  # our own copy: it becomes the core's state
-        if target.shape != (3,) or not np.isfinite(target).all():
+        try:
+            x, y, z = position_m
+            finite = _isfinite(x) and _isfinite(y) and _isfinite(z)
+        except (TypeError, ValueError):  # not three numbers
+            finite = False
+        if not finite:
             return self._refuse(Refusal.OUT_OF_RANGE, "position_m must be three finite coordinates", now)
+        target = np.array((x, y, z), dtype=float)  # our own: it becomes the core's state
         channel = self.channel
         travel_s = 0.0
         if self._speed_m_s and channel.position_m is not None:
