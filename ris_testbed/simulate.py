@@ -3,10 +3,10 @@
 Baselines with full position knowledge (``off``, ``all_on``, ``mc``, ``optimum``) and, for every
 feedback algorithm and threshold, a full stop-and-go scan with the closed loop run in process
 through the same controller and UE cores the daemons use and the emulator core the
-``channel-emulator`` daemon serves (RIS, channel and sounder), on a virtual clock. Each threshold's scan starts from its own seeded state, exactly as a fresh set of
-daemons does, so ``ue-agent`` with a lossless link reproduces these rows. Being independent, the
-scans of a large run go to forked worker processes, one per free CPU; the files are the same
-whatever runs where.
+``channel-emulator`` daemon serves (RIS, channel and sounder), on a virtual clock. Each
+threshold's scan starts from its own seeded state, exactly as a fresh set of daemons does, so
+``ue-agent`` with a lossless link reproduces these rows. Being independent, the scans of a large
+run go to forked worker processes, one per free CPU; the files are the same whatever runs where.
 """
 
 from __future__ import annotations

@@ -249,3 +249,26 @@ async def test_the_daemon_nacks_each_refusal_with_its_code():
     em.handle(_wire(Apply(3, np.zeros(m, np.uint8), 1), Role.CONTROLLER, 6), None)
     assert em.handle(_wire(Measure(0, 32 << 20, 5), Role.UE, 7), None).code == NackCode.OUT_OF_RANGE
     assert em.counters["rejected"] == 4 and em.counters["busy"] == 1 and em.counters["applied"] == 1
+
+
+def test_simulate_advances_its_virtual_clock_by_every_modelled_duration():
+    cfg = load_config(None)
+    cfg["scan"].update(points=[2, 3], step_m=0.15)
+    layout = layout_from_config(cfg)
+    model = SignalModel.from_config(cfg, layout=layout)
+    positions = scan_positions(cfg)
+    timings = EmulatorTimings(switching_time_s=0.006, measurement_time_s=0.001, positioner_speed_m_s=0.5)
+    rec = Recorder(EmulatorCore(model, make_sounder(cfg, model), timings))
+    end = run_closed_loop(build_controller(cfg, layout), ue.UeCore(positions, -45.0, cfg["scan"]["repeats"]), rec,
+                          model.element_phasors(positions), on_trial=lambda r: None, on_position=lambda r: None)
+    # each request starts when the one before is done (nothing else waits in process), so the
+    # clock ends at the sum of the durations
+    want = 0.0
+    for msg, out in rec.log:
+        if type(out) is Shown:
+            want += 0.006
+        elif type(out) is Measured:
+            want += 0.001 * msg.n_readings
+    path_m = np.linalg.norm(np.diff(positions, axis=0), axis=1).sum()  # the serpentine, first point at once
+    want += path_m / 0.5
+    assert end == rec.log[-1][1].done_at and end == pytest.approx(want, rel=1e-9)
