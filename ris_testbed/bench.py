@@ -219,7 +219,7 @@ def bench_cores(trials: int = 2000, max_trials: int = 100, repeats: int = 5) -> 
     Feedback out, over a scan whose every position triggers), the emulator (Algorithm 1's
     configurations shown on the emulated channel, the sounder's readings drawn for each) and the
     endpoint core. Each position's or adaptation's own events are amortised over its trials."""
-    from channel_emulator.channel import EmulatedChannel
+    from channel_emulator.core import EmulatorCore
     from ris_controller.core import build_controller
     from ris_core.scan import scan_positions
     from ris_core.signal_model import SignalModel, layout_from_config
@@ -255,16 +255,15 @@ def bench_cores(trials: int = 2000, max_trials: int = 100, repeats: int = 5) -> 
     configs: list[np.ndarray] = []
     _drive_controller(build_controller(cfg, layout), trials, configs.append)
     configs = configs[:trials]
-    channel, sounder = EmulatedChannel(model), make_sounder(cfg, model)
-    channel.move(positions[0])
+    emulator = EmulatorCore(model, make_sounder(cfg, model))
+    emulator.move(0, positions[0], 0.0)
     runs = []  # a fresh position index per run: the sounder draws its noise anew
 
-    def emulator_run() -> int:
+    def emulator_run() -> int:  # a trial's two requests: the Apply and the Measure
         runs.append(None)
         for i, states in enumerate(configs):
-            channel.apply(states)
-            sounder.readings_dbm_tuple(channel.signal_mw, len(runs), i, n)
-            channel.power_dbm  # the ground truth a Readings carries
+            emulator.apply(i + 1, states, 0.0)
+            emulator.measure(len(runs), i, n, 0.0)
         return len(configs)
 
     return {"controller": _per_trial(lambda: _drive_controller(build_controller(cfg, layout), trials), repeats),
@@ -542,7 +541,7 @@ def _sim_config(points: tuple[int, int] | None, algorithms: list[str]) -> dict:
 
 def in_process_loop(points: tuple[int, int], max_trials: int) -> tuple[int, float]:
     """Trials and seconds of one scan through the cores in process (every position triggers)."""
-    from channel_emulator.channel import EmulatedChannel
+    from channel_emulator.core import EmulatorCore
     from ris_controller.core import build_controller
     from ris_core.scan import scan_positions
     from ris_core.signal_model import SignalModel, layout_from_config
@@ -557,7 +556,7 @@ def in_process_loop(points: tuple[int, int], max_trials: int) -> tuple[int, floa
     trials = []
     ue_core = ue.UeCore(positions, LOOP_THRESHOLD_DBM, cfg["scan"]["repeats"])
     t0 = time.perf_counter()
-    run_closed_loop(build_controller(cfg, layout), ue_core, EmulatedChannel(model), make_sounder(cfg, model),
+    run_closed_loop(build_controller(cfg, layout), ue_core, EmulatorCore(model, make_sounder(cfg, model)),
                     model.element_phasors(positions), on_trial=trials.append, on_position=lambda rec: None)
     return len(trials), time.perf_counter() - t0
 

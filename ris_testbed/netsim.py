@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from channel_emulator.channel import EmulatedChannel
+from channel_emulator.core import EmulatorCore, Refusal, Refused
 from ris_controller.core import build_controller
 from ris_core import loop
 from ris_core.endpoint import EndpointCore, ReplyReceived, RequestFailed, RequestReceived
@@ -89,34 +89,30 @@ class _Node:
 
 
 class _Emulator(_Node):
-    """The channel-emulator's requests, served at once (zero modelled durations)."""
+    """The channel-emulator's requests, served by its core (zero modelled durations)."""
 
-    def __init__(self, cfg, model, sounder, phasors, *args) -> None:
+    def __init__(self, core: EmulatorCore, phasors, *args) -> None:
         super().__init__(Role.EMULATOR, *args)
-        self.channel = EmulatedChannel(model)
-        self.sounder, self.phasors, self.positions = sounder, phasors, scan_positions(cfg)
-        self.configured = False
+        self.emu, self.phasors = core, phasors
 
     def on_event(self, event, now: float) -> None:
         if type(event) is not RequestReceived:
             return
         msg = event.message
         if type(msg) is Apply:
-            self.channel.apply(msg.states)
-            self.configured = True
-            reply = Applied.echo(msg)
+            out = self.emu.apply(msg.config_id, msg.states, now)
+            reply = Applied.echo(msg) if type(out) is not Refused else None
         elif type(msg) is Measure:
-            if not self.configured:
-                reply = Nack(NackCode.BUSY, "not configured")
-            else:
-                readings = self.sounder.readings_dbm_tuple(self.channel.signal_mw, msg.position_index,
-                                                           msg.measurement_index, msg.n_readings)
-                reply = Readings(msg.position_index, msg.measurement_index, readings, self.channel.power_dbm)
+            out = self.emu.measure(msg.position_index, msg.measurement_index, msg.n_readings, now)
+            reply = (Readings(out.position_index, out.measurement_index, out.readings_dbm, out.truth_dbm, out.time_s)
+                     if type(out) is not Refused else None)
         elif type(msg) is Move:
-            self.channel.move(msg.position_m, self.phasors[msg.position_index])
-            reply = Arrived(msg.position_index, msg.position_m)
+            out = self.emu.move(msg.position_index, msg.position_m, now, phasors=self.phasors[msg.position_index])
+            reply = Arrived(msg.position_index, msg.position_m) if type(out) is not Refused else None
         else:
-            reply = Nack(NackCode.UNSUPPORTED, type(msg).__name__)
+            out, reply = None, Nack(NackCode.UNSUPPORTED, type(msg).__name__)
+        if reply is None:
+            reply = Nack(NackCode.BUSY if out.refusal is Refusal.NOT_CONFIGURED else NackCode.BAD_REQUEST, out.text)
         self.core.send_reply(event, reply)
 
 
@@ -232,7 +228,7 @@ def run_virtual_scan(cfg: dict, threshold_dbm: float, *, faults: FaultSpec = Fau
     serve = {Role.EMULATOR: {Role.CONTROLLER: _ADDR[Role.CONTROLLER], Role.UE: _ADDR[Role.UE]},
              Role.CONTROLLER: {Role.UE: _ADDR[Role.UE], Role.EMULATOR: _ADDR[Role.EMULATOR]},
              Role.UE: {Role.CONTROLLER: _ADDR[Role.CONTROLLER], Role.EMULATOR: _ADDR[Role.EMULATOR]}}
-    emulator = _Emulator(cfg, model, make_sounder(cfg, model), phasors, key, policy, serve[Role.EMULATOR])
+    emulator = _Emulator(EmulatorCore(model, make_sounder(cfg, model)), phasors, key, policy, serve[Role.EMULATOR])
     controller = _Controller(cfg, layout, key, policy, serve[Role.CONTROLLER])
     ue = _Ue(cfg, threshold_dbm, run, key, policy, serve[Role.UE])
     nodes = {Role.EMULATOR: emulator, Role.CONTROLLER: controller, Role.UE: ue}
