@@ -59,13 +59,12 @@ def test_every_section_is_there(quick):
 
 def test_cores_per_trial(quick):
     cores = quick[0]["cores"]
-    assert set(cores) == {"controller", "ue", "emulator", "endpoint"}
-    for name in ("controller", "ue", "emulator"):
+    assert set(cores) == {"controller", "ue", "emulator", "endpoint", "endpoint_auth"}
+    for name in cores:
         assert cores[name]["trials"] == PLAN.core_trials, name
         assert _positive(cores[name]["us_per_trial"]), name
-    # an empty slot until ris_core/endpoint.py exists; then a figure like the others
-    assert cores["endpoint"] is None or _positive(cores["endpoint"]["us_per_trial"])
-
+    # the tag costs: one HMAC per datagram on each side
+    assert cores["endpoint_auth"]["us_per_trial"] > cores["endpoint"]["us_per_trial"]
 
 def test_loop_floor_and_ratio(quick):
     r, _ = quick
@@ -117,16 +116,15 @@ def test_simulator_and_optimum(quick):
     assert all(_positive(e["time_ms"]) for e in o["single"]) and _positive(o["scan"]["time_ms"])
 
 
-def test_table_names_every_section_and_skips_an_empty_core(quick):
+def test_table_names_every_section_and_skips_a_core_a_result_lacks(quick):
     r, _ = quick
     text = bench.format_table(r)
     for word in ("codec", "controller core per trial", "ue core per trial", "emulator core per trial",
-                 "floor: bare UDP", "loop with authentication", "loop/floor", "ue_agent VmHWM", "simulator",
-                 "M = 16384"):
+                 "endpoint core per trial", "endpoint (auth) core per trial", "floor: bare UDP",
+                 "loop with authentication", "loop/floor", "ue_agent VmHWM", "simulator", "M = 16384"):
         assert word in text, word
-    assert "endpoint" not in text
-    filled = {**r, "cores": {**r["cores"], "endpoint": {"us_per_trial": 12.5}}}
-    assert "endpoint core per trial" in bench.format_table(filled)
+    older = {**r, "cores": {**r["cores"], "endpoint": None, "endpoint_auth": None}}  # a result from before
+    assert "endpoint" not in bench.format_table(older)
 
 
 def test_scan_report_is_read_from_a_json_log_among_other_lines(tmp_path):

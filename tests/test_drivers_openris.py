@@ -187,8 +187,8 @@ async def test_several_tiles_and_state_codes(fake):
 
 async def test_four_state_alphabet_through_a_permuted_code_table(fake):
     # a 2-bit board whose codes are not in phase order (here Gray: 0, 90, 180, 270 deg -> 00 01 11 10):
-    # alphabet index k goes out as state_codes[k], bits most significant first
-    d = driver(fake, state_codes=[0, 1, 3, 2])
+    # alphabet index k goes out as state_codes[k], bits most significant first (elements in wire order)
+    d = driver(fake, state_codes=[0, 1, 3, 2], bit_map="openris_wire")
     await d.apply([0, 1, 2, 3, 3, 2])
     assert fake.tiles[1][:7].tolist() == [0, 1, 3, 2, 2, 3, 0]
     assert bytes(fake.rx) == expected_message(1, [0, 1, 3, 2, 2, 3])
