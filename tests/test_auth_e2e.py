@@ -51,6 +51,18 @@ class Recorder(FaultPolicy):
             return list(self.seen)
 
 
+def recording() -> tuple[dict[tuple[str, str], Recorder], object]:
+    """``(recorders, policies)``: a ChaosThread ``policies`` factory whose every direction is a
+    Recorder, kept in ``recorders`` by (sender, receiver)."""
+    recorders: dict[tuple[str, str], Recorder] = {}
+
+    def policies(src: str, dst: str) -> Recorder:
+        recorders[(src, dst)] = Recorder(dst)
+        return recorders[(src, dst)]
+
+    return recorders, policies
+
+
 def test_keygen_writes_a_private_key_file_and_never_prints_the_key(tmp_path, capsys):
     # the default file is the one deploy/testbed.yaml names, under the (here: test's) home
     run = subprocess.run([*CLI, "keygen"], cwd=tmp_path, capture_output=True, text=True, timeout=60,
@@ -109,11 +121,7 @@ def test_forged_replayed_and_unauthenticated_datagrams_change_nothing_and_are_co
     cfg["network"].update(key_file=str(key_file), require_auth=True)
     path = run_config(cfg, tmp_path / "run.yaml")
     addrs = addresses(path)
-    recorders: dict[tuple[str, str], Recorder] = {}
-
-    def policy(src, dst):
-        recorders[(src, dst)] = Recorder(dst)
-        return recorders[(src, dst)]
+    recorders, policy = recording()
 
     out = tmp_path / "out"
     sent = {n: {"replayed": 0, "unauthenticated": 0} for n in NAMES}

@@ -12,6 +12,7 @@ import copy
 import math
 import os
 import signal
+import subprocess
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
@@ -186,6 +187,17 @@ def count_results(out: Path) -> int:
 
 def wait_positions(out: Path, n: int, timeout_s: float = 60.0) -> None:
     wait_for(lambda: count_results(out) >= n, timeout_s, f"{n} recorded positions in {out}")
+
+
+def interrupt(proc: subprocess.Popen, timeout_s: float) -> tuple[str, str]:
+    """Ctrl-C for a command started with pipes: its (stdout, stderr); killed if it hangs."""
+    try:
+        proc.send_signal(signal.SIGINT)
+        return proc.communicate(timeout=timeout_s)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
 
 
 @contextlib.contextmanager

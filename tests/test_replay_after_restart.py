@@ -21,7 +21,7 @@ from ris_core.auth import generate_key
 from ris_core.protocol import MsgType, decode
 from ris_core.auth import load_key
 
-from test_auth_e2e import Recorder
+from test_auth_e2e import recording
 from test_reliability_support import (
     NAMES, ChaosThread, DaemonSet, addresses, fast_config, pause, reference_rows, rows, run_config, same_rows,
     start_three, status, wait_for, wait_positions,
@@ -51,11 +51,7 @@ def test_datagrams_recorded_before_a_restart_are_refused_after_it(tmp_path, vict
     cfg["controller"]["state_file"] = str(tmp_path / "controller-state.json")
     path = run_config(cfg, tmp_path / "run.yaml")
     addrs = addresses(path)
-    recorders: dict[tuple[str, str], Recorder] = {}
-
-    def policy(src, dst):
-        recorders[(src, dst)] = Recorder(dst)
-        return recorders[(src, dst)]
+    recorders, policy = recording()
 
     out = tmp_path / "out"
     ue_args = ("--threshold-dbm", "-50.0", "--out", str(out))

@@ -25,7 +25,7 @@ import yaml
 from ris_core.results import RESULT_COLUMNS, TRACE_COLUMNS, read_records
 
 from test_reliability_support import (
-    DaemonSet, fast_config, reference_rows, rows, run_config, start_three, wait_for, wait_positions,
+    DaemonSet, fast_config, interrupt, reference_rows, rows, run_config, start_three, wait_for, wait_positions,
 )
 
 UE = [sys.executable, "-m", "ue_agent.daemon"]
@@ -200,12 +200,8 @@ def test_ctrl_c_on_demo_says_where_it_stopped_and_the_next_demo_resumes_then_sta
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, stdin=subprocess.DEVNULL)
     try:
         wait_positions(out, 2, timeout_s=120)
-        demo.send_signal(signal.SIGINT)
-        stdout, stderr = demo.communicate(timeout=60)
     finally:
-        if demo.poll() is None:
-            demo.kill()
-            demo.wait()
+        stdout, stderr = interrupt(demo, 60)
     assert demo.returncode == 130, stderr[-800:]
     assert "Traceback" not in stderr
     said = [ln for ln in stderr.splitlines() if "interrupted after" in ln]

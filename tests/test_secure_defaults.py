@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import copy
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -28,6 +27,7 @@ from ris_core.protocol import Apply, Role, encode
 from ris_testbed.cli import main as cli_main
 from ris_testbed.procs import DaemonSet, run_config
 from ris_testbed.status import query_status, targets
+from test_reliability_support import interrupt
 
 ROOT = Path(__file__).resolve().parent.parent
 CLI = [sys.executable, "-m", "ris_testbed.cli"]
@@ -202,14 +202,8 @@ def test_status_on_a_hardware_config_does_not_ask_for_an_emulator(tmp_path):
 def test_status_watch_repeats_until_ctrl_c(tmp_path):
     proc = subprocess.Popen([*CLI, "status", "--config", str(_hardware(tmp_path)), "--timeout-s", "0.1",
                              "--watch", "0.2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        time.sleep(3.0)
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=20)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    time.sleep(3.0)
+    out, err = interrupt(proc, 20)
     assert proc.returncode == 0 and "Traceback" not in err, err
     assert out.count("ris-controller") >= 2
 
