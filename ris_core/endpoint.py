@@ -448,9 +448,9 @@ class EndpointCore:
             tx.tries += 1
         policy = self.policy
         rto = self._estimator(tx).rto_s(policy)
-        # a lossy link costs a bounded factor (ris_core.transaction); a silent peer is tried every
-        # backoff_cap x RTO, or max_rto_s if that is shorter
-        tx.next_at = now + policy.wait_s(rto, tx.tries)
+        # a lossy link costs a bounded factor (ris_core.transaction); a peer silent for a whole
+        # ladder is backed off to max_rto_s
+        tx.next_at = now + policy.wait_s(rto, tx.tries, tx.max_tries if tx.persist else None)
 
     def _fail(self, tx: _Transaction, reason: str, detail: str) -> None:
         self._pending.pop(tx.txn_id, None)

@@ -71,10 +71,18 @@ class RetransmissionPolicy:
     def clamp(self, rto_s: float) -> float:
         return min(max(rto_s, self.min_rto_s), self.max_rto_s)
 
-    def wait_s(self, rto_s: float, tries: int) -> float:
-        """How long to wait for a reply after transmission number ``tries`` (1 = the first)."""
-        backoff = 2.0 ** max(tries - self.steady_tries, 0)
-        return min(rto_s * min(backoff, self.backoff_cap), self.max_rto_s)
+    def wait_s(self, rto_s: float, tries: int, ladder: int | None = None) -> float:
+        """How long to wait for a reply after transmission number ``tries`` (1 = the first).
+
+        Past two whole ``ladder``s of tries unanswered (a persistent request) the peer is down,
+        not lossy (at 30 % loss sixteen lost round trips in a row happen once in 50,000; one
+        ladder, once in 200, was still a measurable cost on the virtual testbed): the wait doubles
+        on from ``backoff_cap`` x RTO up to ``max_rto_s``, so a dead peer costs one datagram a
+        second, not hundreds, and one warning every few seconds."""
+        backoff = min(2.0 ** max(tries - self.steady_tries, 0), self.backoff_cap)
+        if ladder is not None and tries > 2 * ladder:
+            backoff *= 2.0 ** min(tries - 2 * ladder, 30)
+        return min(rto_s * backoff, self.max_rto_s)
 
 
 class RttEstimator:

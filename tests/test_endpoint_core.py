@@ -355,6 +355,8 @@ def test_persistent_request_reports_each_silent_ladder_and_fails_at_the_deadline
     # first ladder from the initial RTO; after it never longer than max_rto_s between tries
     assert gaps(times[:6]) == pytest.approx([0.05, 0.05, 0.05, 0.1, 0.2])
     assert all(g <= POLICY.max_rto_s + 1e-9 for g in gaps(times))
+    # silent for two whole ladders: down, not lossy; backed off to max_rto_s (no flood of datagrams)
+    assert gaps(times)[5:8] == pytest.approx([0.2, 0.4, 0.8]) and gaps(times)[-2] == pytest.approx(POLICY.max_rto_s)
     # one failure, at the deadline, after the last silence
     assert len(failed) == 1 and failed[0][0] == pytest.approx(5.0) and failed[0][1].reason == FailureReason.TIMEOUT
     assert log[-1][1] is failed[0][1]
