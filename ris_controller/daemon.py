@@ -19,6 +19,7 @@ import argparse
 import asyncio
 import json
 import sys
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -35,12 +36,62 @@ from ris_core.config import source_of
 from ris_core.results import RecordError, write_json_atomic
 from ris_core.signal_model import layout_from_config
 from ris_core.translate import bits_per_element, controller_event, controller_reply
-from ris_core.udp import UdpEndpoint
+from ris_core.udp import ANSWER_LATER, UdpEndpoint
 
 from . import core as ctl
 from .core import build_controller
 
 log = get_logger("ris-controller")
+
+
+class TurnLock:
+    """asyncio.Lock's ``async with``, plus :meth:`try_acquire` for a callback that cannot wait.
+
+    The UE's Feedback is served from callbacks, with no task per request (its task, first step
+    and wake-ups cost 2 of 5.4 loop iterations per trial: 7 % of the loop's time, measured), so
+    the RIS's turn must be taken without awaiting; the rare users that do wait (a restart, the watchdog) queue here in
+    order. ``release`` hands the lock straight to the next waiter."""
+
+    def __init__(self) -> None:
+        self._locked = False
+        self._waiters: deque[asyncio.Future[None]] = deque()
+
+    def locked(self) -> bool:
+        return self._locked
+
+    def try_acquire(self) -> bool:
+        if self._locked or self._waiters:
+            return False
+        self._locked = True
+        return True
+
+    async def acquire(self) -> None:
+        if self.try_acquire():
+            return
+        fut = asyncio.get_running_loop().create_future()
+        self._waiters.append(fut)
+        try:
+            await fut
+        except asyncio.CancelledError:
+            if fut.done() and not fut.cancelled():
+                self.release()  # handed the lock just as we were cancelled: pass it on
+            else:
+                self._waiters.remove(fut)
+            raise
+
+    def release(self) -> None:
+        while self._waiters:
+            fut = self._waiters.popleft()
+            if not fut.done():
+                fut.set_result(None)  # the lock stays taken, by the waiter now
+                return
+        self._locked = False
+
+    async def __aenter__(self) -> None:
+        await self.acquire()
+
+    async def __aexit__(self, *exc) -> None:
+        self.release()
 
 
 class Controller:
@@ -50,7 +101,8 @@ class Controller:
         self.core = core
         self.ue_timeout_s = cfg["controller"]["ue_timeout_s"]
         self.state_file = Path(cfg["controller"]["state_file"]) if cfg["controller"]["state_file"] else None
-        self.lock = asyncio.Lock()
+        self.lock = TurnLock()
+        self.reply = None  # (request, message) -> None: the endpoint's reply()
         self.counters = {"device_errors": 0, "ue_timeouts": 0, "rejected": 0, "repushed": 0}
         self._watchdog: asyncio.TimerHandle | None = None
         self._watch_deadline: float | None = None  # None: disarmed
@@ -77,6 +129,44 @@ class Controller:
                 if type(act) is loop.EndAdaptation:
                     self.save_state()
         return reply
+
+    def _apply_then(self, states, done) -> None:
+        apply_then = getattr(self.driver, "apply_then", None)
+        if apply_then is not None:
+            apply_then(states, done)
+            return
+        # a driver with a coroutine apply only (hardware): in a task
+        task = asyncio.ensure_future(self.driver.apply(states))
+        task.add_done_callback(lambda t: done(DeviceError("apply was cancelled") if t.cancelled() else t.exception()))
+
+    def _carry_out_then(self, actions, done) -> None:
+        """:meth:`_carry_out` from callbacks: ``done(reply, error)`` once, ``error`` being what
+        an action raised (None if all went well)."""
+        todo = iter(actions)
+        reply = None
+
+        def step(error: BaseException | None = None) -> None:
+            nonlocal reply
+            if error is not None:
+                return done(None, error)
+            try:
+                for act in todo:
+                    if type(act) is loop.ShowConfiguration:
+                        self._apply_then(act.states, lambda err, states=act.states: shown(err, states))
+                        return None
+                    reply = controller_reply(act, self.core.num_states)
+                    if type(act) is loop.EndAdaptation:
+                        self.save_state()
+            except Exception as exc:
+                return done(None, exc)
+            return done(reply, None)
+
+        def shown(error: BaseException | None, states) -> None:
+            if error is None:
+                self.shown = states
+            step(error)
+
+        step()
 
     async def start(self) -> None:
         if self.state_file and self.state_file.exists():
@@ -182,15 +272,19 @@ class Controller:
                 log.error("device_error", error=str(exc))
 
     def handle(self, request):
-        """The endpoint's handler: a UE's Trigger or Feedback is served in a task that answers once
-        the RIS shows the next configuration; nothing waits in the datagram callback."""
+        """The endpoint's handler: a UE's Trigger or Feedback is answered (by ``reply``) once the
+        RIS shows the next configuration; nothing waits in the datagram callback."""
         msg = request.message
         kind = type(msg)
         if kind is Feedback or kind is Trigger:
             if request.peer_role != Role.UE:
                 self.counters["rejected"] += 1
                 return Nack(NackCode.BAD_REQUEST, f"{kind.__name__} is served for the UE only")
-            return self._adapt(controller_event(msg, request.boot_id), kind)
+            event = controller_event(msg, request.boot_id)
+            if not self.lock.try_acquire():
+                return self._adapt_queued(event, kind)  # e.g. behind a repush: waits its turn in a task
+            self._adapt_locked(event, kind, lambda reply: self.reply(request, reply))
+            return ANSWER_LATER
         if kind is StartRun:
             if request.peer_role != Role.UE:
                 self.counters["rejected"] += 1
@@ -202,31 +296,53 @@ class Controller:
             return StatusReply(self.status())
         return Nack(NackCode.UNSUPPORTED, f"{kind.__name__} is not served here")
 
-    async def _adapt(self, event, kind):
-        async with self.lock:
-            before = self.core.counters.stale_feedback
+    async def _adapt_queued(self, event, kind):
+        await self.lock.acquire()
+        answer: asyncio.Future = asyncio.get_running_loop().create_future()
+        self._adapt_locked(event, kind, answer.set_result)
+        return await answer
+
+    def _adapt_locked(self, event, kind, answer) -> None:
+        """Serve one Trigger or Feedback holding the lock; release it, then ``answer(reply)``."""
+        before = self.core.counters.stale_feedback
+        try:
             actions = self.core.handle(event)
-            if not actions:
-                self.counters["rejected"] += 1
-                if kind is Feedback and self.core.counters.stale_feedback > before:
-                    return Nack(NackCode.STALE, "feedback for a trial that is not running")
-                return None  # a duplicate trigger while its adaptation runs: the reply will come
-            try:
-                reply = await self._carry_out(actions)
-            except DeviceError as exc:
-                self.counters["device_errors"] += 1
-                log.error("device_error", error=str(exc))
-                self._disarm_watchdog()
-                try:
-                    await self._carry_out(self.core.handle(loop.Abort()))
-                except DeviceError:
-                    pass
-                return Nack(NackCode.DEVICE_ERROR, str(exc)[:200])
-        if type(reply) is TrialReady:
-            self._arm_watchdog()
-        else:
+        except Exception:
+            self.lock.release()
+            raise
+        if not actions:
+            self.lock.release()
+            self.counters["rejected"] += 1
+            if kind is Feedback and self.core.counters.stale_feedback > before:
+                return answer(Nack(NackCode.STALE, "feedback for a trial that is not running"))
+            return answer(None)  # a duplicate trigger while its adaptation runs: the reply will come
+
+        def carried_out(reply, error) -> None:
+            if error is None:
+                self.lock.release()
+                if type(reply) is TrialReady:
+                    self._arm_watchdog()
+                else:
+                    self._disarm_watchdog()
+                return answer(reply)
+            if not isinstance(error, DeviceError):
+                self.lock.release()
+                log.error("adapt_failed", error=f"{type(error).__name__}: {error}")
+                return answer(Nack(NackCode.INTERNAL, f"{type(error).__name__}: {error}"[:200]))
+            self.counters["device_errors"] += 1
+            log.error("device_error", error=str(error))
             self._disarm_watchdog()
-        return reply
+
+            def aborted(_reply, _error) -> None:
+                self.lock.release()
+                answer(Nack(NackCode.DEVICE_ERROR, str(error)[:200]))
+
+            try:
+                self._carry_out_then(self.core.handle(loop.Abort()), aborted)
+            except Exception:
+                aborted(None, None)
+
+        self._carry_out_then(actions, carried_out)
 
     async def _start_run(self, msg: StartRun):
         """A UE begins run ``msg.run_id``: start from the run's seeded initial configuration (or,
@@ -306,6 +422,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         controller.endpoint_counters = lambda: ep.counters
         controller.rebuild = lambda: build_controller(cfg, layout)
         controller.on_fatal = stop.set
+        controller.reply = ep.reply
         ep.serve(controller.handle, net.reply_address)
         host, port = ep.local_address
         log.info("started", bound=f"{host}:{port}", algorithm=core.algorithm.name, ris=cfg["drivers"]["ris"]["type"],

@@ -39,40 +39,89 @@ class _EmulatorClient:
             self._on_silent[request_name] = on_silent
         return on_silent
 
+    def _verdict(self, message, reply_type, msg):
+        """The reply ``msg`` if it is the ``reply_type`` asked for; None for a ``Nack(BUSY)`` (retry);
+        otherwise the DeviceError to raise."""
+        if type(msg) is reply_type:
+            return msg
+        if isinstance(msg, Nack) and msg.code == NackCode.BUSY:
+            return None
+        if isinstance(msg, Nack):
+            return DeviceError(f"channel-emulator at {self._addr[0]}:{self._addr[1]} refused "
+                               f"{type(message).__name__}: {msg.text}")
+        return DeviceError(f"channel-emulator answered {type(msg).__name__} to {type(message).__name__}")
+
+    def _timed_out(self) -> DeviceError:
+        return DeviceError(f"channel-emulator at {self._addr[0]}:{self._addr[1]} did not answer for "
+                           f"{self._net.peer_timeout_s:g} s")
+
+    def _send(self, message, timeout_s: float):
+        # One transaction however long the emulator is silent: a retransmission it has
+        # already served is answered from its reply cache, never executed twice.
+        return self._ep.request(self._addr, message, persist=True, timeout_s=timeout_s, peer_role=Role.EMULATOR,
+                                on_silent=self._silent_logger(type(message).__name__))
+
     async def _request(self, message, reply_type):
-        net = self._net
         loop = asyncio.get_running_loop()
-        timeout_s = net.peer_timeout_s
+        timeout_s = self._net.peer_timeout_s
         deadline = loop.time() + timeout_s
-        busy_wait_s = net.rto_s
+        busy_wait_s = self._net.rto_s
         while True:
             try:
-                # One transaction however long the emulator is silent: a retransmission it has
-                # already served is answered from its reply cache, never executed twice.
-                reply = await self._ep.request(
-                    self._addr, message, persist=True, timeout_s=timeout_s, peer_role=Role.EMULATOR,
-                    on_silent=self._silent_logger(type(message).__name__),
-                )
+                reply = await self._send(message, timeout_s)
             except PeerTimeout:
-                raise DeviceError(
-                    f"channel-emulator at {self._addr[0]}:{self._addr[1]} did not answer for "
-                    f"{net.peer_timeout_s:g} s"
-                ) from None
-            msg = reply.message
-            if type(msg) is reply_type:
-                return msg
-            if isinstance(msg, Nack) and msg.code == NackCode.BUSY:
+                raise self._timed_out() from None
+            verdict = self._verdict(message, reply_type, reply.message)
+            if verdict is None and loop.time() < deadline:
                 # e.g. a restarted emulator whose RIS the controller has not configured again yet
-                if loop.time() < deadline:
-                    self._log.info("peer_busy", request=type(message).__name__, reason=msg.text)
-                    await asyncio.sleep(min(busy_wait_s, max(deadline - loop.time(), 0.0)))
-                    busy_wait_s = min(busy_wait_s * 2.0, 1.0)
-                    timeout_s = max(deadline - loop.time(), 1e-3)
-                    continue
-            if isinstance(msg, Nack):
+                self._log.info("peer_busy", request=type(message).__name__, reason=reply.message.text)
+                await asyncio.sleep(min(busy_wait_s, max(deadline - loop.time(), 0.0)))
+                busy_wait_s = min(busy_wait_s * 2.0, 1.0)
+                timeout_s = max(deadline - loop.time(), 1e-3)
+                continue
+            if verdict is None:
                 raise DeviceError(f"channel-emulator at {self._addr[0]}:{self._addr[1]} refused "
-                                  f"{type(message).__name__}: {msg.text}")
-            raise DeviceError(f"channel-emulator answered {type(msg).__name__} to {type(message).__name__}")
+                                  f"{type(message).__name__}: {reply.message.text}")
+            if isinstance(verdict, DeviceError):
+                raise verdict
+            return verdict
+
+    def _request_then(self, message, reply_type, done) -> None:
+        """:meth:`_request` for a caller that is no coroutine: ``done(reply, None)`` or
+        ``done(None, error)`` once, from a future's callback (the same retries and errors)."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self._net.peer_timeout_s
+        busy_wait_s = self._net.rto_s
+
+        def send(timeout_s: float) -> None:
+            try:
+                self._send(message, timeout_s).add_done_callback(replied)
+            except DeviceError as exc:  # e.g. the endpoint is closed
+                done(None, exc)
+
+        def replied(fut) -> None:
+            nonlocal busy_wait_s
+            if fut.cancelled():
+                return done(None, DeviceError(f"{type(message).__name__} to the channel-emulator was cancelled"))
+            exc = fut.exception()
+            if exc is not None:
+                return done(None, self._timed_out() if isinstance(exc, PeerTimeout) else exc)
+            msg = fut.result().message
+            verdict = self._verdict(message, reply_type, msg)
+            if verdict is None and loop.time() < deadline:
+                self._log.info("peer_busy", request=type(message).__name__, reason=msg.text)
+                wait_s = min(busy_wait_s, max(deadline - loop.time(), 0.0))
+                busy_wait_s = min(busy_wait_s * 2.0, 1.0)
+                loop.call_later(wait_s, lambda: send(max(deadline - loop.time(), 1e-3)))
+                return None
+            if verdict is None:
+                verdict = DeviceError(f"channel-emulator at {self._addr[0]}:{self._addr[1]} refused "
+                                      f"{type(message).__name__}: {msg.text}")
+            if isinstance(verdict, DeviceError):
+                return done(None, verdict)
+            return done(verdict, None)
+
+        send(self._net.peer_timeout_s)
 
     async def close(self) -> None:
         """The socket belongs to the daemon; nothing to release."""
@@ -85,19 +134,38 @@ class EmulatorRis(_EmulatorClient):
         self._n = layout.num_elements
         self._config_id = 0
 
-    async def apply(self, states) -> None:
+    def _apply_request(self, states) -> Apply:
         s = np.asarray(states)
         if s.shape != (self._n,):
             raise DeviceError(f"the RIS has {self._n} elements, asked to show {s.size} states")
         self._config_id = (self._config_id + 1) & 0xFFFFFFFF
         try:
-            request = Apply(self._config_id, s, self._bits)
+            return Apply(self._config_id, s, self._bits)
         except (TypeError, ValueError) as exc:
             raise DeviceError(f"cannot show this configuration: {exc}") from None
-        reply = await self._request(request, Applied)
+
+    def _check_echo(self, request: Apply, reply) -> DeviceError | None:
         # compared as packed on the wire: the echo need not be unpacked at all
-        if reply.config_id != self._config_id or reply.packed_states != request.packed_states:
-            raise DeviceError("channel-emulator echoed another configuration than the one applied")
+        if reply.config_id != request.config_id or reply.packed_states != request.packed_states:
+            return DeviceError("channel-emulator echoed another configuration than the one applied")
+        return None
+
+    async def apply(self, states) -> None:
+        request = self._apply_request(states)
+        error = self._check_echo(request, await self._request(request, Applied))
+        if error is not None:
+            raise error
+
+    def apply_then(self, states, done) -> None:
+        """:meth:`apply` without a task: ``done(None)`` once the RIS shows ``states``, or
+        ``done(error)`` (a :class:`DeviceError`), called from a callback of the reply's future."""
+        try:
+            request = self._apply_request(states)
+        except DeviceError as exc:
+            return done(exc)
+        self._request_then(request, Applied,
+                           lambda reply, error: done(error if error is not None else self._check_echo(request, reply)))
+        return None
 
 
 class EmulatorPowerSensor(_EmulatorClient):
