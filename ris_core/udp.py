@@ -75,6 +75,7 @@ class UdpEndpoint:
         self._tasks: set[asyncio.Task[Any]] = set()
         self._timer: asyncio.TimerHandle | None = None
         self._timer_when: float | None = None
+        self._dispatching = False
         self._closed = False
         self._log = get_logger("udp", role=core.role.name)
 
@@ -181,6 +182,7 @@ class UdpEndpoint:
         fut: asyncio.Future[ReplyReceived] = self._loop.create_future()
         self._waiters[txn] = (fut, tuple(addr), on_silent)
         fut.add_done_callback(lambda f, txn=txn: self._request_done(txn, f))
+        self._arm_timer()
         self._flush()
         return fut
 
@@ -231,10 +233,21 @@ class UdpEndpoint:
         self._flush()
 
     def _flush(self) -> None:
-        """Send what the core has to send, dispatch its events, re-arm the timer."""
-        self._dispatch()
+        """Dispatch the core's events, then send what the core has to send.
+
+        A reply or request made while events are dispatched (a handler answering at once) is sent
+        by the flush that dispatches, after the loop. The timer is not re-armed here: only a new
+        request (:meth:`request`) or a retransmission (:meth:`_on_timer`) can bring the core's
+        next deadline earlier; a datagram received only ends or delays transactions, and while
+        one is pending a timer is armed no later than its deadline. (Measured: 7 % of the loop.)"""
+        if self._dispatching:
+            return
+        self._dispatching = True
+        try:
+            self._dispatch()
+        finally:
+            self._dispatching = False
         self._send()
-        self._arm_timer()
 
     def _send(self) -> None:
         sock = self._sock
@@ -352,5 +365,6 @@ class UdpEndpoint:
         self._timer = self._timer_when = None
         # asyncio may run a timer up to one clock resolution early: treat it as on time.
         self.core.handle_timer(max(self._loop.time(), when))
+        self._arm_timer()
         self._flush()
 
