@@ -94,6 +94,43 @@ class TurnLock:
         self.release()
 
 
+class _CarryOut:
+    """The actions of one Trigger or Feedback, carried out from callbacks (no closures that
+    refer to each other: a reference cycle per request would be left to the garbage collector)."""
+
+    __slots__ = ("controller", "todo", "reply", "done", "states")
+
+    def __init__(self, controller: "Controller", actions, done) -> None:
+        self.controller = controller
+        self.todo = iter(actions)
+        self.reply = None
+        self.done = done
+        self.states = None
+
+    def step(self) -> None:
+        ctl = self.controller
+        try:
+            for act in self.todo:
+                if type(act) is loop.ShowConfiguration:
+                    self.states = act.states
+                    ctl._apply_then(act.states, self.shown)
+                    return
+                self.reply = controller_reply(act, ctl.core.num_states)
+                if type(act) is loop.EndAdaptation:
+                    ctl.save_state()
+        except Exception as exc:
+            self.done(None, exc)
+            return
+        self.done(self.reply, None)
+
+    def shown(self, error: BaseException | None) -> None:
+        if error is not None:
+            self.done(None, error)
+            return
+        self.controller.shown = self.states
+        self.step()
+
+
 class Controller:
     def __init__(self, cfg: dict, driver, core: ctl.ControllerCore) -> None:
         self.cfg = cfg
@@ -142,31 +179,7 @@ class Controller:
     def _carry_out_then(self, actions, done) -> None:
         """:meth:`_carry_out` from callbacks: ``done(reply, error)`` once, ``error`` being what
         an action raised (None if all went well)."""
-        todo = iter(actions)
-        reply = None
-
-        def step(error: BaseException | None = None) -> None:
-            nonlocal reply
-            if error is not None:
-                return done(None, error)
-            try:
-                for act in todo:
-                    if type(act) is loop.ShowConfiguration:
-                        self._apply_then(act.states, lambda err, states=act.states: shown(err, states))
-                        return None
-                    reply = controller_reply(act, self.core.num_states)
-                    if type(act) is loop.EndAdaptation:
-                        self.save_state()
-            except Exception as exc:
-                return done(None, exc)
-            return done(reply, None)
-
-        def shown(error: BaseException | None, states) -> None:
-            if error is None:
-                self.shown = states
-            step(error)
-
-        step()
+        _CarryOut(self, actions, done).step()
 
     async def start(self) -> None:
         if self.state_file and self.state_file.exists():

@@ -20,6 +20,54 @@ from ris_core.udp import PeerTimeout
 __all__ = ["EmulatorRis", "EmulatorPowerSensor", "EmulatorPositioner"]
 
 
+class _Exchange:
+    """One request of :meth:`_EmulatorClient._request_then`, driven by callbacks (an object,
+    not closures that refer to each other: those would leave a reference cycle per request)."""
+
+    __slots__ = ("client", "message", "reply_type", "done", "loop", "deadline", "busy_wait_s")
+
+    def __init__(self, client: "_EmulatorClient", message, reply_type, done) -> None:
+        self.client, self.message, self.reply_type, self.done = client, message, reply_type, done
+        self.loop = asyncio.get_running_loop()
+        self.deadline = self.loop.time() + client._net.peer_timeout_s
+        self.busy_wait_s = client._net.rto_s
+
+    def send(self, timeout_s: float) -> None:
+        try:
+            self.client._send(self.message, timeout_s).add_done_callback(self.replied)
+        except DeviceError as exc:  # e.g. the endpoint is closed
+            self.done(None, exc)
+
+    def resend(self) -> None:
+        self.send(max(self.deadline - self.loop.time(), 1e-3))
+
+    def replied(self, fut) -> None:
+        client, message = self.client, self.message
+        if fut.cancelled():
+            self.done(None, DeviceError(f"{type(message).__name__} to the channel-emulator was cancelled"))
+            return
+        exc = fut.exception()
+        if exc is not None:
+            self.done(None, client._timed_out() if isinstance(exc, PeerTimeout) else exc)
+            return
+        msg = fut.result().message
+        verdict = client._verdict(message, self.reply_type, msg)
+        if verdict is None and self.loop.time() < self.deadline:
+            # e.g. a restarted emulator whose RIS the controller has not configured again yet
+            client._log.info("peer_busy", request=type(message).__name__, reason=msg.text)
+            wait_s = min(self.busy_wait_s, max(self.deadline - self.loop.time(), 0.0))
+            self.busy_wait_s = min(self.busy_wait_s * 2.0, 1.0)
+            self.loop.call_later(wait_s, self.resend)
+            return
+        if verdict is None:
+            verdict = DeviceError(f"channel-emulator at {client._addr[0]}:{client._addr[1]} refused "
+                                  f"{type(message).__name__}: {msg.text}")
+        if isinstance(verdict, DeviceError):
+            self.done(None, verdict)
+        else:
+            self.done(verdict, None)
+
+
 class _EmulatorClient:
     name = "emulator"
 
@@ -89,39 +137,7 @@ class _EmulatorClient:
     def _request_then(self, message, reply_type, done) -> None:
         """:meth:`_request` for a caller that is no coroutine: ``done(reply, None)`` or
         ``done(None, error)`` once, from a future's callback (the same retries and errors)."""
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + self._net.peer_timeout_s
-        busy_wait_s = self._net.rto_s
-
-        def send(timeout_s: float) -> None:
-            try:
-                self._send(message, timeout_s).add_done_callback(replied)
-            except DeviceError as exc:  # e.g. the endpoint is closed
-                done(None, exc)
-
-        def replied(fut) -> None:
-            nonlocal busy_wait_s
-            if fut.cancelled():
-                return done(None, DeviceError(f"{type(message).__name__} to the channel-emulator was cancelled"))
-            exc = fut.exception()
-            if exc is not None:
-                return done(None, self._timed_out() if isinstance(exc, PeerTimeout) else exc)
-            msg = fut.result().message
-            verdict = self._verdict(message, reply_type, msg)
-            if verdict is None and loop.time() < deadline:
-                self._log.info("peer_busy", request=type(message).__name__, reason=msg.text)
-                wait_s = min(busy_wait_s, max(deadline - loop.time(), 0.0))
-                busy_wait_s = min(busy_wait_s * 2.0, 1.0)
-                loop.call_later(wait_s, lambda: send(max(deadline - loop.time(), 1e-3)))
-                return None
-            if verdict is None:
-                verdict = DeviceError(f"channel-emulator at {self._addr[0]}:{self._addr[1]} refused "
-                                      f"{type(message).__name__}: {msg.text}")
-            if isinstance(verdict, DeviceError):
-                return done(None, verdict)
-            return done(verdict, None)
-
-        send(self._net.peer_timeout_s)
+        _Exchange(self, message, reply_type, done).send(self._net.peer_timeout_s)
 
     async def close(self) -> None:
         """The socket belongs to the daemon; nothing to release."""
