@@ -1086,6 +1086,8 @@ def decode(data: bytes, *, key: bytes | None = None, require_auth: bool = False)
     entry = _DECODERS.get(msg_type)
     if entry is None:
         raise ProtocolError(f"unknown message type 0x{msg_type:02x}")
+    if hold_us and not msg_type & REPLY_BIT:
+        raise ProtocolError("hold_us is set in a request")  # one encoding per message value
     sender = _ROLE_BY_VALUE.get(role)
     if sender is None:
         raise ProtocolError(f"unknown sender role {role}")

@@ -309,3 +309,12 @@ def test_worked_examples_in_docs_decode_as_described():
     assert decoded[1].hold_us == 1850  # the controller held the Feedback while the RIS switched
     assert decoded[2].message == Trigger(7) and decoded[2].boot_id == BOOT and decoded[2].peer_boot_id == CTL_BOOT
     assert one_line[0] == FEEDBACK_BODY_HEX + FEEDBACK_TAG_HEX
+
+
+def test_hold_us_is_a_replys_and_a_request_with_one_is_malformed():
+    reply = encode(TrialReady(7, 4, "G1_4"), role=Role.CONTROLLER, boot_id=BOOT, seq=1, txn_id=5, hold_us=1850)
+    assert decode(reply).hold_us == 1850
+    request = bytearray(encode(Trigger(7), role=Role.UE, boot_id=BOOT, seq=1, txn_id=5))
+    struct.pack_into(">I", request, 30, 1850)  # the header's hold_us
+    with pytest.raises(ProtocolError, match="hold_us"):
+        decode(bytes(request))
