@@ -37,7 +37,8 @@ from ris_core.errors import DeviceError
 from ris_core.log import get_logger
 from ris_core import loop
 from ris_core.protocol import FinishReason, Nack, NackCode, Role, RunStarted, StartRun, StatusReply, StatusRequest
-from ris_core.config import THRESHOLD_DBM, option_type
+from ris_core.config import THRESHOLD_DBM, Num, option_type
+from ris_core.progress import ProgressReporter, is_interactive
 from ris_core.results import (
     RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, read_records, write_atomic, write_json_atomic,
 )
@@ -280,6 +281,35 @@ def kept_after(path: Path, run_id: int, position_index: int, num_elements: int):
     return kept if kept.shape == (num_elements,) else None
 
 
+@contextlib.contextmanager
+def _progress(agent: Agent, args, start: int, total: int):
+    """Positions n/N, trials, adaptations, rate and ETA while the scan runs: a line on a terminal,
+    a ``progress`` event every ``--progress-s`` otherwise. Read from the counters the agent and
+    its core keep anyway, on a timer (4 per second at most), so the loop itself does nothing more."""
+    interactive = is_interactive(args.log_format)
+    reporter = ProgressReporter("ue-agent", total, start=start, interactive=interactive, log=log,
+                                interval_s=args.progress_s)
+
+    def feed() -> None:
+        reporter.update(start + agent.counters["positions"], agent.core.counters["trials"],
+                        agent.core.counters["triggers"])
+
+    async def tick() -> None:
+        while True:
+            await asyncio.sleep(0.25 if interactive else args.progress_s)
+            feed()
+
+    feed()
+    timer = asyncio.ensure_future(tick())
+    try:
+        yield
+    finally:
+        timer.cancel()
+        with contextlib.suppress(Exception):  # the display must not hide how the scan ended
+            feed()
+            reporter.close()
+
+
 def _takes(fn, name: str) -> bool:
     import inspect
 
@@ -334,7 +364,8 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         print(f"ue-agent listening on {host}:{port}", file=sys.stderr, flush=True)
         runner = asyncio.ensure_future(agent.run())
         stopper = asyncio.ensure_future(stop.wait())
-        done, _ = await asyncio.wait({runner, stopper}, return_when=asyncio.FIRST_COMPLETED)
+        with _progress(agent, args, start, len(positions)):
+            done, _ = await asyncio.wait({runner, stopper}, return_when=asyncio.FIRST_COMPLETED)
         if runner in done:
             runner.result()
             scan_s = asyncio.get_running_loop().time() - agent.started_at
@@ -365,6 +396,9 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         rundir.close()
 
 
+_PROGRESS_S = Num(None, ge=0.05, le=86400)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ue-agent", description="UE agent: scan, measure, single-bit feedback.")
     common_arguments(p)
@@ -373,6 +407,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/ue-agent", help="run directory: run.json, results.csv and trace.csv")
     p.add_argument("--fresh", action="store_true",
                    help="start a new run; a run already in --out is moved aside to <out>.<start time>")
+    p.add_argument("--progress-s", type=option_type(_PROGRESS_S, "--progress-s"), default=10.0, metavar="S",
+                   help="seconds between progress log lines when stderr is not a terminal (default 10)")
     return p
 
 
