@@ -31,6 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="ris-testbed",
         description="Closed-loop RIS testbed with single-bit UE feedback (simulate, demo, plot, bench, ...).",
     )
+    parser.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"),
+                        help="log lines on stderr from this level up (debug adds routine ones: each figure written)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
                                 parser_class=OneLineArgumentParser)
     for name in _COMMANDS:
@@ -57,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ris-testbed {args.command}: error: {bad}", file=sys.stderr)
         return 2
     # stdout carries results (paths, tables); logs go to stderr
-    configure_logging(getattr(args, "log_format", None))
+    configure_logging(getattr(args, "log_format", None), args.log_level)
     try:
         return int(args.func(args) or 0)
     except ConfigError as exc:

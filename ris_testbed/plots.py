@@ -671,7 +671,7 @@ def plot_results(out_dir: Path, *, row_x_m: float = 0.92) -> list[Path]:
         try:
             path = build(res, fig_dir, row_x_m, traces)
         except _Skip as exc:
-            log.info("figure skipped", figure=name, reason=str(exc))
+            log.debug("figure skipped", figure=name, reason=str(exc))
             plt.close("all")
             continue
         except Exception as exc:  # a bad column must not cost the other figures
@@ -681,7 +681,7 @@ def plot_results(out_dir: Path, *, row_x_m: float = 0.92) -> list[Path]:
             log.warning("figure failed", figure=name, error=repr(exc))
             plt.close("all")
             continue
-        log.info("figure written", figure=name, path=str(path))
+        log.debug("figure written", figure=name, path=str(path))
         written.append(path)
     return written
 
