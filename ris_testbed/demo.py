@@ -14,7 +14,11 @@ authentication (the default) and its key file does not exist, the demo creates `
 from __future__ import annotations
 
 import argparse
+import contextlib
 import copy
+import csv
+import functools
+import subprocess
 import time
 from pathlib import Path
 
@@ -23,6 +27,8 @@ import numpy as np
 from ris_core.config import THRESHOLD_DBM, load_config, option_type, source_of
 from ris_core.daemon import check_shared_config
 from ris_core.errors import ConfigError, RisTestbedError
+from ris_core.log import get_logger
+from ris_core.progress import ProgressReporter, is_interactive
 from ris_core.results import EX_IOERR, RESULT_COLUMNS, CsvAppender, read_rows, write_json_atomic
 from ris_core.rundir import RunDir, Status, read_status
 from ris_core.scan import scan_positions
@@ -32,6 +38,8 @@ from .procs import DaemonSet, ensure_key, run_config
 from .simulate import baseline_powers, format_summary, summarise
 
 __all__ = ["run_demo", "register", "DemoInterrupted", "ChildFailed"]
+
+log = get_logger("ris-testbed demo")
 
 
 class ChildFailed(RisTestbedError):
@@ -77,8 +85,63 @@ def _prepare(cfg: dict, out: Path, fresh: bool, echo) -> None:
             echo(f"demo: the previous run in {out} was moved to {moved}")
 
 
+class _RecordedSoFar:
+    """What the ue-agent has recorded, read from the new whole lines of its results.csv (written
+    and fsynced one position at a time): positions, trials, adaptations (positions with trials).
+    The agent is another process with its log in a file; its records are what it has done."""
+
+    def __init__(self, path: Path, strategy: str) -> None:
+        self.path, self.strategy, self._offset, self._header = path, strategy, 0, None
+        self.positions = self.trials = self.adaptations = 0
+        self.read()
+
+    def read(self) -> tuple[int, int, int]:
+        try:
+            with open(self.path, "rb") as f:
+                f.seek(self._offset)
+                data = f.read()
+        except OSError:
+            return self.positions, self.trials, self.adaptations
+        whole = data[: data.rfind(b"\n") + 1]  # a line being written waits for the next look
+        self._offset += len(whole)
+        lines = whole.decode("utf-8", errors="replace").splitlines()
+        if self._header is None and lines:
+            self._header, lines = lines[0].split(","), lines[1:]
+        if self._header and {"strategy", "trials"} <= set(self._header):
+            i, j = self._header.index("trials"), self._header.index("strategy")
+            for row in csv.reader(lines):
+                if len(row) != len(self._header) or row[j] != self.strategy:
+                    continue  # a baseline's row (an interrupted demo's), or not a row at all
+                self.positions += 1
+                with contextlib.suppress(ValueError):
+                    n = int(float(row[i]))
+                    self.trials += n
+                    self.adaptations += n > 0
+        return self.positions, self.trials, self.adaptations
+
+
+def _wait_showing_progress(daemons: DaemonSet, total: int, recorded: _RecordedSoFar,
+                           timeout_s: float, interactive: bool) -> int:
+    """Wait for the ue-agent, showing what it has recorded (a line on a terminal, a ``progress``
+    event every 10 s otherwise); its exit status."""
+    deadline = time.monotonic() + timeout_s
+    with ProgressReporter("demo", total, start=recorded.positions, interactive=interactive, log=log) as progress:
+        start_trials, start_adaptations = recorded.trials, recorded.adaptations
+        while True:
+            try:
+                return daemons.wait("ue_agent", min(0.25, max(0.0, deadline - time.monotonic())))
+            except subprocess.TimeoutExpired:
+                if time.monotonic() >= deadline:
+                    raise
+            finally:  # the records up to the agent's exit too
+                positions, trials, adaptations = recorded.read()
+                progress.update(positions, trials - start_trials, adaptations - start_adaptations)
+
+
 def run_demo(cfg: dict, out: Path, threshold_dbm: float | None = None, *, plots: bool = True,
-             timeout_s: float = 3600.0, echo=print, fresh: bool = False) -> dict:
+             timeout_s: float = 3600.0, echo=print, fresh: bool = False, progress: bool | None = None) -> dict:
+    """``progress``: draw a progress line (default: when stderr is a terminal); otherwise a
+    ``progress`` log event every 10 s."""
     threshold = cfg["experiment"]["thresholds_dbm"][0] if threshold_dbm is None else THRESHOLD_DBM.check(
         threshold_dbm, "--threshold-dbm")
     strategy = cfg["controller"]["algorithm"]
@@ -106,9 +169,11 @@ def run_demo(cfg: dict, out: Path, threshold_dbm: float | None = None, *, plots:
         start("controller")
         echo(f"daemons up: channel-emulator, ris-controller (logs in {out / 'logs'}); scanning at P_TS = {threshold:g} dBm")
         t_scan = time.perf_counter()
+        recorded = _RecordedSoFar(out / "results.csv", strategy)  # what a resumed run already holds
         try:
             start("ue_agent", "--threshold-dbm", repr(float(threshold)), "--out", str(out))
-            code = daemons.wait("ue_agent", timeout_s)
+            code = _wait_showing_progress(daemons, len(scan_positions(cfg)), recorded, timeout_s,
+                                          is_interactive() if progress is None else progress)
         except KeyboardInterrupt:
             daemons.stop()
             raise DemoInterrupted(_where(out)) from None
@@ -160,12 +225,14 @@ def _where(out: Path) -> str:
 def cmd_demo(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     out = Path(args.out)
+    # flushed: in order with the log lines on stderr when both go to one file
+    echo = functools.partial(print, flush=True)
     try:
-        summary = run_demo(cfg, out, args.threshold_dbm, plots=not args.no_plots, fresh=args.fresh)
+        summary = run_demo(cfg, out, args.threshold_dbm, plots=not args.no_plots, fresh=args.fresh, echo=echo)
     except KeyboardInterrupt:  # between the daemons (the scan itself raises DemoInterrupted)
         raise DemoInterrupted(_where(out)) from None
-    print(format_summary(summary))
-    print(
+    echo(format_summary(summary))
+    echo(
         f"demo: {summary['positions']} positions, {summary['trials']} trials in {summary['scan_time_s']:.1f} s "
         f"({summary['trials_per_second']} trials/s); wall time {summary['wall_time_s']:.1f} s; "
         f"results, trace, summary and figures in {out}"

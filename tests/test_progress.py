@@ -132,3 +132,32 @@ def test_reporter_logs_at_most_once_per_interval_and_always_at_the_end():
     assert log.events[-1][1]["trials"] == 297 and log.events[-1][1]["adaptations"] == 9
     rep.update(100, 300, 10)  # after close: nothing more is written
     assert len(log.events) == 6
+
+
+def test_demo_piped_ends_with_its_summary_table_and_logs_progress_before_it(tmp_path):
+    from ris_core.config import dump_config
+
+    cfg = small_config()
+    cfg["scan"].update(points=[6, 8], step_m=0.08)
+    config = tmp_path / "small.yaml"
+    config.write_text(dump_config(cfg))
+    # stdout and stderr into one pipe, as `ris-testbed demo > demo.txt 2>&1` would
+    run = subprocess.run([sys.executable, "-m", "ris_testbed.cli", "demo", "--config", str(config),
+                          "--out", str(tmp_path / "demo"), "--threshold-dbm", "-60"],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                         text=True, timeout=300)
+    assert run.returncode == 0, run.stdout[-2000:]
+    lines = run.stdout.splitlines()
+    head = next(i for i, ln in enumerate(lines) if ln.startswith("strategy") and "P_TS" in ln)
+    table = lines[head + 1:]
+    strategies = ("off", "all_on", "mc", "optimum", "algorithm1")
+    for ln in table:  # the table, its legend and the demo's closing line: no log line among them
+        assert (set(ln) == {"-"} or ln.split()[0] in strategies or ln.startswith("powers in dBm")
+                or ln.startswith("demo: ")), ln
+    assert lines[-1].startswith("demo: 48 positions")
+    assert (tmp_path / "demo" / "figures").is_dir() and any((tmp_path / "demo" / "figures").iterdir())
+    assert "figure written" not in run.stdout and "figure skipped" not in run.stdout  # routine: debug
+    progress = [json.loads(ln) for ln in lines[:head] if ln.startswith("{") and '"progress"' in ln]
+    assert progress and progress[-1]["position"] == progress[-1]["positions_total"] == 48
+    res = rows(tmp_path / "demo" / "results.csv", "algorithm1")
+    assert progress[-1]["trials"] == sum(int(r["trials"]) for r in res) > 0
