@@ -103,7 +103,7 @@ class ProgressReporter:
         self._last = now
         f = self.fields(now)
         if self._progress is not None:
-            more = "".join(f" · {v} {k.replace('_', ' ')}" for k, v in f.items()
+            more = "".join(f" · {v:,} {k.replace('_', ' ')}" for k, v in f.items()
                            if k not in (self.unit, f"{self.unit}s_total", "trials", "adaptations", "trials_per_s",
                                         "eta_s", "elapsed_s"))
             stats = (f"ETA {_clock(f['eta_s'])} · {f['trials_per_s']:,.0f} trials/s · {f['trials']:,} trials · "

@@ -35,6 +35,8 @@ from ris_core import loop
 from ris_core.config import dump_config, load_config, source_of
 from ris_core.errors import ConfigError
 from ris_core.layout import Layout
+from ris_core.log import get_logger
+from ris_core.progress import ProgressReporter, is_interactive
 from ris_core.optimum import optimum_states
 from ris_core.results import (
     RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, csv_cell, fmt_float, write_atomic, write_json_atomic,
@@ -397,13 +399,55 @@ def algorithms_of(cfg: Mapping) -> list[str]:
     return out
 
 
-def run_simulation(cfg: dict, out_dir: Path, *, plots: bool = True, log=print, workers: int | None = None) -> dict:
+class _ScanProgress:
+    """Scans finished of all, with their trials, adaptations and positions, for the progress
+    line (``progress``: None draws it on a terminal and logs events elsewhere; False: nothing).
+    A scan runs whole in a worker, so this counts finished scans, not positions within one."""
+
+    def __init__(self, scans: int, positions: int, progress: bool | None) -> None:
+        self.positions = positions
+        self.finished: dict[int, np.ndarray] = {}  # task index: its trials per position
+        self.reporter = None if progress is False else ProgressReporter(
+            "simulate", scans, unit="scan", interactive=is_interactive() if progress is None else progress,
+            log=get_logger("ris-testbed simulate"))
+        self.show()
+
+    def done(self, i: int, arrays: Mapping[str, np.ndarray]) -> None:
+        self.finished[i] = arrays["trials"]
+        self.show()
+
+    def show(self, scans: Mapping[int, object] = {}) -> None:
+        if self.reporter is None:
+            return
+        for i, f in scans.items():  # a worker's scan that finished before its turn to be written
+            if i not in self.finished and f.done() and f.exception() is None:
+                self.finished[i] = f.result()[2]["trials"]
+        t = list(self.finished.values())
+        self.reporter.update(len(t), int(sum(np.nansum(x) for x in t)), int(sum(np.sum(x > 0) for x in t)),
+                             positions=len(t) * self.positions)
+
+    def close(self) -> None:
+        if self.reporter is not None:
+            self.reporter.close()
+
+
+def _result_showing_progress(future, scans: Mapping[int, object], progress: _ScanProgress):
+    while True:
+        try:
+            return future.result(timeout=0.25)
+        except TimeoutError:
+            progress.show(scans)
+
+
+def run_simulation(cfg: dict, out_dir: Path, *, plots: bool = True, log=print, workers: int | None = None,
+                   progress: bool | None = False) -> dict:
     """The whole evaluation: baselines, then every (algorithm, threshold) scan.
 
     The scans are independent (each starts from its own seeded state), so with ``workers`` > 1
     they run in that many forked worker processes; ``None`` picks one per CPU left free by other
     work, for large runs (see ``_auto_workers``). The files are the same whatever the number of
-    workers: rows are written in the serial order.
+    workers: rows are written in the serial order. ``progress``: scans finished, trials,
+    adaptations, rate and ETA, as a line on a terminal (None: there, else log events) or not (False).
     """
     t0 = time.perf_counter()
     # what else runs, sampled during the setup; the least seen is what will keep running
@@ -442,6 +486,8 @@ def run_simulation(cfg: dict, out_dir: Path, *, plots: bool = True, log=print, w
         baselines_job = pool.submit(_baselines_in_worker)
         for i in order[workers:]:
             scans[i] = pool.submit(_scan_in_worker, *tasks[i])
+    # after the fork: the workers must not inherit the display
+    shown = _ScanProgress(len(tasks), len(positions), progress)
     try:
         baselines = baselines_job.result() if pool else baseline_powers(model, phasors, cfg)
         write_atomic(out_dir / "config.yaml", dump_config(cfg))
@@ -454,11 +500,14 @@ def run_simulation(cfg: dict, out_dir: Path, *, plots: bool = True, log=print, w
                 for name, p in baselines.items() for i in range(len(positions))
             ))
             for i, (alg, thr) in enumerate(tasks):
-                result_text, trace_text, arrays = scans[i].result() if pool else _scan(run, alg, thr)
+                result_text, trace_text, arrays = (_result_showing_progress(scans[i], scans, shown) if pool
+                                                   else _scan(run, alg, thr))
+                shown.done(i, arrays)
                 results.append_text(result_text)
                 trace.append_text(trace_text)
                 runs[(alg, float(thr))] = arrays
     finally:
+        shown.close()
         if pool is not None:
             pool.shutdown(cancel_futures=True)
     summary = summarise(positions, baselines, runs)
@@ -483,7 +532,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.algorithms:
         cfg["experiment"]["algorithms"] = [a.strip() for a in args.algorithms.split(",") if a.strip()]
     out = Path(args.out)
-    summary = run_simulation(cfg, out, plots=not args.no_plots, workers=args.workers)
+    summary = run_simulation(cfg, out, plots=not args.no_plots, workers=args.workers, progress=None)
     print(format_summary(summary))
     print(f"wrote {out / 'results.csv'}, {out / 'trace.csv'}, {out / 'summary.json'} in {summary['wall_time_s']:.2f} s")
     return 0

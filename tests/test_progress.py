@@ -161,3 +161,25 @@ def test_demo_piped_ends_with_its_summary_table_and_logs_progress_before_it(tmp_
     assert progress and progress[-1]["position"] == progress[-1]["positions_total"] == 48
     res = rows(tmp_path / "demo" / "results.csv", "algorithm1")
     assert progress[-1]["trials"] == sum(int(r["trials"]) for r in res) > 0
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_simulate_reports_each_finished_scan(tmp_path, workers):
+    from structlog.testing import capture_logs
+
+    from ris_testbed.simulate import run_simulation
+
+    cfg = small_config()
+    cfg["experiment"]["thresholds_dbm"] = [-70.0, -60.0]
+    cfg["experiment"]["algorithms"] = ["algorithm1"]
+    with capture_logs() as logs:
+        run_simulation(cfg, tmp_path / "sim", plots=False, workers=workers, progress=None)
+    progress = [e for e in logs if e["event"] == "progress"]
+    assert progress[0]["scan"] == 0 and progress[-1]["scan"] == progress[-1]["scans_total"] == 2
+    res = rows(tmp_path / "sim" / "results.csv", "algorithm1")
+    assert progress[-1]["positions"] == len(res) == 24
+    assert progress[-1]["trials"] == sum(int(r["trials"]) for r in res) > 0
+    assert progress[-1]["adaptations"] == sum(int(r["trials"]) > 0 for r in res)
+    with capture_logs() as logs:  # the library default: no progress (bench, tests)
+        run_simulation(cfg, tmp_path / "quiet", plots=False, workers=workers)
+    assert not [e for e in logs if e["event"] == "progress"]
