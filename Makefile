@@ -17,8 +17,10 @@ $(STAMP): pyproject.toml | $(BIN)/python
 
 install: $(STAMP)
 
+# At the paper's highest threshold, P_TS = -60 dBm, where about one position in seven adapts
+# (at the config's first, -75 dBm, only 3 of 1380 do, and the demo would show almost no algorithm).
 demo: $(STAMP)
-	$(BIN)/ris-testbed demo --config deploy/testbed.yaml --out out/demo
+	$(BIN)/ris-testbed demo --config deploy/testbed.yaml --threshold-dbm -60 --out out/demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
