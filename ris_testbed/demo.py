@@ -2,7 +2,9 @@
 
 Starts channel-emulator, ris-controller and ue-agent on free loopback ports, runs the scan for one
 threshold, stops the daemons, then adds the full-knowledge baselines (computed here from the same
-model), prints the summary table and writes the figures. This is what ``make demo`` runs.
+model), prints the summary table and writes the figures. This is what ``make demo`` runs (at -60 dBm).
+While the scan runs it shows the ue-agent's progress from its results.csv: a line on a terminal,
+a ``progress`` log event every 10 s otherwise; the summary table is the last thing printed.
 
 ``--out`` is a run directory (ris_core/rundir.py): an interrupted demo there is resumed by the next
 one (Ctrl-C says where it stopped); a complete one is moved aside to ``<out>.<start time>`` so the

@@ -16,6 +16,9 @@ Requests to the controller and the emulator are retried as one transaction until
 exits 1 with a message naming it. At start it greets the controller, which ends an adaptation a
 crashed predecessor left running; when the emulator restarts (a larger boot id) the UE moves to its
 position again before measuring.
+
+While it scans it shows positions n/N, trials, adaptations, rate and ETA: a line at the bottom of
+a terminal, else a ``progress`` log event every ``--progress-s`` (ris_core/progress.py).
 """
 
 from __future__ import annotations
