@@ -26,10 +26,11 @@ from ris_core.errors import ConfigError, RisTestbedError
 from ris_core.results import EX_IOERR, RESULT_COLUMNS, CsvAppender, read_rows, write_json_atomic
 from ris_core.rundir import RunDir, Status, read_status
 from ris_core.scan import scan_positions
+from ris_core.summary import format_summary, run_arrays, summarise
 from ris_core.signal_model import SignalModel, layout_from_config
 
 from .procs import DaemonSet, ensure_key, run_config
-from .simulate import baseline_powers, format_summary, summarise
+from .simulate import baseline_powers
 
 __all__ = ["run_demo", "register", "DemoInterrupted", "ChildFailed"]
 
@@ -127,14 +128,8 @@ def run_demo(cfg: dict, out: Path, threshold_dbm: float | None = None, *, plots:
     with CsvAppender(out / "results.csv", RESULT_COLUMNS, append=True) as results:
         results.append([[*positions[i], name, None, float(p[i]), None, None]
                         for name, p in baselines.items() for i in range(len(positions))])
-    rows = [r for r in read_rows(out / "results.csv") if r["strategy"] == strategy]
-    index = {tuple(np.round(p, 9)): i for i, p in enumerate(positions)}
-    arrays = {k: np.full(len(positions), np.nan) for k in ("power_dbm", "measured_dbm", "trials")}
-    for r in rows:
-        i = index[(round(float(r["x_m"]), 9), round(float(r["y_m"]), 9), round(float(r["z_m"]), 9))]
-        for k in arrays:
-            arrays[k][i] = float(r[k]) if r[k] != "" else np.nan
-    summary = summarise(positions, baselines, {(strategy, threshold): arrays})
+    arrays = run_arrays(read_rows(out / "results.csv"), positions, strategy, float(threshold))
+    summary = summarise(positions, {(strategy, threshold): arrays}, baselines=baselines)
     trials = int(np.nansum(arrays["trials"]))
     summary["wall_time_s"] = round(time.perf_counter() - t0, 3)
     summary["scan_time_s"] = round(scan_s, 3)

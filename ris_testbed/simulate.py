@@ -12,7 +12,6 @@ run go to forked worker processes, one per free CPU; the files are the same what
 from __future__ import annotations
 
 import argparse
-import math
 import multiprocessing as mp
 import os
 import sys
@@ -32,6 +31,7 @@ from ris_controller import core as ctl
 from ris_controller.algorithms import available_algorithms
 from ris_controller.core import build_controller
 from ris_core import loop
+from ris_core import summary as shared_summary
 from ris_core.config import dump_config, load_config, source_of
 from ris_core.errors import ConfigError
 from ris_core.layout import Layout
@@ -286,18 +286,7 @@ def _auto_workers(scans: int, positions: int, running_elsewhere: int | None) -> 
 
 
 # --- summary -------------------------------------------------------------------------------------
-
-
-def _stats(values: np.ndarray) -> dict:
-    v = np.asarray(values, dtype=float)
-    v = v[np.isfinite(v)]
-    if v.size == 0:
-        return {"median_dbm": None, "p10_dbm": None, "p90_dbm": None}
-    return {
-        "median_dbm": round(float(np.median(v)), 3),
-        "p10_dbm": round(float(np.percentile(v, 10)), 3),
-        "p90_dbm": round(float(np.percentile(v, 90)), 3),
-    }
+# The schema and the table are ris_core.summary's, shared with the demo and the ue-agent.
 
 
 def summarise(
@@ -307,76 +296,13 @@ def summarise(
     *,
     row_x_m: float = 0.92,
 ) -> dict:
-    """Summary statistics. ``runs[(algorithm, threshold)]`` has arrays ``power_dbm``,
-    ``measured_dbm`` and ``trials`` in scan order."""
-    summary: dict = {"positions": int(len(positions)), "baselines": {}, "algorithms": {}}
-    opt = baselines.get("optimum")
-    off = baselines.get("off")
-    xs = np.unique(positions[:, 0])
-    row_x = float(xs[np.argmin(np.abs(xs - row_x_m))]) if len(xs) else math.nan
-    on_row = np.isclose(positions[:, 0], row_x)
-    for name, p in baselines.items():
-        entry = _stats(p)
-        if opt is not None:
-            entry["median_gap_to_optimum_db"] = round(float(np.median(opt - p)), 3)
-        summary["baselines"][name] = entry
-    for (alg, thr), r in runs.items():
-        p = r["power_dbm"]
-        entry = {"threshold_dbm": thr, **_stats(p)}
-        entry["below_threshold_share"] = round(float(np.mean(p < thr)), 4)
-        entry["below_threshold_share_measured"] = round(float(np.mean(r["measured_dbm"] < thr)), 4)
-        trials = r["trials"]
-        entry["trials_per_position"] = round(float(np.mean(trials)), 3)
-        entry["triggered_share"] = round(float(np.mean(trials > 0)), 4)
-        if opt is not None:
-            gap = opt - p
-            entry["median_gap_to_optimum_db"] = round(float(np.median(gap)), 3)
-            # right after an adaptation: what the algorithm found, apart from how far the UE then
-            # walks on a configuration that is still above the threshold
-            adapted = trials > 0
-            entry["median_gap_adapted_db"] = round(float(np.median(gap[adapted])), 3) if adapted.any() else None
-            entry["max_excess_over_optimum_db"] = round(float(np.max(-gap)), 6)
-        if off is not None:
-            gain = p - off
-            entry["median_gain_over_off_db"] = round(float(np.median(gain)), 3)
-            entry["max_gain_over_off_db"] = round(float(np.max(gain)), 3)
-            if on_row.any():
-                entry["max_gain_over_off_row_db"] = round(float(np.max(gain[on_row])), 3)
-        summary["algorithms"].setdefault(alg, {})[f"{thr:g}"] = entry
-    summary["row_x_m"] = row_x
-    return summary
+    """Summary statistics (ris_core.summary's schema) with the full-knowledge baselines.
+    ``runs[(algorithm, threshold)]`` has arrays ``power_dbm``, ``measured_dbm`` and ``trials`` in
+    scan order."""
+    return shared_summary.summarise(positions, runs, baselines=baselines, row_x_m=row_x_m)
 
 
-def format_summary(summary: Mapping) -> str:
-    lines = []
-    head = (f"{'strategy':<22}{'P_TS':>7}{'median':>9}{'p10':>9}{'p90':>9}{'gap opt':>9}{'below':>8}{'trials':>8}"
-            f"{'gain off':>10}{'row gain':>10}{'gap adapt':>11}")
-    lines.append(head)
-    lines.append("-" * len(head))
-
-    def num(v, w, f="{:.2f}"):
-        return f"{'' if v is None else f.format(v):>{w}}"
-
-    for name, e in summary["baselines"].items():
-        lines.append(
-            f"{name:<22}{'':>7}{num(e['median_dbm'], 9)}{num(e['p10_dbm'], 9)}{num(e['p90_dbm'], 9)}"
-            f"{num(e.get('median_gap_to_optimum_db'), 9)}"
-        )
-    for alg, per in summary["algorithms"].items():
-        for thr, e in per.items():
-            lines.append(
-                f"{alg:<22}{thr:>7}{num(e['median_dbm'], 9)}{num(e['p10_dbm'], 9)}{num(e['p90_dbm'], 9)}"
-                f"{num(e.get('median_gap_to_optimum_db'), 9)}{num(100 * e['below_threshold_share'], 7, '{:.1f}')}%"
-                f"{num(e['trials_per_position'], 8, '{:.1f}')}{num(e.get('median_gain_over_off_db'), 10)}"
-                f"{num(e.get('max_gain_over_off_row_db'), 10)}{num(e.get('median_gap_adapted_db'), 11)}"
-            )
-    lines.append(
-        "powers in dBm (model, noise-free); gap opt = median dB below the exact optimum; below = share of "
-        "positions under P_TS after adaptation; gain off = median gain over RIS off; row gain = max gain over "
-        f"off along x = {summary.get('row_x_m', math.nan) * 100:.0f} cm; gap adapt = median gap at the positions "
-        "that adapted, right after the adaptation"
-    )
-    return "\n".join(lines)
+format_summary = shared_summary.format_summary
 
 
 # --- the command -----------------------------------------------------------------------------------
