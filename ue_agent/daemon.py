@@ -30,6 +30,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
 from ris_core.config import dump_config, source_of
 from ris_core.daemon import Network, common_arguments, run_daemon, running_loop_name
 from ris_core.drivers import create_driver
@@ -39,10 +41,11 @@ from ris_core import loop
 from ris_core.protocol import FinishReason, Nack, NackCode, Role, RunStarted, StartRun, StatusReply, StatusRequest
 from ris_core.config import THRESHOLD_DBM, option_type
 from ris_core.results import (
-    RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, read_records, write_atomic, write_json_atomic,
+    RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, read_records, read_rows, write_atomic, write_json_atomic,
 )
 from ris_core.rundir import RunDir, Status, run_id
 from ris_core.scan import scan_positions
+from ris_core.summary import format_summary, run_arrays, summarise
 from ris_core.signal_model import layout_from_config
 from ris_core.translate import bits_per_element, ue_event, ue_request
 from ris_core.udp import PeerTimeout, UdpEndpoint
@@ -342,6 +345,17 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
                      scan_s=round(scan_s, 6), out=str(out), counters={k: v for k, v in ep.counters.items() if v})
             rundir.finish(Status.COMPLETE, positions_recorded=start + agent.counters["positions"],
                           positions_total=len(positions))
+            # after the run is marked complete: summary.json is derived from results.csv (all of
+            # it, a resumed run's earlier positions included), so a disk that fails here (one line,
+            # exit 74) leaves the records and the complete run intact
+            arrays = run_arrays(read_rows(out / "results.csv"), positions, strategy, float(threshold))
+            summary = summarise(positions, {(strategy, float(threshold)): arrays})
+            summary["trials"] = int(np.nansum(arrays["trials"]))
+            summary["scan_time_s"] = round(scan_s, 3)
+            summary["config"] = source_of(cfg)
+            summary["mode"] = "ue-agent"
+            write_json_atomic(out / "summary.json", summary)
+            print(format_summary(summary), flush=True)
             return 0
         runner.cancel()
         await asyncio.gather(runner, return_exceptions=True)
