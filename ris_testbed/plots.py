@@ -116,6 +116,7 @@ class Results:
     series: dict[tuple[str, float | None], Series] = field(default_factory=dict)
     x_grid_m: np.ndarray = field(default_factory=lambda: np.empty(0))
     y_grid_m: np.ndarray = field(default_factory=lambda: np.empty(0))
+    layout_name: str | None = None  # the RIS layout of the run (its config.yaml), for titles
 
     def get(self, strategy: str, threshold_dbm: float | None = None) -> Series | None:
         """The series with data for ``strategy`` (at ``threshold_dbm``), else None."""
@@ -629,6 +630,94 @@ def _power_vs_trial(res: Results, fig_dir: Path, row_x_m: float, traces: list[Tr
     return _save(fig, fig_dir / "power_vs_trial.png")
 
 
+# --- a run without the paper's baselines (the daemons, hardware) -----------------------------
+# The ue-agent records only its own strategy at one threshold: no mc/off/optimum. These three
+# figures draw what such a run holds, so it can be looked at as the paper looks at a simulation.
+
+_SOURCE_TEXT = {
+    "model": "model power (power_dbm)",
+    "measured": "measured power (measured_dbm)",
+    "model+measured": "model power, measured where absent (power_dbm / measured_dbm)",
+}
+
+
+def _run_series(res: Results) -> list[Series]:
+    """The feedback series of a run that has no Monte Carlo baseline (else: the paper's figures)."""
+    if res.get("mc") is not None:
+        raise _Skip("the run has the mc baseline: fig6-fig9 draw it")
+    out = [res.get(a, t) for a in res.algorithms() for t in res.thresholds(a)]
+    out = [s for s in out if s is not None]
+    if not out:
+        raise _Skip("no feedback strategy with recorded power")
+    return out
+
+
+def _label(s: Series) -> str:
+    return f"{s.strategy}, $P_{{TS}}$ = {_fmt_thr(s.threshold_dbm)}"
+
+
+def _with_layout(title: str, res: Results) -> str:
+    return f"{title} — RIS {res.layout_name}" if res.layout_name else title
+
+
+def _run_map(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
+    series = _run_series(res)
+    grids = [res.grid(s) for s in series]
+    vmin, vmax = _finite_range(grids)
+    fig, axes = _panel_grid(len(series))
+    for ax, s, g in zip(axes, series, grids, strict=False):
+        finite = g[np.isfinite(g)]
+        _map(fig, ax, res, g,
+             f"{_label(s)}\n{_SOURCE_TEXT[s.source]}, median {np.median(finite):.1f} dBm, "
+             f"{finite.size} positions", vmin, vmax)
+    fig.suptitle(_with_layout("Recorded received power per position", res))
+    return _save(fig, fig_dir / "run_map.png")
+
+
+def _run_row(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
+    series = _run_series(res)
+    if res.x_grid_m.size == 0:
+        raise _Skip("no positions")
+    x_m = float(res.x_grid_m[np.argmin(np.abs(res.x_grid_m - row_x_m))])
+    fig, ax = plt.subplots(figsize=(9, 5), constrained_layout=True)
+    colours = plt.get_cmap("tab10")
+    for i, s in enumerate(series):
+        y, p = _row(res, s, x_m)
+        ax.plot(y * 100, p, "-o", ms=3, color=colours(i % 10), label=f"{_label(s)} ({s.source})")
+        ax.axhline(s.threshold_dbm, ls="--", lw=1, color=colours(i % 10))
+    sources = {_SOURCE_TEXT[s.source] for s in series}
+    ax.set_xlabel("y (cm)")
+    ax.set_ylabel("received power (dBm)")
+    ax.set_title(_with_layout(f"Recorded power along the row x = {x_m * 100:.0f} cm (dashed: $P_{{TS}}$)\n"
+                              f"{'; '.join(sorted(sources))}", res), fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    return _save(fig, fig_dir / "run_row.png")
+
+
+def _run_histogram(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
+    series = _run_series(res)
+    vals = [s.value_dbm[np.isfinite(s.value_dbm)] for s in series]
+    lo, hi = _finite_range(vals)
+    bins = np.linspace(math.floor(lo), math.ceil(hi), 41)
+    colours = plt.get_cmap("tab10")
+    fig, ax = plt.subplots(figsize=(9, 5), constrained_layout=True)
+    for i, (s, v) in enumerate(zip(series, vals, strict=True)):
+        c = colours(i % 10)
+        ax.hist(v, bins=bins, histtype="stepfilled", alpha=0.3, color=c)
+        ax.hist(v, bins=bins, histtype="step", lw=1.5, color=c,
+                label=f"{_label(s)} ({s.source}, median {np.median(v):.1f} dBm)")
+        ax.axvline(s.threshold_dbm, ls="--", lw=1, color=c)
+    sources = {_SOURCE_TEXT[s.source] for s in series}
+    ax.set_xlabel("received power (dBm)")
+    ax.set_ylabel("number of positions")
+    ax.set_title(_with_layout(f"Histogram of recorded power over the area\n{'; '.join(sorted(sources))}", res),
+                 fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, fig_dir / "run_histogram.png")
+
+
 _FIGURES: list[tuple[str, Callable[[Results, Path, float, list[Trace]], Path]]] = [
     ("fig6_mc_vs_algorithm1", _fig6),
     ("fig7_thresholds", _fig7),
@@ -638,7 +727,22 @@ _FIGURES: list[tuple[str, Callable[[Results, Path, float, list[Trace]], Path]]] 
     ("convergence", _convergence),
     ("gap_cdf", _gap_cdf),
     ("power_vs_trial", _power_vs_trial),
+    ("run_map", _run_map),
+    ("run_row", _run_row),
+    ("run_histogram", _run_histogram),
 ]
+
+
+def layout_name(run_dir: Path) -> str | None:
+    """The RIS layout named in the run's ``config.yaml`` (a layout file by its file name), or None."""
+    try:
+        import yaml
+
+        cfg = yaml.safe_load((Path(run_dir) / "config.yaml").read_text())
+        name = cfg["scenario"]["ris"]["layout"]
+    except Exception:  # no or odd config: the titles go without the name, the figures still draw
+        return None
+    return Path(str(name)).name if name else None
 
 
 def plot_results(out_dir: Path, *, row_x_m: float = 0.92) -> list[Path]:
@@ -664,6 +768,7 @@ def plot_results(out_dir: Path, *, row_x_m: float = 0.92) -> list[Path]:
         except (OSError, csv.Error, UnicodeDecodeError) as exc:
             log.warning("input unreadable", path=str(path), error=str(exc))
 
+    res.layout_name = layout_name(out_dir)
     fig_dir = out_dir / FIGURES_SUBDIR
     fig_dir.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
