@@ -17,6 +17,7 @@ _COMMANDS = [
     "ris_testbed.simulate",
     "ris_testbed.chaos",
     "ris_testbed.plots",
+    "ris_testbed.compare",
     "ris_testbed.demo",
     "ris_testbed.status",
     "ris_testbed.configref",
