@@ -1,0 +1,170 @@
+"""Runs from the daemons and from hardware as results: summary.json, plot, compare."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+from daemon_harness import small_config, start_all
+from ris_core.results import RESULT_COLUMNS
+from ris_core.scan import scan_positions
+from ris_core.summary import format_summary, run_arrays, summarise
+from ris_testbed import cli
+from ris_testbed.plots import plot_results
+from ris_testbed.simulate import run_simulation
+
+
+def _write_run(run_dir, rows, config_text, *, blank_power=False, offset_db=0.0):
+    """A ue-agent-like run directory: one strategy at one threshold, no baselines."""
+    run_dir.mkdir()
+    (run_dir / "config.yaml").write_text(config_text)
+    with open(run_dir / "results.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, RESULT_COLUMNS)
+        w.writeheader()
+        for r in rows:
+            r = dict(r)
+            if blank_power:  # a hardware run: no model power, only the UE's reading
+                r["power_dbm"] = ""
+            r["measured_dbm"] = repr(float(r["measured_dbm"]) + offset_db)
+            w.writerow(r)
+
+
+@pytest.fixture(scope="module")
+def sim_run(tmp_path_factory):
+    cfg = small_config()
+    cfg["scan"].update(points=[6, 5], step_m=0.04)
+    cfg["experiment"]["algorithms"] = ["algorithm1"]
+    cfg["experiment"]["thresholds_dbm"] = [-60.0]
+    out = tmp_path_factory.mktemp("sim") / "sim"
+    summary = run_simulation(cfg, out, plots=False)
+    with open(out / "results.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    return cfg, out, summary, rows
+
+
+def _agent_rows(rows):
+    return [r for r in rows if r["strategy"] == "algorithm1"]
+
+
+def test_plot_ue_agent_run_with_model_power_writes_the_map(sim_run, tmp_path):
+    _, sim, _, rows = sim_run
+    run = tmp_path / "ue"
+    _write_run(run, _agent_rows(rows), (sim / "config.yaml").read_text())
+    written = {p.name for p in plot_results(run)}
+    assert {"run_map.png", "run_row.png", "run_histogram.png"} <= written
+    assert (run / "figures" / "run_map.png").stat().st_size > 10_000
+
+
+def test_plot_hardware_run_without_power_dbm_maps_measured_dbm(sim_run, tmp_path):
+    _, sim, _, rows = sim_run
+    run = tmp_path / "hw"
+    _write_run(run, _agent_rows(rows), (sim / "config.yaml").read_text(), blank_power=True)
+    written = {p.name for p in plot_results(run)}
+    assert {"run_map.png", "run_row.png", "run_histogram.png"} <= written
+    # the simulation itself (with mc) keeps the paper's figures, not the run ones
+    assert "run_map.png" not in {p.name for p in plot_results(sim)}
+
+
+def test_run_map_title_names_the_column_and_layout(sim_run, tmp_path, monkeypatch):
+    from ris_testbed import plots
+
+    _, sim, _, rows = sim_run
+    run = tmp_path / "hw"
+    _write_run(run, _agent_rows(rows), (sim / "config.yaml").read_text(), blank_power=True)
+    titles = []
+    real_save = plots._save
+
+    def save(fig, path):
+        titles.append((path.name, fig._suptitle.get_text() if fig._suptitle else "",
+                       [ax.get_title() for ax in fig.axes]))
+        return real_save(fig, path)
+
+    monkeypatch.setattr(plots, "_save", save)
+    plot_results(run)
+    name, suptitle, axes = next(t for t in titles if t[0] == "run_map.png")
+    assert "hexagonal-127" in suptitle
+    assert any("measured power (measured_dbm)" in t for t in axes)
+    assert not any("mc" in t.lower() or "off" in t.lower() for t in axes)
+
+
+def test_compare_writes_figure_and_prints_the_table(sim_run, tmp_path, capsys):
+    _, sim, _, rows = sim_run
+    hw = tmp_path / "hw"
+    _write_run(hw, _agent_rows(rows), (sim / "config.yaml").read_text(), blank_power=True, offset_db=-1.5)
+    fig = tmp_path / "cmp.png"
+    assert cli.main(["compare", str(hw), str(sim), "--out", str(fig)]) == 0
+    out = capsys.readouterr().out
+    assert fig.stat().st_size > 10_000
+    line = next(line for line in out.splitlines() if line.startswith("algorithm1"))
+    cells = line.split()
+    assert cells[1] == "-60" and int(cells[2]) == 30  # 6 x 5 positions in common
+    measured = np.array([float(r["measured_dbm"]) for r in _agent_rows(rows)])
+    model = np.array([float(r["power_dbm"]) for r in _agent_rows(rows)])
+    assert float(cells[3]) == pytest.approx(np.median(measured - 1.5), abs=0.01)
+    assert float(cells[4]) == pytest.approx(np.median(model), abs=0.01)
+    diff = np.abs(measured - 1.5 - model)
+    assert float(cells[5]) == pytest.approx(np.median(diff), abs=0.01)
+    assert float(cells[6]) == pytest.approx(np.max(diff), abs=0.01)
+    assert "measured / model" in line
+
+
+def test_compare_without_anything_in_common_is_one_line(sim_run, tmp_path, capsys):
+    _, sim, _, rows = sim_run
+    other = tmp_path / "other"
+    _write_run(other, [dict(r, strategy="codebook") for r in _agent_rows(rows)], (sim / "config.yaml").read_text())
+    assert cli.main(["compare", str(other), str(sim)]) == 1
+    assert cli.main(["compare", str(tmp_path / "missing"), str(sim)]) == 2
+    err = capsys.readouterr().err
+    assert "no strategy, threshold and position in common" in err and "Traceback" not in err
+
+
+def test_shared_summary_is_simulates_for_the_same_rows(sim_run):
+    cfg, _, summary, rows = sim_run
+    positions = scan_positions(cfg)
+    arrays = run_arrays(rows, positions, "algorithm1", -60.0)
+    ue = summarise(positions, {("algorithm1", -60.0): arrays})
+    sim_entry = summary["algorithms"]["algorithm1"]["-60"]
+    ue_entry = ue["algorithms"]["algorithm1"]["-60"]
+    # the ue-agent's entry is simulate's without the fields that need the baselines
+    baseline_fields = {"median_gap_to_optimum_db", "median_gap_adapted_db", "max_excess_over_optimum_db",
+                       "median_gain_over_off_db", "max_gain_over_off_db", "max_gain_over_off_row_db"}
+    assert {k: v for k, v in sim_entry.items() if k not in baseline_fields} == ue_entry
+    assert ue_entry["power_column"] == "power_dbm"
+    assert ue["positions"] == summary["positions"] and ue["row_x_m"] == summary["row_x_m"]
+    assert ue["schema"] == summary["schema"] and ue["baselines"] == {}
+
+
+def test_summary_of_a_hardware_run_uses_measured_dbm(sim_run):
+    cfg, _, _, rows = sim_run
+    positions = scan_positions(cfg)
+    arrays = run_arrays(rows, positions, "algorithm1", -60.0)
+    arrays["power_dbm"][:] = math.nan
+    s = summarise(positions, {("algorithm1", -60.0): arrays})
+    e = s["algorithms"]["algorithm1"]["-60"]
+    assert e["power_column"] == "measured_dbm"
+    assert e["median_dbm"] == pytest.approx(np.median(arrays["measured_dbm"]), abs=1e-3)
+    assert e["below_threshold_share"] == e["below_threshold_share_measured"]
+    table = format_summary(s)
+    assert "measured_dbm" in table.splitlines()[-1] and "noise-free" not in table
+
+
+def test_three_daemon_run_leaves_summary_json_and_prints_the_table_last(tmp_path):
+    cfg = small_config(controller={"max_trials": 30})
+    path, d = start_all(tmp_path, cfg)
+    with d:
+        assert d.wait("ue_agent", 120) == 0
+    out = tmp_path / "out"
+    summary = json.loads((out / "summary.json").read_text())
+    with open(out / "results.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    positions = scan_positions(cfg)
+    expected = summarise(positions, {("algorithm1", -50.0): run_arrays(rows, positions, "algorithm1", -50.0)})
+    assert summary["algorithms"] == expected["algorithms"] and summary["positions"] == 12
+    assert summary["trials"] == sum(int(r["trials"]) for r in rows)
+    log = (tmp_path / "logs" / "ue_agent.log").read_text().rstrip("\n").splitlines()
+    table = format_summary(summary).splitlines()
+    assert log[-len(table):] == table  # the table is the last thing the ue-agent printed
