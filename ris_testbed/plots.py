@@ -8,7 +8,9 @@ plottable.
 
 The grid is inferred from the unique x/y values, so any rectangular (or partially filled) scan works.
 Maps use the noise-free model power ``power_dbm`` and fall back, row by row, to the UE's
-``measured_dbm`` where the model column is empty (real hardware runs).
+``measured_dbm`` where the model column is empty (real hardware runs). A run without the Monte Carlo
+baseline (the ue-agent records one strategy at one threshold) gets ``run_map``, ``run_row`` and
+``run_histogram`` instead of Figs. 6-8; their titles name the column drawn and the RIS layout.
 """
 
 from __future__ import annotations
@@ -474,8 +476,9 @@ def _fig9(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> P
         ax.axvline(t, ls="--", lw=1, color=colours[t])
     ax.set_xlabel("received power (dBm)")
     ax.set_ylabel("number of positions")
-    ax.set_title("Histogram of received power over the area: RIS off and Algorithm 1 per threshold "
-                 "(Fig. 9)", fontsize=10)
+    drawn = [name for name, present in (("RIS off", off is not None), ("Algorithm 1 per threshold", bool(thresholds)))
+             if present]  # only the series drawn: a run without the off baseline has none
+    ax.set_title(f"Histogram of received power over the area: {' and '.join(drawn)} (Fig. 9)", fontsize=10)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     return _save(fig, fig_dir / "fig9_histograms.png")
