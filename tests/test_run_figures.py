@@ -168,3 +168,21 @@ def test_three_daemon_run_leaves_summary_json_and_prints_the_table_last(tmp_path
     log = (tmp_path / "logs" / "ue_agent.log").read_text().rstrip("\n").splitlines()
     table = format_summary(summary).splitlines()
     assert log[-len(table):] == table  # the table is the last thing the ue-agent printed
+
+
+def test_summary_json_that_cannot_be_written_is_one_line_and_exit_74(tmp_path):
+    cfg = small_config(controller={"max_trials": 10})
+    cfg["scan"].update(points=[6, 8], step_m=0.04)  # 48 positions: the scan outlasts the mkdir below
+    path, d = start_all(tmp_path, cfg)
+    with d:
+        # the agent is listening: its run directory is set up and the scan is under way. A
+        # directory where summary.json goes makes the atomic rename fail as a full disk would,
+        # after every position is recorded.
+        (tmp_path / "out" / "summary.json").mkdir()
+        assert d.wait("ue_agent", 120) == 74
+    last = (tmp_path / "logs" / "ue_agent.log").read_text().rstrip("\n").splitlines()[-1]
+    assert last.startswith("ue-agent: error:") and "summary.json" in last
+    assert "Traceback" not in (tmp_path / "logs" / "ue_agent.log").read_text()
+    with open(tmp_path / "out" / "results.csv", newline="") as f:
+        assert len(list(csv.DictReader(f))) == 48  # the records are intact
+    assert json.loads((tmp_path / "out" / "run.json").read_text())["status"] == "complete"
