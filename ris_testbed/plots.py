@@ -342,7 +342,17 @@ def _fmt_thr(t: float) -> str:
     return f"{t:g} dBm"
 
 
-def _save(fig: Figure, path: Path) -> Path:
+def _save(fig: Figure, path: Path, layout: str | None = None) -> Path:
+    """Write the figure; ``layout`` (the RIS layout's name) goes into its title, so a figure
+    taken out of its run directory still says which surface it shows."""
+    if layout:
+        head = fig.get_suptitle()
+        if head:
+            if layout not in head:
+                fig.suptitle(f"{head} — RIS {layout}")
+        elif fig.axes and layout not in fig.axes[0].get_title():
+            ax = fig.axes[0]
+            ax.set_title(f"{ax.get_title()} — RIS {layout}", fontsize=10)
     fig.savefig(path, dpi=DPI, bbox_inches="tight")
     plt.close(fig)
     return path
@@ -371,13 +381,13 @@ def _fig6(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> P
     g_mc, g_alg = res.grid(mc), res.grid(alg)
     vmin, vmax = _finite_range([g_mc, g_alg])
     fig, axes = plt.subplots(1, 2, figsize=(11, 5.2), constrained_layout=True)
-    _map(fig, axes[0], res, g_mc, f"MC benchmark (position known)\nmean {np.nanmean(g_mc):.1f} dBm",
+    _map(fig, axes[0], res, g_mc, f"MC benchmark (position known)\nmedian {np.nanmedian(g_mc):.1f} dBm",
          vmin, vmax)
     _map(fig, axes[1], res, g_alg,
-         f"Algorithm 1, $P_{{TS}}$ = {_fmt_thr(thr)} ({alg.source})\nmean {np.nanmean(g_alg):.1f} dBm",
+         f"Algorithm 1, $P_{{TS}}$ = {_fmt_thr(thr)} ({alg.source})\nmedian {np.nanmedian(g_alg):.1f} dBm",
          vmin, vmax)
     fig.suptitle("Received power: Monte Carlo benchmark vs single-bit feedback (Fig. 6)")
-    return _save(fig, fig_dir / "fig6_mc_vs_algorithm1.png")
+    return _save(fig, fig_dir / "fig6_mc_vs_algorithm1.png", res.layout_name)
 
 
 def _fig7(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
@@ -394,10 +404,10 @@ def _fig7(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> P
         below = float(np.mean(finite < t) * 100) if finite.size else math.nan
         _map(fig, ax, res, g,
              f"Algorithm 1, $P_{{TS}}$ = {_fmt_thr(t)} ({s.source})\n"
-             f"mean {np.nanmean(g):.1f} dBm, {below:.0f}% of points below $P_{{TS}}$",
+             f"median {np.nanmedian(g):.1f} dBm, {below:.0f}% of points below $P_{{TS}}$",
              vmin, vmax)
     fig.suptitle("Received power over the area for two thresholds (Fig. 7)")
-    return _save(fig, fig_dir / "fig7_thresholds.png")
+    return _save(fig, fig_dir / "fig7_thresholds.png", res.layout_name)
 
 
 def _row(res: Results, s: Series, x_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -448,7 +458,28 @@ def _fig8(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> P
     ax.grid(alpha=0.3)
     # Outside the axes: inside, it inevitably hides part of some curve.
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    return _save(fig, fig_dir / "fig8_row.png")
+    return _save(fig, fig_dir / "fig8_row.png", res.layout_name)
+
+
+def _clip_tall_bin(ax: Axes, labels: list[str], vals: list[np.ndarray], bins: np.ndarray) -> None:
+    """Keep a histogram readable when one series sits in one bin (RIS off without a direct path
+    is the same power everywhere): the y axis is cut above the other series and the tall bar is
+    labelled with its count, instead of squashing every other histogram flat."""
+    if len(vals) < 2:
+        return
+    peaks = [int(np.histogram(v, bins=bins)[0].max()) if v.size else 0 for v in vals]
+    tallest = int(np.argmax(peaks))
+    rest = max(p for i, p in enumerate(peaks) if i != tallest)
+    if rest == 0 or peaks[tallest] < 3 * rest:
+        return
+    top = 1.25 * rest
+    ax.set_ylim(0, top)
+    counts = np.histogram(vals[tallest], bins=bins)[0]
+    k = int(np.argmax(counts))
+    ax.annotate(f"{labels[tallest]}: {counts[k]} positions in this bin (axis cut)",
+                xy=((bins[k] + bins[k + 1]) / 2, top), xytext=(6, -14), textcoords="offset points",
+                fontsize=8, va="top", arrowprops={"arrowstyle": "-", "lw": 0.8},
+                bbox={"boxstyle": "round", "fc": "white", "ec": "0.5", "alpha": 0.85})
 
 
 def _fig9(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
@@ -474,6 +505,7 @@ def _fig9(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> P
                 label=f"{label} (median {np.median(v):.1f} dBm)")
     for t in thresholds:
         ax.axvline(t, ls="--", lw=1, color=colours[t])
+    _clip_tall_bin(ax, [label for label, _, _ in data], vals, bins)
     ax.set_xlabel("received power (dBm)")
     ax.set_ylabel("number of positions")
     drawn = [name for name, present in (("RIS off", off is not None), ("Algorithm 1 per threshold", bool(thresholds)))
@@ -481,7 +513,7 @@ def _fig9(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> P
     ax.set_title(f"Histogram of received power over the area: {' and '.join(drawn)} (Fig. 9)", fontsize=10)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    return _save(fig, fig_dir / "fig9_histograms.png")
+    return _save(fig, fig_dir / "fig9_histograms.png", res.layout_name)
 
 
 def _optimum_map(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
@@ -494,11 +526,11 @@ def _optimum_map(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace
     if alg is None:
         fig, ax = plt.subplots(figsize=(6, 5.2), constrained_layout=True)
         vmin, vmax = _finite_range([g_opt])
-        _map(fig, ax, res, g_opt, f"Exact optimum, mean {np.nanmean(g_opt):.1f} dBm", vmin, vmax)
+        _map(fig, ax, res, g_opt, f"Exact optimum, median {np.nanmedian(g_opt):.1f} dBm", vmin, vmax)
     else:
         fig, axes = plt.subplots(1, 2, figsize=(11, 5.2), constrained_layout=True)
         vmin, vmax = _finite_range([g_opt])
-        _map(fig, axes[0], res, g_opt, f"Exact optimum\nmean {np.nanmean(g_opt):.1f} dBm", vmin, vmax)
+        _map(fig, axes[0], res, g_opt, f"Exact optimum\nmedian {np.nanmedian(g_opt):.1f} dBm", vmin, vmax)
         gap = g_opt - res.grid(alg)
         gmin, gmax = _finite_range([gap])
         _map(fig, axes[1], res, gap,
@@ -506,7 +538,7 @@ def _optimum_map(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace
              f"median {np.nanmedian(gap):.1f} dB",
              min(gmin, 0.0), gmax, cmap="magma_r", label="gap (dB)")
     fig.suptitle("Optimum RIS configuration per position")
-    return _save(fig, fig_dir / "optimum_map.png")
+    return _save(fig, fig_dir / "optimum_map.png", res.layout_name)
 
 
 def pick_convergence_trace(traces: list[Trace], strategy: str = PRIMARY_ALGORITHM) -> Trace | None:
@@ -551,7 +583,7 @@ def _convergence(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace
                  fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
-    return _save(fig, fig_dir / "convergence.png")
+    return _save(fig, fig_dir / "convergence.png", res.layout_name)
 
 
 def _panel_grid(n: int) -> tuple[Figure, list[Axes]]:
@@ -597,7 +629,7 @@ def _gap_cdf(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower right")
     fig.suptitle("CDF of the gap to the exact optimum per feedback algorithm")
-    return _save(fig, fig_dir / "gap_cdf.png")
+    return _save(fig, fig_dir / "gap_cdf.png", res.layout_name)
 
 
 def _power_vs_trial(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
@@ -630,7 +662,7 @@ def _power_vs_trial(res: Results, fig_dir: Path, row_x_m: float, traces: list[Tr
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower right")
     fig.suptitle("Power of the kept configuration vs trial, averaged over triggered positions")
-    return _save(fig, fig_dir / "power_vs_trial.png")
+    return _save(fig, fig_dir / "power_vs_trial.png", res.layout_name)
 
 
 # --- a run without the paper's baselines (the daemons, hardware) -----------------------------
@@ -674,7 +706,7 @@ def _run_map(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -
              f"{_label(s)}\n{_SOURCE_TEXT[s.source]}, median {np.median(finite):.1f} dBm, "
              f"{finite.size} positions", vmin, vmax)
     fig.suptitle(_with_layout("Recorded received power per position", res))
-    return _save(fig, fig_dir / "run_map.png")
+    return _save(fig, fig_dir / "run_map.png", res.layout_name)
 
 
 def _run_row(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
@@ -695,7 +727,7 @@ def _run_row(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -
                               f"{'; '.join(sorted(sources))}", res), fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    return _save(fig, fig_dir / "run_row.png")
+    return _save(fig, fig_dir / "run_row.png", res.layout_name)
 
 
 def _run_histogram(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
@@ -718,7 +750,7 @@ def _run_histogram(res: Results, fig_dir: Path, row_x_m: float, traces: list[Tra
                  fontsize=10)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    return _save(fig, fig_dir / "run_histogram.png")
+    return _save(fig, fig_dir / "run_histogram.png", res.layout_name)
 
 
 _FIGURES: list[tuple[str, Callable[[Results, Path, float, list[Trace]], Path]]] = [

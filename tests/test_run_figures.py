@@ -78,10 +78,10 @@ def test_run_map_title_names_the_column_and_layout(sim_run, tmp_path, monkeypatc
     titles = []
     real_save = plots._save
 
-    def save(fig, path):
-        titles.append((path.name, fig._suptitle.get_text() if fig._suptitle else "",
-                       [ax.get_title() for ax in fig.axes]))
-        return real_save(fig, path)
+    def save(fig, path, *args):
+        out = real_save(fig, path, *args)
+        titles.append((path.name, fig.get_suptitle(), [ax.get_title() for ax in fig.axes]))
+        return out
 
     monkeypatch.setattr(plots, "_save", save)
     plot_results(run)
@@ -89,6 +89,10 @@ def test_run_map_title_names_the_column_and_layout(sim_run, tmp_path, monkeypatc
     assert "hexagonal-127" in suptitle
     assert any("measured power (measured_dbm)" in t for t in axes)
     assert not any("mc" in t.lower() or "off" in t.lower() for t in axes)
+    # every figure drawn carries the layout's name, and Fig. 9 names only the series it draws
+    assert all("hexagonal-127" in (head + " ".join(axes)) for _, head, axes in titles)
+    fig9 = next(t for t in titles if t[0] == "fig9_histograms.png")[2][0]
+    assert "RIS off" not in fig9 and "Algorithm 1" in fig9
 
 
 def test_compare_writes_figure_and_prints_the_table(sim_run, tmp_path, capsys):
@@ -186,3 +190,25 @@ def test_summary_json_that_cannot_be_written_is_one_line_and_exit_74(tmp_path):
     with open(tmp_path / "out" / "results.csv", newline="") as f:
         assert len(list(csv.DictReader(f))) == 48  # the records are intact
     assert json.loads((tmp_path / "out" / "run.json").read_text())["status"] == "complete"
+
+
+def test_fig9_cuts_the_axis_when_ris_off_sits_in_one_bin(sim_run, monkeypatch):
+    from ris_testbed import plots
+
+    _, sim, _, rows = sim_run
+    off = [float(r["power_dbm"]) for r in rows if r["strategy"] == "off"]
+    seen = {}
+    real_save = plots._save
+
+    def save(fig, path, *args):
+        if path.name == "fig9_histograms.png":
+            ax = fig.axes[0]
+            seen["ylim"] = ax.get_ylim()[1]
+            seen["notes"] = [t.get_text() for t in ax.texts]
+        return real_save(fig, path, *args)
+
+    monkeypatch.setattr(plots, "_save", save)
+    plots.plot_results(sim)
+    assert max(off) - min(off) < 0.5  # no direct path: RIS off is one power everywhere
+    assert seen["ylim"] < len(off)  # the others are not squashed under a bar of every position
+    assert any(f"RIS off: {len(off)} positions in this bin" in t for t in seen["notes"])
