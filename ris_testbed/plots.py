@@ -119,6 +119,7 @@ class Results:
     x_grid_m: np.ndarray = field(default_factory=lambda: np.empty(0))
     y_grid_m: np.ndarray = field(default_factory=lambda: np.empty(0))
     layout_name: str | None = None  # the RIS layout of the run (its config.yaml), for titles
+    layout: object = None  # its ris_core.layout.Layout, for the layout figure
 
     def get(self, strategy: str, threshold_dbm: float | None = None) -> Series | None:
         """The series with data for ``strategy`` (at ``threshold_dbm``), else None."""
@@ -753,7 +754,41 @@ def _run_histogram(res: Results, fig_dir: Path, row_x_m: float, traces: list[Tra
     return _save(fig, fig_dir / "run_histogram.png", res.layout_name)
 
 
+def draw_layout(layout, path: Path) -> Path:
+    """The RIS as the paper draws it (Fig. 3, Tables I-II): every element at its place on the
+    surface with its number, one panel per group set, coloured by subgroup."""
+    yz = np.asarray(layout.positions_m, dtype=float)[:, 1:3] * 100.0
+    sets = layout.group_sets or [[list(layout.element_ids)]]
+    fig, axes = plt.subplots(1, len(sets), figsize=(5.2 * len(sets), 5.4), squeeze=False,
+                             constrained_layout=True)
+    cmap = plt.get_cmap("tab20")
+    big = layout.num_elements > 400  # numbers would overlap: subgroups only
+    for j, (ax, group_set) in enumerate(zip(axes[0], sets, strict=True)):
+        colour = np.zeros(layout.num_elements, dtype=int)
+        for k, members in enumerate(group_set):
+            colour[layout.indices(members)] = k
+        ax.scatter(yz[:, 0], yz[:, 1], c=[cmap(k % 20) for k in colour], s=9000 / max(layout.num_elements, 60),
+                   edgecolors="0.3", linewidths=0.4)
+        if not big:
+            for eid, (y, z) in zip(layout.element_ids, yz, strict=True):
+                ax.annotate(str(eid), (y, z), ha="center", va="center", fontsize=5.5)
+        ax.set_aspect("equal")
+        ax.set_xlabel("y on the surface (cm)")
+        ax.set_ylabel("z on the surface (cm)")
+        ax.set_title(f"group set {j + 1}: {len(group_set)} subgroups G{j + 1}_1..G{j + 1}_{len(group_set)}",
+                     fontsize=10)
+    fig.suptitle(f"RIS layout {layout.name}: {layout.num_elements} elements, numbered, coloured by subgroup")
+    return _save(fig, path)
+
+
+def _layout_figure(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
+    if res.layout is None:
+        raise _Skip("needs the run's config.yaml naming a layout")
+    return draw_layout(res.layout, fig_dir / "layout.png")
+
+
 _FIGURES: list[tuple[str, Callable[[Results, Path, float, list[Trace]], Path]]] = [
+    ("layout", _layout_figure),
     ("fig6_mc_vs_algorithm1", _fig6),
     ("fig7_thresholds", _fig7),
     ("fig8_row", _fig8),
@@ -780,6 +815,21 @@ def layout_name(run_dir: Path) -> str | None:
     return Path(str(name)).name if name else None
 
 
+def run_layout(run_dir: Path):
+    """The run's ``ris_core.layout.Layout`` from its ``config.yaml``, or None when it cannot be built."""
+    path = Path(run_dir) / "config.yaml"
+    if not path.is_file():
+        return None
+    try:
+        from ris_core.config import load_config
+        from ris_core.signal_model import layout_from_config
+
+        return layout_from_config(load_config(path))
+    except Exception as exc:  # an old or hand-edited config: every other figure still draws
+        log.info("layout unavailable", path=str(path), error=str(exc))
+        return None
+
+
 def plot_results(out_dir: Path, *, row_x_m: float = 0.92) -> list[Path]:
     """Write every figure the data in ``out_dir`` supports into ``out_dir/figures/``.
 
@@ -804,6 +854,7 @@ def plot_results(out_dir: Path, *, row_x_m: float = 0.92) -> list[Path]:
             log.warning("input unreadable", path=str(path), error=str(exc))
 
     res.layout_name = layout_name(out_dir)
+    res.layout = run_layout(out_dir)
     fig_dir = out_dir / FIGURES_SUBDIR
     fig_dir.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []

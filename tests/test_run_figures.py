@@ -212,3 +212,24 @@ def test_fig9_cuts_the_axis_when_ris_off_sits_in_one_bin(sim_run, monkeypatch):
     assert max(off) - min(off) < 0.5  # no direct path: RIS off is one power everywhere
     assert seen["ylim"] < len(off)  # the others are not squashed under a bar of every position
     assert any(f"RIS off: {len(off)} positions in this bin" in t for t in seen["notes"])
+
+
+def test_layout_figure_numbers_every_element_per_group_set(sim_run, monkeypatch):
+    from ris_testbed import plots
+
+    _, sim, _, _ = sim_run
+    seen = {}
+    real_save = plots._save
+
+    def save(fig, path, *args):
+        if path.name == "layout.png":
+            seen["axes"] = [(len(ax.collections[0].get_offsets()), sorted(int(t.get_text()) for t in ax.texts))
+                            for ax in fig.axes if ax.collections]
+        return real_save(fig, path, *args)
+
+    monkeypatch.setattr(plots, "_save", save)
+    assert "layout.png" in {p.name for p in plots.plot_results(sim)}
+    layout = plots.run_layout(sim)
+    assert len(seen["axes"]) == len(layout.group_sets) >= 1
+    for points, numbers in seen["axes"]:
+        assert points == layout.num_elements == 127 and numbers == sorted(layout.element_ids)
