@@ -788,7 +788,6 @@ def _layout_figure(res: Results, fig_dir: Path, row_x_m: float, traces: list[Tra
 
 
 _FIGURES: list[tuple[str, Callable[[Results, Path, float, list[Trace]], Path]]] = [
-    ("layout", _layout_figure),
     ("fig6_mc_vs_algorithm1", _fig6),
     ("fig7_thresholds", _fig7),
     ("fig8_row", _fig8),
@@ -800,6 +799,7 @@ _FIGURES: list[tuple[str, Callable[[Results, Path, float, list[Trace]], Path]]] 
     ("run_map", _run_map),
     ("run_row", _run_row),
     ("run_histogram", _run_histogram),
+    ("layout", _layout_figure),
 ]
 
 
