@@ -143,10 +143,17 @@ def run_arrays(rows: Iterable[Mapping[str, str]], positions: np.ndarray, strateg
 
 
 def format_summary(summary: Mapping) -> str:
-    """The table printed at the end of a run, one line per baseline and per (algorithm, P_TS)."""
+    """The table printed at the end of a run, one line per baseline and per (algorithm, P_TS).
+
+    Without baselines (the ue-agent's run) the columns that compare with them are left out."""
+    full = bool(summary["baselines"])
     lines = []
-    head = (f"{'strategy':<22}{'P_TS':>7}{'median':>9}{'p10':>9}{'p90':>9}{'gap opt':>9}{'below':>8}{'trials':>8}"
-            f"{'gain off':>10}{'row gain':>10}{'gap adapt':>11}")
+    head = f"{'strategy':<22}{'P_TS':>7}{'median':>9}{'p10':>9}{'p90':>9}"
+    if full:
+        head += f"{'gap opt':>9}"
+    head += f"{'below':>8}{'trials':>8}"
+    if full:
+        head += f"{'gain off':>10}{'row gain':>10}{'gap adapt':>11}"
     lines.append(head)
     lines.append("-" * len(head))
 
@@ -165,18 +172,24 @@ def format_summary(summary: Mapping) -> str:
     for alg, per in summary["algorithms"].items():
         for thr, e in per.items():
             columns.add(e.get("power_column", "power_dbm"))
-            lines.append(
-                f"{alg:<22}{thr:>7}{num(e['median_dbm'], 9)}{num(e['p10_dbm'], 9)}{num(e['p90_dbm'], 9)}"
-                f"{num(e.get('median_gap_to_optimum_db'), 9)}{pct(e['below_threshold_share'], 7)}"
-                f"{num(e['trials_per_position'], 8, '{:.1f}')}{num(e.get('median_gain_over_off_db'), 10)}"
-                f"{num(e.get('max_gain_over_off_row_db'), 10)}{num(e.get('median_gap_adapted_db'), 11)}"
-            )
+            line = f"{alg:<22}{thr:>7}{num(e['median_dbm'], 9)}{num(e['p10_dbm'], 9)}{num(e['p90_dbm'], 9)}"
+            if full:
+                line += f"{num(e.get('median_gap_to_optimum_db'), 9)}"
+            line += f"{pct(e['below_threshold_share'], 7)}{num(e['trials_per_position'], 8, '{:.1f}')}"
+            if full:
+                line += (f"{num(e.get('median_gain_over_off_db'), 10)}{num(e.get('max_gain_over_off_row_db'), 10)}"
+                         f"{num(e.get('median_gap_adapted_db'), 11)}")
+            lines.append(line)
     if columns == {"measured_dbm"}:
         what = "powers in dBm (measured_dbm: the UE's readings; this run has no model power)"
     elif "measured_dbm" in columns:
         what = "powers in dBm (power_dbm, model, noise-free; measured_dbm for the runs without model power)"
     else:
         what = "powers in dBm (model, noise-free)"
+    if not full:
+        lines.append(f"{what}; below = share of positions under P_TS after adaptation; trials = mean "
+                     "trials per position")
+        return "\n".join(lines)
     lines.append(
         f"{what}; gap opt = median dB below the exact optimum; below = share of "
         "positions under P_TS after adaptation; gain off = median gain over RIS off; row gain = max gain over "

@@ -154,6 +154,11 @@ def test_summary_of_a_hardware_run_uses_measured_dbm(sim_run):
     assert e["below_threshold_share"] == e["below_threshold_share_measured"]
     table = format_summary(s)
     assert "measured_dbm" in table.splitlines()[-1] and "noise-free" not in table
+    # no baselines: no columns that compare with them
+    assert "gap opt" not in table and "gain off" not in table
+    assert table.splitlines()[2].split() == ["algorithm1", "-60", f"{e['median_dbm']:.2f}", f"{e['p10_dbm']:.2f}",
+                                             f"{e['p90_dbm']:.2f}", f"{100 * e['below_threshold_share']:.1f}%",
+                                             f"{e['trials_per_position']:.1f}"]
 
 
 def test_three_daemon_run_leaves_summary_json_and_prints_the_table_last(tmp_path):
