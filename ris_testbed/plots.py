@@ -8,7 +8,9 @@ plottable.
 
 The grid is inferred from the unique x/y values, so any rectangular (or partially filled) scan works.
 Maps use the noise-free model power ``power_dbm`` and fall back, row by row, to the UE's
-``measured_dbm`` where the model column is empty (real hardware runs).
+``measured_dbm`` where the model column is empty (real hardware runs). A run without the Monte Carlo
+baseline (the ue-agent records one strategy at one threshold) gets ``run_map``, ``run_row`` and
+``run_histogram`` instead of Figs. 6-8; their titles name the column drawn and the RIS layout.
 """
 
 from __future__ import annotations
@@ -116,6 +118,8 @@ class Results:
     series: dict[tuple[str, float | None], Series] = field(default_factory=dict)
     x_grid_m: np.ndarray = field(default_factory=lambda: np.empty(0))
     y_grid_m: np.ndarray = field(default_factory=lambda: np.empty(0))
+    layout_name: str | None = None  # the RIS layout of the run (its config.yaml), for titles
+    layout: object = None  # its ris_core.layout.Layout, for the layout figure
 
     def get(self, strategy: str, threshold_dbm: float | None = None) -> Series | None:
         """The series with data for ``strategy`` (at ``threshold_dbm``), else None."""
@@ -339,7 +343,17 @@ def _fmt_thr(t: float) -> str:
     return f"{t:g} dBm"
 
 
-def _save(fig: Figure, path: Path) -> Path:
+def _save(fig: Figure, path: Path, layout: str | None = None) -> Path:
+    """Write the figure; ``layout`` (the RIS layout's name) goes into its title, so a figure
+    taken out of its run directory still says which surface it shows."""
+    if layout:
+        head = fig.get_suptitle()
+        if head:
+            if layout not in head:
+                fig.suptitle(f"{head} — RIS {layout}")
+        elif fig.axes and layout not in fig.axes[0].get_title():
+            ax = fig.axes[0]
+            ax.set_title(f"{ax.get_title()} — RIS {layout}", fontsize=10)
     fig.savefig(path, dpi=DPI, bbox_inches="tight")
     plt.close(fig)
     return path
@@ -368,13 +382,13 @@ def _fig6(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> P
     g_mc, g_alg = res.grid(mc), res.grid(alg)
     vmin, vmax = _finite_range([g_mc, g_alg])
     fig, axes = plt.subplots(1, 2, figsize=(11, 5.2), constrained_layout=True)
-    _map(fig, axes[0], res, g_mc, f"MC benchmark (position known)\nmean {np.nanmean(g_mc):.1f} dBm",
+    _map(fig, axes[0], res, g_mc, f"MC benchmark (position known)\nmedian {np.nanmedian(g_mc):.1f} dBm",
          vmin, vmax)
     _map(fig, axes[1], res, g_alg,
-         f"Algorithm 1, $P_{{TS}}$ = {_fmt_thr(thr)} ({alg.source})\nmean {np.nanmean(g_alg):.1f} dBm",
+         f"Algorithm 1, $P_{{TS}}$ = {_fmt_thr(thr)} ({alg.source})\nmedian {np.nanmedian(g_alg):.1f} dBm",
          vmin, vmax)
     fig.suptitle("Received power: Monte Carlo benchmark vs single-bit feedback (Fig. 6)")
-    return _save(fig, fig_dir / "fig6_mc_vs_algorithm1.png")
+    return _save(fig, fig_dir / "fig6_mc_vs_algorithm1.png", res.layout_name)
 
 
 def _fig7(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
@@ -391,10 +405,10 @@ def _fig7(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> P
         below = float(np.mean(finite < t) * 100) if finite.size else math.nan
         _map(fig, ax, res, g,
              f"Algorithm 1, $P_{{TS}}$ = {_fmt_thr(t)} ({s.source})\n"
-             f"mean {np.nanmean(g):.1f} dBm, {below:.0f}% of points below $P_{{TS}}$",
+             f"median {np.nanmedian(g):.1f} dBm, {below:.0f}% of points below $P_{{TS}}$",
              vmin, vmax)
     fig.suptitle("Received power over the area for two thresholds (Fig. 7)")
-    return _save(fig, fig_dir / "fig7_thresholds.png")
+    return _save(fig, fig_dir / "fig7_thresholds.png", res.layout_name)
 
 
 def _row(res: Results, s: Series, x_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -445,7 +459,28 @@ def _fig8(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> P
     ax.grid(alpha=0.3)
     # Outside the axes: inside, it inevitably hides part of some curve.
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
-    return _save(fig, fig_dir / "fig8_row.png")
+    return _save(fig, fig_dir / "fig8_row.png", res.layout_name)
+
+
+def _clip_tall_bin(ax: Axes, labels: list[str], vals: list[np.ndarray], bins: np.ndarray) -> None:
+    """Keep a histogram readable when one series sits in one bin (RIS off without a direct path
+    is the same power everywhere): the y axis is cut above the other series and the tall bar is
+    labelled with its count, instead of squashing every other histogram flat."""
+    if len(vals) < 2:
+        return
+    peaks = [int(np.histogram(v, bins=bins)[0].max()) if v.size else 0 for v in vals]
+    tallest = int(np.argmax(peaks))
+    rest = max(p for i, p in enumerate(peaks) if i != tallest)
+    if rest == 0 or peaks[tallest] < 3 * rest:
+        return
+    top = 1.25 * rest
+    ax.set_ylim(0, top)
+    counts = np.histogram(vals[tallest], bins=bins)[0]
+    k = int(np.argmax(counts))
+    ax.annotate(f"{labels[tallest]}: {counts[k]} positions in this bin (axis cut)",
+                xy=((bins[k] + bins[k + 1]) / 2, top), xytext=(6, -14), textcoords="offset points",
+                fontsize=8, va="top", arrowprops={"arrowstyle": "-", "lw": 0.8},
+                bbox={"boxstyle": "round", "fc": "white", "ec": "0.5", "alpha": 0.85})
 
 
 def _fig9(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
@@ -471,13 +506,15 @@ def _fig9(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> P
                 label=f"{label} (median {np.median(v):.1f} dBm)")
     for t in thresholds:
         ax.axvline(t, ls="--", lw=1, color=colours[t])
+    _clip_tall_bin(ax, [label for label, _, _ in data], vals, bins)
     ax.set_xlabel("received power (dBm)")
     ax.set_ylabel("number of positions")
-    ax.set_title("Histogram of received power over the area: RIS off and Algorithm 1 per threshold "
-                 "(Fig. 9)", fontsize=10)
+    drawn = [name for name, present in (("RIS off", off is not None), ("Algorithm 1 per threshold", bool(thresholds)))
+             if present]  # only the series drawn: a run without the off baseline has none
+    ax.set_title(f"Histogram of received power over the area: {' and '.join(drawn)} (Fig. 9)", fontsize=10)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    return _save(fig, fig_dir / "fig9_histograms.png")
+    return _save(fig, fig_dir / "fig9_histograms.png", res.layout_name)
 
 
 def _optimum_map(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
@@ -490,11 +527,11 @@ def _optimum_map(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace
     if alg is None:
         fig, ax = plt.subplots(figsize=(6, 5.2), constrained_layout=True)
         vmin, vmax = _finite_range([g_opt])
-        _map(fig, ax, res, g_opt, f"Exact optimum, mean {np.nanmean(g_opt):.1f} dBm", vmin, vmax)
+        _map(fig, ax, res, g_opt, f"Exact optimum, median {np.nanmedian(g_opt):.1f} dBm", vmin, vmax)
     else:
         fig, axes = plt.subplots(1, 2, figsize=(11, 5.2), constrained_layout=True)
         vmin, vmax = _finite_range([g_opt])
-        _map(fig, axes[0], res, g_opt, f"Exact optimum\nmean {np.nanmean(g_opt):.1f} dBm", vmin, vmax)
+        _map(fig, axes[0], res, g_opt, f"Exact optimum\nmedian {np.nanmedian(g_opt):.1f} dBm", vmin, vmax)
         gap = g_opt - res.grid(alg)
         gmin, gmax = _finite_range([gap])
         _map(fig, axes[1], res, gap,
@@ -502,7 +539,7 @@ def _optimum_map(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace
              f"median {np.nanmedian(gap):.1f} dB",
              min(gmin, 0.0), gmax, cmap="magma_r", label="gap (dB)")
     fig.suptitle("Optimum RIS configuration per position")
-    return _save(fig, fig_dir / "optimum_map.png")
+    return _save(fig, fig_dir / "optimum_map.png", res.layout_name)
 
 
 def pick_convergence_trace(traces: list[Trace], strategy: str = PRIMARY_ALGORITHM) -> Trace | None:
@@ -547,7 +584,7 @@ def _convergence(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace
                  fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
-    return _save(fig, fig_dir / "convergence.png")
+    return _save(fig, fig_dir / "convergence.png", res.layout_name)
 
 
 def _panel_grid(n: int) -> tuple[Figure, list[Axes]]:
@@ -593,7 +630,7 @@ def _gap_cdf(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower right")
     fig.suptitle("CDF of the gap to the exact optimum per feedback algorithm")
-    return _save(fig, fig_dir / "gap_cdf.png")
+    return _save(fig, fig_dir / "gap_cdf.png", res.layout_name)
 
 
 def _power_vs_trial(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
@@ -626,7 +663,128 @@ def _power_vs_trial(res: Results, fig_dir: Path, row_x_m: float, traces: list[Tr
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower right")
     fig.suptitle("Power of the kept configuration vs trial, averaged over triggered positions")
-    return _save(fig, fig_dir / "power_vs_trial.png")
+    return _save(fig, fig_dir / "power_vs_trial.png", res.layout_name)
+
+
+# --- a run without the paper's baselines (the daemons, hardware) -----------------------------
+# The ue-agent records only its own strategy at one threshold: no mc/off/optimum. These three
+# figures draw what such a run holds, so it can be looked at as the paper looks at a simulation.
+
+_SOURCE_TEXT = {
+    "model": "model power (power_dbm)",
+    "measured": "measured power (measured_dbm)",
+    "model+measured": "model power, measured where absent (power_dbm / measured_dbm)",
+}
+
+
+def _run_series(res: Results) -> list[Series]:
+    """The feedback series of a run that has no Monte Carlo baseline (else: the paper's figures)."""
+    if res.get("mc") is not None:
+        raise _Skip("the run has the mc baseline: fig6-fig9 draw it")
+    out = [res.get(a, t) for a in res.algorithms() for t in res.thresholds(a)]
+    out = [s for s in out if s is not None]
+    if not out:
+        raise _Skip("no feedback strategy with recorded power")
+    return out
+
+
+def _label(s: Series) -> str:
+    return f"{s.strategy}, $P_{{TS}}$ = {_fmt_thr(s.threshold_dbm)}"
+
+
+def _with_layout(title: str, res: Results) -> str:
+    return f"{title} — RIS {res.layout_name}" if res.layout_name else title
+
+
+def _run_map(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
+    series = _run_series(res)
+    grids = [res.grid(s) for s in series]
+    vmin, vmax = _finite_range(grids)
+    fig, axes = _panel_grid(len(series))
+    for ax, s, g in zip(axes, series, grids, strict=False):
+        finite = g[np.isfinite(g)]
+        _map(fig, ax, res, g,
+             f"{_label(s)}\n{_SOURCE_TEXT[s.source]}, median {np.median(finite):.1f} dBm, "
+             f"{finite.size} positions", vmin, vmax)
+    fig.suptitle(_with_layout("Recorded received power per position", res))
+    return _save(fig, fig_dir / "run_map.png", res.layout_name)
+
+
+def _run_row(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
+    series = _run_series(res)
+    if res.x_grid_m.size == 0:
+        raise _Skip("no positions")
+    x_m = float(res.x_grid_m[np.argmin(np.abs(res.x_grid_m - row_x_m))])
+    fig, ax = plt.subplots(figsize=(9, 5), constrained_layout=True)
+    colours = plt.get_cmap("tab10")
+    for i, s in enumerate(series):
+        y, p = _row(res, s, x_m)
+        ax.plot(y * 100, p, "-o", ms=3, color=colours(i % 10), label=f"{_label(s)} ({s.source})")
+        ax.axhline(s.threshold_dbm, ls="--", lw=1, color=colours(i % 10))
+    sources = {_SOURCE_TEXT[s.source] for s in series}
+    ax.set_xlabel("y (cm)")
+    ax.set_ylabel("received power (dBm)")
+    ax.set_title(_with_layout(f"Recorded power along the row x = {x_m * 100:.0f} cm (dashed: $P_{{TS}}$)\n"
+                              f"{'; '.join(sorted(sources))}", res), fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    return _save(fig, fig_dir / "run_row.png", res.layout_name)
+
+
+def _run_histogram(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
+    series = _run_series(res)
+    vals = [s.value_dbm[np.isfinite(s.value_dbm)] for s in series]
+    lo, hi = _finite_range(vals)
+    bins = np.linspace(math.floor(lo), math.ceil(hi), 41)
+    colours = plt.get_cmap("tab10")
+    fig, ax = plt.subplots(figsize=(9, 5), constrained_layout=True)
+    for i, (s, v) in enumerate(zip(series, vals, strict=True)):
+        c = colours(i % 10)
+        ax.hist(v, bins=bins, histtype="stepfilled", alpha=0.3, color=c)
+        ax.hist(v, bins=bins, histtype="step", lw=1.5, color=c,
+                label=f"{_label(s)} ({s.source}, median {np.median(v):.1f} dBm)")
+        ax.axvline(s.threshold_dbm, ls="--", lw=1, color=c)
+    sources = {_SOURCE_TEXT[s.source] for s in series}
+    ax.set_xlabel("received power (dBm)")
+    ax.set_ylabel("number of positions")
+    ax.set_title(_with_layout(f"Histogram of recorded power over the area\n{'; '.join(sorted(sources))}", res),
+                 fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return _save(fig, fig_dir / "run_histogram.png", res.layout_name)
+
+
+def draw_layout(layout, path: Path) -> Path:
+    """The RIS as the paper draws it (Fig. 3, Tables I-II): every element at its place on the
+    surface with its number, one panel per group set, coloured by subgroup."""
+    yz = np.asarray(layout.positions_m, dtype=float)[:, 1:3] * 100.0
+    sets = layout.group_sets or [[list(layout.element_ids)]]
+    fig, axes = plt.subplots(1, len(sets), figsize=(5.2 * len(sets), 5.4), squeeze=False,
+                             constrained_layout=True)
+    cmap = plt.get_cmap("tab20")
+    big = layout.num_elements > 400  # numbers would overlap: subgroups only
+    for j, (ax, group_set) in enumerate(zip(axes[0], sets, strict=True)):
+        colour = np.zeros(layout.num_elements, dtype=int)
+        for k, members in enumerate(group_set):
+            colour[layout.indices(members)] = k
+        ax.scatter(yz[:, 0], yz[:, 1], c=[cmap(k % 20) for k in colour], s=9000 / max(layout.num_elements, 60),
+                   edgecolors="0.3", linewidths=0.4)
+        if not big:
+            for eid, (y, z) in zip(layout.element_ids, yz, strict=True):
+                ax.annotate(str(eid), (y, z), ha="center", va="center", fontsize=5.5)
+        ax.set_aspect("equal")
+        ax.set_xlabel("y on the surface (cm)")
+        ax.set_ylabel("z on the surface (cm)")
+        ax.set_title(f"group set {j + 1}: {len(group_set)} subgroups G{j + 1}_1..G{j + 1}_{len(group_set)}",
+                     fontsize=10)
+    fig.suptitle(f"RIS layout {layout.name}: {layout.num_elements} elements, numbered, coloured by subgroup")
+    return _save(fig, path)
+
+
+def _layout_figure(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
+    if res.layout is None:
+        raise _Skip("needs the run's config.yaml naming a layout")
+    return draw_layout(res.layout, fig_dir / "layout.png")
 
 
 _FIGURES: list[tuple[str, Callable[[Results, Path, float, list[Trace]], Path]]] = [
@@ -638,7 +796,38 @@ _FIGURES: list[tuple[str, Callable[[Results, Path, float, list[Trace]], Path]]] 
     ("convergence", _convergence),
     ("gap_cdf", _gap_cdf),
     ("power_vs_trial", _power_vs_trial),
+    ("run_map", _run_map),
+    ("run_row", _run_row),
+    ("run_histogram", _run_histogram),
+    ("layout", _layout_figure),
 ]
+
+
+def layout_name(run_dir: Path) -> str | None:
+    """The RIS layout named in the run's ``config.yaml`` (a layout file by its file name), or None."""
+    try:
+        import yaml
+
+        cfg = yaml.safe_load((Path(run_dir) / "config.yaml").read_text())
+        name = cfg["scenario"]["ris"]["layout"]
+    except Exception:  # no or odd config: the titles go without the name, the figures still draw
+        return None
+    return Path(str(name)).name if name else None
+
+
+def run_layout(run_dir: Path):
+    """The run's ``ris_core.layout.Layout`` from its ``config.yaml``, or None when it cannot be built."""
+    path = Path(run_dir) / "config.yaml"
+    if not path.is_file():
+        return None
+    try:
+        from ris_core.config import load_config
+        from ris_core.signal_model import layout_from_config
+
+        return layout_from_config(load_config(path))
+    except Exception as exc:  # an old or hand-edited config: every other figure still draws
+        log.info("layout unavailable", path=str(path), error=str(exc))
+        return None
 
 
 def plot_results(out_dir: Path, *, row_x_m: float = 0.92) -> list[Path]:
@@ -664,6 +853,8 @@ def plot_results(out_dir: Path, *, row_x_m: float = 0.92) -> list[Path]:
         except (OSError, csv.Error, UnicodeDecodeError) as exc:
             log.warning("input unreadable", path=str(path), error=str(exc))
 
+    res.layout_name = layout_name(out_dir)
+    res.layout = run_layout(out_dir)
     fig_dir = out_dir / FIGURES_SUBDIR
     fig_dir.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
