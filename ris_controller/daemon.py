@@ -39,6 +39,7 @@ from ris_core.translate import bits_per_element, controller_event, controller_re
 from ris_core.udp import ANSWER_LATER, UdpEndpoint
 
 from . import core as ctl
+from .algorithms.codebook import codebook_array_needs
 from .core import build_controller
 
 log = get_logger("ris-controller")
@@ -468,7 +469,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_daemon("ris-controller", build_parser(), serve, argv, network_name="controller")
+    return run_daemon("ris-controller", build_parser(), serve, argv, network_name="controller",
+                      array_needs=codebook_array_needs)
 
 
 if __name__ == "__main__":  # pragma: no cover

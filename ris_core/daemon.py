@@ -117,28 +117,23 @@ def load_network_key(cfg: Mapping):
         raise ConfigError(f"{src}: network.key_file: {exc}") from None
 
 
-def _check_memory(cfg: Mapping, layout) -> None:
+def _check_memory(cfg: Mapping, layout, extra: Callable[[Mapping], dict[str, int]] | None = None) -> None:
     """The arrays the configured scan, layout and codebook need, against ``limits.max_array_bytes``.
 
     A fixed, configurable bound (not the host's free memory), so the check gives the same answer
     on every machine. Sizes are the largest arrays built: element phasors of every scan position
-    (complex128), the layout's element table, and the codebook's candidate phasors."""
+    (complex128), and what ``extra`` adds (the controller's algorithm, e.g. the codebook's
+    candidate phasors: ris_core does not know the algorithms, their package tells)."""
     limit = cfg["limits"]["max_array_bytes"]
     src = source_of(cfg)
     nx, ny = cfg["scan"]["points"]
     elements = layout.num_elements
     need = {"scan.points": nx * ny * max(elements, 3) * 16}
-    if "codebook" in cfg["controller"]["algorithm"]:
+    if extra is not None:
         try:
-            from ris_controller.algorithms.codebook import codebook_grid
-        except ImportError:  # pragma: no cover - a daemon without the controller installed
-            codebook_grid = None
-        if codebook_grid is not None:
-            try:
-                size = codebook_grid(cfg).size
-            except ConfigError as exc:
-                raise ConfigError(f"{src}: {exc}") from None
-            need["controller.codebook.angle_step_deg"] = size * elements * 16
+            need.update(extra(cfg))
+        except ConfigError as exc:
+            raise ConfigError(f"{src}: {exc}") from None
     for key, nbytes in need.items():
         if nbytes > limit:
             what = (f" ({nx * ny} positions x {elements} elements)" if key == "scan.points" else "")
@@ -165,14 +160,14 @@ def _check_driver_arguments(cfg: Mapping, kind: str, factory) -> None:
                               f"{cfg['drivers'][kind]['type']}")
 
 
-def check_shared_config(cfg: Mapping) -> None:
+def check_shared_config(cfg: Mapping, array_needs: Callable[[Mapping], dict[str, int]] | None = None) -> None:
     """What the schema cannot check, checked by every daemon alike (``ConfigError`` naming the
     file and the key): the RIS layout and the driver types. The three daemons share one file, so a
     mistake in it stops each of them at start, not only the one that happens to use the key."""
     from .signal_model import layout_from_config
 
     layout = layout_from_config(cfg)
-    _check_memory(cfg, layout)
+    _check_memory(cfg, layout, array_needs)
     from .drivers import resolve_driver
 
     for kind, spec in cfg["drivers"].items():
@@ -254,15 +249,18 @@ def run_daemon(
     argv: list[str] | None = None,
     *,
     network_name: str,
+    array_needs: Callable[[Mapping], dict[str, int]] | None = None,
 ) -> int:
-    """Parse arguments, load the config, run ``main`` until it returns or a signal arrives."""
+    """Parse arguments, load the config, run ``main`` until it returns or a signal arrives.
+    ``array_needs`` adds the daemon's own large arrays to the memory bound (the controller's
+    algorithm)."""
     one_line_errors(parser)
     args = parser.parse_args(argv)
     configure_logging(args.log_format, args.log_level)
     log = get_logger(name)
     try:
         cfg = load_config(args.config)
-        check_shared_config(cfg)
+        check_shared_config(cfg, array_needs)
     except ConfigError as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)
         return 2

@@ -7,6 +7,7 @@ import argparse
 import json
 
 from ris_core.config import SCHEMA, FreeMap, List, Vec, dump_config, load_config
+from ris_controller.algorithms.codebook import codebook_array_needs
 from ris_core.daemon import check_shared_config
 
 __all__ = ["render_reference", "register"]
@@ -79,7 +80,7 @@ def cmd_config(args: argparse.Namespace) -> int:
     if args.check:
         # Every check a daemon or command runs at start, not only the schema: layouts and layout
         # files, driver types and arguments, the key file, the memory bound.
-        check_shared_config(cfg)
+        check_shared_config(cfg, codebook_array_needs)
         print(f"{args.file or '<defaults>'}: ok")
     else:
         print(dump_config(cfg), end="")

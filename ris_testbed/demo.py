@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ris_core.config import THRESHOLD_DBM, load_config, option_type, source_of
+from ris_controller.algorithms.codebook import codebook_array_needs
 from ris_core.daemon import check_shared_config
 from ris_core.errors import ConfigError, RisTestbedError
 from ris_core.log import get_logger
@@ -155,7 +156,7 @@ def run_demo(cfg: dict, out: Path, threshold_dbm: float | None = None, *, plots:
     key = ensure_key(cfg, out)
     checked = copy.deepcopy(cfg)
     checked["network"]["key_file"] = key
-    check_shared_config(checked)
+    check_shared_config(checked, codebook_array_needs)
     if key and (not had_key or key.startswith(str(out.resolve()))):
         echo(f"demo: authenticating with the key {key} (mode 0600; `ris-testbed keygen` makes one for a testbed)")
     config_path = run_config(cfg, out / "run-config.yaml")

@@ -73,7 +73,8 @@ from ris_core.signal_model import SignalModel
 from .base import Algorithm, AlgorithmContext, switch
 
 __all__ = [
-    "CodebookAlgorithm", "Codebook", "CodebookGrid", "codebook_grid", "codebook_key", "load_codebook",
+    "CodebookAlgorithm", "Codebook", "CodebookGrid", "codebook_grid", "codebook_array_needs", "codebook_key",
+    "load_codebook",
     "build_states", "clear_memo", "default_cache_dir",
 ]
 
@@ -157,6 +158,17 @@ def codebook_grid(cfg: Mapping) -> CodebookGrid:
     n_r = opts["range_points"]
     ranges = np.geomspace(r.min(), r.max(), n_r) if n_r > 1 else np.array([math.sqrt(r.min() * r.max())])
     return CodebookGrid(np.round(ranges, 9), _aligned(az.min(), az.max(), step), _aligned(el.min(), el.max(), step))
+
+
+def codebook_array_needs(cfg: Mapping) -> dict[str, int]:
+    """The bytes of the codebook's largest array (the candidates' phasors), for the memory bound
+    every start check applies (``limits.max_array_bytes``); nothing without the codebook."""
+    if "codebook" not in cfg["controller"]["algorithm"]:
+        return {}
+    from ris_core.signal_model import layout_from_config
+
+    elements = layout_from_config(cfg).num_elements
+    return {"controller.codebook.angle_step_deg": codebook_grid(cfg).size * elements * 16}
 
 
 # --- construction ------------------------------------------------------------------------------------
