@@ -894,7 +894,8 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     for p in paths:
         print(p)
     if not paths:
-        print("ris-testbed plot: no figure could be drawn from the data (see log)")
+        print("ris-testbed plot: no figure could be drawn from the data "
+              "(`ris-testbed --log-level debug plot ...` says why each was skipped)")
         return 1
     return 0
 
