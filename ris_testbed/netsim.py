@@ -17,15 +17,13 @@ import itertools
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
-import numpy as np
-
-from channel_emulator.core import EmulatorCore, Refusal, Refused
+from channel_emulator.daemon import Emulator
 from ris_controller.core import build_controller
 from ris_core import loop
 from ris_core.endpoint import EndpointCore, ReplyReceived, RequestFailed, RequestReceived
-from ris_core.protocol import Applied, Apply, Arrived, Feedback, Measure, Move, Nack, NackCode, Readings, Role
+from ris_core.protocol import Apply, Feedback, Nack, NackCode, Role
 from ris_core.scan import scan_positions
-from ris_core.signal_model import SignalModel, layout_from_config
+from ris_core.signal_model import layout_from_config
 from ris_core.transaction import RetransmissionPolicy
 from ris_core.translate import bits_per_element, controller_event, controller_reply, ue_event, ue_request
 from ris_testbed.chaos import FaultSpec, derive_seed
@@ -89,31 +87,20 @@ class _Node:
 
 
 class _Emulator(_Node):
-    """The channel-emulator's requests, served by its core (zero modelled durations)."""
+    """The channel-emulator daemon's own request handler (``channel_emulator.daemon.Emulator``)
+    around its core, answering at once: the scenario's modelled durations are zeroed, so the
+    virtual time is the network's."""
 
-    def __init__(self, core: EmulatorCore, phasors, *args) -> None:
+    def __init__(self, cfg, *args) -> None:
         super().__init__(Role.EMULATOR, *args)
-        self.emu, self.phasors = core, phasors
+        quick = {**cfg, "emulator": {**cfg["emulator"], "switching_time_s": 0.0, "measurement_time_s": 0.0,
+                                     "positioner_speed_m_s": 0.0}}
+        self.emu = Emulator(quick)
 
     def on_event(self, event, now: float) -> None:
-        if type(event) is not RequestReceived:
-            return
-        msg = event.message
-        if type(msg) is Apply:
-            out = self.emu.apply(msg.config_id, msg.states, now)
-            reply = Applied.echo(msg) if type(out) is not Refused else None
-        elif type(msg) is Measure:
-            out = self.emu.measure(msg.position_index, msg.measurement_index, msg.n_readings, now)
-            reply = (Readings(out.position_index, out.measurement_index, out.readings_dbm, out.truth_dbm, out.time_s)
-                     if type(out) is not Refused else None)
-        elif type(msg) is Move:
-            out = self.emu.move(msg.position_index, msg.position_m, now, phasors=self.phasors[msg.position_index])
-            reply = Arrived(msg.position_index, msg.position_m) if type(out) is not Refused else None
-        else:
-            out, reply = None, Nack(NackCode.UNSUPPORTED, type(msg).__name__)
-        if reply is None:
-            reply = Nack(NackCode.BUSY if out.refusal is Refusal.NOT_CONFIGURED else NackCode.BAD_REQUEST, out.text)
-        self.core.send_reply(event, reply)
+        if type(event) is RequestReceived:
+            reply, _ = self.emu.handle(event, now)
+            self.core.send_reply(event, reply)
 
 
 class _Controller(_Node):
@@ -217,18 +204,14 @@ def run_virtual_scan(cfg: dict, threshold_dbm: float, *, faults: FaultSpec = Fau
                      key: bytes | None = None, policy: RetransmissionPolicy | None = None,
                      max_time_s: float = 3600.0) -> VirtualRun:
     """One stop-and-go scan of ``cfg`` at ``threshold_dbm`` through the virtual network."""
-    from ris_testbed.simulate import make_sounder
-
     policy = policy or RetransmissionPolicy(initial_rto_s=cfg["network"]["rto_s"], min_rto_s=cfg["network"]["min_rto_s"],
                                             max_rto_s=cfg["network"]["max_rto_s"], max_tries=cfg["network"]["max_tries"])
     layout = layout_from_config(cfg)
-    model = SignalModel.from_config(cfg, layout=layout)
-    phasors = model.element_phasors(scan_positions(cfg))
     run = VirtualRun(0.0)
     serve = {Role.EMULATOR: {Role.CONTROLLER: _ADDR[Role.CONTROLLER], Role.UE: _ADDR[Role.UE]},
              Role.CONTROLLER: {Role.UE: _ADDR[Role.UE], Role.EMULATOR: _ADDR[Role.EMULATOR]},
              Role.UE: {Role.CONTROLLER: _ADDR[Role.CONTROLLER], Role.EMULATOR: _ADDR[Role.EMULATOR]}}
-    emulator = _Emulator(EmulatorCore(model, make_sounder(cfg, model)), phasors, key, policy, serve[Role.EMULATOR])
+    emulator = _Emulator(cfg, key, policy, serve[Role.EMULATOR])
     controller = _Controller(cfg, layout, key, policy, serve[Role.CONTROLLER])
     ue = _Ue(cfg, threshold_dbm, run, key, policy, serve[Role.UE])
     nodes = {Role.EMULATOR: emulator, Role.CONTROLLER: controller, Role.UE: ue}
