@@ -156,17 +156,16 @@ class Controller:
     # --- the RIS -----------------------------------------------------------------------------------
 
     async def _carry_out(self, actions) -> object | None:
-        """Apply configurations in order; return the message for the UE, if any."""
-        reply = None
-        for act in actions:
-            if type(act) is loop.ShowConfiguration:
-                await self.driver.apply(act.states)
-                self.shown = act.states
-            else:
-                reply = controller_reply(act, self.core.num_states)
-                if type(act) is loop.EndAdaptation:
-                    self.save_state()
-        return reply
+        """Apply configurations in order; return the message for the UE, if any (the callback
+        path's :class:`_CarryOut`, awaited: one way of carrying out actions)."""
+        result = asyncio.get_running_loop().create_future()
+
+        def done(reply, error) -> None:
+            if not result.done():
+                result.set_exception(error) if error is not None else result.set_result(reply)
+
+        self._carry_out_then(actions, done)
+        return await result
 
     def _apply_then(self, states, done) -> None:
         apply_then = getattr(self.driver, "apply_then", None)
@@ -178,7 +177,7 @@ class Controller:
         task.add_done_callback(lambda t: done(DeviceError("apply was cancelled") if t.cancelled() else t.exception()))
 
     def _carry_out_then(self, actions, done) -> None:
-        """:meth:`_carry_out` from callbacks: ``done(reply, error)`` once, ``error`` being what
+        """Carry ``actions`` out from callbacks: ``done(reply, error)`` once, ``error`` being what
         an action raised (None if all went well)."""
         _CarryOut(self, actions, done).step()
 
