@@ -29,7 +29,7 @@ import numpy as np
 from ris_core.config import THRESHOLD_DBM, load_config, option_type, source_of
 from ris_controller.algorithms.codebook import codebook_array_needs
 from ris_core.daemon import check_shared_config
-from ris_core.errors import ConfigError, RisTestbedError
+from ris_core.errors import RisTestbedError
 from ris_core.log import get_logger
 from ris_core.progress import ProgressReporter, is_interactive
 from ris_core.results import EX_IOERR, RESULT_COLUMNS, CsvAppender, read_rows, write_json_atomic

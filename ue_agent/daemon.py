@@ -29,7 +29,6 @@ import contextlib
 import csv
 import math
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 
