@@ -449,12 +449,65 @@ async def _floor_node(role: str, spec: dict) -> None:
     print(json.dumps({"span_s": time.perf_counter() - t0, "retransmissions": retransmissions}), flush=True)
 
 
+async def _endpoint_floor_node(role: str, spec: dict) -> None:
+    """The floor's process and hops with every datagram through a real :class:`EndpointCore`
+    (codec, reply cache, replay window, RTT estimates) and nothing else: no daemon, driver, core,
+    log or timer. What the loop cannot go below while it keeps that endpoint."""
+    from ris_core.endpoint import EndpointCore, ReplyReceived, RequestReceived
+    from ris_core.protocol import Applied, Apply, Feedback, Hello, Measure, Readings, Role, TrialReady
+
+    loop = asyncio.get_running_loop()
+    roles = {"ue": Role.UE, "ctl": Role.CONTROLLER, "ris": Role.EMULATOR}
+    addr = {name: ("127.0.0.1", port) for name, port in spec["ports"].items()}
+    core = EndpointCore(roles[role], reply_address={roles[n]: a for n, a in addr.items() if n != role})
+    states = np.random.default_rng(1).integers(0, 2, 127, dtype=np.uint8)
+    replies = {Apply: Applied(1, states, 1), Measure: Readings(1, 2, (-61.0,) * 5, -61.5)}
+    waiting: dict[int, object] = {}  # txn_id -> the UE's future, or the Feedback the controller answers
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(addr[role])
+    sock.setblocking(False)
+
+    def on_readable() -> None:
+        now = loop.time()
+        with contextlib.suppress(BlockingIOError, InterruptedError):
+            core.receive_datagram(*sock.recvfrom(_READ_SIZE), now)
+        while (ev := core.next_event()) is not None:
+            if type(ev) is RequestReceived and type(ev.message) is Feedback:
+                waiting[core.send_request(addr["ris"], Apply(1, states, 1), now)] = ev
+            elif type(ev) is RequestReceived and type(ev.message) in replies:
+                core.send_reply(ev, replies[type(ev.message)])
+            elif type(ev) is ReplyReceived and (w := waiting.pop(ev.txn_id, None)) is not None:
+                core.send_reply(w, TrialReady(1, 2, "G1_10")) if type(w) is RequestReceived else w.set_result(ev)
+        for data, to in core.datagrams_to_send():
+            sock.sendto(data, to)
+
+    loop.add_reader(sock.fileno(), on_readable)
+    print("ready", flush=True)
+    if role != "ue":
+        await loop.create_future()  # answer until terminated
+
+    async def ask(to: str, message) -> None:
+        waiting[core.send_request(addr[to], message, loop.time())] = fut = loop.create_future()
+        for data, dest in core.datagrams_to_send():
+            sock.sendto(data, dest)
+        await asyncio.wait_for(fut, 5.0)  # loopback rarely loses one; no retransmission here
+
+    for name in ("ctl", "ris"):
+        await ask(name, Hello())  # learn the boots first, as the daemons do
+    for i in range(spec["warmup"] + spec["trials"]):
+        if i == spec["warmup"]:
+            t0 = time.perf_counter()
+        await ask("ctl", Feedback(1, i % 60000 + 1, True))  # Feedback -> Apply, Applied -> TrialReady
+        await ask("ris", Measure(1, i % 60000 + 1, 5))  # Measure -> Readings
+    print(json.dumps({"span_s": time.perf_counter() - t0, "retransmissions": 0}), flush=True)
+
+
 def floor_node_main(argv: Sequence[str]) -> int:
     """Entry of one floor process: ``ROLE SPEC_JSON`` (role ue, ctl or ris)."""
     role, spec = argv[0], json.loads(argv[1])
     factory = importlib.import_module("uvloop").new_event_loop if spec["uvloop"] else None
     with asyncio.Runner(loop_factory=factory) as runner:
-        runner.run(_floor_node(role, spec))
+        runner.run((_endpoint_floor_node if spec.get("endpoint") else _floor_node)(role, spec))
     return 0
 
 
@@ -462,13 +515,14 @@ _FLOOR_BOOT = "import sys; from ris_testbed.bench import floor_node_main; sys.ex
 
 
 def bench_floor(trials: int, *, warmup: int = 100, sizes: dict[str, int] | None = None,
-                use_uvloop: bool = False, timeout_s: float = 300.0) -> dict:
-    """``trials`` trials of six hops as bare UDP between three processes; always stops them."""
+                use_uvloop: bool = False, timeout_s: float = 300.0, endpoint: bool = False) -> dict:
+    """``trials`` trials of six hops as bare UDP between three processes (``endpoint``: through
+    the endpoint cores); always stops them."""
     from .procs import free_udp_ports
 
     if sizes is None:
         sizes = {name: e["bytes"] for name, e in bench_codec(1, 1)["messages"].items()}
-    spec = {"sizes": sizes, "trials": trials, "warmup": warmup, "uvloop": use_uvloop,
+    spec = {"sizes": sizes, "trials": trials, "warmup": warmup, "uvloop": use_uvloop, "endpoint": endpoint,
             "ports": dict(zip(("ue", "ctl", "ris"), free_udp_ports(3)))}
     procs: list[subprocess.Popen] = []
     try:
@@ -509,17 +563,22 @@ def bench_rounds(plan: BenchPlan, workdir: Path, event_loop: str, sizes: dict[st
         echo(f"{step} floor (bare UDP, {plan.loop_trials} trials)")
         rd = {"floor": bench_floor(plan.loop_trials, warmup=plan.floor_warmup, sizes=sizes,
                                    use_uvloop=event_loop == "uvloop")}
+        echo(f"{step} floor through the endpoint cores")
+        rd["floor_endpoint"] = bench_floor(plan.loop_trials, warmup=plan.floor_warmup, sizes=sizes,
+                                           use_uvloop=event_loop == "uvloop", endpoint=True)
         for name, auth in (("loop", False), ("loop_auth", True)):
             echo(f"{step} {name} (three daemons, authentication {'on' if auth else 'off'})")
             rd[name] = bench_loop(workdir / f"{event_loop}-{r}-{name}", plan.loop_points, plan.loop_max_trials,
                                   event_loop=event_loop, auth=auth)
         rd["ratio"] = round(rd["floor"]["trials_per_s"] / rd["loop"]["trials_per_s"], 3)
         rd["ratio_auth"] = round(rd["floor"]["trials_per_s"] / rd["loop_auth"]["trials_per_s"], 3)
+        rd["ratio_endpoint"] = round(rd["floor"]["trials_per_s"] / rd["floor_endpoint"]["trials_per_s"], 3)
         rd["loadavg_1min"] = round(os.getloadavg()[0], 2)  # how busy the shared machine was
         rounds.append(rd)
     out = {f"{part}_{key}": round(statistics.median(rd[part][key] for rd in rounds), 4)
-           for part in ("floor", "loop", "loop_auth") for key in ("trials_per_s", "ms_per_trial")}
-    for key in ("ratio", "ratio_auth"):
+           for part in ("floor", "floor_endpoint", "loop", "loop_auth") if part in rounds[0]
+           for key in ("trials_per_s", "ms_per_trial")}
+    for key in ("ratio", "ratio_auth", "ratio_endpoint"):
         out[key] = round(statistics.median(rd[key] for rd in rounds), 3)
     return {**out, "rounds": rounds}
 
@@ -696,6 +755,9 @@ def format_table(r: dict) -> str:
 
         uv = name == "uvloop"
         row(name, f"floor: bare UDP, {HOPS_PER_TRIAL} hops a trial", speed("floor"))
+        if "ratio_endpoint" in b:  # absent from results written before this row existed
+            row(name, "floor through the endpoint cores (no daemon), /floor", f"{speed('floor_endpoint')}; "
+                f"{ratios('ratio_endpoint')}")
         row(name, "loop: three daemons", speed("loop"), f"goal {g['loop_trials_per_s']:.0f} trials/s" if uv else "")
         row(name, "loop with authentication", speed("loop_auth"))
         row(name, f"loop/floor, median of {len(b['rounds'])}", ratios("ratio"), f"<= {t['loop_floor_ratio_max']}"

@@ -72,7 +72,7 @@ def test_loop_floor_and_ratio(quick):
     b = r["loop"]["asyncio"]
     assert len(b["rounds"]) == PLAN.rounds
     for rd in b["rounds"]:
-        for part in ("floor", "loop", "loop_auth"):
+        for part in ("floor", "floor_endpoint", "loop", "loop_auth"):
             assert rd[part]["trials"] == PLAN.loop_trials, part  # every position triggered, the full budget
             assert _positive(rd[part]["trials_per_s"]) and _positive(rd[part]["ms_per_trial"])
             assert rd[part]["trials_per_s"] == pytest.approx(1e3 / rd[part]["ms_per_trial"], rel=1e-2)
@@ -81,7 +81,9 @@ def test_loop_floor_and_ratio(quick):
         assert rd["ratio"] == pytest.approx(rd["floor"]["trials_per_s"] / rd["loop"]["trials_per_s"], rel=1e-2)
         assert rd["ratio_auth"] == pytest.approx(rd["floor"]["trials_per_s"] / rd["loop_auth"]["trials_per_s"],
                                                  rel=1e-2)
-    for key in ("ratio", "ratio_auth"):
+        assert rd["ratio_endpoint"] == pytest.approx(
+            rd["floor"]["trials_per_s"] / rd["floor_endpoint"]["trials_per_s"], rel=1e-2)
+    for key in ("ratio", "ratio_auth", "ratio_endpoint"):
         assert _positive(b[key])
         assert b[key] == pytest.approx(statistics.median(rd[key] for rd in b["rounds"]), abs=1e-3)
     assert _positive(b["floor_trials_per_s"]) and _positive(b["loop_auth_ms_per_trial"])
@@ -120,10 +122,12 @@ def test_table_names_every_section_and_skips_a_core_a_result_lacks(quick):
     r, _ = quick
     text = bench.format_table(r)
     for word in ("codec", "controller core per trial", "ue core per trial", "emulator core per trial",
-                 "endpoint core per trial", "endpoint (auth) core per trial", "floor: bare UDP",
+                 "endpoint core per trial", "endpoint (auth) core per trial", "floor: bare UDP", "floor through the endpoint cores",
                  "loop with authentication", "loop/floor", "ue_agent VmHWM", "simulator", "M = 16384"):
         assert word in text, word
-    older = {**r, "cores": {**r["cores"], "endpoint": None, "endpoint_auth": None}}  # a result from before
+    # a result from before the endpoint core existed, and from before the floor through it
+    loops = {name: {k: v for k, v in b.items() if "endpoint" not in k} for name, b in r["loop"].items()}
+    older = {**r, "cores": {**r["cores"], "endpoint": None, "endpoint_auth": None}, "loop": loops}
     assert "endpoint" not in bench.format_table(older)
 
 
@@ -142,12 +146,12 @@ def test_rounds_below_one_is_a_usage_error(capsys):
     assert "--rounds must be >= 1" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("use_uvloop", [False, True])
-def test_floor_alone_runs_every_trial_and_cleans_up(use_uvloop):
+@pytest.mark.parametrize("use_uvloop,endpoint", [(False, False), (True, False), (False, True)])
+def test_floor_alone_runs_every_trial_and_cleans_up(use_uvloop, endpoint):
     if use_uvloop:
         pytest.importorskip("uvloop")
     before = _children()
-    r = bench.bench_floor(50, warmup=5, use_uvloop=use_uvloop)
+    r = bench.bench_floor(50, warmup=5, use_uvloop=use_uvloop, endpoint=endpoint)
     assert _children() <= before
     assert r["trials"] == 50 and r["retransmissions"] == 0 and _positive(r["trials_per_s"])
     assert r["event_loop"] == ("uvloop" if use_uvloop else "asyncio")
