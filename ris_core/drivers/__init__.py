@@ -599,6 +599,25 @@ class SerialLine:
         line = await asyncio.to_thread(self._readline_blocking, port, timeout_s, eol, what)
         return line.rstrip(b"\r")
 
+    def _read_available_blocking(self, port, timeout_s: float) -> bytes:
+        with self._io_lock:
+            try:
+                port.timeout = timeout_s
+                data = port.read(1)  # wait up to timeout_s for the first byte
+                if data:
+                    waiting = port.in_waiting
+                    if waiting:
+                        data += port.read(waiting)
+            except (*_serial_errors(), TypeError, AttributeError) as exc:
+                raise self._lost(exc) from None
+        return data
+
+    async def read_available(self, timeout_s: float) -> bytes:
+        """Whatever has arrived, waiting up to ``timeout_s`` for the first byte (``b""`` if none);
+        for callers that assemble lines themselves and must not lose half a line to a timeout."""
+        port = self._require()
+        return await asyncio.to_thread(self._read_available_blocking, port, timeout_s)
+
     def _discard_blocking(self, port) -> None:
         with self._io_lock:
             try:

@@ -8,11 +8,18 @@ in Grbl 1.1, ``<Idle,MPos:x,y,z,WPos:x,y,z>`` in 0.9), ``$X`` (unlock after an a
 ``ok`` or ``error:N``; ``ok`` only means "planned", so ``move_to`` then polls ``?`` until the state
 is ``Idle`` at the target. ``ALARM:N`` messages and an ``Alarm`` state are errors. Opening the port
 resets most Arduino boards, hence ``boot_s`` of grace before the first status report.
+
+Continuous paths (``start_path``): ``$$`` once per connection for the table's limits ($11
+junction deviation, $110-$112 max rate, $120-$122 acceleration), then one ``G1`` per straight run
+at the feed for the speed, streamed by character counting (see ``RX_BUFFER_BYTES``) while ``?`` is
+polled; ``position_now`` timestamps each status report with the host time its ``?`` was sent.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
+import math
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -29,7 +36,14 @@ from ris_core.drivers import (
     check_str,
 )
 
-__all__ = ["GrblPositioner", "GrblStatus", "parse_status"]
+__all__ = ["GrblPositioner", "GrblStatus", "parse_status", "MotionBlock", "PathPlan", "TableLimits",
+           "plan_profile", "axis_limited", "junction_speed_mm_s", "parse_settings", "RX_BUFFER_BYTES"]
+
+# Grbl's serial receive buffer (RX_BUFFER_SIZE in config.h, 128 on an ATmega328p). Streaming by
+# character counting keeps the bytes sent but not yet answered by ``ok``/``error`` at most one
+# less than this, so a line is never dropped for a full buffer while the planner is busy.
+RX_BUFFER_BYTES = 128
+_SETTING = re.compile(r"\$(\d+)=([-+]?\d*\.?\d+)")
 
 _STATE = re.compile(r"<([A-Za-z]+)(?::\d+)?[|,]")
 _NUM = r"([-+]?\d*\.?\d+)"
@@ -63,6 +77,224 @@ def parse_status(line: str) -> GrblStatus:
     return status
 
 
+# --- GRBL's motion model ----------------------------------------------------------------------------
+#
+# Grbl 1.1's planner (planner.c) moves in straight blocks, each with a trapezoidal speed profile:
+# accelerate at the block's acceleration, cruise at its nominal speed, decelerate. Limits are per
+# axis ($110-$112 max rate mm/min, $120-$122 acceleration mm/s^2): a block's nominal speed and
+# acceleration are the largest whose every axis component stays within its axis limit. Between
+# blocks the speed is capped by "junction deviation" ($11, default 0.010 mm): the speed at which the
+# centripetal acceleration round a circle that stays within that distance of the corner equals
+# the acceleration; a straight junction is not capped, a 90 degree corner at 1000 mm/s^2 drops to
+# about 6 mm/s (almost a stop), a reversal stops. A backward pass (the last planned block ends at
+# rest) and a forward pass (no block enters faster than the previous could accelerate to) set the
+# entry speeds. The driver uses this model to predict a path; the fake table moves by it.
+
+
+def axis_limited(limits: np.ndarray, unit: np.ndarray) -> float:
+    """The largest value along ``unit`` whose every axis component is within ``limits`` (GRBL's
+    ``limit_value_by_axis_maximum``); ``inf`` limits are no limit."""
+    out = math.inf
+    for limit, u in zip(limits, np.abs(unit)):
+        if u > 1e-12:
+            out = min(out, float(limit) / float(u))
+    return out
+
+
+def junction_speed_mm_s(prev_unit: np.ndarray, unit: np.ndarray, accel_mm_s2: np.ndarray,
+                        deviation_mm: float) -> float:
+    """Grbl 1.1's maximum speed through the corner between two blocks."""
+    cos_theta = -float(np.dot(prev_unit, unit))  # 1: reversal, -1: straight on
+    if cos_theta > 0.999999:
+        return 0.0
+    if cos_theta < -0.999999:
+        return math.inf
+    direction = unit - prev_unit
+    accel = axis_limited(accel_mm_s2, direction / float(np.linalg.norm(direction)))
+    if math.isinf(accel):
+        return math.inf
+    sin_half = math.sqrt(0.5 * (1.0 - cos_theta))
+    return math.sqrt(accel * deviation_mm * sin_half / (1.0 - sin_half))
+
+
+@dataclass(frozen=True)
+class MotionBlock:
+    """One straight move and its trapezoidal profile: from ``start_mm`` at ``t_start_s``, entering
+    at ``entry_mm_s``, cruising at ``cruise_mm_s``, leaving at ``exit_mm_s``; ``accel_mm_s2`` may be
+    ``inf`` (speed changes instantly)."""
+
+    t_start_s: float
+    start_mm: np.ndarray
+    end_mm: np.ndarray
+    entry_mm_s: float
+    cruise_mm_s: float
+    exit_mm_s: float
+    accel_mm_s2: float
+
+    @property
+    def length_mm(self) -> float:
+        return float(np.linalg.norm(self.end_mm - self.start_mm))
+
+    def _phases(self) -> tuple[float, float, float, float, float]:
+        """(accelerating s, cruising s, decelerating s, accelerating mm, decelerating mm)."""
+        a, v0, vc, v1 = self.accel_mm_s2, self.entry_mm_s, self.cruise_mm_s, self.exit_mm_s
+        d_acc = max(0.0, (vc * vc - v0 * v0) / (2 * a))
+        d_dec = max(0.0, (vc * vc - v1 * v1) / (2 * a))
+        cruise = max(0.0, self.length_mm - d_acc - d_dec)
+        return max(0.0, (vc - v0) / a), cruise / vc, max(0.0, (vc - v1) / a), d_acc, d_dec
+
+    @property
+    def duration_s(self) -> float:
+        t_acc, t_cruise, t_dec, _, _ = self._phases()
+        return t_acc + t_cruise + t_dec
+
+    @property
+    def t_end_s(self) -> float:
+        return self.t_start_s + self.duration_s
+
+    def at(self, t_s: float) -> tuple[np.ndarray, float]:
+        """(position mm, speed mm/s) at ``t_s``, clamped to the block."""
+        t_acc, t_cruise, t_dec, d_acc, d_dec = self._phases()
+        a, v0, vc = self.accel_mm_s2, self.entry_mm_s, self.cruise_mm_s
+        tau = t_s - self.t_start_s
+        if tau <= 0:
+            return self.start_mm.copy(), v0
+        if tau < t_acc:
+            s, v = v0 * tau + 0.5 * a * tau * tau, v0 + a * tau
+        elif tau < t_acc + t_cruise:
+            s, v = d_acc + vc * (tau - t_acc), vc
+        elif tau < t_acc + t_cruise + t_dec:
+            u = tau - t_acc - t_cruise
+            s, v = self.length_mm - d_dec + vc * u - 0.5 * a * u * u, vc - a * u
+        else:
+            return self.end_mm.copy(), self.exit_mm_s
+        length = self.length_mm
+        return self.start_mm + (self.end_mm - self.start_mm) * (min(s, length) / length), v
+
+
+def plan_profile(start_mm: Sequence[float], targets_mm: np.ndarray, nominal_mm_s: Sequence[float], *,
+                 accel_mm_s2: np.ndarray, junction_deviation_mm: float, entry_mm_s: float = 0.0,
+                 t0_s: float = 0.0) -> list[MotionBlock]:
+    """Blocks from ``start_mm`` through ``targets_mm`` (n x 3) at ``nominal_mm_s`` each (already
+    within the axis max rates), ending at rest, the first entered at ``entry_mm_s`` (the speed the
+    table has now), timed from ``t0_s``. Zero-length moves are dropped, as GRBL drops them."""
+    accel_axes = np.asarray(accel_mm_s2, dtype=float)
+    points = [np.asarray(start_mm, dtype=float)]
+    nominal: list[float] = []
+    for target, v in zip(np.asarray(targets_mm, dtype=float), nominal_mm_s):
+        if float(np.linalg.norm(target - points[-1])) > 1e-9:
+            points.append(target)
+            nominal.append(float(v))
+    n = len(nominal)
+    if n == 0:
+        return []
+    lengths = [float(np.linalg.norm(points[i + 1] - points[i])) for i in range(n)]
+    units = [(points[i + 1] - points[i]) / lengths[i] for i in range(n)]
+    accel = [axis_limited(accel_axes, u) for u in units]
+    # squared speeds, as planner.c keeps them; 2 a L is inf when a is
+    max_entry = [entry_mm_s**2] + [
+        min(junction_speed_mm_s(units[i - 1], units[i], accel_axes, junction_deviation_mm)**2,
+            nominal[i - 1]**2, nominal[i]**2) for i in range(1, n)]
+    entry = list(max_entry)
+    exit_sq = 0.0
+    for i in range(n - 1, 0, -1):  # backward: able to slow down to the next entry (rest at the end)
+        entry[i] = min(max_entry[i], exit_sq + 2 * accel[i] * lengths[i])
+        exit_sq = entry[i]
+    for i in range(1, n):  # forward: no faster than the previous block can accelerate to
+        entry[i] = min(entry[i], entry[i - 1] + 2 * accel[i - 1] * lengths[i - 1])
+    blocks = []
+    t = t0_s
+    for i in range(n):
+        v0_sq, v1_sq = entry[i], (entry[i + 1] if i + 1 < n else 0.0)
+        peak_sq = 0.5 * (2 * accel[i] * lengths[i] + v0_sq + v1_sq)  # triangle profile's peak
+        cruise = min(nominal[i], math.sqrt(peak_sq))
+        block = MotionBlock(t, points[i], points[i + 1], math.sqrt(v0_sq), cruise, math.sqrt(v1_sq), accel[i])
+        blocks.append(block)
+        t = block.t_end_s
+    return blocks
+
+
+def parse_settings(lines: Sequence[str]) -> dict[int, float]:
+    """``$N=value`` lines of a ``$$`` answer (Grbl 0.9 adds a comment in brackets; ignored)."""
+    out = {}
+    for line in lines:
+        m = _SETTING.match(line.strip())
+        if m:
+            out[int(m.group(1))] = float(m.group(2))
+    return out
+
+
+@dataclass(frozen=True)
+class TableLimits:
+    """What the table can do, per axis x, y, z (``inf``: not known); ``source`` says where from."""
+
+    max_rate_mm_min: np.ndarray
+    accel_mm_s2: np.ndarray
+    junction_deviation_mm: float
+    source: str
+
+
+@dataclass(frozen=True)
+class PathPlan:
+    """A continuous path as sent: ``gcode`` lines through ``points_mm`` (table frame, the start
+    first) at ``feed_mm_min``, and ``blocks``, the motion GRBL's planner model predicts (times from
+    the start of the path; the status reports are what the table really did)."""
+
+    speed_m_s: float
+    feed_mm_min: float
+    gcode: tuple[str, ...]
+    points_mm: np.ndarray
+    blocks: tuple[MotionBlock, ...]
+    limits: TableLimits
+    origin_m: np.ndarray
+
+    @property
+    def duration_s(self) -> float:
+        return self.blocks[-1].t_end_s if self.blocks else 0.0
+
+    @property
+    def length_mm(self) -> float:
+        return float(sum(b.length_mm for b in self.blocks))
+
+    @property
+    def at_speed_share(self) -> float:
+        """Share of the path's length travelled at the requested speed (the rest is spent
+        accelerating into and braking out of corners)."""
+        feed = self.feed_mm_min / 60.0
+        cruising = 0.0
+        for b in self.blocks:
+            if b.cruise_mm_s >= feed * (1 - 1e-9):
+                _, t_cruise, _, _, _ = b._phases()
+                cruising += t_cruise * b.cruise_mm_s
+        return cruising / self.length_mm if self.length_mm else 0.0
+
+    def position_m(self, t_s: float) -> tuple[float, float, float]:
+        """Predicted testbed position ``t_s`` after the path started."""
+        if not self.blocks:
+            mm = self.points_mm[0]
+        elif t_s >= self.duration_s:
+            mm = self.blocks[-1].end_mm
+        else:
+            i = int(np.searchsorted([b.t_end_s for b in self.blocks], t_s, side="right"))
+            mm = self.blocks[min(i, len(self.blocks) - 1)].at(t_s)[0]
+        return tuple(float(v) for v in self.origin_m + mm / 1000.0)
+
+
+class _PathRun:
+    """A path being streamed: its plan, the bytes still to send, who waits for a status report."""
+
+    def __init__(self, plan: PathPlan) -> None:
+        self.plan = plan
+        self.lines = [line.encode("ascii") + b"\n" for line in plan.gcode]
+        self.t_start_s: float | None = None  # host time the first line was sent
+        self.task: asyncio.Task | None = None
+        self.waiters: list[asyncio.Future] = []
+        self.last: tuple[tuple[float, float, float], float, str] | None = None  # position, t, state
+        self.finished = False
+        self.error: BaseException | None = None
+        self.max_in_flight = 0  # most bytes ever sent but not yet answered (for tests and logs)
+
+
 class GrblPositioner(ReconnectingDriver):
     """Positioner for a GRBL-driven table.
 
@@ -73,6 +305,10 @@ class GrblPositioner(ReconnectingDriver):
     ``move_timeout_s``: per move; ``poll_interval_s``; ``boot_s``: grace after opening the port;
     ``unlock``: send ``$X`` when the controller starts in Alarm; ``reconnect_attempts``/
     ``reconnect_delay_s``.
+
+    Continuous paths: ``max_feed_mm_min`` and ``accel_mm_s2`` are the table's limits per axis
+    (the tighter of these and the controller's own $110-$112/$120-$122 applies; with
+    ``read_settings: false`` only these), ``junction_deviation_mm`` overrides $11.
     """
 
     name = "grbl"
@@ -93,6 +329,10 @@ class GrblPositioner(ReconnectingDriver):
         unlock: bool = False,
         reconnect_attempts: int = 3,
         reconnect_delay_s: float = 0.2,
+        max_feed_mm_min: float | None = None,
+        accel_mm_s2: float | None = None,
+        junction_deviation_mm: float | None = None,
+        read_settings: bool = True,
     ) -> None:
         super().__init__(reconnect_attempts=reconnect_attempts, reconnect_delay_s=reconnect_delay_s)
         self.port = check_str("port", port)
@@ -115,6 +355,15 @@ class GrblPositioner(ReconnectingDriver):
         self.poll_interval_s = float(check_number("poll_interval_s", poll_interval_s, gt=0))
         self.boot_s = float(check_number("boot_s", boot_s, ge=0))
         self.unlock = check_bool("unlock", unlock)
+        self.max_feed_mm_min = (None if max_feed_mm_min is None
+                                else float(check_number("max_feed_mm_min", max_feed_mm_min, gt=0)))
+        self.accel_mm_s2 = None if accel_mm_s2 is None else float(check_number("accel_mm_s2", accel_mm_s2, gt=0))
+        self.junction_deviation_mm = (None if junction_deviation_mm is None else
+                                      float(check_number("junction_deviation_mm", junction_deviation_mm, gt=0)))
+        self.read_settings = check_bool("read_settings", read_settings)
+        self._settings: dict[int, float] = {}
+        self._settings_connection = 0  # the connection the settings were read on
+        self._path: _PathRun | None = None
         self.where = f"{self.name} on {self.port}"
         self._line = SerialLine(self.port, self.baudrate, self.where)
         self._wco = (0.0, 0.0, 0.0)
@@ -246,6 +495,7 @@ class GrblPositioner(ReconnectingDriver):
 
     async def move_to(self, position_m: tuple[float, float, float]) -> None:
         """Move to ``position_m`` and return once the controller is Idle there."""
+        self._refuse_while_path("move_to")
         target = self.target_mm(position_m)
         words = " ".join(f"{a}{v:.3f}" for a, v in zip(self.axes, target))
         gcode = f"G0 {words}" if self.feed_mm_min is None else f"G1 {words} F{self.feed_mm_min:g}"
@@ -270,15 +520,362 @@ class GrblPositioner(ReconnectingDriver):
 
         await self._call(op)
 
-    async def position_m(self) -> tuple[float, float, float]:
-        """Where the table is now, in testbed coordinates (asks ``?``)."""
-        async def op() -> GrblStatus:
-            await self._line.write(b"?")
-            return await self._next_status(self.timeout_s)
-
-        status = await self._call(op)
+    def _testbed_m(self, status: GrblStatus) -> tuple[float, float, float]:
         mm = self._work_mm(status)
         out = self.origin_m.copy()
         out[: len(self.axes)] += mm[: len(self.axes)] / 1000.0
         return tuple(float(v) for v in out)
 
+    async def position_m(self) -> tuple[float, float, float]:
+        """Where the table is now, in testbed coordinates (asks ``?``)."""
+        return (await self.position_now())[0]
+
+    async def position_now(self) -> tuple[tuple[float, float, float], float]:
+        """(testbed position in metres, host time in s) from a fresh status report.
+
+        The time is the event loop's clock (``loop.time()``, monotonic) just after the ``?`` was
+        sent: Grbl answers a real-time query at once, from the step counters of that moment, so
+        the report's position belongs to that instant; its ~40 bytes then take ~3.5 ms at 115200
+        baud, which stamping on arrival would add. During a path the streaming task sends the
+        ``?`` (the link has one reader) and this waits for its answer.
+        """
+        loop = asyncio.get_running_loop()
+        run = self._path
+        if run is not None and not run.finished and run.error is None:
+            fut = loop.create_future()
+            run.waiters.append(fut)
+            try:
+                return await asyncio.wait_for(fut, self.timeout_s + 0.5)
+            except asyncio.TimeoutError:
+                raise self._error(f"no status report within {self.timeout_s:g} s", DeviceTimeout) from None
+
+        async def op() -> tuple[GrblStatus, float]:
+            await self._line.write(b"?")
+            sent = loop.time()
+            return await self._next_status(self.timeout_s), sent
+
+        status, t_s = await self._call(op)
+        return self._testbed_m(status), t_s
+
+    # --- continuous paths ------------------------------------------------------------------------
+
+    def _refuse_while_path(self, what: str) -> None:
+        if self._path is not None and not self._path.finished and self._path.error is None:
+            raise self._error(f"cannot {what} while a path is running (wait_path() or stop_path() first)")
+
+    async def table_limits(self) -> TableLimits:
+        """The table's limits: the configured ones, tightened by the controller's ``$$``."""
+        if self.read_settings:
+            async def op() -> dict[int, float]:
+                if self._settings_connection != self.connects:
+                    self._settings = await self._read_settings()
+                    self._settings_connection = self.connects
+                return self._settings
+
+            settings = await self._call(op)
+        else:
+            settings = {}
+        rate, accel, sources = [], [], []
+        for axis in range(3):
+            r = [v for v in (self.max_feed_mm_min, settings.get(110 + axis)) if v is not None and v > 0]
+            a = [v for v in (self.accel_mm_s2, settings.get(120 + axis)) if v is not None and v > 0]
+            rate.append(min(r) if r else math.inf)
+            accel.append(min(a) if a else math.inf)
+        if self.max_feed_mm_min is not None or self.accel_mm_s2 is not None:
+            sources.append("max_feed_mm_min/accel_mm_s2")
+        if any(k in settings for k in (110, 111, 120, 121)):
+            sources.append("the controller's $110-$112/$120-$122")
+        jd = self.junction_deviation_mm if self.junction_deviation_mm is not None else settings.get(11, 0.01)
+        return TableLimits(np.array(rate), np.array(accel), float(jd), " and ".join(sources) or "nothing")
+
+    async def _read_settings(self) -> dict[int, float]:
+        """``$$``: every setting as ``$N=value``, then ``ok``; ``{}`` if the controller refuses."""
+        await self._line.write(b"$$\n")
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.timeout_s
+        lines = []
+        while True:
+            remaining = deadline - loop.time()
+            if remaining <= 0:
+                raise self._error(f"no answer to '$$' within {self.timeout_s:g} s", DeviceTimeout)
+            try:
+                line = await self._read_text(remaining, "'$$'")
+            except DeviceTimeout as exc:
+                if not getattr(exc, "detail", "").startswith("no answer"):
+                    raise
+                raise self._error(f"no answer to '$$' within {self.timeout_s:g} s", DeviceTimeout) from None
+            if line == "ok":
+                return parse_settings(lines)
+            if line.startswith("error:"):
+                return {}
+            if line.startswith("$"):
+                lines.append(line)
+                continue
+            if line.startswith("<") or line == "" or _PUSH.fullmatch(line):
+                continue
+            self._check_line(line, "reading the settings ($$)")
+            raise self._error(f"unexpected answer to '$$': {line[:80]!r}")
+
+    def _path_points_mm(self, waypoints_m) -> np.ndarray:
+        """Waypoints (n x 3 testbed metres) as table mm (n x 3, z = 0 for an XY table), rounded as
+        they are sent, checked against z and the travel."""
+        try:
+            pts = np.asarray(waypoints_m, dtype=float)
+        except (TypeError, ValueError):
+            raise self._error("waypoints must be a list of [x, y, z] positions in metres") from None
+        if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 2:
+            raise self._error(f"a path needs at least two [x, y, z] waypoints in metres, got shape {pts.shape}")
+        out = np.zeros((len(pts), 3))
+        for i, p in enumerate(pts):
+            out[i, : len(self.axes)] = np.round(self.target_mm(p), 3)
+        return out
+
+    def plan_path(self, waypoints_m, speed_m_s: float, limits: TableLimits) -> PathPlan:
+        """The G-code and predicted motion for ``waypoints_m`` at ``speed_m_s``; ``DeviceError``
+        (one line) for a speed the table cannot do. No I/O."""
+        if isinstance(speed_m_s, bool) or not isinstance(speed_m_s, (int, float)) or not (
+                math.isfinite(speed_m_s) and speed_m_s > 0):
+            raise self._error(f"path speed must be a positive number of m/s, got {speed_m_s!r}")
+        pts = self._path_points_mm(waypoints_m)
+        # One G1 per straight run: waypoints on a straight line (a serpentine's row) need no line
+        # of their own, and GRBL would pass straight junctions at full speed anyway.
+        keep = [pts[0]]
+        for p in pts[1:]:
+            if np.linalg.norm(p - keep[-1]) < 1e-6:
+                continue
+            if len(keep) >= 2:
+                u0 = keep[-1] - keep[-2]
+                u1 = p - keep[-1]
+                if float(np.dot(u0, u1)) > 0 and np.linalg.norm(np.cross(u0, u1)) <= 1e-9 * np.linalg.norm(u0) * np.linalg.norm(u1):
+                    keep[-1] = p
+                    continue
+            keep.append(p)
+        points = np.array(keep)
+        if len(points) < 2:
+            raise self._error("a path needs two distinct waypoints")
+        feed_mm_s = float(speed_m_s) * 1000.0
+        feed_mm_min = feed_mm_s * 60.0
+        rate_mm_s = limits.max_rate_mm_min / 60.0
+        if not np.all(np.isfinite(rate_mm_s[: len(self.axes)])):
+            raise self._error("the table's maximum feed is unknown: set max_feed_mm_min (mm/min) for the path")
+        if not np.all(np.isfinite(limits.accel_mm_s2[: len(self.axes)])):
+            raise self._error("the table's acceleration is unknown: set accel_mm_s2 for the path")
+        need_mm, longest_mm = math.inf, 0.0
+        for a, b in zip(points[:-1], points[1:]):
+            unit = (b - a) / np.linalg.norm(b - a)
+            cap = axis_limited(rate_mm_s, unit)
+            if feed_mm_s > cap * (1 + 1e-9):
+                raise self._error(
+                    f"{speed_m_s:g} m/s ({feed_mm_min:g} mm/min) is faster than the table can move: at most "
+                    f"{cap * 60:g} mm/min ({cap / 1000:g} m/s) from {_mm(a)} to {_mm(b)} ({limits.source})")
+            accel = axis_limited(limits.accel_mm_s2, unit)
+            run_mm = float(np.linalg.norm(b - a))
+            if run_mm > longest_mm:
+                longest_mm, need_mm = run_mm, feed_mm_s**2 / accel  # speed up from rest and stop again
+            if run_mm >= feed_mm_s**2 / accel:
+                need_mm = 0.0
+                break
+        if need_mm > 0:
+            raise self._error(
+                f"the table never reaches {speed_m_s:g} m/s on this path: speeding up to it and stopping "
+                f"takes {need_mm:.1f} mm at the table's acceleration, the longest straight run is "
+                f"{longest_mm:.1f} mm ({limits.source})")
+        words = [" ".join(f"{a}{v:.3f}" for a, v in zip(self.axes, p[: len(self.axes)])) for p in points[1:]]
+        gcode = tuple(f"G1 {w}" + (f" F{feed_mm_min:.0f}" if i == 0 else "") for i, w in enumerate(words))
+        nominal = [min(feed_mm_s, axis_limited(rate_mm_s, (b - a) / np.linalg.norm(b - a)))
+                   for a, b in zip(points[:-1], points[1:])]
+        blocks = plan_profile(points[0], points[1:], nominal, accel_mm_s2=limits.accel_mm_s2,
+                              junction_deviation_mm=limits.junction_deviation_mm)
+        return PathPlan(float(speed_m_s), feed_mm_min, gcode, points, tuple(blocks), limits, self.origin_m.copy())
+
+    async def start_path(self, waypoints_m, speed_m_s: float) -> PathPlan:
+        """Go to the first waypoint, then follow the rest at ``speed_m_s`` without stopping.
+
+        Returns once the first lines are sent (the table is moving), with the plan: ``gcode`` and
+        the predicted motion. ``DeviceError`` (one line, before anything moves) for waypoints out
+        of reach or a speed the table cannot do. Then poll ``position_now()``; ``path_done()`` says
+        when it has arrived, ``wait_path()`` waits for that, ``stop_path()`` stops it early.
+        """
+        self._refuse_while_path("start a path")
+        self._path_points_mm(waypoints_m)  # checked before any I/O
+        limits = await self.table_limits()
+        plan = self.plan_path(waypoints_m, speed_m_s, limits)
+        first = np.asarray(waypoints_m, dtype=float)[0]
+        await self.move_to(tuple(float(v) for v in first))
+        run = _PathRun(plan)
+        loop = asyncio.get_running_loop()
+        started = loop.create_future()
+        self._path = run
+        run.task = asyncio.create_task(self._run_path(run, started))
+        await started
+        return plan
+
+    def path_done(self) -> bool:
+        """True once the table is Idle at the end of the path (or no path was started); raises the
+        ``DeviceError`` that stopped the path, if one did."""
+        run = self._path
+        if run is None:
+            return True
+        if run.error is not None:
+            raise run.error
+        return run.finished
+
+    async def wait_path(self) -> PathPlan | None:
+        """Wait until the path is done; ``DeviceError`` if it failed."""
+        run = self._path
+        if run is None:
+            return None
+        if run.task is not None:
+            await asyncio.shield(run.task)
+        self.path_done()
+        return run.plan
+
+    async def stop_path(self) -> None:
+        """Stop a running path: feed hold (``!``, the table brakes along the path), then a soft
+        reset (Ctrl-X) to flush what is still planned; the next call sets the controller up again."""
+        run = self._path
+        if run is None or run.task is None or run.task.done():
+            return
+        run.task.cancel()
+        try:
+            await run.task
+        except asyncio.CancelledError:
+            pass
+        self._path = None  # stopped on purpose: nothing is running, nothing failed
+
+    async def close(self) -> None:
+        await self.stop_path()
+        await super().close()
+
+    async def _run_path(self, run: _PathRun, started: asyncio.Future) -> None:
+        async with self._get_lock():
+            try:
+                await self._stream(run, started)
+                run.finished = True
+            except asyncio.CancelledError:
+                run.error = self._error("path stopped")
+                await self._stop_motion()
+                raise
+            except DeviceError as exc:
+                run.error = exc
+                await self._stop_motion()
+            except Exception as exc:  # an OS or pyserial error not mapped: the same, one line
+                run.error = self._error(f"{type(exc).__name__}: {exc}")
+                await self._stop_motion()
+            finally:
+                for w in run.waiters:
+                    if not w.done():
+                        if run.last is not None and run.error is None:
+                            w.set_result(run.last[:2])
+                        else:
+                            w.set_exception(run.error or self._error("path ended"))
+                run.waiters.clear()
+                if not started.done():
+                    if run.error is not None:
+                        started.set_exception(run.error)
+                    else:
+                        started.set_result(None)
+
+    async def _stop_motion(self) -> None:
+        """Best effort: feed hold, wait until held, soft reset, forget the link."""
+        loop = asyncio.get_running_loop()
+        try:
+            if self._line.is_open:
+                await self._line.write(b"!")
+                deadline = loop.time() + self.move_timeout_s
+                while loop.time() < deadline:
+                    await self._line.write(b"?")
+                    status = await self._next_status(self.timeout_s)
+                    if status.state in ("Hold", "Idle", "Alarm"):  # "Hold:0" = stopped (Hold:1 braking)
+                        break
+                    await asyncio.sleep(self.poll_interval_s)
+                await self._line.write(b"\x18")
+        except Exception:
+            pass
+        await self._drop()
+
+    async def _stream(self, run: _PathRun, started: asyncio.Future) -> None:
+        """Send the path by character counting while polling ``?``; return when Idle at its end."""
+        loop = asyncio.get_running_loop()
+        lines, n = run.lines, len(run.lines)
+        end_mm = run.plan.points_mm[-1][: len(self.axes)]
+        sent = acked = 0
+        in_flight: collections.deque[int] = collections.deque()
+        buf = bytearray()
+        query_t: float | None = None
+        next_poll = loop.time()
+        read_s = min(self.poll_interval_s, 0.01)
+        deadline = math.inf
+        where_mm = "?"
+        state = "?"
+        while True:
+            chunk = bytearray()
+            while sent < n and sum(in_flight) + len(lines[sent]) <= RX_BUFFER_BYTES - 1:
+                chunk += lines[sent]
+                in_flight.append(len(lines[sent]))
+                sent += 1
+            if chunk:
+                await self._line.write(bytes(chunk))
+                run.max_in_flight = max(run.max_in_flight, sum(in_flight))
+                if run.t_start_s is None:
+                    run.t_start_s = loop.time()
+                    deadline = run.t_start_s + 1.5 * run.plan.duration_s + self.move_timeout_s
+                    started.set_result(None)
+            now = loop.time()
+            if query_t is None and (run.waiters or now >= next_poll):
+                await self._line.write(b"?")
+                query_t = loop.time()
+                next_poll = query_t + self.poll_interval_s
+            elif query_t is not None and now - query_t > self.timeout_s:
+                raise self._error(f"no status report within {self.timeout_s:g} s during the path", DeviceTimeout)
+            if now > deadline:
+                raise self._error(f"did not finish the path within {deadline - run.t_start_s:.3g} s "
+                                  f"(state {state}, at {where_mm} mm)", DeviceTimeout)
+            buf += await self._line.read_available(read_s)
+            while b"\n" in buf:
+                raw, _, rest = bytes(buf).partition(b"\n")
+                buf = bytearray(rest)
+                try:
+                    line = raw.decode("ascii").strip()
+                except UnicodeDecodeError:
+                    raise self._error(f"answer is not text: {raw[:80]!r}") from None
+                if line == "ok":
+                    if not in_flight:
+                        raise self._error("unexpected 'ok' during the path")
+                    in_flight.popleft()
+                    acked += 1
+                elif line.startswith("error:"):
+                    text = lines[acked].decode().strip() if acked < n else "?"
+                    raise self._error(f"path line {acked + 1} {text!r} refused: {line}")
+                elif line.startswith("<"):
+                    try:
+                        status = parse_status(line)
+                    except ValueError as exc:
+                        raise self._error(f"bad status report ({exc}): {line[:80]!r}") from None
+                    t_s = query_t if query_t is not None else loop.time()
+                    query_t = None
+                    if status.wco_mm is not None:
+                        self._wco = status.wco_mm
+                    self.last_status = status
+                    state = status.state
+                    position = self._testbed_m(status)
+                    run.last = (position, t_s, state)
+                    for w in run.waiters:
+                        if not w.done():
+                            w.set_result((position, t_s))
+                    run.waiters.clear()
+                    if state in ("Alarm", "Door"):
+                        raise self._error(f"controller entered {state} during the path")
+                    here = self._work_mm(status)[: len(self.axes)]
+                    where_mm = ", ".join(f"{v:.3f}" for v in here)
+                    if acked == n and state == "Idle" and np.all(np.abs(here - end_mm) <= self.tolerance_mm):
+                        return
+                elif line == "" or _PUSH.fullmatch(line):
+                    continue
+                else:
+                    self._check_line(line, "streaming the path")
+                    raise self._error(f"unexpected answer during the path: {line[:80]!r}")
+
+
+def _mm(p: np.ndarray) -> str:
+    return "(" + ", ".join(f"{v:g}" for v in p) + ") mm"
