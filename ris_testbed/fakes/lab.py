@@ -106,8 +106,7 @@ class FakeLab:
 
     def ue_position_m(self) -> np.ndarray:
         """The UE antenna's testbed position: table position (mm) + ``origin_m``."""
-        loop = self._loop or asyncio.get_running_loop()
-        return self.origin_m + self.table.position_mm(loop.time()) / 1000.0
+        return self.origin_m + self.table.position_mm(self.table.now()) / 1000.0
 
     def power_dbm(self) -> float:
         """One reading, as the SCPI fake serves it."""
