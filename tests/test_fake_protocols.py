@@ -4,8 +4,10 @@ protocol and not against our own assumptions."""
 from __future__ import annotations
 
 import asyncio
+import math
 import os
 
+import numpy as np
 import pytest
 
 from ris_testbed.fakes import FakeGrbl, FakeOpenRis, FakeOpenSourceRis, FakeScpiInstrument
@@ -204,6 +206,119 @@ def test_grbl_relative_moves():
     dev, c = grbl()
     c.feed(b"G91\nG0 X5\nG0 X5 Y-2\n", 0.0)
     assert dev.position_mm(10.0).tolist() == [10.0, -2.0, 0.0]
+
+
+def status(c, now):
+    """(state, position mm, reported speed mm/min) from a '?' at ``now``."""
+    from ris_core.drivers.grbl import parse_status
+
+    st = parse_status(c.feed(b"?", now).decode().strip())
+    feed = float(c.device.status_report(now).decode().split("FS:")[1].split(",")[0])
+    return st.state, np.array(st.mpos_mm), feed
+
+
+def accelerating_table(**kw):
+    dev = FakeGrbl(accel_mm_s2=1000.0, max_rate_mm_min=30000.0, **kw)
+    return dev, dev.new_session()
+
+
+def test_grbl_straight_move_is_a_trapezoid():
+    # 600 mm at 500 mm/s (30,000 mm/min) and 1000 mm/s^2: 0.5 s up to speed over 125 mm, 0.95 s
+    # cruising, 0.5 s braking: arrives at L/v + v/a = 1.7 s
+    dev, c = accelerating_table()
+    assert c.feed(b"G1 X600 F30000\n", 0.0) == b"ok\r\n"
+    state, pos, feed = status(c, 0.25)
+    assert state == "Run" and pos[0] == pytest.approx(0.5 * 1000 * 0.25**2, abs=1e-3) and feed == 250 * 60
+    assert status(c, 1.0)[1][0] == pytest.approx(125 + 500 * 0.5, abs=1e-3)
+    assert status(c, 1.6999)[0] == "Run"
+    state, pos, feed = status(c, 1.7001)
+    assert state == "Idle" and pos.tolist() == [600.0, 0.0, 0.0] and feed == 0
+    t = np.linspace(0.0, 1.8, 1801)
+    x = np.array([dev.position_mm(ti)[0] for ti in t])
+    v = np.diff(x) / np.diff(t)
+    assert v.max() <= 500.0 + 1e-6  # never above the feed
+    assert np.abs(np.diff(v) / np.diff(t)[1:]).max() <= 1000.0 * 1.01  # never above the acceleration
+    assert np.all(np.diff(x) >= 0)
+
+
+def test_grbl_feed_is_clamped_to_the_max_rate_as_grbl_does():
+    dev, c = accelerating_table()
+    c.feed(b"G1 X600 F60000\n", 0.0)  # asks 1000 mm/s, the table's $110 is 30,000 mm/min
+    assert status(c, 1.0)[2] == 30000
+    assert not dev.moving(1.7001)
+
+
+def test_grbl_corner_slows_down_by_junction_deviation():
+    dev, c = accelerating_table()
+    c.feed(b"G1 X300 F30000\nG1 Y300\n", 0.0)
+    # a 90 degree corner: v^2 = a_j * deviation * s / (1 - s), s = sin(45 deg), a_j = sqrt(2) a
+    s = math.sqrt(0.5)
+    v_corner = math.sqrt(math.sqrt(2) * 1000.0 * 0.01 * s / (1 - s))
+    blocks = dev._blocks
+    assert blocks[0].exit_mm_s == pytest.approx(v_corner) and v_corner < 6.0
+    t_corner = blocks[0].t_end_s
+    assert dev.position_mm(t_corner).tolist() == pytest.approx([300.0, 0.0, 0.0])
+    assert dev.speed_mm_s(t_corner - 1e-3) < 8.0
+    # every position lies on the two legs
+    for t in np.linspace(0, blocks[1].t_end_s, 200):
+        p = dev.position_mm(t)
+        assert min(abs(p[1]), abs(p[0] - 300.0)) < 1e-9
+
+
+def test_grbl_straight_junctions_are_passed_at_full_speed():
+    dev, c = accelerating_table()
+    c.feed(b"G1 X200 F30000\nG1 X400\nG1 X600\n", 0.0)
+    assert not dev.moving(1.7001) and dev.moving(1.6999)  # the same as one 600 mm move
+
+
+def test_grbl_replans_from_the_instant_a_line_arrives():
+    # the second line comes while the first move accelerates: the table does not stop in between
+    dev, c = accelerating_table()
+    c.feed(b"G1 X200 F30000\n", 0.0)
+    c.feed(b"G1 X600\n", 0.1)
+    assert status(c, 0.5)[2] == 30000
+    assert not dev.moving(1.7001) and dev.moving(1.6999)
+
+
+def test_grbl_planner_full_delays_ok_and_receive_buffer_overflows():
+    dev, c = accelerating_table(planner_blocks=3)
+    out = c.feed(b"G1 X10 F30000\nG1 X10 Y10\nG1 X20 Y10\nG1 X20 Y20\n", 0.0)
+    assert out == b"ok\r\nok\r\nok\r\n"  # the fourth waits for a free planner slot
+    assert dev.moves == ["G1 X10 F30000", "G1 X10 Y10", "G1 X20 Y10"]
+    first_done = dev._blocks[0].t_end_s
+    assert c.feed(b"", first_done - 1e-6) == b""
+    assert c.feed(b"", first_done + 1e-6) == b"ok\r\n"
+    assert dev.moves[-1] == "G1 X20 Y20"
+    # while a line waits, 127 more bytes fit; the rest is lost as on the real controller
+    c.feed(b"G1 X0 Y0\n" * 3, first_done + 2e-6)  # planner full again, 18 bytes wait
+    c.feed(b"x" * 200, first_done + 3e-6)
+    assert dev.rx_overflows == 200 - (127 - 18)
+    assert dev.rx_peak == 127
+
+
+def test_grbl_settings():
+    dev, c = accelerating_table()
+    report = c.feed(b"$$\n", 0.0)
+    assert report == (b"$11=0.010\r\n$110=30000.000\r\n$111=30000.000\r\n$112=30000.000\r\n"
+                      b"$120=1000.000\r\n$121=1000.000\r\n$122=1000.000\r\nok\r\n")
+    assert c.feed(b"$120=250\n", 0.0) == b"ok\r\n" and dev.accel_mm_s2[0] == 250.0
+
+
+def test_grbl_hold_and_reset():
+    dev, c = accelerating_table()
+    c.feed(b"G1 X600 F30000\n", 0.0)
+    c.feed(b"!", 1.0)
+    assert c.feed(b"?", 2.0) == b"<Hold:0|MPos:375.000,0.000,0.000|FS:0,0>\r\n"  # stopped where it was
+    assert c.feed(b"\x18", 2.0) == GRBL_BANNER
+    assert status(c, 2.0)[0] == "Idle"
+
+
+def test_grbl_injectable_clock():
+    t = [0.0]
+    dev = FakeGrbl(accel_mm_s2=1000.0, max_rate_mm_min=30000.0, clock=lambda: t[0])
+    assert dev.now() == 0.0
+    t[0] = 12.5
+    assert dev.now() == 12.5
 
 
 # --- SCPI and OpenRIS ----------------------------------------------------------------------------
