@@ -1,17 +1,21 @@
 """GRBL positioner against the fake table on a pty: G-code on the wire, polling until Idle at the
-target, coordinates, alarms, stalls, timeouts, garbage and reconnection."""
+target, coordinates, alarms, stalls, timeouts, garbage and reconnection; continuous paths (exact
+bytes against a scripted controller, flow control, limits, timestamped positions, stop)."""
 
 from __future__ import annotations
 
 import asyncio
+import math
+import re
 import time
 
+import numpy as np
 import pytest
 
 from ris_core.drivers import DeviceTimeout, create_driver
-from ris_core.drivers.grbl import GrblPositioner, parse_status
-from ris_core.errors import DeviceError
-from ris_testbed.fakes import FakeGrbl
+from ris_core.drivers.grbl import RX_BUFFER_BYTES, GrblPositioner, TableLimits, parse_status
+from ris_core.errors import ConfigError, DeviceError
+from ris_testbed.fakes import FakeGrbl, PtyFake, Session
 
 TIMEOUT_S = 0.3
 
@@ -191,3 +195,272 @@ async def test_reconnect_after_drop(fake):
     assert t.connects == 3
     await t.close()
     await t.close()
+
+
+# --- continuous paths ---------------------------------------------------------------------------
+
+IDLE0 = b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\n"
+SETTINGS = (b"$11=0.010\r\n$110=30000.000\r\n$111=30000.000\r\n$112=1000.000\r\n"
+            b"$120=5000.000\r\n$121=5000.000\r\n$122=100.000\r\nok\r\n")
+CONNECT = [(b"?", IDLE0), (b"G21\n", b"ok\r\n"), (b"G90\n", b"ok\r\n")]
+
+
+class _ScriptSession(Session):
+    def __init__(self, dev: "ScriptedGrbl") -> None:
+        self.dev = dev
+        self.buf = bytearray()
+
+    def feed(self, data: bytes, now: float) -> bytes:
+        self.buf += data
+        out = bytearray()
+        while self.dev.script and self.buf.startswith(self.dev.script[0][0]):
+            sent, answer = self.dev.script.pop(0)
+            del self.buf[: len(sent)]
+            out += answer
+        expected = self.dev.script[0][0] if self.dev.script else b""
+        if self.buf and not expected.startswith(bytes(self.buf)):
+            self.dev.unexpected = bytes(self.buf)
+        return bytes(out)
+
+
+class ScriptedGrbl(PtyFake):
+    """PyMeasure's expected_protocol on a pty: (bytes the driver must send, bytes answered), in order."""
+
+    kind = "grbl-script"
+
+    def __init__(self, script) -> None:
+        super().__init__()
+        self.script = list(script)
+        self.unexpected: bytes | None = None
+
+    def new_session(self) -> Session:
+        return _ScriptSession(self)
+
+
+SERPENTINE_M = [(0.0, 0.0, 0.0), (0.05, 0.0, 0.0), (0.10, 0.0, 0.0),  # collinear points: one line per row
+                (0.10, 0.02, 0.0), (0.05, 0.02, 0.0), (0.0, 0.02, 0.0),
+                (0.0, 0.04, 0.0), (0.10, 0.04, 0.0), (0.10, 0.06, 0.0), (0.0, 0.06, 0.0)]
+SERPENTINE_GCODE = [b"G1 X100.000 Y0.000 F30000\n", b"G1 X100.000 Y20.000\n", b"G1 X0.000 Y20.000\n",
+                    b"G1 X0.000 Y40.000\n", b"G1 X100.000 Y40.000\n", b"G1 X100.000 Y60.000\n",
+                    b"G1 X0.000 Y60.000\n"]
+
+
+async def test_path_exact_bytes_with_character_counting():
+    first = b"".join(SERPENTINE_GCODE[:6])  # 122 bytes: the seventh (18) no longer fits in 127
+    assert len(first) == 122 and len(first) + len(SERPENTINE_GCODE[6]) > RX_BUFFER_BYTES - 1
+    script = CONNECT + [
+        (b"$$\n", SETTINGS),
+        (b"G0 X0.000 Y0.000\n", b"ok\r\n"), (b"?", IDLE0),  # to the start, wait until there
+        (first, b"ok\r\n"),  # only the first line is answered: 96 bytes still in the buffer
+        (b"?", b"<Run|MPos:10.000,0.000,0.000|FS:9000,0>\r\n"),
+        (SERPENTINE_GCODE[6], b"ok\r\n" * 6),  # sent once 96 + 18 <= 127
+        (b"?", b"<Idle|MPos:0.000,60.000,0.000|FS:0,0>\r\n"),
+    ]
+    async with ScriptedGrbl(script) as dev:
+        t = GrblPositioner(port=dev.path, timeout_s=TIMEOUT_S, boot_s=0.0, poll_interval_s=0.01)
+        plan = await t.start_path(SERPENTINE_M, 0.5)
+        assert [g.encode() + b"\n" for g in plan.gcode] == SERPENTINE_GCODE
+        assert plan.feed_mm_min == 30000.0
+        await t.wait_path()
+        assert t.path_done()
+        assert dev.unexpected is None and dev.script == []
+        assert t._path.max_in_flight <= RX_BUFFER_BYTES - 1
+        await t.close()
+
+
+async def test_impossible_speed_is_refused_in_one_line_before_anything_moves():
+    script = CONNECT + [(b"$$\n", SETTINGS)]
+    async with ScriptedGrbl(script) as dev:
+        t = GrblPositioner(port=dev.path, timeout_s=TIMEOUT_S, boot_s=0.0, poll_interval_s=0.01)
+        with pytest.raises(DeviceError) as info:
+            await t.start_path(SERPENTINE_M, 0.6)
+        msg = str(info.value)
+        assert "\n" not in msg
+        assert msg == (f"grbl on {dev.path}: 0.6 m/s (36000 mm/min) is faster than the table can move: at "
+                       "most 30000 mm/min (0.5 m/s) from (0, 0, 0) mm to (100, 0, 0) mm (the controller's "
+                       "$110-$112/$120-$122)")
+        await asyncio.sleep(0.05)
+        assert dev.unexpected is None and dev.script == []  # no G0, no G1 went out
+        await t.close()
+
+
+def limits(rate=30000.0, accel=1000.0):
+    return TableLimits(np.full(3, rate), np.full(3, accel), 0.01, "test")
+
+
+def test_plan_limits_without_io():
+    t = GrblPositioner(port="/dev/null", origin_m=[0.34, 0.0, 0.0])
+    row = [(0.34, 0.0, 0.0), (0.94, 0.0, 0.0)]  # 600 mm
+    plan = t.plan_path(row, 0.5, limits())  # exactly the table's 30,000 mm/min: allowed
+    assert plan.gcode == ("G1 X600.000 Y0.000 F30000",)
+    assert plan.duration_s == pytest.approx(0.6 / 0.5 + 500.0 / 1000.0)  # L/v + v/a
+    assert plan.at_speed_share == pytest.approx((600 - 250) / 600)
+    assert plan.position_m(0.5) == pytest.approx((0.34 + 0.125, 0.0, 0.0))
+    assert plan.position_m(99.0) == pytest.approx((0.94, 0.0, 0.0))
+    # a diagonal may go faster than either axis: sqrt(2) x 30,000 mm/min along 45 degrees
+    t.plan_path([(0.34, 0.0, 0.0), (0.94, 0.6, 0.0)], 0.7, limits())
+    with pytest.raises(DeviceError, match=r"0\.5001 m/s \(30006 mm/min\) is faster than the table can move"):
+        t.plan_path(row, 0.5001, limits())
+    with pytest.raises(DeviceError, match=r"never reaches 0\.5 m/s on this path: speeding up to it and stopping "
+                                          r"takes 250\.0 mm .* the longest straight run is 20\.0 mm"):
+        t.plan_path([(0.34, 0.0, 0.0), (0.36, 0.0, 0.0), (0.36, 0.02, 0.0)], 0.5, limits())
+    with pytest.raises(DeviceError, match="maximum feed is unknown: set max_feed_mm_min"):
+        t.plan_path(row, 0.5, limits(rate=np.inf))
+    with pytest.raises(DeviceError, match="acceleration is unknown: set accel_mm_s2"):
+        t.plan_path(row, 0.5, limits(accel=np.inf))
+    for bad in (0.0, -1.0, float("nan"), "fast", True):
+        with pytest.raises(DeviceError, match="path speed must be a positive number of m/s"):
+            t.plan_path(row, bad, limits())
+    with pytest.raises(DeviceError, match="at least two"):
+        t.plan_path(row[:1], 0.5, limits())
+    with pytest.raises(DeviceError, match="cannot move in z"):
+        t.plan_path([(0.34, 0.0, 0.0), (0.5, 0.0, 0.1)], 0.5, limits())
+
+
+def test_limit_keys_are_checked_in_one_line():
+    with pytest.raises(ConfigError, match=r"^t\.yaml: drivers\.positioner\.max_feed_mm_min: must be > 0, got -5"):
+        create_driver("positioner", {"type": "grbl", "port": "/dev/null", "max_feed_mm_min": -5}, source="t.yaml")
+    with pytest.raises(ConfigError, match=r"drivers\.positioner\.accel_mm_s2: must be a number"):
+        create_driver("positioner", {"type": "grbl", "port": "/dev/null", "accel_mm_s2": "fast"}, source="t.yaml")
+
+
+async def test_configured_limits_tighten_the_controllers():
+    async with FakeGrbl(max_rate_mm_min=30000.0, accel_mm_s2=2000.0) as dev:
+        t = table(dev, max_feed_mm_min=6000, accel_mm_s2=4000)
+        lim = await t.table_limits()
+        assert lim.max_rate_mm_min.tolist() == [6000.0] * 3 and lim.accel_mm_s2.tolist() == [2000.0] * 3
+        assert lim.junction_deviation_mm == 0.01
+        with pytest.raises(DeviceError, match=r"at most 6000 mm/min .*max_feed_mm_min/accel_mm_s2 and the controller's"):
+            await t.start_path([(0.0, 0.0, 0.0), (0.1, 0.0, 0.0)], 0.2)
+        assert dev.moves == []
+        await t.close()
+        dev.lines.clear()
+        t = table(dev, read_settings=False)
+        with pytest.raises(DeviceError, match="maximum feed is unknown"):
+            await t.start_path([(0.0, 0.0, 0.0), (0.1, 0.0, 0.0)], 0.2)
+        assert dev.lines == []  # refused before it even connected
+        await t.close()
+
+
+async def test_fake_table_follows_the_path_and_reports_where_it_is():
+    # a zigzag of 24 corners: more lines than GRBL's planner holds and more bytes than its buffer
+    async with FakeGrbl(max_rate_mm_min=12000.0, accel_mm_s2=20000.0) as dev:
+        t = table(dev)
+        pts = [(0.0, 0.0, 0.0)] + [(0.004 * (i + 1), 0.004 * (i % 2), 0.0) for i in range(24)]
+        loop = asyncio.get_running_loop()
+        plan = await t.start_path(pts, 0.1)
+        assert len(plan.gcode) == 24 and sum(len(g) + 1 for g in plan.gcode) > 3 * RX_BUFFER_BYTES
+        with pytest.raises(DeviceError, match="cannot move_to while a path is running"):
+            await t.move_to((0.0, 0.0, 0.0))
+        samples = []
+        while not t.path_done():
+            samples.append(await t.position_now())
+            await asyncio.sleep(0.02)
+        assert dev.rx_overflows == 0 and t._path.max_in_flight <= RX_BUFFER_BYTES - 1
+        assert dev.moves == ["G0 X0.000 Y0.000"] + list(plan.gcode)
+        times = [s for _, s in samples]
+        assert len(samples) >= 5 and times == sorted(times)
+        reported = {tuple(np.round(mm, 3)) for _, mm in dev.reports}
+        for (x, y, z), t_s in samples:
+            assert tuple(np.round([x * 1000, y * 1000, z * 1000], 3)) in reported  # what the table said
+            assert 0.0 <= y <= 0.004 + 1e-6 and 0.0 <= x <= 0.096 + 1e-6
+        assert await t.position_m() == pytest.approx((0.096, 0.004, 0.0))
+        assert loop.time() - t._path.t_start_s >= plan.duration_s * 0.9
+        await t.move_to((0.0, 0.0, 0.0))  # the link is free again
+        await t.close()
+
+
+async def test_stop_path_holds_and_resets():
+    async with FakeGrbl(max_rate_mm_min=6000.0, accel_mm_s2=5000.0) as dev:
+        t = table(dev)
+        await t.start_path([(0.0, 0.0, 0.0), (0.1, 0.0, 0.0)], 0.05)  # 2 s
+        await asyncio.sleep(0.2)
+        await t.stop_path()
+        await asyncio.sleep(0.05)  # let the fake read what was written
+        assert re.search(rb"!\?+\x18$", bytes(dev.rx))  # hold, poll until held, reset
+        x = (await t.position_m())[0]
+        assert 0.001 < x < 0.05
+        await asyncio.sleep(0.1)
+        assert (await t.position_m())[0] == pytest.approx(x)  # it stays stopped
+        assert t.path_done()
+        await t.move_to((0.0, 0.0, 0.0))
+        await t.close()
+
+
+async def test_alarm_during_path_is_one_line_and_the_path_is_failed():
+    async with FakeGrbl(max_rate_mm_min=6000.0, accel_mm_s2=5000.0) as dev:
+        t = table(dev)
+        await t.start_path([(0.0, 0.0, 0.0), (0.1, 0.0, 0.0)], 0.05)
+        await asyncio.sleep(0.1)
+        dev.alarm = True
+        with pytest.raises(DeviceError, match=r"controller entered Alarm during the path$"):
+            await t.wait_path()
+        with pytest.raises(DeviceError, match="Alarm"):
+            t.path_done()
+        await t.close()
+
+
+async def test_close_during_a_path_stops_the_table():
+    async with FakeGrbl(max_rate_mm_min=6000.0, accel_mm_s2=5000.0) as dev:
+        t = table(dev)
+        await t.start_path([(0.0, 0.0, 0.0), (0.1, 0.0, 0.0)], 0.05)
+        await asyncio.sleep(0.1)
+        await t.close()
+        loop = asyncio.get_running_loop()
+        assert not dev.moving(loop.time())
+
+
+async def test_positions_are_stamped_with_the_instant_the_table_reported():
+    # driver and table share one manual clock: each stamp is exactly the instant of the report,
+    # and the reported positions follow the path's trapezoid (0.5 m/s, 1000 mm/s^2, 300 mm)
+    now = [0.0]
+    async with FakeGrbl(max_rate_mm_min=30000.0, accel_mm_s2=1000.0, clock=lambda: now[0]) as dev:
+        t = table(dev)
+        t.clock = lambda: now[0]
+        plan = await t.start_path([(0.0, 0.0, 0.0), (0.3, 0.0, 0.0)], 0.5)
+        assert plan.duration_s == pytest.approx(0.3 / 0.5 + 0.5 / 1.0)  # L/v + v/a
+        while not dev.moves[1:]:  # the table plans the G1 when it reads it, still at t = 0
+            await asyncio.sleep(0.001)
+        xs = []
+        while not t.path_done():
+            now[0] += 0.02
+            (x, _, _), t_s = await t.position_now()
+            # stamped halfway through writing the '?' (a query sent before this call answers
+            # it, and the clock may step while a '?' is written): the table made that report
+            # within half a step of the stamp
+            assert now[0] - 0.04 - 1e-9 <= t_s <= now[0] + 1e-9
+            made = [mm[0] for t_fake, mm in dev.reports if abs(t_fake - t_s) <= 0.01 + 1e-9]
+            assert any(abs(x * 1000 - m) <= 5e-4 for m in made)
+            xs.append(x)
+        assert len(xs) >= 40 and xs[-1] == pytest.approx(0.3)
+        # what the table reported, on its own clock (the move was planned at t = 0)
+        log = {}
+        for t_fake, mm in dev.reports:
+            log[round(t_fake, 9)] = mm[0]
+        times = np.array(sorted(log))
+        x_mm = np.array([log[k] for k in times])
+        speed = np.diff(x_mm) / np.diff(times)
+        assert speed.max() <= 500.0 + 1e-6 and speed.min() >= -1e-9  # never above the feed
+        # mean speeds over consecutive intervals differ by at most a x (the time between their
+        # midpoints), at 1000 mm/s^2
+        mid = 0.5 * (times[1:] + times[:-1])
+        assert np.all(np.abs(np.diff(speed)) <= 1000.0 * np.diff(mid) + 1e-6)
+        assert speed.max() == pytest.approx(500.0)  # and it does reach the speed
+        moving = times[np.diff(x_mm, append=x_mm[-1]) > 0]
+        assert moving[-1] == pytest.approx(plan.duration_s, abs=0.021)  # arrives when L/v + v/a says
+        for t_fake, xm in zip(times, x_mm):
+            assert xm / 1000.0 == pytest.approx(plan.position_m(t_fake)[0], abs=1e-6)  # the driver's prediction
+        await t.close()
+
+
+async def test_injected_clock_drives_the_fake_table():
+    now = [0.0]
+    async with FakeGrbl(max_rate_mm_min=30000.0, accel_mm_s2=1000.0, clock=lambda: now[0]) as dev:
+        t = table(dev)
+        await t.position_m()
+        # plan a 600 mm move in the fake's own time, then look at it at chosen instants
+        dev._session.feed(b"G1 X600 F30000\n", dev.now())
+        for t_fake, x_mm in [(0.25, 31.25), (1.0, 375.0), (5.0, 600.0)]:
+            now[0] = t_fake
+            assert (await t.position_m())[0] == pytest.approx(x_mm / 1000.0)
+        await t.close()

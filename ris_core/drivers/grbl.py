@@ -21,12 +21,13 @@ import asyncio
 import collections
 import math
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from ris_core.drivers import (
+    DeviceError,
     DeviceTimeout,
     DriverArgumentError,
     ReconnectingDriver,
@@ -364,6 +365,9 @@ class GrblPositioner(ReconnectingDriver):
         self._settings: dict[int, float] = {}
         self._settings_connection = 0  # the connection the settings were read on
         self._path: _PathRun | None = None
+        # host clock of the timestamps position_now gives (default: the event loop's); a program
+        # that runs on another time base (or a test sharing a fake table's clock) sets this
+        self.clock: Callable[[], float] | None = None
         self.where = f"{self.name} on {self.port}"
         self._line = SerialLine(self.port, self.baudrate, self.where)
         self._wco = (0.0, 0.0, 0.0)
@@ -533,11 +537,13 @@ class GrblPositioner(ReconnectingDriver):
     async def position_now(self) -> tuple[tuple[float, float, float], float]:
         """(testbed position in metres, host time in s) from a fresh status report.
 
-        The time is the event loop's clock (``loop.time()``, monotonic) just after the ``?`` was
-        sent: Grbl answers a real-time query at once, from the step counters of that moment, so
-        the report's position belongs to that instant; its ~40 bytes then take ~3.5 ms at 115200
-        baud, which stamping on arrival would add. During a path the streaming task sends the
-        ``?`` (the link has one reader) and this waits for its answer.
+        The time is the event loop's clock (``loop.time()``, monotonic; ``clock`` if set) halfway through writing
+        the ``?``: Grbl answers a real-time query as it arrives, from the step counters of that
+        moment, so the report's position belongs to that instant (the byte is on the wire
+        somewhere between the start and the end of the write); the ~40-byte answer then takes
+        ~3.5 ms at 115200 baud, which stamping on arrival would add. During a path the streaming
+        task sends the ``?`` (the link has one reader) and this waits for its answer; a query
+        already on its way when you ask answers you, with its own (slightly earlier) time.
         """
         loop = asyncio.get_running_loop()
         run = self._path
@@ -550,14 +556,18 @@ class GrblPositioner(ReconnectingDriver):
                 raise self._error(f"no status report within {self.timeout_s:g} s", DeviceTimeout) from None
 
         async def op() -> tuple[GrblStatus, float]:
+            before = self._now()
             await self._line.write(b"?")
-            sent = loop.time()
+            sent = 0.5 * (before + self._now())
             return await self._next_status(self.timeout_s), sent
 
         status, t_s = await self._call(op)
         return self._testbed_m(status), t_s
 
     # --- continuous paths ------------------------------------------------------------------------
+
+    def _now(self) -> float:
+        return self.clock() if self.clock is not None else asyncio.get_running_loop().time()
 
     def _refuse_while_path(self, what: str) -> None:
         if self._path is not None and not self._path.finished and self._path.error is None:
@@ -802,7 +812,8 @@ class GrblPositioner(ReconnectingDriver):
         sent = acked = 0
         in_flight: collections.deque[int] = collections.deque()
         buf = bytearray()
-        query_t: float | None = None
+        query_t: float | None = None  # host time (self.clock) of the '?' on its way
+        query_sent = 0.0  # the same on the loop's clock, for the timeout
         next_poll = loop.time()
         read_s = min(self.poll_interval_s, 0.01)
         deadline = math.inf
@@ -823,10 +834,12 @@ class GrblPositioner(ReconnectingDriver):
                     started.set_result(None)
             now = loop.time()
             if query_t is None and (run.waiters or now >= next_poll):
+                before = self._now()
                 await self._line.write(b"?")
-                query_t = loop.time()
-                next_poll = query_t + self.poll_interval_s
-            elif query_t is not None and now - query_t > self.timeout_s:
+                query_t = 0.5 * (before + self._now())
+                query_sent = loop.time()
+                next_poll = loop.time() + self.poll_interval_s
+            elif query_t is not None and now - query_sent > self.timeout_s:
                 raise self._error(f"no status report within {self.timeout_s:g} s during the path", DeviceTimeout)
             if now > deadline:
                 raise self._error(f"did not finish the path within {deadline - run.t_start_s:.3g} s "
@@ -852,7 +865,7 @@ class GrblPositioner(ReconnectingDriver):
                         status = parse_status(line)
                     except ValueError as exc:
                         raise self._error(f"bad status report ({exc}): {line[:80]!r}") from None
-                    t_s = query_t if query_t is not None else loop.time()
+                    t_s = query_t if query_t is not None else self._now()
                     query_t = None
                     if status.wco_mm is not None:
                         self._wco = status.wco_mm

@@ -28,6 +28,7 @@ step-level details of GRBL (step rate quantisation, AMASS) are not modelled.
 
 from __future__ import annotations
 
+import collections
 import math
 import os
 import re
@@ -71,9 +72,10 @@ class _Controller(Session):
 
 
 class FakeGrbl(PtyFake):
-    """Table state: ``position_mm(now)``, ``alarm``, ``hold``, ``moves`` (every motion line
-    planned), ``lines`` (every line executed), ``rx_overflows``, ``rx_peak`` (most bytes waiting in
-    the receive buffer)."""
+    """Table state: ``position_mm(now)`` (now or later: the past is forgotten as blocks finish),
+    ``alarm``, ``hold``, ``moves`` (every motion line planned), ``lines`` (every line executed),
+    ``reports`` ((time, position mm) of every status report), ``rx_overflows``, ``rx_peak`` (most
+    bytes waiting in the receive buffer)."""
 
     kind = "grbl"
 
@@ -107,6 +109,7 @@ class FakeGrbl(PtyFake):
         self.lines: list[str] = []
         self.rx_overflows = 0
         self.rx_peak = 0
+        self.reports: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=100_000)
         self._rx = bytearray()
         self._blocked_bytes = 0  # the waiting line, out of the receive buffer, in GRBL's line buffer
         # planned moves, oldest first: (target mm, nominal speed mm/s, frozen); the planned
@@ -143,7 +146,10 @@ class FakeGrbl(PtyFake):
         ends = [b.t_end_s for b in self._blocks]
         if not ends:
             return
-        self._timer = self._loop.call_later(max(0.0, ends[0] - self.now()) + 1e-4, self._on_timer)
+        delay = max(0.0, ends[0] - self.now()) + 1e-4
+        if self._clock is not None:
+            delay = min(delay, 0.01)  # an injected clock may jump: look again soon
+        self._timer = self._loop.call_later(delay, self._on_timer)
 
     def _on_timer(self) -> None:
         self._timer = None
@@ -283,6 +289,7 @@ class FakeGrbl(PtyFake):
         else:
             state = "Run" if self.moving(now) else "Idle"
         (x, y, z), speed = self._evaluate(now)
+        self.reports.append((now, np.array([x, y, z])))
         feed = 0 if state != "Run" else int(round(speed * 60))
         return f"<{state}|MPos:{x:.3f},{y:.3f},{z:.3f}|FS:{feed},0>\r\n".encode("ascii")
 
