@@ -317,6 +317,14 @@ def test_plan_limits_without_io():
         t.plan_path([(0.34, 0.0, 0.0), (0.5, 0.0, 0.1)], 0.5, limits())
 
 
+def test_grbl_is_a_path_follower_and_static_is_not():
+    from ris_core.drivers import PathFollower
+    from ris_core.drivers.static import StaticPositioner
+
+    assert isinstance(GrblPositioner(port="/dev/null"), PathFollower)
+    assert not isinstance(StaticPositioner(), PathFollower)
+
+
 def test_limit_keys_are_checked_in_one_line():
     with pytest.raises(ConfigError, match=r"^t\.yaml: drivers\.positioner\.max_feed_mm_min: must be > 0, got -5"):
         create_driver("positioner", {"type": "grbl", "port": "/dev/null", "max_feed_mm_min": -5}, source="t.yaml")
@@ -330,7 +338,8 @@ async def test_configured_limits_tighten_the_controllers():
         lim = await t.table_limits()
         assert lim.max_rate_mm_min.tolist() == [6000.0] * 3 and lim.accel_mm_s2.tolist() == [2000.0] * 3
         assert lim.junction_deviation_mm == 0.01
-        with pytest.raises(DeviceError, match=r"at most 6000 mm/min .*max_feed_mm_min/accel_mm_s2 and the controller's"):
+        with pytest.raises(DeviceError,
+                           match=r"at most 6000 mm/min .*max_feed_mm_min/accel_mm_s2 and the controller's"):
             await t.start_path([(0.0, 0.0, 0.0), (0.1, 0.0, 0.0)], 0.2)
         assert dev.moves == []
         await t.close()

@@ -86,6 +86,34 @@ async def test_power_depends_on_the_pattern_and_the_position():
     assert moved - on == pytest.approx(1.0, abs=1e-6)
 
 
+async def test_readings_on_the_move_lie_between_the_positions_reported_around_them():
+    # the table follows a 40 mm row at 50 mm/s; the meter reads the model at wherever the table is,
+    # so each reading lies between the powers at the positions reported just before and after it
+    layout = hexagonal_layout(rings=1)
+    lab = FakeLab(power_fn=toy_power, bit_map=build_bit_map("identity", board_cells=256, layout=layout),
+                  table_options={"accel_mm_s2": 500.0, "max_rate_mm_min": 6000.0})
+    async with lab:
+        ds = build(lab, {}, layout)
+        try:
+            await ds["ris"].apply([0] * 7)
+            await ds["positioner"].start_path([(0.0, 0.0, 0.0), (0.04, 0.0, 0.0)], 0.05)
+            rows = []
+            while not ds["positioner"].path_done():
+                (x0, _, _), t0 = await ds["positioner"].position_now()
+                reading = (await ds["power_sensor"].read_dbm(1))[0]
+                (x1, _, _), t1 = await ds["positioner"].position_now()
+                rows.append((x0, reading, x1, t0, t1))
+        finally:
+            await close_all(ds)
+    assert len(rows) >= 5
+    moving = [r for r in rows if r[2] > r[0]]
+    assert len(moving) >= 3  # it measured while the table moved
+    for x0, reading, x1, t0, t1 in rows:
+        assert t1 > t0
+        lo, hi = toy_power(np.array([x0, 0, 0]), np.zeros(7)), toy_power(np.array([x1, 0, 0]), np.zeros(7))
+        assert lo - 1e-3 <= reading <= hi + 1e-3  # +1 dB per cm; 3-decimal mm reports
+
+
 async def test_lab_from_config_uses_the_signal_model():
     config = pytest.importorskip("ris_core.config")
     signal_model = pytest.importorskip("ris_core.signal_model")

@@ -37,6 +37,7 @@ __all__ = [
     "RisDriver",
     "PowerSensor",
     "Positioner",
+    "PathFollower",
     "KINDS",
     "BUILTIN",
     "ENTRY_POINT_GROUPS",
@@ -104,6 +105,26 @@ class Positioner(Protocol):
     async def close(self) -> None:
         """Release the device. Idempotent."""
         ...
+
+
+@runtime_checkable
+class PathFollower(Protocol):
+    """Optional extra of a positioner: follow a path without stopping and say where it is when.
+
+    ``start_path`` returns once moving (``DeviceError`` in one line for a path or speed the device
+    cannot do, before anything moves); ``position_now`` gives (testbed position m, host time s);
+    ``path_done`` is true at the end and raises the ``DeviceError`` that stopped the path.
+    """
+
+    async def start_path(self, waypoints_m: Sequence[Sequence[float]], speed_m_s: float) -> Any: ...
+
+    async def position_now(self) -> tuple[tuple[float, float, float], float]: ...
+
+    def path_done(self) -> bool: ...
+
+    async def wait_path(self) -> Any: ...
+
+    async def stop_path(self) -> None: ...
 
 
 KINDS: dict[str, type] = {"ris": RisDriver, "power_sensor": PowerSensor, "positioner": Positioner}

@@ -656,7 +656,8 @@ class GrblPositioner(ReconnectingDriver):
             if len(keep) >= 2:
                 u0 = keep[-1] - keep[-2]
                 u1 = p - keep[-1]
-                if float(np.dot(u0, u1)) > 0 and np.linalg.norm(np.cross(u0, u1)) <= 1e-9 * np.linalg.norm(u0) * np.linalg.norm(u1):
+                same_way = float(np.dot(u0, u1)) > 0
+                if same_way and np.linalg.norm(np.cross(u0, u1)) <= 1e-9 * np.linalg.norm(u0) * np.linalg.norm(u1):
                     keep[-1] = p
                     continue
             keep.append(p)

@@ -47,7 +47,8 @@ class FakeLab:
     ``power_fn``: see ``PowerFunction``; ``bit_map``: element -> board cell (a fixed-size map, so
     the lab knows the number of elements); ``state_values``: board value of each alphabet index
     (bits for OpenSourceRIS, 2-bit codes for OpenRIS); ``origin_m``: testbed position of the
-    table's zero; ``noise_db``: standard deviation of Gaussian noise added to each reading.
+    table's zero; ``noise_db``: standard deviation of Gaussian noise added to each reading;
+    ``table_options``: more ``FakeGrbl`` keywords (e.g. ``accel_mm_s2``, ``max_rate_mm_min``, ``clock``).
     """
 
     def __init__(
@@ -66,6 +67,7 @@ class FakeLab:
         openris_port: int = 0,
         link_dir: str | os.PathLike | None = None,
         rapid_mm_s: float = 2000.0,
+        table_options: Mapping[str, Any] | None = None,
     ) -> None:
         if ris not in ("opensourceris", "openris"):
             raise ValueError(f"the lab's RIS is opensourceris or openris, got {ris!r}")
@@ -87,7 +89,8 @@ class FakeLab:
             self.ris = FakeOpenSourceRis(None if link is None else link / "tty-opensourceris")
         else:
             self.ris = FakeOpenRis(host, openris_port)
-        self.table = FakeGrbl(None if link is None else link / "tty-grbl", rapid_mm_s=rapid_mm_s)
+        self.table = FakeGrbl(None if link is None else link / "tty-grbl", rapid_mm_s=rapid_mm_s,
+                              **dict(table_options or {}))
         self.meter = FakeScpiInstrument(host, scpi_port, power_dbm=self.power_dbm)
         self._loop = None
         self.readings = 0
