@@ -374,9 +374,44 @@ async def test_fake_table_follows_the_path_and_reports_where_it_is():
             assert tuple(np.round([x * 1000, y * 1000, z * 1000], 3)) in reported  # what the table said
             assert 0.0 <= y <= 0.004 + 1e-6 and 0.0 <= x <= 0.096 + 1e-6
         assert await t.position_m() == pytest.approx((0.096, 0.004, 0.0))
+        # position_at: between the reports around each instant; x only grows along this zigzag
+        t_first, t_last = t.reports[0][0], t.reports[-1][0]
+        xs = [(await t.position_at(float(ti)))[0] for ti in np.linspace(t_first, t_last, 200)]
+        assert np.all(np.diff(xs) >= -1e-12) and 0.0 <= xs[0] < 0.004 and xs[-1] == pytest.approx(0.096)
         assert loop.time() - t._path.t_start_s >= plan.duration_s * 0.9
         await t.move_to((0.0, 0.0, 0.0))  # the link is free again
         await t.close()
+
+
+async def test_position_at_interpolates_between_reports():
+    t = GrblPositioner(port="/dev/null")
+    t.reports.extend([(10.0, (0.0, 0.0, 0.0)), (10.1, (0.01, 0.02, 0.0)), (10.2, (0.03, 0.02, 0.0))])
+    assert await t.position_at(10.05) == pytest.approx((0.005, 0.01, 0.0))
+    assert await t.position_at(10.1) == (0.01, 0.02, 0.0)
+    assert await t.position_at(10.15) == pytest.approx((0.02, 0.02, 0.0))
+    with pytest.raises(DeviceError, match=r"t = 9\.000000 s is older than the oldest status report kept"):
+        await t.position_at(9.0)
+    with pytest.raises(DeviceError, match="time must be a finite number of seconds"):
+        await t.position_at(float("nan"))
+
+
+async def test_position_at_waits_for_the_next_report_during_a_path(fake):
+    fake.accel_mm_s2[:] = 5000.0
+    fake.max_rate_mm_min[:] = 6000.0
+    t = table(fake, poll_interval_s=0.05)
+    await t.start_path([(0.0, 0.0, 0.0), (0.05, 0.0, 0.0)], 0.05)
+    loop = asyncio.get_running_loop()
+    await asyncio.sleep(0.2)
+    asked = loop.time()
+    x = (await t.position_at(asked))[0]
+    assert t.reports[-1][0] >= asked  # it waited for a report after the instant it was asked about
+    before = [p[0] for ti, p in t.reports if ti <= asked][-1]
+    after = [p[0] for ti, p in t.reports if ti >= asked][0]
+    assert before <= x <= after and 0.0 < x < 0.05
+    await t.wait_path()
+    with pytest.raises(DeviceError, match="no status report at or after"):
+        await t.position_at(loop.time() + 60.0)  # the future, with the table Idle
+    await t.close()
 
 
 async def test_stop_path_holds_and_resets():

@@ -112,13 +112,16 @@ class PathFollower(Protocol):
     """Optional extra of a positioner: follow a path without stopping and say where it is when.
 
     ``start_path`` returns once moving (``DeviceError`` in one line for a path or speed the device
-    cannot do, before anything moves); ``position_now`` gives (testbed position m, host time s);
-    ``path_done`` is true at the end and raises the ``DeviceError`` that stopped the path.
+    cannot do, before anything moves); ``position_now`` gives (testbed position m, host time s)
+    from a fresh report; ``position_at(t_s)`` the position at a host time, from the reports around
+    it; ``path_done`` is true at the end and raises the ``DeviceError`` that stopped the path.
     """
 
     async def start_path(self, waypoints_m: Sequence[Sequence[float]], speed_m_s: float) -> Any: ...
 
     async def position_now(self) -> tuple[tuple[float, float, float], float]: ...
+
+    async def position_at(self, t_s: float) -> tuple[float, float, float]: ...
 
     def path_done(self) -> bool: ...
 

@@ -18,6 +18,7 @@ polled; ``position_now`` timestamps each status report with the host time its ``
 from __future__ import annotations
 
 import asyncio
+import bisect
 import collections
 import math
 import re
@@ -368,6 +369,10 @@ class GrblPositioner(ReconnectingDriver):
         # host clock of the timestamps position_now gives (default: the event loop's); a program
         # that runs on another time base (or a test sharing a fake table's clock) sets this
         self.clock: Callable[[], float] | None = None
+        self._status_bytes = 40
+        # (host time s, testbed position m) of recent status reports, for position_at
+        self.reports: collections.deque[tuple[float, tuple[float, float, float]]] = collections.deque(maxlen=4096)
+        self._report_event: asyncio.Event | None = None
         self.where = f"{self.name} on {self.port}"
         self._line = SerialLine(self.port, self.baudrate, self.where)
         self._wco = (0.0, 0.0, 0.0)
@@ -436,6 +441,7 @@ class GrblPositioner(ReconnectingDriver):
                 if status.wco_mm is not None:
                     self._wco = status.wco_mm
                 self.last_status = status
+                self._status_bytes = len(line) + 2
                 return status
             if line.startswith("ALARM:"):
                 raise self._error(f"{line} while waiting for a status report")
@@ -537,13 +543,16 @@ class GrblPositioner(ReconnectingDriver):
     async def position_now(self) -> tuple[tuple[float, float, float], float]:
         """(testbed position in metres, host time in s) from a fresh status report.
 
-        The time is the event loop's clock (``loop.time()``, monotonic; ``clock`` if set) halfway through writing
-        the ``?``: Grbl answers a real-time query as it arrives, from the step counters of that
-        moment, so the report's position belongs to that instant (the byte is on the wire
-        somewhere between the start and the end of the write); the ~40-byte answer then takes
-        ~3.5 ms at 115200 baud, which stamping on arrival would add. During a path the streaming
-        task sends the ``?`` (the link has one reader) and this waits for its answer; a query
-        already on its way when you ask answers you, with its own (slightly earlier) time.
+        The time is on the event loop's clock (``loop.time()``, monotonic; ``clock`` if set).
+        Grbl picks the ``?`` out of the stream as it arrives and generates the report "within
+        ~5-20 milliseconds" (Grbl interface docs), from its step counters of that moment; the
+        answer then takes (bytes x 10 / baud) on the wire, ~3.5 ms at 115200 baud. So the position
+        belongs to an instant between the ``?`` and the arrival less that transmission time; the
+        stamp is the middle of that window (off by at most half of it: a few ms on an idle
+        controller, ~10 ms on a busy one, 5 mm at 0.5 m/s). During a path the streaming task owns
+        the link, sends the ``?`` and hands you its answer; a query already on its way answers
+        you, with its own time. Grbl's docs recommend ``?`` at no more than 5 Hz (10 Hz possible):
+        to stamp many measurements, use ``position_at``.
         """
         loop = asyncio.get_running_loop()
         run = self._path
@@ -559,10 +568,65 @@ class GrblPositioner(ReconnectingDriver):
             before = self._now()
             await self._line.write(b"?")
             sent = 0.5 * (before + self._now())
-            return await self._next_status(self.timeout_s), sent
+            status = await self._next_status(self.timeout_s)
+            return status, self._stamp(sent, self._now(), self._status_bytes)
 
         status, t_s = await self._call(op)
-        return self._testbed_m(status), t_s
+        position = self._testbed_m(status)
+        self._record(t_s, position)
+        return position, t_s
+
+    def _stamp(self, sent_s: float, arrived_s: float, n_bytes: int) -> float:
+        """The middle of [``?`` sent, answer arrived less its time on the wire (8N1: 10 bits a byte)]."""
+        end = max(sent_s, arrived_s - n_bytes * 10.0 / self.baudrate)
+        return 0.5 * (sent_s + end)
+
+    def _record(self, t_s: float, position: tuple[float, float, float]) -> None:
+        if not self.reports or t_s >= self.reports[-1][0]:
+            self.reports.append((t_s, position))
+        if self._report_event is not None:
+            self._report_event.set()
+
+    async def position_at(self, t_s: float) -> tuple[float, float, float]:
+        """Where the table was at host time ``t_s`` (the clock of ``position_now``): linear between
+        the two status reports around it, waiting for the next report if ``t_s`` is later than
+        the last (during a path the streaming task polls every ``poll_interval_s``; otherwise this
+        asks). Between reports 0.1 s apart, the error of the straight line is at most
+        a x (0.1 s)^2 / 8 while accelerating (1.25 mm at 1000 mm/s^2) and none at constant speed,
+        so a sensor measuring every few ms can stamp each reading without a ``?`` each."""
+        if isinstance(t_s, bool) or not isinstance(t_s, (int, float)) or not math.isfinite(t_s):
+            raise self._error(f"time must be a finite number of seconds, got {t_s!r}")
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.timeout_s + self.poll_interval_s + 0.5
+        while not self.reports or self.reports[-1][0] < t_s:
+            run = self._path
+            if run is None or run.finished or run.error is not None:
+                await self.position_now()
+                if self.reports[-1][0] < t_s:  # asked about the future
+                    raise self._error(f"no status report at or after t = {t_s:.6f} s yet")
+                break
+            if self._report_event is None:
+                self._report_event = asyncio.Event()
+            self._report_event.clear()
+            remaining = deadline - loop.time()
+            if remaining <= 0:
+                raise self._error(f"no status report after t = {t_s:.6f} s within the timeout", DeviceTimeout)
+            try:
+                await asyncio.wait_for(self._report_event.wait(), remaining)
+            except asyncio.TimeoutError:
+                continue
+            if run.error is not None:
+                raise run.error
+        times = [t for t, _ in self.reports]
+        if t_s < times[0]:
+            raise self._error(f"t = {t_s:.6f} s is older than the oldest status report kept ({times[0]:.6f} s)")
+        i = bisect.bisect_left(times, t_s)
+        t1, p1 = self.reports[i]
+        if i == 0 or t1 == t_s:
+            return p1
+        t0, p0 = self.reports[i - 1]
+        w = (t_s - t0) / (t1 - t0)
+        return tuple(float(a + (b - a) * w) for a, b in zip(p0, p1))
 
     # --- continuous paths ------------------------------------------------------------------------
 
@@ -781,6 +845,8 @@ class GrblPositioner(ReconnectingDriver):
                         else:
                             w.set_exception(run.error or self._error("path ended"))
                 run.waiters.clear()
+                if self._report_event is not None:
+                    self._report_event.set()
                 if not started.done():
                     if run.error is not None:
                         started.set_exception(run.error)
@@ -866,13 +932,15 @@ class GrblPositioner(ReconnectingDriver):
                         status = parse_status(line)
                     except ValueError as exc:
                         raise self._error(f"bad status report ({exc}): {line[:80]!r}") from None
-                    t_s = query_t if query_t is not None else self._now()
+                    arrived = self._now()
+                    t_s = self._stamp(query_t, arrived, len(raw) + 1) if query_t is not None else arrived
                     query_t = None
                     if status.wco_mm is not None:
                         self._wco = status.wco_mm
                     self.last_status = status
                     state = status.state
                     position = self._testbed_m(status)
+                    self._record(t_s, position)
                     run.last = (position, t_s, state)
                     for w in run.waiters:
                         if not w.done():
