@@ -699,10 +699,19 @@ class GrblPositioner(ReconnectingDriver):
             raise self._error("waypoints must be a list of [x, y, z] positions in metres") from None
         if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 2:
             raise self._error(f"a path needs at least two [x, y, z] waypoints in metres, got shape {pts.shape}")
-        out = np.zeros((len(pts), 3))
-        for i, p in enumerate(pts):
-            out[i, : len(self.axes)] = np.round(self.target_mm(p), 3)
-        return out
+        with np.errstate(over="ignore", invalid="ignore"):
+            mm = (pts - self.origin_m) * 1000.0
+        bad = ~np.all(np.isfinite(mm), axis=1)
+        if self.axes == "XY":
+            bad |= np.abs(mm[:, 2]) > self.tolerance_mm
+            mm[:, 2] = 0.0
+        if self.travel_mm is not None:
+            travel = np.array(self.travel_mm)
+            n_axes = len(self.axes)
+            bad |= np.any((mm[:, :n_axes] < -self.tolerance_mm) | (mm[:, :n_axes] > travel + self.tolerance_mm), axis=1)
+        if np.any(bad):
+            self.target_mm(pts[int(np.flatnonzero(bad)[0])])  # raises, with the reason
+        return np.round(mm, 3)
 
     def plan_path(self, waypoints_m, speed_m_s: float, limits: TableLimits) -> PathPlan:
         """The G-code and predicted motion for ``waypoints_m`` at ``speed_m_s``; ``DeviceError``
@@ -713,19 +722,14 @@ class GrblPositioner(ReconnectingDriver):
         pts = self._path_points_mm(waypoints_m)
         # One G1 per straight run: waypoints on a straight line (a serpentine's row) need no line
         # of their own, and GRBL would pass straight junctions at full speed anyway.
-        keep = [pts[0]]
-        for p in pts[1:]:
-            if np.linalg.norm(p - keep[-1]) < 1e-6:
-                continue
-            if len(keep) >= 2:
-                u0 = keep[-1] - keep[-2]
-                u1 = p - keep[-1]
-                same_way = float(np.dot(u0, u1)) > 0
-                if same_way and np.linalg.norm(np.cross(u0, u1)) <= 1e-9 * np.linalg.norm(u0) * np.linalg.norm(u1):
-                    keep[-1] = p
-                    continue
-            keep.append(p)
-        points = np.array(keep)
+        step = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+        pts = pts[np.concatenate([[True], step > 1e-6])]  # repeated waypoints
+        if len(pts) >= 3:
+            d = np.diff(pts, axis=0)
+            u = d / np.linalg.norm(d, axis=1)[:, None]
+            straight_on = np.einsum("ij,ij->i", u[:-1], u[1:]) > 1 - 1e-12
+            pts = pts[np.concatenate([[True], ~straight_on, [True]])]
+        points = pts
         if len(points) < 2:
             raise self._error("a path needs two distinct waypoints")
         feed_mm_s = float(speed_m_s) * 1000.0
