@@ -378,7 +378,7 @@ async def test_fake_table_follows_the_path_and_reports_where_it_is():
         t_first, t_last = t.reports[0][0], t.reports[-1][0]
         xs = [(await t.position_at(float(ti)))[0] for ti in np.linspace(t_first, t_last, 200)]
         assert np.all(np.diff(xs) >= -1e-12) and 0.0 <= xs[0] < 0.004 and xs[-1] == pytest.approx(0.096)
-        assert loop.time() - t._path.t_start_s >= plan.duration_s * 0.9
+        assert loop.time() - t.path_started_s >= plan.duration_s * 0.9
         await t.move_to((0.0, 0.0, 0.0))  # the link is free again
         await t.close()
 
@@ -508,3 +508,15 @@ async def test_injected_clock_drives_the_fake_table():
             now[0] = t_fake
             assert (await t.position_m())[0] == pytest.approx(x_mm / 1000.0)
         await t.close()
+
+
+async def test_stalled_table_fails_the_path_in_one_line(fake):
+    fake.accel_mm_s2[:] = 5000.0
+    fake.max_rate_mm_min[:] = 6000.0
+    t = table(fake, move_timeout_s=0.2)
+    await t.move_to((0.0, 0.0, 0.0))
+    fake.stall = True
+    await t.start_path([(0.0, 0.0, 0.0), (0.01, 0.0, 0.0)], 0.1)  # 0.12 s if it moved: 1.5 x that + 0.2 s allowed
+    with pytest.raises(DeviceTimeout, match=r"did not finish the path within 0\.35 s \(state Run, at 0\.000, 0\.000 mm\)$"):
+        await t.wait_path()
+    await t.close()

@@ -789,6 +789,13 @@ class GrblPositioner(ReconnectingDriver):
         await started
         return plan
 
+    @property
+    def path_started_s(self) -> float | None:
+        """Host time (the clock of ``position_now``) at which the path's first lines went out; GRBL
+        starts moving as it plans the first of them. ``None`` before a path has started."""
+        run = self._path
+        return None if run is None else run.t_start_s
+
     def path_done(self) -> bool:
         """True once the table is Idle at the end of the path (or no path was started); raises the
         ``DeviceError`` that stopped the path, if one did."""
@@ -900,8 +907,8 @@ class GrblPositioner(ReconnectingDriver):
                 await self._line.write(bytes(chunk))
                 run.max_in_flight = max(run.max_in_flight, sum(in_flight))
                 if run.t_start_s is None:
-                    run.t_start_s = loop.time()
-                    deadline = run.t_start_s + 1.5 * run.plan.duration_s + self.move_timeout_s
+                    run.t_start_s = self._now()
+                    deadline = loop.time() + 1.5 * run.plan.duration_s + self.move_timeout_s
                     started.set_result(None)
             now = loop.time()
             if query_t is None and (run.waiters or now >= next_poll):
@@ -913,7 +920,8 @@ class GrblPositioner(ReconnectingDriver):
             elif query_t is not None and now - query_sent > self.timeout_s:
                 raise self._error(f"no status report within {self.timeout_s:g} s during the path", DeviceTimeout)
             if now > deadline:
-                raise self._error(f"did not finish the path within {deadline - run.t_start_s:.3g} s "
+                allowed_s = 1.5 * run.plan.duration_s + self.move_timeout_s
+                raise self._error(f"did not finish the path within {allowed_s:.3g} s "
                                   f"(state {state}, at {where_mm} mm)", DeviceTimeout)
             buf += await self._line.read_available(read_s)
             while b"\n" in buf:
