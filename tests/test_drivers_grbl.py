@@ -517,6 +517,6 @@ async def test_stalled_table_fails_the_path_in_one_line(fake):
     await t.move_to((0.0, 0.0, 0.0))
     fake.stall = True
     await t.start_path([(0.0, 0.0, 0.0), (0.01, 0.0, 0.0)], 0.1)  # 0.12 s if it moved: 1.5 x that + 0.2 s allowed
-    with pytest.raises(DeviceTimeout, match=r"did not finish the path within 0\.35 s \(state Run, at 0\.000, 0\.000 mm\)$"):
+    with pytest.raises(DeviceTimeout, match=r"did not finish the path within 0\.38 s \(state Run, at 0\.000, 0\.000 mm\)$"):
         await t.wait_path()
     await t.close()
