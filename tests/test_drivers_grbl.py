@@ -366,6 +366,7 @@ async def test_fake_table_follows_the_path_and_reports_where_it_is():
             samples.append(await t.position_now())
             await asyncio.sleep(0.02)
         assert dev.rx_overflows == 0 and t._path.max_in_flight <= RX_BUFFER_BYTES - 1
+        assert dev.planner_peak == dev.planner_blocks  # its planner was full: some oks came late
         assert dev.moves == ["G0 X0.000 Y0.000"] + list(plan.gcode)
         times = [s for _, s in samples]
         assert len(samples) >= 5 and times == sorted(times)

@@ -75,7 +75,7 @@ class FakeGrbl(PtyFake):
     """Table state: ``position_mm(now)`` (now or later: the past is forgotten as blocks finish),
     ``alarm``, ``hold``, ``moves`` (every motion line planned), ``lines`` (every line executed),
     ``reports`` ((time, position mm) of every status report), ``rx_overflows``, ``rx_peak`` (most
-    bytes waiting in the receive buffer)."""
+    bytes waiting in the receive buffer), ``planner_peak`` (most moves planned at once)."""
 
     kind = "grbl"
 
@@ -109,6 +109,7 @@ class FakeGrbl(PtyFake):
         self.lines: list[str] = []
         self.rx_overflows = 0
         self.rx_peak = 0
+        self.planner_peak = 0
         self.reports: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=100_000)
         self._rx = bytearray()
         self._blocked_bytes = 0  # the waiting line, out of the receive buffer, in GRBL's line buffer
@@ -235,6 +236,7 @@ class FakeGrbl(PtyFake):
         frozen = self.stall or self.hold or (bool(self._specs) and self._specs[-1][2])
         self._specs.append((goal.copy(), min(speed_mm_s, cap), frozen))
         self._replan(now)
+        self.planner_peak = max(self.planner_peak, len(self._specs))
 
     def _halt(self, now: float) -> None:
         self._rest = self.position_mm(now)
