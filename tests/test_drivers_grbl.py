@@ -301,9 +301,15 @@ def test_plan_limits_without_io():
     t.plan_path([(0.34, 0.0, 0.0), (0.94, 0.6, 0.0)], 0.7, limits())
     with pytest.raises(DeviceError, match=r"0\.5001 m/s \(30006 mm/min\) is faster than the table can move"):
         t.plan_path(row, 0.5001, limits())
-    with pytest.raises(DeviceError, match=r"never reaches 0\.5 m/s on this path: speeding up to it and stopping "
-                                          r"takes 250\.0 mm .* the longest straight run is 20\.0 mm"):
+    # two 20 mm legs round a corner: v^2 = a L at best, 0.14 m/s
+    with pytest.raises(DeviceError, match=r"never reaches 0\.5 m/s on this path: with its acceleration \(1000, 1000 "
+                                          r"mm/s\^2\) and the corners it peaks at 0\.14\d m/s \(test\)$"):
         t.plan_path([(0.34, 0.0, 0.0), (0.36, 0.0, 0.0), (0.36, 0.02, 0.0)], 0.5, limits())
+    # a finely sampled arc (1 mm steps, 1 m radius) is no obstacle: GRBL keeps its speed through it
+    phi = np.arange(0, 0.6, 0.001)
+    arc = np.stack([0.34 + np.sin(phi), 1.0 - np.cos(phi), 0 * phi], axis=1)
+    plan = t.plan_path(arc, 0.5, limits())
+    assert len(plan.gcode) > 400 and plan.at_speed_share > 0.5  # (3-decimal rounding makes a few collinear)
     with pytest.raises(DeviceError, match="maximum feed is unknown: set max_feed_mm_min"):
         t.plan_path(row, 0.5, limits(rate=np.inf))
     with pytest.raises(DeviceError, match="acceleration is unknown: set accel_mm_s2"):
@@ -470,11 +476,11 @@ async def test_positions_are_stamped_with_the_instant_the_table_reported():
         while not t.path_done():
             now[0] += 0.02
             (x, _, _), t_s = await t.position_now()
-            # stamped halfway through writing the '?' (a query sent before this call answers
-            # it, and the clock may step while a '?' is written): the table made that report
-            # within half a step of the stamp
+            # stamped in the middle of [the '?' sent, the answer in less its time on the wire]; a
+            # query sent before this call may answer it, and the clock may step while one is on
+            # its way: the table made that report within one clock step of the stamp
             assert now[0] - 0.04 - 1e-9 <= t_s <= now[0] + 1e-9
-            made = [mm[0] for t_fake, mm in dev.reports if abs(t_fake - t_s) <= 0.01 + 1e-9]
+            made = [mm[0] for t_fake, mm in dev.reports if abs(t_fake - t_s) <= 0.02 + 1e-9]
             assert any(abs(x * 1000 - m) <= 5e-4 for m in made)
             xs.append(x)
         assert len(xs) >= 40 and xs[-1] == pytest.approx(0.3)

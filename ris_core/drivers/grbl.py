@@ -739,32 +739,26 @@ class GrblPositioner(ReconnectingDriver):
             raise self._error("the table's maximum feed is unknown: set max_feed_mm_min (mm/min) for the path")
         if not np.all(np.isfinite(limits.accel_mm_s2[: len(self.axes)])):
             raise self._error("the table's acceleration is unknown: set accel_mm_s2 for the path")
-        need_mm, longest_mm = math.inf, 0.0
         for a, b in zip(points[:-1], points[1:]):
-            unit = (b - a) / np.linalg.norm(b - a)
-            cap = axis_limited(rate_mm_s, unit)
+            cap = axis_limited(rate_mm_s, (b - a) / np.linalg.norm(b - a))
             if feed_mm_s > cap * (1 + 1e-9):
                 raise self._error(
                     f"{speed_m_s:g} m/s ({feed_mm_min:g} mm/min) is faster than the table can move: at most "
                     f"{cap * 60:g} mm/min ({cap / 1000:g} m/s) from {_mm(a)} to {_mm(b)} ({limits.source})")
-            accel = axis_limited(limits.accel_mm_s2, unit)
-            run_mm = float(np.linalg.norm(b - a))
-            if run_mm > longest_mm:
-                longest_mm, need_mm = run_mm, feed_mm_s**2 / accel  # speed up from rest and stop again
-            if run_mm >= feed_mm_s**2 / accel:
-                need_mm = 0.0
-                break
-        if need_mm > 0:
-            raise self._error(
-                f"the table never reaches {speed_m_s:g} m/s on this path: speeding up to it and stopping "
-                f"takes {need_mm:.1f} mm at the table's acceleration, the longest straight run is "
-                f"{longest_mm:.1f} mm ({limits.source})")
-        words = [" ".join(f"{a}{v:.3f}" for a, v in zip(self.axes, p[: len(self.axes)])) for p in points[1:]]
-        gcode = tuple(f"G1 {w}" + (f" F{feed_mm_min:.0f}" if i == 0 else "") for i, w in enumerate(words))
         nominal = [min(feed_mm_s, axis_limited(rate_mm_s, (b - a) / np.linalg.norm(b - a)))
                    for a, b in zip(points[:-1], points[1:])]
         blocks = plan_profile(points[0], points[1:], nominal, accel_mm_s2=limits.accel_mm_s2,
                               junction_deviation_mm=limits.junction_deviation_mm)
+        # Too short to get up to speed between the corners anywhere (GRBL keeps its speed through
+        # gentle junctions, so a finely sampled curve is fine; a 90 degree corner nearly stops it)
+        peak_mm_s = max(b.cruise_mm_s for b in blocks)
+        if peak_mm_s < feed_mm_s * (1 - 1e-6):
+            accel = ", ".join(f"{v:g}" for v in limits.accel_mm_s2[: len(self.axes)])
+            raise self._error(
+                f"the table never reaches {speed_m_s:g} m/s on this path: with its acceleration ({accel} "
+                f"mm/s^2) and the corners it peaks at {peak_mm_s / 1000:.3g} m/s ({limits.source})")
+        words = [" ".join(f"{a}{v:.3f}" for a, v in zip(self.axes, p[: len(self.axes)])) for p in points[1:]]
+        gcode = tuple(f"G1 {w}" + (f" F{feed_mm_min:.0f}" if i == 0 else "") for i, w in enumerate(words))
         return PathPlan(float(speed_m_s), feed_mm_min, gcode, points, tuple(blocks), limits, self.origin_m.copy())
 
     async def start_path(self, waypoints_m, speed_m_s: float) -> PathPlan:
