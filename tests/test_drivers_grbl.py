@@ -73,7 +73,8 @@ def test_status_report_formats():
     s = parse_status("<Run,MPos:5.000,6.000,7.000,WPos:4.000,6.000,7.000>")  # Grbl 0.9
     assert s.state == "Run" and s.wpos_mm == (4.0, 6.0, 7.0)
     s = parse_status("<Hold:0|WPos:1.0,2.0,3.0|FS:0,0>")
-    assert s.state == "Hold" and s.wpos_mm == (1.0, 2.0, 3.0)
+    assert s.state == "Hold" and s.sub == 0 and s.wpos_mm == (1.0, 2.0, 3.0)
+    assert parse_status("<Hold:1|MPos:1,2,3>").sub == 1 and parse_status("<Run|MPos:1,2,3>").sub is None
     for bad in ("Idle|MPos:1,2,3", "<Idle|FS:0,0>", "<|MPos:1,2,3>"):
         with pytest.raises(ValueError):
             parse_status(bad)
@@ -526,4 +527,36 @@ async def test_stalled_table_fails_the_path_in_one_line(fake):
     await t.start_path([(0.0, 0.0, 0.0), (0.01, 0.0, 0.0)], 0.1)  # 0.12 s if it moved: 1.5 x that + 0.2 s allowed
     with pytest.raises(DeviceTimeout, match=r"did not finish the path within 0\.38 s \(state Run, at 0\.000, 0\.000 mm\)$"):
         await t.wait_path()
+    await t.close()
+
+
+@pytest.mark.parametrize("failure", ["silent", "drop", "garbage"])
+async def test_a_controller_failing_mid_path_fails_the_path_in_one_line(fake, failure):
+    fake.accel_mm_s2[:] = 5000.0
+    fake.max_rate_mm_min[:] = 6000.0
+    t = table(fake, move_timeout_s=5.0)
+    await t.start_path([(0.0, 0.0, 0.0), (0.1, 0.0, 0.0)], 0.05)  # 2 s
+    await asyncio.sleep(0.1)
+    if failure == "drop":
+        fake.drop()
+    else:
+        fake.mode = failure
+    with pytest.raises(DeviceError) as info:
+        await t.wait_path()
+    msg = str(info.value)
+    assert msg.startswith(f"grbl on {fake.path}: ") and "\n" not in msg
+    if failure == "silent":
+        assert msg.endswith("no status report within 0.3 s during the path")
+    fake.mode = "normal"
+    await t.move_to((0.0, 0.0, 0.0))  # the next call connects again (and resets a held controller)
+    assert not fake.hold and fake.position_mm(asyncio.get_running_loop().time()).tolist() == [0.0, 0.0, 0.0]
+    await t.close()
+
+
+async def test_a_controller_found_holding_is_reset_on_connect(fake):
+    fake.hold = True  # e.g. a path stopped by someone else without the reset
+    t = table(fake)
+    await t.move_to((0.01, 0.0, 0.0))
+    assert bytes(fake.rx).startswith(b"?\x18") and not fake.hold
+    assert fake.lines == ["G21", "G90", "G0 X10.000 Y0.000"]
     await t.close()

@@ -47,7 +47,7 @@ __all__ = ["GrblPositioner", "GrblStatus", "parse_status", "MotionBlock", "PathP
 RX_BUFFER_BYTES = 128
 _SETTING = re.compile(r"\$(\d+)=([-+]?\d*\.?\d+)")
 
-_STATE = re.compile(r"<([A-Za-z]+)(?::\d+)?[|,]")
+_STATE = re.compile(r"<([A-Za-z]+)(?::(\d+))?[|,]")
 _NUM = r"([-+]?\d*\.?\d+)"
 _TRIPLE = {k: re.compile(rf"{k}:{_NUM},{_NUM},{_NUM}") for k in ("MPos", "WPos", "WCO")}
 _PUSH = re.compile(r"\[.*\]")  # [MSG:...], [GC:...], [HLP:...] ...
@@ -59,6 +59,7 @@ class GrblStatus:
     mpos_mm: tuple[float, float, float] | None
     wpos_mm: tuple[float, float, float] | None
     wco_mm: tuple[float, float, float] | None
+    sub: int | None = None  # Grbl 1.1 sub-state: Hold:0 held (stopped), Hold:1 still braking
 
 
 def parse_status(line: str) -> GrblStatus:
@@ -73,7 +74,8 @@ def parse_status(line: str) -> GrblStatus:
         t = _TRIPLE[key].search(line)
         return None if t is None else tuple(float(v) for v in t.groups())
 
-    status = GrblStatus(m.group(1), triple("MPos"), triple("WPos"), triple("WCO"))
+    sub = None if m.group(2) is None else int(m.group(2))
+    status = GrblStatus(m.group(1), triple("MPos"), triple("WPos"), triple("WCO"), sub)
     if status.mpos_mm is None and status.wpos_mm is None:
         raise ValueError("no position in the status report")
     return status
@@ -395,6 +397,25 @@ class GrblPositioner(ReconnectingDriver):
                 status = await self._next_status(min(0.25, remaining))
             except DeviceTimeout:
                 continue
+        while status.state == "Hold" and status.sub == 1 and loop.time() < deadline:  # still braking
+            await asyncio.sleep(0.05)
+            await self._line.write(b"?")
+            status = await self._next_status(self.timeout_s)
+        if status.state == "Hold":
+            # Left holding (a path stopped without its reset): the planner still holds the rest of
+            # that path, which '~' would resume. Reset to flush it; stopped, GRBL keeps its position.
+            await self._line.write(b"\x18")
+            status = None
+            while status is None:
+                remaining = deadline - loop.time()
+                if remaining <= 0:
+                    raise self._error("no status report after resetting a held controller", DeviceTimeout)
+                await asyncio.sleep(min(0.05, remaining))
+                await self._line.write(b"?")
+                try:
+                    status = await self._next_status(min(0.25, max(remaining, 0.01)))
+                except DeviceTimeout:
+                    continue
         if status.state == "Alarm":
             if not self.unlock:
                 raise self._error("controller is in Alarm (home it with $H, or set unlock: true)")
@@ -834,14 +855,14 @@ class GrblPositioner(ReconnectingDriver):
                 run.finished = True
             except asyncio.CancelledError:
                 run.error = self._error("path stopped")
-                await self._stop_motion()
+                await self._stop_motion(run)
                 raise
             except DeviceError as exc:
                 run.error = exc
-                await self._stop_motion()
+                await self._stop_motion(run)
             except Exception as exc:  # an OS or pyserial error not mapped: the same, one line
                 run.error = self._error(f"{type(exc).__name__}: {exc}")
-                await self._stop_motion()
+                await self._stop_motion(run)
             finally:
                 for w in run.waiters:
                     if not w.done():
@@ -858,23 +879,35 @@ class GrblPositioner(ReconnectingDriver):
                     else:
                         started.set_result(None)
 
-    async def _stop_motion(self) -> None:
-        """Best effort: feed hold, wait until held, soft reset, forget the link."""
+    async def _stop_motion(self, run: _PathRun | None = None) -> None:
+        """Best effort: feed hold, wait until held, soft reset, forget the link. A reset while
+        the table still moves costs GRBL its position (it raises an alarm), so it waits for the
+        hold; if it cannot tell (no sensible answer), it waits as long as braking can take."""
         loop = asyncio.get_running_loop()
         try:
-            if self._line.is_open:
-                await self._line.write(b"!")
+            if not self._line.is_open:
+                return
+            await self._line.write(b"!")
+            held = False
+            try:
                 deadline = loop.time() + self.move_timeout_s
                 while loop.time() < deadline:
                     await self._line.write(b"?")
                     status = await self._next_status(self.timeout_s)
-                    if status.state in ("Hold", "Idle", "Alarm"):  # "Hold:0" = stopped (Hold:1 braking)
+                    if status.state in ("Idle", "Alarm") or (status.state == "Hold" and status.sub != 1):
+                        held = True  # stopped (Hold:0; Grbl 0.9 has no sub-state)
                         break
                     await asyncio.sleep(self.poll_interval_s)
-                await self._line.write(b"\x18")
+            except Exception:
+                pass
+            if not held and run is not None and run.plan.blocks:
+                brake_s = max(b.cruise_mm_s / b.accel_mm_s2 for b in run.plan.blocks)
+                await asyncio.sleep(min(brake_s, self.move_timeout_s))
+            await self._line.write(b"\x18")
         except Exception:
             pass
-        await self._drop()
+        finally:
+            await self._drop()
 
     async def _stream(self, run: _PathRun, started: asyncio.Future) -> None:
         """Send the path by character counting while polling ``?``; return when Idle at its end."""
