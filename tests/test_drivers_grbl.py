@@ -477,10 +477,9 @@ async def test_positions_are_stamped_with_the_instant_the_table_reported():
         while not t.path_done():
             now[0] += 0.02
             (x, _, _), t_s = await t.position_now()
-            # stamped in the middle of [the '?' sent, the answer in less its time on the wire]; a
-            # query sent before this call may answer it, and the clock may step while one is on
-            # its way: the table made that report within one clock step of the stamp
-            assert now[0] - 0.04 - 1e-9 <= t_s <= now[0] + 1e-9
+            # stamped in the middle of [the '?' sent, the answer in less its time on the wire]: a
+            # '?' sent after this call, while the clock stood still, so exactly now
+            assert t_s == pytest.approx(now[0], abs=1e-12)
             made = [mm[0] for t_fake, mm in dev.reports if abs(t_fake - t_s) <= 0.02 + 1e-9]
             assert any(abs(x * 1000 - m) <= 5e-4 for m in made)
             xs.append(x)

@@ -292,7 +292,10 @@ class _PathRun:
         self.lines = [line.encode("ascii") + b"\n" for line in plan.gcode]
         self.t_start_s: float | None = None  # host time the first line was sent
         self.task: asyncio.Task | None = None
-        self.waiters: list[asyncio.Future] = []
+        # position_now callers: (first query number that may answer, future); a '?' sent before
+        # the call may not, so that the report is fresh
+        self.waiters: list[tuple[int, asyncio.Future]] = []
+        self.queries = 0  # '?' sent during the path
         self.last: tuple[tuple[float, float, float], float, str] | None = None  # position, t, state
         self.finished = False
         self.error: BaseException | None = None
@@ -571,15 +574,15 @@ class GrblPositioner(ReconnectingDriver):
         belongs to an instant between the ``?`` and the arrival less that transmission time; the
         stamp is the middle of that window (off by at most half of it: a few ms on an idle
         controller, ~10 ms on a busy one, 5 mm at 0.5 m/s). During a path the streaming task owns
-        the link, sends the ``?`` and hands you its answer; a query already on its way answers
-        you, with its own time. Grbl's docs recommend ``?`` at no more than 5 Hz (10 Hz possible):
+        the link, sends a ``?`` after your call and hands you its answer (one already on its way
+        when you call is not fresh enough and does not count). Grbl's docs recommend ``?`` at no more than 5 Hz (10 Hz possible):
         to stamp many measurements, use ``position_at``.
         """
         loop = asyncio.get_running_loop()
         run = self._path
         if run is not None and not run.finished and run.error is None:
             fut = loop.create_future()
-            run.waiters.append(fut)
+            run.waiters.append((run.queries + 1, fut))
             try:
                 return await asyncio.wait_for(fut, self.timeout_s + 0.5)
             except asyncio.TimeoutError:
@@ -864,7 +867,7 @@ class GrblPositioner(ReconnectingDriver):
                 run.error = self._error(f"{type(exc).__name__}: {exc}")
                 await self._stop_motion(run)
             finally:
-                for w in run.waiters:
+                for _, w in run.waiters:
                     if not w.done():
                         if run.last is not None and run.error is None:
                             w.set_result(run.last[:2])
@@ -940,6 +943,7 @@ class GrblPositioner(ReconnectingDriver):
             now = loop.time()
             if query_t is None and (run.waiters or now >= next_poll):
                 before = self._now()
+                run.queries += 1
                 await self._line.write(b"?")
                 query_t = 0.5 * (before + self._now())
                 query_sent = loop.time()
@@ -981,10 +985,11 @@ class GrblPositioner(ReconnectingDriver):
                     position = self._testbed_m(status)
                     self._record(t_s, position)
                     run.last = (position, t_s, state)
-                    for w in run.waiters:
-                        if not w.done():
+                    answered = run.queries  # this report answers the latest '?' (one at a time)
+                    for first, w in run.waiters:
+                        if first <= answered and not w.done():
                             w.set_result((position, t_s))
-                    run.waiters.clear()
+                    run.waiters = [(first, w) for first, w in run.waiters if not w.done()]
                     if state in ("Alarm", "Door"):
                         raise self._error(f"controller entered {state} during the path")
                     here = self._work_mm(status)[: len(self.axes)]
