@@ -37,6 +37,7 @@ __all__ = [
     "RisDriver",
     "PowerSensor",
     "Positioner",
+    "PathFollower",
     "KINDS",
     "BUILTIN",
     "ENTRY_POINT_GROUPS",
@@ -104,6 +105,29 @@ class Positioner(Protocol):
     async def close(self) -> None:
         """Release the device. Idempotent."""
         ...
+
+
+@runtime_checkable
+class PathFollower(Protocol):
+    """Optional extra of a positioner: follow a path without stopping and say where it is when.
+
+    ``start_path`` returns once moving (``DeviceError`` in one line for a path or speed the device
+    cannot do, before anything moves); ``position_now`` gives (testbed position m, host time s)
+    from a fresh report; ``position_at(t_s)`` the position at a host time, from the reports around
+    it; ``path_done`` is true at the end and raises the ``DeviceError`` that stopped the path.
+    """
+
+    async def start_path(self, waypoints_m: Sequence[Sequence[float]], speed_m_s: float) -> Any: ...
+
+    async def position_now(self) -> tuple[tuple[float, float, float], float]: ...
+
+    async def position_at(self, t_s: float) -> tuple[float, float, float]: ...
+
+    def path_done(self) -> bool: ...
+
+    async def wait_path(self) -> Any: ...
+
+    async def stop_path(self) -> None: ...
 
 
 KINDS: dict[str, type] = {"ris": RisDriver, "power_sensor": PowerSensor, "positioner": Positioner}
@@ -598,6 +622,25 @@ class SerialLine:
         port = self._require()
         line = await asyncio.to_thread(self._readline_blocking, port, timeout_s, eol, what)
         return line.rstrip(b"\r")
+
+    def _read_available_blocking(self, port, timeout_s: float) -> bytes:
+        with self._io_lock:
+            try:
+                port.timeout = timeout_s
+                data = port.read(1)  # wait up to timeout_s for the first byte
+                if data:
+                    waiting = port.in_waiting
+                    if waiting:
+                        data += port.read(waiting)
+            except (*_serial_errors(), TypeError, AttributeError) as exc:
+                raise self._lost(exc) from None
+        return data
+
+    async def read_available(self, timeout_s: float) -> bytes:
+        """Whatever has arrived, waiting up to ``timeout_s`` for the first byte (``b""`` if none);
+        for callers that assemble lines themselves and must not lose half a line to a timeout."""
+        port = self._require()
+        return await asyncio.to_thread(self._read_available_blocking, port, timeout_s)
 
     def _discard_blocking(self, port) -> None:
         with self._io_lock:
