@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["optimum_states"]
+__all__ = ["optimum_states", "block_rows"]
 
 _BLOCK_ELEMENTS = 32_768  # phasors per block (positions x elements)
 # K = 2 takes the half-plane sweep from 8192 phasors on: 2.1-2.8x faster there, 1.0-1.6x at M <= 4096 (bench, cpu)
@@ -75,6 +75,22 @@ def optimum_states(phasors: np.ndarray, state_coefficients: np.ndarray) -> tuple
     if g.shape[1] == 2 and v.size >= _TWO_STATE_MIN_PHASORS:
         return _optimum_two_state(v, g)
     return _optimum_general(v, g)
+
+
+def block_rows(n: int, state_coefficients: np.ndarray) -> int:
+    """Positions per block that :func:`optimum_states` works on for N = ``n`` positions.
+
+    Each block is computed on its own, so a caller that hands the positions over in pieces gets
+    the same values bit for bit when each piece starts at a multiple of this and holds at least
+    this many rows (the last piece may hold more); the method (two-state sweep or general) is
+    chosen by the size, so every piece must also reach the whole's side of that threshold.
+    """
+    g = np.asarray(state_coefficients, dtype=complex)
+    m = g.shape[0]
+    if g.shape[1] == 2 and n * m >= _TWO_STATE_MIN_PHASORS:
+        return max(1, _BLOCK_ELEMENTS // max(m, 1))
+    b = sum(grp.h * len(grp.elements) for grp in _hulls_of(g).groups)
+    return max(1, _BLOCK_BREAKPOINTS // max(b, 1))
 
 
 def _optimum_two_state(v: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -28,7 +28,7 @@ import numpy as np
 from .errors import ConfigError
 from .layout import Layout, load_layout
 
-__all__ = ["SignalModel", "Impairments", "layout_from_config", "db_to_lin", "lin_to_db", "C0_M_S"]
+__all__ = ["SignalModel", "Impairments", "ScanPhasors", "layout_from_config", "db_to_lin", "lin_to_db", "C0_M_S"]
 
 C0_M_S = 299_792_458.0
 
@@ -256,3 +256,80 @@ class SignalModel:
 
 def _coef(entry: Mapping) -> complex:
     return entry["amplitude"] * np.exp(1j * np.radians(entry["phase_deg"]))
+
+
+# Memory of a scan's phasors (complex128, positions x elements). Up to WHOLE_MAX_BYTES the whole
+# matrix is kept (filled block by block, so the geometry's temporaries stay one block's); above,
+# only the block in use is: a 16,384-element RIS over 1,380 positions would need 362 MB for the
+# matrix alone and about six times that while computing it at once.
+WHOLE_MAX_BYTES = 128 * 2**20
+BLOCK_BYTES = 16 * 2**20
+
+
+class ScanPhasors:
+    """The element phasors v (N positions x M elements) of a scan, kept whole or in blocks.
+
+    ``element_phasors`` treats every position on its own, so the values are the same bit for bit
+    whatever the blocks. ``rows(lo, hi)`` and ``[i]`` give positions in scan order (the closed loop
+    walks them in order, so the block in use is kept); ``blocks()`` yields ``(lo, hi, v)`` with at
+    least ``block_rows`` rows each, every ``lo`` a multiple of ``align`` (the last block takes the
+    remainder): give ``align`` the row blocks of a computation done per block (the optimum's) and
+    its values do not depend on these blocks either.
+    """
+
+    def __init__(self, model: SignalModel, positions_m, *, align: int = 1, min_rows: int = 2,
+                 whole_max_bytes: int | None = None, block_bytes: int | None = None) -> None:
+        self.model = model
+        self.positions_m = np.atleast_2d(np.asarray(positions_m, dtype=float))
+        self.n, self.m = len(self.positions_m), model.m
+        row_bytes = 16 * max(self.m, 1)
+        whole_max = WHOLE_MAX_BYTES if whole_max_bytes is None else whole_max_bytes
+        rows = max(1, (BLOCK_BYTES if block_bytes is None else block_bytes) // row_bytes, min_rows)
+        align = max(1, int(align))
+        rows = max(align, rows // align * align)
+        self.block_rows = min(rows, self.n) if self.n else 1
+        self._lo, self._hi, self._block = 0, 0, np.empty((0, self.m), dtype=complex)
+        self.whole: np.ndarray | None = None
+        if self.n * row_bytes <= whole_max or self.block_rows >= self.n:
+            self.whole = np.empty((self.n, self.m), dtype=complex)
+            for lo, hi in self._bounds():
+                self.whole[lo:hi] = model.element_phasors(self.positions_m[lo:hi])
+
+    def __len__(self) -> int:
+        return self.n
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.n, self.m)
+
+    def _bounds(self):
+        r = self.block_rows
+        starts = list(range(0, self.n, r))
+        if len(starts) > 1 and self.n - starts[-1] < r:
+            starts.pop()  # the remainder joins the last block: no block smaller than block_rows
+        for i, lo in enumerate(starts):
+            yield lo, (starts[i + 1] if i + 1 < len(starts) else self.n)
+
+    def blocks(self):
+        for lo, hi in self._bounds():
+            yield lo, hi, self.rows(lo, hi)
+
+    def rows(self, lo: int, hi: int) -> np.ndarray:
+        if self.whole is not None:
+            return self.whole[lo:hi]
+        if not (self._lo <= lo and hi <= self._hi):
+            if hi - lo > self.block_rows:  # wider than a block: computed for this call only
+                return self.model.element_phasors(self.positions_m[lo:hi])
+            self._block = None  # release the old block before computing the next
+            self._lo, self._hi = lo, min(self.n, lo + self.block_rows)
+            self._block = self.model.element_phasors(self.positions_m[self._lo:self._hi])
+        return self._block[lo - self._lo : hi - self._lo]
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        i = int(i)
+        if not 0 <= i < self.n:
+            raise IndexError(f"position {i} of {self.n}")
+        if self.whole is not None:
+            return self.whole[i]
+        return self.rows(i, i + 1)[0]
+

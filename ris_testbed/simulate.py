@@ -37,13 +37,13 @@ from ris_core.errors import ConfigError
 from ris_core.layout import Layout
 from ris_core.log import get_logger
 from ris_core.progress import ProgressReporter, is_interactive
-from ris_core.optimum import optimum_states
+from ris_core.optimum import block_rows, optimum_states
 from ris_core.results import (
     RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, csv_cell, fmt_float, write_atomic, write_json_atomic,
     xyz_cells,
 )
 from ris_core.scan import scan_positions
-from ris_core.signal_model import SignalModel, layout_from_config, lin_to_db
+from ris_core.signal_model import ScanPhasors, SignalModel, layout_from_config, lin_to_db
 from ris_core.translate import controller_event, controller_reply, ue_event, ue_request
 from ue_agent import core as ue
 
@@ -55,17 +55,27 @@ __all__ = ["run_simulation", "baseline_powers", "run_closed_loop", "summarise", 
 # --- baselines -----------------------------------------------------------------------------------
 
 
-def baseline_powers(model: SignalModel, phasors: np.ndarray, cfg: Mapping) -> dict[str, np.ndarray]:
-    """Model power (dBm) per position of each full-knowledge baseline."""
+def baseline_powers(model: SignalModel, phasors: np.ndarray | ScanPhasors, cfg: Mapping) -> dict[str, np.ndarray]:
+    """Model power (dBm) per position of each full-knowledge baseline.
+
+    ``phasors``: the scan's element phasors, an array or a :class:`ScanPhasors` (then block by
+    block, for a large RIS; the values are the same bit for bit)."""
     p = len(phasors)
-    out = {}
-    h_off = phasors @ model.off_coefficients()
-    out["off"] = lin_to_db(model.signal_mw_from_h(h_off) + model.noise_mw)
-    out["all_on"] = model.power_dbm(phasors=phasors, states=np.zeros((1, model.m), dtype=np.int64))[:, 0]
+    out = {"off": np.empty(p), "all_on": np.empty(p), "mc": np.empty(p), "optimum": np.empty(p)}
+    gamma = model.state_coefficients()  # (M, K)
+    if isinstance(phasors, ScanPhasors):
+        blocks, rows_of = phasors.blocks(), phasors.rows
+    else:
+        blocks, rows_of = [(0, p, phasors)], lambda lo, hi: phasors[lo:hi]
+    off_gamma, all_on = model.off_coefficients(), np.zeros((1, model.m), dtype=np.int64)
+    for lo, hi, v in blocks:
+        out["off"][lo:hi] = lin_to_db(model.signal_mw_from_h(v @ off_gamma) + model.noise_mw)
+        out["all_on"][lo:hi] = model.power_dbm(phasors=v, states=all_on)[:, 0]
+        _, h_opt = optimum_states(v, gamma)  # exact for any alphabet (ris_core.optimum)
+        out["optimum"][lo:hi] = lin_to_db(model.signal_mw_from_h(h_opt) + model.noise_mw)
     # mc: the paper's Monte Carlo benchmark, fresh random configurations at every position
     exp = cfg["experiment"]
     k = exp["mc_iterations"]
-    gamma = model.state_coefficients()  # (M, K)
     rng = np.random.default_rng([exp["seed"], 0x3C])
     best = np.full(p, -np.inf)
     # Positions per batch: temporaries of ~1 MB stay in cache and below malloc's mmap threshold
@@ -76,11 +86,9 @@ def baseline_powers(model: SignalModel, phasors: np.ndarray, cfg: Mapping) -> di
     for lo in range(0, p, chunk):
         hi = min(p, lo + chunk)
         s = rng.integers(0, gamma.shape[1], size=(hi - lo, k, model.m))
-        h = np.einsum("nm,nkm->nk", phasors[lo:hi], gamma[rows, s])
+        h = np.einsum("nm,nkm->nk", rows_of(lo, hi), gamma[rows, s])
         best[lo:hi] = np.max(np.abs(h), axis=1)
     out["mc"] = lin_to_db(model.bs_power_mw * best**2 + model.noise_mw)
-    _, h_opt = optimum_states(phasors, gamma)  # exact for any alphabet (ris_core.optimum)
-    out["optimum"] = lin_to_db(model.signal_mw_from_h(h_opt) + model.noise_mw)
     return out
 
 
@@ -195,7 +203,7 @@ class _Run:
     layout: Layout
     model: SignalModel
     positions: np.ndarray
-    phasors: np.ndarray
+    phasors: ScanPhasors  # v[i] of position i
     sounder: EmulatedSounder
     xyz_cells: list[str]  # the x, y, z cells of each position, formatted once for all rows
     timings: EmulatorTimings  # the emulator's modelled durations (the virtual clock's steps)
@@ -383,7 +391,9 @@ def run_simulation(cfg: dict, out_dir: Path, *, plots: bool = True, log=print, w
     layout = layout_from_config(cfg)
     model = SignalModel.from_config(cfg, layout=layout)
     positions = scan_positions(cfg)
-    phasors = model.element_phasors(positions)
+    # whole, or block by block for a large RIS (memory per point bounded, the same values); the
+    # blocks align with the optimum's so its values do not depend on them
+    phasors = ScanPhasors(model, positions, align=block_rows(len(positions), model.state_coefficients()))
     elsewhere.append(_running_elsewhere())
     tasks = [(alg, thr) for alg in algorithms for thr in cfg["experiment"]["thresholds_dbm"]]
     for alg in algorithms:
