@@ -23,6 +23,7 @@ _COMMANDS = [
     "ris_testbed.configref",
     "ris_testbed.keygen",
     "ris_testbed.bench",
+    "ris_testbed.campaign",
     "ris_testbed.fake_device",
 ]
 
