@@ -86,12 +86,22 @@ def _connect(scheduler: str | None, workers: int, dashboard: str | None):
     return Client(cluster), cluster
 
 
-def _dashboard(client) -> str | None:
+def _dashboard(client) -> str:
+    """The dashboard's address, as served: a scheduler started with --no-dashboard still answers
+    HTTP there (metrics, health) but not the dashboard, so the page itself is asked for."""
+    import urllib.error
+    import urllib.request
+
     try:
-        services = client.scheduler_info().get("services", {})
+        link = client.dashboard_link
+        if "dashboard" not in client.scheduler_info().get("services", {}):
+            return "off"
+        with urllib.request.urlopen(link, timeout=3):
+            return link
+    except urllib.error.HTTPError:
+        return "off"
     except Exception:  # noqa: BLE001 - only for the line printed
-        return None
-    return client.dashboard_link if "dashboard" in services else None
+        return f"{link} (not reachable from here)" if "link" in locals() else "unknown"
 
 
 def run_campaign(cfg: dict, grid: Mapping[str, list], grid_source: str, out: Path, *, scheduler: str | None = None,
@@ -140,10 +150,13 @@ def _compute(todo, out, scheduler, workers, dashboard, progress, echo, *, start,
     reporter = None
     futures = {}
     try:
-        link = _dashboard(client)
+        if scheduler:
+            try:  # a cluster whose workers are still starting: wait a little, then go on anyway
+                client.wait_for_workers(1, timeout=30)
+            except TimeoutError:
+                echo("campaign: no worker has joined the scheduler yet; the points wait for one")
         n_workers = len(client.scheduler_info().get("workers", {}))
-        echo(f"campaign: Dask scheduler {client.scheduler.address}, {n_workers} workers, dashboard "
-             + (link if link else "off"))
+        echo(f"campaign: Dask scheduler {client.scheduler.address}, {n_workers} workers, dashboard {_dashboard(client)}")
         futures = {client.submit(run_point, p.cfg, key=f"ris-point-{p.hash}", retries=1, pure=False): p
                    for p in todo}
         reporter = None if progress is False else ProgressReporter(

@@ -1,0 +1,234 @@
+"""ris-testbed campaign: Dask points equal simulate bit for bit, a separate scheduler gives the same
+summary.csv, a killed campaign resumes with only the missing points, bad grids are one line."""
+
+import copy
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+import yaml
+
+from ris_core.config import load_config
+from ris_testbed.campaign import run_campaign
+from ris_testbed.campaign.aggregate import t_interval
+from ris_testbed.campaign.grid import expand, load_grid
+from ris_testbed.campaign.point import METRICS, PointFile, point_summary
+from ris_testbed.cli import main
+from ris_testbed.simulate import run_simulation
+
+BASE = {
+    "scan": {"points": [3, 4]},
+    "experiment": {"algorithms": ["algorithm1", "random_max"], "thresholds_dbm": [-62.0, -55.0],
+                   "mc_iterations": 10},
+    "network": {"require_auth": False},
+}
+GRID = {"experiment.seed": [1, 2, 3], "scenario.impairments.phase_std_deg": [0, 25]}
+
+
+def _write(tmp: Path, base=BASE, grid=GRID) -> tuple[Path, Path]:
+    b, g = tmp / "base.yaml", tmp / "grid.yaml"
+    b.write_text(yaml.safe_dump(base))
+    g.write_text(yaml.safe_dump(grid))
+    return b, g
+
+
+def _cli(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "ris_testbed.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("campaign")
+    base, grid = _write(tmp)
+    cfg = load_config(base)
+    r = run_campaign(cfg, load_grid(grid), str(grid), tmp / "out", workers=2, dashboard=None, progress=False,
+                     echo=lambda s: None)
+    return tmp, base, grid, r
+
+
+def test_every_point_equals_simulate_bit_for_bit(local_run, tmp_path):
+    tmp, base, grid, r = local_run
+    assert r["points"] == 6 and r["computed"] == 6 and r["failed"] == 0
+    points = expand(load_config(base), load_grid(grid), str(grid))
+    assert len({p.hash for p in points}) == 6
+    for i, p in enumerate(points):
+        table = pq.read_table(PointFile(tmp / "out", p.hash).path)
+        got = point_summary(table)
+        expected = run_simulation(copy.deepcopy(p.cfg), tmp_path / f"sim{i}", plots=False)
+        for key in ("wall_time_s", "workers"):  # how it ran, not what it measured
+            expected.pop(key)
+        assert got == expected
+        # the rows carry the same numbers as the summary (baselines, then algorithm x threshold)
+        rows = table.to_pylist()
+        assert [x["strategy"] for x in rows] == [*expected["baselines"],
+                                                 *(a for a, per in expected["algorithms"].items() for _ in per)]
+        for x in rows:
+            e = (expected["baselines"][x["strategy"]] if x["kind"] == "baseline"
+                 else expected["algorithms"][x["strategy"]][f"{x['threshold_dbm']:g}"])
+            for m in METRICS:
+                assert x[m] == e.get(m)
+            assert x["experiment.seed"] == p.values["experiment.seed"]
+    # some adaptation happened, so the comparison covered the closed loop, not only baselines
+    assert any(x["trials_per_position"] for x in pq.read_table(tmp / "out" / "campaign.parquet").to_pylist()
+               if x["kind"] == "algorithm")
+
+
+def test_summary_csv_statistics_across_seeds(local_run):
+    tmp, _, _, _ = local_run
+    text = (tmp / "out" / "summary.csv").read_text()
+    assert text.startswith("# mean, median and 95 % confidence interval of the mean (Student t")
+    table = pq.read_table(tmp / "out" / "campaign.parquet").to_pylist()
+    import csv
+
+    rows = list(csv.DictReader(line for line in text.splitlines() if not line.startswith("#")))
+    assert "experiment.seed" not in rows[0]  # the replicate axis is what the statistics go across
+    row = next(r for r in rows if r["strategy"] == "mc" and r["metric"] == "median_dbm"
+               and float(r["scenario.impairments.phase_std_deg"]) == 25.0)
+    values = [x["median_dbm"] for x in table if x["strategy"] == "mc" and x["scenario.impairments.phase_std_deg"] == 25.0]
+    assert len(values) == int(row["n"]) == 3
+    assert float(row["mean"]) == pytest.approx(sum(values) / 3)
+    lo, hi = float(row["ci95_low"]), float(row["ci95_high"])
+    assert lo < float(row["mean"]) < hi or lo == hi  # distinct seeds give distinct mc draws
+    assert len(set(values)) > 1 and lo < hi
+
+
+def test_t_interval_is_students():
+    # n = 3, mean 2, s = 1: t(0.975, 2) = 4.302652729911275 (tables), half width t s / sqrt(3)
+    lo, hi = t_interval([1.0, 2.0, 3.0])
+    assert lo == pytest.approx(2 - 4.302652729911275 / math.sqrt(3))
+    assert hi == pytest.approx(2 + 4.302652729911275 / math.sqrt(3))
+    assert all(math.isnan(v) for v in t_interval([5.0]))
+
+
+def _free_scheduler(tmp: Path):
+    """A ``dask scheduler`` and one ``dask worker`` on 127.0.0.1 (ephemeral ports, no dashboards)."""
+    sched_file = tmp / "scheduler.json"
+    dask_bin = Path(sys.executable).with_name("dask")
+    procs = [subprocess.Popen([str(dask_bin), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                               "--scheduler-file", str(sched_file)], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)]
+    deadline = time.monotonic() + 60
+    while not sched_file.exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(0.2)
+    address = json.loads(sched_file.read_text())["address"]
+    procs.append(subprocess.Popen([str(dask_bin), "worker", address, "--host", "127.0.0.1", "--nthreads", "1",
+                                   "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    return address, procs
+
+
+def _stop(procs):
+    for p in reversed(procs):
+        if p.poll() is None:
+            p.terminate()
+    for p in reversed(procs):
+        try:
+            p.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def test_external_scheduler_gives_the_same_summary_csv(local_run):
+    tmp, base, grid, _ = local_run
+    address, procs = _free_scheduler(tmp)
+    try:
+        res = _cli("campaign", "--config", str(base), "--grid", str(grid), "--out", str(tmp / "remote"),
+                   "--scheduler", address)
+    finally:
+        _stop(procs)
+    assert res.returncode == 0, res.stderr
+    assert f"Dask scheduler {address}" in res.stdout and "dashboard off" in res.stdout
+    assert (tmp / "remote" / "summary.csv").read_bytes() == (tmp / "out" / "summary.csv").read_bytes()
+
+
+def test_killed_campaign_resumes_with_only_the_missing_points(tmp_path):
+    base, grid = _write(tmp_path, grid={"experiment.seed": list(range(1, 9)),
+                                        "scenario.impairments.phase_std_deg": [0, 25]})
+    out = tmp_path / "out"
+    args = [sys.executable, "-m", "ris_testbed.cli", "campaign", "--config", str(base), "--grid", str(grid),
+            "--out", str(out), "--workers", "1", "--dashboard", "none"]
+    # its own session, so the kill reaches the cluster's worker processes too
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while len(list((out / "points").glob("*.parquet"))) < 3 and time.monotonic() < deadline:
+            assert proc.poll() is None, "the campaign ended before it could be killed"
+            time.sleep(0.02)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    before = {p.name: p.stat().st_mtime_ns for p in (out / "points").glob("*.parquet")}
+    assert 3 <= len(before) < 16 and not (out / "summary.csv").exists()
+    res = _cli("campaign", "--config", str(base), "--grid", str(grid), "--out", str(out), "--workers", "1",
+               "--dashboard", "none")
+    assert res.returncode == 0, res.stderr
+    manifest = json.loads((out / "campaign.json").read_text())
+    assert manifest["recorded_before"] == len(before) and manifest["computed"] == 16 - len(before)
+    assert f"{len(before)} already recorded, {16 - len(before)} to compute" in res.stdout
+    after = {p.name: p.stat().st_mtime_ns for p in (out / "points").glob("*.parquet")}
+    assert len(after) == 16 and all(after[n] == t for n, t in before.items())  # untouched
+    assert pq.read_table(out / "campaign.parquet").num_rows == 16 * 8  # 4 baselines + 2 x 2 scans
+    # a third run has nothing to compute
+    res = _cli("campaign", "--config", str(base), "--grid", str(grid), "--out", str(out), "--workers", "1",
+               "--dashboard", "none")
+    assert res.returncode == 0 and "16 already recorded, 0 to compute" in res.stdout
+
+
+def test_a_failing_point_is_recorded_and_the_others_complete(tmp_path):
+    base = copy.deepcopy(BASE)
+    base["experiment"]["algorithms"] = ["codebook"]
+    base["experiment"]["thresholds_dbm"] = [-60.0]
+    base["controller"] = {"codebook": {"disk_cache": False}}
+    # a region behind the RIS validates as a config but the codebook refuses it when built
+    b, g = _write(tmp_path, base, {"controller.codebook.region_m": [[], [[-0.5, -0.2], [0.0, 0.5], [0.0, 0.0]]]})
+    res = _cli("campaign", "--config", str(b), "--grid", str(g), "--out", str(tmp_path / "out"), "--workers", "1",
+               "--dashboard", "none")
+    assert res.returncode == 1, res.stderr
+    assert "computed 2 points (1 failed)" in res.stdout
+    rows = pq.read_table(tmp_path / "out" / "campaign.parquet").to_pylist()
+    failed = [r for r in rows if r["status"] == "failed"]
+    assert len(failed) == 1 and "in front of the RIS" in failed[0]["error"]
+    assert {r["strategy"] for r in rows if r["status"] == "ok"} >= {"optimum", "codebook"}
+
+
+@pytest.mark.parametrize("grid, needle", [
+    ({"experiment.seed": [1, -1]}, "grid.yaml: experiment.seed = -1: experiment.seed: must be >= 0"),
+    ({"scenario.impairments.phase_sdt_deg": [1, 2]}, "phase_sdt_deg: unknown key"),
+    ({"experiment.algorithms": ["algorithm1", "codebook"]}, "experiment.algorithms: takes a list per point"),
+    ({"experiment.algorithms": [["algorithm1"], ["nope"]]}, "experiment.algorithms = [\"nope\"]"),
+    ({"experiment.seed": []}, "experiment.seed: must be a non-empty list"),
+])
+def test_bad_grid_is_one_line_and_exit_2(tmp_path, capsys, grid, needle):
+    b, g = _write(tmp_path, grid=grid)
+    assert main(["campaign", "--config", str(b), "--grid", str(g), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()  # nothing ran
+
+
+def test_usage_errors_exit_2(tmp_path, capsys):
+    b, g = _write(tmp_path)
+    assert main(["campaign", "--config", str(b), "--grid", str(g), "--out", str(tmp_path / "o"),
+                 "--scheduler", "tcp://127.0.0.1:1", "--workers", "2"]) == 2
+    assert "--workers is for the local cluster" in capsys.readouterr().err
+    assert main(["campaign", "--config", str(b), "--grid", str(g), "--out", str(tmp_path / "o"),
+                 "--replicate", "scan.step_m"]) == 2
+    assert "--replicate scan.step_m: not a key" in capsys.readouterr().err
+
+
+def test_plot_draws_ci_bands(local_run, tmp_path):
+    tmp, _, _, _ = local_run
+    out = tmp_path / "fig.png"
+    assert main(["campaign", "plot", str(tmp / "out"), "--x", "scenario.impairments.phase_std_deg",
+                 "--y", "median_gap_to_optimum_db", "--output", str(out)]) == 0
+    assert out.stat().st_size > 10_000
+    assert main(["campaign", "plot", str(tmp / "out"), "--x", "nope", "--y", "median_dbm"]) == 2
