@@ -13,6 +13,8 @@
   for ``rounds`` rounds, the median counts; under uvloop too (``network.event_loop: uvloop``).
 - **memory**: peak resident memory (VmHWM) of each daemon during the loop.
 - **simulator**, **optimum**: the offline experiment's wall time; the exact optimum's.
+- **point memory**: peak resident memory (ru_maxrss) of one campaign point (``simulate`` of one
+  config, serially) in a process of its own, per RIS size, over the default 1,380 positions.
 
 Nothing here reaches into a daemon: the loop runs them as a user would and reads what they report.
 """
@@ -58,6 +60,7 @@ TARGETS = {
     "optimum_16384_ms_max": 20.0,
     "optimum_scan_ms_max": 100.0,
     "daemon_vm_hwm_mb_max": 100.0,
+    "point_16384_mb_max": 500.0,
 }
 GOALS = {"loop_floor_ratio": 1.6, "loop_trials_per_s": 2000.0}  # beyond the bar, under uvloop: shown only
 
@@ -79,13 +82,17 @@ class BenchPlan:
     optimum_sizes: tuple[int, ...] = (127, 1024, 4096, 16384)
     optimum_repeats: int = 15
     optimum_scan_repeats: int = 7
+    # campaign points measured for peak memory: (layout, scan points or None for the default scan)
+    point_layouts: tuple[tuple[str, tuple[int, int] | None], ...] = (
+        ("hexagonal-127", None), ("rectangular-64x64", None), ("rectangular-128x128", None))
     quick: bool = False
 
     @classmethod
     def quick_plan(cls) -> "BenchPlan":
         return cls(loop_points=(2, 2), loop_max_trials=50, rounds=1, uvloop=False, floor_warmup=20,
                    core_trials=200, core_repeats=2, codec_number=300, sim_points=(6, 8),
-                   optimum_repeats=3, optimum_scan_repeats=2, quick=True)
+                   optimum_repeats=3, optimum_scan_repeats=2, point_layouts=(("rectangular-32x32", (6, 8)),),
+                   quick=True)
 
     @property
     def loop_trials(self) -> int:
@@ -642,6 +649,47 @@ def bench_optimum(sizes: Sequence[int], repeats: int, scan_repeats: int, *, num_
                             "scan": scan(multi), "targets": {"16384_ms_max": 40.0, "scan_ms_max": 200.0}}}
 
 
+# --- memory of a campaign point ----------------------------------------------------------------------
+
+
+def bench_point_memory(layouts: Sequence[tuple[str, tuple[int, int] | None]], workdir: Path) -> list[dict]:
+    """Peak resident memory of one campaign point per layout, each in a fresh process
+    (``python -m ris_testbed.campaign.point``): Algorithm 1 at P_TS = -60 dBm (the paper's
+    highest threshold, where most positions adapt), the four baselines, codebook cache off."""
+    import yaml
+
+    out = []
+    for layout, points in layouts:
+        cfg = {"scenario": {"ris": {"layout": layout}},
+               "experiment": {"algorithms": ["algorithm1"], "thresholds_dbm": [-60.0]},
+               "controller": {"codebook": {"disk_cache": False}}}
+        if points is not None:
+            cfg["scan"] = {"points": list(points)}
+        path = workdir / f"point-{layout}.yaml"
+        path.write_text(yaml.safe_dump(cfg))
+        t0 = time.perf_counter()
+        with tempfile.TemporaryFile(mode="w+") as err:
+            proc = subprocess.Popen([sys.executable, "-m", "ris_testbed.campaign.point", str(path)],
+                                    stdout=subprocess.PIPE, stderr=err, text=True)
+            stdout = proc.stdout.read()
+            proc.stdout.close()
+            # this child's own peak (kB on Linux) from wait4's rusage: RUSAGE_CHILDREN would give
+            # the largest of every child this process ever had
+            _, status, usage = os.wait4(proc.pid, 0)
+            proc.returncode = os.waitstatus_to_exitcode(status)
+            wall = time.perf_counter() - t0
+            if proc.returncode != 0:
+                err.seek(0)
+                raise RuntimeError(f"point memory: {layout}: {err.read().strip().splitlines()[-1:]}")
+        summary = json.loads(stdout)
+        from ris_core.layout import load_layout
+
+        m = load_layout(layout, element_spacing_m=8.7e-3).num_elements
+        out.append({"layout": layout, "m": m, "positions": summary["positions"],
+                    "max_rss_mb": round(usage.ru_maxrss / 1024, 1), "wall_s": round(wall, 2)})
+    return out
+
+
 # --- the whole run -----------------------------------------------------------------------------------
 
 
@@ -666,6 +714,8 @@ def run_bench(plan: BenchPlan, workdir: Path | None = None, *, echo: Callable[[s
         r["simulator"] = bench_simulator(plan, workdir)
         echo("bench: optimum")
         r["optimum"] = bench_optimum(plan.optimum_sizes, plan.optimum_repeats, plan.optimum_scan_repeats)
+        echo("bench: memory of a campaign point")
+        r["point_memory"] = bench_point_memory(plan.point_layouts, workdir)
     return r
 
 
@@ -733,6 +783,10 @@ def format_table(r: dict) -> str:
         row("optimum", f"K = {ms['num_states']}, {sc['positions']} positions, M = {sc['m']}",
             f"{sc['time_ms']:.1f} ms (cpu {sc['cpu_ms']:.1f})", f"<= {mt['scan_ms_max']:.0f} ms",
             sc["time_ms"] <= mt["scan_ms_max"])
+    for e in r.get("point_memory", []):  # absent from results written before campaigns
+        big, limit = e["m"] == 16384, t.get("point_16384_mb_max", 500.0)
+        row("point memory", f"campaign point, M = {e['m']}, {e['positions']} positions", f"{e['max_rss_mb']:.0f} MB peak "
+            f"({e['wall_s']:.1f} s)", f"< {limit:.0f} MB" if big else "", e["max_rss_mb"] < limit if big else None)
     header = ("section", "figure", "value", "target")
     widths = [max(len(x[i]) for x in [header, *rows]) for i in range(4)]
     line = "  ".join(f"{{:<{w}}}" for w in widths)

@@ -50,7 +50,7 @@ def quick(tmp_path_factory):
 def test_every_section_is_there(quick):
     r, _ = quick
     assert set(r) == {"machine", "quick", "targets", "goals", "codec", "cores", "loop", "memory", "simulator",
-                      "optimum"}
+                      "optimum", "point_memory"}
     assert r["quick"] is True and r["targets"] == bench.TARGETS and r["goals"] == bench.GOALS
     assert r["targets"]["loop_floor_ratio_max"] == 1.8 and "loop_trials_per_s_min" not in r["targets"]
     assert set(bench.CODEC_TRIAL_MESSAGES) <= set(r["codec"]["messages"])
@@ -104,6 +104,14 @@ def test_memory_of_each_daemon(quick):
     for name, m in mem.items():
         # a Python process with numpy loaded is tens of MB; anything < 5 MB means a wrong field
         assert 5 < m["vm_hwm_mb"] < 10_000, name
+
+
+def test_memory_of_a_campaign_point(quick):
+    (e,) = quick[0]["point_memory"]
+    assert e["m"] == 1024 and e["positions"] == 6 * 8
+    # a process with numpy and the controller loaded is tens of MB; a wrong field reads < 5 or GBs
+    assert 20 < e["max_rss_mb"] < 1000 and _positive(e["wall_s"])
+    assert "campaign point, M = 1024" in bench.format_table(quick[0])
 
 
 def test_simulator_and_optimum(quick):
