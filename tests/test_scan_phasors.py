@@ -77,3 +77,18 @@ def test_simulate_in_blocks_writes_the_same_files(tmp_path, monkeypatch):
     assert whole["algorithms"]["algorithm1"]["-55"]["trials_per_position"] > 0  # the loop adapted
     for name in ("results.csv", "trace.csv"):
         assert (tmp_path / "blocked" / name).read_bytes() == (tmp_path / "whole" / name).read_bytes()
+
+
+@pytest.mark.parametrize("alphabet", [None, FOUR_PHASE])
+def test_codebook_in_smaller_batches_for_a_large_ris_has_the_same_codewords(monkeypatch, alphabet):
+    from ris_controller.algorithms import codebook
+
+    cfg = _cfg("rectangular-64x64", (4, 4), alphabet)
+    cfg["controller"]["codebook"].update(angle_step_deg=6.0, range_points=2)
+    model = codebook.belief_model(cfg, signal_model.layout_from_config(cfg))
+    grid = codebook.codebook_grid(cfg)
+    assert grid.size > 64  # more candidates than one batch of 4,096 elements holds at 1 MB
+    monkeypatch.setattr(codebook, "_CHUNK_BYTES", 2**20)  # 16 candidates per batch
+    small = codebook.build_states(model, grid)
+    monkeypatch.setattr(codebook, "_CHUNK_BYTES", 2**40)  # 1024 per batch, as before
+    assert np.array_equal(small, codebook.build_states(model, grid))

@@ -67,7 +67,7 @@ import numpy as np
 
 from ris_core.errors import ConfigError
 from ris_core.log import get_logger
-from ris_core.optimum import optimum_states
+from ris_core.optimum import block_rows, optimum_states
 from ris_core.signal_model import SignalModel
 
 from .base import Algorithm, AlgorithmContext, switch
@@ -82,7 +82,8 @@ log = get_logger("codebook")
 
 CODEBOOK_VERSION = 2  # bump when the construction changes: old cache files are then ignored
 # (2: codewords of alphabets with K > 2 states are the exact optimum, no longer a 64-phase sweep)
-_CHUNK = 1024  # candidate positions per optimum batch (bounds memory at ~ CHUNK x 2M x 16 B x few)
+_CHUNK = 1024  # candidate positions per optimum batch, at most
+_CHUNK_BYTES = 16 * 2**20  # and at most this much phasor matrix (x ~6 while it is computed)
 _MEMO: dict[str, "Codebook"] = {}
 _MEMO_MAX = 4
 
@@ -179,8 +180,12 @@ def build_states(model: SignalModel, grid: CodebookGrid) -> np.ndarray:
     gamma = model.state_coefficients()
     pos = grid.positions_m()
     out = np.empty((len(pos), model.m), dtype=np.uint8)
-    for lo in range(0, len(pos), _CHUNK):
-        out[lo : lo + _CHUNK], _ = optimum_states(model.element_phasors(pos[lo : lo + _CHUNK]), gamma)
+    # Fewer candidates per batch for a large RIS (1024 x 16,384 elements needed GBs), in multiples
+    # of the optimum's own blocks: each block is computed alone, so the codewords are the same.
+    align = block_rows(len(pos), gamma)
+    chunk = max(align, min(_CHUNK, _CHUNK_BYTES // (16 * model.m)) // align * align)
+    for lo in range(0, len(pos), chunk):
+        out[lo : lo + chunk], _ = optimum_states(model.element_phasors(pos[lo : lo + chunk]), gamma)
     return out.reshape(*grid.shape, model.m)
 
 
