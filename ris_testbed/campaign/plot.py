@@ -37,6 +37,7 @@ def plot_campaign(directory: Path, x: str, y: str, *, threshold_dbm: float | Non
         raise ConfigError(f"campaign plot: --x {x}: its values are not numbers") from None
     others = [k for k in keys if k != x]
     series: dict[tuple, list[tuple[float, float, float, float]]] = defaultdict(list)
+    n: set[int] = set()
     for r in rows:
         if r["metric"] != y or (strategies and r["strategy"] not in strategies):
             continue
@@ -45,6 +46,7 @@ def plot_campaign(directory: Path, x: str, y: str, *, threshold_dbm: float | Non
             continue
         label = (r["strategy"], f"P_TS {float(thr):g} dBm" if thr else "", *(f"{k}={r[k]}" for k in others))
         series[label].append((float(r[x]), _num(r["mean"]), _num(r["ci95_low"]), _num(r["ci95_high"])))
+        n.add(int(r["n"]))
     if not series:
         raise ConfigError(f"campaign plot: nothing to draw: no rows of {y} in {path}"
                           + (" for these strategies/threshold" if strategies or threshold_dbm is not None else ""))
@@ -53,7 +55,7 @@ def plot_campaign(directory: Path, x: str, y: str, *, threshold_dbm: float | Non
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.0, 4.5))
+    fig, ax = plt.subplots(figsize=(8.5, 4.5))
     for label, pts in series.items():
         pts.sort()
         xs, mean, lo, hi = zip(*pts)
@@ -62,12 +64,12 @@ def plot_campaign(directory: Path, x: str, y: str, *, threshold_dbm: float | Non
                         label=", ".join(s for s in label if s))
         if any(math.isfinite(v) for v in lo):
             ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.2, lw=0)
-    n = {int(r["n"]) for r in rows if r["metric"] == y}
     ax.set_xlabel(x)
     ax.set_ylabel(y)
-    ax.set_title(f"{y} vs {x}: mean and 95 % CI (Student t), n = {'/'.join(map(str, sorted(n)))}", fontsize=9)
+    ax.set_title(f"{y} vs {x}\nmean and 95 % confidence interval of the mean (Student t), "
+                 f"n = {'/'.join(map(str, sorted(n)))} replicates", fontsize=9)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     output = Path(output) if output else Path(directory) / f"{y}_vs_{x}.png"
     fig.savefig(output, dpi=120)
