@@ -163,8 +163,9 @@ def _compute(todo, out, scheduler, workers, dashboard, progress, echo, *, start,
             "campaign", total, unit="point", start=start,
             interactive=is_interactive() if progress is None else progress, log=get_logger("ris-testbed campaign"))
         done, failed, trials, adaptations = start, 0, 0, 0
+        t0 = time.monotonic()
         if reporter is not None:
-            reporter.update(done, 0, 0, failures=0)
+            reporter.update(done, 0, 0, failures=0, points_per_min=0.0)
         for future in as_completed(futures):
             p = futures.pop(future)
             if future.status == "finished":
@@ -184,7 +185,9 @@ def _compute(todo, out, scheduler, workers, dashboard, progress, echo, *, start,
             future.release()
             done += 1
             if reporter is not None:
-                reporter.update(done, trials, adaptations, failures=failed)
+                minutes = (time.monotonic() - t0) / 60
+                reporter.update(done, trials, adaptations, failures=failed,
+                                points_per_min=round((done - start) / minutes, 1) if minutes > 0 else 0.0)
         return failed
     except KeyboardInterrupt:
         raise CampaignInterrupted(f"interrupted: {total - len(futures)} of {total} points recorded in {out}; "
