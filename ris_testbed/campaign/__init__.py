@@ -14,7 +14,7 @@ against a grid key with confidence bands.
 from __future__ import annotations
 
 import argparse
-import json
+import logging
 import os
 import time
 from collections.abc import Callable, Mapping
@@ -81,8 +81,9 @@ def _connect(scheduler: str | None, workers: int, dashboard: str | None):
         except (OSError, TimeoutError) as exc:
             raise SchedulerError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
     # processes, one thread each: a point is pure Python and numpy; threads would share one GIL
+    # Dask's own warnings (a task cancelled on Ctrl-C, ...) only at error level: our lines say it
     cluster = LocalCluster(n_workers=workers, processes=True, threads_per_worker=1,
-                           dashboard_address=dashboard, host="127.0.0.1")
+                           dashboard_address=dashboard, host="127.0.0.1", silence_logs=logging.ERROR)
     return Client(cluster), cluster
 
 
@@ -219,7 +220,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
                           "workers run the points")
     if args.workers is not None and args.workers < 1:
         raise ConfigError(f"campaign: --workers must be >= 1, got {args.workers}")
-    cfg = load_config(args.config)
+    # an absolute source: workers elsewhere resolve layout files named in it from there
+    cfg = load_config(Path(args.config).resolve() if Path(args.config).exists() else args.config)
     grid = load_grid(args.grid)
     replicate = args.replicate or DEFAULT_REPLICATE
     if replicate not in grid:

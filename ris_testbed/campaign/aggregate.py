@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -87,8 +86,6 @@ def statistics(rows: Sequence[Mapping], grid_keys: Sequence[str], replicate: str
 
 def write_tables(out: Path, tables: Sequence, grid_keys: Sequence[str], replicate: str | None) -> dict:
     """``campaign.parquet`` and ``summary.csv`` in ``out``, each written atomically."""
-    import pyarrow.parquet as pq
-
     from .point import write_point
 
     table = combine(tables)
@@ -104,7 +101,6 @@ def write_tables(out: Path, tables: Sequence, grid_keys: Sequence[str], replicat
     for s in stats:
         w.writerow([_cell(s[c]) for c in (*keys, *CSV_COLUMNS)])
     write_atomic(out / "summary.csv", buf.getvalue())
-    del pq
     return {"rows": table.num_rows, "groups": len(stats), "keys": keys}
 
 
@@ -117,7 +113,3 @@ def read_summary_csv(path: Path) -> tuple[list[str], list[dict]]:
     header = reader.fieldnames or []
     keys = [h for h in header if h not in CSV_COLUMNS]
     return keys, rows
-
-
-def json_key(v) -> str:
-    return json.dumps(v, sort_keys=True)
