@@ -232,3 +232,35 @@ def test_plot_draws_ci_bands(local_run, tmp_path):
                  "--y", "median_gap_to_optimum_db", "--output", str(out)]) == 0
     assert out.stat().st_size > 10_000
     assert main(["campaign", "plot", str(tmp / "out"), "--x", "nope", "--y", "median_dbm"]) == 2
+
+
+def test_ctrl_c_is_one_line_and_exit_130_and_the_rerun_completes(tmp_path):
+    base = copy.deepcopy(BASE)
+    base["scan"]["points"] = [8, 8]
+    b, g = _write(tmp_path, base, {"experiment.seed": list(range(1, 13))})
+    out = tmp_path / "out"
+    args = [sys.executable, "-m", "ris_testbed.cli", "campaign", "--config", str(b), "--grid", str(g),
+            "--out", str(out), "--workers", "1", "--dashboard", "none"]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            # a shell may start it with SIGINT ignored; a user's Ctrl-C is not
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        deadline = time.monotonic() + 120
+        while len(list((out / "points").glob("*.parquet"))) < 2 and time.monotonic() < deadline:
+            assert proc.poll() is None, "the campaign ended before it could be interrupted"
+            time.sleep(0.02)
+        os.kill(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    recorded = len(list((out / "points").glob("*.parquet")))
+    if proc.returncode == 0:  # every point finished before the signal arrived: nothing to check
+        pytest.skip("the campaign finished before the interrupt")
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    assert err.strip().splitlines()[-1] == (f"ris-testbed campaign: interrupted: {recorded} of 12 points recorded in "
+                                            f"{out}; the same command computes the rest")
+    res = _cli(*args[3:])
+    assert res.returncode == 0 and f"{recorded} already recorded, {12 - recorded} to compute" in res.stdout

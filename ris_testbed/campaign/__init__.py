@@ -150,6 +150,7 @@ def _compute(todo, out, scheduler, workers, dashboard, progress, echo, *, start,
     client, cluster = _connect(scheduler, workers, dashboard)
     reporter = None
     futures = {}
+    done = start  # points with a file: those recorded before and those written since
     try:
         if scheduler:
             try:  # a cluster whose workers are still starting: wait a little, then go on anyway
@@ -163,7 +164,7 @@ def _compute(todo, out, scheduler, workers, dashboard, progress, echo, *, start,
         reporter = None if progress is False else ProgressReporter(
             "campaign", total, unit="point", start=start,
             interactive=is_interactive() if progress is None else progress, log=get_logger("ris-testbed campaign"))
-        done, failed, trials, adaptations = start, 0, 0, 0
+        failed, trials, adaptations = 0, 0, 0
         t0 = time.monotonic()
         if reporter is not None:
             reporter.update(done, 0, 0, failures=0, points_per_min=0.0)
@@ -172,6 +173,7 @@ def _compute(todo, out, scheduler, workers, dashboard, progress, echo, *, start,
             if future.status == "finished":
                 summary = future.result()
                 write_point(point_file(out, p.hash).path, point_table(p.hash, p.values, summary, p.cfg))
+                done += 1
                 t, a = _work(summary)
                 trials, adaptations = trials + t, adaptations + a
             else:
@@ -181,17 +183,17 @@ def _compute(todo, out, scheduler, workers, dashboard, progress, echo, *, start,
                     exc = lost
                 error = f"{type(exc).__name__}: {exc}".strip()
                 write_point(point_file(out, p.hash).path, failed_table(p.hash, p.values, error, p.cfg))
+                done += 1
                 failed += 1
                 get_logger("ris-testbed campaign").warning("point_failed", point=p.label(), error=error)
             future.release()
-            done += 1
             if reporter is not None:
                 minutes = (time.monotonic() - t0) / 60
                 reporter.update(done, trials, adaptations, failures=failed,
                                 points_per_min=round((done - start) / minutes, 1) if minutes > 0 else 0.0)
         return failed
     except KeyboardInterrupt:
-        raise CampaignInterrupted(f"interrupted: {total - len(futures)} of {total} points recorded in {out}; "
+        raise CampaignInterrupted(f"interrupted: {done} of {total} points recorded in {out}; "
                                   "the same command computes the rest") from None
     finally:
         if reporter is not None:
