@@ -194,6 +194,7 @@ def test_a_failing_point_is_recorded_and_the_others_complete(tmp_path):
                "--dashboard", "none")
     assert res.returncode == 1, res.stderr
     assert "computed 2 points (1 failed)" in res.stdout
+    assert "point_failed" in res.stderr and "Traceback" not in res.stderr  # one line, not Dask's traceback
     rows = pq.read_table(tmp_path / "out" / "campaign.parquet").to_pylist()
     failed = [r for r in rows if r["status"] == "failed"]
     assert len(failed) == 1 and "in front of the RIS" in failed[0]["error"]

@@ -81,9 +81,10 @@ def _connect(scheduler: str | None, workers: int, dashboard: str | None):
         except (OSError, TimeoutError) as exc:
             raise SchedulerError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
     # processes, one thread each: a point is pure Python and numpy; threads would share one GIL
-    # Dask's own warnings (a task cancelled on Ctrl-C, ...) only at error level: our lines say it
+    # Dask's own log lines off (a task cancelled on Ctrl-C, a point's "Compute Failed" with its
+    # traceback): the campaign says each in one line (point_failed, interrupted)
     cluster = LocalCluster(n_workers=workers, processes=True, threads_per_worker=1,
-                           dashboard_address=dashboard, host="127.0.0.1", silence_logs=logging.ERROR)
+                           dashboard_address=dashboard, host="127.0.0.1", silence_logs=logging.CRITICAL)
     return Client(cluster), cluster
 
 
