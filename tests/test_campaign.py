@@ -16,7 +16,6 @@ import pytest
 import yaml
 
 from ris_core.config import load_config
-from ris_testbed.campaign import run_campaign
 from ris_testbed.campaign.aggregate import t_interval
 from ris_testbed.campaign.grid import expand, load_grid
 from ris_testbed.campaign.point import METRICS, PointFile, point_summary
@@ -46,17 +45,20 @@ def _cli(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def local_run(tmp_path_factory):
+    """The grid on a LocalCluster of 2 worker processes, from the command line: in a process of
+    its own, since Dask's client leaves threads behind in the process that ran it."""
     tmp = tmp_path_factory.mktemp("campaign")
     base, grid = _write(tmp)
-    cfg = load_config(base)
-    r = run_campaign(cfg, load_grid(grid), str(grid), tmp / "out", workers=2, dashboard=None, progress=False,
-                     echo=lambda s: None)
-    return tmp, base, grid, r
+    res = _cli("campaign", "--config", str(base), "--grid", str(grid), "--out", str(tmp / "out"), "--workers", "2",
+               "--dashboard", "none")
+    assert res.returncode == 0, res.stderr
+    assert "2 workers" in res.stdout
+    return tmp, base, grid, json.loads((tmp / "out" / "campaign.json").read_text())
 
 
 def test_every_point_equals_simulate_bit_for_bit(local_run, tmp_path):
-    tmp, base, grid, r = local_run
-    assert r["points"] == 6 and r["computed"] == 6 and r["failed"] == 0
+    tmp, base, grid, manifest = local_run
+    assert len(manifest["points"]) == 6 and manifest["computed"] == 6 and manifest["failed"] == 0
     points = expand(load_config(base), load_grid(grid), str(grid))
     assert len({p.hash for p in points}) == 6
     for i, p in enumerate(points):
