@@ -267,3 +267,48 @@ def test_ctrl_c_is_one_line_and_exit_130_and_the_rerun_completes(tmp_path):
                                             f"{out}; the same command computes the rest")
     res = _cli(*args[3:])
     assert res.returncode == 0 and f"{recorded} already recorded, {12 - recorded} to compute" in res.stdout
+
+
+FLAKY = '''
+import os
+from pathlib import Path
+
+from ris_controller.algorithms.algorithm1 import Algorithm1
+
+WHERE = Path(os.environ["RIS_FLAKY_DIR"])
+
+
+class FailsOnce(Algorithm1):
+    def __init__(self, context, options):
+        marker = WHERE / "failed-once"
+        if not marker.exists():
+            marker.write_text("1")
+            raise RuntimeError("the first attempt fails")
+        super().__init__(context, options)
+
+
+class AlwaysFails(Algorithm1):
+    def __init__(self, context, options):
+        with (WHERE / "attempts").open("a") as f:
+            f.write("attempt\\n")
+        raise RuntimeError("this point always fails")
+'''
+
+
+def test_a_point_is_retried_once_then_recorded_failed(tmp_path):
+    (tmp_path / "flaky_alg.py").write_text(FLAKY)
+    base = copy.deepcopy(BASE)
+    base["experiment"]["thresholds_dbm"] = [-60.0]
+    b, g = _write(tmp_path, base, {"experiment.algorithms": [["flaky_alg:FailsOnce"], ["flaky_alg:AlwaysFails"]]})
+    env = {**os.environ, "RIS_FLAKY_DIR": str(tmp_path),
+           "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
+    res = subprocess.run([sys.executable, "-m", "ris_testbed.cli", "campaign", "--config", str(b), "--grid", str(g),
+                          "--out", str(tmp_path / "out"), "--workers", "1", "--dashboard", "none"],
+                         capture_output=True, text=True, timeout=240, env=env)
+    assert res.returncode == 1 and "computed 2 points (1 failed)" in res.stdout, res.stderr
+    rows = pq.read_table(tmp_path / "out" / "campaign.parquet").to_pylist()
+    ok = [r for r in rows if r["strategy"] == "flaky_alg:FailsOnce"]
+    assert (tmp_path / "failed-once").exists() and len(ok) == 1 and ok[0]["status"] == "ok"  # the retry succeeded
+    (failed,) = [r for r in rows if r["status"] == "failed"]
+    assert "this point always fails" in failed["error"]
+    assert (tmp_path / "attempts").read_text().count("attempt") == 2  # one try and one retry
