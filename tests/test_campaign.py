@@ -312,3 +312,8 @@ def test_a_point_is_retried_once_then_recorded_failed(tmp_path):
     (failed,) = [r for r in rows if r["status"] == "failed"]
     assert "this point always fails" in failed["error"]
     assert (tmp_path / "attempts").read_text().count("attempt") == 2  # one try and one retry
+    # progress (a log event off a terminal): points done of all, failures, rate and ETA
+    events = [json.loads(line) for line in res.stderr.splitlines() if line.startswith("{") and '"progress"' in line]
+    last = events[-1]
+    assert (last["point"], last["points_total"], last["failures"]) == (2, 2, 1)
+    assert last["eta_s"] == 0.0 and last["points_per_min"] > 0
