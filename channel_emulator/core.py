@@ -27,11 +27,23 @@ What it models
   the controller believes), so ``measure`` is refused (``NOT_CONFIGURED``); with no position yet,
   too (``NO_POSITION``). A refusal touches no hardware: ``done_at`` is ``now``.
 
+- **Continuous mobility** (``scan.mode: continuous``, a ``Motion``): the UE moves along a
+  trajectory in scan time and ``measure`` sees the channel at the UE's position at the instant the
+  measurement starts (its readings all see that instant: 5 readings of 1 ms at 1 m/s span 5 mm).
+  Scan time 0 is the start of the UE's first measurement (``Measure`` of hold tick 0, measurement
+  0); a ``Measure`` of tick k never starts before ``k * hold_period_s`` (the ``position_index`` of a
+  continuous scan is its hold tick), which paces the UE's hold period. The feedback link costs
+  ``link_latency_s`` one way, charged where the emulator can tell a message crossed it: an
+  ``Apply`` after a ``Measure`` (the UE's trigger or bit reached the controller first), a
+  ``Measure`` after an ``Apply`` (the controller told the UE to measure), and twice a ``Measure``
+  of a tick's later measurement right after another ``Measure`` (a bit, then the end of the
+  adaptation). With ``clock: emulated`` the core owns the clock: ``now`` is ignored, every request
+  starts when the previous one is done plus those costs, so any caller, fast or slow, sees the same
+  timeline; with ``wall`` it starts at ``max(now, ...)`` (real delays count).
+
 What it does not model
 ----------------------
-- Motion *during* a request: the channel is the one at the position of the last ``move``; readings
-  of one measurement all see it (continuous mobility will evaluate the UE's position at each
-  reading's instant, which is why every result carries its time).
+- Motion *during* one measurement (see above) and during a stop-and-go ``move``.
 - The link between peers (latency, loss): that is the endpoint's; peer roles (who may ask what) are
   checked by the daemon, as they are about peers, not physics.
 - Positioner acceleration, limits and path planning; the board's serial framing; sounder
@@ -48,13 +60,15 @@ from typing import NamedTuple, Union
 
 import numpy as np
 
+from ris_core.mobility import Trajectory, is_continuous, resolve_timings
 from ris_core.signal_model import SignalModel, layout_from_config
 
 from .channel import EmulatedChannel
 from .sounder import EmulatedSounder
 
 __all__ = [
-    "EmulatorCore", "EmulatorTimings", "Measured", "Outcome", "Reached", "Refusal", "Refused", "Shown",
+    "EmulatorCore", "EmulatorTimings", "Measured", "Motion", "Clock", "Outcome", "Reached", "Refusal", "Refused",
+    "Shown",
 ]
 
 
@@ -65,9 +79,10 @@ class EmulatorTimings:
     switching_time_s: float = 0.0  # the RIS board, per configuration
     measurement_time_s: float = 0.0  # the sounder, per reading
     positioner_speed_m_s: float = 0.0  # the xy table's travel speed; 0 = it teleports
+    link_latency_s: float = 0.0  # the UE-controller feedback link, one way (continuous mode)
 
     def __post_init__(self) -> None:
-        for name in ("switching_time_s", "measurement_time_s", "positioner_speed_m_s"):
+        for name in ("switching_time_s", "measurement_time_s", "positioner_speed_m_s", "link_latency_s"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"emulator.{name} must be a finite number >= 0, got {value!r}")
@@ -75,7 +90,30 @@ class EmulatorTimings:
     @classmethod
     def from_config(cls, cfg: Mapping) -> "EmulatorTimings":
         em = cfg["emulator"]
-        return cls(float(em["switching_time_s"]), float(em["measurement_time_s"]), float(em["positioner_speed_m_s"]))
+        t = resolve_timings(cfg)
+        return cls(t.switching_time_s, t.measurement_time_s, float(em["positioner_speed_m_s"]), t.link_latency_s)
+
+
+class Clock(enum.Enum):
+    EMULATED = "emulated"  # the core's own clock: every request advances it by its modelled cost
+    WALL = "wall"  # the caller's clock: a request starts no earlier than ``now``
+
+
+@dataclass(frozen=True)
+class Motion:
+    """A continuous scan: the UE's trajectory in scan time, its hold period and the clock."""
+
+    trajectory: Trajectory
+    hold_period_s: float
+    clock: Clock = Clock.EMULATED
+
+    @classmethod
+    def from_config(cls, cfg: Mapping, *, speed_m_s: float | None = None) -> "Motion | None":
+        """None for a stop-and-go scan."""
+        if not is_continuous(cfg):
+            return None
+        return cls(Trajectory.from_config(cfg, speed_m_s=speed_m_s), float(cfg["scan"]["hold_period_s"]),
+                   Clock(cfg["emulator"]["clock"]))
 
 
 class Refusal(enum.Enum):
@@ -148,8 +186,13 @@ class EmulatorCore:
     position_index, measurement_index, n)`` (the tests' noise-free sounder).
     """
 
-    def __init__(self, model: SignalModel, sounder: EmulatedSounder, timings: EmulatorTimings | None = None) -> None:
+    def __init__(self, model: SignalModel, sounder: EmulatedSounder, timings: EmulatorTimings | None = None,
+                 motion: Motion | None = None) -> None:
         self.model = model
+        self.motion = motion
+        self._link_s = (timings or EmulatorTimings()).link_latency_s
+        self._last_kind = None  # Apply or Measure: what the previous request served was (link costs)
+        self._scan_t0 = 0.0  # the caller's time of scan time 0 (continuous mode)
         self.sounder = sounder
         self.timings = timings = timings or EmulatorTimings()
         self.channel = EmulatedChannel(model)
@@ -182,7 +225,13 @@ class EmulatorCore:
             model = SignalModel.from_config(cfg, layout=layout_from_config(cfg))
         if sounder is None:
             sounder = EmulatedSounder(model.noise_mw, cfg["sounder"]["samples"], cfg["sounder"]["seed"])
-        return cls(model, sounder, EmulatorTimings.from_config(cfg))
+        return cls(model, sounder, EmulatorTimings.from_config(cfg), Motion.from_config(cfg))
+
+    @property
+    def emulated_clock(self) -> bool:
+        """Whether the core owns the clock (a continuous scan in emulated time): its ``done_at``
+        is then its own time, and a caller answers at once instead of waiting for it."""
+        return self.motion is not None and self.motion.clock is Clock.EMULATED
 
     @property
     def counters(self) -> dict[str, int]:
@@ -214,13 +263,20 @@ class EmulatorCore:
         except IndexError:  # a state the board does not have (the wire allows 2**bits)
             return self._refuse(Refusal.STATE_OUT_OF_ALPHABET, self._state_text, now)
         busy = self.busy_until
-        self.busy_until = done = (now if now > busy else busy) + self._switching_time_s
+        if self.motion is not None:
+            start = self._start_continuous(busy + (self._link_s if self._last_kind == "measure" else 0.0), now)
+            self._last_kind = "apply"
+            self.busy_until = done = start + self._switching_time_s
+        else:
+            self.busy_until = done = (now if now > busy else busy) + self._switching_time_s
         self.config_id = config_id
         self.configured = True
         return _new(Shown, (config_id, channel.states, done))
 
     def measure(self, position_index: int, measurement_index: int, n_readings: int, now: float) -> Measured | Refused:
         """Take ``n_readings`` readings; their noise is keyed by the two indices."""
+        if self.motion is not None:
+            return self._measure_moving(position_index, measurement_index, n_readings, now)
         channel = self.channel
         position = channel.position_m
         if position is None or not self.configured:
@@ -238,6 +294,47 @@ class EmulatorCore:
         self._measurements += 1
         truth_dbm = 10.0 * _log10(signal_mw + self._noise_mw)
         return _new(Measured, (position_index, measurement_index, readings, truth_dbm, start, position, done))
+
+    def _start_continuous(self, earliest: float, now: float) -> float:
+        """When a request of a continuous scan may start: at ``earliest`` on the emulated clock,
+        no earlier than ``now`` on the wall clock."""
+        if self.motion.clock is Clock.EMULATED:
+            return earliest if earliest > -math.inf else 0.0
+        return now if now > earliest else earliest
+
+    def _measure_moving(self, tick: int, measurement_index: int, n_readings: int, now: float) -> Measured | Refused:
+        """``measure`` of a continuous scan: ``tick`` is the hold tick (see the module docstring)."""
+        if not self.configured:
+            return self._refuse_measure(np.zeros(3), now)
+        motion = self.motion
+        if tick == 0 and measurement_index == 0:
+            # the scan starts (again): scan time 0 is now, after whatever the hardware still does
+            busy = self.busy_until
+            t0 = (busy if busy > -math.inf else 0.0) if motion.clock is Clock.EMULATED else max(now, busy)
+            self._scan_t0 = t0
+            start = t0
+        else:
+            extra = 0.0
+            if measurement_index > 0:  # a trial or the end of an adaptation: the link was crossed
+                extra = self._link_s if self._last_kind == "apply" else 2.0 * self._link_s
+            start = self._start_continuous(self.busy_until + extra, now)
+            tick_at = self._scan_t0 + tick * motion.hold_period_s
+            if tick_at > start:
+                start = tick_at
+        time_s = start - self._scan_t0
+        position = np.array(motion.trajectory.position_at(time_s))
+        channel = self.channel
+        channel.move(position, self.model.element_phasors(position[None, :])[0])
+        signal_mw = self._bs_power_mw * abs(channel.h) ** 2
+        try:
+            readings = self._read(signal_mw, tick, measurement_index, n_readings)
+        except ValueError as exc:  # beyond the sounder's noise key space
+            return self._refuse(Refusal.OUT_OF_RANGE, str(exc), now)
+        self.busy_until = done = start + self._measurement_time_s * n_readings
+        self._last_kind = "measure"
+        self._measurements += 1
+        truth_dbm = 10.0 * _log10(signal_mw + self._noise_mw)
+        return _new(Measured, (tick, measurement_index, readings, truth_dbm, time_s, channel.position_m, done))
 
     def _refuse_measure(self, position, now: float) -> Refused:
         if position is None:

@@ -86,6 +86,15 @@ class OptStr(Str):
         return None if value is None else super().check(value, where)
 
 
+class OptNum(Num):
+    """A number or null (null: a default chosen elsewhere, e.g. a timing profile)."""
+
+    nullable = True
+
+    def check(self, value, where):
+        return None if value is None else super().check(value, where)
+
+
 class Bool(_Spec):
     def __init__(self, default=None, *, doc=""):
         self.default, self.doc = default, doc
@@ -185,6 +194,39 @@ def _driver() -> FreeMap:
     return FreeMap({"type": "emulator"}, required=("type",))
 
 
+# --- continuous mobility (issue 18): the UE moves while the loop runs --------------------------------
+# One block, spread into the sections whose users read them: the UE agent's settings live in
+# ``scan`` (as ``repeats``), the emulator's timings and clock in ``emulator``, the sweep in
+# ``experiment``. The timing defaults come from ``emulator.timing_profile`` (ris_core/mobility.py,
+# sources in docs/config.md); with ``auto`` a stop-and-go scan keeps today's instantaneous hardware.
+MOBILITY_SCAN = {
+    "mode": Str("stop_and_go", choices=("stop_and_go", "continuous"),
+                doc="stop_and_go: the UE stops, measures and waits (the paper); continuous: it moves along the "
+                    "path while the loop runs"),
+    "speed_m_s": Num(0.1, gt=0, le=100, doc="continuous: the UE's speed along the serpentine path"),
+    "trajectory_file": OptStr(None, doc="continuous: CSV t_s,x_m,y_m,z_m, linearly interpolated; its times rule "
+                                        "and scan.speed_m_s is ignored; relative to the config file"),
+    "hold_period_s": Num(0.01, gt=0, le=60, doc="continuous: time between the UE's measurements while above the "
+                                               "trigger level"),
+    "trigger_margin_db": Num(0.0, ge=0, le=60, doc="continuous: trigger below P_TS + margin (0 = the paper's "
+                                                  "rule, trigger below P_TS)"),
+}
+MOBILITY_EMULATOR = {
+    "timing_profile": Str("auto", choices=("auto", "instant", "lab", "fast"),
+                          doc="defaults of the three timings: auto = instant for stop_and_go, lab for continuous"),
+    "switching_time_s": OptNum(None, ge=0, le=10, doc="time the emulated RIS takes to switch (null: the profile's)"),
+    "measurement_time_s": OptNum(None, ge=0, le=10,
+                                 doc="time the emulated sounder takes per reading (null: the profile's)"),
+    "link_latency_s": OptNum(None, ge=0, le=10, doc="one-way latency of the UE-controller feedback link "
+                                                    "(null: the profile's)"),
+    "clock": Str("emulated", choices=("emulated", "wall"),
+                 doc="continuous: emulated = the emulator owns the clock (reproducible); wall = it paces in real time"),
+}
+MOBILITY_EXPERIMENT = {
+    "speeds_m_s": List([], Num(gt=0, le=100), unique=True,
+                       doc="continuous: speeds simulate sweeps; empty = scan.speed_m_s only"),
+}
+
 # The schema. Nested dicts are sections; leaves are specs carrying the default.
 SCHEMA: dict = {
     "scenario": {
@@ -224,6 +266,7 @@ SCHEMA: dict = {
         "points": Vec([30, 46], 2, Num(ge=1, integer=True), doc="[nx, ny]"),
         "order": Str("serpentine", choices=("serpentine", "raster")),
         "repeats": Num(5, ge=1, le=1000, integer=True, doc="power readings averaged per measurement"),
+        **MOBILITY_SCAN,
     },
     "experiment": {
         "thresholds_dbm": List([-75.0, -70.0, -65.0, -60.0], THRESHOLD_DBM, min_len=1, unique=True),
@@ -233,6 +276,7 @@ SCHEMA: dict = {
             ["all"], Str(), min_len=1, unique=True,
             doc="algorithms simulate compares; 'all' = every built-in algorithm",
         ),
+        **MOBILITY_EXPERIMENT,
     },
     "controller": {
         "algorithm": Str("algorithm1", doc="feedback algorithm the controller runs"),
@@ -269,9 +313,9 @@ SCHEMA: dict = {
         "seed": Num(2, ge=0, integer=True, doc="seed of the sounder noise"),
     },
     "emulator": {
-        "switching_time_s": Num(0.0, ge=0, doc="time the emulated RIS takes to switch"),
-        "measurement_time_s": Num(0.0, ge=0, doc="time the emulated sounder takes per reading"),
-        "positioner_speed_m_s": Num(0.0, ge=0, doc="speed of the emulated xy table; 0 = instantaneous"),
+        **MOBILITY_EMULATOR,
+        "positioner_speed_m_s": Num(0.0, ge=0, doc="speed of the emulated xy table between stop-and-go points; "
+                                                   "0 = instantaneous"),
     },
     "network": {
         "emulator": _address(47810),

@@ -26,7 +26,7 @@ __all__ = [
     # UE core
     "PositionReached", "PowerMeasured", "TrialAnnounced", "AdaptationEnded",
     "MoveTo", "TakeMeasurement", "RequestAdaptation", "ReportBit", "RecordTrial", "RecordPosition", "ScanComplete",
-    "FinishReason",
+    "RecordSample", "FinishReason",
 ]
 
 
@@ -179,6 +179,19 @@ class RecordPosition:
     measured_dbm: float
     truth_dbm: float
     trials: int
+
+
+@dataclass(slots=True)
+class RecordSample:
+    """A continuous scan's measurement, one timeline.csv row: at scan time ``t_s`` the UE was at
+    ``position_m``; ``phase`` is ``hold`` (the kept configuration) or ``trial`` (trial ``trial``)."""
+
+    t_s: float
+    position_m: tuple[float, float, float]
+    phase: str
+    trial: int
+    measured_dbm: float
+    truth_dbm: float
 
 
 @dataclass(slots=True)

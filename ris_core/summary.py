@@ -24,6 +24,21 @@ work. Schema "ris-testbed summary 1"::
                      [median_gain_over_off_db, max_gain_over_off_db, max_gain_over_off_row_db]
                      (with an ``off`` baseline)
 
+A continuous scan (``scan.mode: continuous``) adds a ``mobility`` block (and leaves
+``algorithms`` and ``baselines`` empty: it has no positions to summarise)::
+
+    "mobility": {
+      "speeds_m_s": [float, ...],
+      "algorithms": {ALG: {"THR": {"SPEED": MOBILE_ENTRY}}},     # SPEED formatted with "%g"
+      "baselines": {oracle|off|all_on: {"THR": {"SPEED": MOBILE_ENTRY}}},
+      "trackable_speed_m_s": {ALG: {"THR": float | null}},   # highest swept speed with outage <= 5 %
+      "trackable": {"outage": 0.05, "threshold_dbm": -60.0, "speed_m_s": {ALG: float | null}},
+      "timings": {...}                                        # simulate: the modelled durations
+    }
+    MOBILE_ENTRY: threshold_dbm, speed_m_s, power_column, outage (time share below P_TS),
+                  outage_measured, median_dbm, p10_dbm, adaptations, trials, drops,
+                  unrecovered_drops, median_recover_s, duration_s, samples
+
 ``power_column`` names what the power statistics summarise: ``power_dbm``, the emulator's
 noise-free model power, when the run has it; else ``measured_dbm``, the UE's reading (a hardware
 run has no model power: its ``power_dbm`` cells are empty).
@@ -36,7 +51,8 @@ from collections.abc import Iterable, Mapping
 
 import numpy as np
 
-__all__ = ["SCHEMA", "summarise", "format_summary", "run_arrays", "power_column"]
+__all__ = ["SCHEMA", "summarise", "format_summary", "run_arrays", "power_column", "mobile_entry", "add_mobility",
+           "format_mobility"]
 
 SCHEMA = "ris-testbed summary 1"
 ROW_X_M = 0.92  # the paper's row cut (Fig. 6c)
@@ -145,7 +161,10 @@ def run_arrays(rows: Iterable[Mapping[str, str]], positions: np.ndarray, strateg
 def format_summary(summary: Mapping) -> str:
     """The table printed at the end of a run, one line per baseline and per (algorithm, P_TS).
 
-    Without baselines (the ue-agent's run) the columns that compare with them are left out."""
+    Without baselines (the ue-agent's run) the columns that compare with them are left out; a
+    continuous run prints its ``mobility`` table instead."""
+    if summary.get("mobility"):
+        return format_mobility(summary)
     full = bool(summary["baselines"])
     lines = []
     head = f"{'strategy':<22}{'P_TS':>7}{'median':>9}{'p10':>9}{'p90':>9}"
@@ -196,4 +215,81 @@ def format_summary(summary: Mapping) -> str:
         f"off along x = {summary.get('row_x_m', math.nan) * 100:.0f} cm; gap adapt = median gap at the positions "
         "that adapted, right after the adaptation"
     )
+    return "\n".join(lines)
+
+
+# --- continuous mobility -------------------------------------------------------------------------------
+
+
+def mobile_entry(arrays: Mapping, threshold_dbm: float, speed_m_s: float) -> dict:
+    """MOBILE_ENTRY of one timeline: ``arrays`` has ``t_s``, ``power_dbm``, ``measured_dbm``,
+    ``phase``, ``trial`` (rows in time order) and optionally ``end_s`` (ris_core.mobility)."""
+    from .mobility import timeline_metrics
+
+    t = np.asarray(arrays["t_s"], dtype=float)
+    power = np.asarray(arrays["power_dbm"], dtype=float)
+    column = "power_dbm" if np.isfinite(power).any() else "measured_dbm"
+    end = arrays.get("end_s")
+    m = timeline_metrics(t, arrays[column], threshold_dbm, end_s=end)
+    measured = timeline_metrics(t, arrays["measured_dbm"], threshold_dbm, end_s=end)
+    trial = np.asarray(arrays["trial"], dtype=float)
+    phase = np.asarray(arrays["phase"])
+    return {
+        "threshold_dbm": float(threshold_dbm), "speed_m_s": float(speed_m_s), "power_column": column,
+        "outage": m["outage"], "outage_measured": measured["outage"],
+        "median_dbm": m["median_dbm"], "p10_dbm": m["p10_dbm"],
+        "adaptations": int(np.sum((phase == "trial") & (trial == 1))),
+        "trials": int(np.sum(phase == "trial")),
+        "drops": m["drops"], "unrecovered_drops": m["unrecovered_drops"], "median_recover_s": m["median_recover_s"],
+        "duration_s": m["duration_s"], "samples": int(len(t)),
+    }
+
+
+def add_mobility(summary: dict, runs: Mapping[tuple, Mapping], *, baselines: Iterable[str] = ()) -> dict:
+    """Add the ``mobility`` block to ``summary`` from ``runs[(strategy, threshold, speed)]``
+    (timeline arrays, see ``mobile_entry``); strategies named in ``baselines`` go apart."""
+    from .mobility import TRACKABLE_OUTAGE, TRACKABLE_THRESHOLD_DBM, speed_key, trackable_speed
+
+    base = set(baselines)
+    block: dict = {"speeds_m_s": sorted({float(v) for (_, _, v) in runs}), "algorithms": {}, "baselines": {},
+                   "trackable_speed_m_s": {}}
+    for (name, thr, v), arrays in runs.items():
+        where = block["baselines"] if name in base else block["algorithms"]
+        where.setdefault(name, {}).setdefault(f"{thr:g}", {})[speed_key(v)] = mobile_entry(arrays, thr, v)
+    for name, per in [*block["algorithms"].items(), *block["baselines"].items()]:
+        block["trackable_speed_m_s"][name] = {
+            thr: trackable_speed({e["speed_m_s"]: e["outage"] for e in by_speed.values()})
+            for thr, by_speed in per.items()}
+    key = f"{TRACKABLE_THRESHOLD_DBM:g}"
+    block["trackable"] = {"outage": TRACKABLE_OUTAGE, "threshold_dbm": TRACKABLE_THRESHOLD_DBM,
+                          "speed_m_s": {n: t[key] for n, t in block["trackable_speed_m_s"].items() if key in t}}
+    summary["mobility"] = block
+    return summary
+
+
+def format_mobility(summary: Mapping) -> str:
+    """The table of a continuous run: one line per (strategy, P_TS, speed), then trackable speeds."""
+    block = summary["mobility"]
+    head = (f"{'strategy':<22}{'P_TS':>7}{'m/s':>7}{'outage':>9}{'median':>9}{'adapt':>7}{'trials':>8}"
+            f"{'recover s':>11}{'unrec':>7}")
+    lines = [head, "-" * len(head)]
+
+    def num(v, w, f="{:.2f}"):
+        return f"{'' if v is None else f.format(v):>{w}}"
+
+    for group in ("baselines", "algorithms"):
+        for name, per in block[group].items():
+            for thr, by_speed in per.items():
+                for v, e in by_speed.items():
+                    outage = None if e["outage"] is None else 100 * e["outage"]
+                    lines.append(f"{name:<22}{thr:>7}{v:>7}{num(outage, 8, '{:.1f}')}%{num(e['median_dbm'], 9)}"
+                                 f"{e['adaptations']:>7}{e['trials']:>8}{num(e['median_recover_s'], 11, '{:.3f}')}"
+                                 f"{e['unrecovered_drops']:>7}")
+    lines.append("outage = time share with model power below P_TS; recover s = median time back above P_TS "
+                 "after a drop; unrec = drops never recovered")
+    track = block.get("trackable", {})
+    if track.get("speed_m_s"):
+        shown = ", ".join(f"{n} {'-' if v is None else f'{v:g} m/s'}" for n, v in track["speed_m_s"].items())
+        lines.append(f"trackable speed (outage <= {100 * track['outage']:.0f} % at P_TS = "
+                     f"{track['threshold_dbm']:g} dBm, highest swept): {shown}")
     return "\n".join(lines)

@@ -36,6 +36,7 @@ from ris_core.config import dump_config, load_config, source_of
 from ris_core.errors import ConfigError
 from ris_core.layout import Layout
 from ris_core.log import get_logger
+from ris_core.mobility import is_continuous
 from ris_core.progress import ProgressReporter, is_interactive
 from ris_core.optimum import optimum_states
 from ris_core.results import (
@@ -95,6 +96,8 @@ def run_closed_loop(
     *,
     on_trial: Callable[[loop.RecordTrial], None],
     on_position: Callable[[loop.RecordPosition], None],
+    on_sample: Callable[[loop.RecordSample], None] | None = None,
+    on_shown: Callable[[Shown], None] | None = None,
 ) -> float:
     """Drive the two cores against the emulator core until the scan completes.
 
@@ -103,7 +106,8 @@ def run_closed_loop(
     carried out before the UE hears of them. The emulator is the one the ``channel-emulator``
     daemon serves, on a virtual clock advanced to each request's ``done_at`` (the link costs
     nothing here). Returns that clock at the end: the scan's modelled hardware time (the
-    emulator's durations; 0 with the defaults).
+    emulator's durations; 0 with the defaults). A continuous scan (``ue_agent.mobile``) makes
+    ``RecordSample`` rows for ``on_sample``; ``on_shown`` sees every configuration the RIS shows.
     """
     apply, measure, move = emulator.apply, emulator.measure, emulator.move
     ue_handle = ue_core.handle
@@ -120,6 +124,8 @@ def run_closed_loop(
         if type(out) is not Shown:
             raise refused(out)
         now = out.done_at
+        if on_shown is not None:
+            on_shown(out)
 
     for act in controller.start():
         show(act)
@@ -159,6 +165,9 @@ def run_closed_loop(
             push(ue_handle(loop.PositionReached(act.position_index)))
         elif kind is loop.RecordPosition:
             on_position(act)
+        elif kind is loop.RecordSample:
+            if on_sample is not None:
+                on_sample(act)
         elif kind is loop.ScanComplete:
             return now
         else:  # pragma: no cover - a new action type without a handler is a programming error
@@ -379,6 +388,11 @@ def run_simulation(cfg: dict, out_dir: Path, *, plots: bool = True, log=print, w
     # what else runs, sampled during the setup; the least seen is what will keep running
     elsewhere = [_running_elsewhere()]
     algorithms = algorithms_of(cfg)  # a typo fails before any work
+    if is_continuous(cfg):  # the UE moves while the loop runs: its own sweep (simulate_mobile)
+        from .simulate_mobile import run_mobile_simulation
+
+        return run_mobile_simulation(cfg, out_dir, algorithms=algorithms, plots=plots,
+                                     workers=workers if workers is not None else min(2, _usable_cpus()))
     out_dir.mkdir(parents=True, exist_ok=True)
     layout = layout_from_config(cfg)
     model = SignalModel.from_config(cfg, layout=layout)
@@ -460,7 +474,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     out = Path(args.out)
     summary = run_simulation(cfg, out, plots=not args.no_plots, workers=args.workers, progress=None)
     print(format_summary(summary))
-    print(f"wrote {out / 'results.csv'}, {out / 'trace.csv'}, {out / 'summary.json'} in {summary['wall_time_s']:.2f} s")
+    files = ("timeline.csv",) if summary.get("mobility") else ("results.csv", "trace.csv")
+    print(f"wrote {', '.join(str(out / f) for f in (*files, 'summary.json'))} in {summary['wall_time_s']:.2f} s")
     return 0
 
 

@@ -1,0 +1,144 @@
+"""The UE core of a continuous scan: the UE moves while the loop runs, sans-IO.
+
+The UE measures on the hold grid (tick k at scan time ``k * hold_period_s``, see
+``ris_core.mobility``) while its power is at or above the trigger level (P_TS, plus
+``scan.trigger_margin_db`` when set). Below it, it triggers an adaptation and answers every trial
+with one bit, exactly as the stop-and-go UE (``ue_agent.core``) does, while the trajectory goes on:
+each trial's measurement sees the channel where the UE is then, so a bit compares two
+measurements taken at different places. After the adaptation it measures the kept configuration;
+below the trigger level it triggers again at once, else it goes back to the hold grid. The scan
+ends at the first measurement at or after the end of the trajectory.
+
+Measurement keys: ``position_index`` = the hold tick of the measurement (of the trigger, for the
+trials and the final measurement of an adaptation), ``measurement_index`` = its number within the
+tick (0 for the hold measurement). The emulator keys its noise by them and paces tick k to
+``k * hold_period_s``. Adaptation ids count from 1.
+
+Every measurement becomes a ``RecordSample`` (a timeline.csv row) with its scan time (the
+emulator's, from ``PowerMeasured.time_s``) and where the UE was then (the trajectory's).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+
+from ris_core.loop import (
+    AdaptationEnded, PowerMeasured, RecordSample, RecordTrial, ReportBit, RequestAdaptation, ScanComplete,
+    TakeMeasurement, TrialAnnounced,
+)
+from ris_core.mobility import Trajectory
+
+from .core import mean_dbm
+
+__all__ = ["MovingUeCore"]
+
+
+class Step(enum.Enum):
+    HOLD = "hold"  # a hold measurement is pending
+    TRIGGERED = "triggered"
+    TRIAL = "trial"
+    WAITING = "waiting"
+    FINAL = "final"
+    DONE = "done"
+
+
+class MovingUeCore:
+    """One continuous scan at one threshold (see the module docstring)."""
+
+    def __init__(self, trajectory: Trajectory, threshold_dbm: float, repeats: int, hold_period_s: float, *,
+                 trigger_margin_db: float = 0.0) -> None:
+        self.trajectory = trajectory
+        self.threshold_dbm = float(threshold_dbm)
+        self.trigger_dbm = self.threshold_dbm + float(trigger_margin_db)
+        self.repeats = int(repeats)
+        self.hold_period_s = float(hold_period_s)
+        self.step = Step.HOLD
+        self.tick = 0
+        self.adaptation_id = 0
+        self.trials = 0
+        self.reference_dbm = math.nan
+        self._measurement = 0
+        self._label = ""
+        self._pending: tuple[int, int] | None = None
+        self.last_time_s = 0.0
+        self.counters = {"triggers": 0, "trials": 0, "stale_events": 0, "samples": 0}
+        # stop-and-go compatibility for the agent's status and progress
+        self.positions_m = trajectory.points_m
+        self.index = 0
+
+    def start(self) -> list:
+        self.tick, self._measurement = 0, 0
+        self.step = Step.HOLD
+        return [self._measure()]
+
+    def _measure(self) -> TakeMeasurement:
+        self._pending = (self.tick, self._measurement)
+        self._measurement += 1
+        return TakeMeasurement(self.tick, self._pending[1], self.repeats)
+
+    def handle(self, event) -> list:
+        if isinstance(event, PowerMeasured):
+            if self._pending != (event.position_index, event.measurement_index):
+                return self._stale()
+            self._pending = None
+            return self._on_readings(mean_dbm(event.readings_dbm), event.truth_dbm, event.time_s)
+        if isinstance(event, TrialAnnounced):
+            ok = self.step in (Step.TRIGGERED, Step.WAITING) and event.adaptation_id == self.adaptation_id
+            if not ok or event.trial != self.trials + 1:
+                return self._stale()
+            self.trials = event.trial
+            self._label = event.label
+            self.step = Step.TRIAL
+            return [self._measure()]
+        if isinstance(event, AdaptationEnded):
+            if self.step not in (Step.TRIGGERED, Step.WAITING) or event.adaptation_id != self.adaptation_id:
+                return self._stale()
+            self.step = Step.FINAL
+            return [self._measure()]
+        raise TypeError(f"unknown event {event!r}")
+
+    def _stale(self) -> list:
+        self.counters["stale_events"] += 1
+        return []
+
+    def _sample(self, t_s: float, phase: str, trial: int, power_dbm: float, truth_dbm: float) -> RecordSample:
+        self.counters["samples"] += 1
+        self.last_time_s = t_s
+        return RecordSample(t_s, self.trajectory.position_at(t_s), phase, trial, power_dbm, truth_dbm)
+
+    def _on_readings(self, power_dbm: float, truth_dbm: float, t_s: float) -> list:
+        if t_s != t_s:  # no time from the sounder: the shell must give one
+            raise ValueError("a continuous scan needs the time of every measurement")
+        step = self.step
+        if step == Step.TRIAL:
+            worse = power_dbm < self.reference_dbm
+            record = RecordTrial(self.tick, self.trials, self._label, worse, power_dbm, self.reference_dbm, truth_dbm)
+            if not worse:
+                self.reference_dbm = power_dbm
+            self.step = Step.WAITING
+            self.counters["trials"] += 1
+            above = self.reference_dbm >= self.trigger_dbm
+            return [self._sample(t_s, "trial", self.trials, power_dbm, truth_dbm), record,
+                    ReportBit(self.adaptation_id, self.trials, worse, above)]
+        if step == Step.HOLD or step == Step.FINAL:
+            out: list = [self._sample(t_s, "hold", 0, power_dbm, truth_dbm)]
+            if t_s >= self.trajectory.duration_s:
+                self.step = Step.DONE
+                out.append(ScanComplete())
+                return out
+            if power_dbm < self.trigger_dbm:
+                self.reference_dbm = power_dbm
+                self.adaptation_id += 1
+                self.trials = 0
+                self.step = Step.TRIGGERED
+                self.counters["triggers"] += 1
+                out.append(RequestAdaptation(self.adaptation_id))
+                return out
+            # back to the hold grid: the first tick after this measurement began
+            self.tick = max(self.tick + 1, int(math.floor(t_s / self.hold_period_s)) + 1)
+            self._measurement = 0
+            self.step = Step.HOLD
+            out.append(self._measure())
+            return out
+        return self._stale()
