@@ -10,6 +10,10 @@ outcome becomes the wire reply, sent when the modelled hardware is done (``done_
   request is answered from the reply cache and a repeated one gets the same noise), with the
   noise-free model power as ground truth.
 - Positioner endpoint: ``Move`` -> (distance / speed) -> ``Arrived``.
+- A continuous scan (``scan.mode: continuous``): the core knows the UE's trajectory and evaluates
+  the channel where the UE is at each measurement's instant; with ``emulator.clock: emulated`` it
+  owns the clock and every reply goes at once (the modelled durations advance its clock, not the
+  wall's), with ``wall`` the replies are paced in real time as above.
 
 After a start (or a crash and restart) the emulated RIS shows nothing the controller chose, so
 ``Measure`` is answered ``Nack(BUSY)`` until the first ``Apply``; the emulator greets the controller
@@ -122,13 +126,16 @@ async def serve(args, cfg, stop: asyncio.Event, *, ready=None) -> int:
     ep = await UdpEndpoint.create(*net.bind, Role.EMULATOR, key=net.key, require_auth=net.require_auth,
                                   policy=net.policy)
     loop = asyncio.get_running_loop()
+    emulated_clock = emulator.core.emulated_clock
 
     def handler(request):
         if type(request.message) is StatusRequest:
             return StatusReply(emulator.status() | {"counters": ep.counters})
         now = loop.time()
         reply, done_at = emulator.handle(request, now)
-        if done_at <= now:
+        if done_at <= now or emulated_clock:
+            # a continuous scan in emulated time: the core owns the clock, its done_at is its own
+            # time; the reply goes at once and carries that time (Readings.time_s)
             return reply
         # The loop's clock is the core's: answer when the modelled hardware is done. The core has
         # serialised the request behind every earlier one (busy_until), so replies leave in the

@@ -40,7 +40,7 @@ __all__ = ["run_hash", "run_id", "result_keys", "RunDir", "RunDirError", "MANIFE
 MANIFEST = "run.json"
 LOCK = ".lock"
 # Files whose presence makes a directory a run (a directory with only logs or a lock is empty).
-RECORD_FILES = ("results.csv", "trace.csv", "summary.json", "kept.json", MANIFEST)
+RECORD_FILES = ("results.csv", "trace.csv", "timeline.csv", "summary.json", "kept.json", MANIFEST)
 # What a daemon's --fresh moves aside: the files it writes. Logs and configs that the processes
 # around it (demo, bench) have open in the same directory stay where they are.
 RUN_FILES = (*RECORD_FILES, "config.yaml")
@@ -66,9 +66,19 @@ _IGNORED = {
 _SECTIONS = ("scenario", "scan", "controller", "sounder", "drivers")
 
 
+# A continuous scan's rows also depend on the emulator's timings and clock, and on the keys of
+# the continuous mode; a stop-and-go scan's do not, so its hash is what it was before them.
+_MOBILITY_SCAN_KEYS = ("mode", "speed_m_s", "trajectory_file", "hold_period_s", "trigger_margin_db")
+
+
 def result_keys(cfg: Mapping, threshold_dbm: float, algorithm: str) -> dict:
     """The part of ``cfg`` (plus the run's threshold and algorithm) that determines its rows."""
     keep = {k: copy.deepcopy(cfg[k]) for k in _SECTIONS if k in cfg}
+    if cfg.get("scan", {}).get("mode", "stop_and_go") == "continuous":
+        keep["emulator"] = copy.deepcopy(cfg.get("emulator", {}))
+    elif "scan" in keep:
+        for name in _MOBILITY_SCAN_KEYS:
+            keep["scan"].pop(name, None)
     for dotted, names in _IGNORED.items():
         node = keep
         for part in dotted.split("."):

@@ -53,7 +53,12 @@ from ris_core.signal_model import layout_from_config
 from ris_core.translate import bits_per_element, ue_event, ue_request
 from ris_core.udp import PeerTimeout, UdpEndpoint
 
+from ris_core.mobility import TIMELINE_COLUMNS, TimelineLines, Trajectory, is_continuous
+from ris_core.rundir import RunDirError
+from ris_core.summary import add_mobility
+
 from . import core as ue
+from .mobile import MovingUeCore
 
 log = get_logger("ue-agent")
 
@@ -126,6 +131,36 @@ class Agent:
         self.kept_file: Path | None = out / "kept.json"
         self.trials_run = 0
         self.started_at = 0.0
+        # a continuous scan: one timeline.csv row per measurement, written in batches
+        self.timeline: CsvAppender | None = None
+        self._timeline_lines: TimelineLines | None = None
+        self._timeline_buffer: list[str] = []
+        self._sensor_timed = getattr(sensor, "measure_timed", None)
+
+    def open_timeline(self, out: Path, speed_m_s: float) -> None:
+        self.timeline = CsvAppender(out / "timeline.csv", TIMELINE_COLUMNS)
+        self._timeline_lines = TimelineLines(self.strategy, self.threshold, speed_m_s)
+
+    def flush_timeline(self) -> None:
+        if self.timeline is not None and self._timeline_buffer:
+            self.timeline.append_text("".join(self._timeline_buffer))
+            self._timeline_buffer = []
+
+    async def _measure_timed(self, act: loop.TakeMeasurement) -> tuple[Sequence[float], float, float]:
+        """A continuous scan's measurement with its scan time: the emulator's (which paces the
+        hold ticks itself), else the wall clock since the scan began, waiting for the hold tick."""
+        if self._sensor_timed is not None:
+            return await self._sensor_timed(act.n, act.position_index, act.measurement_index)
+        loop_ = asyncio.get_running_loop()
+        if act.measurement_index == 0:
+            if act.position_index == 0:
+                self.started_at = loop_.time()
+            due = self.started_at + act.position_index * self.cfg["scan"]["hold_period_s"]
+            if due > loop_.time():
+                await asyncio.sleep(due - loop_.time())
+        t = loop_.time() - self.started_at
+        readings, truth = await self._measure(act)
+        return readings, truth, t
 
     async def _ask_controller(self, message):
         """A request to the controller, retried with a warning while it is silent.
@@ -192,13 +227,26 @@ class Agent:
             kind = type(act)
             # most frequent first: two measurements, a bit and a trace row per trial
             if kind is loop.TakeMeasurement:
+                if self.timeline is not None:
+                    readings, truth, t_s = await self._measure_timed(act)
+                    todo.extend(core.handle(loop.PowerMeasured(act.position_index, act.measurement_index,
+                                                               tuple(readings), truth, t_s)))
+                    continue
                 readings, truth = await self._measure(act)
                 todo.extend(core.handle(loop.PowerMeasured(act.position_index, act.measurement_index,
                                                            tuple(readings), truth)))
+            elif kind is loop.RecordSample:
+                self._timeline_buffer.append(self._timeline_lines.line(
+                    act.t_s, act.position_m, act.phase, act.trial, act.truth_dbm, act.measured_dbm))
+                if len(self._timeline_buffer) >= 1000:  # one write and fsync per 1000 rows
+                    self.flush_timeline()
             elif kind is loop.ReportBit or kind is loop.RequestAdaptation:
                 todo.extend(self._controller_reply(await self._ask_controller(ue_request(act))))
             elif kind is loop.RecordTrial:
-                self._trials.append(act)
+                if self.timeline is None:  # a continuous scan's trials are timeline rows
+                    self._trials.append(act)
+                else:
+                    self.trials_run += 1
             elif kind is loop.MoveTo:
                 await self._move(act)
                 todo.extend(core.handle(loop.PositionReached(act.position_index)))
@@ -211,6 +259,7 @@ class Agent:
                 self._save_kept(act.position_index)
                 self.counters["positions"] += 1
             elif kind is loop.ScanComplete:
+                self.flush_timeline()
                 self.done.set()
                 return
 
@@ -261,13 +310,29 @@ class Agent:
         return list(readings), math.nan
 
     def close(self) -> None:
-        self.results.close()
-        self.trace.close()
+        try:
+            self.flush_timeline()  # the rows measured before a stop are kept
+        finally:
+            self.results.close()
+            self.trace.close()
+            if self.timeline is not None:
+                self.timeline.close()
 
     def status(self) -> dict:
         return {"daemon": "ue-agent", "state": self.core.step.value, "position_index": self.core.index,
                 "positions_total": len(self.core.positions_m), "trial": self.core.trials,
                 "threshold_dbm": self.threshold, **self.counters, **self.core.counters}
+
+
+def timeline_arrays(rows, end_s: float) -> dict:
+    """timeline.csv rows (``csv.DictReader``) as the arrays ``ris_core.summary.mobile_entry`` takes."""
+    rows = list(rows)
+
+    def col(name):
+        return np.array([float(r[name]) if r[name] != "" else np.nan for r in rows], dtype=float)
+
+    return {"t_s": col("t_s"), "power_dbm": col("power_dbm"), "measured_dbm": col("measured_dbm"),
+            "trial": col("trial"), "phase": np.array([r["phase"] for r in rows]), "end_s": end_s}
 
 
 def kept_after(path: Path, run_id: int, position_index: int, num_elements: int):
@@ -341,17 +406,31 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         resume = rundir.begin(cfg, threshold, strategy, fresh=args.fresh)
         if rundir.moved_to is not None:
             log.info("previous_run_moved", to=str(rundir.moved_to))
+        continuous = is_continuous(cfg)
+        if continuous and resume:
+            # the UE's path is a function of time since the scan began: it cannot go on mid-path
+            raise RunDirError(f"{out} holds this continuous scan already, which cannot be resumed; use "
+                              "another --out, or --fresh to move it aside and scan again")
         start = recorded_positions(out / "results.csv", strategy, threshold) if resume else 0
         if start:
             dropped = prune_trace(out / "trace.csv", strategy, threshold, start)
             log.info("resuming", after_position=start - 1, out=str(out), dropped_trace_rows=dropped)
-        core = ue.UeCore(positions, threshold, cfg["scan"]["repeats"], start_index=start)
+        if continuous:
+            trajectory = Trajectory.from_config(cfg)
+            scan = cfg["scan"]
+            core = MovingUeCore(trajectory, threshold, scan["repeats"], scan["hold_period_s"],
+                                trigger_margin_db=scan["trigger_margin_db"])
+            speed = (round(trajectory.mean_speed_m_s, 6) if scan.get("trajectory_file") else float(scan["speed_m_s"]))
+        else:
+            core = ue.UeCore(positions, threshold, cfg["scan"]["repeats"], start_index=start)
         context = {"config": cfg, "endpoint": ep, "emulator_address": net.peers["emulator"], "network": net}
         sensor = create_driver("power_sensor", cfg["drivers"]["power_sensor"], source=source_of(cfg), context=context)
         positioner = create_driver("positioner", cfg["drivers"]["positioner"], source=source_of(cfg), context=context)
         if not start:
             write_atomic(out / "config.yaml", dump_config(cfg))
         agent = Agent(cfg, net, ep, sensor, positioner, core, out, strategy, append=bool(start))
+        if continuous:
+            agent.open_timeline(out, speed)
         agent.run_id = run_id(rundir.manifest["run_hash"])  # what the controller starts the run from
         if start:
             agent.resume_states = kept_after(out / "kept.json", agent.run_id, start - 1, layout_from_config(cfg).num_elements)
@@ -381,9 +460,16 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
             # after the run is marked complete: summary.json is derived from results.csv (all of
             # it, a resumed run's earlier positions included), so a disk that fails here (one line,
             # exit 74) leaves the records and the complete run intact
-            arrays = run_arrays(read_rows(out / "results.csv"), positions, strategy, float(threshold))
-            summary = summarise(positions, {(strategy, float(threshold)): arrays})
-            summary["trials"] = int(np.nansum(arrays["trials"]))
+            if continuous:
+                summary = summarise(positions, {})
+                add_mobility(summary, {(strategy, float(threshold), speed): timeline_arrays(
+                    read_rows(out / "timeline.csv"), trajectory.duration_s)})
+                summary["trials"] = agent.trials_run
+                summary["mobility"]["clock"] = cfg["emulator"]["clock"]
+            else:
+                arrays = run_arrays(read_rows(out / "results.csv"), positions, strategy, float(threshold))
+                summary = summarise(positions, {(strategy, float(threshold)): arrays})
+                summary["trials"] = int(np.nansum(arrays["trials"]))
             summary["scan_time_s"] = round(scan_s, 3)
             summary["config"] = source_of(cfg)
             summary["mode"] = "ue-agent"

@@ -199,6 +199,15 @@ class EmulatorPowerSensor(_EmulatorClient):
             raise DeviceError("channel-emulator answered another measurement")
         return reply.readings_dbm, reply.truth_dbm  # a decoded Readings holds a tuple and a float
 
+    async def measure_timed(self, n: int, position_index: int,
+                            measurement_index: int) -> tuple[tuple[float, ...], float, float]:
+        """``measure`` with the instant the readings were taken on the emulator's clock (scan time
+        of a continuous scan), which a moving UE needs to know where it was."""
+        reply = await self._request(Measure(position_index, measurement_index, n), Readings)
+        if reply.position_index != position_index or reply.measurement_index != measurement_index:
+            raise DeviceError("channel-emulator answered another measurement")
+        return reply.readings_dbm, reply.truth_dbm, reply.time_s
+
     async def read_dbm(self, n: int) -> list[float]:
         self._auto += 1
         readings, _ = await self.measure(n, 0xFFFFFFFF, self._auto & 0xFFFFFFFF)
