@@ -162,3 +162,24 @@ def test_emulated_time_ue_agent_writes_the_simulated_timeline_row_for_row(tmp_pa
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     sim = json.loads((tmp_path / "sim" / "summary.json").read_text())
     assert summary["mobility"]["algorithms"]["algorithm1"] == sim["mobility"]["algorithms"]["algorithm1"]
+
+
+def test_wall_clock_scan_completes_with_the_emulated_outage(tmp_path):
+    # 45 cm at 0.1 m/s: 4.5 s of wall time, about 40 adaptations of 5 trials (emulated)
+    cfg = mobile_config(speed_m_s=0.1, points=[2, 5])
+    cfg["controller"]["max_trials"] = 5
+    cfg["network"]["require_auth"] = False
+    cfg["network"]["key_file"] = None
+    emulated = run_simulation(copy.deepcopy(cfg), tmp_path / "sim", plots=False, workers=1)
+    cfg["emulator"]["clock"] = "wall"
+    path, d = start_all(tmp_path, cfg, threshold=-50.0)
+    with d:
+        assert d.wait("ue_agent", 120) == 0
+    wall = json.loads((tmp_path / "out" / "summary.json").read_text())
+    e = emulated["mobility"]["algorithms"]["algorithm1"]["-50"]["0.1"]
+    w = wall["mobility"]["algorithms"]["algorithm1"]["-50"]["0.1"]
+    assert e["adaptations"] >= 20 and w["adaptations"] >= 20
+    assert abs(w["outage"] - e["outage"]) <= 0.05, (w["outage"], e["outage"])
+    timeline = _timeline(tmp_path / "out" / "timeline.csv")
+    t = [float(r["t_s"]) for r in timeline]
+    assert t == sorted(t) and t[-1] >= 4.5  # the UE went the whole path, in time order
