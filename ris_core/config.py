@@ -222,6 +222,17 @@ MOBILITY_EMULATOR = {
     "clock": Str("emulated", choices=("emulated", "wall"),
                  doc="continuous: emulated = the emulator owns the clock (reproducible); wall = it paces in real time"),
 }
+MOBILITY_CONTROLLER = {
+    "track": {
+        "max_local_trials": Num(8, ge=1, le=1000, integer=True,
+                                doc="track: trials of one tracking adaptation (neighbouring codewords)"),
+        "step_codewords": Num(4, ge=1, le=100, integer=True,
+                              doc="track: the compass step in codewords (the codebook's angle_step_deg each)"),
+        "acquire_after_misses": Num(3, ge=1, le=1000, integer=True,
+                                    doc="track: adaptations in a row without a winning neighbour before a new "
+                                        "acquisition"),
+    },
+}
 MOBILITY_EXPERIMENT = {
     "speeds_m_s": List([], Num(gt=0, le=100), unique=True,
                        doc="continuous: speeds simulate sweeps; empty = scan.speed_m_s only"),
@@ -307,6 +318,7 @@ SCHEMA: dict = {
         },
         "ue_timeout_s": Num(10.0, gt=0, doc="a UE silent this long mid-adaptation: abort, restore the kept configuration"),
         "state_file": OptStr(None, doc="where the daemon keeps its kept configuration across restarts"),
+        **MOBILITY_CONTROLLER,
     },
     "sounder": {
         "samples": Num(16, ge=1, le=1_000_000, integer=True, doc="complex samples averaged per reading"),

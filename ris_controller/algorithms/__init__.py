@@ -22,6 +22,7 @@ _BUILTIN = {
     "codebook": "ris_controller.algorithms.codebook:CodebookAlgorithm",
     "random_max": "ris_controller.algorithms.random_max:RandomMax",
     "adaptive_partition": "ris_controller.algorithms.adaptive_partition:AdaptivePartition",
+    "track": "ris_controller.algorithms.track:TrackAlgorithm",
 }
 
 
