@@ -183,3 +183,42 @@ def test_wall_clock_scan_completes_with_the_emulated_outage(tmp_path):
     timeline = _timeline(tmp_path / "out" / "timeline.csv")
     t = [float(r["t_s"]) for r in timeline]
     assert t == sorted(t) and t[-1] >= 4.5  # the UE went the whole path, in time order
+
+
+# --- the sweep ----------------------------------------------------------------------------------------
+
+SPEEDS = [0.1, 0.3, 1.0]
+
+
+def _sweep(seed: int, tmp_path, algorithms=("algorithm1", "track")) -> dict:
+    cfg = mobile_config(points=[3, 8])
+    cfg["experiment"].update(speeds_m_s=SPEEDS, algorithms=list(algorithms), thresholds_dbm=[-55.0])
+    cfg["controller"]["max_trials"] = 20
+    cfg["controller"]["seed"] = seed
+    cfg["sounder"]["seed"] = 100 + seed
+    return run_simulation(cfg, tmp_path / f"seed{seed}", plots=False, workers=1)["mobility"]
+
+
+def test_no_algorithm_beats_the_oracle_and_outage_does_not_fall_with_speed(tmp_path):
+    blocks = [_sweep(seed, tmp_path) for seed in range(4)]
+    for block in blocks:
+        oracle = block["baselines"]["oracle"]["-55"]
+        for alg, per in block["algorithms"].items():
+            for v, e in per["-55"].items():
+                assert e["outage"] >= oracle[v]["outage"], (alg, v)
+                assert e["samples"] > 0 and e["duration_s"] > 0
+    for alg in blocks[0]["algorithms"]:
+        mean = [np.mean([b["algorithms"][alg]["-55"][f"{v:g}"]["outage"] for b in blocks]) for v in SPEEDS]
+        assert all(later >= earlier - 0.01 for earlier, later in zip(mean, mean[1:])), (alg, mean)
+        assert mean[-1] > mean[0]  # the loop does fall behind a fast UE
+    # the trackable speed is the highest swept speed up to which the outage stays <= 5 %
+    for block in blocks:
+        for alg, per in block["algorithms"].items():
+            outages = [per["-55"][f"{v:g}"]["outage"] for v in SPEEDS]
+            ok = [v for v, o in zip(SPEEDS, outages) if o <= 0.05]
+            expected = None
+            for v, o in zip(SPEEDS, outages):
+                if o > 0.05:
+                    break
+                expected = v
+            assert block["trackable_speed_m_s"][alg]["-55"] == expected and (expected is None or expected in ok)
