@@ -32,11 +32,17 @@ scan:
   points: [30, 46]
   order: serpentine
   repeats: 5                        # readings averaged per measurement
+  mode: stop_and_go                 # continuous: the UE moves while the loop runs (docs/config.md)
+  speed_m_s: 0.1                    # continuous: speed along the serpentine
+  trajectory_file: null             # continuous: CSV t_s,x_m,y_m,z_m instead (its times rule)
+  hold_period_s: 0.01               # continuous: time between measurements above the trigger level
+  trigger_margin_db: 0.0            # continuous: trigger below P_TS + margin (0 = the paper's rule)
 experiment:
   thresholds_dbm: [-75.0, -70.0, -65.0, -60.0]
   mc_iterations: 100
   seed: 1
   algorithms: [all]                # every built-in algorithm (see docs/algorithms.md)
+  speeds_m_s: []                    # continuous: speeds simulate sweeps; empty = scan.speed_m_s
 controller:
   algorithm: algorithm1
   max_trials: 100                   # I
@@ -57,13 +63,20 @@ controller:
     initial_fraction: 0.25          # share of elements the first random flip touches
   ue_timeout_s: 10.0                # UE silent mid-adaptation: abort and restore the kept configuration
   state_file: null                  # e.g. /var/lib/ris-testbed/controller.json
+  track:                            # the track algorithm (docs/algorithms.md)
+    max_local_trials: 8
+    step_codewords: 4
+    acquire_after_misses: 3
 sounder:
   samples: 16
   seed: 2
 emulator:
-  switching_time_s: 0.0
-  measurement_time_s: 0.0
-  positioner_speed_m_s: 0.0
+  timing_profile: auto              # auto = instant for stop_and_go, lab for continuous; or fast
+  switching_time_s: null            # null = the profile's (docs/config.md, "Timing profiles")
+  measurement_time_s: null          # per reading
+  link_latency_s: null              # the UE-controller link, one way
+  clock: emulated                   # continuous: emulated (reproducible) or wall (real time)
+  positioner_speed_m_s: 0.0         # the xy table between stop-and-go points; 0 = instantaneous
 network:
   emulator: {host: 127.0.0.1, port: 47810}
   controller: {host: 127.0.0.1, port: 47811}

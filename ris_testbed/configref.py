@@ -22,7 +22,7 @@ def _kind(spec) -> str:
     if isinstance(spec, FreeMap):
         return "mapping (driver type + keyword arguments)"
     return {"Num": "integer" if getattr(spec, "integer", False) else "number", "Str": "string",
-            "OptStr": "string or null", "Bool": "boolean"}.get(name, name)
+            "OptStr": "string or null", "OptNum": "number or null", "Bool": "boolean"}.get(name, name)
 
 
 def _range(spec) -> str:
@@ -69,7 +69,52 @@ def render_reference() -> str:
     for path, kind, rng, default, doc in _rows(SCHEMA):
         lines.append(f"| `{path}` | {kind} | {rng} | `{default}` | {doc} |")
     lines.append("")
+    lines.extend(_timing_profiles())
     return "\n".join(lines)
+
+
+def _timing_profiles() -> list[str]:
+    """The section on ``emulator.timing_profile``: each profile's values and where they come from."""
+    from ris_core.mobility import TIMING_PROFILES
+
+    lines = [
+        "## Timing profiles",
+        "",
+        "A continuous scan (`scan.mode: continuous`) counts every modelled duration: RIS switching",
+        "(`emulator.switching_time_s`, per configuration), each sounder reading",
+        "(`emulator.measurement_time_s`, times `scan.repeats` per measurement) and the UE-controller",
+        "feedback link (`emulator.link_latency_s`, one way: a trigger or bit to the controller, a",
+        "trial announcement or the end of an adaptation back). A key left null takes the value of",
+        "`emulator.timing_profile`; `auto` is `instant` for a stop-and-go scan (the paper's",
+        "evaluation, unchanged) and `lab` for a continuous one.",
+        "",
+        "| profile | switching | reading | link (one way) | one trial with 5 readings |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for name, t in TIMING_PROFILES.items():
+        trial = t.switching_time_s + 2 * t.link_latency_s + 5 * t.measurement_time_s
+        lines.append(f"| `{name}` | {1e3 * t.switching_time_s:g} ms | {1e3 * t.measurement_time_s:g} ms | "
+                     f"{1e3 * t.link_latency_s:g} ms | {1e3 * trial:g} ms |")
+    lines += [
+        "",
+        "Sources and assumptions:",
+        "",
+        "- `lab` switching, 6.25 ms: the OpenSourceRIS board over its USB serial port at 115200 baud,",
+        "  8N1 (10 bits a byte): the frame `!0X` + 64 hex digits + newline is 68 bytes and the answer",
+        "  `#OK` + newline 4, 72 x 10 / 115200 s (ris_core/drivers/opensourceris.py documents the",
+        "  protocol); the board's own latching of 256 bits into shift registers takes microseconds.",
+        "- `lab` reading, 1 ms: an assumption, a sounder or power sensor delivering 1000 readings a",
+        "  second (the paper's AIT channel sounder averages five CIR snapshots per measurement; no",
+        "  snapshot rate is given there). Measure yours and set `emulator.measurement_time_s`.",
+        "- `lab` link, 1 ms one way: an assumption for UDP over the lab's network (loopback is tens of",
+        "  microseconds, wired Ethernet about 0.1 ms, Wi-Fi 1-2 ms); `ris-testbed bench` measures the",
+        "  daemons' own round trip.",
+        "- `fast`: a RIS driven in parallel or over SPI (128 bits at 10 MHz = 13 us, plus latching:",
+        "  20 us), an SDR power estimate every 0.1 ms, wired Ethernet at 0.1 ms one way. Assumptions",
+        "  for hardware built for speed, not a measured board.",
+        "",
+    ]
+    return lines
 
 
 def cmd_config(args: argparse.Namespace) -> int:
