@@ -168,6 +168,13 @@ def check_shared_config(cfg: Mapping, array_needs: Callable[[Mapping], dict[str,
 
     layout = layout_from_config(cfg)
     _check_memory(cfg, layout, array_needs)
+    from .mobility import Trajectory, is_continuous
+
+    if is_continuous(cfg):  # a trajectory file that cannot be read stops every daemon alike
+        try:
+            Trajectory.from_config(cfg)
+        except ConfigError as exc:
+            raise ConfigError(f"{source_of(cfg)}: {exc}") from None
     from .drivers import resolve_driver
 
     for kind, spec in cfg["drivers"].items():

@@ -838,6 +838,10 @@ def plot_results(out_dir: Path, *, row_x_m: float = 0.92) -> list[Path]:
     figures whose inputs are missing are skipped with a log line, never an exception.
     """
     out_dir = Path(out_dir)
+    if (out_dir / "timeline.csv").is_file() and not (out_dir / "results.csv").is_file():
+        from .plots_mobility import plot_mobility  # a continuous scan: its own figures
+
+        return plot_mobility(out_dir)
     results_path, trace_path = out_dir / "results.csv", out_dir / "trace.csv"
     res = Results()
     traces: list[Trace] = []

@@ -108,14 +108,15 @@ def prune_trace(path: Path, strategy: str, threshold: float, start: int) -> int:
 
 class Agent:
     def __init__(self, cfg, net: Network, ep: UdpEndpoint, sensor, positioner, core: ue.UeCore, out: Path,
-                 strategy: str, append: bool) -> None:
+                 strategy: str, append: bool, *, continuous: bool = False) -> None:
         self.cfg, self.net, self.ep = cfg, net, ep
         self.sensor, self.positioner = sensor, positioner
         self.core = core
         self.strategy = strategy
         self.threshold = core.threshold_dbm
-        self.results = CsvAppender(out / "results.csv", RESULT_COLUMNS, append=append)
-        self.trace = CsvAppender(out / "trace.csv", TRACE_COLUMNS, append=append)
+        # a continuous scan records timeline.csv instead (open_timeline)
+        self.results = None if continuous else CsvAppender(out / "results.csv", RESULT_COLUMNS, append=append)
+        self.trace = None if continuous else CsvAppender(out / "trace.csv", TRACE_COLUMNS, append=append)
         self._lines = ScanLines(strategy, self.threshold, core.positions_m)  # the simulator's format
         self._trials: list[loop.RecordTrial] = []  # this position's, written with it
         self._sensor_measure = getattr(sensor, "measure", None)
@@ -313,8 +314,9 @@ class Agent:
         try:
             self.flush_timeline()  # the rows measured before a stop are kept
         finally:
-            self.results.close()
-            self.trace.close()
+            for f in (self.results, self.trace):
+                if f is not None:
+                    f.close()
             if self.timeline is not None:
                 self.timeline.close()
 
@@ -428,7 +430,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         positioner = create_driver("positioner", cfg["drivers"]["positioner"], source=source_of(cfg), context=context)
         if not start:
             write_atomic(out / "config.yaml", dump_config(cfg))
-        agent = Agent(cfg, net, ep, sensor, positioner, core, out, strategy, append=bool(start))
+        agent = Agent(cfg, net, ep, sensor, positioner, core, out, strategy, append=bool(start), continuous=continuous)
         if continuous:
             agent.open_timeline(out, speed)
         agent.run_id = run_id(rundir.manifest["run_hash"])  # what the controller starts the run from
