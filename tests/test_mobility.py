@@ -222,3 +222,27 @@ def test_no_algorithm_beats_the_oracle_and_outage_does_not_fall_with_speed(tmp_p
                     break
                 expected = v
             assert block["trackable_speed_m_s"][alg]["-55"] == expected and (expected is None or expected in ok)
+
+
+def test_the_trigger_margin_triggers_above_p_ts_and_the_hold_grid_paces_the_ue():
+    from ris_core import loop
+    from ue_agent.mobile import MovingUeCore
+
+    traj = Trajectory.along([[0.5, 0.0, 0.0], [0.5, 1.0, 0.0]], 0.5)  # 2 s
+    paper = MovingUeCore(traj, -60.0, 1, 0.01)
+    early = MovingUeCore(traj, -60.0, 1, 0.01, trigger_margin_db=3.0)
+    for core in (paper, early):
+        assert core.start() == [loop.TakeMeasurement(0, 0, 1)]
+    # -58 dBm: above P_TS, below P_TS + 3 dB
+    out = paper.handle(loop.PowerMeasured(0, 0, (-58.0,), -58.0, 0.0))
+    assert isinstance(out[0], loop.RecordSample) and out[0].phase == "hold"
+    assert out[1] == loop.TakeMeasurement(1, 0, 1)  # the next hold tick
+    out = early.handle(loop.PowerMeasured(0, 0, (-58.0,), -58.0, 0.0))
+    assert out[1] == loop.RequestAdaptation(1)
+    # a late reading (the UE was busy): the next tick is the first after it, not the one after 0
+    out = paper.handle(loop.PowerMeasured(1, 0, (-50.0,), -50.0, 0.1234))
+    assert out[1] == loop.TakeMeasurement(13, 0, 1)
+    assert out[0].position_m == pytest.approx(traj.position_at(0.1234))
+    # the end of the path ends the scan
+    out = paper.handle(loop.PowerMeasured(13, 0, (-50.0,), -50.0, 2.0))
+    assert isinstance(out[-1], loop.ScanComplete)
