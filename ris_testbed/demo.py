@@ -20,6 +20,7 @@ import contextlib
 import copy
 import csv
 import functools
+import json
 import subprocess
 import time
 from pathlib import Path
@@ -35,6 +36,7 @@ from ris_core.progress import ProgressReporter, is_interactive
 from ris_core.results import EX_IOERR, RESULT_COLUMNS, CsvAppender, read_rows, write_json_atomic
 from ris_core.rundir import RunDir, Status, read_status
 from ris_core.scan import scan_positions
+from ris_core.mobility import is_continuous
 from ris_core.summary import format_summary, run_arrays, summarise
 from ris_core.signal_model import SignalModel, layout_from_config
 
@@ -188,6 +190,20 @@ def run_demo(cfg: dict, out: Path, threshold_dbm: float | None = None, *, plots:
     bad = {k: v for k, v in codes.items() if v not in (0, None)}
     if bad:
         raise ChildFailed(f"daemons did not stop cleanly: {bad}")
+    if is_continuous(cfg):
+        # a moving UE: the ue-agent's summary of its timeline is the demo's (no positions to
+        # add baselines to; `simulate` runs them on the same trajectory)
+        summary = json.loads((out / "summary.json").read_text())
+        summary["wall_time_s"] = round(time.perf_counter() - t0, 3)
+        summary["scan_time_s"] = round(scan_s, 3)
+        summary["trials_per_second"] = round(summary["trials"] / scan_s, 1) if scan_s > 0 else None
+        summary["mode"] = "demo (three daemons over UDP on 127.0.0.1, continuous)"
+        write_json_atomic(out / "summary.json", summary)
+        if plots:
+            from .plots_mobility import plot_mobility
+
+            plot_mobility(out)
+        return summary
     # baselines with full position knowledge, appended beside the ue-agent's rows
     layout = layout_from_config(cfg)
     model = SignalModel.from_config(cfg, layout=layout)
