@@ -233,15 +233,15 @@ class TimelineLines:
                 f"{_f(measured_dbm)}\n")
 
 
-def timeline_metrics(t_s, power_dbm, threshold_dbm: float, *, end_s: float | None = None,
-                     phase=None) -> dict:
+def timeline_metrics(t_s, power_dbm, threshold_dbm: float, *, end_s: float | None = None) -> dict:
     """Outage and recovery of one timeline (rows in time order; see the module docstring).
 
     Row i's power holds over [t_i, t_{i+1}); the last row's until ``end_s`` (default: its own
     time, weight 0). A drop is a row below P_TS after one at or above it (or the first row, when
     below); it is recovered at the next row at or above P_TS. Returns ``outage`` (time share below
-    P_TS), ``median_dbm`` (time-weighted), ``drops``, ``unrecovered_drops``, ``median_recover_s``,
-    and with ``phase`` (the rows' phases) ``adaptations`` (trial-1 rows are counted by the caller)."""
+    P_TS), ``median_dbm`` and ``p10_dbm`` (time-weighted), ``drops``, ``unrecovered_drops``,
+    ``median_recover_s`` and ``duration_s``. A trial that shows a worse candidate below P_TS is a
+    drop too, recovered by the next one: the median time to recover is then about one trial."""
     t = np.asarray(t_s, dtype=float)
     p = np.asarray(power_dbm, dtype=float)
     out = {"outage": None, "median_dbm": None, "p10_dbm": None, "drops": 0, "unrecovered_drops": 0,

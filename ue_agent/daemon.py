@@ -359,12 +359,16 @@ def _progress(agent: Agent, args, start: int, total: int):
     a ``progress`` event every ``--progress-s`` otherwise. Read from the counters the agent and
     its core keep anyway, on a timer (4 per second at most), so the loop itself does nothing more."""
     interactive = is_interactive(args.log_format)
-    reporter = ProgressReporter("ue-agent", total, start=start, interactive=interactive, log=log,
-                                interval_s=args.progress_s)
+    moving = isinstance(agent.core, MovingUeCore)
+    if moving:  # a continuous scan: hold ticks of the path done, by scan time
+        total = int(agent.core.trajectory.duration_s / agent.core.hold_period_s) + 1
+    reporter = ProgressReporter("ue-agent", total, start=start, unit="tick" if moving else "position",
+                                interactive=interactive, log=log, interval_s=args.progress_s)
 
     def feed() -> None:
-        reporter.update(start + agent.counters["positions"], agent.core.counters["trials"],
-                        agent.core.counters["triggers"])
+        done = (min(total, int(agent.core.last_time_s / agent.core.hold_period_s)) if moving
+                else start + agent.counters["positions"])
+        reporter.update(done, agent.core.counters["trials"], agent.core.counters["triggers"])
 
     async def tick() -> None:
         while True:
