@@ -94,6 +94,13 @@ class EmulatorTimings:
         return cls(t.switching_time_s, t.measurement_time_s, float(em["positioner_speed_m_s"]), t.link_latency_s)
 
 
+class _Served(enum.Enum):
+    """The kind of the last request served (which link crossings the next one implies)."""
+
+    APPLY = "apply"
+    MEASURE = "measure"
+
+
 class Clock(enum.Enum):
     EMULATED = "emulated"  # the core's own clock: every request advances it by its modelled cost
     WALL = "wall"  # the caller's clock: a request starts no earlier than ``now``
@@ -191,7 +198,7 @@ class EmulatorCore:
         self.model = model
         self.motion = motion
         self._link_s = (timings or EmulatorTimings()).link_latency_s
-        self._last_kind = None  # Apply or Measure: what the previous request served was (link costs)
+        self._last_kind: _Served | None = None  # what the previous request served was (link costs)
         self._scan_t0 = 0.0  # the caller's time of scan time 0 (continuous mode)
         self.sounder = sounder
         self.timings = timings = timings or EmulatorTimings()
@@ -264,8 +271,8 @@ class EmulatorCore:
             return self._refuse(Refusal.STATE_OUT_OF_ALPHABET, self._state_text, now)
         busy = self.busy_until
         if self.motion is not None:
-            start = self._start_continuous(busy + (self._link_s if self._last_kind == "measure" else 0.0), now)
-            self._last_kind = "apply"
+            start = self._start_continuous(busy + (self._link_s if self._last_kind is _Served.MEASURE else 0.0), now)
+            self._last_kind = _Served.APPLY
             self.busy_until = done = start + self._switching_time_s
         else:
             self.busy_until = done = (now if now > busy else busy) + self._switching_time_s
@@ -316,7 +323,7 @@ class EmulatorCore:
         else:
             extra = 0.0
             if measurement_index > 0:  # a trial or the end of an adaptation: the link was crossed
-                extra = self._link_s if self._last_kind == "apply" else 2.0 * self._link_s
+                extra = self._link_s if self._last_kind is _Served.APPLY else 2.0 * self._link_s
             start = self._start_continuous(self.busy_until + extra, now)
             tick_at = self._scan_t0 + tick * motion.hold_period_s
             if tick_at > start:
@@ -331,7 +338,7 @@ class EmulatorCore:
         except ValueError as exc:  # beyond the sounder's noise key space
             return self._refuse(Refusal.OUT_OF_RANGE, str(exc), now)
         self.busy_until = done = start + self._measurement_time_s * n_readings
-        self._last_kind = "measure"
+        self._last_kind = _Served.MEASURE
         self._measurements += 1
         truth_dbm = 10.0 * _log10(signal_mw + self._noise_mw)
         return _new(Measured, (tick, measurement_index, readings, truth_dbm, time_s, channel.position_m, done))
