@@ -104,13 +104,16 @@ class PositionReached:
 class PowerMeasured:
     """Readings of measurement (position_index, measurement_index); ``truth_dbm`` is ground truth
     from an emulator (recorded, never used for a decision), NaN with real hardware; ``time_s`` the
-    instant they were taken on the sounder's clock (NaN: unknown)."""
+    instant they were taken on the sounder's clock (NaN: unknown); ``path_done`` whether a table
+    that follows the path itself had arrived at its end by then (None: no such table, the
+    trajectory's duration rules)."""
 
     position_index: int
     measurement_index: int
     readings_dbm: tuple[float, ...]
     truth_dbm: float = math.nan
     time_s: float = math.nan
+    path_done: bool | None = None
 
 
 @dataclass(slots=True)
@@ -184,10 +187,12 @@ class RecordPosition:
 @dataclass(slots=True)
 class RecordSample:
     """A continuous scan's measurement, one timeline.csv row: at scan time ``t_s`` the UE was at
-    ``position_m``; ``phase`` is ``hold`` (the kept configuration) or ``trial`` (trial ``trial``)."""
+    ``position_m``; ``phase`` is ``hold`` (the kept configuration) or ``trial`` (trial ``trial``).
+    ``position_m`` is None when a table follows the path: the shell looks up where the table
+    reported it was at ``t_s``."""
 
     t_s: float
-    position_m: tuple[float, float, float]
+    position_m: tuple[float, float, float] | None
     phase: str
     trial: int
     measured_dbm: float

@@ -36,8 +36,8 @@ import numpy as np
 
 from ris_core.config import dump_config, source_of
 from ris_core.daemon import Network, common_arguments, run_daemon, running_loop_name
-from ris_core.drivers import create_driver
-from ris_core.errors import DeviceError
+from ris_core.drivers import PathFollower, create_driver
+from ris_core.errors import ConfigError, DeviceError
 from ris_core.log import get_logger
 from ris_core import loop
 from ris_core.protocol import FinishReason, Nack, NackCode, Role, RunStarted, StartRun, StatusReply, StatusRequest
@@ -137,10 +137,87 @@ class Agent:
         self._timeline_lines: TimelineLines | None = None
         self._timeline_buffer: list[str] = []
         self._sensor_timed = getattr(sensor, "measure_timed", None)
+        # a continuous scan on a table that follows the path itself (GRBL): where the UE was is
+        # what the table reported, looked up for each row's instant before the row is written
+        self.path: PathFollower | None = None
+        self.path_waypoints_m = None
+        self.path_speed_m_s = 0.0
+        self.path_plan = None
+        self._unplaced: list[loop.RecordSample] = []
+        self.counters["rows_without_position"] = 0
 
     def open_timeline(self, out: Path, speed_m_s: float) -> None:
         self.timeline = CsvAppender(out / "timeline.csv", TIMELINE_COLUMNS)
         self._timeline_lines = TimelineLines(self.strategy, self.threshold, speed_m_s)
+
+    def use_path(self, positioner: PathFollower, waypoints_m, speed_m_s: float) -> None:
+        self.path, self.path_waypoints_m, self.path_speed_m_s = positioner, waypoints_m, float(speed_m_s)
+
+    async def start_path(self) -> None:
+        """Send the table off along the scan's waypoints; scan time 0 is when its path started.
+
+        The driver refuses (``DeviceError``, one line, before anything moves) a speed beyond the
+        table's maximum feed or one it never reaches between the corners with its acceleration."""
+        plan = await self.path.start_path(self.path_waypoints_m, self.path_speed_m_s)
+        self.path_plan = plan
+        self.started_at = self.path.path_started_s
+        log.info("path_started", speed_m_s=self.path_speed_m_s, feed_mm_min=round(plan.feed_mm_min, 3),
+                 planned_s=round(plan.duration_s, 3), length_m=round(plan.length_mm / 1000.0, 4),
+                 at_speed_share=round(plan.at_speed_share, 3))
+
+    async def _measure_on_path(self, act: loop.TakeMeasurement) -> tuple[Sequence[float], float, float, bool]:
+        """A measurement while the table follows its path: hold ticks paced from the path's start,
+        stamped at the middle of the read (the readings average over it), with whether the table
+        had arrived at the end before the read began (a failed path raises its DeviceError)."""
+        loop_ = asyncio.get_running_loop()
+        if act.measurement_index == 0:
+            due = self.started_at + act.position_index * self.cfg["scan"]["hold_period_s"]
+            if due > loop_.time():
+                await asyncio.sleep(due - loop_.time())
+        done = self.path.path_done()
+        before = loop_.time()
+        readings, truth = await self._measure(act)
+        t = 0.5 * (before + loop_.time()) - self.started_at
+        return readings, truth, t, done
+
+    async def place_rows(self, *, budget_s: float | None = None) -> None:
+        """Write the rows waiting for a position: where the table was at each row's instant,
+        from its status reports (``position_at``; only a row later than the last report waits,
+        for the next one). With ``budget_s`` (the scan ended badly, the table is stopped), rows
+        not placed in time are dropped and counted: a row is never written at a made-up place."""
+        rows, self._unplaced = self._unplaced, []
+        loop_ = asyncio.get_running_loop()
+        deadline = None if budget_s is None else loop_.time() + budget_s
+        lines = self._timeline_lines
+        for i, act in enumerate(rows):
+            try:
+                if deadline is None:
+                    where = await self.path.position_at(self.started_at + act.t_s)
+                else:
+                    where = await asyncio.wait_for(self.path.position_at(self.started_at + act.t_s),
+                                                   max(deadline - loop_.time(), 0.001))
+            except (DeviceError, asyncio.TimeoutError):
+                if deadline is None:
+                    raise
+                self.counters["rows_without_position"] += len(rows) - i
+                log.warning("timeline_rows_dropped", rows=len(rows) - i,
+                            reason="no status report of the table for their time")
+                break
+            self._timeline_buffer.append(lines.line(act.t_s, where, act.phase, act.trial, act.truth_dbm,
+                                                    act.measured_dbm))
+        self.flush_timeline()
+
+    async def stop_table(self) -> None:
+        """The scan is over, well or not: stop the table first (after an error or Ctrl-C it must
+        not drive on), then write the rows measured so far where its reports put them."""
+        if self.path is None:
+            return
+        try:
+            await self.path.stop_path()
+        finally:
+            if self._unplaced:
+                with contextlib.suppress(Exception):
+                    await self.place_rows(budget_s=2.0)
 
     def flush_timeline(self) -> None:
         if self.timeline is not None and self._timeline_buffer:
@@ -221,6 +298,8 @@ class Agent:
     async def run(self) -> None:
         await self.start_run()
         self.started_at = asyncio.get_running_loop().time()
+        if self.path is not None:
+            await self.start_path()
         core = self.core
         todo = list(core.start())
         while todo:
@@ -228,6 +307,11 @@ class Agent:
             kind = type(act)
             # most frequent first: two measurements, a bit and a trace row per trial
             if kind is loop.TakeMeasurement:
+                if self.path is not None:
+                    readings, truth, t_s, done = await self._measure_on_path(act)
+                    todo.extend(core.handle(loop.PowerMeasured(act.position_index, act.measurement_index,
+                                                               tuple(readings), truth, t_s, done)))
+                    continue
                 if self.timeline is not None:
                     readings, truth, t_s = await self._measure_timed(act)
                     todo.extend(core.handle(loop.PowerMeasured(act.position_index, act.measurement_index,
@@ -237,6 +321,11 @@ class Agent:
                 todo.extend(core.handle(loop.PowerMeasured(act.position_index, act.measurement_index,
                                                            tuple(readings), truth)))
             elif kind is loop.RecordSample:
+                if act.position_m is None:  # on the table's path: placed from its reports
+                    self._unplaced.append(act)
+                    if len(self._unplaced) >= 1000:
+                        await self.place_rows()
+                    continue
                 self._timeline_buffer.append(self._timeline_lines.line(
                     act.t_s, act.position_m, act.phase, act.trial, act.truth_dbm, act.measured_dbm))
                 if len(self._timeline_buffer) >= 1000:  # one write and fsync per 1000 rows
@@ -260,6 +349,8 @@ class Agent:
                 self._save_kept(act.position_index)
                 self.counters["positions"] += 1
             elif kind is loop.ScanComplete:
+                if self._unplaced:
+                    await self.place_rows()
                 self.flush_timeline()
                 self.done.set()
                 return
@@ -421,22 +512,31 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         if start:
             dropped = prune_trace(out / "trace.csv", strategy, threshold, start)
             log.info("resuming", after_position=start - 1, out=str(out), dropped_trace_rows=dropped)
-        if continuous:
-            trajectory = Trajectory.from_config(cfg)
-            scan = cfg["scan"]
-            core = MovingUeCore(trajectory, threshold, scan["repeats"], scan["hold_period_s"],
-                                trigger_margin_db=scan["trigger_margin_db"])
-            speed = (round(trajectory.mean_speed_m_s, 6) if scan.get("trajectory_file") else float(scan["speed_m_s"]))
-        else:
-            core = ue.UeCore(positions, threshold, cfg["scan"]["repeats"], start_index=start)
         context = {"config": cfg, "endpoint": ep, "emulator_address": net.peers["emulator"], "network": net}
         sensor = create_driver("power_sensor", cfg["drivers"]["power_sensor"], source=source_of(cfg), context=context)
         positioner = create_driver("positioner", cfg["drivers"]["positioner"], source=source_of(cfg), context=context)
+        # a continuous scan on a table that follows a path itself (GRBL): the table moves, the
+        # model does not say where the UE is
+        on_table = continuous and isinstance(positioner, PathFollower)
+        if continuous:
+            scan = cfg["scan"]
+            if on_table and scan.get("trajectory_file"):
+                raise ConfigError(f"{source_of(cfg)}: scan.trajectory_file: a {cfg['drivers']['positioner']['type']} "
+                                  "table follows its path at one speed (scan.speed_m_s), not a file's times; "
+                                  "remove scan.trajectory_file")
+            trajectory = Trajectory.from_config(cfg)
+            core = MovingUeCore(trajectory, threshold, scan["repeats"], scan["hold_period_s"],
+                                trigger_margin_db=scan["trigger_margin_db"], table_path=on_table)
+            speed = (round(trajectory.mean_speed_m_s, 6) if scan.get("trajectory_file") else float(scan["speed_m_s"]))
+        else:
+            core = ue.UeCore(positions, threshold, cfg["scan"]["repeats"], start_index=start)
         if not start:
             write_atomic(out / "config.yaml", dump_config(cfg))
         agent = Agent(cfg, net, ep, sensor, positioner, core, out, strategy, append=bool(start), continuous=continuous)
         if continuous:
             agent.open_timeline(out, speed)
+        if on_table:
+            agent.use_path(positioner, positions, speed)
         agent.run_id = run_id(rundir.manifest["run_hash"])  # what the controller starts the run from
         if start:
             agent.resume_states = kept_after(out / "kept.json", agent.run_id, start - 1, layout_from_config(cfg).num_elements)
@@ -468,8 +568,9 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
             # exit 74) leaves the records and the complete run intact
             if continuous:
                 summary = summarise(positions, {})
+                # on a table the scan lasts as long as the table took (its last row)
                 add_mobility(summary, {(strategy, float(threshold), speed): timeline_arrays(
-                    read_rows(out / "timeline.csv"), trajectory.duration_s)})
+                    read_rows(out / "timeline.csv"), 0.0 if on_table else trajectory.duration_s)})
                 summary["trials"] = agent.trials_run
                 summary["mobility"]["clock"] = cfg["emulator"]["clock"]
             else:
@@ -496,9 +597,14 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         raise
     finally:
         if agent is not None:
-            agent.close()
-            await sensor.close()
-            await positioner.close()
+            try:
+                await agent.stop_table()
+                agent.close()
+            finally:
+                try:
+                    await sensor.close()
+                finally:
+                    await positioner.close()
         if ep is not None:
             await ep.close()
         rundir.close()

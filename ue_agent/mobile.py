@@ -16,6 +16,12 @@ tick (0 for the hold measurement). The emulator keys its noise by them and paces
 
 Every measurement becomes a ``RecordSample`` (a timeline.csv row) with its scan time (the
 emulator's, from ``PowerMeasured.time_s``) and where the UE was then (the trajectory's).
+
+On a real table that follows the path itself (``table_path``, a GRBL ``PathFollower``) the model
+says nothing about where the UE is: the table accelerates, brakes into corners and may lag. Then
+time is the shell's (from when the table's path started), the scan ends at the first hold
+measurement after the table reports the path done (``PowerMeasured.path_done``), and a sample's
+position is left to the shell (None), which looks up the table's status reports for its instant.
 """
 
 from __future__ import annotations
@@ -47,8 +53,9 @@ class MovingUeCore:
     """One continuous scan at one threshold (see the module docstring)."""
 
     def __init__(self, trajectory: Trajectory, threshold_dbm: float, repeats: int, hold_period_s: float, *,
-                 trigger_margin_db: float = 0.0) -> None:
+                 trigger_margin_db: float = 0.0, table_path: bool = False) -> None:
         self.trajectory = trajectory
+        self.table_path = bool(table_path)
         self.threshold_dbm = float(threshold_dbm)
         self.trigger_dbm = self.threshold_dbm + float(trigger_margin_db)
         self.repeats = int(repeats)
@@ -82,7 +89,13 @@ class MovingUeCore:
             if self._pending != (event.position_index, event.measurement_index):
                 return self._stale()
             self._pending = None
-            return self._on_readings(mean_dbm(event.readings_dbm), event.truth_dbm, event.time_s)
+            if self.table_path:
+                if event.path_done is None:
+                    raise ValueError("a table's path needs path_done with every measurement")
+                end = event.path_done
+            else:
+                end = event.time_s >= self.trajectory.duration_s
+            return self._on_readings(mean_dbm(event.readings_dbm), event.truth_dbm, event.time_s, end)
         if isinstance(event, TrialAnnounced):
             ok = self.step in (Step.TRIGGERED, Step.WAITING) and event.adaptation_id == self.adaptation_id
             if not ok or event.trial != self.trials + 1:
@@ -105,9 +118,10 @@ class MovingUeCore:
     def _sample(self, t_s: float, phase: str, trial: int, power_dbm: float, truth_dbm: float) -> RecordSample:
         self.counters["samples"] += 1
         self.last_time_s = t_s
-        return RecordSample(t_s, self.trajectory.position_at(t_s), phase, trial, power_dbm, truth_dbm)
+        position = None if self.table_path else self.trajectory.position_at(t_s)
+        return RecordSample(t_s, position, phase, trial, power_dbm, truth_dbm)
 
-    def _on_readings(self, power_dbm: float, truth_dbm: float, t_s: float) -> list:
+    def _on_readings(self, power_dbm: float, truth_dbm: float, t_s: float, end: bool) -> list:
         if t_s != t_s:  # no time from the sounder: the shell must give one
             raise ValueError("a continuous scan needs the time of every measurement")
         step = self.step
@@ -123,7 +137,7 @@ class MovingUeCore:
                     ReportBit(self.adaptation_id, self.trials, worse, above)]
         if step == Step.HOLD or step == Step.FINAL:
             out: list = [self._sample(t_s, "hold", 0, power_dbm, truth_dbm)]
-            if t_s >= self.trajectory.duration_s:
+            if end:
                 self.step = Step.DONE
                 out.append(ScanComplete())
                 return out
