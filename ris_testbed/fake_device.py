@@ -49,6 +49,10 @@ def register(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=MODES, default="normal", help="misbehave from the start")
     p.add_argument("--power-dbm", type=float, default=-60.0, help="scpi: the constant reading (default -60)")
     p.add_argument("--noise-db", type=float, default=0.0, help="lab: Gaussian noise on each reading, in dB")
+    p.add_argument("--accel-mm-s2", type=float, default=None, metavar="A",
+                   help="grbl, lab: the table's acceleration per axis in mm/s^2 (default: speed changes at once)")
+    p.add_argument("--max-rate-mm-min", type=float, default=None, metavar="F",
+                   help="grbl, lab: the table's maximum feed per axis in mm/min (default 120000)")
     p.add_argument("--duration-s", type=float, default=None, metavar="S",
                    help="stop after S seconds instead of waiting for a signal")
     p.set_defaults(func=run)
@@ -62,11 +66,25 @@ def _port(args: argparse.Namespace) -> int:
     return port
 
 
+def _table_options(args: argparse.Namespace) -> dict:
+    """The fake table's limits (GRBL's $110-$112 and $120-$122, which the driver reads with $$)."""
+    out = {}
+    for name in ("accel_mm_s2", "max_rate_mm_min"):
+        value = getattr(args, name, None)
+        if value is None:
+            continue
+        if not (value > 0 and value < float("inf")):
+            raise ConfigError(f"--{name.replace('_', '-')}: must be a positive number, got {value:g}")
+        out[name] = float(value)
+    return out
+
+
 def _build(args: argparse.Namespace) -> tuple[list, FakeLab | None, dict | None]:
     if args.device == "opensourceris":
         return [FakeOpenSourceRis(args.link)], None, None
+    table = _table_options(args)
     if args.device == "grbl":
-        return [FakeGrbl(args.link)], None, None
+        return [FakeGrbl(args.link, **table)], None, None
     if args.device == "openris":
         return [FakeOpenRis(args.host, _port(args))], None, None
     if args.device == "scpi":
@@ -79,7 +97,7 @@ def _build(args: argparse.Namespace) -> tuple[list, FakeLab | None, dict | None]
     try:
         lab = FakeLab.from_config(
             cfg, host=args.host, scpi_port=port, openris_port=(port + 1 if port else 0),
-            link_dir=args.link, noise_db=args.noise_db,
+            link_dir=args.link, noise_db=args.noise_db, table_options=table,
         )
     except ValueError as exc:
         raise ConfigError(f"{cfg.get('_source', '<config>')}: {exc}") from None

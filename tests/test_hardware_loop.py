@@ -21,10 +21,10 @@ from ris_testbed.procs import DaemonSet, run_config
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def start_fake_lab(cfg_path: Path, link_dir: Path) -> tuple[subprocess.Popen, dict]:
+def start_fake_lab(cfg_path: Path, link_dir: Path, *extra: str) -> tuple[subprocess.Popen, dict]:
     proc = subprocess.Popen(
         [sys.executable, "-m", "ris_testbed.cli", "fake-device", "lab", "--config", str(cfg_path),
-         "--link", str(link_dir), "--port", "0"],
+         "--link", str(link_dir), "--port", "0", *extra],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )
     lines = []

@@ -572,7 +572,8 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
                 add_mobility(summary, {(strategy, float(threshold), speed): timeline_arrays(
                     read_rows(out / "timeline.csv"), 0.0 if on_table else trajectory.duration_s)})
                 summary["trials"] = agent.trials_run
-                summary["mobility"]["clock"] = cfg["emulator"]["clock"]
+                # a table's path runs on the wall clock whatever the emulator's setting says
+                summary["mobility"]["clock"] = "wall" if on_table else cfg["emulator"]["clock"]
             else:
                 arrays = run_arrays(read_rows(out / "results.csv"), positions, strategy, float(threshold))
                 summary = summarise(positions, {(strategy, float(threshold)): arrays})

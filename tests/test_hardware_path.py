@@ -1,0 +1,122 @@
+"""A continuous scan on (fake) hardware: the GRBL table drives the path, the UE records where it was.
+
+The fake lab (a fake GRBL table with acceleration on a pty, a fake SCPI meter, a fake OpenSourceRIS
+board) runs in its own process; ris-controller and ue-agent run as daemons, no channel emulator.
+The table's corners and acceleration make it lag the constant-speed model, and timeline.csv must
+show the table's reported positions, not the model's.
+"""
+
+import asyncio
+import subprocess
+import sys
+
+import numpy as np
+import yaml
+
+from daemon_harness import rows, small_config
+from ris_core.drivers.grbl import GrblPositioner, TableLimits
+from ris_core.mobility import Trajectory
+from ris_core.scan import scan_positions
+from ris_testbed.procs import DAEMONS, DaemonSet, run_config
+from test_hardware_loop import start_fake_lab
+
+ACCEL_MM_S2 = 500.0
+MAX_RATE_MM_MIN = 12000.0  # 0.2 m/s
+SPEED_M_S = 0.1
+
+
+def arc_length(points_m: np.ndarray, path_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance along the polyline ``path_m`` of each point's nearest point on it, and how far off
+    the polyline each point is (both metres)."""
+    a, b = path_m[:-1], path_m[1:]
+    seg = b - a
+    length = np.linalg.norm(seg, axis=1)
+    start = np.concatenate([[0.0], np.cumsum(length)])[:-1]
+    d = points_m[:, None, :] - a[None, :, :]
+    w = np.clip(np.einsum("nsk,sk->ns", d, seg) / length**2, 0.0, 1.0)
+    nearest = a[None] + w[..., None] * seg[None]
+    off = np.linalg.norm(points_m[:, None, :] - nearest, axis=2)
+    k = np.argmin(off, axis=1)
+    i = np.arange(len(points_m))
+    return start[k] + w[i, k] * length[k], off[i, k]
+
+
+def test_continuous_scan_on_a_fake_grbl_table_records_the_tables_positions(tmp_path):
+    cfg = small_config(controller={"max_trials": 8})
+    cfg["scan"].update(points=[2, 3], step_m=0.1, origin_m=[0.6, 0.2, 0.0], mode="continuous",
+                       speed_m_s=SPEED_M_S, hold_period_s=0.02)
+    cfg["drivers"] = {
+        "ris": {"type": "opensourceris", "port": "/dev/null", "bit_map": {"rows": 16, "cols": 16}},
+        "power_sensor": {"type": "scpi", "host": "127.0.0.1", "port": 1},
+        "positioner": {"type": "grbl", "port": "/dev/null", "origin_m": [0.0, 0.0, 0.0]},
+    }
+    base = run_config(cfg, tmp_path / "base.yaml")
+    lab, drivers = start_fake_lab(base, tmp_path / "links", "--accel-mm-s2", str(ACCEL_MM_S2),
+                                  "--max-rate-mm-min", str(MAX_RATE_MM_MIN))
+    try:
+        doc = yaml.safe_load(base.read_text())
+        doc["drivers"] = drivers
+        path = tmp_path / "lab.yaml"
+        path.write_text(yaml.safe_dump(doc))
+        too_fast = dict(doc, scan=dict(doc["scan"], speed_m_s=0.5))
+        too_fast_path = tmp_path / "too_fast.yaml"
+        too_fast_path.write_text(yaml.safe_dump(too_fast))
+        with DaemonSet(path, tmp_path / "logs") as d:
+            d.start("controller")
+            d.start("ue_agent", "--threshold-dbm", "-50", "--out", str(tmp_path / "out"))
+            assert d.wait("ue_agent", 120) == 0, d.tail("ue_agent")
+            # 0.5 m/s is beyond the table's 12000 mm/min: refused in one line, before it moves
+            refused = subprocess.run(
+                [sys.executable, "-m", DAEMONS["ue_agent"], "--config", str(too_fast_path), "--threshold-dbm", "-50",
+                 "--out", str(tmp_path / "out_fast")],
+                capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+        # where the table is now: the refused run must have left it idle at the first run's end
+        table = GrblPositioner(drivers["positioner"]["port"], boot_s=0.0, origin_m=[0.0, 0.0, 0.0])
+
+        async def where():
+            try:
+                return await table.position_m(), table.last_status.state
+            finally:
+                await table.close()
+
+        final_m, state = asyncio.run(where())
+    finally:
+        lab.terminate()
+        lab.wait(timeout=10)
+
+    assert refused.returncode == 1, refused.stderr
+    errors = [ln for ln in refused.stderr.splitlines() if ln.startswith("ue-agent: error:")]  # beside the log
+    assert len(errors) == 1 and "faster than the table can move" in errors[0], refused.stderr
+    assert "Traceback" not in refused.stderr
+    waypoints = scan_positions(cfg)
+    assert state == "Idle" and np.allclose(final_m, waypoints[-1], atol=1e-4)
+
+    timeline = rows(tmp_path / "out" / "timeline.csv")
+    assert len(timeline) > 100
+    assert all(r["power_dbm"] == "" and r["measured_dbm"] != "" for r in timeline)  # a real sensor
+    t = np.array([float(r["t_s"]) for r in timeline])
+    xyz = np.array([[float(r[k]) for k in ("x_m", "y_m", "z_m")] for r in timeline])
+    assert np.all(np.diff(t) > 0) and t[0] >= 0
+    s, off = arc_length(xyz, waypoints)
+    length = float(np.sum(np.linalg.norm(np.diff(waypoints, axis=0), axis=1)))  # 0.5 m
+    # on the serpentine (status reports 0.1 s apart cut a corner the table nearly stops in by < 2 mm)
+    assert off.max() < 0.003, off.max()
+    # forwards only, from the start to the end of the path
+    assert np.all(np.diff(s) > -0.0005)
+    assert s[0] < 0.002 and abs(s[-1] - length) < 0.001
+    # never ahead of the constant-speed model, and behind it by what the acceleration costs:
+    # v^2 / (2 a) = 10 mm at the first start alone, more after each corner
+    model = Trajectory.along(waypoints, SPEED_M_S)
+    s_model = np.minimum(t * SPEED_M_S, length)
+    assert np.all(s <= s_model + 0.002)
+    assert np.max(s_model - s) > 0.008
+    # the scan lasted as long as the table took, longer than the model's 5 s
+    limits = TableLimits(np.full(3, MAX_RATE_MM_MIN), np.full(3, ACCEL_MM_S2), 0.01, "test")
+    plan = GrblPositioner("/dev/null", origin_m=[0.0, 0.0, 0.0]).plan_path(waypoints, SPEED_M_S, limits)
+    assert plan.duration_s > model.duration_s + SPEED_M_S * 1000.0 / ACCEL_MM_S2
+    assert t[-1] >= plan.duration_s - 0.05
+    # and where the planner model says the table is at each instant, within a few mm
+    predicted = np.array([plan.position_m(v) for v in t])
+    assert np.max(np.linalg.norm(predicted - xyz, axis=1)) < 0.006
+    # the loop ran: trials were answered while the table moved
+    assert sum(r["phase"] == "trial" for r in timeline) > 0
