@@ -120,3 +120,74 @@ def test_continuous_scan_on_a_fake_grbl_table_records_the_tables_positions(tmp_p
     assert np.max(np.linalg.norm(predicted - xyz, axis=1)) < 0.006
     # the loop ran: trials were answered while the table moved
     assert sum(r["phase"] == "trial" for r in timeline) > 0
+
+
+def test_ctrl_c_stops_the_table_mid_path_and_keeps_the_rows(tmp_path):
+    import signal
+    import time
+
+    cfg = small_config(controller={"max_trials": 8})
+    cfg["scan"].update(points=[2, 3], step_m=0.1, origin_m=[0.6, 0.2, 0.0], mode="continuous",
+                       speed_m_s=0.05, hold_period_s=0.02)  # 0.5 m at 5 cm/s: 10 s and more
+    cfg["drivers"] = {
+        "ris": {"type": "opensourceris", "port": "/dev/null", "bit_map": {"rows": 16, "cols": 16}},
+        "power_sensor": {"type": "scpi", "host": "127.0.0.1", "port": 1},
+        "positioner": {"type": "grbl", "port": "/dev/null", "origin_m": [0.0, 0.0, 0.0]},
+    }
+    base = run_config(cfg, tmp_path / "base.yaml")
+    lab, drivers = start_fake_lab(base, tmp_path / "links", "--accel-mm-s2", str(ACCEL_MM_S2))
+    try:
+        doc = yaml.safe_load(base.read_text())
+        doc["drivers"] = drivers
+        path = tmp_path / "lab.yaml"
+        path.write_text(yaml.safe_dump(doc))
+        with DaemonSet(path, tmp_path / "logs") as d:
+            d.start("controller")
+            agent = d.start("ue_agent", "--threshold-dbm", "-50", "--out", str(tmp_path / "out"))
+            deadline = time.monotonic() + 30
+            while b"path_started" not in (tmp_path / "logs" / "ue_agent.log").read_bytes():
+                assert time.monotonic() < deadline and agent.poll() is None, d.tail("ue_agent")
+                time.sleep(0.05)
+            time.sleep(1.5)
+            agent.send_signal(signal.SIGINT)
+            assert agent.wait(timeout=30) == 0, d.tail("ue_agent")
+        table = GrblPositioner(drivers["positioner"]["port"], boot_s=0.0, origin_m=[0.0, 0.0, 0.0])
+
+        async def twice():
+            try:
+                first = await table.position_m()
+                await asyncio.sleep(0.3)
+                return first, await table.position_m(), table.last_status.state
+            finally:
+                await table.close()
+
+        first_m, later_m, state = asyncio.run(twice())
+    finally:
+        lab.terminate()
+        lab.wait(timeout=10)
+    waypoints = scan_positions(cfg)
+    s, _ = arc_length(np.array([first_m, later_m]), waypoints)
+    # stopped early on the path (about 1.5 s x 5 cm/s in), and it stays there
+    assert state == "Idle" and np.allclose(first_m, later_m, atol=1e-6)
+    assert 0.02 < s[0] < 0.2
+    timeline = rows(tmp_path / "out" / "timeline.csv")
+    assert len(timeline) > 10
+    xyz = np.array([[float(r[k]) for k in ("x_m", "y_m", "z_m")] for r in timeline])
+    s_rows, off = arc_length(xyz, waypoints)
+    assert off.max() < 0.003 and np.all(np.diff(s_rows) > -0.0005)
+    assert s_rows[-1] <= s[0] + 0.002  # no row beyond where the table stopped
+    assert yaml.safe_load((tmp_path / "out" / "run.json").read_text())["status"] == "interrupted"
+
+
+def test_a_trajectory_file_with_a_grbl_table_is_refused_in_one_line(tmp_path):
+    (tmp_path / "path.csv").write_text("t_s,x_m,y_m,z_m\n0,0.6,0.2,0\n2,0.6,0.4,0\n")
+    cfg = small_config()
+    cfg["scan"].update(mode="continuous", trajectory_file=str(tmp_path / "path.csv"))
+    cfg["drivers"]["positioner"] = {"type": "grbl", "port": "/dev/null", "origin_m": [0.0, 0.0, 0.0]}
+    path = run_config(cfg, tmp_path / "run.yaml")
+    out = subprocess.run([sys.executable, "-m", DAEMONS["ue_agent"], "--config", str(path), "--out",
+                          str(tmp_path / "out")], capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+    assert out.returncode == 2, out.stderr
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "scan.trajectory_file" in lines[0] and "one speed" in lines[0], out.stderr
+    assert not (tmp_path / "out" / "run.json").exists()  # nothing touched

@@ -486,6 +486,27 @@ def _takes(fn, name: str) -> bool:
         return False
 
 
+def _path_follower_class(cfg) -> bool:
+    """Whether the configured positioner's class follows paths itself (a GRBL table)."""
+    from ris_core.drivers import resolve_driver
+
+    try:
+        ctor, _ = resolve_driver("positioner", cfg["drivers"]["positioner"]["type"])
+    except Exception:  # an unknown or broken driver is reported where it is created
+        return False
+    try:
+        return isinstance(ctor, type) and issubclass(ctor, PathFollower)
+    except TypeError:
+        return False
+
+
+def _refuse_timed_path(cfg) -> None:
+    if cfg["scan"].get("trajectory_file"):
+        raise ConfigError(f"{source_of(cfg)}: scan.trajectory_file: a {cfg['drivers']['positioner']['type']} "
+                          "table follows its path at one speed (scan.speed_m_s), not a file's times; "
+                          "remove scan.trajectory_file or use a positioner without paths")
+
+
 async def serve(args, cfg, stop: asyncio.Event) -> int:
     net = Network.from_config(cfg, "ue_agent", args.peer)
     threshold = args.threshold_dbm if args.threshold_dbm is not None else cfg["experiment"]["thresholds_dbm"][0]
@@ -494,6 +515,8 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
     positions = scan_positions(cfg)
     # The run directory's lock comes before anything in it is read or written: a second agent on
     # the same --out stops here (exit 2) and the first keeps its files.
+    if is_continuous(cfg) and _path_follower_class(cfg):
+        _refuse_timed_path(cfg)  # before the run directory is touched
     rundir = RunDir(out).lock()
     ep = agent = None
     start = 0
@@ -520,10 +543,8 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         on_table = continuous and isinstance(positioner, PathFollower)
         if continuous:
             scan = cfg["scan"]
-            if on_table and scan.get("trajectory_file"):
-                raise ConfigError(f"{source_of(cfg)}: scan.trajectory_file: a {cfg['drivers']['positioner']['type']} "
-                                  "table follows its path at one speed (scan.speed_m_s), not a file's times; "
-                                  "remove scan.trajectory_file")
+            if on_table:
+                _refuse_timed_path(cfg)
             trajectory = Trajectory.from_config(cfg)
             core = MovingUeCore(trajectory, threshold, scan["repeats"], scan["hold_period_s"],
                                 trigger_margin_db=scan["trigger_margin_db"], table_path=on_table)
