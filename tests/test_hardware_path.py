@@ -17,8 +17,10 @@ from daemon_harness import rows, small_config
 from ris_core.drivers.grbl import GrblPositioner, TableLimits
 from ris_core.mobility import Trajectory
 from ris_core.scan import scan_positions
+from ris_core import loop
 from ris_testbed.procs import DAEMONS, DaemonSet, run_config
 from test_hardware_loop import start_fake_lab
+from ue_agent.mobile import MovingUeCore
 
 ACCEL_MM_S2 = 500.0
 MAX_RATE_MM_MIN = 12000.0  # 0.2 m/s
@@ -191,3 +193,40 @@ def test_a_trajectory_file_with_a_grbl_table_is_refused_in_one_line(tmp_path):
     lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "scan.trajectory_file" in lines[0] and "one speed" in lines[0], out.stderr
     assert not (tmp_path / "out" / "run.json").exists()  # nothing touched
+
+
+def test_on_a_table_the_core_ends_when_the_table_is_done_and_leaves_positions_to_the_shell():
+    trajectory = Trajectory.along([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]], 0.1)  # the model: 1 s
+    core = MovingUeCore(trajectory, -50.0, 1, 0.5, table_path=True)
+    act = core.start()[0]
+    samples = []
+
+    def measure(act, t_s, dbm, done):
+        out = core.handle(loop.PowerMeasured(act.position_index, act.measurement_index, (dbm,), float("nan"),
+                                             t_s, done))
+        samples.extend(a for a in out if isinstance(a, loop.RecordSample))
+        return out
+
+    # past the model's 1 s the table is still moving (it lags): the scan goes on
+    out = measure(act, 1.4, -40.0, False)
+    assert not any(isinstance(a, loop.ScanComplete) for a in out)
+    # below P_TS as the table arrives: the adaptation runs to its end before the scan ends
+    out = measure(out[-1], 1.6, -60.0, False)
+    assert isinstance(out[-1], loop.RequestAdaptation)
+    out = core.handle(loop.TrialAnnounced(core.adaptation_id, 1, "t1"))
+    out = measure(out[0], 1.7, -45.0, True)
+    assert isinstance(out[-1], loop.ReportBit) and not any(isinstance(a, loop.ScanComplete) for a in out)
+    out = core.handle(loop.AdaptationEnded(core.adaptation_id, 1, loop.FinishReason.EARLY_STOP))
+    out = measure(out[0], 1.8, -45.0, True)
+    assert isinstance(out[-1], loop.ScanComplete)
+    assert [s.phase for s in samples] == ["hold", "hold", "trial", "hold"]
+    assert all(s.position_m is None for s in samples)  # where the table was: the shell's to say
+    # a table's measurement must say whether the path is done
+    core = MovingUeCore(trajectory, -50.0, 1, 0.5, table_path=True)
+    act = core.start()[0]
+    try:
+        core.handle(loop.PowerMeasured(act.position_index, act.measurement_index, (-40.0,), float("nan"), 0.1))
+    except ValueError as exc:
+        assert "path_done" in str(exc)
+    else:
+        raise AssertionError("a measurement without path_done was accepted on a table")

@@ -185,27 +185,34 @@ class Agent:
         from its status reports (``position_at``; only a row later than the last report waits,
         for the next one). With ``budget_s`` (the scan ended badly, the table is stopped), rows
         not placed in time are dropped and counted: a row is never written at a made-up place."""
-        rows, self._unplaced = self._unplaced, []
+        rows = self._unplaced
         loop_ = asyncio.get_running_loop()
         deadline = None if budget_s is None else loop_.time() + budget_s
         lines = self._timeline_lines
-        for i, act in enumerate(rows):
-            try:
-                if deadline is None:
-                    where = await self.path.position_at(self.started_at + act.t_s)
-                else:
-                    where = await asyncio.wait_for(self.path.position_at(self.started_at + act.t_s),
-                                                   max(deadline - loop_.time(), 0.001))
-            except (DeviceError, asyncio.TimeoutError):
-                if deadline is None:
-                    raise
-                self.counters["rows_without_position"] += len(rows) - i
-                log.warning("timeline_rows_dropped", rows=len(rows) - i,
-                            reason="no status report of the table for their time")
-                break
-            self._timeline_buffer.append(lines.line(act.t_s, where, act.phase, act.trial, act.truth_dbm,
-                                                    act.measured_dbm))
-        self.flush_timeline()
+        placed = 0
+        try:
+            for act in rows:
+                try:
+                    if deadline is None:
+                        where = await self.path.position_at(self.started_at + act.t_s)
+                    else:
+                        where = await asyncio.wait_for(self.path.position_at(self.started_at + act.t_s),
+                                                       max(deadline - loop_.time(), 0.001))
+                except (DeviceError, asyncio.TimeoutError):
+                    if deadline is None:
+                        raise  # the rows stay, for stop_table to place once the table is stopped
+                    dropped = len(rows) - placed
+                    self.counters["rows_without_position"] += dropped
+                    log.warning("timeline_rows_dropped", rows=dropped,
+                                reason="no status report of the table for their time")
+                    placed = len(rows)
+                    break
+                self._timeline_buffer.append(lines.line(act.t_s, where, act.phase, act.trial, act.truth_dbm,
+                                                        act.measured_dbm))
+                placed += 1
+        finally:
+            self._unplaced = rows[placed:]
+            self.flush_timeline()
 
     async def stop_table(self) -> None:
         """The scan is over, well or not: stop the table first (after an error or Ctrl-C it must
