@@ -230,3 +230,81 @@ def test_on_a_table_the_core_ends_when_the_table_is_done_and_leaves_positions_to
         assert "path_done" in str(exc)
     else:
         raise AssertionError("a measurement without path_done was accepted on a table")
+
+
+def test_a_path_that_fails_midway_is_one_line_and_the_table_stops(tmp_path):
+    """The table raises an alarm mid-path (as a limit switch would): ue-agent ends with one error
+    line, the table is stopped, and the rows measured until then are kept."""
+    import threading
+    import time
+
+    from ris_testbed.fakes import FakeLab
+
+    cfg = small_config(controller={"max_trials": 8})
+    cfg["scan"].update(points=[2, 3], step_m=0.1, origin_m=[0.6, 0.2, 0.0], mode="continuous",
+                       speed_m_s=0.05, hold_period_s=0.02)
+    cfg["drivers"] = {
+        "ris": {"type": "opensourceris", "port": "/dev/null", "bit_map": {"rows": 16, "cols": 16}},
+        "power_sensor": {"type": "scpi", "host": "127.0.0.1", "port": 1},
+        "positioner": {"type": "grbl", "port": "/dev/null", "origin_m": [0.0, 0.0, 0.0]},
+    }
+    # the lab in a thread of this process, so the test can act on the table's state
+    loop_ = asyncio.new_event_loop()
+    lab = FakeLab.from_config(cfg, link_dir=tmp_path / "links", table_options={"accel_mm_s2": ACCEL_MM_S2})
+    started = threading.Event()
+
+    def serve():
+        asyncio.set_event_loop(loop_)
+        loop_.run_until_complete(lab.start())
+        started.set()
+        loop_.run_forever()
+        loop_.run_until_complete(lab.stop())
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    assert started.wait(30)
+
+    def table_state():
+        async def state():
+            now = lab.table.now()
+            return lab.table.moving(now), lab.table.position_mm(now) / 1000.0
+        return asyncio.run_coroutine_threadsafe(state(), loop_).result(10)
+
+    try:
+        cfg_file = run_config(cfg, tmp_path / "base.yaml")
+        doc = yaml.safe_load(cfg_file.read_text())
+        doc["drivers"] = lab.drivers_config(cfg["drivers"])
+        path = tmp_path / "lab.yaml"
+        path.write_text(yaml.safe_dump(doc))
+        log = tmp_path / "logs" / "ue_agent.log"
+        with DaemonSet(path, tmp_path / "logs") as d:
+            d.start("controller")
+            agent = d.start("ue_agent", "--threshold-dbm", "-50", "--out", str(tmp_path / "out"))
+            deadline = time.monotonic() + 30
+            while b"path_started" not in log.read_bytes():
+                assert time.monotonic() < deadline and agent.poll() is None, d.tail("ue_agent")
+                time.sleep(0.05)
+            time.sleep(1.0)
+            moving, _ = table_state()
+            assert moving
+            loop_.call_soon_threadsafe(setattr, lab.table, "alarm", True)
+            assert agent.wait(timeout=30) == 1, d.tail("ue_agent")
+        first_moving, first_m = table_state()
+        time.sleep(0.3)
+        later_moving, later_m = table_state()
+    finally:
+        loop_.call_soon_threadsafe(loop_.stop)
+        thread.join(10)
+    text = log.read_text()
+    errors = [ln for ln in text.splitlines() if ln.startswith("ue-agent: error:")]
+    assert len(errors) == 1 and "Alarm during the path" in errors[0], text[-2000:]
+    assert "Traceback" not in text
+    assert not first_moving and not later_moving and np.allclose(first_m, later_m)
+    waypoints = scan_positions(cfg)
+    s_table, _ = arc_length(np.array([first_m]), waypoints)
+    assert 0.02 < s_table[0] < 0.2  # stopped where it was, about 1 s x 5 cm/s in
+    timeline = rows(tmp_path / "out" / "timeline.csv")
+    assert len(timeline) > 10
+    xyz = np.array([[float(r[k]) for k in ("x_m", "y_m", "z_m")] for r in timeline])
+    s_rows, off = arc_length(xyz, waypoints)
+    assert off.max() < 0.003 and s_rows[-1] <= s_table[0] + 0.002
