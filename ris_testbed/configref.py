@@ -90,6 +90,12 @@ def _timing_profiles() -> list[str]:
         "these costs advance the emulator's own clock (`simulate` always runs so); with `wall` the",
         "emulator paces them in real time, and the real network's and processes' delays add to them.",
         "",
+        "On a real table that follows paths itself (`drivers.positioner.type: grbl`) none of the",
+        "`emulator.*` timings apply: the table drives the serpentine at `scan.speed_m_s` (within its",
+        "maximum feed and acceleration, or refused in one line), time runs from the start of its path,",
+        "and `timeline.csv` records where the table reported it was; `scan.trajectory_file` is refused",
+        "there (docs/drivers.md, \"In a continuous scan\").",
+        "",
         "| profile | switching | reading | link (one way) | one trial with 5 readings |",
         "| --- | --- | --- | --- | --- |",
     ]
