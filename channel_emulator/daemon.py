@@ -32,6 +32,7 @@ from ris_core.protocol import (
     Applied, Apply, Arrived, Measure, Move, Nack, NackCode, Readings, Role, StatusReply, StatusRequest,
 )
 from ris_core.udp import ANSWER_LATER, PeerTimeout, UdpEndpoint
+from ris_core.telemetry_link import endpoint_summary, telemetry_link
 
 from .core import EmulatorCore, Refusal, Refused
 
@@ -137,6 +138,13 @@ async def serve(args, cfg, stop: asyncio.Event, *, ready=None) -> int:
         return ANSWER_LATER
 
     ep.serve(handler, net.reply_address)
+
+    def telemetry_state() -> dict:
+        st = emulator.core.status()
+        return {"phase": st["state"], "config_id": st["config_id"], "position_m": st["position_m"],
+                "counters": endpoint_summary(ep.counters)}
+
+    telemetry = telemetry_link(ep, net, "emulator", telemetry_state)
     announcer = asyncio.ensure_future(announce(ep, net, emulator))
     host, port = ep.local_address
     log.info("started", bound=f"{host}:{port}", elements=emulator.model.m, boot_id=ep.boot_id,
@@ -147,6 +155,8 @@ async def serve(args, cfg, stop: asyncio.Event, *, ready=None) -> int:
     finally:
         announcer.cancel()
         await asyncio.gather(announcer, return_exceptions=True)
+        if telemetry is not None:
+            await telemetry.close()
         await ep.close()
         log.info("stopped", **emulator.counters)
     return 0

@@ -35,6 +35,8 @@ from ris_core.protocol import (
 from ris_core.config import source_of
 from ris_core.results import RecordError, write_json_atomic
 from ris_core.signal_model import layout_from_config
+from ris_core.telemetry import encode_states
+from ris_core.telemetry_link import endpoint_summary, telemetry_link
 from ris_core.translate import bits_per_element, controller_event, controller_reply
 from ris_core.udp import ANSWER_LATER, UdpEndpoint
 
@@ -390,6 +392,17 @@ class Controller:
         async with self.lock:
             return StatusReply(self.status())
 
+    def telemetry_state(self) -> dict:
+        """What the live view shows of the controller, sampled every telemetry batch (nothing on
+        the loop's path): what the RIS shows (during a trial the candidate, so the elements where
+        it differs from ``kept`` are the subgroup under trial) and what it keeps."""
+        c = self.core.counters
+        shown = self.shown if self.shown is not None else self.core.applied
+        return {"phase": self.core.phase.value, "trial": self.core.trial, "config_id": self.core.config_id,
+                "shown": encode_states(shown), "kept": encode_states(self.core.kept), "trials": c.trials,
+                "kept_flips": c.kept, "reverted": c.reverted, "adaptations": c.adaptations,
+                "counters": endpoint_summary(self.endpoint_counters() if self.endpoint_counters else {})}
+
     def status(self) -> dict:
         c = self.core.counters
         kept = self.core.kept
@@ -424,6 +437,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
 
     ep = await UdpEndpoint.create(*net.bind, Role.CONTROLLER, key=net.key, require_auth=net.require_auth,
                                   on_peer_restart=on_restart, policy=net.policy)
+    telemetry = None
     try:
         driver = create_driver(
             "ris", cfg["drivers"]["ris"], source=source_of(cfg),
@@ -437,6 +451,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         controller.on_fatal = stop.set
         controller.reply = ep.reply
         ep.serve(controller.handle, net.reply_address)
+        telemetry = telemetry_link(ep, net, "controller", controller.telemetry_state)
         host, port = ep.local_address
         log.info("started", bound=f"{host}:{port}", algorithm=core.algorithm.name, ris=cfg["drivers"]["ris"]["type"],
                  elements=layout.num_elements, boot_id=ep.boot_id, event_loop=running_loop_name())
@@ -452,6 +467,8 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         controller.save_state()
         await driver.close()
     finally:
+        if telemetry is not None:
+            await telemetry.close()
         await ep.close()
     if "controller" in holder:
         controller = holder["controller"]

@@ -278,6 +278,13 @@ SCHEMA: dict = {
         "controller": _address(47811),
         "ue_agent": _address(47812),
         "tool": _address(47813),
+        # Optional: where `ris-testbed watch` listens. Null host (the default): no monitor, and the
+        # daemons send no telemetry at all.
+        "monitor": {"host": OptStr(None, doc="IP address of the live view's monitor (`ris-testbed watch`); "
+                                            "null = none, no telemetry is sent"),
+                    "port": Num(47814, ge=0, le=65535, integer=True)},
+        "telemetry_interval_s": Num(0.05, ge=0.01, le=10.0,
+                                    doc="how often the daemons send a batch of loop events to the monitor"),
         "rto_s": Num(0.05, gt=0, doc="retransmission timeout until a round trip to the peer has been measured"),
         "min_rto_s": Num(0.002, gt=0, doc="floor of the adaptive retransmission timeout (RFC 6298's is 1 s, "
                                          "for the Internet; 2 ms suits loopback and a quiet LAN)"),
@@ -377,6 +384,8 @@ def _cross_checks(cfg: dict, source: str) -> None:
     if cfg["network"]["min_rto_s"] > cfg["network"]["max_rto_s"]:
         raise ConfigError(f"{source}: network.min_rto_s: must not exceed network.max_rto_s")
     ports = [(cfg["network"][n]["host"], cfg["network"][n]["port"]) for n in ("emulator", "controller", "ue_agent", "tool")]
+    if cfg["network"]["monitor"]["host"] is not None:
+        ports.append((cfg["network"]["monitor"]["host"], cfg["network"]["monitor"]["port"]))
     fixed = [p for p in ports if p[1] != 0]
     if len(set(fixed)) != len(fixed):
         raise ConfigError(f"{source}: network: two daemons share the address {fixed[0][0]}:{fixed[0][1]}")

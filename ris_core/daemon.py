@@ -66,6 +66,8 @@ class Network:
     key: bytes | None
     require_auth: bool
     policy: RetransmissionPolicy
+    monitor: tuple[str, int] | None = None  # the live view's address (network.monitor); None: no telemetry
+    telemetry_interval_s: float = 0.05
 
     @classmethod
     def from_config(cls, cfg: Mapping, me: str, overrides=()) -> "Network":
@@ -75,10 +77,15 @@ class Network:
         key = load_network_key(cfg)
         policy = RetransmissionPolicy(initial_rto_s=net["rto_s"], min_rto_s=net["min_rto_s"],
                                       max_rto_s=net["max_rto_s"], max_tries=net["max_tries"])
+        monitor = (net["monitor"]["host"], net["monitor"]["port"]) if net["monitor"]["host"] is not None else None
         return cls(me, (net[me]["host"], net[me]["port"]), peers, net["rto_s"], net["max_tries"],
-                   net["peer_timeout_s"], key, net["require_auth"] and key is not None, policy)
+                   net["peer_timeout_s"], key, net["require_auth"] and key is not None, policy, monitor,
+                   net["telemetry_interval_s"])
 
     def reply_address(self, role: Role):
+        if role == Role.MONITOR:
+            # The monitor's Hello is answered there, which tells us its boot (telemetry names it).
+            return self.monitor
         for name, r in ROLE_OF.items():
             if r == role and name in self.peers:
                 return self.peers[name]

@@ -85,7 +85,8 @@ class Role(enum.IntEnum):
 
 
 # Roles whose every run is a new process: a new boot of theirs is no peer restart.
-EPHEMERAL_ROLES = frozenset({Role.TOOL})
+# A restarted monitor is no event for the loop either (it only observes).
+EPHEMERAL_ROLES = frozenset({Role.TOOL, Role.MONITOR})
 
 
 class MsgType(enum.IntEnum):

@@ -49,6 +49,8 @@ from ris_core.results import (
 from ris_core.rundir import RunDir, Status, run_id
 from ris_core.scan import scan_positions
 from ris_core.summary import format_summary, run_arrays, summarise
+from ris_core.telemetry import encode_states, num
+from ris_core.telemetry_link import endpoint_summary, telemetry_link
 from ris_core.signal_model import layout_from_config
 from ris_core.translate import bits_per_element, ue_event, ue_request
 from ris_core.udp import PeerTimeout, UdpEndpoint
@@ -126,6 +128,7 @@ class Agent:
         self.kept_file: Path | None = out / "kept.json"
         self.trials_run = 0
         self.started_at = 0.0
+        self.telemetry = None  # a TelemetryLink where network.monitor is set (the live view)
 
     async def _ask_controller(self, message):
         """A request to the controller, retried with a warning while it is silent.
@@ -165,6 +168,8 @@ class Agent:
         if not isinstance(reply, RunStarted):
             raise DeviceError(f"ris-controller refused the run: {reply!r}")
         self.kept = reply.states
+        if self.telemetry is not None:
+            self.telemetry.add(["kept", self.core.index, encode_states(reply.states)])
 
     def on_peer_restart(self, role: Role, boot_id: int) -> None:
         if role == Role.EMULATOR:
@@ -180,6 +185,8 @@ class Agent:
         event = ue_event(reply)
         if type(event) is loop.AdaptationEnded and event.kept is not None:
             self.kept = event.kept
+            if self.telemetry is not None:  # the configuration this position keeps, for the live view
+                self.telemetry.add(["kept", self.core.index, encode_states(event.kept)])
         return self.core.handle(event)
 
     async def run(self) -> None:
@@ -199,6 +206,9 @@ class Agent:
                 todo.extend(self._controller_reply(await self._ask_controller(ue_request(act))))
             elif kind is loop.RecordTrial:
                 self._trials.append(act)
+                if self.telemetry is not None:
+                    self.telemetry.add(["trial", act.position_index, act.trial, act.label, 1 if act.worse else 0,
+                                        num(act.measured_dbm), num(act.reference_dbm)])
             elif kind is loop.MoveTo:
                 await self._move(act)
                 todo.extend(core.handle(loop.PositionReached(act.position_index)))
@@ -210,6 +220,9 @@ class Agent:
                 self.results.append_text(self._lines.position_line(act))
                 self._save_kept(act.position_index)
                 self.counters["positions"] += 1
+                if self.telemetry is not None:
+                    self.telemetry.add(["position", act.position_index, num(act.measured_dbm), num(act.truth_dbm),
+                                        act.trials])
             elif kind is loop.ScanComplete:
                 self.done.set()
                 return
@@ -263,6 +276,15 @@ class Agent:
     def close(self) -> None:
         self.results.close()
         self.trace.close()
+
+    def telemetry_state(self) -> dict:
+        """What the live view shows of the UE besides its events (each batch carries it)."""
+        return {"step": self.core.step.value, "position_index": self.core.index,
+                "positions_total": len(self.core.positions_m), "threshold_dbm": self.threshold,
+                "trial": self.core.trials, "trials": self.core.counters["trials"],
+                "adaptations": self.core.counters["triggers"], "positions_recorded": self.counters["positions"],
+                "controller_silent": self.counters["controller_silent"],
+                "counters": endpoint_summary(self.ep.counters)}
 
     def status(self) -> dict:
         return {"daemon": "ue-agent", "state": self.core.step.value, "position_index": self.core.index,
@@ -356,6 +378,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         if start:
             agent.resume_states = kept_after(out / "kept.json", agent.run_id, start - 1, layout_from_config(cfg).num_elements)
         ep.on_peer_restart = agent.on_peer_restart
+        agent.telemetry = telemetry_link(ep, net, "ue_agent", agent.telemetry_state)
 
         def handler(request):
             if isinstance(request.message, StatusRequest):
@@ -403,6 +426,8 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
                               positions_recorded=start + (agent.counters["positions"] if agent else 0))
         raise
     finally:
+        if agent is not None and agent.telemetry is not None:
+            await agent.telemetry.close()
         if agent is not None:
             agent.close()
             await sensor.close()

@@ -1,0 +1,145 @@
+"""Telemetry for the live view: loop events batched into :class:`~ris_core.protocol.Telemetry`
+datagrams (sans-IO: no socket, no clock; the sender passes ``now``).
+
+A loop of a thousand trials per second cannot afford a datagram per trial, and polling ``status``
+cannot show every trial's bit. So each daemon appends its loop events to a
+:class:`TelemetryBatcher` (a list append per event) and, every ``network.telemetry_interval_s``
+(and sooner when a batch is full), turns what has gathered into as few datagrams as fit
+:data:`~ris_core.protocol.MAX_DATAGRAM`, the daemon's current state riding on the last one. The
+datagrams are notifications: never answered, never retransmitted, so a slow or absent monitor costs
+the loop nothing more. A lost batch loses its events (the monitor counts the gap in ``seq``); the
+run directory, not the monitor, is the record.
+
+A batch is one JSON object (docs/watch.md)::
+
+    {"v": 1, "source": "ue_agent", "seq": 17, "t": 1766000000.25, "t_prev": 1766000000.2,
+     "events": [["trial", 3, 12, "G1_4", 0, -61.2, -63.0], ...], "state": {...}, "dropped": 0}
+
+``t`` and ``t_prev`` are the sender's wall clock at this batch and the one before: the events of a
+batch happened between them, in order (they carry no time of their own: the loop reads no clock for
+them). Element states travel as text, one hexadecimal digit per element (K <= 16 states, the
+protocol's 4 bits per element at most): ``"0110..."``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from ris_core.auth import TAG_SIZE
+from ris_core.protocol import HEADER_SIZE, MAX_DATAGRAM, Telemetry
+
+__all__ = ["TELEMETRY_VERSION", "MAX_PAYLOAD", "TelemetryBatcher", "encode_states", "decode_states", "num",
+           "ENDPOINT_DROPS"]
+
+TELEMETRY_VERSION = 1
+MAX_PAYLOAD = MAX_DATAGRAM - HEADER_SIZE - TAG_SIZE  # what one authenticated datagram carries
+_HEX = np.frombuffer(b"0123456789abcdef", dtype=np.uint8)
+_ENVELOPE = 160  # bytes of a batch's own keys around its events (v, source, seq, t, t_prev, dropped)
+
+# The endpoint counters that are datagrams dropped on arrival (docs/protocol.md §6), summed as "drops".
+ENDPOINT_DROPS = ("malformed", "unauthenticated", "replayed", "stale_boot", "dropped_unknown_peer")
+
+
+def encode_states(states: Any) -> str:
+    """An element-state vector (alphabet indices, 0..15) as text: one hex digit per element."""
+    arr = np.asarray(states, dtype=np.uint8)
+    if arr.size and int(arr.max()) > 15:
+        raise ValueError("telemetry carries at most 16 states per element")
+    return _HEX[arr].tobytes().decode("ascii")
+
+
+def decode_states(text: str) -> np.ndarray:
+    """The inverse of :func:`encode_states`; ``ValueError`` for anything but hex digits."""
+    if not isinstance(text, str):
+        raise ValueError("states must be a string of hex digits")
+    raw = np.frombuffer(text.encode("ascii", errors="strict"), dtype=np.uint8)
+    digits = np.where(raw <= ord("9"), raw - ord("0"), raw - ord("a") + 10).astype(np.int16)
+    if raw.size and (((raw < ord("0")) | ((raw > ord("9")) & (raw < ord("a"))) | (raw > ord("f"))).any()):
+        raise ValueError("states must be a string of hex digits")
+    return digits.astype(np.uint8)
+
+
+def num(value: float) -> float | None:
+    """A float for JSON: NaN (unknown, e.g. a hardware run's ground truth) becomes null."""
+    return value if value == value and not math.isinf(value) else None
+
+
+def _dumps(obj: Any) -> str:
+    return json.dumps(obj, allow_nan=False, separators=(",", ":"))
+
+
+class TelemetryBatcher:
+    """Loop events of one daemon, gathered and cut into :class:`Telemetry` messages.
+
+    ``add(event)`` takes a JSON-able list whose first item names the kind; it returns True once
+    ``max_events`` are waiting (the shell then flushes at once instead of waiting for its timer).
+    More than ``max_pending`` waiting (a shell that cannot keep up) drops the newest, counted in
+    ``dropped``; so does an event too large for a datagram on its own.
+    """
+
+    def __init__(self, source: str, *, max_payload: int = MAX_PAYLOAD, max_events: int = 256,
+                 max_pending: int = 20_000) -> None:
+        self.source = source
+        self.max_payload = max_payload
+        self.max_events = max_events
+        self.max_pending = max_pending
+        self.seq = 0
+        self.dropped = 0
+        self.batches = 0
+        self._events: list[list] = []
+        self._t_prev: float | None = None
+
+    def add(self, event: list) -> bool:
+        events = self._events
+        if len(events) >= self.max_pending:
+            self.dropped += 1
+            return True
+        events.append(event)
+        return len(events) >= self.max_events
+
+    @property
+    def pending(self) -> int:
+        return len(self._events)
+
+    def flush(self, now: float, state: Mapping[str, Any] | None = None) -> list[Telemetry]:
+        """The messages carrying every event gathered since the last flush, in order, ``state``
+        on the last one (a batch with no events still carries the state: the monitor's view of
+        the counters and of a daemon that waits)."""
+        events, self._events = self._events, []
+        t_prev = now if self._t_prev is None else self._t_prev
+        self._t_prev = now
+        state_text = _dumps(dict(state)) if state is not None else "null"
+        budget = self.max_payload - _ENVELOPE
+        chunks: list[list[str]] = []
+        current: list[str] = []
+        size = len(state_text)
+        for event in events:
+            try:
+                text = _dumps(event)
+            except (TypeError, ValueError):
+                self.dropped += 1  # NaN or an object JSON cannot carry: a bug upstream, counted
+                continue
+            if len(text) + 1 + len(state_text) > budget:
+                self.dropped += 1  # cannot travel even alone (e.g. states of > ~8000 elements)
+                continue
+            if size + len(text) + 1 > budget:
+                chunks.append(current)
+                current, size = [], len(state_text)
+            current.append(text)
+            size += len(text) + 1
+        chunks.append(current)
+        out = []
+        for i, chunk in enumerate(chunks):
+            self.seq += 1
+            last = i == len(chunks) - 1
+            text = (f'{{"v":{TELEMETRY_VERSION},"source":{_dumps(self.source)},"seq":{self.seq},'
+                    f'"t":{_dumps(now)},"t_prev":{_dumps(t_prev)},"dropped":{self.dropped},'
+                    f'"events":[{",".join(chunk)}],"state":{state_text if last else "null"}}}')
+            out.append(Telemetry(json.loads(text)))
+        self.batches += len(out)
+        return out

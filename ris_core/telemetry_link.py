@@ -1,0 +1,86 @@
+"""The asyncio shell of :mod:`ris_core.telemetry`: a daemon's batches sent to ``network.monitor``.
+
+:func:`telemetry_link` gives None when the config names no monitor: the daemons then test one
+``is not None`` per event and send nothing. Otherwise a timer task flushes the batcher every
+``network.telemetry_interval_s`` through the daemon's own endpoint (authenticated like every other
+datagram, fire and forget). The monitor's ``Hello`` (answered by the endpoint core) tells the daemon
+the monitor's boot, which every notification must name: until the first one arrives the monitor
+drops what it is sent, counted there as ``unknown_boot``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from ris_core.log import get_logger
+from ris_core.telemetry import ENDPOINT_DROPS, TelemetryBatcher
+
+__all__ = ["TelemetryLink", "telemetry_link", "endpoint_summary"]
+
+log = get_logger("telemetry")
+
+
+def endpoint_summary(counters: Mapping[str, int]) -> dict[str, int]:
+    """The endpoint counters the live view shows: retransmissions, drops (datagrams refused on
+    arrival, summed), timeouts and silent peers."""
+    return {"retransmissions": counters.get("retransmissions", 0),
+            "drops": sum(counters.get(k, 0) for k in ENDPOINT_DROPS),
+            "timeouts": counters.get("timeouts", 0), "silences": counters.get("silences", 0),
+            "send_errors": counters.get("send_errors", 0)}
+
+
+class TelemetryLink:
+    def __init__(self, endpoint, address: tuple[str, int], source: str, state: Callable[[], Mapping[str, Any]],
+                 interval_s: float) -> None:
+        self.endpoint = endpoint
+        self.address = address
+        self.state = state
+        self.interval_s = interval_s
+        self.batcher = TelemetryBatcher(source)
+        self._task: asyncio.Task | None = None
+        self._failed = False
+
+    def add(self, event: list) -> None:
+        """One loop event (a list, its kind first). Cheap: an append, and a send once a batch is full."""
+        if self.batcher.add(event):
+            self.flush()
+
+    def flush(self) -> None:
+        try:
+            state = self.state()
+            for message in self.batcher.flush(time.time(), state):
+                self.endpoint.notify(self.address, message)
+        except Exception as exc:  # the view must never stop the loop
+            if not self._failed:
+                self._failed = True
+                log.warning("telemetry_failed", error=f"{type(exc).__name__}: {exc}")
+
+    def start(self) -> "TelemetryLink":
+        self._task = asyncio.ensure_future(self._run())
+        return self
+
+    async def _run(self) -> None:
+        while True:
+            await asyncio.sleep(self.interval_s)
+            self.flush()
+
+    async def close(self) -> None:
+        """Stop the timer, after a last batch (the final state: a finished scan shows as finished)."""
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+        if not self.endpoint.closed:
+            self.flush()
+
+
+def telemetry_link(endpoint, network, source: str, state: Callable[[], Mapping[str, Any]]) -> TelemetryLink | None:
+    """A started link to the configured monitor, or None where ``network.monitor`` is not set."""
+    if network.monitor is None:
+        return None
+    return TelemetryLink(endpoint, network.monitor, source, state, network.telemetry_interval_s).start()

@@ -1,0 +1,52 @@
+"""The telemetry batcher (sans-IO): events cut into datagrams that fit, in order, state on the last."""
+
+import numpy as np
+import pytest
+
+from ris_core.protocol import MAX_DATAGRAM, Role, decode, frame
+from ris_core.telemetry import TelemetryBatcher, decode_states, encode_states, num
+
+KEY = bytes(range(32))
+
+
+def test_states_round_trip_with_sixteen_states_and_refuse_more():
+    states = np.arange(40) % 16
+    text = encode_states(states)
+    assert text[:17] == "0123456789abcdef0" and np.array_equal(decode_states(text), states)
+    with pytest.raises(ValueError):
+        encode_states([16])
+    with pytest.raises(ValueError):
+        decode_states("01g")
+
+
+def test_events_split_into_datagrams_that_fit_in_order_with_state_last():
+    b = TelemetryBatcher("ue_agent")
+    for i in range(3000):
+        b.add(["trial", i // 100, i % 100 + 1, f"G1_{i % 9}", i % 2, -60.0 - i / 1000, num(float("nan"))])
+    msgs = b.flush(100.0, {"position_index": 29})
+    assert len(msgs) > 1
+    seen = []
+    for j, m in enumerate(msgs):
+        data = frame(m, Role.UE, 1, 2, j + 1, 0, 0, KEY)
+        assert len(data) <= MAX_DATAGRAM
+        body = decode(data, key=KEY, require_auth=True).message.json
+        assert body["source"] == "ue_agent" and body["seq"] == j + 1
+        assert (body["state"] is None) == (j < len(msgs) - 1)
+        seen += body["events"]
+    assert [e[1] * 100 + e[2] - 1 for e in seen] == list(range(3000))
+    assert seen[0][6] is None and b.dropped == 0
+    nxt = b.flush(100.05, {"position_index": 30})
+    body = nxt[0].json
+    assert len(nxt) == 1 and body["events"] == [] and body["t_prev"] == 100.0 and body["state"]["position_index"] == 30
+
+
+def test_full_batch_asks_for_a_flush_and_oversized_or_overflowing_events_are_counted():
+    b = TelemetryBatcher("controller", max_events=3, max_pending=5)
+    assert [b.add(["x", i]) for i in range(3)] == [False, False, True]
+    b.add(["x", 3])
+    b.add(["x", 4])
+    b.add(["x", 5])  # beyond max_pending: dropped
+    b.add(["kept", 0, "0" * 20_000])  # cannot travel alone
+    msgs = b.flush(1.0)
+    assert [e[1] for m in msgs for e in m.json["events"]] == [0, 1, 2, 3, 4]
+    assert b.dropped == 2 and msgs[-1].json["dropped"] == 2
