@@ -40,7 +40,7 @@ __all__ = ["run_hash", "run_id", "result_keys", "RunDir", "RunDirError", "MANIFE
 MANIFEST = "run.json"
 LOCK = ".lock"
 # Files whose presence makes a directory a run (a directory with only logs or a lock is empty).
-RECORD_FILES = ("results.csv", "trace.csv", "summary.json", "kept.json", MANIFEST)
+RECORD_FILES = ("results.csv", "trace.csv", "summary.json", "kept.json", "kept.csv", MANIFEST)
 # What a daemon's --fresh moves aside: the files it writes. Logs and configs that the processes
 # around it (demo, bench) have open in the same directory stay where they are.
 RUN_FILES = (*RECORD_FILES, "config.yaml")

@@ -78,8 +78,9 @@ class TelemetryBatcher:
 
     ``add(event)`` takes a JSON-able list whose first item names the kind; it returns True once
     ``max_events`` are waiting (the shell then flushes at once instead of waiting for its timer).
-    More than ``max_pending`` waiting (a shell that cannot keep up) drops the newest, counted in
-    ``dropped``; so does an event too large for a datagram on its own.
+    More than ``max_pending`` waiting (the shell holds them until the monitor is there) drops the
+    oldest, counted in ``dropped``: a monitor that comes late gets the latest events; so is an
+    event too large for a datagram on its own.
     """
 
     def __init__(self, source: str, *, max_payload: int = MAX_PAYLOAD, max_events: int = 256,
@@ -96,10 +97,11 @@ class TelemetryBatcher:
 
     def add(self, event: list) -> bool:
         events = self._events
-        if len(events) >= self.max_pending:
-            self.dropped += 1
-            return True
         events.append(event)
+        if len(events) > self.max_pending:
+            cut = len(events) - self.max_pending // 2  # halve at once: amortised O(1) per event
+            del events[:cut]
+            self.dropped += cut
         return len(events) >= self.max_events
 
     @property

@@ -20,6 +20,7 @@ _COMMANDS = [
     "ris_testbed.compare",
     "ris_testbed.demo",
     "ris_testbed.status",
+    "ris_testbed.watch.command",
     "ris_testbed.configref",
     "ris_testbed.keygen",
     "ris_testbed.bench",

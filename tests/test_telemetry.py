@@ -41,12 +41,11 @@ def test_events_split_into_datagrams_that_fit_in_order_with_state_last():
 
 
 def test_full_batch_asks_for_a_flush_and_oversized_or_overflowing_events_are_counted():
-    b = TelemetryBatcher("controller", max_events=3, max_pending=5)
+    b = TelemetryBatcher("controller", max_events=3, max_pending=6)
     assert [b.add(["x", i]) for i in range(3)] == [False, False, True]
-    b.add(["x", 3])
-    b.add(["x", 4])
-    b.add(["x", 5])  # beyond max_pending: dropped
+    for i in range(3, 7):
+        b.add(["x", i])  # the 7th waiting: the oldest go, the latest stay
     b.add(["kept", 0, "0" * 20_000])  # cannot travel alone
     msgs = b.flush(1.0)
-    assert [e[1] for m in msgs for e in m.json["events"]] == [0, 1, 2, 3, 4]
-    assert b.dropped == 2 and msgs[-1].json["dropped"] == 2
+    assert [e[1] for m in msgs for e in m.json["events"]] == [4, 5, 6]
+    assert b.dropped == 5 and msgs[-1].json["dropped"] == 5

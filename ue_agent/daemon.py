@@ -44,7 +44,7 @@ from ris_core.protocol import FinishReason, Nack, NackCode, Role, RunStarted, St
 from ris_core.config import THRESHOLD_DBM, Num, option_type
 from ris_core.progress import ProgressReporter, is_interactive
 from ris_core.results import (
-    RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, read_records, read_rows, write_atomic, write_json_atomic,
+    KEPT_COLUMNS, RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, read_records, read_rows, write_atomic, write_json_atomic,
 )
 from ris_core.rundir import RunDir, Status, run_id
 from ris_core.scan import scan_positions
@@ -113,6 +113,9 @@ class Agent:
         self.threshold = core.threshold_dbm
         self.results = CsvAppender(out / "results.csv", RESULT_COLUMNS, append=append)
         self.trace = CsvAppender(out / "trace.csv", TRACE_COLUMNS, append=append)
+        # the configuration kept at each position, a row where it changed (KEPT_COLUMNS)
+        self.kept_log = CsvAppender(out / "kept.csv", KEPT_COLUMNS, append=append)
+        self._kept_logged: str | None = None
         self._lines = ScanLines(strategy, self.threshold, core.positions_m)  # the simulator's format
         self._trials: list[loop.RecordTrial] = []  # this position's, written with it
         self._sensor_measure = getattr(sensor, "measure", None)
@@ -233,6 +236,13 @@ class Agent:
         if self.kept is not None and self.kept_file is not None:
             write_json_atomic(self.kept_file, {"run_id": f"{self.run_id:016x}", "after_position": position_index,
                                                "kept": self.kept.tolist()})
+        if self.kept is not None:
+            # After results.csv: a row never names a position that is not recorded. The first
+            # position of each process writes one, so a resumed run's history is whole.
+            text = encode_states(self.kept)
+            if text != self._kept_logged:
+                self.kept_log.append_text(f"{position_index},{text}\n")
+                self._kept_logged = text
 
     async def _move(self, act: loop.MoveTo) -> None:
         self._last_move = act
@@ -276,6 +286,7 @@ class Agent:
     def close(self) -> None:
         self.results.close()
         self.trace.close()
+        self.kept_log.close()
 
     def telemetry_state(self) -> dict:
         """What the live view shows of the UE besides its events (each batch carries it)."""

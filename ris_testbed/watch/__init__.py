@@ -1,0 +1,1 @@
+"""The live view (`ris-testbed watch`)."""

@@ -1,0 +1,121 @@
+"""A finished (or interrupted) run directory as the live view would have seen it.
+
+The ue-agent's record (ris_core/rundir.py): ``run.json`` (configuration, threshold, algorithm,
+status), ``results.csv`` (one row per recorded position, in scan order), ``trace.csv`` (each trial's
+bit and powers), ``kept.csv`` (the kept configuration wherever it changed) and ``kept.json`` (the
+last one). They are fed to a :class:`WatchState` as the telemetry events they stand for, in the
+order they happened; the power plot's abscissa is then the event's number, not a time (the record
+has no clock). A directory without ``kept.csv`` (older runs) shows its ``kept.json`` as the last
+configuration.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import yaml
+
+from ris_core.config import validate_config
+from ris_core.errors import ConfigError
+from ris_core.results import read_rows
+from ris_core.rundir import MANIFEST
+from ris_core.scan import scan_positions
+from ris_core.signal_model import layout_from_config
+from ris_core.telemetry import encode_states
+
+from .state import WatchState
+
+__all__ = ["load_run", "run_config"]
+
+
+def run_config(run_dir: Path) -> dict:
+    """The configuration the run was made with (``run.json``, else ``config.yaml``)."""
+    manifest = run_dir / MANIFEST
+    doc = None
+    try:
+        if manifest.exists():
+            doc = json.loads(manifest.read_text()).get("config")
+        if doc is None and (run_dir / "config.yaml").exists():
+            doc = yaml.safe_load((run_dir / "config.yaml").read_text())
+    except (OSError, ValueError, yaml.YAMLError) as exc:
+        raise ConfigError(f"{run_dir}: cannot read the run's configuration: {exc}") from None
+    if doc is None:
+        raise ConfigError(f"{run_dir}: not a run directory (no {MANIFEST} or config.yaml)")
+    cfg = validate_config(doc, str(run_dir / "config.yaml"))
+    return cfg
+
+
+def _float(text: str | None) -> float:
+    try:
+        return float(text) if text not in (None, "") else math.nan
+    except ValueError:
+        return math.nan
+
+
+def load_run(run_dir: str | Path) -> tuple[WatchState, dict]:
+    """(the state after the run's last recorded event, the run's configuration)."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise ConfigError(f"{run_dir}: no such run directory")
+    cfg = run_config(run_dir)
+    manifest = {}
+    try:
+        manifest = json.loads((run_dir / MANIFEST).read_text())
+    except (OSError, ValueError):
+        pass
+    layout = layout_from_config(cfg)
+    positions = scan_positions(cfg)
+    threshold = manifest.get("threshold_dbm", cfg["experiment"]["thresholds_dbm"][0])
+    strategy = manifest.get("algorithm", cfg["controller"]["algorithm"])
+    state = WatchState(layout.num_elements, len(positions), threshold_dbm=threshold, mode="replay",
+                       history=1_000_000)
+
+    def ours(row: dict) -> bool:
+        return row.get("strategy") == strategy and math.isclose(_float(row.get("threshold_dbm")), float(threshold))
+
+    try:
+        results = [r for r in read_rows(run_dir / "results.csv") if ours(r)] if (run_dir / "results.csv").exists() else []
+        trace = [r for r in read_rows(run_dir / "trace.csv") if ours(r)] if (run_dir / "trace.csv").exists() else []
+        kept_rows = read_rows(run_dir / "kept.csv") if (run_dir / "kept.csv").exists() else []
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{run_dir}: cannot read the run: {exc}") from None
+    trials_at: dict[int, list[dict]] = {}
+    for r in trace:
+        try:
+            trials_at.setdefault(int(r["position_index"]), []).append(r)
+        except (KeyError, ValueError):
+            continue  # a malformed row: the plot and the record tools name it, the view skips it
+    kept_at: dict[int, str] = {}
+    for r in kept_rows:
+        try:
+            kept_at[int(r["position_index"])] = r["kept"]
+        except (KeyError, ValueError):
+            continue
+    x = 0
+    for i, row in enumerate(results[: len(positions)]):
+        for t in trials_at.get(i, []):
+            x += 1
+            state.event(["trial", i, int(t["trial"]), t["candidate"], int(t["worse"] == "1"),
+                         _float(t["measured_dbm"]), _float(t["reference_dbm"])], x)
+        if i in kept_at:
+            try:
+                state.event(["kept", i, kept_at[i]], x)
+            except ValueError:
+                pass
+        x += 1
+        measured = _float(row.get("measured_dbm"))
+        state.event(["position", i, measured, _float(row.get("power_dbm")), int(_float(row.get("trials")) or 0)], x)
+    if not kept_at:
+        try:
+            doc = json.loads((run_dir / "kept.json").read_text())
+            state.event(["kept", int(doc["after_position"]), encode_states(doc["kept"])], x)
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+    state.trial = 0
+    state.step = str(manifest.get("status", "unknown"))
+    state.phase = "idle"
+    state.adaptations = sum(1 for i in range(len(results)) if trials_at.get(i))
+    state.finish()
+    return state, cfg

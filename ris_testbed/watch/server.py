@@ -1,0 +1,250 @@
+"""``ris-testbed watch``: the monitor endpoint and the web server of the live view (asyncio shell).
+
+Live: a UDP endpoint of role MONITOR bound at ``network.monitor`` takes the daemons' Telemetry
+(authenticated with the testbed's key like every datagram) into a :class:`~.state.WatchState`, and
+greets each daemon with ``Hello`` once a second: the reply says it is up, and the Hello tells the
+daemon the monitor's boot, which its telemetry must name. Replay: the state is loaded once from a
+run directory. Either way an aiohttp server (sharing the one event loop) serves the page and its
+assets from the package (no CDN: lab machines are often offline), ``/api/layout``, ``/api/state``
+and ``/metrics`` (Prometheus text, prometheus_client). Only GET routes: the view steers nothing.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import errno
+import importlib.resources
+import math
+import sys
+from collections.abc import Mapping
+
+import numpy as np
+from aiohttp import web
+from prometheus_client import CollectorRegistry, generate_latest
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+
+from ris_core.config import source_of
+from ris_core.daemon import load_network_key
+from ris_core.errors import ConfigError
+from ris_core.log import get_logger
+from ris_core.protocol import Hello, Role, Telemetry
+from ris_core.scan import scan_positions
+from ris_core.signal_model import layout_from_config
+from ris_core.udp import EndpointClosed, PeerTimeout, UdpEndpoint
+
+from .state import SOURCES, WatchState
+
+__all__ = ["layout_document", "build_app", "serve_watch", "PING_S"]
+
+log = get_logger("watch")
+PING_S = 1.0
+_ROLE = {"ue_agent": Role.UE, "controller": Role.CONTROLLER, "emulator": Role.EMULATOR}
+_STATIC = importlib.resources.files("ris_testbed.watch") / "static"
+_TYPES = {".html": "text/html", ".js": "application/javascript", ".css": "text/css", ".svg": "image/svg+xml"}
+
+
+def _spacing_m(positions_yz: np.ndarray, configured_m: float) -> float:
+    """Nearest-neighbour distance of the elements (the drawn cell size)."""
+    n = len(positions_yz)
+    if n < 2 or n > 3000:
+        return configured_m
+    d = np.sqrt(((positions_yz[:, None, :] - positions_yz[None, :, :]) ** 2).sum(-1))
+    d[np.diag_indices(n)] = np.inf
+    return float(d.min())
+
+
+def layout_document(cfg: Mapping, *, mode: str) -> dict:
+    """``/api/layout``: what the page draws once (the RIS in its geometry, the scan grid)."""
+    layout = layout_from_config(cfg)
+    yz = layout.positions_m[:, 1:3]
+    positions = scan_positions(cfg)
+    shape = {"hexagonal": "hexagon", "rectangular": "square"}.get(layout.lattice, "circle")
+    return {
+        "mode": mode,
+        "layout": layout.name,
+        "lattice": layout.lattice,
+        "shape": shape,
+        "num_states": len(cfg["scenario"]["ris"]["alphabet"]),
+        "element_ids": list(layout.element_ids),
+        "y_m": np.round(yz[:, 0], 6).tolist(),
+        "z_m": np.round(yz[:, 1], 6).tolist(),
+        "spacing_m": _spacing_m(yz, cfg["scenario"]["ris"]["element_spacing_m"]),
+        "positions_m": np.round(positions[:, :2], 6).tolist(),
+        "step_m": cfg["scan"]["step_m"],
+        "config": source_of(cfg),
+    }
+
+
+class _Metrics:
+    """The state's numbers as Prometheus metrics, read at each scrape (nothing kept twice)."""
+
+    def __init__(self, state_of, clock) -> None:
+        self.state_of = state_of
+        self.clock = clock
+
+    def collect(self):
+        st: WatchState = self.state_of()
+        now = self.clock()
+
+        def gauge(name, doc, value):
+            g = GaugeMetricFamily(name, doc)
+            g.add_metric([], float(value))
+            return g
+
+        def counter(name, doc, value):
+            c = CounterMetricFamily(name, doc)
+            c.add_metric([], float(value))
+            return c
+
+        yield gauge("ris_watch_position_index", "index of the position being measured", st.position_index)
+        yield gauge("ris_watch_positions_total", "positions in the scan", st.positions_total)
+        yield gauge("ris_watch_positions_recorded", "positions recorded so far", len(st.recorded))
+        yield counter("ris_watch_trials", "trials run (UE)", st.trials)
+        yield counter("ris_watch_adaptations", "adaptations triggered (UE)", st.adaptations)
+        kept, reverted = st.kept_reverted()
+        yield counter("ris_watch_kept_flips", "trials whose candidate was kept", kept)
+        yield counter("ris_watch_reverted", "trials whose candidate was reverted", reverted)
+        yield gauge("ris_watch_trials_per_second", "trial rate over the last seconds", st.trials_per_s())
+        eta = st.eta_s()
+        if eta is not None:
+            yield gauge("ris_watch_eta_seconds", "estimated time to the end of the scan", eta)
+        for name, doc, value in (("ris_watch_last_power_dbm", "last measured power", st.last_power_dbm),
+                                 ("ris_watch_threshold_dbm", "the UE's threshold P_TS", st.threshold_dbm)):
+            if value is not None and math.isfinite(value):
+                yield gauge(name, doc, value)
+        c = st.counters()
+        for key, doc in (("retransmissions", "requests sent again, summed over the daemons"),
+                         ("drops", "datagrams the daemons refused on arrival"),
+                         ("timeouts", "requests that failed"),
+                         ("telemetry_batches", "telemetry batches received"),
+                         ("telemetry_lost", "telemetry batches lost on the way (gaps in seq)")):
+            yield counter(f"ris_watch_{key}", doc, c[key])
+        up = GaugeMetricFamily("ris_watch_peer_up", "1 if the daemon was heard in the last seconds", labels=["peer"])
+        for name, p in st.peer_states(now).items():
+            up.add_metric([name], 0.0 if p["state"] in ("unknown", "silent") else 1.0)
+        yield up
+
+
+def build_app(state_of, layout_doc: dict, clock) -> web.Application:
+    """The read-only web application. ``state_of()`` gives the current :class:`WatchState`."""
+    registry = CollectorRegistry(auto_describe=False)
+    registry.register(_Metrics(state_of, clock))
+
+    async def index(_request):
+        return web.Response(body=(_STATIC / "index.html").read_bytes(), content_type="text/html")
+
+    async def static(request):
+        name = request.match_info["name"]
+        suffix = name[name.rfind("."):] if "." in name else ""
+        if "/" in name or name.startswith(".") or suffix not in _TYPES:
+            raise web.HTTPNotFound()
+        path = _STATIC / name
+        if not path.is_file():
+            raise web.HTTPNotFound()
+        return web.Response(body=path.read_bytes(), content_type=_TYPES[suffix])
+
+    async def layout(_request):
+        return web.json_response(layout_doc)
+
+    async def state(request):
+        try:
+            since = int(request.query.get("since", "0"))
+        except ValueError:
+            raise web.HTTPBadRequest(text="since: expected an integer") from None
+        return web.json_response(state_of().snapshot(clock(), max(since, 0)))
+
+    async def metrics(_request):
+        return web.Response(body=generate_latest(registry), headers={"Content-Type": "text/plain; version=0.0.4"})
+
+    app = web.Application()
+    app.router.add_get("/", index)
+    app.router.add_get("/static/{name}", static)
+    app.router.add_get("/api/layout", layout)
+    app.router.add_get("/api/state", state)
+    app.router.add_get("/metrics", metrics)
+    return app
+
+
+async def _ping(ep: UdpEndpoint, peers: dict[str, tuple[str, int]], state: WatchState) -> None:
+    loop = asyncio.get_running_loop()
+
+    async def one(name, addr):
+        try:
+            await ep.request(addr, Hello(), max_tries=2, timeout_s=PING_S * 0.9)
+            state.peer_answered(name, loop.time(), True)
+        except (PeerTimeout, EndpointClosed):
+            state.peer_answered(name, loop.time(), False)
+
+    while True:
+        await asyncio.gather(*(one(n, a) for n, a in peers.items()))
+        await asyncio.sleep(PING_S)
+
+
+async def serve_watch(cfg: Mapping, http: tuple[str, int], stop: asyncio.Event, *,
+                      replay: WatchState | None = None, ready=None) -> int:
+    """Run until ``stop`` is set. ``ready(url)`` is called once the page can be loaded."""
+    loop = asyncio.get_running_loop()
+    mode = "live" if replay is None else "replay"
+    layout = layout_from_config(cfg)
+    doc = layout_document(cfg, mode=mode)
+    ep = pinger = None
+    if replay is None:
+        net = cfg["network"]
+        if net["monitor"]["host"] is None:
+            raise ConfigError(f"{source_of(cfg)}: network.monitor: not set, so the daemons send no telemetry; "
+                              "add `monitor: {host: 127.0.0.1, port: 47814}` under network in the config "
+                              "every daemon runs with")
+        state = WatchState(layout.num_elements, len(scan_positions(cfg)),
+                           threshold_dbm=cfg["experiment"]["thresholds_dbm"][0])
+        key = load_network_key(cfg)
+        try:
+            ep = await UdpEndpoint.create(net["monitor"]["host"], net["monitor"]["port"], Role.MONITOR, key=key,
+                                          require_auth=net["require_auth"] and key is not None)
+        except OSError as exc:
+            raise ConfigError(f"{source_of(cfg)}: network.monitor: cannot bind {net['monitor']['host']}:"
+                              f"{net['monitor']['port']}: {exc.strerror or exc}") from None
+
+        def on_notification(ev) -> None:
+            if type(ev.message) is Telemetry:
+                state.apply(ev.message.json, loop.time())
+
+        ep.on_notification = on_notification
+        from ris_testbed.status import targets
+
+        peers = {n: (net[n]["host"], net[n]["port"]) for n in targets(dict(cfg)) if n in SOURCES}
+        # The daemons' Hello is answered (by the endpoint core) at their configured addresses: it
+        # tells them our boot, which their telemetry must name. Nothing else is served.
+        ep.serve(lambda request: None, {_ROLE[n]: a for n, a in peers.items()})
+        pinger = asyncio.ensure_future(_ping(ep, peers, state))
+    else:
+        state = replay
+    app = build_app(lambda: state, doc, loop.time)
+    runner = web.AppRunner(app, access_log=None)
+    await runner.setup()
+    try:
+        site = web.TCPSite(runner, http[0], http[1])
+        try:
+            await site.start()
+        except OSError as exc:
+            code = exc.errno if exc.errno in (errno.EADDRINUSE, errno.EADDRNOTAVAIL, errno.EACCES) else None
+            raise ConfigError(f"--http: cannot listen on {http[0]}:{http[1]}: {exc.strerror or exc}"
+                              + (" (is another watch running?)" if code == errno.EADDRINUSE else "")) from None
+        addresses = runner.addresses  # the bound (host, port, ...): port 0 asks for any free one
+        port = addresses[0][1] if addresses else http[1]
+        host = http[0] if ":" not in http[0] else f"[{http[0]}]"
+        url = f"http://{host}:{port}/"
+        where = "" if ep is None else f", telemetry on udp {ep.local_address[0]}:{ep.local_address[1]}"
+        print(f"watch: live view at {url} ({mode}{where}; Ctrl-C stops)", file=sys.stderr, flush=True)
+        if ready is not None:
+            ready(url)
+        await stop.wait()
+    finally:
+        if pinger is not None:
+            pinger.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await pinger
+        if ep is not None:
+            await ep.close()
+        await runner.cleanup()
+    return 0

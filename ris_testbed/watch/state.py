@@ -1,0 +1,282 @@
+"""What the live view knows of a run, fed by telemetry batches or by a run directory (sans-IO).
+
+:class:`WatchState` takes the daemons' :mod:`ris_core.telemetry` batches (``apply``), the monitor's
+own view of each daemon (``peer_answered``) and gives ``/api/state`` (``snapshot``) and the values
+behind ``/metrics``. ``now`` is passed in everywhere; nothing here reads a clock or a socket.
+
+Events are numbered as they arrive (``cursor``): the page asks for those after the last it has
+(``since``), so it draws every trial and every recorded position once, however often it polls.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from ris_core.telemetry import decode_states
+
+__all__ = ["WatchState", "SOURCES", "RATE_WINDOW_S", "PEER_SILENT_S"]
+
+SOURCES = ("ue_agent", "controller", "emulator")
+RATE_WINDOW_S = 3.0  # trials/s over the last few seconds: the current rate, not the run's mean
+PEER_SILENT_S = 2.0  # nothing heard for this long from a daemon that sent before: silent
+_MAX_EVENTS_PER_REPLY = 5000
+
+
+def _finite(v: Any) -> float | None:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
+
+
+class WatchState:
+    """``num_elements`` and ``positions_total`` come from the config; ``history`` bounds the power
+    samples kept for the plot (the run directory keeps them all)."""
+
+    def __init__(self, num_elements: int, positions_total: int, *, threshold_dbm: float | None = None,
+                 history: int = 4000, mode: str = "live") -> None:
+        self.num_elements = num_elements
+        self.positions_total = positions_total
+        self.threshold_dbm = threshold_dbm
+        self.mode = mode  # live | replay
+        self.cursor = 0
+        self.events: deque[list] = deque(maxlen=history)  # [cursor, kind, x, ...]
+        self.recorded: dict[int, float | None] = {}
+        self.position_index = 0
+        self.trial = 0
+        self.trials = 0
+        self.adaptations = 0
+        self.kept_flips = 0
+        self.reverted = 0
+        self.last_power_dbm: float | None = None
+        self.kept: np.ndarray | None = None
+        self.shown: np.ndarray | None = None
+        self.kept_at: dict[int, str] = {}  # position index -> kept configuration after it (hex)
+        self.step = "unknown"
+        self.phase = "unknown"
+        self.sources: dict[str, dict] = {}
+        self.peers: dict[str, dict] = {n: {"heard": None, "answered": None, "state": "unknown"} for n in SOURCES}
+        self.lost_batches = 0
+        self.bad_batches = 0
+        self.batches = 0
+        self._t0: float | None = None
+        self._rate: deque[tuple[float, int]] = deque()
+        self._pos_rate: deque[tuple[float, int]] = deque()
+        self._finished = False
+        self._controller_counts: tuple[int, int] | None = None
+
+    # --- input ---------------------------------------------------------------------------------------
+
+    def apply(self, batch: Mapping[str, Any], now: float) -> bool:
+        """One telemetry batch; False (and counted) for one this view cannot read."""
+        try:
+            self._apply(batch, now)
+        except (KeyError, TypeError, ValueError, IndexError):
+            self.bad_batches += 1
+            return False
+        self.batches += 1
+        return True
+
+    def _apply(self, batch: Mapping[str, Any], now: float) -> None:
+        source = batch["source"]
+        if source not in SOURCES:
+            raise ValueError(f"unknown source {source!r}")
+        seq, t, t_prev = int(batch["seq"]), float(batch["t"]), float(batch["t_prev"])
+        events = batch["events"]
+        if not isinstance(events, list):
+            raise TypeError("events")
+        src = self.sources.setdefault(source, {"seq": 0, "dropped": 0, "state": {}})
+        if src["seq"] and seq > src["seq"] + 1:
+            self.lost_batches += seq - src["seq"] - 1
+        src["seq"] = seq
+        src["dropped"] = int(batch.get("dropped", 0))
+        if self._t0 is None:
+            self._t0 = t_prev
+        n = len(events)
+        for i, ev in enumerate(events):
+            # the events of a batch happened between the previous batch and this one, in order
+            x = (t_prev + (t - t_prev) * (i + 1) / n) - self._t0
+            self.event(ev, x)
+        state = batch.get("state")
+        if isinstance(state, Mapping):
+            src["state"] = dict(state)
+            self._take_state(source, state, now)
+        self.peers[source]["heard"] = now
+
+    def event(self, ev: list, x: float) -> None:
+        """One loop event at abscissa ``x`` (seconds since the first batch; in a replay, the
+        event's number)."""
+        kind = ev[0]
+        if kind == "trial":
+            _, pos, trial, label, worse, measured, reference = ev[:7]
+            worse = bool(worse)
+            measured = _finite(measured)
+            self.trials += 1
+            self.trial = int(trial)
+            self.position_index = int(pos)
+            if worse:
+                self.reverted += 1
+            else:
+                self.kept_flips += 1
+            if measured is not None:
+                self.last_power_dbm = measured
+            self._store(["trial", round(x, 4), measured, _finite(reference), int(pos), int(trial), str(label),
+                         0 if worse else 1])
+        elif kind == "position":
+            _, pos, measured = ev[:3]
+            pos = int(pos)
+            measured = _finite(measured)
+            if not 0 <= pos < self.positions_total:
+                raise ValueError("position index out of range")
+            self.recorded[pos] = measured
+            self.position_index = min(pos + 1, self.positions_total)
+            self.trial = 0
+            if measured is not None:
+                self.last_power_dbm = measured
+            self._store(["position", round(x, 4), measured, pos])
+        elif kind == "kept":
+            _, pos, text = ev[:3]
+            states = decode_states(text)
+            if states.size != self.num_elements:
+                raise ValueError("kept configuration of another RIS")
+            self.kept = states
+            self.kept_at[int(pos)] = text
+            self._store(["kept", round(x, 4), int(pos)])
+        # other kinds: from a newer daemon; ignored
+
+    def _store(self, item: list) -> None:
+        self.cursor += 1
+        self.events.append([self.cursor, *item])
+
+    def _take_state(self, source: str, st: Mapping[str, Any], now: float) -> None:
+        if source == "ue_agent":
+            self.step = str(st.get("step", self.step))
+            if "positions_total" in st:
+                self.positions_total = int(st["positions_total"])
+            if "position_index" in st:
+                self.position_index = int(st["position_index"])
+            if _finite(st.get("threshold_dbm")) is not None:
+                self.threshold_dbm = float(st["threshold_dbm"])
+            self.trial = int(st.get("trial", self.trial))
+            self.adaptations = int(st.get("adaptations", self.adaptations))
+            trials = int(st.get("trials", 0))
+            self.trials = max(self.trials, trials)  # the UE's count; events lost on the way still count
+            self._window(self._rate, now, trials)
+            self._window(self._pos_rate, now, self.position_index, 30.0)
+        elif source == "controller":
+            self.phase = str(st.get("phase", self.phase))
+            # the controller's counts (every bit it acted on) over the events that reached us
+            self._controller_counts = (int(st.get("kept_flips", 0)), int(st.get("reverted", 0)))
+            for key, attr in (("shown", "shown"), ("kept", "kept")):
+                text = st.get(key)
+                if isinstance(text, str):
+                    states = decode_states(text)
+                    if states.size == self.num_elements:
+                        setattr(self, attr, states)
+        self.peers[source]["state"] = str(st.get("step", st.get("phase", "up")))
+
+    @staticmethod
+    def _window(q: deque, now: float, value: int, span_s: float = RATE_WINDOW_S) -> None:
+        q.append((now, value))
+        while len(q) > 2 and q[1][0] <= now - span_s:
+            q.popleft()
+
+    def peer_answered(self, name: str, now: float, answered: bool) -> None:
+        """The monitor's own Hello to ``name`` was answered (or not)."""
+        if answered:
+            self.peers[name]["answered"] = now
+
+    def finish(self) -> None:
+        """A replay: the run is over (no rate, no ETA)."""
+        self._finished = True
+
+    # --- output --------------------------------------------------------------------------------------
+
+    def element_states(self) -> np.ndarray | None:
+        return self.shown if self.shown is not None else self.kept
+
+    def subgroup(self) -> list[int]:
+        """Elements under trial: where what the RIS shows differs from what the controller keeps."""
+        if self.shown is None or self.kept is None or self.phase != "adapting":
+            return []
+        return np.flatnonzero(self.shown != self.kept).tolist()
+
+    def kept_reverted(self) -> tuple[int, int]:
+        return self._controller_counts if self._controller_counts is not None else (self.kept_flips, self.reverted)
+
+    def trials_per_s(self) -> float:
+        q = self._rate
+        if self._finished or len(q) < 2 or q[-1][0] <= q[0][0]:
+            return 0.0
+        return max(q[-1][1] - q[0][1], 0) / (q[-1][0] - q[0][0])
+
+    def eta_s(self) -> float | None:
+        q = self._pos_rate
+        remaining = self.positions_total - self.position_index
+        if self._finished or remaining <= 0:
+            return 0.0 if remaining <= 0 else None
+        if len(q) < 2 or q[-1][1] <= q[0][1]:
+            return None
+        rate = (q[-1][1] - q[0][1]) / (q[-1][0] - q[0][0])
+        return remaining / rate
+
+    def peer_states(self, now: float) -> dict[str, dict]:
+        out = {}
+        for name, p in self.peers.items():
+            last = max((t for t in (p["heard"], p["answered"]) if t is not None), default=None)
+            if self.mode == "replay":
+                state = "replay"
+            elif last is None:
+                state = "unknown"
+            elif now - last > PEER_SILENT_S:
+                state = "silent"
+            else:
+                state = p["state"] if p["heard"] is not None and now - p["heard"] <= PEER_SILENT_S else "up"
+            out[name] = {"state": state, "age_s": None if last is None else round(now - last, 3)}
+        return out
+
+    def counters(self) -> dict[str, int]:
+        c = {"retransmissions": 0, "drops": 0, "timeouts": 0}
+        for src in self.sources.values():
+            for k in c:
+                c[k] += int(src["state"].get("counters", {}).get(k, 0))
+        c["telemetry_batches"] = self.batches
+        c["telemetry_lost"] = self.lost_batches
+        c["telemetry_dropped_events"] = sum(s["dropped"] for s in self.sources.values())
+        c["telemetry_unreadable"] = self.bad_batches
+        return c
+
+    def snapshot(self, now: float, since: int = 0) -> dict[str, Any]:
+        """``/api/state`` (docs/watch.md): the documented keys, and the events after ``since``."""
+        states = self.element_states()
+        new = [e for e in self.events if e[0] > since] if since < self.cursor else []
+        rate = self.trials_per_s()
+        eta = self.eta_s()
+        kept_flips, reverted = self.kept_reverted()
+        return {
+            "mode": self.mode,
+            "position_index": self.position_index,
+            "positions_total": self.positions_total,
+            "positions_recorded": len(self.recorded),
+            "threshold_dbm": self.threshold_dbm,
+            "last_power_dbm": self.last_power_dbm,
+            "step": self.step,
+            "phase": self.phase,
+            "trial": self.trial,
+            "trials": self.trials,
+            "kept_flips": kept_flips,
+            "reverted": reverted,
+            "adaptations": self.adaptations,
+            "trials_per_s": round(rate, 2),
+            "eta_s": None if eta is None else round(eta, 1),
+            "element_states": None if states is None else states.tolist(),
+            "kept_states": None if self.kept is None else self.kept.tolist(),
+            "subgroup": self.subgroup(),
+            "counters": self.counters(),
+            "peers": self.peer_states(now),
+            "cursor": self.cursor,
+            "events": new[-_MAX_EVENTS_PER_REPLY:],
+            "recorded": [[i, v] for i, v in self.recorded.items()] if since == 0 else None,
+        }

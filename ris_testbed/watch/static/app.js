@@ -1,0 +1,287 @@
+// The live view: draws /api/layout once, then polls /api/state (about 10 times a second) and
+// updates the RIS map, the power plot, the scan map and the counters. Read-only: only GETs.
+"use strict";
+
+const POLL_MS = 80;
+const POWER_POINTS = 600; // samples kept on the power plot
+const STATE_COLOURS = ["#1e88e5", "#fdd835", "#43a047", "#e53935", "#8e24aa", "#00acc1", "#fb8c00", "#6d4c41",
+  "#3949ab", "#c0ca33", "#d81b60", "#00897b", "#5e35b1", "#f4511e", "#546e7a", "#7cb342"];
+const VIRIDIS = [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]];
+const SVG_NS = "http://www.w3.org/2000/svg";
+
+const view = {
+  layout: null, cursor: 0, updates: 0, elements: [], cells: [], states: [], trialSet: new Set(),
+  power: [], recorded: new Map(), last: null, errors: 0,
+};
+window.__watch = view;
+
+function el(name, attrs, parent) {
+  const e = document.createElementNS(SVG_NS, name);
+  for (const [k, v] of Object.entries(attrs || {})) e.setAttribute(k, v);
+  if (parent) parent.appendChild(e);
+  return e;
+}
+
+function fmt(v, digits, unit) {
+  if (v === null || v === undefined || !isFinite(v)) return "\u2013";
+  return v.toFixed(digits) + (unit || "");
+}
+
+function fmtDuration(s) {
+  if (s === null || s === undefined || !isFinite(s)) return "\u2013";
+  s = Math.round(s);
+  const h = Math.floor(s / 3600), m = Math.floor((s % 3600) / 60), r = s % 60;
+  return (h ? h + " h " : "") + (h || m ? m + " min " : "") + r + " s";
+}
+
+function viridis(t) {
+  t = Math.min(Math.max(t, 0), 1) * (VIRIDIS.length - 1);
+  const i = Math.min(Math.floor(t), VIRIDIS.length - 2), f = t - i;
+  const c = VIRIDIS[i].map((a, k) => Math.round(a + (VIRIDIS[i + 1][k] - a) * f));
+  return `rgb(${c[0]},${c[1]},${c[2]})`;
+}
+
+// --- the RIS in its geometry: one shape per element, seen from the front (y right, z up) ------------
+
+function drawRis(layout) {
+  const svg = document.getElementById("ris");
+  const d = layout.spacing_m;
+  const ys = layout.y_m, zs = layout.z_m;
+  const pad = d;
+  const minY = Math.min(...ys) - pad, maxY = Math.max(...ys) + pad;
+  const minZ = Math.min(...zs) - pad, maxZ = Math.max(...zs) + pad;
+  const scale = 1000; // millimetres in the SVG's user units
+  svg.setAttribute("viewBox", `${minY * scale} ${-maxZ * scale} ${(maxY - minY) * scale} ${(maxZ - minZ) * scale}`);
+  const r = d * scale;
+  const many = ys.length > 400;
+  for (let i = 0; i < ys.length; i++) {
+    const cx = ys[i] * scale, cy = -zs[i] * scale;
+    let shape;
+    if (layout.shape === "hexagon") {
+      // pointy-top cell of a lattice with horizontal neighbours at distance d: circumradius d/sqrt(3)
+      const R = r / Math.sqrt(3) * 0.97, pts = [];
+      for (let k = 0; k < 6; k++) {
+        const a = Math.PI / 180 * (60 * k - 90);
+        pts.push(`${(cx + R * Math.cos(a)).toFixed(3)},${(cy + R * Math.sin(a)).toFixed(3)}`);
+      }
+      shape = el("polygon", {points: pts.join(" ")}, svg);
+    } else if (layout.shape === "square") {
+      const s = r * 0.94;
+      shape = el("rect", {x: cx - s / 2, y: cy - s / 2, width: s, height: s}, svg);
+    } else {
+      shape = el("circle", {cx: cx, cy: cy, r: r * 0.45}, svg);
+    }
+    shape.setAttribute("class", "element");
+    shape.setAttribute("data-element", layout.element_ids[i]);
+    shape.setAttribute("data-state", "");
+    const title = el("title", {}, shape);
+    title.textContent = `element ${layout.element_ids[i]}`;
+    view.elements.push(shape);
+    if (!many) {
+      const t = el("text", {x: cx, y: cy}, svg);
+      t.textContent = layout.element_ids[i];
+      t.style.fontSize = (r * 0.42).toFixed(2) + "px";
+    }
+  }
+  const legend = document.getElementById("legend");
+  let html = "";
+  for (let k = 0; k < layout.num_states; k++) html += `<div><span style="background:${STATE_COLOURS[k % 16]}"></span>state ${k}</div>`;
+  html += `<div><span class="trial"></span>under trial</div>`;
+  legend.innerHTML = html;
+  document.getElementById("layout-name").textContent = `${layout.layout} (${ys.length} elements, ${layout.num_states} states)`;
+}
+
+function updateRis(st) {
+  const states = st.element_states;
+  if (states) {
+    for (let i = 0; i < view.elements.length && i < states.length; i++) {
+      if (view.states[i] !== states[i]) {
+        view.states[i] = states[i];
+        view.elements[i].setAttribute("data-state", states[i]);
+        view.elements[i].style.fill = STATE_COLOURS[states[i] % 16];
+      }
+    }
+  }
+  const trial = new Set(st.subgroup || []);
+  for (const i of view.trialSet) if (!trial.has(i)) view.elements[i].classList.remove("trial");
+  for (const i of trial) if (i < view.elements.length) view.elements[i].classList.add("trial");
+  view.trialSet = trial;
+  document.getElementById("ris-caption").textContent = st.phase === "adapting" && trial.size
+    ? `trial ${st.trial}: ${trial.size} elements flipped` : (states ? "kept configuration" : "no configuration yet");
+}
+
+// --- received power against time: each trial's power, kept (green) or reverted (red), P_TS --------
+
+function drawPower(st) {
+  const svg = document.getElementById("power");
+  const W = svg.clientWidth || 600, H = svg.clientHeight || 260;
+  const L = 46, R = 10, T = 8, B = 26;
+  svg.setAttribute("viewBox", `0 0 ${W} ${H}`);
+  const pts = view.power;
+  let parts = [];
+  if (pts.length) {
+    const x0 = pts[0].x, x1 = Math.max(pts[pts.length - 1].x, x0 + 1e-6);
+    let lo = Infinity, hi = -Infinity;
+    for (const p of pts) { if (p.y !== null) { lo = Math.min(lo, p.y); hi = Math.max(hi, p.y); } }
+    if (st.threshold_dbm !== null) { lo = Math.min(lo, st.threshold_dbm); hi = Math.max(hi, st.threshold_dbm); }
+    if (!isFinite(lo)) { lo = -100; hi = -40; }
+    if (hi - lo < 1) { lo -= 0.5; hi += 0.5; }
+    const pad = (hi - lo) * 0.06; lo -= pad; hi += pad;
+    const sx = x => L + (x - x0) / (x1 - x0) * (W - L - R);
+    const sy = y => T + (hi - y) / (hi - lo) * (H - T - B);
+    parts.push(`<line class="axis" x1="${L}" y1="${H - B}" x2="${W - R}" y2="${H - B}"/>`);
+    parts.push(`<line class="axis" x1="${L}" y1="${T}" x2="${L}" y2="${H - B}"/>`);
+    for (let k = 0; k <= 4; k++) {
+      const v = lo + (hi - lo) * k / 4;
+      parts.push(`<text x="${L - 4}" y="${sy(v) + 3}" text-anchor="end">${v.toFixed(0)}</text>`);
+    }
+    const unit = st.mode === "replay" ? "event" : "s";
+    parts.push(`<text x="${W - R}" y="${H - 6}" text-anchor="end">${x1.toFixed(unit === "s" ? 1 : 0)} ${unit}</text>`);
+    parts.push(`<text x="${L}" y="${H - 6}">${x0.toFixed(unit === "s" ? 1 : 0)} ${unit}</text>`);
+    parts.push(`<text x="4" y="${T + 8}">dBm</text>`);
+    if (st.threshold_dbm !== null) {
+      const y = sy(st.threshold_dbm);
+      parts.push(`<line class="threshold" x1="${L}" y1="${y}" x2="${W - R}" y2="${y}"/>`);
+      parts.push(`<text x="${W - R - 2}" y="${y - 3}" text-anchor="end">P_TS ${st.threshold_dbm}</text>`);
+    }
+    let line = [];
+    for (const p of pts) if (p.y !== null) line.push(`${sx(p.x).toFixed(1)},${sy(p.y).toFixed(1)}`);
+    parts.push(`<polyline class="line" points="${line.join(" ")}"/>`);
+    for (const p of pts) {
+      if (p.y === null) continue;
+      const x = sx(p.x).toFixed(1), y = sy(p.y).toFixed(1);
+      if (p.kind === "trial") {
+        parts.push(`<circle class="${p.kept ? "kept" : "reverted"}" data-bit="${p.kept ? 0 : 1}" cx="${x}" cy="${y}" r="2.2"/>`);
+      } else {
+        parts.push(`<rect class="position" x="${x - 2.5}" y="${y - 2.5}" width="5" height="5"/>`);
+      }
+    }
+  }
+  svg.innerHTML = parts.join("");
+  svg.setAttribute("data-points", pts.length);
+  const nk = pts.filter(p => p.kind === "trial" && p.kept).length, nr = pts.filter(p => p.kind === "trial" && !p.kept).length;
+  document.getElementById("power-caption").textContent =
+    `\u25cf kept ${nk}  \u25cf reverted ${nr}  \u25a0 recorded at a position (last ${pts.length} samples)`;
+}
+
+// --- the xy area: recorded power per position, the UE's current position ---------------------------
+
+function drawMap(layout) {
+  const svg = document.getElementById("map");
+  const P = layout.positions_m, s = layout.step_m;
+  const xs = P.map(p => p[0]), ys = P.map(p => p[1]);
+  const minX = Math.min(...xs) - s / 2, maxX = Math.max(...xs) + s / 2;
+  const minY = Math.min(...ys) - s / 2, maxY = Math.max(...ys) + s / 2;
+  const k = 1000;
+  // y (along the row) to the right, x (away from the RIS) up
+  svg.setAttribute("viewBox", `${minY * k} ${-maxX * k} ${(maxY - minY) * k} ${(maxX - minX) * k}`);
+  svg.setAttribute("preserveAspectRatio", "xMidYMid meet");
+  for (let i = 0; i < P.length; i++) {
+    const c = el("rect", {x: (P[i][1] - s / 2) * k, y: -(P[i][0] + s / 2) * k, width: s * k, height: s * k,
+      class: "cell empty", "data-position": i}, svg);
+    view.cells.push(c);
+  }
+  view.ue = el("rect", {class: "ue", width: s * k, height: s * k, x: 0, y: 0, visibility: "hidden"}, svg);
+}
+
+function updateMap(st) {
+  const vals = [...view.recorded.values()].filter(v => v !== null);
+  if (!vals.length) return;
+  let lo = Math.min(...vals), hi = Math.max(...vals);
+  if (hi - lo < 1e-9) hi = lo + 1;
+  for (const [i, v] of view.recorded) {
+    const c = view.cells[i];
+    if (!c) continue;
+    c.classList.remove("empty");
+    c.style.fill = v === null ? "#b0bec5" : viridis((v - lo) / (hi - lo));
+    c.setAttribute("data-power", v === null ? "" : v.toFixed(2));
+  }
+  const P = view.layout.positions_m, s = view.layout.step_m, k = 1000;
+  const i = Math.min(st.position_index, P.length - 1);
+  if (st.mode === "live" && st.position_index < st.positions_total && i >= 0) {
+    view.ue.setAttribute("x", (P[i][1] - s / 2) * k);
+    view.ue.setAttribute("y", -(P[i][0] + s / 2) * k);
+    view.ue.setAttribute("visibility", "visible");
+  } else {
+    view.ue.setAttribute("visibility", "hidden");
+  }
+}
+
+// --- counters ---------------------------------------------------------------------------------------
+
+function setText(id, text) {
+  const e = document.getElementById(id);
+  if (e.textContent !== text) e.textContent = text;
+  return e;
+}
+
+function updateCounters(st) {
+  const pos = setText("c-positions", `${st.positions_recorded} / ${st.positions_total}`);
+  pos.dataset.value = st.positions_recorded;
+  pos.dataset.index = st.position_index;
+  setText("c-trial", String(st.trial));
+  setText("c-trials", String(st.trials));
+  setText("c-rate", fmt(st.trials_per_s, 1));
+  setText("c-eta", st.mode === "replay" ? "finished" : fmtDuration(st.eta_s));
+  setText("c-kept", `${st.kept_flips} / ${st.reverted}`);
+  setText("c-threshold", fmt(st.threshold_dbm, 1, " dBm"));
+  setText("c-power", fmt(st.last_power_dbm, 2, " dBm"));
+  setText("c-retrans", String(st.counters.retransmissions));
+  setText("c-drops", String(st.counters.drops));
+  setText("c-lost", String(st.counters.telemetry_lost));
+  const peers = document.getElementById("peers");
+  let html = "";
+  for (const [name, p] of Object.entries(st.peers)) {
+    html += `<tr><th>${name.replace("_", "-")}</th><td class="${p.state}" data-peer="${name}">${p.state}</td></tr>`;
+  }
+  if (peers.innerHTML !== html) peers.innerHTML = html;
+}
+
+// --- the poll loop ----------------------------------------------------------------------------------
+
+function takeEvents(st) {
+  if (st.recorded) for (const [i, v] of st.recorded) view.recorded.set(i, v);
+  for (const e of st.events) {
+    const kind = e[1];
+    if (kind === "trial") view.power.push({x: e[2], y: e[3], kind: "trial", kept: e[8] === 1});
+    else if (kind === "position") { view.power.push({x: e[2], y: e[3], kind: "position"}); view.recorded.set(e[4], e[3]); }
+  }
+  if (view.power.length > POWER_POINTS) view.power.splice(0, view.power.length - POWER_POINTS);
+  view.cursor = st.cursor;
+}
+
+async function poll() {
+  try {
+    const r = await fetch(`/api/state?since=${view.cursor}`, {cache: "no-store"});
+    if (!r.ok) throw new Error(`HTTP ${r.status}`);
+    const st = await r.json();
+    if (st.cursor < view.cursor) { // a new watch process: start over
+      view.cursor = 0; view.power = []; view.recorded.clear();
+    }
+    takeEvents(st);
+    updateRis(st);
+    updateCounters(st);
+    drawPower(st);
+    updateMap(st);
+    view.last = st;
+    view.updates += 1;
+    document.body.dataset.updates = view.updates;
+    document.getElementById("mode").textContent = st.mode;
+    setText("status", st.mode === "replay" ? `run ${st.step}` : `UE ${st.step}, controller ${st.phase}`);
+  } catch (err) {
+    view.errors += 1;
+    setText("status", `no answer from the watch process (${err.message})`);
+  }
+  setTimeout(poll, POLL_MS);
+}
+
+async function start() {
+  const r = await fetch("/api/layout");
+  view.layout = await r.json();
+  drawRis(view.layout);
+  drawMap(view.layout);
+  document.body.dataset.elements = view.elements.length;
+  poll();
+}
+
+start();
