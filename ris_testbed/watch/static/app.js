@@ -160,8 +160,11 @@ function drawPower(st) {
   svg.innerHTML = parts.join("");
   svg.setAttribute("data-points", pts.length);
   const nk = pts.filter(p => p.kind === "trial" && p.kept).length, nr = pts.filter(p => p.kind === "trial" && !p.kept).length;
-  document.getElementById("power-caption").textContent =
-    `\u25cf kept ${nk}  \u25cf reverted ${nr}  \u25a0 recorded at a position (last ${pts.length} samples)`;
+  const caption = `<span style="color:#2e7d32">\u25cf</span> kept ${nk} &nbsp;<span style="color:#c62828">\u25cf</span> ` +
+    `reverted ${nr} &nbsp;<span style="color:#263238">\u25a0</span> recorded at a position ` +
+    `<span style="color:#c62828">- -</span> P<sub>TS</sub> (last ${pts.length} samples)`;
+  const cap = document.getElementById("power-caption");
+  if (cap.innerHTML !== caption) cap.innerHTML = caption;
 }
 
 // --- the xy area: recorded power per position, the UE's current position ---------------------------
@@ -189,6 +192,7 @@ function updateMap(st) {
   if (!vals.length) return;
   let lo = Math.min(...vals), hi = Math.max(...vals);
   if (hi - lo < 1e-9) hi = lo + 1;
+  setText("map-caption", `${lo.toFixed(1)} to ${hi.toFixed(1)} dBm (dark to light); y to the right, x up`);
   for (const [i, v] of view.recorded) {
     const c = view.cells[i];
     if (!c) continue;

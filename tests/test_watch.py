@@ -1,0 +1,115 @@
+"""The live view without a browser: its state machine, /api/state and /metrics against the daemons,
+the replay of a run directory, and its one-line errors."""
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+from prometheus_client.parser import text_string_to_metric_families
+
+from ris_core.telemetry import TelemetryBatcher, encode_states
+from ris_testbed.watch.state import WatchState
+from watch_harness import Watch, live_scan, monitored_config
+
+
+def _batch(b, now, state):
+    (msg,) = b.flush(now, state)
+    return msg.json
+
+
+def test_state_follows_batches_counts_gaps_and_refuses_bad_ones():
+    st = WatchState(4, 6, threshold_dbm=-60.0)
+    ue, ctl = TelemetryBatcher("ue_agent"), TelemetryBatcher("controller")
+    ue.add(["trial", 2, 1, "G1_1", 0, -61.0, -63.0])
+    ue.add(["trial", 2, 2, "G1_2", 1, -66.0, -61.0])
+    ue.add(["kept", 2, encode_states([1, 0, 3, 2])])
+    ue.add(["position", 2, -61.0, None, 2])
+    assert st.apply(_batch(ue, 10.0, {"step": "moving", "position_index": 3, "positions_total": 6, "trials": 2,
+                                      "counters": {"retransmissions": 4, "drops": 1}}), 1.0)
+    assert st.apply(_batch(ctl, 10.0, {"phase": "adapting", "shown": encode_states([1, 1, 3, 0]),
+                                       "kept": encode_states([1, 0, 3, 2]), "kept_flips": 1, "reverted": 1}), 1.0)
+    snap = st.snapshot(1.5)
+    assert snap["position_index"] == 3 and snap["positions_total"] == 6 and snap["positions_recorded"] == 1
+    assert snap["element_states"] == [1, 1, 3, 0] and snap["kept_states"] == [1, 0, 3, 2]
+    assert snap["subgroup"] == [1, 3] and snap["last_power_dbm"] == -61.0
+    assert [e[1] for e in snap["events"]] == ["trial", "trial", "kept", "position"]
+    assert [e[-1] for e in snap["events"][:2]] == [1, 0]  # kept, reverted
+    assert snap["counters"]["retransmissions"] == 4 and snap["counters"]["drops"] == 1
+    assert snap["peers"]["ue_agent"]["state"] == "moving" and snap["peers"]["emulator"]["state"] == "unknown"
+    assert st.snapshot(1.5, since=snap["cursor"])["events"] == []
+    ue.flush(10.05)  # lost on the way
+    assert st.apply(_batch(ue, 10.1, None), 2.0)
+    assert st.counters()["telemetry_lost"] == 1
+    assert not st.apply({"source": "ue_agent", "seq": "x"}, 2.0)
+    assert not st.apply(_batch(ue, 10.2, None) | {"events": [["kept", 0, "012"]]}, 2.0)  # 3 states, 4 elements
+    assert st.counters()["telemetry_unreadable"] == 2
+    assert st.snapshot(9.0)["peers"]["ue_agent"]["state"] == "silent"
+
+
+def test_watch_serves_a_running_scan_state_and_metrics_then_replays_it(tmp_path):
+    cfg = monitored_config(points=(10, 12))
+    with live_scan(tmp_path, cfg) as (watch, daemons, out):
+        layout = json.loads(watch.get("api/layout"))
+        assert layout["shape"] == "hexagon" and len(layout["element_ids"]) == 127
+        seen = []
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and daemons.procs["ue_agent"].poll() is None:
+            st = watch.state()
+            seen.append(st["position_index"])
+            time.sleep(0.2)
+        assert daemons.wait("ue_agent", 120) == 0
+        time.sleep(0.3)  # the agent's last batch
+        final = watch.state()
+        metrics = {f.name: f for f in text_string_to_metric_families(watch.get("metrics").decode())}
+    assert len(set(seen)) >= 3 and seen == sorted(seen)  # the position index grows while it scans
+    assert final["positions_recorded"] == final["positions_total"] == 120
+    assert len(final["element_states"]) == 127
+    kept = json.loads((out / "kept.json").read_text())["kept"]
+    assert final["element_states"] == kept == final["kept_states"]  # idle: the RIS shows what is kept
+    assert final["peers"]["controller"]["state"] == "idle" and final["counters"]["telemetry_lost"] == 0
+    assert final["trials"] == sum(1 for _ in open(out / "trace.csv")) - 1
+    assert metrics["ris_watch_positions_recorded"].samples[0].value == 120
+    assert metrics["ris_watch_trials"].samples[0].value == final["trials"]
+    assert {s.labels["peer"] for s in metrics["ris_watch_peer_up"].samples} == {"ue_agent", "controller", "emulator"}
+    # kept.csv: the kept configuration wherever it changed; its last row is kept.json's
+    rows = [ln.split(",") for ln in (out / "kept.csv").read_text().splitlines()[1:]]
+    assert rows[-1][1] == encode_states(kept) and [int(r[0]) for r in rows] == sorted(int(r[0]) for r in rows)
+    with Watch(str(out), log=tmp_path / "replay.log") as replay:
+        st = replay.state()
+    assert st["mode"] == "replay" and st["positions_recorded"] == 120 and st["element_states"] == kept
+    assert st["trials"] == final["trials"] and st["step"] == "complete"
+
+
+def test_watch_without_a_monitor_address_or_run_directory_is_one_line_exit_2(tmp_path):
+    run = subprocess.run([sys.executable, "-m", "ris_testbed.cli", "watch", "--http", "127.0.0.1:0"],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and "network.monitor" in run.stderr and "Traceback" not in run.stderr
+    run = subprocess.run([sys.executable, "-m", "ris_testbed.cli", "watch", str(tmp_path / "nothing")],
+                         capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2 and "no such run directory" in run.stderr and len(run.stderr.splitlines()) == 1
+    bad = subprocess.run([sys.executable, "-m", "ris_testbed.cli", "watch", "--http", "nowhere"],
+                         capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "HOST:PORT" in bad.stderr
+
+
+def test_replay_of_an_older_run_without_kept_csv_shows_kept_json(tmp_path):
+    import shutil
+
+    from ris_testbed.watch.replay import load_run
+
+    cfg = monitored_config(points=(3, 4))
+    cfg["network"]["monitor"]["host"] = None
+    from daemon_harness import start_all
+
+    _, d = start_all(tmp_path, cfg, threshold=-60.0)
+    with d:
+        assert d.wait("ue_agent", 120) == 0
+    out = tmp_path / "out"
+    (out / "kept.csv").unlink()
+    state, _ = load_run(out)
+    kept = json.loads((out / "kept.json").read_text())["kept"]
+    assert state.snapshot(0.0)["element_states"] == kept and state.snapshot(0.0)["positions_recorded"] == 12
+    assert np.isfinite([e[3] for e in state.events if e[1] == "position"]).all()
+    shutil.rmtree(out)

@@ -1,0 +1,129 @@
+"""The live view in a real browser: headless Chromium (Debian's `chromium`) driven by Playwright.
+
+Locally, without Chromium or Playwright, these tests skip and say how to install them; in CI
+(CI=true) they are required: a missing browser fails them (.ci/run installs it).
+"""
+
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import pytest
+
+from watch_harness import Watch, live_scan, monitored_config
+
+ROOT = Path(__file__).resolve().parents[1]
+CHROMIUM = os.environ.get("RIS_TESTBED_CHROMIUM", "/usr/bin/chromium")
+SCREENSHOT = ROOT / "docs" / "figures" / "live-view.png"
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def _require_browser():
+    missing = []
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        missing.append("pip install playwright")
+    if not (os.path.exists(CHROMIUM) or shutil.which("chromium")):
+        missing.append("apt-get install chromium")
+    if missing:
+        why = f"the browser tests need Chromium and Playwright for Python: {' and '.join(missing)}"
+        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+            pytest.fail(f"required in CI: {why}")
+        pytest.skip(why)
+    return CHROMIUM if os.path.exists(CHROMIUM) else shutil.which("chromium")
+
+
+@pytest.fixture
+def browser_page(tmp_path):
+    executable = _require_browser()
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        # a fresh profile per test: no state, no first-run or network chatter
+        context = p.chromium.launch_persistent_context(str(tmp_path / "profile"), executable_path=executable,
+                                                       headless=True, args=ARGS,
+                                                       viewport={"width": 1280, "height": 900})
+        try:
+            yield context.new_page()
+        finally:
+            context.close()
+
+
+def _page_states(page) -> list[int]:
+    return page.eval_on_selector_all("#ris [data-element]", "els => els.map(e => Number(e.dataset.state))")
+
+
+def _positions(page) -> int:
+    return int(page.get_attribute("#c-positions", "data-value"))
+
+
+def test_live_view_follows_a_running_scan_in_chromium_and_replays_it(tmp_path, browser_page):
+    page = browser_page
+    cfg = monitored_config(points=(14, 20))  # 280 positions: several seconds of scan to watch
+    with live_scan(tmp_path, cfg) as (watch, daemons, out):
+        page.goto(watch.url)
+        page.wait_for_selector("body[data-elements='127']", timeout=20_000)
+        assert page.locator("#ris [data-element]").count() == 127  # one shape per element of the layout
+        ids = page.eval_on_selector_all("#ris [data-element]", "els => els.map(e => Number(e.dataset.element))")
+        assert ids == json.loads(watch.get("api/layout"))["element_ids"]
+        page.wait_for_function("Number(document.querySelector('#c-positions').dataset.value) > 0", timeout=30_000)
+        # while it scans: the position count and the power plot advance, the page updates >= 5 times/s
+        pos0, pts0 = _positions(page), int(page.get_attribute("#power", "data-points"))
+        upd0, t0 = int(page.get_attribute("body", "data-updates")), time.monotonic()
+        page.wait_for_timeout(2000)
+        upd1, t1 = int(page.get_attribute("body", "data-updates")), time.monotonic()
+        pos1, pts1 = _positions(page), int(page.get_attribute("#power", "data-points"))
+        assert daemons.procs["ue_agent"].poll() is None, "the scan ended before the page was measured"
+        rate = (upd1 - upd0) / (t1 - t0)
+        print(f"page updates per second: {rate:.1f}")
+        assert rate >= 5.0
+        assert pos1 > pos0 and pts1 > pts0
+        assert page.locator("#power circle.kept, #power circle.reverted").count() > 0
+        assert page.locator("#map rect.cell:not(.empty)").count() >= pos1 - 1
+        # one state per element, in the alphabet; the subgroup under trial outlined (screenshot then)
+        states = _page_states(page)
+        assert len(states) == 127 and set(states) <= {0, 1}
+        try:
+            page.wait_for_selector("#ris .element.trial", timeout=5_000)
+        except Exception:
+            pass  # between adaptations: the screenshot shows the kept configuration
+        SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(SCREENSHOT), full_page=True)
+        assert daemons.wait("ue_agent", 180) == 0
+        # scan over, controller idle: the page shows exactly /api/state's element states
+        page.wait_for_function("document.querySelector('#c-positions').textContent === '280 / 280'", timeout=10_000)
+        final = watch.state()
+        page.wait_for_timeout(400)
+        assert _page_states(page) == final["element_states"]
+        assert final["element_states"] == json.loads((out / "kept.json").read_text())["kept"]
+    # the same page replays the finished run directory, showing its last state
+    with Watch(str(out), log=tmp_path / "replay.log") as replay:
+        page.goto(replay.url)
+        page.wait_for_function("Number(document.body.dataset.updates) >= 3", timeout=20_000)
+        assert page.text_content("#mode") == "replay"
+        assert page.text_content("#c-positions") == "280 / 280"
+        assert _page_states(page) == final["element_states"]
+        assert page.locator("#map rect.cell:not(.empty)").count() == 280
+        assert int(page.get_attribute("#power", "data-points")) > 0
+
+
+def test_view_draws_a_rectangular_board_with_four_states(tmp_path, browser_page):
+    page = browser_page
+    cfg = monitored_config(points=(3, 4))
+    cfg["scenario"]["ris"]["layout"] = "rectangular-8x8"
+    cfg["scenario"]["ris"]["alphabet"] = [{"amplitude": 1.0, "phase_deg": p} for p in (0.0, 90.0, 180.0, 270.0)]
+    with live_scan(tmp_path, cfg) as (watch, daemons, out):
+        page.goto(watch.url)
+        page.wait_for_selector("body[data-elements='64']", timeout=20_000)
+        assert page.locator("#ris rect[data-element]").count() == 64  # squares on a rectangular lattice
+        assert daemons.wait("ue_agent", 120) == 0
+        page.wait_for_function("document.querySelector('#c-positions').textContent === '12 / 12'", timeout=10_000)
+        page.wait_for_timeout(400)
+        states = _page_states(page)
+        assert states == watch.state()["element_states"] and len(set(states)) > 2
+        colours = page.eval_on_selector_all("#ris [data-element]", "els => els.map(e => e.style.fill)")
+        assert len(set(colours)) == len(set(states))  # one colour per state

@@ -1,0 +1,80 @@
+"""Start `ris-testbed watch` (live or replay) next to the daemons, on ephemeral 127.0.0.1 ports."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+from daemon_harness import small_config
+from ris_testbed.procs import DaemonSet, free_udp_ports, run_config
+
+
+def monitored_config(points=(10, 12), step_m=0.05, **sections) -> dict:
+    cfg = small_config(**sections)
+    cfg["scan"].update(points=list(points), step_m=step_m)
+    cfg["network"]["monitor"] = {"host": "127.0.0.1", "port": free_udp_ports(1)[0]}
+    return cfg
+
+
+class Watch:
+    """A `ris-testbed watch` process; ``url`` is where its page is (read from its one line)."""
+
+    def __init__(self, *args: str, log: Path) -> None:
+        self.log_path = log
+        self._log = open(log, "w+")
+        self.proc = subprocess.Popen([sys.executable, "-m", "ris_testbed.cli", "watch", *args, "--http", "127.0.0.1:0"],
+                                     stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True)
+        deadline = time.monotonic() + 30
+        self.url = None
+        while time.monotonic() < deadline and self.url is None:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"watch exited {self.proc.returncode}: {log.read_text()}")
+            for line in log.read_text().splitlines():
+                if "live view at " in line:
+                    self.url = line.split("live view at ")[1].split()[0]
+            time.sleep(0.05)
+        if self.url is None:
+            self.stop()
+            raise RuntimeError(f"watch did not start: {log.read_text()}")
+
+    def get(self, path: str) -> bytes:
+        with urllib.request.urlopen(self.url + path.lstrip("/"), timeout=10) as r:
+            return r.read()
+
+    def state(self, since: int = 0) -> dict:
+        return json.loads(self.get(f"api/state?since={since}"))
+
+    def stop(self) -> int:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=10)
+        self._log.close()
+        return self.proc.returncode
+
+    def __enter__(self) -> "Watch":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+@contextlib.contextmanager
+def live_scan(tmp_path: Path, cfg: dict, threshold: float = -60.0):
+    """watch, then the three daemons scanning with telemetry to it: yields (watch, daemons, out)."""
+    path = run_config(cfg, tmp_path / "run.yaml")
+    with Watch("--config", str(path), log=tmp_path / "watch.log") as watch:
+        d = DaemonSet(path, tmp_path / "logs")
+        with d:
+            d.start("emulator")
+            d.start("controller")
+            d.start("ue_agent", "--threshold-dbm", str(threshold), "--out", str(tmp_path / "out"))
+            yield watch, d, tmp_path / "out"
