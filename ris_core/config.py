@@ -283,7 +283,7 @@ SCHEMA: dict = {
         "monitor": {"host": OptStr(None, doc="IP address of the live view's monitor (`ris-testbed watch`); "
                                             "null = none, no telemetry is sent"),
                     "port": Num(47814, ge=0, le=65535, integer=True)},
-        "telemetry_interval_s": Num(0.05, ge=0.01, le=10.0,
+        "telemetry_interval_s": Num(0.1, ge=0.01, le=10.0,
                                     doc="how often the daemons send a batch of loop events to the monitor"),
         "rto_s": Num(0.05, gt=0, doc="retransmission timeout until a round trip to the peer has been measured"),
         "min_rto_s": Num(0.002, gt=0, doc="floor of the adaptive retransmission timeout (RFC 6298's is 1 s, "

@@ -67,7 +67,7 @@ class Network:
     require_auth: bool
     policy: RetransmissionPolicy
     monitor: tuple[str, int] | None = None  # the live view's address (network.monitor); None: no telemetry
-    telemetry_interval_s: float = 0.05
+    telemetry_interval_s: float = 0.1
 
     @classmethod
     def from_config(cls, cfg: Mapping, me: str, overrides=()) -> "Network":

@@ -116,32 +116,33 @@ class TelemetryBatcher:
         t_prev = now if self._t_prev is None else self._t_prev
         self._t_prev = now
         state_text = _dumps(dict(state)) if state is not None else "null"
-        budget = self.max_payload - _ENVELOPE
-        chunks: list[list[str]] = []
-        current: list[str] = []
-        size = len(state_text)
-        for event in events:
-            try:
-                text = _dumps(event)
-            except (TypeError, ValueError):
-                self.dropped += 1  # NaN or an object JSON cannot carry: a bug upstream, counted
-                continue
-            if len(text) + 1 + len(state_text) > budget:
-                self.dropped += 1  # cannot travel even alone (e.g. states of > ~8000 elements)
-                continue
-            if size + len(text) + 1 > budget:
-                chunks.append(current)
-                current, size = [], len(state_text)
-            current.append(text)
-            size += len(text) + 1
-        chunks.append(current)
+        budget = self.max_payload - _ENVELOPE - len(state_text)
+        chunks = self._chunks(events, budget)
         out = []
         for i, chunk in enumerate(chunks):
             self.seq += 1
             last = i == len(chunks) - 1
             text = (f'{{"v":{TELEMETRY_VERSION},"source":{_dumps(self.source)},"seq":{self.seq},'
                     f'"t":{_dumps(now)},"t_prev":{_dumps(t_prev)},"dropped":{self.dropped},'
-                    f'"events":[{",".join(chunk)}],"state":{state_text if last else "null"}}}')
-            out.append(Telemetry(json.loads(text)))
+                    f'"events":{chunk},"state":{state_text if last else "null"}}}')
+            # Made here by json.dumps (no NaN, string keys): the constructor's trusted path, so
+            # a batch is serialised once, not parsed and serialised again.
+            out.append(Telemetry(_text=text.encode(), _parsed=True))
         self.batches += len(out)
         return out
+
+    def _chunks(self, events: list, budget: int) -> list[str]:
+        """``events`` as JSON arrays of at most ``budget`` bytes each (usually one: a whole batch
+        is serialised at once; only a batch too large for a datagram is cut, in halves)."""
+        try:
+            text = _dumps(events)
+        except (TypeError, ValueError):
+            text = None  # something JSON cannot carry: found below, one event at a time
+        if text is not None and len(text.encode()) <= budget:
+            return [text]
+        if len(events) <= 1:
+            self.dropped += len(events)  # cannot travel even alone (e.g. states of > ~8000 elements)
+            return ["[]"]
+        half = len(events) // 2
+        left, right = self._chunks(events[:half], budget), self._chunks(events[half:], budget)
+        return [c for c in left + right if c != "[]"] or ["[]"]

@@ -11,6 +11,9 @@
   controller->RIS, RIS->controller, controller->UE, UE->sounder, sounder->UE), datagrams of the
   real sizes. loop/floor = floor trials/s / loop trials/s of one round; floor and loop alternate
   for ``rounds`` rounds, the median counts; under uvloop too (``network.event_loop: uvloop``).
+- **monitor**: the loop (authenticated, as deployed) with and without the live view attached
+  (``network.monitor`` set and a ``ris-testbed watch`` process taking the telemetry), in
+  interleaved rounds (with, without, with, ...); the median of each and the overhead between them.
 - **memory**: peak resident memory (VmHWM) of each daemon during the loop.
 - **simulator**, **optimum**: the offline experiment's wall time; the exact optimum's.
 
@@ -58,6 +61,7 @@ TARGETS = {
     "optimum_16384_ms_max": 20.0,
     "optimum_scan_ms_max": 100.0,
     "daemon_vm_hwm_mb_max": 100.0,
+    "monitor_overhead_pct_max": 5.0,  # the loop's rate with the live view attached, against without
 }
 GOALS = {"loop_floor_ratio": 1.6, "loop_trials_per_s": 2000.0}  # beyond the bar, under uvloop: shown only
 
@@ -79,13 +83,14 @@ class BenchPlan:
     optimum_sizes: tuple[int, ...] = (127, 1024, 4096, 16384)
     optimum_repeats: int = 15
     optimum_scan_repeats: int = 7
+    monitor_rounds: int = 5  # with and without the live view, in turn
     quick: bool = False
 
     @classmethod
     def quick_plan(cls) -> "BenchPlan":
         return cls(loop_points=(2, 2), loop_max_trials=50, rounds=1, uvloop=False, floor_warmup=20,
                    core_trials=200, core_repeats=2, codec_number=300, sim_points=(6, 8),
-                   optimum_repeats=3, optimum_scan_repeats=2, quick=True)
+                   optimum_repeats=3, optimum_scan_repeats=2, monitor_rounds=1, quick=True)
 
     @property
     def loop_trials(self) -> int:
@@ -339,13 +344,44 @@ def _scan_report(log_path: Path) -> dict:
     raise RisTestbedError(f"bench: {log_path} has no scan_complete line")
 
 
+def _start_watch(config_path: Path, log_path: Path, timeout_s: float = 30.0) -> tuple[subprocess.Popen, str]:
+    """A ``ris-testbed watch`` on the config's monitor address; (process, page URL)."""
+    log = open(log_path, "w")
+    proc = subprocess.Popen([sys.executable, "-m", "ris_testbed.cli", "watch", "--config", str(config_path),
+                             "--http", "127.0.0.1:0"], stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    log.close()
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        text = log_path.read_text(errors="replace")
+        if "live view at " in text:
+            return proc, text.split("live view at ")[1].split()[0]
+        if proc.poll() is not None:
+            break
+        time.sleep(0.02)
+    _stop(proc)
+    raise RisTestbedError(f"bench: watch did not start: {log_path.read_text(errors='replace').strip()[-300:]}")
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
 def bench_loop(workdir: Path, points: tuple[int, int], max_trials: int, *, event_loop: str = "asyncio",
-               auth: bool = False, timeout_s: float = 600.0) -> dict:
+               auth: bool = False, monitor: bool = False, timeout_s: float = 600.0) -> dict:
     """One scan through the three daemons: trials/s and time per trial as the ue-agent reports
-    them (first Move to ScanComplete), and each daemon's peak resident memory."""
+    them (first Move to ScanComplete), and each daemon's peak resident memory. With ``monitor``
+    a ``ris-testbed watch`` takes the daemons' telemetry meanwhile (what it saw is reported)."""
+    import urllib.request
+
     from ris_core.auth import write_key_file
 
-    from .procs import DaemonSet, run_config
+    from .procs import DaemonSet, free_udp_ports, run_config
 
     workdir.mkdir(parents=True, exist_ok=True)
     cfg = _loop_config(points, max_trials)
@@ -353,9 +389,16 @@ def bench_loop(workdir: Path, points: tuple[int, int], max_trials: int, *, event
     if auth:  # a fresh key; every datagram tagged, and dropped without a valid tag
         key = write_key_file(workdir / "bench.key", overwrite=True)
         cfg["network"].update(key_file=str(key.resolve()), require_auth=True)
+    if monitor:
+        cfg["network"]["monitor"] = {"host": "127.0.0.1", "port": free_udp_ports(1)[0]}
     config_path = run_config(cfg, workdir / "run-config.yaml")
     (workdir / "logs" / "ue_agent.log").unlink(missing_ok=True)  # a kept --workdir: only this run's report
     peak_kb: dict[str, int | None] = {}
+    watch = url = None
+    seen: dict = {}
+    if monitor:
+        (workdir / "logs").mkdir(parents=True, exist_ok=True)
+        watch, url = _start_watch(config_path, workdir / "logs" / "watch.log")
     # The results go to a tmpfs where there is one: the ue-agent fsyncs two files per position,
     # and a shared disk's fsync (4 ms, at times 50 ms here) is not what the loop is measured for.
     shm = "/dev/shm" if os.path.isdir("/dev/shm") else None
@@ -374,6 +417,17 @@ def bench_loop(workdir: Path, points: tuple[int, int], max_trials: int, *, event
             time.sleep(0.02)
         for name in ("emulator", "controller"):
             peak_kb[name] = vm_hwm_kb(daemons.procs[name].pid)
+        if watch is not None:
+            try:
+                time.sleep(0.3)  # the agent's last batch
+                with urllib.request.urlopen(url + "api/state", timeout=10) as r:
+                    st = json.loads(r.read())
+                seen = {"trials": st["trials"], "positions_recorded": st["positions_recorded"],
+                        "telemetry_batches": st["counters"]["telemetry_batches"],
+                        "telemetry_lost": st["counters"]["telemetry_lost"]}
+                peak_kb["watch"] = vm_hwm_kb(watch.pid)
+            finally:
+                _stop(watch)
         if ue.returncode != 0:
             raise RisTestbedError(f"bench: ue-agent exited with status {ue.returncode}: {daemons.tail('ue_agent')}")
         codes = daemons.stop()
@@ -384,9 +438,33 @@ def bench_loop(workdir: Path, points: tuple[int, int], max_trials: int, *, event
     if trials != points[0] * points[1] * max_trials or not scan_s > 0:
         raise RisTestbedError(f"bench: the loop ran {trials} trials in {scan_s} s, "
                               f"expected {points[0] * points[1] * max_trials}")
-    return {"trials": trials, "scan_s": round(scan_s, 4), "trials_per_s": round(trials / scan_s, 1),
-            "ms_per_trial": round(scan_s * 1e3 / trials, 4), "event_loop": event_loop, "auth": auth,
-            "vm_hwm_mb": {name: None if kb is None else round(kb / 1024, 1) for name, kb in peak_kb.items()}}
+    out = {"trials": trials, "scan_s": round(scan_s, 4), "trials_per_s": round(trials / scan_s, 1),
+           "ms_per_trial": round(scan_s * 1e3 / trials, 4), "event_loop": event_loop, "auth": auth,
+           "vm_hwm_mb": {name: None if kb is None else round(kb / 1024, 1) for name, kb in peak_kb.items()}}
+    if monitor:
+        if seen.get("trials") != trials:
+            raise RisTestbedError(f"bench: the monitor saw {seen.get('trials')} of the loop's {trials} trials")
+        out["monitor"] = seen
+    return out
+
+
+def bench_monitor(plan: BenchPlan, workdir: Path, echo: Callable[[str], None] = lambda s: None) -> dict:
+    """The loop with the live view attached and without, in turn (with, without, with, ...):
+    each round's two runs see about the same machine. The medians of each, and the overhead
+    (1 - with/without, in %) of the medians; the bar is ``monitor_overhead_pct_max``."""
+    runs: dict[str, list[dict]] = {"with": [], "without": []}
+    for r in range(1, plan.monitor_rounds + 1):
+        for name in ("with", "without"):
+            echo(f"bench: monitor round {r}/{plan.monitor_rounds}: loop {name} the live view attached")
+            runs[name].append(bench_loop(workdir / f"monitor-{r}-{name}", plan.loop_points, plan.loop_max_trials,
+                                         auth=True, monitor=name == "with"))
+    med = {name: statistics.median(x["trials_per_s"] for x in rs) for name, rs in runs.items()}
+    return {"with_trials_per_s": round(med["with"], 1), "without_trials_per_s": round(med["without"], 1),
+            "overhead_pct": round(100.0 * (1.0 - med["with"] / med["without"]), 2),
+            "rounds": [{"with": w["trials_per_s"], "without": wo["trials_per_s"], "monitor": w["monitor"]}
+                       for w, wo in zip(runs["with"], runs["without"])],
+            "watch_vm_hwm_mb": max((mb for w in runs["with"] if (mb := w["vm_hwm_mb"].get("watch")) is not None),
+                                   default=None)}
 
 
 # --- the floor: bare asyncio UDP over the same hops ------------------------------------------------
@@ -660,6 +738,7 @@ def run_bench(plan: BenchPlan, workdir: Path | None = None, *, echo: Callable[[s
         r["loop"] = {name: bench_rounds(plan, workdir, name, sizes, echo) for name in loops}
         # each daemon's largest VmHWM over every loop run (the target is a ceiling)
         runs = [rd[k] for b in r["loop"].values() for rd in b["rounds"] for k in ("loop", "loop_auth")]
+        r["monitor"] = bench_monitor(plan, workdir, echo)
         r["memory"] = {name: {"vm_hwm_mb": max((mb for x in runs if (mb := x["vm_hwm_mb"].get(name)) is not None),
                                                default=None)} for name in ("emulator", "controller", "ue_agent")}
         echo("bench: simulator")
@@ -701,6 +780,14 @@ def format_table(r: dict) -> str:
         row(name, f"loop/floor, median of {len(b['rounds'])}", ratios("ratio"), f"<= {t['loop_floor_ratio_max']}"
             + (f" (goal {g['loop_floor_ratio']})" if uv else ""), b["ratio"] <= t["loop_floor_ratio_max"])
         row(name, "loop/floor with authentication", ratios("ratio_auth"))
+    mon = r.get("monitor")
+    if mon is not None:  # absent from results written before the live view existed
+        row("monitor", "loop (auth) without / with the live view attached",
+            f"{mon['without_trials_per_s']:.0f} / {mon['with_trials_per_s']:.0f} trials/s, median of "
+            f"{len(mon['rounds'])} interleaved")
+        row("monitor", "overhead of the live view", f"{mon['overhead_pct']:.1f} %",
+            f"<= {t.get('monitor_overhead_pct_max', 5.0):.0f} %",
+            mon["overhead_pct"] <= t.get("monitor_overhead_pct_max", 5.0))
     for name, mem in r["memory"].items():
         mb, limit = mem["vm_hwm_mb"], t["daemon_vm_hwm_mb_max"]
         row("memory", f"{name} VmHWM", "n/a" if mb is None else f"{mb:.1f} MB", f"< {limit:.0f} MB",

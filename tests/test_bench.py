@@ -49,8 +49,8 @@ def quick(tmp_path_factory):
 
 def test_every_section_is_there(quick):
     r, _ = quick
-    assert set(r) == {"machine", "quick", "targets", "goals", "codec", "cores", "loop", "memory", "simulator",
-                      "optimum"}
+    assert set(r) == {"machine", "quick", "targets", "goals", "codec", "cores", "loop", "monitor", "memory",
+                      "simulator", "optimum"}
     assert r["quick"] is True and r["targets"] == bench.TARGETS and r["goals"] == bench.GOALS
     assert r["targets"]["loop_floor_ratio_max"] == 1.8 and "loop_trials_per_s_min" not in r["targets"]
     assert set(bench.CODEC_TRIAL_MESSAGES) <= set(r["codec"]["messages"])
@@ -104,6 +104,20 @@ def test_memory_of_each_daemon(quick):
     for name, m in mem.items():
         # a Python process with numpy loaded is tens of MB; anything < 5 MB means a wrong field
         assert 5 < m["vm_hwm_mb"] < 10_000, name
+
+
+def test_monitor_overhead_is_measured_in_interleaved_rounds_with_the_view_seeing_every_trial(quick):
+    m = quick[0]["monitor"]
+    assert len(m["rounds"]) == PLAN.monitor_rounds
+    for rd in m["rounds"]:
+        assert _positive(rd["with"]) and _positive(rd["without"])
+        # the attached monitor really took the loop's telemetry: every trial, every position
+        assert rd["monitor"]["trials"] == PLAN.loop_trials and rd["monitor"]["telemetry_batches"] > 0
+        assert rd["monitor"]["positions_recorded"] == PLAN.loop_points[0] * PLAN.loop_points[1]
+    assert m["with_trials_per_s"] == statistics.median(rd["with"] for rd in m["rounds"])
+    assert m["overhead_pct"] == pytest.approx(100 * (1 - m["with_trials_per_s"] / m["without_trials_per_s"]), abs=0.01)
+    assert 5 < m["watch_vm_hwm_mb"] < 10_000
+    assert "overhead of the live view" in bench.format_table(quick[0])
 
 
 def test_simulator_and_optimum(quick):

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import ipaddress
+import os
 import sys
 
 from ris_core.config import load_config
@@ -48,6 +50,11 @@ def cmd_watch(args: argparse.Namespace) -> int:
     if not _is_loopback(args.http[0]):
         print(f"watch: warning: serving on {args.http[0]}, beyond this host; the page is read-only and has "
               "no login", file=sys.stderr)
+
+    # An observer: on a machine the loop's daemons share, they go first (the loop's rate with the
+    # view attached is held within 5 % of its rate without, `ris-testbed bench`).
+    with contextlib.suppress(OSError, AttributeError):
+        os.nice(10)
 
     async def main() -> int:
         with stop_on_signals(asyncio.Event()) as stop:
