@@ -16,6 +16,7 @@ baseline (the ue-agent records one strategy at one threshold) gets ``run_map``, 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import math
 from collections.abc import Callable, Iterable
@@ -120,6 +121,10 @@ class Results:
     y_grid_m: np.ndarray = field(default_factory=lambda: np.empty(0))
     layout_name: str | None = None  # the RIS layout of the run (its config.yaml), for titles
     layout: object = None  # its ris_core.layout.Layout, for the layout figure
+    kept: list = field(default_factory=list)  # kept.csv: (position index, states), a row where it changed
+    num_states: int = 2  # the run's alphabet size
+    kept_position: int | None = None  # the position whose kept configuration is drawn (None: the last change)
+    positions_m: np.ndarray | None = None  # the run's scan positions in visiting order
 
     def get(self, strategy: str, threshold_dbm: float | None = None) -> Series | None:
         """The series with data for ``strategy`` (at ``threshold_dbm``), else None."""
@@ -781,6 +786,119 @@ def draw_layout(layout, path: Path) -> Path:
     return _save(fig, path)
 
 
+# The live view's colours for element states (ris_testbed/watch/static/app.js), so a figure and the
+# page show a configuration alike.
+STATE_COLOURS = ("#1e88e5", "#fdd835", "#43a047", "#e53935", "#8e24aa", "#00acc1", "#fb8c00", "#6d4c41",
+                 "#3949ab", "#c0ca33", "#d81b60", "#00897b", "#5e35b1", "#f4511e", "#546e7a", "#7cb342")
+
+
+def read_kept(path: Path) -> list[tuple[int, np.ndarray]]:
+    """``kept.csv`` as (position index, states) in file order; malformed rows are skipped."""
+    from ris_core.telemetry import decode_states
+
+    out = []
+    with path.open(newline="") as f:
+        for row in csv.DictReader(f):
+            try:
+                out.append((int(row["position_index"]), decode_states(row["kept"])))
+            except (KeyError, TypeError, ValueError):
+                continue
+    return out
+
+
+def configuration_at(kept: list[tuple[int, np.ndarray]], position_index: int):
+    """(states kept at ``position_index``, the states before its own adaptation or None, the
+    position the configuration was chosen at): the last row at or before the position."""
+    rows = [(p, s) for p, s in kept if p <= position_index]
+    if not rows:
+        return None, None, None
+    p, states = rows[-1]
+    before = next((s for q, s in reversed(rows[:-1]) if not np.array_equal(s, states)), None) \
+        if p == position_index else None
+    return states, before, p
+
+
+def _element_patches(layout, yz_cm: np.ndarray) -> list:
+    """One patch per element in its real shape and size: the cell of its lattice (hexagon,
+    square) or, for a free layout, a disc of 0.45 times the nearest-neighbour distance."""
+    from matplotlib.patches import Circle, Rectangle, RegularPolygon
+
+    n = len(yz_cm)
+    if n > 1:
+        sample = yz_cm if n <= 3000 else yz_cm[:3000]
+        d2 = ((sample[:, None, :] - sample[None, :, :]) ** 2).sum(-1)
+        d2[np.diag_indices(len(sample))] = np.inf
+        d = float(np.sqrt(d2.min()))
+    else:
+        d = 1.0
+    if layout.lattice == "hexagonal":
+        # pointy-top cells: neighbours at distance d along the horizontal, circumradius d/sqrt(3)
+        return [RegularPolygon((y, z), 6, radius=0.97 * d / math.sqrt(3)) for y, z in yz_cm]
+    if layout.lattice == "rectangular":
+        s = 0.94 * d
+        return [Rectangle((y - s / 2, z - s / 2), s, s) for y, z in yz_cm]
+    return [Circle((y, z), 0.45 * d) for y, z in yz_cm]
+
+
+def draw_configuration(layout, states: np.ndarray, path: Path, *, num_states: int, title: str,
+                       before: np.ndarray | None = None) -> Path:
+    """The RIS with each element coloured by its state in ``states``; with ``before``, a second
+    panel marks the elements the adaptation at this position changed."""
+    from matplotlib.collections import PatchCollection
+    from matplotlib.patches import Patch
+
+    yz = np.asarray(layout.positions_m, dtype=float)[:, 1:3] * 100.0
+    panels = 1 if before is None else 2
+    fig, axes = plt.subplots(1, panels, figsize=(5.6 * panels, 5.6), squeeze=False, constrained_layout=True)
+    colours = [STATE_COLOURS[int(k) % len(STATE_COLOURS)] for k in states]
+    faces = [colours]
+    if before is not None:
+        changed = np.asarray(states) != np.asarray(before)
+        faces.append(["#ff6f00" if c else "#eceff1" for c in changed])
+    for ax, face in zip(axes[0], faces):
+        ax.add_collection(PatchCollection(_element_patches(layout, yz), facecolors=face, edgecolors="0.3",
+                                          linewidths=0.4))
+        if layout.num_elements <= 400:
+            for eid, (y, z) in zip(layout.element_ids, yz, strict=True):
+                ax.annotate(str(eid), (y, z), ha="center", va="center", fontsize=5.5)
+        ax.autoscale_view()
+        ax.set_aspect("equal")
+        ax.set_xlabel("y on the surface (cm)")
+        ax.set_ylabel("z on the surface (cm)")
+    counts = np.bincount(np.asarray(states, dtype=int), minlength=num_states)
+    axes[0][0].legend(handles=[Patch(facecolor=STATE_COLOURS[k % len(STATE_COLOURS)], edgecolor="0.3",
+                                     label=f"state {k}: {counts[k]}") for k in range(num_states)],
+                      loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8, frameon=False)
+    axes[0][0].set_title("kept configuration", fontsize=10)
+    if before is not None:
+        axes[0][1].set_title(f"{int(faces[1].count('#ff6f00'))} elements changed by this position's adaptation",
+                             fontsize=10)
+    fig.suptitle(title)
+    return _save(fig, path, layout.name)
+
+
+def _kept_figure(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
+    if res.layout is None or not res.kept:
+        raise _Skip("needs kept.csv (a ue-agent run) and the run's config.yaml")
+    if res.kept_position is None:
+        position = res.kept[-1][0]  # the last position where the configuration changed
+    else:
+        position = res.kept_position
+    states, before, chosen_at = configuration_at(res.kept, position)
+    if states is None:
+        raise _Skip(f"no configuration is recorded at or before position {position}")
+    if states.size != res.layout.num_elements:
+        raise _Skip("kept.csv is of another RIS than the run's layout")
+    where = ""
+    if res.positions_m is not None and 0 <= position < len(res.positions_m):
+        x, y = res.positions_m[position][:2]
+        where = f" (x = {x * 100:.0f} cm, y = {y * 100:.0f} cm)"
+    since = "" if chosen_at == position else f", chosen at position {chosen_at}"
+    title = f"Configuration kept at position {position}{where}{since}"
+    return draw_configuration(res.layout, states, fig_dir / "kept_configuration.png", num_states=res.num_states,
+                              title=title, before=before)
+
+
 def _layout_figure(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
     if res.layout is None:
         raise _Skip("needs the run's config.yaml naming a layout")
@@ -800,6 +918,7 @@ _FIGURES: list[tuple[str, Callable[[Results, Path, float, list[Trace]], Path]]] 
     ("run_row", _run_row),
     ("run_histogram", _run_histogram),
     ("layout", _layout_figure),
+    ("kept_configuration", _kept_figure),
 ]
 
 
@@ -830,11 +949,12 @@ def run_layout(run_dir: Path):
         return None
 
 
-def plot_results(out_dir: Path, *, row_x_m: float = 0.92) -> list[Path]:
+def plot_results(out_dir: Path, *, row_x_m: float = 0.92, position_index: int | None = None) -> list[Path]:
     """Write every figure the data in ``out_dir`` supports into ``out_dir/figures/``.
 
     Reads ``results.csv`` and ``trace.csv`` (either may be absent). ``row_x_m`` selects the row for
-    the Fig. 8 cut (the nearest grid x is used). Returns the written PNG paths in a fixed order;
+    the Fig. 8 cut (the nearest grid x is used); ``position_index`` the position whose kept
+    configuration is drawn (default: the last where it changed). Returns the written PNG paths in a fixed order;
     figures whose inputs are missing are skipped with a log line, never an exception.
     """
     out_dir = Path(out_dir)
@@ -855,6 +975,19 @@ def plot_results(out_dir: Path, *, row_x_m: float = 0.92) -> list[Path]:
 
     res.layout_name = layout_name(out_dir)
     res.layout = run_layout(out_dir)
+    res.kept_position = position_index
+    if (out_dir / "kept.csv").is_file():
+        try:
+            res.kept = read_kept(out_dir / "kept.csv")
+        except (OSError, csv.Error, UnicodeDecodeError) as exc:
+            log.warning("input unreadable", path=str(out_dir / "kept.csv"), error=str(exc))
+    with contextlib.suppress(Exception):  # no or odd config: the figure goes without x, y
+        from ris_core.config import load_config
+        from ris_core.scan import scan_positions
+
+        run_cfg = load_config(out_dir / "config.yaml")
+        res.positions_m = scan_positions(run_cfg)
+        res.num_states = len(run_cfg["scenario"]["ris"]["alphabet"])
     fig_dir = out_dir / FIGURES_SUBDIR
     fig_dir.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
@@ -890,7 +1023,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     if not (out_dir / "results.csv").is_file() and not (out_dir / "trace.csv").is_file():
         print(f"ris-testbed plot: no results.csv or trace.csv in {out_dir}")
         return 2
-    paths = plot_results(out_dir, row_x_m=args.row_x_m)
+    paths = plot_results(out_dir, row_x_m=args.row_x_m, position_index=args.position)
     for p in paths:
         print(p)
     if not paths:
@@ -910,5 +1043,8 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("dir", type=Path, metavar="DIR", help="output directory of simulate or a daemon run")
     p.add_argument("--row-x-m", type=float, default=0.92, metavar="X",
                    help="x of the row cut in Fig. 8, in metres; nearest grid x is used (default 0.92)")
+    p.add_argument("--position", type=int, default=None, metavar="N",
+                   help="position index whose kept configuration kept_configuration.png shows "
+                        "(default: the last position where it changed)")
     p.set_defaults(func=_cmd_plot)
     return p
