@@ -6,10 +6,11 @@
 datagram, fire and forget).
 
 Every notification must name the monitor's boot (docs/protocol.md §5), which the daemon learns from
-a datagram of the monitor's: its reply to the ``Hello`` the link sends while it does not know it, or
-the monitor's own ``Hello`` (once a second). Until then the link sends nothing and holds the events
-(the latest ``max_pending``), so a monitor started before the scan sees it from its first trial and
-one started later sees the latest events and, from then on, all.
+the monitor's ``Hello`` (four times a second; the endpoint core answers it). Until then the link sends
+nothing and holds the events (the latest ``max_pending``), so a monitor started before the scan
+sees it from its first trial and one started later the latest events and, from then on, all. (The
+daemon does not greet the monitor itself: a Hello to a monitor that is not running would count as
+a failed request, a ``timeouts`` the operator would take for trouble in the loop.)
 """
 
 from __future__ import annotations
@@ -21,13 +22,12 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from ris_core.log import get_logger
-from ris_core.protocol import Hello, Role
+from ris_core.protocol import Role
 from ris_core.telemetry import ENDPOINT_DROPS, TelemetryBatcher
 
 __all__ = ["TelemetryLink", "telemetry_link", "endpoint_summary"]
 
 log = get_logger("telemetry")
-GREET_S = 0.5  # a Hello to a monitor whose boot is not known yet, at most this often
 
 
 def endpoint_summary(counters: Mapping[str, int]) -> dict[str, int]:
@@ -49,8 +49,6 @@ class TelemetryLink:
         self.batcher = TelemetryBatcher(source)
         self._task: asyncio.Task | None = None
         self._failed = False
-        self._greeting = None
-        self._greeted_at = -GREET_S
 
     def add(self, event: list) -> None:
         """One loop event (a list, its kind first). Cheap: an append, and a send once a batch is full."""
@@ -59,8 +57,7 @@ class TelemetryLink:
 
     def flush(self) -> None:
         if Role.MONITOR not in self.endpoint.peer_boot_ids:
-            self._greet()
-            return
+            return  # no monitor has greeted us yet: hold the events
         try:
             state = self.state()
             for message in self.batcher.flush(time.time(), state):
@@ -69,23 +66,6 @@ class TelemetryLink:
             if not self._failed:
                 self._failed = True
                 log.warning("telemetry_failed", error=f"{type(exc).__name__}: {exc}")
-
-    def _greet(self) -> None:
-        now = time.monotonic()
-        if self._greeting is not None or now - self._greeted_at < GREET_S or self.endpoint.closed:
-            return
-        self._greeted_at = now
-        try:
-            fut = self.endpoint.request(self.address, Hello(), max_tries=1, timeout_s=GREET_S)
-        except Exception:
-            return
-        self._greeting = fut
-        fut.add_done_callback(self._greeted)
-
-    def _greeted(self, fut) -> None:
-        self._greeting = None
-        if not fut.cancelled():
-            fut.exception()  # no monitor yet: retrieved, so asyncio does not log it
 
     def start(self) -> "TelemetryLink":
         self._task = asyncio.ensure_future(self._run())
@@ -103,8 +83,6 @@ class TelemetryLink:
             with contextlib.suppress(asyncio.CancelledError):
                 await self._task
             self._task = None
-        if self._greeting is not None:
-            self._greeting.cancel()
         if not self.endpoint.closed:
             self.flush()
 

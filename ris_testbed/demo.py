@@ -3,6 +3,8 @@
 Starts channel-emulator, ris-controller and ue-agent on free loopback ports, runs the scan for one
 threshold, stops the daemons, then adds the full-knowledge baselines (computed here from the same
 model), prints the summary table and writes the figures. This is what ``make demo`` runs (at -60 dBm).
+It prints how to open the live view (``ris-testbed watch --config <out>/run-config.yaml``): the
+run config names a monitor (the user's ``network.monitor``, else 127.0.0.1:47814).
 While the scan runs it shows the ue-agent's progress from its results.csv: a line on a terminal,
 a ``progress`` log event every 10 s otherwise; the summary table is the last thing printed.
 
@@ -44,6 +46,7 @@ from .simulate import baseline_powers
 __all__ = ["run_demo", "register", "DemoInterrupted", "ChildFailed"]
 
 log = get_logger("ris-testbed demo")
+DEMO_MONITOR_PORT = 47814  # network.monitor of the demo's run config where the user's config sets none
 
 
 class ChildFailed(RisTestbedError):
@@ -159,7 +162,15 @@ def run_demo(cfg: dict, out: Path, threshold_dbm: float | None = None, *, plots:
     check_shared_config(checked, codebook_array_needs)
     if key and (not had_key or key.startswith(str(out.resolve()))):
         echo(f"demo: authenticating with the key {key} (mode 0600; `ris-testbed keygen` makes one for a testbed)")
-    config_path = run_config(cfg, out / "run-config.yaml")
+    run_cfg = cfg
+    if cfg["network"]["monitor"]["host"] is None:
+        # The live view: the daemons hold their telemetry until a monitor greets them, so this
+        # costs nothing when no `ris-testbed watch` runs, and one started mid-scan catches up.
+        run_cfg = copy.deepcopy(cfg)
+        run_cfg["network"]["monitor"] = {"host": "127.0.0.1", "port": DEMO_MONITOR_PORT}
+    config_path = run_config(run_cfg, out / "run-config.yaml")
+    echo(f"demo: live view: run `ris-testbed watch --config {config_path}` in another terminal and open "
+         f"http://127.0.0.1:8642/ (one watch follows every demo run in {out})")
     t0 = time.perf_counter()
     with DaemonSet(config_path, out / "logs") as daemons:
         def start(name, *extra):

@@ -113,3 +113,31 @@ def test_replay_of_an_older_run_without_kept_csv_shows_kept_json(tmp_path):
     assert state.snapshot(0.0)["element_states"] == kept and state.snapshot(0.0)["positions_recorded"] == 12
     assert np.isfinite([e[3] for e in state.events if e[1] == "position"]).all()
     shutil.rmtree(out)
+
+
+def test_one_watch_follows_its_config_file_across_runs_on_new_ports(tmp_path):
+    """`make demo` writes its run config afresh (new ports) every run: the watch started on it
+    greets the new daemons and shows the new run."""
+    from ris_testbed.procs import DaemonSet, run_config
+
+    cfg = monitored_config(points=(3, 4))
+    path = run_config(cfg, tmp_path / "run.yaml")
+    with Watch("--config", str(path), log=tmp_path / "watch.log") as watch:
+        for run in (1, 2):
+            if run == 2:
+                time.sleep(0.05)  # a new mtime
+                run_config(cfg, path)  # the same config on other free ports, as the demo writes it
+                deadline = time.monotonic() + 10
+                while watch.state()["generation"] != 2 and time.monotonic() < deadline:
+                    time.sleep(0.1)
+            d = DaemonSet(path, tmp_path / f"logs{run}")
+            with d:
+                d.start("emulator")
+                d.start("controller")
+                d.start("ue_agent", "--threshold-dbm", "-60", "--out", str(tmp_path / f"out{run}"))
+                assert d.wait("ue_agent", 120) == 0
+                time.sleep(0.3)
+                st = watch.state()
+            assert st["generation"] == run and st["positions_recorded"] == 12
+            assert st["peers"]["ue_agent"]["state"] != "unknown"
+    assert "config_reloaded" in (tmp_path / "watch.log").read_text()

@@ -2,9 +2,9 @@
 
 Live: a UDP endpoint of role MONITOR bound at ``network.monitor`` takes the daemons' Telemetry
 (authenticated with the testbed's key like every datagram) into a :class:`~.state.WatchState`, and
-greets each daemon with ``Hello`` once a second: the reply says it is up, and the Hello tells the
-daemon the monitor's boot, which its telemetry must name. Replay: the state is loaded once from a
-run directory. Either way an aiohttp server (sharing the one event loop) serves the page and its
+greets each daemon with ``Hello`` four times a second: the reply says it is up, and the Hello tells
+the daemon the monitor's boot, which its telemetry must name (a daemon holds its telemetry until
+then). Replay: the state is loaded once from a run directory. Either way an aiohttp server (sharing the one event loop) serves the page and its
 assets from the package (no CDN: lab machines are often offline), ``/api/layout``, ``/api/state``
 and ``/metrics`` (Prometheus text, prometheus_client). Only GET routes: the view steers nothing.
 """
@@ -14,8 +14,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import errno
+import functools
 import importlib.resources
 import math
+import os
 import sys
 from collections.abc import Mapping
 
@@ -31,14 +33,14 @@ from ris_core.log import get_logger
 from ris_core.protocol import Hello, Role, Telemetry
 from ris_core.scan import scan_positions
 from ris_core.signal_model import layout_from_config
-from ris_core.udp import EndpointClosed, PeerTimeout, UdpEndpoint
+from ris_core.udp import EndpointClosed, UdpEndpoint
 
 from .state import SOURCES, WatchState
 
 __all__ = ["layout_document", "build_app", "serve_watch", "PING_S"]
 
 log = get_logger("watch")
-PING_S = 1.0
+PING_S = 0.25
 _ROLE = {"ue_agent": Role.UE, "controller": Role.CONTROLLER, "emulator": Role.EMULATOR}
 _STATIC = importlib.resources.files("ris_testbed.watch") / "static"
 _TYPES = {".html": "text/html", ".js": "application/javascript", ".css": "text/css", ".svg": "image/svg+xml"}
@@ -126,8 +128,9 @@ class _Metrics:
         yield up
 
 
-def build_app(state_of, layout_doc: dict, clock) -> web.Application:
-    """The read-only web application. ``state_of()`` gives the current :class:`WatchState`."""
+def build_app(state_of, layout_of, clock, generation_of=lambda: 1) -> web.Application:
+    """The read-only web application. ``state_of()`` gives the current :class:`WatchState`,
+    ``layout_of()`` its ``/api/layout``; a new ``generation_of()`` (another run) reloads the page."""
     registry = CollectorRegistry(auto_describe=False)
     registry.register(_Metrics(state_of, clock))
 
@@ -145,14 +148,14 @@ def build_app(state_of, layout_doc: dict, clock) -> web.Application:
         return web.Response(body=path.read_bytes(), content_type=_TYPES[suffix])
 
     async def layout(_request):
-        return web.json_response(layout_doc)
+        return web.json_response(layout_of())
 
     async def state(request):
         try:
             since = int(request.query.get("since", "0"))
         except ValueError:
             raise web.HTTPBadRequest(text="since: expected an integer") from None
-        return web.json_response(state_of().snapshot(clock(), max(since, 0)))
+        return web.json_response(state_of().snapshot(clock(), max(since, 0)) | {"generation": generation_of()})
 
     async def metrics(_request):
         return web.Response(body=generate_latest(registry), headers={"Content-Type": "text/plain; version=0.0.4"})
@@ -166,19 +169,91 @@ def build_app(state_of, layout_doc: dict, clock) -> web.Application:
     return app
 
 
-async def _ping(ep: UdpEndpoint, peers: dict[str, tuple[str, int]], state: WatchState) -> None:
-    loop = asyncio.get_running_loop()
+def _peers(cfg: Mapping) -> dict[str, tuple[str, int]]:
+    from ris_testbed.status import targets
 
-    async def one(name, addr):
+    net = cfg["network"]
+    return {n: (net[n]["host"], net[n]["port"]) for n in targets(dict(cfg)) if n in SOURCES}
+
+
+class _Live:
+    """The live side: the monitor endpoint, what it knows, and the config file it follows.
+
+    ``make demo`` writes its run config afresh, with new ports, for every run: a watch started on
+    that file follows it (checked at every greeting), greeting the new daemons and starting a new view
+    (the page reloads), so one watch serves demo after demo."""
+
+    def __init__(self, cfg: Mapping, ep: UdpEndpoint) -> None:
+        self.ep = ep
+        self.generation = 0
+        self.source = source_of(cfg)
+        self._mtime = self._stat()
+        self.monitor = (cfg["network"]["monitor"]["host"], cfg["network"]["monitor"]["port"])
+        self.use(cfg)
+
+    def _stat(self) -> int | None:
         try:
-            await ep.request(addr, Hello(), max_tries=2, timeout_s=PING_S * 0.9)
-            state.peer_answered(name, loop.time(), True)
-        except (PeerTimeout, EndpointClosed):
-            state.peer_answered(name, loop.time(), False)
+            return os.stat(self.source).st_mtime_ns if not self.source.startswith("<") else None
+        except OSError:
+            return None
 
-    while True:
-        await asyncio.gather(*(one(n, a) for n, a in peers.items()))
-        await asyncio.sleep(PING_S)
+    def use(self, cfg: Mapping) -> None:
+        layout = layout_from_config(cfg)
+        self.cfg = cfg
+        self.generation += 1
+        self.state = WatchState(layout.num_elements, len(scan_positions(cfg)),
+                                threshold_dbm=cfg["experiment"]["thresholds_dbm"][0])
+        self.layout_doc = layout_document(cfg, mode="live") | {"generation": self.generation}
+        self.peers = _peers(cfg)
+        # The daemons' Hello is answered (by the endpoint core) at their configured addresses: it
+        # tells them our boot, which their telemetry must name. Nothing else is served.
+        self.ep.serve(lambda request: None, {_ROLE[n]: a for n, a in self.peers.items()})
+
+    def follow(self) -> None:
+        mtime = self._stat()
+        if mtime is None or mtime == self._mtime:
+            return
+        self._mtime = mtime
+        from ris_core.config import load_config
+
+        try:
+            cfg = load_config(self.source)
+            layout_from_config(cfg)
+        except ConfigError as exc:
+            log.warning("config_unusable", error=str(exc))
+            return
+        if (cfg["network"]["monitor"]["host"], cfg["network"]["monitor"]["port"]) != self.monitor:
+            log.warning("monitor_moved", detail="network.monitor changed: restart watch to listen there")
+        self.use(cfg)
+        log.info("config_reloaded", source=self.source, generation=self.generation)
+
+    def on_notification(self, ev) -> None:
+        if type(ev.message) is Telemetry:
+            self.state.apply(ev.message.json, asyncio.get_running_loop().time())
+
+    async def ping(self) -> None:
+        """Greet each daemon every ``PING_S`` (one Hello in flight per daemon at most): a daemon
+        holds its telemetry until it has heard from us, so a short scan must be greeted soon."""
+        loop = asyncio.get_running_loop()
+        in_flight: dict[str, asyncio.Future] = {}
+
+        def answered(name, state, fut) -> None:
+            ok = not fut.cancelled() and fut.exception() is None
+            state.peer_answered(name, loop.time(), ok)
+
+        while True:
+            self.follow()
+            for name, addr in self.peers.items():
+                fut = in_flight.get(name)
+                if fut is not None and not fut.done():
+                    continue
+                try:
+                    fut = self.ep.request(addr, Hello(), max_tries=3, timeout_s=2.0)
+                except EndpointClosed:
+                    return
+                fut.add_done_callback(functools.partial(answered, name, self.state))
+                in_flight[name] = fut
+            await asyncio.sleep(PING_S)
 
 
 async def serve_watch(cfg: Mapping, http: tuple[str, int], stop: asyncio.Event, *,
@@ -186,17 +261,13 @@ async def serve_watch(cfg: Mapping, http: tuple[str, int], stop: asyncio.Event, 
     """Run until ``stop`` is set. ``ready(url)`` is called once the page can be loaded."""
     loop = asyncio.get_running_loop()
     mode = "live" if replay is None else "replay"
-    layout = layout_from_config(cfg)
-    doc = layout_document(cfg, mode=mode)
-    ep = pinger = None
+    ep = pinger = live = None
     if replay is None:
         net = cfg["network"]
         if net["monitor"]["host"] is None:
             raise ConfigError(f"{source_of(cfg)}: network.monitor: not set, so the daemons send no telemetry; "
                               "add `monitor: {host: 127.0.0.1, port: 47814}` under network in the config "
                               "every daemon runs with")
-        state = WatchState(layout.num_elements, len(scan_positions(cfg)),
-                           threshold_dbm=cfg["experiment"]["thresholds_dbm"][0])
         key = load_network_key(cfg)
         try:
             ep = await UdpEndpoint.create(net["monitor"]["host"], net["monitor"]["port"], Role.MONITOR, key=key,
@@ -204,22 +275,13 @@ async def serve_watch(cfg: Mapping, http: tuple[str, int], stop: asyncio.Event, 
         except OSError as exc:
             raise ConfigError(f"{source_of(cfg)}: network.monitor: cannot bind {net['monitor']['host']}:"
                               f"{net['monitor']['port']}: {exc.strerror or exc}") from None
-
-        def on_notification(ev) -> None:
-            if type(ev.message) is Telemetry:
-                state.apply(ev.message.json, loop.time())
-
-        ep.on_notification = on_notification
-        from ris_testbed.status import targets
-
-        peers = {n: (net[n]["host"], net[n]["port"]) for n in targets(dict(cfg)) if n in SOURCES}
-        # The daemons' Hello is answered (by the endpoint core) at their configured addresses: it
-        # tells them our boot, which their telemetry must name. Nothing else is served.
-        ep.serve(lambda request: None, {_ROLE[n]: a for n, a in peers.items()})
-        pinger = asyncio.ensure_future(_ping(ep, peers, state))
+        live = _Live(cfg, ep)
+        ep.on_notification = live.on_notification
+        pinger = asyncio.ensure_future(live.ping())
+        app = build_app(lambda: live.state, lambda: live.layout_doc, loop.time, lambda: live.generation)
     else:
-        state = replay
-    app = build_app(lambda: state, doc, loop.time)
+        doc = layout_document(cfg, mode=mode) | {"generation": 1}
+        app = build_app(lambda: replay, lambda: doc, loop.time, lambda: 1)
     runner = web.AppRunner(app, access_log=None)
     await runner.setup()
     try:

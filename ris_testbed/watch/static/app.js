@@ -259,8 +259,9 @@ async function poll() {
     const r = await fetch(`/api/state?since=${view.cursor}`, {cache: "no-store"});
     if (!r.ok) throw new Error(`HTTP ${r.status}`);
     const st = await r.json();
-    if (st.cursor < view.cursor) { // a new watch process: start over
-      view.cursor = 0; view.power = []; view.recorded.clear();
+    if (st.generation !== view.layout.generation || st.cursor < view.cursor) {
+      location.reload(); // another run (a new demo, a restarted watch): draw it afresh
+      return;
     }
     takeEvents(st);
     updateRis(st);
