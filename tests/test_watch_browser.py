@@ -88,11 +88,14 @@ def test_live_view_follows_a_running_scan_in_chromium_and_replays_it(tmp_path, b
         states = _page_states(page)
         assert len(states) == 127 and set(states) <= {0, 1}
         try:
-            page.wait_for_selector("#ris .element.trial", timeout=5_000)
+            # held still on a frame with a subgroup under trial (it changes ten times a second)
+            page.wait_for_function("document.querySelector('#ris .element.trial') && (window.__watch.paused = true)",
+                                   timeout=10_000)
         except Exception:
-            pass  # between adaptations: the screenshot shows the kept configuration
+            pass  # no adaptation in sight: the screenshot shows the kept configuration
         SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
         page.screenshot(path=str(SCREENSHOT), full_page=True)
+        page.evaluate("window.__watch.paused = false")
         assert daemons.wait("ue_agent", 180) == 0
         # scan over, controller idle: the page shows exactly /api/state's element states
         page.wait_for_function("document.querySelector('#c-positions').textContent === '280 / 280'", timeout=10_000)

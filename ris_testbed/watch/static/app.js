@@ -11,7 +11,7 @@ const SVG_NS = "http://www.w3.org/2000/svg";
 
 const view = {
   layout: null, cursor: 0, updates: 0, elements: [], cells: [], states: [], trialSet: new Set(),
-  power: [], recorded: new Map(), last: null, errors: 0,
+  power: [], recorded: new Map(), last: null, errors: 0, paused: false,
 };
 window.__watch = view;
 
@@ -255,6 +255,10 @@ function takeEvents(st) {
 }
 
 async function poll() {
+  if (view.paused) { // held still (e.g. while a screenshot is taken): no fetch, no redraw
+    setTimeout(poll, POLL_MS);
+    return;
+  }
   try {
     const r = await fetch(`/api/state?since=${view.cursor}`, {cache: "no-store"});
     if (!r.ok) throw new Error(`HTTP ${r.status}`);
