@@ -5,6 +5,8 @@ import json
 import subprocess
 import sys
 import time
+import urllib.error
+import urllib.request
 
 import numpy as np
 from prometheus_client.parser import text_string_to_metric_families
@@ -78,6 +80,20 @@ def test_watch_serves_a_running_scan_state_and_metrics_then_replays_it(tmp_path)
     assert rows[-1][1] == encode_states(kept) and [int(r[0]) for r in rows] == sorted(int(r[0]) for r in rows)
     with Watch(str(out), log=tmp_path / "replay.log") as replay:
         st = replay.state()
+        page = replay.get("/").decode()
+        assert "/static/app.js" in page and "http" not in page.replace("http-equiv", "")  # no CDN
+        for bad, code in (("api/state?since=x", 400), ("static/..%2Frun.json", 404), ("static/nope.js", 404)):
+            try:
+                replay.get(bad)
+                raise AssertionError(f"{bad} was served")
+            except urllib.error.HTTPError as exc:
+                assert exc.code == code, bad
+        post = urllib.request.Request(replay.url + "api/state", data=b"{}", method="POST")
+        try:
+            urllib.request.urlopen(post, timeout=10)
+            raise AssertionError("a POST was served")
+        except urllib.error.HTTPError as exc:
+            assert exc.code == 405  # read-only: nothing but GET
     assert st["mode"] == "replay" and st["positions_recorded"] == 120 and st["element_states"] == kept
     assert st["trials"] == final["trials"] and st["step"] == "complete"
 
