@@ -107,7 +107,8 @@ function updateRis(st) {
   for (const i of trial) if (i < view.elements.length) view.elements[i].classList.add("trial");
   view.trialSet = trial;
   document.getElementById("ris-caption").textContent = st.phase === "adapting" && trial.size
-    ? `trial ${st.trial}: ${trial.size} elements flipped` : (states ? "kept configuration" : "no configuration yet");
+    ? `trial ${st.trial}: ${trial.size} elements differ from the kept configuration`
+    : (states ? "kept configuration" : "no configuration yet");
 }
 
 // --- received power against time: each trial's power, kept (green) or reverted (red), P_TS --------
@@ -226,7 +227,8 @@ function updateCounters(st) {
   setText("c-trial", String(st.trial));
   setText("c-trials", String(st.trials));
   setText("c-rate", fmt(st.trials_per_s, 1));
-  setText("c-eta", st.mode === "replay" ? "finished" : fmtDuration(st.eta_s));
+  setText("c-eta", st.mode === "replay" ? (st.positions_recorded >= st.positions_total ? "finished" : "\u2013")
+    : fmtDuration(st.eta_s));
   setText("c-kept", `${st.kept_flips} / ${st.reverted}`);
   setText("c-threshold", fmt(st.threshold_dbm, 1, " dBm"));
   setText("c-power", fmt(st.last_power_dbm, 2, " dBm"));
