@@ -144,7 +144,8 @@ async def serve(args, cfg, stop: asyncio.Event, *, ready=None) -> int:
         return {"phase": st["state"], "config_id": st["config_id"], "position_m": st["position_m"],
                 "counters": endpoint_summary(ep.counters)}
 
-    telemetry = telemetry_link(ep, net, "emulator", telemetry_state)
+    # no loop events of its own: its state (and counters) once a second is enough for the view
+    telemetry = telemetry_link(ep, net, "emulator", telemetry_state, interval_s=max(net.telemetry_interval_s, 1.0))
     announcer = asyncio.ensure_future(announce(ep, net, emulator))
     host, port = ep.local_address
     log.info("started", bound=f"{host}:{port}", elements=emulator.model.m, boot_id=ep.boot_id,

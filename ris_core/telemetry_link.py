@@ -6,11 +6,12 @@
 datagram, fire and forget).
 
 Every notification must name the monitor's boot (docs/protocol.md §5), which the daemon learns from
-the monitor's ``Hello`` (four times a second; the endpoint core answers it). Until then the link sends
-nothing and holds the events (the latest ``max_pending``), so a monitor started before the scan
-sees it from its first trial and one started later the latest events and, from then on, all. (The
-daemon does not greet the monitor itself: a Hello to a monitor that is not running would count as
-a failed request, a ``timeouts`` the operator would take for trouble in the loop.)
+the monitor's ``Hello`` (four times a second until the daemon answers, then once a second; the
+endpoint core answers it). Until then the link sends nothing and holds the events (the latest
+``max_pending``), so a monitor started before the scan sees it from its first trial and one
+started later the latest events and, from then on, all. (The daemon does not greet the monitor
+itself: a Hello to a monitor that is not running would count as a failed request, a ``timeouts``
+the operator would take for trouble in the loop.)
 """
 
 from __future__ import annotations
@@ -87,8 +88,11 @@ class TelemetryLink:
             self.flush()
 
 
-def telemetry_link(endpoint, network, source: str, state: Callable[[], Mapping[str, Any]]) -> TelemetryLink | None:
-    """A started link to the configured monitor, or None where ``network.monitor`` is not set."""
+def telemetry_link(endpoint, network, source: str, state: Callable[[], Mapping[str, Any]], *,
+                   interval_s: float | None = None) -> TelemetryLink | None:
+    """A started link to the configured monitor, or None where ``network.monitor`` is not set.
+    ``interval_s`` overrides ``network.telemetry_interval_s`` (a daemon with little to say)."""
     if network.monitor is None:
         return None
-    return TelemetryLink(endpoint, network.monitor, source, state, network.telemetry_interval_s).start()
+    every = network.telemetry_interval_s if interval_s is None else interval_s
+    return TelemetryLink(endpoint, network.monitor, source, state, every).start()

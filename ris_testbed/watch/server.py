@@ -2,9 +2,10 @@
 
 Live: a UDP endpoint of role MONITOR bound at ``network.monitor`` takes the daemons' Telemetry
 (authenticated with the testbed's key like every datagram) into a :class:`~.state.WatchState`, and
-greets each daemon with ``Hello`` four times a second: the reply says it is up, and the Hello tells
-the daemon the monitor's boot, which its telemetry must name (a daemon holds its telemetry until
-then). Replay: the state is loaded once from a run directory. Either way an aiohttp server (sharing the one event loop) serves the page and its
+greets each daemon with ``Hello`` (four times a second until it answers, then once a second): the
+reply says it is up, and the Hello tells the daemon the monitor's boot, which its telemetry must
+name (a daemon holds its telemetry until then). Replay: the state is loaded once from a run
+directory. Either way an aiohttp server (sharing the one event loop) serves the page and its
 assets from the package (no CDN: lab machines are often offline), ``/api/layout``, ``/api/state``
 and ``/metrics`` (Prometheus text, prometheus_client). Only GET routes: the view steers nothing.
 """
@@ -40,7 +41,8 @@ from .state import SOURCES, WatchState
 __all__ = ["layout_document", "build_app", "serve_watch", "PING_S"]
 
 log = get_logger("watch")
-PING_S = 0.25
+PING_S = 0.25  # greeting a daemon that has not answered yet
+PING_UP_S = 1.0  # greeting one that has
 _ROLE = {"ue_agent": Role.UE, "controller": Role.CONTROLLER, "emulator": Role.EMULATOR}
 _STATIC = importlib.resources.files("ris_testbed.watch") / "static"
 _TYPES = {".html": "text/html", ".js": "application/javascript", ".css": "text/css", ".svg": "image/svg+xml"}
@@ -232,20 +234,33 @@ class _Live:
             self.state.apply(ev.message.json, asyncio.get_running_loop().time())
 
     async def ping(self) -> None:
-        """Greet each daemon every ``PING_S`` (one Hello in flight per daemon at most): a daemon
-        holds its telemetry until it has heard from us, so a short scan must be greeted soon."""
+        """Greet each daemon (one Hello in flight per daemon at most): every ``PING_S`` until it
+        answers, since a daemon holds its telemetry until it has heard from us and a short scan
+        must be greeted soon; then every ``PING_UP_S`` (a daemon that restarts holds its events
+        until the next greeting). Fewer wake-ups on a machine the loop shares."""
         loop = asyncio.get_running_loop()
         in_flight: dict[str, asyncio.Future] = {}
+        last_ok: dict[str, float] = {}
+        generation = self.generation
 
         def answered(name, state, fut) -> None:
             ok = not fut.cancelled() and fut.exception() is None
             state.peer_answered(name, loop.time(), ok)
+            if ok:
+                last_ok[name] = loop.time()
+            else:
+                last_ok.pop(name, None)
 
         while True:
             self.follow()
+            if generation != self.generation:  # new daemons: greet them at once
+                generation = self.generation
+                last_ok.clear()
             for name, addr in self.peers.items():
                 fut = in_flight.get(name)
                 if fut is not None and not fut.done():
+                    continue
+                if name in last_ok and loop.time() - last_ok[name] < PING_UP_S:
                     continue
                 try:
                     fut = self.ep.request(addr, Hello(), max_tries=3, timeout_s=2.0)

@@ -66,6 +66,7 @@ class WatchState:
         self._pos_rate: deque[tuple[float, int]] = deque()
         self._finished = False
         self._controller_counts: tuple[int, int] | None = None
+        self._texts: dict[str, str] = {}  # the controller's last configurations, as sent
 
     # --- input ---------------------------------------------------------------------------------------
 
@@ -142,6 +143,7 @@ class WatchState:
             if states.size != self.num_elements:
                 raise ValueError("kept configuration of another RIS")
             self.kept = states
+            self._texts.pop("kept", None)  # the UE's news: the controller's next text is decoded again
             self.kept_at[int(pos)] = text
             self._store(["kept", round(x, 4), int(pos)])
         # other kinds: from a newer daemon; ignored
@@ -169,12 +171,13 @@ class WatchState:
             self.phase = str(st.get("phase", self.phase))
             # the controller's counts (every bit it acted on) over the events that reached us
             self._controller_counts = (int(st.get("kept_flips", 0)), int(st.get("reverted", 0)))
-            for key, attr in (("shown", "shown"), ("kept", "kept")):
+            for key in ("shown", "kept"):
                 text = st.get(key)
-                if isinstance(text, str):
+                if isinstance(text, str) and text != self._texts.get(key):  # mostly the same as before
                     states = decode_states(text)
                     if states.size == self.num_elements:
-                        setattr(self, attr, states)
+                        setattr(self, key, states)
+                        self._texts[key] = text
         self.peers[source]["state"] = str(st.get("step", st.get("phase", "up")))
 
     @staticmethod
