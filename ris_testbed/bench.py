@@ -459,8 +459,11 @@ def bench_monitor(plan: BenchPlan, workdir: Path, echo: Callable[[str], None] = 
             runs[name].append(bench_loop(workdir / f"monitor-{r}-{name}", plan.loop_points, plan.loop_max_trials,
                                          auth=True, monitor=name == "with"))
     med = {name: statistics.median(x["trials_per_s"] for x in rs) for name, rs in runs.items()}
+    paired = statistics.median(w["trials_per_s"] / wo["trials_per_s"] for w, wo in zip(runs["with"], runs["without"]))
     return {"with_trials_per_s": round(med["with"], 1), "without_trials_per_s": round(med["without"], 1),
             "overhead_pct": round(100.0 * (1.0 - med["with"] / med["without"]), 2),
+            # the median of each round's own ratio: less moved by the machine's drift between rounds
+            "overhead_paired_pct": round(100.0 * (1.0 - paired), 2),
             "rounds": [{"with": w["trials_per_s"], "without": wo["trials_per_s"], "monitor": w["monitor"]}
                        for w, wo in zip(runs["with"], runs["without"])],
             "watch_vm_hwm_mb": max((mb for w in runs["with"] if (mb := w["vm_hwm_mb"].get("watch")) is not None),
@@ -785,7 +788,9 @@ def format_table(r: dict) -> str:
         row("monitor", "loop (auth) without / with the live view attached",
             f"{mon['without_trials_per_s']:.0f} / {mon['with_trials_per_s']:.0f} trials/s, median of "
             f"{len(mon['rounds'])} interleaved")
-        row("monitor", "overhead of the live view", f"{mon['overhead_pct']:.1f} %",
+        paired = mon.get("overhead_paired_pct")
+        row("monitor", "overhead of the live view (of the medians; median of the rounds' own)",
+            f"{mon['overhead_pct']:.1f} %" + ("" if paired is None else f"; {paired:.1f} %"),
             f"<= {t.get('monitor_overhead_pct_max', 5.0):.0f} %",
             mon["overhead_pct"] <= t.get("monitor_overhead_pct_max", 5.0))
     for name, mem in r["memory"].items():

@@ -116,6 +116,8 @@ def test_monitor_overhead_is_measured_in_interleaved_rounds_with_the_view_seeing
         assert rd["monitor"]["positions_recorded"] == PLAN.loop_points[0] * PLAN.loop_points[1]
     assert m["with_trials_per_s"] == statistics.median(rd["with"] for rd in m["rounds"])
     assert m["overhead_pct"] == pytest.approx(100 * (1 - m["with_trials_per_s"] / m["without_trials_per_s"]), abs=0.01)
+    ratios = sorted(rd["with"] / rd["without"] for rd in m["rounds"])
+    assert m["overhead_paired_pct"] == pytest.approx(100 * (1 - statistics.median(ratios)), abs=0.05)
     assert 5 < m["watch_vm_hwm_mb"] < 10_000
     assert "overhead of the live view" in bench.format_table(quick[0])
 
