@@ -35,7 +35,7 @@ from ris_core.protocol import (
 from ris_core.config import source_of
 from ris_core.results import RecordError, write_json_atomic
 from ris_core.signal_model import layout_from_config
-from ris_core.telemetry import encode_states
+from ris_core.telemetry import states_text
 from ris_core.telemetry_link import endpoint_summary, telemetry_link
 from ris_core.translate import bits_per_element, controller_event, controller_reply
 from ris_core.udp import ANSWER_LATER, UdpEndpoint
@@ -399,7 +399,7 @@ class Controller:
         c = self.core.counters
         shown = self.shown if self.shown is not None else self.core.applied
         return {"phase": self.core.phase.value, "trial": self.core.trial, "config_id": self.core.config_id,
-                "shown": encode_states(shown), "kept": encode_states(self.core.kept), "trials": c.trials,
+                "shown": states_text(shown), "kept": states_text(self.core.kept), "trials": c.trials,
                 "kept_flips": c.kept, "reverted": c.reverted, "adaptations": c.adaptations,
                 "counters": endpoint_summary(self.endpoint_counters() if self.endpoint_counters else {})}
 

@@ -33,13 +33,18 @@ import numpy as np
 from ris_core.auth import TAG_SIZE
 from ris_core.protocol import HEADER_SIZE, MAX_DATAGRAM, Telemetry
 
-__all__ = ["TELEMETRY_VERSION", "MAX_PAYLOAD", "TelemetryBatcher", "encode_states", "decode_states", "num",
-           "ENDPOINT_DROPS"]
+__all__ = ["TELEMETRY_VERSION", "MAX_PAYLOAD", "MAX_STATES_SENT", "TelemetryBatcher", "encode_states",
+           "decode_states", "states_text", "num", "ENDPOINT_DROPS"]
 
 TELEMETRY_VERSION = 1
 MAX_PAYLOAD = MAX_DATAGRAM - HEADER_SIZE - TAG_SIZE  # what one authenticated datagram carries
 _HEX = np.frombuffer(b"0123456789abcdef", dtype=np.uint8)
 _ENVELOPE = 160  # bytes of a batch's own keys around its events (v, source, seq, t, t_prev, dropped)
+
+# A configuration travels as one character per element; the controller's state carries two (shown
+# and kept) in one datagram. Larger boards send none: the view then shows counts, power and the
+# map, not the element states (docs/watch.md).
+MAX_STATES_SENT = 3500
 
 # The endpoint counters that are datagrams dropped on arrival (docs/protocol.md §6), summed as "drops".
 ENDPOINT_DROPS = ("malformed", "unauthenticated", "replayed", "stale_boot", "dropped_unknown_peer")
@@ -51,6 +56,11 @@ def encode_states(states: Any) -> str:
     if arr.size and int(arr.max()) > 15:
         raise ValueError("telemetry carries at most 16 states per element")
     return _HEX[arr].tobytes().decode("ascii")
+
+
+def states_text(states: Any) -> str | None:
+    """:func:`encode_states`, or None for a board too large to send (``MAX_STATES_SENT``)."""
+    return None if np.size(states) > MAX_STATES_SENT else encode_states(states)
 
 
 def decode_states(text: str) -> np.ndarray:
@@ -116,8 +126,12 @@ class TelemetryBatcher:
         t_prev = now if self._t_prev is None else self._t_prev
         self._t_prev = now
         state_text = _dumps(dict(state)) if state is not None else "null"
-        budget = self.max_payload - _ENVELOPE - len(state_text)
+        budget = self.max_payload - _ENVELOPE
+        if len(state_text.encode()) > budget:
+            state_text = "null"  # cannot travel (a daemon's bug, not the loop's): the events still do
         chunks = self._chunks(events, budget)
+        if len(chunks[-1]) + len(state_text) > budget:
+            chunks.append("[]")  # the state rides alone after the events
         out = []
         for i, chunk in enumerate(chunks):
             self.seq += 1

@@ -49,3 +49,15 @@ def test_full_batch_asks_for_a_flush_and_oversized_or_overflowing_events_are_cou
     msgs = b.flush(1.0)
     assert [e[1] for m in msgs for e in m.json["events"]] == [4, 5, 6]
     assert b.dropped == 5 and msgs[-1].json["dropped"] == 5
+
+
+def test_a_board_too_large_sends_no_configurations_and_its_batches_still_fit():
+    from ris_core.telemetry import MAX_STATES_SENT, states_text
+
+    assert states_text(np.ones(4096, dtype=np.uint8)) is None
+    largest = np.arange(MAX_STATES_SENT) % 4
+    b = TelemetryBatcher("controller")
+    b.add(["kept", 0, states_text(largest)])
+    for msg in b.flush(1.0, {"shown": states_text(largest), "kept": states_text(largest)}):
+        assert len(frame(msg, Role.CONTROLLER, 1, 2, 1, 0, 0, KEY)) <= MAX_DATAGRAM
+    assert b.dropped == 0 and decode_states(msg.json["state"]["kept"]).tolist() == largest.tolist()

@@ -49,7 +49,7 @@ from ris_core.results import (
 from ris_core.rundir import RunDir, Status, run_id
 from ris_core.scan import scan_positions
 from ris_core.summary import format_summary, run_arrays, summarise
-from ris_core.telemetry import encode_states, num
+from ris_core.telemetry import encode_states, num, states_text
 from ris_core.telemetry_link import endpoint_summary, telemetry_link
 from ris_core.signal_model import layout_from_config
 from ris_core.translate import bits_per_element, ue_event, ue_request
@@ -172,7 +172,7 @@ class Agent:
             raise DeviceError(f"ris-controller refused the run: {reply!r}")
         self.kept = reply.states
         if self.telemetry is not None:
-            self.telemetry.add(["kept", self.core.index, encode_states(reply.states)])
+            self.telemetry.add(["kept", self.core.index, states_text(reply.states)])
 
     def on_peer_restart(self, role: Role, boot_id: int) -> None:
         if role == Role.EMULATOR:
@@ -189,7 +189,7 @@ class Agent:
         if type(event) is loop.AdaptationEnded and event.kept is not None:
             self.kept = event.kept
             if self.telemetry is not None:  # the configuration this position keeps, for the live view
-                self.telemetry.add(["kept", self.core.index, encode_states(event.kept)])
+                self.telemetry.add(["kept", self.core.index, states_text(event.kept)])
         return self.core.handle(event)
 
     async def run(self) -> None:

@@ -139,6 +139,8 @@ class WatchState:
             self._store(["position", round(x, 4), measured, pos])
         elif kind == "kept":
             _, pos, text = ev[:3]
+            if text is None:  # a board too large to send its configurations
+                return
             states = decode_states(text)
             if states.size != self.num_elements:
                 raise ValueError("kept configuration of another RIS")
