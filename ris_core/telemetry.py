@@ -23,7 +23,6 @@ protocol's 4 bits per element at most): ``"0110..."``.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -39,7 +38,6 @@ __all__ = ["TELEMETRY_VERSION", "MAX_PAYLOAD", "MAX_STATES_SENT", "TelemetryBatc
 TELEMETRY_VERSION = 1
 MAX_PAYLOAD = MAX_DATAGRAM - HEADER_SIZE - TAG_SIZE  # what one authenticated datagram carries
 _HEX = np.frombuffer(b"0123456789abcdef", dtype=np.uint8)
-_ENVELOPE = 160  # bytes of a batch's own keys around its events (v, source, seq, t, t_prev, dropped)
 
 # A configuration travels as one character per element; the controller's state carries two (shown
 # and kept) in one datagram. Larger boards send none: the view then shows counts, power and the
@@ -77,10 +75,6 @@ def decode_states(text: str) -> np.ndarray:
 def num(value: float) -> float | None:
     """A float for JSON: NaN (unknown, e.g. a hardware run's ground truth) becomes null."""
     return value if value == value and not math.isinf(value) else None
-
-
-def _dumps(obj: Any) -> str:
-    return json.dumps(obj, allow_nan=False, separators=(",", ":"))
 
 
 class TelemetryBatcher:
@@ -125,38 +119,44 @@ class TelemetryBatcher:
         events, self._events = self._events, []
         t_prev = now if self._t_prev is None else self._t_prev
         self._t_prev = now
-        state_text = _dumps(dict(state)) if state is not None else "null"
-        budget = self.max_payload - _ENVELOPE
-        if len(state_text.encode()) > budget:
-            state_text = "null"  # cannot travel (a daemon's bug, not the loop's): the events still do
-        chunks = self._chunks(events, budget)
-        if len(chunks[-1]) + len(state_text) > budget:
-            chunks.append("[]")  # the state rides alone after the events
-        out = []
-        for i, chunk in enumerate(chunks):
-            self.seq += 1
-            last = i == len(chunks) - 1
-            text = (f'{{"v":{TELEMETRY_VERSION},"source":{_dumps(self.source)},"seq":{self.seq},'
-                    f'"t":{_dumps(now)},"t_prev":{_dumps(t_prev)},"dropped":{self.dropped},'
-                    f'"events":{chunk},"state":{state_text if last else "null"}}}')
-            # Made here by json.dumps (no NaN, string keys): the constructor's trusted path, so
-            # a batch is serialised once, not parsed and serialised again.
-            out.append(Telemetry(_text=text.encode(), _parsed=True))
+        out: list[Telemetry] = []
+        self._emit(events, None if state is None else dict(state), now, t_prev, out)
         self.batches += len(out)
         return out
 
-    def _chunks(self, events: list, budget: int) -> list[str]:
-        """``events`` as JSON arrays of at most ``budget`` bytes each (usually one: a whole batch
-        is serialised at once; only a batch too large for a datagram is cut, in halves)."""
+    def _try(self, events: list, state: dict | None, now: float, t_prev: float) -> Telemetry | None:
+        """One message (serialised once, by the normalising constructor), or None when it does
+        not fit a datagram or holds something JSON cannot carry."""
         try:
-            text = _dumps(events)
+            msg = Telemetry({"v": TELEMETRY_VERSION, "source": self.source, "seq": self.seq + 1, "t": now,
+                             "t_prev": t_prev, "dropped": self.dropped, "events": events, "state": state})
         except (TypeError, ValueError):
-            text = None  # something JSON cannot carry: found below, one event at a time
-        if text is not None and len(text.encode()) <= budget:
-            return [text]
-        if len(events) <= 1:
-            self.dropped += len(events)  # cannot travel even alone (e.g. states of > ~8000 elements)
-            return ["[]"]
+            return None
+        if len(msg.encode_payload()) > self.max_payload:
+            return None
+        self.seq += 1
+        return msg
+
+    def _emit(self, events: list, state: dict | None, now: float, t_prev: float, out: list) -> None:
+        """Usually one message; a batch too large for a datagram is cut in halves, in order, the
+        state on the last part; an event that cannot travel even alone is dropped and counted."""
+        msg = self._try(events, state, now, t_prev)
+        if msg is not None:
+            out.append(msg)
+            return
+        if not events:
+            if state is not None:  # the state alone cannot travel (a daemon's bug): the batch still does
+                self._emit([], None, now, t_prev, out)
+            return
+        if len(events) == 1:
+            alone = self._try(events, None, now, t_prev) if state is not None else None
+            if alone is None:
+                self.dropped += 1  # cannot travel even alone: e.g. states of > ~8000 elements, or a NaN
+            else:
+                out.append(alone)
+            if state is not None:
+                self._emit([], state, now, t_prev, out)
+            return
         half = len(events) // 2
-        left, right = self._chunks(events[:half], budget), self._chunks(events[half:], budget)
-        return [c for c in left + right if c != "[]"] or ["[]"]
+        self._emit(events[:half], None, now, t_prev, out)
+        self._emit(events[half:], state, now, t_prev, out)

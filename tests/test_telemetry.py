@@ -48,7 +48,7 @@ def test_full_batch_asks_for_a_flush_and_oversized_or_overflowing_events_are_cou
     b.add(["kept", 0, "0" * 20_000])  # cannot travel alone
     msgs = b.flush(1.0)
     assert [e[1] for m in msgs for e in m.json["events"]] == [4, 5, 6]
-    assert b.dropped == 5 and msgs[-1].json["dropped"] == 5
+    assert b.dropped == 5 and b.flush(2.0)[0].json["dropped"] == 5  # "so far": the next batch says it
 
 
 def test_a_board_too_large_sends_no_configurations_and_its_batches_still_fit():
