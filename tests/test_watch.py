@@ -55,17 +55,26 @@ def test_watch_serves_a_running_scan_state_and_metrics_then_replays_it(tmp_path)
     with live_scan(tmp_path, cfg) as (watch, daemons, out):
         layout = json.loads(watch.get("api/layout"))
         assert layout["shape"] == "hexagon" and len(layout["element_ids"]) == 127
-        seen = []
+        seen, subgroups = [], []
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and daemons.procs["ue_agent"].poll() is None:
             st = watch.state()
             seen.append(st["position_index"])
-            time.sleep(0.2)
+            subgroups.append(st["subgroup"])
+            time.sleep(0.1)
         assert daemons.wait("ue_agent", 120) == 0
         time.sleep(0.3)  # the agent's last batch
         final = watch.state()
         metrics = {f.name: f for f in text_string_to_metric_families(watch.get("metrics").decode())}
     assert len(set(seen)) >= 3 and seen == sorted(seen)  # the position index grows while it scans
+    # under trial: one of Algorithm 1's subgroups (a lattice line, 13 elements at most), never a
+    # mix of the controller's configuration and an older one the UE reported
+    from ris_core.signal_model import layout_from_config
+
+    lines = {frozenset(int(i) for i in layout_from_config(cfg).indices(m)) for gs in layout_from_config(cfg).group_sets
+             for m in gs}
+    flipped = [g for g in subgroups if g]
+    assert flipped and all(frozenset(g) in lines for g in flipped)
     assert final["positions_recorded"] == final["positions_total"] == 120
     assert len(final["element_states"]) == 127
     kept = json.loads((out / "kept.json").read_text())["kept"]

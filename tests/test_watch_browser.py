@@ -72,11 +72,11 @@ def test_live_view_follows_a_running_scan_in_chromium_and_replays_it(tmp_path, b
         assert ids == json.loads(watch.get("api/layout"))["element_ids"]
         page.wait_for_function("Number(document.querySelector('#c-positions').dataset.value) > 0", timeout=30_000)
         # while it scans: the position count and the power plot advance, the page updates >= 5 times/s
-        pos0, pts0 = _positions(page), int(page.get_attribute("#power", "data-points"))
+        pos0, pts0 = _positions(page), int(page.get_attribute("#power", "data-samples"))
         upd0, t0 = int(page.get_attribute("body", "data-updates")), time.monotonic()
         page.wait_for_timeout(2000)
         upd1, t1 = int(page.get_attribute("body", "data-updates")), time.monotonic()
-        pos1, pts1 = _positions(page), int(page.get_attribute("#power", "data-points"))
+        pos1, pts1 = _positions(page), int(page.get_attribute("#power", "data-samples"))
         assert daemons.procs["ue_agent"].poll() is None, "the scan ended before the page was measured"
         rate = (upd1 - upd0) / (t1 - t0)
         print(f"page updates per second: {rate:.1f}")

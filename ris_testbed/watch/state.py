@@ -51,8 +51,12 @@ class WatchState:
         self.kept_flips = 0
         self.reverted = 0
         self.last_power_dbm: float | None = None
-        self.kept: np.ndarray | None = None
+        self.kept: np.ndarray | None = None  # the UE's news: kept after its last adaptation
+        # the controller's pair, sampled together: what the RIS shows and what it keeps (the UE's
+        # batches arrive up to a batch late, by when the controller may be adapting at the next
+        # position: a subgroup is only ever computed from this pair)
         self.shown: np.ndarray | None = None
+        self.controller_kept: np.ndarray | None = None
         self.kept_at: dict[int, str] = {}  # position index -> kept configuration after it (hex)
         self.step = "unknown"
         self.phase = "unknown"
@@ -145,7 +149,6 @@ class WatchState:
             if states.size != self.num_elements:
                 raise ValueError("kept configuration of another RIS")
             self.kept = states
-            self._texts.pop("kept", None)  # the UE's news: the controller's next text is decoded again
             self.kept_at[int(pos)] = text
             self._store(["kept", round(x, 4), int(pos)])
         # other kinds: from a newer daemon; ignored
@@ -173,12 +176,12 @@ class WatchState:
             self.phase = str(st.get("phase", self.phase))
             # the controller's counts (every bit it acted on) over the events that reached us
             self._controller_counts = (int(st.get("kept_flips", 0)), int(st.get("reverted", 0)))
-            for key in ("shown", "kept"):
+            for key, attr in (("shown", "shown"), ("kept", "controller_kept")):
                 text = st.get(key)
                 if isinstance(text, str) and text != self._texts.get(key):  # mostly the same as before
                     states = decode_states(text)
                     if states.size == self.num_elements:
-                        setattr(self, key, states)
+                        setattr(self, attr, states)
                         self._texts[key] = text
         self.peers[source]["state"] = str(st.get("step", st.get("phase", "up")))
 
@@ -200,13 +203,16 @@ class WatchState:
     # --- output --------------------------------------------------------------------------------------
 
     def element_states(self) -> np.ndarray | None:
-        return self.shown if self.shown is not None else self.kept
+        return self.shown if self.shown is not None else self.kept_states()
+
+    def kept_states(self) -> np.ndarray | None:
+        return self.controller_kept if self.controller_kept is not None else self.kept
 
     def subgroup(self) -> list[int]:
         """Elements under trial: where what the RIS shows differs from what the controller keeps."""
-        if self.shown is None or self.kept is None or self.phase != "adapting":
+        if self.shown is None or self.controller_kept is None or self.phase != "adapting":
             return []
-        return np.flatnonzero(self.shown != self.kept).tolist()
+        return np.flatnonzero(self.shown != self.controller_kept).tolist()
 
     def kept_reverted(self) -> tuple[int, int]:
         return self._controller_counts if self._controller_counts is not None else (self.kept_flips, self.reverted)
@@ -277,7 +283,7 @@ class WatchState:
             "trials_per_s": round(rate, 2),
             "eta_s": None if eta is None else round(eta, 1),
             "element_states": None if states is None else states.tolist(),
-            "kept_states": None if self.kept is None else self.kept.tolist(),
+            "kept_states": None if (kept := self.kept_states()) is None else kept.tolist(),
             "subgroup": self.subgroup(),
             "counters": self.counters(),
             "peers": self.peer_states(now),

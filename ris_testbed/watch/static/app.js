@@ -11,7 +11,7 @@ const SVG_NS = "http://www.w3.org/2000/svg";
 
 const view = {
   layout: null, cursor: 0, updates: 0, elements: [], cells: [], states: [], trialSet: new Set(),
-  power: [], recorded: new Map(), last: null, errors: 0, paused: false,
+  power: [], recorded: new Map(), last: null, errors: 0, paused: false, samples: 0,
 };
 window.__watch = view;
 
@@ -159,7 +159,8 @@ function drawPower(st) {
     }
   }
   svg.innerHTML = parts.join("");
-  svg.setAttribute("data-points", pts.length);
+  svg.setAttribute("data-points", pts.length); // drawn (the last POWER_POINTS)
+  svg.setAttribute("data-samples", view.samples); // received since the page loaded
   const nk = pts.filter(p => p.kind === "trial" && p.kept).length, nr = pts.filter(p => p.kind === "trial" && !p.kept).length;
   const caption = `<span style="color:#2e7d32">\u25cf</span> kept ${nk} &nbsp;<span style="color:#c62828">\u25cf</span> ` +
     `reverted ${nr} &nbsp;<span style="color:#263238">\u25a0</span> recorded at a position ` +
@@ -249,8 +250,10 @@ function takeEvents(st) {
   if (st.recorded) for (const [i, v] of st.recorded) view.recorded.set(i, v);
   for (const e of st.events) {
     const kind = e[1];
-    if (kind === "trial") view.power.push({x: e[2], y: e[3], kind: "trial", kept: e[8] === 1});
-    else if (kind === "position") { view.power.push({x: e[2], y: e[3], kind: "position"}); view.recorded.set(e[4], e[3]); }
+    if (kind === "trial") { view.power.push({x: e[2], y: e[3], kind: "trial", kept: e[8] === 1}); view.samples += 1; }
+    else if (kind === "position") {
+      view.power.push({x: e[2], y: e[3], kind: "position"}); view.recorded.set(e[4], e[3]); view.samples += 1;
+    }
   }
   if (view.power.length > POWER_POINTS) view.power.splice(0, view.power.length - POWER_POINTS);
   view.cursor = st.cursor;
