@@ -49,8 +49,8 @@ def quick(tmp_path_factory):
 
 def test_every_section_is_there(quick):
     r, _ = quick
-    assert set(r) == {"machine", "quick", "targets", "goals", "codec", "cores", "loop", "memory", "simulator",
-                      "optimum", "point_memory"}
+    assert set(r) == {"machine", "quick", "targets", "goals", "codec", "cores", "loop", "monitor", "memory",
+                      "simulator", "optimum", "point_memory"}
     assert r["quick"] is True and r["targets"] == bench.TARGETS and r["goals"] == bench.GOALS
     assert r["targets"]["loop_floor_ratio_max"] == 1.8 and "loop_trials_per_s_min" not in r["targets"]
     assert set(bench.CODEC_TRIAL_MESSAGES) <= set(r["codec"]["messages"])
@@ -114,6 +114,22 @@ def test_memory_of_a_campaign_point(quick):
     # a process with numpy and the controller loaded is tens of MB; a wrong field reads < 5 or GBs
     assert 20 < e["max_rss_mb"] < 1000 and _positive(e["wall_s"])
     assert "campaign point, M = 1024" in bench.format_table(quick[0])
+
+
+def test_monitor_overhead_is_measured_in_interleaved_rounds_with_the_view_seeing_every_trial(quick):
+    m = quick[0]["monitor"]
+    assert len(m["rounds"]) == PLAN.monitor_rounds
+    for rd in m["rounds"]:
+        assert _positive(rd["with"]) and _positive(rd["without"])
+        # the attached monitor really took the loop's telemetry: every trial, every position
+        assert rd["monitor"]["trials"] == PLAN.loop_trials and rd["monitor"]["telemetry_batches"] > 0
+        assert rd["monitor"]["positions_recorded"] == PLAN.loop_points[0] * PLAN.loop_points[1]
+    assert m["with_trials_per_s"] == statistics.median(rd["with"] for rd in m["rounds"])
+    assert m["overhead_pct"] == pytest.approx(100 * (1 - m["with_trials_per_s"] / m["without_trials_per_s"]), abs=0.01)
+    ratios = sorted(rd["with"] / rd["without"] for rd in m["rounds"])
+    assert m["overhead_paired_pct"] == pytest.approx(100 * (1 - statistics.median(ratios)), abs=0.05)
+    assert 5 < m["watch_vm_hwm_mb"] < 10_000
+    assert "overhead of the live view" in bench.format_table(quick[0])
 
 
 def test_simulator_and_optimum(quick):

@@ -44,11 +44,13 @@ from ris_core.protocol import FinishReason, Nack, NackCode, Role, RunStarted, St
 from ris_core.config import THRESHOLD_DBM, Num, option_type
 from ris_core.progress import ProgressReporter, is_interactive
 from ris_core.results import (
-    RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, read_records, read_rows, write_atomic, write_json_atomic,
+    KEPT_COLUMNS, RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, read_records, read_rows, write_atomic, write_json_atomic,
 )
 from ris_core.rundir import RunDir, Status, run_id
 from ris_core.scan import scan_positions
 from ris_core.summary import format_summary, run_arrays, summarise
+from ris_core.telemetry import encode_states, num, states_text
+from ris_core.telemetry_link import endpoint_summary, telemetry_link
 from ris_core.signal_model import layout_from_config
 from ris_core.translate import bits_per_element, ue_event, ue_request
 from ris_core.udp import PeerTimeout, UdpEndpoint
@@ -117,6 +119,9 @@ class Agent:
         # a continuous scan records timeline.csv instead (open_timeline)
         self.results = None if continuous else CsvAppender(out / "results.csv", RESULT_COLUMNS, append=append)
         self.trace = None if continuous else CsvAppender(out / "trace.csv", TRACE_COLUMNS, append=append)
+        # the configuration kept at each position, a row where it changed (KEPT_COLUMNS)
+        self.kept_log = None if continuous else CsvAppender(out / "kept.csv", KEPT_COLUMNS, append=append)
+        self._kept_logged: str | None = None
         self._lines = ScanLines(strategy, self.threshold, core.positions_m)  # the simulator's format
         self._trials: list[loop.RecordTrial] = []  # this position's, written with it
         self._sensor_measure = getattr(sensor, "measure", None)
@@ -145,6 +150,7 @@ class Agent:
         self.path_plan = None
         self._unplaced: list[loop.RecordSample] = []
         self.counters["rows_without_position"] = 0
+        self.telemetry = None  # a TelemetryLink where network.monitor is set (the live view)
 
     def open_timeline(self, out: Path, speed_m_s: float) -> None:
         self.timeline = CsvAppender(out / "timeline.csv", TIMELINE_COLUMNS)
@@ -285,6 +291,8 @@ class Agent:
         if not isinstance(reply, RunStarted):
             raise DeviceError(f"ris-controller refused the run: {reply!r}")
         self.kept = reply.states
+        if self.telemetry is not None:
+            self.telemetry.add(["kept", self.core.index, states_text(reply.states)])
 
     def on_peer_restart(self, role: Role, boot_id: int) -> None:
         if role == Role.EMULATOR:
@@ -300,6 +308,8 @@ class Agent:
         event = ue_event(reply)
         if type(event) is loop.AdaptationEnded and event.kept is not None:
             self.kept = event.kept
+            if self.telemetry is not None:  # the configuration this position keeps, for the live view
+                self.telemetry.add(["kept", self.core.index, states_text(event.kept)])
         return self.core.handle(event)
 
     async def run(self) -> None:
@@ -344,6 +354,9 @@ class Agent:
                     self._trials.append(act)
                 else:
                     self.trials_run += 1
+                if self.telemetry is not None:
+                    self.telemetry.add(["trial", act.position_index, act.trial, act.label, 1 if act.worse else 0,
+                                        num(act.measured_dbm), num(act.reference_dbm)])
             elif kind is loop.MoveTo:
                 await self._move(act)
                 todo.extend(core.handle(loop.PositionReached(act.position_index)))
@@ -355,6 +368,9 @@ class Agent:
                 self.results.append_text(self._lines.position_line(act))
                 self._save_kept(act.position_index)
                 self.counters["positions"] += 1
+                if self.telemetry is not None:
+                    self.telemetry.add(["position", act.position_index, num(act.measured_dbm), num(act.truth_dbm),
+                                        act.trials])
             elif kind is loop.ScanComplete:
                 if self._unplaced:
                     await self.place_rows()
@@ -368,6 +384,13 @@ class Agent:
         if self.kept is not None and self.kept_file is not None:
             write_json_atomic(self.kept_file, {"run_id": f"{self.run_id:016x}", "after_position": position_index,
                                                "kept": self.kept.tolist()})
+        if self.kept is not None and self.kept_log is not None:
+            # After results.csv: a row never names a position that is not recorded. The first
+            # position of each process writes one, so a resumed run's history is whole.
+            text = encode_states(self.kept)
+            if text != self._kept_logged:
+                self.kept_log.append_text(f"{position_index},{text}\n")
+                self._kept_logged = text
 
     async def _move(self, act: loop.MoveTo) -> None:
         self._last_move = act
@@ -412,11 +435,20 @@ class Agent:
         try:
             self.flush_timeline()  # the rows measured before a stop are kept
         finally:
-            for f in (self.results, self.trace):
+            for f in (self.results, self.trace, self.kept_log):
                 if f is not None:
                     f.close()
             if self.timeline is not None:
                 self.timeline.close()
+
+    def telemetry_state(self) -> dict:
+        """What the live view shows of the UE besides its events (each batch carries it)."""
+        return {"step": self.core.step.value, "position_index": self.core.index,
+                "positions_total": len(self.core.positions_m), "threshold_dbm": self.threshold,
+                "trial": self.core.trials, "trials": self.core.counters["trials"],
+                "adaptations": self.core.counters["triggers"], "positions_recorded": self.counters["positions"],
+                "controller_silent": self.counters["controller_silent"],
+                "counters": endpoint_summary(self.ep.counters)}
 
     def status(self) -> dict:
         return {"daemon": "ue-agent", "state": self.core.step.value, "position_index": self.core.index,
@@ -569,6 +601,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         if start:
             agent.resume_states = kept_after(out / "kept.json", agent.run_id, start - 1, layout_from_config(cfg).num_elements)
         ep.on_peer_restart = agent.on_peer_restart
+        agent.telemetry = telemetry_link(ep, net, "ue_agent", agent.telemetry_state)
 
         def handler(request):
             if isinstance(request.message, StatusRequest):
@@ -625,6 +658,8 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
                               positions_recorded=start + (agent.counters["positions"] if agent else 0))
         raise
     finally:
+        if agent is not None and agent.telemetry is not None:
+            await agent.telemetry.close()
         if agent is not None:
             try:
                 await agent.stop_table()

@@ -1,0 +1,162 @@
+"""Telemetry for the live view: loop events batched into :class:`~ris_core.protocol.Telemetry`
+datagrams (sans-IO: no socket, no clock; the sender passes ``now``).
+
+A loop of a thousand trials per second cannot afford a datagram per trial, and polling ``status``
+cannot show every trial's bit. So each daemon appends its loop events to a
+:class:`TelemetryBatcher` (a list append per event) and, every ``network.telemetry_interval_s``
+(and sooner when a batch is full), turns what has gathered into as few datagrams as fit
+:data:`~ris_core.protocol.MAX_DATAGRAM`, the daemon's current state riding on the last one. The
+datagrams are notifications: never answered, never retransmitted, so a slow or absent monitor costs
+the loop nothing more. A lost batch loses its events (the monitor counts the gap in ``seq``); the
+run directory, not the monitor, is the record.
+
+A batch is one JSON object (docs/watch.md)::
+
+    {"v": 1, "source": "ue_agent", "seq": 17, "t": 1766000000.25, "t_prev": 1766000000.2,
+     "events": [["trial", 3, 12, "G1_4", 0, -61.2, -63.0], ...], "state": {...}, "dropped": 0}
+
+``t`` and ``t_prev`` are the sender's wall clock at this batch and the one before: the events of a
+batch happened between them, in order (they carry no time of their own: the loop reads no clock for
+them). Element states travel as text, one hexadecimal digit per element (K <= 16 states, the
+protocol's 4 bits per element at most): ``"0110..."``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from ris_core.auth import TAG_SIZE
+from ris_core.protocol import HEADER_SIZE, MAX_DATAGRAM, Telemetry
+
+__all__ = ["TELEMETRY_VERSION", "MAX_PAYLOAD", "MAX_STATES_SENT", "TelemetryBatcher", "encode_states",
+           "decode_states", "states_text", "num", "ENDPOINT_DROPS"]
+
+TELEMETRY_VERSION = 1
+MAX_PAYLOAD = MAX_DATAGRAM - HEADER_SIZE - TAG_SIZE  # what one authenticated datagram carries
+_HEX = np.frombuffer(b"0123456789abcdef", dtype=np.uint8)
+
+# A configuration travels as one character per element; the controller's state carries two (shown
+# and kept) in one datagram. Larger boards send none: the view then shows counts, power and the
+# map, not the element states (docs/watch.md).
+MAX_STATES_SENT = 3500
+
+# The endpoint counters that are datagrams dropped on arrival (docs/protocol.md §6), summed as "drops".
+ENDPOINT_DROPS = ("malformed", "unauthenticated", "replayed", "stale_boot", "dropped_unknown_peer")
+
+
+def encode_states(states: Any) -> str:
+    """An element-state vector (alphabet indices, 0..15) as text: one hex digit per element."""
+    arr = np.asarray(states, dtype=np.uint8)
+    if arr.size and int(arr.max()) > 15:
+        raise ValueError("telemetry carries at most 16 states per element")
+    return _HEX[arr].tobytes().decode("ascii")
+
+
+def states_text(states: Any) -> str | None:
+    """:func:`encode_states`, or None for a board too large to send (``MAX_STATES_SENT``)."""
+    return None if np.size(states) > MAX_STATES_SENT else encode_states(states)
+
+
+def decode_states(text: str) -> np.ndarray:
+    """The inverse of :func:`encode_states`; ``ValueError`` for anything but hex digits."""
+    if not isinstance(text, str):
+        raise ValueError("states must be a string of hex digits")
+    raw = np.frombuffer(text.encode("ascii", errors="strict"), dtype=np.uint8)
+    digits = np.where(raw <= ord("9"), raw - ord("0"), raw - ord("a") + 10).astype(np.int16)
+    if raw.size and (((raw < ord("0")) | ((raw > ord("9")) & (raw < ord("a"))) | (raw > ord("f"))).any()):
+        raise ValueError("states must be a string of hex digits")
+    return digits.astype(np.uint8)
+
+
+def num(value: float) -> float | None:
+    """A float for JSON: NaN (unknown, e.g. a hardware run's ground truth) becomes null."""
+    return value if value == value and not math.isinf(value) else None
+
+
+class TelemetryBatcher:
+    """Loop events of one daemon, gathered and cut into :class:`Telemetry` messages.
+
+    ``add(event)`` takes a JSON-able list whose first item names the kind; it returns True once
+    ``max_events`` are waiting (the shell then flushes at once instead of waiting for its timer).
+    More than ``max_pending`` waiting (the shell holds them until the monitor is there) drops the
+    oldest, counted in ``dropped``: a monitor that comes late gets the latest events; so is an
+    event too large for a datagram on its own.
+    """
+
+    def __init__(self, source: str, *, max_payload: int = MAX_PAYLOAD, max_events: int = 256,
+                 max_pending: int = 20_000) -> None:
+        self.source = source
+        self.max_payload = max_payload
+        self.max_events = max_events
+        self.max_pending = max_pending
+        self.seq = 0
+        self.dropped = 0
+        self.batches = 0
+        self._events: list[list] = []
+        self._t_prev: float | None = None
+
+    def add(self, event: list) -> bool:
+        events = self._events
+        events.append(event)
+        if len(events) > self.max_pending:
+            cut = len(events) - self.max_pending // 2  # halve at once: amortised O(1) per event
+            del events[:cut]
+            self.dropped += cut
+        return len(events) >= self.max_events
+
+    @property
+    def pending(self) -> int:
+        return len(self._events)
+
+    def flush(self, now: float, state: Mapping[str, Any] | None = None) -> list[Telemetry]:
+        """The messages carrying every event gathered since the last flush, in order, ``state``
+        on the last one (a batch with no events still carries the state: the monitor's view of
+        the counters and of a daemon that waits)."""
+        events, self._events = self._events, []
+        t_prev = now if self._t_prev is None else self._t_prev
+        self._t_prev = now
+        out: list[Telemetry] = []
+        self._emit(events, None if state is None else dict(state), now, t_prev, out)
+        self.batches += len(out)
+        return out
+
+    def _try(self, events: list, state: dict | None, now: float, t_prev: float) -> Telemetry | None:
+        """One message (serialised once, by the normalising constructor), or None when it does
+        not fit a datagram or holds something JSON cannot carry."""
+        try:
+            msg = Telemetry({"v": TELEMETRY_VERSION, "source": self.source, "seq": self.seq + 1, "t": now,
+                             "t_prev": t_prev, "dropped": self.dropped, "events": events, "state": state})
+        except (TypeError, ValueError):
+            return None
+        if len(msg.encode_payload()) > self.max_payload:
+            return None
+        self.seq += 1
+        return msg
+
+    def _emit(self, events: list, state: dict | None, now: float, t_prev: float, out: list) -> None:
+        """Usually one message; a batch too large for a datagram is cut in halves, in order, the
+        state on the last part; an event that cannot travel even alone is dropped and counted."""
+        msg = self._try(events, state, now, t_prev)
+        if msg is not None:
+            out.append(msg)
+            return
+        if not events:
+            if state is not None:  # the state alone cannot travel (a daemon's bug): the batch still does
+                self._emit([], None, now, t_prev, out)
+            return
+        if len(events) == 1:
+            alone = self._try(events, None, now, t_prev) if state is not None else None
+            if alone is None:
+                self.dropped += 1  # cannot travel even alone: e.g. states of > ~8000 elements, or a NaN
+            else:
+                out.append(alone)
+            if state is not None:
+                self._emit([], state, now, t_prev, out)
+            return
+        half = len(events) // 2
+        self._emit(events[:half], None, now, t_prev, out)
+        self._emit(events[half:], state, now, t_prev, out)
