@@ -299,6 +299,7 @@ class _PathRun:
         self.last: tuple[tuple[float, float, float], float, str] | None = None  # position, t, state
         self.finished = False
         self.error: BaseException | None = None
+        self.stopping = False  # the path is stopping the table itself (it failed or was cancelled)
         self.max_in_flight = 0  # most bytes ever sent but not yet answered (for tests and logs)
 
 
@@ -840,7 +841,10 @@ class GrblPositioner(ReconnectingDriver):
         run = self._path
         if run is None or run.task is None or run.task.done():
             return
-        run.task.cancel()
+        if not run.stopping:
+            # A path that already failed is stopping the table itself: cancelling it now would cut
+            # that short between the feed hold and the reset, and leave the table driving on.
+            run.task.cancel()
         try:
             await run.task
         except asyncio.CancelledError:
@@ -857,14 +861,14 @@ class GrblPositioner(ReconnectingDriver):
                 await self._stream(run, started)
                 run.finished = True
             except asyncio.CancelledError:
-                run.error = self._error("path stopped")
+                run.error, run.stopping = self._error("path stopped"), True
                 await self._stop_motion(run)
                 raise
             except DeviceError as exc:
-                run.error = exc
+                run.error, run.stopping = exc, True
                 await self._stop_motion(run)
             except Exception as exc:  # an OS or pyserial error not mapped: the same, one line
-                run.error = self._error(f"{type(exc).__name__}: {exc}")
+                run.error, run.stopping = self._error(f"{type(exc).__name__}: {exc}"), True
                 await self._stop_motion(run)
             finally:
                 for _, w in run.waiters:
