@@ -12,6 +12,7 @@ run go to forked worker processes, one per free CPU; the files are the same what
 from __future__ import annotations
 
 import argparse
+import importlib
 import multiprocessing as mp
 import os
 import sys
@@ -460,18 +461,25 @@ def run_simulation(cfg: dict, out_dir: Path, *, plots: bool = True, log=print, w
         shown.close()
         if pool is not None:
             pool.shutdown(cancel_futures=True)
-    summary = summarise(positions, baselines, runs)
+    figures = (".plots", "plot_results") if plots else None
+    return finish_run(out_dir, summarise(positions, baselines, runs), cfg, t0, workers, figures)
+
+
+def finish_run(out_dir: Path, summary: dict, cfg: Mapping, t0: float, workers: int,
+               figures: tuple[str, str] | None) -> dict:
+    """Write a run's summary.json (with its wall time, workers and config source), then its
+    figures: ``figures`` is (module in this package, function drawing a run directory), or None."""
     summary["wall_time_s"] = round(time.perf_counter() - t0, 3)
     summary["workers"] = workers
     summary["config"] = source_of(cfg)
     write_json_atomic(out_dir / "summary.json", summary)
-    if plots:
-        try:
-            from .plots import plot_results
-        except ImportError:  # figures are optional for headless minimal installs
+    if figures:
+        try:  # figures are optional for headless minimal installs
+            draw = getattr(importlib.import_module(figures[0], __package__), figures[1])
+        except ImportError:
             pass
         else:
-            plot_results(out_dir)
+            draw(out_dir)
     return summary
 
 

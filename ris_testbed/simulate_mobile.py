@@ -27,11 +27,11 @@ from channel_emulator.core import Clock, EmulatorCore, EmulatorTimings, Motion
 from channel_emulator.sounder import EmulatedSounder
 from ris_controller.core import build_controller
 from ris_core import summary as shared_summary
-from ris_core.config import dump_config, source_of
+from ris_core.config import dump_config
 from ris_core.layout import Layout
 from ris_core.mobility import TIMELINE_COLUMNS, TimelineLines, Trajectory
 from ris_core.optimum import optimum_states
-from ris_core.results import CsvAppender, write_atomic, write_json_atomic
+from ris_core.results import CsvAppender, write_atomic
 from ris_core.scan import scan_positions
 from ris_core.signal_model import SignalModel, layout_from_config, lin_to_db
 from ue_agent.mobile import MovingUeCore
@@ -168,20 +168,10 @@ def run_mobile_simulation(cfg: dict, out_dir: Path, *, algorithms: list[str], pl
             pool.shutdown(cancel_futures=True)
     summary = shared_summary.summarise(scan_positions(cfg), {})
     shared_summary.add_mobility(summary, runs, baselines=MOBILE_BASELINES)
-    summary["wall_time_s"] = round(time.perf_counter() - t0, 3)
-    summary["workers"] = workers
-    summary["config"] = source_of(cfg)
     summary["mode"] = "continuous"
     t = run.timings
     summary["mobility"]["timings"] = {"switching_time_s": t.switching_time_s, "measurement_time_s": t.measurement_time_s,
                                       "link_latency_s": t.link_latency_s, "hold_period_s": hold,
                                       "repeats": cfg["scan"]["repeats"]}
-    write_json_atomic(out_dir / "summary.json", summary)
-    if plots:
-        try:
-            from .plots_mobility import plot_mobility
-        except ImportError:  # figures are optional for headless minimal installs
-            pass
-        else:
-            plot_mobility(out_dir)
-    return summary
+    from .simulate import finish_run
+    return finish_run(out_dir, summary, cfg, t0, workers, (".plots_mobility", "plot_mobility") if plots else None)

@@ -58,6 +58,7 @@ def mean_dbm(readings_dbm) -> float:
 class Step(enum.Enum):
     MOVING = "moving"
     MEASURING = "measuring"  # the position's first measurement
+    HOLD = "hold"  # a continuous scan's hold measurement is pending (ue_agent.mobile)
     TRIGGERED = "triggered"  # waiting for trial 1
     TRIAL = "trial"  # measuring a trial
     WAITING = "waiting"  # bit sent, waiting for the next trial or the end
@@ -65,7 +66,47 @@ class Step(enum.Enum):
     DONE = "done"
 
 
-class UeCore:
+class AdaptationDialogue:
+    """What a stop-and-go and a moving UE share: the dialogue with the controller during one
+    adaptation. The controller announces trial n (the UE measures it), the UE answers with one
+    bit against the best power it has kept, and the controller ends the adaptation (the UE
+    measures what was kept). Subclasses hold ``step``, ``trials``, ``reference_dbm``,
+    ``adaptation_id``, ``counters`` and ``_measure()``."""
+
+    _label = ""
+
+    def _on_trial_announced(self, event: TrialAnnounced) -> list:
+        ok = self.step in (Step.TRIGGERED, Step.WAITING) and event.adaptation_id == self.adaptation_id
+        if not ok or event.trial != self.trials + 1:
+            return self._stale()
+        self.trials = event.trial
+        self._label = event.label
+        self.step = Step.TRIAL
+        return [self._measure()]
+
+    def _on_adaptation_ended(self, event: AdaptationEnded) -> list:
+        if self.step not in (Step.TRIGGERED, Step.WAITING) or event.adaptation_id != self.adaptation_id:
+            return self._stale()
+        self.step = Step.FINAL
+        return [self._measure()]
+
+    def _stale(self) -> list:
+        self.counters["stale_events"] += 1
+        return []
+
+    def _trial_measured(self, index: int, power_dbm: float, truth_dbm: float, level_dbm: float):
+        """A trial's measurement: its record and the bit ("worse than the kept power"), which also
+        says whether the kept power is now at or above ``level_dbm`` (the early stop's cue)."""
+        worse = power_dbm < self.reference_dbm
+        record = RecordTrial(index, self.trials, self._label, worse, power_dbm, self.reference_dbm, truth_dbm)
+        if not worse:
+            self.reference_dbm = power_dbm
+        self.step = Step.WAITING
+        self.counters["trials"] += 1
+        return record, ReportBit(self.adaptation_id, self.trials, worse, self.reference_dbm >= level_dbm)
+
+
+class UeCore(AdaptationDialogue):
     """One stop-and-go scan at one threshold."""
 
     def __init__(self, positions_m, threshold_dbm: float, repeats: int, *, start_index: int = 0) -> None:
@@ -113,28 +154,15 @@ class UeCore:
             self._pending = None
             return self._on_readings(mean_dbm(event.readings_dbm), event.truth_dbm)
         if isinstance(event, TrialAnnounced):
-            ok = self.step in (Step.TRIGGERED, Step.WAITING) and event.adaptation_id == self.adaptation_id
-            if not ok or event.trial != self.trials + 1:
-                return self._stale()
-            self.trials = event.trial
-            self._label = event.label
-            self.step = Step.TRIAL
-            return [self._measure()]
+            return self._on_trial_announced(event)
         if isinstance(event, PositionReached):
             if self.step != Step.MOVING or event.position_index != self.index:
                 return self._stale()
             self.step = Step.MEASURING
             return [self._measure()]
         if isinstance(event, AdaptationEnded):
-            if self.step not in (Step.TRIGGERED, Step.WAITING) or event.adaptation_id != self.adaptation_id:
-                return self._stale()
-            self.step = Step.FINAL
-            return [self._measure()]
+            return self._on_adaptation_ended(event)
         raise TypeError(f"unknown event {event!r}")
-
-    def _stale(self) -> list:
-        self.counters["stale_events"] += 1
-        return []
 
     def _on_readings(self, power_dbm: float, truth_dbm: float) -> list:
         if self.step == Step.MEASURING:
@@ -145,16 +173,7 @@ class UeCore:
             self.counters["triggers"] += 1
             return [RequestAdaptation(self.adaptation_id)]
         if self.step == Step.TRIAL:
-            worse = power_dbm < self.reference_dbm
-            record = RecordTrial(
-                self.index, self.trials, self._label, worse, power_dbm, self.reference_dbm, truth_dbm
-            )
-            if not worse:
-                self.reference_dbm = power_dbm
-            self.step = Step.WAITING
-            self.counters["trials"] += 1
-            above = self.reference_dbm >= self.threshold_dbm
-            return [record, ReportBit(self.adaptation_id, self.trials, worse, above)]
+            return list(self._trial_measured(self.index, power_dbm, truth_dbm, self.threshold_dbm))
         if self.step == Step.FINAL:
             return self._record(power_dbm, truth_dbm)
         return self._stale()

@@ -26,30 +26,20 @@ position is left to the shell (None), which looks up the table's status reports 
 
 from __future__ import annotations
 
-import enum
 import math
 
 from ris_core.loop import (
-    AdaptationEnded, PowerMeasured, RecordSample, RecordTrial, ReportBit, RequestAdaptation, ScanComplete,
+    AdaptationEnded, PowerMeasured, RecordSample, RequestAdaptation, ScanComplete,
     TakeMeasurement, TrialAnnounced,
 )
 from ris_core.mobility import Trajectory
 
-from .core import mean_dbm
+from .core import AdaptationDialogue, Step, mean_dbm
 
 __all__ = ["MovingUeCore"]
 
 
-class Step(enum.Enum):
-    HOLD = "hold"  # a hold measurement is pending
-    TRIGGERED = "triggered"
-    TRIAL = "trial"
-    WAITING = "waiting"
-    FINAL = "final"
-    DONE = "done"
-
-
-class MovingUeCore:
+class MovingUeCore(AdaptationDialogue):
     """One continuous scan at one threshold (see the module docstring)."""
 
     def __init__(self, trajectory: Trajectory, threshold_dbm: float, repeats: int, hold_period_s: float, *,
@@ -66,7 +56,6 @@ class MovingUeCore:
         self.trials = 0
         self.reference_dbm = math.nan
         self._measurement = 0
-        self._label = ""
         self._pending: tuple[int, int] | None = None
         self.last_time_s = 0.0
         self.counters = {"triggers": 0, "trials": 0, "stale_events": 0, "samples": 0}
@@ -97,23 +86,10 @@ class MovingUeCore:
                 end = event.time_s >= self.trajectory.duration_s
             return self._on_readings(mean_dbm(event.readings_dbm), event.truth_dbm, event.time_s, end)
         if isinstance(event, TrialAnnounced):
-            ok = self.step in (Step.TRIGGERED, Step.WAITING) and event.adaptation_id == self.adaptation_id
-            if not ok or event.trial != self.trials + 1:
-                return self._stale()
-            self.trials = event.trial
-            self._label = event.label
-            self.step = Step.TRIAL
-            return [self._measure()]
+            return self._on_trial_announced(event)
         if isinstance(event, AdaptationEnded):
-            if self.step not in (Step.TRIGGERED, Step.WAITING) or event.adaptation_id != self.adaptation_id:
-                return self._stale()
-            self.step = Step.FINAL
-            return [self._measure()]
+            return self._on_adaptation_ended(event)
         raise TypeError(f"unknown event {event!r}")
-
-    def _stale(self) -> list:
-        self.counters["stale_events"] += 1
-        return []
 
     def _sample(self, t_s: float, phase: str, trial: int, power_dbm: float, truth_dbm: float) -> RecordSample:
         self.counters["samples"] += 1
@@ -126,15 +102,8 @@ class MovingUeCore:
             raise ValueError("a continuous scan needs the time of every measurement")
         step = self.step
         if step == Step.TRIAL:
-            worse = power_dbm < self.reference_dbm
-            record = RecordTrial(self.tick, self.trials, self._label, worse, power_dbm, self.reference_dbm, truth_dbm)
-            if not worse:
-                self.reference_dbm = power_dbm
-            self.step = Step.WAITING
-            self.counters["trials"] += 1
-            above = self.reference_dbm >= self.trigger_dbm
-            return [self._sample(t_s, "trial", self.trials, power_dbm, truth_dbm), record,
-                    ReportBit(self.adaptation_id, self.trials, worse, above)]
+            sample = self._sample(t_s, "trial", self.trials, power_dbm, truth_dbm)
+            return [sample, *self._trial_measured(self.tick, power_dbm, truth_dbm, self.trigger_dbm)]
         if step == Step.HOLD or step == Step.FINAL:
             out: list = [self._sample(t_s, "hold", 0, power_dbm, truth_dbm)]
             if end:
