@@ -63,6 +63,7 @@ from . import core as ue
 from .mobile import MovingUeCore
 
 log = get_logger("ue-agent")
+SAMPLES_PER_BATCH = 64  # a continuous scan's timeline rows sent to the live view per batch, at most
 
 
 def recorded_positions(path: Path, strategy: str, threshold: float) -> int:
@@ -151,6 +152,14 @@ class Agent:
         self._unplaced: list[loop.RecordSample] = []
         self.counters["rows_without_position"] = 0
         self.telemetry = None  # a TelemetryLink where network.monitor is set (the live view)
+        # a continuous scan's samples to the live view, decimated per batch (_telemetry_sample)
+        self._last_sample_t_s = 0.0
+        self._last_sample_xy: tuple[float, float] | None = None
+        self._sample_batch = -1
+        self._samples_offered = 0
+        self._samples_sent = 0
+        self._sample_stride = 1
+        self.counters["samples_not_sent"] = 0
 
     def open_timeline(self, out: Path, speed_m_s: float) -> None:
         self.timeline = CsvAppender(out / "timeline.csv", TIMELINE_COLUMNS)
@@ -338,6 +347,9 @@ class Agent:
                 todo.extend(core.handle(loop.PowerMeasured(act.position_index, act.measurement_index,
                                                            tuple(readings), truth)))
             elif kind is loop.RecordSample:
+                self._last_sample_t_s = act.t_s
+                if self.telemetry is not None:
+                    self._telemetry_sample(act)
                 if act.position_m is None:  # on the table's path: placed from its reports
                     self._unplaced.append(act)
                     if len(self._unplaced) >= 1000:
@@ -355,8 +367,11 @@ class Agent:
                 else:
                     self.trials_run += 1
                 if self.telemetry is not None:
-                    self.telemetry.add(["trial", act.position_index, act.trial, act.label, 1 if act.worse else 0,
-                                        num(act.measured_dbm), num(act.reference_dbm)])
+                    event = ["trial", act.position_index, act.trial, act.label, 1 if act.worse else 0,
+                             num(act.measured_dbm), num(act.reference_dbm)]
+                    if self.timeline is not None:  # a moving UE's trial: at the scan time of its sample
+                        event.append(self._last_sample_t_s)
+                    self.telemetry.add(event)
             elif kind is loop.MoveTo:
                 await self._move(act)
                 todo.extend(core.handle(loop.PositionReached(act.position_index)))
@@ -441,8 +456,43 @@ class Agent:
             if self.timeline is not None:
                 self.timeline.close()
 
+    def _telemetry_sample(self, act: loop.RecordSample) -> None:
+        """A timeline row for the live view: ``["sample", tick, t_s, x_m, y_m, phase, trial,
+        measured_dbm, model_dbm]``. At most ``SAMPLES_PER_BATCH`` per batch: the stride is set
+        at each new batch from how many rows the previous one was offered, so a loop of a
+        thousand rows per second sends about a tenth of them (a few integer operations per row);
+        the UE's latest position rides on every batch's state anyway."""
+        where = act.position_m
+        if where is not None:
+            self._last_sample_xy = (where[0], where[1])
+        seq = self.telemetry.batcher.seq
+        if seq != self._sample_batch:  # a batch went out since the last row: a new stride
+            self._sample_batch = seq
+            self._sample_stride = max(1, -(-self._samples_offered // SAMPLES_PER_BATCH))
+            self._samples_offered = self._samples_sent = 0
+        self._samples_offered += 1
+        if (self._samples_offered - 1) % self._sample_stride or self._samples_sent >= SAMPLES_PER_BATCH:
+            self.counters["samples_not_sent"] += 1
+            return
+        self._samples_sent += 1
+        self.telemetry.add(["sample", self.core.tick, act.t_s, None if where is None else where[0],
+                            None if where is None else where[1], act.phase, act.trial, num(act.measured_dbm),
+                            num(act.truth_dbm)])
+
     def telemetry_state(self) -> dict:
         """What the live view shows of the UE besides its events (each batch carries it)."""
+        core = self.core
+        if isinstance(core, MovingUeCore):
+            # a continuous scan: progress is the hold tick along the path, by scan time
+            xy = self._last_sample_xy
+            return {"scan_mode": "continuous", "step": core.step.value, "position_index": core.tick,
+                    "positions_total": int(core.trajectory.duration_s / core.hold_period_s) + 1,
+                    "scan_time_s": core.last_time_s, "path_duration_s": core.trajectory.duration_s,
+                    "ue_x_m": None if xy is None else xy[0], "ue_y_m": None if xy is None else xy[1],
+                    "samples": core.counters["samples"], "threshold_dbm": self.threshold,
+                    "trial": core.trials, "trials": core.counters["trials"],
+                    "adaptations": core.counters["triggers"], "controller_silent": self.counters["controller_silent"],
+                    "counters": endpoint_summary(self.ep.counters)}
         return {"step": self.core.step.value, "position_index": self.core.index,
                 "positions_total": len(self.core.positions_m), "threshold_dbm": self.threshold,
                 "trial": self.core.trials, "trials": self.core.counters["trials"],
