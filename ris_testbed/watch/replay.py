@@ -7,6 +7,12 @@ last one). They are fed to a :class:`WatchState` as the telemetry events they st
 order they happened; the power plot's abscissa is then the event's number, not a time (the record
 has no clock). A directory without ``kept.csv`` (older runs) shows its ``kept.json`` as the last
 configuration.
+
+A continuous scan's directory (``scan.mode: continuous``) has ``timeline.csv`` instead: each row
+becomes the ``sample`` event it was (at its scan time, where the UE was), each trial row also a
+trial whose bit is recomputed as the UE decided it (worse than the reference: the adaptation's
+trigger measurement, then the last kept trial's), so the page shows the path, the power along it
+and the UE where the scan ended.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import yaml
 from ris_core.config import validate_config
 from ris_core.errors import ConfigError
 from ris_core.results import read_rows
+from ris_core.mobility import is_continuous
 from ris_core.rundir import MANIFEST
 from ris_core.scan import scan_positions
 from ris_core.signal_model import layout_from_config
@@ -69,6 +76,8 @@ def load_run(run_dir: str | Path) -> tuple[WatchState, dict]:
     positions = scan_positions(cfg)
     threshold = manifest.get("threshold_dbm", cfg["experiment"]["thresholds_dbm"][0])
     strategy = manifest.get("algorithm", cfg["controller"]["algorithm"])
+    if is_continuous(cfg):
+        return _load_timeline(run_dir, cfg, manifest, strategy, float(threshold)), cfg
     state = WatchState(layout.num_elements, len(positions), threshold_dbm=threshold, mode="replay",
                        history=1_000_000)
 
@@ -119,3 +128,51 @@ def load_run(run_dir: str | Path) -> tuple[WatchState, dict]:
     state.adaptations = sum(1 for i in range(len(results)) if trials_at.get(i))
     state.finish()
     return state, cfg
+
+
+def _load_timeline(run_dir: Path, cfg: dict, manifest: dict, strategy: str, threshold: float) -> WatchState:
+    from .server import new_state
+
+    state = new_state(cfg, mode="replay", history=1_000_000)
+    state.threshold_dbm = threshold
+    path = run_dir / "timeline.csv"
+    try:
+        rows = read_rows(path) if path.exists() else []
+        rows = [r for r in rows if r.get("strategy") == strategy
+                and math.isclose(_float(r.get("threshold_dbm")), threshold)]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{run_dir}: cannot read the run: {exc}") from None
+    hold_s = float(cfg["scan"]["hold_period_s"])
+    reference = math.nan
+    samples = adaptations = 0
+    for r in rows:
+        t_s, measured = _float(r.get("t_s")), _float(r.get("measured_dbm"))
+        if t_s != t_s:
+            continue  # a malformed row: the plot and the record tools name it, the view skips it
+        phase = r.get("phase", "")
+        try:
+            trial = int(r.get("trial") or 0)
+        except ValueError:
+            continue
+        tick = int(t_s // hold_s) if hold_s > 0 else 0
+        state.event(["sample", tick, t_s, _float(r.get("x_m")), _float(r.get("y_m")), phase, trial, measured,
+                     _float(r.get("power_dbm"))], t_s)
+        samples += 1
+        state.position_index = tick
+        if phase == "trial":
+            adaptations += trial == 1
+            worse = measured < reference
+            state.event(["trial", tick, trial, "", int(worse), measured, reference, t_s], t_s)
+            if not worse:
+                reference = measured
+        else:
+            reference = measured  # a hold measurement: the reference of the adaptation it may trigger
+    state.samples = samples
+    state.adaptations = adaptations
+    if state.path_duration_s is not None:
+        state.positions_total = int(state.path_duration_s / hold_s) + 1 if hold_s > 0 else state.positions_total
+    state.trial = 0
+    state.step = str(manifest.get("status", "unknown"))
+    state.phase = "idle"
+    state.finish()
+    return state

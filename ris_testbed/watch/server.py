@@ -32,13 +32,14 @@ from ris_core.daemon import load_network_key
 from ris_core.errors import ConfigError
 from ris_core.log import get_logger
 from ris_core.protocol import Hello, Role, Telemetry
+from ris_core.mobility import Trajectory, is_continuous
 from ris_core.scan import scan_positions
 from ris_core.signal_model import layout_from_config
 from ris_core.udp import EndpointClosed, UdpEndpoint
 
 from .state import SOURCES, WatchState
 
-__all__ = ["layout_document", "build_app", "serve_watch", "PING_S"]
+__all__ = ["layout_document", "new_state", "build_app", "serve_watch", "PING_S"]
 
 log = get_logger("watch")
 PING_S = 0.25  # greeting a daemon that has not answered yet
@@ -77,7 +78,32 @@ def layout_document(cfg: Mapping, *, mode: str) -> dict:
         "positions_m": np.round(positions[:, :2], 6).tolist(),
         "step_m": cfg["scan"]["step_m"],
         "config": source_of(cfg),
-    }
+    } | _path_document(cfg)
+
+
+def _path_document(cfg: Mapping) -> dict:
+    """A continuous scan's path (x, y of the trajectory's points, at most ~2000 drawn) and duration."""
+    if not is_continuous(cfg):
+        return {"scan_mode": "stop_and_go", "path_m": None, "path_duration_s": None}
+    try:
+        trajectory = Trajectory.from_config(cfg)
+    except ConfigError as exc:  # a trajectory file gone since the run: the view shows the rest
+        log.warning("trajectory_unusable", error=str(exc))
+        return {"scan_mode": "continuous", "path_m": None, "path_duration_s": None}
+    points = trajectory.points_m[:, :2]
+    points = points[:: max(1, len(points) // 2000)]
+    return {"scan_mode": "continuous", "path_m": np.round(points, 6).tolist(),
+            "path_duration_s": trajectory.duration_s}
+
+
+def new_state(cfg: Mapping, *, mode: str = "live", history: int = 4000) -> WatchState:
+    """An empty :class:`WatchState` for a configuration (a continuous scan's: its grid and path)."""
+    layout = layout_from_config(cfg)
+    positions = scan_positions(cfg)
+    path = _path_document(cfg)
+    return WatchState(layout.num_elements, len(positions), threshold_dbm=cfg["experiment"]["thresholds_dbm"][0],
+                      mode=mode, history=history, positions_xy_m=positions if is_continuous(cfg) else None,
+                      scan_mode=path["scan_mode"], path_duration_s=path["path_duration_s"])
 
 
 class _Metrics:
@@ -203,8 +229,7 @@ class _Live:
         layout = layout_from_config(cfg)
         self.cfg = cfg
         self.generation += 1
-        self.state = WatchState(layout.num_elements, len(scan_positions(cfg)),
-                                threshold_dbm=cfg["experiment"]["thresholds_dbm"][0])
+        self.state = new_state(cfg)
         self.layout_doc = layout_document(cfg, mode="live") | {"generation": self.generation}
         self.peers = _peers(cfg)
         # The daemons' Hello is answered (by the endpoint core) at their configured addresses: it

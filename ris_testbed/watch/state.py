@@ -36,8 +36,18 @@ class WatchState:
     samples kept for the plot (the run directory keeps them all)."""
 
     def __init__(self, num_elements: int, positions_total: int, *, threshold_dbm: float | None = None,
-                 history: int = 4000, mode: str = "live") -> None:
+                 history: int = 4000, mode: str = "live", positions_xy_m=None, scan_mode: str = "stop_and_go",
+                 path_duration_s: float | None = None) -> None:
         self.num_elements = num_elements
+        # a continuous scan (scan_mode "continuous"): the UE's samples fill the scan grid's nearest cell
+        self.scan_mode = scan_mode
+        self.positions_xy_m = None if positions_xy_m is None else np.asarray(positions_xy_m, dtype=float)[:, :2]
+        self.ue_x_m: float | None = None
+        self.ue_y_m: float | None = None
+        self.scan_time_s: float | None = None
+        self.path_duration_s = path_duration_s
+        self.samples = 0  # the UE's timeline rows (its count; the events carry a decimated subset)
+        self._scan_rate: deque[tuple[float, float]] = deque()
         self.positions_total = positions_total
         self.threshold_dbm = threshold_dbm
         self.mode = mode  # live | replay
@@ -116,6 +126,8 @@ class WatchState:
         kind = ev[0]
         if kind == "trial":
             _, pos, trial, label, worse, measured, reference = ev[:7]
+            if len(ev) > 7 and _finite(ev[7]) is not None:  # a moving UE's trial: at its scan time
+                x = float(ev[7])
             worse = bool(worse)
             measured = _finite(measured)
             self.trials += 1
@@ -141,6 +153,24 @@ class WatchState:
             if measured is not None:
                 self.last_power_dbm = measured
             self._store(["position", round(x, 4), measured, pos])
+        elif kind == "sample":
+            # a continuous scan's timeline row: at scan time t_s the UE was at (x_m, y_m)
+            _, tick, t_s, x_m, y_m, phase, trial, measured, model = ev[:9]
+            t_s, x_m, y_m = _finite(t_s), _finite(x_m), _finite(y_m)
+            if t_s is None:
+                raise ValueError("a sample needs its scan time")
+            measured, model = _finite(measured), _finite(model)
+            self.scan_time_s = max(self.scan_time_s or 0.0, t_s)
+            cell = None
+            if x_m is not None and y_m is not None:
+                self.ue_x_m, self.ue_y_m = x_m, y_m
+                if self.positions_xy_m is not None and len(self.positions_xy_m) and measured is not None:
+                    d2 = (self.positions_xy_m[:, 0] - x_m) ** 2 + (self.positions_xy_m[:, 1] - y_m) ** 2
+                    cell = int(np.argmin(d2))
+                    self.recorded[cell] = measured  # the nearest cell of the grid: the latest power there
+            if measured is not None:
+                self.last_power_dbm = measured
+            self._store(["sample", round(t_s, 4), measured, model, x_m, y_m, str(phase), int(trial), cell])
         elif kind == "kept":
             _, pos, text = ev[:3]
             if text is None:  # a board too large to send its configurations
@@ -160,6 +190,15 @@ class WatchState:
     def _take_state(self, source: str, st: Mapping[str, Any], now: float) -> None:
         if source == "ue_agent":
             self.step = str(st.get("step", self.step))
+            if st.get("scan_mode") == "continuous":
+                self.scan_mode = "continuous"
+                for key in ("ue_x_m", "ue_y_m", "path_duration_s"):  # the latest, decimated or not
+                    if _finite(st.get(key)) is not None:
+                        setattr(self, key, float(st[key]))
+                if _finite(st.get("scan_time_s")) is not None:
+                    self.scan_time_s = max(self.scan_time_s or 0.0, float(st["scan_time_s"]))
+                    self._window(self._scan_rate, now, self.scan_time_s, 10.0)
+                self.samples = max(self.samples, int(st.get("samples", 0)))
             if "positions_total" in st:
                 self.positions_total = int(st["positions_total"])
             if "position_index" in st:
@@ -224,6 +263,15 @@ class WatchState:
         return max(q[-1][1] - q[0][1], 0) / (q[-1][0] - q[0][0])
 
     def eta_s(self) -> float | None:
+        if self.scan_mode == "continuous" and self.path_duration_s is not None:
+            # what is left of the path, at the rate scan time advances (the emulator's clock may run fast)
+            remaining_s = self.path_duration_s - (self.scan_time_s or 0.0)
+            if self._finished or remaining_s <= 0:
+                return 0.0 if remaining_s <= 0 else None
+            q = self._scan_rate
+            if len(q) < 2 or q[-1][1] <= q[0][1]:
+                return None
+            return remaining_s / ((q[-1][1] - q[0][1]) / (q[-1][0] - q[0][0]))
         q = self._pos_rate
         remaining = self.positions_total - self.position_index
         if self._finished or remaining <= 0:
@@ -268,6 +316,12 @@ class WatchState:
         kept_flips, reverted = self.kept_reverted()
         return {
             "mode": self.mode,
+            "scan_mode": self.scan_mode,
+            "ue_x_m": self.ue_x_m,
+            "ue_y_m": self.ue_y_m,
+            "scan_time_s": None if self.scan_time_s is None else round(self.scan_time_s, 4),
+            "path_duration_s": self.path_duration_s,
+            "samples_recorded": self.samples,
             "position_index": self.position_index,
             "positions_total": self.positions_total,
             "positions_recorded": len(self.recorded),

@@ -136,7 +136,8 @@ function drawPower(st) {
       const v = lo + (hi - lo) * k / 4;
       parts.push(`<text x="${L - 4}" y="${sy(v) + 3}" text-anchor="end">${v.toFixed(0)}</text>`);
     }
-    const unit = st.mode === "replay" ? "event" : "s";
+    // a continuous scan's abscissa is the scan time (live and replayed); a stop-and-go replay's the event's number
+    const unit = st.mode === "replay" && st.scan_mode !== "continuous" ? "event" : "s";
     parts.push(`<text x="${W - R}" y="${H - 6}" text-anchor="end">${x1.toFixed(unit === "s" ? 1 : 0)} ${unit}</text>`);
     parts.push(`<text x="${L}" y="${H - 6}">${x0.toFixed(unit === "s" ? 1 : 0)} ${unit}</text>`);
     parts.push(`<text x="4" y="${T + 8}">dBm</text>`);
@@ -145,11 +146,13 @@ function drawPower(st) {
       parts.push(`<line class="threshold" x1="${L}" y1="${y}" x2="${W - R}" y2="${y}"/>`);
       parts.push(`<text x="${W - R - 2}" y="${y - 3}" text-anchor="end">P_TS ${st.threshold_dbm}</text>`);
     }
-    let line = [];
+    let line = [], model = [];
     for (const p of pts) if (p.y !== null) line.push(`${sx(p.x).toFixed(1)},${sy(p.y).toFixed(1)}`);
+    for (const p of pts) if (p.model !== undefined && p.model !== null) model.push(`${sx(p.x).toFixed(1)},${sy(p.model).toFixed(1)}`);
+    if (model.length) parts.push(`<polyline class="model" points="${model.join(" ")}"/>`);
     parts.push(`<polyline class="line" points="${line.join(" ")}"/>`);
     for (const p of pts) {
-      if (p.y === null) continue;
+      if (p.y === null || p.kind === "sample") continue;
       const x = sx(p.x).toFixed(1), y = sy(p.y).toFixed(1);
       if (p.kind === "trial") {
         parts.push(`<circle class="${p.kept ? "kept" : "reverted"}" data-bit="${p.kept ? 0 : 1}" cx="${x}" cy="${y}" r="2.2"/>`);
@@ -162,8 +165,10 @@ function drawPower(st) {
   svg.setAttribute("data-points", pts.length); // drawn (the last POWER_POINTS)
   svg.setAttribute("data-samples", view.samples); // received since the page loaded
   const nk = pts.filter(p => p.kind === "trial" && p.kept).length, nr = pts.filter(p => p.kind === "trial" && !p.kept).length;
+  const moving = st.scan_mode === "continuous";
   const caption = `<span style="color:#2e7d32">\u25cf</span> kept ${nk} &nbsp;<span style="color:#c62828">\u25cf</span> ` +
-    `reverted ${nr} &nbsp;<span style="color:#263238">\u25a0</span> recorded at a position ` +
+    `reverted ${nr} &nbsp;` + (moving ? `<span style="color:#1e88e5">\u2014</span> measured <span style="color:#b0bec5">\u2014</span> model ` +
+    `(by scan time) ` : `<span style="color:#263238">\u25a0</span> recorded at a position `) +
     `<span style="color:#c62828">- -</span> P<sub>TS</sub> (last ${pts.length} samples)`;
   const cap = document.getElementById("power-caption");
   if (cap.innerHTML !== caption) cap.innerHTML = caption;
@@ -186,10 +191,26 @@ function drawMap(layout) {
       class: "cell empty", "data-position": i}, svg);
     view.cells.push(c);
   }
-  view.ue = el("rect", {class: "ue", width: s * k, height: s * k, x: 0, y: 0, visibility: "hidden"}, svg);
+  if (layout.path_m) { // a continuous scan: the path the UE follows, and the UE as a dot on it
+    el("polyline", {class: "path", points: layout.path_m.map(p => `${p[1] * k},${-p[0] * k}`).join(" ")}, svg);
+    view.ue = el("circle", {class: "ue moving", r: s * k * 0.3, cx: 0, cy: 0, visibility: "hidden"}, svg);
+  } else {
+    view.ue = el("rect", {class: "ue", width: s * k, height: s * k, x: 0, y: 0, visibility: "hidden"}, svg);
+  }
+}
+
+function updateUe(st) { // a continuous scan: the UE where its last sample (or state) put it
+  const k = 1000;
+  if (st.ue_x_m === null || st.ue_y_m === null) return;
+  view.ue.setAttribute("cx", (st.ue_y_m * k).toFixed(2));
+  view.ue.setAttribute("cy", (-st.ue_x_m * k).toFixed(2));
+  view.ue.setAttribute("visibility", "visible");
+  view.ue.dataset.xM = st.ue_x_m.toFixed(4);
+  view.ue.dataset.yM = st.ue_y_m.toFixed(4);
 }
 
 function updateMap(st) {
+  if (view.layout.path_m) updateUe(st);
   const vals = [...view.recorded.values()].filter(v => v !== null);
   if (!vals.length) return;
   let lo = Math.min(...vals), hi = Math.max(...vals);
@@ -202,6 +223,7 @@ function updateMap(st) {
     c.style.fill = v === null ? "#b0bec5" : viridis((v - lo) / (hi - lo));
     c.setAttribute("data-power", v === null ? "" : v.toFixed(2));
   }
+  if (view.layout.path_m) return;
   const P = view.layout.positions_m, s = view.layout.step_m, k = 1000;
   const i = Math.min(st.position_index, P.length - 1);
   if (st.mode === "live" && st.position_index < st.positions_total && i >= 0) {
@@ -222,13 +244,25 @@ function setText(id, text) {
 }
 
 function updateCounters(st) {
-  const pos = setText("c-positions", `${st.positions_recorded} / ${st.positions_total}`);
+  const moving = st.scan_mode === "continuous";
+  // a continuous scan: hold tick n/N and scan time along the path (the map's cells fill as it goes)
+  const pos = setText("c-positions", moving ? `${st.position_index} / ${st.positions_total}`
+    : `${st.positions_recorded} / ${st.positions_total}`);
   pos.dataset.value = st.positions_recorded;
   pos.dataset.index = st.position_index;
+  setText("l-positions", moving ? "hold tick" : "positions");
+  for (const id of ["r-scantime", "r-samples"]) document.getElementById(id).hidden = !moving;
+  if (moving) {
+    setText("c-scantime", `${fmt(st.scan_time_s, 1)} / ${fmt(st.path_duration_s, 1)} s`);
+    const smp = setText("c-samples", String(st.samples_recorded));
+    smp.dataset.value = st.samples_recorded;
+  }
   setText("c-trial", String(st.trial));
   setText("c-trials", String(st.trials));
   setText("c-rate", fmt(st.trials_per_s, 1));
-  setText("c-eta", st.mode === "replay" ? (st.positions_recorded >= st.positions_total ? "finished" : "\u2013")
+  const over = moving ? st.scan_time_s !== null && st.scan_time_s >= st.path_duration_s
+    : st.positions_recorded >= st.positions_total;
+  setText("c-eta", st.mode === "replay" ? (over ? "finished" : "\u2013")
     : fmtDuration(st.eta_s));
   setText("c-kept", `${st.kept_flips} / ${st.reverted}`);
   setText("c-threshold", fmt(st.threshold_dbm, 1, " dBm"));
@@ -251,6 +285,10 @@ function takeEvents(st) {
   for (const e of st.events) {
     const kind = e[1];
     if (kind === "trial") { view.power.push({x: e[2], y: e[3], kind: "trial", kept: e[8] === 1}); view.samples += 1; }
+    else if (kind === "sample") {
+      view.power.push({x: e[2], y: e[3], model: e[4], kind: "sample"}); view.samples += 1;
+      if (e[9] !== null && e[3] !== null) view.recorded.set(e[9], e[3]);
+    }
     else if (kind === "position") {
       view.power.push({x: e[2], y: e[3], kind: "position"}); view.recorded.set(e[4], e[3]); view.samples += 1;
     }
