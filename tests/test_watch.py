@@ -1,6 +1,7 @@
 """The live view without a browser: its state machine, /api/state and /metrics against the daemons,
 the replay of a run directory, and its one-line errors."""
 
+import csv
 import json
 import subprocess
 import sys
@@ -13,7 +14,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from ris_core.telemetry import TelemetryBatcher, encode_states
 from ris_testbed.watch.state import WatchState
-from watch_harness import Watch, live_scan, monitored_config
+from watch_harness import Watch, live_scan, monitored_config, moving_config
 
 
 def _batch(b, now, state):
@@ -166,3 +167,63 @@ def test_one_watch_follows_its_config_file_across_runs_on_new_ports(tmp_path):
             assert st["generation"] == run and st["positions_recorded"] == 12
             assert st["peers"]["ue_agent"]["state"] != "unknown"
     assert "config_reloaded" in (tmp_path / "watch.log").read_text()
+
+
+def test_watch_follows_a_moving_ue_along_its_path_then_replays_it(tmp_path):
+    # a continuous scan (issue 18) with watch attached: the UE's position in /api/state moves along
+    # the path, the samples recorded grow, and the page's counters are by hold tick and scan time
+    from ris_core.mobility import Trajectory
+    from ris_core.scan import scan_positions
+
+    cfg = moving_config()
+    path_xy = scan_positions(cfg)[:, :2]
+    with live_scan(tmp_path, cfg, threshold=-50.0) as (watch, daemons, out):
+        layout = json.loads(watch.get("api/layout"))
+        assert layout["scan_mode"] == "continuous" and len(layout["path_m"]) == len(path_xy)
+        seen = []
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and daemons.procs["ue_agent"].poll() is None:
+            st = watch.state()
+            if st["ue_x_m"] is not None:
+                seen.append(st)
+            time.sleep(0.1)
+        assert daemons.wait("ue_agent", 120) == 0
+        time.sleep(0.3)  # the agent's last batch
+        final = watch.state()
+    assert final["scan_mode"] == "continuous" and final["mode"] == "live"
+    assert len(seen) >= 10, "the view saw too little of a 4.5 s scan"
+    # the UE moves, and always stays on its path (within a cm of the segments between waypoints)
+    where = np.array([[s["ue_x_m"], s["ue_y_m"]] for s in seen])
+    assert len({tuple(w) for w in where.round(4)}) >= 5
+    a, b = path_xy[:-1], path_xy[1:]
+    seg = b - a
+    u = np.clip(((where[:, None, :] - a) * seg).sum(-1) / (seg ** 2).sum(-1), 0, 1)
+    dist = np.linalg.norm(where[:, None, :] - (a + u[..., None] * seg), axis=-1).min(axis=1)
+    assert dist.max() < 0.01
+    # and along it in time: the scan time and the distance travelled grow together
+    traj = Trajectory.from_config(cfg)
+    t = [s["scan_time_s"] for s in seen]
+    assert t == sorted(t) and t[-1] > t[0] + 2.0
+    expected = traj.positions_at(np.array(t))[:, :2]
+    assert np.abs(expected - where).max() < 0.05  # where the model puts the UE then (one batch late at most)
+    counts = [s["samples_recorded"] for s in seen]
+    assert counts == sorted(counts) and counts[-1] > counts[0]
+    ticks = [s["position_index"] for s in seen]
+    assert ticks == sorted(ticks) and ticks[-1] > ticks[0]
+    assert final["path_duration_s"] == traj.duration_s and final["scan_time_s"] >= traj.duration_s
+    timeline = list(csv.DictReader(open(out / "timeline.csv")))
+    assert final["samples_recorded"] == len(timeline)
+    assert final["ue_x_m"] == float(timeline[-1]["x_m"]) and final["ue_y_m"] == float(timeline[-1]["y_m"])
+    assert final["positions_recorded"] == len(path_xy)  # every cell of the path has a power on the map
+    assert final["trials"] == sum(r["phase"] == "trial" for r in timeline) > 0
+    # the replay of the run directory: the path, the UE where it ended, every sample by scan time
+    with Watch(str(out), log=tmp_path / "replay.log") as replay:
+        st = replay.state()
+    assert st["mode"] == "replay" and st["scan_mode"] == "continuous"
+    assert (st["ue_x_m"], st["ue_y_m"]) == (final["ue_x_m"], final["ue_y_m"])
+    assert st["samples_recorded"] == len(timeline) and st["positions_recorded"] == len(path_xy)
+    samples = [e for e in st["events"] if e[1] == "sample"]
+    assert len(samples) == len(timeline) and [e[2] for e in samples] == [round(float(r["t_s"]), 4) for r in timeline]
+    trials = [e for e in st["events"] if e[1] == "trial"]
+    assert len(trials) == final["trials"] and st["adaptations"] == final["adaptations"]
+    assert st["eta_s"] == 0.0

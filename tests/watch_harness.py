@@ -21,6 +21,17 @@ def monitored_config(points=(10, 12), step_m=0.05, **sections) -> dict:
     return cfg
 
 
+def moving_config(speed_m_s: float = 0.1, points=(2, 5), threshold_dbm: float = -50.0) -> dict:
+    """A short continuous scan on the wall clock (as tests/test_mobility.py's): 45 cm at 0.1 m/s,
+    4.5 s of scan with P_TS high enough to adapt often, telemetry to a monitor."""
+    cfg = small_config(scan={"points": list(points), "step_m": 0.05, "origin_m": [0.6, 0.2, 0.0],
+                             "mode": "continuous", "speed_m_s": speed_m_s},
+                       experiment={"thresholds_dbm": [threshold_dbm], "algorithms": ["algorithm1"]},
+                       controller={"max_trials": 5}, emulator={"clock": "wall"})
+    cfg["network"]["monitor"] = {"host": "127.0.0.1", "port": free_udp_ports(1)[0]}
+    return cfg
+
+
 class Watch:
     """A `ris-testbed watch` process; ``url`` is where its page is (read from its one line)."""
 
