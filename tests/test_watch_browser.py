@@ -2,6 +2,10 @@
 
 Locally, without Chromium or Playwright, these tests skip and say how to install them; in CI
 (CI=true) they are required: a missing browser fails them (.ci/run installs it).
+
+The screenshot of the live view goes into the test's tmp directory, so a test run leaves the
+repository as it was; with ``RIS_TESTBED_SCREENSHOTS=DIR`` (relative to the repository, e.g.
+``docs/figures``) it is written there as ``live-view.png`` (docs/watch.md: refreshing the README's).
 """
 
 import json
@@ -16,9 +20,17 @@ from watch_harness import Watch, live_scan, monitored_config
 
 ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM = os.environ.get("RIS_TESTBED_CHROMIUM", "/usr/bin/chromium")
-SCREENSHOT = ROOT / "docs" / "figures" / "live-view.png"
+SCREENSHOTS_ENV = "RIS_TESTBED_SCREENSHOTS"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def _screenshot_path(tmp_path: Path, name: str = "live-view.png") -> Path:
+    """Where a screenshot goes: the test's tmp dir, or ``$RIS_TESTBED_SCREENSHOTS`` when set."""
+    where = os.environ.get(SCREENSHOTS_ENV)
+    folder = (ROOT / where) if where else tmp_path
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder / name
 
 
 def _require_browser():
@@ -93,8 +105,9 @@ def test_live_view_follows_a_running_scan_in_chromium_and_replays_it(tmp_path, b
                                    timeout=10_000)
         except Exception:
             pass  # no adaptation in sight: the screenshot shows the kept configuration
-        SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
-        page.screenshot(path=str(SCREENSHOT), full_page=True)
+        shot = _screenshot_path(tmp_path)
+        page.screenshot(path=str(shot), full_page=True)
+        assert shot.stat().st_size > 10_000
         page.evaluate("window.__watch.paused = false")
         assert daemons.wait("ue_agent", 180) == 0
         # scan over, controller idle: the page shows exactly /api/state's element states
@@ -130,3 +143,41 @@ def test_view_draws_a_rectangular_board_with_four_states(tmp_path, browser_page)
         assert states == watch.state()["element_states"] and len(set(states)) > 2
         colours = page.eval_on_selector_all("#ris [data-element]", "els => els.map(e => e.style.fill)")
         assert len(set(colours)) == len(set(states))  # one colour per state
+
+
+def _ue_xy(page) -> tuple[float, float] | None:
+    x, y = page.get_attribute("#map .ue", "data-x-m"), page.get_attribute("#map .ue", "data-y-m")
+    return None if x is None or y is None else (float(x), float(y))
+
+
+def test_view_shows_the_ue_moving_along_its_path_in_a_continuous_scan(tmp_path, browser_page):
+    from watch_harness import moving_config
+
+    page = browser_page
+    cfg = moving_config()  # 4.5 s of scan on the wall clock
+    with live_scan(tmp_path, cfg, threshold=-50.0) as (watch, daemons, out):
+        page.goto(watch.url)
+        page.wait_for_selector("#map polyline.path", timeout=20_000)
+        page.wait_for_function("document.querySelector('#map .ue').dataset.xM !== undefined", timeout=30_000)
+        first, track = _ue_xy(page), []
+        t0 = page.text_content("#c-scantime")
+        while daemons.procs["ue_agent"].poll() is None and len(track) < 40:
+            page.wait_for_timeout(100)
+            track.append(_ue_xy(page))
+        assert len(set(track)) >= 4, f"the UE marker did not move: {first} then {set(track)}"
+        assert page.is_visible("#map .ue") and page.is_visible("#r-scantime")
+        assert page.text_content("#l-positions") == "hold tick" and page.text_content("#c-scantime") != t0
+        assert int(page.get_attribute("#power", "data-samples")) > 0
+        assert daemons.wait("ue_agent", 120) == 0
+        page.wait_for_timeout(600)
+        final = watch.state()
+        assert _ue_xy(page) == (round(final["ue_x_m"], 4), round(final["ue_y_m"], 4))
+        # every cell of the path got a power as the UE passed
+        assert page.locator("#map rect.cell:not(.empty)").count() == final["positions_recorded"] > 0
+        assert int(page.get_attribute("#c-samples", "data-value")) == final["samples_recorded"] > 0
+    with Watch(str(out), log=tmp_path / "replay.log") as replay:
+        page.goto(replay.url)
+        page.wait_for_function("Number(document.body.dataset.updates) >= 3", timeout=20_000)
+        assert page.text_content("#mode") == "replay" and page.text_content("#c-eta") == "finished"
+        assert _ue_xy(page) == (round(final["ue_x_m"], 4), round(final["ue_y_m"], 4))
+        assert page.locator("#map rect.cell:not(.empty)").count() == final["positions_recorded"]
