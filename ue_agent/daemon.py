@@ -484,9 +484,11 @@ class Agent:
         core = self.core
         if isinstance(core, MovingUeCore):
             # a continuous scan: progress is the hold tick along the path, by scan time
+            # (by scan time, as the progress line: the core's tick stands still while it adapts)
             xy = self._last_sample_xy
-            return {"scan_mode": "continuous", "step": core.step.value, "position_index": core.tick,
-                    "positions_total": int(core.trajectory.duration_s / core.hold_period_s) + 1,
+            total = int(core.trajectory.duration_s / core.hold_period_s) + 1
+            return {"scan_mode": "continuous", "step": core.step.value,
+                    "position_index": min(total, int(core.last_time_s / core.hold_period_s)), "positions_total": total,
                     "scan_time_s": core.last_time_s, "path_duration_s": core.trajectory.duration_s,
                     "ue_x_m": None if xy is None else xy[0], "ue_y_m": None if xy is None else xy[1],
                     "samples": core.counters["samples"], "threshold_dbm": self.threshold,

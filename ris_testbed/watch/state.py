@@ -126,13 +126,15 @@ class WatchState:
         kind = ev[0]
         if kind == "trial":
             _, pos, trial, label, worse, measured, reference = ev[:7]
-            if len(ev) > 7 and _finite(ev[7]) is not None:  # a moving UE's trial: at its scan time
+            moving = len(ev) > 7 and _finite(ev[7]) is not None
+            if moving:  # a moving UE's trial: at its scan time (its tick is the trigger's: progress is by time)
                 x = float(ev[7])
             worse = bool(worse)
             measured = _finite(measured)
             self.trials += 1
             self.trial = int(trial)
-            self.position_index = int(pos)
+            if not moving:
+                self.position_index = int(pos)
             if worse:
                 self.reverted += 1
             else:
