@@ -8,6 +8,7 @@ repository as it was; with ``RIS_TESTBED_SCREENSHOTS=DIR`` (relative to the repo
 ``docs/figures``) it is written there as ``live-view.png`` (docs/watch.md: refreshing the README's).
 """
 
+import contextlib
 import json
 import os
 import shutil
@@ -161,13 +162,18 @@ def test_view_shows_the_ue_moving_along_its_path_in_a_continuous_scan(tmp_path, 
         page.wait_for_function("document.querySelector('#map .ue').dataset.xM !== undefined", timeout=30_000)
         first, track = _ue_xy(page), []
         t0 = page.text_content("#c-scantime")
-        while daemons.procs["ue_agent"].poll() is None and len(track) < 40:
+        while daemons.procs["ue_agent"].poll() is None and len(track) < 15:
             page.wait_for_timeout(100)
             track.append(_ue_xy(page))
         assert len(set(track)) >= 4, f"the UE marker did not move: {first} then {set(track)}"
         assert page.is_visible("#map .ue") and page.is_visible("#r-scantime")
         assert page.text_content("#l-positions") == "hold tick" and page.text_content("#c-scantime") != t0
         assert int(page.get_attribute("#power", "data-samples")) > 0
+        with contextlib.suppress(Exception):  # held still on a frame with an adaptation in progress
+            page.wait_for_function("document.querySelector('#ris .element.trial') && (window.__watch.paused = true)",
+                                   timeout=3_000)
+        page.screenshot(path=str(_screenshot_path(tmp_path, "live-view-continuous.png")), full_page=True)
+        page.evaluate("window.__watch.paused = false")
         assert daemons.wait("ue_agent", 120) == 0
         page.wait_for_timeout(600)
         final = watch.state()
