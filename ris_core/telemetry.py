@@ -33,7 +33,7 @@ from ris_core.auth import TAG_SIZE
 from ris_core.protocol import HEADER_SIZE, MAX_DATAGRAM, Telemetry
 
 __all__ = ["TELEMETRY_VERSION", "MAX_PAYLOAD", "MAX_STATES_SENT", "TelemetryBatcher", "encode_states",
-           "decode_states", "states_text", "num", "ENDPOINT_DROPS"]
+           "decode_states", "states_text", "num", "ENDPOINT_DROPS", "Decimator", "SAMPLES_PER_BATCH"]
 
 TELEMETRY_VERSION = 1
 MAX_PAYLOAD = MAX_DATAGRAM - HEADER_SIZE - TAG_SIZE  # what one authenticated datagram carries
@@ -43,6 +43,9 @@ _HEX = np.frombuffer(b"0123456789abcdef", dtype=np.uint8)
 # and kept) in one datagram. Larger boards send none: the view then shows counts, power and the
 # map, not the element states (docs/watch.md).
 MAX_STATES_SENT = 3500
+
+# A continuous scan's timeline rows sent to the live view per batch, at most (Decimator).
+SAMPLES_PER_BATCH = 64
 
 # The endpoint counters that are datagrams dropped on arrival (docs/protocol.md §6), summed as "drops".
 ENDPOINT_DROPS = ("malformed", "unauthenticated", "replayed", "stale_boot", "dropped_unknown_peer")
@@ -160,3 +163,38 @@ class TelemetryBatcher:
         half = len(events) // 2
         self._emit(events[:half], None, now, t_prev, out)
         self._emit(events[half:], state, now, t_prev, out)
+
+
+class Decimator:
+    """Which of a stream of frequent events go to the monitor: at most ``per_batch`` per batch.
+
+    ``keep(batch)`` is asked once per event with the batcher's current ``seq`` (it changes when a
+    batch goes out). At each new batch the stride k is set from how many events the previous
+    batch was offered, so that about ``per_batch`` of them go; then every k-th event is kept, up
+    to ``per_batch``. A few integer operations per event: a loop of a thousand timeline rows per
+    second (100 per 100 ms batch) sends about every second one, and the shape of the power along
+    the path survives (a cap alone would send the first 64 and leave a gap).
+    """
+
+    def __init__(self, per_batch: int = SAMPLES_PER_BATCH) -> None:
+        if per_batch < 1:
+            raise ValueError("per_batch must be at least 1")
+        self.per_batch = per_batch
+        self.stride = 1
+        self.skipped = 0
+        self._batch: int | None = None
+        self._offered = 0
+        self._kept = 0
+
+    def keep(self, batch: int) -> bool:
+        if batch != self._batch:  # a batch went out since the last event: a new stride
+            if self._batch is not None:
+                self.stride = max(1, -(-self._offered // self.per_batch))
+            self._batch = batch
+            self._offered = self._kept = 0
+        self._offered += 1
+        if (self._offered - 1) % self.stride or self._kept >= self.per_batch:
+            self.skipped += 1
+            return False
+        self._kept += 1
+        return True

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from ris_core.protocol import MAX_DATAGRAM, Role, decode, frame
-from ris_core.telemetry import TelemetryBatcher, decode_states, encode_states, num
+from ris_core.telemetry import Decimator, TelemetryBatcher, decode_states, encode_states, num
 
 KEY = bytes(range(32))
 
@@ -61,3 +61,21 @@ def test_a_board_too_large_sends_no_configurations_and_its_batches_still_fit():
     for msg in b.flush(1.0, {"shown": states_text(largest), "kept": states_text(largest)}):
         assert len(frame(msg, Role.CONTROLLER, 1, 2, 1, 0, 0, KEY)) <= MAX_DATAGRAM
     assert b.dropped == 0 and decode_states(msg.json["state"]["kept"]).tolist() == largest.tolist()
+
+
+def test_decimator_keeps_at_most_its_bound_per_batch_spread_over_the_batch():
+    d = Decimator(per_batch=64)
+    assert [d.keep(0) for _ in range(40)] == [True] * 40  # fewer than the bound: all of them
+    kept = [d.keep(1) for _ in range(100)]  # first batch of a fast loop: stride 1, capped
+    assert sum(kept) == 64 and kept[:64] == [True] * 64
+    kept = [d.keep(2) for _ in range(100)]  # the next: stride 2 from the 100 offered, spread out
+    assert d.stride == 2 and sum(kept) == 50 and kept[::2] == [True] * 50
+    kept = [d.keep(3) for _ in range(1000)]  # a burst: still at most the bound
+    assert sum(kept) == 64
+    kept = [d.keep(4) for _ in range(1000)]
+    assert d.stride == 16 and sum(kept) == 63 and kept.index(False) == 1
+    kept = [d.keep(5) for _ in range(10)]  # the loop slows: the next batch follows
+    assert sum(kept) == 1 and [d.keep(6) for _ in range(10)] == [True] * 10
+    assert d.skipped == (100 - 64) + 50 + (1000 - 64) + (1000 - 63) + 9
+    with pytest.raises(ValueError):
+        Decimator(per_batch=0)

@@ -49,7 +49,7 @@ from ris_core.results import (
 from ris_core.rundir import RunDir, Status, run_id
 from ris_core.scan import scan_positions
 from ris_core.summary import format_summary, run_arrays, summarise
-from ris_core.telemetry import encode_states, num, states_text
+from ris_core.telemetry import Decimator, encode_states, num, states_text
 from ris_core.telemetry_link import endpoint_summary, telemetry_link
 from ris_core.signal_model import layout_from_config
 from ris_core.translate import bits_per_element, ue_event, ue_request
@@ -63,7 +63,6 @@ from . import core as ue
 from .mobile import MovingUeCore
 
 log = get_logger("ue-agent")
-SAMPLES_PER_BATCH = 64  # a continuous scan's timeline rows sent to the live view per batch, at most
 
 
 def recorded_positions(path: Path, strategy: str, threshold: float) -> int:
@@ -155,11 +154,7 @@ class Agent:
         # a continuous scan's samples to the live view, decimated per batch (_telemetry_sample)
         self._last_sample_t_s = 0.0
         self._last_sample_xy: tuple[float, float] | None = None
-        self._sample_batch = -1
-        self._samples_offered = 0
-        self._samples_sent = 0
-        self._sample_stride = 1
-        self.counters["samples_not_sent"] = 0
+        self._samples = Decimator()
 
     def open_timeline(self, out: Path, speed_m_s: float) -> None:
         self.timeline = CsvAppender(out / "timeline.csv", TIMELINE_COLUMNS)
@@ -458,23 +453,13 @@ class Agent:
 
     def _telemetry_sample(self, act: loop.RecordSample) -> None:
         """A timeline row for the live view: ``["sample", tick, t_s, x_m, y_m, phase, trial,
-        measured_dbm, model_dbm]``. At most ``SAMPLES_PER_BATCH`` per batch: the stride is set
-        at each new batch from how many rows the previous one was offered, so a loop of a
-        thousand rows per second sends about a tenth of them (a few integer operations per row);
-        the UE's latest position rides on every batch's state anyway."""
+        measured_dbm, model_dbm]``, at most ``SAMPLES_PER_BATCH`` per batch (``Decimator``); the
+        UE's latest position rides on every batch's state anyway."""
         where = act.position_m
         if where is not None:
             self._last_sample_xy = (where[0], where[1])
-        seq = self.telemetry.batcher.seq
-        if seq != self._sample_batch:  # a batch went out since the last row: a new stride
-            self._sample_batch = seq
-            self._sample_stride = max(1, -(-self._samples_offered // SAMPLES_PER_BATCH))
-            self._samples_offered = self._samples_sent = 0
-        self._samples_offered += 1
-        if (self._samples_offered - 1) % self._sample_stride or self._samples_sent >= SAMPLES_PER_BATCH:
-            self.counters["samples_not_sent"] += 1
+        if not self._samples.keep(self.telemetry.batcher.seq):
             return
-        self._samples_sent += 1
         self.telemetry.add(["sample", self.core.tick, act.t_s, None if where is None else where[0],
                             None if where is None else where[1], act.phase, act.trial, num(act.measured_dbm),
                             num(act.truth_dbm)])
