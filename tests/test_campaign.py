@@ -317,3 +317,42 @@ def test_a_point_is_retried_once_then_recorded_failed(tmp_path):
     last = events[-1]
     assert (last["point"], last["points_total"], last["failures"]) == (2, 2, 1)
     assert last["eta_s"] == 0.0 and last["points_per_min"] > 0
+
+
+def test_a_speed_sweep_of_continuous_scans_gives_outage_per_strategy_and_speed(tmp_path):
+    """scan.speed_m_s in the grid (mobility's one speed key): every point's rows carry its
+    summary's mobility block, equal to simulate's, and summary.csv its outage per speed."""
+    base = {"scan": {"points": [2, 5], "step_m": 0.05, "origin_m": [0.6, 0.2, 0.0], "mode": "continuous"},
+            "experiment": {"algorithms": ["algorithm1"], "thresholds_dbm": [-50.0]},
+            "controller": {"max_trials": 10}, "network": {"require_auth": False}}
+    grid = {"experiment.seed": [1, 2], "scan.speed_m_s": [0.1, 0.5]}
+    b, g = _write(tmp_path, base, grid)
+    res = _cli("campaign", "--config", str(b), "--grid", str(g), "--out", str(tmp_path / "out"), "--workers", "2",
+               "--dashboard", "none")
+    assert res.returncode == 0, res.stderr
+    points = expand(load_config(b), load_grid(g), str(g))
+    for i, p in enumerate(points):
+        rows = [x for x in pq.read_table(PointFile(tmp_path / "out", p.hash).path).to_pylist()
+                if x["speed_m_s"] is not None]
+        expected = run_simulation(copy.deepcopy(p.cfg), tmp_path / f"sim{i}", plots=False)["mobility"]
+        want = {(name, e["speed_m_s"]): e for group in ("baselines", "algorithms")
+                for name, per in expected[group].items() for by in per.values() for e in by.values()}
+        assert {(x["strategy"], x["speed_m_s"]) for x in rows} == set(want)
+        assert {"oracle", "algorithm1"} <= {x["strategy"] for x in rows}
+        for x in rows:
+            e = want[(x["strategy"], x["speed_m_s"])]
+            assert x["speed_m_s"] == p.values["scan.speed_m_s"]
+            assert (x["outage"], x["trials"], x["adaptations"]) == (e["outage"], e["trials"], e["adaptations"])
+    import csv
+
+    text = (tmp_path / "out" / "summary.csv").read_text()
+    rows = list(csv.DictReader(line for line in text.splitlines() if not line.startswith("#")))
+    outage = {(r["strategy"], float(r["scan.speed_m_s"])): r for r in rows if r["metric"] == "outage"}
+    assert set(outage) >= {("algorithm1", 0.1), ("algorithm1", 0.5), ("oracle", 0.1), ("oracle", 0.5)}
+    assert all(r["n"] == "2" for r in outage.values())  # across the two seeds
+    for v in (0.1, 0.5):  # no algorithm below the upper bound, in the campaign's means too
+        assert float(outage[("algorithm1", v)]["mean"]) >= float(outage[("oracle", v)]["mean"])
+    fig = tmp_path / "outage.png"
+    assert main(["campaign", "plot", str(tmp_path / "out"), "--x", "scan.speed_m_s", "--y", "outage",
+                 "--output", str(fig)]) == 0
+    assert fig.stat().st_size > 0

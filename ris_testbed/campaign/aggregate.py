@@ -1,7 +1,8 @@
 """A campaign's tables: ``campaign.parquet`` (every point's per-strategy rows) and ``summary.csv``
 (statistics across the replicate axis).
 
-summary.csv has one row per (remaining grid values, strategy, threshold, metric): ``n`` replicates
+summary.csv has one row per (remaining grid values, strategy, threshold, speed, metric) (speed:
+a continuous scan's, empty for stop-and-go): ``n`` replicates
 with a finite value, ``failed`` replicates that failed, mean, sample standard deviation, median
 and the 95 % confidence interval of the mean by Student's t with n - 1 degrees of freedom,
 mean +- t(0.975, n - 1) s / sqrt(n) (empty for n < 2). The first line, starting with ``#``, says
@@ -24,7 +25,7 @@ from .point import METRICS
 
 __all__ = ["combine", "statistics", "write_tables", "CSV_COLUMNS", "t_interval"]
 
-CSV_COLUMNS = ("strategy", "kind", "threshold_dbm", "metric", "n", "failed", "mean", "std", "median",
+CSV_COLUMNS = ("strategy", "kind", "threshold_dbm", "speed_m_s", "metric", "n", "failed", "mean", "std", "median",
                "ci95_low", "ci95_high")
 
 
@@ -65,20 +66,21 @@ def statistics(rows: Sequence[Mapping], grid_keys: Sequence[str], replicate: str
         if r["status"] != "ok":
             failed.setdefault(where, set()).add(r["point"])
             continue
-        g = groups.setdefault((where, r["strategy"], r["kind"], r["threshold_dbm"]), {m: [] for m in METRICS})
+        g = groups.setdefault((where, r["strategy"], r["kind"], r["threshold_dbm"], r.get("speed_m_s")),
+                              {m: [] for m in METRICS})
         for m in METRICS:
             v = r[m]
             if v is not None and math.isfinite(v):
                 g[m].append(v)
     out = []
-    for (where, strategy, kind, thr), per in groups.items():
+    for (where, strategy, kind, thr, speed), per in groups.items():
         for m in METRICS:
             v = np.asarray(per[m], dtype=float)
             if v.size == 0:
                 continue  # this strategy has no such entry (e.g. a baseline's trials)
             lo, hi = t_interval(v)
             out.append({**dict(zip(keys, where)), "strategy": strategy, "kind": kind, "threshold_dbm": thr,
-                        "metric": m, "n": int(v.size), "failed": len(failed.get(where, ())),
+                        "speed_m_s": speed, "metric": m, "n": int(v.size), "failed": len(failed.get(where, ())),
                         "mean": float(np.mean(v)), "std": float(np.std(v, ddof=1)) if v.size > 1 else math.nan,
                         "median": float(np.median(v)), "ci95_low": lo, "ci95_high": hi})
     return out

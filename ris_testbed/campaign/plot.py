@@ -26,8 +26,11 @@ def plot_campaign(directory: Path, x: str, y: str, *, threshold_dbm: float | Non
     if not path.exists():
         raise ConfigError(f"{path}: no such file (run the campaign first)")
     keys, rows = read_summary_csv(path)
-    if x not in keys:
-        raise ConfigError(f"campaign plot: --x {x}: not a grid key of {path} (its keys: {', '.join(keys) or 'none'})")
+    if x == "speed_m_s":  # a continuous scan's own column (experiment.speeds_m_s swept inside each point)
+        rows = [r for r in rows if r["speed_m_s"]]
+    elif x not in keys:
+        raise ConfigError(f"campaign plot: --x {x}: not a grid key of {path} (its keys: "
+                          f"{', '.join(keys) or 'none'}; or speed_m_s for a continuous scan)")
     if y not in METRICS:
         raise ConfigError(f"campaign plot: --y {y}: not a metric (one of: {', '.join(METRICS)})")
     try:
@@ -38,13 +41,16 @@ def plot_campaign(directory: Path, x: str, y: str, *, threshold_dbm: float | Non
     others = [k for k in keys if k != x]
     series: dict[tuple, list[tuple[float, float, float, float]]] = defaultdict(list)
     n: set[int] = set()
+    dashed: dict[tuple, bool] = {}  # baselines
     for r in rows:
         if r["metric"] != y or (strategies and r["strategy"] not in strategies):
             continue
         thr = r["threshold_dbm"]
         if threshold_dbm is not None and thr and not math.isclose(float(thr), threshold_dbm):
             continue
-        label = (r["strategy"], f"P_TS {float(thr):g} dBm" if thr else "", *(f"{k}={r[k]}" for k in others))
+        speed = f"{float(r['speed_m_s']):g} m/s" if r.get("speed_m_s") and x != "speed_m_s" else ""
+        label = (r["strategy"], f"P_TS {float(thr):g} dBm" if thr else "", speed, *(f"{k}={r[k]}" for k in others))
+        dashed[label] = r["kind"] == "baseline"
         series[label].append((float(r[x]), _num(r["mean"]), _num(r["ci95_low"]), _num(r["ci95_high"])))
         n.add(int(r["n"]))
     if not series:
@@ -59,8 +65,7 @@ def plot_campaign(directory: Path, x: str, y: str, *, threshold_dbm: float | Non
     for label, pts in series.items():
         pts.sort()
         xs, mean, lo, hi = zip(*pts)
-        baseline = not label[1]
-        line, = ax.plot(xs, mean, marker="o", ms=3, ls="--" if baseline else "-",
+        line, = ax.plot(xs, mean, marker="o", ms=3, ls="--" if dashed[label] else "-",
                         label=", ".join(s for s in label if s))
         if any(math.isfinite(v) for v in lo):
             ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.2, lw=0)

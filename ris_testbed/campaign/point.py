@@ -30,9 +30,11 @@ __all__ = ["run_point", "summary_rows", "write_point", "read_point", "failed_tab
 METRICS = ("median_dbm", "p10_dbm", "p90_dbm", "median_gap_to_optimum_db", "below_threshold_share",
            "below_threshold_share_measured", "trials_per_position", "triggered_share", "median_gap_adapted_db",
            "max_excess_over_optimum_db", "median_gain_over_off_db", "max_gain_over_off_db",
-           "max_gain_over_off_row_db")
-POINT_COLUMNS = ("point", "status", "error", "strategy", "kind", "threshold_dbm", "power_column", *METRICS,
-                 "point_wall_time_s")
+           "max_gain_over_off_row_db",
+           # a continuous scan's (summary.json's mobility block, one row per strategy, P_TS and speed)
+           "outage", "outage_measured", "adaptations", "trials", "drops", "unrecovered_drops", "median_recover_s")
+POINT_COLUMNS = ("point", "status", "error", "strategy", "kind", "threshold_dbm", "speed_m_s", "power_column",
+                 *METRICS, "point_wall_time_s")
 _NOT_RESULTS = ("wall_time_s", "workers")  # how the point ran, not what it measured
 
 
@@ -48,16 +50,29 @@ def run_point(cfg: dict) -> dict:
 
 
 def summary_rows(summary: Mapping) -> list[dict]:
-    """One row per strategy of a summary: baselines first, then (algorithm, threshold)."""
+    """One row per strategy of a summary: baselines first, then (algorithm, threshold); a
+    continuous scan's mobility block adds one row per (strategy, threshold, speed) after them."""
     rows = []
     for name, e in summary["baselines"].items():
-        rows.append({"strategy": name, "kind": "baseline", "threshold_dbm": None, "power_column": "power_dbm",
-                     **{m: e.get(m) for m in METRICS}})
+        rows.append({"strategy": name, "kind": "baseline", "threshold_dbm": None, "speed_m_s": None,
+                     "power_column": "power_dbm", **{m: e.get(m) for m in METRICS}})
     for alg, per in summary["algorithms"].items():
         for e in per.values():
             rows.append({"strategy": alg, "kind": "algorithm", "threshold_dbm": float(e["threshold_dbm"]),
-                         "power_column": e.get("power_column"), **{m: e.get(m) for m in METRICS}})
+                         "speed_m_s": None, "power_column": e.get("power_column"), **{m: e.get(m) for m in METRICS}})
+    mobility = summary.get("mobility") or {}
+    for kind, group in (("baseline", "baselines"), ("algorithm", "algorithms")):
+        for name, per in mobility.get(group, {}).items():
+            for by_speed in per.values():
+                for e in by_speed.values():
+                    rows.append({"strategy": name, "kind": kind, "threshold_dbm": float(e["threshold_dbm"]),
+                                 "speed_m_s": float(e["speed_m_s"]), "power_column": e.get("power_column"),
+                                 **{m: _number(e.get(m)) for m in METRICS}})
     return rows
+
+
+def _number(v: Any) -> float | None:
+    return None if v is None else float(v)
 
 
 def _schema(grid_types: Mapping[str, Any]):
@@ -66,7 +81,8 @@ def _schema(grid_types: Mapping[str, Any]):
     fields = [pa.field("point", pa.string()), pa.field("status", pa.string()), pa.field("error", pa.string())]
     fields += [pa.field(k, t) for k, t in grid_types.items()]
     fields += [pa.field("strategy", pa.string()), pa.field("kind", pa.string()),
-               pa.field("threshold_dbm", pa.float64()), pa.field("power_column", pa.string())]
+               pa.field("threshold_dbm", pa.float64()), pa.field("speed_m_s", pa.float64()),
+               pa.field("power_column", pa.string())]
     fields += [pa.field(m, pa.float64()) for m in METRICS]
     fields.append(pa.field("point_wall_time_s", pa.float64()))
     return pa.schema(fields)
