@@ -29,13 +29,16 @@ RESULT_COLUMNS = ("x_m", "y_m", "z_m", "strategy", "threshold_dbm", "power_dbm",
 # kept.csv (ue-agent): the configuration kept from a position on (one hex digit per element, layout
 # order), a row wherever it changed; the configuration at position p is the last row at or before p.
 KEPT_COLUMNS = ("position_index", "kept")
+# the same in a continuous scan (ue-agent, timeline.csv beside it): from scan time t_s on (the
+# last measurement before the controller ended the adaptation), triggered at hold tick `tick`
+KEPT_TIMELINE_COLUMNS = ("t_s", "tick", "kept")
 TRACE_COLUMNS = (
     "strategy", "threshold_dbm", "position_index", "x_m", "y_m", "z_m", "trial", "candidate", "worse",
     "measured_dbm", "reference_dbm", "kept", "power_dbm",
 )
 
 __all__ = [
-    "RESULT_COLUMNS", "TRACE_COLUMNS", "KEPT_COLUMNS", "CsvAppender", "write_atomic", "write_json_atomic",
+    "RESULT_COLUMNS", "TRACE_COLUMNS", "KEPT_COLUMNS", "KEPT_TIMELINE_COLUMNS", "CsvAppender", "write_atomic", "write_json_atomic",
     "fmt", "fmt_float", "csv_cell", "xyz_cells", "ScanLines", "RecordError", "EX_IOERR", "read_records",
     "MalformedRecord", "is_io_error",
 ]

@@ -227,3 +227,16 @@ def test_watch_follows_a_moving_ue_along_its_path_then_replays_it(tmp_path):
     trials = [e for e in st["events"] if e[1] == "trial"]
     assert len(trials) == final["trials"] and st["adaptations"] == final["adaptations"]
     assert st["eta_s"] == 0.0
+    # the kept configuration, by scan time (kept.csv): the run's first one, then each change after
+    # an adaptation; the replay ends showing the last, which is what the live view ended with
+    from ris_core.telemetry import decode_states
+
+    kept = list(csv.DictReader(open(out / "kept.csv")))
+    assert kept and list(kept[0]) == ["t_s", "tick", "kept"]
+    assert float(kept[0]["t_s"]) == 0.0 and 1 <= len(kept) <= final["adaptations"] + 1
+    times = [float(r["t_s"]) for r in kept]
+    assert times == sorted(times) and times[-1] <= float(timeline[-1]["t_s"])
+    trial_times = np.array([float(r["t_s"]) for r in timeline if r["phase"] == "trial"])
+    assert all(np.abs(trial_times - k).min() < 1e-5 for k in times[1:])  # each at an adaptation's last trial
+    last = decode_states(kept[-1]["kept"]).tolist()
+    assert final["kept_states"] == last and st["element_states"] == last

@@ -44,7 +44,7 @@ from ris_core.protocol import FinishReason, Nack, NackCode, Role, RunStarted, St
 from ris_core.config import THRESHOLD_DBM, Num, option_type
 from ris_core.progress import ProgressReporter, is_interactive
 from ris_core.results import (
-    KEPT_COLUMNS, RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, read_records, read_rows, write_atomic, write_json_atomic,
+    KEPT_COLUMNS, KEPT_TIMELINE_COLUMNS, RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, read_records, read_rows, write_atomic, write_json_atomic,
 )
 from ris_core.rundir import RunDir, Status, run_id
 from ris_core.scan import scan_positions
@@ -120,8 +120,11 @@ class Agent:
         self.results = None if continuous else CsvAppender(out / "results.csv", RESULT_COLUMNS, append=append)
         self.trace = None if continuous else CsvAppender(out / "trace.csv", TRACE_COLUMNS, append=append)
         # the configuration kept at each position, a row where it changed (KEPT_COLUMNS)
-        self.kept_log = None if continuous else CsvAppender(out / "kept.csv", KEPT_COLUMNS, append=append)
+        # (a continuous scan's: by scan time, written after the timeline rows it follows)
+        self.kept_log = CsvAppender(out / "kept.csv", KEPT_TIMELINE_COLUMNS if continuous else KEPT_COLUMNS,
+                                    append=append)
         self._kept_logged: str | None = None
+        self._kept_buffer: list[str] = []
         self._lines = ScanLines(strategy, self.threshold, core.positions_m)  # the simulator's format
         self._trials: list[loop.RecordTrial] = []  # this position's, written with it
         self._sensor_measure = getattr(sensor, "measure", None)
@@ -240,6 +243,16 @@ class Agent:
         if self.timeline is not None and self._timeline_buffer:
             self.timeline.append_text("".join(self._timeline_buffer))
             self._timeline_buffer = []
+        if self._kept_buffer and not self._unplaced:  # never ahead of the rows it follows
+            self.kept_log.append_text("".join(self._kept_buffer))
+            self._kept_buffer = []
+
+    def _keep_on_timeline(self) -> None:
+        """A continuous scan's kept configuration, from the last measurement's scan time on."""
+        text = encode_states(self.kept)
+        if text != self._kept_logged:
+            self._kept_buffer.append(f"{self._last_sample_t_s!r},{self.core.tick},{text}\n")
+            self._kept_logged = text
 
     async def _measure_timed(self, act: loop.TakeMeasurement) -> tuple[Sequence[float], float, float]:
         """A continuous scan's measurement with its scan time: the emulator's (which paces the
@@ -295,6 +308,8 @@ class Agent:
         if not isinstance(reply, RunStarted):
             raise DeviceError(f"ris-controller refused the run: {reply!r}")
         self.kept = reply.states
+        if self.timeline is not None:
+            self._keep_on_timeline()
         if self.telemetry is not None:
             self.telemetry.add(["kept", self.core.index, states_text(reply.states)])
 
@@ -312,6 +327,8 @@ class Agent:
         event = ue_event(reply)
         if type(event) is loop.AdaptationEnded and event.kept is not None:
             self.kept = event.kept
+            if self.timeline is not None:
+                self._keep_on_timeline()
             if self.telemetry is not None:  # the configuration this position keeps, for the live view
                 self.telemetry.add(["kept", self.core.index, states_text(event.kept)])
         return self.core.handle(event)
@@ -394,7 +411,7 @@ class Agent:
         if self.kept is not None and self.kept_file is not None:
             write_json_atomic(self.kept_file, {"run_id": f"{self.run_id:016x}", "after_position": position_index,
                                                "kept": self.kept.tolist()})
-        if self.kept is not None and self.kept_log is not None:
+        if self.kept is not None:
             # After results.csv: a row never names a position that is not recorded. The first
             # position of each process writes one, so a resumed run's history is whole.
             text = encode_states(self.kept)

@@ -142,6 +142,14 @@ def _load_timeline(run_dir: Path, cfg: dict, manifest: dict, strategy: str, thre
                 and math.isclose(_float(r.get("threshold_dbm")), threshold)]
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{run_dir}: cannot read the run: {exc}") from None
+    kept = []  # (t_s, states): kept.csv of a continuous run, by scan time
+    try:
+        for r in (read_rows(run_dir / "kept.csv") if (run_dir / "kept.csv").exists() else []):
+            t_kept = _float(r.get("t_s"))
+            if t_kept == t_kept and r.get("kept"):
+                kept.append((t_kept, r["kept"]))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{run_dir}: cannot read the run: {exc}") from None
     hold_s = float(cfg["scan"]["hold_period_s"])
     reference = math.nan
     samples = adaptations = 0
@@ -167,6 +175,11 @@ def _load_timeline(run_dir: Path, cfg: dict, manifest: dict, strategy: str, thre
                 reference = measured
         else:
             reference = measured  # a hold measurement: the reference of the adaptation it may trigger
+        while kept and kept[0][0] <= t_s:  # kept from the last measurement before the adaptation ended
+            try:
+                state.event(["kept", tick, kept.pop(0)[1]], t_s)
+            except ValueError:
+                pass  # a configuration of another layout: the view shows none
     state.samples = samples
     state.adaptations = adaptations
     if state.path_duration_s is not None:
