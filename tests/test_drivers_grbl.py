@@ -5,7 +5,6 @@ bytes against a scripted controller, flow control, limits, timestamped positions
 from __future__ import annotations
 
 import asyncio
-import math
 import re
 import time
 

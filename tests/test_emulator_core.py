@@ -15,7 +15,7 @@ from ris_controller.core import build_controller
 from ris_core.config import DEFAULTS, load_config, validate_config
 from ris_core.endpoint import RequestReceived
 from ris_core.protocol import (
-    Applied, Apply, Arrived, Datagram, Measure, Move, Nack, NackCode, Readings, Role, decode, encode,
+    Applied, Apply, Arrived, Datagram, Measure, Move, Nack, NackCode, Readings, Role,
 )
 from ris_core.scan import scan_positions
 from ris_core.signal_model import SignalModel, layout_from_config

@@ -3,16 +3,14 @@
 from __future__ import annotations
 
 import copy
-import csv
 import json
-import math
 
 import numpy as np
 import pytest
 
 from channel_emulator.core import Clock, EmulatorCore, EmulatorTimings, Motion
 from channel_emulator.sounder import EmulatedSounder
-from daemon_harness import rows, small_config, start_all
+from daemon_harness import rows, start_all
 from ris_core.config import DEFAULTS, validate_config
 from ris_core.errors import ConfigError
 from ris_core.mobility import Trajectory, resolve_timings, timeline_metrics, trackable_speed

@@ -8,14 +8,12 @@ demo resumes what Ctrl-C interrupted. The unit-level half is tests/test_rundir.p
 from __future__ import annotations
 
 import contextlib
-import csv
 import json
 import os
 import shutil
 import signal
 import subprocess
 import sys
-import time
 import uuid
 from pathlib import Path
 

@@ -226,7 +226,7 @@ class _Live:
             return None
 
     def use(self, cfg: Mapping) -> None:
-        layout = layout_from_config(cfg)
+        layout_from_config(cfg)  # a config whose layout cannot be built is refused before anything changes
         self.cfg = cfg
         self.generation += 1
         self.state = new_state(cfg)
