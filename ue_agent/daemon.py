@@ -209,8 +209,8 @@ class Agent:
                     if deadline is None:
                         where = await self.path.position_at(self.started_at + act.t_s)
                     else:
-                        where = await asyncio.wait_for(self.path.position_at(self.started_at + act.t_s),
-                                                       max(deadline - loop_.time(), 0.001))
+                        async with asyncio.timeout(max(deadline - loop_.time(), 0.001)):
+                            where = await self.path.position_at(self.started_at + act.t_s)
                 except (DeviceError, asyncio.TimeoutError):
                     if deadline is None:
                         raise  # the rows stay, for stop_table to place once the table is stopped

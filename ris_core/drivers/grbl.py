@@ -585,7 +585,8 @@ class GrblPositioner(ReconnectingDriver):
             fut = loop.create_future()
             run.waiters.append((run.queries + 1, fut))
             try:
-                return await asyncio.wait_for(fut, self.timeout_s + 0.5)
+                async with asyncio.timeout(self.timeout_s + 0.5):
+                    return await fut
             except asyncio.TimeoutError:
                 raise self._error(f"no status report within {self.timeout_s:g} s", DeviceTimeout) from None
 
@@ -637,7 +638,8 @@ class GrblPositioner(ReconnectingDriver):
             if remaining <= 0:
                 raise self._error(f"no status report after t = {t_s:.6f} s within the timeout", DeviceTimeout)
             try:
-                await asyncio.wait_for(self._report_event.wait(), remaining)
+                async with asyncio.timeout(remaining):
+                    await self._report_event.wait()
             except asyncio.TimeoutError:
                 continue
             if run.error is not None:

@@ -168,8 +168,8 @@ class OpenRis(ReconnectingDriver):
 
     async def _connect(self) -> None:
         try:
-            self._reader, self._writer = await asyncio.wait_for(
-                asyncio.open_connection(self.host, self.port), self.timeout_s)
+            async with asyncio.timeout(self.timeout_s):
+                self._reader, self._writer = await asyncio.open_connection(self.host, self.port)
         except (TimeoutError, asyncio.TimeoutError):
             raise self._error(f"no connection within {self.timeout_s:g} s", LinkLost) from None
         except OSError as exc:
@@ -186,15 +186,18 @@ class OpenRis(ReconnectingDriver):
         if writer is not None:
             writer.close()
             try:
-                await asyncio.wait_for(writer.wait_closed(), 0.5)
+                async with asyncio.timeout(0.5):
+                    await writer.wait_closed()
             except Exception:
                 pass
 
     async def _send_tile(self, tile: int, message: bytes) -> None:
         try:
             self._writer.write(message)
-            await asyncio.wait_for(self._writer.drain(), self.timeout_s)
-            ack = await asyncio.wait_for(self._reader.read(1), self.timeout_s)
+            async with asyncio.timeout(self.timeout_s):
+                await self._writer.drain()
+            async with asyncio.timeout(self.timeout_s):
+                ack = await self._reader.read(1)
         except (TimeoutError, asyncio.TimeoutError):
             # The Pi's server accepts one client at a time; a second one is connected but unread.
             raise self._error(f"no acknowledgement for tile {tile} within {self.timeout_s:g} s (the server "

@@ -57,8 +57,8 @@ class _TcpLink:
     async def open(self) -> None:
         o = self.owner
         try:
-            self.reader, self.writer = await asyncio.wait_for(
-                asyncio.open_connection(o.host, o.port, limit=64 * 1024), o.timeout_s)
+            async with asyncio.timeout(o.timeout_s):
+                self.reader, self.writer = await asyncio.open_connection(o.host, o.port, limit=64 * 1024)
         except (TimeoutError, asyncio.TimeoutError):
             raise o._error(f"no connection within {o.timeout_s:g} s", LinkLost) from None
         except OSError as exc:
@@ -67,7 +67,8 @@ class _TcpLink:
     async def write(self, line: str) -> None:
         try:
             self.writer.write(line.encode("ascii") + b"\n")
-            await asyncio.wait_for(self.writer.drain(), self.owner.timeout_s)
+            async with asyncio.timeout(self.owner.timeout_s):
+                await self.writer.drain()
         except (TimeoutError, asyncio.TimeoutError):
             raise self.owner._error(f"cannot send {line!r} within {self.owner.timeout_s:g} s", DeviceTimeout) from None
         except OSError as exc:
@@ -77,7 +78,8 @@ class _TcpLink:
         o = self.owner
         await self.write(line)
         try:
-            raw = await asyncio.wait_for(self.reader.readuntil(b"\n"), o.timeout_s)
+            async with asyncio.timeout(o.timeout_s):
+                raw = await self.reader.readuntil(b"\n")
         except (TimeoutError, asyncio.TimeoutError):
             raise o._error(f"no answer to {line!r} within {o.timeout_s:g} s", DeviceTimeout) from None
         except asyncio.IncompleteReadError as exc:
@@ -97,7 +99,8 @@ class _TcpLink:
         if writer is not None:
             writer.close()
             try:
-                await asyncio.wait_for(writer.wait_closed(), 0.5)
+                async with asyncio.timeout(0.5):
+                    await writer.wait_closed()
             except Exception:
                 pass
 
