@@ -42,6 +42,15 @@ def start_fake_lab(cfg_path: Path, link_dir: Path, *extra: str) -> tuple[subproc
     raise AssertionError("fake lab did not start: " + "".join(lines))
 
 
+def lab_config(base: Path, drivers: dict, tmp_path: Path) -> Path:
+    """The run config ``base`` with the fake lab's device addresses as its drivers."""
+    doc = yaml.safe_load(base.read_text())
+    doc["drivers"] = drivers
+    path = tmp_path / "lab.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
 def test_loop_on_fake_opensourceris_scpi_and_grbl_without_emulator(tmp_path):
     cfg = small_config(controller={"max_trials": 20})
     cfg["drivers"] = {
@@ -52,10 +61,7 @@ def test_loop_on_fake_opensourceris_scpi_and_grbl_without_emulator(tmp_path):
     base = run_config(cfg, tmp_path / "base.yaml")
     lab, drivers = start_fake_lab(base, tmp_path / "links")
     try:
-        doc = yaml.safe_load(base.read_text())
-        doc["drivers"] = drivers
-        path = tmp_path / "lab.yaml"
-        path.write_text(yaml.safe_dump(doc))
+        path = lab_config(base, drivers, tmp_path)
         with DaemonSet(path, tmp_path / "logs") as d:
             d.start("controller")
             d.start("ue_agent", "--threshold-dbm", "-50", "--out", str(tmp_path / "out"))

@@ -19,7 +19,7 @@ from ris_core.mobility import Trajectory
 from ris_core.scan import scan_positions
 from ris_core import loop
 from ris_testbed.procs import DAEMONS, DaemonSet, run_config
-from test_hardware_loop import start_fake_lab
+from test_hardware_loop import lab_config, start_fake_lab
 from ue_agent.mobile import MovingUeCore
 
 ACCEL_MM_S2 = 500.0
@@ -56,10 +56,8 @@ def test_continuous_scan_on_a_fake_grbl_table_records_the_tables_positions(tmp_p
     lab, drivers = start_fake_lab(base, tmp_path / "links", "--accel-mm-s2", str(ACCEL_MM_S2),
                                   "--max-rate-mm-min", str(MAX_RATE_MM_MIN))
     try:
-        doc = yaml.safe_load(base.read_text())
-        doc["drivers"] = drivers
-        path = tmp_path / "lab.yaml"
-        path.write_text(yaml.safe_dump(doc))
+        path = lab_config(base, drivers, tmp_path)
+        doc = yaml.safe_load(path.read_text())
         too_fast = dict(doc, scan=dict(doc["scan"], speed_m_s=0.5))
         too_fast_path = tmp_path / "too_fast.yaml"
         too_fast_path.write_text(yaml.safe_dump(too_fast))
@@ -139,10 +137,7 @@ def test_ctrl_c_stops_the_table_mid_path_and_keeps_the_rows(tmp_path):
     base = run_config(cfg, tmp_path / "base.yaml")
     lab, drivers = start_fake_lab(base, tmp_path / "links", "--accel-mm-s2", str(ACCEL_MM_S2))
     try:
-        doc = yaml.safe_load(base.read_text())
-        doc["drivers"] = drivers
-        path = tmp_path / "lab.yaml"
-        path.write_text(yaml.safe_dump(doc))
+        path = lab_config(base, drivers, tmp_path)
         with DaemonSet(path, tmp_path / "logs") as d:
             d.start("controller")
             agent = d.start("ue_agent", "--threshold-dbm", "-50", "--out", str(tmp_path / "out"))
