@@ -444,20 +444,24 @@ class GrblPositioner(ReconnectingDriver):
         except UnicodeDecodeError:
             raise self._error(f"answer is not text: {raw[:80]!r}") from None
 
+    async def _line_before(self, deadline: float, what: str, failure: str) -> str:
+        """The next line, read by loop time ``deadline``; a timeout is one ``DeviceTimeout`` that
+        names the whole wait (``failure``), not the part of it left for this read."""
+        remaining = deadline - asyncio.get_running_loop().time()
+        if remaining <= 0:
+            raise self._error(failure, DeviceTimeout)
+        try:
+            return await self._read_text(remaining, what)
+        except DeviceTimeout as exc:
+            if not getattr(exc, "detail", "").startswith("no answer"):
+                raise
+            raise self._error(failure, DeviceTimeout) from None
+
     async def _next_status(self, timeout_s: float) -> GrblStatus:
         """The next status report, skipping ``ok`` and push messages."""
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + timeout_s
+        deadline = asyncio.get_running_loop().time() + timeout_s
         while True:
-            remaining = deadline - loop.time()
-            if remaining <= 0:
-                raise self._error(f"no status report within {timeout_s:g} s", DeviceTimeout)
-            try:
-                line = await self._read_text(remaining, "'?'")
-            except DeviceTimeout as exc:
-                if not getattr(exc, "detail", "").startswith("no answer"):
-                    raise
-                raise self._error(f"no status report within {timeout_s:g} s", DeviceTimeout) from None
+            line = await self._line_before(deadline, "'?'", f"no status report within {timeout_s:g} s")
             if line.startswith("<"):
                 try:
                     status = parse_status(line)
@@ -477,19 +481,9 @@ class GrblPositioner(ReconnectingDriver):
     async def _command(self, text: str) -> None:
         """Send one line; return on ``ok``, raise on ``error:N``."""
         await self._line.write(text.encode("ascii") + b"\n")
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + self.timeout_s
+        deadline = asyncio.get_running_loop().time() + self.timeout_s
         while True:
-            remaining = deadline - loop.time()
-            if remaining <= 0:
-                raise self._error(f"no answer to {text!r} within {self.timeout_s:g} s", DeviceTimeout)
-            try:
-                line = await self._read_text(remaining, repr(text))
-            except DeviceTimeout as exc:
-                if not getattr(exc, "detail", "").startswith("no answer"):
-                    raise
-                # the read waited for what was left of the timeout: name the whole timeout
-                raise self._error(f"no answer to {text!r} within {self.timeout_s:g} s", DeviceTimeout) from None
+            line = await self._line_before(deadline, repr(text), f"no answer to {text!r} within {self.timeout_s:g} s")
             if line == "ok":
                 return
             if line.startswith("error:"):
@@ -692,19 +686,10 @@ class GrblPositioner(ReconnectingDriver):
     async def _read_settings(self) -> dict[int, float]:
         """``$$``: every setting as ``$N=value``, then ``ok``; ``{}`` if the controller refuses."""
         await self._line.write(b"$$\n")
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + self.timeout_s
+        deadline = asyncio.get_running_loop().time() + self.timeout_s
         lines = []
         while True:
-            remaining = deadline - loop.time()
-            if remaining <= 0:
-                raise self._error(f"no answer to '$$' within {self.timeout_s:g} s", DeviceTimeout)
-            try:
-                line = await self._read_text(remaining, "'$$'")
-            except DeviceTimeout as exc:
-                if not getattr(exc, "detail", "").startswith("no answer"):
-                    raise
-                raise self._error(f"no answer to '$$' within {self.timeout_s:g} s", DeviceTimeout) from None
+            line = await self._line_before(deadline, "'$$'", f"no answer to '$$' within {self.timeout_s:g} s")
             if line == "ok":
                 return parse_settings(lines)
             if line.startswith("error:"):
