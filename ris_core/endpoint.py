@@ -25,7 +25,9 @@ Rules it enforces (docs/protocol.md §5-§7):
   to another boot (0 before the sender has heard from us, or a previous life's) is answered
   ``Nack(WRONG_BOOT)``, whose header tells our boot; the client core then sends the request again
   at once under the same txn_id. So datagrams recorded before a daemon restarted are refused after
-  it restarts, whichever daemon it is.
+  it restarts, whichever daemon it is. Those answers are rate-limited per source address
+  (:mod:`ris_core.ratelimit`): a recorded first contact stays valid for every boot, and a flood of
+  its replays is dropped and counted (``wrong_boot_limited``) beyond the bound.
 - A retransmitted request is answered from the reply cache, never executed twice.
 - Retransmission timeouts follow RFC 6298 per peer and request type, with Karn's rule and a
   capped backoff (:mod:`ris_core.transaction`).
@@ -41,6 +43,7 @@ from typing import Any
 
 from ris_core.auth import AuthenticationError, ReplayWindow
 from ris_core.errors import ProtocolError
+from ris_core.ratelimit import SourceLimiter
 from ris_core.protocol import (
     EPHEMERAL_ROLES, REPLY_TYPES, REQUEST_TYPES, UNKNOWN_BOOT, HelloReply, Message, MsgType, Nack, NackCode, Role,
     decode, frame,
@@ -59,7 +62,7 @@ COUNTER_NAMES = (
     "datagrams_in", "datagrams_out", "malformed", "unauthenticated", "replayed", "stale_boot", "unknown_boot",
     "boot_syncs",
     "retransmissions", "duplicates", "timeouts", "silences", "dropped_unknown_peer", "late_replies",
-    "unmatched_replies", "handler_errors", "notifications", "peer_restarts",
+    "unmatched_replies", "handler_errors", "notifications", "peer_restarts", "wrong_boot_limited",
 )
 
 
@@ -186,7 +189,8 @@ class EndpointCore:
     def __init__(self, role: Role, *, boot_id: int | None = None, key: bytes | None = None,
                  require_auth: bool = False, reply_address: dict[Role, Addr] | None = None,
                  policy: RetransmissionPolicy | None = None, reply_cache_size: int = 1024,
-                 replay_window: int = 2048, first_txn_id: int | None = None, recent_txns: int = 1024) -> None:
+                 replay_window: int = 2048, first_txn_id: int | None = None, recent_txns: int = 1024,
+                 wrong_boot_limiter: SourceLimiter | None = None) -> None:
         if require_auth and key is None:
             raise ValueError("require_auth needs a key")
         self.role = Role(role)
@@ -208,6 +212,7 @@ class EndpointCore:
         self._rtt: dict[tuple[Addr, MsgType], RttEstimator] = {}
         self._cache = ReplyCache(reply_cache_size)
         self._replay = ReplayWindow(replay_window)
+        self._wrong_boot_limiter = SourceLimiter() if wrong_boot_limiter is None else wrong_boot_limiter
         self._outbox: list[tuple[bytes, Addr]] = []
         self._events: deque[Any] = deque()
 
@@ -337,7 +342,7 @@ class EndpointCore:
         if dg.peer_boot_id != self.boot_id and mtype is not MsgType.HELLO and not (
                 dg.peer_boot_id in self._previous_boots and not mtype.is_request and not mtype.is_notification):
             # (A reply to a request sent before our seq ran out is still ours: same process, memory intact.)
-            return self._wrong_boot(dg, addr)
+            return self._wrong_boot(dg, addr, now)
         if dg.authenticated:
             verdict = self._replay.accept(role, boot, dg.seq)
             if not verdict.accepted:
@@ -357,18 +362,28 @@ class EndpointCore:
         self.counters[reason] += 1
         self._events.append(DatagramDropped(reason, addr, detail))
 
-    def _wrong_boot(self, dg: Any, source: Addr) -> None:
+    def _wrong_boot(self, dg: Any, source: Addr, now: float) -> None:
         """A datagram addressed to another boot of ours (or to none yet): act on nothing.
 
         ``unknown_boot`` counts first contacts (a sender that has not heard from us yet);
-        ``stale_boot`` datagrams addressed to a previous life of ours: late, or replayed."""
+        ``stale_boot`` datagrams addressed to a previous life of ours: late, or replayed;
+        ``wrong_boot_limited`` requests of either kind left unanswered: their source spent its
+        WRONG_BOOT budget (a replay flood; a genuine peer's request is sent again on its timer)."""
         first = dg.peer_boot_id == UNKNOWN_BOOT
-        self._drop("unknown_boot" if first else "stale_boot", source, f"{dg.msg_type.name} for boot {dg.peer_boot_id}")
+        detail = f"{dg.msg_type.name} for boot {dg.peer_boot_id}"
         addr = self.reply_address.get(dg.sender_role)
         if dg.msg_type in REQUEST_TYPES and addr is not None:
+            # A configured peer's own address has its own budget only; every other source also
+            # spends from a shared one, so spraying source addresses gains nothing.
+            stranger = source not in self.reply_address.values()
+            if not self._wrong_boot_limiter.allow(source, now, shared=stranger):
+                return self._drop("wrong_boot_limited", source, detail)
+            self._drop("unknown_boot" if first else "stale_boot", source, detail)
             # Tell the sender our boot (the Nack's header); its core sends the request again.
             nack = Nack(NackCode.WRONG_BOOT, "addressed to another boot of this daemon")
             self._outbox.append((self._encode(nack, dg.txn_id, dg.boot_id), addr))
+            return
+        self._drop("unknown_boot" if first else "stale_boot", source, detail)
 
     def _track_boot(self, role: Role, boot: int) -> None:
         previous = self.peer_boot_ids.get(role)
