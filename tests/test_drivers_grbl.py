@@ -40,8 +40,8 @@ async def test_exact_gcode_and_arrival(fake):
     t = table(fake, origin_m=[0.34, 0.0, 0.0])
     await t.move_to((0.39, 0.02, 0.0))
     # (0.39 - 0.34) m = 50 mm in x, 20 mm in y
-    assert fake.lines == ["G21", "G90", "G0 X50.000 Y20.000"]
-    assert b"G21\nG90\nG0 X50.000 Y20.000\n?" in bytes(fake.rx)
+    assert fake.lines == ["$$", "G21", "G90", "G0 X50.000 Y20.000"]
+    assert b"$$\nG21\nG90\nG0 X50.000 Y20.000\n?" in bytes(fake.rx)
     assert bytes(fake.rx).startswith(b"?")  # the connection starts with a status query
     loop_now = asyncio.get_running_loop().time()
     assert fake.position_mm(loop_now).tolist() == pytest.approx([50.0, 20.0, 0.0])
@@ -79,21 +79,76 @@ def test_status_report_formats():
             parse_status(bad)
 
 
-async def test_work_offset_is_applied(fake):
-    # Work coordinates = machine position - WCO: a table reporting MPos with a WCO of 10 mm in x
-    original = fake.status_report
-
-    def with_wco(now):
-        return original(now).replace(b"|FS:", b"|WCO:10.000,0.000,0.000|FS:")
-
-    fake.status_report = with_wco
-    t = table(fake)
-    # the fake moves in its own (machine) frame; the target 5 mm work = 5 mm machine here, so the
-    # driver sees work x = 5 - 10 = -5 and keeps polling until the move times out
-    t.move_timeout_s = 0.2
-    with pytest.raises(DeviceTimeout, match=r"did not reach X5\.000 Y0\.000 within 0\.2 s \(state Idle, at -5\.000"):
+async def test_work_offset_is_applied():
+    # G-code and positions are work coordinates: machine position - WCO (the fake moves in its
+    # machine frame and reports MPos)
+    async with FakeGrbl(rapid_mm_s=1000.0, work_offset_mm=(10.0, 0.0, 0.0)) as dev:
+        t = table(dev)
         await t.move_to((0.005, 0.0, 0.0))
-    await t.close()
+        assert dev.moves == ["G0 X5.000 Y0.000"]
+        assert dev.position_mm(dev.now()).tolist() == pytest.approx([15.0, 0.0, 0.0])
+        assert await t.position_m() == pytest.approx((0.005, 0.0, 0.0))
+        await t.close()
+
+
+def test_the_fake_reports_its_offset_as_grbl_does():
+    # report.c: WCO in the first report after a reset, then every 10th idle (every 30th busy);
+    # $# lists G54-G59, G28, G30, G92 and TLO; $13=1 prints inches to 4 decimals
+    dev = FakeGrbl(work_offset_mm=(100.0, 50.0, 0.0))
+    with_wco = [i for i in range(25) if b"|WCO:100.000,50.000,0.000>" in dev.status_report(0.0)]
+    assert with_wco == [0, 10, 20]
+    params = dev.execute("$#", 0.0).decode().split("\r\n")
+    assert params[0] == "[G54:100.000,50.000,0.000]" and params[-3:] == ["[TLO:0.000]", "ok", ""]
+    assert [p[:4] for p in params[1:9]] == ["[G55", "[G56", "[G57", "[G58", "[G59", "[G28", "[G30", "[G92"]
+    assert dev.execute("$13=1", 0.0) == b"ok\r\n" and b"$13=1\r\n" in dev.execute("$$", 0.0)
+    assert dev.execute("$#", 0.0).startswith(b"[G54:3.9370,1.9685,0.0000]\r\n")
+    dev.soft_reset(0.0)  # the table at machine zero: work (-100, -50) mm
+    assert dev.status_report(0.0) == b"<Idle|MPos:0.0000,0.0000,0.0000|FS:0,0|WCO:3.9370,1.9685,0.0000>\r\n"
+
+
+async def test_an_offset_reported_late_is_waited_for_on_connect():
+    # A controller not reset by opening the port (reset_on_open False) is mid-way between two
+    # WCO reports: the driver polls until one comes instead of taking the offset as zero.
+    async with FakeGrbl(work_offset_mm=(100.0, 50.0, 0.0), reset_on_open=False) as dev:
+        dev._rest = np.array([130.0, 70.0, 0.0])  # machine mm: work (30, 20)
+        dev.wco_counter = 7
+        t = table(dev, origin_m=[0.2, 0.1, 0.0])
+        assert await t.position_m() == pytest.approx((0.23, 0.12, 0.0))
+        await t.move_to((0.25, 0.1, 0.0))
+        assert dev.position_mm(dev.now()).tolist() == pytest.approx([150.0, 50.0, 0.0])
+        await t.close()
+
+
+async def test_inch_reports_are_read_as_inches():
+    # $13=1: Grbl reports every coordinate in inches (G-code stays mm with G21)
+    async with FakeGrbl(rapid_mm_s=1000.0, work_offset_mm=(100.0, 50.0, 0.0), report_inches=True) as dev:
+        dev._rest = np.array([130.0, 70.0, 0.0])
+        t = table(dev)
+        assert await t.position_m() == pytest.approx((0.03, 0.02, 0.0), abs=1e-5)
+        await t.move_to((0.06, 0.01, 0.0))  # arrival is judged in mm: 1.1811 in is 30 mm, not 1.2 mm
+        assert dev.position_mm(dev.now()).tolist() == pytest.approx([160.0, 60.0, 0.0])
+        assert await t.position_m() == pytest.approx((0.06, 0.01, 0.0), abs=1e-5)
+        await t.close()
+
+
+async def test_work_positions_need_no_offset_and_a_missing_offset_is_one_line():
+    async with FakeGrbl(work_offset_mm=(100.0, 50.0, 0.0), reset_on_open=False) as dev:
+        dev.report_mpos = False  # $10=0: WPos, the work position itself
+        dev._rest = np.array([130.0, 70.0, 0.0])
+        dev.wco_counter = 7
+        t = table(dev)
+        assert await t.position_m() == pytest.approx((0.03, 0.02, 0.0))
+        assert bytes(dev.rx).count(b"?") == 2  # the connection's first report, and this one
+        await t.close()
+    async with FakeGrbl(work_offset_mm=(100.0, 50.0, 0.0)) as dev:
+        original = dev.status_report
+        dev.status_report = lambda now: re.sub(rb"\|WCO:[^|>]*", b"", original(now))  # built without WCO
+        t = table(dev, reconnect_attempts=1)
+        with pytest.raises(DeviceError, match=r"no work offset \(WCO:\) in 31 status reports reporting MPos: "
+                                              r"set \$10=0 so that Grbl reports work positions$"):
+            await t.position_m()
+        assert dev.moves == []
+        await t.close()
 
 
 async def test_z_and_travel_limits_are_refused_before_moving(fake):
@@ -114,7 +169,7 @@ async def test_alarm_on_start(fake):
     await t.close()
     t = table(fake, unlock=True)
     await t.move_to((0.01, 0.0, 0.0))
-    assert fake.lines[:3] == ["$X", "G21", "G90"] and not fake.alarm
+    assert fake.lines[:4] == ["$X", "$$", "G21", "G90"] and not fake.alarm
     await t.close()
 
 
@@ -202,7 +257,9 @@ async def test_reconnect_after_drop(fake):
 IDLE0 = b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\n"
 SETTINGS = (b"$11=0.010\r\n$110=30000.000\r\n$111=30000.000\r\n$112=1000.000\r\n"
             b"$120=5000.000\r\n$121=5000.000\r\n$122=100.000\r\nok\r\n")
-CONNECT = [(b"?", IDLE0), (b"G21\n", b"ok\r\n"), (b"G90\n", b"ok\r\n")]
+# the first report after a reset carries the work offset; $$ for $13 (and the limits) on connect
+CONNECT = [(b"?", IDLE0.replace(b">", b"|WCO:0.000,0.000,0.000>")), (b"$$\n", SETTINGS),
+           (b"G21\n", b"ok\r\n"), (b"G90\n", b"ok\r\n")]
 
 
 class _ScriptSession(Session):
@@ -249,7 +306,6 @@ async def test_path_exact_bytes_with_character_counting():
     first = b"".join(SERPENTINE_GCODE[:6])  # 122 bytes: the seventh (18) no longer fits in 127
     assert len(first) == 122 and len(first) + len(SERPENTINE_GCODE[6]) > RX_BUFFER_BYTES - 1
     script = CONNECT + [
-        (b"$$\n", SETTINGS),
         (b"G0 X0.000 Y0.000\n", b"ok\r\n"), (b"?", IDLE0),  # to the start, wait until there
         (first, b"ok\r\n"),  # only the first line is answered: 96 bytes still in the buffer
         (b"?", b"<Run|MPos:10.000,0.000,0.000|FS:9000,0>\r\n"),
@@ -269,7 +325,7 @@ async def test_path_exact_bytes_with_character_counting():
 
 
 async def test_impossible_speed_is_refused_in_one_line_before_anything_moves():
-    script = CONNECT + [(b"$$\n", SETTINGS)]
+    script = CONNECT
     async with ScriptedGrbl(script) as dev:
         t = GrblPositioner(port=dev.path, timeout_s=TIMEOUT_S, boot_s=0.0, poll_interval_s=0.01)
         with pytest.raises(DeviceError) as info:
@@ -556,5 +612,5 @@ async def test_a_controller_found_holding_is_reset_on_connect(fake):
     t = table(fake)
     await t.move_to((0.01, 0.0, 0.0))
     assert bytes(fake.rx).startswith(b"?\x18") and not fake.hold
-    assert fake.lines == ["G21", "G90", "G0 X10.000 Y0.000"]
+    assert fake.lines == ["$$", "G21", "G90", "G0 X10.000 Y0.000"]
     await t.close()

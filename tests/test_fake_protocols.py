@@ -174,7 +174,8 @@ def grbl():
 
 def test_grbl_lines_and_status():
     dev, c = grbl()
-    assert c.feed(b"?", 0.0) == b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\n"
+    # the first report after a reset carries the work offset (WCO), as Grbl's does
+    assert c.feed(b"?", 0.0) == b"<Idle|MPos:0.000,0.000,0.000|FS:0,0|WCO:0.000,0.000,0.000>\r\n"
     assert c.feed(b"G21\n", 0.0) == b"ok\r\n"
     assert c.feed(b"\n", 0.0) == b"ok\r\n"  # an empty line is answered, for syncing
     assert c.feed(b"G0 X10 Y0\r\n", 0.0) == b"ok\r\nok\r\n"  # \r and \n both end a line
@@ -185,7 +186,7 @@ def test_grbl_lines_and_status():
 def test_grbl_realtime_query_inside_a_line():
     dev, c = grbl()
     out = c.feed(b"G0 X1?0\n", 0.0)  # '?' is picked out of the stream wherever it is
-    assert out == b"<Idle|MPos:0.000,0.000,0.000|FS:0,0>\r\nok\r\n"
+    assert out == b"<Idle|MPos:0.000,0.000,0.000|FS:0,0|WCO:0.000,0.000,0.000>\r\nok\r\n"
     assert dev.moves == ["G0 X10"]
 
 
@@ -299,7 +300,7 @@ def test_grbl_planner_full_delays_ok_and_receive_buffer_overflows():
 def test_grbl_settings():
     dev, c = accelerating_table()
     report = c.feed(b"$$\n", 0.0)
-    assert report == (b"$11=0.010\r\n$110=30000.000\r\n$111=30000.000\r\n$112=30000.000\r\n"
+    assert report == (b"$10=1\r\n$11=0.010\r\n$13=0\r\n$110=30000.000\r\n$111=30000.000\r\n$112=30000.000\r\n"
                       b"$120=1000.000\r\n$121=1000.000\r\n$122=1000.000\r\nok\r\n")
     assert c.feed(b"$120=250\n", 0.0) == b"ok\r\n" and dev.accel_mm_s2[0] == 250.0
 
@@ -308,7 +309,8 @@ def test_grbl_hold_and_reset():
     dev, c = accelerating_table()
     c.feed(b"G1 X600 F30000\n", 0.0)
     c.feed(b"!", 1.0)
-    assert c.feed(b"?", 2.0) == b"<Hold:0|MPos:375.000,0.000,0.000|FS:0,0>\r\n"  # stopped where it was
+    # stopped where it was (the first report since the reset: with the offset)
+    assert c.feed(b"?", 2.0) == b"<Hold:0|MPos:375.000,0.000,0.000|FS:0,0|WCO:0.000,0.000,0.000>\r\n"
     assert c.feed(b"\x18", 2.0) == GRBL_BANNER
     assert status(c, 2.0)[0] == "Idle"
 

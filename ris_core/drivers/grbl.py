@@ -4,7 +4,13 @@ USB serial, 115200 baud.
 Commands used: the real-time status query ``?`` (no newline; answer ``<Idle|MPos:x,y,z|...>``
 in Grbl 1.1, ``<Idle,MPos:x,y,z,WPos:x,y,z>`` in 0.9), ``$X`` (unlock after an alarm, only with
 ``unlock: true``), ``G21`` (millimetres) and ``G90`` (absolute) once per connection, then
-``G0 X.. Y..`` per move (``G1 X.. Y.. F..`` when ``feed_mm_min`` is set). Every line is answered
+``G0 X.. Y..`` per move (``G1 X.. Y.. F..`` when ``feed_mm_min`` is set). On every connection the
+driver also reads ``$$`` for ``$13`` (report inches: every reported coordinate is then converted
+from inches) and learns the work offset: ``MPos`` reports are work position + ``WCO``, and Grbl
+sends ``WCO:`` only in the first report after a reset and then every 10th (30th while busy), so
+a controller not reset by opening the port is polled with ``?`` until one carries it. (Not ``$#``:
+WCO is Grbl's own sum of the active G54-G59 system, G92 and the tool length offset, which ``$#``
+lists apart and ``$G`` would have to name.) Every line is answered
 ``ok`` or ``error:N``; ``ok`` only means "planned", so ``move_to`` then polls ``?`` until the state
 is ``Idle`` at the target. ``ALARM:N`` messages and an ``Alarm`` state are errors. Opening the port
 resets most Arduino boards, hence ``boot_s`` of grace before the first status report.
@@ -45,6 +51,10 @@ __all__ = ["GrblPositioner", "GrblStatus", "parse_status", "MotionBlock", "PathP
 # character counting keeps the bytes sent but not yet answered by ``ok``/``error`` at most one
 # less than this, so a line is never dropped for a full buffer while the planner is busy.
 RX_BUFFER_BYTES = 128
+# The most status reports without ``WCO:`` Grbl 1.1 sends in a row (REPORT_WCO_REFRESH_BUSY_COUNT
+# in report.c; 10 when idle), plus one.
+WCO_REPORTS_MAX = 31
+MM_PER_INCH = 25.4
 _SETTING = re.compile(r"\$(\d+)=([-+]?\d*\.?\d+)")
 
 _STATE = re.compile(r"<([A-Za-z]+)(?::(\d+))?[|,]")
@@ -381,12 +391,15 @@ class GrblPositioner(ReconnectingDriver):
         self._report_event: asyncio.Event | None = None
         self.where = f"{self.name} on {self.port}"
         self._line = SerialLine(self.port, self.baudrate, self.where)
-        self._wco = (0.0, 0.0, 0.0)
-        self.last_status: GrblStatus | None = None
+        self._wco: tuple[float, float, float] | None = None  # as reported (inches with $13=1)
+        self._mm_per_unit = 1.0  # of reported coordinates: 25.4 with $13=1
+        self.last_status: GrblStatus | None = None  # as reported
 
     # --- link ------------------------------------------------------------------------------------
 
     async def _connect(self) -> None:
+        self._wco = None  # another connection: perhaps another controller, or reset meanwhile
+        self._mm_per_unit = 1.0
         await self._line.open()
         await self._line.discard_input()
         loop = asyncio.get_running_loop()
@@ -424,6 +437,18 @@ class GrblPositioner(ReconnectingDriver):
             if not self.unlock:
                 raise self._error("controller is in Alarm (home it with $H, or set unlock: true)")
             await self._command("$X")
+        # $13=1 reports in inches; G-code stays in mm (G21), so only what is read is converted.
+        self._settings = await self._read_settings()
+        self._settings_connection = self.connects + 1  # this connection's number once it is up
+        self._mm_per_unit = MM_PER_INCH if self._settings.get(13) == 1 else 1.0
+        reports = 1
+        while status.wpos_mm is None and self._wco is None:
+            if reports >= WCO_REPORTS_MAX:
+                raise self._error(f"no work offset (WCO:) in {reports} status reports reporting MPos: "
+                                  "set $10=0 so that Grbl reports work positions")
+            await self._line.write(b"?")
+            status = await self._next_status(self.timeout_s)
+            reports += 1
         await self._command("G21")
         await self._command("G90")
 
@@ -463,13 +488,7 @@ class GrblPositioner(ReconnectingDriver):
         while True:
             line = await self._line_before(deadline, "'?'", f"no status report within {timeout_s:g} s")
             if line.startswith("<"):
-                try:
-                    status = parse_status(line)
-                except ValueError as exc:
-                    raise self._error(f"bad status report ({exc}): {line[:80]!r}") from None
-                if status.wco_mm is not None:
-                    self._wco = status.wco_mm
-                self.last_status = status
+                status = self._take_status(line)
                 self._status_bytes = len(line) + 2
                 return status
             if line.startswith("ALARM:"):
@@ -493,10 +512,22 @@ class GrblPositioner(ReconnectingDriver):
             self._check_line(line, f"waiting for the answer to {text!r}")
             raise self._error(f"unexpected answer to {text!r}: {line[:80]!r}")
 
+    def _take_status(self, line: str) -> GrblStatus:
+        try:
+            status = parse_status(line)
+        except ValueError as exc:
+            raise self._error(f"bad status report ({exc}): {line[:80]!r}") from None
+        if status.wco_mm is not None:
+            self._wco = status.wco_mm
+        self.last_status = status
+        return status
+
     def _work_mm(self, status: GrblStatus) -> np.ndarray:
         if status.wpos_mm is not None:
-            return np.array(status.wpos_mm)
-        return np.array(status.mpos_mm) - np.array(self._wco)
+            return np.array(status.wpos_mm) * self._mm_per_unit
+        if self._wco is None:  # _connect waits for one, so only a report of a stale connection
+            raise self._error("work offset (WCO:) not known yet")
+        return (np.array(status.mpos_mm) - np.array(self._wco)) * self._mm_per_unit
 
     # --- Positioner ------------------------------------------------------------------------------
 
@@ -962,16 +993,10 @@ class GrblPositioner(ReconnectingDriver):
                     text = lines[acked].decode().strip() if acked < n else "?"
                     raise self._error(f"path line {acked + 1} {text!r} refused: {line}")
                 elif line.startswith("<"):
-                    try:
-                        status = parse_status(line)
-                    except ValueError as exc:
-                        raise self._error(f"bad status report ({exc}): {line[:80]!r}") from None
+                    status = self._take_status(line)
                     arrived = self._now()
                     t_s = self._stamp(query_t, arrived, len(raw) + 1) if query_t is not None else arrived
                     query_t = None
-                    if status.wco_mm is not None:
-                        self._wco = status.wco_mm
-                    self.last_status = status
                     state = status.state
                     position = self._testbed_m(status)
                     self._record(t_s, position)

@@ -2,12 +2,18 @@
 
 Real-time characters are acted on wherever they appear: ``?`` answers a status report
 ``<Idle|MPos:x,y,z|FS:f,0>`` (state ``Idle``, ``Run``, ``Hold:0`` or ``Alarm``; ``f`` the speed of
-that instant in mm/min), Ctrl-X soft-resets (banner, planned motion and received bytes flushed),
+that instant in mm/min; ``WPos`` instead of ``MPos`` with ``$10=0``), with ``|WCO:x,y,z`` (the work
+offset, ``work_offset_mm``: the active G54's) in the first report after a reset and then every
+10th report (every 30th while moving), as Grbl 1.1's report.c; with ``$13=1`` every reported
+position (and ``$#``) is in inches, feeds in inch/min. Ctrl-X soft-resets (banner, planned motion and received bytes flushed),
 ``!`` holds (see below), ``~`` resumes. Lines end at ``\\n`` or ``\\r``; each is answered ``ok`` or
 ``error:N`` (an empty line gets ``ok``). Supported: ``G0``/``G1`` with ``X Y Z F`` words (``G1``
-needs a feed rate, error 22 otherwise), ``G21``, ``G90``/``G91``, ``$X`` (unlock), ``$H`` (home to
-0), ``$$`` (the motion settings $11, $110-$112, $120-$122), ``$N=value`` for those, other ``$``
-commands (``ok``). While in Alarm every G-code line gets ``error:9``.
+needs a feed rate, error 22 otherwise; X Y Z are work coordinates: machine = work + offset),
+``G21``, ``G90``/``G91``, ``$X`` (unlock), ``$H`` (home to machine 0), ``$$`` (the settings $10,
+$11, $13, $110-$112, $120-$122), ``$N=value`` for those, ``$#`` (``[G54:x,y,z]`` .. ``[G59:...]``,
+``[G28:...]``, ``[G30:...]``, ``[G92:...]``, ``[TLO:z]``), other ``$`` commands (``ok``).
+``reset_on_open`` (default True) models a board that resets when its port opens (an Arduino's
+DTR): banner, and a WCO in the next report; False, one that keeps running. While in Alarm every G-code line gets ``error:9``.
 
 Motion follows GRBL's planner model (``ris_core.drivers.grbl.plan_profile``): straight blocks with
 trapezoidal speed profiles at ``accel_mm_s2`` per axis (``None``: speed changes instantly, the
@@ -90,6 +96,9 @@ class FakeGrbl(PtyFake):
         junction_deviation_mm: float = 0.01,
         planner_blocks: int = 15,
         clock: Callable[[], float] | None = None,
+        work_offset_mm: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        report_inches: bool = False,
+        reset_on_open: bool = True,
     ) -> None:
         super().__init__(link_path)
         self.rapid_mm_s = rapid_mm_s
@@ -117,7 +126,12 @@ class FakeGrbl(PtyFake):
         # (non-frozen) prefix has its profile in _blocks, in this device's clock
         self._specs: list[tuple[np.ndarray, float, bool]] = []
         self._blocks: list[MotionBlock] = []
-        self._rest = np.zeros(3)  # where the table is when nothing is planned
+        self._rest = np.zeros(3)  # where the table is when nothing is planned (machine mm)
+        self.work_offset_mm = np.array(work_offset_mm, dtype=float)  # G54, the active system
+        self.report_inches = bool(report_inches)  # $13
+        self.report_mpos = True  # $10 bit 0 (Grbl's default $10=1)
+        self.reset_on_open = bool(reset_on_open)
+        self.wco_counter = 0  # reports until the next WCO (0: this one), as sys.report_wco_counter
 
     # --- clock and link ----------------------------------------------------------------------------
 
@@ -132,7 +146,9 @@ class FakeGrbl(PtyFake):
     def on_link_up(self) -> None:
         self._rx.clear()
         self._blocked_bytes = 0
-        self.send(BANNER + (b"[MSG:'$H'|'$X' to unlock]\r\n" if self.alarm else b""))
+        if self.reset_on_open:
+            self.wco_counter = 0
+            self.send(BANNER + (b"[MSG:'$H'|'$X' to unlock]\r\n" if self.alarm else b""))
 
     def _process(self, session: Session, data: bytes, now: float) -> tuple[bytes, bool]:
         out = super()._process(session, data, self.now() if self._clock is not None else now)
@@ -290,10 +306,26 @@ class FakeGrbl(PtyFake):
             state = "Hold:0"
         else:
             state = "Run" if self.moving(now) else "Idle"
-        (x, y, z), speed = self._evaluate(now)
-        self.reports.append((now, np.array([x, y, z])))
-        feed = 0 if state != "Run" else int(round(speed * 60))
-        return f"<{state}|MPos:{x:.3f},{y:.3f},{z:.3f}|FS:{feed},0>\r\n".encode("ascii")
+        machine, speed = self._evaluate(now)
+        self.reports.append((now, machine.copy()))
+        feed = 0 if state != "Run" else speed * 60 / (25.4 if self.report_inches else 1.0)
+        where = machine if self.report_mpos else machine - self.work_offset_mm
+        text = f"<{state}|{'MPos' if self.report_mpos else 'WPos'}:{self._coords(where)}|FS:{feed:.0f},0"
+        if self.wco_counter > 0:
+            self.wco_counter -= 1
+        else:
+            self.wco_counter = (30 if state in ("Run", "Hold:0") else 10) - 1
+            text += f"|WCO:{self._coords(self.work_offset_mm)}"
+        return (text + ">\r\n").encode("ascii")
+
+    def _coords(self, mm) -> str:
+        """Coordinates as Grbl prints them: mm to 3 decimals, or inches to 4 with $13=1."""
+        if self.report_inches:
+            return ",".join(f"{v / 25.4:.4f}" for v in mm)
+        return ",".join(f"{v:.3f}" for v in mm)
+
+    def work_position_mm(self, now: float) -> np.ndarray:
+        return self.position_mm(now) - self.work_offset_mm
 
     def soft_reset(self, now: float) -> bytes:
         # A reset during motion loses position in real GRBL; here the table just stops where it is.
@@ -301,6 +333,7 @@ class FakeGrbl(PtyFake):
         self.hold = False
         self._rx.clear()
         self._blocked_bytes = 0
+        self.wco_counter = 0
         return BANNER
 
     def feed_hold(self, now: float) -> None:
@@ -318,14 +351,19 @@ class FakeGrbl(PtyFake):
 
     def _settings_report(self) -> bytes:
         accel = [UNLIMITED_ACCEL_MM_S2 if math.isinf(a) else a for a in self.accel_mm_s2]
-        rows = [f"$11={self.junction_deviation_mm:.3f}"]
+        rows = [f"$10={int(self.report_mpos)}", f"$11={self.junction_deviation_mm:.3f}",
+                f"$13={int(self.report_inches)}"]
         rows += [f"${110 + i}={v:.3f}" for i, v in enumerate(self.max_rate_mm_min)]
         rows += [f"${120 + i}={v:.3f}" for i, v in enumerate(accel)]
         return "".join(f"{r}\r\n" for r in rows).encode("ascii") + b"ok\r\n"
 
     def _set(self, number: int, value: float) -> bytes:
-        if number == 11:
+        if number == 10:
+            self.report_mpos = bool(int(value) & 1)
+        elif number == 11:
             self.junction_deviation_mm = value
+        elif number == 13:
+            self.report_inches = bool(value)
         elif 110 <= number <= 112:
             self.max_rate_mm_min[number - 110] = value
         elif 120 <= number <= 122:
@@ -351,6 +389,11 @@ class FakeGrbl(PtyFake):
                 return b"ok\r\n"
             if line == "$$":
                 return self._settings_report()
+            if line == "$#":
+                rows = [f"[G54:{self._coords(self.work_offset_mm)}]"]
+                rows += [f"[G{n}:{self._coords(np.zeros(3))}]" for n in (55, 56, 57, 58, 59, 28, 30, 92)]
+                rows.append(f"[TLO:{self._coords([0.0])}]")
+                return "".join(f"{r}\r\n" for r in rows).encode("ascii") + b"ok\r\n"
             m = _SET.fullmatch(line)
             if m:
                 return self._set(int(m.group(1)), float(m.group(2)))
@@ -405,8 +448,8 @@ class FakeGrbl(PtyFake):
         self.feed_mm_min = feed_mm_min
         if target:
             goal = self.planned_mm()
-            for axis, v in target.items():
-                goal[axis] = v if absolute else goal[axis] + v
+            for axis, v in target.items():  # work coordinates: the machine's, less the offset
+                goal[axis] = v + self.work_offset_mm[axis] if absolute else goal[axis] + v
             self.moves.append(text.strip())
             self._plan(goal, self.rapid_mm_s if motion == 0 else feed_mm_min / 60.0, now)
         return b"ok\r\n"

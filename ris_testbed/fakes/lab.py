@@ -109,7 +109,7 @@ class FakeLab:
 
     def ue_position_m(self) -> np.ndarray:
         """The UE antenna's testbed position: table position (mm) + ``origin_m``."""
-        return self.origin_m + self.table.position_mm(self.table.now()) / 1000.0
+        return self.origin_m + self.table.work_position_mm(self.table.now()) / 1000.0
 
     def power_dbm(self) -> float:
         """One reading, as the SCPI fake serves it."""
