@@ -122,9 +122,32 @@ async def test_echo_check_catches_a_pattern_corrupted_on_the_serial_line(fake):
         return original(line, command=command, now=now)
 
     fake.execute = corrupting_line
-    with pytest.raises(DeviceError, match=r"the board's echo of the pattern \(\?Pattern\) differs from the "
-                                          r"pattern sent in 1 bits: corrupted on the serial line"):
+    with pytest.raises(DeviceError, match=r"the board answered #OK but \?Pattern reports another pattern, 1 bits "
+                                          r"from the one sent \(the command changed on its way, e\.g\. on the "
+                                          r"serial line\)$"):
         await d.apply([0, 1, 0])
+    await d.close()
+
+
+async def test_echo_check_says_the_board_did_not_apply_a_pattern_it_acknowledged(fake):
+    """A board that answers #OK and still echoes its previous pattern did not take the command:
+    nothing was corrupted on the line (main.c copies the new string before answering #OK)."""
+    d = driver(fake, echo_check=True)
+    await d.apply([1, 1, 1])
+    original = fake.execute
+
+    def acknowledging_only(line, *, command, now=None):
+        if command and line.startswith(b"0X"):
+            fake.commands.append(b"!" + line[:-1])
+            return b"#OK\n"  # acknowledged, pattern kept
+        return original(line, command=command, now=now)
+
+    fake.execute = acknowledging_only
+    with pytest.raises(DeviceError, match=r"the board answered #OK but \?Pattern still reports its previous "
+                                          r"pattern \(2 bits from the one sent\): it did not apply it$") as info:
+        await d.apply([0, 1, 0])
+    assert "serial line" not in str(info.value)
+    assert d.last_board[:3].tolist() == [1, 1, 1]  # what the board reports, not what was sent
     await d.close()
 
 

@@ -69,9 +69,10 @@ def test_split_input_and_other_commands():
 
 
 def test_banner_is_the_firmwares_eight_lines():
-    # main.c initString0..5: "\nOpen Source RIS\n", "Firmware version: 1.0\n", "Serial no.: 0\n",
+    # main.c initString0..5: "\nOpen Source RIS\n", "Firmware version: 1.1\n", "Serial no.: 000\n"
+    # with its last three characters replaced by serialNumber[8..10] of "#SerNo:   0" ("  0"),
     # "Row count: 16\n", "Column count: 16\n", "\n#READY!\n"
-    assert BANNER.split(b"\n")[:-1] == [b"", b"Open Source RIS", b"Firmware version: 1.0", b"Serial no.: 0",
+    assert BANNER.split(b"\n")[:-1] == [b"", b"Open Source RIS", b"Firmware version: 1.1", b"Serial no.:   0",
                                         b"Row count: 16", b"Column count: 16", b"", b"#READY!"]
 
 

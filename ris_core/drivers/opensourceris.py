@@ -87,8 +87,9 @@ class OpenSourceRis(ReconnectingDriver):
 
     What ``echo_check`` can catch: ``?Pattern`` answers the hex string the firmware last accepted
     (``currentPattern`` in main.c); it never reads the shift registers or the diodes. So the check
-    catches a pattern corrupted on the serial line (and accepted as another valid pattern), not a
-    stuck element, a dead driver chip or a missing supply.
+    catches a board that acknowledged but kept its previous pattern, and a pattern changed on its
+    way (and accepted as another valid pattern); not a stuck element, a dead driver chip or a
+    missing supply.
 
     A restart the driver did not ask for (brown-out, watchdog, someone pressing reset) shows up as
     banner lines where an answer was expected, at connect, ``apply``, ``read_back`` or the echo
@@ -241,14 +242,22 @@ class OpenSourceRis(ReconnectingDriver):
             line = await self._exchange(command, "!0X..", during="apply", reapply=False)
             if line != b"#OK":
                 raise self._garbage("!0X..", line)
+            before = self.last_board  # what it showed (zeros if it restarted meanwhile)
             self._applied = board
             self.last_board = board
             if self.echo_check:
                 echo = await self._query_pattern(during="echo_check")
                 if not np.array_equal(echo, board):
+                    self.last_board = echo
                     wrong = int(np.count_nonzero(echo != board))
-                    raise self._error(f"the board's echo of the pattern (?Pattern) differs from the pattern "
-                                      f"sent in {wrong} bits: corrupted on the serial line")
+                    if before is not None and np.array_equal(echo, before):
+                        # main.c copies the new hex string before it answers #OK: a board that
+                        # acknowledges and still echoes the old one did not take the command
+                        raise self._error(f"the board answered #OK but ?Pattern still reports its previous "
+                                          f"pattern ({wrong} bits from the one sent): it did not apply it")
+                    raise self._error(f"the board answered #OK but ?Pattern reports another pattern, {wrong} "
+                                      "bits from the one sent (the command changed on its way, e.g. on the "
+                                      "serial line)")
                 self.last_board = echo
 
         await self._call(op)

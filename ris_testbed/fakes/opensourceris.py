@@ -34,7 +34,7 @@ from ris_testbed.fakes import PtyFake, Session
 __all__ = ["FakeOpenSourceRis", "BANNER"]
 
 BANNER = (
-    b"\nOpen Source RIS\nFirmware version: 1.0\nSerial no.: 0\n"
+    b"\nOpen Source RIS\nFirmware version: 1.1\nSerial no.:   0\n"
     b"Row count: 16\nColumn count: 16\n\n#READY!\n"
 )
 _FIFO_MAX = 128
