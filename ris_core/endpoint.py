@@ -26,8 +26,8 @@ Rules it enforces (docs/protocol.md §5-§7):
   ``Nack(WRONG_BOOT)``, whose header tells our boot; the client core then sends the request again
   at once under the same txn_id. So datagrams recorded before a daemon restarted are refused after
   it restarts, whichever daemon it is. Those answers are rate-limited per source address
-  (:mod:`ris_core.ratelimit`): a recorded first contact stays valid for every boot, and a flood of
-  its replays is dropped and counted (``wrong_boot_limited``) beyond the bound.
+  (:mod:`ris_core.ratelimit`): a recorded first contact stays valid for every boot, and beyond the
+  bound a flood of its replays is dropped unanswered (counted in ``wrong_boot_limited`` too).
 - A retransmitted request is answered from the reply cache, never executed twice.
 - Retransmission timeouts follow RFC 6298 per peer and request type, with Karn's rule and a
   capped backoff (:mod:`ris_core.transaction`).
@@ -366,24 +366,23 @@ class EndpointCore:
         """A datagram addressed to another boot of ours (or to none yet): act on nothing.
 
         ``unknown_boot`` counts first contacts (a sender that has not heard from us yet);
-        ``stale_boot`` datagrams addressed to a previous life of ours: late, or replayed;
-        ``wrong_boot_limited`` requests of either kind left unanswered: their source spent its
-        WRONG_BOOT budget (a replay flood; a genuine peer's request is sent again on its timer)."""
+        ``stale_boot`` datagrams addressed to a previous life of ours: late, or replayed. Of those
+        that are requests, ``wrong_boot_limited`` counts the ones left unanswered because their
+        source spent its WRONG_BOOT budget (a replay flood; a genuine peer's request is sent
+        again on its timer)."""
         first = dg.peer_boot_id == UNKNOWN_BOOT
-        detail = f"{dg.msg_type.name} for boot {dg.peer_boot_id}"
+        self._drop("unknown_boot" if first else "stale_boot", source, f"{dg.msg_type.name} for boot {dg.peer_boot_id}")
         addr = self.reply_address.get(dg.sender_role)
         if dg.msg_type in REQUEST_TYPES and addr is not None:
             # A configured peer's own address has its own budget only; every other source also
             # spends from a shared one, so spraying source addresses gains nothing.
             stranger = source not in self.reply_address.values()
             if not self._wrong_boot_limiter.allow(source, now, shared=stranger):
-                return self._drop("wrong_boot_limited", source, detail)
-            self._drop("unknown_boot" if first else "stale_boot", source, detail)
+                self.counters["wrong_boot_limited"] += 1
+                return
             # Tell the sender our boot (the Nack's header); its core sends the request again.
             nack = Nack(NackCode.WRONG_BOOT, "addressed to another boot of this daemon")
             self._outbox.append((self._encode(nack, dg.txn_id, dg.boot_id), addr))
-            return
-        self._drop("unknown_boot" if first else "stale_boot", source, detail)
 
     def _track_boot(self, role: Role, boot: int) -> None:
         previous = self.peer_boot_ids.get(role)

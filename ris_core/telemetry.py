@@ -48,8 +48,7 @@ MAX_STATES_SENT = 3500
 SAMPLES_PER_BATCH = 64
 
 # The endpoint counters that are datagrams dropped on arrival (docs/protocol.md §6), summed as "drops".
-ENDPOINT_DROPS = ("malformed", "unauthenticated", "replayed", "stale_boot", "dropped_unknown_peer",
-                  "wrong_boot_limited")
+ENDPOINT_DROPS = ("malformed", "unauthenticated", "replayed", "stale_boot", "dropped_unknown_peer")
 
 
 def encode_states(states: Any) -> str:

@@ -14,12 +14,11 @@ import socket
 import time
 
 from ris_core.endpoint import EndpointCore, RequestReceived
-from ris_core.protocol import Apply, Measure, MsgType, NackCode, Readings, Role, decode
+from ris_core.protocol import Apply, Measure, MsgType, NackCode, Readings, Role, decode, frame
 from ris_core.ratelimit import (
     WRONG_BOOT_BURST, WRONG_BOOT_MAX_SOURCES, WRONG_BOOT_RATE_PER_S, WRONG_BOOT_SHARED_BURST,
     WRONG_BOOT_SHARED_RATE_PER_S, SourceLimiter,
 )
-from ris_core.telemetry_link import endpoint_summary
 from ris_core.udp import UdpEndpoint
 
 KEY = bytes(range(32))
@@ -59,9 +58,17 @@ def test_a_flood_of_replayed_first_contacts_draws_at_most_the_bound_of_answers()
     bound = WRONG_BOOT_BURST + WRONG_BOOT_RATE_PER_S * window_s
     assert WRONG_BOOT_BURST <= len(answered) <= bound
     assert all(dst == UE for _, dst in answered)  # still to the configured address only
-    c = emu.counters
-    assert c["unknown_boot"] == len(answered) and c["wrong_boot_limited"] == 200 - len(answered)
-    assert endpoint_summary(c)["drops"] >= c["wrong_boot_limited"]  # the live view's drops count them
+    c = emu.counters  # every one refused as a first contact; those unanswered counted apart
+    assert c["unknown_boot"] == 200 and c["wrong_boot_limited"] == 200 - len(answered)
+
+
+def test_replayed_requests_for_a_previous_boot_are_limited_the_same_way():
+    emu = emulator(boot=300)
+    old = frame(Measure(0, 0), Role.UE, 100, 299, 7, 42, 0, KEY)  # recorded before our restart
+    for _ in range(100):
+        emu.receive_datagram(old, UE, 0.0)
+    assert len(wrong_boots(emu)) == WRONG_BOOT_BURST
+    assert emu.counters["stale_boot"] == 100 and emu.counters["wrong_boot_limited"] == 100 - WRONG_BOOT_BURST
 
 
 def test_a_genuine_peer_at_another_address_is_answered_at_once_during_a_flood():
@@ -106,7 +113,7 @@ def test_spraying_source_addresses_neither_grows_the_table_nor_multiplies_the_an
     answered = wrong_boots(emu)
     assert len(answered) <= WRONG_BOOT_SHARED_BURST + WRONG_BOOT_SHARED_RATE_PER_S * 1.0
     assert len(emu._wrong_boot_limiter) <= WRONG_BOOT_MAX_SOURCES
-    assert emu.counters["wrong_boot_limited"] == n - len(answered)
+    assert emu.counters["wrong_boot_limited"] == n - len(answered) and emu.counters["unknown_boot"] == n
     # the configured peers keep their own budget: the UE's genuine first contact is answered
     emu.receive_datagram(first_contact(Role.UE, Measure(1, 0), 101), UE, 1.0)
     assert [dst for _, dst in wrong_boots(emu)] == [UE]
@@ -155,8 +162,8 @@ async def test_a_udp_flood_is_counted_in_status_and_the_peer_receives_the_bound(
             assert decode(data, key=KEY).msg_type is MsgType.NACK
             got += 1
         c = emu.counters
-        assert got == c["unknown_boot"] <= WRONG_BOOT_BURST + WRONG_BOOT_RATE_PER_S * elapsed + 1
-        assert c["wrong_boot_limited"] == n - got > 0
+        assert got <= WRONG_BOOT_BURST + WRONG_BOOT_RATE_PER_S * elapsed + 1
+        assert c["unknown_boot"] == n and c["wrong_boot_limited"] == n - got > 0
     finally:
         peer.close()
         attacker.close()
