@@ -33,7 +33,8 @@ from ris_core.auth import TAG_SIZE
 from ris_core.protocol import HEADER_SIZE, MAX_DATAGRAM, Telemetry
 
 __all__ = ["TELEMETRY_VERSION", "MAX_PAYLOAD", "MAX_STATES_SENT", "TelemetryBatcher", "encode_states",
-           "decode_states", "states_text", "num", "ENDPOINT_DROPS", "Decimator", "SAMPLES_PER_BATCH"]
+           "decode_states", "states_text", "num", "ENDPOINT_DROPS", "Decimator", "SAMPLES_PER_BATCH", "SOURCES",
+           "MAX_TEXT", "TelemetryError", "validate_batch"]
 
 TELEMETRY_VERSION = 1
 MAX_PAYLOAD = MAX_DATAGRAM - HEADER_SIZE - TAG_SIZE  # what one authenticated datagram carries
@@ -46,6 +47,12 @@ MAX_STATES_SENT = 3500
 
 # A continuous scan's timeline rows sent to the live view per batch, at most (Decimator).
 SAMPLES_PER_BATCH = 64
+
+# The daemons that send telemetry, by the name a batch's "source" gives.
+SOURCES = ("ue_agent", "controller", "emulator")
+
+# A name a batch carries (a step, a phase, a subgroup's label): short, printable text.
+MAX_TEXT = 64
 
 # The endpoint counters that are datagrams dropped on arrival (docs/protocol.md §6), summed as "drops".
 ENDPOINT_DROPS = ("malformed", "unauthenticated", "replayed", "stale_boot", "dropped_unknown_peer")
@@ -198,3 +205,134 @@ class Decimator:
             return False
         self._kept += 1
         return True
+
+
+# --- the schema: what the monitor accepts (docs/watch.md) --------------------------------------------
+#
+# A batch comes off the network: authenticated, but from a daemon whose bug (or a peer holding the
+# key) may put anything in it. ``validate_batch`` is the one place that says what each value may be;
+# the monitor keeps only what it returns, so nothing downstream converts a value that could fail.
+
+_MAX_COUNT = 2**53  # integers JSON carries exactly (and a browser's Number holds)
+
+
+class TelemetryError(ValueError):
+    """A batch that does not follow the telemetry schema; the message names the value."""
+
+
+def _count(v: Any, where: str) -> int:
+    if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= _MAX_COUNT:
+        raise TelemetryError(f"{where}: expected a count (an integer >= 0), got {v!r:.40}")
+    return v
+
+
+def _opt_count(v: Any, where: str) -> int | None:
+    return None if v is None else _count(v, where)
+
+
+def _real(v: Any, where: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise TelemetryError(f"{where}: expected a finite number, got {v!r:.40}")
+    return float(v)
+
+
+def _opt_real(v: Any, where: str) -> float | None:
+    return None if v is None else _real(v, where)
+
+
+def _text(v: Any, where: str) -> str:
+    if not isinstance(v, str) or len(v) > MAX_TEXT or not v.isprintable():
+        raise TelemetryError(f"{where}: expected printable text of at most {MAX_TEXT} characters")
+    return v
+
+
+def _flag(v: Any, where: str) -> int:
+    if v not in (0, 1) or not isinstance(v, (int, bool)):
+        raise TelemetryError(f"{where}: expected 0 or 1, got {v!r:.40}")
+    return int(v)
+
+
+def _states(v: Any, where: str) -> str | None:
+    if v is None:
+        return None
+    if not isinstance(v, str) or len(v) > MAX_STATES_SENT or v.strip("0123456789abcdef"):
+        raise TelemetryError(f"{where}: expected element states as hex digits, at most {MAX_STATES_SENT}")
+    return v
+
+
+def _point(v: Any, where: str) -> list[float] | None:
+    if v is None:
+        return None
+    if not isinstance(v, list) or len(v) != 3:
+        raise TelemetryError(f"{where}: expected three coordinates")
+    return [_real(c, where) for c in v]
+
+
+# Each event kind: the fields after the kind, then those a daemon may leave off (older senders).
+# A field beyond those, or an event of a kind not listed (a newer daemon's), is not kept.
+_EVENTS = {
+    "trial": ((_count, _count, _text, _flag, _opt_real, _opt_real), (_opt_real,)),  # ..., scan time (moving)
+    "position": ((_count, _opt_real), (_opt_real, _count)),  # index, measured, truth, trials
+    "sample": ((_count, _real, _opt_real, _opt_real, _text, _count, _opt_real, _opt_real), ()),
+    "kept": ((_count, _states), ()),
+}
+
+_COUNTERS = ("retransmissions", "drops", "timeouts", "silences", "send_errors")  # endpoint_summary's
+
+# A daemon's state: each key the monitor reads; any other key is not kept.
+_STATE = {
+    "step": _text, "phase": _text, "scan_mode": _text,
+    "position_index": _count, "positions_total": _count, "positions_recorded": _count,
+    "trial": _count, "trials": _count, "adaptations": _count, "kept_flips": _count, "reverted": _count,
+    "samples": _count, "controller_silent": _count, "config_id": _opt_count,
+    "threshold_dbm": _opt_real, "scan_time_s": _opt_real, "path_duration_s": _opt_real,
+    "ue_x_m": _opt_real, "ue_y_m": _opt_real, "position_m": _point,
+    "shown": _states, "kept": _states,
+}
+
+
+def _event(ev: Any, where: str) -> list | None:
+    if not isinstance(ev, list) or not ev or not isinstance(ev[0], str):
+        raise TelemetryError(f"{where}: expected a list, its kind first")
+    kind = ev[0]
+    if kind not in _EVENTS:
+        return None
+    required, optional = _EVENTS[kind]
+    if len(ev) - 1 < len(required):
+        raise TelemetryError(f"{where}: a {kind} event has {len(required)} fields at least")
+    fields = (required + optional)[:len(ev) - 1]
+    return [kind, *(check(v, f"{where}[{i + 1}]") for i, (check, v) in enumerate(zip(fields, ev[1:])))]
+
+
+def _state(st: Any) -> dict | None:
+    if st is None:
+        return None
+    if not isinstance(st, Mapping):
+        raise TelemetryError("state: expected an object")
+    out = {k: check(st[k], f"state.{k}") for k, check in _STATE.items() if k in st}
+    counters = st.get("counters")
+    if counters is not None:
+        if not isinstance(counters, Mapping):
+            raise TelemetryError("state.counters: expected an object")
+        out["counters"] = {k: _count(counters[k], f"state.counters.{k}") for k in _COUNTERS if k in counters}
+    return out
+
+
+def validate_batch(batch: Any) -> dict[str, Any]:
+    """A telemetry batch as the monitor keeps it: every value checked against the schema above
+    (``TelemetryError`` naming the first one that is not as documented), keys and event kinds the
+    monitor does not read left out. What it returns needs no further checking: counts are ints,
+    numbers finite floats, names bounded printable text, element states hex digits."""
+    if not isinstance(batch, Mapping):
+        raise TelemetryError("a batch is a JSON object")
+    source = batch.get("source")
+    if source not in SOURCES:
+        raise TelemetryError(f"source: expected one of {', '.join(SOURCES)}")
+    events = batch.get("events")
+    if not isinstance(events, list):
+        raise TelemetryError("events: expected a list")
+    kept = (_event(ev, f"events[{i}]") for i, ev in enumerate(events))
+    return {"v": _count(batch.get("v"), "v"), "source": source, "seq": _count(batch.get("seq"), "seq"),
+            "t": _real(batch.get("t"), "t"), "t_prev": _real(batch.get("t_prev"), "t_prev"),
+            "dropped": _count(batch.get("dropped", 0), "dropped"),
+            "events": [ev for ev in kept if ev is not None], "state": _state(batch.get("state"))}

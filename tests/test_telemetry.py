@@ -79,3 +79,33 @@ def test_decimator_keeps_at_most_its_bound_per_batch_spread_over_the_batch():
     assert d.skipped == (100 - 64) + 50 + (1000 - 64) + (1000 - 63) + 9
     with pytest.raises(ValueError):
         Decimator(per_batch=0)
+
+
+def test_schema_keeps_what_the_daemons_send_and_refuses_values_out_of_place():
+    from ris_core.telemetry import TelemetryError, validate_batch
+
+    ue = TelemetryBatcher("ue_agent")
+    ue.add(["trial", 2, 1, "G1_1", 0, -61.0, None, 3.25])
+    ue.add(["position", 2, -61.0, None, 2])
+    ue.add(["sample", 7, 1.5, 0.6, 0.2, "hold", 0, -60.0, -59.5])
+    ue.add(["kept", 2, encode_states([1, 0, 3])])
+    state = {"step": "moving", "position_index": 3, "positions_total": 6, "threshold_dbm": -60.0, "trials": 2,
+             "counters": {"retransmissions": 4, "drops": 0, "timeouts": 0, "silences": 0, "send_errors": 0}}
+    (msg,) = ue.flush(10.0, state)
+    assert validate_batch(msg.json) == msg.json  # a daemon's batch passes as sent
+    # values the monitor does not read (a newer daemon's) are left out, not passed on unchecked
+    newer = msg.json | {"extra": 1, "events": [["future", {"x": 1}], ["kept", 2, None, "more"]],
+                        "state": state | {"html": "<b>", "counters": {"drops": 1, "other": "x"}}}
+    kept = validate_batch(newer)
+    assert "extra" not in kept and kept["events"] == [["kept", 2, None]]
+    assert "html" not in kept["state"] and kept["state"]["counters"] == {"drops": 1}
+    for bad in ({**msg.json, "source": "tool"}, {**msg.json, "seq": -1}, {**msg.json, "t": "10"},
+                {**msg.json, "events": [[]]}, {**msg.json, "events": [["trial", 2, 1]]},
+                {**msg.json, "events": [["trial", 2, 1, "G1_1", 0, "-61", None]]},
+                {**msg.json, "events": [["kept", 2, "01G"]]}, {**msg.json, "state": []},
+                {**msg.json, "state": {"counters": {"retransmissions": "1e309"}}},
+                {**msg.json, "state": {"counters": {"timeouts": [1]}}},
+                {**msg.json, "state": {"counters": [1]}}, {**msg.json, "state": {"phase": "\x1b[31m"}},
+                {**msg.json, "state": {"positions_total": 2**60}}, [1]):
+        with pytest.raises(TelemetryError):
+            validate_batch(bad)

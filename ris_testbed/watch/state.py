@@ -17,11 +17,10 @@ from typing import Any
 
 import numpy as np
 
-from ris_core.telemetry import decode_states
+from ris_core.telemetry import SOURCES, decode_states, validate_batch
 
 __all__ = ["WatchState", "SOURCES", "RATE_WINDOW_S", "PEER_SILENT_S"]
 
-SOURCES = ("ue_agent", "controller", "emulator")
 RATE_WINDOW_S = 3.0  # trials/s over the last few seconds: the current rate, not the run's mean
 PEER_SILENT_S = 2.0  # nothing heard for this long from a daemon that sent before: silent
 _MAX_EVENTS_PER_REPLY = 5000
@@ -73,7 +72,8 @@ class WatchState:
         self.sources: dict[str, dict] = {}
         self.peers: dict[str, dict] = {n: {"heard": None, "answered": None, "state": "unknown"} for n in SOURCES}
         self.lost_batches = 0
-        self.bad_batches = 0
+        self.bad_batches = 0  # not as the telemetry schema says (or of another RIS): dropped
+        self.refused_batches = 0  # from a sender that is not the daemon the batch names: dropped
         self.batches = 0
         self._t0: float | None = None
         self._rate: deque[tuple[float, int]] = deque()
@@ -84,10 +84,15 @@ class WatchState:
 
     # --- input ---------------------------------------------------------------------------------------
 
-    def apply(self, batch: Mapping[str, Any], now: float) -> bool:
-        """One telemetry batch; False (and counted) for one this view cannot read."""
+    def apply(self, batch: Mapping[str, Any], now: float, *, sender: str | None = None) -> bool:
+        """One telemetry batch; False (and counted) for one this view cannot read, or (with
+        ``sender``, the daemon the datagram's role says sent it, "" for a role the monitor does
+        not serve) for one whose ``source`` is another daemon."""
+        if sender is not None and (not isinstance(batch, Mapping) or batch.get("source") != sender):
+            self.refused_batches += 1
+            return False
         try:
-            self._apply(batch, now)
+            self._apply(validate_batch(batch), now)
         except (KeyError, TypeError, ValueError, IndexError):
             self.bad_batches += 1
             return False
@@ -95,18 +100,13 @@ class WatchState:
         return True
 
     def _apply(self, batch: Mapping[str, Any], now: float) -> None:
-        source = batch["source"]
-        if source not in SOURCES:
-            raise ValueError(f"unknown source {source!r}")
-        seq, t, t_prev = int(batch["seq"]), float(batch["t"]), float(batch["t_prev"])
-        events = batch["events"]
-        if not isinstance(events, list):
-            raise TypeError("events")
+        """A batch :func:`~ris_core.telemetry.validate_batch` returned: its values are as documented."""
+        source, seq, t, t_prev, events = batch["source"], batch["seq"], batch["t"], batch["t_prev"], batch["events"]
         src = self.sources.setdefault(source, {"seq": 0, "dropped": 0, "state": {}})
         if src["seq"] and seq > src["seq"] + 1:
             self.lost_batches += seq - src["seq"] - 1
         src["seq"] = seq
-        src["dropped"] = int(batch.get("dropped", 0))
+        src["dropped"] = batch["dropped"]
         if self._t0 is None:
             self._t0 = t_prev
         n = len(events)
@@ -114,9 +114,9 @@ class WatchState:
             # the events of a batch happened between the previous batch and this one, in order
             x = (t_prev + (t - t_prev) * (i + 1) / n) - self._t0
             self.event(ev, x)
-        state = batch.get("state")
-        if isinstance(state, Mapping):
-            src["state"] = dict(state)
+        state = batch["state"]
+        if state is not None:
+            src["state"] = state
             self._take_state(source, state, now)
         self.peers[source]["heard"] = now
 
@@ -307,6 +307,7 @@ class WatchState:
         c["telemetry_lost"] = self.lost_batches
         c["telemetry_dropped_events"] = sum(s["dropped"] for s in self.sources.values())
         c["telemetry_unreadable"] = self.bad_batches
+        c["telemetry_refused"] = self.refused_batches
         return c
 
     def snapshot(self, now: float, since: int = 0) -> dict[str, Any]:
