@@ -66,6 +66,10 @@ def browser_page(tmp_path):
             context.close()
 
 
+# The page runs under its Content-Security-Policy (no eval): a condition waited for is given as a
+# function ("() => ..."), which Playwright calls, not as an expression it would eval in the page.
+
+
 def _page_states(page) -> list[int]:
     return page.eval_on_selector_all("#ris [data-element]", "els => els.map(e => Number(e.dataset.state))")
 
@@ -83,7 +87,7 @@ def test_live_view_follows_a_running_scan_in_chromium_and_replays_it(tmp_path, b
         assert page.locator("#ris [data-element]").count() == 127  # one shape per element of the layout
         ids = page.eval_on_selector_all("#ris [data-element]", "els => els.map(e => Number(e.dataset.element))")
         assert ids == json.loads(watch.get("api/layout"))["element_ids"]
-        page.wait_for_function("Number(document.querySelector('#c-positions').dataset.value) > 0", timeout=30_000)
+        page.wait_for_function("() => Number(document.querySelector('#c-positions').dataset.value) > 0", timeout=30_000)
         # while it scans: the position count and the power plot advance, the page updates >= 5 times/s
         pos0, pts0 = _positions(page), int(page.get_attribute("#power", "data-samples"))
         upd0, t0 = int(page.get_attribute("body", "data-updates")), time.monotonic()
@@ -102,7 +106,7 @@ def test_live_view_follows_a_running_scan_in_chromium_and_replays_it(tmp_path, b
         assert len(states) == 127 and set(states) <= {0, 1}
         try:
             # held still on a frame with a subgroup under trial (it changes ten times a second)
-            page.wait_for_function("document.querySelector('#ris .element.trial') && (window.__watch.paused = true)",
+            page.wait_for_function("() => document.querySelector('#ris .element.trial') && (window.__watch.paused = true)",
                                    timeout=10_000)
         except Exception:
             pass  # no adaptation in sight: the screenshot shows the kept configuration
@@ -112,7 +116,7 @@ def test_live_view_follows_a_running_scan_in_chromium_and_replays_it(tmp_path, b
         page.evaluate("window.__watch.paused = false")
         assert daemons.wait("ue_agent", 180) == 0
         # scan over, controller idle: the page shows exactly /api/state's element states
-        page.wait_for_function("document.querySelector('#c-positions').textContent === '280 / 280'", timeout=10_000)
+        page.wait_for_function("() => document.querySelector('#c-positions').textContent === '280 / 280'", timeout=10_000)
         final = watch.state()
         page.wait_for_timeout(400)
         assert _page_states(page) == final["element_states"]
@@ -120,7 +124,7 @@ def test_live_view_follows_a_running_scan_in_chromium_and_replays_it(tmp_path, b
     # the same page replays the finished run directory, showing its last state
     with Watch(str(out), log=tmp_path / "replay.log") as replay:
         page.goto(replay.url)
-        page.wait_for_function("Number(document.body.dataset.updates) >= 3", timeout=20_000)
+        page.wait_for_function("() => Number(document.body.dataset.updates) >= 3", timeout=20_000)
         assert page.text_content("#mode") == "replay"
         assert page.text_content("#c-positions") == "280 / 280"
         assert _page_states(page) == final["element_states"]
@@ -138,7 +142,7 @@ def test_view_draws_a_rectangular_board_with_four_states(tmp_path, browser_page)
         page.wait_for_selector("body[data-elements='64']", timeout=20_000)
         assert page.locator("#ris rect[data-element]").count() == 64  # squares on a rectangular lattice
         assert daemons.wait("ue_agent", 120) == 0
-        page.wait_for_function("document.querySelector('#c-positions').textContent === '12 / 12'", timeout=10_000)
+        page.wait_for_function("() => document.querySelector('#c-positions').textContent === '12 / 12'", timeout=10_000)
         page.wait_for_timeout(400)
         states = _page_states(page)
         assert states == watch.state()["element_states"] and len(set(states)) > 2
@@ -159,7 +163,7 @@ def test_view_shows_the_ue_moving_along_its_path_in_a_continuous_scan(tmp_path, 
     with live_scan(tmp_path, cfg, threshold=-50.0) as (watch, daemons, out):
         page.goto(watch.url)
         page.wait_for_selector("#map polyline.path", timeout=20_000)
-        page.wait_for_function("document.querySelector('#map .ue').dataset.xM !== undefined", timeout=30_000)
+        page.wait_for_function("() => document.querySelector('#map .ue').dataset.xM !== undefined", timeout=30_000)
         first, track = _ue_xy(page), []
         t0 = page.text_content("#c-scantime")
         while daemons.procs["ue_agent"].poll() is None and len(track) < 15:
@@ -170,7 +174,7 @@ def test_view_shows_the_ue_moving_along_its_path_in_a_continuous_scan(tmp_path, 
         assert page.text_content("#l-positions") == "hold tick" and page.text_content("#c-scantime") != t0
         assert int(page.get_attribute("#power", "data-samples")) > 0
         with contextlib.suppress(Exception):  # held still on a frame with an adaptation in progress
-            page.wait_for_function("document.querySelector('#ris .element.trial') && (window.__watch.paused = true)",
+            page.wait_for_function("() => document.querySelector('#ris .element.trial') && (window.__watch.paused = true)",
                                    timeout=3_000)
         page.screenshot(path=str(_screenshot_path(tmp_path, "live-view-continuous.png")), full_page=True)
         page.evaluate("window.__watch.paused = false")
@@ -183,7 +187,40 @@ def test_view_shows_the_ue_moving_along_its_path_in_a_continuous_scan(tmp_path, 
         assert int(page.get_attribute("#c-samples", "data-value")) == final["samples_recorded"] > 0
     with Watch(str(out), log=tmp_path / "replay.log") as replay:
         page.goto(replay.url)
-        page.wait_for_function("Number(document.body.dataset.updates) >= 3", timeout=20_000)
+        page.wait_for_function("() => Number(document.body.dataset.updates) >= 3", timeout=20_000)
         assert page.text_content("#mode") == "replay" and page.text_content("#c-eta") == "finished"
         assert _ue_xy(page) == (round(final["ue_x_m"], 4), round(final["ue_y_m"], 4))
         assert page.locator("#map rect.cell:not(.empty)").count() == final["positions_recorded"]
+
+
+def test_markup_in_telemetry_shows_as_text_and_runs_nothing(tmp_path, browser_page):
+    """Issue 25: a daemon's state string was put into innerHTML and its script ran. Every value the
+    page shows is text: the markup appears as typed, no element is made of it, no script runs, and
+    the page itself breaks no rule of its Content-Security-Policy."""
+    from ris_testbed.procs import run_config
+    from watch_harness import sending, wait_for
+
+    page = browser_page
+    violations, errors = [], []
+    page.on("console", lambda m: errors.append(m.text) if m.type == "error"
+            and not m.location.get("url", "").endswith("/favicon.ico") else None)  # the browser asks; none served
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    injected = '<img src=x onerror="window.__xss=1"><b id="bold">b</b>'
+    path = run_config(monitored_config(points=(3, 4)), tmp_path / "run.yaml")
+    with Watch("--config", str(path), log=tmp_path / "watch.log") as watch:
+        page.add_init_script("document.addEventListener('securitypolicyviolation', "
+                             "e => (window.__csp = window.__csp || []).push(e.violatedDirective))")
+        page.goto(watch.url)
+        page.wait_for_selector("body[data-elements='127']", timeout=20_000)
+        with sending(path, "emulator", {"step": injected, "phase": injected}):
+            cell = "#peers td[data-peer='emulator']"
+            wait_for(lambda: watch.state()["peers"]["emulator"]["state"] == injected, "the API to carry it as data")
+            # the page has drawn /api/state a few times since it carried the value
+            seen = int(page.get_attribute("body", "data-updates"))
+            page.wait_for_function("n => Number(document.body.dataset.updates) >= n", arg=seen + 3, timeout=20_000)
+            page.wait_for_timeout(300)  # an image that fails to load fires onerror within a frame or two
+            assert page.evaluate("window.__xss") is None, "the telemetry's script ran"
+            assert page.text_content(cell) == injected  # shown as typed
+            assert page.locator("#peers img, #peers b, #bold").count() == 0  # no element made of it
+        violations = page.evaluate("window.__csp || []")
+    assert violations == [] and errors == [], (violations, errors)

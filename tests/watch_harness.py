@@ -89,3 +89,80 @@ def live_scan(tmp_path: Path, cfg: dict, threshold: float = -60.0):
             d.start("controller")
             d.start("ue_agent", "--threshold-dbm", str(threshold), "--out", str(tmp_path / "out"))
             yield watch, d, tmp_path / "out"
+
+
+@contextlib.asynccontextmanager
+async def posing_as(config_path: Path, name: str, role=None):
+    """An endpoint at daemon ``name``'s configured address, holding the testbed's key, with ``role``
+    in its header (``name``'s own by default): it answers the watch's greeting, which tells it the
+    monitor's boot, as a daemon's does. Yields ``send(batch)``: one Telemetry datagram to the monitor."""
+    import asyncio
+
+    from ris_core.config import load_config
+    from ris_core.daemon import load_network_key
+    from ris_core.protocol import Role, Telemetry
+    from ris_core.udp import UdpEndpoint
+
+    cfg = load_config(str(config_path))
+    net = cfg["network"]
+    monitor = (net["monitor"]["host"], net["monitor"]["port"])
+    own = {"ue_agent": Role.UE, "controller": Role.CONTROLLER, "emulator": Role.EMULATOR}[name]
+    ep = await UdpEndpoint.create(net[name]["host"], net[name]["port"], role or own, key=load_network_key(cfg),
+                                  require_auth=True)
+    ep.serve(lambda request: None, {Role.MONITOR: monitor})
+    try:
+        deadline = time.monotonic() + 20
+        while Role.MONITOR not in ep.peer_boot_ids:
+            assert time.monotonic() < deadline, "the watch never greeted the address"
+            await asyncio.sleep(0.02)
+        yield lambda batch: ep.notify(monitor, Telemetry(batch))
+    finally:
+        await ep.close()
+
+
+def wait_for(check, what: str, timeout_s: float = 10.0):
+    """``check()``'s first truthy value, asked until ``timeout_s``; AssertionError naming ``what``."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = check()
+        if value:
+            return value
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+@contextlib.contextmanager
+def sending(config_path: Path, name: str, state: dict, *, every_s: float = 0.2):
+    """A thread posing as daemon ``name`` (:func:`posing_as`) that sends ``state`` in a batch every
+    ``every_s`` until the block ends, as the daemon's own timer does (the view shows a daemon heard
+    in the last seconds). For tests that cannot run an event loop themselves (Playwright's sync API)."""
+    import asyncio
+    import threading
+
+    from ris_core.telemetry import TelemetryBatcher
+
+    stop, failed = threading.Event(), []
+
+    async def run() -> None:
+        batcher = TelemetryBatcher(name)
+        async with posing_as(config_path, name) as send:
+            while not stop.is_set():
+                (msg,) = batcher.flush(time.time(), state)
+                send(msg.json)
+                await asyncio.sleep(every_s)
+
+    def main() -> None:
+        try:
+            asyncio.run(run())
+        except BaseException as exc:  # reported to the test, not lost in the thread
+            failed.append(exc)
+
+    thread = threading.Thread(target=main, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(timeout=10)
+    if failed:
+        raise failed[0]

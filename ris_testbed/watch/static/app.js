@@ -1,5 +1,7 @@
 // The live view: draws /api/layout once, then polls /api/state (about 10 times a second) and
 // updates the RIS map, the power plot, the scan map and the counters. Read-only: only GETs.
+// What it shows came off the network: it is only ever set as text (textContent, attributes of
+// elements made here), never parsed as HTML; the server's Content-Security-Policy backs this up.
 "use strict";
 
 const POLL_MS = 80;
@@ -11,13 +13,21 @@ const SVG_NS = "http://www.w3.org/2000/svg";
 
 const view = {
   layout: null, cursor: 0, updates: 0, elements: [], cells: [], states: [], trialSet: new Set(),
-  power: [], recorded: new Map(), last: null, errors: 0, paused: false, samples: 0,
+  power: [], recorded: new Map(), last: null, errors: 0, paused: false, samples: 0, peerCells: new Map(),
 };
 window.__watch = view;
 
 function el(name, attrs, parent) {
   const e = document.createElementNS(SVG_NS, name);
   for (const [k, v] of Object.entries(attrs || {})) e.setAttribute(k, v);
+  if (parent) parent.appendChild(e);
+  return e;
+}
+
+function html(name, attrs, parent, text) { // an HTML element (the SVG ones are el's)
+  const e = document.createElement(name);
+  for (const [k, v] of Object.entries(attrs || {})) e.setAttribute(k, v);
+  if (text !== undefined) e.textContent = text;
   if (parent) parent.appendChild(e);
   return e;
 }
@@ -84,10 +94,14 @@ function drawRis(layout) {
     }
   }
   const legend = document.getElementById("legend");
-  let html = "";
-  for (let k = 0; k < layout.num_states; k++) html += `<div><span style="background:${STATE_COLOURS[k % 16]}"></span>state ${k}</div>`;
-  html += `<div><span class="trial"></span>under trial</div>`;
-  legend.innerHTML = html;
+  for (let k = 0; k < layout.num_states; k++) {
+    const row = html("div", {}, legend);
+    html("span", {}, row).style.background = STATE_COLOURS[k % 16];
+    row.appendChild(document.createTextNode(`state ${k}`));
+  }
+  const row = html("div", {}, legend);
+  html("span", {class: "trial"}, row);
+  row.appendChild(document.createTextNode("under trial"));
   document.getElementById("layout-name").textContent = `${layout.layout} (${ys.length} elements, ${layout.num_states} states)`;
 }
 
@@ -119,7 +133,8 @@ function drawPower(st) {
   const L = 46, R = 10, T = 8, B = 26;
   svg.setAttribute("viewBox", `0 0 ${W} ${H}`);
   const pts = view.power;
-  let parts = [];
+  const plot = document.createDocumentFragment();
+  const text = (attrs, content) => { el("text", attrs, plot).textContent = content; };
   if (pts.length) {
     const x0 = pts[0].x, x1 = Math.max(pts[pts.length - 1].x, x0 + 1e-6);
     let lo = Infinity, hi = -Infinity;
@@ -130,48 +145,57 @@ function drawPower(st) {
     const pad = (hi - lo) * 0.06; lo -= pad; hi += pad;
     const sx = x => L + (x - x0) / (x1 - x0) * (W - L - R);
     const sy = y => T + (hi - y) / (hi - lo) * (H - T - B);
-    parts.push(`<line class="axis" x1="${L}" y1="${H - B}" x2="${W - R}" y2="${H - B}"/>`);
-    parts.push(`<line class="axis" x1="${L}" y1="${T}" x2="${L}" y2="${H - B}"/>`);
+    el("line", {class: "axis", x1: L, y1: H - B, x2: W - R, y2: H - B}, plot);
+    el("line", {class: "axis", x1: L, y1: T, x2: L, y2: H - B}, plot);
     for (let k = 0; k <= 4; k++) {
       const v = lo + (hi - lo) * k / 4;
-      parts.push(`<text x="${L - 4}" y="${sy(v) + 3}" text-anchor="end">${v.toFixed(0)}</text>`);
+      text({x: L - 4, y: sy(v) + 3, "text-anchor": "end"}, v.toFixed(0));
     }
     // a continuous scan's abscissa is the scan time (live and replayed); a stop-and-go replay's the event's number
     const unit = st.mode === "replay" && st.scan_mode !== "continuous" ? "event" : "s";
-    parts.push(`<text x="${W - R}" y="${H - 6}" text-anchor="end">${x1.toFixed(unit === "s" ? 1 : 0)} ${unit}</text>`);
-    parts.push(`<text x="${L}" y="${H - 6}">${x0.toFixed(unit === "s" ? 1 : 0)} ${unit}</text>`);
-    parts.push(`<text x="4" y="${T + 8}">dBm</text>`);
+    text({x: W - R, y: H - 6, "text-anchor": "end"}, `${x1.toFixed(unit === "s" ? 1 : 0)} ${unit}`);
+    text({x: L, y: H - 6}, `${x0.toFixed(unit === "s" ? 1 : 0)} ${unit}`);
+    text({x: 4, y: T + 8}, "dBm");
     if (st.threshold_dbm !== null) {
       const y = sy(st.threshold_dbm);
-      parts.push(`<line class="threshold" x1="${L}" y1="${y}" x2="${W - R}" y2="${y}"/>`);
-      parts.push(`<text x="${W - R - 2}" y="${y - 3}" text-anchor="end">P_TS ${st.threshold_dbm}</text>`);
+      el("line", {class: "threshold", x1: L, y1: y, x2: W - R, y2: y}, plot);
+      text({x: W - R - 2, y: y - 3, "text-anchor": "end"}, `P_TS ${st.threshold_dbm}`);
     }
     let line = [], model = [];
     for (const p of pts) if (p.y !== null) line.push(`${sx(p.x).toFixed(1)},${sy(p.y).toFixed(1)}`);
     for (const p of pts) if (p.model !== undefined && p.model !== null) model.push(`${sx(p.x).toFixed(1)},${sy(p.model).toFixed(1)}`);
-    if (model.length) parts.push(`<polyline class="model" points="${model.join(" ")}"/>`);
-    parts.push(`<polyline class="line" points="${line.join(" ")}"/>`);
+    if (model.length) el("polyline", {class: "model", points: model.join(" ")}, plot);
+    el("polyline", {class: "line", points: line.join(" ")}, plot);
     for (const p of pts) {
       if (p.y === null || p.kind === "sample") continue;
-      const x = sx(p.x).toFixed(1), y = sy(p.y).toFixed(1);
+      const x = sx(p.x), y = sy(p.y);
       if (p.kind === "trial") {
-        parts.push(`<circle class="${p.kept ? "kept" : "reverted"}" data-bit="${p.kept ? 0 : 1}" cx="${x}" cy="${y}" r="2.2"/>`);
+        el("circle", {class: p.kept ? "kept" : "reverted", "data-bit": p.kept ? 0 : 1, cx: x.toFixed(1),
+          cy: y.toFixed(1), r: 2.2}, plot);
       } else {
-        parts.push(`<rect class="position" x="${x - 2.5}" y="${y - 2.5}" width="5" height="5"/>`);
+        el("rect", {class: "position", x: (x - 2.5).toFixed(1), y: (y - 2.5).toFixed(1), width: 5, height: 5}, plot);
       }
     }
   }
-  svg.innerHTML = parts.join("");
+  svg.replaceChildren(plot);
   svg.setAttribute("data-points", pts.length); // drawn (the last POWER_POINTS)
   svg.setAttribute("data-samples", view.samples); // received since the page loaded
   const nk = pts.filter(p => p.kind === "trial" && p.kept).length, nr = pts.filter(p => p.kind === "trial" && !p.kept).length;
   const moving = st.scan_mode === "continuous";
-  const caption = `<span style="color:#2e7d32">\u25cf</span> kept ${nk} &nbsp;<span style="color:#c62828">\u25cf</span> ` +
-    `reverted ${nr} &nbsp;` + (moving ? `<span style="color:#1e88e5">\u2014</span> measured <span style="color:#b0bec5">\u2014</span> model ` +
-    `(by scan time) ` : `<span style="color:#263238">\u25a0</span> recorded at a position `) +
-    `<span style="color:#c62828">- -</span> P<sub>TS</sub> (last ${pts.length} samples)`;
+  // [colour, mark, words] pieces of the caption (rebuilt only when its text changes)
+  const pieces = [["#2e7d32", "\u25cf", ` kept ${nk}\u2003`], ["#c62828", "\u25cf", ` reverted ${nr}\u2003`]];
+  if (moving) pieces.push(["#1e88e5", "\u2014", " measured "], ["#b0bec5", "\u2014", " model (by scan time) "]);
+  else pieces.push(["#263238", "\u25a0", " recorded at a position "]);
+  pieces.push(["#c62828", "- -", ` P_TS (last ${pts.length} samples)`]);
   const cap = document.getElementById("power-caption");
-  if (cap.innerHTML !== caption) cap.innerHTML = caption;
+  const words = pieces.map(p => p[1] + p[2]).join("");
+  if (cap.textContent !== words) {
+    cap.replaceChildren();
+    for (const [colour, mark, rest] of pieces) {
+      html("span", {}, cap, mark).style.color = colour;
+      cap.appendChild(document.createTextNode(rest));
+    }
+  }
 }
 
 // --- the xy area: recorded power per position, the UE's current position ---------------------------
@@ -271,11 +295,19 @@ function updateCounters(st) {
   setText("c-drops", String(st.counters.drops));
   setText("c-lost", String(st.counters.telemetry_lost));
   const peers = document.getElementById("peers");
-  let html = "";
   for (const [name, p] of Object.entries(st.peers)) {
-    html += `<tr><th>${name.replace("_", "-")}</th><td class="${p.state}" data-peer="${name}">${p.state}</td></tr>`;
+    let cell = view.peerCells.get(name);
+    if (!cell) {
+      const row = html("tr", {}, peers);
+      html("th", {}, row, name.replace("_", "-"));
+      cell = html("td", {"data-peer": name}, row);
+      view.peerCells.set(name, cell);
+    }
+    if (cell.textContent !== p.state) {
+      cell.textContent = p.state;
+      cell.className = p.state; // unknown, silent, ... style the cell (a class list, never markup)
+    }
   }
-  if (peers.innerHTML !== html) peers.innerHTML = html;
 }
 
 // --- the poll loop ----------------------------------------------------------------------------------
