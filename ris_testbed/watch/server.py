@@ -8,6 +8,12 @@ name (a daemon holds its telemetry until then). Replay: the state is loaded once
 directory. Either way an aiohttp server (sharing the one event loop) serves the page and its
 assets from the package (no CDN: lab machines are often offline), ``/api/layout``, ``/api/state``
 and ``/metrics`` (Prometheus text, prometheus_client). Only GET routes: the view steers nothing.
+
+What it serves is built from what the network sent, so the server treats it as hostile
+(docs/watch.md, "What the server checks"): telemetry is taken only from the configured daemons'
+roles, each naming itself, and through the schema (ris_core.telemetry); every response carries a
+strict Content-Security-Policy; a request whose ``Host`` is not the bound address is refused (DNS
+rebinding); a connection that sends no complete request within ``HTTP_IDLE_S`` is closed.
 """
 
 from __future__ import annotations
@@ -17,8 +23,10 @@ import contextlib
 import errno
 import functools
 import importlib.resources
+import ipaddress
 import math
 import os
+import socket
 import sys
 from collections.abc import Mapping
 
@@ -39,13 +47,23 @@ from ris_core.udp import EndpointClosed, UdpEndpoint
 
 from .state import SOURCES, WatchState
 
-__all__ = ["layout_document", "new_state", "build_app", "serve_watch", "PING_S"]
+__all__ = ["layout_document", "new_state", "build_app", "serve_watch", "allowed_hosts", "PING_S", "HTTP_IDLE_S",
+           "CSP"]
 
 log = get_logger("watch")
 PING_S = 0.25  # greeting a daemon that has not answered yet
 PING_UP_S = 1.0  # greeting one that has
 _ROLE = {"ue_agent": Role.UE, "controller": Role.CONTROLLER, "emulator": Role.EMULATOR}
 _STATIC = importlib.resources.files("ris_testbed.watch") / "static"
+# A connection is closed when it has not sent a complete request this long after it opened or
+# after its last response (aiohttp's keep-alive timer, armed at connect): a slow or silent client
+# holds a socket at most this long. The page asks every 80 ms, so it never waits that long.
+HTTP_IDLE_S = 5.0
+# The page's own files only: no inline script or style, nothing from elsewhere, never framed.
+CSP = ("default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self'; connect-src 'self'; "
+       "object-src 'none'; base-uri 'none'; form-action 'none'; frame-ancestors 'none'")
+_HEADERS = {"Content-Security-Policy": CSP, "X-Content-Type-Options": "nosniff", "Referrer-Policy": "no-referrer",
+            "X-Frame-Options": "DENY", "Cache-Control": "no-store"}
 _TYPES = {".html": "text/html", ".js": "application/javascript", ".css": "text/css", ".svg": "image/svg+xml"}
 
 
@@ -150,15 +168,76 @@ class _Metrics:
                          ("telemetry_batches", "telemetry batches received"),
                          ("telemetry_lost", "telemetry batches lost on the way (gaps in seq)")):
             yield counter(f"ris_watch_{key}", doc, c[key])
+        for key, doc in (("telemetry_unreadable", "telemetry batches dropped: not as the telemetry schema says"),
+                         ("telemetry_refused", "telemetry batches dropped: from a role that is not the source named")):
+            yield counter(f"ris_watch_{key}", doc, c[key])
         up = GaugeMetricFamily("ris_watch_peer_up", "1 if the daemon was heard in the last seconds", labels=["peer"])
         for name, p in st.peer_states(now).items():
             up.add_metric([name], 0.0 if p["state"] in ("unknown", "silent") else 1.0)
         yield up
 
 
-def build_app(state_of, layout_of, clock, generation_of=lambda: 1) -> web.Application:
+def _host_name(header: str) -> str:
+    """The host of a ``Host`` header (no port, no IPv6 brackets), lower case."""
+    header = header.strip().lower()
+    if header.startswith("["):
+        return header[1:header.find("]")] if "]" in header else ""
+    name = header.rpartition(":")[0] if header.count(":") == 1 else header
+    return name.rstrip(".")
+
+
+def _is_ip(name: str) -> bool:
+    try:
+        ipaddress.ip_address(name)
+    except ValueError:
+        return False
+    return True
+
+
+def allowed_hosts(bind_host: str):
+    """Whether a request's ``Host`` names this server, for a server bound at ``bind_host``.
+
+    A DNS-rebinding page reaches us under its own name, so a name is accepted only where it is
+    ours: the bound address itself, ``localhost`` when that is a loopback address, and for a
+    wildcard bind (all interfaces) any address literal and this machine's names. The port is not
+    compared: an SSH tunnel (``ssh -L 9000:127.0.0.1:8642``) brings the page under another one."""
+    bound = bind_host.strip("[]").lower()
+    names = {bound}
+    wildcard = bound in ("", "0.0.0.0", "::")
+    try:
+        loopback = bound == "localhost" or ipaddress.ip_address(bound).is_loopback
+    except ValueError:
+        loopback = False
+    if loopback or wildcard:
+        names |= {"localhost", "127.0.0.1", "::1"} if loopback else {"localhost"}
+    if wildcard:
+        names |= {socket.gethostname().lower(), socket.getfqdn().lower()}
+
+    def allowed(header: str | None) -> bool:
+        name = _host_name(header or "")
+        return name in names or (wildcard and _is_ip(name))
+
+    return allowed
+
+
+def build_app(state_of, layout_of, clock, generation_of=lambda: 1, *, host_allowed=None) -> web.Application:
     """The read-only web application. ``state_of()`` gives the current :class:`WatchState`,
-    ``layout_of()`` its ``/api/layout``; a new ``generation_of()`` (another run) reloads the page."""
+    ``layout_of()`` its ``/api/layout``; a new ``generation_of()`` (another run) reloads the page.
+    ``host_allowed(Host header)`` (:func:`allowed_hosts`) refuses a request for another name (403)."""
+
+    @web.middleware
+    async def guard(request, handler):
+        if host_allowed is not None and not host_allowed(request.headers.get("Host")):
+            raise web.HTTPForbidden(text="watch: this Host is not the address the view is served at",
+                                    headers=_HEADERS)
+        try:
+            response = await handler(request)
+        except web.HTTPException as exc:
+            exc.headers.update(_HEADERS)
+            raise
+        response.headers.update(_HEADERS)
+        return response
+
     registry = CollectorRegistry(auto_describe=False)
     registry.register(_Metrics(state_of, clock))
 
@@ -188,7 +267,7 @@ def build_app(state_of, layout_of, clock, generation_of=lambda: 1) -> web.Applic
     async def metrics(_request):
         return web.Response(body=generate_latest(registry), headers={"Content-Type": "text/plain; version=0.0.4"})
 
-    app = web.Application()
+    app = web.Application(middlewares=[guard])
     app.router.add_get("/", index)
     app.router.add_get("/static/{name}", static)
     app.router.add_get("/api/layout", layout)
@@ -256,7 +335,10 @@ class _Live:
 
     def on_notification(self, ev) -> None:
         if type(ev.message) is Telemetry:
-            self.state.apply(ev.message.json, asyncio.get_running_loop().time())
+            # the sender's role (authenticated with the key) must be a configured daemon's, the
+            # one the batch names as its source: one daemon cannot speak for another
+            sender = next((n for n in self.peers if _ROLE[n] is ev.peer_role), "")
+            self.state.apply(ev.message.json, asyncio.get_running_loop().time(), sender=sender)
 
     async def ping(self) -> None:
         """Greet each daemon (one Hello in flight per daemon at most): every ``PING_S`` until it
@@ -318,11 +400,12 @@ async def serve_watch(cfg: Mapping, http: tuple[str, int], stop: asyncio.Event, 
         live = _Live(cfg, ep)
         ep.on_notification = live.on_notification
         pinger = asyncio.ensure_future(live.ping())
-        app = build_app(lambda: live.state, lambda: live.layout_doc, loop.time, lambda: live.generation)
+        app = build_app(lambda: live.state, lambda: live.layout_doc, loop.time, lambda: live.generation,
+                        host_allowed=allowed_hosts(http[0]))
     else:
         doc = layout_document(cfg, mode=mode) | {"generation": 1}
-        app = build_app(lambda: replay, lambda: doc, loop.time, lambda: 1)
-    runner = web.AppRunner(app, access_log=None)
+        app = build_app(lambda: replay, lambda: doc, loop.time, lambda: 1, host_allowed=allowed_hosts(http[0]))
+    runner = web.AppRunner(app, access_log=None, keepalive_timeout=HTTP_IDLE_S)
     await runner.setup()
     try:
         site = web.TCPSite(runner, http[0], http[1])
