@@ -220,53 +220,71 @@ class TelemetryError(ValueError):
     """A batch that does not follow the telemetry schema; the message names the value."""
 
 
-def _count(v: Any, where: str) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= _MAX_COUNT:
-        raise TelemetryError(f"{where}: expected a count (an integer >= 0), got {v!r:.40}")
+# Each check takes one value and gives it as kept, or raises TelemetryError saying what was
+# expected; the caller adds where (a batch of 256 events is checked in well under a millisecond).
+
+def _count(v: Any) -> int:
+    if v.__class__ is not int or not 0 <= v <= _MAX_COUNT:  # (bool is not int here)
+        raise TelemetryError(f"expected a count (an integer >= 0), got {v!r:.40}")
     return v
 
 
-def _opt_count(v: Any, where: str) -> int | None:
-    return None if v is None else _count(v, where)
+def _opt_count(v: Any) -> int | None:
+    return None if v is None else _count(v)
 
 
-def _real(v: Any, where: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise TelemetryError(f"{where}: expected a finite number, got {v!r:.40}")
+def _real(v: Any) -> float:
+    if (v.__class__ is not float and v.__class__ is not int) or not math.isfinite(v):
+        raise TelemetryError(f"expected a finite number, got {v!r:.40}")
     return float(v)
 
 
-def _opt_real(v: Any, where: str) -> float | None:
-    return None if v is None else _real(v, where)
+def _opt_real(v: Any) -> float | None:
+    return None if v is None else _real(v)
 
 
-def _text(v: Any, where: str) -> str:
-    if not isinstance(v, str) or len(v) > MAX_TEXT or not v.isprintable():
-        raise TelemetryError(f"{where}: expected printable text of at most {MAX_TEXT} characters")
+def _text(v: Any) -> str:
+    if v.__class__ is not str or len(v) > MAX_TEXT or not v.isprintable():
+        raise TelemetryError(f"expected printable text of at most {MAX_TEXT} characters")
     return v
 
 
-def _flag(v: Any, where: str) -> int:
-    if v not in (0, 1) or not isinstance(v, (int, bool)):
-        raise TelemetryError(f"{where}: expected 0 or 1, got {v!r:.40}")
+def _flag(v: Any) -> int:
+    if v.__class__ is not int and v.__class__ is not bool or v not in (0, 1):
+        raise TelemetryError(f"expected 0 or 1, got {v!r:.40}")
     return int(v)
 
 
-def _states(v: Any, where: str) -> str | None:
+def _states(v: Any) -> str | None:
     if v is None:
         return None
-    if not isinstance(v, str) or len(v) > MAX_STATES_SENT or v.strip("0123456789abcdef"):
-        raise TelemetryError(f"{where}: expected element states as hex digits, at most {MAX_STATES_SENT}")
+    if v.__class__ is not str or len(v) > MAX_STATES_SENT or v.strip("0123456789abcdef"):
+        raise TelemetryError(f"expected element states as hex digits, at most {MAX_STATES_SENT}")
     return v
 
 
-def _point(v: Any, where: str) -> list[float] | None:
+def _point(v: Any) -> list[float] | None:
     if v is None:
         return None
-    if not isinstance(v, list) or len(v) != 3:
-        raise TelemetryError(f"{where}: expected three coordinates")
-    return [_real(c, where) for c in v]
+    if v.__class__ is not list or len(v) != 3:
+        raise TelemetryError("expected three coordinates")
+    return [_real(c) for c in v]
 
+
+def _counters(v: Any) -> dict[str, int]:
+    if not isinstance(v, Mapping):
+        raise TelemetryError("expected an object")
+    out = {}
+    for k in _COUNTERS:
+        if k in v:
+            try:
+                out[k] = _count(v[k])
+            except TelemetryError as exc:
+                raise TelemetryError(f"{k}: {exc}") from None
+    return out
+
+
+_COUNTERS = ("retransmissions", "drops", "timeouts", "silences", "send_errors")  # endpoint_summary's
 
 # Each event kind: the fields after the kind, then those a daemon may leave off (older senders).
 # A field beyond those, or an event of a kind not listed (a newer daemon's), is not kept.
@@ -276,8 +294,7 @@ _EVENTS = {
     "sample": ((_count, _real, _opt_real, _opt_real, _text, _count, _opt_real, _opt_real), ()),
     "kept": ((_count, _states), ()),
 }
-
-_COUNTERS = ("retransmissions", "drops", "timeouts", "silences", "send_errors")  # endpoint_summary's
+_FIELDS = {kind: (len(required), required + optional) for kind, (required, optional) in _EVENTS.items()}
 
 # A daemon's state: each key the monitor reads; any other key is not kept.
 _STATE = {
@@ -287,35 +304,42 @@ _STATE = {
     "samples": _count, "controller_silent": _count, "config_id": _opt_count,
     "threshold_dbm": _opt_real, "scan_time_s": _opt_real, "path_duration_s": _opt_real,
     "ue_x_m": _opt_real, "ue_y_m": _opt_real, "position_m": _point,
-    "shown": _states, "kept": _states,
+    "shown": _states, "kept": _states, "counters": _counters,
 }
 
 
-def _event(ev: Any, where: str) -> list | None:
-    if not isinstance(ev, list) or not ev or not isinstance(ev[0], str):
-        raise TelemetryError(f"{where}: expected a list, its kind first")
-    kind = ev[0]
-    if kind not in _EVENTS:
+def _event(ev: Any) -> list | None:
+    if ev.__class__ is not list or not ev or ev[0].__class__ is not str:
+        raise TelemetryError("expected a list, its kind first")
+    fields = _FIELDS.get(ev[0])
+    if fields is None:
         return None
-    required, optional = _EVENTS[kind]
-    if len(ev) - 1 < len(required):
-        raise TelemetryError(f"{where}: a {kind} event has {len(required)} fields at least")
-    fields = (required + optional)[:len(ev) - 1]
-    return [kind, *(check(v, f"{where}[{i + 1}]") for i, (check, v) in enumerate(zip(fields, ev[1:])))]
+    required, checks = fields
+    if len(ev) - 1 < required:
+        raise TelemetryError(f"a {ev[0]} event has {required} fields at least")
+    return [ev[0], *(check(v) for check, v in zip(checks, ev[1:]))]
 
 
 def _state(st: Any) -> dict | None:
     if st is None:
         return None
     if not isinstance(st, Mapping):
-        raise TelemetryError("state: expected an object")
-    out = {k: check(st[k], f"state.{k}") for k, check in _STATE.items() if k in st}
-    counters = st.get("counters")
-    if counters is not None:
-        if not isinstance(counters, Mapping):
-            raise TelemetryError("state.counters: expected an object")
-        out["counters"] = {k: _count(counters[k], f"state.counters.{k}") for k in _COUNTERS if k in counters}
+        raise TelemetryError("expected an object")
+    out = {}
+    for k, check in _STATE.items():
+        if k in st:
+            try:
+                out[k] = check(st[k])
+            except TelemetryError as exc:
+                raise TelemetryError(f"{k}: {exc}") from None
     return out
+
+
+def _field(check, v: Any, where: str):
+    try:
+        return check(v)
+    except TelemetryError as exc:
+        raise TelemetryError(f"{where}: {exc}") from None
 
 
 def validate_batch(batch: Any) -> dict[str, Any]:
@@ -329,10 +353,15 @@ def validate_batch(batch: Any) -> dict[str, Any]:
     if source not in SOURCES:
         raise TelemetryError(f"source: expected one of {', '.join(SOURCES)}")
     events = batch.get("events")
-    if not isinstance(events, list):
+    if events.__class__ is not list:
         raise TelemetryError("events: expected a list")
-    kept = (_event(ev, f"events[{i}]") for i, ev in enumerate(events))
-    return {"v": _count(batch.get("v"), "v"), "source": source, "seq": _count(batch.get("seq"), "seq"),
-            "t": _real(batch.get("t"), "t"), "t_prev": _real(batch.get("t_prev"), "t_prev"),
-            "dropped": _count(batch.get("dropped", 0), "dropped"),
-            "events": [ev for ev in kept if ev is not None], "state": _state(batch.get("state"))}
+    kept = []
+    for i, ev in enumerate(events):
+        ev = _field(_event, ev, f"events[{i}]")
+        if ev is not None:
+            kept.append(ev)
+    return {"v": _field(_count, batch.get("v"), "v"), "source": source,
+            "seq": _field(_count, batch.get("seq"), "seq"), "t": _field(_real, batch.get("t"), "t"),
+            "t_prev": _field(_real, batch.get("t_prev"), "t_prev"),
+            "dropped": _field(_count, batch.get("dropped", 0), "dropped"), "events": kept,
+            "state": _field(_state, batch.get("state"), "state")}
