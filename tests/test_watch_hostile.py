@@ -8,7 +8,6 @@ import json
 import select
 import socket
 import time
-import urllib.error
 import urllib.parse
 
 import pytest
@@ -157,9 +156,10 @@ def test_slow_clients_are_closed_within_the_idle_bound(watched):
             if not data:  # closed by the server (it sends nothing for a request it never got)
                 closed_at.append(time.monotonic() - opened)
                 open_.pop(fd).close()
+    still = len(open_)
     for s in open_.values():
         s.close()
-    assert not open_, f"{len(open_)} of {n} half-sent requests still open after {deadline - opened:.1f} s"
+    assert still == 0, f"{still} of {n} half-sent requests still open after {deadline - opened:.1f} s"
     print(f"{n} slow clients closed after {min(closed_at):.2f} to {max(closed_at):.2f} s (bound {HTTP_IDLE_S} s)")
     assert max(closed_at) >= HTTP_IDLE_S - 1.0  # the idle bound, not something that closes them at once
     assert json.loads(watch.get("api/state"))["mode"] == "live"  # and it serves the next client
