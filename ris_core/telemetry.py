@@ -214,6 +214,7 @@ class Decimator:
 # the monitor keeps only what it returns, so nothing downstream converts a value that could fail.
 
 _MAX_COUNT = 2**53  # integers JSON carries exactly (and a browser's Number holds)
+_MAX_REAL = 2**1000  # an integer given as a number: one a float holds
 
 
 class TelemetryError(ValueError):
@@ -234,9 +235,11 @@ def _opt_count(v: Any) -> int | None:
 
 
 def _real(v: Any) -> float:
-    if (v.__class__ is not float and v.__class__ is not int) or not math.isfinite(v):
+    if v.__class__ is int and -_MAX_REAL <= v <= _MAX_REAL:  # (a JSON integer can be too large for a float)
+        return float(v)
+    if v.__class__ is not float or not math.isfinite(v):
         raise TelemetryError(f"expected a finite number, got {v!r:.40}")
-    return float(v)
+    return v
 
 
 def _opt_real(v: Any) -> float | None:

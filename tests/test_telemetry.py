@@ -106,6 +106,7 @@ def test_schema_keeps_what_the_daemons_send_and_refuses_values_out_of_place():
                 {**msg.json, "state": {"counters": {"retransmissions": "1e309"}}},
                 {**msg.json, "state": {"counters": {"timeouts": [1]}}},
                 {**msg.json, "state": {"counters": [1]}}, {**msg.json, "state": {"phase": "\x1b[31m"}},
-                {**msg.json, "state": {"positions_total": 2**60}}, [1]):
+                {**msg.json, "state": {"positions_total": 2**60}}, {**msg.json, "t": 10**400},
+                {**msg.json, "state": {"threshold_dbm": -10**400}}, [1]):
         with pytest.raises(TelemetryError):
             validate_batch(bad)
