@@ -19,6 +19,7 @@ from typing import Any
 import yaml
 
 from .errors import ConfigError
+from .userfile import load_user_yaml
 
 __all__ = ["load_config", "validate_config", "DEFAULTS", "SCHEMA", "dump_config", "THRESHOLD_DBM", "option_type",
            "require_auth", "key_path", "DEFAULT_KEY_FILE", "GIB"]
@@ -452,18 +453,7 @@ def load_config(path: str | Path | None = None) -> dict:
     if path is None:
         return copy.deepcopy(DEFAULTS) | {"_source": "<defaults>"}
     src = str(path)
-    try:
-        text = Path(path).read_text()
-    except FileNotFoundError:
-        raise ConfigError(f"{src}: no such file") from None
-    except OSError as exc:
-        raise ConfigError(f"{src}: cannot read: {exc.strerror}") from None
-    try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"{src}: not valid YAML{at}: {getattr(exc, 'problem', None) or exc}") from None
+    doc = load_user_yaml(path, "config file")
     cfg = validate_config(doc, src)
     cfg["_source"] = src
     return cfg

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ConfigError
+from .userfile import MAX_DATA_BYTES, parse_user_yaml, read_user_text
 
 __all__ = ["Layout", "load_layout", "hexagonal_layout", "rectangular_layout", "derive_group_sets"]
 
@@ -206,17 +207,9 @@ def _detect_lattice(yz: np.ndarray) -> tuple[str, tuple[float, float]] | None:
 
 def _read_layout_file(path: Path) -> tuple[list[int], np.ndarray, list[list[list[int]]] | None]:
     src = str(path)
-    try:
-        text = path.read_text()
-    except OSError as exc:
-        raise ConfigError(f"{src}: cannot read layout file: {exc.strerror}") from None
+    text = read_user_text(path, "layout file", MAX_DATA_BYTES)
     if path.suffix.lower() in (".yaml", ".yml"):
-        import yaml
-
-        try:
-            doc = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{src}: not valid YAML: {str(exc).splitlines()[0]}") from None
+        doc = parse_user_yaml(text, src)
         if not isinstance(doc, dict) or "elements" not in doc:
             raise ConfigError(f"{src}: a layout file needs a list 'elements' of {{id, position_m}}")
         unknown = set(doc) - {"elements", "group_sets", "name"}
@@ -245,7 +238,10 @@ def _read_layout_file(path: Path) -> tuple[list[int], np.ndarray, list[list[list
         return ids, np.array(pos, dtype=float).reshape(-1, 3), groups
     # CSV: id,x_m,y_m,z_m (x_m optional) and optional group-set columns set1, set2, ... holding
     # the 1-based subgroup number of each element in that set.
-    rows = list(csv.DictReader(text.splitlines()))
+    try:
+        rows = list(csv.DictReader(text.splitlines()))
+    except csv.Error as exc:  # e.g. a field over csv's size limit
+        raise ConfigError(f"{src}: not a CSV layout: {exc}") from None
     if not rows:
         raise ConfigError(f"{src}: empty layout file")
     cols = set(rows[0])

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ConfigError
+from .userfile import MAX_DATA_BYTES, read_user_text
 
 __all__ = [
     "Trajectory", "TimingProfile", "TIMING_PROFILES", "resolve_timings", "is_continuous",
@@ -130,10 +131,13 @@ class Trajectory:
         """A CSV with header ``t_s,x_m,y_m,z_m``; raises ConfigError (one line) on bad input."""
         path = Path(path)
         try:
-            with path.open(newline="") as f:
-                rows = list(csv.reader(f))
-        except OSError as exc:
-            raise ConfigError(f"scan.trajectory_file: cannot read {path}: {exc.strerror}") from None
+            text = read_user_text(path, "trajectory file", MAX_DATA_BYTES)
+        except ConfigError as exc:
+            raise ConfigError(f"scan.trajectory_file: {exc}") from None
+        try:
+            rows = list(csv.reader(text.splitlines()))
+        except csv.Error as exc:  # e.g. a field over csv's size limit
+            raise ConfigError(f"{path}: not a CSV file: {exc}") from None
         if not rows or [c.strip() for c in rows[0]] != ["t_s", "x_m", "y_m", "z_m"]:
             raise ConfigError(f"{path}: line 1: the header must be t_s,x_m,y_m,z_m")
         values = []

@@ -21,11 +21,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from ris_core.config import SCHEMA, List, Vec, source_of, validate_config
 from ris_core.errors import ConfigError
 from ris_core.rundir import run_hash
+from ris_core.userfile import load_user_yaml
 
 __all__ = ["Point", "load_grid", "expand", "set_dotted", "point_hash", "grid_value"]
 
@@ -54,16 +53,7 @@ def _spec_of(key: str):
 def load_grid(path: str | Path) -> dict[str, list]:
     """GRID.yaml as {dotted key: [values]}; one line naming the file (and key) on a mistake."""
     src = str(path)
-    try:
-        doc = yaml.safe_load(Path(path).read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{src}: no such file") from None
-    except OSError as exc:
-        raise ConfigError(f"{src}: cannot read: {exc.strerror}") from None
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"{src}: not valid YAML{at}: {getattr(exc, 'problem', None) or exc}") from None
+    doc = load_user_yaml(path, "grid file")
     if not isinstance(doc, Mapping) or not doc:
         raise ConfigError(f"{src}: a grid maps dotted config keys to lists of values "
                           "(e.g. 'experiment.seed: [1, 2, 3]')")

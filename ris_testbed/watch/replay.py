@@ -17,17 +17,15 @@ and the UE where the scan ended.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
-
-import yaml
 
 from ris_core.config import validate_config
 from ris_core.errors import ConfigError
 from ris_core.results import read_rows
 from ris_core.mobility import is_continuous
 from ris_core.rundir import MANIFEST
+from ris_core.userfile import load_user_json, load_user_yaml
 from ris_core.scan import scan_positions
 from ris_core.signal_model import layout_from_config
 from ris_core.telemetry import encode_states
@@ -43,10 +41,10 @@ def run_config(run_dir: Path) -> dict:
     doc = None
     try:
         if manifest.exists():
-            doc = json.loads(manifest.read_text()).get("config")
+            doc = load_user_json(manifest, "run record").get("config")
         if doc is None and (run_dir / "config.yaml").exists():
-            doc = yaml.safe_load((run_dir / "config.yaml").read_text())
-    except (OSError, ValueError, yaml.YAMLError) as exc:
+            doc = load_user_yaml(run_dir / "config.yaml", "run's config file")
+    except (OSError, ValueError, AttributeError) as exc:  # AttributeError: run.json is not an object
         raise ConfigError(f"{run_dir}: cannot read the run's configuration: {exc}") from None
     if doc is None:
         raise ConfigError(f"{run_dir}: not a run directory (no {MANIFEST} or config.yaml)")
@@ -69,8 +67,8 @@ def load_run(run_dir: str | Path) -> tuple[WatchState, dict]:
     cfg = run_config(run_dir)
     manifest = {}
     try:
-        manifest = json.loads((run_dir / MANIFEST).read_text())
-    except (OSError, ValueError):
+        manifest = load_user_json(run_dir / MANIFEST, "run record")
+    except ConfigError:
         pass
     layout = layout_from_config(cfg)
     positions = scan_positions(cfg)
@@ -118,9 +116,9 @@ def load_run(run_dir: str | Path) -> tuple[WatchState, dict]:
         state.event(["position", i, measured, _float(row.get("power_dbm")), int(_float(row.get("trials")) or 0)], x)
     if not kept_at:
         try:
-            doc = json.loads((run_dir / "kept.json").read_text())
+            doc = load_user_json(run_dir / "kept.json", "kept configuration")
             state.event(["kept", int(doc["after_position"]), encode_states(doc["kept"])], x)
-        except (OSError, ValueError, KeyError, TypeError):
+        except (ConfigError, ValueError, KeyError, TypeError):
             pass
     state.trial = 0
     state.step = str(manifest.get("status", "unknown"))
