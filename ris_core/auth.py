@@ -24,6 +24,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from ris_core.errors import ConfigError, ProtocolError
+from ris_core.userfile import file_kind
 
 __all__ = [
     "TAG_SIZE",
@@ -34,6 +35,7 @@ __all__ = [
     "load_key",
     "generate_key",
     "write_key_file",
+    "check_key_file",
     "check_key_file_mode",
     "compute_tag",
     "verify_tag",
@@ -45,6 +47,10 @@ __all__ = [
 TAG_SIZE = 32  # HMAC-SHA256 output, carried untruncated
 KEY_BYTES = 32  # what generate_key() produces
 MIN_KEY_BYTES = 16  # shorter keys are refused: 128 bits is the floor for HMAC-SHA256
+# HMAC hashes a key longer than SHA-256's 64-byte block down to 32 bytes, so nothing longer adds
+# strength: a longer "key" is most likely the wrong file.
+MAX_KEY_BYTES = 64
+MAX_KEY_FILE_BYTES = 4096  # a key line and comments saying what it is for
 
 
 class AuthenticationError(ProtocolError):
@@ -84,6 +90,11 @@ def _parse_hex_key(text: str, source: str) -> SecretKey:
         raise ConfigError(
             f"{source}: key too short ({len(key)} bytes, need at least {MIN_KEY_BYTES})"
         )
+    if len(key) > MAX_KEY_BYTES:
+        raise ConfigError(f"{source}: key too long ({len(key)} bytes, at most {MAX_KEY_BYTES}); is this a key?")
+    if not any(key):
+        # A zeroed file (a placeholder, a failed copy) is a key everyone knows.
+        raise ConfigError(f"{source}: key is all zeros; run `ris-testbed keygen` for a real one")
     return SecretKey(key)
 
 
@@ -98,17 +109,29 @@ def load_key(
     ``path`` names a key file (hex, optional ``#`` comment lines); when it is given it is used.
     Otherwise ``env`` names an environment variable holding the hex key (``environ`` defaults to
     ``os.environ``; tests pass a dict). Raises :class:`ConfigError` naming the file or variable,
-    never quoting its content, when the key is missing, unreadable or malformed.
+    never quoting its content, when the key is missing, unreadable or malformed, or the file is
+    not private to its owner (:func:`check_key_file`).
     """
     if path is not None:
         p = Path(path)
-        check_key_file_mode(p)
         try:
-            text = p.read_text(encoding="ascii")
-        except UnicodeDecodeError:
-            raise ConfigError(f"key file {p}: not ASCII hex") from None
+            # Non-blocking: a FIFO named as the key file must not hang the daemon before fstat refuses it.
+            fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
         except OSError as exc:
             raise ConfigError(f"cannot read key file {p}: {exc.strerror or exc}") from None
+        try:
+            check_key_file(p, os.fstat(fd))
+            data = os.read(fd, MAX_KEY_FILE_BYTES + 1)
+        except OSError as exc:
+            raise ConfigError(f"cannot read key file {p}: {exc.strerror or exc}") from None
+        finally:
+            os.close(fd)
+        if len(data) > MAX_KEY_FILE_BYTES:
+            raise ConfigError(f"key file {p}: more than a key file has ({MAX_KEY_FILE_BYTES}); is this a key?")
+        try:
+            text = data.decode("ascii")
+        except UnicodeDecodeError:
+            raise ConfigError(f"key file {p}: not ASCII hex") from None
         return _parse_hex_key(text, f"key file {p}")
     if env is not None:
         environ = os.environ if environ is None else environ
@@ -119,17 +142,49 @@ def load_key(
     raise ConfigError("no key source: give a key file path or an environment variable name")
 
 
-def check_key_file_mode(path: str | os.PathLike[str]) -> None:
-    """Refuse a key file that group or others may read or write, as ssh refuses such a private
-    key: whoever can read it can forge every datagram of the testbed."""
+def check_key_file(path: str | os.PathLike[str], st: os.stat_result) -> None:
+    """Refuse a key file whose content others could read or choose, as sshd's StrictModes
+    refuses such a private key: whoever reads the key can forge every datagram of the testbed,
+    and whoever can replace it can make the daemons trust a key of their own.
+
+    ``st`` is the ``fstat`` of the opened file. The rules: a regular file (not a FIFO or a device,
+    which have no end), at most :data:`MAX_KEY_FILE_BYTES`, owned by the user running the daemon,
+    no permission for group or others, in a directory others cannot write (sticky or not: the
+    key's directory is the user's), below directories others cannot write unless sticky (as
+    /tmp, where others cannot rename what is not theirs)."""
     p = Path(path)
-    try:
-        mode = p.stat().st_mode
-    except OSError:
-        return  # reading it reports the problem
-    if os.name == "posix" and stat.S_ISREG(mode) and stat.S_IMODE(mode) & 0o077:
-        raise ConfigError(f"key file {p}: permissions {stat.S_IMODE(mode):04o} are too open (group or others "
+    if not stat.S_ISREG(st.st_mode):
+        raise ConfigError(f"key file {p}: must be a regular file, this is {file_kind(st.st_mode)}")
+    if st.st_size > MAX_KEY_FILE_BYTES:
+        raise ConfigError(f"key file {p}: {st.st_size} bytes, more than a key file has ({MAX_KEY_FILE_BYTES}); "
+                          "is this a key?")
+    if os.name != "posix":
+        return
+    if st.st_uid != os.geteuid():
+        raise ConfigError(f"key file {p}: owned by uid {st.st_uid}, not by this user (uid {os.geteuid()}); "
+                          f"copy it and chmod 600 the copy")
+    if stat.S_IMODE(st.st_mode) & 0o077:
+        raise ConfigError(f"key file {p}: permissions {stat.S_IMODE(st.st_mode):04o} are too open (group or others "
                           f"can read it); run chmod 600 {p}")
+    parent = Path(os.path.realpath(p)).parent
+    for depth, directory in enumerate((parent, *parent.parents)):
+        try:
+            mode = directory.stat().st_mode
+        except OSError:
+            continue
+        if mode & stat.S_IWOTH and (depth == 0 or not mode & stat.S_ISVTX):
+            raise ConfigError(f"key file {p}: {directory} is writable by everyone, so anyone can replace the "
+                              "key; keep it in a private directory (e.g. ~/.config/ris-testbed, what keygen makes)")
+
+
+def check_key_file_mode(path: str | os.PathLike[str]) -> None:
+    """:func:`check_key_file` on ``path`` without opening it (a missing file passes: reading it
+    reports that)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return
+    check_key_file(path, st)
 
 
 def generate_key() -> str:

@@ -32,7 +32,7 @@ def _cases(tmp_path) -> dict[str, tuple[dict, str]]:
         "unknown layout": ({"scenario": {"ris": {"layout": "triangle-9"}}}, "scenario.ris.layout: triangle-9"),
         "unknown driver": ({"drivers": {"positioner": {"type": "warp-drive"}}},
                            "drivers.positioner.type: unknown positioner driver 'warp-drive'"),
-        "key file is a directory": ({"network": {"key_file": str(tmp_path)}}, "network.key_file: cannot read key file"),
+        "key file is a directory": ({"network": {"key_file": str(tmp_path)}}, "must be a regular file, this is a directory"),
         "key file not hex": ({"network": {"key_file": str(almost)}}, "network.key_file: key file"),
         "key variable unset": ({"network": {"key_env": "RIS_TESTBED_NO_SUCH_VARIABLE"}},
                                "network.key_env: environment variable RIS_TESTBED_NO_SUCH_VARIABLE is not set"),
