@@ -12,5 +12,7 @@ experiment:
   speeds_m_s: [0.05, 0.1, 0.2, 0.3, 0.5, 0.7, 1.0]
   algorithms: [all]
 network:
-  require_auth: false
-  key_file: null
+  # As deploy/testbed.yaml: `simulate` reads no key; the daemons (and `demo`, which makes one in its
+  # run directory when this file is missing) authenticate with what `ris-testbed keygen` writes.
+  key_file: ~/.config/ris-testbed/testbed.key
+  require_auth: true

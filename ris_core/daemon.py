@@ -278,6 +278,15 @@ def run_daemon(
     except ConfigError as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)
         return 2
+    if not cfg["network"]["require_auth"]:
+        # Said once, at start, where an operator looks: the default is on, so this is a choice
+        # someone made in the file, and it should not go unnoticed on a shared network.
+        bind = cfg["network"][network_name]
+        log.warning("unauthenticated", setting="network.require_auth: false", config=source_of(cfg),
+                    exposes=f"datagrams without a valid tag are accepted: anyone who can send UDP to "
+                            f"{bind['host']}:{bind['port']} can drive this daemon (the RIS configuration, "
+                            "the UE's moves, its measurements and feedback)",
+                    fix="run `ris-testbed keygen` and remove network.require_auth: false")
 
     async def runner() -> int:
         with stop_on_signals(asyncio.Event()) as stop:
