@@ -116,7 +116,7 @@ def load_key(
         p = Path(path)
         try:
             # Non-blocking: a FIFO named as the key file must not hang the daemon before fstat refuses it.
-            fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+            fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
         except OSError as exc:
             raise ConfigError(f"cannot read key file {p}: {exc.strerror or exc}") from None
         try:

@@ -53,7 +53,7 @@ def open_regular(path: str | os.PathLike[str], what: str = "file") -> tuple[int,
     FIFO with no writer cannot hang the caller; anything but a regular file is then refused."""
     src = str(path)
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:
         raise ConfigError(f"{src}: no such file") from None
     except OSError as exc:
