@@ -123,6 +123,19 @@ def test_yaml_nested_100000_deep_is_one_line_not_a_recursion_error(tmp_path, cap
     assert "scan.origin_m: must be a list of 3 numbers" in _one_line(capsys, cli_main(["config", "--check", str(config)]))
 
 
+def test_a_replayed_run_whose_record_is_too_deep_or_not_utf8_is_one_line(tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.yaml").write_text("scan:\n  step_m: " + "[" * 100_000 + "]" * 100_000 + "\n")
+    code = cli_main(["watch", str(run), "--http", "127.0.0.1:0"])
+    assert f"{run / 'config.yaml'}: line 2: nested more than {MAX_NESTING} deep" in _one_line(capsys, code)
+    record = b'{"config": {}, "host": "labo-\xe9"}'
+    (run / "run.json").write_bytes(record)
+    code = cli_main(["watch", str(run), "--http", "127.0.0.1:0"])
+    at = record.index(b"\xe9") + 1
+    assert f"{run / 'run.json'}: line 1: byte {at} (0xe9) is not UTF-8" in _one_line(capsys, code)
+
+
 def test_an_alias_bomb_is_one_line_not_hours(tmp_path):
     # nine levels of ten aliases each: 10^9 values in 400 bytes; the schema's message about the
     # wrong type quoted it (repr), which ran for hours before the reader bounded what it builds
