@@ -127,7 +127,7 @@ def load_key(
         finally:
             os.close(fd)
         if len(data) > MAX_KEY_FILE_BYTES:
-            raise ConfigError(f"key file {p}: more than a key file has ({MAX_KEY_FILE_BYTES}); is this a key?")
+            raise ConfigError(f"key file {p}: more than a key file has ({MAX_KEY_FILE_BYTES} bytes); is this a key?")
         try:
             text = data.decode("ascii")
         except UnicodeDecodeError:
@@ -162,7 +162,7 @@ def check_key_file(path: str | os.PathLike[str], st: os.stat_result) -> None:
         return
     if st.st_uid != os.geteuid():
         raise ConfigError(f"key file {p}: owned by uid {st.st_uid}, not by this user (uid {os.geteuid()}); "
-                          f"copy it and chmod 600 the copy")
+                          "copy it and chmod 600 the copy")
     if stat.S_IMODE(st.st_mode) & 0o077:
         raise ConfigError(f"key file {p}: permissions {stat.S_IMODE(st.st_mode):04o} are too open (group or others "
                           f"can read it); run chmod 600 {p}")
