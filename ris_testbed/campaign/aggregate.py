@@ -22,6 +22,7 @@ import numpy as np
 from ris_core.results import write_atomic
 
 from .point import METRICS
+from .student_t import t_ppf
 
 __all__ = ["combine", "statistics", "write_tables", "CSV_COLUMNS", "t_interval"]
 
@@ -31,13 +32,11 @@ CSV_COLUMNS = ("strategy", "kind", "threshold_dbm", "speed_m_s", "metric", "n", 
 
 def t_interval(values: np.ndarray, level: float = 0.95) -> tuple[float, float]:
     """Student t confidence interval of the mean of ``values`` (NaN, NaN for fewer than two)."""
-    from scipy import stats
-
     n = len(values)
     if n < 2:
         return math.nan, math.nan
     mean = float(np.mean(values))
-    half = float(stats.t.ppf(0.5 + level / 2, n - 1)) * float(np.std(values, ddof=1)) / math.sqrt(n)
+    half = t_ppf(0.5 + level / 2, n - 1) * float(np.std(values, ddof=1)) / math.sqrt(n)
     return mean - half, mean + half
 
 
