@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ris_core.extras import require_extra
 from ris_core.results import EX_IOERR, RecordError, is_io_error
 
 from . import plots
@@ -123,6 +124,7 @@ def _load(run: Path) -> Results:
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
+    require_extra(extra="plots", feature="compare")
     for run in (args.run_a, args.run_b):
         if not (run / "results.csv").is_file():
             print(f"ris-testbed compare: no results.csv in {run}", file=sys.stderr)

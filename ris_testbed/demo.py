@@ -43,7 +43,7 @@ from ris_core.summary import format_summary, run_arrays, summarise
 from ris_core.signal_model import SignalModel, layout_from_config
 
 from .procs import DaemonSet, ensure_key, run_config
-from .simulate import baseline_powers
+from .simulate import baseline_powers, draw_figures
 
 __all__ = ["run_demo", "register", "DemoInterrupted", "ChildFailed"]
 
@@ -213,7 +213,7 @@ def run_demo(cfg: dict, out: Path, threshold_dbm: float | None = None, *, plots:
         if plots:
             from .plots_mobility import plot_mobility
 
-            plot_mobility(out)
+            draw_figures(plot_mobility, out, "demo")
         return summary
     # baselines with full position knowledge, appended beside the ue-agent's rows
     layout = layout_from_config(cfg)
@@ -235,7 +235,7 @@ def run_demo(cfg: dict, out: Path, threshold_dbm: float | None = None, *, plots:
     if plots:
         from .plots import plot_results
 
-        plot_results(out)
+        draw_figures(plot_results, out, "demo")
     return summary
 
 

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ris_core.extras import require_extra
 from ris_core.log import get_logger
 from ris_core.results import RecordError, is_io_error
 
@@ -39,6 +40,7 @@ class _Pyplot:
     importing matplotlib costs about a second that ``status`` or ``--help`` should not pay."""
 
     def __getattr__(self, name):
+        require_extra(extra="plots", feature="drawing figures")
         import matplotlib
 
         matplotlib.use("Agg")  # before pyplot: never open a window, works headless
@@ -958,6 +960,7 @@ def plot_results(out_dir: Path, *, row_x_m: float = 0.92, position_index: int | 
     figures whose inputs are missing are skipped with a log line, never an exception.
     """
     out_dir = Path(out_dir)
+    require_extra(extra="plots", feature="drawing figures")  # before any figure's own error handling
     if (out_dir / "timeline.csv").is_file() and not (out_dir / "results.csv").is_file():
         from .plots_mobility import plot_mobility  # a continuous scan: its own figures
 
@@ -1020,6 +1023,7 @@ def plot_results(out_dir: Path, *, row_x_m: float = 0.92, position_index: int | 
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
+    require_extra(extra="plots", feature="plot")
     out_dir = Path(args.dir)
     if not out_dir.is_dir():
         print(f"ris-testbed plot: {out_dir} is not a directory")

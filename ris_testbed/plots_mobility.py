@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ris_core.extras import require_extra
 from ris_core.log import get_logger
 
 from .plots import DPI, FIGURES_SUBDIR, plt
@@ -119,6 +120,7 @@ def _power_vs_time(block: dict, timeline: Path, fig_dir: Path) -> Path | None:
 
 
 def plot_mobility(out_dir: Path) -> list[Path]:
+    require_extra(extra="plots", feature="drawing figures")
     out_dir = Path(out_dir)
     try:
         summary = json.loads((out_dir / "summary.json").read_text())

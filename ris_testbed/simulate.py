@@ -35,6 +35,7 @@ from ris_core import loop
 from ris_core import summary as shared_summary
 from ris_core.config import dump_config, load_config, source_of
 from ris_core.errors import ConfigError
+from ris_core.extras import MissingExtra
 from ris_core.layout import Layout
 from ris_core.log import get_logger
 from ris_core.mobility import is_continuous
@@ -474,13 +475,17 @@ def finish_run(out_dir: Path, summary: dict, cfg: Mapping, t0: float, workers: i
     summary["config"] = source_of(cfg)
     write_json_atomic(out_dir / "summary.json", summary)
     if figures:
-        try:  # figures are optional for headless minimal installs
-            draw = getattr(importlib.import_module(figures[0], __package__), figures[1])
-        except ImportError:
-            pass
-        else:
-            draw(out_dir)
+        draw_figures(getattr(importlib.import_module(figures[0], __package__), figures[1]), out_dir, "simulate")
     return summary
+
+
+def draw_figures(draw: Callable[[Path], object], out_dir: Path, command: str) -> None:
+    """``draw(out_dir)``; on an install without the [plots] extra the run's records stand and
+    one warning line names the extra."""
+    try:
+        draw(out_dir)
+    except MissingExtra as exc:
+        get_logger(f"ris-testbed {command}").warning("figures_skipped", reason=f"{exc}; --no-plots skips them")
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:

@@ -22,6 +22,7 @@ from pathlib import Path
 
 from ris_core.config import load_config, source_of
 from ris_core.errors import ConfigError, RisTestbedError
+from ris_core.extras import require_extra
 from ris_core.log import get_logger
 from ris_core.progress import ProgressReporter, is_interactive
 from ris_core.results import write_json_atomic
@@ -213,7 +214,9 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     if getattr(args, "campaign_command", None) == "plot":
         from .plot import cmd_plot
 
+        require_extra(extra="plots", feature="campaign plot")
         return cmd_plot(args)
+    require_extra(extra="campaign", feature="campaign")
     missing = [f"--{n}" for n in ("config", "grid", "out") if not getattr(args, n)]
     if missing:
         raise ConfigError(f"campaign: {', '.join(missing)} required (ris-testbed campaign --config BASE.yaml "

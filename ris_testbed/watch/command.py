@@ -12,6 +12,7 @@ import sys
 from ris_core.config import load_config
 from ris_core.daemon import stop_on_signals
 from ris_core.errors import ConfigError
+from ris_core.extras import require_extra
 
 __all__ = ["register", "DEFAULT_HTTP"]
 
@@ -36,6 +37,7 @@ def _is_loopback(host: str) -> bool:
 def cmd_watch(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    require_extra(extra="watch", feature="watch")
     from .server import serve_watch
 
     replay = None
