@@ -194,6 +194,12 @@ def check_shared_config(cfg: Mapping, array_needs: Callable[[Mapping], dict[str,
             text = " ".join(f"{type(exc).__name__}: {exc}".split())
             raise ConfigError(f"{source_of(cfg)}: drivers.{kind}.type: cannot load {type_name}: {text}") from None
         _check_driver_arguments(cfg, kind, factory)
+        check_install = getattr(factory, "check_install", None)  # a driver's optional packages
+        if callable(check_install):
+            try:
+                check_install(spec)
+            except ConfigError as exc:
+                raise ConfigError(f"{source_of(cfg)}: drivers.{kind}: {exc}") from None
     load_network_key(cfg)
 
 

@@ -29,6 +29,7 @@ from ris_core.drivers import (
     check_str,
 )
 from ris_core.errors import DeviceError
+from ris_core.extras import require_extra
 
 __all__ = ["ScpiPowerSensor", "parse_number", "DEFAULT_PORT"]
 
@@ -183,6 +184,13 @@ class ScpiPowerSensor(ReconnectingDriver):
     """
 
     name = "scpi"
+
+    @staticmethod
+    def check_install(spec) -> None:
+        """A VISA resource needs pyvisa (the [visa] extra): said in one line at config --check and
+        at start, not as an ImportError when the sensor first connects."""
+        if spec.get("resource") is not None:
+            require_extra(extra="visa", feature="a VISA resource (scpi)")
 
     def __init__(
         self,
