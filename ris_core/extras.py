@@ -20,7 +20,7 @@ EXTRAS: dict[str, tuple[str, ...]] = {
     "plots": ("matplotlib",),
     "visa": ("pyvisa",),
     "watch": ("aiohttp", "prometheus_client"),
-    "campaign": ("dask.distributed", "bokeh", "pyarrow"),
+    "campaign": ("dask.distributed", "bokeh", "pyarrow", "cryptography"),
 }
 
 

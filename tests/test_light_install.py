@@ -155,7 +155,7 @@ def test_the_base_dependencies_are_what_a_daemon_needs():
     assert names(extras["plots"]) == {"matplotlib"}
     assert names(extras["visa"]) == {"pyvisa", "pyvisa-py"}
     assert names(extras["watch"]) == {"aiohttp", "prometheus_client"}
-    assert names(extras["campaign"]) >= {"dask", "bokeh", "pyarrow"}
+    assert names(extras["campaign"]) == {"dask", "bokeh", "pyarrow", "cryptography"}
     assert extras["all"] == ["ris-testbed[plots,visa,watch,campaign]"]
     assert set(EXTRAS) == {"plots", "visa", "watch", "campaign"}
     assert "scipy" not in str(meta)
