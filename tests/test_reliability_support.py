@@ -189,6 +189,26 @@ def wait_positions(out: Path, n: int, timeout_s: float = 60.0) -> None:
     wait_for(lambda: count_results(out) >= n, timeout_s, f"{n} recorded positions in {out}")
 
 
+class LineReader:
+    """Collects a child's stdout lines on a thread, so a test can wait for what it printed."""
+
+    def __init__(self, stream) -> None:
+        self.lines: list[str] = []
+        self._thread = threading.Thread(target=self._run, args=(stream,), daemon=True)
+        self._thread.start()
+
+    def _run(self, stream) -> None:
+        for line in stream:
+            self.lines.append(line)
+
+    def text(self) -> str:
+        return "".join(self.lines)
+
+    def join(self, timeout_s: float) -> str:
+        self._thread.join(timeout_s)
+        return self.text()
+
+
 def interrupt(proc: subprocess.Popen, timeout_s: float) -> tuple[str, str]:
     """Ctrl-C for a command started with pipes: its (stdout, stderr); killed if it hangs."""
     try:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -27,7 +28,7 @@ from ris_core.protocol import Apply, Role, encode
 from ris_testbed.cli import main as cli_main
 from ris_testbed.procs import DaemonSet, run_config
 from ris_testbed.status import query_status, targets
-from test_reliability_support import interrupt
+from test_reliability_support import LineReader, wait_for
 
 ROOT = Path(__file__).resolve().parent.parent
 CLI = [sys.executable, "-m", "ris_testbed.cli"]
@@ -202,8 +203,20 @@ def test_status_on_a_hardware_config_does_not_ask_for_an_emulator(tmp_path):
 def test_status_watch_repeats_until_ctrl_c(tmp_path):
     proc = subprocess.Popen([*CLI, "status", "--config", str(_hardware(tmp_path)), "--timeout-s", "0.1",
                              "--watch", "0.2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(3.0)
-    out, err = interrupt(proc, 20)
+    # Ctrl-C once the second report is out: a slow start (a loaded machine) cannot cut it short.
+    reader = LineReader(proc.stdout)
+    try:
+        wait_for(lambda: reader.text().count("ris-controller") >= 2, 60, "two status reports")
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(20)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    err = proc.stderr.read()
+    out = reader.join(5)
     assert proc.returncode == 0 and "Traceback" not in err, err
     assert out.count("ris-controller") >= 2
 
