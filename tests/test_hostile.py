@@ -13,6 +13,7 @@ and untagged forgeries of every request from every role are all sent, and none g
 
 from __future__ import annotations
 
+import contextlib
 import random
 import socket
 import struct
@@ -28,7 +29,7 @@ from ris_core.protocol import (
 )
 
 from test_reliability_support import (
-    DaemonSet, addresses, fast_config, reference_rows, rows, run_config, start_three, status, wait_for,
+    DaemonSet, addresses, fast_config, pause, reference_rows, rows, run_config, start_three, status, wait_for,
     wait_positions,
 )
 
@@ -153,8 +154,10 @@ _CHUNK = 64  # well below what a default receive buffer holds
 
 def _run(tmp_path, *, key_hex: str | None):
     # ~5 ms per measurement: the scan outlasts the barrage
-    cfg = fast_config(points=(3, 3), max_trials=30, network={"rto_s": 0.02},
-                      emulator={"measurement_time_s": 0.001})
+    # the emulator is held while the others are flooded: neither the controller's UE watchdog nor
+    # a peer's patience may run out during that hold, however long a loaded machine makes it
+    cfg = fast_config(points=(3, 3), max_trials=30, network={"rto_s": 0.02, "peer_timeout_s": 600.0},
+                      emulator={"measurement_time_s": 0.001}, controller={"ue_timeout_s": 600.0})
     if key_hex:
         cfg["network"].update(key_env=KEY_ENV, require_auth=True)
     else:  # this case is about a daemon without a key: it must say so explicitly
@@ -188,14 +191,25 @@ def _run(tmp_path, *, key_hex: str | None):
         start_three(d, out, -50.0)
         wait_positions(out, 1)
         before = status(path)
+        after: dict = {}
 
-        def counted() -> dict[str, int]:
-            st = status(path)
-            return {n: sum(st[n]["counters"][k] - before[n]["counters"][k] for k in kinds) for n in targets}
+        def counted(names) -> Callable[[], dict[str, int]]:
+            def count() -> dict[str, int]:
+                st = status(path, names)
+                return {n: sum(st[n]["counters"][k] - before[n]["counters"][k] for k in kinds) for n in names}
+            return count
 
-        _send_paced(targets, batches, counted, lambda n, hi: len(batches[n][:hi]))
-        assert d.procs["ue_agent"].poll() is None, "the scan ended before the barrage did"
-        after = status(path)
+        # The ue-agent's and the controller's share while the emulator is held (SIGSTOP): the
+        # scan waits on its measurements, so it cannot end before this barrage does, however
+        # slowly the machine runs; the emulator's share after, mid-scan or once it has ended
+        # (the emulator serves on either way).
+        for names in (("ue_agent", "controller"), ("emulator",)):
+            share = {n: batches[n] for n in names}
+            with (pause(d, "emulator") if "emulator" not in names else contextlib.nullcontext()):
+                _send_paced(targets, share, counted(names), lambda n, hi: len(batches[n][:hi]))
+                if "ue_agent" in names:
+                    assert d.procs["ue_agent"].poll() is None, "the scan ended before the barrage did"
+                after.update(status(path, names))
         assert d.wait("ue_agent", 60) == 0, d.tail("ue_agent")
         st = status(path, ("emulator", "controller"))
         for name in ("emulator", "controller"):
