@@ -9,6 +9,7 @@ paper's scenario); ``deploy/testbed.yaml`` spells the same values out for users 
 from __future__ import annotations
 
 import copy
+import ipaddress
 import math
 import os
 import re
@@ -66,14 +67,101 @@ class Num(_Spec):
 
 
 class Str(_Spec):
-    def __init__(self, default=None, *, choices=None, doc=""):
-        self.default, self.choices, self.doc = default, choices, doc
+    """A non-empty string (``empty=True``: may be empty); ``choices`` limits it to those,
+    ``match`` = (regex, what it means) to strings the regex matches in full."""
+
+    def __init__(self, default=None, *, choices=None, match=None, empty=False, doc=""):
+        self.default, self.choices, self.match, self.empty, self.doc = default, choices, match, empty, doc
 
     def check(self, value, where):
-        if not isinstance(value, str) or not value:
-            raise ConfigError(f"{where}: must be a non-empty string, got {_show(value)}")
+        if not isinstance(value, str) or not (value or self.empty):
+            raise ConfigError(f"{where}: must be a {'' if self.empty else 'non-empty '}string, got {_show(value)}")
         if self.choices and value not in self.choices:
             raise ConfigError(f"{where}: must be one of {', '.join(self.choices)}, got {value!r}")
+        if self.match and not self.match[0].fullmatch(value):
+            raise ConfigError(f"{where}: must be {self.match[1]}, got {_show(value)}")
+        return value
+
+
+# RFC 1123 section 2.1: letters, digits and hyphens, labels of 1..63 characters that neither start
+# nor end with a hyphen, at most 253 in all (one trailing dot allowed). An all-numeric last label is
+# refused (RFC 3696 section 2), so a mistyped address such as 192.168.0.300 is not taken for a name.
+_LABEL = r"(?!-)[A-Za-z0-9-]{1,63}(?<!-)"
+_HOSTNAME = re.compile(rf"(?=.{{1,253}}\.?$)({_LABEL}\.)*(?=[A-Za-z0-9-]*[A-Za-z-])({_LABEL})\.?")
+
+
+def is_host(text: str) -> bool:
+    """Whether ``text`` is an IPv4/IPv6 address or a syntactically valid host name (no lookup)."""
+    try:
+        ipaddress.ip_address(text)
+        return True
+    except ValueError:
+        return bool(_HOSTNAME.fullmatch(text))
+
+
+class Host(Str):
+    """An IPv4 or IPv6 address or a host name (RFC 1123), checked by syntax only: the name is
+    looked up where it is used (bind, connect), so a check on another host needs no DNS."""
+
+    def check(self, value, where):
+        if not isinstance(value, str) or not is_host(value):
+            raise ConfigError(f"{where}: must be an IP address or a host name, got {_show(value)}")
+        return value
+
+
+class OptHost(Host):
+    nullable = True
+
+    def check(self, value, where):
+        return None if value is None else super().check(value, where)
+
+
+# What pyserial's serial_for_url opens besides a device path; socket:// and rfc2217:// name a host.
+SERIAL_URL_SCHEMES = ("socket", "rfc2217", "loop", "spy", "alt", "hwgrep", "cp2110")
+
+
+class SerialPort(Str):
+    """A serial device (/dev/ttyUSB0, COM3, a /dev/serial/by-id link) or a pyserial URL
+    (socket://host:port ...). Not opened or looked for: the check runs on every host of the
+    testbed, and only the one that drives the device has it."""
+
+    def check(self, value, where):
+        value = super().check(value, where)
+        if any(not c.isprintable() or c.isspace() for c in value):
+            raise ConfigError(f"{where}: must be a device path or a pyserial URL, got {_show(value)}")
+        scheme, sep, rest = value.partition("://")
+        if not sep:
+            return value
+        if scheme not in SERIAL_URL_SCHEMES:
+            raise ConfigError(f"{where}: unknown URL scheme {scheme!r} (expected a device path or one of "
+                              f"{', '.join(s + '://' for s in SERIAL_URL_SCHEMES)})")
+        if scheme in ("socket", "rfc2217"):
+            host, _, port = rest.split("?", 1)[0].rpartition(":")
+            if not is_host(host.strip("[]")) or not port.isdigit() or not 0 < int(port) < 65536:
+                raise ConfigError(f"{where}: {scheme}:// needs HOST:PORT, got {_show(value)}")
+        return value
+
+
+class Opt(_Spec):
+    """``spec`` or null (null: the driver's default behaviour, e.g. no feed rate limit)."""
+
+    nullable = True
+    default = None
+
+    def __init__(self, spec: _Spec, *, doc=""):
+        self.spec, self.doc = spec, doc or getattr(spec, "doc", "")
+
+    def check(self, value, where):
+        return None if value is None else self.spec.check(value, where)
+
+
+class AnyValue(_Spec):
+    """Any value; checked where it is used (a driver's ``bit_map``, which needs the layout)."""
+
+    def __init__(self, default=None, *, doc=""):
+        self.default, self.doc = default, doc
+
+    def check(self, value, where):
         return value
 
 
@@ -187,7 +275,7 @@ def _reflection() -> dict:
 
 
 def _address(port: int) -> dict:
-    return {"host": Str("127.0.0.1", doc="IP address"), "port": Num(port, ge=0, le=65535, integer=True)}
+    return {"host": Host("127.0.0.1", doc="where this daemon binds and the others send to it"), "port": Num(port, ge=0, le=65535, integer=True)}
 
 
 def _driver() -> FreeMap:
@@ -336,7 +424,7 @@ SCHEMA: dict = {
         "tool": _address(47813),
         # Optional: where `ris-testbed watch` listens. Null host (the default): no monitor, and the
         # daemons send no telemetry at all.
-        "monitor": {"host": OptStr(None, doc="IP address of the live view's monitor (`ris-testbed watch`); "
+        "monitor": {"host": OptHost(None, doc="IP address or host name of the live view's monitor (`ris-testbed watch`); "
                                             "null = none, no telemetry is sent"),
                     "port": Num(47814, ge=0, le=65535, integer=True)},
         "telemetry_interval_s": Num(0.1, ge=0.01, le=10.0,

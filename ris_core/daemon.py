@@ -148,29 +148,12 @@ def _check_memory(cfg: Mapping, layout, extra: Callable[[Mapping], dict[str, int
                               f"limits.max_array_bytes ({limit / GIB:.1f} GiB); make it smaller or raise the limit")
 
 
-def _check_driver_arguments(cfg: Mapping, kind: str, factory) -> None:
-    """Unknown keyword arguments of ``drivers.<kind>``, found without building the driver (which
-    may open a serial port): the same one line ``create_driver`` gives at start."""
-    import inspect
-
-    try:
-        signature = inspect.signature(factory)
-    except (TypeError, ValueError):
-        return
-    params = signature.parameters
-    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
-        return
-    names = [n for n, p in params.items() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
-    for key in cfg["drivers"][kind]:
-        if key != "type" and key not in names:
-            raise ConfigError(f"{source_of(cfg)}: drivers.{kind}.{key}: unknown argument for "
-                              f"{cfg['drivers'][kind]['type']}")
-
-
 def check_shared_config(cfg: Mapping, array_needs: Callable[[Mapping], dict[str, int]] | None = None) -> None:
     """What the schema cannot check, checked by every daemon alike (``ConfigError`` naming the
     file and the key): the RIS layout and the driver types. The three daemons share one file, so a
-    mistake in it stops each of them at start, not only the one that happens to use the key."""
+    mistake in it stops each of them at start, not only the one that happens to use the key. Driver
+    arguments are checked as their constructors check them, without opening a port or looking up
+    a host (the file is checked on every host, and only one of them has the device)."""
     from .signal_model import layout_from_config
 
     layout = layout_from_config(cfg)
@@ -182,18 +165,10 @@ def check_shared_config(cfg: Mapping, array_needs: Callable[[Mapping], dict[str,
             Trajectory.from_config(cfg)
         except ConfigError as exc:
             raise ConfigError(f"{source_of(cfg)}: {exc}") from None
-    from .drivers import resolve_driver
+    from .drivers import check_driver
 
     for kind, spec in cfg["drivers"].items():
-        type_name = spec["type"]
-        try:
-            factory, _ = resolve_driver(kind, type_name)
-        except LookupError:
-            raise ConfigError(f"{source_of(cfg)}: drivers.{kind}.type: unknown {kind} driver {type_name!r}") from None
-        except Exception as exc:  # ImportError, AttributeError, anything a driver module raises
-            text = " ".join(f"{type(exc).__name__}: {exc}".split())
-            raise ConfigError(f"{source_of(cfg)}: drivers.{kind}.type: cannot load {type_name}: {text}") from None
-        _check_driver_arguments(cfg, kind, factory)
+        check_driver(kind, spec, source=source_of(cfg), layout=layout)
     load_network_key(cfg)
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from ris_core.config import SCHEMA, FreeMap, List, Vec, dump_config, load_config
+from ris_core.config import SCHEMA, FreeMap, List, Opt, Vec, dump_config, load_config
 from ris_controller.algorithms.codebook import codebook_array_needs
 from ris_core.daemon import check_shared_config
 
@@ -15,6 +15,8 @@ __all__ = ["render_reference", "register"]
 
 def _kind(spec) -> str:
     name = type(spec).__name__
+    if isinstance(spec, Opt):
+        return f"{_kind(spec.spec)} or null"
     if isinstance(spec, Vec):
         return f"list of {spec.n} numbers"
     if isinstance(spec, List):
@@ -22,10 +24,19 @@ def _kind(spec) -> str:
     if isinstance(spec, FreeMap):
         return "mapping (driver type + keyword arguments)"
     return {"Num": "integer" if getattr(spec, "integer", False) else "number", "Str": "string",
-            "OptStr": "string or null", "OptNum": "number or null", "Bool": "boolean"}.get(name, name)
+            "OptStr": "string or null", "OptNum": "number or null", "Bool": "boolean",
+            "Host": "host (IP address or name)", "OptHost": "host (IP address or name) or null",
+            "SerialPort": "serial port (device path or pyserial URL)", "AnyValue": "see meaning"}.get(name, name)
 
 
 def _range(spec) -> str:
+    if isinstance(spec, Opt):
+        return _range(spec.spec)
+    if isinstance(spec, List):
+        inner = _range(spec.item) if not isinstance(spec.item, dict) else ""
+        bounds = [f"{spec.min_len}+ entries"] if spec.min_len else []
+        bounds += ["distinct"] if spec.unique else []
+        return ", ".join(bounds + ([f"each {inner}"] if inner else []))
     parts = []
     for attr, sym in (("ge", ">="), ("gt", ">"), ("le", "<="), ("lt", "<")):
         v = getattr(spec, attr, None)
@@ -34,6 +45,9 @@ def _range(spec) -> str:
     choices = getattr(spec, "choices", None)
     if choices:
         parts.append(" \\| ".join(choices))
+    match = getattr(spec, "match", None)
+    if match:
+        parts.append(match[1])
     return ", ".join(parts)
 
 
@@ -69,8 +83,44 @@ def render_reference() -> str:
     for path, kind, rng, default, doc in _rows(SCHEMA):
         lines.append(f"| `{path}` | {kind} | {rng} | `{default}` | {doc} |")
     lines.append("")
+    lines.extend(_driver_arguments())
     lines.extend(_timing_profiles())
     return "\n".join(lines)
+
+
+def _driver_arguments() -> list[str]:
+    """The arguments each built-in driver declares (its ``ARGUMENTS``): what `config --check` and
+    the constructor check, with the constructor's defaults."""
+    import inspect
+
+    from ris_core.drivers import BUILTIN, resolve_driver
+
+    lines = [
+        "## Driver arguments",
+        "",
+        "`drivers.ris`, `drivers.power_sensor` and `drivers.positioner` are a `type` and that driver's",
+        "arguments. Each built-in driver declares them (docs/drivers.md, \"How a driver declares its",
+        "arguments\"); `config --check` checks every value as the driver's constructor does, without",
+        "opening a port or looking up a host. The `emulator` drivers take none.",
+        "",
+        "| driver | argument | type | range | default | meaning |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for kind, table in BUILTIN.items():
+        for type_name in table:
+            factory, _ = resolve_driver(kind, type_name)
+            declared = getattr(factory, "ARGUMENTS", None)
+            if declared is None:
+                continue
+            params = inspect.signature(factory).parameters
+            for name, spec in declared.specs.items():
+                p = params[name]
+                default = ("(required)" if p.default is p.empty
+                           else f"`{json.dumps(list(p.default) if isinstance(p.default, tuple) else p.default)}`")
+                lines.append(f"| {kind} `{type_name}` | `{name}` | {_kind(spec)} | {_range(spec)} | {default} | "
+                             f"{getattr(spec, 'doc', '')} |")
+    lines.append("")
+    return lines
 
 
 def _timing_profiles() -> list[str]:

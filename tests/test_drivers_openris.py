@@ -300,9 +300,9 @@ async def test_server_gone_for_good(fake):
 
 
 def test_argument_checks():
-    with pytest.raises(ValueError, match="tiles: tile numbers must be distinct"):
+    with pytest.raises(ValueError, match="tiles: entries must be distinct"):
         OpenRis(host="h", tiles=[1, 1])
-    with pytest.raises(ValueError, match="state_codes: codes are 0..3"):
+    with pytest.raises(ValueError, match=r"state_codes\[1\]: must be <= 3, got 4"):
         OpenRis(host="h", state_codes=[0, 4])
 
 

@@ -12,7 +12,10 @@ the ``drivers`` section of the config::
 ``type`` is a built-in name (see ``BUILTIN``), a dotted path ``package.module:Class`` or a name
 that an installed package registers under one of the entry point groups in
 ``ENTRY_POINT_GROUPS``. Every other key is a keyword argument of the constructor. Constructors do
-no I/O; the first call (or the optional ``open()``) connects.
+no I/O; the first call (or the optional ``open()``) connects. A driver class may declare its
+arguments (``ARGUMENTS``, an :class:`Arguments`: name -> a spec of ris_core.config); its
+constructor checks them with that declaration and ``check_driver`` (``config --check``, every
+daemon at start) checks the same values without building the driver.
 
 Rules every driver keeps: blocking I/O never runs on the event loop; every wait has a timeout; the
 only exception a driver lets out of ``apply``/``read_dbm``/``move_to`` is ``DeviceError``, whose
@@ -25,11 +28,18 @@ import asyncio
 import importlib
 import importlib.metadata
 import inspect
-import math
 import threading
 from collections.abc import Awaitable, Callable, Mapping, Sequence
 from typing import Any, Protocol, TypeVar, runtime_checkable
 
+from ris_core.drivers.arguments import (
+    RECONNECT_ARGUMENTS,
+    Arguments,
+    DriverArgumentError,
+    check_bool,
+    check_number,
+    check_str,
+)
 from ris_core.errors import ConfigError, DeviceError
 from ris_core.log import get_logger
 
@@ -43,7 +53,11 @@ __all__ = [
     "ENTRY_POINT_GROUPS",
     "CONTEXT_NAMES",
     "create_driver",
+    "check_driver",
     "resolve_driver",
+    "Arguments",
+    "SUPPLIED",
+    "RECONNECT_ARGUMENTS",
     "read_back",
     "open_driver",
     "DriverArgumentError",
@@ -166,15 +180,14 @@ ENTRY_POINT_GROUPS: dict[str, str] = {
 
 # Constructor parameters with these names are filled from the caller's context, never from YAML.
 CONTEXT_NAMES: frozenset[str] = frozenset({"layout", "config", "model"})
-
-
-class DriverArgumentError(ValueError):
-    """A constructor argument is wrong; ``key`` names it so the config error can point at it."""
-
-    def __init__(self, key: str, message: str) -> None:
-        super().__init__(f"{key}: {message}")
-        self.key = key
-        self.message = message
+# What the daemons put in that context for each kind (the controller builds the RIS driver, the UE
+# agent the other two): check_driver counts these as supplied, as the daemon's create_driver will.
+_EMULATOR_LINK = frozenset({"config", "endpoint", "emulator_address", "network"})
+SUPPLIED: dict[str, frozenset[str]] = {
+    "ris": _EMULATOR_LINK | {"layout"},
+    "power_sensor": _EMULATOR_LINK,
+    "positioner": _EMULATOR_LINK,
+}
 
 
 # --- the registry --------------------------------------------------------------------------------
@@ -233,18 +246,13 @@ def _unknown_type_message(kind: str, type_name: str) -> str:
             f"or a dotted path package.module:Class{hint})")
 
 
-def create_driver(kind: str, spec: Mapping, *, source: str, context: Mapping | None = None) -> Any:
-    """Build the ``kind`` driver ("ris", "power_sensor" or "positioner") that ``spec`` describes.
-
-    ``spec`` is the ``drivers.<kind>`` mapping: ``type`` plus constructor keyword arguments.
-    ``context`` holds objects the program can supply (``layout``, ``config``, ``model`` ...); an
-    entry is passed only if the constructor has a parameter of that name. Every mistake raises a
-    one-line ``ConfigError`` naming ``source`` and the key.
-    """
+def _prepare(kind: str, spec: Mapping, *, source: str, context: Mapping, supplied: frozenset[str] = frozenset()):
+    """Everything ``create_driver`` checks before it calls the constructor: (factory, label,
+    keyword arguments, the constructor's defaults, fail). ``supplied``: context names that will be
+    there at start although ``context`` does not hold them (``check_driver``)."""
     if kind not in KINDS:
         raise ValueError(f"unknown driver kind {kind!r} (expected one of: {', '.join(KINDS)})")
     where = f"drivers.{kind}"
-    context = dict(context or {})
 
     def fail(key: str | None, message: str) -> ConfigError:
         path = f"{where}.{key}" if key else where
@@ -271,6 +279,7 @@ def create_driver(kind: str, spec: Mapping, *, source: str, context: Mapping | N
         signature = None
 
     kwargs = {k: v for k, v in spec.items() if k != "type"}
+    defaults: dict[str, Any] = {}
     for key in kwargs:
         if not isinstance(key, str):
             raise fail(None, f"keys must be strings, got {key!r}")
@@ -279,7 +288,7 @@ def create_driver(kind: str, spec: Mapping, *, source: str, context: Mapping | N
             name: p for name, p in signature.parameters.items()
             if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
         }
-        reserved = CONTEXT_NAMES | set(context)
+        reserved = CONTEXT_NAMES | set(context) | supplied
         takes_any = any(p.kind is p.VAR_KEYWORD for p in signature.parameters.values())
         settable = [n for n in params if n not in reserved]
         for key in kwargs:
@@ -288,11 +297,13 @@ def create_driver(kind: str, spec: Mapping, *, source: str, context: Mapping | N
             if key not in params and not takes_any:
                 raise fail(key, f"unknown argument for {label} (expected one of: {', '.join(settable) or 'none'})")
         for name, p in params.items():
+            if p.default is not p.empty:
+                defaults[name] = p.default
             if name in kwargs:
                 continue
             if name in context:
                 kwargs[name] = context[name]
-            elif p.default is p.empty:
+            elif p.default is p.empty and name not in supplied:
                 if name in reserved:
                     raise fail("type", f"{label} needs {name!r}, which this program does not supply")
                 raise fail(name, f"missing required argument for {label}")
@@ -303,7 +314,18 @@ def create_driver(kind: str, spec: Mapping, *, source: str, context: Mapping | N
         if positional:
             raise fail("type", f"{label} takes positional-only arguments ({', '.join(positional)}); "
                                "a driver must take keyword arguments")
+    return factory, label, kwargs, defaults, fail
 
+
+def create_driver(kind: str, spec: Mapping, *, source: str, context: Mapping | None = None) -> Any:
+    """Build the ``kind`` driver ("ris", "power_sensor" or "positioner") that ``spec`` describes.
+
+    ``spec`` is the ``drivers.<kind>`` mapping: ``type`` plus constructor keyword arguments.
+    ``context`` holds objects the program can supply (``layout``, ``config``, ``model`` ...); an
+    entry is passed only if the constructor has a parameter of that name. Every mistake raises a
+    one-line ``ConfigError`` naming ``source`` and the key.
+    """
+    factory, label, kwargs, _, fail = _prepare(kind, spec, source=source, context=dict(context or {}))
     try:
         driver = factory(**kwargs)
     except DriverArgumentError as exc:
@@ -320,6 +342,22 @@ def create_driver(kind: str, spec: Mapping, *, source: str, context: Mapping | N
     return driver
 
 
+def check_driver(kind: str, spec: Mapping, *, source: str, layout: Any = None) -> None:
+    """What ``create_driver`` would refuse, found without building the driver (no port is opened,
+    no host looked up): the type, the argument names and, for a driver that declares its
+    ``ARGUMENTS``, every value, with the RIS ``layout`` for checks that need it (``bit_map``)."""
+    context = {"layout": layout} if layout is not None and "layout" in SUPPLIED[kind] else {}
+    factory, label, kwargs, defaults, fail = _prepare(kind, spec, source=source, context=context,
+                                                      supplied=SUPPLIED[kind])
+    declared = getattr(factory, "ARGUMENTS", None)
+    if not isinstance(declared, Arguments):
+        return  # a driver without a declaration: its constructor checks the values at start
+    try:
+        declared.check({**defaults, **kwargs})
+    except DriverArgumentError as exc:
+        raise fail(exc.key, f"{exc.message} ({label})") from None
+
+
 async def read_back(driver: Any) -> list[int] | None:
     """The states a RIS reports back, or ``None`` if the driver cannot read back."""
     fn = getattr(driver, "read_back", None)
@@ -333,37 +371,6 @@ async def open_driver(driver: Any) -> None:
     fn = getattr(driver, "open", None)
     if fn is not None:
         await fn()
-
-
-# --- argument checks shared by the built-in constructors ------------------------------------------
-
-
-def check_number(key: str, value: Any, *, gt: float | None = None, ge: float | None = None,
-                 le: float | None = None, integer: bool = False) -> float | int:
-    """``value`` as a finite number within bounds, or ``DriverArgumentError`` naming ``key``."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise DriverArgumentError(key, f"must be {'an integer' if integer else 'a number'}, got {value!r}")
-    if integer and not float(value).is_integer():
-        raise DriverArgumentError(key, f"must be an integer, got {value!r}")
-    if gt is not None and not value > gt:
-        raise DriverArgumentError(key, f"must be > {gt}, got {value!r}")
-    if ge is not None and not value >= ge:
-        raise DriverArgumentError(key, f"must be >= {ge}, got {value!r}")
-    if le is not None and not value <= le:
-        raise DriverArgumentError(key, f"must be <= {le}, got {value!r}")
-    return int(value) if integer else float(value)
-
-
-def check_bool(key: str, value: Any) -> bool:
-    if not isinstance(value, bool):
-        raise DriverArgumentError(key, f"must be true or false, got {value!r}")
-    return value
-
-
-def check_str(key: str, value: Any) -> str:
-    if not isinstance(value, str) or not value:
-        raise DriverArgumentError(key, f"must be a non-empty string, got {value!r}")
-    return value
 
 
 # --- plumbing for the built-in drivers -----------------------------------------------------------
@@ -416,8 +423,8 @@ class ReconnectingDriver:
     where: str = "device"
 
     def __init__(self, *, reconnect_attempts: int = 3, reconnect_delay_s: float = 0.2) -> None:
-        self.reconnect_attempts = int(check_number("reconnect_attempts", reconnect_attempts, ge=1, integer=True))
-        self.reconnect_delay_s = float(check_number("reconnect_delay_s", reconnect_delay_s, ge=0))
+        a = Arguments(RECONNECT_ARGUMENTS).check(locals())
+        self.reconnect_attempts, self.reconnect_delay_s = a["reconnect_attempts"], a["reconnect_delay_s"]
         self._lock: asyncio.Lock | None = None
         self._connected = False
         self._closed = False

@@ -27,15 +27,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ris_core.config import Bool, List, Num, Opt, SerialPort, Str, Vec
 from ris_core.drivers import (
+    RECONNECT_ARGUMENTS,
+    Arguments,
     DeviceError,
     DeviceTimeout,
     DriverArgumentError,
     ReconnectingDriver,
     SerialLine,
-    check_bool,
-    check_number,
-    check_str,
 )
 
 __all__ = ["GrblPositioner", "GrblStatus", "parse_status", "MotionBlock", "PathPlan", "TableLimits",
@@ -303,6 +303,11 @@ class _PathRun:
         self.max_in_flight = 0  # most bytes ever sent but not yet answered (for tests and logs)
 
 
+def _travel_per_axis(travel_mm: list[float] | None, axes: str) -> None:
+    if travel_mm is not None and len(travel_mm) != len(axes):
+        raise DriverArgumentError("travel_mm", f"must list {len(axes)} lengths in mm for axes {axes}, got {travel_mm}")
+
+
 class GrblPositioner(ReconnectingDriver):
     """Positioner for a GRBL-driven table.
 
@@ -320,6 +325,25 @@ class GrblPositioner(ReconnectingDriver):
     """
 
     name = "grbl"
+    ARGUMENTS = Arguments({
+        "port": SerialPort(doc="serial device or pyserial URL"),
+        "baudrate": Num(integer=True, gt=0, doc="Grbl's is 115200"),
+        "timeout_s": Num(gt=0, doc="longest wait for an answer"),
+        "origin_m": Vec(None, 3, doc="testbed coordinates of the table's work zero [x, y, z]"),
+        "feed_mm_min": Opt(Num(gt=0), doc="feed rate of G1 moves (null: G0 rapid moves)"),
+        "axes": Str(choices=("XY", "XYZ"), doc="XY: z must equal origin_m[2]"),
+        "travel_mm": Opt(List(None, Num(gt=0)), doc="refuse targets outside [0, travel]"),
+        "tolerance_mm": Num(gt=0, doc="arrival tolerance"),
+        "move_timeout_s": Num(gt=0, doc="longest move"),
+        "poll_interval_s": Num(gt=0, doc="status polling while moving"),
+        "boot_s": Num(ge=0, doc="grace after opening the port"),
+        "unlock": Bool(doc="send $X when the controller starts in Alarm"),
+        "max_feed_mm_min": Opt(Num(gt=0), doc="the table's feed limit per axis (continuous paths)"),
+        "accel_mm_s2": Opt(Num(gt=0), doc="the table's acceleration limit per axis"),
+        "junction_deviation_mm": Opt(Num(gt=0), doc="overrides Grbl's $11"),
+        "read_settings": Bool(doc="read $110-$112/$120-$122 and $11 from the controller"),
+        **RECONNECT_ARGUMENTS,
+    }, across=lambda a, given: _travel_per_axis(a["travel_mm"], a["axes"]))
 
     def __init__(
         self,
@@ -342,33 +366,15 @@ class GrblPositioner(ReconnectingDriver):
         junction_deviation_mm: float | None = None,
         read_settings: bool = True,
     ) -> None:
-        super().__init__(reconnect_attempts=reconnect_attempts, reconnect_delay_s=reconnect_delay_s)
-        self.port = check_str("port", port)
-        self.baudrate = int(check_number("baudrate", baudrate, gt=0, integer=True))
-        self.timeout_s = float(check_number("timeout_s", timeout_s, gt=0))
-        if not isinstance(origin_m, (list, tuple)) or len(origin_m) != 3:
-            raise DriverArgumentError("origin_m", f"must be [x, y, z] in metres, got {origin_m!r}")
-        self.origin_m = np.array([check_number(f"origin_m[{i}]", v) for i, v in enumerate(origin_m)])
-        self.feed_mm_min = None if feed_mm_min is None else float(check_number("feed_mm_min", feed_mm_min, gt=0))
-        if axes not in ("XY", "XYZ"):
-            raise DriverArgumentError("axes", f"must be XY or XYZ, got {axes!r}")
-        self.axes = axes
-        if travel_mm is not None:
-            if not isinstance(travel_mm, (list, tuple)) or len(travel_mm) != len(axes):
-                raise DriverArgumentError("travel_mm", f"must list {len(axes)} lengths in mm, got {travel_mm!r}")
-            travel_mm = [check_number(f"travel_mm[{i}]", v, gt=0) for i, v in enumerate(travel_mm)]
-        self.travel_mm = travel_mm
-        self.tolerance_mm = float(check_number("tolerance_mm", tolerance_mm, gt=0))
-        self.move_timeout_s = float(check_number("move_timeout_s", move_timeout_s, gt=0))
-        self.poll_interval_s = float(check_number("poll_interval_s", poll_interval_s, gt=0))
-        self.boot_s = float(check_number("boot_s", boot_s, ge=0))
-        self.unlock = check_bool("unlock", unlock)
-        self.max_feed_mm_min = (None if max_feed_mm_min is None
-                                else float(check_number("max_feed_mm_min", max_feed_mm_min, gt=0)))
-        self.accel_mm_s2 = None if accel_mm_s2 is None else float(check_number("accel_mm_s2", accel_mm_s2, gt=0))
-        self.junction_deviation_mm = (None if junction_deviation_mm is None else
-                                      float(check_number("junction_deviation_mm", junction_deviation_mm, gt=0)))
-        self.read_settings = check_bool("read_settings", read_settings)
+        a = self.ARGUMENTS.check(locals())  # the parameters, by the one declaration config --check uses
+        super().__init__(reconnect_attempts=a["reconnect_attempts"], reconnect_delay_s=a["reconnect_delay_s"])
+        self.port, self.baudrate, self.timeout_s = a["port"], a["baudrate"], a["timeout_s"]
+        self.origin_m = np.array(a["origin_m"])
+        self.feed_mm_min, self.axes, self.travel_mm = a["feed_mm_min"], a["axes"], a["travel_mm"]
+        self.tolerance_mm, self.move_timeout_s = a["tolerance_mm"], a["move_timeout_s"]
+        self.poll_interval_s, self.boot_s, self.unlock = a["poll_interval_s"], a["boot_s"], a["unlock"]
+        self.max_feed_mm_min, self.accel_mm_s2 = a["max_feed_mm_min"], a["accel_mm_s2"]
+        self.junction_deviation_mm, self.read_settings = a["junction_deviation_mm"], a["read_settings"]
         self._settings: dict[int, float] = {}
         self._settings_connection = 0  # the connection the settings were read on
         self._path: _PathRun | None = None

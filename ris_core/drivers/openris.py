@@ -38,13 +38,14 @@ from typing import Any
 
 import numpy as np
 
+from ris_core.config import AnyValue, Host, List, Num, Opt
 from ris_core.drivers import (
+    RECONNECT_ARGUMENTS,
+    Arguments,
     DeviceTimeout,
     DriverArgumentError,
     LinkLost,
     ReconnectingDriver,
-    check_number,
-    check_str,
     states_array,
 )
 from ris_core.drivers.bitmap import OPENRIS_PRESETS, BitMap, build_bit_map
@@ -98,6 +99,29 @@ def parse_tile_message(msg: bytes) -> tuple[int, np.ndarray]:
     return int(msg[:2]), bits[:, 0] * 2 + bits[:, 1]
 
 
+# Two ASCII digits on the wire: 1..99 is all a message can name (tile and tiles must be known_tiles).
+_KNOWN_TILE = Num(integer=True, ge=1, le=99)
+
+
+def _openris_across(a: dict, given: dict) -> dict:
+    """The tiles the server knows, and the bit map on as many cells as they have."""
+    known = a["known_tiles"]
+    if a["tiles"] is None:
+        tiles = [_known("tile", a["tile"], known)]
+    else:
+        tiles = [_known(f"tiles[{i}]", t, known) for i, t in enumerate(a["tiles"])]
+    bit_map = openris_bit_map(a["bit_map"], board_cells=TILE_CELLS * len(tiles), layout=given.get("layout"))
+    codes = np.arange(4, dtype=np.int64) if a["state_codes"] is None else np.array(a["state_codes"], dtype=np.int64)
+    return {"tiles": tiles, "bit_map": bit_map, "state_codes": codes}
+
+
+def _known(key: str, tile: int, known: list[int]) -> int:
+    if tile not in known:
+        raise DriverArgumentError(key, f"tile {tile} is not one the server knows ({', '.join(map(str, known))}; "
+                                       "set known_tiles if your socket server drives more)")
+    return tile
+
+
 class OpenRis(ReconnectingDriver):
     """RIS driver for OpenRIS tiles behind the Pi's socket server.
 
@@ -110,6 +134,18 @@ class OpenRis(ReconnectingDriver):
     """
 
     name = "openris"
+    ARGUMENTS = Arguments({
+        "host": Host(doc="the Raspberry Pi running the socket server"),
+        "port": Num(integer=True, ge=1, le=65535, doc="its TCP port"),
+        "tile": Num(integer=True, doc="the one tile; one of known_tiles"),
+        "tiles": Opt(List(None, Num(integer=True), min_len=1, unique=True), doc="several tiles, each one of known_tiles; board cell k on tiles[k // 256]"),
+        "timeout_s": Num(gt=0, doc="longest wait for a connection or an acknowledgement"),
+        "bit_map": AnyValue(doc="element -> board cell (docs/drivers.md, bit_map)"),
+        "state_codes": Opt(List(None, Num(integer=True, ge=0, le=3), min_len=1),
+                           doc="2-bit control code of each alphabet index"),
+        "known_tiles": List(None, _KNOWN_TILE, min_len=1, doc="tile numbers the server has pins for"),
+        **RECONNECT_ARGUMENTS,
+    }, across=_openris_across)
 
     def __init__(
         self,
@@ -125,46 +161,17 @@ class OpenRis(ReconnectingDriver):
         known_tiles: Sequence[int] = DEFAULT_KNOWN_TILES,
         layout: Any = None,
     ) -> None:
-        super().__init__(reconnect_attempts=reconnect_attempts, reconnect_delay_s=reconnect_delay_s)
-        self.host = check_str("host", host)
-        self.port = int(check_number("port", port, ge=1, le=65535, integer=True))
-        if not isinstance(known_tiles, (list, tuple)) or not known_tiles:
-            raise DriverArgumentError("known_tiles", f"must be a non-empty list of tile numbers, got {known_tiles!r}")
-        # Two ASCII digits on the wire: 1..99 is all the message can name.
-        self.known_tiles = [int(check_number(f"known_tiles[{i}]", t, ge=1, le=99, integer=True))
-                            for i, t in enumerate(known_tiles)]
-        if tiles is None:
-            self.tiles = [self._known("tile", tile)]
-        else:
-            if not isinstance(tiles, (list, tuple)) or not tiles:
-                raise DriverArgumentError("tiles", f"must be a non-empty list of tile numbers, got {tiles!r}")
-            self.tiles = [self._known(f"tiles[{i}]", t) for i, t in enumerate(tiles)]
-            if len(set(self.tiles)) != len(self.tiles):
-                raise DriverArgumentError("tiles", "tile numbers must be distinct")
-        self.timeout_s = float(check_number("timeout_s", timeout_s, gt=0))
-        self.bit_map: BitMap = openris_bit_map(bit_map, board_cells=TILE_CELLS * len(self.tiles), layout=layout)
-        if state_codes is None:
-            self.state_codes = np.arange(4, dtype=np.int64)
-        else:
-            if not isinstance(state_codes, (list, tuple)) or not state_codes:
-                raise DriverArgumentError("state_codes", f"must be a list of codes 0..3, got {state_codes!r}")
-            for v in state_codes:
-                if isinstance(v, bool) or v not in (0, 1, 2, 3):
-                    raise DriverArgumentError("state_codes", f"codes are 0..3, got {v!r}")
-            self.state_codes = np.array(state_codes, dtype=np.int64)
+        a = self.ARGUMENTS.check(locals())  # the parameters, by the one declaration config --check uses
+        super().__init__(reconnect_attempts=a["reconnect_attempts"], reconnect_delay_s=a["reconnect_delay_s"])
+        self.host, self.port, self.timeout_s = a["host"], a["port"], a["timeout_s"]
+        self.known_tiles, self.tiles = a["known_tiles"], a["tiles"]
+        self.bit_map: BitMap = a["bit_map"]
+        self.state_codes = a["state_codes"]
         self.where = f"{self.name} at {self.host}:{self.port}"
         self._reader: asyncio.StreamReader | None = None
         self._writer: asyncio.StreamWriter | None = None
         self.last_board: np.ndarray | None = None
         self._mapping_logged = False
-
-    def _known(self, key: str, value: Any) -> int:
-        t = int(check_number(key, value, integer=True))
-        if t not in self.known_tiles:
-            known = ", ".join(map(str, self.known_tiles))
-            raise DriverArgumentError(key, f"tile {t} is not one the server knows ({known}; set known_tiles "
-                                           "if your socket server drives more)")
-        return t
 
     async def _connect(self) -> None:
         try:

@@ -26,14 +26,14 @@ from typing import Any
 
 import numpy as np
 
+from ris_core.config import AnyValue, Bool, List, Num, Opt, SerialPort
 from ris_core.drivers import (
+    RECONNECT_ARGUMENTS,
+    Arguments,
     DeviceTimeout,
     DriverArgumentError,
     ReconnectingDriver,
     SerialLine,
-    check_bool,
-    check_number,
-    check_str,
     states_array,
 )
 from ris_core.drivers.bitmap import BitMap, build_bit_map
@@ -98,6 +98,22 @@ class OpenSourceRis(ReconnectingDriver):
     """
 
     name = "opensourceris"
+    ARGUMENTS = Arguments({
+        "port": SerialPort(doc="serial device or pyserial URL"),
+        "baudrate": Num(integer=True, gt=0, doc="the board's is 115200"),
+        "timeout_s": Num(gt=0, doc="longest wait for an answer"),
+        "bit_map": AnyValue(doc="element -> board bit (docs/drivers.md, bit_map)"),
+        "echo_check": Opt(Bool(), doc="compare the board's ?Pattern echo with every pattern sent"),
+        "state_values": Opt(List(None, Num(integer=True, ge=0, le=1), min_len=1),
+                            doc="board bit of each alphabet index"),
+        "reset_on_connect": Bool(doc="send !Reset and wait for #READY! when connecting"),
+        "verify": Opt(Bool(), doc="old name of echo_check"),
+        **RECONNECT_ARGUMENTS,
+    }, across=lambda a, given: {
+        "echo_check": _echo_check(a["echo_check"], a["verify"]),
+        "bit_map": build_bit_map(a["bit_map"], board_cells=BOARD_CELLS, layout=given.get("layout")),
+        "state_values": _state_values(a["state_values"]),
+    })
 
     def __init__(
         self,
@@ -113,14 +129,12 @@ class OpenSourceRis(ReconnectingDriver):
         verify: bool | None = None,
         layout: Any = None,
     ) -> None:
-        super().__init__(reconnect_attempts=reconnect_attempts, reconnect_delay_s=reconnect_delay_s)
-        self.port = check_str("port", port)
-        self.baudrate = int(check_number("baudrate", baudrate, gt=0, integer=True))
-        self.timeout_s = float(check_number("timeout_s", timeout_s, gt=0))
-        self.echo_check = _echo_check(echo_check, verify)
-        self.reset_on_connect = check_bool("reset_on_connect", reset_on_connect)
-        self.bit_map: BitMap = build_bit_map(bit_map, board_cells=BOARD_CELLS, layout=layout)
-        self.state_values = _state_values(state_values)
+        a = self.ARGUMENTS.check(locals())  # the parameters, by the one declaration config --check uses
+        super().__init__(reconnect_attempts=a["reconnect_attempts"], reconnect_delay_s=a["reconnect_delay_s"])
+        self.port, self.baudrate, self.timeout_s = a["port"], a["baudrate"], a["timeout_s"]
+        self.echo_check, self.reset_on_connect = a["echo_check"], a["reset_on_connect"]
+        self.bit_map: BitMap = a["bit_map"]
+        self.state_values = a["state_values"]
         self.where = f"{self.name} on {self.port}"
         self._line = SerialLine(self.port, self.baudrate, self.where)
         self._n_elements: int | None = self.bit_map.num_elements
@@ -285,24 +299,13 @@ def _is_banner(line: bytes) -> bool:
     return line == b"#READY!" or _BANNER_RE.fullmatch(line) is not None
 
 
-def _echo_check(echo_check: Any, verify: Any) -> bool:
-    if echo_check is None and verify is None:
-        return False
+def _echo_check(echo_check: bool | None, verify: bool | None) -> bool:
+    """echo_check and verify (its old name), both checked booleans or None: the one given."""
     if echo_check is not None and verify is not None and echo_check != verify:
         raise DriverArgumentError("verify", "is the old name of echo_check; give one of them")
-    if echo_check is not None:
-        return check_bool("echo_check", echo_check)
-    return check_bool("verify", verify)
+    return bool(echo_check if echo_check is not None else verify)
 
 
-def _state_values(values: Sequence[int] | None) -> np.ndarray:
-    if values is None:
-        return np.array([0, 1], dtype=np.int64)
-    if not isinstance(values, (list, tuple)) or not values:
-        raise DriverArgumentError("state_values", f"must be a list of 0/1 per alphabet index, got {values!r}")
-    out = []
-    for v in values:
-        if isinstance(v, bool) or v not in (0, 1):
-            raise DriverArgumentError("state_values", f"a 1-bit board takes 0 or 1, got {v!r}")
-        out.append(int(v))
-    return np.array(out, dtype=np.int64)
+def _state_values(values: list[int] | None) -> np.ndarray:
+    """The board bit of each alphabet index (checked 0/1 values), index = bit by default."""
+    return np.array([0, 1] if values is None else values, dtype=np.int64)

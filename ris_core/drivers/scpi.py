@@ -19,14 +19,14 @@ import asyncio
 import re
 from collections.abc import Sequence
 
+from ris_core.config import Bool, Host, List, Num, Opt, Str
 from ris_core.drivers import (
+    RECONNECT_ARGUMENTS,
+    Arguments,
     DeviceTimeout,
     DriverArgumentError,
     LinkLost,
     ReconnectingDriver,
-    check_bool,
-    check_number,
-    check_str,
 )
 from ris_core.errors import DeviceError
 
@@ -171,6 +171,11 @@ class _VisaLink:
         await asyncio.to_thread(self._close_blocking)
 
 
+def _one_link(host: str | None, resource: str | None) -> None:
+    if (host is None) == (resource is None):
+        raise DriverArgumentError("host", "give exactly one of host (raw socket) and resource (VISA)")
+
+
 class ScpiPowerSensor(ReconnectingDriver):
     """Power readings from a SCPI instrument.
 
@@ -183,6 +188,20 @@ class ScpiPowerSensor(ReconnectingDriver):
     """
 
     name = "scpi"
+    ARGUMENTS = Arguments({
+        "host": Opt(Host(), doc="the instrument, raw SCPI socket"),
+        "port": Num(integer=True, ge=1, le=65535, doc="its TCP port"),
+        "resource": Opt(Str(), doc="a VISA resource string (instead of host)"),
+        "query": Str(match=(re.compile(r"[^\r\n]*\?"), "one SCPI query ending in '?'"),
+                     doc="the measurement query"),
+        "setup": List(None, Str(match=(re.compile(r"[^\r\n]+"), "one command, without newlines")),
+                      doc="commands sent on every (re)connection"),
+        "timeout_s": Num(gt=0, doc="longest wait for an answer"),
+        "identify": Bool(doc="ask *IDN? on connect"),
+        "check_errors": Bool(doc="after setup, fail on anything in the error queue"),
+        "visa_library": Str(empty=True, doc="the PyVISA backend, e.g. @py ('' = PyVISA's default)"),
+        **RECONNECT_ARGUMENTS,
+    }, across=lambda a, given: _one_link(a["host"], a["resource"]))
 
     def __init__(
         self,
@@ -198,27 +217,11 @@ class ScpiPowerSensor(ReconnectingDriver):
         reconnect_attempts: int = 3,
         reconnect_delay_s: float = 0.2,
     ) -> None:
-        super().__init__(reconnect_attempts=reconnect_attempts, reconnect_delay_s=reconnect_delay_s)
-        if (host is None) == (resource is None):
-            raise DriverArgumentError("host", "give exactly one of host (raw socket) and resource (VISA)")
-        self.host = None if host is None else check_str("host", host)
-        self.port = int(check_number("port", port, ge=1, le=65535, integer=True))
-        self.resource = None if resource is None else check_str("resource", resource)
-        self.query = check_str("query", query)
-        if "\n" in self.query or not self.query.endswith("?"):
-            raise DriverArgumentError("query", f"must be one SCPI query ending in '?', got {query!r}")
-        if isinstance(setup, str) or not isinstance(setup, (list, tuple)):
-            raise DriverArgumentError("setup", f"must be a list of commands, got {setup!r}")
-        self.setup = [check_str(f"setup[{i}]", c) for i, c in enumerate(setup)]
-        for i, c in enumerate(self.setup):
-            if "\n" in c:
-                raise DriverArgumentError(f"setup[{i}]", "one command per entry, without newlines")
-        self.timeout_s = float(check_number("timeout_s", timeout_s, gt=0))
-        self.identify = check_bool("identify", identify)
-        self.check_errors = check_bool("check_errors", check_errors)
-        if not isinstance(visa_library, str):
-            raise DriverArgumentError("visa_library", f"must be a string, got {visa_library!r}")
-        self.visa_library = visa_library
+        a = self.ARGUMENTS.check(locals())  # the parameters, by the one declaration config --check uses
+        super().__init__(reconnect_attempts=a["reconnect_attempts"], reconnect_delay_s=a["reconnect_delay_s"])
+        self.host, self.port, self.resource = a["host"], a["port"], a["resource"]
+        self.query, self.setup, self.timeout_s = a["query"], a["setup"], a["timeout_s"]
+        self.identify, self.check_errors, self.visa_library = a["identify"], a["check_errors"], a["visa_library"]
         self.where = (f"{self.name} at {self.host}:{self.port}" if self.host is not None
                       else f"{self.name} at {self.resource}")
         self._link: _TcpLink | _VisaLink = _TcpLink(self) if self.host is not None else _VisaLink(self)

@@ -12,7 +12,8 @@ import asyncio
 import sys
 from collections.abc import Sequence
 
-from ris_core.drivers import check_bool, check_number
+from ris_core.config import Bool, Num
+from ris_core.drivers import Arguments
 from ris_core.errors import DeviceError
 
 __all__ = ["StaticRis", "StaticPowerSensor", "StaticPositioner"]
@@ -22,6 +23,7 @@ class StaticRis:
     """Remembers the last configuration in ``states``; there is no board."""
 
     name = "static"
+    ARGUMENTS = Arguments({})
 
     def __init__(self) -> None:
         self.states: list[int] | None = None
@@ -45,9 +47,10 @@ class StaticPowerSensor:
     """Always reads ``power_dbm``."""
 
     name = "static"
+    ARGUMENTS = Arguments({"power_dbm": Num(doc="the reading")})
 
     def __init__(self, power_dbm: float = -60.0) -> None:
-        self.power_dbm = float(check_number("power_dbm", power_dbm))
+        self.power_dbm = self.ARGUMENTS.check(locals())["power_dbm"]
 
     async def read_dbm(self, n: int) -> list[float]:
         if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 100_000:
@@ -62,9 +65,10 @@ class StaticPositioner:
     """No table. ``prompt``: print the target on stderr and wait for Enter on stdin."""
 
     name = "static"
+    ARGUMENTS = Arguments({"prompt": Bool(doc="ask on the terminal before every move")})
 
     def __init__(self, prompt: bool = False) -> None:
-        self.prompt = check_bool("prompt", prompt)
+        self.prompt = self.ARGUMENTS.check(locals())["prompt"]
         self.position_m: tuple[float, float, float] | None = None
 
     async def move_to(self, position_m: tuple[float, float, float]) -> None:
