@@ -16,6 +16,7 @@ import contextlib
 import errno
 import os
 import signal
+import socket
 import sys
 import types
 from collections.abc import Awaitable, Callable, Mapping
@@ -172,6 +173,19 @@ def check_shared_config(cfg: Mapping, array_needs: Callable[[Mapping], dict[str,
     load_network_key(cfg)
 
 
+def _resolve_bind_host(cfg: Mapping, network_name: str) -> None:
+    """Look up the host this daemon binds to (``config --check`` checks its syntax only, so that
+    one file can be checked anywhere): a name that does not resolve is one line, not a traceback."""
+    host, port = cfg["network"][network_name]["host"], cfg["network"][network_name]["port"]
+    try:
+        socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+    except socket.gaierror as exc:
+        raise ConfigError(f"{source_of(cfg)}: network.{network_name}.host: cannot resolve {host!r}: "
+                          f"{exc.strerror or exc}") from None
+    except UnicodeError as exc:  # a label the IDNA codec refuses (e.g. longer than 63 characters)
+        raise ConfigError(f"{source_of(cfg)}: network.{network_name}.host: cannot resolve {host!r}: {exc}") from None
+
+
 class OneLineArgumentParser(argparse.ArgumentParser):
     """A usage error as one line (``prog: error: ...``) and exit status 2, without argparse's
     usage block (``--help`` still shows it)."""
@@ -260,6 +274,7 @@ def run_daemon(
 
     try:
         loop_factory = event_loop_factory(cfg)
+        _resolve_bind_host(cfg, network_name)
     except ConfigError as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)
         return 2
@@ -276,6 +291,10 @@ def run_daemon(
             log.error("io_error", error=what)
             print(f"{name}: error: {what}", file=sys.stderr)
             return EX_IOERR
+        if isinstance(exc, socket.gaierror):  # a name that stopped resolving after the start check
+            print(f"{name}: error: cannot resolve a host name: {exc.strerror or exc} ({source_of(cfg)}: network)",
+                  file=sys.stderr)
+            return 2
         if exc.errno in (errno.EADDRINUSE, errno.EADDRNOTAVAIL, errno.EACCES):
             print(f"{name}: error: cannot bind: {exc.strerror} ({source_of(cfg)}: network.{network_name})", file=sys.stderr)
             return 2

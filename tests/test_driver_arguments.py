@@ -8,6 +8,9 @@ a port or looking up a host, and a network host is checked as a host.
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import pytest
 import yaml
 
@@ -220,3 +223,22 @@ def test_a_serial_port_spec_never_opens_the_port():
     spec = SerialPort()
     for port in ("/dev/ttyUSB9", "COM7", "loop://", "socket://[::1]:7000", "spy://"):
         assert spec.check(port, "port") == port
+
+
+_MODULES = {"emulator": "channel_emulator.daemon", "controller": "ris_controller.daemon",
+            "ue_agent": "ue_agent.daemon"}
+
+
+@pytest.mark.parametrize("name", list(_MODULES))
+def test_a_bind_host_that_does_not_resolve_is_one_line_at_daemon_start(tmp_path, key, name):
+    # RFC 6761: names under .invalid never resolve, so the syntax check passes and the lookup fails
+    ports = {n: {"port": 0} for n in ("emulator", "controller", "ue_agent", "tool")}
+    ports[name] = {"host": "no-such-host.invalid", "port": 0}
+    path = _write(tmp_path, {"network": {"key_file": key, **ports}})
+    extra = ["--out", str(tmp_path / "out")] if name == "ue_agent" else []
+    run = subprocess.run([sys.executable, "-m", _MODULES[name], "--config", str(path), *extra],
+                         capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+    lines = run.stderr.strip().splitlines()
+    assert run.returncode == 2 and len(lines) == 1, run.stderr[-800:]
+    assert f"{path}: network.{name}.host: cannot resolve 'no-such-host.invalid'" in lines[0]
+    assert "Traceback" not in run.stderr
