@@ -22,7 +22,7 @@ import types
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
 
-from .config import DEFAULT_KEY_FILE, GIB, key_path, load_config, source_of
+from .config import DEFAULT_KEY_FILE, GIB, is_host, key_path, load_config, source_of
 from .errors import ConfigError, DeviceError
 from .results import EX_IOERR, is_io_error
 from .log import configure_logging, get_logger
@@ -40,7 +40,8 @@ ROLE_OF = {"emulator": Role.EMULATOR, "controller": Role.CONTROLLER, "ue_agent":
 def parse_peer(text: str) -> tuple[str, tuple[str, int]]:
     name, sep, addr = text.partition("=")
     host, _, port = addr.rpartition(":")
-    if not sep or name not in NAMES or not host or not port.isdigit() or not 0 < int(port) < 65536:
+    if (not sep or name not in NAMES or not is_host(host.strip("[]")) or not port.isdigit()
+            or not 0 < int(port) < 65536):
         raise argparse.ArgumentTypeError(f"expected NAME=HOST:PORT with NAME one of {', '.join(NAMES)}, got {text!r}")
     return name, (host.strip("[]"), int(port))
 

@@ -242,3 +242,20 @@ def test_a_bind_host_that_does_not_resolve_is_one_line_at_daemon_start(tmp_path,
     assert run.returncode == 2 and len(lines) == 1, run.stderr[-800:]
     assert f"{path}: network.{name}.host: cannot resolve 'no-such-host.invalid'" in lines[0]
     assert "Traceback" not in run.stderr
+
+
+@pytest.mark.parametrize("text, ok", [
+    ("controller=127.0.0.1:47811", True), ("ue_agent=[::1]:47812", True), ("emulator=lab-pi.local:47810", True),
+    ("emulator=not an ip;rm -rf:47810", False), ("controller=192.168.0.300:47811", False), ("tool=:47813", False),
+])
+def test_a_peer_override_host_is_checked_as_a_host(text, ok):
+    import argparse
+
+    from ris_core.daemon import parse_peer
+
+    if ok:
+        name, (host, port) = parse_peer(text)
+        assert f"{name}=" in text and host in text and str(port) in text
+    else:
+        with pytest.raises(argparse.ArgumentTypeError, match="expected NAME=HOST:PORT"):
+            parse_peer(text)
