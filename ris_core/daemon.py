@@ -16,12 +16,13 @@ import contextlib
 import errno
 import os
 import signal
+import socket
 import sys
 import types
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
 
-from .config import DEFAULT_KEY_FILE, GIB, key_path, load_config, source_of
+from .config import DEFAULT_KEY_FILE, GIB, is_host, key_path, load_config, source_of
 from .errors import ConfigError, DeviceError
 from .results import EX_IOERR, is_io_error
 from .log import configure_logging, get_logger
@@ -39,7 +40,8 @@ ROLE_OF = {"emulator": Role.EMULATOR, "controller": Role.CONTROLLER, "ue_agent":
 def parse_peer(text: str) -> tuple[str, tuple[str, int]]:
     name, sep, addr = text.partition("=")
     host, _, port = addr.rpartition(":")
-    if not sep or name not in NAMES or not host or not port.isdigit() or not 0 < int(port) < 65536:
+    if (not sep or name not in NAMES or not is_host(host.strip("[]")) or not port.isdigit()
+            or not 0 < int(port) < 65536):
         raise argparse.ArgumentTypeError(f"expected NAME=HOST:PORT with NAME one of {', '.join(NAMES)}, got {text!r}")
     return name, (host.strip("[]"), int(port))
 
@@ -148,29 +150,12 @@ def _check_memory(cfg: Mapping, layout, extra: Callable[[Mapping], dict[str, int
                               f"limits.max_array_bytes ({limit / GIB:.1f} GiB); make it smaller or raise the limit")
 
 
-def _check_driver_arguments(cfg: Mapping, kind: str, factory) -> None:
-    """Unknown keyword arguments of ``drivers.<kind>``, found without building the driver (which
-    may open a serial port): the same one line ``create_driver`` gives at start."""
-    import inspect
-
-    try:
-        signature = inspect.signature(factory)
-    except (TypeError, ValueError):
-        return
-    params = signature.parameters
-    if any(p.kind is p.VAR_KEYWORD for p in params.values()):
-        return
-    names = [n for n, p in params.items() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
-    for key in cfg["drivers"][kind]:
-        if key != "type" and key not in names:
-            raise ConfigError(f"{source_of(cfg)}: drivers.{kind}.{key}: unknown argument for "
-                              f"{cfg['drivers'][kind]['type']}")
-
-
 def check_shared_config(cfg: Mapping, array_needs: Callable[[Mapping], dict[str, int]] | None = None) -> None:
     """What the schema cannot check, checked by every daemon alike (``ConfigError`` naming the
     file and the key): the RIS layout and the driver types. The three daemons share one file, so a
-    mistake in it stops each of them at start, not only the one that happens to use the key."""
+    mistake in it stops each of them at start, not only the one that happens to use the key. Driver
+    arguments are checked as their constructors check them, without opening a port or looking up
+    a host (the file is checked on every host, and only one of them has the device)."""
     from .signal_model import layout_from_config
 
     layout = layout_from_config(cfg)
@@ -182,25 +167,24 @@ def check_shared_config(cfg: Mapping, array_needs: Callable[[Mapping], dict[str,
             Trajectory.from_config(cfg)
         except ConfigError as exc:
             raise ConfigError(f"{source_of(cfg)}: {exc}") from None
-    from .drivers import resolve_driver
+    from .drivers import check_driver
 
     for kind, spec in cfg["drivers"].items():
-        type_name = spec["type"]
-        try:
-            factory, _ = resolve_driver(kind, type_name)
-        except LookupError:
-            raise ConfigError(f"{source_of(cfg)}: drivers.{kind}.type: unknown {kind} driver {type_name!r}") from None
-        except Exception as exc:  # ImportError, AttributeError, anything a driver module raises
-            text = " ".join(f"{type(exc).__name__}: {exc}".split())
-            raise ConfigError(f"{source_of(cfg)}: drivers.{kind}.type: cannot load {type_name}: {text}") from None
-        _check_driver_arguments(cfg, kind, factory)
-        check_install = getattr(factory, "check_install", None)  # a driver's optional packages
-        if callable(check_install):
-            try:
-                check_install(spec)
-            except ConfigError as exc:
-                raise ConfigError(f"{source_of(cfg)}: drivers.{kind}: {exc}") from None
+        check_driver(kind, spec, source=source_of(cfg), layout=layout)
     load_network_key(cfg)
+
+
+def _resolve_bind_host(cfg: Mapping, network_name: str) -> None:
+    """Look up the host this daemon binds to (``config --check`` checks its syntax only, so that
+    one file can be checked anywhere): a name that does not resolve is one line, not a traceback."""
+    host, port = cfg["network"][network_name]["host"], cfg["network"][network_name]["port"]
+    try:
+        socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+    except socket.gaierror as exc:
+        raise ConfigError(f"{source_of(cfg)}: network.{network_name}.host: cannot resolve {host!r}: "
+                          f"{exc.strerror or exc}") from None
+    except UnicodeError as exc:  # a label the IDNA codec refuses (e.g. longer than 63 characters)
+        raise ConfigError(f"{source_of(cfg)}: network.{network_name}.host: cannot resolve {host!r}: {exc}") from None
 
 
 class OneLineArgumentParser(argparse.ArgumentParser):
@@ -300,6 +284,7 @@ def run_daemon(
 
     try:
         loop_factory = event_loop_factory(cfg)
+        _resolve_bind_host(cfg, network_name)
     except ConfigError as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)
         return 2
@@ -316,6 +301,10 @@ def run_daemon(
             log.error("io_error", error=what)
             print(f"{name}: error: {what}", file=sys.stderr)
             return EX_IOERR
+        if isinstance(exc, socket.gaierror):  # a name that stopped resolving after the start check
+            print(f"{name}: error: cannot resolve a host name: {exc.strerror or exc} ({source_of(cfg)}: network)",
+                  file=sys.stderr)
+            return 2
         if exc.errno in (errno.EADDRINUSE, errno.EADDRNOTAVAIL, errno.EACCES):
             print(f"{name}: error: cannot bind: {exc.strerror} ({source_of(cfg)}: network.{network_name})", file=sys.stderr)
             return 2
