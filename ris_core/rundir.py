@@ -152,13 +152,17 @@ class RunDir:
     def __init__(self, out: str | Path) -> None:
         self.path = Path(out)
         self._lock_fd: int | None = None
-        self.manifest: dict | None = None
+        self.manifest: dict | None = None  # written (commit); finish() updates only this one
+        self.pending: dict | None = None  # decided, not yet written
         self.moved_to: Path | None = None
 
     # --- ownership ---------------------------------------------------------------------------------
 
-    def lock(self) -> "RunDir":
-        """Create the directory if needed and take its lock; a second owner is refused."""
+    def lock(self, *, claim: bool = True) -> "RunDir":
+        """Create the directory if needed and take its lock; a second owner is refused.
+
+        ``claim=False`` leaves ``.lock``'s text (the owner's pid, for a second process's message)
+        as it is until :meth:`commit`, so a resume refused in between changes no byte there."""
         try:
             self.path.mkdir(parents=True, exist_ok=True)
             fd = os.open(self.path / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
@@ -178,13 +182,17 @@ class RunDir:
                 raise RunDirError(f"{self.path}: another process{who} is writing this run directory; "
                                   "stop it or use another --out") from None
             raise RunDirError(f"{self.path}: cannot lock {LOCK}: {exc.strerror}") from None
+        self._lock_fd = fd
+        if claim:
+            self._claim()
+        return self
+
+    def _claim(self) -> None:
         try:  # who owns it, for the message a second process prints (best effort)
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            os.ftruncate(self._lock_fd, 0)
+            os.pwrite(self._lock_fd, f"{os.getpid()}\n".encode(), 0)
         except OSError:
             pass
-        self._lock_fd = fd
-        return self
 
     def close(self) -> None:
         if self._lock_fd is not None:
@@ -243,11 +251,19 @@ class RunDir:
 
     def begin(self, cfg: Mapping, threshold_dbm: float, algorithm: str, *, fresh: bool,
               fresh_flag: str = "--fresh", extra: Mapping | None = None) -> bool:
-        """Decide whether this process resumes the run in the directory; write ``run.json``.
+        """:meth:`decide`, then :meth:`commit` at once (nothing to check in the records first)."""
+        resume = self.decide(cfg, threshold_dbm, algorithm, fresh=fresh, fresh_flag=fresh_flag, extra=extra)
+        self.commit()
+        return resume
 
-        Returns True to resume (same hash), False for a new run (nothing there, or ``fresh``,
-        which moves what is there aside). Raises :class:`RunDirError` for another run's directory.
-        Call with the lock held."""
+    def decide(self, cfg: Mapping, threshold_dbm: float, algorithm: str, *, fresh: bool,
+               fresh_flag: str = "--fresh", extra: Mapping | None = None) -> bool:
+        """Decide whether this process resumes the run in the directory, writing nothing there
+        (but for ``fresh``, which moves what is there aside): the manifest waits in ``pending``
+        for :meth:`commit`, so a resume the records then refuse leaves ``run.json`` as it was.
+
+        Returns True to resume (same hash), False for a new run (nothing there, or ``fresh``).
+        Raises :class:`RunDirError` for another run's directory. Call with the lock held."""
         assert self._lock_fd is not None, "lock() first"
         digest = run_hash(cfg, threshold_dbm, algorithm)
         keys = result_keys(cfg, threshold_dbm, algorithm)
@@ -284,9 +300,15 @@ class RunDir:
             "config": {k: v for k, v in cfg.items() if not str(k).startswith("_")},
             **(extra or {}),
         }
-        self.manifest = manifest
-        self.write_manifest()
+        self.pending = manifest
         return resume
+
+    def commit(self) -> None:
+        """Write the manifest :meth:`decide` prepared: from here on the run is this process's."""
+        assert self.pending is not None, "decide() first"
+        self.manifest, self.pending = self.pending, None
+        self._claim()
+        self.write_manifest()
 
     def write_manifest(self) -> None:
         write_json_atomic(self.path / MANIFEST, self.manifest)
