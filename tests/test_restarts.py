@@ -19,7 +19,7 @@ import numpy as np
 
 from ris_core.results import RESULT_COLUMNS, TRACE_COLUMNS
 from ris_core.scan import scan_positions
-from ue_agent.daemon import prune_trace, recorded_positions
+from ue_agent.resume import prune_trace, recorded_positions
 
 from test_reliability_support import (
     DaemonSet, fast_config, pause, reference_rows, rows, run_config, same_rows, start_three,
@@ -182,7 +182,7 @@ def test_resume_ignores_a_torn_row_and_drops_trials_of_an_unrecorded_position(tm
     other = f"random_max,{thr},5,0.1,0.2,0.0,1,x,0,-61.0,-62.0,1,-61.0\n"  # another run's row: kept
     trace.write_text(",".join(TRACE_COLUMNS) + "\n" + trial(0, 1) + other + trial(1, 1) + trial(1, 2)
                      + f"{strategy},{thr},1,0.1")  # position 1 is not in results.csv, plus a torn line
-    start = recorded_positions(res, strategy, thr)
+    start = recorded_positions(res, strategy, thr, [[0.1, 0.2, 0.0], [0.1, 0.3, 0.0]])
     assert start == 1
     assert prune_trace(trace, strategy, thr, start) == 2
     kept = _assert_whole_csv(trace, TRACE_COLUMNS)

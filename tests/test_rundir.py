@@ -17,10 +17,11 @@ from ris_core.results import (
     RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, MalformedRecord, RecordError, read_records, write_json_atomic,
 )
 from ris_core.rundir import MANIFEST, RunDir, RunDirError, run_hash
-from ue_agent.daemon import prune_trace, recorded_positions
+from ue_agent.resume import prune_trace, recorded_positions
 
 ROW = "0.340000,0.000000,0.000000,algorithm1,-60.000000,-55.000000,-55.100000,12\n"
 HEADER = ",".join(RESULT_COLUMNS) + "\n"
+SCAN = [[0.34, 0.0, 0.0], [0.34, 0.06, 0.0], [0.34, 0.12, 0.0]]  # ROW is position 0 of this scan
 
 
 # --- the hash -------------------------------------------------------------------------------------
@@ -101,7 +102,7 @@ def test_one_owner_per_run_directory(tmp_path):
 def test_a_torn_last_line_is_dropped_and_not_counted(tmp_path):
     p = tmp_path / "results.csv"
     p.write_text(HEADER + ROW + ROW[:20])
-    assert recorded_positions(p, "algorithm1", -60.0) == 1
+    assert recorded_positions(p, "algorithm1", -60.0, SCAN) == 1
 
 
 @pytest.mark.parametrize("line, what", [
@@ -113,7 +114,7 @@ def test_a_malformed_whole_line_is_one_error_naming_file_and_line(tmp_path, line
     p = tmp_path / "results.csv"
     p.write_text(HEADER + ROW + line + ROW)
     with pytest.raises(MalformedRecord) as err:
-        recorded_positions(p, "algorithm1", -60.0)
+        recorded_positions(p, "algorithm1", -60.0, SCAN)
     assert f"{p}: line 3: " in str(err.value) and what in str(err.value) and "\n" not in str(err.value)
     assert isinstance(err.value, ConfigError)  # the shells: one line, exit 2
 
@@ -122,7 +123,7 @@ def test_non_utf8_and_a_bad_position_index_in_trace_csv_are_named(tmp_path):
     p = tmp_path / "results.csv"
     p.write_bytes(HEADER.encode() + b"\xff\xfe,1\n")
     with pytest.raises(MalformedRecord, match="line 2: not UTF-8"):
-        recorded_positions(p, "algorithm1", -60.0)
+        recorded_positions(p, "algorithm1", -60.0, SCAN)
     t = tmp_path / "trace.csv"
     good = "algorithm1,-60.000000,0,0.34,0,0,1,g,0,-55,-56,1,-55\n"
     t.write_text(",".join(TRACE_COLUMNS) + "\n" + good + good.replace(",0,0.34", ",x1,0.34"))

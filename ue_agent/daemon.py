@@ -5,11 +5,11 @@ It moves the UE, measures, sends the trigger and one bit per trial to the contro
 completes (a position's trials are written together with the position, so the files always end at
 a complete position). ``--out`` is a run directory (ris_core/rundir.py): locked before anything in
 it is touched (a second agent exits 2), with a ``run.json`` manifest. Restarted with the same
-``--out`` and the same run (same ``run_hash``), it resumes after the last recorded position
-(dropping trials trace.csv holds for a position results.csv does not); another run there is refused
-in one line, and ``--fresh`` moves it aside. A malformed record is one line naming file and line
-(exit 2); a file that cannot be written is one line naming it (exit 74). It exits 0 when the scan
-is done.
+``--out`` and the same run (same ``run_hash``), it resumes after the last recorded position, once
+every record there is checked (ue_agent/resume.py: a record that does not hold is one line naming
+file and line, exit 2, nothing rewritten); another run there is refused in one line, and
+``--fresh`` moves it aside. A file that cannot be written is one line naming it (exit 74). It exits
+0 when the scan is done.
 
 Requests to the controller and the emulator are retried as one transaction until
 ``network.peer_timeout_s`` (a warning naming the address while the peer is silent), then the agent
@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import csv
 import math
 import sys
 from collections.abc import Sequence
@@ -34,78 +33,32 @@ from pathlib import Path
 
 import numpy as np
 
-from ris_core.config import dump_config, source_of
+from ris_core.config import THRESHOLD_DBM, Num, dump_config, option_type, source_of
 from ris_core.daemon import Network, common_arguments, run_daemon, running_loop_name
 from ris_core.drivers import PathFollower, create_driver
 from ris_core.errors import ConfigError, DeviceError
 from ris_core.log import get_logger
 from ris_core import loop
 from ris_core.protocol import FinishReason, Nack, NackCode, Role, RunStarted, StartRun, StatusReply, StatusRequest
-from ris_core.config import THRESHOLD_DBM, Num, option_type
 from ris_core.progress import ProgressReporter, is_interactive
 from ris_core.results import (
-    KEPT_COLUMNS, KEPT_TIMELINE_COLUMNS, RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, read_records, read_rows, write_atomic, write_json_atomic,
+    KEPT_COLUMNS, KEPT_TIMELINE_COLUMNS, RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, read_rows, write_atomic, write_json_atomic,
 )
 from ris_core.rundir import RunDir, Status, run_id
 from ris_core.scan import scan_positions
-from ris_core.summary import format_summary, run_arrays, summarise
+from ris_core.summary import add_mobility, format_summary, run_arrays, summarise
 from ris_core.telemetry import Decimator, encode_states, num, states_text
 from ris_core.telemetry_link import endpoint_summary, telemetry_link
-from ris_core.signal_model import layout_from_config
 from ris_core.translate import bits_per_element, ue_event, ue_request
 from ris_core.udp import PeerTimeout, UdpEndpoint
 
 from ris_core.mobility import TIMELINE_COLUMNS, TimelineLines, Trajectory, is_continuous
-from ris_core.rundir import RunDirError
-from ris_core.summary import add_mobility
 
 from . import core as ue
 from .mobile import MovingUeCore
+from .resume import begin_run, prune_trace
 
 log = get_logger("ue-agent")
-
-
-def recorded_positions(path: Path, strategy: str, threshold: float) -> int:
-    """How many positions of this run ``results.csv`` already holds (whole, well-formed rows only).
-
-    A torn last line is dropped; any other malformed line raises ``MalformedRecord`` naming the
-    file and line (it must not count as a recorded position, nor be silently skipped)."""
-    rows = read_records(path, RESULT_COLUMNS, numeric=("x_m", "y_m", "z_m", "threshold_dbm", "power_dbm",
-                                                       "measured_dbm"))
-    return sum(1 for r in rows if r["strategy"] == strategy and r["threshold_dbm"]
-               and math.isclose(float(r["threshold_dbm"]), threshold))
-
-
-def prune_trace(path: Path, strategy: str, threshold: float, start: int) -> int:
-    """Drop this run's trial rows of positions >= ``start`` from ``trace.csv``; returns how many.
-
-    trace.csv is written just before results.csv for each position, so a crash between the two
-    leaves the trials of a position that results.csv does not hold; the resumed run measures that
-    position again and would record its trials twice. Rewritten atomically, only when needed.
-    Every line is checked first (``MalformedRecord`` naming file and line)."""
-    if not path.exists():
-        return 0
-    read_records(path, TRACE_COLUMNS, numeric=("threshold_dbm",), integer=("position_index",))
-    data = path.read_bytes()
-    text = data.decode("utf-8", errors="replace")
-    if not text.endswith("\n"):
-        text = text[: text.rfind("\n") + 1]  # a torn last line
-    lines = text.splitlines(keepends=True)
-    if not lines:
-        return 0
-    header = next(csv.reader([lines[0]]))
-    i_strategy, i_threshold, i_position = (header.index(c) for c in ("strategy", "threshold_dbm", "position_index"))
-
-    def ours_after(line: str) -> bool:
-        row = next(csv.reader([line]))
-        return (row[i_strategy] == strategy and bool(row[i_threshold])
-                and math.isclose(float(row[i_threshold]), threshold) and int(row[i_position]) >= start)
-
-    kept = [lines[0]] + [ln for ln in lines[1:] if not ours_after(ln)]
-    dropped = len(lines) - len(kept)
-    if dropped or len(text) != len(data):
-        write_atomic(path, "".join(kept))
-    return dropped
 
 
 class Agent:
@@ -137,6 +90,7 @@ class Agent:
         self.run_id = 0
         self.resume_states = None  # the configuration to resume from (None: the run's initial one)
         self.kept = None  # the configuration the controller keeps now, as it told us
+        self._kept_before = None  # ... and the one the current position was measured from
         self.kept_file: Path | None = out / "kept.json"
         self.trials_run = 0
         self.started_at = 0.0
@@ -307,7 +261,7 @@ class Agent:
         reply = await self._ask_controller(message)
         if not isinstance(reply, RunStarted):
             raise DeviceError(f"ris-controller refused the run: {reply!r}")
-        self.kept = reply.states
+        self.kept = self._kept_before = reply.states
         if self.timeline is not None:
             self._keep_on_timeline()
         if self.telemetry is not None:
@@ -392,8 +346,9 @@ class Agent:
                 self.trace.append_text("".join(map(self._lines.trial_line, self._trials)))
                 self.trials_run += len(self._trials)
                 self._trials = []
-                self.results.append_text(self._lines.position_line(act))
                 self._save_kept(act.position_index)
+                self.results.append_text(self._lines.position_line(act))
+                self._log_kept(act.position_index)
                 self.counters["positions"] += 1
                 if self.telemetry is not None:
                     self.telemetry.add(["position", act.position_index, num(act.measured_dbm), num(act.truth_dbm),
@@ -406,11 +361,16 @@ class Agent:
                 return
 
     def _save_kept(self, position_index: int) -> None:
-        """What a resume needs to go on exactly where this run stopped: the configuration the
-        controller kept after the last recorded position."""
+        """What a resume needs to go on exactly where this run stopped: the configuration kept after
+        the last recorded position. Written before its results row, with the one the position was
+        measured from: a crash between the two resumes from that one (ue_agent/resume.py)."""
         if self.kept is not None and self.kept_file is not None:
+            before = self.kept if self._kept_before is None else self._kept_before
             write_json_atomic(self.kept_file, {"run_id": f"{self.run_id:016x}", "after_position": position_index,
-                                               "kept": self.kept.tolist()})
+                                               "kept": self.kept.tolist(), "kept_before": before.tolist()})
+
+    def _log_kept(self, position_index: int) -> None:
+        self._kept_before = self.kept
         if self.kept is not None:
             # After results.csv: a row never names a position that is not recorded. The first
             # position of each process writes one, so a resumed run's history is whole.
@@ -521,22 +481,6 @@ def timeline_arrays(rows, end_s: float) -> dict:
             "trial": col("trial"), "phase": np.array([r["phase"] for r in rows]), "end_s": end_s}
 
 
-def kept_after(path: Path, run_id: int, position_index: int, num_elements: int):
-    """The configuration kept after ``position_index`` of run ``run_id``, if ``path`` records it."""
-    import json
-
-    import numpy as np
-
-    try:
-        doc = json.loads(path.read_text())
-        if doc["run_id"] != f"{run_id:016x}" or doc["after_position"] != position_index:
-            return None
-        kept = np.asarray(doc["kept"], dtype=np.uint8)
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-    return kept if kept.shape == (num_elements,) else None
-
-
 @contextlib.contextmanager
 def _progress(agent: Agent, args, start: int, total: int):
     """Positions n/N, trials, adaptations, rate and ETA while the scan runs: a line on a terminal,
@@ -610,21 +554,18 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
     # the same --out stops here (exit 2) and the first keeps its files.
     if is_continuous(cfg) and _path_follower_class(cfg):
         _refuse_timed_path(cfg)  # before the run directory is touched
-    rundir = RunDir(out).lock()
+    rundir = RunDir(out).lock(claim=False)  # claimed (its pid written) once the records hold
     ep = agent = None
     start = 0
     try:
         ep = await UdpEndpoint.create(*net.bind, Role.UE, key=net.key, require_auth=net.require_auth,
                                       policy=net.policy)
-        resume = rundir.begin(cfg, threshold, strategy, fresh=args.fresh)
+        # nothing in --out is written until its records are checked (a refused resume, exit 2)
+        checked = begin_run(rundir, cfg, positions, threshold, fresh=args.fresh)
         if rundir.moved_to is not None:
             log.info("previous_run_moved", to=str(rundir.moved_to))
         continuous = is_continuous(cfg)
-        if continuous and resume:
-            # the UE's path is a function of time since the scan began: it cannot go on mid-path
-            raise RunDirError(f"{out} holds this continuous scan already, which cannot be resumed; use "
-                              "another --out, or --fresh to move it aside and scan again")
-        start = recorded_positions(out / "results.csv", strategy, threshold) if resume else 0
+        start = checked.start
         if start:
             dropped = prune_trace(out / "trace.csv", strategy, threshold, start)
             log.info("resuming", after_position=start - 1, out=str(out), dropped_trace_rows=dropped)
@@ -652,8 +593,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         if on_table:
             agent.use_path(positioner, positions, speed)
         agent.run_id = run_id(rundir.manifest["run_hash"])  # what the controller starts the run from
-        if start:
-            agent.resume_states = kept_after(out / "kept.json", agent.run_id, start - 1, layout_from_config(cfg).num_elements)
+        agent.resume_states = checked.states
         ep.on_peer_restart = agent.on_peer_restart
         agent.telemetry = telemetry_link(ep, net, "ue_agent", agent.telemetry_state)
 
