@@ -270,6 +270,9 @@ def read_records(path: str | Path, columns: Sequence[str], *, numeric: Sequence[
         return []
     out = []
     header = None
+    # the rows this project writes quote nothing: split on commas, as csv would (a resume reads
+    # every trial row of a long run); a file with quotes or carriage returns is parsed as CSV
+    plain = b'"' not in data and b"\r" not in data
     for number, raw in enumerate(lines, start=1):
         try:
             text = raw.decode("utf-8")
@@ -277,7 +280,7 @@ def read_records(path: str | Path, columns: Sequence[str], *, numeric: Sequence[
             raise MalformedRecord(f"{path}: line {number}: not UTF-8 text; fix or remove the line, "
                                   "or start a new run (--fresh)") from None
         try:
-            cells = next(csv.reader([text]), [])
+            cells = (text.split(",") if text else []) if plain else next(csv.reader([text]), [])
         except csv.Error as exc:
             raise MalformedRecord(f"{path}: line {number}: not CSV ({exc})") from None
         if header is None:
