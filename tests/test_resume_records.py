@@ -143,13 +143,17 @@ def test_a_torn_last_line_is_still_dropped_and_a_checked_resume_goes_on_after_th
     out = _copy(interrupted, tmp_path)
     res = out / "results.csv"
     res.write_bytes(res.read_bytes() + _lines(res)[-1][:15])  # a crash mid-write: no position
+    trace = out / "trace.csv"  # ... whose trials were written before it: dropped, not refused
+    cells = _lines(trace)[-1].decode().split(",")
+    cells[2] = str(interrupted.n)
+    trace.write_bytes(trace.read_bytes() + ",".join(cells).encode())
     kept = json.loads((out / "kept.json").read_text())
     rundir = RunDir(out).lock(claim=False)
     try:
         checked = begin_run(rundir, interrupted.cfg, scan_positions(interrupted.cfg), THRESHOLD, fresh=False)
     finally:
         rundir.close()
-    assert checked.start == interrupted.n
+    assert checked.start == interrupted.n and checked.unrecorded_trials == 1
     np.testing.assert_array_equal(checked.states, kept["kept"])
     manifest = json.loads((out / "run.json").read_text())
     assert manifest["status"] == "running" and len(manifest["resumed"]) == 1  # accepted: written now

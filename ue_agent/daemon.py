@@ -567,7 +567,8 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         continuous = is_continuous(cfg)
         start = checked.start
         if start:
-            dropped = prune_trace(out / "trace.csv", strategy, threshold, start)
+            # (only where checked.unrecorded_trials: a torn last line the appender cuts off itself)
+            dropped = prune_trace(out / "trace.csv", strategy, threshold, start) if checked.unrecorded_trials else 0
             log.info("resuming", after_position=start - 1, out=str(out), dropped_trace_rows=dropped)
         context = {"config": cfg, "endpoint": ep, "emulator_address": net.peers["emulator"], "network": net}
         sensor = create_driver("power_sensor", cfg["drivers"]["power_sensor"], source=source_of(cfg), context=context)

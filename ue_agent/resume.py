@@ -47,6 +47,7 @@ class Resume:
 
     start: int
     states: np.ndarray | None
+    unrecorded_trials: int = 0  # trace.csv rows of position ``start`` (for prune_trace to drop)
 
 
 def _ours(row: dict, strategy: str, threshold: float) -> bool:
@@ -100,9 +101,10 @@ def recorded_positions(path: Path, strategy: str, threshold: float, positions_m)
     return len(result_rows(path, strategy, threshold, positions_m))
 
 
-def check_trace(path: Path, strategy: str, threshold: float, trials: list[int]) -> None:
+def check_trace(path: Path, strategy: str, threshold: float, trials: list[int]) -> int:
     """trace.csv holds this run's trials in scan order, ``trials[i]`` of recorded position i,
-    and at most those of the next position (written before its results row, then the crash)."""
+    and at most those of the next position (written before its results row, then the crash):
+    how many of those there are."""
     rows = read_records(path, TRACE_COLUMNS, numeric=("threshold_dbm", "x_m", "y_m", "z_m", "measured_dbm",
                                                       "reference_dbm", "power_dbm"),
                         integer=("position_index", "trial"))
@@ -126,6 +128,7 @@ def check_trace(path: Path, strategy: str, threshold: float, trials: list[int]) 
         if counts[i] != want:
             raise MalformedRecord(f"{path}: {counts[i]} trial rows of position {i}, where results.csv line {i + 2} "
                                   f"records {want} trials; {_NEW_RUN}")
+    return counts[start]
 
 
 def check_kept_log(path: Path, start: int, num_elements: int, num_states: int) -> None:
@@ -207,10 +210,10 @@ def check_resume(out: Path, cfg, positions_m, threshold: float, run_id: int) -> 
     num_elements = layout_from_config(cfg).num_elements
     num_states = len(cfg["scenario"]["ris"]["alphabet"])
     rows = result_rows(out / "results.csv", strategy, threshold, positions_m)
-    check_trace(out / "trace.csv", strategy, threshold, [int(r["trials"]) for r in rows])
+    unrecorded = check_trace(out / "trace.csv", strategy, threshold, [int(r["trials"]) for r in rows])
     states = kept_after(out / "kept.json", run_id, len(rows), num_elements, num_states)
     check_kept_log(out / "kept.csv", len(rows), num_elements, num_states)
-    return Resume(len(rows), states)
+    return Resume(len(rows), states, unrecorded)
 
 
 def begin_run(rundir: RunDir, cfg, positions_m, threshold: float, *, fresh: bool) -> Resume:
