@@ -30,6 +30,7 @@ from ris_core.mobility import TIMELINE_COLUMNS
 from ris_core.results import MalformedRecord
 from ris_core.rundir import RunDir, RunDirError, run_hash
 from ris_core.scan import scan_positions
+from ris_core.telemetry import encode_states
 from ue_agent.daemon import main as ue_main
 from ue_agent.resume import begin_run
 
@@ -154,6 +155,7 @@ def test_a_torn_last_line_is_still_dropped_and_a_checked_resume_goes_on_after_th
     finally:
         rundir.close()
     assert checked.start == interrupted.n and checked.unrecorded_trials == 1
+    assert checked.kept_row is None  # kept.csv already ends with the configuration kept.json names
     np.testing.assert_array_equal(checked.states, kept["kept"])
     manifest = json.loads((out / "run.json").read_text())
     assert manifest["status"] == "running" and len(manifest["resumed"]) == 1  # accepted: written now
@@ -217,9 +219,11 @@ def test_kept_json_one_ahead_with_its_starting_configuration_resumes_from_that_o
     out = _copy(interrupted, tmp_path)
     doc = _kept(out)
     assert doc["after_position"] == interrupted.n - 1 and len(doc["kept_before"]) == len(doc["kept"])
-    began = [(s + 1) % 2 for s in doc["kept"]]  # distinguishable from `kept`
+    began = [(s + 1) % len(interrupted.cfg["scenario"]["ris"]["alphabet"]) for s in doc["kept"]]  # not `kept`
     doc.update(after_position=interrupted.n, kept=[0] * len(began), kept_before=began)
     (out / "kept.json").write_text(json.dumps(doc))
+    log = out / "kept.csv"  # without rows that would contradict `began`
+    log.write_bytes(_lines(log)[0])
     rundir = RunDir(out).lock(claim=False)
     try:
         checked = begin_run(rundir, interrupted.cfg, scan_positions(interrupted.cfg), THRESHOLD, fresh=False)
@@ -227,6 +231,7 @@ def test_kept_json_one_ahead_with_its_starting_configuration_resumes_from_that_o
         rundir.close()
     assert checked.start == interrupted.n
     np.testing.assert_array_equal(checked.states, began)
+    assert checked.kept_row == f"{interrupted.n - 1},{encode_states(began)}\n"
 
 
 # --- trace.csv and kept.csv -----------------------------------------------------------------------
@@ -262,6 +267,31 @@ def test_a_kept_csv_row_naming_an_unrecorded_position_is_refused(interrupted, tm
     log.write_bytes(log.read_bytes() + f"{interrupted.n + 3},{last.split(',')[1]}".encode())
     line = _refused(interrupted, out, tmp_path, capsys)
     assert f"{log}: line {len(_lines(log))}: position {interrupted.n + 3}, but results.csv records " in line
+
+
+def _other_states(run: Run, out: Path) -> str:
+    kept = np.asarray(_kept(out)["kept"])
+    return encode_states((kept + 1) % len(run.cfg["scenario"]["ris"]["alphabet"]))  # not the kept one
+
+
+def test_a_kept_csv_row_a_crash_took_is_written_again_and_a_contradicting_one_is_refused(
+        interrupted, tmp_path, capsys):
+    out = _copy(interrupted, tmp_path)
+    n = interrupted.n
+    log = out / "kept.csv"
+    header = _lines(log)[0]
+    # the row of position n - 1 lost between results.csv and kept.csv: the last one is older
+    log.write_bytes(header + f"0,{_other_states(interrupted, out)}\n".encode())
+    rundir = RunDir(out).lock(claim=False)
+    try:
+        checked = begin_run(rundir, interrupted.cfg, scan_positions(interrupted.cfg), THRESHOLD, fresh=False)
+    finally:
+        rundir.close()
+    assert checked.kept_row == f"{n - 1},{encode_states(_kept(out)['kept'])}\n"
+    # a row of the last recorded position that kept.json contradicts
+    log.write_bytes(header + f"{n - 1},{_other_states(interrupted, out)}\n".encode())
+    line = _refused(interrupted, out, tmp_path, capsys)
+    assert f"{log}: line 2: position {n - 1} keeps another configuration than {out / 'kept.json'}" in line
 
 
 # --- a continuous scan is never resumed: refused, nothing rewritten --------------------------------

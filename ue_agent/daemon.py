@@ -595,6 +595,8 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
             agent.use_path(positioner, positions, speed)
         agent.run_id = run_id(rundir.manifest["run_hash"])  # what the controller starts the run from
         agent.resume_states = checked.states
+        if checked.kept_row:  # the kept configuration of the last recorded position, which a crash took
+            agent.kept_log.append_text(checked.kept_row)
         ep.on_peer_restart = agent.on_peer_restart
         agent.telemetry = telemetry_link(ep, net, "ue_agent", agent.telemetry_state)
 

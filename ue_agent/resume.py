@@ -31,6 +31,7 @@ from ris_core.mobility import is_continuous
 from ris_core.results import KEPT_COLUMNS, RESULT_COLUMNS, TRACE_COLUMNS, MalformedRecord, read_records, write_atomic
 from ris_core.rundir import RunDir, RunDirError, run_id
 from ris_core.signal_model import layout_from_config
+from ris_core.telemetry import encode_states
 
 __all__ = ["Resume", "begin_run", "check_resume", "recorded_positions", "prune_trace", "kept_after"]
 
@@ -48,6 +49,7 @@ class Resume:
     start: int
     states: np.ndarray | None
     unrecorded_trials: int = 0  # trace.csv rows of position ``start`` (for prune_trace to drop)
+    kept_row: str | None = None  # kept.csv's line for position ``start - 1``, where a crash took it
 
 
 def _ours(row: dict, strategy: str, threshold: float) -> bool:
@@ -131,9 +133,9 @@ def check_trace(path: Path, strategy: str, threshold: float, trials: list[int]) 
     return counts[start]
 
 
-def check_kept_log(path: Path, start: int, num_elements: int, num_states: int) -> None:
+def check_kept_log(path: Path, start: int, num_elements: int, num_states: int) -> tuple[int, str] | None:
     """kept.csv (written after each results row) names recorded positions, in order, each with
-    one state per element."""
+    one state per element: its last row (line number, row), if any."""
     rows = read_records(path, KEPT_COLUMNS, integer=("position_index",))
     last = -1
     for number, row in enumerate(rows, start=2):
@@ -146,6 +148,7 @@ def check_kept_log(path: Path, start: int, num_elements: int, num_states: int) -
             raise MalformedRecord(f"{where}not {num_elements} element states (one hex digit each, below "
                                   f"{num_states}); {_FIX}")
         last = i
+    return (len(rows) + 1, rows[-1]) if rows else None
 
 
 def _states_text_ok(text: str, num_elements: int, num_states: int) -> bool:
@@ -212,8 +215,18 @@ def check_resume(out: Path, cfg, positions_m, threshold: float, run_id: int) -> 
     rows = result_rows(out / "results.csv", strategy, threshold, positions_m)
     unrecorded = check_trace(out / "trace.csv", strategy, threshold, [int(r["trials"]) for r in rows])
     states = kept_after(out / "kept.json", run_id, len(rows), num_elements, num_states)
-    check_kept_log(out / "kept.csv", len(rows), num_elements, num_states)
-    return Resume(len(rows), states, unrecorded)
+    logged = check_kept_log(out / "kept.csv", len(rows), num_elements, num_states)
+    kept_row = None
+    if states is not None:
+        # kept.csv has a row wherever the configuration changed, written after the results row:
+        # only the last recorded position's can be missing (a crash between the two)
+        text = encode_states(states)
+        if logged is not None and int(logged[1]["position_index"]) == len(rows) - 1 and logged[1]["kept"] != text:
+            raise MalformedRecord(f"{out / 'kept.csv'}: line {logged[0]}: position {len(rows) - 1} keeps another "
+                                  f"configuration than {out / 'kept.json'} says; {_NEW_RUN}")
+        if logged is None or logged[1]["kept"] != text:
+            kept_row = f"{len(rows) - 1},{text}\n"
+    return Resume(len(rows), states, unrecorded, kept_row)
 
 
 def begin_run(rundir: RunDir, cfg, positions_m, threshold: float, *, fresh: bool) -> Resume:
