@@ -6,7 +6,8 @@ trusted: row i of results.csv must be position i of the scan, of this run's stra
 threshold, with finite numbers and a whole number of trials; trace.csv holds this run's trials,
 in scan order, as many per recorded position as results.csv says (plus, after a crash between the
 two appends, those of the next position, which the resume drops); kept.csv names recorded
-positions only; kept.json is this run's, has one state per element and names the last recorded
+positions only, its row of the last one agreeing with kept.json (a row a crash took between
+results.csv and kept.csv is written again); kept.json is this run's, has one state per element and names the last recorded
 position. Anything else raises :class:`MalformedRecord`: one line naming the file (and the line),
 exit 2, and nothing rewritten, ``run.json`` included (:meth:`RunDir.decide` writes nothing).
 
