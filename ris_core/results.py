@@ -263,6 +263,9 @@ def read_records(path: str | Path, columns: Sequence[str], *, numeric: Sequence[
         data = path.read_bytes()
     except FileNotFoundError:
         return []
+    except OSError as exc:  # not a port to bind (the shells' reading of EACCES): the file, named
+        raise MalformedRecord(f"{path}: unreadable ({exc.strerror}); fix its permissions, or start a new "
+                              "run (--fresh)") from None
     if data and not data.endswith(b"\n"):
         data = data[: data.rfind(b"\n") + 1]
     lines = data.split(b"\n")[:-1] if data else []

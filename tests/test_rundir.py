@@ -131,6 +131,13 @@ def test_non_utf8_and_a_bad_position_index_in_trace_csv_are_named(tmp_path):
         prune_trace(t, "algorithm1", -60.0, 0)
 
 
+def test_an_unreadable_record_is_one_error_naming_it(tmp_path):
+    p = tmp_path / "results.csv"
+    p.mkdir()  # read_bytes: IsADirectoryError, as a permission error would be (root reads anything)
+    with pytest.raises(MalformedRecord, match=f"{p}: unreadable"):
+        recorded_positions(p, "algorithm1", -60.0, SCAN)
+
+
 # --- files that survive faults --------------------------------------------------------------------
 
 def test_a_failed_append_leaves_no_torn_line_and_keeps_every_row(tmp_path, monkeypatch):
