@@ -23,7 +23,8 @@ import yaml
 from ris_core.results import RESULT_COLUMNS, TRACE_COLUMNS, read_records
 
 from test_reliability_support import (
-    DaemonSet, fast_config, interrupt, reference_rows, rows, run_config, start_three, wait_for, wait_positions,
+    DaemonSet, fast_config, interrupt, pause, reference_rows, rows, run_config, start_three, wait_for,
+    wait_positions,
 )
 
 UE = [sys.executable, "-m", "ue_agent.daemon"]
@@ -82,14 +83,17 @@ def test_a_run_at_minus_65_into_an_interrupted_minus_60_run_leaves_every_row(tmp
 
 
 def test_a_second_agent_exits_2_and_the_first_records_one_trace_row_per_trial(tmp_path):
-    cfg = _slow(points=(3, 4))
+    # the first agent is held (SIGSTOP) while the second tries: it cannot have finished by then,
+    # however slowly the second starts; nobody's patience runs out while it is held
+    cfg = _slow(points=(3, 4), controller={"ue_timeout_s": 600.0}, network={"peer_timeout_s": 600.0})
     path = run_config(cfg, tmp_path / "run.yaml")
     out = tmp_path / "out"
     with DaemonSet(path, tmp_path / "logs") as d:
         start_three(d, out, -50.0)
         wait_positions(out, 1)
-        second = _ue(path, out, -50.0)
-        assert d.procs["ue_agent"].poll() is None  # the first is still scanning
+        with pause(d, "ue_agent"):
+            second = _ue(path, out, -50.0)
+            assert d.procs["ue_agent"].poll() is None  # the first is still scanning
         assert d.wait("ue_agent", 120) == 0, d.tail("ue_agent")
     line = _one_line(second, 2)
     assert "another process" in line and str(out) in line
