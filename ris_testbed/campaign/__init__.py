@@ -71,21 +71,43 @@ def _work(summary: Mapping) -> tuple[int, int]:
     return trials, adaptations
 
 
+def _loopback(dashboard: str | None) -> str | None:
+    """The dashboard's address on loopback: Dask serves ``:PORT`` on every interface."""
+    if dashboard is None or not dashboard.startswith(":"):
+        return dashboard
+    return f"127.0.0.1{dashboard}"
+
+
 def _connect(scheduler: str | None, workers: int, dashboard: str | None):
     """A Dask client: of a new LocalCluster, or of the scheduler at ``scheduler``."""
     from dask.distributed import Client, LocalCluster
 
     if scheduler:
+        from distributed.comm.addressing import parse_address
+
         try:
+            scheme = parse_address(scheduler)[0]
+        except ValueError:
+            scheme = None
+        if scheme not in ("tls", "wss"):
+            # Dask's messages are pickles: whoever reaches such a cluster's ports runs code on it
+            get_logger("ris-testbed campaign").warning(
+                "scheduler_without_tls", scheduler=scheduler,
+                advice="anyone who reaches this cluster's ports can run code on it; see docs/campaigns.md, "
+                       "section 'Security (TLS)'")
+        try:  # a tls:// address takes its credentials from the user's Dask configuration
             return Client(scheduler, timeout="20s"), None
         except (OSError, TimeoutError) as exc:
             raise SchedulerError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
     # processes, one thread each: a point is pure Python and numpy; threads would share one GIL
     # Dask's own log lines off (a task cancelled on Ctrl-C, a point's "Compute Failed" with its
     # traceback): the campaign says each in one line (point_failed, interrupted)
-    cluster = LocalCluster(n_workers=workers, processes=True, threads_per_worker=1,
-                           dashboard_address=dashboard, host="127.0.0.1", silence_logs=logging.CRITICAL)
-    return Client(cluster), cluster
+    # security=True: TLS with a CA and certificates made for this run, held only in this process
+    # and handed to its workers, so no other user of the machine can connect (and run pickles)
+    cluster = LocalCluster(n_workers=workers, processes=True, threads_per_worker=1, security=True,
+                           dashboard_address=_loopback(dashboard), host="127.0.0.1",
+                           silence_logs=logging.CRITICAL)
+    return Client(cluster, security=cluster.security), cluster
 
 
 def _dashboard(client) -> str:
@@ -255,7 +277,8 @@ def register(subparsers) -> None:
     p.add_argument("--replicate", default=None, metavar="KEY",
                    help=f"the grid key statistics are taken across (default: {DEFAULT_REPLICATE})")
     p.add_argument("--dashboard", default=":8787", metavar="ADDRESS",
-                   help="the local cluster's dashboard address (default :8787, another port if taken; none: off)")
+                   help="the local cluster's dashboard address (default :8787 on 127.0.0.1, another port if taken; "
+                        "none: off)")
     sub = p.add_subparsers(dest="campaign_command", required=False, metavar="plot", parser_class=type(p))
     plot = sub.add_parser("plot", help="a metric of summary.csv against a grid key, with 95 %% CI bands")
     plot.add_argument("dir", help="campaign directory")
