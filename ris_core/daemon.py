@@ -167,10 +167,12 @@ def _check_driver_arguments(cfg: Mapping, kind: str, factory) -> None:
                               f"{cfg['drivers'][kind]['type']}")
 
 
-def check_shared_config(cfg: Mapping, array_needs: Callable[[Mapping], dict[str, int]] | None = None) -> None:
+def check_shared_config(cfg: Mapping, array_needs: Callable[[Mapping], dict[str, int]] | None = None, *,
+                        key: bool = True) -> None:
     """What the schema cannot check, checked by every daemon alike (``ConfigError`` naming the
     file and the key): the RIS layout and the driver types. The three daemons share one file, so a
-    mistake in it stops each of them at start, not only the one that happens to use the key."""
+    mistake in it stops each of them at start, not only the one that happens to use the key.
+    ``key=False`` leaves out the network key, for what sends no datagram (a campaign point)."""
     from .signal_model import layout_from_config
 
     layout = layout_from_config(cfg)
@@ -194,7 +196,8 @@ def check_shared_config(cfg: Mapping, array_needs: Callable[[Mapping], dict[str,
             text = " ".join(f"{type(exc).__name__}: {exc}".split())
             raise ConfigError(f"{source_of(cfg)}: drivers.{kind}.type: cannot load {type_name}: {text}") from None
         _check_driver_arguments(cfg, kind, factory)
-    load_network_key(cfg)
+    if key:
+        load_network_key(cfg)
 
 
 class OneLineArgumentParser(argparse.ArgumentParser):

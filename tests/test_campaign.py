@@ -16,6 +16,7 @@ import pytest
 import yaml
 
 from ris_core.config import load_config
+from ris_core.errors import ConfigError
 from ris_testbed.campaign.aggregate import t_interval
 from ris_testbed.campaign.grid import expand, load_grid
 from ris_testbed.campaign.point import METRICS, PointFile, point_summary
@@ -150,6 +151,9 @@ def test_external_scheduler_gives_the_same_summary_csv(local_run):
     assert res.returncode == 0, res.stderr
     assert f"Dask scheduler {address}" in res.stdout and "dashboard off" in res.stdout
     assert (tmp / "remote" / "summary.csv").read_bytes() == (tmp / "out" / "summary.csv").read_bytes()
+    # a cluster without TLS works, with one warning naming the section that says how to secure it
+    (warning,) = [line for line in res.stderr.splitlines() if "scheduler_without_tls" in line]
+    assert "docs/campaigns.md, section 'Security (TLS)'" in warning and address in warning
 
 
 def test_killed_campaign_resumes_with_only_the_missing_points(tmp_path):
@@ -209,6 +213,11 @@ def test_a_failing_point_is_recorded_and_the_others_complete(tmp_path):
     ({"experiment.algorithms": ["algorithm1", "codebook"]}, "experiment.algorithms: takes a list per point"),
     ({"experiment.algorithms": [["algorithm1"], ["nope"]]}, "experiment.algorithms = [\"nope\"]"),
     ({"experiment.seed": []}, "experiment.seed: must be a non-empty list"),
+    # the start checks of `config --check`, per point: the memory bound and the layout files
+    ({"scan.points": [[3, 4], [10**9, 10**9]]},
+     "grid.yaml: point scan.points = [1000000000, 1000000000]: scan.points: needs arrays of"),
+    ({"scenario.ris.layout": ["hexagonal-127", "../elsewhere/layout.yaml"]},
+     'grid.yaml: point scenario.ris.layout = "../elsewhere/layout.yaml": scenario.ris.layout: '),
 ])
 def test_bad_grid_is_one_line_and_exit_2(tmp_path, capsys, grid, needle):
     b, g = _write(tmp_path, grid=grid)
@@ -216,6 +225,136 @@ def test_bad_grid_is_one_line_and_exit_2(tmp_path, capsys, grid, needle):
     err = capsys.readouterr().err
     assert needle in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "out").exists()  # nothing ran
+
+
+def test_a_grid_of_a_billion_points_is_refused_in_one_line_before_it_is_built(tmp_path):
+    """3 keys x 1,000 values: the size is their product, computed and bounded before any point
+    is built (the command line, in a process of its own: the refusal must not wait on the points)."""
+    b, g = _write(tmp_path, grid={"experiment.seed": list(range(1000)), "scenario.impairments.seed": list(range(1000)),
+                                  "experiment.mc_iterations": list(range(1, 1001))})
+    res = _cli("campaign", "--config", str(b), "--grid", str(g), "--out", str(tmp_path / "out"), timeout=120)
+    assert res.returncode == 2
+    assert res.stderr.splitlines() == [f"ris-testbed: error: {g}: 1,000,000,000 points (1000 x 1000 x 1000 values), "
+                                       "more than the bound of 100,000; split the grid or raise --max-points"]
+    assert res.stdout == "" and not (tmp_path / "out").exists()
+
+
+def test_the_grid_bound_is_an_option(tmp_path, capsys):
+    b, g = _write(tmp_path)  # 3 x 2 = 6 points
+    assert main(["campaign", "--config", str(b), "--grid", str(g), "--out", str(tmp_path / "o"),
+                 "--max-points", "5"]) == 2
+    assert "6 points (3 x 2 values), more than the bound of 5" in capsys.readouterr().err
+    assert main(["campaign", "--config", str(b), "--grid", str(g), "--out", str(tmp_path / "o"),
+                 "--max-points", "0"]) == 2
+    assert "--max-points must be >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+    assert len(expand(load_config(b), load_grid(g), str(g), max_points=6)) == 6
+
+
+def test_the_start_checks_take_each_point_whole(tmp_path):
+    """A scan too large for the base's layout is no error when every point sets a small layout."""
+    base = {**BASE, "scenario": {"ris": {"layout": "rectangular-200x200"}},
+            "limits": {"max_array_bytes": 64 * 2**20}}
+    b, g = _write(tmp_path, base, {"scenario.ris.layout": ["hexagonal-127", "hexagonal-37"],
+                                   "scan.points": [[3, 4], [100, 100]]})
+    assert len(expand(load_config(b), load_grid(g), str(g))) == 4  # 100 x 100 x 127 x 16 B = 19 MiB
+    b, g = _write(tmp_path, base, {"scan.points": [[3, 4], [100, 100]]})  # 100 x 100 x 40,000 x 16 B
+    with pytest.raises(ConfigError, match=r"point scan.points = \[100, 100\]: scan.points: needs arrays"):
+        expand(load_config(b), load_grid(g), str(g))
+
+
+def test_a_point_needs_no_network_key(tmp_path, monkeypatch):
+    """A point runs simulate, which sends no datagram: `config --check`'s key check is left out,
+    so a base config with authentication on and no key file still expands."""
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))  # no ~/.config/ris-testbed/testbed.key
+    base = {k: v for k, v in BASE.items() if k != "network"}
+    b, g = _write(tmp_path, base)
+    assert len(expand(load_config(b), load_grid(g), str(g))) == 6
+
+
+def test_a_point_file_holding_another_points_result_is_recomputed(local_run, tmp_path):
+    """A file named by one point's hash but holding another's (copied by hand) is no result: it
+    is set aside, not overwritten, and the point is computed again (else seed 3 twice, no seed 1)."""
+    import shutil
+
+    tmp, base, grid, _ = local_run
+    out = tmp_path / "out"
+    shutil.copytree(tmp / "out", out)
+    points = expand(load_config(base), load_grid(grid), str(grid))
+    seed = {(p.values["experiment.seed"], p.values["scenario.impairments.phase_std_deg"]): p.hash for p in points}
+    victim, other = PointFile(out, seed[(1, 0.0)]).path, PointFile(out, seed[(3, 0.0)]).path
+    shutil.copyfile(other, victim)
+    res = _cli("campaign", "--config", str(base), "--grid", str(grid), "--out", str(out), "--workers", "1",
+               "--dashboard", "none")
+    assert res.returncode == 0, res.stderr
+    assert "5 already recorded, 1 to compute" in res.stdout
+    assert f"{victim} holds point {seed[(3, 0.0)]}, not its name's" in res.stdout
+    assert (victim.parent / (victim.name + ".rejected")).read_bytes() == other.read_bytes()  # kept
+    rows = [r for r in pq.read_table(out / "campaign.parquet").to_pylist() if r["strategy"] == "mc"]
+    assert sorted((r["experiment.seed"], r["scenario.impairments.phase_std_deg"]) for r in rows) == sorted(seed)
+    assert (out / "summary.csv").read_bytes() == (tmp / "out" / "summary.csv").read_bytes()
+
+
+PROBE = """
+import json, socket, sys
+from distributed import Client
+from distributed.security import Security
+
+address = sys.stdin.readline().strip()  # armed before the campaign starts: imports done
+host, port = address.removeprefix("tls://").rsplit(":", 1)
+result = {}
+def listening():
+    try:
+        with socket.create_connection((host, int(port)), timeout=5):
+            return True
+    except OSError:
+        return False
+result["listening_before"] = listening()
+for name, addr, kw in (("plain", f"tcp://{host}:{port}", {}),
+                       ("other_credentials", address, {"security": Security.temporary()})):
+    try:
+        Client(addr, timeout="10s", **kw).close()
+        result[name] = "connected"
+    except Exception as exc:
+        result[name] = type(exc).__name__
+result["listening_after"] = listening()
+print(json.dumps(result), flush=True)
+"""
+
+
+def test_the_local_cluster_refuses_a_client_without_the_campaigns_credentials(local_run, tmp_path):
+    """While a campaign runs, a plain Client to its scheduler's port (and one with TLS credentials
+    of its own) cannot connect; the campaign's rows are those of local_run's campaign."""
+    tmp, base, _, _ = local_run
+    grid = {**GRID, "experiment.seed": list(range(1, 9))}  # local_run's 6 points and 10 more: time to probe
+    _, g = _write(tmp_path, BASE, grid)
+    probe = subprocess.Popen([sys.executable, "-c", PROBE], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                             stderr=subprocess.DEVNULL, text=True)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "ris_testbed.cli", "campaign", "--config", str(base), "--grid",
+                             str(g), "--out", str(out), "--workers", "1", "--dashboard", "none"],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        line = next((x for x in proc.stdout if "Dask scheduler " in x), "")
+        assert line, "the campaign ended without naming its scheduler"
+        address = line.split("Dask scheduler ")[1].split(",")[0]
+        assert address.startswith("tls://127.0.0.1:")
+        verdict, _ = probe.communicate(address + "\n", timeout=120)
+        rest, _ = proc.communicate(timeout=240)
+    finally:
+        for p in (probe, proc):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    result = json.loads(verdict)
+    assert result["listening_before"] and result["listening_after"]  # the scheduler was up throughout
+    assert result["plain"] != "connected" and result["other_credentials"] != "connected"
+    assert proc.returncode == 0 and "computed 16 points (0 failed)" in rest
+    for p in expand(load_config(base), load_grid(tmp / "grid.yaml"), "grid.yaml"):  # local_run's points
+        mine, theirs = (pq.read_table(PointFile(d, p.hash).path) for d in (out, tmp / "out"))
+        assert point_summary(mine) == point_summary(theirs)
+        assert mine.drop(["point_wall_time_s"]).equals(theirs.drop(["point_wall_time_s"]))
 
 
 def test_usage_errors_exit_2(tmp_path, capsys):

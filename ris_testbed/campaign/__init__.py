@@ -27,7 +27,7 @@ from ris_core.progress import ProgressReporter, is_interactive
 from ris_core.results import write_json_atomic
 from ris_core.rundir import RunDir
 
-from .grid import Point, expand, load_grid
+from .grid import DEFAULT_MAX_POINTS, Point, expand, load_grid
 
 __all__ = ["run_campaign", "register", "CampaignInterrupted", "MANIFEST"]
 
@@ -51,9 +51,32 @@ def _usable_cpus() -> int:
 
 
 def _load(out: Path, p: Point):
-    from .point import PointFile, read_point
+    """The point's table, if its file holds this point (a file copied or renamed from another
+    point's is not its result)."""
+    from .point import PointFile, point_of, read_point
 
-    return read_point(PointFile(out, p.hash).path)
+    table = read_point(PointFile(out, p.hash).path)
+    return table if table is not None and point_of(table) == p.hash else None
+
+
+def _recorded(out: Path, points: list[Point], echo: Callable[[str], None]) -> set[str]:
+    """The hashes of the points with a result. A readable point file whose content is another
+    point's (or none's) is moved to ``<name>.rejected``: kept, not overwritten, and the point
+    computed again."""
+    from .point import PointFile, point_of, read_point
+
+    done = set()
+    for p in points:
+        path = PointFile(out, p.hash).path
+        table = read_point(path)
+        if table is not None and (inside := point_of(table)) != p.hash:
+            aside = path.with_name(path.name + ".rejected")
+            os.replace(path, aside)
+            echo(f"campaign: {path} holds {'point ' + inside if inside else 'no point hash'}, not its "
+                 f"name's; moved to {aside.name}, the point is computed again")
+        elif _is_result(table):
+            done.add(p.hash)
+    return done
 
 
 def _is_result(table) -> bool:
@@ -131,22 +154,23 @@ def _dashboard(client) -> str:
 def run_campaign(cfg: dict, grid: Mapping[str, list], grid_source: str, out: Path, *, scheduler: str | None = None,
                  workers: int | None = None, replicate: str | None = DEFAULT_REPLICATE,
                  dashboard: str | None = ":8787", progress: bool | None = None,
-                 echo: Callable[[str], None] = print) -> dict:
+                 echo: Callable[[str], None] = print, max_points: int | None = DEFAULT_MAX_POINTS) -> dict:
     """Run the points of ``grid`` over ``cfg`` that ``out`` has no result for, then write the tables.
 
-    Returns counts: ``points``, ``recorded`` (results already there), ``computed`` (this run),
-    ``failed``, and the tables' sizes."""
+    ``max_points``: the largest grid run (None: any). Returns counts: ``points``, ``recorded``
+    (results already there), ``computed`` (this run), ``failed``, and the tables' sizes."""
     from .aggregate import write_tables
     from .point import PointFile, failed_table, point_table, run_point, write_point
 
-    points = expand(cfg, grid, grid_source)  # every point valid before anything runs
+    # every point valid (its size bounded first, then `config --check` of each) before anything runs
+    points = expand(cfg, grid, grid_source, max_points=max_points)
     out = Path(out)
     with RunDir(out) as rd:  # one campaign process per directory (flock, dropped if it dies)
         del rd
         (out / "points").mkdir(parents=True, exist_ok=True)
         for stale in (out / "points").glob(".*.tmp"):  # a write cut short by a kill; never a result
             stale.unlink(missing_ok=True)
-        done = {p.hash for p in points if _is_result(_load(out, p))}
+        done = _recorded(out, points, echo)
         todo = [p for p in points if p.hash not in done]
         manifest = {"base_config": source_of(cfg), "grid_file": grid_source, "grid": dict(grid),
                     "replicate": replicate, "points": [{"hash": p.hash, "values": p.values} for p in points],
@@ -245,6 +269,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
                           "workers run the points")
     if args.workers is not None and args.workers < 1:
         raise ConfigError(f"campaign: --workers must be >= 1, got {args.workers}")
+    if args.max_points < 1:
+        raise ConfigError(f"campaign: --max-points must be >= 1, got {args.max_points}")
     # an absolute source: workers elsewhere resolve layout files named in it from there
     cfg = load_config(Path(args.config).resolve() if Path(args.config).exists() else args.config)
     grid = load_grid(args.grid)
@@ -257,7 +283,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     dashboard = None if args.dashboard in ("none", "") else args.dashboard
     out = Path(args.out)
     r = run_campaign(cfg, grid, args.grid, out, scheduler=args.scheduler, workers=args.workers, replicate=replicate,
-                     dashboard=dashboard)
+                     dashboard=dashboard, max_points=args.max_points)
     print(f"campaign: computed {r['computed']} points ({r['failed']} failed), {r['recorded']} were recorded; "
           f"wrote {out / 'campaign.parquet'} ({r['rows']} rows) and {out / 'summary.csv'} "
           f"({r['groups']} rows{'' if replicate else ', no replicate axis'})")
@@ -279,6 +305,9 @@ def register(subparsers) -> None:
     p.add_argument("--dashboard", default=":8787", metavar="ADDRESS",
                    help="the local cluster's dashboard address (default :8787 on 127.0.0.1, another port if taken; "
                         "none: off)")
+    p.add_argument("--max-points", type=int, default=DEFAULT_MAX_POINTS, metavar="N",
+                   help=f"refuse a grid of more points than this, before building any "
+                        f"(default {DEFAULT_MAX_POINTS:,})")
     sub = p.add_subparsers(dest="campaign_command", required=False, metavar="plot", parser_class=type(p))
     plot = sub.add_parser("plot", help="a metric of summary.csv against a grid key, with 95 %% CI bands")
     plot.add_argument("dir", help="campaign directory")

@@ -7,7 +7,10 @@ GRID.yaml::
     experiment.algorithms: [[algorithm1], [codebook]]   # a list-valued key takes a list of lists
 
 Every point is the base config with its values set, checked like a config file before anything
-runs; an error is one line naming the grid key (and the value) that makes the point invalid.
+runs (the schema, then every start check of ``ris-testbed config --check``: layout files, the
+memory bound, drivers); an error is one line naming the grid key (and the value) that makes the
+point invalid. The grid's size, the product of its value lists' lengths, is bounded before any
+point is built (``max_points``, ``--max-points``).
 """
 
 from __future__ import annotations
@@ -16,6 +19,7 @@ import copy
 import hashlib
 import itertools
 import json
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,11 +27,18 @@ from typing import Any
 
 import yaml
 
+from ris_controller.algorithms.codebook import codebook_array_needs
 from ris_core.config import SCHEMA, List, Vec, source_of, validate_config
+from ris_core.daemon import check_shared_config
 from ris_core.errors import ConfigError
 from ris_core.rundir import run_hash
 
-__all__ = ["Point", "load_grid", "expand", "set_dotted", "point_hash", "grid_value"]
+__all__ = ["Point", "load_grid", "expand", "set_dotted", "point_hash", "grid_value", "grid_size",
+           "DEFAULT_MAX_POINTS"]
+
+# A campaign larger than this is most likely a grid typed wrong (1,000 values where 10 were
+# meant); its points alone would take minutes and gigabytes to build before the first one runs.
+DEFAULT_MAX_POINTS = 100_000
 
 
 @dataclass(frozen=True)
@@ -103,7 +114,7 @@ def set_dotted(doc: dict, key: str, value: Any) -> None:
         raise ConfigError(f"{key}: {'.'.join(parts[:-1])} is not a section")
 
 
-def _effective(base: Mapping, values: Mapping[str, Any], source: str) -> dict:
+def _effective(base: Mapping, values: Mapping[str, Any], source: str, *, start_checks: bool = True) -> dict:
     doc = {k: copy.deepcopy(v) for k, v in base.items() if not str(k).startswith("_")}
     for key, value in values.items():
         set_dotted(doc, key, value)
@@ -111,7 +122,13 @@ def _effective(base: Mapping, values: Mapping[str, Any], source: str) -> dict:
     from ris_testbed.simulate import algorithms_of  # unknown algorithms fail here, not on a worker
 
     algorithms_of(cfg | {"_source": source})
-    cfg["_source"] = source_of(base)  # layout files stay relative to the base config
+    cfg["_source"] = base_source = source_of(base)  # layout files stay relative to the base config
+    if not start_checks:
+        return cfg
+    try:  # the start checks of `config --check` (a point sends no datagram: no key file needed)
+        check_shared_config(cfg, codebook_array_needs, key=False)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {str(exc).removeprefix(f'{base_source}: ')}") from None
     return cfg
 
 
@@ -134,12 +151,26 @@ def point_hash(cfg: Mapping) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def expand(base: Mapping, grid: Mapping[str, list], grid_source: str) -> list[Point]:
-    """Every point of the product, validated. Each key's values are checked on their own first,
-    so a bad value is reported with its key alone; then each point (combinations can clash)."""
+def grid_size(grid: Mapping[str, list]) -> int:
+    """The number of points: the product of the value lists' lengths (nothing is expanded)."""
+    return math.prod(len(values) for values in grid.values())
+
+
+def expand(base: Mapping, grid: Mapping[str, list], grid_source: str, *,
+           max_points: int | None = DEFAULT_MAX_POINTS) -> list[Point]:
+    """Every point of the product, validated. The size is bounded first (``max_points``; None:
+    no bound); each key's values are checked against the schema on their own next, so a bad value
+    is reported with its key alone; then each point (combinations can clash), with the start
+    checks of ``config --check``."""
+    size = grid_size(grid)
+    if max_points is not None and size > max_points:
+        raise ConfigError(f"{grid_source}: {size:,} points ({' x '.join(str(len(v)) for v in grid.values())} "
+                          f"values), more than the bound of {max_points:,}; split the grid or raise --max-points")
     for key, values in grid.items():
         for value in values:
-            _effective(base, {key: value}, f"{grid_source}: {key} = {json.dumps(value)}")
+            # the schema only: a value alone may clash with a base value every point overrides
+            # (a scan too large for the base's layout when the grid sets the layout too)
+            _effective(base, {key: value}, f"{grid_source}: {key} = {json.dumps(value)}", start_checks=False)
     points, seen = [], {}
     for combo in itertools.product(*grid.values()):
         values = dict(zip(grid, combo))

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["run_point", "summary_rows", "write_point", "read_point", "failed_table", "point_table",
-           "METRICS", "POINT_COLUMNS", "PointFile"]
+           "point_of", "METRICS", "POINT_COLUMNS", "PointFile"]
 
 # Numeric entries of ris_core.summary's schema, in its order (those a strategy lacks stay null).
 METRICS = ("median_dbm", "p10_dbm", "p90_dbm", "median_gap_to_optimum_db", "below_threshold_share",
@@ -168,6 +168,15 @@ def read_point(path: Path):
         return None
     except Exception:  # noqa: BLE001 - a damaged file is not a result: the point runs again
         return None
+
+
+def point_of(table) -> str | None:
+    """The hash a point file says it holds (its metadata and every row agree), else None."""
+    meta = (table.schema.metadata or {}).get(b"ris_testbed_point")
+    if meta is None or "point" not in table.column_names:
+        return None
+    inside = meta.decode(errors="replace")
+    return inside if set(table.column("point").to_pylist()) == {inside} else None
 
 
 def point_summary(table) -> dict | None:
