@@ -150,12 +150,14 @@ def _check_memory(cfg: Mapping, layout, extra: Callable[[Mapping], dict[str, int
                               f"limits.max_array_bytes ({limit / GIB:.1f} GiB); make it smaller or raise the limit")
 
 
-def check_shared_config(cfg: Mapping, array_needs: Callable[[Mapping], dict[str, int]] | None = None) -> None:
+def check_shared_config(cfg: Mapping, array_needs: Callable[[Mapping], dict[str, int]] | None = None, *,
+                        key: bool = True) -> None:
     """What the schema cannot check, checked by every daemon alike (``ConfigError`` naming the
     file and the key): the RIS layout and the driver types. The three daemons share one file, so a
     mistake in it stops each of them at start, not only the one that happens to use the key. Driver
     arguments are checked as their constructors check them, without opening a port or looking up
-    a host (the file is checked on every host, and only one of them has the device)."""
+    a host (the file is checked on every host, and only one of them has the device).
+    ``key=False`` leaves out the network key, for what sends no datagram (a campaign point)."""
     from .signal_model import layout_from_config
 
     layout = layout_from_config(cfg)
@@ -171,7 +173,8 @@ def check_shared_config(cfg: Mapping, array_needs: Callable[[Mapping], dict[str,
 
     for kind, spec in cfg["drivers"].items():
         check_driver(kind, spec, source=source_of(cfg), layout=layout)
-    load_network_key(cfg)
+    if key:
+        load_network_key(cfg)
 
 
 def _resolve_bind_host(cfg: Mapping, network_name: str) -> None:
