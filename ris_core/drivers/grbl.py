@@ -24,25 +24,21 @@ polled; ``position_now`` timestamps each status report with the host time its ``
 from __future__ import annotations
 
 import asyncio
-import bisect
 import collections
 import math
 import re
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 
 import numpy as np
 
 from ris_core.config import Bool, List, Num, Opt, SerialPort, Str, Vec
-from ris_core.drivers import (
-    RECONNECT_ARGUMENTS,
-    Arguments,
-    DeviceError,
-    DeviceTimeout,
-    DriverArgumentError,
-    ReconnectingDriver,
-    SerialLine,
-)
+from ris_core.drivers import RECONNECT_ARGUMENTS, Arguments, DeviceError, DeviceTimeout
+from ris_core.drivers.links import SerialLine
+from ris_core.drivers.reconnect import ReconnectingDriver
+from ris_core.drivers.grbl_planner import (  # noqa: F401 (re-exported: the planner was part of this module)
+    GrblStatus, MotionBlock, PathPlan, PathRefused, TableLimits, axis_limited, combine_limits, interpolate,
+    junction_speed_mm_s, parse_settings, parse_status, path_points_mm, plan_path, plan_profile, report_instant,
+    table_mm, travel_per_axis)
 
 __all__ = ["GrblPositioner", "GrblStatus", "parse_status", "MotionBlock", "PathPlan", "TableLimits",
            "plan_profile", "axis_limited", "junction_speed_mm_s", "parse_settings", "RX_BUFFER_BYTES"]
@@ -55,243 +51,7 @@ RX_BUFFER_BYTES = 128
 # in report.c; 10 when idle), plus one.
 WCO_REPORTS_MAX = 31
 MM_PER_INCH = 25.4
-_SETTING = re.compile(r"\$(\d+)=([-+]?\d*\.?\d+)")
-
-_STATE = re.compile(r"<([A-Za-z]+)(?::(\d+))?[|,]")
-_NUM = r"([-+]?\d*\.?\d+)"
-_TRIPLE = {k: re.compile(rf"{k}:{_NUM},{_NUM},{_NUM}") for k in ("MPos", "WPos", "WCO")}
 _PUSH = re.compile(r"\[.*\]")  # [MSG:...], [GC:...], [HLP:...] ...
-
-
-@dataclass(frozen=True)
-class GrblStatus:
-    state: str  # Idle, Run, Hold, Jog, Alarm, Door, Check, Home, Sleep
-    mpos_mm: tuple[float, float, float] | None
-    wpos_mm: tuple[float, float, float] | None
-    wco_mm: tuple[float, float, float] | None
-    sub: int | None = None  # Grbl 1.1 sub-state: Hold:0 held (stopped), Hold:1 still braking
-
-
-def parse_status(line: str) -> GrblStatus:
-    """A ``<...>`` status report (Grbl 0.9 or 1.1); ``ValueError`` if it is not one."""
-    if not (line.startswith("<") and line.endswith(">")):
-        raise ValueError("not a status report")
-    m = _STATE.match(line if ("|" in line or "," in line) else line[:-1] + "|>")
-    if m is None:
-        raise ValueError("no machine state in the status report")
-
-    def triple(key: str):
-        t = _TRIPLE[key].search(line)
-        return None if t is None else tuple(float(v) for v in t.groups())
-
-    sub = None if m.group(2) is None else int(m.group(2))
-    status = GrblStatus(m.group(1), triple("MPos"), triple("WPos"), triple("WCO"), sub)
-    if status.mpos_mm is None and status.wpos_mm is None:
-        raise ValueError("no position in the status report")
-    return status
-
-
-# --- GRBL's motion model ----------------------------------------------------------------------------
-#
-# Grbl 1.1's planner (planner.c) moves in straight blocks, each with a trapezoidal speed profile:
-# accelerate at the block's acceleration, cruise at its nominal speed, decelerate. Limits are per
-# axis ($110-$112 max rate mm/min, $120-$122 acceleration mm/s^2): a block's nominal speed and
-# acceleration are the largest whose every axis component stays within its axis limit. Between
-# blocks the speed is capped by "junction deviation" ($11, default 0.010 mm): the speed at which the
-# centripetal acceleration round a circle that stays within that distance of the corner equals
-# the acceleration; a straight junction is not capped, a 90 degree corner at 1000 mm/s^2 drops to
-# about 6 mm/s (almost a stop), a reversal stops. A backward pass (the last planned block ends at
-# rest) and a forward pass (no block enters faster than the previous could accelerate to) set the
-# entry speeds. The driver uses this model to predict a path; the fake table moves by it.
-
-
-def axis_limited(limits: np.ndarray, unit: np.ndarray) -> float:
-    """The largest value along ``unit`` whose every axis component is within ``limits`` (GRBL's
-    ``limit_value_by_axis_maximum``); ``inf`` limits are no limit."""
-    out = math.inf
-    for limit, u in zip(limits, np.abs(unit)):
-        if u > 1e-12:
-            out = min(out, float(limit) / float(u))
-    return out
-
-
-def junction_speed_mm_s(prev_unit: np.ndarray, unit: np.ndarray, accel_mm_s2: np.ndarray,
-                        deviation_mm: float) -> float:
-    """Grbl 1.1's maximum speed through the corner between two blocks."""
-    cos_theta = -float(np.dot(prev_unit, unit))  # 1: reversal, -1: straight on
-    if cos_theta > 0.999999:
-        return 0.0
-    if cos_theta < -0.999999:
-        return math.inf
-    direction = unit - prev_unit
-    accel = axis_limited(accel_mm_s2, direction / float(np.linalg.norm(direction)))
-    if math.isinf(accel):
-        return math.inf
-    sin_half = math.sqrt(0.5 * (1.0 - cos_theta))
-    return math.sqrt(accel * deviation_mm * sin_half / (1.0 - sin_half))
-
-
-@dataclass(frozen=True)
-class MotionBlock:
-    """One straight move and its trapezoidal profile: from ``start_mm`` at ``t_start_s``, entering
-    at ``entry_mm_s``, cruising at ``cruise_mm_s``, leaving at ``exit_mm_s``; ``accel_mm_s2`` may be
-    ``inf`` (speed changes instantly)."""
-
-    t_start_s: float
-    start_mm: np.ndarray
-    end_mm: np.ndarray
-    entry_mm_s: float
-    cruise_mm_s: float
-    exit_mm_s: float
-    accel_mm_s2: float
-
-    @property
-    def length_mm(self) -> float:
-        return float(np.linalg.norm(self.end_mm - self.start_mm))
-
-    def _phases(self) -> tuple[float, float, float, float, float]:
-        """(accelerating s, cruising s, decelerating s, accelerating mm, decelerating mm)."""
-        a, v0, vc, v1 = self.accel_mm_s2, self.entry_mm_s, self.cruise_mm_s, self.exit_mm_s
-        d_acc = max(0.0, (vc * vc - v0 * v0) / (2 * a))
-        d_dec = max(0.0, (vc * vc - v1 * v1) / (2 * a))
-        cruise = max(0.0, self.length_mm - d_acc - d_dec)
-        return max(0.0, (vc - v0) / a), cruise / vc, max(0.0, (vc - v1) / a), d_acc, d_dec
-
-    @property
-    def duration_s(self) -> float:
-        t_acc, t_cruise, t_dec, _, _ = self._phases()
-        return t_acc + t_cruise + t_dec
-
-    @property
-    def t_end_s(self) -> float:
-        return self.t_start_s + self.duration_s
-
-    def at(self, t_s: float) -> tuple[np.ndarray, float]:
-        """(position mm, speed mm/s) at ``t_s``, clamped to the block."""
-        t_acc, t_cruise, t_dec, d_acc, d_dec = self._phases()
-        a, v0, vc = self.accel_mm_s2, self.entry_mm_s, self.cruise_mm_s
-        tau = t_s - self.t_start_s
-        if tau <= 0:
-            return self.start_mm.copy(), v0
-        if tau < t_acc:
-            s, v = v0 * tau + 0.5 * a * tau * tau, v0 + a * tau
-        elif tau < t_acc + t_cruise:
-            s, v = d_acc + vc * (tau - t_acc), vc
-        elif tau < t_acc + t_cruise + t_dec:
-            u = tau - t_acc - t_cruise
-            s, v = self.length_mm - d_dec + vc * u - 0.5 * a * u * u, vc - a * u
-        else:
-            return self.end_mm.copy(), self.exit_mm_s
-        length = self.length_mm
-        return self.start_mm + (self.end_mm - self.start_mm) * (min(s, length) / length), v
-
-
-def plan_profile(start_mm: Sequence[float], targets_mm: np.ndarray, nominal_mm_s: Sequence[float], *,
-                 accel_mm_s2: np.ndarray, junction_deviation_mm: float, entry_mm_s: float = 0.0,
-                 t0_s: float = 0.0) -> list[MotionBlock]:
-    """Blocks from ``start_mm`` through ``targets_mm`` (n x 3) at ``nominal_mm_s`` each (already
-    within the axis max rates), ending at rest, the first entered at ``entry_mm_s`` (the speed the
-    table has now), timed from ``t0_s``. Zero-length moves are dropped, as GRBL drops them."""
-    accel_axes = np.asarray(accel_mm_s2, dtype=float)
-    points = [np.asarray(start_mm, dtype=float)]
-    nominal: list[float] = []
-    for target, v in zip(np.asarray(targets_mm, dtype=float), nominal_mm_s):
-        if float(np.linalg.norm(target - points[-1])) > 1e-9:
-            points.append(target)
-            nominal.append(float(v))
-    n = len(nominal)
-    if n == 0:
-        return []
-    lengths = [float(np.linalg.norm(points[i + 1] - points[i])) for i in range(n)]
-    units = [(points[i + 1] - points[i]) / lengths[i] for i in range(n)]
-    accel = [axis_limited(accel_axes, u) for u in units]
-    # squared speeds, as planner.c keeps them; 2 a L is inf when a is
-    max_entry = [entry_mm_s**2] + [
-        min(junction_speed_mm_s(units[i - 1], units[i], accel_axes, junction_deviation_mm)**2,
-            nominal[i - 1]**2, nominal[i]**2) for i in range(1, n)]
-    entry = list(max_entry)
-    exit_sq = 0.0
-    for i in range(n - 1, 0, -1):  # backward: able to slow down to the next entry (rest at the end)
-        entry[i] = min(max_entry[i], exit_sq + 2 * accel[i] * lengths[i])
-        exit_sq = entry[i]
-    for i in range(1, n):  # forward: no faster than the previous block can accelerate to
-        entry[i] = min(entry[i], entry[i - 1] + 2 * accel[i - 1] * lengths[i - 1])
-    blocks = []
-    t = t0_s
-    for i in range(n):
-        v0_sq, v1_sq = entry[i], (entry[i + 1] if i + 1 < n else 0.0)
-        peak_sq = 0.5 * (2 * accel[i] * lengths[i] + v0_sq + v1_sq)  # triangle profile's peak
-        cruise = min(nominal[i], math.sqrt(peak_sq))
-        block = MotionBlock(t, points[i], points[i + 1], math.sqrt(v0_sq), cruise, math.sqrt(v1_sq), accel[i])
-        blocks.append(block)
-        t = block.t_end_s
-    return blocks
-
-
-def parse_settings(lines: Sequence[str]) -> dict[int, float]:
-    """``$N=value`` lines of a ``$$`` answer (Grbl 0.9 adds a comment in brackets; ignored)."""
-    out = {}
-    for line in lines:
-        m = _SETTING.match(line.strip())
-        if m:
-            out[int(m.group(1))] = float(m.group(2))
-    return out
-
-
-@dataclass(frozen=True)
-class TableLimits:
-    """What the table can do, per axis x, y, z (``inf``: not known); ``source`` says where from."""
-
-    max_rate_mm_min: np.ndarray
-    accel_mm_s2: np.ndarray
-    junction_deviation_mm: float
-    source: str
-
-
-@dataclass(frozen=True)
-class PathPlan:
-    """A continuous path as sent: ``gcode`` lines through ``points_mm`` (table frame, the start
-    first) at ``feed_mm_min``, and ``blocks``, the motion GRBL's planner model predicts (times from
-    the start of the path; the status reports are what the table really did)."""
-
-    speed_m_s: float
-    feed_mm_min: float
-    gcode: tuple[str, ...]
-    points_mm: np.ndarray
-    blocks: tuple[MotionBlock, ...]
-    limits: TableLimits
-    origin_m: np.ndarray
-
-    @property
-    def duration_s(self) -> float:
-        return self.blocks[-1].t_end_s if self.blocks else 0.0
-
-    @property
-    def length_mm(self) -> float:
-        return float(sum(b.length_mm for b in self.blocks))
-
-    @property
-    def at_speed_share(self) -> float:
-        """Share of the path's length travelled at the requested speed (the rest is spent
-        accelerating into and braking out of corners)."""
-        feed = self.feed_mm_min / 60.0
-        cruising = 0.0
-        for b in self.blocks:
-            if b.cruise_mm_s >= feed * (1 - 1e-9):
-                _, t_cruise, _, _, _ = b._phases()
-                cruising += t_cruise * b.cruise_mm_s
-        return cruising / self.length_mm if self.length_mm else 0.0
-
-    def position_m(self, t_s: float) -> tuple[float, float, float]:
-        """Predicted testbed position ``t_s`` after the path started."""
-        if not self.blocks:
-            mm = self.points_mm[0]
-        elif t_s >= self.duration_s:
-            mm = self.blocks[-1].end_mm
-        else:
-            i = int(np.searchsorted([b.t_end_s for b in self.blocks], t_s, side="right"))
-            mm = self.blocks[min(i, len(self.blocks) - 1)].at(t_s)[0]
-        return tuple(float(v) for v in self.origin_m + mm / 1000.0)
 
 
 class _PathRun:
@@ -311,11 +71,6 @@ class _PathRun:
         self.error: BaseException | None = None
         self.stopping = False  # the path is stopping the table itself (it failed or was cancelled)
         self.max_in_flight = 0  # most bytes ever sent but not yet answered (for tests and logs)
-
-
-def _travel_per_axis(travel_mm: list[float] | None, axes: str) -> None:
-    if travel_mm is not None and len(travel_mm) != len(axes):
-        raise DriverArgumentError("travel_mm", f"must list {len(axes)} lengths in mm for axes {axes}, got {travel_mm}")
 
 
 class GrblPositioner(ReconnectingDriver):
@@ -353,7 +108,7 @@ class GrblPositioner(ReconnectingDriver):
         "junction_deviation_mm": Opt(Num(gt=0), doc="overrides Grbl's $11"),
         "read_settings": Bool(doc="read $110-$112/$120-$122 and $11 from the controller"),
         **RECONNECT_ARGUMENTS,
-    }, across=lambda a, given: _travel_per_axis(a["travel_mm"], a["axes"]))
+    }, across=lambda a, given: travel_per_axis(a["travel_mm"], a["axes"]))
 
     def __init__(
         self,
@@ -396,7 +151,8 @@ class GrblPositioner(ReconnectingDriver):
         self.reports: collections.deque[tuple[float, tuple[float, float, float]]] = collections.deque(maxlen=4096)
         self._report_event: asyncio.Event | None = None
         self.where = f"{self.name} on {self.port}"
-        self._line = SerialLine(self.port, self.baudrate, self.where)
+        # public: a test may put a MemoryLink there before the first call
+        self.link = SerialLine(self.port, self.baudrate, self.where)
         self._wco: tuple[float, float, float] | None = None  # as reported (inches with $13=1)
         self._mm_per_unit = 1.0  # of reported coordinates: 25.4 with $13=1
         self.last_status: GrblStatus | None = None  # as reported
@@ -406,8 +162,8 @@ class GrblPositioner(ReconnectingDriver):
     async def _connect(self) -> None:
         self._wco = None  # another connection: perhaps another controller, or reset meanwhile
         self._mm_per_unit = 1.0
-        await self._line.open()
-        await self._line.discard_input()
+        await self.link.open()
+        await self.link.discard_input()
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.boot_s + self.timeout_s
         status = None
@@ -415,26 +171,26 @@ class GrblPositioner(ReconnectingDriver):
             remaining = deadline - loop.time()
             if remaining <= 0:
                 raise self._error(f"no status report within {self.boot_s + self.timeout_s:g} s", DeviceTimeout)
-            await self._line.write(b"?")
+            await self.link.write(b"?")
             try:
                 status = await self._next_status(min(0.25, remaining))
             except DeviceTimeout:
                 continue
         while status.state == "Hold" and status.sub == 1 and loop.time() < deadline:  # still braking
             await asyncio.sleep(0.05)
-            await self._line.write(b"?")
+            await self.link.write(b"?")
             status = await self._next_status(self.timeout_s)
         if status.state == "Hold":
             # Left holding (a path stopped without its reset): the planner still holds the rest of
             # that path, which '~' would resume. Reset to flush it; stopped, GRBL keeps its position.
-            await self._line.write(b"\x18")
+            await self.link.write(b"\x18")
             status = None
             while status is None:
                 remaining = deadline - loop.time()
                 if remaining <= 0:
                     raise self._error("no status report after resetting a held controller", DeviceTimeout)
                 await asyncio.sleep(min(0.05, remaining))
-                await self._line.write(b"?")
+                await self.link.write(b"?")
                 try:
                     status = await self._next_status(min(0.25, max(remaining, 0.01)))
                 except DeviceTimeout:
@@ -452,14 +208,14 @@ class GrblPositioner(ReconnectingDriver):
             if reports >= WCO_REPORTS_MAX:
                 raise self._error(f"no work offset (WCO:) in {reports} status reports reporting MPos: "
                                   "set $10=0 so that Grbl reports work positions")
-            await self._line.write(b"?")
+            await self.link.write(b"?")
             status = await self._next_status(self.timeout_s)
             reports += 1
         await self._command("G21")
         await self._command("G90")
 
     async def _disconnect(self) -> None:
-        await self._line.close()
+        await self.link.close()
 
     def _check_line(self, line: str, context: str) -> None:
         """Raise for lines that are errors whatever we wait for; ignore push messages."""
@@ -469,7 +225,7 @@ class GrblPositioner(ReconnectingDriver):
             raise self._error(f"controller restarted ({line!r}) while {context}")
 
     async def _read_text(self, timeout_s: float, what: str = "") -> str:
-        raw = await self._line.readline(timeout_s, what=what)
+        raw = await self.link.readline(timeout_s, what=what)
         try:
             return raw.decode("ascii").strip()
         except UnicodeDecodeError:
@@ -505,7 +261,7 @@ class GrblPositioner(ReconnectingDriver):
 
     async def _command(self, text: str) -> None:
         """Send one line; return on ``ok``, raise on ``error:N``."""
-        await self._line.write(text.encode("ascii") + b"\n")
+        await self.link.write(text.encode("ascii") + b"\n")
         deadline = asyncio.get_running_loop().time() + self.timeout_s
         while True:
             line = await self._line_before(deadline, repr(text), f"no answer to {text!r} within {self.timeout_s:g} s")
@@ -540,24 +296,10 @@ class GrblPositioner(ReconnectingDriver):
     def target_mm(self, position_m: Sequence[float]) -> np.ndarray:
         """Table coordinates (mm, one per axis in ``axes``) of a testbed position."""
         try:
-            p = np.asarray(position_m, dtype=float).reshape(-1)
-        except (TypeError, ValueError):
-            p = np.full(1, np.nan)
-        if p.shape != (3,) or not np.all(np.isfinite(p)):
-            raise self._error(f"position must be three finite numbers in metres, got {position_m!r}")
-        with np.errstate(over="ignore", invalid="ignore"):
-            mm = (p - self.origin_m) * 1000.0
-        if not np.all(np.isfinite(mm)):
-            raise self._error(f"position out of range: {position_m!r}")
-        if self.axes == "XY":
-            if abs(mm[2]) > self.tolerance_mm:
-                raise self._error(f"cannot move in z: the table's z is {self.origin_m[2]:g} m, asked {p[2]:g} m")
-            mm = mm[:2]
-        if self.travel_mm is not None:
-            for axis, v, travel in zip(self.axes, mm, self.travel_mm):
-                if not -self.tolerance_mm <= v <= travel + self.tolerance_mm:
-                    raise self._error(f"{axis} = {v:.3f} mm is outside the travel 0..{travel:g} mm")
-        return mm
+            return table_mm(position_m, self.origin_m, axes=self.axes, tolerance_mm=self.tolerance_mm,
+                            travel_mm=self.travel_mm)
+        except PathRefused as exc:
+            raise self._error(str(exc)) from None
 
     async def move_to(self, position_m: tuple[float, float, float]) -> None:
         """Move to ``position_m`` and return once the controller is Idle there."""
@@ -571,7 +313,7 @@ class GrblPositioner(ReconnectingDriver):
             loop = asyncio.get_running_loop()
             deadline = loop.time() + self.move_timeout_s
             while True:
-                await self._line.write(b"?")
+                await self.link.write(b"?")
                 status = await self._next_status(self.timeout_s)
                 if status.state in ("Alarm", "Door"):
                     raise self._error(f"controller entered {status.state} during the move to {words}")
@@ -623,20 +365,15 @@ class GrblPositioner(ReconnectingDriver):
 
         async def op() -> tuple[GrblStatus, float]:
             before = self._now()
-            await self._line.write(b"?")
+            await self.link.write(b"?")
             sent = 0.5 * (before + self._now())
             status = await self._next_status(self.timeout_s)
-            return status, self._stamp(sent, self._now(), self._status_bytes)
+            return status, report_instant(self.baudrate, sent, self._now(), self._status_bytes)
 
         status, t_s = await self._call(op)
         position = self._testbed_m(status)
         self._record(t_s, position)
         return position, t_s
-
-    def _stamp(self, sent_s: float, arrived_s: float, n_bytes: int) -> float:
-        """The middle of [``?`` sent, answer arrived less its time on the wire (8N1: 10 bits a byte)]."""
-        end = max(sent_s, arrived_s - n_bytes * 10.0 / self.baudrate)
-        return 0.5 * (sent_s + end)
 
     def _record(self, t_s: float, position: tuple[float, float, float]) -> None:
         if not self.reports or t_s >= self.reports[-1][0]:
@@ -675,16 +412,10 @@ class GrblPositioner(ReconnectingDriver):
                 continue
             if run.error is not None:
                 raise run.error
-        times = [t for t, _ in self.reports]
-        if t_s < times[0]:
-            raise self._error(f"t = {t_s:.6f} s is older than the oldest status report kept ({times[0]:.6f} s)")
-        i = bisect.bisect_left(times, t_s)
-        t1, p1 = self.reports[i]
-        if i == 0 or t1 == t_s:
-            return p1
-        t0, p0 = self.reports[i - 1]
-        w = (t_s - t0) / (t1 - t0)
-        return tuple(float(a + (b - a) * w) for a, b in zip(p0, p1))
+        if t_s < self.reports[0][0]:
+            raise self._error(f"t = {t_s:.6f} s is older than the oldest status report kept "
+                              f"({self.reports[0][0]:.6f} s)")
+        return interpolate(self.reports, t_s)
 
     # --- continuous paths ------------------------------------------------------------------------
 
@@ -707,22 +438,12 @@ class GrblPositioner(ReconnectingDriver):
             settings = await self._call(op)
         else:
             settings = {}
-        rate, accel, sources = [], [], []
-        for axis in range(3):
-            r = [v for v in (self.max_feed_mm_min, settings.get(110 + axis)) if v is not None and v > 0]
-            a = [v for v in (self.accel_mm_s2, settings.get(120 + axis)) if v is not None and v > 0]
-            rate.append(min(r) if r else math.inf)
-            accel.append(min(a) if a else math.inf)
-        if self.max_feed_mm_min is not None or self.accel_mm_s2 is not None:
-            sources.append("max_feed_mm_min/accel_mm_s2")
-        if any(k in settings for k in (110, 111, 120, 121)):
-            sources.append("the controller's $110-$112/$120-$122")
-        jd = self.junction_deviation_mm if self.junction_deviation_mm is not None else settings.get(11, 0.01)
-        return TableLimits(np.array(rate), np.array(accel), float(jd), " and ".join(sources) or "nothing")
+        return combine_limits(settings, max_feed_mm_min=self.max_feed_mm_min, accel_mm_s2=self.accel_mm_s2,
+                              junction_deviation_mm=self.junction_deviation_mm)
 
     async def _read_settings(self) -> dict[int, float]:
         """``$$``: every setting as ``$N=value``, then ``ok``; ``{}`` if the controller refuses."""
-        await self._line.write(b"$$\n")
+        await self.link.write(b"$$\n")
         deadline = asyncio.get_running_loop().time() + self.timeout_s
         lines = []
         while True:
@@ -740,75 +461,23 @@ class GrblPositioner(ReconnectingDriver):
             raise self._error(f"unexpected answer to '$$': {line[:80]!r}")
 
     def _path_points_mm(self, waypoints_m) -> np.ndarray:
-        """Waypoints (n x 3 testbed metres) as table mm (n x 3, z = 0 for an XY table), rounded as
-        they are sent, checked against z and the travel."""
         try:
-            pts = np.asarray(waypoints_m, dtype=float)
-        except (TypeError, ValueError):
-            raise self._error("waypoints must be a list of [x, y, z] positions in metres") from None
-        if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 2:
-            raise self._error(f"a path needs at least two [x, y, z] waypoints in metres, got shape {pts.shape}")
-        with np.errstate(over="ignore", invalid="ignore"):
-            mm = (pts - self.origin_m) * 1000.0
-        bad = ~np.all(np.isfinite(mm), axis=1)
-        if self.axes == "XY":
-            bad |= np.abs(mm[:, 2]) > self.tolerance_mm
-            mm[:, 2] = 0.0
-        if self.travel_mm is not None:
-            travel = np.array(self.travel_mm)
-            n_axes = len(self.axes)
-            bad |= np.any((mm[:, :n_axes] < -self.tolerance_mm) | (mm[:, :n_axes] > travel + self.tolerance_mm), axis=1)
-        if np.any(bad):
-            self.target_mm(pts[int(np.flatnonzero(bad)[0])])  # raises, with the reason
-        return np.round(mm, 3)
+            return path_points_mm(waypoints_m, self.origin_m, axes=self.axes, tolerance_mm=self.tolerance_mm,
+                                  travel_mm=self.travel_mm)
+        except PathRefused as exc:
+            raise self._error(str(exc)) from None
 
     def plan_path(self, waypoints_m, speed_m_s: float, limits: TableLimits) -> PathPlan:
         """The G-code and predicted motion for ``waypoints_m`` at ``speed_m_s``; ``DeviceError``
-        (one line) for a speed the table cannot do. No I/O."""
+        (one line) for a speed the table cannot do. No I/O (grbl_planner.plan_path)."""
         if isinstance(speed_m_s, bool) or not isinstance(speed_m_s, (int, float)) or not (
                 math.isfinite(speed_m_s) and speed_m_s > 0):
             raise self._error(f"path speed must be a positive number of m/s, got {speed_m_s!r}")
-        pts = self._path_points_mm(waypoints_m)
-        # One G1 per straight run: waypoints on a straight line (a serpentine's row) need no line
-        # of their own, and GRBL would pass straight junctions at full speed anyway.
-        step = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-        pts = pts[np.concatenate([[True], step > 1e-6])]  # repeated waypoints
-        if len(pts) >= 3:
-            d = np.diff(pts, axis=0)
-            u = d / np.linalg.norm(d, axis=1)[:, None]
-            straight_on = np.einsum("ij,ij->i", u[:-1], u[1:]) > 1 - 1e-12
-            pts = pts[np.concatenate([[True], ~straight_on, [True]])]
-        points = pts
-        if len(points) < 2:
-            raise self._error("a path needs two distinct waypoints")
-        feed_mm_s = float(speed_m_s) * 1000.0
-        feed_mm_min = feed_mm_s * 60.0
-        rate_mm_s = limits.max_rate_mm_min / 60.0
-        if not np.all(np.isfinite(rate_mm_s[: len(self.axes)])):
-            raise self._error("the table's maximum feed is unknown: set max_feed_mm_min (mm/min) for the path")
-        if not np.all(np.isfinite(limits.accel_mm_s2[: len(self.axes)])):
-            raise self._error("the table's acceleration is unknown: set accel_mm_s2 for the path")
-        for a, b in zip(points[:-1], points[1:]):
-            cap = axis_limited(rate_mm_s, (b - a) / np.linalg.norm(b - a))
-            if feed_mm_s > cap * (1 + 1e-9):
-                raise self._error(
-                    f"{speed_m_s:g} m/s ({feed_mm_min:g} mm/min) is faster than the table can move: at most "
-                    f"{cap * 60:g} mm/min ({cap / 1000:g} m/s) from {_mm(a)} to {_mm(b)} ({limits.source})")
-        nominal = [min(feed_mm_s, axis_limited(rate_mm_s, (b - a) / np.linalg.norm(b - a)))
-                   for a, b in zip(points[:-1], points[1:])]
-        blocks = plan_profile(points[0], points[1:], nominal, accel_mm_s2=limits.accel_mm_s2,
-                              junction_deviation_mm=limits.junction_deviation_mm)
-        # Too short to get up to speed between the corners anywhere (GRBL keeps its speed through
-        # gentle junctions, so a finely sampled curve is fine; a 90 degree corner nearly stops it)
-        peak_mm_s = max(b.cruise_mm_s for b in blocks)
-        if peak_mm_s < feed_mm_s * (1 - 1e-6):
-            accel = ", ".join(f"{v:g}" for v in limits.accel_mm_s2[: len(self.axes)])
-            raise self._error(
-                f"the table never reaches {speed_m_s:g} m/s on this path: with its acceleration ({accel} "
-                f"mm/s^2) and the corners it peaks at {peak_mm_s / 1000:.3g} m/s ({limits.source})")
-        words = [" ".join(f"{a}{v:.3f}" for a, v in zip(self.axes, p[: len(self.axes)])) for p in points[1:]]
-        gcode = tuple(f"G1 {w}" + (f" F{feed_mm_min:.0f}" if i == 0 else "") for i, w in enumerate(words))
-        return PathPlan(float(speed_m_s), feed_mm_min, gcode, points, tuple(blocks), limits, self.origin_m.copy())
+        try:
+            return plan_path(self._path_points_mm(waypoints_m), float(speed_m_s), limits, axes=self.axes,
+                             origin_m=self.origin_m)
+        except PathRefused as exc:
+            raise self._error(str(exc)) from None
 
     async def start_path(self, waypoints_m, speed_m_s: float) -> PathPlan:
         """Go to the first waypoint, then follow the rest at ``speed_m_s`` without stopping.
@@ -916,14 +585,14 @@ class GrblPositioner(ReconnectingDriver):
         hold; if it cannot tell (no sensible answer), it waits as long as braking can take."""
         loop = asyncio.get_running_loop()
         try:
-            if not self._line.is_open:
+            if not self.link.is_open:
                 return
-            await self._line.write(b"!")
+            await self.link.write(b"!")
             held = False
             try:
                 deadline = loop.time() + self.move_timeout_s
                 while loop.time() < deadline:
-                    await self._line.write(b"?")
+                    await self.link.write(b"?")
                     status = await self._next_status(self.timeout_s)
                     if status.state in ("Idle", "Alarm") or (status.state == "Hold" and status.sub != 1):
                         held = True  # stopped (Hold:0; Grbl 0.9 has no sub-state)
@@ -934,7 +603,7 @@ class GrblPositioner(ReconnectingDriver):
             if not held and run is not None and run.plan.blocks:
                 brake_s = max(b.cruise_mm_s / b.accel_mm_s2 for b in run.plan.blocks)
                 await asyncio.sleep(min(brake_s, self.move_timeout_s))
-            await self._line.write(b"\x18")
+            await self.link.write(b"\x18")
         except Exception:
             pass
         finally:
@@ -962,7 +631,7 @@ class GrblPositioner(ReconnectingDriver):
                 in_flight.append(len(lines[sent]))
                 sent += 1
             if chunk:
-                await self._line.write(bytes(chunk))
+                await self.link.write(bytes(chunk))
                 run.max_in_flight = max(run.max_in_flight, sum(in_flight))
                 if run.t_start_s is None:
                     run.t_start_s = self._now()
@@ -972,7 +641,7 @@ class GrblPositioner(ReconnectingDriver):
             if query_t is None and (run.waiters or now >= next_poll):
                 before = self._now()
                 run.queries += 1
-                await self._line.write(b"?")
+                await self.link.write(b"?")
                 query_t = 0.5 * (before + self._now())
                 query_sent = loop.time()
                 next_poll = loop.time() + self.poll_interval_s
@@ -982,7 +651,7 @@ class GrblPositioner(ReconnectingDriver):
                 allowed_s = 1.5 * run.plan.duration_s + self.move_timeout_s
                 raise self._error(f"did not finish the path within {allowed_s:.3g} s "
                                   f"(state {state}, at {where_mm} mm)", DeviceTimeout)
-            buf += await self._line.read_available(read_s)
+            buf += await self.link.read_available(read_s)
             while b"\n" in buf:
                 raw, _, rest = bytes(buf).partition(b"\n")
                 buf = bytearray(rest)
@@ -1001,7 +670,7 @@ class GrblPositioner(ReconnectingDriver):
                 elif line.startswith("<"):
                     status = self._take_status(line)
                     arrived = self._now()
-                    t_s = self._stamp(query_t, arrived, len(raw) + 1) if query_t is not None else arrived
+                    t_s = report_instant(self.baudrate, query_t, arrived, len(raw) + 1) if query_t is not None else arrived
                     query_t = None
                     state = status.state
                     position = self._testbed_m(status)
@@ -1024,6 +693,3 @@ class GrblPositioner(ReconnectingDriver):
                     self._check_line(line, "streaming the path")
                     raise self._error(f"unexpected answer during the path: {line[:80]!r}")
 
-
-def _mm(p: np.ndarray) -> str:
-    return "(" + ", ".join(f"{v:g}" for v in p) + ") mm"

@@ -7,7 +7,10 @@ They are ``typing.Protocol``s: a driver does not inherit from anything, it has t
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+if TYPE_CHECKING:
+    import numpy as np
 
 __all__ = ["RisDriver", "PowerSensor", "Positioner", "PathFollower", "KINDS", "METHODS", "states_array"]
 
