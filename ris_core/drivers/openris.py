@@ -32,7 +32,6 @@ late. It knows tiles 1..3 (``tileif.py`` has three pin lists); any other tile nu
 
 from __future__ import annotations
 
-import asyncio
 from collections.abc import Sequence
 from typing import Any
 
@@ -46,6 +45,7 @@ from ris_core.drivers import (
     DriverArgumentError,
     LinkLost,
     ReconnectingDriver,
+    TcpStream,
     states_array,
 )
 from ris_core.drivers.bitmap import OPENRIS_PRESETS, BitMap, build_bit_map
@@ -168,19 +168,13 @@ class OpenRis(ReconnectingDriver):
         self.bit_map: BitMap = a["bit_map"]
         self.state_codes = a["state_codes"]
         self.where = f"{self.name} at {self.host}:{self.port}"
-        self._reader: asyncio.StreamReader | None = None
-        self._writer: asyncio.StreamWriter | None = None
+        # public: a test may put a MemoryLink there before the first call
+        self.link = TcpStream(self.host, self.port, self.where, self.timeout_s)
         self.last_board: np.ndarray | None = None
         self._mapping_logged = False
 
     async def _connect(self) -> None:
-        try:
-            async with asyncio.timeout(self.timeout_s):
-                self._reader, self._writer = await asyncio.open_connection(self.host, self.port)
-        except (TimeoutError, asyncio.TimeoutError):
-            raise self._error(f"no connection within {self.timeout_s:g} s", LinkLost) from None
-        except OSError as exc:
-            raise self._error(f"cannot connect: {exc.strerror or exc}", LinkLost) from None
+        await self.link.open()
         if not self._mapping_logged:
             # Orientation is the one thing a wrong guess turns silently into wrong physics (a
             # pattern rotated by 90 degrees steers in elevation instead of azimuth): say it once.
@@ -189,31 +183,18 @@ class OpenRis(ReconnectingDriver):
                      tiles=self.tiles, state_codes=self.state_codes.tolist())
 
     async def _disconnect(self) -> None:
-        writer, self._writer, self._reader = self._writer, None, None
-        if writer is not None:
-            writer.close()
-            try:
-                async with asyncio.timeout(0.5):
-                    await writer.wait_closed()
-            except Exception:
-                pass
+        await self.link.close()
 
     async def _send_tile(self, tile: int, message: bytes) -> None:
+        await self.link.write(message)
         try:
-            self._writer.write(message)
-            async with asyncio.timeout(self.timeout_s):
-                await self._writer.drain()
-            async with asyncio.timeout(self.timeout_s):
-                ack = await self._reader.read(1)
-        except (TimeoutError, asyncio.TimeoutError):
+            ack = await self.link.read_available(self.timeout_s, max_bytes=1)
+        except LinkLost:
+            raise self._error(f"connection closed before the acknowledgement for tile {tile}", LinkLost) from None
+        if ack == b"":
             # The Pi's server accepts one client at a time; a second one is connected but unread.
             raise self._error(f"no acknowledgement for tile {tile} within {self.timeout_s:g} s (the server "
-                              "serves one client at a time: another client may hold the board)",
-                              DeviceTimeout) from None
-        except OSError as exc:
-            raise self._error(f"link lost: {exc}", LinkLost) from None
-        if ack == b"":
-            raise self._error(f"connection closed before the acknowledgement for tile {tile}", LinkLost)
+                              "serves one client at a time: another client may hold the board)", DeviceTimeout)
         if ack == b"b":
             raise self._error(f"tile {tile} rejected the configuration (answer 'b')")
         if ack != b"a":

@@ -137,7 +137,8 @@ class OpenSourceRis(ReconnectingDriver):
         self.bit_map: BitMap = a["bit_map"]
         self.state_values = a["state_values"]
         self.where = f"{self.name} on {self.port}"
-        self._line = SerialLine(self.port, self.baudrate, self.where)
+        # public: a test may put a MemoryLink there before the first call
+        self.link = SerialLine(self.port, self.baudrate, self.where)
         self._n_elements: int | None = self.bit_map.num_elements
         self.last_board: np.ndarray | None = None  # the board bits the board last reported or acknowledged
         self._applied: np.ndarray | None = None  # the board bits of the last apply (what it should show)
@@ -151,18 +152,18 @@ class OpenSourceRis(ReconnectingDriver):
     # --- link ------------------------------------------------------------------------------------
 
     async def _connect(self) -> None:
-        await self._line.open()
-        await self._line.discard_input()
+        await self.link.open()
+        await self.link.discard_input()
         if self.reset_on_connect:
-            await self._line.write(b"!Reset\n")
+            await self.link.write(b"!Reset\n")
             await self._await_ready(self.timeout_s + 2.0)  # the board restarts before it talks
         self.last_board = await self._query_pattern(during="connect")
 
     async def _disconnect(self) -> None:
-        await self._line.close()
+        await self.link.close()
 
     async def _readline(self, what: str, timeout_s: float | None = None) -> bytes:
-        return (await self._line.readline(self.timeout_s if timeout_s is None else timeout_s, what=what)).strip()
+        return (await self.link.readline(self.timeout_s if timeout_s is None else timeout_s, what=what)).strip()
 
     async def _await_ready(self, timeout_s: float, first: bytes | None = None, what: str = "!Reset") -> None:
         """Read banner lines up to ``#READY!`` (``first``: a banner line already read)."""
@@ -187,7 +188,7 @@ class OpenSourceRis(ReconnectingDriver):
         quiet_s = min(self.timeout_s, _QUIET_S)
         for _ in range(_BANNER_LINES + 4):
             try:
-                await self._line.readline(quiet_s, what=what)
+                await self.link.readline(quiet_s, what=what)
             except DeviceTimeout:
                 return
         raise self._error(f"the board keeps talking after its start-up banner (while waiting for {what})")
@@ -195,12 +196,12 @@ class OpenSourceRis(ReconnectingDriver):
     async def _exchange(self, command: bytes, what: str, *, during: str, reapply: bool = True) -> bytes:
         """Send ``command`` and return its answer (a line starting with '#'). Banner lines instead
         of an answer mean the board restarted: recover (see the class docstring) and repeat."""
-        await self._line.write(command)
+        await self.link.write(command)
         line = await self._readline(what)
         if not _is_banner(line):
             return self._answer(what, line)
         await self._recover(line, what, during=during, reapply=reapply)
-        await self._line.write(command)
+        await self.link.write(command)
         line = await self._readline(what)
         if _is_banner(line):
             raise self._error(f"the board restarted again while {during} recovered from a restart")
@@ -218,7 +219,7 @@ class OpenSourceRis(ReconnectingDriver):
         self.last_board = np.zeros(BOARD_CELLS, dtype=np.int64)  # a restarted board shows zeros
         reapplied = False
         if reapply and self._applied is not None and self._applied.any():
-            await self._line.write(_pattern_command(self._applied))
+            await self.link.write(_pattern_command(self._applied))
             line = await self._readline("!0X..")
             if _is_banner(line):
                 raise self._error(f"the board restarted again while {during} recovered from a restart")
@@ -292,7 +293,7 @@ class OpenSourceRis(ReconnectingDriver):
     async def reset(self) -> None:
         """Restart the board (``!Reset``) and wait for ``#READY!``; the pattern is all zeros after."""
         async def op() -> None:
-            await self._line.write(b"!Reset\n")
+            await self.link.write(b"!Reset\n")
             await self._await_ready(self.timeout_s + 2.0)
             self.last_board = np.zeros(BOARD_CELLS, dtype=np.int64)
             self._applied = None  # asked for: nothing to restore after a later restart

@@ -1,5 +1,5 @@
 """SCPI power sensor: a power meter or a spectrum analyser's marker, over a raw TCP socket (port
-5025, the usual "SCPI-RAW" port; asyncio streams) or through PyVISA (``resource=...``, blocking
+5025, the usual "SCPI-RAW" port; the shared ``TcpStream`` link) or through PyVISA (``resource=...``, blocking
 calls in a worker thread).
 
 Commands used (IEEE 488.2 / SCPI-1999): ``*IDN?`` on connect (``identify``), the ``setup``
@@ -27,6 +27,7 @@ from ris_core.drivers import (
     DriverArgumentError,
     LinkLost,
     ReconnectingDriver,
+    TcpStream,
 )
 from ris_core.errors import DeviceError
 from ris_core.extras import require_extra
@@ -49,61 +50,28 @@ def parse_number(text: str) -> float:
     return value
 
 
-class _TcpLink:
+class _TcpChannel:
+    """SCPI messages over a byte link (a ``TcpStream``, or a ``MemoryLink`` in tests)."""
+
     def __init__(self, owner: "ScpiPowerSensor") -> None:
         self.owner = owner
-        self.reader: asyncio.StreamReader | None = None
-        self.writer: asyncio.StreamWriter | None = None
 
     async def open(self) -> None:
-        o = self.owner
-        try:
-            async with asyncio.timeout(o.timeout_s):
-                self.reader, self.writer = await asyncio.open_connection(o.host, o.port, limit=64 * 1024)
-        except (TimeoutError, asyncio.TimeoutError):
-            raise o._error(f"no connection within {o.timeout_s:g} s", LinkLost) from None
-        except OSError as exc:
-            raise o._error(f"cannot connect: {exc.strerror or exc}", LinkLost) from None
+        await self.owner.link.open()
 
     async def write(self, line: str) -> None:
-        try:
-            self.writer.write(line.encode("ascii") + b"\n")
-            async with asyncio.timeout(self.owner.timeout_s):
-                await self.writer.drain()
-        except (TimeoutError, asyncio.TimeoutError):
-            raise self.owner._error(f"cannot send {line!r} within {self.owner.timeout_s:g} s", DeviceTimeout) from None
-        except OSError as exc:
-            raise self.owner._error(f"link lost: {exc}", LinkLost) from None
+        await self.owner.link.write(line.encode("ascii") + b"\n")
 
     async def query(self, line: str) -> str:
-        o = self.owner
         await self.write(line)
+        raw = await self.owner.link.readline(self.owner.timeout_s, what=repr(line))
         try:
-            async with asyncio.timeout(o.timeout_s):
-                raw = await self.reader.readuntil(b"\n")
-        except (TimeoutError, asyncio.TimeoutError):
-            raise o._error(f"no answer to {line!r} within {o.timeout_s:g} s", DeviceTimeout) from None
-        except asyncio.IncompleteReadError as exc:
-            raise o._error(f"connection closed while waiting for the answer to {line!r}"
-                           + (f" (got {exc.partial[:80]!r})" if exc.partial else ""), LinkLost) from None
-        except asyncio.LimitOverrunError:
-            raise o._error(f"answer to {line!r} is longer than 64 KiB without a newline") from None
-        except OSError as exc:
-            raise o._error(f"link lost: {exc}", LinkLost) from None
-        try:
-            return raw.decode("ascii").rstrip("\r\n")
+            return raw.decode("ascii")
         except UnicodeDecodeError:
-            raise o._error(f"answer to {line!r} is not text: {raw[:80]!r}") from None
+            raise self.owner._error(f"answer to {line!r} is not text: {raw[:80]!r}") from None
 
     async def close(self) -> None:
-        writer, self.writer, self.reader = self.writer, None, None
-        if writer is not None:
-            writer.close()
-            try:
-                async with asyncio.timeout(0.5):
-                    await writer.wait_closed()
-            except Exception:
-                pass
+        await self.owner.link.close()
 
 
 class _VisaLink:
@@ -232,24 +200,26 @@ class ScpiPowerSensor(ReconnectingDriver):
         self.identify, self.check_errors, self.visa_library = a["identify"], a["check_errors"], a["visa_library"]
         self.where = (f"{self.name} at {self.host}:{self.port}" if self.host is not None
                       else f"{self.name} at {self.resource}")
-        self._link: _TcpLink | _VisaLink = _TcpLink(self) if self.host is not None else _VisaLink(self)
+        # the byte link of a raw socket (public: a test may put a MemoryLink there before the first call)
+        self.link = TcpStream(self.host, self.port, self.where, self.timeout_s) if self.host is not None else None
+        self._channel: _TcpChannel | _VisaLink = _TcpChannel(self) if self.host is not None else _VisaLink(self)
         self.idn: str | None = None
 
     async def _connect(self) -> None:
-        await self._link.open()
+        await self._channel.open()
         if self.identify:
-            idn = (await self._link.query("*IDN?")).strip()
+            idn = (await self._channel.query("*IDN?")).strip()
             if not idn or not idn.isprintable():
                 raise self._error(f"unexpected answer to '*IDN?': {idn[:80]!r}")
             self.idn = idn
         if self.setup:
             for command in self.setup:
-                await self._link.write(command)
-            opc = (await self._link.query("*OPC?")).strip()
+                await self._channel.write(command)
+            opc = (await self._channel.query("*OPC?")).strip()
             if opc not in ("1", "+1"):
                 raise self._error(f"unexpected answer to '*OPC?' after setup: {opc[:80]!r}")
             if self.check_errors:
-                err = (await self._link.query("SYST:ERR?")).strip()
+                err = (await self._channel.query("SYST:ERR?")).strip()
                 code = err.split(",", 1)[0].strip()
                 if not re.fullmatch(r"[+-]?\d+", code):
                     raise self._error(f"unexpected answer to 'SYST:ERR?': {err[:80]!r}")
@@ -257,7 +227,7 @@ class ScpiPowerSensor(ReconnectingDriver):
                     raise self._error(f"setup commands left an error: {err[:120]}")
 
     async def _disconnect(self) -> None:
-        await self._link.close()
+        await self._channel.close()
 
     async def read_dbm(self, n: int) -> list[float]:
         """``n`` readings, one ``query`` each, in dBm."""
@@ -267,7 +237,7 @@ class ScpiPowerSensor(ReconnectingDriver):
         async def op() -> list[float]:
             out = []
             for _ in range(n):
-                text = await self._link.query(self.query)
+                text = await self._channel.query(self.query)
                 try:
                     out.append(parse_number(text))
                 except ValueError as exc:
@@ -278,4 +248,4 @@ class ScpiPowerSensor(ReconnectingDriver):
 
     async def ask(self, command: str) -> str:
         """Send any query and return the answer (for set-up scripts and diagnostics)."""
-        return await self._call(lambda: self._link.query(command))
+        return await self._call(lambda: self._channel.query(command))
