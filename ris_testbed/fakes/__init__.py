@@ -15,6 +15,11 @@ Every fake can misbehave: set ``mode`` to
 
 ``drop()`` drops the link at once. ``rx`` holds every byte received (for wire-level tests) and
 ``connections`` counts links made.
+
+In memory: ``memory_link(where)`` gives a ``ris_core.drivers.links.MemoryLink`` to the fake (no
+pty, no socket, no ``start()``); put it in a driver's ``link`` (``in_memory(driver, fake)`` of
+ris_testbed.fakes.memory does). The fake then answers in the event loop's time, so on a
+virtual-clock loop a timeout costs no wall time.
 """
 
 from __future__ import annotations
@@ -28,9 +33,12 @@ import tty
 from pathlib import Path
 from typing import Any
 
+from ris_core.drivers.links import MemoryLink
+
 __all__ = [
     "MODES",
     "FakeDevice",
+    "MemoryEnd",
     "PtyFake",
     "TcpFake",
     "FakeOpenSourceRis",
@@ -63,6 +71,7 @@ class FakeDevice:
         self.connections = 0
         self.drops = 0
         self._started = False
+        self._stopped = False  # stop() was called: a link in memory finds nobody there
 
     @property
     def mode(self) -> str:
@@ -76,6 +85,33 @@ class FakeDevice:
 
     def new_session(self) -> Session:  # pragma: no cover - interface
         raise NotImplementedError
+
+    # --- in memory ---------------------------------------------------------------------------------
+
+    def memory_link(self, where: str = "") -> MemoryLink:
+        """A link to this fake in memory, for a driver's ``link``."""
+        return MemoryLink(self, where or f"fake {self.kind}")
+
+    def open_memory(self, link: MemoryLink) -> "MemoryEnd":
+        """``MemoryLink.open``: a new session, as a new connection (``OSError``: nobody there)."""
+        if self._stopped:
+            raise ConnectionRefusedError(111, "Connection refused")
+        self._loop = asyncio.get_running_loop()
+        self._started = True
+        end = MemoryEnd(self, self.new_session(), link)
+        self.connections += 1
+        self._memory_up(end)
+        return end
+
+    def _memory_up(self, end: "MemoryEnd") -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def _memory_closed(self, end: "MemoryEnd") -> None:
+        """The driver closed ``end``'s link."""
+
+    def _drop_end(self, end: "MemoryEnd") -> None:
+        """``mode = "drop"`` on a link in memory: that link goes."""
+        end.link.hang_up()
 
     def garbage(self, answer: bytes) -> bytes:
         """What the fake sends instead of ``answer`` in garbage mode."""
@@ -116,6 +152,26 @@ class FakeDevice:
         await self.stop()
 
 
+class MemoryEnd:
+    """The fake's end of one ``MemoryLink``: the bytes the driver writes go through the fake's
+    ``_process`` (so ``mode``, ``rx`` and ``drop`` work as on a pty or a socket)."""
+
+    def __init__(self, device: FakeDevice, session: Session, link: MemoryLink) -> None:
+        self.device, self.session, self.link = device, session, link
+
+    def feed(self, data: bytes) -> None:
+        out, drop = self.device._process(self.session, data, asyncio.get_running_loop().time())
+        if drop:
+            self.device._drop_end(self)
+            return
+        self.link.deliver(out)
+        if getattr(self.session, "closing", False):
+            self.link.hang_up()
+
+    def close(self) -> None:
+        self.device._memory_closed(self)
+
+
 class PtyFake(FakeDevice):
     """A serial device on a pseudo-terminal; ``path`` is a stable symlink to the slave side.
 
@@ -134,6 +190,20 @@ class PtyFake(FakeDevice):
         self._slave: int | None = None
         self._session: Session | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._memory: MemoryEnd | None = None  # the one link in memory, when there is one
+
+    def _memory_up(self, end: MemoryEnd) -> None:
+        if self._memory is not None:  # one port, one user: a new opening replaces the old one
+            self._memory.link.hang_up()
+        self._memory, self._session = end, end.session
+        self.on_link_up()
+
+    def _memory_closed(self, end: MemoryEnd) -> None:
+        if self._memory is end:
+            self._memory = None
+
+    def _drop_end(self, end: MemoryEnd) -> None:
+        self.drop()
 
     def _open_pty(self) -> None:
         master, slave = os.openpty()
@@ -168,6 +238,7 @@ class PtyFake(FakeDevice):
     async def start(self) -> None:
         if self._started:
             return
+        self._stopped = False
         self._loop = asyncio.get_running_loop()
         if self._link_arg is None:
             self._tmpdir = tempfile.mkdtemp(prefix="ris-fake-")
@@ -178,26 +249,39 @@ class PtyFake(FakeDevice):
         self._started = True
 
     async def stop(self) -> None:
+        self._stopped = True
         if not self._started:
             return
         self._started = False
+        if self._memory is not None:
+            self._memory.link.hang_up()
+            self._memory = None
         self._close_pty()
         with contextlib.suppress(FileNotFoundError):
-            os.unlink(self.path)
+            if self.path:
+                os.unlink(self.path)
         if self._tmpdir is not None:
             shutil.rmtree(self._tmpdir, ignore_errors=True)
             self._tmpdir = None
 
     def drop(self) -> None:
-        """Hang up the current pty and offer a new one behind the same ``path``."""
+        """Hang up the current pty and offer a new one behind the same ``path`` (in memory: hang
+        up the link; the driver's next ``open()`` is a new connection)."""
         if not self._started:
             return
         self.drops += 1
+        if self._memory is not None:
+            end, self._memory = self._memory, None
+            end.link.hang_up()
+            return
         self._close_pty()
         self._open_pty()
 
     def send(self, data: bytes) -> None:
         """Write to the driver; output nobody reads is dropped rather than blocking the loop."""
+        if self._memory is not None:
+            self._memory.link.deliver(data)
+            return
         if self._master is None or not data:
             return
         try:
@@ -234,10 +318,18 @@ class TcpFake(FakeDevice):
         self._server: asyncio.base_events.Server | None = None
         self._writers: set[asyncio.StreamWriter] = set()
         self._tasks: set[asyncio.Task] = set()
+        self._memory_ends: set[MemoryEnd] = set()
+
+    def _memory_up(self, end: MemoryEnd) -> None:
+        self._memory_ends.add(end)
+
+    def _memory_closed(self, end: MemoryEnd) -> None:
+        self._memory_ends.discard(end)
 
     async def start(self) -> None:
         if self._started:
             return
+        self._stopped = False
         self._server = await asyncio.start_server(self._client, self.host, self.port)
         self.port = self._server.sockets[0].getsockname()[1]
         self._started = True
@@ -277,11 +369,20 @@ class TcpFake(FakeDevice):
         for writer in list(self._writers):
             writer.close()
         self._writers.clear()
+        for end in list(self._memory_ends):
+            end.link.hang_up()
+        self._memory_ends.clear()
 
     async def stop(self) -> None:
+        self._stopped = True
         if not self._started:
             return
         self._started = False
+        for end in list(self._memory_ends):
+            end.link.hang_up()
+        self._memory_ends.clear()
+        if self._server is None:  # only ever used in memory
+            return
         self._server.close()
         for writer in list(self._writers):
             writer.close()

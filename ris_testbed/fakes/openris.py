@@ -83,6 +83,11 @@ class FakeOpenRis(TcpFake):
             if task is not None:
                 self._tasks.discard(task)
 
+    def open_memory(self, link):
+        if self.crashed:  # the script died: nothing listens any more
+            raise ConnectionRefusedError(111, "Connection refused")
+        return super().open_memory(link)
+
     def garbage(self, answer: bytes) -> bytes:
         return b"?"
 
