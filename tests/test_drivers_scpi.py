@@ -1,8 +1,11 @@
-"""SCPI power sensor against the fake instrument (raw socket) and a stand-in PyVISA resource
-manager: wire bytes, set-up, strict parsing, timeouts, garbage and reconnection."""
+"""SCPI power sensor against the fake instrument (in memory on a virtual clock; a few tests also over
+a real loopback socket, where the socket is what is tested), a script of exact exchanges and a
+stand-in PyVISA resource manager: wire bytes, set-up, strict parsing, timeouts, garbage and
+reconnection."""
 
 from __future__ import annotations
 
+import asyncio
 import math
 import time
 
@@ -14,14 +17,25 @@ from ris_core.drivers import DeviceTimeout, create_driver
 from ris_core.drivers.scpi import ScpiPowerSensor, parse_number
 from ris_core.errors import DeviceError
 from ris_testbed.fakes import FakeScpiInstrument
+from ris_testbed.fakes.memory import HANG_UP, expected_protocol, in_memory
 
+pytestmark = pytest.mark.virtual_clock
 TIMEOUT_S = 0.3
 
 
 @pytest.fixture
 async def fake():
+    f = FakeScpiInstrument(port=5025, power_dbm=lambda: -63.25)  # in memory: the port only names it
+    f.on_socket = False
+    yield f
+    await f.stop()
+
+
+@pytest.fixture
+async def socket_fake():
     f = FakeScpiInstrument(power_dbm=lambda: -63.25)
     await f.start()
+    f.on_socket = True
     yield f
     await f.stop()
 
@@ -30,7 +44,11 @@ def sensor(fake, **kw) -> ScpiPowerSensor:
     kw.setdefault("timeout_s", TIMEOUT_S)
     kw.setdefault("reconnect_attempts", 2)
     kw.setdefault("reconnect_delay_s", 0.01)
-    return ScpiPowerSensor(host="127.0.0.1", port=fake.port, **kw)
+    return connect(ScpiPowerSensor(host="127.0.0.1", port=fake.port, **kw), fake)
+
+
+def connect(driver, fake):
+    return driver if fake.on_socket else in_memory(driver, fake)
 
 
 async def test_exact_bytes_on_the_wire(fake):
@@ -42,9 +60,9 @@ async def test_exact_bytes_on_the_wire(fake):
 
 
 async def test_custom_query_and_setup(fake):
-    s = create_driver("power_sensor", {"type": "scpi", "host": "127.0.0.1", "port": fake.port,
-                                       "query": "FETC?", "setup": ["UNIT:POW DBM", "SENS:FREQ 23.8e9"],
-                                       "identify": False, "timeout_s": TIMEOUT_S}, source="t.yaml")
+    s = connect(create_driver("power_sensor", {"type": "scpi", "host": "127.0.0.1", "port": fake.port,
+                                               "query": "FETC?", "setup": ["UNIT:POW DBM", "SENS:FREQ 23.8e9"],
+                                               "identify": False, "timeout_s": TIMEOUT_S}, source="t.yaml"), fake)
     assert await s.read_dbm(1) == [-63.25]
     assert bytes(fake.rx) == b"UNIT:POW DBM\nSENS:FREQ 23.8e9\n*OPC?\nSYST:ERR?\nFETC?\n"
     assert fake.commands == ["UNIT:POW DBM", "SENS:FREQ 23.8e9"]
@@ -131,6 +149,83 @@ async def test_bad_n(fake):
         await s.read_dbm(10**6)
     assert fake.rx == b""  # refused before connecting
     await s.close()
+
+
+# --- the same over a real loopback socket (TcpStream is what these test) ----------------------------
+
+
+@pytest.mark.real_io
+async def test_exact_bytes_over_a_socket(socket_fake):
+    await test_exact_bytes_on_the_wire(socket_fake)
+
+
+@pytest.mark.real_io
+async def test_silent_instrument_times_out_over_a_socket(socket_fake):
+    await test_silent_instrument_times_out(socket_fake)
+
+
+@pytest.mark.real_io
+async def test_reconnect_after_drop_over_a_socket(socket_fake):
+    await test_reconnect_after_drop(socket_fake)
+
+
+@pytest.mark.real_io
+async def test_instrument_gone_for_good_over_a_socket(socket_fake):
+    await test_instrument_gone_for_good(socket_fake)
+
+
+# --- exact exchanges (a script of bytes out, bytes in) ----------------------------------------------
+
+
+def scripted(**kw):
+    kw.setdefault("timeout_s", TIMEOUT_S)
+    kw.setdefault("reconnect_attempts", 1)
+    return lambda: ScpiPowerSensor(host="192.0.2.7", **kw)
+
+
+async def test_script_connect_setup_and_readings():
+    async with expected_protocol(scripted(setup=["FREQ:CENT 23.8GHz"], query="CALC:MARK:Y?"), [
+        (b"*IDN?\n", b"Keysight,N9020B,MY1,A.33\r\n"),
+        (b"FREQ:CENT 23.8GHz\n", None),  # a command: no answer
+        (b"*OPC?\n", b"1\n"),
+        (b"SYST:ERR?\n", b'+0,"No error"\n'),
+        (b"CALC:MARK:Y?\n", b"-4.725E+01\n"),
+        (b"CALC:MARK:Y?\n", b" -47.5\r\n"),
+    ]) as s:
+        assert await s.read_dbm(2) == [-47.25, -47.5]
+        assert s.idn == "Keysight,N9020B,MY1,A.33"
+
+
+async def test_script_silence_is_a_timeout_on_the_virtual_clock():
+    loop = asyncio.get_running_loop()
+    start_s, wall_s = loop.time(), time.monotonic()
+    async with expected_protocol(scripted(timeout_s=30.0), [
+        (b"*IDN?\n", b"X,Y,0,1\n"),
+        (b"MEAS:POW?\n", None),  # the instrument never answers
+    ]) as s:
+        with pytest.raises(DeviceTimeout, match=r"scpi at 192\.0\.2\.7:5025: no answer to 'MEAS:POW\?' within 30 s"):
+            await s.read_dbm(1)
+    assert loop.time() - start_s == pytest.approx(30.0, abs=0.01)  # the driver waited its 30 s ...
+    assert time.monotonic() - wall_s < 5.0  # ... on the test's clock
+
+
+async def test_script_hang_up_mid_answer_is_one_line():
+    async with expected_protocol(scripted(), [(b"*IDN?\n", HANG_UP)]) as s:
+        with pytest.raises(DeviceError) as info:
+            await s.read_dbm(1)
+    assert str(info.value) == ("scpi at 192.0.2.7:5025: cannot connect (1 attempt): connection closed while waiting "
+                               "for the answer to '*IDN?'")
+
+
+async def test_script_checks_every_byte_and_the_end():
+    with pytest.raises(AssertionError, match=r"pair 1: expected b'FETC\?\\n', the driver wrote b'MEAS:POW\?\\n'"):
+        async with expected_protocol(scripted(), [(b"*IDN?\n", b"X,Y,0,1\n"), (b"FETC?\n", b"-1\n")]) as s:
+            with pytest.raises(DeviceError):
+                await s.read_dbm(1)
+    with pytest.raises(AssertionError, match="was not used to the end: pair 2 of 3"):
+        async with expected_protocol(scripted(), [(b"*IDN?\n", b"X,Y,0,1\n"), (b"MEAS:POW?\n", b"-1\n"),
+                                                  (b"MEAS:POW?\n", b"-2\n")]) as s:
+            assert await s.read_dbm(1) == [-1.0]
 
 
 def test_argument_checks():
