@@ -1,6 +1,8 @@
-"""OpenRIS driver against the fake Pi socket server: the 1025-byte message, the element
-orientation (authors' MATLAB mapping and the wire order), tiles the server knows, one client at
-a time, acknowledgements, timeouts, garbage and reconnection."""
+"""OpenRIS driver against the fake Pi socket server (in memory on a virtual clock; over a real
+loopback socket where the socket is what is tested: one client at a time, and twins of the wire,
+timeout and reconnection tests): the 1025-byte message, the element orientation (authors' MATLAB
+mapping and the wire order), tiles the server knows, acknowledgements, timeouts, garbage and
+reconnection."""
 
 from __future__ import annotations
 
@@ -18,23 +20,38 @@ from ris_core.drivers.openris import MESSAGE_BYTES, OpenRis, parse_tile_message,
 from ris_core.errors import ConfigError, DeviceError
 from ris_core.layout import hexagonal_layout
 from ris_testbed.fakes import FakeOpenRis
+from ris_testbed.fakes.memory import expected_protocol, in_memory
 
+pytestmark = pytest.mark.virtual_clock
 TIMEOUT_S = 0.3
 
 
 @pytest.fixture
 async def fake():
-    f = FakeOpenRis()
-    await f.start()
+    f = FakeOpenRis(port=13591)  # in memory: the port only names it
+    f.on_socket = False
     yield f
     await f.stop()
+
+
+@pytest.fixture
+async def socket_fake():
+    f = FakeOpenRis()
+    await f.start()
+    f.on_socket = True
+    yield f
+    await f.stop()
+
+
+def connect(d, fake):
+    return d if fake.on_socket else in_memory(d, fake)
 
 
 def driver(fake, **kw) -> OpenRis:
     kw.setdefault("timeout_s", TIMEOUT_S)
     kw.setdefault("reconnect_attempts", 2)
     kw.setdefault("reconnect_delay_s", 0.01)
-    return OpenRis(host="127.0.0.1", port=fake.port, **kw)
+    return connect(OpenRis(host="127.0.0.1", port=fake.port, **kw), fake)
 
 
 def message_with_bits(tile: int, ones: list[tuple[int, int]]) -> bytes:
@@ -140,7 +157,7 @@ async def test_grid_form_defaults_to_the_authors_orientation(fake):
     states = [1] + [0] * 126
     for order, column in ((None, 18), ("row_major", 16)):
         spec = {"rows": 16, "cols": 16} | ({"order": order} if order else {})
-        d = OpenRis(host="127.0.0.1", port=fake.port, timeout_s=TIMEOUT_S, bit_map=spec, layout=layout)
+        d = connect(OpenRis(host="127.0.0.1", port=fake.port, timeout_s=TIMEOUT_S, bit_map=spec, layout=layout), fake)
         fake.rx.clear()
         await d.apply(states)
         assert bytes(fake.rx) == message_with_bits(1, [(8, column)])
@@ -198,8 +215,8 @@ async def test_four_state_alphabet_through_a_permuted_code_table(fake):
 
 
 async def test_created_from_yaml(fake):
-    d = create_driver("ris", {"type": "openris", "host": "127.0.0.1", "port": fake.port, "tile": 3,
-                              "timeout_s": TIMEOUT_S, "bit_map": "openris_wire"}, source="t.yaml")
+    d = connect(create_driver("ris", {"type": "openris", "host": "127.0.0.1", "port": fake.port, "tile": 3,
+                                      "timeout_s": TIMEOUT_S, "bit_map": "openris_wire"}, source="t.yaml"), fake)
     await d.apply([1])
     assert fake.tiles[3][0] == 1
     assert await d.read_back() is None  # the server cannot report the tiles
@@ -238,7 +255,9 @@ def test_tiles_the_server_does_not_know_are_one_config_error():
         create_driver("ris", {"type": "openris", "host": "h", "known_tiles": [100]}, source="lab.yaml")
 
 
-async def test_a_second_client_waits_and_its_message_runs_late(fake):
+@pytest.mark.real_io
+async def test_a_second_client_waits_and_its_message_runs_late(socket_fake):
+    fake = socket_fake  # listen(1) and one accept at a time: the socket is what is tested
     first = driver(fake)
     await first.apply([1])
     second = driver(fake, reconnect_attempts=1)
@@ -297,6 +316,40 @@ async def test_server_gone_for_good(fake):
         await d.apply([1])
     await d.close()
     await d.close()
+
+
+@pytest.mark.real_io
+async def test_exact_bytes_over_a_socket(socket_fake):
+    await test_exact_bytes_on_the_wire(socket_fake)
+
+
+@pytest.mark.real_io
+async def test_silent_server_times_out_over_a_socket(socket_fake):
+    await test_silent_server_times_out(socket_fake)
+
+
+@pytest.mark.real_io
+async def test_reconnect_after_the_server_dropped_the_link_over_a_socket(socket_fake):
+    await test_reconnect_after_the_server_dropped_the_link(socket_fake)
+
+
+@pytest.mark.real_io
+async def test_server_gone_for_good_over_a_socket(socket_fake):
+    await test_server_gone_for_good(socket_fake)
+
+
+async def test_script_two_tiles_exact_messages_and_a_silent_pi():
+    a = tile_message(1, [1] + [0] * 255)
+    b = tile_message(2, [0] * 255 + [3])
+    factory = lambda: OpenRis(host="192.0.2.9", tiles=[1, 2], bit_map="openris_wire", timeout_s=5.0,  # noqa: E731
+                              reconnect_attempts=1)
+    async with expected_protocol(factory, [(a, b"a"), (b, b"a"), (a, None)]) as d:
+        await d.apply([1] + [0] * 510 + [3])
+        start_s = asyncio.get_running_loop().time()
+        with pytest.raises(DeviceTimeout, match=r"openris at 192\.0\.2\.9:13591: no acknowledgement for tile 1 "
+                                                r"within 5 s"):
+            await d.apply([1] + [0] * 511)
+        assert asyncio.get_running_loop().time() - start_s == pytest.approx(5.0, abs=0.01)
 
 
 def test_argument_checks():
