@@ -1,5 +1,6 @@
-"""OpenSourceRIS driver against the fake board on a pty (which keeps the firmware's rules: dropped
-characters, deaf after a restart, no command behind an unanswered one): wire bytes, bit order,
+"""OpenSourceRIS driver against the fake board (which keeps the firmware's rules: dropped
+characters, deaf after a restart, no command behind an unanswered one), in memory on a virtual
+clock, with twins on a real pty where the serial port is what is tested: wire bytes, bit order,
 read-back, the echo check, timeouts, garbage, restarts and reconnection."""
 
 from __future__ import annotations
@@ -18,8 +19,10 @@ from ris_core.drivers.opensourceris import OpenSourceRis, parse_pattern_hex, pat
 from ris_core.errors import ConfigError, DeviceError
 from ris_core.layout import hexagonal_layout
 from ris_testbed.fakes import FakeOpenSourceRis
+from ris_testbed.fakes.memory import expected_protocol, in_memory
 from ris_testbed.fakes.opensourceris import BANNER
 
+pytestmark = pytest.mark.virtual_clock
 TIMEOUT_S = 0.3
 DEAF_S = 0.05  # the real board: about 0.5 s
 
@@ -27,7 +30,17 @@ DEAF_S = 0.05  # the real board: about 0.5 s
 @pytest.fixture
 async def fake():
     f = FakeOpenSourceRis(reset_deaf_s=DEAF_S)
+    f.path = "/dev/ttyUSB-fake-opensourceris"  # in memory: the path only names it
+    f.on_pty = False
+    yield f
+    await f.stop()
+
+
+@pytest.fixture
+async def pty_fake():
+    f = FakeOpenSourceRis(reset_deaf_s=DEAF_S)
     await f.start()
+    f.on_pty = True
     yield f
     await f.stop()
 
@@ -36,7 +49,8 @@ def driver(fake, **kw) -> OpenSourceRis:
     kw.setdefault("timeout_s", TIMEOUT_S)
     kw.setdefault("reconnect_attempts", 2)
     kw.setdefault("reconnect_delay_s", 0.01)
-    return OpenSourceRis(port=fake.path, **kw)
+    d = OpenSourceRis(port=fake.path, **kw)
+    return d if fake.on_pty else in_memory(d, fake)
 
 
 def test_pattern_hex_bit_order():
@@ -73,8 +87,9 @@ async def test_exact_bytes_on_the_wire(fake):
 
 async def test_paper_layout_through_the_grid_map(fake):
     layout = hexagonal_layout()
-    d = create_driver("ris", {"type": "opensourceris", "port": fake.path, "timeout_s": TIMEOUT_S,
-                              "bit_map": {"rows": 16, "cols": 16}}, source="t.yaml", context={"layout": layout})
+    d = in_memory(create_driver("ris", {"type": "opensourceris", "port": fake.path, "timeout_s": TIMEOUT_S,
+                                        "bit_map": {"rows": 16, "cols": 16}}, source="t.yaml",
+                                context={"layout": layout}), fake)
     states = [0] * 127
     states[0] = 1  # element 1, the centre: row 7, column 7 -> board bit 119 -> hex digit 29, value 1
     await d.apply(states)
@@ -280,10 +295,11 @@ async def test_silent_board_times_out_without_blocking_the_loop(fake):
             ticks += 1
 
     t = asyncio.create_task(ticker())
-    start = time.monotonic()
+    loop = asyncio.get_running_loop()
+    start = loop.time()  # the driver's clock: virtual in memory, monotonic on the pty
     with pytest.raises(DeviceTimeout) as info:
         await d.apply([0])
-    elapsed = time.monotonic() - start
+    elapsed = loop.time() - start
     t.cancel()
     assert str(info.value) == f"opensourceris on {fake.path}: no answer to !0X.. within 0.3 s"
     assert 0.25 < elapsed < 1.5
@@ -391,3 +407,57 @@ async def test_open_connects_eagerly(fake):
     missing = OpenSourceRis(port=fake.path + ".missing", timeout_s=TIMEOUT_S, reconnect_attempts=1)
     with pytest.raises(DeviceError, match=r"cannot connect \(1 attempt\): cannot open"):
         await missing.open()
+
+
+# --- the same on a real pty (SerialLine, pyserial in a worker thread, is what these test) -----------
+
+
+@pytest.mark.real_io
+async def test_exact_bytes_on_a_pty(pty_fake):
+    await test_exact_bytes_on_the_wire(pty_fake)
+
+
+@pytest.mark.real_io
+async def test_silent_board_on_a_pty_times_out_without_blocking_the_loop(pty_fake):
+    await test_silent_board_times_out_without_blocking_the_loop(pty_fake)
+
+
+@pytest.mark.real_io
+async def test_reconnects_after_the_pty_went_away_between_calls(pty_fake):
+    await test_reconnects_after_the_board_went_away_between_calls(pty_fake)
+
+
+@pytest.mark.real_io
+async def test_restart_on_a_pty_before_read_back_reapplies_the_last_state(pty_fake):
+    await test_restart_before_read_back_reapplies_the_last_state(pty_fake)
+
+
+@pytest.mark.real_io
+async def test_cancelled_apply_on_a_pty_leaves_the_driver_usable(pty_fake):
+    await test_cancelled_apply_leaves_the_driver_usable(pty_fake)
+
+
+@pytest.mark.real_io
+async def test_open_connects_eagerly_on_a_pty(pty_fake):
+    await test_open_connects_eagerly(pty_fake)
+
+
+# --- exact exchanges ----------------------------------------------------------------------------------
+
+
+async def test_script_restart_banner_instead_of_an_answer():
+    # An unasked restart: the banner arrives where #OK was expected; the driver reads through
+    # #READY!, waits for the line to go quiet and repeats its command (apply: no re-apply).
+    ones = b"!0XC" + b"0" * 63 + b"\n"
+    banner = b"\nOpen Source RIS\nFirmware version: 1.0\nSerial no.: 7\nRow count: 16\nColumn count: 16\n\n#READY!\n"
+    factory = lambda: OpenSourceRis(port="/dev/ttyUSB7", timeout_s=1.0, reconnect_attempts=1)  # noqa: E731
+    async with expected_protocol(factory, [
+        (b"?Pattern\n", b"#0X" + b"0" * 64 + b"\n"),
+        (ones, banner),
+        (ones, b"#OK\n"),
+    ]) as d:
+        loop = asyncio.get_running_loop()
+        start_s = loop.time()
+        await d.apply([1, 1])
+        assert d.restarts == 1
+        assert loop.time() - start_s == pytest.approx(0.2, abs=1e-6)  # just the quiet wait, on the test's clock

@@ -98,12 +98,9 @@ class FakeDevice:
             raise ConnectionRefusedError(111, "Connection refused")
         self._loop = asyncio.get_running_loop()
         self._started = True
-        end = MemoryEnd(self, self.new_session(), link)
-        self.connections += 1
-        self._memory_up(end)
-        return end
+        return self._memory_open(link)
 
-    def _memory_up(self, end: "MemoryEnd") -> None:  # pragma: no cover - interface
+    def _memory_open(self, link: MemoryLink) -> "MemoryEnd":  # pragma: no cover - interface
         raise NotImplementedError
 
     def _memory_closed(self, end: "MemoryEnd") -> None:
@@ -192,11 +189,19 @@ class PtyFake(FakeDevice):
         self._loop: asyncio.AbstractEventLoop | None = None
         self._memory: MemoryEnd | None = None  # the one link in memory, when there is one
 
-    def _memory_up(self, end: MemoryEnd) -> None:
+    def _memory_open(self, link: MemoryLink) -> MemoryEnd:
+        # As on the pty: the device's side of the line lives from start (or drop) to the next
+        # drop, and a driver that closes and reopens the port finds the same session.
+        fresh = self._session is None
+        if fresh:
+            self._session = self.new_session()
+            self.connections += 1
         if self._memory is not None:  # one port, one user: a new opening replaces the old one
             self._memory.link.hang_up()
-        self._memory, self._session = end, end.session
-        self.on_link_up()
+        self._memory = MemoryEnd(self, self._session, link)
+        if fresh:
+            self.on_link_up()
+        return self._memory
 
     def _memory_closed(self, end: MemoryEnd) -> None:
         if self._memory is end:
@@ -258,7 +263,7 @@ class PtyFake(FakeDevice):
             self._memory = None
         self._close_pty()
         with contextlib.suppress(FileNotFoundError):
-            if self.path:
+            if self.slave_name:  # a pty was made (in memory, ``path`` only names the fake)
                 os.unlink(self.path)
         if self._tmpdir is not None:
             shutil.rmtree(self._tmpdir, ignore_errors=True)
@@ -270,9 +275,10 @@ class PtyFake(FakeDevice):
         if not self._started:
             return
         self.drops += 1
-        if self._memory is not None:
-            end, self._memory = self._memory, None
-            end.link.hang_up()
+        if self._master is None:  # in memory: the next opening finds a new session
+            end, self._memory, self._session = self._memory, None, None
+            if end is not None:
+                end.link.hang_up()
             return
         self._close_pty()
         self._open_pty()
@@ -320,8 +326,11 @@ class TcpFake(FakeDevice):
         self._tasks: set[asyncio.Task] = set()
         self._memory_ends: set[MemoryEnd] = set()
 
-    def _memory_up(self, end: MemoryEnd) -> None:
+    def _memory_open(self, link: MemoryLink) -> MemoryEnd:
+        end = MemoryEnd(self, self.new_session(), link)  # as TCP: every connection its own session
+        self.connections += 1
         self._memory_ends.add(end)
+        return end
 
     def _memory_closed(self, end: MemoryEnd) -> None:
         self._memory_ends.discard(end)
