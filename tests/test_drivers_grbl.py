@@ -1,10 +1,12 @@
-"""GRBL positioner against the fake table on a pty: G-code on the wire, polling until Idle at the
-target, coordinates, alarms, stalls, timeouts, garbage and reconnection; continuous paths (exact
-bytes against a scripted controller, flow control, limits, timestamped positions, stop)."""
+"""GRBL positioner against the fake table, in memory on a virtual clock (with twins on a real pty,
+where the serial port is what is tested): G-code on the wire, polling until Idle at the target,
+coordinates, alarms, stalls, timeouts, garbage and reconnection; continuous paths (exact bytes
+against a script, flow control, limits, timestamped positions, stop)."""
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import re
 import time
 
@@ -14,15 +16,34 @@ import pytest
 from ris_core.drivers import DeviceTimeout, create_driver
 from ris_core.drivers.grbl import RX_BUFFER_BYTES, GrblPositioner, TableLimits, parse_status
 from ris_core.errors import ConfigError, DeviceError
-from ris_testbed.fakes import FakeGrbl, PtyFake, Session
+from ris_testbed.fakes import FakeGrbl
+from ris_testbed.fakes.memory import expected_protocol, in_memory
 
+pytestmark = pytest.mark.virtual_clock
 TIMEOUT_S = 0.3
+
+
+@contextlib.asynccontextmanager
+async def memory(dev: FakeGrbl):
+    """``dev`` reached in memory (no pty); ``path`` only names it."""
+    dev.path, dev.on_pty = "/dev/ttyACM-fake", False
+    try:
+        yield dev
+    finally:
+        await dev.stop()
 
 
 @pytest.fixture
 async def fake():
+    async with memory(FakeGrbl(rapid_mm_s=1000.0)) as f:
+        yield f
+
+
+@pytest.fixture
+async def pty_fake():
     f = FakeGrbl(rapid_mm_s=1000.0)
     await f.start()
+    f.on_pty = True
     yield f
     await f.stop()
 
@@ -33,7 +54,8 @@ def table(fake, **kw) -> GrblPositioner:
     kw.setdefault("poll_interval_s", 0.01)
     kw.setdefault("reconnect_attempts", 2)
     kw.setdefault("reconnect_delay_s", 0.01)
-    return GrblPositioner(port=fake.path, **kw)
+    t = GrblPositioner(port=fake.path, **kw)
+    return t if fake.on_pty else in_memory(t, fake)
 
 
 async def test_exact_gcode_and_arrival(fake):
@@ -53,9 +75,10 @@ async def test_exact_gcode_and_arrival(fake):
 async def test_move_takes_as_long_as_the_table(fake):
     fake.rapid_mm_s = 200.0
     t = table(fake)
-    start = time.monotonic()
+    loop = asyncio.get_running_loop()
+    start = loop.time()  # the table's and the driver's clock (virtual in memory)
     await t.move_to((0.04, 0.03, 0.0))  # 50 mm at 200 mm/s = 0.25 s
-    assert time.monotonic() - start >= 0.24
+    assert loop.time() - start >= 0.24
     await t.close()
 
 
@@ -82,7 +105,7 @@ def test_status_report_formats():
 async def test_work_offset_is_applied():
     # G-code and positions are work coordinates: machine position - WCO (the fake moves in its
     # machine frame and reports MPos)
-    async with FakeGrbl(rapid_mm_s=1000.0, work_offset_mm=(10.0, 0.0, 0.0)) as dev:
+    async with memory(FakeGrbl(rapid_mm_s=1000.0, work_offset_mm=(10.0, 0.0, 0.0))) as dev:
         t = table(dev)
         await t.move_to((0.005, 0.0, 0.0))
         assert dev.moves == ["G0 X5.000 Y0.000"]
@@ -109,7 +132,7 @@ def test_the_fake_reports_its_offset_as_grbl_does():
 async def test_an_offset_reported_late_is_waited_for_on_connect():
     # A controller not reset by opening the port (reset_on_open False) is mid-way between two
     # WCO reports: the driver polls until one comes instead of taking the offset as zero.
-    async with FakeGrbl(work_offset_mm=(100.0, 50.0, 0.0), reset_on_open=False) as dev:
+    async with memory(FakeGrbl(work_offset_mm=(100.0, 50.0, 0.0), reset_on_open=False)) as dev:
         dev._rest = np.array([130.0, 70.0, 0.0])  # machine mm: work (30, 20)
         dev.wco_counter = 7
         t = table(dev, origin_m=[0.2, 0.1, 0.0])
@@ -121,7 +144,7 @@ async def test_an_offset_reported_late_is_waited_for_on_connect():
 
 async def test_inch_reports_are_read_as_inches():
     # $13=1: Grbl reports every coordinate in inches (G-code stays mm with G21)
-    async with FakeGrbl(rapid_mm_s=1000.0, work_offset_mm=(100.0, 50.0, 0.0), report_inches=True) as dev:
+    async with memory(FakeGrbl(rapid_mm_s=1000.0, work_offset_mm=(100.0, 50.0, 0.0), report_inches=True)) as dev:
         dev._rest = np.array([130.0, 70.0, 0.0])
         t = table(dev)
         assert await t.position_m() == pytest.approx((0.03, 0.02, 0.0), abs=1e-5)
@@ -132,7 +155,7 @@ async def test_inch_reports_are_read_as_inches():
 
 
 async def test_work_positions_need_no_offset_and_a_missing_offset_is_one_line():
-    async with FakeGrbl(work_offset_mm=(100.0, 50.0, 0.0), reset_on_open=False) as dev:
+    async with memory(FakeGrbl(work_offset_mm=(100.0, 50.0, 0.0), reset_on_open=False)) as dev:
         dev.report_mpos = False  # $10=0: WPos, the work position itself
         dev._rest = np.array([130.0, 70.0, 0.0])
         dev.wco_counter = 7
@@ -140,7 +163,7 @@ async def test_work_positions_need_no_offset_and_a_missing_offset_is_one_line():
         assert await t.position_m() == pytest.approx((0.03, 0.02, 0.0))
         assert bytes(dev.rx).count(b"?") == 2  # the connection's first report, and this one
         await t.close()
-    async with FakeGrbl(work_offset_mm=(100.0, 50.0, 0.0)) as dev:
+    async with memory(FakeGrbl(work_offset_mm=(100.0, 50.0, 0.0))) as dev:
         original = dev.status_report
         dev.status_report = lambda now: re.sub(rb"\|WCO:[^|>]*", b"", original(now))  # built without WCO
         t = table(dev, reconnect_attempts=1)
@@ -240,6 +263,7 @@ async def test_garbage(fake):
 async def test_reconnect_after_drop(fake):
     t = create_driver("positioner", {"type": "grbl", "port": fake.path, "timeout_s": TIMEOUT_S, "boot_s": 0,
                                      "poll_interval_s": 0.01}, source="t.yaml")
+    t = t if fake.on_pty else in_memory(t, fake)
     await t.move_to((0.01, 0.0, 0.0))
     fake.drop()
     await t.move_to((0.02, 0.01, 0.0))
@@ -262,36 +286,8 @@ CONNECT = [(b"?", IDLE0.replace(b">", b"|WCO:0.000,0.000,0.000>")), (b"$$\n", SE
            (b"G21\n", b"ok\r\n"), (b"G90\n", b"ok\r\n")]
 
 
-class _ScriptSession(Session):
-    def __init__(self, dev: "ScriptedGrbl") -> None:
-        self.dev = dev
-        self.buf = bytearray()
-
-    def feed(self, data: bytes, now: float) -> bytes:
-        self.buf += data
-        out = bytearray()
-        while self.dev.script and self.buf.startswith(self.dev.script[0][0]):
-            sent, answer = self.dev.script.pop(0)
-            del self.buf[: len(sent)]
-            out += answer
-        expected = self.dev.script[0][0] if self.dev.script else b""
-        if self.buf and not expected.startswith(bytes(self.buf)):
-            self.dev.unexpected = bytes(self.buf)
-        return bytes(out)
-
-
-class ScriptedGrbl(PtyFake):
-    """PyMeasure's expected_protocol on a pty: (bytes the driver must send, bytes answered), in order."""
-
-    kind = "grbl-script"
-
-    def __init__(self, script) -> None:
-        super().__init__()
-        self.script = list(script)
-        self.unexpected: bytes | None = None
-
-    def new_session(self) -> Session:
-        return _ScriptSession(self)
+def scripted_table() -> GrblPositioner:
+    return GrblPositioner(port="/dev/ttyACM0", timeout_s=TIMEOUT_S, boot_s=0.0, poll_interval_s=0.01)
 
 
 SERPENTINE_M = [(0.0, 0.0, 0.0), (0.05, 0.0, 0.0), (0.10, 0.0, 0.0),  # collinear points: one line per row
@@ -312,32 +308,27 @@ async def test_path_exact_bytes_with_character_counting():
         (SERPENTINE_GCODE[6], b"ok\r\n" * 6),  # sent once 96 + 18 <= 127
         (b"?", b"<Idle|MPos:0.000,60.000,0.000|FS:0,0>\r\n"),
     ]
-    async with ScriptedGrbl(script) as dev:
-        t = GrblPositioner(port=dev.path, timeout_s=TIMEOUT_S, boot_s=0.0, poll_interval_s=0.01)
+    # expected_protocol checks on leaving that exactly these bytes went out, in order, all of them
+    async with expected_protocol(scripted_table, script) as t:
         plan = await t.start_path(SERPENTINE_M, 0.5)
         assert [g.encode() + b"\n" for g in plan.gcode] == SERPENTINE_GCODE
         assert plan.feed_mm_min == 30000.0
         await t.wait_path()
         assert t.path_done()
-        assert dev.unexpected is None and dev.script == []
         assert t._path.max_in_flight <= RX_BUFFER_BYTES - 1
-        await t.close()
 
 
 async def test_impossible_speed_is_refused_in_one_line_before_anything_moves():
     script = CONNECT
-    async with ScriptedGrbl(script) as dev:
-        t = GrblPositioner(port=dev.path, timeout_s=TIMEOUT_S, boot_s=0.0, poll_interval_s=0.01)
+    async with expected_protocol(scripted_table, script) as t:  # on leaving: no G0, no G1 went out
         with pytest.raises(DeviceError) as info:
             await t.start_path(SERPENTINE_M, 0.6)
         msg = str(info.value)
         assert "\n" not in msg
-        assert msg == (f"grbl on {dev.path}: 0.6 m/s (36000 mm/min) is faster than the table can move: at "
+        assert msg == (f"grbl on {t.port}: 0.6 m/s (36000 mm/min) is faster than the table can move: at "
                        "most 30000 mm/min (0.5 m/s) from (0, 0, 0) mm to (100, 0, 0) mm (the controller's "
                        "$110-$112/$120-$122)")
         await asyncio.sleep(0.05)
-        assert dev.unexpected is None and dev.script == []  # no G0, no G1 went out
-        await t.close()
 
 
 def limits(rate=30000.0, accel=1000.0):
@@ -395,7 +386,7 @@ def test_limit_keys_are_checked_in_one_line():
 
 
 async def test_configured_limits_tighten_the_controllers():
-    async with FakeGrbl(max_rate_mm_min=30000.0, accel_mm_s2=2000.0) as dev:
+    async with memory(FakeGrbl(max_rate_mm_min=30000.0, accel_mm_s2=2000.0)) as dev:
         t = table(dev, max_feed_mm_min=6000, accel_mm_s2=4000)
         lim = await t.table_limits()
         assert lim.max_rate_mm_min.tolist() == [6000.0] * 3 and lim.accel_mm_s2.tolist() == [2000.0] * 3
@@ -415,7 +406,7 @@ async def test_configured_limits_tighten_the_controllers():
 
 async def test_fake_table_follows_the_path_and_reports_where_it_is():
     # a zigzag of 24 corners: more lines than GRBL's planner holds and more bytes than its buffer
-    async with FakeGrbl(max_rate_mm_min=12000.0, accel_mm_s2=20000.0) as dev:
+    async with memory(FakeGrbl(max_rate_mm_min=12000.0, accel_mm_s2=20000.0)) as dev:
         t = table(dev)
         pts = [(0.0, 0.0, 0.0)] + [(0.004 * (i + 1), 0.004 * (i % 2), 0.0) for i in range(24)]
         loop = asyncio.get_running_loop()
@@ -478,7 +469,7 @@ async def test_position_at_waits_for_the_next_report_during_a_path(fake):
 
 
 async def test_stop_path_holds_and_resets():
-    async with FakeGrbl(max_rate_mm_min=6000.0, accel_mm_s2=5000.0) as dev:
+    async with memory(FakeGrbl(max_rate_mm_min=6000.0, accel_mm_s2=5000.0)) as dev:
         t = table(dev)
         await t.start_path([(0.0, 0.0, 0.0), (0.1, 0.0, 0.0)], 0.05)  # 2 s
         await asyncio.sleep(0.2)
@@ -495,7 +486,7 @@ async def test_stop_path_holds_and_resets():
 
 
 async def test_alarm_during_path_is_one_line_and_the_path_is_failed():
-    async with FakeGrbl(max_rate_mm_min=6000.0, accel_mm_s2=5000.0) as dev:
+    async with memory(FakeGrbl(max_rate_mm_min=6000.0, accel_mm_s2=5000.0)) as dev:
         t = table(dev)
         await t.start_path([(0.0, 0.0, 0.0), (0.1, 0.0, 0.0)], 0.05)
         await asyncio.sleep(0.1)
@@ -508,7 +499,7 @@ async def test_alarm_during_path_is_one_line_and_the_path_is_failed():
 
 
 async def test_close_during_a_path_stops_the_table():
-    async with FakeGrbl(max_rate_mm_min=6000.0, accel_mm_s2=5000.0) as dev:
+    async with memory(FakeGrbl(max_rate_mm_min=6000.0, accel_mm_s2=5000.0)) as dev:
         t = table(dev)
         await t.start_path([(0.0, 0.0, 0.0), (0.1, 0.0, 0.0)], 0.05)
         await asyncio.sleep(0.1)
@@ -521,7 +512,7 @@ async def test_positions_are_stamped_with_the_instant_the_table_reported():
     # driver and table share one manual clock: each stamp is exactly the instant of the report,
     # and the reported positions follow the path's trapezoid (0.5 m/s, 1000 mm/s^2, 300 mm)
     now = [0.0]
-    async with FakeGrbl(max_rate_mm_min=30000.0, accel_mm_s2=1000.0, clock=lambda: now[0]) as dev:
+    async with memory(FakeGrbl(max_rate_mm_min=30000.0, accel_mm_s2=1000.0, clock=lambda: now[0])) as dev:
         t = table(dev)
         t.clock = lambda: now[0]
         plan = await t.start_path([(0.0, 0.0, 0.0), (0.3, 0.0, 0.0)], 0.5)
@@ -561,7 +552,7 @@ async def test_positions_are_stamped_with_the_instant_the_table_reported():
 
 async def test_injected_clock_drives_the_fake_table():
     now = [0.0]
-    async with FakeGrbl(max_rate_mm_min=30000.0, accel_mm_s2=1000.0, clock=lambda: now[0]) as dev:
+    async with memory(FakeGrbl(max_rate_mm_min=30000.0, accel_mm_s2=1000.0, clock=lambda: now[0])) as dev:
         t = table(dev)
         await t.position_m()
         # plan a 600 mm move in the fake's own time, then look at it at chosen instants
@@ -614,3 +605,26 @@ async def test_a_controller_found_holding_is_reset_on_connect(fake):
     assert bytes(fake.rx).startswith(b"?\x18") and not fake.hold
     assert fake.lines == ["$$", "G21", "G90", "G0 X10.000 Y0.000"]
     await t.close()
+
+
+# --- the same on a real pty (SerialLine, pyserial in a worker thread, is what these test) -----------
+
+
+@pytest.mark.real_io
+async def test_exact_gcode_and_arrival_on_a_pty(pty_fake):
+    await test_exact_gcode_and_arrival(pty_fake)
+
+
+@pytest.mark.real_io
+async def test_silent_controller_on_a_pty(pty_fake):
+    await test_silent_controller(pty_fake)
+
+
+@pytest.mark.real_io
+async def test_reconnect_after_drop_on_a_pty(pty_fake):
+    await test_reconnect_after_drop(pty_fake)
+
+
+@pytest.mark.real_io
+async def test_a_controller_dropped_mid_path_on_a_pty(pty_fake):
+    await test_a_controller_failing_mid_path_fails_the_path_in_one_line(pty_fake, "drop")
