@@ -1,5 +1,6 @@
 """The fakes follow their devices' documented quirks, so that the drivers are tested against the
-protocol and not against our own assumptions."""
+protocol and not against our own assumptions. Sans-IO where possible (``session.feed(data, now)``),
+in memory on a virtual clock for timing, and on a real pty or socket where that is what is tested."""
 
 from __future__ import annotations
 
@@ -10,9 +11,12 @@ import os
 import numpy as np
 import pytest
 
+from ris_core.drivers import DeviceTimeout, LinkLost
 from ris_testbed.fakes import FakeGrbl, FakeOpenRis, FakeOpenSourceRis, FakeScpiInstrument
 from ris_testbed.fakes.grbl import BANNER as GRBL_BANNER
 from ris_testbed.fakes.opensourceris import BANNER
+
+pytestmark = pytest.mark.virtual_clock
 
 HEX = "0123456789ABCDEF" * 4
 
@@ -96,6 +100,39 @@ def test_a_command_right_behind_another_destroys_both():
     assert fw.feed(b"?Pattern\n", 0) == f"#0X{HEX}\n".encode()
 
 
+async def test_reset_is_deaf_then_prints_the_banner_in_memory():
+    # The same rules as on the pty below, through a MemoryLink on the virtual clock: 0.5 s deaf
+    # (the real board's), read exactly then, at no cost in wall time.
+    dev = FakeOpenSourceRis(banner_on_start=False, reset_deaf_s=0.5)
+    link = dev.memory_link()
+    await link.open()
+    loop = asyncio.get_running_loop()
+    start = loop.time()
+    await link.write(b"!Reset\n")
+    await asyncio.sleep(0.05)
+    await link.write(b"?Pattern\n")  # lost: the board is still restarting
+    with pytest.raises(DeviceTimeout, match=r"fake opensourceris: no answer to \?Pattern within 0\.3 s"):
+        await link.readline(0.3, what="?Pattern")
+    assert await link.readline(1.0) == b""  # the banner's first line, at power-up ...
+    assert loop.time() - start == pytest.approx(0.5)  # ... 0.5 s after the !Reset
+    rest = [await link.readline(0.0) for _ in range(7)]
+    assert b"\n".join([b""] + rest) + b"\n" == BANNER and dev.resets == 1
+    assert dev.commands == [b"!RESET"]
+    await link.write(b"?Pattern\n")
+    assert await link.readline(0.1) == b"#0X" + b"0" * 64
+    dev.drop()  # unplugged: the link sees the end, and a new opening is a new session
+    with pytest.raises(LinkLost, match="connection closed"):
+        await link.read_available(1.0)
+    await link.close()
+    await link.open()
+    assert dev.connections == 2
+    await link.close()
+    await dev.stop()
+    with pytest.raises(LinkLost, match="cannot connect: Connection refused"):
+        await link.open()
+
+
+@pytest.mark.real_io
 async def test_reset_is_deaf_then_prints_the_banner():
     async with FakeOpenSourceRis(banner_on_start=False, reset_deaf_s=0.2) as dev:
         fd = os.open(dev.path, os.O_RDWR | os.O_NOCTTY)
@@ -128,6 +165,7 @@ async def test_reset_is_deaf_then_prints_the_banner():
             os.close(fd)
 
 
+@pytest.mark.real_io
 async def test_pty_is_raw_and_survives_reopening():
     async with FakeOpenSourceRis(banner_on_start=False) as dev:
         loop = asyncio.get_running_loop()
@@ -150,6 +188,7 @@ async def test_pty_is_raw_and_survives_reopening():
         assert dev.connections == 1
 
 
+@pytest.mark.real_io
 async def test_pty_link_follows_drop(tmp_path):
     link = tmp_path / "ttyRIS"
     async with FakeOpenSourceRis(link) as dev:
@@ -352,6 +391,22 @@ def test_openris_server_needs_whole_messages():
     assert s.feed(bad, 0) == b"" and s.closing  # the real server dies on int('xx')
 
 
+async def test_openris_server_dies_on_a_tile_it_has_no_pins_for_in_memory():
+    from ris_core.drivers.openris import tile_message
+
+    dev = FakeOpenRis(port=13591)
+    link = dev.memory_link()
+    await link.open()
+    await link.write(tile_message(4, [0] * 256))
+    with pytest.raises(LinkLost, match="connection closed"):  # closed, no answer
+        await link.read_available(2.0)
+    await link.close()
+    assert dev.crashed and 4 not in dev.tiles
+    with pytest.raises(LinkLost, match="Connection refused"):
+        await link.open()
+
+
+@pytest.mark.real_io
 async def test_openris_server_dies_on_a_tile_it_has_no_pins_for():
     """tileif.setconf indexes three pin lists: tile 4 raises, the script exits, nobody connects again."""
     from ris_core.drivers.openris import tile_message
@@ -366,6 +421,7 @@ async def test_openris_server_dies_on_a_tile_it_has_no_pins_for():
             await asyncio.open_connection(dev.host, dev.port)
 
 
+@pytest.mark.real_io
 async def test_openris_server_serves_one_client_at_a_time():
     from ris_core.drivers.openris import tile_message
 
