@@ -38,11 +38,10 @@ class _VirtualSelector(selectors.DefaultSelector):
         loop = self.loop
         if ready or timeout == 0 or loop is None:
             return ready
-        if timeout is None:  # nothing scheduled: only real I/O or a thread can wake the loop
-            return super().select(None)
-        if loop.threads_busy:
-            # A worker thread (to_thread, getaddrinfo) runs in real time: wait for real and let
-            # the clock follow, so that its result is not outrun by the timers.
+        if timeout is None or loop.threads_busy:
+            # Nothing scheduled (only real I/O or a thread can wake the loop), or a worker thread
+            # (to_thread, getaddrinfo) runs in real time: wait for real and let the clock follow,
+            # so that the thread's result is not outrun by the timers.
             start = time.monotonic()
             ready = super().select(timeout)
             loop.advance(time.monotonic() - start)
