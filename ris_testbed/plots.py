@@ -29,6 +29,8 @@ import numpy as np
 from ris_core.log import get_logger
 from ris_core.results import RecordError, is_io_error
 
+from .figure_format import figure_path, save_figure
+
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
@@ -359,7 +361,7 @@ def _save(fig: Figure, path: Path, layout: str | None = None) -> Path:
         elif fig.axes and layout not in fig.axes[0].get_title():
             ax = fig.axes[0]
             ax.set_title(f"{ax.get_title()} — RIS {layout}", fontsize=10)
-    fig.savefig(path, dpi=DPI, bbox_inches="tight")
+    path = save_figure(fig, path, dpi=DPI, bbox_inches="tight")  # in --format's (vector for a paper)
     plt.close(fig)
     return path
 
@@ -1005,7 +1007,7 @@ def plot_results(out_dir: Path, *, row_x_m: float = 0.92, position_index: int | 
         except Exception as exc:  # a bad column must not cost the other figures
             if is_io_error(exc):  # a full or failing disk costs them all: one line, exit 74
                 plt.close("all")
-                raise RecordError(fig_dir / f"{name}.png", exc) from None
+                raise RecordError(figure_path(fig_dir / f"{name}.png"), exc) from None
             log.warning("figure failed", figure=name, error=repr(exc))
             plt.close("all")
             continue
@@ -1014,41 +1016,8 @@ def plot_results(out_dir: Path, *, row_x_m: float = 0.92, position_index: int | 
     return written
 
 
-# --------------------------------------------------------------------------------------------
-# CLI
-# --------------------------------------------------------------------------------------------
+def register(subparsers):
+    """``plot DIR`` (ris_testbed/plot_command.py), registered under this module's name."""
+    from .plot_command import register as register_plot
 
-
-def _cmd_plot(args: argparse.Namespace) -> int:
-    out_dir = Path(args.dir)
-    if not out_dir.is_dir():
-        print(f"ris-testbed plot: {out_dir} is not a directory")
-        return 2
-    if not (out_dir / "results.csv").is_file() and not (out_dir / "trace.csv").is_file():
-        print(f"ris-testbed plot: no results.csv or trace.csv in {out_dir}")
-        return 2
-    paths = plot_results(out_dir, row_x_m=args.row_x_m, position_index=args.position)
-    for p in paths:
-        print(p)
-    if not paths:
-        print("ris-testbed plot: no figure could be drawn from the data "
-              "(`ris-testbed --log-level debug plot ...` says why each was skipped)")
-        return 1
-    return 0
-
-
-def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add ``plot DIR [--row-x-m X]``; the handler is stored as ``func`` and returns an exit code."""
-    p = subparsers.add_parser(
-        "plot",
-        help="draw the figures of a run directory into DIR/figures/",
-        description="Read DIR/results.csv and DIR/trace.csv and write PNG figures into DIR/figures/.",
-    )
-    p.add_argument("dir", type=Path, metavar="DIR", help="output directory of simulate or a daemon run")
-    p.add_argument("--row-x-m", type=float, default=0.92, metavar="X",
-                   help="x of the row cut in Fig. 8, in metres; nearest grid x is used (default 0.92)")
-    p.add_argument("--position", type=int, default=None, metavar="N",
-                   help="position index whose kept configuration kept_configuration.png shows "
-                        "(default: the last position where it changed)")
-    p.set_defaults(func=_cmd_plot)
-    return p
+    return register_plot(subparsers)

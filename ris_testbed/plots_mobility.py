@@ -10,6 +10,8 @@
   from its first trial to its last.
 
 Nothing here raises on incomplete data: a figure without its inputs is skipped with a log line.
+A run without the summary's mobility block (an interrupted ue-agent scan) is summarised here from
+its ``timeline.csv``, as the ue-agent would at its end.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 
 from ris_core.log import get_logger
 
+from .figure_format import save_figure
 from .plots import DPI, FIGURES_SUBDIR, plt
 
 __all__ = ["plot_mobility"]
@@ -71,9 +74,8 @@ def _outage_vs_speed(block: dict, fig_dir: Path) -> Path | None:
         fig.suptitle(f"switching {1e3 * timings['switching_time_s']:g} ms, reading {1e3 * timings['measurement_time_s']:g}"
                      f" ms x {timings['repeats']}, link {1e3 * timings['link_latency_s']:g} ms, hold "
                      f"{1e3 * timings['hold_period_s']:g} ms", fontsize=9)
-    path = fig_dir / "outage_vs_speed.png"
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
+    path = save_figure(fig, fig_dir / "outage_vs_speed.png", dpi=DPI)
     plt.close(fig)
     return path
 
@@ -111,21 +113,55 @@ def _power_vs_time(block: dict, timeline: Path, fig_dir: Path) -> Path | None:
         ax.legend(fontsize=7, loc="lower right")
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel(f"scan time (s), UE at {speed} m/s")
-    path = fig_dir / "power_vs_time.png"
     fig.tight_layout()
-    fig.savefig(path, dpi=DPI)
+    path = save_figure(fig, fig_dir / "power_vs_time.png", dpi=DPI)
     plt.close(fig)
     return path
+
+
+def _block_from_timeline(path: Path) -> dict:
+    """The summary's mobility block of a timeline alone: one entry per (strategy, P_TS, speed),
+    each timeline ending at its last row (what an interrupted scan recorded)."""
+    from ris_core.summary import add_mobility
+
+    from .simulate_mobile import MOBILE_BASELINES
+
+    rows: dict[tuple, list[dict]] = {}
+    references: dict[tuple, list[dict]] = {}  # a baseline's rows have no P_TS: they hold at every one
+    with path.open(newline="") as f:
+        for r in csv.DictReader(f):
+            if not r["speed_m_s"]:
+                continue
+            if r["threshold_dbm"]:
+                rows.setdefault((r["strategy"], float(r["threshold_dbm"]), float(r["speed_m_s"])), []).append(r)
+            else:
+                references.setdefault((r["strategy"], float(r["speed_m_s"])), []).append(r)
+    if not rows:
+        raise ValueError(f"{path}: no rows of an algorithm")
+    for thr in {k[1] for k in rows}:
+        for (name, speed), group in references.items():
+            rows[(name, thr, speed)] = group
+
+    def arrays(group: list[dict]) -> dict:
+        def col(name):
+            return np.array([float(r[name]) if r[name] != "" else np.nan for r in group], dtype=float)
+
+        return {"t_s": col("t_s"), "power_dbm": col("power_dbm"), "measured_dbm": col("measured_dbm"),
+                "trial": col("trial"), "phase": np.array([r["phase"] for r in group]), "end_s": 0.0}
+
+    return add_mobility({}, {k: arrays(v) for k, v in rows.items()}, baselines=MOBILE_BASELINES)["mobility"]
 
 
 def plot_mobility(out_dir: Path) -> list[Path]:
     out_dir = Path(out_dir)
     try:
-        summary = json.loads((out_dir / "summary.json").read_text())
-        block = summary["mobility"]
-    except (OSError, ValueError, KeyError) as exc:
-        log.info("skipped", reason=f"no mobility summary in {out_dir}: {exc}")
-        return []
+        block = json.loads((out_dir / "summary.json").read_text())["mobility"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        try:
+            block = _block_from_timeline(out_dir / "timeline.csv")
+        except (OSError, ValueError, KeyError, TypeError) as exc2:
+            log.info("skipped", reason=f"no mobility summary in {out_dir}: {exc}; timeline: {exc2}")
+            return []
     fig_dir = out_dir / FIGURES_SUBDIR
     fig_dir.mkdir(parents=True, exist_ok=True)
     made = []
