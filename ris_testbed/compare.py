@@ -1,6 +1,7 @@
-"""``ris-testbed compare RUN_A RUN_B``: two runs overlaid (hardware against simulate, two ue-agent runs).
+"""``ris-testbed compare RUN_A RUN_B [RUN_C ...]``: runs overlaid (hardware against simulate, two
+ue-agent runs, a run against its repeats); each run after the first is compared with RUN_A.
 
-Reads both run directories' ``results.csv`` (as ``ris-testbed plot`` does: model power
+Reads the run directories' ``results.csv`` (as ``ris-testbed plot`` does: model power
 ``power_dbm`` where recorded, else the UE's ``measured_dbm``), matches them per strategy and
 threshold present in both and per position present in both, prints a table (positions in common,
 median of each, median and maximum absolute difference A - B in dB) and writes one figure: per
@@ -20,6 +21,7 @@ import numpy as np
 from ris_core.results import EX_IOERR, RecordError, is_io_error
 
 from . import plots
+from .figure_format import FORMATS, figure_format
 from .plots import Results, Series, plt
 
 __all__ = ["Comparison", "compare_runs", "format_comparison", "register"]
@@ -122,43 +124,69 @@ def _load(run: Path) -> Results:
     return plots.read_results(run / "results.csv")
 
 
+def _figure_names(runs: list[Path]) -> list[str]:
+    """``compare_<name>`` per run after the first; runs of one name (a/run, b/run) get -2, -3."""
+    names, seen = [], {}
+    for run in runs[1:]:
+        base = run.resolve().name
+        seen[base] = seen.get(base, 0) + 1
+        names.append(f"compare_{base}" + (f"-{seen[base]}" if seen[base] > 1 else ""))
+    return names
+
+
 def _cmd_compare(args: argparse.Namespace) -> int:
-    for run in (args.run_a, args.run_b):
+    runs = [args.run_a, *args.runs]
+    if args.out is not None and len(runs) > 2:
+        print("ris-testbed compare: --out names one figure: it takes two runs (with more, each figure "
+              "goes to RUN_A/figures/compare_<name>)", file=sys.stderr)
+        return 2
+    for run in runs:
         if not (run / "results.csv").is_file():
             print(f"ris-testbed compare: no results.csv in {run}", file=sys.stderr)
             return 2
     try:
-        a, b = _load(args.run_a), _load(args.run_b)
+        loaded = [_load(run) for run in runs]
     except (OSError, UnicodeDecodeError) as exc:
         print(f"ris-testbed compare: cannot read the results: {exc}", file=sys.stderr)
         return 2
-    comparisons = compare_runs(a, b)
-    name_a, name_b = str(args.run_a), str(args.run_b)
-    if not comparisons:
-        print(f"ris-testbed compare: {name_a} and {name_b} have no strategy, threshold and position in common",
-              file=sys.stderr)
-        return 1
-    out = args.out or args.run_a / plots.FIGURES_SUBDIR / f"compare_{args.run_b.resolve().name}.png"
-    layouts = {plots.layout_name(args.run_a), plots.layout_name(args.run_b)} - {None}
-    try:
-        path = plot_comparison(comparisons, out, name_a, name_b, " / ".join(sorted(layouts)) or None)
-    except OSError as exc:
-        if is_io_error(exc):
-            print(f"ris-testbed compare: error: {RecordError(out, exc)}", file=sys.stderr)
-            return EX_IOERR
-        raise
-    print(format_comparison(comparisons, name_a, name_b))
-    print(f"wrote {path}")
+    name_a = str(args.run_a)
+    pairs = [(run, compare_runs(loaded[0], res)) for run, res in zip(runs[1:], loaded[1:], strict=True)]
+    for run, comparisons in pairs:
+        if not comparisons:
+            print(f"ris-testbed compare: {name_a} and {run} have no strategy, threshold and position in common",
+                  file=sys.stderr)
+            return 1
+    # the format: --format, else --out's suffix, else PNG
+    fmt = args.figure_format or (args.out.suffix[1:].lower() if args.out is not None
+                                 and args.out.suffix[1:].lower() in FORMATS else "png")
+    tables = []
+    with figure_format(fmt):
+        for (run, comparisons), name in zip(pairs, _figure_names(runs), strict=True):
+            out = args.out or args.run_a / plots.FIGURES_SUBDIR / f"{name}.{fmt}"
+            layouts = {plots.layout_name(args.run_a), plots.layout_name(run)} - {None}
+            try:
+                path = plot_comparison(comparisons, out, name_a, str(run), " / ".join(sorted(layouts)) or None)
+            except OSError as exc:
+                if is_io_error(exc):
+                    print(f"ris-testbed compare: error: {RecordError(out, exc)}", file=sys.stderr)
+                    return EX_IOERR
+                raise
+            tables.append(format_comparison(comparisons, name_a, str(run)))
+            tables.append(f"wrote {path}")
+    print("\n".join(tables))
     return 0
 
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "compare", help="overlay two run directories: maps side by side, their difference, a table",
-        description="Compare RUN_A with RUN_B per strategy and threshold present in both, on the positions "
-                    "both recorded (model power where recorded, else measured power).")
-    p.add_argument("run_a", type=Path, metavar="RUN_A", help="run directory (results.csv)")
-    p.add_argument("run_b", type=Path, metavar="RUN_B", help="run directory to compare with")
+        "compare", help="overlay run directories: maps side by side, their difference, a table",
+        description="Compare RUN_A with each other run, per strategy and threshold present in both, on the "
+                    "positions both recorded (model power where recorded, else measured power): one table "
+                    "and one figure per run after RUN_A.")
+    p.add_argument("run_a", type=Path, metavar="RUN_A", help="run directory (results.csv): the reference")
+    p.add_argument("runs", type=Path, nargs="+", metavar="RUN_B", help="run directories to compare with RUN_A")
     p.add_argument("--out", type=Path, default=None,
-                   help="figure path (default: RUN_A/figures/compare_<name of RUN_B>.png)")
+                   help="figure path, for two runs (default: RUN_A/figures/compare_<name of RUN_B>.<format>)")
+    p.add_argument("--format", choices=FORMATS, default=None, dest="figure_format",
+                   help="figure file format: png, or pdf / svg (vector); default: --out's suffix, else png")
     p.set_defaults(func=_cmd_compare)
