@@ -264,4 +264,8 @@ def register(subparsers) -> None:
     plot.add_argument("--threshold-dbm", type=float, default=None, help="only this P_TS (algorithms)")
     plot.add_argument("--strategies", default=None, help="comma-separated strategies to draw (default: all)")
     plot.add_argument("--output", default=None, metavar="PNG", help="figure path (default: DIR/<y>_vs_<x>.png)")
+    plot.add_argument("--baselines", default=None, metavar="all|a,b",
+                      help="baselines to draw (default: all but off and all_on, which flatten the range)")
+    plot.add_argument("--format", choices=("png", "pdf", "svg"), default=None, dest="figure_format",
+                      help="figure format: png, pdf or svg (default: --output's suffix, else png)")
     p.set_defaults(func=cmd_campaign)
