@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ConfigError
+from .provenance import git_state
 from .results import write_json_atomic
 
 __all__ = ["run_hash", "run_id", "result_keys", "RunDir", "RunDirError", "MANIFEST", "LOCK", "RECORD_FILES", "RUN_FILES",
@@ -154,6 +155,7 @@ class RunDir:
         self._lock_fd: int | None = None
         self.manifest: dict | None = None
         self.moved_to: Path | None = None
+        self.note: str | None = None  # the user's words for run.json (--note); a resume without one keeps its own
 
     # --- ownership ---------------------------------------------------------------------------------
 
@@ -276,6 +278,8 @@ class RunDir:
             "seeds": _seeds(cfg),
             "version": project_version(),
             "host": socket.gethostname(),
+            "git": git_state(),  # the commit of the code that measured (None: not a git checkout)
+            "note": self.note if self.note is not None else (old.get("note") if resume else None),
             "started": old["started"] if resume and old.get("started") else now,
             "resumed": ([*old.get("resumed", []), now] if resume else []),
             "ended": None,

@@ -148,9 +148,10 @@ def _wait_showing_progress(daemons: DaemonSet, total: int, recorded: _RecordedSo
 
 
 def run_demo(cfg: dict, out: Path, threshold_dbm: float | None = None, *, plots: bool = True,
-             timeout_s: float = 3600.0, echo=print, fresh: bool = False, progress: bool | None = None) -> dict:
+             timeout_s: float = 3600.0, echo=print, fresh: bool = False, progress: bool | None = None,
+             note: str | None = None) -> dict:
     """``progress``: draw a progress line (default: when stderr is a terminal); otherwise a
-    ``progress`` log event every 10 s."""
+    ``progress`` log event every 10 s. ``note``: the ue-agent's ``--note`` (run.json)."""
     threshold = cfg["experiment"]["thresholds_dbm"][0] if threshold_dbm is None else THRESHOLD_DBM.check(
         threshold_dbm, "--threshold-dbm")
     strategy = cfg["controller"]["algorithm"]
@@ -188,7 +189,8 @@ def run_demo(cfg: dict, out: Path, threshold_dbm: float | None = None, *, plots:
         t_scan = time.perf_counter()
         recorded = _RecordedSoFar(out / "results.csv", strategy)  # what a resumed run already holds
         try:
-            start("ue_agent", "--threshold-dbm", repr(float(threshold)), "--out", str(out))
+            start("ue_agent", "--threshold-dbm", repr(float(threshold)), "--out", str(out),
+                  *((f"--note={note}",) if note is not None else ()))  # one word even if it starts with -
             code = _wait_showing_progress(daemons, len(scan_positions(cfg)), recorded, timeout_s,
                                           is_interactive() if progress is None else progress)
         except KeyboardInterrupt:
@@ -253,7 +255,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     # flushed: in order with the log lines on stderr when both go to one file
     echo = functools.partial(print, flush=True)
     try:
-        summary = run_demo(cfg, out, args.threshold_dbm, plots=not args.no_plots, fresh=args.fresh, echo=echo)
+        summary = run_demo(cfg, out, args.threshold_dbm, plots=not args.no_plots, fresh=args.fresh, echo=echo,
+                           note=args.note)
     except KeyboardInterrupt:  # between the daemons (the scan itself raises DemoInterrupted)
         raise DemoInterrupted(_where(out)) from None
     echo(format_summary(summary))
@@ -275,4 +278,5 @@ def register(subparsers) -> None:
                    help="P_TS (default: first of experiment.thresholds_dbm)")
     p.add_argument("--fresh", action="store_true", help="move any run in --out aside and start a new one")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    p.add_argument("--note", default=None, metavar="TEXT", help="a note on this run, kept in run.json")
     p.set_defaults(func=cmd_demo)

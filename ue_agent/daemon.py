@@ -613,6 +613,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
     rundir = RunDir(out).lock()
     ep = agent = None
     start = 0
+    rundir.note = args.note  # run.json's note (a resume without --note keeps the one recorded)
     try:
         ep = await UdpEndpoint.create(*net.bind, Role.UE, key=net.key, require_auth=net.require_auth,
                                       policy=net.policy)
@@ -739,6 +740,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/ue-agent", help="run directory: run.json, results.csv and trace.csv")
     p.add_argument("--fresh", action="store_true",
                    help="start a new run; a run already in --out is moved aside to <out>.<start time>")
+    p.add_argument("--note", default=None, metavar="TEXT", help="a note on this run, kept in run.json "
+                   "(`ris-testbed runs` lists it)")
     p.add_argument("--progress-s", type=option_type(_PROGRESS_S, "--progress-s"), default=10.0, metavar="S",
                    help="seconds between progress log lines when stderr is not a terminal (default 10)")
     return p
