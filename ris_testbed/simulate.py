@@ -490,7 +490,10 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     if args.algorithms:
         cfg["experiment"]["algorithms"] = [a.strip() for a in args.algorithms.split(",") if a.strip()]
     out = Path(args.out)
-    summary = run_simulation(cfg, out, plots=not args.no_plots, workers=args.workers, progress=None)
+    from .sweep_record import sweep_record
+
+    with sweep_record(out, cfg, algorithms_of(cfg), note=args.note):  # run.json: status, git, note
+        summary = run_simulation(cfg, out, plots=not args.no_plots, workers=args.workers, progress=None)
     print(format_summary(summary))
     files = ("timeline.csv",) if summary.get("mobility") else ("results.csv", "trace.csv")
     print(f"wrote {', '.join(str(out / f) for f in (*files, 'summary.json'))} in {summary['wall_time_s']:.2f} s")
@@ -504,6 +507,7 @@ def register(subparsers) -> None:
     p.add_argument("--threshold-dbm", type=float, default=None, help="run only this threshold")
     p.add_argument("--algorithms", default=None, help="comma-separated algorithms to compare (default: experiment.algorithms)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
+    p.add_argument("--note", default=None, metavar="TEXT", help="a note on this run, kept in run.json")
     p.add_argument("--workers", type=int, default=None,
                    help="worker processes for the scans (default: one per free CPU for large runs; 1 = in process)")
     p.set_defaults(func=cmd_simulate)
