@@ -18,6 +18,7 @@ _COMMANDS = [
     "ris_testbed.chaos",
     "ris_testbed.plots",
     "ris_testbed.compare",
+    "ris_testbed.runs",
     "ris_testbed.demo",
     "ris_testbed.status",
     "ris_testbed.watch.command",
