@@ -64,8 +64,10 @@ def sweep_record(out: Path, cfg: Mapping, algorithms: list[str], *, note: str | 
         write_json_atomic(path, manifest)
         try:
             yield manifest
-        except BaseException:
+        except BaseException as exc:
+            # what stopped it, in one line (a config error found by the run, Ctrl-C, a full disk)
+            why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             with contextlib.suppress(Exception):  # best effort: the disk may be what failed
-                write_json_atomic(path, manifest | {"status": Status.INTERRUPTED, "ended": _now()})
+                write_json_atomic(path, manifest | {"status": Status.INTERRUPTED, "ended": _now(), "error": why})
             raise
         write_json_atomic(path, manifest | {"status": Status.COMPLETE, "ended": _now()})

@@ -88,6 +88,13 @@ def test_plot_draws_a_continuous_ue_agent_run_complete_or_interrupted(tmp_path, 
     for name in MOBILITY_FIGURES:
         assert (cut / "figures" / f"{name}.png").read_bytes()[:4] == b"\x89PNG"
     capsys.readouterr()
+    assert cli.main(["runs", str(tmp_path), "--json"]) == 0
+    entries = {e["path"]: e for e in json.loads(capsys.readouterr().out)}
+    agent = entries[str(run)]
+    assert (agent["kind"], agent["status"], agent["mode"], agent["algorithm"], agent["threshold_dbm"]) == (
+        "ue-agent", "complete", "continuous", manifest["algorithm"], [-50.0])
+    assert agent["note"] == "-agent on the rail" and agent["run_hash"] == manifest["run_hash"]
+    assert "without run.json" in entries[str(cut)]["problem"]
 
 
 def test_plot_format_applies_to_every_stop_and_go_figure(tmp_path, capsys):
@@ -156,7 +163,7 @@ def test_simulate_marks_its_run_interrupted_when_it_fails(tmp_path, monkeypatch)
     config.write_text(dump_config(_stop_config()))
     assert cli.main(["simulate", "--config", str(config), "--out", str(tmp_path / "run")]) == 130
     manifest = json.loads((tmp_path / "run" / "run.json").read_text())
-    assert manifest["status"] == "interrupted" and manifest["ended"]
+    assert manifest["status"] == "interrupted" and manifest["ended"] and manifest["error"] == "KeyboardInterrupt"
 
 
 def _agent_like(sim, run, *, offset_db: float = 0.0) -> object:
@@ -259,3 +266,16 @@ def test_git_state_is_the_checkouts_commit_and_dirty_flag(tmp_path, monkeypatch)
     assert git_state(repo) is None  # no git: None, at once
     assert time.monotonic() - t0 < 2.0
     git_state.cache_clear()
+
+
+def test_simulate_on_a_run_directory_in_use_exits_2_and_writes_nothing(tmp_path, capsys):
+    from ris_core.rundir import RunDir
+
+    out = tmp_path / "busy"
+    config = tmp_path / "c.yaml"
+    config.write_text(dump_config(_stop_config()))
+    with RunDir(out):  # another process (here another open file) owns it
+        (out / "results.csv").write_text("recorded\n")
+        assert cli.main(["simulate", "--config", str(config), "--out", str(out), "--no-plots"]) == 2
+    assert "another process" in capsys.readouterr().err
+    assert (out / "results.csv").read_text() == "recorded\n" and not (out / "run.json").exists()
