@@ -42,7 +42,7 @@ def sweep_hash(cfg: Mapping, algorithms: list[str]) -> tuple[str, dict]:
 def sweep_record(out: Path, cfg: Mapping, algorithms: list[str], *, note: str | None = None):
     """Hold ``out`` and its ``run.json`` for the block: running, then complete, or interrupted
     when the block raises (Ctrl-C, a full disk); the exception goes on."""
-    with RunDir(out) as rd:
+    with RunDir(out):
         digest, keys = sweep_hash(cfg, algorithms)
         manifest = {
             "kind": KIND,
