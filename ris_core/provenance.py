@@ -3,7 +3,7 @@
 ``run.json`` records ``git = {"commit": <sha>, "dirty": <bool>}`` at the run's start, so a figure
 can be traced to the code that measured it. It is None when the package is not a git checkout
 (installed from a wheel), or git is missing or too slow: a run never waits on it for more than
-``TIMEOUT_S`` per call, and never fails because of it.
+``TIMEOUT_S`` per call (two calls), and never fails because of it.
 """
 
 from __future__ import annotations
@@ -26,7 +26,9 @@ def source_root() -> Path:
 def _git(root: Path, *args: str) -> str | None:
     env = dict(os.environ, GIT_OPTIONAL_LOCKS="0")  # `status` must not take the index lock of a live checkout
     try:
-        done = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=TIMEOUT_S,
+        # no fsmonitor hook: asking which commit this is must not run a program the checkout names
+        done = subprocess.run(["git", "-C", str(root), "-c", "core.fsmonitor=", *args], capture_output=True,
+                              text=True, timeout=TIMEOUT_S,
                               env=env, stdin=subprocess.DEVNULL, check=False)
     except (OSError, subprocess.SubprocessError):
         return None
@@ -41,11 +43,11 @@ def git_state(root: Path | None = None) -> dict | None:
     sit inside some other repository is not that repository's commit. Dirty means a tracked file
     differs from the commit; untracked files (run directories, caches) do not count."""
     root = Path(root) if root is not None else source_root()
-    top = _git(root, "rev-parse", "--show-toplevel")
-    if top is None or Path(top.strip()).resolve() != root.resolve():
+    where = _git(root, "rev-parse", "--show-toplevel", "HEAD")  # two lines: the top, the commit
+    lines = where.splitlines() if where else []  # a path may hold spaces
+    if len(lines) != 2 or Path(lines[0]).resolve() != root.resolve():
         return None
-    commit = _git(root, "rev-parse", "HEAD")
     status = _git(root, "status", "--porcelain", "--untracked-files=no")
-    if commit is None or status is None:
+    if status is None:
         return None
-    return {"commit": commit.strip(), "dirty": bool(status.strip())}
+    return {"commit": lines[1], "dirty": bool(status.strip())}
