@@ -159,7 +159,7 @@ def plot_mobility(out_dir: Path) -> list[Path]:
     except (OSError, ValueError, KeyError, TypeError) as exc:
         try:
             block = _block_from_timeline(out_dir / "timeline.csv")
-        except (OSError, ValueError, KeyError, TypeError) as exc2:
+        except (OSError, ValueError, KeyError, TypeError, csv.Error) as exc2:
             log.info("skipped", reason=f"no mobility summary in {out_dir}: {exc}; timeline: {exc2}")
             return []
     fig_dir = out_dir / FIGURES_SUBDIR
@@ -168,7 +168,7 @@ def plot_mobility(out_dir: Path) -> list[Path]:
     for make in (lambda: _outage_vs_speed(block, fig_dir), lambda: _power_vs_time(block, out_dir / "timeline.csv", fig_dir)):
         try:
             path = make()
-        except (OSError, ValueError, KeyError) as exc:
+        except (OSError, ValueError, KeyError, csv.Error) as exc:
             log.info("skipped", reason=str(exc))
             continue
         if path is not None:

@@ -46,6 +46,8 @@ def _text(v) -> str | None:
 def run_entry(run_dir: Path, shown_as: str) -> dict:
     """The listing's fields of one directory; ``problem`` says why it is not a readable run."""
     path = run_dir / MANIFEST
+    if not path.is_file():  # a FIFO or a device would block or never end
+        return _empty(shown_as, f"{MANIFEST} is not a regular file")
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import shutil
 import subprocess
 import time
@@ -122,10 +123,12 @@ def test_runs_lists_every_run_with_its_fields(continuous_sim, tmp_path, capsys):
     (root / "old").mkdir()
     (root / "old" / "results.csv").write_text("x_m\n")
     (root / "logs").mkdir()  # a folder with no records is not listed
+    (root / "pipe").mkdir()
+    os.mkfifo(root / "pipe" / "run.json")  # read, it would block the listing forever
     capsys.readouterr()
     assert cli.main(["runs", str(root), "--json"]) == 0
     entries = {e["path"]: e for e in json.loads(capsys.readouterr().out)}
-    assert set(entries) == {str(root / n) for n in ("broken", "moving", "old", "stop", "stop.20261223T101500")}
+    assert set(entries) == {str(root / n) for n in ("broken", "moving", "old", "pipe", "stop", "stop.20261223T101500")}
     m, s = entries[str(root / "moving")], entries[str(root / "stop")]
     assert (m["status"], m["mode"], m["algorithm"], m["threshold_dbm"], m["kind"]) == (
         "complete", "continuous", "algorithm1", [-50.0], "simulate")
@@ -136,6 +139,7 @@ def test_runs_lists_every_run_with_its_fields(continuous_sim, tmp_path, capsys):
     assert m["note"] == "moving UE, 0.5 m/s"
     assert "does not parse" in entries[str(root / "broken")]["problem"]
     assert "without run.json" in entries[str(root / "old")]["problem"]
+    assert "not a regular file" in entries[str(root / "pipe")]["problem"]
 
     assert cli.main(["runs", str(root)]) == 0
     table = capsys.readouterr().out
@@ -144,7 +148,7 @@ def test_runs_lists_every_run_with_its_fields(continuous_sim, tmp_path, capsys):
         assert cell in line  # the note shown as written, not as markup
     if s["git"]:
         assert s["git"]["commit"][:10] + ("*" if s["git"]["dirty"] else "") in line
-    assert table.count("not a run") == 2
+    assert table.count("not a run") == 3
     assert cli.main(["runs", str(tmp_path / "nowhere")]) == 2
     empty = tmp_path / "empty"
     empty.mkdir()
