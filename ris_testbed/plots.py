@@ -2,7 +2,9 @@
 
 ``plot_results(out_dir)`` reads ``results.csv`` (one row per position and strategy) and, when present,
 ``trace.csv`` (one row per feedback trial) written by ``ris-testbed simulate`` or by the daemons, and
-writes PNGs into ``out_dir/figures/``. A figure whose inputs are missing is skipped with a log line;
+writes the figures into ``out_dir/figures/`` (PNG, or the format of ris_testbed/figure_format.py's
+``figure_format`` block: ``plot --format pdf``). A continuous run's go to plots_mobility.py, the
+RIS's own (layout, kept configuration) are drawn by plots_ris.py. A figure whose inputs are missing is skipped with a log line;
 nothing here raises on incomplete data, because a half-finished hardware run should still be
 plottable.
 
@@ -15,12 +17,10 @@ baseline (the ue-agent records one strategy at one threshold) gets ``run_map``, 
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import csv
 import math
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -29,6 +29,18 @@ import numpy as np
 from ris_core.extras import require_extra
 from ris_core.log import get_logger
 from ris_core.results import RecordError, is_io_error
+
+from .figure_format import figure_path, save_figure
+from .plots_data import (  # the records as arrays; re-exported, callers read them from here
+    _COORD_DECIMALS,
+    PRIMARY_ALGORITHM,
+    REFERENCE_STRATEGIES,
+    Results,
+    Series,
+    Trace,
+    read_results,
+    read_trace,
+)
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -54,239 +66,9 @@ plt = _Pyplot()
 
 log = get_logger("ris_testbed.plots")
 
-#: Strategies that are references, not feedback algorithms.
-REFERENCE_STRATEGIES = frozenset({"off", "all_on", "mc", "optimum"})
-PRIMARY_ALGORITHM = "algorithm1"
 FIGURES_SUBDIR = "figures"
 DPI = 130
-# Coordinates are rounded before grouping so that 0.1+0.2-style float noise in the CSV does not
-# create phantom grid columns; 1 µm is far below the 2 cm scan step.
-_COORD_DECIMALS = 6
 _CMAP = "viridis"
-
-
-# --------------------------------------------------------------------------------------------
-# Data loading
-# --------------------------------------------------------------------------------------------
-
-
-def _to_float(text: str | None) -> float:
-    """Parse a CSV cell; empty or malformed cells become NaN so they never crash a figure."""
-    if text is None:
-        return math.nan
-    text = text.strip()
-    if not text:
-        return math.nan
-    try:
-        return float(text)
-    except ValueError:
-        return math.nan
-
-
-@dataclass
-class Series:
-    """One strategy at one threshold over the scanned positions."""
-
-    strategy: str
-    threshold_dbm: float  # NaN for reference strategies
-    x_m: np.ndarray
-    y_m: np.ndarray
-    power_dbm: np.ndarray  # model power, NaN where unknown
-    measured_dbm: np.ndarray  # UE measurement, NaN where unknown
-    trials: np.ndarray
-
-    @property
-    def value_dbm(self) -> np.ndarray:
-        """Model power where known, otherwise the measurement (hardware runs have no model)."""
-        return np.where(np.isfinite(self.power_dbm), self.power_dbm, self.measured_dbm)
-
-    @property
-    def source(self) -> str:
-        """Which column ``value_dbm`` came from, for titles: model, measured or mixed."""
-        model = np.isfinite(self.power_dbm)
-        if model.all():
-            return "model"
-        if not model.any():
-            return "measured"
-        return "model+measured"
-
-    def has_values(self) -> bool:
-        return bool(np.isfinite(self.value_dbm).any())
-
-
-@dataclass
-class Results:
-    """Contents of ``results.csv`` keyed by ``(strategy, threshold)``; threshold is None for references."""
-
-    series: dict[tuple[str, float | None], Series] = field(default_factory=dict)
-    x_grid_m: np.ndarray = field(default_factory=lambda: np.empty(0))
-    y_grid_m: np.ndarray = field(default_factory=lambda: np.empty(0))
-    layout_name: str | None = None  # the RIS layout of the run (its config.yaml), for titles
-    layout: object = None  # its ris_core.layout.Layout, for the layout figure
-    kept: list = field(default_factory=list)  # kept.csv: (position index, states), a row where it changed
-    num_states: int = 2  # the run's alphabet size
-    kept_position: int | None = None  # the position whose kept configuration is drawn (None: the last change)
-    positions_m: np.ndarray | None = None  # the run's scan positions in visiting order
-
-    def get(self, strategy: str, threshold_dbm: float | None = None) -> Series | None:
-        """The series with data for ``strategy`` (at ``threshold_dbm``), else None."""
-        s = self.series.get((strategy, threshold_dbm))
-        return s if s is not None and s.has_values() else None
-
-    def thresholds(self, strategy: str) -> list[float]:
-        """Ascending thresholds with data for ``strategy``."""
-        return sorted(
-            t for (name, t) in self.series if name == strategy and t is not None and self.get(name, t)
-        )
-
-    def algorithms(self) -> list[str]:
-        """Feedback algorithms present, ``algorithm1`` first, then alphabetical."""
-        names = {
-            name
-            for (name, t) in self.series
-            if name not in REFERENCE_STRATEGIES and self.get(name, t) is not None
-        }
-        return sorted(names, key=lambda n: (n != PRIMARY_ALGORITHM, n))
-
-    def grid(self, s: Series) -> np.ndarray:
-        """``value_dbm`` of ``s`` as a (ny, nx) array on the common grid; NaN where not scanned."""
-        out = np.full((self.y_grid_m.size, self.x_grid_m.size), np.nan)
-        ix = np.searchsorted(self.x_grid_m, np.round(s.x_m, _COORD_DECIMALS))
-        iy = np.searchsorted(self.y_grid_m, np.round(s.y_m, _COORD_DECIMALS))
-        out[iy, ix] = s.value_dbm
-        return out
-
-
-def read_results(path: Path) -> Results:
-    """Read a long-format ``results.csv``; unknown extra columns are ignored."""
-    rows_by_key: dict[tuple[str, float | None], list[dict[str, str]]] = {}
-    with path.open(newline="") as f:
-        reader = csv.DictReader(f)
-        for row in reader:
-            strategy = (row.get("strategy") or "").strip()
-            if not strategy:
-                continue
-            thr = _to_float(row.get("threshold_dbm"))
-            key = (strategy, None if math.isnan(thr) else thr)
-            rows_by_key.setdefault(key, []).append(row)
-
-    res = Results()
-    xs: set[float] = set()
-    ys: set[float] = set()
-    for (strategy, thr), rows in rows_by_key.items():
-
-        def col(name: str, rows: list[dict[str, str]] = rows) -> np.ndarray:
-            return np.array([_to_float(r.get(name)) for r in rows], dtype=float)
-
-        x, y = col("x_m"), col("y_m")
-        ok = np.isfinite(x) & np.isfinite(y)  # a row without a position cannot be placed
-        s = Series(
-            strategy=strategy,
-            threshold_dbm=math.nan if thr is None else thr,
-            x_m=x[ok],
-            y_m=y[ok],
-            power_dbm=col("power_dbm")[ok],
-            measured_dbm=col("measured_dbm")[ok],
-            trials=col("trials")[ok],
-        )
-        res.series[(strategy, thr)] = s
-        xs.update(np.round(s.x_m, _COORD_DECIMALS).tolist())
-        ys.update(np.round(s.y_m, _COORD_DECIMALS).tolist())
-    res.x_grid_m = np.array(sorted(xs), dtype=float)
-    res.y_grid_m = np.array(sorted(ys), dtype=float)
-    return res
-
-
-@dataclass
-class Trace:
-    """Trials of one (strategy, threshold, position) from ``trace.csv``, sorted by trial number."""
-
-    strategy: str
-    threshold_dbm: float
-    position_index: int
-    x_m: float
-    y_m: float
-    trial: np.ndarray
-    candidate: list[str]
-    kept: np.ndarray  # bool
-    measured_dbm: np.ndarray
-    reference_dbm: np.ndarray
-    power_dbm: np.ndarray
-
-    @property
-    def trigger_dbm(self) -> float:
-        """The measurement that triggered the search (trial 0 is not written; it is trial 1's reference)."""
-        return float(self.reference_dbm[0]) if self.reference_dbm.size else math.nan
-
-    def kept_after_dbm(self) -> np.ndarray:
-        """Power of the configuration kept after trials 0..n: trigger, then measured if kept else reference."""
-        after = np.where(self.kept, self.measured_dbm, self.reference_dbm)
-        return np.concatenate([[self.trigger_dbm], after])
-
-
-def _float_column(cells: Iterable[str]) -> np.ndarray:
-    """Float parse of a CSV column; empty cells become NaN. One fast pass, tolerant fallback."""
-    cells = list(cells)
-    try:
-        return np.array([float(c) if c.strip() else math.nan for c in cells], dtype=float)
-    except ValueError:  # a malformed cell somewhere
-        return np.array([_to_float(c) for c in cells], dtype=float)
-
-
-_TRACE_NUMERIC = ("threshold_dbm", "position_index", "x_m", "y_m", "trial", "worse",
-                  "measured_dbm", "reference_dbm", "kept", "power_dbm")
-
-
-def read_trace(path: Path) -> list[Trace]:
-    """Read ``trace.csv`` into one :class:`Trace` per (strategy, threshold, position_index)."""
-    with path.open(newline="") as f:
-        reader = csv.reader(f)
-        header = [h.strip() for h in next(reader, [])]
-        width = len(header)
-        # Pad/trim so the rows transpose into columns in one zip (much faster than per-cell lookups).
-        rows = [r if len(r) == width else (r + [""] * width)[:width] for r in reader if r]
-    columns = dict(zip(header, zip(*rows), strict=False)) if rows else {}
-
-    def cells(name: str) -> tuple[str, ...]:
-        return columns.get(name, ("",) * len(rows))
-
-    strategy = np.char.strip(np.asarray(cells("strategy"), dtype=str)) if rows else np.empty(0, str)
-    candidate = np.char.strip(np.asarray(cells("candidate"), dtype=str)) if rows else np.empty(0, str)
-    num = {name: _float_column(cells(name)) for name in _TRACE_NUMERIC}
-    ok = (strategy != "") & np.isfinite(num["position_index"]) & np.isfinite(num["trial"])
-    # NaN thresholds would never compare equal; group them under a sentinel instead.
-    thr_key = np.where(np.isfinite(num["threshold_dbm"]), num["threshold_dbm"], np.inf)
-    idx = np.flatnonzero(ok)
-    order = idx[np.lexsort((num["trial"][idx], num["position_index"][idx], thr_key[idx],
-                            strategy[idx]))]
-
-    traces: list[Trace] = []
-    if order.size == 0:
-        return traces
-    s_o, t_o, p_o = strategy[order], thr_key[order], num["position_index"][order]
-    change = (s_o[1:] != s_o[:-1]) | (t_o[1:] != t_o[:-1]) | (p_o[1:] != p_o[:-1])
-    bounds = np.concatenate([[0], np.flatnonzero(change) + 1, [order.size]])
-    # `kept` is authoritative; if a writer left it empty, "not worse" is what Algorithm 1 keeps.
-    kept_all = np.where(np.isfinite(num["kept"]), num["kept"] > 0.5, ~(num["worse"] > 0.5))
-    for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
-        sel = order[lo:hi]
-        first = sel[0]
-        traces.append(
-            Trace(
-                strategy=str(strategy[first]),
-                threshold_dbm=float(num["threshold_dbm"][first]),
-                position_index=int(num["position_index"][first]),
-                x_m=float(num["x_m"][first]),
-                y_m=float(num["y_m"][first]),
-                trial=num["trial"][sel],
-                candidate=[str(c) for c in candidate[sel]],
-                kept=kept_all[sel],
-                measured_dbm=num["measured_dbm"][sel],
-                reference_dbm=num["reference_dbm"][sel],
-                power_dbm=num["power_dbm"][sel],
-            )
-        )
-    return traces
 
 
 # --------------------------------------------------------------------------------------------
@@ -361,7 +143,7 @@ def _save(fig: Figure, path: Path, layout: str | None = None) -> Path:
         elif fig.axes and layout not in fig.axes[0].get_title():
             ax = fig.axes[0]
             ax.set_title(f"{ax.get_title()} — RIS {layout}", fontsize=10)
-    fig.savefig(path, dpi=DPI, bbox_inches="tight")
+    path = save_figure(fig, path, dpi=DPI, bbox_inches="tight")  # in --format's (vector for a paper)
     plt.close(fig)
     return path
 
@@ -761,150 +543,17 @@ def _run_histogram(res: Results, fig_dir: Path, row_x_m: float, traces: list[Tra
     return _save(fig, fig_dir / "run_histogram.png", res.layout_name)
 
 
-def draw_layout(layout, path: Path) -> Path:
-    """The RIS as the paper draws it (Fig. 3, Tables I-II): every element at its place on the
-    surface with its number, one panel per group set, coloured by subgroup."""
-    yz = np.asarray(layout.positions_m, dtype=float)[:, 1:3] * 100.0
-    sets = layout.group_sets or [[list(layout.element_ids)]]
-    fig, axes = plt.subplots(1, len(sets), figsize=(5.2 * len(sets), 5.4), squeeze=False,
-                             constrained_layout=True)
-    cmap = plt.get_cmap("tab20")
-    big = layout.num_elements > 400  # numbers would overlap: subgroups only
-    for j, (ax, group_set) in enumerate(zip(axes[0], sets, strict=True)):
-        colour = np.zeros(layout.num_elements, dtype=int)
-        for k, members in enumerate(group_set):
-            colour[layout.indices(members)] = k
-        ax.scatter(yz[:, 0], yz[:, 1], c=[cmap(k % 20) for k in colour], s=9000 / max(layout.num_elements, 60),
-                   edgecolors="0.3", linewidths=0.4)
-        if not big:
-            for eid, (y, z) in zip(layout.element_ids, yz, strict=True):
-                ax.annotate(str(eid), (y, z), ha="center", va="center", fontsize=5.5)
-        ax.set_aspect("equal")
-        ax.set_xlabel("y on the surface (cm)")
-        ax.set_ylabel("z on the surface (cm)")
-        ax.set_title(f"group set {j + 1}: {len(group_set)} subgroups G{j + 1}_1..G{j + 1}_{len(group_set)}",
-                     fontsize=10)
-    fig.suptitle(f"RIS layout {layout.name}: {layout.num_elements} elements, numbered, coloured by subgroup")
-    return _save(fig, path)
-
-
-# The live view's colours for element states (ris_testbed/watch/static/app.js), so a figure and the
-# page show a configuration alike.
-STATE_COLOURS = ("#1e88e5", "#fdd835", "#43a047", "#e53935", "#8e24aa", "#00acc1", "#fb8c00", "#6d4c41",
-                 "#3949ab", "#c0ca33", "#d81b60", "#00897b", "#5e35b1", "#f4511e", "#546e7a", "#7cb342")
-
-
-def read_kept(path: Path) -> list[tuple[int, np.ndarray]]:
-    """``kept.csv`` as (position index, states) in file order; malformed rows are skipped."""
-    from ris_core.telemetry import decode_states
-
-    out = []
-    with path.open(newline="") as f:
-        for row in csv.DictReader(f):
-            try:
-                out.append((int(row["position_index"]), decode_states(row["kept"])))
-            except (KeyError, TypeError, ValueError):
-                continue
-    return out
-
-
-def configuration_at(kept: list[tuple[int, np.ndarray]], position_index: int):
-    """(states kept at ``position_index``, the states before its own adaptation or None, the
-    position the configuration was chosen at): the last row at or before the position."""
-    rows = [(p, s) for p, s in kept if p <= position_index]
-    if not rows:
-        return None, None, None
-    p, states = rows[-1]
-    before = next((s for q, s in reversed(rows[:-1]) if not np.array_equal(s, states)), None) \
-        if p == position_index else None
-    return states, before, p
-
-
-def _element_patches(layout, yz_cm: np.ndarray) -> list:
-    """One patch per element in its real shape and size: the cell of its lattice (hexagon,
-    square) or, for a free layout, a disc of 0.45 times the nearest-neighbour distance."""
-    from matplotlib.patches import Circle, Rectangle, RegularPolygon
-
-    n = len(yz_cm)
-    if n > 1:
-        sample = yz_cm if n <= 3000 else yz_cm[:3000]
-        d2 = ((sample[:, None, :] - sample[None, :, :]) ** 2).sum(-1)
-        d2[np.diag_indices(len(sample))] = np.inf
-        d = float(np.sqrt(d2.min()))
-    else:
-        d = 1.0
-    if layout.lattice == "hexagonal":
-        # pointy-top cells: neighbours at distance d along the horizontal, circumradius d/sqrt(3)
-        return [RegularPolygon((y, z), 6, radius=0.97 * d / math.sqrt(3)) for y, z in yz_cm]
-    if layout.lattice == "rectangular":
-        s = 0.94 * d
-        return [Rectangle((y - s / 2, z - s / 2), s, s) for y, z in yz_cm]
-    return [Circle((y, z), 0.45 * d) for y, z in yz_cm]
-
-
-def draw_configuration(layout, states: np.ndarray, path: Path, *, num_states: int, title: str,
-                       before: np.ndarray | None = None) -> Path:
-    """The RIS with each element coloured by its state in ``states``; with ``before``, a second
-    panel marks the elements the adaptation at this position changed."""
-    from matplotlib.collections import PatchCollection
-    from matplotlib.patches import Patch
-
-    yz = np.asarray(layout.positions_m, dtype=float)[:, 1:3] * 100.0
-    panels = 1 if before is None else 2
-    fig, axes = plt.subplots(1, panels, figsize=(5.6 * panels, 5.6), squeeze=False, constrained_layout=True)
-    colours = [STATE_COLOURS[int(k) % len(STATE_COLOURS)] for k in states]
-    faces = [colours]
-    if before is not None:
-        changed = np.asarray(states) != np.asarray(before)
-        faces.append(["#ff6f00" if c else "#eceff1" for c in changed])
-    for ax, face in zip(axes[0], faces):
-        ax.add_collection(PatchCollection(_element_patches(layout, yz), facecolors=face, edgecolors="0.3",
-                                          linewidths=0.4))
-        if layout.num_elements <= 400:
-            for eid, (y, z) in zip(layout.element_ids, yz, strict=True):
-                ax.annotate(str(eid), (y, z), ha="center", va="center", fontsize=5.5)
-        ax.autoscale_view()
-        ax.set_aspect("equal")
-        ax.set_xlabel("y on the surface (cm)")
-        ax.set_ylabel("z on the surface (cm)")
-    counts = np.bincount(np.asarray(states, dtype=int), minlength=num_states)
-    axes[0][0].legend(handles=[Patch(facecolor=STATE_COLOURS[k % len(STATE_COLOURS)], edgecolor="0.3",
-                                     label=f"state {k}: {counts[k]}") for k in range(num_states)],
-                      loc="upper left", bbox_to_anchor=(1.0, 1.0), fontsize=8, frameon=False)
-    axes[0][0].set_title("kept configuration", fontsize=10)
-    if before is not None:
-        axes[0][1].set_title(f"{int(faces[1].count('#ff6f00'))} elements changed by this position's adaptation",
-                             fontsize=10)
-    fig.suptitle(title)
-    return _save(fig, path, layout.name)
-
-
-def _kept_figure(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
-    if res.layout is None or not res.kept:
-        raise _Skip("needs kept.csv (a ue-agent run) and the run's config.yaml")
-    if res.kept_position is None:
-        position = res.kept[-1][0]  # the last position where the configuration changed
-    else:
-        position = res.kept_position
-    states, before, chosen_at = configuration_at(res.kept, position)
-    if states is None:
-        raise _Skip(f"no configuration is recorded at or before position {position}")
-    if states.size != res.layout.num_elements:
-        raise _Skip("kept.csv is of another RIS than the run's layout")
-    where = ""
-    if res.positions_m is not None and 0 <= position < len(res.positions_m):
-        x, y = res.positions_m[position][:2]
-        where = f" (x = {x * 100:.0f} cm, y = {y * 100:.0f} cm)"
-    since = "" if chosen_at == position else f", chosen at position {chosen_at}"
-    title = f"Configuration kept at position {position}{where}{since}"
-    return draw_configuration(res.layout, states, fig_dir / "kept_configuration.png", num_states=res.num_states,
-                              title=title, before=before)
-
-
-def _layout_figure(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
-    if res.layout is None:
-        raise _Skip("needs the run's config.yaml naming a layout")
-    return draw_layout(res.layout, fig_dir / "layout.png")
+# The RIS's own figures live in plots_ris.py; imported here, after _save and _Skip that they use,
+# so that ``plots.draw_layout`` and the rest keep working.
+from .plots_ris import (  # noqa: E402
+    STATE_COLOURS,
+    _kept_figure,
+    _layout_figure,
+    configuration_at,
+    draw_configuration,
+    draw_layout,
+    read_kept,
+)
 
 
 _FIGURES: list[tuple[str, Callable[[Results, Path, float, list[Trace]], Path]]] = [
@@ -956,7 +605,7 @@ def plot_results(out_dir: Path, *, row_x_m: float = 0.92, position_index: int | 
 
     Reads ``results.csv`` and ``trace.csv`` (either may be absent). ``row_x_m`` selects the row for
     the Fig. 8 cut (the nearest grid x is used); ``position_index`` the position whose kept
-    configuration is drawn (default: the last where it changed). Returns the written PNG paths in a fixed order;
+    configuration is drawn (default: the last where it changed). Returns the written figure paths in a fixed order;
     figures whose inputs are missing are skipped with a log line, never an exception.
     """
     out_dir = Path(out_dir)
@@ -1008,7 +657,7 @@ def plot_results(out_dir: Path, *, row_x_m: float = 0.92, position_index: int | 
         except Exception as exc:  # a bad column must not cost the other figures
             if is_io_error(exc):  # a full or failing disk costs them all: one line, exit 74
                 plt.close("all")
-                raise RecordError(fig_dir / f"{name}.png", exc) from None
+                raise RecordError(figure_path(fig_dir / f"{name}.png"), exc) from None
             log.warning("figure failed", figure=name, error=repr(exc))
             plt.close("all")
             continue
@@ -1017,42 +666,8 @@ def plot_results(out_dir: Path, *, row_x_m: float = 0.92, position_index: int | 
     return written
 
 
-# --------------------------------------------------------------------------------------------
-# CLI
-# --------------------------------------------------------------------------------------------
+def register(subparsers):
+    """``plot DIR`` (ris_testbed/plot_command.py), registered under this module's name."""
+    from .plot_command import register as register_plot
 
-
-def _cmd_plot(args: argparse.Namespace) -> int:
-    require_extra(extra="plots", feature="plot")
-    out_dir = Path(args.dir)
-    if not out_dir.is_dir():
-        print(f"ris-testbed plot: {out_dir} is not a directory")
-        return 2
-    if not (out_dir / "results.csv").is_file() and not (out_dir / "trace.csv").is_file():
-        print(f"ris-testbed plot: no results.csv or trace.csv in {out_dir}")
-        return 2
-    paths = plot_results(out_dir, row_x_m=args.row_x_m, position_index=args.position)
-    for p in paths:
-        print(p)
-    if not paths:
-        print("ris-testbed plot: no figure could be drawn from the data "
-              "(`ris-testbed --log-level debug plot ...` says why each was skipped)")
-        return 1
-    return 0
-
-
-def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add ``plot DIR [--row-x-m X]``; the handler is stored as ``func`` and returns an exit code."""
-    p = subparsers.add_parser(
-        "plot",
-        help="draw the figures of a run directory into DIR/figures/",
-        description="Read DIR/results.csv and DIR/trace.csv and write PNG figures into DIR/figures/.",
-    )
-    p.add_argument("dir", type=Path, metavar="DIR", help="output directory of simulate or a daemon run")
-    p.add_argument("--row-x-m", type=float, default=0.92, metavar="X",
-                   help="x of the row cut in Fig. 8, in metres; nearest grid x is used (default 0.92)")
-    p.add_argument("--position", type=int, default=None, metavar="N",
-                   help="position index whose kept configuration kept_configuration.png shows "
-                        "(default: the last position where it changed)")
-    p.set_defaults(func=_cmd_plot)
-    return p
+    return register_plot(subparsers)
