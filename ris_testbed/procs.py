@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -31,14 +32,55 @@ DAEMONS = {
 }
 
 
+# Where free ports come from when several runners share one machine (test workers, demos side by
+# side): "LO-HI" is a range this process hands out from, below the kernel's ephemeral range, so that
+# no other process's bind to port 0 can take a port between its release and a daemon's bind.
+PORT_RANGE_ENV = "RIS_TESTBED_PORT_RANGE"
+_next_port: int | None = None
+
+
+def _port_range() -> tuple[int, int] | None:
+    text = os.environ.get(PORT_RANGE_ENV)
+    if not text:
+        return None
+    try:
+        lo, hi = (int(v) for v in text.split("-"))
+    except ValueError:
+        raise ValueError(f"{PORT_RANGE_ENV}={text!r}: expected LO-HI") from None
+    if not 1024 <= lo < hi <= 65536:
+        raise ValueError(f"{PORT_RANGE_ENV}={text!r}: expected 1024 <= LO < HI <= 65536")
+    return lo, hi
+
+
 def free_udp_ports(n: int) -> list[int]:
-    """``n`` distinct UDP ports that were free a moment ago (bound together, then released)."""
+    """``n`` distinct UDP ports that were free a moment ago (bound together, then released): from
+    the kernel's ephemeral range, or in turn from ``RIS_TESTBED_PORT_RANGE`` when it is set."""
+    global _next_port
     socks = []
     try:
-        for _ in range(n):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1", 0))
-            socks.append(s)
+        span = _port_range()
+        if span is None:
+            for _ in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                s.bind(("127.0.0.1", 0))
+                socks.append(s)
+        else:
+            lo, hi = span
+            if _next_port is None or not lo <= _next_port < hi:
+                _next_port = lo + random.randrange(hi - lo)  # processes sharing a range start apart
+            for _ in range(hi - lo):
+                if len(socks) == n:
+                    break
+                port, _next_port = _next_port, lo + (_next_port + 1 - lo) % (hi - lo)
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                try:
+                    s.bind(("127.0.0.1", port))
+                except OSError:
+                    s.close()
+                    continue
+                socks.append(s)
+            if len(socks) < n:
+                raise OSError(f"{PORT_RANGE_ENV}: fewer than {n} free UDP ports in {lo}-{hi}")
         return [s.getsockname()[1] for s in socks]
     finally:
         for s in socks:

@@ -21,6 +21,13 @@ if "RIS_TESTBED_CACHE" not in os.environ:
     os.environ["RIS_TESTBED_CACHE"] = _cache
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
+# Each test worker (pytest-xdist's gw0, gw1, ...) hands out daemon ports from a range of its own,
+# below the kernel's ephemeral ports: a port a test released for its daemons (or one a killed
+# daemon held, about to be restarted) cannot be taken by another worker in between.
+_worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+_index = int(_worker[2:]) if _worker[2:].isdigit() else 0
+os.environ.setdefault("RIS_TESTBED_PORT_RANGE", f"{10_000 + 2_500 * (_index % 9)}-{12_500 + 2_500 * (_index % 9)}")
+
 
 # Driver tests in memory run on a virtual clock (ris_testbed.fakes.memory.VirtualClockLoop), so the
 # drivers' timeouts and sleeps cost no wall time: mark them (or a module, with pytestmark)
