@@ -34,7 +34,7 @@ from ris_core.protocol import HEADER_SIZE, MAX_DATAGRAM, Telemetry
 
 __all__ = ["TELEMETRY_VERSION", "MAX_PAYLOAD", "MAX_STATES_SENT", "TelemetryBatcher", "encode_states",
            "decode_states", "states_text", "num", "ENDPOINT_DROPS", "Decimator", "SAMPLES_PER_BATCH", "SOURCES",
-           "MAX_TEXT", "TelemetryError", "validate_batch"]
+           "MAX_TEXT", "MAX_PATH_TEXT", "TelemetryError", "validate_batch"]
 
 TELEMETRY_VERSION = 1
 MAX_PAYLOAD = MAX_DATAGRAM - HEADER_SIZE - TAG_SIZE  # what one authenticated datagram carries
@@ -53,6 +53,8 @@ SOURCES = ("ue_agent", "controller", "emulator")
 
 # A name a batch carries (a step, a phase, a subgroup's label): short, printable text.
 MAX_TEXT = 64
+# A run's output directory, as the ue-agent was given it: longer printable text.
+MAX_PATH_TEXT = 512
 
 # The endpoint counters that are datagrams dropped on arrival (docs/protocol.md §6), summed as "drops".
 ENDPOINT_DROPS = ("malformed", "unauthenticated", "replayed", "stale_boot", "dropped_unknown_peer")
@@ -252,6 +254,18 @@ def _text(v: Any) -> str:
     return v
 
 
+def _path_text(v: Any) -> str:
+    if v.__class__ is not str or len(v) > MAX_PATH_TEXT or not v.isprintable():
+        raise TelemetryError(f"expected printable text of at most {MAX_PATH_TEXT} characters")
+    return v
+
+
+def _hex(v: Any) -> str:
+    if v.__class__ is not str or not 0 < len(v) <= MAX_TEXT or v.strip("0123456789abcdef"):
+        raise TelemetryError(f"expected hex digits, at most {MAX_TEXT}")
+    return v
+
+
 def _flag(v: Any) -> int:
     if v.__class__ is not int and v.__class__ is not bool or v not in (0, 1):
         raise TelemetryError(f"expected 0 or 1, got {v!r:.40}")
@@ -308,6 +322,9 @@ _STATE = {
     "threshold_dbm": _opt_real, "scan_time_s": _opt_real, "path_duration_s": _opt_real,
     "ue_x_m": _opt_real, "ue_y_m": _opt_real, "position_m": _point,
     "shown": _states, "kept": _states, "counters": _counters,
+    # the ue-agent's run: which one (a new hash, or a new ue-agent process, is a new run in the
+    # view), where it records, and whether it has ended ("running", "complete", "interrupted")
+    "run_hash": _hex, "out_dir": _path_text, "algorithm": _text, "run_status": _text, "resumed_at": _count,
 }
 
 

@@ -23,10 +23,12 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from ris_core.log import get_logger
+from ris_core.results import read_rows
+from ris_core.summary import run_arrays
 from ris_core.protocol import Role
-from ris_core.telemetry import ENDPOINT_DROPS, TelemetryBatcher
+from ris_core.telemetry import ENDPOINT_DROPS, TelemetryBatcher, num
 
-__all__ = ["TelemetryLink", "telemetry_link", "endpoint_summary"]
+__all__ = ["TelemetryLink", "telemetry_link", "endpoint_summary", "recorded_positions"]
 
 log = get_logger("telemetry")
 
@@ -38,6 +40,19 @@ def endpoint_summary(counters: Mapping[str, int]) -> dict[str, int]:
             "drops": sum(counters.get(k, 0) for k in ENDPOINT_DROPS),
             "timeouts": counters.get("timeouts", 0), "silences": counters.get("silences", 0),
             "send_errors": counters.get("send_errors", 0)}
+
+
+def recorded_positions(results_csv, positions, strategy: str, threshold_dbm: float, start: int) -> list[list]:
+    """A resumed run's positions before ``start`` as the ``position`` events they were, from its
+    results.csv (already checked by the resume): the live view shows the whole map, not only what
+    this process records. Nothing for an unreadable file: the view then shows less, the run goes on."""
+    try:
+        arrays = run_arrays(read_rows(results_csv), positions, strategy, float(threshold_dbm))
+    except (OSError, UnicodeDecodeError, ValueError, KeyError) as exc:
+        log.warning("telemetry_resume_unreadable", error=f"{type(exc).__name__}: {exc}")
+        return []
+    return [["position", i, num(float(arrays["measured_dbm"][i])), num(float(arrays["power_dbm"][i]))]
+            for i in range(min(start, len(arrays["measured_dbm"])))]
 
 
 class TelemetryLink:
@@ -55,6 +70,10 @@ class TelemetryLink:
         """One loop event (a list, its kind first). Cheap: an append, and a send once a batch is full."""
         if self.batcher.add(event):
             self.flush()
+
+    def add_all(self, events: list[list]) -> None:
+        for event in events:
+            self.add(event)
 
     def flush(self) -> None:
         if Role.MONITOR not in self.endpoint.peer_boot_ids:

@@ -48,7 +48,7 @@ from ris_core.rundir import RunDir, Status, run_id
 from ris_core.scan import scan_positions
 from ris_core.summary import add_mobility, format_summary, run_arrays, summarise
 from ris_core.telemetry import Decimator, encode_states, num, states_text
-from ris_core.telemetry_link import endpoint_summary, telemetry_link
+from ris_core.telemetry_link import endpoint_summary, recorded_positions, telemetry_link
 from ris_core.translate import bits_per_element, ue_event, ue_request
 from ris_core.udp import PeerTimeout, UdpEndpoint
 
@@ -108,6 +108,7 @@ class Agent:
         self._unplaced: list[loop.RecordSample] = []
         self.counters["rows_without_position"] = 0
         self.telemetry = None  # a TelemetryLink where network.monitor is set (the live view)
+        self.run_telemetry = {"kept_flips": 0, "reverted": 0}  # this process's bits, the run's identity (serve)
         # a continuous scan's samples to the live view, decimated per batch (_telemetry_sample)
         self._last_sample_t_s = 0.0
         self._last_sample_xy: tuple[float, float] | None = None
@@ -332,6 +333,7 @@ class Agent:
                     self._trials.append(act)
                 else:
                     self.trials_run += 1
+                self.run_telemetry["reverted" if act.worse else "kept_flips"] += 1
                 if self.telemetry is not None:
                     event = ["trial", act.position_index, act.trial, act.label, 1 if act.worse else 0,
                              num(act.measured_dbm), num(act.reference_dbm)]
@@ -456,13 +458,13 @@ class Agent:
                     "samples": core.counters["samples"], "threshold_dbm": self.threshold,
                     "trial": core.trials, "trials": core.counters["trials"],
                     "adaptations": core.counters["triggers"], "controller_silent": self.counters["controller_silent"],
-                    "counters": endpoint_summary(self.ep.counters)}
+                    "counters": endpoint_summary(self.ep.counters)} | self.run_telemetry
         return {"step": self.core.step.value, "position_index": self.core.index,
                 "positions_total": len(self.core.positions_m), "threshold_dbm": self.threshold,
                 "trial": self.core.trials, "trials": self.core.counters["trials"],
                 "adaptations": self.core.counters["triggers"], "positions_recorded": self.counters["positions"],
                 "controller_silent": self.counters["controller_silent"],
-                "counters": endpoint_summary(self.ep.counters)}
+                "counters": endpoint_summary(self.ep.counters)} | self.run_telemetry
 
     def status(self) -> dict:
         return {"daemon": "ue-agent", "state": self.core.step.value, "position_index": self.core.index,
@@ -598,7 +600,10 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         if checked.kept_row:  # the kept configuration of the last recorded position, which a crash took
             agent.kept_log.append_text(checked.kept_row)
         ep.on_peer_restart = agent.on_peer_restart
+        agent.run_telemetry |= {"run_hash": rundir.manifest["run_hash"], "out_dir": str(out), "algorithm": strategy}
         agent.telemetry = telemetry_link(ep, net, "ue_agent", agent.telemetry_state)
+        if agent.telemetry is not None and start:  # a resumed run: the view shows the positions recorded before
+            agent.telemetry.add_all(recorded_positions(out / "results.csv", positions, strategy, threshold, start))
 
         def handler(request):
             if isinstance(request.message, StatusRequest):
