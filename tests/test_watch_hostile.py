@@ -31,7 +31,7 @@ def _batch(source: str, state: dict, events=(), t: float = 100.0) -> dict:
 
 def _metrics(watch) -> dict[str, float]:
     return {s.name: s.value for f in text_string_to_metric_families(watch.get("metrics").decode())
-            for s in f.samples if not s.labels}
+            for s in f.samples if set(s.labels) <= {"run"}}  # the run's series and the watch's own
 
 
 @pytest.fixture

@@ -75,9 +75,12 @@ def load_run(run_dir: str | Path) -> tuple[WatchState, dict]:
     threshold = manifest.get("threshold_dbm", cfg["experiment"]["thresholds_dbm"][0])
     strategy = manifest.get("algorithm", cfg["controller"]["algorithm"])
     if is_continuous(cfg):
-        return _load_timeline(run_dir, cfg, manifest, strategy, float(threshold)), cfg
+        state = _load_timeline(run_dir, cfg, manifest, strategy, float(threshold))
+        _identify(state, run_dir, manifest, strategy)
+        return state, cfg
     state = WatchState(layout.num_elements, len(positions), threshold_dbm=threshold, mode="replay",
                        history=1_000_000)
+    _identify(state, run_dir, manifest, strategy)
 
     def ours(row: dict) -> bool:
         return row.get("strategy") == strategy and math.isclose(_float(row.get("threshold_dbm")), float(threshold))
@@ -126,6 +129,13 @@ def load_run(run_dir: str | Path) -> tuple[WatchState, dict]:
     state.adaptations = sum(1 for i in range(len(results)) if trials_at.get(i))
     state.finish()
     return state, cfg
+
+
+def _identify(state: WatchState, run_dir: Path, manifest: dict, strategy) -> None:
+    """The run's identity as the live view would have had it from the ue-agent."""
+    digest = manifest.get("run_hash")
+    ok = isinstance(digest, str) and 0 < len(digest) <= 64 and not digest.strip("0123456789abcdef")
+    state.run |= {"run_hash": digest if ok else None, "out_dir": str(run_dir), "algorithm": str(strategy)}
 
 
 def _load_timeline(run_dir: Path, cfg: dict, manifest: dict, strategy: str, threshold: float) -> WatchState:

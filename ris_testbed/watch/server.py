@@ -47,8 +47,8 @@ from ris_core.udp import EndpointClosed, UdpEndpoint
 
 from .state import SOURCES, WatchState
 
-__all__ = ["layout_document", "new_state", "build_app", "serve_watch", "allowed_hosts", "PING_S", "HTTP_IDLE_S",
-           "CSP"]
+__all__ = ["layout_document", "new_state", "build_app", "serve_watch", "allowed_hosts", "metrics_registry",
+           "PING_S", "HTTP_IDLE_S", "CSP"]
 
 log = get_logger("watch")
 PING_S = 0.25  # greeting a daemon that has not answered yet
@@ -89,6 +89,8 @@ def layout_document(cfg: Mapping, *, mode: str) -> dict:
         "lattice": layout.lattice,
         "shape": shape,
         "num_states": len(cfg["scenario"]["ris"]["alphabet"]),
+        # each state's reflection coefficient (amplitude, phase in degrees): the legend names them so
+        "alphabet": [[float(a["amplitude"]), float(a["phase_deg"])] for a in cfg["scenario"]["ris"]["alphabet"]],
         "element_ids": list(layout.element_ids),
         "y_m": np.round(yz[:, 0], 6).tolist(),
         "z_m": np.round(yz[:, 1], 6).tolist(),
@@ -135,20 +137,32 @@ class _Metrics:
         st: WatchState = self.state_of()
         now = self.clock()
 
+        # the run's series carry its ``run`` label (a new run is a new series: each only goes up);
+        # the watch's own telemetry counters carry none (a batch that cannot be read has no run)
+        run = st.run_identity()
+        label = [run["id"]]
+
         def gauge(name, doc, value):
-            g = GaugeMetricFamily(name, doc)
-            g.add_metric([], float(value))
+            g = GaugeMetricFamily(name, doc, labels=["run"])
+            g.add_metric(label, float(value))
             return g
 
-        def counter(name, doc, value):
-            c = CounterMetricFamily(name, doc)
-            c.add_metric([], float(value))
+        def counter(name, doc, value, labelled=True):
+            c = CounterMetricFamily(name, doc, labels=["run"] if labelled else None)
+            c.add_metric(label if labelled else [], float(value))
             return c
 
-        yield gauge("ris_watch_position_index", "index of the position being measured", st.position_index)
+        info = GaugeMetricFamily("ris_watch_run_info", "the run shown (always 1): its identity in the labels",
+                                 labels=["run", "run_hash", "out_dir", "algorithm", "mode", "status"])
+        info.add_metric([run["id"], run["run_hash"] or "", run["out_dir"] or "", run["algorithm"] or "",
+                         run["mode"], run["status"]], 1.0)
+        yield info
+        yield gauge("ris_watch_run_finished", "1 once the ue-agent has ended the run", run["status"] == "finished")
+        yield gauge("ris_watch_position_index", "index of the position being measured",
+                    min(st.position_index, st.positions_total))
         yield gauge("ris_watch_positions_total", "positions in the scan", st.positions_total)
         yield gauge("ris_watch_positions_recorded", "positions recorded so far", len(st.recorded))
-        yield counter("ris_watch_trials", "trials run (UE)", st.trials)
+        yield counter("ris_watch_trials", "trials run (UE)", st.trials_count())
         yield counter("ris_watch_adaptations", "adaptations triggered (UE)", st.adaptations)
         kept, reverted = st.kept_reverted()
         yield counter("ris_watch_kept_flips", "trials whose candidate was kept", kept)
@@ -164,17 +178,25 @@ class _Metrics:
         c = st.counters()
         for key, doc in (("retransmissions", "requests sent again, summed over the daemons"),
                          ("drops", "datagrams the daemons refused on arrival"),
-                         ("timeouts", "requests that failed"),
-                         ("telemetry_batches", "telemetry batches received"),
-                         ("telemetry_lost", "telemetry batches lost on the way (gaps in seq)")):
+                         ("timeouts", "requests that failed")):
             yield counter(f"ris_watch_{key}", doc, c[key])
-        for key, doc in (("telemetry_unreadable", "telemetry batches dropped: not as the telemetry schema says"),
-                         ("telemetry_refused", "telemetry batches dropped: from a role that is not the source named")):
-            yield counter(f"ris_watch_{key}", doc, c[key])
+        for key, doc in (("telemetry_batches", "telemetry batches received"),
+                         ("telemetry_lost", "telemetry batches lost on the way (gaps in seq)"),
+                         ("telemetry_unreadable", "telemetry batches dropped: not as the telemetry schema says"),
+                         ("telemetry_refused", "telemetry batches dropped: from a role that is not the source named"),
+                         ("telemetry_stale", "telemetry batches dropped: from an earlier ue-agent than the run's")):
+            yield counter(f"ris_watch_{key}", doc, c[key], labelled=False)
         up = GaugeMetricFamily("ris_watch_peer_up", "1 if the daemon was heard in the last seconds", labels=["peer"])
         for name, p in st.peer_states(now).items():
             up.add_metric([name], 0.0 if p["state"] in ("unknown", "silent") else 1.0)
         yield up
+
+
+def metrics_registry(state_of, clock) -> CollectorRegistry:
+    """What ``/metrics`` serves (``generate_latest`` of it): the state's numbers at each scrape."""
+    registry = CollectorRegistry(auto_describe=False)
+    registry.register(_Metrics(state_of, clock))
+    return registry
 
 
 def _host_name(header: str) -> str:
@@ -238,8 +260,7 @@ def build_app(state_of, layout_of, clock, generation_of=lambda: 1, *, host_allow
         response.headers.update(_HEADERS)
         return response
 
-    registry = CollectorRegistry(auto_describe=False)
-    registry.register(_Metrics(state_of, clock))
+    registry = metrics_registry(state_of, clock)
 
     async def index(_request):
         return web.Response(body=(_STATIC / "index.html").read_bytes(), content_type="text/html")
@@ -338,7 +359,7 @@ class _Live:
             # the sender's role (authenticated with the key) must be a configured daemon's, the
             # one the batch names as its source: one daemon cannot speak for another
             sender = next((n for n in self.peers if _ROLE[n] is ev.peer_role), "")
-            self.state.apply(ev.message.json, asyncio.get_running_loop().time(), sender=sender)
+            self.state.apply(ev.message.json, asyncio.get_running_loop().time(), sender=sender, boot=ev.boot_id)
 
     async def ping(self) -> None:
         """Greet each daemon (one Hello in flight per daemon at most): every ``PING_S`` until it

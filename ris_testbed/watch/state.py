@@ -6,6 +6,13 @@ behind ``/metrics``. ``now`` is passed in everywhere; nothing here reads a clock
 
 Events are numbered as they arrive (``cursor``): the page asks for those after the last it has
 (``since``), so it draws every trial and every recorded position once, however often it polls.
+
+The view follows one run at a time: the ue-agent's run (its ``run_hash``) in one ue-agent process
+(its boot, from the datagram's header). A batch of another one starts a new run (``run["number"]``
+goes up, the page redraws): its counters start from zero, each daemon's endpoint counters count
+from what they were then (so a series only goes up within a run), and the run's identity (hash,
+out directory, algorithm, threshold, mode) is what that ue-agent says. A run is ``finished``
+once the ue-agent says it is done: no rate, no ETA, the page says so (not that the UE is silent).
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ __all__ = ["WatchState", "SOURCES", "RATE_WINDOW_S", "PEER_SILENT_S"]
 RATE_WINDOW_S = 3.0  # trials/s over the last few seconds: the current rate, not the run's mean
 PEER_SILENT_S = 2.0  # nothing heard for this long from a daemon that sent before: silent
 _MAX_EVENTS_PER_REPLY = 5000
+_ENDPOINT_KEYS = ("retransmissions", "drops", "timeouts")  # the daemons' endpoint counters the view sums
 
 
 def _finite(v: Any) -> float | None:
@@ -38,9 +46,35 @@ class WatchState:
                  history: int = 4000, mode: str = "live", positions_xy_m=None, scan_mode: str = "stop_and_go",
                  path_duration_s: float | None = None) -> None:
         self.num_elements = num_elements
+        # what the configuration says, restored at each new run
+        self._configured = (positions_total, threshold_dbm, scan_mode, path_duration_s)
+        self.positions_xy_m = None if positions_xy_m is None else np.asarray(positions_xy_m, dtype=float)[:, :2]
+        self.mode = mode  # live | replay
+        self.cursor = 0  # never goes back (a new run's events come after the last one's)
+        self.events: deque[list] = deque(maxlen=history)  # [cursor, kind, x, ...]
+        self.sources: dict[str, dict] = {}
+        self.peers: dict[str, dict] = {n: {"heard": None, "answered": None, "state": "unknown"} for n in SOURCES}
+        self.lost_batches = 0
+        self.bad_batches = 0  # not as the telemetry schema says (or of another RIS): dropped
+        self.refused_batches = 0  # from a sender that is not the daemon the batch names: dropped
+        self.stale_batches = 0  # from a ue-agent process older than the run shown: dropped
+        self.batches = 0
+        self.run_number = 0
+        self._ue_boot: int | None = None
+        self._endpoint_last: dict[tuple[str, str], int] = {}  # each daemon's endpoint counters, as last sent
+        self._new_run()
+
+    def _new_run(self, ue_boot: int | None = None) -> None:
+        """Forget the run shown: what follows is another's (the events' cursor goes on)."""
+        positions_total, threshold_dbm, scan_mode, path_duration_s = self._configured
+        self.run_number += 1
+        self._ue_boot = ue_boot
+        self.run: dict[str, Any] = {"number": self.run_number, "run_hash": None, "out_dir": None, "algorithm": None,
+                                    "status": "running"}
+        self._endpoint_totals = {k: 0 for k in _ENDPOINT_KEYS}  # this run's, from each daemon's increase
+        self.events.clear()
         # a continuous scan (scan_mode "continuous"): the UE's samples fill the scan grid's nearest cell
         self.scan_mode = scan_mode
-        self.positions_xy_m = None if positions_xy_m is None else np.asarray(positions_xy_m, dtype=float)[:, :2]
         self.ue_x_m: float | None = None
         self.ue_y_m: float | None = None
         self.scan_time_s: float | None = None
@@ -49,9 +83,6 @@ class WatchState:
         self._scan_rate: deque[tuple[float, float]] = deque()
         self.positions_total = positions_total
         self.threshold_dbm = threshold_dbm
-        self.mode = mode  # live | replay
-        self.cursor = 0
-        self.events: deque[list] = deque(maxlen=history)  # [cursor, kind, x, ...]
         self.recorded: dict[int, float | None] = {}
         self.position_index = 0
         self.trial = 0
@@ -59,6 +90,7 @@ class WatchState:
         self.adaptations = 0
         self.kept_flips = 0
         self.reverted = 0
+        self._ue_bits: tuple[int, int] | None = None  # the ue-agent's own (kept, reverted) count of this run
         self.last_power_dbm: float | None = None
         self.kept: np.ndarray | None = None  # the UE's news: kept after its last adaptation
         # the controller's pair, sampled together: what the RIS shows and what it keeps (the UE's
@@ -69,34 +101,51 @@ class WatchState:
         self.kept_at: dict[int, str] = {}  # position index -> kept configuration after it (hex)
         self.step = "unknown"
         self.phase = "unknown"
-        self.sources: dict[str, dict] = {}
-        self.peers: dict[str, dict] = {n: {"heard": None, "answered": None, "state": "unknown"} for n in SOURCES}
-        self.lost_batches = 0
-        self.bad_batches = 0  # not as the telemetry schema says (or of another RIS): dropped
-        self.refused_batches = 0  # from a sender that is not the daemon the batch names: dropped
-        self.batches = 0
         self._t0: float | None = None
         self._rate: deque[tuple[float, int]] = deque()
         self._pos_rate: deque[tuple[float, int]] = deque()
         self._finished = False
-        self._controller_counts: tuple[int, int] | None = None
         self._texts: dict[str, str] = {}  # the controller's last configurations, as sent
 
     # --- input ---------------------------------------------------------------------------------------
 
-    def apply(self, batch: Mapping[str, Any], now: float, *, sender: str | None = None) -> bool:
+    def apply(self, batch: Mapping[str, Any], now: float, *, sender: str | None = None,
+              boot: int | None = None) -> bool:
         """One telemetry batch; False (and counted) for one this view cannot read, or (with
         ``sender``, the daemon the datagram's role says sent it, "" for a role the monitor does
-        not serve) for one whose ``source`` is another daemon."""
+        not serve) for one whose ``source`` is another daemon. ``boot`` is the sender's boot (the
+        datagram's header): a ue-agent's new one is a new run, an older one than the run's is dropped."""
         if sender is not None and (not isinstance(batch, Mapping) or batch.get("source") != sender):
             self.refused_batches += 1
             return False
         try:
-            self._apply(validate_batch(batch), now)
+            batch = validate_batch(batch)
+            if batch["source"] == "ue_agent" and not self._same_run(batch, boot):
+                return False
+            self._apply(batch, now)
         except (KeyError, TypeError, ValueError, IndexError):
             self.bad_batches += 1
             return False
         self.batches += 1
+        return True
+
+    def _same_run(self, batch: Mapping[str, Any], boot: int | None) -> bool:
+        """Whether a ue-agent's batch is of the run shown, after starting a new run for a newer one
+        (False: a late batch of an earlier ue-agent process, dropped and counted)."""
+        if boot is not None and self._ue_boot is not None and boot < self._ue_boot:
+            self.stale_batches += 1
+            return False
+        state = batch["state"] or {}
+        new_hash = state.get("run_hash") not in (None, self.run["run_hash"]) and self.run["run_hash"] is not None
+        new_out = state.get("out_dir") not in (None, self.run["out_dir"]) and self.run["out_dir"] is not None
+        if (boot is not None and self._ue_boot is not None and boot > self._ue_boot) or new_hash or new_out:
+            self._new_run(boot)
+            self.sources.pop("ue_agent", None)  # its seq starts again
+            if boot is not None:  # another process: its endpoint counters start from zero
+                for key in _ENDPOINT_KEYS:
+                    self._endpoint_last.pop(("ue_agent", key), None)
+        elif boot is not None:
+            self._ue_boot = boot
         return True
 
     def _apply(self, batch: Mapping[str, Any], now: float) -> None:
@@ -117,6 +166,7 @@ class WatchState:
         state = batch["state"]
         if state is not None:
             src["state"] = state
+            self._count_endpoint(source, state.get("counters", {}))
             self._take_state(source, state, now)
         self.peers[source]["heard"] = now
 
@@ -208,15 +258,21 @@ class WatchState:
             if _finite(st.get("threshold_dbm")) is not None:
                 self.threshold_dbm = float(st["threshold_dbm"])
             self.trial = int(st.get("trial", self.trial))
-            self.adaptations = int(st.get("adaptations", self.adaptations))
+            self.adaptations = max(self.adaptations, int(st.get("adaptations", 0)))
             trials = int(st.get("trials", 0))
             self.trials = max(self.trials, trials)  # the UE's count; events lost on the way still count
+            if "kept_flips" in st and "reverted" in st:  # its bits of this run, every one it sent
+                self._ue_bits = (st["kept_flips"], st["reverted"])
+            for key in ("run_hash", "out_dir", "algorithm"):
+                if key in st:
+                    self.run[key] = st[key]
+            if self.step == "done" and self.mode == "live":
+                self.run["status"] = "finished"
+                self._finished = True
             self._window(self._rate, now, trials)
             self._window(self._pos_rate, now, self.position_index, 30.0)
         elif source == "controller":
             self.phase = str(st.get("phase", self.phase))
-            # the controller's counts (every bit it acted on) over the events that reached us
-            self._controller_counts = (int(st.get("kept_flips", 0)), int(st.get("reverted", 0)))
             for key, attr in (("shown", "shown"), ("kept", "controller_kept")):
                 text = st.get(key)
                 if isinstance(text, str) and text != self._texts.get(key):  # mostly the same as before
@@ -232,6 +288,15 @@ class WatchState:
         while len(q) > 2 and q[1][0] <= now - span_s:
             q.popleft()
 
+    def _count_endpoint(self, source: str, counters: Mapping[str, int]) -> None:
+        """This run's endpoint counters: each daemon's increase since the run began (a daemon that
+        restarted counts from zero again: all it reports is new)."""
+        for key in _ENDPOINT_KEYS:
+            if key in counters:
+                value, last = counters[key], self._endpoint_last.get((source, key))
+                self._endpoint_totals[key] += value if last is None or value < last else value - last
+                self._endpoint_last[source, key] = value
+
     def peer_answered(self, name: str, now: float, answered: bool) -> None:
         """The monitor's own Hello to ``name`` was answered (or not)."""
         if answered:
@@ -240,6 +305,7 @@ class WatchState:
     def finish(self) -> None:
         """A replay: the run is over (no rate, no ETA)."""
         self._finished = True
+        self.run["status"] = "finished"
 
     # --- output --------------------------------------------------------------------------------------
 
@@ -256,7 +322,17 @@ class WatchState:
         return np.flatnonzero(self.shown != self.controller_kept).tolist()
 
     def kept_reverted(self) -> tuple[int, int]:
-        return self._controller_counts if self._controller_counts is not None else (self.kept_flips, self.reverted)
+        """This run's kept and reverted bits: the UE's count (every bit it sent), or (an older UE
+        that sends none) those whose events reached the view."""
+        if self._ue_bits is None:
+            return self.kept_flips, self.reverted
+        return max(self.kept_flips, self._ue_bits[0]), max(self.reverted, self._ue_bits[1])
+
+    def trials_count(self) -> int:
+        """This run's trials: each is kept or reverted, so their sum where the UE counts its bits."""
+        if self._ue_bits is None:
+            return self.trials
+        return sum(self.kept_reverted())
 
     def trials_per_s(self) -> float:
         q = self._rate
@@ -289,6 +365,8 @@ class WatchState:
             last = max((t for t in (p["heard"], p["answered"]) if t is not None), default=None)
             if self.mode == "replay":
                 state = "replay"
+            elif name == "ue_agent" and self.run["status"] == "finished":
+                state = "finished"  # it has ended its run (and, usually, exited): not a silence
             elif last is None:
                 state = "unknown"
             elif now - last > PEER_SILENT_S:
@@ -299,16 +377,28 @@ class WatchState:
         return out
 
     def counters(self) -> dict[str, int]:
-        c = {"retransmissions": 0, "drops": 0, "timeouts": 0}
-        for src in self.sources.values():
-            for k in c:
-                c[k] += int(src["state"].get("counters", {}).get(k, 0))
+        c = dict(self._endpoint_totals)
         c["telemetry_batches"] = self.batches
         c["telemetry_lost"] = self.lost_batches
         c["telemetry_dropped_events"] = sum(s["dropped"] for s in self.sources.values())
         c["telemetry_unreadable"] = self.bad_batches
         c["telemetry_refused"] = self.refused_batches
+        c["telemetry_stale"] = self.stale_batches
         return c
+
+    def _clamped_scan_time_s(self) -> float:
+        """The scan time, at most the path's duration (an adaptation at the path's end runs past it
+        where the UE has stopped: the scan is then at its end)."""
+        end = self.path_duration_s
+        return self.scan_time_s if end is None or self.scan_time_s is None else min(self.scan_time_s, end)
+
+    def run_identity(self) -> dict[str, Any]:
+        """Which run the view shows: ``number`` (1, 2, ... in this view), ``id`` (its ``run``
+        label on /metrics), the ue-agent's ``run_hash``, ``out_dir`` and ``algorithm``, the
+        ``threshold_dbm`` and scan ``mode``, and ``status`` (running, finished)."""
+        short = (self.run["run_hash"] or "")[:12]
+        return self.run | {"id": f"{self.run_number}-{short}" if short else str(self.run_number),
+                           "threshold_dbm": self.threshold_dbm, "mode": self.scan_mode}
 
     def snapshot(self, now: float, since: int = 0) -> dict[str, Any]:
         """``/api/state`` (docs/watch.md): the documented keys, and the events after ``since``."""
@@ -319,13 +409,14 @@ class WatchState:
         kept_flips, reverted = self.kept_reverted()
         return {
             "mode": self.mode,
+            "run": self.run_identity(),
             "scan_mode": self.scan_mode,
             "ue_x_m": self.ue_x_m,
             "ue_y_m": self.ue_y_m,
-            "scan_time_s": None if self.scan_time_s is None else round(self.scan_time_s, 4),
+            "scan_time_s": None if self.scan_time_s is None else round(self._clamped_scan_time_s(), 4),
             "path_duration_s": self.path_duration_s,
             "samples_recorded": self.samples,
-            "position_index": self.position_index,
+            "position_index": min(self.position_index, self.positions_total),
             "positions_total": self.positions_total,
             "positions_recorded": len(self.recorded),
             "threshold_dbm": self.threshold_dbm,
@@ -333,7 +424,7 @@ class WatchState:
             "step": self.step,
             "phase": self.phase,
             "trial": self.trial,
-            "trials": self.trials,
+            "trials": self.trials_count(),
             "kept_flips": kept_flips,
             "reverted": reverted,
             "adaptations": self.adaptations,
@@ -344,7 +435,10 @@ class WatchState:
             "subgroup": self.subgroup(),
             "counters": self.counters(),
             "peers": self.peer_states(now),
-            "cursor": self.cursor,
-            "events": new[-_MAX_EVENTS_PER_REPLY:],
+            # live: the newest events (a page that fell behind skips); a replay: the oldest not yet
+            # sent, so the page gets the whole run (its time slider) over a few polls
+            "cursor": new[_MAX_EVENTS_PER_REPLY - 1][0] if self.mode == "replay" and len(new) > _MAX_EVENTS_PER_REPLY
+            else self.cursor,
+            "events": new[:_MAX_EVENTS_PER_REPLY] if self.mode == "replay" else new[-_MAX_EVENTS_PER_REPLY:],
             "recorded": [[i, v] for i, v in self.recorded.items()] if since == 0 else None,
         }
