@@ -104,6 +104,18 @@ def test_live_view_follows_a_running_scan_in_chromium_and_replays_it(tmp_path, b
         # one state per element, in the alphabet; the subgroup under trial outlined (screenshot then)
         states = _page_states(page)
         assert len(states) == 127 and set(states) <= {0, 1}
+        # each state named by its reflection coefficient (the config's alphabet: 1.25 at 0 deg, then 0)
+        assert page.text_content("#legend [data-state='0']") == "\u0393 = 1.25 \u2220 0\u00b0"
+        assert page.text_content("#legend [data-state='1']") == "\u0393 = 0.00 \u2220 0\u00b0"
+        # paused, the power plot holds its samples while they keep arriving; resumed, it follows again
+        page.click("#hold")
+        held_end, got = int(page.get_attribute("#power", "data-end")), int(page.get_attribute("#power", "data-samples"))
+        page.wait_for_function("n => Number(document.querySelector('#power').dataset.samples) > n", arg=got + 5,
+                               timeout=20_000)
+        assert int(page.get_attribute("#power", "data-end")) == held_end and page.text_content("#hold") == "resume"
+        page.click("#hold")
+        page.wait_for_function("n => Number(document.querySelector('#power').dataset.end) > n", arg=held_end,
+                               timeout=20_000)
         try:
             # held still on a frame with a subgroup under trial (it changes ten times a second)
             page.wait_for_function("() => document.querySelector('#ris .element.trial') && (window.__watch.paused = true)",
@@ -121,6 +133,20 @@ def test_live_view_follows_a_running_scan_in_chromium_and_replays_it(tmp_path, b
         page.wait_for_timeout(400)
         assert _page_states(page) == final["element_states"]
         assert final["element_states"] == json.loads((out / "kept.json").read_text())["kept"]
+        # a normal end: finished, not a silent UE; no rate; the run named in the header
+        page.wait_for_function("() => document.querySelector('#mode').textContent === 'finished'", timeout=10_000)
+        page.wait_for_timeout(2500)  # past the time a daemon not heard from is shown silent
+        assert page.text_content("#peers td[data-peer='ue_agent']") == "finished"
+        assert page.text_content("#c-rate") == "0.0" and page.text_content("#c-eta") == "finished"
+        header = page.text_content("#run")
+        assert str(out) in header and "algorithm1" in header and final["run"]["run_hash"][:12] in header
+        # the map as `plot` draws it: x to the right, y up
+        cells = page.eval_on_selector_all("#map rect.cell", "els => els.map(e => [Number(e.getAttribute('x')), "
+                                          "Number(e.getAttribute('y'))])")
+        positions = json.loads(watch.get("api/layout"))["positions_m"]
+        right, top = max(range(280), key=lambda i: positions[i][0]), max(range(280), key=lambda i: positions[i][1])
+        assert cells[right][0] == max(c[0] for c in cells) and cells[top][1] == min(c[1] for c in cells)
+        assert "x (cm)" in page.text_content("#map") and "y (cm)" in page.text_content("#map")
     # the same page replays the finished run directory, showing its last state
     with Watch(str(out), log=tmp_path / "replay.log") as replay:
         page.goto(replay.url)
@@ -130,6 +156,17 @@ def test_live_view_follows_a_running_scan_in_chromium_and_replays_it(tmp_path, b
         assert _page_states(page) == final["element_states"]
         assert page.locator("#map rect.cell:not(.empty)").count() == 280
         assert int(page.get_attribute("#power", "data-points")) > 0
+        # the replay's time slider: halfway back, the map shows what was recorded by then
+        page.wait_for_function("() => document.querySelector('#scroll').max === document.querySelector('#power')"
+                               ".dataset.samples", timeout=20_000)
+        total = int(page.get_attribute("#scroll", "max"))
+        assert total == final["trials"] + 280  # the whole run reached the page: every trial, every position
+        page.fill("#scroll", str(total // 2))
+        page.wait_for_function("() => document.querySelector('#map rect.cell.empty') !== null", timeout=10_000)
+        halfway = page.locator("#map rect.cell:not(.empty)").count()
+        assert 0 < halfway < 280 and int(page.get_attribute("#power", "data-end")) == total // 2
+        page.fill("#scroll", str(total))
+        page.wait_for_function("() => document.querySelector('#map rect.cell.empty') === null", timeout=10_000)
 
 
 def test_view_draws_a_rectangular_board_with_four_states(tmp_path, browser_page):

@@ -5,7 +5,8 @@
 "use strict";
 
 const POLL_MS = 80;
-const POWER_POINTS = 600; // samples kept on the power plot
+const POWER_POINTS = 600; // samples drawn on the power plot at once
+const HISTORY_POINTS = 50000; // samples kept to scroll back to (a replay's: all of a usual run's)
 const STATE_COLOURS = ["#1e88e5", "#fdd835", "#43a047", "#e53935", "#8e24aa", "#00acc1", "#fb8c00", "#6d4c41",
   "#3949ab", "#c0ca33", "#d81b60", "#00897b", "#5e35b1", "#f4511e", "#546e7a", "#7cb342"];
 const VIRIDIS = [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]];
@@ -14,6 +15,7 @@ const SVG_NS = "http://www.w3.org/2000/svg";
 const view = {
   layout: null, cursor: 0, updates: 0, elements: [], cells: [], states: [], trialSet: new Set(),
   power: [], recorded: new Map(), last: null, errors: 0, paused: false, samples: 0, peerCells: new Map(),
+  held: false, end: null, recordedAt: new Map(), run: null,
 };
 window.__watch = view;
 
@@ -95,14 +97,20 @@ function drawRis(layout) {
   }
   const legend = document.getElementById("legend");
   for (let k = 0; k < layout.num_states; k++) {
-    const row = html("div", {}, legend);
+    const row = html("div", {"data-state": k}, legend);
     html("span", {}, row).style.background = STATE_COLOURS[k % 16];
-    row.appendChild(document.createTextNode(`state ${k}`));
+    row.appendChild(document.createTextNode(stateName(layout, k)));
   }
   const row = html("div", {}, legend);
   html("span", {class: "trial"}, row);
   row.appendChild(document.createTextNode("under trial"));
   document.getElementById("layout-name").textContent = `${layout.layout} (${ys.length} elements, ${layout.num_states} states)`;
+}
+
+function stateName(layout, k) { // a state by its reflection coefficient, amplitude and phase
+  const g = (layout.alphabet || [])[k];
+  if (!g) return `state ${k}`;
+  return `\u0393 = ${Number(g[0]).toFixed(2)} \u2220 ${Number(g[1]).toFixed(0)}\u00b0`;
 }
 
 function updateRis(st) {
@@ -132,7 +140,8 @@ function drawPower(st) {
   const W = svg.clientWidth || 600, H = svg.clientHeight || 260;
   const L = 46, R = 10, T = 8, B = 26;
   svg.setAttribute("viewBox", `0 0 ${W} ${H}`);
-  const pts = view.power;
+  const end = windowEnd();
+  const pts = view.power.slice(Math.max(0, end - POWER_POINTS), end);
   const plot = document.createDocumentFragment();
   const text = (attrs, content) => { el("text", attrs, plot).textContent = content; };
   if (pts.length) {
@@ -178,7 +187,8 @@ function drawPower(st) {
     }
   }
   svg.replaceChildren(plot);
-  svg.setAttribute("data-points", pts.length); // drawn (the last POWER_POINTS)
+  svg.setAttribute("data-points", pts.length); // drawn (POWER_POINTS at most, up to the window's end)
+  svg.dataset.end = end;
   svg.setAttribute("data-samples", view.samples); // received since the page loaded
   const nk = pts.filter(p => p.kind === "trial" && p.kept).length, nr = pts.filter(p => p.kind === "trial" && !p.kept).length;
   const moving = st.scan_mode === "continuous";
@@ -186,7 +196,7 @@ function drawPower(st) {
   const pieces = [["#2e7d32", "\u25cf", ` kept ${nk}\u2003`], ["#c62828", "\u25cf", ` reverted ${nr}\u2003`]];
   if (moving) pieces.push(["#1e88e5", "\u2014", " measured "], ["#b0bec5", "\u2014", " model (by scan time) "]);
   else pieces.push(["#263238", "\u25a0", " recorded at a position "]);
-  pieces.push(["#c62828", "- -", ` P_TS (last ${pts.length} samples)`]);
+  pieces.push(["#c62828", "- -", ` P_TS (${pts.length} samples${end < view.power.length ? ", scrolled back" : ""})`]);
   const cap = document.getElementById("power-caption");
   const words = pieces.map(p => p[1] + p[2]).join("");
   if (cap.textContent !== words) {
@@ -198,25 +208,95 @@ function drawPower(st) {
   }
 }
 
+// The power plot shows POWER_POINTS samples up to the window's end: the newest (following), or
+// where the slider holds it (paused live, or a replay's time). The events keep arriving meanwhile.
+
+function windowEnd() {
+  return view.end === null ? view.power.length : Math.min(view.end, view.power.length);
+}
+
+function windowTime() { // the abscissa at the window's end (null: following the newest)
+  if (view.end === null || !view.power.length) return null;
+  return view.power[Math.max(0, windowEnd() - 1)].x;
+}
+
+function setupControls() {
+  const hold = document.getElementById("hold"), scroll = document.getElementById("scroll");
+  const replay = view.layout.mode === "replay";
+  hold.hidden = replay; // a replay has nothing new to pause: its slider is the run's time
+  setText("scroll-label", replay ? "time" : "history");
+  hold.addEventListener("click", () => {
+    view.held = !view.held;
+    view.end = view.held ? view.power.length : null;
+    drawControls();
+    if (view.last) { drawPower(view.last); updateMap(view.last); }
+  });
+  scroll.addEventListener("input", () => {
+    const v = Number(scroll.value);
+    if (!replay) view.held = true; // scrolling back holds the plot there
+    view.end = !view.held && v >= view.power.length ? null : v;
+    if (replay && v >= view.power.length) view.end = null;
+    drawControls();
+    if (view.last) { drawPower(view.last); updateMap(view.last); }
+  });
+}
+
+function drawControls() {
+  const hold = document.getElementById("hold"), scroll = document.getElementById("scroll");
+  const n = view.power.length, end = windowEnd();
+  if (scroll.max !== String(n)) scroll.max = String(n);
+  if (scroll.value !== String(end)) scroll.value = String(end);
+  setText("hold", view.held ? "resume" : "pause");
+  hold.setAttribute("aria-pressed", view.held ? "true" : "false");
+  const t = windowTime();
+  const unit = view.layout.mode === "replay" && view.layout.scan_mode !== "continuous" ? "event" : "s";
+  setText("scroll-at", t === null ? "newest" : `${t.toFixed(unit === "s" ? 1 : 0)} ${unit}`);
+}
+
 // --- the xy area: recorded power per position, the UE's current position ---------------------------
 
+function niceStep(span) { // a round tick step (1, 2 or 5 times a power of ten) giving about 5 ticks
+  const raw = span / 5, p = Math.pow(10, Math.floor(Math.log10(raw)));
+  return [1, 2, 5, 10].map(m => m * p).find(v => v >= raw);
+}
+
 function drawMap(layout) {
+  // as `ris-testbed plot` draws its maps: x (away from the RIS) to the right, y up, in cm
   const svg = document.getElementById("map");
   const P = layout.positions_m, s = layout.step_m;
   const xs = P.map(p => p[0]), ys = P.map(p => p[1]);
   const minX = Math.min(...xs) - s / 2, maxX = Math.max(...xs) + s / 2;
   const minY = Math.min(...ys) - s / 2, maxY = Math.max(...ys) + s / 2;
-  const k = 1000;
-  // y (along the row) to the right, x (away from the RIS) up
-  svg.setAttribute("viewBox", `${minY * k} ${-maxX * k} ${(maxY - minY) * k} ${(maxX - minX) * k}`);
+  const k = 1000; // millimetres in the SVG's user units
+  const size = Math.max(maxX - minX, maxY - minY) * k, fs = size * 0.045, mL = fs * 4.2, mB = fs * 3.2;
+  svg.setAttribute("viewBox", `${minX * k - mL} ${-maxY * k - fs} ${(maxX - minX) * k + mL + fs} ${(maxY - minY) * k + mB + fs}`);
   svg.setAttribute("preserveAspectRatio", "xMidYMid meet");
   for (let i = 0; i < P.length; i++) {
-    const c = el("rect", {x: (P[i][1] - s / 2) * k, y: -(P[i][0] + s / 2) * k, width: s * k, height: s * k,
+    const c = el("rect", {x: (P[i][0] - s / 2) * k, y: -(P[i][1] + s / 2) * k, width: s * k, height: s * k,
       class: "cell empty", "data-position": i}, svg);
     view.cells.push(c);
   }
+  const axes = el("g", {class: "axes"}, svg);
+  const line = (x1, y1, x2, y2) => el("line", {class: "axis", x1, y1, x2, y2, "stroke-width": fs * 0.08}, axes);
+  const label = (x, y, anchor, content) => {
+    const t = el("text", {x: x.toFixed(2), y: y.toFixed(2), "text-anchor": anchor}, axes);
+    t.textContent = content;
+    t.style.fontSize = fs.toFixed(2) + "px"; // in the map's units (mm), not the page's
+  };
+  line(minX * k, -minY * k, maxX * k, -minY * k);
+  line(minX * k, -minY * k, minX * k, -maxY * k);
+  for (const [lo, hi, along] of [[minX, maxX, "x"], [minY, maxY, "y"]]) {
+    const step = niceStep((hi - lo) * 100);
+    for (let v = Math.ceil(lo * 100 / step) * step; v <= hi * 100 + 1e-9; v += step) {
+      const t = Number(v.toFixed(6)).toString();
+      if (along === "x") label(v * 10, -minY * k + fs * 1.2, "middle", t);
+      else label(minX * k - fs * 0.4, -v * 10 + fs * 0.35, "end", t);
+    }
+  }
+  label((minX + maxX) / 2 * k, -minY * k + fs * 2.6, "middle", "x (cm)");
+  label(minX * k - mL + fs * 0.2, -maxY * k + fs * 0.2, "start", "y (cm)");
   if (layout.path_m) { // a continuous scan: the path the UE follows, and the UE as a dot on it
-    el("polyline", {class: "path", points: layout.path_m.map(p => `${p[1] * k},${-p[0] * k}`).join(" ")}, svg);
+    el("polyline", {class: "path", points: layout.path_m.map(p => `${p[0] * k},${-p[1] * k}`).join(" ")}, svg);
     view.ue = el("circle", {class: "ue moving", r: s * k * 0.3, cx: 0, cy: 0, visibility: "hidden"}, svg);
   } else {
     view.ue = el("rect", {class: "ue", width: s * k, height: s * k, x: 0, y: 0, visibility: "hidden"}, svg);
@@ -226,8 +306,8 @@ function drawMap(layout) {
 function updateUe(st) { // a continuous scan: the UE where its last sample (or state) put it
   const k = 1000;
   if (st.ue_x_m === null || st.ue_y_m === null) return;
-  view.ue.setAttribute("cx", (st.ue_y_m * k).toFixed(2));
-  view.ue.setAttribute("cy", (-st.ue_x_m * k).toFixed(2));
+  view.ue.setAttribute("cx", (st.ue_x_m * k).toFixed(2));
+  view.ue.setAttribute("cy", (-st.ue_y_m * k).toFixed(2));
   view.ue.setAttribute("visibility", "visible");
   view.ue.dataset.xM = st.ue_x_m.toFixed(4);
   view.ue.dataset.yM = st.ue_y_m.toFixed(4);
@@ -235,14 +315,22 @@ function updateUe(st) { // a continuous scan: the UE where its last sample (or s
 
 function updateMap(st) {
   if (view.layout.path_m) updateUe(st);
+  // a replay's slider back in time: only what was recorded by then
+  const t = view.layout.mode === "replay" ? windowTime() : null;
+  const shown = t === null ? view.recorded
+    : new Map([...view.recorded].filter(([i]) => view.recordedAt.has(i) && view.recordedAt.get(i) <= t));
   const vals = [...view.recorded.values()].filter(v => v !== null);
   if (!vals.length) return;
   let lo = Math.min(...vals), hi = Math.max(...vals);
   if (hi - lo < 1e-9) hi = lo + 1;
-  setText("map-caption", `${lo.toFixed(1)} to ${hi.toFixed(1)} dBm (dark to light); y to the right, x up`);
-  for (const [i, v] of view.recorded) {
-    const c = view.cells[i];
-    if (!c) continue;
+  setText("map-caption", `${lo.toFixed(1)} to ${hi.toFixed(1)} dBm (dark to light)` +
+    (t === null ? "" : `; recorded by ${document.getElementById("scroll-at").textContent}`));
+  for (let i = 0; i < view.cells.length; i++) {
+    const c = view.cells[i], v = shown.get(i);
+    if (v === undefined) {
+      if (!c.classList.contains("empty")) { c.classList.add("empty"); c.style.fill = ""; c.setAttribute("data-power", ""); }
+      continue;
+    }
     c.classList.remove("empty");
     c.style.fill = v === null ? "#b0bec5" : viridis((v - lo) / (hi - lo));
     c.setAttribute("data-power", v === null ? "" : v.toFixed(2));
@@ -250,9 +338,9 @@ function updateMap(st) {
   if (view.layout.path_m) return;
   const P = view.layout.positions_m, s = view.layout.step_m, k = 1000;
   const i = Math.min(st.position_index, P.length - 1);
-  if (st.mode === "live" && st.position_index < st.positions_total && i >= 0) {
-    view.ue.setAttribute("x", (P[i][1] - s / 2) * k);
-    view.ue.setAttribute("y", -(P[i][0] + s / 2) * k);
+  if (st.mode === "live" && st.run.status !== "finished" && st.position_index < st.positions_total && i >= 0) {
+    view.ue.setAttribute("x", (P[i][0] - s / 2) * k);
+    view.ue.setAttribute("y", -(P[i][1] + s / 2) * k);
     view.ue.setAttribute("visibility", "visible");
   } else {
     view.ue.setAttribute("visibility", "hidden");
@@ -286,7 +374,7 @@ function updateCounters(st) {
   setText("c-rate", fmt(st.trials_per_s, 1));
   const over = moving ? st.scan_time_s !== null && st.scan_time_s >= st.path_duration_s
     : st.positions_recorded >= st.positions_total;
-  setText("c-eta", st.mode === "replay" ? (over ? "finished" : "\u2013")
+  setText("c-eta", st.mode === "replay" || st.run.status === "finished" ? (over ? "finished" : "\u2013")
     : fmtDuration(st.eta_s));
   setText("c-kept", `${st.kept_flips} / ${st.reverted}`);
   setText("c-threshold", fmt(st.threshold_dbm, 1, " dBm"));
@@ -310,6 +398,21 @@ function updateCounters(st) {
   }
 }
 
+function updateRun(st) { // which run: in the header, as text
+  const run = st.run, finished = st.mode === "live" && run.status === "finished";
+  const mode = setText("mode", finished ? "finished" : st.mode);
+  mode.className = finished ? "finished" : st.mode;
+  const parts = [`run ${run.number}`];
+  if (run.out_dir) parts.push(run.out_dir);
+  if (run.algorithm) parts.push(run.algorithm);
+  if (run.threshold_dbm !== null) parts.push(`P_TS ${fmt(run.threshold_dbm, 1, " dBm")}`);
+  parts.push(run.mode.replace("_", "-"));
+  if (run.run_hash) parts.push(`hash ${run.run_hash.slice(0, 12)}`);
+  const e = setText("run", parts.join(" \u00b7 "));
+  e.dataset.run = run.id;
+  if (run.run_hash) e.title = `run_hash ${run.run_hash}`;
+}
+
 // --- the poll loop ----------------------------------------------------------------------------------
 
 function takeEvents(st) {
@@ -319,13 +422,18 @@ function takeEvents(st) {
     if (kind === "trial") { view.power.push({x: e[2], y: e[3], kind: "trial", kept: e[8] === 1}); view.samples += 1; }
     else if (kind === "sample") {
       view.power.push({x: e[2], y: e[3], model: e[4], kind: "sample"}); view.samples += 1;
-      if (e[9] !== null && e[3] !== null) view.recorded.set(e[9], e[3]);
+      if (e[9] !== null && e[3] !== null) { view.recorded.set(e[9], e[3]); view.recordedAt.set(e[9], e[2]); }
     }
     else if (kind === "position") {
       view.power.push({x: e[2], y: e[3], kind: "position"}); view.recorded.set(e[4], e[3]); view.samples += 1;
+      view.recordedAt.set(e[4], e[2]);
     }
   }
-  if (view.power.length > POWER_POINTS) view.power.splice(0, view.power.length - POWER_POINTS);
+  const over = view.power.length - HISTORY_POINTS;
+  if (over > 0) {
+    view.power.splice(0, over);
+    if (view.end !== null) view.end = Math.max(0, view.end - over); // held on the same samples
+  }
   view.cursor = st.cursor;
 }
 
@@ -338,19 +446,21 @@ async function poll() {
     const r = await fetch(`/api/state?since=${view.cursor}`, {cache: "no-store"});
     if (!r.ok) throw new Error(`HTTP ${r.status}`);
     const st = await r.json();
-    if (st.generation !== view.layout.generation || st.cursor < view.cursor) {
-      location.reload(); // another run (a new demo, a restarted watch): draw it afresh
+    if (view.run === null) view.run = st.run.number;
+    if (st.generation !== view.layout.generation || st.cursor < view.cursor || st.run.number !== view.run) {
+      location.reload(); // another run (a new demo, a new ue-agent run, a restarted watch): draw it afresh
       return;
     }
     takeEvents(st);
     updateRis(st);
     updateCounters(st);
     drawPower(st);
+    drawControls();
     updateMap(st);
+    updateRun(st);
     view.last = st;
     view.updates += 1;
     document.body.dataset.updates = view.updates;
-    document.getElementById("mode").textContent = st.mode;
     setText("status", st.mode === "replay" ? `run ${st.step}` : `UE ${st.step}, controller ${st.phase}`);
   } catch (err) {
     view.errors += 1;
@@ -364,6 +474,7 @@ async function start() {
   view.layout = await r.json();
   drawRis(view.layout);
   drawMap(view.layout);
+  setupControls();
   document.body.dataset.elements = view.elements.length;
   poll();
 }
