@@ -215,32 +215,52 @@ def test_every_grafana_query_names_a_series_metrics_serves():
             assert name in served, f"{expr!r}: {name} is not served by /metrics"
 
 
-def test_two_runs_in_a_row_under_one_watch(tmp_path):
-    """Two ue-agent runs, one after the other, with the same emulator and controller: the view of
-    the second shows only its own counters, its identity, and `finished` at its end."""
+def test_two_runs_in_a_row_under_one_watch_the_second_a_resume(tmp_path):
+    """A ue-agent run stopped (SIGTERM) after a few positions, then resumed by a new ue-agent on the
+    same --out (the same run_hash: only its boot tells the runs apart), the emulator and controller
+    running throughout: the view of the second shows only its own counters, the positions the first
+    recorded, its identity, and `finished` at its end."""
+    import csv
+    import signal
+
     from ris_testbed.procs import DaemonSet, run_config
     from watch_harness import Watch, monitored_config, wait_for
 
-    cfg = monitored_config(points=(3, 4))
+    cfg = monitored_config(points=(4, 5))
     path = run_config(cfg, tmp_path / "run.yaml")
+    out = tmp_path / "out"
+
+    def recorded() -> int:
+        return max(0, sum(1 for _ in open(out / "results.csv")) - 1) if (out / "results.csv").exists() else 0
+
     with Watch("--config", str(path), log=tmp_path / "watch.log") as watch:
         d = DaemonSet(path, tmp_path / "logs")
         with d:
             d.start("emulator")
             d.start("controller")
-            for run, threshold in ((1, "-60"), (2, "-55")):
-                out = tmp_path / f"out{run}"
-                d.start("ue_agent", "--threshold-dbm", threshold, "--out", str(out))
-                assert d.wait("ue_agent", 120) == 0
-                st = wait_for(lambda: (s := watch.state())["run"]["status"] == "finished"
-                              and s["run"]["out_dir"] == str(out) and s, f"run {run} finished")
-                trace_rows = sum(1 for _ in open(out / "trace.csv")) - 1
-                assert st["run"]["number"] == run and st["positions_recorded"] == 12
-                assert st["trials"] == st["kept_flips"] + st["reverted"] == trace_rows
-                assert st["run"]["run_hash"] == json.loads((out / "run.json").read_text())["run_hash"]
-                assert st["run"]["threshold_dbm"] == float(threshold) and st["run"]["algorithm"] == "algorithm1"
-                assert st["peers"]["ue_agent"]["state"] == "finished" and st["trials_per_s"] == 0
-                metrics = {(s.name, s.labels.get("run")): s.value
-                           for f in text_string_to_metric_families(watch.get("metrics").decode()) for s in f.samples}
-                assert metrics[("ris_watch_trials_total", st["run"]["id"])] == trace_rows
-                assert metrics[("ris_watch_run_finished", st["run"]["id"])] == 1
+            d.start("ue_agent", "--threshold-dbm", "-60", "--out", str(out))
+            wait_for(lambda: recorded() >= 3, "three positions recorded", 60)
+            d.procs["ue_agent"].send_signal(signal.SIGTERM)
+            assert d.wait("ue_agent", 60) == 0
+            first = wait_for(lambda: (s := watch.state())["positions_recorded"] == recorded() and s,
+                             "the first run's last batch")
+            n = recorded()
+            assert n < 20 and first["run"]["number"] == 1 and first["run"]["status"] == "running"
+            d.start("ue_agent", "--threshold-dbm", "-60", "--out", str(out))
+            # the resumed run's first batch: a new run, which shows what the first one recorded
+            second = wait_for(lambda: (s := watch.state())["run"]["number"] == 2 and s, "the second run")
+            assert second["positions_recorded"] >= n
+            assert d.wait("ue_agent", 120) == 0
+            st = wait_for(lambda: (s := watch.state())["run"]["status"] == "finished" and s, "the second run finished")
+            metrics = {(s.name, s.labels.get("run")): s.value
+                       for f in text_string_to_metric_families(watch.get("metrics").decode()) for s in f.samples}
+    with open(out / "trace.csv", newline="") as f:
+        resumed_trials = sum(1 for r in csv.DictReader(f) if int(r["position_index"]) >= n)
+    assert st["run"]["number"] == 2 and st["positions_recorded"] == 20 and st["run"]["out_dir"] == str(out)
+    assert st["trials"] == st["kept_flips"] + st["reverted"] == resumed_trials  # the second run's alone
+    assert st["run"]["run_hash"] == first["run"]["run_hash"] == json.loads((out / "run.json").read_text())["run_hash"]
+    assert st["run"]["threshold_dbm"] == -60.0 and st["run"]["algorithm"] == "algorithm1"
+    assert st["peers"]["ue_agent"]["state"] == "finished" and st["trials_per_s"] == 0
+    assert metrics[("ris_watch_trials_total", st["run"]["id"])] == resumed_trials
+    assert metrics[("ris_watch_run_finished", st["run"]["id"])] == 1
+    assert ("ris_watch_trials_total", first["run"]["id"]) not in metrics  # the first run's series has ended
