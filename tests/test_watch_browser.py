@@ -249,9 +249,11 @@ def test_markup_in_telemetry_shows_as_text_and_runs_nothing(tmp_path, browser_pa
                              "e => (window.__csp = window.__csp || []).push(e.violatedDirective))")
         page.goto(watch.url)
         page.wait_for_selector("body[data-elements='127']", timeout=20_000)
-        with sending(path, "emulator", {"step": injected, "phase": injected}):
+        ue_state = {"step": "moving", "out_dir": injected, "algorithm": injected[:40], "run_hash": "ab" * 32}
+        with sending(path, "emulator", {"step": injected, "phase": injected}), sending(path, "ue_agent", ue_state):
             cell = "#peers td[data-peer='emulator']"
             wait_for(lambda: watch.state()["peers"]["emulator"]["state"] == injected, "the API to carry it as data")
+            wait_for(lambda: watch.state()["run"]["out_dir"] == injected, "the run's identity to carry it as data")
             # the page has drawn /api/state a few times since it carried the value
             seen = int(page.get_attribute("body", "data-updates"))
             page.wait_for_function("n => Number(document.body.dataset.updates) >= n", arg=seen + 3, timeout=20_000)
@@ -259,5 +261,8 @@ def test_markup_in_telemetry_shows_as_text_and_runs_nothing(tmp_path, browser_pa
             assert page.evaluate("window.__xss") is None, "the telemetry's script ran"
             assert page.text_content(cell) == injected  # shown as typed
             assert page.locator("#peers img, #peers b, #bold").count() == 0  # no element made of it
+            page.wait_for_function("s => document.querySelector('#run').textContent.includes(s)", arg=injected,
+                                   timeout=20_000)
+            assert page.locator("header img, header b").count() == 0  # the run's identity: text too
         violations = page.evaluate("window.__csp || []")
     assert violations == [] and errors == [], (violations, errors)
