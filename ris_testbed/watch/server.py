@@ -153,9 +153,9 @@ class _Metrics:
             return c
 
         info = GaugeMetricFamily("ris_watch_run_info", "the run shown (always 1): its identity in the labels",
-                                 labels=["run", "run_hash", "out_dir", "algorithm", "mode", "status"])
+                                 labels=["run", "run_hash", "out_dir", "algorithm", "mode"])
         info.add_metric([run["id"], run["run_hash"] or "", run["out_dir"] or "", run["algorithm"] or "",
-                         run["mode"], run["status"]], 1.0)
+                         run["mode"]], 1.0)
         yield info
         yield gauge("ris_watch_run_finished", "1 once the ue-agent has ended the run", run["status"] == "finished")
         yield gauge("ris_watch_position_index", "index of the position being measured",
