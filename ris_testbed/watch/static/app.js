@@ -234,8 +234,7 @@ function setupControls() {
   scroll.addEventListener("input", () => {
     const v = Number(scroll.value);
     if (!replay) view.held = true; // scrolling back holds the plot there
-    view.end = !view.held && v >= view.power.length ? null : v;
-    if (replay && v >= view.power.length) view.end = null;
+    view.end = !view.held && v >= view.power.length ? null : v; // a replay's slider at its end: the whole run
     drawControls();
     if (view.last) { drawPower(view.last); updateMap(view.last); }
   });
@@ -250,7 +249,8 @@ function drawControls() {
   hold.setAttribute("aria-pressed", view.held ? "true" : "false");
   const t = windowTime();
   const unit = view.layout.mode === "replay" && view.layout.scan_mode !== "continuous" ? "event" : "s";
-  setText("scroll-at", t === null ? "newest" : `${t.toFixed(unit === "s" ? 1 : 0)} ${unit}`);
+  const latest = view.layout.mode === "replay" ? "end" : "newest";
+  setText("scroll-at", t === null ? latest : `${t.toFixed(unit === "s" ? 1 : 0)} ${unit}`);
 }
 
 // --- the xy area: recorded power per position, the UE's current position ---------------------------
