@@ -23,7 +23,7 @@ import stat
 from collections.abc import Mapping
 from pathlib import Path
 
-from ris_core.errors import ConfigError, ProtocolError
+from ris_core.errors import ConfigError, RemoteProtocolError
 from ris_core.userfile import file_kind
 
 __all__ = [
@@ -53,7 +53,7 @@ MAX_KEY_BYTES = 64
 MAX_KEY_FILE_BYTES = 4096  # a key line and comments saying what it is for
 
 
-class AuthenticationError(ProtocolError):
+class AuthenticationError(RemoteProtocolError):
     """The HMAC tag is wrong, or a tag is missing where one is required, or cannot be checked."""
 
 

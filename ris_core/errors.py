@@ -14,7 +14,19 @@ class ConfigError(RisTestbedError):
 
 
 class ProtocolError(RisTestbedError):
-    """A datagram is malformed, truncated, oversized, of an unknown type or fails authentication."""
+    """A datagram is malformed, truncated, oversized, of an unknown type or fails authentication.
+    The common base of the two directions below (h11's split): ``except ProtocolError`` takes both."""
+
+
+class LocalProtocolError(ProtocolError, ValueError, TypeError):
+    """We were asked to build something the protocol cannot carry (a message field out of range, a
+    datagram over the size limit): a bug or a bad argument on our side, raised by constructors and
+    the encoder. Also a ValueError/TypeError, what such constructors raised before."""
+
+
+class RemoteProtocolError(ProtocolError):
+    """A peer sent bytes that are not a well-formed datagram, raised by the decoder only. An
+    endpoint drops and counts these; it never fails on one."""
 
 
 class DeviceError(RisTestbedError):
