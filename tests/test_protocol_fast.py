@@ -1,11 +1,13 @@
-"""The codec's trusted decode path: the decoder builds (with ``_parsed=True``) exactly what the
-validating constructors build, and checks everything the constructors would have checked."""
+"""The codec's trusted decode path: the decoder builds (without the constructor) exactly what the
+validating constructors build, and checks everything the constructors would have checked (with
+the same validator per field type)."""
 
 from __future__ import annotations
 
 import ast
 import math
 import pathlib
+import pickle
 import struct
 
 import numpy as np
@@ -13,7 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ris_core.errors import ProtocolError
+from ris_core.errors import LocalProtocolError, ProtocolError, RemoteProtocolError
 from ris_core.protocol import (
     HEADER_SIZE,
     MAX_DATAGRAM,
@@ -31,6 +33,7 @@ from ris_core.protocol import (
     Measure,
     Move,
     MsgType,
+    SENDERS,
     Nack,
     NackCode,
     Readings,
@@ -185,8 +188,9 @@ def test_decode_refuses_every_malformed_header_field():
             decode(d)
 
 
-def _trusted_constructions(packages: tuple[str, ...]) -> list[tuple[str, str]]:
-    """(file, enclosing function) of every call passing ``_parsed`` other than ``False``."""
+def _unvalidated_builds(packages: tuple[str, ...]) -> list[tuple[str, str]]:
+    """(file, enclosing function) of every ``X.__new__(...)`` call and ``__set__`` use: the ways to
+    build an object without its constructor (the decoder's trusted path)."""
     root = pathlib.Path(__file__).resolve().parents[1]
     uses = []
     for package in packages:
@@ -196,24 +200,66 @@ def _trusted_constructions(packages: tuple[str, ...]) -> list[tuple[str, str]]:
                 if not isinstance(func, (ast.FunctionDef, ast.AsyncFunctionDef)):
                     continue
                 for node in ast.walk(func):
-                    if isinstance(node, ast.Call) and any(
-                            k.arg == "_parsed" and not (isinstance(k.value, ast.Constant) and k.value.value is False)
-                            for k in node.keywords):
+                    if isinstance(node, ast.Attribute) and node.attr in ("__new__", "__set__"):
                         uses.append((path.relative_to(root).as_posix(), func.name))
     return uses
 
 
-def test_parsed_constructor_path_is_used_only_by_the_decoders():
-    """``_parsed=True`` skips validation: only a ``decode_payload``, after the wire checks, may use it."""
-    uses = _trusted_constructions(("ris_core",))
-    assert ("ris_core/protocol.py", "decode_payload") in uses, "the protocol's decoders use the trusted path"
-    in_protocol = [u for u in uses if u[0] == "ris_core/protocol.py"]
-    assert {name for _, name in in_protocol} == {"decode_payload"}, in_protocol
+def test_messages_are_built_unvalidated_only_by_the_wire_table():
+    """Skipping the constructor is the decoder's privilege, after its own checks: only the code
+    that writes the decoders from the table (``_compile``) touches ``__set__``."""
+    uses = _unvalidated_builds(("ris_core", "ris_controller", "ue_agent", "channel_emulator", "ris_testbed"))
+    assert {u for u in uses if u[0].startswith("ris_core/wire/")} == {("ris_core/wire/messages.py", "_compile")}
+    assert [u for u in uses if not u[0].startswith("ris_core/wire/")] == []
 
 
-def test_no_daemon_builds_a_message_on_the_trusted_path():
-    uses = _trusted_constructions(("ris_core", "ris_controller", "ue_agent", "channel_emulator", "ris_testbed"))
-    assert {u for u in uses if u[1] != "decode_payload"} == set()
+# One bad value per field type, given to the constructor and put on the wire: the one validator
+# of its type refuses it both ways, as a local error and as a remote one.
+_PAD = struct.pack(">IHB", 1, 9, 1) + b"\xff\x40"  # 9 one-bit states with padding bit 9 set
+REFUSED_BOTH_WAYS = [
+    ("u16 trial >= 1", lambda: TrialReady(1, 0), raw(0xC0, struct.pack(">IHB", 1, 0, 0))),
+    ("u16 n_readings range", lambda: Measure(1, 1, MAX_READINGS + 1), raw(0x20, struct.pack(">IIH", 1, 1, MAX_READINGS + 1))),
+    ("finite float64", lambda: Readings(1, 1, (math.nan,)),
+     raw(0xA0, struct.pack(">IIddH", 1, 1, 0.0, 0.0, 1) + struct.pack(">d", math.nan))),
+    ("float64 or NaN", lambda: Arrived(1, (0.0, 0.0, 0.0), math.inf),
+     raw(0xB0, struct.pack(">Idddd", 1, 0.0, 0.0, 0.0, math.inf))),
+    ("position", lambda: Move(1, (0.0, math.nan, 0.0)), raw(0x30, struct.pack(">Iddd", 1, 0.0, math.nan, 0.0))),
+    ("label", lambda: TrialReady(1, 1, "a\x7f"), raw(0xC0, struct.pack(">IHB", 1, 1, 2) + b"a\x7f")),
+    ("finish reason", lambda: Finished(1, 1, 9), raw(0xC1, struct.pack(">IHBIHB", 1, 1, 9, 0, 0, 0))),
+    ("states padding", lambda: Apply(1, packed=b"\xff\x40", n_elements=9), raw(0x10, _PAD)),
+    ("states width", lambda: Apply(1, [0], 5), raw(0x10, struct.pack(">IHB", 1, 1, 5) + b"\x00")),
+    ("JSON", lambda: StatusReply({"a": math.nan}), raw(0x82, b'{"a":NaN}')),
+]
+
+
+@pytest.mark.parametrize("what, construct, data", REFUSED_BOTH_WAYS, ids=[c[0] for c in REFUSED_BOTH_WAYS])
+def test_a_value_refused_by_the_constructor_is_refused_by_the_decoder(what, construct, data):
+    with pytest.raises(LocalProtocolError) as local:
+        construct()
+    assert not isinstance(local.value, RemoteProtocolError) and isinstance(local.value, ValueError)
+    with pytest.raises(RemoteProtocolError) as remote:
+        decode(data)
+    assert not isinstance(remote.value, LocalProtocolError)
+
+
+def test_local_and_remote_errors_are_both_protocol_errors():
+    assert issubclass(LocalProtocolError, ProtocolError) and issubclass(RemoteProtocolError, ProtocolError)
+    with pytest.raises(LocalProtocolError):
+        encode(Apply(1, np.zeros(20000, dtype=np.uint8), 4), role=Role.CONTROLLER, boot_id=1, seq=1, txn_id=1)
+    with pytest.raises(LocalProtocolError):
+        encode(Hello(), role=Role.UE, boot_id=0, seq=1, txn_id=1)
+
+
+@pytest.mark.parametrize("msg", CONSTRUCTED, ids=lambda m: type(m).__name__)
+def test_messages_pickle_to_equal_messages(msg):
+    back = pickle.loads(pickle.dumps(msg))  # Dask and multiprocessing pickle them
+    assert type(back) is type(msg) and back == msg and hash(back) == hash(msg) and wire(back) == wire(msg)
+
+
+def test_every_message_type_has_its_senders():
+    assert set(SENDERS) == set(MsgType)
+    assert SENDERS[MsgType.APPLY] == {Role.CONTROLLER} and SENDERS[MsgType.FEEDBACK] == {Role.UE}
+    assert Role.TOOL not in SENDERS[MsgType.TELEMETRY] and Role.TOOL in SENDERS[MsgType.STATUS_REQUEST]
 
 
 def _reference_states(bitmap: bytes, n: int, bits: int) -> list[int]:

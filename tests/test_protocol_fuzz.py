@@ -172,7 +172,7 @@ def _check_decode(data: bytes, key: bytes | None = None) -> None:
         return
     again = encode(
         msg, role=dg.sender_role, boot_id=dg.boot_id, seq=dg.seq, txn_id=dg.txn_id,
-        peer_boot_id=dg.peer_boot_id, key=key,
+        peer_boot_id=dg.peer_boot_id, hold_us=dg.hold_us, key=key,
     )
     assert again == data
 

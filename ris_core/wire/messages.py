@@ -1,0 +1,578 @@
+"""The protocol's messages as a table: each message is a frozen dataclass whose ``WIRE`` lists
+its fields in wire order with their codec (:mod:`ris_core.wire.fields`). The codec validates a
+field the same way whether a constructor or the decoder asks; encode and decode are the table's,
+written once here, not once per message. ``SENDERS`` says which role may send which message and
+``REPLY_TYPES`` which replies answer which request; the endpoint core enforces both.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import operator
+import struct
+from typing import Any, ClassVar, Self
+
+import numpy as np
+
+from ris_core.errors import LocalProtocolError
+from ris_core.wire import fields as F
+
+MAX_DATAGRAM = 8192  # whole datagram, header and tag included
+HEADER_SIZE = 36
+MAX_LABEL_BYTES = 32
+MAX_NACK_TEXT_BYTES = 255
+MAX_BITS_PER_ELEMENT = 4
+# Readings payload = 26 fixed bytes + 8 per reading; must fit an authenticated datagram (tag 32 bytes).
+MAX_READINGS = (MAX_DATAGRAM - HEADER_SIZE - 32 - 26) // 8  # 1012
+REPLY_BIT = 0x80
+FEEDBACK_WORSE = 0x01
+FEEDBACK_ABOVE_THRESHOLD = 0x02
+
+
+class Role(enum.IntEnum):
+    """Who sent a datagram (header byte 4)."""
+
+    CONTROLLER = 1
+    UE = 2
+    EMULATOR = 3  # one port serving the RIS, the power sounder and the positioner
+    DEVICE = 4  # any other hardware bridge
+    TOOL = 5  # short-lived command-line tools such as `ris-testbed status`
+    MONITOR = 6  # a long-running observer (`ris-testbed watch`), fed by Telemetry
+
+
+# Roles whose every run is a new process: a new boot of theirs is no peer restart.
+# A restarted monitor is no event for the loop either (it only observes).
+EPHEMERAL_ROLES = frozenset({Role.TOOL, Role.MONITOR})
+
+
+class MsgType(enum.IntEnum):
+    """Header byte 3. Requests have bit 7 clear; replies have it set."""
+
+    HELLO = 0x01
+    STATUS_REQUEST = 0x02
+    START_RUN = 0x03
+    APPLY = 0x10
+    MEASURE = 0x20
+    MOVE = 0x30
+    TRIGGER = 0x40
+    FEEDBACK = 0x41
+    TELEMETRY = 0x50  # a notification: never answered, never retransmitted
+    HELLO_REPLY = 0x81
+    STATUS_REPLY = 0x82
+    RUN_STARTED = 0x83
+    APPLIED = 0x90
+    READINGS = 0xA0
+    ARRIVED = 0xB0
+    TRIAL_READY = 0xC0
+    FINISHED = 0xC1
+    NACK = 0xFF
+
+    @property
+    def is_request(self) -> bool:
+        """A request expects a reply (a notification does not)."""
+        return not self & REPLY_BIT and self is not MsgType.TELEMETRY
+
+    @property
+    def is_notification(self) -> bool:
+        return self is MsgType.TELEMETRY
+
+
+REQUEST_TYPES = frozenset(t for t in MsgType if t.is_request)  # a set lookup per datagram, not a property
+
+
+class FinishReason(enum.IntEnum):
+    """Why an adaptation ended (:class:`Finished`)."""
+
+    BUDGET = 1  # the maximum number of trials was used
+    EARLY_STOP = 2  # the UE reported above-threshold power (optional early stop)
+    ABORTED = 3  # superseded, peer restart, device failure...
+    EXHAUSTED = 4  # the algorithm had nothing left to propose before the budget
+
+
+class NackCode(enum.IntEnum):
+    """Known :class:`Nack` codes. The wire carries any u8 so new codes do not break old peers."""
+
+    BAD_REQUEST = 1  # well-formed but semantically invalid (e.g. wrong element count)
+    UNKNOWN_ADAPTATION = 2  # feedback/trial for an adaptation the controller does not run
+    STALE = 3  # feedback for a trial that is not the current one
+    BUSY = 4  # cannot serve now (e.g. the RIS is not configured yet); retry later
+    DEVICE_ERROR = 5  # the hardware behind the daemon failed
+    UNSUPPORTED = 6  # this daemon does not serve this message type
+    OUT_OF_RANGE = 7  # position outside the table, index out of range...
+    INTERNAL = 8  # the handler raised
+    WRONG_BOOT = 9  # addressed to another boot of this daemon: the Nack's header names the current one
+
+
+# The field types of the protocol, each with its one validator.
+U32, U64 = F.UInt("I"), F.UInt("Q")
+TRIAL = F.UInt("H", 1)  # trials are 1-based
+N_READINGS = F.UInt("H", 1, MAX_READINGS)
+F64_NAN = F.F64(nan=True)  # NaN = unknown
+POSITION = F.Position()
+LABEL = F.Label(MAX_LABEL_BYTES)
+STATES = F.States(MAX_BITS_PER_ELEMENT, optional=False)
+OPTIONAL_STATES = F.States(MAX_BITS_PER_ELEMENT, optional=True)
+_CONFIG = ("n_elements", "bits_per_element", "packed_states")
+
+_new = object.__new__
+_CHECK_ERRORS = (ValueError, TypeError, OverflowError)
+
+
+class Message:
+    """Base of every message: a frozen dataclass (see :func:`_message`) whose ``WIRE`` is its
+    payload, field by field in wire order: ``(attribute or attributes, codec)``.
+
+    From that table :func:`_message` writes, as :mod:`dataclasses` writes ``__init__``, the
+    validating constructor (``_init``; ``__init__`` too unless a class writes its own), and
+    ``encode_payload``/``decode_payload``: straight-line code, because they run for every datagram.
+    """
+
+    __slots__ = ()
+    MSG_TYPE: ClassVar[MsgType]
+    WIRE: ClassVar[tuple] = ()
+    FIELDS: ClassVar[tuple[str, ...]] = ()
+    _KEY: ClassVar[Any]
+
+    @property
+    def is_request(self) -> bool:
+        return self.MSG_TYPE.is_request
+
+    def _init(self, *values: Any) -> None:
+        raise NotImplementedError  # written by _message
+
+    def encode_payload(self) -> bytes:
+        raise NotImplementedError  # written by _message
+
+    @classmethod
+    def decode_payload(cls, payload: bytes) -> Self:
+        """The message of ``payload``; ValueError (or a struct error) for anything not well formed."""
+        raise NotImplementedError  # written by _message
+
+    def __reduce__(self) -> tuple:
+        return _rebuild, (type(self), tuple(getattr(self, n) for n in self.FIELDS))
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        return self._KEY(self) == other._KEY(other)  # NaN fields hold fields.NAN: equal to itself
+
+    def __hash__(self) -> int:
+        return hash((self.MSG_TYPE, self._KEY(self)))
+
+
+def _frozen(self: Message, name: str, *value: Any) -> None:
+    raise dataclasses.FrozenInstanceError(f"cannot assign to field {name!r} of {type(self).__name__}")
+
+
+def _rebuild(cls: type[Message], values: tuple) -> Message:
+    """Unpickling: the fields back, checked again (which also makes a NaN the one fields.NAN)."""
+    obj = _new(cls)
+    obj._init(*values)
+    return obj
+
+
+def _compile(cls: type[Message]) -> None:
+    """Write ``_init``, ``__init__``, ``encode_payload`` and ``decode_payload`` from ``cls.WIRE``."""
+    ns: dict[str, Any] = {"_new": _new, "_cls": cls, "_Local": LocalProtocolError, "_errors": _CHECK_ERRORS}
+    fmt, items, check, read, write, prepare = ">", [], [], [], [], []
+    tail_expr = None
+    for k, (names, codec) in enumerate(cls.WIRE):
+        names = (names,) if isinstance(names, str) else tuple(names)
+        n_items = len(codec.fmt)
+        its = [f"i{len(items) + j}" for j in range(n_items)]
+        items += its
+        fmt += codec.fmt
+        ns[f"_c{k}"], ns[f"_w{k}"], ns[f"_t{k}"] = codec.check, codec.from_wire, codec.to_wire
+        ns[f"_n{k}"] = f"{cls.__name__}.{names[0]}"
+        for j, name in enumerate(names):
+            ns[f"_s{k}_{j}"] = cls.__dict__[name].__set__
+        value = names[0] if len(names) == 1 else f"({', '.join(names)},)"
+        self_value = f"self.{names[0]}" if len(names) == 1 else f"({', '.join('self.' + n for n in names)},)"
+        sets = (lambda obj, expr: [f"    _s{k}_0({obj}, {expr})"] if len(names) == 1 else
+                [f"    _v = {expr}"] + [f"    _s{k}_{j}({obj}, _v[{j}])" for j in range(len(names))])
+        check += sets("self", f"_c{k}(_n{k}, {value})")
+        if codec.trusted:
+            read += sets("obj", its[0])
+            write.append(self_value)
+        elif codec.plain:
+            read += sets("obj", f"_w{k}(_n{k}, ({its[0]},), rest)")
+            write.append(self_value)
+        else:
+            read += sets("obj", f"_w{k}(_n{k}, ({''.join(i + ', ' for i in its)}), rest)")
+            # named items, so that pack is a plain call
+            outs = [f"o{len(items) - n_items + j}" for j in range(n_items)] + (["tail"] if codec.tail else [])
+            prepare.append(f"    {''.join(o + ', ' for o in outs)}= _t{k}({self_value})")
+            write += outs[:n_items]
+            if codec.tail:
+                tail_expr = "tail"
+    assert all(not c.tail for _, c in cls.WIRE[:-1]), "only the last field may have a tail"
+    ns["_head"] = head = struct.Struct(fmt)
+    unpacked = f"    {''.join(i + ', ' for i in items)}= _head.unpack{'_from' if tail_expr else ''}(payload)"
+    size_check = (f"    if len(payload) < {head.size}:\n        raise ValueError(f'payload of {{len(payload)}} bytes "
+                  f"is too short')\n    rest = payload[{head.size}:]" if tail_expr else
+                  f"    if len(payload) != {head.size}:\n        raise ValueError(f'payload is {{len(payload)}} bytes,"
+                  f" expected {head.size}')\n    rest = b''")
+    args = ", ".join(cls.FIELDS)
+    source = "\n".join([
+        f"def _init(self, {args}):", "    try:", *("    " + line for line in check or ["    pass"]),
+        "    except _errors as exc:", f"        raise _Local(f'{cls.__name__}: {{exc}}') from None",
+        "def encode_payload(self):", *prepare,
+        f"    return _head.pack({', '.join(write)}){' + tail' if tail_expr else ''}",
+        "def decode_payload(payload):", size_check, *([unpacked] if items else []),
+        "    obj = _new(_cls)", *read, "    return obj",
+    ]).replace("(self, )", "(self)")
+    exec(source, ns)  # noqa: S102 - our own table, as dataclasses does
+    cls._init, cls.encode_payload = ns["_init"], ns["encode_payload"]
+    cls.decode_payload = staticmethod(ns["decode_payload"])
+    if "__init__" not in cls.__dict__:
+        init = ns["_init"]
+        cls.__init__ = type(init)(init.__code__, ns, "__init__", tuple(
+            f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING) or None)
+
+
+def _message(msg_type: MsgType):
+    """Make a message class of ``msg_type``: a frozen dataclass and its codec from ``WIRE``."""
+
+    def wrap(cls: type) -> type:
+        cls.MSG_TYPE = msg_type
+        # a base's hand-written __init__ (a message given as states or as a mapping) or __repr__ stays
+        own = [c.__dict__ for c in cls.__mro__[:-1] if c is not Message]
+        init = any("__init__" in d for d in own)
+        cls = dataclasses.dataclass(frozen=True, slots=True, eq=False, init=False,
+                                    repr=not any("__repr__" in d for d in own))(cls)
+        # (3.11's frozen __setattr__ meets a TypeError in super() once slots=True rebuilt the class)
+        cls.__setattr__, cls.__delattr__ = _frozen, _frozen
+        cls.FIELDS = tuple(f.name for f in dataclasses.fields(cls))
+        assert {n for names, _ in cls.WIRE for n in ((names,) if isinstance(names, str) else names)} == set(cls.FIELDS)
+        if init:
+            cls.__init__ = next(d["__init__"] for d in own if "__init__" in d)
+        _compile(cls)
+        cls._KEY = operator.attrgetter(*cls.FIELDS) if cls.FIELDS else staticmethod(lambda obj: ())
+        return cls
+
+    return wrap
+
+
+def _configuration(cls: type, states: Any, bits: Any, packed: Any, n_elements: Any, codec: F.States) -> tuple:
+    """(n_elements, bits_per_element, packed_states) from states (or from the bitmap as it goes on the wire)."""
+    try:
+        return (n_elements, bits, packed) if packed is not None else codec.of(states, bits)
+    except _CHECK_ERRORS as exc:
+        raise LocalProtocolError(f"{cls.__name__}: {exc}") from None
+
+
+class _Configured(Message):
+    """A message carrying a RIS configuration, kept as it goes on the wire (``packed_states``:
+    ``bits_per_element`` bits per element, MSB first, element 0 first, zero padded). ``states``
+    unpacks it: a read-only uint8 array of alphabet indices in layout order (None: none carried)."""
+
+    __slots__ = ()
+
+    @property
+    def has_configuration(self) -> bool:
+        return self.n_elements > 0  # type: ignore[attr-defined]
+
+    @property
+    def states(self) -> np.ndarray | None:
+        n = self.n_elements  # type: ignore[attr-defined]
+        return None if n == 0 else F.unpack_states(self.packed_states, n, self.bits_per_element)  # type: ignore
+
+    def __repr__(self) -> str:
+        shown = ", ".join(f"{n}={getattr(self, n)!r}" for n in self.FIELDS if n != "packed_states")
+        return f"{type(self).__name__}({shown})"
+
+
+class _StatesMessage(_Configured):
+    """Shared body of :class:`Apply` and :class:`Applied`: configuration ``config_id``."""
+
+    __slots__ = ()
+    WIRE = (("config_id", U32), (_CONFIG, STATES))
+
+    def __init__(self, config_id: int, states: Any = None, bits_per_element: int = 1, *,
+                 packed: bytes | None = None, n_elements: int | None = None) -> None:
+        self._init(config_id, *_configuration(type(self), states, bits_per_element, packed, n_elements, STATES))
+
+    @classmethod
+    def echo(cls, other: _StatesMessage) -> Self:
+        """This message type with ``other``'s config_id and configuration (the Applied of an Apply)."""
+        return cls(other.config_id, packed=other.packed_states, n_elements=other.n_elements,
+                   bits_per_element=other.bits_per_element)
+
+
+@_message(MsgType.APPLY)
+class Apply(_StatesMessage):
+    """Controller -> RIS: show configuration ``config_id``. Reply: :class:`Applied`."""
+
+    config_id: int
+    n_elements: int
+    bits_per_element: int
+    packed_states: bytes
+
+
+@_message(MsgType.APPLIED)
+class Applied(_StatesMessage):
+    """RIS -> controller: the configuration now shown (echo of what the RIS displays)."""
+
+    config_id: int
+    n_elements: int
+    bits_per_element: int
+    packed_states: bytes
+
+
+# --- the sounder and the positioner ---------------------------------------------------------------
+
+
+@_message(MsgType.MEASURE)
+class Measure(Message):
+    """UE -> sounder: take ``n_readings`` power readings now. Reply: :class:`Readings`."""
+
+    position_index: int
+    measurement_index: int
+    n_readings: int = 1
+    WIRE = (("position_index", U32), ("measurement_index", U32), ("n_readings", N_READINGS))
+
+
+@_message(MsgType.READINGS)
+class Readings(Message):
+    """Sounder -> UE: received power readings in dBm (float64 on the wire, finite).
+
+    float64 rather than float32: a reading is what the UE's single-bit decision compares, so the
+    UE must decide on exactly the number the sounder produced.
+
+    ``truth_dbm`` is the emulator's noise-free model power (NaN = unknown, e.g. real hardware): it
+    is recorded for evaluation and must never drive a decision. ``time_s`` is the instant the
+    readings were taken on the sounder's clock (the emulator's emulated time; NaN = unknown).
+    """
+
+    position_index: int
+    measurement_index: int
+    readings_dbm: tuple[float, ...]
+    truth_dbm: float = F.NAN
+    time_s: float = F.NAN
+    WIRE = (("position_index", U32), ("measurement_index", U32), ("truth_dbm", F64_NAN), ("time_s", F64_NAN),
+            ("readings_dbm", F.F64List(MAX_READINGS)))
+
+
+@_message(MsgType.MOVE)
+class Move(Message):
+    """UE -> positioner: go to ``position_m`` (x, y, z in metres, float64). Reply: :class:`Arrived`."""
+
+    position_index: int
+    position_m: tuple[float, float, float]
+    WIRE = (("position_index", U32), ("position_m", POSITION))
+
+
+@_message(MsgType.ARRIVED)
+class Arrived(Message):
+    """Positioner -> UE: now at ``position_m`` (the position actually reached), at ``time_s`` on
+    the positioner's clock (NaN = unknown)."""
+
+    position_index: int
+    position_m: tuple[float, float, float]
+    time_s: float = F.NAN
+    WIRE = (("position_index", U32), ("position_m", POSITION), ("time_s", F64_NAN))
+
+
+# --- the feedback loop ----------------------------------------------------------------------------
+
+
+@_message(MsgType.TRIGGER)
+class Trigger(Message):
+    """UE -> controller: "my power is below threshold, adapt". Carries no power and no position.
+
+    Reply: :class:`TrialReady` for trial 1 (or :class:`Finished` / :class:`Nack`).
+    """
+
+    adaptation_id: int
+    WIRE = (("adaptation_id", U32),)
+
+
+@_message(MsgType.TRIAL_READY)
+class TrialReady(Message):
+    """Controller -> UE: trial ``trial`` (1-based) is applied on the RIS; measure now.
+
+    ``label`` names the changed subgroup for logs (printable ASCII, at most 32 bytes, e.g. "G1_3").
+    """
+
+    adaptation_id: int
+    trial: int
+    label: str = ""
+    WIRE = (("adaptation_id", U32), ("trial", TRIAL), ("label", LABEL))
+
+
+@_message(MsgType.FEEDBACK)
+class Feedback(Message):
+    """UE -> controller: the single bit for trial ``trial``.
+
+    ``worse`` is True when the power measured for this trial is below the power of the
+    configuration kept so far (so the controller reverts). ``above_threshold`` is only read when
+    the optional early stop is enabled. Reply: next :class:`TrialReady` or :class:`Finished`.
+    """
+
+    adaptation_id: int
+    trial: int
+    worse: bool
+    above_threshold: bool = False
+    WIRE = (("adaptation_id", U32), ("trial", TRIAL),
+            (("worse", "above_threshold"), F.Flags(FEEDBACK_WORSE, FEEDBACK_ABOVE_THRESHOLD)))
+
+
+@_message(MsgType.FINISHED)
+class Finished(_Configured):
+    """Controller -> UE: the adaptation is over after ``trials`` trials; the kept configuration
+    ``config_id`` is shown on the RIS, and carried here (``states``) so the UE can record it."""
+
+    adaptation_id: int
+    trials: int
+    reason: FinishReason
+    config_id: int
+    n_elements: int
+    bits_per_element: int
+    packed_states: bytes
+    WIRE = (("adaptation_id", U32), ("trials", F.UInt("H")), ("reason", F.Code(FinishReason, strict=True)),
+            ("config_id", U32), (_CONFIG, OPTIONAL_STATES))
+
+    def __init__(self, adaptation_id: int, trials: int, reason: FinishReason, config_id: int = 0,
+                 states: Any = None, bits_per_element: int = 1, *, packed: bytes | None = None,
+                 n_elements: int = 0) -> None:
+        self._init(adaptation_id, trials, reason, config_id,
+                   *_configuration(Finished, states, bits_per_element, packed, n_elements, OPTIONAL_STATES))
+
+
+@_message(MsgType.START_RUN)
+class StartRun(_Configured):
+    """UE -> controller: run ``run_id`` (the run directory's hash) begins. Without a configuration
+    the controller starts from its seeded initial configuration, so the same run twice gives the
+    same rows; with one (a resumed run) it starts from that kept configuration.
+    Reply: :class:`RunStarted` once the RIS shows it."""
+
+    run_id: int
+    n_elements: int
+    bits_per_element: int
+    packed_states: bytes
+    WIRE = (("run_id", U64), (_CONFIG, OPTIONAL_STATES))
+
+    def __init__(self, run_id: int, states: Any = None, bits_per_element: int = 1, *, packed: bytes | None = None,
+                 n_elements: int = 0) -> None:
+        self._init(run_id, *_configuration(StartRun, states, bits_per_element, packed, n_elements, OPTIONAL_STATES))
+
+
+@_message(MsgType.RUN_STARTED)
+class RunStarted(_Configured):
+    """Controller -> UE: run ``run_id`` starts from configuration ``config_id`` (``states``)."""
+
+    run_id: int
+    config_id: int
+    n_elements: int
+    bits_per_element: int
+    packed_states: bytes
+    WIRE = (("run_id", U64), ("config_id", U32), (_CONFIG, OPTIONAL_STATES))
+
+    def __init__(self, run_id: int, config_id: int, states: Any = None, bits_per_element: int = 1, *,
+                 packed: bytes | None = None, n_elements: int = 0) -> None:
+        self._init(run_id, config_id,
+                   *_configuration(RunStarted, states, bits_per_element, packed, n_elements, OPTIONAL_STATES))
+
+
+# --- status, telemetry, refusals, liveness --------------------------------------------------------
+
+
+class _JsonMessage(Message):
+    """A JSON object (UTF-8), normalised through JSON at construction (tuples become lists, keys
+    must be strings, no NaN/inf), so it compares equal to what the peer decodes."""
+
+    __slots__ = ()
+    WIRE = (("text", F.Json()),)
+
+    def __init__(self, json: Any = None) -> None:
+        self._init(json)  # the codec turns the mapping into its normalised text
+
+    @property
+    def json(self) -> dict[str, Any]:
+        return F.json_loads(self.text)  # type: ignore[attr-defined]
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.json!r})"
+
+
+@_message(MsgType.STATUS_REPLY)
+class StatusReply(_JsonMessage):
+    """Daemon -> requester: a JSON object of counters and state."""
+
+    text: bytes
+
+
+@_message(MsgType.TELEMETRY)
+class Telemetry(_JsonMessage):
+    """Daemon -> MONITOR: a batch of loop events as a JSON object. A notification: never answered
+    and never retransmitted, so a slow or absent monitor costs the loop one datagram per batch."""
+
+    text: bytes
+
+
+@_message(MsgType.NACK)
+class Nack(Message):
+    """Reply when a request cannot be served.
+
+    ``code`` is any u8 (known ones become :class:`NackCode`); ``text`` is UTF-8, cut to 255 bytes
+    at construction.
+    """
+
+    code: int
+    text: str = ""
+    WIRE = (("code", F.Code(NackCode, strict=False)), ("text", F.Text()))
+
+
+@_message(MsgType.STATUS_REQUEST)
+class StatusRequest(Message):
+    """Any -> any daemon: report counters and state. Reply: :class:`StatusReply`."""
+
+
+@_message(MsgType.HELLO)
+class Hello(Message):
+    """Liveness ping; the reply's header tells the peer's boot_id. Answered by the endpoint."""
+
+
+@_message(MsgType.HELLO_REPLY)
+class HelloReply(Message):
+    """Reply to :class:`Hello`."""
+
+
+MESSAGE_CLASSES: dict[MsgType, type[Message]] = {
+    cls.MSG_TYPE: cls
+    for cls in (Apply, Applied, Measure, Readings, Move, Arrived, Trigger, TrialReady, Feedback, Finished,
+                StartRun, RunStarted, StatusRequest, StatusReply, Telemetry, Nack, Hello, HelloReply)
+}
+
+# Which replies answer which request (Nack answers any).
+REPLY_TYPES: dict[MsgType, frozenset[MsgType]] = {
+    MsgType.APPLY: frozenset({MsgType.APPLIED, MsgType.NACK}),
+    MsgType.MEASURE: frozenset({MsgType.READINGS, MsgType.NACK}),
+    MsgType.MOVE: frozenset({MsgType.ARRIVED, MsgType.NACK}),
+    MsgType.TRIGGER: frozenset({MsgType.TRIAL_READY, MsgType.FINISHED, MsgType.NACK}),
+    MsgType.FEEDBACK: frozenset({MsgType.TRIAL_READY, MsgType.FINISHED, MsgType.NACK}),
+    MsgType.START_RUN: frozenset({MsgType.RUN_STARTED, MsgType.NACK}),
+    MsgType.STATUS_REQUEST: frozenset({MsgType.STATUS_REPLY, MsgType.NACK}),
+    MsgType.HELLO: frozenset({MsgType.HELLO_REPLY, MsgType.NACK}),
+}
+
+_ANY = frozenset(Role)
+_DAEMONS = frozenset({Role.CONTROLLER, Role.UE, Role.EMULATOR, Role.DEVICE})
+_RIS = _SOUNDER = _POSITIONER = frozenset({Role.EMULATOR, Role.DEVICE})  # the emulator, or a hardware bridge
+
+# Which roles may send which message (docs/protocol.md §3): only the controller drives the RIS, only
+# the UE measures, moves and drives the loop. The endpoint core drops (and counts, ``wrong_role``)
+# a datagram whose header role is not listed for its type, before it acts on anything.
+SENDERS: dict[MsgType, frozenset[Role]] = {
+    MsgType.HELLO: _ANY, MsgType.HELLO_REPLY: _ANY, MsgType.NACK: _ANY,
+    MsgType.STATUS_REQUEST: _ANY, MsgType.STATUS_REPLY: _DAEMONS,
+    MsgType.START_RUN: frozenset({Role.UE}), MsgType.RUN_STARTED: frozenset({Role.CONTROLLER}),
+    MsgType.APPLY: frozenset({Role.CONTROLLER}), MsgType.APPLIED: _RIS,
+    MsgType.MEASURE: frozenset({Role.UE}), MsgType.READINGS: _SOUNDER,
+    MsgType.MOVE: frozenset({Role.UE}), MsgType.ARRIVED: _POSITIONER,
+    MsgType.TRIGGER: frozenset({Role.UE}), MsgType.FEEDBACK: frozenset({Role.UE}),
+    MsgType.TRIAL_READY: frozenset({Role.CONTROLLER}), MsgType.FINISHED: frozenset({Role.CONTROLLER}),
+    MsgType.TELEMETRY: frozenset({Role.CONTROLLER, Role.UE, Role.EMULATOR}),
+}
+assert set(SENDERS) == set(MsgType) == set(MESSAGE_CLASSES)
