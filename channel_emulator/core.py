@@ -243,13 +243,9 @@ class EmulatorCore:
     @property
     def counters(self) -> dict[str, int]:
         """Requests served and refused: ``busy`` counts ``NOT_CONFIGURED``, ``rejected`` the other
-        refusals and those the daemon refuses before the core (``count_rejected``)."""
+        refusals (a request of a role that may not send it never gets here: the endpoint counts it)."""
         return {"applied": self.channel.applied, "measurements": self._measurements, "moves": self._moves,
                 "rejected": self._rejected, "busy": self._busy}
-
-    def count_rejected(self) -> None:
-        """Count a request refused before it reached the core (a peer of the wrong role)."""
-        self._rejected += 1
 
     # --- requests --------------------------------------------------------------------------------
 

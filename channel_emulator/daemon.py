@@ -43,8 +43,6 @@ from .core import EmulatorCore, Refusal, Refused
 log = get_logger("channel-emulator")
 
 
-_SERVED_FOR = {Apply: Role.CONTROLLER, Measure: Role.UE, Move: Role.UE}
-
 # The Nack that answers each refusal of the core.
 NACK_OF_REFUSAL = {
     Refusal.WRONG_ELEMENT_COUNT: NackCode.BAD_REQUEST,
@@ -86,17 +84,13 @@ class Emulator:
     def handle(self, request, now: float):
         """``(reply, done_at)`` for one request: the core serves it at once, at ``now``, and the
         reply is due when the modelled hardware is done (``done_at``; ``now`` for a refusal)."""
+        # Only the controller drives the RIS and only the UE moves and measures: the endpoint core
+        # drops a request of another role (protocol.SENDERS) before it gets here.
         msg = request.message
         kind = type(msg)
-        wanted = _SERVED_FOR.get(kind)
-        if wanted is not None and request.peer_role != wanted:
-            # Only the controller drives the RIS and only the UE moves and measures: a request from
-            # another role is a mistake or a forgery, and must not touch the channel.
-            self.core.count_rejected()
-            return Nack(NackCode.BAD_REQUEST, f"{kind.__name__} is served for the {wanted.name} only"), now
         if kind is StatusRequest:
             return StatusReply(self.status()), now
-        if wanted is None:
+        if kind is not Apply and kind is not Measure and kind is not Move:
             return Nack(NackCode.UNSUPPORTED, f"{kind.__name__} is not served here"), now
         core = self.core
         if kind is Apply:

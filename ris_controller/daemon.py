@@ -291,19 +291,15 @@ class Controller:
         RIS shows the next configuration; nothing waits in the datagram callback."""
         msg = request.message
         kind = type(msg)
+        # Trigger, Feedback and StartRun come from the UE only: the endpoint core drops them from any
+        # other role (protocol.SENDERS) before they get here.
         if kind is Feedback or kind is Trigger:
-            if request.peer_role != Role.UE:
-                self.counters["rejected"] += 1
-                return Nack(NackCode.BAD_REQUEST, f"{kind.__name__} is served for the UE only")
             event = controller_event(msg, request.boot_id)
             if not self.lock.try_acquire():
                 return self._adapt_queued(event, kind)  # e.g. behind a repush: waits its turn in a task
             self._adapt_locked(event, kind, lambda reply: self.reply(request, reply))
             return ANSWER_LATER
         if kind is StartRun:
-            if request.peer_role != Role.UE:
-                self.counters["rejected"] += 1
-                return Nack(NackCode.BAD_REQUEST, "StartRun is served for the UE only")
             return self._start_run(msg)
         if kind is StatusRequest:
             if request.peer_role == Role.UE:

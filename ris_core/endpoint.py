@@ -14,8 +14,8 @@ the counters. It is driven the way aioquic drives a QUIC connection:
   :class:`NotificationReceived`), in order.
 
 Nothing a peer sends can raise out of :meth:`EndpointCore.receive_datagram`: every datagram that
-is malformed, unauthenticated, replayed, addressed to another boot of ours, or from a role with no
-configured address is dropped and counted.
+is malformed, unauthenticated, replayed, addressed to another boot of ours, from a role with no
+configured address, or of a type its role may not send (``SENDERS``) is dropped and counted.
 
 Rules it enforces (docs/protocol.md §5-§7):
 
@@ -42,10 +42,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from ris_core.auth import AuthenticationError, ReplayWindow
-from ris_core.errors import ProtocolError
+from ris_core.errors import LocalProtocolError, RemoteProtocolError
 from ris_core.ratelimit import SourceLimiter
 from ris_core.protocol import (
-    EPHEMERAL_ROLES, REPLY_TYPES, REQUEST_TYPES, UNKNOWN_BOOT, HelloReply, Message, MsgType, Nack, NackCode, Role,
+    EPHEMERAL_ROLES, REPLY_TYPES, REQUEST_TYPES, SENDERS, UNKNOWN_BOOT, HelloReply, Message, MsgType, Nack, NackCode, Role,
     decode, frame,
 )
 from ris_core.transaction import CacheStatus, ReplyCache, RetransmissionPolicy, RttEstimator
@@ -62,7 +62,7 @@ COUNTER_NAMES = (
     "datagrams_in", "datagrams_out", "malformed", "unauthenticated", "replayed", "stale_boot", "unknown_boot",
     "boot_syncs",
     "retransmissions", "duplicates", "timeouts", "silences", "dropped_unknown_peer", "late_replies",
-    "unmatched_replies", "handler_errors", "notifications", "peer_restarts", "wrong_boot_limited",
+    "unmatched_replies", "handler_errors", "notifications", "peer_restarts", "wrong_boot_limited", "wrong_role",
 )
 
 
@@ -258,7 +258,7 @@ class EndpointCore:
         ``timeout_s``) keeps one transaction going past its tries, with a :class:`PeerSilent`
         after every ladder, until ``timeout_s``. ``txn_id`` continues an earlier transaction of
         the same request (the peer's reply cache then answers it).
-        Raises ``ValueError`` for bad arguments, :class:`ProtocolError` if it cannot be encoded.
+        Raises ``ValueError`` for bad arguments, :class:`LocalProtocolError` if it cannot be encoded.
         """
         if not isinstance(message, Message) or message.MSG_TYPE not in REQUEST_TYPES:
             raise ValueError(f"{type(message).__name__} is not a request message")
@@ -296,7 +296,7 @@ class EndpointCore:
         hold_us = 0 if now is None else min(max(int((now - request.received_at) * 1e6), 0), _U32)
         try:
             data = self._encode(message, request.txn_id, request.boot_id, hold_us)
-        except ProtocolError:
+        except LocalProtocolError:
             self.counters["handler_errors"] += 1
             message = Nack(NackCode.INTERNAL, "reply could not be encoded")
             data = self._encode(message, request.txn_id, request.boot_id, hold_us)
@@ -331,7 +331,7 @@ class EndpointCore:
             dg = decode(data, key=self._key, require_auth=self._require_auth)
         except AuthenticationError as exc:
             return self._drop("unauthenticated", addr, str(exc))
-        except ProtocolError as exc:
+        except RemoteProtocolError as exc:
             return self._drop("malformed", addr, str(exc))
         role, boot, mtype = dg.sender_role, dg.boot_id, dg.msg_type
         if role is self.role and boot == self.boot_id:
@@ -339,6 +339,9 @@ class EndpointCore:
         request = mtype in REQUEST_TYPES
         if request and role not in self.reply_address:
             return self._drop("dropped_unknown_peer", addr, f"{role.name} is no peer of ours")
+        if role not in SENDERS[mtype]:
+            # e.g. an Apply from the UE: a mistake or a forgery; it acts on nothing, not even a Nack
+            return self._drop("wrong_role", addr, f"{role.name} may not send {mtype.name}")
         if dg.peer_boot_id != self.boot_id and mtype is not MsgType.HELLO and not (
                 dg.peer_boot_id in self._previous_boots and not mtype.is_request and not mtype.is_notification):
             # (A reply to a request sent before our seq ran out is still ours: same process, memory intact.)

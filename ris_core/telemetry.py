@@ -55,7 +55,7 @@ SOURCES = ("ue_agent", "controller", "emulator")
 MAX_TEXT = 64
 
 # The endpoint counters that are datagrams dropped on arrival (docs/protocol.md §6), summed as "drops".
-ENDPOINT_DROPS = ("malformed", "unauthenticated", "replayed", "stale_boot", "dropped_unknown_peer")
+ENDPOINT_DROPS = ("malformed", "unauthenticated", "replayed", "stale_boot", "dropped_unknown_peer", "wrong_role")
 
 
 def encode_states(states: Any) -> str:

@@ -61,8 +61,8 @@ def test_with_modelled_durations_each_reply_is_due_when_its_hardware_is_done_in_
     # ... and saw the new configuration
     want = em.model.power_dbm(np.array([[0.6, 0.45, 0.0]]), states[None, :])[0, 0]
     assert math.isclose(readings.truth_dbm, float(want), rel_tol=0, abs_tol=1e-6)
-    # a refusal does not wait: a request of the wrong role, or an Apply the board cannot show
-    for request in (_dg(Apply(2, states, 1), Role.UE, 4), _dg(Apply(2, states[:-1], 1), Role.CONTROLLER, 5)):
-        nack, due = em.handle(request, 10.0)
-        assert type(nack) is Nack and due == 10.0
-    assert em.counters["rejected"] == 2 and em.counters["applied"] == 1
+    # a refusal does not wait: an Apply the board cannot show (one of the wrong role never gets
+    # here: the endpoint core drops it, test_endpoint_core)
+    nack, due = em.handle(_dg(Apply(2, states[:-1], 1), Role.CONTROLLER, 5), 10.0)
+    assert type(nack) is Nack and due == 10.0
+    assert em.counters["rejected"] == 1 and em.counters["applied"] == 1

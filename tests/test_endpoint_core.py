@@ -22,8 +22,8 @@ from ris_core.endpoint import (
     RequestFailed, RequestReceived,
 )
 from ris_core.protocol import (
-    Applied, Apply, Hello, HelloReply, Measure, MsgType, Nack, NackCode, Readings, Role, Telemetry, TrialReady,
-    Trigger, decode, encode,
+    SENDERS, Applied, Apply, Arrived, Feedback, Hello, HelloReply, Measure, Move, MsgType, Nack, NackCode, Readings, Role,
+    Telemetry, TrialReady, Trigger, decode, encode,
 )
 from ris_core.transaction import RetransmissionPolicy
 
@@ -253,7 +253,7 @@ def sample(net: Net, ue: EndpointCore, emu_addr, message, rtt_s: float, start: f
     net.pump(start)
     assert len(served) == before + 1
     net.nodes[emu_addr].send_reply(served[-1], sounder(message) if isinstance(message, Measure)
-                                   else Applied(message.config_id, message.states))
+                                   else Arrived(message.position_index, message.position_m))
     net.pump(start + rtt_s)
     assert len(net.take(UE, ReplyReceived)) == 1
 
@@ -313,12 +313,12 @@ def test_estimators_are_kept_per_address_and_request_type():
     sync(net, UE, EMU)
     sync(net, UE, EMU2)
     sample(net, ue, EMU, Measure(0, 0), 0.1, start=1.0)
-    sample(net, ue, EMU, Apply(1, [0, 1]), 0.004, start=2.0)
-    measure, apply = ue.rtt_estimate(EMU, MsgType.MEASURE), ue.rtt_estimate(EMU, MsgType.APPLY)
+    sample(net, ue, EMU, Move(1, (0.0, 0.0, 0.0)), 0.004, start=2.0)
+    measure, apply = ue.rtt_estimate(EMU, MsgType.MEASURE), ue.rtt_estimate(EMU, MsgType.MOVE)
     assert measure.srtt_s == pytest.approx(0.1) and apply.srtt_s == pytest.approx(0.004)
     assert ue.rtt_estimate(EMU2, MsgType.MEASURE) is None
-    # an Apply to EMU waits from its own RTO, a Measure to EMU2 from the initial one
-    ue.send_request(EMU, Apply(2, [1, 1]), 3.0, max_tries=2)
+    # a Move to EMU waits from its own RTO, a Measure to EMU2 from the initial one
+    ue.send_request(EMU, Move(2, (0.0, 0.0, 0.0)), 3.0, max_tries=2)
     sends, _ = ladder(ue, 3.0)
     assert gaps(sends) == pytest.approx([apply.rto_s(POLICY)]) and apply.rto_s(POLICY) == pytest.approx(0.012)
     ue.send_request(EMU2, Measure(0, 0), 4.0, max_tries=2)
@@ -528,11 +528,36 @@ def test_replies_with_the_wrong_type_or_from_the_wrong_role_are_unmatched():
     ue.receive_datagram(reply(Applied(1, [1])), EMU, 0.01)
     ue.receive_datagram(reply(Readings(0, 0, (1.0,)), role=Role.CONTROLLER, seq=2), EMU, 0.01)
     ue.receive_datagram(reply(Readings(0, 0, (1.0,)), seq=3, txn_id=txn + 1), EMU, 0.01)
-    assert ue.counters["unmatched_replies"] == 3 and ue.pending() == 1
+    # a controller may not send Readings at all (SENDERS): dropped before it is matched
+    assert ue.counters["unmatched_replies"] == 2 and ue.counters["wrong_role"] == 1 and ue.pending() == 1
     assert of(ReplyReceived, drain(ue)) == []
     ue.receive_datagram(reply(Readings(0, 0, (1.0,)), seq=4), EMU, 0.02)
     [got] = of(ReplyReceived, drain(ue))
     assert got.txn_id == txn and ue.pending() == 0
+
+
+def test_a_message_its_role_may_not_send_is_dropped_and_counted_before_anything():
+    # SENDERS, enforced once here: the emulator serves the UE and the controller, but an Apply from
+    # the UE, a Measure or a Feedback from the controller, a TrialReady from the UE act on nothing,
+    # get no answer (not even a WRONG_BOOT Nack) and go to `wrong_role`, as every drop
+    emu = core(Role.EMULATOR, 300, reply_address={Role.UE: UE, Role.CONTROLLER: CTL})
+    forged = [(Apply(1, [1, 0]), Role.UE), (Measure(0, 0), Role.CONTROLLER), (Feedback(1, 1, True), Role.CONTROLLER),
+              (TrialReady(1, 1), Role.UE), (Telemetry({"a": 1}), Role.UE)]
+    assert all(role not in SENDERS[msg.MSG_TYPE] for msg, role in forged[:4])
+    for seq, (msg, role) in enumerate(forged, 1):
+        peer_boot = 300 if seq % 2 else 299  # addressed to us, or to another boot of ours
+        emu.receive_datagram(encode(msg, role=role, boot_id=100 + seq, seq=seq, txn_id=seq, peer_boot_id=peer_boot),
+                             UE, 1.0)
+    assert emu.counters["wrong_role"] == 4
+    events = drain(emu)
+    assert [e.reason for e in events if isinstance(e, DatagramDropped)] == ["wrong_role"] * 4
+    assert of(RequestReceived, events) == [] and emu.datagrams_to_send() == []
+    assert emu.peer_boot_ids == {Role.UE: 105}  # only the (allowed) Telemetry was heard
+    # the same requests from their own roles are served
+    emu.receive_datagram(encode(Apply(1, [1, 0]), role=Role.CONTROLLER, boot_id=7, seq=1, txn_id=9,
+                                peer_boot_id=300), CTL, 2.0)
+    emu.receive_datagram(encode(Measure(0, 0), role=Role.UE, boot_id=105, seq=6, txn_id=10, peer_boot_id=300), UE, 2.0)
+    assert [type(e.message) for e in of(RequestReceived, drain(emu))] == [Apply, Measure]
 
 
 def test_late_replies_are_counted():

@@ -469,8 +469,8 @@ async def test_notification_reaches_a_monitor_that_said_hello(make):
 async def test_oversized_datagram_is_malformed_and_a_maximal_one_is_served(make, raw_socket):
     emu = await make(Role.EMULATOR)
     sock = raw_socket()
-    emu.serve(lambda r: Applied.echo(r.message), {Role.UE: sock.getsockname()})
-    biggest = encode(Apply(1, np.ones(2 * (MAX_DATAGRAM - HEADER_SIZE - 7), np.uint8) * 3, 4), role=Role.UE, boot_id=77, seq=1, txn_id=9,
+    emu.serve(lambda r: Applied.echo(r.message), {Role.CONTROLLER: sock.getsockname()})
+    biggest = encode(Apply(1, np.ones(2 * (MAX_DATAGRAM - HEADER_SIZE - 7), np.uint8) * 3, 4), role=Role.CONTROLLER, boot_id=77, seq=1, txn_id=9,
                      peer_boot_id=emu.boot_id)
     assert len(biggest) == MAX_DATAGRAM
     sock.sendto(b"\x00" * (MAX_DATAGRAM + 1), emu.local_address)
