@@ -77,18 +77,18 @@ async def test_a_malformed_batch_is_dropped_and_counted_and_the_api_keeps_answer
 
 async def test_telemetry_from_a_role_not_served_or_naming_another_daemon_is_refused(watched):
     watch, path = watched
-    # the case: a datagram with the key, header role TOOL, claiming to be the emulator
+    # the case: a datagram with the key, header role TOOL, claiming to be the emulator; a
+    # TOOL may not send Telemetry at all (protocol SENDERS): the watch's endpoint drops it unseen
     async with posing_as(path, "emulator", role=Role.TOOL) as send:
         send(_batch("emulator", {"phase": "owned"}))
-        wait_for(lambda: watch.state()["counters"]["telemetry_refused"] == 1, "the TOOL's batch refused")
     async with posing_as(path, "emulator") as send:  # the emulator speaking for the UE
         send(_batch("ue_agent", {"step": "owned"}))
-        wait_for(lambda: watch.state()["counters"]["telemetry_refused"] == 2, "the emulator's UE batch refused")
+        wait_for(lambda: watch.state()["counters"]["telemetry_refused"] == 1, "the emulator's UE batch refused")
         send(_batch("emulator", {"phase": "ready"}))  # and its own is taken
         st = wait_for(lambda: (s := watch.state())["counters"]["telemetry_batches"] == 1 and s, "its own batch")
     assert st["step"] == "unknown" and st["peers"]["emulator"]["state"] == "ready"
     assert st["peers"]["ue_agent"]["state"] != "owned"
-    assert _metrics(watch)["ris_watch_telemetry_refused_total"] == 2
+    assert _metrics(watch)["ris_watch_telemetry_refused_total"] == 1  # the TOOL's never reached the state
 
 
 def _get(url: str, path: str, host: str | None) -> http.client.HTTPResponse:

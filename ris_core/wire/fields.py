@@ -141,8 +141,12 @@ class Flags(Field):
         self.value_of = {byte: c for c, byte in self.byte_of.items()}
 
     def check(self, name: str, value: tuple) -> tuple[bool, ...]:
-        if value in self.byte_of and all(type(v) is bool for v in value):
-            return value
+        for v in value:
+            if type(v) is not bool:
+                break
+        else:
+            if value in self.byte_of:
+                return value
         for v in value:
             if not isinstance(v, (bool, np.bool_)):
                 raise TypeError(f"{name} must be bool, got {type(v).__name__}")
