@@ -356,9 +356,9 @@ class Json(Field):
             return self.from_wire(name, (), value)
         obj = {} if value is None else value
         if not isinstance(obj, Mapping):
-            raise TypeError(f"{name} must be a mapping")
+            raise TypeError(f"the JSON object must be a mapping, got {type(obj).__name__}")
         if not all(isinstance(k, str) for k in obj):
-            raise TypeError(f"{name} keys must be str")
+            raise TypeError("the JSON object's keys must be str")
         return _json.dumps(dict(obj), allow_nan=False, ensure_ascii=False, separators=(",", ":"),
                            sort_keys=True).encode()
 
@@ -368,5 +368,5 @@ class Json(Field):
     def from_wire(self, name: str, items: tuple, rest: bytes) -> bytes:
         obj = json_loads(rest)
         if not isinstance(obj, dict):
-            raise ValueError(f"{name}: payload is not a JSON object")
+            raise ValueError("payload is not a JSON object")
         return self.check(name, obj)

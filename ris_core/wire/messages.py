@@ -184,7 +184,7 @@ def _compile(cls: type[Message]) -> None:
         items += its
         fmt += codec.fmt
         ns[f"_c{k}"], ns[f"_w{k}"], ns[f"_t{k}"] = codec.check, codec.from_wire, codec.to_wire
-        ns[f"_n{k}"] = f"{cls.__name__}.{names[0]}"
+        ns[f"_n{k}"] = names[0]  # for messages: "Feedback: worse must be bool"
         for j, name in enumerate(names):
             ns[f"_s{k}_{j}"] = cls.__dict__[name].__set__
         value = names[0] if len(names) == 1 else f"({', '.join(names)},)"
