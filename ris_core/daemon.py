@@ -53,6 +53,9 @@ def common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
     parser.add_argument("--peer", action="append", type=parse_peer, default=[], metavar="NAME=HOST:PORT",
                         help="send to this address for peer NAME instead of the config's (e.g. through a relay)")
+    parser.add_argument("--key-file", default=None, metavar="PATH",
+                        help="the shared key file, instead of the config's network.key_file (a systemd unit "
+                             "passes its credential: --key-file %%d/testbed.key)")
 
 
 @dataclass
@@ -267,6 +270,8 @@ def run_daemon(
     log = get_logger(name)
     try:
         cfg = load_config(args.config)
+        if args.key_file:  # checked like the config's own key file, by check_shared_config
+            cfg["network"]["key_file"] = os.path.abspath(args.key_file)
         check_shared_config(cfg, array_needs)
     except ConfigError as exc:
         print(f"{name}: error: {exc}", file=sys.stderr)

@@ -122,6 +122,38 @@ def test_a_missing_key_is_one_line_that_says_to_run_keygen(tmp_path, monkeypatch
     assert "network.key_file" in line and "ris-testbed keygen" in line and str(cfg) in line
 
 
+def test_key_file_on_the_command_line_is_the_key_the_daemon_uses(tmp_path, monkeypatch):
+    """--key-file (what a systemd unit passes: its credential) replaces network.key_file and is
+    checked as it would be: a daemon starts with it, and refuses a missing or too open one."""
+    import argparse
+
+    from ris_core import daemon
+
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))  # no key at the default place
+    cfg_path = _write(tmp_path, "c.yaml", {"network": {n: {"port": 0} for n in ("emulator", "controller", "ue_agent", "tool")}})
+    key = tmp_path / "cred" / "testbed.key"
+    key.parent.mkdir()
+    key.write_text("cd" * 32 + "\n")
+    key.chmod(0o400)  # as systemd's LoadCredential= leaves it
+    seen = {}
+
+    async def serve(args, cfg, stop):
+        seen["key"] = Network.from_config(cfg, "emulator").key
+        return 0
+
+    def run(*argv):
+        parser = argparse.ArgumentParser(prog="t")
+        daemon.common_arguments(parser)
+        return daemon.run_daemon("t", parser, serve, ["--config", str(cfg_path), *argv], network_name="emulator")
+
+    assert run("--key-file", str(key)) == 0
+    assert seen["key"] == bytes.fromhex("cd" * 32)
+    assert run() == 2  # the config's own (default) key file does not exist
+    assert run("--key-file", str(tmp_path / "nowhere.key")) == 2
+    key.chmod(0o644)
+    assert run("--key-file", str(key)) == 2
+
+
 # --- 4. one validation everywhere -----------------------------------------------------------------
 
 def _check_cases(tmp_path):
