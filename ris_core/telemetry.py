@@ -24,7 +24,7 @@ protocol's 4 bits per element at most): ``"0110..."``.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -288,17 +288,22 @@ def _point(v: Any) -> list[float] | None:
     return [_real(c) for c in v]
 
 
-def _counters(v: Any) -> dict[str, int]:
+def _known_fields(v: Any, checks: Mapping[str, Callable[[Any], Any]]) -> dict:
+    """The keys of ``v`` that ``checks`` knows, each checked (others are left out, not passed on)."""
     if not isinstance(v, Mapping):
         raise TelemetryError("expected an object")
     out = {}
-    for k in _COUNTERS:
+    for k, check in checks.items():
         if k in v:
             try:
-                out[k] = _count(v[k])
+                out[k] = check(v[k])
             except TelemetryError as exc:
                 raise TelemetryError(f"{k}: {exc}") from None
     return out
+
+
+def _counters(v: Any) -> dict[str, int]:
+    return _known_fields(v, {k: _count for k in _COUNTERS})
 
 
 _COUNTERS = ("retransmissions", "drops", "timeouts", "silences", "send_errors")  # endpoint_summary's
@@ -343,16 +348,7 @@ def _event(ev: Any) -> list | None:
 def _state(st: Any) -> dict | None:
     if st is None:
         return None
-    if not isinstance(st, Mapping):
-        raise TelemetryError("expected an object")
-    out = {}
-    for k, check in _STATE.items():
-        if k in st:
-            try:
-                out[k] = check(st[k])
-            except TelemetryError as exc:
-                raise TelemetryError(f"{k}: {exc}") from None
-    return out
+    return _known_fields(st, _STATE)
 
 
 def _field(check, v: Any, where: str):
