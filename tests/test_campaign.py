@@ -1,6 +1,7 @@
 """ris-testbed campaign: Dask points equal simulate bit for bit, a separate scheduler gives the same
 summary.csv, a killed campaign resumes with only the missing points, bad grids are one line."""
 
+import contextlib
 import copy
 import json
 import math
@@ -119,10 +120,13 @@ def _free_scheduler(tmp: Path):
                                "--scheduler-file", str(sched_file)], stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)]
     deadline = time.monotonic() + 60
-    while not sched_file.exists() and time.monotonic() < deadline:
-        time.sleep(0.1)
-    time.sleep(0.2)
-    address = json.loads(sched_file.read_text())["address"]
+    address = None
+    while address is None and time.monotonic() < deadline:  # until the file is there, whole
+        with contextlib.suppress(OSError, ValueError, KeyError):
+            address = json.loads(sched_file.read_text())["address"]
+        if address is None:
+            time.sleep(0.1)
+    assert address, "the dask scheduler wrote no address"
     procs.append(subprocess.Popen([str(dask_bin), "worker", address, "--host", "127.0.0.1", "--nthreads", "1",
                                    "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
     return address, procs

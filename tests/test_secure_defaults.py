@@ -107,8 +107,14 @@ def test_the_shipped_config_after_keygen_drops_and_counts_an_untagged_forgery(tm
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.bind(("127.0.0.1", 0))
             s.sendto(forged, (emu["host"], emu["port"]))
-        time.sleep(0.3)
-        after = asyncio.run(query_status(run_cfg, ("emulator",), timeout_s=2.0))["emulator"]
+        got = {}
+
+        def counted() -> bool:
+            got["after"] = asyncio.run(query_status(run_cfg, ("emulator",), timeout_s=2.0))["emulator"]
+            return got["after"]["counters"]["unauthenticated"] > before["counters"]["unauthenticated"]
+
+        wait_for(counted, 20, "the emulator to count the forgery")
+        after = got["after"]
     assert after["counters"]["unauthenticated"] == before["counters"]["unauthenticated"] + 1
     assert after["config_id"] == before["config_id"] and after["configuration"] == before["configuration"]
 

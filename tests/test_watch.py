@@ -14,7 +14,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from ris_core.telemetry import TelemetryBatcher, encode_states
 from ris_testbed.watch.state import WatchState
-from watch_harness import Watch, live_scan, monitored_config, moving_config
+from watch_harness import Watch, live_scan, monitored_config, moving_config, wait_for
 
 
 def _batch(b, now, state):
@@ -64,7 +64,7 @@ def test_watch_serves_a_running_scan_state_and_metrics_then_replays_it(tmp_path)
             subgroups.append(st["subgroup"])
             time.sleep(0.1)
         assert daemons.wait("ue_agent", 120) == 0
-        time.sleep(0.3)  # the agent's last batch
+        wait_for(lambda: watch.state()["run"]["status"] == "finished", "the agent's last batch")
         final = watch.state()
         metrics = {f.name: f for f in text_string_to_metric_families(watch.get("metrics").decode())}
     assert len(set(seen)) >= 3 and seen == sorted(seen)  # the position index grows while it scans
@@ -162,8 +162,7 @@ def test_one_watch_follows_its_config_file_across_runs_on_new_ports(tmp_path):
                 d.start("controller")
                 d.start("ue_agent", "--threshold-dbm", "-60", "--out", str(tmp_path / f"out{run}"))
                 assert d.wait("ue_agent", 120) == 0
-                time.sleep(0.3)
-                st = watch.state()
+                st = wait_for(lambda: (s := watch.state())["positions_recorded"] == 12 and s, "the agent's last batch")
             assert st["generation"] == run and st["positions_recorded"] == 12
             assert st["peers"]["ue_agent"]["state"] != "unknown"
     assert "config_reloaded" in (tmp_path / "watch.log").read_text()
@@ -188,7 +187,7 @@ def test_watch_follows_a_moving_ue_along_its_path_then_replays_it(tmp_path):
                 seen.append(st)
             time.sleep(0.1)
         assert daemons.wait("ue_agent", 120) == 0
-        time.sleep(0.3)  # the agent's last batch
+        wait_for(lambda: watch.state()["run"]["status"] == "finished", "the agent's last batch")
         final = watch.state()
     assert final["scan_mode"] == "continuous" and final["mode"] == "live"
     assert len(seen) >= 10, "the view saw too little of a 4.5 s scan"
