@@ -285,9 +285,10 @@ def bench_cores(trials: int = 2000, max_trials: int = 100, repeats: int = 5) -> 
 
 
 def bench_endpoint_core(trials: int = 2000, repeats: int = 5, key: bytes | None = None) -> dict:
-    """Two endpoint cores on a hand-stepped clock, per trial: a trial's three request/reply
-    exchanges (Feedback, Apply, Measure: six datagrams), each encoded, decoded, matched, served
-    and cached, with the trial's real messages."""
+    """The loop's endpoint cores on a hand-stepped clock, per trial: a trial's three request/reply
+    exchanges (the UE's Feedback to the controller, the controller's Apply to the emulator, the
+    UE's Measure to the emulator: six datagrams), each encoded, decoded, matched, served and
+    cached, with the trial's real messages and the roles that may send them."""
     from ris_core.endpoint import EndpointCore, ReplyReceived, RequestReceived
     from ris_core.protocol import Applied, Apply, Feedback, Hello, Measure, Readings, Role, TrialReady
 
@@ -295,32 +296,39 @@ def bench_endpoint_core(trials: int = 2000, repeats: int = 5, key: bytes | None 
     states = rng.integers(0, 2, 127, dtype=np.uint8)
     replies = {Feedback: TrialReady(1, 2, "G1_10"), Apply: Applied(1, states, 1),
                Measure: Readings(1, 2, tuple(float(x) for x in rng.uniform(-80.0, -50.0, 5)), -61.5)}
-    requests = (Feedback(1, 1, True), Apply(1, states, 1), Measure(1, 2, 5))
-    a_addr, b_addr = ("a", 1), ("b", 2)
+    addr = {Role.UE: ("ue", 1), Role.CONTROLLER: ("controller", 2), Role.EMULATOR: ("emulator", 3)}
+    exchanges = ((Role.UE, Role.CONTROLLER, Feedback(1, 1, True)), (Role.CONTROLLER, Role.EMULATOR, Apply(1, states, 1)),
+                 (Role.UE, Role.EMULATOR, Measure(1, 2, 5)))
+
+    def exchange(src, dst, request, now) -> None:
+        src.send_request(addr[dst.role], request, now)
+        for data, _ in src.datagrams_to_send(now):
+            dst.receive_datagram(data, addr[src.role], now)
+        ev = dst.next_event()
+        assert type(ev) is RequestReceived
+        dst.send_reply(ev, replies[type(request)], now)
+        for data, _ in dst.datagrams_to_send(now):
+            src.receive_datagram(data, addr[dst.role], now)
+        assert type(src.next_event()) is ReplyReceived
 
     def run() -> int:
-        a = EndpointCore(Role.UE, boot_id=11, key=key, require_auth=key is not None, reply_address={Role.CONTROLLER: b_addr})
-        b = EndpointCore(Role.CONTROLLER, boot_id=22, key=key, require_auth=key is not None, reply_address={Role.UE: a_addr})
+        cores = {role: EndpointCore(role, boot_id=11 + int(role), key=key, require_auth=key is not None,
+                                    reply_address={r: a for r, a in addr.items() if r is not role})
+                 for role in addr}
         now = 0.0
-        a.send_request(b_addr, Hello(), now)  # learn each other's boot first, as a daemon does once
-        for data, _ in a.datagrams_to_send(now):
-            b.receive_datagram(data, a_addr, now)
-        for data, _ in b.datagrams_to_send(now):
-            a.receive_datagram(data, b_addr, now)
-        while a.next_event() is not None:
-            pass
+        for src, dst in ((cores[s], cores[d]) for s, d, _ in exchanges):
+            # learn each other's boot first, as a daemon does once (the core answers a Hello itself)
+            src.send_request(addr[dst.role], Hello(), now)
+            for data, _ in src.datagrams_to_send(now):
+                dst.receive_datagram(data, addr[src.role], now)
+            for data, _ in dst.datagrams_to_send(now):
+                src.receive_datagram(data, addr[dst.role], now)
+            while src.next_event() is not None:
+                pass
         for _ in range(trials):
-            for request in requests:
+            for src, dst, request in exchanges:
                 now += 1e-4
-                a.send_request(b_addr, request, now)
-                for data, _ in a.datagrams_to_send(now):
-                    b.receive_datagram(data, a_addr, now)
-                ev = b.next_event()
-                assert type(ev) is RequestReceived
-                b.send_reply(ev, replies[type(request)], now)
-                for data, _ in b.datagrams_to_send(now):
-                    a.receive_datagram(data, b_addr, now)
-                assert type(a.next_event()) is ReplyReceived
+                exchange(cores[src], cores[dst], request, now)
         return trials
 
     return _per_trial(run, repeats)
