@@ -9,6 +9,8 @@ import os
 import shutil
 import tempfile
 
+import pytest
+
 # The default key file is ~/.config/ris-testbed/testbed.key: the suite must never read or write the
 # user's key, so home is a fresh directory (a test that needs a key makes one, mode 0600).
 _home = tempfile.mkdtemp(prefix="ris-testbed-home-")
@@ -33,6 +35,8 @@ os.environ.setdefault("RIS_TESTBED_PORT_RANGE", f"{10_000 + 2_500 * (_index % 9)
 # drivers' timeouts and sleeps cost no wall time: mark them (or a module, with pytestmark)
 # `virtual_clock`; a test marked `real_io` (a real socket or pty) runs on the ordinary loop.
 def pytest_configure(config):
+    config.addinivalue_line("markers", "slow: starts processes (daemons, a browser, Dask) or runs whole "
+                                       "simulations; `make test-fast` leaves these out")
     config.addinivalue_line("markers", "virtual_clock: run on a loop whose clock jumps to the next timer")
     config.addinivalue_line("markers", "real_io: real sockets or ptys: the ordinary event loop, even in a "
                                        "virtual_clock module")
@@ -44,3 +48,23 @@ def pytest_asyncio_loop_factories(config, item):
 
         return {"virtual_clock": VirtualClockLoop}
     return {"asyncio": asyncio.new_event_loop}
+
+
+# The modules whose tests start OS processes (daemons, demo, Chromium, Dask) or simulate whole
+# scans: `make test-fast` (pytest -m "not slow") is the rest, the in-memory suite for the edit-test
+# loop. `make test` and CI run everything.
+SLOW_MODULES = frozenset({
+    "test_algorithms", "test_auth_e2e", "test_bench", "test_bench_optimum", "test_campaign", "test_chaos",
+    "test_daemons", "test_fake_device_cli", "test_fake_lab", "test_hardware_loop", "test_hardware_path",
+    "test_hostile", "test_kept_figure", "test_light_install", "test_loss_bound", "test_mobility", "test_plots",
+    "test_progress", "test_reliability_config", "test_reliability_faults", "test_reliability_silent",
+    "test_reliability_udp", "test_replay_after_restart", "test_restarts", "test_resume_records",
+    "test_run_figures", "test_run_identity", "test_run_record", "test_runs", "test_secure_defaults",
+    "test_simperf", "test_simulate", "test_user_files", "test_watch", "test_watch_browser", "test_watch_runs",
+})
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.module is not None and item.module.__name__.rpartition(".")[2] in SLOW_MODULES:
+            item.add_marker(pytest.mark.slow)

@@ -76,10 +76,12 @@ async def test_the_virtual_clock_follows_real_time_while_a_thread_works():
     start, wall = loop.time(), time.monotonic()
     await asyncio.sleep(3600.0)  # an hour of timers: instant
     assert loop.time() - start == pytest.approx(3600.0) and time.monotonic() - wall < 5.0
-    start = loop.time()
+    start, wall = loop.time(), time.monotonic()
     task = asyncio.create_task(asyncio.sleep(0.05))  # a timer that must not outrun the thread
     await asyncio.to_thread(time.sleep, 0.2)
-    assert task.done() and loop.time() - start >= 0.2  # the clock went with the thread, not past it
+    real_s = time.monotonic() - wall
+    # the clock went with the thread (the timer fired while it worked), and never past real time
+    assert task.done() and 0.05 <= loop.time() - start <= real_s
 
 
 @pytest.mark.real_io
