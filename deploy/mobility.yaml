@@ -16,3 +16,4 @@ network:
   # run directory when this file is missing) authenticate with what `ris-testbed keygen` writes.
   key_file: ~/.config/ris-testbed/testbed.key
   require_auth: true
+  monitor: {host: 127.0.0.1, port: 47814}  # `ris-testbed watch --config` this file (as deploy/testbed.yaml)

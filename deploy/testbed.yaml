@@ -82,6 +82,8 @@ network:
   controller: {host: 127.0.0.1, port: 47811}
   ue_agent: {host: 127.0.0.1, port: 47812}
   tool: {host: 127.0.0.1, port: 47813}   # where `ris-testbed status` listens for replies
+  monitor: {host: 127.0.0.1, port: 47814}  # where `ris-testbed watch` listens; until one greets them
+                                          # the daemons send it nothing (null host: no telemetry at all)
   rto_s: 0.05
   max_tries: 8
   peer_timeout_s: 60.0
