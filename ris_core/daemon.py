@@ -3,7 +3,7 @@
 Each daemon is a thin asyncio shell around its sans-IO core. This module gives them the same
 command-line surface (``--config``, ``--log-format``, ``--peer NAME=HOST:PORT``), the same error
 handling (a user's mistake or a port in use: one line, exit status 2; a result file that cannot be
-written: one line, exit status 74; SIGINT/SIGTERM: clean exit 0) and the same view of the network
+written: one line, exit status 74; SIGINT/SIGTERM/SIGHUP: a clean stop) and the same view of the network
 section. :func:`check_shared_config` is the one validation every daemon and ``ris-testbed config
 --check`` run at start.
 """
@@ -30,6 +30,7 @@ from .protocol import Role
 from .transaction import RetransmissionPolicy
 
 __all__ = ["NAMES", "ROLE_OF", "Network", "common_arguments", "run_daemon", "parse_peer", "check_shared_config",
+           "bind_error", "STOP_SIGNALS", "stop_on_signals", "DefaultsHelpFormatter",
            "event_loop_factory", "running_loop_name", "load_network_key", "OneLineArgumentParser",
            "one_line_errors", "EX_IOERR"]
 
@@ -50,7 +51,8 @@ def common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default=None, help="YAML config (default: the embedded paper scenario)")
     parser.add_argument("--log-format", choices=("console", "json"), default=None,
                         help="log format (default: console on a terminal, JSON otherwise)")
-    parser.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"))
+    parser.add_argument("--log-level", default="info", choices=("debug", "info", "warning", "error"),
+                        help="log lines from this level up")
     parser.add_argument("--peer", action="append", type=parse_peer, default=[], metavar="NAME=HOST:PORT",
                         help="send to this address for peer NAME instead of the config's (e.g. through a relay)")
 
@@ -187,32 +189,65 @@ def _resolve_bind_host(cfg: Mapping, network_name: str) -> None:
         raise ConfigError(f"{source_of(cfg)}: network.{network_name}.host: cannot resolve {host!r}: {exc}") from None
 
 
+class DefaultsHelpFormatter(argparse.HelpFormatter):
+    """``--help`` shows every option's default: appended as ``(default: X)`` where the help text
+    does not already say it (argparse's ArgumentDefaultsHelpFormatter adds it everywhere, also
+    ``(default: None)`` to options whose help explains what leaving them out means)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text.lower() or not action.option_strings or action.default in (None, False, [], ()):
+            return text
+        if action.default is argparse.SUPPRESS or isinstance(action, argparse._VersionAction):
+            return text
+        return f"{text} (default: %(default)s)"
+
+
 class OneLineArgumentParser(argparse.ArgumentParser):
     """A usage error as one line (``prog: error: ...``) and exit status 2, without argparse's
-    usage block (``--help`` still shows it)."""
+    usage block (``--help`` still shows it, with every default: :class:`DefaultsHelpFormatter`)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", DefaultsHelpFormatter)
+        super().__init__(*args, **kwargs)
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
 
 
 def one_line_errors(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Give an existing parser :class:`OneLineArgumentParser`'s error handling."""
+    """Give an existing parser :class:`OneLineArgumentParser`'s error handling and help."""
     parser.error = types.MethodType(OneLineArgumentParser.error, parser)
+    if parser.formatter_class is argparse.HelpFormatter:
+        parser.formatter_class = DefaultsHelpFormatter
     return parser
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 @contextlib.contextmanager
 def stop_on_signals(stop: asyncio.Event):
-    """Set ``stop`` on SIGINT/SIGTERM while the block runs, then restore the default handling.
+    """Set ``stop`` on SIGINT, SIGTERM or SIGHUP while the block runs, then restore the default
+    handling; ``stop.signal`` is the first signal that came (None until one does).
 
-    Where the running loop cannot take signal handlers (off the main thread, Windows) nothing is
-    installed and the process keeps the default behaviour.
+    SIGHUP (the terminal closed, an ssh session dropped) stops as SIGTERM does: cleanly, the run
+    directory saying ``interrupted``, where its default would kill the process mid-write and leave
+    ``running``. Where the running loop cannot take signal handlers (off the main thread, Windows)
+    nothing is installed and the process keeps the default behaviour.
     """
     loop = asyncio.get_running_loop()
     installed = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    stop.signal = None
+
+    def on_signal(sig: signal.Signals) -> None:
+        if stop.signal is None:
+            stop.signal = sig
+        stop.set()
+
+    for sig in STOP_SIGNALS:
         try:
-            loop.add_signal_handler(sig, stop.set)
+            loop.add_signal_handler(sig, on_signal, sig)
             installed.append(sig)
         except (NotImplementedError, RuntimeError):
             pass
@@ -244,6 +279,18 @@ def event_loop_factory(cfg: Mapping):
 def running_loop_name() -> str:
     """"uvloop" or "asyncio": the event loop this daemon runs on (logged at start)."""
     return "uvloop" if type(asyncio.get_running_loop()).__module__.startswith("uvloop") else "asyncio"
+
+
+def bind_error(cfg: Mapping, name: str, network_name: str, exc: OSError) -> str:
+    """The one line for an address this daemon cannot bind: which address and key, and, where it
+    is in use, the likeliest cause: the same daemon already running (a second terminal, a unit)."""
+    bind = cfg["network"][network_name]
+    src = source_of(cfg)
+    line = f"cannot bind {bind['host']}:{bind['port']}: {exc.strerror} ({src}: network.{network_name})"
+    if exc.errno == errno.EADDRINUSE:
+        line += (f"; another {name} may already be running there (`ris-testbed status --config {src}` "
+                 "asks it), or give this one another port")
+    return line
 
 
 def run_daemon(
@@ -306,7 +353,7 @@ def run_daemon(
                   file=sys.stderr)
             return 2
         if exc.errno in (errno.EADDRINUSE, errno.EADDRNOTAVAIL, errno.EACCES):
-            print(f"{name}: error: cannot bind: {exc.strerror} ({source_of(cfg)}: network.{network_name})", file=sys.stderr)
+            print(f"{name}: error: {bind_error(cfg, name, network_name, exc)}", file=sys.stderr)
             return 2
         raise
     except DeviceError as exc:
