@@ -2,7 +2,10 @@
 
 Each ``--out`` of the ue-agent holds ``run.json``: the effective configuration, :func:`run_hash`
 over the keys that change what the run measures, the threshold, the algorithm, the seeds, the
-project's version, start and end times, the host and a status (running / complete / interrupted).
+project's version, start and end times, the host, a status (running / complete / interrupted /
+failed) and an ``events`` list (a peer that restarted mid-scan, the signal that stopped it).
+``complete`` means every position (a continuous scan: the whole path) is recorded; a scan that
+records nothing is never complete.
 A process resumes a run only when its hash is the one recorded; anything else is refused with one
 line that says what differs and how to start a new run (``--fresh`` moves the old run aside into a
 sibling directory; nothing is ever deleted). A directory holding result files but no ``run.json``
@@ -50,6 +53,7 @@ class Status:
     RUNNING = "running"
     COMPLETE = "complete"
     INTERRUPTED = "interrupted"
+    FAILED = "failed"  # ended without recording the scan (e.g. peers running another config)
 
 
 class RunDirError(ConfigError):
@@ -294,6 +298,9 @@ class RunDir:
             "host": socket.gethostname(),
             "started": old["started"] if resume and old.get("started") else now,
             "resumed": ([*old.get("resumed", []), now] if resume else []),
+            # what happened to the run besides its records: a peer that restarted mid-scan, a stop
+            # by a signal (add_event); a resumed run keeps its earlier ones
+            "events": ([*old.get("events", [])] if resume and isinstance(old.get("events"), list) else []),
             "ended": None,
             "config_source": str(cfg.get("_source", "<config>")),
             "result_keys": keys,
@@ -312,6 +319,16 @@ class RunDir:
 
     def write_manifest(self) -> None:
         write_json_atomic(self.path / MANIFEST, self.manifest)
+
+    def add_event(self, event: str, **fields) -> dict:
+        """Record one event of the run in ``run.json`` at once (``{"t": ..., "event": ..., **fields}``):
+        rare things an operator must see afterwards (a peer restarted mid-scan), so one atomic
+        rewrite of the manifest each is cheap. Returns the event."""
+        entry = {"t": _now(), "event": event, **fields}
+        if self.manifest is not None:
+            self.manifest.setdefault("events", []).append(entry)
+            self.write_manifest()
+        return entry
 
     def finish(self, status: str, **fields) -> None:
         """Record how the run ended (``complete`` or ``interrupted``) and when."""
