@@ -19,6 +19,7 @@ import numpy as np
 
 from ris_core.results import RESULT_COLUMNS, TRACE_COLUMNS
 from ris_core.scan import scan_positions
+from ue_agent.records import GROUP_MAX_POSITIONS
 from ue_agent.resume import prune_trace, recorded_positions
 
 from test_reliability_support import (
@@ -155,8 +156,9 @@ def test_ue_agent_kill9_leaves_whole_files_and_the_resumed_scan_records_each_pos
             n = len(res)
             assert n >= killed_after
             # the trace ends at a complete position: everything before the last recorded position
-            # is complete, and nothing lies beyond the position being recorded at the kill
-            assert all(int(t["position_index"]) <= n for t in trace)
+            # is complete, and nothing lies beyond the group being recorded at the kill (positions
+            # are written in groups: ue_agent/records.py)
+            assert all(int(t["position_index"]) < n + GROUP_MAX_POSITIONS for t in trace)
             for i in range(n):
                 assert sum(1 for t in trace if int(t["position_index"]) == i) == int(res[i]["trials"])
             d.start("ue_agent", "--threshold-dbm", str(THRESHOLD), "--out", str(out))

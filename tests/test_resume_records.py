@@ -32,6 +32,7 @@ from ris_core.rundir import RunDir, RunDirError, run_hash
 from ris_core.scan import scan_positions
 from ris_core.telemetry import encode_states
 from ue_agent.daemon import main as ue_main
+from ue_agent.records import GROUP_MAX_POSITIONS
 from ue_agent.resume import begin_run
 
 from test_reliability_support import DaemonSet, fast_config, rows, run_config, start_three, wait_positions
@@ -199,6 +200,8 @@ def _bad_kept(case: str, out: Path, n: int) -> str:
         doc["after_position"] = n if case == "later after a torn line" else n + 1
         if case == "later after a torn line":
             doc.pop("kept_before", None)
+        else:  # a group that begins after a position results.csv does not hold (none is written so)
+            doc["first_position"], doc["log"] = n + 1, []
         p.write_text(json.dumps(doc))
         return f"after_position {doc['after_position']}, but the last position results.csv records is {n - 1}"
     raise AssertionError(case)
@@ -220,7 +223,9 @@ def test_kept_json_one_ahead_with_its_starting_configuration_resumes_from_that_o
     doc = _kept(out)
     assert doc["after_position"] == interrupted.n - 1 and len(doc["kept_before"]) == len(doc["kept"])
     began = [(s + 1) % len(interrupted.cfg["scenario"]["ris"]["alphabet"]) for s in doc["kept"]]  # not `kept`
-    doc.update(after_position=interrupted.n, kept=[0] * len(began), kept_before=began)
+    # (the group the crash took begins at the first unrecorded position: ue_agent/records.py)
+    doc.update(after_position=interrupted.n, first_position=interrupted.n, kept=[0] * len(began), kept_before=began,
+               log=[])
     (out / "kept.json").write_text(json.dumps(doc))
     log = out / "kept.csv"  # without rows that would contradict `began`
     log.write_bytes(_lines(log)[0])
@@ -246,10 +251,12 @@ def test_trace_rows_that_do_not_match_results_are_refused(interrupted, tmp_path,
         trace.write_bytes(trace.read_bytes() + lines[-1].replace(b"algorithm1,", b"random_max,", 1))
         said = f"line {len(lines) + 1}: a row of random_max"
     elif case == "beyond":
+        # beyond the one group of unrecorded positions a crash can leave (ue_agent/records.py)
         cells = lines[-1].decode().split(",")
-        cells[2] = str(n + 1)
+        cells[2] = str(n + GROUP_MAX_POSITIONS)
         trace.write_bytes(trace.read_bytes() + ",".join(cells).encode())
-        said = f"line {len(lines) + 1}: a trial of position {n + 1}, but results.csv records positions 0-{n - 1}"
+        said = (f"line {len(lines) + 1}: a trial of position {n + GROUP_MAX_POSITIONS}, but results.csv records "
+                f"positions 0-{n - 1}")
     else:
         per = [int(r["trials"]) for r in rows(out / "results.csv")]
         i = next(k for k, t in enumerate(per) if t)  # a position that adapted
@@ -280,14 +287,28 @@ def test_a_kept_csv_row_a_crash_took_is_written_again_and_a_contradicting_one_is
     n = interrupted.n
     log = out / "kept.csv"
     header = _lines(log)[0]
-    # the row of position n - 1 lost between results.csv and kept.csv: the last one is older
+    whole = log.read_bytes()
+
+    def checked_resume():
+        rundir = RunDir(out).lock(claim=False)
+        try:
+            return begin_run(rundir, interrupted.cfg, scan_positions(interrupted.cfg), THRESHOLD, fresh=False)
+        finally:
+            rundir.close()
+
+    # written in groups: the last group's rows lost between results.csv and kept.csv are the ones
+    # kept.json holds, and written again they make kept.csv what it was
+    doc = _kept(out)
+    first = doc["first_position"]
+    assert doc["log"], "the first position of a process always logs its configuration"
+    log.write_bytes(header + b"".join(ln for ln in _lines(log)[1:] if int(ln.split(b",")[0]) < first))
+    checked = checked_resume()
+    assert checked.kept_row and log.read_bytes() + checked.kept_row.encode() == whole
+    # a kept.json of one position at a time (no group log): the row of position n - 1 lost, the
+    # last one older
+    (out / "kept.json").write_text(json.dumps({k: v for k, v in doc.items() if k not in ("log", "first_position")}))
     log.write_bytes(header + f"0,{_other_states(interrupted, out)}\n".encode())
-    rundir = RunDir(out).lock(claim=False)
-    try:
-        checked = begin_run(rundir, interrupted.cfg, scan_positions(interrupted.cfg), THRESHOLD, fresh=False)
-    finally:
-        rundir.close()
-    assert checked.kept_row == f"{n - 1},{encode_states(_kept(out)['kept'])}\n"
+    assert checked_resume().kept_row == f"{n - 1},{encode_states(_kept(out)['kept'])}\n"
     # a row of the last recorded position that kept.json contradicts
     log.write_bytes(header + f"{n - 1},{_other_states(interrupted, out)}\n".encode())
     line = _refused(interrupted, out, tmp_path, capsys)

@@ -27,6 +27,7 @@ import argparse
 import asyncio
 import contextlib
 import math
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -36,11 +37,10 @@ import numpy as np
 from ris_core.config import THRESHOLD_DBM, Num, dump_config, option_type, source_of
 from ris_core.daemon import Network, common_arguments, run_daemon, running_loop_name
 from ris_core.drivers import PathFollower, create_driver
-from ris_core.errors import ConfigError, DeviceError
+from ris_core.errors import DeviceError
 from ris_core.log import get_logger
 from ris_core import loop
 from ris_core.protocol import FinishReason, Nack, NackCode, Role, RunStarted, StartRun, StatusReply, StatusRequest
-from ris_core.progress import ProgressReporter, is_interactive
 from ris_core.results import (
     KEPT_COLUMNS, KEPT_TIMELINE_COLUMNS, RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, read_rows, write_atomic, write_json_atomic,
 )
@@ -56,9 +56,18 @@ from ris_core.mobility import TIMELINE_COLUMNS, TimelineLines, Trajectory, is_co
 
 from . import core as ue
 from .mobile import MovingUeCore
+from .records import PositionRecords
+from .shell import _path_follower_class, _progress, _refuse_timed_path, _takes, events_line, timeline_arrays
 from .resume import begin_run, prune_trace
 
 log = get_logger("ue-agent")
+
+
+class NothingRecorded(DeviceError):
+    """The scan ended without recording it (run.json: ``failed``, exit 1)."""
+
+
+_PEER_NAMES = {Role.EMULATOR: "channel-emulator", Role.CONTROLLER: "ris-controller"}
 
 
 class Agent:
@@ -83,6 +92,9 @@ class Agent:
         self._sensor_measure = getattr(sensor, "measure", None)
         self.counters = {"positions": 0, "controller_nacks": 0, "controller_silent": 0, "re_moves": 0}
         self.done = asyncio.Event()
+        self.rundir: RunDir | None = None  # where peer restarts are recorded (run.json events)
+        self.events: list[dict] = []  # this process's events, for the summary
+        self.start_index = 0
         self._device_restarted = False
         self._last_move: loop.MoveTo | None = None
         self._silent: dict[type, object] = {}  # the controller-silent warning, per request type
@@ -92,6 +104,7 @@ class Agent:
         self.kept = None  # the configuration the controller keeps now, as it told us
         self._kept_before = None  # ... and the one the current position was measured from
         self.kept_file: Path | None = out / "kept.json"
+        self.records: PositionRecords | None = None  # a stop-and-go scan's, once the run's id is known
         self.trials_run = 0
         self.started_at = 0.0
         # a continuous scan: one timeline.csv row per measurement, written in batches
@@ -268,6 +281,16 @@ class Agent:
             self.telemetry.add(["kept", self.core.index, states_text(reply.states)])
 
     def on_peer_restart(self, role: Role, boot_id: int) -> None:
+        if role in _PEER_NAMES and self.rundir is not None:
+            # The run goes on, but what it measures after this may differ from an undisturbed run
+            # (a controller that lost its kept configuration, an emulator that lost the UE's place):
+            # run.json says so, and so does the summary at the end.
+            recorded = self.start_index + self.recorded
+            log.warning("peer_restarted", peer=_PEER_NAMES[role], boot_id=boot_id, position_index=self.core.index)
+            with contextlib.suppress(OSError):  # the records matter more than this note of them
+                self.events.append(self.rundir.add_event("peer_restarted", peer=_PEER_NAMES[role], boot_id=boot_id,
+                                                         position_index=self.core.index,
+                                                         positions_recorded=recorded))
         if role == Role.EMULATOR:
             # The positioner may have lost the position (an emulator that restarted has none).
             self._device_restarted = True
@@ -342,13 +365,13 @@ class Agent:
                 await self._move(act)
                 todo.extend(core.handle(loop.PositionReached(act.position_index)))
             elif kind is loop.RecordPosition:
-                # trace first: a position in results.csv always has its trials on disk
-                self.trace.append_text("".join(map(self._lines.trial_line, self._trials)))
-                self.trials_run += len(self._trials)
-                self._trials = []
-                self._save_kept(act.position_index)
-                self.results.append_text(self._lines.position_line(act))
-                self._log_kept(act.position_index)
+                # written in groups, trace first: a position in results.csv always has its trials
+                # on disk, and kept.json the configuration to resume from (ue_agent/records.py)
+                trials, self._trials = self._trials, []
+                self.trials_run += len(trials)
+                before, self._kept_before = self._kept_before, self.kept
+                self.records.add(act.position_index, "".join(map(self._lines.trial_line, trials)),
+                                 self._lines.position_line(act), self.kept, before)
                 self.counters["positions"] += 1
                 if self.telemetry is not None:
                     self.telemetry.add(["position", act.position_index, num(act.measured_dbm), num(act.truth_dbm),
@@ -357,27 +380,10 @@ class Agent:
                 if self._unplaced:
                     await self.place_rows()
                 self.flush_timeline()
+                if self.records is not None:
+                    self.records.flush()
                 self.done.set()
                 return
-
-    def _save_kept(self, position_index: int) -> None:
-        """What a resume needs to go on exactly where this run stopped: the configuration kept after
-        the last recorded position. Written before its results row, with the one the position was
-        measured from: a crash between the two resumes from that one (ue_agent/resume.py)."""
-        if self.kept is not None and self.kept_file is not None:
-            before = self.kept if self._kept_before is None else self._kept_before
-            write_json_atomic(self.kept_file, {"run_id": f"{self.run_id:016x}", "after_position": position_index,
-                                               "kept": self.kept.tolist(), "kept_before": before.tolist()})
-
-    def _log_kept(self, position_index: int) -> None:
-        self._kept_before = self.kept
-        if self.kept is not None:
-            # After results.csv: a row never names a position that is not recorded. The first
-            # position of each process writes one, so a resumed run's history is whole.
-            text = encode_states(self.kept)
-            if text != self._kept_logged:
-                self.kept_log.append_text(f"{position_index},{text}\n")
-                self._kept_logged = text
 
     async def _move(self, act: loop.MoveTo) -> None:
         self._last_move = act
@@ -418,9 +424,16 @@ class Agent:
             raise DeviceError(f"power sensor returned {len(readings)} readings, asked for {act.n}")
         return list(readings), math.nan
 
+    @property
+    def recorded(self) -> int:
+        """Positions this process has on disk (a stop-and-go scan's are written in groups)."""
+        return self.records.written if self.records is not None else self.counters["positions"]
+
     def close(self) -> None:
         try:
             self.flush_timeline()  # the rows measured before a stop are kept
+            if self.records is not None:
+                self.records.flush()
         finally:
             for f in (self.results, self.trace, self.kept_log):
                 if f is not None:
@@ -470,83 +483,14 @@ class Agent:
                 "threshold_dbm": self.threshold, **self.counters, **self.core.counters}
 
 
-def timeline_arrays(rows, end_s: float) -> dict:
-    """timeline.csv rows (``csv.DictReader``) as the arrays ``ris_core.summary.mobile_entry`` takes."""
-    rows = list(rows)
-
-    def col(name):
-        return np.array([float(r[name]) if r[name] != "" else np.nan for r in rows], dtype=float)
-
-    return {"t_s": col("t_s"), "power_dbm": col("power_dbm"), "measured_dbm": col("measured_dbm"),
-            "trial": col("trial"), "phase": np.array([r["phase"] for r in rows]), "end_s": end_s}
-
-
-@contextlib.contextmanager
-def _progress(agent: Agent, args, start: int, total: int):
-    """Positions n/N, trials, adaptations, rate and ETA while the scan runs: a line on a terminal,
-    a ``progress`` event every ``--progress-s`` otherwise. Read from the counters the agent and
-    its core keep anyway, on a timer (4 per second at most), so the loop itself does nothing more."""
-    interactive = is_interactive(args.log_format)
-    moving = isinstance(agent.core, MovingUeCore)
-    if moving:  # a continuous scan: hold ticks of the path done, by scan time
-        total = int(agent.core.trajectory.duration_s / agent.core.hold_period_s) + 1
-    reporter = ProgressReporter("ue-agent", total, start=start, unit="tick" if moving else "position",
-                                interactive=interactive, log=log, interval_s=args.progress_s)
-
-    def feed() -> None:
-        done = (min(total, int(agent.core.last_time_s / agent.core.hold_period_s)) if moving
-                else start + agent.counters["positions"])
-        reporter.update(done, agent.core.counters["trials"], agent.core.counters["triggers"])
-
-    async def tick() -> None:
-        while True:
-            await asyncio.sleep(0.25 if interactive else args.progress_s)
-            feed()
-
-    feed()
-    timer = asyncio.ensure_future(tick())
-    try:
-        yield
-    finally:
-        timer.cancel()
-        with contextlib.suppress(Exception):  # the display must not hide how the scan ended
-            feed()
-            reporter.close()
-
-
-def _takes(fn, name: str) -> bool:
-    import inspect
-
-    try:
-        return name in inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return False
-
-
-def _path_follower_class(cfg) -> bool:
-    """Whether the configured positioner's class follows paths itself (a GRBL table)."""
-    from ris_core.drivers import resolve_driver
-
-    try:
-        ctor, _ = resolve_driver("positioner", cfg["drivers"]["positioner"]["type"])
-    except Exception:  # an unknown or broken driver is reported where it is created
-        return False
-    try:
-        return isinstance(ctor, type) and issubclass(ctor, PathFollower)
-    except TypeError:
-        return False
-
-
-def _refuse_timed_path(cfg) -> None:
-    if cfg["scan"].get("trajectory_file"):
-        raise ConfigError(f"{source_of(cfg)}: scan.trajectory_file: a {cfg['drivers']['positioner']['type']} "
-                          "table follows its path at one speed (scan.speed_m_s), not a file's times; "
-                          "remove scan.trajectory_file or use a positioner without paths")
-
-
 async def serve(args, cfg, stop: asyncio.Event) -> int:
     net = Network.from_config(cfg, "ue_agent", args.peer)
     threshold = args.threshold_dbm if args.threshold_dbm is not None else cfg["experiment"]["thresholds_dbm"][0]
+    if args.threshold_dbm is None:
+        # Not an error (a unit file may rely on the config), but never silent: the first of
+        # several thresholds is rarely the one meant, and at -75 dBm almost nothing adapts.
+        print(f"ue-agent: P_TS = {threshold:g} dBm, the first of experiment.thresholds_dbm in {source_of(cfg)} "
+              "(--threshold-dbm not given)", file=sys.stderr, flush=True)
     strategy = cfg["controller"]["algorithm"]
     out = Path(args.out)
     positions = scan_positions(cfg)
@@ -595,8 +539,11 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
             agent.use_path(positioner, positions, speed)
         agent.run_id = run_id(rundir.manifest["run_hash"])  # what the controller starts the run from
         agent.resume_states = checked.states
+        if not continuous:
+            agent.records = PositionRecords(agent.trace, agent.results, agent.kept_log, agent.kept_file, agent.run_id)
         if checked.kept_row:  # the kept configuration of the last recorded position, which a crash took
             agent.kept_log.append_text(checked.kept_row)
+        agent.rundir, agent.start_index = rundir, start
         ep.on_peer_restart = agent.on_peer_restart
         agent.telemetry = telemetry_link(ep, net, "ue_agent", agent.telemetry_state)
 
@@ -612,13 +559,32 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         print(f"ue-agent listening on {host}:{port}", file=sys.stderr, flush=True)
         runner = asyncio.ensure_future(agent.run())
         stopper = asyncio.ensure_future(stop.wait())
+        waiters = {runner, stopper}
+        if agent.records is not None:  # a group that could not be written (the timer's): exit 74
+            waiters.add(asyncio.ensure_future(agent.records.failed.wait()))
         with _progress(agent, args, start, len(positions)):
-            done, _ = await asyncio.wait({runner, stopper}, return_when=asyncio.FIRST_COMPLETED)
+            done, _ = await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
+        for waiter in waiters - {runner}:
+            waiter.cancel()
+        if agent.records is not None and agent.records.error is not None:
+            runner.cancel()
+            await asyncio.gather(runner, return_exceptions=True)
+            raise agent.records.error
         if runner in done:
             runner.result()
             scan_s = asyncio.get_running_loop().time() - agent.started_at
+            if continuous and core.counters["samples"] < 2:
+                # the path "ended" at its first measurement: the emulator's clock is not this
+                # scan's (it runs a stop-and-go config, or another scan): nothing was recorded
+                raise NothingRecorded(f"the scan ended at its first measurement (scan time {core.last_time_s:g} s of a "
+                                  f"{trajectory.duration_s:g} s path), so nothing was recorded: the channel-emulator at "
+                                  f"{net.peers['emulator'][0]}:{net.peers['emulator'][1]} does not run this continuous "
+                                  "scan; start it with the same config as the ue-agent")
+            groups = {} if agent.records is None else {"record_groups": agent.records.groups,
+                                                       "record_fsyncs": agent.records.fsyncs}
             log.info("scan_complete", positions=agent.counters["positions"], trials=agent.trials_run,
-                     scan_s=round(scan_s, 6), out=str(out), counters={k: v for k, v in ep.counters.items() if v})
+                     scan_s=round(scan_s, 6), out=str(out), counters={k: v for k, v in ep.counters.items() if v},
+                     **groups)
             rundir.finish(Status.COMPLETE, positions_recorded=start + agent.counters["positions"],
                           positions_total=len(positions))
             # after the run is marked complete: summary.json is derived from results.csv (all of
@@ -639,20 +605,42 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
             summary["scan_time_s"] = round(scan_s, 3)
             summary["config"] = source_of(cfg)
             summary["mode"] = "ue-agent"
+            summary["events"] = agent.events  # this process's: peers that restarted mid-scan
             write_json_atomic(out / "summary.json", summary)
             print(format_summary(summary), flush=True)
+            if agent.events:
+                print(events_line(agent.events), flush=True)
             return 0
         runner.cancel()
         await asyncio.gather(runner, return_exceptions=True)
-        log.info("interrupted", recorded=agent.counters["positions"], next_position=core.index)
-        rundir.finish(Status.INTERRUPTED, positions_recorded=start + agent.counters["positions"],
-                      positions_total=len(positions))
-        return 0
-    except BaseException:
+        if agent.records is not None:
+            agent.records.flush()  # the positions measured before the stop are kept
+        recorded = start + agent.recorded
+        sig = getattr(stop, "signal", None)
+        name = sig.name if sig is not None else "stop"
+        log.info("interrupted", recorded=agent.recorded, next_position=core.index, signal=name)
+        with contextlib.suppress(OSError):
+            rundir.add_event("stopped", signal=name, positions_recorded=recorded)
+        rundir.finish(Status.INTERRUPTED, positions_recorded=recorded, positions_total=len(positions))
+        # Ctrl-C is 130: the scan is not done, so `ue-agent ... && ris-testbed plot` must not go on.
+        # SIGTERM and SIGHUP (a service manager's stop, a closed session) stop it cleanly with 0,
+        # as they stop the other daemons: run.json says interrupted either way.
+        again = ("run the same command again to resume" if not continuous else
+                 "a continuous scan cannot resume: --fresh scans again")
+        print(f"ue-agent: interrupted ({name}) after {recorded} of {len(positions)} positions; {out} keeps every "
+              f"recorded one; {again}", file=sys.stderr, flush=True)
+        return 130 if sig == signal.SIGINT else 0
+    except BaseException as exc:
         if rundir.manifest is not None and rundir.manifest["status"] == Status.RUNNING:
+            # a scan that recorded nothing is failed, never complete; anything else (a silent
+            # peer, a full disk) leaves what it recorded, resumable: interrupted
+            status = Status.FAILED if isinstance(exc, NothingRecorded) else Status.INTERRUPTED
+            if agent is not None and agent.records is not None:
+                with contextlib.suppress(Exception):  # what was measured, if the disk still takes it
+                    agent.records.flush()
             with contextlib.suppress(Exception):  # best effort: the disk may be what failed
-                rundir.finish(Status.INTERRUPTED, positions_total=len(positions),
-                              positions_recorded=start + (agent.counters["positions"] if agent else 0))
+                rundir.finish(status, positions_total=len(positions),
+                              positions_recorded=start + (agent.recorded if agent else 0))
         raise
     finally:
         if agent is not None and agent.telemetry is not None:

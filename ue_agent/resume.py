@@ -34,7 +34,9 @@ from ris_core.rundir import RunDir, RunDirError, run_id
 from ris_core.signal_model import layout_from_config
 from ris_core.telemetry import encode_states
 
-__all__ = ["Resume", "begin_run", "check_resume", "recorded_positions", "prune_trace", "kept_after"]
+from .records import GROUP_MAX_POSITIONS
+
+__all__ = ["Resume", "begin_run", "check_resume", "recorded_positions", "prune_trace", "kept_after", "kept_record"]
 
 _FIX = "fix or remove the line, or start a new run (--fresh)"
 _NEW_RUN = "start a new run (--fresh)"
@@ -50,7 +52,7 @@ class Resume:
     start: int
     states: np.ndarray | None
     unrecorded_trials: int = 0  # trace.csv rows of position ``start`` (for prune_trace to drop)
-    kept_row: str | None = None  # kept.csv's line for position ``start - 1``, where a crash took it
+    kept_row: str | None = None  # kept.csv's lines a crash took (the last group's), written again
 
 
 def _ours(row: dict, strategy: str, threshold: float) -> bool:
@@ -106,13 +108,13 @@ def recorded_positions(path: Path, strategy: str, threshold: float, positions_m)
 
 def check_trace(path: Path, strategy: str, threshold: float, trials: list[int]) -> int:
     """trace.csv holds this run's trials in scan order, ``trials[i]`` of recorded position i,
-    and at most those of the next position (written before its results row, then the crash):
-    how many of those there are."""
+    and at most those of the next group of positions (ue_agent/records.py: written before their
+    results rows, then the crash): how many of those there are."""
     rows = read_records(path, TRACE_COLUMNS, numeric=("threshold_dbm", "x_m", "y_m", "z_m", "measured_dbm",
                                                       "reference_dbm", "power_dbm"),
                         integer=("position_index", "trial"))
     start = len(trials)
-    counts = [0] * (start + 1)
+    counts = [0] * (start + GROUP_MAX_POSITIONS)
     last = 0
     for number, row in enumerate(rows, start=2):
         where = f"{path}: line {number}: "
@@ -121,7 +123,7 @@ def check_trace(path: Path, strategy: str, threshold: float, trials: list[int]) 
         i = int(row["position_index"])
         if i < last:
             raise MalformedRecord(f"{where}a trial of position {i} after one of position {last}; {_FIX}")
-        if i > start:
+        if i >= start + GROUP_MAX_POSITIONS:  # more than the one group a crash can leave unrecorded
             raise MalformedRecord(f"{where}a trial of position {i}, but results.csv records positions 0-{start - 1} "
                                   f"only; {_FIX}" if start else f"{where}a trial of position {i}, but results.csv "
                                   f"records no position; {_FIX}")
@@ -131,12 +133,12 @@ def check_trace(path: Path, strategy: str, threshold: float, trials: list[int]) 
         if counts[i] != want:
             raise MalformedRecord(f"{path}: {counts[i]} trial rows of position {i}, where results.csv line {i + 2} "
                                   f"records {want} trials; {_NEW_RUN}")
-    return counts[start]
+    return sum(counts[start:])
 
 
-def check_kept_log(path: Path, start: int, num_elements: int, num_states: int) -> tuple[int, str] | None:
-    """kept.csv (written after each results row) names recorded positions, in order, each with
-    one state per element: its last row (line number, row), if any."""
+def check_kept_log(path: Path, start: int, num_elements: int, num_states: int) -> list[tuple[int, dict]]:
+    """kept.csv (written after the results rows) names recorded positions, in order, each with
+    one state per element: its rows (line number, row)."""
     rows = read_records(path, KEPT_COLUMNS, integer=("position_index",))
     last = -1
     for number, row in enumerate(rows, start=2):
@@ -149,7 +151,7 @@ def check_kept_log(path: Path, start: int, num_elements: int, num_states: int) -
             raise MalformedRecord(f"{where}not {num_elements} element states (one hex digit each, below "
                                   f"{num_states}); {_FIX}")
         last = i
-    return (len(rows) + 1, rows[-1]) if rows else None
+    return list(enumerate(rows, start=2))
 
 
 def _states_text_ok(text: str, num_elements: int, num_states: int) -> bool:
@@ -170,15 +172,29 @@ def _states(path: Path, key: str, value, num_elements: int, num_states: int) -> 
 
 
 def kept_after(path: Path, run_id: int, start: int, num_elements: int, num_states: int) -> np.ndarray | None:
+    """:func:`kept_record`'s configuration only."""
+    return kept_record(path, run_id, start, num_elements, num_states)[0]
+
+
+def kept_record(path: Path, run_id: int, start: int, num_elements: int,
+                num_states: int) -> tuple[np.ndarray | None, list[tuple[int, str]] | None]:
     """The configuration a resume at position ``start`` goes on from, as kept.json records it
-    (None at position 0: the run's initial one). kept.json must parse, be this run's, hold one
-    state per element and name position ``start - 1`` (or ``start``, with the configuration that
-    position was measured from: a crash before its results row); else ``MalformedRecord``."""
+    (None at position 0: the run's initial one), and the kept.csv rows of recorded positions in
+    the group it describes (None: a kept.json of one position at a time, which has none).
+
+    kept.json describes the last group written (ue_agent/records.py): positions ``first_position``
+    to ``after_position``, the configuration kept after the last (``kept``), the one the group
+    began from (``kept_before``) and each change in between (``log``). It must parse, be this
+    run's, hold one state per element, and its group must end at ``start - 1`` or hold ``start``
+    (a crash before the group's results rows, or a power cut amid them): then the configuration
+    after ``start - 1`` is the group's last change before ``start``, else the one it began from.
+    A kept.json of one position at a time has no ``first_position`` (its group is that position)
+    and no ``log``. Anything else is ``MalformedRecord``."""
     try:
         data = path.read_bytes()
     except FileNotFoundError:
         if start == 0:
-            return None
+            return None, None
         raise MalformedRecord(f"{path}: missing, but results.csv records {start} positions: the configuration "
                               f"kept after position {start - 1} is unknown; restore the file or {_NEW_RUN}") from None
     except OSError as exc:
@@ -197,13 +213,41 @@ def kept_after(path: Path, run_id: int, start: int, num_elements: int, num_state
         raise MalformedRecord(f"{path}: run_id {str(doc['run_id'])[:20]!r} is another run's (this run is "
                               f"{run_id:016x}); restore the file or {_NEW_RUN}")
     after = doc["after_position"]
-    if type(after) is not int or after not in (start - 1, start) or (after == start and "kept_before" not in doc):
+    first = doc.get("first_position", after)
+    log = doc.get("log")
+    # the group this kept.json closed (first-after) holds `start` (a crash before, or, a power
+    # cut tearing the group's results append, amid its results rows) or ends just before it
+    known = after == start - 1 or ("kept_before" in doc and (start == first or log is not None))
+    if (type(after) is not int or type(first) is not int or not first <= start <= after + 1 or not known
+            or after - first >= GROUP_MAX_POSITIONS):
         last = f"the last position results.csv records is {start - 1}" if start else "results.csv records no position"
         raise MalformedRecord(f"{path}: after_position {str(after)[:20]}, but {last}; restore the file or {_NEW_RUN}")
     kept = _states(path, "kept", doc["kept"], num_elements, num_states)
-    if after == start:  # written, then the crash before the results row: what `start` began from
-        kept = _states(path, "kept_before", doc["kept_before"], num_elements, num_states)
-    return kept if start else None
+    group = _group_log(path, log, first, after, num_elements, num_states)
+    if start == 0:
+        return None, None
+    if after == start - 1:
+        return kept, group
+    # the configuration kept after position start - 1: its group's last change at or before it,
+    # else the one the group began from
+    recorded = [r for r in group or [] if r[0] < start]
+    if recorded:
+        return _states(path, "log", [int(c, 16) for c in recorded[-1][1]], num_elements, num_states), recorded
+    return _states(path, "kept_before", doc["kept_before"], num_elements, num_states), recorded
+
+
+def _group_log(path: Path, log, first, after: int, num_elements: int, num_states: int) -> list[tuple[int, str]] | None:
+    """kept.json's ``log``: the kept.csv rows of its group, positions ``first``-``after`` in order."""
+    if log is None:
+        return None
+    ok = isinstance(log, list) and type(first) is int and all(
+        isinstance(r, list) and len(r) == 2 and type(r[0]) is int and isinstance(r[1], str) for r in log)
+    positions = [r[0] for r in log] if ok else []
+    if not ok or positions != sorted(set(positions)) or any(not first <= p <= after for p in positions) or not all(
+            _states_text_ok(r[1], num_elements, num_states) for r in log):
+        raise MalformedRecord(f"{path}: log: not the kept.csv rows of positions {first}-{after}; restore the file "
+                              f"or {_NEW_RUN}")
+    return [(p, text) for p, text in log]
 
 
 def check_resume(out: Path, cfg, positions_m, threshold: float, run_id: int) -> Resume:
@@ -215,19 +259,39 @@ def check_resume(out: Path, cfg, positions_m, threshold: float, run_id: int) -> 
     num_states = len(cfg["scenario"]["ris"]["alphabet"])
     rows = result_rows(out / "results.csv", strategy, threshold, positions_m)
     unrecorded = check_trace(out / "trace.csv", strategy, threshold, [int(r["trials"]) for r in rows])
-    states = kept_after(out / "kept.json", run_id, len(rows), num_elements, num_states)
+    states, group = kept_record(out / "kept.json", run_id, len(rows), num_elements, num_states)
     logged = check_kept_log(out / "kept.csv", len(rows), num_elements, num_states)
     kept_row = None
     if states is not None:
-        # kept.csv has a row wherever the configuration changed, written after the results row:
-        # only the last recorded position's can be missing (a crash between the two)
-        text = encode_states(states)
-        if logged is not None and int(logged[1]["position_index"]) == len(rows) - 1 and logged[1]["kept"] != text:
-            raise MalformedRecord(f"{out / 'kept.csv'}: line {logged[0]}: position {len(rows) - 1} keeps another "
-                                  f"configuration than {out / 'kept.json'} says; {_NEW_RUN}")
-        if logged is None or logged[1]["kept"] != text:
-            kept_row = f"{len(rows) - 1},{text}\n"
+        kept_row = _missing_kept_rows(out, logged, group, len(rows) - 1, encode_states(states))
     return Resume(len(rows), states, unrecorded, kept_row)
+
+
+def _missing_kept_rows(out: Path, logged: list[tuple[int, dict]], group: list[tuple[int, str]] | None,
+                       last: int, text: str) -> str | None:
+    """The kept.csv lines a crash took, to be written again (None: none).
+
+    kept.csv has a row wherever the configuration changed, written after the results rows of
+    its group: a crash between the two takes that group's rows, which kept.json (``log``) still
+    holds; kept.csv then has a prefix of them. Without ``log`` (one position at a time) only the
+    last recorded position's row can be missing. Any row that contradicts kept.json is refused."""
+    csv_path, json_path = out / "kept.csv", out / "kept.json"
+    missing: list[tuple[int, str]] = []
+    if group:
+        first = group[0][0]
+        have = [(number, row) for number, row in logged if int(row["position_index"]) >= first]
+        for k, (number, row) in enumerate(have):
+            if k >= len(group) or (int(row["position_index"]), row["kept"]) != group[k]:
+                raise MalformedRecord(f"{csv_path}: line {number}: position {row['position_index']} keeps another "
+                                      f"configuration than {json_path} says; {_NEW_RUN}")
+        missing = group[len(have):]
+    final = missing[-1][1] if missing else (logged[-1][1]["kept"] if logged else None)
+    if final != text:
+        if not missing and logged and int(logged[-1][1]["position_index"]) == last:
+            raise MalformedRecord(f"{csv_path}: line {logged[-1][0]}: position {last} keeps another "
+                                  f"configuration than {json_path} says; {_NEW_RUN}")
+        missing.append((last, text))
+    return "".join(f"{p},{t}\n" for p, t in missing) or None
 
 
 def begin_run(rundir: RunDir, cfg, positions_m, threshold: float, *, fresh: bool) -> Resume:
