@@ -5,6 +5,10 @@ The request goes from the config's ``network.tool`` address, where the daemons s
 config's key like every other datagram. A hardware config (no driver of type ``emulator``) has no
 channel emulator, so it is not asked. ``--watch S`` asks again every S seconds until Ctrl-C. An OS
 error (the tool's port in use, no such address) is one line, exit 2.
+
+A ue-agent exits when its scan is done, so it cannot answer then: where it does not, its run
+directory (``--out``, the ue-agent's default ``out/ue-agent`` unless given) says how it ended. A
+complete run counts as an answer ("finished"); exit status 0 when every daemon answered or finished.
 """
 
 from __future__ import annotations
@@ -14,11 +18,13 @@ import asyncio
 import errno
 import json
 import time
+from pathlib import Path
 
 from ris_core.config import Num, load_config, option_type, source_of
 from ris_core.daemon import Network
 from ris_core.errors import ConfigError
 from ris_core.protocol import Role, StatusReply, StatusRequest
+from ris_core.rundir import Status, read_status
 from ris_core.udp import PeerTimeout, UdpEndpoint
 
 __all__ = ["query_status", "register", "targets"]
@@ -61,12 +67,29 @@ def _ask(cfg: dict, names, timeout_s: float) -> dict:
         raise ConfigError(f"status: {exc.strerror or exc}") from None
 
 
-def _print(cfg: dict, result: dict, as_json: bool) -> None:
+def finished_run(out: Path | None) -> dict | None:
+    """What the ue-agent's run directory says of a run that ended (None: no run there, or one still
+    running): ``{"state": "finished" | "stopped", "status", "positions_recorded", ...}``."""
+    manifest = read_status(out) if out is not None else None
+    if not manifest or manifest.get("status") in (None, Status.RUNNING):
+        return None
+    return {"state": "finished" if manifest["status"] == Status.COMPLETE else "stopped",
+            "status": manifest["status"], "positions_recorded": manifest.get("positions_recorded"),
+            "positions_total": manifest.get("positions_total"), "ended": manifest.get("ended"),
+            "run_directory": str(out), "events": len(manifest.get("events") or [])}
+
+
+def _print(cfg: dict, result: dict, as_json: bool, ended: dict | None = None) -> None:
     if as_json:
-        print(json.dumps(result, indent=2), flush=True)
+        print(json.dumps(result | ({"ue_agent_run": ended} if ended else {}), indent=2), flush=True)
         return
     for name, st in result.items():
         addr = f"{cfg['network'][name]['host']}:{cfg['network'][name]['port']}"
+        if st is None and name == "ue_agent" and ended is not None:
+            print(f"{_TARGETS[name]:<17} {addr:<22} {ended['state']}: run {ended['status']}, "
+                  f"{ended['positions_recorded']} of {ended['positions_total']} positions recorded, ended "
+                  f"{ended['ended']} ({ended['run_directory']}/run.json)")
+            continue
         if st is None:
             print(f"{_TARGETS[name]:<17} {addr:<22} no answer")
             continue
@@ -88,8 +111,10 @@ def cmd_status(args: argparse.Namespace) -> int:
     try:
         while True:
             result = _ask(cfg, names, args.timeout_s)
-            _print(cfg, result, args.json)
-            code = 0 if all(v is not None for v in result.values()) else 1
+            ended = finished_run(Path(args.out)) if result.get("ue_agent", {}) is None else None
+            _print(cfg, result, args.json, ended)
+            done = ended is not None and ended["state"] == "finished"  # a finished scan is no fault
+            code = 0 if all(v is not None or (n == "ue_agent" and done) for n, v in result.items()) else 1
             if args.watch is None:
                 return code
             time.sleep(args.watch)
@@ -111,4 +136,7 @@ def register(subparsers) -> None:
                    help="how long to wait for each daemon (default 1)")
     p.add_argument("--watch", type=option_type(_WATCH_S, "--watch"), default=None, metavar="S",
                    help="ask again every S seconds until Ctrl-C")
+    p.add_argument("--out", default="out/ue-agent", metavar="RUN_DIR",
+                   help="the ue-agent's run directory: where it does not answer, its run.json says whether it "
+                        "finished (the ue-agent's --out)")
     p.set_defaults(func=cmd_status)
