@@ -349,16 +349,27 @@ class _ScanProgress:
     line (``progress``: None draws it on a terminal and logs events elsewhere; False: nothing).
     A scan runs whole in a worker, so this counts finished scans, not positions within one."""
 
-    def __init__(self, scans: int, positions: int, progress: bool | None) -> None:
+    def __init__(self, scans: int, positions: int, progress: bool | None, *,
+                 arrays_of=lambda result: result[2]) -> None:
         self.positions = positions
-        self.finished: dict[int, np.ndarray] = {}  # task index: its trials per position
+        self.arrays_of = arrays_of  # a worker's result: the scan's arrays
+        self.finished: dict[int, tuple[int, int]] = {}  # task index: its trials and adaptations
         self.reporter = None if progress is False else ProgressReporter(
             "simulate", scans, unit="scan", interactive=is_interactive() if progress is None else progress,
             log=get_logger("ris-testbed simulate"))
         self.show()
 
+    @staticmethod
+    def counts(arrays: Mapping[str, np.ndarray]) -> tuple[int, int]:
+        """Trials and adaptations of one scan: stop-and-go, its trials per position; continuous,
+        its timeline (a sample per measurement, an adaptation's first trial numbered 1)."""
+        if "trials" in arrays:
+            return int(np.nansum(arrays["trials"])), int(np.sum(arrays["trials"] > 0))
+        trial = arrays["phase"] == "trial"
+        return int(np.sum(trial)), int(np.sum(trial & (arrays["trial"] == 1)))
+
     def done(self, i: int, arrays: Mapping[str, np.ndarray]) -> None:
-        self.finished[i] = arrays["trials"]
+        self.finished[i] = self.counts(arrays)
         self.show()
 
     def show(self, scans: Mapping[int, object] = {}) -> None:
@@ -366,10 +377,10 @@ class _ScanProgress:
             return
         for i, f in scans.items():  # a worker's scan that finished before its turn to be written
             if i not in self.finished and f.done() and f.exception() is None:
-                self.finished[i] = f.result()[2]["trials"]
+                self.finished[i] = self.counts(self.arrays_of(f.result()))
         t = list(self.finished.values())
-        self.reporter.update(len(t), int(sum(np.nansum(x) for x in t)), int(sum(np.sum(x > 0) for x in t)),
-                             positions=len(t) * self.positions)
+        extra = {"positions": len(t) * self.positions} if self.positions else {}
+        self.reporter.update(len(t), sum(n for n, _ in t), sum(a for _, a in t), **extra)
 
     def close(self) -> None:
         if self.reporter is not None:
@@ -402,7 +413,8 @@ def run_simulation(cfg: dict, out_dir: Path, *, plots: bool = True, log=print, w
         from .simulate_mobile import run_mobile_simulation
 
         return run_mobile_simulation(cfg, out_dir, algorithms=algorithms, plots=plots,
-                                     workers=workers if workers is not None else min(2, _usable_cpus()))
+                                     workers=workers if workers is not None else min(2, _usable_cpus()),
+                                     progress=progress)
     out_dir.mkdir(parents=True, exist_ok=True)
     layout = layout_from_config(cfg)
     model = SignalModel.from_config(cfg, layout=layout)

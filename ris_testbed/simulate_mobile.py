@@ -124,8 +124,12 @@ def _scan_in_worker(alg: str, thr: float, speed: float):
 
 
 def run_mobile_simulation(cfg: dict, out_dir: Path, *, algorithms: list[str], plots: bool = True,
-                          workers: int | None = None) -> dict:
-    """The continuous-mobility evaluation (module docstring); returns the summary."""
+                          workers: int | None = None, progress: bool | None = False) -> dict:
+    """The continuous-mobility evaluation (module docstring); returns the summary. ``progress``
+    as ``run_simulation``'s: scans finished, trials, adaptations, rate and ETA (a line on a
+    terminal, a ``progress`` log event every 10 s elsewhere; False: nothing)."""
+    from .simulate import _result_showing_progress, _ScanProgress
+
     t0 = time.perf_counter()
     out_dir.mkdir(parents=True, exist_ok=True)
     layout = layout_from_config(cfg)
@@ -145,6 +149,7 @@ def run_mobile_simulation(cfg: dict, out_dir: Path, *, algorithms: list[str], pl
         pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=_init, initargs=(run,))
         futures = {i: pool.submit(_scan_in_worker, *task) for i, task in enumerate(tasks)}
     runs: dict = {}
+    shown = _ScanProgress(len(tasks), 0, progress, arrays_of=lambda result: result[1])
     try:
         write_atomic(out_dir / "config.yaml", dump_config(cfg))
         with CsvAppender(out_dir / "timeline.csv", TIMELINE_COLUMNS) as timeline:
@@ -160,10 +165,13 @@ def run_mobile_simulation(cfg: dict, out_dir: Path, *, algorithms: list[str], pl
                     for thr in thresholds:
                         runs[(name, thr, v)] = arrays
             for i, (alg, thr, v) in enumerate(tasks):
-                text, arrays = futures[i].result() if pool else mobile_scan(run, alg, thr, v)
+                text, arrays = (_result_showing_progress(futures[i], futures, shown) if pool
+                                else mobile_scan(run, alg, thr, v))
                 timeline.append_text(text)
                 runs[(alg, thr, v)] = arrays
+                shown.done(i, arrays)
     finally:
+        shown.close()
         if pool is not None:
             pool.shutdown(cancel_futures=True)
     summary = shared_summary.summarise(scan_positions(cfg), {})

@@ -147,7 +147,7 @@ def test_ctrl_c_stops_the_table_mid_path_and_keeps_the_rows(tmp_path):
                 time.sleep(0.05)
             time.sleep(1.5)
             agent.send_signal(signal.SIGINT)
-            assert agent.wait(timeout=30) == 0, d.tail("ue_agent")
+            assert agent.wait(timeout=30) == 130, d.tail("ue_agent")  # Ctrl-C: the scan is not done
         table = GrblPositioner(drivers["positioner"]["port"], boot_s=0.0, origin_m=[0.0, 0.0, 0.0])
 
         async def twice():

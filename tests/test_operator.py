@@ -231,3 +231,16 @@ def test_watch_config_names_a_monitor_in_every_shipped_config():
         doc = yaml.safe_load(path.read_text())
         monitor = doc["network"]["monitor"]
         assert monitor["host"] == "127.0.0.1" and monitor["port"] == 47814, path
+
+
+def test_a_continuous_simulate_logs_its_progress_when_redirected(tmp_path):
+    cfg = fast_config(points=(2, 4), scan={"mode": "continuous", "speed_m_s": 0.2},
+                      experiment={"algorithms": ["algorithm1"], "speeds_m_s": [0.2, 0.4], "thresholds_dbm": [-50.0]})
+    path = tmp_path / "moving.yaml"
+    path.write_text(yaml.safe_dump({k: v for k, v in cfg.items() if not k.startswith("_")}))
+    run = _cli("simulate", "--config", str(path), "--out", str(tmp_path / "sim"), "--no-plots", "--workers", "1",
+               timeout_s=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    events = [json.loads(ln) for ln in run.stderr.splitlines() if ln.startswith("{") and '"progress"' in ln]
+    assert events and events[-1]["scan"] == events[-1]["scans_total"] == 2, run.stderr[-2000:]
+    assert events[-1]["trials"] > 0 and events[-1]["adaptations"] > 0
