@@ -44,8 +44,10 @@ def test_the_readme_three_terminals_and_watch_work_as_written(tmp_path):
     says the ue-agent finished and exits 0."""
     commands = _readme_terminals()
     assert [c[0] for c in commands] == [".venv/bin/ris-testbed", ".venv/bin/channel-emulator",
-                                        ".venv/bin/ris-controller", ".venv/bin/ue-agent"]
+                                        ".venv/bin/ris-controller", ".venv/bin/ue-agent", ".venv/bin/ris-testbed"]
     assert commands[0][1:] == ["keygen"]
+    watch_args = commands[4][1:]
+    assert watch_args == ["watch", "--config", "deploy/testbed.yaml"]
     doc = yaml.safe_load((REPO / "deploy" / "testbed.yaml").read_text())
     assert doc["network"]["monitor"]["host"] == "127.0.0.1"  # watch --config needs it: shipped so
     key = tmp_path / "testbed.key"
@@ -62,9 +64,10 @@ def test_the_readme_three_terminals_and_watch_work_as_written(tmp_path):
         assert command[1:3] == ["--config", "deploy/testbed.yaml"], command
         return [str(out) if a == "out/run1" else a for a in command[3:]]
 
-    with Watch("--config", str(config), log=tmp_path / "watch.log") as watch:
+    # the README's watch, on a free HTTP port (the harness adds --http 127.0.0.1:0)
+    with Watch(*watch_args[1:2], str(config), log=tmp_path / "watch.log") as watch:
         with DaemonSet(config, tmp_path / "logs") as d:
-            for command, name in zip(commands[1:], ("emulator", "controller", "ue_agent")):
+            for command, name in zip(commands[1:4], ("emulator", "controller", "ue_agent")):
                 assert DAEMONS[name] == MODULES[command[0].rsplit("/", 1)[1]]
                 d.start(name, *args_of(command))
             assert d.wait("ue_agent", 120) == 0, d.tail("ue_agent")
