@@ -87,6 +87,7 @@ def _write(out, scan, *, crash_at=None, torn=False, start=0, began=None, kept_ro
             rec.add(i, trace_text, line, kept, began if k == 0 and began is not None else before)
         rec.flush()
     finally:
+        rec.close()
         for f in files:
             f.close()
         monkeypatch.undo()

@@ -435,6 +435,8 @@ class Agent:
             if self.records is not None:
                 self.records.flush()
         finally:
+            if self.records is not None:
+                self.records.close()  # the writer thread, once it has written what it holds
             for f in (self.results, self.trace, self.kept_log):
                 if f is not None:
                     f.close()
@@ -486,11 +488,6 @@ class Agent:
 async def serve(args, cfg, stop: asyncio.Event) -> int:
     net = Network.from_config(cfg, "ue_agent", args.peer)
     threshold = args.threshold_dbm if args.threshold_dbm is not None else cfg["experiment"]["thresholds_dbm"][0]
-    if args.threshold_dbm is None:
-        # Not an error (a unit file may rely on the config), but never silent: the first of
-        # several thresholds is rarely the one meant, and at -75 dBm almost nothing adapts.
-        print(f"ue-agent: P_TS = {threshold:g} dBm, the first of experiment.thresholds_dbm in {source_of(cfg)} "
-              "(--threshold-dbm not given)", file=sys.stderr, flush=True)
     strategy = cfg["controller"]["algorithm"]
     out = Path(args.out)
     positions = scan_positions(cfg)
@@ -556,6 +553,11 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         host, port = ep.local_address
         log.info("started", bound=f"{host}:{port}", threshold_dbm=threshold, positions=len(positions),
                  start_index=start, out=str(out), boot_id=ep.boot_id, event_loop=running_loop_name())
+        if args.threshold_dbm is None:
+            # Not an error (a unit file may rely on the config), but never silent: the first of
+            # several thresholds is rarely the one meant, and at -75 dBm almost nothing adapts.
+            print(f"ue-agent: P_TS = {threshold:g} dBm, the first of experiment.thresholds_dbm in {source_of(cfg)} "
+                  "(--threshold-dbm not given)", file=sys.stderr, flush=True)
         print(f"ue-agent listening on {host}:{port}", file=sys.stderr, flush=True)
         runner = asyncio.ensure_future(agent.run())
         stopper = asyncio.ensure_future(stop.wait())

@@ -19,17 +19,22 @@ the previous groups complete plus a prefix of these steps:
 3. results.csv: the group's rows (one append, fsync): from here the group is recorded;
 4. kept.csv: the group's rows (one append, fsync).
 
-So a crash loses at most the group being written (at most ``GROUP_WINDOW_S`` of scan, or
-``GROUP_MAX_POSITIONS`` positions), and what it leaves is what a resume accepts: trials of at most
-one group of unrecorded positions (dropped), a kept.json up to one group ahead that says which
-configuration the first unrecorded position began from, and kept.csv rows a crash took that
-kept.json still holds (written again).
+So a crash loses at most the group being written and the one filling (about two windows of scan:
+``GROUP_WINDOW_S`` each, or ``GROUP_MAX_POSITIONS`` positions), and what it leaves is what a resume
+accepts: trials of at most one group of unrecorded positions (dropped), a kept.json describing the
+group being written (which configuration each of its positions began from), and kept.csv rows a
+crash took that kept.json still holds (written again).
+
+The groups are written by one writer thread, in order, so the scan does not wait for the disk
+(fsync releases the GIL); a group that fails to write stops every later one (no gap in the
+records), and the error reaches the shell (``failed``, or the next ``add`` / ``flush``).
 """
 
 from __future__ import annotations
 
 import asyncio
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 from ris_core.results import CsvAppender, write_json_atomic
@@ -44,10 +49,10 @@ GROUP_MAX_POSITIONS = 64  # ... and the most positions one group holds (the resu
 class PositionRecords:
     """Positions of a stop-and-go scan, written in groups (see the module's docstring).
 
-    ``add`` takes one position's lines; ``flush`` writes the group (the shell calls it at the end
-    of the scan, however it ends). A write that fails raises ``RecordError`` from ``add`` or
-    ``flush``; from the timer it is kept in ``error`` and ``failed`` is set, for the shell to stop
-    on (nothing of the failed group is counted as recorded)."""
+    ``add`` takes one position's lines; ``flush`` writes what waits and returns once every group
+    is on disk (the shell calls it at the end of the scan, however it ends). A write that fails
+    is kept in ``error`` and sets ``failed`` for the shell to stop on, and ``add`` and ``flush``
+    raise it (nothing of the failed group counts as recorded)."""
 
     def __init__(self, trace: CsvAppender, results: CsvAppender, kept_log: CsvAppender, kept_file: Path | None,
                  run_id: int, *, window_s: float = GROUP_WINDOW_S, max_positions: int = GROUP_MAX_POSITIONS) -> None:
@@ -60,6 +65,9 @@ class PositionRecords:
         self.kept_logged: str | None = None  # the last kept.csv row's configuration
         self.error: BaseException | None = None
         self.failed = asyncio.Event()
+        self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="records")
+        self._writes: list[Future] = []
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._reset()
 
     def _reset(self) -> None:
@@ -79,11 +87,13 @@ class PositionRecords:
     def add(self, position_index: int, trace_text: str, result_line: str, kept, kept_before) -> None:
         """One recorded position: its trace lines, its results line, the configuration the
         controller kept after it and the one it was measured from (None: not known)."""
+        self._raise()
         if self._first is None:
             self._first, self._began, self._opened = position_index, kept_before, time.monotonic()
             if self.window_s > 0:
                 with _no_loop():
-                    self._timer = asyncio.get_running_loop().call_later(self.window_s, self._on_timer)
+                    self._loop = asyncio.get_running_loop()
+                    self._timer = self._loop.call_later(self.window_s, self._on_timer)
         self._trace.append(trace_text)
         self._results.append(result_line)
         if kept is not None:
@@ -95,26 +105,53 @@ class PositionRecords:
                 self._log.append((position_index, text))
                 self.kept_logged = text
         if len(self._results) >= self.max_positions or time.monotonic() - self._opened >= self.window_s:
-            self.flush()
+            self._submit()
 
     def _on_timer(self) -> None:
         self._timer = None
-        try:
-            self.flush()
-        except Exception as exc:  # the shell stops on it: a disk that fails mid-scan is exit 74
-            self.error = exc
-            self.failed.set()
+        self._submit()
 
-    def flush(self) -> None:
-        """Write the group (the four steps, in order), if there is one."""
+    def _raise(self) -> None:
+        if self.error is not None:
+            raise self.error
+
+    def _submit(self) -> None:
+        """Hand the group to the writer thread (in order after the groups before it)."""
         if self._timer is not None:
             self._timer.cancel()
         if not self._results:
             self._reset()
             return
-        trace, results, log, first, began, last = (self._trace, self._results, self._log, self._first,
-                                                   self._began, self._last)
-        self._reset()  # a failed write loses this group, never the groups before
+        group = (self._trace, self._results, self._log, self._first, self._began, self._last)
+        self._reset()
+        self._writes = [f for f in self._writes if not f.done()]
+        self._writes.append(self._writer.submit(self._write_group, *group))
+
+    def flush(self) -> None:
+        """Write the group waiting, if any, and wait until every group is on disk (the end of a
+        scan, however it ends); a write that failed raises here."""
+        self._submit()
+        for write in self._writes:
+            write.result()
+        self._writes = []
+        self._raise()
+
+    def close(self) -> None:
+        self._writer.shutdown(wait=True)
+
+    def _write_group(self, trace, results, log, first, began, last) -> None:
+        if self.error is not None:
+            return  # a group before failed: writing this one would leave a gap in the records
+        try:
+            self._write(trace, results, log, first, began, last)
+        except BaseException as exc:  # a full or failing disk: the shell stops on it (exit 74)
+            self.error = exc
+            if self._loop is not None and not self._loop.is_closed():
+                self._loop.call_soon_threadsafe(self.failed.set)
+            raise
+
+    def _write(self, trace, results, log, first, began, last) -> None:
+        """The group's four steps, in order, each fsynced before the next."""
         self.trace.append_text("".join(trace))
         self.fsyncs += 1
         if last is not None and self.kept_file is not None:
