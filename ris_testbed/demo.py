@@ -96,7 +96,7 @@ def _prepare(cfg: dict, out: Path, fresh: bool, echo) -> None:
 
 class _RecordedSoFar:
     """What the ue-agent has recorded, read from the new whole lines of its results.csv (written
-    and fsynced one position at a time): positions, trials, adaptations (positions with trials).
+    and fsynced in groups of whole positions): positions, trials, adaptations (positions with trials).
     The agent is another process with its log in a file; its records are what it has done."""
 
     def __init__(self, path: Path, strategy: str) -> None:

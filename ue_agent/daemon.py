@@ -1,15 +1,17 @@
 """``ue-agent``: the UE core driving the scan through its positioner and power sensor drivers.
 
 It moves the UE, measures, sends the trigger and one bit per trial to the controller, and records
-``results.csv`` and ``trace.csv`` into ``--out``, both written and fsynced as each position
-completes (a position's trials are written together with the position, so the files always end at
-a complete position). ``--out`` is a run directory (ris_core/rundir.py): locked before anything in
+``results.csv`` and ``trace.csv`` into ``--out``, written and fsynced in groups of positions within
+100 ms (ue_agent/records.py: a position's trials before it, so the files always end at a complete
+position). ``--out`` is a run directory (ris_core/rundir.py): locked before anything in
 it is touched (a second agent exits 2), with a ``run.json`` manifest. Restarted with the same
 ``--out`` and the same run (same ``run_hash``), it resumes after the last recorded position, once
 every record there is checked (ue_agent/resume.py: a record that does not hold is one line naming
 file and line, exit 2, nothing rewritten); another run there is refused in one line, and
 ``--fresh`` moves it aside. A file that cannot be written is one line naming it (exit 74). It exits
-0 when the scan is done.
+0 when the scan is done; Ctrl-C stops it with 130 and one line saying the same command resumes
+(SIGTERM, SIGHUP: 0), run.json ``interrupted``; a peer that restarts mid-scan goes into run.json's
+``events`` and the summary.
 
 Requests to the controller and the emulator are retried as one transaction until
 ``network.peer_timeout_s`` (a warning naming the address while the peer is silent), then the agent
