@@ -119,7 +119,8 @@ def test_a_crash_at_any_write_of_a_group_loses_that_group_only_and_resumes_to_th
         out.mkdir()
         with pytest.raises(Crash):
             _write(out, scan, crash_at=crash_at, torn=torn, monkeypatch=monkeypatch)
-        recorded = len(rows(out / "results.csv")) if (out / "results.csv").exists() else 0
+        data = (out / "results.csv").read_bytes() if (out / "results.csv").exists() else b""
+        recorded = max(0, data.count(b"\n") - 1)  # whole rows (a torn last line is none)
         checked = check_resume(out, cfg, positions, THRESHOLD, RUN_ID)  # refuses nothing a crash leaves
         assert checked.start == recorded
         # at most the group being written is lost: every whole group before it is on disk

@@ -6,7 +6,8 @@ fsynced one position at a time this cost four fsyncs a position (4-55 ms each on
 more than the loop itself). Here the positions of a group wait in memory and are written together
 when the group is ``GROUP_MAX_POSITIONS`` positions or ``GROUP_WINDOW_S`` old, whichever comes first
 (a timer closes a group the scan does not add to, e.g. during a long adaptation or a silent peer),
-and at every end of the scan (complete, stopped, failed).
+and at every end of the scan (complete, stopped, failed). The first position of each process is a
+group of its own, so a run's records show as soon as it has one.
 
 A group is written in the order a single position was (ue_agent/resume.py), each file fsynced
 before the next is written, so at every instant, after ``kill -9`` or a power cut, the files are
@@ -68,6 +69,7 @@ class PositionRecords:
         self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="records")
         self._writes: list[Future] = []
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._started = False
         self._reset()
 
     def _reset(self) -> None:
@@ -104,7 +106,11 @@ class PositionRecords:
             if text != self.kept_logged:
                 self._log.append((position_index, text))
                 self.kept_logged = text
-        if len(self._results) >= self.max_positions or time.monotonic() - self._opened >= self.window_s:
+        # the first position of each process is a group of its own: the run's records (and a
+        # resume's first new row) show at once, for the operator, `demo`'s progress and `status`
+        if (not self._started or len(self._results) >= self.max_positions
+                or time.monotonic() - self._opened >= self.window_s):
+            self._started = True
             self._submit()
 
     def _on_timer(self) -> None:
