@@ -299,8 +299,12 @@ def test_a_kept_csv_row_a_crash_took_is_written_again_and_a_contradicting_one_is
     # written in groups: the last group's rows lost between results.csv and kept.csv are the ones
     # kept.json holds, and written again they make kept.csv what it was
     doc = _kept(out)
-    first = doc["first_position"]
-    assert doc["log"], "the first position of a process always logs its configuration"
+    # the last group as one that begins at kept.csv's last row (the group's first change)
+    last_row = _lines(log)[-1].decode().strip().split(",")
+    first = int(last_row[0])
+    assert last_row[1] == encode_states(doc["kept"])
+    doc.update(first_position=first, log=[[first, last_row[1]]])
+    (out / "kept.json").write_text(json.dumps(doc))
     log.write_bytes(header + b"".join(ln for ln in _lines(log)[1:] if int(ln.split(b",")[0]) < first))
     checked = checked_resume()
     assert checked.kept_row and log.read_bytes() + checked.kept_row.encode() == whole
