@@ -423,10 +423,12 @@ SCHEMA: dict = {
         "controller": _address(47811),
         "ue_agent": _address(47812),
         "tool": _address(47813),
-        # Optional: where `ris-testbed watch` listens. Null host (the default): no monitor, and the
-        # daemons send no telemetry at all.
-        "monitor": {"host": OptHost(None, doc="IP address or host name of the live view's monitor (`ris-testbed watch`); "
-                                            "null = none, no telemetry is sent"),
+        # Where `ris-testbed watch` listens, named by default so that `watch` works with the
+        # daemons' own config; until a watch greets them the daemons send it nothing. Null host:
+        # no monitor, and no telemetry at all.
+        "monitor": {"host": OptHost("127.0.0.1", doc="IP address or host name of the live view's monitor (`ris-testbed watch`); "
+                                                 "the daemons send it nothing until a watch greets them; "
+                                                 "null = none, no telemetry at all"),
                     "port": Num(47814, ge=0, le=65535, integer=True)},
         "telemetry_interval_s": Num(0.1, ge=0.01, le=10.0,
                                     doc="how often the daemons send a batch of loop events to the monitor"),

@@ -406,6 +406,8 @@ def bench_loop(workdir: Path, points: tuple[int, int], max_trials: int, *, event
         cfg["network"].update(key_file=str(key.resolve()), require_auth=True)
     if monitor:
         cfg["network"]["monitor"] = {"host": "127.0.0.1", "port": free_udp_ports(1)[0]}
+    else:  # the loop alone, as the bench has always measured it: no telemetry held at all
+        cfg["network"]["monitor"]["host"] = None
     config_path = run_config(cfg, workdir / "run-config.yaml")
     (workdir / "logs" / "ue_agent.log").unlink(missing_ok=True)  # a kept --workdir: only this run's report
     peak_kb: dict[str, int | None] = {}

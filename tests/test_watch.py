@@ -109,8 +109,10 @@ def test_watch_serves_a_running_scan_state_and_metrics_then_replays_it(tmp_path)
 
 
 def test_watch_without_a_monitor_address_or_run_directory_is_one_line_exit_2(tmp_path):
-    run = subprocess.run([sys.executable, "-m", "ris_testbed.cli", "watch", "--http", "127.0.0.1:0"],
-                         capture_output=True, text=True, timeout=60)
+    no_monitor = tmp_path / "no-monitor.yaml"  # the default names one (as deploy/testbed.yaml does)
+    no_monitor.write_text("network:\n  monitor: {host: null}\n")
+    run = subprocess.run([sys.executable, "-m", "ris_testbed.cli", "watch", "--config", str(no_monitor),
+                          "--http", "127.0.0.1:0"], capture_output=True, text=True, timeout=60)
     assert run.returncode == 2 and "network.monitor" in run.stderr and "Traceback" not in run.stderr
     run = subprocess.run([sys.executable, "-m", "ris_testbed.cli", "watch", str(tmp_path / "nothing")],
                          capture_output=True, text=True, timeout=60)
