@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from ris_core.signal_model import SignalModel
+from ris_core.model.signal_model import SignalModel
 
 __all__ = ["EmulatedChannel"]
 

@@ -60,8 +60,8 @@ from typing import NamedTuple, Union
 
 import numpy as np
 
-from ris_core.mobility import Trajectory, is_continuous, resolve_timings
-from ris_core.signal_model import SignalModel, layout_from_config
+from ris_core.model.mobility import Trajectory, is_continuous, resolve_timings
+from ris_core.model.signal_model import SignalModel, layout_from_config
 
 from .channel import EmulatedChannel
 from .sounder import EmulatedSounder

@@ -30,13 +30,13 @@ import argparse
 import asyncio
 import sys
 
-from ris_core.daemon import Network, common_arguments, run_daemon, running_loop_name
+from ris_core.shell.daemon import Network, common_arguments, run_daemon, running_loop_name
 from ris_core.log import get_logger
-from ris_core.protocol import (
+from ris_core.net.protocol import (
     Applied, Apply, Arrived, Measure, Move, Nack, NackCode, Readings, Role, StatusReply, StatusRequest,
 )
-from ris_core.udp import ANSWER_LATER, PeerTimeout, UdpEndpoint
-from ris_core.telemetry_link import endpoint_summary, telemetry_link
+from ris_core.shell.udp import ANSWER_LATER, PeerTimeout, UdpEndpoint
+from ris_core.shell.telemetry_link import endpoint_summary, telemetry_link
 
 from .core import EmulatorCore, Refusal, Refused
 

@@ -2,7 +2,7 @@
 
 No sockets, no clock, no asyncio. Events go in (``handle``), actions come out, in the order the
 shell must carry them out: ``ShowConfiguration`` (push to the RIS and wait until it shows it),
-then ``AnnounceTrial`` (tell the UE to measure) or ``EndAdaptation`` (``ris_core.loop``). The daemon and the offline
+then ``AnnounceTrial`` (tell the UE to measure) or ``EndAdaptation`` (``ris_core.node.loop``). The daemon and the offline
 simulator drive the same object, so what the simulator reports is what the daemon does.
 
 The controller learns nothing from the UE but bits: a trigger, and per trial whether the candidate
@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ris_core.loop import (
+from ris_core.node.loop import (
     Abort, AdaptationRequested, AnnounceTrial, BitReceived, EndAdaptation, FinishReason, Reset, ShowConfiguration,
 )
 
@@ -30,7 +30,7 @@ __all__ = [
 
 
 # Events in: AdaptationRequested, BitReceived, Reset, Abort. Actions out: ShowConfiguration,
-# AnnounceTrial, EndAdaptation (ris_core.loop, shared with the UE core, the daemons and simulate).
+# AnnounceTrial, EndAdaptation (ris_core.node.loop, shared with the UE core, the daemons and simulate).
 
 
 class Phase(enum.Enum):

@@ -24,21 +24,21 @@ from pathlib import Path
 
 import numpy as np
 
-from ris_core.daemon import Network, common_arguments, run_daemon, running_loop_name
+from ris_core.shell.daemon import Network, common_arguments, run_daemon, running_loop_name
 from ris_core.drivers import create_driver
 from ris_core.errors import DeviceError
 from ris_core.log import get_logger
-from ris_core import loop
-from ris_core.protocol import (
+from ris_core.node import loop
+from ris_core.net.protocol import (
     Feedback, Nack, NackCode, Role, RunStarted, StartRun, StatusReply, StatusRequest, TrialReady, Trigger,
 )
 from ris_core.config import source_of
-from ris_core.results import RecordError, write_json_atomic
-from ris_core.signal_model import layout_from_config
-from ris_core.telemetry import states_text
-from ris_core.telemetry_link import endpoint_summary, telemetry_link
-from ris_core.translate import bits_per_element, controller_event, controller_reply
-from ris_core.udp import ANSWER_LATER, UdpEndpoint
+from ris_core.records.results import RecordError, write_json_atomic
+from ris_core.model.signal_model import layout_from_config
+from ris_core.net.telemetry import states_text
+from ris_core.shell.telemetry_link import endpoint_summary, telemetry_link
+from ris_core.node.translate import bits_per_element, controller_event, controller_reply
+from ris_core.shell.udp import ANSWER_LATER, UdpEndpoint
 
 from . import core as ctl
 from .algorithms.codebook import codebook_array_needs

@@ -19,8 +19,8 @@ from typing import Any
 
 import yaml
 
-from .errors import ConfigError
-from .userfile import load_user_yaml
+from ris_core.errors import ConfigError
+from ris_core.userfile import load_user_yaml
 
 __all__ = ["load_config", "validate_config", "DEFAULTS", "SCHEMA", "dump_config", "THRESHOLD_DBM", "option_type",
            "require_auth", "key_path", "DEFAULT_KEY_FILE", "GIB"]
@@ -286,7 +286,7 @@ def _driver() -> FreeMap:
 # --- continuous mobility (issue 18): the UE moves while the loop runs --------------------------------
 # One block, spread into the sections whose users read them: the UE agent's settings live in
 # ``scan`` (as ``repeats``), the emulator's timings and clock in ``emulator``, the sweep in
-# ``experiment``. The timing defaults come from ``emulator.timing_profile`` (ris_core/mobility.py,
+# ``experiment``. The timing defaults come from ``emulator.timing_profile`` (ris_core/model/mobility.py,
 # sources in docs/config.md); with ``auto`` a stop-and-go scan keeps today's instantaneous hardware.
 MOBILITY_SCAN = {
     "mode": Str("stop_and_go", choices=("stop_and_go", "continuous"),

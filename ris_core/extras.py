@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import importlib
 
-from .errors import ConfigError
+from ris_core.errors import ConfigError
 
 __all__ = ["MissingExtra", "require_extra", "EXTRAS"]
 

@@ -17,7 +17,7 @@ from typing import Any
 
 import yaml
 
-from .errors import ConfigError
+from ris_core.errors import ConfigError
 
 __all__ = ["read_user_bytes", "read_user_text", "load_user_yaml", "load_user_json", "parse_user_yaml",
            "open_regular", "MAX_CONFIG_BYTES", "MAX_DATA_BYTES", "MAX_NESTING", "MAX_YAML_NODES", "file_kind"]

@@ -155,7 +155,7 @@ def bench_codec(number: int = 2000, repeats: int = 5) -> dict:
     """
     import timeit
 
-    from ris_core.protocol import (
+    from ris_core.net.protocol import (
         Applied, Apply, Feedback, Measure, Readings, Role, TrialReady, Trigger, decode, encode,
     )
 
@@ -208,7 +208,7 @@ def _per_trial(run: Callable[[], int], repeats: int) -> dict:
 def _drive_controller(core, trials: int, on_apply: Callable = lambda states: None) -> int:
     """Adaptations of Algorithm 1 until ``trials`` trials: a Trigger, then a Feedback per trial
     (the bits alternate), as the daemon feeds its core; ``on_apply`` gets every configuration."""
-    from ris_core import loop
+    from ris_core.node import loop
 
     done = adaptation = 0
     while done < trials:
@@ -233,9 +233,9 @@ def bench_cores(trials: int = 2000, max_trials: int = 100, repeats: int = 5) -> 
     endpoint core. Each position's or adaptation's own events are amortised over its trials."""
     from channel_emulator.core import EmulatorCore
     from ris_controller.core import build_controller
-    from ris_core.scan import scan_positions
-    from ris_core.signal_model import SignalModel, layout_from_config
-    from ris_core import loop
+    from ris_core.model.scan import scan_positions
+    from ris_core.model.signal_model import SignalModel, layout_from_config
+    from ris_core.node import loop
     from ue_agent.core import UeCore
 
     from .simulate import make_sounder
@@ -289,8 +289,8 @@ def bench_endpoint_core(trials: int = 2000, repeats: int = 5, key: bytes | None 
     exchanges (the UE's Feedback to the controller, the controller's Apply to the emulator, the
     UE's Measure to the emulator: six datagrams), each encoded, decoded, matched, served and
     cached, with the trial's real messages and the roles that may send them."""
-    from ris_core.endpoint import EndpointCore, ReplyReceived, RequestReceived
-    from ris_core.protocol import Applied, Apply, Feedback, Hello, Measure, Readings, Role, TrialReady
+    from ris_core.net.endpoint import EndpointCore, ReplyReceived, RequestReceived
+    from ris_core.net.protocol import Applied, Apply, Feedback, Hello, Measure, Readings, Role, TrialReady
 
     rng = np.random.default_rng(1)
     states = rng.integers(0, 2, 127, dtype=np.uint8)
@@ -394,7 +394,7 @@ def bench_loop(workdir: Path, points: tuple[int, int], max_trials: int, *, event
     a ``ris-testbed watch`` takes the daemons' telemetry meanwhile (what it saw is reported)."""
     import urllib.request
 
-    from ris_core.auth import write_key_file
+    from ris_core.net.auth import write_key_file
 
     from .procs import DaemonSet, free_udp_ports, run_config
 
@@ -551,8 +551,8 @@ async def _endpoint_floor_node(role: str, spec: dict) -> None:
     """The floor's process and hops with every datagram through a real :class:`EndpointCore`
     (codec, reply cache, replay window, RTT estimates) and nothing else: no daemon, driver, core,
     log or timer. What the loop cannot go below while it keeps that endpoint."""
-    from ris_core.endpoint import EndpointCore, ReplyReceived, RequestReceived
-    from ris_core.protocol import Applied, Apply, Feedback, Hello, Measure, Readings, Role, TrialReady
+    from ris_core.net.endpoint import EndpointCore, ReplyReceived, RequestReceived
+    from ris_core.net.protocol import Applied, Apply, Feedback, Hello, Measure, Readings, Role, TrialReady
 
     loop = asyncio.get_running_loop()
     roles = {"ue": Role.UE, "ctl": Role.CONTROLLER, "ris": Role.EMULATOR}
@@ -700,8 +700,8 @@ def in_process_loop(points: tuple[int, int], max_trials: int) -> tuple[int, floa
     """Trials and seconds of one scan through the cores in process (every position triggers)."""
     from channel_emulator.core import EmulatorCore
     from ris_controller.core import build_controller
-    from ris_core.scan import scan_positions
-    from ris_core.signal_model import SignalModel, layout_from_config
+    from ris_core.model.scan import scan_positions
+    from ris_core.model.signal_model import SignalModel, layout_from_config
     from ue_agent import core as ue
 
     from .simulate import make_sounder, run_closed_loop
@@ -764,10 +764,10 @@ def bench_optimum(sizes: Sequence[int], repeats: int, scan_repeats: int, *, num_
     import copy
 
     from ris_core.config import DEFAULTS
-    from ris_core.layout import load_layout
-    from ris_core.optimum import optimum_states
-    from ris_core.scan import scan_positions
-    from ris_core.signal_model import SignalModel
+    from ris_core.model.layout import load_layout
+    from ris_core.model.optimum import optimum_states
+    from ris_core.model.scan import scan_positions
+    from ris_core.model.signal_model import SignalModel
 
     cfg = copy.deepcopy(DEFAULTS)
     multi = copy.deepcopy(DEFAULTS)
@@ -832,7 +832,7 @@ def bench_point_memory(layouts: Sequence[tuple[str, tuple[int, int] | None]], wo
                 err.seek(0)
                 raise RuntimeError(f"point memory: {layout}: {err.read().strip().splitlines()[-1:]}")
         summary = json.loads(stdout)
-        from ris_core.layout import load_layout
+        from ris_core.model.layout import load_layout
 
         m = load_layout(layout, element_spacing_m=8.7e-3).num_elements
         out.append({"layout": layout, "m": m, "positions": summary["positions"],
@@ -973,7 +973,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     result = run_bench(plan, Path(args.workdir) if args.workdir else None,
                        echo=lambda s: print(s, file=sys.stderr, flush=True))
     if args.json:
-        from ris_core.results import write_json_atomic
+        from ris_core.records.results import write_json_atomic
 
         write_json_atomic(Path(args.json), result)
     print(format_table(result))

@@ -32,7 +32,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from ris_core.daemon import stop_on_signals
+from ris_core.shell.daemon import stop_on_signals
 from ris_core.errors import ConfigError
 
 __all__ = [

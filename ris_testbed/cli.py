@@ -7,10 +7,10 @@ import importlib
 import math
 import sys
 
-from ris_core.daemon import OneLineArgumentParser
+from ris_core.shell.daemon import OneLineArgumentParser
 from ris_core.errors import ConfigError, RisTestbedError
 from ris_core.log import configure_logging
-from ris_core.results import EX_IOERR, is_io_error
+from ris_core.records.results import EX_IOERR, is_io_error
 
 # Each module exposes register(subparsers); its handler returns an exit code.
 _COMMANDS = [

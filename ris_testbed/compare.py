@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ris_core.extras import require_extra
-from ris_core.results import EX_IOERR, RecordError, is_io_error
+from ris_core.records.results import EX_IOERR, RecordError, is_io_error
 
 from . import plots
 from .figure_format import FORMATS, figure_format

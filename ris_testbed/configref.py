@@ -8,7 +8,7 @@ import json
 
 from ris_core.config import SCHEMA, FreeMap, List, Opt, Vec, dump_config, load_config
 from ris_controller.algorithms.codebook import codebook_array_needs
-from ris_core.daemon import check_shared_config
+from ris_core.shell.daemon import check_shared_config
 
 __all__ = ["render_reference", "register"]
 
@@ -125,7 +125,7 @@ def _driver_arguments() -> list[str]:
 
 def _timing_profiles() -> list[str]:
     """The section on ``emulator.timing_profile``: each profile's values and where they come from."""
-    from ris_core.mobility import TIMING_PROFILES
+    from ris_core.model.mobility import TIMING_PROFILES
 
     lines = [
         "## Timing profiles",

@@ -8,7 +8,7 @@ run config names a monitor (the user's ``network.monitor``, else 127.0.0.1:47814
 While the scan runs it shows the ue-agent's progress from its results.csv: a line on a terminal,
 a ``progress`` log event every 10 s otherwise; the summary table is the last thing printed.
 
-``--out`` is a run directory (ris_core/rundir.py): an interrupted demo there is resumed by the next
+``--out`` is a run directory (ris_core/records/rundir.py): an interrupted demo there is resumed by the next
 one (Ctrl-C says where it stopped); a complete one is moved aside to ``<out>.<start time>`` so the
 next demo starts a new run, and ``make demo`` twice always works. Where the config requires
 authentication (the default) and its key file does not exist, the demo creates ``<out>/testbed.key``
@@ -31,16 +31,16 @@ import numpy as np
 
 from ris_core.config import THRESHOLD_DBM, load_config, option_type, source_of
 from ris_controller.algorithms.codebook import codebook_array_needs
-from ris_core.daemon import check_shared_config
+from ris_core.shell.daemon import check_shared_config
 from ris_core.errors import RisTestbedError
 from ris_core.log import get_logger
-from ris_core.progress import ProgressReporter, is_interactive
-from ris_core.results import EX_IOERR, RESULT_COLUMNS, CsvAppender, read_rows, write_json_atomic
-from ris_core.rundir import RunDir, Status, read_status
-from ris_core.scan import scan_positions
-from ris_core.mobility import is_continuous
-from ris_core.summary import format_summary, run_arrays, summarise
-from ris_core.signal_model import SignalModel, layout_from_config
+from ris_core.shell.progress import ProgressReporter, is_interactive
+from ris_core.records.results import EX_IOERR, RESULT_COLUMNS, CsvAppender, read_rows, write_json_atomic
+from ris_core.records.rundir import RunDir, Status, read_status
+from ris_core.model.scan import scan_positions
+from ris_core.model.mobility import is_continuous
+from ris_core.records.summary import format_summary, run_arrays, summarise
+from ris_core.model.signal_model import SignalModel, layout_from_config
 
 from .procs import DaemonSet, ensure_key, run_config
 from .simulate import baseline_powers, draw_figures

@@ -14,7 +14,7 @@ from typing import Any
 
 import yaml
 
-from ris_core.daemon import stop_on_signals
+from ris_core.shell.daemon import stop_on_signals
 from ris_core.errors import ConfigError
 from ris_testbed.fakes import MODES, FakeGrbl, FakeLab, FakeOpenRis, FakeOpenSourceRis, FakeScpiInstrument
 

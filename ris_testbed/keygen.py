@@ -14,7 +14,7 @@ import os
 import sys
 from pathlib import Path
 
-from ris_core.auth import write_key_file
+from ris_core.net.auth import write_key_file
 from ris_core.config import DEFAULT_KEY_FILE
 from ris_core.errors import ConfigError
 

@@ -1,6 +1,6 @@
 """The three daemons' sans-IO cores on a virtual clock, joined by a seeded faulty network.
 
-Each node is an :class:`~ris_core.endpoint.EndpointCore` with the logic its daemon puts around
+Each node is an :class:`~ris_core.net.endpoint.EndpointCore` with the logic its daemon puts around
 it, written event by event as the daemons' shells are, but with no sockets and no asyncio: the
 UE core and its requests, the controller core and its Apply requests to the RIS, the emulated
 RIS, sounder and positioner. Every direction of every link has its own
@@ -19,13 +19,13 @@ from dataclasses import dataclass, field
 
 from channel_emulator.daemon import Emulator
 from ris_controller.core import build_controller
-from ris_core import loop
-from ris_core.endpoint import EndpointCore, ReplyReceived, RequestFailed, RequestReceived
-from ris_core.protocol import Apply, Feedback, Nack, NackCode, Role
-from ris_core.scan import scan_positions
-from ris_core.signal_model import layout_from_config
-from ris_core.transaction import RetransmissionPolicy
-from ris_core.translate import bits_per_element, controller_event, controller_reply, ue_event, ue_request
+from ris_core.node import loop
+from ris_core.net.endpoint import EndpointCore, ReplyReceived, RequestFailed, RequestReceived
+from ris_core.net.protocol import Apply, Feedback, Nack, NackCode, Role
+from ris_core.model.scan import scan_positions
+from ris_core.model.signal_model import layout_from_config
+from ris_core.net.transaction import RetransmissionPolicy
+from ris_core.node.translate import bits_per_element, controller_event, controller_reply, ue_event, ue_request
 from ris_testbed.chaos import FaultSpec, derive_seed
 from ue_agent.core import UeCore
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from ris_core.extras import require_extra
 from ris_core.log import get_logger
-from ris_core.results import RecordError, is_io_error
+from ris_core.records.results import RecordError, is_io_error
 
 from .figure_format import figure_path, save_figure
 from .plots_data import (  # the records as arrays; re-exported, callers read them from here
@@ -586,13 +586,13 @@ def layout_name(run_dir: Path) -> str | None:
 
 
 def run_layout(run_dir: Path):
-    """The run's ``ris_core.layout.Layout`` from its ``config.yaml``, or None when it cannot be built."""
+    """The run's ``ris_core.model.layout.Layout`` from its ``config.yaml``, or None when it cannot be built."""
     path = Path(run_dir) / "config.yaml"
     if not path.is_file():
         return None
     try:
         from ris_core.config import load_config
-        from ris_core.signal_model import layout_from_config
+        from ris_core.model.signal_model import layout_from_config
 
         return layout_from_config(load_config(path))
     except Exception as exc:  # an old or hand-edited config: every other figure still draws
@@ -639,7 +639,7 @@ def plot_results(out_dir: Path, *, row_x_m: float = 0.92, position_index: int | 
             log.warning("input unreadable", path=str(out_dir / "kept.csv"), error=str(exc))
     with contextlib.suppress(Exception):  # no or odd config: the figure goes without x, y
         from ris_core.config import load_config
-        from ris_core.scan import scan_positions
+        from ris_core.model.scan import scan_positions
 
         run_cfg = load_config(out_dir / "config.yaml")
         res.positions_m = scan_positions(run_cfg)

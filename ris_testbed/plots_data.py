@@ -81,7 +81,7 @@ class Results:
     x_grid_m: np.ndarray = field(default_factory=lambda: np.empty(0))
     y_grid_m: np.ndarray = field(default_factory=lambda: np.empty(0))
     layout_name: str | None = None  # the RIS layout of the run (its config.yaml), for titles
-    layout: object = None  # its ris_core.layout.Layout, for the layout figure
+    layout: object = None  # its ris_core.model.layout.Layout, for the layout figure
     kept: list = field(default_factory=list)  # kept.csv: (position index, states), a row where it changed
     num_states: int = 2  # the run's alphabet size
     kept_position: int | None = None  # the position whose kept configuration is drawn (None: the last change)

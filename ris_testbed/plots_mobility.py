@@ -123,7 +123,7 @@ def _power_vs_time(block: dict, timeline: Path, fig_dir: Path) -> Path | None:
 def _block_from_timeline(path: Path) -> dict:
     """The summary's mobility block of a timeline alone: one entry per (strategy, P_TS, speed),
     each timeline ending at its last row (what an interrupted scan recorded)."""
-    from ris_core.summary import add_mobility
+    from ris_core.records.summary import add_mobility
 
     from .simulate_mobile import MOBILE_BASELINES
 

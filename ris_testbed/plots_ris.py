@@ -65,7 +65,7 @@ STATE_COLOURS = ("#1e88e5", "#fdd835", "#43a047", "#e53935", "#8e24aa", "#00acc1
 
 def read_kept(path: Path) -> list[tuple[int, np.ndarray]]:
     """``kept.csv`` as (position index, states) in file order; malformed rows are skipped."""
-    from ris_core.telemetry import decode_states
+    from ris_core.net.telemetry import decode_states
 
     out = []
     with path.open(newline="") as f:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import yaml
 
-from ris_core.auth import write_key_file
+from ris_core.net.auth import write_key_file
 from ris_core.config import key_path, source_of
 
 __all__ = ["free_udp_ports", "run_config", "ensure_key", "DaemonSet", "DAEMONS"]

@@ -1,6 +1,6 @@
 """``ris-testbed runs [DIR]``: every run under a folder, one line each.
 
-A run is a directory holding ``run.json`` (ris_core/rundir.py for a ue-agent or demo run,
+A run is a directory holding ``run.json`` (ris_core/records/rundir.py for a ue-agent or demo run,
 ris_testbed/sweep_record.py for simulate), found at any depth under DIR, the ``<out>.<start time>``
 folders that ``--fresh`` moved aside included. Each line says its status, mode (stop-and-go or
 continuous), algorithm, threshold, hash, start, duration, the git commit of the code that made it
@@ -19,7 +19,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from ris_core.rundir import MANIFEST, RECORD_FILES
+from ris_core.records.rundir import MANIFEST, RECORD_FILES
 
 __all__ = ["find_runs", "register", "run_entry"]
 

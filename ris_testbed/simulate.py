@@ -31,23 +31,23 @@ from channel_emulator.sounder import EmulatedSounder
 from ris_controller import core as ctl
 from ris_controller.algorithms import available_algorithms
 from ris_controller.core import build_controller
-from ris_core import loop
-from ris_core import summary as shared_summary
+from ris_core.node import loop
+from ris_core.records import summary as shared_summary
 from ris_core.config import dump_config, load_config, source_of
 from ris_core.errors import ConfigError
 from ris_core.extras import MissingExtra
-from ris_core.layout import Layout
+from ris_core.model.layout import Layout
 from ris_core.log import get_logger
-from ris_core.mobility import is_continuous
-from ris_core.progress import ProgressReporter, is_interactive
-from ris_core.optimum import block_rows, optimum_states
-from ris_core.results import (
+from ris_core.model.mobility import is_continuous
+from ris_core.shell.progress import ProgressReporter, is_interactive
+from ris_core.model.optimum import block_rows, optimum_states
+from ris_core.records.results import (
     RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, csv_cell, fmt_float, write_atomic, write_json_atomic,
     xyz_cells,
 )
-from ris_core.scan import scan_positions
-from ris_core.signal_model import ScanPhasors, SignalModel, layout_from_config, lin_to_db
-from ris_core.translate import controller_event, controller_reply, ue_event, ue_request
+from ris_core.model.scan import scan_positions
+from ris_core.model.signal_model import ScanPhasors, SignalModel, layout_from_config, lin_to_db
+from ris_core.node.translate import controller_event, controller_reply, ue_event, ue_request
 from ue_agent import core as ue
 
 BASELINES = ("off", "all_on", "mc", "optimum")
@@ -74,7 +74,7 @@ def baseline_powers(model: SignalModel, phasors: np.ndarray | ScanPhasors, cfg: 
     for lo, hi, v in blocks:
         out["off"][lo:hi] = lin_to_db(model.signal_mw_from_h(v @ off_gamma) + model.noise_mw)
         out["all_on"][lo:hi] = model.power_dbm(phasors=v, states=all_on)[:, 0]
-        _, h_opt = optimum_states(v, gamma)  # exact for any alphabet (ris_core.optimum)
+        _, h_opt = optimum_states(v, gamma)  # exact for any alphabet (ris_core.model.optimum)
         out["optimum"][lo:hi] = lin_to_db(model.signal_mw_from_h(h_opt) + model.noise_mw)
     # mc: the paper's Monte Carlo benchmark, fresh random configurations at every position
     exp = cfg["experiment"]
@@ -112,7 +112,7 @@ def run_closed_loop(
     """Drive the two cores against the emulator core until the scan completes.
 
     Every message that would cross the network goes through the daemons' own translation
-    (``ris_core.translate``), in the same order as in the daemons: the controller's actions are
+    (``ris_core.node.translate``), in the same order as in the daemons: the controller's actions are
     carried out before the UE hears of them. The emulator is the one the ``channel-emulator``
     daemon serves, on a virtual clock advanced to each request's ``done_at`` (the link costs
     nothing here). Returns that clock at the end: the scan's modelled hardware time (the
@@ -307,7 +307,7 @@ def _auto_workers(scans: int, positions: int, running_elsewhere: int | None) -> 
 
 
 # --- summary -------------------------------------------------------------------------------------
-# The schema and the table are ris_core.summary's, shared with the demo and the ue-agent.
+# The schema and the table are ris_core.records.summary's, shared with the demo and the ue-agent.
 
 
 def summarise(
@@ -317,7 +317,7 @@ def summarise(
     *,
     row_x_m: float = 0.92,
 ) -> dict:
-    """Summary statistics (ris_core.summary's schema) with the full-knowledge baselines.
+    """Summary statistics (ris_core.records.summary's schema) with the full-knowledge baselines.
     ``runs[(algorithm, threshold)]`` has arrays ``power_dbm``, ``measured_dbm`` and ``trials`` in
     scan order."""
     return shared_summary.summarise(positions, runs, baselines=baselines, row_x_m=row_x_m)

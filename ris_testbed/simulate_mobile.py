@@ -8,8 +8,8 @@ fresh set of daemons does, so ``ue-agent`` with ``emulator.clock: emulated`` wri
 timeline rows. The full-knowledge baselines (``oracle``: the exact optimum at every instant,
 ``off``, ``all_on``) are evaluated on the hold grid of the same trajectory.
 
-Files: ``timeline.csv`` (one row per measurement, ris_core.mobility.TIMELINE_COLUMNS),
-``summary.json`` (ris_core.summary's schema with its ``mobility`` block), ``config.yaml``.
+Files: ``timeline.csv`` (one row per measurement, ris_core.model.mobility.TIMELINE_COLUMNS),
+``summary.json`` (ris_core.records.summary's schema with its ``mobility`` block), ``config.yaml``.
 """
 
 from __future__ import annotations
@@ -26,14 +26,14 @@ import numpy as np
 from channel_emulator.core import Clock, EmulatorCore, EmulatorTimings, Motion
 from channel_emulator.sounder import EmulatedSounder
 from ris_controller.core import build_controller
-from ris_core import summary as shared_summary
+from ris_core.records import summary as shared_summary
 from ris_core.config import dump_config
-from ris_core.layout import Layout
-from ris_core.mobility import TIMELINE_COLUMNS, TimelineLines, Trajectory
-from ris_core.optimum import optimum_states
-from ris_core.results import CsvAppender, write_atomic
-from ris_core.scan import scan_positions
-from ris_core.signal_model import SignalModel, layout_from_config, lin_to_db
+from ris_core.model.layout import Layout
+from ris_core.model.mobility import TIMELINE_COLUMNS, TimelineLines, Trajectory
+from ris_core.model.optimum import optimum_states
+from ris_core.records.results import CsvAppender, write_atomic
+from ris_core.model.scan import scan_positions
+from ris_core.model.signal_model import SignalModel, layout_from_config, lin_to_db
 from ue_agent.mobile import MovingUeCore
 
 __all__ = ["run_mobile_simulation", "speeds_of", "mobile_scan", "baseline_timelines"]

@@ -21,11 +21,11 @@ import time
 from pathlib import Path
 
 from ris_core.config import Num, load_config, option_type, source_of
-from ris_core.daemon import Network
+from ris_core.shell.daemon import Network
 from ris_core.errors import ConfigError
-from ris_core.protocol import Role, StatusReply, StatusRequest
-from ris_core.rundir import Status, read_status
-from ris_core.udp import PeerTimeout, UdpEndpoint
+from ris_core.net.protocol import Role, StatusReply, StatusRequest
+from ris_core.records.rundir import Status, read_status
+from ris_core.shell.udp import PeerTimeout, UdpEndpoint
 
 __all__ = ["query_status", "register", "targets"]
 

@@ -3,9 +3,9 @@
 A simulate run sweeps every (algorithm, threshold) of ``experiment`` in one directory, so its
 manifest lists them (``algorithms``, ``thresholds_dbm``) instead of the ue-agent's one
 ``algorithm`` and ``threshold_dbm``; its ``run_hash`` is over the same result keys
-(ris_core/rundir.py) with the whole ``experiment`` section as the run's part. Status, start and
+(ris_core/records/rundir.py) with the whole ``experiment`` section as the run's part. Status, start and
 end, version, git commit and note are as for every run, so ``ris-testbed runs`` lists both alike.
-The directory is locked for the run (ris_core/rundir.py): a simulate on the ``--out`` of a running
+The directory is locked for the run (ris_core/records/rundir.py): a simulate on the ``--out`` of a running
 ue-agent stops with one line instead of writing over its records.
 """
 
@@ -19,9 +19,9 @@ import socket
 from collections.abc import Mapping
 from pathlib import Path
 
-from ris_core.provenance import git_state
-from ris_core.rundir import MANIFEST, RunDir, Status, _now, project_version, result_keys
-from ris_core.results import write_json_atomic
+from ris_core.records.provenance import git_state
+from ris_core.records.rundir import MANIFEST, RunDir, Status, _now, project_version, result_keys
+from ris_core.records.results import write_json_atomic
 
 __all__ = ["sweep_record", "sweep_hash"]
 

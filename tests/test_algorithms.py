@@ -17,9 +17,9 @@ from ris_controller.algorithms import codebook as cb
 from ris_controller.core import build_controller
 from ris_core.config import DEFAULTS, load_config, validate_config
 from ris_core.errors import ConfigError
-from ris_core.optimum import optimum_states
-from ris_core.scan import scan_positions
-from ris_core.signal_model import SignalModel, layout_from_config, lin_to_db
+from ris_core.model.optimum import optimum_states
+from ris_core.model.scan import scan_positions
+from ris_core.model.signal_model import SignalModel, layout_from_config, lin_to_db
 from ris_testbed.simulate import algorithms_of, run_closed_loop, run_simulation
 from ue_agent import core as ue
 

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ris_core.auth import (
+from ris_core.net.auth import (
     ReplayVerdict,
     ReplayWindow,
     SecretKey,

@@ -19,9 +19,9 @@ import time
 import numpy as np
 import pytest
 
-from ris_core.auth import generate_key, load_key
+from ris_core.net.auth import generate_key, load_key
 from ris_core.errors import ConfigError
-from ris_core.protocol import Apply, Feedback, Move, Readings, Role, TrialReady, Trigger, decode, encode
+from ris_core.net.protocol import Apply, Feedback, Move, Readings, Role, TrialReady, Trigger, decode, encode
 from ris_testbed.chaos import FaultPolicy
 
 from test_reliability_support import (

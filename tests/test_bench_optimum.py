@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ris_core import optimum
-from ris_core.optimum import optimum_states
+from ris_core.model import optimum
+from ris_core.model.optimum import optimum_states
 
 ALPHABETS = [
     [1.0, -1.0],

@@ -10,8 +10,8 @@ from channel_emulator.sounder import EmulatedSounder
 from ris_controller import core as ctl
 from ris_controller.core import build_controller
 from ris_core.config import DEFAULTS, validate_config
-from ris_core.scan import scan_positions
-from ris_core.signal_model import SignalModel, layout_from_config
+from ris_core.model.scan import scan_positions
+from ris_core.model.signal_model import SignalModel, layout_from_config
 from ris_testbed.simulate import run_closed_loop
 from ue_agent import core as ue
 

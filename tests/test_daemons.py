@@ -86,7 +86,7 @@ def test_bad_config_and_port_in_use_exit_2(tmp_path, module):
 
 def test_event_loop_choice(monkeypatch):
     from ris_core.config import ConfigError
-    from ris_core.daemon import event_loop_factory
+    from ris_core.shell.daemon import event_loop_factory
 
     cfg = small_config()
     cfg["network"]["event_loop"] = "asyncio"

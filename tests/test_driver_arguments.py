@@ -17,7 +17,7 @@ import yaml
 from ris_core.config import DEFAULTS, SerialPort, is_host
 from ris_core.drivers import create_driver
 from ris_core.errors import ConfigError
-from ris_core.signal_model import layout_from_config
+from ris_core.model.signal_model import layout_from_config
 from ris_testbed.cli import main as cli_main
 
 OSR = {"type": "opensourceris", "port": "/dev/ttyUSB0"}
@@ -251,7 +251,7 @@ def test_a_bind_host_that_does_not_resolve_is_one_line_at_daemon_start(tmp_path,
 def test_a_peer_override_host_is_checked_as_a_host(text, ok):
     import argparse
 
-    from ris_core.daemon import parse_peer
+    from ris_core.shell.daemon import parse_peer
 
     if ok:
         name, (host, port) = parse_peer(text)

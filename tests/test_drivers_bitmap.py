@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from ris_core.drivers import DriverArgumentError
 from ris_core.drivers.bitmap import build_bit_map, grid_cells
-from ris_core.layout import hexagonal_layout, rectangular_layout
+from ris_core.model.layout import hexagonal_layout, rectangular_layout
 
 
 def test_identity_without_layout_accepts_any_length_up_to_the_board():

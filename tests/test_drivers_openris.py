@@ -18,7 +18,7 @@ from structlog.testing import capture_logs
 from ris_core.drivers import DeviceTimeout, create_driver
 from ris_core.drivers.openris import MESSAGE_BYTES, OpenRis, parse_tile_message, tile_message
 from ris_core.errors import ConfigError, DeviceError
-from ris_core.layout import hexagonal_layout
+from ris_core.model.layout import hexagonal_layout
 from ris_testbed.fakes import FakeOpenRis
 from ris_testbed.fakes.memory import expected_protocol, in_memory
 

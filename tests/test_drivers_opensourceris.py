@@ -17,7 +17,7 @@ from structlog.testing import capture_logs
 from ris_core.drivers import DeviceTimeout, create_driver, read_back
 from ris_core.drivers.opensourceris import OpenSourceRis, parse_pattern_hex, pattern_hex
 from ris_core.errors import ConfigError, DeviceError
-from ris_core.layout import hexagonal_layout
+from ris_core.model.layout import hexagonal_layout
 from ris_testbed.fakes import FakeOpenSourceRis
 from ris_testbed.fakes.memory import expected_protocol, in_memory
 from ris_testbed.fakes.opensourceris import BANNER

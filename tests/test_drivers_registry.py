@@ -26,7 +26,7 @@ from ris_core.drivers import (
 from ris_core.drivers.opensourceris import OpenSourceRis
 from ris_core.drivers.static import StaticPositioner, StaticPowerSensor, StaticRis
 from ris_core.errors import ConfigError
-from ris_core.layout import hexagonal_layout
+from ris_core.model.layout import hexagonal_layout
 
 SRC = "deploy/lab.yaml"
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "drivers.md"

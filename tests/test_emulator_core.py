@@ -13,12 +13,12 @@ from channel_emulator.daemon import Emulator
 from channel_emulator.sounder import EmulatedSounder
 from ris_controller.core import build_controller
 from ris_core.config import DEFAULTS, load_config, validate_config
-from ris_core.endpoint import RequestReceived
-from ris_core.protocol import (
+from ris_core.net.endpoint import RequestReceived
+from ris_core.net.protocol import (
     Applied, Apply, Arrived, Datagram, Measure, Move, Nack, NackCode, Readings, Role,
 )
-from ris_core.scan import scan_positions
-from ris_core.signal_model import SignalModel, layout_from_config
+from ris_core.model.scan import scan_positions
+from ris_core.model.signal_model import SignalModel, layout_from_config
 from ris_testbed.simulate import make_sounder, run_closed_loop
 from ue_agent import core as ue
 

@@ -6,8 +6,8 @@ import math
 import numpy as np
 
 from ris_core.config import load_config
-from ris_core.endpoint import RequestReceived
-from ris_core.protocol import Applied, Apply, Arrived, Measure, Move, Nack, Readings, Role, StatusRequest
+from ris_core.net.endpoint import RequestReceived
+from ris_core.net.protocol import Applied, Apply, Arrived, Measure, Move, Nack, Readings, Role, StatusRequest
 from channel_emulator.daemon import Emulator
 
 

@@ -17,15 +17,15 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ris_core.endpoint import (
+from ris_core.net.endpoint import (
     DatagramDropped, EndpointCore, FailureReason, NotificationReceived, PeerRestarted, PeerSilent, ReplyReceived,
     RequestFailed, RequestReceived,
 )
-from ris_core.protocol import (
+from ris_core.net.protocol import (
     SENDERS, Applied, Apply, Arrived, Feedback, Hello, HelloReply, Measure, Move, MsgType, Nack, NackCode, Readings, Role,
     Telemetry, TrialReady, Trigger, decode, encode,
 )
-from ris_core.transaction import RetransmissionPolicy
+from ris_core.net.transaction import RetransmissionPolicy
 
 KEY = bytes(range(32))
 CTL = ("192.0.2.1", 4001)

@@ -117,7 +117,7 @@ def test_lab_subprocess_prints_a_drivers_section_that_works(tmp_path):
 
         async def loop():
             from ris_core.config import load_config
-            from ris_core.signal_model import layout_from_config
+            from ris_core.model.signal_model import layout_from_config
 
             layout = layout_from_config(load_config(cfg_path))
             ds = {k: create_driver(k, spec | {"timeout_s": 2.0}, source="cli", context={"layout": layout})

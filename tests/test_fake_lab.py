@@ -9,7 +9,7 @@ import pytest
 from ris_core.drivers import create_driver
 from ris_core.drivers.bitmap import build_bit_map
 from ris_core.drivers.openris import openris_bit_map
-from ris_core.layout import hexagonal_layout
+from ris_core.model.layout import hexagonal_layout
 from ris_testbed.fakes import FakeLab
 
 SRC = "lab-test.yaml"
@@ -116,7 +116,7 @@ async def test_readings_on_the_move_lie_between_the_positions_reported_around_th
 
 async def test_lab_from_config_uses_the_signal_model():
     config = pytest.importorskip("ris_core.config")
-    signal_model = pytest.importorskip("ris_core.signal_model")
+    signal_model = pytest.importorskip("ris_core.model.signal_model")
     cfg = config.load_config(None)
     cfg["drivers"]["ris"] = {"type": "opensourceris", "port": "unused", "bit_map": {"rows": 16, "cols": 16}}
     cfg["drivers"]["positioner"] = {"type": "grbl", "port": "unused", "origin_m": [0.34, 0.0, 0.0]}

@@ -13,13 +13,13 @@ import asyncio
 import socket
 import time
 
-from ris_core.endpoint import EndpointCore, RequestReceived
-from ris_core.protocol import Apply, Measure, MsgType, NackCode, Readings, Role, decode, frame
-from ris_core.ratelimit import (
+from ris_core.net.endpoint import EndpointCore, RequestReceived
+from ris_core.net.protocol import Apply, Measure, MsgType, NackCode, Readings, Role, decode, frame
+from ris_core.net.ratelimit import (
     WRONG_BOOT_BURST, WRONG_BOOT_MAX_SOURCES, WRONG_BOOT_RATE_PER_S, WRONG_BOOT_SHARED_BURST,
     WRONG_BOOT_SHARED_RATE_PER_S, SourceLimiter,
 )
-from ris_core.udp import UdpEndpoint
+from ris_core.shell.udp import UdpEndpoint
 
 KEY = bytes(range(32))
 CTL = ("192.0.2.1", 4001)

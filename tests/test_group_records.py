@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from ris_core.config import load_config
-from ris_core.rundir import run_id
-from ris_core.results import KEPT_COLUMNS, RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines
-from ris_core.scan import scan_positions
+from ris_core.records.rundir import run_id
+from ris_core.records.results import KEPT_COLUMNS, RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines
+from ris_core.model.scan import scan_positions
 from ue_agent import records as records_module
 from ue_agent.records import GROUP_WINDOW_S, PositionRecords
 from ue_agent.resume import check_resume, prune_trace

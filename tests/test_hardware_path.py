@@ -15,9 +15,9 @@ import yaml
 
 from daemon_harness import rows, small_config
 from ris_core.drivers.grbl import GrblPositioner, TableLimits
-from ris_core.mobility import Trajectory
-from ris_core.scan import scan_positions
-from ris_core import loop
+from ris_core.model.mobility import Trajectory
+from ris_core.model.scan import scan_positions
+from ris_core.node import loop
 from ris_testbed.procs import DAEMONS, DaemonSet, run_config
 from test_hardware_loop import lab_config, start_fake_lab
 from ue_agent.mobile import MovingUeCore

@@ -21,9 +21,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ris_core.auth import AuthenticationError, generate_key
+from ris_core.net.auth import AuthenticationError, generate_key
 from ris_core.errors import ProtocolError
-from ris_core.protocol import (
+from ris_core.net.protocol import (
     MAX_DATAGRAM, Applied, Apply, Arrived, Feedback, Finished, FinishReason, Hello, HelloReply, Measure,
     Move, Nack, Readings, Role, StatusReply, StatusRequest, TrialReady, Trigger, decode, encode,
 )

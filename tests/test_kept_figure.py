@@ -5,7 +5,7 @@ import json
 import numpy as np
 
 from daemon_harness import small_config, start_all
-from ris_core.telemetry import encode_states
+from ris_core.net.telemetry import encode_states
 from ris_testbed.cli import main
 from ris_testbed.plots import configuration_at, read_kept
 

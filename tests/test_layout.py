@@ -3,7 +3,7 @@ import pytest
 
 from paper_tables import paper_table
 from ris_core.errors import ConfigError
-from ris_core.layout import load_layout
+from ris_core.model.layout import load_layout
 
 
 def test_hexagonal_groups_equal_tables_I_and_II_element_for_element():

@@ -15,8 +15,8 @@ import pytest
 from channel_emulator.core import EmulatorCore
 from ris_controller.core import build_controller
 from ris_core.config import load_config
-from ris_core.scan import scan_positions
-from ris_core.signal_model import SignalModel, layout_from_config
+from ris_core.model.scan import scan_positions
+from ris_core.model.signal_model import SignalModel, layout_from_config
 from ris_testbed.chaos import FaultSpec
 from ris_testbed.netsim import run_virtual_scan
 from ris_testbed.simulate import make_sounder, run_closed_loop
@@ -76,7 +76,7 @@ def test_the_bound_holds_with_authentication_too():
 
 def test_the_old_retransmission_ladder_would_not_meet_the_bound():
     """What the bound guards against: doubling from the first try, to 1 s (the old endpoint)."""
-    from ris_core.transaction import RetransmissionPolicy
+    from ris_core.net.transaction import RetransmissionPolicy
 
     cfg = scenario()
     old = RetransmissionPolicy(initial_rto_s=0.05, min_rto_s=0.05, max_rto_s=1.0, steady_tries=1, backoff_cap=20.0)

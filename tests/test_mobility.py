@@ -13,9 +13,9 @@ from channel_emulator.sounder import EmulatedSounder
 from daemon_harness import rows, start_all
 from ris_core.config import DEFAULTS, validate_config
 from ris_core.errors import ConfigError
-from ris_core.mobility import Trajectory, resolve_timings, timeline_metrics, trackable_speed
-from ris_core.rundir import run_hash
-from ris_core.signal_model import SignalModel, layout_from_config
+from ris_core.model.mobility import Trajectory, resolve_timings, timeline_metrics, trackable_speed
+from ris_core.records.rundir import run_hash
+from ris_core.model.signal_model import SignalModel, layout_from_config
 from ris_testbed.simulate import run_simulation
 
 
@@ -223,7 +223,7 @@ def test_no_algorithm_beats_the_oracle_and_outage_does_not_fall_with_speed(tmp_p
 
 
 def test_the_trigger_margin_triggers_above_p_ts_and_the_hold_grid_paces_the_ue():
-    from ris_core import loop
+    from ris_core.node import loop
     from ue_agent.mobile import MovingUeCore
 
     traj = Trajectory.along([[0.5, 0.0, 0.0], [0.5, 1.0, 0.0]], 0.5)  # 2 s

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import yaml
 
-from ris_core.daemon import one_line_errors
+from ris_core.shell.daemon import one_line_errors
 from ris_testbed.cli import build_parser
 from ris_testbed.procs import DAEMONS, free_udp_ports
 from test_reliability_support import DaemonSet, fast_config, run_config, wait_positions

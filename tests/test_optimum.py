@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from ris_core.config import DEFAULTS
-from ris_core.optimum import optimum_states
-from ris_core.scan import scan_positions
-from ris_core.signal_model import SignalModel
+from ris_core.model.optimum import optimum_states
+from ris_core.model.scan import scan_positions
+from ris_core.model.signal_model import SignalModel
 from ris_testbed.simulate import baseline_powers
 
 ALPHABETS = {
@@ -27,7 +27,7 @@ def brute_force(v, g):
 @pytest.mark.parametrize("alphabet", list(ALPHABETS))
 @pytest.mark.parametrize("m", [1, 2, 3, 7, 12, 16])
 def test_exact_optimum_equals_brute_force(alphabet, m, sweep):
-    from ris_core import optimum
+    from ris_core.model import optimum
 
     rng = np.random.default_rng(m * 31 + len(alphabet))
     for _ in range(3 if m == 16 else 10):
@@ -77,8 +77,8 @@ def test_baselines_on_the_default_scan():
 from hypothesis import given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from ris_core import optimum  # noqa: E402
-from ris_core.signal_model import Impairments  # noqa: E402
+from ris_core.model import optimum  # noqa: E402
+from ris_core.model.signal_model import Impairments  # noqa: E402
 
 
 def brute_force_k(v, g):

@@ -15,7 +15,7 @@ import time
 import pytest
 
 from daemon_harness import rows, small_config, start_all
-from ris_core.progress import ProgressReporter, rate_and_eta
+from ris_core.shell.progress import ProgressReporter, rate_and_eta
 from ris_testbed.procs import DaemonSet, run_config
 
 

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from ris_core.errors import ProtocolError
-from ris_core.protocol import (
+from ris_core.net.protocol import (
     HEADER_SIZE,
     MAX_DATAGRAM,
     MAX_READINGS,

@@ -16,7 +16,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ris_core.errors import LocalProtocolError, ProtocolError, RemoteProtocolError
-from ris_core.protocol import (
+from ris_core.net.protocol import (
     HEADER_SIZE,
     MAX_DATAGRAM,
     MAX_READINGS,
@@ -209,8 +209,8 @@ def test_messages_are_built_unvalidated_only_by_the_wire_table():
     """Skipping the constructor is the decoder's privilege, after its own checks: only the code
     that writes the decoders from the table (``_compile``) touches ``__set__``."""
     uses = _unvalidated_builds(("ris_core", "ris_controller", "ue_agent", "channel_emulator", "ris_testbed"))
-    assert {u for u in uses if u[0].startswith("ris_core/wire/")} == {("ris_core/wire/messages.py", "_compile")}
-    assert [u for u in uses if not u[0].startswith("ris_core/wire/")] == []
+    assert {u for u in uses if u[0].startswith("ris_core/net/wire/")} == {("ris_core/net/wire/messages.py", "_compile")}
+    assert [u for u in uses if not u[0].startswith("ris_core/net/wire/")] == []
 
 
 # One bad value per field type, given to the constructor and put on the wire: the one validator

@@ -10,7 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ris_core.errors import ProtocolError
-from ris_core.protocol import (
+from ris_core.net.protocol import (
     HEADER_SIZE,
     MAX_LABEL_BYTES,
     TAG_SIZE,

@@ -19,9 +19,9 @@ import time
 import pytest
 
 from ris_core.config import load_config
-from ris_core.daemon import Network
-from ris_core.protocol import Feedback, Finished, FinishReason, Nack, NackCode, Role, TrialReady, Trigger, encode
-from ris_core.udp import COUNTER_NAMES, UdpEndpoint
+from ris_core.shell.daemon import Network
+from ris_core.net.protocol import Feedback, Finished, FinishReason, Nack, NackCode, Role, TrialReady, Trigger, encode
+from ris_core.shell.udp import COUNTER_NAMES, UdpEndpoint
 from ris_testbed.status import query_status
 
 from test_reliability_support import (

@@ -6,9 +6,9 @@ import time
 
 import pytest
 
-from ris_core.protocol import Feedback, Role, TrialReady
-from ris_core.transaction import RetransmissionPolicy
-from ris_core.udp import PeerTimeout, UdpEndpoint
+from ris_core.net.protocol import Feedback, Role, TrialReady
+from ris_core.net.transaction import RetransmissionPolicy
+from ris_core.shell.udp import PeerTimeout, UdpEndpoint
 from ris_testbed.chaos import ChaosRelay, FaultPolicy
 
 

@@ -17,9 +17,9 @@ import time
 
 import pytest
 
-from ris_core.auth import generate_key
-from ris_core.protocol import MsgType, decode
-from ris_core.auth import load_key
+from ris_core.net.auth import generate_key
+from ris_core.net.protocol import MsgType, decode
+from ris_core.net.auth import load_key
 
 from test_auth_e2e import recording
 from test_reliability_support import (

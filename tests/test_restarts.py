@@ -17,8 +17,8 @@ import time
 
 import numpy as np
 
-from ris_core.results import RESULT_COLUMNS, TRACE_COLUMNS
-from ris_core.scan import scan_positions
+from ris_core.records.results import RESULT_COLUMNS, TRACE_COLUMNS
+from ris_core.model.scan import scan_positions
 from ue_agent.records import GROUP_MAX_POSITIONS
 from ue_agent.resume import prune_trace, recorded_positions
 

@@ -26,11 +26,11 @@ import numpy as np
 import pytest
 
 from ris_core.config import load_config
-from ris_core.mobility import TIMELINE_COLUMNS
-from ris_core.results import MalformedRecord
-from ris_core.rundir import RunDir, RunDirError, run_hash
-from ris_core.scan import scan_positions
-from ris_core.telemetry import encode_states
+from ris_core.model.mobility import TIMELINE_COLUMNS
+from ris_core.records.results import MalformedRecord
+from ris_core.records.rundir import RunDir, RunDirError, run_hash
+from ris_core.model.scan import scan_positions
+from ris_core.net.telemetry import encode_states
 from ue_agent.daemon import main as ue_main
 from ue_agent.records import GROUP_MAX_POSITIONS
 from ue_agent.resume import begin_run

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from daemon_harness import small_config, start_all
-from ris_core.results import RESULT_COLUMNS
-from ris_core.scan import scan_positions
-from ris_core.summary import format_summary, run_arrays, summarise
+from ris_core.records.results import RESULT_COLUMNS
+from ris_core.model.scan import scan_positions
+from ris_core.records.summary import format_summary, run_arrays, summarise
 from ris_testbed import cli
 from ris_testbed.plots import plot_results
 from ris_testbed.simulate import run_simulation

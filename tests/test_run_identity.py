@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 
-from ris_core.rundir import run_hash, run_id
+from ris_core.records.rundir import run_hash, run_id
 
 from test_reliability_support import DaemonSet, fast_config, rows, run_config, status
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from ris_core.results import RESULT_COLUMNS, TRACE_COLUMNS, read_records
+from ris_core.records.results import RESULT_COLUMNS, TRACE_COLUMNS, read_records
 
 from test_reliability_support import (
     DaemonSet, fast_config, interrupt, pause, reference_rows, rows, run_config, start_three, wait_for,

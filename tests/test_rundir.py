@@ -1,5 +1,5 @@
-"""A run directory is a record (ris_core/rundir.py) and result files survive faults
-(ris_core/results.py): the unit-level half; tests/test_run_record.py runs the daemons."""
+"""A run directory is a record (ris_core/records/rundir.py) and result files survive faults
+(ris_core/records/results.py): the unit-level half; tests/test_run_record.py runs the daemons."""
 
 from __future__ import annotations
 
@@ -13,10 +13,10 @@ import pytest
 
 from daemon_harness import small_config
 from ris_core.errors import ConfigError
-from ris_core.results import (
+from ris_core.records.results import (
     RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, MalformedRecord, RecordError, read_records, write_json_atomic,
 )
-from ris_core.rundir import MANIFEST, RunDir, RunDirError, run_hash
+from ris_core.records.rundir import MANIFEST, RunDir, RunDirError, run_hash
 from ue_agent.resume import prune_trace, recorded_positions
 
 ROW = "0.340000,0.000000,0.000000,algorithm1,-60.000000,-55.000000,-55.100000,12\n"

@@ -15,7 +15,7 @@ import pytest
 
 from daemon_harness import small_config, start_all
 from ris_core.config import dump_config
-from ris_core.provenance import git_state
+from ris_core.records.provenance import git_state
 from ris_testbed import cli
 from test_mobility import mobile_config
 
@@ -273,7 +273,7 @@ def test_git_state_is_the_checkouts_commit_and_dirty_flag(tmp_path, monkeypatch)
 
 
 def test_simulate_on_a_run_directory_in_use_exits_2_and_writes_nothing(tmp_path, capsys):
-    from ris_core.rundir import RunDir
+    from ris_core.records.rundir import RunDir
 
     out = tmp_path / "busy"
     config = tmp_path / "c.yaml"

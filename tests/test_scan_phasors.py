@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from ris_core import signal_model
+from ris_core.model import signal_model
 from ris_core.config import load_config
-from ris_core.optimum import block_rows
-from ris_core.scan import scan_positions
-from ris_core.signal_model import ScanPhasors, SignalModel
+from ris_core.model.optimum import block_rows
+from ris_core.model.scan import scan_positions
+from ris_core.model.signal_model import ScanPhasors, SignalModel
 from ris_testbed.simulate import baseline_powers, run_simulation
 
 

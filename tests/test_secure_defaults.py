@@ -22,9 +22,9 @@ import yaml
 
 from daemon_harness import small_config
 from ris_core.config import DEFAULT_KEY_FILE, DEFAULTS, load_config, validate_config
-from ris_core.daemon import Network
+from ris_core.shell.daemon import Network
 from ris_core.errors import ConfigError
-from ris_core.protocol import Apply, Role, encode
+from ris_core.net.protocol import Apply, Role, encode
 from ris_testbed.cli import main as cli_main
 from ris_testbed.procs import DaemonSet, run_config
 from ris_testbed.status import query_status, targets
@@ -133,7 +133,7 @@ def test_key_file_on_the_command_line_is_the_key_the_daemon_uses(tmp_path, monke
     checked as it would be: a daemon starts with it, and refuses a missing or too open one."""
     import argparse
 
-    from ris_core import daemon
+    from ris_core.shell import daemon
 
     monkeypatch.setenv("HOME", str(tmp_path / "home"))  # no key at the default place
     cfg_path = _write(tmp_path, "c.yaml", {"network": {n: {"port": 0} for n in ("emulator", "controller", "ue_agent", "tool")}})

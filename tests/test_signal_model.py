@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from ris_core.config import DEFAULTS, validate_config
-from ris_core.layout import Layout
-from ris_core.signal_model import SignalModel
+from ris_core.model.layout import Layout
+from ris_core.model.signal_model import SignalModel
 
 
 def single_element_model(alphabet=(1.25, 0.0), q_el=1.0, q_ue=0.0, gain_bs_db=19.0, aim=(0.0, 0.0, 0.0)):

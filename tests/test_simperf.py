@@ -21,8 +21,8 @@ from channel_emulator.core import EmulatorCore
 from channel_emulator.sounder import EmulatedSounder
 from ris_controller.algorithms.base import Algorithm, switch, switch_vector, switch_with
 from ris_core.config import DEFAULTS, validate_config
-from ris_core.results import CsvAppender, csv_cell, fmt, fmt_float
-from ris_core.signal_model import SignalModel, layout_from_config
+from ris_core.records.results import CsvAppender, csv_cell, fmt, fmt_float
+from ris_core.model.signal_model import SignalModel, layout_from_config
 from ris_testbed.simulate import baseline_powers, run_simulation
 from ue_agent.core import mean_dbm
 
@@ -330,7 +330,7 @@ class Exploding(Algorithm):
 def test_mc_baseline_does_not_depend_on_the_batch_size():
     cfg = config(scan__points=[5, 7], experiment__mc_iterations=40)
     model = SignalModel.from_config(cfg)
-    from ris_core.scan import scan_positions
+    from ris_core.model.scan import scan_positions
 
     v = model.element_phasors(scan_positions(cfg))
     gamma = model.state_coefficients()

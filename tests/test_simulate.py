@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from ris_core.config import load_config
-from ris_core.results import RESULT_COLUMNS, TRACE_COLUMNS
+from ris_core.records.results import RESULT_COLUMNS, TRACE_COLUMNS
 from ris_testbed.simulate import run_simulation
 
 
@@ -92,7 +92,7 @@ def test_scan_lines_write_what_csv_appender_writes(tmp_path):
     NaN (no ground truth from real hardware) and labels that need quoting included."""
     import math
 
-    from ris_core.results import RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines
+    from ris_core.records.results import RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines
     from ue_agent import core as ue
 
     positions = [(0.34, 0.0, 0.0), (0.5123456789, 0.9, -0.1)]

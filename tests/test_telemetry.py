@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from ris_core.protocol import MAX_DATAGRAM, Role, decode, frame
-from ris_core.telemetry import Decimator, TelemetryBatcher, decode_states, encode_states, num
+from ris_core.net.protocol import MAX_DATAGRAM, Role, decode, frame
+from ris_core.net.telemetry import Decimator, TelemetryBatcher, decode_states, encode_states, num
 
 KEY = bytes(range(32))
 
@@ -52,7 +52,7 @@ def test_full_batch_asks_for_a_flush_and_oversized_or_overflowing_events_are_cou
 
 
 def test_a_board_too_large_sends_no_configurations_and_its_batches_still_fit():
-    from ris_core.telemetry import MAX_STATES_SENT, states_text
+    from ris_core.net.telemetry import MAX_STATES_SENT, states_text
 
     assert states_text(np.ones(4096, dtype=np.uint8)) is None
     largest = np.arange(MAX_STATES_SENT) % 4
@@ -82,7 +82,7 @@ def test_decimator_keeps_at_most_its_bound_per_batch_spread_over_the_batch():
 
 
 def test_schema_keeps_what_the_daemons_send_and_refuses_values_out_of_place():
-    from ris_core.telemetry import TelemetryError, validate_batch
+    from ris_core.net.telemetry import TelemetryError, validate_batch
 
     ue = TelemetryBatcher("ue_agent")
     ue.add(["trial", 2, 1, "G1_1", 0, -61.0, None, 3.25])

@@ -6,8 +6,8 @@ import math
 
 import pytest
 
-from ris_core.protocol import Applied, Role
-from ris_core.transaction import CacheStatus, ReplyCache, RetransmissionPolicy, RttEstimator
+from ris_core.net.protocol import Applied, Role
+from ris_core.net.transaction import CacheStatus, ReplyCache, RetransmissionPolicy, RttEstimator
 
 # --- RetransmissionPolicy ------------------------------------------------------------------------
 

@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from ris_core.errors import DeviceError, ProtocolError
-from ris_core.protocol import (
+from ris_core.net.protocol import (
     HEADER_SIZE,
     MAX_DATAGRAM, MAX_READINGS, Applied, Apply, Feedback, Finished, FinishReason, HelloReply, Measure, Nack,
     NackCode, Readings, Role, Telemetry, TrialReady, Trigger, decode, encode,
 )
-from ris_core.transaction import RetransmissionPolicy
-from ris_core.udp import ANSWER_LATER, EndpointClosed, PeerTimeout, ReplyReceived, RequestReceived, UdpEndpoint
+from ris_core.net.transaction import RetransmissionPolicy
+from ris_core.shell.udp import ANSWER_LATER, EndpointClosed, PeerTimeout, ReplyReceived, RequestReceived, UdpEndpoint
 
 KEY = bytes(range(32))
 FAST = RetransmissionPolicy(initial_rto_s=0.02, min_rto_s=0.002, max_rto_s=0.05, max_tries=4)

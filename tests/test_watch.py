@@ -12,7 +12,7 @@ import urllib.request
 import numpy as np
 from prometheus_client.parser import text_string_to_metric_families
 
-from ris_core.telemetry import TelemetryBatcher, encode_states
+from ris_core.net.telemetry import TelemetryBatcher, encode_states
 from ris_testbed.watch.state import WatchState
 from watch_harness import Watch, live_scan, monitored_config, moving_config, wait_for
 
@@ -70,7 +70,7 @@ def test_watch_serves_a_running_scan_state_and_metrics_then_replays_it(tmp_path)
     assert len(set(seen)) >= 3 and seen == sorted(seen)  # the position index grows while it scans
     # under trial: one of Algorithm 1's subgroups (a lattice line, 13 elements at most), never a
     # mix of the controller's configuration and an older one the UE reported
-    from ris_core.signal_model import layout_from_config
+    from ris_core.model.signal_model import layout_from_config
 
     lines = {frozenset(int(i) for i in layout_from_config(cfg).indices(m)) for gs in layout_from_config(cfg).group_sets
              for m in gs}
@@ -173,8 +173,8 @@ def test_one_watch_follows_its_config_file_across_runs_on_new_ports(tmp_path):
 def test_watch_follows_a_moving_ue_along_its_path_then_replays_it(tmp_path):
     # a continuous scan (issue 18) with watch attached: the UE's position in /api/state moves along
     # the path, the samples recorded grow, and the page's counters are by hold tick and scan time
-    from ris_core.mobility import Trajectory
-    from ris_core.scan import scan_positions
+    from ris_core.model.mobility import Trajectory
+    from ris_core.model.scan import scan_positions
 
     cfg = moving_config()
     path_xy = scan_positions(cfg)[:, :2]
@@ -230,7 +230,7 @@ def test_watch_follows_a_moving_ue_along_its_path_then_replays_it(tmp_path):
     assert st["eta_s"] == 0.0
     # the kept configuration, by scan time (kept.csv): the run's first one, then each change after
     # an adaptation; the replay ends showing the last, which is what the live view ended with
-    from ris_core.telemetry import decode_states
+    from ris_core.net.telemetry import decode_states
 
     kept = list(csv.DictReader(open(out / "kept.csv")))
     assert kept and list(kept[0]) == ["t_s", "tick", "kept"]

@@ -13,8 +13,8 @@ import urllib.parse
 import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
-from ris_core.protocol import Role
-from ris_core.telemetry import TelemetryBatcher
+from ris_core.net.protocol import Role
+from ris_core.net.telemetry import TelemetryBatcher
 from ris_testbed.procs import run_config
 from ris_testbed.watch.server import CSP, HTTP_IDLE_S, allowed_hosts
 from ris_testbed.watch.state import WatchState

@@ -8,8 +8,8 @@ from pathlib import Path
 from prometheus_client import generate_latest
 from prometheus_client.parser import text_string_to_metric_families
 
-from ris_core.telemetry import TelemetryBatcher
-from ris_core.telemetry_link import recorded_positions
+from ris_core.net.telemetry import TelemetryBatcher
+from ris_core.shell.telemetry_link import recorded_positions
 from ris_testbed.watch.server import metrics_registry
 from ris_testbed.watch.state import WatchState
 
@@ -152,7 +152,7 @@ def test_a_resumed_run_is_a_new_run_that_shows_the_positions_recorded_before(tmp
 
 
 def test_run_identity_is_checked_as_text_and_hex_never_taken_as_is():
-    from ris_core.telemetry import TelemetryError, validate_batch
+    from ris_core.net.telemetry import TelemetryError, validate_batch
 
     good = Ue(HASH1, "/data/run", boot=1)
     (msg,) = good.batcher.flush(1.0, good.state(0))

@@ -99,9 +99,9 @@ async def posing_as(config_path: Path, name: str, role=None):
     import asyncio
 
     from ris_core.config import load_config
-    from ris_core.daemon import load_network_key
-    from ris_core.protocol import Role, Telemetry
-    from ris_core.udp import UdpEndpoint
+    from ris_core.shell.daemon import load_network_key
+    from ris_core.net.protocol import Role, Telemetry
+    from ris_core.shell.udp import UdpEndpoint
 
     cfg = load_config(str(config_path))
     net = cfg["network"]
@@ -139,7 +139,7 @@ def sending(config_path: Path, name: str, state: dict, *, every_s: float = 0.2):
     import asyncio
     import threading
 
-    from ris_core.telemetry import TelemetryBatcher
+    from ris_core.net.telemetry import TelemetryBatcher
 
     stop, failed = threading.Event(), []
 

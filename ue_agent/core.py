@@ -9,7 +9,7 @@ and moves on; the RIS configuration carries over to the next position.
 
 Events in (``handle``): ``PositionReached``, ``PowerMeasured``, ``TrialAnnounced``,
 ``AdaptationEnded``. Actions out, in order: ``MoveTo``, ``TakeMeasurement``, ``RequestAdaptation``,
-``ReportBit``, ``RecordTrial``, ``RecordPosition``, ``ScanComplete`` (all in ``ris_core.loop``).
+``ReportBit``, ``RecordTrial``, ``RecordPosition``, ``ScanComplete`` (all in ``ris_core.node.loop``).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from ris_core.loop import (
+from ris_core.node.loop import (
     AdaptationEnded, MoveTo, PositionReached, PowerMeasured, RecordPosition, RecordTrial, ReportBit,
     RequestAdaptation, ScanComplete, TakeMeasurement, TrialAnnounced,
 )
@@ -52,7 +52,7 @@ def mean_dbm(readings_dbm) -> float:
 
 # Events in: PositionReached, PowerMeasured, TrialAnnounced, AdaptationEnded. Actions out: MoveTo,
 # TakeMeasurement, RequestAdaptation, ReportBit, RecordTrial, RecordPosition, ScanComplete
-# (ris_core.loop, shared with the controller core, the daemons and simulate).
+# (ris_core.node.loop, shared with the controller core, the daemons and simulate).
 
 
 class Step(enum.Enum):

@@ -3,7 +3,7 @@
 It moves the UE, measures, sends the trigger and one bit per trial to the controller, and records
 ``results.csv`` and ``trace.csv`` into ``--out``, written and fsynced in groups of positions within
 100 ms (ue_agent/records.py: a position's trials before it, so the files always end at a complete
-position). ``--out`` is a run directory (ris_core/rundir.py): locked before anything in
+position). ``--out`` is a run directory (ris_core/records/rundir.py): locked before anything in
 it is touched (a second agent exits 2), with a ``run.json`` manifest. Restarted with the same
 ``--out`` and the same run (same ``run_hash``), it resumes after the last recorded position, once
 every record there is checked (ue_agent/resume.py: a record that does not hold is one line naming
@@ -20,7 +20,7 @@ crashed predecessor left running; when the emulator restarts (a larger boot id) 
 position again before measuring.
 
 While it scans it shows positions n/N, trials, adaptations, rate and ETA: a line at the bottom of
-a terminal, else a ``progress`` log event every ``--progress-s`` (ris_core/progress.py).
+a terminal, else a ``progress`` log event every ``--progress-s`` (ris_core/shell/progress.py).
 """
 
 from __future__ import annotations
@@ -37,24 +37,24 @@ from pathlib import Path
 import numpy as np
 
 from ris_core.config import THRESHOLD_DBM, Num, dump_config, option_type, source_of
-from ris_core.daemon import Network, common_arguments, run_daemon, running_loop_name
+from ris_core.shell.daemon import Network, common_arguments, run_daemon, running_loop_name
 from ris_core.drivers import PathFollower, create_driver
 from ris_core.errors import DeviceError
 from ris_core.log import get_logger
-from ris_core import loop
-from ris_core.protocol import FinishReason, Nack, NackCode, Role, RunStarted, StartRun, StatusReply, StatusRequest
-from ris_core.results import (
+from ris_core.node import loop
+from ris_core.net.protocol import FinishReason, Nack, NackCode, Role, RunStarted, StartRun, StatusReply, StatusRequest
+from ris_core.records.results import (
     KEPT_COLUMNS, KEPT_TIMELINE_COLUMNS, RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, read_rows, write_atomic, write_json_atomic,
 )
-from ris_core.rundir import RunDir, Status, run_id
-from ris_core.scan import scan_positions
-from ris_core.summary import add_mobility, format_summary, run_arrays, summarise
-from ris_core.telemetry import Decimator, encode_states, num, states_text
-from ris_core.telemetry_link import endpoint_summary, recorded_positions, telemetry_link
-from ris_core.translate import bits_per_element, ue_event, ue_request
-from ris_core.udp import PeerTimeout, UdpEndpoint
+from ris_core.records.rundir import RunDir, Status, run_id
+from ris_core.model.scan import scan_positions
+from ris_core.records.summary import add_mobility, format_summary, run_arrays, summarise
+from ris_core.net.telemetry import Decimator, encode_states, num, states_text
+from ris_core.shell.telemetry_link import endpoint_summary, recorded_positions, telemetry_link
+from ris_core.node.translate import bits_per_element, ue_event, ue_request
+from ris_core.shell.udp import PeerTimeout, UdpEndpoint
 
-from ris_core.mobility import TIMELINE_COLUMNS, TimelineLines, Trajectory, is_continuous
+from ris_core.model.mobility import TIMELINE_COLUMNS, TimelineLines, Trajectory, is_continuous
 
 from . import core as ue
 from .mobile import MovingUeCore

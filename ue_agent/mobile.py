@@ -1,7 +1,7 @@
 """The UE core of a continuous scan: the UE moves while the loop runs, sans-IO.
 
 The UE measures on the hold grid (tick k at scan time ``k * hold_period_s``, see
-``ris_core.mobility``) while its power is at or above the trigger level (P_TS, plus
+``ris_core.model.mobility``) while its power is at or above the trigger level (P_TS, plus
 ``scan.trigger_margin_db`` when set). Below it, it triggers an adaptation and answers every trial
 with one bit, exactly as the stop-and-go UE (``ue_agent.core``) does, while the trajectory goes on:
 each trial's measurement sees the channel where the UE is then, so a bit compares two
@@ -28,11 +28,11 @@ from __future__ import annotations
 
 import math
 
-from ris_core.loop import (
+from ris_core.node.loop import (
     AdaptationEnded, PowerMeasured, RecordSample, RequestAdaptation, ScanComplete,
     TakeMeasurement, TrialAnnounced,
 )
-from ris_core.mobility import Trajectory
+from ris_core.model.mobility import Trajectory
 
 from .core import AdaptationDialogue, Step, mean_dbm
 

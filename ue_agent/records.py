@@ -38,8 +38,8 @@ import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
-from ris_core.results import CsvAppender, write_json_atomic
-from ris_core.telemetry import encode_states
+from ris_core.records.results import CsvAppender, write_json_atomic
+from ris_core.net.telemetry import encode_states
 
 __all__ = ["PositionRecords", "GROUP_WINDOW_S", "GROUP_MAX_POSITIONS"]
 

@@ -28,11 +28,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ris_core.mobility import is_continuous
-from ris_core.results import KEPT_COLUMNS, RESULT_COLUMNS, TRACE_COLUMNS, MalformedRecord, read_records, write_atomic
-from ris_core.rundir import RunDir, RunDirError, run_id
-from ris_core.signal_model import layout_from_config
-from ris_core.telemetry import encode_states
+from ris_core.model.mobility import is_continuous
+from ris_core.records.results import KEPT_COLUMNS, RESULT_COLUMNS, TRACE_COLUMNS, MalformedRecord, read_records, write_atomic
+from ris_core.records.rundir import RunDir, RunDirError, run_id
+from ris_core.model.signal_model import layout_from_config
+from ris_core.net.telemetry import encode_states
 
 from .records import GROUP_MAX_POSITIONS
 
@@ -40,7 +40,7 @@ __all__ = ["Resume", "begin_run", "check_resume", "recorded_positions", "prune_t
 
 _FIX = "fix or remove the line, or start a new run (--fresh)"
 _NEW_RUN = "start a new run (--fresh)"
-# cells hold 6 decimals (ris_core.results.fmt): the scan's value to within half the last digit
+# cells hold 6 decimals (ris_core.records.results.fmt): the scan's value to within half the last digit
 _TOL = 1e-6
 
 

@@ -13,7 +13,7 @@ from ris_core.config import source_of
 from ris_core.errors import ConfigError
 from ris_core.drivers import PathFollower
 from ris_core.log import get_logger
-from ris_core.progress import ProgressReporter, is_interactive
+from ris_core.shell.progress import ProgressReporter, is_interactive
 
 from .mobile import MovingUeCore
 
@@ -23,7 +23,7 @@ log = get_logger("ue-agent")
 
 
 def timeline_arrays(rows, end_s: float) -> dict:
-    """timeline.csv rows (``csv.DictReader``) as the arrays ``ris_core.summary.mobile_entry`` takes."""
+    """timeline.csv rows (``csv.DictReader``) as the arrays ``ris_core.records.summary.mobile_entry`` takes."""
     rows = list(rows)
 
     def col(name):

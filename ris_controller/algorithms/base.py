@@ -8,7 +8,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ris_core.layout import Layout
+from ris_core.model.layout import Layout
 
 
 @dataclass

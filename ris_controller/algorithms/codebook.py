@@ -3,7 +3,7 @@
 The controller knows the RIS layout, the alphabet and where the BS stands (the config's scenario,
 optionally misplaced by ``controller.bs_offset_m``); it never learns the UE position and does not
 know the RIS's hardware impairments. Offline it computes, with that belief and the exact optimum of
-``ris_core.optimum``, the best configuration for every candidate UE position of a grid over a
+``ris_core.model.optimum``, the best configuration for every candidate UE position of a grid over a
 region (default: the scan area +- ``margin_m``). On a trigger it runs a single-bit tournament over
 these codewords (each trial: is the candidate worse than the champion?) and spends the trials left
 refining the champion with flips, Algorithm 1 style.
@@ -31,7 +31,7 @@ The tournament, coarse to fine, in codeword index space (range r, azimuth a, ele
    again; a step that loses both ways is halved.
 3. the trials left flip elements of the champion: ``marginal`` flips single elements in order of
    how close the model puts them to the optimum's decision boundary (those a phase error most
-   likely put on the wrong side, see ``ris_core.optimum``; for K > 2 states an element moves to
+   likely put on the wrong side, see ``ris_core.model.optimum``; for K > 2 states an element moves to
    the runner-up state across its nearest breakpoint, ``_marginal_moves``), ``subgroups`` cycles
    Algorithm 1's subgroups, ``none`` stops early.
 
@@ -67,8 +67,8 @@ import numpy as np
 
 from ris_core.errors import ConfigError
 from ris_core.log import get_logger
-from ris_core.optimum import block_rows, optimum_states
-from ris_core.signal_model import SignalModel
+from ris_core.model.optimum import block_rows, optimum_states
+from ris_core.model.signal_model import SignalModel
 
 from .base import Algorithm, AlgorithmContext, switch
 
@@ -166,7 +166,7 @@ def codebook_array_needs(cfg: Mapping) -> dict[str, int]:
     every start check applies (``limits.max_array_bytes``); nothing without the codebook."""
     if "codebook" not in cfg["controller"]["algorithm"]:
         return {}
-    from ris_core.signal_model import layout_from_config
+    from ris_core.model.signal_model import layout_from_config
 
     elements = layout_from_config(cfg).num_elements
     return {"controller.codebook.angle_step_deg": codebook_grid(cfg).size * elements * 16}
@@ -488,7 +488,7 @@ class CodebookAlgorithm(Algorithm):
         """For K > 2 states: (label, element, runner-up state), the elements nearest a breakpoint first.
 
         At the codeword's candidate position, with theta* = arg h*, element m's state s_m is the one
-        with the largest Re(w[m, k] e^{-j theta*}) (``ris_core.optimum``). State k overtakes it when
+        with the largest Re(w[m, k] e^{-j theta*}) (``ris_core.model.optimum``). State k overtakes it when
         theta moves to where Re((w[m, k] - w[m, s_m]) e^{-j theta}) = 0: an angular margin of
         |arg(w[m, k] - w[m, s_m]) - theta*| - pi/2. The smallest margin names the runner-up state (an
         adjacent vertex of the element's hull) and how small a phase error makes it the better one;

@@ -13,9 +13,9 @@ import numpy as np
 
 from ris_core.errors import DeviceError
 from ris_core.log import get_logger
-from ris_core.protocol import Applied, Apply, Arrived, Measure, Move, Nack, NackCode, Readings, Role
-from ris_core.translate import bits_per_element
-from ris_core.udp import PeerTimeout
+from ris_core.net.protocol import Applied, Apply, Arrived, Measure, Move, Nack, NackCode, Readings, Role
+from ris_core.node.translate import bits_per_element
+from ris_core.shell.udp import PeerTimeout
 
 __all__ = ["EmulatorRis", "EmulatorPowerSensor", "EmulatorPositioner"]
 

@@ -24,9 +24,9 @@ from ris_core.config import load_config, source_of
 from ris_core.errors import ConfigError, RisTestbedError
 from ris_core.extras import require_extra
 from ris_core.log import get_logger
-from ris_core.progress import ProgressReporter, is_interactive
-from ris_core.results import write_json_atomic
-from ris_core.rundir import RunDir
+from ris_core.shell.progress import ProgressReporter, is_interactive
+from ris_core.records.results import write_json_atomic
+from ris_core.records.rundir import RunDir
 
 from .grid import DEFAULT_MAX_POINTS, Point, expand, load_grid
 

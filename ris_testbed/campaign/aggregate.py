@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ris_core.results import write_atomic
+from ris_core.records.results import write_atomic
 
 from .point import METRICS
 from .student_t import t_ppf

@@ -27,9 +27,9 @@ from typing import Any
 
 from ris_controller.algorithms.codebook import codebook_array_needs
 from ris_core.config import SCHEMA, List, Vec, source_of, validate_config
-from ris_core.daemon import check_shared_config
+from ris_core.shell.daemon import check_shared_config
 from ris_core.errors import ConfigError
-from ris_core.rundir import run_hash
+from ris_core.records.rundir import run_hash
 from ris_core.userfile import load_user_yaml
 
 __all__ = ["Point", "load_grid", "expand", "set_dotted", "point_hash", "grid_value", "grid_size",
@@ -131,7 +131,7 @@ def grid_value(cfg: Mapping, key: str) -> Any:
 
 
 def point_hash(cfg: Mapping) -> str:
-    """The point's identity: the run hashes (``ris_core.rundir.run_hash``) of its scans, one per
+    """The point's identity: the run hashes (``ris_core.records.rundir.run_hash``) of its scans, one per
     (algorithm, threshold), and the ``experiment`` section, which run_hash leaves out but which the
     point's baselines (mc seed and iterations) and its set of scans depend on."""
     from ris_testbed.simulate import algorithms_of

@@ -5,7 +5,7 @@ The point runs through ``run_simulation`` itself (workers=1: serially, no proces
 Dask worker), so its summary is the one ``ris-testbed simulate`` writes for the same config, bit
 for bit apart from the wall time and worker count. The table has one row per strategy: each
 baseline (threshold empty) and each (algorithm, threshold), with the entries of
-``ris_core.summary``'s schema as columns; the whole summary and the effective config ride along
+``ris_core.records.summary``'s schema as columns; the whole summary and the effective config ride along
 in the file's metadata.
 
 ``python -m ris_testbed.campaign.point CONFIG.yaml`` runs one point and prints its summary as
@@ -26,7 +26,7 @@ from typing import Any
 __all__ = ["run_point", "summary_rows", "write_point", "read_point", "failed_table", "point_table",
            "point_of", "METRICS", "POINT_COLUMNS", "PointFile"]
 
-# Numeric entries of ris_core.summary's schema, in its order (those a strategy lacks stay null).
+# Numeric entries of ris_core.records.summary's schema, in its order (those a strategy lacks stay null).
 METRICS = ("median_dbm", "p10_dbm", "p90_dbm", "median_gap_to_optimum_db", "below_threshold_share",
            "below_threshold_share_measured", "trials_per_position", "triggered_share", "median_gap_adapted_db",
            "max_excess_over_optimum_db", "median_gain_over_off_db", "max_gain_over_off_db",
@@ -39,7 +39,7 @@ _NOT_RESULTS = ("wall_time_s", "workers")  # how the point ran, not what it meas
 
 
 def run_point(cfg: dict) -> dict:
-    """The point's summary (ris_core.summary's schema) and its wall time, ``wall_time_s``."""
+    """The point's summary (ris_core.records.summary's schema) and its wall time, ``wall_time_s``."""
     from ris_testbed.simulate import run_simulation
 
     t0 = time.perf_counter()

@@ -32,7 +32,7 @@ PowerFunction = Callable[[np.ndarray, np.ndarray], float]
 
 
 def model_power_function(model: Any) -> PowerFunction:
-    """A ``PowerFunction`` from a ``ris_core.signal_model.SignalModel`` (noise-free dBm)."""
+    """A ``PowerFunction`` from a ``ris_core.model.signal_model.SignalModel`` (noise-free dBm)."""
 
     def power(position_m: np.ndarray, states: np.ndarray) -> float:
         return float(model.power_dbm(np.asarray(position_m, dtype=float)[None, :],
@@ -196,7 +196,7 @@ class FakeLab:
         ris = "openris" if ris_spec.get("type") == "openris" else "opensourceris"
         if power_fn is None:
             if model is None:
-                from ris_core.signal_model import SignalModel, layout_from_config
+                from ris_core.model.signal_model import SignalModel, layout_from_config
 
                 layout = layout or layout_from_config(cfg)
                 model = SignalModel.from_config(cfg, layout=layout)

@@ -10,7 +10,7 @@ import os
 import sys
 
 from ris_core.config import load_config
-from ris_core.daemon import stop_on_signals
+from ris_core.shell.daemon import stop_on_signals
 from ris_core.errors import ConfigError
 from ris_core.extras import require_extra
 

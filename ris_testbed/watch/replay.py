@@ -1,6 +1,6 @@
 """A finished (or interrupted) run directory as the live view would have seen it.
 
-The ue-agent's record (ris_core/rundir.py): ``run.json`` (configuration, threshold, algorithm,
+The ue-agent's record (ris_core/records/rundir.py): ``run.json`` (configuration, threshold, algorithm,
 status), ``results.csv`` (one row per recorded position, in scan order), ``trace.csv`` (each trial's
 bit and powers), ``kept.csv`` (the kept configuration wherever it changed) and ``kept.json`` (the
 last one). They are fed to a :class:`WatchState` as the telemetry events they stand for, in the
@@ -22,13 +22,13 @@ from pathlib import Path
 
 from ris_core.config import validate_config
 from ris_core.errors import ConfigError
-from ris_core.results import read_rows
-from ris_core.mobility import is_continuous
-from ris_core.rundir import MANIFEST
+from ris_core.records.results import read_rows
+from ris_core.model.mobility import is_continuous
+from ris_core.records.rundir import MANIFEST
 from ris_core.userfile import load_user_json, load_user_yaml
-from ris_core.scan import scan_positions
-from ris_core.signal_model import layout_from_config
-from ris_core.telemetry import encode_states
+from ris_core.model.scan import scan_positions
+from ris_core.model.signal_model import layout_from_config
+from ris_core.net.telemetry import encode_states
 
 from .state import WatchState
 

@@ -11,7 +11,7 @@ and ``/metrics`` (Prometheus text, prometheus_client). Only GET routes: the view
 
 What it serves is built from what the network sent, so the server treats it as hostile
 (docs/watch.md, "What the server checks"): telemetry is taken only from the configured daemons'
-roles, each naming itself, and through the schema (ris_core.telemetry); every response carries a
+roles, each naming itself, and through the schema (ris_core.net.telemetry); every response carries a
 strict Content-Security-Policy; a request whose ``Host`` is not the bound address is refused (DNS
 rebinding); a connection that sends no complete request within ``HTTP_IDLE_S`` is closed.
 """
@@ -36,14 +36,14 @@ from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 
 from ris_core.config import source_of
-from ris_core.daemon import load_network_key
+from ris_core.shell.daemon import load_network_key
 from ris_core.errors import ConfigError
 from ris_core.log import get_logger
-from ris_core.protocol import Hello, Role, Telemetry
-from ris_core.mobility import Trajectory, is_continuous
-from ris_core.scan import scan_positions
-from ris_core.signal_model import layout_from_config
-from ris_core.udp import EndpointClosed, UdpEndpoint
+from ris_core.net.protocol import Hello, Role, Telemetry
+from ris_core.model.mobility import Trajectory, is_continuous
+from ris_core.model.scan import scan_positions
+from ris_core.model.signal_model import layout_from_config
+from ris_core.shell.udp import EndpointClosed, UdpEndpoint
 
 from .state import SOURCES, WatchState
 

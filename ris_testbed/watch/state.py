@@ -1,6 +1,6 @@
 """What the live view knows of a run, fed by telemetry batches or by a run directory (sans-IO).
 
-:class:`WatchState` takes the daemons' :mod:`ris_core.telemetry` batches (``apply``), the monitor's
+:class:`WatchState` takes the daemons' :mod:`ris_core.net.telemetry` batches (``apply``), the monitor's
 own view of each daemon (``peer_answered``) and gives ``/api/state`` (``snapshot``) and the values
 behind ``/metrics``. ``now`` is passed in everywhere; nothing here reads a clock or a socket.
 
@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from ris_core.telemetry import SOURCES, decode_states, validate_batch
+from ris_core.net.telemetry import SOURCES, decode_states, validate_batch
 
 __all__ = ["WatchState", "SOURCES", "RATE_WINDOW_S", "PEER_SILENT_S"]
 
@@ -149,7 +149,7 @@ class WatchState:
         return True
 
     def _apply(self, batch: Mapping[str, Any], now: float) -> None:
-        """A batch :func:`~ris_core.telemetry.validate_batch` returned: its values are as documented."""
+        """A batch :func:`~ris_core.net.telemetry.validate_batch` returned: its values are as documented."""
         source, seq, t, t_prev, events = batch["source"], batch["seq"], batch["t"], batch["t_prev"], batch["events"]
         src = self.sources.setdefault(source, {"seq": 0, "dropped": 0, "state": {}})
         if src["seq"] and seq > src["seq"] + 1:

@@ -28,8 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError
-from .userfile import MAX_DATA_BYTES, read_user_text
+from ris_core.errors import ConfigError
+from ris_core.userfile import MAX_DATA_BYTES, read_user_text
 
 __all__ = [
     "Trajectory", "TimingProfile", "TIMING_PROFILES", "resolve_timings", "is_continuous",
@@ -162,7 +162,7 @@ class Trajectory:
     def from_config(cls, cfg: Mapping, *, speed_m_s: float | None = None) -> "Trajectory":
         """``scan.trajectory_file`` if set (relative to the config file), else the scan's serpentine
         at ``speed_m_s`` (default ``scan.speed_m_s``)."""
-        from .scan import scan_positions
+        from ris_core.model.scan import scan_positions
 
         scan = cfg["scan"]
         file = scan.get("trajectory_file")
@@ -212,7 +212,7 @@ def _f(value: float) -> str:
 
 
 def _cell(value) -> str:
-    from .results import csv_cell
+    from ris_core.records.results import csv_cell
 
     return csv_cell(value)
 

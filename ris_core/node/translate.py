@@ -1,4 +1,4 @@
-"""The one translation between the cores' events and actions (:mod:`ris_core.loop`) and wire messages.
+"""The one translation between the cores' events and actions (:mod:`ris_core.node.loop`) and wire messages.
 
 Used by the daemons and by ``ris-testbed simulate`` and ``bench`` alike, so that the offline loop
 runs the very conversions the daemons run: the simulator only leaves out the network.
@@ -13,8 +13,8 @@ from __future__ import annotations
 import math
 from collections.abc import Hashable
 
-from ris_core import loop
-from ris_core.protocol import (
+from ris_core.node import loop
+from ris_core.net.protocol import (
     Arrived, Feedback, Finished, Measure, Message, Move, Readings, TrialReady, Trigger, MAX_LABEL_BYTES,
 )
 

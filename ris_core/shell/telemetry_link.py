@@ -1,4 +1,4 @@
-"""The asyncio shell of :mod:`ris_core.telemetry`: a daemon's batches sent to ``network.monitor``.
+"""The asyncio shell of :mod:`ris_core.net.telemetry`: a daemon's batches sent to ``network.monitor``.
 
 :func:`telemetry_link` gives None when the config names no monitor: the daemons then test one
 ``is not None`` per event and send nothing. Otherwise a timer task flushes the batcher every
@@ -23,10 +23,10 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from ris_core.log import get_logger
-from ris_core.results import read_rows
-from ris_core.summary import run_arrays
-from ris_core.protocol import Role
-from ris_core.telemetry import ENDPOINT_DROPS, TelemetryBatcher, num
+from ris_core.records.results import read_rows
+from ris_core.records.summary import run_arrays
+from ris_core.net.protocol import Role
+from ris_core.net.telemetry import ENDPOINT_DROPS, TelemetryBatcher, num
 
 __all__ = ["TelemetryLink", "telemetry_link", "endpoint_summary", "recorded_positions"]
 

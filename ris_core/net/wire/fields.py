@@ -347,7 +347,7 @@ def json_loads(data: bytes) -> Any:
 class Json(Field):
     """A JSON object in UTF-8, the whole tail, kept as its normalised text (sorted keys, no NaN or
     infinity, tuples become lists), so a message compares equal to what the peer decodes. What the
-    object holds is its users' business (Telemetry's schema: :mod:`ris_core.telemetry`)."""
+    object holds is its users' business (Telemetry's schema: :mod:`ris_core.net.telemetry`)."""
 
     tail = True
 

@@ -26,11 +26,11 @@ Rules it enforces (docs/protocol.md §5-§7):
   ``Nack(WRONG_BOOT)``, whose header tells our boot; the client core then sends the request again
   at once under the same txn_id. So datagrams recorded before a daemon restarted are refused after
   it restarts, whichever daemon it is. Those answers are rate-limited per source address
-  (:mod:`ris_core.ratelimit`): a recorded first contact stays valid for every boot, and beyond the
+  (:mod:`ris_core.net.ratelimit`): a recorded first contact stays valid for every boot, and beyond the
   bound a flood of its replays is dropped unanswered (counted in ``wrong_boot_limited`` too).
 - A retransmitted request is answered from the reply cache, never executed twice.
 - Retransmission timeouts follow RFC 6298 per peer and request type, with Karn's rule and a
-  capped backoff (:mod:`ris_core.transaction`).
+  capped backoff (:mod:`ris_core.net.transaction`).
 """
 
 from __future__ import annotations
@@ -41,14 +41,14 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
-from ris_core.auth import AuthenticationError, ReplayWindow
+from ris_core.net.auth import AuthenticationError, ReplayWindow
 from ris_core.errors import LocalProtocolError, RemoteProtocolError
-from ris_core.ratelimit import SourceLimiter
-from ris_core.protocol import (
+from ris_core.net.ratelimit import SourceLimiter
+from ris_core.net.protocol import (
     EPHEMERAL_ROLES, REPLY_TYPES, REQUEST_TYPES, SENDERS, UNKNOWN_BOOT, HelloReply, Message, MsgType, Nack, NackCode, Role,
     decode, frame,
 )
-from ris_core.transaction import CacheStatus, ReplyCache, RetransmissionPolicy, RttEstimator
+from ris_core.net.transaction import CacheStatus, ReplyCache, RetransmissionPolicy, RttEstimator
 
 __all__ = [
     "Addr", "EndpointCore", "RequestReceived", "ReplyReceived", "RequestFailed", "PeerSilent", "PeerRestarted",
@@ -308,7 +308,7 @@ class EndpointCore:
         self._cache.abandon(request.key)
 
     def send_notification(self, addr: Addr, message: Message) -> None:
-        """Fire and forget (e.g. :class:`~ris_core.protocol.Telemetry` to a monitor)."""
+        """Fire and forget (e.g. :class:`~ris_core.net.protocol.Telemetry` to a monitor)."""
         if not message.MSG_TYPE.is_notification:
             raise ValueError(f"{type(message).__name__} is not a notification")
         self._outbox.append((self._encode(message, 0, self._addr_boot.get(tuple(addr), UNKNOWN_BOOT)), tuple(addr)))
@@ -465,7 +465,7 @@ class EndpointCore:
             tx.tries += 1
         policy = self.policy
         rto = self._estimator(tx).rto_s(policy)
-        # a lossy link costs a bounded factor (ris_core.transaction); a peer silent for a whole
+        # a lossy link costs a bounded factor (ris_core.net.transaction); a peer silent for a whole
         # ladder is backed off to max_rto_s
         tx.next_at = now + policy.wait_s(rto, tx.tries, tx.max_tries if tx.persist else None)
 

@@ -1,6 +1,6 @@
 """Token buckets per source address, with bounded memory and a clock passed in (sans-IO).
 
-Used by :class:`~ris_core.endpoint.EndpointCore` to bound its ``Nack(WRONG_BOOT)`` answers: a
+Used by :class:`~ris_core.net.endpoint.EndpointCore` to bound its ``Nack(WRONG_BOOT)`` answers: a
 recorded first contact can be replayed forever (it is addressed to no boot, so it is valid for
 every boot of ours), and each replay would otherwise cost an encode, a send, and a datagram the
 genuine peer at the configured address must verify and drop (docs/protocol.md §5).

@@ -18,7 +18,7 @@ delay): the requester takes it out of its round-trip samples, so a Feedback that
 RIS to switch does not make every later retransmission wait as long.
 
 Bit 7 of ``msg_type`` marks a reply. The messages, their payloads and who may send them are a
-table (:mod:`ris_core.wire.messages`, built from the field codecs of :mod:`ris_core.wire.fields`);
+table (:mod:`ris_core.net.wire.messages`, built from the field codecs of :mod:`ris_core.net.wire.fields`);
 this module adds the header. :func:`encode` turns a message into bytes and raises
 :class:`~ris_core.errors.LocalProtocolError` for what we may not send; :func:`decode` turns bytes
 into a :class:`Datagram` or raises :class:`~ris_core.errors.RemoteProtocolError` (and nothing
@@ -31,17 +31,17 @@ from __future__ import annotations
 import struct
 from typing import NamedTuple
 
-from ris_core.auth import TAG_SIZE, AuthenticationError, compute_tag, verify_tag
+from ris_core.net.auth import TAG_SIZE, AuthenticationError, compute_tag, verify_tag
 from ris_core.errors import LocalProtocolError, ProtocolError, RemoteProtocolError
-from ris_core.wire.fields import pack_states, unpack_states
-from ris_core.wire.messages import (
+from ris_core.net.wire.fields import pack_states, unpack_states
+from ris_core.net.wire.messages import (
     EPHEMERAL_ROLES, FEEDBACK_ABOVE_THRESHOLD, FEEDBACK_WORSE, MAX_BITS_PER_ELEMENT, MAX_DATAGRAM, MAX_LABEL_BYTES,
     MAX_NACK_TEXT_BYTES, MAX_READINGS, MESSAGE_CLASSES, REPLY_BIT, REPLY_TYPES, REQUEST_TYPES, SENDERS, Applied, Apply,
     Arrived, Feedback, Finished, FinishReason, Hello, HelloReply, Measure, Message, Move, MsgType, Nack, NackCode,
     Readings, Role, RunStarted, StartRun, StatusReply, StatusRequest, Telemetry, TrialReady, Trigger,
 )
-from ris_core.wire.messages import HEADER_SIZE as _HEADER_SIZE
-from ris_core.wire.fields import uint as _uint
+from ris_core.net.wire.messages import HEADER_SIZE as _HEADER_SIZE
+from ris_core.net.wire.fields import uint as _uint
 
 __all__ = [
     "MAGIC", "VERSION", "HEADER_SIZE", "TAG_SIZE", "MAX_DATAGRAM", "MAX_READINGS", "MAX_LABEL_BYTES",

@@ -1,4 +1,4 @@
-"""The asyncio shell around :class:`~ris_core.endpoint.EndpointCore`: a socket, one timer, plain futures.
+"""The asyncio shell around :class:`~ris_core.net.endpoint.EndpointCore`: a socket, one timer, plain futures.
 
 Every datagram read goes into the core with the loop's clock; whatever the core then wants sent is
 sent, its events are dispatched (a reply completes the future its request waits on; a new request
@@ -26,14 +26,14 @@ import socket
 from collections.abc import Awaitable, Callable, Mapping
 from typing import Any
 
-from ris_core.endpoint import (
+from ris_core.net.endpoint import (
     COUNTER_NAMES, Addr, DatagramDropped, EndpointCore, FailureReason, NotificationReceived, PeerRestarted, PeerSilent, ReplyReceived,
     RequestFailed, RequestReceived, new_boot_id,
 )
 from ris_core.errors import DeviceError
 from ris_core.log import get_logger
-from ris_core.protocol import MAX_DATAGRAM, Hello, Message, MsgType, Nack, NackCode, Role
-from ris_core.transaction import RetransmissionPolicy
+from ris_core.net.protocol import MAX_DATAGRAM, Hello, Message, MsgType, Nack, NackCode, Role
+from ris_core.net.transaction import RetransmissionPolicy
 
 __all__ = [
     "Addr", "Handler", "PeerTimeout", "EndpointClosed", "UdpEndpoint", "ANSWER_LATER", "new_boot_id",

@@ -34,9 +34,9 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError
-from .provenance import git_state
-from .results import write_json_atomic
+from ris_core.errors import ConfigError
+from ris_core.records.provenance import git_state
+from ris_core.records.results import write_json_atomic
 
 __all__ = ["run_hash", "run_id", "result_keys", "RunDir", "RunDirError", "MANIFEST", "LOCK", "RECORD_FILES", "RUN_FILES",
            "project_version", "Status", "read_status", "differences"]

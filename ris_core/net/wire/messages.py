@@ -1,5 +1,5 @@
 """The protocol's messages as a table: each message is a frozen dataclass whose ``WIRE`` lists
-its fields in wire order with their codec (:mod:`ris_core.wire.fields`). The codec validates a
+its fields in wire order with their codec (:mod:`ris_core.net.wire.fields`). The codec validates a
 field the same way whether a constructor or the decoder asks; encode and decode are the table's,
 written once here, not once per message. ``SENDERS`` says which role may send which message and
 ``REPLY_TYPES`` which replies answer which request; the endpoint core enforces both.
@@ -16,7 +16,7 @@ from typing import Any, ClassVar, Self
 import numpy as np
 
 from ris_core.errors import LocalProtocolError
-from ris_core.wire import fields as F
+from ris_core.net.wire import fields as F
 
 MAX_DATAGRAM = 8192  # whole datagram, header and tag included
 HEADER_SIZE = 36

@@ -1,9 +1,9 @@
 """The vocabulary of the feedback loop: the events and actions of the controller and UE cores.
 
-These are the cores' own words, named apart from the wire messages of :mod:`ris_core.protocol`
+These are the cores' own words, named apart from the wire messages of :mod:`ris_core.net.protocol`
 (a ``TrialReady`` datagram becomes a :class:`TrialAnnounced` event for the UE core; the
 controller's :class:`AnnounceTrial` action becomes a ``TrialReady`` datagram):
-:mod:`ris_core.translate` is the one place where the two meet. They live in ``ris_core`` because
+:mod:`ris_core.node.translate` is the one place where the two meet. They live in ``ris_core`` because
 both cores, the daemons and the offline simulator share them, and the daemons share nothing else.
 
 Events and actions are plain slotted dataclasses, treated as values and never changed after they
@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ris_core.protocol import FinishReason
+from ris_core.net.protocol import FinishReason
 
 __all__ = [
     # controller core

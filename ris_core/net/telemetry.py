@@ -1,11 +1,11 @@
-"""Telemetry for the live view: loop events batched into :class:`~ris_core.protocol.Telemetry`
+"""Telemetry for the live view: loop events batched into :class:`~ris_core.net.protocol.Telemetry`
 datagrams (sans-IO: no socket, no clock; the sender passes ``now``).
 
 A loop of a thousand trials per second cannot afford a datagram per trial, and polling ``status``
 cannot show every trial's bit. So each daemon appends its loop events to a
 :class:`TelemetryBatcher` (a list append per event) and, every ``network.telemetry_interval_s``
 (and sooner when a batch is full), turns what has gathered into as few datagrams as fit
-:data:`~ris_core.protocol.MAX_DATAGRAM`, the daemon's current state riding on the last one. The
+:data:`~ris_core.net.protocol.MAX_DATAGRAM`, the daemon's current state riding on the last one. The
 datagrams are notifications: never answered, never retransmitted, so a slow or absent monitor costs
 the loop nothing more. A lost batch loses its events (the monitor counts the gap in ``seq``); the
 run directory, not the monitor, is the record.
@@ -29,8 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from ris_core.auth import TAG_SIZE
-from ris_core.protocol import HEADER_SIZE, MAX_DATAGRAM, Telemetry
+from ris_core.net.auth import TAG_SIZE
+from ris_core.net.protocol import HEADER_SIZE, MAX_DATAGRAM, Telemetry
 
 __all__ = ["TELEMETRY_VERSION", "MAX_PAYLOAD", "MAX_STATES_SENT", "TelemetryBatcher", "encode_states",
            "decode_states", "states_text", "num", "ENDPOINT_DROPS", "Decimator", "SAMPLES_PER_BATCH", "SOURCES",

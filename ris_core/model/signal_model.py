@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError
-from .layout import Layout, load_layout
+from ris_core.errors import ConfigError
+from ris_core.model.layout import Layout, load_layout
 
 __all__ = ["SignalModel", "Impairments", "ScanPhasors", "layout_from_config", "db_to_lin", "lin_to_db", "C0_M_S"]
 

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError
-from .userfile import MAX_DATA_BYTES, parse_user_yaml, read_user_text
+from ris_core.errors import ConfigError
+from ris_core.userfile import MAX_DATA_BYTES, parse_user_yaml, read_user_text
 
 __all__ = ["Layout", "load_layout", "hexagonal_layout", "rectangular_layout", "derive_group_sets"]
 

@@ -23,7 +23,7 @@ import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
-from .errors import ConfigError, RisTestbedError
+from ris_core.errors import ConfigError, RisTestbedError
 
 RESULT_COLUMNS = ("x_m", "y_m", "z_m", "strategy", "threshold_dbm", "power_dbm", "measured_dbm", "trials")
 # kept.csv (ue-agent): the configuration kept from a position on (one hex digit per element, layout

@@ -223,8 +223,8 @@ def format_summary(summary: Mapping) -> str:
 
 def mobile_entry(arrays: Mapping, threshold_dbm: float, speed_m_s: float) -> dict:
     """MOBILE_ENTRY of one timeline: ``arrays`` has ``t_s``, ``power_dbm``, ``measured_dbm``,
-    ``phase``, ``trial`` (rows in time order) and optionally ``end_s`` (ris_core.mobility)."""
-    from .mobility import timeline_metrics
+    ``phase``, ``trial`` (rows in time order) and optionally ``end_s`` (ris_core.model.mobility)."""
+    from ris_core.model.mobility import timeline_metrics
 
     t = np.asarray(arrays["t_s"], dtype=float)
     power = np.asarray(arrays["power_dbm"], dtype=float)
@@ -248,7 +248,7 @@ def mobile_entry(arrays: Mapping, threshold_dbm: float, speed_m_s: float) -> dic
 def add_mobility(summary: dict, runs: Mapping[tuple, Mapping], *, baselines: Iterable[str] = ()) -> dict:
     """Add the ``mobility`` block to ``summary`` from ``runs[(strategy, threshold, speed)]``
     (timeline arrays, see ``mobile_entry``); strategies named in ``baselines`` go apart."""
-    from .mobility import TRACKABLE_OUTAGE, TRACKABLE_THRESHOLD_DBM, speed_key, trackable_speed
+    from ris_core.model.mobility import TRACKABLE_OUTAGE, TRACKABLE_THRESHOLD_DBM, speed_key, trackable_speed
 
     base = set(baselines)
     block: dict = {"speeds_m_s": sorted({float(v) for (_, _, v) in runs}), "algorithms": {}, "baselines": {},

@@ -22,12 +22,12 @@ import types
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
 
-from .config import DEFAULT_KEY_FILE, GIB, is_host, key_path, load_config, source_of
-from .errors import ConfigError, DeviceError
-from .results import EX_IOERR, is_io_error
-from .log import configure_logging, get_logger
-from .protocol import Role
-from .transaction import RetransmissionPolicy
+from ris_core.config import DEFAULT_KEY_FILE, GIB, is_host, key_path, load_config, source_of
+from ris_core.errors import ConfigError, DeviceError
+from ris_core.records.results import EX_IOERR, is_io_error
+from ris_core.log import configure_logging, get_logger
+from ris_core.net.protocol import Role
+from ris_core.net.transaction import RetransmissionPolicy
 
 __all__ = ["NAMES", "ROLE_OF", "Network", "common_arguments", "run_daemon", "parse_peer", "check_shared_config",
            "bind_error", "STOP_SIGNALS", "stop_on_signals", "DefaultsHelpFormatter",
@@ -105,7 +105,7 @@ def load_network_key(cfg: Mapping):
     Authentication is the default: without ``network.require_auth: false`` a config must name a
     key, and a named key must exist and be private to its owner (``ConfigError`` otherwise, one
     line naming the file, the key and the fix)."""
-    from .auth import load_key
+    from ris_core.net.auth import load_key
 
     net = cfg["network"]
     src = source_of(cfg)
@@ -163,18 +163,18 @@ def check_shared_config(cfg: Mapping, array_needs: Callable[[Mapping], dict[str,
     arguments are checked as their constructors check them, without opening a port or looking up
     a host (the file is checked on every host, and only one of them has the device).
     ``key=False`` leaves out the network key, for what sends no datagram (a campaign point)."""
-    from .signal_model import layout_from_config
+    from ris_core.model.signal_model import layout_from_config
 
     layout = layout_from_config(cfg)
     _check_memory(cfg, layout, array_needs)
-    from .mobility import Trajectory, is_continuous
+    from ris_core.model.mobility import Trajectory, is_continuous
 
     if is_continuous(cfg):  # a trajectory file that cannot be read stops every daemon alike
         try:
             Trajectory.from_config(cfg)
         except ConfigError as exc:
             raise ConfigError(f"{source_of(cfg)}: {exc}") from None
-    from .drivers import check_driver
+    from ris_core.drivers import check_driver
 
     for kind, spec in cfg["drivers"].items():
         check_driver(kind, spec, source=source_of(cfg), layout=layout)
