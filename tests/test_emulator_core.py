@@ -9,7 +9,8 @@ import pytest
 from channel_emulator.core import (
     EmulatorCore, EmulatorTimings, Measured, Reached, Refusal, Refused, Shown,
 )
-from channel_emulator.daemon import Emulator
+from channel_emulator.node import EmulatorNode
+from ris_core.node.local import LocalNet
 from channel_emulator.sounder import EmulatedSounder
 from ris_controller.core import build_controller
 from ris_core.config import DEFAULTS, load_config, validate_config
@@ -21,6 +22,12 @@ from ris_core.model.scan import scan_positions
 from ris_core.model.signal_model import SignalModel, layout_from_config
 from ris_testbed.simulate import make_sounder, run_closed_loop
 from ue_agent import core as ue
+
+
+def _node(cfg) -> EmulatorNode:
+    """The emulator's node, its link in process (these tests call its request path directly)."""
+    return EmulatorNode.from_config(LocalNet().link(Role.EMULATOR, ("emulator", 1)), cfg)
+
 
 ALPHABET_4 = [{"amplitude": 1.0, "phase_deg": p} for p in (0.0, 90.0, 180.0, 270.0)]
 A = (0.6, 0.45, 0.0)
@@ -221,10 +228,10 @@ async def test_the_daemon_answers_the_requests_of_a_simulated_scan_with_its_read
     run_closed_loop(build_controller(cfg, layout), ue.UeCore(positions, -45.0, cfg["scan"]["repeats"]), rec,
                     model.element_phasors(positions), on_trial=lambda r: None, on_position=lambda r: None)
     assert sum(type(out) is Measured for _, out in rec.log) > 2 * len(positions)  # the scan adapted
-    em = Emulator(cfg)
+    em = _node(cfg)
     for seq, (msg, out) in enumerate(rec.log, 1):
         role = Role.CONTROLLER if type(msg) is Apply else Role.UE
-        reply = em.handle(_wire(msg, role, seq), 0.0)[0]
+        reply = em.serve(_wire(msg, role, seq).message, 0.0)[0]
         if type(out) is Measured:
             assert type(reply) is Readings
             assert reply.readings_dbm == out.readings_dbm and reply.truth_dbm == out.truth_dbm
@@ -232,24 +239,24 @@ async def test_the_daemon_answers_the_requests_of_a_simulated_scan_with_its_read
             assert type(reply) is Applied and np.array_equal(reply.states, out.states)
         else:
             assert type(reply) is Arrived and reply.position_m == tuple(out.position_m.tolist())
-    assert em.counters == rec.core.counters
+    assert em.core.counters == rec.core.counters
 
 
 async def test_the_daemon_nacks_each_refusal_with_its_code():
-    em = Emulator(_cfg())
-    m = em.model.m
+    em = _node(_cfg())
+    m = em.core.model.m
     measure = _wire(Measure(0, 0, 5), Role.UE, 1)
-    reply = em.handle(measure, 0.0)[0]
+    reply = em.serve(measure.message, 0.0)[0]
     assert type(reply) is Nack and reply.code == NackCode.BAD_REQUEST and "Move" in reply.text
-    em.handle(_wire(Move(0, A), Role.UE, 2), 0.0)[0]
-    assert em.handle(_wire(Measure(0, 0, 5), Role.UE, 3), 0.0)[0].code == NackCode.BUSY
-    bad = em.handle(_wire(Apply(1, np.zeros(m - 1, np.uint8), 1), Role.CONTROLLER, 4), 0.0)[0]
+    em.serve(_wire(Move(0, A), Role.UE, 2).message, 0.0)[0]
+    assert em.serve(_wire(Measure(0, 0, 5), Role.UE, 3).message, 0.0)[0].code == NackCode.BUSY
+    bad = em.serve(Apply(1, np.zeros(m - 1, np.uint8), 1), 0.0)[0]
     assert bad.code == NackCode.BAD_REQUEST
     twos = np.full(m, 2, np.uint8)  # a 2-bit bitmap to a 1-bit RIS
-    assert em.handle(_wire(Apply(2, twos, 2), Role.CONTROLLER, 5), 0.0)[0].code == NackCode.BAD_REQUEST
-    em.handle(_wire(Apply(3, np.zeros(m, np.uint8), 1), Role.CONTROLLER, 6), 0.0)[0]
-    assert em.handle(_wire(Measure(0, 32 << 20, 5), Role.UE, 7), 0.0)[0].code == NackCode.OUT_OF_RANGE
-    assert em.counters["rejected"] == 4 and em.counters["busy"] == 1 and em.counters["applied"] == 1
+    assert em.serve(_wire(Apply(2, twos, 2), Role.CONTROLLER, 5).message, 0.0)[0].code == NackCode.BAD_REQUEST
+    em.serve(Apply(3, np.zeros(m, np.uint8), 1), 0.0)
+    assert em.serve(_wire(Measure(0, 32 << 20, 5), Role.UE, 7).message, 0.0)[0].code == NackCode.OUT_OF_RANGE
+    assert em.core.counters["rejected"] == 4 and em.core.counters["busy"] == 1 and em.core.counters["applied"] == 1
 
 
 def test_simulate_advances_its_virtual_clock_by_every_modelled_duration():

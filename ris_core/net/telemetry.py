@@ -32,7 +32,7 @@ import numpy as np
 from ris_core.net.auth import TAG_SIZE
 from ris_core.net.protocol import HEADER_SIZE, MAX_DATAGRAM, Telemetry
 
-__all__ = ["TELEMETRY_VERSION", "MAX_PAYLOAD", "MAX_STATES_SENT", "TelemetryBatcher", "encode_states",
+__all__ = ["TELEMETRY_VERSION", "endpoint_summary", "MAX_PAYLOAD", "MAX_STATES_SENT", "TelemetryBatcher", "encode_states",
            "decode_states", "states_text", "num", "ENDPOINT_DROPS", "Decimator", "SAMPLES_PER_BATCH", "SOURCES",
            "MAX_TEXT", "MAX_PATH_TEXT", "TelemetryError", "validate_batch"]
 
@@ -381,3 +381,12 @@ def validate_batch(batch: Any) -> dict[str, Any]:
             "t_prev": _field(_real, batch.get("t_prev"), "t_prev"),
             "dropped": _field(_count, batch.get("dropped", 0), "dropped"), "events": kept,
             "state": _field(_state, batch.get("state"), "state")}
+
+
+def endpoint_summary(counters: Mapping[str, int]) -> dict[str, int]:
+    """The endpoint counters the live view shows: retransmissions, drops (datagrams refused on
+    arrival, summed), timeouts and silent peers."""
+    return {"retransmissions": counters.get("retransmissions", 0),
+            "drops": sum(counters.get(k, 0) for k in ENDPOINT_DROPS),
+            "timeouts": counters.get("timeouts", 0), "silences": counters.get("silences", 0),
+            "send_errors": counters.get("send_errors", 0)}

@@ -89,6 +89,14 @@ class Network:
                    net["peer_timeout_s"], key, net["require_auth"] and key is not None, policy, monitor,
                    net["telemetry_interval_s"])
 
+    def endpoint_core(self, role: Role, **kwargs):
+        """The sans-IO endpoint of this daemon's node: its key, its retransmission policy, and
+        the configured address of every role it answers (replies never go to a source address)."""
+        from ris_core.net.endpoint import EndpointCore
+
+        return EndpointCore(role, key=self.key, require_auth=self.require_auth, policy=self.policy,
+                            reply_address={r: a for r in Role if (a := self.reply_address(r)) is not None}, **kwargs)
+
     def reply_address(self, role: Role):
         if role == Role.MONITOR:
             # The monitor's Hello is answered there, which tells us its boot (telemetry names it).

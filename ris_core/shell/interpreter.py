@@ -1,0 +1,251 @@
+"""The one asyncio interpreter of a daemon's node: a socket, one timer, a command registry.
+
+A daemon is its node (:class:`~ris_core.node.base.Node`, sans-IO) and this shell, as aioquic's
+``QuicConnectionProtocol`` is the shell of its ``QuicConnection`` and Bluesky's RunEngine carries
+out the messages its plans yield. Every datagram read goes into the node with the loop's clock;
+then the interpreter *pumps*: it sends what the node wants sent and carries out the node's
+commands, each through the handler registered for its type, until the node has nothing left to
+say; then it moves its one timer to the node's next deadline if that came earlier.
+
+A handler returns the command's result (the node is answered at once) or an awaitable (a driver's
+coroutine, run in a task: a device that takes milliseconds is worth a task, a datagram is not);
+a :class:`~ris_core.errors.DeviceError` it raises goes back to the node as the command's
+failure. A command that needs no answer (a record, a log line) and fails stops the daemon with
+that error (a disk that fails: one line, exit 74).
+
+The socket is a plain non-blocking one watched with ``loop.add_reader`` and read with a buffer one
+byte larger than the largest datagram (see :mod:`ris_core.shell.udp` for why not asyncio's
+datagram transport).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import inspect
+import socket
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from ris_core.errors import DeviceError
+from ris_core.log import get_logger
+from ris_core.net.protocol import MAX_DATAGRAM, Message, Role
+from ris_core.node.commands import Log
+
+__all__ = ["Interpreter", "bind_socket", "Handler"]
+
+Handler = Callable[[Any], Any]
+RECEIVE_SIZE = MAX_DATAGRAM + 1
+_BURST = 64  # datagrams read per wake-up at most, so one busy socket never starves the loop
+_LOG_LEVELS = {"debug", "info", "warning", "error"}
+
+
+async def bind_socket(host: str, port: int) -> socket.socket:
+    """A non-blocking UDP socket bound to ``host:port`` (0: ephemeral); ``OSError`` propagates."""
+    infos = await asyncio.get_running_loop().getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+    family, _, proto, _, sockaddr = infos[0]
+    sock = socket.socket(family, socket.SOCK_DGRAM, proto)
+    try:
+        sock.setblocking(False)
+        sock.bind(sockaddr)
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
+class Interpreter:
+    """Carries one node's commands out on the running loop. ``handlers`` maps a command type to
+    its handler; :class:`~ris_core.node.commands.Log` is handled here."""
+
+    def __init__(self, node, sock: socket.socket, handlers: Mapping[type, Handler], *, name: str) -> None:
+        self.node = node
+        self.handlers = dict(handlers)
+        self.send_errors = 0
+        self._sock: socket.socket | None = sock
+        self._loop = asyncio.get_running_loop()
+        self._timer: asyncio.TimerHandle | None = None
+        self._timer_when: float | None = None
+        self._tasks: set[asyncio.Task] = set()
+        self._pumping = False
+        self._closed = False
+        self._done = asyncio.Event()
+        self.error: BaseException | None = None  # what stopped the daemon, if anything did
+        self._log = get_logger(name)
+        self._loop.add_reader(sock.fileno(), self._readable)
+
+    # --- what the shell around it uses ----------------------------------------------------------
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        assert self._sock is not None
+        host, port = self._sock.getsockname()[:2]
+        return host, port
+
+    @property
+    def counters(self) -> dict[str, int]:
+        return {**self.node.link.counters, "send_errors": self.send_errors}
+
+    @property
+    def peer_boot_ids(self) -> dict[Role, int]:
+        return self.node.link.peer_boot_ids
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def notify(self, addr, message: Message) -> None:
+        """Fire and forget a notification (telemetry to the monitor)."""
+        if not self._closed:
+            self.node.link.send_notification(addr, message)
+            self.pump()
+
+    def now(self) -> float:
+        return self._loop.time()
+
+    def kick(self) -> None:
+        """Pump after the node was driven from outside (e.g. its start)."""
+        self.pump()
+
+    async def wait(self, stop: asyncio.Event | None = None) -> None:
+        """Until the node stops (``node.stopped``), a command fails fatally, or ``stop`` is set."""
+        waiters = [asyncio.ensure_future(self._done.wait())]
+        if stop is not None:
+            waiters.append(asyncio.ensure_future(stop.wait()))
+        try:
+            await asyncio.wait(waiters, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for w in waiters:
+                w.cancel()
+
+    async def close(self) -> None:
+        """Cancel running commands, stop the timer and close the socket."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._timer is not None:
+            self._timer.cancel()
+        tasks = list(self._tasks)
+        for task in tasks:
+            task.cancel()
+        if tasks:
+            await asyncio.gather(*tasks, return_exceptions=True)
+        if self._sock is not None:
+            self._loop.remove_reader(self._sock.fileno())
+            self._sock.close()
+            self._sock = None
+
+    # --- the pump -------------------------------------------------------------------------------
+
+    def _readable(self) -> None:
+        sock, node = self._sock, self.node
+        if self._closed or sock is None:
+            return
+        now = self._loop.time()
+        for _ in range(_BURST):
+            try:
+                data, addr = sock.recvfrom(RECEIVE_SIZE)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # e.g. ICMP port unreachable after a send to a peer that is down
+                self.send_errors += 1
+                continue
+            node.receive_datagram(data, addr, now)
+        self.pump()
+
+    def pump(self) -> None:
+        if self._pumping or self._closed:
+            return
+        self._pumping = True
+        node = self.node
+        try:
+            while True:
+                self._send(node.datagrams_to_send(self._loop.time()))
+                cmd = node.next_command()
+                if cmd is None:
+                    break
+                self._carry_out(cmd)
+        finally:
+            self._pumping = False
+        if node.stopped is not None:
+            self.error = node.stopped[1]
+            self._done.set()
+        self._arm_timer()
+
+    def _send(self, datagrams) -> None:
+        sock = self._sock
+        if sock is None:
+            return
+        for data, addr in datagrams:
+            try:
+                sock.sendto(data, addr)
+            except (BlockingIOError, InterruptedError):
+                self.send_errors += 1  # the socket buffer is full: as good as lost, retries handle it
+            except OSError as exc:
+                self.send_errors += 1
+                self._log.warning("send_failed", addr=addr, error=str(exc))
+
+    def _carry_out(self, cmd) -> None:
+        kind = type(cmd)
+        if kind is Log:
+            getattr(self._log, cmd.level if cmd.level in _LOG_LEVELS else "info")(cmd.event, **cmd.fields)
+            return
+        handler = self.handlers.get(kind)
+        cid = getattr(cmd, "id", None)
+        if handler is None:
+            self._fatal(TypeError(f"no handler for {kind.__name__}"))
+            return
+        try:
+            result = handler(cmd)
+        except Exception as exc:
+            self._failed(cid, exc)
+            return
+        if inspect.isawaitable(result):
+            task = asyncio.ensure_future(result)
+            self._tasks.add(task)
+            task.add_done_callback(lambda t, cid=cid: self._finished(cid, t))
+        elif cid is not None:
+            self.node.complete(cid, result, self._loop.time())
+
+    def _finished(self, cid, task: asyncio.Task) -> None:
+        self._tasks.discard(task)
+        if self._closed:
+            return
+        if task.cancelled():
+            self._failed(cid, DeviceError("cancelled"))
+        elif (exc := task.exception()) is not None:
+            self._failed(cid, exc)
+        elif cid is not None:
+            self.node.complete(cid, task.result(), self._loop.time())
+        self.pump()
+
+    def _failed(self, cid, exc: BaseException) -> None:
+        if cid is None or not isinstance(exc, DeviceError):
+            self._fatal(exc)
+            return
+        self.node.fail(cid, exc, self._loop.time())
+
+    def _fatal(self, exc: BaseException) -> None:
+        if self.error is None:
+            self.error = exc
+        self._done.set()
+
+    # --- the one timer ----------------------------------------------------------------------------
+
+    def _arm_timer(self) -> None:
+        # Moved only when the node's next deadline comes earlier than the armed one: a timer that
+        # fires with nothing due re-arms for what is pending then.
+        if self._closed:
+            return
+        when = self.node.get_timer()
+        if when is None or (self._timer_when is not None and self._timer_when <= when):
+            return
+        if self._timer is not None:
+            self._timer.cancel()
+        self._timer_when = when
+        self._timer = self._loop.call_at(when, self._on_timer, when)
+
+    def _on_timer(self, when: float) -> None:
+        self._timer = self._timer_when = None
+        # asyncio may run a timer up to one clock resolution early: treat it as on time
+        self.node.handle_timer(max(self._loop.time(), when))
+        self.pump()
