@@ -33,9 +33,10 @@ from typing import Any
 
 from ris_core.errors import DeviceError
 from ris_core.net.endpoint import (
-    NotificationReceived, PeerRestarted, PeerSilent, ReplyReceived, RequestFailed, RequestReceived,
+    DatagramDropped, NotificationReceived, PeerRestarted, PeerSilent, ReplyReceived, RequestFailed, RequestReceived,
 )
 from ris_core.net.protocol import Message, Role
+from ris_core.node.commands import Log
 
 __all__ = ["Node", "Then"]
 
@@ -137,7 +138,9 @@ class Node:
                 self.on_peer_restarted(ev.peer_role, ev.boot_id, now)
             elif kind is NotificationReceived:
                 self.on_notification(ev, now)
-            # DatagramDropped: counted by the link; nothing to do
+            elif kind is DatagramDropped:  # counted by the link; said only at debug level
+                self._commands.append(Log("debug", "drop", {"reason": ev.reason, "source": ev.addr,
+                                                            "detail": ev.detail}))
 
     def request(self, addr, message: Message, now: float, then: Then, *, peer_role: Role | None = None,
                 persist: bool = False, timeout_s: float | None = None, max_tries: int | None = None,

@@ -31,7 +31,7 @@ from ris_core.log import get_logger
 from ris_core.net.protocol import MAX_DATAGRAM, Message, Role
 from ris_core.node.commands import Log
 
-__all__ = ["Interpreter", "bind_socket", "Handler"]
+__all__ = ["Interpreter", "NodePort", "bind_socket", "Handler"]
 
 Handler = Callable[[Any], Any]
 RECEIVE_SIZE = MAX_DATAGRAM + 1
@@ -98,6 +98,12 @@ class Interpreter:
         if not self._closed:
             self.node.link.send_notification(addr, message)
             self.pump()
+
+    @property
+    def port(self) -> "NodePort":
+        """The node's endpoint as a driver outside the project may use it (an ``endpoint`` in a
+        driver's context): ``request(...)`` returning a future, as :class:`~ris_core.shell.udp.UdpEndpoint`'s."""
+        return NodePort(self)
 
     def now(self) -> float:
         return self._loop.time()
@@ -249,3 +255,35 @@ class Interpreter:
         # asyncio may run a timer up to one clock resolution early: treat it as on time
         self.node.handle_timer(max(self._loop.time(), when))
         self.pump()
+
+
+class NodePort:
+    """Requests through a node's link, awaited (see :attr:`Interpreter.port`): for drivers that
+    talk to a peer over the daemon's own socket, such as a lab's wrapper of the emulated RIS."""
+
+    def __init__(self, shell: Interpreter) -> None:
+        self._shell = shell
+
+    def request(self, addr, message: Message, *, peer_role: Role | None = None, max_tries: int | None = None,
+                timeout_s: float | None = None, persist: bool = False, txn_id: int | None = None,
+                on_silent: Callable[[float], Any] | None = None) -> asyncio.Future:
+        from ris_core.shell.udp import EndpointClosed, PeerTimeout
+
+        shell = self._shell
+        if shell.closed:
+            raise EndpointClosed("endpoint is closed")
+        fut = shell._loop.create_future()
+
+        def then(ev, failure, now: float) -> None:
+            if fut.done():
+                return
+            if failure is not None:
+                fut.set_exception(PeerTimeout(tuple(addr), failure.request_type, failure.detail))
+            else:
+                fut.set_result(ev)
+
+        txn = shell.node.request(addr, message, shell.now(), then, peer_role=peer_role, persist=persist,
+                                 timeout_s=timeout_s, max_tries=max_tries, on_silent=on_silent)
+        fut.add_done_callback(lambda f: shell.node.cancel_request(txn) if f.cancelled() else None)
+        shell.pump()
+        return fut
