@@ -1,5 +1,5 @@
-"""The ue-agent's records written in groups (ue_agent/records.py): a crash at any step of a group's
-write, a torn line included, leaves files that the resume checks (ue_agent/resume.py) accept, it
+"""The ue-agent's records written in groups (ris_core/records/groups.py): a crash at any step of a group's
+write, a torn line included, leaves files that the resume checks (ris_core/records/resume.py) accept, it
 loses only that group, and the resumed run's files are those of a run that never crashed. Then the
 real processes: positions the agent counted are on disk within the window, a kill -9 loses nothing
 older, and the resumed scan ends with the rows of an undisturbed one."""
@@ -17,9 +17,9 @@ from ris_core.config import load_config
 from ris_core.records.rundir import run_id
 from ris_core.records.results import KEPT_COLUMNS, RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines
 from ris_core.model.scan import scan_positions
-from ue_agent import records as records_module
-from ue_agent.records import GROUP_WINDOW_S, PositionRecords
-from ue_agent.resume import check_resume, prune_trace
+from ris_core.records import groups as records_module
+from ris_core.records.groups import GROUP_WINDOW_S, PositionRecords
+from ris_core.records.resume import check_resume, prune_trace
 from test_reliability_support import (
     DaemonSet, fast_config, reference_rows, rows, run_config, same_rows, start_three, status, wait_for, wait_positions,
 )

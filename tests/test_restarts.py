@@ -19,8 +19,8 @@ import numpy as np
 
 from ris_core.records.results import RESULT_COLUMNS, TRACE_COLUMNS
 from ris_core.model.scan import scan_positions
-from ue_agent.records import GROUP_MAX_POSITIONS
-from ue_agent.resume import prune_trace, recorded_positions
+from ris_core.records.groups import GROUP_MAX_POSITIONS
+from ris_core.records.resume import prune_trace, recorded_positions
 
 from test_reliability_support import (
     DaemonSet, fast_config, pause, reference_rows, rows, run_config, same_rows, start_three,
@@ -157,7 +157,7 @@ def test_ue_agent_kill9_leaves_whole_files_and_the_resumed_scan_records_each_pos
             assert n >= killed_after
             # the trace ends at a complete position: everything before the last recorded position
             # is complete, and nothing lies beyond the group being recorded at the kill (positions
-            # are written in groups: ue_agent/records.py)
+            # are written in groups: ris_core/records/groups.py)
             assert all(int(t["position_index"]) < n + GROUP_MAX_POSITIONS for t in trace)
             for i in range(n):
                 assert sum(1 for t in trace if int(t["position_index"]) == i) == int(res[i]["trials"])

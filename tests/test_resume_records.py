@@ -32,8 +32,8 @@ from ris_core.records.rundir import RunDir, RunDirError, run_hash
 from ris_core.model.scan import scan_positions
 from ris_core.net.telemetry import encode_states
 from ue_agent.daemon import main as ue_main
-from ue_agent.records import GROUP_MAX_POSITIONS
-from ue_agent.resume import begin_run
+from ris_core.records.groups import GROUP_MAX_POSITIONS
+from ris_core.records.resume import begin_run
 
 from test_reliability_support import DaemonSet, fast_config, rows, run_config, start_three, wait_positions
 
@@ -223,7 +223,7 @@ def test_kept_json_one_ahead_with_its_starting_configuration_resumes_from_that_o
     doc = _kept(out)
     assert doc["after_position"] == interrupted.n - 1 and len(doc["kept_before"]) == len(doc["kept"])
     began = [(s + 1) % len(interrupted.cfg["scenario"]["ris"]["alphabet"]) for s in doc["kept"]]  # not `kept`
-    # (the group the crash took begins at the first unrecorded position: ue_agent/records.py)
+    # (the group the crash took begins at the first unrecorded position: ris_core/records/groups.py)
     doc.update(after_position=interrupted.n, first_position=interrupted.n, kept=[0] * len(began), kept_before=began,
                log=[])
     (out / "kept.json").write_text(json.dumps(doc))
@@ -251,7 +251,7 @@ def test_trace_rows_that_do_not_match_results_are_refused(interrupted, tmp_path,
         trace.write_bytes(trace.read_bytes() + lines[-1].replace(b"algorithm1,", b"random_max,", 1))
         said = f"line {len(lines) + 1}: a row of random_max"
     elif case == "beyond":
-        # beyond the one group of unrecorded positions a crash can leave (ue_agent/records.py)
+        # beyond the one group of unrecorded positions a crash can leave (ris_core/records/groups.py)
         cells = lines[-1].decode().split(",")
         cells[2] = str(n + GROUP_MAX_POSITIONS)
         trace.write_bytes(trace.read_bytes() + ",".join(cells).encode())

@@ -17,7 +17,7 @@ from ris_core.records.results import (
     RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, MalformedRecord, RecordError, read_records, write_json_atomic,
 )
 from ris_core.records.rundir import MANIFEST, RunDir, RunDirError, run_hash
-from ue_agent.resume import prune_trace, recorded_positions
+from ris_core.records.resume import prune_trace, recorded_positions
 
 ROW = "0.340000,0.000000,0.000000,algorithm1,-60.000000,-55.000000,-55.100000,12\n"
 HEADER = ",".join(RESULT_COLUMNS) + "\n"

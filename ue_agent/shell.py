@@ -1,54 +1,42 @@
-"""Pieces of the ue-agent's shell (ue_agent/daemon.py) that need no Agent internals: its progress
-display, the timeline's arrays for the summary, the checks of a table that follows a path itself,
-and the summary's line about peers that restarted mid-scan."""
+"""Pieces of the ue-agent's shell (ue_agent/daemon.py) beside its node: its progress display, the
+live view's sample decimation, the checks of a table that follows a path itself, stopping that
+table at the end, and the summary's line about peers that restarted mid-scan."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
 
-import numpy as np
-
 from ris_core.config import source_of
-from ris_core.errors import ConfigError
 from ris_core.drivers import PathFollower
+from ris_core.errors import ConfigError, DeviceError
 from ris_core.log import get_logger
+from ris_core.net.telemetry import Decimator
+from ris_core.node import loop
 from ris_core.shell.progress import ProgressReporter, is_interactive
 
-from .mobile import MovingUeCore
+from .node import Pacing
 
-__all__ = ["timeline_arrays", "events_line"]
+__all__ = ["events_line", "stop_table", "TelemetryEvents"]
 
 log = get_logger("ue-agent")
 
 
-def timeline_arrays(rows, end_s: float) -> dict:
-    """timeline.csv rows (``csv.DictReader``) as the arrays ``ris_core.records.summary.mobile_entry`` takes."""
-    rows = list(rows)
-
-    def col(name):
-        return np.array([float(r[name]) if r[name] != "" else np.nan for r in rows], dtype=float)
-
-    return {"t_s": col("t_s"), "power_dbm": col("power_dbm"), "measured_dbm": col("measured_dbm"),
-            "trial": col("trial"), "phase": np.array([r["phase"] for r in rows]), "end_s": end_s}
-
-
 @contextlib.contextmanager
-def _progress(agent, args, start: int, total: int):
+def _progress(node, args, start: int, total: int):
     """Positions n/N, trials, adaptations, rate and ETA while the scan runs: a line on a terminal,
-    a ``progress`` event every ``--progress-s`` otherwise. Read from the counters the agent and
+    a ``progress`` event every ``--progress-s`` otherwise. Read from the counters the node and
     its core keep anyway, on a timer (4 per second at most), so the loop itself does nothing more."""
     interactive = is_interactive(args.log_format)
-    moving = isinstance(agent.core, MovingUeCore)
+    moving = node.pacing is not Pacing.STOP_AND_GO
     if moving:  # a continuous scan: hold ticks of the path done, by scan time
-        total = int(agent.core.trajectory.duration_s / agent.core.hold_period_s) + 1
+        total = node.hold_ticks()
     reporter = ProgressReporter("ue-agent", total, start=start, unit="tick" if moving else "position",
                                 interactive=interactive, log=log, interval_s=args.progress_s)
 
     def feed() -> None:
-        done = (min(total, int(agent.core.last_time_s / agent.core.hold_period_s)) if moving
-                else start + agent.counters["positions"])
-        reporter.update(done, agent.core.counters["trials"], agent.core.counters["triggers"])
+        done = node.ticks_done() if moving else start + node.counters["positions"]
+        reporter.update(done, node.core.counters["trials"], node.core.counters["triggers"])
 
     async def tick() -> None:
         while True:
@@ -64,15 +52,6 @@ def _progress(agent, args, start: int, total: int):
         with contextlib.suppress(Exception):  # the display must not hide how the scan ended
             feed()
             reporter.close()
-
-
-def _takes(fn, name: str) -> bool:
-    import inspect
-
-    try:
-        return name in inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return False
 
 
 def _path_follower_class(cfg) -> bool:
@@ -101,3 +80,59 @@ def events_line(events: list[dict]) -> str:
     parts = [f"{e['peer']} at position {e['position_index']}" for e in events if e.get("event") == "peer_restarted"]
     return (f"ue-agent: {len(parts)} peer restart{'s' if len(parts) != 1 else ''} during the scan ("
             f"{', '.join(parts)}): rows after one may differ from an undisturbed run; run.json lists them (events)")
+
+
+class TelemetryEvents:
+    """The node's :class:`~ris_core.node.commands.Telemetry` events into the live view's link; a
+    continuous scan's samples at most ``SAMPLES_PER_BATCH`` per batch (``Decimator``: the UE's
+    latest position rides on every batch's state anyway)."""
+
+    def __init__(self, link) -> None:
+        self.link = link
+        self._samples = Decimator()
+
+    def __call__(self, cmd) -> None:
+        if cmd.event[0] == "sample" and not self._samples.keep(self.link.batcher.seq):
+            return
+        self.link.add(cmd.event)
+
+
+async def stop_table(positioner, node, recorder, *, budget_s: float = 2.0) -> None:
+    """The scan is over, well or not: stop the table first (after an error or Ctrl-C it must not
+    drive on), then record the rows measured so far where its reports put them. Rows not placed
+    within ``budget_s`` are dropped and counted: a row is never written at a made-up place."""
+    try:
+        await positioner.stop_path()
+    finally:
+        if node.unplaced:
+            with contextlib.suppress(Exception):
+                await _place_left(positioner, node, recorder, budget_s)
+
+
+async def _place_left(positioner, node, recorder, budget_s: float) -> None:
+    rows = node.unplaced
+    loop_ = asyncio.get_running_loop()
+    deadline = loop_.time() + budget_s
+    try:
+        while rows:
+            row = rows[0]
+            if type(row) is not loop.RecordSample:
+                recorder.kept(rows.popleft())
+                continue
+            try:
+                async with asyncio.timeout(max(deadline - loop_.time(), 0.001)):
+                    where = await positioner.position_at(node.started_at + row.t_s)
+            except (DeviceError, asyncio.TimeoutError):
+                dropped = sum(type(r) is loop.RecordSample for r in rows)
+                node.counters["rows_without_position"] += dropped
+                log.warning("timeline_rows_dropped", rows=dropped, reason="no status report of the table for their time")
+                for r in rows:
+                    if type(r) is not loop.RecordSample:
+                        recorder.kept(r)
+                rows.clear()
+                break
+            rows.popleft()
+            recorder.sample(loop.RecordSample(row.t_s, tuple(where), row.phase, row.trial, row.measured_dbm,
+                                              row.truth_dbm))
+    finally:
+        recorder.flush_timeline()

@@ -13,7 +13,9 @@ Device commands carry an ``id``; the interpreter answers each with
 
 The others need no answer: :class:`Log` is a log line; the UE core's record actions
 (:class:`~ris_core.node.loop.RecordTrial`, ``RecordPosition``, ``RecordSample``) are commands too,
-written by the run's recorder.
+written by the run's recorder (:class:`~ris_core.records.recorder.RunRecorder`), with
+:class:`KeptConfiguration` (what the controller keeps now) and :class:`RecordPeerRestart` (run.json's
+``events``); :class:`Telemetry` is one event for the live view.
 """
 
 from __future__ import annotations
@@ -23,7 +25,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ShowStates", "ReadPower", "MoveUe", "StartPath", "PositionAt", "PathDone", "StopPath", "Log"]
+__all__ = ["ShowStates", "ReadPower", "MoveUe", "StartPath", "PositionAt", "PathDone", "StopPath", "Log",
+           "KeptConfiguration", "RecordPeerRestart", "Telemetry"]
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -75,3 +78,29 @@ class Log:
     level: str  # debug, info, warning, error
     event: str
     fields: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class KeptConfiguration:
+    """The configuration the controller keeps from now on, as it said (``initial``: the run's
+    start, which the first position is measured from); a continuous scan's at scan time ``t_s``,
+    hold tick ``tick``."""
+
+    states: np.ndarray
+    initial: bool = False
+    t_s: float = 0.0
+    tick: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class RecordPeerRestart:
+    """A peer restarted mid-scan (run.json ``events``): rows after it may differ from an undisturbed run."""
+
+    peer: str
+    boot_id: int
+    position_index: int
+
+
+@dataclass(frozen=True, slots=True)
+class Telemetry:
+    event: list  # the live view's event, its kind first (ris_core.net.telemetry)

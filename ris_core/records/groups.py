@@ -9,7 +9,7 @@ when the group is ``GROUP_MAX_POSITIONS`` positions or ``GROUP_WINDOW_S`` old, w
 and at every end of the scan (complete, stopped, failed). The first position of each process is a
 group of its own, so a run's records show as soon as it has one.
 
-A group is written in the order a single position was (ue_agent/resume.py), each file fsynced
+A group is written in the order a single position was (ris_core/records/resume.py), each file fsynced
 before the next is written, so at every instant, after ``kill -9`` or a power cut, the files are
 the previous groups complete plus a prefix of these steps:
 

@@ -34,7 +34,7 @@ from ris_core.records.rundir import RunDir, RunDirError, run_id
 from ris_core.model.signal_model import layout_from_config
 from ris_core.net.telemetry import encode_states
 
-from .records import GROUP_MAX_POSITIONS
+from .groups import GROUP_MAX_POSITIONS
 
 __all__ = ["Resume", "begin_run", "check_resume", "recorded_positions", "prune_trace", "kept_after", "kept_record"]
 
@@ -108,7 +108,7 @@ def recorded_positions(path: Path, strategy: str, threshold: float, positions_m)
 
 def check_trace(path: Path, strategy: str, threshold: float, trials: list[int]) -> int:
     """trace.csv holds this run's trials in scan order, ``trials[i]`` of recorded position i,
-    and at most those of the next group of positions (ue_agent/records.py: written before their
+    and at most those of the next group of positions (ris_core/records/groups.py: written before their
     results rows, then the crash): how many of those there are."""
     rows = read_records(path, TRACE_COLUMNS, numeric=("threshold_dbm", "x_m", "y_m", "z_m", "measured_dbm",
                                                       "reference_dbm", "power_dbm"),
@@ -182,7 +182,7 @@ def kept_record(path: Path, run_id: int, start: int, num_elements: int,
     (None at position 0: the run's initial one), and the kept.csv rows of recorded positions in
     the group it describes (None: a kept.json of one position at a time, which has none).
 
-    kept.json describes the last group written (ue_agent/records.py): positions ``first_position``
+    kept.json describes the last group written (ris_core/records/groups.py): positions ``first_position``
     to ``after_position``, the configuration kept after the last (``kept``), the one the group
     began from (``kept_before``) and each change in between (``log``). It must parse, be this
     run's, hold one state per element, and its group must end at ``start - 1`` or hold ``start``
