@@ -1,9 +1,9 @@
-"""The three daemons' sans-IO cores on a virtual clock, joined by a seeded faulty network.
+"""The three daemons' sans-IO nodes on a virtual clock, joined by a seeded faulty network.
 
-Each node is an :class:`~ris_core.net.endpoint.EndpointCore` with the logic its daemon puts around
-it, written event by event as the daemons' shells are, but with no sockets and no asyncio: the
-UE core and its requests, the controller core and its Apply requests to the RIS, the emulated
-RIS, sounder and positioner. Every direction of every link has its own
+The nodes are the daemons' own (:class:`~ue_agent.node.UeNode`,
+:class:`~ris_controller.node.ControllerNode`, :class:`~channel_emulator.node.EmulatorNode`), each on
+its :class:`~ris_core.net.endpoint.EndpointCore`, with no sockets and no asyncio: the datagrams
+they would send go through this module's network instead of UDP. Every direction of every link has its own
 :class:`~ris_testbed.chaos.FaultPolicy` (loss, duplication, reordering, delay and jitter), so a
 run is exactly reproducible from its seed, and its duration is virtual time: what the protocol
 costs, free of the machine's speed. The reliability tests prove the endpoint's loss bound with it
@@ -17,20 +17,24 @@ import itertools
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 
-from channel_emulator.daemon import Emulator
+from channel_emulator.core import EmulatorCore
+from channel_emulator.node import EmulatorNode
 from ris_controller.core import build_controller
-from ris_core.node import loop
-from ris_core.net.endpoint import EndpointCore, ReplyReceived, RequestFailed, RequestReceived
-from ris_core.net.protocol import Apply, Feedback, Nack, NackCode, Role
+from ris_controller.node import ControllerNode
 from ris_core.model.scan import scan_positions
 from ris_core.model.signal_model import layout_from_config
+from ris_core.net.endpoint import EndpointCore
+from ris_core.net.protocol import Role
 from ris_core.net.transaction import RetransmissionPolicy
-from ris_core.node.translate import bits_per_element, controller_event, controller_reply, ue_event, ue_request
+from ris_core.node import loop
+from ris_core.node.emulated import EmulatorDevice
 from ris_testbed.chaos import FaultSpec, derive_seed
 from ue_agent.core import UeCore
+from ue_agent.node import UeNode
 
 __all__ = ["VirtualRun", "run_virtual_scan"]
 
+_PEER_TIMEOUT_S = 60.0  # a request given up after this much virtual time: the run is broken
 _ADDR = {Role.EMULATOR: ("emulator.virtual", 1), Role.CONTROLLER: ("controller.virtual", 2), Role.UE: ("ue.virtual", 3)}
 
 
@@ -77,127 +81,9 @@ class _Net:
         return out
 
 
-class _Node:
-    def __init__(self, role: Role, key: bytes | None, policy: RetransmissionPolicy, peers: Mapping[Role, tuple]) -> None:
-        self.core = EndpointCore(role, boot_id=int(role) * 1000 + 1, key=key, require_auth=key is not None,
-                                 reply_address=dict(peers), policy=policy, first_txn_id=int(role) << 24)
-
-    def on_event(self, event, now: float) -> None:  # pragma: no cover - overridden
-        raise NotImplementedError
-
-
-class _Emulator(_Node):
-    """The channel-emulator daemon's own request handler (``channel_emulator.daemon.Emulator``)
-    around its core, answering at once: the scenario's modelled durations are zeroed, so the
-    virtual time is the network's."""
-
-    def __init__(self, cfg, *args) -> None:
-        super().__init__(Role.EMULATOR, *args)
-        quick = {**cfg, "emulator": {**cfg["emulator"], "switching_time_s": 0.0, "measurement_time_s": 0.0,
-                                     "positioner_speed_m_s": 0.0}}
-        self.emu = Emulator(quick)
-
-    def on_event(self, event, now: float) -> None:
-        if type(event) is RequestReceived:
-            reply, _ = self.emu.handle(event, now)
-            self.core.send_reply(event, reply)
-
-
-class _Controller(_Node):
-    """ris-controller: a UE request is answered once the RIS has shown the next configuration."""
-
-    def __init__(self, cfg, layout, *args) -> None:
-        super().__init__(Role.CONTROLLER, *args)
-        self.ctl = build_controller(cfg, layout)
-        self.num_states = self.ctl.num_states
-        self.bits = bits_per_element(self.num_states)
-        self._apply_id = 0
-        self._work: list = []  # actions still to carry out for the request being served
-        self._serving: RequestReceived | None = None
-        self._reply = None
-        self._waiting_apply: int | None = None
-
-    def start(self, now: float) -> None:
-        self._carry_out(self.ctl.start(), None, now)
-
-    def on_event(self, event, now: float) -> None:
-        kind = type(event)
-        if kind is RequestReceived:
-            if self._serving is not None:  # one at a time, as the daemon's lock serialises them
-                self.core.decline(event)
-                return
-            actions = self.ctl.handle(controller_event(event.message, event.boot_id))
-            if not actions:  # a duplicate trigger waits for its reply; a stale bit is refused
-                if type(event.message) is Feedback:
-                    self.core.send_reply(event, Nack(NackCode.STALE, "not the running trial"))
-                else:
-                    self.core.decline(event)
-                return
-            self._carry_out(actions, event, now)
-        elif kind is ReplyReceived and event.txn_id == self._waiting_apply:
-            self._waiting_apply = None
-            self._continue(now)
-        elif kind is RequestFailed:
-            raise RuntimeError(f"the controller's {event.request_type.name} failed: {event.detail}")
-
-    def _carry_out(self, actions, request, now: float) -> None:
-        self._work, self._serving, self._reply = list(actions), request, None
-        self._continue(now)
-
-    def _continue(self, now: float) -> None:
-        while self._work:
-            act = self._work.pop(0)
-            if type(act) is loop.ShowConfiguration:
-                self._apply_id += 1
-                self._waiting_apply = self.core.send_request(
-                    _ADDR[Role.EMULATOR], Apply(self._apply_id, act.states, self.bits), now,
-                    peer_role=Role.EMULATOR, persist=True, timeout_s=60.0)
-                return  # resumes when Applied comes
-            self._reply = controller_reply(act, self.num_states)
-        if self._serving is not None:
-            self.core.send_reply(self._serving, self._reply, now)
-        self._serving = None
-
-
-class _Ue(_Node):
-    """ue-agent: the scan, one request at a time, each retried as one transaction."""
-
-    def __init__(self, cfg, threshold_dbm: float, run: VirtualRun, *args) -> None:
-        super().__init__(Role.UE, *args)
-        self.ue = UeCore(scan_positions(cfg), threshold_dbm, cfg["scan"]["repeats"])
-        self.run = run
-        self._todo: list = []
-        self._waiting: int | None = None
-        self.done = False
-
-    def start(self, now: float) -> None:
-        self._todo = list(self.ue.start())
-        self._next(now)
-
-    def on_event(self, event, now: float) -> None:
-        if type(event) is ReplyReceived and event.txn_id == self._waiting:
-            self._waiting = None
-            if type(event.message) is Nack and event.message.code is NackCode.BUSY:
-                raise RuntimeError("the emulator was not configured")
-            self._todo.extend(self.ue.handle(ue_event(event.message)))
-            self._next(now)
-        elif type(event) is RequestFailed:
-            raise RuntimeError(f"the UE's {event.request_type.name} failed: {event.detail}")
-
-    def _next(self, now: float) -> None:
-        while self._todo and self._waiting is None:
-            act = self._todo.pop(0)
-            kind = type(act)
-            if kind is loop.RecordTrial:
-                self.run.trials.append(act)
-            elif kind is loop.RecordPosition:
-                self.run.positions.append(act)
-            elif kind is loop.ScanComplete:
-                self.done = True
-            else:
-                to = Role.CONTROLLER if kind in (loop.ReportBit, loop.RequestAdaptation) else Role.EMULATOR
-                self._waiting = self.core.send_request(_ADDR[to], ue_request(act), now, peer_role=to,
-                                                       persist=True, timeout_s=60.0)
+def _core(role: Role, key: bytes | None, policy: RetransmissionPolicy, peers: Mapping[Role, tuple]) -> EndpointCore:
+    return EndpointCore(role, boot_id=int(role) * 1000 + 1, key=key, require_auth=key is not None,
+                        reply_address=dict(peers), policy=policy, first_txn_id=int(role) << 24)
 
 
 def run_virtual_scan(cfg: dict, threshold_dbm: float, *, faults: FaultSpec = FaultSpec(), seed: int = 1,
@@ -211,27 +97,40 @@ def run_virtual_scan(cfg: dict, threshold_dbm: float, *, faults: FaultSpec = Fau
     serve = {Role.EMULATOR: {Role.CONTROLLER: _ADDR[Role.CONTROLLER], Role.UE: _ADDR[Role.UE]},
              Role.CONTROLLER: {Role.UE: _ADDR[Role.UE], Role.EMULATOR: _ADDR[Role.EMULATOR]},
              Role.UE: {Role.CONTROLLER: _ADDR[Role.CONTROLLER], Role.EMULATOR: _ADDR[Role.EMULATOR]}}
-    emulator = _Emulator(cfg, key, policy, serve[Role.EMULATOR])
-    controller = _Controller(cfg, layout, key, policy, serve[Role.CONTROLLER])
-    ue = _Ue(cfg, threshold_dbm, run, key, policy, serve[Role.UE])
+    # the scenario's modelled durations are zeroed, so the virtual time is the network's
+    quick = {**cfg, "emulator": {**cfg["emulator"], "switching_time_s": 0.0, "measurement_time_s": 0.0,
+                                 "positioner_speed_m_s": 0.0}}
+    emulator = EmulatorNode(_core(Role.EMULATOR, key, policy, serve[Role.EMULATOR]), EmulatorCore.from_config(quick))
+    controller = ControllerNode(_core(Role.CONTROLLER, key, policy, serve[Role.CONTROLLER]),
+                                build_controller(cfg, layout), rebuild=lambda: build_controller(cfg, layout),
+                                ue_timeout_s=cfg["controller"]["ue_timeout_s"])
+    controller.ris = EmulatorDevice(controller, _ADDR[Role.EMULATOR], peer_timeout_s=_PEER_TIMEOUT_S,
+                                    rto_s=policy.initial_rto_s)
+    ue = UeNode(_core(Role.UE, key, policy, serve[Role.UE]),
+                UeCore(scan_positions(cfg), threshold_dbm, cfg["scan"]["repeats"]),
+                controller_address=_ADDR[Role.CONTROLLER], peer_timeout_s=_PEER_TIMEOUT_S, rto_s=policy.initial_rto_s,
+                run_id=1, num_states=controller.core.num_states, emulator_address=_ADDR[Role.EMULATOR],
+                sensor_emulated=True, positioner_emulated=True)
     nodes = {Role.EMULATOR: emulator, Role.CONTROLLER: controller, Role.UE: ue}
     net = _Net(faults, seed)
 
-    def flush(node: _Node, now: float) -> None:
-        while True:
-            while (ev := node.core.next_event()) is not None:
-                node.on_event(ev, now)
-            out = node.core.datagrams_to_send(now)
-            if not out:
-                return
-            for data, addr in out:
-                net.send(node.core.role, addr, data, now)
+    def flush(node, now: float) -> None:
+        for data, addr in node.datagrams_to_send(now):
+            net.send(node.role, addr, data, now)
+        while (cmd := node.next_command()) is not None:
+            kind = type(cmd)
+            if kind is loop.RecordTrial:
+                run.trials.append(cmd)
+            elif kind is loop.RecordPosition:
+                run.positions.append(cmd)
+        if node.stopped is not None and node.stopped[1] is not None:
+            raise RuntimeError(f"the virtual {node.role.name.lower()} stopped: {node.stopped[1]}")
 
     now = 0.0
     controller.start(now)
     flush(controller, now)
     # the RIS shows the initial configuration before the UE starts, as the daemons' start-up does
-    while controller._serving is not None or controller._waiting_apply is not None:
+    while not controller.started:
         now = _step(nodes, net, flush, now)
     start = now
     ue.start(now)
@@ -241,23 +140,23 @@ def run_virtual_scan(cfg: dict, threshold_dbm: float, *, faults: FaultSpec = Fau
         if now - start > max_time_s:
             raise RuntimeError(f"the scan did not end within {max_time_s:g} s of virtual time")
     run.time_s = now - start
-    run.counters = {role.name: dict(node.core.counters) for role, node in nodes.items()}
+    run.counters = {role.name: dict(node.link.counters) for role, node in nodes.items()}
     run.datagrams = net.sent
     return run
 
 
 def _step(nodes, net: _Net, flush, now: float) -> float:
     """Advance the virtual clock to the next delivery or timer and run what is due then."""
-    times = [t for t in (net.next_time(), *(n.core.get_timer() for n in nodes.values())) if t is not None]
+    times = [t for t in (net.next_time(), *(n.get_timer() for n in nodes.values())) if t is not None]
     if not times:
         raise RuntimeError("nothing in flight and no timer: the virtual testbed is stuck")
     now = max(now, min(times))
     for _, _, dst, src_addr, data in net.due(now):
-        nodes[dst].core.receive_datagram(data, src_addr, now)
+        nodes[dst].receive_datagram(data, src_addr, now)
         flush(nodes[dst], now)
     for node in nodes.values():
-        timer = node.core.get_timer()
+        timer = node.get_timer()
         if timer is not None and timer <= now:
-            node.core.handle_timer(now)
+            node.handle_timer(now)
             flush(node, now)
     return now

@@ -2,8 +2,8 @@
 
 Baselines with full position knowledge (``off``, ``all_on``, ``mc``, ``optimum``) and, for every
 feedback algorithm and threshold, a full stop-and-go scan with the closed loop run in process
-through the same controller and UE cores the daemons use and the emulator core the
-``channel-emulator`` daemon serves (RIS, channel and sounder), on a virtual clock. Each
+through the daemons' own nodes (ris_testbed/in_process.py: the controller, the UE and the
+channel emulator with its RIS, channel and sounder), on a virtual clock. Each
 threshold's scan starts from its own seeded state, exactly as a fresh set of daemons does, so
 ``ue-agent`` with a lossless link reproduces these rows. Being independent, the scans of a large
 run go to forked worker processes, one per free CPU; the files are the same whatever runs where.
@@ -18,7 +18,6 @@ import os
 import sys
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Mapping
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -26,9 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from channel_emulator.core import EmulatorCore, EmulatorTimings, Measured, Reached, Shown
+from channel_emulator.core import EmulatorCore, EmulatorTimings
 from channel_emulator.sounder import EmulatedSounder
-from ris_controller import core as ctl
 from ris_controller.algorithms import available_algorithms
 from ris_controller.core import build_controller
 from ris_core.node import loop
@@ -47,8 +45,9 @@ from ris_core.records.results import (
 )
 from ris_core.model.scan import scan_positions
 from ris_core.model.signal_model import ScanPhasors, SignalModel, layout_from_config, lin_to_db
-from ris_core.node.translate import controller_event, controller_reply, ue_event, ue_request
 from ue_agent import core as ue
+
+from .in_process import run_closed_loop
 
 BASELINES = ("off", "all_on", "mc", "optimum")
 
@@ -95,94 +94,7 @@ def baseline_powers(model: SignalModel, phasors: np.ndarray | ScanPhasors, cfg: 
     return out
 
 
-# --- the closed loop in process --------------------------------------------------------------------
-
-
-def run_closed_loop(
-    controller: ctl.ControllerCore,
-    ue_core: ue.UeCore,
-    emulator: EmulatorCore,
-    phasors: np.ndarray,
-    *,
-    on_trial: Callable[[loop.RecordTrial], None],
-    on_position: Callable[[loop.RecordPosition], None],
-    on_sample: Callable[[loop.RecordSample], None] | None = None,
-    on_shown: Callable[[Shown], None] | None = None,
-) -> float:
-    """Drive the two cores against the emulator core until the scan completes.
-
-    Every message that would cross the network goes through the daemons' own translation
-    (``ris_core.node.translate``), in the same order as in the daemons: the controller's actions are
-    carried out before the UE hears of them. The emulator is the one the ``channel-emulator``
-    daemon serves, on a virtual clock advanced to each request's ``done_at`` (the link costs
-    nothing here). Returns that clock at the end: the scan's modelled hardware time (the
-    emulator's durations; 0 with the defaults). A continuous scan (``ue_agent.mobile``) makes
-    ``RecordSample`` rows for ``on_sample``; ``on_shown`` sees every configuration the RIS shows.
-    """
-    apply, measure, move = emulator.apply, emulator.measure, emulator.move
-    ue_handle = ue_core.handle
-    ctl_handle = controller.handle
-    num_states = controller.num_states
-    now = 0.0
-
-    def refused(out) -> RuntimeError:  # the cores asked what the emulator cannot do: a bug
-        return RuntimeError(f"the emulator refused a request of the closed loop: {out.refusal.name}: {out.text}")
-
-    def show(act) -> None:
-        nonlocal now
-        out = apply(act.config_id, act.states, now)
-        if type(out) is not Shown:
-            raise refused(out)
-        now = out.done_at
-        if on_shown is not None:
-            on_shown(out)
-
-    for act in controller.start():
-        show(act)
-    todo = deque(ue_core.start())
-    push, pop = todo.extend, todo.popleft
-
-    def ask_controller(action) -> None:
-        # the UE's request, as the controller daemon turns it into an event (one UE: boot 0)
-        reply = None
-        for act in ctl_handle(controller_event(ue_request(action), 0)):
-            if type(act) is loop.ShowConfiguration:
-                show(act)
-            else:
-                reply = controller_reply(act, num_states)
-        if reply is not None:
-            push(ue_handle(ue_event(reply)))
-
-    while todo:
-        act = pop()
-        kind = type(act)
-        if kind is loop.TakeMeasurement:
-            out = measure(act.position_index, act.measurement_index, act.n, now)
-            if type(out) is not Measured:
-                raise refused(out)
-            now = out.done_at
-            push(ue_handle(loop.PowerMeasured(act.position_index, act.measurement_index, out.readings_dbm,
-                                              out.truth_dbm, out.time_s)))
-        elif kind is loop.RecordTrial:
-            on_trial(act)
-        elif kind is loop.ReportBit or kind is loop.RequestAdaptation:
-            ask_controller(act)
-        elif kind is loop.MoveTo:
-            out = move(act.position_index, act.position_m, now, phasors=phasors[act.position_index])
-            if type(out) is not Reached:
-                raise refused(out)
-            now = out.done_at
-            push(ue_handle(loop.PositionReached(act.position_index)))
-        elif kind is loop.RecordPosition:
-            on_position(act)
-        elif kind is loop.RecordSample:
-            if on_sample is not None:
-                on_sample(act)
-        elif kind is loop.ScanComplete:
-            return now
-        else:  # pragma: no cover - a new action type without a handler is a programming error
-            raise TypeError(f"unhandled UE action {act!r}")
-    return now
+# --- the closed loop in process: the daemons' own nodes (ris_testbed/in_process.py) ------------------
 
 
 def make_sounder(cfg: Mapping, model: SignalModel, *, cache_blocks: int = 16) -> EmulatedSounder:

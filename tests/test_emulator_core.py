@@ -198,6 +198,9 @@ class Recorder:
         self.core = core
         self.log: list = []
 
+    def __getattr__(self, name):  # the rest of the core (its clock, its state) as it is
+        return getattr(self.core, name)
+
     def apply(self, config_id, states, now):
         out = self.core.apply(config_id, states, now)
         self.log.append((Apply(config_id, np.array(states, np.uint8), 1), out))

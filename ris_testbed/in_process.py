@@ -1,0 +1,111 @@
+"""The three daemons' nodes in one process: the closed loop ``simulate`` (and ``bench``) run.
+
+There is no second copy of the loop here: the controller, the UE and the channel emulator are
+the daemons' own sans-IO nodes (:class:`~ris_controller.node.ControllerNode`,
+:class:`~ue_agent.node.UeNode`, :class:`~channel_emulator.node.EmulatorNode`), joined by a
+:class:`~ris_core.node.local.LocalNet` instead of UDP: the same requests, served once by the same
+``on_request``, with the emulator's modelled durations on the net's virtual clock. What differs
+from the daemons is only what no physics depends on: no codec, no authentication, no loss.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from channel_emulator.core import EmulatorCore
+from channel_emulator.node import EmulatorNode
+from ris_controller.core import ControllerCore
+from ris_controller.node import ControllerNode
+from ris_core.net.protocol import Role
+from ris_core.node import loop
+from ris_core.node.emulated import EmulatorDevice
+from ris_core.node.local import LocalNet
+from ue_agent.node import Pacing, UeNode
+
+__all__ = ["run_closed_loop", "RUN_ID"]
+
+# Addresses on the in-process net only: they name the nodes, nothing listens there.
+_EMULATOR, _CONTROLLER, _UE = ("emulator", 1), ("controller", 2), ("ue", 3)
+RUN_ID = 1  # one run per in-process testbed
+_NEVER_S = float("inf")  # nothing is ever lost in process: no request gives up
+
+
+class _PrecomputedPhasors:
+    """The emulator core, with each Move's element phasors taken from the scan's precomputed ones
+    (``model.element_phasors`` of all positions at once) instead of one position at a time."""
+
+    def __init__(self, core, phasors) -> None:
+        self._core, self._phasors = core, phasors
+
+    def move(self, position_index, position_m, now, *, phasors=None):
+        return self._core.move(position_index, position_m, now, phasors=self._phasors[position_index])
+
+    def __getattr__(self, name):
+        return getattr(self._core, name)
+
+
+def run_closed_loop(
+    controller: ControllerCore,
+    ue_core,
+    emulator: EmulatorCore,
+    phasors: np.ndarray | None,
+    *,
+    on_trial: Callable[[loop.RecordTrial], None],
+    on_position: Callable[[loop.RecordPosition], None],
+    on_sample: Callable[[loop.RecordSample], None] | None = None,
+) -> float:
+    """Run one scan through the three nodes until the UE's scan completes.
+
+    ``controller`` is the run's fresh core (the controller's ``StartRun`` takes it as the run's
+    seeded initial configuration), ``ue_core`` a stop-and-go ``UeCore`` or a continuous
+    ``MovingUeCore`` (its hold ticks paced by the emulated sounder's clock), ``phasors`` the
+    element phasors of every scan position (or None: the emulator computes each). Returns the
+    virtual clock at the end: the scan's modelled hardware time (0 with the defaults).
+    A node that stops with an error (the emulator refused what the loop asked: a bug) raises it."""
+    net = LocalNet()
+    em_core = emulator if phasors is None or not len(phasors) else _PrecomputedPhasors(emulator, phasors)
+    emulator_node = EmulatorNode(net.link(Role.EMULATOR, _EMULATOR), em_core)
+    fresh = [controller]
+
+    def rebuild() -> ControllerCore:
+        if not fresh:  # pragma: no cover - one StartRun per in-process run
+            raise RuntimeError("a second run on an in-process testbed")
+        return fresh.pop()
+
+    ctl_node = ControllerNode(net.link(Role.CONTROLLER, _CONTROLLER), controller, rebuild=rebuild,
+                              ue_timeout_s=_NEVER_S)
+    ctl_node.ris = EmulatorDevice(ctl_node, _EMULATOR, peer_timeout_s=_NEVER_S, rto_s=0.0)
+    continuous = hasattr(ue_core, "trajectory")
+    ue_node = UeNode(net.link(Role.UE, _UE), ue_core, controller_address=_CONTROLLER, peer_timeout_s=_NEVER_S,
+                     rto_s=0.0, run_id=RUN_ID, num_states=controller.num_states,
+                     pacing=Pacing.SENSOR if continuous else Pacing.STOP_AND_GO,
+                     hold_period_s=getattr(ue_core, "hold_period_s", 0.0), emulator_address=_EMULATOR,
+                     sensor_emulated=True, positioner_emulated=True)
+    for node in (emulator_node, ctl_node, ue_node):
+        net.add(node)
+    ctl_node.started = True  # the UE's StartRun shows the run's initial configuration
+    ue_node.start(0.0)
+
+    RecordTrial, RecordPosition, RecordSample = loop.RecordTrial, loop.RecordPosition, loop.RecordSample
+
+    def carry_out(node, cmd) -> None:
+        kind = type(cmd)
+        if kind is RecordTrial:
+            on_trial(cmd)
+        elif kind is RecordPosition:
+            on_position(cmd)
+        elif kind is RecordSample:
+            if on_sample is not None:
+                on_sample(cmd)
+        # log lines, kept configurations and telemetry: nothing to show in process
+
+    def done() -> bool:
+        return any(n.stopped is not None for n in (ue_node, ctl_node, emulator_node))
+
+    end = net.run(0.0, done, carry_out)
+    for node in (ue_node, ctl_node, emulator_node):
+        if node.stopped is not None and node.stopped[1] is not None:
+            raise RuntimeError(f"the in-process testbed stopped: {node.stopped[1]}") from node.stopped[1]
+    return end
