@@ -3,6 +3,10 @@
 address, never to an ephemeral one), and retry a silent emulator with a warning naming its address
 until ``network.peer_timeout_s`` has passed, as one transaction (so nothing is executed twice). A
 ``Nack(BUSY)`` (the emulator restarted and its RIS is not configured again yet) is retried too.
+
+The daemons' own nodes do not use these: they ask the emulator themselves
+(:class:`ris_core.node.emulated.EmulatorDevice`). These serve a lab's driver that wraps an
+emulated device (its ``endpoint`` is the daemon's node link, ``Interpreter.port``).
 """
 
 from __future__ import annotations
@@ -18,54 +22,6 @@ from ris_core.node.translate import bits_per_element
 from ris_core.shell.udp import PeerTimeout
 
 __all__ = ["EmulatorRis", "EmulatorPowerSensor", "EmulatorPositioner"]
-
-
-class _Exchange:
-    """One request of :meth:`_EmulatorClient._request_then`, driven by callbacks (an object,
-    not closures that refer to each other: those would leave a reference cycle per request)."""
-
-    __slots__ = ("client", "message", "reply_type", "done", "loop", "deadline", "busy_wait_s")
-
-    def __init__(self, client: "_EmulatorClient", message, reply_type, done) -> None:
-        self.client, self.message, self.reply_type, self.done = client, message, reply_type, done
-        self.loop = asyncio.get_running_loop()
-        self.deadline = self.loop.time() + client._net.peer_timeout_s
-        self.busy_wait_s = client._net.rto_s
-
-    def send(self, timeout_s: float) -> None:
-        try:
-            self.client._send(self.message, timeout_s).add_done_callback(self.replied)
-        except DeviceError as exc:  # e.g. the endpoint is closed
-            self.done(None, exc)
-
-    def resend(self) -> None:
-        self.send(max(self.deadline - self.loop.time(), 1e-3))
-
-    def replied(self, fut) -> None:
-        client, message = self.client, self.message
-        if fut.cancelled():
-            self.done(None, DeviceError(f"{type(message).__name__} to the channel-emulator was cancelled"))
-            return
-        exc = fut.exception()
-        if exc is not None:
-            self.done(None, client._timed_out() if isinstance(exc, PeerTimeout) else exc)
-            return
-        msg = fut.result().message
-        verdict = client._verdict(message, self.reply_type, msg)
-        if verdict is None and self.loop.time() < self.deadline:
-            # e.g. a restarted emulator whose RIS the controller has not configured again yet
-            client._log.info("peer_busy", request=type(message).__name__, reason=msg.text)
-            wait_s = min(self.busy_wait_s, max(self.deadline - self.loop.time(), 0.0))
-            self.busy_wait_s = min(self.busy_wait_s * 2.0, 1.0)
-            self.loop.call_later(wait_s, self.resend)
-            return
-        if verdict is None:
-            verdict = DeviceError(f"channel-emulator at {client._addr[0]}:{client._addr[1]} refused "
-                                  f"{type(message).__name__}: {msg.text}")
-        if isinstance(verdict, DeviceError):
-            self.done(None, verdict)
-        else:
-            self.done(verdict, None)
 
 
 class _EmulatorClient:
@@ -134,11 +90,6 @@ class _EmulatorClient:
                 raise verdict
             return verdict
 
-    def _request_then(self, message, reply_type, done) -> None:
-        """:meth:`_request` for a caller that is no coroutine: ``done(reply, None)`` or
-        ``done(None, error)`` once, from a future's callback (the same retries and errors)."""
-        _Exchange(self, message, reply_type, done).send(self._net.peer_timeout_s)
-
     async def close(self) -> None:
         """The socket belongs to the daemon; nothing to release."""
 
@@ -171,17 +122,6 @@ class EmulatorRis(_EmulatorClient):
         error = self._check_echo(request, await self._request(request, Applied))
         if error is not None:
             raise error
-
-    def apply_then(self, states, done) -> None:
-        """:meth:`apply` without a task: ``done(None)`` once the RIS shows ``states``, or
-        ``done(error)`` (a :class:`DeviceError`), called from a callback of the reply's future."""
-        try:
-            request = self._apply_request(states)
-        except DeviceError as exc:
-            return done(exc)
-        self._request_then(request, Applied,
-                           lambda reply, error: done(error if error is not None else self._check_echo(request, reply)))
-        return None
 
 
 class EmulatorPowerSensor(_EmulatorClient):
