@@ -25,7 +25,6 @@ Nothing here reaches into a daemon: the loop runs them as a user would and reads
 from __future__ import annotations
 
 import argparse
-import asyncio
 import contextlib
 import dataclasses
 import importlib
@@ -34,7 +33,6 @@ import json
 import math
 import os
 import platform
-import socket
 import statistics
 import subprocess
 import sys
@@ -48,12 +46,16 @@ import numpy as np
 
 from ris_core.errors import RisTestbedError
 
+from .bench_floor import bench_floor, floor_node_main  # noqa: F401 - re-exported
+from .bench_units import (  # noqa: F401 - the in-process parts, re-exported
+    CODEC_TRIAL_MESSAGES, LOOP_THRESHOLD_DBM, _best_of, _loop_config, bench_codec, bench_cores, bench_endpoint_core,
+)
+
 __all__ = ["BenchPlan", "run_bench", "format_table", "register", "TARGETS", "GOALS", "CODEC_TRIAL_MESSAGES",
            "bench_codec", "bench_cores", "bench_endpoint_core", "bench_loop", "bench_floor", "bench_rounds",
            "bench_simulator", "bench_optimum", "floor_node_main"]
 
 HOPS_PER_TRIAL = 6
-LOOP_THRESHOLD_DBM = 100.0  # far above any received power: every position triggers
 
 # Reported next to the figures, never asserted. The ratio is the issue's bar for asyncio without
 # authentication; the uvloop loop is held to it against the uvloop floor.
@@ -104,20 +106,6 @@ class BenchPlan:
         return self.loop_points[0] * self.loop_points[1] * self.loop_max_trials
 
 
-def _best_of(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
-    """Shortest wall time and shortest CPU time of ``repeats`` calls, in seconds.
-
-    The minimum is the figure least disturbed by other load; the CPU time (this thread's) shows
-    how much of the wall time was waiting for a CPU on a busy machine.
-    """
-    wall = cpu = math.inf
-    for _ in range(max(1, repeats)):
-        t0, c0 = time.perf_counter(), time.thread_time()
-        fn()
-        wall = min(wall, time.perf_counter() - t0)
-        cpu = min(cpu, time.thread_time() - c0)
-    return wall, cpu
-
 
 def vm_hwm_kb(pid: int) -> int | None:
     """Peak resident memory (VmHWM) of a process in kB; None once it has exited."""
@@ -140,212 +128,8 @@ def machine_info() -> dict:
             "loadavg_at_start": [round(x, 2) for x in os.getloadavg()]}
 
 
-# --- in process: codec and cores -------------------------------------------------------------------
-
-# the six datagrams of a trial, and Trigger (the first request of an adaptation)
-CODEC_TRIAL_MESSAGES = ("feedback", "apply", "applied", "trial_ready", "measure", "readings")
-
-
-def bench_codec(number: int = 2000, repeats: int = 5) -> dict:
-    """Encode and decode time per message, best of ``repeats`` timings of ``number`` calls, in us.
-
-    The messages are those of one trial on the default layout (127 one-bit elements, 5 readings),
-    with the daemons' header values; ``decode_auth_us`` includes the HMAC check (32-byte key).
-    ``trial_*_us`` sum the six datagrams of a trial (each is encoded once and decoded once).
-    """
-    import timeit
-
-    from ris_core.net.protocol import (
-        Applied, Apply, Feedback, Measure, Readings, Role, TrialReady, Trigger, decode, encode,
-    )
-
-    rng = np.random.default_rng(0)
-    states = rng.integers(0, 2, 127, dtype=np.uint8)
-    readings = tuple(float(x) for x in rng.uniform(-80.0, -50.0, 5))
-    cases = {
-        "feedback": (Feedback(1, 3, True, False), Role.UE),
-        "apply": (Apply(1, states, 1), Role.CONTROLLER),
-        "applied": (Applied(1, states, 1), Role.EMULATOR),
-        "trial_ready": (TrialReady(1, 4, "G1_10"), Role.CONTROLLER),
-        "measure": (Measure(1, 2, len(readings)), Role.UE),
-        "readings": (Readings(1, 2, readings, -61.5), Role.EMULATOR),
-        "trigger": (Trigger(1), Role.UE),
-    }
-    key = bytes(range(32))
-    header = {"boot_id": 1734100000000000, "seq": 42, "txn_id": 0x1A2B3C4D}
-
-    def best_us(fn: Callable[[], object]) -> float:
-        return round(min(timeit.Timer(fn).repeat(repeat=max(1, repeats), number=number)) / number * 1e6, 3)
-
-    out: dict[str, dict] = {}
-    for name, (msg, role) in cases.items():
-        plain = encode(msg, role=role, **header)
-        tagged = encode(msg, role=role, key=key, **header)
-        if decode(plain).message != msg:  # a codec that does not round-trip has no speed
-            raise RuntimeError(f"codec: {name} does not round-trip")
-        out[name] = {
-            "bytes": len(plain),
-            "encode_us": best_us(lambda: encode(msg, role=role, **header)),
-            "decode_us": best_us(lambda: decode(plain)),
-            "encode_auth_us": best_us(lambda: encode(msg, role=role, key=key, **header)),
-            "decode_auth_us": best_us(lambda: decode(tagged, key=key, require_auth=True)),
-        }
-    trial = {f"trial_{k}": round(sum(out[m][k] for m in CODEC_TRIAL_MESSAGES), 2)
-             for k in ("encode_us", "decode_us", "encode_auth_us", "decode_auth_us")}
-    return {"messages": out, **trial, "number": number, "repeats": repeats}
-
-
-def _per_trial(run: Callable[[], int], repeats: int) -> dict:
-    """``run()`` plays some trials and says how many; the fastest of ``repeats`` runs, per trial."""
-    best, trials = math.inf, 0
-    for _ in range(max(1, repeats)):
-        t0 = time.perf_counter()
-        trials = run()
-        best = min(best, time.perf_counter() - t0)
-    return {"trials": trials, "us_per_trial": round(best * 1e6 / trials, 3), "repeats": repeats}
-
-
-def _drive_controller(core, trials: int, on_apply: Callable = lambda states: None) -> int:
-    """Adaptations of Algorithm 1 until ``trials`` trials: a Trigger, then a Feedback per trial
-    (the bits alternate), as the daemon feeds its core; ``on_apply`` gets every configuration."""
-    from ris_core.node import loop
-
-    done = adaptation = 0
-    while done < trials:
-        adaptation += 1
-        actions = core.handle(loop.AdaptationRequested(adaptation))
-        while True:
-            for act in actions:
-                if type(act) is loop.ShowConfiguration:
-                    on_apply(act.states)
-            if done >= trials or type(actions[-1]) is not loop.AnnounceTrial:
-                break
-            done += 1
-            actions = core.handle(loop.BitReceived(adaptation, actions[-1].trial, done % 2 == 0))
-    return done
-
-
-def bench_cores(trials: int = 2000, max_trials: int = 100, repeats: int = 5) -> dict:
-    """Each sans-IO core per trial, in this process, fed as its daemon feeds it: the controller
-    (a Feedback in, the next configuration out), the UE (a TrialReady and a Readings in, a
-    Feedback out, over a scan whose every position triggers), the emulator (Algorithm 1's
-    configurations shown on the emulated channel, the sounder's readings drawn for each) and the
-    endpoint core. Each position's or adaptation's own events are amortised over its trials."""
-    from channel_emulator.core import EmulatorCore
-    from ris_controller.core import build_controller
-    from ris_core.model.scan import scan_positions
-    from ris_core.model.signal_model import SignalModel, layout_from_config
-    from ris_core.node import loop
-    from ue_agent.core import UeCore
-
-    from .simulate import make_sounder
-
-    cfg = _loop_config((1, 1), max_trials)
-    layout = layout_from_config(cfg)
-    n = cfg["scan"]["repeats"]
-    readings = tuple(-60.0 - 0.1 * i for i in range(n))
-    positions = np.tile(scan_positions(cfg), (math.ceil(trials / max_trials), 1))
-
-    def ue_run() -> int:  # the action that waits for an answer is always the last one
-        core, done = UeCore(positions, LOOP_THRESHOLD_DBM, n), 0
-        act = core.start()[-1]
-        while type(act) is not loop.ScanComplete:
-            if type(act) is loop.TakeMeasurement:
-                event = loop.PowerMeasured(act.position_index, act.measurement_index, readings, -60.0)
-            elif type(act) is loop.ReportBit:
-                done += 1
-                event = (loop.TrialAnnounced(act.adaptation_id, act.trial + 1) if act.trial < max_trials
-                         else loop.AdaptationEnded(act.adaptation_id, act.trial))
-            elif type(act) is loop.RequestAdaptation:
-                event = loop.TrialAnnounced(act.adaptation_id, 1)
-            else:  # MoveTo
-                event = loop.PositionReached(act.position_index)
-            act = core.handle(event)[-1]
-        return done
-
-    model = SignalModel.from_config(cfg, layout=layout)
-    configs: list[np.ndarray] = []
-    _drive_controller(build_controller(cfg, layout), trials, configs.append)
-    configs = configs[:trials]
-    emulator = EmulatorCore(model, make_sounder(cfg, model))
-    emulator.move(0, positions[0], 0.0)
-    runs = []  # a fresh position index per run: the sounder draws its noise anew
-
-    def emulator_run() -> int:  # a trial's two requests: the Apply and the Measure
-        runs.append(None)
-        for i, states in enumerate(configs):
-            emulator.apply(i + 1, states, 0.0)
-            emulator.measure(len(runs), i, n, 0.0)
-        return len(configs)
-
-    return {"controller": _per_trial(lambda: _drive_controller(build_controller(cfg, layout), trials), repeats),
-            "ue": _per_trial(ue_run, repeats), "emulator": _per_trial(emulator_run, repeats),
-            "endpoint": bench_endpoint_core(trials, repeats),
-            "endpoint_auth": bench_endpoint_core(trials, repeats, key=bytes(range(32)))}
-
-
-def bench_endpoint_core(trials: int = 2000, repeats: int = 5, key: bytes | None = None) -> dict:
-    """The loop's endpoint cores on a hand-stepped clock, per trial: a trial's three request/reply
-    exchanges (the UE's Feedback to the controller, the controller's Apply to the emulator, the
-    UE's Measure to the emulator: six datagrams), each encoded, decoded, matched, served and
-    cached, with the trial's real messages and the roles that may send them."""
-    from ris_core.net.endpoint import EndpointCore, ReplyReceived, RequestReceived
-    from ris_core.net.protocol import Applied, Apply, Feedback, Hello, Measure, Readings, Role, TrialReady
-
-    rng = np.random.default_rng(1)
-    states = rng.integers(0, 2, 127, dtype=np.uint8)
-    replies = {Feedback: TrialReady(1, 2, "G1_10"), Apply: Applied(1, states, 1),
-               Measure: Readings(1, 2, tuple(float(x) for x in rng.uniform(-80.0, -50.0, 5)), -61.5)}
-    addr = {Role.UE: ("ue", 1), Role.CONTROLLER: ("controller", 2), Role.EMULATOR: ("emulator", 3)}
-    exchanges = ((Role.UE, Role.CONTROLLER, Feedback(1, 1, True)), (Role.CONTROLLER, Role.EMULATOR, Apply(1, states, 1)),
-                 (Role.UE, Role.EMULATOR, Measure(1, 2, 5)))
-
-    def exchange(src, dst, request, now) -> None:
-        src.send_request(addr[dst.role], request, now)
-        for data, _ in src.datagrams_to_send(now):
-            dst.receive_datagram(data, addr[src.role], now)
-        ev = dst.next_event()
-        assert type(ev) is RequestReceived
-        dst.send_reply(ev, replies[type(request)], now)
-        for data, _ in dst.datagrams_to_send(now):
-            src.receive_datagram(data, addr[dst.role], now)
-        assert type(src.next_event()) is ReplyReceived
-
-    def run() -> int:
-        cores = {role: EndpointCore(role, boot_id=11 + int(role), key=key, require_auth=key is not None,
-                                    reply_address={r: a for r, a in addr.items() if r is not role})
-                 for role in addr}
-        now = 0.0
-        for src, dst in ((cores[s], cores[d]) for s, d, _ in exchanges):
-            # learn each other's boot first, as a daemon does once (the core answers a Hello itself)
-            src.send_request(addr[dst.role], Hello(), now)
-            for data, _ in src.datagrams_to_send(now):
-                dst.receive_datagram(data, addr[src.role], now)
-            for data, _ in dst.datagrams_to_send(now):
-                src.receive_datagram(data, addr[dst.role], now)
-            while src.next_event() is not None:
-                pass
-        for _ in range(trials):
-            for src, dst, request in exchanges:
-                now += 1e-4
-                exchange(cores[src], cores[dst], request, now)
-        return trials
-
-    return _per_trial(run, repeats)
-
-
 # --- the loop: the three daemons -------------------------------------------------------------------
 
-
-def _loop_config(points: tuple[int, int], max_trials: int) -> dict:
-    from ris_core.config import load_config
-
-    cfg = load_config(None)
-    cfg["scan"]["points"] = list(points)
-    cfg["controller"].update(max_trials=max_trials, early_stop=False, algorithm="algorithm1")
-    cfg["emulator"].update(switching_time_s=0.0, measurement_time_s=0.0, positioner_speed_m_s=0.0)
-    cfg["network"].update(key_file=None, key_env=None, require_auth=False)
-    return cfg
 
 
 def _scan_report(log_path: Path) -> dict:
@@ -485,167 +269,6 @@ def bench_monitor(plan: BenchPlan, workdir: Path, echo: Callable[[str], None] = 
                        for w, wo in zip(runs["with"], runs["without"])],
             "watch_vm_hwm_mb": max((mb for w in runs["with"] if (mb := w["vm_hwm_mb"].get("watch")) is not None),
                                    default=None)}
-
-
-# --- the floor: bare asyncio UDP over the same hops ------------------------------------------------
-
-_READ_SIZE = 8192 + 1  # one byte more than the protocol's largest datagram, as the daemons read
-# what the controller and the RIS nodes answer at once: request tag -> (reply tag, size key, to)
-_FLOOR_REPLIES = {"ctl": {b"F": (b"A", "apply", "ris"), b"a": (b"t", "trial_ready", "ue")},
-                  "ris": {b"A": (b"a", "applied", "ctl"), b"M": (b"r", "readings", "ue")}}
-
-
-async def _floor_node(role: str, spec: dict) -> None:
-    """One floor process: a UDP socket read from the event loop's reader callback (documented
-    asyncio API, and the read size is ours: no transport's buffer policy is measured). A datagram
-    is a tag byte, the trial's 4-byte id and padding to the real message's size."""
-    loop = asyncio.get_running_loop()
-    sizes, replies, waiting = spec["sizes"], _FLOOR_REPLIES.get(role, {}), {}
-    addr = {name: ("127.0.0.1", port) for name, port in spec["ports"].items()}
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(addr[role])
-    sock.setblocking(False)
-
-    def send(tag: bytes, ident: bytes, size: str, to: str) -> None:
-        sock.sendto(tag + ident + bytes(sizes[size] - 5), addr[to])
-
-    def on_readable() -> None:  # one read per wake-up, as a datagram transport does
-        try:
-            data = sock.recv(_READ_SIZE)
-        except (BlockingIOError, InterruptedError):
-            return
-        if role == "ue":
-            fut = waiting.pop(data[:5], None)
-            if fut is not None and not fut.done():
-                fut.set_result(None)
-        elif (reply := replies.get(data[:1])) is not None:
-            send(reply[0], data[1:5], *reply[1:])
-
-    loop.add_reader(sock.fileno(), on_readable)
-    print("ready", flush=True)
-    if role != "ue":
-        await loop.create_future()  # answer until terminated
-    retransmissions = 0
-
-    async def ask(tag: bytes, reply_tag: bytes, ident: bytes, size: str, to: str) -> None:
-        nonlocal retransmissions
-        for _ in range(8):
-            waiting[reply_tag + ident] = fut = loop.create_future()
-            send(tag, ident, size, to)
-            try:
-                return await asyncio.wait_for(fut, 1.0)
-            except TimeoutError:  # a datagram lost on loopback: rare, counted
-                retransmissions += 1
-        raise RuntimeError("floor: no reply after 8 tries")
-
-    for i in range(spec["warmup"] + spec["trials"]):
-        if i == spec["warmup"]:
-            t0 = time.perf_counter()
-        ident = i.to_bytes(4, "big")
-        await ask(b"F", b"t", ident, "feedback", "ctl")  # Feedback -> Apply, Applied -> TrialReady
-        await ask(b"M", b"r", ident, "measure", "ris")  # Measure -> Readings
-    print(json.dumps({"span_s": time.perf_counter() - t0, "retransmissions": retransmissions}), flush=True)
-
-
-async def _endpoint_floor_node(role: str, spec: dict) -> None:
-    """The floor's process and hops with every datagram through a real :class:`EndpointCore`
-    (codec, reply cache, replay window, RTT estimates) and nothing else: no daemon, driver, core,
-    log or timer. What the loop cannot go below while it keeps that endpoint."""
-    from ris_core.net.endpoint import EndpointCore, ReplyReceived, RequestReceived
-    from ris_core.net.protocol import Applied, Apply, Feedback, Hello, Measure, Readings, Role, TrialReady
-
-    loop = asyncio.get_running_loop()
-    roles = {"ue": Role.UE, "ctl": Role.CONTROLLER, "ris": Role.EMULATOR}
-    addr = {name: ("127.0.0.1", port) for name, port in spec["ports"].items()}
-    core = EndpointCore(roles[role], reply_address={roles[n]: a for n, a in addr.items() if n != role})
-    states = np.random.default_rng(1).integers(0, 2, 127, dtype=np.uint8)
-    replies = {Apply: Applied(1, states, 1), Measure: Readings(1, 2, (-61.0,) * 5, -61.5)}
-    waiting: dict[int, object] = {}  # txn_id -> the UE's future, or the Feedback the controller answers
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(addr[role])
-    sock.setblocking(False)
-
-    def on_readable() -> None:
-        now = loop.time()
-        with contextlib.suppress(BlockingIOError, InterruptedError):
-            core.receive_datagram(*sock.recvfrom(_READ_SIZE), now)
-        while (ev := core.next_event()) is not None:
-            if type(ev) is RequestReceived and type(ev.message) is Feedback:
-                waiting[core.send_request(addr["ris"], Apply(1, states, 1), now)] = ev
-            elif type(ev) is RequestReceived and type(ev.message) in replies:
-                core.send_reply(ev, replies[type(ev.message)])
-            elif type(ev) is ReplyReceived and (w := waiting.pop(ev.txn_id, None)) is not None:
-                core.send_reply(w, TrialReady(1, 2, "G1_10")) if type(w) is RequestReceived else w.set_result(ev)
-        for data, to in core.datagrams_to_send():
-            sock.sendto(data, to)
-
-    loop.add_reader(sock.fileno(), on_readable)
-    print("ready", flush=True)
-    if role != "ue":
-        await loop.create_future()  # answer until terminated
-
-    async def ask(to: str, message) -> None:
-        waiting[core.send_request(addr[to], message, loop.time())] = fut = loop.create_future()
-        for data, dest in core.datagrams_to_send():
-            sock.sendto(data, dest)
-        await asyncio.wait_for(fut, 5.0)  # loopback rarely loses one; no retransmission here
-
-    for name in ("ctl", "ris"):
-        await ask(name, Hello())  # learn the boots first, as the daemons do
-    for i in range(spec["warmup"] + spec["trials"]):
-        if i == spec["warmup"]:
-            t0 = time.perf_counter()
-        await ask("ctl", Feedback(1, i % 60000 + 1, True))  # Feedback -> Apply, Applied -> TrialReady
-        await ask("ris", Measure(1, i % 60000 + 1, 5))  # Measure -> Readings
-    print(json.dumps({"span_s": time.perf_counter() - t0, "retransmissions": 0}), flush=True)
-
-
-def floor_node_main(argv: Sequence[str]) -> int:
-    """Entry of one floor process: ``ROLE SPEC_JSON`` (role ue, ctl or ris)."""
-    role, spec = argv[0], json.loads(argv[1])
-    factory = importlib.import_module("uvloop").new_event_loop if spec["uvloop"] else None
-    with asyncio.Runner(loop_factory=factory) as runner:
-        runner.run((_endpoint_floor_node if spec.get("endpoint") else _floor_node)(role, spec))
-    return 0
-
-
-_FLOOR_BOOT = "import sys; from ris_testbed.bench import floor_node_main; sys.exit(floor_node_main(sys.argv[1:]))"
-
-
-def bench_floor(trials: int, *, warmup: int = 100, sizes: dict[str, int] | None = None,
-                use_uvloop: bool = False, timeout_s: float = 300.0, endpoint: bool = False) -> dict:
-    """``trials`` trials of six hops as bare UDP between three processes (``endpoint``: through
-    the endpoint cores); always stops them."""
-    from .procs import free_udp_ports
-
-    if sizes is None:
-        sizes = {name: e["bytes"] for name, e in bench_codec(1, 1)["messages"].items()}
-    spec = {"sizes": sizes, "trials": trials, "warmup": warmup, "uvloop": use_uvloop, "endpoint": endpoint,
-            "ports": dict(zip(("ue", "ctl", "ris"), free_udp_ports(3)))}
-    procs: list[subprocess.Popen] = []
-    try:
-        for role in ("ris", "ctl", "ue"):
-            procs.append(p := subprocess.Popen([sys.executable, "-c", _FLOOR_BOOT, role, json.dumps(spec)],
-                                               stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True))
-            if p.stdout.readline().strip() != "ready":
-                raise RisTestbedError(f"bench: floor node {role} did not start (status {p.poll()})")
-        out, _ = procs[-1].communicate(timeout=timeout_s)
-        if procs[-1].returncode != 0:
-            raise RisTestbedError(f"bench: floor node ue exited with status {procs[-1].returncode}")
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.terminate()
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-            p.stdout.close()
-    doc = json.loads(out.strip().splitlines()[-1])
-    return {"trials": trials, "scan_s": round(doc["span_s"], 4), "trials_per_s": round(trials / doc["span_s"], 1),
-            "ms_per_trial": round(doc["span_s"] * 1e3 / trials, 4), "retransmissions": doc["retransmissions"],
-            "datagram_bytes": sizes, "event_loop": "uvloop" if use_uvloop else "asyncio"}
 
 
 def bench_rounds(plan: BenchPlan, workdir: Path, event_loop: str, sizes: dict[str, int],
