@@ -43,7 +43,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ris_core.drivers.grbl import RX_BUFFER_BYTES, MotionBlock, axis_limited, plan_profile
-from ris_testbed.fakes import GARBAGE_LINE, PtyFake, Session
+from ris_testbed.fakes.base import GARBAGE_LINE, PtyFake, Session
 
 __all__ = ["FakeGrbl", "BANNER"]
 

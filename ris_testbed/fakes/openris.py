@@ -21,7 +21,7 @@ import asyncio
 import numpy as np
 
 from ris_core.drivers.openris import DEFAULT_PORT, MESSAGE_BYTES, TILE_CELLS
-from ris_testbed.fakes import Session, TcpFake
+from ris_testbed.fakes.base import Session, TcpFake
 
 __all__ = ["FakeOpenRis", "DEFAULT_PORT"]
 

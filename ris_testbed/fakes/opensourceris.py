@@ -29,7 +29,7 @@ import re
 import numpy as np
 
 from ris_core.drivers.opensourceris import BOARD_CELLS, parse_pattern_hex, pattern_hex
-from ris_testbed.fakes import PtyFake, Session
+from ris_testbed.fakes.base import PtyFake, Session
 
 __all__ = ["FakeOpenSourceRis", "BANNER"]
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from ris_core.drivers.scpi import DEFAULT_PORT
-from ris_testbed.fakes import Session, TcpFake
+from ris_testbed.fakes.base import Session, TcpFake
 
 __all__ = ["FakeScpiInstrument", "DEFAULT_PORT", "POWER_QUERIES"]
 
