@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test test-fast install clean
+.PHONY: demo test test-fast promise-checks install clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -29,6 +29,11 @@ test: $(STAMP)
 # The edit-test loop: the in-memory tests, without those that start processes (tests/conftest.py).
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -n auto --dist worksteal -m "not slow"
+
+# How many checks test each promise of docs/reliability.md: diff against another checkout's
+# (`$(BIN)/python tests/promise_asserts.py --root OTHER`) to show a change to the suite dropped none.
+promise-checks: $(STAMP)
+	$(BIN)/python tests/promise_asserts.py
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
