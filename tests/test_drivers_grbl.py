@@ -8,7 +8,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import re
-import time
 
 import numpy as np
 import pytest
@@ -233,10 +232,11 @@ async def test_error_answer(fake):
 async def test_silent_controller(fake):
     fake.mode = "silent"
     t = table(fake, reconnect_attempts=1)
-    start = time.monotonic()
+    loop = asyncio.get_running_loop()
+    start = loop.time()  # the virtual clock: the bound is the driver's, whatever the machine's load
     with pytest.raises(DeviceError, match=r"cannot connect \(1 attempt\): no status report within 0\.3 s"):
         await t.move_to((0.01, 0.0, 0.0))
-    assert time.monotonic() - start < 1.5
+    assert loop.time() - start < 1.5
     fake.mode = "normal"
     await t.close()
 

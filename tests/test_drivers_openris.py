@@ -7,7 +7,6 @@ reconnection."""
 from __future__ import annotations
 
 import asyncio
-import time
 
 import numpy as np
 import pytest
@@ -279,10 +278,11 @@ async def test_a_second_client_waits_and_its_message_runs_late(socket_fake):
 async def test_silent_server_times_out(fake):
     d = driver(fake)
     fake.mode = "silent"
-    start = time.monotonic()
+    loop = asyncio.get_running_loop()
+    start = loop.time()  # the virtual clock: the bound is the driver's, whatever the machine's load
     with pytest.raises(DeviceTimeout, match="no acknowledgement for tile 1 within 0.3 s"):
         await d.apply([1])
-    assert time.monotonic() - start < 1.5
+    assert loop.time() - start < 1.5
     fake.mode = "normal"
     await d.apply([1])
     await d.close()

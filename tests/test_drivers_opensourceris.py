@@ -6,7 +6,6 @@ read-back, the echo check, timeouts, garbage, restarts and reconnection."""
 from __future__ import annotations
 
 import asyncio
-import time
 
 import numpy as np
 import pytest
@@ -356,10 +355,11 @@ async def test_board_gone_for_good_gives_a_bounded_device_error(fake):
     d = driver(fake)
     await d.apply([1])
     await fake.stop()
-    start = time.monotonic()
+    loop = asyncio.get_running_loop()
+    start = loop.time()  # the virtual clock: the bound is the driver's, whatever the machine's load
     with pytest.raises(DeviceError, match=rf"opensourceris on {fake.path}: cannot connect \(2 attempts\)"):
         await d.apply([0])
-    assert time.monotonic() - start < 2.0
+    assert loop.time() - start < 2.0
     await d.close()
 
 

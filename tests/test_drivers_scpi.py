@@ -90,11 +90,12 @@ async def test_silent_instrument_times_out(fake):
     s = sensor(fake)
     await s.read_dbm(1)
     fake.mode = "silent"
-    start = time.monotonic()
+    loop = asyncio.get_running_loop()
+    start = loop.time()  # the virtual clock: the bound is the driver's, whatever the machine's load
     with pytest.raises(DeviceTimeout) as info:
         await s.read_dbm(1)
     assert str(info.value) == f"scpi at 127.0.0.1:{fake.port}: no answer to 'MEAS:POW?' within 0.3 s"
-    assert time.monotonic() - start < 1.5
+    assert loop.time() - start < 1.5
     fake.mode = "normal"
     assert await s.read_dbm(1) == [-63.25]
     await s.close()
