@@ -1,12 +1,14 @@
 """A continuous scan on (fake) hardware: the GRBL table drives the path, the UE records where it was.
 
 The fake lab (a fake GRBL table with acceleration on a pty, a fake SCPI meter, a fake OpenSourceRIS
-board) runs in its own process; ris-controller and ue-agent run as daemons, no channel emulator.
+board) runs in its own process, or in a thread of the test where the test acts on the table's state;
+ris-controller and ue-agent run as daemons, no channel emulator.
 The table's corners and acceleration make it lag the constant-speed model, and timeline.csv must
 show the table's reported positions, not the model's.
 """
 
 import asyncio
+import contextlib
 import subprocess
 import sys
 
@@ -41,6 +43,58 @@ def arc_length(points_m: np.ndarray, path_m: np.ndarray) -> tuple[np.ndarray, np
     k = np.argmin(off, axis=1)
     i = np.arange(len(points_m))
     return start[k] + w[i, k] * length[k], off[i, k]
+
+
+@contextlib.contextmanager
+def lab_in_a_thread(cfg: dict, link_dir):
+    """The fake lab (table with acceleration on a pty, meter, board) served by a thread of this
+    process, so a test can read and act on the table's own state; yields ``(lab, table_state,
+    call_soon)``: ``call_soon(fn, *args)`` runs ``fn`` in the lab's thread, and ``table_state(ahead_s=0)`` is (moving, position in m) now, or ``ahead_s`` later if
+    nothing commands the table meanwhile (the fake table is a model of time)."""
+    import threading
+
+    from ris_testbed.fakes import FakeLab
+
+    loop_ = asyncio.new_event_loop()
+    lab = FakeLab.from_config(cfg, link_dir=link_dir, table_options={"accel_mm_s2": ACCEL_MM_S2})
+    started = threading.Event()
+
+    def serve():
+        asyncio.set_event_loop(loop_)
+        loop_.run_until_complete(lab.start())
+        started.set()
+        loop_.run_forever()
+        loop_.run_until_complete(lab.stop())
+
+    def table_state(ahead_s: float = 0.0):
+        async def state():
+            now = lab.table.now() + ahead_s
+            return lab.table.moving(now), lab.table.position_mm(now) / 1000.0
+        return asyncio.run_coroutine_threadsafe(state(), loop_).result(10)
+
+    thread = threading.Thread(target=serve, daemon=True)
+    thread.start()
+    try:
+        assert started.wait(30)
+        yield lab, table_state, loop_.call_soon_threadsafe
+    finally:
+        loop_.call_soon_threadsafe(loop_.stop)
+        thread.join(10)
+
+
+def wait_table_along(table_state, waypoints_m: np.ndarray, s_min_m: float, proc, tail, timeout_s=60.0):
+    """Until the table, moving, is ``s_min_m`` along the path (its own position, a condition, not a
+    guess of how far it gets in a sleep under load); the agent must still be running."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        moving, where_m = table_state()
+        s, _ = arc_length(np.array([where_m]), waypoints_m)
+        if moving and s[0] > s_min_m:
+            return
+        assert time.monotonic() < deadline and proc.poll() is None, (moving, float(s[0]), tail())
+        time.sleep(0.01)
 
 
 def test_continuous_scan_on_a_fake_grbl_table_records_the_tables_positions(tmp_path):
@@ -134,9 +188,10 @@ def test_ctrl_c_stops_the_table_mid_path_and_keeps_the_rows(tmp_path):
         "power_sensor": {"type": "scpi", "host": "127.0.0.1", "port": 1},
         "positioner": {"type": "grbl", "port": "/dev/null", "origin_m": [0.0, 0.0, 0.0]},
     }
+    waypoints = scan_positions(cfg)
     base = run_config(cfg, tmp_path / "base.yaml")
-    lab, drivers = start_fake_lab(base, tmp_path / "links", "--accel-mm-s2", str(ACCEL_MM_S2))
-    try:
+    with lab_in_a_thread(cfg, tmp_path / "links") as (lab, table_state, _):
+        drivers = lab.drivers_config(cfg["drivers"])
         path = lab_config(base, drivers, tmp_path)
         with DaemonSet(path, tmp_path / "logs") as d:
             d.start("controller")
@@ -145,7 +200,8 @@ def test_ctrl_c_stops_the_table_mid_path_and_keeps_the_rows(tmp_path):
             while b"path_started" not in (tmp_path / "logs" / "ue_agent.log").read_bytes():
                 assert time.monotonic() < deadline and agent.poll() is None, d.tail("ue_agent")
                 time.sleep(0.05)
-            time.sleep(1.5)
+            # the table well under way (0.03 m, 0.6 s at 5 cm/s, by its own position): then Ctrl-C
+            wait_table_along(table_state, waypoints, 0.03, agent, lambda: d.tail("ue_agent"))
             agent.send_signal(signal.SIGINT)
             assert agent.wait(timeout=30) == 130, d.tail("ue_agent")  # Ctrl-C: the scan is not done
         table = GrblPositioner(drivers["positioner"]["port"], boot_s=0.0, origin_m=[0.0, 0.0, 0.0])
@@ -159,13 +215,13 @@ def test_ctrl_c_stops_the_table_mid_path_and_keeps_the_rows(tmp_path):
                 await table.close()
 
         first_m, later_m, state = asyncio.run(twice())
-    finally:
-        lab.terminate()
-        lab.wait(timeout=10)
+        # and by the table's own model: nothing commands it, it stays there
+        still_moving, ahead_m = table_state(ahead_s=10.0)
     waypoints = scan_positions(cfg)
     s, _ = arc_length(np.array([first_m, later_m]), waypoints)
-    # stopped early on the path (about 1.5 s x 5 cm/s in), and it stays there
+    # stopped early on the path (Ctrl-C came 0.03 m in), and it stays there
     assert state == "Idle" and np.allclose(first_m, later_m, atol=1e-6)
+    assert not still_moving and np.allclose(ahead_m, later_m, atol=1e-6)
     assert 0.02 < s[0] < 0.2
     timeline = rows(tmp_path / "out" / "timeline.csv")
     assert len(timeline) > 10
@@ -230,10 +286,7 @@ def test_on_a_table_the_core_ends_when_the_table_is_done_and_leaves_positions_to
 def test_a_path_that_fails_midway_is_one_line_and_the_table_stops(tmp_path):
     """The table raises an alarm mid-path (as a limit switch would): ue-agent ends with one error
     line, the table is stopped, and the rows measured until then are kept."""
-    import threading
     import time
-
-    from ris_testbed.fakes import FakeLab
 
     cfg = small_config(controller={"max_trials": 8})
     cfg["scan"].update(points=[2, 3], step_m=0.1, origin_m=[0.6, 0.2, 0.0], mode="continuous",
@@ -244,28 +297,8 @@ def test_a_path_that_fails_midway_is_one_line_and_the_table_stops(tmp_path):
         "positioner": {"type": "grbl", "port": "/dev/null", "origin_m": [0.0, 0.0, 0.0]},
     }
     # the lab in a thread of this process, so the test can act on the table's state
-    loop_ = asyncio.new_event_loop()
-    lab = FakeLab.from_config(cfg, link_dir=tmp_path / "links", table_options={"accel_mm_s2": ACCEL_MM_S2})
-    started = threading.Event()
-
-    def serve():
-        asyncio.set_event_loop(loop_)
-        loop_.run_until_complete(lab.start())
-        started.set()
-        loop_.run_forever()
-        loop_.run_until_complete(lab.stop())
-
-    thread = threading.Thread(target=serve, daemon=True)
-    thread.start()
-    assert started.wait(30)
-
-    def table_state():
-        async def state():
-            now = lab.table.now()
-            return lab.table.moving(now), lab.table.position_mm(now) / 1000.0
-        return asyncio.run_coroutine_threadsafe(state(), loop_).result(10)
-
-    try:
+    waypoints = scan_positions(cfg)
+    with lab_in_a_thread(cfg, tmp_path / "links") as (lab, table_state, call_soon):
         cfg_file = run_config(cfg, tmp_path / "base.yaml")
         doc = yaml.safe_load(cfg_file.read_text())
         doc["drivers"] = lab.drivers_config(cfg["drivers"])
@@ -279,17 +312,15 @@ def test_a_path_that_fails_midway_is_one_line_and_the_table_stops(tmp_path):
             while b"path_started" not in log.read_bytes():
                 assert time.monotonic() < deadline and agent.poll() is None, d.tail("ue_agent")
                 time.sleep(0.05)
-            time.sleep(1.0)
+            # the table 0.03 m along (0.6 s at 5 cm/s, by its own position): then the alarm
+            wait_table_along(table_state, waypoints, 0.03, agent, lambda: d.tail("ue_agent"))
             moving, _ = table_state()
             assert moving
-            loop_.call_soon_threadsafe(setattr, lab.table, "alarm", True)
+            call_soon(setattr, lab.table, "alarm", True)
             assert agent.wait(timeout=30) == 1, d.tail("ue_agent")
+        # the agent has exited, so nothing commands the table: where it is 0.3 s on is where it stays
         first_moving, first_m = table_state()
-        time.sleep(0.3)
-        later_moving, later_m = table_state()
-    finally:
-        loop_.call_soon_threadsafe(loop_.stop)
-        thread.join(10)
+        later_moving, later_m = table_state(ahead_s=0.3)
     text = log.read_text()
     errors = [ln for ln in text.splitlines() if ln.startswith("ue-agent: error:")]
     assert len(errors) == 1 and "Alarm during the path" in errors[0], text[-2000:]
@@ -297,7 +328,7 @@ def test_a_path_that_fails_midway_is_one_line_and_the_table_stops(tmp_path):
     assert not first_moving and not later_moving and np.allclose(first_m, later_m)
     waypoints = scan_positions(cfg)
     s_table, _ = arc_length(np.array([first_m]), waypoints)
-    assert 0.02 < s_table[0] < 0.2  # stopped where it was, about 1 s x 5 cm/s in
+    assert 0.02 < s_table[0] < 0.2  # stopped where it was, the alarm came 0.03 m in
     timeline = rows(tmp_path / "out" / "timeline.csv")
     assert len(timeline) > 10
     xyz = np.array([[float(r[k]) for k in ("x_m", "y_m", "z_m")] for r in timeline])
