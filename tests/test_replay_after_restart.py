@@ -40,6 +40,22 @@ def _refused(st: dict) -> int:
     return sum(st["counters"][k] for k in REFUSED)
 
 
+def wait_still(read, what: str, key=lambda v: v, quiet_s: float = 0.1, timeout_s: float = 20.0):
+    """``read()`` once ``key`` of it has stayed the same for ``quiet_s``: what is in flight has
+    arrived and been acted on (a condition with a deadline, not a guess of how long that takes)."""
+    deadline = time.monotonic() + timeout_s
+    value = read()
+    since = time.monotonic()
+    while time.monotonic() - since < quiet_s:
+        assert time.monotonic() < deadline, f"timed out after {timeout_s} s waiting for {what} to settle"
+        time.sleep(0.02)
+        now = read()
+        if key(now) != key(value):
+            since = time.monotonic()
+        value = now
+    return value
+
+
 @pytest.mark.parametrize("victim", ["emulator", "controller", "ue_agent"])
 def test_datagrams_recorded_before_a_restart_are_refused_after_it(tmp_path, victim):
     key_file = tmp_path / "testbed.key"
@@ -62,8 +78,11 @@ def test_datagrams_recorded_before_a_restart_are_refused_after_it(tmp_path, vict
         with contextlib.ExitStack() as held:
             if victim != "ue_agent":
                 held.enter_context(pause(d, "ue_agent"))  # freeze the scan
-            time.sleep(0.2)  # let what is in flight arrive
-            captured = [data for (_, dst), rec in recorders.items() if dst == victim for data in rec.snapshot()]
+            def recorded():
+                return [data for (_, dst), rec in recorders.items() if dst == victim for data in rec.snapshot()]
+
+            # the scan frozen, let what is in flight to the victim arrive (a running UE: take what is)
+            captured = recorded() if victim == "ue_agent" else wait_still(recorded, "the datagrams in flight")
             assert len(captured) > 20
             old_boot = decode(captured[-1], key=key).peer_boot_id
             d.kill(victim)
@@ -79,8 +98,9 @@ def test_datagrams_recorded_before_a_restart_are_refused_after_it(tmp_path, vict
                        "ue_agent": lambda st: True}[victim]
             wait_for(lambda: (st := status(path, (victim,))[victim]) is not None and settled(st), 20,
                      f"the restarted {victim}")
-            time.sleep(0.2)
-            before = status(path, (victim,))[victim]
+            # what it settles into, with the datagrams it was still acting on done
+            before = wait_still(lambda: status(path, (victim,))[victim], f"the restarted {victim}",
+                                key=lambda st: [st[k] for k in STATE[victim]] + [_refused(st)])
             assert before["counters"]["peer_restarts"] == 0  # a new process
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
                 s.bind(("127.0.0.1", 0))
@@ -97,8 +117,9 @@ def test_datagrams_recorded_before_a_restart_are_refused_after_it(tmp_path, vict
             expect = len(captured) - first - hello
             wait_for(lambda: _refused(status(path, (victim,))[victim]) - _refused(before) >= expect,
                      20, "every recorded datagram to be refused")
-            time.sleep(0.1)
-            after = status(path, (victim,))[victim]
+            # and nothing more still on its way in (a refusal counted late would be counted here)
+            after = wait_still(lambda: status(path, (victim,))[victim], "the refusals",
+                               key=lambda st: [st[k] for k in STATE[victim]] + [_refused(st)])
             assert expect <= _refused(after) - _refused(before) <= expect + hello  # each counted once
             assert after["counters"]["unknown_boot"] - before["counters"]["unknown_boot"] >= first
             assert after["counters"]["handler_errors"] == 0 and after["counters"]["malformed"] == 0
