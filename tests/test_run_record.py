@@ -23,7 +23,7 @@ import yaml
 from ris_core.records.results import RESULT_COLUMNS, TRACE_COLUMNS, read_records
 
 from test_reliability_support import (
-    DaemonSet, fast_config, interrupt, pause, reference_rows, rows, run_config, start_three, wait_for,
+    DaemonSet, count_results, fast_config, interrupt, pause, reference_rows, rows, run_config, start_three, wait_for,
     wait_positions,
 )
 
@@ -83,20 +83,26 @@ def test_a_run_at_minus_65_into_an_interrupted_minus_60_run_leaves_every_row(tmp
 
 
 def test_a_second_agent_exits_2_and_the_first_records_one_trace_row_per_trial(tmp_path):
-    # the first agent is held (SIGSTOP) while the second tries: it cannot have finished by then,
-    # however slowly the second starts; nobody's patience runs out while it is held
+    # The race cannot be lost: the emulator is held (SIGSTOP) from before the first agent starts,
+    # so the first cannot measure, let alone finish, until the second has tried; the first is
+    # held too while the second runs. Nobody's patience runs out meanwhile (600 s timeouts).
     cfg = _slow(points=(3, 4), controller={"ue_timeout_s": 600.0}, network={"peer_timeout_s": 600.0})
     path = run_config(cfg, tmp_path / "run.yaml")
     out = tmp_path / "out"
     with DaemonSet(path, tmp_path / "logs") as d:
-        start_three(d, out, -50.0)
-        wait_positions(out, 1)
-        with pause(d, "ue_agent"):
-            second = _ue(path, out, -50.0)
-            assert d.procs["ue_agent"].poll() is None  # the first is still scanning
+        d.start("emulator")
+        with pause(d, "emulator"):
+            d.start("controller")
+            first = d.start("ue_agent", "--threshold-dbm", "-50.0", "--out", str(out))
+            # the first owns the run directory: its pid in .lock, written with run.json
+            wait_for(lambda: (out / "run.json").exists() and (out / ".lock").read_text().strip() == str(first.pid),
+                     60, "the first agent to claim the run directory")
+            with pause(d, "ue_agent"):
+                second = _ue(path, out, -50.0)
+                assert first.poll() is None and count_results(out) == 0  # the first is still scanning
         assert d.wait("ue_agent", 120) == 0, d.tail("ue_agent")
     line = _one_line(second, 2)
-    assert "another process" in line and str(out) in line
+    assert "another process" in line and f"(pid {first.pid})" in line and str(out) in line
     results = rows(out / "results.csv")
     trace = rows(out / "trace.csv")
     assert len(results) == 12
