@@ -30,6 +30,15 @@ def _plots():
     return plots
 
 
+def _number_elements(ax, element_ids, yz_cm: np.ndarray) -> None:
+    """Each element's number at its centre. Out of the layout: the numbers lie inside the axes,
+    and measuring hundreds of them for the constrained layout and the tight bounding box cost
+    seconds a figure (most of ``demo``'s drawing time) without moving anything."""
+    # Measured (demo's 127 elements): layout + kept figures 2.9 -> 1.4 s CPU, same pixels.
+    for eid, (y, z) in zip(element_ids, yz_cm, strict=True):
+        ax.text(y, z, str(eid), ha="center", va="center", fontsize=5.5, in_layout=False)
+
+
 def draw_layout(layout, path: Path) -> Path:
     """The RIS as the paper draws it (Fig. 3, Tables I-II): every element at its place on the
     surface with its number, one panel per group set, coloured by subgroup."""
@@ -46,8 +55,7 @@ def draw_layout(layout, path: Path) -> Path:
         ax.scatter(yz[:, 0], yz[:, 1], c=[cmap(k % 20) for k in colour], s=9000 / max(layout.num_elements, 60),
                    edgecolors="0.3", linewidths=0.4)
         if not big:
-            for eid, (y, z) in zip(layout.element_ids, yz, strict=True):
-                ax.annotate(str(eid), (y, z), ha="center", va="center", fontsize=5.5)
+            _number_elements(ax, layout.element_ids, yz)
         ax.set_aspect("equal")
         ax.set_xlabel("y on the surface (cm)")
         ax.set_ylabel("z on the surface (cm)")
@@ -130,8 +138,7 @@ def draw_configuration(layout, states: np.ndarray, path: Path, *, num_states: in
         ax.add_collection(PatchCollection(_element_patches(layout, yz), facecolors=face, edgecolors="0.3",
                                           linewidths=0.4))
         if layout.num_elements <= 400:
-            for eid, (y, z) in zip(layout.element_ids, yz, strict=True):
-                ax.annotate(str(eid), (y, z), ha="center", va="center", fontsize=5.5)
+            _number_elements(ax, layout.element_ids, yz)
         ax.autoscale_view()
         ax.set_aspect("equal")
         ax.set_xlabel("y on the surface (cm)")
