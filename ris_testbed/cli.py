@@ -16,7 +16,7 @@ from ris_core.records.results import EX_IOERR, is_io_error
 _COMMANDS = [
     "ris_testbed.simulate",
     "ris_testbed.chaos",
-    "ris_testbed.plots",
+    "ris_testbed.plot_command",
     "ris_testbed.compare",
     "ris_testbed.runs",
     "ris_testbed.demo",

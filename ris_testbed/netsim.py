@@ -28,7 +28,7 @@ from ris_core.net.protocol import Role
 from ris_core.net.transaction import RetransmissionPolicy
 from ris_core.node import loop
 from ris_core.node.emulated import EmulatorDevice
-from ris_testbed.chaos import FaultSpec, derive_seed
+from ris_testbed.chaos_policy import FaultSpec, derive_seed
 from ue_agent.core import UeCore
 from ue_agent.node import UeNode
 

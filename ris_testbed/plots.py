@@ -30,7 +30,8 @@ from ris_core.extras import require_extra
 from ris_core.log import get_logger
 from ris_core.records.results import RecordError, is_io_error
 
-from .figure_format import figure_path, save_figure
+from .figure_format import figure_path
+from .plots_base import DPI, FIGURES_SUBDIR, Skip as _Skip, plt, save_titled  # noqa: F401 - re-exported
 from .plots_data import (  # the records as arrays; re-exported, callers read them from here
     _COORD_DECIMALS,
     PRIMARY_ALGORITHM,
@@ -47,37 +48,14 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 
-class _Pyplot:
-    """pyplot, imported on first use: every ``ris-testbed`` command registers ``plot``, and
-    importing matplotlib costs about a second that ``status`` or ``--help`` should not pay."""
-
-    def __getattr__(self, name):
-        require_extra(extra="plots", feature="drawing figures")
-        import matplotlib
-
-        matplotlib.use("Agg")  # before pyplot: never open a window, works headless
-        import matplotlib.pyplot as pyplot
-
-        globals()["plt"] = pyplot
-        return getattr(pyplot, name)
-
-
-plt = _Pyplot()
-
 log = get_logger("ris_testbed.plots")
 
-FIGURES_SUBDIR = "figures"
-DPI = 130
 _CMAP = "viridis"
 
 
 # --------------------------------------------------------------------------------------------
 # Drawing helpers
 # --------------------------------------------------------------------------------------------
-
-
-class _Skip(Exception):
-    """Raised inside a figure builder when its inputs are absent; logged, never propagated."""
 
 
 def _edges_cm(centres_m: np.ndarray) -> np.ndarray:
@@ -132,20 +110,7 @@ def _fmt_thr(t: float) -> str:
     return f"{t:g} dBm"
 
 
-def _save(fig: Figure, path: Path, layout: str | None = None) -> Path:
-    """Write the figure; ``layout`` (the RIS layout's name) goes into its title, so a figure
-    taken out of its run directory still says which surface it shows."""
-    if layout:
-        head = fig.get_suptitle()
-        if head:
-            if layout not in head:
-                fig.suptitle(f"{head} — RIS {layout}")
-        elif fig.axes and layout not in fig.axes[0].get_title():
-            ax = fig.axes[0]
-            ax.set_title(f"{ax.get_title()} — RIS {layout}", fontsize=10)
-    path = save_figure(fig, path, dpi=DPI, bbox_inches="tight")  # in --format's (vector for a paper)
-    plt.close(fig)
-    return path
+_save = save_titled  # module-level, so a test may replace it for this module's figures
 
 
 def _threshold_colours(thresholds: list[float]) -> dict[float, tuple]:
@@ -543,8 +508,7 @@ def _run_histogram(res: Results, fig_dir: Path, row_x_m: float, traces: list[Tra
     return _save(fig, fig_dir / "run_histogram.png", res.layout_name)
 
 
-# The RIS's own figures live in plots_ris.py; imported here, after _save and _Skip that they use,
-# so that ``plots.draw_layout`` and the rest keep working.
+# The RIS's own figures live in plots_ris.py (re-exported: ``plots.draw_layout`` and the rest).
 from .plots_ris import (  # noqa: E402
     STATE_COLOURS,
     _kept_figure,
@@ -568,8 +532,9 @@ _FIGURES: list[tuple[str, Callable[[Results, Path, float, list[Trace]], Path]]] 
     ("run_map", _run_map),
     ("run_row", _run_row),
     ("run_histogram", _run_histogram),
-    ("layout", _layout_figure),
-    ("kept_configuration", _kept_figure),
+    # through this module's _save, looked up when drawn
+    ("layout", lambda *args: _layout_figure(*args, save=_save)),
+    ("kept_configuration", lambda *args: _kept_figure(*args, save=_save)),
 ]
 
 
@@ -664,10 +629,3 @@ def plot_results(out_dir: Path, *, row_x_m: float = 0.92, position_index: int | 
         log.debug("figure written", figure=name, path=str(path))
         written.append(path)
     return written
-
-
-def register(subparsers):
-    """``plot DIR`` (ris_testbed/plot_command.py), registered under this module's name."""
-    from .plot_command import register as register_plot
-
-    return register_plot(subparsers)

@@ -26,7 +26,7 @@ from ris_core.extras import require_extra
 from ris_core.log import get_logger
 
 from .figure_format import save_figure
-from .plots import DPI, FIGURES_SUBDIR, plt
+from .plots_base import DPI, FIGURES_SUBDIR, plt
 
 __all__ = ["plot_mobility"]
 
@@ -125,7 +125,7 @@ def _block_from_timeline(path: Path) -> dict:
     each timeline ending at its last row (what an interrupted scan recorded)."""
     from ris_core.records.summary import add_mobility
 
-    from .simulate_mobile import MOBILE_BASELINES
+    from ris_core.model.mobility import MOBILE_BASELINES
 
     rows: dict[tuple, list[dict]] = {}
     references: dict[tuple, list[dict]] = {}  # a baseline's rows have no P_TS: they hold at every one

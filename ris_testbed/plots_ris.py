@@ -15,19 +15,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .plots_base import Skip, plt, save_titled
+
 
 if TYPE_CHECKING:
-    from .plots import Results, Trace
+    from .plots_data import Results, Trace
 
 __all__ = ["STATE_COLOURS", "configuration_at", "draw_configuration", "draw_layout", "read_kept"]
-
-
-def _plots():
-    """ris_testbed.plots (which imports this module): its _save, plt and _Skip, looked up at call
-    time, so either module may be imported first and a test may replace _save."""
-    from . import plots
-
-    return plots
 
 
 def _number_elements(ax, element_ids, yz_cm: np.ndarray) -> None:
@@ -39,14 +33,14 @@ def _number_elements(ax, element_ids, yz_cm: np.ndarray) -> None:
         ax.text(y, z, str(eid), ha="center", va="center", fontsize=5.5, in_layout=False)
 
 
-def draw_layout(layout, path: Path) -> Path:
+def draw_layout(layout, path: Path, *, save=save_titled) -> Path:
     """The RIS as the paper draws it (Fig. 3, Tables I-II): every element at its place on the
     surface with its number, one panel per group set, coloured by subgroup."""
     yz = np.asarray(layout.positions_m, dtype=float)[:, 1:3] * 100.0
     sets = layout.group_sets or [[list(layout.element_ids)]]
-    fig, axes = _plots().plt.subplots(1, len(sets), figsize=(5.2 * len(sets), 5.4), squeeze=False,
+    fig, axes = plt.subplots(1, len(sets), figsize=(5.2 * len(sets), 5.4), squeeze=False,
                              constrained_layout=True)
-    cmap = _plots().plt.get_cmap("tab20")
+    cmap = plt.get_cmap("tab20")
     big = layout.num_elements > 400  # numbers would overlap: subgroups only
     for j, (ax, group_set) in enumerate(zip(axes[0], sets, strict=True)):
         colour = np.zeros(layout.num_elements, dtype=int)
@@ -62,7 +56,7 @@ def draw_layout(layout, path: Path) -> Path:
         ax.set_title(f"group set {j + 1}: {len(group_set)} subgroups G{j + 1}_1..G{j + 1}_{len(group_set)}",
                      fontsize=10)
     fig.suptitle(f"RIS layout {layout.name}: {layout.num_elements} elements, numbered, coloured by subgroup")
-    return _plots()._save(fig, path)
+    return save(fig, path)
 
 
 # The live view's colours for element states (ris_testbed/watch/static/app.js), so a figure and the
@@ -120,7 +114,7 @@ def _element_patches(layout, yz_cm: np.ndarray) -> list:
 
 
 def draw_configuration(layout, states: np.ndarray, path: Path, *, num_states: int, title: str,
-                       before: np.ndarray | None = None) -> Path:
+                       before: np.ndarray | None = None, save=save_titled) -> Path:
     """The RIS with each element coloured by its state in ``states``; with ``before``, a second
     panel marks the elements the adaptation at this position changed."""
     from matplotlib.collections import PatchCollection
@@ -128,7 +122,7 @@ def draw_configuration(layout, states: np.ndarray, path: Path, *, num_states: in
 
     yz = np.asarray(layout.positions_m, dtype=float)[:, 1:3] * 100.0
     panels = 1 if before is None else 2
-    fig, axes = _plots().plt.subplots(1, panels, figsize=(5.6 * panels, 5.6), squeeze=False, constrained_layout=True)
+    fig, axes = plt.subplots(1, panels, figsize=(5.6 * panels, 5.6), squeeze=False, constrained_layout=True)
     colours = [STATE_COLOURS[int(k) % len(STATE_COLOURS)] for k in states]
     faces = [colours]
     if before is not None:
@@ -152,21 +146,21 @@ def draw_configuration(layout, states: np.ndarray, path: Path, *, num_states: in
         axes[0][1].set_title(f"{int(faces[1].count('#ff6f00'))} elements changed by this position's adaptation",
                              fontsize=10)
     fig.suptitle(title)
-    return _plots()._save(fig, path, layout.name)
+    return save(fig, path, layout.name)
 
 
-def _kept_figure(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
+def _kept_figure(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace], *, save=save_titled) -> Path:
     if res.layout is None or not res.kept:
-        raise _plots()._Skip("needs kept.csv (a ue-agent run) and the run's config.yaml")
+        raise Skip("needs kept.csv (a ue-agent run) and the run's config.yaml")
     if res.kept_position is None:
         position = res.kept[-1][0]  # the last position where the configuration changed
     else:
         position = res.kept_position
     states, before, chosen_at = configuration_at(res.kept, position)
     if states is None:
-        raise _plots()._Skip(f"no configuration is recorded at or before position {position}")
+        raise Skip(f"no configuration is recorded at or before position {position}")
     if states.size != res.layout.num_elements:
-        raise _plots()._Skip("kept.csv is of another RIS than the run's layout")
+        raise Skip("kept.csv is of another RIS than the run's layout")
     where = ""
     if res.positions_m is not None and 0 <= position < len(res.positions_m):
         x, y = res.positions_m[position][:2]
@@ -174,10 +168,10 @@ def _kept_figure(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace
     since = "" if chosen_at == position else f", chosen at position {chosen_at}"
     title = f"Configuration kept at position {position}{where}{since}"
     return draw_configuration(res.layout, states, fig_dir / "kept_configuration.png", num_states=res.num_states,
-                              title=title, before=before)
+                              title=title, before=before, save=save)
 
 
-def _layout_figure(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace]) -> Path:
+def _layout_figure(res: Results, fig_dir: Path, row_x_m: float, traces: list[Trace], *, save=save_titled) -> Path:
     if res.layout is None:
-        raise _plots()._Skip("needs the run's config.yaml naming a layout")
-    return draw_layout(res.layout, fig_dir / "layout.png")
+        raise Skip("needs the run's config.yaml naming a layout")
+    return draw_layout(res.layout, fig_dir / "layout.png", save=save)

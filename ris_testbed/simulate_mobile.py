@@ -29,7 +29,7 @@ from ris_controller.core import build_controller
 from ris_core.records import summary as shared_summary
 from ris_core.config import dump_config
 from ris_core.model.layout import Layout
-from ris_core.model.mobility import TIMELINE_COLUMNS, TimelineLines, Trajectory
+from ris_core.model.mobility import MOBILE_BASELINES, TIMELINE_COLUMNS, TimelineLines, Trajectory
 from ris_core.model.optimum import optimum_states
 from ris_core.records.results import CsvAppender, write_atomic
 from ris_core.model.scan import scan_positions
@@ -38,7 +38,6 @@ from ue_agent.mobile import MovingUeCore
 
 __all__ = ["run_mobile_simulation", "speeds_of", "mobile_scan", "baseline_timelines"]
 
-MOBILE_BASELINES = ("oracle", "off", "all_on")
 _CHUNK = 4096  # grid positions per batch of phasors (4096 x 127 complex = 8 MB)
 
 

@@ -12,7 +12,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from ris_testbed import plots
+from ris_testbed import plot_command, plots
 
 RESULTS_HEADER = "x_m,y_m,z_m,strategy,threshold_dbm,power_dbm,measured_dbm,trials".split(",")
 TRACE_HEADER = (
@@ -288,7 +288,7 @@ def test_cli_plot_subcommand(tmp_path: Path, capsys: pytest.CaptureFixture[str])
     _write_off_only(tmp_path)
     parser = argparse.ArgumentParser(prog="ris-testbed")
     sub = parser.add_subparsers(dest="command", required=True)
-    plots.register(sub)
+    plot_command.register(sub)
     args = parser.parse_args(["plot", str(tmp_path), "--row-x-m", "0.34"])
     assert args.row_x_m == 0.34
     assert args.func(args) == 0

@@ -34,8 +34,11 @@ from ris_core.userfile import MAX_DATA_BYTES, read_user_text
 __all__ = [
     "Trajectory", "TimingProfile", "TIMING_PROFILES", "resolve_timings", "is_continuous",
     "TIMELINE_COLUMNS", "TimelineLines", "timeline_metrics", "trackable_speed", "TRACKABLE_OUTAGE",
-    "TRACKABLE_THRESHOLD_DBM", "speed_key",
+    "TRACKABLE_THRESHOLD_DBM", "speed_key", "MOBILE_BASELINES",
 ]
+
+# The baselines a continuous run is drawn against: the exact optimum at every instant, the RIS off, all on.
+MOBILE_BASELINES = ("oracle", "off", "all_on")
 
 # The trackable speed (issue 18): the highest swept speed at which the outage stays at or below
 # 5 % at P_TS = -60 dBm on the default scenario.
