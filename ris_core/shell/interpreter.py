@@ -28,14 +28,13 @@ from typing import Any
 
 from ris_core.errors import DeviceError
 from ris_core.log import get_logger
-from ris_core.net.protocol import MAX_DATAGRAM, Message, Role
+from ris_core.net.protocol import Message, Role
 from ris_core.node.commands import Log
+from ris_core.shell.sockets import read_burst, send_all
 
 __all__ = ["Interpreter", "NodePort", "bind_socket", "Handler"]
 
 Handler = Callable[[Any], Any]
-RECEIVE_SIZE = MAX_DATAGRAM + 1
-_BURST = 64  # datagrams read per wake-up at most, so one busy socket never starves the loop
 _LOG_LEVELS = {"debug", "info", "warning", "error"}
 
 
@@ -143,19 +142,10 @@ class Interpreter:
     # --- the pump -------------------------------------------------------------------------------
 
     def _readable(self) -> None:
-        sock, node = self._sock, self.node
+        sock = self._sock
         if self._closed or sock is None:
             return
-        now = self._loop.time()
-        for _ in range(_BURST):
-            try:
-                data, addr = sock.recvfrom(RECEIVE_SIZE)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:  # e.g. ICMP port unreachable after a send to a peer that is down
-                self.send_errors += 1
-                continue
-            node.receive_datagram(data, addr, now)
+        self.send_errors += read_burst(sock, self.node.receive_datagram, self._loop.time())
         self.pump()
 
     def pump(self) -> None:
@@ -178,17 +168,8 @@ class Interpreter:
         self._arm_timer()
 
     def _send(self, datagrams) -> None:
-        sock = self._sock
-        if sock is None:
-            return
-        for data, addr in datagrams:
-            try:
-                sock.sendto(data, addr)
-            except (BlockingIOError, InterruptedError):
-                self.send_errors += 1  # the socket buffer is full: as good as lost, retries handle it
-            except OSError as exc:
-                self.send_errors += 1
-                self._log.warning("send_failed", addr=addr, error=str(exc))
+        if self._sock is not None:
+            self.send_errors += send_all(self._sock, datagrams, self._log)
 
     def _carry_out(self, cmd) -> None:
         kind = type(cmd)

@@ -32,7 +32,8 @@ from ris_core.net.endpoint import (
 )
 from ris_core.errors import DeviceError
 from ris_core.log import get_logger
-from ris_core.net.protocol import MAX_DATAGRAM, Hello, Message, MsgType, Nack, NackCode, Role
+from ris_core.shell.sockets import read_burst, send_all
+from ris_core.net.protocol import Hello, Message, MsgType, Nack, NackCode, Role
 from ris_core.net.transaction import RetransmissionPolicy
 
 __all__ = [
@@ -42,8 +43,6 @@ __all__ = [
 
 Handler = Callable[[RequestReceived], "Message | None | object | Awaitable[Message | None]"]
 ANSWER_LATER = object()  # a handler's promise to call UdpEndpoint.reply() itself
-RECEIVE_SIZE = MAX_DATAGRAM + 1  # one byte more than any valid datagram: a longer one is seen, and dropped
-_BURST = 64  # datagrams read per wake-up at most, so one busy socket never starves the loop
 
 
 class PeerTimeout(DeviceError):
@@ -216,20 +215,10 @@ class UdpEndpoint:
     # --- the shell ----------------------------------------------------------------------------------------
 
     def _readable(self) -> None:
-        sock, core = self._sock, self.core
+        sock = self._sock
         if self._closed or sock is None:
             return
-        now = self._loop.time()
-        for _ in range(_BURST):
-            try:
-                data, addr = sock.recvfrom(RECEIVE_SIZE)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:
-                # e.g. ICMP port unreachable after sending to a peer that is down: retries handle it
-                self.send_errors += 1
-                continue
-            core.receive_datagram(data, addr, now)
+        self.send_errors += read_burst(sock, self.core.receive_datagram, self._loop.time())
         self._flush()
 
     def _flush(self) -> None:
@@ -250,17 +239,8 @@ class UdpEndpoint:
         self._send()
 
     def _send(self) -> None:
-        sock = self._sock
-        if sock is None or self._closed:
-            return
-        for data, addr in self.core.datagrams_to_send():
-            try:
-                sock.sendto(data, addr)
-            except (BlockingIOError, InterruptedError):
-                self.send_errors += 1  # the socket buffer is full: as good as lost, retries handle it
-            except OSError as exc:
-                self.send_errors += 1
-                self._log.warning("send_failed", addr=addr, error=str(exc))
+        if self._sock is not None and not self._closed:
+            self.send_errors += send_all(self._sock, self.core.datagrams_to_send(), self._log)
 
     def _dispatch(self) -> None:
         core = self.core

@@ -1,0 +1,44 @@
+"""A non-blocking UDP socket as both asyncio shells use it (:mod:`ris_core.shell.interpreter` for
+the daemons' nodes, :mod:`ris_core.shell.udp` for the tools): a burst of reads per wake-up, and
+sends that never raise (a full buffer or an unreachable peer is a counted loss that the
+retransmissions recover)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+
+from ris_core.net.protocol import MAX_DATAGRAM
+
+__all__ = ["RECEIVE_SIZE", "BURST", "read_burst", "send_all"]
+
+RECEIVE_SIZE = MAX_DATAGRAM + 1  # one byte more than any valid datagram: a longer one is seen, and dropped
+BURST = 64  # datagrams read per wake-up at most, so one busy socket never starves the loop
+
+
+def read_burst(sock, deliver: Callable[[bytes, tuple, float], None], now: float) -> int:
+    """Read up to :data:`BURST` datagrams, each to ``deliver(data, addr, now)``; the receive errors."""
+    errors = 0
+    for _ in range(BURST):
+        try:
+            data, addr = sock.recvfrom(RECEIVE_SIZE)
+        except (BlockingIOError, InterruptedError):
+            break
+        except OSError:  # e.g. ICMP port unreachable after a send to a peer that is down
+            errors += 1
+            continue
+        deliver(data, addr, now)
+    return errors
+
+
+def send_all(sock, datagrams: Iterable[tuple[bytes, tuple]], log) -> int:
+    """Send each ``(data, addr)``; the send errors (a failure other than a full buffer is logged)."""
+    errors = 0
+    for data, addr in datagrams:
+        try:
+            sock.sendto(data, addr)
+        except (BlockingIOError, InterruptedError):
+            errors += 1  # the socket buffer is full: as good as lost, retries handle it
+        except OSError as exc:
+            errors += 1
+            log.warning("send_failed", addr=addr, error=str(exc))
+    return errors
