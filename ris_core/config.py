@@ -299,6 +299,11 @@ MOBILITY_SCAN = {
                                                "trigger level"),
     "trigger_margin_db": Num(0.0, ge=0, le=60, doc="continuous: trigger below P_TS + margin (0 = the paper's "
                                                   "rule, trigger below P_TS)"),
+    "trigger_lookahead_s": Num(0.0, ge=0, le=10, doc="continuous: also trigger when the power's slope since the last "
+                                                     "measurement would cross the trigger level within this time "
+                                                     "(0 = off)"),
+    "age_reference": Bool(False, doc="continuous: a trial is compared with the kept configuration's power "
+                                     "extrapolated at its slope to the trial's instant (false: the paper's bit)"),
 }
 MOBILITY_EMULATOR = {
     "timing_profile": Str("auto", choices=("auto", "instant", "lab", "fast"),
@@ -321,6 +326,10 @@ MOBILITY_CONTROLLER = {
                                     doc="track: adaptations in a row without a winning neighbour before a new "
                                         "acquisition"),
     },
+}
+MOBILITY_CONTROLLER["predict"] = {
+    "lead_codewords": Num(3, ge=1, le=100, integer=True,
+                          doc="predict: how many codewords ahead of the kept one (in its direction) the first probe is"),
 }
 MOBILITY_EXPERIMENT = {
     "speeds_m_s": List([], Num(gt=0, le=100), unique=True,

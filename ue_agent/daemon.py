@@ -527,8 +527,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
             if on_table:
                 _refuse_timed_path(cfg)
             trajectory = Trajectory.from_config(cfg)
-            core = MovingUeCore(trajectory, threshold, scan["repeats"], scan["hold_period_s"],
-                                trigger_margin_db=scan["trigger_margin_db"], table_path=on_table)
+            core = MovingUeCore.from_config(trajectory, threshold, scan, table_path=on_table)
             speed = (round(trajectory.mean_speed_m_s, 6) if scan.get("trajectory_file") else float(scan["speed_m_s"]))
         else:
             core = ue.UeCore(positions, threshold, cfg["scan"]["repeats"], start_index=start)

@@ -9,6 +9,15 @@ measurements taken at different places. After the adaptation it measures the kep
 below the trigger level it triggers again at once, else it goes back to the hold grid. The scan
 ends at the first measurement at or after the end of the trajectory.
 
+With ``scan.trigger_lookahead_s`` > 0 it also triggers while still above the level when the power's
+slope since the last measurement of the same configuration would take it below within that time:
+a probe before the link drops, earlier the faster the power falls (with ``controller.early_stop`` a
+probe that loses ends after one trial, and the UE is still above the level). With
+``scan.age_reference`` the reference a trial is compared with (the kept configuration's power)
+is moved on at that slope to the trial's instant: the UE moves on, and the kept configuration's
+power where it was is not what it gives where it is. Both use only what the UE measures; the bit
+and the messages are unchanged.
+
 Measurement keys: ``position_index`` = the hold tick of the measurement (of the trigger, for the
 trials and the final measurement of an adaptation), ``measurement_index`` = its number within the
 tick (0 for the hold measurement). The emulator keys its noise by them and paces tick k to
@@ -43,11 +52,18 @@ class MovingUeCore(AdaptationDialogue):
     """One continuous scan at one threshold (see the module docstring)."""
 
     def __init__(self, trajectory: Trajectory, threshold_dbm: float, repeats: int, hold_period_s: float, *,
-                 trigger_margin_db: float = 0.0, table_path: bool = False) -> None:
+                 trigger_margin_db: float = 0.0, trigger_lookahead_s: float = 0.0, age_reference: bool = False,
+                 table_path: bool = False) -> None:
         self.trajectory = trajectory
         self.table_path = bool(table_path)
         self.threshold_dbm = float(threshold_dbm)
         self.trigger_dbm = self.threshold_dbm + float(trigger_margin_db)
+        self.trigger_lookahead_s = float(trigger_lookahead_s)
+        # the last measurement of the configuration shown now (time, power), for the power's slope
+        self._previous: tuple[float, float] | None = None
+        self.age_reference = bool(age_reference)
+        self._slope_db_s = 0.0  # the kept configuration's power slope when it triggered (<= 0)
+        self._reference_t_s = 0.0  # when the reference power was measured
         self.repeats = int(repeats)
         self.hold_period_s = float(hold_period_s)
         self.step = Step.HOLD
@@ -55,6 +71,7 @@ class MovingUeCore(AdaptationDialogue):
         self.adaptation_id = 0
         self.trials = 0
         self.reference_dbm = math.nan
+        self.kept_changed = False  # a trial of the current adaptation won (the RIS shows another configuration)
         self._measurement = 0
         self._pending: tuple[int, int] | None = None
         self.last_time_s = 0.0
@@ -62,6 +79,26 @@ class MovingUeCore(AdaptationDialogue):
         # stop-and-go compatibility for the agent's status and progress
         self.positions_m = trajectory.points_m
         self.index = 0
+
+    @classmethod
+    def from_config(cls, trajectory: Trajectory, threshold_dbm: float, scan, *, table_path: bool = False) -> "MovingUeCore":
+        """The core of a validated config's ``scan`` section (what the agent and simulate both build)."""
+        return cls(trajectory, threshold_dbm, scan["repeats"], scan["hold_period_s"],
+                   trigger_margin_db=scan["trigger_margin_db"], trigger_lookahead_s=scan["trigger_lookahead_s"],
+                   age_reference=scan["age_reference"], table_path=table_path)
+
+    def _triggers(self, power_dbm: float, t_s: float) -> bool:
+        """Below the trigger level now, or (``trigger_lookahead_s``) heading below it within the
+        lookahead at the slope since the last measurement of the same configuration: the UE then
+        asks for a probe while it is still above the level, sooner the faster its power falls."""
+        prev, self._previous = self._previous, (t_s, power_dbm)
+        slope_db_s = (power_dbm - prev[1]) / (t_s - prev[0]) if prev is not None and t_s > prev[0] else 0.0
+        self._slope_db_s = min(0.0, slope_db_s)
+        if power_dbm < self.trigger_dbm:
+            return True
+        if self.trigger_lookahead_s <= 0:
+            return False
+        return power_dbm + slope_db_s * self.trigger_lookahead_s < self.trigger_dbm
 
     def start(self) -> list:
         self.tick, self._measurement = 0, 0
@@ -103,6 +140,12 @@ class MovingUeCore(AdaptationDialogue):
         step = self.step
         if step == Step.TRIAL:
             sample = self._sample(t_s, "trial", self.trials, power_dbm, truth_dbm)
+            if self.age_reference:
+                # the kept configuration's power where the UE is now, not where it triggered: it
+                # was falling at the trigger's slope (a stale reference makes every candidate "worse")
+                self.reference_dbm += self._slope_db_s * (t_s - self._reference_t_s)
+                self._reference_t_s = t_s
+            self.kept_changed = self.kept_changed or not power_dbm < self.reference_dbm
             return [sample, *self._trial_measured(self.tick, power_dbm, truth_dbm, self.trigger_dbm)]
         if step == Step.HOLD or step == Step.FINAL:
             out: list = [self._sample(t_s, "hold", 0, power_dbm, truth_dbm)]
@@ -110,8 +153,12 @@ class MovingUeCore(AdaptationDialogue):
                 self.step = Step.DONE
                 out.append(ScanComplete())
                 return out
-            if power_dbm < self.trigger_dbm:
+            if step == Step.FINAL and self.kept_changed:
+                self._previous = None  # another configuration: its power has no slope yet
+            if self._triggers(power_dbm, t_s):
                 self.reference_dbm = power_dbm
+                self._reference_t_s = t_s
+                self.kept_changed = False
                 self.adaptation_id += 1
                 self.trials = 0
                 self.step = Step.TRIGGERED

@@ -23,6 +23,7 @@ _BUILTIN = {
     "random_max": "ris_controller.algorithms.random_max:RandomMax",
     "adaptive_partition": "ris_controller.algorithms.adaptive_partition:AdaptivePartition",
     "track": "ris_controller.algorithms.track:TrackAlgorithm",
+    "predict": "ris_controller.algorithms.predict:PredictAlgorithm",
 }
 
 
