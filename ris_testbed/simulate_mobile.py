@@ -85,7 +85,7 @@ def mobile_scan(run: _MobileRun, alg: str, thr: float, speed: float) -> tuple[st
     trajectory = _trajectory(cfg, speed)
     lines = TimelineLines(alg, thr, speed)
     text: list[str] = []
-    cols: dict[str, list] = {"t_s": [], "power_dbm": [], "measured_dbm": [], "phase": [], "trial": []}
+    cols: dict[str, list] = {"t_s": [], "power_dbm": [], "measured_dbm": [], "phase": [], "trial": [], "worse": []}
     t_, p_, m_, ph_, tr_ = (cols[k].append for k in ("t_s", "power_dbm", "measured_dbm", "phase", "trial"))
 
     def on_sample(rec) -> None:
@@ -99,13 +99,14 @@ def mobile_scan(run: _MobileRun, alg: str, thr: float, speed: float) -> tuple[st
     from .simulate import run_closed_loop  # the one in-process loop, shared with stop-and-go
 
     controller = build_controller(cfg, run.layout, algorithm=alg)
-    ue_core = MovingUeCore(trajectory, thr, scan["repeats"], scan["hold_period_s"],
-                           trigger_margin_db=scan["trigger_margin_db"])
+    ue_core = MovingUeCore.from_config(trajectory, thr, scan)
     motion = Motion(trajectory, float(scan["hold_period_s"]), Clock.EMULATED)
     emulator = EmulatorCore(run.model, run.sounder, run.timings, motion)
     run_closed_loop(controller, ue_core, emulator, np.empty((0, run.model.m)),
-                    on_trial=lambda rec: None, on_position=lambda rec: None, on_sample=on_sample)
-    arrays = {k: np.asarray(v, dtype=float) if k != "phase" else np.asarray(v) for k, v in cols.items()}
+                    on_trial=lambda rec: cols["worse"].append(rec.worse), on_position=lambda rec: None,
+                    on_sample=on_sample)
+    # the trial bits (one per trial row, in order) say which trials showed a losing candidate
+    arrays = {k: np.asarray(v, dtype=float) if k not in ("phase", "worse") else np.asarray(v) for k, v in cols.items()}
     arrays["end_s"] = trajectory.duration_s
     return "".join(text), arrays
 
