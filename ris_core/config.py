@@ -304,6 +304,11 @@ MOBILITY_SCAN = {
                                                      "(0 = off)"),
     "age_reference": Bool(False, doc="continuous: a trial is compared with the kept configuration's power "
                                      "extrapolated at its slope to the trial's instant (false: the paper's bit)"),
+    "sequential_readings": Num(0, ge=0, le=1000, integer=True,
+                               doc="continuous: a sequential test, first this many readings, the rest of repeats only "
+                                   "when the mean is within sequential_margin_db of what it is compared with (0 = off)"),
+    "sequential_margin_db": Num(1.0, ge=0, le=60, doc="continuous: a difference this large is decided on the first "
+                                                      "readings of a sequential test"),
 }
 MOBILITY_EMULATOR = {
     "timing_profile": Str("auto", choices=("auto", "instant", "lab", "fast"),

@@ -18,6 +18,14 @@ is moved on at that slope to the trial's instant: the UE moves on, and the kept 
 power where it was is not what it gives where it is. Both use only what the UE measures; the bit
 and the messages are unchanged.
 
+With ``scan.sequential_readings`` > 0 a measurement is a sequential test: the UE first takes that
+many readings and decides at once when their mean is ``scan.sequential_margin_db`` or more from
+what it is compared with (a trial: the kept power; a hold measurement: the trigger level), else it
+takes the rest of ``scan.repeats`` and decides on them all. Each reading is a millisecond of the
+lab's sounder, in a trial that shows a candidate which may be worse; a clear difference needs
+fewer of them. The extra readings are a second ``TakeMeasurement`` of the same tick (the next
+``measurement_index``), so the emulator and its noise keys are unchanged.
+
 Measurement keys: ``position_index`` = the hold tick of the measurement (of the trigger, for the
 trials and the final measurement of an adaptation), ``measurement_index`` = its number within the
 tick (0 for the hold measurement). The emulator keys its noise by them and paces tick k to
@@ -53,6 +61,7 @@ class MovingUeCore(AdaptationDialogue):
 
     def __init__(self, trajectory: Trajectory, threshold_dbm: float, repeats: int, hold_period_s: float, *,
                  trigger_margin_db: float = 0.0, trigger_lookahead_s: float = 0.0, age_reference: bool = False,
+                 sequential_readings: int = 0, sequential_margin_db: float = 1.0,
                  table_path: bool = False) -> None:
         self.trajectory = trajectory
         self.table_path = bool(table_path)
@@ -65,6 +74,9 @@ class MovingUeCore(AdaptationDialogue):
         self._slope_db_s = 0.0  # the kept configuration's power slope when it triggered (<= 0)
         self._reference_t_s = 0.0  # when the reference power was measured
         self.repeats = int(repeats)
+        self.sequential_readings = min(int(sequential_readings), self.repeats)
+        self.sequential_margin_db = float(sequential_margin_db)
+        self._readings: list[float] = []  # a sequential test's readings so far
         self.hold_period_s = float(hold_period_s)
         self.step = Step.HOLD
         self.tick = 0
@@ -85,7 +97,8 @@ class MovingUeCore(AdaptationDialogue):
         """The core of a validated config's ``scan`` section (what the agent and simulate both build)."""
         return cls(trajectory, threshold_dbm, scan["repeats"], scan["hold_period_s"],
                    trigger_margin_db=scan["trigger_margin_db"], trigger_lookahead_s=scan["trigger_lookahead_s"],
-                   age_reference=scan["age_reference"], table_path=table_path)
+                   age_reference=scan["age_reference"], sequential_readings=scan["sequential_readings"],
+                   sequential_margin_db=scan["sequential_margin_db"], table_path=table_path)
 
     def _triggers(self, power_dbm: float, t_s: float) -> bool:
         """Below the trigger level now, or (``trigger_lookahead_s``) heading below it within the
@@ -105,10 +118,23 @@ class MovingUeCore(AdaptationDialogue):
         self.step = Step.HOLD
         return [self._measure()]
 
-    def _measure(self) -> TakeMeasurement:
+    def _measure(self, n: int | None = None) -> TakeMeasurement:
+        if n is None:  # a new measurement: a sequential test starts with its first look
+            self._readings = []
+            n = self.sequential_readings or self.repeats
         self._pending = (self.tick, self._measurement)
         self._measurement += 1
-        return TakeMeasurement(self.tick, self._pending[1], self.repeats)
+        return TakeMeasurement(self.tick, self._pending[1], n)
+
+    def _undecided(self, readings_dbm) -> bool:
+        """Sequential test: True when the readings so far are too close to call and more are due."""
+        if not self.sequential_readings:
+            return False
+        self._readings.extend(readings_dbm)
+        if len(self._readings) >= self.repeats:
+            return False
+        compared = self.reference_dbm if self.step == Step.TRIAL else self.trigger_dbm
+        return abs(mean_dbm(self._readings) - compared) < self.sequential_margin_db
 
     def handle(self, event) -> list:
         if isinstance(event, PowerMeasured):
@@ -121,7 +147,10 @@ class MovingUeCore(AdaptationDialogue):
                 end = event.path_done
             else:
                 end = event.time_s >= self.trajectory.duration_s
-            return self._on_readings(mean_dbm(event.readings_dbm), event.truth_dbm, event.time_s, end)
+            if self._undecided(event.readings_dbm) and not end:
+                return [self._measure(self.repeats - len(self._readings))]
+            readings = self._readings if self.sequential_readings else event.readings_dbm
+            return self._on_readings(mean_dbm(readings), event.truth_dbm, event.time_s, end)
         if isinstance(event, TrialAnnounced):
             return self._on_trial_announced(event)
         if isinstance(event, AdaptationEnded):
