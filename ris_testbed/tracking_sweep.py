@@ -214,6 +214,32 @@ def table(means, speeds) -> str:
     return "\n".join(lines)
 
 
+def per_adaptation_table(rows: list[dict], speeds=(1.0, 1.5, 2.0), profile: str = "lab") -> str:
+    """Per adaptation, mean over the seeds: trials, and the milliseconds below P_TS of each cause
+    (a cause's share x the scan's duration / its adaptations; ``outage_causes.per_adaptation``
+    gives the same adaptation by adaptation)."""
+    from ris_core.model.mobility import Trajectory
+
+    keys = [("paper", "codebook"), ("margin", "codebook"), ("tracker", "codebook"), ("tracker", "predict")]
+    lines = ["| scenario | options | algorithm | m/s | adaptations | trials / adaptation | ms before trigger | "
+             "ms worse candidates | ms until link back |", "|" + " --- |" * 3 + " ---: |" * 6]
+    for sc in SCENARIOS:
+        for opt, alg in keys:
+            for v in speeds:
+                rs = [r for r in rows if (r["scenario"], r["profile"], r["options"], r["algorithm"]) ==
+                      (sc, profile, opt, alg) and float(r["speed_m_s"]) == v]
+                if not rs:
+                    continue
+                duration = Trajectory.from_config(config_of(sc, profile, opt, 1), speed_m_s=v).duration_s
+                n = np.mean([float(r["adaptations"]) for r in rs])
+                per = [np.mean([float(r[c]) * duration / max(1.0, float(r["adaptations"])) for r in rs]) * 1e3
+                       for c in FIELDS[7:10]]
+                trials = np.mean([float(r["trials"]) / max(1.0, float(r["adaptations"])) for r in rs])
+                lines.append(f"| {sc} | {opt} | {alg} | {v:g} | {n:.0f} | {trials:.2f} | "
+                             + " | ".join(f"{x:.1f}" for x in per) + " |")
+    return "\n".join(lines)
+
+
 def figures(means, out_dir: Path) -> list[Path]:
     import matplotlib
 
@@ -235,16 +261,17 @@ def figures(means, out_dir: Path) -> list[Path]:
         ax.axhline(5, color="grey", ls=":", lw=1)
         ax.set_title(f"{sc} scenario, {pr} timings")
         ax.set_xlabel("UE speed (m/s)")
-        ax.set_ylabel("outage, mean of seeds 1-8 (%)")
+        ax.set_ylabel("outage, mean over the seeds (%)")
         ax.set_ylim(0, 60)
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()
     made.append(out_dir / "tracking_outage_vs_speed.png")
     fig.savefig(made[-1], dpi=110)
     plt.close(fig)
-    # outage by cause, lab timings: the tracker's predict against the codebook with the margin
-    rows = [("margin", "codebook"), ("tracker", "predict")]
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7), sharey=True)
+    # outage by cause, lab timings: the codebook under the paper's rule and with the margin, and
+    # the tracker's predict
+    rows = [("paper", "codebook"), ("margin", "codebook"), ("tracker", "predict")]
+    fig, axes = plt.subplots(2, 3, figsize=(15, 7), sharey=True)
     colors = {"before_trigger": "tab:blue", "worse_candidate": "tab:red", "until_link_back": "tab:orange"}
     for i, sc in enumerate(SCENARIOS):
         for j, (opt, alg) in enumerate(rows):
@@ -262,6 +289,7 @@ def figures(means, out_dir: Path) -> list[Path]:
             ax.set_title(f"{alg} ({opt}), {sc} scenario, lab timings")
             ax.set_xlabel("UE speed (m/s)")
             ax.set_ylabel("outage by cause (%)")
+            ax.set_ylim(0, 50)
     axes[0][0].legend(fontsize=8)
     fig.tight_layout()
     made.append(out_dir / "tracking_outage_by_cause.png")
@@ -278,8 +306,9 @@ def report(out: Path, fig_dir: Path | None) -> int:
     means = mean_outages(rows)
     speeds = sorted({float(r["speed_m_s"]) for r in rows})
     text = table(means, speeds)
-    (out / "table.md").write_text(text + "\n")
-    print(text)
+    per = per_adaptation_table(rows)
+    (out / "table.md").write_text(text + "\n\n" + per + "\n")
+    print(text + "\n\n" + per)
     for p in figures(means, fig_dir or out):
         print(f"wrote {p}", file=sys.stderr)
     return 0
