@@ -248,22 +248,27 @@ def figures(means, out_dir: Path) -> list[Path]:
 
     out_dir.mkdir(parents=True, exist_ok=True)
     made = []
-    fig, axes = plt.subplots(2, 2, figsize=(11, 8), sharey=True)
+    fig, axes = plt.subplots(2, 2, figsize=(12, 9), sharey=True)
+    labels = sorted({f"{k[3]} ({k[2]})" for k in means if k[3] != "oracle"})
+    color = {name: plt.get_cmap("tab20")(i % 20) for i, name in enumerate(labels)}
     for (i, sc), (j, pr) in ((a, b) for a in enumerate(SCENARIOS) for b in enumerate(PROFILES)):
         ax = axes[i][j]
         for key, by_speed in sorted(means.items()):
             if key[0] != sc or key[1] != pr:
                 continue
             v = sorted(by_speed)
-            style = {"lw": 2.5, "color": "k"} if key[3] == "oracle" else {}
             label = key[3] if key[3] == "oracle" else f"{key[3]} ({key[2]})"
+            style = ({"lw": 2.5, "color": "k"} if key[3] == "oracle" else
+                     {"lw": 2.5 if key[2] == "tracker" else 1.2, "color": color[label]})
             ax.plot(v, [100 * by_speed[s]["outage"] for s in v], marker="o", ms=3, label=label, **style)
         ax.axhline(5, color="grey", ls=":", lw=1)
         ax.set_title(f"{sc} scenario, {pr} timings")
         ax.set_xlabel("UE speed (m/s)")
         ax.set_ylabel("outage, mean over the seeds (%)")
-        ax.set_ylim(0, 60)
-    axes[0][0].legend(fontsize=7)
+        ax.set_ylim(0, 100)
+        ax.set_yscale("symlog", linthresh=10)  # the bar's 5 % and the paper's rule's 50 % both readable
+        ax.set_yticks([0, 2, 5, 10, 20, 50, 100], ["0", "2", "5", "10", "20", "50", "100"])
+    axes[0][0].legend(fontsize=7, ncol=2)
     fig.tight_layout()
     made.append(out_dir / "tracking_outage_vs_speed.png")
     fig.savefig(made[-1], dpi=110)
@@ -271,7 +276,7 @@ def figures(means, out_dir: Path) -> list[Path]:
     # outage by cause, lab timings: the codebook under the paper's rule and with the margin, and
     # the tracker's predict
     rows = [("paper", "codebook"), ("margin", "codebook"), ("tracker", "predict")]
-    fig, axes = plt.subplots(2, 3, figsize=(15, 7), sharey=True)
+    fig, axes = plt.subplots(2, 3, figsize=(15, 7))
     colors = {"before_trigger": "tab:blue", "worse_candidate": "tab:red", "until_link_back": "tab:orange"}
     for i, sc in enumerate(SCENARIOS):
         for j, (opt, alg) in enumerate(rows):
@@ -289,7 +294,7 @@ def figures(means, out_dir: Path) -> list[Path]:
             ax.set_title(f"{alg} ({opt}), {sc} scenario, lab timings")
             ax.set_xlabel("UE speed (m/s)")
             ax.set_ylabel("outage by cause (%)")
-            ax.set_ylim(0, 50)
+            ax.set_ylim(0, 100 if opt == "paper" else 50)  # the paper's rule: up to 90 %
     axes[0][0].legend(fontsize=8)
     fig.tight_layout()
     made.append(out_dir / "tracking_outage_by_cause.png")
@@ -299,17 +304,19 @@ def figures(means, out_dir: Path) -> list[Path]:
 
 
 def report(out: Path, fig_dir: Path | None) -> int:
-    rows = read_rows(out / "rows.csv")
+    path = out if out.suffix == ".csv" else out / "rows.csv"  # a sweep's directory or its rows
+    rows = read_rows(path)
     if not rows:
-        print(f"tracking sweep: no rows in {out / 'rows.csv'} (run it first)", file=sys.stderr)
+        print(f"tracking sweep: no rows in {path} (run it first)", file=sys.stderr)
         return 2
     means = mean_outages(rows)
     speeds = sorted({float(r["speed_m_s"]) for r in rows})
     text = table(means, speeds)
     per = per_adaptation_table(rows)
-    (out / "table.md").write_text(text + "\n\n" + per + "\n")
+    if path.parent == out:
+        (out / "table.md").write_text(text + "\n\n" + per + "\n")
     print(text + "\n\n" + per)
-    for p in figures(means, fig_dir or out):
+    for p in figures(means, fig_dir or path.parent):
         print(f"wrote {p}", file=sys.stderr)
     return 0
 
@@ -323,7 +330,7 @@ def main(argv=None) -> int:
     r.add_argument("--seeds", type=int, nargs="+", default=None, help="default: SEEDS_OF (8 for the bar's rows)")
     r.add_argument("--speeds", type=float, nargs="+", default=list(SPEEDS_M_S))
     p = sub.add_parser("report", help="table and figures from rows.csv")
-    p.add_argument("out", type=Path)
+    p.add_argument("out", type=Path, help="the sweep's directory (its rows.csv) or a rows CSV file")
     p.add_argument("--figures", type=Path, default=None, help="where the figures go (default: the sweep's directory)")
     args = ap.parse_args(argv)
     if args.cmd == "run":
