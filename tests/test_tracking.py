@@ -150,3 +150,29 @@ def test_one_swept_scan_is_not_below_the_oracle():
     row = scan_row("oblique", "lab", "tracker", "predict", 1, 3.0)
     assert row["outage"] >= oracle_row("oblique", 3.0)["outage"]
     assert row["trials"] > 0 and row["adaptations"] > 0
+
+
+def test_the_daemons_run_the_tracker_as_simulate_does(tmp_path):
+    """deploy/mobility-tracking.yaml's UE options and predict, over UDP on the emulated clock: the
+    agent's timeline is simulate's row for row (the sequential test's extra readings included)."""
+    from daemon_harness import rows, start_all
+    from ris_core.config import load_config
+    from ris_testbed.simulate import run_simulation
+
+    cfg = copy.deepcopy(DEFAULTS)
+    cfg["scan"].update(points=[2, 7], step_m=0.05, origin_m=[0.6, 0.2, 0.0], mode="continuous", speed_m_s=1.0,
+                       trigger_margin_db=3.0, trigger_lookahead_s=0.05, sequential_readings=1,
+                       sequential_margin_db=0.5)
+    cfg["experiment"].update(thresholds_dbm=[-50.0], algorithms=["predict"])
+    cfg["controller"].update(algorithm="predict", early_stop=True, max_trials=10)
+    cfg["controller"]["predict"]["lead_codewords"] = 4
+    cfg["network"].update(peer_timeout_s=20.0, require_auth=False, key_file=None)
+    cfg = validate_config(cfg, "<test>")
+    path, d = start_all(tmp_path, cfg, threshold=-50.0)
+    with d:
+        assert d.wait("ue_agent", 120) == 0
+    run_simulation(load_config(path), tmp_path / "sim", plots=False, workers=1)
+    agent_rows = rows(tmp_path / "out" / "timeline.csv")
+    sim_rows = [r for r in rows(tmp_path / "sim" / "timeline.csv") if r["strategy"] == "predict"]
+    assert agent_rows == sim_rows
+    assert sum(r["phase"] == "trial" for r in agent_rows) > 10
