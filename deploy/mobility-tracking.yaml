@@ -6,9 +6,9 @@
 #   the more often the faster its power falls;
 # - each measurement is a sequential test (scan.sequential_readings): one reading decides when it
 #   is 0.5 dB or more from the kept power (or the trigger level), else the rest of the 5 are read;
-# - the controller runs `predict`: the codeword 4 ahead of the kept one, in the direction the kept
-#   codewords have been moving, first; an adaptation ends as soon as the UE is above the trigger
-#   level (controller.early_stop).
+# - the controller runs `predict`: the codeword 5 ahead of the kept one (in azimuth, in the direction
+#   the kept codewords have been moving) first, then behind, twice as far, nearer and farther; an
+#   adaptation ends as soon as the UE is above the trigger level (controller.early_stop).
 # Measured (docs/algorithms.md, "predict"): mean outage over seeds 1-8 at lab timings on the default
 # scenario, and the sweep that produced the README table: python -m ris_testbed.tracking_sweep.
 scan:
@@ -22,7 +22,8 @@ controller:
   algorithm: predict
   early_stop: true
   predict:
-    lead_codewords: 4
+    lead_codewords: 5
+    elevation_probes: false
 experiment:
   thresholds_dbm: [-60.0]
   speeds_m_s: [0.1, 0.3, 0.5, 1.0, 1.5, 2.0, 3.0]

@@ -333,8 +333,10 @@ MOBILITY_CONTROLLER = {
     },
 }
 MOBILITY_CONTROLLER["predict"] = {
-    "lead_codewords": Num(3, ge=1, le=100, integer=True,
+    "lead_codewords": Num(5, ge=1, le=100, integer=True,
                           doc="predict: how many codewords ahead of the kept one (in its direction) the first probe is"),
+    "elevation_probes": Bool(False, doc="predict: also probe the elevation neighbours before falling back to the "
+                                        "tournament (off: azimuth and range only, for a path in one plane)"),
 }
 MOBILITY_EXPERIMENT = {
     "speeds_m_s": List([], Num(gt=0, le=100), unique=True,

@@ -97,6 +97,13 @@ def test_predict_tries_the_codeword_ahead_in_the_kept_sequence_direction_first()
     alg.observe(True)  # lost: the next candidate is the same distance behind
     alg.propose(kept, 2)
     assert alg.last_index == (r, a, e)
+    # then twice as far ahead and behind, then range; never elevation (a path in one plane)
+    tried = []
+    for trial in range(3, 7):
+        alg.observe(True)
+        alg.propose(kept, trial)
+        tried.append(alg.last_index)
+    assert tried == [(r, a - 12, e), (r, a + 4, e), (r + 1, a - 4, e), (r - 1, a - 4, e)]
 
 
 # --- the sweep's table (README) -----------------------------------------------------------------------

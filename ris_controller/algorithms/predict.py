@@ -8,11 +8,11 @@ half the time. A UE that moves smoothly is better served by the next codeword on
 
 1. **direction**: the kept codewords of the last adaptations have a direction in index space
    (azimuth, elevation); the sign of the last change per axis is remembered (azimuth +1 at first);
-2. **lead**: the first candidate is ``controller.predict.lead_codewords`` codewords ahead in azimuth
-   (a codeword slightly ahead of the UE stays good longer than the nearest, which the UE passes
-   within a trial), then the same behind (the path turned), then one codeword up and down in
-   elevation and in range, then ``2 x lead`` ahead and behind: a wrong guess a few degrees away
-   costs about 1 dB, not the 3 dB of a coarse neighbour, so it rarely drops the UE below P_TS;
+2. **lead**: the first candidate is ``controller.predict.lead_codewords`` (5) codewords ahead in
+   azimuth (a codeword ahead of the UE stays good longer than the nearest, which the UE passes
+   within a trial), then the same behind (the path turned), then ``2 x lead`` ahead and behind,
+   then one codeword nearer and farther in range (with ``controller.predict.elevation_probes``
+   also one up and down in elevation, after the first two);
 3. **probing**: when the UE triggers early (``scan.trigger_margin_db``, and the slope-adaptive
    ``scan.trigger_lookahead_s`` of ``ue_agent.mobile``) with ``controller.early_stop``, a probe
    that loses leaves the UE above the stop level, so the adaptation ends after that one trial. The
@@ -43,7 +43,8 @@ class PredictAlgorithm(CodebookAlgorithm):
     def __init__(self, context: AlgorithmContext, options: dict) -> None:
         super().__init__(context, options)
         opts = context.config["controller"].get("predict", {})
-        self.lead = int(opts.get("lead_codewords", 3))
+        self.lead = int(opts.get("lead_codewords", 5))
+        self.elevation_probes = bool(opts.get("elevation_probes", False))
         self.refine = "none"  # the fallback tournament without refinement flips (module docstring)
         self.direction = {1: 1, 2: 1}  # sign of the last change of the kept codeword per axis
         self._resume: tuple[bytes, Generator] | None = None  # a plan to continue (kept bytes, plan)
@@ -85,8 +86,15 @@ class PredictAlgorithm(CodebookAlgorithm):
         c = self.center
         da, de = self.direction[1], self.direction[2]
         lead = self.lead
-        order = [(0, da * lead, 0), (0, -da * lead, 0), (0, 0, de), (0, 0, -de), (1, 0, 0), (-1, 0, 0),
-                 (0, 2 * da * lead, 0), (0, -2 * da * lead, 0)]
+        if self.elevation_probes:
+            order = [(0, da * lead, 0), (0, -da * lead, 0), (0, 0, de), (0, 0, -de), (1, 0, 0), (-1, 0, 0),
+                     (0, 2 * da * lead, 0), (0, -2 * da * lead, 0)]
+        else:
+            # azimuth and range only: on a path in one plane seen from the RIS an elevation probe
+            # is a loss, and one that wins by noise on the broad elevation lobe makes the guesses
+            # drift off the plane (measured: docs/algorithms.md); the tournament still searches it
+            order = [(0, da * lead, 0), (0, -da * lead, 0), (0, 2 * da * lead, 0), (0, -2 * da * lead, 0),
+                     (1, 0, 0), (-1, 0, 0)]
         for dr, d_az, d_el in order:
             idx: Index = (c[0] + dr, c[1] + d_az, c[2] + d_el)
             if not self._valid(idx):
