@@ -299,6 +299,16 @@ MOBILITY_SCAN = {
                                                "trigger level"),
     "trigger_margin_db": Num(0.0, ge=0, le=60, doc="continuous: trigger below P_TS + margin (0 = the paper's "
                                                   "rule, trigger below P_TS)"),
+    "trigger_lookahead_s": Num(0.0, ge=0, le=10, doc="continuous: also trigger when the power's slope since the last "
+                                                     "measurement would cross the trigger level within this time "
+                                                     "(0 = off)"),
+    "age_reference": Bool(False, doc="continuous: a trial is compared with the kept configuration's power "
+                                     "extrapolated at its slope to the trial's instant (false: the paper's bit)"),
+    "sequential_readings": Num(0, ge=0, le=1000, integer=True,
+                               doc="continuous: a sequential test, first this many readings, the rest of repeats only "
+                                   "when the mean is within sequential_margin_db of what it is compared with (0 = off)"),
+    "sequential_margin_db": Num(1.0, ge=0, le=60, doc="continuous: a difference this large is decided on the first "
+                                                      "readings of a sequential test"),
 }
 MOBILITY_EMULATOR = {
     "timing_profile": Str("auto", choices=("auto", "instant", "lab", "fast"),
@@ -321,6 +331,12 @@ MOBILITY_CONTROLLER = {
                                     doc="track: adaptations in a row without a winning neighbour before a new "
                                         "acquisition"),
     },
+}
+MOBILITY_CONTROLLER["predict"] = {
+    "lead_codewords": Num(5, ge=1, le=100, integer=True,
+                          doc="predict: how many codewords ahead of the kept one (in its direction) the first probe is"),
+    "elevation_probes": Bool(False, doc="predict: also probe the elevation neighbours before falling back to the "
+                                        "tournament (off: azimuth and range only, for a path in one plane)"),
 }
 MOBILITY_EXPERIMENT = {
     "speeds_m_s": List([], Num(gt=0, le=100), unique=True,

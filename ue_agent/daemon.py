@@ -97,8 +97,7 @@ def build_node(cfg, net: Network, link, recorder: RunRecorder, threshold: float,
         if on_table:
             _refuse_timed_path(cfg)
         trajectory = Trajectory.from_config(cfg)
-        core = MovingUeCore(trajectory, threshold, scan["repeats"], scan["hold_period_s"],
-                            trigger_margin_db=scan["trigger_margin_db"], table_path=on_table)
+        core = MovingUeCore.from_config(trajectory, threshold, scan, table_path=on_table)
         pacing = Pacing.TABLE if on_table else Pacing.SENSOR if sensor is None else Pacing.WALL
         kwargs["hold_period_s"] = scan["hold_period_s"]
         if on_table:
