@@ -43,7 +43,8 @@ from ris_core.records.summary import format_summary, run_arrays, summarise
 from ris_core.model.signal_model import SignalModel, layout_from_config
 
 from .procs import DaemonSet, ensure_key, run_config
-from .simulate import baseline_powers, draw_figures
+from .sim_run import draw_figures
+from .simulate import baseline_powers
 
 __all__ = ["run_demo", "register", "DemoInterrupted", "ChildFailed"]
 

@@ -12,7 +12,6 @@ run go to forked worker processes, one per free CPU; the files are the same what
 from __future__ import annotations
 
 import argparse
-import importlib
 import multiprocessing as mp
 import os
 import sys
@@ -33,14 +32,11 @@ from ris_core.node import loop
 from ris_core.records import summary as shared_summary
 from ris_core.config import dump_config, load_config, source_of
 from ris_core.errors import ConfigError
-from ris_core.extras import MissingExtra
 from ris_core.model.layout import Layout
-from ris_core.log import get_logger
 from ris_core.model.mobility import is_continuous
-from ris_core.shell.progress import ProgressReporter, is_interactive
 from ris_core.model.optimum import block_rows, optimum_states
 from ris_core.records.results import (
-    RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, csv_cell, fmt_float, write_atomic, write_json_atomic,
+    RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, csv_cell, fmt_float, write_atomic,
     xyz_cells,
 )
 from ris_core.model.scan import scan_positions
@@ -48,6 +44,7 @@ from ris_core.model.signal_model import ScanPhasors, SignalModel, layout_from_co
 from ue_agent import core as ue
 
 from .in_process import run_closed_loop
+from .sim_run import ScanProgress, finish_run, result_showing_progress
 
 BASELINES = ("off", "all_on", "mc", "optimum")
 
@@ -256,57 +253,6 @@ def algorithms_of(cfg: Mapping) -> list[str]:
     return out
 
 
-class _ScanProgress:
-    """Scans finished of all, with their trials, adaptations and positions, for the progress
-    line (``progress``: None draws it on a terminal and logs events elsewhere; False: nothing).
-    A scan runs whole in a worker, so this counts finished scans, not positions within one."""
-
-    def __init__(self, scans: int, positions: int, progress: bool | None, *,
-                 arrays_of=lambda result: result[2]) -> None:
-        self.positions = positions
-        self.arrays_of = arrays_of  # a worker's result: the scan's arrays
-        self.finished: dict[int, tuple[int, int]] = {}  # task index: its trials and adaptations
-        self.reporter = None if progress is False else ProgressReporter(
-            "simulate", scans, unit="scan", interactive=is_interactive() if progress is None else progress,
-            log=get_logger("ris-testbed simulate"))
-        self.show()
-
-    @staticmethod
-    def counts(arrays: Mapping[str, np.ndarray]) -> tuple[int, int]:
-        """Trials and adaptations of one scan: stop-and-go, its trials per position; continuous,
-        its timeline (a sample per measurement, an adaptation's first trial numbered 1)."""
-        if "trials" in arrays:
-            return int(np.nansum(arrays["trials"])), int(np.sum(arrays["trials"] > 0))
-        trial = arrays["phase"] == "trial"
-        return int(np.sum(trial)), int(np.sum(trial & (arrays["trial"] == 1)))
-
-    def done(self, i: int, arrays: Mapping[str, np.ndarray]) -> None:
-        self.finished[i] = self.counts(arrays)
-        self.show()
-
-    def show(self, scans: Mapping[int, object] = {}) -> None:
-        if self.reporter is None:
-            return
-        for i, f in scans.items():  # a worker's scan that finished before its turn to be written
-            if i not in self.finished and f.done() and f.exception() is None:
-                self.finished[i] = self.counts(self.arrays_of(f.result()))
-        t = list(self.finished.values())
-        extra = {"positions": len(t) * self.positions} if self.positions else {}
-        self.reporter.update(len(t), sum(n for n, _ in t), sum(a for _, a in t), **extra)
-
-    def close(self) -> None:
-        if self.reporter is not None:
-            self.reporter.close()
-
-
-def _result_showing_progress(future, scans: Mapping[int, object], progress: _ScanProgress):
-    while True:
-        try:
-            return future.result(timeout=0.25)
-        except TimeoutError:
-            progress.show(scans)
-
-
 def run_simulation(cfg: dict, out_dir: Path, *, plots: bool = True, log=print, workers: int | None = None,
                    progress: bool | None = False) -> dict:
     """The whole evaluation: baselines, then every (algorithm, threshold) scan.
@@ -363,7 +309,7 @@ def run_simulation(cfg: dict, out_dir: Path, *, plots: bool = True, log=print, w
         for i in order[workers:]:
             scans[i] = pool.submit(_scan_in_worker, *tasks[i])
     # after the fork: the workers must not inherit the display
-    shown = _ScanProgress(len(tasks), len(positions), progress)
+    shown = ScanProgress(len(tasks), len(positions), progress)
     try:
         baselines = baselines_job.result() if pool else baseline_powers(model, phasors, cfg)
         write_atomic(out_dir / "config.yaml", dump_config(cfg))
@@ -376,7 +322,7 @@ def run_simulation(cfg: dict, out_dir: Path, *, plots: bool = True, log=print, w
                 for name, p in baselines.items() for i in range(len(positions))
             ))
             for i, (alg, thr) in enumerate(tasks):
-                result_text, trace_text, arrays = (_result_showing_progress(scans[i], scans, shown) if pool
+                result_text, trace_text, arrays = (result_showing_progress(scans[i], scans, shown) if pool
                                                    else _scan(run, alg, thr))
                 shown.done(i, arrays)
                 results.append_text(result_text)
@@ -388,28 +334,6 @@ def run_simulation(cfg: dict, out_dir: Path, *, plots: bool = True, log=print, w
             pool.shutdown(cancel_futures=True)
     figures = (".plots", "plot_results") if plots else None
     return finish_run(out_dir, summarise(positions, baselines, runs), cfg, t0, workers, figures)
-
-
-def finish_run(out_dir: Path, summary: dict, cfg: Mapping, t0: float, workers: int,
-               figures: tuple[str, str] | None) -> dict:
-    """Write a run's summary.json (with its wall time, workers and config source), then its
-    figures: ``figures`` is (module in this package, function drawing a run directory), or None."""
-    summary["wall_time_s"] = round(time.perf_counter() - t0, 3)
-    summary["workers"] = workers
-    summary["config"] = source_of(cfg)
-    write_json_atomic(out_dir / "summary.json", summary)
-    if figures:
-        draw_figures(getattr(importlib.import_module(figures[0], __package__), figures[1]), out_dir, "simulate")
-    return summary
-
-
-def draw_figures(draw: Callable[[Path], object], out_dir: Path, command: str) -> None:
-    """``draw(out_dir)``; on an install without the [plots] extra the run's records stand and
-    one warning line names the extra."""
-    try:
-        draw(out_dir)
-    except MissingExtra as exc:
-        get_logger(f"ris-testbed {command}").warning("figures_skipped", reason=f"{exc}; --no-plots skips them")
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:

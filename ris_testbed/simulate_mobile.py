@@ -95,7 +95,7 @@ def mobile_scan(run: _MobileRun, alg: str, thr: float, speed: float) -> tuple[st
         ph_(rec.phase)
         tr_(rec.trial)
 
-    from .simulate import run_closed_loop  # the one in-process loop, shared with stop-and-go
+    from .in_process import run_closed_loop  # the daemons' nodes in process, as stop-and-go
 
     controller = build_controller(cfg, run.layout, algorithm=alg)
     ue_core = MovingUeCore.from_config(trajectory, thr, scan)
@@ -128,7 +128,7 @@ def run_mobile_simulation(cfg: dict, out_dir: Path, *, algorithms: list[str], pl
     """The continuous-mobility evaluation (module docstring); returns the summary. ``progress``
     as ``run_simulation``'s: scans finished, trials, adaptations, rate and ETA (a line on a
     terminal, a ``progress`` log event every 10 s elsewhere; False: nothing)."""
-    from .simulate import _result_showing_progress, _ScanProgress
+    from .sim_run import ScanProgress, result_showing_progress
 
     t0 = time.perf_counter()
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -149,7 +149,7 @@ def run_mobile_simulation(cfg: dict, out_dir: Path, *, algorithms: list[str], pl
         pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=_init, initargs=(run,))
         futures = {i: pool.submit(_scan_in_worker, *task) for i, task in enumerate(tasks)}
     runs: dict = {}
-    shown = _ScanProgress(len(tasks), 0, progress, arrays_of=lambda result: result[1])
+    shown = ScanProgress(len(tasks), 0, progress, arrays_of=lambda result: result[1])
     try:
         write_atomic(out_dir / "config.yaml", dump_config(cfg))
         with CsvAppender(out_dir / "timeline.csv", TIMELINE_COLUMNS) as timeline:
@@ -165,7 +165,7 @@ def run_mobile_simulation(cfg: dict, out_dir: Path, *, algorithms: list[str], pl
                     for thr in thresholds:
                         runs[(name, thr, v)] = arrays
             for i, (alg, thr, v) in enumerate(tasks):
-                text, arrays = (_result_showing_progress(futures[i], futures, shown) if pool
+                text, arrays = (result_showing_progress(futures[i], futures, shown) if pool
                                 else mobile_scan(run, alg, thr, v))
                 timeline.append_text(text)
                 runs[(alg, thr, v)] = arrays
@@ -181,5 +181,5 @@ def run_mobile_simulation(cfg: dict, out_dir: Path, *, algorithms: list[str], pl
     summary["mobility"]["timings"] = {"switching_time_s": t.switching_time_s, "measurement_time_s": t.measurement_time_s,
                                       "link_latency_s": t.link_latency_s, "hold_period_s": hold,
                                       "repeats": cfg["scan"]["repeats"]}
-    from .simulate import finish_run
+    from .sim_run import finish_run
     return finish_run(out_dir, summary, cfg, t0, workers, (".plots_mobility", "plot_mobility") if plots else None)
