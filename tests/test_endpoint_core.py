@@ -36,7 +36,7 @@ MON = ("192.0.2.5", 4005)
 TOOL = ("192.0.2.6", 4006)
 SPOOFED = ("203.0.113.66", 666)
 POLICY = RetransmissionPolicy(initial_rto_s=0.05, min_rto_s=0.002, max_rto_s=1.0, max_tries=8, backoff_cap=4.0,
-                              granularity_s=0.001)
+                              granularity_s=0.001, ack_delay_s=0.0)  # the RFC 6298 ladder exactly (acks: test_endpoint_ack.py)
 DROP_COUNTERS = ("stale_boot", "replayed", "unknown_boot")
 
 
@@ -223,14 +223,15 @@ def test_first_ladder_waits_one_initial_rto_three_times_then_doubles_to_four_rto
                                            (8.0, [0.05, 0.05, 0.05, 0.1, 0.2])])
 def test_the_backoff_cap_comes_from_the_policy(cap, expected):
     ue = core(Role.UE, 1, policy=RetransmissionPolicy(initial_rto_s=0.05, max_rto_s=10.0, max_tries=6,
-                                                      backoff_cap=cap))
+                                                      backoff_cap=cap, ack_delay_s=0.0))
     ue.send_request(EMU, Measure(0, 0), 0.0)
     sends, _ = ladder(ue, 0.0)
     assert gaps(sends) == pytest.approx(expected)
 
 
 def test_every_wait_is_clamped_to_max_rto():
-    ue = core(Role.UE, 1, policy=RetransmissionPolicy(initial_rto_s=0.05, max_rto_s=0.08, max_tries=6))
+    ue = core(Role.UE, 1, policy=RetransmissionPolicy(initial_rto_s=0.05, max_rto_s=0.08, max_tries=6,
+                                                      ack_delay_s=0.0))
     ue.send_request(EMU, Measure(0, 0), 0.0)
     sends, _ = ladder(ue, 0.0)
     assert gaps(sends) == pytest.approx([0.05, 0.05, 0.05, 0.08, 0.08])
@@ -405,14 +406,15 @@ def test_duplicate_of_an_answered_request_is_answered_from_the_cache():
     assert readings[0].message == readings[1].message and readings[1].seq > readings[0].seq
 
 
-def test_duplicate_while_in_progress_is_dropped_and_the_handler_sees_it_once():
+def test_duplicate_while_in_progress_is_acknowledged_and_the_handler_sees_it_once():
     ue, emu, net = ue_and_emulator()
     served = net.serve(EMU, None)  # answered later, by hand
     sync(net, UE, EMU)
     ue.send_request(EMU, Measure(0, 0), 1.0)
     net.pump(1.0)
-    net.run(until=1.2)  # retransmissions at 1.05, 1.10 and 1.15
-    assert len(served) == 1 and emu.counters["duplicates"] == 3
+    net.run(until=1.2)  # acknowledged at once (ack delay 0 here); re-asks, each acknowledged again
+    assert len(served) == 1 and emu.counters["duplicates"] == ue.counters["reasks"] > 0
+    assert ue.counters["retransmissions"] == 0 and emu.counters["acks_sent"] == 1 + emu.counters["duplicates"]
     assert not [1 for d, src, _ in net.log if src == EMU and decode(d).msg_type is MsgType.READINGS]
     emu.send_reply(served[0], sounder(served[0].message))
     net.pump(1.2)
@@ -493,7 +495,7 @@ def test_malformed_unauthenticated_replayed_and_reflected_are_counted_and_droppe
     good = encode(Measure(0, 0), role=Role.UE, boot_id=100, seq=1, txn_id=5, peer_boot_id=300, key=KEY)
     feed = [
         (b"garbage", "malformed"),
-        (b"RT\x01" + bytes(40), "malformed"),  # protocol version 1
+        (b"RT\x01" + bytes(40), "wrong_version"),  # protocol version 1
         (good[:-1], "malformed"),
         (encode(Measure(0, 0), role=Role.UE, boot_id=100, seq=2, txn_id=6, peer_boot_id=300), "unauthenticated"),
         (encode(Measure(0, 0), role=Role.UE, boot_id=100, seq=3, txn_id=6, peer_boot_id=300, key=bytes(32)),
@@ -513,7 +515,7 @@ def test_malformed_unauthenticated_replayed_and_reflected_are_counted_and_droppe
     [dropped] = drain(emu)
     assert isinstance(dropped, DatagramDropped) and dropped.reason == "replayed" and dropped.addr == SPOOFED
     c = emu.counters
-    assert (c["malformed"], c["unauthenticated"], c["replayed"], c["datagrams_in"]) == (3, 2, 2, 8)
+    assert (c["malformed"], c["wrong_version"], c["unauthenticated"], c["replayed"], c["datagrams_in"]) == (2, 1, 2, 2, 8)
     assert emu.datagrams_to_send() == []
 
 

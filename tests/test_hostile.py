@@ -78,12 +78,12 @@ def _mutate(rng: random.Random, data: bytes, others: list[bytes]) -> bytes:
         other = rng.choice(others)
         b = b[: rng.randrange(len(b) + 1)] + other[rng.randrange(len(other) + 1):]
     elif kind == 6:  # lie about the payload length
-        struct.pack_into(">H", b, 22, rng.randrange(2**16))
-    elif kind == 7:  # another type, role or flags byte
-        b[rng.choice((3, 4, 5))] = rng.randrange(256)
+        struct.pack_into(">H", b, 36, rng.randrange(2**16))  # v3 header: payload_len at 36
+    elif kind == 7:  # another type, role, flags or instance byte
+        b[rng.choice((3, 4, 5, 6, 7))] = rng.randrange(256)
     else:  # zero boot id or a wrong version
         if rng.random() < 0.5:
-            b[6:14] = bytes(8)
+            b[8:16] = bytes(8)
         else:
             b[2] = rng.randrange(256)
     if bytes(b) == data:  # a mutation that changed nothing (a byte overwritten by itself)
@@ -96,9 +96,10 @@ def _garbage(rng: random.Random) -> bytes:
     if r < 0.4:  # plain random bytes, sometimes too long for any datagram
         n = rng.choice((0, 1, 5, 23, 24, 25, 100, 600, MAX_DATAGRAM + rng.randint(1, 300)))
         return rng.randbytes(n)
-    # header-shaped: the right magic and version, the rest random
-    header = struct.pack(">2sBBBBQIIH", b"RT", 1, rng.randrange(256), rng.randrange(8), rng.randrange(4),
-                         rng.randrange(2**64), rng.randrange(2**32), rng.randrange(2**32), rng.randrange(300))
+    # header-shaped: the right magic and version (v3), the rest random
+    header = struct.pack(">2sBBBBHQQIIIH", b"RT", 3, rng.randrange(256), rng.randrange(8), rng.randrange(4),
+                         rng.randrange(4), rng.randrange(2**64), rng.randrange(2**64), rng.randrange(2**32),
+                         rng.randrange(2**32), 0, rng.randrange(300))
     return header + rng.randbytes(rng.randrange(0, 340))
 
 

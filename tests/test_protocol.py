@@ -16,6 +16,7 @@ from ris_core.net.protocol import (
     MAX_DATAGRAM,
     MAX_READINGS,
     Applied,
+    Ack,
     Apply,
     Arrived,
     AuthenticationError,
@@ -35,6 +36,7 @@ from ris_core.net.protocol import (
     StatusRequest,
     TrialReady,
     Trigger,
+    WrongVersion,
     decode,
     encode,
 )
@@ -43,13 +45,15 @@ KEY = bytes(range(32))
 BOOT = 1734100000000000  # 0x000629279E814800, the UE's
 CTL_BOOT = 1734100038038208  # 0x00062927A0C5B2C0, the controller's
 
-# The worked example of docs/protocol.md, assembled by hand field by field.
+# The worked example of docs/protocol.md, assembled by hand field by field: UE instance 2 of a
+# multi-UE testbed (a single UE is instance 0).
 FEEDBACK_BODY_HEX = (
     "5254"  # magic "RT"
-    "02"  # version
+    "03"  # version
     "41"  # FEEDBACK
     "02"  # role UE
     "01"  # flags: AUTH
+    "0002"  # instance 2
     "000629279e814800"  # boot_id (the UE's)
     "00062927a0c5b2c0"  # peer_boot_id (the controller's, as the UE knows it)
     "0000002a"  # seq 42
@@ -60,9 +64,19 @@ FEEDBACK_BODY_HEX = (
     "0003"  # trial 3
     "01"  # worse=1, above_threshold=0
 )
-# HMAC-SHA256 of the 43 bytes above under key 00..1f, computed with
+# HMAC-SHA256 of the 45 bytes above under key 00..1f, computed with
 # `xxd -r -p | openssl dgst -sha256 -mac HMAC -macopt hexkey:00010203...1f`.
-FEEDBACK_TAG_HEX = "c1c50cab03efddf4318c3cfcc0519f4ad331f2e1ac25247fd377471174ab609c"
+FEEDBACK_TAG_HEX = "c5f79be609a529a2ad9d481404f64a646f68981d8b5e8e414d101fd5a624ee60"
+# The controller's Ack of that Feedback (seq 902, held 1000 us, the RIS needs 6250 us), by hand.
+ACK_BODY_HEX = (
+    "5254" "03" "80" "01" "01"  # magic, version 3, ACK, role CONTROLLER, flags AUTH
+    "0000"  # instance 0
+    "00062927a0c5b2c0" "000629279e814800"  # boot_id (the controller's), peer_boot_id (the UE's)
+    "00000386" "1a2b3c4d"  # seq 902, the Feedback's txn_id
+    "000003e8"  # hold_us 1000: acknowledged 1 ms after it arrived
+    "0004" "0000186a"  # payload_len 4, expected_us 6250 (from the Feedback's arrival)
+)
+ACK_TAG_HEX = "dcad7b09756f682bf8e3ba86116d5f63cdecc39cb84f3bdb6054c0244e517dee"
 
 
 def enc(msg, key=None, **kw):
@@ -72,7 +86,8 @@ def enc(msg, key=None, **kw):
 
 def test_feedback_golden_vector_with_auth():
     data = encode(
-        Feedback(7, 3, True), role=Role.UE, boot_id=BOOT, peer_boot_id=CTL_BOOT, seq=42, txn_id=0x1A2B3C4D, key=KEY
+        Feedback(7, 3, True), role=Role.UE, boot_id=BOOT, peer_boot_id=CTL_BOOT, seq=42, txn_id=0x1A2B3C4D, key=KEY,
+        instance=2,
     )
     assert data.hex() == FEEDBACK_BODY_HEX + FEEDBACK_TAG_HEX
     # and the tag is the standard HMAC, not something private to our code
@@ -80,15 +95,41 @@ def test_feedback_golden_vector_with_auth():
     assert hmac.new(KEY, body, hashlib.sha256).hexdigest() == FEEDBACK_TAG_HEX
     dg = decode(data, key=KEY, require_auth=True)
     assert dg == Datagram(
-        2, MsgType.FEEDBACK, Role.UE, 1, BOOT, CTL_BOOT, 42, 0x1A2B3C4D, 0, Feedback(7, 3, True), True
+        3, MsgType.FEEDBACK, Role.UE, 1, BOOT, CTL_BOOT, 42, 0x1A2B3C4D, 0, Feedback(7, 3, True), True, 2
     )
+
+
+def test_ack_golden_vector():
+    data = encode(Ack(6250), role=Role.CONTROLLER, boot_id=CTL_BOOT, peer_boot_id=BOOT, seq=902, txn_id=0x1A2B3C4D,
+                  hold_us=1000, key=KEY)
+    assert data.hex() == ACK_BODY_HEX + ACK_TAG_HEX
+    assert hmac.new(KEY, bytes.fromhex(ACK_BODY_HEX), hashlib.sha256).hexdigest() == ACK_TAG_HEX
+    dg = decode(data, key=KEY, require_auth=True)
+    assert dg.message == Ack(6250) and dg.msg_type is MsgType.ACK and not dg.is_request and dg.hold_us == 1000
+
+
+def test_a_version_2_datagram_is_refused_naming_both_versions():
+    v2 = bytes.fromhex("525402410201000629279e81480000062927a0c5b2c00000002a1a2b3c4d00000000000700000007000301")
+    with pytest.raises(WrongVersion, match=r"^peer speaks protocol v2, this is v3$") as exc:
+        decode(v2)
+    assert exc.value.version == 2 and isinstance(exc.value, ProtocolError)
+    with pytest.raises(WrongVersion):
+        decode(v2[:3])  # even cut short right after the version byte
+
+
+@pytest.mark.parametrize("instance", [-1, 0x10000, 1.5])
+def test_instance_is_a_u16(instance):
+    with pytest.raises(ProtocolError):
+        enc(Hello(), instance=instance)
+    assert decode(enc(Hello(), instance=0xFFFF)).instance == 0xFFFF
 
 
 def test_feedback_golden_vector_without_auth():
     msg = Feedback(7, 3, False, True)
     data = encode(msg, role=Role.UE, boot_id=BOOT, peer_boot_id=CTL_BOOT, seq=42, txn_id=0x1A2B3C4D)
     expected = bytearray.fromhex(FEEDBACK_BODY_HEX)
-    expected[5] = 0x00  # no AUTH flag
+    expected[5] = 0x00  # no AUTH flag (instance 0 too)
+    expected[6:8] = b"\x00\x00"
     expected[-1] = 0x02  # above_threshold only
     assert data == bytes(expected)
     assert decode(data).message == Feedback(7, 3, False, True)
@@ -299,22 +340,23 @@ def test_worked_examples_in_docs_decode_as_described():
     blocks = [b.strip().split("\n") for b in section.split("```")[1::2]]
     hexdigits = set("0123456789abcdef")
     one_line = ["".join(ls) for ls in blocks if all(set(ln) <= hexdigits for ln in ls)]
-    assert len(one_line) == 3
-    decoded = [decode(bytes.fromhex(h), key=KEY, require_auth=True) for h in one_line]
-    assert decoded[0].message == Feedback(7, 3, True) and decoded[0].seq == 42
-    assert decoded[1].message == TrialReady(7, 4, "G1_4")
-    assert decoded[1].sender_role is Role.CONTROLLER
-    assert decoded[1].txn_id == decoded[0].txn_id == 0x1A2B3C4D and decoded[1].seq == 902
-    assert decoded[1].boot_id == decoded[0].peer_boot_id == CTL_BOOT and decoded[1].peer_boot_id == BOOT
-    assert decoded[1].hold_us == 1850  # the controller held the Feedback while the RIS switched
-    assert decoded[2].message == Trigger(7) and decoded[2].boot_id == BOOT and decoded[2].peer_boot_id == CTL_BOOT
-    assert one_line[0] == FEEDBACK_BODY_HEX + FEEDBACK_TAG_HEX
+    assert len(one_line) == 4
+    feedback, ack, reply, trigger = [decode(bytes.fromhex(h), key=KEY, require_auth=True) for h in one_line]
+    assert feedback.message == Feedback(7, 3, True) and feedback.seq == 42 and feedback.instance == 2
+    assert ack.message == Ack(6250) and ack.hold_us == 1000 and ack.seq == 902 and ack.instance == 0
+    assert reply.message == TrialReady(7, 4, "G1_4") and reply.sender_role is Role.CONTROLLER
+    assert reply.txn_id == ack.txn_id == feedback.txn_id == 0x1A2B3C4D and reply.seq == 903
+    assert reply.boot_id == feedback.peer_boot_id == CTL_BOOT and reply.peer_boot_id == BOOT
+    assert reply.hold_us == 6400  # the controller held the Feedback while the RIS switched
+    assert trigger.message == Trigger(7) and trigger.boot_id == BOOT and trigger.peer_boot_id == CTL_BOOT
+    assert trigger.instance == 2 and trigger.seq == 43
+    assert one_line[0] == FEEDBACK_BODY_HEX + FEEDBACK_TAG_HEX and one_line[1] == ACK_BODY_HEX + ACK_TAG_HEX
 
 
 def test_hold_us_is_a_replys_and_a_request_with_one_is_malformed():
     reply = encode(TrialReady(7, 4, "G1_4"), role=Role.CONTROLLER, boot_id=BOOT, seq=1, txn_id=5, hold_us=1850)
     assert decode(reply).hold_us == 1850
     request = bytearray(encode(Trigger(7), role=Role.UE, boot_id=BOOT, seq=1, txn_id=5))
-    struct.pack_into(">I", request, 30, 1850)  # the header's hold_us
+    struct.pack_into(">I", request, 32, 1850)  # the header's hold_us
     with pytest.raises(ProtocolError, match="hold_us"):
         decode(bytes(request))

@@ -58,8 +58,8 @@ def wire(msg, role=Role.UE, key=None):
 
 
 def raw(msg_type: int, payload: bytes) -> bytes:
-    """A version-2 header (role UE, no flags) and ``payload``, however wrong the payload is."""
-    head = struct.pack(">2sBBBBQQIIIH", b"RT", VERSION, msg_type, 2, 0, BOOT, PEER_BOOT, 1, 1, 0, len(payload))
+    """A version-3 header (role UE, instance 0, no flags) and ``payload``, however wrong the payload is."""
+    head = struct.pack(">2sBBBBHQQIIIH", b"RT", VERSION, msg_type, 2, 0, 0, BOOT, PEER_BOOT, 1, 1, 0, len(payload))
     return head + payload
 
 
@@ -149,7 +149,8 @@ def test_decoded_datagram_is_a_record_of_the_header_and_message():
     expected = Datagram(VERSION, MsgType.TRIGGER, Role.TOOL, 0, BOOT, PEER_BOOT, 3, 4, 0, Trigger(4), False)
     assert dg == expected and hash(dg) == hash(expected)
     assert (dg.version, dg.msg_type, dg.sender_role, dg.flags, dg.boot_id, dg.peer_boot_id, dg.seq, dg.txn_id,
-            dg.hold_us, dg.message, dg.authenticated) == tuple(expected)
+            dg.hold_us, dg.message, dg.authenticated, dg.instance) == tuple(expected)
+    assert decode(encode(Trigger(4), role=Role.UE, boot_id=BOOT, seq=3, txn_id=4, instance=7)).instance == 7
     assert dg.msg_type is MsgType.TRIGGER and dg.sender_role is Role.TOOL and dg.is_request
     assert not decode(wire(HelloReply())).is_request
     with pytest.raises(AttributeError):
@@ -180,7 +181,8 @@ def test_decode_refuses_every_malformed_header_field():
         data[:-1],
         data[:3] + b"\x7e" + data[4:],  # unknown message type
         data[:4] + b"\x09" + data[5:],  # unknown role
-        data[:6] + bytes(8) + data[14:],  # boot_id 0
+        data[:2] + b"\x02" + data[3:],  # protocol version 2 (a v2 peer)
+        data[:8] + bytes(8) + data[16:],  # boot_id 0
         b"\0" * (MAX_DATAGRAM + 1),  # longer than any datagram
     ]
     for d in bad:

@@ -26,6 +26,7 @@ from ris_core.net.protocol import (
     HelloReply,
     Measure,
     Move,
+    Ack,
     Nack,
     Readings,
     Role,
@@ -113,6 +114,7 @@ messages = st.one_of(
     st.builds(StatusReply, st.dictionaries(st.text(max_size=8), json_values, max_size=6)),
     st.builds(Telemetry, st.dictionaries(st.text(max_size=8), json_values, max_size=6)),
     st.builds(Nack, st.integers(0, 255), st.text(max_size=300)),
+    st.builds(Ack, u32),
     st.just(Hello()),
     st.just(HelloReply()),
 )
@@ -124,6 +126,7 @@ headers = st.fixed_dictionaries(
         "peer_boot_id": u64,
         "seq": u32,
         "txn_id": u32,
+        "instance": st.integers(0, 2**16 - 1),
     }
 )
 
@@ -135,12 +138,13 @@ def test_round_trip(msg, header, key):
     dg = decode(data, key=key, require_auth=key is not None)
     assert dg.message == msg
     assert type(dg.message) is type(msg)
-    assert (dg.sender_role, dg.boot_id, dg.peer_boot_id, dg.seq, dg.txn_id) == (
+    assert (dg.sender_role, dg.boot_id, dg.peer_boot_id, dg.seq, dg.txn_id, dg.instance) == (
         header["role"],
         header["boot_id"],
         header["peer_boot_id"],
         header["seq"],
         header["txn_id"],
+        header["instance"],
     )
     assert dg.version == VERSION
     assert dg.msg_type == msg.MSG_TYPE
@@ -172,7 +176,7 @@ def _check_decode(data: bytes, key: bytes | None = None) -> None:
         return
     again = encode(
         msg, role=dg.sender_role, boot_id=dg.boot_id, seq=dg.seq, txn_id=dg.txn_id,
-        peer_boot_id=dg.peer_boot_id, hold_us=dg.hold_us, key=key,
+        peer_boot_id=dg.peer_boot_id, hold_us=dg.hold_us, key=key, instance=dg.instance,
     )
     assert again == data
 
@@ -187,7 +191,7 @@ def test_random_bytes(data, key):
 @given(st.integers(0, 255), st.sampled_from(list(Role)), st.binary(max_size=120))
 def test_random_payload_under_valid_header(msg_type, role, payload):
     # Valid header, any type byte, arbitrary payload: exercises every payload parser.
-    data = struct.pack(">2sBBBBQQIIH", b"RT", VERSION, msg_type, role, 0, 1, 0, 1, 1, len(payload)) + payload
+    data = struct.pack(">2sBBBBHQQIIIH", b"RT", VERSION, msg_type, role, 0, 0, 1, 0, 1, 1, 0, len(payload)) + payload
     _check_decode(data)
 
 

@@ -203,7 +203,7 @@ async def test_duplicate_request_answered_from_cache(make, raw_socket):
     assert emu.counters["duplicates"] == 1
 
 
-async def test_duplicate_while_in_progress_is_dropped(make):
+async def test_duplicate_while_in_progress_is_acknowledged_and_not_resent(make):
     ris = await make(Role.EMULATOR)
     ctl = await make(Role.CONTROLLER, policy=RetransmissionPolicy(initial_rto_s=0.01, max_rto_s=0.02,
                                                                    max_tries=20))
@@ -212,7 +212,7 @@ async def test_duplicate_while_in_progress_is_dropped(make):
 
     async def slow_apply(request):
         calls.append(request)
-        await release.wait()  # the board takes its time; the controller retransmits meanwhile
+        await release.wait()  # the board takes its time; the controller is told so and re-asks
         return Applied.echo(request.message)
 
     ris.serve(slow_apply, {Role.CONTROLLER: ctl.local_address})
@@ -222,7 +222,9 @@ async def test_duplicate_while_in_progress_is_dropped(make):
     reply = await fut
     assert len(calls) == 1
     assert reply.message.config_id == 3 and list(reply.message.states) == [1, 0, 1]
-    assert ctl.counters["retransmissions"] >= 2
+    # acknowledged within the ack delay, long before the RTO: nothing was resent for loss
+    assert ctl.counters["retransmissions"] == 0 and ctl.counters["ack_waits"] == 1
+    assert ctl.counters["reasks"] == ris.counters["duplicates"] >= 2 and ris.counters["acks_sent"] >= 3
 
 
 async def test_timeout_after_max_tries(make):
@@ -272,7 +274,7 @@ async def test_malformed_and_unauthenticated_counted(make, raw_socket):
     ctl.serve(handler, {Role.UE: sock.getsockname()})
     head = dict(role=Role.UE, boot_id=1, txn_id=1, peer_boot_id=ctl.boot_id)
     sock.sendto(b"garbage", ctl.local_address)
-    sock.sendto(b"RT\x02" + bytes(30), ctl.local_address)
+    sock.sendto(b"RT\x03" + bytes(30), ctl.local_address)
     sock.sendto(encode(Trigger(1), seq=1, **head), ctl.local_address)
     sock.sendto(encode(Trigger(1), seq=2, key=bytes(32), **head), ctl.local_address)
     await until(lambda: ctl.counters["datagrams_in"] == 4)

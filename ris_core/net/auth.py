@@ -7,7 +7,7 @@ Three concerns, all stdlib and sans-IO except the key file helpers:
   ends up in a config dataclass or a log line does not leak.
 * tags: :func:`compute_tag` / :func:`verify_tag` over header+payload (constant-time compare).
 * replay: :class:`SeqWindow` is an RFC 6479-style sliding bitmap over one sender's ``seq``;
-  :class:`ReplayWindow` keeps one per sender role and enforces the boot_id rule (a datagram from an
+  :class:`ReplayWindow` keeps one per sender (role and instance) and enforces the boot_id rule (a datagram from an
   older boot of a role than the newest seen is rejected). Both are checked only after the tag has
   verified, otherwise a forged datagram could advance the window and lock out the real peer.
 """
@@ -314,25 +314,31 @@ class ReplayVerdict(enum.Enum):
         return self in (ReplayVerdict.NEW_PEER, ReplayVerdict.RESTARTED, ReplayVerdict.OK)
 
 
-class ReplayWindow:
-    """Anti-replay state for every sender, keyed by sender role.
+def _peer(role: object) -> object:
+    return role if isinstance(role, tuple) else int(role)  # a Role and its int are one sender
 
-    Each role has one live boot: the newest boot_id seen. A larger boot_id means the peer
+
+class ReplayWindow:
+    """Anti-replay state for every sender, keyed by sender: a role, or a (role, instance) pair
+    (several UEs are one role, told apart by the header's instance).
+
+    Each sender has one live boot: the newest boot_id seen. A larger boot_id means the peer
     restarted, so its window starts afresh; a smaller one is a replay of a previous life (or a
-    second process with the same role, which this protocol does not support) and is rejected.
+    second process with the same role and instance, which this protocol does not support) and is
+    rejected.
     """
 
     def __init__(self, window_size: int = 2048) -> None:
         self.window_size = window_size
-        self._peers: dict[int, tuple[int, SeqWindow]] = {}
+        self._peers: dict[object, tuple[int, SeqWindow]] = {}
 
     def newest_boot_id(self, role: int) -> int | None:
-        entry = self._peers.get(int(role))
+        entry = self._peers.get(_peer(role))
         return None if entry is None else entry[0]
 
     def check(self, role: int, boot_id: int, seq: int) -> ReplayVerdict:
         """Verdict :meth:`accept` would give, without changing state."""
-        entry = self._peers.get(int(role))
+        entry = self._peers.get(_peer(role))
         if entry is None:
             return ReplayVerdict.NEW_PEER
         newest, window = entry
@@ -348,7 +354,7 @@ class ReplayWindow:
         if verdict in (ReplayVerdict.NEW_PEER, ReplayVerdict.RESTARTED):
             window = SeqWindow(self.window_size)
             window.update(seq)
-            self._peers[int(role)] = (boot_id, window)
+            self._peers[_peer(role)] = (boot_id, window)
         elif verdict is ReplayVerdict.OK:
-            self._peers[int(role)][1].update(seq)
+            self._peers[_peer(role)][1].update(seq)
         return verdict

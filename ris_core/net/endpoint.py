@@ -9,9 +9,16 @@ the counters. It is driven the way aioquic drives a QUIC connection:
   ``send_notification(addr, message)``, ``cancel_request(txn_id)``;
 - ``datagrams_to_send(now)``: the ``(bytes, addr)`` pairs to transmit now;
 - ``get_timer()`` / ``handle_timer(now)``: when to call back, and the retransmission timers;
+- ``acknowledge(request, expected_s, now)``: tell the requester its request is being served and
+  how long it will take (the core also acknowledges by itself any request not answered within
+  ``policy.ack_delay_s``);
 - ``next_event()``: what happened (:class:`RequestReceived`, :class:`ReplyReceived`,
-  :class:`RequestFailed`, :class:`PeerSilent`, :class:`PeerRestarted`,
-  :class:`NotificationReceived`), in order.
+  :class:`RequestAcknowledged`, :class:`RequestFailed`, :class:`PeerSilent`, :class:`PeerRestarted`,
+  :class:`NotificationReceived`, :class:`VersionMismatch`, :class:`DatagramDropped`), in order.
+
+Peers are (role, instance) pairs: several UEs are one role, told apart by the header's instance,
+and each has its own replay window, boot and reply address (``reply_address`` takes a role for
+instance 0, or a (role, instance) pair).
 
 Nothing a peer sends can raise out of :meth:`EndpointCore.receive_datagram`: every datagram that
 is malformed, unauthenticated, replayed, addressed to another boot of ours, from a role with no
@@ -31,6 +38,11 @@ Rules it enforces (docs/protocol.md §5-§7):
 - A retransmitted request is answered from the reply cache, never executed twice.
 - Retransmission timeouts follow RFC 6298 per peer and request type, with Karn's rule and a
   capped backoff (:mod:`ris_core.net.transaction`).
+- A request acknowledged with an :class:`~ris_core.net.protocol.Ack` is not resent: the requester
+  waits for the announced service time plus one RTO, then asks again under the same txn_id (the
+  reply cache answers). An Ack for no request of ours, from a role that does not serve it, from
+  another boot than the one we address, or announcing more than ``MAX_SERVICE_S`` of its request
+  type is dropped (``bad_acks``); no Ack extends a wait past that bound.
 """
 
 from __future__ import annotations
@@ -38,24 +50,27 @@ from __future__ import annotations
 import secrets
 import time
 from collections import deque
-from dataclasses import dataclass
 from typing import Any
 
 from ris_core.net.auth import AuthenticationError, ReplayWindow
 from ris_core.errors import LocalProtocolError, RemoteProtocolError
 from ris_core.net.ratelimit import SourceLimiter
 from ris_core.net.protocol import (
-    EPHEMERAL_ROLES, REPLY_TYPES, REQUEST_TYPES, SENDERS, UNKNOWN_BOOT, HelloReply, Message, MsgType, Nack, NackCode, Role,
-    decode, frame,
+    EPHEMERAL_ROLES, MAX_SERVICE_S, REPLY_TYPES, REQUEST_TYPES, SENDERS, UNKNOWN_BOOT, VERSION, Ack, HelloReply, Message,
+    MsgType, Nack, NackCode, Role, WrongVersion, decode, frame,
 )
 from ris_core.net.transaction import CacheStatus, ReplyCache, RetransmissionPolicy, RttEstimator
+from ris_core.net.events import (
+    Addr, DatagramDropped, FailureReason, NotificationReceived, Peer, PeerRestarted, PeerSilent, ReplyReceived,
+    RequestAcknowledged, RequestFailed, RequestReceived, VersionMismatch,
+)
 
 __all__ = [
     "Addr", "EndpointCore", "RequestReceived", "ReplyReceived", "RequestFailed", "PeerSilent", "PeerRestarted",
-    "NotificationReceived", "DatagramDropped", "FailureReason", "COUNTER_NAMES", "new_boot_id",
+    "NotificationReceived", "DatagramDropped", "RequestAcknowledged", "VersionMismatch", "FailureReason",
+    "COUNTER_NAMES", "Peer", "new_boot_id",
 ]
 
-Addr = tuple[str, int]
 _U32 = 0xFFFF_FFFF
 
 COUNTER_NAMES = (
@@ -63,7 +78,11 @@ COUNTER_NAMES = (
     "boot_syncs",
     "retransmissions", "duplicates", "timeouts", "silences", "dropped_unknown_peer", "late_replies",
     "unmatched_replies", "handler_errors", "notifications", "peer_restarts", "wrong_boot_limited", "wrong_role",
+    "wrong_version", "acks_sent", "acks_received", "ack_waits", "reasks", "bad_acks",
 )
+# Roles that may serve each request type: the senders of its replies (an Ack from another is refused).
+_SERVERS = {t: frozenset().union(*(SENDERS[r] for r in REPLY_TYPES[t] if r is not MsgType.NACK)) for t in REQUEST_TYPES}
+_MAX_VERSION_WARNINGS = 64  # source addresses told about (one VersionMismatch each)
 
 
 def new_boot_id() -> int:
@@ -71,90 +90,13 @@ def new_boot_id() -> int:
     return max(time.time_ns() // 1000, 1)
 
 
-# --- events ----------------------------------------------------------------------------------------
-
-
-@dataclass(slots=True, eq=False)
-class RequestReceived:
-    """A new request (not a retransmission) to serve: answer it with
-    :meth:`EndpointCore.send_reply` (now or later), or :meth:`EndpointCore.decline` it."""
-
-    peer_role: Role
-    boot_id: int
-    txn_id: int
-    message: Message
-    authenticated: bool
-    addr: Addr  # the source address: for logs only, never for replies
-    received_at: float  # when it arrived: a reply tells the requester how long it was held
-
-    @property
-    def key(self) -> tuple[int, int, int]:
-        return (int(self.peer_role), self.boot_id, self.txn_id)
-
-
-@dataclass(slots=True)
-class ReplyReceived:
-    txn_id: int
-    peer_role: Role
-    boot_id: int
-    message: Message
-    rtt_s: float  # from the first transmission to this reply
-    hold_s: float = 0.0  # how long the peer says it held the request (within rtt_s)
-
-
-class FailureReason:
-    """Why a request failed (:class:`RequestFailed`)."""
-
-    TRIES = "tries"  # every try went unanswered
-    TIMEOUT = "timeout"  # the request's overall timeout passed
-    CLOSED = "closed"  # the endpoint was closed
-
-
-@dataclass(slots=True)
-class RequestFailed:
-    txn_id: int
-    request_type: MsgType
-    reason: str
-    detail: str
-
-
-@dataclass(slots=True)
-class PeerSilent:
-    """A persistent request went unanswered for a whole ladder of tries; it goes on."""
-
-    txn_id: int
-    request_type: MsgType
-    waited_s: float
-
-
-@dataclass(slots=True)
-class PeerRestarted:
-    peer_role: Role
-    boot_id: int
-
-
-@dataclass(slots=True)
-class DatagramDropped:
-    """A datagram acted on nothing; ``reason`` is the counter it went to (for debug logs)."""
-
-    reason: str
-    addr: Addr
-    detail: str = ""
-
-
-@dataclass(slots=True)
-class NotificationReceived:
-    peer_role: Role
-    boot_id: int
-    message: Message
-
-
 # --- the client side of one request ----------------------------------------------------------------
 
 
 class _Transaction:
     __slots__ = ("txn_id", "addr", "message", "request_type", "allowed", "peer_role", "started_at", "tries",
-                 "next_at", "deadline", "persist", "max_tries", "silences", "timeout_s", "karn_ok", "syncs")
+                 "next_at", "deadline", "persist", "max_tries", "silences", "timeout_s", "karn_ok", "syncs",
+                 "waiting", "wait_limit")
 
     def __init__(self, txn_id: int, addr: Addr, message: Message, now: float, peer_role: Role | None,
                  max_tries: int, timeout_s: float | None, persist: bool) -> None:
@@ -174,32 +116,52 @@ class _Transaction:
         self.silences = 0
         self.karn_ok = True  # False once sent twice: its reply is no RTT sample
         self.syncs = 0  # WRONG_BOOT answers, each followed by an immediate retransmission
+        self.waiting = False  # acknowledged: next_at is when to ask again, not a loss
+        self.wait_limit: float | None = None  # no Ack keeps it waiting past this (MAX_SERVICE_S)
+
 
     def due_at(self) -> float:
         return self.next_at if self.deadline is None or self.next_at < self.deadline else self.deadline
+
+
+class _Serving:
+    """A request being served: acknowledged yet, and with what expected time."""
+
+    __slots__ = ("request", "acked", "expected_s")
+
+    def __init__(self, request: RequestReceived) -> None:
+        self.request = request
+        self.acked = False
+        self.expected_s: float | None = None
 
 
 # --- the core ----------------------------------------------------------------------------------------
 
 
 class EndpointCore:
-    """See the module docstring. ``reply_address`` maps each requester role this endpoint serves
-    to the address its replies go to; requests from any other role are dropped unserved."""
+    """See the module docstring. ``reply_address`` maps each requester this endpoint serves (a
+    role, meaning instance 0, or a (role, instance) pair) to the address its replies go to;
+    requests from any other peer are dropped unserved. ``instance`` is this process's own."""
 
     def __init__(self, role: Role, *, boot_id: int | None = None, key: bytes | None = None,
-                 require_auth: bool = False, reply_address: dict[Role, Addr] | None = None,
+                 require_auth: bool = False, reply_address: dict[Any, Addr] | None = None,
                  policy: RetransmissionPolicy | None = None, reply_cache_size: int = 1024,
                  replay_window: int = 2048, first_txn_id: int | None = None, recent_txns: int = 1024,
-                 wrong_boot_limiter: SourceLimiter | None = None) -> None:
+                 wrong_boot_limiter: SourceLimiter | None = None, instance: int = 0,
+                 max_service_s: dict[MsgType, float] | None = None) -> None:
         if require_auth and key is None:
             raise ValueError("require_auth needs a key")
+        if type(instance) is not int or not 0 <= instance <= 0xFFFF:
+            raise ValueError("instance must be an integer in 0..65535")
         self.role = Role(role)
+        self.instance = instance
         self.boot_id = new_boot_id() if boot_id is None else boot_id
         self.policy = policy or RetransmissionPolicy()
-        self.reply_address: dict[Role, Addr] = {r: a for r, a in (reply_address or {}).items() if a is not None}
+        self.max_service_s = dict(MAX_SERVICE_S) | dict(max_service_s or {})
+        self.reply_address = reply_address or {}
         self.counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
-        self.peer_boot_ids: dict[Role, int] = {}
-        self.last_heard: dict[Role, float] = {}
+        self.peer_boots: dict[Peer, int] = {}
+        self.heard: dict[Peer, float] = {}
         self._key = key
         self._require_auth = require_auth
         self._seq = 0
@@ -211,10 +173,34 @@ class EndpointCore:
         self._recent_set: set[int] = set()
         self._rtt: dict[tuple[Addr, MsgType], RttEstimator] = {}
         self._cache = ReplyCache(reply_cache_size)
+        self._serving: dict[Any, _Serving] = {}  # requests not answered yet, oldest first
+        self._ack_due: deque[tuple[float, Any]] = deque()  # (when to acknowledge, key), in time order
+        self._service: dict[MsgType, RttEstimator] = {}  # our own service times (hold), per request type
+        self._version_warned: set[Addr] = set()
         self._replay = ReplayWindow(replay_window)
         self._wrong_boot_limiter = SourceLimiter() if wrong_boot_limiter is None else wrong_boot_limiter
         self._outbox: list[tuple[bytes, Addr]] = []
         self._events: deque[Any] = deque()
+
+    @property
+    def reply_address(self) -> dict[Peer, Addr]:
+        return self._reply_to
+
+    @reply_address.setter
+    def reply_address(self, table: dict[Any, Addr]) -> None:
+        self._reply_to: dict[Peer, Addr] = {
+            (Role(p), 0) if not isinstance(p, tuple) else (Role(p[0]), int(p[1])): tuple(a)
+            for p, a in table.items() if a is not None}
+
+    @property
+    def peer_boot_ids(self) -> dict[Role, int]:
+        """The boot of each peer role's instance 0 (``peer_boots`` has every instance)."""
+        return {r: b for (r, i), b in self.peer_boots.items() if i == 0}
+
+    @property
+    def last_heard(self) -> dict[Role, float]:
+        """When each peer role's instance 0 was last heard (``heard`` has every instance)."""
+        return {r: t for (r, i), t in self.heard.items() if i == 0}
 
     # --- the aioquic-shaped API --------------------------------------------------------------------
 
@@ -228,13 +214,32 @@ class EndpointCore:
 
     def get_timer(self) -> float | None:
         """When :meth:`handle_timer` must next be called (None: nothing pending)."""
-        return min((t.due_at() for t in self._pending.values()), default=None)
+        due = self._ack_due
+        while due and (entry := self._serving.get(due[0][1])) is None or due and entry.acked:
+            due.popleft()  # answered or acknowledged meanwhile
+        first = due[0][0] if due else None
+        if not self._pending:
+            return first
+        t = min(tx.due_at() for tx in self._pending.values())
+        return t if first is None or t < first else first
 
     def handle_timer(self, now: float) -> None:
+        due = self._ack_due
+        while due and due[0][0] <= now:
+            entry = self._serving.get(due.popleft()[1])
+            if entry is not None and not entry.acked:
+                self._send_ack(entry, self._expected(entry), now)
         for tx in [t for t in self._pending.values() if t.due_at() <= now]:
             if tx.deadline is not None and now >= tx.deadline:
                 what = f"no reply for {tx.timeout_s:g} s"
                 self._fail(tx, FailureReason.TIMEOUT, what)
+            elif tx.waiting and tx.next_at <= now:
+                # acknowledged, and the announced time plus an RTO passed: the reply was lost (or
+                # is late). Ask again under the same txn_id: the server's cache answers, or it
+                # acknowledges again. Not a loss of the request: no try, no backoff.
+                tx.waiting = False
+                self.counters["reasks"] += 1
+                self._transmit(tx, now, backoff=False)
             elif tx.tries >= tx.max_tries and not tx.persist:
                 self._fail(tx, FailureReason.TRIES, f"no reply after {tx.tries} tries")
             elif tx.next_at <= now:
@@ -292,7 +297,7 @@ class EndpointCore:
         if not isinstance(message, Message) or message.MSG_TYPE not in allowed:
             self.counters["handler_errors"] += 1
             message = Nack(NackCode.INTERNAL, f"bad reply type {type(message).__name__}")
-        addr = self.reply_address[request.peer_role]
+        addr = self._reply_to[request.peer]
         hold_us = 0 if now is None else min(max(int((now - request.received_at) * 1e6), 0), _U32)
         try:
             data = self._encode(message, request.txn_id, request.boot_id, hold_us)
@@ -301,11 +306,32 @@ class EndpointCore:
             message = Nack(NackCode.INTERNAL, "reply could not be encoded")
             data = self._encode(message, request.txn_id, request.boot_id, hold_us)
         self._outbox.append((data, addr))
-        self._cache.complete(request.key, message)
+        key = request.key
+        self._cache.complete(key, message)
+        if self._serving.pop(key, None) is not None and now is not None:
+            est = self._service.get(request.message.MSG_TYPE)
+            if est is None:
+                est = self._service[request.message.MSG_TYPE] = RttEstimator()
+            est.update(hold_us * 1e-6)
+
+    def acknowledge(self, request: RequestReceived, expected_s: float | None, now: float) -> bool:
+        """Tell the requester that ``request`` is being served and will take ``expected_s`` from
+        its arrival (None: unknown), so it stops resending it. For a server that knows its
+        service time (the emulator knows when the RIS is done); the core acknowledges any other
+        request not answered within ``policy.ack_delay_s`` itself. False if it is answered already.
+        Raises ``ValueError`` for a negative or non-finite ``expected_s``."""
+        if expected_s is not None and not 0.0 <= expected_s < _U32 * 1e-6:
+            raise ValueError(f"expected_s must be a finite time >= 0, not {expected_s!r}")
+        entry = self._serving.get(request.key)
+        if entry is None:
+            return False
+        self._send_ack(entry, expected_s, now)
+        return True
 
     def decline(self, request: RequestReceived) -> None:
         """Send nothing: a retransmission of ``request`` is served afresh."""
         self._cache.abandon(request.key)
+        self._serving.pop(request.key, None)
 
     def send_notification(self, addr: Addr, message: Message) -> None:
         """Fire and forget (e.g. :class:`~ris_core.net.protocol.Telemetry` to a monitor)."""
@@ -331,33 +357,38 @@ class EndpointCore:
             dg = decode(data, key=self._key, require_auth=self._require_auth)
         except AuthenticationError as exc:
             return self._drop("unauthenticated", addr, str(exc))
+        except WrongVersion as exc:
+            return self._wrong_version(addr, exc)
         except RemoteProtocolError as exc:
             return self._drop("malformed", addr, str(exc))
         role, boot, mtype = dg.sender_role, dg.boot_id, dg.msg_type
-        if role is self.role and boot == self.boot_id:
+        peer = (role, dg.instance)
+        if role is self.role and dg.instance == self.instance and boot == self.boot_id:
             return self._drop("replayed", addr, "our own datagram, reflected")
         request = mtype in REQUEST_TYPES
-        if request and role not in self.reply_address:
-            return self._drop("dropped_unknown_peer", addr, f"{role.name} is no peer of ours")
+        if request and peer not in self._reply_to:
+            return self._drop("dropped_unknown_peer", addr, f"{role.name} {dg.instance} is no peer of ours")
         if role not in SENDERS[mtype]:
             # e.g. an Apply from the UE: a mistake or a forgery; it acts on nothing, not even a Nack
             return self._drop("wrong_role", addr, f"{role.name} may not send {mtype.name}")
         if dg.peer_boot_id != self.boot_id and mtype is not MsgType.HELLO and not (
                 dg.peer_boot_id in self._previous_boots and not mtype.is_request and not mtype.is_notification):
             # (A reply to a request sent before our seq ran out is still ours: same process, memory intact.)
-            return self._wrong_boot(dg, addr, now)
+            return self._wrong_boot(dg, peer, addr, now)
         if dg.authenticated:
-            verdict = self._replay.accept(role, boot, dg.seq)
+            verdict = self._replay.accept(peer, boot, dg.seq)
             if not verdict.accepted:
                 return self._drop("replayed", addr, verdict.value)
-        if self.peer_boot_ids.get(role) != boot:
-            self._track_boot(role, boot)
-        self.last_heard[role] = now
+        if self.peer_boots.get(peer) != boot:
+            self._track_boot(peer, boot)
+        self.heard[peer] = now
         if request:
-            self._on_request(dg, addr, now)
+            self._on_request(dg, peer, addr, now)
         elif mtype.is_notification:
             self.counters["notifications"] += 1
-            self._events.append(NotificationReceived(role, boot, dg.message))
+            self._events.append(NotificationReceived(role, boot, dg.message, dg.instance))
+        elif mtype is MsgType.ACK:
+            self._on_ack(dg, addr, now)
         else:
             self._on_reply(dg, now)
 
@@ -365,7 +396,16 @@ class EndpointCore:
         self.counters[reason] += 1
         self._events.append(DatagramDropped(reason, addr, detail))
 
-    def _wrong_boot(self, dg: Any, source: Addr, now: float) -> None:
+    def _wrong_version(self, addr: Addr, exc: WrongVersion) -> None:
+        """Another protocol version: nothing we could answer is understood. Say so once per
+        source (the daemon logs one line), count every one."""
+        self._drop("wrong_version", addr, str(exc))
+        if addr not in self._version_warned and len(self._version_warned) < _MAX_VERSION_WARNINGS:
+            self._version_warned.add(addr)
+            self._events.append(VersionMismatch(addr, exc.version, f"peer at {addr[0]}:{addr[1]} speaks protocol "
+                                                                   f"v{exc.version}, this is v{VERSION}"))
+
+    def _wrong_boot(self, dg: Any, peer: Peer, source: Addr, now: float) -> None:
         """A datagram addressed to another boot of ours (or to none yet): act on nothing.
 
         ``unknown_boot`` counts first contacts (a sender that has not heard from us yet);
@@ -375,11 +415,11 @@ class EndpointCore:
         again on its timer)."""
         first = dg.peer_boot_id == UNKNOWN_BOOT
         self._drop("unknown_boot" if first else "stale_boot", source, f"{dg.msg_type.name} for boot {dg.peer_boot_id}")
-        addr = self.reply_address.get(dg.sender_role)
+        addr = self._reply_to.get(peer)
         if dg.msg_type in REQUEST_TYPES and addr is not None:
             # A configured peer's own address has its own budget only; every other source also
             # spends from a shared one, so spraying source addresses gains nothing.
-            stranger = source not in self.reply_address.values()
+            stranger = source not in self._reply_to.values()
             if not self._wrong_boot_limiter.allow(source, now, shared=stranger):
                 self.counters["wrong_boot_limited"] += 1
                 return
@@ -387,37 +427,102 @@ class EndpointCore:
             nack = Nack(NackCode.WRONG_BOOT, "addressed to another boot of this daemon")
             self._outbox.append((self._encode(nack, dg.txn_id, dg.boot_id), addr))
 
-    def _track_boot(self, role: Role, boot: int) -> None:
-        previous = self.peer_boot_ids.get(role)
+    def _track_boot(self, peer: Peer, boot: int) -> None:
+        previous = self.peer_boots.get(peer)
         if previous is not None and boot < previous:
             return  # an older boot, unauthenticated (with a key the replay window refused it)
-        self.peer_boot_ids[role] = boot
-        addr = self.reply_address.get(role)
+        self.peer_boots[peer] = boot
+        addr = self._reply_to.get(peer)
         if addr is not None:
             self._addr_boot[addr] = boot
-        if previous is None or role in EPHEMERAL_ROLES:
+        if previous is None or peer[0] in EPHEMERAL_ROLES:
             return
         self.counters["peer_restarts"] += 1
-        self._cache.forget_before(int(role), boot)
-        self._events.append(PeerRestarted(role, boot))
+        self._cache.forget_before(peer, boot)
+        self._events.append(PeerRestarted(peer[0], boot, peer[1]))
 
-    def _on_request(self, dg: Any, addr: Addr, now: float) -> None:
+    def _on_request(self, dg: Any, peer: Peer, addr: Addr, now: float) -> None:
         c = self.counters
-        reply_addr = self.reply_address[dg.sender_role]
+        reply_addr = self._reply_to[peer]
         if dg.msg_type is MsgType.HELLO:  # the endpoint's own business: stateless, never cached
             self._outbox.append((self._encode(HelloReply(), dg.txn_id, dg.boot_id), reply_addr))
             return
-        key = (int(dg.sender_role), dg.boot_id, dg.txn_id)
+        key = (peer, dg.boot_id, dg.txn_id)
         lookup = self._cache.begin(key)
         if lookup.status is CacheStatus.NEW:
-            self._events.append(RequestReceived(dg.sender_role, dg.boot_id, dg.txn_id, dg.message,
-                                                dg.authenticated, addr, now))
+            request = RequestReceived(dg.sender_role, dg.boot_id, dg.txn_id, dg.message, dg.authenticated, addr, now,
+                                      dg.instance)
+            serving = self._serving
+            serving[key] = _Serving(request)
+            if len(serving) > self._cache.max_entries:  # a handler that never answers: forget the oldest
+                del serving[next(iter(serving))]
+            self._ack_due.append((now + self.policy.ack_delay_s, key))
+            self._events.append(request)
             return
         c["duplicates"] += 1
         if lookup.status is CacheStatus.DONE:
             # the same reply with a fresh seq (the requester's replay window would drop the old one)
             self._outbox.append((self._encode(lookup.reply, dg.txn_id, dg.boot_id), reply_addr))
+        elif (entry := self._serving.get(key)) is not None:
+            # still being served and the requester resent it: its Ack was lost (or never sent)
+            self._send_ack(entry, entry.expected_s if entry.acked else self._expected(entry), now)
 
+    def _expected(self, entry: _Serving) -> float | None:
+        """Our expected service time of a request we did not announce one for: our past service
+        times of its type (mean + 2 deviations), None when unknown or already passed."""
+        est = self._service.get(entry.request.message.MSG_TYPE)
+        if est is None or est.srtt_s is None:
+            return None
+        expected = est.srtt_s + 2.0 * est.rttvar_s
+        return expected if expected > self.policy.ack_delay_s else None
+
+    def _send_ack(self, entry: _Serving, expected_s: float | None, now: float) -> None:
+        request = entry.request
+        entry.acked, entry.expected_s = True, expected_s
+        hold_us = min(max(int((now - request.received_at) * 1e6), 0), _U32)
+        ack = Ack(0 if expected_s is None else min(max(round(expected_s * 1e6), 1), _U32))
+        self._outbox.append((self._encode(ack, request.txn_id, request.boot_id, hold_us),
+                             self._reply_to[request.peer]))
+        self.counters["acks_sent"] += 1
+
+    def _on_ack(self, dg: Any, addr: Addr, now: float) -> None:
+        tx = self._pending.get(dg.txn_id)
+        if tx is None:
+            if dg.txn_id in self._recent_set:
+                self.counters["late_replies"] += 1  # overtaken by its reply, or after a timeout
+                return
+            return self._drop("bad_acks", addr, f"Ack for txn {dg.txn_id}, which we never sent")
+        role, rtype = dg.sender_role, tx.request_type
+        known = self._addr_boot.get(tx.addr)
+        if (role not in _SERVERS[rtype] or (tx.peer_role is not None and role != tx.peer_role)
+                or (known is not None and dg.boot_id != known)):
+            return self._drop("bad_acks", addr, f"Ack for {rtype.name} from {role.name} {dg.instance} (boot "
+                                                f"{dg.boot_id}), which is not its server")
+        bound = self.max_service_s.get(rtype, 0.0)
+        expected, hold = dg.message.expected_us * 1e-6, dg.hold_us * 1e-6
+        if expected > bound or hold > bound or not bound:
+            return self._drop("bad_acks", addr, f"Ack for {rtype.name} announces {max(expected, hold):g} s, "
+                                                f"bound {bound:g} s")
+        first = tx.wait_limit is None
+        if first:
+            tx.wait_limit = tx.started_at + bound
+        elif now >= tx.wait_limit:
+            return self._drop("bad_acks", addr, f"Ack for {rtype.name} after its {bound:g} s bound")
+        self.counters["acks_received"] += 1
+        self._addr_boot[tx.addr] = dg.boot_id
+        est = self._estimator(tx)
+        if tx.karn_ok:  # the Ack's round trip is a sample like a reply's (its hold taken out)
+            est.update(max(now - tx.started_at - hold, 0.0))
+            tx.karn_ok = False  # one sample per transaction
+        rto = est.rto_s(self.policy)
+        # a known time: ask again one RTO after it; unknown: after as long again as waited so far
+        # (a few cheap re-asks, each answered by a new Ack, for a service of any length)
+        wake = now + (max(expected - hold, 0.0) + rto if expected else max(rto, now - tx.started_at))
+        tx.next_at = min(wake, tx.wait_limit + rto)
+        tx.waiting = True
+        if first:
+            self.counters["ack_waits"] += 1
+            self._events.append(RequestAcknowledged(tx.txn_id, rtype, expected or None, now - tx.started_at))
     def _on_reply(self, dg: Any, now: float) -> None:
         tx = self._pending.get(dg.txn_id)
         if tx is None or dg.msg_type not in tx.allowed or (tx.peer_role is not None and dg.sender_role != tx.peer_role):
@@ -445,7 +550,7 @@ class EndpointCore:
             # the network's part of the round trip: the time the peer says it held the request
             # (e.g. the controller waiting for the RIS) is no reason to wait longer for a loss
             self._estimator(tx).update(max(rtt_s - hold_s, 0.0))
-        self._events.append(ReplyReceived(tx.txn_id, dg.sender_role, dg.boot_id, msg, rtt_s, hold_s))
+        self._events.append(ReplyReceived(tx.txn_id, dg.sender_role, dg.boot_id, msg, rtt_s, hold_s, dg.instance))
 
     # --- internals -----------------------------------------------------------------------------------
 
@@ -466,8 +571,9 @@ class EndpointCore:
         policy = self.policy
         rto = self._estimator(tx).rto_s(policy)
         # a lossy link costs a bounded factor (ris_core.net.transaction); a peer silent for a whole
-        # ladder is backed off to max_rto_s
-        tx.next_at = now + policy.wait_s(rto, tx.tries, tx.max_tries if tx.persist else None)
+        # ladder is backed off to max_rto_s. Plus the server's ack delay: a slow request is
+        # acknowledged before we would resend it (QUIC's PTO adds max_ack_delay the same way).
+        tx.next_at = now + policy.wait_s(rto, tx.tries, tx.max_tries if tx.persist else None) + policy.ack_delay_s
 
     def _fail(self, tx: _Transaction, reason: str, detail: str) -> None:
         self._pending.pop(tx.txn_id, None)
@@ -496,4 +602,5 @@ class EndpointCore:
             self._previous_boots.add(self.boot_id)
             self.boot_id = max(self.boot_id + 1, new_boot_id())
             self._seq = 1
-        return frame(message, self.role, self.boot_id, peer_boot_id, self._seq, txn_id, hold_us, self._key)
+        return frame(message, self.role, self.boot_id, peer_boot_id, self._seq, txn_id, hold_us, self._key,
+                     self.instance)

@@ -1,21 +1,25 @@
-"""Wire protocol of the testbed, version 2: one strict binary format for every UDP datagram (sans-IO).
+"""Wire protocol of the testbed, version 3: one strict binary format for every UDP datagram (sans-IO).
 
 Layout (big-endian; full byte tables in ``docs/protocol.md``)::
 
-    0  magic "RT"       2    14 peer_boot_id u64  8
-    2  version u8 = 2   1    22 seq          u32  4
-    3  msg_type u8      1    26 txn_id       u32  4
-    4  sender_role u8   1    30 hold_us      u32  4
-    5  flags u8         1    34 payload_len  u16  2
-    6  boot_id u64      8    36 payload      payload_len bytes
-                             .. tag          32 bytes HMAC-SHA256(header+payload) if flags bit0
+    0  magic "RT"       2    16 peer_boot_id u64  8
+    2  version u8 = 3   1    24 seq          u32  4
+    3  msg_type u8      1    28 txn_id       u32  4
+    4  sender_role u8   1    32 hold_us      u32  4
+    5  flags u8         1    36 payload_len  u16  2
+    6  instance u16     2    38 payload      payload_len bytes
+    8  boot_id u64      8    .. tag          32 bytes HMAC-SHA256(header+payload) if flags bit0
 
-``boot_id`` is the sender's boot; ``peer_boot_id`` is the *receiver's* boot as the sender knows it
+``instance`` tells processes of one role apart (which UE of several; 0 for a single one): replay
+and boot state are kept per (role, instance). ``boot_id`` is the sender's boot; ``peer_boot_id`` is the *receiver's* boot as the sender knows it
 (0: not known yet). A receiver refuses everything addressed to another of its lives, so datagrams
 recorded before it restarted cannot act on it afterwards (docs/protocol.md §5, like DTLS epochs).
 ``hold_us`` is, in a reply, how long the server held the request before answering (QUIC's ack
 delay): the requester takes it out of its round-trip samples, so a Feedback that waits for the
 RIS to switch does not make every later retransmission wait as long.
+
+A datagram of another version raises :class:`WrongVersion` (a RemoteProtocolError naming both
+versions), so a daemon can say in one line that its peer speaks another protocol.
 
 Bit 7 of ``msg_type`` marks a reply. The messages, their payloads and who may send them are a
 table (:mod:`ris_core.net.wire.messages`, built from the field codecs of :mod:`ris_core.net.wire.fields`);
@@ -35,8 +39,9 @@ from ris_core.net.auth import TAG_SIZE, AuthenticationError, compute_tag, verify
 from ris_core.errors import LocalProtocolError, ProtocolError, RemoteProtocolError
 from ris_core.net.wire.fields import pack_states, unpack_states
 from ris_core.net.wire.messages import (
-    EPHEMERAL_ROLES, FEEDBACK_ABOVE_THRESHOLD, FEEDBACK_WORSE, MAX_BITS_PER_ELEMENT, MAX_DATAGRAM, MAX_LABEL_BYTES,
-    MAX_NACK_TEXT_BYTES, MAX_READINGS, MESSAGE_CLASSES, REPLY_BIT, REPLY_TYPES, REQUEST_TYPES, SENDERS, Applied, Apply,
+    EPHEMERAL_ROLES, FEEDBACK_ABOVE_THRESHOLD, FEEDBACK_WORSE, MAX_BITS_PER_ELEMENT, MAX_DATAGRAM,
+    MAX_LABEL_BYTES, MAX_NACK_TEXT_BYTES, MAX_READINGS, MAX_SERVICE_S, MESSAGE_CLASSES, REPLY_BIT, REPLY_TYPES,
+    REQUEST_TYPES, SENDERS, Ack, Applied, Apply,
     Arrived, Feedback, Finished, FinishReason, Hello, HelloReply, Measure, Message, Move, MsgType, Nack, NackCode,
     Readings, Role, RunStarted, StartRun, StatusReply, StatusRequest, Telemetry, TrialReady, Trigger,
 )
@@ -49,19 +54,29 @@ __all__ = [
     "REPLY_BIT", "UNKNOWN_BOOT", "Role", "EPHEMERAL_ROLES", "MsgType", "FinishReason", "NackCode",
     "Message", "Apply", "Applied", "Measure", "Readings", "Move", "Arrived", "Trigger", "TrialReady",
     "Feedback", "Finished", "StartRun", "RunStarted", "StatusRequest", "StatusReply", "Telemetry", "Nack",
-    "Hello", "HelloReply", "Datagram", "REPLY_TYPES", "REQUEST_TYPES", "SENDERS", "MESSAGE_CLASSES", "encode",
-    "frame", "decode", "pack_states", "unpack_states", "AuthenticationError", "ProtocolError", "LocalProtocolError",
-    "RemoteProtocolError",
+    "Hello", "HelloReply", "Ack", "Datagram", "REPLY_TYPES", "REQUEST_TYPES", "SENDERS", "MESSAGE_CLASSES",
+    "MAX_SERVICE_S", "MAX_INSTANCE", "encode", "frame", "decode", "pack_states",
+    "unpack_states", "AuthenticationError", "ProtocolError", "LocalProtocolError", "RemoteProtocolError",
+    "WrongVersion",
 ]
 
 MAGIC = b"RT"
-VERSION = 2
-_HEADER = struct.Struct(">2sBBBBQQIIIH")
-HEADER_SIZE = _HEADER.size  # 36
+VERSION = 3
+_HEADER = struct.Struct(">2sBBBBHQQIIIH")
+HEADER_SIZE = _HEADER.size  # 38
 assert HEADER_SIZE == _HEADER_SIZE and TAG_SIZE == 32  # MAX_READINGS is computed with these
 FLAG_AUTH = 0x01
 _FLAGS_KNOWN = FLAG_AUTH
 UNKNOWN_BOOT = 0  # peer_boot_id of a sender that has not heard from the receiver yet
+MAX_INSTANCE = 0xFFFF
+
+
+class WrongVersion(RemoteProtocolError):
+    """A datagram of another protocol version: ``version`` is the peer's."""
+
+    def __init__(self, version: int) -> None:
+        super().__init__(f"peer speaks protocol v{version}, this is v{VERSION}")
+        self.version = version
 
 _U32, _U64 = 0xFFFF_FFFF, 0xFFFF_FFFF_FFFF_FFFF
 _ROLE_BY_VALUE: dict[int, Role] = {int(r): r for r in Role}
@@ -84,6 +99,7 @@ class Datagram(NamedTuple):
     hold_us: int
     message: Message
     authenticated: bool = False
+    instance: int = 0  # last, so positional construction of a v2-shaped record still works
 
     @property
     def is_request(self) -> bool:
@@ -95,7 +111,7 @@ _DECODERS = {int(t): (t, cls.decode_payload) for t, cls in MESSAGE_CLASSES.items
 
 
 def encode(msg: Message, *, role: Role | int, boot_id: int, seq: int, txn_id: int, peer_boot_id: int = UNKNOWN_BOOT,
-           hold_us: int = 0, key: bytes | None = None) -> bytes:
+           hold_us: int = 0, key: bytes | None = None, instance: int = 0) -> bytes:
     """Encode ``msg`` as one datagram; with ``key`` the AUTH flag is set and a tag appended.
 
     Raises :class:`LocalProtocolError` if a header field is out of range or the datagram would
@@ -116,15 +132,16 @@ def encode(msg: Message, *, role: Role | int, boot_id: int, seq: int, txn_id: in
         seq = _uint("seq", seq, _U32)
         txn_id = _uint("txn_id", txn_id, _U32)
         hold_us = _uint("hold_us", hold_us, _U32)
+        instance = _uint("instance", instance, MAX_INSTANCE)
     except (ValueError, TypeError) as exc:
         raise LocalProtocolError(f"cannot encode header: {exc}") from None
     if key is not None and not key:
         raise LocalProtocolError("empty key")
-    return frame(msg, sender, boot_id, peer_boot_id, seq, txn_id, hold_us, key)
+    return frame(msg, sender, boot_id, peer_boot_id, seq, txn_id, hold_us, key, instance)
 
 
 def frame(msg: Message, role: Role, boot_id: int, peer_boot_id: int, seq: int, txn_id: int, hold_us: int,
-          key: bytes | None) -> bytes:
+          key: bytes | None, instance: int = 0) -> bytes:
     """:func:`encode` for a caller whose header fields are its own and in range (an endpoint's
     counters, a txn_id it read from a datagram): only the size limit is checked. It exists for the
     endpoint core, which frames every datagram of the loop."""
@@ -133,8 +150,8 @@ def frame(msg: Message, role: Role, boot_id: int, peer_boot_id: int, seq: int, t
     total = HEADER_SIZE + len(payload) + (0 if key is None else TAG_SIZE)
     if total > MAX_DATAGRAM:
         raise LocalProtocolError(f"{msg.MSG_TYPE.name} needs {total} bytes, more than the {MAX_DATAGRAM}-byte limit")
-    data = _HEADER.pack(MAGIC, VERSION, msg.MSG_TYPE, role, flags, boot_id, peer_boot_id, seq, txn_id, hold_us,
-                        len(payload)) + payload
+    data = _HEADER.pack(MAGIC, VERSION, msg.MSG_TYPE, role, flags, instance, boot_id, peer_boot_id, seq, txn_id,
+                        hold_us, len(payload)) + payload
     if key is not None:
         data += compute_tag(key, data)
     return data
@@ -158,13 +175,15 @@ def decode(data: bytes, *, key: bytes | None = None, require_auth: bool = False)
         data = bytes(data)
     if len(data) > MAX_DATAGRAM:
         raise RemoteProtocolError(f"datagram of {len(data)} bytes exceeds {MAX_DATAGRAM}")
+    # magic and version first: a v2 datagram (36-byte header) is refused as another version, not as short
+    if data[:2] != MAGIC:
+        raise RemoteProtocolError("bad magic")
+    if len(data) > 2 and data[2] != VERSION:
+        raise WrongVersion(data[2])
     if len(data) < HEADER_SIZE:
         raise RemoteProtocolError(f"datagram of {len(data)} bytes is shorter than the header")
-    magic, version, msg_type, role, flags, boot_id, peer_boot_id, seq, txn_id, hold_us, plen = _HEADER.unpack_from(data)
-    if magic != MAGIC:
-        raise RemoteProtocolError("bad magic")
-    if version != VERSION:
-        raise RemoteProtocolError(f"unsupported protocol version {version}")
+    (_, _, msg_type, role, flags, instance, boot_id, peer_boot_id, seq, txn_id, hold_us,
+     plen) = _HEADER.unpack_from(data)
     if flags & ~_FLAGS_KNOWN:
         raise RemoteProtocolError(f"reserved flag bits set (0x{flags:02x})")
     tagged = bool(flags & FLAG_AUTH)
@@ -195,4 +214,4 @@ def decode(data: bytes, *, key: bytes | None = None, require_auth: bool = False)
     except _PARSE_ERRORS as exc:
         raise RemoteProtocolError(f"{mtype.name}: malformed payload ({exc})") from None
     return _new_datagram(Datagram, (VERSION, mtype, sender, flags, boot_id, peer_boot_id, seq, txn_id, hold_us,
-                                    message, tagged))
+                                    message, tagged, instance))

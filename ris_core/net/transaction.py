@@ -43,6 +43,10 @@ class RetransmissionPolicy:
     tries each wait one RTO: on a lossy link they are independent losses, and doubling there is
     what makes loss expensive. From then on the wait doubles per try up to ``backoff_cap`` times
     the RTO, for a peer that is busy or down. ``granularity_s`` is RFC 6298's G.
+
+    ``ack_delay_s`` is QUIC's max_ack_delay: a server acknowledges a request it has not answered
+    within it (docs/protocol.md §7), and a requester waits that much longer than the RTO before it
+    resends, so a slow reply is acknowledged before the requester gives it up for lost.
     """
 
     initial_rto_s: float = 0.05
@@ -52,15 +56,17 @@ class RetransmissionPolicy:
     backoff_cap: float = 4.0
     steady_tries: int = 3
     granularity_s: float = 0.001
+    ack_delay_s: float = 0.001
 
     def __post_init__(self) -> None:
-        values = (self.initial_rto_s, self.min_rto_s, self.max_rto_s, self.backoff_cap, self.granularity_s)
+        values = (self.initial_rto_s, self.min_rto_s, self.max_rto_s, self.backoff_cap, self.granularity_s,
+                  self.ack_delay_s)
         if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
             raise ValueError("retransmission policy values must be finite numbers")
         if not 0 < self.min_rto_s <= self.max_rto_s:
             raise ValueError("need 0 < min_rto_s <= max_rto_s")
-        if self.initial_rto_s <= 0 or self.granularity_s < 0:
-            raise ValueError("initial_rto_s must be > 0 and granularity_s >= 0")
+        if self.initial_rto_s <= 0 or self.granularity_s < 0 or self.ack_delay_s < 0:
+            raise ValueError("initial_rto_s must be > 0, granularity_s and ack_delay_s >= 0")
         if type(self.max_tries) is not int or self.max_tries < 1:
             raise ValueError("max_tries must be an integer >= 1")
         if self.backoff_cap < 1:
@@ -116,7 +122,7 @@ class RttEstimator:
 # ---------------------------------------------------------------------------------------------
 # server side
 
-RequestKey = tuple[int, int, int]  # (sender role, boot_id, txn_id)
+RequestKey = tuple[Hashable, int, int]  # (sender: role and instance, boot_id, txn_id)
 
 
 class CacheStatus(enum.Enum):
@@ -184,10 +190,10 @@ class ReplyCache:
     def in_progress(self, key: Hashable) -> bool:
         return self._entries.get(key, None) is _IN_PROGRESS
 
-    def forget_before(self, role: int, boot_id: int) -> int:
-        """Drop entries of ``role`` from boots older than ``boot_id`` (the peer restarted)."""
+    def forget_before(self, peer: Hashable, boot_id: int) -> int:
+        """Drop entries of ``peer`` (a key's first item) from boots older than ``boot_id`` (it restarted)."""
         stale = [k for k in self._entries
-                 if isinstance(k, tuple) and len(k) == 3 and k[0] == role and k[1] < boot_id]
+                 if isinstance(k, tuple) and len(k) == 3 and k[0] == peer and k[1] < boot_id]
         for k in stale:
             del self._entries[k]
         return len(stale)

@@ -28,7 +28,7 @@ from typing import Any
 
 from ris_core.net.endpoint import (
     COUNTER_NAMES, Addr, DatagramDropped, EndpointCore, FailureReason, NotificationReceived, PeerRestarted, PeerSilent, ReplyReceived,
-    RequestFailed, RequestReceived, new_boot_id,
+    RequestAcknowledged, RequestFailed, RequestReceived, VersionMismatch, new_boot_id,
 )
 from ris_core.errors import DeviceError
 from ris_core.log import get_logger
@@ -236,10 +236,11 @@ class UdpEndpoint:
         """Dispatch the core's events, then send what the core has to send.
 
         A reply or request made while events are dispatched (a handler answering at once) is sent
-        by the flush that dispatches, after the loop. The timer is not re-armed here: only a new
-        request (:meth:`request`) or a retransmission (:meth:`_on_timer`) can bring the core's
-        next deadline earlier; a datagram received only ends or delays transactions, and while
-        one is pending a timer is armed no later than its deadline. (Measured: 7 % of the loop.)"""
+        by the flush that dispatches, after the loop. The timer is re-armed only when a deadline may
+        have come earlier: a new request (:meth:`request`), a retransmission (:meth:`_on_timer`), a
+        request received and not answered at once (its Ack is due), an Ack received (the re-ask
+        time); any other datagram only ends or delays transactions, and while one is pending a timer
+        is armed no later than its deadline. (Re-arming on every datagram measured 7 % of the loop.)"""
         if self._dispatching:
             return
         self._dispatching = True
@@ -264,6 +265,7 @@ class UdpEndpoint:
 
     def _dispatch(self) -> None:
         core = self.core
+        rearm = False
         while (ev := core.next_event()) is not None:
             kind = type(ev)
             if kind is ReplyReceived:
@@ -272,6 +274,7 @@ class UdpEndpoint:
                     entry[0].set_result(ev)
             elif kind is RequestReceived:
                 self._serve(ev)
+                rearm = True
             elif kind is RequestFailed:
                 entry = self._waiters.pop(ev.txn_id, None)
                 if entry is not None and not entry[0].done():
@@ -290,6 +293,12 @@ class UdpEndpoint:
                 self._log.debug("drop", reason=ev.reason, source=ev.addr, detail=ev.detail)
             elif kind is NotificationReceived and self.on_notification is not None:
                 self._call("on_notification", self.on_notification, ev)
+            elif kind is RequestAcknowledged:
+                rearm = True
+            elif kind is VersionMismatch:
+                self._log.warning("wrong_version", detail=ev.detail)  # once per source address
+        if rearm:
+            self._arm_timer()
 
     def _call(self, what: str, fn: Callable[..., Any], *args: Any) -> None:
         try:

@@ -19,7 +19,7 @@ from ris_core.errors import LocalProtocolError
 from ris_core.net.wire import fields as F
 
 MAX_DATAGRAM = 8192  # whole datagram, header and tag included
-HEADER_SIZE = 36
+HEADER_SIZE = 38
 MAX_LABEL_BYTES = 32
 MAX_NACK_TEXT_BYTES = 255
 MAX_BITS_PER_ELEMENT = 4
@@ -66,6 +66,7 @@ class MsgType(enum.IntEnum):
     ARRIVED = 0xB0
     TRIAL_READY = 0xC0
     FINISHED = 0xC1
+    ACK = 0x80  # work in progress: the final reply will follow (docs/protocol.md §7)
     NACK = 0xFF
 
     @property
@@ -524,6 +525,19 @@ class Nack(Message):
     WIRE = (("code", F.Code(NackCode, strict=False)), ("text", F.Text()))
 
 
+@_message(MsgType.ACK)
+class Ack(Message):
+    """Server -> requester: the request of this ``txn_id`` is being served; stop retransmitting it.
+
+    ``expected_us`` is the server's expected service time, counted from when it received the
+    request (0: unknown); the header's ``hold_us`` is how long it held the request before this Ack.
+    The final reply follows; the requester asks again (same txn_id) if it does not arrive about
+    one RTO after the announced time (docs/protocol.md §7)."""
+
+    expected_us: int = 0
+    WIRE = (("expected_us", U32),)
+
+
 @_message(MsgType.STATUS_REQUEST)
 class StatusRequest(Message):
     """Any -> any daemon: report counters and state. Reply: :class:`StatusReply`."""
@@ -542,7 +556,7 @@ class HelloReply(Message):
 MESSAGE_CLASSES: dict[MsgType, type[Message]] = {
     cls.MSG_TYPE: cls
     for cls in (Apply, Applied, Measure, Readings, Move, Arrived, Trigger, TrialReady, Feedback, Finished,
-                StartRun, RunStarted, StatusRequest, StatusReply, Telemetry, Nack, Hello, HelloReply)
+                StartRun, RunStarted, StatusRequest, StatusReply, Telemetry, Nack, Hello, HelloReply, Ack)
 }
 
 # Which replies answer which request (Nack answers any).
@@ -565,7 +579,7 @@ _RIS = _SOUNDER = _POSITIONER = frozenset({Role.EMULATOR, Role.DEVICE})  # the e
 # the UE measures, moves and drives the loop. The endpoint core drops (and counts, ``wrong_role``)
 # a datagram whose header role is not listed for its type, before it acts on anything.
 SENDERS: dict[MsgType, frozenset[Role]] = {
-    MsgType.HELLO: _ANY, MsgType.HELLO_REPLY: _ANY, MsgType.NACK: _ANY,
+    MsgType.HELLO: _ANY, MsgType.HELLO_REPLY: _ANY, MsgType.NACK: _ANY, MsgType.ACK: _DAEMONS,
     MsgType.STATUS_REQUEST: _ANY, MsgType.STATUS_REPLY: _DAEMONS,
     MsgType.START_RUN: frozenset({Role.UE}), MsgType.RUN_STARTED: frozenset({Role.CONTROLLER}),
     MsgType.APPLY: frozenset({Role.CONTROLLER}), MsgType.APPLIED: _RIS,
@@ -576,3 +590,13 @@ SENDERS: dict[MsgType, frozenset[Role]] = {
     MsgType.TELEMETRY: frozenset({Role.CONTROLLER, Role.UE, Role.EMULATOR}),
 }
 assert set(SENDERS) == set(MsgType) == set(MESSAGE_CLASSES)
+
+# The longest service a requester waits for once the server acknowledged a request (docs/protocol.md
+# §7): an Ack announcing more is refused, and no Ack stretches a wait beyond it. Hello is never
+# acknowledged (the endpoint answers it at once). A table moving metres, a board switching and
+# a sounder averaging take seconds; beyond these, something is wrong and the request times out.
+MAX_SERVICE_S: dict[MsgType, float] = {
+    MsgType.HELLO: 0.0, MsgType.STATUS_REQUEST: 2.0, MsgType.START_RUN: 30.0, MsgType.APPLY: 10.0,
+    MsgType.MEASURE: 30.0, MsgType.MOVE: 120.0, MsgType.TRIGGER: 10.0, MsgType.FEEDBACK: 10.0,
+}
+assert set(MAX_SERVICE_S) == set(REQUEST_TYPES)
