@@ -283,6 +283,11 @@ class EndpointCore:
         self._pending[txn_id] = tx
         return txn_id
 
+    def rto_s(self, addr: Addr, request_type: MsgType) -> float:
+        """The retransmission timeout now in force for ``request_type`` requests to ``addr``."""
+        est = self._rtt.get((tuple(addr), MsgType(request_type)))
+        return (est or RttEstimator()).rto_s(self.policy)
+
     def cancel_request(self, txn_id: int) -> bool:
         tx = self._pending.pop(txn_id, None)
         if tx is None:
@@ -515,9 +520,15 @@ class EndpointCore:
             est.update(max(now - tx.started_at - hold, 0.0))
             tx.karn_ok = False  # one sample per transaction
         rto = est.rto_s(self.policy)
-        # a known time: ask again one RTO after it; unknown: after as long again as waited so far
-        # (a few cheap re-asks, each answered by a new Ack, for a service of any length)
-        wake = now + (max(expected - hold, 0.0) + rto if expected else max(rto, now - tx.started_at))
+        # A known time: the reply should arrive (expected - hold) after this Ack did, as it travels
+        # the same way; allow it the RTO's margin for variance (RTO - SRTT, at least G), so the
+        # re-ask's round trip still ends within about one RTO of the announced time. Unknown: ask
+        # again after as long as waited so far (a few doubling re-asks, each answered by an Ack).
+        if expected:
+            margin = rto if est.srtt_s is None else max(rto - est.srtt_s, self.policy.granularity_s)
+            wake = now + max(expected - hold, 0.0) + margin
+        else:
+            wake = now + max(rto, now - tx.started_at)
         tx.next_at = min(wake, tx.wait_limit + rto)
         tx.waiting = True
         if first:
