@@ -33,7 +33,7 @@ from ris_core.net.auth import TAG_SIZE
 from ris_core.net.protocol import HEADER_SIZE, MAX_DATAGRAM, Telemetry
 
 __all__ = ["TELEMETRY_VERSION", "MAX_PAYLOAD", "MAX_STATES_SENT", "TelemetryBatcher", "encode_states",
-           "decode_states", "states_text", "num", "ENDPOINT_DROPS", "Decimator", "SAMPLES_PER_BATCH", "SOURCES",
+           "decode_states", "states_text", "num", "ENDPOINT_DROPS", "ENDPOINT_COUNTERS", "Decimator", "SAMPLES_PER_BATCH", "SOURCES",
            "MAX_TEXT", "MAX_PATH_TEXT", "TelemetryError", "validate_batch"]
 
 TELEMETRY_VERSION = 1
@@ -56,8 +56,15 @@ MAX_TEXT = 64
 # A run's output directory, as the ue-agent was given it: longer printable text.
 MAX_PATH_TEXT = 512
 
-# The endpoint counters that are datagrams dropped on arrival (docs/protocol.md §6), summed as "drops".
-ENDPOINT_DROPS = ("malformed", "unauthenticated", "replayed", "stale_boot", "dropped_unknown_peer", "wrong_role")
+# The endpoint counters that are datagrams dropped on arrival (docs/protocol.md §6), summed as "drops"
+# (bad_acks are drops too, but shown on their own: they say whether someone forges Acks).
+ENDPOINT_DROPS = ("malformed", "unauthenticated", "replayed", "stale_boot", "dropped_unknown_peer", "wrong_role",
+                  "wrong_version")
+# The endpoint counters a daemon reports in its telemetry state and the live view and /metrics sum
+# over the daemons: this list is the one place to add one (docs/protocol.md §7 for the Ack ones).
+# retransmissions are resends after a timeout with no Ack: on a link without loss, 0.
+ENDPOINT_COUNTERS = ("retransmissions", "drops", "timeouts", "silences", "send_errors",
+                     "acks_sent", "acks_received", "ack_waits", "reasks", "bad_acks")
 
 
 def encode_states(states: Any) -> str:
@@ -306,7 +313,7 @@ def _counters(v: Any) -> dict[str, int]:
     return _known_fields(v, {k: _count for k in _COUNTERS})
 
 
-_COUNTERS = ("retransmissions", "drops", "timeouts", "silences", "send_errors")  # endpoint_summary's
+_COUNTERS = ENDPOINT_COUNTERS  # endpoint_summary's
 
 # Each event kind: the fields after the kind, then those a daemon may leave off (older senders).
 # A field beyond those, or an event of a kind not listed (a newer daemon's), is not kept.

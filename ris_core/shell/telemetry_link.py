@@ -26,7 +26,7 @@ from ris_core.log import get_logger
 from ris_core.records.results import read_rows
 from ris_core.records.summary import run_arrays
 from ris_core.net.protocol import Role
-from ris_core.net.telemetry import ENDPOINT_DROPS, TelemetryBatcher, num
+from ris_core.net.telemetry import ENDPOINT_COUNTERS, ENDPOINT_DROPS, TelemetryBatcher, num
 
 __all__ = ["TelemetryLink", "telemetry_link", "endpoint_summary", "recorded_positions"]
 
@@ -34,12 +34,10 @@ log = get_logger("telemetry")
 
 
 def endpoint_summary(counters: Mapping[str, int]) -> dict[str, int]:
-    """The endpoint counters the live view shows: retransmissions, drops (datagrams refused on
-    arrival, summed), timeouts and silent peers."""
-    return {"retransmissions": counters.get("retransmissions", 0),
-            "drops": sum(counters.get(k, 0) for k in ENDPOINT_DROPS),
-            "timeouts": counters.get("timeouts", 0), "silences": counters.get("silences", 0),
-            "send_errors": counters.get("send_errors", 0)}
+    """The endpoint counters the live view shows (``ENDPOINT_COUNTERS``): retransmissions, drops
+    (datagrams refused on arrival, summed), timeouts, silent peers, send errors and the Acks'."""
+    return {k: sum(counters.get(d, 0) for d in ENDPOINT_DROPS) if k == "drops" else counters.get(k, 0)
+            for k in ENDPOINT_COUNTERS}
 
 
 def recorded_positions(results_csv, positions, strategy: str, threshold_dbm: float, start: int) -> list[list]:

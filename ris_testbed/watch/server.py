@@ -176,9 +176,14 @@ class _Metrics:
             if value is not None and math.isfinite(value):
                 yield gauge(name, doc, value)
         c = st.counters()
-        for key, doc in (("retransmissions", "requests sent again, summed over the daemons"),
+        for key, doc in (("retransmissions", "requests sent again after a timeout with no Ack, summed over the daemons"),
                          ("drops", "datagrams the daemons refused on arrival"),
-                         ("timeouts", "requests that failed")):
+                         ("timeouts", "requests that failed"),
+                         ("acks_sent", "Acks sent for requests still being served"),
+                         ("acks_received", "Acks accepted: requests not resent while served"),
+                         ("ack_waits", "requests acknowledged at least once"),
+                         ("reasks", "acknowledged requests asked again after the announced time"),
+                         ("bad_acks", "Acks refused: for no request, from no server, or beyond the bound")):
             yield counter(f"ris_watch_{key}", doc, c[key])
         for key, doc in (("telemetry_batches", "telemetry batches received"),
                          ("telemetry_lost", "telemetry batches lost on the way (gaps in seq)"),

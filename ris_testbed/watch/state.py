@@ -24,14 +24,15 @@ from typing import Any
 
 import numpy as np
 
-from ris_core.net.telemetry import SOURCES, decode_states, validate_batch
+from ris_core.net.telemetry import ENDPOINT_COUNTERS, SOURCES, decode_states, validate_batch
 
 __all__ = ["WatchState", "SOURCES", "RATE_WINDOW_S", "PEER_SILENT_S"]
 
 RATE_WINDOW_S = 3.0  # trials/s over the last few seconds: the current rate, not the run's mean
 PEER_SILENT_S = 2.0  # nothing heard for this long from a daemon that sent before: silent
 _MAX_EVENTS_PER_REPLY = 5000
-_ENDPOINT_KEYS = ("retransmissions", "drops", "timeouts")  # the daemons' endpoint counters the view sums
+# the daemons' endpoint counters the view sums (silences and send_errors are each daemon's own business)
+_ENDPOINT_KEYS = tuple(k for k in ENDPOINT_COUNTERS if k not in ("silences", "send_errors"))
 
 
 def _finite(v: Any) -> float | None:
