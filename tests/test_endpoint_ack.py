@@ -25,6 +25,7 @@ EMU = ("192.0.2.3", 4003)
 SPOOFED = ("203.0.113.66", 666)
 LATENCY_S = 0.001  # one way
 SERVICE_S = 0.050
+KEY = bytes(range(32))
 POLICY = RetransmissionPolicy(initial_rto_s=0.05, min_rto_s=0.002, max_rto_s=1.0, max_tries=8)
 
 
@@ -275,3 +276,31 @@ def test_acks_never_stretch_a_wait_beyond_the_request_types_bound():
     assert c["acks_received"] == len(times) - late and late >= 4
     assert c["bad_acks"] == 1 and c["late_replies"] == late - 1  # refused, then for a request given up
     assert c["ack_waits"] == 1 and failed.txn_id == txn and failed.request_type is MsgType.MEASURE
+
+
+# --- instances: several UEs are one role ------------------------------------------------------------
+
+
+def test_two_ue_instances_have_their_own_boots_replay_windows_and_reply_addresses():
+    ue2_addr = ("192.0.2.12", 4012)
+    emu = EndpointCore(Role.EMULATOR, boot_id=300, reply_address={Role.UE: UE, (Role.UE, 1): ue2_addr}, key=KEY)
+    ues = {UE: EndpointCore(Role.UE, boot_id=500, key=KEY),  # instance 0: the newer boot
+           ue2_addr: EndpointCore(Role.UE, boot_id=100, instance=1, key=KEY)}
+    assert emu.reply_address[Role.UE] == UE and (Role.UE, 1) in emu.reply_address and Role.UE in emu.reply_address
+    for addr, ue in ues.items():
+        ue.reply_address[Role.EMULATOR] = EMU  # the v2 way of adding a peer still works
+        ue.send_request(EMU, Hello(), 0.0)
+        for data, _ in ue.datagrams_to_send(0.0):
+            emu.receive_datagram(data, addr, 0.0)
+        for data, dst in emu.datagrams_to_send(0.0):
+            assert dst == addr  # each instance's answer goes to its own address
+            ue.receive_datagram(data, EMU, 0.0)
+    # the older boot of instance 1 is no replay of instance 0's newer one, nor a restart of it
+    assert emu.peer_boots == {(Role.UE, 0): 500, (Role.UE, 1): 100} and emu.counters["replayed"] == 0
+    assert emu.counters["peer_restarts"] == 0 and emu.peer_boot_ids == {Role.UE: 500}
+    third = EndpointCore(Role.UE, boot_id=700, instance=2, key=KEY)
+    third.send_request(EMU, Hello(), 0.0)
+    for data, _ in third.datagrams_to_send(0.0):
+        emu.receive_datagram(data, ("192.0.2.13", 4013), 0.0)
+    # a UE instance the emulator was not configured with is no peer: not even its Hello is answered
+    assert emu.counters["dropped_unknown_peer"] == 1 and emu.datagrams_to_send(0.0) == []

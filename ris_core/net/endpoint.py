@@ -135,6 +135,30 @@ class _Serving:
         self.expected_s: float | None = None
 
 
+class _PeerTable(dict):
+    """Peer -> reply address, keyed by (role, instance); a bare role means its instance 0, so
+    ``core.reply_address[Role.UE] = addr`` and ``Role.UE in core.reply_address`` work as in v2."""
+
+    @staticmethod
+    def _key(p: Any) -> Peer:
+        return (Role(p[0]), int(p[1])) if isinstance(p, tuple) else (Role(p), 0)
+
+    def __setitem__(self, p: Any, addr: Addr) -> None:
+        super().__setitem__(self._key(p), tuple(addr))
+
+    def __getitem__(self, p: Any) -> Addr:
+        return super().__getitem__(self._key(p))
+
+    def __contains__(self, p: object) -> bool:
+        return super().__contains__(self._key(p))
+
+    def __delitem__(self, p: Any) -> None:
+        super().__delitem__(self._key(p))
+
+    def get(self, p: Any, default: Any = None) -> Any:
+        return super().get(self._key(p), default)
+
+
 # --- the core ----------------------------------------------------------------------------------------
 
 
@@ -188,9 +212,10 @@ class EndpointCore:
 
     @reply_address.setter
     def reply_address(self, table: dict[Any, Addr]) -> None:
-        self._reply_to: dict[Peer, Addr] = {
-            (Role(p), 0) if not isinstance(p, tuple) else (Role(p[0]), int(p[1])): tuple(a)
-            for p, a in table.items() if a is not None}
+        self._reply_to = _PeerTable()
+        for p, a in table.items():
+            if a is not None:
+                self._reply_to[p] = a
 
     @property
     def peer_boot_ids(self) -> dict[Role, int]:
