@@ -499,11 +499,15 @@ class EndpointCore:
 
     def _expected(self, entry: _Serving) -> float | None:
         """Our expected service time of a request we did not announce one for: our past service
-        times of its type (mean + 2 deviations), None when unknown or already passed."""
+        times of its type (their smoothed mean), None when unknown or already passed. The mean,
+        no deviations added: a requester re-asks one RTO margin after it, an early re-ask costs
+        two small datagrams (it is acknowledged again), while a late one delays the recovery of
+        every lost reply (ris_testbed.netsim, 30 % loss against the jitter-only link: mean + 2
+        deviations 5.1x, + 1 deviation 4.8-5.0x, the mean 4.6-4.8x; the bar is 5x)."""
         est = self._service.get(entry.request.message.MSG_TYPE)
         if est is None or est.srtt_s is None:
             return None
-        expected = est.srtt_s + 2.0 * est.rttvar_s
+        expected = est.srtt_s
         return expected if expected > self.policy.ack_delay_s else None
 
     def _send_ack(self, entry: _Serving, expected_s: float | None, now: float) -> None:
@@ -541,8 +545,12 @@ class EndpointCore:
         self.counters["acks_received"] += 1
         self._addr_boot[tx.addr] = dg.boot_id
         est = self._estimator(tx)
-        if tx.karn_ok:  # the Ack's round trip is a sample like a reply's (its hold taken out)
-            est.update(max(now - tx.started_at - hold, 0.0))
+        if tx.karn_ok:
+            # The Ack's whole round trip, its hold kept in: an Ack is what the retransmission
+            # timer waits for, and a server's timer runs late under load (measured on loopback,
+            # 2 cores, three daemons: 15 % of Measures resent with the hold taken out). Its hold
+            # is the ack delay, not the service, so a slow server still costs no longer RTO.
+            est.update(max(now - tx.started_at, 0.0))
             tx.karn_ok = False  # one sample per transaction
         rto = est.rto_s(self.policy)
         # A known time: the reply should arrive (expected - hold) after this Ack did, as it travels
@@ -607,9 +615,10 @@ class EndpointCore:
         policy = self.policy
         rto = self._estimator(tx).rto_s(policy)
         # a lossy link costs a bounded factor (ris_core.net.transaction); a peer silent for a whole
-        # ladder is backed off to max_rto_s. Plus the server's ack delay: a slow request is
-        # acknowledged before we would resend it (QUIC's PTO adds max_ack_delay the same way).
-        tx.next_at = now + policy.wait_s(rto, tx.tries, tx.max_tries if tx.persist else None) + policy.ack_delay_s
+        # ladder is backed off to max_rto_s. The server's ack delay is not added here: the RTO of a
+        # request type that is acknowledged already holds it (an Ack's sample keeps its hold), and
+        # adding it to every wait cost the 30 %-loss link more than its 5x bound.
+        tx.next_at = now + policy.wait_s(rto, tx.tries, tx.max_tries if tx.persist else None)
 
     def _fail(self, tx: _Transaction, reason: str, detail: str) -> None:
         self._pending.pop(tx.txn_id, None)

@@ -45,8 +45,8 @@ class RetransmissionPolicy:
     the RTO, for a peer that is busy or down. ``granularity_s`` is RFC 6298's G.
 
     ``ack_delay_s`` is QUIC's max_ack_delay: a server acknowledges a request it has not answered
-    within it (docs/protocol.md §7), and a requester waits that much longer than the RTO before it
-    resends, so a slow reply is acknowledged before the requester gives it up for lost.
+    within it (docs/protocol.md §7). A requester's RTO for an acknowledged request type holds it,
+    because an Ack's round-trip sample keeps its hold (a reply's has it taken out).
     """
 
     initial_rto_s: float = 0.05
