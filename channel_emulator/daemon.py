@@ -136,6 +136,7 @@ async def serve(args, cfg, stop: asyncio.Event, *, ready=None) -> int:
         # serialised the request behind every earlier one (busy_until), so replies leave in the
         # order their requests were served, with no lock and no task.
         loop.call_at(done_at, ep.reply, request, reply)
+        ep.acknowledge(request, done_at - request.received_at)  # it knows: say so now, not after the ack delay
         return ANSWER_LATER
 
     ep.serve(handler, net.reply_address)

@@ -488,3 +488,21 @@ async def test_largest_readings_reply_arrives_whole(make):
     emu.serve(lambda r: Readings(0, 0, (-70.0,) * MAX_READINGS), {Role.UE: ue.local_address})
     reply = await ue.request(emu.local_address, Measure(1, 2, MAX_READINGS))
     assert reply.message.readings_dbm == (-70.0,) * MAX_READINGS
+
+
+async def test_a_handler_that_knows_its_service_time_acknowledges_at_once(make):
+    ris = await make(Role.EMULATOR, policy=RetransmissionPolicy(ack_delay_s=10.0))  # no automatic Ack
+    ctl = await make(Role.CONTROLLER, policy=RetransmissionPolicy(initial_rto_s=0.01, max_rto_s=0.02, max_tries=20))
+    loop = asyncio.get_running_loop()
+
+    def board(request):
+        # the board needs 80 ms: reply then, and tell the controller so now
+        loop.call_later(0.08, ris.reply, request, Applied.echo(request.message))
+        assert ris.acknowledge(request, 0.08)
+        return ANSWER_LATER
+
+    ris.serve(board, {Role.CONTROLLER: ctl.local_address})
+    reply = await ctl.request(ris.local_address, Apply(3, [1, 0, 1]))
+    assert reply.message.config_id == 3 and reply.rtt_s >= 0.08
+    assert ctl.counters["ack_waits"] == 1 and ris.counters["acks_sent"] >= 1
+    assert ctl.counters["retransmissions"] == 0 and ris.counters["duplicates"] == ctl.counters["reasks"]

@@ -39,7 +39,7 @@ Rules it enforces (docs/protocol.md §5-§7):
 - Retransmission timeouts follow RFC 6298 per peer and request type, with Karn's rule and a
   capped backoff (:mod:`ris_core.net.transaction`).
 - A request acknowledged with an :class:`~ris_core.net.protocol.Ack` is not resent: the requester
-  waits for the announced service time plus one RTO, then asks again under the same txn_id (the
+  waits for the announced service time plus the RTO's margin, then asks again under the same txn_id (the
   reply cache answers). An Ack for no request of ours, from a role that does not serve it, from
   another boot than the one we address, or announcing more than ``MAX_SERVICE_S`` of its request
   type is dropped (``bad_acks``); no Ack extends a wait past that bound.

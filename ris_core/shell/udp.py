@@ -152,6 +152,18 @@ class UdpEndpoint:
         self.core.reply_address = {role: tuple(addr) for role, addr in table.items() if addr is not None}
         self._handler = handler
 
+    def acknowledge(self, request: RequestReceived, expected_s: float | None) -> bool:
+        """Tell the requester at once that ``request`` is being served and takes ``expected_s``
+        from its arrival (docs/protocol.md §7), for a handler that knows when it will be done;
+        any other slow request is acknowledged by the core after its ack delay. Sent with the
+        handler's flush when called from a handler. False if the request is answered already."""
+        if self._closed:
+            return False
+        sent = self.core.acknowledge(request, expected_s, self._loop.time())
+        if not self._dispatching:
+            self._send()
+        return sent
+
     def reply(self, request: RequestReceived, message: Message | None) -> None:
         """Answer a request the handler deferred (:data:`ANSWER_LATER`); None declines it."""
         if self._closed:
