@@ -25,7 +25,7 @@ from ris_core.net.auth import AuthenticationError, generate_key
 from ris_core.errors import ProtocolError
 from ris_core.net.protocol import (
     MAX_DATAGRAM, Applied, Apply, Arrived, Feedback, Finished, FinishReason, Hello, HelloReply, Measure,
-    Move, Nack, Readings, Role, StatusReply, StatusRequest, TrialReady, Trigger, decode, encode,
+    Move, Nack, Readings, Role, StatusReply, StatusRequest, TrialReady, Trigger, WrongVersion, decode, encode,
 )
 
 from test_reliability_support import (
@@ -126,6 +126,8 @@ def classify(data: bytes, key: bytes | None, require_auth: bool) -> str:
         dg = decode(data, key=key, require_auth=require_auth)
     except AuthenticationError:
         return "unauthenticated"
+    except WrongVersion:
+        return "wrong_version"  # another protocol version, refused as such (one log line per source)
     except ProtocolError:
         return "malformed"
     if dg.sender_role == Role.DEVICE and dg.is_request:
@@ -184,7 +186,7 @@ def _run(tmp_path, *, key_hex: str | None):
     targets = {n: a for n, a in addresses(path).items() if n != "tool"}
     per = len(candidates) // 3
     batches = {n: candidates[i * per:(i + 1) * per] for i, n in enumerate(targets)}
-    kinds = ("malformed", "unauthenticated", "dropped_unknown_peer")
+    kinds = ("malformed", "unauthenticated", "dropped_unknown_peer", "wrong_version")
     classes = {n: [classify(c, key, key is not None) for c in b] for n, b in batches.items()}
     expected = {n: {k: c.count(k) for k in kinds} for n, c in classes.items()}
     out = tmp_path / "out"
