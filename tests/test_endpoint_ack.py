@@ -304,3 +304,20 @@ def test_two_ue_instances_have_their_own_boots_replay_windows_and_reply_addresse
         emu.receive_datagram(data, ("192.0.2.13", 4013), 0.0)
     # a UE instance the emulator was not configured with is no peer: not even its Hello is answered
     assert emu.counters["dropped_unknown_peer"] == 1 and emu.datagrams_to_send(0.0) == []
+
+
+def test_a_version_2_peer_is_refused_with_one_line_naming_both_versions():
+    from ris_core.net.endpoint import VersionMismatch
+
+    emu = EndpointCore(Role.EMULATOR, boot_id=300, reply_address={Role.UE: UE})
+    # a v2 Measure (36-byte header: no instance), as a v2 ue-agent sends it
+    v2 = bytes.fromhex("5254022002000000000000000064000000000000012c000000010000000500000000000a"
+                       "00000000000000000005")
+    for addr in (UE, UE, SPOOFED):
+        emu.receive_datagram(v2, addr, 0.0)
+    events = list(iter(emu.next_event, None))
+    lines = [e.detail for e in events if isinstance(e, VersionMismatch)]
+    assert lines == ["peer at 192.0.2.2:4002 speaks protocol v2, this is v3",
+                     "peer at 203.0.113.66:666 speaks protocol v2, this is v3"]  # once per source
+    assert emu.counters["wrong_version"] == 3 and emu.counters["malformed"] == 0
+    assert emu.datagrams_to_send(0.0) == []  # nothing a v2 peer could read is sent back
