@@ -239,14 +239,20 @@ class EndpointCore:
 
     def get_timer(self) -> float | None:
         """When :meth:`handle_timer` must next be called (None: nothing pending)."""
+        self._prune_ack_due()
         due = self._ack_due
-        while due and (entry := self._serving.get(due[0][1])) is None or due and entry.acked:
-            due.popleft()  # answered or acknowledged meanwhile
         first = due[0][0] if due else None
         if not self._pending:
             return first
         t = min(tx.due_at() for tx in self._pending.values())
         return t if first is None or t < first else first
+
+    def _prune_ack_due(self) -> None:
+        """Forget the heads of the ack queue answered or acknowledged meanwhile (so it stays as
+        short as the requests in service, for a caller that polls get_timer rarely)."""
+        due, serving = self._ack_due, self._serving
+        while due and ((entry := serving.get(due[0][1])) is None or entry.acked):
+            due.popleft()
 
     def handle_timer(self, now: float) -> None:
         due = self._ack_due
@@ -486,6 +492,7 @@ class EndpointCore:
             serving[key] = _Serving(request)
             if len(serving) > self._cache.max_entries:  # a handler that never answers: forget the oldest
                 del serving[next(iter(serving))]
+            self._prune_ack_due()
             self._ack_due.append((now + self.policy.ack_delay_s, key))
             self._events.append(request)
             return
