@@ -506,3 +506,19 @@ async def test_a_handler_that_knows_its_service_time_acknowledges_at_once(make):
     assert reply.message.config_id == 3 and reply.rtt_s >= 0.08
     assert ctl.counters["ack_waits"] == 1 and ris.counters["acks_sent"] >= 1
     assert ctl.counters["retransmissions"] == 0 and ris.counters["duplicates"] == ctl.counters["reasks"]
+
+
+async def test_two_ue_instances_are_served_each_at_its_own_address(make):
+    # authenticated, so each datagram passes a replay window: per (role, instance), the newer boot
+    # of UE 1 neither locks out UE 0 (older boot) nor looks like UE 0 restarting
+    emu = await make(Role.EMULATOR, key=KEY)
+    ue0 = await make(Role.UE, key=KEY)
+    ue1 = await make(Role.UE, key=KEY, instance=1, boot_id=ue0.boot_id + 1000)
+    calls: list[RequestReceived] = []
+    emu.serve(sounder_handler(calls), {Role.UE: ue0.local_address, (Role.UE, 1): ue1.local_address})
+    r0 = await ue0.request(emu.local_address, Measure(1, 1))
+    r1 = await ue1.request(emu.local_address, Measure(2, 1))
+    assert r0.message.position_index == 1 and r1.message.position_index == 2
+    assert await ue0.request(emu.local_address, Measure(3, 1))  # UE 0 still served after UE 1's newer boot
+    assert sorted(c.instance for c in calls) == [0, 0, 1] and all(c.authenticated for c in calls)
+    assert emu.counters["replayed"] == 0 and emu.counters["peer_restarts"] == 0
