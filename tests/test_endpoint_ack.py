@@ -321,3 +321,18 @@ def test_a_version_2_peer_is_refused_with_one_line_naming_both_versions():
                      "peer at 203.0.113.66:666 speaks protocol v2, this is v3"]  # once per source
     assert emu.counters["wrong_version"] == 3 and emu.counters["malformed"] == 0
     assert emu.datagrams_to_send(0.0) == []  # nothing a v2 peer could read is sent back
+
+
+def test_a_service_that_overruns_its_announced_time_costs_a_few_re_asks_not_one_per_rto():
+    link = Link(server_policy=RetransmissionPolicy(ack_delay_s=10.0), service_s=0.5)
+    link.ue.send_request(EMU, Hello(), 0.0)  # first contact
+    link.run(0.01)
+    link.ue.send_request(EMU, Measure(0, 0), link.now, peer_role=Role.EMULATOR)
+    link.run(link.now + 0.002)
+    [request] = link.served
+    link.emu.acknowledge(request, 0.05, link.now)  # announces 50 ms, takes 500 ms
+    link.run(2.0)
+    assert [e for e in link.ue_events if isinstance(e, ReplyReceived) and e.message.MSG_TYPE is MsgType.READINGS]
+    rto = link.ue.rto_s(EMU, MsgType.MEASURE)
+    assert 0.45 / rto > 40  # one re-ask per RTO would be dozens
+    assert 1 <= link.ue.counters["reasks"] <= 10 and link.ue.counters["retransmissions"] == 0

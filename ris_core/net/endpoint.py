@@ -564,9 +564,13 @@ class EndpointCore:
         # the same way; allow it the RTO's margin for variance (RTO - SRTT, at least G), so the
         # re-ask's round trip still ends within about one RTO of the announced time. Unknown: ask
         # again after as long as waited so far (a few doubling re-asks, each answered by an Ack).
-        if expected:
+        if expected and expected > hold:
             margin = rto if est.srtt_s is None else max(rto - est.srtt_s, self.policy.granularity_s)
-            wake = now + max(expected - hold, 0.0) + margin
+            wake = now + (expected - hold) + margin
+        elif expected:
+            # the server is past its announced time (this Ack answers a re-ask): back off with the
+            # overrun, so a service that runs long costs a few re-asks, not one per RTO
+            wake = now + max(rto, hold - expected)
         else:
             wake = now + max(rto, now - tx.started_at)
         tx.next_at = min(wake, tx.wait_limit + rto)
