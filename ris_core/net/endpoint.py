@@ -565,8 +565,11 @@ class EndpointCore:
         # re-ask's round trip still ends within about one RTO of the announced time. Unknown: ask
         # again after as long as waited so far (a few doubling re-asks, each answered by an Ack).
         if expected and expected > hold:
+            # plus the ack delay: a server's timers run that late (1 ms epoll granularity), so its
+            # reply may leave that long after the time it announced (loopback, lab timings: 12 %
+            # of the acknowledged Measures re-asked without it)
             margin = rto if est.srtt_s is None else max(rto - est.srtt_s, self.policy.granularity_s)
-            wake = now + (expected - hold) + margin
+            wake = now + (expected - hold) + margin + self.policy.ack_delay_s
         elif expected:
             # the server is past its announced time (this Ack answers a re-ask): back off with the
             # overrun, so a service that runs long costs a few re-asks, not one per RTO
