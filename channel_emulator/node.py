@@ -80,6 +80,9 @@ class EmulatorNode(Node):
             return
         self._due += 1
         self.set_timer(f"reply {self._due}", done_at, lambda t: self.link.send_reply(request, reply, t))
+        # the emulator knows when its hardware will be done: it says so at once (an Ack with the
+        # service time), so the requester waits instead of resending (docs/protocol.md §7)
+        self.link.acknowledge(request, done_at - request.received_at, now)
 
     def serve(self, msg, now: float):
         """``(reply, done_at)`` for one request: the core serves it at once, at ``now``, and the

@@ -203,7 +203,7 @@ async def test_duplicate_request_answered_from_cache(make, raw_socket):
     assert emu.counters["duplicates"] == 1
 
 
-async def test_duplicate_while_in_progress_is_dropped(make):
+async def test_duplicate_while_in_progress_is_acknowledged_and_not_resent(make):
     ris = await make(Role.EMULATOR)
     ctl = await make(Role.CONTROLLER, policy=RetransmissionPolicy(initial_rto_s=0.01, max_rto_s=0.02,
                                                                    max_tries=20))
@@ -212,7 +212,7 @@ async def test_duplicate_while_in_progress_is_dropped(make):
 
     async def slow_apply(request):
         calls.append(request)
-        await release.wait()  # the board takes its time; the controller retransmits meanwhile
+        await release.wait()  # the board takes its time; the controller is told so and re-asks
         return Applied.echo(request.message)
 
     ris.serve(slow_apply, {Role.CONTROLLER: ctl.local_address})
@@ -222,7 +222,9 @@ async def test_duplicate_while_in_progress_is_dropped(make):
     reply = await fut
     assert len(calls) == 1
     assert reply.message.config_id == 3 and list(reply.message.states) == [1, 0, 1]
-    assert ctl.counters["retransmissions"] >= 2
+    # acknowledged within the ack delay, long before the RTO: nothing was resent for loss
+    assert ctl.counters["retransmissions"] == 0 and ctl.counters["ack_waits"] == 1
+    assert ctl.counters["reasks"] == ris.counters["duplicates"] >= 2 and ris.counters["acks_sent"] >= 3
 
 
 async def test_timeout_after_max_tries(make):
@@ -272,7 +274,7 @@ async def test_malformed_and_unauthenticated_counted(make, raw_socket):
     ctl.serve(handler, {Role.UE: sock.getsockname()})
     head = dict(role=Role.UE, boot_id=1, txn_id=1, peer_boot_id=ctl.boot_id)
     sock.sendto(b"garbage", ctl.local_address)
-    sock.sendto(b"RT\x02" + bytes(30), ctl.local_address)
+    sock.sendto(b"RT\x03" + bytes(30), ctl.local_address)
     sock.sendto(encode(Trigger(1), seq=1, **head), ctl.local_address)
     sock.sendto(encode(Trigger(1), seq=2, key=bytes(32), **head), ctl.local_address)
     await until(lambda: ctl.counters["datagrams_in"] == 4)
@@ -486,3 +488,37 @@ async def test_largest_readings_reply_arrives_whole(make):
     emu.serve(lambda r: Readings(0, 0, (-70.0,) * MAX_READINGS), {Role.UE: ue.local_address})
     reply = await ue.request(emu.local_address, Measure(1, 2, MAX_READINGS))
     assert reply.message.readings_dbm == (-70.0,) * MAX_READINGS
+
+
+async def test_a_handler_that_knows_its_service_time_acknowledges_at_once(make):
+    ris = await make(Role.EMULATOR, policy=RetransmissionPolicy(ack_delay_s=10.0))  # no automatic Ack
+    ctl = await make(Role.CONTROLLER, policy=RetransmissionPolicy(initial_rto_s=0.01, max_rto_s=0.02, max_tries=20))
+    loop = asyncio.get_running_loop()
+
+    def board(request):
+        # the board needs 80 ms: reply then, and tell the controller so now
+        loop.call_later(0.08, ris.reply, request, Applied.echo(request.message))
+        assert ris.acknowledge(request, 0.08)
+        return ANSWER_LATER
+
+    ris.serve(board, {Role.CONTROLLER: ctl.local_address})
+    reply = await ctl.request(ris.local_address, Apply(3, [1, 0, 1]))
+    assert reply.message.config_id == 3 and reply.rtt_s >= 0.08
+    assert ctl.counters["ack_waits"] == 1 and ris.counters["acks_sent"] >= 1
+    assert ctl.counters["retransmissions"] == 0 and ris.counters["duplicates"] == ctl.counters["reasks"]
+
+
+async def test_two_ue_instances_are_served_each_at_its_own_address(make):
+    # authenticated, so each datagram passes a replay window: per (role, instance), the newer boot
+    # of UE 1 neither locks out UE 0 (older boot) nor looks like UE 0 restarting
+    emu = await make(Role.EMULATOR, key=KEY)
+    ue0 = await make(Role.UE, key=KEY)
+    ue1 = await make(Role.UE, key=KEY, instance=1, boot_id=ue0.boot_id + 1000)
+    calls: list[RequestReceived] = []
+    emu.serve(sounder_handler(calls), {Role.UE: ue0.local_address, (Role.UE, 1): ue1.local_address})
+    r0 = await ue0.request(emu.local_address, Measure(1, 1))
+    r1 = await ue1.request(emu.local_address, Measure(2, 1))
+    assert r0.message.position_index == 1 and r1.message.position_index == 2
+    assert await ue0.request(emu.local_address, Measure(3, 1))  # UE 0 still served after UE 1's newer boot
+    assert sorted(c.instance for c in calls) == [0, 0, 1] and all(c.authenticated for c in calls)
+    assert emu.counters["replayed"] == 0 and emu.counters["peer_restarts"] == 0

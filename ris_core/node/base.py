@@ -33,7 +33,7 @@ from typing import Any
 
 from ris_core.errors import DeviceError
 from ris_core.net.endpoint import (
-    DatagramDropped, NotificationReceived, PeerRestarted, PeerSilent, ReplyReceived, RequestFailed, RequestReceived,
+    DatagramDropped, NotificationReceived, VersionMismatch, PeerRestarted, PeerSilent, ReplyReceived, RequestFailed, RequestReceived,
 )
 from ris_core.net.protocol import Message, Role
 from ris_core.node.commands import Log
@@ -138,6 +138,8 @@ class Node:
                 self.on_peer_restarted(ev.peer_role, ev.boot_id, now)
             elif kind is NotificationReceived:
                 self.on_notification(ev, now)
+            elif kind is VersionMismatch:  # once per source address: one line naming both versions
+                self._commands.append(Log("warning", "wrong_version", {"detail": ev.detail}))
             elif kind is DatagramDropped:  # counted by the link; said only at debug level
                 self._commands.append(Log("debug", "drop", {"reason": ev.reason, "source": ev.addr,
                                                             "detail": ev.detail}))

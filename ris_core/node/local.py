@@ -73,6 +73,9 @@ class LocalLink:
     def decline(self, request: RequestReceived) -> None:
         pass
 
+    def acknowledge(self, request: RequestReceived, expected_s: float | None, now: float) -> bool:
+        return False  # nothing is resent in process, so nothing needs to be told to wait
+
     def send_notification(self, addr, message: Message) -> None:
         pass  # no monitor in process
 

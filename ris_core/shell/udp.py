@@ -28,7 +28,7 @@ from typing import Any
 
 from ris_core.net.endpoint import (
     COUNTER_NAMES, Addr, DatagramDropped, EndpointCore, FailureReason, NotificationReceived, PeerRestarted, PeerSilent, ReplyReceived,
-    RequestFailed, RequestReceived, new_boot_id,
+    RequestAcknowledged, RequestFailed, RequestReceived, VersionMismatch, new_boot_id,
 )
 from ris_core.errors import DeviceError
 from ris_core.log import get_logger
@@ -82,15 +82,16 @@ class UdpEndpoint:
     async def create(cls, host: str, port: int, role: Role, key: bytes | None = None, require_auth: bool = False, *,
                      boot_id: int | None = None, on_peer_restart: Callable[[Role, int], Any] | None = None,
                      policy: RetransmissionPolicy | None = None, reply_cache_size: int = 1024,
-                     replay_window: int = 2048) -> UdpEndpoint:
+                     replay_window: int = 2048, instance: int = 0) -> UdpEndpoint:
         """Bind ``host:port`` (port 0 = ephemeral). ``OSError`` (e.g. port in use) propagates.
 
         ``key`` enables authentication of what we send and verification of what we receive;
         ``require_auth`` additionally drops untagged datagrams. ``on_peer_restart(role, boot_id)``
         is called (a coroutine result is scheduled) when a peer shows a larger boot_id than before.
+        ``instance`` tells this process from others of its role (which UE of several; 0 for one).
         """
         core = EndpointCore(role, boot_id=boot_id, key=key, require_auth=require_auth, policy=policy,
-                            reply_cache_size=reply_cache_size, replay_window=replay_window)
+                            reply_cache_size=reply_cache_size, replay_window=replay_window, instance=instance)
         ep = cls(core, on_peer_restart)
         infos = await ep._loop.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
         family, _, proto, _, sockaddr = infos[0]
@@ -150,6 +151,18 @@ class UdpEndpoint:
             table = {role: reply_address(role) for role in Role}
         self.core.reply_address = {role: tuple(addr) for role, addr in table.items() if addr is not None}
         self._handler = handler
+
+    def acknowledge(self, request: RequestReceived, expected_s: float | None) -> bool:
+        """Tell the requester at once that ``request`` is being served and takes ``expected_s``
+        from its arrival (docs/protocol.md §7), for a handler that knows when it will be done;
+        any other slow request is acknowledged by the core after its ack delay. Sent with the
+        handler's flush when called from a handler. False if the request is answered already."""
+        if self._closed:
+            return False
+        sent = self.core.acknowledge(request, expected_s, self._loop.time())
+        if not self._dispatching:
+            self._send()
+        return sent
 
     def reply(self, request: RequestReceived, message: Message | None) -> None:
         """Answer a request the handler deferred (:data:`ANSWER_LATER`); None declines it."""
@@ -225,10 +238,11 @@ class UdpEndpoint:
         """Dispatch the core's events, then send what the core has to send.
 
         A reply or request made while events are dispatched (a handler answering at once) is sent
-        by the flush that dispatches, after the loop. The timer is not re-armed here: only a new
-        request (:meth:`request`) or a retransmission (:meth:`_on_timer`) can bring the core's
-        next deadline earlier; a datagram received only ends or delays transactions, and while
-        one is pending a timer is armed no later than its deadline. (Measured: 7 % of the loop.)"""
+        by the flush that dispatches, after the loop. The timer is re-armed only when a deadline may
+        have come earlier: a new request (:meth:`request`), a retransmission (:meth:`_on_timer`), a
+        request received and not answered at once (its Ack is due), an Ack received (the re-ask
+        time); any other datagram only ends or delays transactions, and while one is pending a timer
+        is armed no later than its deadline. (Re-arming on every datagram measured 7 % of the loop.)"""
         if self._dispatching:
             return
         self._dispatching = True
@@ -244,6 +258,7 @@ class UdpEndpoint:
 
     def _dispatch(self) -> None:
         core = self.core
+        rearm = False
         while (ev := core.next_event()) is not None:
             kind = type(ev)
             if kind is ReplyReceived:
@@ -252,6 +267,7 @@ class UdpEndpoint:
                     entry[0].set_result(ev)
             elif kind is RequestReceived:
                 self._serve(ev)
+                rearm = True
             elif kind is RequestFailed:
                 entry = self._waiters.pop(ev.txn_id, None)
                 if entry is not None and not entry[0].done():
@@ -270,6 +286,12 @@ class UdpEndpoint:
                 self._log.debug("drop", reason=ev.reason, source=ev.addr, detail=ev.detail)
             elif kind is NotificationReceived and self.on_notification is not None:
                 self._call("on_notification", self.on_notification, ev)
+            elif kind is RequestAcknowledged:
+                rearm = True
+            elif kind is VersionMismatch:
+                self._log.warning("wrong_version", detail=ev.detail)  # once per source address
+        if rearm:
+            self._arm_timer()
 
     def _call(self, what: str, fn: Callable[..., Any], *args: Any) -> None:
         try:
