@@ -20,6 +20,7 @@ import asyncio
 import sys
 
 from ris_core.net.protocol import Role
+from ris_core.records.rundir import experiment_digests
 from ris_core.shell.daemon import Network, common_arguments, run_daemon, running_loop_name
 from ris_core.shell.interpreter import Interpreter, bind_socket
 from ris_core.shell.telemetry_link import telemetry_link
@@ -37,7 +38,8 @@ async def serve(args, cfg, stop: asyncio.Event, *, ready=None) -> int:
     net = Network.from_config(cfg, "emulator", args.peer)
     core = EmulatorCore.from_config(cfg)
     sock = await bind_socket(*net.bind)
-    node = EmulatorNode(net.endpoint_core(Role.EMULATOR), core, controller_address=net.peers["controller"])
+    node = EmulatorNode(net.endpoint_core(Role.EMULATOR), core, controller_address=net.peers["controller"],
+                        experiment=experiment_digests(cfg))
     shell = Interpreter(node, sock, {}, name="channel-emulator")
     # no loop events of its own: its state (and counters) once a second is enough for the view
     telemetry = telemetry_link(shell, net, "emulator", node.telemetry_state,

@@ -24,10 +24,12 @@ physics.
 from __future__ import annotations
 
 from ris_core.net.protocol import (
-    Applied, Apply, Arrived, Hello, Measure, Move, Nack, NackCode, Readings, Role, StatusReply, StatusRequest,
+    Applied, Apply, Arrived, Hello, Measure, Move, Nack, NackCode, Readings, Role, RunStarted, StartRun, StatusReply,
+    StatusRequest,
 )
 from ris_core.net.telemetry import endpoint_summary
 from ris_core.node.base import Node
+from ris_core.records.rundir import experiment_mismatch
 
 from .core import EmulatorCore, Refusal, Refused
 
@@ -46,10 +48,14 @@ NACK_OF_REFUSAL = {
 class EmulatorNode(Node):
     role = Role.EMULATOR
 
-    def __init__(self, link, core: EmulatorCore, *, controller_address=None) -> None:
+    # what the emulator's rows depend on (a StartRun whose digests differ here is refused)
+    EXPERIMENT = ("scenario", "scan", "sounder", "emulator")
+
+    def __init__(self, link, core: EmulatorCore, *, controller_address=None, experiment: tuple | None = None) -> None:
         super().__init__(link)
         self.core = core
         self.controller_address = controller_address
+        self.experiment = experiment  # this daemon's StartRun digests (None: nothing compared)
         self._due = 0  # replies waiting for their done_at, each on a timer of its own
 
     @classmethod
@@ -90,6 +96,12 @@ class EmulatorNode(Node):
         kind = type(msg)
         if kind is StatusRequest:
             return StatusReply(self.status()), now
+        if kind is StartRun:
+            differ = experiment_mismatch(self.experiment, msg.experiment, self.EXPERIMENT) if self.experiment else []
+            if differ:
+                return Nack(NackCode.WRONG_EXPERIMENT, f"its config differs from the ue-agent's in {', '.join(differ)}: "
+                            "start every daemon with the same config"), now
+            return RunStarted(msg.run_id, 0), now
         if kind is not Apply and kind is not Measure and kind is not Move:
             return Nack(NackCode.UNSUPPORTED, f"{kind.__name__} is not served here"), now
         core = self.core

@@ -24,6 +24,7 @@ from ris_core.node.commands import ShowStates
 from ris_core.node.emulated import EmulatorDevice
 from ris_core.records.results import RecordError, write_json_atomic
 from ris_core.model.signal_model import layout_from_config
+from ris_core.records.rundir import experiment_digests
 from ris_core.shell.daemon import Network, common_arguments, run_daemon, running_loop_name
 from ris_core.shell.interpreter import Interpreter, bind_socket
 from ris_core.shell.telemetry_link import telemetry_link
@@ -73,7 +74,8 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
     ris = (EmulatorDevice(None, net.peers["emulator"], peer_timeout_s=net.peer_timeout_s, rto_s=net.rto_s)
            if emulated else None)
     node = ControllerNode(net.endpoint_core(Role.CONTROLLER), core, rebuild=lambda: build_controller(cfg, layout),
-                          ue_timeout_s=cfg["controller"]["ue_timeout_s"], ris=ris, save_state=state_file is not None)
+                          ue_timeout_s=cfg["controller"]["ue_timeout_s"], ris=ris, save_state=state_file is not None,
+                          experiment=experiment_digests(cfg))
     if ris is not None:
         ris.node = node
     shell = Interpreter(node, sock, {}, name="ris-controller")

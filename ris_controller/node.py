@@ -39,6 +39,7 @@ from ris_core.node.base import Node
 from ris_core.node.commands import Log, ShowStates
 from ris_core.node.emulated import EmulatorDevice
 from ris_core.node.translate import bits_per_element, controller_event, controller_reply
+from ris_core.records.rundir import experiment_mismatch
 
 from . import core as ctl
 
@@ -56,9 +57,12 @@ class SaveState:
 
 class ControllerNode(Node):
     role = Role.CONTROLLER
+    # what the controller's choices depend on (a StartRun whose digests differ here is refused)
+    EXPERIMENT = ("scenario", "scan", "controller")
 
     def __init__(self, link, core: ctl.ControllerCore, *, rebuild: Callable[[], ctl.ControllerCore],
-                 ue_timeout_s: float, ris: EmulatorDevice | None = None, save_state: bool = False) -> None:
+                 ue_timeout_s: float, ris: EmulatorDevice | None = None, save_state: bool = False,
+                 experiment: tuple | None = None) -> None:
         """``rebuild()`` makes a fresh core with the run's seeded initial configuration (a new
         run); ``ris`` is the emulated RIS (None: a hardware driver, reached by commands)."""
         super().__init__(link)
@@ -67,6 +71,7 @@ class ControllerNode(Node):
         self.ue_timeout_s = ue_timeout_s
         self.ris = ris
         self.save_state = save_state
+        self.experiment = experiment  # this daemon's StartRun digests (None: nothing compared)
         self.bits = bits_per_element(core.num_states)
         self.counters = {"device_errors": 0, "ue_timeouts": 0, "rejected": 0, "repushed": 0}
         self.shown: np.ndarray | None = None  # what the RIS confirmed last
@@ -251,6 +256,13 @@ class ControllerNode(Node):
         if kind is Feedback or kind is Trigger:
             self._turn(lambda t: self._adapt(request, t), now)
         elif kind is StartRun:
+            differ = experiment_mismatch(self.experiment, msg.experiment, self.EXPERIMENT) if self.experiment else []
+            if differ:
+                self.counters["rejected"] += 1
+                self.emit(Log("error", "wrong_experiment", {"sections": differ}))
+                self.link.send_reply(request, Nack(NackCode.WRONG_EXPERIMENT, f"its config differs from the ue-agent's in "
+                                                   f"{', '.join(differ)}: start every daemon with the same config"), now)
+                return
             self._turn(lambda t: self._start_run(request, t), now)
         elif kind is StatusRequest:
             if request.peer_role == Role.UE:

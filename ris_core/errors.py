@@ -13,6 +13,11 @@ class ConfigError(RisTestbedError):
     """A configuration file or option is wrong. The message names the file and the key."""
 
 
+class WrongExperiment(ConfigError):
+    """A peer daemon refused the run: its config differs from this one in a section the run
+    depends on (StartRun's digests). A usage error like any config error: one line, exit 2."""
+
+
 class ProtocolError(RisTestbedError):
     """A datagram is malformed, truncated, oversized, of an unknown type or fails authentication.
     The common base of the two directions below (h11's split): ``except ProtocolError`` takes both."""

@@ -171,7 +171,7 @@ def test_a_port_in_use_says_which_daemon_may_already_be_running(tmp_path):
         "or give this one another port")
 
 
-def test_a_continuous_ue_agent_against_stop_and_go_peers_fails_and_is_never_complete(tmp_path):
+def test_a_continuous_ue_agent_against_stop_and_go_peers_exits_2_naming_the_section_and_is_never_complete(tmp_path):
     stop_and_go = fast_config(points=(2, 3))
     ports = dict(zip(("emulator", "controller", "ue_agent", "tool"), free_udp_ports(4)))
     peers = run_config(stop_and_go, tmp_path / "peers.yaml", ports=ports)
@@ -185,11 +185,15 @@ def test_a_continuous_ue_agent_against_stop_and_go_peers_fails_and_is_never_comp
         assert d.wait("ue_agent", 120) == 0, d.tail("ue_agent")
         run = subprocess.run([sys.executable, "-m", "ue_agent.daemon", "--config", str(agent), "--log-format", "json",
                               "--threshold-dbm", "-50", "--out", str(out)], capture_output=True, text=True, timeout=120)
-    assert run.returncode == 1, run.stderr[-2000:]
+    # the emulator (asked first) compares the run's experiment with its own: the scan differs
+    assert run.returncode == 2, run.stderr[-2000:]
     errors = [ln for ln in run.stderr.splitlines() if ln.startswith("ue-agent: error: ")]
-    assert len(errors) == 1 and "nothing was recorded" in errors[0] and "does not run this continuous scan" in errors[0]
+    assert len(errors) == 1, run.stderr[-2000:]
+    assert "channel-emulator at 127.0.0.1:" in errors[0] and "differs from the ue-agent's in scan" in errors[0]
+    assert "start every daemon with the same config" in errors[0]
     assert json.loads((out / "run.json").read_text())["status"] == "failed"
     assert not (out / "summary.json").exists()
+    assert all(len(p.read_text().splitlines()) <= 1 for p in out.glob("*.csv"))  # a header at most: nothing recorded
 
 
 def _parsers():

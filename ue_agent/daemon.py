@@ -40,13 +40,14 @@ from pathlib import Path
 
 from ris_core.config import THRESHOLD_DBM, Num, option_type, source_of
 from ris_core.drivers import PathFollower, create_driver
-from ris_core.errors import DeviceError
+from ris_core.errors import DeviceError, WrongExperiment
 from ris_core.log import get_logger
 from ris_core.model.mobility import Trajectory, is_continuous
 from ris_core.model.scan import scan_positions
 from ris_core.net.protocol import Role
 from ris_core.node.commands import MoveUe, PathDone, PositionAt, ReadPower, StartPath, Telemetry
 from ris_core.records.recorder import RunRecorder
+from ris_core.records.rundir import experiment_digests
 from ris_core.records.summary import format_summary
 from ris_core.shell.daemon import Network, common_arguments, run_daemon, running_loop_name
 from ris_core.shell.interpreter import Interpreter, bind_socket
@@ -107,7 +108,8 @@ def build_node(cfg, net: Network, link, recorder: RunRecorder, threshold: float,
     return UeNode(link, core, controller_address=net.peers["controller"], peer_timeout_s=net.peer_timeout_s,
                   rto_s=net.rto_s, run_id=recorder.run_id, num_states=len(cfg["scenario"]["ris"]["alphabet"]),
                   pacing=pacing, emulator_address=net.peers["emulator"], sensor_emulated=sensor is None,
-                  positioner_emulated=positioner is None, resume_states=resume_states, telemetry=telemetry, **kwargs)
+                  positioner_emulated=positioner is None, resume_states=resume_states, telemetry=telemetry,
+                  experiment=experiment_digests(cfg), **kwargs)
 
 
 def _driver(cfg, kind: str, net: Network):
@@ -194,7 +196,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
             return _complete(cfg, net, node, recorder, shell.now() - node.started_at)
         return _interrupted(node, recorder, stop, out, continuous, len(positions))
     except BaseException as exc:
-        recorder.abandon(failed=isinstance(exc, NothingRecorded))
+        recorder.abandon(failed=isinstance(exc, (NothingRecorded, WrongExperiment)))
         raise
     finally:
         if telemetry is not None:

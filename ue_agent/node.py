@@ -26,7 +26,7 @@ import enum
 from collections import deque
 from dataclasses import replace
 
-from ris_core.errors import DeviceError
+from ris_core.errors import DeviceError, WrongExperiment
 from ris_core.net.protocol import (
     Arrived, FinishReason, Measure, Move, Nack, NackCode, Readings, Role, RunStarted, StartRun, StatusReply,
     StatusRequest,
@@ -61,7 +61,7 @@ class UeNode(Node):
     def __init__(self, link, core, *, controller_address, peer_timeout_s: float, rto_s: float, run_id: int,
                  num_states: int, pacing: Pacing = Pacing.STOP_AND_GO, hold_period_s: float = 0.0,
                  emulator_address=None, sensor_emulated: bool = False, positioner_emulated: bool = False,
-                 resume_states=None, path=None, telemetry: bool = False) -> None:
+                 resume_states=None, path=None, telemetry: bool = False, experiment: tuple | None = None) -> None:
         super().__init__(link)
         self.core = core
         self.pacing = pacing
@@ -72,6 +72,7 @@ class UeNode(Node):
                          if sensor_emulated or positioner_emulated else None)
         self.sensor_emulated, self.positioner_emulated = sensor_emulated, positioner_emulated
         self.run_id, self.num_states, self.resume_states = run_id, num_states, resume_states
+        self.experiment = experiment  # StartRun's digests of this config's sections (None: not compared)
         self.path = path  # (waypoints_m, speed_m_s) of a table that follows it (Pacing.TABLE)
         self.path_plan = None
         self.telemetry = telemetry
@@ -93,14 +94,35 @@ class UeNode(Node):
     # --- start and end ---------------------------------------------------------------------------
 
     def start(self, now: float) -> None:
-        """Start the run at the controller, then the table's path (if any), then the scan."""
+        """Start the run at the emulator (if it emulates a device here) and at the controller, each of
+        which refuses a run whose experiment is not its own; then the table's path (if any), then
+        the scan."""
         states = self.resume_states
-        message = (StartRun(self.run_id, states, bits_per_element(self.num_states)) if states is not None
-                   else StartRun(self.run_id))
+        digests = {} if self.experiment is None else {"experiment": self.experiment}
+        message = (StartRun(self.run_id, states, bits_per_element(self.num_states), **digests) if states is not None
+                   else StartRun(self.run_id, **digests))
         self._waiting = True
-        self._ask_controller(message, now, self._run_started)
+
+        def at_controller(t: float) -> None:
+            self._ask_controller(message, t, self._run_started)
+
+        if self.emulator is None:
+            at_controller(now)
+            return
+
+        def accepted(_reply, error, t: float) -> None:
+            if error is not None:
+                self._abort(error)
+            else:
+                at_controller(t)
+
+        self.emulator.ask(StartRun(self.run_id, **digests), RunStarted, now, accepted)
 
     def _run_started(self, reply, now: float) -> None:
+        if isinstance(reply, Nack) and reply.code == NackCode.WRONG_EXPERIMENT:  # a usage error: exit 2
+            addr = self.controller_address
+            self._abort(WrongExperiment(f"ris-controller at {addr[0]}:{addr[1]}: {reply.text}"))
+            return
         if not isinstance(reply, RunStarted):
             self._abort(DeviceError(f"ris-controller refused the run: {reply!r}"))
             return
@@ -128,7 +150,10 @@ class UeNode(Node):
 
     def _abort(self, error: BaseException) -> None:
         self._todo.clear()
-        self.stop(1, device_error(error))
+        if isinstance(error, WrongExperiment):  # the daemons disagree on the experiment: one line, exit 2
+            self.stop(2, error)
+        else:
+            self.stop(1, device_error(error))
 
     # --- the core's actions ----------------------------------------------------------------------
 

@@ -39,7 +39,7 @@ from ris_core.net.auth import TAG_SIZE, AuthenticationError, compute_tag, verify
 from ris_core.errors import LocalProtocolError, ProtocolError, RemoteProtocolError
 from ris_core.net.wire.fields import pack_states, unpack_states
 from ris_core.net.wire.messages import (
-    EPHEMERAL_ROLES, FEEDBACK_ABOVE_THRESHOLD, FEEDBACK_WORSE, MAX_BITS_PER_ELEMENT, MAX_DATAGRAM,
+    EPHEMERAL_ROLES, EXPERIMENT_SECTIONS, FEEDBACK_ABOVE_THRESHOLD, FEEDBACK_WORSE, MAX_BITS_PER_ELEMENT, MAX_DATAGRAM,
     MAX_LABEL_BYTES, MAX_NACK_TEXT_BYTES, MAX_READINGS, MAX_SERVICE_S, MESSAGE_CLASSES, REPLY_BIT, REPLY_TYPES,
     REQUEST_TYPES, SENDERS, Ack, Applied, Apply,
     Arrived, Feedback, Finished, FinishReason, Hello, HelloReply, Measure, Message, Move, MsgType, Nack, NackCode,
@@ -51,7 +51,7 @@ from ris_core.net.wire.fields import uint as _uint
 __all__ = [
     "MAGIC", "VERSION", "HEADER_SIZE", "TAG_SIZE", "MAX_DATAGRAM", "MAX_READINGS", "MAX_LABEL_BYTES",
     "MAX_NACK_TEXT_BYTES", "MAX_BITS_PER_ELEMENT", "FLAG_AUTH", "FEEDBACK_WORSE", "FEEDBACK_ABOVE_THRESHOLD",
-    "REPLY_BIT", "UNKNOWN_BOOT", "Role", "EPHEMERAL_ROLES", "MsgType", "FinishReason", "NackCode",
+    "REPLY_BIT", "UNKNOWN_BOOT", "EXPERIMENT_SECTIONS", "Role", "EPHEMERAL_ROLES", "MsgType", "FinishReason", "NackCode",
     "Message", "Apply", "Applied", "Measure", "Readings", "Move", "Arrived", "Trigger", "TrialReady",
     "Feedback", "Finished", "StartRun", "RunStarted", "StatusRequest", "StatusReply", "Telemetry", "Nack",
     "Hello", "HelloReply", "Ack", "Datagram", "REPLY_TYPES", "REQUEST_TYPES", "SENDERS", "MESSAGE_CLASSES",

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from ris_core.errors import DeviceError
+from ris_core.errors import DeviceError, WrongExperiment
 from ris_core.net.protocol import Nack, NackCode, Role
 from ris_core.node.commands import Log
 
@@ -64,7 +64,9 @@ class EmulatorDevice:
                                     lambda t2: self.ask(message, reply_type, t2, then, deadline=deadline,
                                                         busy_wait_s=min(busy_wait_s * 2.0, 1.0)))
                 return
-            if isinstance(msg, Nack):
+            if isinstance(msg, Nack) and msg.code == NackCode.WRONG_EXPERIMENT:  # a usage error: exit 2
+                then(None, WrongExperiment(f"channel-emulator at {self.where}: {msg.text}"), t)
+            elif isinstance(msg, Nack):
                 then(None, DeviceError(f"channel-emulator at {self.where} refused {name}: {msg.text}"), t)
             else:
                 then(None, DeviceError(f"channel-emulator answered {type(msg).__name__} to {name}"), t)

@@ -38,7 +38,7 @@ from ris_core.errors import ConfigError
 from ris_core.records.provenance import git_state
 from ris_core.records.results import write_json_atomic
 
-__all__ = ["run_hash", "run_id", "result_keys", "RunDir", "RunDirError", "MANIFEST", "LOCK", "RECORD_FILES", "RUN_FILES",
+__all__ = ["run_hash", "run_id", "result_keys", "experiment_digests", "experiment_mismatch", "RunDir", "RunDirError", "MANIFEST", "LOCK", "RECORD_FILES", "RUN_FILES",
            "project_version", "Status", "read_status", "differences"]
 
 MANIFEST = "run.json"
@@ -102,6 +102,33 @@ def run_hash(cfg: Mapping, threshold_dbm: float, algorithm: str) -> str:
     text = json.dumps(result_keys(cfg, threshold_dbm, algorithm), sort_keys=True, separators=(",", ":"),
                       allow_nan=False)
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _digest(value: Any) -> int:
+    text = json.dumps(value, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:8], "big") or 1  # 0 means "not given"
+
+
+def experiment_digests(cfg: Mapping) -> tuple[int, ...]:
+    """StartRun's digest of each section in ``EXPERIMENT_SECTIONS`` (docs/protocol.md §4.8a), from
+    the same keys as :func:`run_hash`: the controller compares scenario, scan and controller, the
+    emulator scenario, scan, sounder and emulator. A stop-and-go scan's rows depend on neither
+    daemon's scan keys (positions travel in each Move) nor on the emulator's durations, so there
+    the scan's digest is of its mode only and the emulator's is 0 (not compared)."""
+    from ris_core.net.protocol import EXPERIMENT_SECTIONS
+
+    keys = result_keys(cfg, 0.0, "")
+    continuous = cfg.get("scan", {}).get("mode", "stop_and_go") == "continuous"
+    if not continuous:
+        keys["scan"] = {"mode": cfg.get("scan", {}).get("mode", "stop_and_go")}
+    return tuple(_digest(keys[s]) if s in keys else 0 for s in EXPERIMENT_SECTIONS)
+
+
+def experiment_mismatch(mine: tuple[int, ...], theirs: tuple[int, ...], sections: tuple[str, ...]) -> list[str]:
+    """The sections (of those this daemon depends on) where a StartRun's digests differ from ours."""
+    from ris_core.net.protocol import EXPERIMENT_SECTIONS
+
+    return [s for s, a, b in zip(EXPERIMENT_SECTIONS, mine, theirs) if s in sections and a and b and a != b]
 
 
 def _flat(node: Any, prefix: str = "") -> dict[str, Any]:

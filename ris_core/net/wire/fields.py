@@ -130,6 +130,25 @@ class Position(Field):
         return self.check(name, items)
 
 
+class Digests(Field):
+    """``count`` u64 digests, one per section of the experiment (0: not given, not compared)."""
+
+    def __init__(self, count: int) -> None:
+        self.count, self.fmt = count, "Q" * count
+
+    def check(self, name: str, value: Any) -> tuple[int, ...]:
+        digests = tuple(value)
+        if len(digests) != self.count:
+            raise ValueError(f"{name} must have {self.count} digests, got {len(digests)}")
+        return tuple(uint(name, d, _FMT_MAX["Q"]) for d in digests)
+
+    def to_wire(self, value: tuple) -> tuple:
+        return value
+
+    def from_wire(self, name: str, items: tuple, rest: bytes) -> tuple[int, ...]:
+        return items  # u64 as unpacked: every value is valid
+
+
 class Flags(Field):
     """Booleans sharing one byte, one bit each; the other bits are reserved (zero)."""
 

@@ -103,6 +103,7 @@ class NackCode(enum.IntEnum):
     OUT_OF_RANGE = 7  # position outside the table, index out of range...
     INTERNAL = 8  # the handler raised
     WRONG_BOOT = 9  # addressed to another boot of this daemon: the Nack's header names the current one
+    WRONG_EXPERIMENT = 10  # StartRun: this daemon's config differs in a section the run depends on
 
 
 # The field types of the protocol, each with its one validator.
@@ -111,6 +112,10 @@ TRIAL = F.UInt("H", 1)  # trials are 1-based
 N_READINGS = F.UInt("H", 1, MAX_READINGS)
 F64_NAN = F.F64(nan=True)  # NaN = unknown
 POSITION = F.Position()
+# The sections of a config whose digests StartRun carries, in wire order (ris_core.records.rundir
+# makes them; the controller and the emulator each compare those that decide what they do).
+EXPERIMENT_SECTIONS = ("scenario", "scan", "controller", "sounder", "emulator")
+DIGESTS = F.Digests(len(EXPERIMENT_SECTIONS))
 LABEL = F.Label(MAX_LABEL_BYTES)
 STATES = F.States(MAX_BITS_PER_ELEMENT, optional=False)
 OPTIONAL_STATES = F.States(MAX_BITS_PER_ELEMENT, optional=True)
@@ -443,25 +448,34 @@ class Finished(_Configured):
 
 @_message(MsgType.START_RUN)
 class StartRun(_Configured):
-    """UE -> controller: run ``run_id`` (the run directory's hash) begins. Without a configuration
-    the controller starts from its seeded initial configuration, so the same run twice gives the
-    same rows; with one (a resumed run) it starts from that kept configuration.
-    Reply: :class:`RunStarted` once the RIS shows it."""
+    """UE -> controller and emulator: run ``run_id`` (the run directory's hash) begins. Without a
+    configuration the controller starts from its seeded initial configuration, so the same run
+    twice gives the same rows; with one (a resumed run) it starts from that kept configuration.
+    ``experiment`` holds the UE's digest of each of ``EXPERIMENT_SECTIONS`` (0: not compared); a
+    peer whose own differ in a section it depends on refuses the run (``Nack(WRONG_EXPERIMENT)``).
+    Reply: :class:`RunStarted` (from the controller once the RIS shows it)."""
 
     run_id: int
+    experiment: tuple
     n_elements: int
     bits_per_element: int
     packed_states: bytes
-    WIRE = (("run_id", U64), (_CONFIG, OPTIONAL_STATES))
+    WIRE = (("run_id", U64), ("experiment", DIGESTS), (_CONFIG, OPTIONAL_STATES))
 
     def __init__(self, run_id: int, states: Any = None, bits_per_element: int = 1, *, packed: bytes | None = None,
-                 n_elements: int = 0) -> None:
-        self._init(run_id, *_configuration(StartRun, states, bits_per_element, packed, n_elements, OPTIONAL_STATES))
+                 n_elements: int = 0, experiment: Any = (0,) * len(EXPERIMENT_SECTIONS)) -> None:
+        self._init(run_id, experiment,
+                   *_configuration(StartRun, states, bits_per_element, packed, n_elements, OPTIONAL_STATES))
+
+    @property
+    def digests(self) -> dict[str, int]:
+        return dict(zip(EXPERIMENT_SECTIONS, self.experiment))
 
 
 @_message(MsgType.RUN_STARTED)
 class RunStarted(_Configured):
-    """Controller -> UE: run ``run_id`` starts from configuration ``config_id`` (``states``)."""
+    """Controller -> UE: run ``run_id`` starts from configuration ``config_id`` (``states``).
+    Emulator -> UE: its experiment is the run's (``config_id`` 0, no configuration)."""
 
     run_id: int
     config_id: int
@@ -581,7 +595,7 @@ _RIS = _SOUNDER = _POSITIONER = frozenset({Role.EMULATOR, Role.DEVICE})  # the e
 SENDERS: dict[MsgType, frozenset[Role]] = {
     MsgType.HELLO: _ANY, MsgType.HELLO_REPLY: _ANY, MsgType.NACK: _ANY, MsgType.ACK: _DAEMONS,
     MsgType.STATUS_REQUEST: _ANY, MsgType.STATUS_REPLY: _DAEMONS,
-    MsgType.START_RUN: frozenset({Role.UE}), MsgType.RUN_STARTED: frozenset({Role.CONTROLLER}),
+    MsgType.START_RUN: frozenset({Role.UE}), MsgType.RUN_STARTED: frozenset({Role.CONTROLLER, Role.EMULATOR}),
     MsgType.APPLY: frozenset({Role.CONTROLLER}), MsgType.APPLIED: _RIS,
     MsgType.MEASURE: frozenset({Role.UE}), MsgType.READINGS: _SOUNDER,
     MsgType.MOVE: frozenset({Role.UE}), MsgType.ARRIVED: _POSITIONER,
