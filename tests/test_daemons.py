@@ -1,6 +1,6 @@
 """The three real daemons as OS processes on 127.0.0.1 (ephemeral ports), always cleaned up."""
 
-import subprocess
+import importlib
 import sys
 
 import pytest
@@ -53,12 +53,21 @@ def test_lossless_daemon_run_equals_simulate_row_for_row(tmp_path, event_loop):
     assert any(int(r["trials"]) > 0 for r in rows(sim / "results.csv", "algorithm1"))
 
 
+def _run_main(module: str, argv: list[str], capsys) -> tuple[int, str]:
+    """The daemon's ``main`` in this process (what ``python -m module`` runs): its exit status and
+    stderr. Not a process of its own: what is checked is the status and the one line, and a
+    traceback here fails the test as surely as one on a child's stderr."""
+    capsys.readouterr()
+    code = importlib.import_module(module).main(argv)
+    return code, capsys.readouterr().err
+
+
 @pytest.mark.parametrize("module", ["channel_emulator.daemon", "ris_controller.daemon", "ue_agent.daemon"])
-def test_bad_config_and_port_in_use_exit_2(tmp_path, module):
+def test_bad_config_and_port_in_use_exit_2(tmp_path, module, capsys):
     bad = tmp_path / "bad.yaml"
     bad.write_text("network:\n  controller: {prot: 1}\n")
-    run = subprocess.run([sys.executable, "-m", module, "--config", str(bad)], capture_output=True, text=True, timeout=60)
-    assert run.returncode == 2 and "network.controller.prot" in run.stderr and "Traceback" not in run.stderr
+    code, err = _run_main(module, ["--config", str(bad)], capsys)
+    assert code == 2 and "network.controller.prot" in err and "Traceback" not in err
     import socket
 
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -75,11 +84,10 @@ def test_bad_config_and_port_in_use_exit_2(tmp_path, module):
         doc = yaml.safe_load(text)
         doc["network"][name]["port"] = port
         path.write_text(yaml.safe_dump(doc))
-        run = subprocess.run([sys.executable, "-m", module, "--config", str(path), "--out", str(tmp_path / "o")]
-                             if name == "ue_agent" else [sys.executable, "-m", module, "--config", str(path)],
-                             capture_output=True, text=True, timeout=60)
-        assert run.returncode == 2, run.stderr
-        assert "cannot bind" in run.stderr and f"network.{name}" in run.stderr and "Traceback" not in run.stderr
+        code, err = _run_main(module, ["--config", str(path), "--out", str(tmp_path / "o")]
+                              if name == "ue_agent" else ["--config", str(path)], capsys)
+        assert code == 2, err
+        assert "cannot bind" in err and f"network.{name}" in err and "Traceback" not in err
     finally:
         s.close()
 
@@ -103,9 +111,8 @@ def test_event_loop_choice(monkeypatch):
         event_loop_factory(cfg)
 
 
-def test_event_loop_must_be_known(tmp_path):
+def test_event_loop_must_be_known(tmp_path, capsys):
     bad = tmp_path / "bad.yaml"
     bad.write_text("network:\n  event_loop: trio\n")
-    run = subprocess.run([sys.executable, "-m", "ris_controller.daemon", "--config", str(bad)],
-                         capture_output=True, text=True, timeout=60)
-    assert run.returncode == 2 and "network.event_loop: must be one of asyncio, uvloop, auto" in run.stderr
+    code, err = _run_main("ris_controller.daemon", ["--config", str(bad)], capsys)
+    assert code == 2 and "network.event_loop: must be one of asyncio, uvloop, auto" in err
