@@ -37,6 +37,38 @@ def _ue(config_path, out, threshold, *extra, timeout=60):
                           capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL)
 
 
+class _Done:
+    """What a command run in this process left: its exit status and stderr (as ``subprocess.run``'s)."""
+
+    def __init__(self, returncode: int, stderr: str) -> None:
+        self.returncode, self.stderr = returncode, stderr
+
+
+def _in_process(main, argv, capsys) -> _Done:
+    """``main(argv)`` here instead of in a child: the exit status (argparse's SystemExit too) and
+    stderr. For the refusals, which end before any socket or signal matters; a traceback here
+    fails the test as surely as one on a child's stderr."""
+    capsys.readouterr()
+    try:
+        code = main(argv)
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else 2
+    return _Done(code, capsys.readouterr().err)
+
+
+def _ue_here(capsys, config_path, out, threshold, *extra) -> _Done:
+    from ue_agent.daemon import main as ue_main
+
+    return _in_process(ue_main, ["--config", str(config_path), "--log-format", "json", "--threshold-dbm",
+                                 str(threshold), "--out", str(out), *extra], capsys)
+
+
+def _demo_here(capsys, config, out, *extra) -> _Done:
+    from ris_testbed.cli import main as cli_main
+
+    return _in_process(cli_main, ["demo", "--config", str(config), "--out", str(out), "--no-plots", *extra], capsys)
+
+
 def _error_lines(text: str) -> list[str]:
     return [ln for ln in text.splitlines() if ": error: " in ln and not ln.startswith("{")]
 
@@ -57,7 +89,7 @@ def _slow(points=(3, 4), **sections) -> dict:
 
 # --- 1. a run directory is a record ---------------------------------------------------------------
 
-def test_a_run_at_minus_65_into_an_interrupted_minus_60_run_leaves_every_row(tmp_path):
+def test_a_run_at_minus_65_into_an_interrupted_minus_60_run_leaves_every_row(tmp_path, capsys):
     cfg = _slow()
     path = run_config(cfg, tmp_path / "run.yaml")
     out = tmp_path / "run2"
@@ -68,7 +100,7 @@ def test_a_run_at_minus_65_into_an_interrupted_minus_60_run_leaves_every_row(tmp
         assert d.wait("ue_agent", 30) == 0
         before = {n: (out / n).read_bytes() for n in ("results.csv", "trace.csv")}
         assert json.loads((out / "run.json").read_text())["status"] == "interrupted"
-        refused = _ue(path, out, -65.0)
+        refused = _ue_here(capsys, path, out, -65.0)
     line = _one_line(refused, 2)
     assert "threshold_dbm -60.0 -> -65.0" in line and "--fresh" in line and str(out) in line
     assert {n: (out / n).read_bytes() for n in before} == before  # every -60 dBm row intact
@@ -109,7 +141,7 @@ def test_a_second_agent_exits_2_and_the_first_records_one_trace_row_per_trial(tm
     assert len(trace) == sum(int(r["trials"]) for r in results)
 
 
-def test_a_corrupted_results_line_is_one_error_and_nothing_is_rewritten(tmp_path):
+def test_a_corrupted_results_line_is_one_error_and_nothing_is_rewritten(tmp_path, capsys):
     cfg = fast_config(network={"require_auth": False, "key_file": None})
     path = run_config(cfg, tmp_path / "run.yaml")
     out = tmp_path / "out"
@@ -120,7 +152,7 @@ def test_a_corrupted_results_line_is_one_error_and_nothing_is_rewritten(tmp_path
     lines = data.splitlines(keepends=True)
     bad = lines[0] + lines[1] + b"0.3,0.0,0.0,algorithm1,-50.000000,oops,-1,3\n" + b"".join(lines[2:])
     (out / "results.csv").write_bytes(bad)
-    line = _one_line(_ue(path, out, -50.0), 2)
+    line = _one_line(_ue_here(capsys, path, out, -50.0), 2)
     assert f"{out / 'results.csv'}: line 3: power_dbm is not a number" in line
     assert (out / "results.csv").read_bytes() == bad
 
@@ -240,23 +272,23 @@ def test_ctrl_c_on_demo_says_where_it_stopped_and_the_next_demo_resumes_then_sta
     assert json.loads((out / "run.json").read_text())["status"] == "complete"
 
 
-def test_demo_reports_a_config_error_as_one_line_naming_the_users_file(tmp_path):
+def test_demo_reports_a_config_error_as_one_line_naming_the_users_file(tmp_path, capsys):
     cfg = yaml.safe_load(_demo_config(tmp_path, "c.yaml").read_text())
     cfg["scenario"]["ris"]["layout"] = "hexagonal127"
     bad = tmp_path / "mine.yaml"
     bad.write_text(yaml.safe_dump(cfg))
-    line = _one_line(_demo(bad, tmp_path / "d"), 2)
+    line = _one_line(_demo_here(capsys, bad, tmp_path / "d"), 2)
     assert str(bad) in line and "scenario.ris.layout" in line and "run-config" not in line
 
 
 @pytest.mark.parametrize("value", ["nan", "inf", "1e400", "-400"])
-def test_non_finite_or_absurd_thresholds_are_one_line_and_exit_2(tmp_path, value):
+def test_non_finite_or_absurd_thresholds_are_one_line_and_exit_2(tmp_path, value, capsys):
     cfg = fast_config(network={"require_auth": False, "key_file": None})
     path = run_config(cfg, tmp_path / "run.yaml")
-    line = _one_line(_ue(path, tmp_path / "out", value), 2)
+    line = _one_line(_ue_here(capsys, path, tmp_path / "out", value), 2)
     assert "--threshold-dbm" in line
     assert not (tmp_path / "out").exists()  # nothing touched
-    line = _one_line(_demo(path, tmp_path / "d", "--threshold-dbm", value), 2)
+    line = _one_line(_demo_here(capsys, path, tmp_path / "d", "--threshold-dbm", value), 2)
     assert "--threshold-dbm" in line
 
 
