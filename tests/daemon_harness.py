@@ -40,3 +40,24 @@ def start_all(tmp_path, cfg, *ue_args, threshold=-50.0):
     d.start("controller")
     d.start("ue_agent", "--threshold-dbm", str(threshold), "--out", str(tmp_path / "out"), *ue_args)
     return path, d
+
+
+class Ran:
+    """What a command run in this process left, as ``subprocess.run``'s result would show it."""
+
+    def __init__(self, returncode: int, stdout: str, stderr: str) -> None:
+        self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
+
+
+def run_main(main, argv: list[str], capsys) -> Ran:
+    """``main(argv)`` in this process instead of ``python -m ...`` in a child: its exit status
+    (argparse's SystemExit too), stdout and stderr. For commands that end before any signal or
+    process matters (refusals, one-line errors, a status query): a Python start-up costs seconds
+    on a loaded machine, and a traceback here fails the test as surely as one on a child's stderr."""
+    capsys.readouterr()
+    try:
+        code = main(argv)
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
+    out, err = capsys.readouterr()
+    return Ran(int(code or 0), out, err)

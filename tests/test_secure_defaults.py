@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import yaml
 
-from daemon_harness import small_config
+from daemon_harness import run_main, small_config
 from ris_core.config import DEFAULT_KEY_FILE, DEFAULTS, load_config, validate_config
 from ris_core.shell.daemon import Network
 from ris_core.errors import ConfigError
@@ -36,6 +36,11 @@ CLI = [sys.executable, "-m", "ris_testbed.cli"]
 
 def _cli(*args, timeout=60, **kw):
     return subprocess.run([*CLI, *args], capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL, **kw)
+
+
+def _here(capsys, *args):
+    """The CLI in this process (tests/daemon_harness.py: run_main): for what ends in a line or a report."""
+    return run_main(cli_main, list(args), capsys)
 
 
 def _one_line(run, code):
@@ -83,12 +88,12 @@ def test_a_key_file_readable_by_group_or_others_is_refused(tmp_path):
             Network.from_config(validate_config({"network": {"key_file": str(key)}}, "<t>"), "ue_agent")
 
 
-def test_the_shipped_config_after_keygen_drops_and_counts_an_untagged_forgery(tmp_path, monkeypatch):
+def test_the_shipped_config_after_keygen_drops_and_counts_an_untagged_forgery(tmp_path, monkeypatch, capsys):
     """deploy/testbed.yaml as shipped, the key `ris-testbed keygen` writes by default (home is a
     test directory, tests/conftest.py): an untagged Apply from a process that is no peer changes
     nothing on the emulator and is counted as unauthenticated."""
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
-    made = _cli("keygen")
+    made = _here(capsys, "keygen")
     assert made.returncode == 0, made.stderr
     assert Path(os.path.expanduser(DEFAULT_KEY_FILE)).exists()
     cfg = load_config(ROOT / "deploy" / "testbed.yaml")
@@ -119,12 +124,12 @@ def test_the_shipped_config_after_keygen_drops_and_counts_an_untagged_forgery(tm
     assert after["config_id"] == before["config_id"] and after["configuration"] == before["configuration"]
 
 
-def test_a_missing_key_is_one_line_that_says_to_run_keygen(tmp_path, monkeypatch):
+def test_a_missing_key_is_one_line_that_says_to_run_keygen(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("HOME", str(tmp_path / "home"))  # no key at the default place
     cfg = _write(tmp_path, "c.yaml", {"network": {n: {"port": 0} for n in ("emulator", "controller", "ue_agent", "tool")}})
-    run = subprocess.run([sys.executable, "-m", "ris_controller.daemon", "--config", str(cfg)],
-                         capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
-    line = _one_line(run, 2)
+    from ris_controller.daemon import main as controller_main
+
+    line = _one_line(run_main(controller_main, ["--config", str(cfg)], capsys), 2)
     assert "network.key_file" in line and "ris-testbed keygen" in line and str(cfg) in line
 
 
@@ -230,11 +235,11 @@ def _free_ports(n):
     return free_udp_ports(n)
 
 
-def test_status_on_a_hardware_config_does_not_ask_for_an_emulator(tmp_path):
+def test_status_on_a_hardware_config_does_not_ask_for_an_emulator(tmp_path, capsys):
     cfg = load_config(_hardware(tmp_path))
     assert targets(cfg) == ("controller", "ue_agent")
     assert targets(small_config()) == ("emulator", "controller", "ue_agent")
-    run = _cli("status", "--config", str(_hardware(tmp_path)), "--timeout-s", "0.2")
+    run = _here(capsys, "status", "--config", str(_hardware(tmp_path)), "--timeout-s", "0.2")
     assert "channel-emulator" not in run.stdout and "ris-controller" in run.stdout and "Traceback" not in run.stderr
 
 
@@ -259,13 +264,13 @@ def test_status_watch_repeats_until_ctrl_c(tmp_path):
     assert out.count("ris-controller") >= 2
 
 
-def test_status_with_its_port_in_use_or_a_nan_timeout_is_one_line(tmp_path):
+def test_status_with_its_port_in_use_or_a_nan_timeout_is_one_line(tmp_path, capsys):
     path = _hardware(tmp_path)
     tool = yaml.safe_load(path.read_text())["network"]["tool"]
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind((tool["host"], tool["port"]))
-        line = _one_line(_cli("status", "--config", str(path)), 2)
+        line = _one_line(_here(capsys, "status", "--config", str(path)), 2)
     assert "network.tool" in line and "cannot bind" in line
     for value in ("nan", "inf", "1e400", "-1"):
-        line = _one_line(_cli("status", "--config", str(path), "--timeout-s", value), 2)
+        line = _one_line(_here(capsys, "status", "--config", str(path), "--timeout-s", value), 2)
         assert "--timeout-s" in line
