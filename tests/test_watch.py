@@ -108,17 +108,18 @@ def test_watch_serves_a_running_scan_state_and_metrics_then_replays_it(tmp_path)
     assert st["trials"] == final["trials"] and st["step"] == "complete"
 
 
-def test_watch_without_a_monitor_address_or_run_directory_is_one_line_exit_2(tmp_path):
+def test_watch_without_a_monitor_address_or_run_directory_is_one_line_exit_2(tmp_path, capsys):
+    from daemon_harness import run_main
+    from ris_testbed.cli import main as cli_main
+
     no_monitor = tmp_path / "no-monitor.yaml"  # the default names one (as deploy/testbed.yaml does)
     no_monitor.write_text("network:\n  monitor: {host: null}\n")
-    run = subprocess.run([sys.executable, "-m", "ris_testbed.cli", "watch", "--config", str(no_monitor),
-                          "--http", "127.0.0.1:0"], capture_output=True, text=True, timeout=60)
+    # refusals before anything listens: the CLI's main in process (tests/daemon_harness.py)
+    run = run_main(cli_main, ["watch", "--config", str(no_monitor), "--http", "127.0.0.1:0"], capsys)
     assert run.returncode == 2 and "network.monitor" in run.stderr and "Traceback" not in run.stderr
-    run = subprocess.run([sys.executable, "-m", "ris_testbed.cli", "watch", str(tmp_path / "nothing")],
-                         capture_output=True, text=True, timeout=60)
+    run = run_main(cli_main, ["watch", str(tmp_path / "nothing")], capsys)
     assert run.returncode == 2 and "no such run directory" in run.stderr and len(run.stderr.splitlines()) == 1
-    bad = subprocess.run([sys.executable, "-m", "ris_testbed.cli", "watch", "--http", "nowhere"],
-                         capture_output=True, text=True, timeout=60)
+    bad = run_main(cli_main, ["watch", "--http", "nowhere"], capsys)
     assert bad.returncode == 2 and "HOST:PORT" in bad.stderr
 
 
