@@ -156,13 +156,15 @@ def test_a_controller_restart_mid_scan_is_in_run_json_and_the_summary(tmp_path):
     assert line in text
 
 
-def test_a_port_in_use_says_which_daemon_may_already_be_running(tmp_path):
+def test_a_port_in_use_says_which_daemon_may_already_be_running(tmp_path, capsys):
+    from channel_emulator.daemon import main as emulator_main
+    from daemon_harness import run_main
+
     cfg = fast_config()
     path = run_config(cfg, tmp_path / "run.yaml")
     with DaemonSet(path, tmp_path / "logs") as d:
-        d.start("emulator")
-        run = subprocess.run([sys.executable, "-m", "channel_emulator.daemon", "--config", str(path)],
-                             capture_output=True, text=True, timeout=60)
+        d.start("emulator")  # the one already running: a process; the second, refused, in process
+        run = run_main(emulator_main, ["--config", str(path)], capsys)
     port = yaml.safe_load(path.read_text())["network"]["emulator"]["port"]
     assert run.returncode == 2
     assert run.stderr.strip() == (
