@@ -9,10 +9,7 @@ from __future__ import annotations
 
 import argparse
 import socket
-import os
 import stat
-import subprocess
-import sys
 import threading
 import time
 
@@ -29,7 +26,6 @@ from test_reliability_support import (
     wait_for, wait_positions,
 )
 
-CLI = [sys.executable, "-m", "ris_testbed.cli"]
 
 
 class Recorder(FaultPolicy):
@@ -63,10 +59,20 @@ def recording() -> tuple[dict[tuple[str, str], Recorder], object]:
     return recorders, policies
 
 
-def test_keygen_writes_a_private_key_file_and_never_prints_the_key(tmp_path, capsys):
+def _keygen(capsys, *args):
+    """``ris-testbed keygen`` in this process (tests/daemon_harness.py: run_main): a command that
+    writes a file and a line, where no process is under test."""
+    from daemon_harness import run_main
+    from ris_testbed.cli import main as cli_main
+
+    return run_main(cli_main, ["keygen", *args], capsys)
+
+
+def test_keygen_writes_a_private_key_file_and_never_prints_the_key(tmp_path, capsys, monkeypatch):
     # the default file is the one deploy/testbed.yaml names, under the (here: test's) home
-    run = subprocess.run([*CLI, "keygen"], cwd=tmp_path, capture_output=True, text=True, timeout=60,
-                         env={**os.environ, "HOME": str(tmp_path)})
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.chdir(tmp_path)
+    run = _keygen(capsys)
     assert run.returncode == 0, run.stderr
     path = tmp_path / ".config" / "ris-testbed" / "testbed.key"
     assert stat.S_IMODE(path.parent.stat().st_mode) == 0o700
@@ -77,7 +83,7 @@ def test_keygen_writes_a_private_key_file_and_never_prints_the_key(tmp_path, cap
     assert len(key) == 32 and key.hex() == text.strip()
     assert text.strip() not in run.stdout + run.stderr and path.name in run.stdout
     # an existing key is never replaced by accident
-    again = subprocess.run([*CLI, "keygen", "--out", str(path)], capture_output=True, text=True, timeout=60)
+    again = _keygen(capsys, "--out", str(path))
     assert again.returncode == 2 and "Traceback" not in again.stderr
     assert "exists" in again.stderr and str(path) in again.stderr and len(again.stderr.strip().splitlines()) == 1
     assert path.read_text() == text
@@ -110,10 +116,10 @@ def _forgeries(wrong_key: bytes, n_elements: int) -> dict[str, list[bytes]]:
     return forged
 
 
-def test_forged_replayed_and_unauthenticated_datagrams_change_nothing_and_are_counted(tmp_path):
+def test_forged_replayed_and_unauthenticated_datagrams_change_nothing_and_are_counted(tmp_path, capsys):
     key_file = tmp_path / "keys" / "testbed.key"
     key_file.parent.mkdir()
-    made = subprocess.run([*CLI, "keygen", "--out", str(key_file)], capture_output=True, text=True, timeout=60)
+    made = _keygen(capsys, "--out", str(key_file))
     assert made.returncode == 0, made.stderr
     key = load_key(key_file)
     cfg = fast_config(points=(3, 3), max_trials=30, network={"rto_s": 0.02},
