@@ -1,5 +1,3 @@
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -43,26 +41,29 @@ def test_config_errors_name_file_and_key(tmp_path, text, message):
     assert "\n" not in str(err.value)
 
 
-def test_cli_reports_config_error_in_one_line_with_status_2(tmp_path):
+def _simulate_here(capsys, config, out):
+    """``ris-testbed simulate`` in this process (tests/daemon_harness.py: run_main): a refused
+    config ends in one line before anything is simulated, no child needed to read it."""
+    from daemon_harness import run_main
+    from ris_testbed.cli import main as cli_main
+
+    return run_main(cli_main, ["simulate", "--config", str(config), "--out", str(out)], capsys)
+
+
+def test_cli_reports_config_error_in_one_line_with_status_2(tmp_path, capsys):
     f = tmp_path / "bad.yaml"
     f.write_text("scan:\n  step_m: -1\n")
-    run = subprocess.run(
-        [sys.executable, "-m", "ris_testbed.cli", "simulate", "--config", str(f), "--out", str(tmp_path / "o")],
-        capture_output=True, text=True, timeout=60,
-    )
+    run = _simulate_here(capsys, f, tmp_path / "o")
     assert run.returncode == 2
     lines = run.stderr.strip().splitlines()
     assert len(lines) == 1 and "scan.step_m" in lines[0] and str(f) in lines[0]
     assert "Traceback" not in run.stderr
 
 
-def test_unknown_layout_is_a_config_error(tmp_path):
+def test_unknown_layout_is_a_config_error(tmp_path, capsys):
     f = tmp_path / "c.yaml"
     f.write_text("scenario:\n  ris:\n    layout: triangle-9\n")
-    run = subprocess.run(
-        [sys.executable, "-m", "ris_testbed.cli", "simulate", "--config", str(f), "--out", str(tmp_path / "o")],
-        capture_output=True, text=True, timeout=60,
-    )
+    run = _simulate_here(capsys, f, tmp_path / "o")
     assert run.returncode == 2 and "triangle-9" in run.stderr and "Traceback" not in run.stderr
 
 
