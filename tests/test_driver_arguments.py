@@ -8,12 +8,12 @@ a port or looking up a host, and a network host is checked as a host.
 
 from __future__ import annotations
 
-import subprocess
-import sys
+import importlib
 
 import pytest
 import yaml
 
+from daemon_harness import run_main
 from ris_core.config import DEFAULTS, SerialPort, is_host
 from ris_core.drivers import create_driver
 from ris_core.errors import ConfigError
@@ -230,14 +230,14 @@ _MODULES = {"emulator": "channel_emulator.daemon", "controller": "ris_controller
 
 
 @pytest.mark.parametrize("name", list(_MODULES))
-def test_a_bind_host_that_does_not_resolve_is_one_line_at_daemon_start(tmp_path, key, name):
+def test_a_bind_host_that_does_not_resolve_is_one_line_at_daemon_start(tmp_path, key, name, capsys):
     # RFC 6761: names under .invalid never resolve, so the syntax check passes and the lookup fails
     ports = {n: {"port": 0} for n in ("emulator", "controller", "ue_agent", "tool")}
     ports[name] = {"host": "no-such-host.invalid", "port": 0}
     path = _write(tmp_path, {"network": {"key_file": key, **ports}})
     extra = ["--out", str(tmp_path / "out")] if name == "ue_agent" else []
-    run = subprocess.run([sys.executable, "-m", _MODULES[name], "--config", str(path), *extra],
-                         capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+    # the daemon's main in process (tests/daemon_harness.py: run_main): it refuses before binding
+    run = run_main(importlib.import_module(_MODULES[name]).main, ["--config", str(path), *extra], capsys)
     lines = run.stderr.strip().splitlines()
     assert run.returncode == 2 and len(lines) == 1, run.stderr[-800:]
     assert f"{path}: network.{name}.host: cannot resolve 'no-such-host.invalid'" in lines[0]
