@@ -383,7 +383,10 @@ def test_plot_draws_ci_bands(local_run, tmp_path):
 def test_ctrl_c_is_one_line_and_exit_130_and_the_rerun_completes(tmp_path):
     base = copy.deepcopy(BASE)
     base["scan"]["points"] = [8, 8]
-    b, g = _write(tmp_path, base, {"experiment.seed": list(range(1, 13))})
+    # Four points: the interrupt comes once two are recorded, while the third (seconds of work on
+    # one worker) runs; the rerun then computes the other two, not ten.
+    points = 4
+    b, g = _write(tmp_path, base, {"experiment.seed": list(range(1, points + 1))})
     out = tmp_path / "out"
     args = [sys.executable, "-m", "ris_testbed.cli", "campaign", "--config", str(b), "--grid", str(g),
             "--out", str(out), "--workers", "1", "--dashboard", "none"]
@@ -406,10 +409,11 @@ def test_ctrl_c_is_one_line_and_exit_130_and_the_rerun_completes(tmp_path):
         pytest.skip("the campaign finished before the interrupt")
     assert proc.returncode == 130, err
     assert "Traceback" not in err
-    assert err.strip().splitlines()[-1] == (f"ris-testbed campaign: interrupted: {recorded} of 12 points recorded in "
-                                            f"{out}; the same command computes the rest")
+    assert err.strip().splitlines()[-1] == (f"ris-testbed campaign: interrupted: {recorded} of {points} points "
+                                            f"recorded in {out}; the same command computes the rest")
+    assert recorded < points
     res = _cli(*args[3:])
-    assert res.returncode == 0 and f"{recorded} already recorded, {12 - recorded} to compute" in res.stdout
+    assert res.returncode == 0 and f"{recorded} already recorded, {points - recorded} to compute" in res.stdout
 
 
 FLAKY = '''
