@@ -50,8 +50,10 @@ async def test_ue_silent_mid_adaptation_aborts_and_restores_the_kept_configurati
             emu, ctl = await show()
             kept_before = ctl["kept"]
             assert emu["configuration"] == kept_before
-            reply = await ask(Trigger(1))
+            # read before the Trigger is sent: the controller arms its watchdog after that, so the
+            # time until the abort is seen is at least ue_timeout_s however the test is scheduled
             started = time.monotonic()
+            reply = await ask(Trigger(1))
             assert isinstance(reply, TrialReady) and reply.trial == 1
             emu, ctl = await show()
             assert ctl["state"] == "adapting"
@@ -102,9 +104,15 @@ async def test_a_slow_ris_is_not_a_silent_ue(tmp_path):
             while isinstance(reply, TrialReady):
                 reply = await ask(Feedback(1, reply.trial, reply.trial == 2))
             assert isinstance(reply, Finished) and reply.reason == FinishReason.BUDGET and reply.trials == 3
-            await asyncio.sleep(0.5)  # a watchdog that fired while a trial was applied stays quiet
-            st = (await query_status(loaded, ("controller",), timeout_s=2.0))["controller"]
-            assert st["ue_timeouts"] == 0 and st["aborted"] == 0 and st["kept_flips"] == 2
+            # a watchdog that fired while a trial was applied stays quiet: asked throughout the
+            # 0.5 s after the end (longer than ue_timeout_s), never an abort
+            quiet_until = time.monotonic() + 0.5
+            while True:
+                st = (await query_status(loaded, ("controller",), timeout_s=2.0))["controller"]
+                assert st["ue_timeouts"] == 0 and st["aborted"] == 0 and st["kept_flips"] == 2
+                if time.monotonic() >= quiet_until:
+                    break
+                await asyncio.sleep(0.05)
         finally:
             await ue.close()
 
@@ -140,8 +148,11 @@ async def test_a_ue_retransmitting_because_our_reply_was_lost_is_not_silent(tmp_
             st = await controller()
             assert st["state"] == "adapting" and st["ue_timeouts"] == 0 and st["trial"] == 2
             assert st["counters"]["duplicates"] - before >= 10 and st["trials"] == 2
-            await asyncio.sleep(0.8)  # and now it is silent
-            st = await controller()
+            # and now it is silent: the watchdog ends the adaptation (waited for, not slept on)
+            deadline = time.monotonic() + 10.0
+            while (st := await controller())["state"] != "idle":
+                assert time.monotonic() < deadline, "the controller waits for a silent UE forever"
+                await asyncio.sleep(0.05)
             assert st["state"] == "idle" and st["ue_timeouts"] == 1
         finally:
             await ue.close()
