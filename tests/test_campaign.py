@@ -161,7 +161,10 @@ def test_external_scheduler_gives_the_same_summary_csv(local_run):
 
 
 def test_killed_campaign_resumes_with_only_the_missing_points(tmp_path):
-    base, grid = _write(tmp_path, grid={"experiment.seed": list(range(1, 9)),
+    # 8 points: killed once 3 are recorded, the other 5 computed by the rerun (each point takes
+    # far longer than the 20 ms between looks, so the kill never comes after the last)
+    total = 8
+    base, grid = _write(tmp_path, grid={"experiment.seed": list(range(1, total // 2 + 1)),
                                         "scenario.impairments.phase_std_deg": [0, 25]})
     out = tmp_path / "out"
     args = [sys.executable, "-m", "ris_testbed.cli", "campaign", "--config", str(base), "--grid", str(grid),
@@ -177,20 +180,20 @@ def test_killed_campaign_resumes_with_only_the_missing_points(tmp_path):
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
     before = {p.name: p.stat().st_mtime_ns for p in (out / "points").glob("*.parquet")}
-    assert 3 <= len(before) < 16 and not (out / "summary.csv").exists()
+    assert 3 <= len(before) < total and not (out / "summary.csv").exists()
     res = _cli("campaign", "--config", str(base), "--grid", str(grid), "--out", str(out), "--workers", "1",
                "--dashboard", "none")
     assert res.returncode == 0, res.stderr
     manifest = json.loads((out / "campaign.json").read_text())
-    assert manifest["recorded_before"] == len(before) and manifest["computed"] == 16 - len(before)
-    assert f"{len(before)} already recorded, {16 - len(before)} to compute" in res.stdout
+    assert manifest["recorded_before"] == len(before) and manifest["computed"] == total - len(before)
+    assert f"{len(before)} already recorded, {total - len(before)} to compute" in res.stdout
     after = {p.name: p.stat().st_mtime_ns for p in (out / "points").glob("*.parquet")}
-    assert len(after) == 16 and all(after[n] == t for n, t in before.items())  # untouched
-    assert pq.read_table(out / "campaign.parquet").num_rows == 16 * 8  # 4 baselines + 2 x 2 scans
+    assert len(after) == total and all(after[n] == t for n, t in before.items())  # untouched
+    assert pq.read_table(out / "campaign.parquet").num_rows == total * 8  # 4 baselines + 2 x 2 scans
     # a third run has nothing to compute
     res = _cli("campaign", "--config", str(base), "--grid", str(grid), "--out", str(out), "--workers", "1",
                "--dashboard", "none")
-    assert res.returncode == 0 and "16 already recorded, 0 to compute" in res.stdout
+    assert res.returncode == 0 and f"{total} already recorded, 0 to compute" in res.stdout
 
 
 def test_a_failing_point_is_recorded_and_the_others_complete(tmp_path):
