@@ -10,7 +10,27 @@ from ris_testbed.cli import main
 from ris_testbed.plots import configuration_at, read_kept
 
 
-def test_kept_csv_gives_the_configuration_at_each_position_and_plot_draws_it(tmp_path, capsys):
+def _render_only_the_kept_figure(monkeypatch) -> None:
+    """`plot` still builds every figure and prints every path, but only kept_configuration (the
+    figure under test) is rendered to a file: the others' rendering is tests/test_plots.py's and
+    tests/test_run_figures.py's, and here it was nine seconds of two full `plot` runs."""
+    import matplotlib.pyplot as plt
+
+    from ris_testbed import plots
+    from ris_testbed.figure_format import figure_path
+
+    real_save = plots._save
+
+    def save(fig, path, *args):
+        if path.stem == "kept_configuration":
+            return real_save(fig, path, *args)
+        plt.close(fig)
+        return figure_path(path)
+
+    monkeypatch.setattr(plots, "_save", save)
+
+
+def test_kept_csv_gives_the_configuration_at_each_position_and_plot_draws_it(tmp_path, capsys, monkeypatch):
     cfg = small_config()
     cfg["scan"].update(points=[4, 5], step_m=0.05)
     _, d = start_all(tmp_path, cfg, threshold=-60.0)
@@ -35,6 +55,7 @@ def test_kept_csv_gives_the_configuration_at_each_position_and_plot_draws_it(tmp
     if p > 0:
         mid, mid_before, mid_chosen = configuration_at(kept, p - 1)
         assert mid_chosen < p and np.array_equal(mid, before)
+    _render_only_the_kept_figure(monkeypatch)
     assert main(["plot", str(out), "--position", str(p)]) == 0
     figure = out / "figures" / "kept_configuration.png"
     assert str(figure) in capsys.readouterr().out and figure.stat().st_size > 10_000
