@@ -197,6 +197,17 @@ def test_summary_json_that_cannot_be_written_is_one_line_and_exit_74(tmp_path):
     assert json.loads((tmp_path / "out" / "run.json").read_text())["status"] == "complete"
 
 
+def _not_rendered(fig, path):
+    """A figure the test does not look at: built (and its path returned) but not rendered to a
+    file, which is most of a full plot's time; rendering every figure is the plot tests' own."""
+    import matplotlib.pyplot as plt
+
+    from ris_testbed.figure_format import figure_path
+
+    plt.close(fig)
+    return figure_path(path)
+
+
 def test_fig9_cuts_the_axis_when_ris_off_sits_in_one_bin(sim_run, monkeypatch):
     from ris_testbed import plots
 
@@ -210,7 +221,8 @@ def test_fig9_cuts_the_axis_when_ris_off_sits_in_one_bin(sim_run, monkeypatch):
             ax = fig.axes[0]
             seen["ylim"] = ax.get_ylim()[1]
             seen["notes"] = [t.get_text() for t in ax.texts]
-        return real_save(fig, path, *args)
+            return real_save(fig, path, *args)
+        return _not_rendered(fig, path)
 
     monkeypatch.setattr(plots, "_save", save)
     plots.plot_results(sim)
@@ -230,7 +242,8 @@ def test_layout_figure_numbers_every_element_per_group_set(sim_run, monkeypatch)
         if path.name == "layout.png":
             seen["axes"] = [(len(ax.collections[0].get_offsets()), sorted(int(t.get_text()) for t in ax.texts))
                             for ax in fig.axes if ax.collections]
-        return real_save(fig, path, *args)
+            return real_save(fig, path, *args)
+        return _not_rendered(fig, path)
 
     monkeypatch.setattr(plots, "_save", save)
     assert "layout.png" in {p.name for p in plots.plot_results(sim)}
