@@ -208,9 +208,14 @@ def test_ctrl_c_stops_the_table_mid_path_and_keeps_the_rows(tmp_path):
 
         async def twice():
             try:
-                first = await table.position_m()
-                await asyncio.sleep(0.3)
-                return first, await table.position_m(), table.last_status.state
+                first = later = await table.position_m()
+                # asked every 50 ms for 0.3 s, not once after one long sleep: it never moves
+                until = time.monotonic() + 0.3
+                while time.monotonic() < until:
+                    await asyncio.sleep(0.05)
+                    later = await table.position_m()
+                    assert np.allclose(first, later, atol=1e-6), (first, later)
+                return first, later, table.last_status.state
             finally:
                 await table.close()
 
