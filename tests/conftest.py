@@ -25,10 +25,44 @@ if "RIS_TESTBED_CACHE" not in os.environ:
 
 # Each test worker (pytest-xdist's gw0, gw1, ...) hands out daemon ports from a range of its own,
 # below the kernel's ephemeral ports: a port a test released for its daemons (or one a killed
-# daemon held, about to be restarted) cannot be taken by another worker in between.
+# daemon held, about to be restarted) cannot be taken by another worker in between. The range is
+# claimed with a lock file held for the process's life, so two suites on one machine (two
+# checkouts, two CI jobs) never share one either: with fixed ranges per worker name, both suites'
+# gw0 drew from the same ports, and a port one chose could be bound by the other before its
+# daemon or status query bound it ("Address already in use", a failure by chance).
 _worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
 _index = int(_worker[2:]) if _worker[2:].isdigit() else 0
-os.environ.setdefault("RIS_TESTBED_PORT_RANGE", f"{10_000 + 2_500 * (_index % 9)}-{12_500 + 2_500 * (_index % 9)}")
+_PORT_SLOTS_LO, _PORT_SLOT_WIDTH, _PORT_SLOTS = 15_000, 1_000, 17  # 15000-31999, below 32768
+_port_slot_lock = []  # the open, locked file: released by the kernel when this process ends
+
+
+def _claim_port_range() -> str:
+    try:
+        import fcntl
+    except ImportError:  # no flock (Windows): a fixed range per worker, as before
+        lo = _PORT_SLOTS_LO + _PORT_SLOT_WIDTH * (_index % _PORT_SLOTS)
+        return f"{lo}-{lo + _PORT_SLOT_WIDTH}"
+    for k in range(_PORT_SLOTS):
+        lo = _PORT_SLOTS_LO + _PORT_SLOT_WIDTH * ((_index + k) % _PORT_SLOTS)
+        f = open(os.path.join(tempfile.gettempdir(), f"ris-testbed-ports-{lo}.lock"), "a")
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.close()
+            continue
+        _port_slot_lock.append(f)
+        return f"{lo}-{lo + _PORT_SLOT_WIDTH}"
+    raise RuntimeError(f"every test port range in {_PORT_SLOTS_LO}-{lo + _PORT_SLOT_WIDTH} is taken by other "
+                       "test runs: set RIS_TESTBED_PORT_RANGE=LO-HI")
+
+
+# A range the user set is kept. One this file set in the process that started the workers (the
+# xdist controller imports it too) is inherited by every worker: each claims its own instead
+# (before, with setdefault, all the workers of a run silently shared the controller's range).
+_OURS = "RIS_TESTBED_PORT_RANGE_FROM_CONFTEST"
+if "RIS_TESTBED_PORT_RANGE" not in os.environ or os.environ.get(_OURS) == "1":
+    os.environ["RIS_TESTBED_PORT_RANGE"] = _claim_port_range()
+    os.environ[_OURS] = "1"
 
 
 # Driver tests in memory run on a virtual clock (ris_testbed.fakes.memory.VirtualClockLoop), so the
