@@ -57,8 +57,9 @@ class SaveState:
 
 class ControllerNode(Node):
     role = Role.CONTROLLER
-    # what the controller's choices depend on (a StartRun whose digests differ here is refused)
-    EXPERIMENT = ("scenario", "scan", "controller")
+    # what the controller's choices depend on (a StartRun whose digests differ here is refused):
+    # not the scan, which only the UE and the emulator run
+    EXPERIMENT = ("scenario", "controller")
 
     def __init__(self, link, core: ctl.ControllerCore, *, rebuild: Callable[[], ctl.ControllerCore],
                  ue_timeout_s: float, ris: EmulatorDevice | None = None, save_state: bool = False,

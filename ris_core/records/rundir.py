@@ -111,7 +111,7 @@ def _digest(value: Any) -> int:
 
 def experiment_digests(cfg: Mapping) -> tuple[int, ...]:
     """StartRun's digest of each section in ``EXPERIMENT_SECTIONS`` (docs/protocol.md §4.8a), from
-    the same keys as :func:`run_hash`: the controller compares scenario, scan and controller, the
+    the same keys as :func:`run_hash`: the controller compares scenario and controller, the
     emulator scenario, scan, sounder and emulator. A stop-and-go scan's rows depend on neither
     daemon's scan keys (positions travel in each Move) nor on the emulator's durations, so there
     the scan's digest is of its mode only and the emulator's is 0 (not compared)."""
