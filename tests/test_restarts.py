@@ -79,7 +79,9 @@ def _check_complete_scan(cfg, out, st) -> None:
 
 
 def test_controller_kill9_restores_the_kept_configuration_and_the_scan_goes_on(tmp_path):
-    cfg = _config(tmp_path)
+    # readings that take 2 ms: an adaptation lasts long enough to be caught mid-way (without,
+    # the whole scan can end within one group of records, before the second position is on disk)
+    cfg = _config(tmp_path, emulator={"measurement_time_s": 0.002})
     path = run_config(cfg, tmp_path / "run.yaml")
     out = tmp_path / "out"
     state_file = tmp_path / "state" / "controller.json"
