@@ -22,7 +22,8 @@ import sys
 from ris_core.net.protocol import Role
 from ris_core.records.rundir import experiment_digests
 from ris_core.shell.daemon import Network, common_arguments, run_daemon, running_loop_name
-from ris_core.shell.interpreter import Interpreter, bind_socket
+from ris_core.shell.interpreter import Interpreter
+from ris_core.shell.sockets import bind_socket
 from ris_core.shell.telemetry_link import telemetry_link
 from ris_core.log import get_logger
 

@@ -26,7 +26,8 @@ from ris_core.records.results import RecordError, write_json_atomic
 from ris_core.model.signal_model import layout_from_config
 from ris_core.records.rundir import experiment_digests
 from ris_core.shell.daemon import Network, common_arguments, run_daemon, running_loop_name
-from ris_core.shell.interpreter import Interpreter, bind_socket
+from ris_core.shell.interpreter import Interpreter
+from ris_core.shell.sockets import bind_socket
 from ris_core.shell.telemetry_link import telemetry_link
 
 from .algorithms.codebook import codebook_array_needs

@@ -50,7 +50,8 @@ from ris_core.records.recorder import RunRecorder
 from ris_core.records.rundir import experiment_digests
 from ris_core.records.summary import format_summary
 from ris_core.shell.daemon import Network, common_arguments, run_daemon, running_loop_name
-from ris_core.shell.interpreter import Interpreter, bind_socket
+from ris_core.shell.interpreter import Interpreter
+from ris_core.shell.sockets import bind_socket
 from ris_core.shell.telemetry_link import recorded_positions, telemetry_link
 
 from . import core as ue

@@ -32,24 +32,10 @@ from ris_core.net.protocol import Message, Role
 from ris_core.node.commands import Log
 from ris_core.shell.sockets import read_burst, send_all
 
-__all__ = ["Interpreter", "NodePort", "bind_socket", "Handler"]
+__all__ = ["Interpreter", "NodePort", "Handler"]
 
 Handler = Callable[[Any], Any]
 _LOG_LEVELS = {"debug", "info", "warning", "error"}
-
-
-async def bind_socket(host: str, port: int) -> socket.socket:
-    """A non-blocking UDP socket bound to ``host:port`` (0: ephemeral); ``OSError`` propagates."""
-    infos = await asyncio.get_running_loop().getaddrinfo(host, port, type=socket.SOCK_DGRAM)
-    family, _, proto, _, sockaddr = infos[0]
-    sock = socket.socket(family, socket.SOCK_DGRAM, proto)
-    try:
-        sock.setblocking(False)
-        sock.bind(sockaddr)
-    except OSError:
-        sock.close()
-        raise
-    return sock
 
 
 class Interpreter:

@@ -5,11 +5,13 @@ retransmissions recover)."""
 
 from __future__ import annotations
 
+import asyncio
+import socket
 from collections.abc import Callable, Iterable
 
 from ris_core.net.protocol import MAX_DATAGRAM
 
-__all__ = ["RECEIVE_SIZE", "BURST", "read_burst", "send_all"]
+__all__ = ["RECEIVE_SIZE", "BURST", "bind_socket", "read_burst", "send_all"]
 
 RECEIVE_SIZE = MAX_DATAGRAM + 1  # one byte more than any valid datagram: a longer one is seen, and dropped
 BURST = 64  # datagrams read per wake-up at most, so one busy socket never starves the loop
@@ -42,3 +44,17 @@ def send_all(sock, datagrams: Iterable[tuple[bytes, tuple]], log) -> int:
             errors += 1
             log.warning("send_failed", addr=addr, error=str(exc))
     return errors
+
+
+async def bind_socket(host: str, port: int) -> socket.socket:
+    """A non-blocking UDP socket bound to ``host:port`` (0: ephemeral); ``OSError`` propagates."""
+    infos = await asyncio.get_running_loop().getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+    family, _, proto, _, sockaddr = infos[0]
+    sock = socket.socket(family, socket.SOCK_DGRAM, proto)
+    try:
+        sock.setblocking(False)
+        sock.bind(sockaddr)
+    except OSError:
+        sock.close()
+        raise
+    return sock

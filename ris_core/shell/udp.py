@@ -32,7 +32,7 @@ from ris_core.net.endpoint import (
 )
 from ris_core.errors import DeviceError
 from ris_core.log import get_logger
-from ris_core.shell.sockets import read_burst, send_all
+from ris_core.shell.sockets import bind_socket, read_burst, send_all
 from ris_core.net.protocol import Hello, Message, MsgType, Nack, NackCode, Role
 from ris_core.net.transaction import RetransmissionPolicy
 
@@ -93,15 +93,7 @@ class UdpEndpoint:
         core = EndpointCore(role, boot_id=boot_id, key=key, require_auth=require_auth, policy=policy,
                             reply_cache_size=reply_cache_size, replay_window=replay_window, instance=instance)
         ep = cls(core, on_peer_restart)
-        infos = await ep._loop.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
-        family, _, proto, _, sockaddr = infos[0]
-        sock = socket.socket(family, socket.SOCK_DGRAM, proto)
-        try:
-            sock.setblocking(False)
-            sock.bind(sockaddr)
-        except OSError:
-            sock.close()
-            raise
+        sock = await bind_socket(host, port)
         ep._sock = sock
         ep._loop.add_reader(sock.fileno(), ep._readable)
         return ep
