@@ -21,7 +21,6 @@ from ris_core.drivers import create_driver
 from ris_core.log import get_logger
 from ris_core.net.protocol import Role
 from ris_core.node.commands import ShowStates
-from ris_core.node.emulated import EmulatorDevice
 from ris_core.records.results import RecordError, write_json_atomic
 from ris_core.model.signal_model import layout_from_config
 from ris_core.records.rundir import experiment_digests
@@ -72,13 +71,11 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
     spec = cfg["drivers"]["ris"]
     emulated = spec["type"] == "emulator"
     sock = await bind_socket(*net.bind)
-    ris = (EmulatorDevice(None, net.peers["emulator"], peer_timeout_s=net.peer_timeout_s, rto_s=net.rto_s)
-           if emulated else None)
     node = ControllerNode(net.endpoint_core(Role.CONTROLLER), core, rebuild=lambda: build_controller(cfg, layout),
-                          ue_timeout_s=cfg["controller"]["ue_timeout_s"], ris=ris, save_state=state_file is not None,
+                          ue_timeout_s=cfg["controller"]["ue_timeout_s"],
+                          emulator_address=net.peers["emulator"] if emulated else None,
+                          peer_timeout_s=net.peer_timeout_s, rto_s=net.rto_s, save_state=state_file is not None,
                           experiment=experiment_digests(cfg))
-    if ris is not None:
-        ris.node = node
     shell = Interpreter(node, sock, {}, name="ris-controller")
     driver = None
     try:

@@ -62,15 +62,17 @@ class ControllerNode(Node):
     EXPERIMENT = ("scenario", "controller")
 
     def __init__(self, link, core: ctl.ControllerCore, *, rebuild: Callable[[], ctl.ControllerCore],
-                 ue_timeout_s: float, ris: EmulatorDevice | None = None, save_state: bool = False,
-                 experiment: tuple | None = None) -> None:
+                 ue_timeout_s: float, emulator_address=None, peer_timeout_s: float = 60.0, rto_s: float = 0.05,
+                 save_state: bool = False, experiment: tuple | None = None) -> None:
         """``rebuild()`` makes a fresh core with the run's seeded initial configuration (a new
-        run); ``ris`` is the emulated RIS (None: a hardware driver, reached by commands)."""
+        run); ``emulator_address`` is the emulated RIS's (None: a hardware driver, reached by
+        commands), asked until ``peer_timeout_s``."""
         super().__init__(link)
         self.core = core
         self.rebuild = rebuild
         self.ue_timeout_s = ue_timeout_s
-        self.ris = ris
+        self.ris = (None if emulator_address is None else
+                    EmulatorDevice(self, emulator_address, peer_timeout_s=peer_timeout_s, rto_s=rto_s))
         self.save_state = save_state
         self.experiment = experiment  # this daemon's StartRun digests (None: nothing compared)
         self.bits = bits_per_element(core.num_states)

@@ -20,7 +20,6 @@ from ris_controller.core import ControllerCore
 from ris_controller.node import ControllerNode
 from ris_core.net.protocol import Role
 from ris_core.node import loop
-from ris_core.node.emulated import EmulatorDevice
 from ris_core.node.local import LocalNet
 from ue_agent.node import Pacing, UeNode
 
@@ -75,8 +74,7 @@ def run_closed_loop(
         return fresh.pop()
 
     ctl_node = ControllerNode(net.link(Role.CONTROLLER, _CONTROLLER), controller, rebuild=rebuild,
-                              ue_timeout_s=_NEVER_S)
-    ctl_node.ris = EmulatorDevice(ctl_node, _EMULATOR, peer_timeout_s=_NEVER_S, rto_s=0.0)
+                              ue_timeout_s=_NEVER_S, emulator_address=_EMULATOR, peer_timeout_s=_NEVER_S, rto_s=0.0)
     continuous = hasattr(ue_core, "trajectory")
     ue_node = UeNode(net.link(Role.UE, _UE), ue_core, controller_address=_CONTROLLER, peer_timeout_s=_NEVER_S,
                      rto_s=0.0, run_id=RUN_ID, num_states=controller.num_states,

@@ -27,7 +27,6 @@ from ris_core.net.endpoint import EndpointCore
 from ris_core.net.protocol import Role
 from ris_core.net.transaction import RetransmissionPolicy
 from ris_core.node import loop
-from ris_core.node.emulated import EmulatorDevice
 from ris_testbed.chaos_policy import FaultSpec, derive_seed
 from ue_agent.core import UeCore
 from ue_agent.node import UeNode
@@ -103,9 +102,8 @@ def run_virtual_scan(cfg: dict, threshold_dbm: float, *, faults: FaultSpec = Fau
     emulator = EmulatorNode(_core(Role.EMULATOR, key, policy, serve[Role.EMULATOR]), EmulatorCore.from_config(quick))
     controller = ControllerNode(_core(Role.CONTROLLER, key, policy, serve[Role.CONTROLLER]),
                                 build_controller(cfg, layout), rebuild=lambda: build_controller(cfg, layout),
-                                ue_timeout_s=cfg["controller"]["ue_timeout_s"])
-    controller.ris = EmulatorDevice(controller, _ADDR[Role.EMULATOR], peer_timeout_s=_PEER_TIMEOUT_S,
-                                    rto_s=policy.initial_rto_s)
+                                ue_timeout_s=cfg["controller"]["ue_timeout_s"], emulator_address=_ADDR[Role.EMULATOR],
+                                peer_timeout_s=_PEER_TIMEOUT_S, rto_s=policy.initial_rto_s)
     ue = UeNode(_core(Role.UE, key, policy, serve[Role.UE]),
                 UeCore(scan_positions(cfg), threshold_dbm, cfg["scan"]["repeats"]),
                 controller_address=_ADDR[Role.CONTROLLER], peer_timeout_s=_PEER_TIMEOUT_S, rto_s=policy.initial_rto_s,

@@ -17,7 +17,6 @@ from ris_core.errors import WrongExperiment
 from ris_core.model.scan import scan_positions
 from ris_core.model.signal_model import layout_from_config
 from ris_core.net.protocol import EXPERIMENT_SECTIONS, Nack, NackCode, RunStarted, StartRun, decode, encode, Role
-from ris_core.node.emulated import EmulatorDevice
 from ris_core.node.local import LocalNet
 from ris_core.records.rundir import experiment_digests, experiment_mismatch
 from ue_agent.core import UeCore
@@ -79,8 +78,8 @@ def _testbed(ue_cfg: dict, peers_cfg: dict):
                             experiment=experiment_digests(peers_cfg))
     controller = ControllerNode(net.link(Role.CONTROLLER, ctl_addr), build_controller(peers_cfg, layout),
                                 rebuild=lambda: build_controller(peers_cfg, layout), ue_timeout_s=10.0,
+                                emulator_address=emu_addr, peer_timeout_s=10.0, rto_s=0.01,
                                 experiment=experiment_digests(peers_cfg))
-    controller.ris = EmulatorDevice(controller, emu_addr, peer_timeout_s=10.0, rto_s=0.01)
     ue = UeNode(net.link(Role.UE, ("ue", 3)), UeCore(scan_positions(ue_cfg), -50.0, ue_cfg["scan"]["repeats"]),
                 controller_address=ctl_addr, peer_timeout_s=10.0, rto_s=0.01, run_id=1, num_states=2,
                 emulator_address=emu_addr, sensor_emulated=True, positioner_emulated=True,
