@@ -83,7 +83,6 @@ def run_closed_loop(
                      sensor_emulated=True, positioner_emulated=True)
     for node in (emulator_node, ctl_node, ue_node):
         net.add(node)
-    ctl_node.started = True  # the UE's StartRun shows the run's initial configuration
     ue_node.start(0.0)
 
     RecordTrial, RecordPosition, RecordSample = loop.RecordTrial, loop.RecordPosition, loop.RecordSample
