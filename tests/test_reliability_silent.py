@@ -47,7 +47,14 @@ async def test_ue_silent_mid_adaptation_aborts_and_restores_the_kept_configurati
                 st = await query_status(loaded, ("emulator", "controller"), timeout_s=2.0)
                 return st["emulator"], st["controller"]
 
-            emu, ctl = await show()
+            # the controller's start shows its initial configuration: wait for it to be on the RIS
+            # (a loaded machine may answer the status before the first Apply has arrived)
+            deadline = time.monotonic() + 10.0
+            while True:
+                emu, ctl = await show()
+                if emu["configuration"] == ctl["kept"] or time.monotonic() > deadline:
+                    break
+                await asyncio.sleep(0.05)
             kept_before = ctl["kept"]
             assert emu["configuration"] == kept_before
             # read before the Trigger is sent: the controller arms its watchdog after that, so the
