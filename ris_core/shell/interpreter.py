@@ -30,7 +30,7 @@ from ris_core.errors import DeviceError
 from ris_core.log import get_logger
 from ris_core.net.protocol import Message, Role
 from ris_core.node.commands import Log
-from ris_core.shell.sockets import read_burst, send_all
+from ris_core.shell.sockets import close_shell, read_burst, send_all
 
 __all__ = ["Interpreter", "NodePort", "Handler"]
 
@@ -115,15 +115,8 @@ class Interpreter:
         self._closed = True
         if self._timer is not None:
             self._timer.cancel()
-        tasks = list(self._tasks)
-        for task in tasks:
-            task.cancel()
-        if tasks:
-            await asyncio.gather(*tasks, return_exceptions=True)
-        if self._sock is not None:
-            self._loop.remove_reader(self._sock.fileno())
-            self._sock.close()
-            self._sock = None
+        await close_shell(self._loop, self._sock, self._tasks)
+        self._sock = None
 
     # --- the pump -------------------------------------------------------------------------------
 

@@ -11,7 +11,7 @@ from collections.abc import Callable, Iterable
 
 from ris_core.net.protocol import MAX_DATAGRAM
 
-__all__ = ["RECEIVE_SIZE", "BURST", "bind_socket", "read_burst", "send_all"]
+__all__ = ["RECEIVE_SIZE", "BURST", "bind_socket", "read_burst", "send_all", "close_shell"]
 
 RECEIVE_SIZE = MAX_DATAGRAM + 1  # one byte more than any valid datagram: a longer one is seen, and dropped
 BURST = 64  # datagrams read per wake-up at most, so one busy socket never starves the loop
@@ -58,3 +58,16 @@ async def bind_socket(host: str, port: int) -> socket.socket:
         sock.close()
         raise
     return sock
+
+
+async def close_shell(loop, sock, tasks) -> None:
+    """The end of a shell: cancel its running ``tasks`` (and wait for them), stop reading ``sock``
+    and close it."""
+    pending = list(tasks)
+    for task in pending:
+        task.cancel()
+    if pending:
+        await asyncio.gather(*pending, return_exceptions=True)
+    if sock is not None:
+        loop.remove_reader(sock.fileno())
+        sock.close()

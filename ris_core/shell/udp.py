@@ -32,7 +32,7 @@ from ris_core.net.endpoint import (
 )
 from ris_core.errors import DeviceError
 from ris_core.log import get_logger
-from ris_core.shell.sockets import bind_socket, read_burst, send_all
+from ris_core.shell.sockets import bind_socket, close_shell, read_burst, send_all
 from ris_core.net.protocol import Hello, Message, MsgType, Nack, NackCode, Role
 from ris_core.net.transaction import RetransmissionPolicy
 
@@ -208,14 +208,7 @@ class UdpEndpoint:
         self._cancel_timer()
         self.core.fail_all()
         self._dispatch()
-        tasks = list(self._tasks)
-        for task in tasks:
-            task.cancel()
-        if tasks:
-            await asyncio.gather(*tasks, return_exceptions=True)
-        if self._sock is not None:
-            self._loop.remove_reader(self._sock.fileno())
-            self._sock.close()
+        await close_shell(self._loop, self._sock, self._tasks)
 
     # --- the shell ----------------------------------------------------------------------------------------
 
