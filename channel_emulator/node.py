@@ -51,9 +51,13 @@ class EmulatorNode(Node):
     # what the emulator's rows depend on (a StartRun whose digests differ here is refused)
     EXPERIMENT = ("scenario", "scan", "sounder", "emulator")
 
-    def __init__(self, link, core: EmulatorCore, *, controller_address=None, experiment: tuple | None = None) -> None:
+    def __init__(self, link, core: EmulatorCore, *, controller_address=None, experiment: tuple | None = None,
+                 lanes: dict | None = None) -> None:
+        """``lanes``: with several UEs, one core per UE instance (its position, its trajectory and
+        time, its sounder), all showing the one RIS's configuration; None: ``core`` is UE 0's."""
         super().__init__(link)
         self.core = core
+        self.lanes = lanes if lanes else {0: core}
         self.controller_address = controller_address
         self.experiment = experiment  # this daemon's StartRun digests (None: nothing compared)
         self._due = 0  # replies waiting for their done_at, each on a timer of its own
@@ -78,7 +82,7 @@ class EmulatorNode(Node):
     # --- serving ---------------------------------------------------------------------------------
 
     def on_request(self, request, now: float) -> None:
-        reply, done_at = self.serve(request.message, now)
+        reply, done_at = self.serve(request.message, now, request.instance)
         if done_at <= now or self.core.emulated_clock:
             # a continuous scan in emulated time: the core owns the clock, its done_at is its own
             # time; the reply goes at once and carries that time (Readings.time_s)
@@ -90,9 +94,10 @@ class EmulatorNode(Node):
         # service time), so the requester waits instead of resending (docs/protocol.md §7)
         self.link.acknowledge(request, done_at - request.received_at, now)
 
-    def serve(self, msg, now: float):
+    def serve(self, msg, now: float, instance: int = 0):
         """``(reply, done_at)`` for one request: the core serves it at once, at ``now``, and the
-        reply is due when the modelled hardware is done (``done_at``; ``now`` for a refusal)."""
+        reply is due when the modelled hardware is done (``done_at``; ``now`` for a refusal).
+        A UE's ``Measure`` and ``Move`` go to its own lane (``instance``)."""
         kind = type(msg)
         if kind is StatusRequest:
             return StatusReply(self.status()), now
@@ -105,6 +110,12 @@ class EmulatorNode(Node):
         if kind is not Apply and kind is not Measure and kind is not Move:
             return Nack(NackCode.UNSUPPORTED, f"{kind.__name__} is not served here"), now
         core = self.core
+        if kind is Apply and len(self.lanes) > 1:
+            return self._apply_everywhere(msg, now)
+        if kind is not Apply and instance:
+            core = self.lanes.get(instance)
+            if core is None:
+                return Nack(NackCode.BAD_REQUEST, f"no UE {instance} on this emulator"), now
         if kind is Apply:
             out = core.apply(msg.config_id, msg.states, now)
             if type(out) is Refused:
@@ -121,6 +132,21 @@ class EmulatorNode(Node):
         if type(out) is Refused:
             return Nack(NACK_OF_REFUSAL[out.refusal], out.text), now
         return Arrived(out.position_index, tuple(out.position_m.tolist()), out.done_at), out.done_at
+
+    def _apply_everywhere(self, msg, now: float):
+        """One RIS, several UEs: every lane's channel shows the new configuration. The board is
+        one piece of hardware, so it is done switching at one instant for all of them: the latest
+        any lane computes (a lane whose UE's bit just crossed the link starts it latest), and no
+        lane's next measurement starts before it."""
+        done = now
+        for lane in self.lanes.values():
+            out = lane.apply(msg.config_id, msg.states, now)
+            if type(out) is Refused:  # the same refusal for every lane: the states are checked first
+                return Nack(NACK_OF_REFUSAL[out.refusal], out.text), now
+            done = max(done, out.done_at)
+        for lane in self.lanes.values():
+            lane.busy_until = done
+        return Applied.echo(msg), done
 
     # --- what it shows ---------------------------------------------------------------------------
 

@@ -217,13 +217,15 @@ class ControllerCore:
         self.phase = Phase.IDLE
 
 
-def build_controller(cfg: dict, layout, *, algorithm: str | None = None) -> ControllerCore:
-    """A controller core for a validated config (what the daemon and the simulator both use)."""
+def build_controller(cfg: dict, layout, *, algorithm: str | None = None, instance: int = 0) -> ControllerCore:
+    """A controller core for a validated config (what the daemon and the simulator both use).
+    ``instance``: the UE it serves alone (time-shared UEs: each its own seeded start; UE 0's is
+    the one-UE controller's)."""
     from .algorithms import AlgorithmContext, create_algorithm
 
     ctl = cfg["controller"]
     num_states = len(cfg["scenario"]["ris"]["alphabet"])
-    rng = np.random.default_rng([ctl["seed"], 0xC0])
+    rng = np.random.default_rng([ctl["seed"], 0xC0] if not instance else [ctl["seed"], 0xC0, instance])
     context = AlgorithmContext(layout=layout, num_states=num_states, rng=rng, config=cfg)
     alg = create_algorithm(algorithm or ctl["algorithm"], context, ctl)
     return ControllerCore(

@@ -86,6 +86,7 @@ class MovingUeCore(AdaptationDialogue):
         self.kept_changed = False  # a trial of the current adaptation won (the RIS shows another configuration)
         self._measurement = 0
         self._pending: tuple[int, int] | None = None
+        self.invited = False  # joint sharing: join the next adaptation at the next hold measurement
         self.last_time_s = 0.0
         self.counters = {"triggers": 0, "trials": 0, "stale_events": 0, "samples": 0}
         # stop-and-go compatibility for the agent's status and progress
@@ -184,7 +185,11 @@ class MovingUeCore(AdaptationDialogue):
                 return out
             if step == Step.FINAL and self.kept_changed:
                 self._previous = None  # another configuration: its power has no slope yet
-            if self._triggers(power_dbm, t_s):
+            # joint sharing (several UEs, one configuration): the controller invited this UE into
+            # an adaptation another UE asked for; it joins at this measurement, its reference
+            triggered = self._triggers(power_dbm, t_s)
+            if triggered or self.invited:
+                self.invited = False
                 self.reference_dbm = power_dbm
                 self._reference_t_s = t_s
                 self.kept_changed = False

@@ -28,8 +28,8 @@ from dataclasses import replace
 
 from ris_core.errors import DeviceError, WrongExperiment
 from ris_core.net.protocol import (
-    Arrived, FinishReason, Measure, Move, Nack, NackCode, Readings, Role, RunStarted, StartRun, StatusReply,
-    StatusRequest,
+    Arrived, FinishReason, Hello, HelloReply, Measure, Move, Nack, NackCode, Readings, Role, RunStarted, StartRun,
+    StatusReply, StatusRequest,
 )
 from ris_core.net.telemetry import endpoint_summary, num, states_text
 from ris_core.node import loop
@@ -39,6 +39,8 @@ from ris_core.node.commands import (
 )
 from ris_core.node.emulated import EmulatorDevice
 from ris_core.node.translate import bits_per_element, ue_event, ue_request
+
+from .core import Step
 
 __all__ = ["UeNode", "Pacing", "PEER_NAMES"]
 
@@ -90,6 +92,10 @@ class UeNode(Node):
         self._last_sample_t_s = 0.0
         self.last_sample_xy: tuple[float, float] | None = None
         self.unplaced: deque = deque()  # a table's samples (and kept rows after them) waiting for a position
+        # several UEs on one RIS: which UE this is (the link's instance, the wire header's), and the
+        # controller's invitation into a joint adaptation, answered once this UE has joined or ended
+        self.instance = getattr(link, "instance", 0)
+        self._invitation = None
 
     # --- start and end ---------------------------------------------------------------------------
 
@@ -176,6 +182,8 @@ class UeNode(Node):
             elif kind is loop.ReportBit or kind is loop.RequestAdaptation:
                 self._waiting = True
                 self._ask_controller(ue_request(act), now, self._controller_reply)
+                if self._invitation is not None and kind is loop.RequestAdaptation:
+                    self._answer_invitation(now)  # after the Trigger: the controller sees it join first
             elif kind is loop.RecordTrial:
                 self.emit(act)
                 self.run_telemetry["reverted" if act.worse else "kept_flips"] += 1
@@ -203,7 +211,24 @@ class UeNode(Node):
 
     def _complete(self, now: float) -> None:
         self.done = True
+        if self._invitation is not None:
+            self._answer_invitation(now)  # not joining: the controller stops waiting for this UE
         self.stop(0)
+
+    def _invited(self, request, now: float) -> None:
+        """Joint sharing: another UE asked for an adaptation, and every UE answers its trials. A
+        UE that already asked, or whose scan is over, answers at once; else it joins at its next
+        hold measurement (that measurement is its reference) and answers once it has."""
+        core = self.core
+        if self.done or not hasattr(core, "invited") or core.step in (Step.TRIGGERED, Step.DONE):
+            self.link.send_reply(request, HelloReply(), now)
+            return
+        core.invited = True
+        self._invitation = request
+
+    def _answer_invitation(self, now: float) -> None:
+        request, self._invitation = self._invitation, None
+        self.link.send_reply(request, HelloReply(), now)
 
     # --- the controller --------------------------------------------------------------------------
 
@@ -402,7 +427,9 @@ class UeNode(Node):
 
     def on_request(self, request, now: float) -> None:
         msg = request.message
-        if isinstance(msg, StatusRequest):
+        if type(msg) is Hello and request.peer_role == Role.CONTROLLER:
+            self._invited(request, now)
+        elif isinstance(msg, StatusRequest):
             self.link.send_reply(request, StatusReply(self.status() | {"counters": dict(self.link.counters)}), now)
         else:
             self.link.send_reply(request, Nack(NackCode.UNSUPPORTED, f"{type(msg).__name__} is not served here"), now)

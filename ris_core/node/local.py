@@ -25,11 +25,14 @@ __all__ = ["LocalLink", "LocalNet"]
 
 
 class LocalLink:
-    def __init__(self, net: "LocalNet", role: Role, addr, boot_id: int) -> None:
+    def __init__(self, net: "LocalNet", role: Role, addr, boot_id: int, instance: int = 0) -> None:
         self.net, self.role, self.addr, self.boot_id = net, Role(role), tuple(addr), boot_id
+        # this node's instance (several UEs are one role, told apart by it, as on the wire)
+        self.instance = instance
         self.counters = dict.fromkeys(COUNTER_NAMES, 0)
         self.peer_boot_ids: dict[Role, int] = {}
-        self.last_heard: dict[Role, float] = {}
+        self.last_heard: dict[Role, float] = {}  # instance 0 of each role, as EndpointCore's
+        self.heard: dict[tuple[Role, int], float] = {}  # every (role, instance)
         self.events: deque = deque()
         self._txn = 0
         self.closed = False
@@ -55,9 +58,12 @@ class LocalLink:
                      persist: bool = False, timeout_s: float | None = None, max_tries: int | None = None) -> int:
         self._txn += 1
         peer = self.net.links[tuple(addr)]
-        peer.last_heard[self.role] = now
-        peer.peer_boot_ids.setdefault(self.role, self.boot_id)
-        peer.events.append(RequestReceived(self.role, self.boot_id, self._txn, message, True, self.addr, now))
+        if not self.instance:
+            peer.last_heard[self.role] = now
+            peer.peer_boot_ids.setdefault(self.role, self.boot_id)
+        peer.heard[(self.role, self.instance)] = now
+        peer.events.append(RequestReceived(self.role, self.boot_id, self._txn, message, True, self.addr, now,
+                                           self.instance))
         self.net.ready.add(peer)
         return self._txn
 
@@ -66,8 +72,11 @@ class LocalLink:
 
     def send_reply(self, request: RequestReceived, message: Message, now: float | None = None) -> None:
         peer = self.net.links[request.addr]
-        peer.last_heard[self.role] = request.received_at if now is None else now
-        peer.events.append(ReplyReceived(request.txn_id, self.role, self.boot_id, message, 0.0))
+        heard = request.received_at if now is None else now
+        if not self.instance:
+            peer.last_heard[self.role] = heard
+        peer.heard[(self.role, self.instance)] = heard
+        peer.events.append(ReplyReceived(request.txn_id, self.role, self.boot_id, message, 0.0, 0.0, self.instance))
         self.net.ready.add(peer)
 
     def decline(self, request: RequestReceived) -> None:
@@ -80,16 +89,42 @@ class LocalLink:
         pass  # no monitor in process
 
 
+class _Ready:
+    """The links with events, served first in first out: a set's order follows the objects'
+    addresses, which differ from run to run, and with several UEs the order of events at one
+    instant is the order of the rows."""
+
+    __slots__ = ("_d",)
+
+    def __init__(self) -> None:
+        self._d: dict = {}
+
+    def add(self, link) -> None:
+        self._d[link] = None
+
+    def update(self, links) -> None:
+        self._d.update(dict.fromkeys(links))
+
+    def pop(self):
+        d = self._d
+        link = next(iter(d))
+        del d[link]
+        return link
+
+    def __bool__(self) -> bool:
+        return bool(self._d)
+
+
 class LocalNet:
     """The nodes of one in-process run (see the module docstring)."""
 
     def __init__(self) -> None:
         self.links: dict[tuple, LocalLink] = {}
         self.nodes: dict[LocalLink, object] = {}
-        self.ready: set[LocalLink] = set()
+        self.ready = _Ready()
 
-    def link(self, role: Role, addr, boot_id: int = 1) -> LocalLink:
-        link = self.links[tuple(addr)] = LocalLink(self, role, addr, boot_id)
+    def link(self, role: Role, addr, boot_id: int = 1, instance: int = 0) -> LocalLink:
+        link = self.links[tuple(addr)] = LocalLink(self, role, addr, boot_id, instance)
         return link
 
     def add(self, node) -> None:
