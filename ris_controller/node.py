@@ -63,10 +63,15 @@ class ControllerNode(Node):
 
     def __init__(self, link, core: ctl.ControllerCore, *, rebuild: Callable[[], ctl.ControllerCore],
                  ue_timeout_s: float, emulator_address=None, peer_timeout_s: float = 60.0, rto_s: float = 0.05,
-                 save_state: bool = False, experiment: tuple | None = None) -> None:
+                 save_state: bool = False, experiment: tuple | None = None, sharing: str | None = None,
+                 joint_rule: str = "no_ue_worse", ues=(0,), slot_s: float = 0.1, cores: dict | None = None) -> None:
         """``rebuild()`` makes a fresh core with the run's seeded initial configuration (a new
         run); ``emulator_address`` is the emulated RIS's (None: a hardware driver, reached by
-        commands), asked until ``peer_timeout_s``."""
+        commands), asked until ``peer_timeout_s``.
+
+        Several UEs (``ues``: their instances): ``sharing`` is ``joint`` (one core, every UE's
+        bit per trial, ``joint_rule``) or ``time_shared`` (``cores``: one core per UE, a slot
+        of ``slot_s`` each); see ris_controller/sharing.py. None: one UE, instance 0, as before."""
         super().__init__(link)
         self.core = core
         self.rebuild = rebuild
@@ -84,6 +89,19 @@ class ControllerNode(Node):
         self._busy = False
         self._apply_id = 0
         self._watch_deadline: float | None = None
+        # several UEs: where each UE's run started from (an invitation goes there), keyed by instance
+        self.ue_addresses: dict[int, tuple] = {}
+        self.sharing = None
+        if sharing == "joint":
+            from .sharing import JointSharing
+
+            self.sharing = JointSharing(self, ues, joint_rule)
+        elif sharing == "time_shared":
+            from .time_shared import TimeShared
+
+            self.sharing = TimeShared(self, ues, cores or {}, slot_s)
+        elif sharing is not None:
+            raise ValueError(f"unknown controller.sharing {sharing!r}")
 
     # --- turns ------------------------------------------------------------------------------------
 
@@ -146,6 +164,11 @@ class ControllerNode(Node):
             shown(None, error, t)
 
         self.ris.ask(request, Applied, now, applied)
+
+    def save_kept(self) -> None:
+        """After an adaptation: the kept configuration to ``controller.state_file`` (if kept)."""
+        if self.save_state:
+            self.emit(SaveState(self.core.snapshot()))
 
     def _device_error(self, error: BaseException) -> None:
         self.counters["device_errors"] += 1
@@ -257,7 +280,10 @@ class ControllerNode(Node):
         msg = request.message
         kind = type(msg)
         if kind is Feedback or kind is Trigger:
-            self._turn(lambda t: self._adapt(request, t), now)
+            if self.sharing is not None:
+                self.sharing.on_request(request, now)  # it takes its turns itself
+            else:
+                self._turn(lambda t: self._adapt(request, t), now)
         elif kind is StartRun:
             differ = experiment_mismatch(self.experiment, msg.experiment, self.EXPERIMENT) if self.experiment else []
             if differ:
@@ -266,6 +292,7 @@ class ControllerNode(Node):
                 self.link.send_reply(request, Nack(NackCode.WRONG_EXPERIMENT, f"its config differs from the ue-agent's in "
                                                    f"{', '.join(differ)}: start every daemon with the same config"), now)
                 return
+            self.ue_addresses[request.instance] = request.addr
             self._turn(lambda t: self._start_run(request, t), now)
         elif kind is StatusRequest:
             if request.peer_role == Role.UE:
@@ -319,6 +346,11 @@ class ControllerNode(Node):
         """A UE begins run ``msg.run_id``: start from the run's seeded initial configuration (or,
         resuming, from the configuration it kept), so the same run gives the same rows."""
         msg = request.message
+        if self.sharing is not None and self.run_id == msg.run_id:
+            # several UEs: the first UE's StartRun started the run, the others join it as it is
+            self._answer(request, RunStarted(msg.run_id, self.core.config_id, self.sharing.run_states(request.instance),
+                                             bits_per_element(self.core.num_states)), now)
+            return
         self._disarm_watchdog()
 
         def fresh(t: float) -> None:
