@@ -474,6 +474,73 @@ SCHEMA: dict = {
 }
 
 
+# --- several UEs on one RIS (issue 30) ---------------------------------------------------------------
+# Optional, and absent from DEFAULTS: a config without `ues:` is exactly today's single UE (its
+# sections, run hashes and StartRun digests unchanged). With `ues:` every UE moves on its own path
+# (scan.mode continuous) and the controller shares the RIS between them (`controller.sharing`).
+MAX_UES = 8
+UE_SCHEMA = {
+    "id": Str(None, doc="the UE's label (distinct; the ue_id column of every record row)"),
+    "offset_m": Vec([0.0, 0.0, 0.0], 3, doc="the scan's serpentine shifted by this much (x, y, z), unless "
+                                           "points_m or trajectory_file is given"),
+    "points_m": List([], Vec(None, 3), doc="the UE moves along these points at speed_m_s (empty: the serpentine)"),
+    "trajectory_file": OptStr(None, doc="CSV t_s,x_m,y_m,z_m as scan.trajectory_file (wins over points_m); "
+                                        "relative to the config file"),
+    "speed_m_s": OptNum(None, gt=0, le=100, doc="the UE's speed (null: scan.speed_m_s)"),
+    "threshold_dbm": OptNum(None, ge=-300.0, le=100.0,
+                            doc="the UE's P_TS (null: each of experiment.thresholds_dbm, as one UE)"),
+    "sounder_seed": OptNum(None, ge=0, integer=True, doc="seed of this UE's sounder noise (null: sounder.seed "
+                                                        "plus the UE's index, so the first UE's is today's)"),
+    "host": Host("127.0.0.1", doc="where this UE's ue-agent binds"),
+    "port": OptNum(None, ge=0, le=65535, integer=True, doc="its port (null: network.ue_agent.port plus the "
+                                                            "UE's index)"),
+}
+SHARING_SCHEMA = {
+    "sharing": Str("joint", choices=("joint", "time_shared"),
+                   doc="several UEs: joint = one configuration for all, every UE's bit per trial; time_shared "
+                       "= a slot of slot_s per UE, its own kept configuration and adaptation in it"),
+    "joint_rule": Str("no_ue_worse", choices=("no_ue_worse", "majority", "weakest_ue"),
+                      doc="joint: which bits keep a flip: no UE worse, a majority not worse, or the weakest UE's"),
+    "slot_s": Num(0.1, gt=0, le=60, doc="time_shared: each UE's slot of the frame"),
+}
+MULTI_UE_SCHEMA = {"ues": List(None, UE_SCHEMA, min_len=1, max_len=MAX_UES,
+                               doc=f"several UEs on one RIS (1..{MAX_UES}; absent: the one UE of scan)"),
+                   "controller": SHARING_SCHEMA}
+
+
+def _split_multi_ue(doc: Mapping) -> tuple[dict, dict]:
+    """The document without the multi-UE keys, and those keys as given."""
+    doc, given = dict(doc), {}
+    if "ues" in doc:
+        given["ues"] = doc.pop("ues")
+    ctl = doc.get("controller")
+    if isinstance(ctl, Mapping) and any(k in ctl for k in SHARING_SCHEMA):
+        ctl = dict(ctl)
+        given["controller"] = {k: ctl.pop(k) for k in list(ctl) if k in SHARING_SCHEMA}
+        doc["controller"] = ctl
+    return doc, given
+
+
+def _check_multi_ue(cfg: dict, given: Mapping) -> None:
+    """Check the multi-UE keys and put them into ``cfg`` (the sharing keys with their defaults,
+    once there is a `ues:` list); raises ConfigError naming the key."""
+    if "controller" in given:
+        cfg["controller"].update(_check_section(SHARING_SCHEMA, given["controller"], "controller"))
+    if "ues" not in given:
+        return
+    ues = MULTI_UE_SCHEMA["ues"].check(given["ues"], "ues")
+    seen = set()
+    for n, ue in enumerate(ues):
+        if ue["id"] in seen:
+            raise ConfigError(f"ues[{n}].id: {ue['id']!r} names two UEs (ids must be distinct)")
+        seen.add(ue["id"])
+    if cfg["scan"]["mode"] != "continuous":
+        raise ConfigError("ues: several UEs need scan.mode: continuous (each moves on its own path)")
+    cfg["ues"] = ues
+    for key, spec in SHARING_SCHEMA.items():
+        cfg["controller"].setdefault(key, spec.default)
+
+
 def _defaults(schema: dict) -> dict:
     return {k: _defaults(v) if isinstance(v, dict) else copy.deepcopy(v.default) for k, v in schema.items()}
 
@@ -516,7 +583,9 @@ def validate_config(doc: Mapping | None, source: str = "<config>") -> dict:
     if not isinstance(doc, Mapping):
         raise ConfigError(f"{source}: the top level must be a mapping of sections")
     try:
+        doc, multi = _split_multi_ue(doc)
         cfg = _check_section(SCHEMA, doc, "")
+        _check_multi_ue(cfg, multi)
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
     _cross_checks(cfg, source)

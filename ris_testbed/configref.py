@@ -82,10 +82,28 @@ def render_reference() -> str:
     ]
     for path, kind, rng, default, doc in _rows(SCHEMA):
         lines.append(f"| `{path}` | {kind} | {rng} | `{default}` | {doc} |")
+    lines.extend(_multi_ue())
     lines.append("")
     lines.extend(_driver_arguments())
     lines.extend(_timing_profiles())
     return "\n".join(lines)
+
+
+def _multi_ue() -> list[str]:
+    """The optional keys of several UEs on one RIS: absent, the config is one UE's, as above."""
+    from ris_core.config import MAX_UES, SHARING_SCHEMA, UE_SCHEMA
+
+    lines = ["", "## Several UEs on one RIS", "",
+             f"Optional: a `ues:` list (1 to {MAX_UES} entries, each a mapping with the keys below) runs that many",
+             "moving UEs (`scan.mode: continuous`) on one RIS; without it the config means the one UE of `scan`,",
+             "exactly as before (no key below is then filled in, so its run hashes do not change). Two UEs with",
+             "one id, more than eight UEs or an unknown rule stop with one line, exit status 2.", "",
+             "| key | type | range | default | meaning |", "| --- | --- | --- | --- | --- |"]
+    for path, kind, rng, default, doc in _rows(UE_SCHEMA, "ues[]."):
+        lines.append(f"| `{path}` | {kind} | {rng} | `{default}` | {doc} |")
+    for path, kind, rng, default, doc in _rows(SHARING_SCHEMA, "controller."):
+        lines.append(f"| `{path}` | {kind} | {rng} | `{default}` | {doc} |")
+    return lines
 
 
 def _driver_arguments() -> list[str]:
