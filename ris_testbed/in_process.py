@@ -106,3 +106,72 @@ def run_closed_loop(
         if node.stopped is not None and node.stopped[1] is not None:
             raise RuntimeError(f"the in-process testbed stopped: {node.stopped[1]}") from node.stopped[1]
     return end
+
+
+# --- several UEs on one RIS (issue 30) ---------------------------------------------------------------
+
+_UE_BASE_PORT = 100  # UE instance i is ("ue", 100 + i) on the in-process net
+
+
+def run_multi_ue(
+    controller: ControllerCore,
+    ue_cores: dict,
+    lanes: dict,
+    *,
+    sharing: str,
+    joint_rule: str = "no_ue_worse",
+    slot_s: float = 0.1,
+    cores: dict | None = None,
+    on_sample: Callable[[int, loop.RecordSample], None],
+    on_trial: Callable[[int, loop.RecordTrial], None] | None = None,
+) -> tuple[float, dict]:
+    """Run N moving UEs (``ue_cores``: instance -> ``MovingUeCore``) on one RIS until every UE's
+    scan completes. ``lanes``: instance -> that UE's ``EmulatorCore`` (its trajectory, its sounder)
+    on the wall clock: the net's virtual clock is then the one clock of every UE and the
+    controller, so a UE that holds and one that adapts share one timeline (with the emulated clock
+    each core would run its own). ``controller``: the run's core (``joint``; with ``time_shared``,
+    ``cores`` has one per UE and ``controller`` is UE 0's). Returns the end time and the
+    controller node's sharing counters."""
+    net = LocalNet()
+    first = next(iter(lanes))
+    emulator_node = EmulatorNode(net.link(Role.EMULATOR, _EMULATOR), lanes[first], lanes=lanes)
+    fresh = [controller]
+
+    def rebuild() -> ControllerCore:
+        if not fresh:  # pragma: no cover - one run per in-process testbed
+            raise RuntimeError("a second run on an in-process testbed")
+        return fresh.pop()
+
+    ctl_node = ControllerNode(net.link(Role.CONTROLLER, _CONTROLLER), controller, rebuild=rebuild,
+                              ue_timeout_s=_NEVER_S, emulator_address=_EMULATOR, peer_timeout_s=_NEVER_S, rto_s=0.0,
+                              sharing=sharing, joint_rule=joint_rule, ues=tuple(ue_cores), slot_s=slot_s, cores=cores)
+    ue_nodes = {}
+    for i, core in ue_cores.items():
+        ue_nodes[i] = UeNode(net.link(Role.UE, ("ue", _UE_BASE_PORT + i), instance=i), core,
+                             controller_address=_CONTROLLER, peer_timeout_s=_NEVER_S, rto_s=0.0, run_id=RUN_ID,
+                             num_states=controller.num_states, pacing=Pacing.SENSOR,
+                             hold_period_s=core.hold_period_s, emulator_address=_EMULATOR,
+                             sensor_emulated=True, positioner_emulated=True)
+    for node in (emulator_node, ctl_node, *ue_nodes.values()):
+        net.add(node)
+    for node in ue_nodes.values():
+        node.start(0.0)
+    instance_of = {node: i for i, node in ue_nodes.items()}
+    RecordTrial, RecordSample = loop.RecordTrial, loop.RecordSample
+
+    def carry_out(node, cmd) -> None:
+        kind = type(cmd)
+        if kind is RecordSample:
+            on_sample(instance_of[node], cmd)
+        elif kind is RecordTrial and on_trial is not None:
+            on_trial(instance_of[node], cmd)
+
+    def done() -> bool:
+        return (all(n.stopped is not None for n in ue_nodes.values())
+                or ctl_node.stopped is not None or emulator_node.stopped is not None)
+
+    end = net.run(0.0, done, carry_out)
+    for node in (*ue_nodes.values(), ctl_node, emulator_node):
+        if node.stopped is not None and node.stopped[1] is not None:
+            raise RuntimeError(f"the in-process testbed stopped: {node.stopped[1]}") from node.stopped[1]
+    return end, dict(getattr(ctl_node.sharing, "counters", {}))

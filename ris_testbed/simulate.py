@@ -267,6 +267,11 @@ def run_simulation(cfg: dict, out_dir: Path, *, plots: bool = True, log=print, w
     # what else runs, sampled during the setup; the least seen is what will keep running
     elsewhere = [_running_elsewhere()]
     algorithms = algorithms_of(cfg)  # a typo fails before any work
+    if cfg.get("ues"):  # several UEs on one RIS (issue 30): their own run, rows with a ue_id column
+        from .simulate_multi import run_multi_simulation
+
+        return run_multi_simulation(cfg, out_dir, algorithms=algorithms, plots=plots, workers=workers,
+                                    progress=progress)
     if is_continuous(cfg):  # the UE moves while the loop runs: its own sweep (simulate_mobile)
         from .simulate_mobile import run_mobile_simulation
 
@@ -347,8 +352,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     with sweep_record(out, cfg, algorithms_of(cfg), note=args.note):  # run.json: status, git, note
         summary = run_simulation(cfg, out, plots=not args.no_plots, workers=args.workers, progress=None)
-    print(format_summary(summary))
-    files = ("timeline.csv",) if summary.get("mobility") else ("results.csv", "trace.csv")
+    if summary.get("ues"):
+        from .simulate_multi import format_ues
+
+        print(format_ues(summary))
+    else:
+        print(format_summary(summary))
+    files = ("timeline.csv",) if summary.get("mobility") or summary.get("ues") else ("results.csv", "trace.csv")
     print(f"wrote {', '.join(str(out / f) for f in (*files, 'summary.json'))} in {summary['wall_time_s']:.2f} s")
     return 0
 

@@ -1,0 +1,158 @@
+"""Several mobile UEs on one RIS (issue 30), in memory on the in-process net's virtual clock:
+one UE in a `ues:` list writes today's rows, two identical UEs under joint sharing behave as one,
+time-shared UEs adapt only in their slots and pay the switching, and no UE ever gets more than
+its own exact optimum."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+
+from channel_emulator.core import EmulatorTimings
+from ris_controller.sharing import joint_bit
+from ris_core.config import validate_config
+from ris_core.errors import ConfigError
+from ris_core.model.optimum import optimum_states
+from ris_core.model.signal_model import SignalModel, layout_from_config, lin_to_db
+from ris_core.net.protocol import Feedback
+from ris_testbed.simulate_mobile import _MobileRun, mobile_scan
+from ris_testbed.simulate_multi import multi_scan, ue_specs
+
+# a small scan area (a 5 x 4 serpentine, 2 cm steps) at 0.3 m/s: under a second of scan time
+BASE = {
+    "scan": {"mode": "continuous", "hold_period_s": 0.01, "points": [5, 4], "speed_m_s": 0.3},
+    "experiment": {"thresholds_dbm": [-60.0], "algorithms": ["algorithm1"]},
+    "controller": {"max_trials": 20},
+    "network": {"require_auth": False},
+}
+CROSS_A = [[0.34, 0.0, 0.0], [0.92, 0.9, 0.0]]
+CROSS_B = [[0.92, 0.0, 0.0], [0.34, 0.9, 0.0]]
+
+
+def _cfg(ues=None, **controller) -> dict:
+    doc = copy.deepcopy(BASE)
+    doc["controller"].update(controller)
+    if ues is not None:
+        doc["ues"] = ues
+    return validate_config(doc)
+
+
+def _setup(cfg):
+    layout = layout_from_config(cfg)
+    return layout, SignalModel.from_config(cfg, layout=layout), EmulatorTimings.from_config(cfg)
+
+
+def _run(cfg, alg="algorithm1", thr=-60.0):
+    layout, model, timings = _setup(cfg)
+    text, per, counters = multi_scan(cfg, model, layout, ue_specs(cfg), alg, thr, timings)
+    return text, per, counters, model
+
+
+def _rows(text: str) -> list[list[str]]:
+    return [line.split(",") for line in text.splitlines()]
+
+
+def test_one_ue_in_a_list_writes_the_single_ue_rows():
+    single = _cfg()
+    layout, model, timings = _setup(single)
+    from channel_emulator.sounder import EmulatedSounder
+
+    sounder = EmulatedSounder(model.noise_mw, single["sounder"]["samples"], single["sounder"]["seed"], cache_blocks=64)
+    expected, _ = mobile_scan(_MobileRun(single, layout, model, sounder, timings), "algorithm1", -60.0, 0.3)
+    text, per, _, _ = _run(_cfg([{"id": "only"}]))
+    rows = _rows(text)
+    assert {r[-1] for r in rows} == {"only"}
+    assert [",".join(r[:-1]) for r in rows] == expected.splitlines()
+    assert "trial" in {r[7] for r in rows}  # the loop adapted: the comparison covers trials too
+
+
+def test_joint_two_identical_ues_behave_like_one():
+    one, _, _, _ = _run(_cfg([{"id": "a", "points_m": CROSS_A}]))
+    two, per, counters, _ = _run(_cfg([{"id": "a", "points_m": CROSS_A},
+                                       {"id": "b", "points_m": CROSS_A, "sounder_seed": 2}]))
+    rows = _rows(two)
+    a = [",".join(r[:-1]) for r in rows if r[-1] == "a"]
+    b = [",".join(r[:-1]) for r in rows if r[-1] == "b"]
+    assert a == [",".join(r[:-1]) for r in _rows(one)]
+    assert b == a  # the same place, the same noise: the same bits, the same configurations
+    assert counters["joint_adaptations"] == int(np.sum((per[0]["phase"] == "trial") & (per[0]["trial"] == 1)))
+    assert counters["joint_adaptations"] >= 1
+
+
+@pytest.mark.parametrize("rule", ["no_ue_worse", "majority", "weakest_ue"])
+def test_joint_trials_collect_every_ues_bit(rule):
+    _, per, counters, _ = _run(_cfg([{"id": "a", "points_m": CROSS_A}, {"id": "b", "points_m": CROSS_B}],
+                                    joint_rule=rule))
+    assert counters["joint_adaptations"] >= 1
+    for i in (0, 1):  # every UE measured every trial of every joint adaptation
+        trials = per[i]["trial"][per[i]["phase"] == "trial"]
+        assert int(np.sum(trials == 1)) == counters["joint_adaptations"] or (
+            # a UE's scan may end while the others still adapt: it leaves, and misses the rest
+            counters["left"] > 0)
+    t0 = per[0]["t_s"][per[0]["phase"] == "trial"]
+    t1 = per[1]["t_s"][per[1]["phase"] == "trial"]
+    n = min(len(t0), len(t1))
+    assert n > 0 and np.allclose(t0[:n], t1[:n])  # one configuration: both measure each candidate together
+
+
+def test_joint_rules_fold_the_bits():
+    def fb(worse, above):
+        return Feedback(1, 1, worse, above)
+
+    bits = {0: fb(False, True), 1: fb(True, True), 2: fb(False, False)}
+    assert joint_bit("no_ue_worse", bits) == (True, False)
+    assert joint_bit("majority", bits) == (False, False)  # two of three not worse
+    assert joint_bit("majority", {0: fb(False, True), 1: fb(True, True)})[0] is True  # a tie is no majority
+    assert joint_bit("weakest_ue", bits)[0] is False  # UE 2 is the one below its threshold
+    assert joint_bit("weakest_ue", {1: fb(True, True), 0: fb(False, True)})[0] is True  # none below: the first
+    with pytest.raises(ValueError):
+        joint_bit("loudest", bits)
+
+
+@pytest.mark.parametrize("sharing", ["joint", "time_shared"])
+def test_no_ue_gets_more_than_its_own_optimum(sharing):
+    cfg = _cfg([{"id": "a", "points_m": CROSS_A}, {"id": "b", "points_m": CROSS_B}], sharing=sharing)
+    text, _, _, model = _run(cfg)
+    rows = _rows(text)
+    pos = np.array([[float(r[1]), float(r[2]), float(r[3])] for r in rows])
+    power = np.array([float(r[9]) for r in rows])
+    _, h_opt = optimum_states(model.element_phasors(pos), model.state_coefficients())
+    best = lin_to_db(model.signal_mw_from_h(h_opt) + model.noise_mw)
+    assert len(rows) > 50
+    assert np.all(power <= best + 1e-9)
+
+
+@pytest.mark.parametrize("ues, words", [
+    ([{"id": "a"}, {"id": "a"}], "ues[1].id"),
+    ([{"id": f"u{i}"} for i in range(9)], "at most 8"),
+])
+def test_bad_ue_lists_are_one_line(ues, words):
+    with pytest.raises(ConfigError) as err:
+        _cfg(ues)
+    assert words in str(err.value) and "\n" not in str(err.value)
+
+
+def test_unknown_rule_is_one_line():
+    with pytest.raises(ConfigError) as err:
+        _cfg([{"id": "a"}], joint_rule="loudest")
+    assert "controller.joint_rule" in str(err.value)
+
+
+def test_config_check_exits_2_with_one_line(tmp_path, capsys):
+    from daemon_harness import run_main
+    from ris_testbed.cli import main as cli_main
+
+    f = tmp_path / "c.yaml"
+    f.write_text("scan: {mode: continuous}\nnetwork: {require_auth: false}\nues: [{id: a}, {id: a}]\n")
+    run = run_main(cli_main, ["config", "--check", str(f)], capsys)
+    assert run.returncode == 2 and len(run.stderr.strip().splitlines()) == 1 and "Traceback" not in run.stderr
+
+
+def test_without_ues_the_config_is_todays():
+    from ris_core.config import DEFAULTS
+
+    cfg = _cfg()
+    assert "ues" not in cfg and "sharing" not in cfg["controller"] and "ues" not in DEFAULTS
+    assert "sharing" not in DEFAULTS["controller"]
