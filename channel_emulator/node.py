@@ -32,6 +32,7 @@ from ris_core.node.base import Node
 from ris_core.records.rundir import experiment_mismatch
 
 from .core import EmulatorCore, Refusal, Refused
+from .lanes import apply_everywhere, measure_at
 
 __all__ = ["EmulatorNode", "NACK_OF_REFUSAL"]
 
@@ -52,12 +53,14 @@ class EmulatorNode(Node):
     EXPERIMENT = ("scenario", "scan", "sounder", "emulator")
 
     def __init__(self, link, core: EmulatorCore, *, controller_address=None, experiment: tuple | None = None,
-                 lanes: dict | None = None) -> None:
+                 lanes: dict | None = None, windows=None) -> None:
         """``lanes``: with several UEs, one core per UE instance (its position, its trajectory and
         time, its sounder), all showing the one RIS's configuration; None: ``core`` is UE 0's."""
         super().__init__(link)
         self.core = core
         self.lanes = lanes if lanes else {0: core}
+        self.lanes_mode = bool(lanes)
+        self.windows = windows  # time sharing: when each UE's sounder may measure
         self.controller_address = controller_address
         self.experiment = experiment  # this daemon's StartRun digests (None: nothing compared)
         self._due = 0  # replies waiting for their done_at, each on a timer of its own
@@ -82,6 +85,16 @@ class EmulatorNode(Node):
     # --- serving ---------------------------------------------------------------------------------
 
     def on_request(self, request, now: float) -> None:
+        msg = request.message
+        if self.lanes_mode and type(msg) is Measure and request.instance in self.lanes:
+            at = measure_at(self.lanes[request.instance], msg, now, self.windows, request.instance)
+            if at > now:  # served when it starts, seeing what the RIS shows then (channel_emulator/lanes.py)
+                self._due += 1
+                self.set_timer(f"measure {self._due}", at, lambda t: self._serve(request, t))
+                return
+        self._serve(request, now)
+
+    def _serve(self, request, now: float) -> None:
         reply, done_at = self.serve(request.message, now, request.instance)
         if done_at <= now or self.core.emulated_clock:
             # a continuous scan in emulated time: the core owns the clock, its done_at is its own
@@ -110,7 +123,7 @@ class EmulatorNode(Node):
         if kind is not Apply and kind is not Measure and kind is not Move:
             return Nack(NackCode.UNSUPPORTED, f"{kind.__name__} is not served here"), now
         core = self.core
-        if kind is Apply and len(self.lanes) > 1:
+        if kind is Apply and self.lanes_mode:
             return self._apply_everywhere(msg, now)
         if kind is not Apply and instance:
             core = self.lanes.get(instance)
@@ -134,18 +147,11 @@ class EmulatorNode(Node):
         return Arrived(out.position_index, tuple(out.position_m.tolist()), out.done_at), out.done_at
 
     def _apply_everywhere(self, msg, now: float):
-        """One RIS, several UEs: every lane's channel shows the new configuration. The board is
-        one piece of hardware, so it is done switching at one instant for all of them: the latest
-        any lane computes (a lane whose UE's bit just crossed the link starts it latest), and no
-        lane's next measurement starts before it."""
-        done = now
-        for lane in self.lanes.values():
-            out = lane.apply(msg.config_id, msg.states, now)
-            if type(out) is Refused:  # the same refusal for every lane: the states are checked first
-                return Nack(NACK_OF_REFUSAL[out.refusal], out.text), now
-            done = max(done, out.done_at)
-        for lane in self.lanes.values():
-            lane.busy_until = done
+        refused, done = apply_everywhere(self.lanes, msg, now)
+        if refused is not None:
+            return Nack(NACK_OF_REFUSAL[refused.refusal], refused.text), now
+        if self.windows is not None and self.windows.origin is None:
+            self.windows.origin = done  # the run's first configuration shows: the frame starts
         return Applied.echo(msg), done
 
     # --- what it shows ---------------------------------------------------------------------------
