@@ -62,7 +62,13 @@ def measure_at(lane, msg, now: float, windows: SlotWindows | None, instance: int
         tick_at = t0 + msg.position_index * motion.hold_period_s
         if tick_at > at and math.isfinite(tick_at):
             at = tick_at
-    return at if windows is None else windows.next_open(instance, at)
+    if windows is None:
+        return at
+    # where the core will start it: after the hardware is free and, for a trial or the end of an
+    # adaptation, after the link (twice at most, ``EmulatorCore._measure_moving``)
+    start = max(at, lane.busy_until + (2.0 * lane._link_s if msg.measurement_index else 0.0))
+    opened = windows.next_open(instance, start)
+    return at if opened == start else opened
 
 
 def apply_everywhere(lanes, msg, now: float):

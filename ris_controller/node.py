@@ -372,6 +372,8 @@ class ControllerNode(Node):
                 self._answer(request, Nack(NackCode.DEVICE_ERROR, str(error)[:200]), t)
                 return
             self.run_id = msg.run_id
+            if self.sharing is not None:
+                self.sharing.run_started(t)
             self.emit(Log("info", "run_started", {"run_id": f"{msg.run_id:016x}", "resumed": msg.has_configuration,
                                                   "config_id": self.core.config_id}))
             self._answer(request, RunStarted(msg.run_id, self.core.config_id, self.core.kept,

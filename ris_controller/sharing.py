@@ -89,6 +89,9 @@ class JointSharing:
         """The configuration a UE joining the run is told the RIS shows (the one kept)."""
         return self.core.kept
 
+    def run_started(self, now: float) -> None:
+        pass  # one configuration for all: nothing to schedule
+
     # --- gathering the UEs ---------------------------------------------------------------------------
 
     def _trigger(self, request, now: float) -> None:

@@ -15,6 +15,7 @@ from collections.abc import Callable
 import numpy as np
 
 from channel_emulator.core import EmulatorCore
+from channel_emulator.lanes import SlotWindows
 from channel_emulator.node import EmulatorNode
 from ris_controller.core import ControllerCore
 from ris_controller.node import ControllerNode
@@ -134,7 +135,12 @@ def run_multi_ue(
     controller node's sharing counters."""
     net = LocalNet()
     first = next(iter(lanes))
-    emulator_node = EmulatorNode(net.link(Role.EMULATOR, _EMULATOR), lanes[first], lanes=lanes)
+    windows = None
+    if sharing == "time_shared":
+        # each UE's sounder measures in its own slots only, after the switch (channel_emulator/lanes.py)
+        t = lanes[first].timings
+        windows = SlotWindows(sorted(lanes), slot_s, 2.0 * (t.switching_time_s + t.link_latency_s))
+    emulator_node = EmulatorNode(net.link(Role.EMULATOR, _EMULATOR), lanes[first], lanes=lanes, windows=windows)
     fresh = [controller]
 
     def rebuild() -> ControllerCore:
@@ -174,4 +180,8 @@ def run_multi_ue(
     for node in (*ue_nodes.values(), ctl_node, emulator_node):
         if node.stopped is not None and node.stopped[1] is not None:
             raise RuntimeError(f"the in-process testbed stopped: {node.stopped[1]}") from node.stopped[1]
-    return end, dict(getattr(ctl_node.sharing, "counters", {}))
+    counters = dict(getattr(ctl_node.sharing, "counters", {}))
+    if hasattr(ctl_node.sharing, "served"):
+        counters["served"] = list(ctl_node.sharing.served)
+        counters["origin_s"] = ctl_node.sharing.origin
+    return end, counters

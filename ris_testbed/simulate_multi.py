@@ -132,7 +132,7 @@ def multi_scan(cfg: Mapping, model: SignalModel, layout, specs: list[dict], alg:
     return "".join(text), arrays, counters
 
 
-def _ue_summary(specs, runs: Mapping, baselines: Mapping) -> dict:
+def _ue_summary(specs, runs: Mapping, baselines: Mapping, slot_s: float) -> dict:
     """``ues`` block: per (algorithm, threshold) and UE id, the timeline's metrics and its oracle's.
 
     Across-UE figures (Jain's index, the weakest UE, per-UE optimum bounds) come from
@@ -147,7 +147,10 @@ def _ue_summary(specs, runs: Mapping, baselines: Mapping) -> dict:
             e = shared_summary.mobile_entry(a, a["threshold_dbm"], s["speed_m_s"])
             e["oracle"] = shared_summary.mobile_entry(baselines[i]["oracle"], a["threshold_dbm"], s["speed_m_s"])
             entry[s["id"]] = e
-        across = {"sharing": counters}
+        across = {"sharing": {k: v for k, v in counters.items() if k != "served"}}
+        if "slots" in counters and counters["slots"]:
+            # the share of the slots' time the RIS spent switching between the UEs' configurations
+            across["switching_share"] = round(counters["switching_s"] / (counters["slots"] * float(slot_s)), 6)
         try:  # the analysis functions of issue 30 (ris_core/records/multi_ue.py), when present
             from ris_core.records import multi_ue  # type: ignore[attr-defined]
         except ImportError:
@@ -202,7 +205,7 @@ def run_multi_simulation(cfg: dict, out_dir: Path, *, algorithms: list[str], plo
                 runs[(alg, thr)] = (per, counters)
     summary = shared_summary.summarise(scan_positions(cfg), {})
     summary["mode"] = "continuous"
-    summary["ues"] = _ue_summary(specs, runs, baselines)
+    summary["ues"] = _ue_summary(specs, runs, baselines, cfg["controller"]["slot_s"])
     summary["ues"]["sharing"] = cfg["controller"]["sharing"]
     summary["ues"]["baselines"] = list(MOBILE_BASELINES)
     return finish_run(out_dir, summary, cfg, t0, 1, None)

@@ -156,3 +156,30 @@ def test_without_ues_the_config_is_todays():
     cfg = _cfg()
     assert "ues" not in cfg and "sharing" not in cfg["controller"] and "ues" not in DEFAULTS
     assert "sharing" not in DEFAULTS["controller"]
+
+
+def test_time_shared_ues_adapt_only_in_their_slots_and_pay_the_switching():
+    slot_s = 0.08
+    cfg = _cfg([{"id": "a", "points_m": CROSS_A}, {"id": "b", "points_m": CROSS_B}],
+               sharing="time_shared", slot_s=slot_s)
+    text, per, counters, _ = _run(cfg)
+    origin, order = counters["origin_s"], [0, 1]
+
+    def owner(t: float) -> int:
+        return order[int((t - origin) // slot_s) % len(order)]
+
+    # every Trigger and Feedback was served in its UE's own slot, and both UEs were served
+    assert {i for i, _ in counters["served"]} == {0, 1}
+    assert all(owner(t) == i for i, t in counters["served"])
+    assert counters["deferred"] > 0  # some came outside their slot and waited for it
+    # every measurement of a UE (hold, trial, after an adaptation) started inside its own slot:
+    # a UE's scan time 0 is its first measurement, in its first window
+    for i in order:
+        first_s = origin + i * slot_s + 2 * (0.00625 + 0.001)  # its first window: after the lab timings' guard
+        started = first_s + per[i]["t_s"]
+        assert all(owner(x + 1e-9) == i for x in started.tolist())
+        assert np.sum(per[i]["phase"] == "trial") > 0
+    # a switch at (almost) every slot boundary, each charged the board's switching time
+    assert counters["switches"] >= counters["slots"] - 2
+    assert counters["switching_s"] >= counters["switches"] * 0.00625 - 1e-9
+    assert counters["slots_of"]["0"] - counters["slots_of"]["1"] in (0, 1)

@@ -1,0 +1,111 @@
+"""``controller.sharing: time_shared``: a slot of ``controller.slot_s`` per UE, in turn.
+
+Each UE has a core of its own (its kept configuration, its candidate generator, its seeded
+start; UE 0's is the one-UE controller's). The frame starts when the run's first configuration
+shows (UE 0's kept one) and gives each UE, in the order of their instances, one slot. At a slot's
+start the controller makes that UE's core the node's core and shows what that core last asked
+for (its kept configuration, or the candidate of a trial it has not answered yet): the switch,
+charged on the clock as the RIS's switching time. In a UE's slot only that UE's adaptation runs,
+through the node's one-UE logic (ris_controller/node.py ``_adapt``); a Trigger or Feedback of a
+UE outside its slot waits for its slot. A trial announced near the end of a slot is measured in
+the UE's next slot: its sounder measures only in its own slots (channel_emulator/lanes.py), when
+the RIS shows that UE's candidate again.
+
+Counters: slots begun, switches (slots whose configuration differed from the one shown) and the
+time they took (``switching_s``: from the switch's Apply to the RIS's answer).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+__all__ = ["TimeShared"]
+
+_SLOT = "time-shared slot"
+
+
+class TimeShared:
+    def __init__(self, node, ues, cores: dict, slot_s: float) -> None:
+        if slot_s <= 0:
+            raise ValueError("controller.slot_s must be > 0")
+        self.node = node
+        self.order = sorted(ues)
+        missing = [i for i in self.order if i not in cores]
+        if missing:
+            raise ValueError(f"time_shared needs a core per UE (none for {missing})")
+        self.cores = cores
+        self.slot_s = float(slot_s)
+        self.current = self.order[0]
+        self.origin: float | None = None
+        self.slot = 0  # slots begun since the origin
+        self.waiting: dict[int, deque] = {i: deque() for i in self.order}
+        self.counters = {"slots": 0, "switches": 0, "switching_s": 0.0, "deferred": 0,
+                         "slots_of": {str(i): 0 for i in self.order}, "served_of": {str(i): 0 for i in self.order}}
+        # when each UE's requests were served (for the tests' slot accounting): (instance, now)
+        self.served: list[tuple[int, float]] = []
+
+    def run_states(self, instance: int):
+        return self.cores[instance].kept
+
+    def run_started(self, now: float) -> None:
+        """The run's first configuration (UE 0's) shows: the frame starts."""
+        if self.origin is not None:
+            return
+        self.origin = now
+        self.counters["slots"] = 1
+        self.counters["slots_of"][str(self.current)] += 1
+        self.node.set_timer(_SLOT, now + self.slot_s, self._boundary)
+
+    def on_request(self, request, now: float) -> None:
+        i = request.instance
+        if i not in self.waiting:
+            self.node.link.decline(request)
+            return
+        if i == self.current:
+            self._serve(request, now)
+        else:
+            self.counters["deferred"] += 1
+            self.waiting[i].append(request)
+
+    def _serve(self, request, now: float) -> None:
+        node = self.node
+
+        def begin(t: float) -> None:
+            self.served.append((request.instance, t))
+            self.counters["served_of"][str(request.instance)] += 1
+            node._adapt(request, t)
+
+        node._turn(begin, now)
+
+    def _boundary(self, now: float) -> None:
+        """A slot begins: the next UE's (anchored to the origin, so slots never drift)."""
+        self.slot += 1
+        j = self.order[self.slot % len(self.order)]
+        self.counters["slots"] += 1
+        self.counters["slots_of"][str(j)] += 1
+        self.node.set_timer(_SLOT, self.origin + (self.slot + 1) * self.slot_s, self._boundary)
+        self.current = j
+        self.node._turn(lambda t: self._switch(j, t), now)
+        queued, self.waiting[j] = self.waiting[j], deque()
+        for request in queued:
+            self._serve(request, now)
+
+    def _switch(self, j: int, now: float) -> None:
+        node = self.node
+        core = self.cores[j]
+        node.core = core
+        shown = node.shown
+        if shown is not None and np.array_equal(shown, core.applied):
+            node._end_turn(now)
+            return
+        self.counters["switches"] += 1
+
+        def done(_r, error, t: float) -> None:
+            self.counters["switching_s"] += t - now
+            if error is not None:
+                node._device_error(error)
+            node._end_turn(t)
+
+        node._show(core.applied, now, done)
