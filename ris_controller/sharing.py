@@ -7,7 +7,10 @@ told apart by their instance (the wire header's, ``RequestReceived.instance``).
 configuration, one candidate generator). Any UE below its threshold asks for an adaptation; the
 controller then invites every other UE (a ``Hello`` request from the controller: the UE joins at
 its next hold measurement, which is its reference, and answers the Hello once it has joined or
-once its scan is over) and starts trial 1 only when every UE still running has joined. Each trial
+once its scan is over) and starts trial 1 only when every UE still running has joined. In process
+the UE node serves that Hello; over UDP the reference endpoint answers ``Hello`` itself
+(docs/protocol.md §4.11), so the daemons will need a request of their own for the invitation
+(left for the ue-agent --ue step of issue 30). Each trial
 collects one bit from every UE: the controller holds each UE's Feedback until the last one is in,
 then folds the bits into one by ``controller.joint_rule`` and the core decides on that bit alone:
 

@@ -94,6 +94,10 @@ def result_keys(cfg: Mapping, threshold_dbm: float, algorithm: str) -> dict:
     # ports, URLs and timeouts of this host.
     keep["drivers"] = {kind: spec.get("type") for kind, spec in cfg.get("drivers", {}).items()}
     keep["run"] = {"threshold_dbm": float(threshold_dbm), "algorithm": str(algorithm)}
+    if cfg.get("ues"):
+        # several UEs (issue 30): their paths, speeds, thresholds and noise make the rows, not where
+        # their agents listen; a config without `ues:` hashes as before
+        keep["ues"] = [{k: v for k, v in ue.items() if k not in ("host", "port")} for ue in cfg["ues"]]
     return keep
 
 
