@@ -41,8 +41,8 @@ class SlotWindows:
 
     def next_open(self, instance: int, t: float) -> float:
         """The first instant at or after ``t`` inside the UE's window (``t`` itself if inside)."""
-        if self.origin is None or instance not in self.index:
-            return t
+        if self.origin is None or instance not in self.index or len(self.index) == 1:
+            return t  # one UE has every slot: nothing switches, nothing to wait for
         start = self.origin + self.index[instance] * self.slot_s
         rel = (t - start) % self.frame_s
         if rel < self.guard_s:

@@ -183,3 +183,35 @@ def test_time_shared_ues_adapt_only_in_their_slots_and_pay_the_switching():
     assert counters["switches"] >= counters["slots"] - 2
     assert counters["switching_s"] >= counters["switches"] * 0.00625 - 1e-9
     assert counters["slots_of"]["0"] - counters["slots_of"]["1"] in (0, 1)
+
+
+def test_one_time_shared_ue_is_one_ue():
+    joint, _, _, _ = _run(_cfg([{"id": "a", "points_m": CROSS_A}]))
+    shared, _, counters, _ = _run(_cfg([{"id": "a", "points_m": CROSS_A}], sharing="time_shared"))
+    assert shared == joint and counters["switches"] == 0 and counters["deferred"] == 0
+
+
+def test_a_run_is_deterministic():
+    cfg = _cfg([{"id": "a", "points_m": CROSS_A}, {"id": "b", "points_m": CROSS_B}, {"id": "c", "offset_m": [0.1, 0.2, 0]}])
+    assert _run(cfg)[0] == _run(cfg)[0]
+
+
+def test_deploy_multi_ue_runs_with_simulate(tmp_path):
+    import csv
+    import json
+    from pathlib import Path
+
+    from ris_core.config import load_config
+    from ris_testbed.simulate import run_simulation
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "deploy" / "multi-ue.yaml")
+    assert len(cfg["ues"]) == 3 and {u["speed_m_s"] for u in cfg["ues"]} == {0.3}
+    run_simulation(cfg, tmp_path, plots=False)
+    with open(tmp_path / "timeline.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0])[-1] == "ue_id" and {r["ue_id"] for r in rows} == {"agv1", "agv2", "hand"}
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    per_ue = summary["ues"]["algorithms"]["algorithm1"]["-60"]["per_ue"]
+    assert set(per_ue) == {"agv1", "agv2", "hand"}
+    for e in per_ue.values():  # no UE does better than its own oracle
+        assert e["outage"] >= e["oracle"]["outage"] and e["median_dbm"] <= e["oracle"]["median_dbm"]
