@@ -492,8 +492,8 @@ UE_SCHEMA = {
     "sounder_seed": OptNum(None, ge=0, integer=True, doc="seed of this UE's sounder noise (null: sounder.seed "
                                                         "plus the UE's index, so the first UE's is today's)"),
     "host": Host("127.0.0.1", doc="where this UE's ue-agent binds"),
-    "port": OptNum(None, ge=0, le=65535, integer=True, doc="its port (null: network.ue_agent.port plus the "
-                                                            "UE's index)"),
+    "port": OptNum(None, ge=0, le=65535, integer=True, doc="its port (null: the first UE's is network.ue_agent.port, "
+                                                            "UE i's that port + 8 + i)"),
 }
 SHARING_SCHEMA = {
     "sharing": Str("joint", choices=("joint", "time_shared"),
@@ -537,8 +537,28 @@ def _check_multi_ue(cfg: dict, given: Mapping) -> None:
     if cfg["scan"]["mode"] != "continuous":
         raise ConfigError("ues: several UEs need scan.mode: continuous (each moves on its own path)")
     cfg["ues"] = ues
+    net = cfg["network"]
+    others = {(net[n]["host"], net[n]["port"]) for n in ("emulator", "controller", "tool")} | {
+        (net["monitor"]["host"], net["monitor"]["port"])}
+    addresses = [a for a in ue_addresses(cfg) if a[1]]
+    for a in addresses:
+        if addresses.count(a) > 1 or a in others:
+            raise ConfigError(f"ues: two daemons share the address {a[0]}:{a[1]}")
     for key, spec in SHARING_SCHEMA.items():
         cfg["controller"].setdefault(key, spec.default)
+
+
+def ue_addresses(cfg: Mapping) -> list[tuple[str, int]]:
+    """Where each UE of `ues:` listens: its host and port (default: the first UE's is
+    network.ue_agent's, UE i's that port plus 8 + i, past the tool's and the monitor's)."""
+    base = cfg["network"]["ue_agent"]["port"]
+
+    def port(n: int, given) -> int:
+        if given is not None:
+            return int(given)
+        return 0 if not base else base if n == 0 else base + 8 + n
+
+    return [(ue["host"], port(n, ue["port"])) for n, ue in enumerate(cfg.get("ues") or [])]
 
 
 def _defaults(schema: dict) -> dict:

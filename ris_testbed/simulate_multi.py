@@ -40,7 +40,9 @@ from .simulate_mobile import baseline_timelines
 
 __all__ = ["MULTI_TIMELINE_COLUMNS", "ue_trajectory", "ue_specs", "multi_scan", "run_multi_simulation"]
 
-# The single-UE timeline's columns and the UE's id (only in a run of a config with `ues:`).
+# The single-UE timeline's columns and the UE's id. Only a config with a `ues:` list writes this
+# column: a config without one runs simulate_mobile/simulate as before, so a single UE's rows,
+# files and run hashes stay byte for byte what they were.
 MULTI_TIMELINE_COLUMNS = (*TIMELINE_COLUMNS, "ue_id")
 
 
@@ -176,6 +178,8 @@ def run_multi_simulation(cfg: dict, out_dir: Path, *, algorithms: list[str], plo
     timings = EmulatorTimings.from_config(cfg)
     hold = float(cfg["scan"]["hold_period_s"])
     thresholds = [float(v) for v in cfg["experiment"]["thresholds_dbm"]]
+    if all(s["threshold_dbm"] is not None for s in specs):
+        thresholds = thresholds[:1]  # every UE keeps its own: the sweep would repeat one experiment
     # one sounder per UE for the whole run (its noise blocks are drawn once, shared by the scans)
     sounders = {s["instance"]: EmulatedSounder(model.noise_mw, cfg["sounder"]["samples"], s["sounder_seed"],
                                                cache_blocks=64) for s in specs}

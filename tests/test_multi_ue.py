@@ -215,3 +215,14 @@ def test_deploy_multi_ue_runs_with_simulate(tmp_path):
     assert set(per_ue) == {"agv1", "agv2", "hand"}
     for e in per_ue.values():  # no UE does better than its own oracle
         assert e["outage"] >= e["oracle"]["outage"] and e["median_dbm"] <= e["oracle"]["median_dbm"]
+
+
+def test_ue_addresses_default_after_the_agents_and_must_differ():
+    from ris_core.config import ue_addresses
+
+    cfg = _cfg([{"id": "a"}, {"id": "b"}, {"id": "c", "port": 47900}])
+    assert ue_addresses(cfg) == [("127.0.0.1", 47812), ("127.0.0.1", 47821), ("127.0.0.1", 47900)]
+    with pytest.raises(ConfigError, match="share the address"):
+        _cfg([{"id": "a"}, {"id": "b", "port": 47812}])
+    with pytest.raises(ConfigError, match="share the address 127.0.0.1:47811"):  # the controller's
+        _cfg([{"id": "a", "port": 47811}])
