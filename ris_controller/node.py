@@ -18,6 +18,10 @@ driver) and the next turn starts when it ends; turns that arrive meanwhile wait 
 - A restarted RIS endpoint (a larger boot id) gets the configuration it should show pushed again.
 - After every adaptation the kept configuration goes to the shell (:class:`SaveState`), which writes
   ``controller.state_file`` atomically; a disk that fails stops the daemon (exit 74).
+- Several UEs (issue 30), told apart by their instance: ``controller.sharing`` ``joint`` (one
+  configuration, every UE's bit per trial: ris_controller/sharing.py) or ``time_shared`` (a slot
+  per UE, each its own core: ris_controller/time_shared.py) serves their Triggers and Feedback;
+  without it the node serves one UE, instance 0, exactly as before.
 """
 
 from __future__ import annotations
@@ -42,6 +46,8 @@ from ris_core.node.translate import bits_per_element, controller_event, controll
 from ris_core.records.rundir import experiment_mismatch
 
 from . import core as ctl
+from .sharing import JointSharing
+from .time_shared import TimeShared
 
 __all__ = ["ControllerNode", "SaveState"]
 
@@ -91,14 +97,10 @@ class ControllerNode(Node):
         self._watch_deadline: float | None = None
         # several UEs: where each UE's run started from (an invitation goes there), keyed by instance
         self.ue_addresses: dict[int, tuple] = {}
-        self.sharing = None
+        self.sharing: JointSharing | TimeShared | None = None
         if sharing == "joint":
-            from .sharing import JointSharing
-
             self.sharing = JointSharing(self, ues, joint_rule)
         elif sharing == "time_shared":
-            from .time_shared import TimeShared
-
             self.sharing = TimeShared(self, ues, cores or {}, slot_s)
         elif sharing is not None:
             raise ValueError(f"unknown controller.sharing {sharing!r}")
@@ -411,4 +413,5 @@ class ControllerNode(Node):
             "stale_feedback": c.stale_feedback, "aborted": c.aborted, **self.counters,
             "run_id": None if self.run_id is None else f"{self.run_id:016x}",
             "counters": dict(self.link.counters),
+            **({"sharing": dict(self.sharing.counters)} if self.sharing is not None else {}),
         }
