@@ -226,3 +226,14 @@ def test_ue_addresses_default_after_the_agents_and_must_differ():
         _cfg([{"id": "a"}, {"id": "b", "port": 47812}])
     with pytest.raises(ConfigError, match="share the address 127.0.0.1:47811"):  # the controller's
         _cfg([{"id": "a", "port": 47811}])
+
+
+def test_joint_any_ue_below_its_threshold_starts_an_adaptation_and_every_ue_takes_part():
+    # UE a is never below its threshold, UE b always: b asks, a is invited and answers every trial
+    cfg = _cfg([{"id": "a", "points_m": CROSS_A, "threshold_dbm": -200.0},
+                {"id": "b", "points_m": CROSS_A, "threshold_dbm": -20.0}])
+    _, per, counters, _ = _run(cfg)
+    trials_a = per[0]["t_s"][per[0]["phase"] == "trial"]
+    trials_b = per[1]["t_s"][per[1]["phase"] == "trial"]
+    assert counters["invitations"] >= 1 and counters["joint_adaptations"] >= 1
+    assert len(trials_a) == len(trials_b) > 0 and np.array_equal(trials_a, trials_b)
