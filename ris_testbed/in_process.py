@@ -133,7 +133,7 @@ def run_multi_ue(
     each core would run its own). ``controller``: the run's core (``joint``; with ``time_shared``,
     ``cores`` has one per UE and ``controller`` is UE 0's). Returns the end time and the
     controller node's sharing counters."""
-    net = LocalNet()
+    net = LocalNet(ordered=True)  # several UEs: events at one instant in a fixed order, the same rows every run
     first = next(iter(lanes))
     windows = None
     if sharing == "time_shared":

@@ -90,9 +90,10 @@ class LocalLink:
 
 
 class _Ready:
-    """The links with events, served first in first out: a set's order follows the objects'
-    addresses, which differ from run to run, and with several UEs the order of events at one
-    instant is the order of the rows."""
+    """The links with events, served first in first out (``LocalNet(ordered=True)``): a set's
+    order follows the objects' addresses, which differ from run to run, and with several UEs the
+    order of events at one instant is the order of the rows. With one UE at most one message is
+    in flight, so the order cannot matter and the cheaper set stays."""
 
     __slots__ = ("_d",)
 
@@ -118,10 +119,10 @@ class _Ready:
 class LocalNet:
     """The nodes of one in-process run (see the module docstring)."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, ordered: bool = False) -> None:
         self.links: dict[tuple, LocalLink] = {}
         self.nodes: dict[LocalLink, object] = {}
-        self.ready = _Ready()
+        self.ready: set[LocalLink] | _Ready = _Ready() if ordered else set()
 
     def link(self, role: Role, addr, boot_id: int = 1, instance: int = 0) -> LocalLink:
         link = self.links[tuple(addr)] = LocalLink(self, role, addr, boot_id, instance)
