@@ -37,9 +37,13 @@ recomputed from its states. Since every start's objective only increases, the re
 worse than the best UE optimum's weakest power (the start it came from).
 
 Cost per position: S = U + restarts starts, each sweep M K U complex multiply-adds per start, so
-O(S * sweeps * M * K * U); plus the U exact optima, O(U K M log(K M)). All positions and starts
-are one batch, so the Python loop runs sweeps x M times whatever N; batches that stopped changing
-drop out of the later sweeps. Memory: O(S N (M + U K)) on top of the phasors' U N M.
+O(S * sweeps * M * (K - 1) * U) (two states: the only candidate is the other state); plus the U
+exact optima, O(U K M log(K M)). All positions and starts are one batch (in chunks of 2^20
+gathered phasors, 16 MB), so the Python loop runs sweeps x M times per chunk whatever N; batches
+that stopped changing drop out of the later sweeps. Memory: the starts' states and channels,
+S N (M + 16 U) bytes, and one chunk, on top of the phasors' 16 U N M bytes. Measured on the
+default layout (M = 127, K = 2), 3 UEs x 1,000 positions, 3 restarts: 15 sweeps, 1.4-1.8 s on
+the shared 2-core machine (docs/algorithms.md, "Several UEs: bounds").
 """
 
 from __future__ import annotations
@@ -57,6 +61,7 @@ __all__ = [
 ]
 
 _IMPROVE_REL = 1e-12  # a state change must raise the minimum by more than this share of it
+_CHUNK_PHASORS = 2**20  # phasors (batches x elements x UEs) gathered at once: 16 MB of complex128
 
 
 def ue_phasors(model, positions_m) -> np.ndarray:
@@ -163,7 +168,8 @@ class JointSearch:
     under it; ``weakest_dbm`` (N,): the weakest UE's power; ``weakest_margin_db`` (N,): the weakest
     margin min_u (P_u - T_u) (the objective; = ``weakest_dbm`` without thresholds); ``start`` (N,):
     which start won (0..U-1: that UE's optimum, U..: a random restart); ``sweeps``: element sweeps
-    run (the longest start); ``evaluations``: candidate configurations evaluated (per UE)."""
+    run (the longest start); ``evaluations``: candidate configurations evaluated (each for all
+    UEs; the K - 1 other states of an element per step)."""
 
     states: np.ndarray
     power_dbm: np.ndarray
@@ -194,7 +200,8 @@ def joint_search_dbm(
     ``phasors`` (U, N, M): every UE at the same N instants; ``thresholds_dbm`` (U,) or None (equal
     thresholds: the weakest power); ``optimum_states_per_ue`` (U, N, M): the per-UE optima if the
     caller already has them (``per_ue_optimum``), else computed here. Cost: O((U + restarts) *
-    sweeps * M * K * U) per position, one Python loop of sweeps x M steps over all positions."""
+    sweeps * M * (K - 1) * U) per position, one Python loop of sweeps x M steps over all positions
+    (per chunk of 2^20 phasors); the sweeps stop by 15-20 on the default layout."""
     v = _stack(phasors)
     g = np.asarray(state_coefficients, dtype=complex)
     u, n, m = v.shape
@@ -226,33 +233,21 @@ def joint_search_dbm(
         return np.min(scale * (hh.real**2 + hh.imag**2) + offset, axis=-1)
 
     best = objective(h)
+    chunk = max(1, _CHUNK_PHASORS // (m * u))  # batches per chunk
     active = np.arange(s_count * n)
     sweeps = 0
     evaluations = 0
     while active.size and sweeps < max_sweeps:
         sweeps += 1
         changed = np.zeros(active.size, dtype=bool)
-        st = states[active]
-        ha = h[active]
-        cur = best[active]
-        rows = np.arange(active.size)
-        pos = active % n  # batch b = start * N + position
-        for e in range(m):
-            ve = vt[e, pos]  # (A, U)
-            ge = g[e]  # (K,)
-            d = ge[None, :] - ge[st[:, e]][:, None]  # (A, K): g[e, k] - g[e, current]
-            cand = ha[:, :, None] + ve[:, :, None] * d[:, None, :]  # (A, U, K)
-            r = np.min(scale[None, :, None] * (cand.real**2 + cand.imag**2) + offset[None, :, None], axis=1)
-            kb = np.argmax(r, axis=1)
-            rb = r[rows, kb]
-            up = rb > cur * (1.0 + _IMPROVE_REL)
-            if up.any():
-                st[up, e] = kb[up]
-                ha[up] = cand[rows[up], :, kb[up]]
-                cur[up] = rb[up]
-                changed |= up
-        evaluations += active.size * m * k
-        states[active], h[active], best[active] = st, ha, cur
+        for lo in range(0, active.size, chunk):  # chunks bound the gathered phasors' memory
+            part = active[lo : lo + chunk]
+            st = np.ascontiguousarray(states[part].T)  # (M, A): element e's states are one row
+            ha = h[part]
+            cur = best[part]
+            changed[lo : lo + chunk] = _sweep(vt[:, part % n], g, st, ha, cur, scale, offset)
+            states[part], h[part], best[part] = st.T, ha, cur
+        evaluations += active.size * m * (k - 1)  # the current state is known, not evaluated
         active = active[changed]
 
     # recompute every end point from its states (the running sums drift by rounding), pick the best start
@@ -269,3 +264,39 @@ def joint_search_dbm(
         weakest_margin_db=(power - t_dbm[:, None]).min(axis=0), start=win, sweeps=sweeps,
         evaluations=int(evaluations),
     )
+
+
+def _sweep(va, g, st, ha, cur, scale, offset) -> np.ndarray:
+    """One coordinate-ascent sweep over the elements, in place on ``st`` (M, A), ``ha`` (A, U) and
+    ``cur`` (A,); returns which batches changed. ``va`` (M, A, U): the batches' element phasors."""
+    m, a = st.shape
+    changed = np.zeros(a, dtype=bool)
+    if g.shape[1] == 2:
+        # two states: the only candidate is the other one, h_u + v_um (g_m,other - g_m,current)
+        step = g[:, 1] - g[:, 0]
+        for e in range(m):
+            d = np.where(st[e] == 0, step[e], -step[e])  # (A,)
+            cand = ha + va[e] * d[:, None]  # (A, U)
+            r = np.min(scale * (cand.real**2 + cand.imag**2) + offset, axis=1)
+            up = r > cur * (1.0 + _IMPROVE_REL)
+            if up.any():
+                st[e, up] ^= 1
+                ha[up] = cand[up]
+                cur[up] = r[up]
+                changed |= up
+        return changed
+    rows = np.arange(a)
+    for e in range(m):
+        ge = g[e]  # (K,)
+        d = ge[None, :] - ge[st[e]][:, None]  # (A, K): g[e, k] - g[e, current]
+        cand = ha[:, :, None] + va[e][:, :, None] * d[:, None, :]  # (A, U, K)
+        r = np.min(scale[None, :, None] * (cand.real**2 + cand.imag**2) + offset[None, :, None], axis=1)
+        kb = np.argmax(r, axis=1)
+        rb = r[rows, kb]
+        up = rb > cur * (1.0 + _IMPROVE_REL)
+        if up.any():
+            st[e, up] = kb[up]
+            ha[up] = cand[rows[up], :, kb[up]]
+            cur[up] = rb[up]
+            changed |= up
+    return changed
