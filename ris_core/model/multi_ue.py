@@ -28,15 +28,15 @@ The search: the objective is the weakest UE's margin, min_u (P_u(c) - T_u) (plai
 thresholds are equal or not given), compared in linear units as min_u (P_BS |h_u|^2 + P_N) / t_u
 with t_u = 10^(T_u / 10) mW (the same order, no logarithm). Starting points: each UE's exact
 optimum and ``restarts`` uniformly random configurations (seeded). From each start, sweep the
-elements in layout order; for element m evaluate every one of its K states for all UEs at once,
-h_u + v_um (g[m, k] - g[m, c_m]), shape (starts x positions, U, K), and move it to the state with
+elements in layout order; for element m evaluate each of its other states for all UEs at once,
+h_u + v_um (g[m, k] - g[m, c_m]), shape (starts x positions, U, K - 1), and move it to the state with
 the best minimum if that improves the minimum (by more than a relative 1e-12, so float rounding
 cannot cycle). Stop when a whole sweep changes nothing (a configuration no single element change
 improves) or after ``max_sweeps``. The best end point over the starts is reported, its channels
 recomputed from its states. Since every start's objective only increases, the result is never
-worse than the best UE optimum's weakest power (the start it came from).
+worse than serving the best UE optimum to all (the start with the best weakest margin).
 
-Cost per position: S = U + restarts starts, each sweep M K U complex multiply-adds per start, so
+Cost per position: S = U + restarts starts, each sweep M (K - 1) U complex multiply-adds per start, so
 O(S * sweeps * M * (K - 1) * U) (two states: the only candidate is the other state); plus the U
 exact optima, O(U K M log(K M)). All positions and starts are one batch (in chunks of 2^20
 gathered phasors, 16 MB), so the Python loop runs sweeps x M times per chunk whatever N; batches

@@ -176,7 +176,8 @@ def ue_entry(power_dbm, threshold_dbm: float, *, t_s=None, trials=None) -> dict:
     t = None if t_s is None else np.asarray(t_s, dtype=float)
     if t is not None and t.size == p.size and np.isfinite(t[known]).all() and pk.size:
         tk = t[known]
-        entry["mean_recover_s"] = _round(np.mean(tk[ends[:recovered]] - tk[starts[:recovered]]), 6) if recovered else None
+        back = tk[ends[:recovered]] - tk[starts[:recovered]]
+        entry["mean_recover_s"] = _round(np.mean(back), 6) if recovered else None
         entry["duration_s"] = _round(tk[-1] - tk[0], 6)
     else:
         entry["mean_recover_s"] = None
