@@ -30,7 +30,7 @@ from ris_core.errors import DeviceError
 from ris_core.log import get_logger
 from ris_core.net.protocol import Message, Role
 from ris_core.node.commands import Log
-from ris_core.shell.sockets import close_shell, read_burst, send_all
+from ris_core.shell.sockets import close_shell, read_datagram, send_all
 
 __all__ = ["Interpreter", "NodePort", "Handler"]
 
@@ -124,7 +124,7 @@ class Interpreter:
         sock = self._sock
         if self._closed or sock is None:
             return
-        self.send_errors += read_burst(sock, self.node.receive_datagram, self._loop.time())
+        self.send_errors += read_datagram(sock, self.node.receive_datagram, self._loop.time())
         self.pump()
 
     def pump(self) -> None:

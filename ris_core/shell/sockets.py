@@ -1,5 +1,5 @@
 """A non-blocking UDP socket as both asyncio shells use it (:mod:`ris_core.shell.interpreter` for
-the daemons' nodes, :mod:`ris_core.shell.udp` for the tools): a burst of reads per wake-up, and
+the daemons' nodes, :mod:`ris_core.shell.udp` for the tools): a read per wake-up, and
 sends that never raise (a full buffer or an unreachable peer is a counted loss that the
 retransmissions recover)."""
 
@@ -11,25 +11,27 @@ from collections.abc import Callable, Iterable
 
 from ris_core.net.protocol import MAX_DATAGRAM
 
-__all__ = ["RECEIVE_SIZE", "BURST", "bind_socket", "read_burst", "send_all", "close_shell"]
+__all__ = ["RECEIVE_SIZE", "bind_socket", "read_datagram", "send_all", "close_shell"]
 
 RECEIVE_SIZE = MAX_DATAGRAM + 1  # one byte more than any valid datagram: a longer one is seen, and dropped
-BURST = 64  # datagrams read per wake-up at most, so one busy socket never starves the loop
 
 
-def read_burst(sock, deliver: Callable[[bytes, tuple, float], None], now: float) -> int:
-    """Read up to :data:`BURST` datagrams, each to ``deliver(data, addr, now)``; the receive errors."""
-    errors = 0
-    for _ in range(BURST):
-        try:
-            data, addr = sock.recvfrom(RECEIVE_SIZE)
-        except (BlockingIOError, InterruptedError):
-            break
-        except OSError:  # e.g. ICMP port unreachable after a send to a peer that is down
-            errors += 1
-            continue
-        deliver(data, addr, now)
-    return errors
+def read_datagram(sock, deliver: Callable[[bytes, tuple, float], None], now: float) -> int:
+    """Read one datagram to ``deliver(data, addr, now)``; the receive errors (0 or 1).
+
+    One read per wake-up, as asyncio's datagram transport does: the reader is level-triggered, so
+    a socket with more queued is read again on the loop's next turn (after the timers and the
+    other callbacks due: a busy socket never starves them). The loop is stop-and-wait, so after a
+    datagram the socket is nearly always empty, and reading on until it says so cost a failed
+    ``recvfrom`` and its exception per datagram (measured: 9 % of the loop's CPU per trial)."""
+    try:
+        data, addr = sock.recvfrom(RECEIVE_SIZE)
+    except (BlockingIOError, InterruptedError):
+        return 0
+    except OSError:  # e.g. ICMP port unreachable after a send to a peer that is down
+        return 1
+    deliver(data, addr, now)
+    return 0
 
 
 def send_all(sock, datagrams: Iterable[tuple[bytes, tuple]], log) -> int:

@@ -32,7 +32,7 @@ from ris_core.net.endpoint import (
 )
 from ris_core.errors import DeviceError
 from ris_core.log import get_logger
-from ris_core.shell.sockets import bind_socket, close_shell, read_burst, send_all
+from ris_core.shell.sockets import bind_socket, close_shell, read_datagram, send_all
 from ris_core.net.protocol import Hello, Message, MsgType, Nack, NackCode, Role
 from ris_core.net.transaction import RetransmissionPolicy
 
@@ -216,7 +216,7 @@ class UdpEndpoint:
         sock = self._sock
         if self._closed or sock is None:
             return
-        self.send_errors += read_burst(sock, self.core.receive_datagram, self._loop.time())
+        self.send_errors += read_datagram(sock, self.core.receive_datagram, self._loop.time())
         self._flush()
 
     def _flush(self) -> None:
