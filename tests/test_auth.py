@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import os
 import stat
 
@@ -115,6 +117,15 @@ def test_tags():
     assert verify_tag(key, b"hello", tag)
     assert not verify_tag(key, b"hellO", tag)
     assert not verify_tag(bytes(32), b"hello", tag)
+
+
+def test_tags_of_several_keys_in_turn_are_each_keys_own():
+    # each key's HMAC is keyed once and copied per tag: keys used in turn never mix
+    keys = [bytes.fromhex(HEX), bytes(range(32)), SecretKey(bytes(range(1, 33))), bytearray(b"k" * 40)]
+    for _ in range(2):
+        for key in keys:
+            for data in (b"", b"hello", bytes(300)):
+                assert compute_tag(key, data) == hmac.digest(bytes(key), data, hashlib.sha256)
 
 
 # ------------------------------------------------------------------------------------- replay
