@@ -144,11 +144,13 @@ async def test_a_udp_flood_is_counted_in_status_and_the_peer_receives_the_bound(
         recorded = first_contact(Role.UE, Measure(0, 0), 100)
         n = 300
         start = time.monotonic()
+        deadline = time.monotonic() + 5.0
         for i in range(n):
             attacker.sendto(recorded, emu.local_address)
-            if i % 50 == 49:
-                await asyncio.sleep(0)  # let the endpoint read (stays far below a receive buffer)
-        deadline = time.monotonic() + 5.0
+            if i % 50 == 49:  # let the endpoint read them (one a loop turn): far below a receive buffer
+                while emu.counters["datagrams_in"] <= i:
+                    assert time.monotonic() < deadline, emu.counters
+                    await asyncio.sleep(0)
         while emu.counters["datagrams_in"] < n:
             assert time.monotonic() < deadline, emu.counters
             await asyncio.sleep(0.005)
