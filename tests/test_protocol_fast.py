@@ -347,6 +347,12 @@ def test_states_range_check(bits):
         Applied(1, np.array([0, top + 1], dtype=np.uint8), bits)
     with pytest.raises(ValueError):
         Applied(1, np.array([255], dtype=np.uint8), bits)
+    # one-byte states are checked as bytes, wider ones as numbers: both refuse the same values
+    for dtype in (np.int8, np.int16, np.uint16, np.int64):
+        assert Applied(1, np.array([top, 0], dtype=dtype), bits).states.tolist() == [top, 0]
+        for bad in ([0, top + 1], [-1, 0]) if np.dtype(dtype).kind == "i" else ([0, top + 1],):
+            with pytest.raises(ValueError):
+                Applied(1, np.array(bad, dtype=dtype), bits)
 
 
 def test_readings_normalise_to_python_floats():

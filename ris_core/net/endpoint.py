@@ -146,16 +146,24 @@ class _PeerTable(dict):
     def __setitem__(self, p: Any, addr: Addr) -> None:
         super().__setitem__(self._key(p), tuple(addr))
 
+    # A (role, instance) pair read from a header is a key as it stands: looked up directly, it is
+    # normalised only when that misses (a bare role, or an instance given as another type). Three
+    # lookups a request served; with the codec's byte check of a configuration (wire/fields.py):
+    # 7 % of the loop's CPU per trial.
     def __getitem__(self, p: Any) -> Addr:
+        if type(p) is tuple and dict.__contains__(self, p):
+            return dict.__getitem__(self, p)
         return super().__getitem__(self._key(p))
 
     def __contains__(self, p: object) -> bool:
-        return super().__contains__(self._key(p))
+        return (type(p) is tuple and dict.__contains__(self, p)) or super().__contains__(self._key(p))
 
     def __delitem__(self, p: Any) -> None:
         super().__delitem__(self._key(p))
 
     def get(self, p: Any, default: Any = None) -> Any:
+        if type(p) is tuple and (addr := dict.get(self, p)) is not None:
+            return addr
         return super().get(self._key(p), default)
 
 
@@ -242,10 +250,12 @@ class EndpointCore:
         self._prune_ack_due()
         due = self._ack_due
         first = due[0][0] if due else None
-        if not self._pending:
-            return first
-        t = min(tx.due_at() for tx in self._pending.values())
-        return t if first is None or t < first else first
+        t = first
+        for tx in self._pending.values():
+            due_at = tx.next_at if tx.deadline is None or tx.next_at < tx.deadline else tx.deadline
+            if t is None or due_at < t:
+                t = due_at
+        return t
 
     def _prune_ack_due(self) -> None:
         """Forget the heads of the ack queue answered or acknowledged meanwhile (so it stays as

@@ -22,6 +22,7 @@ import numpy as np
 
 NAN = math.nan  # the one NaN object every NaN field holds: messages compare and hash by their fields
 _PRINTABLE_ASCII = bytes(range(0x20, 0x7F))  # " " .. "~"
+_STATE_BYTES = {bits: bytes(range(1 << bits)) for bits in range(1, 9)}  # the byte values of a bits-bit state
 _isfinite = math.isfinite
 _FMT_MAX = {"B": 0xFF, "H": 0xFFFF, "I": 0xFFFF_FFFF, "Q": 0xFFFF_FFFF_FFFF_FFFF}
 
@@ -316,7 +317,14 @@ class States(Field):
             raise TypeError(f"states must be integers, got dtype {arr.dtype}")
         if not 1 <= arr.size <= 0xFFFF:
             raise ValueError(f"n_elements={arr.size} out of range [1, 65535]")
-        if arr.min() < 0 or arr.max() >= (1 << bits):
+        # (u)int8, as a controller keeps them: every byte one of the alphabet's, checked as bytes
+        # (two numpy reductions cost more than the packing; with the endpoint's peer lookups: 7 % of
+        # the loop's CPU per trial, one Apply a trial)
+        if arr.dtype.itemsize == 1:
+            bad = arr.tobytes().translate(None, _STATE_BYTES[bits])
+        else:
+            bad = arr.min() < 0 or arr.max() >= (1 << bits)
+        if bad:
             raise ValueError(f"states must be in [0, {(1 << bits) - 1}] for {bits} bit(s)")
         return int(arr.size), bits, pack_states(arr.astype(np.uint8, copy=False), bits)
 
