@@ -74,6 +74,11 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "virtual_clock: run on a loop whose clock jumps to the next timer")
     config.addinivalue_line("markers", "real_io: real sockets or ptys: the ordinary event loop, even in a "
                                        "virtual_clock module")
+    # Per-test CPU (this process's and its children's) and Python processes started: tests/cpu_profile.py.
+    if os.environ.get("RIS_TESTBED_CPU_LOG"):
+        from cpu_profile import CpuLog
+
+        config.pluginmanager.register(CpuLog(os.environ["RIS_TESTBED_CPU_LOG"]), "ris-testbed-cpu-log")
 
 
 def pytest_asyncio_loop_factories(config, item):
