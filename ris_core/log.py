@@ -5,7 +5,33 @@ from __future__ import annotations
 import logging
 import sys
 
-import structlog
+
+def _import_structlog():
+    """structlog, imported without the optional packages it only probes for at import time.
+
+    ``import structlog`` tries rich (which pulls pygments and attrs) for pretty tracebacks in its
+    console renderer and greenlet for greenlet-local context: about 0.15 s of CPU in every process
+    that logs, and the suite and a demo start hundreds of daemons and ``ris-testbed`` runs. The
+    daemons render no traceback (bad input is one line) and use no greenlets, so while structlog
+    is imported those two read as absent (structlog then uses its plain traceback formatter);
+    afterwards they are importable again for whoever needs them (the progress bar's rich, the
+    browser tests' Playwright). In a process that already loaded them, nothing changes.
+    """
+    if "structlog" in sys.modules:
+        return sys.modules["structlog"]
+    hidden = [name for name in ("rich", "greenlet") if name not in sys.modules]
+    for name in hidden:
+        sys.modules[name] = None  # the import system reads None as "not installed"
+    try:
+        import structlog
+    finally:
+        for name in hidden:
+            if sys.modules.get(name, ...) is None:
+                del sys.modules[name]
+    return structlog
+
+
+structlog = _import_structlog()
 
 
 class _CurrentStderr:

@@ -10,7 +10,6 @@ declare its arguments (``ARGUMENTS``, an :class:`~ris_core.drivers.arguments.Arg
 from __future__ import annotations
 
 import importlib
-import importlib.metadata
 import inspect
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -66,7 +65,12 @@ def _one_line(text: object) -> str:
     return " ".join(str(text).split())
 
 
-def _entry_points(kind: str) -> dict[str, importlib.metadata.EntryPoint]:
+def _entry_points(kind: str) -> dict[str, Any]:
+    """Third-party drivers by name (``importlib.metadata.EntryPoint``). importlib.metadata (with
+    email, zipfile, lzma) is imported here, on the first look-up past the built-ins, not by every
+    daemon at start."""
+    import importlib.metadata
+
     try:
         eps = importlib.metadata.entry_points(group=ENTRY_POINT_GROUPS[kind])
     except Exception:  # a broken distribution must not take the built-ins down with it
