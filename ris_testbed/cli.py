@@ -12,25 +12,43 @@ from ris_core.errors import ConfigError, RisTestbedError
 from ris_core.log import configure_logging
 from ris_core.records.results import EX_IOERR, is_io_error
 
-# Each module exposes register(subparsers); its handler returns an exit code.
-_COMMANDS = [
-    "ris_testbed.simulate",
-    "ris_testbed.chaos",
-    "ris_testbed.plot_command",
-    "ris_testbed.compare",
-    "ris_testbed.runs",
-    "ris_testbed.demo",
-    "ris_testbed.status",
-    "ris_testbed.watch.command",
-    "ris_testbed.configref",
-    "ris_testbed.keygen",
-    "ris_testbed.bench",
-    "ris_testbed.campaign",
-    "ris_testbed.fake_device",
-]
+# Each module exposes register(subparsers), which adds the command named here; its handler
+# returns an exit code. The table is in the order `--help` lists the commands.
+_COMMANDS = {
+    "simulate": "ris_testbed.simulate",
+    "chaos": "ris_testbed.chaos",
+    "plot": "ris_testbed.plot_command",
+    "compare": "ris_testbed.compare",
+    "runs": "ris_testbed.runs",
+    "demo": "ris_testbed.demo",
+    "status": "ris_testbed.status",
+    "watch": "ris_testbed.watch.command",
+    "config": "ris_testbed.configref",
+    "keygen": "ris_testbed.keygen",
+    "bench": "ris_testbed.bench",
+    "campaign": "ris_testbed.campaign",
+    "fake-device": "ris_testbed.fake_device",
+}
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _command_named(argv: list[str]) -> str | None:
+    """The command ``argv`` runs, when it names one before any option but ``--log-level``."""
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg == "--log-level":
+            i += 2
+        elif arg.startswith("--log-level="):
+            i += 1
+        else:
+            return arg if arg in _COMMANDS else None
+    return None
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every command, or of ``command`` alone: a run imports only its own command's
+    module (the others' imports are a quarter of a second of CPU in each run), while ``--help``,
+    a missing or an unknown command still see them all."""
     parser = OneLineArgumentParser(
         prog="ris-testbed",
         description="Closed-loop RIS testbed with single-bit UE feedback (simulate, demo, plot, bench, ...).",
@@ -39,8 +57,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="log lines on stderr from this level up (debug adds routine ones: each figure written)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
                                 parser_class=OneLineArgumentParser)
-    for name in _COMMANDS:
-        importlib.import_module(name).register(sub)
+    for name, module in _COMMANDS.items():
+        if command is None or name == command:
+            importlib.import_module(module).register(sub)
     return parser
 
 
@@ -56,7 +75,8 @@ def _non_finite_option(args: argparse.Namespace) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_command_named(argv))
     args = parser.parse_args(argv)
     bad = _non_finite_option(args)
     if bad:

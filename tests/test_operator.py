@@ -253,3 +253,27 @@ def test_a_continuous_simulate_logs_its_progress_when_redirected(tmp_path):
     events = [json.loads(ln) for ln in run.stderr.splitlines() if ln.startswith("{") and '"progress"' in ln]
     assert events and events[-1]["scan"] == events[-1]["scans_total"] == 2, run.stderr[-2000:]
     assert events[-1]["trials"] > 0 and events[-1]["adaptations"] > 0
+
+
+def test_each_command_alone_parses_as_in_the_whole_parser():
+    """A run builds only its own command's parser (ris_testbed.cli._COMMANDS names which module
+    adds it): each module adds exactly the command the table says, and that command alone parses
+    and helps as it does among all of them; --help, no command or an unknown one list them all."""
+    from ris_testbed import cli
+
+    whole = build_parser()
+    subs = next(a for a in whole._actions if isinstance(a, argparse._SubParsersAction))
+    assert list(subs.choices) == list(cli._COMMANDS)
+    for name in cli._COMMANDS:
+        alone = build_parser(name)
+        only = next(a for a in alone._actions if isinstance(a, argparse._SubParsersAction))
+        assert list(only.choices) == [name]
+        assert only.choices[name].format_help() == subs.choices[name].format_help(), name
+    assert cli._command_named(["--log-level", "debug", "demo", "--config", "x"]) == "demo"
+    assert cli._command_named(["--log-level=error", "fake-device", "lab"]) == "fake-device"
+    for argv in (["--help"], [], ["nope"], ["--log-level"], ["-h", "demo"]):
+        assert cli._command_named(argv) is None, argv
+    top = _cli("--help")
+    assert top.returncode == 0 and all(name in top.stdout for name in cli._COMMANDS)
+    wrong = _cli("nope")
+    assert wrong.returncode == 2 and len(wrong.stderr.strip().splitlines()) == 1 and "demo" in wrong.stderr
