@@ -50,20 +50,29 @@ def _require_browser():
     return CHROMIUM if os.path.exists(CHROMIUM) else shutil.which("chromium")
 
 
-@pytest.fixture
-def browser_page(tmp_path):
+@pytest.fixture(scope="module")
+def _browser():
+    """One headless Chromium for the module's tests (a launch is a second or two of CPU); each test
+    gets a context of its own (browser_page), so no test sees another's pages, storage or cookies."""
     executable = _require_browser()
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        # a fresh profile per test: no state, no first-run or network chatter
-        context = p.chromium.launch_persistent_context(str(tmp_path / "profile"), executable_path=executable,
-                                                       headless=True, args=ARGS,
-                                                       viewport={"width": 1280, "height": 900})
+        browser = p.chromium.launch(executable_path=executable, headless=True, args=ARGS)
         try:
-            yield context.new_page()
+            yield browser
         finally:
-            context.close()
+            browser.close()
+
+
+@pytest.fixture
+def browser_page(_browser):
+    # a fresh context per test: no state from the tests before it
+    context = _browser.new_context(viewport={"width": 1280, "height": 900})
+    try:
+        yield context.new_page()
+    finally:
+        context.close()
 
 
 # The page runs under its Content-Security-Policy (no eval): a condition waited for is given as a
