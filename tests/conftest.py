@@ -23,6 +23,34 @@ if "RIS_TESTBED_CACHE" not in os.environ:
     os.environ["RIS_TESTBED_CACHE"] = _cache
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
+# The suite starts hundreds of Python processes (daemons, `ris-testbed` runs, Dask workers). With
+# PYTHONDONTWRITEBYTECODE set (some shells and sandboxes set it), none of them finds the project's
+# bytecode and each compiles every module it imports again: about 0.1 s of CPU per process, a
+# third of a daemon's start. Then the processes this suite starts (its workers included: this file
+# runs before they are spawned) share a bytecode cache of their own in a private directory outside
+# the source tree, which still gets no __pycache__, as the variable asked. Unset, Python's ordinary
+# __pycache__ is left alone; a PYTHONPYCACHEPREFIX the user chose is kept.
+def _share_bytecode() -> None:
+    if not os.environ.get("PYTHONDONTWRITEBYTECODE") or "PYTHONPYCACHEPREFIX" in os.environ:
+        return
+    path = os.path.join(tempfile.gettempdir(), f"ris-testbed-pycache-{os.getuid()}")
+    try:
+        os.makedirs(path, mode=0o700, exist_ok=True)
+        st = os.lstat(path)
+    except OSError:
+        return
+    import stat
+
+    # bytecode others could write would be code they could run in our tests: only a directory of ours
+    if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o077:
+        return
+    os.environ["PYTHONPYCACHEPREFIX"] = path
+    del os.environ["PYTHONDONTWRITEBYTECODE"]
+
+
+if hasattr(os, "getuid"):
+    _share_bytecode()
+
 # Each test worker (pytest-xdist's gw0, gw1, ...) hands out daemon ports from a range of its own,
 # below the kernel's ephemeral ports: a port a test released for its daemons (or one a killed
 # daemon held, about to be restarted) cannot be taken by another worker in between. The range is
@@ -79,6 +107,9 @@ def pytest_configure(config):
         from cpu_profile import CpuLog
 
         config.pluginmanager.register(CpuLog(os.environ["RIS_TESTBED_CPU_LOG"]), "ris-testbed-cpu-log")
+        site = str(Path(__file__).parent / "cpu_site")  # each Python process below counts itself
+        if site not in os.environ.get("PYTHONPATH", "").split(os.pathsep):
+            os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [os.environ.get("PYTHONPATH"), site]))
 
 
 def pytest_asyncio_loop_factories(config, item):
