@@ -67,6 +67,9 @@ def summarise(out_dir: str, top: int = 25) -> None:
     total = sum(e[0] for e in per_file.values())
     print(f"total CPU {total:.1f} s over {sum(e[2] for e in per_file.values())} tests, "
           f"{sum(e[1] for e in per_file.values())} Python processes started")
+    procs = Path(out_dir) / "procs.log"
+    if procs.exists():  # tests/cpu_site: every Python process, grandchildren and xdist workers included
+        print(f"{len(procs.read_text().splitlines())} Python processes in all (procs.log)")
     print(f"{'CPU s':>8} {'procs':>6} {'tests':>6}  file")
     for name, (cpu, spawned, n) in sorted(per_file.items(), key=lambda kv: -kv[1][0])[:top]:
         print(f"{cpu:8.1f} {spawned:6d} {n:6d}  {name}")
