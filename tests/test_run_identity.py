@@ -23,8 +23,8 @@ def test_the_same_run_twice_against_the_same_daemons_gives_the_same_rows(tmp_pat
         for name in ("first", "second"):
             d.start("ue_agent", "--threshold-dbm", "-50", "--out", str(tmp_path / name))
             assert d.wait("ue_agent", 60) == 0, d.tail("ue_agent")
-        for _ in range(3):
-            assert all(status(path).get(n) is not None for n in ("emulator", "controller"))
+        for _ in range(3):  # not the finished ue-agent: each call would wait out its timeout for it
+            assert all(status(path, ("emulator", "controller")).get(n) is not None for n in ("emulator", "controller"))
         st = status(path, ("controller", "emulator"))
         d.stop()
     first, second = tmp_path / "first", tmp_path / "second"
