@@ -96,7 +96,12 @@ def _positions(page) -> int:
 
 def test_live_view_follows_a_running_scan_in_chromium_and_replays_it(tmp_path, browser_page):
     page = browser_page
-    cfg = monitored_config(points=(14, 20))  # 280 positions: several seconds of scan to watch
+    # Several seconds of scan to watch, paced by the emulated sounder (1 ms a reading, 5 readings a
+    # measurement: ~1700 measurements, >= 8 s) rather than by the number of positions: a scan that
+    # lasts as long on any machine, for a quarter of the trials (the daemons' CPU) of the
+    # 280-position scan this test once ran.
+    n = 70
+    cfg = monitored_config(points=(7, 10), emulator={"measurement_time_s": 0.001})
     with live_scan(tmp_path, cfg) as (watch, daemons, out):
         page.goto(watch.url)
         page.wait_for_selector("body[data-elements='127']", timeout=20_000)
@@ -146,7 +151,8 @@ def test_live_view_follows_a_running_scan_in_chromium_and_replays_it(tmp_path, b
         page.evaluate("window.__watch.paused = false")
         assert daemons.wait("ue_agent", 180) == 0
         # scan over, controller idle: the page shows exactly /api/state's element states
-        page.wait_for_function("() => document.querySelector('#c-positions').textContent === '280 / 280'", timeout=10_000)
+        page.wait_for_function(f"() => document.querySelector('#c-positions').textContent === '{n} / {n}'",
+                               timeout=10_000)
         final = watch.state()
         _wait_states(page, final["element_states"])
         assert final["element_states"] == json.loads((out / "kept.json").read_text())["kept"]
@@ -161,7 +167,7 @@ def test_live_view_follows_a_running_scan_in_chromium_and_replays_it(tmp_path, b
         cells = page.eval_on_selector_all("#map rect.cell", "els => els.map(e => [Number(e.getAttribute('x')), "
                                           "Number(e.getAttribute('y'))])")
         positions = json.loads(watch.get("api/layout"))["positions_m"]
-        right, top = max(range(280), key=lambda i: positions[i][0]), max(range(280), key=lambda i: positions[i][1])
+        right, top = max(range(n), key=lambda i: positions[i][0]), max(range(n), key=lambda i: positions[i][1])
         assert cells[right][0] == max(c[0] for c in cells) and cells[top][1] == min(c[1] for c in cells)
         assert "x (cm)" in page.text_content("#map") and "y (cm)" in page.text_content("#map")
     # the same page replays the finished run directory, showing its last state
@@ -169,19 +175,19 @@ def test_live_view_follows_a_running_scan_in_chromium_and_replays_it(tmp_path, b
         page.goto(replay.url)
         page.wait_for_function("() => Number(document.body.dataset.updates) >= 3", timeout=20_000)
         assert page.text_content("#mode") == "replay"
-        assert page.text_content("#c-positions") == "280 / 280"
+        assert page.text_content("#c-positions") == f"{n} / {n}"
         assert _page_states(page) == final["element_states"]
-        assert page.locator("#map rect.cell:not(.empty)").count() == 280
+        assert page.locator("#map rect.cell:not(.empty)").count() == n
         assert int(page.get_attribute("#power", "data-points")) > 0
         # the replay's time slider: halfway back, the map shows what was recorded by then
         page.wait_for_function("() => document.querySelector('#scroll').max === document.querySelector('#power')"
                                ".dataset.samples", timeout=20_000)
         total = int(page.get_attribute("#scroll", "max"))
-        assert total == final["trials"] + 280  # the whole run reached the page: every trial, every position
+        assert total == final["trials"] + n  # the whole run reached the page: every trial, every position
         page.fill("#scroll", str(total // 2))
         page.wait_for_function("() => document.querySelector('#map rect.cell.empty') !== null", timeout=10_000)
         halfway = page.locator("#map rect.cell:not(.empty)").count()
-        assert 0 < halfway < 280 and int(page.get_attribute("#power", "data-end")) == total // 2
+        assert 0 < halfway < n and int(page.get_attribute("#power", "data-end")) == total // 2
         page.fill("#scroll", str(total))
         page.wait_for_function("() => document.querySelector('#map rect.cell.empty') === null", timeout=10_000)
 
