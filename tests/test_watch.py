@@ -52,7 +52,10 @@ def test_state_follows_batches_counts_gaps_and_refuses_bad_ones():
 
 
 def test_watch_serves_a_running_scan_state_and_metrics_then_replays_it(tmp_path):
-    cfg = monitored_config(points=(10, 12))
+    # 30 positions paced by the emulated sounder (1 ms a reading, 5 a measurement: some 4 s of scan
+    # on any machine) for the polls below to see it run, not 120 run flat out (4x the daemons' CPU)
+    n = 30
+    cfg = monitored_config(points=(5, 6), emulator={"measurement_time_s": 0.001})
     with live_scan(tmp_path, cfg) as (watch, daemons, out):
         layout = json.loads(watch.get("api/layout"))
         assert layout["shape"] == "hexagon" and len(layout["element_ids"]) == 127
@@ -76,13 +79,13 @@ def test_watch_serves_a_running_scan_state_and_metrics_then_replays_it(tmp_path)
              for m in gs}
     flipped = [g for g in subgroups if g]
     assert flipped and all(frozenset(g) in lines for g in flipped)
-    assert final["positions_recorded"] == final["positions_total"] == 120
+    assert final["positions_recorded"] == final["positions_total"] == n
     assert len(final["element_states"]) == 127
     kept = json.loads((out / "kept.json").read_text())["kept"]
     assert final["element_states"] == kept == final["kept_states"]  # idle: the RIS shows what is kept
     assert final["peers"]["controller"]["state"] == "idle" and final["counters"]["telemetry_lost"] == 0
     assert final["trials"] == sum(1 for _ in open(out / "trace.csv")) - 1
-    assert metrics["ris_watch_positions_recorded"].samples[0].value == 120
+    assert metrics["ris_watch_positions_recorded"].samples[0].value == n
     assert metrics["ris_watch_trials"].samples[0].value == final["trials"]
     assert {s.labels["peer"] for s in metrics["ris_watch_peer_up"].samples} == {"ue_agent", "controller", "emulator"}
     # kept.csv: the kept configuration wherever it changed; its last row is kept.json's
@@ -104,7 +107,7 @@ def test_watch_serves_a_running_scan_state_and_metrics_then_replays_it(tmp_path)
             raise AssertionError("a POST was served")
         except urllib.error.HTTPError as exc:
             assert exc.code == 405  # read-only: nothing but GET
-    assert st["mode"] == "replay" and st["positions_recorded"] == 120 and st["element_states"] == kept
+    assert st["mode"] == "replay" and st["positions_recorded"] == n and st["element_states"] == kept
     assert st["trials"] == final["trials"] and st["step"] == "complete"
 
 
