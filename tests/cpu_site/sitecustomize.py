@@ -8,6 +8,7 @@ _dir = os.environ.get("RIS_TESTBED_CPU_LOG")
 if _dir:
     try:
         with open(os.path.join(_dir, "procs.log"), "a") as _f:
-            _f.write(f"{os.getpid()}\t{os.getppid()}\t{' '.join(sys.orig_argv[1:4])}\n")
+            # one line each, whatever the arguments hold (a `-c` script spans several)
+            _f.write(f"{os.getpid()}\t{os.getppid()}\t{' '.join(sys.orig_argv[1:4])!r}\n")
     except OSError:
         pass
