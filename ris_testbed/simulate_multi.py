@@ -12,8 +12,12 @@ measure next); a per-UE file would split what only makes sense together, and one
 filter on the ``ue_id`` column away. ``timeline.csv`` has the single-UE columns plus ``ue_id``
 (last, so readers that go by name read it unchanged); a config without ``ues:`` never comes here,
 so its rows and hashes are today's. ``summary.json`` has ``ues``: per algorithm, threshold and UE
-id the timeline's metrics beside that UE's oracle (the exact optimum at every instant of its own
-path: with one configuration for all, no UE can do better than its own optimum).
+id the timeline's entry (``ris_core.records.multi_ue.ue_entry``, time-weighted as one UE's mobile
+summary) beside that UE's oracle (its exact optimum at the instants of its own rows: no UE can do
+better, whatever the sharing); ``across`` (``across_ues``: the weakest UE's outage, Jain's
+fairness of the medians, the switching share; and the share of the time some UE is in outage);
+``bounds`` (ris_testbed/multi_bounds.py: the oracles', the per-UE optima's joint bound and, under
+joint, the joint search).
 """
 
 from __future__ import annotations
@@ -32,10 +36,12 @@ from ris_core.config import dump_config
 from ris_core.model.mobility import MOBILE_BASELINES, TIMELINE_COLUMNS, TimelineLines, Trajectory
 from ris_core.model.scan import scan_positions
 from ris_core.model.signal_model import SignalModel, layout_from_config
+from ris_core.records import multi_ue
 from ris_core.records import summary as shared_summary
 from ris_core.records.results import CsvAppender, csv_cell
 from ue_agent.mobile import MovingUeCore
 
+from . import multi_bounds
 from .simulate_mobile import baseline_timelines
 
 __all__ = ["MULTI_TIMELINE_COLUMNS", "ue_trajectory", "ue_specs", "multi_scan", "run_multi_simulation"]
@@ -134,32 +140,45 @@ def multi_scan(cfg: Mapping, model: SignalModel, layout, specs: list[dict], alg:
     return "".join(text), arrays, counters
 
 
-def _ue_summary(specs, runs: Mapping, baselines: Mapping, slot_s: float) -> dict:
-    """``ues`` block: per (algorithm, threshold) and UE id, the timeline's metrics and its oracle's.
+def _switching_share(counters: Mapping, slot_s: float) -> float | None:
+    """The share of the surface's time spent switching between the UEs' configurations.
 
-    Across-UE figures (Jain's index, the weakest UE, per-UE optimum bounds) come from
-    ris_core.records.multi_ue and ris_core.model.multi_ue (issue 30, built apart): they are called
-    here, on these per-UE entries, once they exist."""
+    time_shared counts ``slots`` begun (the first included, which opens with no switch),
+    ``switches`` (slots whose configuration differed from the one shown) and their total time
+    ``switching_s``; its slots are anchored to the frame's origin, so a switch is taken out of
+    its slot, not added to it: ``within_slots``. joint never switches between UEs: 0."""
+    slots = counters.get("slots")
+    if not slots:
+        return 0.0
+    switches = int(counters["switches"])
+    per_switch = counters["switching_s"] / switches if switches else 0.0
+    return multi_ue.switching_share(switches, float(slot_s), per_switch, slots=int(slots), within_slots=True)
+
+
+def _ue_summary(model, specs, runs: Mapping, slot_s: float, search: Mapping | None) -> dict:
+    """``ues`` block: per (algorithm, threshold) and UE id the timeline's entry
+    (``ris_core.records.multi_ue.ue_entry``, time-weighted, with its speed and adaptations) beside
+    its oracle's; ``across``: the across-UE figures (``across_ues``), the share of the time some UE
+    is in outage and the sharing counters; ``bounds`` (ris_testbed/multi_bounds.py)."""
     block: dict = {"ids": [s["id"] for s in specs], "algorithms": {}}
     for (alg, thr), (per, counters) in runs.items():
-        entry = {}
+        entry, timelines, oracles = {}, {}, {}
         for s in specs:
-            i = s["instance"]
-            a = per[i]
-            e = shared_summary.mobile_entry(a, a["threshold_dbm"], s["speed_m_s"])
-            e["oracle"] = shared_summary.mobile_entry(baselines[i]["oracle"], a["threshold_dbm"], s["speed_m_s"])
+            a = per[s["instance"]]
+            own_thr, end = a["threshold_dbm"], a["end_s"]
+            e = multi_ue.ue_entry(a["power_dbm"], own_thr, t_s=a["t_s"], trials=a["phase"] == "trial", end_s=end)
+            e["speed_m_s"] = s["speed_m_s"]
+            e["adaptations"] = int(np.sum((a["phase"] == "trial") & (a["trial"] == 1)))
+            best = multi_bounds.oracle_at(model, s["trajectory"], a["t_s"])
+            e["oracle"] = multi_ue.ue_entry(best, own_thr, t_s=a["t_s"], end_s=end)
             entry[s["id"]] = e
-        across = {"sharing": {k: v for k, v in counters.items() if k != "served"}}
-        if "slots" in counters and counters["slots"]:
-            # the share of the slots' time the RIS spent switching between the UEs' configurations
-            across["switching_share"] = round(counters["switching_s"] / (counters["slots"] * float(slot_s)), 6)
-        try:  # the analysis functions of issue 30 (ris_core/records/multi_ue.py), when present
-            from ris_core.records import multi_ue  # type: ignore[attr-defined]
-        except ImportError:
-            multi_ue = None
-        if multi_ue is not None and hasattr(multi_ue, "across_ues"):
-            across.update(multi_ue.across_ues(entry))
-        block["algorithms"].setdefault(alg, {})[f"{thr:g}"] = {"per_ue": entry, "across": across}
+            timelines[s["id"]] = (a["t_s"], a["power_dbm"], own_thr, end)
+            oracles[s["id"]] = (a["t_s"], best, own_thr, end)
+        across = multi_ue.across_ues(entry, share=_switching_share(counters, slot_s))
+        across["any_ue_outage"] = multi_ue.any_ue_outage(timelines)
+        across["sharing"] = {k: v for k, v in counters.items() if k != "served"}
+        block["algorithms"].setdefault(alg, {})[f"{thr:g}"] = {
+            "per_ue": entry, "across": across, "bounds": multi_bounds.ue_bounds(entry, timelines, oracles, search)}
     return block
 
 
@@ -184,7 +203,6 @@ def run_multi_simulation(cfg: dict, out_dir: Path, *, algorithms: list[str], plo
     sounders = {s["instance"]: EmulatedSounder(model.noise_mw, cfg["sounder"]["samples"], s["sounder_seed"],
                                                cache_blocks=64) for s in specs}
     runs: dict = {}
-    baselines: dict = {}
     from ris_core.records.results import write_atomic
 
     write_atomic(out_dir / "config.yaml", dump_config(cfg))
@@ -193,15 +211,11 @@ def run_multi_simulation(cfg: dict, out_dir: Path, *, algorithms: list[str], plo
             traj = s["trajectory"]
             t, base = baseline_timelines(model, traj, hold)
             pos = traj.positions_at(t)
-            baselines[s["instance"]] = {}
             tail = f",{csv_cell(s['id'])}\n"
             for name, p in base.items():
                 tl = TimelineLines(name, None, s["speed_m_s"])
                 timeline.append_text("".join(tl.line(ti, xyz, "hold", 0, pi, float("nan"))[:-1] + tail
                                              for ti, xyz, pi in zip(t.tolist(), pos.tolist(), p.tolist())))
-                baselines[s["instance"]][name] = {"t_s": t, "power_dbm": p, "measured_dbm": np.full(len(t), np.nan),
-                                                  "phase": np.full(len(t), "hold"), "trial": np.zeros(len(t)),
-                                                  "end_s": traj.duration_s}
         for alg in algorithms:
             for thr in thresholds:
                 text, per, counters = multi_scan(cfg, model, layout, specs, alg, thr, timings, sounders=sounders)
@@ -209,29 +223,25 @@ def run_multi_simulation(cfg: dict, out_dir: Path, *, algorithms: list[str], plo
                 runs[(alg, thr)] = (per, counters)
     summary = shared_summary.summarise(scan_positions(cfg), {})
     summary["mode"] = "continuous"
-    summary["ues"] = _ue_summary(specs, runs, baselines, cfg["controller"]["slot_s"])
+    search = None
+    if cfg["controller"]["sharing"] == "joint":  # the search is joint's reference (multi_bounds)
+        own = [s["threshold_dbm"] for s in specs]
+        search = multi_bounds.joint_reference(model, specs, hold, None if None in own or len(set(own)) == 1 else own)
+    summary["ues"] = _ue_summary(model, specs, runs, cfg["controller"]["slot_s"], search)
     summary["ues"]["sharing"] = cfg["controller"]["sharing"]
     summary["ues"]["baselines"] = list(MOBILE_BASELINES)
     return finish_run(out_dir, summary, cfg, t0, 1, None)
 
 
 def format_ues(summary: Mapping) -> str:
-    """The table of a several-UE run: one line per (algorithm, P_TS, UE), its oracle beside it."""
+    """The console report of a several-UE run: per (algorithm, P_TS) ``format_multi_ue``'s table
+    (each UE beside its oracle, then the across-UE figures), then the bounds."""
     block = summary["ues"]
-    head = f"{'strategy':<16}{'P_TS':>7}{'UE':>8}{'outage':>9}{'oracle':>9}{'median':>9}{'p10':>9}{'adapt':>7}{'trials':>8}"
-    lines = [f"sharing: {block['sharing']}", head, "-" * len(head)]
-
-    def pct(v):
-        return f"{'' if v is None else f'{100 * v:.1f}%':>9}"
-
-    def num(v):
-        return f"{'' if v is None else f'{v:.2f}':>9}"
-
+    out = []
     for alg, per in block["algorithms"].items():
-        for thr, entry in per.items():
-            for ue, e in entry["per_ue"].items():
-                lines.append(f"{alg:<16}{thr:>7}{ue:>8}{pct(e['outage'])}{pct(e['oracle']['outage'])}"
-                             f"{num(e['median_dbm'])}{num(e['p10_dbm'])}{e['adaptations']:>7}{e['trials']:>8}")
-    lines.append("outage = time share of each UE's timeline with model power below its P_TS; oracle = its own "
-                 "exact optimum at every instant")
-    return "\n".join(lines)
+        for thr, exp in per.items():
+            out.append(f"{alg}, P_TS {thr} dBm, sharing {block['sharing']}")
+            out.append(multi_ue.format_multi_ue({"ues": exp["per_ue"], **exp["across"]}))
+            out.append(multi_bounds.format_bounds(exp["bounds"], exp["across"]))
+            out.append("")
+    return "\n".join(out).rstrip()

@@ -22,7 +22,12 @@ Schema "ris-testbed multi-ue summary 1"::
     UE_ENTRY: threshold_dbm, samples (rows), lost (rows with no power: NaN or empty),
               recorded (= samples - lost), outage (share of the recorded samples below the UE's
               threshold), median_dbm, p10_dbm, trials, drops, unrecovered_drops, mean_recover_s,
-              duration_s
+              duration_s, weighting ("samples", or "time" for a timeline: see ue_entry)
+
+Across UEs (``across_ues``, the one function ``summarise_multi_ue`` and ``simulate`` both use):
+the weakest UE's outage, Jain's fairness and the switching share; ``any_ue_outage`` adds the
+share of the time some UE is below its threshold (a timeline's figure: the union of the UEs'
+outages on one clock).
 
 A lost sample (a UE that did not answer, a reading that never came) has no power: it is counted
 in ``lost`` and left out of every statistic, never taken as above or below the threshold (a NaN
@@ -47,8 +52,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-__all__ = ["SCHEMA", "ue_columns", "ue_entry", "jain_index", "switching_share", "summarise_multi_ue",
-           "format_multi_ue"]
+__all__ = ["SCHEMA", "ue_columns", "ue_entry", "jain_index", "switching_share", "any_ue_outage", "across_ues",
+           "summarise_multi_ue", "format_multi_ue"]
 
 SCHEMA = "ris-testbed multi-ue summary 1"
 
@@ -147,8 +152,16 @@ def _round(value, digits: int):
     return None if value is None or not np.isfinite(value) else round(float(value), digits)
 
 
-def ue_entry(power_dbm, threshold_dbm: float, *, t_s=None, trials=None) -> dict:
+def ue_entry(power_dbm, threshold_dbm: float, *, t_s=None, trials=None, end_s: float | None = None) -> dict:
     """UE_ENTRY (module docstring) of one UE's samples in time order.
+
+    By default every recorded sample weighs the same (``weighting: samples``). With ``end_s`` (and
+    ``t_s``) the samples are a timeline instead: sample i's power holds over [t_i, t_{i+1}), the
+    last one's until ``end_s``, and outage, median and p10 are time shares
+    (``ris_core.model.mobility.timeline_metrics``, the one-UE mobile summary's own figures;
+    ``weighting: time``). A simulated timeline needs this: a UE's trials put a row every few
+    milliseconds where its holds put one every hold period, so counting rows would weigh an
+    adaptation's minutes as hours.
 
     A drop is a recorded sample below the threshold after one at or above it (or the first
     recorded sample, when below); it is recovered at the next recorded sample at or above it, and
@@ -163,7 +176,14 @@ def ue_entry(power_dbm, threshold_dbm: float, *, t_s=None, trials=None) -> dict:
         "recorded": int(pk.size), "outage": _round(np.mean(below), 6) if pk.size else None,
         "median_dbm": _round(np.median(pk), 3) if pk.size else None,
         "p10_dbm": _round(np.percentile(pk, 10), 3) if pk.size else None,
+        "weighting": "samples",
     }
+    if end_s is not None and t_s is not None and pk.size:
+        from ris_core.model.mobility import timeline_metrics
+
+        m = timeline_metrics(np.asarray(t_s, dtype=float), p, threshold_dbm, end_s=float(end_s))
+        if m["outage"] is not None:  # no time at all (one sample at the end): the samples' figures
+            entry.update(outage=m["outage"], median_dbm=m["median_dbm"], p10_dbm=m["p10_dbm"], weighting="time")
     tr = None if trials is None else np.asarray(trials, dtype=float)
     entry["trials"] = int(np.sum(tr[np.isfinite(tr)])) if tr is not None and np.isfinite(tr).any() else None
     prev = np.concatenate([[False], below[:-1]])
@@ -226,6 +246,52 @@ def switching_share(switches: int, slot_s: float, switching_time_s: float, *, sl
     return min(1.0, switching / total)
 
 
+def any_ue_outage(timelines: Mapping) -> float | None:
+    """Share of the time at least one UE is below its threshold, over the window every UE's
+    timeline covers (from the latest first sample to the earliest end).
+
+    ``timelines``: UE id -> (t_s, power_dbm, threshold_dbm, end_s), rows in time order, each
+    row's power holding until the next (the last one's until ``end_s``); a lost sample (NaN)
+    counts as not below (its time is kept: the union needs one clock for all). The UEs' rows come
+    at their own instants, so every UE's step function is read at the union of the instants.
+    None without a common window."""
+    if not timelines:
+        return None
+    series = [(np.asarray(t, dtype=float), np.asarray(p, dtype=float), float(thr), float(end))
+              for t, p, thr, end in timelines.values()]
+    if any(t.size == 0 for t, *_ in series):
+        return None
+    lo = max(float(t[0]) for t, *_ in series)
+    hi = min(max(end, float(t[-1])) for t, _, _, end in series)
+    if hi <= lo:
+        return None
+    grid = np.unique(np.concatenate([[lo], *[t[(t > lo) & (t < hi)] for t, *_ in series]]))
+    below = np.zeros(grid.size, dtype=bool)
+    for t, p, thr, _ in series:
+        at = np.searchsorted(t, grid, side="right") - 1  # the row in force at each instant
+        below |= p[at] < thr
+    w = np.diff(np.append(grid, hi))
+    return round(float(np.sum(w[below]) / (hi - lo)), 6)
+
+
+def across_ues(entries: Mapping, *, share: float | None = None) -> dict:
+    """The across-UE figures of per-UE entries (UE id -> a dict with ``outage`` and
+    ``median_dbm``, as ``ue_entry`` or the one-UE summary's entry gives): ``ue_count``,
+    ``weakest_ue_outage`` (max over the UEs' outages) and ``weakest_ue`` (the first UE with it),
+    ``jain_fairness`` (Jain's index of the medians, in mW) and ``switching_share`` (``share``, as
+    ``switching_share`` computed it; None when not known)."""
+    outages = [(e["outage"], key) for key, e in entries.items() if e.get("outage") is not None]
+    weakest = max(outages, key=lambda o: o[0]) if outages else (None, None)
+    # the median in dBm maps to the median in mW (a monotone map; the mean of the two middle
+    # samples of an even count differs by a fraction of their spacing)
+    medians_mw = [10.0 ** (e["median_dbm"] / 10.0) for e in entries.values() if e.get("median_dbm") is not None]
+    return {
+        "ue_count": len(entries), "weakest_ue_outage": weakest[0], "weakest_ue": weakest[1],
+        "jain_fairness": _round(jain_index(medians_mw), 6) if medians_mw else None,
+        "switching_share": _round(share, 6) if share is not None else None,
+    }
+
+
 def summarise_multi_ue(rows, *, power_column: str = "power_dbm", thresholds_dbm: Mapping | None = None,
                        switches: int | None = None, slot_s: float | None = None,
                        switching_time_s: float | None = None, slots: int | None = None,
@@ -235,26 +301,19 @@ def summarise_multi_ue(rows, *, power_column: str = "power_dbm", thresholds_dbm:
     per = ue_columns(rows, power_column=power_column, thresholds_dbm=thresholds_dbm)
     ues = {key: ue_entry(a["power_dbm"], a["threshold_dbm"], t_s=a["t_s"], trials=a["trials"])
            for key, a in per.items()}
-    outages = [(e["outage"], key) for key, e in ues.items() if e["outage"] is not None]
-    weakest = max(outages, key=lambda o: o[0]) if outages else (None, None)
-    # the median in dBm maps to the median in mW (a monotone map; the mean of the two middle
-    # samples of an even count differs by a fraction of their spacing)
-    medians_mw = [10.0 ** (e["median_dbm"] / 10.0) for e in ues.values() if e["median_dbm"] is not None]
     share = None
     if switches is not None and slot_s is not None and switching_time_s is not None:
         share = switching_share(switches, slot_s, switching_time_s, slots=slots, within_slots=within_slots)
-    return {
-        "schema": SCHEMA, "power_column": power_column, "ue_count": len(ues), "ues": ues,
-        "weakest_ue_outage": weakest[0], "weakest_ue": weakest[1],
-        "jain_fairness": _round(jain_index(medians_mw), 6) if medians_mw else None,
-        "switching_share": _round(share, 6) if share is not None else None,
-    }
+    across = across_ues(ues, share=share)
+    return {"schema": SCHEMA, "power_column": power_column, "ue_count": across.pop("ue_count"), "ues": ues,
+            **across}
 
 
 def format_multi_ue(summary: Mapping) -> str:
     """The console table: one line per UE, then the across-UE figures, then what the columns mean."""
-    head = (f"{'UE':<10}{'P_TS':>7}{'samples':>9}{'lost':>6}{'outage':>9}{'median':>9}{'p10':>9}{'trials':>8}"
-            f"{'recover s':>11}{'drops':>7}{'unrec':>7}")
+    with_oracle = any("oracle" in e for e in summary["ues"].values())
+    head = (f"{'UE':<10}{'P_TS':>7}{'samples':>9}{'lost':>6}{'outage':>9}" + (f"{'oracle':>9}" if with_oracle else "")
+            + f"{'median':>9}{'p10':>9}{'trials':>8}{'recover s':>11}{'drops':>7}{'unrec':>7}")
     lines = [head, "-" * len(head)]
 
     def num(v, w, f="{:.2f}"):
@@ -266,6 +325,7 @@ def format_multi_ue(summary: Mapping) -> str:
     for key, e in summary["ues"].items():
         lines.append(
             f"{key:<10}{e['threshold_dbm']:>7g}{e['samples']:>9}{e['lost']:>6}{pct(e['outage'], 9)}"
+            + (pct(e.get("oracle", {}).get("outage"), 9) if with_oracle else "") +
             f"{num(e['median_dbm'], 9)}{num(e['p10_dbm'], 9)}{num(e['trials'], 8, '{:d}')}"
             f"{num(e['mean_recover_s'], 11, '{:.3f}')}{e['drops']:>7}{e['unrecovered_drops']:>7}")
     lines.append("-" * len(head))
@@ -278,9 +338,15 @@ def format_multi_ue(summary: Mapping) -> str:
     share = summary.get("switching_share")
     if share is not None:
         parts.append(f"switching {100 * share:.1f} % of the time")
+    anyone = summary.get("any_ue_outage")
+    if anyone is not None:
+        parts.append(f"some UE in outage {100 * anyone:.1f} % of the time")
     lines.append("; ".join(parts))
-    lines.append(f"powers in dBm ({summary.get('power_column', 'power_dbm')}); outage = share of the recorded samples "
-                 "below the UE's P_TS; lost = samples with no power (left out of every figure); recover s = mean "
+    weighting = {e.get("weighting") for e in summary["ues"].values()}
+    share_of = "time" if weighting == {"time"} else "the recorded samples"
+    lines.append(f"powers in dBm ({summary.get('power_column', 'power_dbm')}); outage = share of {share_of} "
+                 "below the UE's P_TS" + ("; oracle = the UE's own exact optimum at the same instants" if with_oracle
+                                         else "") + "; lost = samples with no power (left out of every figure); recover s = mean "
                  "time back at P_TS after a drop; unrec = drops never recovered")
     return "\n".join(lines)
 
