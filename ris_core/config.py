@@ -503,9 +503,19 @@ SHARING_SCHEMA = {
                       doc="joint: which bits keep a flip: no UE worse, a majority not worse, or the weakest UE's"),
     "slot_s": Num(0.1, gt=0, le=60, doc="time_shared: each UE's slot of the frame"),
 }
+# What `simulate` sweeps over a `ues:` list; absent, one experiment of every UE under
+# controller.sharing. Not run keys (a point of the sweep is a config of its own: its first N UEs,
+# its sharing), so the run hash, which has no experiment section, never sees them.
+SWEEP_UE_SCHEMA = {
+    "ues_counts": List([], Num(None, ge=1, le=MAX_UES, integer=True), unique=True,
+                       doc="several UEs: simulate sweeps N, running the first N UEs of ues: for each N "
+                           "(empty: all of them)"),
+    "sharing_modes": List([], Str(None, choices=("joint", "time_shared")), unique=True,
+                          doc="several UEs: the sharing modes simulate sweeps (empty: controller.sharing only)"),
+}
 MULTI_UE_SCHEMA = {"ues": List(None, UE_SCHEMA, min_len=1, max_len=MAX_UES,
                                doc=f"several UEs on one RIS (1..{MAX_UES}; absent: the one UE of scan)"),
-                   "controller": SHARING_SCHEMA}
+                   "controller": SHARING_SCHEMA, "experiment": SWEEP_UE_SCHEMA}
 
 
 def _split_multi_ue(doc: Mapping) -> tuple[dict, dict]:
@@ -518,6 +528,11 @@ def _split_multi_ue(doc: Mapping) -> tuple[dict, dict]:
         ctl = dict(ctl)
         given["controller"] = {k: ctl.pop(k) for k in list(ctl) if k in SHARING_SCHEMA}
         doc["controller"] = ctl
+    exp = doc.get("experiment")
+    if isinstance(exp, Mapping) and any(k in exp for k in SWEEP_UE_SCHEMA):
+        exp = dict(exp)
+        given["experiment"] = {k: exp.pop(k) for k in list(exp) if k in SWEEP_UE_SCHEMA}
+        doc["experiment"] = exp
     return doc, given
 
 
@@ -527,8 +542,15 @@ def _check_multi_ue(cfg: dict, given: Mapping) -> None:
     if "controller" in given:
         cfg["controller"].update(_check_section(SHARING_SCHEMA, given["controller"], "controller"))
     if "ues" not in given:
+        if "experiment" in given:
+            raise ConfigError(f"experiment.{next(iter(given['experiment']))}: sweeps several UEs, so it needs a ues: list")
         return
     ues = MULTI_UE_SCHEMA["ues"].check(given["ues"], "ues")
+    sweep = _check_section(SWEEP_UE_SCHEMA, given.get("experiment", {}), "experiment")
+    for n in sweep["ues_counts"]:
+        if n > len(ues):
+            raise ConfigError(f"experiment.ues_counts: {n} UEs, but ues: lists {len(ues)}")
+    cfg["experiment"].update(sweep)
     seen = set()
     for n, ue in enumerate(ues):
         if ue["id"] in seen:

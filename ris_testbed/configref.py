@@ -91,7 +91,7 @@ def render_reference() -> str:
 
 def _multi_ue() -> list[str]:
     """The optional keys of several UEs on one RIS: absent, the config is one UE's, as above."""
-    from ris_core.config import MAX_UES, SHARING_SCHEMA, UE_SCHEMA
+    from ris_core.config import MAX_UES, SHARING_SCHEMA, SWEEP_UE_SCHEMA, UE_SCHEMA
 
     lines = ["", "## Several UEs on one RIS", "",
              f"Optional: a `ues:` list (1 to {MAX_UES} entries, each a mapping with the keys below) runs that many",
@@ -103,6 +103,11 @@ def _multi_ue() -> list[str]:
         lines.append(f"| `{path}` | {kind} | {rng} | `{default}` | {doc} |")
     for path, kind, rng, default, doc in _rows(SHARING_SCHEMA, "controller."):
         lines.append(f"| `{path}` | {kind} | {rng} | `{default}` | {doc} |")
+    for path, kind, rng, default, doc in _rows(SWEEP_UE_SCHEMA, "experiment."):
+        lines.append(f"| `{path}` | {kind} | {rng} | `{default}` | {doc} |")
+    lines += ["", "A sweep (more than one N or sharing mode) writes one run directory per point, `n{N}-{sharing}/` "
+              "(its config: the first N UEs, that sharing), and the sweep's `summary.json` beside them: per point "
+              "the across-UE figures and the bounds. One point is one run directory, as without the keys."]
     return lines
 
 

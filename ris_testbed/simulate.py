@@ -352,13 +352,18 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
     with sweep_record(out, cfg, algorithms_of(cfg), note=args.note):  # run.json: status, git, note
         summary = run_simulation(cfg, out, plots=not args.no_plots, workers=args.workers, progress=None)
-    if summary.get("ues"):
+    if summary.get("ues_sweep"):  # several (N, sharing) points of a ues: list, each its own directory
+        from .simulate_multi import format_sweep
+
+        print(format_sweep(summary))
+    elif summary.get("ues"):
         from .simulate_multi import format_ues
 
         print(format_ues(summary))
     else:
         print(format_summary(summary))
-    files = ("timeline.csv",) if summary.get("mobility") or summary.get("ues") else ("results.csv", "trace.csv")
+    files = (("timeline.csv",) if summary.get("mobility") or summary.get("ues") else
+             () if summary.get("ues_sweep") else ("results.csv", "trace.csv"))
     print(f"wrote {', '.join(str(out / f) for f in (*files, 'summary.json'))} in {summary['wall_time_s']:.2f} s")
     return 0
 

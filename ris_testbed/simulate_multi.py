@@ -182,9 +182,56 @@ def _ue_summary(model, specs, runs: Mapping, slot_s: float, search: Mapping | No
     return block
 
 
+def sweep_points(cfg: Mapping) -> list[tuple[int, str]]:
+    """The (N, sharing) points of ``experiment.ues_counts`` x ``experiment.sharing_modes`` (empty:
+    every UE; ``controller.sharing``)."""
+    exp = cfg["experiment"]
+    counts = exp.get("ues_counts") or [len(cfg["ues"])]
+    modes = exp.get("sharing_modes") or [cfg["controller"]["sharing"]]
+    return [(int(n), str(m)) for n in counts for m in modes]
+
+
+def point_config(cfg: Mapping, n: int, sharing: str) -> dict:
+    """The config of one point of the sweep: the first ``n`` UEs of the list, that sharing."""
+    import copy
+
+    out = copy.deepcopy(dict(cfg))
+    out["ues"] = out["ues"][:n]
+    out["controller"]["sharing"] = sharing
+    out["experiment"]["ues_counts"] = [n]
+    out["experiment"]["sharing_modes"] = [sharing]
+    return out
+
+
 def run_multi_simulation(cfg: dict, out_dir: Path, *, algorithms: list[str], plots: bool = False,
                          workers: int | None = None, progress: bool | None = False) -> dict:
-    """Every (algorithm, threshold) experiment of the UEs; returns the summary."""
+    """Every (algorithm, threshold) experiment of the UEs; returns the summary. A sweep of several
+    (N, sharing) points (``sweep_points``) runs each into ``out_dir/n{N}-{sharing}/`` and writes the
+    sweep's summary (``ues_sweep``: per point its across-UE figures and bounds) in ``out_dir``."""
+    points = sweep_points(cfg)
+    if len(points) == 1:
+        return _run_point(point_config(cfg, *points[0]), out_dir, algorithms=algorithms)
+    from .sim_run import finish_run
+
+    t0 = time.perf_counter()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    block: dict = {"points": []}
+    for n, sharing in points:
+        name = f"n{n}-{sharing}"
+        one = _run_point(point_config(cfg, n, sharing), out_dir / name, algorithms=algorithms)
+        block["points"].append({"ue_count": n, "sharing": sharing, "dir": name, "ids": one["ues"]["ids"],
+                                "algorithms": {alg: {thr: {"across": {k: v for k, v in e["across"].items()
+                                                                      if k != "sharing"},
+                                                           "bounds": {k: {kk: vv for kk, vv in b.items() if kk != "per_ue"}
+                                                                      for k, b in e["bounds"].items()}}
+                                                     for thr, e in per.items()}
+                                               for alg, per in one["ues"]["algorithms"].items()}})
+    summary = {"mode": "continuous", "ues_sweep": block}
+    return finish_run(out_dir, summary, cfg, t0, 1, None)
+
+
+def _run_point(cfg: dict, out_dir: Path, *, algorithms: list[str]) -> dict:
+    """Every (algorithm, threshold) experiment of one point's UEs; returns its summary."""
     from .sim_run import finish_run
 
     t0 = time.perf_counter()
@@ -245,3 +292,29 @@ def format_ues(summary: Mapping) -> str:
             out.append(multi_bounds.format_bounds(exp["bounds"], exp["across"]))
             out.append("")
     return "\n".join(out).rstrip()
+
+
+
+def format_sweep(summary: Mapping) -> str:
+    """The console table of a sweep: per (N, sharing, algorithm, P_TS) the across-UE figures and
+    the bounds beside them."""
+    head = (f"{'N':>3} {'sharing':<12}{'strategy':<14}{'P_TS':>6}{'weakest':>9}{'oracle':>9}{'some UE':>9}"
+            f"{'bound':>9}{'search':>9}{'Jain':>7}{'switch':>8}")
+    lines = [head, "-" * len(head)]
+
+    def pct(v):
+        return f"{'-' if v is None else f'{100 * v:.1f}%':>9}"
+
+    for p in summary["ues_sweep"]["points"]:
+        for alg, per in p["algorithms"].items():
+            for thr, e in per.items():
+                a, b = e["across"], e["bounds"]
+                found = b.get("search", {}).get("weakest_ue_outage")
+                jain = "-" if a["jain_fairness"] is None else f"{a['jain_fairness']:.3f}"
+                lines.append(f"{p['ue_count']:>3} {p['sharing']:<12}{alg:<14}{thr:>6}{pct(a['weakest_ue_outage'])}"
+                             f"{pct(b['oracle']['weakest_ue_outage'])}{pct(a['any_ue_outage'])}"
+                             f"{pct(b['bound']['any_ue_outage'])}{pct(found)}{jain:>7}{pct(a['switching_share'])[1:]}")
+    lines.append("weakest = the weakest UE's outage (oracle: of the UEs' own optima, a lower bound); some UE = share "
+                 "of the time some UE is in outage (bound: of min_u(P_u* - T_u), a lower bound); search = the "
+                 "weakest UE's outage under the joint search (joint only; a search, not a bound)")
+    return "\n".join(lines)

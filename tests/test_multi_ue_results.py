@@ -131,3 +131,52 @@ def test_the_console_shows_the_records_table_and_the_bounds(runs):
     assert "weakest UE's outage" in text and "Jain's fairness of the median powers" in text
     assert text.count("\na ") + text.count("\nb ") + text.count("\nc ") == 3
     assert "bounds: oracles" in text and "joint search (a search, not an optimum" in text
+
+
+# --- experiment.ues_counts and experiment.sharing_modes -------------------------------------------
+
+
+def test_a_sweep_runs_the_first_n_ues_under_each_sharing_each_in_its_own_directory(tmp_path):
+    import json
+
+    from ris_testbed.simulate_multi import format_sweep, sweep_points
+
+    doc = copy.deepcopy(BASE)
+    doc["experiment"].update(ues_counts=[1, 2], sharing_modes=["joint", "time_shared"])
+    doc["ues"] = [{"id": k, "points_m": p} for k, p in PATHS.items()]
+    cfg = validate_config(doc)
+    assert sweep_points(cfg) == [(1, "joint"), (1, "time_shared"), (2, "joint"), (2, "time_shared")]
+    summary = run_multi_simulation(cfg, tmp_path, algorithms=["algorithm1"])
+    points = summary["ues_sweep"]["points"]
+    assert [(p["ue_count"], p["sharing"], p["ids"]) for p in points] == [
+        (1, "joint", ["a"]), (1, "time_shared", ["a"]), (2, "joint", ["a", "b"]), (2, "time_shared", ["a", "b"])]
+    for p in points:
+        one = json.loads((tmp_path / p["dir"] / "summary.json").read_text())
+        assert one["ues"]["sharing"] == p["sharing"] and one["ues"]["ids"] == p["ids"]
+        assert p["algorithms"]["algorithm1"]["-50"]["across"] == {
+            k: v for k, v in one["ues"]["algorithms"]["algorithm1"]["-50"]["across"].items() if k != "sharing"}
+    # one UE: both modes are the one UE's loop, the same outage
+    first = [p["algorithms"]["algorithm1"]["-50"]["across"]["weakest_ue_outage"] for p in points[:2]]
+    assert first[0] == first[1]
+    text = format_sweep(summary)
+    assert len([line for line in text.splitlines() if "algorithm1" in line]) == 4
+    # without the keys: one point, every UE, controller.sharing, one run directory
+    assert sweep_points(validate_config({**copy.deepcopy(BASE), "ues": doc["ues"]})) == [(3, "joint")]
+
+
+@pytest.mark.parametrize("experiment, ues, words", [
+    ({"ues_counts": [4]}, 3, "experiment.ues_counts: 4 UEs, but ues: lists 3"),
+    ({"ues_counts": [0]}, 3, "experiment.ues_counts"),
+    ({"sharing_modes": ["round_robin"]}, 3, "experiment.sharing_modes"),
+    ({"ues_counts": [1]}, 0, "needs a ues: list"),
+])
+def test_bad_sweep_keys_are_one_line(experiment, ues, words):
+    from ris_core.errors import ConfigError
+
+    doc = copy.deepcopy(BASE)
+    doc["experiment"].update(experiment)
+    if ues:
+        doc["ues"] = [{"id": k, "points_m": p} for k, p in list(PATHS.items())[:ues]]
+    with pytest.raises(ConfigError) as err:
+        validate_config(doc)
+    assert words in str(err.value) and "\n" not in str(err.value)
