@@ -60,9 +60,13 @@ def test_any_ue_outage_is_the_union_of_the_ues_outages_by_hand():
     y = ([0.0, 1.5, 3.0], [-50.0, -70.0, -50.0], -60.0, 4.0)
     assert multi_ue.any_ue_outage({"x": x, "y": y}) == 0.5
     assert multi_ue.any_ue_outage({"x": x}) == 0.25
-    # the common window: y starts at 1 and ends at 3, so [1, 3) -- all of it below for x or y
+    # y on its path over [1, 3) only, below over [1.5, 3): some UE below over [1, 3) of [0, 4)
     y_short = ([1.0, 1.5], [-50.0, -70.0], -60.0, 3.0)
-    assert multi_ue.any_ue_outage({"x": x, "y": y_short}) == 1.0
+    assert multi_ue.any_ue_outage({"x": x, "y": y_short}) == 0.5
+    # a UE that arrived early is no longer in outage: x below from 2 on, its path ends at 2.5 of 4
+    x_early = ([0.0, 2.0], [-50.0, -70.0], -60.0, 2.5)
+    y_ok = ([0.0], [-50.0], -60.0, 4.0)
+    assert multi_ue.any_ue_outage({"x": x_early, "y": y_ok}) == 0.125
     assert multi_ue.any_ue_outage({}) is None
 
 

@@ -247,29 +247,32 @@ def switching_share(switches: int, slot_s: float, switching_time_s: float, *, sl
 
 
 def any_ue_outage(timelines: Mapping) -> float | None:
-    """Share of the time at least one UE is below its threshold, over the window every UE's
-    timeline covers (from the latest first sample to the earliest end).
+    """Share of the run's time during which some UE is below its threshold.
 
-    ``timelines``: UE id -> (t_s, power_dbm, threshold_dbm, end_s), rows in time order, each
-    row's power holding until the next (the last one's until ``end_s``); a lost sample (NaN)
-    counts as not below (its time is kept: the union needs one clock for all). The UEs' rows come
-    at their own instants, so every UE's step function is read at the union of the instants.
-    None without a common window."""
+    ``timelines``: UE id -> (t_s, power_dbm, threshold_dbm, end_s), rows in time order, each row's
+    power holding until the next (the last one's until ``end_s``). The run's time is from the
+    first UE's first row to the last UE's end; a UE counts only on its own path (from its first
+    row to its end: a UE that arrived is not in outage) and a lost sample (NaN) counts as not
+    below. The UEs' rows come at their own instants, so every UE's step function is read at the
+    union of the instants. With one UE it is that UE's outage; with UEs of one duration it is at
+    least the weakest UE's. None without any time."""
     if not timelines:
         return None
-    series = [(np.asarray(t, dtype=float), np.asarray(p, dtype=float), float(thr), float(end))
-              for t, p, thr, end in timelines.values()]
-    if any(t.size == 0 for t, *_ in series):
+    series = [(np.asarray(t, dtype=float), np.asarray(p, dtype=float), float(thr), max(float(end), float(t[-1])))
+              for t, p, thr, end in timelines.values() if len(t)]
+    if not series:
         return None
-    lo = max(float(t[0]) for t, *_ in series)
-    hi = min(max(end, float(t[-1])) for t, _, _, end in series)
+    lo = min(float(t[0]) for t, *_ in series)
+    hi = max(end for *_, end in series)
     if hi <= lo:
         return None
-    grid = np.unique(np.concatenate([[lo], *[t[(t > lo) & (t < hi)] for t, *_ in series]]))
+    grid = np.unique(np.concatenate([[lo], *[np.append(t, end) for t, *_, end in series]]))
+    grid = grid[grid < hi]
     below = np.zeros(grid.size, dtype=bool)
-    for t, p, thr, _ in series:
+    for t, p, thr, end in series:
         at = np.searchsorted(t, grid, side="right") - 1  # the row in force at each instant
-        below |= p[at] < thr
+        on_path = (at >= 0) & (grid < end)
+        below |= on_path & (p[np.maximum(at, 0)] < thr)
     w = np.diff(np.append(grid, hi))
     return round(float(np.sum(w[below]) / (hi - lo)), 6)
 
