@@ -28,4 +28,8 @@ ues:
   - {id: tray, points_m: [[0.92, 0.20, 0.0], [0.34, 0.70, 0.0]], speed_m_s: 0.3}
   - {id: scan, points_m: [[0.34, 0.20, 0.0], [0.92, 0.70, 0.0]], speed_m_s: 0.3}
 network:
-  require_auth: false   # simulate sends no datagram
+  # As deploy/multi-ue.yaml: `simulate` reads no key; daemons would authenticate with what
+  # `ris-testbed keygen` writes.
+  key_file: ~/.config/ris-testbed/testbed.key
+  require_auth: true
+  monitor: {host: 127.0.0.1, port: 47814}  # `ris-testbed watch --config` this file (as deploy/testbed.yaml)

@@ -25,3 +25,4 @@ network:
   # `ris-testbed keygen` writes.
   key_file: ~/.config/ris-testbed/testbed.key
   require_auth: true
+  monitor: {host: 127.0.0.1, port: 47814}  # `ris-testbed watch --config` this file (as deploy/testbed.yaml)

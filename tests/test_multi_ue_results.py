@@ -184,3 +184,30 @@ def test_bad_sweep_keys_are_one_line(experiment, ues, words):
     with pytest.raises(ConfigError) as err:
         validate_config(doc)
     assert words in str(err.value) and "\n" not in str(err.value)
+
+
+# --- the README's table (the Bar's fourth line) --------------------------------------------------
+
+
+def test_the_readme_tables_come_from_the_committed_rows_and_no_row_beats_its_bound():
+    from pathlib import Path
+
+    from ris_testbed.multi_ue_sweep import THRESHOLDS_DBM, read_rows, table
+
+    root = Path(__file__).resolve().parents[1]
+    rows = read_rows(root / "docs" / "data" / "multi_ue_sweep_rows.csv")
+    assert rows, "the sweep's rows are committed with the README table"
+    # the grid the README names: N = 1, 2, 4, 8, both modes, seeds 1-4, both thresholds
+    assert {(int(r["ue_count"]), r["sharing"], int(r["seed"]), float(r["threshold_dbm"])) for r in rows} == {
+        (n, m, s, t) for n in (1, 2, 4, 8) for m in ("joint", "time_shared") for s in (1, 2, 3, 4)
+        for t in THRESHOLDS_DBM}
+    for r in rows:
+        if r["kind"] == "ue":
+            assert float(r["outage"]) >= float(r["oracle_outage"]), r
+        else:
+            assert float(r["weakest_ue_outage"]) >= float(r["oracle_weakest_ue_outage"]), r
+            assert float(r["any_ue_outage"]) >= float(r["bound_any_ue_outage"]), r
+            assert (r["search_weakest_ue_outage"] != "") == (r["sharing"] == "joint"), r
+    readme = (root / "README.md").read_text()
+    for thr in THRESHOLDS_DBM:
+        assert table(rows, thr) in readme
