@@ -211,3 +211,43 @@ def test_the_readme_tables_come_from_the_committed_rows_and_no_row_beats_its_bou
     readme = (root / "README.md").read_text()
     for thr in THRESHOLDS_DBM:
         assert table(rows, thr) in readme
+
+
+# --- campaigns: the UE count and the sharing mode as grid keys ------------------------------------
+
+
+def test_a_campaign_grids_the_ue_count_and_the_sharing_mode(tmp_path):
+    from ris_core.errors import ConfigError
+    from ris_testbed.campaign.aggregate import statistics
+    from ris_testbed.campaign.grid import expand
+    from ris_testbed.campaign.point import grid_cell, point_table, run_point
+
+    base = copy.deepcopy(BASE)
+    base["ues"] = [{"id": k, "points_m": p} for k, p in PATHS.items()]
+    base = validate_config(base)
+    grid = {"experiment.ues_counts": [[1], [2]], "controller.sharing": ["joint", "time_shared"]}
+    points = expand(base, grid, "grid.yaml")
+    assert [(p.values["experiment.ues_counts"], p.values["controller.sharing"]) for p in points] == [
+        ([1], "joint"), ([1], "time_shared"), ([2], "joint"), ([2], "time_shared")]
+    rows = []
+    for p in points:
+        summary = run_point(copy.deepcopy(p.cfg))
+        table = point_table(p.hash, p.values, summary, p.cfg).to_pylist()
+        exp = summary["ues"]["algorithms"]["algorithm1"]["-50"]
+        across = [r for r in table if r["kind"] == "ues"]
+        assert len(across) == 1 and across[0]["weakest_ue_outage"] == exp["across"]["weakest_ue_outage"]
+        assert across[0]["oracle_weakest_ue_outage"] == exp["bounds"]["oracle"]["weakest_ue_outage"]
+        assert (across[0]["search_weakest_ue_outage"] is None) == (p.values["controller.sharing"] == "time_shared")
+        ues = {r["strategy"]: r for r in table if r["kind"] == "ue"}
+        assert set(ues) == {f"{n}@{u}" for u in summary["ues"]["ids"] for n in ("algorithm1", "oracle")}
+        for u in summary["ues"]["ids"]:
+            assert ues[f"algorithm1@{u}"]["outage"] == exp["per_ue"][u]["outage"]
+            assert ues[f"algorithm1@{u}"]["outage"] >= ues[f"oracle@{u}"]["outage"]
+        rows += [{**r, **{k: grid_cell(v) for k, v in p.values.items()}} for r in table]
+    stats = statistics(rows, list(grid), None)
+    weakest = [s for s in stats if s["metric"] == "weakest_ue_outage"]
+    assert len(weakest) == 4 and all(s["n"] == 1 for s in weakest)
+    # a point that would itself sweep: one line
+    with pytest.raises(ConfigError) as err:
+        expand(base, {"experiment.ues_counts": [[1, 2]]}, "grid.yaml")
+    assert "a campaign point runs one N and one sharing" in str(err.value) and "\n" not in str(err.value)

@@ -6,7 +6,10 @@ Dask worker), so its summary is the one ``ris-testbed simulate`` writes for the 
 for bit apart from the wall time and worker count. The table has one row per strategy: each
 baseline (threshold empty) and each (algorithm, threshold), with the entries of
 ``ris_core.records.summary``'s schema as columns; the whole summary and the effective config ride along
-in the file's metadata.
+in the file's metadata. A point of several UEs (a ``ues:`` list) adds a ``ues`` row per
+(algorithm, threshold) with the across-UE figures and the bounds (``MULTI_UE_METRICS``) and a
+``ue`` row per UE (strategy ``algorithm@ue_id``, its oracle ``oracle@ue_id``); its grid can sweep
+``experiment.ues_counts`` (one N a point: ``[[1], [2], [4], [8]]``) and ``controller.sharing``.
 
 ``python -m ris_testbed.campaign.point CONFIG.yaml`` runs one point and prints its summary as
 JSON (``ris-testbed bench`` measures a point's peak memory this way, in a process of its own).
@@ -23,16 +26,20 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-__all__ = ["run_point", "summary_rows", "write_point", "read_point", "failed_table", "point_table",
+__all__ = ["run_point", "summary_rows", "MULTI_UE_METRICS", "write_point", "read_point", "failed_table", "point_table",
            "point_of", "METRICS", "POINT_COLUMNS", "PointFile"]
 
+MULTI_UE_METRICS = ("weakest_ue_outage", "jain_fairness", "any_ue_outage", "switching_share",
+                    "oracle_weakest_ue_outage", "bound_any_ue_outage", "search_weakest_ue_outage", "search_jain_fairness")
 # Numeric entries of ris_core.records.summary's schema, in its order (those a strategy lacks stay null).
 METRICS = ("median_dbm", "p10_dbm", "p90_dbm", "median_gap_to_optimum_db", "below_threshold_share",
            "below_threshold_share_measured", "trials_per_position", "triggered_share", "median_gap_adapted_db",
            "max_excess_over_optimum_db", "median_gain_over_off_db", "max_gain_over_off_db",
            "max_gain_over_off_row_db",
            # a continuous scan's (summary.json's mobility block, one row per strategy, P_TS and speed)
-           "outage", "outage_measured", "adaptations", "trials", "drops", "unrecovered_drops", "median_recover_s")
+           "outage", "outage_measured", "adaptations", "trials", "drops", "unrecovered_drops", "median_recover_s",
+           # several UEs (summary.json's ues block): the across-UE figures and the bounds beside them
+           *MULTI_UE_METRICS)
 POINT_COLUMNS = ("point", "status", "error", "strategy", "kind", "threshold_dbm", "speed_m_s", "power_column",
                  *METRICS, "point_wall_time_s")
 _NOT_RESULTS = ("wall_time_s", "workers")  # how the point ran, not what it measured
@@ -68,6 +75,31 @@ def summary_rows(summary: Mapping) -> list[dict]:
                     rows.append({"strategy": name, "kind": kind, "threshold_dbm": float(e["threshold_dbm"]),
                                  "speed_m_s": float(e["speed_m_s"]), "power_column": e.get("power_column"),
                                  **{m: _number(e.get(m)) for m in METRICS}})
+    rows.extend(_ue_rows(summary.get("ues") or {}))
+    return rows
+
+
+def _ue_rows(block: Mapping) -> list[dict]:
+    """A several-UE summary's rows (ris_testbed/simulate_multi.py): per (algorithm, P_TS) one
+    ``ues`` row (strategy the algorithm) with the across-UE figures and the bounds, then per UE a
+    ``ue`` row of the algorithm and one of its oracle, the strategy naming the UE as
+    ``algorithm@ue_id`` and ``oracle@ue_id`` (the table's columns stay those of one UE)."""
+    rows = []
+    for alg, per in block.get("algorithms", {}).items():
+        for thr, e in per.items():
+            a, b = e["across"], e["bounds"]
+            found = b.get("search", {})
+            figures = {**a, "oracle_weakest_ue_outage": b["oracle"]["weakest_ue_outage"],
+                       "bound_any_ue_outage": b["bound"]["any_ue_outage"],
+                       "search_weakest_ue_outage": found.get("weakest_ue_outage"),
+                       "search_jain_fairness": found.get("jain_fairness")}
+            rows.append({"strategy": alg, "kind": "ues", "threshold_dbm": float(thr), "speed_m_s": None,
+                         "power_column": "power_dbm", **{m: _number(figures.get(m)) for m in METRICS}})
+            for ue, u in e["per_ue"].items():
+                for name, entry in ((alg, u), ("oracle", u["oracle"])):
+                    rows.append({"strategy": f"{name}@{ue}", "kind": "ue", "threshold_dbm": float(u["threshold_dbm"]),
+                                 "speed_m_s": float(u["speed_m_s"]), "power_column": "power_dbm",
+                                 **{m: _number(entry.get(m)) for m in METRICS}})
     return rows
 
 
