@@ -231,11 +231,17 @@ def switching_share(switches: int, slot_s: float, switching_time_s: float, *, sl
     """Share of the surface's time spent switching between UEs' configurations.
 
     ``switches`` switches of ``switching_time_s`` each, over ``slots`` slots of ``slot_s`` (default:
-    one slot per switch, as in ``time_shared`` with two UEs or more, where every slot opens with
-    a switch). By default the switching time is charged on top of the slots (the clock runs
-    ``slots * slot_s + switches * switching_time_s``); ``within_slots=True`` when it is taken out of
-    the slots instead (the share is then capped at 1: a slot shorter than a switch shows nothing).
-    ``joint`` never switches between UEs: 0. None when there is no time at all."""
+    one slot per switch). By default the switching time is charged on top of the slots (the clock
+    runs ``slots * slot_s + switches * switching_time_s``); ``within_slots=True`` when it is taken
+    out of the slots instead (the share is then capped at 1: a slot shorter than a switch shows
+    nothing). ``joint`` never switches between UEs: 0. None when there is no time at all.
+
+    ``controller.sharing: time_shared`` (ris_controller/time_shared.py) is the second case with
+    its own count of slots: its ``slots`` counter includes the first slot, which opens with no
+    switch, and a slot whose UE's configuration is the one shown has none either, so ``switches``
+    < ``slots``; its slot boundaries are anchored to the frame's origin, so a switch eats into its
+    slot. ``simulate`` passes ``slots=counters["slots"], within_slots=True`` and the mean switch,
+    ``switching_s / switches``."""
     if switches < 0 or slot_s < 0 or switching_time_s < 0 or (slots is not None and slots < 0):
         raise ValueError("switches, slots, slot_s and switching_time_s must be >= 0")
     slots = switches if slots is None else slots
