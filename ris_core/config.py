@@ -543,7 +543,8 @@ def _check_multi_ue(cfg: dict, given: Mapping) -> None:
         cfg["controller"].update(_check_section(SHARING_SCHEMA, given["controller"], "controller"))
     if "ues" not in given:
         if "experiment" in given:
-            raise ConfigError(f"experiment.{next(iter(given['experiment']))}: sweeps several UEs, so it needs a ues: list")
+            key = next(iter(given["experiment"]))
+            raise ConfigError(f"experiment.{key}: sweeps several UEs, so it needs a ues: list")
         return
     ues = MULTI_UE_SCHEMA["ues"].check(given["ues"], "ues")
     sweep = _check_section(SWEEP_UE_SCHEMA, given.get("experiment", {}), "experiment")

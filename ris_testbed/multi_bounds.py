@@ -96,7 +96,8 @@ def format_bounds(block: Mapping, across: Mapping) -> str:
         return "-" if v is None else f"{v:.3f}"
 
     o, b = block["oracle"], block["bound"]
-    lines = [f"bounds: oracles (each UE's exact optimum at its instants): weakest UE's outage {pct(o['weakest_ue_outage'])}"
+    lines = [f"bounds: oracles (each UE's exact optimum at its instants): weakest UE's outage "
+             f"{pct(o['weakest_ue_outage'])}"
              f" (<= the run's {pct(across.get('weakest_ue_outage'))}), Jain {j(o['jain_fairness'])}; "
              f"per-UE optima min_u(P_u* - T_u): some UE in outage {pct(b['any_ue_outage'])} "
              f"(<= the run's {pct(across.get('any_ue_outage'))})"]

@@ -220,14 +220,17 @@ def run_multi_simulation(cfg: dict, out_dir: Path, *, algorithms: list[str], plo
         name = f"n{n}-{sharing}"
         one = _run_point(point_config(cfg, n, sharing), out_dir / name, algorithms=algorithms)
         block["points"].append({"ue_count": n, "sharing": sharing, "dir": name, "ids": one["ues"]["ids"],
-                                "algorithms": {alg: {thr: {"across": {k: v for k, v in e["across"].items()
-                                                                      if k != "sharing"},
-                                                           "bounds": {k: {kk: vv for kk, vv in b.items() if kk != "per_ue"}
-                                                                      for k, b in e["bounds"].items()}}
-                                                     for thr, e in per.items()}
+                                "algorithms": {alg: {thr: _point_figures(e) for thr, e in per.items()}
                                                for alg, per in one["ues"]["algorithms"].items()}})
     summary = {"mode": "continuous", "ues_sweep": block}
     return finish_run(out_dir, summary, cfg, t0, 1, None)
+
+
+def _point_figures(e: Mapping) -> dict:
+    """A sweep point's experiment in the sweep's summary: its across-UE figures (not the
+    controller's counters) and its bounds (not their per-UE entries, which its own summary has)."""
+    return {"across": {k: v for k, v in e["across"].items() if k != "sharing"},
+            "bounds": {k: {kk: vv for kk, vv in b.items() if kk != "per_ue"} for k, b in e["bounds"].items()}}
 
 
 def _run_point(cfg: dict, out_dir: Path, *, algorithms: list[str]) -> dict:

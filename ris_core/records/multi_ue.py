@@ -353,9 +353,9 @@ def format_multi_ue(summary: Mapping) -> str:
     lines.append("; ".join(parts))
     weighting = {e.get("weighting") for e in summary["ues"].values()}
     share_of = "time" if weighting == {"time"} else "the recorded samples"
+    oracle = "; oracle = the UE's own exact optimum at the same instants" if with_oracle else ""
     lines.append(f"powers in dBm ({summary.get('power_column', 'power_dbm')}); outage = share of {share_of} "
-                 "below the UE's P_TS" + ("; oracle = the UE's own exact optimum at the same instants" if with_oracle
-                                         else "") + "; lost = samples with no power (left out of every figure); recover s = mean "
-                 "time back at P_TS after a drop; unrec = drops never recovered")
+                 f"below the UE's P_TS{oracle}; lost = samples with no power (left out of every figure); "
+                 "recover s = mean time back at P_TS after a drop; unrec = drops never recovered")
     return "\n".join(lines)
 

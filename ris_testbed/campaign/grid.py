@@ -117,8 +117,9 @@ def _effective(base: Mapping, values: Mapping[str, Any], source: str, *, start_c
         from ris_testbed.simulate_multi import sweep_points
 
         if len(sweep_points(cfg)) > 1:  # a point is one experiment: its summary has one ues block
-            raise ConfigError(f"{source}: experiment.ues_counts and experiment.sharing_modes: a campaign point runs "
-                              "one N and one sharing; grid them (experiment.ues_counts: [[1], [2]], controller.sharing)")
+            raise ConfigError(f"{source}: experiment.ues_counts and experiment.sharing_modes: a campaign point "
+                              "runs one N and one sharing; grid them (experiment.ues_counts: [[1], [2]], "
+                              "controller.sharing)")
     if not start_checks:
         return cfg
     try:  # the start checks of `config --check` (a point sends no datagram: no key file needed)
