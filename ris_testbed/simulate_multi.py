@@ -12,8 +12,12 @@ measure next); a per-UE file would split what only makes sense together, and one
 filter on the ``ue_id`` column away. ``timeline.csv`` has the single-UE columns plus ``ue_id``
 (last, so readers that go by name read it unchanged); a config without ``ues:`` never comes here,
 so its rows and hashes are today's. ``summary.json`` has ``ues``: per algorithm, threshold and UE
-id the timeline's metrics beside that UE's oracle (the exact optimum at every instant of its own
-path: with one configuration for all, no UE can do better than its own optimum).
+id the timeline's entry (``ris_core.records.multi_ue.ue_entry``, time-weighted as one UE's mobile
+summary) beside that UE's oracle (its exact optimum at the instants of its own rows: no UE can do
+better, whatever the sharing); ``across`` (``across_ues``: the weakest UE's outage, Jain's
+fairness of the medians, the switching share; and the share of the time some UE is in outage);
+``bounds`` (ris_testbed/multi_bounds.py: the oracles', the per-UE optima's joint bound and, under
+joint, the joint search).
 """
 
 from __future__ import annotations
@@ -32,10 +36,12 @@ from ris_core.config import dump_config
 from ris_core.model.mobility import MOBILE_BASELINES, TIMELINE_COLUMNS, TimelineLines, Trajectory
 from ris_core.model.scan import scan_positions
 from ris_core.model.signal_model import SignalModel, layout_from_config
+from ris_core.records import multi_ue
 from ris_core.records import summary as shared_summary
 from ris_core.records.results import CsvAppender, csv_cell
 from ue_agent.mobile import MovingUeCore
 
+from . import multi_bounds
 from .simulate_mobile import baseline_timelines
 
 __all__ = ["MULTI_TIMELINE_COLUMNS", "ue_trajectory", "ue_specs", "multi_scan", "run_multi_simulation"]
@@ -134,38 +140,101 @@ def multi_scan(cfg: Mapping, model: SignalModel, layout, specs: list[dict], alg:
     return "".join(text), arrays, counters
 
 
-def _ue_summary(specs, runs: Mapping, baselines: Mapping, slot_s: float) -> dict:
-    """``ues`` block: per (algorithm, threshold) and UE id, the timeline's metrics and its oracle's.
+def _switching_share(counters: Mapping, slot_s: float) -> float | None:
+    """The share of the surface's time spent switching between the UEs' configurations.
 
-    Across-UE figures (Jain's index, the weakest UE, per-UE optimum bounds) come from
-    ris_core.records.multi_ue and ris_core.model.multi_ue (issue 30, built apart): they are called
-    here, on these per-UE entries, once they exist."""
+    time_shared counts ``slots`` begun (the first included, which opens with no switch),
+    ``switches`` (slots whose configuration differed from the one shown) and their total time
+    ``switching_s``; its slots are anchored to the frame's origin, so a switch is taken out of
+    its slot, not added to it: ``within_slots``. joint never switches between UEs: 0."""
+    slots = counters.get("slots")
+    if not slots:
+        return 0.0
+    switches = int(counters["switches"])
+    per_switch = counters["switching_s"] / switches if switches else 0.0
+    return multi_ue.switching_share(switches, float(slot_s), per_switch, slots=int(slots), within_slots=True)
+
+
+def _ue_summary(model, specs, runs: Mapping, slot_s: float, search: Mapping | None) -> dict:
+    """``ues`` block: per (algorithm, threshold) and UE id the timeline's entry
+    (``ris_core.records.multi_ue.ue_entry``, time-weighted, with its speed and adaptations) beside
+    its oracle's; ``across``: the across-UE figures (``across_ues``), the share of the time some UE
+    is in outage and the sharing counters; ``bounds`` (ris_testbed/multi_bounds.py)."""
     block: dict = {"ids": [s["id"] for s in specs], "algorithms": {}}
     for (alg, thr), (per, counters) in runs.items():
-        entry = {}
+        entry, timelines, oracles = {}, {}, {}
         for s in specs:
-            i = s["instance"]
-            a = per[i]
-            e = shared_summary.mobile_entry(a, a["threshold_dbm"], s["speed_m_s"])
-            e["oracle"] = shared_summary.mobile_entry(baselines[i]["oracle"], a["threshold_dbm"], s["speed_m_s"])
+            a = per[s["instance"]]
+            own_thr, end = a["threshold_dbm"], a["end_s"]
+            e = multi_ue.ue_entry(a["power_dbm"], own_thr, t_s=a["t_s"], trials=a["phase"] == "trial", end_s=end)
+            e["speed_m_s"] = s["speed_m_s"]
+            e["adaptations"] = int(np.sum((a["phase"] == "trial") & (a["trial"] == 1)))
+            best = multi_bounds.oracle_at(model, s["trajectory"], a["t_s"])
+            e["oracle"] = multi_ue.ue_entry(best, own_thr, t_s=a["t_s"], end_s=end)
             entry[s["id"]] = e
-        across = {"sharing": {k: v for k, v in counters.items() if k != "served"}}
-        if "slots" in counters and counters["slots"]:
-            # the share of the slots' time the RIS spent switching between the UEs' configurations
-            across["switching_share"] = round(counters["switching_s"] / (counters["slots"] * float(slot_s)), 6)
-        try:  # the analysis functions of issue 30 (ris_core/records/multi_ue.py), when present
-            from ris_core.records import multi_ue  # type: ignore[attr-defined]
-        except ImportError:
-            multi_ue = None
-        if multi_ue is not None and hasattr(multi_ue, "across_ues"):
-            across.update(multi_ue.across_ues(entry))
-        block["algorithms"].setdefault(alg, {})[f"{thr:g}"] = {"per_ue": entry, "across": across}
+            timelines[s["id"]] = (a["t_s"], a["power_dbm"], own_thr, end)
+            oracles[s["id"]] = (a["t_s"], best, own_thr, end)
+        across = multi_ue.across_ues(entry, share=_switching_share(counters, slot_s))
+        across["any_ue_outage"] = multi_ue.any_ue_outage(timelines)
+        across["sharing"] = {k: v for k, v in counters.items() if k != "served"}
+        block["algorithms"].setdefault(alg, {})[f"{thr:g}"] = {
+            "per_ue": entry, "across": across, "bounds": multi_bounds.ue_bounds(entry, timelines, oracles, search)}
     return block
+
+
+def sweep_points(cfg: Mapping) -> list[tuple[int, str]]:
+    """The (N, sharing) points of ``experiment.ues_counts`` x ``experiment.sharing_modes`` (empty:
+    every UE; ``controller.sharing``)."""
+    exp = cfg["experiment"]
+    counts = exp.get("ues_counts") or [len(cfg["ues"])]
+    modes = exp.get("sharing_modes") or [cfg["controller"]["sharing"]]
+    return [(int(n), str(m)) for n in counts for m in modes]
+
+
+def point_config(cfg: Mapping, n: int, sharing: str) -> dict:
+    """The config of one point of the sweep: the first ``n`` UEs of the list, that sharing."""
+    import copy
+
+    out = copy.deepcopy(dict(cfg))
+    out["ues"] = out["ues"][:n]
+    out["controller"]["sharing"] = sharing
+    out["experiment"]["ues_counts"] = [n]
+    out["experiment"]["sharing_modes"] = [sharing]
+    return out
 
 
 def run_multi_simulation(cfg: dict, out_dir: Path, *, algorithms: list[str], plots: bool = False,
                          workers: int | None = None, progress: bool | None = False) -> dict:
-    """Every (algorithm, threshold) experiment of the UEs; returns the summary."""
+    """Every (algorithm, threshold) experiment of the UEs; returns the summary. A sweep of several
+    (N, sharing) points (``sweep_points``) runs each into ``out_dir/n{N}-{sharing}/`` and writes the
+    sweep's summary (``ues_sweep``: per point its across-UE figures and bounds) in ``out_dir``."""
+    points = sweep_points(cfg)
+    if len(points) == 1:
+        return _run_point(point_config(cfg, *points[0]), out_dir, algorithms=algorithms)
+    from .sim_run import finish_run
+
+    t0 = time.perf_counter()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    block: dict = {"points": []}
+    for n, sharing in points:
+        name = f"n{n}-{sharing}"
+        one = _run_point(point_config(cfg, n, sharing), out_dir / name, algorithms=algorithms)
+        block["points"].append({"ue_count": n, "sharing": sharing, "dir": name, "ids": one["ues"]["ids"],
+                                "algorithms": {alg: {thr: _point_figures(e) for thr, e in per.items()}
+                                               for alg, per in one["ues"]["algorithms"].items()}})
+    summary = {"mode": "continuous", "ues_sweep": block}
+    return finish_run(out_dir, summary, cfg, t0, 1, None)
+
+
+def _point_figures(e: Mapping) -> dict:
+    """A sweep point's experiment in the sweep's summary: its across-UE figures (not the
+    controller's counters) and its bounds (not their per-UE entries, which its own summary has)."""
+    return {"across": {k: v for k, v in e["across"].items() if k != "sharing"},
+            "bounds": {k: {kk: vv for kk, vv in b.items() if kk != "per_ue"} for k, b in e["bounds"].items()}}
+
+
+def _run_point(cfg: dict, out_dir: Path, *, algorithms: list[str]) -> dict:
+    """Every (algorithm, threshold) experiment of one point's UEs; returns its summary."""
     from .sim_run import finish_run
 
     t0 = time.perf_counter()
@@ -184,7 +253,6 @@ def run_multi_simulation(cfg: dict, out_dir: Path, *, algorithms: list[str], plo
     sounders = {s["instance"]: EmulatedSounder(model.noise_mw, cfg["sounder"]["samples"], s["sounder_seed"],
                                                cache_blocks=64) for s in specs}
     runs: dict = {}
-    baselines: dict = {}
     from ris_core.records.results import write_atomic
 
     write_atomic(out_dir / "config.yaml", dump_config(cfg))
@@ -193,15 +261,11 @@ def run_multi_simulation(cfg: dict, out_dir: Path, *, algorithms: list[str], plo
             traj = s["trajectory"]
             t, base = baseline_timelines(model, traj, hold)
             pos = traj.positions_at(t)
-            baselines[s["instance"]] = {}
             tail = f",{csv_cell(s['id'])}\n"
             for name, p in base.items():
                 tl = TimelineLines(name, None, s["speed_m_s"])
                 timeline.append_text("".join(tl.line(ti, xyz, "hold", 0, pi, float("nan"))[:-1] + tail
                                              for ti, xyz, pi in zip(t.tolist(), pos.tolist(), p.tolist())))
-                baselines[s["instance"]][name] = {"t_s": t, "power_dbm": p, "measured_dbm": np.full(len(t), np.nan),
-                                                  "phase": np.full(len(t), "hold"), "trial": np.zeros(len(t)),
-                                                  "end_s": traj.duration_s}
         for alg in algorithms:
             for thr in thresholds:
                 text, per, counters = multi_scan(cfg, model, layout, specs, alg, thr, timings, sounders=sounders)
@@ -209,29 +273,51 @@ def run_multi_simulation(cfg: dict, out_dir: Path, *, algorithms: list[str], plo
                 runs[(alg, thr)] = (per, counters)
     summary = shared_summary.summarise(scan_positions(cfg), {})
     summary["mode"] = "continuous"
-    summary["ues"] = _ue_summary(specs, runs, baselines, cfg["controller"]["slot_s"])
+    search = None
+    if cfg["controller"]["sharing"] == "joint":  # the search is joint's reference (multi_bounds)
+        own = [s["threshold_dbm"] for s in specs]
+        search = multi_bounds.joint_reference(model, specs, hold, None if None in own or len(set(own)) == 1 else own)
+    summary["ues"] = _ue_summary(model, specs, runs, cfg["controller"]["slot_s"], search)
     summary["ues"]["sharing"] = cfg["controller"]["sharing"]
     summary["ues"]["baselines"] = list(MOBILE_BASELINES)
     return finish_run(out_dir, summary, cfg, t0, 1, None)
 
 
 def format_ues(summary: Mapping) -> str:
-    """The table of a several-UE run: one line per (algorithm, P_TS, UE), its oracle beside it."""
+    """The console report of a several-UE run: per (algorithm, P_TS) ``format_multi_ue``'s table
+    (each UE beside its oracle, then the across-UE figures), then the bounds."""
     block = summary["ues"]
-    head = f"{'strategy':<16}{'P_TS':>7}{'UE':>8}{'outage':>9}{'oracle':>9}{'median':>9}{'p10':>9}{'adapt':>7}{'trials':>8}"
-    lines = [f"sharing: {block['sharing']}", head, "-" * len(head)]
+    out = []
+    for alg, per in block["algorithms"].items():
+        for thr, exp in per.items():
+            out.append(f"{alg}, P_TS {thr} dBm, sharing {block['sharing']}")
+            out.append(multi_ue.format_multi_ue({"ues": exp["per_ue"], **exp["across"]}))
+            out.append(multi_bounds.format_bounds(exp["bounds"], exp["across"]))
+            out.append("")
+    return "\n".join(out).rstrip()
+
+
+
+def format_sweep(summary: Mapping) -> str:
+    """The console table of a sweep: per (N, sharing, algorithm, P_TS) the across-UE figures and
+    the bounds beside them."""
+    head = (f"{'N':>3} {'sharing':<12}{'strategy':<14}{'P_TS':>6}{'weakest':>9}{'oracle':>9}{'some UE':>9}"
+            f"{'bound':>9}{'search':>9}{'Jain':>7}{'switch':>8}")
+    lines = [head, "-" * len(head)]
 
     def pct(v):
-        return f"{'' if v is None else f'{100 * v:.1f}%':>9}"
+        return f"{'-' if v is None else f'{100 * v:.1f}%':>9}"
 
-    def num(v):
-        return f"{'' if v is None else f'{v:.2f}':>9}"
-
-    for alg, per in block["algorithms"].items():
-        for thr, entry in per.items():
-            for ue, e in entry["per_ue"].items():
-                lines.append(f"{alg:<16}{thr:>7}{ue:>8}{pct(e['outage'])}{pct(e['oracle']['outage'])}"
-                             f"{num(e['median_dbm'])}{num(e['p10_dbm'])}{e['adaptations']:>7}{e['trials']:>8}")
-    lines.append("outage = time share of each UE's timeline with model power below its P_TS; oracle = its own "
-                 "exact optimum at every instant")
+    for p in summary["ues_sweep"]["points"]:
+        for alg, per in p["algorithms"].items():
+            for thr, e in per.items():
+                a, b = e["across"], e["bounds"]
+                found = b.get("search", {}).get("weakest_ue_outage")
+                jain = "-" if a["jain_fairness"] is None else f"{a['jain_fairness']:.3f}"
+                lines.append(f"{p['ue_count']:>3} {p['sharing']:<12}{alg:<14}{thr:>6}{pct(a['weakest_ue_outage'])}"
+                             f"{pct(b['oracle']['weakest_ue_outage'])}{pct(a['any_ue_outage'])}"
+                             f"{pct(b['bound']['any_ue_outage'])}{pct(found)}{jain:>7}{pct(a['switching_share'])[1:]}")
+    lines.append("weakest = the weakest UE's outage (oracle: of the UEs' own optima, a lower bound); some UE = share "
+                 "of the time some UE is in outage (bound: of min_u(P_u* - T_u), a lower bound); search = the "
+                 "weakest UE's outage under the joint search (joint only; a search, not a bound)")
     return "\n".join(lines)
