@@ -78,7 +78,7 @@ COUNTER_NAMES = (
     "boot_syncs",
     "retransmissions", "duplicates", "timeouts", "silences", "dropped_unknown_peer", "late_replies",
     "unmatched_replies", "handler_errors", "notifications", "peer_restarts", "wrong_boot_limited", "wrong_role",
-    "wrong_version", "acks_sent", "acks_received", "ack_waits", "reasks", "bad_acks",
+    "wrong_version", "acks_sent", "acks_received", "ack_waits", "reasks", "bad_acks", "spurious_retransmissions",
 )
 # Roles that may serve each request type: the senders of its replies (an Ack from another is refused).
 _SERVERS = {t: frozenset().union(*(SENDERS[r] for r in REPLY_TYPES[t] if r is not MsgType.NACK)) for t in REQUEST_TYPES}
@@ -196,6 +196,7 @@ class EndpointCore:
         self._recent: deque[int] = deque(maxlen=recent_txns)
         self._recent_set: set[int] = set()
         self._rtt: dict[tuple[Addr, MsgType], RttEstimator] = {}
+        self._resent_once: dict[int, tuple] = {}  # txn -> (estimator, boot, seq) of the first answer
         self._cache = ReplyCache(reply_cache_size)
         self._serving: dict[Any, _Serving] = {}  # requests not answered yet, oldest first
         self._ack_due: deque[tuple[float, Any]] = deque()  # (when to acknowledge, key), in time order
@@ -547,6 +548,10 @@ class EndpointCore:
         first = tx.wait_limit is None
         if first:
             tx.wait_limit = tx.started_at + bound
+            if tx.tries > 1 and hold < self.policy.ack_delay_s / 2:
+                # well within the ack delay: the Ack of a copy that found the request in progress,
+                # so the server had the first copy too and the resend was needless
+                self._spurious(self._estimator(tx))
         elif now >= tx.wait_limit:
             return self._drop("bad_acks", addr, f"Ack for {rtype.name} after its {bound:g} s bound")
         self.counters["acks_received"] += 1
@@ -586,6 +591,11 @@ class EndpointCore:
         if tx is None or dg.msg_type not in tx.allowed or (tx.peer_role is not None and dg.sender_role != tx.peer_role):
             if tx is None and dg.txn_id in self._recent_set:
                 self.counters["late_replies"] += 1
+                first = self._resent_once.pop(dg.txn_id, None)
+                if first is not None and first[1] == dg.boot_id and first[2] != dg.seq:
+                    # a second answer, with a fresh seq (the network's copy of the first has its
+                    # seq): the server answered both copies, so the resend was needless
+                    self._spurious(first[0])
             else:
                 self.counters["unmatched_replies"] += 1
             return
@@ -608,7 +618,17 @@ class EndpointCore:
             # the network's part of the round trip: the time the peer says it held the request
             # (e.g. the controller waiting for the RIS) is no reason to wait longer for a loss
             self._estimator(tx).update(max(rtt_s - hold_s, 0.0))
+        elif tx.tries > 1 and tx.wait_limit is None:  # resent: a second answer would show a copy needless
+            if len(self._resent_once) >= 64:
+                del self._resent_once[next(iter(self._resent_once))]
+            self._resent_once[tx.txn_id] = (self._estimator(tx), dg.boot_id, dg.seq)
         self._events.append(ReplyReceived(tx.txn_id, dg.sender_role, dg.boot_id, msg, rtt_s, hold_s, dg.instance))
+
+    def _spurious(self, est: RttEstimator) -> None:
+        """A needless resend (the server got both copies: a stall, not a loss): RFC 3708's
+        detection by the server's duplicate answer. It raises that estimator's RTO floor."""
+        self.counters["spurious_retransmissions"] += 1
+        est.note_spurious(self.policy)
 
     # --- internals -----------------------------------------------------------------------------------
 
