@@ -1,7 +1,7 @@
 """A stalled server raises its requesters' RTO floor; a lossy link does not (docs/protocol.md §7).
 
-Two endpoint cores on a hand-stepped clock, the daemons' default policy (2 ms floor, 8 ms stall
-ceiling, 1 ms ack delay). A stall is a server that reads nothing for a while and then both copies
+Two endpoint cores on a hand-stepped clock, the daemons' default policy (2 ms floor; 8 ms for 10 s
+after a needless resend; 1 ms ack delay). A stall is a server that reads nothing for a while and then both copies
 of a request at once, as a daemon does when the scheduler runs it again on a loaded host: the
 requester's resend was needless, and the server's two answers (or its Ack of the copy that found
 the request in progress) say so. A lost first copy leaves the server one copy and no such sign.
@@ -13,7 +13,7 @@ import pytest
 
 from ris_core.net.endpoint import EndpointCore, ReplyReceived, RequestReceived
 from ris_core.net.protocol import Hello, Measure, MsgType, Readings, Role
-from ris_core.net.transaction import RetransmissionPolicy, RttEstimator
+from ris_core.net.transaction import RetransmissionPolicy
 
 UE = ("192.0.2.2", 4002)
 EMU = ("192.0.2.3", 4003)
@@ -26,9 +26,9 @@ def readings(m: Measure) -> Readings:
 
 
 class Pair:
-    def __init__(self) -> None:
-        self.ue = EndpointCore(Role.UE, boot_id=100, policy=POLICY)
-        self.emu = EndpointCore(Role.EMULATOR, boot_id=300, reply_address={Role.UE: UE}, policy=POLICY)
+    def __init__(self, policy: RetransmissionPolicy = POLICY) -> None:
+        self.ue = EndpointCore(Role.UE, boot_id=100, policy=policy)
+        self.emu = EndpointCore(Role.EMULATOR, boot_id=300, reply_address={Role.UE: UE}, policy=policy)
         self.i = 0
         self.ue.send_request(EMU, Hello(), 0.0)
         self.to_emu(self.from_ue(0.0), ONE_WAY_S)
@@ -92,10 +92,10 @@ class Pair:
 
     @property
     def rto(self) -> float:
-        return self.ue.rto_s(EMU, MsgType.MEASURE)
+        return self.ue.rto_s(EMU, MsgType.MEASURE, self.now)
 
 
-def test_a_stalled_server_raises_the_floor_to_the_stall_ceiling_and_quiet_round_trips_lower_it():
+def test_a_stalled_server_raises_the_floor_for_the_hold_time_then_a_quiet_host_has_its_low_rto():
     p = Pair()
     for _ in range(5):
         p.quiet()
@@ -103,19 +103,27 @@ def test_a_stalled_server_raises_the_floor_to_the_stall_ceiling_and_quiet_round_
     p.stalled(0.003)  # longer than the 2 ms RTO: resent, needlessly
     c = p.ue.counters
     assert c["retransmissions"] == 1 and c["spurious_retransmissions"] == 1 and c["late_replies"] == 1
-    assert p.rto == pytest.approx(0.004)
-    p.stalled(0.005)  # longer than 4 ms: resent once more, and the floor doubles to the ceiling
-    assert c["retransmissions"] == 2 and c["spurious_retransmissions"] == 2
-    assert p.rto == pytest.approx(POLICY.stall_rto_s)
+    assert p.rto == POLICY.stall_rto_s
     p.stalled(0.007)  # a stall of this host's size is now waited out
-    assert c["retransmissions"] == 2 and p.rto == pytest.approx(POLICY.stall_rto_s, rel=0.01)
-    for _ in range(400):
+    assert c["retransmissions"] == 1
+    start = p.now
+    while p.now + 1.0 < start + POLICY.stall_hold_s:  # a request a second, answered at once
         p.quiet()
-    assert 0.002 < p.rto < 0.004  # lowered by the quiet round trips (8 ms x (511/512)^400)...
-    for _ in range(500):
+        assert p.rto == POLICY.stall_rto_s
+    p.quiet()
+    p.quiet()
+    assert p.rto == POLICY.min_rto_s  # no needless resend for the hold time: the quiet host's RTO
+    assert c["retransmissions"] == 1 and c["spurious_retransmissions"] == 1
+
+
+def test_without_a_stall_floor_the_same_stalls_are_resent():
+    """The control: with ``stall_rto_s`` 0 the 7 ms stall above is resent too."""
+    p = Pair(RetransmissionPolicy(stall_rto_s=0.0))
+    for _ in range(5):
         p.quiet()
-    assert p.rto == POLICY.min_rto_s  # ...back to the floor of a quiet host
-    assert c["retransmissions"] == 2 and c["spurious_retransmissions"] == 2
+    p.stalled(0.003)
+    p.stalled(0.007)
+    assert p.ue.counters["retransmissions"] >= 3 and p.ue.counters["spurious_retransmissions"] == 2
 
 
 def test_the_ack_of_a_copy_found_in_progress_shows_the_stall_too():
@@ -125,7 +133,7 @@ def test_the_ack_of_a_copy_found_in_progress_shows_the_stall_too():
     p.stalled(0.003, together=True)
     c = p.ue.counters
     assert p.emu.counters["acks_sent"] == 1 and c["acks_received"] == 1
-    assert c["retransmissions"] == 1 and c["spurious_retransmissions"] == 1 and p.rto == pytest.approx(0.004)
+    assert c["retransmissions"] == 1 and c["spurious_retransmissions"] == 1 and p.rto == POLICY.stall_rto_s
 
 
 def test_a_lost_request_and_a_duplicated_reply_raise_nothing():
@@ -153,22 +161,7 @@ def test_a_lost_request_and_a_duplicated_reply_raise_nothing():
     assert c["spurious_retransmissions"] == 0 and p.rto == POLICY.min_rto_s
 
 
-def test_the_floor_doubles_from_twice_min_rto_to_the_ceiling_and_decays_per_sample():
-    policy = RetransmissionPolicy(min_rto_s=0.001, stall_rto_s=0.005, granularity_s=0.0)
-    est = RttEstimator()
-    est.update(0.0001)
-    assert est.rto_s(policy) == pytest.approx(0.001)
-    est.note_spurious(policy)
-    assert est.rto_s(policy) == pytest.approx(0.002)
-    est.note_spurious(policy)
-    est.note_spurious(policy)
-    assert est.rto_s(policy) == pytest.approx(0.005)  # 0.008, held at the ceiling
-    est.update(0.0001)
-    assert est.rto_s(policy) == pytest.approx(0.005 * (1 - 1 / 512))
-    off = RetransmissionPolicy(stall_rto_s=0.0)  # no ceiling above zero: RFC 6298 and the floor alone
-    est = RttEstimator()
-    est.update(0.0001)
-    est.note_spurious(off)
-    assert est.rto_s(off) == off.min_rto_s
-    with pytest.raises(ValueError):
-        RetransmissionPolicy(stall_rto_s=-0.001)
+def test_the_stall_policy_is_checked():
+    for bad in (dict(stall_rto_s=-0.001), dict(stall_hold_s=-1.0), dict(stall_hold_s=float("nan"))):
+        with pytest.raises(ValueError):
+            RetransmissionPolicy(**bad)

@@ -47,6 +47,7 @@ Rules it enforces (docs/protocol.md §5-§7):
 
 from __future__ import annotations
 
+import math
 import secrets
 import time
 from collections import deque
@@ -196,7 +197,8 @@ class EndpointCore:
         self._recent: deque[int] = deque(maxlen=recent_txns)
         self._recent_set: set[int] = set()
         self._rtt: dict[tuple[Addr, MsgType], RttEstimator] = {}
-        self._resent_once: dict[int, tuple] = {}  # txn -> (estimator, boot, seq) of the first answer
+        self._resent_once: dict[int, tuple] = {}  # txn -> (peer address, boot, seq) of the first answer
+        self._stalled_until: dict[Addr, float] = {}  # the RTO floor is stall_rto_s until then
         self._cache = ReplyCache(reply_cache_size)
         self._serving: dict[Any, _Serving] = {}  # requests not answered yet, oldest first
         self._ack_due: deque[tuple[float, Any]] = deque()  # (when to acknowledge, key), in time order
@@ -315,10 +317,18 @@ class EndpointCore:
         self._pending[txn_id] = tx
         return txn_id
 
-    def rto_s(self, addr: Addr, request_type: MsgType) -> float:
-        """The retransmission timeout now in force for ``request_type`` requests to ``addr``."""
-        est = self._rtt.get((tuple(addr), MsgType(request_type)))
-        return (est or RttEstimator()).rto_s(self.policy)
+    def rto_s(self, addr: Addr, request_type: MsgType, now: float | None = None) -> float:
+        """The retransmission timeout for ``request_type`` requests to ``addr`` (at ``now``: with
+        the stall floor, if one is in force then)."""
+        addr = tuple(addr)
+        est = self._rtt.get((addr, MsgType(request_type)))
+        return self._rto(addr, est or RttEstimator(), -math.inf if now is None else now)
+
+    def _rto(self, addr: Addr, est: RttEstimator, now: float) -> float:
+        rto = est.rto_s(self.policy)
+        if now < self._stalled_until.get(addr, -math.inf):
+            rto = min(max(rto, self.policy.stall_rto_s), self.policy.max_rto_s)
+        return rto
 
     def cancel_request(self, txn_id: int) -> bool:
         tx = self._pending.pop(txn_id, None)
@@ -551,7 +561,7 @@ class EndpointCore:
             if tx.tries > 1 and hold < self.policy.ack_delay_s / 2:
                 # well within the ack delay: the Ack of a copy that found the request in progress,
                 # so the server had the first copy too and the resend was needless
-                self._spurious(self._estimator(tx))
+                self._spurious(tx.addr, now)
         elif now >= tx.wait_limit:
             return self._drop("bad_acks", addr, f"Ack for {rtype.name} after its {bound:g} s bound")
         self.counters["acks_received"] += 1
@@ -564,7 +574,7 @@ class EndpointCore:
             # is the ack delay, not the service, so a slow server still costs no longer RTO.
             est.update(max(now - tx.started_at, 0.0))
             tx.karn_ok = False  # one sample per transaction
-        rto = est.rto_s(self.policy)
+        rto = self._rto(tx.addr, est, now)
         # A known time: the reply should arrive (expected - hold) after this Ack did, as it travels
         # the same way; allow it the RTO's margin for variance (RTO - SRTT, at least G), so the
         # re-ask's round trip still ends within about one RTO of the announced time. Unknown: ask
@@ -595,7 +605,7 @@ class EndpointCore:
                 if first is not None and first[1] == dg.boot_id and first[2] != dg.seq:
                     # a second answer, with a fresh seq (the network's copy of the first has its
                     # seq): the server answered both copies, so the resend was needless
-                    self._spurious(first[0])
+                    self._spurious(first[0], now)
             else:
                 self.counters["unmatched_replies"] += 1
             return
@@ -621,14 +631,14 @@ class EndpointCore:
         elif tx.tries > 1 and tx.wait_limit is None:  # resent: a second answer would show a copy needless
             if len(self._resent_once) >= 64:
                 del self._resent_once[next(iter(self._resent_once))]
-            self._resent_once[tx.txn_id] = (self._estimator(tx), dg.boot_id, dg.seq)
+            self._resent_once[tx.txn_id] = (tx.addr, dg.boot_id, dg.seq)
         self._events.append(ReplyReceived(tx.txn_id, dg.sender_role, dg.boot_id, msg, rtt_s, hold_s, dg.instance))
 
-    def _spurious(self, est: RttEstimator) -> None:
-        """A needless resend (the server got both copies: a stall, not a loss): RFC 3708's
-        detection by the server's duplicate answer. It raises that estimator's RTO floor."""
+    def _spurious(self, addr: Addr, now: float) -> None:
+        """A needless resend to ``addr``: its server got two copies (a stall, not a loss; RFC 3708's
+        detection by the duplicate answer). Its RTO floor is ``stall_rto_s`` for ``stall_hold_s``."""
         self.counters["spurious_retransmissions"] += 1
-        est.note_spurious(self.policy)
+        self._stalled_until[addr] = now + self.policy.stall_hold_s
 
     # --- internals -----------------------------------------------------------------------------------
 
@@ -647,7 +657,7 @@ class EndpointCore:
         if backoff or not tx.tries:
             tx.tries += 1
         policy = self.policy
-        rto = self._estimator(tx).rto_s(policy)
+        rto = self._rto(tx.addr, self._estimator(tx), now)
         # a lossy link costs a bounded factor (ris_core.net.transaction); a peer silent for a whole
         # ladder is backed off to max_rto_s. The server's ack delay is not added here: the RTO of a
         # request type that is acknowledged already holds it (an Ack's sample keeps its hold), and

@@ -31,7 +31,6 @@ __all__ = ["RetransmissionPolicy", "RttEstimator", "CacheStatus", "CacheLookup",
 
 # RFC 6298 section 2: alpha = 1/8, beta = 1/4, K = 4.
 _ALPHA, _BETA, _K = 0.125, 0.25, 4.0
-_STALL_DECAY = 1.0 - 1.0 / 512  # per valid sample
 
 
 @dataclass(frozen=True)
@@ -45,10 +44,12 @@ class RetransmissionPolicy:
     what makes loss expensive. From then on the wait doubles per try up to ``backoff_cap`` times
     the RTO, for a peer that is busy or down. ``granularity_s`` is RFC 6298's G.
 
-    ``stall_rto_s`` is as high as a peer's floor rises after needless resends (its server
-    answered both copies: :meth:`RttEstimator.note_spurious`); between ``min_rto_s`` and it the
-    floor follows the peer's stalls, so a loaded host's RTO rises while a quiet one keeps its low
-    one (docs/reliability.md §1).
+    ``stall_rto_s`` is the RTO floor for ``stall_hold_s`` after a needless resend to a peer (its
+    server got two copies: a stall, not a loss; the endpoint detects it, docs/protocol.md §7): a
+    peer on a loaded host answers most requests at once and some only when the scheduler runs it
+    again, and those stalls never reach SRTT and RTTVAR, because a request that waited longer
+    than its RTO was resent and Karn's rule discards its sample. So a loaded host's RTO rises
+    while a quiet one keeps its low one (0 disables it).
 
     ``ack_delay_s`` is QUIC's max_ack_delay: a server acknowledges a request it has not answered
     within it (docs/protocol.md §7). A requester's RTO for an acknowledged request type holds it,
@@ -64,16 +65,18 @@ class RetransmissionPolicy:
     granularity_s: float = 0.001
     ack_delay_s: float = 0.001
     stall_rto_s: float = 0.008
+    stall_hold_s: float = 10.0
 
     def __post_init__(self) -> None:
         values = (self.initial_rto_s, self.min_rto_s, self.max_rto_s, self.backoff_cap, self.granularity_s,
-                  self.ack_delay_s, self.stall_rto_s)
+                  self.ack_delay_s, self.stall_rto_s, self.stall_hold_s)
         if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
             raise ValueError("retransmission policy values must be finite numbers")
         if not 0 < self.min_rto_s <= self.max_rto_s:
             raise ValueError("need 0 < min_rto_s <= max_rto_s")
-        if self.initial_rto_s <= 0 or self.granularity_s < 0 or self.ack_delay_s < 0 or self.stall_rto_s < 0:
-            raise ValueError("initial_rto_s must be > 0, granularity_s, ack_delay_s and stall_rto_s >= 0")
+        if self.initial_rto_s <= 0 or min(self.granularity_s, self.ack_delay_s, self.stall_rto_s,
+                                          self.stall_hold_s) < 0:
+            raise ValueError("initial_rto_s must be > 0; granularity_s, ack_delay_s and the stall_* >= 0")
         if type(self.max_tries) is not int or self.max_tries < 1:
             raise ValueError("max_tries must be an integer >= 1")
         if self.backoff_cap < 1:
@@ -99,30 +102,14 @@ class RetransmissionPolicy:
 
 
 class RttEstimator:
-    """Smoothed RTT of one kind of request to one peer (RFC 6298, section 2), and a floor of its
-    RTO that needless resends raise (``stall_floor_s``).
+    """Smoothed RTT of one kind of request to one peer (RFC 6298, section 2)."""
 
-    Why the floor: a peer on a loaded host answers most requests at once and some only when the
-    scheduler runs it again (loopback, two cores, three daemons beside other work: 0.1-2 % of the
-    requests waited longer than the 2 ms ``min_rto_s``). Those stalls never reach SRTT and RTTVAR:
-    a request that waited longer than its RTO was resent, and Karn's rule discards its sample.
-    What does show is that the server got both copies (:meth:`note_spurious`): each such
-    needless resend doubles the floor, up to ``stall_rto_s``, and every valid sample lowers it
-    by 1/512 (back from 8 ms to 2 ms in about 700 quiet round trips). A loss never raises it (the
-    server got one copy), so a quiet lossy link keeps ``min_rto_s``.
-    """
-
-    __slots__ = ("srtt_s", "rttvar_s", "samples", "stall_floor_s")
+    __slots__ = ("srtt_s", "rttvar_s", "samples")
 
     def __init__(self) -> None:
         self.srtt_s: float | None = None
         self.rttvar_s = 0.0
         self.samples = 0
-        self.stall_floor_s = 0.0
-
-    def note_spurious(self, policy: RetransmissionPolicy) -> None:
-        """A resend was needless: its server received (and answered) the first copy as well."""
-        self.stall_floor_s = min(max(2.0 * self.stall_floor_s, 2.0 * policy.min_rto_s), policy.stall_rto_s)
 
     def update(self, rtt_s: float) -> None:
         """Add one sample. Only from a request that was sent once (Karn's rule): the reply to a
@@ -135,12 +122,11 @@ class RttEstimator:
             self.rttvar_s = (1.0 - _BETA) * self.rttvar_s + _BETA * abs(self.srtt_s - rtt_s)
             self.srtt_s = (1.0 - _ALPHA) * self.srtt_s + _ALPHA * rtt_s
         self.samples += 1
-        self.stall_floor_s *= _STALL_DECAY
 
     def rto_s(self, policy: RetransmissionPolicy) -> float:
         if self.srtt_s is None:
             return policy.clamp(policy.initial_rto_s)
-        return policy.clamp(max(self.srtt_s + max(policy.granularity_s, _K * self.rttvar_s), self.stall_floor_s))
+        return policy.clamp(self.srtt_s + max(policy.granularity_s, _K * self.rttvar_s))
 
 
 # ---------------------------------------------------------------------------------------------
