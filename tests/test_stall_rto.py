@@ -1,11 +1,11 @@
 """A stalled server raises its requesters' RTO floor; a lossy link does not (docs/protocol.md §7).
 
-Two endpoint cores on a hand-stepped clock, the daemons' default policy (2 ms floor; 8 ms for 10 s
-after a needless resend; 1 ms ack delay). A stall is a server that reads nothing for a while and then both copies
-of a request at once, as a daemon does when the scheduler runs it again on a loaded host: the
-requester's resend was needless, and the server's two answers (or its Ack of the copy that found
-the request in progress) say so. A lost first copy leaves the server one copy and no such sign.
-"""
+Two endpoint cores on a hand-stepped clock, the daemons' default policy (2 ms floor; 20 ms for
+10 s after a needless resend, where the round trip is below 2 ms; 1 ms ack delay). A stall is a
+server that reads nothing for a while and then both copies of a request at once, as a daemon
+does when the scheduler runs it again on a loaded host: the requester's resend was needless, and
+the server's two answers (or its Ack of the copy that found the request in progress) say so. A
+lost first copy leaves the server one copy and no such sign."""
 
 from __future__ import annotations
 
@@ -26,13 +26,14 @@ def readings(m: Measure) -> Readings:
 
 
 class Pair:
-    def __init__(self, policy: RetransmissionPolicy = POLICY) -> None:
+    def __init__(self, policy: RetransmissionPolicy = POLICY, one_way_s: float = ONE_WAY_S) -> None:
+        self.one_way = one_way_s
         self.ue = EndpointCore(Role.UE, boot_id=100, policy=policy)
         self.emu = EndpointCore(Role.EMULATOR, boot_id=300, reply_address={Role.UE: UE}, policy=policy)
         self.i = 0
         self.ue.send_request(EMU, Hello(), 0.0)
-        self.to_emu(self.from_ue(0.0), ONE_WAY_S)
-        self.to_ue(self.from_emu(ONE_WAY_S), 2 * ONE_WAY_S)
+        self.to_emu(self.from_ue(0.0), self.one_way)
+        self.to_ue(self.from_emu(self.one_way), 2 * self.one_way)
         self.now = 1.0
 
     def from_ue(self, now):
@@ -66,8 +67,8 @@ class Pair:
     def quiet(self) -> None:
         """One request answered at once."""
         t = self.start()
-        self.to_emu(self.from_ue(t), t + ONE_WAY_S)
-        [reply] = [e for e in self.to_ue(self.from_emu(t + ONE_WAY_S), t + 2 * ONE_WAY_S)
+        self.to_emu(self.from_ue(t), t + self.one_way)
+        [reply] = [e for e in self.to_ue(self.from_emu(t + self.one_way), t + 2 * self.one_way)
                    if isinstance(e, ReplyReceived)]
 
     def stalled(self, stall_s: float, *, together: bool = False) -> None:
@@ -87,7 +88,7 @@ class Pair:
         else:
             for d in copies:
                 self.to_emu([d], wake)
-        events = self.to_ue(self.from_emu(wake), wake + ONE_WAY_S)
+        events = self.to_ue(self.from_emu(wake), wake + self.one_way)
         assert [type(e) for e in events if isinstance(e, ReplyReceived)] == [ReplyReceived]
 
     @property
@@ -104,14 +105,14 @@ def test_a_stalled_server_raises_the_floor_for_the_hold_time_then_a_quiet_host_h
     c = p.ue.counters
     assert c["retransmissions"] == 1 and c["spurious_retransmissions"] == 1 and c["late_replies"] == 1
     assert p.rto == POLICY.stall_rto_s
-    p.stalled(0.007)  # a stall of this host's size is now waited out
+    p.stalled(0.015)  # a stall of this host's size is now waited out
     assert c["retransmissions"] == 1
     start = p.now
     while p.now + 1.0 < start + POLICY.stall_hold_s:  # a request a second, answered at once
         p.quiet()
         assert p.rto == POLICY.stall_rto_s
-    p.quiet()
-    p.quiet()
+    for _ in range(20):  # (the 15 ms round trip was a valid sample: RTTVAR forgets it too)
+        p.quiet()
     assert p.rto == POLICY.min_rto_s  # no needless resend for the hold time: the quiet host's RTO
     assert c["retransmissions"] == 1 and c["spurious_retransmissions"] == 1
 
@@ -124,6 +125,19 @@ def test_without_a_stall_floor_the_same_stalls_are_resent():
     p.stalled(0.003)
     p.stalled(0.007)
     assert p.ue.counters["retransmissions"] >= 3 and p.ue.counters["spurious_retransmissions"] == 2
+
+
+def test_where_the_round_trip_is_milliseconds_its_variance_is_the_rto_not_the_stall_floor():
+    """A link whose own round trip is above min_rto_s (here 3 ms) keeps RFC 6298's RTO after a
+    needless resend: its jitter is in RTTVAR, and a floor above that RTO would only delay every
+    loss recovery (the virtual testbed's lossy link: docs/reliability.md §1)."""
+    p = Pair(one_way_s=0.0015)
+    for _ in range(20):
+        p.quiet()
+    before = p.rto
+    assert POLICY.min_rto_s < before < POLICY.stall_rto_s
+    p.stalled(before + 0.002)
+    assert p.ue.counters["spurious_retransmissions"] == 1 and p.rto < POLICY.stall_rto_s
 
 
 def test_the_ack_of_a_copy_found_in_progress_shows_the_stall_too():

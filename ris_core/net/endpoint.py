@@ -325,9 +325,10 @@ class EndpointCore:
         return self._rto(addr, est or RttEstimator(), -math.inf if now is None else now)
 
     def _rto(self, addr: Addr, est: RttEstimator, now: float) -> float:
-        rto = est.rto_s(self.policy)
-        if now < self._stalled_until.get(addr, -math.inf):
-            rto = min(max(rto, self.policy.stall_rto_s), self.policy.max_rto_s)
+        # the stall floor only under a round trip below min_rto_s: above, its jitter is in RTTVAR
+        rto, p = est.rto_s(self.policy), self.policy
+        if now < self._stalled_until.get(addr, -math.inf) and (est.srtt_s or 0.0) < p.min_rto_s:
+            rto = min(max(rto, p.stall_rto_s), p.max_rto_s)
         return rto
 
     def cancel_request(self, txn_id: int) -> bool:

@@ -45,11 +45,13 @@ class RetransmissionPolicy:
     the RTO, for a peer that is busy or down. ``granularity_s`` is RFC 6298's G.
 
     ``stall_rto_s`` is the RTO floor for ``stall_hold_s`` after a needless resend to a peer (its
-    server got two copies: a stall, not a loss; the endpoint detects it, docs/protocol.md §7): a
-    peer on a loaded host answers most requests at once and some only when the scheduler runs it
-    again, and those stalls never reach SRTT and RTTVAR, because a request that waited longer
-    than its RTO was resent and Karn's rule discards its sample. So a loaded host's RTO rises
-    while a quiet one keeps its low one (0 disables it).
+    server got two copies: a stall, not a loss; the endpoint detects it, docs/protocol.md §7),
+    for request types whose SRTT is below ``min_rto_s``: a peer on a loaded host answers most
+    requests at once and some only when the scheduler runs it again, and those stalls never reach
+    SRTT and RTTVAR, because a request that waited longer than its RTO was resent and Karn's rule
+    discards its sample. So a loaded host's RTO rises while a quiet one keeps its low one (0
+    disables it). Where the round trip itself is milliseconds, its jitter is in RTTVAR already
+    and a higher floor would only delay each loss recovery (the 30 %-loss bound).
 
     ``ack_delay_s`` is QUIC's max_ack_delay: a server acknowledges a request it has not answered
     within it (docs/protocol.md §7). A requester's RTO for an acknowledged request type holds it,
@@ -64,7 +66,7 @@ class RetransmissionPolicy:
     steady_tries: int = 3
     granularity_s: float = 0.001
     ack_delay_s: float = 0.001
-    stall_rto_s: float = 0.008
+    stall_rto_s: float = 0.02
     stall_hold_s: float = 10.0
 
     def __post_init__(self) -> None:
