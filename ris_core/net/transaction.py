@@ -44,6 +44,15 @@ class RetransmissionPolicy:
     what makes loss expensive. From then on the wait doubles per try up to ``backoff_cap`` times
     the RTO, for a peer that is busy or down. ``granularity_s`` is RFC 6298's G.
 
+    ``stall_rto_s`` is the RTO floor for ``stall_hold_s`` after a needless resend to a peer (its
+    server got two copies: a stall, not a loss; the endpoint detects it, docs/protocol.md §7),
+    for request types whose SRTT is below ``min_rto_s``: a peer on a loaded host answers most
+    requests at once and some only when the scheduler runs it again, and those stalls never reach
+    SRTT and RTTVAR, because a request that waited longer than its RTO was resent and Karn's rule
+    discards its sample. So a loaded host's RTO rises while a quiet one keeps its low one (0
+    disables it). Where the round trip itself is milliseconds, its jitter is in RTTVAR already
+    and a higher floor would only delay each loss recovery (the 30 %-loss bound).
+
     ``ack_delay_s`` is QUIC's max_ack_delay: a server acknowledges a request it has not answered
     within it (docs/protocol.md §7). A requester's RTO for an acknowledged request type holds it,
     because an Ack's round-trip sample keeps its hold (a reply's has it taken out).
@@ -57,16 +66,19 @@ class RetransmissionPolicy:
     steady_tries: int = 3
     granularity_s: float = 0.001
     ack_delay_s: float = 0.001
+    stall_rto_s: float = 0.02
+    stall_hold_s: float = 10.0
 
     def __post_init__(self) -> None:
         values = (self.initial_rto_s, self.min_rto_s, self.max_rto_s, self.backoff_cap, self.granularity_s,
-                  self.ack_delay_s)
+                  self.ack_delay_s, self.stall_rto_s, self.stall_hold_s)
         if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
             raise ValueError("retransmission policy values must be finite numbers")
         if not 0 < self.min_rto_s <= self.max_rto_s:
             raise ValueError("need 0 < min_rto_s <= max_rto_s")
-        if self.initial_rto_s <= 0 or self.granularity_s < 0 or self.ack_delay_s < 0:
-            raise ValueError("initial_rto_s must be > 0, granularity_s and ack_delay_s >= 0")
+        if self.initial_rto_s <= 0 or min(self.granularity_s, self.ack_delay_s, self.stall_rto_s,
+                                          self.stall_hold_s) < 0:
+            raise ValueError("initial_rto_s must be > 0; granularity_s, ack_delay_s and the stall_* >= 0")
         if type(self.max_tries) is not int or self.max_tries < 1:
             raise ValueError("max_tries must be an integer >= 1")
         if self.backoff_cap < 1:
