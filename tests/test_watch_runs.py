@@ -8,7 +8,7 @@ from pathlib import Path
 from prometheus_client import generate_latest
 from prometheus_client.parser import text_string_to_metric_families
 
-from ris_core.net.telemetry import TelemetryBatcher
+from ris_core.net.telemetry import ENDPOINT_COUNTERS, TelemetryBatcher
 from ris_core.shell.telemetry_link import recorded_positions
 from ris_testbed.watch.server import metrics_registry
 from ris_testbed.watch.state import WatchState
@@ -264,3 +264,18 @@ def test_two_runs_in_a_row_under_one_watch_the_second_a_resume(tmp_path):
     assert metrics[("ris_watch_trials_total", st["run"]["id"])] == resumed_trials
     assert metrics[("ris_watch_run_finished", st["run"]["id"])] == 1
     assert ("ris_watch_trials_total", first["run"]["id"]) not in metrics  # the first run's series has ended
+
+
+def test_every_endpoint_counter_the_view_sums_is_a_metrics_series():
+    """ENDPOINT_COUNTERS is the one list of the daemons' endpoint counters: each the view sums
+    (all but silences and send_errors) is served as a ``_total`` series, so a counter added there
+    (spurious_retransmissions, issue 31) cannot be missing from /metrics."""
+    st = WatchState(4, 6, threshold_dbm=-60.0, scan_mode="stop_and_go")
+    ue = Ue(HASH1, "/data/run1", boot=1)
+    ue.trials(0, [0, 1])
+    ue.send(st, 1.0, 1)
+    served = _served_names(st)
+    summed = [k for k in ENDPOINT_COUNTERS if k not in ("silences", "send_errors")]
+    assert "spurious_retransmissions" in summed
+    for key in summed:
+        assert f"ris_watch_{key}_total" in served, key

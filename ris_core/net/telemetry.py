@@ -63,9 +63,10 @@ ENDPOINT_DROPS = ("malformed", "unauthenticated", "replayed", "stale_boot", "dro
                   "wrong_version")
 # The endpoint counters a daemon reports in its telemetry state and the live view and /metrics sum
 # over the daemons: this list is the one place to add one (docs/protocol.md §7 for the Ack ones).
-# retransmissions are resends after a timeout with no Ack: on a link without loss, 0.
+# retransmissions are resends after a timeout with no Ack: on a link without loss, 0;
+# spurious_retransmissions are those the server's answer showed needless (a stalled host, §7).
 ENDPOINT_COUNTERS = ("retransmissions", "drops", "timeouts", "silences", "send_errors",
-                     "acks_sent", "acks_received", "ack_waits", "reasks", "bad_acks")
+                     "acks_sent", "acks_received", "ack_waits", "reasks", "bad_acks", "spurious_retransmissions")
 
 
 def encode_states(states: Any) -> str:

@@ -183,7 +183,8 @@ class _Metrics:
                          ("acks_received", "Acks accepted: requests not resent while served"),
                          ("ack_waits", "requests acknowledged at least once"),
                          ("reasks", "acknowledged requests asked again after the announced time"),
-                         ("bad_acks", "Acks refused: for no request, from no server, or beyond the bound")):
+                         ("bad_acks", "Acks refused: for no request, from no server, or beyond the bound"),
+                         ("spurious_retransmissions", "resends the server's answer showed needless (a stalled host)")):
             yield counter(f"ris_watch_{key}", doc, c[key])
         for key, doc in (("telemetry_batches", "telemetry batches received"),
                          ("telemetry_lost", "telemetry batches lost on the way (gaps in seq)"),

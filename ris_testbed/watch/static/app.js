@@ -383,6 +383,7 @@ function updateCounters(st) {
   setText("c-drops", String(st.counters.drops));
   setText("c-acks", `${st.counters.ack_waits ?? 0} / ${st.counters.reasks ?? 0}`);
   setText("c-bad-acks", String(st.counters.bad_acks ?? 0));
+  setText("c-spurious", String(st.counters.spurious_retransmissions ?? 0));
   setText("c-lost", String(st.counters.telemetry_lost));
   const peers = document.getElementById("peers");
   for (const [name, p] of Object.entries(st.peers)) {
