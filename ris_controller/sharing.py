@@ -5,12 +5,11 @@ told apart by their instance (the wire header's, ``RequestReceived.instance``).
 
 ``joint`` (:class:`JointSharing`): one configuration for all UEs and one core (one kept
 configuration, one candidate generator). Any UE below its threshold asks for an adaptation; the
-controller then invites every other UE (a ``Hello`` request from the controller: the UE joins at
-its next hold measurement, which is its reference, and answers the Hello once it has joined or
-once its scan is over) and starts trial 1 only when every UE still running has joined. In process
-the UE node serves that Hello; over UDP the reference endpoint answers ``Hello`` itself
-(docs/protocol.md §4.11), so the daemons will need a request of their own for the invitation
-(left for the ue-agent --ue step of issue 30). Each trial
+controller then invites every other UE (an ``Invite``, docs/protocol.md §4.7a: the UE joins at its
+next hold measurement, which is its reference, and answers once its Trigger is sent, naming it, or
+once its scan is over, with 0) and starts trial 1 only when every UE still running has joined. The
+invitation is a request of its own, served by the UE node in process and over UDP alike (a
+``Hello`` would be answered by the endpoint itself, §4.11). Each trial
 collects one bit from every UE: the controller holds each UE's Feedback until the last one is in,
 then folds the bits into one by ``controller.joint_rule`` and the core decides on that bit alone:
 
@@ -33,7 +32,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 from ris_core.errors import DeviceError
-from ris_core.net.protocol import Feedback, Hello, Nack, NackCode, Role, Trigger
+from ris_core.net.protocol import Feedback, Invite, InviteReply, Nack, NackCode, Role, Trigger
 from ris_core.node import loop
 from ris_core.node.commands import Log
 from ris_core.node.translate import controller_reply
@@ -123,14 +122,17 @@ class JointSharing:
             return
         self.counters["invitations"] += 1
 
-        def answered(_reply, _failure, t: float) -> None:
-            # joined (its Trigger came first) or its scan is over (it never will): stop waiting
+        def answered(reply, _failure, t: float) -> None:
+            message = None if reply is None else reply.message
+            if type(message) is InviteReply and message.joined:
+                return  # its Trigger is in, or on its way (over UDP it may come after this reply)
+            # its scan is over (0), it refused or it never answered: it will not join, stop waiting
             if j not in self.ue_keys:
                 self.members.discard(j)
                 self.counters["left"] += 1
                 self.node._turn(self._start_if_gathered, t)
 
-        self.node.request(addr, Hello(), now, answered, peer_role=Role.UE)
+        self.node.request(addr, Invite(self.key + 1), now, answered, peer_role=Role.UE)
 
     def _start_if_gathered(self, now: float) -> None:
         if not self.gathering or not self.members <= set(self.ue_keys):

@@ -25,6 +25,8 @@ from ris_core.net.protocol import (
     FinishReason,
     Finished,
     Hello,
+    Invite,
+    InviteReply,
     Measure,
     Move,
     MsgType,
@@ -106,6 +108,51 @@ def test_ack_golden_vector():
     assert hmac.new(KEY, bytes.fromhex(ACK_BODY_HEX), hashlib.sha256).hexdigest() == ACK_TAG_HEX
     dg = decode(data, key=KEY, require_auth=True)
     assert dg.message == Ack(6250) and dg.msg_type is MsgType.ACK and not dg.is_request and dg.hold_us == 1000
+
+
+# docs/protocol.md §9: the controller invites UE 2 into joint adaptation 12 (seq 904), and UE 2
+# answers 42 ms later, having joined with its own adaptation 8 (seq 44), by hand field by field.
+INVITE_BODY_HEX = (
+    "5254" "03" "42" "01" "01"  # magic, version 3, INVITE, role CONTROLLER, flags AUTH
+    "0000"  # instance 0: the sender's (the controller's), not the invited UE's
+    "00062927a0c5b2c0" "000629279e814800"  # boot_id (the controller's), peer_boot_id (UE 2's)
+    "00000388" "5eed0001" "00000000"  # seq 904, txn_id, hold_us (a request)
+    "0004" "0000000c"  # payload_len 4, adaptation 12
+)
+INVITE_TAG_HEX = "f7ea978b141fe0b311625cde50f7aaee303d293c22fcf43d1d0f71b81a264ce1"
+INVITE_REPLY_BODY_HEX = (
+    "5254" "03" "c2" "02" "01"  # magic, version 3, INVITE_REPLY, role UE, flags AUTH
+    "0002"  # instance 2
+    "000629279e814800" "00062927a0c5b2c0"  # boot_id (UE 2's), peer_boot_id (the controller's)
+    "0000002c" "5eed0001" "0000a410"  # seq 44, the Invite's txn_id, hold_us 42000
+    "0004" "00000008"  # payload_len 4, adaptation_id 8 (the UE's Trigger's)
+)
+INVITE_REPLY_TAG_HEX = "215fdb716e6e96ae82feb9331e4d43ac9eac2c262539d9c02acb96ad100de2cb"
+
+
+def test_invite_golden_vectors():
+    data = encode(Invite(12), role=Role.CONTROLLER, boot_id=CTL_BOOT, peer_boot_id=BOOT, seq=904, txn_id=0x5EED0001,
+                  key=KEY)
+    assert data.hex() == INVITE_BODY_HEX + INVITE_TAG_HEX
+    assert hmac.new(KEY, bytes.fromhex(INVITE_BODY_HEX), hashlib.sha256).hexdigest() == INVITE_TAG_HEX
+    dg = decode(data, key=KEY, require_auth=True)
+    assert dg.message == Invite(12) and dg.is_request and dg.sender_role is Role.CONTROLLER
+    reply = encode(InviteReply(8), role=Role.UE, boot_id=BOOT, peer_boot_id=CTL_BOOT, seq=44, txn_id=0x5EED0001,
+                   hold_us=42000, key=KEY, instance=2)
+    assert reply.hex() == INVITE_REPLY_BODY_HEX + INVITE_REPLY_TAG_HEX
+    assert hmac.new(KEY, bytes.fromhex(INVITE_REPLY_BODY_HEX), hashlib.sha256).hexdigest() == INVITE_REPLY_TAG_HEX
+    back = decode(reply, key=KEY, require_auth=True)
+    assert back.message == InviteReply(8) and back.message.joined and back.instance == 2 and back.hold_us == 42000
+    assert not InviteReply(0).joined  # 0: the UE will not join (its scan is over)
+
+
+def test_only_the_controller_invites_and_only_a_ue_answers():
+    from ris_core.net.protocol import MAX_SERVICE_S, REPLY_TYPES, SENDERS
+
+    assert SENDERS[MsgType.INVITE] == {Role.CONTROLLER} and SENDERS[MsgType.INVITE_REPLY] == {Role.UE}
+    assert REPLY_TYPES[MsgType.INVITE] == {MsgType.INVITE_REPLY, MsgType.NACK}
+    assert MsgType.INVITE.is_request and not MsgType.INVITE_REPLY.is_request
+    assert MAX_SERVICE_S[MsgType.INVITE] > 0  # the UE holds it until its hold tick: acknowledged, not resent
 
 
 def test_a_version_2_datagram_is_refused_naming_both_versions():
@@ -340,8 +387,9 @@ def test_worked_examples_in_docs_decode_as_described():
     blocks = [b.strip().split("\n") for b in section.split("```")[1::2]]
     hexdigits = set("0123456789abcdef")
     one_line = ["".join(ls) for ls in blocks if all(set(ln) <= hexdigits for ln in ls)]
-    assert len(one_line) == 4
-    feedback, ack, reply, trigger = [decode(bytes.fromhex(h), key=KEY, require_auth=True) for h in one_line]
+    assert len(one_line) == 6
+    feedback, ack, reply, trigger, invite, joined = [decode(bytes.fromhex(h), key=KEY, require_auth=True)
+                                                     for h in one_line]
     assert feedback.message == Feedback(7, 3, True) and feedback.seq == 42 and feedback.instance == 2
     assert ack.message == Ack(6250) and ack.hold_us == 1000 and ack.seq == 902 and ack.instance == 0
     assert reply.message == TrialReady(7, 4, "G1_4") and reply.sender_role is Role.CONTROLLER
@@ -351,6 +399,9 @@ def test_worked_examples_in_docs_decode_as_described():
     assert trigger.message == Trigger(7) and trigger.boot_id == BOOT and trigger.peer_boot_id == CTL_BOOT
     assert trigger.instance == 2 and trigger.seq == 43
     assert one_line[0] == FEEDBACK_BODY_HEX + FEEDBACK_TAG_HEX and one_line[1] == ACK_BODY_HEX + ACK_TAG_HEX
+    assert invite.message == Invite(12) and invite.sender_role is Role.CONTROLLER and invite.peer_boot_id == BOOT
+    assert joined.message == InviteReply(8) and joined.txn_id == invite.txn_id and joined.instance == 2
+    assert one_line[4:] == [INVITE_BODY_HEX + INVITE_TAG_HEX, INVITE_REPLY_BODY_HEX + INVITE_REPLY_TAG_HEX]
 
 
 def test_hold_us_is_a_replys_and_a_request_with_one_is_malformed():

@@ -30,6 +30,8 @@ from ris_core.net.protocol import (
     FinishReason,
     Hello,
     HelloReply,
+    Invite,
+    InviteReply,
     Measure,
     Move,
     MsgType,
@@ -91,6 +93,9 @@ CONSTRUCTED = [
     TrialReady(5, 1),
     Feedback(5, 2, True, False),
     Feedback(5, 3, False, True),
+    Invite(2**32 - 1),
+    InviteReply(0),
+    InviteReply(9),
     Finished(5, 0, FinishReason.EXHAUSTED),
     Finished(5, 40, FinishReason.BUDGET, 17, [1, 0, 0, 1, 1], 1),  # with the kept configuration
     Finished(6, 3, FinishReason.EARLY_STOP, 2, [3, 1, 2], 2),

@@ -28,7 +28,7 @@ from dataclasses import replace
 
 from ris_core.errors import DeviceError, WrongExperiment
 from ris_core.net.protocol import (
-    Arrived, FinishReason, Hello, HelloReply, Measure, Move, Nack, NackCode, Readings, Role, RunStarted, StartRun,
+    Arrived, FinishReason, Invite, InviteReply, Measure, Move, Nack, NackCode, Readings, Role, RunStarted, StartRun,
     StatusReply, StatusRequest,
 )
 from ris_core.net.telemetry import endpoint_summary, num, states_text
@@ -183,7 +183,7 @@ class UeNode(Node):
                 self._waiting = True
                 self._ask_controller(ue_request(act), now, self._controller_reply)
                 if self._invitation is not None and kind is loop.RequestAdaptation:
-                    self._answer_invitation(now)  # after the Trigger: the controller sees it join first
+                    self._answer_invitation(now, act.adaptation_id)  # after the Trigger it names
             elif kind is loop.RecordTrial:
                 self.emit(act)
                 self.run_telemetry["reverted" if act.worse else "kept_flips"] += 1
@@ -212,23 +212,29 @@ class UeNode(Node):
     def _complete(self, now: float) -> None:
         self.done = True
         if self._invitation is not None:
-            self._answer_invitation(now)  # not joining: the controller stops waiting for this UE
+            self._answer_invitation(now, 0)  # not joining: the controller stops waiting for this UE
         self.stop(0)
 
     def _invited(self, request, now: float) -> None:
-        """Joint sharing: another UE asked for an adaptation, and every UE answers its trials. A
-        UE that already asked, or whose scan is over, answers at once; else it joins at its next
-        hold measurement (that measurement is its reference) and answers once it has."""
+        """Joint sharing (an ``Invite``, docs/protocol.md §4.7a): another UE asked for an
+        adaptation, and every UE answers its trials. A UE that already asked answers at once with
+        its Trigger's id, one whose scan is over with 0; else it joins at its next hold
+        measurement (that measurement is its reference) and answers once its Trigger is sent."""
         core = self.core
-        if self.done or not hasattr(core, "invited") or core.step in (Step.TRIGGERED, Step.DONE):
-            self.link.send_reply(request, HelloReply(), now)
+        if self._invitation is not None:  # the controller gave up on the one waiting: it is answered
+            self._answer_invitation(now, 0)
+        if self.done or not hasattr(core, "invited") or core.step is Step.DONE:
+            self.link.send_reply(request, InviteReply(0), now)
+            return
+        if core.step is Step.TRIGGERED:
+            self.link.send_reply(request, InviteReply(core.adaptation_id), now)
             return
         core.invited = True
         self._invitation = request
 
-    def _answer_invitation(self, now: float) -> None:
+    def _answer_invitation(self, now: float, adaptation_id: int) -> None:
         request, self._invitation = self._invitation, None
-        self.link.send_reply(request, HelloReply(), now)
+        self.link.send_reply(request, InviteReply(adaptation_id), now)
 
     # --- the controller --------------------------------------------------------------------------
 
@@ -427,7 +433,7 @@ class UeNode(Node):
 
     def on_request(self, request, now: float) -> None:
         msg = request.message
-        if type(msg) is Hello and request.peer_role == Role.CONTROLLER:
+        if type(msg) is Invite:  # only a controller may send one (protocol.SENDERS)
             self._invited(request, now)
         elif isinstance(msg, StatusRequest):
             self.link.send_reply(request, StatusReply(self.status() | {"counters": dict(self.link.counters)}), now)

@@ -57,6 +57,7 @@ class MsgType(enum.IntEnum):
     MOVE = 0x30
     TRIGGER = 0x40
     FEEDBACK = 0x41
+    INVITE = 0x42  # controller -> UE: join a joint adaptation (several UEs, controller.sharing joint)
     TELEMETRY = 0x50  # a notification: never answered, never retransmitted
     HELLO_REPLY = 0x81
     STATUS_REPLY = 0x82
@@ -66,6 +67,7 @@ class MsgType(enum.IntEnum):
     ARRIVED = 0xB0
     TRIAL_READY = 0xC0
     FINISHED = 0xC1
+    INVITE_REPLY = 0xC2
     ACK = 0x80  # work in progress: the final reply will follow (docs/protocol.md §7)
     NACK = 0xFF
 
@@ -446,6 +448,37 @@ class Finished(_Configured):
                    *_configuration(Finished, states, bits_per_element, packed, n_elements, OPTIONAL_STATES))
 
 
+@_message(MsgType.INVITE)
+class Invite(Message):
+    """Controller -> UE (several UEs, ``controller.sharing: joint``): another UE fell below its
+    threshold and asked for adaptation ``adaptation`` (the controller's joint adaptation number,
+    for logs); every UE still scanning answers its trials. The UE joins at its next hold
+    measurement (its reference) with a :class:`Trigger` of its own, and answers once it has sent
+    it, or once its scan is over. Reply: :class:`InviteReply` (after the UE's hold tick: the
+    endpoint acknowledges it meanwhile, docs/protocol.md §7).
+
+    Its own request, not a ``Hello``: a ``Hello`` is the endpoint's (answered at once, never
+    cached, never seen by the node, §4.11), and an invitation is the node's business, answered
+    late and exactly once."""
+
+    adaptation: int
+    WIRE = (("adaptation", U32),)
+
+
+@_message(MsgType.INVITE_REPLY)
+class InviteReply(Message):
+    """UE -> controller: the answer to :class:`Invite`. ``adaptation_id`` is the UE's own id of the
+    adaptation it asked for with its ``Trigger`` (so the controller waits for that Trigger, which
+    may arrive after this reply over UDP); 0: it will not join (its scan is over)."""
+
+    adaptation_id: int
+    WIRE = (("adaptation_id", U32),)
+
+    @property
+    def joined(self) -> bool:
+        return self.adaptation_id != 0
+
+
 @_message(MsgType.START_RUN)
 class StartRun(_Configured):
     """UE -> controller and emulator: run ``run_id`` (the run directory's hash) begins. Without a
@@ -569,8 +602,8 @@ class HelloReply(Message):
 
 MESSAGE_CLASSES: dict[MsgType, type[Message]] = {
     cls.MSG_TYPE: cls
-    for cls in (Apply, Applied, Measure, Readings, Move, Arrived, Trigger, TrialReady, Feedback, Finished,
-                StartRun, RunStarted, StatusRequest, StatusReply, Telemetry, Nack, Hello, HelloReply, Ack)
+    for cls in (Apply, Applied, Measure, Readings, Move, Arrived, Trigger, TrialReady, Feedback, Finished, Invite,
+                InviteReply, StartRun, RunStarted, StatusRequest, StatusReply, Telemetry, Nack, Hello, HelloReply, Ack)
 }
 
 # Which replies answer which request (Nack answers any).
@@ -580,6 +613,7 @@ REPLY_TYPES: dict[MsgType, frozenset[MsgType]] = {
     MsgType.MOVE: frozenset({MsgType.ARRIVED, MsgType.NACK}),
     MsgType.TRIGGER: frozenset({MsgType.TRIAL_READY, MsgType.FINISHED, MsgType.NACK}),
     MsgType.FEEDBACK: frozenset({MsgType.TRIAL_READY, MsgType.FINISHED, MsgType.NACK}),
+    MsgType.INVITE: frozenset({MsgType.INVITE_REPLY, MsgType.NACK}),
     MsgType.START_RUN: frozenset({MsgType.RUN_STARTED, MsgType.NACK}),
     MsgType.STATUS_REQUEST: frozenset({MsgType.STATUS_REPLY, MsgType.NACK}),
     MsgType.HELLO: frozenset({MsgType.HELLO_REPLY, MsgType.NACK}),
@@ -601,6 +635,8 @@ SENDERS: dict[MsgType, frozenset[Role]] = {
     MsgType.MOVE: frozenset({Role.UE}), MsgType.ARRIVED: _POSITIONER,
     MsgType.TRIGGER: frozenset({Role.UE}), MsgType.FEEDBACK: frozenset({Role.UE}),
     MsgType.TRIAL_READY: frozenset({Role.CONTROLLER}), MsgType.FINISHED: frozenset({Role.CONTROLLER}),
+    # the one request a UE serves for the loop: only the controller invites, only the UE answers
+    MsgType.INVITE: frozenset({Role.CONTROLLER}), MsgType.INVITE_REPLY: frozenset({Role.UE}),
     MsgType.TELEMETRY: frozenset({Role.CONTROLLER, Role.UE, Role.EMULATOR}),
 }
 assert set(SENDERS) == set(MsgType) == set(MESSAGE_CLASSES)
@@ -612,5 +648,6 @@ assert set(SENDERS) == set(MsgType) == set(MESSAGE_CLASSES)
 MAX_SERVICE_S: dict[MsgType, float] = {
     MsgType.HELLO: 0.0, MsgType.STATUS_REQUEST: 2.0, MsgType.START_RUN: 30.0, MsgType.APPLY: 10.0,
     MsgType.MEASURE: 30.0, MsgType.MOVE: 120.0, MsgType.TRIGGER: 10.0, MsgType.FEEDBACK: 10.0,
+    MsgType.INVITE: 30.0,  # until the UE's next hold tick: a hold period, bounded as a Measure
 }
 assert set(MAX_SERVICE_S) == set(REQUEST_TYPES)
