@@ -28,6 +28,7 @@ from ris_core.shell.telemetry_link import telemetry_link
 from ris_core.log import get_logger
 
 from .core import EmulatorCore
+from .lanes import lanes_from_config
 from .node import NACK_OF_REFUSAL, EmulatorNode
 
 __all__ = ["serve", "main", "build_parser", "NACK_OF_REFUSAL"]
@@ -38,9 +39,12 @@ log = get_logger("channel-emulator")
 async def serve(args, cfg, stop: asyncio.Event, *, ready=None) -> int:
     net = Network.from_config(cfg, "emulator", args.peer)
     core = EmulatorCore.from_config(cfg)
+    lanes, windows = lanes_from_config(cfg, core)  # several UEs (ues:): a lane each
+    if lanes:
+        core = lanes[0]
     sock = await bind_socket(*net.bind)
     node = EmulatorNode(net.endpoint_core(Role.EMULATOR), core, controller_address=net.peers["controller"],
-                        experiment=experiment_digests(cfg))
+                        experiment=experiment_digests(cfg), lanes=lanes, windows=windows)
     shell = Interpreter(node, sock, {}, name="channel-emulator")
     # no loop events of its own: its state (and counters) once a second is enough for the view
     telemetry = telemetry_link(shell, net, "emulator", node.telemetry_state,

@@ -26,7 +26,7 @@ import math
 
 from .core import Refused
 
-__all__ = ["SlotWindows", "measure_at", "apply_everywhere"]
+__all__ = ["SlotWindows", "measure_at", "apply_everywhere", "lanes_from_config"]
 
 
 class SlotWindows:
@@ -69,6 +69,32 @@ def measure_at(lane, msg, now: float, windows: SlotWindows | None, instance: int
     start = max(at, lane.busy_until + (2.0 * lane._link_s if msg.measurement_index else 0.0))
     opened = windows.next_open(instance, start)
     return at if opened == start else opened
+
+
+def lanes_from_config(cfg, core):
+    """The daemon's lanes for a config with ``ues:`` (``(None, None)`` without): instance -> an
+    :class:`~channel_emulator.core.EmulatorCore` of that UE (its trajectory, its sounder seed, the
+    run's model, timings and clock), and the time-sharing windows (None under ``joint``), as
+    ``simulate`` builds them (ris_testbed/in_process.py ``run_multi_ue``)."""
+    if not cfg.get("ues"):
+        return None, None
+    from ris_core.model.ues import ue_specs
+
+    from .core import Clock, EmulatorCore, Motion
+    from .sounder import EmulatedSounder
+
+    hold = float(cfg["scan"]["hold_period_s"])
+    clock = Clock(cfg["emulator"]["clock"])
+    lanes = {}
+    for s in ue_specs(cfg):
+        sounder = EmulatedSounder(core.model.noise_mw, cfg["sounder"]["samples"], s["sounder_seed"], cache_blocks=64)
+        lanes[s["instance"]] = EmulatorCore(core.model, sounder, core.timings, Motion(s["trajectory"], hold, clock))
+    windows = None
+    if cfg["controller"]["sharing"] == "time_shared":
+        t = core.timings
+        windows = SlotWindows(sorted(lanes), float(cfg["controller"]["slot_s"]),
+                              2.0 * (t.switching_time_s + t.link_latency_s))
+    return lanes, windows
 
 
 def apply_everywhere(lanes, msg, now: float):

@@ -71,11 +71,18 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
     spec = cfg["drivers"]["ris"]
     emulated = spec["type"] == "emulator"
     sock = await bind_socket(*net.bind)
+    ctl = cfg["controller"]
+    sharing = {}
+    if cfg.get("ues"):  # several UEs (issue 30): every UE the config lists, each its instance
+        ues = tuple(range(len(cfg["ues"])))
+        sharing = {"sharing": ctl["sharing"], "joint_rule": ctl["joint_rule"], "ues": ues, "slot_s": ctl["slot_s"]}
+        if ctl["sharing"] == "time_shared":  # each UE its own core and seeded start (UE 0's: this one)
+            sharing["cores"] = {0: core} | {i: build_controller(cfg, layout, instance=i) for i in ues[1:]}
     node = ControllerNode(net.endpoint_core(Role.CONTROLLER), core, rebuild=lambda: build_controller(cfg, layout),
-                          ue_timeout_s=cfg["controller"]["ue_timeout_s"],
+                          ue_timeout_s=ctl["ue_timeout_s"],
                           emulator_address=net.peers["emulator"] if emulated else None,
                           peer_timeout_s=net.peer_timeout_s, rto_s=net.rto_s, save_state=state_file is not None,
-                          experiment=experiment_digests(cfg))
+                          experiment=experiment_digests(cfg), **sharing)
     shell = Interpreter(node, sock, {}, name="ris-controller")
     driver = None
     try:

@@ -18,7 +18,6 @@ path: with one configuration for all, no UE can do better than its own optimum).
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -29,9 +28,10 @@ from channel_emulator.core import Clock, EmulatorCore, EmulatorTimings, Motion
 from channel_emulator.sounder import EmulatedSounder
 from ris_controller.core import build_controller
 from ris_core.config import dump_config
-from ris_core.model.mobility import MOBILE_BASELINES, TIMELINE_COLUMNS, TimelineLines, Trajectory
+from ris_core.model.mobility import MOBILE_BASELINES, TIMELINE_COLUMNS, TimelineLines
 from ris_core.model.scan import scan_positions
 from ris_core.model.signal_model import SignalModel, layout_from_config
+from ris_core.model.ues import ue_specs, ue_trajectory
 from ris_core.records import summary as shared_summary
 from ris_core.records.results import CsvAppender, csv_cell
 from ue_agent.mobile import MovingUeCore
@@ -44,37 +44,6 @@ __all__ = ["MULTI_TIMELINE_COLUMNS", "ue_trajectory", "ue_specs", "multi_scan", 
 # column: a config without one runs simulate_mobile/simulate as before, so a single UE's rows,
 # files and run hashes stay byte for byte what they were.
 MULTI_TIMELINE_COLUMNS = (*TIMELINE_COLUMNS, "ue_id")
-
-
-def ue_trajectory(cfg: Mapping, ue: Mapping) -> Trajectory:
-    """One UE's path: its trajectory file, else its points at its speed, else the scan's
-    serpentine shifted by its ``offset_m``, at its speed (default ``scan.speed_m_s``)."""
-    speed = float(ue.get("speed_m_s") or cfg["scan"]["speed_m_s"])
-    if ue.get("trajectory_file"):
-        path = os.path.expanduser(ue["trajectory_file"])
-        src = str(cfg.get("_source", "<config>"))
-        if not os.path.isabs(path) and not src.startswith("<"):
-            path = os.path.join(os.path.dirname(src), path)
-        return Trajectory.from_file(path)
-    if ue.get("points_m"):
-        return Trajectory.along(ue["points_m"], speed)
-    return Trajectory.along(scan_positions(cfg) + np.asarray(ue.get("offset_m") or [0.0, 0.0, 0.0]), speed)
-
-
-def ue_specs(cfg: Mapping) -> list[dict]:
-    """Per UE (instance = its index in ``ues``): id, trajectory, threshold (None: the run's),
-    sounder seed (the first UE's is ``sounder.seed``, so one UE draws today's noise)."""
-    out = []
-    for i, ue in enumerate(cfg["ues"]):
-        seed = ue.get("sounder_seed")
-        traj = ue_trajectory(cfg, ue)
-        # the speed column: the UE's own (a trajectory file's mean), as one UE's run writes it
-        speed = (round(traj.mean_speed_m_s, 6) if ue.get("trajectory_file")
-                 else float(ue.get("speed_m_s") or cfg["scan"]["speed_m_s"]))
-        out.append({"id": ue["id"], "instance": i, "trajectory": traj, "speed_m_s": speed,
-                    "threshold_dbm": ue.get("threshold_dbm"),
-                    "sounder_seed": int(cfg["sounder"]["seed"] + i if seed is None else seed)})
-    return out
 
 
 def _controller_for(cfg: Mapping, layout, alg: str, instance: int):

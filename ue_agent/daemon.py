@@ -57,7 +57,9 @@ from ris_core.shell.telemetry_link import recorded_positions, telemetry_link
 from . import core as ue
 from .mobile import MovingUeCore
 from .node import Pacing, UeNode
-from .shell import TelemetryEvents, _path_follower_class, _progress, _refuse_timed_path, events_line, stop_table
+from .shell import (
+    TelemetryEvents, _path_follower_class, _progress, _refuse_timed_path, events_line, stop_table, which_ue,
+)
 
 log = get_logger("ue-agent")
 
@@ -90,7 +92,7 @@ def device_handlers(sensor, positioner) -> dict:
 
 
 def build_node(cfg, net: Network, link, recorder: RunRecorder, threshold: float, positions, start: int, *,
-               sensor, positioner, resume_states, telemetry: bool):
+               sensor, positioner, resume_states, telemetry: bool, trajectory=None):
     """The UE node for this config: its core, how it measures (``Pacing``) and which devices are emulated."""
     scan = cfg["scan"]
     on_table = is_continuous(cfg) and isinstance(positioner, PathFollower)
@@ -98,7 +100,7 @@ def build_node(cfg, net: Network, link, recorder: RunRecorder, threshold: float,
     if is_continuous(cfg):
         if on_table:
             _refuse_timed_path(cfg)
-        trajectory = Trajectory.from_config(cfg)
+        trajectory = trajectory or Trajectory.from_config(cfg)  # a UE of ues: has its own
         core = MovingUeCore.from_config(trajectory, threshold, scan, table_path=on_table)
         pacing = Pacing.TABLE if on_table else Pacing.SENSOR if sensor is None else Pacing.WALL
         kwargs["hold_period_s"] = scan["hold_period_s"]
@@ -130,8 +132,10 @@ def _speed(cfg) -> float:
 
 
 async def serve(args, cfg, stop: asyncio.Event) -> int:
-    net = Network.from_config(cfg, "ue_agent", args.peer)
-    threshold = args.threshold_dbm if args.threshold_dbm is not None else cfg["experiment"]["thresholds_dbm"][0]
+    ue, net = which_ue(cfg, args, Network.from_config(cfg, "ue_agent", args.peer))
+    own = None if ue is None else ue["threshold_dbm"]  # a UE of ues: may keep its own threshold
+    threshold = args.threshold_dbm if args.threshold_dbm is not None else (
+        own if own is not None else cfg["experiment"]["thresholds_dbm"][0])
     strategy = cfg["controller"]["algorithm"]
     out = Path(args.out)
     positions = scan_positions(cfg)
@@ -146,7 +150,8 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         sock = await bind_socket(*net.bind)
         try:
             checked = recorder.begin(cfg, positions, threshold, fresh=args.fresh, continuous=continuous,
-                                     speed_m_s=_speed(cfg))
+                                     speed_m_s=_speed(cfg) if ue is None else ue["speed_m_s"],
+                                     ue_id=None if ue is None else ue["id"])
         except BaseException:
             sock.close()
             raise
@@ -155,12 +160,13 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
             log.info("previous_run_moved", to=str(recorder.rundir.moved_to))
         if start:
             log.info("resuming", after_position=start - 1, out=str(out), dropped_trace_rows=recorder.dropped_trace_rows)
-        link = net.endpoint_core(Role.UE)
+        link = net.endpoint_core(Role.UE, instance=0 if ue is None else ue["instance"])
         sock_owner = sock
         sensor = _driver(cfg, "power_sensor", net)
         positioner = _driver(cfg, "positioner", net)
         node = build_node(cfg, net, link, recorder, threshold, positions, start, sensor=sensor, positioner=positioner,
-                          resume_states=checked.states, telemetry=net.monitor is not None)
+                          resume_states=checked.states, telemetry=net.monitor is not None,
+                          trajectory=None if ue is None else ue["trajectory"])
         handlers = recorder.handlers() | device_handlers(sensor, positioner)
         shell = Interpreter(node, sock_owner, handlers, name="ue-agent")
         node.run_telemetry |= {"run_hash": recorder.run_hash, "out_dir": str(out), "algorithm": strategy}
@@ -172,7 +178,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         host, port = shell.local_address
         log.info("started", bound=f"{host}:{port}", threshold_dbm=threshold, positions=len(positions),
                  start_index=start, out=str(out), boot_id=link.boot_id, event_loop=running_loop_name())
-        if args.threshold_dbm is None:
+        if args.threshold_dbm is None and own is None:
             # Not an error (a unit file may rely on the config), but never silent: the first of
             # several thresholds is rarely the one meant, and at -75 dBm almost nothing adapts.
             print(f"ue-agent: P_TS = {threshold:g} dBm, the first of experiment.thresholds_dbm in {source_of(cfg)} "
@@ -264,6 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
     common_arguments(p)
     p.add_argument("--threshold-dbm", type=option_type(THRESHOLD_DBM, "--threshold-dbm"), default=None,
                    help="P_TS (default: first of experiment.thresholds_dbm)")
+    p.add_argument("--ue", default=None, metavar="ID", help="the UE of the config's ues: list this agent is "
+                   "(several UEs on one RIS): its path, speed, threshold and address")
     p.add_argument("--out", default="out/ue-agent", help="run directory: run.json, results.csv and trace.csv")
     p.add_argument("--fresh", action="store_true",
                    help="start a new run; a run already in --out is moved aside to <out>.<start time>")

@@ -17,9 +17,24 @@ from ris_core.shell.progress import ProgressReporter, is_interactive
 
 from .node import Pacing
 
-__all__ = ["events_line", "stop_table", "TelemetryEvents"]
+__all__ = ["events_line", "stop_table", "TelemetryEvents", "which_ue"]
 
 log = get_logger("ue-agent")
+
+
+def which_ue(cfg, args, net):
+    """``--ue ID`` (several UEs, issue 30): ``(spec, net)``, the network bound to that UE's address
+    (its instance is its index in ``ues:``); ``(None, net)`` for today's one UE. A ``--ue`` the
+    config does not list, one on a config without ``ues:``, or a ``ues:`` list without ``--ue``:
+    ConfigError (one line, exit 2), raised before the run directory is touched."""
+    from dataclasses import replace
+
+    from ris_core.model.ues import select_ue
+
+    spec = select_ue(cfg, args.ue)
+    if spec is None:
+        return None, net
+    return spec, replace(net, bind=tuple(spec["address"]))
 
 
 @contextlib.contextmanager

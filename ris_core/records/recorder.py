@@ -37,7 +37,7 @@ from ris_core.node.commands import KeptConfiguration, RecordPeerRestart
 
 from .groups import PositionRecords
 from .results import (
-    KEPT_COLUMNS, KEPT_TIMELINE_COLUMNS, RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, read_rows,
+    KEPT_COLUMNS, KEPT_TIMELINE_COLUMNS, RESULT_COLUMNS, TRACE_COLUMNS, CsvAppender, ScanLines, csv_cell, read_rows,
     write_atomic, write_json_atomic,
 )
 from .resume import Resume, begin_run, prune_trace
@@ -79,6 +79,7 @@ class RunRecorder:
         self._files: list[CsvAppender] = []
         self.timeline: CsvAppender | None = None
         self._timeline: list[str] = []
+        self._ue_tail: str | None = None  # ",<ue_id>\n" for a UE of ues:
         self._kept_rows: list[str] = []
         self._kept_logged: str | None = None
         self._kept = self._kept_before = None
@@ -87,8 +88,10 @@ class RunRecorder:
     # --- the start -------------------------------------------------------------------------------
 
     def begin(self, cfg, positions, threshold_dbm: float, *, fresh: bool, continuous: bool,
-              speed_m_s: float = 0.0) -> Resume:
-        """Check what is there (a resume's records), claim the directory and open the files."""
+              speed_m_s: float = 0.0, ue_id: str | None = None) -> Resume:
+        """Check what is there (a resume's records), claim the directory and open the files.
+        ``ue_id``: this agent is that UE of the config's ``ues:``; its timeline rows end with it,
+        as ``simulate``'s rows of several UEs do (their ``ue_id`` column)."""
         out, strategy = self.out, cfg["controller"]["algorithm"]
         self.cfg, self.positions, self.threshold, self.strategy = cfg, positions, float(threshold_dbm), strategy
         self.positions_total, self.continuous, self.speed_m_s = len(positions), continuous, speed_m_s
@@ -105,8 +108,10 @@ class RunRecorder:
         self.run_id = run_id(self.run_hash)  # what the controller starts the run from
         self.kept_log = self._open("kept.csv", KEPT_TIMELINE_COLUMNS if continuous else KEPT_COLUMNS, append)
         if continuous:
-            self.timeline = self._open("timeline.csv", TIMELINE_COLUMNS, False)
+            columns = TIMELINE_COLUMNS + (("ue_id",) if ue_id is not None else ())
+            self.timeline = self._open("timeline.csv", columns, False)
             self._timeline_lines = TimelineLines(strategy, self.threshold, speed_m_s)
+            self._ue_tail = None if ue_id is None else "," + csv_cell(ue_id) + "\n"
         else:
             self._lines = ScanLines(strategy, self.threshold, positions)  # the simulator's format
             self.records = PositionRecords(self._open("trace.csv", TRACE_COLUMNS, append),
@@ -153,8 +158,9 @@ class RunRecorder:
                          self._lines.position_line(act), self._kept, before)
 
     def sample(self, act: loop.RecordSample) -> None:
-        self._timeline.append(self._timeline_lines.line(act.t_s, act.position_m, act.phase, act.trial,
-                                                        act.truth_dbm, act.measured_dbm))
+        line = self._timeline_lines.line(act.t_s, act.position_m, act.phase, act.trial, act.truth_dbm,
+                                         act.measured_dbm)
+        self._timeline.append(line if self._ue_tail is None else line[:-1] + self._ue_tail)
         if len(self._timeline) >= TIMELINE_BATCH:  # one write and fsync per batch
             self.flush_timeline()
 

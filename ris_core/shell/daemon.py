@@ -75,6 +75,7 @@ class Network:
     policy: RetransmissionPolicy
     monitor: tuple[str, int] | None = None  # the live view's address (network.monitor); None: no telemetry
     telemetry_interval_s: float = 0.1
+    ues: tuple = ()  # several UEs (a config's ues:): each UE's address, by instance
 
     @classmethod
     def from_config(cls, cfg: Mapping, me: str, overrides=()) -> "Network":
@@ -85,17 +86,23 @@ class Network:
         policy = RetransmissionPolicy(initial_rto_s=net["rto_s"], min_rto_s=net["min_rto_s"],
                                       max_rto_s=net["max_rto_s"], max_tries=net["max_tries"])
         monitor = (net["monitor"]["host"], net["monitor"]["port"]) if net["monitor"]["host"] is not None else None
+        from ris_core.config import ue_addresses
+
         return cls(me, (net[me]["host"], net[me]["port"]), peers, net["rto_s"], net["max_tries"],
                    net["peer_timeout_s"], key, net["require_auth"] and key is not None, policy, monitor,
-                   net["telemetry_interval_s"])
+                   net["telemetry_interval_s"], tuple(ue_addresses(cfg)))
 
     def endpoint_core(self, role: Role, **kwargs):
         """The sans-IO endpoint of this daemon's node: its key, its retransmission policy, and
         the configured address of every role it answers (replies never go to a source address)."""
         from ris_core.net.endpoint import EndpointCore
 
+        peers: dict = {r: a for r in Role if (a := self.reply_address(r)) is not None}
+        if self.ues and role != Role.UE:  # several UEs: each (UE, instance) at its own address
+            peers.pop(Role.UE, None)
+            peers |= {(Role.UE, i): a for i, a in enumerate(self.ues)}
         return EndpointCore(role, key=self.key, require_auth=self.require_auth, policy=self.policy,
-                            reply_address={r: a for r in Role if (a := self.reply_address(r)) is not None}, **kwargs)
+                            reply_address=peers, **kwargs)
 
     def reply_address(self, role: Role):
         if role == Role.MONITOR:

@@ -450,16 +450,11 @@ class Finished(_Configured):
 
 @_message(MsgType.INVITE)
 class Invite(Message):
-    """Controller -> UE (several UEs, ``controller.sharing: joint``): another UE fell below its
-    threshold and asked for adaptation ``adaptation`` (the controller's joint adaptation number,
-    for logs); every UE still scanning answers its trials. The UE joins at its next hold
-    measurement (its reference) with a :class:`Trigger` of its own, and answers once it has sent
-    it, or once its scan is over. Reply: :class:`InviteReply` (after the UE's hold tick: the
-    endpoint acknowledges it meanwhile, docs/protocol.md §7).
-
-    Its own request, not a ``Hello``: a ``Hello`` is the endpoint's (answered at once, never
-    cached, never seen by the node, §4.11), and an invitation is the node's business, answered
-    late and exactly once."""
+    """Controller -> UE (``controller.sharing: joint``): join joint adaptation ``adaptation`` (the
+    controller's number, for logs) another UE asked for. The UE joins at its next hold measurement
+    with a :class:`Trigger` of its own, then answers; or answers once its scan is over. Reply:
+    :class:`InviteReply`. Not a ``Hello``, which the endpoint answers itself (docs/protocol.md
+    §4.7a, §4.11): an invitation is the node's, answered late and exactly once."""
 
     adaptation: int
     WIRE = (("adaptation", U32),)
