@@ -51,14 +51,13 @@ from ris_core.records.rundir import experiment_digests
 from ris_core.records.summary import format_summary
 from ris_core.shell.daemon import Network, common_arguments, run_daemon, running_loop_name
 from ris_core.shell.interpreter import Interpreter
-from ris_core.shell.sockets import bind_socket
 from ris_core.shell.telemetry_link import recorded_positions, telemetry_link
 
 from . import core as ue
 from .mobile import MovingUeCore
 from .node import Pacing, UeNode
 from .shell import (
-    TelemetryEvents, _path_follower_class, _progress, _refuse_timed_path, events_line, stop_table, which_ue,
+    TelemetryEvents, _path_follower_class, _progress, _refuse_timed_path, bind_ue, events_line, stop_table, which_ue,
 )
 
 log = get_logger("ue-agent")
@@ -147,7 +146,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
     recorder = RunRecorder(out, note=args.note)
     shell = node = telemetry = sensor = positioner = None
     try:
-        sock = await bind_socket(*net.bind)
+        sock = await bind_ue(net, ue)
         try:
             checked = recorder.begin(cfg, positions, threshold, fresh=args.fresh, continuous=continuous,
                                      speed_m_s=_speed(cfg) if ue is None else ue["speed_m_s"],

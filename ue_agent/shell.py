@@ -17,7 +17,7 @@ from ris_core.shell.progress import ProgressReporter, is_interactive
 
 from .node import Pacing
 
-__all__ = ["events_line", "stop_table", "TelemetryEvents", "which_ue"]
+__all__ = ["events_line", "stop_table", "TelemetryEvents", "which_ue", "bind_ue"]
 
 log = get_logger("ue-agent")
 
@@ -35,6 +35,26 @@ def which_ue(cfg, args, net):
     if spec is None:
         return None, net
     return spec, replace(net, bind=tuple(spec["address"]))
+
+
+async def bind_ue(net, ue):
+    """The agent's socket. A UE of ``ues:`` binds its own address, so a second agent claiming a
+    UE already served on this host is refused here: one line, exit 2, before anything is recorded
+    (its run directory is locked but never claimed). Refused rather than taken as that UE's
+    restart: the first is alive, and a second boot of one instance would abort the first's
+    adaptations at the controller and split one UE's rows over two directories."""
+    import errno
+
+    from ris_core.shell.sockets import bind_socket
+
+    try:
+        return await bind_socket(*net.bind)
+    except OSError as exc:
+        if ue is None or exc.errno != errno.EADDRINUSE:
+            raise
+        host, port = net.bind
+        raise ConfigError(f"--ue {ue['id']}: {host}:{port} (ues[{ue['instance']}]) is in use: another ue-agent "
+                          f"already serves UE {ue['id']} (two agents cannot be one UE)") from None
 
 
 @contextlib.contextmanager

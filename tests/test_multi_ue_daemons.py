@@ -1,0 +1,101 @@
+"""Several UEs over UDP (issue 30): ``ue-agent --ue ID``, one process per UE, the controller and
+the emulator serving every UE the config lists."""
+
+from __future__ import annotations
+
+import csv
+import socket
+import time
+
+import pytest
+
+from daemon_harness import run_main, status
+from ris_core.config import load_config, validate_config
+from ris_testbed import procs
+from ris_testbed.procs import DaemonSet, free_udp_ports, run_config
+from ue_agent.daemon import main as ue_main
+
+
+def multi_config(tmp_path, *, sharing: str = "joint", clock: str = "emulated", share: float = 0.3):
+    """deploy/multi-ue.yaml's three crossing UEs, each path cut to its first ``share`` (about
+    1 s at 0.3 m/s), on free loopback ports, with a key made beside the test's config."""
+    cfg = {k: v for k, v in load_config("deploy/multi-ue.yaml").items() if not k.startswith("_")}
+    cfg["controller"]["sharing"] = sharing
+    cfg["emulator"]["clock"] = clock
+    cfg["network"].update(key_file=None, peer_timeout_s=20.0)
+    for ue, port in zip(cfg["ues"], free_udp_ports(len(cfg["ues"]))):
+        (x0, y0, z0), (x1, y1, z1) = ue["points_m"]
+        ue["points_m"] = [[x0, y0, z0], [x0 + (x1 - x0) * share, y0 + (y1 - y0) * share, z0]]
+        ue["port"] = port
+    cfg = validate_config(cfg, "<test>")
+    return run_config(cfg, tmp_path / "run.yaml"), cfg
+
+
+def rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_ue_option_names_a_listed_ue_or_is_one_line_and_nothing_recorded(tmp_path, capsys):
+    path, cfg = multi_config(tmp_path)
+    out = tmp_path / "out"
+    ran = run_main(ue_main, ["--config", str(path), "--ue", "forklift", "--out", str(out)], capsys)
+    assert ran.returncode == 2 and ran.stderr.count("\n") == 1, ran.stderr
+    assert "--ue forklift" in ran.stderr and "agv1, agv2, hand" in ran.stderr and "Traceback" not in ran.stderr
+    ran = run_main(ue_main, ["--config", str(path), "--out", str(out)], capsys)
+    assert ran.returncode == 2 and "lists 3 UEs (agv1, agv2, hand)" in ran.stderr and "--ue ID" in ran.stderr
+    assert not out.exists()  # refused before the run directory was touched
+    one = run_config(validate_config({k: v for k, v in cfg.items() if k != "ues"}, "<test>"), tmp_path / "one.yaml")
+    ran = run_main(ue_main, ["--config", str(one), "--ue", "agv1", "--out", str(out)], capsys)
+    assert ran.returncode == 2 and "has no ues: list" in ran.stderr and ran.stderr.count("\n") == 1
+    assert not out.exists()
+
+
+def test_a_second_agent_claiming_a_served_ue_is_refused_and_the_first_keeps_its_records(tmp_path, capsys):
+    path, cfg = multi_config(tmp_path)
+    host, port = "127.0.0.1", cfg["ues"][1]["port"]
+    first = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the agent serving agv2 already holds its address
+    first.bind((host, port))
+    try:
+        ran = run_main(ue_main, ["--config", str(path), "--ue", "agv2", "--out", str(tmp_path / "second")], capsys)
+    finally:
+        first.close()
+    assert ran.returncode == 2 and ran.stderr.count("\n") == 1, ran.stderr
+    assert f"--ue agv2: {host}:{port} (ues[1]) is in use" in ran.stderr
+    assert not (tmp_path / "second" / "run.json").exists()  # nothing recorded
+
+
+def _run_three(tmp_path, path, cfg, timeout_s: float = 240.0):
+    names = {u["id"]: f"ue_{u['id']}" for u in cfg["ues"]}
+    for name in names.values():
+        procs.DAEMONS.setdefault(name, "ue_agent.daemon")
+    d = DaemonSet(path, tmp_path / "logs")
+    t0 = time.monotonic()
+    with d:
+        d.start("emulator")
+        d.start("controller")
+        for ue, name in names.items():
+            d.start(name, "--ue", ue, "--out", str(tmp_path / ue))
+        codes = {ue: d.wait(name, timeout_s) for ue, name in names.items()}
+        took_s = time.monotonic() - t0
+        controller = status(path, ("controller",))["controller"]
+    return codes, took_s, controller
+
+
+@pytest.mark.parametrize("sharing", ["joint", "time_shared"])
+def test_three_ue_agents_over_udp_each_record_their_own_rows(tmp_path, sharing):
+    path, cfg = multi_config(tmp_path, sharing=sharing)
+    codes, _, controller = _run_three(tmp_path, path, cfg)
+    assert codes == {"agv1": 0, "agv2": 0, "hand": 0}
+    if sharing == "joint":  # the other UEs were invited over UDP (an Invite, not a Hello) and joined
+        assert controller["sharing"]["invitations"] > 0 and controller["sharing"]["joint_adaptations"] > 0
+    assert controller["trials"] > 0
+    from ris_testbed.simulate_multi import MULTI_TIMELINE_COLUMNS
+
+    for ue in codes:
+        mine = rows(tmp_path / ue / "timeline.csv")
+        assert mine and {r["ue_id"] for r in mine} == {ue}  # each UE's run directory is its own
+        assert tuple(mine[0]) == MULTI_TIMELINE_COLUMNS  # the columns simulate writes
+        log = (tmp_path / "logs" / f"ue_{ue}.log").read_text()
+        assert "Traceback" not in log
+    assert "Traceback" not in (tmp_path / "logs" / "controller.log").read_text()
