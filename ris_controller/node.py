@@ -13,7 +13,10 @@ driver) and the next turn starts when it ends; turns that arrive meanwhile wait 
 
 - A UE silent mid-adaptation (nothing heard for ``controller.ue_timeout_s`` after a trial was
   announced: the watchdog timer, which any datagram from the UE pushes back) ends the adaptation:
-  the kept configuration is restored and the controller waits for the next trigger. A restarted
+  the kept configuration is restored and the controller waits for the next trigger. With several
+  UEs there is a watchdog per UE instance, and a silent UE ends only its own part: under
+  ``joint`` the others go on without its bit, under ``time_shared`` its adaptation ends and its
+  slots are released until it is heard again (ris_controller/sharing.py, time_shared.py). A restarted
   UE (a larger boot id) ends its predecessor's adaptation the same way.
 - A restarted RIS endpoint (a larger boot id) gets the configuration it should show pushed again.
 - After every adaptation the kept configuration goes to the shell (:class:`SaveState`), which writes
@@ -52,6 +55,10 @@ from .time_shared import TimeShared
 __all__ = ["ControllerNode", "SaveState"]
 
 _WATCHDOG = "ue watchdog"
+
+
+def _watchdog_name(instance: int) -> str:
+    return _WATCHDOG if not instance else f"{_WATCHDOG} {instance}"
 
 
 @dataclass(frozen=True, slots=True)
@@ -94,7 +101,7 @@ class ControllerNode(Node):
         self._turns: deque = deque()
         self._busy = False
         self._apply_id = 0
-        self._watch_deadline: float | None = None
+        self._watch: dict[int, float] = {}  # UE instance -> its watchdog's deadline
         # several UEs: where each UE's run started from (an invitation goes there), keyed by instance
         self.ue_addresses: dict[int, tuple] = {}
         self.sharing: JointSharing | TimeShared | None = None
@@ -236,36 +243,45 @@ class ControllerNode(Node):
 
     # --- the UE watchdog ----------------------------------------------------------------------------
 
-    def _arm_watchdog(self, now: float) -> None:
+    def _arm_watchdog(self, now: float, instance: int = 0) -> None:
         # only the deadline moves (every trial moves it, twice); the timer is re-armed for the
         # rest when it fires early
-        self._watch_deadline = now + self.ue_timeout_s
-        if self.timer_at(_WATCHDOG) is None:
-            self.set_timer(_WATCHDOG, self._watch_deadline, self._on_watchdog)
+        if self.ue_timeout_s == float("inf"):
+            return  # in process nothing is lost: no UE is ever silent
+        self._watch[instance] = now + self.ue_timeout_s
+        name = _watchdog_name(instance)
+        if self.timer_at(name) is None:
+            self.set_timer(name, self._watch[instance], lambda t: self._on_watchdog(t, instance))
 
-    def _disarm_watchdog(self) -> None:
-        self._watch_deadline = None
-        self.cancel_timer(_WATCHDOG)
+    def _disarm_watchdog(self, instance: int | None = None) -> None:
+        """Stop UE ``instance``'s watchdog (None: every UE's)."""
+        for i in list(self._watch) if instance is None else [instance]:
+            self._watch.pop(i, None)
+            self.cancel_timer(_watchdog_name(i))
 
-    def _on_watchdog(self, now: float) -> None:
-        if self._watch_deadline is None:
+    def _on_watchdog(self, now: float, instance: int = 0) -> None:
+        deadline = self._watch.get(instance)
+        if deadline is None:
             return
         # Any datagram from the UE (a retransmission answered from the reply cache too, when our
-        # reply was lost) shows it is alive: the deadline runs from the last one.
-        heard = self.link.last_heard.get(Role.UE)
+        # reply was lost) shows it is alive: the deadline runs from its last one.
+        heard = self.link.heard.get((Role.UE, instance))
         if heard is not None:
-            self._watch_deadline = max(self._watch_deadline, heard + self.ue_timeout_s)
-        if now < self._watch_deadline:
-            self.set_timer(_WATCHDOG, self._watch_deadline, self._on_watchdog)
+            deadline = self._watch[instance] = max(deadline, heard + self.ue_timeout_s)
+        if now < deadline:
+            self.set_timer(_watchdog_name(instance), deadline, lambda t: self._on_watchdog(t, instance))
             return
-        self._watch_deadline = None
-        self._turn(self._ue_silent, now)
+        del self._watch[instance]
+        if self.sharing is not None:
+            self.sharing.ue_silent(instance, now)  # only that UE's part ends
+        else:
+            self._turn(self._ue_silent, now)
 
     def _ue_silent(self, now: float) -> None:
         # The timer may have fired while the UE's feedback was being served (the RIS slow to
         # answer): that is the controller's delay, not the UE's silence; serving it re-armed the
         # watchdog.
-        if self._watch_deadline is not None or self.core.phase is not ctl.Phase.ADAPTING:
+        if 0 in self._watch or self.core.phase is not ctl.Phase.ADAPTING:
             self._end_turn(now)
             return
         self.counters["ue_timeouts"] += 1
@@ -329,9 +345,9 @@ class ControllerNode(Node):
         def carried_out(reply, error, t: float) -> None:
             if error is None:
                 if type(reply) is TrialReady:
-                    self._arm_watchdog(t)
+                    self._arm_watchdog(t, request.instance)
                 else:
-                    self._disarm_watchdog()
+                    self._disarm_watchdog(request.instance)
                 self._answer(request, reply, t)
                 return
             if not isinstance(error, DeviceError):
@@ -339,7 +355,7 @@ class ControllerNode(Node):
                 self._answer(request, Nack(NackCode.INTERNAL, f"{type(error).__name__}: {error}"[:200]), t)
                 return
             self._device_error(error)
-            self._disarm_watchdog()
+            self._disarm_watchdog(request.instance)
             self._abort(t, lambda t2: self._answer(request, Nack(NackCode.DEVICE_ERROR, str(error)[:200]), t2))
 
         self._carry_out(actions, now, carried_out)

@@ -21,7 +21,11 @@ then folds the bits into one by ``controller.joint_rule`` and the core decides o
   first to fall below) is taken as the one nearest (or furthest beyond) its threshold.
 
 The early stop (``controller.early_stop``) ends an adaptation once every UE is above its
-threshold. The replies (the next ``TrialReady`` or the ``Finished``) go to every UE at once, each
+threshold. A UE silent mid-adaptation (its watchdog: nothing heard for ``controller.ue_timeout_s``
+after a trial was announced to it, or after it promised to join) is dropped from this adaptation
+only: the others go on without its bit (the trial is decided at once if theirs are all in), and
+it is invited again once it is heard from (a stale Feedback, a new Trigger). The adaptation ends
+only when no UE is left in it. The replies (the next ``TrialReady`` or the ``Finished``) go to every UE at once, each
 under its own adaptation id.
 
 ``time_shared`` (:class:`TimeShared`, ris_controller/time_shared.py) gives each UE a slot.
@@ -76,7 +80,7 @@ class JointSharing:
         self.bits: dict[int, Feedback] = {}  # this trial's bits so far, in joining order
         self.next_up: list = []  # Triggers that came while an adaptation ran: the next one's first
         self.gathering = False
-        self.counters = {"joint_adaptations": 0, "invitations": 0, "left": 0}
+        self.counters = {"joint_adaptations": 0, "invitations": 0, "left": 0, "dropped": 0}
 
     @property
     def core(self) -> ctl.ControllerCore:
@@ -109,6 +113,7 @@ class JointSharing:
         self.ue_keys[i] = key
         self.held[i] = request
         self.members.add(i)
+        self.node._disarm_watchdog(i)  # it joined: heard, and waiting for trial 1
         if not self.gathering:
             self.gathering = True
             for j in sorted(self.members - set(self.ue_keys)):
@@ -125,7 +130,9 @@ class JointSharing:
         def answered(reply, _failure, t: float) -> None:
             message = None if reply is None else reply.message
             if type(message) is InviteReply and message.joined:
-                return  # its Trigger is in, or on its way (over UDP it may come after this reply)
+                if j not in self.ue_keys and self.gathering:
+                    self.node._arm_watchdog(t, j)  # its Trigger is on its way (UDP may reorder): wait, not forever
+                return  # its Trigger is in, or on its way
             # its scan is over (0), it refused or it never answered: it will not join, stop waiting
             if j not in self.ue_keys:
                 self.members.discard(j)
@@ -150,12 +157,14 @@ class JointSharing:
         core = self.core
         if (core.phase is not ctl.Phase.ADAPTING or self.ue_keys.get(i) != (request.boot_id, msg.adaptation_id)
                 or msg.trial != core.trial or i in self.bits):
+            self.members.add(i)  # heard again (e.g. after it was dropped as silent): invited next time
             core.counters.stale_feedback += 1
             self.node.counters["rejected"] += 1
             self.node._answer(request, Nack(NackCode.STALE, "feedback for a trial that is not running"), now)
             return
         self.bits[i] = msg
         self.held[i] = request
+        self.node._disarm_watchdog(i)  # its bit is in: it waits, silent, for the others'
         if len(self.bits) < len(self.ue_keys):
             self.node._end_turn(now)  # the others' bits are still to come
             return
@@ -190,13 +199,63 @@ class JointSharing:
             boot, aid = self.ue_keys[i]
             node.link.send_reply(request, controller_reply(replace(action, adaptation=(boot, aid)),
                                                            self.core.num_states), now)
+            if type(action) is loop.AnnounceTrial:
+                node._arm_watchdog(now, i)  # its bit for this trial is due
         if type(action) is loop.EndAdaptation:
+            node._disarm_watchdog()
             self.ue_keys = {}
             node.save_kept()
             queued, self.next_up = self.next_up, []
             for request in queued:
                 node._turn(lambda t, r=request: self._trigger(r, t), now)
         node._end_turn(now)
+
+    # --- a silent UE -----------------------------------------------------------------------------------
+
+    def ue_silent(self, i: int, now: float) -> None:
+        """UE ``i``'s watchdog expired: drop it from this adaptation (or from the gathering) only."""
+        self.node._turn(lambda t: self._drop(i, t), now)
+
+    def _drop(self, i: int, now: float) -> None:
+        node, core = self.node, self.core
+        if i in node._watch:  # heard again meanwhile (its watchdog re-armed)
+            node._end_turn(now)
+            return
+        if self.gathering and i in self.members and i not in self.ue_keys:
+            # promised to join and never did: stop waiting for it
+            self.members.discard(i)
+            self.counters["left"] += 1
+            self._start_if_gathered(now)
+            return
+        if core.phase is not ctl.Phase.ADAPTING or i not in self.ue_keys:
+            node._end_turn(now)
+            return
+        node.counters["ue_timeouts"] += 1
+        self.counters["dropped"] += 1
+        node.emit(Log("warning", "ue_silent_dropped_from_adaptation", {
+            "instance": i, "after_s": node.ue_timeout_s, "trial": core.trial, "left": len(self.ue_keys) - 1}))
+        del self.ue_keys[i]
+        self.held.pop(i, None)
+        self.bits.pop(i, None)
+        self.members.discard(i)  # invited again once it is heard from
+        if not self.ue_keys:  # no UE left in it: end it, the kept configuration shown again
+            self.bits, self.held = {}, {}
+            node._abort(now, lambda t: self._ended_empty(t))
+            return
+        if self.bits and len(self.bits) == len(self.ue_keys):  # the others' bits are all in: decide
+            worse, above = joint_bit(self.rule, {j: self.bits[j] for j in self.ue_keys})
+            self.bits = {}
+            self._decide(core.handle(loop.BitReceived((0, self.key), core.trial, worse, above)), now)
+            return
+        node._end_turn(now)
+
+    def _ended_empty(self, now: float) -> None:
+        self.ue_keys = {}
+        self.node.save_kept()
+        queued, self.next_up = self.next_up, []
+        for request in queued:
+            self.node._turn(lambda t, r=request: self._trigger(r, t), now)
+        self.node._end_turn(now)
 
     def _failed(self, error: BaseException, now: float) -> None:
         node = self.node

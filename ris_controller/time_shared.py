@@ -11,8 +11,16 @@ UE outside its slot waits for its slot. A trial announced near the end of a slot
 the UE's next slot: its sounder measures only in its own slots (channel_emulator/lanes.py), when
 the RIS shows that UE's candidate again.
 
+A UE silent mid-adaptation (its watchdog, ``controller.ue_timeout_s``: longer than a frame, as a
+UE waits up to a frame for its next slot) ends its own adaptation only and has its slots
+released: at its slot's start nothing switches (the RIS keeps what it shows, no switching time is
+charged for a UE that is not there) until it is heard again; then its slots are its own again,
+from the next request it sends (a stale Feedback, answered ``Nack(STALE)``, ends its adaptation
+on its side, and it resumes).
+
 Counters: slots begun, switches (slots whose configuration differed from the one shown) and the
-time they took (``switching_s``: from the switch's Apply to the RIS's answer).
+time they took (``switching_s``: from the switch's Apply to the RIS's answer); ``released``
+(UEs timed out), ``released_slots`` (slots not switched to) and ``returned``.
 """
 
 from __future__ import annotations
@@ -20,6 +28,11 @@ from __future__ import annotations
 from collections import deque
 
 import numpy as np
+
+from ris_core.node import loop
+from ris_core.node.commands import Log
+
+from . import core as ctl
 
 __all__ = ["TimeShared"]
 
@@ -41,7 +54,9 @@ class TimeShared:
         self.origin: float | None = None
         self.slot = 0  # slots begun since the origin
         self.waiting: dict[int, deque] = {i: deque() for i in self.order}
-        self.counters = {"slots": 0, "switches": 0, "switching_s": 0.0, "deferred": 0,
+        self.released: set[int] = set()  # UEs timed out mid-adaptation: their slots are not switched to
+        self.counters = {"slots": 0, "switches": 0, "switching_s": 0.0, "deferred": 0, "released": 0,
+                         "released_slots": 0, "returned": 0,
                          "slots_of": {str(i): 0 for i in self.order}, "served_of": {str(i): 0 for i in self.order}}
         # when each UE's requests were served (for the tests' slot accounting): (instance, now)
         self.served: list[tuple[int, float]] = []
@@ -63,6 +78,11 @@ class TimeShared:
         if i not in self.waiting:
             self.node.link.decline(request)
             return
+        if i in self.released:  # back: its slots are its own again
+            self.released.discard(i)
+            self.counters["returned"] += 1
+            if i == self.current:  # in its own slot, which was not switched to: switch now
+                self.node._turn(lambda t: self._switch(i, t), now)
         if i == self.current:
             self._serve(request, now)
         else:
@@ -87,10 +107,34 @@ class TimeShared:
         self.counters["slots_of"][str(j)] += 1
         self.node.set_timer(_SLOT, self.origin + (self.slot + 1) * self.slot_s, self._boundary)
         self.current = j
+        if j in self.released:
+            self.counters["released_slots"] += 1  # nobody to switch to: the RIS keeps what it shows
+            return
         self.node._turn(lambda t: self._switch(j, t), now)
         queued, self.waiting[j] = self.waiting[j], deque()
         for request in queued:
             self._serve(request, now)
+
+    def ue_silent(self, i: int, now: float) -> None:
+        """UE ``i``'s watchdog expired: end its adaptation (its own core's) and release its slots."""
+        self.node._turn(lambda t: self._release(i, t), now)
+
+    def _release(self, i: int, now: float) -> None:
+        node = self.node
+        core = self.cores.get(i)
+        if i in node._watch or core is None or core.phase is not ctl.Phase.ADAPTING:
+            node._end_turn(now)  # heard again meanwhile, or nothing of it to end
+            return
+        node.counters["ue_timeouts"] += 1
+        self.counters["released"] += 1
+        self.released.add(i)
+        node.emit(Log("warning", "ue_silent_slots_released", {"instance": i, "after_s": node.ue_timeout_s,
+                                                               "trial": core.trial}))
+        if node.core is core:  # in its slot: show its kept configuration again, as one UE's controller
+            node._abort(now, node._end_turn)
+        else:  # its next slot would show what it keeps: nothing to show now
+            core.handle(loop.Abort())
+            node._end_turn(now)
 
     def _switch(self, j: int, now: float) -> None:
         node = self.node

@@ -1,0 +1,167 @@
+"""Several UEs, one of them silent mid-adaptation (issue 30, item 7), on the in-process net's
+virtual clock: the controller's watchdog is per UE instance, so a silent UE ends only its own
+part. Under ``joint`` the others go on without its bit; under ``time_shared`` its adaptation
+ends, its slots are released after ``controller.ue_timeout_s`` and given back once it returns."""
+
+from __future__ import annotations
+
+import copy
+
+from channel_emulator.core import Clock, EmulatorCore, EmulatorTimings, Motion
+from channel_emulator.lanes import SlotWindows
+from channel_emulator.node import EmulatorNode
+from channel_emulator.sounder import EmulatedSounder
+from ris_controller.core import build_controller
+from ris_controller.node import ControllerNode
+from ris_core.config import validate_config
+from ris_core.model.signal_model import SignalModel, layout_from_config
+from ris_core.model.ues import ue_specs
+from ris_core.net.protocol import FinishReason, Role
+from ris_core.node import loop
+from ris_core.node.local import LocalNet
+from ue_agent.mobile import MovingUeCore
+from ue_agent.node import Pacing, UeNode
+
+TIMEOUT_S = 0.5  # longer than a time-shared frame (3 x 0.1 s), as controller.ue_timeout_s must be
+UES = [{"id": "a", "points_m": [[0.34, 0.0, 0.0], [0.92, 0.9, 0.0]], "speed_m_s": 0.3, "threshold_dbm": -55.0},
+       {"id": "b", "points_m": [[0.92, 0.0, 0.0], [0.34, 0.9, 0.0]], "speed_m_s": 0.3, "threshold_dbm": -55.0},
+       {"id": "c", "points_m": [[0.63, 0.9, 0.0], [0.63, 0.0, 0.0]], "speed_m_s": 0.3, "threshold_dbm": -55.0}]
+
+
+def _cfg(sharing: str) -> dict:
+    return validate_config({
+        "scan": {"mode": "continuous", "hold_period_s": 0.01, "speed_m_s": 0.3},
+        "experiment": {"thresholds_dbm": [-55.0], "algorithms": ["algorithm1"]},
+        "controller": {"max_trials": 40, "sharing": sharing, "slot_s": 0.1, "ue_timeout_s": TIMEOUT_S},
+        "network": {"require_auth": False}, "ues": copy.deepcopy(UES)})
+
+
+class Faulty:
+    """run_multi_ue's nodes (ris_testbed/in_process.py), with a finite UE watchdog and a UE that
+    can be silenced (its node stops taking events and timers, as a killed process) and revived."""
+
+    def __init__(self, cfg) -> None:
+        layout = layout_from_config(cfg)
+        model = SignalModel.from_config(cfg, layout=layout)
+        timings = EmulatorTimings.from_config(cfg)
+        hold = float(cfg["scan"]["hold_period_s"])
+        specs = ue_specs(cfg)
+        self.net = net = LocalNet(ordered=True)
+        lanes = {s["instance"]: EmulatorCore(model, EmulatedSounder(model.noise_mw, cfg["sounder"]["samples"],
+                                                                    s["sounder_seed"]), timings,
+                                             Motion(s["trajectory"], hold, Clock.WALL)) for s in specs}
+        ctl = cfg["controller"]
+        windows = cores = None
+        if ctl["sharing"] == "time_shared":
+            windows = SlotWindows(sorted(lanes), ctl["slot_s"], 2.0 * (timings.switching_time_s + timings.link_latency_s))
+            cores = {s["instance"]: build_controller(cfg, layout, instance=s["instance"]) for s in specs}
+        core = cores[0] if cores else build_controller(cfg, layout)
+        self.emulator = EmulatorNode(net.link(Role.EMULATOR, ("emulator", 1)), lanes[0], lanes=lanes, windows=windows)
+        fresh = [core]
+        self.controller = ControllerNode(
+            net.link(Role.CONTROLLER, ("controller", 2)), core, rebuild=fresh.pop, ue_timeout_s=ctl["ue_timeout_s"],
+            emulator_address=("emulator", 1), peer_timeout_s=float("inf"), rto_s=0.0, sharing=ctl["sharing"],
+            joint_rule=ctl["joint_rule"], ues=tuple(lanes), slot_s=ctl["slot_s"], cores=cores)
+        self.ues = {}
+        for s in specs:
+            i = s["instance"]
+            ue_core = MovingUeCore.from_config(s["trajectory"], float(s["threshold_dbm"]), cfg["scan"])
+            self.ues[i] = UeNode(net.link(Role.UE, ("ue", 100 + i), instance=i), ue_core,
+                                 controller_address=("controller", 2), peer_timeout_s=float("inf"), rto_s=0.0,
+                                 run_id=1, num_states=core.num_states, pacing=Pacing.SENSOR, hold_period_s=hold,
+                                 emulator_address=("emulator", 1), sensor_emulated=True, positioner_emulated=True)
+        for node in (self.emulator, self.controller, *self.ues.values()):
+            net.add(node)
+        for node in self.ues.values():
+            node.start(0.0)
+        self.trials: dict[int, list] = {i: [] for i in self.ues}  # (time, adaptation, trial) of each trial row
+        self.now = 0.0
+        self.silenced: dict[int, tuple] = {}
+
+    def silence(self, i: int) -> None:
+        node = self.ues[i]
+        self.silenced[i] = (node.process, node.get_timer, node.handle_timer)
+        node.process = lambda now: None
+        node.get_timer = lambda: None
+        node.handle_timer = lambda now: None
+
+    def revive(self, i: int) -> None:
+        node = self.ues[i]
+        node.process, node.get_timer, node.handle_timer = self.silenced.pop(i)
+        self.net.ready.add(node.link)  # what arrived while it was silent is taken now
+
+    def run(self, on_sample=None) -> None:
+        instance_of = {node: i for i, node in self.ues.items()}
+
+        def carry_out(node, cmd) -> None:
+            i = instance_of.get(node)
+            if type(cmd) is loop.RecordSample:
+                if cmd.phase == "trial":
+                    self.trials[i].append((cmd.t_s, node.core.adaptation_id, cmd.trial))
+                if on_sample is not None:
+                    on_sample(i, cmd)
+
+        def done() -> bool:
+            return all(n.stopped is not None or i in self.silenced for i, n in self.ues.items())
+
+        self.now = self.net.run(0.0, done, carry_out)
+        for node in (*self.ues.values(), self.controller, self.emulator):
+            assert node.stopped is None or node.stopped[1] is None, node.stopped
+
+
+def test_joint_a_silent_ue_is_dropped_from_the_adaptation_and_the_others_go_on_without_its_bit():
+    tb = Faulty(_cfg("joint"))
+    killed = {}
+
+    def on_sample(i, rec) -> None:
+        # UE 2 dies right after measuring trial 2 of the first joint adaptation it joined (its
+        # bit for trial 2 is sent; it never answers trial 3)
+        if i == 2 and rec.phase == "trial" and rec.trial == 2 and not killed:
+            killed["at"] = rec.t_s
+            tb.silence(2)
+
+    tb.run(on_sample)
+    assert killed, "UE 2 never took part in a joint trial"
+    sharing = tb.controller.sharing
+    assert sharing.counters["dropped"] == 1 and tb.controller.counters["ue_timeouts"] == 1
+    assert tb.ues[0].stopped == (0, None) and tb.ues[1].stopped == (0, None)  # the others' scans completed
+    # the adaptation it was dropped from went on for the others: trial 3 (whose bit UE 2 never
+    # sent) was decided without it once its watchdog ran out, and trial 4 of the same adaptation
+    # followed; UE 2 measured nothing after it died
+    for i in (0, 1):
+        rows = [(t, a, trial) for t, a, trial in tb.trials[i] if t > killed["at"]]
+        (t3, a3, trial3), (t4, a4, trial4) = rows[:2]
+        assert (trial3, trial4) == (3, 4) and a3 == a4
+        assert TIMEOUT_S <= t4 - t3 < TIMEOUT_S + 0.05
+    assert max(t for t, _, _ in tb.trials[2]) == killed["at"]
+
+
+def test_time_shared_a_silent_ue_releases_its_slots_and_gets_them_back_when_it_returns():
+    tb = Faulty(_cfg("time_shared"))
+    state = {}
+    sharing = tb.controller.sharing
+
+    def on_sample(i, rec) -> None:
+        if i == 1 and rec.phase == "trial" and "killed" not in state:  # UE 1 dies mid-adaptation
+            state["killed"] = rec.t_s
+            state["switches"] = sharing.counters["slots_of"]["1"]
+            tb.silence(1)
+        if "killed" in state and "revived" not in state and sharing.counters["released_slots"] >= 2:
+            state["revived"] = rec.t_s  # two of its slots went by unswitched: it comes back
+            state["served_before"] = sharing.counters["served_of"]["1"]
+            tb.revive(1)
+
+    tb.run(on_sample)
+    assert "killed" in state and "revived" in state
+    c = sharing.counters
+    assert c["released"] == 1 and tb.controller.counters["ue_timeouts"] == 1 and c["returned"] == 1
+    assert state["revived"] - state["killed"] >= TIMEOUT_S  # released only after the timeout
+    assert c["released_slots"] >= 2
+    # back: it resumed (its stale bit refused, its adaptation ended on its side) and completed its scan,
+    # served in its own slots again
+    assert all(n.stopped == (0, None) for n in tb.ues.values())
+    assert c["served_of"]["1"] > state["served_before"]
+    assert tb.ues[1].counters["controller_nacks"] >= 1
+    # the others never waited for it: each adapted in its slots while it was away
+    away = [trial for i in (0, 2) for t, _, trial in tb.trials[i] if state["killed"] < t < state["revived"]]
+    assert away
