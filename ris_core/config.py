@@ -546,6 +546,13 @@ def _check_multi_ue(cfg: dict, given: Mapping) -> None:
             raise ConfigError(f"ues: two daemons share the address {a[0]}:{a[1]}")
     for key, spec in SHARING_SCHEMA.items():
         cfg["controller"].setdefault(key, spec.default)
+    ctl = cfg["controller"]
+    frame_s = len(ues) * ctl["slot_s"]
+    if ctl["sharing"] == "time_shared" and len(ues) > 1 and ctl["ue_timeout_s"] <= frame_s:
+        # a UE told to measure waits up to a frame for its next slot: that is no silence
+        raise ConfigError(f"controller.ue_timeout_s: {ctl['ue_timeout_s']:g} s is not longer than a time-shared frame "
+                          f"({len(ues)} UEs x controller.slot_s {ctl['slot_s']:g} s): every UE would time out waiting "
+                          "for its slot")
 
 
 def ue_addresses(cfg: Mapping) -> list[tuple[str, int]]:

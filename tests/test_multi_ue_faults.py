@@ -165,3 +165,19 @@ def test_time_shared_a_silent_ue_releases_its_slots_and_gets_them_back_when_it_r
     # the others never waited for it: each adapted in its slots while it was away
     away = [trial for i in (0, 2) for t, _, trial in tb.trials[i] if state["killed"] < t < state["revived"]]
     assert away
+
+
+def test_time_shared_ue_timeout_must_outlast_a_frame():
+    import pytest
+
+    from ris_core.errors import ConfigError
+
+    doc = {"scan": {"mode": "continuous"}, "network": {"require_auth": False}, "ues": copy.deepcopy(UES),
+           "controller": {"sharing": "time_shared", "slot_s": 0.2, "ue_timeout_s": 0.6}}
+    with pytest.raises(ConfigError, match=r": controller.ue_timeout_s: 0.6 s is not longer than a time-shared frame "
+                                          r"\(3 UEs x controller.slot_s 0.2 s\)"):
+        validate_config(copy.deepcopy(doc))
+    doc["controller"]["ue_timeout_s"] = 0.7
+    assert validate_config(copy.deepcopy(doc))["controller"]["ue_timeout_s"] == 0.7
+    doc["controller"].update(sharing="joint", ue_timeout_s=0.6)  # no slots to wait for
+    assert validate_config(doc)["controller"]["ue_timeout_s"] == 0.6
