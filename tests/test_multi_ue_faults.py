@@ -181,3 +181,93 @@ def test_time_shared_ue_timeout_must_outlast_a_frame():
     assert validate_config(copy.deepcopy(doc))["controller"]["ue_timeout_s"] == 0.7
     doc["controller"].update(sharing="joint", ue_timeout_s=0.6)  # no slots to wait for
     assert validate_config(doc)["controller"]["ue_timeout_s"] == 0.6
+
+
+class _ByHand:
+    """A UE the test plays: its link's events stay for the test to take."""
+
+    def __init__(self, link) -> None:
+        self.link = link
+
+    def process(self, now: float) -> None:
+        pass
+
+    def next_command(self):
+        return None
+
+    def get_timer(self):
+        return None
+
+
+def _controller_alone(sharing: str = "joint"):
+    """The controller and emulator nodes of two UEs on a LocalNet, the UEs played by hand (bare
+    links: what the controller sends them piles up in their events)."""
+    cfg = _cfg(sharing)
+    layout = layout_from_config(cfg)
+    model = SignalModel.from_config(cfg, layout=layout)
+    net = LocalNet(ordered=True)
+    core = build_controller(cfg, layout)
+    emulator = EmulatorNode(net.link(Role.EMULATOR, ("emulator", 1)),
+                            EmulatorCore(model, EmulatedSounder(model.noise_mw, 1, 1)))
+    ctl = ControllerNode(net.link(Role.CONTROLLER, ("controller", 2)), core, rebuild=[core].pop, ue_timeout_s=TIMEOUT_S,
+                         emulator_address=("emulator", 1), peer_timeout_s=float("inf"), rto_s=0.0, sharing=sharing,
+                         ues=(0, 1))
+    net.add(emulator)
+    net.add(ctl)
+    ues = [net.link(Role.UE, ("ue", 100 + i), boot_id=7 + i, instance=i) for i in (0, 1)]
+    for link in ues:
+        net.add(_ByHand(link))
+
+    def step(now: float) -> list:
+        net.run(now, lambda: True, lambda node, cmd: None)
+        return ues
+
+    return net, ctl, ues, step
+
+
+def _taken(link) -> list:
+    out = []
+    while (ev := link.next_event()) is not None:
+        out.append(ev)
+    return out
+
+
+def test_joint_waits_for_the_trigger_an_invite_reply_names_even_when_the_reply_comes_first():
+    from ris_core.net.protocol import Invite, InviteReply, RunStarted, StartRun, TrialReady, Trigger
+
+    net, ctl, (ue0, ue1), step = _controller_alone()
+    for link in (ue0, ue1):
+        link.send_request(("controller", 2), StartRun(1), 0.0)
+    step(0.0)
+    assert all(type(ev.message) is RunStarted for link in (ue0, ue1) for ev in _taken(link))
+    ue0.send_request(("controller", 2), Trigger(1), 0.01)
+    step(0.01)
+    invite = [ev for ev in _taken(ue1)]
+    assert len(invite) == 1 and type(invite[0].message) is Invite
+    # over UDP the reply may overtake UE 1's Trigger: it names adaptation 5, so the controller waits for it
+    ue1.send_reply(invite[0], InviteReply(5), 0.02)
+    step(0.02)
+    assert _taken(ue0) == [] and ctl.sharing.gathering
+    ue1.send_request(("controller", 2), Trigger(5), 0.03)
+    step(0.03)
+    first = [ev.message for link in (ue0, ue1) for ev in _taken(link)]
+    assert [type(m) for m in first] == [TrialReady, TrialReady] and [m.adaptation_id for m in first] == [1, 5]
+    assert [m.trial for m in first] == [1, 1] and set(ctl.sharing.ue_keys) == {0, 1}
+
+
+def test_joint_starts_without_a_ue_that_answers_it_will_not_join_or_never_sends_its_trigger():
+    from ris_core.net.protocol import InviteReply, StartRun, TrialReady, Trigger
+
+    net, ctl, (ue0, ue1), step = _controller_alone()
+    for link in (ue0, ue1):
+        link.send_request(("controller", 2), StartRun(1), 0.0)
+    step(0.0)
+    _taken(ue0), _taken(ue1)
+    ue0.send_request(("controller", 2), Trigger(1), 0.01)
+    step(0.01)
+    (invite,) = _taken(ue1)
+    ue1.send_reply(invite, InviteReply(0), 0.02)  # its scan is over: it will not join
+    step(0.02)
+    (ready,) = _taken(ue0)
+    assert type(ready.message) is TrialReady and ready.message.trial == 1 and set(ctl.sharing.ue_keys) == {0}
+    assert ctl.sharing.counters["left"] == 1
