@@ -5,6 +5,9 @@
 #   ris-testbed simulate --config deploy/multi-ue.yaml --out out/multi-ue
 # timeline.csv has one row per measurement of each UE, with its ue_id; summary.json's `ues` block
 # has each UE's outage, median and p10 power beside its own oracle (the exact optimum on its path).
+# With the daemons: one channel-emulator and one ris-controller serve every UE listed, and each UE
+# is its own process, `ue-agent --config deploy/multi-ue.yaml --ue agv1 --out out/agv1` (its path,
+# threshold and port from its entry; its timeline.csv ends with a ue_id column, as simulate's).
 scan:
   mode: continuous
   hold_period_s: 0.01

@@ -99,3 +99,36 @@ def test_three_ue_agents_over_udp_each_record_their_own_rows(tmp_path, sharing):
         log = (tmp_path / "logs" / f"ue_{ue}.log").read_text()
         assert "Traceback" not in log
     assert "Traceback" not in (tmp_path / "logs" / "controller.log").read_text()
+
+
+def test_a_ue_agent_killed_mid_run_costs_the_others_nothing_but_its_part(tmp_path):
+    """Joint sharing on the wall clock: one ue-agent is killed while the controller adapts; the
+    other two complete (its bit is dropped after controller.ue_timeout_s, or it is counted out
+    when its invitation goes unanswered), and the killed one's directory holds only its own rows."""
+    path, cfg = multi_config(tmp_path, clock="wall", share=0.5)
+    doc = load_config(path)
+    doc["controller"]["ue_timeout_s"] = 0.5
+    path = run_config({k: v for k, v in doc.items()}, tmp_path / "run.yaml")
+    names = {u["id"]: f"ue_{u['id']}" for u in cfg["ues"]}
+    for name in names.values():
+        procs.DAEMONS.setdefault(name, "ue_agent.daemon")
+    d = DaemonSet(path, tmp_path / "logs")
+    with d:
+        d.start("emulator")
+        d.start("controller")
+        for ue, name in names.items():
+            d.start(name, "--ue", ue, "--out", str(tmp_path / ue))
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:  # until an adaptation runs (every UE takes part in joint)
+            if status(path, ("controller",))["controller"].get("state") == "adapting":
+                break
+        d.kill("ue_hand")
+        codes = {ue: d.wait(names[ue], 120) for ue in ("agv1", "agv2")}
+        controller = status(path, ("controller",))["controller"]
+    assert codes == {"agv1": 0, "agv2": 0}
+    sharing = controller["sharing"]
+    assert controller["ue_timeouts"] + sharing["left"] >= 1  # the killed UE was counted out, one way or the other
+    for ue in ("agv1", "agv2"):
+        assert {r["ue_id"] for r in rows(tmp_path / ue / "timeline.csv")} == {ue}
+    hand = tmp_path / "hand" / "timeline.csv"
+    assert not hand.exists() or {r["ue_id"] for r in rows(hand)} <= {"hand"}
