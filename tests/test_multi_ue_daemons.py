@@ -132,3 +132,24 @@ def test_a_ue_agent_killed_mid_run_costs_the_others_nothing_but_its_part(tmp_pat
         assert {r["ue_id"] for r in rows(tmp_path / ue / "timeline.csv")} == {ue}
     hand = tmp_path / "hand" / "timeline.csv"
     assert not hand.exists() or {r["ue_id"] for r in rows(hand)} <= {"hand"}
+
+
+def test_a_ue_agent_whose_ues_differ_from_the_daemons_is_refused_in_one_line(tmp_path):
+    """The UEs' list is part of the experiment StartRun carries: an agent started with another
+    path for its UE is refused by the emulator and the controller (exit 2, nothing recorded)."""
+    path, cfg = multi_config(tmp_path)
+    other = {k: v for k, v in load_config(path).items() if not k.startswith("_")}
+    other["ues"][0]["points_m"][1][0] += 0.05  # agv1 drives elsewhere in the agent's copy only
+    ports = {n: other["network"][n]["port"] for n in ("emulator", "controller", "ue_agent", "tool")}
+    other_path = run_config(validate_config(other, "<test>"), tmp_path / "other.yaml", ports=ports)
+    procs.DAEMONS.setdefault("ue_agv1", "ue_agent.daemon")
+    d = DaemonSet(path, tmp_path / "logs")
+    with d:
+        d.start("emulator")
+        d.start("controller")
+        d.config_path = other_path  # this agent reads the other file
+        d.start("ue_agv1", "--ue", "agv1", "--out", str(tmp_path / "agv1"))
+        code = d.wait("ue_agv1", 60)
+    log = (tmp_path / "logs" / "ue_agv1.log").read_text()
+    assert code == 2 and "differs from the ue-agent's in" in log and "Traceback" not in log
+    assert not (tmp_path / "agv1" / "timeline.csv").exists() or not rows(tmp_path / "agv1" / "timeline.csv")

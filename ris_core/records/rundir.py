@@ -125,6 +125,12 @@ def experiment_digests(cfg: Mapping) -> tuple[int, ...]:
     continuous = cfg.get("scan", {}).get("mode", "stop_and_go") == "continuous"
     if not continuous:
         keys["scan"] = {"mode": cfg.get("scan", {}).get("mode", "stop_and_go")}
+    if "ues" in keys:
+        # several UEs (issue 30): the UEs' paths, thresholds and seeds are what the emulator's lanes
+        # and the controller's sharing serve, so a ue-agent whose list differs is refused by both
+        # (without ues: the digests are today's)
+        keys["scan"] = {"scan": keys["scan"], "ues": keys["ues"]}
+        keys["controller"] = {"controller": keys["controller"], "ues": keys["ues"]}
     return tuple(_digest(keys[s]) if s in keys else 0 for s in EXPERIMENT_SECTIONS)
 
 
