@@ -78,7 +78,9 @@ def lanes_from_config(cfg, core):
     ``simulate`` builds them (ris_testbed/in_process.py ``run_multi_ue``)."""
     if not cfg.get("ues"):
         return None, None
-    from ris_core.model.ues import ue_specs
+    from ris_core.model.ues import check_daemon_clock, ue_specs
+
+    check_daemon_clock(cfg)  # time-shared UEs: the wall clock only (ConfigError, exit 2)
 
     from .core import Clock, EmulatorCore, Motion
     from .sounder import EmulatedSounder

@@ -23,6 +23,7 @@ from ris_core.net.protocol import Role
 from ris_core.node.commands import ShowStates
 from ris_core.records.results import RecordError, write_json_atomic
 from ris_core.model.signal_model import layout_from_config
+from ris_core.model.ues import check_daemon_clock
 from ris_core.records.rundir import experiment_digests
 from ris_core.shell.daemon import Network, common_arguments, run_daemon, running_loop_name
 from ris_core.shell.interpreter import Interpreter
@@ -63,6 +64,7 @@ def state_writer(state_file: Path):
 
 
 async def serve(args, cfg, stop: asyncio.Event) -> int:
+    check_daemon_clock(cfg)  # several time-shared UEs: the wall clock only (ConfigError, exit 2)
     net = Network.from_config(cfg, "controller", args.peer)
     layout = layout_from_config(cfg)
     core = build_controller(cfg, layout)

@@ -84,7 +84,8 @@ def _run_three(tmp_path, path, cfg, timeout_s: float = 240.0):
 
 @pytest.mark.parametrize("sharing", ["joint", "time_shared"])
 def test_three_ue_agents_over_udp_each_record_their_own_rows(tmp_path, sharing):
-    path, cfg = multi_config(tmp_path, sharing=sharing)
+    # time-shared UEs run on the wall clock over UDP (check_daemon_clock); joint on the emulated one
+    path, cfg = multi_config(tmp_path, sharing=sharing, clock="wall" if sharing == "time_shared" else "emulated")
     codes, _, controller = _run_three(tmp_path, path, cfg)
     assert codes == {"agv1": 0, "agv2": 0, "hand": 0}
     if sharing == "joint":  # the other UEs were invited over UDP (an Invite, not a Hello) and joined
@@ -153,3 +154,16 @@ def test_a_ue_agent_whose_ues_differ_from_the_daemons_is_refused_in_one_line(tmp
     log = (tmp_path / "logs" / "ue_agv1.log").read_text()
     assert code == 2 and "differs from the ue-agent's in" in log and "Traceback" not in log
     assert not (tmp_path / "agv1" / "timeline.csv").exists() or not rows(tmp_path / "agv1" / "timeline.csv")
+
+
+@pytest.mark.parametrize("module", ["channel_emulator.daemon", "ris_controller.daemon", "ue_agent.daemon"])
+def test_time_shared_ues_on_the_emulated_clock_are_refused_by_every_daemon_in_one_line(tmp_path, module, capsys):
+    import importlib
+
+    path, _ = multi_config(tmp_path, sharing="time_shared", clock="emulated")
+    main = importlib.import_module(module).main
+    extra = ["--ue", "agv1", "--out", str(tmp_path / "agv1")] if module == "ue_agent.daemon" else []
+    ran = run_main(main, ["--config", str(path), *extra], capsys)
+    assert ran.returncode == 2 and ran.stderr.count("error:") == 1 and "Traceback" not in ran.stderr
+    assert "emulator.clock: emulated with controller.sharing: time_shared and 3 UEs" in ran.stderr
+    assert "set emulator.clock: wall" in ran.stderr and not (tmp_path / "agv1").exists()
