@@ -64,6 +64,7 @@ class EmulatorNode(Node):
         self.controller_address = controller_address
         self.experiment = experiment  # this daemon's StartRun digests (None: nothing compared)
         self._due = 0  # replies waiting for their done_at, each on a timer of its own
+        self._run_begun = False  # a UE's StartRun was accepted (time sharing's frame starts after it)
 
     @classmethod
     def from_config(cls, link, cfg, **kwargs) -> "EmulatorNode":
@@ -119,6 +120,7 @@ class EmulatorNode(Node):
             if differ:
                 return Nack(NackCode.WRONG_EXPERIMENT, f"its config differs from the ue-agent's in {', '.join(differ)}: "
                             "start every daemon with the same config"), now
+            self._run_begun = True
             return RunStarted(msg.run_id, 0), now
         if kind is not Apply and kind is not Measure and kind is not Move:
             return Nack(NackCode.UNSUPPORTED, f"{kind.__name__} is not served here"), now
@@ -150,8 +152,10 @@ class EmulatorNode(Node):
         refused, done = apply_everywhere(self.lanes, msg, now)
         if refused is not None:
             return Nack(NACK_OF_REFUSAL[refused.refusal], refused.text), now
-        if self.windows is not None and self.windows.origin is None:
-            self.windows.origin = done  # the run's first configuration shows: the frame starts
+        if self.windows is not None and self.windows.origin is None and self._run_begun:
+            # the run's first configuration shows: the frame starts, as the controller's does (not at
+            # the controller's own start, which shows its kept configuration before any UE is up)
+            self.windows.origin = done
         return Applied.echo(msg), done
 
     # --- what it shows ---------------------------------------------------------------------------

@@ -91,6 +91,13 @@ def test_three_ue_agents_over_udp_each_record_their_own_rows(tmp_path, sharing):
     if sharing == "joint":  # the other UEs were invited over UDP (an Invite, not a Hello) and joined
         assert controller["sharing"]["invitations"] > 0 and controller["sharing"]["joint_adaptations"] > 0
     assert controller["trials"] > 0
+    if sharing == "time_shared":
+        # a UE's slot holds several of its trials (the emulator's sounder windows start with the
+        # run, as the controller's frame does, not at the controller's own start)
+        gaps = [float(b["t_s"]) - float(a["t_s"]) for ue in codes
+                for a, b in zip(rows(tmp_path / ue / "timeline.csv"), rows(tmp_path / ue / "timeline.csv")[1:])
+                if a["phase"] == b["phase"] == "trial" and int(b["trial"]) == int(a["trial"]) + 1]
+        assert gaps and min(gaps) < cfg["controller"]["slot_s"]
     from ris_testbed.simulate_multi import MULTI_TIMELINE_COLUMNS
 
     for ue in codes:
