@@ -5,6 +5,10 @@
 #   ris-testbed simulate --config deploy/multi-ue.yaml --out out/multi-ue
 # timeline.csv has one row per measurement of each UE, with its ue_id; summary.json's `ues` block
 # has each UE's outage, median and p10 power beside its own oracle (the exact optimum on its path).
+# With the daemons: one channel-emulator and one ris-controller serve every UE listed, and each UE
+# is its own process, `ue-agent --config deploy/multi-ue.yaml --ue agv1 --out out/agv1` (its path,
+# threshold and port from its entry; its timeline.csv ends with a ue_id column, as simulate's).
+# time_shared with the daemons needs emulator.clock: wall (the controller's slots run on its clock).
 scan:
   mode: continuous
   hold_period_s: 0.01
