@@ -45,7 +45,9 @@ def test_ue_option_names_a_listed_ue_or_is_one_line_and_nothing_recorded(tmp_pat
     ran = run_main(ue_main, ["--config", str(path), "--out", str(out)], capsys)
     assert ran.returncode == 2 and "lists 3 UEs (agv1, agv2, hand)" in ran.stderr and "--ue ID" in ran.stderr
     assert not out.exists()  # refused before the run directory was touched
-    one = run_config(validate_config({k: v for k, v in cfg.items() if k != "ues"}, "<test>"), tmp_path / "one.yaml")
+    single = {k: v for k, v in cfg.items() if k != "ues"}  # and the sweep keys that only a ues: list has
+    single["experiment"] = {k: v for k, v in cfg["experiment"].items() if k not in ("ues_counts", "sharing_modes")}
+    one = run_config(validate_config(single, "<test>"), tmp_path / "one.yaml")
     ran = run_main(ue_main, ["--config", str(one), "--ue", "agv1", "--out", str(out)], capsys)
     assert ran.returncode == 2 and "has no ues: list" in ran.stderr and ran.stderr.count("\n") == 1
     assert not out.exists()
