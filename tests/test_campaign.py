@@ -24,6 +24,8 @@ from ris_testbed.campaign.point import METRICS, PointFile, point_summary
 from ris_testbed.cli import main
 from ris_testbed.simulate import run_simulation
 
+from daemon_harness import run_main
+
 BASE = {
     "scan": {"points": [3, 4]},
     "experiment": {"algorithms": ["algorithm1", "random_max"], "thresholds_dbm": [-62.0, -55.0],
@@ -144,14 +146,30 @@ def _stop(procs):
             p.wait()
 
 
-def test_external_scheduler_gives_the_same_summary_csv(local_run):
-    tmp, base, grid, _ = local_run
-    address, procs = _free_scheduler(tmp)
+@pytest.fixture(scope="module")
+def user_cluster(tmp_path_factory):
+    """The user's own Dask cluster (a scheduler and one worker, plain tcp on loopback), shared by
+    the tests that run `campaign --scheduler` in this process: each such run would otherwise pay a
+    Python start-up, Dask's import and a LocalCluster's worker processes before its first point.
+    The product never starts a scheduler of its own for --scheduler; the tests start this one as
+    a user would. The tests about the campaign process itself (a kill, Ctrl-C, the local cluster's
+    TLS, --workers) still run it as a command of its own."""
+    address, procs = _free_scheduler(tmp_path_factory.mktemp("cluster"))
     try:
-        res = _cli("campaign", "--config", str(base), "--grid", str(grid), "--out", str(tmp / "remote"),
-                   "--scheduler", address)
+        yield address
     finally:
         _stop(procs)
+
+
+def _campaign(capsys, address, *args: str):
+    """`ris-testbed campaign ARGS --scheduler ADDRESS` in this process, as the command line runs it."""
+    return run_main(main, ["campaign", *args, "--scheduler", address], capsys)
+
+
+def test_external_scheduler_gives_the_same_summary_csv(local_run, user_cluster, capsys):
+    tmp, base, grid, _ = local_run
+    address = user_cluster
+    res = _campaign(capsys, address, "--config", str(base), "--grid", str(grid), "--out", str(tmp / "remote"))
     assert res.returncode == 0, res.stderr
     assert f"Dask scheduler {address}" in res.stdout and "dashboard off" in res.stdout
     assert (tmp / "remote" / "summary.csv").read_bytes() == (tmp / "out" / "summary.csv").read_bytes()
@@ -160,7 +178,7 @@ def test_external_scheduler_gives_the_same_summary_csv(local_run):
     assert "docs/campaigns.md, section 'Security (TLS)'" in warning and address in warning
 
 
-def test_killed_campaign_resumes_with_only_the_missing_points(tmp_path):
+def test_killed_campaign_resumes_with_only_the_missing_points(tmp_path, user_cluster, capsys):
     # 8 points: killed once 3 are recorded, the other 5 computed by the rerun (each point takes
     # far longer than the 20 ms between looks, so the kill never comes after the last)
     total = 8
@@ -181,8 +199,8 @@ def test_killed_campaign_resumes_with_only_the_missing_points(tmp_path):
         proc.wait()
     before = {p.name: p.stat().st_mtime_ns for p in (out / "points").glob("*.parquet")}
     assert 3 <= len(before) < total and not (out / "summary.csv").exists()
-    res = _cli("campaign", "--config", str(base), "--grid", str(grid), "--out", str(out), "--workers", "1",
-               "--dashboard", "none")
+    # the reruns: on the user's cluster, in this process (the kill above is what needs a process)
+    res = _campaign(capsys, user_cluster, "--config", str(base), "--grid", str(grid), "--out", str(out))
     assert res.returncode == 0, res.stderr
     manifest = json.loads((out / "campaign.json").read_text())
     assert manifest["recorded_before"] == len(before) and manifest["computed"] == total - len(before)
@@ -191,23 +209,23 @@ def test_killed_campaign_resumes_with_only_the_missing_points(tmp_path):
     assert len(after) == total and all(after[n] == t for n, t in before.items())  # untouched
     assert pq.read_table(out / "campaign.parquet").num_rows == total * 8  # 4 baselines + 2 x 2 scans
     # a third run has nothing to compute
-    res = _cli("campaign", "--config", str(base), "--grid", str(grid), "--out", str(out), "--workers", "1",
-               "--dashboard", "none")
+    res = _campaign(capsys, user_cluster, "--config", str(base), "--grid", str(grid), "--out", str(out))
     assert res.returncode == 0 and f"{total} already recorded, 0 to compute" in res.stdout
 
 
-def test_a_failing_point_is_recorded_and_the_others_complete(tmp_path):
+def test_a_failing_point_is_recorded_and_the_others_complete(tmp_path, user_cluster, capsys, caplog):
     base = copy.deepcopy(BASE)
     base["experiment"]["algorithms"] = ["codebook"]
     base["experiment"]["thresholds_dbm"] = [-60.0]
     base["controller"] = {"codebook": {"disk_cache": False}}
     # a region behind the RIS validates as a config but the codebook refuses it when built
     b, g = _write(tmp_path, base, {"controller.codebook.region_m": [[], [[-0.5, -0.2], [0.0, 0.5], [0.0, 0.0]]]})
-    res = _cli("campaign", "--config", str(b), "--grid", str(g), "--out", str(tmp_path / "out"), "--workers", "1",
-               "--dashboard", "none")
+    res = _campaign(capsys, user_cluster, "--config", str(b), "--grid", str(g), "--out", str(tmp_path / "out"))
     assert res.returncode == 1, res.stderr
     assert "computed 2 points (1 failed)" in res.stdout
     assert "point_failed" in res.stderr and "Traceback" not in res.stderr  # one line, not Dask's traceback
+    # nor through Dask's client-side logging, which in this process does not write to this stderr
+    assert not [r for r in caplog.records if r.exc_info or "Traceback" in r.getMessage()]
     rows = pq.read_table(tmp_path / "out" / "campaign.parquet").to_pylist()
     failed = [r for r in rows if r["status"] == "failed"]
     assert len(failed) == 1 and "in front of the RIS" in failed[0]["error"]
@@ -279,7 +297,7 @@ def test_a_point_needs_no_network_key(tmp_path, monkeypatch):
     assert len(expand(load_config(b), load_grid(g), str(g))) == 6
 
 
-def test_a_point_file_holding_another_points_result_is_recomputed(local_run, tmp_path):
+def test_a_point_file_holding_another_points_result_is_recomputed(local_run, user_cluster, tmp_path, capsys):
     """A file named by one point's hash but holding another's (copied by hand) is no result: it
     is set aside, not overwritten, and the point is computed again (else seed 3 twice, no seed 1)."""
     import shutil
@@ -291,8 +309,7 @@ def test_a_point_file_holding_another_points_result_is_recomputed(local_run, tmp
     seed = {(p.values["experiment.seed"], p.values["scenario.impairments.phase_std_deg"]): p.hash for p in points}
     victim, other = PointFile(out, seed[(1, 0.0)]).path, PointFile(out, seed[(3, 0.0)]).path
     shutil.copyfile(other, victim)
-    res = _cli("campaign", "--config", str(base), "--grid", str(grid), "--out", str(out), "--workers", "1",
-               "--dashboard", "none")
+    res = _campaign(capsys, user_cluster, "--config", str(base), "--grid", str(grid), "--out", str(out))
     assert res.returncode == 0, res.stderr
     assert "5 already recorded, 1 to compute" in res.stdout
     assert f"{victim} holds point {seed[(3, 0.0)]}, not its name's" in res.stdout
@@ -383,7 +400,7 @@ def test_plot_draws_ci_bands(local_run, tmp_path):
     assert main(["campaign", "plot", str(tmp / "out"), "--x", "nope", "--y", "median_dbm"]) == 2
 
 
-def test_ctrl_c_is_one_line_and_exit_130_and_the_rerun_completes(tmp_path):
+def test_ctrl_c_is_one_line_and_exit_130_and_the_rerun_completes(tmp_path, user_cluster, capsys):
     base = copy.deepcopy(BASE)
     base["scan"]["points"] = [8, 8]
     # Four points: the interrupt comes once two are recorded, while the third (seconds of work on
@@ -415,7 +432,8 @@ def test_ctrl_c_is_one_line_and_exit_130_and_the_rerun_completes(tmp_path):
     assert err.strip().splitlines()[-1] == (f"ris-testbed campaign: interrupted: {recorded} of {points} points "
                                             f"recorded in {out}; the same command computes the rest")
     assert recorded < points
-    res = _cli(*args[3:])
+    # the rerun: on the user's cluster, in this process (the interrupt above is what needs a process)
+    res = _campaign(capsys, user_cluster, "--config", str(b), "--grid", str(g), "--out", str(out))
     assert res.returncode == 0 and f"{recorded} already recorded, {points - recorded} to compute" in res.stdout
 
 
@@ -469,7 +487,7 @@ def test_a_point_is_retried_once_then_recorded_failed(tmp_path):
     assert last["eta_s"] == 0.0 and last["points_per_min"] > 0
 
 
-def test_a_speed_sweep_of_continuous_scans_gives_outage_per_strategy_and_speed(tmp_path):
+def test_a_speed_sweep_of_continuous_scans_gives_outage_per_strategy_and_speed(tmp_path, user_cluster, capsys):
     """scan.speed_m_s in the grid (mobility's one speed key): every point's rows carry its
     summary's mobility block, equal to simulate's, and summary.csv its outage per speed."""
     base = {"scan": {"points": [2, 5], "step_m": 0.05, "origin_m": [0.6, 0.2, 0.0], "mode": "continuous"},
@@ -477,8 +495,7 @@ def test_a_speed_sweep_of_continuous_scans_gives_outage_per_strategy_and_speed(t
             "controller": {"max_trials": 10}, "network": {"require_auth": False}}
     grid = {"experiment.seed": [1, 2], "scan.speed_m_s": [0.1, 0.5]}
     b, g = _write(tmp_path, base, grid)
-    res = _cli("campaign", "--config", str(b), "--grid", str(g), "--out", str(tmp_path / "out"), "--workers", "2",
-               "--dashboard", "none")
+    res = _campaign(capsys, user_cluster, "--config", str(b), "--grid", str(g), "--out", str(tmp_path / "out"))
     assert res.returncode == 0, res.stderr
     points = expand(load_config(b), load_grid(g), str(g))
     for i, p in enumerate(points):
