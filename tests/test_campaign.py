@@ -169,6 +169,7 @@ def _campaign(capsys, address, *args: str):
 def test_external_scheduler_gives_the_same_summary_csv(local_run, user_cluster, capsys):
     tmp, base, grid, _ = local_run
     address = user_cluster
+    assert address.startswith("tcp://127.0.0.1:")  # a cluster without TLS, as the warning below says
     res = _campaign(capsys, address, "--config", str(base), "--grid", str(grid), "--out", str(tmp / "remote"))
     assert res.returncode == 0, res.stderr
     assert f"Dask scheduler {address}" in res.stdout and "dashboard off" in res.stdout
