@@ -127,7 +127,16 @@ def test_two_algorithms_add_comparison_figures(tmp_path: Path) -> None:
         assert_png(p)
 
 
-def test_single_threshold_skips_fig7_only(tmp_path: Path) -> None:
+def test_single_threshold_skips_fig7_only(tmp_path: Path, monkeypatch) -> None:
+    from ris_testbed import plots_base
+    from ris_testbed.figure_format import figure_path
+
+    def touch(fig, path, **kw):  # which figures are drawn is what this test reads: an empty file each
+        path = figure_path(path)
+        path.touch()
+        return path
+
+    monkeypatch.setattr(plots_base, "save_figure", touch)
     write_run(tmp_path, thresholds=[-65.0])
     paths = plots.plot_results(tmp_path)
     stems = [p.stem for p in paths]

@@ -59,8 +59,12 @@ def test_plot_ue_agent_run_with_model_power_writes_the_map(sim_run, tmp_path):
     assert (run / "figures" / "run_map.png").stat().st_size > 10_000
 
 
-def test_plot_hardware_run_without_power_dbm_maps_measured_dbm(sim_run, tmp_path):
+def test_plot_hardware_run_without_power_dbm_maps_measured_dbm(sim_run, tmp_path, monkeypatch):
+    from ris_testbed import plots
+
     _, sim, _, rows = sim_run
+    # which figures are drawn is what this test reads: built, not rendered (the test above renders the run's)
+    monkeypatch.setattr(plots, "_save", lambda fig, path, *args: _not_rendered(fig, path))
     run = tmp_path / "hw"
     _write_run(run, _agent_rows(rows), (sim / "config.yaml").read_text(), blank_power=True)
     written = {p.name for p in plot_results(run)}
@@ -75,8 +79,12 @@ def test_run_map_title_names_the_column_and_layout(sim_run, tmp_path, monkeypatc
     _, sim, _, rows = sim_run
     run = tmp_path / "hw"
     _write_run(run, _agent_rows(rows), (sim / "config.yaml").read_text(), blank_power=True)
+    from ris_testbed import plots_base
+
     titles = []
     real_save = plots._save
+    # the titles are what this test reads: save_titled names the layout in them, then writes no file
+    monkeypatch.setattr(plots_base, "save_figure", lambda fig, path, **kw: path)
 
     def save(fig, path, *args):
         out = real_save(fig, path, *args)
