@@ -129,10 +129,27 @@ def two_bit_run(tmp_path_factory):
     cfg["experiment"].update(algorithms=["all"], thresholds_dbm=[-50.0, -35.0])
     cfg["controller"]["max_trials"] = 40
     cfg["controller"]["codebook"].update(angle_step_deg=2.0, cache_dir=str(cache))
-    summary = run_simulation(cfg, out, plots=True)
+    from ris_testbed import plots
+
+    real_save = plots._save
+
+    def save(fig, path, *args):  # the two figures the test reads are rendered; the rest built only
+        if path.stem in RENDERED:
+            return real_save(fig, path, *args)
+        from ris_testbed.figure_format import figure_path
+
+        plots.plt.close(fig)
+        return figure_path(path)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(plots, "_save", save)
+        summary = run_simulation(cfg, out, plots=True)
     with (out / "results.csv").open() as f:
         rows = list(csv.DictReader(f))
     return out, summary, rows
+
+
+RENDERED = ("optimum_map", "gap_cdf")
 
 
 def test_two_bit_board_has_the_optimum_everywhere_and_nothing_beats_it(two_bit_run):
@@ -153,5 +170,5 @@ def test_two_bit_board_has_the_optimum_everywhere_and_nothing_beats_it(two_bit_r
             adapted |= e["triggered_share"] > 0
     assert adapted, "the thresholds must make the algorithms adapt"
     assert summary["baselines"]["mc"]["median_gap_to_optimum_db"] > 0
-    for name in ("optimum_map", "gap_cdf"):
+    for name in RENDERED:
         assert (out / "figures" / f"{name}.png").stat().st_size > 1000
