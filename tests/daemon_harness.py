@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import copy
 import csv
+from pathlib import Path
 
 from ris_core.config import DEFAULTS, validate_config
 from ris_testbed.procs import DaemonSet, run_config
@@ -27,10 +28,27 @@ def rows(path, strategy=None):
     return [r for r in out if strategy is None or r["strategy"] == strategy]
 
 
-def status(config_path, names=("emulator", "controller", "ue_agent")):
+_LOADED: dict = {}
+
+
+def loaded_config(config_path) -> dict:
+    """``load_config(config_path)``, parsed once per content of the file: the tests poll status
+    every few tens of milliseconds while they wait on a condition, and parsing and validating a
+    config costs about 17 ms of CPU each time, more than the status query itself. A test that
+    rewrites the file (new ports) gets the new content's config. Not to be modified."""
     from ris_core.config import load_config
 
-    return asyncio.run(query_status(load_config(config_path), names, timeout_s=2.0))
+    text = Path(config_path).read_bytes()
+    key = (str(config_path), text)
+    if key not in _LOADED:
+        if len(_LOADED) > 64:
+            _LOADED.clear()
+        _LOADED[key] = load_config(config_path)
+    return _LOADED[key]
+
+
+def status(config_path, names=("emulator", "controller", "ue_agent")):
+    return asyncio.run(query_status(loaded_config(config_path), names, timeout_s=2.0))
 
 
 def start_all(tmp_path, cfg, *ue_args, threshold=-50.0):
