@@ -12,8 +12,6 @@ from __future__ import annotations
 import asyncio
 import json
 import socket
-import subprocess
-import sys
 import time
 
 import pytest
@@ -217,17 +215,22 @@ def test_a_silent_controller_is_a_warning_then_ue_agent_exit_1_naming_its_addres
     assert "Traceback" not in log
 
 
-def test_status_command_prints_every_daemons_counters_and_state(tmp_path):
+def test_status_command_prints_every_daemons_counters_and_state(tmp_path, capsys):
+    from daemon_harness import run_main
+    from ris_testbed.cli import main as cli_main
+
     # 10 ms per measurement: the scan lasts long enough to be asked in the middle of it
     cfg = fast_config(points=(3, 3), max_trials=100, emulator={"measurement_time_s": 0.002})
     path = run_config(cfg, tmp_path / "run.yaml")
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "ris_testbed.cli", "status", "--config", str(path)]
+    # `ris-testbed status`, the command's main in this process (a query: no signal or process of
+    # its own matters), asked while the daemons run
+    cmd = ["status", "--config", str(path)]
     with DaemonSet(path, tmp_path / "logs") as d:
         start_three(d, out, -50.0)
         wait_positions(out, 1)
-        text = subprocess.run(cmd, capture_output=True, text=True, timeout=30)
-        js = subprocess.run([*cmd, "--json"], capture_output=True, text=True, timeout=30)
+        text = run_main(cli_main, cmd, capsys)
+        js = run_main(cli_main, [*cmd, "--json"], capsys)
         assert d.procs["ue_agent"].poll() is None, "the scan ended before status was asked"
     assert text.returncode == 0, text.stderr
     lines = text.stdout.splitlines()
