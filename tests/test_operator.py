@@ -255,7 +255,7 @@ def test_a_continuous_simulate_logs_its_progress_when_redirected(tmp_path):
     assert events[-1]["trials"] > 0 and events[-1]["adaptations"] > 0
 
 
-def test_each_command_alone_parses_as_in_the_whole_parser():
+def test_each_command_alone_parses_as_in_the_whole_parser(capsys):
     """A run builds only its own command's parser (ris_testbed.cli._COMMANDS names which module
     adds it): each module adds exactly the command the table says, and that command alone parses
     and helps as it does among all of them; --help, no command or an unknown one list them all."""
@@ -273,7 +273,10 @@ def test_each_command_alone_parses_as_in_the_whole_parser():
     assert cli._command_named(["--log-level=error", "fake-device", "lab"]) == "fake-device"
     for argv in (["--help"], [], ["nope"], ["--log-level"], ["-h", "demo"]):
         assert cli._command_named(argv) is None, argv
-    top = _cli("--help")
+    from daemon_harness import run_main
+
+    # the command line's main, in this process: what it prints and its exit status
+    top = run_main(cli.main, ["--help"], capsys)
     assert top.returncode == 0 and all(name in top.stdout for name in cli._COMMANDS)
-    wrong = _cli("nope")
+    wrong = run_main(cli.main, ["nope"], capsys)
     assert wrong.returncode == 2 and len(wrong.stderr.strip().splitlines()) == 1 and "demo" in wrong.stderr
