@@ -139,7 +139,9 @@ def test_jain_by_hand():
 
 
 @FAST
-@given(st.lists(st.floats(0, 1e3), min_size=1, max_size=8), st.floats(1e-12, 1e9))
+# values 0 or >= 1e-200 mW (-2000 dBm): a subnormal one times 1e-12 underflows to 0, which is a
+# different input, not a scale of the same one
+@given(st.lists(st.one_of(st.just(0.0), st.floats(1e-200, 1e3)), min_size=1, max_size=8), st.floats(1e-12, 1e9))
 def test_jain_in_its_range_and_scale_invariant(x, scale):
     j = jain_index(x)
     if max(x) == 0:
