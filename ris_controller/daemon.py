@@ -119,7 +119,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
                 await driver.close()
     if shell.error is not None:
         raise shell.error  # run_daemon: one line; a RIS that never answered exits 1, a disk 74
-    log.info("stopped", **node.core.counters.__dict__)
+    log.info("stopped", **node.core_counters().__dict__)
     return 0
 
 

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -404,11 +404,20 @@ class ControllerNode(Node):
 
     # --- what it shows --------------------------------------------------------------------------------
 
+    def core_counters(self) -> ctl.Counters:
+        """The run's counters: under time sharing each UE has its own core (only one is in force at
+        a time), so their sum; otherwise the one core's."""
+        cores = getattr(self.sharing, "cores", None)
+        if not cores:
+            return self.core.counters
+        return ctl.Counters(**{f.name: sum(getattr(c.counters, f.name) for c in cores.values())
+                               for f in fields(ctl.Counters)})
+
     def telemetry_state(self) -> dict:
         """What the live view shows of the controller: what the RIS shows (during a trial the
         candidate, so the elements where it differs from ``kept`` are the subgroup under trial)
         and what it keeps."""
-        c = self.core.counters
+        c = self.core_counters()
         shown = self.shown if self.shown is not None else self.core.applied
         return {"phase": self.core.phase.value, "trial": self.core.trial, "config_id": self.core.config_id,
                 "shown": states_text(shown), "kept": states_text(self.core.kept), "trials": c.trials,
@@ -416,7 +425,7 @@ class ControllerNode(Node):
                 "counters": endpoint_summary(self.link.counters)}
 
     def status(self) -> dict:
-        c = self.core.counters
+        c = self.core_counters()
         kept = self.core.kept
         return {
             "daemon": "ris-controller",

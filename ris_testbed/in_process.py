@@ -181,6 +181,7 @@ def run_multi_ue(
         if node.stopped is not None and node.stopped[1] is not None:
             raise RuntimeError(f"the in-process testbed stopped: {node.stopped[1]}") from node.stopped[1]
     counters = dict(getattr(ctl_node.sharing, "counters", {}))
+    counters["trials"] = ctl_node.status()["trials"]  # every UE's, as the daemon's status says
     if hasattr(ctl_node.sharing, "served"):
         counters["served"] = list(ctl_node.sharing.served)
         counters["origin_s"] = ctl_node.sharing.origin

@@ -183,6 +183,8 @@ def test_time_shared_ues_adapt_only_in_their_slots_and_pay_the_switching():
     assert counters["switches"] >= counters["slots"] - 2
     assert counters["switching_s"] >= counters["switches"] * 0.00625 - 1e-9
     assert counters["slots_of"]["0"] - counters["slots_of"]["1"] in (0, 1)
+    # the controller's status counts every UE's trials (each UE's core), not the core in force
+    assert counters["trials"] == sum(int(np.sum(per[i]["phase"] == "trial")) for i in order)
 
 
 def test_one_time_shared_ue_is_one_ue():
