@@ -46,6 +46,19 @@ class _PrecomputedPhasors:
         return getattr(self._core, name)
 
 
+def _once(controller: ControllerCore) -> Callable[[], ControllerCore]:
+    """The controller node's ``rebuild`` for an in-process testbed: its one run's fresh core (the
+    StartRun takes it), and never a second."""
+    fresh = [controller]
+
+    def rebuild() -> ControllerCore:
+        if not fresh:  # pragma: no cover - one StartRun per in-process run
+            raise RuntimeError("a second run on an in-process testbed")
+        return fresh.pop()
+
+    return rebuild
+
+
 def run_closed_loop(
     controller: ControllerCore,
     ue_core,
@@ -67,13 +80,7 @@ def run_closed_loop(
     net = LocalNet()
     em_core = emulator if phasors is None or not len(phasors) else _PrecomputedPhasors(emulator, phasors)
     emulator_node = EmulatorNode(net.link(Role.EMULATOR, _EMULATOR), em_core)
-    fresh = [controller]
-
-    def rebuild() -> ControllerCore:
-        if not fresh:  # pragma: no cover - one StartRun per in-process run
-            raise RuntimeError("a second run on an in-process testbed")
-        return fresh.pop()
-
+    rebuild = _once(controller)
     ctl_node = ControllerNode(net.link(Role.CONTROLLER, _CONTROLLER), controller, rebuild=rebuild,
                               ue_timeout_s=_NEVER_S, emulator_address=_EMULATOR, peer_timeout_s=_NEVER_S, rto_s=0.0)
     continuous = hasattr(ue_core, "trajectory")
@@ -141,13 +148,7 @@ def run_multi_ue(
         t = lanes[first].timings
         windows = SlotWindows(sorted(lanes), slot_s, 2.0 * (t.switching_time_s + t.link_latency_s))
     emulator_node = EmulatorNode(net.link(Role.EMULATOR, _EMULATOR), lanes[first], lanes=lanes, windows=windows)
-    fresh = [controller]
-
-    def rebuild() -> ControllerCore:
-        if not fresh:  # pragma: no cover - one run per in-process testbed
-            raise RuntimeError("a second run on an in-process testbed")
-        return fresh.pop()
-
+    rebuild = _once(controller)
     ctl_node = ControllerNode(net.link(Role.CONTROLLER, _CONTROLLER), controller, rebuild=rebuild,
                               ue_timeout_s=_NEVER_S, emulator_address=_EMULATOR, peer_timeout_s=_NEVER_S, rto_s=0.0,
                               sharing=sharing, joint_rule=joint_rule, ues=tuple(ue_cores), slot_s=slot_s, cores=cores)
