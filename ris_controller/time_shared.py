@@ -37,6 +37,7 @@ from . import core as ctl
 __all__ = ["TimeShared"]
 
 _SLOT = "time-shared slot"
+_SERVED_KEPT = 10_000
 
 
 class TimeShared:
@@ -58,8 +59,9 @@ class TimeShared:
         self.counters = {"slots": 0, "switches": 0, "switching_s": 0.0, "deferred": 0, "released": 0,
                          "released_slots": 0, "returned": 0,
                          "slots_of": {str(i): 0 for i in self.order}, "served_of": {str(i): 0 for i in self.order}}
-        # when each UE's requests were served (for the tests' slot accounting): (instance, now)
-        self.served: list[tuple[int, float]] = []
+        # when the last UE requests were served, (instance, now): the slot accounting a test reads;
+        # bounded, since a daemon serves two requests a trial for as long as it runs
+        self.served: deque[tuple[int, float]] = deque(maxlen=_SERVED_KEPT)
 
     def run_states(self, instance: int):
         return self.cores[instance].kept
