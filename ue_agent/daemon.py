@@ -169,6 +169,8 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         handlers = recorder.handlers() | device_handlers(sensor, positioner)
         shell = Interpreter(node, sock_owner, handlers, name="ue-agent")
         node.run_telemetry |= {"run_hash": recorder.run_hash, "out_dir": str(out), "algorithm": strategy}
+        if ue is not None:  # several UEs: the live view labels this one's marker and trace with its id
+            node.run_telemetry["ue_id"] = ue["id"]
         telemetry = telemetry_link(shell, net, "ue_agent", node.telemetry_state)
         if telemetry is not None:
             shell.handlers[Telemetry] = TelemetryEvents(telemetry)

@@ -339,6 +339,8 @@ _STATE = {
     # the ue-agent's run: which one (a new hash, or a new ue-agent process, is a new run in the
     # view), where it records, and whether it has ended ("running", "complete", "interrupted")
     "run_hash": _hex, "out_dir": _path_text, "algorithm": _text, "run_status": _text, "resumed_at": _count,
+    # several UEs (`ues:`): the UE's label; the wire header's instance tells the UEs apart
+    "ue_id": _text,
 }
 
 

@@ -35,7 +35,7 @@ from aiohttp import web
 from prometheus_client import CollectorRegistry, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 
-from ris_core.config import source_of
+from ris_core.config import source_of, ue_addresses
 from ris_core.shell.daemon import load_network_key
 from ris_core.errors import ConfigError
 from ris_core.log import get_logger
@@ -307,7 +307,15 @@ def _peers(cfg: Mapping) -> dict[str, tuple[str, int]]:
     from ris_testbed.status import targets
 
     net = cfg["network"]
-    return {n: (net[n]["host"], net[n]["port"]) for n in targets(dict(cfg)) if n in SOURCES}
+    peers = {n: (net[n]["host"], net[n]["port"]) for n in targets(dict(cfg)) if n in SOURCES}
+    if cfg.get("ues") and "ue_agent" in peers:  # several UEs: the first's ue-agent is where ues[0] says
+        peers["ue_agent"] = ue_addresses(cfg)[0]
+    return peers
+
+
+def _other_ues(cfg: Mapping) -> dict[int, tuple[str, int]]:
+    """Several UEs (`ues:`): each UE's ue-agent beyond the first, by instance (its index in ``ues:``)."""
+    return {i: addr for i, addr in enumerate(ue_addresses(cfg)) if i}
 
 
 class _Live:
@@ -338,9 +346,11 @@ class _Live:
         self.state = new_state(cfg)
         self.layout_doc = layout_document(cfg, mode="live") | {"generation": self.generation}
         self.peers = _peers(cfg)
+        self.other_ues = _other_ues(cfg)
         # The daemons' Hello is answered (by the endpoint core) at their configured addresses: it
         # tells them our boot, which their telemetry must name. Nothing else is served.
-        self.ep.serve(lambda request: None, {_ROLE[n]: a for n, a in self.peers.items()})
+        self.ep.serve(lambda request: None, {_ROLE[n]: a for n, a in self.peers.items()}
+                      | {(Role.UE, i): a for i, a in self.other_ues.items()})
 
     def follow(self) -> None:
         mtime = self._stat()
@@ -365,7 +375,8 @@ class _Live:
             # the sender's role (authenticated with the key) must be a configured daemon's, the
             # one the batch names as its source: one daemon cannot speak for another
             sender = next((n for n in self.peers if _ROLE[n] is ev.peer_role), "")
-            self.state.apply(ev.message.json, asyncio.get_running_loop().time(), sender=sender, boot=ev.boot_id)
+            self.state.apply(ev.message.json, asyncio.get_running_loop().time(), sender=sender, boot=ev.boot_id,
+                             instance=ev.instance)
 
     async def ping(self) -> None:
         """Greet each daemon (one Hello in flight per daemon at most): every ``PING_S`` until it
@@ -390,7 +401,8 @@ class _Live:
             if generation != self.generation:  # new daemons: greet them at once
                 generation = self.generation
                 last_ok.clear()
-            for name, addr in self.peers.items():
+            # every UE's ue-agent is greeted: each holds its telemetry until it has heard from us
+            for name, addr in (self.peers | {f"ue_agent:{i}": a for i, a in self.other_ues.items()}).items():
                 fut = in_flight.get(name)
                 if fut is not None and not fut.done():
                     continue

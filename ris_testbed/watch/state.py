@@ -13,6 +13,10 @@ goes up, the page redraws): its counters start from zero, each daemon's endpoint
 from what they were then (so a series only goes up within a run), and the run's identity (hash,
 out directory, algorithm, threshold, mode) is what that ue-agent says. A run is ``finished``
 once the ue-agent says it is done: no rate, no ETA, the page says so (not that the UE is silent).
+
+Several UEs (`ues:`): the run shown is the first UE's (instance 0, as above); every other UE's
+batches (the wire header's instance) are kept apart in :mod:`ris_testbed.watch.ues`, each with its
+own boot, position, power trace (``"ue"`` events) and counters; ``ues`` in the snapshot lists them all.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from ris_core.net.telemetry import ENDPOINT_COUNTERS, SOURCES, decode_states, validate_batch
+from ris_testbed.watch.ues import UeView, ue_state
 
 __all__ = ["WatchState", "SOURCES", "RATE_WINDOW_S", "PEER_SILENT_S"]
 
@@ -63,6 +68,10 @@ class WatchState:
         self.run_number = 0
         self._ue_boot: int | None = None
         self._endpoint_last: dict[tuple[str, str], int] = {}  # each daemon's endpoint counters, as last sent
+        self.other_ues: dict[int, UeView] = {}  # instance >= 1 -> that UE (several UEs, `ues:`)
+        self.ue_id: str | None = None  # the first UE's label (None: a run of one UE without `ues:`)
+        self.ue_batches = 0  # the first UE's batches taken
+        self.ue_lost = 0  # and those of its lost on the way
         self._new_run()
 
     def _new_run(self, ue_boot: int | None = None) -> None:
@@ -111,19 +120,26 @@ class WatchState:
     # --- input ---------------------------------------------------------------------------------------
 
     def apply(self, batch: Mapping[str, Any], now: float, *, sender: str | None = None,
-              boot: int | None = None) -> bool:
+              boot: int | None = None, instance: int = 0) -> bool:
         """One telemetry batch; False (and counted) for one this view cannot read, or (with
         ``sender``, the daemon the datagram's role says sent it, "" for a role the monitor does
         not serve) for one whose ``source`` is another daemon. ``boot`` is the sender's boot (the
-        datagram's header): a ue-agent's new one is a new run, an older one than the run's is dropped."""
+        datagram's header): a ue-agent's new one is a new run, an older one than the run's is dropped.
+        ``instance`` (the header's) tells several UEs apart: 0 is the run's, any other is kept apart."""
         if sender is not None and (not isinstance(batch, Mapping) or batch.get("source") != sender):
             self.refused_batches += 1
             return False
         try:
             batch = validate_batch(batch)
-            if batch["source"] == "ue_agent" and not self._same_run(batch, boot):
-                return False
-            self._apply(batch, now)
+            if batch["source"] == "ue_agent" and instance:
+                if not self._apply_other_ue(batch, now, boot, instance):
+                    return False
+            else:
+                if batch["source"] == "ue_agent" and not self._same_run(batch, boot):
+                    return False
+                self._apply(batch, now)
+                if batch["source"] == "ue_agent":
+                    self.ue_batches += 1
         except (KeyError, TypeError, ValueError, IndexError):
             self.bad_batches += 1
             return False
@@ -155,6 +171,8 @@ class WatchState:
         src = self.sources.setdefault(source, {"seq": 0, "dropped": 0, "state": {}})
         if src["seq"] and seq > src["seq"] + 1:
             self.lost_batches += seq - src["seq"] - 1
+            if source == "ue_agent":
+                self.ue_lost += seq - src["seq"] - 1
         src["seq"] = seq
         src["dropped"] = batch["dropped"]
         if self._t0 is None:
@@ -170,6 +188,30 @@ class WatchState:
             self._count_endpoint(source, state.get("counters", {}))
             self._take_state(source, state, now)
         self.peers[source]["heard"] = now
+
+    def _apply_other_ue(self, batch: Mapping[str, Any], now: float, boot: int | None, instance: int) -> bool:
+        """A batch of a UE beyond the first: its own view only (False: a late one of its earlier process)."""
+        ue = self.other_ues.get(instance)
+        if ue is None:
+            ue = self.other_ues[instance] = UeView(instance)
+        if not ue.accept(boot, batch["state"]):
+            self.stale_batches += 1
+            return False
+        if self._t0 is None:
+            self._t0 = batch["t_prev"]
+        t, t_prev = batch["t"], batch["t_prev"]
+
+        def x_of(i: int, n: int, ev: list) -> float:
+            # as the first UE's: a sample or a moving UE's trial at its scan time, else wall time
+            if ev[0] == "sample":
+                return float(ev[2])
+            if ev[0] == "trial" and len(ev) > 7 and _finite(ev[7]) is not None:
+                return float(ev[7])
+            return (t_prev + (t - t_prev) * (i + 1) / n) - self._t0
+
+        for point in ue.apply(batch, now, x_of):
+            self._store(point)
+        return True
 
     def event(self, ev: list, x: float) -> None:
         """One loop event at abscissa ``x`` (seconds since the first batch; in a replay, the
@@ -243,6 +285,8 @@ class WatchState:
     def _take_state(self, source: str, st: Mapping[str, Any], now: float) -> None:
         if source == "ue_agent":
             self.step = str(st.get("step", self.step))
+            if isinstance(st.get("ue_id"), str):
+                self.ue_id = st["ue_id"]
             if st.get("scan_mode") == "continuous":
                 self.scan_mode = "continuous"
                 for key in ("ue_x_m", "ue_y_m", "path_duration_s"):  # the latest, decimated or not
@@ -300,7 +344,7 @@ class WatchState:
 
     def peer_answered(self, name: str, now: float, answered: bool) -> None:
         """The monitor's own Hello to ``name`` was answered (or not)."""
-        if answered:
+        if answered and name in self.peers:  # (a UE beyond the first is shown by its own batches)
             self.peers[name]["answered"] = now
 
     def finish(self) -> None:
@@ -387,6 +431,20 @@ class WatchState:
         c["telemetry_stale"] = self.stale_batches
         return c
 
+    def ues(self, now: float) -> list[dict[str, Any]]:
+        """``/api/state``'s ``ues``: every UE heard (the first always), each with its own position,
+        last power, state (holding, adapting, finished, silent) and counters, by instance."""
+        kept_flips, reverted = self.kept_reverted()
+        first = {"instance": 0, "id": self.ue_id,
+                 "state": "finished" if self.run["status"] == "finished" else
+                 ue_state(self.step, self.peers["ue_agent"]["heard"], now, PEER_SILENT_S, self.mode),
+                 "step": self.step, "ue_x_m": self.ue_x_m, "ue_y_m": self.ue_y_m, "last_power_dbm": self.last_power_dbm,
+                 "trials": self.trials_count(), "kept_flips": kept_flips, "reverted": reverted,
+                 "adaptations": self.adaptations, "samples": self.samples,
+                 "position_index": min(self.position_index, self.positions_total), "batches": self.ue_batches,
+                 "lost": self.ue_lost, "stale": self.stale_batches - sum(u.stale for u in self.other_ues.values())}
+        return [first] + [self.other_ues[i].entry(now, PEER_SILENT_S, self.mode) for i in sorted(self.other_ues)]
+
     def _clamped_scan_time_s(self) -> float:
         """The scan time, at most the path's duration (an adaptation at the path's end runs past it
         where the UE has stopped: the scan is then at its end)."""
@@ -436,6 +494,7 @@ class WatchState:
             "subgroup": self.subgroup(),
             "counters": self.counters(),
             "peers": self.peer_states(now),
+            "ues": self.ues(now),
             # live: the newest events (a page that fell behind skips); a replay: the oldest not yet
             # sent, so the page gets the whole run (its time slider) over a few polls
             "cursor": new[_MAX_EVENTS_PER_REPLY - 1][0] if self.mode == "replay" and len(new) > _MAX_EVENTS_PER_REPLY

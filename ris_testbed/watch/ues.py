@@ -1,0 +1,132 @@
+"""Several UEs (`ues:`) in the live view: one :class:`UeView` per UE beyond the first (sans-IO).
+
+Each UE is its own ue-agent process, told apart by the wire header's instance (its index in
+``ues:``) and labelled by the ``ue_id`` its telemetry carries. The first UE (instance 0) is the one
+:class:`~ris_testbed.watch.state.WatchState` has always followed: the run's identity, its events and
+counters are that UE's, exactly as for a run of one UE. Every other UE's batches come here and are
+kept apart: their own boot (a late batch of an earlier process of *that* UE is stale; another UE's
+boot never is), their own seq, position, power trace and counters, so no UE's numbers mix with another's.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+__all__ = ["UeView", "ue_state", "ADAPTING_STEPS"]
+
+# the ue-agent's steps (ue_agent.core.Step) while an adaptation runs: the UE is under trial
+ADAPTING_STEPS = frozenset({"triggered", "trial", "waiting", "final"})
+
+
+def _finite(v: Any) -> float | None:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
+
+
+def ue_state(step: str, heard: float | None, now: float, silent_s: float, mode: str = "live") -> str:
+    """What the page says of a UE: finished (its run is done), silent (nothing heard for ``silent_s``,
+    or never), adapting (an adaptation runs) or holding (it measures and holds the configuration)."""
+    if step == "done":
+        return "finished"
+    if mode == "replay":
+        return "replay"
+    if heard is None or now - heard > silent_s:
+        return "silent"
+    return "adapting" if step in ADAPTING_STEPS else "holding"
+
+
+class UeView:
+    """What the view knows of one UE beyond the first, from its own batches only."""
+
+    def __init__(self, instance: int) -> None:
+        self.instance = instance
+        self.ue_id: str | None = None
+        self.boot: int | None = None
+        self.seq = 0
+        self.batches = 0
+        self.lost = 0
+        self.stale = 0
+        self._reset()
+
+    def _reset(self) -> None:
+        """A new process of this UE: its counters start from zero (each only goes up within one)."""
+        self.heard: float | None = None
+        self.step = "unknown"
+        self.x_m: float | None = None
+        self.y_m: float | None = None
+        self.last_power_dbm: float | None = None
+        self.trials = self.kept_flips = self.reverted = self.adaptations = self.samples = 0
+        self.position_index = 0
+        self.run_hash: str | None = None
+
+    def accept(self, boot: int | None, state: Mapping[str, Any] | None) -> bool:
+        """Whether a batch (with its sender's ``boot``) is of this UE's process shown: False for a
+        late one of an earlier process (counted stale); a newer process starts the UE afresh."""
+        if boot is not None and self.boot is not None and boot < self.boot:
+            self.stale += 1
+            return False
+        new_hash = (state or {}).get("run_hash") not in (None, self.run_hash) and self.run_hash is not None
+        if (boot is not None and self.boot is not None and boot > self.boot) or new_hash:
+            self._reset()
+            self.seq = 0  # its seq starts again
+        if boot is not None:
+            self.boot = boot
+        return True
+
+    def apply(self, batch: Mapping[str, Any], now: float, x_of) -> list[list]:
+        """A validated batch; returns the power trace points it adds, ``["ue", x, power_dbm, instance]``
+        (``x_of(i, n, ev)`` places the batch's i-th of n events on the plot's abscissa)."""
+        seq = batch["seq"]
+        if self.seq and seq > self.seq + 1:
+            self.lost += seq - self.seq - 1
+        self.seq = seq
+        points = []
+        events = batch["events"]
+        for i, ev in enumerate(events):
+            kind, measured = ev[0], None
+            if kind == "trial":
+                measured = _finite(ev[5])
+                self.trials += 1
+                if ev[4]:
+                    self.reverted += 1
+                else:
+                    self.kept_flips += 1
+            elif kind == "position":
+                measured = _finite(ev[2])
+                self.position_index = max(self.position_index, int(ev[1]) + 1)
+            elif kind == "sample":
+                measured = _finite(ev[7])
+                if _finite(ev[3]) is not None and _finite(ev[4]) is not None:
+                    self.x_m, self.y_m = float(ev[3]), float(ev[4])
+            if measured is not None:
+                self.last_power_dbm = measured
+                points.append(["ue", round(x_of(i, len(events), ev), 4), measured, self.instance])
+        st = batch["state"]
+        if st is not None:
+            self.step = str(st.get("step", self.step))
+            if isinstance(st.get("ue_id"), str):
+                self.ue_id = st["ue_id"]
+            if isinstance(st.get("run_hash"), str):
+                self.run_hash = st["run_hash"]
+            for key in ("ue_x_m", "ue_y_m"):
+                if _finite(st.get(key)) is not None:
+                    setattr(self, key[3:], float(st[key]))
+            # the UE's own counts (events lost on the way still count); each only goes up
+            self.trials = max(self.trials, int(st.get("trials", 0)))
+            self.adaptations = max(self.adaptations, int(st.get("adaptations", 0)))
+            self.kept_flips = max(self.kept_flips, int(st.get("kept_flips", 0)))
+            self.reverted = max(self.reverted, int(st.get("reverted", 0)))
+            self.samples = max(self.samples, int(st.get("samples", 0)))
+            self.position_index = max(self.position_index, int(st.get("position_index", 0)))
+        self.heard = now
+        self.batches += 1
+        return points
+
+    def entry(self, now: float, silent_s: float, mode: str) -> dict[str, Any]:
+        """This UE's row of ``/api/state``'s ``ues`` list."""
+        return {"instance": self.instance, "id": self.ue_id, "state": ue_state(self.step, self.heard, now, silent_s, mode),
+                "step": self.step, "ue_x_m": self.x_m, "ue_y_m": self.y_m, "last_power_dbm": self.last_power_dbm,
+                "trials": max(self.trials, self.kept_flips + self.reverted), "kept_flips": self.kept_flips,
+                "reverted": self.reverted, "adaptations": self.adaptations, "samples": self.samples,
+                "position_index": self.position_index, "batches": self.batches, "lost": self.lost, "stale": self.stale}

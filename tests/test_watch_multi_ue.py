@@ -1,0 +1,163 @@
+"""Several UEs in the live view (issue #30): one WatchState fed the batches of two ue-agent processes
+(instances 0 and 1 of `ues:`, each with its own boot), as the monitor hands them over. Each UE is
+kept apart: its position, power trace, state and counters are its own and only go up."""
+
+from ris_core.net.telemetry import TelemetryBatcher, validate_batch
+from ris_testbed.watch.state import WatchState
+
+HASH = "c3" * 32
+
+
+class MovingUe:
+    """One UE's ue-agent on a continuous scan: samples along its path, trials when it adapts."""
+
+    def __init__(self, instance: int, ue_id: str, boot: int, y_m: float) -> None:
+        self.instance, self.ue_id, self.boot, self.y_m = instance, ue_id, boot, y_m
+        self.batcher = TelemetryBatcher("ue_agent")
+        self.t_s = 0.0
+        self.bits = [0, 0]
+        self.adaptations = 0
+        self.step = "moving"
+        self.x_m = 0.0
+
+    def samples(self, n: int, power_dbm: float) -> None:
+        for _ in range(n):
+            self.t_s += 0.1
+            self.x_m += 0.01
+            self.batcher.add(["sample", int(self.t_s * 10), self.t_s, self.x_m, self.y_m, "hold", 0, power_dbm, None])
+
+    def adapt(self, bits: list[int], power_dbm: float) -> None:
+        self.adaptations += 1
+        self.step = "trial"
+        for n, worse in enumerate(bits, 1):
+            self.bits[worse] += 1
+            self.batcher.add(["trial", 0, n, f"G1_{n}", worse, power_dbm - worse, power_dbm, self.t_s])
+
+    def state(self) -> dict:
+        return {"scan_mode": "continuous", "step": self.step, "position_index": int(self.t_s * 10),
+                "positions_total": 100, "scan_time_s": self.t_s, "path_duration_s": 10.0, "ue_x_m": self.x_m,
+                "ue_y_m": self.y_m, "trials": sum(self.bits), "kept_flips": self.bits[0], "reverted": self.bits[1],
+                "adaptations": self.adaptations, "run_hash": HASH, "out_dir": f"runs/{self.ue_id}",
+                "algorithm": "algorithm1", "ue_id": self.ue_id}
+
+    def send(self, st: WatchState, now: float, *, boot: int | None = None) -> list[bool]:
+        return [st.apply(msg.json, now, sender="ue_agent", boot=self.boot if boot is None else boot,
+                         instance=self.instance) for msg in self.batcher.flush(now, self.state())]
+
+
+def _state() -> WatchState:
+    return WatchState(16, 100, threshold_dbm=-70.0, scan_mode="continuous", path_duration_s=10.0)
+
+
+def _ue(snap: dict, instance: int) -> dict:
+    (entry,) = [u for u in snap["ues"] if u["instance"] == instance]
+    return entry
+
+
+def test_the_ue_id_passes_the_telemetry_schema():
+    batch = {"v": 1, "source": "ue_agent", "seq": 1, "t": 2.0, "t_prev": 1.0, "events": [],
+             "state": {"step": "moving", "ue_id": "ue-b"}}
+    assert validate_batch(batch)["state"]["ue_id"] == "ue-b"
+
+
+def test_one_ue_without_ues_has_one_entry_as_the_run_shows_it():
+    st = _state()
+    ue = MovingUe(0, "x", boot=5, y_m=0.0)
+    ue.samples(3, -65.0)
+    ue.adapt([0, 1], -64.0)
+    assert ue.send(st, 1.0) == [True]
+    snap = st.snapshot(1.0)
+    (only,) = snap["ues"]
+    assert only["instance"] == 0 and only["trials"] == snap["trials"] == 2
+    assert (only["kept_flips"], only["reverted"]) == (snap["kept_flips"], snap["reverted"]) == (1, 1)
+    assert only["ue_x_m"] == snap["ue_x_m"] and only["state"] == "adapting"
+    assert not any(e[1] == "ue" for e in snap["events"])  # one UE's trace is the run's events, as before
+
+
+def test_two_ues_are_kept_apart_and_the_second_is_not_stale():
+    st = _state()
+    a = MovingUe(0, "ue-a", boot=900, y_m=0.0)
+    b = MovingUe(1, "ue-b", boot=100, y_m=2.0)  # an older boot than the first UE's: another process, not stale
+    a.samples(4, -60.0)
+    b.samples(7, -80.0)
+    b.adapt([1, 1, 0], -79.0)
+    assert a.send(st, 1.0) == [True]
+    assert b.send(st, 1.0) == [True]
+    snap = st.snapshot(1.0)
+    assert snap["counters"]["telemetry_stale"] == 0
+    first, second = _ue(snap, 0), _ue(snap, 1)
+    assert (first["id"], second["id"]) == ("ue-a", "ue-b")
+    # the run's numbers are the first UE's only; the second UE's are its own
+    assert snap["trials"] == first["trials"] == 0 and snap["adaptations"] == 0
+    assert (second["trials"], second["kept_flips"], second["reverted"], second["adaptations"]) == (3, 1, 2, 1)
+    assert snap["ue_y_m"] == first["ue_y_m"] == 0.0 and second["ue_y_m"] == 2.0
+    assert first["last_power_dbm"] == -60.0 and second["last_power_dbm"] == -79.0
+    assert (first["state"], second["state"]) == ("holding", "adapting")
+    # the second UE's power trace: its own events, tagged with its instance, its powers only
+    trace = [e for e in snap["events"] if e[1] == "ue"]
+    assert len(trace) == 10 and {e[4] for e in trace} == {1}
+    assert sorted(e[3] for e in trace) == [-80.0] * 9 + [-79.0]  # 7 samples, then trials -80, -80, -79
+    assert all(e[3] == -60.0 for e in snap["events"] if e[1] == "sample")  # the first UE's samples are its own
+    assert snap["run"]["out_dir"] == "runs/ue-a"  # the run's identity stays the first UE's
+
+
+def test_counters_are_per_ue_and_only_go_up():
+    st = _state()
+    a = MovingUe(0, "ue-a", boot=1, y_m=0.0)
+    b = MovingUe(1, "ue-b", boot=2, y_m=2.0)
+    seen = {0: [], 1: []}
+    for k in range(6):
+        a.samples(2, -60.0)
+        if k % 2:
+            a.adapt([0], -59.0)
+        b.adapt([1, 0], -70.0)
+        a.send(st, float(k))
+        b.send(st, float(k))
+        snap = st.snapshot(float(k))
+        for i in (0, 1):
+            u = _ue(snap, i)
+            seen[i].append((u["trials"], u["kept_flips"], u["reverted"], u["adaptations"], u["batches"]))
+    for i in (0, 1):
+        for before, after in zip(seen[i], seen[i][1:]):
+            assert all(x <= y for x, y in zip(before, after)), (i, before, after)
+    assert seen[0][-1][:4] == (3, 3, 0, 3) and seen[1][-1][:4] == (12, 6, 6, 6)
+    assert seen[0][-1][4] == seen[1][-1][4] == 6
+
+
+def test_a_late_batch_of_a_ues_earlier_process_is_stale_for_that_ue_only():
+    st = _state()
+    a = MovingUe(0, "ue-a", boot=50, y_m=0.0)
+    b = MovingUe(1, "ue-b", boot=10, y_m=2.0)
+    b.adapt([0, 0], -70.0)
+    assert b.send(st, 1.0) == [True]
+    b.boot = 20  # the second UE's ue-agent restarted: its new process starts it afresh
+    b.bits, b.adaptations = [0, 0], 0
+    b.adapt([1], -71.0)
+    assert b.send(st, 2.0) == [True]
+    assert _ue(st.snapshot(2.0), 1)["trials"] == 1
+    b.adapt([0], -72.0)
+    assert b.send(st, 2.5, boot=10) == [False]  # late, of its earlier process
+    a.samples(1, -60.0)
+    assert a.send(st, 3.0) == [True]  # the first UE's batches, whatever its boot against the second's
+    snap = st.snapshot(3.0)
+    assert snap["counters"]["telemetry_stale"] == 1
+    assert _ue(snap, 1)["stale"] == 1 and _ue(snap, 0)["stale"] == 0
+    assert _ue(snap, 1)["trials"] == 1 and snap["trials"] == 0
+
+
+def test_a_ue_unheard_is_silent_and_a_done_one_finished():
+    st = _state()
+    a = MovingUe(0, "ue-a", boot=1, y_m=0.0)
+    b = MovingUe(1, "ue-b", boot=2, y_m=2.0)
+    a.samples(1, -60.0)
+    b.samples(1, -70.0)
+    a.send(st, 0.0)
+    b.send(st, 0.0)
+    b.step = "done"
+    b.samples(1, -70.0)
+    b.send(st, 1.0)
+    a.samples(1, -60.0)
+    a.send(st, 10.0)
+    snap = st.snapshot(10.0)
+    assert _ue(snap, 0)["state"] == "holding" and _ue(snap, 1)["state"] == "finished"
+    assert _ue(st.snapshot(13.0), 0)["state"] == "silent"
