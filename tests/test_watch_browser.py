@@ -291,3 +291,48 @@ def test_markup_in_telemetry_shows_as_text_and_runs_nothing(tmp_path, browser_pa
             assert page.locator("header img, header b").count() == 0  # the run's identity: text too
         violations = page.evaluate("window.__csp || []")
     assert violations == [] and errors == [], (violations, errors)
+
+
+def test_several_ues_each_with_its_marker_trace_and_row_labelled_as_text(tmp_path, browser_page):
+    """Issue 30: two UEs of `ues:` (each posing at its own address, with its own instance) are drawn
+    apart: a marker per UE labelled with its id, one power trace per UE, a row per UE with its state."""
+    from ris_core.config import load_config, ue_addresses
+    from ris_testbed.procs import free_udp_ports, run_config
+    from watch_harness import moving_config, sending
+
+    page = browser_page
+    cfg = moving_config()
+    cfg["ues"] = [{"id": '<b id="bold">agv1</b>', "port": p} if i == 0 else {"id": "agv2", "port": p}
+                  for i, p in enumerate(free_udp_ports(2))]
+    path = run_config(cfg, tmp_path / "run.yaml")
+    first, second = ue_addresses(load_config(str(path)))
+
+    def samples(power_dbm: float, x0_m: float, y_m: float):
+        return lambda k: [["sample", k, 0.1 * k, x0_m + 0.001 * k, y_m, "hold", 0, power_dbm, None]]
+
+    base = {"scan_mode": "continuous", "positions_total": 45, "path_duration_s": 4.5}
+    with Watch("--config", str(path), log=tmp_path / "watch.log") as watch, \
+            sending(path, "ue_agent", base | {"step": "moving", "ue_id": cfg["ues"][0]["id"], "trials": 3,
+                                              "kept_flips": 2, "reverted": 1},
+                    address=first, events=samples(-60.0, 0.6, 0.2)), \
+            sending(path, "ue_agent", base | {"step": "trial", "ue_id": "agv2", "trials": 5, "kept_flips": 1,
+                                              "reverted": 4, "ue_x_m": 0.7, "ue_y_m": 0.25},
+                    address=second, instance=1, events=samples(-75.0, 0.7, 0.25)):
+        page.goto(watch.url)
+        page.wait_for_selector("#ues tr[data-ue='1']", timeout=20_000)
+        page.wait_for_function("() => document.querySelector('#power polyline.ue-trace[data-ue=\"1\"]') !== null",
+                               timeout=20_000)
+        assert page.is_visible("#ues-panel")
+        assert page.text_content("#ues tr[data-ue='0'] th") == '<b id="bold">agv1</b>'  # its id, as typed
+        assert page.text_content("#ues tr[data-ue='1'] th") == "agv2"
+        assert page.text_content("#ues tr[data-ue='1'] td:nth-of-type(1)") == "adapting"
+        assert page.text_content("#ues tr[data-ue='1'] td:nth-of-type(2)") == "5"
+        assert page.text_content("#ues tr[data-ue='0'] td:nth-of-type(2)") == "3"  # never the other's
+        labels = page.eval_on_selector_all("#map text.ue-label", "els => els.map(e => e.textContent)")
+        assert sorted(labels) == sorted(['<b id="bold">agv1</b>', "agv2"])
+        assert page.locator("#bold, #map b, #ues b").count() == 0  # no element made of the id
+        mark = "#map g.ue-mark[data-ue='1']"
+        page.wait_for_function(f"() => Number(document.querySelector(\"{mark}\").dataset.yM) === 0.25", timeout=10_000)
+        assert page.is_visible(mark) and page.is_visible("#map .ue[data-ue='0']")
+        assert watch.state()["counters"]["telemetry_stale"] == 0
+        page.screenshot(path=str(_screenshot_path(tmp_path, "live-view-multi-ue.png")), full_page=True)

@@ -92,10 +92,11 @@ def live_scan(tmp_path: Path, cfg: dict, threshold: float = -60.0):
 
 
 @contextlib.asynccontextmanager
-async def posing_as(config_path: Path, name: str, role=None):
+async def posing_as(config_path: Path, name: str, role=None, *, address=None, instance: int = 0):
     """An endpoint at daemon ``name``'s configured address, holding the testbed's key, with ``role``
     in its header (``name``'s own by default): it answers the watch's greeting, which tells it the
-    monitor's boot, as a daemon's does. Yields ``send(batch)``: one Telemetry datagram to the monitor."""
+    monitor's boot, as a daemon's does. Yields ``send(batch)``: one Telemetry datagram to the monitor.
+    ``address`` and ``instance``: one UE of several (`ues:`), at its own address."""
     import asyncio
 
     from ris_core.config import load_config
@@ -107,8 +108,9 @@ async def posing_as(config_path: Path, name: str, role=None):
     net = cfg["network"]
     monitor = (net["monitor"]["host"], net["monitor"]["port"])
     own = {"ue_agent": Role.UE, "controller": Role.CONTROLLER, "emulator": Role.EMULATOR}[name]
-    ep = await UdpEndpoint.create(net[name]["host"], net[name]["port"], role or own, key=load_network_key(cfg),
-                                  require_auth=True)
+    host, port = address or (net[name]["host"], net[name]["port"])
+    ep = await UdpEndpoint.create(host, port, role or own, key=load_network_key(cfg), require_auth=True,
+                                  instance=instance)
     ep.serve(lambda request: None, {Role.MONITOR: monitor})
     try:
         deadline = time.monotonic() + 20
@@ -132,10 +134,12 @@ def wait_for(check, what: str, timeout_s: float = 10.0):
 
 
 @contextlib.contextmanager
-def sending(config_path: Path, name: str, state: dict, *, every_s: float = 0.2):
+def sending(config_path: Path, name: str, state: dict, *, every_s: float = 0.2, address=None, instance: int = 0,
+            events=None):
     """A thread posing as daemon ``name`` (:func:`posing_as`) that sends ``state`` in a batch every
     ``every_s`` until the block ends, as the daemon's own timer does (the view shows a daemon heard
-    in the last seconds). For tests that cannot run an event loop themselves (Playwright's sync API)."""
+    in the last seconds). For tests that cannot run an event loop themselves (Playwright's sync API).
+    ``events(k)``: the loop events of the k-th batch; ``address``, ``instance``: as posing_as's."""
     import asyncio
     import threading
 
@@ -145,8 +149,12 @@ def sending(config_path: Path, name: str, state: dict, *, every_s: float = 0.2):
 
     async def run() -> None:
         batcher = TelemetryBatcher(name)
-        async with posing_as(config_path, name) as send:
+        async with posing_as(config_path, name, address=address, instance=instance) as send:
+            k = 0
             while not stop.is_set():
+                for event in events(k) if events else []:
+                    batcher.add(event)
+                k += 1
                 (msg,) = batcher.flush(time.time(), state)
                 send(msg.json)
                 await asyncio.sleep(every_s)

@@ -11,11 +11,14 @@ const STATE_COLOURS = ["#1e88e5", "#fdd835", "#43a047", "#e53935", "#8e24aa", "#
   "#3949ab", "#c0ca33", "#d81b60", "#00897b", "#5e35b1", "#f4511e", "#546e7a", "#7cb342"];
 const VIRIDIS = [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]];
 const SVG_NS = "http://www.w3.org/2000/svg";
+// several UEs (`ues:`): each UE's marker and power trace, by instance (the first's as one UE's)
+const UE_COLOURS = ["#ff6f00", "#6a1b9a", "#00897b", "#c2185b", "#5d4037", "#3949ab", "#afb42b", "#455a64"];
 
 const view = {
   layout: null, cursor: 0, updates: 0, elements: [], cells: [], states: [], trialSet: new Set(),
   power: [], recorded: new Map(), last: null, errors: 0, paused: false, samples: 0, peerCells: new Map(),
   held: false, end: null, recordedAt: new Map(), run: null,
+  uePower: new Map(), ueMarks: new Map(), ueRows: new Map(), // instance -> UE beyond the first's trace, marker, row
 };
 window.__watch = view;
 
@@ -148,6 +151,9 @@ function drawPower(st) {
     const x0 = pts[0].x, x1 = Math.max(pts[pts.length - 1].x, x0 + 1e-6);
     let lo = Infinity, hi = -Infinity;
     for (const p of pts) { if (p.y !== null) { lo = Math.min(lo, p.y); hi = Math.max(hi, p.y); } }
+    // every other UE's power over the same abscissa window (its own polyline, in its own colour)
+    const others = [...view.uePower].map(([i, q]) => [i, q.filter(p => p.x >= x0 && p.x <= x1)]);
+    for (const [, q] of others) for (const p of q) { lo = Math.min(lo, p.y); hi = Math.max(hi, p.y); }
     if (st.threshold_dbm !== null) { lo = Math.min(lo, st.threshold_dbm); hi = Math.max(hi, st.threshold_dbm); }
     if (!isFinite(lo)) { lo = -100; hi = -40; }
     if (hi - lo < 1) { lo -= 0.5; hi += 0.5; }
@@ -175,6 +181,12 @@ function drawPower(st) {
     for (const p of pts) if (p.model !== undefined && p.model !== null) model.push(`${sx(p.x).toFixed(1)},${sy(p.model).toFixed(1)}`);
     if (model.length) el("polyline", {class: "model", points: model.join(" ")}, plot);
     el("polyline", {class: "line", points: line.join(" ")}, plot);
+    for (const [i, q] of others) {
+      if (!q.length) continue;
+      const trace = el("polyline", {class: "line ue-trace", "data-ue": i,
+        points: q.map(p => `${sx(p.x).toFixed(1)},${sy(p.y).toFixed(1)}`).join(" ")}, plot);
+      trace.style.stroke = UE_COLOURS[i % UE_COLOURS.length];
+    }
     for (const p of pts) {
       if (p.y === null || p.kind === "sample") continue;
       const x = sx(p.x), y = sy(p.y);
@@ -269,6 +281,7 @@ function drawMap(layout) {
   const minY = Math.min(...ys) - s / 2, maxY = Math.max(...ys) + s / 2;
   const k = 1000; // millimetres in the SVG's user units
   const size = Math.max(maxX - minX, maxY - minY) * k, fs = size * 0.045, mL = fs * 4.2, mB = fs * 3.2;
+  view.mapFs = fs;
   svg.setAttribute("viewBox", `${minX * k - mL} ${-maxY * k - fs} ${(maxX - minX) * k + mL + fs} ${(maxY - minY) * k + mB + fs}`);
   svg.setAttribute("preserveAspectRatio", "xMidYMid meet");
   for (let i = 0; i < P.length; i++) {
@@ -344,6 +357,69 @@ function updateMap(st) {
     view.ue.setAttribute("visibility", "visible");
   } else {
     view.ue.setAttribute("visibility", "hidden");
+  }
+}
+
+// --- several UEs: a marker per UE on the map, labelled with its id (as text), a row per UE ----------
+
+function ueMark(u) { // the marker of a UE beyond the first (made once): a dot and its label
+  let m = view.ueMarks.get(u.instance);
+  if (!m) {
+    const svg = document.getElementById("map"), s = view.layout.step_m, k = 1000;
+    const g = el("g", {class: "ue-mark", "data-ue": u.instance, visibility: "hidden"}, svg);
+    el("circle", {class: "ue moving", r: s * k * 0.3, cx: 0, cy: 0}, g).style.fill = UE_COLOURS[u.instance % UE_COLOURS.length];
+    const t = el("text", {x: 0, y: 0, class: "ue-label"}, g);
+    t.style.fontSize = view.mapFs.toFixed(2) + "px";
+    m = {g, t};
+    view.ueMarks.set(u.instance, m);
+  }
+  return m;
+}
+
+function updateUes(st) {
+  const ues = st.ues || [], several = ues.length > 1, k = 1000;
+  document.getElementById("ues-panel").hidden = !several;
+  if (!several) return; // one UE: the page as it always was
+  for (const u of ues) {
+    const label = u.id === null ? `UE ${u.instance}` : u.id;
+    if (u.instance === 0) {
+      view.ue.dataset.ue = "0";
+      if (!view.ue0Label) {
+        view.ue0Label = el("text", {class: "ue-label", "data-ue": 0}, document.getElementById("map"));
+        view.ue0Label.style.fontSize = view.mapFs.toFixed(2) + "px";
+      }
+      const vis = view.ue.getAttribute("visibility");
+      view.ue0Label.setAttribute("visibility", vis);
+      const x = Number(view.ue.getAttribute("cx") ?? view.ue.getAttribute("x")), y = Number(view.ue.getAttribute("cy") ?? view.ue.getAttribute("y"));
+      view.ue0Label.setAttribute("x", (x + view.mapFs * 0.6).toFixed(2));
+      view.ue0Label.setAttribute("y", (y - view.mapFs * 0.6).toFixed(2));
+      if (view.ue0Label.textContent !== label) view.ue0Label.textContent = label;
+    } else if (u.ue_x_m !== null && u.ue_y_m !== null) {
+      const m = ueMark(u), cx = u.ue_x_m * k, cy = -u.ue_y_m * k;
+      m.g.firstChild.setAttribute("cx", cx.toFixed(2));
+      m.g.firstChild.setAttribute("cy", cy.toFixed(2));
+      m.t.setAttribute("x", (cx + view.mapFs * 0.6).toFixed(2));
+      m.t.setAttribute("y", (cy - view.mapFs * 0.6).toFixed(2));
+      if (m.t.textContent !== label) m.t.textContent = label;
+      m.g.dataset.xM = u.ue_x_m.toFixed(4);
+      m.g.dataset.yM = u.ue_y_m.toFixed(4);
+      m.g.setAttribute("visibility", "visible");
+    }
+    let row = view.ueRows.get(u.instance);
+    if (!row) {
+      const tr = html("tr", {"data-ue": u.instance}, document.getElementById("ues"));
+      row = {name: html("th", {}, tr), state: html("td", {}, tr), trials: html("td", {}, tr),
+        kept: html("td", {}, tr), power: html("td", {}, tr)};
+      row.name.style.color = u.instance ? UE_COLOURS[u.instance % UE_COLOURS.length] : "#1e88e5";
+      view.ueRows.set(u.instance, row);
+    }
+    if (row.name.textContent !== label) row.name.textContent = label;
+    if (row.state.textContent !== u.state) { row.state.textContent = u.state; row.state.className = u.state; }
+    if (row.trials.textContent !== String(u.trials)) row.trials.textContent = String(u.trials);
+    const kept = `${u.kept_flips} / ${u.reverted}`;
+    if (row.kept.textContent !== kept) row.kept.textContent = kept;
+    const power = fmt(u.last_power_dbm, 1);
+    if (row.power.textContent !== power) row.power.textContent = power;
   }
 }
 
@@ -427,6 +503,12 @@ function takeEvents(st) {
       view.power.push({x: e[2], y: e[3], model: e[4], kind: "sample"}); view.samples += 1;
       if (e[9] !== null && e[3] !== null) { view.recorded.set(e[9], e[3]); view.recordedAt.set(e[9], e[2]); }
     }
+    else if (kind === "ue") { // a UE beyond the first: [cursor, "ue", x, power_dbm, instance]
+      if (!view.uePower.has(e[4])) view.uePower.set(e[4], []);
+      const q = view.uePower.get(e[4]);
+      q.push({x: e[2], y: e[3]});
+      if (q.length > HISTORY_POINTS) q.splice(0, q.length - HISTORY_POINTS);
+    }
     else if (kind === "position") {
       view.power.push({x: e[2], y: e[3], kind: "position"}); view.recorded.set(e[4], e[3]); view.samples += 1;
       view.recordedAt.set(e[4], e[2]);
@@ -460,6 +542,7 @@ async function poll() {
     drawPower(st);
     drawControls();
     updateMap(st);
+    updateUes(st);
     updateRun(st);
     view.last = st;
     view.updates += 1;
