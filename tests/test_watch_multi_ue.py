@@ -161,3 +161,46 @@ def test_a_ue_unheard_is_silent_and_a_done_one_finished():
     snap = st.snapshot(10.0)
     assert _ue(snap, 0)["state"] == "holding" and _ue(snap, 1)["state"] == "finished"
     assert _ue(st.snapshot(13.0), 0)["state"] == "silent"
+
+
+def test_three_ue_agents_over_udp_each_shown_with_its_own_counts(tmp_path):
+    """The real daemons (deploy/multi-ue.yaml's three UEs, cut short) and a watch: every UE's
+    ue-agent is greeted and shown by its id, none is stale, and each UE's counts are those of its
+    own run directory (its timeline rows and trials), never another's."""
+    import csv
+
+    from ris_core.config import load_config
+    from ris_testbed import procs
+    from ris_testbed.procs import DaemonSet, free_udp_ports, run_config
+    from test_multi_ue_daemons import multi_config
+    from watch_harness import Watch, wait_for
+
+    path, _ = multi_config(tmp_path)
+    doc = {k: v for k, v in load_config(str(path)).items() if not k.startswith("_")}
+    doc["network"]["monitor"] = {"host": "127.0.0.1", "port": free_udp_ports(1)[0]}
+    path = run_config(doc, tmp_path / "watched.yaml")
+    names = {u["id"]: f"ue_{u['id']}" for u in doc["ues"]}
+    for name in names.values():
+        procs.DAEMONS.setdefault(name, "ue_agent.daemon")
+    with Watch("--config", str(path), log=tmp_path / "watch.log") as watch:
+        with DaemonSet(path, tmp_path / "logs") as d:
+            d.start("emulator")
+            d.start("controller")
+            for ue, name in names.items():
+                d.start(name, "--ue", ue, "--out", str(tmp_path / ue))
+            assert {ue: d.wait(name, 180) for ue, name in names.items()} == {ue: 0 for ue in names}
+        own = {}
+        for ue in names:
+            with open(tmp_path / ue / "timeline.csv", newline="") as f:
+                rows = list(csv.DictReader(f))
+            own[ue] = (len(rows), sum(r["phase"] == "trial" for r in rows), "finished")
+        assert all(n > 0 and trials > 0 for n, trials, _ in own.values())
+
+        def shown():
+            st = watch.state()
+            return {u["id"]: (u["samples"], u["trials"], u["state"]) for u in st["ues"]} == own and st
+
+        st = wait_for(shown, "every UE shown with its own run's counts")
+    assert [u["instance"] for u in st["ues"]] == [0, 1, 2]
+    assert st["counters"]["telemetry_stale"] == 0 and all(u["stale"] == 0 for u in st["ues"])
+    assert st["run"]["out_dir"] == str(tmp_path / doc["ues"][0]["id"])  # the run shown is the first UE's
