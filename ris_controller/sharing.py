@@ -168,6 +168,12 @@ class JointSharing:
         if len(self.bits) < len(self.ue_keys):
             self.node._end_turn(now)  # the others' bits are still to come
             return
+        self._fold_and_decide(now)
+
+    def _fold_and_decide(self, now: float) -> None:
+        """Every UE still in the adaptation has sent this trial's bit: fold them into one by the
+        rule, and carry out what the core decides on it."""
+        core = self.core
         worse, above = joint_bit(self.rule, {j: self.bits[j] for j in self.ue_keys})
         self.bits = {}
         self._decide(core.handle(loop.BitReceived((0, self.key), core.trial, worse, above)), now)
@@ -203,11 +209,7 @@ class JointSharing:
                 node._arm_watchdog(now, i)  # its bit for this trial is due
         if type(action) is loop.EndAdaptation:
             node._disarm_watchdog()
-            self.ue_keys = {}
-            node.save_kept()
-            queued, self.next_up = self.next_up, []
-            for request in queued:
-                node._turn(lambda t, r=request: self._trigger(r, t), now)
+            self._ended(now)
         node._end_turn(now)
 
     # --- a silent UE -----------------------------------------------------------------------------------
@@ -240,22 +242,25 @@ class JointSharing:
         self.members.discard(i)  # invited again once it is heard from
         if not self.ue_keys:  # no UE left in it: end it, the kept configuration shown again
             self.bits, self.held = {}, {}
-            node._abort(now, lambda t: self._ended_empty(t))
+            node._abort(now, self._ended_empty)
             return
         if self.bits and len(self.bits) == len(self.ue_keys):  # the others' bits are all in: decide
-            worse, above = joint_bit(self.rule, {j: self.bits[j] for j in self.ue_keys})
-            self.bits = {}
-            self._decide(core.handle(loop.BitReceived((0, self.key), core.trial, worse, above)), now)
+            self._fold_and_decide(now)
             return
         node._end_turn(now)
 
     def _ended_empty(self, now: float) -> None:
+        self._ended(now)
+        self.node._end_turn(now)
+
+    def _ended(self, now: float) -> None:
+        """An adaptation is over: save what it keeps, and the Triggers that came meanwhile start
+        the next one, each in a turn of its own."""
         self.ue_keys = {}
         self.node.save_kept()
         queued, self.next_up = self.next_up, []
         for request in queued:
             self.node._turn(lambda t, r=request: self._trigger(r, t), now)
-        self.node._end_turn(now)
 
     def _failed(self, error: BaseException, now: float) -> None:
         node = self.node
