@@ -204,3 +204,50 @@ def test_three_ue_agents_over_udp_each_shown_with_its_own_counts(tmp_path):
     assert [u["instance"] for u in st["ues"]] == [0, 1, 2]
     assert st["counters"]["telemetry_stale"] == 0 and all(u["stale"] == 0 for u in st["ues"])
     assert st["run"]["out_dir"] == str(tmp_path / doc["ues"][0]["id"])  # the run shown is the first UE's
+
+
+def _ue_metrics(st: WatchState, now: float) -> dict[tuple[str, str, str], float]:
+    from prometheus_client import generate_latest
+    from prometheus_client.parser import text_string_to_metric_families
+
+    from ris_testbed.watch.server import metrics_registry
+
+    text = generate_latest(metrics_registry(lambda: st, lambda: now)).decode()
+    return {(s.name, s.labels["ue"], s.labels["run"]): s.value for f in text_string_to_metric_families(text)
+            for s in f.samples if s.name.startswith("ris_watch_ue_")}
+
+
+def test_metrics_has_each_ues_series_by_its_id_and_a_restarted_ue_is_a_new_series():
+    st = _state()
+    a = MovingUe(0, "ue-a", boot=1, y_m=0.0)
+    b = MovingUe(1, "ue-b", boot=2, y_m=2.0)
+    a.samples(2, -60.0)
+    a.adapt([0], -59.0)
+    b.adapt([1, 0, 1], -70.0)
+    a.send(st, 1.0)
+    b.send(st, 1.0)
+    first = _ue_metrics(st, 1.5)
+    run_a = st.snapshot(1.5)["run"]["id"]
+    assert first[("ris_watch_ue_trials_total", "ue-a", run_a)] == 1
+    assert first[("ris_watch_ue_trials_total", "ue-b", "1-" + HASH[:8])] == 3
+    assert first[("ris_watch_ue_reverted_total", "ue-b", "1-" + HASH[:8])] == 2
+    assert first[("ris_watch_ue_last_power_dbm", "ue-b", "1-" + HASH[:8])] == -71.0  # its last trial, worse
+    assert first[("ris_watch_ue_up", "ue-a", run_a)] == first[("ris_watch_ue_up", "ue-b", "1-" + HASH[:8])] == 1
+    # ue-b restarts (a larger boot): its counts start again, under a series of their own
+    b2 = MovingUe(1, "ue-b", boot=3, y_m=2.0)
+    b2.adapt([0], -65.0)
+    b2.send(st, 2.0)
+    after = _ue_metrics(st, 2.5)
+    assert after[("ris_watch_ue_trials_total", "ue-b", "2-" + HASH[:8])] == 1
+    assert ("ris_watch_ue_trials_total", "ue-b", "1-" + HASH[:8]) not in after
+    for key, value in after.items():  # every series seen in both scrapes only went up
+        if key[0].endswith("_total") and key in first:
+            assert value >= first[key], key
+
+
+def test_one_ue_has_no_per_ue_series():
+    st = _state()
+    a = MovingUe(0, "ue-a", boot=1, y_m=0.0)
+    a.adapt([0], -59.0)
+    a.send(st, 1.0)
+    assert _ue_metrics(st, 1.5) == {}

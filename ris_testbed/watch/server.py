@@ -192,10 +192,39 @@ class _Metrics:
                          ("telemetry_refused", "telemetry batches dropped: from a role that is not the source named"),
                          ("telemetry_stale", "telemetry batches dropped: from an earlier ue-agent than the run's")):
             yield counter(f"ris_watch_{key}", doc, c[key], labelled=False)
+        yield from _ue_series(st.ues(now))
         up = GaugeMetricFamily("ris_watch_peer_up", "1 if the daemon was heard in the last seconds", labels=["peer"])
         for name, p in st.peer_states(now).items():
             up.add_metric([name], 0.0 if p["state"] in ("unknown", "silent") else 1.0)
         yield up
+
+
+_UE_COUNTERS = (("trials", "trials this UE took part in"), ("adaptations", "adaptations this UE triggered"),
+                ("kept_flips", "this UE's trials whose candidate was kept"),
+                ("reverted", "this UE's trials whose candidate was reverted"))
+
+
+def _ue_series(ues: list[dict]):
+    """Several UEs (`ues:`): each UE's own series, labelled by its id and instance and by its run
+    as this view shows it (a restarted ue-agent is a new series: each only goes up). One UE: none,
+    its numbers are the run's series above."""
+    if len(ues) < 2:
+        return
+    labels = ["run", "ue", "instance"]
+    counters = {key: CounterMetricFamily(f"ris_watch_ue_{key}", doc, labels=labels) for key, doc in _UE_COUNTERS}
+    power = GaugeMetricFamily("ris_watch_ue_last_power_dbm", "each UE's last measured power", labels=labels)
+    up = GaugeMetricFamily("ris_watch_ue_up", "1 if the UE is holding or adapting (0: silent or finished)",
+                           labels=labels)
+    for u in ues:
+        label = [u["run"], u["id"] or f"UE {u['instance']}", str(u["instance"])]
+        for key, family in counters.items():
+            family.add_metric(label, float(u[key]))
+        if u["last_power_dbm"] is not None and math.isfinite(u["last_power_dbm"]):
+            power.add_metric(label, float(u["last_power_dbm"]))
+        up.add_metric(label, 1.0 if u["state"] in ("holding", "adapting") else 0.0)
+    yield from counters.values()
+    yield power
+    yield up
 
 
 def metrics_registry(state_of, clock) -> CollectorRegistry:

@@ -435,7 +435,7 @@ class WatchState:
         """``/api/state``'s ``ues``: every UE heard (the first always), each with its own position,
         last power, state (holding, adapting, finished, silent) and counters, by instance."""
         kept_flips, reverted = self.kept_reverted()
-        first = {"instance": 0, "id": self.ue_id,
+        first = {"instance": 0, "id": self.ue_id, "run": self.run_identity()["id"],
                  "state": "finished" if self.run["status"] == "finished" else
                  ue_state(self.step, self.peers["ue_agent"]["heard"], now, PEER_SILENT_S, self.mode),
                  "step": self.step, "ue_x_m": self.ue_x_m, "ue_y_m": self.ue_y_m, "last_power_dbm": self.last_power_dbm,

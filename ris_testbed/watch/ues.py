@@ -47,10 +47,13 @@ class UeView:
         self.batches = 0
         self.lost = 0
         self.stale = 0
+        self.shown = 0  # how many of its processes or runs this view has shown (its series' label)
         self._reset()
 
     def _reset(self) -> None:
-        """A new process of this UE: its counters start from zero (each only goes up within one)."""
+        """A new process of this UE: its counters start from zero (each only goes up within one,
+        so each has its own ``run`` label on /metrics)."""
+        self.shown += 1
         self.heard: float | None = None
         self.step = "unknown"
         self.x_m: float | None = None
@@ -125,7 +128,8 @@ class UeView:
 
     def entry(self, now: float, silent_s: float, mode: str) -> dict[str, Any]:
         """This UE's row of ``/api/state``'s ``ues`` list."""
-        return {"instance": self.instance, "id": self.ue_id, "state": ue_state(self.step, self.heard, now, silent_s, mode),
+        run = f"{self.shown}-{self.run_hash[:8]}" if self.run_hash else str(self.shown)
+        return {"instance": self.instance, "id": self.ue_id, "run": run, "state": ue_state(self.step, self.heard, now, silent_s, mode),
                 "step": self.step, "ue_x_m": self.x_m, "ue_y_m": self.y_m, "last_power_dbm": self.last_power_dbm,
                 "trials": max(self.trials, self.kept_flips + self.reverted), "kept_flips": self.kept_flips,
                 "reverted": self.reverted, "adaptations": self.adaptations, "samples": self.samples,
