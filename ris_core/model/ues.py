@@ -21,10 +21,15 @@ from ris_core.model.scan import scan_positions
 __all__ = ["ue_trajectory", "ue_specs", "select_ue", "check_daemon_clock"]
 
 
+def _speed_m_s(cfg: Mapping, ue: Mapping) -> float:
+    """A UE's own speed, or the scan's (``scan.speed_m_s``)."""
+    return float(ue.get("speed_m_s") or cfg["scan"]["speed_m_s"])
+
+
 def ue_trajectory(cfg: Mapping, ue: Mapping) -> Trajectory:
     """One UE's path: its trajectory file, else its points at its speed, else the scan's
     serpentine shifted by its ``offset_m``, at its speed (default ``scan.speed_m_s``)."""
-    speed = float(ue.get("speed_m_s") or cfg["scan"]["speed_m_s"])
+    speed = _speed_m_s(cfg, ue)
     if ue.get("trajectory_file"):
         path = os.path.expanduser(ue["trajectory_file"])
         src = str(cfg.get("_source", "<config>"))
@@ -47,7 +52,7 @@ def ue_specs(cfg: Mapping) -> list[dict]:
         traj = ue_trajectory(cfg, ue)
         # the speed column: the UE's own (a trajectory file's mean), as one UE's run writes it
         speed = (round(traj.mean_speed_m_s, 6) if ue.get("trajectory_file")
-                 else float(ue.get("speed_m_s") or cfg["scan"]["speed_m_s"]))
+                 else _speed_m_s(cfg, ue))
         out.append({"id": ue["id"], "instance": i, "trajectory": traj, "speed_m_s": speed,
                     "threshold_dbm": ue.get("threshold_dbm"), "address": addresses[i],
                     "sounder_seed": int(cfg["sounder"]["seed"] + i if seed is None else seed)})
