@@ -22,7 +22,8 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/ris-testbed demo --config deploy/testbed.yaml --threshold-dbm -60 --out out/demo
 
-# Everything, on every core (worksteal: the long process tests do not end up queued behind one worker).
+# Everything, two workers per core (tests/conftest.py; worksteal: the long process tests do not end
+# up queued behind one worker).
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n auto --dist worksteal
 

@@ -112,6 +112,17 @@ def pytest_configure(config):
             os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [os.environ.get("PYTHONPATH"), site]))
 
 
+# `-n auto` (make test, CI) starts two workers per usable core, not one: about a third of the
+# suite's wall time is process tests waiting on other processes (daemons, Chromium, Dask), and a
+# second worker per core fills those waits (2 cores, quiet: 253 s with 2 workers, 227 s with 4).
+# PYTEST_XDIST_AUTO_NUM_WORKERS still decides when set, as xdist documents.
+def pytest_xdist_auto_num_workers(config):
+    if os.environ.get("PYTEST_XDIST_AUTO_NUM_WORKERS"):
+        return None  # xdist's own provider reads it
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return 2 * cores
+
+
 def pytest_asyncio_loop_factories(config, item):
     if item.get_closest_marker("virtual_clock") is not None and item.get_closest_marker("real_io") is None:
         from ris_testbed.fakes.memory import VirtualClockLoop
