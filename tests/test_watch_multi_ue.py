@@ -251,3 +251,55 @@ def test_one_ue_has_no_per_ue_series():
     a.adapt([0], -59.0)
     a.send(st, 1.0)
     assert _ue_metrics(st, 1.5) == {}
+
+
+def test_every_ue_has_its_own_progress_rate_and_eta():
+    """Issue 30: each UE's row has its own progress (scan time of its path), trials/s and ETA, by
+    the first UE's rules; the first's are the run's (the top-level keys), never another's."""
+    import pytest
+
+    st = _state()
+    a = MovingUe(0, "ue-a", boot=1, y_m=0.0)
+    b = MovingUe(1, "ue-b", boot=2, y_m=2.0)
+    a_first = b_first = None
+    for k in range(6):  # a batch a second: a moves 0.2 s of its path per second, b 0.5 s and adapts
+        a.samples(2, -60.0)
+        b.samples(5, -70.0)
+        b.adapt([0, 1], -69.0)
+        a.send(st, float(k))
+        b.send(st, float(k))
+        a_first = a.t_s if a_first is None else a_first
+        b_first = b.t_s if b_first is None else b_first
+    snap = st.snapshot(5.0)
+    first, second = _ue(snap, 0), _ue(snap, 1)
+    for key in ("positions_total", "path_duration_s", "trials_per_s", "eta_s"):
+        assert first[key] == snap[key], key  # the first UE's progress is the run's
+    assert first["scan_time_s"] == snap["scan_time_s"] == round(a.t_s, 4)
+    assert second["scan_time_s"] == round(b.t_s, 4) and second["path_duration_s"] == 10.0
+    assert second["positions_total"] == 100 and second["position_index"] == int(b.t_s * 10)
+    # trials/s over the last 3 s: its 2 a second; none for the first UE, which never adapted
+    assert second["trials_per_s"] == pytest.approx(2.0) and first["trials_per_s"] == 0.0
+    # ETA: what is left of its own path at the rate its own scan time advanced
+    assert second["eta_s"] == pytest.approx((10.0 - b.t_s) / ((b.t_s - b_first) / 5.0), abs=0.05)
+    assert first["eta_s"] == pytest.approx((10.0 - a.t_s) / ((a.t_s - a_first) / 5.0), abs=0.05)
+    assert second["eta_s"] < first["eta_s"]
+    # b's run ends short of its path: no rate, no ETA; a's goes on
+    b.step = "done"
+    b.send(st, 6.0)
+    second = _ue(st.snapshot(6.0), 1)
+    assert (second["state"], second["trials_per_s"], second["eta_s"]) == ("finished", 0.0, None)
+
+
+def test_a_ue_beyond_the_first_without_a_path_has_its_eta_from_its_positions():
+    """A UE whose state names no path (a stop-and-go ue-agent): its ETA is from its position rate."""
+    import pytest
+
+    st = WatchState(16, 40, threshold_dbm=-70.0)
+    batcher = TelemetryBatcher("ue_agent")
+    for k in range(4):  # 3 positions a second, of 40
+        batch = batcher.flush(float(k), {"step": "measuring", "position_index": 3 * k, "positions_total": 40,
+                                         "ue_id": "b", "trials": 0})
+        assert [st.apply(m.json, float(k), sender="ue_agent", boot=1, instance=1) for m in batch] == [True]
+    (second,) = [u for u in st.snapshot(3.0)["ues"] if u["instance"] == 1]
+    assert (second["position_index"], second["positions_total"], second["scan_time_s"]) == (9, 40, None)
+    assert second["eta_s"] == pytest.approx((40 - 9) / 3.0, abs=0.05)

@@ -29,11 +29,12 @@ from typing import Any
 import numpy as np
 
 from ris_core.net.telemetry import ENDPOINT_COUNTERS, SOURCES, decode_states, validate_batch
+from ris_testbed.watch import progress
+from ris_testbed.watch.progress import POSITION_WINDOW_S, RATE_WINDOW_S, SCAN_WINDOW_S, window
 from ris_testbed.watch.ues import UeView, ue_state
 
 __all__ = ["WatchState", "SOURCES", "RATE_WINDOW_S", "PEER_SILENT_S"]
 
-RATE_WINDOW_S = 3.0  # trials/s over the last few seconds: the current rate, not the run's mean
 PEER_SILENT_S = 2.0  # nothing heard for this long from a daemon that sent before: silent
 _MAX_EVENTS_PER_REPLY = 5000
 # the daemons' endpoint counters the view sums (silences and send_errors are each daemon's own business)
@@ -70,6 +71,7 @@ class WatchState:
         self._endpoint_last: dict[tuple[str, str], int] = {}  # each daemon's endpoint counters, as last sent
         self.other_ues: dict[int, UeView] = {}  # instance >= 1 -> that UE (several UEs, `ues:`)
         self.ue_id: str | None = None  # the first UE's label (None: a run of one UE without `ues:`)
+        self.ue_instance = 0  # its instance (a replay of some UEs' run directories: the first of them)
         self.ue_batches = 0  # the first UE's batches taken
         self.ue_lost = 0  # and those of its lost on the way
         self._new_run()
@@ -294,7 +296,7 @@ class WatchState:
                         setattr(self, key, float(st[key]))
                 if _finite(st.get("scan_time_s")) is not None:
                     self.scan_time_s = max(self.scan_time_s or 0.0, float(st["scan_time_s"]))
-                    self._window(self._scan_rate, now, self.scan_time_s, 10.0)
+                    window(self._scan_rate, now, self.scan_time_s, SCAN_WINDOW_S)
                 self.samples = max(self.samples, int(st.get("samples", 0)))
             if "positions_total" in st:
                 self.positions_total = int(st["positions_total"])
@@ -314,8 +316,8 @@ class WatchState:
             if self.step == "done" and self.mode == "live":
                 self.run["status"] = "finished"
                 self._finished = True
-            self._window(self._rate, now, trials)
-            self._window(self._pos_rate, now, self.position_index, 30.0)
+            window(self._rate, now, trials)
+            window(self._pos_rate, now, self.position_index, POSITION_WINDOW_S)
         elif source == "controller":
             self.phase = str(st.get("phase", self.phase))
             for key, attr in (("shown", "shown"), ("kept", "controller_kept")):
@@ -326,12 +328,6 @@ class WatchState:
                         setattr(self, attr, states)
                         self._texts[key] = text
         self.peers[source]["state"] = str(st.get("step", st.get("phase", "up")))
-
-    @staticmethod
-    def _window(q: deque, now: float, value: int, span_s: float = RATE_WINDOW_S) -> None:
-        q.append((now, value))
-        while len(q) > 2 and q[1][0] <= now - span_s:
-            q.popleft()
 
     def _count_endpoint(self, source: str, counters: Mapping[str, int]) -> None:
         """This run's endpoint counters: each daemon's increase since the run began (a daemon that
@@ -380,29 +376,13 @@ class WatchState:
         return sum(self.kept_reverted())
 
     def trials_per_s(self) -> float:
-        q = self._rate
-        if self._finished or len(q) < 2 or q[-1][0] <= q[0][0]:
-            return 0.0
-        return max(q[-1][1] - q[0][1], 0) / (q[-1][0] - q[0][0])
+        return progress.per_s(self._rate, self._finished)
 
     def eta_s(self) -> float | None:
         if self.scan_mode == "continuous" and self.path_duration_s is not None:
             # what is left of the path, at the rate scan time advances (the emulator's clock may run fast)
-            remaining_s = self.path_duration_s - (self.scan_time_s or 0.0)
-            if self._finished or remaining_s <= 0:
-                return 0.0 if remaining_s <= 0 else None
-            q = self._scan_rate
-            if len(q) < 2 or q[-1][1] <= q[0][1]:
-                return None
-            return remaining_s / ((q[-1][1] - q[0][1]) / (q[-1][0] - q[0][0]))
-        q = self._pos_rate
-        remaining = self.positions_total - self.position_index
-        if self._finished or remaining <= 0:
-            return 0.0 if remaining <= 0 else None
-        if len(q) < 2 or q[-1][1] <= q[0][1]:
-            return None
-        rate = (q[-1][1] - q[0][1]) / (q[-1][0] - q[0][0])
-        return remaining / rate
+            return progress.eta_s(self.path_duration_s - (self.scan_time_s or 0.0), self._scan_rate, self._finished)
+        return progress.eta_s(self.positions_total - self.position_index, self._pos_rate, self._finished)
 
     def peer_states(self, now: float) -> dict[str, dict]:
         out = {}
@@ -433,15 +413,20 @@ class WatchState:
 
     def ues(self, now: float) -> list[dict[str, Any]]:
         """``/api/state``'s ``ues``: every UE heard (the first always), each with its own position,
-        last power, state (holding, adapting, finished, silent) and counters, by instance."""
+        last power, state (holding, adapting, finished, silent), counters and progress (its total,
+        trials/s, ETA; the first's are the run's above), by instance."""
         kept_flips, reverted = self.kept_reverted()
-        first = {"instance": 0, "id": self.ue_id, "run": self.run_identity()["id"],
+        first = {"instance": self.ue_instance, "id": self.ue_id, "run": self.run_identity()["id"],
                  "state": "finished" if self.run["status"] == "finished" else
                  ue_state(self.step, self.peers["ue_agent"]["heard"], now, PEER_SILENT_S, self.mode),
                  "step": self.step, "ue_x_m": self.ue_x_m, "ue_y_m": self.ue_y_m, "last_power_dbm": self.last_power_dbm,
                  "trials": self.trials_count(), "kept_flips": kept_flips, "reverted": reverted,
                  "adaptations": self.adaptations, "samples": self.samples,
-                 "position_index": min(self.position_index, self.positions_total), "batches": self.ue_batches,
+                 "position_index": min(self.position_index, self.positions_total),
+                 "positions_total": self.positions_total,
+                 "scan_time_s": None if self.scan_time_s is None else round(self._clamped_scan_time_s(), 4),
+                 "path_duration_s": self.path_duration_s, "trials_per_s": round(self.trials_per_s(), 2),
+                 "eta_s": None if (eta := self.eta_s()) is None else round(eta, 1), "batches": self.ue_batches,
                  "lost": self.ue_lost, "stale": self.stale_batches - sum(u.stale for u in self.other_ues.values())}
         return [first] + [self.other_ues[i].entry(now, PEER_SILENT_S, self.mode) for i in sorted(self.other_ues)]
 

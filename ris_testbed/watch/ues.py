@@ -6,13 +6,18 @@ Each UE is its own ue-agent process, told apart by the wire header's instance (i
 counters are that UE's, exactly as for a run of one UE. Every other UE's batches come here and are
 kept apart: their own boot (a late batch of an earlier process of *that* UE is stale; another UE's
 boot never is), their own seq, position, power trace and counters, so no UE's numbers mix with another's.
+Each has its own progress too (positions or scan time done of its total, trials/s and ETA), by the
+first UE's rules (:mod:`ris_testbed.watch.progress`), from its own batches.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Mapping
 from typing import Any
+
+from ris_testbed.watch.progress import POSITION_WINDOW_S, SCAN_WINDOW_S, eta_s, per_s, window
 
 __all__ = ["UeView", "ue_state", "ADAPTING_STEPS"]
 
@@ -62,6 +67,15 @@ class UeView:
         self.trials = self.kept_flips = self.reverted = self.adaptations = self.samples = 0
         self.position_index = 0
         self.run_hash: str | None = None
+        # its progress: what it has done of its total, and how fast (windows of (now, count))
+        self.scan_mode = "stop_and_go"
+        self.positions_total: int | None = None
+        self.scan_time_s: float | None = None
+        self.path_duration_s: float | None = None
+        self.finished = False  # a replay: its run is over (live: its step says done)
+        self._rate: deque[tuple[float, float]] = deque()
+        self._pos_rate: deque[tuple[float, float]] = deque()
+        self._scan_rate: deque[tuple[float, float]] = deque()
 
     def accept(self, boot: int | None, state: Mapping[str, Any] | None) -> bool:
         """Whether a batch (with its sender's ``boot``) is of this UE's process shown: False for a
@@ -102,6 +116,8 @@ class UeView:
                 measured = _finite(ev[7])
                 if _finite(ev[3]) is not None and _finite(ev[4]) is not None:
                     self.x_m, self.y_m = float(ev[3]), float(ev[4])
+                if _finite(ev[2]) is not None:  # its scan time (a decimated sample still carries it)
+                    self.scan_time_s = max(self.scan_time_s or 0.0, float(ev[2]))
             if measured is not None:
                 self.last_power_dbm = measured
                 points.append(["ue", round(x_of(i, len(events), ev), 4), measured, self.instance])
@@ -122,15 +138,55 @@ class UeView:
             self.reverted = max(self.reverted, int(st.get("reverted", 0)))
             self.samples = max(self.samples, int(st.get("samples", 0)))
             self.position_index = max(self.position_index, int(st.get("position_index", 0)))
+            self._take_progress(st, now)
         self.heard = now
         self.batches += 1
         return points
 
+    def _take_progress(self, st: Mapping[str, Any], now: float) -> None:
+        """Its total and its rates, as the first UE's (WatchState._take_state) from its state."""
+        if st.get("scan_mode") == "continuous":
+            self.scan_mode = "continuous"
+        if isinstance(st.get("positions_total"), int) and not isinstance(st["positions_total"], bool):
+            self.positions_total = st["positions_total"]
+        if _finite(st.get("path_duration_s")) is not None:
+            self.path_duration_s = float(st["path_duration_s"])
+        if _finite(st.get("scan_time_s")) is not None:
+            self.scan_time_s = max(self.scan_time_s or 0.0, float(st["scan_time_s"]))
+        if self.step == "done":
+            self.finished = True
+        window(self._rate, now, int(st.get("trials", 0)))
+        window(self._pos_rate, now, self.position_index, POSITION_WINDOW_S)
+        if self.scan_time_s is not None:
+            window(self._scan_rate, now, self.scan_time_s, SCAN_WINDOW_S)
+
+    def finish(self) -> None:
+        """A replay: its run is over (no rate; an ETA of 0 where it reached its end)."""
+        self.finished = True
+
+    def trials_per_s(self) -> float:
+        return per_s(self._rate, self.finished)
+
+    def eta_s(self) -> float | None:
+        if self.scan_mode == "continuous" and self.path_duration_s is not None:
+            return eta_s(self.path_duration_s - (self.scan_time_s or 0.0), self._scan_rate, self.finished)
+        if self.positions_total is None:
+            return None  # its total not heard yet
+        return eta_s(self.positions_total - self.position_index, self._pos_rate, self.finished)
+
     def entry(self, now: float, silent_s: float, mode: str) -> dict[str, Any]:
         """This UE's row of ``/api/state``'s ``ues`` list."""
         run = f"{self.shown}-{self.run_hash[:8]}" if self.run_hash else str(self.shown)
-        return {"instance": self.instance, "id": self.ue_id, "run": run, "state": ue_state(self.step, self.heard, now, silent_s, mode),
+        end, eta = self.path_duration_s, self.eta_s()
+        scan_time_s = self.scan_time_s if end is None or self.scan_time_s is None else min(self.scan_time_s, end)
+        total = self.positions_total
+        state = "finished" if self.finished else ue_state(self.step, self.heard, now, silent_s, mode)
+        return {"instance": self.instance, "id": self.ue_id, "run": run, "state": state,
                 "step": self.step, "ue_x_m": self.x_m, "ue_y_m": self.y_m, "last_power_dbm": self.last_power_dbm,
                 "trials": max(self.trials, self.kept_flips + self.reverted), "kept_flips": self.kept_flips,
                 "reverted": self.reverted, "adaptations": self.adaptations, "samples": self.samples,
-                "position_index": self.position_index, "batches": self.batches, "lost": self.lost, "stale": self.stale}
+                "position_index": self.position_index if total is None else min(self.position_index, total),
+                "positions_total": total, "scan_time_s": None if scan_time_s is None else round(scan_time_s, 4),
+                "path_duration_s": end, "trials_per_s": round(self.trials_per_s(), 2),
+                "eta_s": None if eta is None else round(eta, 1),
+                "batches": self.batches, "lost": self.lost, "stale": self.stale}
