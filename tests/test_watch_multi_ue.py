@@ -303,3 +303,142 @@ def test_a_ue_beyond_the_first_without_a_path_has_its_eta_from_its_positions():
     (second,) = [u for u in st.snapshot(3.0)["ues"] if u["instance"] == 1]
     assert (second["position_index"], second["positions_total"], second["scan_time_s"]) == (9, 40, None)
     assert second["eta_s"] == pytest.approx((40 - 9) / 3.0, abs=0.05)
+
+
+# --- the replay of a multi-UE run (issue 30): simulate's one directory, the daemons' one per UE ------
+
+def _simulated(tmp_path, share: float = 0.1):
+    """deploy/multi-ue.yaml's three crossing UEs, each path cut to its first ``share``, simulated in
+    process into one run directory (every UE's rows, a ue_id column)."""
+    from ris_core.config import load_config, validate_config
+    from ris_testbed.simulate_multi import run_multi_simulation
+
+    cfg = {k: v for k, v in load_config("deploy/multi-ue.yaml").items() if not k.startswith("_")}
+    cfg["network"].update(key_file=None)
+    for ue in cfg["ues"]:
+        (x0, y0, z0), (x1, y1, z1) = ue["points_m"]
+        ue["points_m"] = [[x0, y0, z0], [x0 + (x1 - x0) * share, y0 + (y1 - y0) * share, z0]]
+    cfg = validate_config(cfg, "<test>")
+    out = tmp_path / "sim"
+    run_multi_simulation(cfg, out, algorithms=["algorithm1"])
+    return out, cfg
+
+
+def _own_rows(path, ue_id: str) -> list[dict]:
+    import csv
+
+    with open(path, newline="") as f:
+        return [r for r in csv.DictReader(f) if r["strategy"] == "algorithm1" and r["ue_id"] == ue_id]
+
+
+def _as_rows_say(rows: list[dict]) -> dict:
+    """What a UE's row of the view must say after its run, from its own timeline rows."""
+    last = rows[-1]
+    return {"samples": len(rows), "trials": sum(r["phase"] == "trial" for r in rows),
+            "adaptations": sum(r["phase"] == "trial" and r["trial"] == "1" for r in rows),
+            "ue_x_m": float(last["x_m"]), "ue_y_m": float(last["y_m"]), "last_power_dbm": float(last["measured_dbm"]),
+            "state": "finished", "trials_per_s": 0.0}
+
+
+def _check_replay(st: WatchState, cfg: dict, rows_of) -> dict:
+    from ris_core.model.ues import ue_specs
+
+    snap = st.snapshot(0.0)
+    ids = [u["id"] for u in cfg["ues"]]
+    assert [(u["instance"], u["id"]) for u in snap["ues"]] == list(enumerate(ids))
+    specs = ue_specs(cfg)
+    for u in snap["ues"]:
+        rows = rows_of(u["id"])
+        want = _as_rows_say(rows)
+        assert {k: u[k] for k in want} == want, u["id"]
+        # its progress: the scan time of its last row on its own path, of that path's duration
+        duration = specs[u["instance"]]["trajectory"].duration_s
+        assert u["path_duration_s"] == duration
+        end_s = max(float(r["t_s"]) for r in rows)
+        assert u["scan_time_s"] == round(min(end_s, duration), 4)
+        assert u["positions_total"] == int(duration / cfg["scan"]["hold_period_s"]) + 1
+        assert u["eta_s"] == (0.0 if end_s >= duration else None)  # at its path's end: over
+    # the run shown is the first UE's, as live: its samples are the run's events, every other UE's
+    # its own power trace (each sample and trial at its scan time), none mixed with another's
+    first = snap["ues"][0]
+    assert snap["samples_recorded"] == first["samples"] and snap["trials"] == first["trials"]
+    assert snap["ue_x_m"] == first["ue_x_m"] and snap["threshold_dbm"] == cfg["ues"][0]["threshold_dbm"]
+    assert sum(e[1] == "sample" for e in st.events) == first["samples"]
+    for u in snap["ues"][1:]:
+        trace = [e for e in st.events if e[1] == "ue" and e[4] == u["instance"]]
+        rows = rows_of(u["id"])
+        assert len(trace) == u["samples"] + u["trials"]
+        assert {e[2] for e in trace} == {round(float(r["t_s"]), 4) for r in rows}
+        assert [e[3] for e in trace if e[3] is not None][-1] == u["last_power_dbm"]
+    return snap
+
+
+def test_a_simulated_multi_ue_run_replays_every_ue_as_its_rows_say(tmp_path):
+    from ris_testbed.watch.replay import load_run, load_runs
+
+    out, cfg = _simulated(tmp_path)
+    st, _ = load_run(out)
+    snap = _check_replay(st, cfg, lambda ue: _own_rows(out / "timeline.csv", ue))
+    assert snap["mode"] == "replay" and snap["run"]["out_dir"] == str(out)
+    assert len({u["id"] for u in snap["ues"]}) == 3
+    assert load_runs([out])[0].snapshot(0.0)["ues"] == snap["ues"]  # `watch DIR` is load_runs of one
+
+
+def _as_daemons_wrote(tmp_path, out, cfg) -> list:
+    """simulate's rows split as the daemons write them: one run directory per UE (its config,
+    its own run.json, a timeline of its rows with the ue_id column)."""
+    import json
+
+    dirs = []
+    header, *lines = (out / "timeline.csv").read_text().splitlines(keepends=True)
+    for ue in cfg["ues"]:
+        d = tmp_path / "daemons" / ue["id"]
+        d.mkdir(parents=True)
+        (d / "config.yaml").write_bytes((out / "config.yaml").read_bytes())
+        (d / "run.json").write_text(json.dumps({"run_hash": "ab" * 32, "status": "complete", "algorithm": "algorithm1",
+                                                "threshold_dbm": ue["threshold_dbm"]}))
+        (d / "timeline.csv").write_text(header + "".join(ln for ln in lines if ln.rstrip("\n").endswith("," + ue["id"])))
+        dirs.append(d)
+    return dirs
+
+
+def test_the_daemons_run_directories_replay_together_given_one_by_one_or_by_their_parent(tmp_path):
+    from ris_testbed.watch.replay import load_runs
+
+    out, cfg = _simulated(tmp_path)
+    dirs = _as_daemons_wrote(tmp_path, out, cfg)
+    for given in (dirs, dirs[::-1], [tmp_path / "daemons"]):  # in any order: each UE by the id its rows carry
+        st, _ = load_runs(given)
+        snap = _check_replay(st, cfg, lambda ue: _own_rows(tmp_path / "daemons" / ue / "timeline.csv", ue))
+        assert snap["run"]["out_dir"] == str(dirs[0])  # the run shown is the first UE's own directory
+    # some of the UEs: the first of them is the run shown, with its own instance
+    st, _ = load_runs(dirs[1:])
+    assert [(u["instance"], u["id"]) for u in st.snapshot(0.0)["ues"]] == [(1, "agv2"), (2, "hand")]
+    assert st.snapshot(0.0)["run"]["out_dir"] == str(dirs[1])
+
+
+def test_run_directories_that_are_not_of_one_experiment_are_one_line(tmp_path, capsys):
+    import json
+
+    from daemon_harness import run_main
+    from ris_testbed.cli import main as cli_main
+
+    out, cfg = _simulated(tmp_path)
+    dirs = _as_daemons_wrote(tmp_path, out, cfg)
+    cases = []
+    cases.append(([str(dirs[0]), str(out)], "UE agv1 is recorded in both"))  # simulate's dir has every UE
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "config.yaml").write_text((out / "config.yaml").read_text().replace("slot_s: 0.1", "slot_s: 0.2"))
+    (other / "timeline.csv").write_text((dirs[2] / "timeline.csv").read_text())
+    cases.append(([str(dirs[0]), str(other)], "configurations differ in controller"))
+    single = tmp_path / "single"
+    single.mkdir()
+    (single / "run.json").write_text(json.dumps({"config": {}}))
+    cases.append(([str(dirs[0]), str(single)], "a run of one UE"))
+    (dirs[1] / "run.json").write_text(json.dumps({"threshold_dbm": "<b>", "status": "complete"}))
+    cases.append(([str(dirs[0]), str(dirs[1])], "threshold_dbm '<b>' is not a number"))
+    for args, says in cases:
+        ran = run_main(cli_main, ["watch", *args, "--http", "127.0.0.1:0"], capsys)
+        assert ran.returncode == 2 and ran.stderr.count("\n") == 1 and says in ran.stderr, ran.stderr
+        assert "Traceback" not in ran.stderr

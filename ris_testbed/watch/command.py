@@ -41,12 +41,12 @@ def cmd_watch(args: argparse.Namespace) -> int:
     from .server import serve_watch
 
     replay = None
-    if args.run_dir is not None:
-        from .replay import load_run
+    if args.run_dirs:
+        from .replay import load_runs
 
         if args.config is not None:
             raise ConfigError("watch: give a run directory or --config, not both")
-        replay, cfg = load_run(Path(args.run_dir))
+        replay, cfg = load_runs([Path(d) for d in args.run_dirs])
     else:
         cfg = load_config(args.config)
     if not _is_loopback(args.http[0]):
@@ -72,9 +72,11 @@ def register(subparsers) -> None:
     p = subparsers.add_parser(
         "watch", help="live view of a running scan in a browser (or replay a run directory)",
         description="Serve the live view: the RIS pattern, received power, the scan map and counters, "
-                    "fed by the daemons' telemetry to network.monitor; with RUN_DIR, replay that run.")
-    p.add_argument("run_dir", nargs="?", default=None, metavar="RUN_DIR",
-                   help="a finished run directory to replay instead of watching the daemons")
+                    "fed by the daemons' telemetry to network.monitor; with RUN_DIR, replay that run (with "
+                    "several, or a directory of them, the UEs of one multi-UE experiment).")
+    p.add_argument("run_dirs", nargs="*", default=[], metavar="RUN_DIR",
+                   help="a finished run directory to replay instead of watching the daemons; several UEs "
+                        "(ues:): their ue-agents' run directories, or the directory holding them")
     p.add_argument("--config", default=None, help="YAML config the daemons run with (needs network.monitor)")
     p.add_argument("--http", type=parse_http, default=DEFAULT_HTTP, metavar="HOST:PORT",
                    help="where the page is served (default 127.0.0.1:8642; port 0 = any free one)")

@@ -30,9 +30,12 @@ from ris_core.model.scan import scan_positions
 from ris_core.model.signal_model import layout_from_config
 from ris_core.net.telemetry import encode_states
 
-from .state import WatchState
+from ris_core.model.ues import ue_specs
 
-__all__ = ["load_run", "run_config"]
+from .state import WatchState
+from .ues import UeView
+
+__all__ = ["load_run", "load_runs", "run_config"]
 
 
 def run_config(run_dir: Path) -> dict:
@@ -59,6 +62,134 @@ def _float(text: str | None) -> float:
         return math.nan
 
 
+def _is_run_dir(path: Path) -> bool:
+    return (path / MANIFEST).exists() or (path / "config.yaml").exists()
+
+
+def _manifest(run_dir: Path) -> dict:
+    try:
+        doc = load_user_json(run_dir / MANIFEST, "run record")
+    except ConfigError:
+        return {}
+    return doc if isinstance(doc, dict) else {}
+
+
+def load_runs(paths) -> tuple[WatchState, dict]:
+    """What ``ris-testbed watch RUN_DIR...`` replays: one run directory (:func:`load_run`); a
+    directory that is none but holds several (the daemons' ``--out`` of each UE side by side):
+    those; or several: the UEs of one multi-UE experiment (one ``ue-agent --ue ID`` each, or
+    ``simulate``'s one directory of every UE), each UE shown as the live view showed it."""
+    dirs = [Path(p) for p in paths]
+    if len(dirs) == 1 and dirs[0].is_dir() and not _is_run_dir(dirs[0]):
+        dirs = sorted(c for c in dirs[0].iterdir() if c.is_dir() and _is_run_dir(c)) or dirs
+    if len(dirs) == 1:
+        return load_run(dirs[0])
+    runs = []
+    for d in dirs:
+        if not d.is_dir():
+            raise ConfigError(f"{d}: no such run directory")
+        cfg = run_config(d)
+        if not cfg.get("ues") or not is_continuous(cfg):
+            raise ConfigError(f"{d}: a run of one UE; several run directories replay together only as the UEs "
+                              "of one experiment with a ues: list (give one directory to replay it alone)")
+        runs.append((d, cfg, _manifest(d)))
+    first = {k: v for k, v in runs[0][1].items() if not k.startswith("_")}
+    for d, cfg, _ in runs[1:]:
+        other = {k: v for k, v in cfg.items() if not k.startswith("_")}
+        if other != first:
+            keys = sorted(k for k in first.keys() | other.keys() if first.get(k) != other.get(k))
+            raise ConfigError(f"{d}: not of the experiment of {runs[0][0]} (their configurations differ in "
+                              f"{', '.join(keys)}); several run directories replay the UEs of one experiment")
+    return _load_ues(runs), runs[0][1]
+
+
+def _threshold(run_dir: Path, manifest: dict, default: float) -> float:
+    value = manifest.get("threshold_dbm", default)
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{run_dir / MANIFEST}: threshold_dbm {str(value)[:40]!r} is not a number") from None
+
+
+def _has_ue_column(run_dir: Path) -> bool:
+    try:
+        with open(run_dir / "timeline.csv", newline="", encoding="utf-8") as f:
+            return "ue_id" in f.readline().strip().split(",")
+    except (OSError, UnicodeDecodeError):
+        return False
+
+
+def _load_ues(runs: list[tuple[Path, dict, dict]]) -> WatchState:
+    """Several UEs' timeline rows (each row's ``ue_id``; the run directories of one experiment):
+    the first UE found is the run shown, as the live view's first UE; every other is its own
+    :class:`~ris_testbed.watch.ues.UeView`, with its marker, power trace, row and progress."""
+    cfg = runs[0][1]
+    try:
+        specs = ue_specs(cfg)
+    except ConfigError:  # a trajectory file gone since the run: the view shows the rest, without paths
+        specs = [{"id": u["id"], "instance": i, "trajectory": None, "threshold_dbm": u.get("threshold_dbm")}
+                 for i, u in enumerate(cfg["ues"])]
+    by_id = {str(s["id"]): s for s in specs}
+    found: dict[int, tuple[Path, dict, str, float, list[dict]]] = {}
+    for run_dir, run_cfg, manifest in runs:
+        strategy = str(manifest.get("algorithm", run_cfg["controller"]["algorithm"]))
+        rows: dict[str, list[dict]] = {}
+        for r in _read_timeline(run_dir, strategy):
+            if r.get("ue_id") in by_id:  # (a row of no UE listed: skipped, as a malformed one)
+                rows.setdefault(r["ue_id"], []).append(r)
+        for ue_id, own in rows.items():
+            spec = by_id[ue_id]
+            # a ue-agent's directory: its threshold (its --threshold-dbm, else its own, else the run's)
+            threshold = _threshold(run_dir, manifest, spec["threshold_dbm"] if spec["threshold_dbm"] is not None
+                                   else run_cfg["experiment"]["thresholds_dbm"][0])
+            if spec["instance"] in found:
+                raise ConfigError(f"UE {ue_id} is recorded in both {found[spec['instance']][0]} and {run_dir}: "
+                                  "give each UE's run directory once")
+            found[spec["instance"]] = (run_dir, manifest, strategy, threshold, _of_threshold(own, threshold))
+    if not found:  # nothing recorded yet: the first UE's empty view
+        d, _, manifest = runs[0]
+        found[0] = (d, manifest, str(manifest.get("algorithm", cfg["controller"]["algorithm"])),
+                    _threshold(d, manifest, cfg["experiment"]["thresholds_dbm"][0]), [])
+    main, *others = sorted(found)
+
+    def duration_s(instance: int) -> float | None:
+        traj = specs[instance]["trajectory"]
+        return None if traj is None else float(traj.duration_s)
+
+    run_dir, manifest, strategy, threshold, rows = found[main]
+    state = _load_timeline(run_dir, cfg, manifest, strategy, threshold, rows=rows, path_duration_s=duration_s(main))
+    _identify(state, run_dir, manifest, strategy)
+    state.ue_id, state.ue_instance = str(specs[main]["id"]), main
+    hold_s = float(cfg["scan"]["hold_period_s"])
+    for instance in others:
+        run_dir, manifest, _, _, rows = found[instance]
+        ue = UeView(instance)
+        state.add_other_ue(ue, _replay_ue(ue, str(specs[instance]["id"]), rows, hold_s, duration_s(instance), manifest))
+    return state
+
+
+def _replay_ue(ue: UeView, ue_id: str, rows: list[dict], hold_s: float, path_duration_s: float | None,
+               manifest: dict) -> list[list]:
+    """A UE beyond the first from its rows: the one batch its ue-agent would have sent of them all;
+    returns its power trace (each point at its scan time, as live)."""
+    events, adaptations, tick, samples = [], 0, 0, 0
+    for _, tick, row_events, first_trial in _timeline_events(rows, hold_s):
+        events += row_events
+        adaptations += first_trial
+        samples += 1
+    digest = manifest.get("run_hash")
+    state = {"step": str(manifest.get("status", "unknown")), "ue_id": ue_id, "scan_mode": "continuous",
+             "samples": samples, "adaptations": adaptations, "position_index": tick,
+             "run_hash": digest if isinstance(digest, str) else None}
+    if path_duration_s is not None:
+        state["path_duration_s"] = path_duration_s
+        state["positions_total"] = int(path_duration_s / hold_s) + 1 if hold_s > 0 else 1
+    points = ue.apply({"seq": 1, "events": events, "state": state}, 0.0,
+                      lambda i, n, ev: float(ev[2] if ev[0] == "sample" else ev[7]))
+    ue.finish()
+    return points
+
+
 def load_run(run_dir: str | Path) -> tuple[WatchState, dict]:
     """(the state after the run's last recorded event, the run's configuration)."""
     run_dir = Path(run_dir)
@@ -74,6 +205,8 @@ def load_run(run_dir: str | Path) -> tuple[WatchState, dict]:
     positions = scan_positions(cfg)
     threshold = manifest.get("threshold_dbm", cfg["experiment"]["thresholds_dbm"][0])
     strategy = manifest.get("algorithm", cfg["controller"]["algorithm"])
+    if is_continuous(cfg) and cfg.get("ues") and _has_ue_column(run_dir):
+        return _load_ues([(run_dir, cfg, manifest)]), cfg  # several UEs' rows (simulate's)
     if is_continuous(cfg):
         state = _load_timeline(run_dir, cfg, manifest, strategy, float(threshold))
         _identify(state, run_dir, manifest, strategy)
@@ -138,29 +271,23 @@ def _identify(state: WatchState, run_dir: Path, manifest: dict, strategy) -> Non
     state.run |= {"run_hash": digest if ok else None, "out_dir": str(run_dir), "algorithm": str(strategy)}
 
 
-def _load_timeline(run_dir: Path, cfg: dict, manifest: dict, strategy: str, threshold: float) -> WatchState:
-    from .server import new_state
-
-    state = new_state(cfg, mode="replay", history=1_000_000)
-    state.threshold_dbm = threshold
+def _read_timeline(run_dir: Path, strategy: str) -> list[dict]:
+    """``timeline.csv``'s rows of the run's algorithm (every threshold, every UE)."""
     path = run_dir / "timeline.csv"
     try:
-        rows = read_rows(path) if path.exists() else []
-        rows = [r for r in rows if r.get("strategy") == strategy
-                and math.isclose(_float(r.get("threshold_dbm")), threshold)]
+        return [r for r in read_rows(path) if r.get("strategy") == strategy] if path.exists() else []
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{run_dir}: cannot read the run: {exc}") from None
-    kept = []  # (t_s, states): kept.csv of a continuous run, by scan time
-    try:
-        for r in (read_rows(run_dir / "kept.csv") if (run_dir / "kept.csv").exists() else []):
-            t_kept = _float(r.get("t_s"))
-            if t_kept == t_kept and r.get("kept"):
-                kept.append((t_kept, r["kept"]))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{run_dir}: cannot read the run: {exc}") from None
-    hold_s = float(cfg["scan"]["hold_period_s"])
+
+
+def _of_threshold(rows: list[dict], threshold: float) -> list[dict]:
+    return [r for r in rows if math.isclose(_float(r.get("threshold_dbm")), threshold)]
+
+
+def _timeline_events(rows: list[dict], hold_s: float):
+    """Per readable row: (t_s, tick, its events, whether it is an adaptation's first trial). A row
+    is the ``sample`` it was; a trial row also the trial, its bit recomputed as the UE decided it."""
     reference = math.nan
-    samples = adaptations = 0
     for r in rows:
         t_s, measured = _float(r.get("t_s")), _float(r.get("measured_dbm"))
         if t_s != t_s:
@@ -171,18 +298,47 @@ def _load_timeline(run_dir: Path, cfg: dict, manifest: dict, strategy: str, thre
         except ValueError:
             continue
         tick = int(t_s // hold_s) if hold_s > 0 else 0
-        state.event(["sample", tick, t_s, _float(r.get("x_m")), _float(r.get("y_m")), phase, trial, measured,
-                     _float(r.get("power_dbm"))], t_s)
-        samples += 1
-        state.position_index = tick
+        events = [["sample", tick, t_s, _float(r.get("x_m")), _float(r.get("y_m")), phase, trial, measured,
+                   _float(r.get("power_dbm"))]]
         if phase == "trial":
-            adaptations += trial == 1
             worse = measured < reference
-            state.event(["trial", tick, trial, "", int(worse), measured, reference, t_s], t_s)
+            events.append(["trial", tick, trial, "", int(worse), measured, reference, t_s])
             if not worse:
                 reference = measured
         else:
             reference = measured  # a hold measurement: the reference of the adaptation it may trigger
+        yield t_s, tick, events, phase == "trial" and trial == 1
+
+
+def _load_timeline(run_dir: Path, cfg: dict, manifest: dict, strategy: str, threshold: float, *,
+                   rows: list[dict] | None = None, path_duration_s: float | None = None) -> WatchState:
+    """A continuous run's state from its timeline rows (``rows``: one UE's of several; its own path's
+    ``path_duration_s``), each kept configuration of its ``kept.csv`` where its adaptation ended."""
+    from .server import new_state
+
+    state = new_state(cfg, mode="replay", history=1_000_000)
+    state.threshold_dbm = threshold
+    if path_duration_s is not None:
+        state.path_duration_s = path_duration_s
+    if rows is None:
+        rows = _of_threshold(_read_timeline(run_dir, strategy), threshold)
+    kept = []  # (t_s, states): kept.csv of a continuous run, by scan time
+    try:
+        for r in (read_rows(run_dir / "kept.csv") if (run_dir / "kept.csv").exists() else []):
+            t_kept = _float(r.get("t_s"))
+            if t_kept == t_kept and r.get("kept"):
+                kept.append((t_kept, r["kept"]))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{run_dir}: cannot read the run: {exc}") from None
+    hold_s = float(cfg["scan"]["hold_period_s"])
+    samples = adaptations = 0
+    for t_s, tick, events, first_trial in _timeline_events(rows, hold_s):
+        state.event(events[0], t_s)
+        samples += 1
+        state.position_index = tick
+        if len(events) > 1:
+            adaptations += first_trial
+            state.event(events[1], t_s)
         while kept and kept[0][0] <= t_s:  # kept from the last measurement before the adaptation ended
             try:
                 state.event(["kept", tick, kept.pop(0)[1]], t_s)

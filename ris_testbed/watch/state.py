@@ -215,6 +215,12 @@ class WatchState:
             self._store(point)
         return True
 
+    def add_other_ue(self, ue: UeView, points: list[list]) -> None:
+        """A replay: a UE beyond the first, as its batches would have left it, and its power trace."""
+        self.other_ues[ue.instance] = ue
+        for point in points:
+            self._store(point)
+
     def event(self, ev: list, x: float) -> None:
         """One loop event at abscissa ``x`` (seconds since the first batch; in a replay, the
         event's number)."""
