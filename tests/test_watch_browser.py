@@ -328,6 +328,13 @@ def test_several_ues_each_with_its_marker_trace_and_row_labelled_as_text(tmp_pat
         assert page.text_content("#ues tr[data-ue='1'] td:nth-of-type(1)") == "adapting"
         assert page.text_content("#ues tr[data-ue='1'] td:nth-of-type(2)") == "5"
         assert page.text_content("#ues tr[data-ue='0'] td:nth-of-type(2)") == "3"  # never the other's
+        # each UE's progress: scan time of its path, trials/s, and an ETA once its scan time advanced
+        line = "#ues tr[data-ue-progress='1']"
+        page.wait_for_function("sel => / s$/.test(document.querySelector(sel).textContent)", arg=f"{line} .eta",
+                               timeout=20_000)
+        done = page.text_content(f"{line} .done")
+        assert done.endswith("/4.5 s") and float(done.split("/")[0]) > 0, done
+        assert page.text_content(f"{line} .rate") == "0.0"  # its trials stay 5
         labels = page.eval_on_selector_all("#map text.ue-label", "els => els.map(e => e.textContent)")
         assert sorted(labels) == sorted(['<b id="bold">agv1</b>', "agv2"])
         assert page.locator("#bold, #map b, #ues b").count() == 0  # no element made of the id

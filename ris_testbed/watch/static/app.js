@@ -410,16 +410,33 @@ function updateUes(st) {
       const tr = html("tr", {"data-ue": u.instance}, document.getElementById("ues"));
       row = {name: html("th", {}, tr), state: html("td", {}, tr), trials: html("td", {}, tr),
         kept: html("td", {}, tr), power: html("td", {}, tr)};
+      // its progress on a line of its own under it (the panel is narrow): done of its total, trials/s, ETA
+      const line = html("td", {colspan: 5}, html("tr", {"data-ue-progress": u.instance, class: "ue-progress"},
+        document.getElementById("ues")));
+      for (const [key, label] of [["done", ""], ["rate", " \u00b7 trials/s "], ["eta", " \u00b7 ETA "]]) {
+        if (label) html("span", {}, line, label);
+        row[key] = html("span", {class: key}, line);
+      }
       row.name.style.color = u.instance ? UE_COLOURS[u.instance % UE_COLOURS.length] : "#1e88e5";
       view.ueRows.set(u.instance, row);
     }
-    if (row.name.textContent !== label) row.name.textContent = label;
+    if (row.name.textContent !== label) { row.name.textContent = label; row.name.title = label; } // (cut short: whole on hover)
     if (row.state.textContent !== u.state) { row.state.textContent = u.state; row.state.className = u.state; }
     if (row.trials.textContent !== String(u.trials)) row.trials.textContent = String(u.trials);
     const kept = `${u.kept_flips} / ${u.reverted}`;
     if (row.kept.textContent !== kept) row.kept.textContent = kept;
     const power = fmt(u.last_power_dbm, 1);
     if (row.power.textContent !== power) row.power.textContent = power;
+    // its progress, as the counters give the run's: scan time of its path (or positions) of its total
+    const moving = u.path_duration_s !== null, total = u.positions_total === null ? "\u2013" : String(u.positions_total);
+    const done = moving ? `${fmt(u.scan_time_s, 1)}/${fmt(u.path_duration_s, 1)} s` : `${u.position_index}/${total}`;
+    if (row.done.textContent !== done) row.done.textContent = done;
+    const rate = fmt(u.trials_per_s, 1);
+    if (row.rate.textContent !== rate) row.rate.textContent = rate;
+    const over = moving ? u.scan_time_s !== null && u.scan_time_s >= u.path_duration_s
+      : u.positions_total !== null && u.position_index >= u.positions_total;
+    const eta = st.mode === "replay" || u.state === "finished" ? (over ? "finished" : "\u2013") : fmtDuration(u.eta_s);
+    if (row.eta.textContent !== eta) row.eta.textContent = eta;
   }
 }
 
