@@ -204,6 +204,16 @@ def test_three_ue_agents_over_udp_each_shown_with_its_own_counts(tmp_path):
     assert [u["instance"] for u in st["ues"]] == [0, 1, 2]
     assert st["counters"]["telemetry_stale"] == 0 and all(u["stale"] == 0 for u in st["ues"])
     assert st["run"]["out_dir"] == str(tmp_path / doc["ues"][0]["id"])  # the run shown is the first UE's
+    # the replay of the three ue-agents' run directories shows every UE as the live view ended
+    from ris_testbed.watch.replay import load_runs
+
+    replayed = load_runs([tmp_path / ue for ue in names])[0].snapshot(0.0)
+    assert {u["id"]: (u["samples"], u["trials"], u["state"]) for u in replayed["ues"]} == own
+    live = {u["id"]: u for u in st["ues"]}
+    for u in replayed["ues"]:
+        same = ("instance", "samples", "trials", "adaptations", "ue_x_m", "ue_y_m", "positions_total", "path_duration_s")
+        assert {k: u[k] for k in same} == {k: live[u["id"]][k] for k in same}, u["id"]
+    assert replayed["run"]["out_dir"] == st["run"]["out_dir"] and replayed["run"]["run_hash"] == st["run"]["run_hash"]
 
 
 def _ue_metrics(st: WatchState, now: float) -> dict[tuple[str, str, str], float]:
