@@ -255,6 +255,24 @@ def test_metrics_has_each_ues_series_by_its_id_and_a_restarted_ue_is_a_new_serie
             assert value >= first[key], key
 
 
+def test_metrics_has_each_ues_rate_and_eta_as_its_row_says():
+    st = _state()
+    a = MovingUe(0, "ue-a", boot=1, y_m=0.0)
+    b = MovingUe(1, "ue-b", boot=2, y_m=2.0)
+    for k in range(3):
+        a.samples(1, -60.0)
+        b.samples(4, -70.0)
+        b.adapt([0, 1, 1], -69.0)
+        a.send(st, float(k))
+        b.send(st, float(k))
+    metrics, rows = _ue_metrics(st, 2.0), {u["id"]: u for u in st.ues(2.0)}
+    run_b = "1-" + HASH[:8]
+    assert rows["ue-b"]["trials_per_s"] > 0 and rows["ue-b"]["eta_s"] is not None
+    assert metrics[("ris_watch_ue_trials_per_second", "ue-b", run_b)] == rows["ue-b"]["trials_per_s"]
+    assert metrics[("ris_watch_ue_eta_seconds", "ue-b", run_b)] == rows["ue-b"]["eta_s"]
+    assert metrics[("ris_watch_ue_trials_per_second", "ue-a", st.run_identity()["id"])] == 0.0
+
+
 def test_one_ue_has_no_per_ue_series():
     st = _state()
     a = MovingUe(0, "ue-a", boot=1, y_m=0.0)

@@ -13,6 +13,13 @@ becomes the ``sample`` event it was (at its scan time, where the UE was), each t
 trial whose bit is recomputed as the UE decided it (worse than the reference: the adaptation's
 trigger measurement, then the last kept trial's), so the page shows the path, the power along it
 and the UE where the scan ended.
+
+Several UEs (a ``ues:`` config; each row's ``ue_id`` says whose it is, its index in ``ues:`` which
+UE that is): ``simulate``'s one directory of every UE, or the daemons' one per UE given together
+(:func:`load_runs`: several directories, or the one that holds them). The first UE found is the
+run shown, as the live view's first UE; every other becomes the view of it its batches would have
+left (:class:`~ris_testbed.watch.ues.UeView`: marker, power trace, counts, progress). Directories
+of another experiment (their configurations differ) or a UE recorded twice are one line.
 """
 
 from __future__ import annotations

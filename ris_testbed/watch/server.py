@@ -215,6 +215,10 @@ def _ue_series(ues: list[dict]):
     power = GaugeMetricFamily("ris_watch_ue_last_power_dbm", "each UE's last measured power", labels=labels)
     up = GaugeMetricFamily("ris_watch_ue_up", "1 if the UE is holding or adapting (0: silent or finished)",
                            labels=labels)
+    rate = GaugeMetricFamily("ris_watch_ue_trials_per_second", "each UE's trial rate over the last seconds",
+                             labels=labels)
+    eta = GaugeMetricFamily("ris_watch_ue_eta_seconds", "each UE's estimated time to the end of its path or scan",
+                            labels=labels)
     for u in ues:
         label = [u["run"], u["id"] or f"UE {u['instance']}", str(u["instance"])]
         for key, family in counters.items():
@@ -222,9 +226,14 @@ def _ue_series(ues: list[dict]):
         if u["last_power_dbm"] is not None and math.isfinite(u["last_power_dbm"]):
             power.add_metric(label, float(u["last_power_dbm"]))
         up.add_metric(label, 1.0 if u["state"] in ("holding", "adapting") else 0.0)
+        rate.add_metric(label, float(u["trials_per_s"]))
+        if u["eta_s"] is not None:  # (as the run's: no series while it is not known)
+            eta.add_metric(label, float(u["eta_s"]))
     yield from counters.values()
     yield power
     yield up
+    yield rate
+    yield eta
 
 
 def metrics_registry(state_of, clock) -> CollectorRegistry:
