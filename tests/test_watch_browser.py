@@ -343,3 +343,18 @@ def test_several_ues_each_with_its_marker_trace_and_row_labelled_as_text(tmp_pat
         assert page.is_visible(mark) and page.is_visible("#map .ue[data-ue='0']")
         assert watch.state()["counters"]["telemetry_stale"] == 0
         page.screenshot(path=str(_screenshot_path(tmp_path, "live-view-multi-ue.png")), full_page=True)
+    # the same page replays a simulated run of three UEs: each UE's row, finished at its path's end
+    from test_watch_multi_ue import _simulated
+
+    out, sim = _simulated(tmp_path)
+    with Watch(str(out), log=tmp_path / "replay.log") as replay:
+        page.goto(replay.url)
+        page.wait_for_selector("#ues tr[data-ue='2']", timeout=20_000)
+        for i, ue in enumerate(sim["ues"]):
+            assert page.text_content(f"#ues tr[data-ue='{i}'] th") == ue["id"]
+            assert page.text_content(f"#ues tr[data-ue='{i}'] td:nth-of-type(1)") == "finished"
+            assert page.text_content(f"#ues tr[data-ue-progress='{i}'] .eta") == "finished"
+        for i in (1, 2):
+            assert page.is_visible(f"#map g.ue-mark[data-ue='{i}']")
+            page.wait_for_function(f"() => document.querySelector('#power polyline.ue-trace[data-ue=\"{i}\"]') !== null",
+                                   timeout=20_000)

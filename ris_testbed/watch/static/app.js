@@ -433,8 +433,7 @@ function updateUes(st) {
     if (row.done.textContent !== done) row.done.textContent = done;
     const rate = fmt(u.trials_per_s, 1);
     if (row.rate.textContent !== rate) row.rate.textContent = rate;
-    const over = moving ? u.scan_time_s !== null && u.scan_time_s >= u.path_duration_s
-      : u.positions_total !== null && u.position_index >= u.positions_total;
+    const over = u.eta_s === 0; // the server's: nothing left of its path or positions (before rounding)
     const eta = st.mode === "replay" || u.state === "finished" ? (over ? "finished" : "\u2013") : fmtDuration(u.eta_s);
     if (row.eta.textContent !== eta) row.eta.textContent = eta;
   }
