@@ -466,6 +466,11 @@ def test_run_directories_that_are_not_of_one_experiment_are_one_line(tmp_path, c
     cases.append(([str(dirs[0]), str(single)], "a run of one UE"))
     (dirs[1] / "run.json").write_text(json.dumps({"threshold_dbm": "<b>", "status": "complete"}))
     cases.append(([str(dirs[0]), str(dirs[1])], "threshold_dbm '<b>' is not a number"))
+    sweep = tmp_path / "sweep"  # simulate's sweep of (N, sharing): a run directory per point, none of rows
+    for name in ("", "n1-joint", "n3-joint"):
+        (sweep / name).mkdir(parents=True, exist_ok=True)
+        (sweep / name / "config.yaml").write_bytes((out / "config.yaml").read_bytes())
+    cases.append(([str(sweep)], "a sweep of 2 experiments, each in its own run directory; replay one: n1-joint, n3-joint"))
     for args, says in cases:
         ran = run_main(cli_main, ["watch", *args, "--http", "127.0.0.1:0"], capsys)
         assert ran.returncode == 2 and ran.stderr.count("\n") == 1 and says in ran.stderr, ran.stderr

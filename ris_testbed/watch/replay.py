@@ -90,7 +90,13 @@ def load_runs(paths) -> tuple[WatchState, dict]:
     if len(dirs) == 1 and dirs[0].is_dir() and not _is_run_dir(dirs[0]):
         dirs = sorted(c for c in dirs[0].iterdir() if c.is_dir() and _is_run_dir(c)) or dirs
     if len(dirs) == 1:
-        return load_run(dirs[0])
+        d = dirs[0]
+        if d.is_dir() and not any((d / name).exists() for name in ("timeline.csv", "results.csv")):
+            points = sorted(c.name for c in d.iterdir() if c.is_dir() and _is_run_dir(c))
+            if points:  # simulate's sweep (experiment.ues_counts, sharing_modes): a directory per point
+                raise ConfigError(f"{d}: a sweep of {len(points)} experiments, each in its own run directory; "
+                                  f"replay one: {', '.join(points[:8])}{', ...' if len(points) > 8 else ''}")
+        return load_run(d)
     runs = []
     for d in dirs:
         if not d.is_dir():
