@@ -35,9 +35,8 @@ from ris_core.records.rundir import MANIFEST
 from ris_core.userfile import load_user_json, load_user_yaml
 from ris_core.model.scan import scan_positions
 from ris_core.model.signal_model import layout_from_config
-from ris_core.net.telemetry import encode_states
-
 from ris_core.model.ues import ue_specs
+from ris_core.net.telemetry import encode_states
 
 from .state import WatchState
 from .ues import UeView
