@@ -328,6 +328,13 @@ def test_several_ues_each_with_its_marker_trace_and_row_labelled_as_text(tmp_pat
         assert page.text_content("#ues tr[data-ue='1'] td:nth-of-type(1)") == "adapting"
         assert page.text_content("#ues tr[data-ue='1'] td:nth-of-type(2)") == "5"
         assert page.text_content("#ues tr[data-ue='0'] td:nth-of-type(2)") == "3"  # never the other's
+        # each UE's progress: scan time of its path, trials/s, and an ETA once its scan time advanced
+        line = "#ues tr[data-ue-progress='1']"
+        page.wait_for_function("sel => / s$/.test(document.querySelector(sel).textContent)", arg=f"{line} .eta",
+                               timeout=20_000)
+        done = page.text_content(f"{line} .done")
+        assert done.endswith("/4.5 s") and float(done.split("/")[0]) > 0, done
+        assert page.text_content(f"{line} .rate") == "0.0"  # its trials stay 5
         labels = page.eval_on_selector_all("#map text.ue-label", "els => els.map(e => e.textContent)")
         assert sorted(labels) == sorted(['<b id="bold">agv1</b>', "agv2"])
         assert page.locator("#bold, #map b, #ues b").count() == 0  # no element made of the id
@@ -336,3 +343,18 @@ def test_several_ues_each_with_its_marker_trace_and_row_labelled_as_text(tmp_pat
         assert page.is_visible(mark) and page.is_visible("#map .ue[data-ue='0']")
         assert watch.state()["counters"]["telemetry_stale"] == 0
         page.screenshot(path=str(_screenshot_path(tmp_path, "live-view-multi-ue.png")), full_page=True)
+    # the same page replays a simulated run of three UEs: each UE's row, finished at its path's end
+    from test_watch_multi_ue import _simulated
+
+    out, sim = _simulated(tmp_path)
+    with Watch(str(out), log=tmp_path / "replay.log") as replay:
+        page.goto(replay.url)
+        page.wait_for_selector("#ues tr[data-ue='2']", timeout=20_000)
+        for i, ue in enumerate(sim["ues"]):
+            assert page.text_content(f"#ues tr[data-ue='{i}'] th") == ue["id"]
+            assert page.text_content(f"#ues tr[data-ue='{i}'] td:nth-of-type(1)") == "finished"
+            assert page.text_content(f"#ues tr[data-ue-progress='{i}'] .eta") == "finished"
+        for i in (1, 2):
+            assert page.is_visible(f"#map g.ue-mark[data-ue='{i}']")
+            page.wait_for_function(f"() => document.querySelector('#power polyline.ue-trace[data-ue=\"{i}\"]') !== null",
+                                   timeout=20_000)
