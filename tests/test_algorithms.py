@@ -23,6 +23,8 @@ from ris_core.model.signal_model import SignalModel, layout_from_config, lin_to_
 from ris_testbed.simulate import algorithms_of, run_closed_loop, run_simulation
 from ue_agent import core as ue
 
+import shared_runs
+
 ALGORITHMS = ["algorithm1", "codebook", "random_max", "adaptive_partition"]
 IMPAIRED = {"amplitude_std_db": 1.0, "phase_std_deg": 30.0, "failed_elements": 0.05, "seed": 0}
 
@@ -499,11 +501,16 @@ def default_runs(tmp_path_factory):
     for name, imp in (("clean", None), ("impaired", IMPAIRED)):
         cfg = load_config(None)
         cfg["experiment"]["thresholds_dbm"] = [-60.0]
-        cfg["experiment"]["algorithms"] = ["algorithm1", "codebook"] if imp is None else ["codebook"]
+        cfg["experiment"]["algorithms"] = ["codebook"]
         if imp:
             cfg["scenario"]["impairments"] = dict(imp)
         cfg["controller"]["codebook"]["cache_dir"] = str(tmp_path_factory.mktemp("cb"))
         out[name] = run_simulation(cfg, tmp_path_factory.mktemp(name), plots=False)
+    # Algorithm 1 on the clean scenario is the paper's run, shared with tests/test_simulate.py: each
+    # scan starts from its own seeded state, so its -60 dBm entry is the one a run of its own gives
+    _, paper = shared_runs.paper_run(tmp_path_factory)
+    assert paper["baselines"] == out["clean"]["baselines"]  # the same scenario, the same optimum
+    out["clean"]["algorithms"]["algorithm1"] = {"-60": paper["algorithms"]["algorithm1"]["-60"]}
     return out
 
 

@@ -10,13 +10,13 @@ from ris_core.config import load_config
 from ris_core.records.results import RESULT_COLUMNS, TRACE_COLUMNS
 from ris_testbed.simulate import run_simulation
 
+import shared_runs
+
 
 @pytest.fixture(scope="module")
 def default_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("sim")
-    cfg = load_config(None)
-    cfg["experiment"]["algorithms"] = ["algorithm1"]  # the paper's experiment; tests/test_algorithms.py compares the rest
-    summary = run_simulation(cfg, out, plots=False)
+    # the paper's experiment, run once for the session (tests/test_algorithms.py reads it too)
+    out, summary = shared_runs.paper_run(tmp_path_factory)
     with (out / "results.csv").open() as f:
         rows = list(csv.DictReader(f))
     return out, summary, rows
@@ -65,8 +65,11 @@ def test_higher_threshold_gives_higher_median(default_run, tmp_path):
     for seed in (1, 2, 3, 4, 5, 6):
         cfg = load_config(None)
         cfg["experiment"].update(algorithms=["algorithm1"], thresholds_dbm=[-75.0, -70.0])
-        cfg["controller"]["seed"] = seed
-        s = run_simulation(cfg, tmp_path / str(seed), plots=False)["algorithms"]["algorithm1"]
+        if seed == cfg["controller"]["seed"]:  # the default seed: the shared run has these two scans
+            s = per  # (each scan starts from its own seeded state, whatever else its run scans)
+        else:
+            cfg["controller"]["seed"] = seed
+            s = run_simulation(cfg, tmp_path / str(seed), plots=False)["algorithms"]["algorithm1"]
         low.append((s["-75"]["median_dbm"], s["-70"]["median_dbm"]))
     assert np.mean([a for a, _ in low]) < np.mean([b for _, b in low])
 
