@@ -198,7 +198,14 @@ def test_grid_inferred_from_unique_values(tmp_path: Path) -> None:
     np.testing.assert_allclose(g, expected, atol=1e-3)
 
 
-def test_missing_position_is_a_hole_not_a_crash(tmp_path: Path) -> None:
+def test_missing_position_is_a_hole_not_a_crash(tmp_path: Path, monkeypatch) -> None:
+    from ris_testbed.figure_format import figure_path
+
+    def built_only(fig, path, *args):  # which figures are drawn is what this test reads, not their pixels
+        plt.close(fig)
+        return figure_path(path)
+
+    monkeypatch.setattr(plots, "_save", built_only)
     write_run(tmp_path, thresholds=[-70.0, -65.0])
     lines = (tmp_path / "results.csv").read_text().splitlines()
     # Drop algorithm1 at one position for one threshold.

@@ -50,8 +50,14 @@ def _agent_rows(rows):
     return [r for r in rows if r["strategy"] == "algorithm1"]
 
 
-def test_plot_ue_agent_run_with_model_power_writes_the_map(sim_run, tmp_path):
+def test_plot_ue_agent_run_with_model_power_writes_the_map(sim_run, tmp_path, monkeypatch):
+    from ris_testbed import plots
+
     _, sim, _, rows = sim_run
+    real_save = plots._save
+    # the map's file is what this test reads; the other figures are built, their names returned
+    monkeypatch.setattr(plots, "_save", lambda fig, path, *args: (
+        real_save(fig, path, *args) if path.name == "run_map.png" else _not_rendered(fig, path)))
     run = tmp_path / "ue"
     _write_run(run, _agent_rows(rows), (sim / "config.yaml").read_text())
     written = {p.name for p in plot_results(run)}
