@@ -16,9 +16,15 @@ ALPHABETS = {
 }
 
 
+def every_configuration(m, k=2):
+    """All K^M configurations, one a row, in itertools.product's order (np.indices builds them in
+    C: a list of 65536 tuples cost most of an M = 16 test)."""
+    return np.indices((k,) * m, dtype=np.intp).reshape(m, -1).T
+
+
 def brute_force(v, g):
     m = len(v)
-    s = np.array(list(itertools.product([0, 1], repeat=m)))
+    s = every_configuration(m)
     h = (g[np.arange(m), s] * v).sum(axis=1)
     return np.abs(h).max()
 
@@ -48,6 +54,11 @@ def test_exact_optimum_with_impairments_and_failed_elements():
     g[[2, 5]] = g[[2, 5], :1]  # stuck: both states reflect the same
     _, h = optimum_states(v, g)
     assert abs(h[0]) == pytest.approx(brute_force(v, g), rel=1e-10)
+
+
+def test_every_configuration_is_itertools_product():
+    for m, k in ((1, 2), (3, 2), (4, 3), (2, 4)):
+        assert np.array_equal(every_configuration(m, k), np.array(list(itertools.product(range(k), repeat=m))))
 
 
 def test_degenerate_phasors_and_batches():
@@ -84,7 +95,7 @@ from ris_core.model.signal_model import Impairments  # noqa: E402
 def brute_force_k(v, g):
     """Best |h| over all K^M configurations (M <= 8, K <= 4: at most 65536)."""
     m, k = g.shape
-    s = np.array(list(itertools.product(range(k), repeat=m)))
+    s = every_configuration(m, k)
     return np.abs((g[np.arange(m), s] * v).sum(axis=1)).max()
 
 
