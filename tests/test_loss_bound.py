@@ -10,6 +10,8 @@ figure over real UDP is in docs/reliability.md).
 
 from __future__ import annotations
 
+import functools
+
 import pytest
 
 from channel_emulator.core import EmulatorCore
@@ -33,6 +35,12 @@ def scenario() -> dict:
     return cfg
 
 
+@functools.cache
+def lossless_rows():
+    """The in-process simulator's rows of ``scenario()``: the same for every seed of the network."""
+    return simulated(scenario())
+
+
 def simulated(cfg):
     layout = layout_from_config(cfg)
     model = SignalModel.from_config(cfg, layout=layout)
@@ -49,7 +57,7 @@ def test_a_lossy_scan_ends_with_the_lossless_rows_in_at_most_5x_the_jitter_only_
     cfg = scenario()
     clean = run_virtual_scan(cfg, THRESHOLD, faults=JITTER, seed=seed)
     lossy = run_virtual_scan(cfg, THRESHOLD, faults=LOSSY, seed=seed)
-    trials, records = simulated(cfg)
+    trials, records = lossless_rows()
     # the same rows as the in-process simulator, whatever the network did
     assert len(records) == 48 and len(trials) > 200
     assert clean.positions == records and clean.trials == trials
