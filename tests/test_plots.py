@@ -118,13 +118,27 @@ def test_full_run_single_algorithm_writes_paper_figures(tmp_path: Path) -> None:
         assert not (tmp_path / "figures" / f"{name}.png").exists()
 
 
-def test_two_algorithms_add_comparison_figures(tmp_path: Path) -> None:
+def test_two_algorithms_add_comparison_figures(tmp_path: Path, monkeypatch) -> None:
+    from ris_testbed.figure_format import figure_path
+
+    real_save = plots._save
+
+    def save(fig, path, *args):
+        # the paper's figures draw Algorithm 1 alone (plots.PRIMARY_ALGORITHM): rendering them is the
+        # test above's; here they are built (and closed), and the comparison figures rendered
+        if path.stem in MULTI_FIGS:
+            return real_save(fig, path, *args)
+        plt.close(fig)
+        return figure_path(path)
+
+    monkeypatch.setattr(plots, "_save", save)
     write_run(tmp_path, thresholds=[-70.0, -65.0], algorithms=["algorithm1", "codebook"])
     paths = plots.plot_results(tmp_path, row_x_m=0.5)
     assert [p.stem for p in paths] == BASE_FIGS + MULTI_FIGS
     assert plt.get_fignums() == []  # every figure closed: a long session must not leak memory
     for p in paths:
-        assert_png(p)
+        if p.stem in MULTI_FIGS:
+            assert_png(p)
 
 
 def test_single_threshold_skips_fig7_only(tmp_path: Path, monkeypatch) -> None:
