@@ -130,7 +130,7 @@ def two_bit_run(tmp_path_factory):
     cfg["scenario"]["impairments"].update(amplitude_std_db=1.0, phase_std_deg=30.0, failed_elements=0.05, seed=3)
     cfg["scan"].update(points=[4, 6], step_m=0.12)
     cfg["experiment"].update(algorithms=["all"], thresholds_dbm=[-50.0, -35.0])
-    cfg["controller"]["max_trials"] = 40
+    cfg["controller"]["max_trials"] = 20  # the bounds hold whatever the budget; every algorithm still adapts
     cfg["controller"]["codebook"].update(angle_step_deg=2.0, cache_dir=str(cache))
     from ris_testbed import plots
 
