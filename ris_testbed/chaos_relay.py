@@ -8,6 +8,7 @@ from __future__ import annotations
 import asyncio
 import heapq
 import itertools
+import os
 import socket
 import sys
 from collections.abc import Iterable, Mapping
@@ -29,6 +30,8 @@ _EARLY_S = 1e-4
 # when a daemon is not up) on unconnected UDP sockets, which otherwise swallow them silently.
 _LINUX_IP_RECVERR = 11
 _LINUX_IPV6_RECVERR = 25
+# recvmsg flag that reads the socket's error queue (where IP_RECVERR puts each ICMP error)
+_ERRQUEUE = getattr(socket, "MSG_ERRQUEUE", None) if sys.platform.startswith("linux") else None
 
 # The testbed's links as (A, B) pairs; A is the side whose real address is the relay's a_addr.
 DEFAULT_LINKS: tuple[tuple[str, str], ...] = (
@@ -88,6 +91,18 @@ class _RelayProtocol(asyncio.DatagramProtocol):
         self._relay = relay
         self._inbound = inbound  # datagrams arriving on this socket travel this way
         self._outbound = outbound  # this socket sends for this direction
+        self._errors: socket.socket | None = None  # the same socket, to read its error queue
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        if _ERRQUEUE is not None:
+            sock = transport.get_extra_info("socket")
+            # a second descriptor of the same socket (asyncio's own offers no recvmsg)
+            self._errors = socket.socket(sock.family, sock.type, fileno=os.dup(sock.fileno()))
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if self._errors is not None:
+            self._errors.close()
+            self._errors = None
 
     def datagram_received(self, data: bytes, addr: Any) -> None:
         self._relay._on_datagram(self._inbound, data)
@@ -95,6 +110,20 @@ class _RelayProtocol(asyncio.DatagramProtocol):
     def error_received(self, exc: Exception) -> None:
         # Errors on a UDP socket come from what it sent, i.e. from the direction it sends for.
         self._outbound.send_errors += 1
+        self._drain_errors()
+
+    def _drain_errors(self) -> None:
+        """Read the ICMP errors IP_RECVERR queued. A read of data reports only the latest error,
+        and while the queue holds any, epoll reports the socket ready on every turn of the loop:
+        left there, the first port unreachable (a daemon not up yet, or killed) turns the relay's
+        loop into a busy one, a whole core for as long as the relay runs."""
+        if self._errors is None:
+            return
+        for _ in range(1024):  # a bound, not a guess: the queue is far shorter (net.core.optmem)
+            try:
+                self._errors.recvmsg(1, 512, _ERRQUEUE)
+            except OSError:  # empty (BlockingIOError) or closed
+                return
 
 
 def _report_icmp_errors(sock: Any) -> None:
