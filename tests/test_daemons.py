@@ -11,17 +11,33 @@ from ris_testbed.procs import run_config
 from ris_testbed.simulate import run_simulation
 
 
-def test_small_scan_over_udp_and_final_configuration_matches(tmp_path):
+def _daemon_run(tmp_path, event_loop: str):
+    """A small scan (at most 30 trials per position) by the three daemons on ``event_loop``: the
+    run's config, the emulator's and controller's status once the ue-agent ended, and every exit code."""
     cfg = small_config(controller={"max_trials": 30})
+    cfg["network"]["event_loop"] = event_loop
     path, d = start_all(tmp_path, cfg)
     with d:
         assert d.wait("ue_agent", 120) == 0
         st = status(path, ("emulator", "controller"))
-        # what the RIS shows is what the controller kept
-        assert st["emulator"]["configuration"] == st["controller"]["kept"]
-        assert st["controller"]["state"] == "idle"
-        assert st["controller"]["trials"] == st["controller"]["kept_flips"] + st["controller"]["reverted"]
         codes = d.stop()
+    return path, st, codes
+
+
+@pytest.fixture(scope="module")
+def asyncio_run(tmp_path_factory):
+    """One run on the asyncio loop, read by the two tests below (neither writes into it): the
+    small scan's checks and its row-for-row equality with simulate are of the same run."""
+    tmp = tmp_path_factory.mktemp("daemons")
+    return (tmp, *_daemon_run(tmp, "asyncio"))
+
+
+def test_small_scan_over_udp_and_final_configuration_matches(asyncio_run):
+    tmp_path, _, st, codes = asyncio_run
+    # what the RIS shows is what the controller kept
+    assert st["emulator"]["configuration"] == st["controller"]["kept"]
+    assert st["controller"]["state"] == "idle"
+    assert st["controller"]["trials"] == st["controller"]["kept_flips"] + st["controller"]["reverted"]
     assert codes == {"emulator": 0, "controller": 0, "ue_agent": 0}
     res = rows(tmp_path / "out" / "results.csv")
     assert len(res) == 12 and {r["strategy"] for r in res} == {"algorithm1"}
@@ -34,22 +50,22 @@ def test_small_scan_over_udp_and_final_configuration_matches(tmp_path):
 
 
 @pytest.mark.parametrize("event_loop", ["asyncio", "uvloop"])
-def test_lossless_daemon_run_equals_simulate_row_for_row(tmp_path, event_loop):
+def test_lossless_daemon_run_equals_simulate_row_for_row(request, tmp_path, event_loop):
     if event_loop == "uvloop":
         pytest.importorskip("uvloop")
-    cfg = small_config()
-    cfg["network"]["event_loop"] = event_loop
-    path, d = start_all(tmp_path, cfg)
-    with d:
-        assert d.wait("ue_agent", 120) == 0
+        run_dir = tmp_path
+        path, _, codes = _daemon_run(run_dir, event_loop)
+    else:
+        run_dir, path, _, codes = request.getfixturevalue("asyncio_run")
+    assert codes["ue_agent"] == 0
     sim = tmp_path / "sim"
     sim_cfg = load_config(path)
     sim_cfg["experiment"]["algorithms"] = ["algorithm1"]
     run_simulation(sim_cfg, sim, plots=False)
-    assert rows(tmp_path / "out" / "results.csv") == rows(sim / "results.csv", "algorithm1")
-    assert rows(tmp_path / "out" / "trace.csv") == rows(sim / "trace.csv", "algorithm1")
+    assert rows(run_dir / "out" / "results.csv") == rows(sim / "results.csv", "algorithm1")
+    assert rows(run_dir / "out" / "trace.csv") == rows(sim / "trace.csv", "algorithm1")
     for name in ("emulator", "controller", "ue_agent"):  # each daemon ran on the loop it was told to
-        assert f'"event_loop": "{event_loop}"' in (tmp_path / "logs" / f"{name}.log").read_text()
+        assert f'"event_loop": "{event_loop}"' in (run_dir / "logs" / f"{name}.log").read_text()
     assert any(int(r["trials"]) > 0 for r in rows(sim / "results.csv", "algorithm1"))
 
 

@@ -9,19 +9,18 @@ show the table's reported positions, not the model's.
 
 import asyncio
 import contextlib
-import subprocess
-import sys
 
 import numpy as np
 import yaml
 
-from daemon_harness import rows, small_config
+from daemon_harness import rows, run_main, small_config
 from ris_core.drivers.grbl import GrblPositioner, TableLimits
 from ris_core.model.mobility import Trajectory
 from ris_core.model.scan import scan_positions
 from ris_core.node import loop
-from ris_testbed.procs import DAEMONS, DaemonSet, run_config
+from ris_testbed.procs import DaemonSet, run_config
 from test_hardware_loop import lab_config, start_fake_lab
+from ue_agent.daemon import main as ue_agent_main
 from ue_agent.mobile import MovingUeCore
 
 ACCEL_MM_S2 = 500.0
@@ -97,7 +96,7 @@ def wait_table_along(table_state, waypoints_m: np.ndarray, s_min_m: float, proc,
         time.sleep(0.01)
 
 
-def test_continuous_scan_on_a_fake_grbl_table_records_the_tables_positions(tmp_path):
+def test_continuous_scan_on_a_fake_grbl_table_records_the_tables_positions(tmp_path, capsys):
     cfg = small_config(controller={"max_trials": 8})
     cfg["scan"].update(points=[2, 3], step_m=0.1, origin_m=[0.6, 0.2, 0.0], mode="continuous",
                        speed_m_s=SPEED_M_S, hold_period_s=0.02)
@@ -119,11 +118,10 @@ def test_continuous_scan_on_a_fake_grbl_table_records_the_tables_positions(tmp_p
             d.start("controller")
             d.start("ue_agent", "--threshold-dbm", "-50", "--out", str(tmp_path / "out"))
             assert d.wait("ue_agent", 120) == 0, d.tail("ue_agent")
-            # 0.5 m/s is beyond the table's 12000 mm/min: refused in one line, before it moves
-            refused = subprocess.run(
-                [sys.executable, "-m", DAEMONS["ue_agent"], "--config", str(too_fast_path), "--threshold-dbm", "-50",
-                 "--out", str(tmp_path / "out_fast")],
-                capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+            # 0.5 m/s is beyond the table's 12000 mm/min: refused in one line, before it moves (its
+            # exit status and line, in this process: the table's state afterwards is what matters)
+            refused = run_main(ue_agent_main, ["--config", str(too_fast_path), "--threshold-dbm", "-50",
+                                               "--out", str(tmp_path / "out_fast")], capsys)
         # where the table is now: the refused run must have left it idle at the first run's end
         table = GrblPositioner(drivers["positioner"]["port"], boot_s=0.0, origin_m=[0.0, 0.0, 0.0])
 
@@ -237,14 +235,13 @@ def test_ctrl_c_stops_the_table_mid_path_and_keeps_the_rows(tmp_path):
     assert yaml.safe_load((tmp_path / "out" / "run.json").read_text())["status"] == "interrupted"
 
 
-def test_a_trajectory_file_with_a_grbl_table_is_refused_in_one_line(tmp_path):
+def test_a_trajectory_file_with_a_grbl_table_is_refused_in_one_line(tmp_path, capsys):
     (tmp_path / "path.csv").write_text("t_s,x_m,y_m,z_m\n0,0.6,0.2,0\n2,0.6,0.4,0\n")
     cfg = small_config()
     cfg["scan"].update(mode="continuous", trajectory_file=str(tmp_path / "path.csv"))
     cfg["drivers"]["positioner"] = {"type": "grbl", "port": "/dev/null", "origin_m": [0.0, 0.0, 0.0]}
     path = run_config(cfg, tmp_path / "run.yaml")
-    out = subprocess.run([sys.executable, "-m", DAEMONS["ue_agent"], "--config", str(path), "--out",
-                          str(tmp_path / "out")], capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+    out = run_main(ue_agent_main, ["--config", str(path), "--out", str(tmp_path / "out")], capsys)  # refused at start
     assert out.returncode == 2, out.stderr
     lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and "scan.trajectory_file" in lines[0] and "one speed" in lines[0], out.stderr

@@ -8,15 +8,15 @@ import argparse
 import json
 import re
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import yaml
 
 from ris_core.shell.daemon import one_line_errors
+from daemon_harness import run_main
 from ris_testbed.cli import build_parser
+from ris_testbed.cli import main as cli_main
 from ris_testbed.procs import DAEMONS, free_udp_ports
 from test_reliability_support import DaemonSet, fast_config, run_config, wait_positions
 from watch_harness import Watch
@@ -33,12 +33,7 @@ def _readme_terminals() -> list[list[str]]:
     return [line.split("#", 1)[0].split() for line in block.splitlines() if line.startswith(".venv/bin/")]
 
 
-def _cli(*args: str, timeout_s: float = 60) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "ris_testbed.cli", *args], capture_output=True, text=True,
-                          timeout=timeout_s)
-
-
-def test_the_readme_three_terminals_and_watch_work_as_written(tmp_path):
+def test_the_readme_three_terminals_and_watch_work_as_written(tmp_path, capsys):
     """deploy/testbed.yaml as shipped, on free ports, with a key from keygen and a smaller scan:
     the three daemons with the README's arguments and `watch --config` the same file; then status
     says the ue-agent finished and exits 0."""
@@ -51,7 +46,9 @@ def test_the_readme_three_terminals_and_watch_work_as_written(tmp_path):
     doc = yaml.safe_load((REPO / "deploy" / "testbed.yaml").read_text())
     assert doc["network"]["monitor"]["host"] == "127.0.0.1"  # watch --config needs it: shipped so
     key = tmp_path / "testbed.key"
-    assert _cli("keygen", "--out", str(key)).returncode == 0
+    # keygen and status are the command line's main in this process (their file and their output
+    # are what is checked); the daemons and watch are processes, as in the README's terminals
+    assert run_main(cli_main, ["keygen", "--out", str(key)], capsys).returncode == 0
     for name, port in zip(("emulator", "controller", "ue_agent", "tool", "monitor"), free_udp_ports(5)):
         doc["network"][name]["port"] = port
     doc["network"]["key_file"] = str(key)
@@ -78,7 +75,7 @@ def test_the_readme_three_terminals_and_watch_work_as_written(tmp_path):
                 st = watch.state()
             assert st["positions_recorded"] == st["positions_total"] == 20, st
             assert json.loads((out / "run.json").read_text())["status"] == "complete"
-            run = _cli("status", "--config", str(config), "--out", str(out))
+            run = run_main(cli_main, ["status", "--config", str(config), "--out", str(out)], capsys)
     assert run.returncode == 0, run.stdout + run.stderr
     agent = next(line for line in run.stdout.splitlines() if line.startswith("ue-agent"))
     assert "finished: run complete, 20 of 20 positions recorded" in agent, agent
@@ -173,7 +170,8 @@ def test_a_port_in_use_says_which_daemon_may_already_be_running(tmp_path, capsys
         "or give this one another port")
 
 
-def test_a_continuous_ue_agent_against_stop_and_go_peers_exits_2_naming_the_section_and_is_never_complete(tmp_path):
+def test_a_continuous_ue_agent_against_stop_and_go_peers_exits_2_naming_the_section_and_is_never_complete(
+        tmp_path, capsys):
     stop_and_go = fast_config(points=(2, 3))
     ports = dict(zip(("emulator", "controller", "ue_agent", "tool"), free_udp_ports(4)))
     peers = run_config(stop_and_go, tmp_path / "peers.yaml", ports=ports)
@@ -185,8 +183,11 @@ def test_a_continuous_ue_agent_against_stop_and_go_peers_exits_2_naming_the_sect
         # a stop-and-go scan first (its emulator then has a UE position, as in the issue's report)
         d.start("ue_agent", "--threshold-dbm", "-50", "--out", str(tmp_path / "first"))
         assert d.wait("ue_agent", 120) == 0, d.tail("ue_agent")
-        run = subprocess.run([sys.executable, "-m", "ue_agent.daemon", "--config", str(agent), "--log-format", "json",
-                              "--threshold-dbm", "-50", "--out", str(out)], capture_output=True, text=True, timeout=120)
+        # the refused agent's main in this process: its exit status and its one line are checked
+        from ue_agent.daemon import main as ue_agent_main
+
+        run = run_main(ue_agent_main, ["--config", str(agent), "--log-format", "json", "--threshold-dbm", "-50",
+                                       "--out", str(out)], capsys)
     # the emulator (asked first) compares the run's experiment with its own: the scan differs
     assert run.returncode == 2, run.stderr[-2000:]
     errors = [ln for ln in run.stderr.splitlines() if ln.startswith("ue-agent: error: ")]
@@ -242,13 +243,14 @@ def test_watch_config_names_a_monitor_in_every_shipped_config():
         assert monitor["host"] == "127.0.0.1" and monitor["port"] == 47814, path
 
 
-def test_a_continuous_simulate_logs_its_progress_when_redirected(tmp_path):
+def test_a_continuous_simulate_logs_its_progress_when_redirected(tmp_path, capsys):
     cfg = fast_config(points=(2, 4), scan={"mode": "continuous", "speed_m_s": 0.2},
                       experiment={"algorithms": ["algorithm1"], "speeds_m_s": [0.2, 0.4], "thresholds_dbm": [-50.0]})
     path = tmp_path / "moving.yaml"
     path.write_text(yaml.safe_dump({k: v for k, v in cfg.items() if not k.startswith("_")}))
-    run = _cli("simulate", "--config", str(path), "--out", str(tmp_path / "sim"), "--no-plots", "--workers", "1",
-               timeout_s=300)
+    # in this process, stderr captured: not a terminal, as when redirected
+    run = run_main(cli_main, ["simulate", "--config", str(path), "--out", str(tmp_path / "sim"), "--no-plots",
+                              "--workers", "1"], capsys)
     assert run.returncode == 0, run.stderr[-2000:]
     events = [json.loads(ln) for ln in run.stderr.splitlines() if ln.startswith("{") and '"progress"' in ln]
     assert events and events[-1]["scan"] == events[-1]["scans_total"] == 2, run.stderr[-2000:]
