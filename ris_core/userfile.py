@@ -133,6 +133,15 @@ class _BoundedLoader(yaml.SafeLoader):
         self._expanded[id(node)] = self._nodes - before
         return node
 
+    def fetch_flow_collection_start(self, TokenClass) -> None:
+        # The scanner runs ahead of the composer, and in a flow collection every "[" or "{" is a
+        # possible simple key it keeps and walks again for each token: "[[[[..." costs time
+        # quadratic in how far it ran ahead (0.3 s of CPU for each file 100000 deep) before the
+        # composer's bound above is reached. Bounded here too, at the same depth, as it reads.
+        if self.flow_level >= MAX_NESTING:
+            raise _Bounded(f"line {self.line + 1}: nested more than {MAX_NESTING} deep")
+        super().fetch_flow_collection_start(TokenClass)
+
     def _count(self, n: int, mark) -> None:
         self._nodes += n
         if self._nodes > MAX_YAML_NODES:
