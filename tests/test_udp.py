@@ -19,6 +19,12 @@ from ris_core.net.transaction import RetransmissionPolicy
 from ris_core.shell.udp import ANSWER_LATER, EndpointClosed, PeerTimeout, ReplyReceived, RequestReceived, UdpEndpoint
 
 KEY = bytes(range(32))
+# Real sockets on a virtual clock (tests/conftest.py): a loopback datagram is readable as soon as it
+# is sent, so the loop jumps from timer to timer and every RTO, Ack delay and timeout below happens
+# at the same virtual instant however loaded the machine is (on the wall clock, a 10 ms RTO beside
+# a busy core could expire before the Ack was read: a resend by chance).
+pytestmark = pytest.mark.virtual_clock
+
 FAST = RetransmissionPolicy(initial_rto_s=0.02, min_rto_s=0.002, max_rto_s=0.05, max_tries=4)
 
 
@@ -230,12 +236,13 @@ async def test_duplicate_while_in_progress_is_acknowledged_and_not_resent(make):
 async def test_timeout_after_max_tries(make):
     silent = await make(Role.EMULATOR)  # serves nobody: requests are counted and dropped
     ue = await make(Role.UE, policy=RetransmissionPolicy(initial_rto_s=0.01, max_tries=3))
-    t0 = time.monotonic()
+    loop = asyncio.get_running_loop()
+    t0 = loop.time()
     with pytest.raises(PeerTimeout) as err:
         await ue.request(silent.local_address, Measure(0, 0))
-    elapsed = time.monotonic() - t0
+    elapsed = loop.time() - t0
     assert isinstance(err.value, DeviceError) and err.value.addr == silent.local_address
-    assert 0.03 <= elapsed < 2.0  # three waits of one RTO (the first three tries do not back off)
+    assert elapsed == pytest.approx(0.03, abs=1e-6)  # three waits of one RTO (the first three tries do not back off)
     await until(lambda: silent.counters["datagrams_in"] == 3)
     assert silent.counters["dropped_unknown_peer"] == 3
     assert ue.counters["timeouts"] == 1 and ue.counters["retransmissions"] == 2
@@ -245,10 +252,11 @@ async def test_timeout_after_max_tries(make):
 async def test_overall_timeout(make):
     silent = await make(Role.EMULATOR)
     ue = await make(Role.UE, policy=RetransmissionPolicy(initial_rto_s=0.01, max_rto_s=0.01))
-    t0 = time.monotonic()
+    loop = asyncio.get_running_loop()
+    t0 = loop.time()
     with pytest.raises(PeerTimeout, match="0.1 s"):
         await ue.request(silent.local_address, Measure(0, 0), max_tries=1000, timeout_s=0.1)
-    assert 0.09 <= time.monotonic() - t0 < 2.0
+    assert loop.time() - t0 == pytest.approx(0.1, abs=1e-6)  # the overall timeout, not a try more
 
 
 async def test_persistent_request_calls_on_silent_and_fails_at_its_deadline(make):
@@ -503,7 +511,7 @@ async def test_a_handler_that_knows_its_service_time_acknowledges_at_once(make):
 
     ris.serve(board, {Role.CONTROLLER: ctl.local_address})
     reply = await ctl.request(ris.local_address, Apply(3, [1, 0, 1]))
-    assert reply.message.config_id == 3 and reply.rtt_s >= 0.08
+    assert reply.message.config_id == 3 and reply.rtt_s == pytest.approx(0.08, abs=1e-6)
     assert ctl.counters["ack_waits"] == 1 and ris.counters["acks_sent"] >= 1
     assert ctl.counters["retransmissions"] == 0 and ris.counters["duplicates"] == ctl.counters["reasks"]
 
