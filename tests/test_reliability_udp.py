@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import time
+import asyncio
 
 import pytest
 
@@ -10,6 +10,11 @@ from ris_core.net.protocol import Feedback, Role, TrialReady
 from ris_core.net.transaction import RetransmissionPolicy
 from ris_core.shell.udp import PeerTimeout, UdpEndpoint
 from ris_testbed.chaos import ChaosRelay, FaultPolicy
+
+
+# Real loopback sockets (and the chaos relay's) on a virtual clock (tests/conftest.py): the RTOs and
+# timeouts fall at the same virtual instants however loaded the machine is.
+pytestmark = pytest.mark.virtual_clock
 
 
 class DropFirst(FaultPolicy):
@@ -65,13 +70,14 @@ async def test_a_silent_peer_ends_in_peer_timeout_after_timeout_s():
     ue = await UdpEndpoint.create("127.0.0.1", 0, Role.UE, policy=RetransmissionPolicy(initial_rto_s=0.01, max_rto_s=0.1))
     nobody = await UdpEndpoint.create("127.0.0.1", 0, Role.CONTROLLER)  # bound, never serves
     try:
-        started = time.monotonic()
+        loop = asyncio.get_running_loop()
+        started = loop.time()
         warned = []
         with pytest.raises(PeerTimeout, match="no reply for 0.6 s"):
             await ue.request(nobody.local_address, Feedback(1, 1, False), persist=True, timeout_s=0.6,
                              max_tries=3, on_silent=warned.append)
-        elapsed = time.monotonic() - started
-        assert 0.55 <= elapsed < 2.0
+        elapsed = loop.time() - started
+        assert elapsed == pytest.approx(0.6, abs=1e-6)  # timeout_s of silence, in virtual time
         assert warned and all(0 < w < 0.6 for w in warned) and warned == sorted(warned)
         assert ue.counters["retransmissions"] >= 4
         # each unanswered ladder is counted, the request gave up once
