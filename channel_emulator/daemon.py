@@ -22,7 +22,7 @@ import sys
 from ris_core.net.protocol import Role
 from ris_core.records.rundir import experiment_digests
 from ris_core.shell.daemon import Network, common_arguments, run_daemon, running_loop_name
-from ris_core.shell.interpreter import Interpreter
+from ris_core.shell.clocked import clocked_interpreter, clocked_link
 from ris_core.shell.sockets import bind_socket
 from ris_core.shell.telemetry_link import telemetry_link
 from ris_core.log import get_logger
@@ -43,9 +43,11 @@ async def serve(args, cfg, stop: asyncio.Event, *, ready=None) -> int:
     if lanes:
         core = lanes[0]
     sock = await bind_socket(*net.bind)
-    node = EmulatorNode(net.endpoint_core(Role.EMULATOR), core, controller_address=net.peers["controller"],
-                        experiment=experiment_digests(cfg), lanes=lanes, windows=windows)
-    shell = Interpreter(node, sock, {}, name="channel-emulator")
+    # several UEs on the emulated clock: this daemon keeps the run's one virtual clock (ris_core/node/vclock.py)
+    node = EmulatorNode(clocked_link(cfg, net, net.endpoint_core(Role.EMULATOR)), core,
+                        controller_address=net.peers["controller"], experiment=experiment_digests(cfg), lanes=lanes,
+                        windows=windows)
+    shell = clocked_interpreter(cfg, net, node, sock, {}, name="channel-emulator", index=0)
     # no loop events of its own: its state (and counters) once a second is enough for the view
     telemetry = telemetry_link(shell, net, "emulator", node.telemetry_state,
                                interval_s=max(net.telemetry_interval_s, 1.0))
@@ -54,8 +56,11 @@ async def serve(args, cfg, stop: asyncio.Event, *, ready=None) -> int:
              impairments=core.model.impairments.any, event_loop=running_loop_name())
     print(f"channel-emulator listening on {host}:{port}", file=sys.stderr, flush=True)
     try:
-        node.start(shell.now())
-        shell.kick()
+        if hasattr(shell, "join"):  # under the shared clock it starts as simulate's does: with the UEs' turns
+            shell.join()
+        else:
+            node.start(shell.now())
+            shell.kick()
         await shell.wait(stop)
     finally:
         if telemetry is not None:

@@ -78,15 +78,15 @@ def lanes_from_config(cfg, core):
     ``simulate`` builds them (ris_testbed/in_process.py ``run_multi_ue``)."""
     if not cfg.get("ues"):
         return None, None
-    from ris_core.model.ues import check_daemon_clock, ue_specs
-
-    check_daemon_clock(cfg)  # time-shared UEs: the wall clock only (ConfigError, exit 2)
+    from ris_core.model.ues import shared_clock, ue_specs
 
     from .core import Clock, EmulatorCore, Motion
     from .sounder import EmulatedSounder
 
     hold = float(cfg["scan"]["hold_period_s"])
-    clock = Clock(cfg["emulator"]["clock"])
+    # the emulated clock of several UEs is the daemons' shared virtual clock: to a lane it is the
+    # caller's clock, as simulate's net's is (ris_core/node/vclock.py)
+    clock = Clock.WALL if shared_clock(cfg) else Clock(cfg["emulator"]["clock"])
     lanes = {}
     for s in ue_specs(cfg):
         sounder = EmulatedSounder(core.model.noise_mw, cfg["sounder"]["samples"], s["sounder_seed"], cache_blocks=64)

@@ -23,10 +23,9 @@ from ris_core.net.protocol import Role
 from ris_core.node.commands import ShowStates
 from ris_core.records.results import RecordError, write_json_atomic
 from ris_core.model.signal_model import layout_from_config
-from ris_core.model.ues import check_daemon_clock
 from ris_core.records.rundir import experiment_digests
 from ris_core.shell.daemon import Network, common_arguments, run_daemon, running_loop_name
-from ris_core.shell.interpreter import Interpreter
+from ris_core.shell.clocked import clocked_interpreter, clocked_link
 from ris_core.shell.sockets import bind_socket
 from ris_core.shell.telemetry_link import telemetry_link
 
@@ -64,7 +63,6 @@ def state_writer(state_file: Path):
 
 
 async def serve(args, cfg, stop: asyncio.Event) -> int:
-    check_daemon_clock(cfg)  # several time-shared UEs: the wall clock only (ConfigError, exit 2)
     net = Network.from_config(cfg, "controller", args.peer)
     layout = layout_from_config(cfg)
     core = build_controller(cfg, layout)
@@ -80,12 +78,20 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
         sharing = {"sharing": ctl["sharing"], "joint_rule": ctl["joint_rule"], "ues": ues, "slot_s": ctl["slot_s"]}
         if ctl["sharing"] == "time_shared":  # each UE its own core and seeded start (UE 0's: this one)
             sharing["cores"] = {0: core} | {i: build_controller(cfg, layout, instance=i) for i in ues[1:]}
-    node = ControllerNode(net.endpoint_core(Role.CONTROLLER), core, rebuild=lambda: build_controller(cfg, layout),
+    def rebuild():
+        """A run's fresh core; time shared, every UE's fresh core too (UE 0's is the node's, as in simulate)."""
+        cores = sharing.get("cores")
+        if cores is None:
+            return build_controller(cfg, layout)
+        cores.update({i: build_controller(cfg, layout, instance=i) for i in cores})
+        return cores[0]
+
+    node = ControllerNode(clocked_link(cfg, net, net.endpoint_core(Role.CONTROLLER)), core, rebuild=rebuild,
                           ue_timeout_s=ctl["ue_timeout_s"],
                           emulator_address=net.peers["emulator"] if emulated else None,
                           peer_timeout_s=net.peer_timeout_s, rto_s=net.rto_s, save_state=state_file is not None,
                           experiment=experiment_digests(cfg), **sharing)
-    shell = Interpreter(node, sock, {}, name="ris-controller")
+    shell = clocked_interpreter(cfg, net, node, sock, {}, name="ris-controller", index=1)
     driver = None
     try:
         if not emulated:  # (a lab's driver may talk to a peer over this daemon's socket: shell.port)
@@ -104,8 +110,13 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
              elements=layout.num_elements, boot_id=node.link.boot_id, event_loop=running_loop_name())
     print(f"ris-controller listening on {host}:{port}", file=sys.stderr, flush=True)
     try:
-        node.start(shell.now())
-        shell.kick()
+        if hasattr(shell, "join"):
+            # under the shared clock (several UEs, emulated) as in simulate: no start of its own, the
+            # UEs' StartRun shows the run's configuration
+            shell.join()
+        else:
+            node.start(shell.now())
+            shell.kick()
         await shell.wait(stop)
     finally:
         if telemetry is not None:

@@ -50,7 +50,7 @@ from ris_core.records.recorder import RunRecorder
 from ris_core.records.rundir import experiment_digests
 from ris_core.records.summary import format_summary
 from ris_core.shell.daemon import Network, common_arguments, run_daemon, running_loop_name
-from ris_core.shell.interpreter import Interpreter
+from ris_core.shell.clocked import clocked_interpreter, clocked_link
 from ris_core.shell.telemetry_link import recorded_positions, telemetry_link
 
 from . import core as ue
@@ -159,7 +159,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
             log.info("previous_run_moved", to=str(recorder.rundir.moved_to))
         if start:
             log.info("resuming", after_position=start - 1, out=str(out), dropped_trace_rows=recorder.dropped_trace_rows)
-        link = net.endpoint_core(Role.UE, instance=0 if ue is None else ue["instance"])
+        link = clocked_link(cfg, net, net.endpoint_core(Role.UE, instance=0 if ue is None else ue["instance"]))
         sock_owner = sock
         sensor = _driver(cfg, "power_sensor", net)
         positioner = _driver(cfg, "positioner", net)
@@ -167,7 +167,8 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
                           resume_states=checked.states, telemetry=net.monitor is not None,
                           trajectory=None if ue is None else ue["trajectory"])
         handlers = recorder.handlers() | device_handlers(sensor, positioner)
-        shell = Interpreter(node, sock_owner, handlers, name="ue-agent")
+        shell = clocked_interpreter(cfg, net, node, sock_owner, handlers, name="ue-agent",
+                                    index=0 if ue is None else 2 + ue["instance"])
         node.run_telemetry |= {"run_hash": recorder.run_hash, "out_dir": str(out), "algorithm": strategy}
         if ue is not None:  # several UEs: the live view labels this one's marker and trace with its id
             node.run_telemetry["ue_id"] = ue["id"]
@@ -185,8 +186,11 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
             print(f"ue-agent: P_TS = {threshold:g} dBm, the first of experiment.thresholds_dbm in {source_of(cfg)} "
                   "(--threshold-dbm not given)", file=sys.stderr, flush=True)
         print(f"ue-agent listening on {host}:{port}", file=sys.stderr, flush=True)
-        node.start(shell.now())
-        shell.kick()
+        if hasattr(shell, "join"):  # several UEs on the shared virtual clock: it starts at its first turn
+            shell.join(node.start)
+        else:
+            node.start(shell.now())
+            shell.kick()
         waiters = [asyncio.ensure_future(shell.wait(stop))]
         if recorder.failed is not None:  # a group that could not be written (the timer's): exit 74
             waiters.append(asyncio.ensure_future(recorder.failed.wait()))

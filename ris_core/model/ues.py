@@ -18,7 +18,7 @@ from ris_core.errors import ConfigError
 from ris_core.model.mobility import Trajectory
 from ris_core.model.scan import scan_positions
 
-__all__ = ["ue_trajectory", "ue_specs", "select_ue", "check_daemon_clock"]
+__all__ = ["ue_trajectory", "ue_specs", "select_ue", "shared_clock"]
 
 
 def _speed_m_s(cfg: Mapping, ue: Mapping) -> float:
@@ -59,20 +59,12 @@ def ue_specs(cfg: Mapping) -> list[dict]:
     return out
 
 
-def check_daemon_clock(cfg: Mapping) -> None:
-    """The daemons of several time-shared UEs need ``emulator.clock: wall`` (ConfigError, one
-    line, otherwise). The controller's slots run on its clock; with ``emulated`` each emulator
-    lane keeps its own time, so a UE's sounder windows (lane time) and the slots that decide what
-    the RIS shows (the controller's time) would be unrelated: rows of no physical meaning, one
-    trial per frame. ``simulate`` runs them all on one virtual clock; making the daemons' lanes
-    and slots share one emulated time is not built yet. ``joint`` has no slots: its lanes meet at
-    every Apply, and the emulated clock stays allowed."""
-    ues = cfg.get("ues") or []
-    if (len(ues) > 1 and cfg["controller"]["sharing"] == "time_shared"
-            and cfg["emulator"]["clock"] == "emulated" and cfg["scan"]["mode"] == "continuous"):
-        raise ConfigError(f"{cfg.get('_source', '<config>')}: emulator.clock: emulated with controller.sharing: "
-                          f"time_shared and {len(ues)} UEs: the daemons run time-shared UEs on the wall clock only "
-                          "(set emulator.clock: wall; simulate runs either)")
+def shared_clock(cfg: Mapping) -> bool:
+    """Whether the daemons of this config share one virtual clock (ris_core/node/vclock.py): a
+    ``ues:`` list, a continuous scan and ``emulator.clock: emulated``. The emulator's lanes then
+    run on that clock (as ``simulate``'s run on its net's), and so do the controller's slots and
+    every UE, so the daemons write ``simulate``'s rows; with ``wall`` each runs on its own."""
+    return bool(cfg.get("ues")) and cfg["emulator"]["clock"] == "emulated" and cfg["scan"]["mode"] == "continuous"
 
 
 def select_ue(cfg: Mapping, ue_id: str | None) -> dict | None:
@@ -81,7 +73,6 @@ def select_ue(cfg: Mapping, ue_id: str | None) -> dict | None:
     not list, a ``--ue`` on a config without ``ues:``, or a ``ues:`` list and no ``--ue``."""
     src = cfg.get("_source", "<config>")
     ues = cfg.get("ues") or []
-    check_daemon_clock(cfg)
     ids = ", ".join(str(u["id"]) for u in ues)
     if ue_id is None:
         if ues:

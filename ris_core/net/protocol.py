@@ -41,7 +41,7 @@ from ris_core.net.wire.fields import pack_states, unpack_states
 from ris_core.net.wire.messages import (
     EPHEMERAL_ROLES, EXPERIMENT_SECTIONS, FEEDBACK_ABOVE_THRESHOLD, FEEDBACK_WORSE, MAX_BITS_PER_ELEMENT, MAX_DATAGRAM,
     MAX_LABEL_BYTES, MAX_NACK_TEXT_BYTES, MAX_READINGS, MAX_SERVICE_S, MESSAGE_CLASSES, REPLY_BIT, REPLY_TYPES,
-    REQUEST_TYPES, SENDERS, Ack, Applied, Apply, Arrived, Feedback, Finished, FinishReason, Hello, HelloReply,
+    REQUEST_TYPES, SENDERS, Ack, Applied, Apply, Arrived, ClockAsk, ClockGrant, ClockStep, Feedback, Finished, FinishReason, Hello, HelloReply,
     Invite, InviteReply, Measure, Message, Move, MsgType, Nack, NackCode,
     Readings, Role, RunStarted, StartRun, StatusReply, StatusRequest, Telemetry, TrialReady, Trigger,
 )
@@ -54,7 +54,7 @@ __all__ = [
     "REPLY_BIT", "UNKNOWN_BOOT", "EXPERIMENT_SECTIONS", "Role", "EPHEMERAL_ROLES", "MsgType", "FinishReason", "NackCode",
     "Message", "Apply", "Applied", "Measure", "Readings", "Move", "Arrived", "Trigger", "TrialReady",
     "Feedback", "Finished", "StartRun", "RunStarted", "StatusRequest", "StatusReply", "Telemetry", "Nack",
-    "Hello", "HelloReply", "Invite", "InviteReply", "Ack", "Datagram", "REPLY_TYPES", "REQUEST_TYPES", "SENDERS",
+    "Hello", "HelloReply", "Invite", "InviteReply", "ClockAsk", "ClockGrant", "ClockStep", "Ack", "Datagram", "REPLY_TYPES", "REQUEST_TYPES", "SENDERS",
     "MESSAGE_CLASSES",
     "MAX_SERVICE_S", "MAX_INSTANCE", "encode", "frame", "decode", "pack_states",
     "unpack_states", "AuthenticationError", "ProtocolError", "LocalProtocolError", "RemoteProtocolError",

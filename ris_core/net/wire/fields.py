@@ -269,6 +269,32 @@ class F64List(Field):
         return values
 
 
+class Counts(Field):
+    """0 to ``max_count`` (index u8, count u32) pairs after a u8 count: a tuple of pairs, in order,
+    each index once (the shared virtual clock's messages sent per participant)."""
+
+    fmt, tail = "B", True
+    _PAIR = struct.Struct(">BI")
+
+    def __init__(self, max_count: int) -> None:
+        self.max_count = max_count
+
+    def check(self, name: str, value: Any) -> tuple:
+        pairs = tuple((uint(name, i, 0xFF), uint(name, n, 0xFFFF_FFFF)) for i, n in value)
+        if len(pairs) > self.max_count or len({i for i, _ in pairs}) != len(pairs):
+            raise ValueError(f"{name} must hold at most {self.max_count} pairs, each index once")
+        return pairs
+
+    def to_wire(self, value: tuple) -> tuple:
+        return len(value), b"".join(self._PAIR.pack(i, n) for i, n in value)
+
+    def from_wire(self, name: str, items: tuple, rest: bytes) -> tuple:
+        n = items[0]
+        if len(rest) != 5 * n:
+            raise ValueError(f"{name}: {len(rest)} bytes for {n} pairs, expected 5 each")
+        return self.check(name, [self._PAIR.unpack_from(rest, 5 * k) for k in range(n)])
+
+
 # --- RIS configurations --------------------------------------------------------------------------
 
 

@@ -58,6 +58,7 @@ class MsgType(enum.IntEnum):
     TRIGGER = 0x40
     FEEDBACK = 0x41
     INVITE = 0x42  # controller -> UE: join a joint adaptation (several UEs, controller.sharing joint)
+    CLOCK_ASK = 0x43  # controller or UE -> emulator: my turn is done, the next one (the shared virtual clock)
     TELEMETRY = 0x50  # a notification: never answered, never retransmitted
     HELLO_REPLY = 0x81
     STATUS_REPLY = 0x82
@@ -68,6 +69,7 @@ class MsgType(enum.IntEnum):
     TRIAL_READY = 0xC0
     FINISHED = 0xC1
     INVITE_REPLY = 0xC2
+    CLOCK_GRANT = 0xC3
     ACK = 0x80  # work in progress: the final reply will follow (docs/protocol.md §7)
     NACK = 0xFF
 
@@ -91,6 +93,17 @@ class FinishReason(enum.IntEnum):
     EARLY_STOP = 2  # the UE reported above-threshold power (optional early stop)
     ABORTED = 3  # superseded, peer restart, device failure...
     EXHAUSTED = 4  # the algorithm had nothing left to propose before the budget
+
+
+class ClockStep(enum.IntEnum):
+    """What a :class:`ClockGrant` lets a daemon's node do at the granted instant (the steps of
+    ``LocalNet.run``, ris_core/node/vclock.py)."""
+
+    START = 1  # node.start(now): a UE's run begins
+    TIMER = 2  # node.handle_timer(now): its timers due by now fire, then its events
+    PROCESS = 3  # node.process(now): the events sent to it
+    END = 4  # the run is over: the clock stops
+    ABORT = 5  # a daemon of the run fell silent (``expect``: its participant index); the run stops
 
 
 class NackCode(enum.IntEnum):
@@ -474,6 +487,33 @@ class InviteReply(Message):
         return self.adaptation_id != 0
 
 
+@_message(MsgType.CLOCK_ASK)
+class ClockAsk(Message):
+    """Controller or UE -> emulator, under the shared virtual clock (several UEs on the emulated
+    clock, docs/protocol.md §4.7b): turn ``turn`` is done (0: joining), the node's next timer is at
+    ``timer_s`` (NaN: none), whether it ``stopped`` (1; 2: with an error, which stops the run), and it sent ``sent``: per participant index (0 the
+    emulator, 1 the controller, 2 + i UE i), in the order it first sent to each, how many requests
+    and replies of the run. Held until the daemon's next turn: the reply is its :class:`ClockGrant`."""
+
+    turn: int
+    timer_s: float
+    stopped: int
+    sent: tuple
+    WIRE = (("turn", U32), ("timer_s", F64_NAN), ("stopped", F.UInt("B", 0, 2)), ("sent", F.Counts(255)))
+
+
+@_message(MsgType.CLOCK_GRANT)
+class ClockGrant(Message):
+    """Emulator -> controller or UE: turn ``turn``: do ``step`` at virtual instant ``now_s``, once
+    ``expect`` requests and replies of the run (in all, since it joined) have reached the node."""
+
+    turn: int
+    step: int
+    now_s: float
+    expect: int
+    WIRE = (("turn", U32), ("step", F.Code(ClockStep, strict=True)), ("now_s", F.F64(nan=False)), ("expect", U32))
+
+
 @_message(MsgType.START_RUN)
 class StartRun(_Configured):
     """UE -> controller and emulator: run ``run_id`` (the run directory's hash) begins. Without a
@@ -598,7 +638,7 @@ class HelloReply(Message):
 MESSAGE_CLASSES: dict[MsgType, type[Message]] = {
     cls.MSG_TYPE: cls
     for cls in (Apply, Applied, Measure, Readings, Move, Arrived, Trigger, TrialReady, Feedback, Finished, Invite,
-                InviteReply, StartRun, RunStarted, StatusRequest, StatusReply, Telemetry, Nack, Hello, HelloReply, Ack)
+                InviteReply, ClockAsk, ClockGrant, StartRun, RunStarted, StatusRequest, StatusReply, Telemetry, Nack, Hello, HelloReply, Ack)
 }
 
 # Which replies answer which request (Nack answers any).
@@ -609,6 +649,7 @@ REPLY_TYPES: dict[MsgType, frozenset[MsgType]] = {
     MsgType.TRIGGER: frozenset({MsgType.TRIAL_READY, MsgType.FINISHED, MsgType.NACK}),
     MsgType.FEEDBACK: frozenset({MsgType.TRIAL_READY, MsgType.FINISHED, MsgType.NACK}),
     MsgType.INVITE: frozenset({MsgType.INVITE_REPLY, MsgType.NACK}),
+    MsgType.CLOCK_ASK: frozenset({MsgType.CLOCK_GRANT, MsgType.NACK}),
     MsgType.START_RUN: frozenset({MsgType.RUN_STARTED, MsgType.NACK}),
     MsgType.STATUS_REQUEST: frozenset({MsgType.STATUS_REPLY, MsgType.NACK}),
     MsgType.HELLO: frozenset({MsgType.HELLO_REPLY, MsgType.NACK}),
@@ -632,6 +673,8 @@ SENDERS: dict[MsgType, frozenset[Role]] = {
     MsgType.TRIAL_READY: frozenset({Role.CONTROLLER}), MsgType.FINISHED: frozenset({Role.CONTROLLER}),
     # the one request a UE serves for the loop: only the controller invites, only the UE answers
     MsgType.INVITE: frozenset({Role.CONTROLLER}), MsgType.INVITE_REPLY: frozenset({Role.UE}),
+    # the shared virtual clock: the emulator keeps it, the others ask it for their turns
+    MsgType.CLOCK_ASK: frozenset({Role.CONTROLLER, Role.UE}), MsgType.CLOCK_GRANT: frozenset({Role.EMULATOR}),
     MsgType.TELEMETRY: frozenset({Role.CONTROLLER, Role.UE, Role.EMULATOR}),
 }
 assert set(SENDERS) == set(MsgType) == set(MESSAGE_CLASSES)
@@ -644,5 +687,6 @@ MAX_SERVICE_S: dict[MsgType, float] = {
     MsgType.HELLO: 0.0, MsgType.STATUS_REQUEST: 2.0, MsgType.START_RUN: 30.0, MsgType.APPLY: 10.0,
     MsgType.MEASURE: 30.0, MsgType.MOVE: 120.0, MsgType.TRIGGER: 10.0, MsgType.FEEDBACK: 10.0,
     MsgType.INVITE: 30.0,  # until the UE's next hold tick: a hold period, bounded as a Measure
+    MsgType.CLOCK_ASK: 0.0,  # never acknowledged: held until the daemon's turn, on one host
 }
 assert set(MAX_SERVICE_S) == set(REQUEST_TYPES)

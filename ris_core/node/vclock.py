@@ -1,0 +1,238 @@
+"""One virtual time for the daemons of several UEs on the emulated clock (issue 30): ``simulate``'s
+schedule, carried over UDP.
+
+``simulate`` runs every node on one :class:`~ris_core.node.local.LocalNet`: a node runs when a
+message reached it, in the order the messages were sent (first in, first out), and when none
+has anything to do the clock jumps to the earliest timer, whose nodes fire in the net's order.
+Over UDP each daemon ran on its own clock (the emulator's lanes each their own emulated time,
+the controller's slots its wall clock), so the rows differed. Here the daemons run that same
+schedule: conservative synchronisation by token passing.
+
+- :class:`Schedule` (sans-IO, kept by the channel emulator, the owner of emulated time) is
+  ``LocalNet.run`` with the nodes in other processes: it knows each node's next timer, whether
+  it stopped and how many messages of the run were sent to it; it grants one node at a time a
+  *turn* (:class:`~ris_core.net.protocol.ClockGrant`: start, fire its timers, or process its
+  messages, at a virtual instant, once ``expect`` messages have reached it).
+- :class:`ClockedLink` is a node's endpoint under that clock: the messages of the run that
+  arrive are held until the node's turn (exactly as many as the grant expects, so nothing sent
+  later is seen earlier), it counts what the node sends to whom, in order, and it hides the
+  endpoint's timers (on one host nothing is lost; a silent daemon is the schedule's watchdog's).
+  When the turn is done the daemon says so with a :class:`~ris_core.net.protocol.ClockAsk` (its
+  next timer, whether it stopped, what it sent), held by the emulator until its next turn.
+
+Why token passing and not a barrier per instant (every node runs, the clock moves when all are
+idle and the message counts balance): with several UEs the order of events at one instant *is*
+the order of the rows (a Trigger served before or after another UE's Feedback decides which
+adaptation that UE joins), and a barrier leaves that order to the race of the datagrams. One
+turn at a time gives ``LocalNet(ordered=True)``'s order by construction, so the rows are
+``simulate``'s bit for bit; the price is a round trip per turn (turns of a node with no message
+and no timer due are skipped, as ``LocalNet``'s would do nothing).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+from ris_core.net.endpoint import ReplyReceived, RequestReceived
+from ris_core.net.protocol import ClockAsk, ClockGrant, ClockStep, Role
+
+__all__ = ["Schedule", "ClockedLink", "participant", "EMULATOR_INDEX", "CONTROLLER_INDEX"]
+
+EMULATOR_INDEX, CONTROLLER_INDEX = 0, 1  # then UE i is 2 + i: LocalNet's order in simulate
+_CLOCK = (ClockAsk, ClockGrant)
+
+
+def participant(role: Role, instance: int) -> int | None:
+    """A peer's index in the schedule (None: not a node of the run, e.g. a tool or a monitor)."""
+    if role is Role.EMULATOR:
+        return EMULATOR_INDEX
+    if role is Role.CONTROLLER:
+        return CONTROLLER_INDEX
+    if role is Role.UE:
+        return 2 + instance
+    return None
+
+
+class Schedule:
+    """``LocalNet.run`` of ``n`` nodes (index 0 the emulator, 1 the controller, 2.. the UEs) in
+    other processes: :meth:`report` takes a node's :class:`ClockAsk` and returns the grants to
+    send, ``(index, ClockGrant)``, one turn at a time (or every node's at the end)."""
+
+    def __init__(self, n: int, starters: list[int]) -> None:
+        self.n = n
+        self.now = 0.0
+        self.turn = 0
+        self.timers: list[float | None] = [None] * n
+        self.stopped = [False] * n
+        self.sent_to = [0] * n  # messages of the run sent to each node, in all
+        self.consumed = [0] * n  # ... and handed to it by its turns so far
+        self.joined: set[int] = set()
+        self.ready: dict[int, None] = {}  # nodes a message reached, first in first out (LocalNet's _Ready)
+        self.steps: deque = deque((i, ClockStep.START) for i in starters)  # each UE's start, as simulate's
+        self.active: int | None = None
+        self.ended: ClockStep | None = None
+        self.turns = 0  # granted, for the counters
+
+    def report(self, index: int, ask: ClockAsk) -> list[tuple[int, ClockGrant]]:
+        if self.ended is not None:
+            return [(index, ClockGrant(ask.turn, self.ended, self.now, 0))]
+        if ask.turn == 0:  # joining
+            self.joined.add(index)
+            self._note(index, ask)
+            if self.active is None and len(self.joined) == self.n:
+                return self._next()
+            return []
+        if index != self.active or ask.turn != self.turn:
+            return []  # not the turn granted (a daemon that restarted): its next ask is answered
+        self._note(index, ask)
+        self.active = None
+        if ask.stopped == 2:  # stopped with an error (a refused StartRun): the run cannot go on
+            return self.abort(index)
+        return self._next()
+
+    def abort(self, silent: int) -> list[tuple[int, ClockGrant]]:
+        """A node did not ask in time: every other one is told (``expect``: the silent one)."""
+        self.ended = ClockStep.ABORT
+        return [(i, ClockGrant(self.turn, ClockStep.ABORT, self.now, silent)) for i in range(self.n) if i != silent]
+
+    def _note(self, index: int, ask: ClockAsk) -> None:
+        self.timers[index] = None if math.isnan(ask.timer_s) else ask.timer_s
+        self.stopped[index] = bool(ask.stopped)
+        for to, count in ask.sent:
+            if 0 <= to < self.n and count:
+                self.sent_to[to] += count
+                self.ready.setdefault(to, None)
+
+    def _done(self) -> bool:
+        ues = self.stopped[2:]
+        return all(ues) or self.stopped[EMULATOR_INDEX] or self.stopped[CONTROLLER_INDEX]
+
+    def _next(self) -> list[tuple[int, ClockGrant]]:
+        while True:
+            if self.steps:
+                index, step = self.steps.popleft()
+                return self._grant(index, step)
+            while self.ready:
+                index = next(iter(self.ready))
+                del self.ready[index]
+                if self.sent_to[index] > self.consumed[index]:
+                    return self._grant(index, ClockStep.PROCESS)
+                # nothing reached it since its last turn: LocalNet's process() would do nothing
+            if self._done():
+                self.ended = ClockStep.END
+                return [(i, ClockGrant(self.turn, ClockStep.END, self.now, self.sent_to[i])) for i in range(self.n)]
+            due = [t for t in self.timers if t is not None]
+            if not due:
+                self.ended = ClockStep.ABORT  # stuck, as LocalNet's RuntimeError: no event and no timer
+                return [(i, ClockGrant(self.turn, ClockStep.ABORT, self.now, self.n)) for i in range(self.n)]
+            self.now = max(self.now, min(due))
+            # every node whose timer is due fires, in the net's order (each at its turn, then the
+            # messages those turns sent are served first in first out)
+            self.steps.extend((i, ClockStep.TIMER) for i, t in enumerate(self.timers)
+                              if t is not None and t <= self.now)
+
+    def _grant(self, index: int, step: ClockStep) -> list[tuple[int, ClockGrant]]:
+        self.turn += 1
+        self.turns += 1
+        self.active = index
+        self.consumed[index] = self.sent_to[index]
+        return [(index, ClockGrant(self.turn, step, self.now, self.sent_to[index]))]
+
+
+class ClockedLink:
+    """A node's :class:`~ris_core.net.endpoint.EndpointCore` under the shared virtual clock (see
+    the module docstring): what the node calls, as the endpoint's, except that the run's messages
+    reach it only at its turns, its sends are counted per peer, and the endpoint's timers are
+    not the node's (the virtual clock would fire retransmissions nothing needs on one host)."""
+
+    def __init__(self, inner, addresses: dict | None = None) -> None:
+        self._inner = inner
+        self.addresses = {tuple(a): i for a, i in (addresses or {}).items()}  # peer address -> index
+        self.held: deque = deque()  # events waiting for the node's turn
+        self.released: deque = deque()  # what the node's next process() reads
+        self.clock: deque = deque()  # ClockAsk requests (at the emulator) and ClockGrant replies
+        self.received = 0  # messages of the run pulled from the endpoint, in all
+        self.handed = 0  # ... and released to the node
+        self.sent: dict[int, int] = {}  # this turn's: peer index -> messages, in first-send order
+        self.outside = False  # an event to serve at once (a tool's StatusRequest)
+
+    def __getattr__(self, name):
+        return getattr(self._inner, name)
+
+    # --- the endpoint's events, sorted ---------------------------------------------------------
+
+    def pull(self) -> None:
+        inner = self._inner
+        while (ev := inner.next_event()) is not None:
+            kind = type(ev)
+            if kind is RequestReceived or kind is ReplyReceived:
+                if type(ev.message) in _CLOCK:
+                    self.clock.append(ev)
+                    continue
+                index = participant(ev.peer_role, ev.instance)
+                if index is None:  # a tool or a monitor: served at once, outside the run's turns
+                    self.released.append(ev)
+                    self.outside = True
+                    continue
+                if kind is RequestReceived:
+                    self.addresses.setdefault(tuple(ev.addr), index)
+                self.received += 1
+                self.held.append((True, ev))
+            else:
+                self.held.append((False, ev))  # a log line's event: with the turn's messages
+
+    def release(self, expect: int) -> bool:
+        """Hand the node the run's messages up to ``expect`` in all (and the events among them);
+        False while fewer have arrived."""
+        if self.received < expect:
+            return False
+        held, released = self.held, self.released
+        while held and (self.handed < expect or not held[0][0]):
+            counted, ev = held.popleft()
+            self.handed += counted
+            released.append(ev)
+        return True
+
+    def release_all(self) -> None:
+        """The clock stopped: every event goes to the node as it comes."""
+        self.pull()
+        while self.held:
+            counted, ev = self.held.popleft()
+            self.handed += counted
+            self.released.append(ev)
+
+    def take_sent(self) -> tuple:
+        sent, self.sent = tuple(self.sent.items()), {}
+        return sent
+
+    # --- what a node calls -----------------------------------------------------------------------
+
+    def next_event(self):
+        return self.released.popleft() if self.released else None
+
+    def get_timer(self) -> None:
+        return None
+
+    def handle_timer(self, now: float) -> None:
+        pass
+
+    def _count(self, index: int | None) -> None:
+        if index is not None:
+            self.sent[index] = self.sent.get(index, 0) + 1
+
+    def send_request(self, addr, message, now: float, *, peer_role: Role | None = None, **kwargs) -> int:
+        index = self.addresses.get(tuple(addr))
+        if index is None and peer_role is not None and peer_role is not Role.UE:
+            index = participant(peer_role, 0)
+        if type(message).__name__ != "Hello":  # answered by the endpoint: no event at the peer's node
+            self._count(index)
+        return self._inner.send_request(addr, message, now, peer_role=peer_role, **kwargs)
+
+    def send_reply(self, request, message, now: float | None = None) -> None:
+        if type(message) not in _CLOCK:
+            self._count(participant(request.peer_role, request.instance))
+        self._inner.send_reply(request, message, now)
+
+    def acknowledge(self, request, expected_s, now: float) -> bool:
+        return False  # nothing is resent under the clock: nothing needs to be told to wait

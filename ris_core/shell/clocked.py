@@ -1,0 +1,254 @@
+"""The interpreter of a daemon under the shared virtual clock (several UEs on the emulated clock;
+ris_core/node/vclock.py says why and how).
+
+It is :class:`~ris_core.shell.interpreter.Interpreter` with ``now`` the last instant granted, not
+the loop's: the node's timers are not armed on the loop but reported in the daemon's
+:class:`~ris_core.net.protocol.ClockAsk` when its turn is done (its commands carried out, its
+datagrams sent), and the node runs only in the turns the emulator grants. The emulator's own
+interpreter keeps the :class:`~ris_core.node.vclock.Schedule` and takes its own turns in process.
+
+A daemon that dies must not hang the others: the only wall-clock timer left is a watchdog of
+``silent_s`` (``network.peer_timeout_s``). A daemon whose grant does not come stops with one line
+(exit 1); the emulator, when the daemon it granted a turn does not ask again, tells every other
+one (``ClockStep.ABORT``), and each stops with one line naming the silent one.
+"""
+
+from __future__ import annotations
+
+import math
+
+from ris_core.errors import DeviceError
+from ris_core.net.endpoint import RequestReceived
+from ris_core.net.protocol import ClockAsk, ClockStep, Role
+from ris_core.node.vclock import ClockedLink, Schedule, participant
+from ris_core.shell.interpreter import Interpreter
+from ris_core.shell.sockets import read_datagram
+
+__all__ = ["ClockedInterpreter", "ClockStopped", "NAMES", "clocked_link", "clocked_interpreter"]
+
+NAMES = {0: "the channel-emulator", 1: "the ris-controller"}
+
+
+class ClockStopped(DeviceError):
+    """The shared virtual clock stopped: a daemon of the run fell silent (exit 1)."""
+
+
+def _name(index: int, ues=()) -> str:
+    if index in NAMES:
+        return NAMES[index]
+    i = index - 2
+    return f"the ue-agent of {ues[i]}" if 0 <= i < len(ues) else f"ue-agent {i}"
+
+
+class ClockedInterpreter(Interpreter):
+    """See the module docstring. ``index``: this node's place in the schedule (0 the emulator,
+    which passes ``schedule``; the others ``emulator_address``); ``ues``: the UE ids, for lines."""
+
+    def __init__(self, node, sock, handlers, *, name: str, index: int, silent_s: float,
+                 schedule: Schedule | None = None, emulator_address=None, ues=()) -> None:
+        assert isinstance(node.link, ClockedLink)
+        super().__init__(node, sock, handlers, name=name)
+        self.index, self.silent_s, self.schedule = index, float(silent_s), schedule
+        self.emulator_address, self.ues = emulator_address, tuple(ues)
+        self.virtual_s = 0.0
+        self._grant = None  # the grant whose messages have not all arrived yet
+        self._turn = 0
+        self._in_turn = False
+        self._ended = False
+        self._start = None
+        self._asks: dict[int, RequestReceived] = {}  # at the emulator: each node's held ClockAsk
+        self._watchdog = None
+
+    def now(self) -> float:
+        return self.virtual_s
+
+    def join(self, start=None) -> None:
+        """Ask for the first turn; ``start(now)`` is the node's START step (a UE's)."""
+        self._start = start
+        self._report(ClockAsk(0, math.nan, 0, ()))
+
+    # --- datagrams ------------------------------------------------------------------------------
+
+    def _readable(self) -> None:
+        sock = self._sock
+        if self._closed or sock is None:
+            return
+        link = self.node.link
+        self.send_errors += read_datagram(sock, link.receive_datagram, self.virtual_s)
+        link.pull()
+        if self._ended:
+            link.release_all()
+            self.node.process(self.virtual_s)
+        elif link.outside:  # a tool's request: answered at once, the run's messages stay held
+            link.outside = False
+            self.node.process(self.virtual_s)
+        while link.clock:
+            ev = link.clock.popleft()
+            if type(ev) is RequestReceived:
+                self._on_ask(ev)
+            else:
+                self._grant = ev.message
+        self._try_turn()
+        self.pump()
+
+    # --- turns ----------------------------------------------------------------------------------
+
+    def _try_turn(self) -> None:
+        grant = self._grant
+        if grant is None or self._in_turn or self._closed:
+            return
+        if grant.step in (ClockStep.END, ClockStep.ABORT):
+            self._grant = None
+            self._stop_clock(grant)
+            return
+        if not self.node.link.release(grant.expect):
+            return  # a message of the run is still on its way here
+        self._grant = None
+        self._disarm()
+        self.virtual_s, self._turn, self._in_turn = grant.now_s, grant.turn, True
+        node, now = self.node, grant.now_s
+        if grant.step is ClockStep.START:
+            if self._start is not None:
+                self._start(now)
+        elif grant.step is ClockStep.TIMER:
+            node.handle_timer(now)
+        else:
+            node.process(now)
+        self.pump()
+
+    def pump(self) -> None:
+        if self._pumping or self._closed:
+            return
+        self._pumping = True
+        node = self.node
+        try:
+            while True:
+                self._send(node.datagrams_to_send(self.virtual_s))
+                cmd = node.next_command()
+                if cmd is None:
+                    break
+                self._carry_out(cmd)
+        finally:
+            self._pumping = False
+        if node.stopped is not None and (self._ended or node.stopped[1] is not None):
+            self.error = node.stopped[1]
+            self._done.set()
+        if self._in_turn and not self._tasks:
+            self._finish_turn()
+
+    def _arm_timer(self) -> None:
+        pass  # the node's timers are the schedule's: reported, not armed
+
+    def _finish_turn(self) -> None:
+        self._in_turn = False
+        node = self.node
+        when = node.get_timer()
+        stopped = 0 if node.stopped is None else 1 if node.stopped[1] is None else 2
+        self._report(ClockAsk(self._turn, math.nan if when is None else when, stopped, node.link.take_sent()))
+
+    def _report(self, ask: ClockAsk) -> None:
+        if self.schedule is not None:  # the emulator: its own turns are in process
+            self._deliver(self.schedule.report(self.index, ask))
+            return
+        inner = self.node.link._inner
+        inner.send_request(self.emulator_address, ask, self.virtual_s, peer_role=Role.EMULATOR)
+        self._send(inner.datagrams_to_send(self.virtual_s))
+        what = "its next turn" if ask.turn else "the run to begin (every daemon of the config to join)"
+        self._arm(ClockStopped(f"the virtual clock stopped: no answer from the channel-emulator at "
+                               f"{self.emulator_address[0]}:{self.emulator_address[1]} for {self.silent_s:g} s "
+                               f"while waiting for {what}"))
+
+    # --- the emulator: the schedule's grants --------------------------------------------------
+
+    def _on_ask(self, request: RequestReceived) -> None:
+        index = participant(request.peer_role, request.instance)
+        if self.schedule is None or index is None:
+            return
+        self._asks[index] = request
+        if index == self.schedule.active:
+            self._disarm()
+        self._deliver(self.schedule.report(index, request.message))
+
+    def _deliver(self, grants) -> None:
+        inner = self.node.link._inner
+        for index, grant in grants:
+            if index == self.index:
+                self._grant = grant
+                self._loop.call_soon(self._local_turn)  # not from inside the turn that just ended
+                continue
+            request = self._asks.pop(index, None)
+            if request is not None:
+                inner.send_reply(request, grant, self.virtual_s)
+        self._send(inner.datagrams_to_send(self.virtual_s))
+        active = self.schedule.active
+        if active is not None and active != self.index and self.schedule.ended is None:
+            self._arm(None, silent=active)
+
+    def _local_turn(self) -> None:
+        self._try_turn()
+        self.pump()
+
+    # --- the end, and the watchdog ------------------------------------------------------------
+
+    def _stop_clock(self, grant) -> None:
+        self._ended = True
+        self._disarm()
+        if grant.step is ClockStep.ABORT:
+            who = "no daemon had a timer or a message (stuck)" if grant.expect >= 2 + len(self.ues) else \
+                f"{_name(grant.expect, self.ues)} fell silent or stopped with an error"
+            if self.index >= 2:  # a UE's scan cannot go on: one line, exit 1
+                self._fatal(ClockStopped(f"the virtual clock stopped the run: {who}"))
+                return
+            self._log.warning("virtual_clock_stopped", reason=who)
+        self.node.link.release_all()
+        self.node.process(self.virtual_s)
+        self.pump()
+
+    def _arm(self, error: ClockStopped | None, *, silent: int | None = None) -> None:
+        self._disarm()
+        self._watchdog = self._loop.call_later(self.silent_s, self._on_silent, error, silent)
+
+    def _disarm(self) -> None:
+        if self._watchdog is not None:
+            self._watchdog.cancel()
+            self._watchdog = None
+
+    def _on_silent(self, error, silent) -> None:
+        self._watchdog = None
+        if silent is not None:  # the emulator: the node it granted a turn did not ask again
+            self._log.warning("virtual_clock_silent", daemon=_name(silent, self.ues), after_s=self.silent_s)
+            self._deliver(self.schedule.abort(silent))  # every other one is told (and so is this one)
+            return
+        self._fatal(error)
+
+    async def close(self) -> None:
+        self._disarm()
+        await super().close()
+
+
+# --- what a daemon calls ----------------------------------------------------------------------------
+
+
+def clocked_link(cfg, net, link):
+    """``link`` under the shared virtual clock when the config runs on it
+    (``ris_core.model.ues.shared_clock``), else ``link`` itself."""
+    from ris_core.model.ues import shared_clock, ue_specs
+
+    if not shared_clock(cfg):
+        return link
+    own = {"emulator": 0, "controller": 1}
+    addresses = {tuple(net.peers[n]): i for n, i in own.items() if n in net.peers}
+    for s in ue_specs(cfg):
+        addresses[tuple(s["address"])] = 2 + s["instance"]
+    return ClockedLink(link, addresses)
+
+
+def clocked_interpreter(cfg, net, node, sock, handlers, *, name: str, index: int) -> Interpreter:
+    """The daemon's interpreter: a :class:`ClockedInterpreter` when its node's link is clocked."""
+    if not isinstance(node.link, ClockedLink):
+        return Interpreter(node, sock, handlers, name=name)
+    ids = [str(u["id"]) for u in cfg["ues"]]
+    schedule = Schedule(2 + len(ids), [2 + i for i in range(len(ids))]) if index == 0 else None
+    emulator = None if index == 0 else tuple(net.peers["emulator"])
+    return ClockedInterpreter(node, sock, handlers, name=name, index=index, silent_s=net.peer_timeout_s,
+                              schedule=schedule, emulator_address=emulator, ues=ids)
