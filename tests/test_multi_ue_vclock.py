@@ -36,7 +36,7 @@ def _daemon_rows(tmp_path, path, cfg) -> dict[str, list[dict]]:
 
 @pytest.mark.parametrize("sharing", ["joint", "time_shared"])
 def test_three_ue_agents_on_the_emulated_clock_write_simulates_rows(tmp_path, sharing):
-    path, cfg = multi_config(tmp_path, sharing=sharing, clock="emulated", share=0.15)
+    path, cfg = multi_config(tmp_path, sharing=sharing, clock="emulated", share=0.3)
     alg = cfg["controller"]["algorithm"]
     run_multi_simulation(cfg, tmp_path / "sim", algorithms=[alg])
     simulated = [r for r in _rows(tmp_path / "sim" / "timeline.csv") if r["strategy"] == alg]

@@ -146,6 +146,70 @@ def test_invite_golden_vectors():
     assert not InviteReply(0).joined  # 0: the UE will not join (its scan is over)
 
 
+# docs/protocol.md §9: under the shared virtual clock UE 2 ends turn 17 (its next timer at 0.25 s,
+# one message sent to the emulator, then one to the controller; its seq 45), and the emulator grants
+# it turn 18, its timers at 0.25 s once 12 messages of the run have reached it (seq 310, 1.5 ms later).
+EMU_BOOT = 1734100012345678  # 0x000629279F3DA94E, the emulator's
+CLOCK_ASK_BODY_HEX = (
+    "5254" "03" "43" "02" "01"  # magic, version 3, CLOCK_ASK, role UE, flags AUTH
+    "0002"  # instance 2
+    "000629279e814800" "000629279f3da94e"  # boot_id (UE 2's), peer_boot_id (the emulator's)
+    "0000002d" "5eed0002" "00000000"  # seq 45, txn_id, hold_us (a request)
+    "0018"  # payload_len 24
+    "00000011" "3fd0000000000000" "00"  # turn 17, timer_s 0.25, stopped 0
+    "02" "00" "00000001" "01" "00000001"  # 2 pairs: 1 to the emulator (0), then 1 to the controller (1)
+)
+CLOCK_ASK_TAG_HEX = "0591b2b865cd14c5798f5b6b30571c168de426e3b28ef7cecb060d94ed249827"
+CLOCK_GRANT_BODY_HEX = (
+    "5254" "03" "c3" "03" "01"  # magic, version 3, CLOCK_GRANT, role EMULATOR, flags AUTH
+    "0000"  # instance 0
+    "000629279f3da94e" "000629279e814800"  # boot_id (the emulator's), peer_boot_id (UE 2's)
+    "00000136" "5eed0002" "000005dc"  # seq 310, the ClockAsk's txn_id, hold_us 1500
+    "0011"  # payload_len 17
+    "00000012" "02" "3fd0000000000000" "0000000c"  # turn 18, step TIMER, now_s 0.25, expect 12
+)
+CLOCK_GRANT_TAG_HEX = "4096093e2666ec80bb94f68fd57ce60f61612a2141be4bd47a9d12fbd547460d"
+
+
+def test_clock_golden_vectors():
+    from ris_core.net.protocol import ClockAsk, ClockGrant, ClockStep
+
+    ask = ClockAsk(17, 0.25, 0, ((0, 1), (1, 1)))
+    data = encode(ask, role=Role.UE, boot_id=BOOT, peer_boot_id=EMU_BOOT, seq=45, txn_id=0x5EED0002, key=KEY,
+                  instance=2)
+    assert data.hex() == CLOCK_ASK_BODY_HEX + CLOCK_ASK_TAG_HEX
+    assert hmac.new(KEY, bytes.fromhex(CLOCK_ASK_BODY_HEX), hashlib.sha256).hexdigest() == CLOCK_ASK_TAG_HEX
+    dg = decode(data, key=KEY, require_auth=True)
+    assert dg.message == ask and dg.is_request and dg.instance == 2 and dg.message.sent == ((0, 1), (1, 1))
+    grant = ClockGrant(18, ClockStep.TIMER, 0.25, 12)
+    reply = encode(grant, role=Role.EMULATOR, boot_id=EMU_BOOT, peer_boot_id=BOOT, seq=310, txn_id=0x5EED0002,
+                   hold_us=1500, key=KEY)
+    assert reply.hex() == CLOCK_GRANT_BODY_HEX + CLOCK_GRANT_TAG_HEX
+    assert hmac.new(KEY, bytes.fromhex(CLOCK_GRANT_BODY_HEX), hashlib.sha256).hexdigest() == CLOCK_GRANT_TAG_HEX
+    back = decode(reply, key=KEY, require_auth=True)
+    assert back.message == grant and back.message.step is ClockStep.TIMER and not back.is_request
+    none = ClockAsk(0, float("nan"), 0, ())  # a daemon joining: no timer (NaN), nothing sent
+    assert decode(encode(none, role=Role.CONTROLLER, boot_id=CTL_BOOT, seq=1, txn_id=1)).message == none
+
+
+@pytest.mark.parametrize("bad", [dict(sent=((1, 1), (1, 2))), dict(stopped=3), dict(timer_s=float("inf")),
+                                 dict(sent=((256, 1),))])
+def test_a_bad_clock_ask_is_refused_at_construction(bad):
+    from ris_core.net.protocol import ClockAsk, LocalProtocolError
+
+    fields = dict(turn=1, timer_s=0.5, stopped=0, sent=()) | bad
+    with pytest.raises(LocalProtocolError):
+        ClockAsk(**fields)
+
+
+def test_only_the_emulator_grants_turns():
+    from ris_core.net.protocol import MAX_SERVICE_S, REPLY_TYPES, SENDERS
+
+    assert SENDERS[MsgType.CLOCK_ASK] == {Role.CONTROLLER, Role.UE} and SENDERS[MsgType.CLOCK_GRANT] == {Role.EMULATOR}
+    assert REPLY_TYPES[MsgType.CLOCK_ASK] == {MsgType.CLOCK_GRANT, MsgType.NACK}
+    assert MAX_SERVICE_S[MsgType.CLOCK_ASK] == 0.0  # never acknowledged: held until the daemon's turn
+
+
 def test_only_the_controller_invites_and_only_a_ue_answers():
     from ris_core.net.protocol import MAX_SERVICE_S, REPLY_TYPES, SENDERS
 
@@ -387,9 +451,9 @@ def test_worked_examples_in_docs_decode_as_described():
     blocks = [b.strip().split("\n") for b in section.split("```")[1::2]]
     hexdigits = set("0123456789abcdef")
     one_line = ["".join(ls) for ls in blocks if all(set(ln) <= hexdigits for ln in ls)]
-    assert len(one_line) == 6
-    feedback, ack, reply, trigger, invite, joined = [decode(bytes.fromhex(h), key=KEY, require_auth=True)
-                                                     for h in one_line]
+    assert len(one_line) == 8
+    feedback, ack, reply, trigger, invite, joined, ask, grant = [decode(bytes.fromhex(h), key=KEY, require_auth=True)
+                                                                 for h in one_line]
     assert feedback.message == Feedback(7, 3, True) and feedback.seq == 42 and feedback.instance == 2
     assert ack.message == Ack(6250) and ack.hold_us == 1000 and ack.seq == 902 and ack.instance == 0
     assert reply.message == TrialReady(7, 4, "G1_4") and reply.sender_role is Role.CONTROLLER
@@ -401,7 +465,11 @@ def test_worked_examples_in_docs_decode_as_described():
     assert one_line[0] == FEEDBACK_BODY_HEX + FEEDBACK_TAG_HEX and one_line[1] == ACK_BODY_HEX + ACK_TAG_HEX
     assert invite.message == Invite(12) and invite.sender_role is Role.CONTROLLER and invite.peer_boot_id == BOOT
     assert joined.message == InviteReply(8) and joined.txn_id == invite.txn_id and joined.instance == 2
-    assert one_line[4:] == [INVITE_BODY_HEX + INVITE_TAG_HEX, INVITE_REPLY_BODY_HEX + INVITE_REPLY_TAG_HEX]
+    assert one_line[4:6] == [INVITE_BODY_HEX + INVITE_TAG_HEX, INVITE_REPLY_BODY_HEX + INVITE_REPLY_TAG_HEX]
+    assert ask.message.turn == 17 and ask.message.sent == ((0, 1), (1, 1)) and ask.instance == 2
+    assert grant.message.turn == 18 and grant.message.expect == 12 and grant.txn_id == ask.txn_id
+    assert grant.hold_us == 1500 and grant.sender_role is Role.EMULATOR and grant.peer_boot_id == ask.boot_id
+    assert one_line[6:] == [CLOCK_ASK_BODY_HEX + CLOCK_ASK_TAG_HEX, CLOCK_GRANT_BODY_HEX + CLOCK_GRANT_TAG_HEX]
 
 
 def test_hold_us_is_a_replys_and_a_request_with_one_is_malformed():

@@ -214,9 +214,10 @@ def _unvalidated_builds(packages: tuple[str, ...]) -> list[tuple[str, str]]:
 
 def test_messages_are_built_unvalidated_only_by_the_wire_table():
     """Skipping the constructor is the decoder's privilege, after its own checks: only the code
-    that writes the decoders from the table (``_compile``) touches ``__set__``."""
+    that writes the decoders from the table (``compile_codec``, ris_core/net/wire/codec.py) touches
+    ``__set__``."""
     uses = _unvalidated_builds(("ris_core", "ris_controller", "ue_agent", "channel_emulator", "ris_testbed"))
-    assert {u for u in uses if u[0].startswith("ris_core/net/wire/")} == {("ris_core/net/wire/messages.py", "_compile")}
+    assert {u for u in uses if u[0].startswith("ris_core/net/wire/")} == {("ris_core/net/wire/codec.py", "compile_codec")}
     assert [u for u in uses if not u[0].startswith("ris_core/net/wire/")] == []
 
 
