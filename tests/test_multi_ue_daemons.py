@@ -147,7 +147,9 @@ def test_a_ue_agent_killed_mid_run_costs_the_others_nothing_but_its_part(tmp_pat
 def test_a_ue_agent_whose_ues_differ_from_the_daemons_is_refused_in_one_line(tmp_path):
     """The UEs' list is part of the experiment StartRun carries: an agent started with another
     path for its UE is refused by the emulator and the controller (exit 2, nothing recorded)."""
-    path, cfg = multi_config(tmp_path)
+    # the wall clock: on the shared virtual clock a lone agent would wait for the others to join
+    # before its StartRun (tests/test_multi_ue_vclock.py has a refused agent there)
+    path, cfg = multi_config(tmp_path, clock="wall")
     other = {k: v for k, v in load_config(path).items() if not k.startswith("_")}
     other["ues"][0]["points_m"][1][0] += 0.05  # agv1 drives elsewhere in the agent's copy only
     ports = {n: other["network"][n]["port"] for n in ("emulator", "controller", "ue_agent", "tool")}
@@ -165,14 +167,38 @@ def test_a_ue_agent_whose_ues_differ_from_the_daemons_is_refused_in_one_line(tmp
     assert not (tmp_path / "agv1" / "timeline.csv").exists() or not rows(tmp_path / "agv1" / "timeline.csv")
 
 
-@pytest.mark.parametrize("module", ["channel_emulator.daemon", "ris_controller.daemon", "ue_agent.daemon"])
-def test_time_shared_ues_on_the_emulated_clock_are_refused_by_every_daemon_in_one_line(tmp_path, module, capsys):
-    import importlib
+def test_several_ues_on_the_emulated_clock_share_one_virtual_clock_and_the_wall_clock_does_not(tmp_path):
+    """time_shared (and joint) UEs on the emulated clock are no longer refused: the daemons run on
+    the emulator's shared virtual clock (tests/test_multi_ue_vclock.py runs them); on the wall
+    clock, or with one UE (no ues:), every daemon keeps its own clock and endpoint as before."""
+    from channel_emulator.core import Clock, EmulatorCore
+    from channel_emulator.lanes import lanes_from_config
+    from ris_core.model.ues import shared_clock, select_ue
+    from ris_core.net.protocol import Role
+    from ris_core.node.vclock import ClockedLink
+    from ris_core.shell.clocked import clocked_link
+    from ris_core.shell.daemon import Network
 
-    path, _ = multi_config(tmp_path, sharing="time_shared", clock="emulated")
-    main = importlib.import_module(module).main
-    extra = ["--ue", "agv1", "--out", str(tmp_path / "agv1")] if module == "ue_agent.daemon" else []
-    ran = run_main(main, ["--config", str(path), *extra], capsys)
-    assert ran.returncode == 2 and ran.stderr.count("error:") == 1 and "Traceback" not in ran.stderr
-    assert "emulator.clock: emulated with controller.sharing: time_shared and 3 UEs" in ran.stderr
-    assert "set emulator.clock: wall" in ran.stderr and not (tmp_path / "agv1").exists()
+    for sharing in ("time_shared", "joint"):
+        path, _ = multi_config(tmp_path, sharing=sharing, clock="emulated")
+        cfg = load_config(path)  # as a daemon reads it (its key made beside it)
+        assert shared_clock(cfg) and select_ue(cfg, "agv1")["instance"] == 0  # accepted, not refused
+        lanes, windows = lanes_from_config(cfg, EmulatorCore.from_config(cfg))
+        # a lane's clock is the caller's, which is the shared virtual clock (as simulate's net's)
+        assert {lane.motion.clock for lane in lanes.values()} == {Clock.WALL} and len(lanes) == 3
+        assert (windows is not None) == (sharing == "time_shared")
+        net = Network.from_config(cfg, "controller")
+        link = clocked_link(cfg, net, net.endpoint_core(Role.CONTROLLER))
+        assert isinstance(link, ClockedLink) and link.get_timer() is None
+        assert link.addresses[tuple(net.peers["emulator"])] == 0
+        assert link.addresses[(cfg["ues"][2]["host"], cfg["ues"][2]["port"])] == 4  # UE 2 is participant 2 + 2
+    wall = load_config(multi_config(tmp_path, sharing="time_shared", clock="wall")[0])
+    assert not shared_clock(wall)
+    lanes, _ = lanes_from_config(wall, EmulatorCore.from_config(wall))
+    assert {lane.motion.clock for lane in lanes.values()} == {Clock.WALL}
+    net = Network.from_config(wall, "controller")
+    inner = net.endpoint_core(Role.CONTROLLER)
+    assert clocked_link(wall, net, inner) is inner  # the wall clock: the endpoint itself, its timers its own
+    single = {k: v for k, v in wall.items() if k != "ues"}
+    single["emulator"] = {**wall["emulator"], "clock": "emulated"}
+    assert not shared_clock(single)

@@ -35,12 +35,13 @@ import math
 from collections import deque
 
 from ris_core.net.endpoint import ReplyReceived, RequestReceived
-from ris_core.net.protocol import ClockAsk, ClockGrant, ClockStep, Role
+from ris_core.net.protocol import ClockAsk, ClockGrant, ClockStep, HelloReply, Role
 
 __all__ = ["Schedule", "ClockedLink", "participant", "EMULATOR_INDEX", "CONTROLLER_INDEX"]
 
 EMULATOR_INDEX, CONTROLLER_INDEX = 0, 1  # then UE i is 2 + i: LocalNet's order in simulate
 _CLOCK = (ClockAsk, ClockGrant)
+_ROUTED = (ClockAsk, ClockGrant, HelloReply)  # a HelloReply: the emulator alive, to a daemon waiting for its turn
 
 
 def participant(role: Role, instance: int) -> int | None:
@@ -167,7 +168,7 @@ class ClockedLink:
         while (ev := inner.next_event()) is not None:
             kind = type(ev)
             if kind is RequestReceived or kind is ReplyReceived:
-                if type(ev.message) in _CLOCK:
+                if type(ev.message) in _ROUTED:
                     self.clock.append(ev)
                     continue
                 index = participant(ev.peer_role, ev.instance)

@@ -7,10 +7,14 @@ the loop's: the node's timers are not armed on the loop but reported in the daem
 datagrams sent), and the node runs only in the turns the emulator grants. The emulator's own
 interpreter keeps the :class:`~ris_core.node.vclock.Schedule` and takes its own turns in process.
 
-A daemon that dies must not hang the others: the only wall-clock timer left is a watchdog of
-``silent_s`` (``network.peer_timeout_s``). A daemon whose grant does not come stops with one line
-(exit 1); the emulator, when the daemon it granted a turn does not ask again, tells every other
-one (``ClockStep.ABORT``), and each stops with one line naming the silent one.
+A daemon that dies must not hang the others; the wall-clock timers left are watchdogs of
+``silent_s`` (``network.peer_timeout_s``). A daemon waiting for its turn may wait long (the others'
+turns), so it asks the emulator a ``Hello`` every third of ``silent_s`` (answered by the endpoint):
+an emulator silent for ``silent_s`` stops it with one line (exit 1). The emulator, when the daemon
+it granted a turn does not ask again within ``silent_s``, tells every other one
+(``ClockStep.ABORT``): a UE stops with one line naming the silent one (exit 1), the controller and
+the emulator log it and keep serving status. Waiting for the others to join has no deadline while
+the emulator answers (a daemon serving a run waits for its peers, as the controller waits for a UE).
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import math
 
 from ris_core.errors import DeviceError
 from ris_core.net.endpoint import RequestReceived
-from ris_core.net.protocol import ClockAsk, ClockStep, Role
+from ris_core.net.protocol import ClockAsk, ClockStep, Hello, HelloReply, Role
 from ris_core.node.vclock import ClockedLink, Schedule, participant
 from ris_core.shell.interpreter import Interpreter
 from ris_core.shell.sockets import read_datagram
@@ -58,6 +62,8 @@ class ClockedInterpreter(Interpreter):
         self._start = None
         self._asks: dict[int, RequestReceived] = {}  # at the emulator: each node's held ClockAsk
         self._watchdog = None
+        self._heard = 0.0  # loop time of the emulator's last answer (a grant, a HelloReply)
+        self._waiting = False  # for a grant, from the emulator
 
     def now(self) -> float:
         return self.virtual_s
@@ -86,8 +92,11 @@ class ClockedInterpreter(Interpreter):
             ev = link.clock.popleft()
             if type(ev) is RequestReceived:
                 self._on_ask(ev)
-            else:
+                continue
+            self._heard = self._loop.time()
+            if type(ev.message) is not HelloReply:
                 self._grant = ev.message
+                self._waiting = False
         self._try_turn()
         self.pump()
 
@@ -153,10 +162,27 @@ class ClockedInterpreter(Interpreter):
         inner = self.node.link._inner
         inner.send_request(self.emulator_address, ask, self.virtual_s, peer_role=Role.EMULATOR)
         self._send(inner.datagrams_to_send(self.virtual_s))
-        what = "its next turn" if ask.turn else "the run to begin (every daemon of the config to join)"
-        self._arm(ClockStopped(f"the virtual clock stopped: no answer from the channel-emulator at "
-                               f"{self.emulator_address[0]}:{self.emulator_address[1]} for {self.silent_s:g} s "
-                               f"while waiting for {what}"))
+        if not ask.turn:
+            self._log.info("virtual_clock_join", emulator=f"{self.emulator_address[0]}:{self.emulator_address[1]}",
+                           waiting_for=f"the channel-emulator, the ris-controller and {len(self.ues)} ue-agents")
+        self._heard, self._waiting = self._loop.time(), True
+        if self._watchdog is None:
+            self._watchdog = self._loop.call_later(self.silent_s / 3, self._probe)
+
+    def _probe(self) -> None:
+        """While it waits for its turn: the emulator still answers (a Hello), or one line, exit 1."""
+        self._watchdog = None
+        if not self._waiting or self._ended or self._closed:
+            return
+        if self._loop.time() - self._heard > self.silent_s:
+            addr = self.emulator_address
+            self._fatal(ClockStopped(f"the virtual clock stopped: no answer from the channel-emulator at "
+                                     f"{addr[0]}:{addr[1]} for {self.silent_s:g} s"))
+            return
+        inner = self.node.link._inner
+        inner.send_request(self.emulator_address, Hello(), self.virtual_s, peer_role=Role.EMULATOR)
+        self._send(inner.datagrams_to_send(self.virtual_s))
+        self._watchdog = self._loop.call_later(self.silent_s / 3, self._probe)
 
     # --- the emulator: the schedule's grants --------------------------------------------------
 
@@ -182,7 +208,8 @@ class ClockedInterpreter(Interpreter):
         self._send(inner.datagrams_to_send(self.virtual_s))
         active = self.schedule.active
         if active is not None and active != self.index and self.schedule.ended is None:
-            self._arm(None, silent=active)
+            self._disarm()  # the node granted a turn must ask again within silent_s
+            self._watchdog = self._loop.call_later(self.silent_s, self._on_silent, active)
 
     def _local_turn(self) -> None:
         self._try_turn()
@@ -204,22 +231,16 @@ class ClockedInterpreter(Interpreter):
         self.node.process(self.virtual_s)
         self.pump()
 
-    def _arm(self, error: ClockStopped | None, *, silent: int | None = None) -> None:
-        self._disarm()
-        self._watchdog = self._loop.call_later(self.silent_s, self._on_silent, error, silent)
-
     def _disarm(self) -> None:
         if self._watchdog is not None:
             self._watchdog.cancel()
             self._watchdog = None
 
-    def _on_silent(self, error, silent) -> None:
+    def _on_silent(self, silent: int) -> None:
+        """The emulator: the node it granted a turn did not ask again; every other one is told."""
         self._watchdog = None
-        if silent is not None:  # the emulator: the node it granted a turn did not ask again
-            self._log.warning("virtual_clock_silent", daemon=_name(silent, self.ues), after_s=self.silent_s)
-            self._deliver(self.schedule.abort(silent))  # every other one is told (and so is this one)
-            return
-        self._fatal(error)
+        self._log.warning("virtual_clock_silent", daemon=_name(silent, self.ues), after_s=self.silent_s)
+        self._deliver(self.schedule.abort(silent))
 
     async def close(self) -> None:
         self._disarm()
