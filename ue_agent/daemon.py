@@ -50,7 +50,7 @@ from ris_core.records.recorder import RunRecorder
 from ris_core.records.rundir import experiment_digests
 from ris_core.records.summary import format_summary
 from ris_core.shell.daemon import Network, common_arguments, run_daemon, running_loop_name
-from ris_core.shell.clocked import clocked_interpreter, clocked_link
+from ris_core.shell.clocked import ClockedInterpreter, clocked_interpreter, clocked_link
 from ris_core.shell.telemetry_link import recorded_positions, telemetry_link
 
 from . import core as ue
@@ -159,7 +159,8 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
             log.info("previous_run_moved", to=str(recorder.rundir.moved_to))
         if start:
             log.info("resuming", after_position=start - 1, out=str(out), dropped_trace_rows=recorder.dropped_trace_rows)
-        link = clocked_link(cfg, net, net.endpoint_core(Role.UE, instance=0 if ue is None else ue["instance"]))
+        link = net.endpoint_core(Role.UE, instance=0 if ue is None else ue["instance"])
+        link = clocked_link(cfg, net, link)  # several UEs on the emulated clock: the shared virtual clock
         sock_owner = sock
         sensor = _driver(cfg, "power_sensor", net)
         positioner = _driver(cfg, "positioner", net)
@@ -186,7 +187,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
             print(f"ue-agent: P_TS = {threshold:g} dBm, the first of experiment.thresholds_dbm in {source_of(cfg)} "
                   "(--threshold-dbm not given)", file=sys.stderr, flush=True)
         print(f"ue-agent listening on {host}:{port}", file=sys.stderr, flush=True)
-        if hasattr(shell, "join"):  # several UEs on the shared virtual clock: it starts at its first turn
+        if isinstance(shell, ClockedInterpreter):  # the shared virtual clock: it starts at its first turn
             shell.join(node.start)
         else:
             node.start(shell.now())

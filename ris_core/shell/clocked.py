@@ -227,6 +227,8 @@ class ClockedInterpreter(Interpreter):
                 self._fatal(ClockStopped(f"the virtual clock stopped the run: {who}"))
                 return
             self._log.warning("virtual_clock_stopped", reason=who)
+        if self.schedule is not None:
+            self._log.info("virtual_clock_end", now_s=round(self.virtual_s, 6), turns=self.schedule.turns)
         self.node.link.release_all()
         self.node.process(self.virtual_s)
         self.pump()
