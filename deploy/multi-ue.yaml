@@ -8,7 +8,8 @@
 # With the daemons: one channel-emulator and one ris-controller serve every UE listed, and each UE
 # is its own process, `ue-agent --config deploy/multi-ue.yaml --ue agv1 --out out/agv1` (its path,
 # threshold and port from its entry; its timeline.csv ends with a ue_id column, as simulate's).
-# time_shared with the daemons needs emulator.clock: wall (the controller's slots run on its clock).
+# With emulator.clock: emulated (the default) the daemons share the emulator's virtual clock and write
+# simulate's rows in either mode (docs/protocol.md §4.7b); with wall each runs on its own clock.
 scan:
   mode: continuous
   hold_period_s: 0.01
