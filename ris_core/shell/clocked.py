@@ -229,6 +229,10 @@ class ClockedInterpreter(Interpreter):
             self._log.warning("virtual_clock_stopped", reason=who)
         if self.schedule is not None:
             self._log.info("virtual_clock_end", now_s=round(self.virtual_s, 6), turns=self.schedule.turns)
+        if self.index >= 2 and self.node.stopped is None:  # a UE joining a run that is over
+            self._fatal(ClockStopped("the virtual clock of the run has ended (a UE joined after it): restart the "
+                                     "channel-emulator and the ris-controller for a new run"))
+            return
         self.node.link.release_all()
         self.node.process(self.virtual_s)
         self.pump()

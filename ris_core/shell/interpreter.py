@@ -170,7 +170,7 @@ class Interpreter:
             self._tasks.add(task)
             task.add_done_callback(lambda t, cid=cid: self._finished(cid, t))
         elif cid is not None:
-            self.node.complete(cid, result, self._loop.time())
+            self.node.complete(cid, result, self.now())
 
     def _finished(self, cid, task: asyncio.Task) -> None:
         self._tasks.discard(task)
@@ -181,14 +181,14 @@ class Interpreter:
         elif (exc := task.exception()) is not None:
             self._failed(cid, exc)
         elif cid is not None:
-            self.node.complete(cid, task.result(), self._loop.time())
+            self.node.complete(cid, task.result(), self.now())
         self.pump()
 
     def _failed(self, cid, exc: BaseException) -> None:
         if cid is None or not isinstance(exc, DeviceError):
             self._fatal(exc)
             return
-        self.node.fail(cid, exc, self._loop.time())
+        self.node.fail(cid, exc, self.now())  # the node's clock (a shared virtual one: ris_core/shell/clocked.py)
 
     def _fatal(self, exc: BaseException) -> None:
         if self.error is None:

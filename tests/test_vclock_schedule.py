@@ -1,0 +1,151 @@
+"""The shared virtual clock's schedule and link (ris_core/node/vclock.py), sans-IO: LocalNet.run's
+order (the UEs' starts, then first in first out, then the timers in the net's order), the turns of
+nodes with nothing to do skipped, and a node's messages held until its turn."""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+from ris_core.net.endpoint import ReplyReceived, RequestReceived
+from ris_core.net.protocol import ClockAsk, ClockGrant, ClockStep, Measure, Readings, Role, StatusRequest
+from ris_core.node.vclock import ClockedLink, Schedule, participant
+
+NAN = math.nan
+
+
+def ask(turn, timer=NAN, stopped=0, sent=()):
+    return ClockAsk(turn, timer, stopped, tuple(sent))
+
+
+def joined(n=5):
+    """A schedule of the emulator, the controller and three UEs, every one joined (no timers)."""
+    s = Schedule(n, list(range(2, n)))
+    grants = []
+    for i in range(n):
+        grants += s.report(i, ask(0))
+    return s, grants
+
+
+def steps(grants):
+    return [(i, g.step, g.now_s, g.expect) for i, g in grants]
+
+
+def test_the_run_begins_when_every_daemon_joined_with_the_ues_starts_in_instance_order():
+    s = Schedule(5, [2, 3, 4])
+    for i in range(4):
+        assert s.report(i, ask(0)) == []  # UE 2 has not joined yet
+    first = s.report(4, ask(0))
+    assert steps(first) == [(2, ClockStep.START, 0.0, 0)]
+    # UE 0 asks the emulator to start its run: the next UE starts before any message is served
+    nxt = s.report(2, ask(first[0][1].turn, sent=[(0, 1)]))
+    assert steps(nxt) == [(3, ClockStep.START, 0.0, 0)]
+
+
+def test_messages_are_served_first_in_first_out_and_idle_turns_are_skipped():
+    s, grants = joined()
+    for ue in (2, 3, 4):  # each UE's start sends one StartRun to the emulator
+        (i, g), = grants
+        assert i == ue and g.step is ClockStep.START
+        grants = s.report(ue, ask(g.turn, sent=[(0, 1)]))
+    assert steps(grants) == [(0, ClockStep.PROCESS, 0.0, 3)]  # the emulator: all three StartRuns
+    # it answers UE 4, then UE 2 (first sends in that order): those two, in that order, not UE 3
+    grants = s.report(0, ask(grants[0][1].turn, sent=[(4, 1), (2, 1)]))
+    assert steps(grants) == [(4, ClockStep.PROCESS, 0.0, 1)]
+    grants = s.report(4, ask(grants[0][1].turn, timer=0.02))
+    assert steps(grants) == [(2, ClockStep.PROCESS, 0.0, 1)]
+    grants = s.report(2, ask(grants[0][1].turn, timer=0.01))
+    # nothing left to serve: the clock jumps to the earliest timer, and only UE 2's is due
+    assert steps(grants) == [(2, ClockStep.TIMER, 0.01, 1)] and s.now == 0.01
+
+
+def test_every_node_whose_timer_is_due_fires_in_the_nets_order_before_the_messages_they_send():
+    s = Schedule(5, [2, 3, 4])
+    for i in range(5):  # the controller joins with a timer at 0.5 s (a watchdog)
+        grants = s.report(i, ask(0, timer=0.5 if i == 1 else NAN))
+    timers = {2: 0.5, 3: 0.5, 4: 0.7}
+    for ue in (2, 3, 4):
+        (i, g), = grants
+        grants = s.report(ue, ask(g.turn, timer=timers[ue]))
+    # due at 0.5: the controller, UE 0 and UE 1, in the net's order (UE 2's 0.7 is not due)
+    assert steps(grants) == [(1, ClockStep.TIMER, 0.5, 0)]
+    grants = s.report(1, ask(grants[0][1].turn))
+    assert steps(grants) == [(2, ClockStep.TIMER, 0.5, 0)]
+    grants = s.report(2, ask(grants[0][1].turn, timer=0.6, sent=[(1, 1)]))  # UE 0 sends the controller a bit
+    assert steps(grants) == [(3, ClockStep.TIMER, 0.5, 0)]  # the timers first, then the messages
+    grants = s.report(3, ask(grants[0][1].turn, timer=0.6))
+    assert steps(grants) == [(1, ClockStep.PROCESS, 0.5, 1)]
+    grants = s.report(1, ask(grants[0][1].turn))
+    assert steps(grants) == [(2, ClockStep.TIMER, 0.6, 0)] and s.now == 0.6
+
+
+def test_a_report_out_of_turn_is_ignored_and_the_end_and_an_error_reach_everyone():
+    s, grants = joined()
+    (i, g), = grants
+    assert s.report(3, ask(g.turn)) == []  # UE 1 was not granted this turn
+    assert s.report(2, ask(g.turn + 1)) == []  # nor is this turn number the one granted
+    assert s.active == 2
+    grants = s.report(2, ask(g.turn, stopped=2))  # UE 0 was refused (its StartRun): the run stops
+    assert {i for i, _ in grants} == {0, 1, 3, 4}
+    assert all(g.step is ClockStep.ABORT and g.expect == 2 for _, g in grants)
+    late = s.report(3, ask(0))  # a daemon that asks afterwards is told at once
+    assert steps(late) == [(3, ClockStep.ABORT, 0.0, 0)]
+
+    s, grants = joined(3)  # one UE: it stops, so the run is over for everyone
+    (i, g), = grants
+    grants = s.report(2, ask(g.turn, stopped=1))
+    assert sorted(i for i, _ in grants) == [0, 1, 2] and all(g.step is ClockStep.END for _, g in grants)
+
+
+def test_no_timer_and_no_message_is_a_stuck_run_not_a_hang():
+    s, grants = joined(3)
+    (i, g), = grants
+    grants = s.report(2, ask(g.turn))
+    assert all(g.step is ClockStep.ABORT and g.expect == 3 for _, g in grants) and len(grants) == 3
+
+
+class _Inner:
+    def __init__(self):
+        self.events, self.sent = deque(), []
+
+    def next_event(self):
+        return self.events.popleft() if self.events else None
+
+    def get_timer(self):
+        return 1.0  # an endpoint's retransmission timer: not the node's under the clock
+
+    def send_request(self, addr, message, now, **kw):
+        self.sent.append((addr, message))
+        return 1
+
+    def send_reply(self, request, message, now=None):
+        self.sent.append((request.addr, message))
+
+
+def _request(role, instance, message, addr):
+    return RequestReceived(role, 7, 1, message, True, addr, 0.0, instance)
+
+
+def test_the_link_holds_the_runs_messages_until_the_grant_counts_them_and_counts_what_the_node_sends():
+    inner = _Inner()
+    link = ClockedLink(inner, {("127.0.0.1", 1): 0})
+    ue1 = ("127.0.0.1", 5)
+    inner.events.extend([
+        ReplyReceived(9, Role.EMULATOR, 7, Readings(0, 0, (-60.0,), -60.0, 0.0), 0.0),
+        _request(Role.TOOL, 0, StatusRequest(), ("127.0.0.1", 9)),  # a tool's: at once, not counted
+        ReplyReceived(3, Role.EMULATOR, 7, ClockGrant(4, ClockStep.PROCESS, 0.25, 2), 0.0),
+        _request(Role.UE, 1, Measure(0, 0, 1), ue1),
+    ])
+    link.pull()
+    assert link.get_timer() is None and link.received == 2 and link.outside
+    assert type(link.next_event().message) is StatusRequest and link.next_event() is None
+    assert [type(e.message) for e in link.clock] == [ClockGrant]
+    assert not link.release(3)  # a third message of the run is still on its way
+    assert link.release(1) and type(link.next_event().message) is Readings and link.next_event() is None
+    assert link.release(2) and type(link.next_event().message) is Measure
+    link.send_request(("127.0.0.1", 1), Measure(1, 0, 1), 0.25)  # to the emulator (0)
+    link.send_reply(_request(Role.UE, 1, Measure(0, 0, 1), ue1), Readings(0, 0, (-60.0,), -60.0, 0.0), 0.25)
+    link.send_request(ue1, Measure(2, 0, 1), 0.25)  # UE 1's address was learned from its request
+    link.send_reply(_request(Role.UE, 1, ClockAsk(1, NAN, 0, ()), ue1), ClockGrant(1, ClockStep.END, 0.25, 0), 0.25)
+    assert link.take_sent() == ((0, 1), (3, 2)) and link.take_sent() == ()  # the clock's own: not counted
+    assert len(inner.sent) == 4 and participant(Role.TOOL, 0) is None and participant(Role.UE, 2) == 4
