@@ -86,7 +86,8 @@ def _run_three(tmp_path, path, cfg, timeout_s: float = 240.0):
 
 @pytest.mark.parametrize("sharing", ["joint", "time_shared"])
 def test_three_ue_agents_over_udp_each_record_their_own_rows(tmp_path, sharing):
-    # time-shared UEs run on the wall clock over UDP (check_daemon_clock); joint on the emulated one
+    # the wall-clock path for time-shared UEs (each daemon its own clock); joint on the shared virtual
+    # one (tests/test_multi_ue_vclock.py compares rows, this the columns and the counters)
     path, cfg = multi_config(tmp_path, sharing=sharing, clock="wall" if sharing == "time_shared" else "emulated")
     codes, _, controller = _run_three(tmp_path, path, cfg)
     assert codes == {"agv1": 0, "agv2": 0, "hand": 0}

@@ -21,12 +21,17 @@ schedule: conservative synchronisation by token passing.
   next timer, whether it stopped, what it sent), held by the emulator until its next turn.
 
 Why token passing and not a barrier per instant (every node runs, the clock moves when all are
-idle and the message counts balance): with several UEs the order of events at one instant *is*
-the order of the rows (a Trigger served before or after another UE's Feedback decides which
-adaptation that UE joins), and a barrier leaves that order to the race of the datagrams. One
-turn at a time gives ``LocalNet(ordered=True)``'s order by construction, so the rows are
-``simulate``'s bit for bit; the price is a round trip per turn (turns of a node with no message
-and no timer due are skipped, as ``LocalNet``'s would do nothing).
+idle and the message counts balance): a barrier leaves the order of the events at one instant to
+the race of the datagrams, and nothing in the nodes makes them indifferent to it (the controller
+serves a Trigger and another UE's Feedback of one instant in the order they come). Measured on
+deploy/multi-ue.yaml, full paths and cut ones: serving ``LocalNet``'s ready queue last in first
+out, or in a seeded random order, changes no UE's rows in either sharing mode (only how the UEs'
+rows interleave in simulate's one timeline), so the nodes happen not to be order-sensitive there;
+one turn at a time gives ``LocalNet(ordered=True)``'s order by construction, whatever a later node
+does, and needs no change to ``simulate``. The price is a round trip per turn (3,016 turns for that
+config's full paths under joint: the five daemons, started one after another, took 5.9 s of wall
+time and 3.7 s of CPU on the shared 2-core machine, simulate 1.1 s; turns of a node with no
+message and no timer due are skipped, as ``LocalNet``'s would do nothing).
 """
 
 from __future__ import annotations
