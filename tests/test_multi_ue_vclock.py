@@ -67,7 +67,7 @@ def test_a_ue_agent_killed_under_the_virtual_clock_stops_the_run_in_one_line_and
     1), with the rows it recorded, simulate's up to then; the controller and the emulator go on."""
     path, cfg = multi_config(tmp_path, sharing="joint", clock="emulated", share=1.0)
     doc = load_config(path)
-    doc["network"]["peer_timeout_s"] = 1.0
+    doc["network"]["peer_timeout_s"] = 3.0  # of wall time: a loaded machine is not a dead daemon
     path = run_config({k: v for k, v in doc.items()}, tmp_path / "run.yaml")
     simulated = _simulated(tmp_path, cfg)
     names = _names(cfg)
