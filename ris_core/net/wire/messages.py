@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import enum
 import operator
-import struct
 from typing import Any, ClassVar, Self
 
 import numpy as np
