@@ -3,6 +3,7 @@ the replay of a run directory, and its one-line errors."""
 
 import csv
 import json
+import signal
 import subprocess
 import sys
 import time
@@ -51,6 +52,29 @@ def test_state_follows_batches_counts_gaps_and_refuses_bad_ones():
     assert st.snapshot(9.0)["peers"]["ue_agent"]["state"] == "silent"
 
 
+def test_a_lost_batch_of_positions_still_counts_them_from_the_ue_s_state():
+    """Telemetry is fire and forget: a batch lost on the way loses its position events (the map's
+    cells stay empty) but not the count, which every later batch's state carries: a finished run
+    shows every position it recorded (not 2 / 3)."""
+    st = WatchState(4, 3, threshold_dbm=-60.0)
+    ue = TelemetryBatcher("ue_agent")
+    ue.add(["position", 0, -61.0, None])
+    assert st.apply(_batch(ue, 10.0, {"step": "moving", "position_index": 1, "positions_recorded": 1}), 1.0)
+    ue.add(["position", 1, -62.0, None])
+    ue.flush(10.1, {"step": "moving", "position_index": 2, "positions_recorded": 2})  # lost on the way
+    ue.add(["position", 2, -63.0, None])
+    assert st.apply(_batch(ue, 10.2, {"step": "done", "position_index": 3, "positions_recorded": 3}), 2.0)
+    snap = st.snapshot(2.0)
+    assert snap["counters"]["telemetry_lost"] == 1 and snap["run"]["status"] == "finished"
+    assert snap["positions_recorded"] == 3 == snap["positions_total"]
+    assert sorted(i for i, _ in snap["recorded"]) == [0, 2]  # the lost one's power never reached the map
+    # a count is never beyond the scan's; with none yet, none
+    odd = WatchState(4, 3)
+    assert odd.apply(_batch(TelemetryBatcher("ue_agent"), 1.0, {"step": "moving", "positions_recorded": 9}), 1.0)
+    assert odd.snapshot(1.0)["positions_recorded"] == 3
+    assert WatchState(4, 3).snapshot(1.0)["positions_recorded"] == 0
+
+
 def test_watch_serves_a_running_scan_state_and_metrics_then_replays_it(tmp_path):
     # 30 positions paced by the emulated sounder (1 ms a reading, 5 a measurement: some 4 s of scan
     # on any machine) for the polls below to see it run, not 120 run flat out (4x the daemons' CPU)
@@ -61,13 +85,20 @@ def test_watch_serves_a_running_scan_state_and_metrics_then_replays_it(tmp_path)
         assert layout["shape"] == "hexagon" and len(layout["element_ids"]) == 127
         seen, subgroups = [], []
         deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and daemons.procs["ue_agent"].poll() is None:
+        while time.monotonic() < deadline and daemons.procs["ue_agent"].poll() is None and seen[-1:] < [n // 2]:
             st = watch.state()
             seen.append(st["position_index"])
             subgroups.append(st["subgroup"])
             time.sleep(0.1)
-        assert daemons.wait("ue_agent", 120) == 0
-        wait_for(lambda: watch.state()["run"]["status"] == "finished", "the agent's last batch")
+        # the watch starved of CPU (stopped) for the rest of the scan: the batches (never resent)
+        # wait in its socket, none is lost, and the view converges to the whole run once it runs again
+        assert daemons.procs["ue_agent"].poll() is None, "the scan ended before the watch was stopped"
+        watch.proc.send_signal(signal.SIGSTOP)
+        try:
+            assert daemons.wait("ue_agent", 120) == 0
+        finally:
+            watch.proc.send_signal(signal.SIGCONT)
+        wait_for(lambda: watch.state()["run"]["status"] == "finished", "the agent's last batch", 60)
         final = watch.state()
         metrics = {f.name: f for f in text_string_to_metric_families(watch.get("metrics").decode())}
     assert len(set(seen)) >= 3 and seen == sorted(seen)  # the position index grows while it scans

@@ -86,8 +86,22 @@ def _page_states(page) -> list[int]:
 def _wait_states(page, states: list[int]) -> None:
     """Until the page shows exactly ``states`` (it redraws /api/state a few times a second)."""
     page.wait_for_function("want => JSON.stringify([...document.querySelectorAll('#ris [data-element]')]"
-                           ".map(e => Number(e.dataset.state))) === JSON.stringify(want)", arg=states, timeout=10_000)
+                           ".map(e => Number(e.dataset.state))) === JSON.stringify(want)", arg=states, timeout=30_000)
     assert _page_states(page) == states
+
+
+def _wait_positions(page, watch, out: Path, n: int) -> None:
+    """Until the page shows ``n / n`` positions after the run (a loaded machine may take a while to
+    drain the telemetry and poll); if it never does, what the page, /api/state and the run say."""
+    try:
+        page.wait_for_function(f"() => document.querySelector('#c-positions').textContent === '{n} / {n}'",
+                               timeout=60_000)
+    except Exception:
+        st = watch.state()
+        rows = sum(1 for _ in open(out / "results.csv")) - 1
+        raise AssertionError(f"page {page.text_content('#c-positions')!r} after {page.get_attribute('body', 'data-updates')}"
+                             f" updates; /api/state {st['positions_recorded']} recorded, run {st['run']['status']},"
+                             f" counters {st['counters']}; results.csv {rows} rows") from None
 
 
 def _positions(page) -> int:
@@ -151,14 +165,19 @@ def test_live_view_follows_a_running_scan_in_chromium_and_replays_it(tmp_path, b
         page.evaluate("window.__watch.paused = false")
         assert daemons.wait("ue_agent", 180) == 0
         # scan over, controller idle: the page shows exactly /api/state's element states
-        page.wait_for_function(f"() => document.querySelector('#c-positions').textContent === '{n} / {n}'",
-                               timeout=10_000)
+        _wait_positions(page, watch, out, n)
         final = watch.state()
         _wait_states(page, final["element_states"])
         assert final["element_states"] == json.loads((out / "kept.json").read_text())["kept"]
         # a normal end: finished, not a silent UE; no rate; the run named in the header
-        page.wait_for_function("() => document.querySelector('#mode').textContent === 'finished'", timeout=10_000)
-        page.wait_for_timeout(2500)  # past the time a daemon not heard from is shown silent
+        page.wait_for_function("() => document.querySelector('#mode').textContent === 'finished'", timeout=30_000)
+        # past the time a daemon not heard from is shown silent, and the page redrawn since
+        from ris_testbed.watch.state import PEER_SILENT_S
+        from watch_harness import wait_for
+
+        wait_for(lambda: watch.state()["peers"]["ue_agent"]["age_s"] > PEER_SILENT_S, "the exited ue-agent unheard", 30)
+        seen = int(page.get_attribute("body", "data-updates"))
+        page.wait_for_function("n => Number(document.body.dataset.updates) >= n", arg=seen + 2, timeout=30_000)
         assert page.text_content("#peers td[data-peer='ue_agent']") == "finished"
         assert page.text_content("#c-rate") == "0.0" and page.text_content("#c-eta") == "finished"
         header = page.text_content("#run")
@@ -185,11 +204,11 @@ def test_live_view_follows_a_running_scan_in_chromium_and_replays_it(tmp_path, b
         total = int(page.get_attribute("#scroll", "max"))
         assert total == final["trials"] + n  # the whole run reached the page: every trial, every position
         page.fill("#scroll", str(total // 2))
-        page.wait_for_function("() => document.querySelector('#map rect.cell.empty') !== null", timeout=10_000)
+        page.wait_for_function("() => document.querySelector('#map rect.cell.empty') !== null", timeout=30_000)
         halfway = page.locator("#map rect.cell:not(.empty)").count()
         assert 0 < halfway < n and int(page.get_attribute("#power", "data-end")) == total // 2
         page.fill("#scroll", str(total))
-        page.wait_for_function("() => document.querySelector('#map rect.cell.empty') === null", timeout=10_000)
+        page.wait_for_function("() => document.querySelector('#map rect.cell.empty') === null", timeout=30_000)
 
 
 def test_view_draws_a_rectangular_board_with_four_states(tmp_path, browser_page):
@@ -202,7 +221,7 @@ def test_view_draws_a_rectangular_board_with_four_states(tmp_path, browser_page)
         page.wait_for_selector("body[data-elements='64']", timeout=20_000)
         assert page.locator("#ris rect[data-element]").count() == 64  # squares on a rectangular lattice
         assert daemons.wait("ue_agent", 120) == 0
-        page.wait_for_function("() => document.querySelector('#c-positions').textContent === '12 / 12'", timeout=10_000)
+        _wait_positions(page, watch, out, 12)
         states = watch.state()["element_states"]
         _wait_states(page, states)
         assert len(set(states)) > 2
@@ -242,7 +261,7 @@ def test_view_shows_the_ue_moving_along_its_path_in_a_continuous_scan(tmp_path, 
         final = watch.state()
         page.wait_for_function("([x, y]) => { const ue = document.querySelector('#map .ue');"
                                " return Number(ue.dataset.xM) === x && Number(ue.dataset.yM) === y; }",
-                               arg=[round(final["ue_x_m"], 4), round(final["ue_y_m"], 4)], timeout=10_000)
+                               arg=[round(final["ue_x_m"], 4), round(final["ue_y_m"], 4)], timeout=30_000)
         assert _ue_xy(page) == (round(final["ue_x_m"], 4), round(final["ue_y_m"], 4))
         # every cell of the path got a power as the UE passed
         assert page.locator("#map rect.cell:not(.empty)").count() == final["positions_recorded"] > 0
@@ -332,7 +351,7 @@ def test_several_ues_each_with_its_marker_trace_and_row_labelled_as_text(tmp_pat
         assert sorted(labels) == sorted(['<b id="bold">agv1</b>', "agv2"])
         assert page.locator("#bold, #map b, #ues b").count() == 0  # no element made of the id
         mark = "#map g.ue-mark[data-ue='1']"
-        page.wait_for_function(f"() => Number(document.querySelector(\"{mark}\").dataset.yM) === 0.25", timeout=10_000)
+        page.wait_for_function(f"() => Number(document.querySelector(\"{mark}\").dataset.yM) === 0.25", timeout=30_000)
         assert page.is_visible(mark) and page.is_visible("#map .ue[data-ue='0']")
         assert watch.state()["counters"]["telemetry_stale"] == 0
         page.screenshot(path=str(_screenshot_path(tmp_path, "live-view-multi-ue.png")), full_page=True)

@@ -48,13 +48,16 @@ def send_all(sock, datagrams: Iterable[tuple[bytes, tuple]], log) -> int:
     return errors
 
 
-async def bind_socket(host: str, port: int) -> socket.socket:
-    """A non-blocking UDP socket bound to ``host:port`` (0: ephemeral); ``OSError`` propagates."""
+async def bind_socket(host: str, port: int, *, receive_buffer_bytes: int | None = None) -> socket.socket:
+    """A non-blocking UDP socket bound to ``host:port`` (0: ephemeral); ``OSError`` propagates.
+    ``receive_buffer_bytes``: SO_RCVBUF asked for (the kernel caps it at net.core.rmem_max)."""
     infos = await asyncio.get_running_loop().getaddrinfo(host, port, type=socket.SOCK_DGRAM)
     family, _, proto, _, sockaddr = infos[0]
     sock = socket.socket(family, socket.SOCK_DGRAM, proto)
     try:
         sock.setblocking(False)
+        if receive_buffer_bytes is not None:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, receive_buffer_bytes)
         sock.bind(sockaddr)
     except OSError:
         sock.close()

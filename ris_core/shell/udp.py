@@ -82,18 +82,20 @@ class UdpEndpoint:
     async def create(cls, host: str, port: int, role: Role, key: bytes | None = None, require_auth: bool = False, *,
                      boot_id: int | None = None, on_peer_restart: Callable[[Role, int], Any] | None = None,
                      policy: RetransmissionPolicy | None = None, reply_cache_size: int = 1024,
-                     replay_window: int = 2048, instance: int = 0) -> UdpEndpoint:
+                     replay_window: int = 2048, instance: int = 0,
+                     receive_buffer_bytes: int | None = None) -> UdpEndpoint:
         """Bind ``host:port`` (port 0 = ephemeral). ``OSError`` (e.g. port in use) propagates.
 
         ``key`` enables authentication of what we send and verification of what we receive;
         ``require_auth`` additionally drops untagged datagrams. ``on_peer_restart(role, boot_id)``
         is called (a coroutine result is scheduled) when a peer shows a larger boot_id than before.
         ``instance`` tells this process from others of its role (which UE of several; 0 for one).
+        ``receive_buffer_bytes``: the socket's SO_RCVBUF (None: the system's default).
         """
         core = EndpointCore(role, boot_id=boot_id, key=key, require_auth=require_auth, policy=policy,
                             reply_cache_size=reply_cache_size, replay_window=replay_window, instance=instance)
         ep = cls(core, on_peer_restart)
-        sock = await bind_socket(host, port)
+        sock = await bind_socket(host, port, receive_buffer_bytes=receive_buffer_bytes)
         ep._sock = sock
         ep._loop.add_reader(sock.fileno(), ep._readable)
         return ep

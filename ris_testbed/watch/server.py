@@ -53,6 +53,10 @@ __all__ = ["layout_document", "new_state", "build_app", "serve_watch", "allowed_
 log = get_logger("watch")
 PING_S = 0.25  # greeting a daemon that has not answered yet
 PING_UP_S = 1.0  # greeting one that has
+# Telemetry is never resent: while the watch is starved of CPU, the daemons' batches (up to 8 KiB
+# each, ~30/s) wait in its socket; the default buffer (~200 KiB) overflows within a second or two
+# and the view loses positions for good. 4 MiB holds tens of seconds (the kernel caps it at rmem_max).
+RECEIVE_BUFFER_BYTES = 4 << 20
 _ROLE = {"ue_agent": Role.UE, "controller": Role.CONTROLLER, "emulator": Role.EMULATOR}
 _STATIC = importlib.resources.files("ris_testbed.watch") / "static"
 # A connection is closed when it has not sent a complete request this long after it opened or
@@ -161,7 +165,7 @@ class _Metrics:
         yield gauge("ris_watch_position_index", "index of the position being measured",
                     min(st.position_index, st.positions_total))
         yield gauge("ris_watch_positions_total", "positions in the scan", st.positions_total)
-        yield gauge("ris_watch_positions_recorded", "positions recorded so far", len(st.recorded))
+        yield gauge("ris_watch_positions_recorded", "positions recorded so far", st.positions_recorded())
         yield counter("ris_watch_trials", "trials run (UE)", st.trials_count())
         yield counter("ris_watch_adaptations", "adaptations triggered (UE)", st.adaptations)
         kept, reverted = st.kept_reverted()
@@ -461,7 +465,8 @@ async def serve_watch(cfg: Mapping, http: tuple[str, int], stop: asyncio.Event, 
         key = load_network_key(cfg)
         try:
             ep = await UdpEndpoint.create(net["monitor"]["host"], net["monitor"]["port"], Role.MONITOR, key=key,
-                                          require_auth=net["require_auth"] and key is not None)
+                                          require_auth=net["require_auth"] and key is not None,
+                                          receive_buffer_bytes=RECEIVE_BUFFER_BYTES)
         except OSError as exc:
             raise ConfigError(f"{source_of(cfg)}: network.monitor: cannot bind {net['monitor']['host']}:"
                               f"{net['monitor']['port']}: {exc.strerror or exc}") from None

@@ -94,6 +94,7 @@ class WatchState:
         self.positions_total = positions_total
         self.threshold_dbm = threshold_dbm
         self.recorded: dict[int, float | None] = {}
+        self._ue_recorded = 0  # the ue-agent's own count of positions recorded (each batch's state carries it)
         self.position_index = 0
         self.trial = 0
         self.trials = 0
@@ -300,6 +301,8 @@ class WatchState:
                 self.positions_total = int(st["positions_total"])
             if "position_index" in st:
                 self.position_index = int(st["position_index"])
+            if "positions_recorded" in st:
+                self._ue_recorded = max(self._ue_recorded, int(st["positions_recorded"]))
             if _finite(st.get("threshold_dbm")) is not None:
                 self.threshold_dbm = float(st["threshold_dbm"])
             self.trial = int(st.get("trial", self.trial))
@@ -365,6 +368,12 @@ class WatchState:
         if self.shown is None or self.controller_kept is None or self.phase != "adapting":
             return []
         return np.flatnonzero(self.shown != self.controller_kept).tolist()
+
+    def positions_recorded(self) -> int:
+        """This run's positions recorded: the UE's count where it sends one (a lost batch loses its
+        position events, not the rows, and any later batch carries the count), else those whose
+        events reached the view (the map's cells with a power)."""
+        return max(len(self.recorded), min(self._ue_recorded, self.positions_total))
 
     def kept_reverted(self) -> tuple[int, int]:
         """This run's kept and reverted bits: the UE's count (every bit it sent), or (an older UE
@@ -477,7 +486,7 @@ class WatchState:
             "samples_recorded": self.samples,
             "position_index": min(self.position_index, self.positions_total),
             "positions_total": self.positions_total,
-            "positions_recorded": len(self.recorded),
+            "positions_recorded": self.positions_recorded(),
             "threshold_dbm": self.threshold_dbm,
             "last_power_dbm": self.last_power_dbm,
             "step": self.step,
