@@ -207,7 +207,8 @@ def test_one_watch_follows_its_config_file_across_runs_on_new_ports(tmp_path):
                 d.start("controller")
                 d.start("ue_agent", "--threshold-dbm", "-60", "--out", str(tmp_path / f"out{run}"))
                 assert d.wait("ue_agent", 120) == 0
-                st = wait_for(lambda: (s := watch.state())["positions_recorded"] == 12 and s, "the agent's last batch")
+                st = wait_for(lambda: (s := watch.state())["positions_recorded"] == 12 and s, "the agent's last batch",
+                              60)
             assert st["generation"] == run and st["positions_recorded"] == 12
             assert st["peers"]["ue_agent"]["state"] != "unknown"
     assert "config_reloaded" in (tmp_path / "watch.log").read_text()
@@ -232,7 +233,7 @@ def test_watch_follows_a_moving_ue_along_its_path_then_replays_it(tmp_path):
                 seen.append(st)
             time.sleep(0.1)
         assert daemons.wait("ue_agent", 120) == 0
-        wait_for(lambda: watch.state()["run"]["status"] == "finished", "the agent's last batch")
+        wait_for(lambda: watch.state()["run"]["status"] == "finished", "the agent's last batch", 60)
         final = watch.state()
     assert final["scan_mode"] == "continuous" and final["mode"] == "live"
     assert len(seen) >= 10, "the view saw too little of a 4.5 s scan"

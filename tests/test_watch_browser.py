@@ -99,9 +99,10 @@ def _wait_positions(page, watch, out: Path, n: int) -> None:
     except Exception:
         st = watch.state()
         rows = sum(1 for _ in open(out / "results.csv")) - 1
-        raise AssertionError(f"page {page.text_content('#c-positions')!r} after {page.get_attribute('body', 'data-updates')}"
-                             f" updates; /api/state {st['positions_recorded']} recorded, run {st['run']['status']},"
-                             f" counters {st['counters']}; results.csv {rows} rows") from None
+        updates = page.get_attribute("body", "data-updates")
+        raise AssertionError(f"page {page.text_content('#c-positions')!r} after {updates} updates; /api/state "
+                             f"{st['positions_recorded']} recorded, run {st['run']['status']}, counters "
+                             f"{st['counters']}; results.csv {rows} rows") from None
 
 
 def _positions(page) -> int:

@@ -40,14 +40,19 @@ class Watch:
         self._log = open(log, "w+")
         self.proc = subprocess.Popen([sys.executable, "-m", "ris_testbed.cli", "watch", *args, "--http", "127.0.0.1:0"],
                                      stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True)
-        deadline = time.monotonic() + 30
+        # a deadline a loaded machine meets; the log is read once more after it (the line may have
+        # come while the test process itself waited for the CPU)
+        deadline = time.monotonic() + 60
         self.url = None
-        while time.monotonic() < deadline and self.url is None:
+        while self.url is None:
+            late = time.monotonic() >= deadline
             if self.proc.poll() is not None:
                 raise RuntimeError(f"watch exited {self.proc.returncode}: {log.read_text()}")
             for line in log.read_text().splitlines():
                 if "live view at " in line:
                     self.url = line.split("live view at ")[1].split()[0]
+            if late:
+                break
             time.sleep(0.05)
         if self.url is None:
             self.stop()
