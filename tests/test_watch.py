@@ -12,7 +12,6 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
-import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from ris_core.net.telemetry import TelemetryBatcher, encode_states
@@ -77,15 +76,10 @@ def test_a_lost_batch_of_positions_still_counts_them_from_the_ue_s_state():
     assert WatchState(4, 3).snapshot(1.0)["positions_recorded"] == 0
 
 
-@pytest.fixture(scope="module")
-def scanned(tmp_path_factory):
-    """One stop-and-go scan followed live by a watch, for the tests that read it (its daemons and
-    watch are the module's costliest processes): what the watch showed during and after it, and
-    its run directory."""
+def test_watch_serves_a_running_scan_state_and_metrics_then_replays_it(tmp_path):
     # 30 positions paced by the emulated sounder (1 ms a reading, 5 a measurement: some 4 s of scan
     # on any machine) for the polls below to see it run, not 120 run flat out (4x the daemons' CPU)
     n = 30
-    tmp_path = tmp_path_factory.mktemp("scanned")
     cfg = monitored_config(points=(5, 6), emulator={"measurement_time_s": 0.001})
     with live_scan(tmp_path, cfg) as (watch, daemons, out):
         layout = json.loads(watch.get("api/layout"))
@@ -108,12 +102,6 @@ def scanned(tmp_path_factory):
         wait_for(lambda: watch.state()["run"]["status"] == "finished", "the agent's last batch", 60)
         final = watch.state()
         metrics = {f.name: f for f in text_string_to_metric_families(watch.get("metrics").decode())}
-    return {"n": n, "cfg": cfg, "seen": seen, "subgroups": subgroups, "final": final, "metrics": metrics, "out": out}
-
-
-def test_watch_serves_a_running_scan_state_and_metrics_then_replays_it(scanned, tmp_path):
-    n, cfg, seen, subgroups, final, metrics, out = (scanned[k] for k in ("n", "cfg", "seen", "subgroups", "final",
-                                                                         "metrics", "out"))
     assert len(set(seen)) >= 3 and seen == sorted(seen)  # the position index grows while it scans
     # under trial: one of Algorithm 1's subgroups (a lattice line, 13 elements at most), never a
     # mix of the controller's configuration and an older one the UE reported
@@ -153,6 +141,7 @@ def test_watch_serves_a_running_scan_state_and_metrics_then_replays_it(scanned, 
             assert exc.code == 405  # read-only: nothing but GET
     assert st["mode"] == "replay" and st["positions_recorded"] == n and st["element_states"] == kept
     assert st["trials"] == final["trials"] and st["step"] == "complete"
+    _replay_of_an_older_run_without_kept_csv_shows_kept_json(out, tmp_path, n)
 
 
 def test_watch_without_a_monitor_address_or_run_directory_is_one_line_exit_2(tmp_path, capsys):
@@ -170,18 +159,19 @@ def test_watch_without_a_monitor_address_or_run_directory_is_one_line_exit_2(tmp
     assert bad.returncode == 2 and "HOST:PORT" in bad.stderr
 
 
-def test_replay_of_an_older_run_without_kept_csv_shows_kept_json(scanned, tmp_path):
+def _replay_of_an_older_run_without_kept_csv_shows_kept_json(run_dir, tmp_path, n: int):
+    """(Part of the running-scan test, on a copy of its run directory: any run's files serve, and
+    its daemons are the costliest processes here.)"""
     import shutil
 
     from ris_testbed.watch.replay import load_run
 
-    # a copy of the module's run directory (a run's files, daemons or not), as a run older than
-    # kept.csv left it
-    out = Path(shutil.copytree(scanned["out"], tmp_path / "out"))
+    # a copy of the run directory as a run older than kept.csv left it
+    out = Path(shutil.copytree(run_dir, tmp_path / "older"))
     (out / "kept.csv").unlink()
     state, _ = load_run(out)
     kept = json.loads((out / "kept.json").read_text())["kept"]
-    assert state.snapshot(0.0)["element_states"] == kept and state.snapshot(0.0)["positions_recorded"] == scanned["n"]
+    assert state.snapshot(0.0)["element_states"] == kept and state.snapshot(0.0)["positions_recorded"] == n
     assert np.isfinite([e[3] for e in state.events if e[1] == "position"]).all()
     shutil.rmtree(out)
 
