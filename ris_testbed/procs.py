@@ -135,6 +135,19 @@ def run_config(cfg: dict, path: Path, *, ports: dict[str, int] | None = None, ma
     return path
 
 
+def popen_daemon(module: str, args: list[str], *, log, env: dict) -> subprocess.Popen:
+    """``python -m module *args`` with its output in ``log``: how a daemon is started."""
+    return subprocess.Popen([sys.executable, "-m", module, *args], stdout=log, stderr=subprocess.STDOUT,
+                            stdin=subprocess.DEVNULL, env=env)
+
+
+# How DaemonSet starts a daemon: a callable as :func:`popen_daemon` returning an object with Popen's
+# pid, poll, wait, returncode, send_signal and kill. A caller that starts hundreds of daemons may set
+# one that gives the same process more cheaply (the test suite forks them from a process that has
+# imported them already: tests/forkserver.py); the default is the plain `python -m`.
+spawn_daemon = popen_daemon
+
+
 class DaemonSet:
     """The daemons of one run. Use as a context manager; ``stop()`` is idempotent."""
 
@@ -154,8 +167,8 @@ class DaemonSet:
         offset = log_path.stat().st_size if log_path.exists() else 0
         log = open(log_path, "ab")
         self._logs[name] = log
-        cmd = [sys.executable, "-m", DAEMONS[name], "--config", str(self.config_path), "--log-format", "json", *extra]
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=self.env)
+        args = ["--config", str(self.config_path), "--log-format", "json", *extra]
+        proc = spawn_daemon(DAEMONS[name], args, log=log, env=self.env)
         self.procs[name] = proc
         deadline = time.monotonic() + wait_s
         while time.monotonic() < deadline:
