@@ -4,7 +4,8 @@ Wall time on a shared 2-core machine says little (other work inflates it); CPU d
 line has the CPU of the test process (resource.RUSAGE_SELF) and of the processes it started and
 waited for (RUSAGE_CHILDREN: daemons, `ris-testbed` runs, Chromium), as deltas over the test, and
 how many Python processes it started (subprocess.Popen with a Python interpreter or one of the
-project's console scripts, which are Python). Each xdist worker writes its own file in DIR;
+project's console scripts, which are Python, and the daemons forked by tests/forkserver.py, whose
+CPU the fork server reports as each exits, its own CPU with it). Each xdist worker writes its own file in DIR;
 `python tests/cpu_profile.py DIR` sums them per file.
 
 Off unless the variable is set: nothing is patched and nothing is written.
@@ -28,9 +29,19 @@ def _is_python(args) -> bool:
     return any(n in name for n in _PY_NAMES)
 
 
+def _forked():
+    return sys.modules.get("forkserver")  # tests/forkserver.py, when the suite forks its daemons
+
+
 def _cpu() -> float:
     s, c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime
+    # a forked daemon is the zygote's child, not ours: its CPU (and the zygote's) as the zygote reports it
+    forked = _forked().forked_cpu_s() if _forked() else 0.0
+    return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime + forked
+
+
+def _started() -> int:
+    return _spawned[0] + (_forked().forked_count() if _forked() else 0)
 
 
 class CpuLog:
@@ -49,9 +60,9 @@ class CpuLog:
 
     @pytest.hookimpl(hookwrapper=True)
     def pytest_runtest_protocol(self, item, nextitem):
-        cpu0, n0 = _cpu(), _spawned[0]
+        cpu0, n0 = _cpu(), _started()
         yield
-        self._file.write(f"{item.nodeid}\t{_cpu() - cpu0:.3f}\t{_spawned[0] - n0}\n")
+        self._file.write(f"{item.nodeid}\t{_cpu() - cpu0:.3f}\t{_started() - n0}\n")
 
 
 def summarise(out_dir: str, top: int = 25) -> None:
