@@ -150,3 +150,16 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.module is not None and item.module.__name__.rpartition(".")[2] in SLOW_MODULES:
             item.add_marker(pytest.mark.slow)
+
+
+# The daemons DaemonSet starts are forked from a process per worker that has imported them already
+# (tests/forkserver.py): about 0.25 s of CPU saved per start, ~235 starts in the suite.
+# RIS_TESTBED_FORK_DAEMONS=0 starts each with `python -m` as the product does.
+if os.environ.get("RIS_TESTBED_FORK_DAEMONS", "1") != "0" and os.name == "posix":
+    import forkserver
+    from ris_testbed import procs as _procs
+
+    _procs.spawn_daemon = forkserver.spawn_daemon
+
+    def pytest_sessionfinish(session, exitstatus):
+        forkserver.shutdown()

@@ -230,6 +230,7 @@ class ForkServer:
 
     def __init__(self) -> None:
         self._base = _startup_env(os.environ)
+        self.owner = os.getpid()  # a process forked from the worker (multiprocessing) does not own it
         mine, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         env = dict(os.environ)
         env.setdefault("OPENBLAS_NUM_THREADS", "1")  # no BLAS thread alive at fork
@@ -379,6 +380,8 @@ _lock = threading.Lock()
 
 def _get() -> ForkServer:
     with _lock:
+        if _server and _server[0].owner != os.getpid():
+            _server.clear()  # forked from the worker: start a zygote of its own
         if not _server or _server[0]._gone:
             if _server:
                 _retire(_server.pop())
@@ -387,6 +390,8 @@ def _get() -> ForkServer:
 
 
 def _retire(server: ForkServer) -> None:
+    if server.owner != os.getpid():
+        return
     server.close()
     _closed_cpu[0] += server.cpu_s + server.zygote_cpu_s
     _closed_cpu[1] += server.started
