@@ -136,7 +136,7 @@ def pytest_asyncio_loop_factories(config, item):
 # loop. `make test` and CI run everything.
 SLOW_MODULES = frozenset({
     "test_algorithms", "test_auth_e2e", "test_bench", "test_bench_optimum", "test_campaign", "test_chaos",
-    "test_daemons", "test_fake_device_cli", "test_group_records", "test_operator", "test_fake_lab", "test_hardware_loop", "test_hardware_path",
+    "test_daemons", "test_fake_device_cli", "test_forkserver", "test_group_records", "test_operator", "test_fake_lab", "test_hardware_loop", "test_hardware_path",
     "test_hostile", "test_kept_figure", "test_light_install", "test_loss_bound", "test_mobility", "test_plots",
     "test_progress", "test_reliability_config", "test_reliability_faults", "test_reliability_silent",
     "test_reliability_udp", "test_replay_after_restart", "test_restarts", "test_resume_records",

@@ -112,12 +112,11 @@ def _become(req: dict, fds: list[int], close: list) -> None:
             code = 0
         except SystemExit as exc:
             code = _exit_code_of(exc)
-        except KeyboardInterrupt:
-            interrupted = True
-        except BaseException:
+        except BaseException as exc:
             import traceback
 
-            traceback.print_exc()
+            traceback.print_exc()  # as the interpreter does, KeyboardInterrupt too
+            interrupted = isinstance(exc, KeyboardInterrupt)
             code = 1
         try:
             # what the interpreter does on its way out: atexit (logging's flush among them), then stdio

@@ -108,7 +108,7 @@ def test_sigint_reaches_keyboardinterrupt_handling(child):
     assert caught.wait(20) == 5
     assert "interrupted" in child.log()
     assert uncaught.wait(20) == -signal.SIGINT  # as Python ends on an uncaught KeyboardInterrupt
-    assert "Traceback" not in child.log().split("interrupted")[0]
+    assert "KeyboardInterrupt" in child.log()  # the uncaught one's traceback, as Python prints it
 
 
 def test_kill_and_the_cpu_it_reports(child, server):
@@ -161,3 +161,19 @@ def test_the_zygote_exits_when_its_worker_dies(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
     zygote = int(out.stdout.split()[0])
     wait_for(lambda: _zombie_or_gone(zygote), 30, "the orphaned zygote to exit")
+
+
+def test_daemonset_starts_a_daemon_through_the_hook(tmp_path):
+    from daemon_harness import small_config
+    from ris_testbed import procs
+
+    forked = os.environ.get("RIS_TESTBED_FORK_DAEMONS", "1") != "0"
+    assert (procs.spawn_daemon is forkserver.spawn_daemon) == forked  # the escape hatch is plain Popen
+    path = procs.run_config(small_config(), tmp_path / "run.yaml")
+    with procs.DaemonSet(path, tmp_path / "logs") as d:
+        proc = d.start("emulator")
+        assert isinstance(proc, forkserver.ForkedProcess if forked else subprocess.Popen)
+        assert proc.poll() is None
+        codes = d.stop()
+    assert codes == {"emulator": 0}  # SIGTERM: a clean stop
+    assert "listening on" in (tmp_path / "logs" / "emulator.log").read_text()
