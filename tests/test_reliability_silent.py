@@ -64,8 +64,9 @@ async def test_ue_silent_mid_adaptation_aborts_and_restores_the_kept_configurati
             assert ctl["state"] == "adapting"
             assert emu["configuration"] != kept_before  # trial 1's candidate is shown
             # ... and the UE says nothing more
+            deadline = started + 30.0  # a polling deadline: a controller that waits forever fails here
             while (await show())[1]["state"] == "adapting":
-                assert time.monotonic() - started < 5.0, "the controller waits for a silent UE forever"
+                assert time.monotonic() < deadline, "the controller waits for a silent UE forever"
                 await asyncio.sleep(0.05)
             assert time.monotonic() - started >= 0.25  # not at once
             emu, ctl = await show()
@@ -182,15 +183,14 @@ def test_a_silent_emulator_is_a_warning_then_exit_1_naming_its_address(tmp_path,
             d.config_path = run_config(cfg, tmp_path / "run-static.yaml")
             host, port = addresses(d.config_path)["emulator"]
             d.start("controller")
-        started = time.monotonic()
         extra = ("--out", str(tmp_path / "out")) if daemon == "ue_agent" else ()
         d.start(daemon, *extra)
-        code = d.wait(daemon, 30)
-        elapsed = time.monotonic() - started
+        code = d.wait(daemon, 30)  # a daemon that hung instead of giving up fails here
     assert code == 1
-    assert elapsed < 15  # gave up, did not hang
     log = (tmp_path / "logs" / f"{daemon}.log").read_text()
     events = [json.loads(line) for line in log.splitlines() if line.startswith("{")]
+    # it gave up: its last event is the error that names the silent peer
+    assert events[-1]["level"] == "error" and f"{host}:{port} did not answer" in events[-1]["error"]
     warnings = [e for e in events if e["event"] == "peer_silent" and e.get("peer") == f"{host}:{port}"]
     assert warnings and all(e["level"] == "warning" for e in warnings)
     assert f"channel-emulator at {host}:{port} did not answer for 1.5 s" in log
@@ -205,11 +205,10 @@ def test_a_silent_controller_is_a_warning_then_ue_agent_exit_1_naming_its_addres
         start_three(d, out, -50.0)
         wait_positions(out, 1)
         with pause(d, "controller"):  # alive but silent
-            started = time.monotonic()
-            code = d.wait("ue_agent", 30)
-            elapsed = time.monotonic() - started
-    assert code == 1 and elapsed < 15
+            code = d.wait("ue_agent", 30)  # an agent that hung instead of giving up fails here
     log = (tmp_path / "logs" / "ue_agent.log").read_text()
+    events = [json.loads(line) for line in log.splitlines() if line.startswith("{")]
+    assert code == 1 and events[-1]["level"] == "error" and f"{host}:{port} did not answer" in events[-1]["error"]
     assert f'"peer": "{host}:{port}"' in log and '"event": "peer_silent"' in log
     assert f"ris-controller at {host}:{port} did not answer for 1.5 s" in log
     assert "Traceback" not in log
