@@ -34,6 +34,15 @@ BASE = {
 }
 GRID = {"experiment.seed": [1, 2, 3], "scenario.impairments.phase_std_deg": [0, 25]}
 
+# Dask's own configuration (its documented DASK_* variables) for every Dask process a test starts:
+# no statistical profiler sampling each worker's stack every 10 ms, and the event-loop tick and the
+# system monitor once a second or so instead of every 20 and 500 ms. They feed the dashboard only,
+# which these runs do not serve; idle, they kept each process busy at a few per cent of a core for
+# the minutes this module's clusters live (half the module's CPU on a loaded machine).
+QUIET_DASK = {"DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False", "DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL": "1s",
+              "DASK_DISTRIBUTED__ADMIN__SYSTEM_MONITOR__INTERVAL": "5s"}
+ENV = {**os.environ, **QUIET_DASK}
+
 
 def _write(tmp: Path, base=BASE, grid=GRID) -> tuple[Path, Path]:
     b, g = tmp / "base.yaml", tmp / "grid.yaml"
@@ -44,7 +53,7 @@ def _write(tmp: Path, base=BASE, grid=GRID) -> tuple[Path, Path]:
 
 def _cli(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "ris_testbed.cli", *args], capture_output=True, text=True,
-                          timeout=timeout)
+                          timeout=timeout, env=ENV)
 
 
 @pytest.fixture(scope="module")
@@ -115,12 +124,14 @@ def test_t_interval_is_students():
 
 
 def _free_scheduler(tmp: Path):
-    """A ``dask scheduler`` and one ``dask worker`` on 127.0.0.1 (ephemeral ports, no dashboards)."""
+    """A ``dask scheduler`` and one ``dask worker`` on 127.0.0.1 (ephemeral ports, no dashboards;
+    the worker without a nanny process: no point here kills its worker, and a nanny is one more
+    Python with Dask imported)."""
     sched_file = tmp / "scheduler.json"
     dask_bin = Path(sys.executable).with_name("dask")
     procs = [subprocess.Popen([str(dask_bin), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
                                "--scheduler-file", str(sched_file)], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)]
+                              stderr=subprocess.DEVNULL, env=ENV)]
     deadline = time.monotonic() + 60
     address = None
     while address is None and time.monotonic() < deadline:  # until the file is there, whole
@@ -130,7 +141,8 @@ def _free_scheduler(tmp: Path):
             time.sleep(0.1)
     assert address, "the dask scheduler wrote no address"
     procs.append(subprocess.Popen([str(dask_bin), "worker", address, "--host", "127.0.0.1", "--nthreads", "1",
-                                   "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+                                   "--no-dashboard", "--no-nanny"], stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL, env=ENV))
     return address, procs
 
 
@@ -189,7 +201,7 @@ def test_killed_campaign_resumes_with_only_the_missing_points(tmp_path, user_clu
     args = [sys.executable, "-m", "ris_testbed.cli", "campaign", "--config", str(base), "--grid", str(grid),
             "--out", str(out), "--workers", "1", "--dashboard", "none"]
     # its own session, so the kill reaches the cluster's worker processes too
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, env=ENV)
     try:
         deadline = time.monotonic() + 120
         while len(list((out / "points").glob("*.parquet"))) < 3 and time.monotonic() < deadline:
@@ -347,25 +359,58 @@ print(json.dumps(result), flush=True)
 """
 
 
+def _descendants(pid: int) -> list[int]:
+    """The live processes below ``pid`` (its cluster's worker processes, Python's resource tracker)."""
+    parents = {}
+    for entry in Path("/proc").iterdir():
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            if entry.name.isdigit():
+                parents[int(entry.name)] = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+    found, frontier = [], [pid]
+    while frontier:
+        frontier = [child for child, parent in parents.items() if parent in frontier]
+        found += frontier
+    return found
+
+
+@contextlib.contextmanager
+def _held(pids: list[int]):
+    """The processes stopped (SIGSTOP) inside the block, continued after it, whatever happens."""
+    for p in pids:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(p, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        for p in pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p, signal.SIGCONT)
+
+
 def test_the_local_cluster_refuses_a_client_without_the_campaigns_credentials(local_run, tmp_path):
     """While a campaign runs, a plain Client to its scheduler's port (and one with TLS credentials
-    of its own) cannot connect; the campaign's rows are those of local_run's campaign."""
-    tmp, base, _, _ = local_run
-    grid = {**GRID, "experiment.seed": list(range(1, 9))}  # local_run's 6 points and 10 more: time to probe
-    _, g = _write(tmp_path, BASE, grid)
+    of its own) cannot connect; the campaign's rows are those of local_run's campaign.
+
+    Its worker is held (SIGSTOP) while the probe tries, so no point can finish and the campaign,
+    its scheduler with it, is still running whatever the probe's pace: local_run's own 6 points
+    suffice, not extra points computed only to take time."""
+    tmp, base, grid, _ = local_run
     probe = subprocess.Popen([sys.executable, "-c", PROBE], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                             stderr=subprocess.DEVNULL, text=True)
+                             stderr=subprocess.DEVNULL, text=True, env=ENV)
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "ris_testbed.cli", "campaign", "--config", str(base), "--grid",
-                             str(g), "--out", str(out), "--workers", "1", "--dashboard", "none"],
+                             str(grid), "--out", str(out), "--workers", "1", "--dashboard", "none"],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            env={**ENV, "PYTHONUNBUFFERED": "1"})
     try:
         line = next((x for x in proc.stdout if "Dask scheduler " in x), "")
         assert line, "the campaign ended without naming its scheduler"
         address = line.split("Dask scheduler ")[1].split(",")[0]
         assert address.startswith("tls://127.0.0.1:")
-        verdict, _ = probe.communicate(address + "\n", timeout=120)
+        # the line comes once the local cluster's worker has joined: it is there to hold
+        with _held(_descendants(proc.pid)):
+            verdict, _ = probe.communicate(address + "\n", timeout=120)
+            still_running = proc.poll() is None
         rest, _ = proc.communicate(timeout=240)
     finally:
         for p in (probe, proc):
@@ -373,10 +418,11 @@ def test_the_local_cluster_refuses_a_client_without_the_campaigns_credentials(lo
                 p.kill()
                 p.wait()
     result = json.loads(verdict)
-    assert result["listening_before"] and result["listening_after"]  # the scheduler was up throughout
+    assert still_running and result["listening_before"] and result["listening_after"]  # up throughout
     assert result["plain"] != "connected" and result["other_credentials"] != "connected"
-    assert proc.returncode == 0 and "computed 16 points (0 failed)" in rest
-    for p in expand(load_config(base), load_grid(tmp / "grid.yaml"), "grid.yaml"):  # local_run's points
+    points = expand(load_config(base), load_grid(grid), "grid.yaml")  # local_run's points
+    assert proc.returncode == 0 and f"computed {len(points)} points (0 failed)" in rest
+    for p in points:
         mine, theirs = (pq.read_table(PointFile(d, p.hash).path) for d in (out, tmp / "out"))
         assert point_summary(mine) == point_summary(theirs)
         assert mine.drop(["point_wall_time_s"]).equals(theirs.drop(["point_wall_time_s"]))
@@ -403,15 +449,17 @@ def test_plot_draws_ci_bands(local_run, tmp_path):
 
 def test_ctrl_c_is_one_line_and_exit_130_and_the_rerun_completes(tmp_path, user_cluster, capsys):
     base = copy.deepcopy(BASE)
-    base["scan"]["points"] = [8, 8]
-    # Four points: the interrupt comes once two are recorded, while the third (seconds of work on
-    # one worker) runs; the rerun then computes the other two, not ten.
+    base["scan"]["points"] = [4, 6]
+    # Four points: the interrupt comes once two are recorded, while the third runs (the two left
+    # are a second of work on one worker, fifty times the 20 ms between looks; no new point is
+    # recorded once the signal is there); the rerun then computes the other two.
     points = 4
     b, g = _write(tmp_path, base, {"experiment.seed": list(range(1, points + 1))})
     out = tmp_path / "out"
     args = [sys.executable, "-m", "ris_testbed.cli", "campaign", "--config", str(b), "--grid", str(g),
             "--out", str(out), "--workers", "1", "--dashboard", "none"]
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            env=ENV,
                             # a shell may start it with SIGINT ignored; a user's Ctrl-C is not
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
@@ -469,7 +517,7 @@ def test_a_point_is_retried_once_then_recorded_failed(tmp_path):
     base = copy.deepcopy(BASE)
     base["experiment"]["thresholds_dbm"] = [-60.0]
     b, g = _write(tmp_path, base, {"experiment.algorithms": [["flaky_alg:FailsOnce"], ["flaky_alg:AlwaysFails"]]})
-    env = {**os.environ, "RIS_FLAKY_DIR": str(tmp_path),
+    env = {**ENV, "RIS_FLAKY_DIR": str(tmp_path),
            "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
     res = subprocess.run([sys.executable, "-m", "ris_testbed.cli", "campaign", "--config", str(b), "--grid", str(g),
                           "--out", str(tmp_path / "out"), "--workers", "1", "--dashboard", "none"],
