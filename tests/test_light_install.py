@@ -8,6 +8,7 @@ starts) runs as on an install without extras, though this venv has them all.
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -17,8 +18,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from daemon_harness import small_config
+from daemon_harness import run_main, small_config
 from ris_core.extras import EXTRAS, MissingExtra, require_extra
+from ris_testbed.cli import main
 from ris_testbed.procs import run_config
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -46,20 +48,51 @@ sys.meta_path.insert(0, _NotInstalled())
 '''
 
 
-@pytest.fixture
-def bare(tmp_path):
-    """Run a command as on a base install: (argv) -> CompletedProcess."""
-    site = tmp_path / "bare-site"
+_RUN_EACH = """
+import contextlib, io, json, runpy, sys, traceback
+
+done = []
+for argv in json.loads(sys.argv[1]):
+    out, err = io.StringIO(), io.StringIO()
+    sys.argv = list(argv)
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:  # as `python -m MODULE ARGS` runs it: its exit status, or 1 and the traceback
+            runpy.run_module(argv[0], run_name="__main__", alter_sys=True)
+            code = 0
+        except SystemExit as exc:
+            code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+        except BaseException:
+            traceback.print_exc()
+            code = 1
+    done.append({"returncode": code, "stdout": out.getvalue(), "stderr": err.getvalue()})
+print(json.dumps(done))
+"""
+
+
+@pytest.fixture(scope="module")
+def bare(tmp_path_factory):
+    """Run a command as on a base install: (argv) -> CompletedProcess; ``bare.each`` runs several
+    ``-m MODULE ARGS`` commands one after another in one such process (for the commands that
+    end at a check or a refusal, where a Python start-up each is all the process would add)."""
+    where = tmp_path_factory.mktemp("bare")
+    site = where / "bare-site"
     site.mkdir()
     (site / "sitecustomize.py").write_text(_SITECUSTOMIZE)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), str(ROOT), os.environ.get("PYTHONPATH", "")])}
 
     def run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
         return subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=timeout, env=env,
-                              stdin=subprocess.DEVNULL, cwd=tmp_path)
+                              stdin=subprocess.DEVNULL, cwd=where)
+
+    def each(*argvs: tuple[str, ...], timeout: float = 120) -> list[subprocess.CompletedProcess]:
+        done = run("-c", _RUN_EACH, json.dumps([list(a) for a in argvs]), timeout=timeout)
+        assert done.returncode == 0, done.stderr[-1500:]
+        return [subprocess.CompletedProcess(argv, r["returncode"], r["stdout"], r["stderr"])
+                for argv, r in zip(argvs, json.loads(done.stdout.splitlines()[-1]))]
 
     probe = run("-c", "import matplotlib")
     assert probe.returncode == 1 and "No module named 'matplotlib'" in probe.stderr  # the hiding works
+    run.each = each
     return run
 
 
@@ -72,13 +105,13 @@ def _one_line(run: subprocess.CompletedProcess, code: int) -> str:
 
 
 def test_the_daemons_and_the_command_start_without_any_extra(bare):
-    for module in ("channel_emulator.daemon", "ris_controller.daemon", "ue_agent.daemon", "ris_testbed.cli"):
-        run = bare("-m", module, "--help")
+    modules = ("channel_emulator.daemon", "ris_controller.daemon", "ue_agent.daemon", "ris_testbed.cli")
+    for module, run in zip(modules, bare.each(*((m, "--help") for m in modules))):
         assert run.returncode == 0 and "usage:" in run.stdout, (module, run.stderr[-800:])
     assert "campaign" in run.stdout and "watch" in run.stdout  # the CLI's parser imports every command's module
 
 
-@pytest.mark.parametrize("argv, feature, extra", [
+ARGVS = [
     (("campaign", "--config", "base.yaml", "--grid", "grid.yaml", "--out", "c"), "campaign", "campaign"),
     (("campaign",), "campaign", "campaign"),
     (("campaign", "plot", "c", "--x", "experiment.seed", "--y", "median_dbm"), "campaign plot", "plots"),
@@ -86,9 +119,18 @@ def test_the_daemons_and_the_command_start_without_any_extra(bare):
     (("compare", "a", "b"), "compare", "plots"),
     (("watch",), "watch", "watch"),
     (("watch", "run"), "watch", "watch"),
-])
-def test_a_command_without_its_extra_names_it_in_one_line(bare, argv, feature, extra):
-    line = _one_line(bare("-m", "ris_testbed.cli", *argv), 2)
+]
+
+
+@pytest.fixture(scope="module")
+def refused(bare):
+    """Each of ARGVS's commands, as on a base install, one after another in one process."""
+    return dict(zip((a for a, _, _ in ARGVS), bare.each(*(("ris_testbed.cli", *a) for a, _, _ in ARGVS))))
+
+
+@pytest.mark.parametrize("argv, feature, extra", ARGVS)
+def test_a_command_without_its_extra_names_it_in_one_line(refused, argv, feature, extra):
+    line = _one_line(refused[argv], 2)
     assert line.startswith(f"ris-testbed: error: {feature} needs the [{extra}] extra: "
                            f"pip install 'ris-testbed[{extra}]' ("), line
 
@@ -99,17 +141,16 @@ def _visa_config(tmp_path) -> Path:
     return run_config(cfg, tmp_path / "visa.yaml")
 
 
-def test_a_visa_sensor_without_pyvisa_is_one_line_at_check_and_at_start(bare, tmp_path):
+def test_a_visa_sensor_without_pyvisa_is_one_line_at_check_and_at_start(bare, tmp_path, capsys):
     path = _visa_config(tmp_path)
-    for argv in (("-m", "ris_testbed.cli", "config", "--check", str(path)),
-                 ("-m", "ue_agent.daemon", "--config", str(path)),
-                 ("-m", "channel_emulator.daemon", "--config", str(path))):
-        line = _one_line(bare(*argv), 2)
+    argvs = (("ris_testbed.cli", "config", "--check", str(path)), ("ue_agent.daemon", "--config", str(path)),
+             ("channel_emulator.daemon", "--config", str(path)))
+    for run in bare.each(*argvs):
+        line = _one_line(run, 2)
         assert str(path) in line and "drivers.power_sensor" in line, line
         assert "needs the [visa] extra: pip install 'ris-testbed[visa]' (pyvisa is not installed)" in line, line
-    # the same file is fine where pyvisa is installed
-    run = subprocess.run([sys.executable, "-m", "ris_testbed.cli", "config", "--check", str(path)],
-                         capture_output=True, text=True, timeout=60)
+    # the same file is fine where pyvisa is installed (this process has it)
+    run = run_main(main, ["config", "--check", str(path)], capsys)
     assert run.returncode == 0, run.stderr
 
 
