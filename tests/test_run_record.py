@@ -227,12 +227,7 @@ def _demo_config(tmp_path: Path, name: str, **emulator) -> Path:
     return p
 
 
-def _demo(config: Path, out: Path, *extra, timeout=180):
-    return subprocess.run([*CLI, "demo", "--config", str(config), "--out", str(out), "--no-plots", *extra],
-                          capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL)
-
-
-def test_ctrl_c_on_demo_says_where_it_stopped_and_the_next_demo_resumes_then_starts_anew(tmp_path):
+def test_ctrl_c_on_demo_says_where_it_stopped_and_the_next_demo_resumes_then_starts_anew(tmp_path, capsys):
     slow = _demo_config(tmp_path, "slow.yaml", measurement_time_s=0.004)
     fast = _demo_config(tmp_path, "fast.yaml")  # the emulator's timing is not part of the run
     out = tmp_path / "demo"
@@ -251,13 +246,15 @@ def test_ctrl_c_on_demo_says_where_it_stopped_and_the_next_demo_resumes_then_sta
     recorded = (out / "results.csv").read_bytes()
     n = recorded.count(b"\n") - 1
     assert 2 <= n < 12
+    # The demos after the interrupt run in this process (the daemons are its children either way):
+    # the Ctrl-C above is what needs a demo process of its own.
     # another threshold into the interrupted run: the ue-agent's one line, the user's file named nowhere wrong
-    other = _demo(fast, out, "--threshold-dbm", "-40")
+    other = _demo_here(capsys, fast, out, "--threshold-dbm", "-40")
     line = _one_line(other, 2)
     assert "threshold_dbm -50.0 -> -40.0" in line and "--fresh" in line and "run-config.yaml" not in line
     assert (out / "results.csv").read_bytes() == recorded
     # the same run resumes where it stopped
-    resumed = _demo(fast, out)
+    resumed = _demo_here(capsys, fast, out)
     assert resumed.returncode == 0, resumed.stderr[-800:]
     assert (out / "results.csv").read_bytes().startswith(recorded)
     ours = [r for r in rows(out / "results.csv") if r["threshold_dbm"]]
@@ -265,7 +262,7 @@ def test_ctrl_c_on_demo_says_where_it_stopped_and_the_next_demo_resumes_then_sta
     assert "resuming" in (out / "logs" / "ue_agent.log").read_text()
     complete = (out / "results.csv").read_bytes()
     # after a complete demo the next one is a new run; the complete one is moved aside, whole
-    again = _demo(fast, out)
+    again = _demo_here(capsys, fast, out)
     assert again.returncode == 0, again.stderr[-800:]
     aside = [p for p in tmp_path.iterdir() if p.name.startswith("demo.")]
     assert len(aside) == 1 and (aside[0] / "results.csv").read_bytes() == complete
