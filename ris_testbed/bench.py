@@ -92,6 +92,10 @@ class BenchPlan:
     point_layouts: tuple[tuple[str, tuple[int, int] | None], ...] = (
         ("hexagonal-127", None), ("rectangular-64x64", None), ("rectangular-128x128", None))
     monitor_rounds: int = 5  # with and without the live view, in turn
+    # the monitor's runs without the view taken from the asyncio rounds' loop_auth runs (the same
+    # loop: authenticated, no monitor, measured just before) instead of run again, as far as there
+    # are rounds; --quick's one round is one pair of three-daemon runs fewer
+    monitor_without_from_rounds: bool = False
     quick: bool = False
 
     @classmethod
@@ -99,7 +103,7 @@ class BenchPlan:
         return cls(loop_points=(2, 2), loop_max_trials=50, rounds=1, uvloop=False, floor_warmup=20,
                    core_trials=200, core_repeats=2, codec_number=300, sim_points=(6, 8),
                    optimum_repeats=3, optimum_scan_repeats=2, point_layouts=(("rectangular-32x32", (6, 8)),),
-                   monitor_rounds=1, quick=True)
+                   monitor_rounds=1, monitor_without_from_rounds=True, quick=True)
 
     @property
     def loop_trials(self) -> int:
@@ -249,13 +253,20 @@ def bench_loop(workdir: Path, points: tuple[int, int], max_trials: int, *, event
     return out
 
 
-def bench_monitor(plan: BenchPlan, workdir: Path, echo: Callable[[str], None] = lambda s: None) -> dict:
+def bench_monitor(plan: BenchPlan, workdir: Path, echo: Callable[[str], None] = lambda s: None,
+                  without: Sequence[dict] = ()) -> dict:
     """The loop with the live view attached and without, in turn (with, without, with, ...):
     each round's two runs see about the same machine. The medians of each, and the overhead
-    (1 - with/without, in %) of the medians; the bar is ``monitor_overhead_pct_max``."""
+    (1 - with/without, in %) of the medians; the bar is ``monitor_overhead_pct_max``.
+
+    ``without``: runs of the same loop without the view, already measured (the rounds'
+    ``loop_auth``), taken as the first rounds' runs without it instead of running them again."""
     runs: dict[str, list[dict]] = {"with": [], "without": []}
     for r in range(1, plan.monitor_rounds + 1):
         for name in ("with", "without"):
+            if name == "without" and r <= len(without):
+                runs[name].append(without[r - 1])
+                continue
             echo(f"bench: monitor round {r}/{plan.monitor_rounds}: loop {name} the live view attached")
             runs[name].append(bench_loop(workdir / f"monitor-{r}-{name}", plan.loop_points, plan.loop_max_trials,
                                          auth=True, monitor=name == "with"))
@@ -267,6 +278,7 @@ def bench_monitor(plan: BenchPlan, workdir: Path, echo: Callable[[str], None] = 
             "overhead_paired_pct": round(100.0 * (1.0 - paired), 2),
             "rounds": [{"with": w["trials_per_s"], "without": wo["trials_per_s"], "monitor": w["monitor"]}
                        for w, wo in zip(runs["with"], runs["without"])],
+            "without_from_rounds": min(len(without), plan.monitor_rounds),  # of them, the rounds' loop_auth
             "watch_vm_hwm_mb": max((mb for w in runs["with"] if (mb := w["vm_hwm_mb"].get("watch")) is not None),
                                    default=None)}
 
@@ -481,7 +493,9 @@ def run_bench(plan: BenchPlan, workdir: Path | None = None, *, echo: Callable[[s
         r["loop"] = {name: bench_rounds(plan, workdir, name, sizes, echo) for name in loops}
         # each daemon's largest VmHWM over every loop run (the target is a ceiling)
         runs = [rd[k] for b in r["loop"].values() for rd in b["rounds"] for k in ("loop", "loop_auth")]
-        r["monitor"] = bench_monitor(plan, workdir, echo)
+        without = ([rd["loop_auth"] for rd in r["loop"]["asyncio"]["rounds"]]
+                   if plan.monitor_without_from_rounds else [])
+        r["monitor"] = bench_monitor(plan, workdir, echo, without)
         r["memory"] = {name: {"vm_hwm_mb": max((mb for x in runs if (mb := x["vm_hwm_mb"].get(name)) is not None),
                                                default=None)} for name in ("emulator", "controller", "ue_agent")}
         echo("bench: simulator")

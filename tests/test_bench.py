@@ -124,6 +124,9 @@ def test_monitor_overhead_is_measured_in_interleaved_rounds_with_the_view_seeing
         # the attached monitor really took the loop's telemetry: every trial, every position
         assert rd["monitor"]["trials"] == PLAN.loop_trials and rd["monitor"]["telemetry_batches"] > 0
         assert rd["monitor"]["positions_recorded"] == PLAN.loop_points[0] * PLAN.loop_points[1]
+    # --quick's run without the view is its asyncio round's authenticated loop, not run twice
+    assert m["without_from_rounds"] == 1 == PLAN.monitor_rounds and PLAN.monitor_without_from_rounds
+    assert m["rounds"][0]["without"] == quick[0]["loop"]["asyncio"]["rounds"][0]["loop_auth"]["trials_per_s"]
     assert m["with_trials_per_s"] == statistics.median(rd["with"] for rd in m["rounds"])
     assert m["overhead_pct"] == pytest.approx(100 * (1 - m["with_trials_per_s"] / m["without_trials_per_s"]), abs=0.01)
     ratios = sorted(rd["with"] / rd["without"] for rd in m["rounds"])
