@@ -123,7 +123,33 @@ def test_t_interval_is_students():
     assert all(math.isnan(v) for v in t_interval([5.0]))
 
 
-def _free_scheduler(tmp: Path):
+FLAKY = '''
+import os
+from pathlib import Path
+
+from ris_controller.algorithms.algorithm1 import Algorithm1
+
+WHERE = Path(os.environ["RIS_FLAKY_DIR"])
+
+
+class FailsOnce(Algorithm1):
+    def __init__(self, context, options):
+        marker = WHERE / "failed-once"
+        if not marker.exists():
+            marker.write_text("1")
+            raise RuntimeError("the first attempt fails")
+        super().__init__(context, options)
+
+
+class AlwaysFails(Algorithm1):
+    def __init__(self, context, options):
+        with (WHERE / "attempts").open("a") as f:
+            f.write("attempt\\n")
+        raise RuntimeError("this point always fails")
+'''
+
+
+def _free_scheduler(tmp: Path, plugins: Path | None = None):
     """A ``dask scheduler`` and one ``dask worker`` on 127.0.0.1 (ephemeral ports, no dashboards;
     the worker without a nanny process: no point here kills its worker, and a nanny is one more
     Python with Dask imported)."""
@@ -140,9 +166,11 @@ def _free_scheduler(tmp: Path):
         if address is None:
             time.sleep(0.1)
     assert address, "the dask scheduler wrote no address"
+    env = ENV if plugins is None else {  # the user's plugin module on the worker's path
+        **ENV, "RIS_FLAKY_DIR": str(plugins), "PYTHONPATH": os.pathsep.join([str(plugins), os.environ.get("PYTHONPATH", "")])}
     procs.append(subprocess.Popen([str(dask_bin), "worker", address, "--host", "127.0.0.1", "--nthreads", "1",
                                    "--no-dashboard", "--no-nanny"], stdout=subprocess.DEVNULL,
-                                  stderr=subprocess.DEVNULL, env=ENV))
+                                  stderr=subprocess.DEVNULL, env=env))
     return address, procs
 
 
@@ -159,14 +187,23 @@ def _stop(procs):
 
 
 @pytest.fixture(scope="module")
-def user_cluster(tmp_path_factory):
+def plugins(tmp_path_factory) -> Path:
+    """A user's plugin module (FLAKY's algorithms), there before the user's cluster starts, on its
+    worker's path; the directory its markers go to (RIS_FLAKY_DIR)."""
+    where = tmp_path_factory.mktemp("plugins")
+    (where / "flaky_alg.py").write_text(FLAKY)
+    return where
+
+
+@pytest.fixture(scope="module")
+def user_cluster(tmp_path_factory, plugins):
     """The user's own Dask cluster (a scheduler and one worker, plain tcp on loopback), shared by
     the tests that run `campaign --scheduler` in this process: each such run would otherwise pay a
     Python start-up, Dask's import and a LocalCluster's worker processes before its first point.
     The product never starts a scheduler of its own for --scheduler; the tests start this one as
     a user would. The tests about the campaign process itself (a kill, Ctrl-C, the local cluster's
     TLS, --workers) still run it as a command of its own."""
-    address, procs = _free_scheduler(tmp_path_factory.mktemp("cluster"))
+    address, procs = _free_scheduler(tmp_path_factory.mktemp("cluster"), plugins)
     try:
         yield address
     finally:
@@ -486,49 +523,22 @@ def test_ctrl_c_is_one_line_and_exit_130_and_the_rerun_completes(tmp_path, user_
     assert res.returncode == 0 and f"{recorded} already recorded, {points - recorded} to compute" in res.stdout
 
 
-FLAKY = '''
-import os
-from pathlib import Path
-
-from ris_controller.algorithms.algorithm1 import Algorithm1
-
-WHERE = Path(os.environ["RIS_FLAKY_DIR"])
-
-
-class FailsOnce(Algorithm1):
-    def __init__(self, context, options):
-        marker = WHERE / "failed-once"
-        if not marker.exists():
-            marker.write_text("1")
-            raise RuntimeError("the first attempt fails")
-        super().__init__(context, options)
-
-
-class AlwaysFails(Algorithm1):
-    def __init__(self, context, options):
-        with (WHERE / "attempts").open("a") as f:
-            f.write("attempt\\n")
-        raise RuntimeError("this point always fails")
-'''
-
-
-def test_a_point_is_retried_once_then_recorded_failed(tmp_path):
-    (tmp_path / "flaky_alg.py").write_text(FLAKY)
+def test_a_point_is_retried_once_then_recorded_failed(tmp_path, plugins, user_cluster, capsys, monkeypatch):
+    """On the user's cluster, whose worker has the user's plugin module (the retries are Dask's,
+    the same on any cluster); the campaign in this process checks the points with it too."""
+    monkeypatch.syspath_prepend(str(plugins))
+    monkeypatch.setenv("RIS_FLAKY_DIR", str(plugins))
     base = copy.deepcopy(BASE)
     base["experiment"]["thresholds_dbm"] = [-60.0]
     b, g = _write(tmp_path, base, {"experiment.algorithms": [["flaky_alg:FailsOnce"], ["flaky_alg:AlwaysFails"]]})
-    env = {**ENV, "RIS_FLAKY_DIR": str(tmp_path),
-           "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
-    res = subprocess.run([sys.executable, "-m", "ris_testbed.cli", "campaign", "--config", str(b), "--grid", str(g),
-                          "--out", str(tmp_path / "out"), "--workers", "1", "--dashboard", "none"],
-                         capture_output=True, text=True, timeout=240, env=env)
+    res = _campaign(capsys, user_cluster, "--config", str(b), "--grid", str(g), "--out", str(tmp_path / "out"))
     assert res.returncode == 1 and "computed 2 points (1 failed)" in res.stdout, res.stderr
     rows = pq.read_table(tmp_path / "out" / "campaign.parquet").to_pylist()
     ok = [r for r in rows if r["strategy"] == "flaky_alg:FailsOnce"]
-    assert (tmp_path / "failed-once").exists() and len(ok) == 1 and ok[0]["status"] == "ok"  # the retry succeeded
+    assert (plugins / "failed-once").exists() and len(ok) == 1 and ok[0]["status"] == "ok"  # the retry succeeded
     (failed,) = [r for r in rows if r["status"] == "failed"]
     assert "this point always fails" in failed["error"]
-    assert (tmp_path / "attempts").read_text().count("attempt") == 2  # one try and one retry
+    assert (plugins / "attempts").read_text().count("attempt") == 2  # one try and one retry
     # progress (a log event off a terminal): points done of all, failures, rate and ETA
     events = [json.loads(line) for line in res.stderr.splitlines() if line.startswith("{") and '"progress"' in line]
     last = events[-1]
