@@ -174,12 +174,17 @@ def test_rounds_below_one_is_a_usage_error(capsys):
 
 
 @pytest.mark.parametrize("use_uvloop,endpoint", [(False, False), (True, False), (False, True)])
-def test_floor_alone_runs_every_trial_and_cleans_up(use_uvloop, endpoint):
-    if use_uvloop:
+def test_floor_alone_runs_every_trial_and_cleans_up(quick, use_uvloop, endpoint):
+    if use_uvloop:  # a floor of its own: --quick runs none under uvloop
         pytest.importorskip("uvloop")
-    before = _children()
-    r = bench.bench_floor(50, warmup=5, use_uvloop=use_uvloop, endpoint=endpoint)
-    assert _children() <= before
-    assert r["trials"] == 50 and r["retransmissions"] == 0 and _positive(r["trials_per_s"])
+        before = _children()
+        r = bench.bench_floor(50, warmup=5, use_uvloop=use_uvloop, endpoint=endpoint)
+        assert _children() <= before
+        trials = 50
+    else:  # the quick bench's own asyncio floors, bench_floor as run_bench calls it; the quick
+        # fixture saw every process it started stopped
+        r = quick[0]["loop"]["asyncio"]["rounds"][0]["floor_endpoint" if endpoint else "floor"]
+        trials = PLAN.loop_trials
+    assert r["trials"] == trials and r["retransmissions"] == 0 and _positive(r["trials_per_s"])
     assert r["event_loop"] == ("uvloop" if use_uvloop else "asyncio")
     assert r["datagram_bytes"]["readings"] > r["datagram_bytes"]["measure"]  # the real sizes, not one size

@@ -172,15 +172,15 @@ def test_a_demo_runs_the_three_daemons_on_a_base_install(bare, tmp_path):
 
 def test_simulate_records_its_run_and_skips_the_figures_in_one_line(bare, tmp_path):
     path = run_config(small_config(), tmp_path / "sim.yaml")
-    run = bare("-m", "ris_testbed.cli", "simulate", "--config", str(path), "--out", str(tmp_path / "sim"),
-               "--workers", "1", timeout=120)
+    run, quiet = bare.each(
+        ("ris_testbed.cli", "simulate", "--config", str(path), "--out", str(tmp_path / "sim"), "--workers", "1"),
+        ("ris_testbed.cli", "simulate", "--config", str(path), "--out", str(tmp_path / "sim2"), "--workers", "1",
+         "--no-plots"), timeout=120)
     assert run.returncode == 0, run.stderr[-1500:]
     assert (tmp_path / "sim" / "summary.json").is_file()
     skipped = [ln for ln in run.stderr.splitlines() if "figures_skipped" in ln]
     assert len(skipped) == 1 and "[plots]" in skipped[0], run.stderr[-1500:]
-    run = bare("-m", "ris_testbed.cli", "simulate", "--config", str(path), "--out", str(tmp_path / "sim2"),
-               "--workers", "1", "--no-plots", timeout=120)
-    assert run.returncode == 0 and "figures_skipped" not in run.stderr, run.stderr[-1500:]
+    assert quiet.returncode == 0 and "figures_skipped" not in quiet.stderr, quiet.stderr[-1500:]
 
 
 def test_the_base_dependencies_are_what_a_daemon_needs():
