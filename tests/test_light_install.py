@@ -71,9 +71,7 @@ print(json.dumps(done))
 
 @pytest.fixture(scope="module")
 def bare(tmp_path_factory):
-    """Run a command as on a base install: (argv) -> CompletedProcess; ``bare.each`` runs several
-    ``-m MODULE ARGS`` commands one after another in one such process (for the commands that
-    end at a check or a refusal, where a Python start-up each is all the process would add)."""
+    """Run a command as on a base install: (argv) -> CompletedProcess."""
     where = tmp_path_factory.mktemp("bare")
     site = where / "bare-site"
     site.mkdir()
@@ -84,16 +82,19 @@ def bare(tmp_path_factory):
         return subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=timeout, env=env,
                               stdin=subprocess.DEVNULL, cwd=where)
 
-    def each(*argvs: tuple[str, ...], timeout: float = 120) -> list[subprocess.CompletedProcess]:
-        done = run("-c", _RUN_EACH, json.dumps([list(a) for a in argvs]), timeout=timeout)
-        assert done.returncode == 0, done.stderr[-1500:]
-        return [subprocess.CompletedProcess(argv, r["returncode"], r["stdout"], r["stderr"])
-                for argv, r in zip(argvs, json.loads(done.stdout.splitlines()[-1]))]
-
     probe = run("-c", "import matplotlib")
     assert probe.returncode == 1 and "No module named 'matplotlib'" in probe.stderr  # the hiding works
-    run.each = each
     return run
+
+
+def _each(bare, *argvs: tuple[str, ...], timeout: float = 120) -> list[subprocess.CompletedProcess]:
+    """Several ``-m MODULE ARGS`` commands one after another in one base-install process, each
+    as ``python -m`` runs it (for the commands that end at a check or a refusal, or run in one
+    process anyway, where a Python start-up each is all a process of its own would add)."""
+    done = bare("-c", _RUN_EACH, json.dumps([list(a) for a in argvs]), timeout=timeout)
+    assert done.returncode == 0, done.stderr[-1500:]
+    return [subprocess.CompletedProcess(argv, r["returncode"], r["stdout"], r["stderr"])
+            for argv, r in zip(argvs, json.loads(done.stdout.splitlines()[-1]))]
 
 
 def _one_line(run: subprocess.CompletedProcess, code: int) -> str:
@@ -106,7 +107,7 @@ def _one_line(run: subprocess.CompletedProcess, code: int) -> str:
 
 def test_the_daemons_and_the_command_start_without_any_extra(bare):
     modules = ("channel_emulator.daemon", "ris_controller.daemon", "ue_agent.daemon", "ris_testbed.cli")
-    for module, run in zip(modules, bare.each(*((m, "--help") for m in modules))):
+    for module, run in zip(modules, _each(bare, *((m, "--help") for m in modules))):
         assert run.returncode == 0 and "usage:" in run.stdout, (module, run.stderr[-800:])
     assert "campaign" in run.stdout and "watch" in run.stdout  # the CLI's parser imports every command's module
 
@@ -125,12 +126,13 @@ ARGVS = [
 @pytest.fixture(scope="module")
 def refused(bare):
     """Each of ARGVS's commands, as on a base install, one after another in one process."""
-    return dict(zip((a for a, _, _ in ARGVS), bare.each(*(("ris_testbed.cli", *a) for a, _, _ in ARGVS))))
+    return dict(zip((a for a, _, _ in ARGVS), _each(bare, *(("ris_testbed.cli", *a) for a, _, _ in ARGVS))))
 
 
 @pytest.mark.parametrize("argv, feature, extra", ARGVS)
 def test_a_command_without_its_extra_names_it_in_one_line(refused, argv, feature, extra):
     line = _one_line(refused[argv], 2)
+    assert refused[argv].stdout == ""  # the one line is all it says: nothing ran
     assert line.startswith(f"ris-testbed: error: {feature} needs the [{extra}] extra: "
                            f"pip install 'ris-testbed[{extra}]' ("), line
 
@@ -145,7 +147,7 @@ def test_a_visa_sensor_without_pyvisa_is_one_line_at_check_and_at_start(bare, tm
     path = _visa_config(tmp_path)
     argvs = (("ris_testbed.cli", "config", "--check", str(path)), ("ue_agent.daemon", "--config", str(path)),
              ("channel_emulator.daemon", "--config", str(path)))
-    for run in bare.each(*argvs):
+    for run in _each(bare, *argvs):
         line = _one_line(run, 2)
         assert str(path) in line and "drivers.power_sensor" in line, line
         assert "needs the [visa] extra: pip install 'ris-testbed[visa]' (pyvisa is not installed)" in line, line
@@ -172,7 +174,7 @@ def test_a_demo_runs_the_three_daemons_on_a_base_install(bare, tmp_path):
 
 def test_simulate_records_its_run_and_skips_the_figures_in_one_line(bare, tmp_path):
     path = run_config(small_config(), tmp_path / "sim.yaml")
-    run, quiet = bare.each(
+    run, quiet = _each(bare, 
         ("ris_testbed.cli", "simulate", "--config", str(path), "--out", str(tmp_path / "sim"), "--workers", "1"),
         ("ris_testbed.cli", "simulate", "--config", str(path), "--out", str(tmp_path / "sim2"), "--workers", "1",
          "--no-plots"), timeout=120)
