@@ -14,7 +14,7 @@ import time
 
 import pytest
 
-from daemon_harness import rows, small_config, start_all
+from daemon_harness import rows, small_config
 from ris_core.shell.progress import ProgressReporter, rate_and_eta
 from ris_testbed.procs import DaemonSet, run_config
 
@@ -40,28 +40,40 @@ def _read_pty(master: int, proc: subprocess.Popen, timeout_s: float) -> str:
     return b"".join(chunks).decode("utf-8", errors="replace")
 
 
-def test_ue_agent_on_a_terminal_shows_positions_n_of_N_while_it_runs(tmp_path):
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    """An emulator and a controller for a 48-position scan, a few hundred trials at -60 dBm,
+    shared by the ue-agent tests below: each runs an agent of its own against them, one after the
+    other, as a lab runs scan after scan (a new run each, tests/test_run_identity.py)."""
+    tmp = tmp_path_factory.mktemp("pair")
     cfg = small_config()
-    cfg["scan"].update(points=[6, 8], step_m=0.08)  # 48 positions, a few hundred trials at -60 dBm
-    total = 48
-    path = run_config(cfg, tmp_path / "run.yaml")
-    with DaemonSet(path, tmp_path / "logs") as d:
+    cfg["scan"].update(points=[6, 8], step_m=0.08)
+    path = run_config(cfg, tmp / "run.yaml")
+    with DaemonSet(path, tmp / "logs") as d:
         d.start("emulator")
         d.start("controller")
-        master, slave = os.openpty()
-        fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 140, 0, 0))
-        proc = subprocess.Popen([sys.executable, "-m", "ue_agent.daemon", "--config", str(path),
-                                 "--threshold-dbm", "-60", "--out", str(tmp_path / "out")],
-                                stdin=slave, stdout=slave, stderr=slave, close_fds=True)
-        os.close(slave)
-        try:
-            text = _read_pty(master, proc, 120)
-            assert proc.wait(timeout=30) == 0, text[-2000:]
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
-            os.close(master)
+        yield path
+        for name in ("emulator", "controller"):
+            assert d.procs[name].poll() is None, d.tail(name)  # both served every scan
+
+
+def test_ue_agent_on_a_terminal_shows_positions_n_of_N_while_it_runs(tmp_path, pair):
+    total = 48
+    path = pair
+    master, slave = os.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 140, 0, 0))
+    proc = subprocess.Popen([sys.executable, "-m", "ue_agent.daemon", "--config", str(path),
+                             "--threshold-dbm", "-60", "--out", str(tmp_path / "out")],
+                            stdin=slave, stdout=slave, stderr=slave, close_fds=True)
+    os.close(slave)
+    try:
+        text = _read_pty(master, proc, 120)
+        assert proc.wait(timeout=30) == 0, text[-2000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        os.close(master)
     shown = [(int(n), int(t)) for n, t in re.findall(r"ue-agent (\d+)/(\d+) positions", text)]
     assert shown and {t for _, t in shown} == {total}
     done = [n for n, _ in shown]
@@ -78,11 +90,9 @@ def test_ue_agent_on_a_terminal_shows_positions_n_of_N_while_it_runs(tmp_path):
     assert "scan_complete" in text  # log lines still reach the terminal, below the progress line
 
 
-def test_ue_agent_not_on_a_terminal_logs_progress_events(tmp_path):
-    cfg = small_config()
-    cfg["scan"].update(points=[6, 8], step_m=0.08)
-    path, d = start_all(tmp_path, cfg, "--progress-s", "0.1", threshold=-60.0)
-    with d:
+def test_ue_agent_not_on_a_terminal_logs_progress_events(tmp_path, pair):
+    with DaemonSet(pair, tmp_path / "logs") as d:  # the agent alone: the pair is running
+        d.start("ue_agent", "--threshold-dbm", "-60", "--out", str(tmp_path / "out"), "--progress-s", "0.1")
         assert d.wait("ue_agent", 120) == 0
     events = [json.loads(ln) for ln in (tmp_path / "logs" / "ue_agent.log").read_text().splitlines()
               if ln.startswith("{")]
