@@ -101,12 +101,12 @@ def test_a_run_at_minus_65_into_an_interrupted_minus_60_run_leaves_every_row(tmp
         before = {n: (out / n).read_bytes() for n in ("results.csv", "trace.csv")}
         assert json.loads((out / "run.json").read_text())["status"] == "interrupted"
         refused = _ue_here(capsys, path, out, -65.0)
-    line = _one_line(refused, 2)
-    assert "threshold_dbm -60.0 -> -65.0" in line and "--fresh" in line and str(out) in line
-    assert {n: (out / n).read_bytes() for n in before} == before  # every -60 dBm row intact
-    # --fresh moves the -60 dBm run aside, whole, and starts the -65 dBm one
-    with DaemonSet(path, tmp_path / "logs2") as d:
-        start_three(d, out, -65.0, ue_args=("--fresh",))
+        line = _one_line(refused, 2)
+        assert "threshold_dbm -60.0 -> -65.0" in line and "--fresh" in line and str(out) in line
+        assert {n: (out / n).read_bytes() for n in before} == before  # every -60 dBm row intact
+        # --fresh moves the -60 dBm run aside, whole, and starts the -65 dBm one (against the same
+        # emulator and controller: a new run, as after any agent's restart)
+        d.start("ue_agent", "--threshold-dbm", "-65.0", "--out", str(out), "--fresh")
         assert d.wait("ue_agent", 120) == 0, d.tail("ue_agent")
     aside = [p for p in tmp_path.iterdir() if p.name.startswith("run2.")]
     assert len(aside) == 1 and (aside[0] / "results.csv").read_bytes() == before["results.csv"]
