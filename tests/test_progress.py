@@ -147,7 +147,9 @@ def test_reporter_logs_at_most_once_per_interval_and_always_at_the_end():
 def test_demo_piped_ends_with_its_summary_table_and_logs_progress_before_it(tmp_path):
     from ris_core.config import dump_config
 
-    cfg = small_config()
+    # 48 positions as above, at most 20 trials an adaptation (100 by default): what is checked
+    # is the output's order and its last counts, not how long the loop searches
+    cfg = small_config(controller={"max_trials": 20})
     cfg["scan"].update(points=[6, 8], step_m=0.08)
     config = tmp_path / "small.yaml"
     config.write_text(dump_config(cfg))
