@@ -149,29 +149,32 @@ class AlwaysFails(Algorithm1):
 '''
 
 
+_USER_CLUSTER = """
+import sys
+from distributed import LocalCluster
+
+# the scheduler and its one worker (one thread) in this process, plain tcp on loopback
+with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, protocol="tcp://", host="127.0.0.1",
+                  scheduler_port=0, dashboard_address=None) as cluster:
+    print(cluster.scheduler_address, flush=True)
+    sys.stdin.read()  # until the test stops it (SIGTERM) or goes away
+"""
+
+
 def _free_scheduler(tmp: Path, plugins: Path | None = None):
-    """A ``dask scheduler`` and one ``dask worker`` on 127.0.0.1 (ephemeral ports, no dashboards;
-    the worker without a nanny process: no point here kills its worker, and a nanny is one more
-    Python with Dask imported)."""
-    sched_file = tmp / "scheduler.json"
-    dask_bin = Path(sys.executable).with_name("dask")
-    procs = [subprocess.Popen([str(dask_bin), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-                               "--scheduler-file", str(sched_file)], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, env=ENV)]
-    deadline = time.monotonic() + 60
-    address = None
-    while address is None and time.monotonic() < deadline:  # until the file is there, whole
-        with contextlib.suppress(OSError, ValueError, KeyError):
-            address = json.loads(sched_file.read_text())["address"]
-        if address is None:
-            time.sleep(0.1)
-    assert address, "the dask scheduler wrote no address"
+    """A Dask scheduler and one worker on 127.0.0.1 (an ephemeral port, no dashboard), both in one
+    process of their own, as a user's script with a ``LocalCluster`` would run them: one Python
+    with Dask imported, not one for the scheduler and one for the worker (``dask scheduler`` and
+    ``dask worker``, whose nanny would be a third)."""
     env = ENV if plugins is None else {  # the user's plugin module on the worker's path
         **ENV, "RIS_FLAKY_DIR": str(plugins), "PYTHONPATH": os.pathsep.join([str(plugins), os.environ.get("PYTHONPATH", "")])}
-    procs.append(subprocess.Popen([str(dask_bin), "worker", address, "--host", "127.0.0.1", "--nthreads", "1",
-                                   "--no-dashboard", "--no-nanny"], stdout=subprocess.DEVNULL,
-                                  stderr=subprocess.DEVNULL, env=env))
-    return address, procs
+    proc = subprocess.Popen([sys.executable, "-c", _USER_CLUSTER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True, env=env, cwd=tmp)
+    address = proc.stdout.readline().strip()
+    if not address:
+        _stop([proc])
+    assert address.startswith("tcp://127.0.0.1:"), "the user's cluster wrote no address"
+    return address, [proc]
 
 
 def _stop(procs):
