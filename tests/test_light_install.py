@@ -137,6 +137,11 @@ def test_a_command_without_its_extra_names_it_in_one_line(refused, argv, feature
                            f"pip install 'ris-testbed[{extra}]' ("), line
 
 
+# At most 20 trials an adaptation (100 by default): these runs show what a base install runs and
+# skips, not how long the loop searches.
+SHORT = {"max_trials": 20}
+
+
 def _visa_config(tmp_path) -> Path:
     cfg = small_config()
     cfg["drivers"]["power_sensor"] = {"type": "scpi", "resource": "TCPIP0::10.0.0.9::inst0::INSTR"}
@@ -158,7 +163,7 @@ def test_a_visa_sensor_without_pyvisa_is_one_line_at_check_and_at_start(bare, tm
 
 def test_a_demo_runs_the_three_daemons_on_a_base_install(bare, tmp_path):
     # the three daemons over UDP, one short scan; the figures are skipped with one line naming [plots]
-    path = run_config(small_config(), tmp_path / "demo.yaml")
+    path = run_config(small_config(controller=SHORT), tmp_path / "demo.yaml")
     run = bare("-m", "ris_testbed.cli", "demo", "--config", str(path), "--out", str(tmp_path / "out"),
                "--threshold-dbm", "-50", timeout=180)
     assert run.returncode == 0, (run.stdout[-800:], run.stderr[-1500:])
@@ -173,7 +178,7 @@ def test_a_demo_runs_the_three_daemons_on_a_base_install(bare, tmp_path):
 
 
 def test_simulate_records_its_run_and_skips_the_figures_in_one_line(bare, tmp_path):
-    path = run_config(small_config(), tmp_path / "sim.yaml")
+    path = run_config(small_config(controller=SHORT), tmp_path / "sim.yaml")
     run, quiet = _each(bare, 
         ("ris_testbed.cli", "simulate", "--config", str(path), "--out", str(tmp_path / "sim"), "--workers", "1"),
         ("ris_testbed.cli", "simulate", "--config", str(path), "--out", str(tmp_path / "sim2"), "--workers", "1",
