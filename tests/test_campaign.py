@@ -30,8 +30,13 @@ BASE = {
     "scan": {"points": [3, 4]},
     "experiment": {"algorithms": ["algorithm1", "random_max"], "thresholds_dbm": [-62.0, -55.0],
                    "mc_iterations": 10},
+    # at most 20 trials an adaptation (100 by default): a point a third of the work, and still
+    # adapting (what the campaign records and aggregates is checked, not how long the loop searches)
+    "controller": {"max_trials": 20},
     "network": {"require_auth": False},
 }
+# the default search, for the tests that act on a campaign while its points run: time to act
+SLOW_BASE = {k: v for k, v in BASE.items() if k != "controller"}
 GRID = {"experiment.seed": [1, 2, 3], "scenario.impairments.phase_std_deg": [0, 25]}
 
 # Dask's own configuration (its documented DASK_* variables) for every Dask process a test starts:
@@ -235,8 +240,8 @@ def test_killed_campaign_resumes_with_only_the_missing_points(tmp_path, user_clu
     # 8 points: killed once 3 are recorded, the other 5 computed by the rerun (each point takes
     # far longer than the 20 ms between looks, so the kill never comes after the last)
     total = 8
-    base, grid = _write(tmp_path, grid={"experiment.seed": list(range(1, total // 2 + 1)),
-                                        "scenario.impairments.phase_std_deg": [0, 25]})
+    base, grid = _write(tmp_path, SLOW_BASE, {"experiment.seed": list(range(1, total // 2 + 1)),
+                                              "scenario.impairments.phase_std_deg": [0, 25]})
     out = tmp_path / "out"
     args = [sys.executable, "-m", "ris_testbed.cli", "campaign", "--config", str(base), "--grid", str(grid),
             "--out", str(out), "--workers", "1", "--dashboard", "none"]
@@ -488,7 +493,7 @@ def test_plot_draws_ci_bands(local_run, tmp_path):
 
 
 def test_ctrl_c_is_one_line_and_exit_130_and_the_rerun_completes(tmp_path, user_cluster, capsys):
-    base = copy.deepcopy(BASE)
+    base = copy.deepcopy(SLOW_BASE)
     base["scan"]["points"] = [4, 6]
     # Four points: the interrupt comes once two are recorded, while the third runs (the two left
     # are a second of work on one worker, fifty times the 20 ms between looks; no new point is
