@@ -124,6 +124,9 @@ def test_monitor_overhead_is_measured_in_interleaved_rounds_with_the_view_seeing
         # the attached monitor really took the loop's telemetry: every trial, every position
         assert rd["monitor"]["trials"] == PLAN.loop_trials and rd["monitor"]["telemetry_batches"] > 0
         assert rd["monitor"]["positions_recorded"] == PLAN.loop_points[0] * PLAN.loop_points[1]
+    # --quick's run without the view is its asyncio round's authenticated loop, not run twice
+    assert m["without_from_rounds"] == 1 == PLAN.monitor_rounds and PLAN.monitor_without_from_rounds
+    assert m["rounds"][0]["without"] == quick[0]["loop"]["asyncio"]["rounds"][0]["loop_auth"]["trials_per_s"]
     assert m["with_trials_per_s"] == statistics.median(rd["with"] for rd in m["rounds"])
     assert m["overhead_pct"] == pytest.approx(100 * (1 - m["with_trials_per_s"] / m["without_trials_per_s"]), abs=0.01)
     ratios = sorted(rd["with"] / rd["without"] for rd in m["rounds"])
@@ -171,12 +174,17 @@ def test_rounds_below_one_is_a_usage_error(capsys):
 
 
 @pytest.mark.parametrize("use_uvloop,endpoint", [(False, False), (True, False), (False, True)])
-def test_floor_alone_runs_every_trial_and_cleans_up(use_uvloop, endpoint):
-    if use_uvloop:
+def test_floor_alone_runs_every_trial_and_cleans_up(quick, use_uvloop, endpoint):
+    if use_uvloop:  # a floor of its own: --quick runs none under uvloop
         pytest.importorskip("uvloop")
-    before = _children()
-    r = bench.bench_floor(50, warmup=5, use_uvloop=use_uvloop, endpoint=endpoint)
-    assert _children() <= before
-    assert r["trials"] == 50 and r["retransmissions"] == 0 and _positive(r["trials_per_s"])
+        before = _children()
+        r = bench.bench_floor(50, warmup=5, use_uvloop=use_uvloop, endpoint=endpoint)
+        assert _children() <= before
+        trials = 50
+    else:  # the quick bench's own asyncio floors, bench_floor as run_bench calls it; the quick
+        # fixture saw every process it started stopped
+        r = quick[0]["loop"]["asyncio"]["rounds"][0]["floor_endpoint" if endpoint else "floor"]
+        trials = PLAN.loop_trials
+    assert r["trials"] == trials and r["retransmissions"] == 0 and _positive(r["trials_per_s"])
     assert r["event_loop"] == ("uvloop" if use_uvloop else "asyncio")
     assert r["datagram_bytes"]["readings"] > r["datagram_bytes"]["measure"]  # the real sizes, not one size

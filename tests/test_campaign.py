@@ -30,9 +30,23 @@ BASE = {
     "scan": {"points": [3, 4]},
     "experiment": {"algorithms": ["algorithm1", "random_max"], "thresholds_dbm": [-62.0, -55.0],
                    "mc_iterations": 10},
+    # at most 20 trials an adaptation (100 by default): a point a third of the work, and still
+    # adapting (what the campaign records and aggregates is checked, not how long the loop searches)
+    "controller": {"max_trials": 20},
     "network": {"require_auth": False},
 }
+# the default search, for the tests that act on a campaign while its points run: time to act
+SLOW_BASE = {k: v for k, v in BASE.items() if k != "controller"}
 GRID = {"experiment.seed": [1, 2, 3], "scenario.impairments.phase_std_deg": [0, 25]}
+
+# Dask's own configuration (its documented DASK_* variables) for every Dask process a test starts:
+# no statistical profiler sampling each worker's stack every 10 ms, and the event-loop tick and the
+# system monitor once a second or so instead of every 20 and 500 ms. They feed the dashboard only,
+# which these runs do not serve; idle, they kept each process busy at a few per cent of a core for
+# the minutes this module's clusters live (half the module's CPU on a loaded machine).
+QUIET_DASK = {"DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False", "DASK_DISTRIBUTED__ADMIN__TICK__INTERVAL": "1s",
+              "DASK_DISTRIBUTED__ADMIN__SYSTEM_MONITOR__INTERVAL": "5s"}
+ENV = {**os.environ, **QUIET_DASK}
 
 
 def _write(tmp: Path, base=BASE, grid=GRID) -> tuple[Path, Path]:
@@ -44,7 +58,7 @@ def _write(tmp: Path, base=BASE, grid=GRID) -> tuple[Path, Path]:
 
 def _cli(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "ris_testbed.cli", *args], capture_output=True, text=True,
-                          timeout=timeout)
+                          timeout=timeout, env=ENV)
 
 
 @pytest.fixture(scope="module")
@@ -114,24 +128,58 @@ def test_t_interval_is_students():
     assert all(math.isnan(v) for v in t_interval([5.0]))
 
 
-def _free_scheduler(tmp: Path):
-    """A ``dask scheduler`` and one ``dask worker`` on 127.0.0.1 (ephemeral ports, no dashboards)."""
-    sched_file = tmp / "scheduler.json"
-    dask_bin = Path(sys.executable).with_name("dask")
-    procs = [subprocess.Popen([str(dask_bin), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-                               "--scheduler-file", str(sched_file)], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)]
-    deadline = time.monotonic() + 60
-    address = None
-    while address is None and time.monotonic() < deadline:  # until the file is there, whole
-        with contextlib.suppress(OSError, ValueError, KeyError):
-            address = json.loads(sched_file.read_text())["address"]
-        if address is None:
-            time.sleep(0.1)
-    assert address, "the dask scheduler wrote no address"
-    procs.append(subprocess.Popen([str(dask_bin), "worker", address, "--host", "127.0.0.1", "--nthreads", "1",
-                                   "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-    return address, procs
+FLAKY = '''
+import os
+from pathlib import Path
+
+from ris_controller.algorithms.algorithm1 import Algorithm1
+
+WHERE = Path(os.environ["RIS_FLAKY_DIR"])
+
+
+class FailsOnce(Algorithm1):
+    def __init__(self, context, options):
+        marker = WHERE / "failed-once"
+        if not marker.exists():
+            marker.write_text("1")
+            raise RuntimeError("the first attempt fails")
+        super().__init__(context, options)
+
+
+class AlwaysFails(Algorithm1):
+    def __init__(self, context, options):
+        with (WHERE / "attempts").open("a") as f:
+            f.write("attempt\\n")
+        raise RuntimeError("this point always fails")
+'''
+
+
+_USER_CLUSTER = """
+import sys
+from distributed import LocalCluster
+
+# the scheduler and its one worker (one thread) in this process, plain tcp on loopback
+with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, protocol="tcp://", host="127.0.0.1",
+                  scheduler_port=0, dashboard_address=None) as cluster:
+    print(cluster.scheduler_address, flush=True)
+    sys.stdin.read()  # until the test stops it (SIGTERM) or goes away
+"""
+
+
+def _free_scheduler(tmp: Path, plugins: Path | None = None):
+    """A Dask scheduler and one worker on 127.0.0.1 (an ephemeral port, no dashboard), both in one
+    process of their own, as a user's script with a ``LocalCluster`` would run them: one Python
+    with Dask imported, not one for the scheduler and one for the worker (``dask scheduler`` and
+    ``dask worker``, whose nanny would be a third)."""
+    env = ENV if plugins is None else {  # the user's plugin module on the worker's path
+        **ENV, "RIS_FLAKY_DIR": str(plugins), "PYTHONPATH": os.pathsep.join([str(plugins), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen([sys.executable, "-c", _USER_CLUSTER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.DEVNULL, text=True, env=env, cwd=tmp)
+    address = proc.stdout.readline().strip()
+    if not address:
+        _stop([proc])
+    assert address.startswith("tcp://127.0.0.1:"), "the user's cluster wrote no address"
+    return address, [proc]
 
 
 def _stop(procs):
@@ -147,14 +195,23 @@ def _stop(procs):
 
 
 @pytest.fixture(scope="module")
-def user_cluster(tmp_path_factory):
+def plugins(tmp_path_factory) -> Path:
+    """A user's plugin module (FLAKY's algorithms), there before the user's cluster starts, on its
+    worker's path; the directory its markers go to (RIS_FLAKY_DIR)."""
+    where = tmp_path_factory.mktemp("plugins")
+    (where / "flaky_alg.py").write_text(FLAKY)
+    return where
+
+
+@pytest.fixture(scope="module")
+def user_cluster(tmp_path_factory, plugins):
     """The user's own Dask cluster (a scheduler and one worker, plain tcp on loopback), shared by
     the tests that run `campaign --scheduler` in this process: each such run would otherwise pay a
     Python start-up, Dask's import and a LocalCluster's worker processes before its first point.
     The product never starts a scheduler of its own for --scheduler; the tests start this one as
     a user would. The tests about the campaign process itself (a kill, Ctrl-C, the local cluster's
     TLS, --workers) still run it as a command of its own."""
-    address, procs = _free_scheduler(tmp_path_factory.mktemp("cluster"))
+    address, procs = _free_scheduler(tmp_path_factory.mktemp("cluster"), plugins)
     try:
         yield address
     finally:
@@ -183,13 +240,13 @@ def test_killed_campaign_resumes_with_only_the_missing_points(tmp_path, user_clu
     # 8 points: killed once 3 are recorded, the other 5 computed by the rerun (each point takes
     # far longer than the 20 ms between looks, so the kill never comes after the last)
     total = 8
-    base, grid = _write(tmp_path, grid={"experiment.seed": list(range(1, total // 2 + 1)),
-                                        "scenario.impairments.phase_std_deg": [0, 25]})
+    base, grid = _write(tmp_path, SLOW_BASE, {"experiment.seed": list(range(1, total // 2 + 1)),
+                                              "scenario.impairments.phase_std_deg": [0, 25]})
     out = tmp_path / "out"
     args = [sys.executable, "-m", "ris_testbed.cli", "campaign", "--config", str(base), "--grid", str(grid),
             "--out", str(out), "--workers", "1", "--dashboard", "none"]
     # its own session, so the kill reaches the cluster's worker processes too
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, env=ENV)
     try:
         deadline = time.monotonic() + 120
         while len(list((out / "points").glob("*.parquet"))) < 3 and time.monotonic() < deadline:
@@ -347,25 +404,58 @@ print(json.dumps(result), flush=True)
 """
 
 
+def _descendants(pid: int) -> list[int]:
+    """The live processes below ``pid`` (its cluster's worker processes, Python's resource tracker)."""
+    parents = {}
+    for entry in Path("/proc").iterdir():
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            if entry.name.isdigit():
+                parents[int(entry.name)] = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+    found, frontier = [], [pid]
+    while frontier:
+        frontier = [child for child, parent in parents.items() if parent in frontier]
+        found += frontier
+    return found
+
+
+@contextlib.contextmanager
+def _held(pids: list[int]):
+    """The processes stopped (SIGSTOP) inside the block, continued after it, whatever happens."""
+    for p in pids:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(p, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        for p in pids:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p, signal.SIGCONT)
+
+
 def test_the_local_cluster_refuses_a_client_without_the_campaigns_credentials(local_run, tmp_path):
     """While a campaign runs, a plain Client to its scheduler's port (and one with TLS credentials
-    of its own) cannot connect; the campaign's rows are those of local_run's campaign."""
-    tmp, base, _, _ = local_run
-    grid = {**GRID, "experiment.seed": list(range(1, 9))}  # local_run's 6 points and 10 more: time to probe
-    _, g = _write(tmp_path, BASE, grid)
+    of its own) cannot connect; the campaign's rows are those of local_run's campaign.
+
+    Its worker is held (SIGSTOP) while the probe tries, so no point can finish and the campaign,
+    its scheduler with it, is still running whatever the probe's pace: local_run's own 6 points
+    suffice, not extra points computed only to take time."""
+    tmp, base, grid, _ = local_run
     probe = subprocess.Popen([sys.executable, "-c", PROBE], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                             stderr=subprocess.DEVNULL, text=True)
+                             stderr=subprocess.DEVNULL, text=True, env=ENV)
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "ris_testbed.cli", "campaign", "--config", str(base), "--grid",
-                             str(g), "--out", str(out), "--workers", "1", "--dashboard", "none"],
+                             str(grid), "--out", str(out), "--workers", "1", "--dashboard", "none"],
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            env={**ENV, "PYTHONUNBUFFERED": "1"})
     try:
         line = next((x for x in proc.stdout if "Dask scheduler " in x), "")
         assert line, "the campaign ended without naming its scheduler"
         address = line.split("Dask scheduler ")[1].split(",")[0]
         assert address.startswith("tls://127.0.0.1:")
-        verdict, _ = probe.communicate(address + "\n", timeout=120)
+        # the line comes once the local cluster's worker has joined: it is there to hold
+        with _held(_descendants(proc.pid)):
+            verdict, _ = probe.communicate(address + "\n", timeout=120)
+            still_running = proc.poll() is None
         rest, _ = proc.communicate(timeout=240)
     finally:
         for p in (probe, proc):
@@ -373,10 +463,11 @@ def test_the_local_cluster_refuses_a_client_without_the_campaigns_credentials(lo
                 p.kill()
                 p.wait()
     result = json.loads(verdict)
-    assert result["listening_before"] and result["listening_after"]  # the scheduler was up throughout
+    assert still_running and result["listening_before"] and result["listening_after"]  # up throughout
     assert result["plain"] != "connected" and result["other_credentials"] != "connected"
-    assert proc.returncode == 0 and "computed 16 points (0 failed)" in rest
-    for p in expand(load_config(base), load_grid(tmp / "grid.yaml"), "grid.yaml"):  # local_run's points
+    points = expand(load_config(base), load_grid(grid), "grid.yaml")  # local_run's points
+    assert proc.returncode == 0 and f"computed {len(points)} points (0 failed)" in rest
+    for p in points:
         mine, theirs = (pq.read_table(PointFile(d, p.hash).path) for d in (out, tmp / "out"))
         assert point_summary(mine) == point_summary(theirs)
         assert mine.drop(["point_wall_time_s"]).equals(theirs.drop(["point_wall_time_s"]))
@@ -402,16 +493,18 @@ def test_plot_draws_ci_bands(local_run, tmp_path):
 
 
 def test_ctrl_c_is_one_line_and_exit_130_and_the_rerun_completes(tmp_path, user_cluster, capsys):
-    base = copy.deepcopy(BASE)
-    base["scan"]["points"] = [8, 8]
-    # Four points: the interrupt comes once two are recorded, while the third (seconds of work on
-    # one worker) runs; the rerun then computes the other two, not ten.
+    base = copy.deepcopy(SLOW_BASE)
+    base["scan"]["points"] = [4, 6]
+    # Four points: the interrupt comes once two are recorded, while the third runs (the two left
+    # are a second of work on one worker, fifty times the 20 ms between looks; no new point is
+    # recorded once the signal is there); the rerun then computes the other two.
     points = 4
     b, g = _write(tmp_path, base, {"experiment.seed": list(range(1, points + 1))})
     out = tmp_path / "out"
     args = [sys.executable, "-m", "ris_testbed.cli", "campaign", "--config", str(b), "--grid", str(g),
             "--out", str(out), "--workers", "1", "--dashboard", "none"]
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            env=ENV,
                             # a shell may start it with SIGINT ignored; a user's Ctrl-C is not
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
@@ -438,49 +531,22 @@ def test_ctrl_c_is_one_line_and_exit_130_and_the_rerun_completes(tmp_path, user_
     assert res.returncode == 0 and f"{recorded} already recorded, {points - recorded} to compute" in res.stdout
 
 
-FLAKY = '''
-import os
-from pathlib import Path
-
-from ris_controller.algorithms.algorithm1 import Algorithm1
-
-WHERE = Path(os.environ["RIS_FLAKY_DIR"])
-
-
-class FailsOnce(Algorithm1):
-    def __init__(self, context, options):
-        marker = WHERE / "failed-once"
-        if not marker.exists():
-            marker.write_text("1")
-            raise RuntimeError("the first attempt fails")
-        super().__init__(context, options)
-
-
-class AlwaysFails(Algorithm1):
-    def __init__(self, context, options):
-        with (WHERE / "attempts").open("a") as f:
-            f.write("attempt\\n")
-        raise RuntimeError("this point always fails")
-'''
-
-
-def test_a_point_is_retried_once_then_recorded_failed(tmp_path):
-    (tmp_path / "flaky_alg.py").write_text(FLAKY)
+def test_a_point_is_retried_once_then_recorded_failed(tmp_path, plugins, user_cluster, capsys, monkeypatch):
+    """On the user's cluster, whose worker has the user's plugin module (the retries are Dask's,
+    the same on any cluster); the campaign in this process checks the points with it too."""
+    monkeypatch.syspath_prepend(str(plugins))
+    monkeypatch.setenv("RIS_FLAKY_DIR", str(plugins))
     base = copy.deepcopy(BASE)
     base["experiment"]["thresholds_dbm"] = [-60.0]
     b, g = _write(tmp_path, base, {"experiment.algorithms": [["flaky_alg:FailsOnce"], ["flaky_alg:AlwaysFails"]]})
-    env = {**os.environ, "RIS_FLAKY_DIR": str(tmp_path),
-           "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
-    res = subprocess.run([sys.executable, "-m", "ris_testbed.cli", "campaign", "--config", str(b), "--grid", str(g),
-                          "--out", str(tmp_path / "out"), "--workers", "1", "--dashboard", "none"],
-                         capture_output=True, text=True, timeout=240, env=env)
+    res = _campaign(capsys, user_cluster, "--config", str(b), "--grid", str(g), "--out", str(tmp_path / "out"))
     assert res.returncode == 1 and "computed 2 points (1 failed)" in res.stdout, res.stderr
     rows = pq.read_table(tmp_path / "out" / "campaign.parquet").to_pylist()
     ok = [r for r in rows if r["strategy"] == "flaky_alg:FailsOnce"]
-    assert (tmp_path / "failed-once").exists() and len(ok) == 1 and ok[0]["status"] == "ok"  # the retry succeeded
+    assert (plugins / "failed-once").exists() and len(ok) == 1 and ok[0]["status"] == "ok"  # the retry succeeded
     (failed,) = [r for r in rows if r["status"] == "failed"]
     assert "this point always fails" in failed["error"]
-    assert (tmp_path / "attempts").read_text().count("attempt") == 2  # one try and one retry
+    assert (plugins / "attempts").read_text().count("attempt") == 2  # one try and one retry
     # progress (a log event off a terminal): points done of all, failures, rate and ETA
     events = [json.loads(line) for line in res.stderr.splitlines() if line.startswith("{") and '"progress"' in line]
     last = events[-1]

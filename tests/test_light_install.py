@@ -8,6 +8,7 @@ starts) runs as on an install without extras, though this venv has them all.
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -17,8 +18,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from daemon_harness import small_config
+from daemon_harness import run_main, small_config
 from ris_core.extras import EXTRAS, MissingExtra, require_extra
+from ris_testbed.cli import main
 from ris_testbed.procs import run_config
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -46,21 +48,53 @@ sys.meta_path.insert(0, _NotInstalled())
 '''
 
 
-@pytest.fixture
-def bare(tmp_path):
+_RUN_EACH = """
+import contextlib, io, json, runpy, sys, traceback
+
+done = []
+for argv in json.loads(sys.argv[1]):
+    out, err = io.StringIO(), io.StringIO()
+    sys.argv = list(argv)
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:  # as `python -m MODULE ARGS` runs it: its exit status, or 1 and the traceback
+            runpy.run_module(argv[0], run_name="__main__", alter_sys=True)
+            code = 0
+        except SystemExit as exc:
+            code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+        except BaseException:
+            traceback.print_exc()
+            code = 1
+    done.append({"returncode": code, "stdout": out.getvalue(), "stderr": err.getvalue()})
+print(json.dumps(done))
+"""
+
+
+@pytest.fixture(scope="module")
+def bare(tmp_path_factory):
     """Run a command as on a base install: (argv) -> CompletedProcess."""
-    site = tmp_path / "bare-site"
+    where = tmp_path_factory.mktemp("bare")
+    site = where / "bare-site"
     site.mkdir()
     (site / "sitecustomize.py").write_text(_SITECUSTOMIZE)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(site), str(ROOT), os.environ.get("PYTHONPATH", "")])}
 
     def run(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
         return subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=timeout, env=env,
-                              stdin=subprocess.DEVNULL, cwd=tmp_path)
+                              stdin=subprocess.DEVNULL, cwd=where)
 
     probe = run("-c", "import matplotlib")
     assert probe.returncode == 1 and "No module named 'matplotlib'" in probe.stderr  # the hiding works
     return run
+
+
+def _each(bare, *argvs: tuple[str, ...], timeout: float = 120) -> list[subprocess.CompletedProcess]:
+    """Several ``-m MODULE ARGS`` commands one after another in one base-install process, each
+    as ``python -m`` runs it (for the commands that end at a check or a refusal, or run in one
+    process anyway, where a Python start-up each is all a process of its own would add)."""
+    done = bare("-c", _RUN_EACH, json.dumps([list(a) for a in argvs]), timeout=timeout)
+    assert done.returncode == 0, done.stderr[-1500:]
+    return [subprocess.CompletedProcess(argv, r["returncode"], r["stdout"], r["stderr"])
+            for argv, r in zip(argvs, json.loads(done.stdout.splitlines()[-1]))]
 
 
 def _one_line(run: subprocess.CompletedProcess, code: int) -> str:
@@ -72,13 +106,13 @@ def _one_line(run: subprocess.CompletedProcess, code: int) -> str:
 
 
 def test_the_daemons_and_the_command_start_without_any_extra(bare):
-    for module in ("channel_emulator.daemon", "ris_controller.daemon", "ue_agent.daemon", "ris_testbed.cli"):
-        run = bare("-m", module, "--help")
+    modules = ("channel_emulator.daemon", "ris_controller.daemon", "ue_agent.daemon", "ris_testbed.cli")
+    for module, run in zip(modules, _each(bare, *((m, "--help") for m in modules))):
         assert run.returncode == 0 and "usage:" in run.stdout, (module, run.stderr[-800:])
     assert "campaign" in run.stdout and "watch" in run.stdout  # the CLI's parser imports every command's module
 
 
-@pytest.mark.parametrize("argv, feature, extra", [
+ARGVS = [
     (("campaign", "--config", "base.yaml", "--grid", "grid.yaml", "--out", "c"), "campaign", "campaign"),
     (("campaign",), "campaign", "campaign"),
     (("campaign", "plot", "c", "--x", "experiment.seed", "--y", "median_dbm"), "campaign plot", "plots"),
@@ -86,11 +120,26 @@ def test_the_daemons_and_the_command_start_without_any_extra(bare):
     (("compare", "a", "b"), "compare", "plots"),
     (("watch",), "watch", "watch"),
     (("watch", "run"), "watch", "watch"),
-])
-def test_a_command_without_its_extra_names_it_in_one_line(bare, argv, feature, extra):
-    line = _one_line(bare("-m", "ris_testbed.cli", *argv), 2)
+]
+
+
+@pytest.fixture(scope="module")
+def refused(bare):
+    """Each of ARGVS's commands, as on a base install, one after another in one process."""
+    return dict(zip((a for a, _, _ in ARGVS), _each(bare, *(("ris_testbed.cli", *a) for a, _, _ in ARGVS))))
+
+
+@pytest.mark.parametrize("argv, feature, extra", ARGVS)
+def test_a_command_without_its_extra_names_it_in_one_line(refused, argv, feature, extra):
+    line = _one_line(refused[argv], 2)
+    assert refused[argv].stdout == ""  # the one line is all it says: nothing ran
     assert line.startswith(f"ris-testbed: error: {feature} needs the [{extra}] extra: "
                            f"pip install 'ris-testbed[{extra}]' ("), line
+
+
+# At most 20 trials an adaptation (100 by default): these runs show what a base install runs and
+# skips, not how long the loop searches.
+SHORT = {"max_trials": 20}
 
 
 def _visa_config(tmp_path) -> Path:
@@ -99,23 +148,22 @@ def _visa_config(tmp_path) -> Path:
     return run_config(cfg, tmp_path / "visa.yaml")
 
 
-def test_a_visa_sensor_without_pyvisa_is_one_line_at_check_and_at_start(bare, tmp_path):
+def test_a_visa_sensor_without_pyvisa_is_one_line_at_check_and_at_start(bare, tmp_path, capsys):
     path = _visa_config(tmp_path)
-    for argv in (("-m", "ris_testbed.cli", "config", "--check", str(path)),
-                 ("-m", "ue_agent.daemon", "--config", str(path)),
-                 ("-m", "channel_emulator.daemon", "--config", str(path))):
-        line = _one_line(bare(*argv), 2)
+    argvs = (("ris_testbed.cli", "config", "--check", str(path)), ("ue_agent.daemon", "--config", str(path)),
+             ("channel_emulator.daemon", "--config", str(path)))
+    for run in _each(bare, *argvs):
+        line = _one_line(run, 2)
         assert str(path) in line and "drivers.power_sensor" in line, line
         assert "needs the [visa] extra: pip install 'ris-testbed[visa]' (pyvisa is not installed)" in line, line
-    # the same file is fine where pyvisa is installed
-    run = subprocess.run([sys.executable, "-m", "ris_testbed.cli", "config", "--check", str(path)],
-                         capture_output=True, text=True, timeout=60)
+    # the same file is fine where pyvisa is installed (this process has it)
+    run = run_main(main, ["config", "--check", str(path)], capsys)
     assert run.returncode == 0, run.stderr
 
 
 def test_a_demo_runs_the_three_daemons_on_a_base_install(bare, tmp_path):
     # the three daemons over UDP, one short scan; the figures are skipped with one line naming [plots]
-    path = run_config(small_config(), tmp_path / "demo.yaml")
+    path = run_config(small_config(controller=SHORT), tmp_path / "demo.yaml")
     run = bare("-m", "ris_testbed.cli", "demo", "--config", str(path), "--out", str(tmp_path / "out"),
                "--threshold-dbm", "-50", timeout=180)
     assert run.returncode == 0, (run.stdout[-800:], run.stderr[-1500:])
@@ -130,16 +178,16 @@ def test_a_demo_runs_the_three_daemons_on_a_base_install(bare, tmp_path):
 
 
 def test_simulate_records_its_run_and_skips_the_figures_in_one_line(bare, tmp_path):
-    path = run_config(small_config(), tmp_path / "sim.yaml")
-    run = bare("-m", "ris_testbed.cli", "simulate", "--config", str(path), "--out", str(tmp_path / "sim"),
-               "--workers", "1", timeout=120)
+    path = run_config(small_config(controller=SHORT), tmp_path / "sim.yaml")
+    run, quiet = _each(bare, 
+        ("ris_testbed.cli", "simulate", "--config", str(path), "--out", str(tmp_path / "sim"), "--workers", "1"),
+        ("ris_testbed.cli", "simulate", "--config", str(path), "--out", str(tmp_path / "sim2"), "--workers", "1",
+         "--no-plots"), timeout=120)
     assert run.returncode == 0, run.stderr[-1500:]
     assert (tmp_path / "sim" / "summary.json").is_file()
     skipped = [ln for ln in run.stderr.splitlines() if "figures_skipped" in ln]
     assert len(skipped) == 1 and "[plots]" in skipped[0], run.stderr[-1500:]
-    run = bare("-m", "ris_testbed.cli", "simulate", "--config", str(path), "--out", str(tmp_path / "sim2"),
-               "--workers", "1", "--no-plots", timeout=120)
-    assert run.returncode == 0 and "figures_skipped" not in run.stderr, run.stderr[-1500:]
+    assert quiet.returncode == 0 and "figures_skipped" not in quiet.stderr, quiet.stderr[-1500:]
 
 
 def test_the_base_dependencies_are_what_a_daemon_needs():
