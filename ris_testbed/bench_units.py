@@ -200,14 +200,18 @@ def bench_endpoint_core(trials: int = 2000, repeats: int = 5, key: bytes | None 
     exchanges = ((Role.UE, Role.CONTROLLER, Feedback(1, 1, True)), (Role.CONTROLLER, Role.EMULATOR, Apply(1, states, 1)),
                  (Role.UE, Role.EMULATOR, Measure(1, 2, 5)))
 
+    wire_bytes = [0]  # a trial's bytes on the wire (the tag's 32 per datagram show here)
+
     def exchange(src, dst, request, now) -> None:
         src.send_request(addr[dst.role], request, now)
         for data, _ in src.datagrams_to_send(now):
+            wire_bytes[0] += len(data)
             dst.receive_datagram(data, addr[src.role], now)
         ev = dst.next_event()
         assert type(ev) is RequestReceived
         dst.send_reply(ev, replies[type(request)], now)
         for data, _ in dst.datagrams_to_send(now):
+            wire_bytes[0] += len(data)
             src.receive_datagram(data, addr[dst.role], now)
         assert type(src.next_event()) is ReplyReceived
 
@@ -225,12 +229,15 @@ def bench_endpoint_core(trials: int = 2000, repeats: int = 5, key: bytes | None 
                 src.receive_datagram(data, addr[dst.role], now)
             while src.next_event() is not None:
                 pass
+        wire_bytes[0] = 0
         for _ in range(trials):
             for src, dst, request in exchanges:
                 now += 1e-4
                 exchange(cores[src], cores[dst], request, now)
         return trials
 
-    return _per_trial(run, repeats)
+    out = _per_trial(run, repeats)
+    out["bytes_per_trial"] = wire_bytes[0] / out["trials"]
+    return out
 
 

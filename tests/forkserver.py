@@ -247,6 +247,7 @@ class ForkServer:
         self.cpu_s = 0.0  # the children's reported CPU
         self.zygote_cpu_s = 0.0  # the zygote's own, as last reported
         self.started = 0
+        self._spawned: set[int] = set()
         self._send_lock = threading.Lock()
         self._reader = threading.Thread(target=self._read, name="forkserver-reader", daemon=True)
         self._reader.start()
@@ -299,7 +300,14 @@ class ForkServer:
         if "error" in reply:
             raise OSError(f"fork server: {reply['error']}")
         self.started += 1
+        with self._cond:
+            self._spawned.add(reply["pid"])
         return ForkedProcess(self, reply["pid"], [sys.executable, "-m", module, *argv])
+
+    def live(self) -> set[int]:
+        """The daemons forked for this process that have not exited (yet reported)."""
+        with self._cond:
+            return self._spawned - set(self._exits)
 
     def _status(self, pid: int, timeout: float | None) -> int | None:
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -421,6 +429,14 @@ def shutdown() -> None:
 
 
 atexit.register(shutdown)
+
+
+def children_in_place() -> tuple[set[int], set[int]]:
+    """(the zygotes, the live daemons they forked for this process): a test that checks a command
+    left no child behind counts the daemons as its children and the zygote as none."""
+    with _lock:
+        mine = [s for s in _server if s.owner == os.getpid()]
+        return {s.pid for s in mine}, set().union(*(s.live() for s in mine))
 
 
 def forked_cpu_s() -> float:
