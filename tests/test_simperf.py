@@ -301,6 +301,11 @@ def test_workers_are_chosen_from_the_free_cpus(monkeypatch):
     from ris_testbed import simulate as sim
 
     monkeypatch.setattr(sim, "_usable_cpus", lambda: 4)
+    # workers are forked, so a process with another thread runs in process; the suite's own
+    # threads (its fork server's reader) are not the rule under test
+    monkeypatch.setattr(sim.threading, "active_count", lambda: 2)
+    assert sim._auto_workers(16, 1380, 0) == 1
+    monkeypatch.setattr(sim.threading, "active_count", lambda: 1)
     assert sim._auto_workers(16, 1380, 0) == 4
     assert sim._auto_workers(3, 1380, 0) == 3  # no more workers than scans
     assert sim._auto_workers(16, 1380, 2) == 2  # two CPUs busy elsewhere

@@ -226,7 +226,9 @@ def test_two_runs_in_a_row_under_one_watch_the_second_a_resume(tmp_path):
     from ris_testbed.procs import DaemonSet, run_config
     from watch_harness import Watch, monitored_config, wait_for
 
-    cfg = monitored_config(points=(4, 5))
+    # 2 ms a reading: the resumed run lasts seconds, not the 0.4 s it takes flat out, so it is
+    # greeted (and shows) before it ends however the watch's greetings fall
+    cfg = monitored_config(points=(4, 5), emulator={"measurement_time_s": 0.002})
     path = run_config(cfg, tmp_path / "run.yaml")
     out = tmp_path / "out"
 
