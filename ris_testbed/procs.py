@@ -172,11 +172,14 @@ class DaemonSet:
         self.procs[name] = proc
         deadline = time.monotonic() + wait_s
         while time.monotonic() < deadline:
-            if proc.poll() is not None:
-                raise RuntimeError(f"{name} exited with status {proc.returncode}: {self.tail(name)}")
+            # exited is read before the log, so a daemon that listened and then ended at once (a
+            # refused StartRun: exit 2) counts as started and its caller reads its status
+            exited = proc.poll() is not None
             with contextlib.suppress(OSError):
                 if b"listening on" in log_path.read_bytes()[offset:]:
                     return proc
+            if exited:
+                raise RuntimeError(f"{name} exited with status {proc.returncode}: {self.tail(name)}")
             time.sleep(0.02)
         raise RuntimeError(f"{name} did not start within {wait_s} s: {self.tail(name)}")
 
