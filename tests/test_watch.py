@@ -210,7 +210,9 @@ def test_watch_follows_a_moving_ue_along_its_path_then_replays_it(tmp_path):
     from ris_core.model.mobility import Trajectory
     from ris_core.model.scan import scan_positions
 
-    cfg = moving_config()
+    # 0.05 m/s: 9 s of scan, so the view is asked at least ten times while the UE moves even
+    # when a loaded machine makes each GET take half a second (at 0.1 m/s it was asked 9 times)
+    cfg = moving_config(speed_m_s=0.05)
     path_xy = scan_positions(cfg)[:, :2]
     with live_scan(tmp_path, cfg, threshold=-50.0) as (watch, daemons, out):
         layout = json.loads(watch.get("api/layout"))
@@ -226,7 +228,7 @@ def test_watch_follows_a_moving_ue_along_its_path_then_replays_it(tmp_path):
         wait_for(lambda: watch.state()["run"]["status"] == "finished", "the agent's last batch", 60)
         final = watch.state()
     assert final["scan_mode"] == "continuous" and final["mode"] == "live"
-    assert len(seen) >= 10, "the view saw too little of a 4.5 s scan"
+    assert len(seen) >= 10, "the view saw too little of a 9 s scan"
     # the UE moves, and always stays on its path (within a cm of the segments between waypoints)
     where = np.array([[s["ue_x_m"], s["ue_y_m"]] for s in seen])
     assert len({tuple(w) for w in where.round(4)}) >= 5
