@@ -74,6 +74,7 @@ class Schedule:
         self.sent_to = [0] * n  # messages of the run sent to each node, in all
         self.consumed = [0] * n  # ... and handed to it by its turns so far
         self.joined: set[int] = set()
+        self.dead: set[int] = set()  # UEs dropped as silent: out of the schedule until they join again
         self.ready: dict[int, None] = {}  # nodes a message reached, first in first out (LocalNet's _Ready)
         self.steps: deque = deque((i, ClockStep.START) for i in starters)  # each UE's start, as simulate's
         self.active: int | None = None
@@ -83,12 +84,16 @@ class Schedule:
     def report(self, index: int, ask: ClockAsk) -> list[tuple[int, ClockGrant]]:
         if self.ended is not None:
             return [(index, ClockGrant(ask.turn, self.ended, self.now, 0))]
+        if ask.turn == 0 and self.turns and index >= 2:  # a UE's agent started again mid-run
+            return self.rejoin(index, ask)
         if ask.turn == 0:  # joining
             self.joined.add(index)
             self._note(index, ask)
             if self.active is None and len(self.joined) == self.n:
                 return self._next()
             return []
+        if index in self.dead:  # dropped while it was slow, not dead: it is told (ABORT naming itself)
+            return [(index, ClockGrant(ask.turn, ClockStep.ABORT, self.now, index))]
         if index != self.active or ask.turn != self.turn:
             return []  # not the turn granted (a daemon that restarted): its next ask is answered
         self._note(index, ask)
@@ -102,11 +107,44 @@ class Schedule:
         self.ended = ClockStep.ABORT
         return [(i, ClockGrant(self.turn, ClockStep.ABORT, self.now, silent)) for i in range(self.n) if i != silent]
 
+    def drop(self, index: int) -> list[tuple[int, ClockGrant]]:
+        """UE ``index`` is dead (silent for the wall-clock timeout): the run goes on without it, as
+        ``simulate``'s with a UE that stopped answering. Its timers are gone and what is sent to it
+        is owed to nobody; the controller's watchdog of it (a timer of the controller's, so of the
+        virtual clock) then counts it out. The grants to send (the next turn, if it held this one)."""
+        if not self._forget(index):
+            return []
+        return self._next()
+
+    def _forget(self, index: int) -> bool:
+        self.dead.add(index)
+        self.timers[index] = None
+        self.stopped[index] = True  # for the end of the run, which waits for the UEs alive only
+        self.ready.pop(index, None)
+        self.steps = deque(s for s in self.steps if s[0] != index)
+        if self.active != index:
+            return False
+        self.active = None
+        return True
+
+    def rejoin(self, index: int, ask: ClockAsk) -> list[tuple[int, ClockGrant]]:
+        """UE ``index``'s agent started again (it resumes its run directory): it takes part from the
+        current virtual instant, its START step next. If it was not dropped yet, its previous
+        process is dead all the same (a new one holds its address). Its new link counts from zero."""
+        if index not in self.dead:
+            self._forget(index)
+        self.dead.discard(index)
+        self.joined.add(index)
+        self._note(index, ask)
+        self.sent_to[index] = self.consumed[index] = 0
+        self.steps.append((index, ClockStep.START))
+        return self._next() if self.active is None else []
+
     def _note(self, index: int, ask: ClockAsk) -> None:
         self.timers[index] = None if math.isnan(ask.timer_s) else ask.timer_s
         self.stopped[index] = bool(ask.stopped)
         for to, count in ask.sent:
-            if 0 <= to < self.n and count:
+            if 0 <= to < self.n and count and to not in self.dead:
                 self.sent_to[to] += count
                 self.ready.setdefault(to, None)
 

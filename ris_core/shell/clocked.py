@@ -64,6 +64,9 @@ class ClockedInterpreter(Interpreter):
         self._watchdog = None
         self._heard = 0.0  # loop time of the emulator's last answer (a grant, a HelloReply)
         self._waiting = False  # for a grant, from the emulator
+        self._outbox: list = []  # a turn's datagrams, sent with its ClockAsk (below)
+        self._seen: dict[int, float] = {}  # at the emulator: loop time each node was last heard
+        self._census = None  # ... and the timer that drops a UE silent for silent_s
 
     def now(self) -> float:
         return self.virtual_s
@@ -80,7 +83,10 @@ class ClockedInterpreter(Interpreter):
         if self._closed or sock is None:
             return
         link = self.node.link
-        self.send_errors += read_datagram(sock, link.receive_datagram, self.virtual_s)
+        if self.schedule is None:
+            self.send_errors += read_datagram(sock, link.receive_datagram, self.virtual_s)
+        else:
+            self.send_errors += read_datagram(sock, self._heard_from, self.virtual_s)
         link.pull()
         if self._ended:
             link.release_all()
@@ -99,6 +105,24 @@ class ClockedInterpreter(Interpreter):
                 self._waiting = False
         self._try_turn()
         self.pump()
+
+    def _heard_from(self, data: bytes, addr, now: float) -> None:
+        """The emulator: any datagram of a node (its Hello probes while it waits) says it is alive."""
+        link = self.node.link
+        index = link.addresses.get(addr)
+        if index is not None:
+            self._seen[index] = self._loop.time()
+        link.receive_datagram(data, addr, now)
+
+    def _send(self, datagrams) -> None:
+        # A daemon's turn's datagrams go out with its ClockAsk, not before: nothing reads them
+        # before the next turn anyway (one turn at a time), and a daemon killed mid-turn (during a
+        # record's fsync) then leaves no message the schedule does not know of, which would be
+        # handed to its receiver in place of one it owes it.
+        if self._in_turn and self.schedule is None:
+            self._outbox.extend(datagrams)
+        else:
+            super()._send(datagrams)
 
     # --- turns ----------------------------------------------------------------------------------
 
@@ -161,7 +185,9 @@ class ClockedInterpreter(Interpreter):
             return
         inner = self.node.link._inner
         inner.send_request(self.emulator_address, ask, self.virtual_s, peer_role=Role.EMULATOR)
-        self._send(inner.datagrams_to_send(self.virtual_s))
+        out, self._outbox = self._outbox, []
+        out.extend(inner.datagrams_to_send(self.virtual_s))
+        self._send(out)
         if not ask.turn:
             self._log.info("virtual_clock_join", emulator=f"{self.emulator_address[0]}:{self.emulator_address[1]}",
                            waiting_for=f"the channel-emulator, the ris-controller and {len(self.ues)} ue-agents")
@@ -191,8 +217,11 @@ class ClockedInterpreter(Interpreter):
         if self.schedule is None or index is None:
             return
         self._asks[index] = request
+        self._seen[index] = self._loop.time()
         if index == self.schedule.active:
             self._disarm()
+        if self._census is None and not self._ended:
+            self._census = self._loop.call_later(self.silent_s / 3, self._check_alive)
         self._deliver(self.schedule.report(index, request.message))
 
     def _deliver(self, grants) -> None:
@@ -220,6 +249,10 @@ class ClockedInterpreter(Interpreter):
     def _stop_clock(self, grant) -> None:
         self._ended = True
         self._disarm()
+        if grant.step is ClockStep.ABORT and grant.expect == self.index:  # this one was dropped as dead
+            self._fatal(ClockStopped(f"the virtual clock went on without this ue-agent: it did not report its turn "
+                                     f"for {self.silent_s:g} s (network.peer_timeout_s); start it again to rejoin"))
+            return
         if grant.step is ClockStep.ABORT:
             who = "no daemon had a timer or a message (stuck)" if grant.expect >= 2 + len(self.ues) else \
                 f"{_name(grant.expect, self.ues)} fell silent or stopped with an error"
@@ -243,13 +276,39 @@ class ClockedInterpreter(Interpreter):
             self._watchdog = None
 
     def _on_silent(self, silent: int) -> None:
-        """The emulator: the node it granted a turn did not ask again; every other one is told."""
+        """The emulator: the node it granted a turn did not ask again. A UE is dropped, the run goes
+        on; without the controller it cannot, and every other daemon is told."""
         self._watchdog = None
+        if silent >= 2:
+            self._drop(silent)
+            return
         self._log.warning("virtual_clock_silent", daemon=_name(silent, self.ues), after_s=self.silent_s)
         self._deliver(self.schedule.abort(silent))
 
+    def _drop(self, silent: int) -> None:
+        self._log.warning("virtual_clock_dropped", daemon=_name(silent, self.ues), after_s=self.silent_s,
+                          now_s=round(self.schedule.now, 6))
+        self._deliver(self.schedule.drop(silent))
+
+    def _check_alive(self) -> None:
+        """The emulator, every third of silent_s: a UE waiting for a turn probes it with a Hello; one
+        not heard for silent_s is dead (the one holding the turn is the turn watchdog's)."""
+        self._census = None
+        schedule = self.schedule
+        if self._ended or self._closed or schedule.ended is not None:
+            return
+        if schedule.turns:
+            limit = self._loop.time() - self.silent_s
+            for i in sorted(schedule.joined - schedule.dead):
+                if i >= 2 and i != schedule.active and not schedule.stopped[i] and self._seen.get(i, 0.0) < limit:
+                    self._drop(i)
+        self._census = self._loop.call_later(self.silent_s / 3, self._check_alive)
+
     async def close(self) -> None:
         self._disarm()
+        if self._census is not None:
+            self._census.cancel()
+            self._census = None
         await super().close()
 
 
