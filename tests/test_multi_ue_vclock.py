@@ -88,6 +88,12 @@ def _well_formed(rows: list[dict], ue: str) -> None:
     assert times == sorted(times) and all(math.isfinite(float(r["power_dbm"])) for r in rows)
 
 
+def _adapting_in_its_slot(path, instance: int) -> bool:
+    """time_shared: the controller adapts, in UE ``instance``'s slot (slots go round the UEs in order)."""
+    c = status(path, ("controller",))["controller"] or {}
+    return c.get("state") == "adapting" and (c["sharing"]["slots"] - 1) % 3 == instance
+
+
 def _start_all(d, tmp_path, names) -> None:
     d.start("emulator")
     d.start("controller")
@@ -144,23 +150,30 @@ def test_a_killed_ue_agent_started_again_rejoins_the_virtual_clock_and_gets_its_
     names = _names(cfg)
     with DaemonSet(path, tmp_path / "logs") as d:
         _start_all(d, tmp_path, names)
-        wait_for(lambda: status(path, ("controller",))["controller"].get("trials", 0) > 0, 60, "the first trials")
+        wait_for(lambda: _adapting_in_its_slot(path, 2), 60, "hand adapting in its slot")
         d.kill("ue_hand")
         hand = tmp_path / "hand" / "timeline.csv"
         kept = _rows(hand) if hand.exists() else []
         wait_for(lambda: "virtual_clock_dropped" in (tmp_path / "logs" / "emulator.log").read_text(), 60, "the drop")
-        d.start("ue_hand", "--ue", "hand", "--out", str(tmp_path / "hand"))
+        # the controller's watchdog of hand, on the virtual clock, releases its slots soon after
+        wait_for(lambda: "ue_silent_slots_released" in (tmp_path / "logs" / "controller.log").read_text(), 60,
+                 "hand's slots released")
+        d.start("ue_hand", "--ue", "hand", "--out", str(tmp_path / "hand"), "--fresh")
         codes = {ue: d.wait(name, 120) for ue, name in names.items()}
         controller = status(path, ("controller",))["controller"]
     assert codes == dict.fromkeys(names, 0), (tmp_path / "logs" / "ue_hand.log").read_text()[-2000:]
     sharing = controller["sharing"]
     assert sharing["released"] >= 1 and sharing["returned"] >= 1, sharing  # released, then given back
-    dropped_s = _dropped_at(tmp_path)
+    assert _dropped_at(tmp_path) > 0
     log = (tmp_path / "logs" / "ue_hand.log").read_text()
-    assert "resuming" in log and "scan_complete" in log and "Traceback" not in log
+    assert "previous_run_moved" in log and "scan_complete" in log and "Traceback" not in log
+    # a continuous scan cannot be resumed (its path is a time): --fresh moved the killed run aside, whole
+    (aside,) = [p for p in tmp_path.iterdir() if p.name.startswith("hand.")]
+    assert (_rows(aside / "timeline.csv") if (aside / "timeline.csv").exists() else []) == kept
     mine = _rows(tmp_path / "hand" / "timeline.csv")
     _well_formed(mine, "hand")
-    assert mine[:len(kept)] == kept and float(mine[-1]["t_s"]) > dropped_s  # its rows kept, then on after the rejoin
+    end = cfg["ues"][2]["points_m"][1]  # its new scan, from the rejoin on, runs its whole path
+    assert float(mine[0]["t_s"]) == 0.0 and [float(mine[-1][k]) for k in ("x_m", "y_m")] == pytest.approx(end[:2])
     for ue in names:
         _well_formed(_rows(tmp_path / ue / "timeline.csv"), ue)
 

@@ -149,3 +149,58 @@ def test_the_link_holds_the_runs_messages_until_the_grant_counts_them_and_counts
     link.send_reply(_request(Role.UE, 1, ClockAsk(1, NAN, 0, ()), ue1), ClockGrant(1, ClockStep.END, 0.25, 0), 0.25)
     assert link.take_sent() == ((0, 1), (3, 2)) and link.take_sent() == ()  # the clock's own: not counted
     assert len(inner.sent) == 4 and participant(Role.TOOL, 0) is None and participant(Role.UE, 2) == 4
+
+
+def _started(s, grants):
+    """Every UE's START taken, none sending anything: the grants that follow."""
+    for _ in range(3):
+        (i, g), = grants
+        assert g.step is ClockStep.START
+        grants = s.report(i, ask(g.turn, timer=1.0 if i == 4 else NAN))
+    return grants
+
+
+def test_a_dead_ue_is_dropped_and_the_run_goes_on_without_it_and_what_is_sent_to_it_is_owed_to_nobody():
+    s, grants = joined()
+    s.report(1, ask(0, timer=0.5))  # the controller's watchdog (it joined again: its timer noted)
+    grants = _started(s, grants)
+    assert steps(grants) == [(1, ClockStep.TIMER, 0.5, 0)]
+    # the controller's turn sends UE 2 (instance 0) a reply; UE 2 then dies holding its turn
+    grants = s.report(1, ask(grants[0][1].turn, sent=[(2, 1)]))
+    assert steps(grants) == [(2, ClockStep.PROCESS, 0.5, 1)]
+    grants = s.drop(2)
+    assert steps(grants) == [(4, ClockStep.TIMER, 1.0, 0)]  # the next event, UE 4's timer: virtual time goes on
+    grants = s.report(4, ask(grants[0][1].turn, sent=[(2, 1), (0, 1)]))  # a message to the dead UE ...
+    assert steps(grants) == [(0, ClockStep.PROCESS, 1.0, 1)] and s.sent_to[2] == 1  # ... counts for nobody
+    assert s.report(2, ask(grants[0][1].turn)) == [(2, ClockGrant(grants[0][1].turn, ClockStep.ABORT, 1.0, 2))]
+    # a dead UE does not hold the end: the other UEs stopped, the run ends
+    s.stopped[3] = s.stopped[4] = True
+    grants = s.report(0, ask(grants[0][1].turn))
+    assert {g.step for _, g in grants} == {ClockStep.END} and s.ended is ClockStep.END
+
+
+def test_a_ue_started_again_rejoins_at_the_current_instant_its_counts_from_zero():
+    s, grants = joined()
+    grants = _started(s, grants)
+    assert steps(grants) == [(4, ClockStep.TIMER, 1.0, 0)]
+    grants = s.report(4, ask(grants[0][1].turn, timer=2.0, sent=[(3, 2)]))
+    assert steps(grants) == [(3, ClockStep.PROCESS, 1.0, 2)]
+    grants = s.drop(3)  # UE 3 (instance 1) dies holding its turn: UE 4's timer is next
+    assert steps(grants) == [(4, ClockStep.TIMER, 2.0, 0)] and s.dead == {3}
+    # its agent started again joins with turn 0 while UE 4 holds the turn: a START next, at 2.0
+    assert s.report(3, ask(0)) == [] and 3 not in s.dead
+    grants = s.report(4, ask(grants[0][1].turn))
+    assert steps(grants) == [(3, ClockStep.START, 2.0, 0)]  # expecting nothing: its counts start again
+    grants = s.report(3, ask(grants[0][1].turn, sent=[(0, 1)]))
+    assert steps(grants) == [(0, ClockStep.PROCESS, 2.0, 1)]
+    grants = s.report(0, ask(grants[0][1].turn, sent=[(3, 1)]))
+    assert steps(grants) == [(3, ClockStep.PROCESS, 2.0, 1)]  # the reply, counted from its rejoining
+
+
+def test_a_ue_started_again_before_it_was_found_dead_replaces_its_previous_process():
+    s, grants = joined()
+    grants = _started(s, grants)
+    grants = s.report(4, ask(grants[0][1].turn, sent=[(3, 1)]))
+    assert steps(grants) == [(3, ClockStep.PROCESS, 1.0, 1)]  # granted to UE 3's old process, which is dead
+    grants = s.report(3, ask(0))  # its new process joins before the watchdog fired
+    assert steps(grants) == [(3, ClockStep.START, 1.0, 0)] and s.active == 3

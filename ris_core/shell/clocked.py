@@ -10,11 +10,14 @@ interpreter keeps the :class:`~ris_core.node.vclock.Schedule` and takes its own 
 A daemon that dies must not hang the others; the wall-clock timers left are watchdogs of
 ``silent_s`` (``network.peer_timeout_s``). A daemon waiting for its turn may wait long (the others'
 turns), so it asks the emulator a ``Hello`` every third of ``silent_s`` (answered by the endpoint):
-an emulator silent for ``silent_s`` stops it with one line (exit 1). The emulator, when the daemon
-it granted a turn does not ask again within ``silent_s``, tells every other one
-(``ClockStep.ABORT``): a UE stops with one line naming the silent one (exit 1), the controller and
-the emulator log it and keep serving status. Waiting for the others to join has no deadline while
-the emulator answers (a daemon serving a run waits for its peers, as the controller waits for a UE).
+an emulator silent for ``silent_s`` stops it with one line (exit 1). The emulator counts a UE dead
+when the turn it granted is not reported within ``silent_s``, or when it waits without a datagram
+(its Hellos) for as long: it is dropped from the schedule and the run goes on (the controller's
+watchdog of it, on the virtual clock, counts it out as in simulate); its agent started again
+rejoins. A silent controller, or a daemon stopped with an error, ends the run: every other daemon is
+told (``ClockStep.ABORT``), a UE stops with one line naming it (exit 1), the controller and the
+emulator log it and keep serving status. Waiting for the others to join has no deadline while the
+emulator answers (a daemon serving a run waits for its peers, as the controller waits for a UE).
 """
 
 from __future__ import annotations
