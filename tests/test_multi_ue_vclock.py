@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import signal
 
 import pytest
 
@@ -63,12 +64,12 @@ def test_three_ue_agents_on_the_emulated_clock_write_simulates_rows(tmp_path, sh
                                 else (len(mine), len(theirs)))
 
 
-def _kill_config(tmp_path, sharing: str):
+def _kill_config(tmp_path, sharing: str, peer_timeout_s: float = 3.0):
     """Full paths; 3 s of wall time for a turn before a UE counts as dead (a loaded machine is not a
     dead daemon); the controller's per-UE watchdog at 0.5 s of virtual time, within the paths."""
     path, cfg = multi_config(tmp_path, sharing=sharing, clock="emulated", share=1.0)
     doc = {k: v for k, v in load_config(path).items()}
-    doc["network"]["peer_timeout_s"] = 3.0
+    doc["network"]["peer_timeout_s"] = peer_timeout_s
     doc["controller"]["ue_timeout_s"] = 0.5
     path = run_config(doc, tmp_path / "run.yaml")
     return path, load_config(path)
@@ -94,6 +95,21 @@ def _adapting_in_its_slot(path, instance: int) -> bool:
     return c.get("state") == "adapting" and (c["sharing"]["slots"] - 1) % 3 == instance
 
 
+def _kill_waiting(d, path, name: str, index: int) -> None:
+    """SIGKILL a ue-agent while it waits for a turn: stopped first, then killed once the emulator's
+    status shows another daemon holding the turn (so it is not between its turn's datagrams and
+    its ClockAsk, the one instant a killed UE still costs the others the run: docs/reliability.md)."""
+    proc = d.procs[name]
+    for _ in range(100):
+        proc.send_signal(signal.SIGSTOP)
+        counters = (status(path, ("emulator",))["emulator"] or {}).get("counters", {})
+        if counters.get("clock_active", index) != index:
+            d.kill(name)
+            return
+        proc.send_signal(signal.SIGCONT)
+    raise AssertionError(f"{name} held the turn at each of 100 looks")
+
+
 def _start_all(d, tmp_path, names) -> None:
     d.start("emulator")
     d.start("controller")
@@ -115,9 +131,10 @@ def test_a_ue_agent_killed_under_the_virtual_clock_costs_the_others_nothing_but_
         _start_all(d, tmp_path, names)
         # a tool's StatusRequest is answered at once, outside the turns: kill hand once the UEs adapt
         wait_for(lambda: status(path, ("controller",))["controller"].get("trials", 0) > 0, 60, "the first trials")
-        d.kill("ue_hand")
+        _kill_waiting(d, path, "ue_hand", 4)
         codes = {ue: d.wait(names[ue], 120) for ue in ("agv1", "agv2")}
         controller = status(path, ("controller",))["controller"]
+        assert status(path, ("emulator",))["emulator"]["counters"]["clock_dropped"] == 1  # hand, out of the schedule
         assert d.procs["emulator"].poll() is None and d.procs["controller"].poll() is None  # they serve on
     assert codes == {"agv1": 0, "agv2": 0}
     assert controller["ue_timeouts"] + controller["sharing"]["left"] >= 1  # hand counted out, one way or the other
@@ -146,21 +163,28 @@ def test_a_killed_ue_agent_started_again_rejoins_the_virtual_clock_and_gets_its_
     released at ue_timeout_s of virtual time; started again, it resumes its run directory, rejoins
     the schedule at the current virtual instant and the controller gives it its slots back. All
     three complete (exit 0)."""
-    path, cfg = _kill_config(tmp_path, "time_shared")
+    # 8 s: agv1 is held (SIGSTOP) while hand starts again, so the run is not over before it rejoins
+    path, cfg = _kill_config(tmp_path, "time_shared", peer_timeout_s=8.0)
     names = _names(cfg)
     with DaemonSet(path, tmp_path / "logs") as d:
         _start_all(d, tmp_path, names)
         wait_for(lambda: _adapting_in_its_slot(path, 2), 60, "hand adapting in its slot")
-        d.kill("ue_hand")
+        _kill_waiting(d, path, "ue_hand", 4)
         hand = tmp_path / "hand" / "timeline.csv"
         kept = _rows(hand) if hand.exists() else []
         wait_for(lambda: "virtual_clock_dropped" in (tmp_path / "logs" / "emulator.log").read_text(), 60, "the drop")
         # the controller's watchdog of hand, on the virtual clock, releases its slots soon after
         wait_for(lambda: "ue_silent_slots_released" in (tmp_path / "logs" / "controller.log").read_text(), 60,
                  "hand's slots released")
-        d.start("ue_hand", "--ue", "hand", "--out", str(tmp_path / "hand"), "--fresh")
+        agv1 = d.procs["ue_agv1"]
+        agv1.send_signal(signal.SIGSTOP)  # the clock waits at agv1's next turn (slow, not dead)
+        try:
+            d.start("ue_hand", "--ue", "hand", "--out", str(tmp_path / "hand"), "--fresh")
+        finally:
+            agv1.send_signal(signal.SIGCONT)
         codes = {ue: d.wait(name, 120) for ue, name in names.items()}
         controller = status(path, ("controller",))["controller"]
+        assert status(path, ("emulator",))["emulator"]["counters"]["clock_dropped"] == 0  # hand, back in it
     assert codes == dict.fromkeys(names, 0), (tmp_path / "logs" / "ue_hand.log").read_text()[-2000:]
     sharing = controller["sharing"]
     assert sharing["released"] >= 1 and sharing["returned"] >= 1, sharing  # released, then given back

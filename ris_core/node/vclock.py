@@ -200,6 +200,17 @@ class ClockedLink:
         self.handed = 0  # ... and released to the node
         self.sent: dict[int, int] = {}  # this turn's: peer index -> messages, in first-send order
         self.outside = False  # an event to serve at once (a tool's StatusRequest)
+        self.schedule: Schedule | None = None  # at the emulator: the run's, shown in its status
+
+    @property
+    def counters(self) -> dict:
+        """The endpoint's counters; at the emulator with the schedule's: its turns, the daemon
+        holding the turn (-1: none) and the UEs dropped as dead."""
+        s = self.schedule
+        if s is None:
+            return self._inner.counters
+        return {**self._inner.counters, "clock_turns": s.turns, "clock_active": -1 if s.active is None else s.active,
+                "clock_dropped": len(s.dead)}
 
     def __getattr__(self, name):
         return getattr(self._inner, name)

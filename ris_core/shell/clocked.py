@@ -339,5 +339,6 @@ def clocked_interpreter(cfg, net, node, sock, handlers, *, name: str, index: int
     ids = [str(u["id"]) for u in cfg["ues"]]
     schedule = Schedule(2 + len(ids), [2 + i for i in range(len(ids))]) if index == 0 else None
     emulator = None if index == 0 else tuple(net.peers["emulator"])
+    node.link.schedule = schedule
     return ClockedInterpreter(node, sock, handlers, name=name, index=index, silent_s=net.peer_timeout_s,
                               schedule=schedule, emulator_address=emulator, ues=ids)
