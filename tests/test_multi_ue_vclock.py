@@ -95,19 +95,20 @@ def _adapting_in_its_slot(path, instance: int) -> bool:
     return c.get("state") == "adapting" and (c["sharing"]["slots"] - 1) % 3 == instance
 
 
-def _kill_waiting(d, path, name: str, index: int) -> None:
+def _kill_waiting(d, path, name: str, index: int, when=lambda: True) -> None:
     """SIGKILL a ue-agent while it waits for a turn: stopped first, then killed once the emulator's
     status shows another daemon holding the turn (so it is not between its turn's datagrams and
-    its ClockAsk, the one instant a killed UE still costs the others the run: docs/reliability.md)."""
+    its ClockAsk, the one instant a killed UE still costs the others the run: docs/reliability.md)
+    and ``when()`` holds; else let go on and looked at again."""
     proc = d.procs[name]
-    for _ in range(100):
+    for _ in range(200):
         proc.send_signal(signal.SIGSTOP)
         counters = (status(path, ("emulator",))["emulator"] or {}).get("counters", {})
-        if counters.get("clock_active", index) != index:
+        if counters.get("clock_active", index) != index and when():
             d.kill(name)
             return
         proc.send_signal(signal.SIGCONT)
-    raise AssertionError(f"{name} held the turn at each of 100 looks")
+    raise AssertionError(f"{name} held the turn, or the moment was not the test's, at each of 200 looks")
 
 
 def _start_all(d, tmp_path, names) -> None:
@@ -169,7 +170,7 @@ def test_a_killed_ue_agent_started_again_rejoins_the_virtual_clock_and_gets_its_
     with DaemonSet(path, tmp_path / "logs") as d:
         _start_all(d, tmp_path, names)
         wait_for(lambda: _adapting_in_its_slot(path, 2), 60, "hand adapting in its slot")
-        _kill_waiting(d, path, "ue_hand", 4)
+        _kill_waiting(d, path, "ue_hand", 4, when=lambda: _adapting_in_its_slot(path, 2))
         hand = tmp_path / "hand" / "timeline.csv"
         kept = _rows(hand) if hand.exists() else []
         wait_for(lambda: "virtual_clock_dropped" in (tmp_path / "logs" / "emulator.log").read_text(), 60, "the drop")
