@@ -64,9 +64,10 @@ def test_three_ue_agents_on_the_emulated_clock_write_simulates_rows(tmp_path, sh
                                 else (len(mine), len(theirs)))
 
 
-def _kill_config(tmp_path, sharing: str, peer_timeout_s: float = 3.0):
-    """Full paths; 3 s of wall time for a turn before a UE counts as dead (a loaded machine is not a
-    dead daemon); the controller's per-UE watchdog at 0.5 s of virtual time, within the paths."""
+def _kill_config(tmp_path, sharing: str, peer_timeout_s: float = 8.0):
+    """Full paths; 8 s of wall time for a turn before a UE counts as dead (a loaded machine is not a
+    dead daemon, and agv1 is held while a killed agent starts again); the controller's per-UE
+    watchdog at 0.5 s of virtual time, within the paths."""
     path, cfg = multi_config(tmp_path, sharing=sharing, clock="emulated", share=1.0)
     doc = {k: v for k, v in load_config(path).items()}
     doc["network"]["peer_timeout_s"] = peer_timeout_s
@@ -87,12 +88,6 @@ def _well_formed(rows: list[dict], ue: str) -> None:
     assert rows and all(tuple(r) == MULTI_TIMELINE_COLUMNS and r["ue_id"] == ue for r in rows)
     times = [float(r["t_s"]) for r in rows]
     assert times == sorted(times) and all(math.isfinite(float(r["power_dbm"])) for r in rows)
-
-
-def _adapting_in_its_slot(path, instance: int) -> bool:
-    """time_shared: the controller adapts, in UE ``instance``'s slot (slots go round the UEs in order)."""
-    c = status(path, ("controller",))["controller"] or {}
-    return c.get("state") == "adapting" and (c["sharing"]["slots"] - 1) % 3 == instance
 
 
 def _kill_waiting(d, path, name: str, index: int, when=lambda: True) -> None:
@@ -124,7 +119,8 @@ def test_a_ue_agent_killed_under_the_virtual_clock_costs_the_others_nothing_but_
     one line, and virtual time goes on; the controller's watchdog of it then counts it out of the
     joint adaptation at controller.ue_timeout_s of virtual time, as in simulate. The other two
     complete (exit 0), simulate's rows up to the drop, then records of their own; the killed UE's
-    directory keeps the rows it recorded, simulate's."""
+    directory keeps the rows it recorded, simulate's. Started again mid-run, it is refused in one
+    line (exit 2): under the shared clock a UE does not rejoin (docs/reliability.md)."""
     path, cfg = _kill_config(tmp_path, "joint")
     simulated = _simulated(tmp_path, cfg)
     names = _names(cfg)
@@ -133,11 +129,23 @@ def test_a_ue_agent_killed_under_the_virtual_clock_costs_the_others_nothing_but_
         # a tool's StatusRequest is answered at once, outside the turns: kill hand once the UEs adapt
         wait_for(lambda: status(path, ("controller",))["controller"].get("trials", 0) > 0, 60, "the first trials")
         _kill_waiting(d, path, "ue_hand", 4)
+        wait_for(lambda: "virtual_clock_dropped" in (tmp_path / "logs" / "emulator.log").read_text(), 60, "the drop")
+        # started again, it is refused in one line (exit 2): the run goes on without it. agv1 is held
+        # (SIGSTOP, slow not dead) meanwhile, so the run is not over before it asks to join
+        agv1 = d.procs["ue_agv1"]
+        agv1.send_signal(signal.SIGSTOP)
+        try:
+            d.start("ue_hand", "--ue", "hand", "--out", str(tmp_path / "hand"), "--fresh")
+            refused = d.wait("ue_hand", 60)
+        finally:
+            agv1.send_signal(signal.SIGCONT)
         codes = {ue: d.wait(names[ue], 120) for ue in ("agv1", "agv2")}
         controller = status(path, ("controller",))["controller"]
         assert status(path, ("emulator",))["emulator"]["counters"]["clock_dropped"] == 1  # hand, out of the schedule
         assert d.procs["emulator"].poll() is None and d.procs["controller"].poll() is None  # they serve on
     assert codes == {"agv1": 0, "agv2": 0}
+    log = (tmp_path / "logs" / "ue_hand.log").read_text()
+    assert refused == 2 and "a UE cannot rejoin it" in log and "Traceback" not in log, log[-1500:]
     assert controller["ue_timeouts"] + controller["sharing"]["left"] >= 1  # hand counted out, one way or the other
     log = (tmp_path / "logs" / "emulator.log").read_text()
     assert log.count("virtual_clock_dropped") == 1 and "the ue-agent of hand" in log and "Traceback" not in log
@@ -153,54 +161,12 @@ def test_a_ue_agent_killed_under_the_virtual_clock_costs_the_others_nothing_but_
         assert json.loads((tmp_path / ue / "run.json").read_text())["status"] == "complete"
     # the killed UE's directory: what it recorded, simulate's (its timeline rows reach the disk in
     # batches, so a SIGKILL may leave none; its run.json says it did not complete)
-    hand = tmp_path / "hand" / "timeline.csv"
+    # (--fresh moved it aside whole, for the refused agent's new directory)
+    (aside,) = [p for p in tmp_path.iterdir() if p.name.startswith("hand.")]
+    hand = aside / "timeline.csv"
     mine, theirs = _rows(hand) if hand.exists() else [], [r for r in simulated if r["ue_id"] == "hand"]
     assert len(mine) < len(theirs) and mine == theirs[:len(mine)]
-    assert json.loads((tmp_path / "hand" / "run.json").read_text())["status"] != "complete"
-
-
-def test_a_killed_ue_agent_started_again_rejoins_the_virtual_clock_and_gets_its_slots_back(tmp_path):
-    """time_shared: hand is killed while the UEs adapt, dropped after peer_timeout_s; its slots are
-    released at ue_timeout_s of virtual time; started again, it resumes its run directory, rejoins
-    the schedule at the current virtual instant and the controller gives it its slots back. All
-    three complete (exit 0)."""
-    # 8 s: agv1 is held (SIGSTOP) while hand starts again, so the run is not over before it rejoins
-    path, cfg = _kill_config(tmp_path, "time_shared", peer_timeout_s=8.0)
-    names = _names(cfg)
-    with DaemonSet(path, tmp_path / "logs") as d:
-        _start_all(d, tmp_path, names)
-        wait_for(lambda: _adapting_in_its_slot(path, 2), 60, "hand adapting in its slot")
-        _kill_waiting(d, path, "ue_hand", 4, when=lambda: _adapting_in_its_slot(path, 2))
-        hand = tmp_path / "hand" / "timeline.csv"
-        kept = _rows(hand) if hand.exists() else []
-        wait_for(lambda: "virtual_clock_dropped" in (tmp_path / "logs" / "emulator.log").read_text(), 60, "the drop")
-        # the controller's watchdog of hand, on the virtual clock, releases its slots soon after
-        wait_for(lambda: "ue_silent_slots_released" in (tmp_path / "logs" / "controller.log").read_text(), 60,
-                 "hand's slots released")
-        agv1 = d.procs["ue_agv1"]
-        agv1.send_signal(signal.SIGSTOP)  # the clock waits at agv1's next turn (slow, not dead)
-        try:
-            d.start("ue_hand", "--ue", "hand", "--out", str(tmp_path / "hand"), "--fresh")
-        finally:
-            agv1.send_signal(signal.SIGCONT)
-        codes = {ue: d.wait(name, 120) for ue, name in names.items()}
-        controller = status(path, ("controller",))["controller"]
-        assert status(path, ("emulator",))["emulator"]["counters"]["clock_dropped"] == 0  # hand, back in it
-    assert codes == dict.fromkeys(names, 0), (tmp_path / "logs" / "ue_hand.log").read_text()[-2000:]
-    sharing = controller["sharing"]
-    assert sharing["released"] >= 1 and sharing["returned"] >= 1, sharing  # released, then given back
-    assert _dropped_at(tmp_path) > 0
-    log = (tmp_path / "logs" / "ue_hand.log").read_text()
-    assert "previous_run_moved" in log and "scan_complete" in log and "Traceback" not in log
-    # a continuous scan cannot be resumed (its path is a time): --fresh moved the killed run aside, whole
-    (aside,) = [p for p in tmp_path.iterdir() if p.name.startswith("hand.")]
-    assert (_rows(aside / "timeline.csv") if (aside / "timeline.csv").exists() else []) == kept
-    mine = _rows(tmp_path / "hand" / "timeline.csv")
-    _well_formed(mine, "hand")
-    end = cfg["ues"][2]["points_m"][1]  # its new scan, from the rejoin on, runs its whole path
-    assert float(mine[0]["t_s"]) == 0.0 and [float(mine[-1][k]) for k in ("x_m", "y_m")] == pytest.approx(end[:2])
-    for ue in names:
-        _well_formed(_rows(tmp_path / ue / "timeline.csv"), ue)
+    assert json.loads((aside / "run.json").read_text())["status"] != "complete"
 
 
 def test_a_refused_ue_agent_stops_the_run_under_the_virtual_clock(tmp_path):

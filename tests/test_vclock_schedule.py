@@ -179,7 +179,7 @@ def test_a_dead_ue_is_dropped_and_the_run_goes_on_without_it_and_what_is_sent_to
     assert {g.step for _, g in grants} == {ClockStep.END} and s.ended is ClockStep.END
 
 
-def test_a_ue_started_again_rejoins_at_the_current_instant_its_counts_from_zero():
+def test_a_ue_started_again_mid_run_is_refused_and_the_run_goes_on():
     s, grants = joined()
     grants = _started(s, grants)
     assert steps(grants) == [(4, ClockStep.TIMER, 1.0, 0)]
@@ -187,20 +187,11 @@ def test_a_ue_started_again_rejoins_at_the_current_instant_its_counts_from_zero(
     assert steps(grants) == [(3, ClockStep.PROCESS, 1.0, 2)]
     grants = s.drop(3)  # UE 3 (instance 1) dies holding its turn: UE 4's timer is next
     assert steps(grants) == [(4, ClockStep.TIMER, 2.0, 0)] and s.dead == {3}
-    # its agent started again joins with turn 0 while UE 4 holds the turn: a START next, at 2.0
-    assert s.report(3, ask(0)) == [] and 3 not in s.dead
-    grants = s.report(4, ask(grants[0][1].turn))
-    assert steps(grants) == [(3, ClockStep.START, 2.0, 0)]  # expecting nothing: its counts start again
-    grants = s.report(3, ask(grants[0][1].turn, sent=[(0, 1)]))
-    assert steps(grants) == [(0, ClockStep.PROCESS, 2.0, 1)]
-    grants = s.report(0, ask(grants[0][1].turn, sent=[(3, 1)]))
-    assert steps(grants) == [(3, ClockStep.PROCESS, 2.0, 1)]  # the reply, counted from its rejoining
-
-
-def test_a_ue_started_again_before_it_was_found_dead_replaces_its_previous_process():
-    s, grants = joined()
-    grants = _started(s, grants)
-    grants = s.report(4, ask(grants[0][1].turn, sent=[(3, 1)]))
-    assert steps(grants) == [(3, ClockStep.PROCESS, 1.0, 1)]  # granted to UE 3's old process, which is dead
-    grants = s.report(3, ask(0))  # its new process joins before the watchdog fired
-    assert steps(grants) == [(3, ClockStep.START, 1.0, 0)] and s.active == 3
+    # its agent started again joins with turn 0: refused (ABORT naming itself, at turn 0) ...
+    assert s.report(3, ask(0)) == [(3, ClockGrant(0, ClockStep.ABORT, 2.0, 3))]
+    # ... and the run goes on without it, the turn UE 4's as before
+    assert s.active == 4 and s.dead == {3} and s.ended is None
+    grants = s.report(4, ask(grants[0][1].turn, timer=3.0))
+    assert steps(grants) == [(4, ClockStep.TIMER, 3.0, 0)]
+    # a new process before the old one was found dead: refused too, the old one's turn kept
+    assert s.report(4, ask(0)) == [(4, ClockGrant(0, ClockStep.ABORT, 3.0, 4))] and s.active == 4

@@ -74,7 +74,7 @@ class Schedule:
         self.sent_to = [0] * n  # messages of the run sent to each node, in all
         self.consumed = [0] * n  # ... and handed to it by its turns so far
         self.joined: set[int] = set()
-        self.dead: set[int] = set()  # UEs dropped as silent: out of the schedule until they join again
+        self.dead: set[int] = set()  # UEs dropped as silent: out of the schedule for the rest of the run
         self.ready: dict[int, None] = {}  # nodes a message reached, first in first out (LocalNet's _Ready)
         self.steps: deque = deque((i, ClockStep.START) for i in starters)  # each UE's start, as simulate's
         self.active: int | None = None
@@ -84,8 +84,12 @@ class Schedule:
     def report(self, index: int, ask: ClockAsk) -> list[tuple[int, ClockGrant]]:
         if self.ended is not None:
             return [(index, ClockGrant(ask.turn, self.ended, self.now, 0))]
-        if ask.turn == 0 and self.turns and index >= 2:  # a UE's agent started again mid-run
-            return self.rejoin(index, ask)
+        if ask.turn == 0 and self.turns and index >= 2:
+            # a UE's agent started again mid-run: refused (ABORT naming itself, at turn 0). Taking
+            # it back at the current instant works for the schedule, but the controller's answer to
+            # a UE that returns under the shared clock was seen to leave the others' requests
+            # unanswered (joint: the joint adaptation aborted, the run stuck), so not yet.
+            return [(index, ClockGrant(0, ClockStep.ABORT, self.now, index))]
         if ask.turn == 0:  # joining
             self.joined.add(index)
             self._note(index, ask)
@@ -126,19 +130,6 @@ class Schedule:
             return False
         self.active = None
         return True
-
-    def rejoin(self, index: int, ask: ClockAsk) -> list[tuple[int, ClockGrant]]:
-        """UE ``index``'s agent started again (it resumes its run directory): it takes part from the
-        current virtual instant, its START step next. If it was not dropped yet, its previous
-        process is dead all the same (a new one holds its address). Its new link counts from zero."""
-        if index not in self.dead:
-            self._forget(index)
-        self.dead.discard(index)
-        self.joined.add(index)
-        self._note(index, ask)
-        self.sent_to[index] = self.consumed[index] = 0
-        self.steps.append((index, ClockStep.START))
-        return self._next() if self.active is None else []
 
     def _note(self, index: int, ask: ClockAsk) -> None:
         self.timers[index] = None if math.isnan(ask.timer_s) else ask.timer_s

@@ -14,7 +14,7 @@ an emulator silent for ``silent_s`` stops it with one line (exit 1). The emulato
 when the turn it granted is not reported within ``silent_s``, or when it waits without a datagram
 (its Hellos) for as long: it is dropped from the schedule and the run goes on (the controller's
 watchdog of it, on the virtual clock, counts it out as in simulate); its agent started again
-rejoins. A silent controller, or a daemon stopped with an error, ends the run: every other daemon is
+is refused (one line, exit 2). A silent controller, or a daemon stopped with an error, ends the run: every other daemon is
 told (``ClockStep.ABORT``), a UE stops with one line naming it (exit 1), the controller and the
 emulator log it and keep serving status. Waiting for the others to join has no deadline while the
 emulator answers (a daemon serving a run waits for its peers, as the controller waits for a UE).
@@ -24,20 +24,24 @@ from __future__ import annotations
 
 import math
 
-from ris_core.errors import DeviceError
+from ris_core.errors import ConfigError, DeviceError
 from ris_core.net.endpoint import RequestReceived
 from ris_core.net.protocol import ClockAsk, ClockStep, Hello, HelloReply, Role
 from ris_core.node.vclock import ClockedLink, Schedule, participant
 from ris_core.shell.interpreter import Interpreter
 from ris_core.shell.sockets import read_datagram
 
-__all__ = ["ClockedInterpreter", "ClockStopped", "NAMES", "clocked_link", "clocked_interpreter"]
+__all__ = ["ClockedInterpreter", "ClockRefused", "ClockStopped", "NAMES", "clocked_link", "clocked_interpreter"]
 
 NAMES = {0: "the channel-emulator", 1: "the ris-controller"}
 
 
 class ClockStopped(DeviceError):
     """The shared virtual clock stopped: a daemon of the run fell silent (exit 1)."""
+
+
+class ClockRefused(ConfigError):
+    """A UE's agent started again while the run it was dropped from goes on (exit 2)."""
 
 
 def _name(index: int, ues=()) -> str:
@@ -252,9 +256,14 @@ class ClockedInterpreter(Interpreter):
     def _stop_clock(self, grant) -> None:
         self._ended = True
         self._disarm()
+        if grant.step is ClockStep.ABORT and grant.expect == self.index and self._turn == 0:
+            self._fatal(ClockRefused("the run under the shared virtual clock is under way without this UE (dropped "
+                                     "as dead, or still held by its previous process); a UE cannot rejoin it: "
+                                     "restart the channel-emulator and the ris-controller for a new run"))
+            return
         if grant.step is ClockStep.ABORT and grant.expect == self.index:  # this one was dropped as dead
             self._fatal(ClockStopped(f"the virtual clock went on without this ue-agent: it did not report its turn "
-                                     f"for {self.silent_s:g} s (network.peer_timeout_s); start it again to rejoin"))
+                                     f"for {self.silent_s:g} s (network.peer_timeout_s)"))
             return
         if grant.step is ClockStep.ABORT:
             who = "no daemon had a timer or a message (stuck)" if grant.expect >= 2 + len(self.ues) else \
