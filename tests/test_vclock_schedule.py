@@ -104,6 +104,19 @@ def test_no_timer_and_no_message_is_a_stuck_run_not_a_hang():
     assert all(g.step is ClockStep.ABORT and g.expect == 3 for _, g in grants) and len(grants) == 3
 
 
+def test_a_run_whose_clock_passes_its_horizon_is_stopped_as_stuck_not_left_spinning():
+    s = Schedule(3, [2], horizon_s=100.0)
+    for i in range(3):
+        grants = s.report(i, ask(0))
+    (i, g), = grants
+    grants = s.report(2, ask(g.turn, timer=50.0))  # a timer before the horizon: it fires
+    assert steps(grants) == [(2, ClockStep.TIMER, 50.0, 0)]
+    (i, g), = grants
+    grants = s.report(2, ask(g.turn, timer=150.0))  # the next one is past it: the run stops
+    assert all(g.step is ClockStep.ABORT and g.expect == 3 and g.now_s == 50.0 for _, g in grants)
+    assert len(grants) == 3 and s.ended is ClockStep.ABORT
+
+
 class _Inner:
     def __init__(self):
         self.events, self.sent = deque(), []

@@ -65,8 +65,13 @@ class Schedule:
     other processes: :meth:`report` takes a node's :class:`ClockAsk` and returns the grants to
     send, ``(index, ClockGrant)``, one turn at a time (or every node's at the end)."""
 
-    def __init__(self, n: int, starters: list[int]) -> None:
+    def __init__(self, n: int, starters: list[int], horizon_s: float = math.inf) -> None:
         self.n = n
+        # a run whose clock passes this with UEs still running is stopped as stuck (in one line,
+        # as a run with no event and no timer): a turn that never ends, with a timer that keeps the
+        # clock going, would otherwise spin a core for ever (seen once: time_shared, a UE killed
+        # while the controller adapted in its slot, the clock at 18,000 s)
+        self.horizon_s = horizon_s
         self.now = 0.0
         self.turn = 0
         self.timers: list[float | None] = [None] * n
@@ -158,7 +163,7 @@ class Schedule:
                 self.ended = ClockStep.END
                 return [(i, ClockGrant(self.turn, ClockStep.END, self.now, self.sent_to[i])) for i in range(self.n)]
             due = [t for t in self.timers if t is not None]
-            if not due:
+            if not due or min(due) > self.horizon_s:
                 self.ended = ClockStep.ABORT  # stuck, as LocalNet's RuntimeError: no event and no timer
                 return [(i, ClockGrant(self.turn, ClockStep.ABORT, self.now, self.n)) for i in range(self.n)]
             self.now = max(self.now, min(due))

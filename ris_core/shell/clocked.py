@@ -266,7 +266,8 @@ class ClockedInterpreter(Interpreter):
                                      f"for {self.silent_s:g} s (network.peer_timeout_s)"))
             return
         if grant.step is ClockStep.ABORT:
-            who = "no daemon had a timer or a message (stuck)" if grant.expect >= 2 + len(self.ues) else \
+            who = "no daemon had a timer or a message before the clock's horizon (stuck)" \
+                if grant.expect >= 2 + len(self.ues) else \
                 f"{_name(grant.expect, self.ues)} fell silent or stopped with an error"
             if self.index >= 2:  # a UE's scan cannot go on: one line, exit 1
                 self._fatal(ClockStopped(f"the virtual clock stopped the run: {who}"))
@@ -345,8 +346,15 @@ def clocked_interpreter(cfg, net, node, sock, handlers, *, name: str, index: int
     """The daemon's interpreter: a :class:`ClockedInterpreter` when its node's link is clocked."""
     if not isinstance(node.link, ClockedLink):
         return Interpreter(node, sock, handlers, name=name)
+    from ris_core.model.ues import ue_specs
+
     ids = [str(u["id"]) for u in cfg["ues"]]
-    schedule = Schedule(2 + len(ids), [2 + i for i in range(len(ids))]) if index == 0 else None
+    # ten times the longest path, and ten minutes more: far past any run's end (a time-shared
+    # UE's last adaptation can outlast its path by N frames of max_trials trials), reached only
+    # by a run that does not end
+    longest_s = max(s["trajectory"].duration_s for s in ue_specs(cfg))
+    schedule = Schedule(2 + len(ids), [2 + i for i in range(len(ids))], horizon_s=10.0 * longest_s + 600.0) \
+        if index == 0 else None
     emulator = None if index == 0 else tuple(net.peers["emulator"])
     node.link.schedule = schedule
     return ClockedInterpreter(node, sock, handlers, name=name, index=index, silent_s=net.peer_timeout_s,
