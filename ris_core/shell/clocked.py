@@ -156,28 +156,14 @@ class ClockedInterpreter(Interpreter):
             node.process(now)
         self.pump()
 
-    def pump(self) -> None:
-        if self._pumping or self._closed:
-            return
-        self._pumping = True
-        node = self.node
-        try:
-            while True:
-                self._send(node.datagrams_to_send(self.virtual_s))
-                cmd = node.next_command()
-                if cmd is None:
-                    break
-                self._carry_out(cmd)
-        finally:
-            self._pumping = False
-        if node.stopped is not None and (self._ended or node.stopped[1] is not None):
-            self.error = node.stopped[1]
-            self._done.set()
+    def _may_end(self) -> bool:
+        # a node that ended its run still answers its turns until the clock ends; an error ends it at once
+        return self._ended or self.node.stopped[1] is not None
+
+    def _pumped(self) -> None:
+        # the node's timers are the schedule's: reported with the turn, not armed on the loop
         if self._in_turn and not self._tasks:
             self._finish_turn()
-
-    def _arm_timer(self) -> None:
-        pass  # the node's timers are the schedule's: reported, not armed
 
     def _finish_turn(self) -> None:
         self._in_turn = False

@@ -134,16 +134,25 @@ class Interpreter:
         node = self.node
         try:
             while True:
-                self._send(node.datagrams_to_send(self._loop.time()))
+                self._send(node.datagrams_to_send(self.now()))
                 cmd = node.next_command()
                 if cmd is None:
                     break
                 self._carry_out(cmd)
         finally:
             self._pumping = False
-        if node.stopped is not None:
+        if node.stopped is not None and self._may_end():
             self.error = node.stopped[1]
             self._done.set()
+        self._pumped()
+
+    # what a shell on another clock (ris_core.shell.clocked) changes of the pump
+    def _may_end(self) -> bool:
+        """Whether a stopped node ends the daemon now (the wall clock: at once)."""
+        return True
+
+    def _pumped(self) -> None:
+        """After the node had its say: move the one timer to its next deadline."""
         self._arm_timer()
 
     def _send(self, datagrams) -> None:
