@@ -68,9 +68,9 @@ class Schedule:
     def __init__(self, n: int, starters: list[int], horizon_s: float = math.inf) -> None:
         self.n = n
         # a run whose clock passes this with UEs still running is stopped as stuck (in one line,
-        # as a run with no event and no timer): a turn that never ends, with a timer that keeps the
-        # clock going, would otherwise spin a core for ever (seen once: time_shared, a UE killed
-        # while the controller adapted in its slot, the clock at 18,000 s)
+        # as a run with no event and no timer): nodes that wait on each other while a timer keeps
+        # the clock going would otherwise spin a core for ever (seen once, with a UE dropped from
+        # the schedule mid-adaptation under time_shared: the clock at 18,000 s)
         self.horizon_s = horizon_s
         self.now = 0.0
         self.turn = 0
@@ -79,7 +79,6 @@ class Schedule:
         self.sent_to = [0] * n  # messages of the run sent to each node, in all
         self.consumed = [0] * n  # ... and handed to it by its turns so far
         self.joined: set[int] = set()
-        self.dead: set[int] = set()  # UEs dropped as silent: out of the schedule for the rest of the run
         self.ready: dict[int, None] = {}  # nodes a message reached, first in first out (LocalNet's _Ready)
         self.steps: deque = deque((i, ClockStep.START) for i in starters)  # each UE's start, as simulate's
         self.active: int | None = None
@@ -89,20 +88,12 @@ class Schedule:
     def report(self, index: int, ask: ClockAsk) -> list[tuple[int, ClockGrant]]:
         if self.ended is not None:
             return [(index, ClockGrant(ask.turn, self.ended, self.now, 0))]
-        if ask.turn == 0 and self.turns and index >= 2:
-            # a UE's agent started again mid-run: refused (ABORT naming itself, at turn 0). Taking
-            # it back at the current instant works for the schedule, but the controller's answer to
-            # a UE that returns under the shared clock was seen to leave the others' requests
-            # unanswered (joint: the joint adaptation aborted, the run stuck), so not yet.
-            return [(index, ClockGrant(0, ClockStep.ABORT, self.now, index))]
         if ask.turn == 0:  # joining
             self.joined.add(index)
             self._note(index, ask)
             if self.active is None and len(self.joined) == self.n:
                 return self._next()
             return []
-        if index in self.dead:  # dropped while it was slow, not dead: it is told (ABORT naming itself)
-            return [(index, ClockGrant(ask.turn, ClockStep.ABORT, self.now, index))]
         if index != self.active or ask.turn != self.turn:
             return []  # not the turn granted (a daemon that restarted): its next ask is answered
         self._note(index, ask)
@@ -116,31 +107,11 @@ class Schedule:
         self.ended = ClockStep.ABORT
         return [(i, ClockGrant(self.turn, ClockStep.ABORT, self.now, silent)) for i in range(self.n) if i != silent]
 
-    def drop(self, index: int) -> list[tuple[int, ClockGrant]]:
-        """UE ``index`` is dead (silent for the wall-clock timeout): the run goes on without it, as
-        ``simulate``'s with a UE that stopped answering. Its timers are gone and what is sent to it
-        is owed to nobody; the controller's watchdog of it (a timer of the controller's, so of the
-        virtual clock) then counts it out. The grants to send (the next turn, if it held this one)."""
-        if not self._forget(index):
-            return []
-        return self._next()
-
-    def _forget(self, index: int) -> bool:
-        self.dead.add(index)
-        self.timers[index] = None
-        self.stopped[index] = True  # for the end of the run, which waits for the UEs alive only
-        self.ready.pop(index, None)
-        self.steps = deque(s for s in self.steps if s[0] != index)
-        if self.active != index:
-            return False
-        self.active = None
-        return True
-
     def _note(self, index: int, ask: ClockAsk) -> None:
         self.timers[index] = None if math.isnan(ask.timer_s) else ask.timer_s
         self.stopped[index] = bool(ask.stopped)
         for to, count in ask.sent:
-            if 0 <= to < self.n and count and to not in self.dead:
+            if 0 <= to < self.n and count:
                 self.sent_to[to] += count
                 self.ready.setdefault(to, None)
 
@@ -196,17 +167,6 @@ class ClockedLink:
         self.handed = 0  # ... and released to the node
         self.sent: dict[int, int] = {}  # this turn's: peer index -> messages, in first-send order
         self.outside = False  # an event to serve at once (a tool's StatusRequest)
-        self.schedule: Schedule | None = None  # at the emulator: the run's, shown in its status
-
-    @property
-    def counters(self) -> dict:
-        """The endpoint's counters; at the emulator with the schedule's: its turns, the daemon
-        holding the turn (-1: none) and the UEs dropped as dead."""
-        s = self.schedule
-        if s is None:
-            return self._inner.counters
-        return {**self._inner.counters, "clock_turns": s.turns, "clock_active": -1 if s.active is None else s.active,
-                "clock_dropped": len(s.dead)}
 
     def __getattr__(self, name):
         return getattr(self._inner, name)
