@@ -107,6 +107,9 @@ def _become(req: dict, fds: list[int], close: list) -> None:
             importlib.reload(site)  # tests/cpu_site: this process counts itself, as a started one would
         import runpy
 
+        # as `python -m` runs it: the module itself not imported yet (what it imports is, and that
+        # is the saving), so runpy runs it as __main__ with no "found in sys.modules" warning
+        sys.modules.pop(req["module"], None)
         try:
             runpy.run_module(req["module"], run_name="__main__", alter_sys=True)
             code = 0
