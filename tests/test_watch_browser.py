@@ -266,6 +266,10 @@ def test_view_shows_the_ue_moving_along_its_path_in_a_continuous_scan(tmp_path, 
         assert _ue_xy(page) == (round(final["ue_x_m"], 4), round(final["ue_y_m"], 4))
         # every cell of the path got a power as the UE passed
         assert page.locator("#map rect.cell:not(.empty)").count() == final["positions_recorded"] > 0
+        # the page polls the state: the marker can be at the path's end a poll before the last
+        # samples are counted, so the count is waited for (a deadline, not a duration), then checked
+        page.wait_for_function("(n) => Number(document.querySelector('#c-samples').dataset.value) === n",
+                               arg=final["samples_recorded"], timeout=30_000)
         assert int(page.get_attribute("#c-samples", "data-value")) == final["samples_recorded"] > 0
     with Watch(str(out), log=tmp_path / "replay.log") as replay:
         page.goto(replay.url)
