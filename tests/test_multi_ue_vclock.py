@@ -35,13 +35,17 @@ def _simulated(tmp_path, cfg) -> list[dict]:
     return [r for r in _rows(tmp_path / "sim" / "timeline.csv") if r["strategy"] == alg]
 
 
+def _start_all(d, tmp_path, names) -> None:
+    d.start("emulator")
+    d.start("controller")
+    for ue, name in names.items():
+        d.start(name, "--ue", ue, "--out", str(tmp_path / ue))
+
+
 def _daemon_rows(tmp_path, path, cfg) -> dict[str, list[dict]]:
     names = _names(cfg)
     with DaemonSet(path, tmp_path / "logs") as d:
-        d.start("emulator")
-        d.start("controller")
-        for ue, name in names.items():
-            d.start(name, "--ue", ue, "--out", str(tmp_path / ue))
+        _start_all(d, tmp_path, names)
         codes = {ue: d.wait(name, 120) for ue, name in names.items()}
     logs = {ue: (tmp_path / "logs" / f"{name}.log").read_text() for ue, name in names.items()}
     assert codes == dict.fromkeys(names, 0), logs
@@ -72,10 +76,7 @@ def test_a_ue_agent_killed_under_the_virtual_clock_stops_the_run_in_one_line_and
     simulated = _simulated(tmp_path, cfg)
     names = _names(cfg)
     with DaemonSet(path, tmp_path / "logs") as d:
-        d.start("emulator")
-        d.start("controller")
-        for ue, name in names.items():
-            d.start(name, "--ue", ue, "--out", str(tmp_path / ue))
+        _start_all(d, tmp_path, names)
         # a tool's StatusRequest is answered at once, outside the turns: kill hand once the UEs adapt
         wait_for(lambda: status(path, ("controller",))["controller"].get("trials", 0) > 0, 60, "the first trials")
         d.kill("ue_hand")
@@ -84,7 +85,13 @@ def test_a_ue_agent_killed_under_the_virtual_clock_stops_the_run_in_one_line_and
     assert codes == {"agv1": 1, "agv2": 1}
     for ue in ("agv1", "agv2"):
         log = (tmp_path / "logs" / f"ue_{ue}.log").read_text()
-        assert "the virtual clock stopped the run: the ue-agent of hand" in log and "Traceback" not in log
+        # one line naming the dead one; or, killed in the instant between its turn's datagrams and
+        # its report, the message it sent is one the grants do not count and the run ends stuck
+        # (docs/reliability.md): one line either way, never a hang
+        (line,) = [x for x in log.splitlines() if x.startswith("ue-agent: error:")]
+        assert line.startswith("ue-agent: error: the virtual clock stopped the run: ") and (
+            "the ue-agent of hand fell silent" in line or line.endswith("(stuck)")), line
+        assert "Traceback" not in log
         mine, theirs = _rows(tmp_path / ue / "timeline.csv"), [r for r in simulated if r["ue_id"] == ue]
         assert 0 < len(mine) < len(theirs) and mine == theirs[:len(mine)]  # simulate's rows, up to the kill
     assert "virtual_clock_silent" in (tmp_path / "logs" / "emulator.log").read_text()
