@@ -22,7 +22,7 @@ import sys
 from ris_core.net.protocol import Role
 from ris_core.records.rundir import experiment_digests
 from ris_core.shell.daemon import Network, common_arguments, run_daemon, running_loop_name
-from ris_core.shell.clocked import ClockedInterpreter, clocked_interpreter, clocked_link
+from ris_core.shell.clocked import clocked_interpreter, clocked_link
 from ris_core.shell.sockets import bind_socket
 from ris_core.shell.telemetry_link import telemetry_link
 from ris_core.log import get_logger
@@ -56,11 +56,7 @@ async def serve(args, cfg, stop: asyncio.Event, *, ready=None) -> int:
              impairments=core.model.impairments.any, event_loop=running_loop_name())
     print(f"channel-emulator listening on {host}:{port}", file=sys.stderr, flush=True)
     try:
-        if isinstance(shell, ClockedInterpreter):  # the shared clock: no greeting, as in simulate; the UEs start it
-            shell.join()
-        else:
-            node.start(shell.now())
-            shell.kick()
+        shell.begin(node.start)  # on the shared clock, as in simulate (ris_core/shell/clocked.py)
         await shell.wait(stop)
     finally:
         if telemetry is not None:

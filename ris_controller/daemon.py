@@ -25,7 +25,7 @@ from ris_core.records.results import RecordError, write_json_atomic
 from ris_core.model.signal_model import layout_from_config
 from ris_core.records.rundir import experiment_digests
 from ris_core.shell.daemon import Network, common_arguments, run_daemon, running_loop_name
-from ris_core.shell.clocked import ClockedInterpreter, clocked_interpreter, clocked_link
+from ris_core.shell.clocked import clocked_interpreter, clocked_link
 from ris_core.shell.sockets import bind_socket
 from ris_core.shell.telemetry_link import telemetry_link
 
@@ -110,13 +110,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
              elements=layout.num_elements, boot_id=node.link.boot_id, event_loop=running_loop_name())
     print(f"ris-controller listening on {host}:{port}", file=sys.stderr, flush=True)
     try:
-        if isinstance(shell, ClockedInterpreter):
-            # under the shared clock (several UEs, emulated) as in simulate: no start of its own, the
-            # UEs' StartRun shows the run's configuration
-            shell.join()
-        else:
-            node.start(shell.now())
-            shell.kick()
+        shell.begin(node.start)  # on the shared clock, as in simulate (ris_core/shell/clocked.py)
         await shell.wait(stop)
     finally:
         if telemetry is not None:

@@ -50,7 +50,7 @@ from ris_core.records.recorder import RunRecorder
 from ris_core.records.rundir import experiment_digests
 from ris_core.records.summary import format_summary
 from ris_core.shell.daemon import Network, common_arguments, run_daemon, running_loop_name
-from ris_core.shell.clocked import ClockedInterpreter, clocked_interpreter, clocked_link
+from ris_core.shell.clocked import clocked_interpreter, clocked_link
 from ris_core.shell.telemetry_link import recorded_positions, telemetry_link
 
 from . import core as ue
@@ -187,11 +187,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
             print(f"ue-agent: P_TS = {threshold:g} dBm, the first of experiment.thresholds_dbm in {source_of(cfg)} "
                   "(--threshold-dbm not given)", file=sys.stderr, flush=True)
         print(f"ue-agent listening on {host}:{port}", file=sys.stderr, flush=True)
-        if isinstance(shell, ClockedInterpreter):  # the shared virtual clock: it starts at its first turn
-            shell.join(node.start)
-        else:
-            node.start(shell.now())
-            shell.kick()
+        shell.begin(node.start)  # on the shared clock, as in simulate (ris_core/shell/clocked.py)
         waiters = [asyncio.ensure_future(shell.wait(stop))]
         if recorder.failed is not None:  # a group that could not be written (the timer's): exit 74
             waiters.append(asyncio.ensure_future(recorder.failed.wait()))

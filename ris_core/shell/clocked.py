@@ -68,6 +68,12 @@ class ClockedInterpreter(Interpreter):
     def now(self) -> float:
         return self.virtual_s
 
+    def begin(self, start) -> None:
+        """Under the shared clock the run starts as in simulate: each UE's ``start`` is its first
+        turn; the emulator and the controller have no start of their own (the UEs' StartRun shows
+        the run's configuration)."""
+        self.join(start if self.index >= 2 else None)
+
     def join(self, start=None) -> None:
         """Ask for the first turn; ``start(now)`` is the node's START step (a UE's)."""
         self._start = start

@@ -93,6 +93,11 @@ class Interpreter:
     def now(self) -> float:
         return self._loop.time()
 
+    def begin(self, start) -> None:
+        """The node's start, ``start(now)``, then the first pump."""
+        start(self.now())
+        self.kick()
+
     def kick(self) -> None:
         """Pump after the node was driven from outside (e.g. its start)."""
         self.pump()
