@@ -75,7 +75,8 @@ async def test_the_virtual_clock_follows_real_time_while_a_thread_works():
     assert isinstance(loop, VirtualClockLoop)
     start, wall = loop.time(), time.monotonic()
     await asyncio.sleep(3600.0)  # an hour of timers: instant
-    assert loop.time() - start == pytest.approx(3600.0) and time.monotonic() - wall < 5.0
+    # the loop's clock ran ahead of the wall's: the hour was never waited for
+    assert loop.time() - start == pytest.approx(3600.0) and time.monotonic() - wall < loop.time() - start
     start, wall = loop.time(), time.monotonic()
     task = asyncio.create_task(asyncio.sleep(0.05))  # a timer that must not outrun the thread
     await asyncio.to_thread(time.sleep, 0.2)

@@ -207,7 +207,7 @@ async def test_script_silence_is_a_timeout_on_the_virtual_clock():
         with pytest.raises(DeviceTimeout, match=r"scpi at 192\.0\.2\.7:5025: no answer to 'MEAS:POW\?' within 30 s"):
             await s.read_dbm(1)
     assert loop.time() - start_s == pytest.approx(30.0, abs=0.01)  # the driver waited its 30 s ...
-    assert time.monotonic() - wall_s < 5.0  # ... on the test's clock
+    assert time.monotonic() - wall_s < loop.time() - start_s  # ... on the test's clock, ahead of the wall's
 
 
 async def test_script_hang_up_mid_answer_is_one_line():

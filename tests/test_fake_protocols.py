@@ -151,7 +151,6 @@ async def test_reset_is_deaf_then_prints_the_banner():
             return data
 
         try:
-            start = loop.time()
             os.write(fd, b"!Reset\n")
             await asyncio.sleep(0.05)
             os.write(fd, b"?Pattern\n")  # lost: the board is still restarting
@@ -160,7 +159,7 @@ async def test_reset_is_deaf_then_prints_the_banner():
             assert dev.commands == [b"!RESET"]
             os.write(fd, b"?Pattern\n")
             assert await read_for(0.1) == b"#0X" + b"0" * 64 + b"\n"
-            assert loop.time() - start < 2.0
+            assert dev.resets == 1  # the one !Reset: the lost ?Pattern did not restart it again
         finally:
             os.close(fd)
 

@@ -62,13 +62,13 @@ async def test_ue_silent_mid_adaptation_aborts_and_restores_the_kept_configurati
             assert isinstance(reply, TrialReady) and reply.trial == 1
             emu, ctl = await show()
             assert ctl["state"] == "adapting"
+            assert ctl["ue_timeouts"] == 0  # not at once: the trial is under way before the watchdog acts
             assert emu["configuration"] != kept_before  # trial 1's candidate is shown
             # ... and the UE says nothing more
             deadline = started + 30.0  # a polling deadline: a controller that waits forever fails here
             while (await show())[1]["state"] == "adapting":
                 assert time.monotonic() < deadline, "the controller waits for a silent UE forever"
                 await asyncio.sleep(0.05)
-            assert time.monotonic() - started >= 0.25  # not at once
             emu, ctl = await show()
             assert ctl["ue_timeouts"] == 1 and ctl["aborted"] == 1 and ctl["trials"] == 1
             assert ctl["kept"] == kept_before  # no bit arrived: nothing was kept

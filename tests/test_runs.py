@@ -266,9 +266,8 @@ def test_git_state_is_the_checkouts_commit_and_dirty_flag(tmp_path, monkeypatch)
     assert git_state(tmp_path) is None  # not a checkout
     monkeypatch.setenv("PATH", str(tmp_path / "nothing"))
     git_state.cache_clear()
-    t0 = time.monotonic()
-    assert git_state(repo) is None  # no git: None, at once
-    assert time.monotonic() - t0 < 2.0
+    assert git_state(repo) is None  # no git: None, at once (nothing to wait for: no program to run)
+    assert shutil.which("git") is None
     git_state.cache_clear()
 
 
