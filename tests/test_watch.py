@@ -99,8 +99,9 @@ def test_watch_serves_a_running_scan_state_and_metrics_then_replays_it(tmp_path)
             assert daemons.wait("ue_agent", 120) == 0
         finally:
             watch.proc.send_signal(signal.SIGCONT)
-        wait_for(lambda: watch.state()["run"]["status"] == "finished", "the agent's last batch", 60)
-        final = watch.state()
+        # the agent's last batch, and the controller's after it (each daemon sends on its own timer)
+        final = wait_for(lambda: (st := watch.state())["run"]["status"] == "finished"
+                         and st["peers"]["controller"]["state"] == "idle" and st, "the last batches", 60)
         metrics = {f.name: f for f in text_string_to_metric_families(watch.get("metrics").decode())}
     assert len(set(seen)) >= 3 and seen == sorted(seen)  # the position index grows while it scans
     # under trial: one of Algorithm 1's subgroups (a lattice line, 13 elements at most), never a
@@ -225,8 +226,9 @@ def test_watch_follows_a_moving_ue_along_its_path_then_replays_it(tmp_path):
                 seen.append(st)
             time.sleep(0.1)
         assert daemons.wait("ue_agent", 120) == 0
-        wait_for(lambda: watch.state()["run"]["status"] == "finished", "the agent's last batch", 60)
-        final = watch.state()
+        # the agent's last batch, and the controller's after it (each daemon sends on its own timer)
+        final = wait_for(lambda: (st := watch.state())["run"]["status"] == "finished"
+                         and st["peers"]["controller"]["state"] == "idle" and st, "the last batches", 60)
     assert final["scan_mode"] == "continuous" and final["mode"] == "live"
     assert len(seen) >= 10, "the view saw too little of a 9 s scan"
     # the UE moves, and always stays on its path (within a cm of the segments between waypoints)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from watch_harness import Watch, live_scan, monitored_config
+from watch_harness import Watch, live_scan, monitored_config, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM = os.environ.get("RIS_TESTBED_CHROMIUM", "/usr/bin/chromium")
@@ -105,6 +105,21 @@ def _wait_positions(page, watch, out: Path, n: int) -> None:
                              f"{st['counters']}; results.csv {rows} rows") from None
 
 
+def _settled_state(watch, out: Path) -> dict:
+    """/api/state once the controller's last batch has reached the watch: the UE's batches can
+    arrive before it (each daemon sends every telemetry interval), and a state read in between
+    shows the last trial's configuration, which the page then draws over as it polls on."""
+    kept = json.loads((out / "kept.json").read_text())["kept"]
+    try:
+        return wait_for(lambda: (st := watch.state())["element_states"] == kept
+                        and st["peers"]["controller"]["state"] == "idle" and st, "the controller idle", 30)
+    except AssertionError:
+        st = watch.state()
+        raise AssertionError(f"the watch shows controller {st['peers']['controller']['state']!r} and "
+                             f"{sum(a != b for a, b in zip(st['element_states'], kept))} element(s) "
+                             f"unlike kept.json's, 30 s after the run") from None
+
+
 def _positions(page) -> int:
     return int(page.get_attribute("#c-positions", "data-value"))
 
@@ -167,15 +182,13 @@ def test_live_view_follows_a_running_scan_in_chromium_and_replays_it(tmp_path, b
         assert daemons.wait("ue_agent", 180) == 0
         # scan over, controller idle: the page shows exactly /api/state's element states
         _wait_positions(page, watch, out, n)
-        final = watch.state()
+        final = _settled_state(watch, out)
         _wait_states(page, final["element_states"])
         assert final["element_states"] == json.loads((out / "kept.json").read_text())["kept"]
         # a normal end: finished, not a silent UE; no rate; the run named in the header
         page.wait_for_function("() => document.querySelector('#mode').textContent === 'finished'", timeout=30_000)
         # past the time a daemon not heard from is shown silent, and the page redrawn since
         from ris_testbed.watch.state import PEER_SILENT_S
-        from watch_harness import wait_for
-
         wait_for(lambda: watch.state()["peers"]["ue_agent"]["age_s"] > PEER_SILENT_S, "the exited ue-agent unheard", 30)
         seen = int(page.get_attribute("body", "data-updates"))
         page.wait_for_function("n => Number(document.body.dataset.updates) >= n", arg=seen + 2, timeout=30_000)
@@ -223,7 +236,7 @@ def test_view_draws_a_rectangular_board_with_four_states(tmp_path, browser_page)
         assert page.locator("#ris rect[data-element]").count() == 64  # squares on a rectangular lattice
         assert daemons.wait("ue_agent", 120) == 0
         _wait_positions(page, watch, out, 12)
-        states = watch.state()["element_states"]
+        states = _settled_state(watch, out)["element_states"]
         _wait_states(page, states)
         assert len(set(states)) > 2
         colours = page.eval_on_selector_all("#ris [data-element]", "els => els.map(e => e.style.fill)")
