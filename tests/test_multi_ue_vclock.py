@@ -5,6 +5,9 @@ for row, in both sharing modes (ris_core/node/vclock.py)."""
 from __future__ import annotations
 
 import csv
+import json
+import math
+import signal
 
 import pytest
 
@@ -35,17 +38,13 @@ def _simulated(tmp_path, cfg) -> list[dict]:
     return [r for r in _rows(tmp_path / "sim" / "timeline.csv") if r["strategy"] == alg]
 
 
-def _start_all(d, tmp_path, names) -> None:
-    d.start("emulator")
-    d.start("controller")
-    for ue, name in names.items():
-        d.start(name, "--ue", ue, "--out", str(tmp_path / ue))
-
-
 def _daemon_rows(tmp_path, path, cfg) -> dict[str, list[dict]]:
     names = _names(cfg)
     with DaemonSet(path, tmp_path / "logs") as d:
-        _start_all(d, tmp_path, names)
+        d.start("emulator")
+        d.start("controller")
+        for ue, name in names.items():
+            d.start(name, "--ue", ue, "--out", str(tmp_path / ue))
         codes = {ue: d.wait(name, 120) for ue, name in names.items()}
     logs = {ue: (tmp_path / "logs" / f"{name}.log").read_text() for ue, name in names.items()}
     assert codes == dict.fromkeys(names, 0), logs
@@ -65,36 +64,97 @@ def test_three_ue_agents_on_the_emulated_clock_write_simulates_rows(tmp_path, sh
                                 else (len(mine), len(theirs)))
 
 
-def test_a_ue_agent_killed_under_the_virtual_clock_stops_the_run_in_one_line_and_keeps_the_rows(tmp_path):
-    """A daemon that dies does not hang the others: the emulator's watchdog (network.peer_timeout_s
-    of wall time) tells every other daemon; each UE stops with one line naming the dead one (exit
-    1), with the rows it recorded, simulate's up to then; the controller and the emulator go on."""
-    path, cfg = multi_config(tmp_path, sharing="joint", clock="emulated", share=1.0)
-    doc = load_config(path)
-    doc["network"]["peer_timeout_s"] = 3.0  # of wall time: a loaded machine is not a dead daemon
-    path = run_config({k: v for k, v in doc.items()}, tmp_path / "run.yaml")
+def _kill_config(tmp_path, sharing: str, peer_timeout_s: float = 8.0):
+    """Full paths; 8 s of wall time for a turn before a UE counts as dead (a loaded machine is not a
+    dead daemon, and agv1 is held while a killed agent starts again); the controller's per-UE
+    watchdog at 0.5 s of virtual time, within the paths."""
+    path, cfg = multi_config(tmp_path, sharing=sharing, clock="emulated", share=1.0)
+    doc = {k: v for k, v in load_config(path).items()}
+    doc["network"]["peer_timeout_s"] = peer_timeout_s
+    doc["controller"]["ue_timeout_s"] = 0.5
+    path = run_config(doc, tmp_path / "run.yaml")
+    return path, load_config(path)
+
+
+def _dropped_at(tmp_path) -> float:
+    """The virtual instant the emulator dropped the dead UE (its virtual_clock_dropped line)."""
+    for line in (tmp_path / "logs" / "emulator.log").read_text().splitlines():
+        if "virtual_clock_dropped" in line:
+            return float(json.loads(line)["now_s"])
+    raise AssertionError("no virtual_clock_dropped line in the emulator's log")
+
+
+def _well_formed(rows: list[dict], ue: str) -> None:
+    assert rows and all(tuple(r) == MULTI_TIMELINE_COLUMNS and r["ue_id"] == ue for r in rows)
+    times = [float(r["t_s"]) for r in rows]
+    assert times == sorted(times) and all(math.isfinite(float(r["power_dbm"])) for r in rows)
+
+
+def _start_all(d, tmp_path, names) -> None:
+    d.start("emulator")
+    d.start("controller")
+    for ue, name in names.items():
+        d.start(name, "--ue", ue, "--out", str(tmp_path / ue))
+
+
+@pytest.mark.parametrize("sharing", ["joint", "time_shared"])
+def test_a_ue_agent_killed_under_the_virtual_clock_costs_the_others_nothing_but_its_part(tmp_path, sharing):
+    """A UE that dies does not hang the others nor stop the run: the emulator's watchdog
+    (network.peer_timeout_s of wall time without its turn's report) drops it from the schedule in
+    one line, and virtual time goes on; the controller's watchdog of it then counts it out of the
+    joint adaptation at controller.ue_timeout_s of virtual time, as in simulate. The other two
+    complete (exit 0), simulate's rows up to the drop, then records of their own; the killed UE's
+    directory keeps the rows it recorded, simulate's. Started again mid-run, it is refused in one
+    line (exit 2): under the shared clock a UE does not rejoin (docs/reliability.md)."""
+    path, cfg = _kill_config(tmp_path, sharing)
     simulated = _simulated(tmp_path, cfg)
     names = _names(cfg)
     with DaemonSet(path, tmp_path / "logs") as d:
         _start_all(d, tmp_path, names)
         # a tool's StatusRequest is answered at once, outside the turns: kill hand once the UEs adapt
         wait_for(lambda: status(path, ("controller",))["controller"].get("trials", 0) > 0, 60, "the first trials")
-        d.kill("ue_hand")
-        codes = {ue: d.wait(names[ue], 60) for ue in ("agv1", "agv2")}
+        d.kill("ue_hand")  # at any moment: holding its turn, waiting, or between a turn's datagrams
+        wait_for(lambda: "virtual_clock_dropped" in (tmp_path / "logs" / "emulator.log").read_text(), 60, "the drop")
+        # started again, it is refused in one line (exit 2): the run goes on without it. agv1 is held
+        # (SIGSTOP, slow not dead) meanwhile, so the run is not over before it asks to join
+        agv1 = d.procs["ue_agv1"]
+        agv1.send_signal(signal.SIGSTOP)
+        try:
+            d.start("ue_hand", "--ue", "hand", "--out", str(tmp_path / "hand"), "--fresh")
+            refused = d.wait("ue_hand", 60)
+        finally:
+            agv1.send_signal(signal.SIGCONT)
+        codes = {ue: d.wait(names[ue], 120) for ue in ("agv1", "agv2")}
+        controller = status(path, ("controller",))["controller"]
+        assert status(path, ("emulator",))["emulator"]["counters"]["clock_dropped"] == 1  # hand, out of the schedule
         assert d.procs["emulator"].poll() is None and d.procs["controller"].poll() is None  # they serve on
-    assert codes == {"agv1": 1, "agv2": 1}
+    assert codes == {"agv1": 0, "agv2": 0}
+    log = (tmp_path / "logs" / "ue_hand.log").read_text()
+    assert refused == 2 and "a UE cannot rejoin it" in log and "Traceback" not in log, log[-1500:]
+    if sharing == "joint":
+        assert controller["ue_timeouts"] + controller["sharing"]["left"] >= 1  # hand counted out, one way or the other
+    else:  # killed mid-adaptation, its slots were released (else they show its kept configuration)
+        assert controller["sharing"]["released"] == controller["ue_timeouts"] <= 1
+    log = (tmp_path / "logs" / "emulator.log").read_text()
+    assert log.count("virtual_clock_dropped") == 1 and "the ue-agent of hand" in log and "Traceback" not in log
+    dropped_s = _dropped_at(tmp_path)
     for ue in ("agv1", "agv2"):
         log = (tmp_path / "logs" / f"ue_{ue}.log").read_text()
-        # one line naming the dead one; or, killed in the instant between its turn's datagrams and
-        # its report, the message it sent is one the grants do not count and the run ends stuck
-        # (docs/reliability.md): one line either way, never a hang
-        (line,) = [x for x in log.splitlines() if x.startswith("ue-agent: error:")]
-        assert line.startswith("ue-agent: error: the virtual clock stopped the run: ") and (
-            "the ue-agent of hand fell silent" in line or line.endswith("(stuck)")), line
-        assert "Traceback" not in log
+        assert "scan_complete" in log and "Traceback" not in log
         mine, theirs = _rows(tmp_path / ue / "timeline.csv"), [r for r in simulated if r["ue_id"] == ue]
-        assert 0 < len(mine) < len(theirs) and mine == theirs[:len(mine)]  # simulate's rows, up to the kill
-    assert "virtual_clock_silent" in (tmp_path / "logs" / "emulator.log").read_text()
+        _well_formed(mine, ue)
+        before = [r for r in theirs if float(r["t_s"]) < dropped_s]
+        assert before and mine[:len(before)] == before  # simulate's rows, up to the drop
+        assert float(mine[-1]["t_s"]) >= float(theirs[-1]["t_s"]) - 0.1  # ... and on to its path's end
+        assert json.loads((tmp_path / ue / "run.json").read_text())["status"] == "complete"
+    # the killed UE's directory: what it recorded, simulate's (its timeline rows reach the disk in
+    # batches, so a SIGKILL may leave none; its run.json says it did not complete)
+    # (--fresh moved it aside whole, for the refused agent's new directory)
+    (aside,) = [p for p in tmp_path.iterdir() if p.name.startswith("hand.")]
+    hand = aside / "timeline.csv"
+    mine, theirs = _rows(hand) if hand.exists() else [], [r for r in simulated if r["ue_id"] == "hand"]
+    assert len(mine) < len(theirs) and mine == theirs[:len(mine)]
+    assert json.loads((aside / "run.json").read_text())["status"] != "complete"
 
 
 def test_a_refused_ue_agent_stops_the_run_under_the_virtual_clock(tmp_path):

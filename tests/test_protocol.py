@@ -165,10 +165,10 @@ CLOCK_GRANT_BODY_HEX = (
     "0000"  # instance 0
     "000629279f3da94e" "000629279e814800"  # boot_id (the emulator's), peer_boot_id (UE 2's)
     "00000136" "5eed0002" "000005dc"  # seq 310, the ClockAsk's txn_id, hold_us 1500
-    "0011"  # payload_len 17
-    "00000012" "02" "3fd0000000000000" "0000000c"  # turn 18, step TIMER, now_s 0.25, expect 12
+    "0012"  # payload_len 18
+    "00000012" "02" "3fd0000000000000" "0000000c" "ff"  # turn 18, step TIMER, now_s 0.25, expect 12, no peer
 )
-CLOCK_GRANT_TAG_HEX = "4096093e2666ec80bb94f68fd57ce60f61612a2141be4bd47a9d12fbd547460d"
+CLOCK_GRANT_TAG_HEX = "fd5df5e18ed20e09a04cf23ac86cb66e5aa6b5b6cfd7a110a85e44c2fef21c4f"
 
 
 def test_clock_golden_vectors():

@@ -117,9 +117,31 @@ def test_a_run_whose_clock_passes_its_horizon_is_stopped_as_stuck_not_left_spinn
     assert len(grants) == 3 and s.ended is ClockStep.ABORT
 
 
+def test_a_lost_ues_count_at_each_node_is_what_its_reports_said_it_sent_there():
+    s, grants = joined()
+    sends = {2: [(0, 1), (1, 2)], 3: [(1, 1)], 4: []}  # each UE's START: to the emulator, the controller
+    for _ in range(3):
+        (i, g), = grants
+        grants = s.report(i, ask(g.turn, sent=sends[i]))
+    assert steps(grants) == [(0, ClockStep.PROCESS, 0.0, 1)]
+    s.drop(2)  # found dead while the emulator holds the turn: the LOST turns come after it
+    grants = s.report(0, ask(grants[0][1].turn))
+    assert [(i, g.step, g.expect, g.peer) for i, g in grants] == [(0, ClockStep.LOST, 1, 2)]
+    grants = s.report(0, ask(grants[0][1].turn))
+    assert [(i, g.step, g.expect, g.peer) for i, g in grants] == [(1, ClockStep.LOST, 2, 2)]
+    grants = s.report(1, ask(grants[0][1].turn))
+    assert steps(grants) == [(1, ClockStep.PROCESS, 0.0, 3)]  # then the messages as before: UE 3's too
+    assert s.drop(2) == [] and s.active == 1  # dropped once
+
+
 class _Inner:
     def __init__(self):
-        self.events, self.sent = deque(), []
+        self.events, self.sent, self.cancelled = deque(), [], []
+        self._txn = 0
+
+    def cancel_request(self, txn):
+        self.cancelled.append(txn)
+        return True
 
     def next_event(self):
         return self.events.popleft() if self.events else None
@@ -129,7 +151,8 @@ class _Inner:
 
     def send_request(self, addr, message, now, **kw):
         self.sent.append((addr, message))
-        return 1
+        self._txn += 1
+        return self._txn
 
     def send_reply(self, request, message, now=None):
         self.sent.append((request.addr, message))
@@ -162,3 +185,92 @@ def test_the_link_holds_the_runs_messages_until_the_grant_counts_them_and_counts
     link.send_reply(_request(Role.UE, 1, ClockAsk(1, NAN, 0, ()), ue1), ClockGrant(1, ClockStep.END, 0.25, 0), 0.25)
     assert link.take_sent() == ((0, 1), (3, 2)) and link.take_sent() == ()  # the clock's own: not counted
     assert len(inner.sent) == 4 and participant(Role.TOOL, 0) is None and participant(Role.UE, 2) == 4
+
+
+def _started(s, grants):
+    """Every UE's START taken, none sending anything: the grants that follow."""
+    for _ in range(3):
+        (i, g), = grants
+        assert g.step is ClockStep.START
+        grants = s.report(i, ask(g.turn, timer=1.0 if i == 4 else NAN))
+    return grants
+
+
+def test_a_dead_ue_is_dropped_and_the_run_goes_on_without_it_and_what_is_sent_to_it_is_owed_to_nobody():
+    s, grants = joined()
+    s.report(1, ask(0, timer=0.5))  # the controller's watchdog (it joined again: its timer noted)
+    grants = _started(s, grants)
+    assert steps(grants) == [(1, ClockStep.TIMER, 0.5, 0)]
+    # the controller's turn sends UE 2 (instance 0) a reply; UE 2 then dies holding its turn
+    grants = s.report(1, ask(grants[0][1].turn, sent=[(2, 1)]))
+    assert steps(grants) == [(2, ClockStep.PROCESS, 0.5, 1)]
+    grants = s.drop(2)
+    # the emulator and the controller are told first, each in a LOST turn naming it, with how many
+    # of its messages count there (it sent none)
+    assert steps(grants) == [(0, ClockStep.LOST, 0.5, 0)] and grants[0][1].peer == 2
+    grants = s.report(0, ask(grants[0][1].turn))
+    assert steps(grants) == [(1, ClockStep.LOST, 0.5, 0)] and grants[0][1].peer == 2
+    assert s.consumed[1] == 0  # a LOST turn hands no message
+    grants = s.report(1, ask(grants[0][1].turn))
+    assert steps(grants) == [(4, ClockStep.TIMER, 1.0, 0)]  # the next event, UE 4's timer: virtual time goes on
+    grants = s.report(4, ask(grants[0][1].turn, sent=[(2, 1), (0, 1)]))  # a message to the dead UE ...
+    assert steps(grants) == [(0, ClockStep.PROCESS, 1.0, 1)] and s.sent_to[2] == 1  # ... counts for nobody
+    assert s.report(2, ask(grants[0][1].turn)) == [(2, ClockGrant(grants[0][1].turn, ClockStep.ABORT, 1.0, 2))]
+    # a dead UE does not hold the end: the other UEs stopped, the run ends
+    s.stopped[3] = s.stopped[4] = True
+    grants = s.report(0, ask(grants[0][1].turn))
+    assert {g.step for _, g in grants} == {ClockStep.END} and s.ended is ClockStep.END
+
+
+def test_a_ue_started_again_mid_run_is_refused_and_the_run_goes_on():
+    s, grants = joined()
+    grants = _started(s, grants)
+    assert steps(grants) == [(4, ClockStep.TIMER, 1.0, 0)]
+    grants = s.report(4, ask(grants[0][1].turn, timer=2.0, sent=[(3, 2)]))
+    assert steps(grants) == [(3, ClockStep.PROCESS, 1.0, 2)]
+    grants = s.drop(3)  # UE 3 (instance 1) dies holding its turn: the LOST turns, then UE 4's timer
+    for told in (0, 1):
+        assert [(i, g.step, g.peer) for i, g in grants] == [(told, ClockStep.LOST, 3)]
+        grants = s.report(told, ask(grants[0][1].turn))
+    assert steps(grants) == [(4, ClockStep.TIMER, 2.0, 0)] and s.dead == {3}
+    # its agent started again joins with turn 0: refused (ABORT naming itself, at turn 0) ...
+    assert s.report(3, ask(0)) == [(3, ClockGrant(0, ClockStep.ABORT, 2.0, 3))]
+    # ... and the run goes on without it, the turn UE 4's as before
+    assert s.active == 4 and s.dead == {3} and s.ended is None
+    grants = s.report(4, ask(grants[0][1].turn, timer=3.0))
+    assert steps(grants) == [(4, ClockStep.TIMER, 3.0, 0)]
+    # a new process before the old one was found dead: refused too, the old one's turn kept
+    assert s.report(4, ask(0)) == [(4, ClockGrant(0, ClockStep.ABORT, 3.0, 4))] and s.active == 4
+
+
+def test_a_lost_ues_last_unreported_message_is_discarded_and_requests_to_it_fail_at_once():
+    from ris_core.net.endpoint import RequestFailed
+    from ris_core.net.events import FailureReason
+    from ris_core.net.protocol import Feedback, Invite, InviteReply
+
+    inner = _Inner()
+    ue0, ue1 = ("127.0.0.1", 5), ("127.0.0.1", 6)
+    link = ClockedLink(inner, {ue0: 2, ue1: 3})
+    invite = link.send_request(ue0, Invite(1), 0.5, peer_role=Role.UE)  # unanswered when UE 0 dies
+    answered = link.send_request(ue1, Invite(1), 0.5, peer_role=Role.UE)
+    assert link.take_sent() == ((2, 1), (3, 1))
+    inner.events.extend([
+        _request(Role.UE, 0, Feedback(1, 1, False, True), ue0),  # counted by its report
+        ReplyReceived(answered, Role.UE, 7, InviteReply(1), 0.0, instance=1),
+        _request(Role.UE, 0, Feedback(1, 2, False, True), ue0),  # sent as it died: no report counted it
+    ])
+    link.pull()
+    assert link.received == 3 and link.received_from == {2: 2, 3: 1}
+    link.lose(2, 1)  # LOST: one of UE 0's messages counts here
+    assert link.received == 2 and link.discarded == 1 and inner.cancelled == [invite]
+    failed = link.next_event()
+    assert type(failed) is RequestFailed and failed.txn_id == invite and failed.reason == FailureReason.LOST
+    assert link.release(2)  # the two counted, in order; the discarded one never handed
+    got = [link.next_event() for _ in range(3)]
+    assert [type(e.message) for e in got[:2]] == [Feedback, InviteReply] and got[0].message.trial == 1 and got[2] is None
+    # a request to it later fails at once, and is owed to nobody; a late datagram of its is discarded
+    late = link.send_request(ue0, Invite(2), 1.0, peer_role=Role.UE)
+    assert link.next_event().txn_id == late and link.take_sent() == () and late in inner.cancelled
+    inner.events.append(_request(Role.UE, 0, Feedback(1, 3, False, True), ue0))
+    link.pull()
+    assert link.received == 2 and link.discarded == 2 and not link.release(3)

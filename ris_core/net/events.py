@@ -77,6 +77,7 @@ class FailureReason:
     TRIES = "tries"  # every try went unanswered
     TIMEOUT = "timeout"  # the request's overall timeout passed
     CLOSED = "closed"  # the endpoint was closed
+    LOST = "lost"  # the peer left the shared virtual clock's run (dead): nothing will answer
 
 
 @dataclass(slots=True)

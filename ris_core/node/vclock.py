@@ -39,12 +39,14 @@ from __future__ import annotations
 import math
 from collections import deque
 
-from ris_core.net.endpoint import ReplyReceived, RequestReceived
+from ris_core.net.endpoint import ReplyReceived, RequestFailed, RequestReceived
+from ris_core.net.events import FailureReason
 from ris_core.net.protocol import ClockAsk, ClockGrant, ClockStep, HelloReply, Role
 
-__all__ = ["Schedule", "ClockedLink", "participant", "EMULATOR_INDEX", "CONTROLLER_INDEX"]
+__all__ = ["Schedule", "ClockedLink", "participant", "EMULATOR_INDEX", "CONTROLLER_INDEX", "NO_PEER"]
 
 EMULATOR_INDEX, CONTROLLER_INDEX = 0, 1  # then UE i is 2 + i: LocalNet's order in simulate
+NO_PEER = 255  # a ClockGrant's peer when it names none
 _CLOCK = (ClockAsk, ClockGrant)
 _ROUTED = (ClockAsk, ClockGrant, HelloReply)  # a HelloReply: the emulator alive, to a daemon waiting for its turn
 
@@ -68,19 +70,22 @@ class Schedule:
     def __init__(self, n: int, starters: list[int], horizon_s: float = math.inf) -> None:
         self.n = n
         # a run whose clock passes this with UEs still running is stopped as stuck (in one line,
-        # as a run with no event and no timer): nodes that wait on each other while a timer keeps
-        # the clock going would otherwise spin a core for ever (seen once, with a UE dropped from
-        # the schedule mid-adaptation under time_shared: the clock at 18,000 s)
+        # as a run with no event and no timer): a turn that never ends, with a timer that keeps the
+        # clock going, would otherwise spin a core for ever (seen once: time_shared, a UE killed
+        # while the controller adapted in its slot, the clock at 18,000 s)
         self.horizon_s = horizon_s
         self.now = 0.0
         self.turn = 0
         self.timers: list[float | None] = [None] * n
         self.stopped = [False] * n
         self.sent_to = [0] * n  # messages of the run sent to each node, in all
+        self.sent_by = [[0] * n for _ in range(n)]  # ... by each sender to each node (for a LOST turn)
         self.consumed = [0] * n  # ... and handed to it by its turns so far
         self.joined: set[int] = set()
+        self.dead: set[int] = set()  # UEs dropped as silent: out of the schedule for the rest of the run
         self.ready: dict[int, None] = {}  # nodes a message reached, first in first out (LocalNet's _Ready)
-        self.steps: deque = deque((i, ClockStep.START) for i in starters)  # each UE's start, as simulate's
+        # turns to grant before any message or timer: (index, step, peer); each UE's start, as simulate's
+        self.steps: deque = deque((i, ClockStep.START, NO_PEER) for i in starters)
         self.active: int | None = None
         self.ended: ClockStep | None = None
         self.turns = 0  # granted, for the counters
@@ -88,12 +93,20 @@ class Schedule:
     def report(self, index: int, ask: ClockAsk) -> list[tuple[int, ClockGrant]]:
         if self.ended is not None:
             return [(index, ClockGrant(ask.turn, self.ended, self.now, 0))]
+        if ask.turn == 0 and self.turns and index >= 2:
+            # a UE's agent started again mid-run: refused (ABORT naming itself, at turn 0). Taking
+            # it back at the current instant works for the schedule, but the controller's answer to
+            # a UE that returns under the shared clock was seen to leave the others' requests
+            # unanswered (joint: the joint adaptation aborted, the run stuck), so not yet.
+            return [(index, ClockGrant(0, ClockStep.ABORT, self.now, index))]
         if ask.turn == 0:  # joining
             self.joined.add(index)
             self._note(index, ask)
             if self.active is None and len(self.joined) == self.n:
                 return self._next()
             return []
+        if index in self.dead:  # dropped while it was slow, not dead: it is told (ABORT naming itself)
+            return [(index, ClockGrant(ask.turn, ClockStep.ABORT, self.now, index))]
         if index != self.active or ask.turn != self.turn:
             return []  # not the turn granted (a daemon that restarted): its next ask is answered
         self._note(index, ask)
@@ -107,12 +120,42 @@ class Schedule:
         self.ended = ClockStep.ABORT
         return [(i, ClockGrant(self.turn, ClockStep.ABORT, self.now, silent)) for i in range(self.n) if i != silent]
 
+    def drop(self, index: int) -> list[tuple[int, ClockGrant]]:
+        """UE ``index`` is dead (silent for the wall-clock timeout): the run goes on without it, as
+        ``simulate``'s with a UE that stopped answering. Its timers are gone and what is sent to it
+        is owed to nobody. The emulator and the controller are told first, each in a LOST turn of
+        its own: how many of the dead UE's messages count there (one it sent as it died, before
+        its report, is discarded, not handed in place of a message the grants count), and that
+        their requests to it fail now (under the clock nothing is retransmitted, so nothing else
+        would fail them: an Invite to it would hold a joint adaptation for ever). The controller's
+        watchdog of it (a timer of the controller's, so of the virtual clock) then counts it out,
+        as on the wall clock. The grants to send (the next turn, if it held this one)."""
+        if self.ended is not None or index in self.dead:
+            return []
+        held = self._forget(index)
+        self.steps.extendleft((i, ClockStep.LOST, index) for i in (CONTROLLER_INDEX, EMULATOR_INDEX))
+        if not held and self.active is not None:
+            return []  # the LOST turns come once the turn under way is reported
+        return self._next()
+
+    def _forget(self, index: int) -> bool:
+        self.dead.add(index)
+        self.timers[index] = None
+        self.stopped[index] = True  # for the end of the run, which waits for the UEs alive only
+        self.ready.pop(index, None)
+        self.steps = deque(s for s in self.steps if s[0] != index)
+        if self.active != index:
+            return False
+        self.active = None
+        return True
+
     def _note(self, index: int, ask: ClockAsk) -> None:
         self.timers[index] = None if math.isnan(ask.timer_s) else ask.timer_s
         self.stopped[index] = bool(ask.stopped)
         for to, count in ask.sent:
-            if 0 <= to < self.n and count:
+            if 0 <= to < self.n and count and to not in self.dead:
                 self.sent_to[to] += count
+                self.sent_by[index][to] += count
                 self.ready.setdefault(to, None)
 
     def _done(self) -> bool:
@@ -122,8 +165,7 @@ class Schedule:
     def _next(self) -> list[tuple[int, ClockGrant]]:
         while True:
             if self.steps:
-                index, step = self.steps.popleft()
-                return self._grant(index, step)
+                return self._grant(*self.steps.popleft())
             while self.ready:
                 index = next(iter(self.ready))
                 del self.ready[index]
@@ -140,13 +182,15 @@ class Schedule:
             self.now = max(self.now, min(due))
             # every node whose timer is due fires, in the net's order (each at its turn, then the
             # messages those turns sent are served first in first out)
-            self.steps.extend((i, ClockStep.TIMER) for i, t in enumerate(self.timers)
+            self.steps.extend((i, ClockStep.TIMER, NO_PEER) for i, t in enumerate(self.timers)
                               if t is not None and t <= self.now)
 
-    def _grant(self, index: int, step: ClockStep) -> list[tuple[int, ClockGrant]]:
+    def _grant(self, index: int, step: ClockStep, peer: int = NO_PEER) -> list[tuple[int, ClockGrant]]:
         self.turn += 1
         self.turns += 1
         self.active = index
+        if step is ClockStep.LOST:  # no message is handed in it: what the dead one's count is, here
+            return [(index, ClockGrant(self.turn, step, self.now, self.sent_by[peer][index], peer))]
         self.consumed[index] = self.sent_to[index]
         return [(index, ClockGrant(self.turn, step, self.now, self.sent_to[index]))]
 
@@ -167,6 +211,24 @@ class ClockedLink:
         self.handed = 0  # ... and released to the node
         self.sent: dict[int, int] = {}  # this turn's: peer index -> messages, in first-send order
         self.outside = False  # an event to serve at once (a tool's StatusRequest)
+        self.schedule: Schedule | None = None  # at the emulator: the run's, shown in its status
+        self.received_from: dict[int, int] = {}  # messages of the run pulled, per sender
+        self.lost: dict[int, int] = {}  # UEs that left the run -> how many of their messages count
+        self.discarded = 0  # messages of a lost UE beyond its count: sent as it died, never handed
+        self._asked: dict[int, tuple[int, object]] = {}  # txn_id -> (UE index, request type), unanswered
+
+    @property
+    def counters(self) -> dict:
+        """The endpoint's counters; once a UE was lost, the messages of its discarded here; at the
+        emulator with the schedule's: its turns, the daemon holding the turn (-1: none) and the UEs
+        dropped as dead."""
+        s, counters = self.schedule, self._inner.counters
+        if self.lost:
+            counters = {**counters, "clock_discarded": self.discarded}
+        if s is None:
+            return counters
+        return {**counters, "clock_turns": s.turns, "clock_active": -1 if s.active is None else s.active,
+                "clock_dropped": len(s.dead)}
 
     def __getattr__(self, name):
         return getattr(self._inner, name)
@@ -186,12 +248,19 @@ class ClockedLink:
                     self.released.append(ev)
                     self.outside = True
                     continue
+                got = self.received_from.get(index, 0)
+                if index in self.lost and got >= self.lost[index]:
+                    self.discarded += 1  # a lost UE's last message, which no report of its counted
+                    continue
                 if kind is RequestReceived:
                     self.addresses.setdefault(tuple(ev.addr), index)
+                else:
+                    self._asked.pop(ev.txn_id, None)
                 self.received += 1
-                self.held.append((True, ev))
+                self.received_from[index] = got + 1
+                self.held.append((True, ev, index))
             else:
-                self.held.append((False, ev))  # a log line's event: with the turn's messages
+                self.held.append((False, ev, None))  # a log line's event: with the turn's messages
 
     def release(self, expect: int) -> bool:
         """Hand the node the run's messages up to ``expect`` in all (and the events among them);
@@ -200,7 +269,7 @@ class ClockedLink:
             return False
         held, released = self.held, self.released
         while held and (self.handed < expect or not held[0][0]):
-            counted, ev = held.popleft()
+            counted, ev, _ = held.popleft()
             self.handed += counted
             released.append(ev)
         return True
@@ -209,9 +278,33 @@ class ClockedLink:
         """The clock stopped: every event goes to the node as it comes."""
         self.pull()
         while self.held:
-            counted, ev = self.held.popleft()
+            counted, ev, _ = self.held.popleft()
             self.handed += counted
             self.released.append(ev)
+
+    def lose(self, index: int, counted: int) -> None:
+        """UE ``index`` left the run (a LOST turn): ``counted`` of its messages count here, and what
+        it sent beyond them (as it died, before its report) is discarded, held or still to come.
+        The node's requests to it fail now, with RequestFailed (``FailureReason.LOST``), as the
+        endpoint's would after its retries on the wall clock; so do the ones it sends it later."""
+        self.lost[index] = counted
+        excess = self.received_from.get(index, 0) - counted
+        if excess > 0:
+            kept: deque = deque()
+            for entry in reversed(self.held):
+                if excess and entry[2] == index:
+                    excess -= 1
+                    self.received -= 1
+                    self.received_from[index] -= 1
+                    self.discarded += 1
+                    continue
+                kept.appendleft(entry)
+            self.held = kept
+        for txn, (i, request_type) in list(self._asked.items()):
+            if i == index:
+                del self._asked[txn]
+                self._inner.cancel_request(txn)
+                self.released.append(_lost(txn, request_type, index))
 
     def take_sent(self) -> tuple:
         sent, self.sent = tuple(self.sent.items()), {}
@@ -236,14 +329,29 @@ class ClockedLink:
         index = self.addresses.get(tuple(addr))
         if index is None and peer_role is not None and peer_role is not Role.UE:
             index = participant(peer_role, 0)
+        txn = self._inner.send_request(addr, message, now, peer_role=peer_role, **kwargs)
+        if index in self.lost:  # it left the run: nothing will answer, and nothing is owed to it
+            self._inner.cancel_request(txn)
+            self.released.append(_lost(txn, message.MSG_TYPE, index))
+            return txn
         if type(message).__name__ != "Hello":  # answered by the endpoint: no event at the peer's node
             self._count(index)
-        return self._inner.send_request(addr, message, now, peer_role=peer_role, **kwargs)
+        if index is not None and index >= 2:
+            self._asked[txn] = (index, message.MSG_TYPE)
+        return txn
 
     def send_reply(self, request, message, now: float | None = None) -> None:
         if type(message) not in _CLOCK:
             self._count(participant(request.peer_role, request.instance))
         self._inner.send_reply(request, message, now)
 
+    def cancel_request(self, txn_id: int) -> bool:
+        self._asked.pop(txn_id, None)
+        return self._inner.cancel_request(txn_id)
+
     def acknowledge(self, request, expected_s, now: float) -> bool:
         return False  # nothing is resent under the clock: nothing needs to be told to wait
+
+
+def _lost(txn: int, request_type, index: int) -> RequestFailed:
+    return RequestFailed(txn, request_type, FailureReason.LOST, f"UE {index - 2} left the run (the shared virtual clock)")

@@ -10,31 +10,39 @@ interpreter keeps the :class:`~ris_core.node.vclock.Schedule` and takes its own 
 A daemon that dies must not hang the others; the wall-clock timers left are watchdogs of
 ``silent_s`` (``network.peer_timeout_s``). A daemon waiting for its turn may wait long (the others'
 turns), so it asks the emulator a ``Hello`` every third of ``silent_s`` (answered by the endpoint):
-an emulator silent for ``silent_s`` stops it with one line (exit 1). The emulator, when the daemon
-it granted a turn does not ask again within ``silent_s``, tells every other one
-(``ClockStep.ABORT``): a UE stops with one line naming the silent one (exit 1), the controller and
-the emulator log it and keep serving status. Waiting for the others to join has no deadline while
-the emulator answers (a daemon serving a run waits for its peers, as the controller waits for a UE).
+an emulator silent for ``silent_s`` stops it with one line (exit 1). The emulator counts a UE dead
+when the turn it granted is not reported within ``silent_s``, or when it waits without a datagram
+(its Hellos) for as long: it is dropped from the schedule and the run goes on (the emulator's node
+and the controller take a LOST turn first, which fails their requests to it and discards a
+message it sent as it died; the controller's watchdog of it, on the virtual clock, then counts it
+out as in simulate); its agent started again is refused (one line, exit 2). A silent controller, or a daemon stopped with an error, ends the run: every other daemon is
+told (``ClockStep.ABORT``), a UE stops with one line naming it (exit 1), the controller and the
+emulator log it and keep serving status. Waiting for the others to join has no deadline while the
+emulator answers (a daemon serving a run waits for its peers, as the controller waits for a UE).
 """
 
 from __future__ import annotations
 
 import math
 
-from ris_core.errors import DeviceError
+from ris_core.errors import ConfigError, DeviceError
 from ris_core.net.endpoint import RequestReceived
 from ris_core.net.protocol import ClockAsk, ClockStep, Hello, HelloReply, Role
 from ris_core.node.vclock import ClockedLink, Schedule, participant
 from ris_core.shell.interpreter import Interpreter
 from ris_core.shell.sockets import read_datagram
 
-__all__ = ["ClockedInterpreter", "ClockStopped", "NAMES", "clocked_link", "clocked_interpreter"]
+__all__ = ["ClockedInterpreter", "ClockRefused", "ClockStopped", "NAMES", "clocked_link", "clocked_interpreter"]
 
 NAMES = {0: "the channel-emulator", 1: "the ris-controller"}
 
 
 class ClockStopped(DeviceError):
     """The shared virtual clock stopped: a daemon of the run fell silent (exit 1)."""
+
+
+class ClockRefused(ConfigError):
+    """A UE's agent started again while the run it was dropped from goes on (exit 2)."""
 
 
 def _name(index: int, ues=()) -> str:
@@ -64,6 +72,9 @@ class ClockedInterpreter(Interpreter):
         self._watchdog = None
         self._heard = 0.0  # loop time of the emulator's last answer (a grant, a HelloReply)
         self._waiting = False  # for a grant, from the emulator
+        self._outbox: list = []  # a turn's datagrams, sent with its ClockAsk (below)
+        self._seen: dict[int, float] = {}  # at the emulator: loop time each node was last heard
+        self._census = None  # ... and the timer that drops a UE silent for silent_s
 
     def now(self) -> float:
         return self.virtual_s
@@ -86,7 +97,10 @@ class ClockedInterpreter(Interpreter):
         if self._closed or sock is None:
             return
         link = self.node.link
-        self.send_errors += read_datagram(sock, link.receive_datagram, self.virtual_s)
+        if self.schedule is None:
+            self.send_errors += read_datagram(sock, link.receive_datagram, self.virtual_s)
+        else:
+            self.send_errors += read_datagram(sock, self._heard_from, self.virtual_s)
         link.pull()
         if self._ended:
             link.release_all()
@@ -106,6 +120,24 @@ class ClockedInterpreter(Interpreter):
         self._try_turn()
         self.pump()
 
+    def _heard_from(self, data: bytes, addr, now: float) -> None:
+        """The emulator: any datagram of a node (its Hello probes while it waits) says it is alive."""
+        link = self.node.link
+        index = link.addresses.get(addr)
+        if index is not None:
+            self._seen[index] = self._loop.time()
+        link.receive_datagram(data, addr, now)
+
+    def _send(self, datagrams) -> None:
+        # A daemon's turn's datagrams go out with its ClockAsk, not before: nothing reads them
+        # before the next turn anyway (one turn at a time), and a daemon killed mid-turn (during a
+        # record's fsync) then leaves no message the schedule does not know of, which would be
+        # handed to its receiver in place of one it owes it.
+        if self._in_turn and self.schedule is None:
+            self._outbox.extend(datagrams)
+        else:
+            super()._send(datagrams)
+
     # --- turns ----------------------------------------------------------------------------------
 
     def _try_turn(self) -> None:
@@ -116,7 +148,7 @@ class ClockedInterpreter(Interpreter):
             self._grant = None
             self._stop_clock(grant)
             return
-        if not self.node.link.release(grant.expect):
+        if grant.step is not ClockStep.LOST and not self.node.link.release(grant.expect):
             return  # a message of the run is still on its way here
         self._grant = None
         self._disarm()
@@ -127,6 +159,10 @@ class ClockedInterpreter(Interpreter):
                 self._start(now)
         elif grant.step is ClockStep.TIMER:
             node.handle_timer(now)
+        elif grant.step is ClockStep.LOST:  # a UE left the run: its requests fail, its last message goes
+            node.link.lose(grant.peer, grant.expect)
+            self._log.info("virtual_clock_lost", ue=_name(grant.peer, self.ues), now_s=round(now, 6))
+            node.process(now)
         else:
             node.process(now)
         self.pump()
@@ -141,8 +177,12 @@ class ClockedInterpreter(Interpreter):
             self._finish_turn()
 
     def _finish_turn(self) -> None:
-        self._in_turn = False
         node = self.node
+        if node.link.released:  # a request to a lost UE failed outside the node's process(): its turn still
+            node.process(self.virtual_s)
+            self.pump()
+            return
+        self._in_turn = False
         when = node.get_timer()
         stopped = 0 if node.stopped is None else 1 if node.stopped[1] is None else 2
         self._report(ClockAsk(self._turn, math.nan if when is None else when, stopped, node.link.take_sent()))
@@ -153,7 +193,9 @@ class ClockedInterpreter(Interpreter):
             return
         inner = self.node.link._inner
         inner.send_request(self.emulator_address, ask, self.virtual_s, peer_role=Role.EMULATOR)
-        self._send(inner.datagrams_to_send(self.virtual_s))
+        out, self._outbox = self._outbox, []
+        out.extend(inner.datagrams_to_send(self.virtual_s))
+        self._send(out)
         if not ask.turn:
             self._log.info("virtual_clock_join", emulator=f"{self.emulator_address[0]}:{self.emulator_address[1]}",
                            waiting_for=f"the channel-emulator, the ris-controller and {len(self.ues)} ue-agents")
@@ -183,8 +225,11 @@ class ClockedInterpreter(Interpreter):
         if self.schedule is None or index is None:
             return
         self._asks[index] = request
+        self._seen[index] = self._loop.time()
         if index == self.schedule.active:
             self._disarm()
+        if self._census is None and not self._ended:
+            self._census = self._loop.call_later(self.silent_s / 3, self._check_alive)
         self._deliver(self.schedule.report(index, request.message))
 
     def _deliver(self, grants) -> None:
@@ -212,6 +257,15 @@ class ClockedInterpreter(Interpreter):
     def _stop_clock(self, grant) -> None:
         self._ended = True
         self._disarm()
+        if grant.step is ClockStep.ABORT and grant.expect == self.index and self._turn == 0:
+            self._fatal(ClockRefused("the run under the shared virtual clock is under way without this UE (dropped "
+                                     "as dead, or still held by its previous process); a UE cannot rejoin it: "
+                                     "restart the channel-emulator and the ris-controller for a new run"))
+            return
+        if grant.step is ClockStep.ABORT and grant.expect == self.index:  # this one was dropped as dead
+            self._fatal(ClockStopped(f"the virtual clock went on without this ue-agent: it did not report its turn "
+                                     f"for {self.silent_s:g} s (network.peer_timeout_s)"))
+            return
         if grant.step is ClockStep.ABORT:
             who = "no daemon had a timer or a message before the clock's horizon (stuck)" \
                 if grant.expect >= 2 + len(self.ues) else \
@@ -236,13 +290,39 @@ class ClockedInterpreter(Interpreter):
             self._watchdog = None
 
     def _on_silent(self, silent: int) -> None:
-        """The emulator: the node it granted a turn did not ask again; every other one is told."""
+        """The emulator: the node it granted a turn did not ask again. A UE is dropped, the run goes
+        on; without the controller it cannot, and every other daemon is told."""
         self._watchdog = None
+        if silent >= 2:
+            self._drop(silent)
+            return
         self._log.warning("virtual_clock_silent", daemon=_name(silent, self.ues), after_s=self.silent_s)
         self._deliver(self.schedule.abort(silent))
 
+    def _drop(self, silent: int) -> None:
+        self._log.warning("virtual_clock_dropped", daemon=_name(silent, self.ues), after_s=self.silent_s,
+                          now_s=round(self.schedule.now, 6))
+        self._deliver(self.schedule.drop(silent))
+
+    def _check_alive(self) -> None:
+        """The emulator, every third of silent_s: a UE waiting for a turn probes it with a Hello; one
+        not heard for silent_s is dead (the one holding the turn is the turn watchdog's)."""
+        self._census = None
+        schedule = self.schedule
+        if self._ended or self._closed or schedule.ended is not None:
+            return
+        if schedule.turns:
+            limit = self._loop.time() - self.silent_s
+            for i in sorted(schedule.joined - schedule.dead):
+                if i >= 2 and i != schedule.active and not schedule.stopped[i] and self._seen.get(i, 0.0) < limit:
+                    self._drop(i)
+        self._census = self._loop.call_later(self.silent_s / 3, self._check_alive)
+
     async def close(self) -> None:
         self._disarm()
+        if self._census is not None:
+            self._census.cancel()
+            self._census = None
         await super().close()
 
 
@@ -277,5 +357,6 @@ def clocked_interpreter(cfg, net, node, sock, handlers, *, name: str, index: int
     schedule = Schedule(2 + len(ids), [2 + i for i in range(len(ids))], horizon_s=10.0 * longest_s + 600.0) \
         if index == 0 else None
     emulator = None if index == 0 else tuple(net.peers["emulator"])
+    node.link.schedule = schedule
     return ClockedInterpreter(node, sock, handlers, name=name, index=index, silent_s=net.peer_timeout_s,
                               schedule=schedule, emulator_address=emulator, ues=ids)

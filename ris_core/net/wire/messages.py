@@ -104,6 +104,7 @@ class ClockStep(enum.IntEnum):
     PROCESS = 3  # node.process(now): the events sent to it
     END = 4  # the run is over: the clock stops
     ABORT = 5  # a daemon of the run fell silent (``expect``: its participant index); the run stops
+    LOST = 6  # UE ``peer`` left the run (dead): ``expect`` of its messages count here; requests to it fail
 
 
 class NackCode(enum.IntEnum):
@@ -446,13 +447,17 @@ class ClockAsk(Message):
 @_message(MsgType.CLOCK_GRANT)
 class ClockGrant(Message):
     """Emulator -> controller or UE: turn ``turn``: do ``step`` at virtual instant ``now_s``, once
-    ``expect`` requests and replies of the run (in all, since it joined) have reached the node."""
+    ``expect`` requests and replies of the run (in all, since it joined) have reached the node.
+    A LOST turn names the UE that left in ``peer`` (NO_PEER otherwise), ``expect`` being then the
+    messages of that UE, in all, that count at the node (one it sent as it died is not counted)."""
 
     turn: int
     step: int
     now_s: float
     expect: int
-    WIRE = (("turn", U32), ("step", F.Code(ClockStep, strict=True)), ("now_s", F.F64(nan=False)), ("expect", U32))
+    peer: int = 255
+    WIRE = (("turn", U32), ("step", F.Code(ClockStep, strict=True)), ("now_s", F.F64(nan=False)), ("expect", U32),
+            ("peer", F.UInt("B", 0, 255)))
 
 
 @_message(MsgType.START_RUN)
