@@ -267,7 +267,8 @@ def test_a_lost_ues_last_unreported_message_is_discarded_and_requests_to_it_fail
     assert type(failed) is RequestFailed and failed.txn_id == invite and failed.reason == FailureReason.LOST
     assert link.release(2)  # the two counted, in order; the discarded one never handed
     got = [link.next_event() for _ in range(3)]
-    assert [type(e.message) for e in got[:2]] == [Feedback, InviteReply] and got[0].message.trial == 1 and got[2] is None
+    assert [type(e.message) for e in got[:2]] == [Feedback, InviteReply] and got[0].message.trial == 1
+    assert got[2] is None
     # a request to it later fails at once, and is owed to nobody; a late datagram of its is discarded
     late = link.send_request(ue0, Invite(2), 1.0, peer_role=Role.UE)
     assert link.next_event().txn_id == late and link.take_sent() == () and late in inner.cancelled

@@ -354,4 +354,5 @@ class ClockedLink:
 
 
 def _lost(txn: int, request_type, index: int) -> RequestFailed:
-    return RequestFailed(txn, request_type, FailureReason.LOST, f"UE {index - 2} left the run (the shared virtual clock)")
+    return RequestFailed(txn, request_type, FailureReason.LOST,
+                         f"UE {index - 2} left the run (the shared virtual clock)")
