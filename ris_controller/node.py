@@ -105,6 +105,7 @@ class ControllerNode(Node):
         # several UEs: where each UE's run started from (an invitation goes there), keyed by instance
         self.ue_addresses: dict[int, tuple] = {}
         self.sharing: JointSharing | TimeShared | None = None
+        self.lost: set[int] = set()  # UEs the shared virtual clock found dead: out of the run for good
         if sharing == "joint":
             self.sharing = JointSharing(self, ues, joint_rule)
         elif sharing == "time_shared":
@@ -206,6 +207,15 @@ class ControllerNode(Node):
         elif role == Role.UE:
             self._turn(self._ue_restarted, now)
 
+    def on_peer_lost(self, role: Role, instance: int, now: float) -> None:
+        """Under the shared virtual clock the emulator found UE ``instance`` dead (a LOST turn):
+        its part is released now, as its watchdog would once it ran out, whether it was adapting
+        or holding (a holding UE says nothing for the watchdog to miss)."""
+        if role == Role.UE and self.sharing is not None:
+            self.lost.add(instance)
+            self._disarm_watchdog(instance)
+            self.sharing.ue_lost(instance, now)
+
     def _repush(self, now: float) -> None:
         def pushed(_r, error, t: float) -> None:
             if error is not None:
@@ -298,6 +308,11 @@ class ControllerNode(Node):
         msg = request.message
         kind = type(msg)
         if kind is Feedback or kind is Trigger:
+            if request.instance in self.lost:
+                # sent before it died (counted by its last report), served after its LOST turn: its
+                # part is released, and a request of a dead UE must not take it back
+                self.link.decline(request)
+                return
             if self.sharing is not None:
                 self.sharing.on_request(request, now)  # it takes its turns itself
             else:

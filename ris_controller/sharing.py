@@ -25,7 +25,8 @@ threshold. A UE silent mid-adaptation (its watchdog: nothing heard for ``control
 after a trial was announced to it, or after it promised to join) is dropped from this adaptation
 only: the others go on without its bit (the trial is decided at once if theirs are all in), and
 it is invited again once it is heard from (a stale Feedback, a new Trigger). The adaptation ends
-only when no UE is left in it. The replies (the next ``TrialReady`` or the ``Finished``) go to every UE at once, each
+only when no UE is left in it. Under the shared virtual clock a UE found dead (a LOST turn,
+ris_core/node/vclock.py) is counted out at once and never invited again (``ue_lost``). The replies (the next ``TrialReady`` or the ``Finished``) go to every UE at once, each
 under its own adaptation id.
 
 ``time_shared`` (:class:`TimeShared`, ris_controller/time_shared.py) gives each UE a slot.
@@ -80,7 +81,7 @@ class JointSharing:
         self.bits: dict[int, Feedback] = {}  # this trial's bits so far, in joining order
         self.next_up: list = []  # Triggers that came while an adaptation ran: the next one's first
         self.gathering = False
-        self.counters = {"joint_adaptations": 0, "invitations": 0, "left": 0, "dropped": 0}
+        self.counters = {"joint_adaptations": 0, "invitations": 0, "left": 0, "dropped": 0, "lost": 0}
 
     @property
     def core(self) -> ctl.ControllerCore:
@@ -218,13 +219,22 @@ class JointSharing:
         """UE ``i``'s watchdog expired: drop it from this adaptation (or from the gathering) only."""
         self.node._turn(lambda t: self._drop(i, t), now)
 
-    def _drop(self, i: int, now: float) -> None:
+    def ue_lost(self, i: int, now: float) -> None:
+        """UE ``i`` left the run (the shared virtual clock found it dead): counted out now, of this
+        adaptation or of the gathering, and not invited again."""
+        self.node._turn(lambda t: self._drop(i, t, lost=True), now)
+
+    def _drop(self, i: int, now: float, *, lost: bool = False) -> None:
         node, core = self.node, self.core
-        if i in node._watch:  # heard again meanwhile (its watchdog re-armed)
+        if i in node._watch and not lost:  # heard again meanwhile (its watchdog re-armed)
             node._end_turn(now)
             return
-        if self.gathering and i in self.members and i not in self.ue_keys:
-            # promised to join and never did: stop waiting for it
+        awaited = self.gathering and i in self.members and i not in self.ue_keys
+        if lost:
+            self.counters["lost"] += 1
+            self.members.discard(i)  # gone: not invited again
+        if awaited:
+            # promised to join and never did (or is gone): stop waiting for it
             self.members.discard(i)
             self.counters["left"] += 1
             self._start_if_gathered(now)
@@ -232,10 +242,14 @@ class JointSharing:
         if core.phase is not ctl.Phase.ADAPTING or i not in self.ue_keys:
             node._end_turn(now)
             return
-        node.counters["ue_timeouts"] += 1
         self.counters["dropped"] += 1
-        node.emit(Log("warning", "ue_silent_dropped_from_adaptation", {
-            "instance": i, "after_s": node.ue_timeout_s, "trial": core.trial, "left": len(self.ue_keys) - 1}))
+        if lost:
+            node.emit(Log("warning", "ue_lost_dropped_from_adaptation", {
+                "instance": i, "trial": core.trial, "left": len(self.ue_keys) - 1}))
+        else:
+            node.counters["ue_timeouts"] += 1
+            node.emit(Log("warning", "ue_silent_dropped_from_adaptation", {
+                "instance": i, "after_s": node.ue_timeout_s, "trial": core.trial, "left": len(self.ue_keys) - 1}))
         del self.ue_keys[i]
         self.held.pop(i, None)
         self.bits.pop(i, None)

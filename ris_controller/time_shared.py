@@ -18,6 +18,10 @@ charged for a UE that is not there) until it is heard again; then its slots are 
 from the next request it sends (a stale Feedback, answered ``Nack(STALE)``, ends its adaptation
 on its side, and it resumes).
 
+Under the shared virtual clock the controller is told when a UE dies (a LOST turn,
+ris_core/node/vclock.py): its slots are released at once, adapting or holding (``ue_lost``), and
+never given back (a request of it that was on its way is declined).
+
 Counters: slots begun, switches (slots whose configuration differed from the one shown) and the
 time they took (``switching_s``: from the switch's Apply to the RIS's answer); ``released``
 (UEs timed out), ``released_slots`` (slots not switched to) and ``returned``.
@@ -57,7 +61,7 @@ class TimeShared:
         self.waiting: dict[int, deque] = {i: deque() for i in self.order}
         self.released: set[int] = set()  # UEs timed out mid-adaptation: their slots are not switched to
         self.counters = {"slots": 0, "switches": 0, "switching_s": 0.0, "deferred": 0, "released": 0,
-                         "released_slots": 0, "returned": 0,
+                         "released_slots": 0, "returned": 0, "lost": 0,
                          "slots_of": {str(i): 0 for i in self.order}, "served_of": {str(i): 0 for i in self.order}}
         # when the last UE requests were served, (instance, now): the slot accounting a test reads;
         # bounded, since a daemon serves two requests a trial for as long as it runs
@@ -121,18 +125,33 @@ class TimeShared:
         """UE ``i``'s watchdog expired: end its adaptation (its own core's) and release its slots."""
         self.node._turn(lambda t: self._release(i, t), now)
 
-    def _release(self, i: int, now: float) -> None:
+    def ue_lost(self, i: int, now: float) -> None:
+        """UE ``i`` left the run (the shared virtual clock found it dead): its slots are released
+        now, adapting or not, and its adaptation, if one runs, ends."""
+        self.node._turn(lambda t: self._release(i, t, lost=True), now)
+
+    def _release(self, i: int, now: float, *, lost: bool = False) -> None:
         node = self.node
         core = self.cores.get(i)
-        if i in node._watch or core is None or core.phase is not ctl.Phase.ADAPTING:
+        if lost:
+            self.counters["lost"] += 1
+        elif i in node._watch or core is None or core.phase is not ctl.Phase.ADAPTING:
             node._end_turn(now)  # heard again meanwhile, or nothing of it to end
             return
-        node.counters["ue_timeouts"] += 1
+        if core is None or i in self.released:
+            node._end_turn(now)  # released already (its watchdog ran out first)
+            return
         self.counters["released"] += 1
         self.released.add(i)
-        node.emit(Log("warning", "ue_silent_slots_released", {"instance": i, "after_s": node.ue_timeout_s,
-                                                               "trial": core.trial}))
-        if node.core is core:  # in its slot: show its kept configuration again, as one UE's controller
+        if lost:
+            node.emit(Log("warning", "ue_lost_slots_released", {"instance": i, "trial": core.trial}))
+        else:
+            node.counters["ue_timeouts"] += 1
+            node.emit(Log("warning", "ue_silent_slots_released", {"instance": i, "after_s": node.ue_timeout_s,
+                                                                   "trial": core.trial}))
+        if core.phase is not ctl.Phase.ADAPTING:  # holding: nothing to end, its slots are not switched to
+            node._end_turn(now)
+        elif node.core is core:  # in its slot: show its kept configuration again, as one UE's controller
             node._abort(now, node._end_turn)
         else:  # its next slot would show what it keeps: nothing to show now
             core.handle(loop.Abort())

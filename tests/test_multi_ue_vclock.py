@@ -101,8 +101,8 @@ def _start_all(d, tmp_path, names) -> None:
 def test_a_ue_agent_killed_under_the_virtual_clock_costs_the_others_nothing_but_its_part(tmp_path, sharing):
     """A UE that dies does not hang the others nor stop the run: the emulator's watchdog
     (network.peer_timeout_s of wall time without its turn's report) drops it from the schedule in
-    one line, and virtual time goes on; the controller's watchdog of it then counts it out of the
-    joint adaptation at controller.ue_timeout_s of virtual time, as in simulate. The other two
+    one line, and virtual time goes on; the controller, told in a LOST turn, counts it out at once
+    (never invited again under joint, its slots released under time_shared). The other two
     complete (exit 0), simulate's rows up to the drop, then records of their own; the killed UE's
     directory keeps the rows it recorded, simulate's. Started again mid-run, it is refused in one
     line (exit 2): under the shared clock a UE does not rejoin (docs/reliability.md)."""
@@ -131,10 +131,11 @@ def test_a_ue_agent_killed_under_the_virtual_clock_costs_the_others_nothing_but_
     assert codes == {"agv1": 0, "agv2": 0}
     log = (tmp_path / "logs" / "ue_hand.log").read_text()
     assert refused == 2 and "a UE cannot rejoin it" in log and "Traceback" not in log, log[-1500:]
-    if sharing == "joint":
-        assert controller["ue_timeouts"] + controller["sharing"]["left"] >= 1  # hand counted out, one way or the other
-    else:  # killed mid-adaptation, its slots were released (else they show its kept configuration)
-        assert controller["sharing"]["released"] == controller["ue_timeouts"] <= 1
+    # told of the death by its LOST turn, the controller counted hand out at once, adapting or not:
+    # never invited again (joint); its slots released, none switched to after (time_shared)
+    assert controller["sharing"]["lost"] == 1
+    if sharing == "time_shared":
+        assert controller["sharing"]["released"] == 1 and controller["sharing"]["released_slots"] >= 1
     log = (tmp_path / "logs" / "emulator.log").read_text()
     assert log.count("virtual_clock_dropped") == 1 and "the ue-agent of hand" in log and "Traceback" not in log
     dropped_s = _dropped_at(tmp_path)

@@ -245,7 +245,7 @@ def test_a_ue_started_again_mid_run_is_refused_and_the_run_goes_on():
 
 def test_a_lost_ues_last_unreported_message_is_discarded_and_requests_to_it_fail_at_once():
     from ris_core.net.endpoint import RequestFailed
-    from ris_core.net.events import FailureReason
+    from ris_core.net.events import FailureReason, PeerLost
     from ris_core.net.protocol import Feedback, Invite, InviteReply
 
     inner = _Inner()
@@ -263,8 +263,9 @@ def test_a_lost_ues_last_unreported_message_is_discarded_and_requests_to_it_fail
     assert link.received == 3 and link.received_from == {2: 2, 3: 1}
     link.lose(2, 1)  # LOST: one of UE 0's messages counts here
     assert link.received == 2 and link.discarded == 1 and inner.cancelled == [invite]
-    failed = link.next_event()
+    failed, said = link.next_event(), link.next_event()
     assert type(failed) is RequestFailed and failed.txn_id == invite and failed.reason == FailureReason.LOST
+    assert said == PeerLost(Role.UE, 0)  # and the node is told, for what it keeps for the UE (its slots)
     assert link.release(2)  # the two counted, in order; the discarded one never handed
     got = [link.next_event() for _ in range(3)]
     assert [type(e.message) for e in got[:2]] == [Feedback, InviteReply] and got[0].message.trial == 1

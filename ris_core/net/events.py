@@ -9,7 +9,7 @@ from ris_core.net.protocol import Message, MsgType, Role
 
 __all__ = [
     "Addr", "Peer", "RequestReceived", "ReplyReceived", "RequestAcknowledged", "VersionMismatch", "FailureReason",
-    "RequestFailed", "PeerSilent", "PeerRestarted", "DatagramDropped", "NotificationReceived",
+    "RequestFailed", "PeerSilent", "PeerRestarted", "PeerLost", "DatagramDropped", "NotificationReceived",
 ]
 
 Addr = tuple[str, int]
@@ -102,6 +102,15 @@ class PeerRestarted:
     peer_role: Role
     boot_id: int
     instance: int = 0
+
+
+@dataclass(slots=True)
+class PeerLost:
+    """A UE left the run for good (the shared virtual clock's LOST turn, ris_core/node/vclock.py):
+    given by that link, not the endpoint, which cannot tell a dead peer from a quiet one."""
+
+    peer_role: Role
+    instance: int
 
 
 @dataclass(slots=True)

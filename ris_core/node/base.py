@@ -35,6 +35,7 @@ from ris_core.errors import DeviceError
 from ris_core.net.endpoint import (
     DatagramDropped, NotificationReceived, VersionMismatch, PeerRestarted, PeerSilent, ReplyReceived, RequestFailed, RequestReceived,
 )
+from ris_core.net.events import PeerLost
 from ris_core.net.protocol import Message, Role
 from ris_core.node.commands import Log
 
@@ -136,6 +137,8 @@ class Node:
                     entry[1](ev.waited_s)
             elif kind is PeerRestarted:
                 self.on_peer_restarted(ev.peer_role, ev.boot_id, now)
+            elif kind is PeerLost:
+                self.on_peer_lost(ev.peer_role, ev.instance, now)
             elif kind is NotificationReceived:
                 self.on_notification(ev, now)
             elif kind is VersionMismatch:  # once per source address: one line naming both versions
@@ -195,6 +198,9 @@ class Node:
         pass
 
     def on_notification(self, event: NotificationReceived, now: float) -> None:
+        pass
+
+    def on_peer_lost(self, role: Role, instance: int, now: float) -> None:
         pass
 
 

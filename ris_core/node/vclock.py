@@ -40,7 +40,7 @@ import math
 from collections import deque
 
 from ris_core.net.endpoint import ReplyReceived, RequestFailed, RequestReceived
-from ris_core.net.events import FailureReason
+from ris_core.net.events import FailureReason, PeerLost
 from ris_core.net.protocol import ClockAsk, ClockGrant, ClockStep, HelloReply, Role
 
 __all__ = ["Schedule", "ClockedLink", "participant", "EMULATOR_INDEX", "CONTROLLER_INDEX", "NO_PEER"]
@@ -305,6 +305,7 @@ class ClockedLink:
                 del self._asked[txn]
                 self._inner.cancel_request(txn)
                 self.released.append(_lost(txn, request_type, index))
+        self.released.append(PeerLost(Role.UE, index - 2))  # the node's own say (a controller's slots)
 
     def take_sent(self) -> tuple:
         sent, self.sent = tuple(self.sent.items()), {}
