@@ -25,6 +25,7 @@ from ris_core.records.results import RecordError, write_json_atomic
 from ris_core.model.signal_model import layout_from_config
 from ris_core.records.rundir import experiment_digests
 from ris_core.shell.daemon import Network, common_arguments, run_daemon, running_loop_name
+from ris_core.model.ues import shared_clock
 from ris_core.shell.clocked import clocked_interpreter, clocked_link
 from ris_core.shell.sockets import bind_socket
 from ris_core.shell.telemetry_link import telemetry_link
@@ -90,7 +91,7 @@ async def serve(args, cfg, stop: asyncio.Event) -> int:
                           ue_timeout_s=ctl["ue_timeout_s"],
                           emulator_address=net.peers["emulator"] if emulated else None,
                           peer_timeout_s=net.peer_timeout_s, rto_s=net.rto_s, save_state=state_file is not None,
-                          experiment=experiment_digests(cfg), **sharing)
+                          experiment=experiment_digests(cfg), probe_quiet_ues=not shared_clock(cfg), **sharing)
     shell = clocked_interpreter(cfg, net, node, sock, {}, name="ris-controller", index=1)
     driver = None
     try:

@@ -77,18 +77,22 @@ class ControllerNode(Node):
     def __init__(self, link, core: ctl.ControllerCore, *, rebuild: Callable[[], ctl.ControllerCore],
                  ue_timeout_s: float, emulator_address=None, peer_timeout_s: float = 60.0, rto_s: float = 0.05,
                  save_state: bool = False, experiment: tuple | None = None, sharing: str | None = None,
-                 joint_rule: str = "no_ue_worse", ues=(0,), slot_s: float = 0.1, cores: dict | None = None) -> None:
+                 joint_rule: str = "no_ue_worse", ues=(0,), slot_s: float = 0.1, cores: dict | None = None,
+                 probe_quiet_ues: bool = False) -> None:
         """``rebuild()`` makes a fresh core with the run's seeded initial configuration (a new
         run); ``emulator_address`` is the emulated RIS's (None: a hardware driver, reached by
         commands), asked until ``peer_timeout_s``.
 
         Several UEs (``ues``: their instances): ``sharing`` is ``joint`` (one core, every UE's
         bit per trial, ``joint_rule``) or ``time_shared`` (``cores``: one core per UE, a slot
-        of ``slot_s`` each); see ris_controller/sharing.py. None: one UE, instance 0, as before."""
+        of ``slot_s`` each); see ris_controller/sharing.py. None: one UE, instance 0, as before.
+        ``probe_quiet_ues``: under time_shared, a UE quiet for ``ue_timeout_s`` is asked a Hello at
+        its slot (the daemons on the wall clock: ris_controller/time_shared.py)."""
         super().__init__(link)
         self.core = core
         self.rebuild = rebuild
         self.ue_timeout_s = ue_timeout_s
+        self.probe_quiet_ues = probe_quiet_ues
         self.ris = (None if emulator_address is None else
                     EmulatorDevice(self, emulator_address, peer_timeout_s=peer_timeout_s, rto_s=rto_s))
         self.save_state = save_state

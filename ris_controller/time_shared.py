@@ -18,7 +18,9 @@ charged for a UE that is not there) until it is heard again; then its slots are 
 from the next request it sends (a stale Feedback, answered ``Nack(STALE)``, ends its adaptation
 on its side, and it resumes).
 
-Under the shared virtual clock the controller is told when a UE dies (a LOST turn,
+On the wall clock a holding UE says nothing to the controller, so at its slot's start one quiet
+for ``controller.ue_timeout_s`` is asked a Hello (``_probe``); unanswered, its slots are released
+as a silent adapting UE's are. Under the shared virtual clock the controller is told when a UE dies (a LOST turn,
 ris_core/node/vclock.py): its slots are released at once, adapting or holding (``ue_lost``), and
 never given back (a request of it that was on its way is declined).
 
@@ -33,6 +35,7 @@ from collections import deque
 
 import numpy as np
 
+from ris_core.net.protocol import Hello, Role
 from ris_core.node import loop
 from ris_core.node.commands import Log
 
@@ -60,9 +63,11 @@ class TimeShared:
         self.slot = 0  # slots begun since the origin
         self.waiting: dict[int, deque] = {i: deque() for i in self.order}
         self.released: set[int] = set()  # UEs timed out mid-adaptation: their slots are not switched to
+        self.probing: set[int] = set()  # holding UEs asked a Hello, not answered yet
         self.counters = {"slots": 0, "switches": 0, "switching_s": 0.0, "deferred": 0, "released": 0,
-                         "released_slots": 0, "returned": 0, "lost": 0,
-                         "slots_of": {str(i): 0 for i in self.order}, "served_of": {str(i): 0 for i in self.order}}
+                         "released_slots": 0, "returned": 0, "lost": 0, "probes": 0,
+                         "slots_of": {str(i): 0 for i in self.order}, "served_of": {str(i): 0 for i in self.order},
+                         "probes_of": {str(i): 0 for i in self.order}}
         # when the last UE requests were served, (instance, now): the slot accounting a test reads;
         # bounded, since a daemon serves two requests a trial for as long as it runs
         self.served: deque[tuple[int, float]] = deque(maxlen=_SERVED_KEPT)
@@ -116,6 +121,7 @@ class TimeShared:
         if j in self.released:
             self.counters["released_slots"] += 1  # nobody to switch to: the RIS keeps what it shows
             return
+        self._probe(j, now)
         self.node._turn(lambda t: self._switch(j, t), now)
         queued, self.waiting[j] = self.waiting[j], deque()
         for request in queued:
@@ -125,16 +131,46 @@ class TimeShared:
         """UE ``i``'s watchdog expired: end its adaptation (its own core's) and release its slots."""
         self.node._turn(lambda t: self._release(i, t), now)
 
+    def _probe(self, j: int, now: float) -> None:
+        """At the start of UE ``j``'s slot, on the wall clock: a holding UE says nothing to the
+        controller (it measures with the sounder), so one not heard for ``controller.ue_timeout_s``
+        is asked a Hello, which its endpoint answers even mid-measurement. No answer after the
+        endpoint's retries: it is gone, and its slots are released as a silent adapting UE's are
+        (given back by its next request). An adapting UE is its watchdog's. Only the daemons on
+        the wall clock probe (``node.probe_quiet_ues``): under the shared clock the emulator tells
+        of a dead UE (a LOST turn), and in process nothing is lost."""
+        node = self.node
+        if (not node.probe_quiet_ues or j in self.probing or self.cores[j].phase is ctl.Phase.ADAPTING
+                or j not in node.ue_addresses):
+            return
+        heard = node.link.heard.get((Role.UE, j))
+        if heard is not None and now - heard < node.ue_timeout_s:
+            return
+        self.probing.add(j)
+        self.counters["probes"] += 1
+        self.counters["probes_of"][str(j)] += 1
+
+        def answered(_reply, failure, t: float) -> None:
+            self.probing.discard(j)
+            if failure is not None:
+                node._turn(lambda t2: self._release(j, t2, unanswered=True), t)
+
+        node.request(node.ue_addresses[j], Hello(), now, answered, peer_role=Role.UE)
+
     def ue_lost(self, i: int, now: float) -> None:
         """UE ``i`` left the run (the shared virtual clock found it dead): its slots are released
         now, adapting or not, and its adaptation, if one runs, ends."""
         self.node._turn(lambda t: self._release(i, t, lost=True), now)
 
-    def _release(self, i: int, now: float, *, lost: bool = False) -> None:
+    def _release(self, i: int, now: float, *, lost: bool = False, unanswered: bool = False) -> None:
         node = self.node
         core = self.cores.get(i)
         if lost:
             self.counters["lost"] += 1
+        elif unanswered:
+            if core is None or core.phase is ctl.Phase.ADAPTING:  # it spoke meanwhile: its watchdog's now
+                node._end_turn(now)
+                return
         elif i in node._watch or core is None or core.phase is not ctl.Phase.ADAPTING:
             node._end_turn(now)  # heard again meanwhile, or nothing of it to end
             return
@@ -145,6 +181,9 @@ class TimeShared:
         self.released.add(i)
         if lost:
             node.emit(Log("warning", "ue_lost_slots_released", {"instance": i, "trial": core.trial}))
+        elif unanswered:
+            node.counters["ue_timeouts"] += 1
+            node.emit(Log("warning", "ue_unanswered_slots_released", {"instance": i, "quiet_s": node.ue_timeout_s}))
         else:
             node.counters["ue_timeouts"] += 1
             node.emit(Log("warning", "ue_silent_slots_released", {"instance": i, "after_s": node.ue_timeout_s,

@@ -4,12 +4,14 @@ the emulator serving every UE the config lists."""
 from __future__ import annotations
 
 import csv
+import json
 import socket
 import time
 
 import pytest
 
 from daemon_harness import run_main, status
+from test_reliability_support import wait_for
 from ris_core.config import load_config, validate_config
 from ris_testbed import procs
 from ris_testbed.procs import DaemonSet, free_udp_ports, run_config
@@ -203,3 +205,44 @@ def test_several_ues_on_the_emulated_clock_share_one_virtual_clock_and_the_wall_
     single = {k: v for k, v in wall.items() if k != "ues"}
     single["emulator"] = {**wall["emulator"], "clock": "emulated"}
     assert not shared_clock(single)
+
+
+def test_time_shared_on_the_wall_clock_a_ue_killed_while_holding_has_its_slots_released(tmp_path):
+    """A UE that never adapts (its threshold far below anything it measures) says nothing to the
+    controller while it holds; killed, its slots would be switched to for the rest of the run. At
+    its slot the controller asks a UE quiet for controller.ue_timeout_s a Hello; unanswered, its
+    slots are released (ris_controller/time_shared.py), and the others complete."""
+    path, cfg = multi_config(tmp_path, sharing="time_shared", clock="wall", share=1.0)
+    doc = load_config(path)
+    doc["controller"]["ue_timeout_s"] = 0.5  # longer than a frame of three 0.1 s slots
+    for ue in doc["ues"]:
+        if ue["id"] == "hand":
+            ue["threshold_dbm"] = -200.0  # holds for its whole path
+    path = run_config({k: v for k, v in doc.items()}, tmp_path / "run.yaml")
+    names = {u["id"]: f"ue_{u['id']}" for u in cfg["ues"]}
+    for name in names.values():
+        procs.DAEMONS.setdefault(name, "ue_agent.daemon")
+    with DaemonSet(path, tmp_path / "logs") as d:
+        d.start("emulator")
+        d.start("controller")
+        for ue, name in names.items():
+            d.start(name, "--ue", ue, "--out", str(tmp_path / ue))
+
+        def sharing():
+            return (status(path, ("controller",))["controller"] or {}).get("sharing") or {}
+
+        # hand started its run (the controller knows its address), held quiet and was asked twice
+        wait_for(lambda: sharing().get("probes_of", {}).get("2", 0) >= 2, 60, "Hellos to the quiet hand")
+        assert sharing()["released"] == 0  # alive and holding, it answered: its slots are its own
+        d.kill("ue_hand")
+        wait_for(lambda: sharing().get("released", 0) == 1, 60, "hand's slots released")
+        codes = {ue: d.wait(names[ue], 120) for ue in ("agv1", "agv2")}
+        final = sharing()
+        controller = status(path, ("controller",))["controller"]
+    assert codes == {"agv1": 0, "agv2": 0}
+    # (a UE whose scan is over and whose agent exited goes the same way, its slots released too)
+    assert final["released"] >= 1 and final["released_slots"] >= 1 and final["served_of"]["2"] == 0
+    assert controller["ue_timeouts"] == final["released"]  # each counted as silent: no answer to its probe
+    log = (tmp_path / "logs" / "controller.log").read_text()
+    released = [json.loads(line) for line in log.splitlines() if "ue_unanswered_slots_released" in line]
+    assert 2 in [r["instance"] for r in released] and "Traceback" not in log
