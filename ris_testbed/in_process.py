@@ -21,6 +21,7 @@ from ris_controller.core import ControllerCore
 from ris_controller.node import ControllerNode
 from ris_core.net.protocol import Role
 from ris_core.node import loop
+from ris_core.node.commands import KeptConfiguration
 from ris_core.node.local import LocalNet
 from ue_agent.node import Pacing, UeNode
 
@@ -132,6 +133,7 @@ def run_multi_ue(
     cores: dict | None = None,
     on_sample: Callable[[int, loop.RecordSample], None],
     on_trial: Callable[[int, loop.RecordTrial], None] | None = None,
+    on_kept: Callable[[int, KeptConfiguration], None] | None = None,
 ) -> tuple[float, dict]:
     """Run N moving UEs (``ue_cores``: instance -> ``MovingUeCore``) on one RIS until every UE's
     scan completes. ``lanes``: instance -> that UE's ``EmulatorCore`` (its trajectory, its sounder)
@@ -172,6 +174,8 @@ def run_multi_ue(
             on_sample(instance_of[node], cmd)
         elif kind is RecordTrial and on_trial is not None:
             on_trial(instance_of[node], cmd)
+        elif kind is KeptConfiguration and on_kept is not None and node in instance_of:
+            on_kept(instance_of[node], cmd)
 
     def done() -> bool:
         return (all(n.stopped is not None for n in ue_nodes.values())

@@ -362,7 +362,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         print(format_ues(summary))
     else:
         print(format_summary(summary))
-    files = (("timeline.csv",) if summary.get("mobility") or summary.get("ues") else
+    files = (("timeline.csv", "kept.csv") if summary.get("ues") else ("timeline.csv",) if summary.get("mobility") else
              () if summary.get("ues_sweep") else ("results.csv", "trace.csv"))
     print(f"wrote {', '.join(str(out / f) for f in (*files, 'summary.json'))} in {summary['wall_time_s']:.2f} s")
     return 0

@@ -38,7 +38,8 @@ from ris_core.model.signal_model import SignalModel, layout_from_config
 from ris_core.model.ues import ue_specs, ue_trajectory
 from ris_core.records import multi_ue
 from ris_core.records import summary as shared_summary
-from ris_core.records.results import CsvAppender, csv_cell
+from ris_core.net.telemetry import encode_states
+from ris_core.records.results import KEPT_TIMELINE_COLUMNS, CsvAppender, csv_cell
 from ue_agent.mobile import MovingUeCore
 
 from . import multi_bounds
@@ -50,6 +51,9 @@ __all__ = ["MULTI_TIMELINE_COLUMNS", "ue_trajectory", "ue_specs", "multi_scan", 
 # column: a config without one runs simulate_mobile/simulate as before, so a single UE's rows,
 # files and run hashes stay byte for byte what they were.
 MULTI_TIMELINE_COLUMNS = (*TIMELINE_COLUMNS, "ue_id")
+# kept.csv of a simulate run of several UEs: a ue-agent's continuous kept.csv (t_s, tick, kept),
+# for each experiment and UE (the live view's replay shows the configuration from it)
+MULTI_KEPT_COLUMNS = ("strategy", "threshold_dbm", "ue_id", *KEPT_TIMELINE_COLUMNS)
 
 
 def _controller_for(cfg: Mapping, layout, alg: str, instance: int):
@@ -59,9 +63,11 @@ def _controller_for(cfg: Mapping, layout, alg: str, instance: int):
 
 
 def multi_scan(cfg: Mapping, model: SignalModel, layout, specs: list[dict], alg: str, thr: float,
-               timings: EmulatorTimings, *, sounders: dict | None = None) -> tuple[str, dict, dict]:
+               timings: EmulatorTimings, *, sounders: dict | None = None,
+               kept: list[str] | None = None) -> tuple[str, dict, dict]:
     """One experiment of every UE: its timeline lines (with ue_id), per UE the arrays for the
-    summary, and the controller's sharing counters."""
+    summary, and the controller's sharing counters; ``kept`` gets its kept.csv lines (each UE's
+    kept configuration where it changed, as a ue-agent writes its own)."""
     scan = cfg["scan"]
     hold = float(scan["hold_period_s"])
     ctl = cfg["controller"]
@@ -91,6 +97,17 @@ def multi_scan(cfg: Mapping, model: SignalModel, layout, specs: list[dict], alg:
         c["phase"].append(rec.phase)
         c["trial"].append(rec.trial)
 
+    last_kept: dict[int, str] = {}
+
+    def on_kept(i: int, cmd) -> None:
+        text = encode_states(cmd.states)
+        if kept is not None and text != last_kept.get(i):
+            last_kept[i] = text
+            s = by_instance[i]
+            own_thr = thr if s["threshold_dbm"] is None else float(s["threshold_dbm"])
+            kept.append(f"{csv_cell(alg)},{csv_cell(own_thr)},{csv_cell(s['id'])},{cmd.t_s!r},{cmd.tick},{text}\n")
+
+    by_instance = {s["instance"]: s for s in specs}
     from .in_process import run_multi_ue
 
     sharing = ctl["sharing"]
@@ -101,7 +118,7 @@ def multi_scan(cfg: Mapping, model: SignalModel, layout, specs: list[dict], alg:
     else:
         controller = build_controller(cfg, layout, algorithm=alg)
     _, counters = run_multi_ue(controller, cores, lanes, sharing=sharing, joint_rule=ctl["joint_rule"],
-                               slot_s=float(ctl["slot_s"]), cores=per_ue, on_sample=on_sample)
+                               slot_s=float(ctl["slot_s"]), cores=per_ue, on_sample=on_sample, on_kept=on_kept)
     arrays = {}
     for i, c in cols.items():
         arrays[i] = {k: (np.asarray(v) if k == "phase" else np.asarray(v, dtype=float)) if isinstance(v, list) else v
@@ -225,7 +242,8 @@ def _run_point(cfg: dict, out_dir: Path, *, algorithms: list[str]) -> dict:
     from ris_core.records.results import write_atomic
 
     write_atomic(out_dir / "config.yaml", dump_config(cfg))
-    with CsvAppender(out_dir / "timeline.csv", MULTI_TIMELINE_COLUMNS) as timeline:
+    with CsvAppender(out_dir / "timeline.csv", MULTI_TIMELINE_COLUMNS) as timeline, \
+            CsvAppender(out_dir / "kept.csv", MULTI_KEPT_COLUMNS) as kept_log:
         for s in specs:
             traj = s["trajectory"]
             t, base = baseline_timelines(model, traj, hold)
@@ -237,8 +255,11 @@ def _run_point(cfg: dict, out_dir: Path, *, algorithms: list[str]) -> dict:
                                              for ti, xyz, pi in zip(t.tolist(), pos.tolist(), p.tolist())))
         for alg in algorithms:
             for thr in thresholds:
-                text, per, counters = multi_scan(cfg, model, layout, specs, alg, thr, timings, sounders=sounders)
+                kept: list[str] = []
+                text, per, counters = multi_scan(cfg, model, layout, specs, alg, thr, timings, sounders=sounders,
+                                                 kept=kept)
                 timeline.append_text(text)
+                kept_log.append_text("".join(kept))
                 runs[(alg, thr)] = (per, counters)
     summary = shared_summary.summarise(scan_positions(cfg), {})
     summary["mode"] = "continuous"

@@ -41,10 +41,7 @@ def _simulated(tmp_path, cfg) -> list[dict]:
 def _daemon_rows(tmp_path, path, cfg) -> dict[str, list[dict]]:
     names = _names(cfg)
     with DaemonSet(path, tmp_path / "logs") as d:
-        d.start("emulator")
-        d.start("controller")
-        for ue, name in names.items():
-            d.start(name, "--ue", ue, "--out", str(tmp_path / ue))
+        _start_all(d, tmp_path, names)
         codes = {ue: d.wait(name, 120) for ue, name in names.items()}
     logs = {ue: (tmp_path / "logs" / f"{name}.log").read_text() for ue, name in names.items()}
     assert codes == dict.fromkeys(names, 0), logs
@@ -62,6 +59,10 @@ def test_three_ue_agents_on_the_emulated_clock_write_simulates_rows(tmp_path, sh
         assert len(theirs) > 10 and any(r["phase"] == "trial" for r in theirs)  # the UE adapted
         assert mine == theirs, (ue, next((a, b) for a, b in zip(mine, theirs) if a != b) if len(mine) == len(theirs)
                                 else (len(mine), len(theirs)))
+        # and its kept configurations, where each changed: simulate's kept.csv names the UE
+        kept = [{k: r[k] for k in ("t_s", "tick", "kept")} for r in _rows(tmp_path / "sim" / "kept.csv")
+                if r["ue_id"] == ue]
+        assert len(kept) >= 2 and _rows(tmp_path / ue / "kept.csv") == kept, ue
 
 
 def _kill_config(tmp_path, sharing: str, peer_timeout_s: float = 8.0):

@@ -410,6 +410,18 @@ def test_a_simulated_multi_ue_run_replays_every_ue_as_its_rows_say(tmp_path):
     assert snap["mode"] == "replay" and snap["run"]["out_dir"] == str(out)
     assert len({u["id"] for u in snap["ues"]}) == 3
     assert load_runs([out])[0].snapshot(0.0)["ues"] == snap["ues"]  # `watch DIR` is load_runs of one
+    # the configuration on the RIS: the shown UE's last kept one, from simulate's kept.csv (each
+    # experiment's and UE's rows where it changed); none of another UE's
+    import csv
+
+    from ris_core.net.telemetry import decode_states
+    from ris_testbed.simulate_multi import MULTI_KEPT_COLUMNS
+
+    with open(out / "kept.csv", newline="") as f:
+        kept = list(csv.DictReader(f))
+    assert kept and tuple(kept[0]) == MULTI_KEPT_COLUMNS and {r["ue_id"] for r in kept} == {"agv1", "agv2", "hand"}
+    last = [r["kept"] for r in kept if r["ue_id"] == "agv1"][-1]
+    assert snap["element_states"] == snap["kept_states"] == decode_states(last).tolist()
 
 
 def _as_daemons_wrote(tmp_path, out, cfg) -> list:

@@ -169,7 +169,8 @@ def _load_ues(runs: list[tuple[Path, dict, dict]]) -> WatchState:
         return None if traj is None else float(traj.duration_s)
 
     run_dir, manifest, strategy, threshold, rows = found[main]
-    state = _load_timeline(run_dir, cfg, manifest, strategy, threshold, rows=rows, path_duration_s=duration_s(main))
+    state = _load_timeline(run_dir, cfg, manifest, strategy, threshold, rows=rows, path_duration_s=duration_s(main),
+                           ue_id=str(specs[main]["id"]))
     _identify(state, run_dir, manifest, strategy)
     state.ue_id, state.ue_instance = str(specs[main]["id"]), main
     hold_s = float(cfg["scan"]["hold_period_s"])
@@ -323,9 +324,11 @@ def _timeline_events(rows: list[dict], hold_s: float):
 
 
 def _load_timeline(run_dir: Path, cfg: dict, manifest: dict, strategy: str, threshold: float, *,
-                   rows: list[dict] | None = None, path_duration_s: float | None = None) -> WatchState:
-    """A continuous run's state from its timeline rows (``rows``: one UE's of several; its own path's
-    ``path_duration_s``), each kept configuration of its ``kept.csv`` where its adaptation ended."""
+                   rows: list[dict] | None = None, path_duration_s: float | None = None,
+                   ue_id: str | None = None) -> WatchState:
+    """A continuous run's state from its timeline rows (``rows``: one UE's of several, ``ue_id``'s;
+    its own path's ``path_duration_s``), each kept configuration of its ``kept.csv`` where its
+    adaptation ended (simulate's of several UEs names each row's experiment and UE: theirs only)."""
     from .server import new_state
 
     state = new_state(cfg, mode="replay", history=1_000_000)
@@ -337,6 +340,9 @@ def _load_timeline(run_dir: Path, cfg: dict, manifest: dict, strategy: str, thre
     kept = []  # (t_s, states): kept.csv of a continuous run, by scan time
     try:
         for r in (read_rows(run_dir / "kept.csv") if (run_dir / "kept.csv").exists() else []):
+            if "ue_id" in r and (r["ue_id"] != ue_id or r.get("strategy") != strategy
+                                 or not math.isclose(_float(r.get("threshold_dbm")), threshold)):
+                continue  # another UE's, or another experiment's of a simulate run
             t_kept = _float(r.get("t_s"))
             if t_kept == t_kept and r.get("kept"):
                 kept.append((t_kept, r["kept"]))
