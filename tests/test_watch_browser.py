@@ -395,3 +395,37 @@ def test_several_ues_each_with_its_marker_trace_and_row_labelled_as_text(tmp_pat
             assert page.is_visible(f"#map g.ue-mark[data-ue='{i}']")
             page.wait_for_function(f"() => document.querySelector('#power polyline.ue-trace[data-ue=\"{i}\"]') !== null",
                                    timeout=20_000)
+        # the time slider back to halfway along the shortest path (each UE's adaptations outlast
+        # its path, where it holds still): every UE's marker where its last sample by then put it
+        from ris_core.model.ues import ue_specs
+        from test_watch_multi_ue import _own_rows
+
+        marks = {0: "#map .ue[data-ue='0']", 1: "#map g.ue-mark[data-ue='1']", 2: "#map g.ue-mark[data-ue='2']"}
+
+        def where(i):
+            return page.evaluate("sel => [Number(document.querySelector(sel).dataset.xM), "
+                                 "Number(document.querySelector(sel).dataset.yM)]", marks[i])
+
+        page.wait_for_function("() => document.querySelector('#scroll').max === document.querySelector('#power')"
+                               ".dataset.samples", timeout=20_000)
+        at_end = {i: where(i) for i in marks}
+        total = int(page.get_attribute("#scroll", "max"))
+        half_s = min(s["trajectory"].duration_s for s in ue_specs(sim)) / 2
+        back = page.evaluate("t => window.__watch.power.findIndex(p => p.x > t)", half_s)
+        assert 0 < back < total
+        page.fill("#scroll", str(back))
+        page.wait_for_function("n => Number(document.querySelector('#power').dataset.end) === n", arg=back,
+                               timeout=20_000)
+        t = page.evaluate("() => window.__watch.power[window.__watch.end - 1].x")
+        for i, ue in enumerate(sim["ues"]):
+            rows = [r for r in _own_rows(out / "timeline.csv", ue["id"]) if round(float(r["t_s"]), 4) <= t]
+            want = [round(float(rows[-1]["x_m"]), 4), round(float(rows[-1]["y_m"]), 4)]
+            page.wait_for_function("([sel, x, y]) => Number(document.querySelector(sel).dataset.xM) === x"
+                                   " && Number(document.querySelector(sel).dataset.yM) === y",
+                                   arg=[marks[i], *want], timeout=20_000)
+            assert where(i) == want != at_end[i], ue["id"]  # (each UE moves along its path)
+        page.fill("#scroll", str(total))  # back at the end: where the run left each UE
+        for i in marks:
+            page.wait_for_function("([sel, x, y]) => Number(document.querySelector(sel).dataset.xM) === x"
+                                   " && Number(document.querySelector(sel).dataset.yM) === y",
+                                   arg=[marks[i], *at_end[i]], timeout=20_000)

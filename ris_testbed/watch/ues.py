@@ -92,7 +92,8 @@ class UeView:
         return True
 
     def apply(self, batch: Mapping[str, Any], now: float, x_of) -> list[list]:
-        """A validated batch; returns the power trace points it adds, ``["ue", x, power_dbm, instance]``
+        """A validated batch; returns the power trace points it adds,
+        ``["ue", x, power_dbm, instance, x_m, y_m]`` (its place for a sample, else None, None)
         (``x_of(i, n, ev)`` places the batch's i-th of n events on the plot's abscissa)."""
         seq = batch["seq"]
         if self.seq and seq > self.seq + 1:
@@ -101,7 +102,7 @@ class UeView:
         points = []
         events = batch["events"]
         for i, ev in enumerate(events):
-            kind, measured = ev[0], None
+            kind, measured, where = ev[0], None, (None, None)
             if kind == "trial":
                 measured = _finite(ev[5])
                 self.trials += 1
@@ -115,12 +116,13 @@ class UeView:
             elif kind == "sample":
                 measured = _finite(ev[7])
                 if _finite(ev[3]) is not None and _finite(ev[4]) is not None:
-                    self.x_m, self.y_m = float(ev[3]), float(ev[4])
+                    self.x_m, self.y_m = where = float(ev[3]), float(ev[4])
                 if _finite(ev[2]) is not None:  # its scan time (a decimated sample still carries it)
                     self.scan_time_s = max(self.scan_time_s or 0.0, float(ev[2]))
             if measured is not None:
                 self.last_power_dbm = measured
-                points.append(["ue", round(x_of(i, len(events), ev), 4), measured, self.instance])
+                # where it was (a sample's place: a replay's slider moves its marker there)
+                points.append(["ue", round(x_of(i, len(events), ev), 4), measured, self.instance, *where])
         st = batch["state"]
         if st is not None:
             self.step = str(st.get("step", self.step))

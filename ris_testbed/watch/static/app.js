@@ -241,14 +241,14 @@ function setupControls() {
     view.held = !view.held;
     view.end = view.held ? view.power.length : null;
     drawControls();
-    if (view.last) { drawPower(view.last); updateMap(view.last); }
+    if (view.last) { drawPower(view.last); updateMap(view.last); updateUes(view.last); }
   });
   scroll.addEventListener("input", () => {
     const v = Number(scroll.value);
     if (!replay) view.held = true; // scrolling back holds the plot there
     view.end = !view.held && v >= view.power.length ? null : v; // a replay's slider at its end: the whole run
     drawControls();
-    if (view.last) { drawPower(view.last); updateMap(view.last); }
+    if (view.last) { drawPower(view.last); updateMap(view.last); updateUes(view.last); }
   });
 }
 
@@ -316,14 +316,31 @@ function drawMap(layout) {
   }
 }
 
+function placeAt(points, t) { // where the last sample up to time t put a UE ([x_m, y_m]), or null
+  let lo = 0, hi = points.length; // the first point after t, by bisection (points are in time order)
+  while (lo < hi) { const mid = (lo + hi) >> 1; if (points[mid].x <= t) lo = mid + 1; else hi = mid; }
+  for (let i = lo - 1; i >= 0; i--) {
+    const p = points[i];
+    if (p.px !== undefined && p.px !== null && p.py !== null) return [p.px, p.py];
+  }
+  return null;
+}
+
+function sliderPlace(points, x_m, y_m) { // a replay's slider back in time: the UE where it was then
+  const t = view.layout.mode === "replay" ? windowTime() : null;
+  const at = t === null ? null : placeAt(points, t);
+  return at || [x_m, y_m];
+}
+
 function updateUe(st) { // a continuous scan: the UE where its last sample (or state) put it
   const k = 1000;
   if (st.ue_x_m === null || st.ue_y_m === null) return;
-  view.ue.setAttribute("cx", (st.ue_x_m * k).toFixed(2));
-  view.ue.setAttribute("cy", (-st.ue_y_m * k).toFixed(2));
+  const [x_m, y_m] = sliderPlace(view.power, st.ue_x_m, st.ue_y_m);
+  view.ue.setAttribute("cx", (x_m * k).toFixed(2));
+  view.ue.setAttribute("cy", (-y_m * k).toFixed(2));
   view.ue.setAttribute("visibility", "visible");
-  view.ue.dataset.xM = st.ue_x_m.toFixed(4);
-  view.ue.dataset.yM = st.ue_y_m.toFixed(4);
+  view.ue.dataset.xM = x_m.toFixed(4);
+  view.ue.dataset.yM = y_m.toFixed(4);
 }
 
 function updateMap(st) {
@@ -395,14 +412,15 @@ function updateUes(st) {
       view.ue0Label.setAttribute("y", (y - view.mapFs * 0.6).toFixed(2));
       if (view.ue0Label.textContent !== label) view.ue0Label.textContent = label;
     } else if (u.ue_x_m !== null && u.ue_y_m !== null) {
-      const m = ueMark(u), cx = u.ue_x_m * k, cy = -u.ue_y_m * k;
+      const [x_m, y_m] = sliderPlace(view.uePower.get(u.instance) || [], u.ue_x_m, u.ue_y_m);
+      const m = ueMark(u), cx = x_m * k, cy = -y_m * k;
       m.g.firstChild.setAttribute("cx", cx.toFixed(2));
       m.g.firstChild.setAttribute("cy", cy.toFixed(2));
       m.t.setAttribute("x", (cx + view.mapFs * 0.6).toFixed(2));
       m.t.setAttribute("y", (cy - view.mapFs * 0.6).toFixed(2));
       if (m.t.textContent !== label) m.t.textContent = label;
-      m.g.dataset.xM = u.ue_x_m.toFixed(4);
-      m.g.dataset.yM = u.ue_y_m.toFixed(4);
+      m.g.dataset.xM = x_m.toFixed(4);
+      m.g.dataset.yM = y_m.toFixed(4);
       m.g.setAttribute("visibility", "visible");
     }
     let row = view.ueRows.get(u.instance);
@@ -516,13 +534,13 @@ function takeEvents(st) {
     const kind = e[1];
     if (kind === "trial") { view.power.push({x: e[2], y: e[3], kind: "trial", kept: e[8] === 1}); view.samples += 1; }
     else if (kind === "sample") {
-      view.power.push({x: e[2], y: e[3], model: e[4], kind: "sample"}); view.samples += 1;
+      view.power.push({x: e[2], y: e[3], model: e[4], kind: "sample", px: e[5], py: e[6]}); view.samples += 1;
       if (e[9] !== null && e[3] !== null) { view.recorded.set(e[9], e[3]); view.recordedAt.set(e[9], e[2]); }
     }
     else if (kind === "ue") { // a UE beyond the first: [cursor, "ue", x, power_dbm, instance]
       if (!view.uePower.has(e[4])) view.uePower.set(e[4], []);
       const q = view.uePower.get(e[4]);
-      q.push({x: e[2], y: e[3]});
+      q.push({x: e[2], y: e[3], px: e[5] ?? null, py: e[6] ?? null});
       if (q.length > HISTORY_POINTS) q.splice(0, q.length - HISTORY_POINTS);
     }
     else if (kind === "position") {
