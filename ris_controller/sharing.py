@@ -26,8 +26,9 @@ after a trial was announced to it, or after it promised to join) is dropped from
 only: the others go on without its bit (the trial is decided at once if theirs are all in), and
 it is invited again once it is heard from (a stale Feedback, a new Trigger). The adaptation ends
 only when no UE is left in it. Under the shared virtual clock a UE found dead (a LOST turn,
-ris_core/node/vclock.py) is counted out at once and never invited again (``ue_lost``). The replies (the next ``TrialReady`` or the ``Finished``) go to every UE at once, each
-under its own adaptation id.
+ris_core/node/vclock.py) is counted out at once and never invited again (``ue_lost``). The
+replies (the next ``TrialReady`` or the ``Finished``) go to every UE at once, each under its own
+adaptation id.
 
 ``time_shared`` (:class:`TimeShared`, ris_controller/time_shared.py) gives each UE a slot.
 """

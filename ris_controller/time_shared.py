@@ -20,13 +20,14 @@ on its side, and it resumes).
 
 On the wall clock a holding UE says nothing to the controller, so at its slot's start one quiet
 for ``controller.ue_timeout_s`` is asked a Hello (``_probe``); unanswered, its slots are released
-as a silent adapting UE's are. Under the shared virtual clock the controller is told when a UE dies (a LOST turn,
-ris_core/node/vclock.py): its slots are released at once, adapting or holding (``ue_lost``), and
-never given back (a request of it that was on its way is declined).
+as a silent adapting UE's are. Under the shared virtual clock the controller is told when a UE
+dies (a LOST turn, ris_core/node/vclock.py): its slots are released at once, adapting or holding
+(``ue_lost``), and never given back (a request of it that was on its way is declined).
 
 Counters: slots begun, switches (slots whose configuration differed from the one shown) and the
 time they took (``switching_s``: from the switch's Apply to the RIS's answer); ``released``
-(UEs timed out), ``released_slots`` (slots not switched to) and ``returned``.
+(UEs timed out, unanswered or lost), ``released_slots`` (slots not switched to), ``returned``,
+``lost`` (told by the shared clock) and ``probes`` (Hellos to quiet UEs; ``probes_of`` per UE).
 """
 
 from __future__ import annotations
