@@ -421,7 +421,8 @@ SCHEMA: dict = {
         "partition": {
             "initial_fraction": Num(0.25, gt=0, le=1, doc="share of elements the first random flip touches"),
         },
-        "ue_timeout_s": Num(10.0, gt=0, doc="a UE silent this long mid-adaptation: abort, restore the kept configuration"),
+        "ue_timeout_s": Num(10.0, gt=0, doc="a UE silent this long mid-adaptation: abort, restore the kept configuration "
+                                                 "(time_shared: a UE quiet this long is asked a Hello at its slot)"),
         "state_file": OptStr(None, doc="where the daemon keeps its kept configuration across restarts"),
         **MOBILITY_CONTROLLER,
     },
