@@ -412,8 +412,11 @@ class ControllerNode(Node):
             if self.sharing is not None:
                 self.sharing.run_started(t)
             self.emit(Log("info", "run_started", {"run_id": f"{msg.run_id:016x}", "resumed": msg.has_configuration,
-                                                  "config_id": self.core.config_id}))
-            self._answer(request, RunStarted(msg.run_id, self.core.config_id, self.core.kept,
+                                                  "config_id": self.core.config_id, "instance": request.instance}))
+            # several UEs: whichever UE's StartRun came first, each is told its own start (time
+            # shared: its own core's seeded configuration, not UE 0's)
+            states = self.core.kept if self.sharing is None else self.sharing.run_states(request.instance)
+            self._answer(request, RunStarted(msg.run_id, self.core.config_id, states,
                                              bits_per_element(self.core.num_states)), t)
 
         if self.core.phase is ctl.Phase.ADAPTING:

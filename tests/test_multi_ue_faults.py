@@ -18,6 +18,7 @@ from ris_core.model.signal_model import SignalModel, layout_from_config
 from ris_core.model.ues import ue_specs
 from ris_core.net.protocol import FinishReason, Role
 from ris_core.node import loop
+from ris_core.node.commands import KeptConfiguration
 from ris_core.node.local import LocalNet
 from ue_agent.mobile import MovingUeCore
 from ue_agent.node import Pacing, UeNode
@@ -40,7 +41,7 @@ class Faulty:
     """run_multi_ue's nodes (ris_testbed/in_process.py), with a finite UE watchdog and a UE that
     can be silenced (its node stops taking events and timers, as a killed process) and revived."""
 
-    def __init__(self, cfg) -> None:
+    def __init__(self, cfg, start_order=None) -> None:
         layout = layout_from_config(cfg)
         model = SignalModel.from_config(cfg, layout=layout)
         timings = EmulatorTimings.from_config(cfg)
@@ -72,9 +73,10 @@ class Faulty:
                                  emulator_address=("emulator", 1), sensor_emulated=True, positioner_emulated=True)
         for node in (self.emulator, self.controller, *self.ues.values()):
             net.add(node)
-        for node in self.ues.values():
-            node.start(0.0)
+        for i in start_order or sorted(self.ues):
+            self.ues[i].start(0.0)
         self.trials: dict[int, list] = {i: [] for i in self.ues}  # (time, adaptation, trial) of each trial row
+        self.initial: dict[int, list] = {}  # the configuration each UE was told its run starts from
         self.now = 0.0
         self.silenced: dict[int, tuple] = {}
 
@@ -95,6 +97,8 @@ class Faulty:
 
         def carry_out(node, cmd) -> None:
             i = instance_of.get(node)
+            if type(cmd) is KeptConfiguration and cmd.initial:
+                self.initial[i] = cmd.states.tolist()
             if type(cmd) is loop.RecordSample:
                 if cmd.phase == "trial":
                     self.trials[i].append((cmd.t_s, node.core.adaptation_id, cmd.trial))
@@ -271,3 +275,17 @@ def test_joint_starts_without_a_ue_that_answers_it_will_not_join_or_never_sends_
     (ready,) = _taken(ue0)
     assert type(ready.message) is TrialReady and ready.message.trial == 1 and set(ctl.sharing.ue_keys) == {0}
     assert ctl.sharing.counters["left"] == 1
+
+
+def test_time_shared_each_ue_starts_from_its_own_core_whichever_startrun_comes_first():
+    """The UEs' StartRuns may reach the controller in any order (over UDP, or the emulator's answers
+    coming back in another order): the first one starts the run, and each UE, that one included,
+    is told its own core's seeded configuration, as simulate's UEs (which start in instance order)."""
+    cfg = _cfg("time_shared")
+    layout = layout_from_config(cfg)
+    own = {i: build_controller(cfg, layout, instance=i).kept.tolist() for i in range(3)}
+    assert own[0] != own[1] != own[2]
+    for order in ([0, 1, 2], [2, 1, 0], [1, 0, 2]):
+        tb = Faulty(cfg, start_order=order)
+        tb.run()
+        assert tb.initial == own, order
