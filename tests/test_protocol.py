@@ -165,10 +165,11 @@ CLOCK_GRANT_BODY_HEX = (
     "0000"  # instance 0
     "000629279f3da94e" "000629279e814800"  # boot_id (the emulator's), peer_boot_id (UE 2's)
     "00000136" "5eed0002" "000005dc"  # seq 310, the ClockAsk's txn_id, hold_us 1500
-    "0012"  # payload_len 18
+    "001d"  # payload_len 29
     "00000012" "02" "3fd0000000000000" "0000000c" "ff"  # turn 18, step TIMER, now_s 0.25, expect 12, no peer
+    "02" "01" "00000002" "03" "00000001"  # order: 2 runs, 2 from the controller (1), then 1 from UE 1 (3)
 )
-CLOCK_GRANT_TAG_HEX = "fd5df5e18ed20e09a04cf23ac86cb66e5aa6b5b6cfd7a110a85e44c2fef21c4f"
+CLOCK_GRANT_TAG_HEX = "823feb068356dc76378eefa5fd584ad1a28dd5f66f48fc9df16e644e07155ddc"
 
 
 def test_clock_golden_vectors():
@@ -181,7 +182,7 @@ def test_clock_golden_vectors():
     assert hmac.new(KEY, bytes.fromhex(CLOCK_ASK_BODY_HEX), hashlib.sha256).hexdigest() == CLOCK_ASK_TAG_HEX
     dg = decode(data, key=KEY, require_auth=True)
     assert dg.message == ask and dg.is_request and dg.instance == 2 and dg.message.sent == ((0, 1), (1, 1))
-    grant = ClockGrant(18, ClockStep.TIMER, 0.25, 12)
+    grant = ClockGrant(18, ClockStep.TIMER, 0.25, 12, 255, ((1, 2), (3, 1)))
     reply = encode(grant, role=Role.EMULATOR, boot_id=EMU_BOOT, peer_boot_id=BOOT, seq=310, txn_id=0x5EED0002,
                    hold_us=1500, key=KEY)
     assert reply.hex() == CLOCK_GRANT_BODY_HEX + CLOCK_GRANT_TAG_HEX

@@ -276,3 +276,35 @@ def test_a_lost_ues_last_unreported_message_is_discarded_and_requests_to_it_fail
     inner.events.append(_request(Role.UE, 0, Feedback(1, 3, False, True), ue0))
     link.pull()
     assert link.received == 2 and link.discarded == 2 and not link.release(3)
+
+
+def test_a_grant_names_who_sent_what_it_hands_in_the_order_sent():
+    s, grants = joined()
+    sends = {2: [(1, 1)], 3: [(1, 2)], 4: [(0, 1), (1, 1)]}  # the UEs' starts: to the controller, mostly
+    for _ in range(3):
+        (i, g), = grants
+        grants = s.report(i, ask(g.turn, sent=sends[i]))
+    (i, g), = grants
+    assert (i, g.step, g.expect, g.order) == (1, ClockStep.PROCESS, 4, ((2, 1), (3, 2), (4, 1)))
+    # it answers UE 2 and UE 3; the emulator serves UE 4's StartRun; then UE 2's turn sends the
+    # controller one more and UE 3's two: handed in that order, after the four before
+    grants = s.report(1, ask(g.turn, sent=[(2, 1), (3, 1)]))
+    for sender, sent in ((0, []), (2, [(1, 1)]), (3, [(1, 2)])):
+        assert grants[0][0] == sender
+        grants = s.report(sender, ask(grants[0][1].turn, sent=sent))
+    assert steps(grants) == [(1, ClockStep.PROCESS, 0.0, 7)] and grants[0][1].order == ((2, 1), (3, 2))
+
+
+def test_the_link_hands_two_senders_messages_in_the_grants_order_not_as_they_arrived():
+    inner = _Inner()
+    link = ClockedLink(inner, {})
+    ue0, ue1 = ("127.0.0.1", 5), ("127.0.0.1", 6)
+    inner.events.extend([  # UE 1's reached the host first, though UE 0 sent first
+        _request(Role.UE, 1, Measure(7, 0, 1), ue1),
+        _request(Role.UE, 0, Measure(1, 0, 1), ue0),
+    ])
+    link.pull()
+    assert not link.release(3, ((2, 1), (3, 2)))  # UE 1's second is still on its way
+    assert link.release(2, ((2, 1), (3, 1)))
+    got = [link.next_event().message.position_index for _ in range(2)]
+    assert got == [1, 7] and link.next_event() is None  # UE 0's first, as sent

@@ -47,6 +47,7 @@ __all__ = ["Schedule", "ClockedLink", "participant", "EMULATOR_INDEX", "CONTROLL
 
 EMULATOR_INDEX, CONTROLLER_INDEX = 0, 1  # then UE i is 2 + i: LocalNet's order in simulate
 NO_PEER = 255  # a ClockGrant's peer when it names none
+_MAX_RUNS = 255  # a ClockGrant's order holds at most this many runs of one sender
 _CLOCK = (ClockAsk, ClockGrant)
 _ROUTED = (ClockAsk, ClockGrant, HelloReply)  # a HelloReply: the emulator alive, to a daemon waiting for its turn
 
@@ -81,6 +82,10 @@ class Schedule:
         self.sent_to = [0] * n  # messages of the run sent to each node, in all
         self.sent_by = [[0] * n for _ in range(n)]  # ... by each sender to each node (for a LOST turn)
         self.consumed = [0] * n  # ... and handed to it by its turns so far
+        # ... and who sent those not handed yet, in the order they were sent: runs [sender, count].
+        # A grant hands them in that order (LocalNet's per-node first in first out), whatever
+        # order the host's loopback delivered them in, two senders' datagrams racing on two cores
+        self.pending: list[deque] = [deque() for _ in range(n)]
         self.joined: set[int] = set()
         self.dead: set[int] = set()  # UEs dropped as silent: out of the schedule for the rest of the run
         self.ready: dict[int, None] = {}  # nodes a message reached, first in first out (LocalNet's _Ready)
@@ -143,6 +148,7 @@ class Schedule:
         self.timers[index] = None
         self.stopped[index] = True  # for the end of the run, which waits for the UEs alive only
         self.ready.pop(index, None)
+        self.pending[index].clear()
         self.steps = deque(s for s in self.steps if s[0] != index)
         if self.active != index:
             return False
@@ -156,6 +162,11 @@ class Schedule:
             if 0 <= to < self.n and count and to not in self.dead:
                 self.sent_to[to] += count
                 self.sent_by[index][to] += count
+                runs = self.pending[to]
+                if runs and runs[-1][0] == index:
+                    runs[-1][1] += count
+                else:
+                    runs.append([index, count])
                 self.ready.setdefault(to, None)
 
     def _done(self) -> bool:
@@ -191,8 +202,13 @@ class Schedule:
         self.active = index
         if step is ClockStep.LOST:  # no message is handed in it: what the dead one's count is, here
             return [(index, ClockGrant(self.turn, step, self.now, self.sent_by[peer][index], peer))]
-        self.consumed[index] = self.sent_to[index]
-        return [(index, ClockGrant(self.turn, step, self.now, self.sent_to[index]))]
+        runs, order = self.pending[index], []
+        while runs and len(order) < _MAX_RUNS:
+            order.append(tuple(runs.popleft()))
+        self.consumed[index] += sum(n for _, n in order)
+        if runs:  # more senders in turn than a grant names: the rest at its next turn
+            self.ready.setdefault(index, None)
+        return [(index, ClockGrant(self.turn, step, self.now, self.consumed[index], NO_PEER, tuple(order)))]
 
 
 class ClockedLink:
@@ -262,16 +278,41 @@ class ClockedLink:
             else:
                 self.held.append((False, ev, None))  # a log line's event: with the turn's messages
 
-    def release(self, expect: int) -> bool:
-        """Hand the node the run's messages up to ``expect`` in all (and the events among them);
-        False while fewer have arrived."""
+    def release(self, expect: int, order: tuple = ()) -> bool:
+        """Hand the node the run's messages up to ``expect`` in all (and the events among them),
+        in ``order``: the grant's runs of (sender, count), the order they were sent in (without
+        one, the order they arrived in); False while fewer have arrived."""
         if self.received < expect:
             return False
         held, released = self.held, self.released
-        while held and (self.handed < expect or not held[0][0]):
-            counted, ev, _ = held.popleft()
-            self.handed += counted
-            released.append(ev)
+        if not order:
+            while held and (self.handed < expect or not held[0][0]):
+                counted, ev, _ = held.popleft()
+                self.handed += counted
+                released.append(ev)
+            return True
+        have: dict[int, int] = {}
+        for counted, _, sender in held:
+            if counted:
+                have[sender] = have.get(sender, 0) + 1
+        want: dict[int, int] = {}
+        for sender, n in order:
+            want[sender] = want.get(sender, 0) + n
+        if any(have.get(sender, 0) < n for sender, n in want.items()):
+            return False  # one sender's message is still on its way, though another's came first
+        for sender, n in order:  # each sender's in its own order, the senders in the grant's
+            rest: deque = deque()
+            while held:
+                entry = held.popleft()
+                if n and entry[0] and entry[2] == sender:
+                    released.append(entry[1])
+                    self.handed += 1
+                    n -= 1
+                elif not entry[0]:
+                    released.append(entry[1])  # a log line's event: handed as it comes
+                else:
+                    rest.append(entry)
+            held.extend(rest)
         return True
 
     def release_all(self) -> None:

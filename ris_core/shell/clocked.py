@@ -149,7 +149,7 @@ class ClockedInterpreter(Interpreter):
             self._grant = None
             self._stop_clock(grant)
             return
-        if grant.step is not ClockStep.LOST and not self.node.link.release(grant.expect):
+        if grant.step is not ClockStep.LOST and not self.node.link.release(grant.expect, grant.order):
             return  # a message of the run is still on its way here
         self._grant = None
         self._disarm()

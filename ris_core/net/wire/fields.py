@@ -271,17 +271,24 @@ class F64List(Field):
 
 class Counts(Field):
     """0 to ``max_count`` (index u8, count u32) pairs after a u8 count: a tuple of pairs, in order,
-    each index once (the shared virtual clock's messages sent per participant)."""
+    each index once (the shared virtual clock's messages sent per participant); with ``runs``, an
+    index may come again, but not twice in a row, and no count is 0 (the senders of a node's
+    messages in the order they were sent)."""
 
     fmt, tail = "B", True
     _PAIR = struct.Struct(">BI")
 
-    def __init__(self, max_count: int) -> None:
-        self.max_count = max_count
+    def __init__(self, max_count: int, *, runs: bool = False) -> None:
+        self.max_count, self.runs = max_count, runs
 
     def check(self, name: str, value: Any) -> tuple:
         pairs = tuple((uint(name, i, 0xFF), uint(name, n, 0xFFFF_FFFF)) for i, n in value)
-        if len(pairs) > self.max_count or len({i for i, _ in pairs}) != len(pairs):
+        if len(pairs) > self.max_count:
+            raise ValueError(f"{name} must hold at most {self.max_count} pairs")
+        if self.runs:
+            if any(n == 0 for _, n in pairs) or any(a[0] == b[0] for a, b in zip(pairs, pairs[1:])):
+                raise ValueError(f"{name}: runs of one index, none empty, none twice in a row")
+        elif len({i for i, _ in pairs}) != len(pairs):
             raise ValueError(f"{name} must hold at most {self.max_count} pairs, each index once")
         return pairs
 

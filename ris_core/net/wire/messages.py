@@ -448,7 +448,9 @@ class ClockAsk(Message):
 class ClockGrant(Message):
     """Emulator -> controller or UE: turn ``turn``: do ``step`` at virtual instant ``now_s``, once
     ``expect`` requests and replies of the run (in all, since it joined) have reached the node.
-    A LOST turn names the UE that left in ``peer`` (NO_PEER otherwise), ``expect`` being then the
+    ``order``: who sent the messages this turn hands it, in the order they were sent, as runs of
+    (participant index, count) (their arrival order, from several senders, is the host's). A LOST
+    turn names the UE that left in ``peer`` (NO_PEER otherwise), ``expect`` being then the
     messages of that UE, in all, that count at the node (one it sent as it died is not counted)."""
 
     turn: int
@@ -456,8 +458,9 @@ class ClockGrant(Message):
     now_s: float
     expect: int
     peer: int = 255
+    order: tuple = ()
     WIRE = (("turn", U32), ("step", F.Code(ClockStep, strict=True)), ("now_s", F.F64(nan=False)), ("expect", U32),
-            ("peer", F.UInt("B", 0, 255)))
+            ("peer", F.UInt("B", 0, 255)), ("order", F.Counts(255, runs=True)))
 
 
 @_message(MsgType.START_RUN)
