@@ -15,7 +15,8 @@ schedule: conservative synchronisation by token passing.
   messages, at a virtual instant, once ``expect`` messages have reached it).
 - :class:`ClockedLink` is a node's endpoint under that clock: the messages of the run that
   arrive are held until the node's turn (exactly as many as the grant expects, so nothing sent
-  later is seen earlier), it counts what the node sends to whom, in order, and it hides the
+  later is seen earlier, and in the order the grant names their senders: the order they were
+  sent, which two cores delivering two senders' datagrams need not keep), it counts what the node sends to whom, in order, and it hides the
   endpoint's timers (on one host nothing is lost; a silent daemon is the schedule's watchdog's).
   When the turn is done the daemon says so with a :class:`~ris_core.net.protocol.ClockAsk` (its
   next timer, whether it stopped, what it sent), held by the emulator until its next turn.
