@@ -183,3 +183,24 @@ def test_a_refused_ue_agent_stops_the_run_under_the_virtual_clock(tmp_path):
     for ue in ("agv2", "hand"):
         log = (tmp_path / "logs" / f"ue_{ue}.log").read_text()
         assert "the virtual clock stopped the run: the ue-agent of agv1" in log and "Traceback" not in log
+
+
+def test_the_daemons_start_in_any_order_on_the_shared_clock(tmp_path):
+    """Three terminals, in any order: the controller and the ue-agents started before the emulator
+    sent their joins to a port nobody had bound, and nothing is resent under the clock; each asks
+    again until its first grant, so the run begins once the emulator is up, with simulate's rows."""
+    path, cfg = multi_config(tmp_path, sharing="joint", clock="emulated", share=0.3)
+    simulated = _simulated(tmp_path, cfg)
+    names = _names(cfg)
+    logs = tmp_path / "logs"
+    with DaemonSet(path, logs) as d:
+        d.start("controller")
+        for ue, name in names.items():
+            d.start(name, "--ue", ue, "--out", str(tmp_path / ue))
+        for name in ("controller", *names.values()):  # each joined (its first join lost), waiting
+            wait_for(lambda n=name: "virtual_clock_join" in (logs / f"{n}.log").read_text(), 60, f"{name}'s join")
+        d.start("emulator")
+        codes = {ue: d.wait(name, 120) for ue, name in names.items()}
+    assert codes == dict.fromkeys(names, 0)
+    for ue in names:
+        assert _rows(tmp_path / ue / "timeline.csv") == [r for r in simulated if r["ue_id"] == ue], ue

@@ -36,6 +36,7 @@ from ris_core.shell.sockets import read_datagram
 __all__ = ["ClockedInterpreter", "ClockRefused", "ClockStopped", "NAMES", "clocked_link", "clocked_interpreter"]
 
 NAMES = {0: "the channel-emulator", 1: "the ris-controller"}
+REJOIN_S = 0.5  # how often a daemon asks to join again until its first grant
 
 
 class ClockStopped(DeviceError):
@@ -76,6 +77,8 @@ class ClockedInterpreter(Interpreter):
         self._outbox: list = []  # a turn's datagrams, sent with its ClockAsk (below)
         self._seen: dict[int, float] = {}  # at the emulator: loop time each node was last heard
         self._census = None  # ... and the timer that drops a UE silent for silent_s
+        self._join_boots: dict[int, int] = {}  # at the emulator: the boot each node joined with
+        self._rejoin = None  # the timer that asks to join again until the first grant comes
 
     def now(self) -> float:
         return self.virtual_s
@@ -200,9 +203,23 @@ class ClockedInterpreter(Interpreter):
         if not ask.turn:
             self._log.info("virtual_clock_join", emulator=f"{self.emulator_address[0]}:{self.emulator_address[1]}",
                            waiting_for=f"the channel-emulator, the ris-controller and {len(self.ues)} ue-agents")
+            self._rejoin = self._loop.call_later(REJOIN_S, self._join_again)
         self._heard, self._waiting = self._loop.time(), True
         if self._watchdog is None:
             self._watchdog = self._loop.call_later(self.silent_s / 3, self._probe)
+
+    def _join_again(self) -> None:
+        """Until its first grant: the join sent again. Nothing is resent under the clock, and a
+        daemon started before the emulator (three terminals, in any order) sent its first join to
+        a port nobody had bound yet. Every join is a request of its own (the emulator answers the
+        last it holds), none cancelled: a grant may be on its way to an earlier one."""
+        self._rejoin = None
+        if self._turn or self._grant is not None or self._ended or self._closed:
+            return
+        inner = self.node.link._inner
+        inner.send_request(self.emulator_address, ClockAsk(0, math.nan, 0, ()), self.virtual_s, peer_role=Role.EMULATOR)
+        self._send(inner.datagrams_to_send(self.virtual_s))
+        self._rejoin = self._loop.call_later(REJOIN_S, self._join_again)
 
     def _probe(self) -> None:
         """While it waits for its turn: the emulator still answers (a Hello), or one line, exit 1."""
@@ -225,8 +242,14 @@ class ClockedInterpreter(Interpreter):
         index = participant(request.peer_role, request.instance)
         if self.schedule is None or index is None:
             return
-        self._asks[index] = request
         self._seen[index] = self._loop.time()
+        if request.message.turn == 0:
+            if self._join_boots.get(index) == request.boot_id:  # the same process's join, sent again
+                if index in self._asks:
+                    self._asks[index] = request  # the grant answers the one it waits for last
+                return
+            self._join_boots[index] = request.boot_id
+        self._asks[index] = request
         if index == self.schedule.active:
             self._disarm()
         if self._census is None and not self._ended:
@@ -321,6 +344,9 @@ class ClockedInterpreter(Interpreter):
 
     async def close(self) -> None:
         self._disarm()
+        if self._rejoin is not None:
+            self._rejoin.cancel()
+            self._rejoin = None
         if self._census is not None:
             self._census.cancel()
             self._census = None
