@@ -37,6 +37,7 @@ __all__ = ["ClockedInterpreter", "ClockRefused", "ClockStopped", "NAMES", "clock
 
 NAMES = {0: "the channel-emulator", 1: "the ris-controller"}
 REJOIN_S = 0.5  # how often a daemon asks to join again until its first grant
+SLOW_TURN_S = 5.0  # a turn not reported this long is said (network.peer_timeout_s later: dead)
 
 
 class ClockStopped(DeviceError):
@@ -271,6 +272,8 @@ class ClockedInterpreter(Interpreter):
         if active is not None and active != self.index and self.schedule.ended is None:
             self._disarm()  # the node granted a turn must ask again within silent_s
             self._watchdog = self._loop.call_later(self.silent_s, self._on_silent, active)
+            # the others' terminals show their progress stand still: say early on whom they wait
+            self._loop.call_later(min(SLOW_TURN_S, self.silent_s / 3), self._slow_turn, active, self.schedule.turn)
 
     def _local_turn(self) -> None:
         self._try_turn()
@@ -312,6 +315,12 @@ class ClockedInterpreter(Interpreter):
         if self._watchdog is not None:
             self._watchdog.cancel()
             self._watchdog = None
+
+    def _slow_turn(self, index: int, turn: int) -> None:
+        schedule = self.schedule
+        if schedule.active == index and schedule.turn == turn and schedule.ended is None and not self._closed:
+            self._log.warning("virtual_clock_waiting", daemon=_name(index, self.ues),
+                              waited_s=round(min(SLOW_TURN_S, self.silent_s / 3), 3), dead_after_s=self.silent_s)
 
     def _on_silent(self, silent: int) -> None:
         """The emulator: the node it granted a turn did not ask again. A UE is dropped, the run goes
