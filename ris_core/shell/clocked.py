@@ -246,8 +246,9 @@ class ClockedInterpreter(Interpreter):
         self._seen[index] = self._loop.time()
         if request.message.turn == 0:
             if self._join_boots.get(index) == request.boot_id:  # the same process's join, sent again
-                if index in self._asks:
-                    self._asks[index] = request  # the grant answers the one it waits for last
+                if index in self._asks:  # the grant answers the last one; the one it replaces is let go
+                    self.node.link._inner.decline(self._asks[index])
+                    self._asks[index] = request
                 return
             self._join_boots[index] = request.boot_id
         self._asks[index] = request
