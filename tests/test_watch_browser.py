@@ -106,18 +106,21 @@ def _wait_positions(page, watch, out: Path, n: int) -> None:
 
 
 def _settled_state(watch, out: Path) -> dict:
-    """/api/state once the controller's last batch has reached the watch: the UE's batches can
-    arrive before it (each daemon sends every telemetry interval), and a state read in between
-    shows the last trial's configuration, which the page then draws over as it polls on."""
-    kept = json.loads((out / "kept.json").read_text())["kept"]
+    """/api/state once the last batches of the run have reached the watch: the ue-agent's last
+    (the run finished: its final place and counts) and the controller's (idle, showing what it
+    keeps). Each daemon sends on its own timer, and a state read before them holds an earlier
+    place or the last trial's configuration, which the page then draws over as it polls on."""
+    kept = json.loads((out / "kept.json").read_text())["kept"] if (out / "kept.json").exists() else None
     try:
-        return wait_for(lambda: (st := watch.state())["element_states"] == kept
-                        and st["peers"]["controller"]["state"] == "idle" and st, "the controller idle", 30)
+        return wait_for(lambda: (st := watch.state())["run"]["status"] == "finished"
+                        and (kept is None or st["element_states"] == kept)
+                        and st["peers"]["controller"]["state"] == "idle" and st, "the run's last batches", 30)
     except AssertionError:
         st = watch.state()
-        raise AssertionError(f"the watch shows controller {st['peers']['controller']['state']!r} and "
-                             f"{sum(a != b for a, b in zip(st['element_states'], kept))} element(s) "
-                             f"unlike kept.json's, 30 s after the run") from None
+        unlike = "?" if kept is None else sum(a != b for a, b in zip(st["element_states"], kept))
+        raise AssertionError(f"the watch shows the run {st['run']['status']!r}, controller "
+                             f"{st['peers']['controller']['state']!r} and {unlike} element(s) unlike "
+                             f"kept.json's, 30 s after the run") from None
 
 
 def _positions(page) -> int:
@@ -272,7 +275,7 @@ def test_view_shows_the_ue_moving_along_its_path_in_a_continuous_scan(tmp_path, 
         page.screenshot(path=str(_screenshot_path(tmp_path, "live-view-continuous.png")), full_page=True)
         page.evaluate("window.__watch.paused = false")
         assert daemons.wait("ue_agent", 120) == 0
-        final = watch.state()
+        final = _settled_state(watch, out)
         page.wait_for_function("([x, y]) => { const ue = document.querySelector('#map .ue');"
                                " return Number(ue.dataset.xM) === x && Number(ue.dataset.yM) === y; }",
                                arg=[round(final["ue_x_m"], 4), round(final["ue_y_m"], 4)], timeout=30_000)
