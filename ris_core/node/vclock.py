@@ -16,8 +16,9 @@ schedule: conservative synchronisation by token passing.
 - :class:`ClockedLink` is a node's endpoint under that clock: the messages of the run that
   arrive are held until the node's turn (exactly as many as the grant expects, so nothing sent
   later is seen earlier, and in the order the grant names their senders: the order they were
-  sent, which two cores delivering two senders' datagrams need not keep), it counts what the node sends to whom, in order, and it hides the
-  endpoint's timers (on one host nothing is lost; a silent daemon is the schedule's watchdog's).
+  sent, which two cores delivering two senders' datagrams need not keep), it counts what the
+  node sends to whom, in order, and it hides the endpoint's timers (on one host nothing is lost;
+  a silent daemon is the schedule's watchdog's).
   When the turn is done the daemon says so with a :class:`~ris_core.net.protocol.ClockAsk` (its
   next timer, whether it stopped, what it sent), held by the emulator until its next turn.
 
@@ -48,7 +49,7 @@ __all__ = ["Schedule", "ClockedLink", "participant", "EMULATOR_INDEX", "CONTROLL
 
 EMULATOR_INDEX, CONTROLLER_INDEX = 0, 1  # then UE i is 2 + i: LocalNet's order in simulate
 NO_PEER = 255  # a ClockGrant's peer when it names none
-_MAX_RUNS = 255  # a ClockGrant's order holds at most this many runs of one sender
+_MAX_RUNS = 255  # a ClockGrant's order holds at most this many runs (each of one sender)
 _CLOCK = (ClockAsk, ClockGrant)
 _ROUTED = (ClockAsk, ClockGrant, HelloReply)  # a HelloReply: the emulator alive, to a daemon waiting for its turn
 
@@ -133,9 +134,9 @@ class Schedule:
         its own: how many of the dead UE's messages count there (one it sent as it died, before
         its report, is discarded, not handed in place of a message the grants count), and that
         their requests to it fail now (under the clock nothing is retransmitted, so nothing else
-        would fail them: an Invite to it would hold a joint adaptation for ever). The controller's
-        watchdog of it (a timer of the controller's, so of the virtual clock) then counts it out,
-        as on the wall clock. The grants to send (the next turn, if it held this one)."""
+        would fail them: an Invite to it would hold a joint adaptation for ever), and the
+        controller counts it out at once (its slots, its place in a joint adaptation). The grants
+        to send (the next turn, if it held this one)."""
         if self.ended is not None or index in self.dead:
             return []
         held = self._forget(index)

@@ -14,8 +14,8 @@ an emulator silent for ``silent_s`` stops it with one line (exit 1). The emulato
 when the turn it granted is not reported within ``silent_s``, or when it waits without a datagram
 (its Hellos) for as long: it is dropped from the schedule and the run goes on (the emulator's node
 and the controller take a LOST turn first, which fails their requests to it and discards a
-message it sent as it died; the controller's watchdog of it, on the virtual clock, then counts it
-out as in simulate); its agent started again is refused (one line, exit 2). A silent controller,
+message it sent as it died, and in which the controller counts it out at once); its agent started
+again is refused (one line, exit 2). A silent controller,
 or a daemon stopped with an error, ends the run: every other daemon is told
 (``ClockStep.ABORT``), a UE stops with one line naming it (exit 1), the controller and the
 emulator log it and keep serving status. Waiting for the others to join has no deadline while the
