@@ -23,33 +23,12 @@ if "RIS_TESTBED_CACHE" not in os.environ:
     os.environ["RIS_TESTBED_CACHE"] = _cache
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
-# The suite starts hundreds of Python processes (daemons, `ris-testbed` runs, Dask workers). With
-# PYTHONDONTWRITEBYTECODE set (some shells and sandboxes set it), none of them finds the project's
-# bytecode and each compiles every module it imports again: about 0.1 s of CPU per process, a
-# third of a daemon's start. Then the processes this suite starts (its workers included: this file
-# runs before they are spawned) share a bytecode cache of their own in a private directory outside
-# the source tree, which still gets no __pycache__, as the variable asked. Unset, Python's ordinary
-# __pycache__ is left alone; a PYTHONPYCACHEPREFIX the user chose is kept.
-def _share_bytecode() -> None:
-    if not os.environ.get("PYTHONDONTWRITEBYTECODE") or "PYTHONPYCACHEPREFIX" in os.environ:
-        return
-    path = os.path.join(tempfile.gettempdir(), f"ris-testbed-pycache-{os.getuid()}")
-    try:
-        os.makedirs(path, mode=0o700, exist_ok=True)
-        st = os.lstat(path)
-    except OSError:
-        return
-    import stat
-
-    # bytecode others could write would be code they could run in our tests: only a directory of ours
-    if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.getuid() or st.st_mode & 0o077:
-        return
-    os.environ["PYTHONPYCACHEPREFIX"] = path
-    del os.environ["PYTHONDONTWRITEBYTECODE"]
-
-
+# One warm bytecode cache for the processes the suite starts, where PYTHONDONTWRITEBYTECODE is set
+# (tests/bytecode_cache.py says why): before the workers are spawned, so they inherit it.
 if hasattr(os, "getuid"):
-    _share_bytecode()
+    import bytecode_cache
+
+    bytecode_cache.share()
 
 # Each test worker (pytest-xdist's gw0, gw1, ...) hands out daemon ports from a range of its own,
 # below the kernel's ephemeral ports: a port a test released for its daemons (or one a killed
