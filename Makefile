@@ -12,9 +12,11 @@ $(BIN)/python:
 # Reinstall when the package metadata changes; the install is editable, so code edits need nothing.
 # uv (Astral's installer, from PyPI) puts the ~70 wheels in place, bytecode compiled on both cores,
 # in about 9 s where pip takes about 30 s on 2 cores: most of `make test`'s set-up on a fresh clone.
-# Compiled at install, not at first import: 4 s here saves 13 s of the first suite's run, whose
-# workers and daemons would each compile the same modules. uv reads no pip.conf, so where it cannot
-# install (an index only pip is configured for, no uv wheel for the platform) pip does.
+# Compiled at install, not at first import: 4 s here saves about 28 s of the first suite's run,
+# whose workers, daemons and Dask workers would each compile the same modules at once (where
+# PYTHONDONTWRITEBYTECODE is set, tests/bytecode_cache.py links them to this bytecode). uv reads
+# no pip.conf, so where it cannot install (an index only pip is configured for, no uv wheel for
+# the platform) pip does.
 $(STAMP): pyproject.toml | $(BIN)/python
 	( $(BIN)/python -m pip install --quiet uv \
 	  && $(BIN)/uv pip install --quiet --compile-bytecode --python $(BIN)/python -e '.[all,test]' ) \
