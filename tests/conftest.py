@@ -122,6 +122,7 @@ SLOW_MODULES = frozenset({
     "test_run_figures", "test_run_identity", "test_run_record", "test_runs", "test_secure_defaults",
     "test_simperf", "test_simulate", "test_user_files", "test_watch", "test_watch_browser", "test_watch_hostile", "test_watch_runs",
     "test_multi_ue_daemons", "test_multi_ue_results", "test_watch_multi_ue", "test_multi_ue_vclock",
+    "test_bytecode_cache",
 })
 
 
