@@ -16,13 +16,13 @@ against 135 s with the cache warm, 2 cores). `share()` therefore fills the prefi
 links to that bytecode, the layout Python's docs give for a prefix (the source's absolute directory
 under it, no __pycache__ level). A link is the same bytes Python would have written; it is checked
 against its source's mtime and size on import like any other, and a module Python recompiles
-replaces its link by rename, leaving the original alone.
+replaces its link by rename, leaving the original alone. Where the prefix is on another file
+system than that bytecode (a tmpfs /tmp), nothing is linked and the processes compile as before.
 """
 
 from __future__ import annotations
 
 import os
-import shutil
 import stat
 import sys
 import sysconfig
@@ -30,7 +30,7 @@ import tempfile
 
 # Parts of the standard library no test process imports: not worth a link each.
 _STDLIB_SKIP = frozenset({"test", "idlelib", "site-packages", "dist-packages", "turtledemo", "ensurepip",
-                          "lib2to3", "tkinter", "config-3.11-x86_64-linux-gnu"})
+                          "lib2to3", "tkinter"})
 
 
 def share() -> None:
@@ -67,7 +67,6 @@ def _link_compiled(root: str, prefix: str, skip: frozenset[str]) -> None:
     if os.path.exists(stamp):
         return
     suffix = f".{sys.implementation.cache_tag}.pyc"
-    place = os.link
     for d, dirs, files in os.walk(root):
         if d == root:
             dirs[:] = [x for x in dirs if x not in skip]
@@ -79,21 +78,15 @@ def _link_compiled(root: str, prefix: str, skip: frozenset[str]) -> None:
         for name in files:
             if not name.endswith(suffix):  # another Python's, or an -O level's
                 continue
-            if not made:
-                os.makedirs(target, mode=0o700, exist_ok=True)
-                made = True
             try:
-                place(os.path.join(d, name), os.path.join(target, name))
+                if not made:
+                    os.makedirs(target, mode=0o700, exist_ok=True)
+                    made = True
+                os.link(os.path.join(d, name), os.path.join(target, name))
             except FileExistsError:
                 pass
-            except OSError:
-                if place is shutil.copyfile:
-                    return  # cannot even copy (a full disk): the processes compile as before
-                place = shutil.copyfile  # another file system than the prefix's (a tmpfs /tmp)
-                try:
-                    place(os.path.join(d, name), os.path.join(target, name))
-                except OSError:
-                    return
+            except OSError:  # another file system than the prefix's (a tmpfs /tmp), a full disk:
+                return  # the processes compile as before
     try:
         os.makedirs(os.path.dirname(stamp), mode=0o700, exist_ok=True)
         open(stamp, "x").close()
