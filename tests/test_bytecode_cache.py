@@ -8,9 +8,11 @@ import sys
 import bytecode_cache
 
 
-def _env(prefix) -> dict:
+def _env(prefix=None) -> dict:
+    """The environment without the suite's own bytecode settings; with ``prefix``, that one."""
     env = {k: v for k, v in os.environ.items() if not k.startswith("PYTHON")}
-    env["PYTHONPYCACHEPREFIX"] = str(prefix)
+    if prefix is not None:
+        env["PYTHONPYCACHEPREFIX"] = str(prefix)
     return env
 
 
@@ -22,7 +24,7 @@ def test_a_linked_module_is_imported_from_its_link_and_nothing_is_compiled(tmp_p
     (src / "skipped").mkdir()
     (src / "skipped" / "other.py").write_text("")
     subprocess.run([sys.executable, "-m", "compileall", "-q", str(src)], check=True,
-                   env={k: v for k, v in os.environ.items() if not k.startswith("PYTHON")})
+                   env=_env())
     compiled = src / "pkg" / "__pycache__" / f"mod.{sys.implementation.cache_tag}.pyc"
     assert compiled.exists()
     prefix.mkdir(mode=0o700)
@@ -45,7 +47,7 @@ def test_a_directory_is_linked_once_per_state_and_again_after_an_install(tmp_pat
     (src / "a").mkdir(parents=True)
     (src / "a" / "m.py").write_text("")
     subprocess.run([sys.executable, "-m", "compileall", "-q", str(src)], check=True,
-                   env={k: v for k, v in os.environ.items() if not k.startswith("PYTHON")})
+                   env=_env())
     prefix.mkdir(mode=0o700)
     name = f"m.{sys.implementation.cache_tag}.pyc"
     link = prefix / str(src / "a").lstrip("/") / name
