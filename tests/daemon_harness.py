@@ -47,8 +47,10 @@ def loaded_config(config_path) -> dict:
     return _LOADED[key]
 
 
-def status(config_path, names=("emulator", "controller", "ue_agent")):
-    return asyncio.run(query_status(loaded_config(config_path), names, timeout_s=2.0))
+def status(config_path, names=("emulator", "controller", "ue_agent"), peers=()):
+    """Each named daemon's status reply (None: no answer); ``peers`` re-addresses a name, e.g.
+    ``{"ue_agent": a UE's port}`` for one ue-agent of several."""
+    return asyncio.run(query_status(loaded_config(config_path), names, timeout_s=2.0, peers=peers))
 
 
 def start_all(tmp_path, cfg, *ue_args, threshold=-50.0):

@@ -131,10 +131,14 @@ def test_a_ue_agent_killed_mid_run_costs_the_others_nothing_but_its_part(tmp_pat
         d.start("controller")
         for ue, name in names.items():
             d.start(name, "--ue", ue, "--out", str(tmp_path / ue))
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:  # until an adaptation runs (every UE takes part in joint)
-            if status(path, ("controller",))["controller"].get("state") == "adapting":
-                break
+        # killed once it has measured a trial: it is then in a joint adaptation (a UE measures
+        # trials only in one), so the controller waits for its next bit or, that adaptation over,
+        # invites it to the next. The controller's "adapting" alone was not enough: agv1 adapts
+        # on its own before hand has even sent its StartRun, and a hand killed then is never
+        # known to the controller, so nothing counts it out (CI failed on this, 0 + 0).
+        hand = {"ue_agent": ("127.0.0.1", next(u["port"] for u in cfg["ues"] if u["id"] == "hand"))}
+        wait_for(lambda: ((status(path, ("ue_agent",), peers=hand)["ue_agent"] or {}).get("trial") or 0) >= 1,
+                 60, "hand's first trial")
         d.kill("ue_hand")
         codes = {ue: d.wait(names[ue], 120) for ue in ("agv1", "agv2")}
         controller = status(path, ("controller",))["controller"]
