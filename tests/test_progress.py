@@ -23,8 +23,11 @@ def _read_pty(master: int, proc: subprocess.Popen, timeout_s: float) -> str:
     """Everything the child writes to its terminal until it exits (EIO once the slave closes)."""
     chunks = []
     deadline = time.monotonic() + timeout_s
+    exited = False
     while time.monotonic() < deadline:
-        ready, _, _ = select.select([master], [], [], 0.2)
+        # once the child has exited, what it wrote last may still be in the terminal's buffer
+        # (written after the previous select timed out): read on until the buffer is empty
+        ready, _, _ = select.select([master], [], [], 0 if exited else 0.2)
         if ready:
             try:
                 data = os.read(master, 65536)
@@ -35,8 +38,10 @@ def _read_pty(master: int, proc: subprocess.Popen, timeout_s: float) -> str:
             if not data:
                 break
             chunks.append(data)
-        elif proc.poll() is not None:
+        elif exited:
             break
+        else:
+            exited = proc.poll() is not None
     return b"".join(chunks).decode("utf-8", errors="replace")
 
 
@@ -79,7 +84,7 @@ def test_ue_agent_on_a_terminal_shows_positions_n_of_N_while_it_runs(tmp_path, p
     done = [n for n, _ in shown]
     assert done == sorted(done)  # redrawn as positions are recorded, never backwards
     assert any(0 < n < total for n in done), done  # seen while the scan ran, not only at the ends
-    assert done[-1] == total
+    assert done[-1] == total, repr(text[-1500:])
     last = text[text.rfind(f"ue-agent {total}/{total} positions"):]
     res = rows(tmp_path / "out" / "results.csv")
     trials = sum(int(r["trials"]) for r in res)
