@@ -67,9 +67,14 @@ def test_ue_agent_on_a_terminal_shows_positions_n_of_N_while_it_runs(tmp_path, p
     path = pair
     master, slave = os.openpty()
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 140, 0, 0))
+    # the terminal's own size, as a user's shell gives it: GNU readline, imported by pytest,
+    # exports COLUMNS=80 (the size of pytest's pipe) into this process's C environment, where
+    # os.environ does not show it; inherited, rich obeys it and cuts "48/48 positions" to
+    # "48/48 positio…" on a line as long as a fast run's (over 1,000 trials/s) last one
+    env = {k: v for k, v in os.environ.items() if k not in ("COLUMNS", "LINES")}
     proc = subprocess.Popen([sys.executable, "-m", "ue_agent.daemon", "--config", str(path),
                              "--threshold-dbm", "-60", "--out", str(tmp_path / "out")],
-                            stdin=slave, stdout=slave, stderr=slave, close_fds=True)
+                            stdin=slave, stdout=slave, stderr=slave, close_fds=True, env=env)
     os.close(slave)
     try:
         text = _read_pty(master, proc, 120)
